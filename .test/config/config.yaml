@@ -1,0 +1,26 @@
+# Small CI configuration: run with `snakemake -s Snakefile --directory .test --cores 2`.
+specimens: config/specimens.tsv
+simulate:
+  mini:
+    seed: 7
+    n_slices: 28
+    height: 200
+    width: 240
+    pixel_size_um: 40.0
+    slice_spacing_um: 50.0
+    split: pair
+    image_format: bmp
+assemblies:
+  mini:
+    parts:
+      - part: mini_part
+      - part: mini_counterpart
+        placement: auto
+    gap_mm: 0.0
+    icp_refine: true
+render:
+  preset: preview
+  frames: 4
+  fps: 4
+  resolution: [96, 96]
+  samples: 4

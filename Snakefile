@@ -1,0 +1,26 @@
+# grindstack: serial-grinding photographs -> registered stacks, volumes, meshes, assemblies
+# and Blender Cycles turntables. One .smk per stage in workflow/rules/; the algorithms live
+# in the grindstack package (src/grindstack/).
+from snakemake.utils import min_version
+
+min_version("9.0")
+
+
+configfile: "config/config.yaml"
+
+
+include: "workflow/rules/common.smk"
+include: "workflow/rules/simulate.smk"
+include: "workflow/rules/register.smk"
+include: "workflow/rules/volume.smk"
+include: "workflow/rules/retouch.smk"
+include: "workflow/rules/mesh.smk"
+include: "workflow/rules/assemble.smk"
+include: "workflow/rules/render.smk"
+include: "workflow/rules/report.smk"
+
+
+rule all:
+    default_target: True
+    input:
+        all_targets(),

@@ -1,0 +1,99 @@
+# grindstack configuration. Every key is documented in config/README.md and validated by
+# workflow/schemas/config.schema.yaml. Per-specimen overrides live in the specimen sheet.
+
+specimens: config/specimens.tsv
+
+# The built-in demo: simulated grinding runs made by the `simulate` rule. A specimen whose
+# raw_dir lies under results/simulated/<name>/ is produced by the entry <name> here.
+simulate:
+  demo:
+    seed: 20261213
+    n_slices: 80          # slices of the whole (unsplit) nodule
+    height: 420           # photo size in px
+    width: 520
+    pixel_size_um: 40.0
+    slice_spacing_um: 40.0
+    split: pair           # pair: part + counterpart, split on a plane; none: one run
+    image_format: bmp     # bmp | png | jpg
+
+discovery:
+  order: ascending        # ascending | descending: slice order from the number in file names
+  allow_gaps: false       # true: gaps in the slice numbering are allowed
+
+register:
+  method: fiducial        # fiducial | intensity | none
+  corner: auto            # auto | top-left | top-right | bottom-left | bottom-right
+  datum: 0                # index (0-based) of the datum slice in the ordered stack
+  fallback: intensity     # intensity | none: used where edges cannot be found
+  residual_threshold_px: 0.75   # slices whose fit residual exceeds this are named in the log
+  crop: auto              # auto, or [x0, y0, x1, y1] in datum-photo pixels (x1, y1 exclusive)
+  crop_margin_px: 6       # auto crop: distance kept from the fiducial edges
+  intensity_reference: neighbour  # neighbour | datum
+  max_angle_deg: 3.0      # rotation search range of the intensity method
+
+video:
+  fps: 12
+  max_width: 800          # slice videos are resized to at most this width (px), 0 = keep
+  raw: false              # also make a video of the raw photos (for checking)
+
+volume:
+  channel: red            # red | green | blue | luminance | [w_r, w_g, w_b]
+  invert: true            # fossil (dark calcite) becomes bright
+  xy_factor: 1            # integral average-down factor in x and y
+  z_factor: 1             # integral average-down factor in z
+  flatten_sigma_px: 0     # background flattening (Gaussian sigma in px, 0 = off)
+
+threshold:
+  value: auto             # auto, or a grey level of the volume
+  method: otsu            # otsu | li | triangle (for auto)
+  contact_sheet_slices: 12
+
+retouch:
+  dir: retouch            # masks: <dir>/<specimen>/<slice name>.png (user data, never written)
+
+# Named extra reconstructions of a specimen:
+# dissections:
+#   demo_part:
+#     pygidium: {mask_dir: retouch/demo_part/pygidium, slices: [10, 60], roi: [x0, y0, x1, y1], roi_mode: keep}
+dissections: {}
+
+mesh:
+  downsample: 1           # extra average-down before marching cubes
+  keep_largest: 0         # keep the N largest components (0 = keep all above min_island_mm3)
+  min_island_mm3: 0.01    # islands smaller than this are removed
+  close_boundary: true    # cap the surface where it meets the volume boundary
+  smooth_method: taubin   # taubin | hc | none
+  smooth_iterations: 10
+  decimate_ratio: 0.25    # fraction of faces kept (ignored if decimate_faces > 0)
+  decimate_faces: 0
+
+# Part/counterpart assemblies:
+# assemblies:
+#   demo: {parts: [{part: demo_part}, {part: demo_counterpart, placement: auto}], gap_mm: 0}
+assemblies:
+  demo:
+    parts:
+      - part: demo_part
+      - part: demo_counterpart
+        placement: auto
+    gap_mm: 0.0
+    icp_refine: true
+
+render:
+  preset: preview         # preview | publication: sets frames, resolution, samples
+  # frames: 36            # optional overrides of the preset
+  # fps: 12
+  # resolution: [480, 480]
+  # samples: 16
+  denoise: true
+  seed: 0
+  device: auto            # auto | cpu | gpu
+  base_colour: [0.80, 0.72, 0.60]
+  roughness: 0.55
+  background: [0.05, 0.05, 0.06]
+  shadow_catcher: false
+  elevation_deg: 20
+  axis: z
+  direction: 1
+  scale_bar_mm: auto      # auto, a length in mm, or 0 (off)
+  xray_mode: mean         # mean | max

@@ -1,0 +1,520 @@
+"""Slice discovery, input checks and image I/O (OpenImageIO).
+
+Everything that touches image files on disk goes through this module, so that every stage
+reads BMP/PNG/JPEG/TIFF the same way, checks the same things and writes outputs
+atomically (temporary name in the same folder, renamed when complete).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import re
+import tempfile
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import OpenImageIO as oiio
+
+IMAGE_SUFFIXES = {".bmp", ".png", ".jpg", ".jpeg", ".tif", ".tiff"}
+SYSTEM_FILES = {".ds_store", "thumbs.db", "desktop.ini", "ehthumbs.db"}
+_NUMBER = re.compile(r"(\d+)")
+
+
+class InputError(ValueError):
+    """Bad user input. The message names the file (or row) and says how to fix it."""
+
+
+@dataclass(frozen=True)
+class SliceFile:
+    """One slice of a specimen: a file (and page, for multi-page TIFF stacks)."""
+
+    path: Path
+    number: int
+    page: int = 0
+    pages_in_file: int = 1
+
+    @property
+    def name(self) -> str:
+        """The slice's name: the file stem (plus ``_pNNNN`` for pages of a TIFF stack).
+        Registered slices, masks and corrections use this name."""
+        if self.pages_in_file > 1:
+            return f"{self.path.stem}_p{self.page + 1:04d}"
+        return self.path.stem
+
+
+@dataclass(frozen=True)
+class ImageInfo:
+    width: int
+    height: int
+    channels: int
+    dtype: str  # "uint8" or "uint16" (float inputs are read as uint16)
+
+
+# ----------------------------------------------------------------------------- reading
+
+
+def _open(path: Path) -> oiio.ImageInput:
+    path = Path(path)
+    if not path.exists():
+        raise InputError(f"{path}: file does not exist")
+    if path.stat().st_size == 0:
+        raise InputError(f"{path}: file is empty (0 bytes); delete it or replace it with the photo")
+    inp = oiio.ImageInput.open(str(path))
+    if inp is None:
+        raise InputError(
+            f"{path}: not a readable image ({oiio.geterror().strip() or 'unknown format'}); "
+            "remove it from the folder or re-export it as BMP, PNG, JPEG or TIFF"
+        )
+    return inp
+
+
+def _dtype_of(spec: oiio.ImageSpec) -> str:
+    return "uint8" if spec.format.basetype in (oiio.UINT8, oiio.INT8) else "uint16"
+
+
+def image_info(path: Path, page: int = 0) -> ImageInfo:
+    """Header information of an image (no pixel decoding)."""
+    inp = _open(path)
+    try:
+        if page and not inp.seek_subimage(page, 0):
+            raise InputError(f"{path}: has no page {page + 1}")
+        spec = inp.spec()
+        return ImageInfo(spec.width, spec.height, spec.nchannels, _dtype_of(spec))
+    finally:
+        inp.close()
+
+
+def count_pages(path: Path) -> int:
+    inp = _open(path)
+    try:
+        n = 1
+        while inp.seek_subimage(n, 0):
+            n += 1
+        return n
+    finally:
+        inp.close()
+
+
+def read_image(path: Path, page: int = 0, keep_alpha: bool = False) -> np.ndarray:
+    """Read one image as ``(height, width, channels)`` in its own bit depth (uint8 or
+    uint16). Alpha channels are dropped unless ``keep_alpha`` (then grey+alpha images have
+    two channels, RGBA four); grey images have one channel."""
+    inp = _open(path)
+    try:
+        if page and not inp.seek_subimage(page, 0):
+            raise InputError(f"{path}: has no page {page + 1}")
+        spec = inp.spec()
+        dtype = _dtype_of(spec)
+        data = inp.read_image(page, 0, 0, spec.nchannels, oiio.UINT8 if dtype == "uint8" else oiio.UINT16)
+        if data is None or (hasattr(data, "size") and data.size == 0):
+            raise InputError(
+                f"{path}: the image data cannot be decoded ({oiio.geterror().strip()}); "
+                "the file is probably truncated: copy it again from the camera"
+            )
+    finally:
+        inp.close()
+    arr = np.asarray(data)
+    if arr.ndim == 2:
+        arr = arr[:, :, None]
+    expected = (spec.height, spec.width)
+    if arr.shape[:2] != expected:
+        raise InputError(f"{path}: decoded size {arr.shape[:2]} differs from its header {expected}")
+    if arr.shape[2] in (2, 4) and not keep_alpha:  # grey+alpha, RGBA: drop alpha
+        arr = arr[:, :, : arr.shape[2] - 1]
+    return np.ascontiguousarray(arr)
+
+
+def read_slice(s: SliceFile) -> np.ndarray:
+    return read_image(s.path, s.page)
+
+
+# ----------------------------------------------------------------------------- writing
+
+
+@contextlib.contextmanager
+def atomic_path(path: Path) -> Iterator[Path]:
+    """Yield a temporary path beside ``path``; rename it to ``path`` only if the block
+    completes. A failed or killed job therefore never leaves a half-written output."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=f".tmp{path.suffix}", dir=path.parent)
+    os.close(fd)
+    tmp_path = Path(tmp)
+    try:
+        yield tmp_path
+        os.replace(tmp_path, path)
+    finally:
+        if tmp_path.exists():
+            tmp_path.unlink()
+
+
+def write_image(path: Path, image: np.ndarray, *, attributes: dict | None = None) -> None:
+    """Write ``image`` (``(h, w)`` or ``(h, w, c)``, uint8 or uint16) atomically; the
+    format follows the suffix. PNG and TIFF are lossless."""
+    path = Path(path)
+    arr = np.asarray(image)
+    if arr.ndim == 2:
+        arr = arr[:, :, None]
+    if arr.dtype not in (np.uint8, np.uint16):
+        raise TypeError(f"write_image expects uint8 or uint16, got {arr.dtype}")
+    fmt = oiio.UINT8 if arr.dtype == np.uint8 else oiio.UINT16
+    spec = oiio.ImageSpec(arr.shape[1], arr.shape[0], arr.shape[2], fmt)
+    for key, value in (attributes or {}).items():
+        spec.attribute(key, value)
+    with atomic_path(path) as tmp:
+        # OpenImageIO picks the writer from the file name: keep the real suffix.
+        out = oiio.ImageOutput.create(path.suffix.lstrip(".") or "png")
+        if out is None:
+            raise OSError(f"{path}: no image writer for suffix {path.suffix!r}")
+        if not out.open(str(tmp), spec):
+            raise OSError(f"{path}: cannot write ({out.geterror()})")
+        ok = out.write_image(np.ascontiguousarray(arr))
+        out.close()
+        if not ok:
+            raise OSError(f"{path}: write failed ({out.geterror()})")
+
+
+# ----------------------------------------------------------------------------- discovery
+
+
+def _is_hidden_or_system(p: Path) -> bool:
+    return p.name.startswith(".") or p.name.lower() in SYSTEM_FILES
+
+
+def slice_number(path: Path) -> int | None:
+    """The slice number in a file name: the last run of digits in the stem."""
+    nums = _NUMBER.findall(Path(path).stem)
+    return int(nums[-1]) if nums else None
+
+
+def discover_slices(
+    raw_dir: Path,
+    *,
+    order: str = "ascending",
+    allow_gaps: bool = False,
+    log=None,
+) -> list[SliceFile]:
+    """List a specimen's slices in stack order.
+
+    ``raw_dir`` holds one image per slice, ordered by the number in the file name
+    (natural sort: ``Name001.bmp``, ``0001.png``, ``IMG_12.JPG``), or a single multi-page
+    TIFF, whose pages are the slices. Hidden and system files are skipped (logged).
+
+    Raises :class:`InputError` naming the files for: a missing or empty folder, files
+    without a number, duplicate numbers, and gaps in the numbering (unless
+    ``allow_gaps``).
+    """
+    raw_dir = Path(raw_dir)
+    if order not in ("ascending", "descending"):
+        raise InputError(f"discovery order must be 'ascending' or 'descending', not {order!r}")
+    if not raw_dir.is_dir():
+        raise InputError(
+            f"{raw_dir}: raw_dir does not exist or is not a folder; fix the raw_dir column of the specimen sheet"
+        )
+    files = []
+    for p in sorted(raw_dir.iterdir()):
+        if not p.is_file():
+            continue
+        if _is_hidden_or_system(p):
+            if log:
+                log.info("skipping hidden/system file %s", p)
+            continue
+        if p.suffix.lower() not in IMAGE_SUFFIXES:
+            raise InputError(
+                f"{p}: not an image file (expected {', '.join(sorted(IMAGE_SUFFIXES))}); "
+                "move it out of the slice folder"
+            )
+        files.append(p)
+    if not files:
+        raise InputError(f"{raw_dir}: folder holds no slice images (BMP, PNG, JPEG or TIFF)")
+
+    if len(files) == 1 and files[0].suffix.lower() in (".tif", ".tiff"):
+        n = count_pages(files[0])
+        if n > 1:
+            pages = [SliceFile(files[0], i + 1, i, n) for i in range(n)]
+            return pages[::-1] if order == "descending" else pages
+
+    numbered = []
+    for p in files:
+        num = slice_number(p)
+        if num is None:
+            raise InputError(f"{p}: file name has no slice number; rename it like slice_0001{p.suffix}")
+        numbered.append(SliceFile(p, num))
+    numbered.sort(key=lambda s: (s.number, s.path.name))
+    seen: dict[int, Path] = {}
+    dups = []
+    for s in numbered:
+        if s.number in seen:
+            dups.append(f"{seen[s.number].name} and {s.path.name}")
+        seen[s.number] = s.path
+    if dups:
+        raise InputError(
+            f"{raw_dir}: duplicate slice numbers: {'; '.join(dups)}; keep one photo per slice"
+        )
+    if not allow_gaps:
+        nums = [s.number for s in numbered]
+        missing = sorted(set(range(nums[0], nums[-1] + 1)) - set(nums))
+        if missing:
+            shown = ", ".join(map(str, missing[:10])) + (" …" if len(missing) > 10 else "")
+            raise InputError(
+                f"{raw_dir}: slice numbers {shown} are missing between {numbered[0].path.name} "
+                f"and {numbered[-1].path.name}; add the photos or set discovery.allow_gaps: true"
+            )
+    return numbered[::-1] if order == "descending" else numbered
+
+
+def check_slices(slices: list[SliceFile], *, decode: bool = False) -> ImageInfo:
+    """Check that every slice is a readable image of one size and mode.
+
+    Reads the headers (and, for uncompressed BMP, checks the file is as long as the
+    header says, which catches truncated copies). With ``decode=True`` every image is
+    decoded fully. Returns the common :class:`ImageInfo`. Raises :class:`InputError`
+    naming the offending files.
+    """
+    if not slices:
+        raise InputError("no slices to check")
+    infos = {}
+    for s in slices:
+        info = image_info(s.path, s.page)
+        if s.path.suffix.lower() == ".bmp":
+            _check_bmp_length(s.path, info)
+        if decode:
+            read_slice(s)
+        infos[s] = info
+    first = slices[0]
+    ref = infos[first]
+    bad_size = [s for s in slices if (infos[s].width, infos[s].height) != (ref.width, ref.height)]
+    if bad_size:
+        names = ", ".join(f"{s.path.name} ({infos[s].width}x{infos[s].height})" for s in bad_size[:5])
+        raise InputError(
+            f"mixed image sizes: {first.path.name} is {ref.width}x{ref.height} but {names}; "
+            "all photos of a run must have the same size (re-export or crop them identically)"
+        )
+    bad_mode = [s for s in slices if (infos[s].channels, infos[s].dtype) != (ref.channels, ref.dtype)]
+    if bad_mode:
+        names = ", ".join(f"{s.path.name} ({infos[s].channels} ch, {infos[s].dtype})" for s in bad_mode[:5])
+        raise InputError(
+            f"mixed image modes: {first.path.name} has {ref.channels} channels ({ref.dtype}) but {names}; "
+            "export all photos of a run with the same colour mode and bit depth"
+        )
+    return ref
+
+
+def _check_bmp_length(path: Path, info: ImageInfo) -> None:
+    with open(path, "rb") as fh:
+        header = fh.read(54)
+    if len(header) < 54 or header[:2] != b"BM":
+        return
+    offset = int.from_bytes(header[10:14], "little")
+    bpp = int.from_bytes(header[28:30], "little")
+    compression = int.from_bytes(header[30:34], "little")
+    if compression != 0 or bpp not in (8, 24, 32):
+        return
+    row = ((info.width * bpp + 31) // 32) * 4
+    needed = offset + row * info.height
+    size = path.stat().st_size
+    if size < needed:
+        raise InputError(
+            f"{path}: truncated BMP ({size} bytes, its header needs {needed}); copy it again from the camera"
+        )
+
+
+# ----------------------------------------------------------------------------- volumes
+
+
+def write_volume_tiff(path: Path, volume: np.ndarray, spacing_um_zyx: tuple[float, float, float]) -> None:
+    """Write a ``(z, y, x)`` uint8/uint16 volume as an ImageJ hyperstack TIFF that Fiji
+    opens calibrated in microns (pixel width/height from the resolution tags, voxel depth
+    from the ImageJ ``spacing``)."""
+    import tifffile
+
+    sz, sy, sx = (float(v) for v in spacing_um_zyx)
+    vol = np.ascontiguousarray(volume)
+    if vol.ndim != 3 or vol.dtype not in (np.uint8, np.uint16):
+        raise TypeError(f"volume must be 3-D uint8/uint16, got {vol.shape} {vol.dtype}")
+    with atomic_path(path) as tmp:
+        tifffile.imwrite(
+            tmp,
+            vol,
+            imagej=True,
+            resolution=(1.0 / sx, 1.0 / sy),
+            metadata={"spacing": sz, "unit": "micron", "axes": "ZYX"},
+        )
+
+
+def read_volume_tiff(path: Path) -> tuple[np.ndarray, tuple[float, float, float]]:
+    """Read a volume TIFF written by :func:`write_volume_tiff` (or any ImageJ stack).
+    Returns ``(volume_zyx, (sz, sy, sx) in µm)``."""
+    import tifffile
+
+    path = Path(path)
+    with tifffile.TiffFile(path) as tf:
+        vol = tf.asarray()
+        meta = tf.imagej_metadata or {}
+        page = tf.pages[0]
+        unit = str(meta.get("unit", "micron")).lower()
+        scale = {"micron": 1.0, "um": 1.0, "µm": 1.0, "\\u00b5m": 1.0, "mm": 1000.0, "nm": 1e-3}.get(unit)
+        if scale is None:
+            raise InputError(f"{path}: unknown length unit {unit!r} in the ImageJ metadata")
+
+        def res(tag):
+            t = page.tags.get(tag)
+            if t is None:
+                return 1.0
+            num, den = t.value
+            return den / num if num else 1.0
+
+        # TIFF stores resolution as a rational: round off its last-digit noise.
+        sx, sy = round(res("XResolution") * scale, 6), round(res("YResolution") * scale, 6)
+        sz = round(float(meta.get("spacing", 1.0)) * scale, 6)
+    if vol.ndim == 2:
+        vol = vol[None]
+    return vol, (sz, sy, sx)
+
+
+def write_volume_nrrd(path: Path, volume: np.ndarray, spacing_um_zyx: tuple[float, float, float]) -> None:
+    """Write a ``(z, y, x)`` volume as NRRD for 3D Slicer: axes in x, y, z order, spacing
+    in millimetres (Slicer's unit), gzip-compressed."""
+    import nrrd
+
+    sz, sy, sx = (float(v) / 1000.0 for v in spacing_um_zyx)
+    header = {
+        "space": "left-posterior-superior",
+        "space directions": np.diag([sx, sy, sz]),
+        "space origin": np.zeros(3),
+        "space units": ["mm", "mm", "mm"],
+        "kinds": ["domain", "domain", "domain"],
+        "encoding": "gzip",
+    }
+    with atomic_path(path) as tmp:
+        nrrd.write(str(tmp), np.ascontiguousarray(np.transpose(volume, (2, 1, 0))), header, index_order="F")
+
+
+def read_volume_nrrd(path: Path) -> tuple[np.ndarray, tuple[float, float, float]]:
+    """Read an NRRD written by :func:`write_volume_nrrd`: ``(volume_zyx, spacing µm zyx)``."""
+    import nrrd
+
+    data, header = nrrd.read(str(path), index_order="F")
+    dirs = np.asarray(header["space directions"], dtype=float)
+    sx, sy, sz = (float(np.linalg.norm(dirs[i])) * 1000.0 for i in range(3))
+    return np.ascontiguousarray(np.transpose(data, (2, 1, 0))), (sz, sy, sx)
+
+
+# ----------------------------------------------------------------------------- video
+
+
+class Mp4Writer:
+    """Write RGB uint8 frames to an MP4 (H.264, yuv420p) that plays in any browser.
+
+    Frames must all have one size; odd widths/heights are padded by one pixel (black) so
+    the size is even, as yuv420p requires. The file appears under its name only when
+    :meth:`close` succeeds (atomic). Use as a context manager::
+
+        with Mp4Writer(path, fps=12) as w:
+            for frame in frames:
+                w.write(frame)
+    """
+
+    def __init__(self, path: Path, fps: float = 12, quality_crf: int = 20):
+        self.path = Path(path)
+        self.fps = fps
+        self.crf = quality_crf
+        self.frames = 0
+        self.size = None  # (width, height) after padding
+        self._gen = None
+        self._ctx = None
+        self._tmp = None
+
+    def __enter__(self):
+        self._ctx = atomic_path(self.path)
+        self._tmp = self._ctx.__enter__()
+        return self
+
+    def _start(self, h: int, w: int):
+        import imageio_ffmpeg
+
+        self.size = (w + (w % 2), h + (h % 2))
+        self._gen = imageio_ffmpeg.write_frames(
+            str(self._tmp),
+            self.size,
+            fps=self.fps,
+            codec="libx264",
+            pix_fmt_in="rgb24",
+            pix_fmt_out="yuv420p",
+            macro_block_size=1,
+            output_params=["-crf", str(self.crf), "-preset", "veryfast", "-movflags", "+faststart"],
+            ffmpeg_log_level="error",
+        )
+        self._gen.send(None)
+
+    def write(self, frame: np.ndarray) -> None:
+        f = np.asarray(frame)
+        if f.ndim == 2:
+            f = np.repeat(f[:, :, None], 3, axis=2)
+        if f.dtype != np.uint8:
+            raise TypeError("Mp4Writer frames must be uint8 RGB")
+        f = f[:, :, :3]
+        if self._gen is None:
+            self._start(*f.shape[:2])
+        w, h = self.size
+        if f.shape[:2] != (h, w):
+            if f.shape[0] > h or f.shape[1] > w:
+                raise ValueError(f"frame size {f.shape[1]}x{f.shape[0]} differs from the first frame's")
+            pad = np.zeros((h, w, 3), np.uint8)
+            pad[: f.shape[0], : f.shape[1]] = f
+            f = pad
+        self._gen.send(np.ascontiguousarray(f))
+        self.frames += 1
+
+    def __exit__(self, exc_type, exc, tb):
+        if self._gen is not None:
+            self._gen.close()
+        if self.frames == 0 and exc_type is None:
+            exc_type, exc = ValueError, ValueError(f"{self.path}: no frames written")
+        self._ctx.__exit__(exc_type, exc, tb)
+        if exc is not None and exc_type is ValueError and self.frames == 0:
+            raise exc
+        return False
+
+
+def probe_mp4(path: Path) -> dict:
+    """Decode an MP4 fully and return ``{"frames", "width", "height", "fps"}`` (tests use
+    this to check videos decode with the stated frame count and size)."""
+    import imageio_ffmpeg
+
+    gen = imageio_ffmpeg.read_frames(str(path))
+    meta = gen.__next__()
+    n = sum(1 for _ in gen)
+    w, h = meta["size"]
+    return {"frames": n, "width": int(w), "height": int(h), "fps": float(meta["fps"]), "pix_fmt": meta.get("pix_fmt")}
+
+
+# ----------------------------------------------------------------------------- registered stacks
+
+
+def registered_stack(slices_dir: Path, transforms_tsv: Path) -> tuple[list[Path], list[str], list[int]]:
+    """The registered stack in order, from registration's ``transforms.tsv``.
+
+    Returns ``(paths, names, dropped_positions)``: the PNG of every kept slice in stack
+    order, the names of all slices (kept and dropped) in stack order, and the 0-based
+    stack positions of the dropped slices.
+    """
+    import csv
+
+    slices_dir = Path(slices_dir)
+    with open(transforms_tsv, encoding="utf-8", newline="") as fh:
+        rows = list(csv.DictReader(fh, delimiter="\t"))
+    paths, names, dropped = [], [], []
+    for pos, row in enumerate(rows):
+        names.append(row["name"])
+        if str(row.get("dropped", "0")).strip().lower() in ("1", "true"):
+            dropped.append(pos)
+            continue
+        p = slices_dir / f"{row['name']}.png"
+        if not p.is_file():
+            raise InputError(f"{p}: registered slice missing; rerun the register rule for this specimen")
+        paths.append(p)
+    return paths, names, dropped

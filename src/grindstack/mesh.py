@@ -1,0 +1,944 @@
+"""Isosurface meshes of a reconstructed volume, in millimetres.
+
+Pipeline (:func:`mesh_specimen` runs all of it on files):
+
+1. optional average-down of the volume (:func:`downsample_volume`),
+2. marching cubes at the threshold with the true anisotropic voxel spacing
+   (:func:`isosurface`): vertex coordinates are ``(x, y, z)`` in mm =
+   ``(column * sx, row * sy, slice * sz)``; faces wind counter-clockwise seen from
+   outside (normals point out of the bright material). The volume is meshed in z-chunks
+   cropped to the bounding box of above-threshold voxels (seams are welded exactly), so
+   the memory needed is a small multiple of one chunk, not of the volume. With
+   ``close_boundary`` the volume is padded by one voxel of background, so the surface is
+   capped where the fossil meets the first/last ground slice or the crop's sides and the
+   mesh is watertight (printable),
+3. clean-up (:func:`clean_mesh`): islands enclosing less than ``min_island_mm3`` are
+   removed, or only the ``keep_largest`` biggest components are kept,
+4. shrink-free smoothing (:func:`smooth_mesh`, Taubin or HC Laplacian, pymeshlab),
+5. decimation (:func:`decimate_mesh`, fast-simplification quadric collapse) with the
+   surface deviation it introduced measured by pymeshlab's Hausdorff filter,
+6. export (:func:`export_mesh`): binary PLY (optionally with vertex colours), binary
+   STL, OBJ (all in mm) and glTF binary (``.glb``, :func:`export_glb`, several parts
+   each with its own material).
+
+glTF's unit is the metre and its up axis is +Y. The ``.glb`` vertex data are in mm in the
+grindstack axes (accessor min/max therefore read in mm); every node carries
+``scale = 0.001`` (mm -> m) and a rotation of -90 degrees about x (grindstack's +z, the
+grinding direction, becomes glTF's +Y), so glTF viewers and Blender's importer show the
+specimen upright and at its true size in metres.
+"""
+
+from __future__ import annotations
+
+import json
+import struct
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from grindstack.io import InputError, atomic_path
+
+MIN_FACES = 100  # a surface with fewer faces is treated as "no surface"
+SMOOTH_METHODS = ("taubin", "hc", "none")
+
+
+# ----------------------------------------------------------------------------- parts
+
+
+@dataclass
+class MeshPart:
+    """One named mesh of an assembly: vertices ``(N, 3)`` in mm, faces ``(M, 3)``, an
+    optional RGBA colour (floats 0..1, the part's material) and optional per-vertex
+    colours ``(N, 3|4)`` (uint8, or floats 0..1)."""
+
+    name: str
+    verts: np.ndarray
+    faces: np.ndarray
+    rgba: tuple[float, float, float, float] | None = None
+    vertex_colours: np.ndarray | None = field(default=None, repr=False)
+
+
+# ----------------------------------------------------------------------------- grey levels
+
+
+def grey_summary(volume: np.ndarray, max_samples: int = 2_000_000) -> dict:
+    """Grey-level summary of a volume (min, max, percentiles, Otsu threshold), computed
+    on a regular subsample of at most ``max_samples`` voxels."""
+    from skimage.filters import threshold_otsu
+
+    flat = volume.reshape(-1)
+    step = max(1, flat.size // max_samples)
+    sample = flat[::step]
+    p = np.percentile(sample, [1, 5, 50, 95, 99])
+    try:
+        otsu = float(threshold_otsu(sample))
+    except ValueError:  # a single grey level
+        otsu = float(sample[0])
+    return {
+        "min": float(volume.min()),
+        "max": float(volume.max()),
+        "p1": float(p[0]),
+        "p5": float(p[1]),
+        "p50": float(p[2]),
+        "p95": float(p[3]),
+        "p99": float(p[4]),
+        "otsu": otsu,
+    }
+
+
+def _no_surface(volume: np.ndarray, threshold: float, why: str) -> InputError:
+    g = grey_summary(volume)
+    return InputError(
+        f"threshold {threshold:g} gives {why}. The volume's grey levels span {g['min']:g}..{g['max']:g} "
+        f"(1/5/50/95/99th percentiles {g['p1']:g}/{g['p5']:g}/{g['p50']:g}/{g['p95']:g}/{g['p99']:g}); "
+        f"choose a threshold between the background and the fossil, e.g. Otsu's {g['otsu']:.4g} "
+        "(threshold.value in the config or the specimen sheet)"
+    )
+
+
+# ----------------------------------------------------------------------------- volume
+
+
+def downsample_volume(volume: np.ndarray, factor: int, chunk_blocks: int = 16) -> np.ndarray:
+    """Average down a ``(z, y, x)`` volume by an integral ``factor`` on every axis
+    (``skimage.measure.block_reduce`` mean, float32 result). Trailing voxels that do not
+    fill a whole block are dropped. The voxel ``(k, j, i)`` of the result is centred at
+    ``((k + (f-1)/2) * f ...)`` original voxels, i.e. spacing ``f * s`` and an origin
+    offset of ``(f - 1) / 2`` original voxels (:func:`mesh_specimen` applies it).
+    Works in z-chunks so the float temporary stays small."""
+    from skimage.measure import block_reduce
+
+    f = int(factor)
+    if f < 1:
+        raise InputError(f"mesh.downsample must be an integer >= 1, not {factor!r}")
+    if f == 1:
+        return volume
+    nz, ny, nx = (n // f for n in volume.shape)
+    if min(nz, ny, nx) < 2:
+        raise InputError(f"mesh.downsample {f} leaves fewer than 2 voxels on an axis of a {volume.shape} volume")
+    out = np.empty((nz, ny, nx), np.float32)
+    step = f * chunk_blocks
+    for z0 in range(0, nz * f, step):
+        z1 = min(z0 + step, nz * f)
+        block = volume[z0:z1, : ny * f, : nx * f]
+        out[z0 // f : z1 // f] = block_reduce(block, (f, f, f), np.mean, func_kwargs={"dtype": np.float32})
+    return out
+
+
+# ----------------------------------------------------------------------------- isosurface
+
+
+def _level_for(volume: np.ndarray, threshold: float) -> float:
+    """The marching-cubes level. For integer volumes and an integral threshold the level
+    is nudged up by 1e-3 grey levels: voxels equal to the threshold count as background
+    (as in ``volume > threshold``) and no vertex falls exactly on a voxel corner (which
+    would make degenerate, non-manifold triangles)."""
+    t = float(threshold)
+    if np.issubdtype(volume.dtype, np.integer) and t == round(t):
+        return t + 1e-3
+    return t
+
+
+def _occupancy_box(volume: np.ndarray, level: float, chunk: int):
+    """Bounding box (z0, z1, y0, y1, x0, x1; exclusive ends) of voxels > level, and the
+    volume's minimum, in one chunked pass."""
+    nz, ny, nx = volume.shape
+    zany = np.zeros(nz, bool)
+    yany = np.zeros(ny, bool)
+    xany = np.zeros(nx, bool)
+    vmin = np.inf
+    for z0 in range(0, nz, chunk):
+        sub = volume[z0 : z0 + chunk]
+        m = sub > level
+        zany[z0 : z0 + chunk] = m.any(axis=(1, 2))
+        yany |= m.any(axis=(0, 2))
+        xany |= m.any(axis=(0, 1))
+        vmin = min(vmin, float(sub.min()))
+    if not zany.any():
+        return None, vmin
+
+    def span(a):
+        idx = np.flatnonzero(a)
+        return int(idx[0]), int(idx[-1]) + 1
+
+    (z0, z1), (y0, y1), (x0, x1) = span(zany), span(yany), span(xany)
+    return (z0, z1, y0, y1, x0, x1), vmin
+
+
+def isosurface(
+    volume: np.ndarray,
+    threshold: float,
+    spacing_mm_zyx: tuple[float, float, float],
+    close_boundary: bool = True,
+    *,
+    origin_mm_xyz: tuple[float, float, float] = (0.0, 0.0, 0.0),
+    chunk_slices: int = 48,
+    threads: int = 1,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Marching-cubes isosurface of a ``(z, y, x)`` volume at ``threshold``.
+
+    Parameters
+    ----------
+    volume : ndarray (nz, ny, nx)
+        Grey volume (any real dtype); the material is brighter than ``threshold``.
+    threshold : float
+        Grey level of the surface.
+    spacing_mm_zyx : (sz, sy, sx)
+        Voxel spacing in mm (slice spacing, row pitch, column pitch).
+    close_boundary : bool
+        Pad the volume with one voxel of background on every side before meshing, so the
+        surface is capped where the material touches the volume's boundary (watertight).
+    origin_mm_xyz : (x, y, z)
+        Added to all vertices (position of voxel ``(0, 0, 0)``'s centre in mm).
+    chunk_slices : int
+        Slices per marching-cubes chunk (memory ~ 4 bytes x chunk x ny x nx).
+    threads : int
+        Chunks meshed in parallel.
+
+    Returns
+    -------
+    verts_xyz_mm : float64 (N, 3)
+        ``(column * sx, row * sy, slice * sz) + origin`` in mm.
+    faces : int64 (M, 3)
+        Triangles, counter-clockwise seen from outside (outward normals).
+
+    Raises
+    ------
+    InputError
+        When the threshold gives no surface (nothing above it, or, without
+        ``close_boundary``, everything above it).
+    """
+    from skimage.measure import marching_cubes
+
+    volume = np.asarray(volume)
+    if volume.ndim != 3 or min(volume.shape) < 2:
+        raise InputError(f"the volume must be 3-D with at least 2 voxels on every axis, got shape {volume.shape}")
+    level = _level_for(volume, threshold)
+    box, vmin = _occupancy_box(volume, level, max(8, chunk_slices))
+    if box is None:
+        raise _no_surface(volume, threshold, "an empty surface: no voxel is brighter than it")
+    nz, ny, nx = volume.shape
+    z0, z1, y0, y1, x0, x1 = box
+    # one voxel of below-threshold neighbours around the box (the surface lies between)
+    z0, y0, x0 = max(z0 - 1, 0), max(y0 - 1, 0), max(x0 - 1, 0)
+    z1, y1, x1 = min(z1 + 1, nz), min(y1 + 1, ny), min(x1 + 1, nx)
+    pad_value = vmin if vmin < level else 2.0 * level - float(volume.max())
+    p = 1 if close_boundary else 0
+    # virtual padded, cropped volume: index k -> original slice z0 + k - p
+    big_z = (z1 - z0) + 2 * p
+    sub_y = slice(y0, y1)
+    sub_x = slice(x0, x1)
+    shape_yx = (y1 - y0 + 2 * p, x1 - x0 + 2 * p)
+
+    def slab(a: int, b: int) -> np.ndarray:  # virtual slices a..b inclusive, float32
+        out = np.full((b - a + 1,) + shape_yx, pad_value, np.float32)
+        lo, hi = max(a, p), min(b, big_z - 1 - p)
+        if hi >= lo:
+            src = volume[z0 + lo - p : z0 + hi - p + 1, sub_y, sub_x]
+            out[lo - a : hi - a + 1, p : p + src.shape[1], p : p + src.shape[2]] = src
+        return out
+
+    step = max(1, int(chunk_slices))
+    starts = list(range(0, max(big_z - 1, 1), step))
+    ranges = [(a, min(a + step, big_z - 1)) for a in starts]
+
+    def run(ab):
+        a, b = ab
+        data = slab(a, b)
+        if not (data.min() < level < data.max()):
+            return a, b, np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int64)
+        v, f, _, _ = marching_cubes(data, level=level, gradient_direction="descent")
+        v = v.astype(np.float64)
+        v[:, 0] += a
+        return a, b, v, f.astype(np.int64)
+
+    if threads > 1 and len(ranges) > 1:
+        with ThreadPoolExecutor(int(threads)) as pool:
+            results = list(pool.map(run, ranges))
+    else:
+        results = [run(r) for r in ranges]
+
+    verts_list, faces_list = [], []
+    offset = 0
+    prev_top = None  # (global indices, yx keys) of the previous chunk's top-plane vertices
+    for a, b, v, f in results:
+        if len(v) == 0:
+            prev_top = None
+            continue
+        remap = np.arange(len(v), dtype=np.int64) + offset
+        keep = np.ones(len(v), bool)
+        if prev_top is not None and a > 0:
+            bottom = np.flatnonzero(v[:, 0] == a)
+            if len(bottom):
+                ptop_idx, ptop_keys = prev_top
+                keys = np.concatenate([ptop_keys, v[bottom, 1:]])
+                _, inv = np.unique(keys, axis=0, return_inverse=True)
+                inv = inv.reshape(-1)
+                owner = np.full(inv.max() + 1, -1, np.int64)
+                owner[inv[: len(ptop_keys)]] = ptop_idx
+                match = owner[inv[len(ptop_keys) :]]
+                found = match >= 0
+                keep[bottom[found]] = False
+                remap[bottom[found]] = match[found]
+        # compact the kept vertices
+        new_index = np.cumsum(keep) - 1 + offset
+        remap[keep] = new_index[keep]
+        verts_list.append(v[keep])
+        faces_list.append(remap[f])
+        top = np.flatnonzero(v[:, 0] == b)
+        prev_top = (remap[top], v[top, 1:])
+        offset += int(keep.sum())
+    if not verts_list:
+        raise _no_surface(volume, threshold, "an empty surface: every voxel is brighter than it")
+    vz = np.concatenate(verts_list)
+    faces = np.concatenate(faces_list)
+    sz, sy, sx = (float(s) for s in spacing_mm_zyx)
+    ox, oy, oz = (float(o) for o in origin_mm_xyz)
+    verts = np.empty_like(vz)
+    verts[:, 0] = (vz[:, 2] + (x0 - p)) * sx + ox
+    verts[:, 1] = (vz[:, 1] + (y0 - p)) * sy + oy
+    verts[:, 2] = (vz[:, 0] + (z0 - p)) * sz + oz
+    # skimage's 'descent' faces are wound for (z, y, x) with the opposite handedness; after
+    # the (z, y, x) -> (x, y, z) reflection they are counter-clockwise seen from outside
+    # (positive enclosed volume for bright material), so the winding is kept as it is.
+    return verts, np.ascontiguousarray(faces)
+
+
+# ----------------------------------------------------------------------------- measures
+
+
+def _face_terms(verts: np.ndarray, faces: np.ndarray):
+    a, b, c = verts[faces[:, 0]], verts[faces[:, 1]], verts[faces[:, 2]]
+    cross = np.cross(b - a, c - a)
+    area = 0.5 * np.linalg.norm(cross, axis=1)
+    vol = np.einsum("ij,ij->i", a, np.cross(b, c)) / 6.0
+    return area, vol, cross
+
+
+def connected_components(verts: np.ndarray, faces: np.ndarray) -> tuple[int, np.ndarray]:
+    """Connected components of a triangle mesh (vertices joined by edges): ``(n,
+    label per face)``."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components as cc
+
+    n = len(verts)
+    if len(faces) == 0:
+        return 0, np.zeros(0, np.int64)
+    rows = np.concatenate([faces[:, 0], faces[:, 1]])
+    cols = np.concatenate([faces[:, 1], faces[:, 2]])
+    g = coo_matrix((np.ones(len(rows), np.int8), (rows, cols)), shape=(n, n)).tocsr()
+    _, vlab = cc(g, directed=False)
+    flab = vlab[faces[:, 0]]
+    uniq, flab = np.unique(flab, return_inverse=True)
+    return len(uniq), flab.reshape(-1)
+
+
+def compact_mesh(verts: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Drop degenerate faces (repeated vertex) and unreferenced vertices."""
+    faces = np.asarray(faces)
+    ok = (faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 0] != faces[:, 2])
+    faces = faces[ok]
+    used = np.zeros(len(verts), bool)
+    used[faces.reshape(-1)] = True
+    idx = np.cumsum(used) - 1
+    return np.ascontiguousarray(verts[used]), np.ascontiguousarray(idx[faces])
+
+
+def _meshset(verts: np.ndarray, faces: np.ndarray, vertex_colours=None):
+    import pymeshlab
+
+    kwargs = {}
+    if vertex_colours is not None:
+        kwargs["v_color_matrix"] = _colours_float(vertex_colours, len(verts))
+    ms = pymeshlab.MeshSet()
+    ms.add_mesh(
+        pymeshlab.Mesh(
+            vertex_matrix=np.asarray(verts, np.float64),
+            face_matrix=np.asarray(faces, np.int32),
+            **kwargs,
+        )
+    )
+    return ms
+
+
+def _colours_float(colours, n: int) -> np.ndarray:
+    c = np.asarray(colours)
+    if c.ndim == 1:
+        c = np.broadcast_to(c, (n, c.shape[0]))
+    c = c.astype(np.float64) / 255.0 if np.issubdtype(c.dtype, np.integer) else c.astype(np.float64)
+    if c.shape[1] == 3:
+        c = np.concatenate([c, np.ones((len(c), 1))], axis=1)
+    if c.shape != (n, 4):
+        raise ValueError(f"vertex colours must be (N, 3|4) for N={n} vertices, got {np.shape(colours)}")
+    return np.ascontiguousarray(np.clip(c, 0.0, 1.0))
+
+
+def mesh_stats(verts: np.ndarray, faces: np.ndarray) -> dict:
+    """Size, area (mm²), enclosed volume (mm³, divergence theorem), bounding box (mm),
+    component count and topology of a mesh. ``watertight`` is true when pymeshlab's
+    topological measures report no boundary edge and no non-manifold edge or vertex."""
+    verts = np.asarray(verts, np.float64)
+    faces = np.asarray(faces)
+    area, vol, _ = _face_terms(verts, faces)
+    topo = _meshset(verts, faces).get_topological_measures()
+    n_comp, _ = connected_components(verts, faces)
+    lo, hi = verts.min(axis=0), verts.max(axis=0)
+    watertight = (
+        topo["boundary_edges"] == 0 and topo["non_two_manifold_edges"] == 0 and topo["non_two_manifold_vertices"] == 0
+    )
+    return {
+        "vertices": int(len(verts)),
+        "faces": int(len(faces)),
+        "area_mm2": float(area.sum()),
+        "volume_mm3": float(vol.sum()),
+        "watertight": bool(watertight),
+        "components": int(n_comp),
+        "boundary_edges": int(topo["boundary_edges"]),
+        "non_manifold_edges": int(topo["non_two_manifold_edges"]),
+        "non_manifold_vertices": int(topo["non_two_manifold_vertices"]),
+        "genus": int(topo["genus"]) if topo.get("genus", -1) is not None else None,
+        "bbox_mm": {"min": lo.tolist(), "max": hi.tolist(), "size": (hi - lo).tolist()},
+    }
+
+
+# ----------------------------------------------------------------------------- clean-up
+
+
+def clean_mesh(
+    verts: np.ndarray,
+    faces: np.ndarray,
+    *,
+    min_island_mm3: float = 0.01,
+    keep_largest: int = 0,
+    log=None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Remove small islands.
+
+    Components are found on the face-vertex graph (scipy); each one's size is the
+    absolute volume it encloses (mm³, divergence theorem; for an open component with
+    ``close_boundary=False`` this is only approximate). With ``keep_largest > 0`` the
+    N largest components are kept, otherwise all enclosing at least ``min_island_mm3``.
+    The inner surface of a cavity is its own component (negative signed volume): a
+    cavity smaller than ``min_island_mm3`` is filled.
+
+    Returns the compacted ``(verts, faces)``; raises :class:`InputError` when nothing
+    is left.
+    """
+    verts, faces = compact_mesh(np.asarray(verts, np.float64), np.asarray(faces))
+    n, flab = connected_components(verts, faces)
+    if n == 0:
+        raise InputError("the mesh has no faces to clean")
+    _, fvol, _ = _face_terms(verts, faces)
+    comp_vol = np.abs(np.bincount(flab, weights=fvol, minlength=n))
+    if keep_largest and keep_largest > 0:
+        order = np.argsort(-comp_vol)
+        keep = np.zeros(n, bool)
+        keep[order[: int(keep_largest)]] = True
+    else:
+        keep = comp_vol >= float(min_island_mm3)
+    if log:
+        log.info(
+            "clean-up: %d components, keeping %d (%.4g mm³ of %.4g mm³ enclosed)",
+            n,
+            int(keep.sum()),
+            comp_vol[keep].sum(),
+            comp_vol.sum(),
+        )
+    if not keep.any():
+        raise InputError(
+            f"no component is left after removing islands below min_island_mm3={min_island_mm3:g} mm³ "
+            f"(the largest of the {n} components encloses {comp_vol.max():.3g} mm³); lower mesh.min_island_mm3 "
+            "or the threshold"
+        )
+    return compact_mesh(verts, faces[keep[flab]])
+
+
+# ----------------------------------------------------------------------------- smoothing
+
+
+def smooth_mesh(
+    verts: np.ndarray,
+    faces: np.ndarray,
+    *,
+    method: str = "taubin",
+    iterations: int = 10,
+    taubin_lambda: float = 0.5,
+    taubin_mu: float = -0.53,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Shrink-free smoothing with pymeshlab: ``taubin`` (λ|μ smoothing,
+    ``apply_coord_taubin_smoothing``, ``iterations`` λ/μ step pairs) or ``hc`` (HC
+    Laplacian, ``apply_coord_hc_laplacian_smoothing``, applied ``iterations`` times), or
+    ``none``. Faces are unchanged; the enclosed volume changes by well under 1 % for
+    voxel-scale staircase removal (checked in the tests)."""
+    if method not in SMOOTH_METHODS:
+        raise InputError(f"mesh.smooth_method must be one of {', '.join(SMOOTH_METHODS)}, not {method!r}")
+    if method == "none" or iterations <= 0:
+        return verts, faces
+    ms = _meshset(verts, faces)
+    if method == "taubin":
+        ms.apply_coord_taubin_smoothing(lambda_=taubin_lambda, mu=taubin_mu, stepsmoothnum=int(iterations))
+    else:
+        for _ in range(int(iterations)):
+            ms.apply_coord_hc_laplacian_smoothing()
+    m = ms.current_mesh()
+    return np.asarray(m.vertex_matrix(), np.float64), np.asarray(faces)
+
+
+# ----------------------------------------------------------------------------- decimation
+
+
+def surface_deviation(
+    original_verts: np.ndarray,
+    decimated_verts: np.ndarray,
+    decimated_faces: np.ndarray,
+    max_samples: int = 300_000,
+) -> dict:
+    """Distance (mm) from the original vertices to the decimated *surface* (pymeshlab
+    ``get_hausdorff_distance``, vertex sampling; at most ``max_samples`` vertices, a
+    regular subsample beyond that): mean, RMS, 95th percentile and max."""
+    import pymeshlab
+
+    ov = np.asarray(original_verts, np.float64)
+    if len(ov) > max_samples:
+        ov = ov[:: int(np.ceil(len(ov) / max_samples))]
+    ms = pymeshlab.MeshSet()
+    ms.add_mesh(pymeshlab.Mesh(vertex_matrix=np.ascontiguousarray(ov)))
+    ms.add_mesh(
+        pymeshlab.Mesh(
+            vertex_matrix=np.asarray(decimated_verts, np.float64),
+            face_matrix=np.asarray(decimated_faces, np.int32),
+        )
+    )
+    diag = float(np.linalg.norm(ov.max(axis=0) - ov.min(axis=0)))
+    r = ms.get_hausdorff_distance(
+        sampledmesh=0,
+        targetmesh=1,
+        savesample=True,
+        samplevert=True,
+        sampleedge=False,
+        sampleface=False,
+        samplenum=len(ov),
+        maxdist=pymeshlab.PureValue(max(diag, 1e-9)),
+    )
+    d = np.asarray(ms.mesh(0).vertex_scalar_array(), np.float64)
+    return {
+        "mean_mm": float(r["mean"]),
+        "rms_mm": float(r["RMS"]),
+        "p95_mm": float(np.percentile(d, 95)) if len(d) else 0.0,
+        "max_mm": float(r["max"]),
+        "samples": int(r["n_samples"]),
+        "method": "pymeshlab get_hausdorff_distance (original vertices -> decimated surface)",
+    }
+
+
+def decimate_mesh(
+    verts: np.ndarray,
+    faces: np.ndarray,
+    *,
+    ratio: float = 0.25,
+    target_faces: int = 0,
+    measure: bool = True,
+) -> tuple[np.ndarray, np.ndarray, dict]:
+    """Quadric edge-collapse decimation (fast-simplification) to ``target_faces`` faces
+    (if > 0) or to ``ratio`` of the faces kept. ``ratio >= 1`` (and no target) keeps the
+    mesh. Returns ``(verts, faces, deviation)``; ``deviation`` is
+    :func:`surface_deviation` (zeros when nothing was decimated or ``measure`` is false)
+    plus the face counts before and after."""
+    import fast_simplification
+
+    n = len(faces)
+    if target_faces and target_faces > 0:
+        reduction = 1.0 - min(1.0, float(target_faces) / max(n, 1))
+    else:
+        if not (0.0 < ratio <= 1.0):
+            raise InputError(f"mesh.decimate_ratio must be in (0, 1], not {ratio!r}")
+        reduction = 1.0 - float(ratio)
+    zero = {"mean_mm": 0.0, "rms_mm": 0.0, "p95_mm": 0.0, "max_mm": 0.0, "samples": 0, "method": "none"}
+    if reduction <= 0.0:
+        return verts, faces, {**zero, "faces_before": n, "faces_after": n}
+    dv, df = fast_simplification.simplify(
+        np.asarray(verts, np.float64), np.asarray(faces, np.int32), target_reduction=reduction
+    )
+    dv, df = compact_mesh(np.asarray(dv, np.float64), np.asarray(df, np.int64))
+    dev = surface_deviation(verts, dv, df) if measure else dict(zero)
+    dev.update(faces_before=int(n), faces_after=int(len(df)))
+    return dv, df, dev
+
+
+# ----------------------------------------------------------------------------- export
+
+
+def vertex_normals(verts: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Area-weighted unit vertex normals (float32)."""
+    _, _, cross = _face_terms(np.asarray(verts, np.float64), faces)
+    n = np.zeros((len(verts), 3))
+    for k in range(3):
+        np.add.at(n, faces[:, k], cross)
+    norm = np.linalg.norm(n, axis=1, keepdims=True)
+    norm[norm == 0] = 1.0
+    return (n / norm).astype(np.float32)
+
+
+_GLTF_ROTATION = [-np.sqrt(0.5), 0.0, 0.0, np.sqrt(0.5)]  # -90° about x: +z (grinding) -> +Y up
+
+
+def export_glb(parts: list[MeshPart], path: Path) -> None:
+    """Write a glTF 2.0 binary (``.glb``) with one mesh + node per part.
+
+    Vertex data are float32 mm in grindstack axes (POSITION with min/max, NORMAL), indices
+    uint32, optional ``COLOR_0`` (per-vertex RGBA, unsigned byte normalised), one
+    material per part (``baseColorFactor`` = the part's ``rgba``, default light stone).
+    Each node has ``scale`` 0.001 (mm -> m, glTF's unit) and a -90° rotation about x
+    (grindstack +z -> glTF +Y up)."""
+    if not parts:
+        raise ValueError("export_glb needs at least one part")
+    bin_chunks: list[bytes] = []
+    buffer_views, accessors, meshes, nodes, materials = [], [], [], [], []
+    offset = 0
+
+    def add_view(data: bytes, target: int | None) -> int:
+        nonlocal offset
+        pad = (-offset) % 4
+        if pad:
+            bin_chunks.append(b"\x00" * pad)
+            offset += pad
+        view = {"buffer": 0, "byteOffset": offset, "byteLength": len(data)}
+        if target:
+            view["target"] = target
+        buffer_views.append(view)
+        bin_chunks.append(data)
+        offset += len(data)
+        return len(buffer_views) - 1
+
+    def add_accessor(arr: np.ndarray, ctype: int, atype: str, target: int, minmax=False, normalized=False):
+        view = add_view(np.ascontiguousarray(arr).tobytes(), target)
+        acc = {"bufferView": view, "componentType": ctype, "count": int(arr.shape[0]), "type": atype}
+        if normalized:
+            acc["normalized"] = True
+        if minmax:
+            acc["min"] = [float(x) for x in arr.min(axis=0)]
+            acc["max"] = [float(x) for x in arr.max(axis=0)]
+        accessors.append(acc)
+        return len(accessors) - 1
+
+    for part in parts:
+        v = np.asarray(part.verts, np.float32)
+        f = np.asarray(part.faces, np.uint32)
+        if len(v) == 0 or len(f) == 0:
+            raise ValueError(f"part {part.name!r} is empty")
+        attrs = {
+            "POSITION": add_accessor(v, 5126, "VEC3", 34962, minmax=True),
+            "NORMAL": add_accessor(vertex_normals(v, f.astype(np.int64)), 5126, "VEC3", 34962),
+        }
+        if part.vertex_colours is not None:
+            c = np.round(_colours_float(part.vertex_colours, len(v)) * 255).astype(np.uint8)
+            attrs["COLOR_0"] = add_accessor(c, 5121, "VEC4", 34962, normalized=True)
+        idx = add_accessor(f.reshape(-1, 1), 5125, "SCALAR", 34963)
+        accessors[idx]["min"] = [int(f.min())]
+        accessors[idx]["max"] = [int(f.max())]
+        rgba = list(part.rgba) if part.rgba is not None else [0.80, 0.72, 0.60, 1.0]
+        if len(rgba) == 3:
+            rgba.append(1.0)
+        mat = {
+            "name": f"{part.name}_material",
+            "pbrMetallicRoughness": {
+                "baseColorFactor": [float(x) for x in rgba],
+                "metallicFactor": 0.0,
+                "roughnessFactor": 0.6,
+            },
+        }
+        if rgba[3] < 1.0:
+            mat["alphaMode"] = "BLEND"
+        materials.append(mat)
+        meshes.append(
+            {"name": part.name, "primitives": [{"attributes": attrs, "indices": idx, "material": len(materials) - 1}]}
+        )
+        nodes.append({"name": part.name, "mesh": len(meshes) - 1, "scale": [0.001] * 3, "rotation": _GLTF_ROTATION})
+    binary = b"".join(bin_chunks)
+    binary += b"\x00" * ((-len(binary)) % 4)
+    doc = {
+        "asset": {"version": "2.0", "generator": "grindstack.mesh"},
+        "extras": {"units": "vertex data in mm (grindstack x, y, z); node scale 0.001 -> metres"},
+        "scene": 0,
+        "scenes": [{"nodes": list(range(len(nodes)))}],
+        "nodes": nodes,
+        "meshes": meshes,
+        "materials": materials,
+        "accessors": accessors,
+        "bufferViews": buffer_views,
+        "buffers": [{"byteLength": len(binary)}],
+    }
+    js = json.dumps(doc, separators=(",", ":")).encode("utf-8")
+    js += b" " * ((-len(js)) % 4)
+    total = 12 + 8 + len(js) + 8 + len(binary)
+    with atomic_path(Path(path)) as tmp:
+        with open(tmp, "wb") as fh:
+            fh.write(struct.pack("<4sII", b"glTF", 2, total))
+            fh.write(struct.pack("<I4s", len(js), b"JSON"))
+            fh.write(js)
+            fh.write(struct.pack("<I4s", len(binary), b"BIN\x00"))
+            fh.write(binary)
+
+
+def read_glb(path: Path) -> tuple[dict, list[MeshPart]]:
+    """Read a ``.glb`` written by :func:`export_glb`: ``(gltf json, parts)`` with the
+    parts' vertices as stored (mm)."""
+    data = Path(path).read_bytes()
+    magic, version, total = struct.unpack_from("<4sII", data, 0)
+    if magic != b"glTF" or version != 2:
+        raise InputError(f"{path}: not a glTF 2.0 binary file")
+    jlen, jtype = struct.unpack_from("<I4s", data, 12)
+    doc = json.loads(data[20 : 20 + jlen].decode("utf-8"))
+    boff = 20 + jlen
+    blen, _ = struct.unpack_from("<I4s", data, boff)
+    binary = data[boff + 8 : boff + 8 + blen]
+    ncomp = {"SCALAR": 1, "VEC3": 3, "VEC4": 4}
+    dtypes = {5126: np.float32, 5125: np.uint32, 5121: np.uint8, 5123: np.uint16}
+
+    def accessor(i):
+        a = doc["accessors"][i]
+        bv = doc["bufferViews"][a["bufferView"]]
+        dt = dtypes[a["componentType"]]
+        k = ncomp[a["type"]]
+        start = bv.get("byteOffset", 0) + a.get("byteOffset", 0)
+        return np.frombuffer(binary, dt, a["count"] * k, start).reshape(a["count"], k)
+
+    parts = []
+    for node in doc.get("nodes", []):
+        if "mesh" not in node:
+            continue
+        mesh = doc["meshes"][node["mesh"]]
+        prim = mesh["primitives"][0]
+        v = accessor(prim["attributes"]["POSITION"]).astype(np.float64)
+        f = accessor(prim["indices"]).reshape(-1, 3).astype(np.int64)
+        rgba = None
+        if "material" in prim:
+            rgba = tuple(doc["materials"][prim["material"]]["pbrMetallicRoughness"].get("baseColorFactor", [1] * 4))
+        col = accessor(prim["attributes"]["COLOR_0"]).copy() if "COLOR_0" in prim["attributes"] else None
+        parts.append(MeshPart(mesh.get("name", node.get("name", "")), v, f, rgba, col))
+    return doc, parts
+
+
+def export_mesh(
+    verts: np.ndarray,
+    faces: np.ndarray,
+    *,
+    ply: Path | None = None,
+    stl: Path | None = None,
+    obj: Path | None = None,
+    glb: Path | None = None,
+    vertex_colours: np.ndarray | None = None,
+    name: str = "mesh",
+    rgba: tuple[float, float, float, float] | None = None,
+) -> None:
+    """Write a mesh (mm) as binary PLY (with per-vertex colours if given), binary STL,
+    OBJ and/or glTF binary; every file is written atomically."""
+    verts = np.asarray(verts, np.float64)
+    faces = np.asarray(faces, np.int64)
+    if ply is not None or stl is not None or obj is not None:
+        ms = _meshset(verts, faces, vertex_colours)
+        ms.compute_normal_per_vertex()
+        if ply is not None:
+            with atomic_path(Path(ply)) as tmp:
+                ms.save_current_mesh(
+                    str(tmp), binary=True, save_vertex_color=vertex_colours is not None, save_vertex_normal=True
+                )
+        if stl is not None:
+            with atomic_path(Path(stl)) as tmp:
+                ms.save_current_mesh(str(tmp), binary=True, save_face_color=False)
+        if obj is not None:
+            with atomic_path(Path(obj)) as tmp:
+                ms.save_current_mesh(str(tmp), save_vertex_color=False, save_vertex_normal=True)
+    if glb is not None:
+        export_glb([MeshPart(name, verts, faces, rgba, vertex_colours)], Path(glb))
+
+
+def read_mesh(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """Read a PLY/STL/OBJ (pymeshlab; STL vertices are merged) or ``.glb`` (all parts
+    concatenated) as ``(verts mm float64, faces int64)``."""
+    path = Path(path)
+    if path.suffix.lower() == ".glb":
+        _, parts = read_glb(path)
+        off = np.cumsum([0] + [len(p.verts) for p in parts])
+        v = np.concatenate([p.verts for p in parts])
+        f = np.concatenate([p.faces + o for p, o in zip(parts, off)])
+        return v, f
+    import pymeshlab
+
+    if not path.exists():
+        raise InputError(f"{path}: mesh file does not exist")
+    ms = pymeshlab.MeshSet()
+    ms.load_new_mesh(str(path))
+    if path.suffix.lower() == ".stl":
+        ms.meshing_merge_close_vertices(threshold=pymeshlab.PercentageValue(0.0))
+    m = ms.current_mesh()
+    return np.asarray(m.vertex_matrix(), np.float64), np.asarray(m.face_matrix(), np.int64)
+
+
+# ----------------------------------------------------------------------------- entry
+
+
+def _read_threshold(path: Path) -> float:
+    path = Path(path)
+    try:
+        doc = json.loads(path.read_text())
+        return float(doc["threshold"])
+    except FileNotFoundError:
+        raise InputError(f"{path}: threshold file does not exist; run the threshold step first") from None
+    except (ValueError, KeyError, TypeError) as exc:
+        raise InputError(f"{path}: not a threshold JSON with a numeric 'threshold' ({exc})") from None
+
+
+def mesh_volume(
+    volume: np.ndarray,
+    threshold: float,
+    spacing_um_zyx: tuple[float, float, float],
+    *,
+    downsample: int = 1,
+    keep_largest: int = 0,
+    min_island_mm3: float = 0.01,
+    close_boundary: bool = True,
+    smooth_method: str = "taubin",
+    smooth_iterations: int = 10,
+    decimate_ratio: float = 0.25,
+    decimate_faces: int = 0,
+    threads: int = 1,
+    log=None,
+) -> tuple[np.ndarray, np.ndarray, dict]:
+    """Array-level pipeline of :func:`mesh_specimen`: ``(verts mm, faces, stats)``."""
+    timings = {}
+    t0 = time.perf_counter()
+    f = int(downsample)
+    spacing_mm = np.asarray(spacing_um_zyx, np.float64) / 1000.0
+    vol = downsample_volume(volume, f)
+    origin = tuple(((f - 1) / 2.0) * spacing_mm[::-1])  # x, y, z of the first block's centre
+    spacing_ds = spacing_mm * f
+    timings["downsample_s"] = time.perf_counter() - t0
+
+    t = time.perf_counter()
+    v, fc = isosurface(vol, threshold, tuple(spacing_ds), close_boundary, origin_mm_xyz=origin, threads=threads)
+    timings["marching_cubes_s"] = time.perf_counter() - t
+    if len(fc) < MIN_FACES:
+        raise _no_surface(volume, threshold, f"a tiny surface of {len(fc)} faces")
+    if log:
+        log.info("marching cubes: %d vertices, %d faces", len(v), len(fc))
+
+    t = time.perf_counter()
+    v, fc = clean_mesh(v, fc, min_island_mm3=min_island_mm3, keep_largest=keep_largest, log=log)
+    timings["clean_s"] = time.perf_counter() - t
+    if len(fc) < MIN_FACES:
+        raise _no_surface(volume, threshold, f"only {len(fc)} faces after island removal")
+    raw_volume = float(_face_terms(v, fc)[1].sum())
+
+    t = time.perf_counter()
+    v, fc = smooth_mesh(v, fc, method=smooth_method, iterations=smooth_iterations)
+    timings["smooth_s"] = time.perf_counter() - t
+    smooth_volume = float(_face_terms(v, fc)[1].sum())
+
+    t = time.perf_counter()
+    v, fc, dev = decimate_mesh(v, fc, ratio=decimate_ratio, target_faces=decimate_faces)
+    timings["decimate_s"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    stats = mesh_stats(v, fc)
+    timings["stats_s"] = time.perf_counter() - t
+    stats.update(
+        threshold=float(threshold),
+        spacing_mm=dict(zip(("z", "y", "x"), spacing_ds.tolist())),
+        source_spacing_um=dict(zip(("z", "y", "x"), (float(s) for s in spacing_um_zyx))),
+        downsample=f,
+        smoothing={
+            "method": smooth_method,
+            "iterations": int(smooth_iterations),
+            "volume_before_mm3": raw_volume,
+            "volume_after_mm3": smooth_volume,
+            "volume_change_pct": 100.0 * (smooth_volume - raw_volume) / raw_volume if raw_volume else 0.0,
+        },
+        decimation=dev,
+        timings_s=timings,
+    )
+    if log:
+        log.info(
+            "mesh: %d faces, %.4g mm³, %.4g mm², watertight=%s, %d component(s); decimation deviation mean "
+            "%.3g mm, p95 %.3g mm",
+            stats["faces"],
+            stats["volume_mm3"],
+            stats["area_mm2"],
+            stats["watertight"],
+            stats["components"],
+            dev["mean_mm"],
+            dev["p95_mm"],
+        )
+    return v, fc, stats
+
+
+def mesh_specimen(
+    volume_tif: Path,
+    threshold_json: Path,
+    *,
+    out_ply: Path,
+    out_stl: Path,
+    out_obj: Path,
+    out_glb: Path,
+    stats_json: Path,
+    downsample: int = 1,
+    keep_largest: int = 0,
+    min_island_mm3: float = 0.01,
+    close_boundary: bool = True,
+    smooth_method: str = "taubin",
+    smooth_iterations: int = 10,
+    decimate_ratio: float = 0.25,
+    decimate_faces: int = 0,
+    threads: int = 1,
+    log=None,
+) -> dict:
+    """Mesh a volume TIFF at the threshold in ``threshold_json`` and write PLY, STL, OBJ
+    (mm), GLB (metres via node scale) and the stats JSON. Returns the stats.
+
+    Raises :class:`InputError` naming the files when the threshold gives no usable
+    surface (with the volume's grey levels and a suggested threshold)."""
+    from grindstack.io import read_volume_tiff
+
+    t0 = time.perf_counter()
+    volume_tif, threshold_json = Path(volume_tif), Path(threshold_json)
+    if not volume_tif.exists():
+        raise InputError(f"{volume_tif}: volume file does not exist")
+    threshold = _read_threshold(threshold_json)
+    volume, spacing_um = read_volume_tiff(volume_tif)
+    if log:
+        log.info("%s: volume %s %s, spacing %s µm (z, y, x), threshold %g", volume_tif, volume.shape,
+                 volume.dtype, spacing_um, threshold)
+    read_s = time.perf_counter() - t0
+    try:
+        v, f, stats = mesh_volume(
+            volume,
+            threshold,
+            spacing_um,
+            downsample=downsample,
+            keep_largest=keep_largest,
+            min_island_mm3=min_island_mm3,
+            close_boundary=close_boundary,
+            smooth_method=smooth_method,
+            smooth_iterations=smooth_iterations,
+            decimate_ratio=decimate_ratio,
+            decimate_faces=decimate_faces,
+            threads=threads,
+            log=log,
+        )
+    except InputError as exc:
+        raise InputError(f"{volume_tif} with {threshold_json}: {exc}") from None
+    del volume
+    t = time.perf_counter()
+    export_mesh(v, f, ply=out_ply, stl=out_stl, obj=out_obj, glb=out_glb, name=volume_tif.stem)
+    stats["timings_s"]["read_s"] = read_s
+    stats["timings_s"]["export_s"] = time.perf_counter() - t
+    stats["timings_s"]["total_s"] = time.perf_counter() - t0
+    stats["volume_tif"] = str(volume_tif)
+    stats["threshold_json"] = str(threshold_json)
+    stats["units"] = {"ply_stl_obj": "mm", "glb": "m (mm vertex data, node scale 0.001, z-up rotated to glTF +Y)"}
+    with atomic_path(Path(stats_json)) as tmp:
+        tmp.write_text(json.dumps(stats, indent=2))
+    return stats

@@ -1,0 +1,93 @@
+"""Provenance sidecars and code digests.
+
+Every product (transforms, volume, mesh, video) gets a ``*.provenance.json`` next to it:
+its input files with SHA-256 checksums, the parameters, the grindstack and library
+versions, the Python version and the time. ``code_digest`` gives a short hash of the
+algorithm modules a rule depends on, which the rules put into ``params:`` so that a
+changed algorithm reruns what it produced (Snakemake itself only watches the script).
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import hashlib
+import json
+import platform
+from importlib import metadata
+from pathlib import Path
+
+from .io import atomic_path
+
+PACKAGES = (
+    "numpy",
+    "scipy",
+    "scikit-image",
+    "OpenImageIO",
+    "pymeshlab",
+    "fast-simplification",
+    "bpy",
+    "tifffile",
+    "pynrrd",
+    "imageio-ffmpeg",
+    "snakemake",
+)
+SRC = Path(__file__).resolve().parent
+
+
+def code_digest(*modules: str) -> str:
+    """SHA-256 (first 16 hex digits) of the source of ``grindstack.<module>`` files."""
+    h = hashlib.sha256()
+    for name in sorted(set(modules)):
+        h.update(name.encode())
+        h.update((SRC / f"{name}.py").read_bytes())
+    return h.hexdigest()[:16]
+
+
+def file_sha256(path: Path, chunk: int = 1 << 20) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        while block := fh.read(chunk):
+            h.update(block)
+    return h.hexdigest()
+
+
+def versions() -> dict[str, str]:
+    out = {"python": platform.python_version()}
+    for pkg in ("grindstack",) + PACKAGES:
+        try:
+            out[pkg] = metadata.version(pkg)
+        except metadata.PackageNotFoundError:
+            continue
+    return out
+
+
+def _expand(paths) -> list[Path]:
+    files: list[Path] = []
+    for p in paths:
+        p = Path(p)
+        if p.is_dir():
+            files.extend(sorted(q for q in p.rglob("*") if q.is_file() and not q.name.startswith(".")))
+        elif p.is_file():
+            files.append(p)
+    return files
+
+
+def write_provenance(path: Path, *, inputs, params: dict, outputs=(), extra: dict | None = None) -> dict:
+    """Write the provenance sidecar ``path`` (JSON) and return its content.
+
+    ``inputs`` and ``outputs`` are files or folders (folders are listed file by file);
+    inputs get checksums, outputs their names and sizes.
+    """
+    record = {
+        "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        "host": platform.node(),
+        "versions": versions(),
+        "parameters": params,
+        "inputs": [{"path": str(f), "sha256": file_sha256(f), "bytes": f.stat().st_size} for f in _expand(inputs)],
+        "outputs": [{"path": str(f), "bytes": f.stat().st_size} for f in _expand(outputs)],
+    }
+    if extra:
+        record.update(extra)
+    with atomic_path(path) as tmp:
+        tmp.write_text(json.dumps(record, indent=1, default=str), encoding="utf-8")
+    return record

@@ -1,0 +1,345 @@
+"""Retouch masks: per-slice paintings that correct the volume before meshing.
+
+Masks are **user data**: the workflow reads them and never writes, moves or deletes them.
+
+Where they live
+---------------
+``retouch/{specimen}/{slice name}.png`` (the retouch ``dir`` of the config), one image per
+slice that needs a correction, named exactly like the registered slice
+``results/{specimen}/registered/slices/{slice name}.png`` and at exactly its (cropped)
+size. Any lossless format OpenImageIO reads works: PNG, TIFF or BMP (JPEG is refused: it
+smears the colours). Sub-folders (e.g. the mask folders of dissections) and hidden files
+are skipped. Slices without a mask are untouched.
+
+Colour convention
+-----------------
+Each pixel of a mask is classified by its 8-bit colour (16-bit masks are scaled down):
+
+* **red** (r >= 200, g <= 60, b <= 60) = **erase**: force matrix. Use it on stray grains,
+  cracks, structures seen through translucent calcite. The voxels are set to the
+  volume's background level (0, the darkest grey after inversion).
+* **green** (g >= 200, r <= 60, b <= 60) = **brighten**: force fossil. Use it on parts of
+  the fossil that are lost in a reduction halo. The voxels are set to the maximum of the
+  data type (255 / 65535) or a configured fossil level.
+* **black** (all channels <= 60), **white** (all >= 200) and **transparent** (alpha below
+  50 %) = untouched.
+* any **other colour** = untouched, but a warning names the file and the pixel count (an
+  anti-aliased brush edge gives a few; thousands mean the mask is not what you think).
+
+How to paint one
+----------------
+Run the workflow up to the threshold stage: ``results/{specimen}/retouch_templates/``
+then holds a paint-ready template per slice (the registered slice with the region above
+the threshold tinted blue and outlined in yellow). Open a template in GIMP/Krita/Fiji, add a
+new transparent layer, paint red/green on it with a hard (non anti-aliased) brush, hide or
+delete the template layer and export the paint layer alone as
+``retouch/{specimen}/{slice name}.png``. Do not export the template with its photograph:
+the photo's colours count as "other colours".
+
+Masks are applied to the inverted grey slice (fossil bright) at the registered
+resolution, before background flattening and xy/z averaging (and once more after
+flattening, so that erased voxels are exactly background and brightened ones exactly the
+fossil level).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+
+import numpy as np
+
+from grindstack.io import InputError, _is_hidden_or_system, read_image, write_image
+
+MASK_SUFFIXES = {".png", ".tif", ".tiff", ".bmp"}
+LOSSY_SUFFIXES = {".jpg", ".jpeg"}
+
+#: colour classification thresholds (8-bit)
+STRONG = 200
+WEAK = 60
+
+_LOG = logging.getLogger("grindstack.retouch")
+
+
+def _names_hint(slice_names: list[str]) -> str:
+    names = list(slice_names)
+    if not names:
+        return "(the stack has no slices)"
+    if len(names) <= 4:
+        return ", ".join(names)
+    return f"{names[0]}, {names[1]}, …, {names[-1]} ({len(names)} slices)"
+
+
+def classify_mask_pixels(image: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Classify the pixels of a mask image by the colour convention of this module.
+
+    Parameters
+    ----------
+    image : ndarray, ``(h, w, c)`` uint8/uint16
+        ``c`` = 1 (grey), 2 (grey + alpha), 3 (RGB) or 4 (RGBA).
+
+    Returns
+    -------
+    erase, brighten, unknown : bool arrays ``(h, w)``
+        Red, green, and "other colour" pixels (black, white and transparent are none of them).
+    """
+    img = np.asarray(image)
+    if img.ndim == 2:
+        img = img[:, :, None]
+    if img.dtype == np.uint16:
+        img = (img >> 8).astype(np.uint8)
+    elif img.dtype != np.uint8:
+        raise TypeError(f"mask images must be uint8 or uint16, got {img.dtype}")
+    c = img.shape[2]
+    if c in (1, 2):
+        rgb = np.repeat(img[:, :, :1], 3, axis=2)
+    else:
+        rgb = img[:, :, :3]
+    opaque = np.ones(img.shape[:2], bool)
+    if c in (2, 4):
+        alpha = img[:, :, -1]
+        opaque = alpha >= 128
+        # OpenImageIO hands over associated (premultiplied) colour: undo it for the
+        # partly transparent pixels so that a 60 %-alpha red is still red.
+        part = opaque & (alpha < 255)
+        if part.any():
+            rgbf = rgb.astype(np.float32)
+            rgbf[part] = np.clip(rgbf[part] * 255.0 / alpha[part, None], 0, 255)
+            rgb = rgbf.astype(np.uint8)
+    r, g, b = (rgb[:, :, i].astype(np.int16) for i in range(3))
+    erase = opaque & (r >= STRONG) & (g <= WEAK) & (b <= WEAK)
+    brighten = opaque & (g >= STRONG) & (r <= WEAK) & (b <= WEAK)
+    black = (r <= WEAK) & (g <= WEAK) & (b <= WEAK)
+    white = (r >= STRONG) & (g >= STRONG) & (b >= STRONG)
+    unknown = opaque & ~(erase | brighten | black | white)
+    return erase, brighten, unknown
+
+
+def load_mask(path: Path, expected_hw: tuple[int, int]) -> tuple[np.ndarray, np.ndarray, int]:
+    """Read one retouch mask.
+
+    Parameters
+    ----------
+    path : Path
+        The mask image (PNG/TIFF/BMP).
+    expected_hw : (int, int)
+        Size ``(height, width)`` in px of the registered slice it belongs to.
+
+    Returns
+    -------
+    erase : bool ndarray ``(h, w)``
+        Red pixels (force matrix / background).
+    brighten : bool ndarray ``(h, w)``
+        Green pixels (force fossil).
+    unknown_pixels : int
+        Number of pixels of any other colour (ignored; the caller warns).
+
+    Raises
+    ------
+    InputError
+        The file is unreadable/empty (names it) or its size differs from ``expected_hw``
+        (names both sizes).
+    """
+    path = Path(path)
+    try:
+        img = read_image(path, keep_alpha=True)
+    except InputError as e:
+        raise InputError(f"retouch mask {e}; fix or delete the mask") from None
+    except Exception as e:  # noqa: BLE001 - any decoder failure is the file's fault
+        raise InputError(f"retouch mask {path}: cannot be read ({e}); fix or delete the mask") from None
+    h, w = int(expected_hw[0]), int(expected_hw[1])
+    if img.shape[:2] != (h, w):
+        raise InputError(
+            f"retouch mask {path}: is {img.shape[1]}x{img.shape[0]} px but the registered slice is "
+            f"{w}x{h} px (width x height); paint masks on the templates in "
+            "results/<specimen>/retouch_templates/ (they have the registered size)"
+        )
+    erase, brighten, unknown = classify_mask_pixels(img)
+    return erase, brighten, int(unknown.sum())
+
+
+def find_masks(
+    mask_dir: Path,
+    slice_names: list[str],
+    expected_hw: tuple[int, int],
+    *,
+    log: logging.Logger | None = None,
+) -> dict[str, Path]:
+    """Find and validate every retouch mask of a specimen (or dissection) before any work.
+
+    Parameters
+    ----------
+    mask_dir : Path
+        ``retouch/{specimen}`` (or a dissection's mask folder). Missing = no masks.
+    slice_names : list of str
+        Names of the registered slices (file stems), in stack order.
+    expected_hw : (int, int)
+        Registered slice size ``(height, width)`` in px.
+    log : logging.Logger, optional
+        Receives a warning for each mask with pixels of unknown colours.
+
+    Returns
+    -------
+    dict
+        ``{slice name: mask path}``.
+
+    Raises
+    ------
+    InputError
+        A mask for a slice name that does not exist (names the file and shows how slice
+        names look), a JPEG mask, two masks for one slice, a mask of the wrong size or an
+        unreadable mask (names the file).
+    """
+    log = log or _LOG
+    mask_dir = Path(mask_dir)
+    if not mask_dir.is_dir():
+        return {}
+    known = set(slice_names)
+    found: dict[str, Path] = {}
+    for p in sorted(mask_dir.iterdir()):
+        if p.is_dir():
+            continue
+        if _is_hidden_or_system(p):
+            log.info("retouch: skipping hidden/system file %s", p)
+            continue
+        suffix = p.suffix.lower()
+        if suffix in LOSSY_SUFFIXES:
+            raise InputError(
+                f"retouch mask {p}: JPEG is lossy and smears the mask colours; save it as PNG"
+            )
+        if suffix not in MASK_SUFFIXES:
+            log.warning("retouch: ignoring %s (not a PNG/TIFF/BMP mask)", p)
+            continue
+        name = p.stem
+        if name not in known:
+            raise InputError(
+                f"retouch mask {p}: there is no registered slice named {name!r}; masks must be named "
+                f"like the registered slices: {_names_hint(slice_names)} (plus .png)"
+            )
+        if name in found:
+            raise InputError(
+                f"retouch masks {found[name]} and {p}: two masks for slice {name!r}; keep one"
+            )
+        _erase, _brighten, unknown = load_mask(p, expected_hw)
+        if unknown:
+            log.warning(
+                "retouch mask %s: %d pixels are neither red (erase), green (brighten), black, white "
+                "nor transparent; they are ignored", p, unknown,
+            )
+        found[name] = p
+    return found
+
+
+def apply_mask(
+    grey_slice: np.ndarray,
+    erase: np.ndarray | None,
+    brighten: np.ndarray | None,
+    *,
+    background: int = 0,
+    fossil_level: int | None = None,
+) -> np.ndarray:
+    """Apply a retouch mask to an (inverted, fossil-bright) grey slice.
+
+    Parameters
+    ----------
+    grey_slice : ndarray ``(h, w)``, uint8/uint16
+    erase, brighten : bool ndarray ``(h, w)`` or None
+    background : int
+        Grey level of erased pixels (0 = darkest = matrix after inversion).
+    fossil_level : int, optional
+        Grey level of brightened pixels; default the maximum of the dtype.
+
+    Returns
+    -------
+    ndarray
+        A copy with ``erase`` pixels at ``background`` and ``brighten`` pixels at
+        ``fossil_level`` (brighten wins where both are set).
+    """
+    out = np.array(grey_slice, copy=True)
+    if fossil_level is None:
+        fossil_level = np.iinfo(out.dtype).max if out.dtype.kind in "ui" else 1.0
+    if erase is not None:
+        out[erase] = background
+    if brighten is not None:
+        out[brighten] = fossil_level
+    return out
+
+
+def to_display_rgb(img: np.ndarray) -> np.ndarray:
+    """An image as 8-bit RGB for display (16-bit scaled down, grey repeated)."""
+    a = np.asarray(img)
+    if a.ndim == 2:
+        a = a[:, :, None]
+    if a.dtype == np.uint16:
+        a = (a >> 8).astype(np.uint8)
+    if a.shape[2] < 3:
+        a = np.repeat(a[:, :, :1], 3, axis=2)
+    return np.ascontiguousarray(a[:, :, :3].astype(np.uint8))
+
+
+def template_image(
+    rgb: np.ndarray,
+    above: np.ndarray,
+    *,
+    tint_rgb: tuple[int, int, int] = (40, 120, 255),
+    tint_alpha: float = 0.35,
+    outline_rgb: tuple[int, int, int] = (255, 230, 0),
+) -> np.ndarray:
+    """The paint-ready template of one slice: ``rgb`` with the above-threshold region
+    ``above`` tinted (blue) and outlined (yellow, 1 px inner boundary). Neither colour is
+    a mask colour."""
+    from skimage.segmentation import find_boundaries
+
+    out = to_display_rgb(rgb).astype(np.float32)
+    tint = np.asarray(tint_rgb, np.float32)
+    out[above] = (1 - tint_alpha) * out[above] + tint_alpha * tint
+    edge = find_boundaries(above, mode="inner")
+    out[edge] = outline_rgb
+    return np.clip(np.rint(out), 0, 255).astype(np.uint8)
+
+
+def write_templates(
+    slice_paths: list[Path],
+    threshold_json: Path,
+    out_dir: Path,
+    *,
+    channel="red",
+    invert: bool = True,
+    log: logging.Logger | None = None,
+) -> None:
+    """Write a paint-ready retouch template per registered slice.
+
+    Parameters
+    ----------
+    slice_paths : list of Path
+        Registered (cropped) slices, in stack order.
+    threshold_json : Path
+        ``threshold.json`` of :func:`grindstack.volume.choose_threshold` (its ``threshold``
+        is a grey level of the inverted volume).
+    out_dir : Path
+        Output folder (under ``results/``; never the user's ``retouch/`` folder). Gets
+        ``{name}.png`` per slice, at the exact registered size.
+    channel, invert
+        As for the volume, so that the outlined region is the one the mesh will show (the
+        volume's background flattening and averaging are not reproduced).
+    """
+    from grindstack.volume import invert as invert_grey
+    from grindstack.volume import to_grey
+
+    log = log or _LOG
+    threshold = float(json.loads(Path(threshold_json).read_text())["threshold"])
+    out_dir = Path(out_dir)
+    if out_dir.resolve().parts and "retouch" in out_dir.resolve().parts[-2:-1]:
+        # results/<specimen>/retouch_templates is fine; retouch/<specimen> is user data
+        raise InputError(f"{out_dir}: templates must not be written into the user's retouch folder")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    for p in slice_paths:
+        p = Path(p)
+        img = read_image(p)
+        grey = to_grey(img, channel)
+        if invert:
+            grey = invert_grey(grey)
+        above = grey > threshold
+        write_image(out_dir / f"{p.stem}.png", template_image(img, above))
+    log.info("retouch: wrote %d templates to %s (threshold %g)", len(slice_paths), out_dir, threshold)

@@ -1,0 +1,136 @@
+"""Slice videos: a registered (or raw) slice stack played as an MP4.
+
+The colour balance is a level equalisation (per-channel low/high percentiles stretched to
+0..255) computed **once** for the whole stack, from a sample of up to 30 slices spread
+over it, and applied identically to every frame, so the video does not flicker and
+changes of colour along the stack stay visible. Frames are optionally resized (with
+anti-aliasing) to at most ``max_width`` px, with even dimensions, and written one at a
+time as H.264 yuv420p (plays in any browser).
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import numpy as np
+
+from grindstack.io import InputError, Mp4Writer, read_image
+
+_LOG = logging.getLogger("grindstack.video")
+
+
+def _as_rgb(img: np.ndarray) -> np.ndarray:
+    a = np.asarray(img)
+    if a.ndim == 2:
+        a = a[:, :, None]
+    if a.shape[2] < 3:
+        a = np.repeat(a[:, :, :1], 3, axis=2)
+    return a[:, :, :3]
+
+
+def sample_indices(n: int, max_samples: int = 30) -> np.ndarray:
+    """Up to ``max_samples`` slice indices spread evenly over a stack of ``n`` slices."""
+    if n <= 0:
+        return np.zeros(0, int)
+    return np.unique(np.linspace(0, n - 1, min(n, max_samples)).round().astype(int))
+
+
+def stack_levels(
+    images: list[np.ndarray],
+    *,
+    low_percent: float = 0.5,
+    high_percent: float = 99.5,
+    max_pixels_per_image: int = 200_000,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per-channel grey levels ``(low, high)`` (each shape ``(3,)``) at the given
+    percentiles of all ``images`` together (pixels subsampled for speed)."""
+    samples = []
+    for img in images:
+        rgb = _as_rgb(img).reshape(-1, 3)
+        step = max(1, rgb.shape[0] // max_pixels_per_image)
+        samples.append(rgb[::step])
+    allpix = np.concatenate(samples).astype(np.float64)
+    lo = np.percentile(allpix, low_percent, axis=0)
+    hi = np.percentile(allpix, high_percent, axis=0)
+    return lo, hi
+
+
+def apply_levels(img: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
+    """Stretch each channel linearly so ``low`` -> 0 and ``high`` -> 1 (clipped); a channel
+    with ``high <= low`` (a constant one) keeps its value scaled by its dtype maximum.
+    Returns float32 RGB in 0..1."""
+    rgb = _as_rgb(img).astype(np.float32)
+    full = float(np.iinfo(np.asarray(img).dtype).max) if np.asarray(img).dtype.kind in "ui" else 1.0
+    lo = np.asarray(low, np.float32).copy()
+    hi = np.asarray(high, np.float32).copy()
+    flat = hi - lo <= 0
+    lo[flat], hi[flat] = 0.0, full
+    return np.clip((rgb - lo) / (hi - lo), 0.0, 1.0)
+
+
+def frame_size(height: int, width: int, max_width: int) -> tuple[int, int]:
+    """Output frame size ``(h, w)``: at most ``max_width`` wide (0 = keep), aspect kept,
+    both even."""
+    if max_width and width > max_width:
+        scale = max_width / width
+        height, width = max(2, round(height * scale)), int(max_width)
+    return height - height % 2 if height > 1 else 2, width - width % 2 if width > 1 else 2
+
+
+def make_slice_video(
+    image_paths: list[Path],
+    out_mp4: Path,
+    *,
+    fps: float = 12,
+    max_width: int = 800,
+    low_percent: float = 0.5,
+    high_percent: float = 99.5,
+    log: logging.Logger | None = None,
+) -> None:
+    """Write an MP4 of a slice stack, one frame per slice in the given order.
+
+    Parameters
+    ----------
+    image_paths : list of Path
+        Slice images (8/16-bit, RGB or grey; all one size), in stack order.
+    out_mp4 : Path
+        The video (H.264 yuv420p, written atomically).
+    fps : float
+        Frames (slices) per second.
+    max_width : int
+        Frames wider than this (px) are resized (anti-aliased), aspect kept; 0 = keep.
+        Both dimensions are made even (cropping one row/column at most).
+    low_percent, high_percent : float
+        Percentiles of the stack-wide level equalisation (per channel).
+    """
+    from skimage.transform import resize
+
+    log = log or _LOG
+    paths = [Path(p) for p in image_paths]
+    if not paths:
+        raise InputError(f"{out_mp4}: no slices to make a video of")
+    idx = sample_indices(len(paths))
+    sample = [read_image(paths[i]) for i in idx]
+    low, high = stack_levels(sample, low_percent=low_percent, high_percent=high_percent)
+    h0, w0 = sample[0].shape[:2]
+    del sample
+    out_h, out_w = frame_size(h0, w0, max_width)
+    log.info("video %s: %d frames, levels low %s high %s (from %d slices), %dx%d -> %dx%d px",
+             out_mp4, len(paths), np.round(low, 1).tolist(), np.round(high, 1).tolist(), len(idx),
+             w0, h0, out_w, out_h)
+    resized = (out_h, out_w) != (h0 - h0 % 2, w0 - w0 % 2) or (max_width and w0 > max_width)
+    with Mp4Writer(out_mp4, fps=fps) as writer:
+        for p in paths:
+            img = read_image(p)
+            if img.shape[:2] != (h0, w0):
+                raise InputError(
+                    f"{p}: is {img.shape[1]}x{img.shape[0]} px but {paths[0].name} is {w0}x{h0}; "
+                    "all slices of a video must have one size"
+                )
+            f = apply_levels(img, low, high)
+            if resized:
+                f = resize(f, (out_h, out_w), order=1, anti_aliasing=True, preserve_range=True)
+            else:
+                f = f[:out_h, :out_w]
+            writer.write(np.clip(np.rint(f * 255.0), 0, 255).astype(np.uint8))

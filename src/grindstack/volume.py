@@ -1,0 +1,581 @@
+"""Registered slices to a calibrated grey volume, and the fossil/matrix threshold.
+
+Pipeline of :func:`build_volume`, one slice at a time (the colour stack is never held)::
+
+    read slice -> grey (one channel or weighted) -> invert (fossil bright)
+      -> retouch masks -> optional background flattening (masks re-applied)
+      -> dissection ROI -> xy average-down -> fill dropped slices -> dissection slice range
+      -> z average-down -> round -> TIFF (Fiji) + NRRD (3D Slicer) + JSON
+
+Units: pixel size and slice spacing in µm; the voxel size of the output is
+``(slice_spacing_um * z_factor, pixel_size_um * xy_factor, pixel_size_um * xy_factor)``
+(z, y, x) µm. Arrays are ``(z, y, x)``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+
+import numpy as np
+
+from grindstack.io import InputError, atomic_path, read_image, read_volume_tiff, write_volume_nrrd, write_volume_tiff
+from grindstack.retouch import apply_mask, find_masks, load_mask
+
+_LOG = logging.getLogger("grindstack.volume")
+
+#: Rec. 709 luma weights
+LUMINANCE_WEIGHTS = (0.2126, 0.7152, 0.0722)
+_CHANNELS = {"red": 0, "green": 1, "blue": 2}
+
+
+# ----------------------------------------------------------------------------- array functions
+
+
+def channel_weights(channel) -> tuple[float, float, float] | int:
+    """Resolve a ``channel`` setting: an index for red/green/blue, else 3 weights summing to 1.
+
+    ``channel`` is ``"red"``, ``"green"``, ``"blue"``, ``"luminance"`` (Rec. 709) or a list
+    of three non-negative weights ``[w_r, w_g, w_b]`` (normalised to sum 1).
+    """
+    if isinstance(channel, str):
+        key = channel.lower()
+        if key in _CHANNELS:
+            return _CHANNELS[key]
+        if key == "luminance":
+            return LUMINANCE_WEIGHTS
+        raise InputError(
+            f"volume.channel {channel!r} is not one of red, green, blue, luminance or a list of 3 weights"
+        )
+    try:
+        w = [float(v) for v in channel]
+    except TypeError:
+        raise InputError(f"volume.channel {channel!r}: expected a name or a list of 3 weights") from None
+    if len(w) != 3 or min(w) < 0 or sum(w) <= 0:
+        raise InputError(f"volume.channel {channel!r}: give 3 non-negative weights [w_r, w_g, w_b], not all 0")
+    s = sum(w)
+    return tuple(v / s for v in w)
+
+
+def to_grey(rgb: np.ndarray, channel="red") -> np.ndarray:
+    """One grey channel of a colour slice, in the input dtype (its dynamic range kept).
+
+    Parameters
+    ----------
+    rgb : ndarray ``(h, w, 3)`` (or ``(h, w)`` / ``(h, w, 1)`` grey), uint8/uint16
+    channel : str or sequence of 3 floats
+        ``red``/``green``/``blue`` (that channel, exactly), ``luminance`` (Rec. 709
+        weights 0.2126, 0.7152, 0.0722) or weights ``[w_r, w_g, w_b]`` normalised to sum 1.
+        Grey inputs are returned as they are whatever the channel.
+
+    Returns
+    -------
+    ndarray ``(h, w)``, same dtype (weighted sums rounded to the nearest integer).
+    """
+    a = np.asarray(rgb)
+    if a.ndim == 2:
+        return a.copy()
+    if a.shape[2] < 3:
+        return a[:, :, 0].copy()
+    w = channel_weights(channel)
+    if isinstance(w, int):
+        return np.ascontiguousarray(a[:, :, w])
+    g = a[:, :, 0] * w[0] + a[:, :, 1] * np.float32(w[1]) + a[:, :, 2] * np.float32(w[2])
+    if a.dtype.kind in "ui":
+        info = np.iinfo(a.dtype)
+        return np.clip(np.rint(g), info.min, info.max).astype(a.dtype)
+    return g.astype(a.dtype)
+
+
+def invert(grey: np.ndarray) -> np.ndarray:
+    """Invert a grey image in its dtype range (``max - v``), so dark calcite becomes bright."""
+    a = np.asarray(grey)
+    if a.dtype.kind in "ui":
+        return (np.iinfo(a.dtype).max - a).astype(a.dtype)
+    return 1.0 - a
+
+
+_invert = invert
+
+
+def average_down(volume_or_slice: np.ndarray, *factor: int) -> np.ndarray:
+    """Integral average-down: the mean of each block of ``factor`` samples per axis.
+
+    Parameters
+    ----------
+    volume_or_slice : ndarray
+        2-D slice or 3-D ``(z, y, x)`` volume.
+    *factor : int
+        One factor for every axis, or one per axis (``average_down(v, 2)`` or
+        ``average_down(v, 1, 2, 2)``).
+
+    Returns
+    -------
+    ndarray of float64
+        Size ``n // f`` along each axis. **Partial edge blocks are dropped** (the last
+        ``n % f`` rows/columns/slices), so every output sample is a mean of exactly
+        ``prod(factor)`` inputs and the voxel size is exactly ``f`` times the input's.
+    """
+    from skimage.measure import block_reduce
+
+    a = np.asarray(volume_or_slice)
+    if not factor:
+        factor = (1,)
+    f = tuple(int(v) for v in factor)
+    if len(f) == 1:
+        f = f * a.ndim
+    if len(f) != a.ndim or min(f) < 1:
+        raise ValueError(f"average_down: need {a.ndim} factors >= 1, got {factor}")
+    if any(n < k for n, k in zip(a.shape, f)):
+        raise InputError(f"average-down factor {f} is larger than the data {a.shape}")
+    if all(k == 1 for k in f):
+        return a.astype(np.float64)
+    crop = tuple(slice(0, (n // k) * k) for n, k in zip(a.shape, f))
+    return block_reduce(a[crop].astype(np.float64), block_size=f, func=np.mean)
+
+
+def flatten_background(grey_slice: np.ndarray, sigma_px: float, *, mode: str = "subtract") -> np.ndarray:
+    """Reduce slow background variations (reduction halos, uneven lighting).
+
+    A heavily blurred copy (Gaussian, ``sigma_px`` px, much larger than the fossil's
+    structures) estimates the local background; it is subtracted (``mode="subtract"``:
+    ``v - blur + mean(blur)``) or divided out (``mode="divide"``: ``v / blur * mean(blur)``).
+    The result is clipped to the dtype range and returned in the input dtype.
+    ``sigma_px <= 0`` returns the slice unchanged.
+    """
+    from scipy.ndimage import gaussian_filter
+
+    a = np.asarray(grey_slice)
+    if sigma_px is None or sigma_px <= 0:
+        return a.copy()
+    f = a.astype(np.float32)
+    blur = gaussian_filter(f, float(sigma_px), mode="reflect")
+    level = float(blur.mean())
+    if mode == "subtract":
+        out = f - blur + level
+    elif mode == "divide":
+        out = f / np.maximum(blur, 1e-3) * level
+    else:
+        raise ValueError(f"flatten mode must be 'subtract' or 'divide', not {mode!r}")
+    if a.dtype.kind in "ui":
+        info = np.iinfo(a.dtype)
+        return np.clip(np.rint(out), info.min, info.max).astype(a.dtype)
+    return out.astype(a.dtype)
+
+
+def fill_positions(n_total: int, dropped_positions: Sequence[int]) -> list[tuple[int, int | None, int | None]]:
+    """For each stack position, where its data comes from.
+
+    Returns a list of ``(position, kept_index_below, kept_index_above)``: for kept slices
+    both are the slice's own index in the kept list; for dropped ones the nearest kept
+    neighbours below and above (``None`` at the ends of the stack).
+    """
+    dropped = set(int(p) for p in dropped_positions)
+    kept = [p for p in range(n_total) if p not in dropped]
+    index = {p: i for i, p in enumerate(kept)}
+    out = []
+    below = None
+    for p in range(n_total):
+        if p in index:
+            below = index[p]
+            out.append((p, below, below))
+        else:
+            above = next((index[q] for q in range(p + 1, n_total) if q in index), None)
+            out.append((p, below, above))
+    return out
+
+
+# ----------------------------------------------------------------------------- dissection
+
+
+def _check_dissection(dissection: dict, n_total: int, hw: tuple[int, int]) -> dict:
+    name = dissection.get("name", "?")
+    h, w = hw
+    out = {"name": name, "mask_dir": dissection.get("mask_dir"), "slices": None, "roi": None,
+           "roi_mode": dissection.get("roi_mode") or "keep"}
+    if out["roi_mode"] not in ("keep", "remove"):
+        raise InputError(f"dissection {name!r}: roi_mode must be 'keep' or 'remove', not {out['roi_mode']!r}")
+    sl = dissection.get("slices")
+    if sl is not None:
+        try:
+            first, last = (int(v) for v in sl)
+        except (TypeError, ValueError):
+            raise InputError(f"dissection {name!r}: slices must be [first, last], not {sl!r}") from None
+        if not (0 <= first <= last < n_total):
+            raise InputError(
+                f"dissection {name!r}: slices [{first}, {last}] lie outside the stack, which has "
+                f"{n_total} slices (positions 0..{n_total - 1}, first <= last)"
+            )
+        out["slices"] = [first, last]
+    roi = dissection.get("roi")
+    if roi is not None:
+        try:
+            x0, y0, x1, y1 = (int(v) for v in roi)
+        except (TypeError, ValueError):
+            raise InputError(f"dissection {name!r}: roi must be [x0, y0, x1, y1], not {roi!r}") from None
+        if not (0 <= x0 < x1 <= w and 0 <= y0 < y1 <= h):
+            raise InputError(
+                f"dissection {name!r}: roi [x0, y0, x1, y1] = [{x0}, {y0}, {x1}, {y1}] lies (partly) outside "
+                f"the registered slices, which are {w}x{h} px (x in 0..{w}, y in 0..{h}, x1/y1 exclusive, "
+                "x0 < x1, y0 < y1)"
+            )
+        out["roi"] = [x0, y0, x1, y1]
+    return out
+
+
+# ----------------------------------------------------------------------------- pipeline
+
+
+def build_volume(
+    slice_paths: list[Path],
+    out_tif: Path,
+    out_nrrd: Path,
+    out_json: Path,
+    *,
+    pixel_size_um: float,
+    slice_spacing_um: float,
+    channel="red",
+    invert: bool = True,
+    xy_factor: int = 1,
+    z_factor: int = 1,
+    flatten_sigma_px: float = 0,
+    dropped_positions: Sequence[int] = (),
+    masks: dict[str, Path] | None = None,
+    dissection: dict | None = None,
+    fossil_level: int | None = None,
+    log: logging.Logger | None = None,
+) -> None:
+    """Build the calibrated grey volume of a specimen (or of one of its dissections).
+
+    Parameters
+    ----------
+    slice_paths : list of Path
+        Registered, cropped slices (all one size and dtype) in stack order; the slices
+        that registration kept.
+    out_tif, out_nrrd, out_json : Path
+        Outputs: ImageJ TIFF (Fiji opens it calibrated in µm), NRRD (3D Slicer, mm) and a
+        JSON summary.
+    pixel_size_um, slice_spacing_um : float
+        Input pixel size and grinding step, µm.
+    channel : str or list of 3 floats
+        See :func:`to_grey`.
+    invert : bool
+        Invert the grey (dark calcite fossil becomes bright).
+    xy_factor, z_factor : int
+        Integral average-down factors (partial edge blocks dropped).
+    flatten_sigma_px : float
+        Background flattening sigma (px of the registered slices), 0 = off.
+    dropped_positions : sequence of int
+        0-based positions, in the full stack, of slices registration dropped. The full
+        stack has ``len(slice_paths) + len(dropped_positions)`` positions; each dropped one
+        is filled with the mean of its nearest kept neighbours so the z spacing stays true.
+    masks : dict, optional
+        ``{slice name: mask path}`` from :func:`grindstack.retouch.find_masks`.
+    dissection : dict, optional
+        ``{"name", "mask_dir", "slices": [first, last] or None, "roi": [x0, y0, x1, y1] or
+        None, "roi_mode": "keep"|"remove"}``. Its masks are applied on top of ``masks``;
+        voxels outside the slice range and outside (keep) / inside (remove) the ROI become
+        background. The volume keeps the whole specimen's shape and spacing.
+    fossil_level : int, optional
+        Grey level of brightened mask pixels (default the dtype maximum).
+    log : logging.Logger, optional
+    """
+    log = log or _LOG
+    slice_paths = [Path(p) for p in slice_paths]
+    if not slice_paths:
+        raise InputError("build_volume: no registered slices")
+    xy_factor, z_factor = int(xy_factor), int(z_factor)
+    if xy_factor < 1 or z_factor < 1:
+        raise InputError(f"volume.xy_factor/z_factor must be integers >= 1, got {xy_factor}, {z_factor}")
+    dropped = sorted(set(int(p) for p in dropped_positions))
+    n_total = len(slice_paths) + len(dropped)
+    if dropped and (dropped[0] < 0 or dropped[-1] >= n_total):
+        raise InputError(f"dropped slice positions {dropped} lie outside the stack of {n_total} positions")
+    if n_total < z_factor:
+        raise InputError(f"volume.z_factor {z_factor} is larger than the stack ({n_total} slices)")
+
+    first = read_image(slice_paths[0])
+    hw = first.shape[:2]
+    dtype = first.dtype
+    names = [p.stem for p in slice_paths]
+    masks = dict(masks or {})
+    unknown_names = sorted(set(masks) - set(names))
+    if unknown_names:
+        raise InputError(f"retouch masks for unknown slices: {', '.join(unknown_names[:5])}")
+    diss = None
+    diss_masks: dict[str, Path] = {}
+    if dissection:
+        diss = _check_dissection(dissection, n_total, hw)
+        if diss["mask_dir"]:
+            diss_masks = find_masks(Path(diss["mask_dir"]), names, hw, log=log)
+    info = np.iinfo(dtype)
+    fossil = info.max if fossil_level is None else int(fossil_level)
+    counts = {"erase": 0, "brighten": 0}
+
+    def process(i: int) -> np.ndarray:
+        p = slice_paths[i]
+        img = first if i == 0 else read_image(p)
+        if img.shape[:2] != hw or img.dtype != dtype:
+            raise InputError(
+                f"{p}: is {img.shape[1]}x{img.shape[0]} {img.dtype} but {slice_paths[0].name} is "
+                f"{hw[1]}x{hw[0]} {dtype}; all registered slices must have one size and bit depth"
+            )
+        grey = to_grey(img, channel)
+        if invert:
+            grey = _invert(grey)
+        layers = []
+        for source in (masks, diss_masks):
+            if p.stem in source:
+                erase, brighten, unknown = load_mask(source[p.stem], hw)
+                layers.append((erase, brighten))
+                counts["erase"] += int(erase.sum())
+                counts["brighten"] += int(brighten.sum())
+                log.info("mask %s: erase %d px, brighten %d px, other colours %d px (ignored)",
+                         source[p.stem], erase.sum(), brighten.sum(), unknown)
+        for erase, brighten in layers:
+            grey = apply_mask(grey, erase, brighten, background=0, fossil_level=fossil)
+        if flatten_sigma_px and flatten_sigma_px > 0:
+            grey = flatten_background(grey, flatten_sigma_px)
+            for erase, brighten in layers:  # masked pixels end exactly at their level
+                grey = apply_mask(grey, erase, brighten, background=0, fossil_level=fossil)
+        if diss is not None and diss["roi"] is not None:
+            x0, y0, x1, y1 = diss["roi"]
+            if diss["roi_mode"] == "keep":
+                kept = np.zeros_like(grey)
+                kept[y0:y1, x0:x1] = grey[y0:y1, x0:x1]
+                grey = kept
+            else:
+                grey = grey.copy()
+                grey[y0:y1, x0:x1] = 0
+        return average_down(grey, xy_factor).astype(np.float32)
+
+    def positions() -> Iterator[tuple[int, np.ndarray]]:
+        cache: dict[int, np.ndarray] = {}
+        for pos, lo, hi in fill_positions(n_total, dropped):
+            for k in list(cache):
+                if k not in (lo, hi):
+                    del cache[k]
+            for k in (lo, hi):
+                if k is not None and k not in cache:
+                    cache[k] = process(k)
+            parts = [cache[k] for k in {lo, hi} if k is not None]
+            yield pos, parts[0] if len(parts) == 1 else (parts[0] + parts[1]) / 2
+
+    out_slices = []
+    acc = None
+    count = 0
+    rng = diss["slices"] if diss is not None else None
+    for pos, data in positions():
+        if rng is not None and not (rng[0] <= pos <= rng[1]):
+            data = np.zeros_like(data)
+        acc = data.astype(np.float64) if acc is None else acc + data
+        count += 1
+        if count == z_factor:
+            out_slices.append(np.clip(np.rint(acc / z_factor), info.min, info.max).astype(dtype))
+            acc, count = None, 0
+    if count:
+        log.info("volume: the last %d stack position(s) do not fill a z block of %d and are dropped",
+                 count, z_factor)
+    vol = np.stack(out_slices)
+    spacing = (float(slice_spacing_um) * z_factor, float(pixel_size_um) * xy_factor,
+               float(pixel_size_um) * xy_factor)
+    write_volume_tiff(out_tif, vol, spacing)
+    write_volume_nrrd(out_nrrd, vol, spacing)
+    n_masks = len(masks) + len(diss_masks)
+    summary = {
+        "shape_zyx": [int(v) for v in vol.shape],
+        "spacing_um_zyx": list(spacing),
+        "dtype": str(vol.dtype),
+        "grey_range": [int(vol.min()), int(vol.max())],
+        "channel": channel if isinstance(channel, str) else [float(v) for v in channel],
+        "invert": bool(invert),
+        "xy_factor": xy_factor,
+        "z_factor": z_factor,
+        "flatten_sigma_px": float(flatten_sigma_px or 0),
+        "n_slices_in": len(slice_paths),
+        "dropped_positions": dropped,
+        "n_masks": n_masks,
+        "masked_pixels": counts,
+        "dissection": None if diss is None else {
+            "name": diss["name"],
+            "mask_dir": str(diss["mask_dir"]) if diss["mask_dir"] else None,
+            "n_masks": len(diss_masks),
+            "slices": diss["slices"],
+            "roi": diss["roi"],
+            "roi_mode": diss["roi_mode"],
+        },
+    }
+    _write_json(out_json, summary)
+    log.info("volume %s: shape %s, voxel %.3g x %.3g x %.3g um (z, y, x), %d masks, %d dropped slices filled",
+             out_tif, vol.shape, *spacing, n_masks, len(dropped))
+
+
+def _write_json(path: Path, data: dict) -> None:
+    with atomic_path(Path(path)) as tmp:
+        tmp.write_text(json.dumps(data, indent=2) + "\n")
+
+
+# ----------------------------------------------------------------------------- threshold
+
+
+def auto_threshold(values: np.ndarray, method: str = "otsu") -> float:
+    """Automatic fossil/matrix threshold of grey values (``otsu`` | ``li`` | ``triangle``),
+    computed by scikit-image. Foreground (fossil) is ``value > threshold``."""
+    from skimage import filters
+
+    funcs = {"otsu": filters.threshold_otsu, "li": filters.threshold_li, "triangle": filters.threshold_triangle}
+    if method not in funcs:
+        raise InputError(f"threshold.method {method!r} is not one of {', '.join(funcs)}")
+    v = np.asarray(values).ravel()
+    if v.min() == v.max():
+        return float(v.min())
+    kwargs = {"nbins": 256} if method in ("otsu", "triangle") and v.dtype == np.uint8 else {}
+    return float(funcs[method](v, **kwargs))
+
+
+def _sample_voxels(vol: np.ndarray, max_voxels: int = 2_000_000) -> np.ndarray:
+    flat = vol.reshape(-1)
+    if flat.size <= max_voxels:
+        return flat
+    step = int(np.ceil(flat.size / max_voxels))
+    return flat[::step]
+
+
+def choose_threshold(
+    volume_tif: Path,
+    out_json: Path,
+    histogram_png: Path,
+    contact_png: Path,
+    *,
+    value="auto",
+    method: str = "otsu",
+    contact_sheet_slices: int = 12,
+    log: logging.Logger | None = None,
+) -> float:
+    """Choose the grey level separating fossil (above) from matrix, and show it.
+
+    Parameters
+    ----------
+    volume_tif : Path
+        The volume of :func:`build_volume`.
+    out_json : Path
+        ``{"threshold", "method", "grey_range", "fraction_above"}``.
+    histogram_png : Path
+        Grey histogram (log counts) with the threshold marked.
+    contact_png : Path
+        ``contact_sheet_slices`` evenly spaced slices, the above-threshold region tinted
+        and outlined, each labelled with its slice number (z index of the volume).
+    value : "auto" or number
+        An explicit grey level (must lie in the volume's grey range) or ``auto``.
+    method : str
+        ``otsu`` | ``li`` | ``triangle`` for ``auto`` (on up to 2 million sampled voxels).
+
+    Returns
+    -------
+    float
+        The threshold (grey level; fossil is ``grey > threshold``).
+    """
+    log = log or _LOG
+    vol, spacing = read_volume_tiff(Path(volume_tif))
+    lo, hi = int(vol.min()), int(vol.max())
+    sample = _sample_voxels(vol)
+    if value is None or (isinstance(value, str) and value.lower() == "auto"):
+        t = auto_threshold(sample, method)
+        used = method
+    else:
+        try:
+            t = float(value)
+        except (TypeError, ValueError):
+            raise InputError(f"threshold.value {value!r}: give 'auto' or a grey level") from None
+        if not (lo <= t <= hi):
+            raise InputError(
+                f"threshold.value {value} lies outside the grey range [{lo}, {hi}] of {volume_tif}; "
+                f"choose a level between {lo} and {hi} (see the histogram) or 'auto'"
+            )
+        used = "value"
+    frac = float(np.mean(vol > t))
+    _write_json(out_json, {"threshold": t, "method": used, "grey_range": [lo, hi], "fraction_above": frac})
+    plot_histogram(vol, t, histogram_png, title=f"{Path(volume_tif).name}: threshold {t:.4g} ({used})")
+    plot_contact_sheet(vol, t, contact_png, n_slices=contact_sheet_slices, spacing_um_zyx=spacing)
+    log.info("threshold %s: %.4g (%s), grey range [%d, %d], %.2f %% of voxels above", volume_tif, t, used,
+             lo, hi, 100 * frac)
+    return t
+
+
+def plot_histogram(vol: np.ndarray, threshold: float, out_png: Path, *, title: str = "") -> None:
+    """Histogram of the grey values (log counts) with the threshold as a vertical line."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    v = _sample_voxels(vol, 20_000_000)
+    hi = 255 if vol.dtype == np.uint8 else max(int(v.max()), 1)
+    bins = 256 if vol.dtype == np.uint8 else 512
+    counts, edges = np.histogram(v, bins=bins, range=(0, hi + 1))
+    fig, ax = plt.subplots(figsize=(7, 3.6), dpi=110)
+    ax.stairs(np.maximum(counts, 0.8), edges, fill=True, color="0.45", baseline=0.8)
+    ax.set_yscale("log")
+    ax.axvline(threshold, color="tab:red", lw=1.5, label=f"threshold {threshold:.4g}")
+    ax.set_xlabel("grey level (fossil bright)")
+    ax.set_ylabel("voxels" + (" (sampled)" if v.size < vol.size else ""))
+    ax.set_xlim(0, hi + 1)
+    ax.legend(loc="upper right")
+    if title:
+        ax.set_title(title, fontsize=9)
+    fig.tight_layout()
+    with atomic_path(Path(out_png)) as tmp:
+        fig.savefig(tmp, format="png")
+    plt.close(fig)
+
+
+def plot_contact_sheet(
+    vol: np.ndarray,
+    threshold: float,
+    out_png: Path,
+    *,
+    n_slices: int = 12,
+    spacing_um_zyx: tuple[float, float, float] | None = None,
+    colour=(0.1, 0.9, 1.0),
+    outline=(1.0, 0.85, 0.0),
+) -> None:
+    """Contact sheet: ``n_slices`` evenly spaced slices (grey), the region above
+    ``threshold`` tinted (translucent cyan) and outlined (yellow), labelled ``slice k``
+    (z index of the volume) and its depth in mm."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    nz = vol.shape[0]
+    n = max(1, min(int(n_slices), nz))
+    zs = np.unique(np.linspace(0, nz - 1, n).round().astype(int))
+    cols = int(np.ceil(np.sqrt(len(zs) * 1.3)))
+    rows = int(np.ceil(len(zs) / cols))
+    h, w = vol.shape[1:]
+    panel_w = 2.6
+    panel_h = panel_w * h / w + 0.3
+    fig, axes = plt.subplots(rows, cols, figsize=(cols * panel_w, rows * panel_h), dpi=100, squeeze=False)
+    vmax = 255 if vol.dtype == np.uint8 else max(int(vol.max()), 1)
+    for ax in axes.ravel():
+        ax.axis("off")
+    for ax, z in zip(axes.ravel(), zs):
+        sl = vol[z]
+        above = sl > threshold
+        ax.imshow(sl, cmap="gray", vmin=0, vmax=vmax, interpolation="nearest")
+        overlay = np.zeros((h, w, 4), np.float32)
+        overlay[above] = (*colour, 0.35)
+        ax.imshow(overlay, interpolation="nearest")
+        if above.any() and not above.all():
+            ax.contour(above.astype(np.float32), levels=[0.5], colors=[outline], linewidths=0.8)
+        label = f"slice {z}"
+        if spacing_um_zyx is not None:
+            label += f"  (z = {z * spacing_um_zyx[0] / 1000:.2f} mm)"
+        ax.set_title(label, fontsize=8)
+    fig.suptitle(f"above threshold {threshold:.4g}: cyan, outlined yellow", fontsize=9)
+    fig.tight_layout()
+    with atomic_path(Path(out_png)) as tmp:
+        fig.savefig(tmp, format="png")
+    plt.close(fig)

@@ -1,0 +1,161 @@
+"""Slice discovery, input checks and image/volume/video I/O (grindstack.io)."""
+
+import numpy as np
+import pytest
+
+from grindstack import io
+
+
+def _rgb(h=30, w=40, seed=0):
+    return np.random.default_rng(seed).integers(0, 256, (h, w, 3), dtype=np.uint8)
+
+
+def _folder(tmp_path, names, size=(30, 40)):
+    for i, n in enumerate(names):
+        io.write_image(tmp_path / n, _rgb(*size, seed=i))
+    return tmp_path
+
+
+def test_natural_sort_and_names(tmp_path):
+    _folder(tmp_path, ["IMG_10.bmp", "IMG_9.bmp", "IMG_11.bmp"])
+    s = io.discover_slices(tmp_path)
+    assert [x.name for x in s] == ["IMG_9", "IMG_10", "IMG_11"]
+    assert [x.number for x in io.discover_slices(tmp_path, order="descending")] == [11, 10, 9]
+
+
+@pytest.mark.parametrize("names", [["Name001.bmp", "Name002.bmp"], ["0001.png", "0002.png"], ["IMG_1.jpg", "IMG_2.jpg"]])
+def test_formats(tmp_path, names):
+    _folder(tmp_path, names)
+    s = io.discover_slices(tmp_path)
+    info = io.check_slices(s, decode=True)
+    assert (info.width, info.height, info.channels) == (40, 30, 3)
+
+
+def test_hidden_and_system_files_skipped(tmp_path):
+    _folder(tmp_path, ["s1.png", "s2.png"])
+    (tmp_path / ".DS_Store").write_bytes(b"x")
+    (tmp_path / "Thumbs.db").write_bytes(b"x")
+    assert len(io.discover_slices(tmp_path)) == 2
+
+
+def test_lossless_roundtrip_8_and_16_bit(tmp_path):
+    a = _rgb()
+    io.write_image(tmp_path / "a.png", a)
+    assert np.array_equal(io.read_image(tmp_path / "a.png"), a)
+    g = np.random.default_rng(1).integers(0, 65536, (20, 25), dtype=np.uint16)
+    io.write_image(tmp_path / "g.tif", g)
+    b = io.read_image(tmp_path / "g.tif")
+    assert b.dtype == np.uint16 and b.shape == (20, 25, 1) and np.array_equal(b[:, :, 0], g)
+    io.write_image(tmp_path / "c.bmp", a)
+    assert np.array_equal(io.read_image(tmp_path / "c.bmp"), a)
+
+
+def test_multipage_tiff_is_a_stack(tmp_path):
+    import tifffile
+
+    vol = np.random.default_rng(2).integers(0, 65535, (5, 16, 18), dtype=np.uint16)
+    tifffile.imwrite(tmp_path / "stack.tif", vol)
+    s = io.discover_slices(tmp_path)
+    assert len(s) == 5 and s[2].name == "stack_p0003"
+    assert np.array_equal(io.read_slice(s[3])[:, :, 0], vol[3])
+
+
+def test_missing_and_empty_folder(tmp_path):
+    with pytest.raises(io.InputError, match="does not exist"):
+        io.discover_slices(tmp_path / "nope")
+    with pytest.raises(io.InputError, match="no slice images"):
+        io.discover_slices(tmp_path)
+
+
+def test_duplicates_and_gaps(tmp_path):
+    _folder(tmp_path, ["a_1.png", "b_1.png", "a_2.png"])
+    with pytest.raises(io.InputError, match="duplicate slice numbers: a_1.png and b_1.png"):
+        io.discover_slices(tmp_path)
+    (tmp_path / "b_1.png").unlink()
+    io.write_image(tmp_path / "a_5.png", _rgb())
+    with pytest.raises(io.InputError, match=r"slice numbers 3, 4 are missing.*allow_gaps"):
+        io.discover_slices(tmp_path)
+    assert len(io.discover_slices(tmp_path, allow_gaps=True)) == 3
+
+
+def test_non_image_and_unnumbered(tmp_path):
+    _folder(tmp_path, ["s1.png"])
+    (tmp_path / "notes.txt").write_text("hello")
+    with pytest.raises(io.InputError, match="notes.txt: not an image file"):
+        io.discover_slices(tmp_path)
+    (tmp_path / "notes.txt").unlink()
+    io.write_image(tmp_path / "cover.png", _rgb())
+    with pytest.raises(io.InputError, match="cover.png: file name has no slice number"):
+        io.discover_slices(tmp_path)
+
+
+def test_zero_byte_unreadable_truncated(tmp_path):
+    _folder(tmp_path, ["s1.bmp", "s2.bmp", "s3.bmp"])
+    s = io.discover_slices(tmp_path)
+    (tmp_path / "s2.bmp").write_bytes(b"")
+    with pytest.raises(io.InputError, match=r"s2.bmp: file is empty"):
+        io.check_slices(s)
+    (tmp_path / "s2.bmp").write_bytes(b"this is not a bitmap at all")
+    with pytest.raises(io.InputError, match=r"s2.bmp: not a readable image"):
+        io.check_slices(s)
+    io.write_image(tmp_path / "s2.bmp", _rgb(seed=5))
+    data = (tmp_path / "s3.bmp").read_bytes()
+    (tmp_path / "s3.bmp").write_bytes(data[: len(data) // 2])
+    with pytest.raises(io.InputError, match=r"s3.bmp: truncated BMP"):
+        io.check_slices(s)
+
+
+def test_mixed_sizes_and_modes(tmp_path):
+    _folder(tmp_path, ["s1.png", "s2.png"])
+    io.write_image(tmp_path / "s3.png", _rgb(31, 40))
+    with pytest.raises(io.InputError, match=r"mixed image sizes.*s3.png \(40x31\)"):
+        io.check_slices(io.discover_slices(tmp_path))
+    io.write_image(tmp_path / "s3.png", np.zeros((30, 40), np.uint8))
+    with pytest.raises(io.InputError, match=r"mixed image modes.*s3.png \(1 ch"):
+        io.check_slices(io.discover_slices(tmp_path))
+
+
+def test_grey_16bit_stack_is_fine(tmp_path):
+    for i in range(3):
+        io.write_image(tmp_path / f"ct_{i:03d}.png", np.full((20, 20), 1000 * i, np.uint16))
+    info = io.check_slices(io.discover_slices(tmp_path), decode=True)
+    assert info.channels == 1 and info.dtype == "uint16"
+
+
+def test_atomic_write_leaves_nothing_on_failure(tmp_path):
+    target = tmp_path / "out.txt"
+    with pytest.raises(RuntimeError):
+        with io.atomic_path(target) as tmp:
+            tmp.write_text("half")
+            raise RuntimeError("killed")
+    assert not target.exists() and list(tmp_path.iterdir()) == []
+
+
+def test_volume_tiff_and_nrrd_spacing(tmp_path):
+    import nrrd
+    import tifffile
+
+    v = np.arange(4 * 5 * 6, dtype=np.uint16).reshape(4, 5, 6)
+    io.write_volume_tiff(tmp_path / "v.tif", v, (50.0, 40.0, 30.0))
+    with tifffile.TiffFile(tmp_path / "v.tif") as tf:
+        assert tf.imagej_metadata["spacing"] == pytest.approx(50.0)
+        assert tf.imagej_metadata["unit"] == "micron"
+        xres = tf.pages[0].tags["XResolution"].value
+        assert xres[1] / xres[0] == pytest.approx(30.0, rel=1e-6)
+    back, sp = io.read_volume_tiff(tmp_path / "v.tif")
+    assert np.array_equal(back, v) and sp == pytest.approx((50.0, 40.0, 30.0))
+    io.write_volume_nrrd(tmp_path / "v.nrrd", v, (50.0, 40.0, 30.0))
+    data, header = nrrd.read(str(tmp_path / "v.nrrd"))
+    assert data.shape == (6, 5, 4)  # x, y, z
+    assert np.allclose(np.diag(header["space directions"]), [0.03, 0.04, 0.05])  # mm
+    back, sp = io.read_volume_nrrd(tmp_path / "v.nrrd")
+    assert np.array_equal(back, v) and sp == pytest.approx((50.0, 40.0, 30.0))
+
+
+def test_mp4_writer_even_size_and_frame_count(tmp_path):
+    with io.Mp4Writer(tmp_path / "v.mp4", fps=8) as w:
+        for i in range(5):
+            w.write(np.full((33, 47, 3), 40 * i, np.uint8))
+    meta = io.probe_mp4(tmp_path / "v.mp4")
+    assert (meta["frames"], meta["width"], meta["height"]) == (5, 48, 34)
+    assert meta["pix_fmt"].startswith("yuv420p")

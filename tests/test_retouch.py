@@ -1,0 +1,230 @@
+"""Known-answer tests of grindstack.retouch: mask colours, validation, application in the
+volume, templates, and that masks are never modified."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from grindstack.io import InputError, read_image, read_volume_tiff, write_image
+from grindstack.retouch import apply_mask, classify_mask_pixels, find_masks, load_mask, write_templates
+from grindstack.volume import build_volume
+
+H, W = 20, 24
+RED, GREEN = (255, 0, 0), (0, 255, 0)
+
+
+def _stack(folder: Path, n=4) -> list[Path]:
+    """Light matrix (red 220) with a dark fossil square (red 20); slice 1 has a dark stray
+    grain at rows 2-4, cols 19-21; slice 2 has a faint (halo-lost) fossil part at rows
+    15-17, cols 8-12 (red 150: just matrix-like after inversion)."""
+    paths = []
+    for i in range(n):
+        s = np.zeros((H, W, 3), np.uint8)
+        s[:] = (220, 200, 180)
+        s[5:15, 6:18] = (20, 30, 40)
+        if i == 1:
+            s[2:5, 19:22] = (10, 10, 10)
+        if i == 2:
+            s[15:18, 8:13] = (150, 150, 150)
+        p = folder / f"slice_{i:04d}.png"
+        write_image(p, s)
+        paths.append(p)
+    return paths
+
+
+def _mask(path: Path, painted: list, shape=(H, W), alpha=True) -> Path:
+    """A mask image: black/transparent, with ``(rows, cols, colour)`` rectangles painted."""
+    m = np.zeros((*shape, 4 if alpha else 3), np.uint8)
+    for rs, cs, colour in painted:
+        m[rs, cs, :3] = colour
+        if alpha:
+            m[rs, cs, 3] = 255
+    write_image(path, m)
+    return path
+
+
+def _hashes(folder: Path) -> dict[str, str]:
+    return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def test_classify_colours():
+    img = np.array(
+        [[[255, 0, 0, 255], [0, 255, 0, 255], [0, 0, 0, 255], [255, 255, 255, 255]],
+         [[0, 0, 255, 255], [255, 0, 0, 0], [210, 50, 40, 255], [128, 128, 128, 255]]], np.uint8)
+    erase, brighten, unknown = classify_mask_pixels(img)
+    assert erase.tolist() == [[True, False, False, False], [False, False, True, False]]
+    assert brighten.tolist() == [[False, True, False, False], [False, False, False, False]]
+    assert unknown.tolist() == [[False, False, False, False], [True, False, False, True]]
+    # RGB without alpha, 16-bit
+    rgb16 = (img[:, :, :3].astype(np.uint16) * 257)
+    e16, b16, _ = classify_mask_pixels(rgb16)
+    assert e16[0, 0] and e16[1, 1] and b16[0, 1]
+
+
+def test_load_mask_png_with_alpha(tmp_path):
+    p = _mask(tmp_path / "m.png", [(slice(0, 2), slice(0, 3), RED), (slice(5, 6), slice(0, 24), GREEN)])
+    erase, brighten, unknown = load_mask(p, (H, W))
+    assert erase.sum() == 6 and brighten.sum() == 24 and unknown == 0
+    # half-transparent red is still red after OIIO's alpha association
+    m = np.zeros((H, W, 4), np.uint8)
+    m[0, 0] = (255, 0, 0, 160)
+    write_image(tmp_path / "half.png", m)
+    e, _, _ = load_mask(tmp_path / "half.png", (H, W))
+    assert e[0, 0] and e.sum() == 1
+
+
+def test_apply_mask():
+    g = np.full((3, 3), 100, np.uint8)
+    e = np.zeros((3, 3), bool)
+    b = np.zeros((3, 3), bool)
+    e[0, 0] = True
+    b[2, 2] = True
+    out = apply_mask(g, e, b)
+    assert out[0, 0] == 0 and out[2, 2] == 255 and out[1, 1] == 100 and g[0, 0] == 100
+    assert apply_mask(g.astype(np.uint16), None, b)[2, 2] == 65535
+    assert apply_mask(g, None, b, fossil_level=200)[2, 2] == 200
+
+
+def test_erase_and_brighten_in_volume_and_masks_untouched(tmp_path, caplog):
+    paths = _stack(tmp_path / "slices")
+    names = [p.stem for p in paths]
+    mdir = tmp_path / "retouch" / "spec"
+    mdir.mkdir(parents=True)
+    _mask(mdir / "slice_0001.png", [(slice(1, 6), slice(18, 23), RED)])  # over the stray grain
+    _mask(mdir / "slice_0002.png", [(slice(15, 18), slice(8, 13), GREEN)])  # over the faint part
+    (mdir / ".DS_Store").write_bytes(b"junk")
+    (mdir / "sub").mkdir()  # a dissection's mask folder: skipped
+    before = _hashes(mdir)
+    masks = find_masks(mdir, names, (H, W))
+    assert set(masks) == {"slice_0001", "slice_0002"}
+
+    out = tmp_path / "vol"
+    build_volume(paths, out / "w.tif", out / "w.nrrd", out / "w.json", pixel_size_um=10, slice_spacing_um=10)
+    plain, _ = read_volume_tiff(out / "w.tif")
+    assert plain[1, 3, 20] == 245  # stray grain is bright (fossil-like) after inversion
+    assert plain[2, 16, 10] == 105  # faint part below any sensible threshold
+
+    build_volume(paths, out / "r.tif", out / "r.nrrd", out / "r.json", pixel_size_um=10, slice_spacing_um=10,
+                 masks=masks)
+    vol, _ = read_volume_tiff(out / "r.tif")
+    assert vol[1, 2:5, 19:22].max() == 0  # grain erased
+    assert (vol[2, 15:18, 8:13] == 255).all()  # part restored
+    # everything else unchanged
+    changed = vol != plain
+    assert changed.sum() == 5 * 5 + 15 and not changed[[0, 3]].any()
+    info = json.loads((out / "r.json").read_text())
+    assert info["n_masks"] == 2 and info["masked_pixels"] == {"erase": 25, "brighten": 15}
+
+    write_templates(paths, _threshold(tmp_path), tmp_path / "results" / "templates")
+    assert _hashes(mdir) == before  # user data byte-identical after all of it
+
+
+def _threshold(tmp_path: Path, t=128.0) -> Path:
+    p = tmp_path / "threshold.json"
+    p.write_text(json.dumps({"threshold": t}))
+    return p
+
+
+def test_find_masks_errors(tmp_path):
+    paths = _stack(tmp_path / "slices", n=2)
+    names = [p.stem for p in paths]
+    assert find_masks(tmp_path / "nope", names, (H, W)) == {}
+
+    d = tmp_path / "unknown"
+    d.mkdir()
+    _mask(d / "slice_9999.png", [])
+    with pytest.raises(InputError, match=r"slice_9999\.png.*slice_0000, slice_0001"):
+        find_masks(d, names, (H, W))
+
+    d = tmp_path / "size"
+    d.mkdir()
+    _mask(d / "slice_0000.png", [], shape=(H, W + 1))
+    with pytest.raises(InputError, match=r"slice_0000\.png.*25x20 px.*24x20 px"):
+        find_masks(d, names, (H, W))
+
+    d = tmp_path / "empty"
+    d.mkdir()
+    (d / "slice_0001.png").write_bytes(b"")
+    with pytest.raises(InputError, match=r"slice_0001\.png.*empty"):
+        find_masks(d, names, (H, W))
+
+    d = tmp_path / "garbage"
+    d.mkdir()
+    (d / "slice_0001.png").write_bytes(b"this is not a png at all" * 10)
+    with pytest.raises(InputError, match=r"slice_0001\.png"):
+        find_masks(d, names, (H, W))
+
+    d = tmp_path / "jpeg"
+    d.mkdir()
+    (d / "slice_0001.jpg").write_bytes(b"x")
+    with pytest.raises(InputError, match=r"slice_0001\.jpg.*PNG"):
+        find_masks(d, names, (H, W))
+
+    d = tmp_path / "twice"
+    d.mkdir()
+    _mask(d / "slice_0001.png", [])
+    _mask(d / "slice_0001.tif", [])
+    with pytest.raises(InputError, match="two masks"):
+        find_masks(d, names, (H, W))
+
+
+def test_unknown_colours_warn_with_count(tmp_path, caplog):
+    paths = _stack(tmp_path / "slices", n=2)
+    d = tmp_path / "m"
+    d.mkdir()
+    p = _mask(d / "slice_0000.png", [(slice(0, 3), slice(0, 4), (0, 0, 255)), (slice(10, 11), slice(0, 5), RED)],
+              alpha=False)
+    with caplog.at_level(logging.WARNING, logger="grindstack.retouch"):
+        masks = find_masks(d, [q.stem for q in paths], (H, W))
+    assert masks == {"slice_0000": p}
+    assert any("slice_0000.png" in r.getMessage() and " 12 pixels" in r.getMessage() for r in caplog.records)
+    erase, brighten, unknown = load_mask(p, (H, W))
+    assert erase.sum() == 5 and brighten.sum() == 0 and unknown == 12
+
+
+def test_dissection_masks_on_top(tmp_path):
+    paths = _stack(tmp_path / "slices")
+    names = [p.stem for p in paths]
+    spec = tmp_path / "retouch" / "spec"
+    diss_dir = spec / "head"
+    diss_dir.mkdir(parents=True)
+    _mask(spec / "slice_0002.png", [(slice(15, 18), slice(8, 13), GREEN)])
+    # the dissection erases the restored part again and a piece of the fossil on slice 0
+    _mask(diss_dir / "slice_0002.png", [(slice(15, 18), slice(8, 13), RED)])
+    _mask(diss_dir / "slice_0000.png", [(slice(5, 15), slice(6, 10), RED)])
+    masks = find_masks(spec, names, (H, W))
+    out = tmp_path / "vol"
+    d = {"name": "head", "mask_dir": diss_dir, "slices": None, "roi": None, "roi_mode": "keep"}
+    build_volume(paths, out / "h.tif", out / "h.nrrd", out / "h.json", pixel_size_um=10, slice_spacing_um=10,
+                 masks=masks, dissection=d)
+    vol, _ = read_volume_tiff(out / "h.tif")
+    assert (vol[2, 15:18, 8:13] == 0).all()
+    assert (vol[0, 5:15, 6:10] == 0).all() and (vol[0, 5:15, 10:18] == 235).all()
+    info = json.loads((out / "h.json").read_text())
+    assert info["n_masks"] == 3 and info["dissection"]["n_masks"] == 2
+
+
+def test_templates(tmp_path):
+    paths = _stack(tmp_path / "slices", n=2)
+    out = tmp_path / "results" / "spec" / "retouch_templates"
+    write_templates(paths, _threshold(tmp_path), out)
+    files = sorted(out.iterdir())
+    assert [f.name for f in files] == ["slice_0000.png", "slice_0001.png"]
+    t = read_image(files[1])
+    src = read_image(paths[1])
+    assert t.shape == src.shape == (H, W, 3)
+    assert (t[0, 0] == src[0, 0]).all()  # matrix untouched
+    assert tuple(t[5, 10]) == (255, 230, 0)  # outline (inner boundary of the fossil)
+    assert t[10, 10, 2] > src[10, 10, 2]  # fossil interior tinted blue
+    assert tuple(t[3, 20]) != tuple(src[3, 20])  # the stray grain is above threshold too
+    # templates never carry mask colours
+    e, b, _ = classify_mask_pixels(t)
+    assert not e.any() and not b.any()
+    with pytest.raises(InputError):
+        write_templates(paths, _threshold(tmp_path), tmp_path / "retouch" / "spec")

@@ -1,0 +1,90 @@
+# Part and counterpart: two grinding runs of one split nodule merged into one model.
+
+
+def assembly_part_inputs(wildcards):
+    files = {}
+    for i, p in enumerate(config["assemblies"][wildcards.assembly]["parts"]):
+        sp, recon = parse_part(p["part"])
+        files[f"mesh{i}"] = f"{RES}/{sp}/mesh/{recon}.ply"
+        files[f"volume{i}"] = f"{RES}/{sp}/volume/{recon}.json"
+        files[f"transforms{i}"] = f"{RES}/{sp}/registered/transforms.tsv"
+        files[f"slices{i}"] = f"{RES}/{sp}/registered/slices"
+    return files
+
+
+def assembly_parts(assembly):
+    parts = []
+    for i, p in enumerate(config["assemblies"][assembly]["parts"]):
+        sp, recon = parse_part(p["part"])
+        parts.append(
+            {
+                "name": p["part"].replace("/", "-"),
+                "specimen": sp,
+                "recon": recon,
+                "placement": p.get("placement", "identity" if i == 0 else "auto"),
+                "colour": p.get("colour"),
+                **PARAMS[sp]["units"],
+            }
+        )
+    return parts
+
+
+rule assemble:
+    """Place the parts of an assembly (manual or automatic placement) and merge them."""
+    input:
+        unpack(assembly_part_inputs),
+    output:
+        glb=f"{RES}/assemblies/{{assembly}}/merged.glb",
+        ply=f"{RES}/assemblies/{{assembly}}/merged.ply",
+        stl=f"{RES}/assemblies/{{assembly}}/merged.stl",
+        placement=report(
+            f"{RES}/assemblies/{{assembly}}/placement.json",
+            caption="../report/assembly.rst",
+            category="6 Assemblies",
+        ),
+        parts=directory(f"{RES}/assemblies/{{assembly}}/parts"),
+        provenance=f"{RES}/assemblies/{{assembly}}/placement.provenance.json",
+    params:
+        parts=lambda wc: assembly_parts(wc.assembly),
+        gap_mm=lambda wc: config["assemblies"][wc.assembly]["gap_mm"],
+        icp_refine=lambda wc: config["assemblies"][wc.assembly]["icp_refine"],
+        code=code_digest("assemble", "mesh", "register", "io", "geometry"),
+    log:
+        f"{RES}/logs/assemble/{{assembly}}.log",
+    benchmark:
+        f"{RES}/benchmarks/assemble/{{assembly}}.tsv"
+    threads: 2
+    resources:
+        mem_mb=3000,
+        runtime=20,
+    script:
+        "../scripts/assemble.py"
+
+
+rule assembly_turntable:
+    """Cycles turntable of an assembly, each part in its own colour."""
+    input:
+        parts=f"{RES}/assemblies/{{assembly}}/parts",
+        placement=f"{RES}/assemblies/{{assembly}}/placement.json",
+    output:
+        video=report(
+            f"{RES}/assemblies/{{assembly}}/render/turntable.mp4",
+            caption="../report/assembly.rst",
+            category="6 Assemblies",
+        ),
+        poster=f"{RES}/assemblies/{{assembly}}/render/poster.png",
+        blend=f"{RES}/assemblies/{{assembly}}/render/assembly.blend",
+        provenance=f"{RES}/assemblies/{{assembly}}/render/turntable.provenance.json",
+    params:
+        render=render_params(),
+        code=code_digest("render", "io"),
+    log:
+        f"{RES}/logs/assembly_turntable/{{assembly}}.log",
+    benchmark:
+        f"{RES}/benchmarks/assembly_turntable/{{assembly}}.tsv"
+    threads: 2
+    resources:
+        mem_mb=3000,
+        runtime=30,
+    script:
+        "../scripts/assembly_turntable.py"

@@ -1,0 +1,33 @@
+# Isosurface meshes in millimetres: marching cubes, clean-up, smoothing, decimation, export.
+
+
+rule mesh:
+    """Isosurface of one reconstruction at the specimen's threshold, in mm."""
+    input:
+        tif=f"{RES}/{{specimen}}/volume/{{recon}}.tif",
+        threshold=f"{RES}/{{specimen}}/threshold/threshold.json",
+    output:
+        ply=f"{RES}/{{specimen}}/mesh/{{recon}}.ply",
+        stl=f"{RES}/{{specimen}}/mesh/{{recon}}.stl",
+        obj=f"{RES}/{{specimen}}/mesh/{{recon}}.obj",
+        glb=f"{RES}/{{specimen}}/mesh/{{recon}}.glb",
+        stats=report(
+            f"{RES}/{{specimen}}/mesh/{{recon}}_stats.json",
+            caption="../report/mesh_stats.rst",
+            category="4 Mesh",
+            subcategory="{specimen}",
+        ),
+        provenance=f"{RES}/{{specimen}}/mesh/{{recon}}.provenance.json",
+    params:
+        mesh=lambda wc: PARAMS[wc.specimen]["mesh"],
+        code=code_digest("mesh", "io"),
+    log:
+        f"{RES}/logs/mesh/{{specimen}}/{{recon}}.log",
+    benchmark:
+        f"{RES}/benchmarks/mesh/{{specimen}}/{{recon}}.tsv"
+    threads: 2
+    resources:
+        mem_mb=lambda wc: int(800 + 4 * volume_mb(wc.specimen) / PARAMS[wc.specimen]["mesh"]["downsample"] ** 3),
+        runtime=lambda wc: 10 + n_slices(wc.specimen) // 50,
+    script:
+        "../scripts/mesh.py"

@@ -1,0 +1,33 @@
+# Retouch masks are user data in retouch/<specimen>/ (read by the volume rule, never
+# written). This stage makes paint-ready templates under results/ to paint them on.
+
+
+rule retouch_templates:
+    """Registered slices with the threshold overlay, at the exact registered size, to paint
+    retouch masks on. Written to results/, never into retouch/."""
+    input:
+        slices=f"{RES}/{{specimen}}/registered/slices",
+        transforms=f"{RES}/{{specimen}}/registered/transforms.tsv",
+        threshold=f"{RES}/{{specimen}}/threshold/threshold.json",
+    output:
+        directory(f"{RES}/{{specimen}}/retouch_templates"),
+    params:
+        volume=lambda wc: PARAMS[wc.specimen]["volume"],
+        code=code_digest("retouch", "volume", "io"),
+    log:
+        f"{RES}/logs/retouch_templates/{{specimen}}.log",
+    benchmark:
+        f"{RES}/benchmarks/retouch_templates/{{specimen}}.tsv"
+    threads: 1
+    resources:
+        mem_mb=lambda wc: int(400 + 10 * slice_mb(wc.specimen)),
+        runtime=lambda wc: 5 + n_slices(wc.specimen) // 60,
+    script:
+        "../scripts/retouch_templates.py"
+
+
+rule templates:
+    """Target: paint-ready templates for every specimen (`snakemake --cores 2 templates`)."""
+    localrule: True
+    input:
+        expand(f"{RES}/{{specimen}}/retouch_templates", specimen=SPECIMENS),

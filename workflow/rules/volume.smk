@@ -1,0 +1,64 @@
+# Volumes in real units (TIFF for Fiji, NRRD for 3D Slicer) and the threshold.
+
+
+rule volume:
+    """Grey volume of one reconstruction (whole specimen or a dissection), retouched by the
+    user's masks, average-down by integral factors, with the real voxel size."""
+    input:
+        slices=f"{RES}/{{specimen}}/registered/slices",
+        transforms=f"{RES}/{{specimen}}/registered/transforms.tsv",
+        masks=mask_inputs,
+    output:
+        tif=f"{RES}/{{specimen}}/volume/{{recon}}.tif",
+        nrrd=f"{RES}/{{specimen}}/volume/{{recon}}.nrrd",
+        json=f"{RES}/{{specimen}}/volume/{{recon}}.json",
+        provenance=f"{RES}/{{specimen}}/volume/{{recon}}.provenance.json",
+    params:
+        volume=lambda wc: PARAMS[wc.specimen]["volume"],
+        units=lambda wc: PARAMS[wc.specimen]["units"],
+        mask_dir=lambda wc: str(mask_dir(wc.specimen)),
+        dissection=lambda wc: dissection(wc.specimen, wc.recon),
+        code=code_digest("volume", "retouch", "io"),
+    log:
+        f"{RES}/logs/volume/{{specimen}}/{{recon}}.log",
+    benchmark:
+        f"{RES}/benchmarks/volume/{{specimen}}/{{recon}}.tsv"
+    threads: 1
+    resources:
+        mem_mb=lambda wc: int(500 + 3 * volume_mb(wc.specimen) + 20 * slice_mb(wc.specimen)),
+        runtime=lambda wc: 5 + n_slices(wc.specimen) // 60,
+    script:
+        "../scripts/volume.py"
+
+
+rule threshold:
+    """Isosurface threshold (explicit or automatic), histogram and contact sheet."""
+    input:
+        tif=f"{RES}/{{specimen}}/volume/whole.tif",
+    output:
+        json=f"{RES}/{{specimen}}/threshold/threshold.json",
+        histogram=report(
+            f"{RES}/{{specimen}}/threshold/histogram.png",
+            caption="../report/histogram.rst",
+            category="3 Threshold",
+            subcategory="{specimen}",
+        ),
+        contact=report(
+            f"{RES}/{{specimen}}/threshold/contact_sheet.png",
+            caption="../report/contact_sheet.rst",
+            category="3 Threshold",
+            subcategory="{specimen}",
+        ),
+    params:
+        threshold=lambda wc: PARAMS[wc.specimen]["threshold"],
+        code=code_digest("volume", "io"),
+    log:
+        f"{RES}/logs/threshold/{{specimen}}.log",
+    benchmark:
+        f"{RES}/benchmarks/threshold/{{specimen}}.tsv"
+    threads: 1
+    resources:
+        mem_mb=lambda wc: int(400 + 3 * volume_mb(wc.specimen)),
+        runtime=10,
+    script:
+        "../scripts/threshold.py"

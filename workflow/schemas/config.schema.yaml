@@ -1,0 +1,174 @@
+$schema: "https://json-schema.org/draft/2020-12/schema"
+description: grindstack configuration (config/config.yaml); see config/README.md
+type: object
+definitions:
+  rgb:
+    type: array
+    items: {type: number, minimum: 0, maximum: 1}
+    minItems: 3
+    maxItems: 3
+  box:
+    type: array
+    items: {type: integer, minimum: 0}
+    minItems: 4
+    maxItems: 4
+properties:
+  specimens:
+    type: string
+    description: path of the specimen sheet (TSV)
+  simulate:
+    type: object
+    description: simulated grinding runs (the demo), by name
+    additionalProperties:
+      type: object
+      properties:
+        seed: {type: integer, minimum: 0}
+        n_slices: {type: integer, minimum: 4}
+        height: {type: integer, minimum: 64}
+        width: {type: integer, minimum: 64}
+        pixel_size_um: {type: number, exclusiveMinimum: 0}
+        slice_spacing_um: {type: number, exclusiveMinimum: 0}
+        split: {type: string, enum: [pair, none]}
+        image_format: {type: string, enum: [bmp, png, jpg]}
+      required: [seed, n_slices, height, width, pixel_size_um, slice_spacing_um]
+      additionalProperties: false
+  discovery:
+    type: object
+    properties:
+      order: {type: string, enum: [ascending, descending], default: ascending}
+      allow_gaps: {type: boolean, default: false}
+    additionalProperties: false
+  register:
+    type: object
+    properties:
+      method: {type: string, enum: [fiducial, intensity, none], default: fiducial}
+      corner: {type: string, enum: [auto, top-left, top-right, bottom-left, bottom-right], default: auto}
+      datum: {type: integer, minimum: 0, default: 0}
+      fallback: {type: string, enum: [intensity, none], default: intensity}
+      residual_threshold_px: {type: number, exclusiveMinimum: 0, default: 0.75}
+      crop:
+        oneOf:
+          - {type: string, enum: [auto]}
+          - {$ref: "#/definitions/box"}
+        default: auto
+      crop_margin_px: {type: integer, minimum: 0, default: 6}
+      intensity_reference: {type: string, enum: [neighbour, datum], default: neighbour}
+      max_angle_deg: {type: number, minimum: 0, maximum: 45, default: 3.0}
+    additionalProperties: false
+  video:
+    type: object
+    properties:
+      fps: {type: number, exclusiveMinimum: 0, default: 12}
+      max_width: {type: integer, minimum: 0, default: 800}
+      raw: {type: boolean, default: false}
+    additionalProperties: false
+  volume:
+    type: object
+    properties:
+      channel:
+        oneOf:
+          - {type: string, enum: [red, green, blue, luminance]}
+          - {type: array, items: {type: number, minimum: 0}, minItems: 3, maxItems: 3}
+        default: red
+      invert: {type: boolean, default: true}
+      xy_factor: {type: integer, minimum: 1, default: 1}
+      z_factor: {type: integer, minimum: 1, default: 1}
+      flatten_sigma_px: {type: number, minimum: 0, default: 0}
+    additionalProperties: false
+  threshold:
+    type: object
+    properties:
+      value:
+        oneOf:
+          - {type: string, enum: [auto]}
+          - {type: number}
+        default: auto
+      method: {type: string, enum: [otsu, li, triangle], default: otsu}
+      contact_sheet_slices: {type: integer, minimum: 1, maximum: 64, default: 12}
+    additionalProperties: false
+  retouch:
+    type: object
+    properties:
+      dir: {type: string, default: retouch}
+    additionalProperties: false
+  dissections:
+    type: object
+    description: specimen -> dissection name -> definition
+    additionalProperties:
+      type: object
+      propertyNames: {pattern: "^[A-Za-z0-9][A-Za-z0-9_-]*$", not: {const: whole}}
+      additionalProperties:
+        type: object
+        properties:
+          mask_dir: {type: string}
+          slices: {type: array, items: {type: integer, minimum: 0}, minItems: 2, maxItems: 2}
+          roi: {$ref: "#/definitions/box"}
+          roi_mode: {type: string, enum: [keep, remove], default: keep}
+        additionalProperties: false
+  mesh:
+    type: object
+    properties:
+      downsample: {type: integer, minimum: 1, default: 1}
+      keep_largest: {type: integer, minimum: 0, default: 0}
+      min_island_mm3: {type: number, minimum: 0, default: 0.01}
+      close_boundary: {type: boolean, default: true}
+      smooth_method: {type: string, enum: [taubin, hc, none], default: taubin}
+      smooth_iterations: {type: integer, minimum: 0, default: 10}
+      decimate_ratio: {type: number, exclusiveMinimum: 0, maximum: 1, default: 0.25}
+      decimate_faces: {type: integer, minimum: 0, default: 0}
+    additionalProperties: false
+  assemblies:
+    type: object
+    additionalProperties:
+      type: object
+      properties:
+        parts:
+          type: array
+          minItems: 2
+          items:
+            type: object
+            properties:
+              part: {type: string}
+              placement:
+                oneOf:
+                  - {type: string, enum: [auto, identity]}
+                  - type: object
+                    properties:
+                      mirror: {type: string, enum: [none, x, y, z]}
+                      rotate_deg: {type: array, items: {type: number}, minItems: 3, maxItems: 3}
+                      translate_mm: {type: array, items: {type: number}, minItems: 3, maxItems: 3}
+                    additionalProperties: false
+              colour: {$ref: "#/definitions/rgb"}
+            required: [part]
+            additionalProperties: false
+        gap_mm: {type: number, minimum: 0, default: 0}
+        icp_refine: {type: boolean, default: true}
+      required: [parts]
+      additionalProperties: false
+  render:
+    type: object
+    properties:
+      preset: {type: string, enum: [preview, publication], default: preview}
+      frames: {type: integer, minimum: 1}
+      fps: {type: number, exclusiveMinimum: 0}
+      resolution: {type: array, items: {type: integer, minimum: 16}, minItems: 2, maxItems: 2}
+      samples: {type: integer, minimum: 1}
+      denoise: {type: boolean, default: true}
+      seed: {type: integer, minimum: 0, default: 0}
+      device: {type: string, enum: [auto, cpu, gpu], default: auto}
+      base_colour: {$ref: "#/definitions/rgb"}
+      roughness: {type: number, minimum: 0, maximum: 1, default: 0.55}
+      background: {$ref: "#/definitions/rgb"}
+      shadow_catcher: {type: boolean, default: false}
+      elevation_deg: {type: number, minimum: -90, maximum: 90, default: 20}
+      axis: {type: string, enum: [x, y, z], default: z}
+      direction: {type: integer, enum: [-1, 1], default: 1}
+      scale_bar_mm:
+        oneOf:
+          - {type: string, enum: [auto]}
+          - {type: number, minimum: 0}
+        default: auto
+      xray_mode: {type: string, enum: [mean, max], default: mean}
+    additionalProperties: false
+required: [specimens]
+additionalProperties: false

@@ -1,0 +1,25 @@
+"""Rules `slice_video` (registered slices) and `raw_video` (raw photos)."""
+
+from pathlib import Path
+
+from grindstack.io import discover_slices, registered_stack
+from grindstack.provenance import write_provenance
+from grindstack.rulekit import rule_run
+from grindstack.video import make_slice_video
+
+
+with rule_run(snakemake, snakemake.rule) as log:
+    v = snakemake.params.video
+    if snakemake.rule == "raw_video":
+        d = snakemake.params.discovery
+        paths = [s.path for s in discover_slices(Path(snakemake.params.raw_dir), order=d["order"], allow_gaps=d["allow_gaps"])]
+    else:
+        paths, _, _ = registered_stack(Path(snakemake.input.slices), Path(snakemake.input.transforms))
+    make_slice_video(paths, Path(snakemake.output.video), fps=v["fps"], max_width=v["max_width"], log=log)
+    if "provenance" in snakemake.output.keys():
+        write_provenance(
+            Path(snakemake.output.provenance),
+            inputs=[snakemake.input.transforms],
+            params={"video": v, "code": snakemake.params.code},
+            outputs=[snakemake.output.video],
+        )

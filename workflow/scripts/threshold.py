@@ -1,0 +1,19 @@
+"""Rule `threshold`: choose the isosurface grey level; histogram and contact sheet."""
+
+from pathlib import Path
+
+from grindstack.rulekit import rule_run
+from grindstack.volume import choose_threshold
+
+with rule_run(snakemake, "threshold") as log:
+    t = snakemake.params.threshold
+    choose_threshold(
+        Path(snakemake.input.tif),
+        Path(snakemake.output.json),
+        Path(snakemake.output.histogram),
+        Path(snakemake.output.contact),
+        value=t["value"],
+        method=t["method"],
+        contact_sheet_slices=t["contact_sheet_slices"],
+        log=log,
+    )
