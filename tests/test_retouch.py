@@ -228,3 +228,40 @@ def test_templates(tmp_path):
     assert not e.any() and not b.any()
     with pytest.raises(InputError):
         write_templates(paths, _threshold(tmp_path), tmp_path / "retouch" / "spec")
+
+
+def test_premade_dissection_masks_and_dropped_slice_mask(tmp_path, caplog):
+    paths = _stack(tmp_path / "slices")
+    names = [p.stem for p in paths] + ["slice_0004"]  # slice_0004 was dropped by registration
+    d = tmp_path / "m"
+    d.mkdir()
+    _mask(d / "slice_0004.png", [(slice(0, 2), slice(0, 2), RED)])
+    _mask(d / "slice_0000.png", [(slice(5, 15), slice(6, 18), RED)])
+    masks = find_masks(d, names, (H, W))
+    assert set(masks) == {"slice_0000", "slice_0004"}
+    out = tmp_path / "vol"
+    diss = {"name": "x", "mask_dir": d, "masks": {"slice_0000": masks["slice_0000"]}, "slices": None,
+            "roi": None, "roi_mode": "keep"}
+    with caplog.at_level(logging.WARNING, logger="grindstack.volume"):
+        build_volume(paths, out / "x.tif", out / "x.nrrd", out / "x.json", pixel_size_um=10,
+                     slice_spacing_um=10, masks={"slice_0004": masks["slice_0004"]}, dissection=diss,
+                     dropped_positions=[4])
+    assert any("slice_0004" in r.getMessage() and "not in the volume" in r.getMessage() for r in caplog.records)
+    vol, _ = read_volume_tiff(out / "x.tif")
+    assert vol.shape[0] == 5 and vol[0].max() == 35  # fossil erased from slice 0 by the dissection mask
+    assert json.loads((out / "x.json").read_text())["n_masks"] == 1
+
+
+def test_masks_exact_after_flattening(tmp_path):
+    paths = _stack(tmp_path / "slices")
+    d = tmp_path / "m"
+    d.mkdir()
+    _mask(d / "slice_0001.png", [(slice(1, 6), slice(18, 23), RED)])
+    _mask(d / "slice_0002.png", [(slice(15, 18), slice(8, 13), GREEN)])
+    masks = find_masks(d, [p.stem for p in paths], (H, W))
+    out = tmp_path / "vol"
+    build_volume(paths, out / "f.tif", out / "f.nrrd", out / "f.json", pixel_size_um=10, slice_spacing_um=10,
+                 masks=masks, flatten_sigma_px=6)
+    vol, _ = read_volume_tiff(out / "f.tif")
+    assert (vol[1, 1:6, 18:23] == 0).all() and (vol[2, 15:18, 8:13] == 255).all()
+    assert json.loads((out / "f.json").read_text())["flatten_sigma_px"] == 6.0

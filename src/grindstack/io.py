@@ -325,6 +325,17 @@ def _check_bmp_length(path: Path, info: ImageInfo) -> None:
 # ----------------------------------------------------------------------------- volumes
 
 
+def _pixels_per_um(size_um: float) -> tuple[int, int]:
+    """The TIFF resolution rational (pixels per µm) of a pixel size, exact for decimal
+    sizes (a float 1/2000 would be stored as 2147484/4294967295, read back as 1999.9997)."""
+    from fractions import Fraction
+
+    f = 1 / Fraction(str(float(size_um)))
+    if f.numerator > 0xFFFFFFFF or f.denominator > 0xFFFFFFFF:
+        f = f.limit_denominator(0xFFFFFFFF)
+    return f.numerator, f.denominator
+
+
 def write_volume_tiff(path: Path, volume: np.ndarray, spacing_um_zyx: tuple[float, float, float]) -> None:
     """Write a ``(z, y, x)`` uint8/uint16 volume as an ImageJ hyperstack TIFF that Fiji
     opens calibrated in microns (pixel width/height from the resolution tags, voxel depth
@@ -340,7 +351,7 @@ def write_volume_tiff(path: Path, volume: np.ndarray, spacing_um_zyx: tuple[floa
             tmp,
             vol,
             imagej=True,
-            resolution=(1.0 / sx, 1.0 / sy),
+            resolution=(_pixels_per_um(sx), _pixels_per_um(sy)),
             metadata={"spacing": sz, "unit": "micron", "axes": "ZYX"},
         )
 

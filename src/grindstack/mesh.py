@@ -133,12 +133,12 @@ def downsample_volume(volume: np.ndarray, factor: int, chunk_blocks: int = 16) -
 
 def _level_for(volume: np.ndarray, threshold: float) -> float:
     """The marching-cubes level. For integer volumes and an integral threshold the level
-    is nudged up by 1e-3 grey levels: voxels equal to the threshold count as background
-    (as in ``volume > threshold``) and no vertex falls exactly on a voxel corner (which
-    would make degenerate, non-manifold triangles)."""
+    is ``threshold + 0.5``: it classifies the voxels exactly as ``volume > threshold``
+    does, and no vertex falls on (or within float32 rounding of) a voxel corner, which
+    would pinch the surface and make seams between z-chunks ambiguous."""
     t = float(threshold)
     if np.issubdtype(volume.dtype, np.integer) and t == round(t):
-        return t + 1e-3
+        return t + 0.5
     return t
 
 
@@ -250,7 +250,9 @@ def isosurface(
         data = slab(a, b)
         if not (data.min() < level < data.max()):
             return a, b, np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int64)
-        v, f, _, _ = marching_cubes(data, level=level, gradient_direction="descent")
+        # allow_degenerate: skimage would otherwise merge float32-coincident vertices,
+        # which can make non-manifold vertices; zero-area triangles are harmless here
+        v, f, _, _ = marching_cubes(data, level=level, gradient_direction="descent", allow_degenerate=True)
         v = v.astype(np.float64)
         v[:, 0] += a
         return a, b, v, f.astype(np.int64)

@@ -319,7 +319,8 @@ def write_templates(
         is a grey level of the inverted volume).
     out_dir : Path
         Output folder (under ``results/``; never the user's ``retouch/`` folder). Gets
-        ``{name}.png`` per slice, at the exact registered size.
+        ``{name}.png`` per slice, at the exact registered size (8-bit RGB; 16-bit stacks
+        are shown with the slice video's stack-wide level stretch).
     channel, invert
         As for the volume, so that the outlined region is the one the mesh will show (the
         volume's background flattening and averaging are not reproduced).
@@ -334,12 +335,24 @@ def write_templates(
         # results/<specimen>/retouch_templates is fine; retouch/<specimen> is user data
         raise InputError(f"{out_dir}: templates must not be written into the user's retouch folder")
     out_dir.mkdir(parents=True, exist_ok=True)
+    slice_paths = [Path(p) for p in slice_paths]
+    levels = None
+    if slice_paths and read_image(slice_paths[0]).dtype != np.uint8:
+        # 16-bit stacks (CT) rarely use the full range: show them with the video's
+        # stack-wide level stretch so the templates are not black
+        from grindstack.video import sample_indices, stack_levels
+
+        levels = stack_levels([read_image(slice_paths[i]) for i in sample_indices(len(slice_paths))])
     for p in slice_paths:
-        p = Path(p)
         img = read_image(p)
         grey = to_grey(img, channel)
         if invert:
             grey = invert_grey(grey)
         above = grey > threshold
-        write_image(out_dir / f"{p.stem}.png", template_image(img, above))
+        shown = img
+        if levels is not None:
+            from grindstack.video import apply_levels
+
+            shown = np.rint(apply_levels(img, *levels) * 255).astype(np.uint8)
+        write_image(out_dir / f"{p.stem}.png", template_image(shown, above))
     log.info("retouch: wrote %d templates to %s (threshold %g)", len(slice_paths), out_dir, threshold)

@@ -75,7 +75,7 @@ def frame_size(height: int, width: int, max_width: int) -> tuple[int, int]:
     if max_width and width > max_width:
         scale = max_width / width
         height, width = max(2, round(height * scale)), int(max_width)
-    return height - height % 2 if height > 1 else 2, width - width % 2 if width > 1 else 2
+    return max(2, height - height % 2), max(2, width - width % 2)
 
 
 def make_slice_video(

@@ -21,7 +21,14 @@ from pathlib import Path
 
 import numpy as np
 
-from grindstack.io import InputError, atomic_path, read_image, read_volume_tiff, write_volume_nrrd, write_volume_tiff
+from grindstack.io import (
+    InputError,
+    atomic_path,
+    read_image,
+    read_volume_tiff,
+    write_volume_nrrd,
+    write_volume_tiff,
+)
 from grindstack.retouch import apply_mask, find_masks, load_mask
 
 _LOG = logging.getLogger("grindstack.volume")
@@ -128,11 +135,11 @@ def average_down(volume_or_slice: np.ndarray, *factor: int) -> np.ndarray:
         f = f * a.ndim
     if len(f) != a.ndim or min(f) < 1:
         raise ValueError(f"average_down: need {a.ndim} factors >= 1, got {factor}")
-    if any(n < k for n, k in zip(a.shape, f)):
+    if any(n < k for n, k in zip(a.shape, f, strict=True)):
         raise InputError(f"average-down factor {f} is larger than the data {a.shape}")
     if all(k == 1 for k in f):
         return a.astype(np.float64)
-    crop = tuple(slice(0, (n // k) * k) for n, k in zip(a.shape, f))
+    crop = tuple(slice(0, (n // k) * k) for n, k in zip(a.shape, f, strict=True))
     return block_reduce(a[crop].astype(np.float64), block_size=f, func=np.mean)
 
 
@@ -275,7 +282,9 @@ def build_volume(
         ``{slice name: mask path}`` from :func:`grindstack.retouch.find_masks`.
     dissection : dict, optional
         ``{"name", "mask_dir", "slices": [first, last] or None, "roi": [x0, y0, x1, y1] or
-        None, "roi_mode": "keep"|"remove"}``. Its masks are applied on top of ``masks``;
+        None, "roi_mode": "keep"|"remove"}``, optionally ``"masks"`` (``{slice name: path}``
+        already found by :func:`grindstack.retouch.find_masks`; else they are found in
+        ``mask_dir``). Its masks are applied on top of ``masks``;
         voxels outside the slice range and outside (keep) / inside (remove) the ROI become
         background. The volume keeps the whole specimen's shape and spacing.
     fossil_level : int, optional
@@ -301,15 +310,20 @@ def build_volume(
     dtype = first.dtype
     names = [p.stem for p in slice_paths]
     masks = dict(masks or {})
-    unknown_names = sorted(set(masks) - set(names))
-    if unknown_names:
-        raise InputError(f"retouch masks for unknown slices: {', '.join(unknown_names[:5])}")
     diss = None
     diss_masks: dict[str, Path] = {}
     if dissection:
         diss = _check_dissection(dissection, n_total, hw)
-        if diss["mask_dir"]:
+        if dissection.get("masks") is not None:
+            diss_masks = dict(dissection["masks"])
+        elif diss["mask_dir"]:
             diss_masks = find_masks(Path(diss["mask_dir"]), names, hw, log=log)
+    for source in (masks, diss_masks):
+        for name in sorted(set(source) - set(names)):
+            # find_masks accepts the names of dropped slices too: nothing to apply them to
+            log.warning("retouch mask %s: slice %r is not in the volume (dropped by registration?); ignored",
+                        source[name], name)
+            del source[name]
     info = np.iinfo(dtype)
     fossil = info.max if fossil_level is None else int(fossil_level)
     counts = {"erase": 0, "brighten": 0}
@@ -513,13 +527,14 @@ def plot_histogram(vol: np.ndarray, threshold: float, out_png: Path, *, title: s
 
     v = _sample_voxels(vol, 20_000_000)
     hi = 255 if vol.dtype == np.uint8 else max(int(v.max()), 1)
-    bins = 256 if vol.dtype == np.uint8 else 512
-    counts, edges = np.histogram(v, bins=bins, range=(0, hi + 1))
+    width = 1 if vol.dtype == np.uint8 else max(1, int(np.ceil((hi + 1) / 512)))  # whole grey levels per bin
+    bins = int(np.ceil((hi + 1) / width))
+    counts, edges = np.histogram(v, bins=bins, range=(0, bins * width))
     fig, ax = plt.subplots(figsize=(7, 3.6), dpi=110)
     ax.stairs(np.maximum(counts, 0.8), edges, fill=True, color="0.45", baseline=0.8)
     ax.set_yscale("log")
     ax.axvline(threshold, color="tab:red", lw=1.5, label=f"threshold {threshold:.4g}")
-    ax.set_xlabel("grey level (fossil bright)")
+    ax.set_xlabel("grey level")
     ax.set_ylabel("voxels" + (" (sampled)" if v.size < vol.size else ""))
     ax.set_xlim(0, hi + 1)
     ax.legend(loc="upper right")
@@ -561,7 +576,7 @@ def plot_contact_sheet(
     vmax = 255 if vol.dtype == np.uint8 else max(int(vol.max()), 1)
     for ax in axes.ravel():
         ax.axis("off")
-    for ax, z in zip(axes.ravel(), zs):
+    for ax, z in zip(axes.ravel(), zs, strict=False):
         sl = vol[z]
         above = sl > threshold
         ax.imshow(sl, cmap="gray", vmin=0, vmax=vmax, interpolation="nearest")

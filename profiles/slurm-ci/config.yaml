@@ -1,0 +1,14 @@
+# Single-node Slurm in CI (no accounting database): status via squeue, quick polling.
+# Used by tests/test_slurm.py through .ci/slurm-up; not meant for real clusters.
+executor: slurm
+jobs: 4
+max-threads: 2
+latency-wait: 5
+rerun-incomplete: true
+slurm-status-command: squeue
+slurm-init-seconds-before-status-checks: 2
+slurm-keep-successful-logs: true
+default-resources:
+  slurm_partition: debug
+  mem_mb: 1000
+  runtime: 30

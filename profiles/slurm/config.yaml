@@ -1,0 +1,16 @@
+# Slurm cluster profile for users: copy it, set your account/partition, then
+#   snakemake --workflow-profile profiles/slurm
+# Every rule requests threads, mem_mb and runtime computed from the specimen's size;
+# light aggregation rules are local. Needs snakemake-executor-plugin-slurm (in requirements.txt).
+executor: slurm
+jobs: 50
+latency-wait: 30
+retries: 1
+rerun-incomplete: true
+printshellcmds: true
+show-failed-logs: true
+default-resources:
+  slurm_account: "your_account"
+  slurm_partition: "your_partition"
+  mem_mb: 2000
+  runtime: 60

@@ -1,0 +1,1092 @@
+"""Registration and cropping of a slice stack.
+
+Every photo of a grinding run is aligned to a datum photo before anything else.
+
+* **Fiducial method** (default): the sawn block's two polished perpendicular faces show in
+  every photo as two straight sharp edges (light matrix against dark resin) meeting at a
+  corner. Each edge is located to sub-pixel precision on every row/column (peak of the
+  smoothed gradient profile, log-parabola interpolation), a line is fitted robustly
+  (RANSAC on the coarse block outline, then iterative inlier least squares at full
+  resolution) and the rigid transform that puts the corner and the edge angles where they
+  are on the datum photo is computed.
+* **Intensity method** (stacks without edges, and the fallback for photos whose edges are
+  not found): rigid registration by phase correlation with an angle search, refined by a
+  robust Gauss-Newton (Lucas-Kanade) fit, chained along the stack with drift control
+  (every ``KEYFRAME_EVERY`` slices a direct registration to the datum corrects the chain).
+* **Manual corrections** (TSV) are composed after the automatic transform.
+* **Crop**: one box for all slices, in datum-photo pixels ``[x0, y0, x1, y1)``.
+
+Transforms follow :mod:`grindstack.geometry`: ``G_i`` maps photo ``i`` onto the datum
+photo, about the image centre.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import logging
+import math
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from scipy import ndimage as ndi
+
+from grindstack.geometry import Rigid, warp_matrix_for_output
+from grindstack.io import InputError, SliceFile, atomic_path, read_slice, write_image
+
+CORNERS = ("top-left", "top-right", "bottom-left", "bottom-right")
+METHODS = ("fiducial", "intensity", "none")
+COARSE_FACTOR = 4  # block outline and auto corner are found on a 4x average-down
+KEYFRAME_EVERY = 10  # intensity method: direct registration to the datum every k slices
+PNG_ATTRIBUTES = {"png:compressionLevel": 1, "png:filter": 16}  # fast lossless PNG (SUB filter)
+
+_log = logging.getLogger("grindstack.register")
+
+
+class FiducialError(ValueError):
+    """The fiducial edges cannot be found in an image."""
+
+
+# ============================================================================ helpers
+
+
+def to_grey(image: np.ndarray) -> np.ndarray:
+    """Mean of the channels as float32 ``(h, w)``."""
+    a = np.asarray(image)
+    if a.ndim == 2:
+        return a.astype(np.float32)
+    if a.shape[2] == 1:
+        return a[:, :, 0].astype(np.float32)
+    return a.mean(axis=2, dtype=np.float32)
+
+
+def _downsample(grey: np.ndarray, factor: int) -> np.ndarray:
+    """Block mean by an integer factor (the image is trimmed to a multiple)."""
+    if factor <= 1:
+        return grey
+    h, w = grey.shape
+    h2, w2 = h // factor, w // factor
+    g = grey[: h2 * factor, : w2 * factor]
+    return g.reshape(h2, factor, w2, factor).mean(axis=(1, 3), dtype=np.float32)
+
+
+def image_centre(shape) -> tuple[float, float]:
+    """Centre ``((W-1)/2, (H-1)/2)`` of an image of shape ``(H, W, ...)``."""
+    return ((shape[1] - 1) / 2.0, (shape[0] - 1) / 2.0)
+
+
+def block_mask(grey: np.ndarray, factor: int = COARSE_FACTOR) -> np.ndarray:
+    """Coarse mask of the light block (Otsu threshold on an average-down, holes filled,
+    largest component). Shape ``(h // factor, w // factor)``."""
+    from skimage.filters import threshold_otsu
+
+    small = _downsample(grey, factor)
+    small = ndi.uniform_filter(small, 3)
+    if float(small.max() - small.min()) < 1e-6:
+        return np.zeros(small.shape, bool)
+    mask = small > threshold_otsu(small)
+    mask = ndi.binary_opening(mask, iterations=1)
+    lab, n = ndi.label(mask)
+    if n == 0:
+        return mask
+    sizes = np.bincount(lab.ravel())
+    sizes[0] = 0
+    mask = lab == int(np.argmax(sizes))
+    return ndi.binary_fill_holes(mask)
+
+
+# ============================================================================ fiducial edges
+
+
+@dataclass(frozen=True)
+class EdgeLine:
+    """A fitted edge. ``horizontal`` edges are ``y = a + b x``, vertical ones ``x = a + b y``.
+
+    ``angle_deg`` is the edge's rotation from its axis in the geometry convention
+    (positive = clockwise on screen). ``angle_var_deg2`` is the variance of that angle
+    from the fit. ``residual_px`` is the RMS perpendicular distance of the inliers.
+    """
+
+    side: str  # top | bottom | left | right
+    a: float
+    b: float
+    residual_px: float
+    inliers: int
+    candidates: int
+    angle_var_deg2: float
+
+    @property
+    def horizontal(self) -> bool:
+        return self.side in ("top", "bottom")
+
+    @property
+    def angle_deg(self) -> float:
+        return math.degrees(math.atan(self.b)) if self.horizontal else -math.degrees(math.atan(self.b))
+
+
+@dataclass(frozen=True)
+class FiducialFit:
+    """The two fiducial edges of one photo.
+
+    ``corner_xy`` is the corner point (intersection of the two lines) in pixels;
+    ``angle_h_deg``/``angle_v_deg`` the rotations of the horizontal and vertical edge
+    (geometry convention: positive = clockwise); ``residual_px`` the RMS of the inlier
+    distances over both edges; ``shape`` the image ``(height, width)``.
+    """
+
+    corner: str
+    corner_xy: tuple[float, float]
+    h: EdgeLine
+    v: EdgeLine
+    shape: tuple[int, int]
+
+    @property
+    def angle_h_deg(self) -> float:
+        return self.h.angle_deg
+
+    @property
+    def angle_v_deg(self) -> float:
+        return self.v.angle_deg
+
+    @property
+    def residual_px(self) -> float:
+        n = self.h.inliers + self.v.inliers
+        return float(math.sqrt((self.h.residual_px**2 * self.h.inliers + self.v.residual_px**2 * self.v.inliers) / n))
+
+    @property
+    def inliers(self) -> tuple[int, int]:
+        return (self.h.inliers, self.v.inliers)
+
+
+def _sides_of(corner: str) -> tuple[str, str]:
+    vert, horiz = corner.split("-")
+    return vert, horiz  # ("top"|"bottom", "left"|"right")
+
+
+def _coarse_boundary(mask: np.ndarray, side: str, factor: int):
+    """Per line of the coarse mask: the block boundary seen from ``side``, in full-res
+    pixels. Returns (line coordinate (full-res), boundary position, valid, has_block)."""
+    m = mask if side in ("top", "bottom") else mask.T  # lines = columns of m
+    n_along, n_lines = m.shape
+    has = m.any(axis=0)
+    if side in ("top", "left"):
+        first = np.argmax(m, axis=0)
+        valid = has & (first > 0)
+        pos = first * factor - 0.5
+    else:
+        last = n_along - 1 - np.argmax(m[::-1], axis=0)
+        valid = has & (last < n_along - 1)
+        pos = (last + 1) * factor - 0.5
+    t = (np.arange(n_lines) + 0.5) * factor - 0.5
+    return t, pos.astype(float), valid, has
+
+
+def _coarse_line(mask: np.ndarray, side: str, factor: int, rng_seed: int = 0):
+    """RANSAC line through the coarse boundary. Returns (a, b, inlier mask over lines,
+    score) with ``pos = a + b t``; ``None`` when there are too few points."""
+    from skimage.measure import LineModelND, ransac
+
+    t, pos, valid, has = _coarse_boundary(mask, side, factor)
+    idx = np.flatnonzero(valid)
+    if idx.size < 8 or has.sum() == 0:
+        return None
+    pts = np.column_stack([t[idx], pos[idx]])
+    model, inl = ransac(
+        pts, LineModelND, min_samples=2, residual_threshold=0.75 * factor, max_trials=200,
+        rng=np.random.default_rng(rng_seed),
+    )
+    if model is None or inl is None or inl.sum() < 6:
+        return None
+    ti, pi = pts[inl, 0], pts[inl, 1]
+    b, a = np.polyfit(ti, pi, 1)
+    inlier_lines = np.zeros(t.size, bool)
+    inlier_lines[idx[inl]] = True
+    score = inl.sum() / has.sum()
+    return float(a), float(b), inlier_lines, float(score)
+
+
+def _choose_corner(mask: np.ndarray, factor: int) -> str:
+    scores = {}
+    for side in ("top", "bottom", "left", "right"):
+        r = _coarse_line(mask, side, factor)
+        scores[side] = r[3] if r is not None else 0.0
+    vert = max(("top", "bottom"), key=lambda s: scores[s])
+    horiz = max(("left", "right"), key=lambda s: scores[s])
+    if scores[vert] < 0.3 or scores[horiz] < 0.3:
+        raise FiducialError(
+            f"no two perpendicular block edges found (edge scores {', '.join(f'{k} {v:.2f}' for k, v in scores.items())})"
+        )
+    return f"{vert}-{horiz}"
+
+
+def _intersect(h: tuple[float, float], v: tuple[float, float]) -> tuple[float, float]:
+    """Intersection of ``y = ah + bh x`` and ``x = av + bv y``."""
+    ah, bh = h
+    av, bv = v
+    y = (ah + bh * av) / (1.0 - bh * bv)
+    x = av + bv * y
+    return float(x), float(y)
+
+
+def _refine_edge(grey, side, a, b, line_idx_ok, corner_xy, factor, corner, sigma_px=1.0):
+    """Sub-pixel edge positions along full-res lines near the coarse line
+    ``pos = a + b t`` and a robust least-squares line fit."""
+    h, w = grey.shape
+    horizontal = side in ("top", "bottom")
+    n_lines = w if horizontal else h
+    n_along = h if horizontal else w
+    t = np.arange(n_lines)
+    ok = line_idx_ok[np.minimum(t // factor, line_idx_ok.size - 1)] & (t // factor < line_idx_ok.size)
+    # keep away from the corner (the other edge) and from the ends of the inlier run
+    margin = 2 * factor + 4
+    tc = corner_xy[0] if horizontal else corner_xy[1]
+    vert, horiz = _sides_of(corner)
+    forward = (horiz == "left") if horizontal else (vert == "top")  # block extends to larger t
+    beyond = t > tc + margin if forward else t < tc - margin
+    ok &= beyond
+    ok &= ndi.binary_erosion(ok, iterations=2)
+    ok[:3] = False
+    ok[-3:] = False
+    tt = t[ok]
+    if tt.size < 20:
+        raise FiducialError(f"the {side} edge is visible on only {tt.size} lines")
+    half = factor + 3
+    pred = a + b * tt
+    lo = int(max(0, np.floor(pred.min()) - half - 4))
+    hi = int(min(n_along, np.ceil(pred.max()) + half + 5))
+    if hi - lo < 2 * half + 3:
+        raise FiducialError(f"the {side} edge lies at the image border")
+    if horizontal:
+        strip = grey[lo:hi, :]
+        g = ndi.gaussian_filter(strip, (sigma_px, 1.0), order=(1, 0), mode="nearest")
+        g = g.T  # (lines, along)
+    else:
+        strip = grey[:, lo:hi]
+        g = ndi.gaussian_filter(strip, (1.0, sigma_px), order=(0, 1), mode="nearest")
+    if side in ("bottom", "right"):
+        g = -g
+    centre = np.rint(pred).astype(int) - lo
+    offs = np.arange(-half, half + 1)
+    cols = np.clip(centre[:, None] + offs[None, :], 0, g.shape[1] - 1)
+    win = g[tt[:, None], cols]
+    k = np.argmax(win, axis=1)
+    good = (k > 0) & (k < win.shape[1] - 1)
+    rows = np.arange(tt.size)
+    kk = np.clip(k, 1, win.shape[1] - 2)
+    y0, y1, y2 = win[rows, kk - 1], win[rows, kk], win[rows, kk + 1]
+    peak = y1
+    good &= peak > 0
+    if good.sum() < 20:
+        raise FiducialError(f"the {side} edge has no contrast")
+    good &= peak > 0.35 * np.median(peak[good])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        pos_log = np.all([y0 > 0, y1 > 0, y2 > 0], axis=0)
+        l0, l1, l2 = np.log(np.where(pos_log, y0, 1)), np.log(np.where(pos_log, y1, 1)), np.log(np.where(pos_log, y2, 1))
+        den_log = l0 - 2 * l1 + l2
+        den_lin = y0 - 2 * y1 + y2
+        d = np.where(pos_log & (den_log < 0), 0.5 * (l0 - l2) / den_log, 0.5 * (y0 - y2) / den_lin)
+    d = np.clip(np.nan_to_num(d), -0.5, 0.5)
+    pos = cols[rows, kk] + d + lo
+    tt, pos = tt[good].astype(float), pos[good]
+    # robust fit: start from the coarse line, iterate inliers
+    r = pos - (a + b * tt)
+    inl = np.abs(r - np.median(r)) < 2.0
+    for _ in range(12):
+        if inl.sum() < 20:
+            raise FiducialError(f"the {side} edge is not straight ({int(inl.sum())} inlier lines)")
+        bb, aa = np.polyfit(tt[inl], pos[inl], 1)
+        r = pos - (aa + bb * tt)
+        sig = 1.4826 * np.median(np.abs(r[inl]))
+        new = np.abs(r) < max(3.5 * sig, 0.15)
+        if np.array_equal(new, inl):
+            break
+        inl = new
+    bb, aa = np.polyfit(tt[inl], pos[inl], 1)
+    r = (pos - (aa + bb * tt))[inl] / math.sqrt(1 + bb * bb)
+    rms = float(np.sqrt(np.mean(r**2)))
+    ti = tt[inl]
+    sxx = float(np.sum((ti - ti.mean()) ** 2))
+    var_b = max(rms, 0.01) ** 2 / max(sxx, 1e-9)
+    var_deg2 = math.degrees(1.0) ** 2 * var_b / (1 + bb * bb) ** 2
+    return EdgeLine(side, float(aa), float(bb), rms, int(inl.sum()), int(ok.sum()), float(var_deg2))
+
+
+def fit_fiducial_edges(image: np.ndarray, corner: str = "auto", *, factor: int = COARSE_FACTOR,
+                       mask: np.ndarray | None = None) -> FiducialFit:
+    """Find the two perpendicular fiducial edges of a photo and fit them.
+
+    Parameters
+    ----------
+    image : ndarray
+        ``(h, w)`` or ``(h, w, c)`` photo; the block is light, the resin dark.
+    corner : str
+        Where the fiducial corner lies on the block: ``top-left`` (resin above and left
+        of the block), ``top-right``, ``bottom-left``, ``bottom-right``, or ``auto``.
+    factor : int
+        Average-down factor of the coarse block outline.
+    mask : ndarray, optional
+        The coarse block mask (:func:`block_mask`), if already computed.
+
+    Returns
+    -------
+    FiducialFit
+
+    Raises
+    ------
+    FiducialError
+        When an edge cannot be found (hidden, no contrast, not straight) or the edges are
+        not perpendicular within 2 degrees.
+    """
+    grey = image if (image.ndim == 2 and image.dtype == np.float32) else to_grey(image)
+    if mask is None:
+        mask = block_mask(grey, factor)
+    if corner == "auto":
+        corner = _choose_corner(mask, factor)
+    if corner not in CORNERS:
+        raise ValueError(f"corner must be auto or one of {', '.join(CORNERS)}, not {corner!r}")
+    vside, hside = _sides_of(corner)
+    ch = _coarse_line(mask, vside, factor)
+    cv = _coarse_line(mask, hside, factor)
+    if ch is None or ch[3] < 0.2:
+        raise FiducialError(f"the {vside} edge of the block is not found")
+    if cv is None or cv[3] < 0.2:
+        raise FiducialError(f"the {hside} edge of the block is not found")
+    cxy = _intersect(ch[:2], cv[:2])
+    eh = _refine_edge(grey, vside, ch[0], ch[1], ch[2], cxy, factor, corner)
+    ev = _refine_edge(grey, hside, cv[0], cv[1], cv[2], cxy, factor, corner)
+    if abs(eh.angle_deg - ev.angle_deg) > 2.0:
+        raise FiducialError(
+            f"the edges are not perpendicular ({eh.angle_deg:.2f} vs {ev.angle_deg:.2f} deg)"
+        )
+    x, y = _intersect((eh.a, eh.b), (ev.a, ev.b))
+    return FiducialFit(corner, (x, y), eh, ev, (int(grey.shape[0]), int(grey.shape[1])))
+
+
+def rigid_from_fiducials(fit: FiducialFit, datum_fit: FiducialFit) -> Rigid:
+    """The rigid transform ``G`` (about the image centre) that maps the photo of ``fit``
+    onto the datum photo: it turns the edges by the fit-quality weighted mean of the two
+    edge-angle differences and then puts the corner on the datum's corner."""
+    dh = datum_fit.angle_h_deg - fit.angle_h_deg
+    dv = datum_fit.angle_v_deg - fit.angle_v_deg
+    wh = 1.0 / (fit.h.angle_var_deg2 + datum_fit.h.angle_var_deg2 + 1e-12)
+    wv = 1.0 / (fit.v.angle_var_deg2 + datum_fit.v.angle_var_deg2 + 1e-12)
+    angle = (wh * dh + wv * dv) / (wh + wv)
+    c = np.asarray(image_centre(fit.shape))
+    rot = Rigid(angle, 0.0, 0.0, (float(c[0]), float(c[1])))
+    moved = rot.apply(np.asarray(fit.corner_xy))[0]
+    d = np.asarray(datum_fit.corner_xy) - moved
+    return Rigid(float(angle), float(d[0]), float(d[1]), (float(c[0]), float(c[1])))
+
+
+# ============================================================================ intensity
+
+
+def _phase_corr_peak(f_ref: np.ndarray, mov: np.ndarray) -> tuple[float, np.ndarray]:
+    """Peak height and integer shift (dy, dx) of the phase correlation of ``mov`` with
+    the reference spectrum ``f_ref``: ``ref(p) ~ mov(p - shift)``."""
+    f = f_ref * np.conj(np.fft.rfft2(mov))
+    f /= np.abs(f) + 1e-9
+    r = np.fft.irfft2(f, s=mov.shape)
+    k = int(np.argmax(r))
+    iy, ix = np.unravel_index(k, r.shape)
+    sy = iy if iy <= r.shape[0] // 2 else iy - r.shape[0]
+    sx = ix if ix <= r.shape[1] // 2 else ix - r.shape[1]
+    return float(r.flat[k]), np.array([sy, sx], float)
+
+
+def _warp_grey(img: np.ndarray, a: Rigid, centre_s, scale: float) -> np.ndarray:
+    """Sample ``img`` (a scaled image) at ``A(j)`` where ``A`` is the full-res rigid map
+    ``a`` expressed in scaled coordinates (rotation about ``centre_s``, shift / scale)."""
+    ang = math.radians(a.angle_deg)
+    ca, sa = math.cos(ang), math.sin(ang)
+    cx, cy = centre_s
+    tx, ty = a.dx_px / scale, a.dy_px / scale
+    # (x', y') = R (x - c) + c + t   -> ndimage (row, col) form
+    # y' = sa*(x-cx) + ca*(y-cy) + cy + ty ; x' = ca*(x-cx) - sa*(y-cy) + cx + tx  (ndimage: row, col)
+    m_rc = np.array([[ca, sa], [-sa, ca]])
+    off = np.array([cy + ty - ca * cy - sa * cx, cx + tx - ca * cx + sa * cy])
+    return ndi.affine_transform(img, m_rc, offset=off, order=1, mode="constant", cval=np.nan, output=np.float32)
+
+
+def _normalise(g: np.ndarray) -> np.ndarray:
+    g = g.astype(np.float32)
+    return (g - g.mean()) / (g.std() + 1e-6)
+
+
+def _lk_refine(ref: np.ndarray, mov: np.ndarray, a: Rigid, scale: float, centre_full, iters: int = 15) -> tuple[Rigid, float]:
+    """Robust Gauss-Newton refinement of the map ``A`` (reference -> moving photo
+    coordinates, full-res units) on images average-downed by ``scale``. Returns the
+    refined ``A`` and the normalised cross-correlation of the overlap."""
+    cs = ((centre_full[0] + 0.5) / scale - 0.5, (centre_full[1] + 0.5) / scale - 0.5)
+    ref = ndi.gaussian_filter(ref, 1.0)
+    mov = ndi.gaussian_filter(mov, 1.0)
+    gy_r, gx_r = np.gradient(ref)
+    h, w = ref.shape
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    xc, yc = xx - cs[0], yy - cs[1]
+    border = 2
+    inner = np.zeros(ref.shape, bool)
+    inner[border:-border, border:-border] = True
+    ncc = 0.0
+    for _ in range(iters):
+        out = _warp_grey(mov, a, cs, scale)
+        valid = inner & np.isfinite(out)
+        o = np.where(valid, out, 0.0).astype(np.float32)
+        gy_o, gx_o = np.gradient(o)
+        gx = 0.5 * (gx_r + gx_o)
+        gy = 0.5 * (gy_r + gy_o)
+        valid &= np.isfinite(gx) & np.isfinite(gy)
+        v = valid & ndi.binary_erosion(valid, iterations=1)
+        e = (o - ref)[v]
+        ang = math.radians(a.angle_deg)
+        ca, sa = math.cos(ang), math.sin(ang)
+        dxa = -sa * xc[v] - ca * yc[v]  # d/dphi of R(x - c)
+        dya = ca * xc[v] - sa * yc[v]
+        gxv, gyv = gx[v], gy[v]
+        jac = np.column_stack([gxv * dxa + gyv * dya, gxv, gyv])
+        s = 1.4826 * np.median(np.abs(e)) + 1e-6
+        k = 1.345 * s
+        wgt = np.minimum(1.0, k / (np.abs(e) + 1e-12))
+        jw = jac * wgt[:, None]
+        hmat = jw.T @ jac
+        rhs = -(jw.T @ e)
+        try:
+            delta = np.linalg.solve(hmat, rhs)
+        except np.linalg.LinAlgError:
+            break
+        a = Rigid(a.angle_deg + math.degrees(delta[0]), a.dx_px + delta[1] * scale, a.dy_px + delta[2] * scale,
+                  a.centre)
+        rv, ov = ref[v], o[v]
+        ncc = float(np.corrcoef(rv, ov)[0, 1]) if rv.size > 10 else 0.0
+        if abs(delta[1]) < 1e-3 and abs(delta[2]) < 1e-3 and abs(delta[0]) * max(h, w) < 1e-3:
+            break
+    return a, ncc
+
+
+def register_intensity_detail(moving: np.ndarray, reference: np.ndarray, max_angle_deg: float = 3.0) -> tuple[Rigid, float]:
+    """:func:`register_intensity` that also returns the final normalised cross-correlation
+    of the overlap (a quality score in [-1, 1])."""
+    gm, gr = to_grey(moving), to_grey(reference)
+    if gm.shape != gr.shape:
+        raise ValueError(f"images differ in size: {gm.shape} vs {gr.shape}")
+    centre = image_centre(gm.shape)
+    big = max(gm.shape)
+    f0 = max(1, int(round(big / 256)))
+    rs, ms = _normalise(_downsample(gr, f0)), _normalise(_downsample(gm, f0))
+    from skimage.filters import window
+
+    win = window("hann", rs.shape).astype(np.float32)
+    f_ref = np.fft.rfft2(rs * win)
+    cs = ((centre[0] + 0.5) / f0 - 0.5, (centre[1] + 0.5) / f0 - 0.5)
+    max_angle = abs(float(max_angle_deg))
+    step = max(0.25, 2 * max_angle / 24) if max_angle > 0 else 1.0
+    angles = np.arange(-max_angle, max_angle + 1e-9, step) if max_angle > 0 else np.array([0.0])
+    best = (-1.0, 0.0, np.zeros(2))
+    for ang in angles:
+        # A (reference -> moving) turns by -ang
+        warped = _warp_grey(ms, Rigid(-ang, 0, 0, centre), cs, f0)
+        warped = np.nan_to_num(warped)
+        pk, sh = _phase_corr_peak(f_ref, warped * win)
+        if pk > best[0]:
+            best = (pk, float(ang), sh)
+    _, ang, sh = best
+    # ref(p) ~ warped(p - sh) = mov(A0(p - sh)): A = A0 o T(-sh)
+    a0 = Rigid(-ang, 0.0, 0.0, centre)
+    a = a0.compose(Rigid(0.0, -sh[1] * f0, -sh[0] * f0, centre))
+    ncc = 0.0
+    scales = [s for s in (4, 2) if big / s >= 96] or [1]
+    for s in scales:
+        r_s, m_s = _normalise(_downsample(gr, s)), _normalise(_downsample(gm, s))
+        a, ncc = _lk_refine(r_s, m_s, a, float(s), centre)
+    return a.inverse(), ncc
+
+
+def register_intensity(moving: np.ndarray, reference: np.ndarray, max_angle_deg: float = 3.0) -> Rigid:
+    """Rigid transform (about the image centre) that maps ``moving`` onto ``reference``.
+
+    A coarse search over angles in ``±max_angle_deg`` scores each angle by the peak of the
+    phase correlation (Hann-windowed, 256 px average-down), which also gives the shift;
+    a robust Gauss-Newton (Lucas-Kanade, Huber weights) fit on 4x and 2x average-downs
+    refines angle and shift to sub-pixel precision.
+    """
+    return register_intensity_detail(moving, reference, max_angle_deg)[0]
+
+
+# ============================================================================ warping
+
+
+def warp_slice(image: np.ndarray, transform: Rigid, crop_box) -> np.ndarray:
+    """Resample ``image`` with ``transform`` (photo -> datum) into ``crop_box`` =
+    ``(x0, y0, x1, y1)`` (datum pixels, x1/y1 exclusive). Bilinear, per channel, dtype
+    and channels kept (values rounded). Pixels from outside the photo are 0."""
+    x0, y0, x1, y1 = (int(v) for v in crop_box)
+    arr = np.asarray(image)
+    squeeze = arr.ndim == 2
+    if squeeze:
+        arr = arr[:, :, None]
+    m = warp_matrix_for_output(transform, x0, y0)  # output (x, y) -> photo (x, y)
+    out = np.empty((y1 - y0, x1 - x0, arr.shape[2]), arr.dtype)
+    maxval = np.iinfo(arr.dtype).max if arr.dtype.kind in "ui" else None
+    try:
+        from PIL import Image
+
+        a = m[:2, :2]
+        t = m[:2, 2] + 0.5 - a @ np.array([0.5, 0.5])  # PIL samples at pixel centres +0.5
+        coeffs = (a[0, 0], a[0, 1], t[0], a[1, 0], a[1, 1], t[1])
+        for c in range(arr.shape[2]):
+            im = Image.fromarray(np.ascontiguousarray(arr[:, :, c], dtype=np.float32), mode="F")
+            f = np.asarray(im.transform((x1 - x0, y1 - y0), Image.AFFINE, coeffs, resample=Image.BILINEAR))
+            out[:, :, c] = np.clip(np.rint(f), 0, maxval) if maxval else f
+    except ImportError:  # pragma: no cover - Pillow comes with matplotlib
+        m_rc = np.array([[m[1, 1], m[1, 0]], [m[0, 1], m[0, 0]]])
+        off = np.array([m[1, 2], m[0, 2]])
+        for c in range(arr.shape[2]):
+            f = ndi.affine_transform(arr[:, :, c].astype(np.float32), m_rc, offset=off, output_shape=out.shape[:2],
+                                     order=1)
+            out[:, :, c] = np.clip(np.rint(f), 0, maxval) if maxval else f
+    return out[:, :, 0] if squeeze else out
+
+
+# ============================================================================ corrections
+
+
+@dataclass(frozen=True)
+class Correction:
+    """A manual correction: an extra rigid transform (about the image centre) composed
+    after the automatic one, and/or dropping the slice."""
+
+    dx_px: float = 0.0
+    dy_px: float = 0.0
+    angle_deg: float = 0.0
+    drop: bool = False
+
+
+_TRUE = {"1", "true", "yes", "y"}
+_FALSE = {"0", "false", "no", "n", ""}
+
+
+def read_corrections(path: Path, names: list[str]) -> dict[str, Correction]:
+    """Read a manual-corrections TSV.
+
+    Columns: ``slice`` (the slice name = file stem), and any of ``dx_px``, ``dy_px``,
+    ``angle_deg`` (numbers, default 0), ``drop`` (0/1 or true/false, default 0). Lines
+    starting with ``#`` are comments.
+
+    Raises
+    ------
+    InputError
+        Naming the file, the row and the problem: a missing ``slice`` column, an unknown
+        column, a slice name that is not in the stack, a duplicate, a bad number.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: corrections file does not exist; fix register.corrections or create it")
+    known = set(names)
+    allowed = {"slice", "dx_px", "dy_px", "angle_deg", "drop"}
+    with open(path, newline="", encoding="utf-8-sig") as fh:
+        lines = [ln for ln in fh if ln.strip() and not ln.lstrip().startswith("#")]
+    if not lines:
+        return {}
+    reader = csv.DictReader(lines, delimiter="\t")
+    cols = [c.strip() for c in (reader.fieldnames or [])]
+    if "slice" not in cols:
+        raise InputError(f"{path}: the header has no 'slice' column (columns: {', '.join(cols)}); "
+                         "the first line must be: slice<TAB>dx_px<TAB>dy_px<TAB>angle_deg<TAB>drop")
+    extra = [c for c in cols if c not in allowed]
+    if extra:
+        raise InputError(f"{path}: unknown column(s) {', '.join(extra)}; allowed: {', '.join(sorted(allowed))}")
+    out: dict[str, Correction] = {}
+    for rowno, row in enumerate(reader, start=2):
+        row = {(k or "").strip(): (v or "").strip() for k, v in row.items() if k is not None}
+        name = row.get("slice", "")
+        if name not in known:
+            near = [n for n in names if n.lower() == name.lower()]
+            hint = f" (did you mean {near[0]}?)" if near else f" (slices are named like {names[0]})"
+            raise InputError(f"{path}: row {rowno}: slice {name!r} is not in the stack{hint}")
+        if name in out:
+            raise InputError(f"{path}: row {rowno}: slice {name!r} is listed twice; keep one row per slice")
+        vals = {}
+        for key in ("dx_px", "dy_px", "angle_deg"):
+            txt = row.get(key, "") or "0"
+            try:
+                v = float(txt)
+            except ValueError:
+                raise InputError(f"{path}: row {rowno} ({name}): {key} {txt!r} is not a number") from None
+            if not math.isfinite(v):
+                raise InputError(f"{path}: row {rowno} ({name}): {key} {txt!r} is not a finite number")
+            vals[key] = v
+        drop_txt = row.get("drop", "").lower()
+        if drop_txt in _TRUE:
+            drop = True
+        elif drop_txt in _FALSE:
+            drop = False
+        else:
+            raise InputError(f"{path}: row {rowno} ({name}): drop {row.get('drop')!r} must be 0/1 or true/false")
+        out[name] = Correction(vals["dx_px"], vals["dy_px"], vals["angle_deg"], drop)
+    return out
+
+
+# ============================================================================ crop
+
+
+def largest_rectangle(mask: np.ndarray) -> tuple[int, int, int, int]:
+    """Largest axis-aligned rectangle of True pixels: ``(x0, y0, x1, y1)`` exclusive
+    ends; ``(0, 0, 0, 0)`` for an empty mask (histogram-stack algorithm)."""
+    h, w = mask.shape
+    heights = np.zeros(w + 1, int)
+    best = (0, (0, 0, 0, 0))
+    for y in range(h):
+        heights[:w] = np.where(mask[y], heights[:w] + 1, 0)
+        stack: list[int] = []
+        for x in range(w + 1):
+            while stack and heights[stack[-1]] >= heights[x]:
+                top = stack.pop()
+                hh = heights[top]
+                left = stack[-1] + 1 if stack else 0
+                area = hh * (x - left)
+                if area > best[0]:
+                    best = (area, (left, y - hh + 1, x, y + 1))
+            stack.append(x)
+    return best[1]
+
+
+def footprint_in_datum(mask_coarse: np.ndarray, transform: Rigid, factor: int, out_shape) -> np.ndarray:
+    """Warp a coarse mask of photo ``i`` into the datum frame (coarse grid of
+    ``out_shape``), nearest neighbour, False outside the photo."""
+    m = warp_matrix_for_output(transform)  # datum (x, y) -> photo (x, y), full-res
+    # coarse datum j -> full p = (j + 0.5) f - 0.5 -> photo q = M p -> coarse (q + 0.5)/f - 0.5
+    s = np.diag([factor, factor, 1.0])
+    s[:2, 2] = 0.5 * factor - 0.5
+    sinv = np.linalg.inv(s)
+    mc = sinv @ m @ s
+    m_rc = np.array([[mc[1, 1], mc[1, 0]], [mc[0, 1], mc[0, 0]]])
+    off = np.array([mc[1, 2], mc[0, 2]])
+    return ndi.affine_transform(mask_coarse.astype(np.uint8), m_rc, offset=off, output_shape=out_shape, order=0,
+                                cval=0) > 0
+
+
+def auto_crop(footprint: np.ndarray, factor: int, *, datum_fit: FiducialFit | None = None,
+              margin_px: int = 6, image_shape=None) -> tuple[int, int, int, int]:
+    """The automatic crop box ``(x0, y0, x1, y1)`` in datum pixels.
+
+    ``footprint`` is the coarse (``factor``) intersection of every registered slice's
+    footprint in the datum frame (block masks for the fiducial method, photo rectangles
+    otherwise). It is eroded by one coarse pixel (conservative), cut to the block side of
+    the datum's fiducial lines inset by ``margin_px`` (if ``datum_fit`` is given), and
+    the largest axis-aligned rectangle inside is returned in full-res pixels.
+    """
+    fp = ndi.binary_erosion(footprint, iterations=1, border_value=0) if factor > 1 else footprint.copy()
+    if datum_fit is not None:
+        hc, wc = fp.shape
+        jy, jx = np.mgrid[0:hc, 0:wc]
+        vert, horiz = _sides_of(datum_fit.corner)
+        reach = 0.5 * factor * math.sqrt(2)  # the coarse pixel's half diagonal
+        for edge, sign in ((datum_fit.h, 1 if vert == "top" else -1), (datum_fit.v, 1 if horiz == "left" else -1)):
+            # signed distance into the block from the edge line, at coarse pixel centres (full-res px)
+            px, py = (jx + 0.5) * factor - 0.5, (jy + 0.5) * factor - 0.5
+            if edge.horizontal:
+                d = (py - (edge.a + edge.b * px)) / math.sqrt(1 + edge.b**2)
+            else:
+                d = (px - (edge.a + edge.b * py)) / math.sqrt(1 + edge.b**2)
+            fp &= sign * d - reach >= margin_px
+    x0, y0, x1, y1 = largest_rectangle(fp)
+    if x1 <= x0 or y1 <= y0:
+        raise InputError("automatic crop: the registered slices share no common block area; "
+                         "check the transforms (drift.png) or give an explicit register.crop")
+    box = (x0 * factor, y0 * factor, x1 * factor, y1 * factor)
+    if image_shape is not None and factor == 1:
+        box = (box[0], box[1], min(box[2], image_shape[1]), min(box[3], image_shape[0]))
+    return box
+
+
+def check_crop(box, transforms: dict[str, Rigid], shape) -> None:
+    """Raise :class:`InputError` if the crop box (datum pixels) reads outside any slice's
+    photo after warping, naming the slice and by how much."""
+    x0, y0, x1, y1 = box
+    h, w = shape[:2]
+    if not (x1 > x0 and y1 > y0):
+        raise InputError(f"register.crop {list(box)}: x1 must exceed x0 and y1 must exceed y0")
+    corners = np.array([[x0, y0], [x1 - 1, y0], [x0, y1 - 1], [x1 - 1, y1 - 1]], float)
+    worst = None
+    for name, g in transforms.items():
+        q = g.inverse().apply(corners)
+        over = max(float(np.max(-q[:, 0])), float(np.max(q[:, 0] - (w - 1))),
+                   float(np.max(-q[:, 1])), float(np.max(q[:, 1] - (h - 1))))
+        if over > 1e-6 and (worst is None or over > worst[1]):
+            worst = (name, over)
+    if worst is not None:
+        raise InputError(
+            f"register.crop {list(box)} leaves the photo of slice {worst[0]} by {worst[1]:.1f} px after "
+            f"registration (photos are {w}x{h}); choose a smaller box or crop: auto"
+        )
+
+
+# ============================================================================ entry function
+
+
+def _parse_crop(crop, shape) -> tuple[int, int, int, int] | None:
+    if crop is None or (isinstance(crop, str) and crop.strip().lower() == "auto"):
+        return None
+    if isinstance(crop, str):
+        parts = crop.replace("[", " ").replace("]", " ").replace(",", " ").split()
+    else:
+        parts = list(crop)
+    try:
+        vals = [float(v) for v in parts]
+    except (TypeError, ValueError):
+        raise InputError(f"register.crop {crop!r}: must be auto or [x0, y0, x1, y1] in datum-photo pixels") from None
+    if len(vals) != 4 or any(v != int(v) for v in vals):
+        raise InputError(f"register.crop {crop!r}: must be auto or four whole numbers [x0, y0, x1, y1]")
+    x0, y0, x1, y1 = (int(v) for v in vals)
+    h, w = shape[:2]
+    if x1 <= x0 or y1 <= y0:
+        raise InputError(f"register.crop {[x0, y0, x1, y1]}: x1 must exceed x0 and y1 must exceed y0")
+    if x0 < 0 or y0 < 0 or x1 > w or y1 > h:
+        raise InputError(f"register.crop {[x0, y0, x1, y1]} leaves the datum photo ({w}x{h} px); "
+                         "x0, y0 >= 0, x1 <= width, y1 <= height")
+    return x0, y0, x1, y1
+
+
+def _toward_datum(i: int, datum: int, active: set[int]) -> int | None:
+    step = -1 if i > datum else 1
+    j = i + step
+    while j != datum + step and 0 <= j:
+        if j in active:
+            return j
+        j += step
+    return None
+
+
+def _displacement_px(a: Rigid, b: Rigid, shape) -> float:
+    h, w = shape[:2]
+    pts = np.array([[0, 0], [w - 1, 0], [0, h - 1], [w - 1, h - 1]], float)
+    return float(np.max(np.linalg.norm(a.apply(pts) - b.apply(pts), axis=1)))
+
+
+def _scaled(r: Rigid, alpha: float) -> Rigid:
+    return Rigid(r.angle_deg * alpha, r.dx_px * alpha, r.dy_px * alpha, r.centre)
+
+
+def _plot_drift(path: Path, rows: list[dict]) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    idx = np.array([r["slice"] for r in rows])
+    keep = np.array([not r["dropped"] for r in rows])
+    fig, axes = plt.subplots(3, 1, figsize=(8, 6.5), sharex=True)
+    for ax, key, label in zip(axes, ("dx_px", "dy_px", "angle_deg"), ("dx (px)", "dy (px)", "angle (deg)"), strict=True):
+        v = np.array([r[key] for r in rows], float)
+        ax.plot(idx[keep], v[keep], ".-", lw=1, ms=3)
+        fb = np.array([r["method"] == "intensity-fallback" for r in rows]) & keep
+        if fb.any():
+            ax.plot(idx[fb], v[fb], "o", mfc="none", color="C3", label="intensity fallback")
+            ax.legend(loc="best", fontsize=8)
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+    axes[0].set_title("Registration transforms G_i (photo -> datum, about the image centre)")
+    axes[-1].set_xlabel("slice index")
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=100)
+    plt.close(fig)
+
+
+def _plot_residual(path: Path, rows: list[dict], threshold_px: float) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    idx = np.array([r["slice"] for r in rows])
+    res = np.array([r["residual_px"] for r in rows], float)
+    fig, ax = plt.subplots(figsize=(8, 3.5))
+    ok = np.isfinite(res)
+    ax.plot(idx[ok], res[ok], ".-", lw=1, ms=4, label="fiducial fit residual (RMS of inliers)")
+    bad = ok & (res > threshold_px)
+    if bad.any():
+        ax.plot(idx[bad], res[bad], "o", color="C3", label="above threshold")
+    ax.axhline(threshold_px, color="C3", ls="--", lw=1, label=f"threshold {threshold_px:g} px")
+    nores = ~ok
+    if nores.any():
+        ax.plot(idx[nores], np.zeros(nores.sum()), "x", color="0.5", label="no fiducial fit (intensity / none / dropped)")
+    ax.set_xlabel("slice index")
+    ax.set_ylabel("residual (px)")
+    ax.set_ylim(bottom=0)
+    ax.grid(alpha=0.3)
+    ax.legend(loc="best", fontsize=8)
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=100)
+    plt.close(fig)
+
+
+def register_specimen(
+    slices: list[SliceFile],
+    out_dir: Path,
+    *,
+    transforms_tsv: Path,
+    crop_json: Path,
+    drift_png: Path,
+    residual_png: Path,
+    method: str = "fiducial",
+    corner: str = "auto",
+    datum: int = 0,
+    fallback: str = "intensity",
+    residual_threshold_px: float = 0.75,
+    crop="auto",
+    crop_margin_px: int = 6,
+    intensity_reference: str = "neighbour",
+    max_angle_deg: float = 3.0,
+    corrections_tsv: Path | None = None,
+    threads: int = 1,
+    log: logging.Logger | None = None,
+) -> None:
+    """Register and crop a slice stack; write ``out_dir/{name}.png`` for every kept slice.
+
+    Pass 1 reads one photo at a time and finds its transform ``G_i`` (photo -> datum);
+    pass 2 reads each photo again, warps it into the common crop box and writes a
+    lossless PNG. At most ``threads`` photos are in memory at once (plus the datum).
+
+    Outputs: ``transforms_tsv`` (columns slice, name, file, dx_px, dy_px, angle_deg,
+    residual_px, method, manual, dropped), ``crop_json``, ``drift_png`` and
+    ``residual_png``. Dropped slices have empty (nan) transforms and no image.
+
+    Raises :class:`InputError` for bad parameters, a bad corrections file, a datum photo
+    without findable edges (fiducial method), a slice without edges when
+    ``fallback: none``, and an explicit crop that leaves a photo.
+    """
+    log = log or _log
+    out_dir = Path(out_dir)
+    if method not in METHODS:
+        raise InputError(f"register.method {method!r}: must be one of {', '.join(METHODS)}")
+    if corner != "auto" and corner not in CORNERS:
+        raise InputError(f"register.corner {corner!r}: must be auto or one of {', '.join(CORNERS)}")
+    if fallback not in ("intensity", "none"):
+        raise InputError(f"register.fallback {fallback!r}: must be intensity or none")
+    if intensity_reference not in ("neighbour", "datum"):
+        raise InputError(f"register.intensity_reference {intensity_reference!r}: must be neighbour or datum")
+    n = len(slices)
+    if n == 0:
+        raise InputError("register: no slices")
+    if not (0 <= int(datum) < n):
+        raise InputError(f"register.datum {datum}: must be a slice index from 0 to {n - 1}")
+    datum = int(datum)
+    threads = max(1, int(threads))
+    names = [s.name for s in slices]
+    corrections = read_corrections(Path(corrections_tsv), names) if corrections_tsv else {}
+    dropped = {i for i, nm in enumerate(names) if corrections.get(nm, Correction()).drop}
+    if datum in dropped:
+        raise InputError(f"{corrections_tsv}: the datum slice {names[datum]} is dropped; "
+                         "choose another register.datum or keep it")
+    active = [i for i in range(n) if i not in dropped]
+    active_set = set(active)
+
+    datum_img = read_slice(slices[datum])
+    shape = datum_img.shape
+    centre = image_centre(shape)
+    f = COARSE_FACTOR
+    coarse_shape = (shape[0] // f, shape[1] // f)
+
+    def read_checked(i: int) -> np.ndarray:
+        img = read_slice(slices[i])
+        if img.shape != shape:
+            raise InputError(f"{slices[i].path}: size {img.shape[1]}x{img.shape[0]}x{img.shape[2]} differs "
+                             f"from the datum photo's {shape[1]}x{shape[0]}x{shape[2]}")
+        return img
+
+    auto: dict[int, Rigid] = {}
+    residual: dict[int, float] = {}
+    meth: dict[int, str] = {}
+    masks: dict[int, np.ndarray] = {}
+    datum_fit = None
+    log.info("registering %d slices (%d dropped) by %s, datum %s, threads %d",
+             n, len(dropped), method, names[datum], threads)
+
+    with ThreadPoolExecutor(max_workers=threads) as pool:
+        # ----------------------------------------------------------- pass 1: transforms
+        if method == "none":
+            for i in active:
+                auto[i], meth[i] = Rigid.identity(centre), "none"
+        elif method == "fiducial":
+            dgrey = to_grey(datum_img)
+            dmask = block_mask(dgrey, f)
+            try:
+                datum_fit = fit_fiducial_edges(dgrey, corner, mask=dmask)
+            except FiducialError as e:
+                raise InputError(
+                    f"{slices[datum].path}: the fiducial edges of the datum photo are not found ({e}); "
+                    "set register.corner, choose another register.datum, or use register.method: intensity"
+                ) from None
+            corner_used = datum_fit.corner
+            log.info("datum %s: corner %s at (%.2f, %.2f), edges %.4f / %.4f deg, residual %.3f px",
+                     names[datum], corner_used, *datum_fit.corner_xy, datum_fit.angle_h_deg,
+                     datum_fit.angle_v_deg, datum_fit.residual_px)
+
+            def fit_task(i):
+                g = dgrey if i == datum else to_grey(read_checked(i))
+                m = dmask if i == datum else block_mask(g, f)
+                try:
+                    return i, fit_fiducial_edges(g, corner_used, mask=m), m, None
+                except FiducialError as e:
+                    return i, None, m, str(e)
+
+            failed = {}
+            for i, fit, m, err in pool.map(fit_task, active):
+                masks[i] = np.packbits(m)
+                if fit is None:
+                    failed[i] = err
+                    continue
+                auto[i] = rigid_from_fiducials(fit, datum_fit)
+                residual[i] = fit.residual_px
+                meth[i] = "fiducial"
+            for i in sorted(failed, key=lambda k: abs(k - datum)):
+                if fallback == "none":
+                    raise InputError(
+                        f"{slices[i].path}: fiducial edges not found ({failed[i]}); set register.fallback: "
+                        f"intensity, or drop the slice in the corrections file"
+                    )
+                j = _toward_datum(i, datum, active_set)
+                t = register_intensity(read_checked(i), read_checked(j), max_angle_deg)
+                auto[i] = auto[j].compose(t)
+                meth[i] = "intensity-fallback"
+                log.warning("slice %s: fiducial edges not found (%s); registered by intensity against "
+                            "slice %s instead (method intensity-fallback)", names[i], failed[i], names[j])
+        else:  # intensity
+            dgrey = to_grey(datum_img)
+            others = [i for i in active if i != datum]
+
+            def pair_task(i):
+                ref_i = datum if intensity_reference == "datum" else _toward_datum(i, datum, active_set)
+                ref = dgrey if ref_i == datum else read_checked(ref_i)
+                t, ncc = register_intensity_detail(read_checked(i), ref, max_angle_deg)
+                return i, ref_i, t, ncc
+
+            pair = {i: (j, t, ncc) for i, j, t, ncc in pool.map(pair_task, others)}
+            auto[datum] = Rigid.identity(centre)
+            meth[datum] = "intensity"
+            if intensity_reference == "datum":
+                for i in others:
+                    auto[i], meth[i] = pair[i][1], "intensity"
+            else:
+                # keyframes: every k-th step from the datum, register directly to the datum
+                steps = {}
+                for direction in (1, -1):
+                    run = [i for i in (active if direction == 1 else active[::-1])
+                           if (i - datum) * direction > 0]
+                    for s, i in enumerate(run, start=1):
+                        steps[i] = (direction, s)
+                keys = [i for i in others if steps[i][1] % KEYFRAME_EVERY == 0]
+
+                def key_task(i):
+                    return (i, *register_intensity_detail(read_checked(i), dgrey, max_angle_deg))
+
+                direct = {i: (t, ncc) for i, t, ncc in pool.map(key_task, keys)}
+                for direction in (1, -1):
+                    run = [i for i in (active if direction == 1 else active[::-1]) if (i - datum) * direction > 0]
+                    since = []
+                    for i in run:
+                        j, t, ncc = pair[i]
+                        auto[i] = auto[j].compose(t)
+                        meth[i] = "intensity"
+                        since.append(i)
+                        if i in direct:
+                            d, dncc = direct[i]
+                            disc = _displacement_px(d, auto[i], shape)
+                            if dncc >= 0.5 and disc <= 2.0:
+                                e = d.compose(auto[i].inverse())
+                                for k, m_i in enumerate(since, start=1):
+                                    auto[m_i] = _scaled(e, k / len(since)).compose(auto[m_i])
+                                log.info("keyframe %s: chained drift %.2f px corrected against the datum",
+                                         names[i], disc)
+                            else:
+                                log.info("keyframe %s: direct registration to the datum not trusted "
+                                         "(ncc %.2f, discrepancy %.1f px); chain kept", names[i], dncc, disc)
+                            since = []
+
+        # ----------------------------------------------------------- corrections
+        final: dict[int, Rigid] = {}
+        manual = set()
+        for i in active:
+            c = corrections.get(names[i])
+            g = auto[i]
+            if c is not None and (c.dx_px or c.dy_px or c.angle_deg):
+                g = Rigid(c.angle_deg, c.dx_px, c.dy_px, centre).compose(g)
+                manual.add(i)
+            final[i] = g
+        manual |= dropped
+
+        # ----------------------------------------------------------- crop
+        box = _parse_crop(crop, shape)
+        named = {names[i]: final[i] for i in active}
+        if box is None:
+            fp = np.ones(coarse_shape, bool)
+            for i in active:
+                m = (np.unpackbits(masks[i], count=coarse_shape[0] * coarse_shape[1]).reshape(coarse_shape).astype(bool)
+                     if i in masks else np.ones(coarse_shape, bool))
+                fp &= footprint_in_datum(m, final[i], f, coarse_shape)
+            box = auto_crop(fp, f, datum_fit=datum_fit, margin_px=crop_margin_px)
+            for _ in range(16):
+                try:
+                    check_crop(box, named, shape)
+                    break
+                except InputError:
+                    box = (box[0] + 1, box[1] + 1, box[2] - 1, box[3] - 1)
+            check_crop(box, named, shape)
+            source = "auto"
+        else:
+            check_crop(box, named, shape)
+            source = "explicit"
+        box = tuple(int(v) for v in box)
+        x0, y0, x1, y1 = box
+        log.info("crop %s: [%d, %d, %d, %d) = %d x %d px", source, x0, y0, x1, y1, x1 - x0, y1 - y0)
+
+        # ----------------------------------------------------------- pass 2: warp + write
+        out_dir.mkdir(parents=True, exist_ok=True)
+
+        def write_task(i):
+            img = datum_img if i == datum else read_checked(i)
+            write_image(out_dir / f"{names[i]}.png", warp_slice(img, final[i], box), attributes=PNG_ATTRIBUTES)
+
+        for _ in pool.map(write_task, active):
+            pass
+    for i in dropped:
+        stale = out_dir / f"{names[i]}.png"
+        if stale.exists():
+            stale.unlink()
+
+    # --------------------------------------------------------------- tables, plots
+    rows = []
+    for i in range(n):
+        g = final.get(i)
+        rows.append({
+            "slice": i, "name": names[i], "file": str(slices[i].path),
+            "dx_px": g.dx_px if g else float("nan"), "dy_px": g.dy_px if g else float("nan"),
+            "angle_deg": g.angle_deg if g else float("nan"),
+            "residual_px": residual.get(i, float("nan")),
+            "method": meth.get(i, "none"), "manual": int(i in manual), "dropped": int(i in dropped),
+        })
+    cols = ["slice", "name", "file", "dx_px", "dy_px", "angle_deg", "residual_px", "method", "manual", "dropped"]
+    with atomic_path(transforms_tsv) as tmp:
+        with open(tmp, "w", encoding="utf-8") as fh:
+            fh.write("\t".join(cols) + "\n")
+            for r in rows:
+                fh.write("\t".join(
+                    f"{r[c]:.6f}" if isinstance(r[c], float) else str(r[c]) for c in cols
+                ) + "\n")
+    with atomic_path(crop_json) as tmp:
+        tmp.write_text(json.dumps({"x0": x0, "y0": y0, "x1": x1, "y1": y1, "width": x1 - x0, "height": y1 - y0,
+                                   "source": source, "datum": names[datum]}, indent=2) + "\n")
+    _plot_drift(drift_png, rows)
+    _plot_residual(residual_png, rows, residual_threshold_px)
+    high = [(names[i], residual[i]) for i in active if residual.get(i, 0.0) > residual_threshold_px]
+    for nm, r in high:
+        log.warning("slice %s: fiducial fit residual %.3f px exceeds register.residual_threshold_px %.3g",
+                    nm, r, residual_threshold_px)
+    if high:
+        log.warning("%d slice(s) above the residual threshold: %s; check them (residual.png) and add "
+                    "corrections if needed", len(high), ", ".join(nm for nm, _ in high))
+    log.info("registered %d slices into %s", len(active), out_dir)

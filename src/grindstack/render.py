@@ -1,0 +1,1289 @@
+"""Turntable videos: Blender Cycles renders of meshes and "virtual X-ray" projections.
+
+Two products share one rotation convention so that the same frame shows the specimen from
+the same side:
+
+* :func:`render_turntable` ray-traces one mesh or several parts (PLY/STL/OBJ in mm) with
+  Blender Cycles (``bpy`` as a Python module, imported lazily) and writes an MP4, a poster
+  PNG and the ``.blend`` scene.
+* :func:`xray_video` projects the volume (mean or maximum intensity, numpy/scipy only) from
+  the same sequence of angles.
+
+Rotation convention
+-------------------
+World coordinates are the mesh coordinates in mm: ``(x, y, z) = (column * sx, row * sy,
+slice * sz)``. For rotation ``axis`` ``z`` the camera looks along ``+y`` (it stands on the
+``-y`` side), image right is ``+x`` and image up is ``+z``; for ``x`` (``y``) the roles are
+permuted cyclically: up ``+x`` (``+y``), right ``+y`` (``+z``), camera on the ``-z`` (``-x``)
+side. ``elevation_deg`` raises the camera towards the axis' ``+`` end (it looks down on the
+model). Frame ``i`` of ``frames`` shows the model rotated by ``direction * 360 * i / frames``
+degrees about the axis through the centre of its bounding sphere, right-handed (counter-
+clockwise seen from the ``+`` end of the axis for ``direction=+1``). The last frame is one step
+before 360°, so the video loops without a repeated frame.
+
+Both products use an orthographic projection framed on the bounding sphere (centre and
+radius), so the model stays inside the frame at every angle and the scale bar (turntable)
+is true everywhere in the picture.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import math
+import os
+import tempfile
+import time
+import warnings
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+
+from .io import InputError, Mp4Writer, atomic_path, read_image, read_volume_tiff, write_image
+
+_LOG = logging.getLogger(__name__)
+
+#: Framing margin: the bounding sphere's diameter is this fraction smaller than the frame.
+FRAME_MARGIN = 0.06
+
+#: Presets. A preset supplies the values of ``samples``, ``resolution`` and ``denoise``
+#: that are left at :func:`render_turntable`'s defaults (see there), plus light-path
+#: bounces and the poster's sample count.
+PRESETS: dict[str, dict] = {
+    "preview": {
+        "samples": 16,
+        "resolution": (480, 480),
+        "denoise": True,
+        "max_bounces": 4,
+        "poster_samples": 64,
+        "denoise_prefilter": "FAST",
+    },
+    "publication": {
+        "samples": 256,
+        "resolution": (1920, 1080),
+        "denoise": True,
+        "max_bounces": 8,
+        "poster_samples": 512,
+        "denoise_prefilter": "ACCURATE",
+    },
+}
+
+GPU_BACKENDS = ("OPTIX", "CUDA", "HIP", "ONEAPI", "METAL")
+
+#: Colours for parts beyond the first when ``part_colours`` is not given (linear RGB).
+PART_PALETTE = [
+    (0.80, 0.72, 0.60),
+    (0.42, 0.58, 0.78),
+    (0.78, 0.42, 0.36),
+    (0.48, 0.72, 0.44),
+    (0.70, 0.52, 0.78),
+    (0.85, 0.75, 0.35),
+]
+
+
+# ============================================================================ geometry
+
+
+def camera_basis(axis: str = "z", elevation_deg: float = 20.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The camera's right, up and back unit vectors in world coordinates.
+
+    ``back`` points from the model towards the camera (the camera looks along ``-back``).
+    ``right x up = back`` (right-handed), matching Blender's camera axes (local X, Y, Z).
+
+    Parameters
+    ----------
+    axis : {"x", "y", "z"}
+        Rotation axis of the turntable; at zero elevation it is the image's up direction.
+    elevation_deg : float
+        Camera elevation above the plane perpendicular to the axis, in degrees.
+    """
+    try:
+        i = "xyz".index(axis.lower())
+    except (ValueError, AttributeError):
+        raise InputError(f"render axis must be 'x', 'y' or 'z', not {axis!r}") from None
+    e = np.eye(3)
+    a = e[i]  # up at zero elevation
+    right = e[(i + 1) % 3]
+    back0 = -e[(i + 2) % 3]
+    el = math.radians(float(elevation_deg))
+    back = math.cos(el) * back0 + math.sin(el) * a
+    up = -math.sin(el) * back0 + math.cos(el) * a
+    return right, up, back
+
+
+def axis_rotation(axis: str, angle_deg: float) -> np.ndarray:
+    """3x3 right-handed rotation about the world ``axis`` by ``angle_deg`` degrees."""
+    i = "xyz".index(axis.lower())
+    t = math.radians(angle_deg)
+    c, s = math.cos(t), math.sin(t)
+    j, k = (i + 1) % 3, (i + 2) % 3
+    r = np.eye(3)
+    r[j, j], r[j, k], r[k, j], r[k, k] = c, -s, s, c
+    return r
+
+
+def frame_angles_deg(frames: int, direction: int = 1) -> np.ndarray:
+    """Model rotation of each frame: ``direction * 360 * i / frames`` degrees."""
+    if int(frames) < 1:
+        raise InputError(f"render frames must be at least 1, not {frames}")
+    if direction not in (1, -1):
+        raise InputError(f"render direction must be 1 or -1, not {direction!r}")
+    return direction * 360.0 * np.arange(int(frames)) / int(frames)
+
+
+def bounding_sphere(points_mm: np.ndarray) -> tuple[np.ndarray, float]:
+    """Centre (bounding-box centre) and radius (largest distance of a point from it) in mm."""
+    p = np.asarray(points_mm, dtype=float).reshape(-1, 3)
+    centre = (p.min(0) + p.max(0)) / 2
+    radius = float(np.sqrt(((p - centre) ** 2).sum(1).max()))
+    return centre, max(radius, 1e-9)
+
+
+def ortho_scale_mm(radius_mm: float, resolution: tuple[int, int], margin: float = FRAME_MARGIN) -> float:
+    """Width (mm) of the orthographic view along the image's longer side so that a sphere
+    of ``radius_mm`` fits the shorter side with ``margin``."""
+    w, h = resolution
+    return 2.0 * radius_mm * (1.0 + margin) * max(w, h) / min(w, h)
+
+
+def auto_scale_bar_mm(model_size_mm: float) -> float:
+    """A round length (1, 2 or 5 x 10^k mm) closest (in ratio) to a fifth-to-quarter of the
+    model's size."""
+    target = model_size_mm / 4.5
+    k = math.floor(math.log10(target))
+    cands = [m * 10.0**e for e in (k - 1, k, k + 1) for m in (1, 2, 5)]
+    return min(cands, key=lambda c: abs(math.log(c / target)))
+
+
+# ============================================================================ scale bar
+
+_GLYPHS = {
+    "0": ["01110", "10001", "10011", "10101", "11001", "10001", "01110"],
+    "1": ["00100", "01100", "00100", "00100", "00100", "00100", "01110"],
+    "2": ["01110", "10001", "00001", "00010", "00100", "01000", "11111"],
+    "3": ["11111", "00010", "00100", "00010", "00001", "10001", "01110"],
+    "4": ["00010", "00110", "01010", "10010", "11111", "00010", "00010"],
+    "5": ["11111", "10000", "11110", "00001", "00001", "10001", "01110"],
+    "6": ["00110", "01000", "10000", "11110", "10001", "10001", "01110"],
+    "7": ["11111", "00001", "00010", "00100", "01000", "01000", "01000"],
+    "8": ["01110", "10001", "10001", "01110", "10001", "10001", "01110"],
+    "9": ["01110", "10001", "10001", "01111", "00001", "00010", "01100"],
+    ".": ["00000", "00000", "00000", "00000", "00000", "01100", "01100"],
+    "m": ["00000", "00000", "11010", "10101", "10101", "10101", "10101"],
+    " ": ["000"] * 7,
+}
+
+
+def text_mask(text: str, scale: int = 1) -> np.ndarray:
+    """Boolean bitmap of ``text`` (digits, '.', 'm', ' ') in a 5x7 font, 1 px spacing."""
+    cols = []
+    for ch in text:
+        g = _GLYPHS.get(ch)
+        if g is None:
+            raise ValueError(f"no glyph for {ch!r}")
+        cols.append(np.array([[c == "1" for c in row] for row in g]))
+        cols.append(np.zeros((7, 1), bool))
+    m = np.concatenate(cols[:-1], axis=1) if cols else np.zeros((7, 0), bool)
+    return np.kron(m, np.ones((scale, scale), bool))
+
+
+def format_mm(length_mm: float) -> str:
+    return f"{length_mm:g} mm"
+
+
+def draw_scale_bar(
+    image: np.ndarray, length_mm: float, px_per_mm: float, colour=None
+) -> tuple[np.ndarray, dict]:
+    """Burn a horizontal scale bar of ``length_mm`` with its label into the bottom-left
+    corner of an RGB uint8 image (returns a copy and the bar's geometry).
+
+    The bar is ``round(length_mm * px_per_mm)`` pixels long. Its colour is white on dark
+    backgrounds and black on light ones unless ``colour`` is given.
+    """
+    img = np.array(image, copy=True)
+    h, w = img.shape[:2]
+    bar_px = int(round(length_mm * px_per_mm))
+    margin = max(2, round(0.04 * min(w, h)))
+    thick = max(2, round(min(w, h) / 120))
+    scale = max(1, round(min(w, h) / 240))
+    if bar_px < 2 or bar_px > w - 2 * margin:
+        raise InputError(
+            f"scale bar of {length_mm:g} mm is {bar_px} px at {px_per_mm:.3g} px/mm and does not fit a "
+            f"{w} px wide frame; choose another render.scale_bar_mm (or auto, or 0 for none)"
+        )
+    if colour is None:
+        corner = img[h - 2 * margin - 7 * scale - thick : h, : margin + bar_px].reshape(-1, img.shape[2])
+        colour = (0, 0, 0) if corner[:, :3].mean() > 128 else (255, 255, 255)
+    colour = np.asarray(colour, np.uint8)[: img.shape[2]]
+    y1 = h - margin
+    y0 = y1 - thick
+    x0 = margin
+    img[y0:y1, x0 : x0 + bar_px] = colour
+    label = text_mask(format_mm(length_mm), scale)
+    ly1 = y0 - max(2, thick)
+    ly0 = ly1 - label.shape[0]
+    lw = min(label.shape[1], w - x0)
+    if ly0 >= 0:
+        region = img[ly0:ly1, x0 : x0 + lw]
+        region[label[:, :lw]] = colour
+    return img, {"x0": x0, "y0": y0, "y1": y1, "length_px": bar_px, "colour": tuple(int(c) for c in colour)}
+
+
+# ============================================================================ devices
+
+
+def select_device(requested: str, available: dict[str, list[str]]) -> tuple[str, str | None]:
+    """Choose the Cycles device.
+
+    Parameters
+    ----------
+    requested : str
+        ``"auto"`` (a GPU if there is one, else the CPU), ``"cpu"``, ``"gpu"`` (a GPU or an
+        error) or a backend name (``"optix"``, ``"cuda"``, ``"hip"``, ``"oneapi"``,
+        ``"metal"``: that backend or an error).
+    available : dict
+        Backend name -> names of the GPU devices it found (empty list: none).
+
+    Returns
+    -------
+    (device, backend) : ("CPU", None) or ("GPU", backend), backends preferred in the order
+    OPTIX, CUDA, HIP, ONEAPI, METAL.
+    """
+    req = str(requested).strip().lower()
+    found = [b for b in GPU_BACKENDS if available.get(b)]
+    if req == "cpu":
+        return "CPU", None
+    if req in ("auto", "gpu"):
+        if found:
+            return "GPU", found[0]
+        if req == "auto":
+            return "CPU", None
+        raise InputError(
+            f"render.device is 'gpu' but Cycles found no GPU (checked {', '.join(GPU_BACKENDS)}); "
+            "set render.device: auto (uses the CPU when there is no GPU) or cpu"
+        )
+    if req.upper() in GPU_BACKENDS:
+        if available.get(req.upper()):
+            return "GPU", req.upper()
+        raise InputError(
+            f"render.device is {requested!r} but Cycles found no {req.upper()} device "
+            f"(found: {', '.join(found) or 'no GPU'}); set render.device: auto, gpu or cpu"
+        )
+    raise InputError(f"render.device must be auto, cpu, gpu or a backend name, not {requested!r}")
+
+
+def _available_gpus() -> dict[str, list[str]]:
+    import bpy
+
+    prefs = bpy.context.preferences.addons["cycles"].preferences
+    out: dict[str, list[str]] = {}
+    for backend in GPU_BACKENDS:
+        try:
+            prefs.compute_device_type = backend
+        except (TypeError, ValueError):
+            continue
+        try:
+            prefs.refresh_devices()
+        except Exception:  # noqa: BLE001 - a broken driver must not stop CPU rendering
+            continue
+        out[backend] = [d.name for d in prefs.devices if d.type == backend]
+    return out
+
+
+def _configure_device(scene, requested: str, log) -> tuple[str, str | None]:
+    import bpy
+
+    with _quiet():
+        available = _available_gpus() if str(requested).lower() != "cpu" else {}
+    device, backend = select_device(requested, available)
+    prefs = bpy.context.preferences.addons["cycles"].preferences
+    if device == "GPU":
+        prefs.compute_device_type = backend
+        prefs.refresh_devices()
+        for d in prefs.devices:
+            d.use = d.type == backend
+        names = [d.name for d in prefs.devices if d.use]
+        log.info("Cycles device: GPU %s (%s)", backend, ", ".join(names))
+    else:
+        log.info("Cycles device: CPU")
+    scene.cycles.device = device
+    return device, backend
+
+
+@contextlib.contextmanager
+def _quiet():
+    """Silence Blender's C-level stdout chatter (render progress lines)."""
+    try:
+        fd = os.dup(1)
+    except OSError:
+        yield
+        return
+    try:
+        with open(os.devnull, "w") as devnull:
+            os.dup2(devnull.fileno(), 1)
+            yield
+    finally:
+        os.dup2(fd, 1)
+        os.close(fd)
+
+
+# ============================================================================ meshes
+
+
+_PLY_TYPES = {
+    "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2",
+    "ushort": "u2", "uint16": "u2", "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
+    "float": "f4", "float32": "f4", "double": "f8", "float64": "f8",
+}
+
+
+def read_ply(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """Vertices ``(n, 3)`` float64 and triangles ``(m, 3)`` int64 of a PLY file (binary
+    little/big endian or ASCII; polygons are fan-triangulated).
+
+    A small reader of its own: pymeshlab and Blender bundle different Embree builds that
+    cannot share one process, and the renderer runs inside Blender's.
+    """
+    path = Path(path)
+    with open(path, "rb") as fh:
+        if fh.readline().strip() != b"ply":
+            raise InputError(f"{path}: not a PLY file (no 'ply' magic); re-export it as binary PLY")
+        fmt, elements = None, []
+        while True:
+            line = fh.readline()
+            if not line:
+                raise InputError(f"{path}: PLY header has no end_header; the file is truncated")
+            words = line.decode("ascii", "replace").split()
+            if not words or words[0] in ("comment", "obj_info"):
+                continue
+            if words[0] == "format":
+                fmt = words[1]
+            elif words[0] == "element":
+                elements.append((words[1], int(words[2]), []))
+            elif words[0] == "property":
+                if words[1] == "list":
+                    elements[-1][2].append((words[4], ("list", _PLY_TYPES[words[2]], _PLY_TYPES[words[3]])))
+                else:
+                    elements[-1][2].append((words[2], _PLY_TYPES[words[1]]))
+            elif words[0] == "end_header":
+                break
+        body = fh.read()
+    if fmt not in ("binary_little_endian", "binary_big_endian", "ascii"):
+        raise InputError(f"{path}: unsupported PLY format {fmt!r}")
+    end = "<" if fmt == "binary_little_endian" else ">"
+    verts = faces = None
+    pos = 0
+    tokens = body.split() if fmt == "ascii" else None
+    for name, count, props in elements:
+        is_list = any(isinstance(t, tuple) for _, t in props)
+        if fmt == "ascii":
+            rows = []
+            for _ in range(count):
+                row = []
+                for _pname, t in props:
+                    if isinstance(t, tuple):
+                        n = int(tokens[pos])
+                        row.append([float(x) for x in tokens[pos + 1 : pos + 1 + n]])
+                        pos += 1 + n
+                    else:
+                        row.append(float(tokens[pos]))
+                        pos += 1
+                rows.append(row)
+            if name == "vertex":
+                idx = [i for i, (p, _) in enumerate(props) if p in ("x", "y", "z")]
+                verts = np.array([[r[i] for i in idx] for r in rows], float)
+            elif name == "face":
+                li = next(i for i, (_, t) in enumerate(props) if isinstance(t, tuple))
+                faces = _triangulate([r[li] for r in rows])
+            continue
+        if not is_list:
+            dt = np.dtype([(p, end + t) for p, t in props])
+            arr = np.frombuffer(body, dt, count, pos)
+            pos += dt.itemsize * count
+            if name == "vertex":
+                verts = np.stack([arr["x"], arr["y"], arr["z"]], 1).astype(np.float64)
+        else:
+            # fast path: every list has 3 entries and it is the only non-scalar property
+            fields = []
+            for p, t in props:
+                if isinstance(t, tuple):
+                    fields += [(p + "_n", end + t[1]), (p, end + t[2], (3,))]
+                else:
+                    fields.append((p, end + t))
+            dt = np.dtype(fields)
+            lname = next(p for p, t in props if isinstance(t, tuple))
+            arr = np.frombuffer(body, dt, count, pos) if len(body) - pos >= dt.itemsize * count else None
+            if arr is not None and np.all(arr[lname + "_n"] == 3):
+                pos += dt.itemsize * count
+                if name == "face":
+                    faces = arr[lname].astype(np.int64)
+            else:  # general polygons: walk the records
+                polys = []
+                for _ in range(count):
+                    for _p, t in props:
+                        if isinstance(t, tuple):
+                            ct, it = np.dtype(end + t[1]), np.dtype(end + t[2])
+                            n = int(np.frombuffer(body, ct, 1, pos)[0])
+                            pos += ct.itemsize
+                            polys.append(np.frombuffer(body, it, n, pos))
+                            pos += it.itemsize * n
+                        else:
+                            pos += np.dtype(t).itemsize
+                if name == "face":
+                    faces = _triangulate(polys)
+        if name == "face":
+            break
+    if verts is None or faces is None or len(verts) == 0 or len(faces) == 0:
+        raise InputError(f"{path}: the mesh is empty; check the threshold of its reconstruction")
+    if faces.max() >= len(verts) or faces.min() < 0:
+        raise InputError(f"{path}: face indices point outside the vertex list; the file is corrupt")
+    return verts, faces
+
+
+def _triangulate(polys) -> np.ndarray:
+    tris = []
+    for p in polys:
+        p = [int(i) for i in p]
+        tris += [(p[0], p[k], p[k + 1]) for k in range(1, len(p) - 1)]
+    return np.array(tris, np.int64).reshape(-1, 3)
+
+
+def read_mesh(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """Vertices ``(n, 3)`` float (mm) and triangles ``(m, 3)`` int of a PLY, STL or OBJ file.
+
+    PLY is read by :func:`read_ply`; other formats by pymeshlab, which must be imported
+    after ``bpy`` in a process that renders (this function does so).
+    """
+    path = Path(path)
+    if not path.exists():
+        raise InputError(f"{path}: mesh file does not exist (make it with the mesh rule first)")
+    if path.suffix.lower() == ".ply":
+        return read_ply(path)
+    import bpy  # noqa: F401 - must load before pymeshlab (Embree symbol clash)
+    import pymeshlab
+
+    ms = pymeshlab.MeshSet()
+    try:
+        ms.load_new_mesh(str(path))
+    except pymeshlab.PyMeshLabException as e:
+        raise InputError(f"{path}: cannot read the mesh ({e}); re-export it as binary PLY") from None
+    m = ms.current_mesh()
+    v = np.asarray(m.vertex_matrix(), dtype=np.float64)
+    f = np.asarray(m.face_matrix(), dtype=np.int64)
+    if len(v) == 0 or len(f) == 0:
+        raise InputError(f"{path}: the mesh is empty; check the threshold of its reconstruction")
+    return v, f
+
+
+def _resolve_params(preset: str, given: dict, defaults: dict) -> dict:
+    if preset not in PRESETS:
+        raise InputError(f"render.preset must be one of {', '.join(PRESETS)}, not {preset!r}")
+    p = dict(PRESETS[preset])
+    for key, value in given.items():
+        default = defaults[key]
+        same = tuple(value) == tuple(default) if isinstance(default, tuple) else value == default
+        if not same:
+            p[key] = value
+    if tuple(given["resolution"]) != tuple(defaults["resolution"]) or preset == "preview":
+        p["resolution"] = tuple(int(v) for v in p["resolution"])
+    if int(p["samples"]) < 1:
+        raise InputError(f"render.samples must be at least 1, not {p['samples']}")
+    w, h = (int(v) for v in p["resolution"])
+    if w < 16 or h < 16:
+        raise InputError(f"render.resolution {w}x{h} is too small (at least 16x16 px)")
+    p["resolution"] = (w + w % 2, h + h % 2)
+    p["poster_samples"] = max(int(p["samples"]), min(4 * int(p["samples"]), int(p["poster_samples"])))
+    return p
+
+
+# ============================================================================ Blender scene
+
+
+def _new_mesh_object(name: str, verts: np.ndarray, faces: np.ndarray):
+    import bpy
+
+    me = bpy.data.meshes.new(name)
+    nv, nf = len(verts), len(faces)
+    me.vertices.add(nv)
+    me.vertices.foreach_set("co", np.ascontiguousarray(verts, np.float32).ravel())
+    me.loops.add(3 * nf)
+    me.loops.foreach_set("vertex_index", np.ascontiguousarray(faces, np.int32).ravel())
+    me.polygons.add(nf)
+    me.polygons.foreach_set("loop_start", np.arange(0, 3 * nf, 3, dtype=np.int32))
+    me.update(calc_edges=True)
+    me.validate(clean_customdata=False)
+    if hasattr(me, "shade_smooth"):
+        me.shade_smooth()
+    else:  # pragma: no cover - Blender < 4.1
+        me.polygons.foreach_set("use_smooth", np.ones(nf, bool))
+    obj = bpy.data.objects.new(name, me)
+    bpy.context.scene.collection.objects.link(obj)
+    return obj
+
+
+def _material(name: str, colour, roughness: float):
+    import bpy
+
+    mat = bpy.data.materials.new(name)
+    if mat.node_tree is None:  # pragma: no cover - older Blender
+        mat.use_nodes = True
+    bsdf = next(n for n in mat.node_tree.nodes if n.type == "BSDF_PRINCIPLED")
+    bsdf.inputs["Base Color"].default_value = (*[float(c) for c in colour[:3]], 1.0)
+    bsdf.inputs["Roughness"].default_value = float(roughness)
+    bsdf.inputs["Subsurface Weight"].default_value = 0.0
+    bsdf.inputs["Metallic"].default_value = 0.0
+    mat.diffuse_color = (*[float(c) for c in colour[:3]], 1.0)
+    return mat
+
+
+def _look_at_matrix(location, right, up, back):
+    from mathutils import Matrix
+
+    m = Matrix.Identity(4)
+    for i in range(3):
+        m[i][0], m[i][1], m[i][2], m[i][3] = right[i], up[i], back[i], location[i]
+    return m
+
+
+def _add_area_light(name, centre, direction, distance, size, power):
+    import bpy
+
+    d = np.asarray(direction, float)
+    d /= np.linalg.norm(d)
+    pos = np.asarray(centre) + d * distance
+    light = bpy.data.lights.new(name, type="AREA")
+    light.shape = "DISK"
+    light.size = float(size)
+    light.energy = float(power)
+    obj = bpy.data.objects.new(name, light)
+    bpy.context.scene.collection.objects.link(obj)
+    # Area lights shine along their local -Z: local Z = d (pointing away from the model).
+    helper = np.array([0.0, 0.0, 1.0]) if abs(d[2]) < 0.9 else np.array([1.0, 0.0, 0.0])
+    x = np.cross(helper, d)
+    x /= np.linalg.norm(x)
+    y = np.cross(d, x)
+    obj.matrix_world = _look_at_matrix(pos, x, y, d)
+    return obj
+
+
+def build_scene(
+    parts: list[tuple[str, np.ndarray, np.ndarray, tuple]],
+    *,
+    frames: int,
+    fps: float,
+    resolution: tuple[int, int],
+    samples: int,
+    denoise: bool,
+    denoise_prefilter: str = "FAST",
+    max_bounces: int = 4,
+    seed: int = 0,
+    roughness: float = 0.55,
+    background=(0.05, 0.05, 0.06),
+    shadow_catcher: bool = False,
+    elevation_deg: float = 20.0,
+    axis: str = "z",
+    direction: int = 1,
+    threads: int = 1,
+) -> dict:
+    """Build the turntable scene in the current (emptied) Blender session.
+
+    ``parts`` are ``(name, vertices_mm, triangles, colour)``. Returns the framing
+    (``centre_mm``, ``radius_mm``, ``ortho_scale_mm``, ``px_per_mm``, ``model_size_mm``).
+    """
+    import bpy
+
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    bpy.context.preferences.edit.keyframe_new_interpolation_type = "LINEAR"
+    scene = bpy.context.scene
+    scene.name = "turntable"
+    us = scene.unit_settings
+    us.system = "METRIC"
+    us.length_unit = "MILLIMETERS"
+    us.scale_length = 0.001  # 1 Blender unit = 1 mm
+
+    allv = np.concatenate([p[1] for p in parts])
+    centre, radius = bounding_sphere(allv)
+    model_size = float((allv.max(0) - allv.min(0)).max())
+
+    pivot = bpy.data.objects.new("turntable_pivot", None)
+    pivot.empty_display_type = "PLAIN_AXES"
+    pivot.empty_display_size = radius * 0.3
+    scene.collection.objects.link(pivot)
+    pivot.location = tuple(centre)
+    for name, v, f, colour in parts:
+        obj = _new_mesh_object(name, v, f)
+        obj.data.materials.append(_material(f"{name}_material", colour, roughness))
+        obj.parent = pivot
+        obj.location = tuple(-centre)
+
+    # Rotation: linear keyframes 0 at frame 1 and a full turn at frame frames+1.
+    ai = "xyz".index(axis)
+    pivot.rotation_mode = "XYZ"
+    pivot.rotation_euler = (0.0, 0.0, 0.0)
+    pivot.keyframe_insert("rotation_euler", index=ai, frame=1)
+    rot = [0.0, 0.0, 0.0]
+    rot[ai] = direction * 2 * math.pi
+    pivot.rotation_euler = rot
+    pivot.keyframe_insert("rotation_euler", index=ai, frame=frames + 1)
+    scene.frame_start, scene.frame_end = 1, frames
+    scene.render.fps = max(1, int(round(fps)))
+    scene.render.fps_base = scene.render.fps / float(fps)
+
+    # Camera: orthographic, framed on the bounding sphere.
+    right, up, back = camera_basis(axis, elevation_deg)
+    cam_data = bpy.data.cameras.new("camera")
+    cam_data.type = "ORTHO"
+    ortho = ortho_scale_mm(radius, resolution)
+    cam_data.ortho_scale = ortho
+    cam_data.sensor_fit = "AUTO"
+    dist = 4.0 * radius
+    cam_data.clip_start = max(1e-3, 0.05 * radius)
+    cam_data.clip_end = 40.0 * radius
+    cam = bpy.data.objects.new("camera", cam_data)
+    scene.collection.objects.link(cam)
+    cam.matrix_world = _look_at_matrix(centre + back * dist, right, up, back)
+    scene.camera = cam
+
+    # Studio lights, placed relative to the camera and the bounding sphere. Power scales
+    # with distance^2 so the look does not depend on the model's size in mm.
+    ld = 5.0 * radius
+    key_irr = 4.0
+    a_ = -right * 0.75 + up * 0.75 + back * 0.9
+    _add_area_light("key", centre, a_, ld, 2.0 * radius, key_irr * math.pi * ld**2)
+    _add_area_light("fill", centre, right * 1.0 - up * 0.05 + back * 0.7, ld, 4.0 * radius,
+                    0.3 * key_irr * math.pi * ld**2)
+    _add_area_light("rim", centre, right * 0.4 + up * 0.8 - back * 1.0, ld, 1.5 * radius,
+                    1.2 * key_irr * math.pi * ld**2)
+
+    if shadow_catcher:
+        a_vec = np.eye(3)[ai]
+        bpy.ops.mesh.primitive_plane_add(size=40.0 * radius, location=tuple(centre - a_vec * radius * 1.01))
+        plane = bpy.context.active_object
+        plane.name = "shadow_catcher"
+        plane.rotation_euler = {0: (0, math.pi / 2, 0), 1: (-math.pi / 2, 0, 0), 2: (0, 0, 0)}[ai]
+        plane.is_shadow_catcher = True
+
+    world = bpy.data.worlds.new("background")
+    bg = next(n for n in world.node_tree.nodes if n.type == "BACKGROUND")
+    bg.inputs["Color"].default_value = (*[float(c) for c in background[:3]], 1.0)
+    bg.inputs["Strength"].default_value = 1.0
+    scene.world = world
+
+    r = scene.render
+    r.engine = "CYCLES"
+    r.resolution_x, r.resolution_y = resolution
+    r.resolution_percentage = 100
+    r.film_transparent = False
+    r.use_persistent_data = True
+    r.threads_mode = "FIXED"
+    r.threads = max(1, int(threads))
+    r.image_settings.file_format = "PNG"
+    r.image_settings.color_mode = "RGB"
+    r.image_settings.color_depth = "8"
+    r.filepath = "//turntable_frames/frame_"
+    c = scene.cycles
+    c.samples = int(samples)
+    c.preview_samples = min(int(samples), 32)
+    c.use_adaptive_sampling = True
+    c.seed = int(seed)
+    c.use_animated_seed = False
+    c.use_denoising = bool(denoise)
+    c.denoiser = "OPENIMAGEDENOISE"
+    c.denoising_prefilter = denoise_prefilter
+    if hasattr(c, "denoising_use_gpu"):
+        c.denoising_use_gpu = False
+    c.max_bounces = int(max_bounces)
+    c.diffuse_bounces = min(2, int(max_bounces))
+    c.glossy_bounces = min(2, int(max_bounces))
+    c.transmission_bounces = 0
+    c.volume_bounces = 0
+    c.transparent_max_bounces = 2
+    c.caustics_reflective = False
+    c.caustics_refractive = False
+    scene.view_settings.view_transform = "AgX"
+    with contextlib.suppress(TypeError, ValueError):
+        scene.view_settings.look = "AgX - Medium High Contrast"
+    px_per_mm = max(resolution) / ortho
+    return {
+        "centre_mm": [float(x) for x in centre],
+        "radius_mm": radius,
+        "ortho_scale_mm": ortho,
+        "px_per_mm": px_per_mm,
+        "model_size_mm": model_size,
+    }
+
+
+def _save_blend(path: Path) -> None:
+    import bpy
+
+    with atomic_path(path) as tmp:
+        tmp.unlink()  # Blender would keep the empty placeholder as a .blend1 backup
+        with _quiet():
+            bpy.ops.wm.save_as_mainfile(filepath=str(tmp), copy=True, compress=True)
+        stray = Path(str(tmp) + "1")
+        if stray.exists():
+            stray.unlink()
+
+
+def _render_png(scene, png: Path, frame: float) -> np.ndarray:
+    import bpy
+
+    fi = int(math.floor(frame))
+    scene.frame_set(fi, subframe=frame - fi)
+    scene.render.filepath = str(png)
+    with _quiet():
+        bpy.ops.render.render(write_still=True)
+    img = read_image(png)
+    if img.shape[2] == 1:
+        img = np.repeat(img, 3, axis=2)
+    return img[:, :, :3]
+
+
+def render_turntable(
+    mesh_paths: list[Path],
+    out_mp4: Path,
+    out_poster: Path,
+    out_blend: Path,
+    *,
+    part_colours: list | None = None,
+    preset: str = "preview",
+    frames: int = 36,
+    fps: float = 12,
+    resolution=(480, 480),
+    samples: int = 16,
+    denoise: bool = True,
+    seed: int = 0,
+    device: str = "auto",
+    base_colour=(0.8, 0.72, 0.6),
+    roughness: float = 0.55,
+    background=(0.05, 0.05, 0.06),
+    shadow_catcher: bool = False,
+    elevation_deg: float = 20,
+    axis: str = "z",
+    direction: int = 1,
+    scale_bar_mm="auto",
+    threads: int = 1,
+    log=None,
+) -> dict:
+    """Ray-trace a turntable video of one mesh or several parts with Blender Cycles.
+
+    Parameters
+    ----------
+    mesh_paths : list of Path
+        Meshes in mm (PLY, STL or OBJ). Several paths are parts of one assembly, shown in
+        their stored positions, each in its own colour.
+    out_mp4, out_poster, out_blend : Path
+        The video (H.264), the poster PNG (the view at 1/8 turn rendered with more samples)
+        and the Blender scene (units mm, animation keyed) for tweaking by hand.
+    part_colours : list of RGB triples (linear, 0-1), optional
+        One colour per part; default ``base_colour`` for the first part, then a palette.
+    preset : {"preview", "publication"}
+        ``preview``: 16 samples, 480x480 px; ``publication``: 256 samples, 1920x1080 px,
+        deeper light paths and a 512-sample poster. **Rule:** ``samples``, ``resolution``
+        and ``denoise`` left at this function's defaults (16, (480, 480), True) take the
+        preset's values; any other value is used as given.
+    frames, fps : int, float
+        Frames per full turn (frame ``i`` at ``direction * 360 * i / frames`` degrees) and
+        playback rate.
+    samples, denoise, seed : int, bool, int
+        Cycles path-tracing samples per pixel, OpenImageDenoise, noise seed.
+    device : {"auto", "cpu", "gpu"} or a backend name
+        See :func:`select_device`. CPU rendering uses ``threads`` threads.
+    base_colour, roughness : Principled BSDF base colour (linear RGB) and roughness;
+        subsurface weight is 0.
+    background : RGB (linear), the world colour seen behind the model.
+    shadow_catcher : bool, a ground plane under the bounding sphere that only shows shadows.
+    elevation_deg, axis, direction : see the module's rotation convention.
+    scale_bar_mm : "auto", a length in mm, or 0
+        Burned into every frame and the poster (bottom left). ``auto``: a round length near
+        a fifth to a quarter of the model's largest extent. The camera is orthographic, so
+        the bar is true for every depth.
+    threads : int, CPU threads of Cycles.
+    log : logging.Logger, one line per frame with its render time.
+
+    Returns
+    -------
+    dict with ``device``, ``backend``, ``frames``, ``seconds_per_frame``, ``seconds_total``,
+    ``samples``, ``resolution``, ``px_per_mm``, ``scale_bar_mm``, framing numbers.
+    """
+    log = log or _LOG
+    t_start = time.perf_counter()
+    mesh_paths = [Path(p) for p in mesh_paths]
+    if not mesh_paths:
+        raise InputError("render_turntable needs at least one mesh file")
+    for p in mesh_paths:
+        if not p.exists():
+            raise InputError(f"{p}: mesh file does not exist (make it with the mesh rule first)")
+    axis = str(axis).lower()
+    camera_basis(axis, elevation_deg)  # validates the axis
+    frame_angles_deg(frames, direction)  # validates frames and direction
+    params = _resolve_params(
+        preset,
+        {"samples": samples, "resolution": tuple(resolution), "denoise": denoise},
+        {"samples": 16, "resolution": (480, 480), "denoise": True},
+    )
+    if part_colours is not None and len(part_colours) != len(mesh_paths):
+        raise InputError(
+            f"render part_colours has {len(part_colours)} colours for {len(mesh_paths)} parts; "
+            "give one [r, g, b] per part"
+        )
+    colours = []
+    for i in range(len(mesh_paths)):
+        if part_colours is not None:
+            colours.append([float(c) for c in part_colours[i]][:3])
+        else:
+            colours.append(list(base_colour) if i == 0 else list(PART_PALETTE[i % len(PART_PALETTE)]))
+    bar = str(scale_bar_mm).strip().lower()
+    if scale_bar_mm in (None, False) or bar in ("0", "0.0", "off", "none", "false"):
+        bar_mm = 0.0
+    elif bar == "auto":
+        bar_mm = "auto"
+    else:
+        try:
+            bar_mm = float(scale_bar_mm)
+        except (TypeError, ValueError):
+            raise InputError(
+                f"render.scale_bar_mm must be auto, a length in mm or 0, not {scale_bar_mm!r}"
+            ) from None
+    str(device) and select_device(device, {b: ["?"] for b in GPU_BACKENDS})  # validates the name
+    job = {
+        "mesh_paths": [str(p) for p in mesh_paths],
+        "out_mp4": str(out_mp4),
+        "out_poster": str(out_poster),
+        "out_blend": str(out_blend),
+        "colours": colours,
+        "params": {**params, "resolution": list(params["resolution"])},
+        "frames": int(frames),
+        "fps": float(fps),
+        "seed": int(seed),
+        "device": str(device),
+        "roughness": float(roughness),
+        "background": [float(c) for c in background][:3],
+        "shadow_catcher": bool(shadow_catcher),
+        "elevation_deg": float(elevation_deg),
+        "axis": axis,
+        "direction": int(direction),
+        "scale_bar_mm": bar_mm,
+        "threads": int(threads),
+        "preset": preset,
+    }
+    result = _run_blender_job(job, log)
+    result["seconds_total"] = time.perf_counter() - t_start
+    return result
+
+
+def _run_blender_job(job: dict, log) -> dict:
+    """Run :func:`_turntable_job` in a child Python process.
+
+    Blender (``bpy``) keeps global state and bundles libraries (Embree, OpenImageIO, ...)
+    that clash with modules a caller may already have loaded (pymeshlab), so the render
+    runs in a fresh interpreter. Its log lines are relayed to ``log``.
+    """
+    import json
+    import subprocess
+    import sys
+
+    with tempfile.TemporaryDirectory(prefix="grindstack_blender_") as tmpdir:
+        job_path = Path(tmpdir) / "job.json"
+        res_path = Path(tmpdir) / "result.json"
+        job_path.write_text(json.dumps({**job, "result": str(res_path)}))
+        env = dict(os.environ)
+        pkg_root = str(Path(__file__).resolve().parents[1])
+        env["PYTHONPATH"] = pkg_root + os.pathsep + env.get("PYTHONPATH", "") if env.get("PYTHONPATH") else pkg_root
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "grindstack.render", str(job_path)],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            text=True,
+            env=env,
+        )
+        tail = []
+        for line in proc.stderr:
+            line = line.rstrip("\n")
+            if line.startswith("GSLOG "):
+                log.info("%s", line[6:])
+            elif line.strip():
+                tail = (tail + [line])[-30:]
+        rc = proc.wait()
+        if res_path.exists():
+            res = json.loads(res_path.read_text())
+            if "error" in res:
+                cls = InputError if res.get("input_error") else RuntimeError
+                raise cls(res["error"])
+            return res
+        raise RuntimeError(f"Blender render process failed (exit {rc}):\n" + "\n".join(tail))
+
+
+def _turntable_job(job: dict) -> dict:
+    """The Blender side of :func:`render_turntable` (runs in the child process)."""
+    log = logging.getLogger("grindstack.render.blender")
+    import bpy  # first: before anything that loads another Embree
+
+    params = job["params"]
+    params["resolution"] = tuple(params["resolution"])
+    frames = job["frames"]
+    parts = []
+    for p, colour in zip(job["mesh_paths"], job["colours"], strict=True):
+        t0 = time.perf_counter()
+        v, f = read_mesh(Path(p))
+        parts.append((Path(p).stem, v, f, tuple(colour)))
+        log.info("mesh %s: %d vertices, %d faces, colour %s (read in %.2f s)", p, len(v), len(f),
+                 tuple(colour), time.perf_counter() - t0)
+    framing = build_scene(
+        parts,
+        frames=frames,
+        fps=job["fps"],
+        resolution=params["resolution"],
+        samples=params["samples"],
+        denoise=params["denoise"],
+        denoise_prefilter=params["denoise_prefilter"],
+        max_bounces=params["max_bounces"],
+        seed=job["seed"],
+        roughness=job["roughness"],
+        background=job["background"],
+        shadow_catcher=job["shadow_catcher"],
+        elevation_deg=job["elevation_deg"],
+        axis=job["axis"],
+        direction=job["direction"],
+        threads=job["threads"],
+    )
+    scene = bpy.context.scene
+    dev, backend = _configure_device(scene, job["device"], log)
+    scene.frame_set(1)
+    _save_blend(Path(job["out_blend"]))
+    log.info("saved Blender scene %s", job["out_blend"])
+
+    bar_mm = job["scale_bar_mm"]
+    if bar_mm == "auto":
+        bar_mm = auto_scale_bar_mm(framing["model_size_mm"])
+    px_per_mm = framing["px_per_mm"]
+    bar_info = None
+
+    def finish(img):
+        nonlocal bar_info
+        if bar_mm > 0:
+            img, bar_info = draw_scale_bar(img, bar_mm, px_per_mm)
+        return img
+
+    times = []
+    with tempfile.TemporaryDirectory(prefix="grindstack_render_") as tmpdir:
+        tmp = Path(tmpdir)
+        with Mp4Writer(Path(job["out_mp4"]), fps=job["fps"]) as writer:
+            for i in range(frames):
+                t0 = time.perf_counter()
+                img = _render_png(scene, tmp / f"frame_{i:05d}.png", i + 1)
+                writer.write(finish(img))
+                dt = time.perf_counter() - t0
+                times.append(dt)
+                log.info("frame %d/%d rendered in %.2f s", i + 1, frames, dt)
+        t0 = time.perf_counter()
+        scene.cycles.samples = params["poster_samples"]
+        poster = _render_png(scene, tmp / "poster.png", 1 + frames / 8.0)
+        write_image(Path(job["out_poster"]), finish(poster))
+        log.info("poster (%d samples) rendered in %.2f s", params["poster_samples"], time.perf_counter() - t0)
+    spf = float(np.mean(times))
+    log.info("turntable: %d frames, %.2f s per frame on %s", frames, spf, backend or "CPU")
+    return {
+        "device": dev,
+        "backend": backend,
+        "frames": frames,
+        "fps": job["fps"],
+        "seconds_per_frame": spf,
+        "samples": params["samples"],
+        "poster_samples": params["poster_samples"],
+        "resolution": list(params["resolution"]),
+        "denoise": bool(params["denoise"]),
+        "preset": job["preset"],
+        "scale_bar_mm": float(bar_mm),
+        "scale_bar": bar_info,
+        **framing,
+    }
+
+
+def _child_main(job_path: str) -> int:
+    import json
+    import traceback
+
+    handler = logging.StreamHandler()
+    handler.setFormatter(logging.Formatter("GSLOG %(message)s"))
+    root = logging.getLogger("grindstack")
+    root.addHandler(handler)
+    root.setLevel(logging.INFO)
+    job = json.loads(Path(job_path).read_text())
+    try:
+        res = _turntable_job(job)
+    except InputError as e:
+        res = {"error": str(e), "input_error": True}
+    except Exception as e:  # noqa: BLE001 - reported to the parent with the traceback
+        res = {"error": f"{type(e).__name__}: {e}\n{traceback.format_exc()}"}
+    Path(job["result"]).write_text(json.dumps(res))
+    return 0
+
+
+# ============================================================================ virtual X-ray
+
+
+class XrayProjector:
+    """Orthographic mean/maximum-intensity projections of a volume at turntable angles.
+
+    The volume is resampled once to (near-)isotropic voxels about the output pixel size
+    (block-averaged and anti-aliased when shrinking), honouring the physical voxel size.
+    Each projection is a shear-warp: slices along the volume axis closest to the viewing
+    direction are shifted (bilinear) and accumulated, then one 2-D affine warp gives the
+    image. Memory: the volume as float32 plus up to three resampled copies (bounded by the
+    output size, about ``(size / 1.9)^3`` voxels each).
+
+    Parameters
+    ----------
+    volume : ndarray (z, y, x)
+    spacing_um_zyx : voxel size in µm
+    size : output frame size in px (square); default: the bounding sphere's diameter in
+        the finest voxel size, at most 480.
+    axis, elevation_deg, direction : rotation convention (see module docstring).
+    """
+
+    def __init__(self, volume, spacing_um_zyx, *, size=None, axis="z", elevation_deg=20.0, direction=1):
+        from scipy import ndimage
+
+        vol = np.asarray(volume)
+        if vol.ndim != 3 or min(vol.shape) < 1:
+            raise InputError(f"X-ray needs a 3-D volume, got shape {vol.shape}")
+        sp_zyx = np.asarray(spacing_um_zyx, float) / 1000.0  # mm
+        if np.any(sp_zyx <= 0):
+            raise InputError(f"voxel spacing must be positive, got {tuple(spacing_um_zyx)} µm")
+        self.axis = str(axis).lower()
+        self.basis = camera_basis(self.axis, elevation_deg)
+        self.direction = direction
+        n_xyz = np.array(vol.shape[::-1], float)
+        s_xyz = sp_zyx[::-1]
+        extent = n_xyz * s_xyz
+        self.centre = (n_xyz - 1) * s_xyz / 2  # voxel centres at i * s (mesh convention)
+        self.radius = float(np.linalg.norm(extent) / 2)
+        if size is None:
+            size = int(min(480, math.ceil(2 * self.radius / s_xyz.min())))
+        self.size = int(size) + int(size) % 2
+        self.pix_mm = ortho_scale_mm(self.radius, (self.size, self.size)) / self.size
+        pitch = max(self.pix_mm, float(s_xyz.min()))
+        n_new = np.maximum(1, np.round(extent / pitch)).astype(int)
+        self.h = extent / n_new  # resampled pitch per axis (xyz)
+        self.box_start = -s_xyz / 2
+
+        # integer block mean where shrinking by >= 2, then anti-aliased linear resampling
+        f_xyz = np.maximum(1, np.floor(self.h / s_xyz)).astype(int)
+        data, s_cur, o_cur = vol, s_xyz.copy(), np.zeros(3)
+        if np.any(f_xyz > 1):
+            data = _block_mean(vol, tuple(f_xyz[::-1]))
+            o_cur = (f_xyz - 1) * s_xyz / 2
+            s_cur = s_xyz * f_xyz
+        ratio = self.h / s_cur
+        sigma_zyx = np.maximum(0.0, (ratio - 1) / 2)[::-1]
+        if np.any(sigma_zyx > 0.05):
+            data = ndimage.gaussian_filter(data, sigma_zyx, output=np.float32, mode="nearest")
+        scale_zyx = (self.h / s_cur)[::-1]
+        offset_zyx = ((self.box_start + 0.5 * self.h - o_cur) / s_cur)[::-1]
+        with warnings.catch_warnings():  # 1-D matrix = diagonal (fast path), as intended
+            warnings.simplefilter("ignore", UserWarning)
+            self.vol = ndimage.affine_transform(
+                data, scale_zyx, offset=offset_zyx, output_shape=tuple(n_new[::-1]),
+                output=np.float32, order=1, mode="nearest",
+            )
+        del data
+        self._by_axis: dict[int, np.ndarray] = {0: self.vol}
+
+    def _slices(self, k_arr: int) -> np.ndarray:
+        if k_arr not in self._by_axis:
+            self._by_axis[k_arr] = np.ascontiguousarray(np.moveaxis(self.vol, k_arr, 0))
+        return self._by_axis[k_arr]
+
+    def project(self, angle_deg: float, mode: str = "mean") -> np.ndarray:
+        """Projection (float32, ``size x size``) with the model turned by ``angle_deg``.
+
+        ``mean``: line integral through the volume divided by the bounding-sphere diameter
+        (the mean along the ray over the sphere; volume intensity units). ``max``: maximum
+        along the ray.
+        """
+        from scipy import ndimage
+
+        if mode not in ("mean", "max"):
+            raise InputError(f"render.xray_mode must be mean or max, not {mode!r}")
+        rot = axis_rotation(self.axis, angle_deg)
+        right, up, back = (rot.T @ v for v in self.basis)
+        cc = (self.size - 1) / 2
+        q0 = self.box_start + 0.5 * self.h - self.centre
+        g = np.stack([right * self.h, -up * self.h]) / self.pix_mm  # 2x3 over xyz index
+        g0 = np.array([right @ q0 / self.pix_mm + cc, cc - up @ q0 / self.pix_mm])
+        k_xyz = int(np.argmax(np.abs(back) / self.h))
+        k_arr = 2 - k_xyz
+        ab_arr = [ax for ax in range(3) if ax != k_arr]
+        a_mat = g[:, [2 - ax for ax in ab_arr]]
+        t = g[:, k_xyz]
+        a_inv = np.linalg.inv(a_mat)
+        sigma = a_inv @ t
+        vol = self._slices(k_arr)
+        nk, na, nb = vol.shape
+        o = -np.minimum(0.0, sigma * (nk - 1))
+        ext = np.ceil(np.abs(sigma) * (nk - 1)).astype(int) + 2
+        inter = np.zeros((na + ext[0], nb + ext[1]), np.float32)
+        buf = np.empty((na, nb), np.float32)
+        for j in range(nk):
+            s = vol[j]
+            sh = j * sigma + o
+            ia, ib = (int(v) for v in np.floor(sh))
+            fa, fb = sh[0] - ia, sh[1] - ib
+            if mode == "mean":
+                for da, db, w in ((0, 0, (1 - fa) * (1 - fb)), (1, 0, fa * (1 - fb)),
+                                  (0, 1, (1 - fa) * fb), (1, 1, fa * fb)):
+                    if w > 1e-6:
+                        np.multiply(s, w, out=buf)
+                        view = inter[ia + da : ia + da + na, ib + db : ib + db + nb]
+                        view += buf
+            else:
+                shifted = np.zeros((na + 1, nb + 1), np.float32)
+                for da, db, w in ((0, 0, (1 - fa) * (1 - fb)), (1, 0, fa * (1 - fb)),
+                                  (0, 1, (1 - fa) * fb), (1, 1, fa * fb)):
+                    if w > 1e-6:
+                        np.multiply(s, w, out=buf)
+                        shifted[da : da + na, db : db + nb] += buf
+                view = inter[ia : ia + na + 1, ib : ib + nb + 1]
+                np.maximum(view, shifted, out=view)
+        if mode == "mean":
+            inter *= (self.h[k_xyz] / abs(back[k_xyz])) / (2 * self.radius)
+        swap = np.array([[0.0, 1.0], [1.0, 0.0]])
+        matrix = a_inv @ swap
+        offset = o - a_inv @ g0
+        return ndimage.affine_transform(
+            inter, matrix, offset=offset, output_shape=(self.size, self.size),
+            output=np.float32, order=1, mode="constant", cval=0.0,
+        )
+
+
+def _block_mean(vol: np.ndarray, f_zyx: tuple[int, int, int]) -> np.ndarray:
+    """Average ``vol`` over blocks of ``f_zyx`` voxels (edge-padded), z-chunk by z-chunk."""
+    fz, fy, fx = f_zyx
+    nz, ny, nx = vol.shape
+    oz, oy, ox = -(-nz // fz), -(-ny // fy), -(-nx // fx)
+    out = np.empty((oz, oy, ox), np.float32)
+    for bz in range(oz):
+        chunk = vol[bz * fz : (bz + 1) * fz].astype(np.float32)
+        pad = ((0, fz - chunk.shape[0]), (0, oy * fy - ny), (0, ox * fx - nx))
+        if any(p[1] for p in pad):
+            chunk = np.pad(chunk, pad, mode="edge")
+        out[bz] = chunk.reshape(fz, oy, fy, ox, fx).mean(axis=(0, 2, 4))
+    return out
+
+
+def _contrast_limits(images: list[np.ndarray]) -> tuple[float, float]:
+    vals = np.concatenate([im[::2, ::2].ravel() for im in images])
+    vals = vals[vals > 0]
+    if vals.size == 0:
+        return 0.0, 1.0
+    lo, hi = np.percentile(vals, [0.5, 99.8])
+    if hi <= lo:
+        lo, hi = 0.0, float(vals.max()) or 1.0
+    return float(lo), float(hi)
+
+
+def _to_uint8(img: np.ndarray, lo: float, hi: float) -> np.ndarray:
+    out = np.clip((img - lo) / (hi - lo), 0.0, 1.0)
+    out[img <= 0] = 0.0
+    return (out * 255.0 + 0.5).astype(np.uint8)
+
+
+def _project_all(proj: XrayProjector, angles, mode: str, threads: int, log=None) -> list[np.ndarray]:
+    if threads > 1 and len(angles) > 1:
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(max_workers=int(threads)) as ex:
+            return list(ex.map(lambda a: proj.project(a, mode), angles))
+    return [proj.project(a, mode) for a in angles]
+
+
+def xray_frames(
+    volume: np.ndarray,
+    spacing_um_zyx,
+    *,
+    frames: int,
+    axis: str = "z",
+    elevation_deg: float = 20,
+    direction: int = 1,
+    mode: str = "mean",
+    size: int | None = None,
+    threads: int = 1,
+) -> Iterator[np.ndarray]:
+    """Yield ``frames`` uint8 grey ``(size, size)`` X-ray frames of a turntable.
+
+    Mean- (or maximum-) intensity projections of ``volume`` (z, y, x; voxel size
+    ``spacing_um_zyx`` in µm) from the turntable's angles and framing (see
+    :class:`XrayProjector`). The contrast is set once for the whole sequence (0.5th to
+    99.8th percentile of the projected values), so the video does not flicker.
+    """
+    angles = frame_angles_deg(frames, direction)
+    proj = XrayProjector(volume, spacing_um_zyx, size=size, axis=axis, elevation_deg=elevation_deg,
+                         direction=direction)
+    imgs = _project_all(proj, angles, mode, threads)
+    lo, hi = _contrast_limits(imgs)
+    for im in imgs:
+        yield _to_uint8(im, lo, hi)
+
+
+def xray_video(
+    volume_tif: Path,
+    out_mp4: Path,
+    out_poster: Path,
+    *,
+    frames: int = 36,
+    fps: float = 12,
+    mode: str = "mean",
+    axis: str = "z",
+    elevation_deg: float = 20,
+    direction: int = 1,
+    max_size: int = 480,
+    threads: int = 1,
+    log=None,
+) -> dict:
+    """Write a virtual X-ray turntable of a volume TIFF: MP4 and a poster PNG (1/8 turn).
+
+    Frames are ``max_size x max_size`` px (made even), the bounding sphere of the volume
+    fills the frame with a small margin, angles and view directions are the same as
+    :func:`render_turntable`'s with the same ``frames``, ``axis``, ``elevation_deg`` and
+    ``direction``. Returns frame count, size, mm per pixel, frames per second achieved and
+    the contrast limits.
+    """
+    log = log or _LOG
+    t0 = time.perf_counter()
+    vol, spacing = read_volume_tiff(Path(volume_tif))
+    log.info("X-ray of %s: shape %s, spacing %s µm, mode %s", volume_tif, vol.shape, spacing, mode)
+    if mode not in ("mean", "max"):
+        raise InputError(f"render.xray_mode must be mean or max, not {mode!r}")
+    angles = frame_angles_deg(frames, direction)
+    proj = XrayProjector(vol, spacing, size=int(max_size), axis=str(axis).lower(),
+                         elevation_deg=elevation_deg, direction=direction)
+    t1 = time.perf_counter()
+    log.info("resampled to %s voxels of %s mm (x, y, z) in %.2f s", proj.vol.shape, np.round(proj.h, 4), t1 - t0)
+    imgs = _project_all(proj, angles, mode, threads)
+    t2 = time.perf_counter()
+    lo, hi = _contrast_limits(imgs)
+    with Mp4Writer(out_mp4, fps=fps) as w:
+        for im in imgs:
+            w.write(_to_uint8(im, lo, hi))
+    poster = _to_uint8(proj.project(direction * 45.0, mode), lo, hi)
+    write_image(Path(out_poster), np.repeat(poster[:, :, None], 3, axis=2))
+    fps_achieved = len(angles) / max(t2 - t1, 1e-9)
+    log.info("X-ray: %d frames of %d px in %.2f s (%.1f frames/s)", frames, proj.size, t2 - t1, fps_achieved)
+    return {
+        "frames": int(frames),
+        "size": proj.size,
+        "mm_per_px": proj.pix_mm,
+        "mode": mode,
+        "frames_per_second": fps_achieved,
+        "seconds_total": time.perf_counter() - t0,
+        "contrast": [lo, hi],
+        "radius_mm": proj.radius,
+    }
+
+
+if __name__ == "__main__":
+    import sys
+
+    sys.exit(_child_main(sys.argv[1]))

@@ -1,0 +1,1020 @@
+"""Synthetic serial-grinding runs: the demo data and the test oracle of grindstack.
+
+A phantom fossil (a trilobite-like shell with genal spines, plus a thin curving
+graptolite-like tube) is defined analytically in millimetres, so it can be voxelised at
+any pixel size and slice spacing.  It sits in a sawn nodule block (matrix) set in dark
+resin; each grinding step is "photographed" with everything the real method fights:
+random rigid jitter of the photo, lighting drift, vignetting, defocus, sensor noise, a
+light reduction halo, translucent calcite that shows a ghost of the fossil a few slices
+deeper, and stray dark grains in the matrix.
+
+Frames and conventions
+----------------------
+* Physical (phantom) coordinates ``(X, Y, Z)`` in mm are those of the *part's* ideal frame
+  (for ``split="none"``: of the whole run): ``X = x * pixel_size``, ``Y = y * pixel_size``
+  where ``(x, y)`` are pixel coordinates (column, row) of the ideal, un-jittered photo;
+  ``Z`` is the grinding depth.  The whole nodule is sampled on planes
+  ``Z_j = j * slice_spacing`` for ``j = 0 .. n_slices - 1`` ("whole planes").
+* ``split="pair"``: the nodule is split between whole planes ``j_s - 1`` and ``j_s``
+  (``j_s = n_slices // 2``).  The **part** photographs planes ``j_s, j_s + 1, ...``
+  (slice ``k`` = plane ``j_s + k``, grinding towards +Z); the **counterpart** is turned
+  over and photographs planes ``j_s - 1, j_s - 2, ...`` (slice ``k`` = plane
+  ``j_s - 1 - k``, grinding towards -Z), mounted in its own resin block: its photos are
+  mirror images of the part's, rotated and shifted.
+* Every run's ideal voxel ``(x, y, k)`` maps into the part's ideal voxel frame by its
+  :class:`Placement` (identity for the part and for a ``"whole"`` run)::
+
+      x' = (W - 1) - x   if mirror_x else x          (mirror about the image centre column)
+      (x_p, y_p) = R(rotation_deg) @ ((x', y) - c) + c + translation_px
+      k_p = z_sign * k + z_offset_slices            (counterpart: k_p = -k - 1)
+
+  with ``c = ((W - 1) / 2, (H - 1) / 2)`` and ``R`` the rotation of
+  :mod:`grindstack.geometry` (positive = clockwise on screen).  ``truth.json`` stores
+  these numbers under ``"placement"`` plus the equivalent 4x4 matrices
+  ``matrix_voxel`` (acting on ``(x, y, k, 1)``, result in part voxels) and
+  ``matrix_mm`` (acting on ``(x * px, y * px, k * dz, 1)`` in mm, result in the part's mm
+  frame -- the frame of grindstack meshes).  Negative part slice indices lie on the
+  counterpart side of the split; ``whole_fossil.npz`` covers part slices
+  ``first_part_slice .. n_part - 1`` (``first_part_slice = -j_s``).
+* Photo ``i`` of a run shows the ideal slice ``i`` moved by the jitter ``J_i``
+  (:class:`grindstack.geometry.Rigid`, about the image centre): an ideal point ``p``
+  appears at ``J_i(p)``.  ``jitter.tsv`` holds exactly the ``J_i`` that were applied.
+
+Outputs of :func:`simulate_run` (``<run>`` is ``part`` and ``counterpart``, or ``whole``)::
+
+    out_dir/simulation.json            all parameters (inputs, phantom, runs, placements)
+    out_dir/whole_fossil.npz           "fossil": bool (n_slices, H, W) in the part frame,
+                                       "first_part_slice": part slice index of row 0
+    out_dir/<run>/photos/slice_0001.<fmt> ...   8-bit RGB photos (bmp 24-bit, png, jpg)
+    out_dir/<run>/truth/fossil.npz     "fossil": bool (n, H, W), ideal frame, row k = photo k
+    out_dir/<run>/truth/jitter.tsv     slice (0-based), file, angle_deg, dx_px, dy_px
+    out_dir/<run>/truth/truth.json     see :func:`simulate_run`
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+from scipy import ndimage
+
+from . import geometry
+from .geometry import Rigid
+from .io import InputError, atomic_path, write_image
+
+MAX_SHIFT_PX = 15.0
+MAX_ANGLE_DEG = 2.0
+GHOST_SLICES = (1, 2, 3)  # translucency: how many slices below the surface show through
+GHOST_WEIGHTS = (0.45, 0.33, 0.22)
+GHOST_SIGMA_PX = (0.9, 1.5, 2.1)
+GHOST_STRENGTH = 0.30
+RUN_INDEX = {"whole": 0, "part": 1, "counterpart": 2}
+RUN_CORNER = {"whole": "top-left", "part": "top-left", "counterpart": "top-right"}
+IMAGE_FORMATS = ("bmp", "png", "jpg")
+# Unit vectors (in an untilted block) along the two polished edges, away from the corner:
+# first the edge along the top/bottom of the photo, then the one along the left/right.
+_CORNER_DIRS = {
+    "top-left": ((1.0, 0.0), (0.0, 1.0)),
+    "top-right": ((-1.0, 0.0), (0.0, 1.0)),
+    "bottom-left": ((1.0, 0.0), (0.0, -1.0)),
+    "bottom-right": ((-1.0, 0.0), (0.0, -1.0)),
+}
+
+# Colours (display-referred RGB in 0..1)
+MATRIX_RGB = np.array([0.75, 0.69, 0.59], np.float32)
+STAIN_RGB = np.array([0.05, 0.015, -0.05], np.float32)  # ochre/iron staining direction
+FOSSIL_RGB = np.array([0.30, 0.245, 0.205], np.float32)
+GRAIN_RGB = np.array([0.17, 0.155, 0.15], np.float32)
+BLEACH_RGB = np.array([0.90, 0.88, 0.82], np.float32)
+RIND_RGB = np.array([0.56, 0.43, 0.31], np.float32)
+RESIN_RGB = np.array([0.065, 0.075, 0.11], np.float32)
+
+
+# ============================================================================ phantom
+
+
+@dataclass(frozen=True)
+class Phantom:
+    """Analytic phantom fossil in millimetres (part / whole-run frame).
+
+    Parameters
+    ----------
+    centre_mm : (X, Y, Z) of the trilobite's centre; Z is the depth of its mid-height.
+    heading_deg : direction of the head (the body axis ``u``) in the XY plane, measured
+        from +X towards +Y.
+    length_mm : body length (cephalon front to pygidium end).
+    height_mm : dome height along Z (apex at ``Z0 - h/2``, margin at ``Z0 + h/2``).
+    shell_mm : wall thickness of the shell (normal to the shell).
+    spine_base_mm, spine_tip_mm : diameters of the genal spines at base and tip.
+    tube_points_mm : polyline of the graptolite-like tube's axis, ``(X, Y, Z)`` each.
+    tube_diameter_mm : tube diameter (thecae add up to ~35 %).
+    """
+
+    centre_mm: tuple[float, float, float]
+    heading_deg: float
+    length_mm: float
+    height_mm: float
+    shell_mm: float
+    spine_base_mm: float
+    spine_tip_mm: float
+    tube_points_mm: tuple[tuple[float, float, float], ...]
+    tube_diameter_mm: float
+
+    # -------------------------------------------------------------- body geometry
+    def _dims(self):
+        L = self.length_mm
+        wc = 0.5 * L  # cephalon half-width
+        lc, lp = 0.32 * L, 0.2 * L
+        u_front, u_back = 0.5 * L, -0.5 * L
+        return L, wc, lc, lp, u_front, u_back, u_front - lc, u_back + lp
+
+    def to_local(self, X, Y):
+        """Body coordinates ``(u, v)`` (mm): ``u`` along the axis (head +), ``v`` lateral."""
+        h = math.radians(self.heading_deg)
+        dx, dy = X - self.centre_mm[0], Y - self.centre_mm[1]
+        return dx * math.cos(h) + dy * math.sin(h), -dx * math.sin(h) + dy * math.cos(h)
+
+    def to_global(self, u, v, w):
+        h = math.radians(self.heading_deg)
+        X0, Y0, Z0 = self.centre_mm
+        return (X0 + u * math.cos(h) - v * math.sin(h), Y0 + u * math.sin(h) + v * math.cos(h), Z0 + w)
+
+    def half_width(self, u):
+        """Half-width (mm) of the body outline at axial position ``u``; 0 outside."""
+        L, wc, lc, lp, u_front, u_back, u_c, u_p = self._dims()
+        u = np.asarray(u, dtype=np.float32)
+        ceph = wc * np.sqrt(np.clip(1.0 - ((u - u_c) / lc) ** 2, 0.0, None))
+        t = (u - u_p) / (u_c - u_p)
+        n_seg = 9
+        saw = (t * n_seg) % 1.0  # pleural tips point backwards
+        thor = wc * (0.62 + 0.28 * t) + 0.05 * wc * (1.0 - saw) ** 2
+        pyg = 0.62 * wc * np.sqrt(np.clip(1.0 - ((u_p - u) / lp) ** 2, 0.0, None))
+        return np.where(u >= u_c, ceph, np.where(u >= u_p, thor, pyg)).astype(np.float32)
+
+    def dome(self, u, v):
+        """Dome height fraction ``h`` in [0, 1] (1 = apex) and the half-width ``W``."""
+        L, wc, lc, lp, u_front, u_back, u_c, u_p = self._dims()
+        W = self.half_width(u)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            rho = np.where(W > 0, np.abs(v) / np.maximum(W, 1e-9), 2.0)
+        base = np.sqrt(np.clip(1.0 - rho * rho, 0.0, None))
+        # axial lobe (glabella on the cephalon, rhachis on thorax and pygidium)
+        in_ceph = u >= u_c
+        a_ceph = 0.27 * wc * np.sqrt(np.clip(1.0 - ((u - u_c) / (0.9 * lc)) ** 2, 0.0, None))
+        a_body = 0.2 * wc * np.clip((u - u_back) / (u_c - u_back), 0.15, 1.0) ** 0.5
+        a = np.where(in_ceph, a_ceph, a_body)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            axial = np.sqrt(np.clip(1.0 - (v / np.maximum(a, 1e-9)) ** 2, 0.0, None))
+        h = 0.7 * base + 0.3 * axial * (base > 0)
+        # thoracic (and pygidial) segmentation: transverse furrows
+        t = (u - u_back) / (u_c - u_back)
+        furrow = 0.5 - 0.5 * np.cos(2 * np.pi * t * 12.0)
+        h = h - np.where(~in_ceph, 0.09 * furrow * base, 0.0)
+        # eyes
+        ue, ve, se = u_c + 0.35 * lc, 0.55 * wc, 0.07 * L
+        h = h + 0.2 * np.exp(-((u - ue) ** 2 + (np.abs(v) - ve) ** 2) / (2 * se * se)) * (base > 0)
+        return np.clip(h, 0.0, 1.0).astype(np.float32), W
+
+    def spines(self):
+        """Polylines ``(points (n, 3) mm, radii (n,) mm)`` of the genal spines and tube."""
+        L, wc, lc, lp, u_front, u_back, u_c, u_p = self._dims()
+        H = self.height_mm
+        out = []
+        s = np.linspace(0, 1, 12)[:, None]
+        for side in (-1.0, 1.0):
+            p0 = np.array([u_c + 0.02 * L, side * 0.95 * wc, 0.44 * H])
+            p1 = np.array([u_c - 0.2 * L, side * 1.07 * wc, 0.5 * H])
+            p2 = np.array([u_c - 0.56 * L, side * 0.99 * wc, 0.38 * H])
+            local = (1 - s) ** 2 * p0 + 2 * s * (1 - s) * p1 + s * s * p2
+            pts = np.stack(self.to_global(local[:, 0], local[:, 1], local[:, 2]), axis=1)
+            radii = 0.5 * (self.spine_base_mm + (self.spine_tip_mm - self.spine_base_mm) * s[:, 0])
+            out.append((pts, radii))
+        return out
+
+    def tube(self):
+        """The tube's polyline ``(points (n, 3) mm, radii (n,) mm)`` with thecae."""
+        ctrl = np.asarray(self.tube_points_mm, dtype=float)
+        t_ctrl = np.linspace(0, 1, len(ctrl))
+        t = np.linspace(0, 1, 90)
+        pts = np.stack([np.interp(t, t_ctrl, ctrl[:, i]) for i in range(3)], axis=1)
+        # smooth the polyline (Chaikin-like) so the tube curves gently
+        for _ in range(3):
+            pts[1:-1] = 0.25 * pts[:-2] + 0.5 * pts[1:-1] + 0.25 * pts[2:]
+        arc = np.concatenate([[0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
+        lam = 4.0 * self.tube_diameter_mm
+        radii = 0.5 * self.tube_diameter_mm * (1 + 0.35 * np.clip(np.sin(2 * np.pi * arc / lam), 0, None) ** 2)
+        return pts, radii
+
+    def extent_mm(self) -> float:
+        """Radius (mm, in XY) around the centre that holds the whole fossil."""
+        L, wc, lc, lp, u_front, u_back, u_c, u_p = self._dims()
+        pts = [np.array([[self.centre_mm[0], self.centre_mm[1]]])]
+        u = np.linspace(u_back, u_front, 200)
+        Wd = self.half_width(u)
+        for sgn in (-1, 1):
+            pts.append(np.stack(self.to_global(u, sgn * Wd, 0.0)[:2], axis=1))
+        for p, r in self.spines() + [self.tube()]:
+            pts.append(p[:, :2] + 0 * r[:, None])
+        allp = np.concatenate(pts)
+        d = np.hypot(allp[:, 0] - self.centre_mm[0], allp[:, 1] - self.centre_mm[1])
+        return float(d.max() + self.spine_base_mm + self.tube_diameter_mm)
+
+    def z_range_mm(self) -> tuple[float, float]:
+        zs = [self.centre_mm[2] - 0.5 * self.height_mm - self.shell_mm,
+              self.centre_mm[2] + 0.5 * self.height_mm + self.shell_mm]
+        for p, r in self.spines() + [self.tube()]:
+            zs += [float((p[:, 2] - r).min()), float((p[:, 2] + r).max())]
+        return min(zs), max(zs)
+
+    # -------------------------------------------------------------- signed distance
+    def sdf_mm(self, X: np.ndarray, Y: np.ndarray, Z_mm: float, grid_spacing_mm: float) -> np.ndarray:
+        """Approximate signed distance (mm, negative inside) of the fossil on the plane
+        ``Z = Z_mm``, sampled at the 2-D grids ``X``, ``Y`` (mm; a regular grid of spacing
+        ``grid_spacing_mm``, possibly rotated/mirrored -- the shell's slope is estimated
+        from neighbouring grid points)."""
+        X = np.asarray(X, np.float32)
+        Y = np.asarray(Y, np.float32)
+        big = np.float32(1e3)
+        out = np.full(X.shape, big, np.float32)
+        X0, Y0, Z0 = self.centre_mm
+        w = np.float32(Z_mm - Z0)
+        H = self.height_mm
+        if abs(w) <= 0.5 * H + 2 * self.shell_mm:
+            u, v = self.to_local(X, Y)
+            h, W = self.dome(u, v)
+            ws = (H * (0.5 - h)).astype(np.float32)
+            gy, gx = np.gradient(ws, grid_spacing_mm) if min(ws.shape) > 1 else (0 * ws, 0 * ws)
+            slope = np.sqrt(1.0 + gx * gx + gy * gy)
+            d = np.abs(w - ws) / slope - 0.5 * self.shell_mm
+            L = self.length_mm
+            outside = np.maximum(np.abs(v) - W, np.maximum(u - 0.5 * L, -0.5 * L - u))
+            out = np.minimum(out, np.maximum(d, outside).astype(np.float32))
+        for pts, radii in self.spines() + [self.tube()]:
+            out = np.minimum(out, _polyline_sdf(X, Y, Z_mm, pts, radii))
+        return out
+
+    def voxelise(self, *, width: int, height: int, planes_z_mm, pixel_size_um: float,
+                 placement: Placement | None = None) -> np.ndarray:
+        """Bool fossil mask ``(n_planes, height, width)`` of a run's ideal frame.
+
+        ``placement`` maps the run's pixels into the phantom's (part) frame; ``None`` is
+        the identity.  A pixel is fossil where the signed distance at its centre is < 0.
+        """
+        grid = _RunGrid(self, width, height, pixel_size_um, placement)
+        return np.stack([grid.sdf_px(z) < 0 for z in planes_z_mm])
+
+
+def _polyline_sdf(X, Y, Z, pts, radii):
+    """Signed distance to a tapered tube (round cones between polyline vertices); only
+    segments within reach of the plane ``Z`` are evaluated."""
+    out = np.full(X.shape, 1e3, np.float32)
+    for i in range(len(pts) - 1):
+        a, b = pts[i], pts[i + 1]
+        ra, rb = radii[i], radii[i + 1]
+        rmax = max(ra, rb)
+        if Z < min(a[2], b[2]) - rmax or Z > max(a[2], b[2]) + rmax:
+            continue
+        ab = b - a
+        L2 = float(ab @ ab) or 1e-12
+        dx, dy, dz = X - np.float32(a[0]), Y - np.float32(a[1]), np.float32(Z - a[2])
+        t = np.clip((dx * ab[0] + dy * ab[1] + dz * ab[2]) / L2, 0.0, 1.0).astype(np.float32)
+        ex, ey, ez = dx - t * ab[0], dy - t * ab[1], dz - t * ab[2]
+        d = np.sqrt(ex * ex + ey * ey + ez * ez) - (ra + t * (rb - ra))
+        out = np.minimum(out, d.astype(np.float32))
+    return out
+
+
+def make_phantom(*, width: int, height: int, n_slices: int, pixel_size_um: float, slice_spacing_um: float,
+                 fit_radius_px: float, centre_px: tuple[float, float], split_z_mm: float,
+                 rng: np.random.Generator) -> Phantom:
+    """A phantom that fits a disc of ``fit_radius_px`` around ``centre_px`` (part frame),
+    with its mid-height close to ``split_z_mm`` and its dome spanning about half of the
+    ground depth.  Wall and spine sizes follow the sampling: wall ~3 px (and >= 2.2
+    slices), spines from ~5 px to 2 px diameter, tube ~4 px."""
+    px = pixel_size_um / 1000.0
+    dz = slice_spacing_um / 1000.0
+    depth = n_slices * dz
+    shell = max(3.0 * px, 2.2 * dz)
+    heading = float(rng.uniform(-120, -60) if rng.random() < 0.5 else rng.uniform(60, 120))
+    side = 1.0 if rng.random() < 0.5 else -1.0
+    L = 1.0
+    for _ in range(4):  # the extent is ~linear in L: rescale to fit
+        ph = _phantom_with(L, heading, side, centre_px, px, split_z_mm, min(0.5 * depth, 0.35 * L), shell)
+        L *= fit_radius_px * px / ph.extent_mm()
+    return _phantom_with(L, heading, side, centre_px, px, split_z_mm, min(0.5 * depth, 0.35 * L), shell)
+
+
+def _phantom_with(L, heading, side, centre_px, px, split_z_mm, height_mm, shell) -> Phantom:
+    z0 = split_z_mm + 0.05 * height_mm
+    proto = Phantom((centre_px[0] * px, centre_px[1] * px, z0), heading, L, height_mm, shell,
+                    5.0 * px, 2.0 * px, ((0.0, 0.0, 0.0),), 4.0 * px)
+    # tube: a gentle arc behind and beside the pygidium, inclined through the split
+    local = np.array([
+        [-0.40 * L, side * 0.62 * L, -0.30 * height_mm],
+        [-0.62 * L, side * 0.30 * L, -0.05 * height_mm],
+        [-0.68 * L, -side * 0.10 * L, 0.20 * height_mm],
+        [-0.60 * L, -side * 0.45 * L, 0.45 * height_mm],
+    ])
+    g = proto.to_global(local[:, 0], local[:, 1], local[:, 2])
+    tube = tuple((float(a), float(b), float(c)) for a, b, c in zip(*g))
+    return Phantom(tuple(float(v) for v in proto.centre_mm), heading, float(L), float(height_mm), float(shell),
+                   5.0 * px, 2.0 * px, tube, 4.0 * px)
+
+
+class _RunGrid:
+    """The fossil evaluated on one run's ideal pixel grid (only inside its bounding box)."""
+
+    def __init__(self, phantom: Phantom, width: int, height: int, pixel_size_um: float,
+                 placement: Placement | None):
+        self.phantom = phantom
+        self.px = pixel_size_um / 1000.0
+        self.shape = (height, width)
+        placement = placement or Placement.identity(width, height)
+        centre_part = np.array(phantom.centre_mm[:2]) / self.px
+        c = placement.from_part_xy(centre_part[None])[0]
+        r = phantom.extent_mm() / self.px + 4
+        x0, x1 = max(0, int(c[0] - r)), min(width, int(c[0] + r) + 2)
+        y0, y1 = max(0, int(c[1] - r)), min(height, int(c[1] + r) + 2)
+        self.box = (y0, y1, x0, x1)
+        ys, xs = np.mgrid[y0:y1, x0:x1].astype(np.float64)
+        pp = placement.to_part_xy(np.stack([xs.ravel(), ys.ravel()], axis=1))
+        self.X = (pp[:, 0] * self.px).reshape(xs.shape).astype(np.float32)
+        self.Y = (pp[:, 1] * self.px).reshape(xs.shape).astype(np.float32)
+
+    def sdf_px(self, z_mm: float) -> np.ndarray:
+        """Signed distance in pixels on the full ``(H, W)`` grid (large outside the box)."""
+        out = np.full(self.shape, 1e4, np.float32)
+        y0, y1, x0, x1 = self.box
+        if y1 > y0 and x1 > x0:
+            out[y0:y1, x0:x1] = self.phantom.sdf_mm(self.X, self.Y, z_mm, self.px) / self.px
+        return out
+
+
+# ============================================================================ placement
+
+
+@dataclass(frozen=True)
+class Placement:
+    """Maps a run's ideal voxel ``(x, y, k)`` into the part's ideal voxel frame (see the
+    module docstring): mirror ``x`` about the centre column (if ``mirror_x``), rotate by
+    ``rotation_deg`` about the image centre, shift by ``translation_px``;
+    ``k_part = z_sign * k + z_offset_slices``."""
+
+    mirror_x: bool
+    rotation_deg: float
+    translation_px: tuple[float, float]
+    centre_px: tuple[float, float]
+    z_sign: int
+    z_offset_slices: int
+
+    @staticmethod
+    def identity(width: int, height: int) -> Placement:
+        return Placement(False, 0.0, (0.0, 0.0), ((width - 1) / 2.0, (height - 1) / 2.0), 1, 0)
+
+    def matrix_2d(self) -> np.ndarray:
+        """3x3 matrix on ``(x, y, 1)``: run ideal pixel -> part ideal pixel."""
+        c = np.asarray(self.centre_px, float)
+        s = np.diag([-1.0 if self.mirror_x else 1.0, 1.0])
+        a = math.radians(self.rotation_deg)
+        r = np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]])
+        m = np.eye(3)
+        m[:2, :2] = r @ s
+        m[:2, 2] = c + np.asarray(self.translation_px, float) - r @ s @ c
+        return m
+
+    def matrix_voxel(self) -> np.ndarray:
+        """4x4 matrix on ``(x, y, k, 1)``: run ideal voxel -> part ideal voxel."""
+        m2 = self.matrix_2d()
+        m = np.eye(4)
+        m[:2, :2] = m2[:2, :2]
+        m[:2, 3] = m2[:2, 2]
+        m[2, 2] = self.z_sign
+        m[2, 3] = self.z_offset_slices
+        return m
+
+    def matrix_mm(self, pixel_size_um: float, slice_spacing_um: float) -> np.ndarray:
+        """4x4 matrix on ``(x*px, y*px, k*dz, 1)`` in mm -> part frame in mm."""
+        d = np.diag([pixel_size_um / 1000.0, pixel_size_um / 1000.0, slice_spacing_um / 1000.0, 1.0])
+        return d @ self.matrix_voxel() @ np.linalg.inv(d)
+
+    def to_part_xy(self, xy: np.ndarray) -> np.ndarray:
+        m = self.matrix_2d()
+        p = np.atleast_2d(np.asarray(xy, float))
+        return p @ m[:2, :2].T + m[:2, 2]
+
+    def from_part_xy(self, xy: np.ndarray) -> np.ndarray:
+        m = np.linalg.inv(self.matrix_2d())
+        p = np.atleast_2d(np.asarray(xy, float))
+        return p @ m[:2, :2].T + m[:2, 2]
+
+    def to_json(self, pixel_size_um: float, slice_spacing_um: float) -> dict:
+        d = asdict(self)
+        d["mirror_axis"] = "x" if self.mirror_x else None
+        d["reference_run"] = "part"
+        d["matrix_voxel"] = self.matrix_voxel().tolist()
+        d["matrix_mm"] = self.matrix_mm(pixel_size_um, slice_spacing_um).tolist()
+        return d
+
+    @staticmethod
+    def from_json(d: dict) -> Placement:
+        return Placement(bool(d["mirror_x"]), float(d["rotation_deg"]), tuple(d["translation_px"]),
+                         tuple(d["centre_px"]), int(d["z_sign"]), int(d["z_offset_slices"]))
+
+
+# ============================================================================ image ops
+
+
+def apply_jitter(image: np.ndarray, jitter: Rigid, *, order: int = 1, mode: str = "reflect") -> np.ndarray:
+    """Resample an ideal-frame image into the photo frame of ``jitter`` (``J``): the
+    output at photo pixel ``q`` is the input at ``J^-1(q)``, so an ideal point ``p``
+    appears at ``J(p)``.  ``image`` is ``(H, W)`` or ``(H, W, C)``; output float32."""
+    a = np.linalg.inv(jitter.matrix())  # photo (x, y) -> ideal (x, y)
+    img = np.asarray(image, dtype=np.float32)
+    mat = np.eye(img.ndim)
+    off = np.zeros(img.ndim)
+    mat[:2, :2] = [[a[1, 1], a[1, 0]], [a[0, 1], a[0, 0]]]  # (row, col) order
+    off[:2] = [a[1, 2], a[0, 2]]
+    return ndimage.affine_transform(img, mat, offset=off, order=order, mode=mode, output=np.float32)
+
+
+def render_photo(ideal_rgb: np.ndarray, jitter: Rigid, *, rng: np.random.Generator, blur_sigma_px: float = 0.7,
+                 gain_rgb=(1.0, 1.0, 1.0), vignette: np.ndarray | None = None,
+                 noise_sigma: float = 0.01) -> np.ndarray:
+    """Photograph an ideal slice: defocus blur (Gaussian, ``blur_sigma_px``), the rigid
+    jitter, lighting gain per channel, vignetting (``(H, W)`` factor) and sensor noise
+    (Gaussian, ``noise_sigma`` plus a signal-dependent part), quantised to uint8 RGB.
+
+    ``ideal_rgb`` is float RGB in 0..1 in the ideal frame.
+    """
+    img = ndimage.gaussian_filter(np.asarray(ideal_rgb, np.float32), (blur_sigma_px, blur_sigma_px, 0),
+                                  mode="reflect", truncate=3.0)
+    img = apply_jitter(img, jitter)
+    img *= np.asarray(gain_rgb, np.float32)
+    if vignette is not None:
+        img *= vignette[:, :, None]
+    sig = noise_sigma + 0.012 * np.sqrt(np.clip(img, 0, 1))
+    noise = rng.standard_normal(img.shape, dtype=np.float32) * 0.8
+    noise += 0.6 * rng.standard_normal(img.shape[:2], dtype=np.float32)[:, :, None]
+    img += sig * noise
+    return np.clip(img * 255.0 + 0.5, 0, 255).astype(np.uint8)
+
+
+def _smooth_noise(rng: np.random.Generator, shape, sigma_px: float) -> np.ndarray:
+    """Gaussian noise smoothed with ``sigma_px``, normalised to unit std (float32).
+    Large sigmas are made on a coarse grid and interpolated up."""
+    h, w = shape
+    f = max(1, int(sigma_px / 3))
+    ch, cw = h // f + 3, w // f + 3
+    a = ndimage.gaussian_filter(rng.standard_normal((ch, cw), dtype=np.float32), sigma_px / f, mode="wrap")
+    if f > 1:
+        yy = np.arange(h, dtype=np.float32) / f + 1
+        xx = np.arange(w, dtype=np.float32) / f + 1
+        a = ndimage.map_coordinates(a, np.meshgrid(yy, xx, indexing="ij"), order=1)
+    else:
+        a = a[:h, :w]
+    a = a - a.mean()
+    return (a / (a.std() + 1e-9)).astype(np.float32)
+
+
+# ============================================================================ run layout
+
+
+@dataclass
+class _RunSpec:
+    name: str
+    index: int
+    n: int
+    plane0: int  # whole plane of slice 0
+    step: int  # +1 or -1
+    placement: Placement
+    corner: str
+    block: dict
+    grains: list
+    halo: dict
+    drift: dict
+
+    def plane(self, k: int) -> int:
+        return self.plane0 + self.step * k
+
+
+def _margin_px(width: int, height: int) -> float:
+    r = math.hypot(width - 1, height - 1) / 2
+    return MAX_SHIFT_PX + 2 * math.sin(math.radians(MAX_ANGLE_DEG) / 2) * r + 6.0
+
+
+def _make_block(rng, width, height, corner) -> dict:
+    """Block rectangle (tilted, in the ideal frame) whose jittered image stays inside."""
+    m = _margin_px(width, height)
+    tilt = float(rng.uniform(-3.5, 3.5))
+    c, s = abs(math.cos(math.radians(tilt))), abs(math.sin(math.radians(tilt)))
+    aw, ah = width - 1 - 2 * m, height - 1 - 2 * m
+    # la*c + lb*s <= aw ; la*s + lb*c <= ah
+    det = c * c - s * s
+    la, lb = (aw * c - ah * s) / det, (ah * c - aw * s) / det
+    la, lb = 0.99 * la, 0.99 * lb
+    rough = 0.035 * min(la, lb)
+    da0, db0 = _CORNER_DIRS[corner]
+    rot = np.array([[math.cos(math.radians(tilt)), -math.sin(math.radians(tilt))],
+                    [math.sin(math.radians(tilt)), math.cos(math.radians(tilt))]])
+    da, db = rot @ np.array(da0), rot @ np.array(db0)
+    centre = np.array([(width - 1) / 2, (height - 1) / 2])
+    cornerxy = centre - 0.5 * la * da - 0.5 * lb * db
+    waves = []
+    for side in ("a", "b"):
+        n = 7
+        waves.append({
+            "side": side,
+            "wavelength_px": [float(v) for v in rng.uniform(12, 160, n)],
+            "phase": [float(v) for v in rng.uniform(0, 2 * np.pi, n)],
+            "drift_per_slice": [float(v) for v in rng.uniform(-0.04, 0.04, n)],
+            "weight": [float(v) for v in rng.uniform(0.3, 1.0, n)],
+        })
+    return {"corner": corner, "tilt_deg": tilt, "corner_xy_px": cornerxy.tolist(),
+            "edge_directions": [da.tolist(), db.tolist()], "edge_lengths_px": [float(la), float(lb)],
+            "rough_amplitude_px": float(rough), "rough_waves": waves, "margin_px": float(m)}
+
+
+def _rough_offset(block: dict, side: str, s: np.ndarray, k: int) -> np.ndarray:
+    """How far (px, >= 0) the rough side opposite a polished edge lies inside the full
+    rectangle, at position ``s`` (px) along it, on slice ``k``."""
+    wv = next(w for w in block["rough_waves"] if w["side"] == side)
+    acc = np.zeros_like(s, dtype=np.float32)
+    tot = 0.0
+    for lam, ph, dr, wt in zip(wv["wavelength_px"], wv["phase"], wv["drift_per_slice"], wv["weight"]):
+        acc += wt * np.sin(2 * np.pi * s / lam + ph + dr * k).astype(np.float32)
+        tot += wt
+    return (block["rough_amplitude_px"] * (0.5 + 0.5 * acc / tot * 1.6)).clip(0, None).astype(np.float32)
+
+
+def _block_coords(block: dict, xs: np.ndarray, ys: np.ndarray):
+    cx, cy = block["corner_xy_px"]
+    (ax, ay), (bx, by) = block["edge_directions"]
+    dx, dy = xs - cx, ys - cy
+    return dx * ax + dy * ay, dx * bx + dy * by
+
+
+def block_distance(block: dict, xs: np.ndarray, ys: np.ndarray, k: int):
+    """Signed distance (px, positive inside) to the block outline on slice ``k`` and the
+    distance to the rough sides alone."""
+    a, b = _block_coords(block, xs, ys)
+    la, lb = block["edge_lengths_px"]
+    ra = la - _rough_offset(block, "a", b, k) - a
+    rb = lb - _rough_offset(block, "b", a, k) - b
+    rough = np.minimum(ra, rb)
+    return np.minimum(np.minimum(a, b), rough), rough
+
+
+# ============================================================================ truth masks
+
+
+def stray_grain_mask(truth: dict, slice_index: int) -> np.ndarray:
+    """Bool ``(H, W)`` mask (ideal frame) of the stray dark grains on one slice: discs of
+    ``radius_px`` around ``centre_xy_px`` for grains whose ``slices`` ``[first, last]``
+    (inclusive, 0-based) hold ``slice_index``."""
+    h, w = int(truth["height"]), int(truth["width"])
+    ys, xs = np.mgrid[0:h, 0:w]
+    out = np.zeros((h, w), bool)
+    for g in truth["stray_grains"]:
+        k0, k1 = g["slices"]
+        if k0 <= slice_index <= k1:
+            cx, cy = g["centre_xy_px"]
+            out |= (xs - cx) ** 2 + (ys - cy) ** 2 <= g["radius_px"] ** 2
+    return out
+
+
+def _halo_rho(halo: dict, xs, ys, k):
+    cx, cy = halo["centre_xy_px"]
+    a, b = halo["semi_axes_px"]
+    t = math.radians(halo["angle_deg"])
+    dx, dy = xs - cx, ys - cy
+    p = (dx * math.cos(t) + dy * math.sin(t)) / a
+    q = (-dx * math.sin(t) + dy * math.cos(t)) / b
+    r = (k - halo["centre_slice"]) / halo["semi_axis_slices"]
+    return np.sqrt(p * p + q * q + r * r)
+
+
+def halo_mask(truth: dict, slice_index: int) -> np.ndarray:
+    """Bool ``(H, W)`` mask (ideal frame) of the reduction halo on one slice: the
+    ellipsoid ``(p/a)^2 + (q/b)^2 + ((k - centre_slice)/semi_axis_slices)^2 <= 1`` where
+    ``p, q`` are the offsets from ``centre_xy_px`` along and across ``angle_deg``.  The
+    bleaching is >= half strength inside it and fades out to normalised radius 1.25."""
+    h, w = int(truth["height"]), int(truth["width"])
+    ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
+    return _halo_rho(truth["halo"], xs, ys, slice_index) <= 1.0
+
+
+# ============================================================================ rendering
+
+
+class _Texture:
+    """Matrix texture fields in the ideal frame that evolve slowly with depth: each field
+    is interpolated between random fields at knots every ``period`` slices."""
+
+    SPECS = {  # name: (sigma_px, knot period in slices)
+        "stain": (60.0, 40), "blotch": (18.0, 14), "mottle": (3.5, 6), "grain": (0.8, 2), "crystal": (1.6, 3),
+    }
+
+    def __init__(self, seed: int, run_index: int, shape):
+        self.seed, self.run_index, self.shape = seed, run_index, shape
+        self.cache: dict = {}
+
+    def _knot(self, name, knot):
+        key = (name, knot)
+        if key not in self.cache:
+            sigma, _ = self.SPECS[name]
+            rng = np.random.default_rng([self.seed, self.run_index, 7000 + list(self.SPECS).index(name), knot])
+            self.cache[key] = _smooth_noise(rng, self.shape, sigma)
+        return self.cache[key]
+
+    def field(self, name, k):
+        _, period = self.SPECS[name]
+        k0, f = divmod(k, period)
+        t = f / period
+        t = t * t * (3 - 2 * t)
+        a = self._knot(name, k0)
+        out = a if t == 0 else (1 - t) * a + t * self._knot(name, k0 + 1)
+        return out * np.float32(1.0 / math.sqrt((1 - t) ** 2 + t * t))
+
+    def prune(self, k):
+        for key in list(self.cache):
+            _, period = self.SPECS[key[0]]
+            if key[1] < k // period:
+                del self.cache[key]
+
+
+class _Renderer:
+    def __init__(self, run: _RunSpec, phantom: Phantom, *, seed, width, height, pixel_size_um,
+                 slice_spacing_um):
+        self.run, self.seed = run, seed
+        self.W, self.H = width, height
+        self.px_mm = pixel_size_um / 1000.0
+        self.dz_mm = slice_spacing_um / 1000.0
+        self.grid = _RunGrid(phantom, width, height, pixel_size_um, run.placement)
+        self.tex = _Texture(seed, run.index, (height, width))
+        ys, xs = np.mgrid[0:height, 0:width].astype(np.float32)
+        self.xs, self.ys = xs, ys
+        rng = np.random.default_rng([seed, run.index, 5000])
+        self.resin = (RESIN_RGB * (1 + 0.18 * _smooth_noise(rng, (height, width), 25.0))[:, :, None]
+                      + 0.012 * _smooth_noise(rng, (height, width), 1.0)[:, :, None]).astype(np.float32)
+        vc = np.array([(width - 1) / 2, (height - 1) / 2]) + rng.uniform(-0.08, 0.08, 2) * [width, height]
+        rr = ((xs - vc[0]) ** 2 + (ys - vc[1]) ** 2) / (0.25 * (width * width + height * height))
+        self.vignette = (1.0 - 0.22 * rr).astype(np.float32)
+        self.cov_cache: dict = {}
+
+    def coverage(self, k: int) -> np.ndarray:
+        """Anti-aliased fossil coverage (0..1) of run slice ``k`` (any k, also beyond)."""
+        if k not in self.cov_cache:
+            sdf = self.grid.sdf_px(self.run.plane(k) * self.dz_mm)
+            self.cov_cache[k] = np.clip(0.5 - sdf, 0.0, 1.0).astype(np.float32)
+        return self.cov_cache[k]
+
+    def ideal_slice(self, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """Float RGB (H, W, 3) of ideal slice ``k`` and its bool fossil truth."""
+        run, tex = self.run, self.tex
+        cov = self.coverage(k)
+        truth = cov > 0.5
+        stain = tex.field("stain", k)
+        blotch = tex.field("blotch", k)
+        mottle = tex.field("mottle", k)
+        grain = tex.field("grain", k)
+        crystal = tex.field("crystal", k)
+        lum = 1.0 + 0.035 * stain + 0.035 * blotch + 0.03 * mottle + 0.045 * grain
+        lum += 0.10 * np.clip(grain - 2.3, 0, None) - 0.18 * np.clip(-grain - 2.5, 0, None)  # speckles
+        matrix = MATRIX_RGB * lum[:, :, None] + (0.6 * stain + 0.4 * blotch)[:, :, None] * STAIN_RGB
+        # translucent calcite: faint ghost of the fossil a few slices deeper
+        ghost = np.zeros((self.H, self.W), np.float32)
+        for d, wgt, sg in zip(GHOST_SLICES, GHOST_WEIGHTS, GHOST_SIGMA_PX):
+            ghost += wgt * ndimage.gaussian_filter(self.coverage(k + d), sg, truncate=3.0)
+        matrix += (GHOST_STRENGTH * ghost)[:, :, None] * (FOSSIL_RGB - matrix)
+        fossil = FOSSIL_RGB * (1.0 + 0.13 * crystal + 0.05 * mottle)[:, :, None]
+        rgb = matrix + cov[:, :, None] * (fossil - matrix)
+        # stray dark grains
+        for g in run.grains:
+            k0, k1 = g["slices"]
+            if k0 <= k <= k1:
+                cx, cy = g["centre_xy_px"]
+                r = g["radius_px"]
+                x0, x1 = max(0, int(cx - r - 3)), min(self.W, int(cx + r + 4))
+                y0, y1 = max(0, int(cy - r - 3)), min(self.H, int(cy + r + 4))
+                d = np.hypot(self.xs[y0:y1, x0:x1] - cx, self.ys[y0:y1, x0:x1] - cy) - r
+                gc = np.clip(0.5 - d, 0, 1)[:, :, None]
+                sub = rgb[y0:y1, x0:x1]
+                rgb[y0:y1, x0:x1] = sub + gc * (GRAIN_RGB * (1 + 0.1 * crystal[y0:y1, x0:x1, None]) - sub)
+        # reduction halo: matrix and (more) fossil bleached
+        rho = _halo_rho(run.halo, self.xs, self.ys, k)
+        hal = np.clip((1.25 - rho) / 0.5, 0, 1)
+        hal = hal * hal * (3 - 2 * hal) * run.halo["strength"]
+        amount = hal * (0.75 + 0.45 * cov)
+        rgb += amount[:, :, None] * (BLEACH_RGB * (1 + 0.02 * mottle[:, :, None]) - rgb)
+        # the block: weathered rind along the rough sides, resin outside
+        dist, rough = block_distance(run.block, self.xs, self.ys, k)
+        rind = 0.45 * np.exp(-np.clip(rough, 0, None) / 5.0)
+        rgb += rind[:, :, None] * (RIND_RGB * (1 + 0.05 * blotch[:, :, None]) - rgb)
+        bcov = np.clip(0.5 + dist, 0.0, 1.0)[:, :, None]
+        rgb = self.resin + bcov * (rgb - self.resin)
+        return rgb, truth
+
+    def photo(self, k: int, jitter: Rigid, rng: np.random.Generator, blur: float) -> np.ndarray:
+        rgb, _ = self.ideal_slice(k)
+        d = self.run.drift
+        n = max(self.run.n - 1, 1)
+        t = k / n
+        gain = 1.0 + d["amplitude"] * math.sin(2 * math.pi * t * d["cycles"] + d["phase"]) + d["trend"] * (t - 0.5)
+        col = [1.0 + d["colour_amplitude"] * math.sin(2 * math.pi * t * d["colour_cycles"] + p)
+               for p in d["colour_phase"]]
+        g = [gain * c for c in col]
+        return render_photo(rgb, jitter, rng=rng, blur_sigma_px=blur, gain_rgb=g, vignette=self.vignette,
+                            noise_sigma=0.008), g
+
+    def prune(self, k):
+        for key in list(self.cov_cache):
+            if key < k:
+                del self.cov_cache[key]
+        self.tex.prune(k)
+
+
+def draw_jitter(rng: np.random.Generator, width: int, height: int) -> Rigid:
+    """One photo's jitter: uniform rotation in ±MAX_ANGLE_DEG and translation in
+    ±MAX_SHIFT_PX, about the image centre.  Values are rounded to 1e-6 so that the
+    table in ``jitter.tsv`` states them exactly."""
+    a = round(float(rng.uniform(-MAX_ANGLE_DEG, MAX_ANGLE_DEG)), 6)
+    dx = round(float(rng.uniform(-MAX_SHIFT_PX, MAX_SHIFT_PX)), 6)
+    dy = round(float(rng.uniform(-MAX_SHIFT_PX, MAX_SHIFT_PX)), 6)
+    return Rigid(a, dx, dy, ((width - 1) / 2.0, (height - 1) / 2.0))
+
+
+# ============================================================================ layout
+
+
+def _footprint(grid: _RunGrid, planes_z, dilate_px: int) -> np.ndarray:
+    """2-D union of the fossil over the given planes (coarse), dilated."""
+    fp = np.zeros(grid.shape, bool)
+    for z in planes_z:
+        fp |= grid.sdf_px(z) < 2.0
+    return ndimage.binary_dilation(fp, iterations=dilate_px) if dilate_px else fp
+
+
+def _place_grains(rng, block, footprint, n_run, width, height, n_grains=4) -> list:
+    ys, xs = np.mgrid[0:height, 0:width].astype(np.float32)
+    dist, _ = block_distance(block, xs, ys, 0)
+    ok = (dist > 12) & ~footprint
+    cand = np.flatnonzero(ok.ravel())
+    grains = []
+    if cand.size == 0:
+        return grains
+    for _ in range(n_grains):
+        i = int(cand[rng.integers(cand.size)])
+        r = float(round(rng.uniform(1.6, 3.2), 3))
+        span = int(rng.integers(2, 6))
+        k0 = int(rng.integers(0, max(1, n_run - span)))
+        grains.append({"centre_xy_px": [float(xs.ravel()[i] + round(rng.uniform(-0.5, 0.5), 3)),
+                                        float(ys.ravel()[i] + round(rng.uniform(-0.5, 0.5), 3))],
+                       "radius_px": r, "slices": [k0, min(n_run - 1, k0 + span - 1)]})
+    return grains
+
+
+def _drift(rng) -> dict:
+    return {"amplitude": float(rng.uniform(0.03, 0.06)), "cycles": float(rng.uniform(0.4, 1.2)),
+            "phase": float(rng.uniform(0, 2 * np.pi)), "trend": float(rng.uniform(-0.08, 0.08)),
+            "colour_amplitude": float(rng.uniform(0.015, 0.03)), "colour_cycles": float(rng.uniform(0.3, 1.0)),
+            "colour_phase": [float(v) for v in rng.uniform(0, 2 * np.pi, 3)]}
+
+
+def _layout(*, seed, n_slices, height, width, pixel_size_um, slice_spacing_um, split):
+    """Phantom, runs (blocks, placements, grains, halo) for one simulation."""
+    rng = np.random.default_rng([seed, 99])
+    px = pixel_size_um / 1000.0
+    dz = slice_spacing_um / 1000.0
+    j_s = n_slices // 2 if split == "pair" else 0
+    names = ["part", "counterpart"] if split == "pair" else ["whole"]
+    blocks = {nm: _make_block(np.random.default_rng([seed, RUN_INDEX[nm], 1]), width, height, RUN_CORNER[nm])
+              for nm in names}
+
+    def inner_radius(block, centre):
+        a, b = _block_coords(block, np.array(centre[0]), np.array(centre[1]))
+        la, lb = block["edge_lengths_px"]
+        rough = block["rough_amplitude_px"]
+        return float(min(a, b, la - rough - a, lb - rough - b)) - 8.0
+
+    centre_part = np.array([(width - 1) / 2, (height - 1) / 2]) + rng.uniform(-0.03, 0.03, 2) * [width, height]
+    placements = {nm: Placement.identity(width, height) for nm in names}
+    radius = inner_radius(blocks[names[0]], centre_part)
+    if split == "pair":
+        rot = float(rng.uniform(12, 28) * (1 if rng.random() < 0.5 else -1))
+        tr = rng.uniform(-0.03, 0.03, 2) * [width, height]
+        cp = Placement(True, round(rot, 6), (round(float(tr[0]), 6), round(float(tr[1]), 6)),
+                       ((width - 1) / 2.0, (height - 1) / 2.0), -1, -1)
+        placements["counterpart"] = cp
+        centre_cp = cp.from_part_xy(centre_part[None])[0]
+        radius = min(radius, inner_radius(blocks["counterpart"], centre_cp))
+    if radius < 10:
+        raise InputError(f"simulate: photos of {width}x{height} px are too small for the phantom; use >= 120x100")
+    split_z = (j_s - 0.5) * dz if split == "pair" else (n_slices / 2 - 0.5) * dz
+    phantom = make_phantom(width=width, height=height, n_slices=n_slices, pixel_size_um=pixel_size_um,
+                           slice_spacing_um=slice_spacing_um, fit_radius_px=radius,
+                           centre_px=tuple(centre_part), split_z_mm=split_z, rng=rng)
+    runs = []
+    for nm in names:
+        if nm == "part":
+            n, plane0, step = n_slices - j_s, j_s, 1
+        elif nm == "counterpart":
+            n, plane0, step = j_s, j_s - 1, -1
+        else:
+            n, plane0, step = n_slices, 0, 1
+        rr = np.random.default_rng([seed, RUN_INDEX[nm], 2])
+        grid = _RunGrid(phantom, width, height, pixel_size_um, placements[nm])
+        planes = [(plane0 + step * k) * dz for k in np.linspace(0, n - 1, min(n, 12)).round().astype(int)]
+        fp = _footprint(grid, planes, 6)
+        grains = _place_grains(rr, blocks[nm], fp, n, width, height)
+        # halo around part of the fossil (its cephalon side), ellipsoid in (x, y, slice)
+        L_px = phantom.length_mm / px
+        u = float(rr.uniform(0.05, 0.3)) * phantom.length_mm
+        v = float(rr.uniform(0.25, 0.45)) * phantom.length_mm * (1 if rr.random() < 0.5 else -1)
+        gx, gy, _ = phantom.to_global(u, v, 0.0)
+        hc = placements[nm].from_part_xy(np.array([[gx / px, gy / px]]))[0]
+        halo = {"centre_xy_px": [float(hc[0]), float(hc[1])],
+                "semi_axes_px": [float(0.3 * L_px), float(0.2 * L_px)],
+                "angle_deg": float(rr.uniform(0, 180)),
+                "centre_slice": float(rr.uniform(0.35, 0.65) * (n - 1)),
+                "semi_axis_slices": float(max(2.0, 0.45 * n)),
+                "strength": 0.6}
+        runs.append(_RunSpec(nm, RUN_INDEX[nm], n, plane0, step, placements[nm], RUN_CORNER[nm], blocks[nm],
+                             grains, halo, _drift(rr)))
+    return phantom, runs, j_s
+
+
+# ============================================================================ entry
+
+
+def simulate_run(out_dir: Path, *, seed: int, n_slices: int, height: int, width: int, pixel_size_um: float,
+                 slice_spacing_um: float, split: str = "pair", image_format: str = "bmp",
+                 log: logging.Logger | None = None) -> None:
+    """Simulate a serial-grinding run (or a part/counterpart pair) into ``out_dir``.
+
+    Parameters
+    ----------
+    out_dir : output folder (see the module docstring for the layout).
+    seed : random seed; equal seeds give byte-identical outputs.
+    n_slices : slices of the whole nodule (a pair: part ``n - n//2``, counterpart ``n//2``).
+    height, width : photo size in px.
+    pixel_size_um, slice_spacing_um : sampling of the photos and of the grinding.
+    split : ``"pair"`` (part + counterpart) or ``"none"`` (one run ``whole``).
+    image_format : ``"bmp"`` (24-bit), ``"png"`` or ``"jpg"``.
+
+    Each run's ``truth/truth.json`` holds: ``run``, ``run_index``, ``seed``,
+    ``pixel_size_um``, ``slice_spacing_um``, ``width``, ``height``, ``n_slices``,
+    ``image_format``, ``files`` (photo names, slice order), ``whole_planes``
+    (``{"first", "step"}``: whole-nodule plane of slice k is ``first + step * k``),
+    ``fiducial`` (``corner`` name, ``corner_xy_px`` in the ideal frame,
+    ``edge_directions``: unit vectors along the two polished edges away from the corner
+    -- first the top/bottom edge, then the left/right one --, ``edge_lengths_px``,
+    ``tilt_deg``), ``block`` (the full block description incl. rough sides),
+    ``stray_grains`` (list of ``centre_xy_px``, ``radius_px``, ``slices`` [first, last]
+    inclusive), ``halo`` (ellipsoid, see :func:`halo_mask`), ``placement`` (see
+    :class:`Placement`; identity for part/whole), ``lighting`` (per-slice RGB gains),
+    ``blur_sigma_px`` (per slice), ``max_shift_px``, ``max_angle_deg``, ``ghost``.
+    """
+    out_dir = Path(out_dir)
+    log = log or logging.getLogger("grindstack.simulate")
+    if split not in ("pair", "none"):
+        raise InputError(f"simulate: split must be 'pair' or 'none', not {split!r}")
+    fmt = str(image_format).lower().lstrip(".")
+    fmt = "jpg" if fmt == "jpeg" else fmt
+    if fmt not in IMAGE_FORMATS:
+        raise InputError(f"simulate: image_format must be one of {', '.join(IMAGE_FORMATS)}, not {image_format!r}")
+    if n_slices < (4 if split == "pair" else 2):
+        raise InputError(f"simulate: n_slices={n_slices} is too few (need >= 4 for a pair)")
+    if pixel_size_um <= 0 or slice_spacing_um <= 0:
+        raise InputError("simulate: pixel_size_um and slice_spacing_um must be positive")
+    t0 = time.time()
+    phantom, runs, j_s = _layout(seed=seed, n_slices=n_slices, height=height, width=width,
+                                 pixel_size_um=pixel_size_um, slice_spacing_um=slice_spacing_um, split=split)
+    dz = slice_spacing_um / 1000.0
+    part_truth = None
+    for run in runs:
+        truth = _render_run(out_dir / run.name, run, phantom, seed=seed, width=width, height=height,
+                            pixel_size_um=pixel_size_um, slice_spacing_um=slice_spacing_um, fmt=fmt, log=log)
+        if run.name in ("part", "whole"):
+            part_truth = truth
+    # the whole (unsplit) fossil in the part frame
+    if split == "pair":
+        grid = _RunGrid(phantom, width, height, pixel_size_um, None)
+        below = np.stack([grid.sdf_px(j * dz) < 0 for j in range(j_s)])
+        whole = np.concatenate([below, part_truth])
+    else:
+        whole = part_truth
+    with atomic_path(out_dir / "whole_fossil.npz") as tmp:
+        with open(tmp, "wb") as fh:
+            np.savez_compressed(fh, fossil=whole, first_part_slice=np.int64(-j_s))
+    sim = {
+        "seed": seed, "n_slices": n_slices, "height": height, "width": width, "pixel_size_um": pixel_size_um,
+        "slice_spacing_um": slice_spacing_um, "split": split, "image_format": fmt,
+        "split_plane": j_s, "first_part_slice": -j_s,
+        "phantom": asdict(phantom),
+        "runs": {r.name: {"n_slices": r.n, "whole_planes": {"first": r.plane0, "step": r.step},
+                          "placement": r.placement.to_json(pixel_size_um, slice_spacing_um),
+                          "corner": r.corner} for r in runs},
+        "max_shift_px": MAX_SHIFT_PX, "max_angle_deg": MAX_ANGLE_DEG,
+        "ghost": {"slices": list(GHOST_SLICES), "weights": list(GHOST_WEIGHTS), "strength": GHOST_STRENGTH},
+    }
+    _write_json(out_dir / "simulation.json", sim)
+    log.info("simulated %s (%d slices, %dx%d px) in %.1f s", out_dir, n_slices, width, height, time.time() - t0)
+
+
+def _write_json(path: Path, obj) -> None:
+    with atomic_path(path) as tmp:
+        tmp.write_text(json.dumps(obj, indent=1))
+
+
+def _render_run(run_dir: Path, run: _RunSpec, phantom: Phantom, *, seed, width, height, pixel_size_um,
+                slice_spacing_um, fmt, log) -> np.ndarray:
+    ren = _Renderer(run, phantom, seed=seed, width=width, height=height, pixel_size_um=pixel_size_um,
+                    slice_spacing_um=slice_spacing_um)
+    truth = np.zeros((run.n, height, width), bool)
+    rows, files, gains, blurs = [], [], [], []
+    t0 = time.time()
+    for k in range(run.n):
+        rng = np.random.default_rng([seed, run.index, k])
+        jit = draw_jitter(rng, width, height)
+        blur = round(float(rng.uniform(0.55, 0.95)), 4)
+        img, g = ren.photo(k, jit, rng, blur)
+        truth[k] = ren.coverage(k) > 0.5
+        name = f"slice_{k + 1:04d}.{fmt}"
+        write_image(run_dir / "photos" / name, img)
+        rows.append(f"{k}\t{name}\t{jit.angle_deg!r}\t{jit.dx_px!r}\t{jit.dy_px!r}")
+        files.append(name)
+        gains.append([round(v, 6) for v in g])
+        blurs.append(blur)
+        ren.prune(k + 1)
+        if (k + 1) % 20 == 0 or k + 1 == run.n:
+            log.info("%s: %d/%d photos (%.1f s)", run.name, k + 1, run.n, time.time() - t0)
+    tdir = run_dir / "truth"
+    with atomic_path(tdir / "fossil.npz") as tmp:
+        with open(tmp, "wb") as fh:
+            np.savez_compressed(fh, fossil=truth)
+    with atomic_path(tdir / "jitter.tsv") as tmp:
+        tmp.write_text("slice\tfile\tangle_deg\tdx_px\tdy_px\n" + "\n".join(rows) + "\n")
+    b = run.block
+    info = {
+        "run": run.name, "run_index": run.index, "seed": seed, "pixel_size_um": pixel_size_um,
+        "slice_spacing_um": slice_spacing_um, "width": width, "height": height, "n_slices": run.n,
+        "image_format": fmt, "files": files, "whole_planes": {"first": run.plane0, "step": run.step},
+        "fiducial": {"corner": b["corner"], "corner_xy_px": b["corner_xy_px"],
+                     "edge_directions": b["edge_directions"], "edge_lengths_px": b["edge_lengths_px"],
+                     "tilt_deg": b["tilt_deg"]},
+        "block": b, "stray_grains": run.grains, "halo": run.halo,
+        "placement": run.placement.to_json(pixel_size_um, slice_spacing_um),
+        "lighting": {"gain_rgb": gains, "drift": run.drift}, "blur_sigma_px": blurs,
+        "max_shift_px": MAX_SHIFT_PX, "max_angle_deg": MAX_ANGLE_DEG,
+        "ghost": {"slices": list(GHOST_SLICES), "weights": list(GHOST_WEIGHTS), "strength": GHOST_STRENGTH},
+    }
+    _write_json(tdir / "truth.json", info)
+    return truth
+
+
+# ============================================================================ reading truth
+
+
+def read_jitter_tsv(path: Path) -> list[dict]:
+    """Rows of ``jitter.tsv`` as dicts (``slice`` int, ``file`` str, floats)."""
+    lines = Path(path).read_text().strip().splitlines()
+    head = lines[0].split("\t")
+    out = []
+    for ln in lines[1:]:
+        d = dict(zip(head, ln.split("\t")))
+        out.append({"slice": int(d["slice"]), "file": d["file"], "angle_deg": float(d["angle_deg"]),
+                    "dx_px": float(d["dx_px"]), "dy_px": float(d["dy_px"])})
+    return out
+
+
+def load_truth(run_dir: Path) -> dict:
+    """The truth of one run: ``truth.json``'s keys plus ``fossil`` (bool ``(n, H, W)``),
+    ``jitter_rows`` (the rows of ``jitter.tsv``), ``jitters`` (the ``J_i`` as
+    :class:`~grindstack.geometry.Rigid`) and ``run_dir``."""
+    run_dir = Path(run_dir)
+    tdir = run_dir / "truth"
+    truth = json.loads((tdir / "truth.json").read_text())
+    with np.load(tdir / "fossil.npz") as z:
+        truth["fossil"] = z["fossil"]
+    rows = read_jitter_tsv(tdir / "jitter.tsv")
+    c = ((truth["width"] - 1) / 2.0, (truth["height"] - 1) / 2.0)
+    truth["jitter_rows"] = rows
+    truth["jitters"] = [Rigid(r["angle_deg"], r["dx_px"], r["dy_px"], c) for r in rows]
+    truth["run_dir"] = str(run_dir)
+    return truth
+
+
+def expected_registration(run_dir: Path, datum: int = 0) -> list[Rigid]:
+    """The registration a perfect method reports for the run: ``G_i = J_datum o J_i^-1``."""
+    return geometry.registration_from_jitter(load_truth(run_dir)["jitters"], datum)
+
+
+def load_whole_fossil(out_dir: Path) -> tuple[np.ndarray, int]:
+    """``(mask (n_slices, H, W), first_part_slice)`` of ``out_dir/whole_fossil.npz``."""
+    with np.load(Path(out_dir) / "whole_fossil.npz") as z:
+        return z["fossil"], int(z["first_part_slice"])

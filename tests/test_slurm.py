@@ -1,0 +1,48 @@
+"""The `.test` workflow through a real (single-node) Slurm: jobs go through sbatch and the
+outputs equal those of a local run. CI brings Slurm up (.ci/slurm-up) and sets
+GRINDSTACK_SLURM=required; elsewhere the test skips when no Slurm is running."""
+
+import filecmp
+import os
+import shutil
+import subprocess
+from pathlib import Path
+
+import pytest
+
+from test_workflow import REPO, smk
+
+
+def _slurm_up() -> bool:
+    if not shutil.which("sinfo"):
+        return False
+    r = subprocess.run(["sinfo", "-h", "-o", "%T"], capture_output=True, text=True)
+    return r.returncode == 0 and any(state in r.stdout for state in ("idle", "mix", "alloc"))
+
+
+@pytest.fixture(scope="module")
+def slurm():
+    if not _slurm_up():
+        if os.environ.get("GRINDSTACK_SLURM") == "required":
+            pytest.fail("GRINDSTACK_SLURM=required but no idle Slurm node (run .ci/slurm-up)")
+        pytest.skip("no Slurm running here (CI starts one with .ci/slurm-up)")
+    try:
+        import snakemake_executor_plugin_slurm  # noqa: F401
+    except ImportError:
+        pytest.fail("snakemake-executor-plugin-slurm is not installed (requirements.txt)")
+
+
+def test_slurm_run_matches_local_run(slurm, tmp_path):
+    local = tmp_path / "local"
+    viaslurm = tmp_path / "slurm"
+    for d in (local, viaslurm):
+        shutil.copytree(REPO / ".test" / "config", d / "config")
+    targets = ["results/mini_part/volume/whole.tif", "results/mini_part/threshold/threshold.json"]
+    smk(local, "--cores", "2", *targets)
+    smk(viaslurm, "--workflow-profile", str(REPO / "profiles" / "slurm-ci"), *targets)
+    logs = list((viaslurm / ".snakemake" / "slurm_logs").rglob("*.log"))
+    rules = {p.relative_to(viaslurm / ".snakemake" / "slurm_logs").parts[0] for p in logs}
+    assert {"rule_simulate", "rule_register", "rule_volume", "rule_threshold"} <= rules, rules
+    for rel in ["results/mini_part/registered/transforms.tsv", "results/mini_part/volume/whole.tif",
+                "results/mini_part/threshold/threshold.json", "results/mini_part/registered/crop.json"]:
+        assert filecmp.cmp(local / rel, viaslurm / rel, shallow=False), rel

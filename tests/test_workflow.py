@@ -1,0 +1,201 @@
+"""The Snakemake workflow end to end on the small `.test` configuration: dry runs, a full
+run, and the incremental-rerun guarantees (exact job sets from `snakemake -n`)."""
+
+import hashlib
+import json
+import os
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+SNAKEMAKE = [sys.executable, "-m", "snakemake"]
+
+
+def smk(workdir, *args, check=True):
+    cmd = [*SNAKEMAKE, "-s", str(REPO / "Snakefile"), "--directory", str(workdir), *args]
+    env = dict(os.environ, MPLBACKEND="Agg")
+    r = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=workdir)
+    if check and r.returncode != 0:
+        raise AssertionError(f"snakemake {' '.join(args)} failed:\n{r.stdout[-4000:]}\n{r.stderr[-6000:]}")
+    return r
+
+
+def planned_jobs(workdir, *extra):
+    """{rule: set of wildcard-strings} that `snakemake -n` would run."""
+    r = smk(workdir, "-n", "--quiet", "rules", *extra)
+    out = r.stdout + r.stderr
+    if "Nothing to be done" in out:
+        return {}
+    jobs = {}
+    for line in out.splitlines():
+        m = re.match(r"^(\w+)\s+(\d+)$", line.strip())
+        if m and m.group(1) not in ("total", "job", "count"):
+            jobs[m.group(1)] = int(m.group(2))
+    return jobs
+
+
+def _copy_test_config(dst):
+    shutil.copytree(REPO / ".test" / "config", dst / "config")
+    return dst
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    # A path with a space and non-ASCII characters: must work.
+    d = tmp_path_factory.mktemp("wf") / "run dir ü"
+    d.mkdir()
+    _copy_test_config(d)
+    smk(d, "--cores", "2")
+    return d
+
+
+def test_default_config_dry_run_lists_every_stage():
+    r = smk(REPO, "-n", "--quiet", "rules")
+    out = r.stdout + r.stderr
+    for rule in ("simulate", "register", "slice_video", "volume", "threshold", "mesh", "turntable", "xray",
+                 "assemble", "assembly_turntable", "all"):
+        assert re.search(rf"^\s*{rule}\s+\d+\s*$", out, re.M) or "Nothing to be done" in out, rule
+
+
+def test_lint_only_complains_about_missing_envs():
+    r = smk(REPO, "--lint", "json", check=False)
+    report = json.loads(r.stdout)
+    issues = []
+    for rule in report.get("rules", {}).values():
+        issues += [i["title"] for i in rule]
+    issues += [i["title"] for i in report.get("snakefiles", {}).get(str(REPO / "Snakefile"), [])]
+    others = [t for t in issues if "conda" not in t.lower() and "container" not in t.lower()]
+    assert not others, others
+
+
+def test_end_to_end_outputs(run_dir):
+    res = run_dir / "results"
+    for sp in ("mini_part", "mini_counterpart"):
+        tsv = (res / sp / "registered" / "transforms.tsv").read_text().splitlines()
+        assert len(tsv) == 1 + 14
+        stats = json.loads((res / sp / "mesh" / "whole_stats.json").read_text())
+        assert stats["faces"] > 100 and stats["volume_mm3"] > 0
+        for f in ("whole_turntable.mp4", "whole_poster.png", "whole.blend", "whole_xray.mp4"):
+            assert (res / sp / "render" / f).stat().st_size > 0
+        prov = json.loads((res / sp / "mesh" / "whole.provenance.json").read_text())
+        assert prov["inputs"] and prov["versions"]["numpy"].startswith("1.26")
+    placement = json.loads((res / "assemblies" / "mini" / "placement.json").read_text())
+    assert len(placement["parts"]) == 2
+    assert (res / "assemblies" / "mini" / "render" / "turntable.mp4").stat().st_size > 0
+
+
+def test_nothing_to_do_after_a_run(run_dir):
+    assert planned_jobs(run_dir) == {}
+
+
+def _mask_for(run_dir, specimen):
+    res = run_dir / "results" / specimen / "registered" / "slices"
+    first = sorted(res.glob("*.png"))[3]
+    from grindstack.io import image_info, write_image
+
+    info = image_info(first)
+    mask = np.zeros((info.height, info.width, 3), np.uint8)
+    mask[10:30, 10:30] = (255, 0, 0)
+    d = run_dir / "retouch" / specimen
+    d.mkdir(parents=True, exist_ok=True)
+    write_image(d / f"{first.stem}.png", mask)
+    return d / f"{first.stem}.png"
+
+
+def test_editing_a_mask_reruns_only_that_specimen_downstream(run_dir):
+    mask = _mask_for(run_dir, "mini_part")
+    jobs = planned_jobs(run_dir)
+    assert jobs == {
+        "volume": 1,
+        "threshold": 1,
+        "mesh": 1,
+        "turntable": 1,
+        "xray": 1,
+        "assemble": 1,
+        "assembly_turntable": 1,
+        "all": 1,
+    }, jobs
+    before = hashlib.sha256(mask.read_bytes()).hexdigest()
+    smk(run_dir, "--cores", "2")
+    assert hashlib.sha256(mask.read_bytes()).hexdigest() == before  # masks are never written
+    assert planned_jobs(run_dir) == {}
+    # touching without changing the pixels reruns nothing (checksum comparison)
+    os.utime(mask)
+    assert planned_jobs(run_dir) == {}
+
+
+def test_render_parameter_reruns_only_renders(run_dir):
+    cfg = run_dir / "config" / "config.yaml"
+    text = cfg.read_text()
+    cfg.write_text(text.replace("samples: 4", "samples: 5"))
+    try:
+        jobs = planned_jobs(run_dir)
+        assert jobs == {"turntable": 2, "assembly_turntable": 1, "all": 1}, jobs
+    finally:
+        cfg.write_text(text)
+
+
+def test_registration_parameter_reruns_that_specimen_from_registration(run_dir):
+    sheet = run_dir / "config" / "specimens.tsv"
+    text = sheet.read_text()
+    lines = text.splitlines()
+    lines[0] += "\tcorner"
+    lines[1] += "\tauto"
+    lines[2] += "\ttop-left"  # mini_counterpart: an explicit corner is a registration parameter
+    sheet.write_text("\n".join(lines) + "\n")
+    try:
+        jobs = planned_jobs(run_dir)
+        assert jobs.get("register") == 1 and "simulate" not in jobs
+        assert jobs.get("assemble") == 1 and jobs.get("turntable") == 1
+    finally:
+        sheet.write_text(text)
+
+
+def test_adding_a_specimen_adds_only_its_jobs(run_dir):
+    sheet = run_dir / "config" / "specimens.tsv"
+    text = sheet.read_text()
+    extra = run_dir / "extra_photos"
+    shutil.copytree(run_dir / "results" / "simulated" / "mini" / "part" / "photos", extra, dirs_exist_ok=True)
+    sheet.write_text(text + "extra\textra_photos\t50\t40\n")
+    try:
+        jobs = planned_jobs(run_dir)
+        assert jobs == {"register": 1, "slice_video": 1, "volume": 1, "threshold": 1, "mesh": 1, "turntable": 1,
+                        "xray": 1, "all": 1}, jobs
+    finally:
+        sheet.write_text(text)
+
+
+def test_bad_sheet_fails_before_any_job(tmp_path):
+    d = _copy_test_config(tmp_path)
+    (d / "config" / "specimens.tsv").write_text(
+        "specimen\traw_dir\tslice_spacing_um\tpixel_size_um\n../x\tphotos\t50\t40\n"
+    )
+    r = smk(d, "-n", check=False)
+    assert r.returncode != 0
+    assert "line 2, column specimen" in r.stderr + r.stdout
+    assert not (d / "results").exists()
+
+
+def test_missing_raw_dir_fails_at_parse_time(tmp_path):
+    d = _copy_test_config(tmp_path)
+    (d / "config" / "specimens.tsv").write_text(
+        "specimen\traw_dir\tslice_spacing_um\tpixel_size_um\nreal\tno/such/folder\t50\t40\n"
+    )
+    r = smk(d, "-n", check=False)
+    assert r.returncode != 0
+    assert "raw_dir 'no/such/folder' does not exist" in r.stderr + r.stdout
+
+
+def test_unknown_assembly_part_is_an_error(tmp_path):
+    d = _copy_test_config(tmp_path)
+    cfg = d / "config" / "config.yaml"
+    cfg.write_text(cfg.read_text().replace("part: mini_counterpart", "part: mini_nonexistent"))
+    r = smk(d, "-n", check=False)
+    assert r.returncode != 0
+    assert "part 'mini_nonexistent'" in r.stderr + r.stdout
