@@ -45,7 +45,7 @@ volume:
 
 threshold:
   value: auto             # auto, or a grey level of the volume
-  method: otsu            # otsu | li | triangle (for auto)
+  method: yen             # yen | otsu | li | triangle (for auto)
   contact_sheet_slices: 12
 
 retouch:

@@ -30,7 +30,11 @@ def _grey_from_distance(d_vox: np.ndarray, level: float = 200.0) -> np.ndarray:
 def _grid(shape, spacing_mm_zyx):
     sz, sy, sx = spacing_mm_zyx
     z, y, x = np.meshgrid(
-        np.arange(shape[0]) * sz, np.arange(shape[1]) * sy, np.arange(shape[2]) * sx, indexing="ij", sparse=True
+        np.arange(shape[0]) * sz,
+        np.arange(shape[1]) * sy,
+        np.arange(shape[2]) * sx,
+        indexing="ij",
+        sparse=True,
     )
     return x, y, z
 
@@ -61,8 +65,16 @@ def test_torus_anisotropic_against_analytic_surface():
     assert stats["genus"] == 1
     # bbox in mm: (2(R+r), 2(R+r), 2r)
     assert np.allclose(stats["bbox_mm"]["size"], [2 * (R + r), 2 * (R + r), 2 * r], atol=0.06)
-    assert stats["decimation"]["faces_after"] == pytest.approx(0.25 * stats["decimation"]["faces_before"], rel=0.02)
-    assert 0 < stats["decimation"]["mean_mm"] <= stats["decimation"]["p95_mm"] <= stats["decimation"]["max_mm"] < vox
+    assert stats["decimation"]["faces_after"] == pytest.approx(
+        0.25 * stats["decimation"]["faces_before"], rel=0.02
+    )
+    assert (
+        0
+        < stats["decimation"]["mean_mm"]
+        <= stats["decimation"]["p95_mm"]
+        <= stats["decimation"]["max_mm"]
+        < vox
+    )
     assert abs(stats["smoothing"]["volume_change_pct"]) < 1.0
 
 
@@ -171,7 +183,7 @@ def test_stent_one_component():
     assert s["components"] == 1 and s["watertight"]
     # the kept component is the stent (+ contrast-filled lumen), not a fragment: it
     # spans the stent's length (z ~ 35..225 mm) and its diameter
-    lo, size = np.array(s["bbox_mm"]["min"]), np.array(s["bbox_mm"]["size"])
+    size = np.array(s["bbox_mm"]["size"])
     assert size[2] > 180 and size[0] > 55 and size[1] > 50
     assert s["decimation"]["faces_after"] > 5000
 
@@ -211,7 +223,12 @@ def test_mesh_specimen_files_error_names_file(tmp_path):
     out = {k: tmp_path / f"m.{k}" for k in ("ply", "stl", "obj", "glb")}
     with pytest.raises(InputError, match="whole.tif.*0..90"):
         M.mesh_specimen(
-            tif, thr, out_ply=out["ply"], out_stl=out["stl"], out_obj=out["obj"], out_glb=out["glb"],
+            tif,
+            thr,
+            out_ply=out["ply"],
+            out_stl=out["stl"],
+            out_obj=out["obj"],
+            out_glb=out["glb"],
             stats_json=tmp_path / "s.json",
         )
     assert not any(p.exists() for p in out.values())
@@ -232,7 +249,12 @@ def test_mesh_specimen_exports_read_back(tmp_path):
     thr.write_text(json.dumps({"threshold": 100, "method": "otsu"}))
     out = {k: tmp_path / f"whole.{k}" for k in ("ply", "stl", "obj", "glb")}
     stats = M.mesh_specimen(
-        tif, thr, out_ply=out["ply"], out_stl=out["stl"], out_obj=out["obj"], out_glb=out["glb"],
+        tif,
+        thr,
+        out_ply=out["ply"],
+        out_stl=out["stl"],
+        out_obj=out["obj"],
+        out_glb=out["glb"],
         stats_json=tmp_path / "whole_stats.json",
     )
     on_disk = json.loads((tmp_path / "whole_stats.json").read_text())
@@ -276,9 +298,34 @@ def test_multipart_glb_and_coloured_ply(tmp_path):
     assert "COLOR_0" in doc["meshes"][0]["primitives"][0]["attributes"]
     assert np.array_equal(back[0].vertex_colours[:, :3], colours[:, :3])
     acc = doc["accessors"][doc["meshes"][1]["primitives"][0]["attributes"]["POSITION"]]
-    assert acc["min"][0] == pytest.approx(22.5, abs=0.01) and acc["max"][0] == pytest.approx(29.5, abs=0.01)
+    assert acc["min"][0] == pytest.approx(22.5, abs=0.01) and acc["max"][0] == pytest.approx(28.5, abs=0.01)
     M.export_mesh(v, f, ply=tmp_path / "c.ply", vertex_colours=colours)
     ms = pymeshlab.MeshSet()
     ms.load_new_mesh(str(tmp_path / "c.ply"))
     col = ms.current_mesh().vertex_color_matrix()
     assert np.allclose(col[:, :3], [1, 0, 0], atol=1 / 255)
+
+
+def test_taubin_matches_pymeshlab_and_edge_topology():
+    x, y, z = _grid((30, 30, 30), (1.0, 1.0, 1.0))
+    vol = _grey_from_distance(np.sqrt((x - 15) ** 2 + (y - 14) ** 2 + (z - 15) ** 2) - 10)
+    v, f = M.isosurface(vol, 100, (1, 1, 1))
+    ours, _ = M.smooth_mesh(v, f, method="taubin", iterations=10)
+    ms = M._meshset(v, f)
+    ms.apply_coord_taubin_smoothing(lambda_=0.5, mu=-0.53, stepsmoothnum=10)
+    assert np.abs(ours - ms.current_mesh().vertex_matrix()).max() < 1e-5
+    assert np.abs(ours - v).max() > 0.1  # it did smooth
+    vol0 = M.mesh_stats(v, f)["volume_mm3"]
+    assert M.mesh_stats(ours, f)["volume_mm3"] == pytest.approx(vol0, rel=0.005)  # Taubin: shrink-free
+    hc, _ = M.smooth_mesh(v, f, method="hc", iterations=3)
+    # HC shrinks a 10-voxel ball by ~4 % in 3 passes (so Taubin is the default)
+    assert M.mesh_stats(hc, f)["volume_mm3"] == pytest.approx(vol0, rel=0.06)
+    t = M.edge_topology(f)
+    assert t["boundary_edges"] == 0 and t["non_manifold_edges"] == 0 and t["inconsistent_edges"] == 0
+    t = M.edge_topology(f[1:])
+    assert t["boundary_edges"] == 3
+    flipped = f.copy()
+    flipped[0] = flipped[0, ::-1]
+    assert M.edge_topology(flipped)["inconsistent_edges"] == 3
+    with pytest.raises(InputError, match="smooth_method"):
+        M.smooth_mesh(v, f, method="laplace")

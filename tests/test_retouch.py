@@ -265,3 +265,72 @@ def test_masks_exact_after_flattening(tmp_path):
     vol, _ = read_volume_tiff(out / "f.tif")
     assert (vol[1, 1:6, 18:23] == 0).all() and (vol[2, 15:18, 8:13] == 255).all()
     assert json.loads((out / "f.json").read_text())["flatten_sigma_px"] == 6.0
+
+
+def test_simulated_stray_grains_erased_and_halo_restored(tmp_path):
+    """Simulator truth: erase masks made from the stray-grain truth remove every grain from
+    the above-threshold region; a brighten mask on the halo restores the fossil there.
+    Works in the ideal frame (photos un-jittered with the true J_i, no registration)."""
+    sim = pytest.importorskip("grindstack.simulate")
+    from scipy.ndimage import binary_dilation
+
+    from grindstack.volume import choose_threshold
+
+    sim.simulate_run(tmp_path / "sim", seed=3, n_slices=16, height=140, width=180, pixel_size_um=40,
+                     slice_spacing_um=40, split="none", image_format="png")
+    run = tmp_path / "sim" / "whole"
+    truth = sim.load_truth(run)
+    n, h, w = truth["n_slices"], truth["height"], truth["width"]
+    # crop inside the block on every slice, as registration does (the resin is not rock)
+    ys, xs = np.mgrid[0:h, 0:w]
+    inside = np.logical_and.reduce([sim.block_distance(truth["block"], xs, ys, k)[0] > 4 for k in range(n)])
+    y0, y1, x0, x1 = 0, h, 0, w
+    while not inside[y0:y1, x0:x1].all():  # shrink the side with most outside pixels
+        box = ~inside[y0:y1, x0:x1]
+        sides = [box[0].sum(), box[-1].sum(), box[:, 0].sum(), box[:, -1].sum()]
+        i = int(np.argmax(sides))
+        y0, y1, x0, x1 = y0 + (i == 0), y1 - (i == 1), x0 + (i == 2), x1 - (i == 3)
+    crop = (slice(y0, y1), slice(x0, x1))
+    paths = []
+    for k, name in enumerate(truth["files"]):
+        photo = read_image(run / "photos" / name).astype(np.float32)
+        ideal = sim.apply_jitter(photo, truth["jitters"][k].inverse())  # ideal pixel p <- photo J_k(p)
+        p = tmp_path / "ideal" / f"{Path(name).stem}.png"
+        write_image(p, np.clip(np.rint(ideal[crop]), 0, 255).astype(np.uint8))
+        paths.append(p)
+    names = [p.stem for p in paths]
+    hw = (y1 - y0, x1 - x0)
+    assert hw[0] > h // 2 and hw[1] > w // 2
+    grains = np.stack([sim.stray_grain_mask(truth, k)[crop] for k in range(n)])
+    fossil = truth["fossil"][:, y0:y1, x0:x1]
+    halo_fossil = np.stack([sim.halo_mask(truth, k)[crop] for k in range(n)]) & fossil
+    assert grains.any() and halo_fossil.any()
+
+    out = tmp_path / "vol"
+    build_volume(paths, out / "w.tif", out / "w.nrrd", out / "w.json", pixel_size_um=40, slice_spacing_um=40)
+    t = choose_threshold(out / "w.tif", out / "t.json", out / "h.png", out / "c.png")
+    plain, _ = read_volume_tiff(out / "w.tif")
+    above = plain > t
+    core = np.stack([g & ~binary_dilation(fossil[k], iterations=3) for k, g in enumerate(grains)])
+    assert above[core].mean() > 0.9  # the grains look like fossil without retouching
+    assert above[halo_fossil].mean() < 0.9  # part of the fossil is lost in the halo
+
+    mdir = tmp_path / "retouch" / "sim"
+    for k in range(n):
+        erase = binary_dilation(grains[k], iterations=2) & ~fossil[k]  # brush a bit wider than the grain
+        brighten = halo_fossil[k]
+        if erase.any() or brighten.any():
+            m = np.zeros((*hw, 3), np.uint8)
+            m[erase] = RED
+            m[brighten] = GREEN
+            write_image(mdir / f"{names[k]}.png", m)
+    before = _hashes(mdir)
+    masks = find_masks(mdir, names, hw)
+    build_volume(paths, out / "r.tif", out / "r.nrrd", out / "r.json", pixel_size_um=40, slice_spacing_um=40,
+                 masks=masks)
+    assert _hashes(mdir) == before
+    vol, _ = read_volume_tiff(out / "r.tif")
+    assert not (vol > t)[core].any()  # every stray grain is gone
+    assert (vol[halo_fossil] == 255).all()  # the halo region is fossil again
+    untouched = ~np.stack([binary_dilation(g, iterations=2) for g in grains]) & ~halo_fossil
+    assert (vol[untouched] == plain[untouched]).all()

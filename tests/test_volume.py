@@ -184,7 +184,7 @@ def test_threshold_otsu_bimodal_and_plots(tmp_path):
     p = _bimodal_volume(tmp_path)
     out = tmp_path / "threshold"
     t = choose_threshold(p, out / "threshold.json", out / "histogram.png", out / "contact_sheet.png",
-                         contact_sheet_slices=6)
+                         method="otsu", contact_sheet_slices=6)
     assert 66 < t < 164  # in the gap between the two modes (50 +- 8, 180 +- 8)
     info = json.loads((out / "threshold.json").read_text())
     assert info["threshold"] == t and info["method"] == "otsu"
@@ -193,7 +193,7 @@ def test_threshold_otsu_bimodal_and_plots(tmp_path):
         img = read_image(out / name)
         assert img.shape[1] >= min_w and img.shape[0] >= 200
         assert img.std() > 5  # not blank
-    for method in ("li", "triangle"):
+    for method in ("yen", "li", "triangle"):
         t2 = choose_threshold(p, out / f"{method}.json", out / "h2.png", out / "c2.png", method=method,
                               contact_sheet_slices=2)
         assert 60 < t2 < 175

@@ -33,7 +33,6 @@ from __future__ import annotations
 import json
 import struct
 import time
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -89,8 +88,8 @@ def grey_summary(volume: np.ndarray, max_samples: int = 2_000_000) -> dict:
     }
 
 
-def _no_surface(volume: np.ndarray, threshold: float, why: str) -> InputError:
-    g = grey_summary(volume)
+def _no_surface(volume, threshold: float, why: str) -> InputError:
+    g = volume if isinstance(volume, dict) else grey_summary(volume)
     return InputError(
         f"threshold {threshold:g} gives {why}. The volume's grey levels span {g['min']:g}..{g['max']:g} "
         f"(1/5/50/95/99th percentiles {g['p1']:g}/{g['p5']:g}/{g['p50']:g}/{g['p95']:g}/{g['p99']:g}); "
@@ -118,7 +117,9 @@ def downsample_volume(volume: np.ndarray, factor: int, chunk_blocks: int = 16) -
         return volume
     nz, ny, nx = (n // f for n in volume.shape)
     if min(nz, ny, nx) < 2:
-        raise InputError(f"mesh.downsample {f} leaves fewer than 2 voxels on an axis of a {volume.shape} volume")
+        raise InputError(
+            f"mesh.downsample {f} leaves fewer than 2 voxels on an axis of a {volume.shape} volume"
+        )
     out = np.empty((nz, ny, nx), np.float32)
     step = f * chunk_blocks
     for z0 in range(0, nz * f, step):
@@ -135,10 +136,18 @@ def _level_for(volume: np.ndarray, threshold: float) -> float:
     """The marching-cubes level. For integer volumes and an integral threshold the level
     is ``threshold + 0.5``: it classifies the voxels exactly as ``volume > threshold``
     does, and no vertex falls on (or within float32 rounding of) a voxel corner, which
-    would pinch the surface and make seams between z-chunks ambiguous."""
+    would pinch the surface and make seams between z-chunks ambiguous. For float
+    volumes the level is moved up by 1e-5 (relative) while some voxel equals it."""
     t = float(threshold)
-    if np.issubdtype(volume.dtype, np.integer) and t == round(t):
-        return t + 0.5
+    if np.issubdtype(volume.dtype, np.integer):
+        return t + 0.5 if t == round(t) else t
+    # float volumes (e.g. averaged down): step off grey levels that occur exactly
+    # (marching cubes works in float32 and pinches the surface there)
+    for _ in range(8):
+        lv = np.float32(t)
+        if not any(np.any(volume[z : z + 32] == lv) for z in range(0, volume.shape[0], 32)):
+            break
+        t = float(lv) + max(abs(float(lv)), 1.0) * 1e-5
     return t
 
 
@@ -175,8 +184,7 @@ def isosurface(
     close_boundary: bool = True,
     *,
     origin_mm_xyz: tuple[float, float, float] = (0.0, 0.0, 0.0),
-    chunk_slices: int = 48,
-    threads: int = 1,
+    chunk_slices: int = 0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Marching-cubes isosurface of a ``(z, y, x)`` volume at ``threshold``.
 
@@ -194,9 +202,8 @@ def isosurface(
     origin_mm_xyz : (x, y, z)
         Added to all vertices (position of voxel ``(0, 0, 0)``'s centre in mm).
     chunk_slices : int
-        Slices per marching-cubes chunk (memory ~ 4 bytes x chunk x ny x nx).
-    threads : int
-        Chunks meshed in parallel.
+        Slices per marching-cubes chunk (memory ~ 4 bytes x chunk x ny x nx); 0 = about
+        16 million voxels per chunk.
 
     Returns
     -------
@@ -215,7 +222,9 @@ def isosurface(
 
     volume = np.asarray(volume)
     if volume.ndim != 3 or min(volume.shape) < 2:
-        raise InputError(f"the volume must be 3-D with at least 2 voxels on every axis, got shape {volume.shape}")
+        raise InputError(
+            f"the volume must be 3-D with at least 2 voxels on every axis, got shape {volume.shape}"
+        )
     level = _level_for(volume, threshold)
     box, vmin = _occupancy_box(volume, level, max(8, chunk_slices))
     if box is None:
@@ -241,7 +250,11 @@ def isosurface(
             out[lo - a : hi - a + 1, p : p + src.shape[1], p : p + src.shape[2]] = src
         return out
 
-    step = max(1, int(chunk_slices))
+    step = (
+        int(chunk_slices)
+        if chunk_slices and chunk_slices > 0
+        else max(4, 16_000_000 // (shape_yx[0] * shape_yx[1]))
+    )
     starts = list(range(0, max(big_z - 1, 1), step))
     ranges = [(a, min(a + step, big_z - 1)) for a in starts]
 
@@ -257,11 +270,9 @@ def isosurface(
         v[:, 0] += a
         return a, b, v, f.astype(np.int64)
 
-    if threads > 1 and len(ranges) > 1:
-        with ThreadPoolExecutor(int(threads)) as pool:
-            results = list(pool.map(run, ranges))
-    else:
-        results = [run(r) for r in ranges]
+    # skimage's marching cubes holds the GIL, so chunks run one after the other (lazily:
+    # one float32 chunk in memory at a time)
+    results = (run(r) for r in ranges)
 
     verts_list, faces_list = [], []
     offset = 0
@@ -389,7 +400,9 @@ def mesh_stats(verts: np.ndarray, faces: np.ndarray) -> dict:
     n_comp, _ = connected_components(verts, faces)
     lo, hi = verts.min(axis=0), verts.max(axis=0)
     watertight = (
-        topo["boundary_edges"] == 0 and topo["non_two_manifold_edges"] == 0 and topo["non_two_manifold_vertices"] == 0
+        topo["boundary_edges"] == 0
+        and topo["non_two_manifold_edges"] == 0
+        and topo["non_two_manifold_vertices"] == 0
     )
     return {
         "vertices": int(len(verts)),
@@ -479,14 +492,36 @@ def smooth_mesh(
         raise InputError(f"mesh.smooth_method must be one of {', '.join(SMOOTH_METHODS)}, not {method!r}")
     if method == "none" or iterations <= 0:
         return verts, faces
-    ms = _meshset(verts, faces)
     if method == "taubin":
-        ms.apply_coord_taubin_smoothing(lambda_=taubin_lambda, mu=taubin_mu, stepsmoothnum=int(iterations))
-    else:
-        for _ in range(int(iterations)):
-            ms.apply_coord_hc_laplacian_smoothing()
+        return _taubin(verts, faces, taubin_lambda, taubin_mu, int(iterations)), np.asarray(faces)
+    ms = _meshset(verts, faces)
+    for _ in range(int(iterations)):
+        ms.apply_coord_hc_laplacian_smoothing()
     m = ms.current_mesh()
     return np.asarray(m.vertex_matrix(), np.float64), np.asarray(faces)
+
+
+def _taubin(verts, faces, lam: float, mu: float, steps: int) -> np.ndarray:
+    """Taubin λ|μ smoothing with the uniform umbrella operator, as pymeshlab's
+    ``apply_coord_taubin_smoothing`` (same result, checked in the tests) but with a scipy
+    sparse matrix: about 10x faster and without a pymeshlab copy of a big mesh."""
+    from scipy.sparse import coo_matrix, diags
+
+    n = len(verts)
+    f = np.asarray(faces, np.int64)
+    rows = np.concatenate([f[:, 0], f[:, 1], f[:, 2]])
+    cols = np.concatenate([f[:, 1], f[:, 2], f[:, 0]])
+    adj = coo_matrix((np.ones(len(rows), np.float32), (rows, cols)), shape=(n, n)).tocsr()
+    adj = adj + adj.T
+    adj.data[:] = 1.0  # each neighbour once
+    deg = np.asarray(adj.sum(axis=1)).reshape(-1)
+    deg[deg == 0] = 1.0
+    w = (diags(1.0 / deg) @ adj).tocsr()
+    v = np.array(verts, np.float64)
+    for _ in range(steps):
+        v += lam * (w @ v - v)
+        v += mu * (w @ v - v)
+    return v
 
 
 # ----------------------------------------------------------------------------- decimation
@@ -536,6 +571,61 @@ def surface_deviation(
     }
 
 
+def edge_topology(faces: np.ndarray) -> dict:
+    """Edge counts of a triangle mesh with numpy (no pymeshlab copy of big meshes):
+    ``boundary_edges`` (used by one face), ``non_manifold_edges`` (used by more than
+    two) and ``inconsistent_edges`` (two faces traversing it in the same direction, i.e.
+    incoherent orientation)."""
+    f = np.asarray(faces, np.int64)
+    a = f.reshape(-1)
+    b = f[:, [1, 2, 0]].reshape(-1)
+    n = int(f.max()) + 1 if len(f) else 1
+    lo, hi = np.minimum(a, b), np.maximum(a, b)
+    key = lo * n + hi
+    directed = np.where(a < b, 1, -1).astype(np.int8)
+    order = np.argsort(key, kind="stable")
+    key, directed = key[order], directed[order]
+    start = np.flatnonzero(np.r_[True, key[1:] != key[:-1]])
+    count = np.diff(np.r_[start, len(key)])
+    dirsum = np.add.reduceat(directed.astype(np.int64), start)
+    return {
+        "edges": int(len(start)),
+        "boundary_edges": int((count == 1).sum()),
+        "non_manifold_edges": int((count > 2).sum()),
+        "inconsistent_edges": int(((count == 2) & (dirsum != 0)).sum()),
+    }
+
+
+def _topology_ok(ms_or_faces) -> bool:
+    if isinstance(ms_or_faces, np.ndarray):
+        t = edge_topology(ms_or_faces)
+        return t["boundary_edges"] == 0 and t["non_manifold_edges"] == 0
+    t = ms_or_faces.get_topological_measures()
+    return (
+        t["boundary_edges"] == 0 and t["non_two_manifold_edges"] == 0 and t["non_two_manifold_vertices"] == 0
+    )
+
+
+def _repair_after_collapse(verts, faces):
+    """Repair what fast-simplification's unconstrained collapses leave on thin parts:
+    duplicate faces (zero-volume fins), faces on non-manifold edges, non-manifold
+    vertices, then close the small holes this leaves (pymeshlab). Returns
+    ``(verts, faces, ok)`` where ``ok`` says the result is closed and manifold."""
+    if _topology_ok(np.asarray(faces)):
+        return verts, faces, True
+    ms = _meshset(verts, faces)
+    if not _topology_ok(ms):
+        for _ in range(2):
+            ms.meshing_remove_duplicate_faces()
+            ms.meshing_repair_non_manifold_edges(method="Remove Faces")
+            ms.meshing_repair_non_manifold_vertices(vertdispratio=0)
+            ms.meshing_close_holes(maxholesize=60, newfaceselected=False, selfintersection=False)
+            if _topology_ok(ms):
+                break
+    m = ms.current_mesh()
+    return np.asarray(m.vertex_matrix(), np.float64), np.asarray(m.face_matrix(), np.int64), _topology_ok(ms)
+
+
 def decimate_mesh(
     verts: np.ndarray,
     faces: np.ndarray,
@@ -543,30 +633,63 @@ def decimate_mesh(
     ratio: float = 0.25,
     target_faces: int = 0,
     measure: bool = True,
+    method: str = "auto",
+    log=None,
 ) -> tuple[np.ndarray, np.ndarray, dict]:
-    """Quadric edge-collapse decimation (fast-simplification) to ``target_faces`` faces
-    (if > 0) or to ``ratio`` of the faces kept. ``ratio >= 1`` (and no target) keeps the
-    mesh. Returns ``(verts, faces, deviation)``; ``deviation`` is
-    :func:`surface_deviation` (zeros when nothing was decimated or ``measure`` is false)
-    plus the face counts before and after."""
+    """Quadric edge-collapse decimation to ``target_faces`` faces (if > 0) or to
+    ``ratio`` of the faces kept (``ratio >= 1`` and no target: unchanged).
+
+    ``method``: ``fast`` = fast-simplification (fast, but its collapses are not
+    topology-checked: on thin parts it can leave a few non-manifold edges, which are
+    repaired); ``quadric`` = pymeshlab ``meshing_decimation_quadric_edge_collapse`` with
+    topology preservation (about 10x slower); ``auto`` (default) = ``fast``, and
+    ``quadric`` instead when the input was closed and manifold but the repaired fast
+    result is not (a printable mesh stays printable).
+
+    Returns ``(verts, faces, deviation)``; ``deviation`` is :func:`surface_deviation`
+    (zeros when nothing was decimated or ``measure`` is false) plus the face counts
+    before and after and the method used."""
     import fast_simplification
 
     n = len(faces)
     if target_faces and target_faces > 0:
-        reduction = 1.0 - min(1.0, float(target_faces) / max(n, 1))
+        target = min(n, int(target_faces))
     else:
         if not (0.0 < ratio <= 1.0):
             raise InputError(f"mesh.decimate_ratio must be in (0, 1], not {ratio!r}")
-        reduction = 1.0 - float(ratio)
+        target = int(round(n * float(ratio)))
     zero = {"mean_mm": 0.0, "rms_mm": 0.0, "p95_mm": 0.0, "max_mm": 0.0, "samples": 0, "method": "none"}
-    if reduction <= 0.0:
-        return verts, faces, {**zero, "faces_before": n, "faces_after": n}
-    dv, df = fast_simplification.simplify(
-        np.asarray(verts, np.float64), np.asarray(faces, np.int32), target_reduction=reduction
-    )
-    dv, df = compact_mesh(np.asarray(dv, np.float64), np.asarray(df, np.int64))
+    if target >= n:
+        return verts, faces, {**zero, "faces_before": n, "faces_after": n, "decimator": "none"}
+    if method not in ("auto", "fast", "quadric"):
+        raise InputError(f"decimation method must be auto, fast or quadric, not {method!r}")
+    used = method
+    if method in ("auto", "fast"):
+        input_ok = _topology_ok(np.asarray(faces)) if method == "auto" else False
+        dv, df = fast_simplification.simplify(
+            np.asarray(verts, np.float64), np.asarray(faces, np.int32), target_reduction=1.0 - target / n
+        )
+        dv, df = compact_mesh(np.asarray(dv, np.float64), np.asarray(df, np.int64))
+        dv, df, ok = _repair_after_collapse(dv, df)
+        used = "fast-simplification"
+        if method == "auto" and input_ok and not ok:
+            if log:
+                log.info(
+                    "fast-simplification broke the closed surface; using pymeshlab's topology-preserving quadric"
+                )
+            method = "quadric"
+    if method == "quadric":
+        ms = _meshset(verts, faces)
+        ms.meshing_decimation_quadric_edge_collapse(
+            targetfacenum=target, preservetopology=True, optimalplacement=True, autoclean=True
+        )
+        m = ms.current_mesh()
+        dv, df = compact_mesh(
+            np.asarray(m.vertex_matrix(), np.float64), np.asarray(m.face_matrix(), np.int64)
+        )
+        used = "pymeshlab quadric (topology preserving)"
     dev = surface_deviation(verts, dv, df) if measure else dict(zero)
-    dev.update(faces_before=int(n), faces_after=int(len(df)))
+    dev.update(faces_before=int(n), faces_after=int(len(df)), decimator=used)
     return dv, df, dev
 
 
@@ -656,9 +779,14 @@ def export_glb(parts: list[MeshPart], path: Path) -> None:
             mat["alphaMode"] = "BLEND"
         materials.append(mat)
         meshes.append(
-            {"name": part.name, "primitives": [{"attributes": attrs, "indices": idx, "material": len(materials) - 1}]}
+            {
+                "name": part.name,
+                "primitives": [{"attributes": attrs, "indices": idx, "material": len(materials) - 1}],
+            }
         )
-        nodes.append({"name": part.name, "mesh": len(meshes) - 1, "scale": [0.001] * 3, "rotation": _GLTF_ROTATION})
+        nodes.append(
+            {"name": part.name, "mesh": len(meshes) - 1, "scale": [0.001] * 3, "rotation": _GLTF_ROTATION}
+        )
     binary = b"".join(bin_chunks)
     binary += b"\x00" * ((-len(binary)) % 4)
     doc = {
@@ -718,7 +846,9 @@ def read_glb(path: Path) -> tuple[dict, list[MeshPart]]:
         f = accessor(prim["indices"]).reshape(-1, 3).astype(np.int64)
         rgba = None
         if "material" in prim:
-            rgba = tuple(doc["materials"][prim["material"]]["pbrMetallicRoughness"].get("baseColorFactor", [1] * 4))
+            rgba = tuple(
+                doc["materials"][prim["material"]]["pbrMetallicRoughness"].get("baseColorFactor", [1] * 4)
+            )
         col = accessor(prim["attributes"]["COLOR_0"]).copy() if "COLOR_0" in prim["attributes"] else None
         parts.append(MeshPart(mesh.get("name", node.get("name", "")), v, f, rgba, col))
     return doc, parts
@@ -746,7 +876,10 @@ def export_mesh(
         if ply is not None:
             with atomic_path(Path(ply)) as tmp:
                 ms.save_current_mesh(
-                    str(tmp), binary=True, save_vertex_color=vertex_colours is not None, save_vertex_normal=True
+                    str(tmp),
+                    binary=True,
+                    save_vertex_color=vertex_colours is not None,
+                    save_vertex_normal=True,
                 )
         if stl is not None:
             with atomic_path(Path(stl)) as tmp:
@@ -766,7 +899,7 @@ def read_mesh(path: Path) -> tuple[np.ndarray, np.ndarray]:
         _, parts = read_glb(path)
         off = np.cumsum([0] + [len(p.verts) for p in parts])
         v = np.concatenate([p.verts for p in parts])
-        f = np.concatenate([p.faces + o for p, o in zip(parts, off)])
+        f = np.concatenate([p.faces + o for p, o in zip(parts, off[:-1], strict=True)])
         return v, f
     import pymeshlab
 
@@ -810,7 +943,46 @@ def mesh_volume(
     threads: int = 1,
     log=None,
 ) -> tuple[np.ndarray, np.ndarray, dict]:
-    """Array-level pipeline of :func:`mesh_specimen`: ``(verts mm, faces, stats)``."""
+    """Array-level pipeline of :func:`mesh_specimen` (same parameters; the volume is an
+    array with its spacing in µm): ``(verts mm, faces, stats)``."""
+    return _mesh_pipeline(
+        [volume],
+        threshold,
+        spacing_um_zyx,
+        downsample=downsample,
+        keep_largest=keep_largest,
+        min_island_mm3=min_island_mm3,
+        close_boundary=close_boundary,
+        smooth_method=smooth_method,
+        smooth_iterations=smooth_iterations,
+        decimate_ratio=decimate_ratio,
+        decimate_faces=decimate_faces,
+        log=log,
+    )
+
+
+def _mesh_pipeline(
+    holder: list,
+    threshold,
+    spacing_um_zyx,
+    *,
+    downsample,
+    keep_largest,
+    min_island_mm3,
+    close_boundary,
+    smooth_method,
+    smooth_iterations,
+    decimate_ratio,
+    decimate_faces,
+    log,
+):
+    """The pipeline; ``holder`` is a one-item list with the volume, emptied after
+    marching cubes so the volume's memory can be released while the mesh is processed."""
+    if smooth_method not in SMOOTH_METHODS:
+        raise InputError(
+            f"mesh.smooth_method must be one of {', '.join(SMOOTH_METHODS)}, not {smooth_method!r}"
+        )
+    volume = holder.pop()
     timings = {}
     t0 = time.perf_counter()
     f = int(downsample)
@@ -821,10 +993,12 @@ def mesh_volume(
     timings["downsample_s"] = time.perf_counter() - t0
 
     t = time.perf_counter()
-    v, fc = isosurface(vol, threshold, tuple(spacing_ds), close_boundary, origin_mm_xyz=origin, threads=threads)
+    v, fc = isosurface(vol, threshold, tuple(spacing_ds), close_boundary, origin_mm_xyz=origin)
     timings["marching_cubes_s"] = time.perf_counter() - t
+    grey = grey_summary(volume)
+    del volume, vol  # the caller's reference (if any) is all that is left
     if len(fc) < MIN_FACES:
-        raise _no_surface(volume, threshold, f"a tiny surface of {len(fc)} faces")
+        raise _no_surface(grey, threshold, f"a tiny surface of {len(fc)} faces")
     if log:
         log.info("marching cubes: %d vertices, %d faces", len(v), len(fc))
 
@@ -832,7 +1006,7 @@ def mesh_volume(
     v, fc = clean_mesh(v, fc, min_island_mm3=min_island_mm3, keep_largest=keep_largest, log=log)
     timings["clean_s"] = time.perf_counter() - t
     if len(fc) < MIN_FACES:
-        raise _no_surface(volume, threshold, f"only {len(fc)} faces after island removal")
+        raise _no_surface(grey, threshold, f"only {len(fc)} faces after island removal")
     raw_volume = float(_face_terms(v, fc)[1].sum())
 
     t = time.perf_counter()
@@ -841,7 +1015,7 @@ def mesh_volume(
     smooth_volume = float(_face_terms(v, fc)[1].sum())
 
     t = time.perf_counter()
-    v, fc, dev = decimate_mesh(v, fc, ratio=decimate_ratio, target_faces=decimate_faces)
+    v, fc, dev = decimate_mesh(v, fc, ratio=decimate_ratio, target_faces=decimate_faces, log=log)
     timings["decimate_s"] = time.perf_counter() - t
 
     t = time.perf_counter()
@@ -849,9 +1023,10 @@ def mesh_volume(
     timings["stats_s"] = time.perf_counter() - t
     stats.update(
         threshold=float(threshold),
-        spacing_mm=dict(zip(("z", "y", "x"), spacing_ds.tolist())),
-        source_spacing_um=dict(zip(("z", "y", "x"), (float(s) for s in spacing_um_zyx))),
+        spacing_mm=dict(zip(("z", "y", "x"), spacing_ds.tolist(), strict=True)),
+        source_spacing_um=dict(zip(("z", "y", "x"), (float(s) for s in spacing_um_zyx), strict=True)),
         downsample=f,
+        grey_levels=grey,
         smoothing={
             "method": smooth_method,
             "iterations": int(smooth_iterations),
@@ -900,6 +1075,11 @@ def mesh_specimen(
     """Mesh a volume TIFF at the threshold in ``threshold_json`` and write PLY, STL, OBJ
     (mm), GLB (metres via node scale) and the stats JSON. Returns the stats.
 
+    The keyword parameters are the ``mesh`` config keys (see :func:`clean_mesh`,
+    :func:`smooth_mesh`, :func:`decimate_mesh`). ``threads`` is accepted for the
+    workflow rule; the libraries used (skimage marching cubes, fast-simplification,
+    pymeshlab) run single-threaded here, so one core is enough.
+
     Raises :class:`InputError` naming the files when the threshold gives no usable
     surface (with the volume's grey levels and a suggested threshold)."""
     from grindstack.io import read_volume_tiff
@@ -911,12 +1091,20 @@ def mesh_specimen(
     threshold = _read_threshold(threshold_json)
     volume, spacing_um = read_volume_tiff(volume_tif)
     if log:
-        log.info("%s: volume %s %s, spacing %s µm (z, y, x), threshold %g", volume_tif, volume.shape,
-                 volume.dtype, spacing_um, threshold)
+        log.info(
+            "%s: volume %s %s, spacing %s µm (z, y, x), threshold %g",
+            volume_tif,
+            volume.shape,
+            volume.dtype,
+            spacing_um,
+            threshold,
+        )
     read_s = time.perf_counter() - t0
     try:
-        v, f, stats = mesh_volume(
-            volume,
+        holder = [volume]
+        del volume
+        v, f, stats = _mesh_pipeline(
+            holder,
             threshold,
             spacing_um,
             downsample=downsample,
@@ -927,12 +1115,10 @@ def mesh_specimen(
             smooth_iterations=smooth_iterations,
             decimate_ratio=decimate_ratio,
             decimate_faces=decimate_faces,
-            threads=threads,
             log=log,
         )
     except InputError as exc:
         raise InputError(f"{volume_tif} with {threshold_json}: {exc}") from None
-    del volume
     t = time.perf_counter()
     export_mesh(v, f, ply=out_ply, stl=out_stl, obj=out_obj, glb=out_glb, name=volume_tif.stem)
     stats["timings_s"]["read_s"] = read_s
@@ -940,7 +1126,10 @@ def mesh_specimen(
     stats["timings_s"]["total_s"] = time.perf_counter() - t0
     stats["volume_tif"] = str(volume_tif)
     stats["threshold_json"] = str(threshold_json)
-    stats["units"] = {"ply_stl_obj": "mm", "glb": "m (mm vertex data, node scale 0.001, z-up rotated to glTF +Y)"}
+    stats["units"] = {
+        "ply_stl_obj": "mm",
+        "glb": "m (mm vertex data, node scale 0.001, z-up rotated to glTF +Y)",
+    }
     with atomic_path(Path(stats_json)) as tmp:
         tmp.write_text(json.dumps(stats, indent=2))
     return stats

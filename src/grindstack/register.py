@@ -39,7 +39,7 @@ from grindstack.io import InputError, SliceFile, atomic_path, read_slice, write_
 CORNERS = ("top-left", "top-right", "bottom-left", "bottom-right")
 METHODS = ("fiducial", "intensity", "none")
 COARSE_FACTOR = 4  # block outline and auto corner are found on a 4x average-down
-KEYFRAME_EVERY = 10  # intensity method: direct registration to the datum every k slices
+KEYFRAME_EVERY = 5  # intensity method: direct registration to the datum every k slices
 PNG_ATTRIBUTES = {"png:compressionLevel": 1, "png:filter": 16}  # fast lossless PNG (SUB filter)
 
 _log = logging.getLogger("grindstack.register")
@@ -77,12 +77,21 @@ def image_centre(shape) -> tuple[float, float]:
     return ((shape[1] - 1) / 2.0, (shape[0] - 1) / 2.0)
 
 
+def coarse_grey(image: np.ndarray, factor: int) -> np.ndarray:
+    """Grey version of every ``factor``-th pixel (the centres of ``factor`` blocks):
+    a cheap ``(h // factor, w // factor)`` preview of a colour photo."""
+    h, w = image.shape[:2]
+    o = factor // 2
+    return to_grey(image[o::factor, o::factor][: h // factor, : w // factor])
+
+
 def block_mask(grey: np.ndarray, factor: int = COARSE_FACTOR) -> np.ndarray:
     """Coarse mask of the light block (Otsu threshold on an average-down, holes filled,
-    largest component). Shape ``(h // factor, w // factor)``."""
+    largest component). Shape ``(h // factor, w // factor)``. ``grey`` may also be a
+    ``(h, w, c)`` photo (then every ``factor``-th pixel is used: faster)."""
     from skimage.filters import threshold_otsu
 
-    small = _downsample(grey, factor)
+    small = _downsample(grey, factor) if grey.ndim == 2 else coarse_grey(grey, factor)
     small = ndi.uniform_filter(small, 3)
     if float(small.max() - small.min()) < 1e-6:
         return np.zeros(small.shape, bool)
@@ -233,7 +242,7 @@ def _intersect(h: tuple[float, float], v: tuple[float, float]) -> tuple[float, f
 def _refine_edge(grey, side, a, b, line_idx_ok, corner_xy, factor, corner, sigma_px=1.0):
     """Sub-pixel edge positions along full-res lines near the coarse line
     ``pos = a + b t`` and a robust least-squares line fit."""
-    h, w = grey.shape
+    h, w = grey.shape[:2]
     horizontal = side in ("top", "bottom")
     n_lines = w if horizontal else h
     n_along = h if horizontal else w
@@ -259,11 +268,11 @@ def _refine_edge(grey, side, a, b, line_idx_ok, corner_xy, factor, corner, sigma
     if hi - lo < 2 * half + 3:
         raise FiducialError(f"the {side} edge lies at the image border")
     if horizontal:
-        strip = grey[lo:hi, :]
+        strip = to_grey(grey[lo:hi, :])
         g = ndi.gaussian_filter(strip, (sigma_px, 1.0), order=(1, 0), mode="nearest")
         g = g.T  # (lines, along)
     else:
-        strip = grey[:, lo:hi]
+        strip = to_grey(grey[:, lo:hi])
         g = ndi.gaussian_filter(strip, (1.0, sigma_px), order=(0, 1), mode="nearest")
     if side in ("bottom", "right"):
         g = -g
@@ -339,11 +348,26 @@ def fit_fiducial_edges(image: np.ndarray, corner: str = "auto", *, factor: int =
         When an edge cannot be found (hidden, no contrast, not straight) or the edges are
         not perpendicular within 2 degrees.
     """
-    grey = image if (image.ndim == 2 and image.dtype == np.float32) else to_grey(image)
+    grey = image  # (h, w) or (h, w, c): converted to grey only where needed
     if mask is None:
         mask = block_mask(grey, factor)
     if corner == "auto":
-        corner = _choose_corner(mask, factor)
+        # try every corner; keep the straightest, most complete pair of edges
+        best, errors = None, []
+        for cand in CORNERS:
+            try:
+                fit = fit_fiducial_edges(grey, cand, factor=factor, mask=mask)
+            except FiducialError as e:
+                errors.append(f"{cand}: {e}")
+                continue
+            frac = (fit.h.inliers + fit.v.inliers) / max(1, fit.h.candidates + fit.v.candidates)
+            length = (fit.h.inliers + fit.v.inliers) / (grey.shape[0] + grey.shape[1])
+            score = frac * min(1.0, 2 * length) / (fit.residual_px + 0.05)
+            if best is None or score > best[0]:
+                best = (score, fit)
+        if best is None:
+            raise FiducialError("no corner with two straight perpendicular edges (" + "; ".join(errors) + ")")
+        return best[1]
     if corner not in CORNERS:
         raise ValueError(f"corner must be auto or one of {', '.join(CORNERS)}, not {corner!r}")
     vside, hside = _sides_of(corner)
@@ -430,7 +454,8 @@ def _lk_refine(ref: np.ndarray, mov: np.ndarray, a: Rigid, scale: float, centre_
     inner = np.zeros(ref.shape, bool)
     inner[border:-border, border:-border] = True
     ncc = 0.0
-    for _ in range(iters):
+    gain = bias = 0.0
+    for it in range(iters):
         out = _warp_grey(mov, a, cs, scale)
         valid = inner & np.isfinite(out)
         o = np.where(valid, out, 0.0).astype(np.float32)
@@ -439,16 +464,19 @@ def _lk_refine(ref: np.ndarray, mov: np.ndarray, a: Rigid, scale: float, centre_
         gy = 0.5 * (gy_r + gy_o)
         valid &= np.isfinite(gx) & np.isfinite(gy)
         v = valid & ndi.binary_erosion(valid, iterations=1)
-        e = (o - ref)[v]
+        rv = ref[v]
+        e = o[v] - (1.0 + gain) * rv - bias  # photometric gain/offset fitted alongside
         ang = math.radians(a.angle_deg)
         ca, sa = math.cos(ang), math.sin(ang)
         dxa = -sa * xc[v] - ca * yc[v]  # d/dphi of R(x - c)
         dya = ca * xc[v] - sa * yc[v]
         gxv, gyv = gx[v], gy[v]
-        jac = np.column_stack([gxv * dxa + gyv * dya, gxv, gyv])
+        jac = np.column_stack([gxv * dxa + gyv * dya, gxv, gyv, -rv, -np.ones_like(rv)])
         s = 1.4826 * np.median(np.abs(e)) + 1e-6
-        k = 1.345 * s
-        wgt = np.minimum(1.0, k / (np.abs(e) + 1e-12))
+        if it < 4:  # Huber first (convex), then Tukey's biweight (ignores changed areas)
+            wgt = np.minimum(1.0, 1.345 * s / (np.abs(e) + 1e-12))
+        else:
+            wgt = np.clip(1.0 - (e / (4.685 * s)) ** 2, 0.0, None) ** 2
         jw = jac * wgt[:, None]
         hmat = jw.T @ jac
         rhs = -(jw.T @ e)
@@ -458,9 +486,11 @@ def _lk_refine(ref: np.ndarray, mov: np.ndarray, a: Rigid, scale: float, centre_
             break
         a = Rigid(a.angle_deg + math.degrees(delta[0]), a.dx_px + delta[1] * scale, a.dy_px + delta[2] * scale,
                   a.centre)
-        rv, ov = ref[v], o[v]
+        gain += delta[3]
+        bias += delta[4]
+        ov = o[v]
         ncc = float(np.corrcoef(rv, ov)[0, 1]) if rv.size > 10 else 0.0
-        if abs(delta[1]) < 1e-3 and abs(delta[2]) < 1e-3 and abs(delta[0]) * max(h, w) < 1e-3:
+        if it >= 4 and abs(delta[1]) < 1e-3 and abs(delta[2]) < 1e-3 and abs(delta[0]) * max(h, w) < 1e-3:
             break
     return a, ncc
 
@@ -495,9 +525,14 @@ def register_intensity_detail(moving: np.ndarray, reference: np.ndarray, max_ang
     # ref(p) ~ warped(p - sh) = mov(A0(p - sh)): A = A0 o T(-sh)
     a0 = Rigid(-ang, 0.0, 0.0, centre)
     a = a0.compose(Rigid(0.0, -sh[1] * f0, -sh[0] * f0, centre))
-    ncc = 0.0
-    scales = [s for s in (4, 2) if big / s >= 96] or [1]
-    for s in scales:
+    scales = [s for s in (8, 4, 2, 1) if 96 <= big / s <= 640][-2:] or [1]
+    # refine from the phase-correlation estimate and from the identity (a strong artefact
+    # can win the phase correlation); keep the start that ends with the better correlation
+    s = scales[0]
+    r_s, m_s = _normalise(_downsample(gr, s)), _normalise(_downsample(gm, s))
+    a, ncc = max((_lk_refine(r_s, m_s, start, float(s), centre) for start in (a, Rigid.identity(centre))),
+                 key=lambda r: r[1])
+    for s in scales[1:]:
         r_s, m_s = _normalise(_downsample(gr, s)), _normalise(_downsample(gm, s))
         a, ncc = _lk_refine(r_s, m_s, a, float(s), centre)
     return a.inverse(), ncc
@@ -912,7 +947,7 @@ def register_specimen(
             for i in active:
                 auto[i], meth[i] = Rigid.identity(centre), "none"
         elif method == "fiducial":
-            dgrey = to_grey(datum_img)
+            dgrey = datum_img
             dmask = block_mask(dgrey, f)
             try:
                 datum_fit = fit_fiducial_edges(dgrey, corner, mask=dmask)
@@ -927,7 +962,7 @@ def register_specimen(
                      datum_fit.angle_v_deg, datum_fit.residual_px)
 
             def fit_task(i):
-                g = dgrey if i == datum else to_grey(read_checked(i))
+                g = dgrey if i == datum else read_checked(i)
                 m = dmask if i == datum else block_mask(g, f)
                 try:
                     return i, fit_fiducial_edges(g, corner_used, mask=m), m, None
@@ -996,6 +1031,7 @@ def register_specimen(
                         if i in direct:
                             d, dncc = direct[i]
                             disc = _displacement_px(d, auto[i], shape)
+                            chain_ncc = float(np.median([pair[m_i][2] for m_i in since]))
                             if dncc >= 0.5 and disc <= 2.0:
                                 e = d.compose(auto[i].inverse())
                                 for k, m_i in enumerate(since, start=1):
@@ -1004,7 +1040,8 @@ def register_specimen(
                                          names[i], disc)
                             else:
                                 log.info("keyframe %s: direct registration to the datum not trusted "
-                                         "(ncc %.2f, discrepancy %.1f px); chain kept", names[i], dncc, disc)
+                                         "(ncc %.3f vs %.3f between neighbours, discrepancy %.1f px); chain kept",
+                                         names[i], dncc, chain_ncc, disc)
                             since = []
 
         # ----------------------------------------------------------- corrections

@@ -55,9 +55,10 @@ PRESETS: dict[str, dict] = {
         "samples": 16,
         "resolution": (480, 480),
         "denoise": True,
-        "max_bounces": 4,
+        "max_bounces": 2,
         "poster_samples": 64,
         "denoise_prefilter": "FAST",
+        "denoise_quality": "FAST",
     },
     "publication": {
         "samples": 256,
@@ -66,6 +67,7 @@ PRESETS: dict[str, dict] = {
         "max_bounces": 8,
         "poster_samples": 512,
         "denoise_prefilter": "ACCURATE",
+        "denoise_quality": "HIGH",
     },
 }
 
@@ -206,7 +208,7 @@ def draw_scale_bar(
     bar_px = int(round(length_mm * px_per_mm))
     margin = max(2, round(0.04 * min(w, h)))
     thick = max(2, round(min(w, h) / 120))
-    scale = max(1, round(min(w, h) / 240))
+    scale = max(1, round(min(w, h) / 150))
     if bar_px < 2 or bar_px > w - 2 * margin:
         raise InputError(
             f"scale bar of {length_mm:g} mm is {bar_px} px at {px_per_mm:.3g} px/mm and does not fit a "
@@ -485,8 +487,6 @@ def _resolve_params(preset: str, given: dict, defaults: dict) -> dict:
         same = tuple(value) == tuple(default) if isinstance(default, tuple) else value == default
         if not same:
             p[key] = value
-    if tuple(given["resolution"]) != tuple(defaults["resolution"]) or preset == "preview":
-        p["resolution"] = tuple(int(v) for v in p["resolution"])
     if int(p["samples"]) < 1:
         raise InputError(f"render.samples must be at least 1, not {p['samples']}")
     w, h = (int(v) for v in p["resolution"])
@@ -576,6 +576,7 @@ def build_scene(
     samples: int,
     denoise: bool,
     denoise_prefilter: str = "FAST",
+    denoise_quality: str = "HIGH",
     max_bounces: int = 4,
     seed: int = 0,
     roughness: float = 0.55,
@@ -648,7 +649,7 @@ def build_scene(
     # Studio lights, placed relative to the camera and the bounding sphere. Power scales
     # with distance^2 so the look does not depend on the model's size in mm.
     ld = 5.0 * radius
-    key_irr = 4.0
+    key_irr = 3.0
     a_ = -right * 0.75 + up * 0.75 + back * 0.9
     _add_area_light("key", centre, a_, ld, 2.0 * radius, key_irr * math.pi * ld**2)
     _add_area_light("fill", centre, right * 1.0 - up * 0.05 + back * 0.7, ld, 4.0 * radius,
@@ -691,11 +692,14 @@ def build_scene(
     c.use_denoising = bool(denoise)
     c.denoiser = "OPENIMAGEDENOISE"
     c.denoising_prefilter = denoise_prefilter
+    if hasattr(c, "denoising_quality"):
+        c.denoising_quality = denoise_quality
+    c.use_light_tree = False  # three lights and a plain world: the tree costs ~30 % here
     if hasattr(c, "denoising_use_gpu"):
         c.denoising_use_gpu = False
     c.max_bounces = int(max_bounces)
-    c.diffuse_bounces = min(2, int(max_bounces))
-    c.glossy_bounces = min(2, int(max_bounces))
+    c.diffuse_bounces = max(1, int(max_bounces) // 2)
+    c.glossy_bounces = max(1, int(max_bounces) // 2)
     c.transmission_bounces = 0
     c.volume_bounces = 0
     c.transparent_max_bounces = 2
@@ -846,7 +850,7 @@ def render_turntable(
             raise InputError(
                 f"render.scale_bar_mm must be auto, a length in mm or 0, not {scale_bar_mm!r}"
             ) from None
-    str(device) and select_device(device, {b: ["?"] for b in GPU_BACKENDS})  # validates the name
+    select_device(device, {b: ["any"] for b in GPU_BACKENDS})  # validates the name only
     job = {
         "mesh_paths": [str(p) for p in mesh_paths],
         "out_mp4": str(out_mp4),
@@ -938,6 +942,7 @@ def _turntable_job(job: dict) -> dict:
         samples=params["samples"],
         denoise=params["denoise"],
         denoise_prefilter=params["denoise_prefilter"],
+        denoise_quality=params["denoise_quality"],
         max_bounces=params["max_bounces"],
         seed=job["seed"],
         roughness=job["roughness"],

@@ -86,11 +86,11 @@ _CORNER_DIRS = {
 }
 
 # Colours (display-referred RGB in 0..1)
-MATRIX_RGB = np.array([0.75, 0.69, 0.59], np.float32)
-STAIN_RGB = np.array([0.05, 0.015, -0.05], np.float32)  # ochre/iron staining direction
+MATRIX_RGB = np.array([0.71, 0.67, 0.60], np.float32)
+STAIN_RGB = np.array([0.05, 0.02, -0.02], np.float32)  # ochre/iron staining direction
 FOSSIL_RGB = np.array([0.30, 0.245, 0.205], np.float32)
 GRAIN_RGB = np.array([0.17, 0.155, 0.15], np.float32)
-BLEACH_RGB = np.array([0.90, 0.88, 0.82], np.float32)
+BLEACH_RGB = np.array([0.93, 0.91, 0.86], np.float32)
 RIND_RGB = np.array([0.56, 0.43, 0.31], np.float32)
 RESIN_RGB = np.array([0.065, 0.075, 0.11], np.float32)
 
@@ -152,7 +152,7 @@ class Phantom:
         t = (u - u_p) / (u_c - u_p)
         n_seg = 9
         saw = (t * n_seg) % 1.0  # pleural tips point backwards
-        thor = wc * (0.62 + 0.28 * t) + 0.05 * wc * (1.0 - saw) ** 2
+        thor = wc * (0.62 + 0.28 * t) + 0.025 * wc * (1.0 - saw) ** 2
         pyg = 0.62 * wc * np.sqrt(np.clip(1.0 - ((u_p - u) / lp) ** 2, 0.0, None))
         return np.where(u >= u_c, ceph, np.where(u >= u_p, thor, pyg)).astype(np.float32)
 
@@ -174,7 +174,7 @@ class Phantom:
         # thoracic (and pygidial) segmentation: transverse furrows
         t = (u - u_back) / (u_c - u_back)
         furrow = 0.5 - 0.5 * np.cos(2 * np.pi * t * 12.0)
-        h = h - np.where(~in_ceph, 0.09 * furrow * base, 0.0)
+        h = h - np.where(~in_ceph, 0.025 * furrow * base, 0.0)
         # eyes
         ue, ve, se = u_c + 0.35 * lc, 0.55 * wc, 0.07 * L
         h = h + 0.2 * np.exp(-((u - ue) ** 2 + (np.abs(v) - ve) ** 2) / (2 * se * se)) * (base > 0)
@@ -271,14 +271,31 @@ class Phantom:
 
 def _polyline_sdf(X, Y, Z, pts, radii):
     """Signed distance to a tapered tube (round cones between polyline vertices); only
-    segments within reach of the plane ``Z`` are evaluated."""
+    segments within reach of the plane ``Z`` are evaluated, and only on the part of the
+    grid near them (elsewhere the value is a large positive number)."""
     out = np.full(X.shape, 1e3, np.float32)
-    for i in range(len(pts) - 1):
+    active = [i for i in range(len(pts) - 1)
+              if min(pts[i][2], pts[i + 1][2]) - max(radii[i], radii[i + 1]) <= Z
+              <= max(pts[i][2], pts[i + 1][2]) + max(radii[i], radii[i + 1])]
+    if not active:
+        return out
+    sel = np.array([pts[i] for i in active] + [pts[i + 1] for i in active])
+    pad = float(max(radii)) * 2 + 1e-3
+    inb = ((X >= sel[:, 0].min() - pad) & (X <= sel[:, 0].max() + pad)
+           & (Y >= sel[:, 1].min() - pad) & (Y <= sel[:, 1].max() + pad))
+    rows, cols = np.flatnonzero(inb.any(axis=1)), np.flatnonzero(inb.any(axis=0))
+    if rows.size == 0 or cols.size == 0:
+        return out
+    win = (slice(rows[0], rows[-1] + 1), slice(cols[0], cols[-1] + 1))
+    out[win] = _polyline_sdf_full(X[win], Y[win], Z, pts, radii, active)
+    return out
+
+
+def _polyline_sdf_full(X, Y, Z, pts, radii, active):
+    out = np.full(X.shape, 1e3, np.float32)
+    for i in active:
         a, b = pts[i], pts[i + 1]
         ra, rb = radii[i], radii[i + 1]
-        rmax = max(ra, rb)
-        if Z < min(a[2], b[2]) - rmax or Z > max(a[2], b[2]) + rmax:
-            continue
         ab = b - a
         L2 = float(ab @ ab) or 1e-12
         dx, dy, dz = X - np.float32(a[0]), Y - np.float32(a[1]), np.float32(Z - a[2])
@@ -294,19 +311,19 @@ def make_phantom(*, width: int, height: int, n_slices: int, pixel_size_um: float
                  rng: np.random.Generator) -> Phantom:
     """A phantom that fits a disc of ``fit_radius_px`` around ``centre_px`` (part frame),
     with its mid-height close to ``split_z_mm`` and its dome spanning about half of the
-    ground depth.  Wall and spine sizes follow the sampling: wall ~3 px (and >= 2.2
+    ground depth.  Wall and spine sizes follow the sampling: wall ~4 px (and >= 2.5
     slices), spines from ~5 px to 2 px diameter, tube ~4 px."""
     px = pixel_size_um / 1000.0
     dz = slice_spacing_um / 1000.0
     depth = n_slices * dz
-    shell = max(3.0 * px, 2.2 * dz)
+    shell = max(4.0 * px, 2.5 * dz)
     heading = float(rng.uniform(-120, -60) if rng.random() < 0.5 else rng.uniform(60, 120))
     side = 1.0 if rng.random() < 0.5 else -1.0
     L = 1.0
     for _ in range(4):  # the extent is ~linear in L: rescale to fit
-        ph = _phantom_with(L, heading, side, centre_px, px, split_z_mm, min(0.5 * depth, 0.35 * L), shell)
+        ph = _phantom_with(L, heading, side, centre_px, px, split_z_mm, min(0.72 * depth, 0.35 * L), shell)
         L *= fit_radius_px * px / ph.extent_mm()
-    return _phantom_with(L, heading, side, centre_px, px, split_z_mm, min(0.5 * depth, 0.35 * L), shell)
+    return _phantom_with(L, heading, side, centre_px, px, split_z_mm, min(0.72 * depth, 0.35 * L), shell)
 
 
 def _phantom_with(L, heading, side, centre_px, px, split_z_mm, height_mm, shell) -> Phantom:
@@ -321,7 +338,7 @@ def _phantom_with(L, heading, side, centre_px, px, split_z_mm, height_mm, shell)
         [-0.60 * L, -side * 0.45 * L, 0.45 * height_mm],
     ])
     g = proto.to_global(local[:, 0], local[:, 1], local[:, 2])
-    tube = tuple((float(a), float(b), float(c)) for a, b, c in zip(*g))
+    tube = tuple((float(a), float(b), float(c)) for a, b, c in zip(*g, strict=True))
     return Phantom(tuple(float(v) for v in proto.centre_mm), heading, float(L), float(height_mm), float(shell),
                    5.0 * px, 2.0 * px, tube, 4.0 * px)
 
@@ -453,7 +470,7 @@ def render_photo(ideal_rgb: np.ndarray, jitter: Rigid, *, rng: np.random.Generat
     """
     img = ndimage.gaussian_filter(np.asarray(ideal_rgb, np.float32), (blur_sigma_px, blur_sigma_px, 0),
                                   mode="reflect", truncate=3.0)
-    img = apply_jitter(img, jitter)
+    img = np.stack([apply_jitter(img[:, :, c], jitter) for c in range(img.shape[2])], axis=2)
     img *= np.asarray(gain_rgb, np.float32)
     if vignette is not None:
         img *= vignette[:, :, None]
@@ -464,6 +481,16 @@ def render_photo(ideal_rgb: np.ndarray, jitter: Rigid, *, rng: np.random.Generat
     return np.clip(img * 255.0 + 0.5, 0, 255).astype(np.uint8)
 
 
+def _interp_matrix(n_out: int, n_in: int, f: int) -> np.ndarray:
+    pos = np.arange(n_out) / f + 1.0
+    i0 = np.clip(np.floor(pos).astype(int), 0, n_in - 2)
+    t = (pos - i0).astype(np.float32)
+    m = np.zeros((n_out, n_in), np.float32)
+    m[np.arange(n_out), i0] = 1 - t
+    m[np.arange(n_out), i0 + 1] = t
+    return m
+
+
 def _smooth_noise(rng: np.random.Generator, shape, sigma_px: float) -> np.ndarray:
     """Gaussian noise smoothed with ``sigma_px``, normalised to unit std (float32).
     Large sigmas are made on a coarse grid and interpolated up."""
@@ -471,10 +498,8 @@ def _smooth_noise(rng: np.random.Generator, shape, sigma_px: float) -> np.ndarra
     f = max(1, int(sigma_px / 3))
     ch, cw = h // f + 3, w // f + 3
     a = ndimage.gaussian_filter(rng.standard_normal((ch, cw), dtype=np.float32), sigma_px / f, mode="wrap")
-    if f > 1:
-        yy = np.arange(h, dtype=np.float32) / f + 1
-        xx = np.arange(w, dtype=np.float32) / f + 1
-        a = ndimage.map_coordinates(a, np.meshgrid(yy, xx, indexing="ij"), order=1)
+    if f > 1:  # separable linear interpolation as two small matrix products
+        a = _interp_matrix(h, ch, f) @ a @ _interp_matrix(w, cw, f).T
     else:
         a = a[:h, :w]
     a = a - a.mean()
@@ -517,38 +542,55 @@ def _make_block(rng, width, height, corner) -> dict:
     det = c * c - s * s
     la, lb = (aw * c - ah * s) / det, (ah * c - aw * s) / det
     la, lb = 0.99 * la, 0.99 * lb
-    rough = 0.035 * min(la, lb)
+    rough = 0.045 * min(la, lb)
     da0, db0 = _CORNER_DIRS[corner]
     rot = np.array([[math.cos(math.radians(tilt)), -math.sin(math.radians(tilt))],
                     [math.sin(math.radians(tilt)), math.cos(math.radians(tilt))]])
     da, db = rot @ np.array(da0), rot @ np.array(db0)
     centre = np.array([(width - 1) / 2, (height - 1) / 2])
     cornerxy = centre - 0.5 * la * da - 0.5 * lb * db
-    waves = []
-    for side in ("a", "b"):
-        n = 7
-        waves.append({
-            "side": side,
-            "wavelength_px": [float(v) for v in rng.uniform(12, 160, n)],
-            "phase": [float(v) for v in rng.uniform(0, 2 * np.pi, n)],
-            "drift_per_slice": [float(v) for v in rng.uniform(-0.04, 0.04, n)],
-            "weight": [float(v) for v in rng.uniform(0.3, 1.0, n)],
-        })
+    rough_seed = [int(v) for v in rng.integers(0, 2**31, 2)]
     return {"corner": corner, "tilt_deg": tilt, "corner_xy_px": cornerxy.tolist(),
             "edge_directions": [da.tolist(), db.tolist()], "edge_lengths_px": [float(la), float(lb)],
-            "rough_amplitude_px": float(rough), "rough_waves": waves, "margin_px": float(m)}
+            "rough_amplitude_px": float(rough), "rough_seed": rough_seed,
+            "rough_knot_slices": 25, "margin_px": float(m)}
+
+
+_ROUGH_CACHE: dict = {}
+
+
+def _rough_profile(block: dict, side: str, knot: int) -> np.ndarray:
+    """One random rough-side profile (px inside the rectangle, 0..~amplitude), sampled
+    every pixel along the side from -margin to length + margin."""
+    key = (tuple(block["rough_seed"]), side, knot, block["rough_amplitude_px"])
+    if key not in _ROUGH_CACHE:
+        if len(_ROUGH_CACHE) > 64:
+            _ROUGH_CACHE.clear()
+        n = int(max(block["edge_lengths_px"]) + 2 * block["margin_px"] + 8)
+        rng = np.random.default_rng([*block["rough_seed"], 1 if side == "a" else 2, knot])
+        prof = np.zeros(n)
+        for sigma, amp in ((45.0, 1.0), (14.0, 0.55), (4.0, 0.3), (1.2, 0.14)):
+            f = ndimage.gaussian_filter1d(rng.standard_normal(n), sigma, mode="wrap")
+            prof += amp * f / (f.std() + 1e-12)
+        # occasional chips: short, deeper notches
+        for _ in range(max(1, n // 150)):
+            c, w, d = rng.uniform(0, n), rng.uniform(3, 10), rng.uniform(0.8, 1.8)
+            prof += d * np.exp(-0.5 * ((np.arange(n) - c) / w) ** 2) * 1.8
+        prof = (prof - prof.min()) / (np.ptp(prof) + 1e-12)
+        _ROUGH_CACHE[key] = (block["rough_amplitude_px"] * prof).astype(np.float32)
+    return _ROUGH_CACHE[key]
 
 
 def _rough_offset(block: dict, side: str, s: np.ndarray, k: int) -> np.ndarray:
     """How far (px, >= 0) the rough side opposite a polished edge lies inside the full
-    rectangle, at position ``s`` (px) along it, on slice ``k``."""
-    wv = next(w for w in block["rough_waves"] if w["side"] == side)
-    acc = np.zeros_like(s, dtype=np.float32)
-    tot = 0.0
-    for lam, ph, dr, wt in zip(wv["wavelength_px"], wv["phase"], wv["drift_per_slice"], wv["weight"]):
-        acc += wt * np.sin(2 * np.pi * s / lam + ph + dr * k).astype(np.float32)
-        tot += wt
-    return (block["rough_amplitude_px"] * (0.5 + 0.5 * acc / tot * 1.6)).clip(0, None).astype(np.float32)
+    rectangle, at position ``s`` (px, from the corner) along it, on slice ``k`` (the
+    outline changes slowly with depth)."""
+    period = block["rough_knot_slices"]
+    k0, f = divmod(int(k), period)
+    t = f / period
+    p = (1 - t) * _rough_profile(block, side, k0) + t * _rough_profile(block, side, k0 + 1)
+    idx = np.asarray(s, np.float32) + block["margin_px"] + 4
+    return np.interp(idx, np.arange(p.size, dtype=np.float32), p).astype(np.float32)
 
 
 def _block_coords(block: dict, xs: np.ndarray, ys: np.ndarray):
@@ -602,7 +644,7 @@ def halo_mask(truth: dict, slice_index: int) -> np.ndarray:
     """Bool ``(H, W)`` mask (ideal frame) of the reduction halo on one slice: the
     ellipsoid ``(p/a)^2 + (q/b)^2 + ((k - centre_slice)/semi_axis_slices)^2 <= 1`` where
     ``p, q`` are the offsets from ``centre_xy_px`` along and across ``angle_deg``.  The
-    bleaching is >= half strength inside it and fades out to normalised radius 1.25."""
+    bleaching is >= half strength inside it and fades out to normalised radius 1.3."""
     h, w = int(truth["height"]), int(truth["width"])
     ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
     return _halo_rho(truth["halo"], xs, ys, slice_index) <= 1.0
@@ -663,7 +705,7 @@ class _Renderer:
                       + 0.012 * _smooth_noise(rng, (height, width), 1.0)[:, :, None]).astype(np.float32)
         vc = np.array([(width - 1) / 2, (height - 1) / 2]) + rng.uniform(-0.08, 0.08, 2) * [width, height]
         rr = ((xs - vc[0]) ** 2 + (ys - vc[1]) ** 2) / (0.25 * (width * width + height * height))
-        self.vignette = (1.0 - 0.22 * rr).astype(np.float32)
+        self.vignette = (1.0 - 0.14 * rr).astype(np.float32)
         self.cov_cache: dict = {}
 
     def coverage(self, k: int) -> np.ndarray:
@@ -685,14 +727,21 @@ class _Renderer:
         crystal = tex.field("crystal", k)
         lum = 1.0 + 0.035 * stain + 0.035 * blotch + 0.03 * mottle + 0.045 * grain
         lum += 0.10 * np.clip(grain - 2.3, 0, None) - 0.18 * np.clip(-grain - 2.5, 0, None)  # speckles
-        matrix = MATRIX_RGB * lum[:, :, None] + (0.6 * stain + 0.4 * blotch)[:, :, None] * STAIN_RGB
-        # translucent calcite: faint ghost of the fossil a few slices deeper
-        ghost = np.zeros((self.H, self.W), np.float32)
-        for d, wgt, sg in zip(GHOST_SLICES, GHOST_WEIGHTS, GHOST_SIGMA_PX):
-            ghost += wgt * ndimage.gaussian_filter(self.coverage(k + d), sg, truncate=3.0)
-        matrix += (GHOST_STRENGTH * ghost)[:, :, None] * (FOSSIL_RGB - matrix)
-        fossil = FOSSIL_RGB * (1.0 + 0.13 * crystal + 0.05 * mottle)[:, :, None]
-        rgb = matrix + cov[:, :, None] * (fossil - matrix)
+        iron = 0.6 * np.clip(0.7 * stain + 0.5 * blotch - 0.3, 0, None)
+        matrix = MATRIX_RGB * lum[:, :, None] + iron[:, :, None] * STAIN_RGB
+        # translucent calcite: faint ghost of the fossil a few slices deeper (all of this
+        # happens only in the fossil's window; coverage is zero outside it)
+        by0, by1, bx0, bx1 = self.grid.box
+        pad = 8
+        win = (slice(max(0, by0 - pad), min(self.H, by1 + pad)), slice(max(0, bx0 - pad), min(self.W, bx1 + pad)))
+        ghost = np.zeros(matrix[win].shape[:2], np.float32)
+        for d, wgt, sg in zip(GHOST_SLICES, GHOST_WEIGHTS, GHOST_SIGMA_PX, strict=True):
+            ghost += wgt * ndimage.gaussian_filter(self.coverage(k + d)[win], sg, truncate=3.0)
+        rgb = matrix
+        m = rgb[win]
+        m += (GHOST_STRENGTH * ghost)[:, :, None] * (FOSSIL_RGB - m)
+        fossil = FOSSIL_RGB * (1.0 + 0.13 * crystal[win] + 0.05 * mottle[win])[:, :, None]
+        m += cov[win][:, :, None] * (fossil - m)
         # stray dark grains
         for g in run.grains:
             k0, k1 = g["slices"]
@@ -706,11 +755,14 @@ class _Renderer:
                 sub = rgb[y0:y1, x0:x1]
                 rgb[y0:y1, x0:x1] = sub + gc * (GRAIN_RGB * (1 + 0.1 * crystal[y0:y1, x0:x1, None]) - sub)
         # reduction halo: matrix and (more) fossil bleached
-        rho = _halo_rho(run.halo, self.xs, self.ys, k)
-        hal = np.clip((1.25 - rho) / 0.5, 0, 1)
-        hal = hal * hal * (3 - 2 * hal) * run.halo["strength"]
-        amount = hal * (0.75 + 0.45 * cov)
-        rgb += amount[:, :, None] * (BLEACH_RGB * (1 + 0.02 * mottle[:, :, None]) - rgb)
+        hw = self._halo_window(k)
+        if hw is not None:
+            rho = _halo_rho(run.halo, self.xs[hw], self.ys[hw], k)
+            hal = np.clip((1.3 - rho) / 0.6, 0, 1)
+            hal = hal * hal * (3 - 2 * hal) * run.halo["strength"]
+            amount = hal * (0.75 + 0.45 * cov[hw])
+            sub = rgb[hw]
+            sub += amount[:, :, None] * (BLEACH_RGB * (1 + 0.02 * mottle[hw][:, :, None]) - sub)
         # the block: weathered rind along the rough sides, resin outside
         dist, rough = block_distance(run.block, self.xs, self.ys, k)
         rind = 0.45 * np.exp(-np.clip(rough, 0, None) / 5.0)
@@ -718,6 +770,18 @@ class _Renderer:
         bcov = np.clip(0.5 + dist, 0.0, 1.0)[:, :, None]
         rgb = self.resin + bcov * (rgb - self.resin)
         return rgb, truth
+
+    def _halo_window(self, k):
+        h = self.run.halo
+        if abs(k - h["centre_slice"]) >= 1.3 * h["semi_axis_slices"]:
+            return None
+        r = 1.3 * max(h["semi_axes_px"]) + 2
+        cx, cy = h["centre_xy_px"]
+        x0, x1 = max(0, int(cx - r)), min(self.W, int(cx + r) + 2)
+        y0, y1 = max(0, int(cy - r)), min(self.H, int(cy + r) + 2)
+        if x1 <= x0 or y1 <= y0:
+            return None
+        return (slice(y0, y1), slice(x0, x1))
 
     def photo(self, k: int, jitter: Rigid, rng: np.random.Generator, blur: float) -> np.ndarray:
         rgb, _ = self.ideal_slice(k)
@@ -842,7 +906,7 @@ def _layout(*, seed, n_slices, height, width, pixel_size_um, slice_spacing_um, s
                 "angle_deg": float(rr.uniform(0, 180)),
                 "centre_slice": float(rr.uniform(0.35, 0.65) * (n - 1)),
                 "semi_axis_slices": float(max(2.0, 0.45 * n)),
-                "strength": 0.6}
+                "strength": 0.62}
         runs.append(_RunSpec(nm, RUN_INDEX[nm], n, plane0, step, placements[nm], RUN_CORNER[nm], blocks[nm],
                              grains, halo, _drift(rr)))
     return phantom, runs, j_s
@@ -986,7 +1050,7 @@ def read_jitter_tsv(path: Path) -> list[dict]:
     head = lines[0].split("\t")
     out = []
     for ln in lines[1:]:
-        d = dict(zip(head, ln.split("\t")))
+        d = dict(zip(head, ln.split("\t"), strict=True))
         out.append({"slice": int(d["slice"]), "file": d["file"], "angle_deg": float(d["angle_deg"]),
                     "dx_px": float(d["dx_px"]), "dy_px": float(d["dy_px"])})
     return out
@@ -1018,3 +1082,10 @@ def load_whole_fossil(out_dir: Path) -> tuple[np.ndarray, int]:
     """``(mask (n_slices, H, W), first_part_slice)`` of ``out_dir/whole_fossil.npz``."""
     with np.load(Path(out_dir) / "whole_fossil.npz") as z:
         return z["fossil"], int(z["first_part_slice"])
+
+
+def phantom_from_json(d: dict) -> Phantom:
+    """The :class:`Phantom` stored under ``"phantom"`` in ``simulation.json``."""
+    return Phantom(tuple(d["centre_mm"]), float(d["heading_deg"]), float(d["length_mm"]), float(d["height_mm"]),
+                   float(d["shell_mm"]), float(d["spine_base_mm"]), float(d["spine_tip_mm"]),
+                   tuple(tuple(p) for p in d["tube_points_mm"]), float(d["tube_diameter_mm"]))

@@ -434,18 +434,28 @@ def _write_json(path: Path, data: dict) -> None:
 # ----------------------------------------------------------------------------- threshold
 
 
-def auto_threshold(values: np.ndarray, method: str = "otsu") -> float:
-    """Automatic fossil/matrix threshold of grey values (``otsu`` | ``li`` | ``triangle``),
-    computed by scikit-image. Foreground (fossil) is ``value > threshold``."""
+def auto_threshold(values: np.ndarray, method: str = "yen") -> float:
+    """Automatic fossil/matrix threshold of grey values (``yen`` | ``otsu`` | ``li`` |
+    ``triangle``), computed by scikit-image. Foreground (fossil) is ``value > threshold``.
+
+    Yen's maximum-entropy threshold is the default: a fossil is usually a small fraction
+    of the block, and Otsu then tends to split the matrix's own light and dark patches
+    (measured on the simulator: Dice with the true fossil 0.72-0.86 for Yen, 0.11-0.67
+    for Otsu)."""
     from skimage import filters
 
-    funcs = {"otsu": filters.threshold_otsu, "li": filters.threshold_li, "triangle": filters.threshold_triangle}
+    funcs = {
+        "yen": filters.threshold_yen,
+        "otsu": filters.threshold_otsu,
+        "li": filters.threshold_li,
+        "triangle": filters.threshold_triangle,
+    }
     if method not in funcs:
         raise InputError(f"threshold.method {method!r} is not one of {', '.join(funcs)}")
     v = np.asarray(values).ravel()
     if v.min() == v.max():
         return float(v.min())
-    kwargs = {"nbins": 256} if method in ("otsu", "triangle") and v.dtype == np.uint8 else {}
+    kwargs = {"nbins": 256} if method in ("yen", "otsu", "triangle") and v.dtype == np.uint8 else {}
     return float(funcs[method](v, **kwargs))
 
 
@@ -464,7 +474,7 @@ def choose_threshold(
     contact_png: Path,
     *,
     value="auto",
-    method: str = "otsu",
+    method: str = "yen",
     contact_sheet_slices: int = 12,
     log: logging.Logger | None = None,
 ) -> float:

@@ -174,6 +174,11 @@ wildcard_constraints:
     assembly="|".join(map(re.escape, config["assemblies"])) or "^$",
 
 
+def render_params():
+    # The preset supplies frames/resolution/samples unless the config sets them.
+    return {k: v for k, v in config["render"].items() if k != "xray_mode"}
+
+
 def all_targets():
     t = []
     for sp in SPECIMENS:

@@ -1,11 +1,6 @@
 # Blender Cycles turntables (bpy) and mean-intensity "virtual X-ray" videos.
 
 
-def render_params():
-    # The preset supplies frames/resolution/samples unless the config sets them.
-    return {k: v for k, v in config["render"].items() if k != "xray_mode"}
-
-
 rule turntable:
     """Cycles turntable of one reconstruction's mesh, a poster still and the .blend scene."""
     input:

@@ -83,7 +83,7 @@ properties:
           - {type: string, enum: [auto]}
           - {type: number}
         default: auto
-      method: {type: string, enum: [otsu, li, triangle], default: otsu}
+      method: {type: string, enum: [yen, otsu, li, triangle], default: yen}
       contact_sheet_slices: {type: integer, minimum: 1, maximum: 64, default: 12}
     additionalProperties: false
   retouch:

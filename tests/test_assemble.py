@@ -1,0 +1,339 @@
+"""Part/counterpart assembly: truth-based tests on a simulated split nodule, exact tests of
+manual placements, outputs and errors."""
+
+from __future__ import annotations
+
+import json
+import logging
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from grindstack.assemble import (
+    assemble_parts,
+    manual_matrix,
+    match_faces,
+    match_parameters,
+    rescale_to_pixel_size,
+    warp_image,
+)
+from grindstack.io import (
+    InputError,
+    discover_slices,
+    read_image,
+    read_volume_tiff,
+    registered_stack,
+    write_image,
+)
+from grindstack.mesh import export_mesh, isosurface, mesh_volume, read_glb, read_mesh
+from grindstack.register import register_specimen
+from grindstack.simulate import load_truth, load_whole_fossil, simulate_run
+from grindstack.volume import build_volume
+
+PX_UM = 40.0
+DZ_UM = 40.0
+VOXEL_MM = 0.04
+
+
+def _shift(x, y):
+    m = np.eye(3)
+    m[:2, 2] = [x, y]
+    return m
+
+
+def _crop_origin(run_dir: Path) -> tuple[float, float]:
+    c = json.loads((run_dir / "reg" / "crop.json").read_text())
+    return float(c["x0"]), float(c["y0"])
+
+
+def true_match_px(pair: Path) -> np.ndarray:
+    """Truth: counterpart registered pixel -> part registered pixel.
+
+    ideal counterpart <- photo 0 (J_0^-1) <- registered (+ crop origin); ideal counterpart
+    -> ideal part (simulator placement, mirror included); ideal part -> photo 0 (J_0) ->
+    registered (- crop origin)."""
+    tp, tc = load_truth(pair / "part"), load_truth(pair / "counterpart")
+    pm = np.asarray(tc["placement"]["matrix_voxel"], float)
+    p2 = np.eye(3)
+    p2[:2, :2], p2[:2, 2] = pm[:2, :2], pm[:2, 3]
+    op, oc = _crop_origin(pair / "part"), _crop_origin(pair / "counterpart")
+    return (_shift(-op[0], -op[1]) @ tp["jitters"][0].matrix() @ p2 @ np.linalg.inv(tc["jitters"][0].matrix())
+            @ _shift(*oc))
+
+
+def _mesh_run(rd: Path, pixel_size_um: float, truth_run: Path) -> Path:
+    paths, _, dropped = registered_stack(rd / "slices", rd / "transforms.tsv")
+    build_volume(paths, rd / "vol.tif", rd / "vol.nrrd", rd / "vol.json", pixel_size_um=pixel_size_um,
+                 slice_spacing_um=DZ_UM, dropped_positions=dropped, flatten_sigma_px=8 * PX_UM / pixel_size_um)
+    vol, spacing = read_volume_tiff(rd / "vol.tif")
+    # This tests the assembly, not the threshold: the grey level above which lie as many voxels as
+    # the run's true fossil has (Otsu puts the vignetted matrix above its threshold on this phantom).
+    frac = load_truth(truth_run)["fossil"].sum() * (pixel_size_um / PX_UM) ** -2 / vol.size
+    thr = float(np.quantile(vol, 1.0 - frac))
+    v, f, _ = mesh_volume(vol, thr, spacing, decimate_ratio=1.0, min_island_mm3=0.01)
+    export_mesh(v, f, ply=rd / "mesh.ply")
+    return rd / "mesh.ply"
+
+
+def _part(name, rd, mesh, px, placement, colour=None):
+    return {"name": name, "mesh_ply": mesh, "slices_dir": rd / "slices", "transforms_tsv": rd / "transforms.tsv",
+            "pixel_size_um": px, "slice_spacing_um": DZ_UM, "placement": placement, "colour": colour}
+
+
+def _assemble(parts, out: Path, **kw):
+    return assemble_parts(parts, out_glb=out / "merged.glb", out_ply=out / "merged.ply", out_stl=out / "merged.stl",
+                          placement_json=out / "placement.json", parts_dir=out / "parts", **kw)
+
+
+@pytest.fixture(scope="module")
+def pair(tmp_path_factory):
+    """Simulated split pair, registered, meshed; plus a counterpart copy at twice the pixel size."""
+    root = tmp_path_factory.mktemp("pair")
+    simulate_run(root, seed=7, n_slices=28, height=200, width=240, pixel_size_um=PX_UM, slice_spacing_um=DZ_UM,
+                 image_format="png")
+    meshes = {}
+    for run in ("part", "counterpart"):
+        rd = root / run / "reg"
+        register_specimen(discover_slices(root / run / "photos"), rd / "slices", transforms_tsv=rd / "transforms.tsv",
+                          crop_json=rd / "crop.json", drift_png=rd / "drift.png", residual_png=rd / "residual.png",
+                          method="fiducial")
+        meshes[run] = _mesh_run(rd, PX_UM, root / run)
+    # the counterpart at 80 µm: its registered slices averaged down 2x (pixel j = original 2j + 0.5)
+    from skimage.transform import downscale_local_mean
+
+    src, dst = root / "counterpart" / "reg", root / "counterpart80" / "reg"
+    (dst / "slices").mkdir(parents=True)
+    shutil.copy(src / "transforms.tsv", dst / "transforms.tsv")
+    for p in sorted((src / "slices").glob("*.png")):
+        a = read_image(p).astype(np.float32)
+        h, w = a.shape[0] // 2 * 2, a.shape[1] // 2 * 2
+        write_image(dst / "slices" / p.name, np.rint(downscale_local_mean(a[:h, :w], (2, 2, 1))).astype(np.uint8))
+    meshes["counterpart80"] = _mesh_run(dst, 2 * PX_UM, root / "counterpart")
+    parts = [_part("part", root / "part" / "reg", meshes["part"], PX_UM, "identity"),
+             _part("counterpart", root / "counterpart" / "reg", meshes["counterpart"], PX_UM, "auto")]
+    doc = _assemble(parts, root / "asm")
+    return {"root": root, "meshes": meshes, "doc": doc, "out": root / "asm", "truth_px": true_match_px(root)}
+
+
+def _placed_2d_px(matrix_mm, px_ref_mm, px_part_mm):
+    m = np.asarray(matrix_mm, float)
+    out = np.eye(3)
+    out[:2, :2] = m[:2, :2] * px_part_mm / px_ref_mm
+    out[:2, 2] = m[:2, 3] / px_ref_mm
+    return out
+
+
+def _errors(est, truth, shape_hw):
+    h, w = shape_hw
+    yy, xx = np.mgrid[0:h:4, 0:w:4]
+    q = np.stack([xx.ravel(), yy.ravel(), np.ones(xx.size)])
+    d = np.linalg.norm((est @ q - truth @ q)[:2], axis=0)
+    da = match_parameters(est, 1.0)["angle_deg"] - match_parameters(truth, 1.0)["angle_deg"]
+    return float(d.max()), float(abs((da + 180) % 360 - 180))
+
+
+# ----------------------------------------------------------------------------- automatic placement
+
+
+def test_auto_placement_matches_truth(pair):
+    rec = pair["doc"]["parts"][1]
+    shape = read_image(pair["root"] / "counterpart/reg/slices/slice_0001.png").shape[:2]
+    est = _placed_2d_px(rec["matrix_mm"], VOXEL_MM, VOXEL_MM)  # final placement (ICP included if applied)
+    err_px, err_deg = _errors(est, pair["truth_px"], shape)
+    assert err_px < 1.0 and err_deg < 0.3, (err_px, err_deg)
+    err_px2, err_deg2 = _errors(np.asarray(rec["match_2d"]["matrix_px"]), pair["truth_px"], shape)
+    assert err_px2 < 1.0 and err_deg2 < 0.3
+    # turned over, face to face: z' = -z - dz (gap 0), proper rotation
+    m = np.asarray(rec["matrix_mm"])
+    assert m[2, 2] == -1.0 and m[2, 3] == pytest.approx(-DZ_UM / 1000.0)
+    assert np.linalg.det(m[:3, :3]) == pytest.approx(1.0)
+    assert rec["quality"]["ncc"] > 0.5 and rec["quality"]["second_peak_ratio"] < 0.9 and not rec["quality"]["weak"]
+    assert np.isfinite(rec["seam"]["mismatch_mm"]) and rec["seam"]["cross_section"]["xor_mm2"] >= 0
+
+
+def test_merged_mesh_matches_unsplit_truth(pair):
+    root = pair["root"]
+    whole, first = load_whole_fossil(root)
+    vt, _ = isosurface(whole.astype(np.float32), 0.5, (DZ_UM / 1000, PX_UM / 1000, PX_UM / 1000), True)
+    vt[:, 2] += first * DZ_UM / 1000.0
+    to_reg = _shift(*(-np.asarray(_crop_origin(root / "part")))) @ load_truth(root / "part")["jitters"][0].matrix()
+    xy = vt[:, :2] / (PX_UM / 1000.0)
+    vt[:, :2] = (xy @ to_reg[:2, :2].T + to_reg[:2, 2]) * (PX_UM / 1000.0)
+    vm, _ = read_mesh(pair["out"] / "merged.ply")
+    # Segmentation misses that are not the assembly's lie far from the other surface: the phantom's
+    # stray dark grains (above the threshold, not fossil) and the shell inside the simulated light
+    # reduction halo (bleached, invisible in the photos). Leave out points more than 4 voxels away
+    # and bound how many those are.
+    far = 4 * VOXEL_MM
+    d_mt, _ = cKDTree(vt).query(vm)
+    d_tm, _ = cKDTree(vm).query(vt)
+    assert np.mean(d_mt > far) < 0.05 and np.mean(d_tm > far) < 0.12, (np.mean(d_mt > far), np.mean(d_tm > far))
+    assert d_mt[d_mt <= far].mean() < VOXEL_MM and d_tm[d_tm <= far].mean() < VOXEL_MM, (d_mt.mean(), d_tm.mean())
+    # the measure sees a misplacement: the counterpart moved by 3 px (0.12 mm) fails it
+    n0 = pair["doc"]["parts"][0]["vertices"]
+    moved = vm.copy()
+    moved[n0:, 0] += 3 * VOXEL_MM
+    d_bad, _ = cKDTree(vt).query(moved[n0:])
+    d_ok = d_mt[n0:]
+    assert d_bad[d_bad <= far].mean() > 1.5 * d_ok[d_ok <= far].mean()
+
+
+def test_full_circle_rotation(pair):
+    """The counterpart block may be mounted at any angle: rotate its face by 137 degrees."""
+    root = pair["root"]
+    a = read_image(root / "part/reg/slices/slice_0001.png")
+    b = read_image(root / "counterpart/reg/slices/slice_0001.png")
+    h, w = b.shape[:2]
+    big = int(np.ceil(np.hypot(h, w))) + 2
+    ang = np.deg2rad(137.0)
+    r = np.array([[np.cos(ang), -np.sin(ang)], [np.sin(ang), np.cos(ang)]])
+    rot = np.eye(3)  # original counterpart pixel -> rotated canvas pixel
+    rot[:2, :2] = r
+    rot[:2, 2] = np.array([(big - 1) / 2] * 2) - r @ np.array([(w - 1) / 2, (h - 1) / 2])
+    inv = np.linalg.inv(rot)
+    turned = np.stack([warp_image(b[:, :, c].astype(np.float32), inv, (big, big), order=1) for c in range(3)], axis=2)
+    turned = np.clip(np.rint(turned), 0, 255).astype(np.uint8)
+    m = match_faces(a, turned, reference_pixel_size_um=PX_UM, part_pixel_size_um=PX_UM)
+    err_px, err_deg = _errors(m.matrix_px @ rot, pair["truth_px"], (h, w))
+    assert err_px < 1.0 and err_deg < 0.3, (err_px, err_deg)
+
+
+def test_counterpart_at_twice_the_pixel_size(pair, tmp_path):
+    root = pair["root"]
+    parts = [_part("part", root / "part" / "reg", pair["meshes"]["part"], PX_UM, "identity"),
+             _part("cp80", root / "counterpart80" / "reg", pair["meshes"]["counterpart80"], 2 * PX_UM, "auto")]
+    doc = _assemble(parts, tmp_path / "asm", icp_refine=False)
+    rec = doc["parts"][1]
+    assert rec["match_2d"]["scale"] == pytest.approx(2.0)
+    est = _placed_2d_px(rec["matrix_mm"], VOXEL_MM, 2 * VOXEL_MM)  # 80 µm pixel -> part pixel
+    truth = pair["truth_px"] @ np.array([[2, 0, 0.5], [0, 2, 0.5], [0, 0, 1.0]])
+    shape = read_image(root / "counterpart80/reg/slices/slice_0001.png").shape[:2]
+    err_px, err_deg = _errors(est, truth, shape)
+    assert err_px < 1.0 and err_deg < 0.3, (err_px, err_deg)
+    # the placed 80 µm counterpart lands where the 40 µm one does
+    v80, _ = read_mesh(Path(rec["placed_ply"]))
+    v40, _ = read_mesh(Path(pair["doc"]["parts"][1]["placed_ply"]))
+    d, _ = cKDTree(v40).query(v80)
+    assert np.median(d) < 2 * VOXEL_MM
+
+
+def test_rescale_mapping_is_pixel_edge_aligned():
+    yy, xx = np.mgrid[0:41, 0:53]
+    img = np.exp(-((xx - 20.3) ** 2 + (yy - 10.6) ** 2) / 18.0)
+    out, m = rescale_to_pixel_size(img, 40.0, 100.0)
+    y, x = np.mgrid[0 : out.shape[0], 0 : out.shape[1]]
+    centroid = [(out * x).sum() / out.sum(), (out * y).sum() / out.sum()]
+    assert np.allclose(centroid, (m @ [20.3, 10.6, 1.0])[:2], atol=0.02)
+
+
+# ----------------------------------------------------------------------------- outputs
+
+
+def test_outputs(pair):
+    out, doc = pair["out"], pair["doc"]
+    gltf, parts = read_glb(out / "merged.glb")
+    assert len(gltf["meshes"]) == 2 and len(gltf["materials"]) == 2
+    assert [p.name for p in parts] == ["part", "counterpart"]
+    import pymeshlab
+
+    ms = pymeshlab.MeshSet()
+    ms.load_new_mesh(str(out / "merged.ply"))
+    colours = np.round(ms.current_mesh().vertex_color_matrix()[:, :3] * 255).astype(int)
+    kinds = {tuple(c) for c in colours}
+    assert len(kinds) == 2
+    n_faces = sum(p["faces"] for p in doc["parts"])
+    ms.load_new_mesh(str(out / "merged.stl"))
+    assert ms.current_mesh().face_number() == n_faces
+    placed = sorted((out / "parts").glob("*.ply"))
+    assert [p.name for p in placed] == ["00_part.ply", "01_counterpart.ply"]
+    v1, f1 = read_mesh(placed[1])
+    v0, f0 = read_mesh(pair["meshes"]["counterpart"])
+    m = np.asarray(doc["parts"][1]["matrix_mm"])
+    assert np.allclose(v1, v0 @ m[:3, :3].T + m[:3, 3], atol=1e-4)
+    js = json.loads((out / "placement.json").read_text())
+    assert js["parts"][0]["placement"] == "identity" and js["parts"][1]["placement"] == "auto"
+    for key in ("match_2d", "quality", "seam", "icp", "matrix_mm", "colour"):
+        assert key in js["parts"][1]
+    assert js["parts"][0]["colour"] != js["parts"][1]["colour"]
+
+
+# ----------------------------------------------------------------------------- manual placement
+
+
+def _box_mesh(path: Path):
+    v = np.array([[0, 0, 0], [1, 0, 0], [1, 2, 0], [0, 2, 0], [0, 0, 3], [1, 0, 3], [1, 2, 3], [0, 2, 3]], float)
+    f = np.array([[0, 2, 1], [0, 3, 2], [4, 5, 6], [4, 6, 7], [0, 1, 5], [0, 5, 4], [1, 2, 6], [1, 6, 5],
+                  [2, 3, 7], [2, 7, 6], [3, 0, 4], [3, 4, 7]])
+    export_mesh(v, f, ply=path)
+    return v, f
+
+
+def test_manual_matrix_order():
+    # mirror x, then 90 deg about x (y -> z), then 90 deg about z (x -> y), then translate
+    m = manual_matrix("x", [90, 0, 90], [1, 2, 3])
+    p = np.array([1.0, 2.0, 3.0, 1.0])
+    # mirror: (-1, 2, 3); Rx(90): (x, -z, y) = (-1, -3, 2); Rz(90): (-y, x, z) = (3, -1, 2); + t
+    assert np.allclose(m @ p, [4.0, 1.0, 5.0, 1.0])
+    assert np.allclose(manual_matrix(), np.eye(4))
+    with pytest.raises(InputError, match="mirror"):
+        manual_matrix("w")
+
+
+def test_manual_placement_exact(tmp_path):
+    va, _ = _box_mesh(tmp_path / "a.ply")
+    vb, fb = _box_mesh(tmp_path / "b.ply")
+    pl = {"mirror": "x", "rotate_deg": [0, 0, 90], "translate_mm": [10, 0, -1]}
+    parts = [_part("a", tmp_path, tmp_path / "a.ply", 40.0, "identity", [1, 0, 0]),
+             _part("b", tmp_path, tmp_path / "b.ply", 40.0, pl)]
+    doc = _assemble(parts, tmp_path / "out")
+    v, f = read_mesh(tmp_path / "out" / "parts" / "01_b.ply")
+    # mirror x: (-x, y, z); Rz 90: (-y, -x, z); + (10, 0, -1)
+    expect = np.column_stack([10 - vb[:, 1], -vb[:, 0], vb[:, 2] - 1])
+    d, _ = cKDTree(expect).query(v)
+    assert d.max() < 1e-5
+    assert np.allclose(doc["parts"][1]["matrix_mm"], manual_matrix(**pl))
+    # mirrored -> re-wound: the box keeps a positive enclosed volume (outward normals)
+    a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+    assert np.einsum("ij,ij->i", a, np.cross(b, c)).sum() / 6.0 == pytest.approx(6.0, rel=1e-4)
+    assert doc["parts"][0]["colour"] == [1.0, 0.0, 0.0]
+    va2, _ = read_mesh(tmp_path / "out" / "parts" / "00_a.ply")
+    assert np.allclose(np.sort(va2, axis=0), np.sort(va, axis=0), atol=1e-5)
+
+
+# ----------------------------------------------------------------------------- errors and warnings
+
+
+def test_missing_part_is_named(tmp_path):
+    _box_mesh(tmp_path / "a.ply")
+    parts = [_part("a", tmp_path, tmp_path / "a.ply", 40.0, "identity"),
+             _part("lost_half", tmp_path, tmp_path / "nope.ply", 40.0, "identity")]
+    with pytest.raises(InputError, match="lost_half"):
+        _assemble(parts, tmp_path / "out")
+    _box_mesh(tmp_path / "b.ply")
+    parts[1] = _part("no_slices", tmp_path / "missing", tmp_path / "b.ply", 40.0, "auto")
+    with pytest.raises(InputError, match="no_slices"):
+        _assemble(parts, tmp_path / "out")
+    parts[0] = _part("first", tmp_path, tmp_path / "a.ply", 40.0, "auto")
+    with pytest.raises(InputError, match="first"):
+        _assemble(parts, tmp_path / "out")
+
+
+def test_weak_match_warns(pair, tmp_path, caplog):
+    root = pair["root"]
+    rd = tmp_path / "reg"
+    (rd / "slices").mkdir(parents=True)
+    shutil.copy(root / "counterpart/reg/transforms.tsv", rd / "transforms.tsv")
+    rng = np.random.default_rng(3)
+    names = [ln.split("\t")[1] for ln in (rd / "transforms.tsv").read_text().splitlines()[1:]]
+    noise = rng.integers(90, 200, (120, 150, 3)).astype(np.uint8)
+    for nm in names:
+        write_image(rd / "slices" / f"{nm}.png", noise)
+    parts = [_part("part", root / "part" / "reg", pair["meshes"]["part"], PX_UM, "identity"),
+             _part("stranger", rd, pair["meshes"]["counterpart"], PX_UM, "auto")]
+    with caplog.at_level(logging.WARNING, logger="grindstack.assemble"):
+        doc = _assemble(parts, tmp_path / "out", icp_refine=False)
+    assert doc["parts"][1]["quality"]["weak"]
+    assert any("weak" in r.getMessage() and "stranger" in r.getMessage() for r in caplog.records)

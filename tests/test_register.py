@@ -1,0 +1,292 @@
+"""Tests of grindstack.register: known-answer fits on synthetic edges, the stack entry
+function (fallback, corrections, crop, drop), CThead and a small simulated run."""
+
+from __future__ import annotations
+
+import csv
+import json
+import logging
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy import ndimage as ndi
+from scipy.special import erf
+
+from grindstack import io
+from grindstack import register as R
+from grindstack.geometry import Rigid
+
+H, W = 240, 320
+C = ((W - 1) / 2, (H - 1) / 2)
+DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+_TEX = ndi.gaussian_filter(np.random.default_rng(123).standard_normal((H + 120, W + 120)), 3)
+_TEX /= _TEX.std()
+
+
+def synth(corner="top-left", jitter: Rigid | None = None, seed=0, block=(40.0, 30.0), blur=0.8, noise=2.0,
+          colour=True, dtype=np.uint8, texture=12.0):
+    """A photo: light block (corner at ``block`` in the ideal frame, edges along the axes)
+    on dark resin, with matrix texture and noise; ``jitter`` maps ideal -> photo."""
+    rng = np.random.default_rng(seed)
+    jit = jitter or Rigid.identity(C)
+    ys, xs = np.mgrid[0:H, 0:W].astype(float)
+    p = jit.inverse().apply(np.column_stack([xs.ravel(), ys.ravel()]))
+    x, y = p[:, 0].reshape(H, W), p[:, 1].reshape(H, W)
+    bx, by = block
+    vert, horiz = corner.split("-")
+    dx = (x - bx) if horiz == "left" else ((W - 1 - bx) - x)
+    dy = (y - by) if vert == "top" else ((H - 1 - by) - y)
+    s = blur * math.sqrt(2)
+    inside = 0.25 * (1 + erf(dx / s)) * (1 + erf(dy / s))
+    tex = ndi.map_coordinates(_TEX, [y + 60, x + 60], order=1)
+    val = 30 + inside * (170 + texture * tex) + rng.normal(0, noise, x.shape)
+    scale = 257 if dtype == np.uint16 else 1
+    img = np.clip(val * scale + 0.5, 0, np.iinfo(dtype).max).astype(dtype)
+    if colour:
+        img = np.stack([img, (img * 0.9).astype(dtype), (img * 0.8).astype(dtype)], -1)
+    return img
+
+
+def max_err_px(a: Rigid, b: Rigid) -> float:
+    pts = np.array([[0, 0], [W - 1, 0], [0, H - 1], [W - 1, H - 1], C], float)
+    return float(np.max(np.linalg.norm(a.apply(pts) - b.apply(pts), axis=1)))
+
+
+def read_tsv(path):
+    with open(path) as fh:
+        return list(csv.DictReader(fh, delimiter="\t"))
+
+
+def rigid_of(row) -> Rigid:
+    return Rigid(float(row["angle_deg"]), float(row["dx_px"]), float(row["dy_px"]), C)
+
+
+# ----------------------------------------------------------------------------- fits
+
+
+@pytest.mark.parametrize("corner", R.CORNERS)
+def test_fiducial_known_answer_every_corner(corner):
+    j = Rigid(1.3, 4.2, -3.7, C)
+    datum, moving = synth(corner), synth(corner, j, seed=1)
+    fd = R.fit_fiducial_edges(datum, corner)
+    fm = R.fit_fiducial_edges(moving, "auto")
+    assert fm.corner == corner and R.fit_fiducial_edges(datum, "auto").corner == corner
+    assert abs(fm.angle_h_deg - 1.3) < 0.03 and abs(fm.angle_v_deg - 1.3) < 0.03
+    g = R.rigid_from_fiducials(fm, fd)
+    truth = j.inverse()  # G = J_d o J_i^-1 with J_d = identity
+    assert abs(g.angle_deg - truth.angle_deg) < 0.005
+    assert max_err_px(g, truth) < 0.05
+    assert fm.residual_px < 0.2 and min(fm.inliers) > 150
+
+
+def test_corner_point_and_angle_exact():
+    # corner of the ideal block at (40, 30), edges turned by 0.5 deg about it: the fit
+    # finds the corner within 0.05 px and the angles within 0.005 deg (no texture)
+    j = Rigid(0.5, 0.0, 0.0, C)
+    j = Rigid(0.5, *(np.array([40.0, 30.0]) - j.apply([[40.0, 30.0]])[0]), C)  # about the corner
+    fit = R.fit_fiducial_edges(synth(jitter=j, noise=1.0, texture=0.0), "top-left")
+    assert np.allclose(fit.corner_xy, (40.0, 30.0), atol=0.05)
+    assert abs(fit.angle_h_deg - 0.5) < 0.005 and abs(fit.angle_v_deg - 0.5) < 0.005
+
+
+def test_edges_partly_hidden_by_dust_and_chip():
+    j = Rigid(-0.7, -2.5, 3.1, C)
+    datum = synth()
+    moving = synth(jitter=j, seed=2).copy()
+    # a dark dust blob straddling the top edge and a light chip over the left edge
+    yy, xx = np.mgrid[0:H, 0:W]
+    top_y = j.apply([[150, 30]])[0]
+    moving[(xx - top_y[0]) ** 2 + (yy - top_y[1]) ** 2 < 12**2] = 25
+    left = j.apply([[40, 140]])[0]
+    moving[(xx - left[0]) ** 2 + (yy - left[1]) ** 2 < 9**2] = 200
+    fm = R.fit_fiducial_edges(moving, "auto")
+    # the blob's lines are rejected: the edges are ~265 and ~195 lines long
+    assert 150 < fm.h.inliers < 250 and 120 < fm.v.inliers < 185
+    g = R.rigid_from_fiducials(fm, R.fit_fiducial_edges(datum))
+    assert max_err_px(g, j.inverse()) < 0.05
+    assert abs(g.angle_deg - j.inverse().angle_deg) < 0.005
+
+
+def test_hidden_edge_raises():
+    img = synth()
+    img[:, :60] = img[120, 150]  # block colour over the whole left edge
+    with pytest.raises(R.FiducialError):
+        R.fit_fiducial_edges(img, "top-left")
+
+
+def test_register_intensity_known_answer():
+    j = Rigid(0.8, 3.3, -2.6, C)
+    ref, mov = synth(seed=3), synth(jitter=j, seed=4)
+    g = R.register_intensity(mov, ref, max_angle_deg=3.0)
+    assert max_err_px(g, j.inverse()) < 0.2
+    assert abs(g.angle_deg + 0.8) < 0.03
+
+
+@pytest.mark.parametrize("dtype", [np.uint8, np.uint16])
+def test_warp_slice_matches_ndimage_and_keeps_dtype(dtype):
+    img = synth(dtype=dtype, colour=True)
+    g = Rigid(0.9, 2.25, -1.5, C)
+    box = (50, 40, 250, 200)
+    out = R.warp_slice(img, g, box)
+    assert out.dtype == dtype and out.shape == (160, 200, 3)
+    m = np.linalg.inv(g.matrix())
+    ys, xs = np.mgrid[40:200, 50:250].astype(float)
+    px = m[0, 0] * xs + m[0, 1] * ys + m[0, 2]
+    py = m[1, 0] * xs + m[1, 1] * ys + m[1, 2]
+    ref = np.stack([ndi.map_coordinates(img[:, :, c].astype(np.float64), [py, px], order=1) for c in range(3)], -1)
+    assert np.abs(out.astype(float) - np.rint(ref)).max() <= 1
+    assert np.array_equal(R.warp_slice(img, Rigid.identity(C), box), img[40:200, 50:250])
+
+
+# ----------------------------------------------------------------------------- the stack
+
+
+JITTERS = [Rigid(0.0, 0.0, 0.0, C), Rigid(0.6, 3.0, -2.0, C), Rigid(-1.1, -4.5, 1.5, C), Rigid(0.3, 1.0, 4.0, C)]
+
+
+def make_stack(tmp_path: Path, hide_edge_of: int | None = None, n=4) -> list[io.SliceFile]:
+    d = tmp_path / "photos"
+    d.mkdir()
+    for i in range(n):
+        # hidden edge: the block reaches past the left border of this photo (no left edge)
+        block = (-60.0, 30.0) if i == hide_edge_of else (40.0, 30.0)
+        img = synth(jitter=JITTERS[i % len(JITTERS)], seed=10 + i, block=block)
+        io.write_image(d / f"slice_{i + 1:04d}.png", img)
+    return io.discover_slices(d)
+
+
+def run_stack(tmp_path, slices, name="out", **kw):
+    out = tmp_path / name
+    R.register_specimen(slices, out / "slices", transforms_tsv=out / "transforms.tsv", crop_json=out / "crop.json",
+                        drift_png=out / "drift.png", residual_png=out / "residual.png", **kw)
+    return out
+
+
+def test_stack_fiducial_outputs(tmp_path):
+    slices = make_stack(tmp_path)
+    out = run_stack(tmp_path, slices, threads=2)
+    rows = read_tsv(out / "transforms.tsv")
+    assert [r["method"] for r in rows] == ["fiducial"] * 4
+    for r, j in zip(rows, JITTERS, strict=True):
+        assert max_err_px(rigid_of(r), j.inverse()) < 0.05
+        assert float(r["residual_px"]) < 0.2 and r["manual"] == "0" and r["dropped"] == "0"
+    crop = json.loads((out / "crop.json").read_text())
+    assert crop["source"] == "auto" and crop["datum"] == "slice_0001"
+    # inside the block: right of x = 40 + margin and below y = 30 + margin, inside the photo on every slice
+    assert crop["x0"] >= 46 and crop["y0"] >= 36 and crop["width"] > 200 and crop["height"] > 150
+    shapes = {io.read_image(out / "slices" / f"{s.name}.png").shape for s in slices}
+    assert shapes == {(crop["height"], crop["width"], 3)}
+    # registered slices agree: the texture lines up (no resin in the crop)
+    a = io.read_image(out / "slices" / "slice_0001.png").astype(float)
+    b = io.read_image(out / "slices" / "slice_0003.png").astype(float)
+    assert a.min() > 120 and b.min() > 120 and np.abs(a - b).mean() < 4
+    for png in ("drift.png", "residual.png"):
+        assert io.image_info(out / png).width > 100
+
+
+def test_fallback_to_intensity_logged(tmp_path, caplog):
+    slices = make_stack(tmp_path, hide_edge_of=2)
+    with caplog.at_level(logging.WARNING, logger="grindstack.register"):
+        out = run_stack(tmp_path, slices)
+    rows = read_tsv(out / "transforms.tsv")
+    assert [r["method"] for r in rows] == ["fiducial", "fiducial", "intensity-fallback", "fiducial"]
+    assert any("slice_0003" in m and "intensity" in m for m in caplog.messages)
+    assert max_err_px(rigid_of(rows[2]), JITTERS[2].inverse()) < 0.5
+    with pytest.raises(io.InputError, match="slice_0003"):
+        run_stack(tmp_path, slices, name="out2", fallback="none")
+
+
+def test_manual_corrections_and_drop(tmp_path):
+    slices = make_stack(tmp_path)
+    base = run_stack(tmp_path, slices, name="base", crop=[60, 50, 260, 200])
+    corr = tmp_path / "corrections.tsv"
+    corr.write_text("# manual fixes\nslice\tdx_px\tdy_px\tangle_deg\tdrop\n"
+                    "slice_0002\t2.5\t-1.0\t0.4\t0\nslice_0004\t0\t0\t0\ttrue\n")
+    out = run_stack(tmp_path, slices, name="corr", crop=[60, 50, 260, 200], corrections_tsv=corr)
+    b, c = read_tsv(base / "transforms.tsv"), read_tsv(out / "transforms.tsv")
+    expected = Rigid(0.4, 2.5, -1.0, C).compose(rigid_of(b[1]))
+    got = rigid_of(c[1])
+    assert abs(got.angle_deg - expected.angle_deg) < 1e-5 and max_err_px(got, expected) < 1e-4
+    assert (c[1]["manual"], c[0]["manual"], c[3]["dropped"], c[3]["manual"]) == ("1", "0", "1", "1")
+    assert rows_equal(b[0], c[0]) and rows_equal(b[2], c[2])
+    # output pixels: the corrected transform applied to the photo
+    img = io.read_image(slices[1].path)
+    assert np.array_equal(io.read_image(out / "slices" / "slice_0002.png"), R.warp_slice(img, got, (60, 50, 260, 200)))
+    assert not (out / "slices" / "slice_0004.png").exists()
+    assert sorted(p.name for p in (out / "slices").iterdir()) == ["slice_0001.png", "slice_0002.png", "slice_0003.png"]
+
+
+def rows_equal(a, b):
+    return all(abs(float(a[k]) - float(b[k])) < 1e-9 for k in ("dx_px", "dy_px", "angle_deg"))
+
+
+def test_bad_corrections_rejected(tmp_path):
+    names = ["slice_0001", "slice_0002"]
+    p = tmp_path / "c.tsv"
+    p.write_text("slice\tdx_px\nslice_0009\t1\n")
+    with pytest.raises(io.InputError, match=r"c\.tsv.*row 2.*slice_0009"):
+        R.read_corrections(p, names)
+    p.write_text("slice\tdx_px\nslice_0002\tabc\n")
+    with pytest.raises(io.InputError, match=r"row 2.*dx_px 'abc'"):
+        R.read_corrections(p, names)
+    p.write_text("slice\tdrop\nslice_0001\tmaybe\n")
+    with pytest.raises(io.InputError, match="drop"):
+        R.read_corrections(p, names)
+    p.write_text("slice\tdx_px\tdy_px\tangle_deg\tdrop\nslice_0002\t1.5\t-2\t0.25\t1\n")
+    assert R.read_corrections(p, names) == {"slice_0002": R.Correction(1.5, -2.0, 0.25, True)}
+
+
+def test_explicit_crop_out_of_bounds(tmp_path):
+    slices = make_stack(tmp_path)
+    with pytest.raises(io.InputError, match=r"slice_000\d by \d+\.\d px"):
+        run_stack(tmp_path, slices, crop=[2, 2, 300, 230])  # inside the datum, outside a jittered photo
+    with pytest.raises(io.InputError, match="leaves the datum photo"):
+        run_stack(tmp_path, slices, crop=[0, 0, 400, 200])
+
+
+def test_method_none_is_lossless_crop(tmp_path):
+    slices = make_stack(tmp_path, n=2)
+    out = run_stack(tmp_path, slices, method="none", crop=[10, 20, 110, 120])
+    assert [r["method"] for r in read_tsv(out / "transforms.tsv")] == ["none", "none"]
+    for s in slices:
+        assert np.array_equal(io.read_image(out / "slices" / f"{s.name}.png"), io.read_image(s.path)[20:120, 10:110])
+
+
+def test_cthead_intensity_near_zero(tmp_path):
+    d = DATA / "cthead"
+    files = sorted(d.glob("CThead_*.png")) if d.is_dir() else []
+    if len(files) < 60:
+        pytest.skip(f"CThead data set not found in {d}")
+    slices = [io.SliceFile(p, i) for i, p in enumerate(files[40:60])]
+    out = run_stack(tmp_path, slices, method="intensity", max_angle_deg=2.0, threads=2)
+    rows = read_tsv(out / "transforms.tsv")
+    c = ((256 - 1) / 2, (256 - 1) / 2)
+    for r in rows:
+        g = Rigid(float(r["angle_deg"]), float(r["dx_px"]), float(r["dy_px"]), c)
+        pts = np.array([[0, 0], [255, 255], [0, 255], [255, 0]], float)
+        # The anatomy itself turns by ~0.03 deg per slice (forward and backward pair
+        # estimates are opposite, so it is not a method bias): over 20 slices the
+        # chained angle reaches ~0.3 deg. Translations stay near zero.
+        assert abs(g.dx_px) < 0.5 and abs(g.dy_px) < 0.5 and abs(g.angle_deg) < 0.5, r
+        assert np.abs(g.apply(pts) - pts).max() < 1.0, r
+    img = io.read_image(out / "slices" / f"{slices[0].name}.png")
+    assert img.dtype == np.uint16 and img.shape[2] == 1
+
+
+def test_simulated_run_matches_truth(tmp_path):
+    sim = pytest.importorskip("grindstack.simulate")
+    sim.simulate_run(tmp_path / "sim", seed=3, n_slices=5, height=256, width=320, pixel_size_um=40.0,
+                     slice_spacing_um=40.0, split="none")
+    run = tmp_path / "sim" / "whole"
+    slices = io.discover_slices(run / "photos")
+    out = run_stack(tmp_path, slices, threads=2)
+    truth = sim.expected_registration(run, datum=0)
+    rows = read_tsv(out / "transforms.tsv")
+    cc = truth[0].centre
+    err = [np.linalg.norm(Rigid(float(r["angle_deg"]), float(r["dx_px"]), float(r["dy_px"]), cc).apply([cc])
+                          - t.apply([cc])) for r, t in zip(rows, truth, strict=True)]
+    ang = [float(r["angle_deg"]) - t.angle_deg for r, t in zip(rows, truth, strict=True)]
+    assert math.sqrt(np.mean(np.square(err))) < 0.25
+    assert math.sqrt(np.mean(np.square(ang))) < 0.02
