@@ -216,20 +216,6 @@ def _coarse_line(mask: np.ndarray, side: str, factor: int, rng_seed: int = 0):
     return float(a), float(b), inlier_lines, float(score)
 
 
-def _choose_corner(mask: np.ndarray, factor: int) -> str:
-    scores = {}
-    for side in ("top", "bottom", "left", "right"):
-        r = _coarse_line(mask, side, factor)
-        scores[side] = r[3] if r is not None else 0.0
-    vert = max(("top", "bottom"), key=lambda s: scores[s])
-    horiz = max(("left", "right"), key=lambda s: scores[s])
-    if scores[vert] < 0.3 or scores[horiz] < 0.3:
-        raise FiducialError(
-            f"no two perpendicular block edges found (edge scores {', '.join(f'{k} {v:.2f}' for k, v in scores.items())})"
-        )
-    return f"{vert}-{horiz}"
-
-
 def _intersect(h: tuple[float, float], v: tuple[float, float]) -> tuple[float, float]:
     """Intersection of ``y = ah + bh x`` and ``x = av + bv y``."""
     ah, bh = h

@@ -901,11 +901,15 @@ def _layout(*, seed, n_slices, height, width, pixel_size_um, slice_spacing_um, s
         v = float(rr.uniform(0.25, 0.45)) * phantom.length_mm * (1 if rr.random() < 0.5 else -1)
         gx, gy, _ = phantom.to_global(u, v, 0.0)
         hc = placements[nm].from_part_xy(np.array([[gx / px, gy / px]]))[0]
+        # the halo lies within the slices that hold the fossil's body
+        z_lo, z_hi = phantom.centre_mm[2] - 0.5 * phantom.height_mm, phantom.centre_mm[2] + 0.5 * phantom.height_mm
+        ks = [k for k in range(n) if z_lo <= (plane0 + step * k) * dz <= z_hi] or list(range(n))
+        ka, kb = ks[0], ks[-1]
         halo = {"centre_xy_px": [float(hc[0]), float(hc[1])],
                 "semi_axes_px": [float(0.3 * L_px), float(0.2 * L_px)],
                 "angle_deg": float(rr.uniform(0, 180)),
-                "centre_slice": float(rr.uniform(0.35, 0.65) * (n - 1)),
-                "semi_axis_slices": float(max(2.0, 0.45 * n)),
+                "centre_slice": float(ka + rr.uniform(0.35, 0.65) * (kb - ka)),
+                "semi_axis_slices": float(max(2.0, 0.45 * (kb - ka + 1))),
                 "strength": 0.62}
         runs.append(_RunSpec(nm, RUN_INDEX[nm], n, plane0, step, placements[nm], RUN_CORNER[nm], blocks[nm],
                              grains, halo, _drift(rr)))
