@@ -87,6 +87,8 @@ def test_killed_run_completes_on_rerun_with_equal_outputs(reference, tmp_path, r
     leftovers = [p for p in (d / "results").rglob("*") if p.is_file() and ".tmp" in p.name]
     for p in leftovers:  # a SIGKILL can leave a temporary, never a final name
         assert p.name.startswith(".")
+    # a SIGKILL leaves Snakemake's lock behind: the documented recovery is --unlock, then rerun
+    smk(d, "--unlock")
     smk(d, "--cores", "2", "--rerun-incomplete", *TARGETS[rule])
     for rel in BYTE_EQUAL:
         if (d / rel).exists():

@@ -64,13 +64,10 @@ def test_default_config_dry_run_lists_every_stage():
 
 
 def test_lint_only_complains_about_missing_envs():
-    r = smk(REPO, "--lint", "json", check=False)
-    report = json.loads(r.stdout)
-    issues = []
-    for rule in report.get("rules", {}).values():
-        issues += [i["title"] for i in rule]
-    issues += [i["title"] for i in report.get("snakefiles", {}).get(str(REPO / "Snakefile"), [])]
-    others = [t for t in issues if "conda" not in t.lower() and "container" not in t.lower()]
+    r = smk(REPO, "--lint", check=False)
+    titles = re.findall(r"^\s+\* (.+?):?$", r.stdout + r.stderr, re.M)
+    assert titles, "snakemake --lint printed no findings at all (did it run?)"
+    others = [t for t in titles if "conda environment or container" not in t]
     assert not others, others
 
 

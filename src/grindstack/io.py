@@ -8,6 +8,7 @@ atomically (temporary name in the same folder, renamed when complete).
 from __future__ import annotations
 
 import contextlib
+import io as io_module
 import os
 import re
 import tempfile
@@ -400,8 +401,14 @@ def write_volume_nrrd(path: Path, volume: np.ndarray, spacing_um_zyx: tuple[floa
         "kinds": ["domain", "domain", "domain"],
         "encoding": "gzip",
     }
+    buf = io_module.BytesIO()
+    nrrd.write(buf, np.ascontiguousarray(np.transpose(volume, (2, 1, 0))), header, index_order="F",
+               compression_level=6)
+    # pynrrd stamps the write time into a comment line: drop it so that the same volume
+    # always gives the same bytes (provenance, with its time, is kept in the sidecar).
+    data = re.sub(rb"\n# on [^\n]*\(GMT\)\.\n", b"\n", buf.getvalue(), count=1)
     with atomic_path(path) as tmp:
-        nrrd.write(str(tmp), np.ascontiguousarray(np.transpose(volume, (2, 1, 0))), header, index_order="F")
+        tmp.write_bytes(data)
 
 
 def read_volume_nrrd(path: Path) -> tuple[np.ndarray, tuple[float, float, float]]:

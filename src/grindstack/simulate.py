@@ -1093,3 +1093,51 @@ def phantom_from_json(d: dict) -> Phantom:
     return Phantom(tuple(d["centre_mm"]), float(d["heading_deg"]), float(d["length_mm"]), float(d["height_mm"]),
                    float(d["shell_mm"]), float(d["spine_base_mm"]), float(d["spine_tip_mm"]),
                    tuple(tuple(p) for p in d["tube_points_mm"]), float(d["tube_diameter_mm"]))
+
+
+# ----------------------------------------------------------------------------- demo retouch masks
+
+
+def truth_retouch_masks(
+    run_dir: Path,
+    crop_box: tuple[int, int, int, int],
+    *,
+    datum: int = 0,
+    grain_dilate_px: int = 2,
+) -> dict[str, np.ndarray]:
+    """Retouch masks a careful user would paint on a simulated run, made from its truth.
+
+    Red (erase) over every stray grain, dilated by ``grain_dilate_px`` for the defocus;
+    green (brighten) over the fossil where the reduction halo bleaches it. The masks are in
+    the registered, cropped frame: the datum photo (ideal frame moved by the datum's
+    jitter ``J_datum``) cut to ``crop_box = (x0, y0, x1, y1)``. Returns ``{slice name:
+    RGB uint8 mask}`` for the slices that need one (the demo ships these in
+    ``retouch/demo_part/``).
+    """
+    from scipy import ndimage as ndi
+
+    from .geometry import warp_matrix_for_output
+
+    truth = load_truth(Path(run_dir))
+    x0, y0, x1, y1 = (int(v) for v in crop_box)
+    m = warp_matrix_for_output(truth["jitters"][datum], x0, y0)  # registered q -> ideal p, (x, y)
+    rc = np.array([[m[1, 1], m[1, 0]], [m[0, 1], m[0, 0]]])  # the same map in (row, col)
+    off = np.array([m[1, 2], m[0, 2]])
+    shape = (y1 - y0, x1 - x0)
+
+    def to_registered(ideal: np.ndarray) -> np.ndarray:
+        return ndi.affine_transform(ideal.astype(np.float32), rc, off, output_shape=shape, order=1) > 0.5
+
+    masks = {}
+    for k, name in enumerate(Path(f).stem for f in truth["files"]):
+        erase = to_registered(stray_grain_mask(truth, k))
+        brighten = to_registered(halo_mask(truth, k) & truth["fossil"][k])
+        if grain_dilate_px and erase.any():
+            erase = ndi.binary_dilation(erase, iterations=grain_dilate_px)
+        if not (erase.any() or brighten.any()):
+            continue
+        rgb = np.zeros(shape + (3,), np.uint8)
+        rgb[brighten] = (0, 255, 0)
+        rgb[erase] = (255, 0, 0)
+        masks[name] = rgb
+    return masks

@@ -1,34 +1,6 @@
 # Part and counterpart: two grinding runs of one split nodule merged into one model.
 
 
-def assembly_part_inputs(wildcards):
-    files = {}
-    for i, p in enumerate(config["assemblies"][wildcards.assembly]["parts"]):
-        sp, recon = parse_part(p["part"])
-        files[f"mesh{i}"] = f"{RES}/{sp}/mesh/{recon}.ply"
-        files[f"volume{i}"] = f"{RES}/{sp}/volume/{recon}.json"
-        files[f"transforms{i}"] = f"{RES}/{sp}/registered/transforms.tsv"
-        files[f"slices{i}"] = f"{RES}/{sp}/registered/slices"
-    return files
-
-
-def assembly_parts(assembly):
-    parts = []
-    for i, p in enumerate(config["assemblies"][assembly]["parts"]):
-        sp, recon = parse_part(p["part"])
-        parts.append(
-            {
-                "name": p["part"].replace("/", "-"),
-                "specimen": sp,
-                "recon": recon,
-                "placement": p.get("placement", "identity" if i == 0 else "auto"),
-                "colour": p.get("colour"),
-                **PARAMS[sp]["units"],
-            }
-        )
-    return parts
-
-
 rule assemble:
     """Place the parts of an assembly (manual or automatic placement) and merge them."""
     input:

@@ -174,6 +174,39 @@ wildcard_constraints:
     assembly="|".join(map(re.escape, config["assemblies"])) or "^$",
 
 
+def corrections_input(wildcards):
+    p = Path("config/registration") / f"{wildcards.specimen}.tsv"
+    return [str(p)] if p.exists() else []
+
+
+def assembly_part_inputs(wildcards):
+    files = {}
+    for i, p in enumerate(config["assemblies"][wildcards.assembly]["parts"]):
+        sp, recon = parse_part(p["part"])
+        files[f"mesh{i}"] = f"{RES}/{sp}/mesh/{recon}.ply"
+        files[f"volume{i}"] = f"{RES}/{sp}/volume/{recon}.json"
+        files[f"transforms{i}"] = f"{RES}/{sp}/registered/transforms.tsv"
+        files[f"slices{i}"] = f"{RES}/{sp}/registered/slices"
+    return files
+
+
+def assembly_parts(assembly):
+    parts = []
+    for i, p in enumerate(config["assemblies"][assembly]["parts"]):
+        sp, recon = parse_part(p["part"])
+        parts.append(
+            {
+                "name": sp if recon == "whole" else f"{sp}-{recon}",
+                "specimen": sp,
+                "recon": recon,
+                "placement": p.get("placement", "identity" if i == 0 else "auto"),
+                "colour": p.get("colour"),
+                **PARAMS[sp]["units"],
+            }
+        )
+    return parts
+
+
 def render_params():
     # The preset supplies frames/resolution/samples unless the config sets them.
     return {k: v for k, v in config["render"].items() if k != "xray_mode"}

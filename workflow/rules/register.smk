@@ -1,11 +1,6 @@
 # Registration to the datum (fiducial edges / intensity / manual corrections) and crop.
 
 
-def corrections_input(wildcards):
-    p = Path("config/registration") / f"{wildcards.specimen}.tsv"
-    return [str(p)] if p.exists() else []
-
-
 rule register:
     """Register every slice of a specimen to the datum and crop all slices identically."""
     input:
