@@ -14,9 +14,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import yaml
+from test_workflow import REPO, smk
 
 from grindstack.io import image_info, read_image, write_image
-from test_workflow import REPO, smk
 
 TARGETS = {
     "register": ["results/mini_part/registered/transforms.tsv"],
@@ -115,8 +116,9 @@ def test_raw_photos_and_masks_untouched_by_good_and_failed_runs(reference, tmp_p
     (d / "config" / "specimens.tsv").write_text(
         "specimen\traw_dir\tslice_spacing_um\tpixel_size_um\nuser\tmy photos\t50\t40\n")
     cfg = d / "config" / "config.yaml"
-    text = cfg.read_text()
-    cfg.write_text(text[: text.index("assemblies:")] + "assemblies: {}\n" + text[text.index("render:"):])
+    conf = yaml.safe_load(cfg.read_text())
+    conf["assemblies"], conf["dissections"] = {}, {}
+    cfg.write_text(yaml.safe_dump(conf))
     first = sorted((reference / "results/mini_part/registered/slices").glob("*.png"))[2]
     info = image_info(first)
     masks = d / "retouch" / "user"

@@ -6,10 +6,8 @@ import filecmp
 import os
 import shutil
 import subprocess
-from pathlib import Path
 
 import pytest
-
 from test_workflow import REPO, smk
 
 

@@ -82,9 +82,25 @@ def test_end_to_end_outputs(run_dir):
             assert (res / sp / "render" / f).stat().st_size > 0
         prov = json.loads((res / sp / "mesh" / "whole.provenance.json").read_text())
         assert prov["inputs"] and prov["versions"]["numpy"].startswith("1.26")
+    # the dissection went through volume -> mesh -> render like the whole specimen, in the
+    # same coordinates (its bounding box lies inside the whole one's)
+    head = json.loads((res / "mini_part" / "mesh" / "head_stats.json").read_text())
+    whole = json.loads((res / "mini_part" / "mesh" / "whole_stats.json").read_text())
+    assert 0 < head["volume_mm3"] < whole["volume_mm3"]
+    assert all(h >= w - 1e-6 for h, w in zip(head["bbox_mm"]["min"], whole["bbox_mm"]["min"], strict=True))
+    assert (res / "mini_part" / "render" / "head_turntable.mp4").stat().st_size > 0
+    vol = json.loads((res / "mini_part" / "volume" / "head.json").read_text())
+    assert vol["spacing_um_zyx"] == [50.0, 40.0, 40.0]
     placement = json.loads((res / "assemblies" / "mini" / "placement.json").read_text())
     assert len(placement["parts"]) == 2
     assert (res / "assemblies" / "mini" / "render" / "turntable.mp4").stat().st_size > 0
+
+
+def test_html_report(run_dir):
+    smk(run_dir, "--report", "results/report.html")
+    html = (run_dir / "results" / "report.html").read_text(errors="replace")
+    for text in ("Registration", "Threshold", "Mesh", "Renders", "mini_part", "mini_counterpart"):
+        assert text in html, text
 
 
 def test_nothing_to_do_after_a_run(run_dir):
@@ -108,12 +124,12 @@ def _mask_for(run_dir, specimen):
 def test_editing_a_mask_reruns_only_that_specimen_downstream(run_dir):
     mask = _mask_for(run_dir, "mini_part")
     jobs = planned_jobs(run_dir)
-    assert jobs == {
-        "volume": 1,
+    assert jobs == {  # the whole specimen and its dissection "head"; not registration
+        "volume": 2,
         "threshold": 1,
-        "mesh": 1,
-        "turntable": 1,
-        "xray": 1,
+        "mesh": 2,
+        "turntable": 2,
+        "xray": 2,
         "assemble": 1,
         "assembly_turntable": 1,
         "all": 1,
@@ -133,7 +149,7 @@ def test_render_parameter_reruns_only_renders(run_dir):
     cfg.write_text(text.replace("samples: 4", "samples: 5"))
     try:
         jobs = planned_jobs(run_dir)
-        assert jobs == {"turntable": 2, "assembly_turntable": 1, "all": 1}, jobs
+        assert jobs == {"turntable": 3, "assembly_turntable": 1, "all": 1}, jobs
     finally:
         cfg.write_text(text)
 

@@ -10,6 +10,12 @@ simulate:
     slice_spacing_um: 50.0
     split: pair
     image_format: bmp
+dissections:
+  mini_part:
+    head:                 # the first half of the stack, a box around the cephalon
+      slices: [0, 7]
+      roi: [20, 10, 140, 80]
+      roi_mode: keep
 assemblies:
   mini:
     parts:

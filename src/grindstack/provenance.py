@@ -79,7 +79,7 @@ def write_provenance(path: Path, *, inputs, params: dict, outputs=(), extra: dic
     inputs get checksums, outputs their names and sizes.
     """
     record = {
-        "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        "created": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
         "host": platform.node(),
         "versions": versions(),
         "parameters": params,

@@ -40,7 +40,8 @@ CORNERS = ("top-left", "top-right", "bottom-left", "bottom-right")
 METHODS = ("fiducial", "intensity", "none")
 COARSE_FACTOR = 4  # block outline and auto corner are found on a 4x average-down
 KEYFRAME_EVERY = 5  # intensity method: direct registration to the datum every k slices
-PNG_ATTRIBUTES = {"png:compressionLevel": 1, "png:filter": 16}  # fast lossless PNG (SUB filter)
+PNG_ATTRIBUTES = {"png:compressionLevel": 1, "png:filter": 64}  # fast lossless PNG (AVG filter)
+RANSAC_STOP_PROBABILITY = 0.9999  # coarse lines: stop once a line this certainly has the most inliers
 
 _log = logging.getLogger("grindstack.register")
 
@@ -59,7 +60,37 @@ def to_grey(image: np.ndarray) -> np.ndarray:
         return a.astype(np.float32)
     if a.shape[2] == 1:
         return a[:, :, 0].astype(np.float32)
-    return a.mean(axis=2, dtype=np.float32)
+    # = a.mean(axis=2, dtype=float32) bit for bit (integer sums are exact in float32 up to
+    # 2**24), but ~5x faster than numpy's reduction over a short last axis
+    s = a[:, :, 0].astype(np.float32)
+    for c in range(1, a.shape[2]):
+        s += a[:, :, c]
+    s /= np.float32(a.shape[2])
+    return s
+
+
+def read_slice_fast(s: SliceFile) -> np.ndarray:
+    """:func:`grindstack.io.read_slice`, with a fast path for plain 24-bit BMP photos.
+
+    OpenImageIO decodes a 1000x800 BMP in ~18 ms and holds the interpreter lock while
+    doing so (two threads read no faster than one); Pillow decodes the same file to the
+    identical array in ~5 ms. Everything that is not a single-page 24-bit RGB BMP, and
+    every file Pillow cannot read fully (truncated, odd variants), goes through
+    :func:`grindstack.io.read_slice`, which also makes the error messages.
+    """
+    path = Path(s.path)
+    if s.page == 0 and s.pages_in_file == 1 and path.suffix.lower() == ".bmp":
+        try:
+            from PIL import Image
+
+            with Image.open(path) as im:
+                if im.format == "BMP" and im.mode == "RGB" and getattr(im, "n_frames", 1) == 1:
+                    arr = np.asarray(im)  # decodes; raises on truncated data
+                    if arr.shape == (im.height, im.width, 3) and arr.dtype == np.uint8:
+                        return np.ascontiguousarray(arr)
+        except Exception:  # noqa: BLE001 - anything odd: let OpenImageIO read it (and explain)
+            pass
+    return read_slice(s)
 
 
 def _downsample(grey: np.ndarray, factor: int) -> np.ndarray:
@@ -204,7 +235,7 @@ def _coarse_line(mask: np.ndarray, side: str, factor: int, rng_seed: int = 0):
     pts = np.column_stack([t[idx], pos[idx]])
     model, inl = ransac(
         pts, LineModelND, min_samples=2, residual_threshold=0.75 * factor, max_trials=200,
-        rng=np.random.default_rng(rng_seed),
+        stop_probability=RANSAC_STOP_PROBABILITY, rng=np.random.default_rng(rng_seed),
     )
     if model is None or inl is None or inl.sum() < 6:
         return None
@@ -541,32 +572,57 @@ def register_intensity(moving: np.ndarray, reference: np.ndarray, max_angle_deg:
 def warp_slice(image: np.ndarray, transform: Rigid, crop_box) -> np.ndarray:
     """Resample ``image`` with ``transform`` (photo -> datum) into ``crop_box`` =
     ``(x0, y0, x1, y1)`` (datum pixels, x1/y1 exclusive). Bilinear, per channel, dtype
-    and channels kept (values rounded). Pixels from outside the photo are 0."""
+    and channels kept, values rounded to the nearest integer (error <= 0.5 DN plus the
+    bilinear arithmetic). Pixels from outside the photo are 0.
+
+    Implementation: Pillow's affine transform of each channel in 32-bit integer mode
+    (``"I"``), on values scaled by 256 with 128 added, so that Pillow's truncation of the
+    bilinear value to an integer becomes rounding after the shift back by 8 bits (Pillow's
+    native 8-bit RGB transform truncates: values -0.5 DN on average). Only the part of
+    the photo the crop box reads is converted.
+    """
     x0, y0, x1, y1 = (int(v) for v in crop_box)
     arr = np.asarray(image)
     squeeze = arr.ndim == 2
     if squeeze:
         arr = arr[:, :, None]
+    if arr.dtype.kind not in "ui" or arr.dtype.itemsize > 2:
+        raise TypeError(f"warp_slice expects uint8 or uint16 images, got {arr.dtype}")
+    h, w = arr.shape[:2]
     m = warp_matrix_for_output(transform, x0, y0)  # output (x, y) -> photo (x, y)
-    out = np.empty((y1 - y0, x1 - x0, arr.shape[2]), arr.dtype)
-    maxval = np.iinfo(arr.dtype).max if arr.dtype.kind in "ui" else None
+    ow, oh = x1 - x0, y1 - y0
+    # the photo pixels the output reads: bounding box of the mapped output corners, 2 px margin
+    q = np.array([[0, 0, 1], [ow - 1, 0, 1], [0, oh - 1, 1], [ow - 1, oh - 1, 1]], float) @ m.T
+    sx0 = int(min(max(math.floor(q[:, 0].min()) - 2, 0), w))
+    sy0 = int(min(max(math.floor(q[:, 1].min()) - 2, 0), h))
+    sx1 = int(max(min(math.ceil(q[:, 0].max()) + 3, w), sx0))
+    sy1 = int(max(min(math.ceil(q[:, 1].max()) + 3, h), sy0))
+    out = np.zeros((oh, ow, arr.shape[2]), arr.dtype)
+    if sx1 <= sx0 or sy1 <= sy0 or ow <= 0 or oh <= 0:
+        return out[:, :, 0] if squeeze else out
+    src = arr[sy0:sy1, sx0:sx1]
+    a = m[:2, :2]
+    # source coordinates relative to the cut-out; Pillow samples at pixel centres (+0.5)
+    t = m[:2, 2] - np.array([sx0, sy0], float) + 0.5 - a @ np.array([0.5, 0.5])
+    coeffs = (a[0, 0], a[0, 1], t[0], a[1, 0], a[1, 1], t[1])
     try:
         from PIL import Image
-
-        a = m[:2, :2]
-        t = m[:2, 2] + 0.5 - a @ np.array([0.5, 0.5])  # PIL samples at pixel centres +0.5
-        coeffs = (a[0, 0], a[0, 1], t[0], a[1, 0], a[1, 1], t[1])
-        for c in range(arr.shape[2]):
-            im = Image.fromarray(np.ascontiguousarray(arr[:, :, c], dtype=np.float32), mode="F")
-            f = np.asarray(im.transform((x1 - x0, y1 - y0), Image.AFFINE, coeffs, resample=Image.BILINEAR))
-            out[:, :, c] = np.clip(np.rint(f), 0, maxval) if maxval else f
     except ImportError:  # pragma: no cover - Pillow comes with matplotlib
-        m_rc = np.array([[m[1, 1], m[1, 0]], [m[0, 1], m[0, 0]]])
-        off = np.array([m[1, 2], m[0, 2]])
-        for c in range(arr.shape[2]):
-            f = ndi.affine_transform(arr[:, :, c].astype(np.float32), m_rc, offset=off, output_shape=out.shape[:2],
+        Image = None
+    for c in range(arr.shape[2]):
+        if Image is not None:
+            scaled = src[:, :, c].astype(np.int32)
+            scaled <<= 8
+            scaled += 128
+            im = Image.fromarray(scaled, mode="I")
+            f = np.asarray(im.transform((ow, oh), Image.AFFINE, coeffs, resample=Image.BILINEAR))
+            out[:, :, c] = f >> 8  # 0 outside the photo (128 >> 8 = 0 would need a source pixel)
+        else:  # pragma: no cover
+            m_rc = np.array([[m[1, 1], m[1, 0]], [m[0, 1], m[0, 0]]])
+            off = np.array([m[1, 2] - sy0, m[0, 2] - sx0])
+            f = ndi.affine_transform(src[:, :, c].astype(np.float32), m_rc, offset=off, output_shape=(oh, ow),
                                      order=1)
-            out[:, :, c] = np.clip(np.rint(f), 0, maxval) if maxval else f
+            out[:, :, c] = np.clip(np.rint(f), 0, np.iinfo(arr.dtype).max)
     return out[:, :, 0] if squeeze else out
 
 
@@ -906,14 +962,14 @@ def register_specimen(
     active = [i for i in range(n) if i not in dropped]
     active_set = set(active)
 
-    datum_img = read_slice(slices[datum])
+    datum_img = read_slice_fast(slices[datum])
     shape = datum_img.shape
     centre = image_centre(shape)
     f = COARSE_FACTOR
     coarse_shape = (shape[0] // f, shape[1] // f)
 
     def read_checked(i: int) -> np.ndarray:
-        img = read_slice(slices[i])
+        img = read_slice_fast(slices[i])
         if img.shape != shape:
             raise InputError(f"{slices[i].path}: size {img.shape[1]}x{img.shape[0]}x{img.shape[2]} differs "
                              f"from the datum photo's {shape[1]}x{shape[0]}x{shape[2]}")

@@ -220,6 +220,8 @@ def all_targets():
             f"{RES}/{sp}/video/slices.mp4",
             f"{RES}/{sp}/threshold/threshold.json",
         ]
+        if PARAMS[sp]["video"]["raw"]:
+            t.append(f"{RES}/{sp}/video/raw.mp4")
         for r in recons(sp):
             t += [
                 f"{RES}/{sp}/mesh/{r}_stats.json",

@@ -7,7 +7,6 @@ from grindstack.provenance import write_provenance
 from grindstack.rulekit import rule_run
 from grindstack.video import make_slice_video
 
-
 with rule_run(snakemake, snakemake.rule) as log:
     v = snakemake.params.video
     if snakemake.rule == "raw_video":
