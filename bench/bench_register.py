@@ -8,7 +8,13 @@ pystackreg (rigid body, each slice to the previous, on a grey version) as a base
 compares every result with the simulator's truth (``expected_registration``) and prints
 a markdown table: RMS / max displacement error at the image centre, RMS over the crop
 (the transform difference evaluated on a grid over the crop), RMS angle error, time and
-slices per second. Also the plain read-only throughput of the same files.
+slices per second, CPU time per slice (less sensitive to other processes on a shared
+machine than the wall time) and the peak resident memory. Also the plain read-only
+throughput of the same files (grindstack.io.read_slice, i.e. OpenImageIO, and the BMP
+fast path registration uses), and whether the goals are met:
+
+* fiducial: >= 20 slices/s end to end with 2 threads, RMS error <= 0.25 px / 0.02 deg,
+  peak memory <= ~20 slices.
 """
 
 from __future__ import annotations
@@ -16,6 +22,7 @@ from __future__ import annotations
 import argparse
 import csv
 import logging
+import resource
 import shutil
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -96,21 +103,32 @@ def main(argv=None):
 
     import matplotlib.pyplot  # noqa: F401  (import cost outside the timings)
 
-    t = time.perf_counter()
-    with ThreadPoolExecutor(args.threads) as pool:
-        for _ in pool.map(io.read_slice, slices):
-            pass
-    t_read = time.perf_counter() - t
+    def read_only(reader) -> tuple[float, float]:
+        t, c = time.perf_counter(), time.process_time()
+        with ThreadPoolExecutor(args.threads) as pool:
+            for _ in pool.map(reader, slices):
+                pass
+        return time.perf_counter() - t, time.process_time() - c
+
+    read_only(io.read_slice)  # page cache warm
+    t_read, c_read = read_only(lambda sl: io.read_image_oiio(sl.path, sl.page))
+    t_fast, c_fast = read_only(io.read_slice)
+    slice_bytes = io.read_slice(slices[0]).nbytes
+    rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
     rows = []
+    cpu, rss, sizes = {}, {}, {}
     box_for_errors = None
     for method in [m for m in args.methods.split(",") if m]:
         out = args.workdir / f"out_{method}"
         shutil.rmtree(out, ignore_errors=True)
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         R.register_specimen(slices, out / "slices", transforms_tsv=out / "transforms.tsv",
                             crop_json=out / "crop.json", drift_png=out / "drift.png",
                             residual_png=out / "residual.png", method=method, threads=args.threads)
-        dt = time.perf_counter() - t
+        dt, dc = time.perf_counter() - t, time.process_time() - c
+        cpu[method] = dc
+        rss[method] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+        sizes[method] = float(np.mean([p.stat().st_size for p in (out / "slices").glob("*.png")]))
         import json
 
         crop = json.loads((out / "crop.json").read_text())
@@ -131,10 +149,33 @@ def main(argv=None):
     for name, e, dt in rows:
         print(f"| {name} | {e['rms_centre']:.3f} | {e['max_centre']:.3f} | {e['rms_crop']:.3f} | "
               f"{e['rms_angle']:.4f} | {e['max_angle']:.4f} | {dt:.2f} | {n / dt:.1f} |")
-    print(f"| plain read-only ({args.threads} threads) | | | | | | {t_read:.2f} | {n / t_read:.1f} |")
-    for name, _e, dt in rows:
-        if name.startswith("grindstack"):
-            print(f"\n{name}: {n / dt:.1f} slices/s = {t_read / dt:.2f} x read-only throughput")
+    print(f"| plain read-only, OpenImageIO ({args.threads} threads) | | | | | | {t_read:.2f} | "
+          f"{n / t_read:.1f} |")
+    print(f"| plain read-only, io.read_slice (Pillow BMP path) ({args.threads} threads) | | | | | | {t_fast:.2f} | "
+          f"{n / t_fast:.1f} |")
+    print(f"\nread-only CPU: OpenImageIO {c_read / n * 1e3:.1f} ms/slice, io.read_slice {c_fast / n * 1e3:.1f} ms/slice")
+    for name, e, dt in rows:
+        if not name.startswith("grindstack"):
+            continue
+        method = name.split()[1]
+        print(f"\n{name}: {n / dt:.1f} slices/s, wall {dt / n * 1e3:.1f} ms/slice, CPU {cpu[method] / n * 1e3:.1f} ms/slice "
+              f"({cpu[method] / dt:.2f} cores busy); {t_read / dt:.2f} x OpenImageIO read-only throughput, "
+              f"{t_fast / dt:.2f} x io.read_slice read-only throughput; peak RSS {rss[method] / 2**20:.0f} MiB "
+              f"(= {rss[method] / slice_bytes:.1f} photos; {rss0 / 2**20:.0f} MiB before registering); "
+              f"mean PNG {sizes[method] / 1e6:.2f} MB")
+        if method == "fiducial":
+            goals = [
+                (f"speed >= 20 slices/s (threads={args.threads})", n / dt >= 20, f"{n / dt:.1f} slices/s"),
+                ("CPU <= 100 ms/slice (= 20 slices/s on 2 fully used cores)", cpu[method] / n <= 0.100,
+                 f"{cpu[method] / n * 1e3:.1f} ms/slice"),
+                ("RMS error at the centre <= 0.25 px", e["rms_centre"] <= 0.25, f"{e['rms_centre']:.3f} px"),
+                ("RMS angle error <= 0.02 deg", e["rms_angle"] <= 0.02, f"{e['rms_angle']:.4f} deg"),
+                ("peak memory <= ~20 photos", rss[method] <= 20 * slice_bytes + rss0,
+                 f"{(rss[method] - rss0) / slice_bytes:.1f} photos above the {rss0 / 2**20:.0f} MiB before"),
+            ]
+            print("\nGOALS (fiducial):")
+            for label, ok, value in goals:
+                print(f"  [{'MET' if ok else 'NOT MET'}] {label}: {value}")
 
 
 if __name__ == "__main__":

@@ -159,3 +159,17 @@ def test_mp4_writer_even_size_and_frame_count(tmp_path):
     meta = io.probe_mp4(tmp_path / "v.mp4")
     assert (meta["frames"], meta["width"], meta["height"]) == (5, 48, 34)
     assert meta["pix_fmt"].startswith("yuv420p")
+
+
+def test_fast_bmp_reader_gives_the_oiio_array(tmp_path):
+    colour = _rgb(37, 53, seed=5)
+    grey = colour[:, :, 0].copy()
+    for name, img in (("c.bmp", colour), ("g.bmp", grey), ("c.png", colour)):
+        io.write_image(tmp_path / name, img)
+        got = io.read_image(tmp_path / name)
+        assert got.dtype == np.uint8 and np.array_equal(got, io.read_image_oiio(tmp_path / name)), name
+    # a truncated BMP: the error still comes from OpenImageIO's path (names the file and the fix)
+    data = (tmp_path / "c.bmp").read_bytes()
+    (tmp_path / "t.bmp").write_bytes(data[: len(data) // 2])
+    with pytest.raises(io.InputError, match="t.bmp"):
+        io.read_image(tmp_path / "t.bmp")

@@ -65,6 +65,7 @@ import numpy as np
 from scipy import ndimage as ndi
 
 from grindstack.io import InputError, atomic_path, read_image, registered_stack
+from grindstack.render import PART_PALETTE
 
 _LOG = logging.getLogger("grindstack.assemble")
 
@@ -78,15 +79,9 @@ ICP_NCC_TOLERANCE = 0.005
 CANDIDATE_FRACTION = 0.75
 #: Angle peaks of the coarse search closer than this are the same peak.
 PEAK_SEPARATION_DEG = 20.0
-#: Colours (linear RGB 0..1) of parts without a configured colour, in order.
-PALETTE = [
-    (0.80, 0.72, 0.60),
-    (0.42, 0.58, 0.78),
-    (0.78, 0.42, 0.36),
-    (0.48, 0.72, 0.44),
-    (0.70, 0.52, 0.78),
-    (0.85, 0.75, 0.35),
-]
+#: Colours (linear RGB 0..1) of parts without a configured colour, in order: the
+#: renderer's palette, so a part has the same colour in the .glb/.ply and the turntable.
+PALETTE = PART_PALETTE
 MIRRORS = ("none", "x", "y", "z")
 
 

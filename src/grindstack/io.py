@@ -99,7 +99,38 @@ def count_pages(path: Path) -> int:
         inp.close()
 
 
+def _read_plain_bmp(path: Path) -> np.ndarray | None:
+    """Decode a plain 24-bit RGB BMP (what grinding cameras write) with Pillow, or None.
+
+    OpenImageIO decodes a 1000x800 BMP in ~18 ms holding the interpreter lock (two threads
+    read no faster than one); Pillow decodes it to the identical array in ~4 ms. Anything
+    else, and any file Pillow cannot read fully, goes to OpenImageIO, which also makes
+    the error messages."""
+    try:
+        from PIL import Image
+
+        with Image.open(path) as im:
+            if im.format == "BMP" and im.mode == "RGB" and getattr(im, "n_frames", 1) == 1:
+                arr = np.asarray(im)  # decodes; raises on truncated data
+                if arr.shape == (im.height, im.width, 3) and arr.dtype == np.uint8:
+                    return np.ascontiguousarray(arr)
+    except Exception:  # noqa: BLE001 - anything odd: OpenImageIO reads it (and explains)
+        return None
+    return None
+
+
 def read_image(path: Path, page: int = 0, keep_alpha: bool = False) -> np.ndarray:
+    """Read one image as ``(height, width, channels)`` in its own bit depth (uint8 or
+    uint16); see :func:`read_image_oiio`. Plain 24-bit BMPs take a faster decoder that
+    gives the same array."""
+    if page == 0 and Path(path).suffix.lower() == ".bmp" and Path(path).is_file():
+        arr = _read_plain_bmp(Path(path))
+        if arr is not None:
+            return arr
+    return read_image_oiio(path, page, keep_alpha)
+
+
+def read_image_oiio(path: Path, page: int = 0, keep_alpha: bool = False) -> np.ndarray:
     """Read one image as ``(height, width, channels)`` in its own bit depth (uint8 or
     uint16). Alpha channels are dropped unless ``keep_alpha`` (then grey+alpha images have
     two channels, RGBA four); grey images have one channel."""

@@ -22,7 +22,9 @@ photo, about the image centre.
 
 from __future__ import annotations
 
+import contextlib
 import csv
+import functools
 import json
 import logging
 import math
@@ -40,7 +42,11 @@ CORNERS = ("top-left", "top-right", "bottom-left", "bottom-right")
 METHODS = ("fiducial", "intensity", "none")
 COARSE_FACTOR = 4  # block outline and auto corner are found on a 4x average-down
 KEYFRAME_EVERY = 5  # intensity method: direct registration to the datum every k slices
-PNG_ATTRIBUTES = {"png:compressionLevel": 1, "png:filter": 64}  # fast lossless PNG (AVG filter)
+# Registered slices are lossless PNG, stored without deflate compression: writing takes
+# ~3 ms instead of ~28 ms (zlib level 1, the best filter) per 812x592 colour slice, which
+# is what lets registration keep up with reading; the files are ~1.7x larger (1.44 MB vs
+# 0.83 MB there). For smaller files use {"png:compressionLevel": 1, "png:filter": 64}.
+PNG_ATTRIBUTES = {"png:compressionLevel": 0, "png:filter": 8}  # filter 8 = NONE
 RANSAC_STOP_PROBABILITY = 0.9999  # coarse lines: stop once a line this certainly has the most inliers
 
 _log = logging.getLogger("grindstack.register")
@@ -69,28 +75,19 @@ def to_grey(image: np.ndarray) -> np.ndarray:
     return s
 
 
-def read_slice_fast(s: SliceFile) -> np.ndarray:
-    """:func:`grindstack.io.read_slice`, with a fast path for plain 24-bit BMP photos.
+@contextlib.contextmanager
+def single_threaded_blas():
+    """Run a block with the BLAS (numpy's and scipy's OpenBLAS) limited to one thread.
 
-    OpenImageIO decodes a 1000x800 BMP in ~18 ms and holds the interpreter lock while
-    doing so (two threads read no faster than one); Pillow decodes the same file to the
-    identical array in ~5 ms. Everything that is not a single-page 24-bit RGB BMP, and
-    every file Pillow cannot read fully (truncated, odd variants), goes through
-    :func:`grindstack.io.read_slice`, which also makes the error messages.
-    """
-    path = Path(s.path)
-    if s.page == 0 and s.pages_in_file == 1 and path.suffix.lower() == ".bmp":
-        try:
-            from PIL import Image
+    The fit calls small LAPACK routines (``polyfit``, SVD, 3x3 inverses) all the time;
+    OpenBLAS then keeps its worker thread spinning (``sched_yield``), which on a 2-core
+    machine takes a core away from the registration's own thread pool (measured: the
+    process used twice the CPU time of its working thread). threadpoolctl restores the
+    previous thread counts afterwards."""
+    from threadpoolctl import threadpool_limits
 
-            with Image.open(path) as im:
-                if im.format == "BMP" and im.mode == "RGB" and getattr(im, "n_frames", 1) == 1:
-                    arr = np.asarray(im)  # decodes; raises on truncated data
-                    if arr.shape == (im.height, im.width, 3) and arr.dtype == np.uint8:
-                        return np.ascontiguousarray(arr)
-        except Exception:  # noqa: BLE001 - anything odd: let OpenImageIO read it (and explain)
-            pass
-    return read_slice(s)
+    with threadpool_limits(limits=1, user_api="blas"):
+        yield
 
 
 def _downsample(grey: np.ndarray, factor: int) -> np.ndarray:
@@ -241,6 +238,12 @@ def _coarse_line(mask: np.ndarray, side: str, factor: int, rng_seed: int = 0):
         return None
     ti, pi = pts[inl, 0], pts[inl, 1]
     b, a = np.polyfit(ti, pi, 1)
+    # one more consensus step against the least-squares line: the inlier set no longer
+    # depends on which random sample RANSAC happened to stop at (it stops early)
+    again = np.abs(pts[:, 1] - (a + b * pts[:, 0])) < 0.75 * factor
+    if again.sum() >= 6 and not np.array_equal(again, inl):
+        inl = again
+        b, a = np.polyfit(pts[inl, 0], pts[inl, 1], 1)
     inlier_lines = np.zeros(t.size, bool)
     inlier_lines[idx[inl]] = True
     score = inl.sum() / has.sum()
@@ -847,14 +850,13 @@ def _scaled(r: Rigid, alpha: float) -> Rigid:
 
 
 def _plot_drift(path: Path, rows: list[dict]) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    # the object-oriented API (no pyplot state): safe in a worker thread
+    from matplotlib.figure import Figure
 
     idx = np.array([r["slice"] for r in rows])
     keep = np.array([not r["dropped"] for r in rows])
-    fig, axes = plt.subplots(3, 1, figsize=(8, 6.5), sharex=True)
+    fig = Figure(figsize=(8, 6.5))
+    axes = fig.subplots(3, 1, sharex=True)
     for ax, key, label in zip(axes, ("dx_px", "dy_px", "angle_deg"), ("dx (px)", "dy (px)", "angle (deg)"), strict=True):
         v = np.array([r[key] for r in rows], float)
         ax.plot(idx[keep], v[keep], ".-", lw=1, ms=3)
@@ -866,21 +868,18 @@ def _plot_drift(path: Path, rows: list[dict]) -> None:
         ax.grid(alpha=0.3)
     axes[0].set_title("Registration transforms G_i (photo -> datum, about the image centre)")
     axes[-1].set_xlabel("slice index")
-    fig.tight_layout()
+    fig.subplots_adjust(left=0.1, right=0.98, bottom=0.08, top=0.95, hspace=0.12)  # (tight_layout: 2x slower)
     with atomic_path(path) as tmp:
         fig.savefig(tmp, format="png", dpi=100)
-    plt.close(fig)
 
 
 def _plot_residual(path: Path, rows: list[dict], threshold_px: float) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure
 
     idx = np.array([r["slice"] for r in rows])
     res = np.array([r["residual_px"] for r in rows], float)
-    fig, ax = plt.subplots(figsize=(8, 3.5))
+    fig = Figure(figsize=(8, 3.5))
+    ax = fig.subplots()
     ok = np.isfinite(res)
     ax.plot(idx[ok], res[ok], ".-", lw=1, ms=4, label="fiducial fit residual (RMS of inliers)")
     bad = ok & (res > threshold_px)
@@ -895,12 +894,23 @@ def _plot_residual(path: Path, rows: list[dict], threshold_px: float) -> None:
     ax.set_ylim(bottom=0)
     ax.grid(alpha=0.3)
     ax.legend(loc="best", fontsize=8)
-    fig.tight_layout()
+    fig.subplots_adjust(left=0.09, right=0.98, bottom=0.14, top=0.96)
     with atomic_path(path) as tmp:
         fig.savefig(tmp, format="png", dpi=100)
-    plt.close(fig)
 
 
+def _blas_single_threaded(func):
+    """Decorator: run ``func`` inside :func:`single_threaded_blas`."""
+
+    @functools.wraps(func)
+    def wrapper(*args, **kwargs):
+        with single_threaded_blas():
+            return func(*args, **kwargs)
+
+    return wrapper
+
+
+@_blas_single_threaded
 def register_specimen(
     slices: list[SliceFile],
     out_dir: Path,
@@ -962,14 +972,14 @@ def register_specimen(
     active = [i for i in range(n) if i not in dropped]
     active_set = set(active)
 
-    datum_img = read_slice_fast(slices[datum])
+    datum_img = read_slice(slices[datum])
     shape = datum_img.shape
     centre = image_centre(shape)
     f = COARSE_FACTOR
     coarse_shape = (shape[0] // f, shape[1] // f)
 
     def read_checked(i: int) -> np.ndarray:
-        img = read_slice_fast(slices[i])
+        img = read_slice(slices[i])
         if img.shape != shape:
             raise InputError(f"{slices[i].path}: size {img.shape[1]}x{img.shape[0]}x{img.shape[2]} differs "
                              f"from the datum photo's {shape[1]}x{shape[0]}x{shape[2]}")
@@ -1102,11 +1112,14 @@ def register_specimen(
         box = _parse_crop(crop, shape)
         named = {names[i]: final[i] for i in active}
         if box is None:
-            fp = np.ones(coarse_shape, bool)
-            for i in active:
+            def footprint_task(i):
                 m = (np.unpackbits(masks[i], count=coarse_shape[0] * coarse_shape[1]).reshape(coarse_shape).astype(bool)
                      if i in masks else np.ones(coarse_shape, bool))
-                fp &= footprint_in_datum(m, final[i], f, coarse_shape)
+                return footprint_in_datum(m, final[i], f, coarse_shape)
+
+            fp = np.ones(coarse_shape, bool)
+            for m in pool.map(footprint_task, active):
+                fp &= m
             box = auto_crop(fp, f, datum_fit=datum_fit, margin_px=crop_margin_px)
             for _ in range(16):
                 try:
@@ -1123,6 +1136,35 @@ def register_specimen(
         x0, y0, x1, y1 = box
         log.info("crop %s: [%d, %d, %d, %d) = %d x %d px", source, x0, y0, x1, y1, x1 - x0, y1 - y0)
 
+        # ----------------------------------------------------------- tables, plots
+        rows = []
+        for i in range(n):
+            g = final.get(i)
+            rows.append({
+                "slice": i, "name": names[i], "file": str(slices[i].path),
+                "dx_px": g.dx_px if g else float("nan"), "dy_px": g.dy_px if g else float("nan"),
+                "angle_deg": g.angle_deg if g else float("nan"),
+                "residual_px": residual.get(i, float("nan")),
+                "method": meth.get(i, "none"), "manual": int(i in manual), "dropped": int(i in dropped),
+            })
+
+        def report_task():
+            cols = ["slice", "name", "file", "dx_px", "dy_px", "angle_deg", "residual_px", "method", "manual",
+                    "dropped"]
+            with atomic_path(transforms_tsv) as tmp:
+                with open(tmp, "w", encoding="utf-8") as fh:
+                    fh.write("\t".join(cols) + "\n")
+                    for r in rows:
+                        fh.write("\t".join(
+                            f"{r[c]:.6f}" if isinstance(r[c], float) else str(r[c]) for c in cols
+                        ) + "\n")
+            with atomic_path(crop_json) as tmp:
+                tmp.write_text(json.dumps({"x0": x0, "y0": y0, "x1": x1, "y1": y1, "width": x1 - x0,
+                                           "height": y1 - y0, "source": source, "datum": names[datum]},
+                                          indent=2) + "\n")
+            _plot_drift(drift_png, rows)
+            _plot_residual(residual_png, rows, residual_threshold_px)
+
         # ----------------------------------------------------------- pass 2: warp + write
         out_dir.mkdir(parents=True, exist_ok=True)
 
@@ -1130,37 +1172,17 @@ def register_specimen(
             img = datum_img if i == datum else read_checked(i)
             write_image(out_dir / f"{names[i]}.png", warp_slice(img, final[i], box), attributes=PNG_ATTRIBUTES)
 
+        # the reports (matplotlib: mostly Python, holds the interpreter lock) run on one worker
+        # while the others warp and write (Pillow, OpenImageIO and zlib release it)
+        report = pool.submit(report_task)
         for _ in pool.map(write_task, active):
             pass
+        report.result()
     for i in dropped:
         stale = out_dir / f"{names[i]}.png"
         if stale.exists():
             stale.unlink()
 
-    # --------------------------------------------------------------- tables, plots
-    rows = []
-    for i in range(n):
-        g = final.get(i)
-        rows.append({
-            "slice": i, "name": names[i], "file": str(slices[i].path),
-            "dx_px": g.dx_px if g else float("nan"), "dy_px": g.dy_px if g else float("nan"),
-            "angle_deg": g.angle_deg if g else float("nan"),
-            "residual_px": residual.get(i, float("nan")),
-            "method": meth.get(i, "none"), "manual": int(i in manual), "dropped": int(i in dropped),
-        })
-    cols = ["slice", "name", "file", "dx_px", "dy_px", "angle_deg", "residual_px", "method", "manual", "dropped"]
-    with atomic_path(transforms_tsv) as tmp:
-        with open(tmp, "w", encoding="utf-8") as fh:
-            fh.write("\t".join(cols) + "\n")
-            for r in rows:
-                fh.write("\t".join(
-                    f"{r[c]:.6f}" if isinstance(r[c], float) else str(r[c]) for c in cols
-                ) + "\n")
-    with atomic_path(crop_json) as tmp:
-        tmp.write_text(json.dumps({"x0": x0, "y0": y0, "x1": x1, "y1": y1, "width": x1 - x0, "height": y1 - y0,
-                                   "source": source, "datum": names[datum]}, indent=2) + "\n")
-    _plot_drift(drift_png, rows)
-    _plot_residual(residual_png, rows, residual_threshold_px)
     high = [(names[i], residual[i]) for i in active if residual.get(i, 0.0) > residual_threshold_px]
     for nm, r in high:
         log.warning("slice %s: fiducial fit residual %.3f px exceeds register.residual_threshold_px %.3g",
