@@ -324,9 +324,12 @@ def stage_mesh(a):
     d_mt = cKDTree(vt).query(qm)[0] * 1000.0
     d_tm = cKDTree(vm).query(qt)[0] * 1000.0
     vox = PX_UM
-    res["accuracy"] = (f"mesh->truth median {np.median(d_mt):.0f} µm, p95 {np.percentile(d_mt, 95):.0f} µm; "
-                       f"truth within 2 voxels {np.mean(d_tm <= 2 * vox):.0%}")
-    res["d_mt_median_um"], res["d_tm_within2"] = float(np.median(d_mt)), float(np.mean(d_tm <= 2 * vox))
+    near = d_mt <= 2 * vox
+    res["accuracy"] = (f"mesh vertices within 2 voxels of the truth {near.mean():.0%} (their median distance "
+                       f"{np.median(d_mt[near]):.0f} µm; all: median {np.median(d_mt):.0f} µm, p95 "
+                       f"{np.percentile(d_mt, 95):.0f} µm); truth surface within 2 voxels of the mesh "
+                       f"{np.mean(d_tm <= 2 * vox):.0%}")
+    res["mesh_near_frac"], res["truth_covered_frac"] = float(near.mean()), float(np.mean(d_tm <= 2 * vox))
     return res
 
 
@@ -613,8 +616,8 @@ def main(argv=None):
     work.mkdir(parents=True, exist_ok=True)
     tab = Table()
     base = run_child("noop")
-    tab.add("python + libraries only (RSS floor of every row)", None, base, accuracy="a child that only imports "
-            "grindstack.register, .volume, .mesh")
+    tab.add("reference: a process that only imports grindstack.register, .volume, .mesh", None, base,
+            accuracy="the memory of Python and the libraries alone")
     scaling: dict[str, dict[int, float]] = {}
     first_masks = {}
 
