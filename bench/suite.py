@@ -760,8 +760,9 @@ def main(argv=None):
         f"Data: simulated grinding runs (`grindstack.simulate`, seed {a.seed}, split `none`), {W}x{H} px 24-bit "
         f"colour BMP, {PX_UM:g} µm pixels, {DZ_UM:g} µm slice spacing; the pair is a split nodule of "
         f"{a.pair_slices} slices (`split=\"pair\"`). Each row is its own process: seconds are the stage call "
-        "(no interpreter start-up), peak MB is that process's peak RSS (`getrusage` ru_maxrss, MiB; the larger "
-        "of the process and its children, e.g. Blender, ffmpeg, snakemake jobs). See [README.md](README.md).",
+        "(no interpreter start-up), peak MB is that process's peak RSS in MiB: the larger of its own (VmHWM; "
+        "`getrusage(RUSAGE_SELF)` would start at the runner's RSS carried over the exec) and its children's "
+        "(`getrusage(RUSAGE_CHILDREN)`: Blender, ffmpeg, snakemake jobs). See [README.md](README.md).",
         "", "## Stages", "", table, "", "## Scaling with the slice count", "",
         "Seconds per slice at each size and the exponent b of a least-squares fit seconds = a * slices^b "
         "(b = 1: linear; b = 0: independent of the slice count).", "", scal, "",

@@ -41,7 +41,10 @@ volume:
   invert: true            # fossil (dark calcite) becomes bright
   xy_factor: 1            # integral average-down factor in x and y
   z_factor: 1             # integral average-down factor in z
-  flatten_sigma_px: 0     # background flattening (Gaussian sigma in px, 0 = off)
+  flatten_sigma_px: 25    # background flattening: Gaussian sigma in px (0 = off). Evens out
+                          # lighting drift, vignetting and matrix patches, so the automatic
+                          # threshold does not pick up matrix speckle; keep it well above the
+                          # width of the fossil's solid parts (25 px = 1 mm at 40 um/px)
 
 threshold:
   value: auto             # auto, or a grey level of the volume

@@ -14,7 +14,7 @@ from grindstack import io
 from grindstack.register import register_specimen
 from grindstack.retouch import find_masks
 from grindstack.simulate import halo_mask, load_truth, simulate_run, stray_grain_mask, truth_retouch_masks
-from grindstack.volume import build_volume
+from grindstack.volume import auto_threshold, build_volume
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -69,7 +69,7 @@ def test_demo_masks_erase_grains_and_restore_halo(demo):
     assert grains.sum() > 20 and halo_fossil.sum() > 1000
     assert any(stray_grain_mask(truth, k).any() for k in range(len(names)))
     assert any(halo_mask(truth, k).any() for k in range(len(names)))
-    thr = 110  # between matrix and fossil on the demo (see the threshold contact sheet)
+    thr = auto_threshold(raw, "yen")  # the workflow's automatic threshold
     # grains read as fossil before retouching (that is why they must be erased) ...
     assert (raw[grains] > thr).mean() > 0.5
     # ... and are matrix after; the halo's fossil is mostly lost before and all restored after
@@ -79,5 +79,6 @@ def test_demo_masks_erase_grains_and_restore_halo(demo):
     untouched = ~(grains | halo_fossil)
     with open(demo["reg"] / "transforms.tsv") as fh:
         assert len(list(csv.DictReader(fh, delimiter="\t"))) == raw.shape[0]
-    # everything else is unchanged apart from the dilation ring around the grains
-    assert (raw[untouched] != fixed[untouched]).mean() < 0.001
+    # elsewhere the segmentation is unchanged (flattening lets a mask shift the grey levels
+    # near it slightly, so compare what is fossil, not the exact grey values)
+    assert ((raw[untouched] > thr) != (fixed[untouched] > thr)).mean() < 0.001
