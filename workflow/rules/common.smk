@@ -1,5 +1,6 @@
 # Shared set-up: config and sheet validation, wildcard constraints, input functions and
 # resource estimates computed from each specimen's real size.
+import functools
 import re
 import sys
 from pathlib import Path
@@ -51,12 +52,15 @@ def _check_raw_dirs():
 _check_raw_dirs()
 
 
+@functools.cache
 def raw_files(sp):
     d = Path(SPECIMENS[sp]["raw_dir"])
-    return sorted(
-        str(p)
-        for p in d.iterdir()
-        if p.is_file() and not p.name.startswith(".") and p.name.lower() not in gio.SYSTEM_FILES
+    return tuple(
+        sorted(
+            str(p)
+            for p in d.iterdir()
+            if p.is_file() and not p.name.startswith(".") and p.name.lower() not in gio.SYSTEM_FILES
+        )
     )
 
 
@@ -66,9 +70,10 @@ def raw_inputs(wildcards):
     sim = simulated_source(wildcards.specimen)
     if sim is not None:
         return f"{RES}/simulated/{sim}"
-    return raw_files(wildcards.specimen)
+    return list(raw_files(wildcards.specimen))
 
 
+@functools.cache
 def specimen_shape(sp):
     """(slices, height, width, channels, bytes per sample) from the sheet and the first
     photo's header: cheap, so a dry run on many specimens stays fast."""
