@@ -173,3 +173,16 @@ def test_fast_bmp_reader_gives_the_oiio_array(tmp_path):
     (tmp_path / "t.bmp").write_bytes(data[: len(data) // 2])
     with pytest.raises(io.InputError, match="t.bmp"):
         io.read_image(tmp_path / "t.bmp")
+
+
+def test_registered_stack_fills_gaps_and_drops(tmp_path):
+    rows = ["slice\tname\tfile\tdx_px\tdy_px\tangle_deg\tresidual_px\tmethod\tmanual\tdropped"]
+    for i, (num, dropped) in enumerate([(1, 0), (2, 1), (3, 0), (6, 0), (7, 0)]):
+        rows.append(f"{i}\ts_{num:03d}\ts_{num:03d}.bmp\t0\t0\t0\t0\tfiducial\t{dropped}\t{dropped}")
+        if not dropped:
+            io.write_image(tmp_path / f"s_{num:03d}.png", _rgb(4, 4))
+    (tmp_path / "t.tsv").write_text("\n".join(rows) + "\n")
+    paths, names, dropped = io.registered_stack(tmp_path, tmp_path / "t.tsv")
+    assert [p.stem for p in paths] == ["s_001", "s_003", "s_006", "s_007"]
+    assert names == ["s_001", "s_002", "s_003", "<missing 4>", "<missing 5>", "s_006", "s_007"]
+    assert dropped == [1, 3, 4]  # the dropped slice and the two missing numbers keep their depth

@@ -836,7 +836,9 @@ def _auto_place(ref, part, ref_face, face, ref_mesh, part_mesh, *, gap_mm, icp_r
     """Automatic placement of ``part`` relative to the reference's own frame."""
     px_r, px_p = float(ref["pixel_size_um"]), float(part["pixel_size_um"])
     dz_r, dz_p = float(ref["slice_spacing_um"]), float(part["slice_spacing_um"])
-    match = match_faces(ref_face, face, reference_pixel_size_um=px_r, part_pixel_size_um=px_p, log=log)
+    channel = ref.get("channel") or "red"  # the volume channel: where the fossil stands out
+    match = match_faces(ref_face, face, reference_pixel_size_um=px_r, part_pixel_size_um=px_p, channel=channel,
+                        log=log)
     log.info("part %s onto %s: face match angle %.3f deg, shift (%.2f, %.2f) px, mirror x, NCC %.3f, "
              "second peak ratio %.3f", name, ref_name, match.angle_deg, match.dx_px, match.dy_px, match.ncc,
              match.second_peak_ratio)
@@ -848,7 +850,7 @@ def _auto_place(ref, part, ref_face, face, ref_mesh, part_mesh, *, gap_mm, icp_r
     m = face_to_face_matrix(match.matrix_px, ref_pixel_size_um=px_r, part_pixel_size_um=px_p,
                             ref_slice_spacing_um=dz_r, part_slice_spacing_um=dz_p, gap_mm=gap_mm)
     cross = seam_cross_section(ref_face, face, match.matrix_px, reference_pixel_size_um=px_r,
-                               part_pixel_size_um=px_p)
+                               part_pixel_size_um=px_p, channel=channel)
     # walls of both meshes within `band` of the split face
     z_seam = -dz_r / 2000.0
     band = 2.0 * max(dz_r, dz_p) / 1000.0
@@ -867,7 +869,7 @@ def _auto_place(ref, part, ref_face, face, ref_mesh, part_mesh, *, gap_mm, icp_r
         px_mm = px_r / 1000.0
         corr_px = np.diag([1 / px_mm, 1 / px_mm, 1.0]) @ corr @ np.diag([px_mm, px_mm, 1.0])
         ncc_icp = face_ncc(ref_face, face, corr_px @ match.matrix_px, reference_pixel_size_um=px_r,
-                           part_pixel_size_um=px_p)
+                           part_pixel_size_um=px_p, channel=channel)
         icp["face_ncc_after"] = ncc_icp
         if np.isfinite(after) and after < before and ncc_icp >= match.ncc - ICP_NCC_TOLERANCE:
             c4 = np.eye(4)

@@ -22,6 +22,8 @@ import OpenImageIO as oiio
 IMAGE_SUFFIXES = {".bmp", ".png", ".jpg", ".jpeg", ".tif", ".tiff"}
 SYSTEM_FILES = {".ds_store", "thumbs.db", "desktop.ini", "ehthumbs.db"}
 _NUMBER = re.compile(r"(\d+)")
+_UMASK = os.umask(0o022)  # read the process umask once, at import (os.umask can only set it)
+os.umask(_UMASK)
 
 
 class InputError(ValueError):
@@ -72,8 +74,18 @@ def _open(path: Path) -> oiio.ImageInput:
     return inp
 
 
-def _dtype_of(spec: oiio.ImageSpec) -> str:
-    return "uint8" if spec.format.basetype in (oiio.UINT8, oiio.INT8) else "uint16"
+def _dtype_of(spec: oiio.ImageSpec, path: Path | None = None) -> str:
+    base = spec.format.basetype
+    if base == oiio.UINT8:
+        return "uint8"
+    if base == oiio.UINT16:
+        return "uint16"
+    kind = "signed integer" if base in (oiio.INT8, oiio.INT16, oiio.INT32) else "floating-point"
+    raise InputError(
+        f"{path}: {kind} pixels ({spec.format}) are not supported: grindstack reads 8- and 16-bit "
+        "unsigned images; convert the stack to unsigned 16-bit first (e.g. Fiji: Image > Type > 16-bit, "
+        "which maps the data range to 0-65535)"
+    )
 
 
 def image_info(path: Path, page: int = 0) -> ImageInfo:
@@ -83,7 +95,7 @@ def image_info(path: Path, page: int = 0) -> ImageInfo:
         if page and not inp.seek_subimage(page, 0):
             raise InputError(f"{path}: has no page {page + 1}")
         spec = inp.spec()
-        return ImageInfo(spec.width, spec.height, spec.nchannels, _dtype_of(spec))
+        return ImageInfo(spec.width, spec.height, spec.nchannels, _dtype_of(spec, path))
     finally:
         inp.close()
 
@@ -139,7 +151,7 @@ def read_image_oiio(path: Path, page: int = 0, keep_alpha: bool = False) -> np.n
         if page and not inp.seek_subimage(page, 0):
             raise InputError(f"{path}: has no page {page + 1}")
         spec = inp.spec()
-        dtype = _dtype_of(spec)
+        dtype = _dtype_of(spec, path)
         data = inp.read_image(page, 0, 0, spec.nchannels, oiio.UINT8 if dtype == "uint8" else oiio.UINT16)
         if data is None or (hasattr(data, "size") and data.size == 0):
             raise InputError(
@@ -177,6 +189,9 @@ def atomic_path(path: Path) -> Iterator[Path]:
     tmp_path = Path(tmp)
     try:
         yield tmp_path
+        # mkstemp makes the file private (0600); give it the usual permissions of a new file
+        if tmp_path.is_file():
+            os.chmod(tmp_path, 0o666 & ~_UMASK)
         os.replace(tmp_path, path)
     finally:
         if tmp_path.exists():
@@ -212,7 +227,7 @@ def write_image(path: Path, image: np.ndarray, *, attributes: dict | None = None
 # ----------------------------------------------------------------------------- discovery
 
 
-def _is_hidden_or_system(p: Path) -> bool:
+def is_hidden_or_system(p: Path) -> bool:
     return p.name.startswith(".") or p.name.lower() in SYSTEM_FILES
 
 
@@ -250,7 +265,7 @@ def discover_slices(
     for p in sorted(raw_dir.iterdir()):
         if not p.is_file():
             continue
-        if _is_hidden_or_system(p):
+        if is_hidden_or_system(p):
             if log:
                 log.info("skipping hidden/system file %s", p)
             continue
@@ -548,16 +563,28 @@ def registered_stack(slices_dir: Path, transforms_tsv: Path) -> tuple[list[Path]
     """The registered stack in order, from registration's ``transforms.tsv``.
 
     Returns ``(paths, names, dropped_positions)``: the PNG of every kept slice in stack
-    order, the names of all slices (kept and dropped) in stack order, and the 0-based
-    stack positions of the dropped slices.
+    order, the names of all stack positions in order, and the 0-based stack positions
+    that have no registered slice: slices dropped in registration, and numbers missing
+    from the photos' numbering (``discovery.allow_gaps``), so the volume fills them from
+    their neighbours and every slice keeps its true depth. Missing numbers are named
+    ``<missing N>`` (no file or mask can have that name).
     """
     import csv
 
     slices_dir = Path(slices_dir)
     with open(transforms_tsv, encoding="utf-8", newline="") as fh:
         rows = list(csv.DictReader(fh, delimiter="\t"))
+    numbers = [slice_number(Path(r["name"])) for r in rows]
+    steps = {b - a for a, b in zip(numbers, numbers[1:], strict=False)} if None not in numbers else {0}
+    gaps = len(rows) > 1 and (all(d > 0 for d in steps) or all(d < 0 for d in steps)) and steps != {1} and steps != {-1}
     paths, names, dropped = [], [], []
-    for pos, row in enumerate(rows):
+    for i, row in enumerate(rows):
+        if gaps and i:
+            for missing in range(1, abs(numbers[i] - numbers[i - 1])):
+                n = numbers[i - 1] + missing * (1 if numbers[i] > numbers[i - 1] else -1)
+                dropped.append(len(names))
+                names.append(f"<missing {n}>")
+        pos = len(names)
         names.append(row["name"])
         if str(row.get("dropped", "0")).strip().lower() in ("1", "true"):
             dropped.append(pos)

@@ -1052,6 +1052,19 @@ def _mesh_pipeline(
     return v, fc, stats
 
 
+def _block_origin_mm(volume_json: Path, spacing_um_zyx) -> tuple[float, float, float]:
+    """(x, y, z) mm of the first voxel's centre of an averaged-down volume in the frame of
+    the registered slices, from the ``xy_factor``/``z_factor`` in the volume's JSON
+    sidecar (0 when there is none or the factors are 1)."""
+    try:
+        meta = json.loads(Path(volume_json).read_text())
+    except (OSError, ValueError):
+        return (0.0, 0.0, 0.0)
+    fz, fxy = int(meta.get("z_factor", 1)), int(meta.get("xy_factor", 1))
+    sz, sy, sx = (float(v) / 1000.0 for v in spacing_um_zyx)  # mm, of the averaged volume
+    return ((fxy - 1) / 2 * sx / fxy, (fxy - 1) / 2 * sy / fxy, (fz - 1) / 2 * sz / fz)
+
+
 def mesh_specimen(
     volume_tif: Path,
     threshold_json: Path,
@@ -1119,6 +1132,15 @@ def mesh_specimen(
         )
     except InputError as exc:
         raise InputError(f"{volume_tif} with {threshold_json}: {exc}") from None
+    # A volume averaged down by (z_factor, xy_factor) has its first voxel at the centre of
+    # the first block of registered voxels: shift the mesh so that it lies in the
+    # registered frame whatever the factors (assemblies and dissections rely on it).
+    shift = _block_origin_mm(volume_tif.with_suffix(".json"), spacing_um)
+    if any(shift):
+        v = v + np.asarray(shift)
+        for key in ("min", "max"):
+            stats["bbox_mm"][key] = (np.asarray(stats["bbox_mm"][key]) + shift).tolist()
+    stats["origin_shift_mm_xyz"] = list(shift)
     t = time.perf_counter()
     export_mesh(v, f, ply=out_ply, stl=out_stl, obj=out_obj, glb=out_glb, name=volume_tif.stem)
     stats["timings_s"]["read_s"] = read_s

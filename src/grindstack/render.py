@@ -48,8 +48,8 @@ _LOG = logging.getLogger(__name__)
 FRAME_MARGIN = 0.06
 
 #: Presets. A preset supplies the values of ``samples``, ``resolution`` and ``denoise``
-#: that are left at :func:`render_turntable`'s defaults (see there), plus light-path
-#: bounces and the poster's sample count.
+#: that :func:`render_turntable` is not given (None), plus light-path bounces and the
+#: poster's sample count.
 PRESETS: dict[str, dict] = {
     "preview": {
         "samples": 16,
@@ -478,15 +478,13 @@ def read_mesh(path: Path) -> tuple[np.ndarray, np.ndarray]:
     return v, f
 
 
-def _resolve_params(preset: str, given: dict, defaults: dict) -> dict:
+def _resolve_params(preset: str, given: dict) -> dict:
+    """The preset's values, overridden by every value in ``given`` that is not None (an
+    explicit value wins even when it equals another preset's)."""
     if preset not in PRESETS:
         raise InputError(f"render.preset must be one of {', '.join(PRESETS)}, not {preset!r}")
     p = dict(PRESETS[preset])
-    for key, value in given.items():
-        default = defaults[key]
-        same = tuple(value) == tuple(default) if isinstance(default, tuple) else value == default
-        if not same:
-            p[key] = value
+    p.update({key: value for key, value in given.items() if value is not None})
     if int(p["samples"]) < 1:
         raise InputError(f"render.samples must be at least 1, not {p['samples']}")
     w, h = (int(v) for v in p["resolution"])
@@ -754,9 +752,9 @@ def render_turntable(
     preset: str = "preview",
     frames: int = 36,
     fps: float = 12,
-    resolution=(480, 480),
-    samples: int = 16,
-    denoise: bool = True,
+    resolution=None,
+    samples: int | None = None,
+    denoise: bool | None = None,
     seed: int = 0,
     device: str = "auto",
     base_colour=(0.8, 0.72, 0.6),
@@ -785,8 +783,8 @@ def render_turntable(
     preset : {"preview", "publication"}
         ``preview``: 16 samples, 480x480 px; ``publication``: 256 samples, 1920x1080 px,
         deeper light paths and a 512-sample poster. **Rule:** ``samples``, ``resolution``
-        and ``denoise`` left at this function's defaults (16, (480, 480), True) take the
-        preset's values; any other value is used as given.
+        and ``denoise`` not given (None) take the preset's values; a given value is used
+        as given.
     frames, fps : int, float
         Frames per full turn (frame ``i`` at ``direction * 360 * i / frames`` degrees) and
         playback rate.
@@ -824,8 +822,7 @@ def render_turntable(
     frame_angles_deg(frames, direction)  # validates frames and direction
     params = _resolve_params(
         preset,
-        {"samples": samples, "resolution": tuple(resolution), "denoise": denoise},
-        {"samples": 16, "resolution": (480, 480), "denoise": True},
+        {"samples": samples, "resolution": None if resolution is None else tuple(resolution), "denoise": denoise},
     )
     if part_colours is not None and len(part_colours) != len(mesh_paths):
         raise InputError(

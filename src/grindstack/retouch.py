@@ -50,7 +50,7 @@ from pathlib import Path
 
 import numpy as np
 
-from grindstack.io import InputError, _is_hidden_or_system, read_image, write_image
+from grindstack.io import InputError, is_hidden_or_system, read_image, write_image
 
 MASK_SUFFIXES = {".png", ".tif", ".tiff", ".bmp"}
 LOSSY_SUFFIXES = {".jpg", ".jpeg"}
@@ -200,7 +200,7 @@ def find_masks(
     for p in sorted(mask_dir.iterdir()):
         if p.is_dir():
             continue
-        if _is_hidden_or_system(p):
+        if is_hidden_or_system(p):
             log.info("retouch: skipping hidden/system file %s", p)
             continue
         suffix = p.suffix.lower()
@@ -306,6 +306,7 @@ def write_templates(
     *,
     channel="red",
     invert: bool = True,
+    flatten_sigma_px: float = 0,
     log: logging.Logger | None = None,
 ) -> None:
     """Write a paint-ready retouch template per registered slice.
@@ -321,12 +322,12 @@ def write_templates(
         Output folder (under ``results/``; never the user's ``retouch/`` folder). Gets
         ``{name}.png`` per slice, at the exact registered size (8-bit RGB; 16-bit stacks
         are shown with the slice video's stack-wide level stretch).
-    channel, invert
+    channel, invert, flatten_sigma_px
         As for the volume, so that the outlined region is the one the mesh will show (the
-        volume's background flattening and averaging are not reproduced).
+        volume's average-down is not reproduced: templates are at the registered size).
     """
+    from grindstack.volume import flatten_background, to_grey
     from grindstack.volume import invert as invert_grey
-    from grindstack.volume import to_grey
 
     log = log or _LOG
     threshold = float(json.loads(Path(threshold_json).read_text())["threshold"])
@@ -348,6 +349,8 @@ def write_templates(
         grey = to_grey(img, channel)
         if invert:
             grey = invert_grey(grey)
+        if flatten_sigma_px:
+            grey = flatten_background(grey, flatten_sigma_px)
         above = grey > threshold
         shown = img
         if levels is not None:

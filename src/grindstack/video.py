@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from grindstack.io import InputError, Mp4Writer, read_image
+from grindstack.io import InputError, Mp4Writer, SliceFile, read_image, read_slice
 
 _LOG = logging.getLogger("grindstack.video")
 
@@ -92,7 +92,7 @@ def make_slice_video(
 
     Parameters
     ----------
-    image_paths : list of Path
+    image_paths : list of Path or grindstack.io.SliceFile (pages of a TIFF stack)
         Slice images (8/16-bit, RGB or grey; all one size), in stack order.
     out_mp4 : Path
         The video (H.264 yuv420p, written atomically).
@@ -107,11 +107,15 @@ def make_slice_video(
     from skimage.transform import resize
 
     log = log or _LOG
-    paths = [Path(p) for p in image_paths]
+    paths = [p if isinstance(p, SliceFile) else Path(p) for p in image_paths]
+
+    def load(p):  # a page of a multi-page TIFF stack, or an image file
+        return read_slice(p) if isinstance(p, SliceFile) else read_image(p)
+
     if not paths:
         raise InputError(f"{out_mp4}: no slices to make a video of")
     idx = sample_indices(len(paths))
-    sample = [read_image(paths[i]) for i in idx]
+    sample = [load(paths[i]) for i in idx]
     low, high = stack_levels(sample, low_percent=low_percent, high_percent=high_percent)
     h0, w0 = sample[0].shape[:2]
     del sample
@@ -122,7 +126,7 @@ def make_slice_video(
     resized = (out_h, out_w) != (h0 - h0 % 2, w0 - w0 % 2) or (max_width and w0 > max_width)
     with Mp4Writer(out_mp4, fps=fps) as writer:
         for p in paths:
-            img = read_image(p)
+            img = load(p)
             if img.shape[:2] != (h0, w0):
                 raise InputError(
                     f"{p}: is {img.shape[1]}x{img.shape[0]} px but {paths[0].name} is {w0}x{h0}; "

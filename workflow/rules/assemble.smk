@@ -20,7 +20,7 @@ rule assemble:
         parts=lambda wc: assembly_parts(wc.assembly),
         gap_mm=lambda wc: config["assemblies"][wc.assembly]["gap_mm"],
         icp_refine=lambda wc: config["assemblies"][wc.assembly]["icp_refine"],
-        code=code_digest("assemble", "mesh", "register", "io", "geometry"),
+        code=code_digest("assemble", "mesh", "volume", "render", "io"),
     log:
         f"{RES}/logs/assemble/{{assembly}}.log",
     benchmark:

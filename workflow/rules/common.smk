@@ -10,6 +10,7 @@ sys.path.insert(0, str(Path(workflow.basedir) / "src"))
 from grindstack import config as gcfg  # noqa: E402
 from grindstack import io as gio  # noqa: E402
 from grindstack.provenance import code_digest  # noqa: E402
+from grindstack.retouch import MASK_SUFFIXES  # noqa: E402
 
 SCHEMAS = Path(workflow.basedir) / "workflow" / "schemas"
 RES = "results"
@@ -59,7 +60,7 @@ def raw_files(sp):
         sorted(
             str(p)
             for p in d.iterdir()
-            if p.is_file() and not p.name.startswith(".") and p.name.lower() not in gio.SYSTEM_FILES
+            if p.is_file() and not gio.is_hidden_or_system(p) and p.suffix.lower() in gio.IMAGE_SUFFIXES
         )
     )
 
@@ -84,9 +85,12 @@ def specimen_shape(sp):
         return n, s["height"], s["width"], 3, 1
     files = raw_files(sp)
     if not files:
-        return 1, 1000, 800, 3, 1
-    info = gio.image_info(Path(files[0]))
-    n = len(files) if len(files) > 1 else gio.count_pages(Path(files[0]))
+        return 1, 1000, 800, 3, 1  # the register job reports the empty folder
+    try:
+        info = gio.image_info(Path(files[0]))
+        n = len(files) if len(files) > 1 else gio.count_pages(Path(files[0]))
+    except gio.InputError as e:
+        _fail(f"specimen {sp!r}: {e}")
     return n, info.height, info.width, info.channels, 1 if info.dtype == "uint8" else 2
 
 
@@ -122,15 +126,12 @@ def mask_dir(sp):
     return Path(config["retouch"]["dir"]) / sp
 
 
-MASK_SUFFIXES = {".png", ".tif", ".tiff", ".bmp"}
-
-
 def _mask_files(d):
     d = Path(d)
     if not d.is_dir():
         return []
     return sorted(
-        str(p) for p in d.iterdir() if p.is_file() and not p.name.startswith(".") and p.suffix.lower() in MASK_SUFFIXES
+        str(p) for p in d.iterdir() if p.is_file() and not gio.is_hidden_or_system(p) and p.suffix.lower() in MASK_SUFFIXES
     )
 
 
@@ -189,7 +190,6 @@ def assembly_part_inputs(wildcards):
     for i, p in enumerate(config["assemblies"][wildcards.assembly]["parts"]):
         sp, recon = parse_part(p["part"])
         files[f"mesh{i}"] = f"{RES}/{sp}/mesh/{recon}.ply"
-        files[f"volume{i}"] = f"{RES}/{sp}/volume/{recon}.json"
         files[f"transforms{i}"] = f"{RES}/{sp}/registered/transforms.tsv"
         files[f"slices{i}"] = f"{RES}/{sp}/registered/slices"
     return files
@@ -206,6 +206,7 @@ def assembly_parts(assembly):
                 "recon": recon,
                 "placement": p.get("placement", "identity" if i == 0 else "auto"),
                 "colour": p.get("colour"),
+                "channel": PARAMS[sp]["volume"]["channel"],
                 **PARAMS[sp]["units"],
             }
         )

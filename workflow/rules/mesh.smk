@@ -25,9 +25,10 @@ rule mesh:
         f"{RES}/logs/mesh/{{specimen}}/{{recon}}.log",
     benchmark:
         f"{RES}/benchmarks/mesh/{{specimen}}/{{recon}}.tsv"
-    threads: 2
+    threads: 1
     resources:
-        mem_mb=lambda wc: int(800 + 4 * volume_mb(wc.specimen) / PARAMS[wc.specimen]["mesh"]["downsample"] ** 3),
+        # the full volume is read, then meshed (at the mesh's own average-down)
+        mem_mb=lambda wc: int(800 + volume_mb(wc.specimen) * (1 + 4 / PARAMS[wc.specimen]["mesh"]["downsample"] ** 3)),
         runtime=lambda wc: 10 + n_slices(wc.specimen) // 50,
     script:
         "../scripts/mesh.py"

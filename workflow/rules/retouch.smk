@@ -13,7 +13,7 @@ rule retouch_templates:
         directory(f"{RES}/{{specimen}}/retouch_templates"),
     params:
         volume=lambda wc: PARAMS[wc.specimen]["volume"],
-        code=code_digest("retouch", "volume", "io"),
+        code=code_digest("retouch", "volume", "video", "io"),
     log:
         f"{RES}/logs/retouch_templates/{{specimen}}.log",
     benchmark:

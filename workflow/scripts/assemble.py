@@ -20,6 +20,7 @@ with rule_run(snakemake, "assemble") as log:
                 "slice_spacing_um": part["slice_spacing_um"],
                 "placement": part["placement"],
                 "colour": part["colour"],
+                "channel": part["channel"],
             }
         )
     result = assemble_parts(

@@ -15,5 +15,6 @@ with rule_run(snakemake, "retouch_templates") as log:
         Path(snakemake.output[0]),
         channel=v["channel"],
         invert=v["invert"],
+        flatten_sigma_px=v["flatten_sigma_px"],
         log=log,
     )

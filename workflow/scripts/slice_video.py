@@ -11,7 +11,7 @@ with rule_run(snakemake, snakemake.rule) as log:
     v = snakemake.params.video
     if snakemake.rule == "raw_video":
         d = snakemake.params.discovery
-        paths = [s.path for s in discover_slices(Path(snakemake.params.raw_dir), order=d["order"], allow_gaps=d["allow_gaps"])]
+        paths = list(discover_slices(Path(snakemake.params.raw_dir), order=d["order"], allow_gaps=d["allow_gaps"]))
     else:
         paths, _, _ = registered_stack(Path(snakemake.input.slices), Path(snakemake.input.transforms))
     make_slice_video(paths, Path(snakemake.output.video), fps=v["fps"], max_width=v["max_width"], log=log)

@@ -14,10 +14,10 @@ with rule_run(snakemake, "volume") as log:
     info = image_info(paths[0])
     hw = (info.height, info.width)
     # Masks are checked (names, sizes, readability) before any work is done.
-    masks = find_masks(Path(p.mask_dir), names, hw)
+    masks = find_masks(Path(p.mask_dir), names, hw, log=log)
     dissection = dict(p.dissection) if p.dissection else None
     if dissection and dissection.get("mask_dir"):
-        dissection["masks"] = find_masks(Path(dissection["mask_dir"]), names, hw)
+        dissection["masks"] = find_masks(Path(dissection["mask_dir"]), names, hw, log=log)
     build_volume(
         paths,
         Path(out.tif),
