@@ -83,9 +83,10 @@ assemblies:
     icp_refine: true
 
 render:
-  preset: preview         # preview | publication: sets frames, resolution, samples
-  # frames: 36            # optional overrides of the preset
+  preset: preview         # preview | publication: sets resolution, samples, denoising
+  # frames: 36            # frames per turn (default 36) and playback rate (default 12)
   # fps: 12
+  #                       # optional overrides of the preset:
   # resolution: [480, 480]
   # samples: 16
   denoise: true

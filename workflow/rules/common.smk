@@ -10,6 +10,7 @@ sys.path.insert(0, str(Path(workflow.basedir) / "src"))
 from grindstack import config as gcfg  # noqa: E402
 from grindstack import io as gio  # noqa: E402
 from grindstack.provenance import code_digest  # noqa: E402
+from grindstack.render import PRESETS  # noqa: E402
 from grindstack.retouch import MASK_SUFFIXES  # noqa: E402
 
 SCHEMAS = Path(workflow.basedir) / "workflow" / "schemas"

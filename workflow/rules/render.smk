@@ -56,7 +56,7 @@ rule xray:
         axis=config["render"]["axis"],
         elevation_deg=config["render"]["elevation_deg"],
         direction=config["render"]["direction"],
-        max_size=max(config["render"].get("resolution", [480, 480])),
+        max_size=max(config["render"].get("resolution") or PRESETS[config["render"]["preset"]]["resolution"]),
         code=code_digest("render", "io"),
     log:
         f"{RES}/logs/xray/{{specimen}}/{{recon}}.log",
