@@ -104,7 +104,7 @@ def make_slice_video(
     low_percent, high_percent : float
         Percentiles of the stack-wide level equalisation (per channel).
     """
-    from skimage.transform import resize
+    from PIL import Image
 
     log = log or _LOG
     paths = [p if isinstance(p, SliceFile) else Path(p) for p in image_paths]
@@ -132,9 +132,11 @@ def make_slice_video(
                     f"{p}: is {img.shape[1]}x{img.shape[0]} px but {paths[0].name} is {w0}x{h0}; "
                     "all slices of a video must have one size"
                 )
-            f = apply_levels(img, low, high)
+            f = np.clip(np.rint(apply_levels(img, low, high) * 255.0), 0, 255).astype(np.uint8)
             if resized:
-                f = resize(f, (out_h, out_w), order=1, anti_aliasing=True, preserve_range=True)
+                # Pillow's convolution resampling is anti-aliased (its kernel widens with the
+                # reduction) and ~20x faster than skimage's Gaussian + spline resize
+                f = np.asarray(Image.fromarray(f).resize((out_w, out_h), Image.Resampling.LANCZOS))
             else:
                 f = f[:out_h, :out_w]
-            writer.write(np.clip(np.rint(f * 255.0), 0, 255).astype(np.uint8))
+            writer.write(f)
