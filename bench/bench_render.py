@@ -42,15 +42,9 @@ def bumpy_mesh(n: int = 210, spacing_mm: float = 0.036):
 
 
 def write_ply(path: Path, v: np.ndarray, f: np.ndarray) -> None:
-    hdr = (
-        f"ply\nformat binary_little_endian 1.0\nelement vertex {len(v)}\nproperty float x\n"
-        f"property float y\nproperty float z\nelement face {len(f)}\n"
-        "property list uchar int vertex_indices\nend_header\n"
-    ).encode()
-    fa = np.zeros(len(f), dtype=[("n", "u1"), ("i", "<i4", (3,))])
-    fa["n"] = 3
-    fa["i"] = f
-    path.write_bytes(hdr + np.asarray(v, "<f4").tobytes() + fa.tobytes())
+    from grindstack.mesh import export_mesh  # binary PLY in mm, as the mesh stage writes it
+
+    export_mesh(np.asarray(v, float), np.asarray(f), ply=path)
 
 
 def fossil_volume(shape=(250, 500, 400)):

@@ -32,16 +32,9 @@ def _fields(n=N):
 
 
 def _write_ply(path, v, f):
-    hdr = (
-        f"ply\nformat binary_little_endian 1.0\nelement vertex {len(v)}\nproperty float x\n"
-        f"property float y\nproperty float z\nelement face {len(f)}\n"
-        "property list uchar int vertex_indices\nend_header\n"
-    ).encode()
-    fa = np.zeros(len(f), dtype=[("n", "u1"), ("i", "<i4", (3,))])
-    fa["n"] = 3
-    fa["i"] = f
-    with open(path, "wb") as fh:
-        fh.write(hdr + np.asarray(v, "<f4").tobytes() + fa.tobytes())
+    from grindstack.mesh import export_mesh  # binary PLY in mm, as the mesh stage writes it
+
+    export_mesh(np.asarray(v, float), np.asarray(f), ply=path)
 
 
 def _mesh(field, spacing_um=SPACING_UM):
