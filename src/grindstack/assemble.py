@@ -53,7 +53,6 @@ divided by the best one (1 = ambiguous). A match with ``ncc < WEAK_NCC`` or
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 import re
@@ -64,7 +63,7 @@ from pathlib import Path
 import numpy as np
 from scipy import ndimage as ndi
 
-from grindstack.io import InputError, atomic_path, read_image, registered_stack
+from grindstack.io import InputError, read_image, registered_stack, write_json
 from grindstack.render import PART_PALETTE
 
 _LOG = logging.getLogger("grindstack.assemble")
@@ -398,12 +397,10 @@ def _refine(fix, fix_mask, mov, mov_mask, t0: np.ndarray, order: int = 3) -> tup
 
 
 def _downscale(img: np.ndarray, f: int) -> np.ndarray:
-    from skimage.transform import downscale_local_mean
+    """Block mean by ``f`` (partial edge blocks dropped), as float32."""
+    from grindstack.volume import average_down
 
-    if f == 1:
-        return img.astype(np.float32)
-    h, w = (img.shape[0] // f) * f, (img.shape[1] // f) * f
-    return downscale_local_mean(img[:h, :w].astype(np.float32), (f, f)).astype(np.float32)
+    return average_down(np.asarray(img, np.float32), f).astype(np.float32)
 
 
 def _coarse_to_full(f: int) -> np.ndarray:
@@ -812,18 +809,9 @@ def assemble_parts(
         "outputs": {"glb": str(out_glb), "ply": str(out_ply), "stl": str(out_stl), "parts_dir": str(parts_dir)},
         "parts": records,
     }
-    with atomic_path(Path(placement_json)) as tmp:
-        tmp.write_text(json.dumps(doc, indent=2, default=_json_default) + "\n")
+    write_json(placement_json, doc)
     log.info("assembly: %d parts, %d vertices, %d faces -> %s", len(records), len(all_v), len(all_f), out_glb)
     return doc
-
-
-def _json_default(o):
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    raise TypeError(f"not JSON serialisable: {type(o)}")
 
 
 def _manual_args(pl: dict) -> dict:

@@ -198,6 +198,25 @@ def atomic_path(path: Path) -> Iterator[Path]:
             tmp_path.unlink()
 
 
+def json_default(o):
+    """``json.dumps`` ``default`` for numpy scalars and arrays (and paths)."""
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(f"not JSON serialisable: {type(o)}")
+
+
+def write_json(path: Path, obj, *, indent: int = 2, default=json_default) -> None:
+    """Write ``obj`` as JSON (UTF-8, newline-terminated) atomically."""
+    import json
+
+    with atomic_path(Path(path)) as tmp:
+        tmp.write_text(json.dumps(obj, indent=indent, default=default) + "\n", encoding="utf-8")
+
+
 def write_image(path: Path, image: np.ndarray, *, attributes: dict | None = None) -> None:
     """Write ``image`` (``(h, w)`` or ``(h, w, c)``, uint8 or uint16) atomically; the
     format follows the suffix. PNG and TIFF are lossless."""

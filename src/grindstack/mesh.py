@@ -38,7 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
-from grindstack.io import InputError, atomic_path
+from grindstack.io import InputError, atomic_path, write_json
 
 MIN_FACES = 100  # a surface with fewer faces is treated as "no surface"
 SMOOTH_METHODS = ("taubin", "hc", "none")
@@ -1152,6 +1152,5 @@ def mesh_specimen(
         "ply_stl_obj": "mm",
         "glb": "m (mm vertex data, node scale 0.001, z-up rotated to glTF +Y)",
     }
-    with atomic_path(Path(stats_json)) as tmp:
-        tmp.write_text(json.dumps(stats, indent=2))
+    write_json(stats_json, stats)
     return stats

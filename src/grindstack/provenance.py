@@ -11,12 +11,11 @@ from __future__ import annotations
 
 import datetime as _dt
 import hashlib
-import json
 import platform
 from importlib import metadata
 from pathlib import Path
 
-from .io import atomic_path
+from .io import write_json
 
 PACKAGES = (
     "numpy",
@@ -88,6 +87,5 @@ def write_provenance(path: Path, *, inputs, params: dict, outputs=(), extra: dic
     }
     if extra:
         record.update(extra)
-    with atomic_path(path) as tmp:
-        tmp.write_text(json.dumps(record, indent=1, default=str), encoding="utf-8")
+    write_json(path, record, indent=1, default=str)
     return record

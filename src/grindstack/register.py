@@ -25,7 +25,6 @@ from __future__ import annotations
 import contextlib
 import csv
 import functools
-import json
 import logging
 import math
 from concurrent.futures import ThreadPoolExecutor
@@ -36,7 +35,7 @@ import numpy as np
 from scipy import ndimage as ndi
 
 from grindstack.geometry import Rigid, warp_matrix_for_output
-from grindstack.io import InputError, SliceFile, atomic_path, read_slice, write_image
+from grindstack.io import InputError, SliceFile, atomic_path, read_slice, write_image, write_json
 
 CORNERS = ("top-left", "top-right", "bottom-left", "bottom-right")
 METHODS = ("fiducial", "intensity", "none")
@@ -1158,10 +1157,8 @@ def register_specimen(
                         fh.write("\t".join(
                             f"{r[c]:.6f}" if isinstance(r[c], float) else str(r[c]) for c in cols
                         ) + "\n")
-            with atomic_path(crop_json) as tmp:
-                tmp.write_text(json.dumps({"x0": x0, "y0": y0, "x1": x1, "y1": y1, "width": x1 - x0,
-                                           "height": y1 - y0, "source": source, "datum": names[datum]},
-                                          indent=2) + "\n")
+            write_json(crop_json, {"x0": x0, "y0": y0, "x1": x1, "y1": y1, "width": x1 - x0,
+                                   "height": y1 - y0, "source": source, "datum": names[datum]})
             _plot_drift(drift_png, rows)
             _plot_residual(residual_png, rows, residual_threshold_px)
 

@@ -65,7 +65,7 @@ from scipy import ndimage
 
 from . import geometry
 from .geometry import Rigid
-from .io import InputError, atomic_path, write_image
+from .io import InputError, atomic_path, write_image, write_json
 
 MAX_SHIFT_PX = 15.0
 MAX_ANGLE_DEG = 2.0
@@ -990,13 +990,8 @@ def simulate_run(out_dir: Path, *, seed: int, n_slices: int, height: int, width:
         "max_shift_px": MAX_SHIFT_PX, "max_angle_deg": MAX_ANGLE_DEG,
         "ghost": {"slices": list(GHOST_SLICES), "weights": list(GHOST_WEIGHTS), "strength": GHOST_STRENGTH},
     }
-    _write_json(out_dir / "simulation.json", sim)
+    write_json(out_dir / "simulation.json", sim)
     log.info("simulated %s (%d slices, %dx%d px) in %.1f s", out_dir, n_slices, width, height, time.time() - t0)
-
-
-def _write_json(path: Path, obj) -> None:
-    with atomic_path(path) as tmp:
-        tmp.write_text(json.dumps(obj, indent=1))
 
 
 def _render_run(run_dir: Path, run: _RunSpec, phantom: Phantom, *, seed, width, height, pixel_size_um,
@@ -1041,7 +1036,7 @@ def _render_run(run_dir: Path, run: _RunSpec, phantom: Phantom, *, seed, width, 
         "max_shift_px": MAX_SHIFT_PX, "max_angle_deg": MAX_ANGLE_DEG,
         "ghost": {"slices": list(GHOST_SLICES), "weights": list(GHOST_WEIGHTS), "strength": GHOST_STRENGTH},
     }
-    _write_json(tdir / "truth.json", info)
+    write_json(tdir / "truth.json", info)
     return truth
 
 

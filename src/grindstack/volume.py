@@ -14,7 +14,6 @@ Units: pixel size and slice spacing in µm; the voxel size of the output is
 
 from __future__ import annotations
 
-import json
 import logging
 from collections.abc import Iterator, Sequence
 from pathlib import Path
@@ -26,6 +25,7 @@ from grindstack.io import (
     atomic_path,
     read_image,
     read_volume_tiff,
+    write_json,
     write_volume_nrrd,
     write_volume_tiff,
 )
@@ -421,14 +421,9 @@ def build_volume(
             "roi_mode": diss["roi_mode"],
         },
     }
-    _write_json(out_json, summary)
+    write_json(out_json, summary)
     log.info("volume %s: shape %s, voxel %.3g x %.3g x %.3g um (z, y, x), %d masks, %d dropped slices filled",
              out_tif, vol.shape, *spacing, n_masks, len(dropped))
-
-
-def _write_json(path: Path, data: dict) -> None:
-    with atomic_path(Path(path)) as tmp:
-        tmp.write_text(json.dumps(data, indent=2) + "\n")
 
 
 # ----------------------------------------------------------------------------- threshold
@@ -520,7 +515,7 @@ def choose_threshold(
             )
         used = "value"
     frac = float(np.mean(vol > t))
-    _write_json(out_json, {"threshold": t, "method": used, "grey_range": [lo, hi], "fraction_above": frac})
+    write_json(out_json, {"threshold": t, "method": used, "grey_range": [lo, hi], "fraction_above": frac})
     plot_histogram(vol, t, histogram_png, title=f"{Path(volume_tif).name}: threshold {t:.4g} ({used})")
     plot_contact_sheet(vol, t, contact_png, n_slices=contact_sheet_slices, spacing_um_zyx=spacing)
     log.info("threshold %s: %.4g (%s), grey range [%d, %d], %.2f %% of voxels above", volume_tif, t, used,
