@@ -168,6 +168,11 @@ def main():
         fast_simplification.simplify(v, f.astype(np.int32), target_count=target)
         t_fast = time.perf_counter() - t
         c_fast = time.process_time() - c
+        t = time.perf_counter()
+        c = time.process_time()
+        M.fast_simplify(v, f, target)
+        t_slab = time.perf_counter() - t
+        c_slab = time.process_time() - c
         ms = pymeshlab.MeshSet()
         ms.add_mesh(pymeshlab.Mesh(v, f.astype(np.int32)))
         t = time.perf_counter()
@@ -176,8 +181,10 @@ def main():
         t_pml = time.perf_counter() - t
         c_pml = time.process_time() - c
         print(
-            f"DECIMATION {len(f)} -> {target} faces: fast-simplification {t_fast:.1f} s wall / {c_fast:.1f} s CPU, "
-            f"pymeshlab quadric edge collapse {t_pml:.1f} s wall / {c_pml:.1f} s CPU"
+            f"DECIMATION {len(f)} -> {target} faces: fast-simplification {t_fast:.1f} s wall / {c_fast:.1f} s CPU "
+            f"(one pass), {t_slab:.1f} s wall / {c_slab:.1f} s CPU (grindstack.mesh.fast_simplify, bounded-memory "
+            f"slabs of {M.FAST_PASS_FACES} faces), pymeshlab quadric edge collapse {t_pml:.1f} s wall / "
+            f"{c_pml:.1f} s CPU; ratios to pymeshlab {t_fast / t_pml:.2f} / {t_slab / t_pml:.2f}"
         )
 
 

@@ -113,6 +113,33 @@ def test_thin_spine_survives_decimation():
     assert len(tip) > 0 and np.all(np.hypot(tip[:, 1] - 20, tip[:, 2] - 20) < 1.6)
 
 
+def test_slab_decimation_stays_closed_and_on_target():
+    """Bounded-memory decimation (z-slabs, seams held fixed, a second shifted pass): the
+    result is closed and manifold, reaches the target within 1 %, and deviates from the
+    surface no more than one plain fast-simplification pass does."""
+    shape = (60, 50, 50)
+    x, y, z = _grid(shape, (1.0, 1.0, 1.0))
+    torus = np.hypot(np.hypot(x - 25, y - 25) - 14, z - 30) - 6
+    v, f = M.isosurface(_grey_from_distance(torus), 100, (1.0, 1.0, 1.0))
+    v, f = M.smooth_mesh(v, f)
+    target = len(f) // 5
+    plain_v, plain_f = M.fast_simplify(v, f, target)  # fewer faces than max_faces: one pass
+    slab_v, slab_f = M.fast_simplify(v, f, target, max_faces=len(f) // 4)
+    topo = M.edge_topology(slab_f)
+    assert topo["boundary_edges"] == 0 and topo["inconsistent_edges"] == 0
+    assert topo["non_manifold_edges"] <= M.edge_topology(plain_f)["non_manifold_edges"] + 2
+    assert abs(len(slab_f) - target) <= 0.01 * target
+    dev_slab = M.surface_deviation(v, slab_v, slab_f)
+    dev_plain = M.surface_deviation(v, plain_v, plain_f)
+    assert dev_slab["mean_mm"] <= 1.3 * dev_plain["mean_mm"] + 1e-3
+    assert dev_slab["max_mm"] < 0.5
+    vol = M.mesh_stats(slab_v, slab_f)["volume_mm3"]
+    assert vol == pytest.approx(2 * np.pi**2 * 14 * 6**2, rel=0.01)
+    # through decimate_mesh (with the repair) the mesh is watertight
+    dv, df, dev = M.decimate_mesh(v, f, target_faces=target)
+    assert M.mesh_stats(dv, df)["watertight"] and dev["decimator"] == "fast-simplification"
+
+
 def test_boundary_capped_and_islands_removed():
     vol = np.zeros((20, 30, 30), np.uint8)
     vol[:12, 5:25, 5:25] = 200  # touches the first slice (grinding start plane)

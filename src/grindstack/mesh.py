@@ -324,11 +324,24 @@ def isosurface(
 
 
 def _face_terms(verts: np.ndarray, faces: np.ndarray):
+    """Per-face area, signed volume term (divergence theorem) and the edge cross product."""
     a, b, c = verts[faces[:, 0]], verts[faces[:, 1]], verts[faces[:, 2]]
     cross = np.cross(b - a, c - a)
     area = 0.5 * np.linalg.norm(cross, axis=1)
     vol = np.einsum("ij,ij->i", a, np.cross(b, c)) / 6.0
     return area, vol, cross
+
+
+def _face_area_volume(verts: np.ndarray, faces: np.ndarray, chunk: int = 1 << 18):
+    """Per-face area (mm²) and signed volume term (mm³) of :func:`_face_terms`, computed
+    in chunks of faces so the temporaries stay small for big meshes."""
+    n = len(faces)
+    area = np.empty(n, np.float64)
+    vol = np.empty(n, np.float64)
+    for i in range(0, n, chunk):
+        a, v, _ = _face_terms(verts, faces[i : i + chunk])
+        area[i : i + chunk], vol[i : i + chunk] = a, v
+    return area, vol
 
 
 def connected_components(verts: np.ndarray, faces: np.ndarray) -> tuple[int, np.ndarray]:
@@ -340,9 +353,11 @@ def connected_components(verts: np.ndarray, faces: np.ndarray) -> tuple[int, np.
     n = len(verts)
     if len(faces) == 0:
         return 0, np.zeros(0, np.int64)
-    rows = np.concatenate([faces[:, 0], faces[:, 1]])
-    cols = np.concatenate([faces[:, 1], faces[:, 2]])
+    idx = np.int32 if n < 2**31 - 1 else np.int64
+    rows = np.concatenate([faces[:, 0], faces[:, 1]]).astype(idx, copy=False)
+    cols = np.concatenate([faces[:, 1], faces[:, 2]]).astype(idx, copy=False)
     g = coo_matrix((np.ones(len(rows), np.int8), (rows, cols)), shape=(n, n)).tocsr()
+    del rows, cols
     _, vlab = cc(g, directed=False)
     flab = vlab[faces[:, 0]]
     uniq, flab = np.unique(flab, return_inverse=True)
@@ -395,7 +410,7 @@ def mesh_stats(verts: np.ndarray, faces: np.ndarray) -> dict:
     topological measures report no boundary edge and no non-manifold edge or vertex."""
     verts = np.asarray(verts, np.float64)
     faces = np.asarray(faces)
-    area, vol, _ = _face_terms(verts, faces)
+    area, vol = _face_area_volume(verts, faces)
     topo = _meshset(verts, faces).get_topological_measures()
     n_comp, _ = connected_components(verts, faces)
     lo, hi = verts.min(axis=0), verts.max(axis=0)
@@ -446,7 +461,7 @@ def clean_mesh(
     n, flab = connected_components(verts, faces)
     if n == 0:
         raise InputError("the mesh has no faces to clean")
-    _, fvol, _ = _face_terms(verts, faces)
+    _, fvol = _face_area_volume(verts, faces)
     comp_vol = np.abs(np.bincount(flab, weights=fvol, minlength=n))
     if keep_largest and keep_largest > 0:
         order = np.argsort(-comp_vol)
@@ -609,21 +624,138 @@ def _topology_ok(ms_or_faces) -> bool:
 def _repair_after_collapse(verts, faces):
     """Repair what fast-simplification's unconstrained collapses leave on thin parts:
     duplicate faces (zero-volume fins), faces on non-manifold edges, non-manifold
-    vertices, then close the small holes this leaves (pymeshlab). Returns
+    vertices, then close the small holes this leaves and drop shards of fewer than 4
+    faces (which no closed surface has) that the repairs cut off (pymeshlab). Returns
     ``(verts, faces, ok)`` where ``ok`` says the result is closed and manifold."""
     if _topology_ok(np.asarray(faces)):
         return verts, faces, True
     ms = _meshset(verts, faces)
-    if not _topology_ok(ms):
-        for _ in range(2):
-            ms.meshing_remove_duplicate_faces()
-            ms.meshing_repair_non_manifold_edges(method="Remove Faces")
-            ms.meshing_repair_non_manifold_vertices(vertdispratio=0)
-            ms.meshing_close_holes(maxholesize=60, newfaceselected=False, selfintersection=False)
-            if _topology_ok(ms):
-                break
-    m = ms.current_mesh()
-    return np.asarray(m.vertex_matrix(), np.float64), np.asarray(m.face_matrix(), np.int64), _topology_ok(ms)
+    if _topology_ok(ms):
+        return verts, faces, True
+    v, f = verts, faces
+    for _ in range(2):
+        ms.meshing_remove_duplicate_faces()
+        ms.meshing_repair_non_manifold_edges(method="Remove Faces")
+        ms.meshing_repair_non_manifold_vertices(vertdispratio=0)
+        ms.meshing_close_holes(maxholesize=60, newfaceselected=False, selfintersection=False)
+        m = ms.current_mesh()
+        v, f = np.asarray(m.vertex_matrix(), np.float64), np.asarray(m.face_matrix(), np.int64)
+        # a face or two cut off by the repairs cannot be closed: drop such shards (numpy;
+        # pymeshlab's component filter crashed here now and then)
+        n, lab = connected_components(v, f)
+        small = np.bincount(lab, minlength=n) < 4
+        if small.any():
+            v, f = compact_mesh(v, f[~small[lab]])
+        ms = _meshset(v, f)
+        if _topology_ok(ms):
+            break
+    return v, f, _topology_ok(ms)
+
+
+FAST_PASS_FACES = 250_000  # faces per fast-simplification pass (memory ~ 350 bytes per face)
+
+
+def _collapse_representatives(n: int, collapses: np.ndarray) -> np.ndarray:
+    """Final representative of every vertex after fast-simplification's collapse history
+    (``collapses[i] = (i0, i1)``: ``i1`` was merged into ``i0``, which was alive then)."""
+    rep = np.arange(n, dtype=np.int64)
+    if len(collapses):
+        rep[collapses[:, 1]] = collapses[:, 0]
+    while True:  # path compression: a survivor of one collapse may be merged later
+        nxt = rep[rep]
+        if np.array_equal(nxt, rep):
+            return rep
+        rep = nxt
+
+
+def fast_simplify(
+    verts: np.ndarray, faces: np.ndarray, target: int, *, max_faces: int = FAST_PASS_FACES
+) -> tuple[np.ndarray, np.ndarray]:
+    """Quadric edge-collapse decimation to about ``target`` faces with fast-simplification,
+    in bounded memory.
+
+    fast-simplification holds about 350 bytes per face (its vertex, triangle and
+    reference arrays, kept until its next call), so a mesh of more than ``max_faces``
+    faces is decimated in z-slabs of at most ``max_faces`` faces (by face centroid), one
+    after the other, each to the same fraction of its faces (:func:`_slab_pass`). The
+    vertices a slab shares with another slab (its seam) must not move: fast-simplification
+    never merges a border vertex into an interior one, only border vertices into each
+    other, so its collapse history (``return_collapses``) is replayed without the
+    collapses that touch a seam vertex. The other collapses, and so the positions of the
+    vertices they keep, are those fast-simplification made; the slabs stay welded at
+    identical seam vertices, so a closed mesh stays closed. Each seam keeps one ring of
+    undecimated triangles: further passes with the slab boundaries moved by half a slab
+    decimate those rings and bring the count to the target (within 1 %; once the mesh has
+    no more than ``max_faces`` faces, with one plain pass). Meshes up to ``max_faces``
+    faces take one plain pass.
+    """
+    import fast_simplification
+
+    verts = np.asarray(verts, np.float64)
+    faces = np.asarray(faces, np.int64)
+    if len(faces) <= max_faces:
+        dv, df = fast_simplification.simplify(verts, faces.astype(np.int32), target_count=int(target))
+        return np.asarray(dv, np.float64), np.asarray(df, np.int64)
+    v, f = verts, faces
+    for k in range(6):
+        v, f = _slab_pass(v, f, target, max_faces, shifted=bool(k % 2))
+        if len(f) <= 1.01 * target or len(f) <= max_faces:
+            break
+    if len(f) > 1.01 * target:  # small enough now for one plain pass
+        v, f = fast_simplify(v, f, target, max_faces=max(max_faces, len(f)))
+    return v, f
+
+
+def _slab_pass(verts, faces, target: int, max_faces: int, *, shifted: bool):
+    """One pass of :func:`fast_simplify` over z-slabs (``shifted``: the first slab is half
+    as thick, so the seams fall in the middle of the unshifted pass's slabs)."""
+    import fast_simplification
+
+    n = len(faces)
+    ratio = min(1.0, float(target) / n)
+    n_slabs = int(np.ceil(n / max_faces))
+    order = np.argsort(verts[faces, 2].mean(axis=1), kind="stable")
+    step = n / n_slabs
+    cuts = np.arange(1, n_slabs) * step
+    if shifted:
+        cuts = np.concatenate([[0.5 * step], cuts + 0.5 * step])
+    chunks = np.split(order, np.round(cuts).astype(np.int64))
+    slab_of_face = np.empty(n, np.int32)
+    for k, chunk in enumerate(chunks):
+        slab_of_face[chunk] = k
+    lo = np.full(len(verts), len(chunks), np.int32)
+    hi = np.full(len(verts), -1, np.int32)
+    for c in range(3):
+        np.minimum.at(lo, faces[:, c], slab_of_face)
+        np.maximum.at(hi, faces[:, c], slab_of_face)
+    seam = lo != hi  # used by faces of more than one slab
+    del lo, hi, slab_of_face, order
+    pos = verts.copy()
+    out = []
+    for k, chunk in enumerate(chunks):
+        local, lf = np.unique(faces[chunk], return_inverse=True)
+        lf = lf.reshape(-1, 3)
+        dv, df, coll = fast_simplification.simplify(
+            verts[local], lf.astype(np.int32), target_count=max(1, int(round(len(lf) * ratio))),
+            return_collapses=True,
+        )
+        coll = np.asarray(coll, np.int64).reshape(-1, 2)
+        # the vertices used after the full history are the output vertices, in index order
+        full = _collapse_representatives(len(local), coll)[lf]
+        alive = (full[:, 0] != full[:, 1]) & (full[:, 1] != full[:, 2]) & (full[:, 0] != full[:, 2])
+        used = np.unique(full[alive])
+        if len(used) != len(dv) or not np.array_equal(used[np.asarray(df, np.int64)], full[alive]):
+            raise RuntimeError(f"fast-simplification's collapse history does not explain its output (slab {k})")
+        del full, alive
+        fixed = seam[local]
+        keep = ~(fixed[coll[:, 0]] | fixed[coll[:, 1]])
+        rep = _collapse_representatives(len(local), coll[keep])
+        free = ~fixed[used]
+        pos[local[used[free]]] = np.asarray(dv, np.float64)[free]
+        f = rep[lf]
+        f = f[(f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 0] != f[:, 2])]
+        out.append(local[f])
+    return compact_mesh(pos, np.concatenate(out))
 
 
 def decimate_mesh(
@@ -649,7 +781,6 @@ def decimate_mesh(
     Returns ``(verts, faces, deviation)``; ``deviation`` is :func:`surface_deviation`
     (zeros when nothing was decimated or ``measure`` is false) plus the face counts
     before and after and the method used."""
-    import fast_simplification
 
     n = len(faces)
     if target_faces and target_faces > 0:
@@ -666,9 +797,7 @@ def decimate_mesh(
     used = method
     if method in ("auto", "fast"):
         input_ok = _topology_ok(np.asarray(faces)) if method == "auto" else False
-        dv, df = fast_simplification.simplify(
-            np.asarray(verts, np.float64), np.asarray(faces, np.int32), target_reduction=1.0 - target / n
-        )
+        dv, df = fast_simplify(verts, faces, target)
         dv, df = compact_mesh(np.asarray(dv, np.float64), np.asarray(df, np.int64))
         dv, df, ok = _repair_after_collapse(dv, df)
         used = "fast-simplification"
@@ -1007,12 +1136,12 @@ def _mesh_pipeline(
     timings["clean_s"] = time.perf_counter() - t
     if len(fc) < MIN_FACES:
         raise _no_surface(grey, threshold, f"only {len(fc)} faces after island removal")
-    raw_volume = float(_face_terms(v, fc)[1].sum())
+    raw_volume = float(_face_area_volume(v, fc)[1].sum())
 
     t = time.perf_counter()
     v, fc = smooth_mesh(v, fc, method=smooth_method, iterations=smooth_iterations)
     timings["smooth_s"] = time.perf_counter() - t
-    smooth_volume = float(_face_terms(v, fc)[1].sum())
+    smooth_volume = float(_face_area_volume(v, fc)[1].sum())
 
     t = time.perf_counter()
     v, fc, dev = decimate_mesh(v, fc, ratio=decimate_ratio, target_faces=decimate_faces, log=log)
