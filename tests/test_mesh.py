@@ -140,6 +140,59 @@ def test_slab_decimation_stays_closed_and_on_target():
     assert M.mesh_stats(dv, df)["watertight"] and dev["decimator"] == "fast-simplification"
 
 
+@pytest.fixture(scope="module")
+def simulated_whole(tmp_path_factory):
+    """A simulated (unsplit) grinding run: the phantom trilobite with its genal spines and
+    the thin tube, at 40 µm pixels and 40 µm slices."""
+    from grindstack.simulate import simulate_run
+
+    root = tmp_path_factory.mktemp("sim")
+    simulate_run(root, seed=3, n_slices=36, height=220, width=260, pixel_size_um=40.0, slice_spacing_um=40.0,
+                 split="none", image_format="png")
+    return root / "whole"
+
+
+def test_simulator_truth_surface_and_spines(simulated_whole):
+    """Simulator truth. The true surface is the zero level of the phantom's signed distance
+    on the slice planes (grindstack.simulate.truth_surface_mm); the perfectly segmented
+    volume (the truth fossil, 0/200) goes through the whole mesh pipeline with the
+    shipped settings (Taubin, decimation to 25 %). Bars: mean distance <= 0.5 voxel and
+    95th percentile <= 1.5 voxels, from the mesh to the true surface and back; volume
+    within 3 % of the truth's voxel-count volume (the unbiased estimate: the two surface
+    estimates of this 4-voxel-thick shell differ by ~5 % in volume, the mesh lies between
+    them); the genal spines (5 -> 2 voxels thick) stay attached to the body through
+    decimation to 10 % of the faces."""
+    from grindstack.simulate import load_truth, phantom_from_json, truth_sdf_px, truth_surface_mm
+
+    fossil = load_truth(simulated_whole)["fossil"]
+    assert np.array_equal(fossil, truth_sdf_px(simulated_whole) < 0)
+    tv, tf = truth_surface_mm(simulated_whole)
+    vol = np.where(fossil, 200, 0).astype(np.uint8)
+    vox = 0.04
+    v, f, st = M.mesh_volume(vol, 100, (40.0, 40.0, 40.0))
+    d_mt = M.point_surface_distances(v, tv, tf) / vox
+    d_tm = M.point_surface_distances(tv, v, f) / vox
+    assert d_mt.mean() <= 0.5 and np.percentile(d_mt, 95) <= 1.5, (d_mt.mean(), np.percentile(d_mt, 95))
+    assert d_tm.mean() <= 0.5 and np.percentile(d_tm, 95) <= 1.5, (d_tm.mean(), np.percentile(d_tm, 95))
+    assert st["volume_mm3"] == pytest.approx(fossil.sum() * vox**3, rel=0.03)
+    assert st["watertight"]
+
+    phantom = phantom_from_json(json.loads((simulated_whole.parent / "simulation.json").read_text())["phantom"])
+    v10, f10, st10 = M.mesh_volume(vol, 100, (40.0, 40.0, 40.0), decimate_ratio=0.10)
+    assert st10["faces"] <= 0.11 * st10["decimation"]["faces_before"] and st10["watertight"]
+    n, flab = M.connected_components(v10, f10)
+    vlab = np.zeros(len(v10), np.int64)
+    vlab[f10.reshape(-1)] = np.repeat(flab, 3)
+    body = np.argmax(np.bincount(flab))
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(v10)
+    for pts, radii in phantom.spines():  # axis points (mm, ideal frame = the mesh frame here)
+        d, i = tree.query(pts)
+        assert np.all(d <= radii + 1.0 * vox), d / vox  # the surface still surrounds the axis to the tip
+        assert np.all(vlab[i] == body)  # and it is the body's surface
+
+
 def test_boundary_capped_and_islands_removed():
     vol = np.zeros((20, 30, 30), np.uint8)
     vol[:12, 5:25, 5:25] = 200  # touches the first slice (grinding start plane)

@@ -542,46 +542,53 @@ def _taubin(verts, faces, lam: float, mu: float, steps: int) -> np.ndarray:
 # ----------------------------------------------------------------------------- decimation
 
 
+def point_surface_distances(points: np.ndarray, verts: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Distance (mm) from every point to the nearest point of the surface ``(verts,
+    faces)`` (pymeshlab ``get_hausdorff_distance``: exact point-to-triangle distances)."""
+    import pymeshlab
+
+    pts = np.ascontiguousarray(np.asarray(points, np.float64))
+    if len(pts) == 0:
+        return np.zeros(0)
+    ms = pymeshlab.MeshSet()
+    ms.add_mesh(pymeshlab.Mesh(vertex_matrix=pts))
+    ms.add_mesh(
+        pymeshlab.Mesh(vertex_matrix=np.asarray(verts, np.float64), face_matrix=np.asarray(faces, np.int32))
+    )
+    both = np.concatenate([pts, np.asarray(verts, np.float64)])
+    diag = float(np.linalg.norm(both.max(axis=0) - both.min(axis=0)))
+    ms.get_hausdorff_distance(
+        sampledmesh=0,
+        targetmesh=1,
+        savesample=False,
+        samplevert=True,
+        sampleedge=False,
+        sampleface=False,
+        samplenum=len(pts),
+        maxdist=pymeshlab.PureValue(max(2.0 * diag, 1e-9)),
+    )
+    return np.asarray(ms.mesh(0).vertex_scalar_array(), np.float64)
+
+
 def surface_deviation(
     original_verts: np.ndarray,
     decimated_verts: np.ndarray,
     decimated_faces: np.ndarray,
     max_samples: int = 300_000,
 ) -> dict:
-    """Distance (mm) from the original vertices to the decimated *surface* (pymeshlab
-    ``get_hausdorff_distance``, vertex sampling; at most ``max_samples`` vertices, a
-    regular subsample beyond that): mean, RMS, 95th percentile and max."""
-    import pymeshlab
-
+    """Distance (mm) from the original vertices to the decimated *surface*
+    (:func:`point_surface_distances`; at most ``max_samples`` vertices, a regular
+    subsample beyond that): mean, RMS, 95th percentile and max."""
     ov = np.asarray(original_verts, np.float64)
     if len(ov) > max_samples:
         ov = ov[:: int(np.ceil(len(ov) / max_samples))]
-    ms = pymeshlab.MeshSet()
-    ms.add_mesh(pymeshlab.Mesh(vertex_matrix=np.ascontiguousarray(ov)))
-    ms.add_mesh(
-        pymeshlab.Mesh(
-            vertex_matrix=np.asarray(decimated_verts, np.float64),
-            face_matrix=np.asarray(decimated_faces, np.int32),
-        )
-    )
-    diag = float(np.linalg.norm(ov.max(axis=0) - ov.min(axis=0)))
-    r = ms.get_hausdorff_distance(
-        sampledmesh=0,
-        targetmesh=1,
-        savesample=True,
-        samplevert=True,
-        sampleedge=False,
-        sampleface=False,
-        samplenum=len(ov),
-        maxdist=pymeshlab.PureValue(max(diag, 1e-9)),
-    )
-    d = np.asarray(ms.mesh(0).vertex_scalar_array(), np.float64)
+    d = point_surface_distances(ov, decimated_verts, decimated_faces)
     return {
-        "mean_mm": float(r["mean"]),
-        "rms_mm": float(r["RMS"]),
+        "mean_mm": float(d.mean()) if len(d) else 0.0,
+        "rms_mm": float(np.sqrt(np.mean(d * d))) if len(d) else 0.0,
         "p95_mm": float(np.percentile(d, 95)) if len(d) else 0.0,
-        "max_mm": float(r["max"]),
-        "samples": int(r["n_samples"]),
+        "max_mm": float(d.max()) if len(d) else 0.0,
+        "samples": int(len(d)),
         "method": "pymeshlab get_hausdorff_distance (original vertices -> decimated surface)",
     }
 

@@ -1136,3 +1136,48 @@ def truth_retouch_masks(
         rgb[erase] = (255, 0, 0)
         masks[name] = rgb
     return masks
+
+
+# ----------------------------------------------------------------------------- true surface
+
+
+def truth_sdf_px(run_dir: Path) -> np.ndarray:
+    """Signed distance (pixels, negative inside; float32 ``(n, H, W)``) of the phantom
+    fossil on every slice plane of a simulated run, in the run's ideal frame. Its sign is
+    exactly the run's ``truth/fossil.npz`` (a pixel is fossil where it is < 0)."""
+    run_dir = Path(run_dir)
+    truth = json.loads((run_dir / "truth" / "truth.json").read_text())
+    sim = json.loads((run_dir.parent / "simulation.json").read_text())
+    phantom = phantom_from_json(sim["phantom"])
+    grid = _RunGrid(phantom, int(truth["width"]), int(truth["height"]), float(truth["pixel_size_um"]),
+                    Placement.from_json(truth["placement"]))
+    dz = float(truth["slice_spacing_um"]) / 1000.0
+    first, step = int(truth["whole_planes"]["first"]), int(truth["whole_planes"]["step"])
+    return np.stack([grid.sdf_px((first + step * k) * dz) for k in range(int(truth["n_slices"]))])
+
+
+def truth_surface_mm(run_dir: Path, crop_box: tuple[int, int, int, int] | None = None, *,
+                     datum: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """The true fossil surface of a simulated run as a mesh ``(verts mm, faces)``: the
+    zero level of :func:`truth_sdf_px` by marching cubes (linear interpolation of the
+    signed distance between voxel centres: sub-voxel accurate where the fossil is
+    thicker than a voxel), capped at the first and last slice.
+
+    With ``crop_box = (x0, y0, x1, y1)`` the vertices are in the frame of grindstack's
+    meshes of the registered, cropped slices (``x = column * px``, ``y = row * px``,
+    ``z = slice * dz``; the ideal frame moved by the datum's jitter ``J_datum``, minus the
+    crop origin); without it, in the run's ideal frame."""
+    from .mesh import isosurface
+
+    run_dir = Path(run_dir)
+    truth = load_truth(run_dir)
+    px = float(truth["pixel_size_um"]) / 1000.0
+    dz = float(truth["slice_spacing_um"]) / 1000.0
+    sdf = truth_sdf_px(run_dir)
+    v, f = isosurface(-sdf, 0.0, (dz, px, px), True)
+    if crop_box is not None:
+        m = truth["jitters"][datum].matrix().copy()
+        m[:2, 2] -= np.asarray(crop_box[:2], float)
+        xy = v[:, :2] / px
+        v[:, :2] = (xy @ m[:2, :2].T + m[:2, 2]) * px
+    return v, f
