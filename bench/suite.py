@@ -214,9 +214,13 @@ def stage_volume(a):
     if a.get("mask_dir"):
         info = io.image_info(paths[0])
         masks = find_masks(Path(a["mask_dir"]), names, (info.height, info.width))
+    import yaml
+
+    vcfg = yaml.safe_load((REPO / "config" / "config.yaml").read_text())["volume"]  # the shipped settings
     t = time.perf_counter()
     build_volume(paths, out / "v.tif", out / "v.nrrd", out / "v.json", pixel_size_um=PX_UM, slice_spacing_um=DZ_UM,
-                 dropped_positions=dropped, masks=masks)
+                 dropped_positions=dropped, masks=masks, channel=vcfg["channel"], invert=vcfg["invert"],
+                 flatten_sigma_px=vcfg["flatten_sigma_px"])
     dt = time.perf_counter() - t
     summ = json.loads((out / "v.json").read_text())
     px = summ["masked_pixels"]
@@ -259,28 +263,6 @@ def stage_threshold(a):
     return {"seconds": dt, "accuracy": f"auto (Yen) threshold {thr:g}"}
 
 
-def _truth_surface_mm(run: Path, box) -> np.ndarray:
-    """Vertices (mm, registered frame) of the truth fossil's surface (as tests/test_assemble
-    maps the truth: ideal pixel -> photo 0 by J_0 -> registered by the crop origin)."""
-    from grindstack.mesh import isosurface
-    from grindstack.simulate import load_truth
-
-    truth = load_truth(run)
-    fossil = truth["fossil"]
-    nz = np.nonzero(fossil.any(axis=(1, 2)))[0]
-    ny = np.nonzero(fossil.any(axis=(0, 2)))[0]
-    nx = np.nonzero(fossil.any(axis=(0, 1)))[0]
-    z0, y0, x0 = nz[0], ny[0], nx[0]
-    sub = fossil[z0:nz[-1] + 1, y0:ny[-1] + 1, x0:nx[-1] + 1].astype(np.float32)
-    px, dz = PX_UM / 1000.0, DZ_UM / 1000.0
-    v, _ = isosurface(sub, 0.5, (dz, px, px), True, origin_mm_xyz=(x0 * px, y0 * px, z0 * dz))
-    to_reg = truth["jitters"][0].matrix().copy()
-    to_reg[:2, 2] -= np.asarray(box[:2], float)
-    xy = v[:, :2] / px
-    v[:, :2] = (xy @ to_reg[:2, :2].T + to_reg[:2, 2]) * px
-    return v
-
-
 def stage_mesh(a):
     from grindstack import mesh as M
 
@@ -293,9 +275,13 @@ def stage_mesh(a):
         return original(v, f, **kw)
 
     M.decimate_mesh = capture
+    import yaml
+
+    mcfg = yaml.safe_load((REPO / "config" / "config.yaml").read_text())["mesh"]  # the shipped settings
     t = time.perf_counter()
     stats = M.mesh_specimen(Path(a["tif"]), Path(a["threshold_json"]), out_ply=out / "m.ply", out_stl=out / "m.stl",
-                            out_obj=out / "m.obj", out_glb=out / "m.glb", stats_json=out / "m_stats.json", threads=1)
+                            out_obj=out / "m.obj", out_glb=out / "m.glb", stats_json=out / "m_stats.json", threads=1,
+                            **mcfg)
     dt = time.perf_counter() - t
     peak = _peak_mb()
     M.decimate_mesh = original
@@ -313,23 +299,27 @@ def stage_mesh(a):
     res["faces_before"] = int(len(f))
     del v, f
     captured.clear()
-    # accuracy: the decimated mesh against the truth fossil surface
-    from scipy.spatial import cKDTree
+    # accuracy: the decimated mesh against the true fossil surface (zero level of the phantom's
+    # signed distance on the slice planes, in the registered frame), both ways, and the volume
+    # against the truth's voxel count
+    from grindstack.simulate import load_truth, truth_surface_mm
 
-    vm, _ = M.read_mesh(out / "m.ply")
-    vt = _truth_surface_mm(Path(a["run"]), _crop_box(Path(a["reg"])))
+    vm, fm = M.read_mesh(out / "m.ply")
+    vt, ft = truth_surface_mm(Path(a["run"]), _crop_box(Path(a["reg"])))
     rng = np.random.default_rng(0)
     qm = vm[rng.choice(len(vm), min(len(vm), 300_000), replace=False)]
     qt = vt[rng.choice(len(vt), min(len(vt), 300_000), replace=False)]
-    d_mt = cKDTree(vt).query(qm)[0] * 1000.0
-    d_tm = cKDTree(vm).query(qt)[0] * 1000.0
-    vox = PX_UM
-    near = d_mt <= 2 * vox
-    res["accuracy"] = (f"mesh vertices within 2 voxels of the truth {near.mean():.0%} (their median distance "
-                       f"{np.median(d_mt[near]):.0f} µm; all: median {np.median(d_mt):.0f} µm, p95 "
-                       f"{np.percentile(d_mt, 95):.0f} µm); truth surface within 2 voxels of the mesh "
-                       f"{np.mean(d_tm <= 2 * vox):.0%}")
-    res["mesh_near_frac"], res["truth_covered_frac"] = float(near.mean()), float(np.mean(d_tm <= 2 * vox))
+    vox = PX_UM / 1000.0
+    d_mt = M.point_surface_distances(qm, vt, ft) / vox
+    d_tm = M.point_surface_distances(qt, vm, fm) / vox
+    truth_mm3 = float(load_truth(Path(a["run"]))["fossil"].sum()) * vox * vox * DZ_UM / 1000.0
+    vol_err = 100.0 * (stats["volume_mm3"] / truth_mm3 - 1.0)
+    res["accuracy"] = (f"vs the true surface (voxels): mesh->truth mean {d_mt.mean():.2f}, p95 "
+                       f"{np.percentile(d_mt, 95):.2f}; truth->mesh mean {d_tm.mean():.2f}, p95 "
+                       f"{np.percentile(d_tm, 95):.2f}; volume {vol_err:+.1f} % (bars 0.5 / 1.5 voxels, 3 %; "
+                       f"auto threshold {stats['threshold']:g})")
+    res["mesh_truth_mean_vox"], res["truth_mesh_mean_vox"] = float(d_mt.mean()), float(d_tm.mean())
+    res["volume_error_pct"] = vol_err
     return res
 
 

@@ -64,6 +64,9 @@ mesh:
   downsample: 1           # extra average-down before marching cubes
   keep_largest: 0         # keep the N largest components (0 = keep all above min_island_mm3)
   min_island_mm3: 0.01    # islands smaller than this are removed
+  min_island_faces: 0     # ... and islands with fewer faces than this
+  min_island_fraction: 0.002  # ... and islands below this fraction of the largest one's volume
+                          # (matrix speckle above the threshold; 0 = off)
   close_boundary: true    # cap the surface where it meets the volume boundary
   smooth_method: taubin   # taubin | hc | none
   smooth_iterations: 10

@@ -208,6 +208,14 @@ def test_boundary_capped_and_islands_removed():
     assert sc["components"] == 1 and sc["volume_mm3"] == pytest.approx(12 * 20 * 20, rel=0.02)
     vk, fk = M.clean_mesh(v, f, min_island_mm3=0.0, keep_largest=1)
     assert M.mesh_stats(vk, fk)["faces"] == sc["faces"]
+    island_faces = s["faces"] - sc["faces"]
+    fraction = (s["volume_mm3"] - sc["volume_mm3"]) / sc["volume_mm3"]  # island / block
+    for kw in ({"min_island_faces": island_faces + 1}, {"min_island_fraction": 1.01 * fraction}):
+        vi, fi = M.clean_mesh(v, f, min_island_mm3=0.0, **kw)
+        assert len(fi) == sc["faces"], kw
+    for kw in ({"min_island_faces": island_faces}, {"min_island_fraction": 0.99 * fraction}):
+        vi, fi = M.clean_mesh(v, f, min_island_mm3=0.0, **kw)
+        assert len(fi) == s["faces"], kw
     with pytest.raises(InputError, match="min_island_mm3"):
         M.clean_mesh(v, f, min_island_mm3=1e9)
 

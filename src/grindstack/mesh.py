@@ -12,8 +12,10 @@ Pipeline (:func:`mesh_specimen` runs all of it on files):
    ``close_boundary`` the volume is padded by one voxel of background, so the surface is
    capped where the fossil meets the first/last ground slice or the crop's sides and the
    mesh is watertight (printable),
-3. clean-up (:func:`clean_mesh`): islands enclosing less than ``min_island_mm3`` are
-   removed, or only the ``keep_largest`` biggest components are kept,
+3. clean-up (:func:`clean_mesh`): islands enclosing less than ``min_island_mm3``, with
+   fewer than ``min_island_faces`` faces or below ``min_island_fraction`` of the largest
+   component's volume are removed, or only the ``keep_largest`` biggest components are
+   kept,
 4. shrink-free smoothing (:func:`smooth_mesh`, Taubin or HC Laplacian, pymeshlab),
 5. decimation (:func:`decimate_mesh`, fast-simplification quadric collapse) with the
    surface deviation it introduced measured by pymeshlab's Hausdorff filter,
@@ -442,6 +444,8 @@ def clean_mesh(
     faces: np.ndarray,
     *,
     min_island_mm3: float = 0.01,
+    min_island_faces: int = 0,
+    min_island_fraction: float = 0.0,
     keep_largest: int = 0,
     log=None,
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -450,9 +454,12 @@ def clean_mesh(
     Components are found on the face-vertex graph (scipy); each one's size is the
     absolute volume it encloses (mm³, divergence theorem; for an open component with
     ``close_boundary=False`` this is only approximate). With ``keep_largest > 0`` the
-    N largest components are kept, otherwise all enclosing at least ``min_island_mm3``.
-    The inner surface of a cavity is its own component (negative signed volume): a
-    cavity smaller than ``min_island_mm3`` is filled.
+    N largest components are kept; otherwise a component is kept when it encloses at
+    least ``min_island_mm3``, has at least ``min_island_faces`` faces and encloses at least
+    ``min_island_fraction`` of the largest component's volume (a relative floor that
+    scales with the specimen: matrix speckle that passes the threshold makes many small
+    islands far from the fossil). The inner surface of a cavity is its own component
+    (negative signed volume): a cavity below these sizes is filled.
 
     Returns the compacted ``(verts, faces)``; raises :class:`InputError` when nothing
     is left.
@@ -463,12 +470,17 @@ def clean_mesh(
         raise InputError("the mesh has no faces to clean")
     _, fvol = _face_area_volume(verts, faces)
     comp_vol = np.abs(np.bincount(flab, weights=fvol, minlength=n))
+    comp_faces = np.bincount(flab, minlength=n)
     if keep_largest and keep_largest > 0:
         order = np.argsort(-comp_vol)
         keep = np.zeros(n, bool)
         keep[order[: int(keep_largest)]] = True
     else:
-        keep = comp_vol >= float(min_island_mm3)
+        keep = (
+            (comp_vol >= float(min_island_mm3))
+            & (comp_faces >= int(min_island_faces))
+            & (comp_vol >= float(min_island_fraction) * comp_vol.max())
+        )
     if log:
         log.info(
             "clean-up: %d components, keeping %d (%.4g mm³ of %.4g mm³ enclosed)",
@@ -479,9 +491,10 @@ def clean_mesh(
         )
     if not keep.any():
         raise InputError(
-            f"no component is left after removing islands below min_island_mm3={min_island_mm3:g} mm³ "
-            f"(the largest of the {n} components encloses {comp_vol.max():.3g} mm³); lower mesh.min_island_mm3 "
-            "or the threshold"
+            f"no component is left after removing islands below min_island_mm3={min_island_mm3:g} mm³ / "
+            f"min_island_faces={min_island_faces} (the largest of the {n} components encloses "
+            f"{comp_vol.max():.3g} mm³ in {comp_faces.max()} faces); lower mesh.min_island_mm3 / "
+            "mesh.min_island_faces or the threshold"
         )
     return compact_mesh(verts, faces[keep[flab]])
 
@@ -1071,6 +1084,8 @@ def mesh_volume(
     downsample: int = 1,
     keep_largest: int = 0,
     min_island_mm3: float = 0.01,
+    min_island_faces: int = 0,
+    min_island_fraction: float = 0.0,
     close_boundary: bool = True,
     smooth_method: str = "taubin",
     smooth_iterations: int = 10,
@@ -1088,6 +1103,8 @@ def mesh_volume(
         downsample=downsample,
         keep_largest=keep_largest,
         min_island_mm3=min_island_mm3,
+        min_island_faces=min_island_faces,
+        min_island_fraction=min_island_fraction,
         close_boundary=close_boundary,
         smooth_method=smooth_method,
         smooth_iterations=smooth_iterations,
@@ -1105,6 +1122,8 @@ def _mesh_pipeline(
     downsample,
     keep_largest,
     min_island_mm3,
+    min_island_faces,
+    min_island_fraction,
     close_boundary,
     smooth_method,
     smooth_iterations,
@@ -1139,7 +1158,8 @@ def _mesh_pipeline(
         log.info("marching cubes: %d vertices, %d faces", len(v), len(fc))
 
     t = time.perf_counter()
-    v, fc = clean_mesh(v, fc, min_island_mm3=min_island_mm3, keep_largest=keep_largest, log=log)
+    v, fc = clean_mesh(v, fc, min_island_mm3=min_island_mm3, min_island_faces=min_island_faces,
+                       min_island_fraction=min_island_fraction, keep_largest=keep_largest, log=log)
     timings["clean_s"] = time.perf_counter() - t
     if len(fc) < MIN_FACES:
         raise _no_surface(grey, threshold, f"only {len(fc)} faces after island removal")
@@ -1213,6 +1233,8 @@ def mesh_specimen(
     downsample: int = 1,
     keep_largest: int = 0,
     min_island_mm3: float = 0.01,
+    min_island_faces: int = 0,
+    min_island_fraction: float = 0.0,
     close_boundary: bool = True,
     smooth_method: str = "taubin",
     smooth_iterations: int = 10,
@@ -1259,6 +1281,8 @@ def mesh_specimen(
             downsample=downsample,
             keep_largest=keep_largest,
             min_island_mm3=min_island_mm3,
+            min_island_faces=min_island_faces,
+            min_island_fraction=min_island_fraction,
             close_boundary=close_boundary,
             smooth_method=smooth_method,
             smooth_iterations=smooth_iterations,

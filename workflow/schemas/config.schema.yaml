@@ -111,6 +111,8 @@ properties:
       downsample: {type: integer, minimum: 1, default: 1}
       keep_largest: {type: integer, minimum: 0, default: 0}
       min_island_mm3: {type: number, minimum: 0, default: 0.01}
+      min_island_faces: {type: integer, minimum: 0, default: 0}
+      min_island_fraction: {type: number, minimum: 0, maximum: 1, default: 0.0}
       close_boundary: {type: boolean, default: true}
       smooth_method: {type: string, enum: [taubin, hc, none], default: taubin}
       smooth_iterations: {type: integer, minimum: 0, default: 10}
