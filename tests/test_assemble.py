@@ -28,9 +28,10 @@ from grindstack.io import (
     registered_stack,
     write_image,
 )
-from grindstack.mesh import export_mesh, isosurface, mesh_volume, read_glb, read_mesh
+from grindstack.mesh import export_mesh, mesh_volume, point_surface_distances, read_glb, read_mesh
 from grindstack.register import register_specimen
-from grindstack.simulate import load_truth, load_whole_fossil, simulate_run
+from grindstack.retouch import find_masks
+from grindstack.simulate import load_truth, simulate_run, truth_retouch_masks, unsplit_truth_surface_mm
 from grindstack.volume import build_volume
 
 PX_UM = 40.0
@@ -64,10 +65,19 @@ def true_match_px(pair: Path) -> np.ndarray:
             @ _shift(*oc))
 
 
-def _mesh_run(rd: Path, pixel_size_um: float, truth_run: Path) -> Path:
-    paths, _, dropped = registered_stack(rd / "slices", rd / "transforms.tsv")
+def _mesh_run(rd: Path, pixel_size_um: float, truth_run: Path, masks: bool = True) -> Path:
+    """Volume (with the retouch masks a careful user paints: stray grains erased, the
+    fossil inside the bleaching halo brightened), threshold, mesh of one registered run."""
+    paths, names, dropped = registered_stack(rd / "slices", rd / "transforms.tsv")
+    found = None
+    if masks:
+        c = json.loads((rd / "crop.json").read_text())
+        for name, rgb in truth_retouch_masks(truth_run, (c["x0"], c["y0"], c["x1"], c["y1"])).items():
+            write_image(rd / "masks" / f"{name}.png", rgb)
+        found = find_masks(rd / "masks", names, read_image(paths[0]).shape[:2])
     build_volume(paths, rd / "vol.tif", rd / "vol.nrrd", rd / "vol.json", pixel_size_um=pixel_size_um,
-                 slice_spacing_um=DZ_UM, dropped_positions=dropped, flatten_sigma_px=8 * PX_UM / pixel_size_um)
+                 slice_spacing_um=DZ_UM, dropped_positions=dropped, flatten_sigma_px=8 * PX_UM / pixel_size_um,
+                 masks=found)
     vol, spacing = read_volume_tiff(rd / "vol.tif")
     # This tests the assembly, not the threshold: the grey level above which lie as many voxels as
     # the run's true fossil has (Otsu puts the vignetted matrix above its threshold on this phantom).
@@ -111,7 +121,7 @@ def pair(tmp_path_factory):
         a = read_image(p).astype(np.float32)
         h, w = a.shape[0] // 2 * 2, a.shape[1] // 2 * 2
         write_image(dst / "slices" / p.name, np.rint(downscale_local_mean(a[:h, :w], (2, 2, 1))).astype(np.uint8))
-    meshes["counterpart80"] = _mesh_run(dst, 2 * PX_UM, root / "counterpart")
+    meshes["counterpart80"] = _mesh_run(dst, 2 * PX_UM, root / "counterpart", masks=False)
     parts = [_part("part", root / "part" / "reg", meshes["part"], PX_UM, "identity"),
              _part("counterpart", root / "counterpart" / "reg", meshes["counterpart"], PX_UM, "auto")]
     doc = _assemble(parts, root / "asm")
@@ -155,30 +165,24 @@ def test_auto_placement_matches_truth(pair):
 
 
 def test_merged_mesh_matches_unsplit_truth(pair):
+    """The merged model against the true surface of the unsplit fossil (the phantom's
+    signed distance on all the nodule's planes, in the part's registered frame): mean
+    distance below one voxel both ways, every point counted (the runs are retouched as a
+    user would: stray grains erased, the fossil in the bleaching halo brightened)."""
     root = pair["root"]
-    whole, first = load_whole_fossil(root)
-    vt, _ = isosurface(whole.astype(np.float32), 0.5, (DZ_UM / 1000, PX_UM / 1000, PX_UM / 1000), True)
-    vt[:, 2] += first * DZ_UM / 1000.0
-    to_reg = _shift(*(-np.asarray(_crop_origin(root / "part")))) @ load_truth(root / "part")["jitters"][0].matrix()
-    xy = vt[:, :2] / (PX_UM / 1000.0)
-    vt[:, :2] = (xy @ to_reg[:2, :2].T + to_reg[:2, 2]) * (PX_UM / 1000.0)
-    vm, _ = read_mesh(pair["out"] / "merged.ply")
-    # Segmentation misses that are not the assembly's lie far from the other surface: the phantom's
-    # stray dark grains (above the threshold, not fossil) and the shell inside the simulated light
-    # reduction halo (bleached, invisible in the photos). Leave out points more than 4 voxels away
-    # and bound how many those are.
-    far = 4 * VOXEL_MM
-    d_mt, _ = cKDTree(vt).query(vm)
-    d_tm, _ = cKDTree(vm).query(vt)
-    assert np.mean(d_mt > far) < 0.05 and np.mean(d_tm > far) < 0.12, (np.mean(d_mt > far), np.mean(d_tm > far))
-    assert d_mt[d_mt <= far].mean() < VOXEL_MM and d_tm[d_tm <= far].mean() < VOXEL_MM, (d_mt.mean(), d_tm.mean())
+    c = json.loads((root / "part" / "reg" / "crop.json").read_text())
+    vt, ft = unsplit_truth_surface_mm(root, (c["x0"], c["y0"], c["x1"], c["y1"]))
+    vm, fm = read_mesh(pair["out"] / "merged.ply")
+    d_mt = point_surface_distances(vm, vt, ft)
+    d_tm = point_surface_distances(vt, vm, fm)
+    assert d_mt.mean() < VOXEL_MM and d_tm.mean() < VOXEL_MM, (d_mt.mean() / VOXEL_MM, d_tm.mean() / VOXEL_MM)
+    assert np.percentile(d_mt, 95) < 3 * VOXEL_MM and np.percentile(d_tm, 95) < 3 * VOXEL_MM
     # the measure sees a misplacement: the counterpart moved by 3 px (0.12 mm) fails it
     n0 = pair["doc"]["parts"][0]["vertices"]
-    moved = vm.copy()
-    moved[n0:, 0] += 3 * VOXEL_MM
-    d_bad, _ = cKDTree(vt).query(moved[n0:])
-    d_ok = d_mt[n0:]
-    assert d_bad[d_bad <= far].mean() > 1.5 * d_ok[d_ok <= far].mean()
+    moved = vm[n0:].copy()
+    moved[:, 0] += 3 * VOXEL_MM
+    assert point_surface_distances(moved, vt, ft).mean() > 1.5 * d_mt[n0:].mean()
+    assert point_surface_distances(moved, vt, ft).mean() > VOXEL_MM
 
 
 def test_full_circle_rotation(pair):

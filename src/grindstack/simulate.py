@@ -1181,3 +1181,30 @@ def truth_surface_mm(run_dir: Path, crop_box: tuple[int, int, int, int] | None =
         xy = v[:, :2] / px
         v[:, :2] = (xy @ m[:2, :2].T + m[:2, 2]) * px
     return v, f
+
+
+def unsplit_truth_surface_mm(out_dir: Path, crop_box: tuple[int, int, int, int] | None = None, *,
+                             datum: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """The true surface of the whole, unsplit fossil of a simulated pair (or of a single
+    run), as :func:`truth_surface_mm` gives it for one run, in the part's frame: part slice
+    ``k`` at ``z = k * dz`` (the counterpart's planes at negative ``k``). With ``crop_box``
+    in the frame of the part's registered, cropped slices (the part's datum jitter)."""
+    from .mesh import isosurface
+
+    out_dir = Path(out_dir)
+    sim = json.loads((out_dir / "simulation.json").read_text())
+    phantom = phantom_from_json(sim["phantom"])
+    width, height = int(sim["width"]), int(sim["height"])
+    px = float(sim["pixel_size_um"]) / 1000.0
+    dz = float(sim["slice_spacing_um"]) / 1000.0
+    first = int(sim["first_part_slice"])
+    grid = _RunGrid(phantom, width, height, float(sim["pixel_size_um"]), None)
+    sdf = np.stack([grid.sdf_px(j * dz) for j in range(int(sim["n_slices"]))])
+    v, f = isosurface(-sdf, 0.0, (dz, px, px), True, origin_mm_xyz=(0.0, 0.0, first * dz))
+    if crop_box is not None:
+        ref = "part" if sim["split"] == "pair" else "whole"
+        m = load_truth(out_dir / ref)["jitters"][datum].matrix().copy()
+        m[:2, 2] -= np.asarray(crop_box[:2], float)
+        xy = v[:, :2] / px
+        v[:, :2] = (xy @ m[:2, :2].T + m[:2, 2]) * px
+    return v, f
