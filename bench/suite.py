@@ -348,13 +348,20 @@ def stage_turntable(a):
 
 
 def stage_pair_prep(a):
-    """Not a row: register, volume, threshold and mesh part and counterpart of the pair
-    (outputs laid out as tests/test_assemble.py expects: ``<root>/<run>/reg/``)."""
+    """Not a row: register, volume (with the truth retouch masks a careful user paints),
+    threshold and mesh part and counterpart of the pair with the shipped settings (outputs
+    laid out as tests/test_assemble.py expects: ``<root>/<run>/reg/``)."""
+    import yaml
+
     from grindstack import io
     from grindstack.mesh import mesh_specimen
     from grindstack.register import register_specimen
+    from grindstack.retouch import find_masks
+    from grindstack.simulate import truth_retouch_masks
     from grindstack.volume import build_volume, choose_threshold
 
+    cfg = yaml.safe_load((REPO / "config" / "config.yaml").read_text())
+    vcfg = cfg["volume"]
     root = Path(a["root"])
     t0 = time.perf_counter()
     for run in ("part", "counterpart"):
@@ -362,12 +369,17 @@ def stage_pair_prep(a):
         shutil.rmtree(rd, ignore_errors=True)
         register_specimen(io.discover_slices(root / run / "photos"), rd / "slices", **_reg_paths(rd),
                           threads=a["threads"])
-        paths, _, dropped = io.registered_stack(rd / "slices", rd / "transforms.tsv")
+        paths, names, dropped = io.registered_stack(rd / "slices", rd / "transforms.tsv")
+        for name, rgb in truth_retouch_masks(root / run, _crop_box(rd)).items():
+            io.write_image(rd / "masks" / f"{name}.png", rgb)
+        info = io.image_info(paths[0])
+        masks = find_masks(rd / "masks", names, (info.height, info.width))
         build_volume(paths, rd / "v.tif", rd / "v.nrrd", rd / "v.json", pixel_size_um=PX_UM, slice_spacing_um=DZ_UM,
-                     dropped_positions=dropped)
+                     dropped_positions=dropped, masks=masks, channel=vcfg["channel"], invert=vcfg["invert"],
+                     flatten_sigma_px=vcfg["flatten_sigma_px"])
         choose_threshold(rd / "v.tif", rd / "thr.json", rd / "hist.png", rd / "contact.png")
         mesh_specimen(rd / "v.tif", rd / "thr.json", out_ply=rd / "m.ply", out_stl=rd / "m.stl", out_obj=rd / "m.obj",
-                      out_glb=rd / "m.glb", stats_json=rd / "m_stats.json")
+                      out_glb=rd / "m.glb", stats_json=rd / "m_stats.json", **cfg["mesh"])
     return {"seconds": time.perf_counter() - t0}
 
 
@@ -393,9 +405,19 @@ def stage_assemble(a):
     shape = read_image(next((root / "counterpart" / "reg" / "slices").glob("*.png"))).shape[:2]
     est = TA._placed_2d_px(rec["matrix_mm"], PX_UM / 1000, PX_UM / 1000)
     err_px, err_deg = TA._errors(est, TA.true_match_px(root), shape)
+    # the merged model against the unsplit fossil's true surface, both ways
+    from grindstack.mesh import point_surface_distances, read_mesh
+    from grindstack.simulate import unsplit_truth_surface_mm
+
+    vt, ft = unsplit_truth_surface_mm(root, _crop_box(root / "part" / "reg"))
+    vm, fm = read_mesh(out / "merged.ply")
+    vox = PX_UM / 1000.0
+    d_mt = point_surface_distances(vm, vt, ft) / vox
+    d_tm = point_surface_distances(vt, vm, fm) / vox
     return {"seconds": dt, "peak_mb": peak,
             "accuracy": (f"placement max error {err_px:.2f} px ({err_px * PX_UM:.0f} µm), {err_deg:.3f} deg; "
-                         f"NCC {rec['quality']['ncc']:.2f}")}
+                         f"NCC {rec['quality']['ncc']:.2f}; merged model vs the unsplit truth: mean "
+                         f"{d_mt.mean():.2f} / {d_tm.mean():.2f} voxels (mesh->truth / truth->mesh, bar 1)")}
 
 
 def _smk(workdir: Path, *args) -> subprocess.CompletedProcess:
