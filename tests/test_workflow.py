@@ -96,6 +96,29 @@ def test_end_to_end_outputs(run_dir):
     assert (res / "assemblies" / "mini" / "render" / "turntable.mp4").stat().st_size > 0
 
 
+def test_meshes_lie_on_the_simulated_truth(run_dir):
+    """Known answer through the whole workflow (photos -> registration -> crop -> volume with
+    50 µm slices and 40 µm pixels -> threshold -> mesh in mm): each specimen's mesh lies on
+    the simulator's true fossil surface in the registered frame. Nothing is retouched here,
+    so stray grains and matrix specks stand as extra islands away from the fossil (the
+    median and the truth -> mesh direction are not affected by them)."""
+    from grindstack.mesh import point_surface_distances, read_mesh
+    from grindstack.simulate import truth_surface_mm
+
+    res = run_dir / "results"
+    for sp, run in (("mini_part", "part"), ("mini_counterpart", "counterpart")):
+        c = json.loads((res / sp / "registered" / "crop.json").read_text())
+        vt, ft = truth_surface_mm(res / "simulated" / "mini" / run, (c["x0"], c["y0"], c["x1"], c["y1"]))
+        vm, fm = read_mesh(res / sp / "mesh" / "whole.ply")
+        d_mt = point_surface_distances(vm, vt, ft) / 0.04
+        d_tm = point_surface_distances(vt, vm, fm) / 0.04
+        # (measured: medians 0.56 / 0.42 voxel, truth -> mesh means 0.92 / 0.66 voxel)
+        assert np.median(d_mt) < 0.75 and d_tm.mean() < 1.25, (sp, np.median(d_mt), d_tm.mean())
+        # the measure sees a frame error: the same mesh two slices (0.1 mm) off in z fails it
+        shifted = vm + [0.0, 0.0, 0.1]
+        assert np.median(point_surface_distances(shifted, vt, ft) / 0.04) > 1.8 * np.median(d_mt)  # 2.2 / 2.7
+
+
 def test_html_report(run_dir):
     smk(run_dir, "--report", "results/report.html")
     html = (run_dir / "results" / "report.html").read_text(errors="replace")

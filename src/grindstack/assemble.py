@@ -78,6 +78,21 @@ ICP_NCC_TOLERANCE = 0.005
 CANDIDATE_FRACTION = 0.75
 #: Angle peaks of the coarse search closer than this are the same peak.
 PEAK_SEPARATION_DEG = 20.0
+#: The coarse peaks are first refined on average-downs of about this many pixels (larger side).
+MEDIUM_SIZE_PX = 200
+#: Structure mask of a face image (where it shows the fossil): smoothed by this (px), ...
+STRUCTURE_SMOOTH_PX = 2.0
+#: ... above the mean by this many standard deviations, ...
+STRUCTURE_THRESHOLD = 3.0
+#: ... dilated by this (px).
+STRUCTURE_DILATE_PX = 10
+#: With fewer structure pixels than these (count, fraction of the face) the whole faces are matched.
+STRUCTURE_MIN_PIXELS = 500
+STRUCTURE_MIN_FRACTION = 0.005
+#: Range of the extrapolation of both faces towards the split (slice spacings in front of
+#: the first slices), fitted by the correlation: 0.5 is the plane midway between the two
+#: first slices; the translucent ghosts of deeper slices add about their depth's mean.
+EXTRAPOLATION_SLICES = (0.0, 2.0)
 #: Colours (linear RGB 0..1) of parts without a configured colour, in order: the
 #: renderer's palette, so a part has the same colour in the .glb/.ply and the turntable.
 PALETTE = PART_PALETTE
@@ -232,6 +247,21 @@ def face_image(
     mask : bool (h, w)
         Valid pixels.
     """
+    return _normalised(*_face_unnormalised(rgb, channel, smooth_sigma_px, background_sigma_px))
+
+
+def _normalised(f: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Zero mean, unit standard deviation over ``mask``, 0 outside it (a new array)."""
+    f = f.copy()
+    if mask.any():
+        f[mask] -= f[mask].mean()
+        f /= f[mask].std() + 1e-6
+    f[~mask] = 0.0
+    return f, mask
+
+
+def _face_unnormalised(rgb, channel, smooth_sigma_px, background_sigma_px) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`face_image` before its normalisation (inverted, smoothed, background removed)."""
     from grindstack.volume import to_grey
 
     a = np.asarray(rgb)
@@ -248,12 +278,42 @@ def face_image(
     bg = num / np.maximum(den, 1e-6)
     if smooth_sigma_px > 0:
         g = ndi.gaussian_filter(g, smooth_sigma_px)
-    f = np.where(mask, g - bg, 0.0).astype(np.float32)
-    if mask.any():
-        f[mask] -= f[mask].mean()
-        f /= f[mask].std() + 1e-6
-    f[~mask] = 0.0
-    return f, mask
+    return np.where(mask, g - bg, 0.0).astype(np.float32), mask
+
+
+def face_depth_images(
+    rgb: np.ndarray,
+    next_rgb: np.ndarray,
+    *,
+    channel="red",
+    smooth_sigma_px: float = 1.0,
+    background_sigma_px: float | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`face_image` of a first registered slice and its change with depth.
+
+    Returns ``(image, depth_change, mask)``: ``image`` as :func:`face_image` of ``rgb``;
+    ``depth_change`` the (equally processed) next registered slice minus the first, on
+    the same scale as ``image``, so that ``image - e * depth_change`` is the face
+    extrapolated linearly to ``e`` slice spacings in front of the first slice (towards the
+    split); ``mask`` the pixels valid in both slices.
+    """
+    return _depth_pair(_face_unnormalised(rgb, channel, smooth_sigma_px, background_sigma_px),
+                       _face_unnormalised(next_rgb, channel, smooth_sigma_px, background_sigma_px))
+
+
+def _depth_pair(first, second) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`face_depth_images` from the two slices' :func:`_face_unnormalised`."""
+    (f0, m0), (f1, m1) = first, second
+    mask = m0 & m1
+    if not mask.any():
+        z = np.zeros_like(f0)
+        return z, z.copy(), mask
+    mean0 = f0[mask].mean()
+    scale = 1.0 / (f0[mask].std() + 1e-6)
+    img = np.where(mask, (f0 - mean0) * scale, 0.0).astype(np.float32)
+    d = np.where(mask, (f1 - f0) * scale, 0.0).astype(np.float32)
+    d[mask] -= d[mask].mean()
+    return img, d, mask
 
 
 def rescale_to_pixel_size(image: np.ndarray, from_um: float, to_um: float) -> tuple[np.ndarray, np.ndarray]:
@@ -295,7 +355,9 @@ class FaceMatch:
     ``dx_px``, ``dy_px`` per the module docstring; ``ncc`` at the optimum (full
     resolution), ``coarse_ncc`` and ``second_peak_ratio`` of the coarse angle search,
     ``coarse_factor`` its average-down, ``candidates`` the refined peaks
-    ``(angle_deg, ncc)``.
+    ``(angle_deg, ncc)``; ``extrapolation_slices`` the ``e`` of the full-resolution match
+    (0 without the next slices), ``structure_ncc`` its correlation (extrapolated faces,
+    over the ``structure_pixels`` where a face shows the fossil).
     """
 
     matrix_px: np.ndarray
@@ -309,6 +371,9 @@ class FaceMatch:
     coarse_factor: int
     scale: float
     candidates: list
+    extrapolation_slices: float = 0.0
+    structure_ncc: float = float("nan")
+    structure_pixels: int = 0
 
     def to_json(self) -> dict:
         d = asdict(self)
@@ -381,19 +446,88 @@ def _ncc_objective(fix, fix_mask, mov_filtered, mov_mask, order, general=None):
     return value
 
 
-def _refine(fix, fix_mask, mov, mov_mask, t0: np.ndarray, order: int = 3) -> tuple[np.ndarray, float]:
-    """Nelder-Mead maximisation of the NCC over (angle, tx, ty) from the 3x3 ``t0``."""
+def _refine(fix, sel, mov, mov_mask, t0: np.ndarray, *, fix_depth=None, mov_depth=None,
+            extrapolation=(0.0, 0.0), order: int = 3, step=(0.5, 0.7)) -> tuple[np.ndarray, float, float]:
+    """Nelder-Mead maximisation of the NCC of ``fix`` (over the pixels ``sel``) and the
+    moving image sampled at ``T^-1(p)``, from the 3x3 ``t0`` (moving -> fixed pixels).
+
+    ``T`` is searched as ``t0`` followed by a rotation about the centroid of ``sel`` and a
+    shift (well conditioned: the angle barely moves the centroid). With depth changes
+    (``fix_depth``, ``mov_depth``, see :func:`face_depth_images`) both faces are
+    extrapolated by the same ``e`` slice spacings towards the split,
+    ``fix - e * fix_depth`` against ``mov - e * mov_depth``, and for each ``T`` the
+    correlation is maximised over ``e`` in ``extrapolation = (e_min, e_max)`` (a fine grid:
+    the correlation of images linear in ``e`` needs only six dot products). ``step``: the
+    initial simplex, degrees and pixels.
+
+    Returns ``(T, ncc, e)``.
+    """
     from scipy.optimize import minimize
 
-    movf = ndi.spline_filter(mov.astype(np.float64), order=order) if order > 1 else mov.astype(np.float64)
-    fun = _ncc_objective(fix, fix_mask, movf, mov_mask, order)
-    ang0 = math.degrees(math.atan2(t0[1, 0], t0[0, 0]))
-    x0 = np.array([ang0, t0[0, 2], t0[1, 2]])
-    simplex = np.array([x0, x0 + [0.5, 0, 0], x0 + [0, 0.7, 0], x0 + [0, 0, 0.7]])
-    res = minimize(fun, x0, method="Nelder-Mead",
-                   options={"initial_simplex": simplex, "xatol": 2e-4, "fatol": 1e-8, "maxiter": 600})
-    ang, tx, ty = res.x
-    return _affine(_rot2(ang), [tx, ty]), -float(res.fun)
+    yy, xx = np.nonzero(sel)
+    pts = np.stack([xx, yy]).astype(np.float64)
+    centre = pts.mean(axis=1) if pts.shape[1] else np.zeros(2)
+    f0 = fix[yy, xx].astype(np.float64)
+    depth = fix_depth is not None and mov_depth is not None and extrapolation[1] > extrapolation[0]
+    fd = fix_depth[yy, xx].astype(np.float64) if depth else None
+    m0 = ndi.spline_filter(mov.astype(np.float64), order=order) if order > 1 else mov.astype(np.float64)
+    md = None
+    if depth:
+        md = ndi.spline_filter(mov_depth.astype(np.float64), order=order) if order > 1 else mov_depth.astype(np.float64)
+    es = np.linspace(extrapolation[0], extrapolation[1], 201) if depth else np.array([float(extrapolation[0])])
+    powers = np.stack([np.ones_like(es), es, es * es])
+    mmask = mov_mask.astype(np.float32)
+    mh, mw = mov.shape
+    t0 = np.asarray(t0, float)
+    scale_deg = 100.0  # the angle is searched in units of 0.01 degree (~ a pixel's tenth at 500 px)
+
+    def transform(x):
+        r = _rot2(x[0] / scale_deg)
+        return _affine(r, centre - r @ centre + x[1:]) @ t0
+
+    def evaluate(x):
+        inv = np.linalg.inv(transform(x))
+        q = inv[:2, :2] @ pts + inv[:2, 2:3]
+        idx = np.nonzero((q[0] >= 0) & (q[0] <= mw - 1) & (q[1] >= 0) & (q[1] <= mh - 1))[0]
+        if idx.size < 50:
+            return 1.0, float(es[0])
+        idx = idx[ndi.map_coordinates(mmask, [q[1, idx], q[0, idx]], order=1) > 0.999]
+        if idx.size < 50:
+            return 1.0, float(es[0])
+        coords = [q[1, idx], q[0, idx]]
+        a0 = f0[idx] - f0[idx].mean()
+        b0 = ndi.map_coordinates(m0, coords, order=order, prefilter=False)
+        b0 -= b0.mean()
+        if not depth:
+            return -float(a0 @ b0 / (math.sqrt(float(a0 @ a0) * float(b0 @ b0)) + 1e-12)), float(es[0])
+        ad = fd[idx] - fd[idx].mean()
+        bd = ndi.map_coordinates(md, coords, order=order, prefilter=False)
+        bd -= bd.mean()
+        # a = a0 - e ad, b = b0 - e bd: a.b, a.a, b.b are quadratics in e
+        ab = np.array([a0 @ b0, -(a0 @ bd + ad @ b0), ad @ bd]) @ powers
+        aa = np.array([a0 @ a0, -2.0 * (a0 @ ad), ad @ ad]) @ powers
+        bb = np.array([b0 @ b0, -2.0 * (b0 @ bd), bd @ bd]) @ powers
+        ncc = ab / (np.sqrt(np.maximum(aa * bb, 0.0)) + 1e-12)
+        k = int(np.argmax(ncc))
+        return -float(ncc[k]), float(es[k])
+
+    x0 = np.zeros(3)
+    simplex = np.array([x0, [step[0] * scale_deg, 0, 0], [0, step[1], 0], [0, 0, step[1]]])
+    res = minimize(lambda x: evaluate(x)[0], x0, method="Nelder-Mead",
+                   options={"initial_simplex": simplex, "xatol": 1e-3, "fatol": 1e-9, "maxiter": 1000})
+    value, e = evaluate(res.x)
+    return transform(res.x), -value, e
+
+
+def _structure_mask(img: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Where a face image shows the fossil: smoothed by :data:`STRUCTURE_SMOOTH_PX`, above
+    :data:`STRUCTURE_THRESHOLD` standard deviations, dilated by :data:`STRUCTURE_DILATE_PX`."""
+    s = ndi.gaussian_filter(img, STRUCTURE_SMOOTH_PX)
+    if not mask.any():
+        return mask.copy()
+    v = s[mask]
+    hot = (s > v.mean() + STRUCTURE_THRESHOLD * v.std()) & mask
+    return ndi.binary_dilation(hot, iterations=STRUCTURE_DILATE_PX) & mask
 
 
 def _downscale(img: np.ndarray, f: int) -> np.ndarray:
@@ -419,6 +553,9 @@ def match_faces(
     coarse_step_deg: float = 2.0,
     overlap_ratio: float = 0.3,
     n_candidates: int = 3,
+    reference_next_rgb: np.ndarray | None = None,
+    part_next_rgb: np.ndarray | None = None,
+    extrapolation_slices: tuple[float, float] = EXTRAPOLATION_SLICES,
     log=None,
 ) -> FaceMatch:
     """Register the mirrored first slice of a part (e.g. the counterpart) onto the
@@ -432,8 +569,22 @@ def match_faces(
        normalised cross-correlation over all shifts (scikit-image's masked FFT correlation,
        overlap at least ``overlap_ratio``); the two images may differ in size.
     3. The ``n_candidates`` best angle peaks (at least :data:`PEAK_SEPARATION_DEG` apart,
-       scoring at least :data:`CANDIDATE_FRACTION` of the best) are refined at full resolution by maximising the NCC (cubic-spline resampling,
-       Nelder-Mead over angle and shift); the best refined candidate wins.
+       scoring at least :data:`CANDIDATE_FRACTION` of the best) are refined by maximising
+       the NCC (cubic-spline resampling, Nelder-Mead over angle and shift), first on
+       average-downs of about :data:`MEDIUM_SIZE_PX`, then at full resolution over the
+       pixels where either face shows the fossil (:func:`_structure_mask` of both, the
+       part's placed by the medium match): the rest of the faces (matrix texture, grains,
+       block edges) differs between the two halves and only biases the angle.
+    4. With the next registered slices (``reference_next_rgb``, ``part_next_rgb``), the
+       full-resolution match is between the two faces extrapolated linearly to ``e`` slice
+       spacings in front of their first slices (:func:`face_depth_images`; the same ``e``
+       for both, fitted in ``extrapolation_slices`` by the correlation): the first slices
+       are not the split plane but lie one slice spacing apart across it, and each shows
+       translucent ghosts of the slices behind it, on opposite sides of the split.
+       Extrapolated, both stand for the same plane and the fossil's change with depth
+       no longer biases the match. Without them ``e = 0`` (the first slices as they are).
+    5. The candidate whose full-resolution match has the best NCC of the two first-slice
+       face images over their whole overlap wins; that NCC is ``ncc``.
 
     Parameters
     ----------
@@ -441,24 +592,42 @@ def match_faces(
         First registered slices (any sizes).
     reference_pixel_size_um, part_pixel_size_um : float
         Their pixel sizes.
+    reference_next_rgb, part_next_rgb : ndarray (h, w, 3), optional
+        The next registered slice of each (one slice spacing further from the split, the
+        size of the first). Both or neither.
 
     Returns
     -------
     FaceMatch
     """
     log = log or _LOG
-    fix, fix_mask = face_image(reference_rgb, channel=channel)
+    ref_u = _face_unnormalised(reference_rgb, channel, 1.0, None)
+    fix, fix_mask = _normalised(*ref_u)
     grey_part = np.asarray(part_rgb)
     scale = float(part_pixel_size_um) / float(reference_pixel_size_um)
     resampled, s_mat = rescale_to_pixel_size(grey_part, part_pixel_size_um, reference_pixel_size_um)
     if resampled.dtype != grey_part.dtype:
         resampled = resampled.astype(grey_part.dtype)
     bg_sigma = 0.08 * max(fix.shape)
-    mov, mov_mask = face_image(resampled, channel=channel, background_sigma_px=bg_sigma)
+    part_u = _face_unnormalised(resampled, channel, 1.0, bg_sigma)
+    mov, mov_mask = _normalised(*part_u)
     mov, mov_mask = mov[:, ::-1].copy(), mov_mask[:, ::-1].copy()
     w_r = mov.shape[1]
     mirror = np.array([[-1.0, 0, w_r - 1], [0, 1, 0], [0, 0, 1]])
     pre = mirror @ s_mat  # part pixel -> mirrored resampled pixel
+
+    depth = None
+    if reference_next_rgb is not None and part_next_rgb is not None:
+        ref_next, part_next = np.asarray(reference_next_rgb), np.asarray(part_next_rgb)
+        if ref_next.shape != np.asarray(reference_rgb).shape or part_next.shape != grey_part.shape:
+            log.warning("face match: the next slices differ in size from the first ones (%s, %s vs %s, %s); "
+                        "matching the first slices as they are", ref_next.shape, part_next.shape,
+                        np.asarray(reference_rgb).shape, grey_part.shape)
+        else:
+            fe, fd, fem = _depth_pair(ref_u, _face_unnormalised(ref_next, channel, 1.0, None))
+            nxt, _ = rescale_to_pixel_size(part_next, part_pixel_size_um, reference_pixel_size_um)
+            me, md, mem = _depth_pair(part_u, _face_unnormalised(nxt.astype(part_next.dtype), channel, 1.0, bg_sigma))
+            depth = (fe, fd, fem, me[:, ::-1].copy(), md[:, ::-1].copy(), mem[:, ::-1].copy())
 
     f = max(1, int(round(max(fix.shape + mov.shape) / float(coarse_size_px))))
     cf, cfm = _downscale(fix, f), _downscale(fix_mask, f) > 0.999
@@ -480,15 +649,42 @@ def match_faces(
     second = float(scores[peaks[1]]) if len(peaks) > 1 else 0.0
     ratio = second / best_coarse if best_coarse > 0 else 1.0
     d = _coarse_to_full(f)
+    fmed = max(1, int(round(max(fix.shape + mov.shape) / float(MEDIUM_SIZE_PX))))
+    dm = _coarse_to_full(fmed)
+    if fmed > 1:
+        med = (_downscale(fix, fmed), _downscale(fix_mask, fmed) > 0.999,
+               _downscale(mov, fmed), _downscale(mov_mask, fmed) > 0.999)
+    else:
+        med = (fix, fix_mask, mov, mov_mask)
+    fix_structure, mov_structure = _structure_mask(fix, fix_mask), _structure_mask(mov, mov_mask)
+    base = depth[2] if depth is not None else fix_mask
+    min_pixels = max(STRUCTURE_MIN_PIXELS, STRUCTURE_MIN_FRACTION * float(base.sum()))
+    movf = ndi.spline_filter(mov.astype(np.float64), order=3)
     cands = []
     for i in peaks[:n_candidates]:
         if scores[i] < CANDIDATE_FRACTION * best_coarse:
             continue
-        t_full = d @ mats[i] @ np.linalg.inv(d)
-        t, ncc = _refine(fix, fix_mask, mov, mov_mask, t_full)
-        cands.append((t, ncc, float(angles[i])))
-        log.debug("face match candidate %.1f deg (coarse NCC %.3f): refined NCC %.4f", angles[i], scores[i], ncc)
-    t, ncc, _ = max(cands, key=lambda c: c[1])
+        t_coarse = d @ mats[i] @ np.linalg.inv(d)  # at full resolution
+        t_med, ncc_med, _ = _refine(*med, np.linalg.inv(dm) @ t_coarse @ dm)
+        t_full = dm @ t_med @ np.linalg.inv(dm)
+        placed = warp_image(mov_structure.astype(np.float32), np.linalg.inv(t_full), fix.shape, order=1) > 0.5
+        sel = (fix_structure | placed) & base
+        if sel.sum() < min_pixels:
+            log.debug("face match candidate %.1f deg: too little structure (%d px); the whole faces are matched",
+                      angles[i], int(sel.sum()))
+            sel = base
+        if depth is not None:
+            fe, fd, _, me, md, mem = depth
+            t, ncc_x, e = _refine(fe, sel, me, mem, t_full, fix_depth=fd, mov_depth=md,
+                                  extrapolation=extrapolation_slices, step=(0.1, 0.5))
+        else:
+            t, ncc_x, e = _refine(fix, sel, mov, mov_mask, t_full, step=(0.1, 0.5))
+        ncc = -_ncc_objective(fix, fix_mask, movf, mov_mask, 3, general=t)(None)
+        cands.append((t, ncc, float(angles[i]), e, ncc_x, int(sel.sum())))
+        log.debug("face match candidate %.1f deg (coarse NCC %.3f): medium NCC %.4f, refined NCC %.4f over %d px "
+                  "(faces extrapolated %.2f slices), face NCC %.4f", angles[i], scores[i], ncc_med, ncc_x,
+                  int(sel.sum()), e, ncc)
+    t, ncc, _, e, ncc_x, n_sel = max(cands, key=lambda c: c[1])
     log.debug("face match: coarse search %.2f s, refinement %.2f s", t1 - t0, time.perf_counter() - t1)
     matrix = t @ pre
     par = match_parameters(matrix, scale)
@@ -496,7 +692,9 @@ def match_faces(
         matrix_px=matrix, angle_deg=par["angle_deg"], dx_px=par["dx_px"], dy_px=par["dy_px"], mirror="x",
         ncc=float(ncc), coarse_ncc=best_coarse, second_peak_ratio=float(ratio), coarse_factor=f, scale=scale,
         candidates=[{"coarse_angle_deg": a, "angle_deg": match_parameters(tt @ pre, scale)["angle_deg"],
-                     "ncc": float(n)} for tt, n, a in cands],
+                     "ncc": float(n), "extrapolation_slices": float(ee), "structure_ncc": float(nx),
+                     "structure_pixels": int(npx)} for tt, n, a, ee, nx, npx in cands],
+        extrapolation_slices=float(e), structure_ncc=float(ncc_x), structure_pixels=int(n_sel),
     )
 
 
