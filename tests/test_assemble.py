@@ -185,6 +185,37 @@ def test_merged_mesh_matches_unsplit_truth(pair):
     assert point_surface_distances(moved, vt, ft).mean() > VOXEL_MM
 
 
+def test_faces_extrapolated_to_the_split(tmp_path):
+    """A pair whose fossil changes smoothly from slice to slice (60 slices): the two first
+    slices lie one slice spacing apart across the split, with translucent ghosts on
+    opposite sides; extrapolated with the next slices to a common plane (e fitted near 0.9
+    slices: half a spacing to the split plus the ghosts' depth) they match within a small
+    fraction of the bar (measured 0.11 px, 0.025 deg)."""
+    root = tmp_path / "pair60"
+    simulate_run(root, seed=3, n_slices=60, height=240, width=300, pixel_size_um=PX_UM, slice_spacing_um=DZ_UM,
+                 image_format="png")
+    first = {}
+    for run in ("part", "counterpart"):
+        rd = root / run / "reg"
+        register_specimen(discover_slices(root / run / "photos"), rd / "slices", transforms_tsv=rd / "transforms.tsv",
+                          crop_json=rd / "crop.json", drift_png=rd / "drift.png", residual_png=rd / "residual.png",
+                          method="fiducial")
+        paths, _, _ = registered_stack(rd / "slices", rd / "transforms.tsv")
+        first[run] = (read_image(paths[0]), read_image(paths[1]))
+    truth = true_match_px(root)
+    (a, a1), (b, b1) = first["part"], first["counterpart"]
+    m = match_faces(a, b, reference_pixel_size_um=PX_UM, part_pixel_size_um=PX_UM, reference_next_rgb=a1,
+                    part_next_rgb=b1)
+    assert 0.5 < m.extrapolation_slices < 1.5 and m.depth_consistency >= 0.05
+    err_px, err_deg = _errors(m.matrix_px, truth, b.shape[:2])
+    assert err_px < 0.5 and err_deg < 0.1, (err_px, err_deg)
+    # without the next slices the first slices are matched as they are (e = 0); on this pair
+    # that is much worse (measured 3.3 px, 1.3 deg): the extrapolation is what makes it right
+    m0 = match_faces(a, b, reference_pixel_size_um=PX_UM, part_pixel_size_um=PX_UM)
+    assert m0.extrapolation_slices == 0.0 and not np.isfinite(m0.depth_consistency)
+    assert _errors(m0.matrix_px, truth, b.shape[:2])[0] > 2 * err_px
+
+
 def test_full_circle_rotation(pair):
     """The counterpart block may be mounted at any angle: rotate its face by 137 degrees."""
     root = pair["root"]

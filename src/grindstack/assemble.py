@@ -29,12 +29,15 @@ manual ``{"mirror": "none"|"x"|"y"|"z", "rotate_deg": [rx, ry, rz], "translate_m
     split. The part's first registered slice, mirrored (it is seen from the other side)
     and resampled to the reference's pixel size, is registered to the reference's first
     registered slice by a rigid 2D transform searched over the full circle
-    (:func:`match_faces`). The part is then turned over and put face to face with the
-    reference: ``z' = -z - (dz_ref + dz_part) / 2 - gap_mm`` (its split face meets the
-    reference's at ``z = -dz_ref / 2``, ``gap_mm`` of material lost in splitting
-    between them), see :func:`face_to_face_matrix`. Optionally the in-plane placement is
-    refined by a rigid 2D ICP of the two meshes' walls near the contact plane
-    (:func:`refine_seam_icp`), kept only if it lowers the seam mismatch.
+    (:func:`match_faces`; with the second registered slices of both, the two faces are
+    extrapolated to the split and matched where they show the fossil, which removes the
+    bias of the slice spacing between the two first slices). The part is then turned
+    over and put face to face with the reference:
+    ``z' = -z - (dz_ref + dz_part) / 2 - gap_mm`` (its split face meets the reference's
+    at ``z = -dz_ref / 2``, ``gap_mm`` of material lost in splitting between them), see
+    :func:`face_to_face_matrix`. Optionally the in-plane placement is refined by a rigid
+    2D ICP of the two meshes' walls near the contact plane (:func:`refine_seam_icp`),
+    kept only if it lowers the seam mismatch.
 
 2D match convention (``placement.json`` ``match_2d``): a point ``q`` (column, row) of the
 part's first registered slice maps to the reference's first registered slice at
@@ -93,6 +96,10 @@ STRUCTURE_MIN_FRACTION = 0.005
 #: the first slices), fitted by the correlation: 0.5 is the plane midway between the two
 #: first slices; the translucent ghosts of deeper slices add about their depth's mean.
 EXTRAPOLATION_SLICES = (0.0, 2.0)
+#: The faces are extrapolated only if their changes with depth correlate at least this much
+#: (smoothed by DEPTH_CONSISTENCY_SIGMA_PX px; see _depth_consistency).
+DEPTH_CONSISTENCY_MIN = 0.05
+DEPTH_CONSISTENCY_SIGMA_PX = 3.0
 #: Colours (linear RGB 0..1) of parts without a configured colour, in order: the
 #: renderer's palette, so a part has the same colour in the .glb/.ply and the turntable.
 PALETTE = PART_PALETTE
@@ -273,12 +280,31 @@ def _face_unnormalised(rgb, channel, smooth_sigma_px, background_sigma_px) -> tu
     if background_sigma_px is None:
         background_sigma_px = 0.08 * max(g.shape)
     w = mask.astype(np.float32)
-    num = ndi.gaussian_filter(g * w, background_sigma_px, mode="constant")
-    den = ndi.gaussian_filter(w, background_sigma_px, mode="constant")
+    num, den = _wide_gaussian(g * w, background_sigma_px), _wide_gaussian(w, background_sigma_px)
     bg = num / np.maximum(den, 1e-6)
     if smooth_sigma_px > 0:
         g = ndi.gaussian_filter(g, smooth_sigma_px)
     return np.where(mask, g - bg, 0.0).astype(np.float32), mask
+
+
+def _wide_gaussian(img: np.ndarray, sigma: float) -> np.ndarray:
+    """``ndi.gaussian_filter(img, sigma, mode="constant")`` for a wide ``sigma``: computed on
+    block sums of ``k = sigma // 8`` pixels (zero padded, as the constant mode) with
+    ``sigma / k`` and interpolated back (bilinear), some fifty times faster; the
+    difference is far below the image noise for the smooth backgrounds it is used for."""
+    k = int(sigma // 8)
+    if k < 2:
+        return ndi.gaussian_filter(img, sigma, mode="constant")
+    h, w = img.shape
+    hb, wb = -(-h // k), -(-w // k)
+    pad = np.zeros((hb * k, wb * k), np.float64)
+    pad[:h, :w] = img
+    low = pad.reshape(hb, k, wb, k).mean(axis=(1, 3))
+    low = ndi.gaussian_filter(low, sigma / k, mode="constant")
+    yy = (np.arange(h) + 0.5) / k - 0.5
+    xx = (np.arange(w) + 0.5) / k - 0.5
+    out = ndi.map_coordinates(low, np.meshgrid(yy, xx, indexing="ij"), order=1, mode="nearest")
+    return out.astype(np.float32)
 
 
 def face_depth_images(
@@ -356,8 +382,9 @@ class FaceMatch:
     resolution), ``coarse_ncc`` and ``second_peak_ratio`` of the coarse angle search,
     ``coarse_factor`` its average-down, ``candidates`` the refined peaks
     ``(angle_deg, ncc)``; ``extrapolation_slices`` the ``e`` of the full-resolution match
-    (0 without the next slices), ``structure_ncc`` its correlation (extrapolated faces,
-    over the ``structure_pixels`` where a face shows the fossil).
+    (0: the first slices as they are), ``depth_consistency`` how alike the two faces change
+    with depth (:func:`_depth_consistency`; NaN without the next slices), ``refine_ncc``
+    the correlation the full-resolution match maximised, over ``refine_pixels`` pixels.
     """
 
     matrix_px: np.ndarray
@@ -372,8 +399,9 @@ class FaceMatch:
     scale: float
     candidates: list
     extrapolation_slices: float = 0.0
-    structure_ncc: float = float("nan")
-    structure_pixels: int = 0
+    depth_consistency: float = float("nan")
+    refine_ncc: float = float("nan")
+    refine_pixels: int = 0
 
     def to_json(self) -> dict:
         d = asdict(self)
@@ -447,7 +475,8 @@ def _ncc_objective(fix, fix_mask, mov_filtered, mov_mask, order, general=None):
 
 
 def _refine(fix, sel, mov, mov_mask, t0: np.ndarray, *, fix_depth=None, mov_depth=None,
-            extrapolation=(0.0, 0.0), order: int = 3, step=(0.5, 0.7)) -> tuple[np.ndarray, float, float]:
+            extrapolation=(0.0, 0.0), order: int = 3, step=(0.5, 0.7), xatol: float = 1e-3,
+            fatol: float = 1e-9) -> tuple[np.ndarray, float, float]:
     """Nelder-Mead maximisation of the NCC of ``fix`` (over the pixels ``sel``) and the
     moving image sampled at ``T^-1(p)``, from the 3x3 ``t0`` (moving -> fixed pixels).
 
@@ -458,7 +487,8 @@ def _refine(fix, sel, mov, mov_mask, t0: np.ndarray, *, fix_depth=None, mov_dept
     ``fix - e * fix_depth`` against ``mov - e * mov_depth``, and for each ``T`` the
     correlation is maximised over ``e`` in ``extrapolation = (e_min, e_max)`` (a fine grid:
     the correlation of images linear in ``e`` needs only six dot products). ``step``: the
-    initial simplex, degrees and pixels.
+    initial simplex, degrees and pixels; ``xatol`` and ``fatol`` the Nelder-Mead
+    tolerances (pixels and hundredths of a degree; correlation).
 
     Returns ``(T, ncc, e)``.
     """
@@ -470,11 +500,16 @@ def _refine(fix, sel, mov, mov_mask, t0: np.ndarray, *, fix_depth=None, mov_dept
     f0 = fix[yy, xx].astype(np.float64)
     depth = fix_depth is not None and mov_depth is not None and extrapolation[1] > extrapolation[0]
     fd = fix_depth[yy, xx].astype(np.float64) if depth else None
-    m0 = ndi.spline_filter(mov.astype(np.float64), order=order) if order > 1 else mov.astype(np.float64)
-    md = None
+
+    def prefiltered(img):
+        return ndi.spline_filter(img.astype(np.float64), order=order) if order > 1 else img.astype(np.float64)
+
+    m0 = prefiltered(mov)
+    md = prefiltered(mov_depth) if depth else None
     if depth:
-        md = ndi.spline_filter(mov_depth.astype(np.float64), order=order) if order > 1 else mov_depth.astype(np.float64)
-    es = np.linspace(extrapolation[0], extrapolation[1], 201) if depth else np.array([float(extrapolation[0])])
+        es = np.linspace(extrapolation[0], extrapolation[1], 201)
+    else:
+        es = np.array([float(extrapolation[0])])
     powers = np.stack([np.ones_like(es), es, es * es])
     mmask = mov_mask.astype(np.float32)
     mh, mw = mov.shape
@@ -514,7 +549,7 @@ def _refine(fix, sel, mov, mov_mask, t0: np.ndarray, *, fix_depth=None, mov_dept
     x0 = np.zeros(3)
     simplex = np.array([x0, [step[0] * scale_deg, 0, 0], [0, step[1], 0], [0, 0, step[1]]])
     res = minimize(lambda x: evaluate(x)[0], x0, method="Nelder-Mead",
-                   options={"initial_simplex": simplex, "xatol": 1e-3, "fatol": 1e-9, "maxiter": 1000})
+                   options={"initial_simplex": simplex, "xatol": xatol, "fatol": fatol, "maxiter": 1000})
     value, e = evaluate(res.x)
     return transform(res.x), -value, e
 
@@ -570,21 +605,26 @@ def match_faces(
        overlap at least ``overlap_ratio``); the two images may differ in size.
     3. The ``n_candidates`` best angle peaks (at least :data:`PEAK_SEPARATION_DEG` apart,
        scoring at least :data:`CANDIDATE_FRACTION` of the best) are refined by maximising
-       the NCC (cubic-spline resampling, Nelder-Mead over angle and shift), first on
-       average-downs of about :data:`MEDIUM_SIZE_PX`, then at full resolution over the
-       pixels where either face shows the fossil (:func:`_structure_mask` of both, the
-       part's placed by the medium match): the rest of the faces (matrix texture, grains,
-       block edges) differs between the two halves and only biases the angle.
-    4. With the next registered slices (``reference_next_rgb``, ``part_next_rgb``), the
-       full-resolution match is between the two faces extrapolated linearly to ``e`` slice
-       spacings in front of their first slices (:func:`face_depth_images`; the same ``e``
-       for both, fitted in ``extrapolation_slices`` by the correlation): the first slices
-       are not the split plane but lie one slice spacing apart across it, and each shows
-       translucent ghosts of the slices behind it, on opposite sides of the split.
-       Extrapolated, both stand for the same plane and the fossil's change with depth
-       no longer biases the match. Without them ``e = 0`` (the first slices as they are).
-    5. The candidate whose full-resolution match has the best NCC of the two first-slice
-       face images over their whole overlap wins; that NCC is ``ncc``.
+       the NCC (cubic-spline resampling, Nelder-Mead over the angle about the matched
+       pixels' centroid and the shift) on average-downs of about :data:`MEDIUM_SIZE_PX`.
+    4. With the next registered slices (``reference_next_rgb``, ``part_next_rgb``), each is
+       then refined at full resolution between the two faces extrapolated linearly to ``e``
+       slice spacings in front of their first slices (:func:`face_depth_images`; the same
+       ``e`` for both, fitted in ``extrapolation_slices`` with the angle and shift) and
+       over the pixels where either first slice shows the fossil (:func:`_structure_mask`
+       of both, the part's placed by the medium match). The first slices are not the split
+       plane but lie one slice spacing apart across it, and each shows translucent ghosts
+       of the slices behind it, on opposite sides of the split: the fossil's change with
+       depth biases a match of the first slices (mostly its angle), and so does the rest of
+       the faces (matrix texture, grains, block edges), which differs between the two
+       halves. Extrapolated, both faces stand for the same plane. This match is kept only
+       if the two faces change alike with depth (:func:`_depth_consistency` at least
+       :data:`DEPTH_CONSISTENCY_MIN`; not so where, say, a reduction halo appears in one
+       next slice, or the fossil changes faster than linearly from slice to slice).
+    5. Otherwise (or without the next slices) the whole first-slice face images are
+       matched at full resolution, as they are (``e = 0``).
+    6. The candidate with the best NCC of the two first-slice face images over their whole
+       overlap under its full-resolution match wins; that NCC is ``ncc``.
 
     Parameters
     ----------
@@ -626,7 +666,8 @@ def match_faces(
         else:
             fe, fd, fem = _depth_pair(ref_u, _face_unnormalised(ref_next, channel, 1.0, None))
             nxt, _ = rescale_to_pixel_size(part_next, part_pixel_size_um, reference_pixel_size_um)
-            me, md, mem = _depth_pair(part_u, _face_unnormalised(nxt.astype(part_next.dtype), channel, 1.0, bg_sigma))
+            part_next_u = _face_unnormalised(nxt.astype(part_next.dtype), channel, 1.0, bg_sigma)
+            me, md, mem = _depth_pair(part_u, part_next_u)
             depth = (fe, fd, fem, me[:, ::-1].copy(), md[:, ::-1].copy(), mem[:, ::-1].copy())
 
     f = max(1, int(round(max(fix.shape + mov.shape) / float(coarse_size_px))))
@@ -656,46 +697,80 @@ def match_faces(
                _downscale(mov, fmed), _downscale(mov_mask, fmed) > 0.999)
     else:
         med = (fix, fix_mask, mov, mov_mask)
-    fix_structure, mov_structure = _structure_mask(fix, fix_mask), _structure_mask(mov, mov_mask)
-    base = depth[2] if depth is not None else fix_mask
-    min_pixels = max(STRUCTURE_MIN_PIXELS, STRUCTURE_MIN_FRACTION * float(base.sum()))
+    if depth is not None:
+        fe, fd, fem, me, md, mem = depth
+        fix_structure, mov_structure = _structure_mask(fix, fix_mask), _structure_mask(mov, mov_mask)
+        min_pixels = max(STRUCTURE_MIN_PIXELS, STRUCTURE_MIN_FRACTION * float(fem.sum()))
     movf = ndi.spline_filter(mov.astype(np.float64), order=3)
     cands = []
     for i in peaks[:n_candidates]:
         if scores[i] < CANDIDATE_FRACTION * best_coarse:
             continue
         t_coarse = d @ mats[i] @ np.linalg.inv(d)  # at full resolution
-        t_med, ncc_med, _ = _refine(*med, np.linalg.inv(dm) @ t_coarse @ dm)
+        t_med, ncc_med, _ = _refine(*med, np.linalg.inv(dm) @ t_coarse @ dm, xatol=0.02, fatol=1e-6)
         t_full = dm @ t_med @ np.linalg.inv(dm)
-        placed = warp_image(mov_structure.astype(np.float32), np.linalg.inv(t_full), fix.shape, order=1) > 0.5
-        sel = (fix_structure | placed) & base
-        if sel.sum() < min_pixels:
-            log.debug("face match candidate %.1f deg: too little structure (%d px); the whole faces are matched",
-                      angles[i], int(sel.sum()))
-            sel = base
+        t = None
+        e, consistency, n_px = 0.0, float("nan"), int(fix_mask.sum())
         if depth is not None:
-            fe, fd, _, me, md, mem = depth
-            t, ncc_x, e = _refine(fe, sel, me, mem, t_full, fix_depth=fd, mov_depth=md,
-                                  extrapolation=extrapolation_slices, step=(0.1, 0.5))
+            placed = warp_image(mov_structure.astype(np.float32), np.linalg.inv(t_full), fix.shape,
+                                order=1) > 0.5
+            sel = (fix_structure | placed) & fem
+            if sel.sum() < min_pixels:
+                sel = fem
+            t_x, ncc_x, e_x = _refine(fe, sel, me, mem, t_full, fix_depth=fd, mov_depth=md,
+                                      extrapolation=extrapolation_slices, step=(0.1, 0.5), xatol=0.005)
+            consistency = _depth_consistency(fd, md, mem, sel, t_x)
+            if consistency >= DEPTH_CONSISTENCY_MIN:
+                t, e, n_px = t_x, e_x, int(sel.sum())
+            else:
+                log.info("face match candidate %.1f deg: the two faces do not change alike with depth "
+                         "(consistency %.3f < %.2f), so they are not extrapolated to the split; the first "
+                         "slices are matched as they are", angles[i], consistency, DEPTH_CONSISTENCY_MIN)
+        if t is None:
+            t, ncc_x, _ = _refine(fix, fix_mask, mov, mov_mask, t_full, step=(0.1, 0.5), xatol=0.005)
+            ncc = ncc_x
         else:
-            t, ncc_x, e = _refine(fix, sel, mov, mov_mask, t_full, step=(0.1, 0.5))
-        ncc = -_ncc_objective(fix, fix_mask, movf, mov_mask, 3, general=t)(None)
-        cands.append((t, ncc, float(angles[i]), e, ncc_x, int(sel.sum())))
-        log.debug("face match candidate %.1f deg (coarse NCC %.3f): medium NCC %.4f, refined NCC %.4f over %d px "
-                  "(faces extrapolated %.2f slices), face NCC %.4f", angles[i], scores[i], ncc_med, ncc_x,
-                  int(sel.sum()), e, ncc)
-    t, ncc, _, e, ncc_x, n_sel = max(cands, key=lambda c: c[1])
+            ncc = -_ncc_objective(fix, fix_mask, movf, mov_mask, 3, general=t)(None)
+        cands.append({"t": t, "ncc": float(ncc), "coarse_angle_deg": float(angles[i]),
+                      "extrapolation_slices": e, "depth_consistency": consistency, "refine_ncc": float(ncc_x),
+                      "refine_pixels": n_px})
+        log.debug("face match candidate %.1f deg (coarse NCC %.3f): medium NCC %.4f; refined NCC %.4f over "
+                  "%d px, faces extrapolated %.2f slices (depth consistency %.3f); face NCC %.4f", angles[i],
+                  scores[i], ncc_med, ncc_x, n_px, e, consistency, ncc)
+    best = max(cands, key=lambda c: c["ncc"])
     log.debug("face match: coarse search %.2f s, refinement %.2f s", t1 - t0, time.perf_counter() - t1)
-    matrix = t @ pre
+    matrix = best["t"] @ pre
     par = match_parameters(matrix, scale)
     return FaceMatch(
         matrix_px=matrix, angle_deg=par["angle_deg"], dx_px=par["dx_px"], dy_px=par["dy_px"], mirror="x",
-        ncc=float(ncc), coarse_ncc=best_coarse, second_peak_ratio=float(ratio), coarse_factor=f, scale=scale,
-        candidates=[{"coarse_angle_deg": a, "angle_deg": match_parameters(tt @ pre, scale)["angle_deg"],
-                     "ncc": float(n), "extrapolation_slices": float(ee), "structure_ncc": float(nx),
-                     "structure_pixels": int(npx)} for tt, n, a, ee, nx, npx in cands],
-        extrapolation_slices=float(e), structure_ncc=float(ncc_x), structure_pixels=int(n_sel),
+        ncc=best["ncc"], coarse_ncc=best_coarse, second_peak_ratio=float(ratio), coarse_factor=f, scale=scale,
+        candidates=[{"coarse_angle_deg": c["coarse_angle_deg"],
+                     "angle_deg": match_parameters(c["t"] @ pre, scale)["angle_deg"],
+                     **{k: (None if isinstance(v, float) and not math.isfinite(v) else v)
+                        for k, v in c.items() if k not in ("t", "coarse_angle_deg")}} for c in cands],
+        extrapolation_slices=best["extrapolation_slices"], depth_consistency=best["depth_consistency"],
+        refine_ncc=best["refine_ncc"], refine_pixels=best["refine_pixels"],
     )
+
+
+def _depth_consistency(fix_depth, mov_depth, mov_mask, sel, t) -> float:
+    """Correlation of the two faces' changes with depth under the match ``t`` (moving ->
+    fixed pixels), both smoothed by :data:`DEPTH_CONSISTENCY_SIGMA_PX`, over ``sel``.
+
+    Across a split the two faces change in opposite directions (the fossil seen one slice
+    deeper on either side), so the part's change, placed, should correlate with minus the
+    reference's: positive where the linear extrapolation to the split holds; changes of one
+    face alone (a reduction halo appearing in the next slice, say) bring it down."""
+    inv = np.linalg.inv(t)
+    s = DEPTH_CONSISTENCY_SIGMA_PX
+    a = ndi.gaussian_filter(fix_depth.astype(np.float64), s)
+    b = warp_image(ndi.gaussian_filter(mov_depth.astype(np.float64), s), inv, fix_depth.shape, order=1)
+    ok = sel & (warp_image(mov_mask.astype(np.float32), inv, fix_depth.shape, order=1) > 0.999)
+    if ok.sum() < 50:
+        return float("nan")
+    x = a[ok] - a[ok].mean()
+    y = b[ok] - b[ok].mean()
+    return -float(x @ y / (math.sqrt(float(x @ x) * float(y @ y)) + 1e-12))
 
 
 def face_ncc(reference_rgb: np.ndarray, part_rgb: np.ndarray, matrix_px: np.ndarray, *,
@@ -823,7 +898,10 @@ def _safe_name(name: str) -> str:
     return re.sub(r"[^A-Za-z0-9._-]+", "-", str(name)).strip("-") or "part"
 
 
-def _first_slice(part: dict, what: str) -> np.ndarray:
+def _first_slices(part: dict, what: str) -> tuple[np.ndarray, np.ndarray | None, bool]:
+    """``(first, next, dropped0)``: the first kept registered slice of a part, the next one
+    if it is the adjacent stack position (else None), and whether stack position 0 was
+    dropped."""
     name = part["name"]
     slices_dir, tsv = part.get("slices_dir"), part.get("transforms_tsv")
     if slices_dir is None or not Path(slices_dir).is_dir():
@@ -838,7 +916,10 @@ def _first_slice(part: dict, what: str) -> np.ndarray:
         raise InputError(f"assembly part {name!r}: {exc}") from None
     if not paths:
         raise InputError(f"assembly part {name!r}: {tsv} lists no kept slices")
-    return read_image(paths[0]), (0 in dropped)
+    gone = set(dropped)
+    kept = [i for i in range(len(names)) if i not in gone]
+    nxt = read_image(paths[1]) if len(paths) > 1 and kept[1] == kept[0] + 1 else None
+    return read_image(paths[0]), nxt, (0 in gone)
 
 
 def _colour(part: dict, i: int) -> list[float]:
@@ -958,16 +1039,17 @@ def assemble_parts(
             m = manual_matrix(**rec["manual"])
         else:
             if ref_face is None:
-                ref_face, dropped0 = _first_slice(ref, f"the automatic placement of {names[i]!r}")
+                ref_face, ref_next, dropped0 = _first_slices(ref, f"the automatic placement of {names[i]!r}")
                 if dropped0:
                     log.warning("part %s: its first slice was dropped by registration; the face match uses the "
                                 "first kept slice", names[0])
-            face, dropped0 = _first_slice(p, "its automatic placement")
+            face, face_next, dropped0 = _first_slices(p, "its automatic placement")
             if dropped0:
                 log.warning("part %s: its first slice was dropped by registration; the face match uses the "
                             "first kept slice", names[i])
             m, auto_rec = _auto_place(ref, p, ref_face, face, meshes[0], meshes[i], gap_mm=gap_mm,
-                                      icp_refine=icp_refine, log=log, name=names[i], ref_name=names[0])
+                                      icp_refine=icp_refine, log=log, name=names[i], ref_name=names[0],
+                                      ref_next=ref_next, face_next=face_next)
             rec.update(auto_rec)
             m = ref_matrix @ m
         rec["matrix_mm"] = np.asarray(m).tolist()
@@ -1018,16 +1100,25 @@ def _manual_args(pl: dict) -> dict:
             "translate_mm": [float(v) for v in pl.get("translate_mm", (0.0, 0.0, 0.0))]}
 
 
-def _auto_place(ref, part, ref_face, face, ref_mesh, part_mesh, *, gap_mm, icp_refine, log, name, ref_name):
-    """Automatic placement of ``part`` relative to the reference's own frame."""
+def _auto_place(ref, part, ref_face, face, ref_mesh, part_mesh, *, gap_mm, icp_refine, log, name, ref_name,
+                ref_next=None, face_next=None):
+    """Automatic placement of ``part`` relative to the reference's own frame (``ref_next``,
+    ``face_next``: the next registered slices, for the extrapolation of the faces to the
+    split; see :func:`match_faces`)."""
     px_r, px_p = float(ref["pixel_size_um"]), float(part["pixel_size_um"])
     dz_r, dz_p = float(ref["slice_spacing_um"]), float(part["slice_spacing_um"])
     channel = ref.get("channel") or "red"  # the volume channel: where the fossil stands out
+    if ref_next is None or face_next is None:
+        log.info("part %s: no adjacent second registered slice on %s; the face match uses the first slices "
+                 "as they are", name, ref_name if ref_next is None else name)
+        ref_next = face_next = None
     match = match_faces(ref_face, face, reference_pixel_size_um=px_r, part_pixel_size_um=px_p, channel=channel,
-                        log=log)
+                        reference_next_rgb=ref_next, part_next_rgb=face_next, log=log)
     log.info("part %s onto %s: face match angle %.3f deg, shift (%.2f, %.2f) px, mirror x, NCC %.3f, "
-             "second peak ratio %.3f", name, ref_name, match.angle_deg, match.dx_px, match.dy_px, match.ncc,
-             match.second_peak_ratio)
+             "second peak ratio %.3f (faces extrapolated %.2f slices towards the split, depth consistency "
+             "%.3f; refined NCC %.3f over %d px)", name, ref_name, match.angle_deg, match.dx_px, match.dy_px,
+             match.ncc, match.second_peak_ratio, match.extrapolation_slices, match.depth_consistency,
+             match.refine_ncc, match.refine_pixels)
     weak = match.ncc < WEAK_NCC or match.second_peak_ratio > AMBIGUOUS_RATIO
     if weak:
         log.warning("part %s: the automatic face match is weak (NCC %.3f, bound %.2f; second peak ratio %.3f, "
@@ -1077,7 +1168,10 @@ def _auto_place(ref, part, ref_face, face, ref_mesh, part_mesh, *, gap_mm, icp_r
         "match_2d": {"angle_deg": match.angle_deg, "dx_px": match.dx_px, "dy_px": match.dy_px, "mirror": "x",
                      "scale": match.scale, "matrix_px": match.matrix_px.tolist(),
                      "reference_pixel_size_um": px_r, "part_pixel_size_um": px_p,
-                     "candidates": match.candidates},
+                     "extrapolation_slices": match.extrapolation_slices,
+                     "depth_consistency": (match.depth_consistency if np.isfinite(match.depth_consistency)
+                                           else None), "refine_ncc": match.refine_ncc,
+                     "refine_pixels": match.refine_pixels, "candidates": match.candidates},
         "quality": {"ncc": match.ncc, "coarse_ncc": match.coarse_ncc, "second_peak_ratio": match.second_peak_ratio,
                     "weak": bool(weak), "weak_ncc_below": WEAK_NCC, "ambiguous_ratio_above": AMBIGUOUS_RATIO},
         "seam": {"mismatch_mm": seam_final, "cross_section": cross, "z_mm": z_seam, "gap_mm": gap_mm},
