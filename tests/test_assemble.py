@@ -65,6 +65,17 @@ def true_match_px(pair: Path) -> np.ndarray:
             @ _shift(*oc))
 
 
+def _simulate_and_register(root: Path, **sim) -> None:
+    """Simulate a split pair into ``root`` (40 µm pixels and slices, PNG) and register both
+    runs (fiducial) into ``<root>/<run>/reg/``."""
+    simulate_run(root, pixel_size_um=PX_UM, slice_spacing_um=DZ_UM, image_format="png", **sim)
+    for run in ("part", "counterpart"):
+        rd = root / run / "reg"
+        register_specimen(discover_slices(root / run / "photos"), rd / "slices", transforms_tsv=rd / "transforms.tsv",
+                          crop_json=rd / "crop.json", drift_png=rd / "drift.png", residual_png=rd / "residual.png",
+                          method="fiducial")
+
+
 def _mesh_run(rd: Path, pixel_size_um: float, truth_run: Path, masks: bool = True) -> Path:
     """Volume (with the retouch masks a careful user paints: stray grains erased, the
     fossil inside the bleaching halo brightened), threshold, mesh of one registered run."""
@@ -102,15 +113,8 @@ def _assemble(parts, out: Path, **kw):
 def pair(tmp_path_factory):
     """Simulated split pair, registered, meshed; plus a counterpart copy at twice the pixel size."""
     root = tmp_path_factory.mktemp("pair")
-    simulate_run(root, seed=7, n_slices=28, height=200, width=240, pixel_size_um=PX_UM, slice_spacing_um=DZ_UM,
-                 image_format="png")
-    meshes = {}
-    for run in ("part", "counterpart"):
-        rd = root / run / "reg"
-        register_specimen(discover_slices(root / run / "photos"), rd / "slices", transforms_tsv=rd / "transforms.tsv",
-                          crop_json=rd / "crop.json", drift_png=rd / "drift.png", residual_png=rd / "residual.png",
-                          method="fiducial")
-        meshes[run] = _mesh_run(rd, PX_UM, root / run)
+    _simulate_and_register(root, seed=7, n_slices=28, height=200, width=240)
+    meshes = {run: _mesh_run(root / run / "reg", PX_UM, root / run) for run in ("part", "counterpart")}
     # the counterpart at 80 µm: its registered slices averaged down 2x (pixel j = original 2j + 0.5)
     from skimage.transform import downscale_local_mean
 
@@ -192,14 +196,10 @@ def test_faces_extrapolated_to_the_split(tmp_path):
     slices: half a spacing to the split plus the ghosts' depth) they match within a small
     fraction of the bar (measured 0.11 px, 0.025 deg)."""
     root = tmp_path / "pair60"
-    simulate_run(root, seed=3, n_slices=60, height=240, width=300, pixel_size_um=PX_UM, slice_spacing_um=DZ_UM,
-                 image_format="png")
+    _simulate_and_register(root, seed=3, n_slices=60, height=240, width=300)
     first = {}
     for run in ("part", "counterpart"):
         rd = root / run / "reg"
-        register_specimen(discover_slices(root / run / "photos"), rd / "slices", transforms_tsv=rd / "transforms.tsv",
-                          crop_json=rd / "crop.json", drift_png=rd / "drift.png", residual_png=rd / "residual.png",
-                          method="fiducial")
         paths, _, _ = registered_stack(rd / "slices", rd / "transforms.tsv")
         first[run] = (read_image(paths[0]), read_image(paths[1]))
     truth = true_match_px(root)
