@@ -27,7 +27,7 @@ def slurm():
     try:
         import snakemake_executor_plugin_slurm  # noqa: F401
     except ImportError:
-        pytest.fail("snakemake-executor-plugin-slurm is not installed (requirements.txt)")
+        pytest.fail("snakemake-executor-plugin-slurm is not installed: run `make slurm` (requirements-slurm.txt)")
 
 
 def test_slurm_run_matches_local_run(slurm, tmp_path):

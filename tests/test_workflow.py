@@ -2,6 +2,7 @@
 run, and the incremental-rerun guarantees (exact job sets from `snakemake -n`)."""
 
 import hashlib
+import importlib.metadata
 import json
 import os
 import re
@@ -81,7 +82,9 @@ def test_end_to_end_outputs(run_dir):
         for f in ("whole_turntable.mp4", "whole_poster.png", "whole.blend", "whole_xray.mp4"):
             assert (res / sp / "render" / f).stat().st_size > 0
         prov = json.loads((res / sp / "mesh" / "whole.provenance.json").read_text())
-        assert prov["inputs"] and prov["versions"]["numpy"].startswith("1.26")
+        # the versions of the libraries that made it (the job ran in this environment)
+        assert prov["inputs"] and prov["versions"]["numpy"] == np.__version__
+        assert prov["versions"]["bpy"] == importlib.metadata.version("bpy")
     # the dissection went through volume -> mesh -> render like the whole specimen, in the
     # same coordinates (its bounding box lies inside the whole one's)
     head = json.loads((res / "mini_part" / "mesh" / "head_stats.json").read_text())

@@ -1,7 +1,7 @@
 # Slurm cluster profile for users: copy it, set your account/partition, then
 #   snakemake --workflow-profile profiles/slurm
 # Every rule requests threads, mem_mb and runtime computed from the specimen's size;
-# light aggregation rules are local. Needs snakemake-executor-plugin-slurm (in requirements.txt).
+# light aggregation rules are local. Needs snakemake-executor-plugin-slurm 2.8: `make slurm` (requirements-slurm.txt).
 executor: slurm
 jobs: 50
 latency-wait: 30
