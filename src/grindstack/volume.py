@@ -159,7 +159,7 @@ def flatten_background(grey_slice: np.ndarray, sigma_px: float, *, mode: str = "
         return a.copy()
     f = a.astype(np.float32)
     blur = gaussian_filter(f, float(sigma_px), mode="reflect")
-    level = float(blur.mean())
+    level = float(blur.mean(dtype=np.float64))  # float64: numpy 2 sums float32 differently
     if mode == "subtract":
         out = f - blur + level
     elif mode == "divide":
