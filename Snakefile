@@ -17,6 +17,7 @@ include: "workflow/rules/retouch.smk"
 include: "workflow/rules/mesh.smk"
 include: "workflow/rules/assemble.smk"
 include: "workflow/rules/render.smk"
+include: "workflow/rules/qc.smk"
 include: "workflow/rules/report.smk"
 
 
@@ -24,3 +25,13 @@ rule all:
     default_target: True
     input:
         all_targets(),
+
+
+# A short summary of every warning and error the stages' checks found (results/qc.html has
+# them all, with the figures).
+onsuccess:
+    print_qc_summary()
+
+
+onerror:
+    print_qc_summary()

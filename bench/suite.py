@@ -324,14 +324,21 @@ def stage_mesh(a):
 
 
 def stage_xray(a):
+    """The workflow's X-ray: fossil mode (the threshold; framed on, and cleaned like, the mesh)
+    by default, or ``mode`` mean/max of the grey volume."""
     from grindstack.render import xray_video
 
     out = Path(a["out"])
+    mode = a.get("mode", "fossil")
+    mesh = Path(a["mesh"]) if a.get("mesh") else None
     t = time.perf_counter()
-    r = xray_video(Path(a["tif"]), out / "xray.mp4", out / "xray.png", frames=a["frames"], max_size=480,
-                   threads=a["threads"])
+    r = xray_video(Path(a["tif"]), out / f"xray_{mode}.mp4", out / f"xray_{mode}.png", frames=a["frames"],
+                   max_size=480, resolution=(480, 480), mode=mode, threshold_json=a.get("threshold_json"),
+                   mesh_ply=mesh, threads=a["threads"])
     dt = time.perf_counter() - t
-    return {"seconds": dt, "accuracy": f"{r['frames']} frames of {r['size']} px, {r['frames_per_second']:.1f} frames/s"}
+    return {"seconds": dt, "frames_per_second": r["frames_per_second"],
+            "accuracy": (f"{mode}: {r['frames']} frames of {r['size']} px, {r['frames_per_second']:.1f} frames/s "
+                         f"(projection; resampling {r['seconds_resample']:.2f} s, grid {r['grid_zyx']})")}
 
 
 def stage_turntable(a):
@@ -394,11 +401,15 @@ def stage_assemble(a):
     out = root / "asm"
     parts = [{"name": r, "mesh_ply": root / r / "reg" / "m.ply", "slices_dir": root / r / "reg" / "slices",
               "transforms_tsv": root / r / "reg" / "transforms.tsv", "pixel_size_um": PX_UM,
-              "slice_spacing_um": DZ_UM, "placement": p, "colour": None}
+              "slice_spacing_um": DZ_UM, "placement": p, "colour": None,
+              "volume_tif": root / r / "reg" / "v.tif", "threshold_json": root / r / "reg" / "thr.json"}
              for r, p in (("part", "identity"), ("counterpart", "auto"))]
+    import yaml
+
+    mesh_cfg = yaml.safe_load((REPO / "config" / "config.yaml").read_text())["mesh"]  # as stage_pair_prep
     t = time.perf_counter()
     doc = assemble_parts(parts, out_glb=out / "merged.glb", out_ply=out / "merged.ply", out_stl=out / "merged.stl",
-                         placement_json=out / "placement.json", parts_dir=out / "parts")
+                         placement_json=out / "placement.json", parts_dir=out / "parts", mesh_params=mesh_cfg)
     dt = time.perf_counter() - t
     peak = _peak_mb()
     rec = doc["parts"][1]
@@ -705,8 +716,10 @@ def main(argv=None):
                     seconds=mesh["pymeshlab_s"], peak=float("nan"), accuracy="topology-preserving, no measure")
             note("decimation", n, d_s)
             note("pymeshlab decimation", n, mesh["pymeshlab_s"])
-        xr = run_child("xray", tif=wd / "vol_masked" / "v.tif", out=wd / "render", frames=36, threads=a.threads)
-        tab.add(f"X-ray video (`xray_video`, 36 frames, 480 px, {a.threads} threads)", n, xr)
+        xr = run_child("xray", tif=wd / "vol_masked" / "v.tif", out=wd / "render", frames=36, threads=a.threads,
+                       threshold_json=wd / "thr" / "threshold.json",
+                       mesh=None if mesh.get("failed") else wd / "mesh" / "m.ply")
+        tab.add(f"X-ray video (`xray_video`, fossil mode, 36 frames, 480 px, {a.threads} threads)", n, xr)
         note("x-ray", n, xr.get("seconds"))
         if not mesh.get("failed"):
             tt = run_child("turntable", mesh=wd / "mesh" / "m.ply", out=wd / "render", frames=a.frames,

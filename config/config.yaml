@@ -16,12 +16,16 @@ simulate:
     split: pair           # pair: part + counterpart, split on a plane; none: one run
     image_format: bmp     # bmp | png | jpg
 
+# Plausibility gates: each stage checks what it made (README: "When a result looks wrong").
+qc:
+  strict: true            # false: implausible results are reported as warnings and the run goes on
+
 discovery:
   order: ascending        # ascending | descending: slice order from the number in file names
   allow_gaps: false       # true: gaps in the slice numbering are allowed
 
 register:
-  method: fiducial        # fiducial | intensity | none
+  method: auto            # auto | fiducial | intensity | none (auto: fiducial where a consistent corner is seen)
   corner: auto            # auto | top-left | top-right | bottom-left | bottom-right
   datum: 0                # index (0-based) of the datum slice in the ordered stack
   fallback: intensity     # intensity | none: used where edges cannot be found
@@ -62,11 +66,14 @@ dissections: {}
 
 mesh:
   downsample: 1           # extra average-down before marching cubes
-  keep_largest: 0         # keep the N largest components (0 = keep all above min_island_mm3)
-  min_island_mm3: 0.01    # islands smaller than this are removed
+  keep_largest: 0         # keep the N largest components (0 = keep all above the floors below)
+  min_island_voxels: 64   # islands enclosing fewer voxels than this are removed (the volume meshed)
+  min_island_mm3: 0       # ... and islands enclosing less than this (mm³; 0 = off)
   min_island_faces: 0     # ... and islands with fewer faces than this
   min_island_fraction: 0.002  # ... and islands below this fraction of the largest one's volume
                           # (matrix speckle above the threshold; 0 = off)
+  keep_elongated: true    # pieces > 6x longer than thick (detached spines, thin tubes) are kept
+                          # whatever their size; removed islands go to <recon>_removed.ply
   close_boundary: true    # cap the surface where it meets the volume boundary
   smooth_method: taubin   # taubin | hc | none
   smooth_iterations: 10
@@ -103,4 +110,6 @@ render:
   axis: z
   direction: 1
   scale_bar_mm: auto      # auto, a length in mm, or 0 (off)
-  xray_mode: mean         # mean | max
+  xray_mode: fossil       # fossil (prepared like the mesh: matrix black) | mean | max
+  xray_gamma: 0.7         # fossil X-ray display gamma (< 1 lifts thin, faint parts)
+  xray_colormap: grey     # grey, or a matplotlib colormap (inferno, magma, bone, ...)

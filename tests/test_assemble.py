@@ -28,7 +28,7 @@ from grindstack.io import (
     registered_stack,
     write_image,
 )
-from grindstack.mesh import export_mesh, mesh_volume, point_surface_distances, read_glb, read_mesh
+from grindstack.mesh import export_mesh, mesh_stats, mesh_volume, point_surface_distances, read_glb, read_mesh
 from grindstack.register import register_specimen
 from grindstack.retouch import find_masks
 from grindstack.simulate import load_truth, simulate_run, truth_retouch_masks, unsplit_truth_surface_mm
@@ -37,6 +37,7 @@ from grindstack.volume import build_volume
 PX_UM = 40.0
 DZ_UM = 40.0
 VOXEL_MM = 0.04
+MESH = {"decimate_ratio": 1.0, "min_island_mm3": 0.01}  # the parts' meshes and the joined one
 
 
 def _shift(x, y):
@@ -94,17 +95,20 @@ def _mesh_run(rd: Path, pixel_size_um: float, truth_run: Path, masks: bool = Tru
     # the run's true fossil has (Otsu puts the vignetted matrix above its threshold on this phantom).
     frac = load_truth(truth_run)["fossil"].sum() * (pixel_size_um / PX_UM) ** -2 / vol.size
     thr = float(np.quantile(vol, 1.0 - frac))
-    v, f, _ = mesh_volume(vol, thr, spacing, decimate_ratio=1.0, min_island_mm3=0.01)
+    v, f, _ = mesh_volume(vol, thr, spacing, **MESH)
     export_mesh(v, f, ply=rd / "mesh.ply")
+    (rd / "threshold.json").write_text(json.dumps({"threshold": thr}))
     return rd / "mesh.ply"
 
 
 def _part(name, rd, mesh, px, placement, colour=None):
     return {"name": name, "mesh_ply": mesh, "slices_dir": rd / "slices", "transforms_tsv": rd / "transforms.tsv",
-            "pixel_size_um": px, "slice_spacing_um": DZ_UM, "placement": placement, "colour": colour}
+            "pixel_size_um": px, "slice_spacing_um": DZ_UM, "placement": placement, "colour": colour,
+            "volume_tif": rd / "vol.tif", "threshold_json": rd / "threshold.json"}
 
 
 def _assemble(parts, out: Path, **kw):
+    kw.setdefault("mesh_params", MESH)
     return assemble_parts(parts, out_glb=out / "merged.glb", out_ply=out / "merged.ply", out_stl=out / "merged.stl",
                           placement_json=out / "placement.json", parts_dir=out / "parts", **kw)
 
@@ -181,12 +185,174 @@ def test_merged_mesh_matches_unsplit_truth(pair):
     d_tm = point_surface_distances(vt, vm, fm)
     assert d_mt.mean() < VOXEL_MM and d_tm.mean() < VOXEL_MM, (d_mt.mean() / VOXEL_MM, d_tm.mean() / VOXEL_MM)
     assert np.percentile(d_mt, 95) < 3 * VOXEL_MM and np.percentile(d_tm, 95) < 3 * VOXEL_MM
-    # the measure sees a misplacement: the counterpart moved by 3 px (0.12 mm) fails it
-    n0 = pair["doc"]["parts"][0]["vertices"]
-    moved = vm[n0:].copy()
+    # the measure sees a misplacement: the placed counterpart moved by 3 px (0.12 mm) fails it
+    vc, _ = read_mesh(Path(pair["doc"]["parts"][1]["placed_ply"]))
+    moved = vc.copy()
     moved[:, 0] += 3 * VOXEL_MM
-    assert point_surface_distances(moved, vt, ft).mean() > 1.5 * d_mt[n0:].mean()
+    assert point_surface_distances(moved, vt, ft).mean() > 1.5 * point_surface_distances(vc, vt, ft).mean()
     assert point_surface_distances(moved, vt, ft).mean() > VOXEL_MM
+
+
+def _signed_distances(points, verts, faces):
+    """Signed distance (mm) of points to a closed, outward-oriented surface: negative inside
+    (pymeshlab, sign from the normal at the closest point)."""
+    import pymeshlab
+
+    ms = pymeshlab.MeshSet()
+    ms.add_mesh(pymeshlab.Mesh(vertex_matrix=np.ascontiguousarray(points, np.float64)))
+    ms.add_mesh(pymeshlab.Mesh(vertex_matrix=np.asarray(verts, np.float64), face_matrix=np.asarray(faces, np.int32)))
+    ms.compute_scalar_by_distance_from_another_mesh_per_vertex(measuremesh=0, refmesh=1, signeddist=True,
+                                                               maxdist=pymeshlab.PercentageValue(100))
+    return np.asarray(ms.mesh(0).vertex_scalar_array(), np.float64)
+
+
+def _centroids_normals(v, f):
+    a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+    n = np.cross(b - a, c - a)
+    area = 0.5 * np.linalg.norm(n, axis=1)
+    return (a + b + c) / 3.0, n / np.maximum(2 * area, 1e-30)[:, None], area
+
+
+def test_merged_model_is_one_closed_surface(pair):
+    """Issue 14 item 7: the halves are joined at the split, not capped face to face. Against
+    the unsplit fossil's truth: the merged model is one closed surface, has (almost) no
+    faces inside the fossil at the split, its volume is the fossil's, and its area is the
+    halves' less the caps that faced each other (both faces' fossil, twice); the placed
+    halves concatenated (each capped at its first ground slice) fail the same measures."""
+    root, doc, out = pair["root"], pair["doc"], pair["out"]
+    c = json.loads((root / "part" / "reg" / "crop.json").read_text())
+    vt, ft = unsplit_truth_surface_mm(root, (c["x0"], c["y0"], c["x1"], c["y1"]))
+    truth = mesh_stats(vt, ft)
+    vm, fm = read_mesh(out / "merged.ply")
+    merged = mesh_stats(vm, fm)
+    assert merged["watertight"] and merged["boundary_edges"] == 0 and merged["non_manifold_edges"] == 0
+    assert doc["merged"]["joined"] and doc["merged"]["watertight"]
+    assert doc["merged"]["area_mm2"] == pytest.approx(merged["area_mm2"], rel=1e-3)
+    # the placed halves as they are: each capped at the split
+    halves = [read_mesh(Path(p["placed_ply"])) for p in doc["parts"]]
+    vc = np.concatenate([v for v, _ in halves])
+    fc = np.concatenate([halves[0][1], halves[1][1] + len(halves[0][0])])
+    flat = mesh_stats(vc, fc)
+    seam = doc["merged"]["join"]["seams"][0]
+    z_split = seam["z_split_mm"]
+    assert z_split == pytest.approx(-DZ_UM / 2000.0)
+
+    def inside_at_split(v, f):
+        """Area (mm²) of faces within a voxel of the split whose centroid lies more than a
+        voxel inside the unsplit fossil."""
+        cen, _, area = _centroids_normals(v, f)
+        near = np.abs(cen[:, 2] - z_split) < VOXEL_MM
+        sd = _signed_distances(cen[near], vt, ft)
+        return float(area[near][sd < -VOXEL_MM].sum())
+
+    inside_flat, inside_merged = inside_at_split(vc, fc), inside_at_split(vm, fm)
+    removed = doc["merged"]["cap_area_removed_mm2"]
+    # measured: truth 21.47 mm², 1.118 mm³; merged 19.48 mm², 1.111 mm³; concatenated 21.98 mm², 1.064 mm³;
+    # inside at the split: merged 0.096 mm² (where a half's own first slice misses fossil that the truth
+    # has), concatenated 1.78 mm²; caps removed 2.58 mm², fossil on both faces 1.376 mm²
+    # the concatenated halves have their two caps inside the fossil; the merged model has not
+    assert inside_flat > 0.5 * removed > 0
+    assert inside_merged < 0.1 * inside_flat
+    # volume: the fossil's (the halves' own meshes miss most of the slab between the first slices)
+    assert merged["volume_mm3"] == pytest.approx(truth["volume_mm3"], rel=0.03)
+    assert flat["volume_mm3"] < 0.97 * truth["volume_mm3"]
+    # area: the halves' less the caps that faced each other, two per pixel of fossil on both faces
+    assert flat["area_mm2"] - merged["area_mm2"] == pytest.approx(removed, rel=0.1)
+    assert removed == pytest.approx(2 * seam["fossil_on_both_faces_mm2"], rel=0.15)
+    assert doc["merged"]["cap_area_kept_mm2"] == pytest.approx(
+        seam["fossil_on_reference_face_only_mm2"] + seam["fossil_on_part_face_only_mm2"], rel=0.3)
+    js = json.loads((out / "placement.json").read_text())
+    assert js["merged"]["watertight"] and js["merged"]["cap_area_removed_mm2"] == pytest.approx(removed)
+
+
+def _disc_volume(n, shape, centre, radius):
+    yy, xx = np.mgrid[0 : shape[0], 0 : shape[1]]
+    disc = (xx - centre[0]) ** 2 + (yy - centre[1]) ** 2 <= radius**2
+    return np.repeat(disc[None], n, axis=0).astype(np.uint8) * 255
+
+
+@pytest.mark.parametrize("gap_mm", [0.0, 0.1])
+def test_join_known_answer(tmp_path, gap_mm):
+    """Two cylinders meeting at a split: the reference's of radius 20 px, the counterpart's of
+    radius 12 px, mirrored and turned by 30 degrees onto it (concentric), ``gap_mm`` apart.
+    Where both faces show the fossil (the 12 px disc) the halves are joined (no faces
+    inside), the annulus between 12 and 20 px keeps its cap (only the reference has fossil
+    there, closed midway across the split); the volume is the halves' plus the gap filled."""
+    from grindstack.assemble import face_to_face_matrix, join_seams_mesh, transform_mesh
+    from grindstack.io import write_volume_tiff
+
+    n, shape, R, r = 10, (64, 72), 20.0, 12.0
+    cref, ccp = np.array([33.0, 30.0]), np.array([40.0, 34.0])
+    spacing = (DZ_UM, PX_UM, PX_UM)
+    parts, meshes = [], []
+    for name, centre, radius in (("ref", cref, R), ("cp", ccp, r)):
+        vol = _disc_volume(n, shape, centre, radius)
+        write_volume_tiff(tmp_path / f"{name}.tif", vol, spacing)
+        v, f, _ = mesh_volume(vol, 127, spacing, smooth_method="none", decimate_ratio=1.0)
+        parts.append({"volume_tif": tmp_path / f"{name}.tif", "threshold": 127})
+        meshes.append((v, f))
+    a = np.deg2rad(30.0)
+    rot = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]]) @ np.diag([-1.0, 1.0])
+    match = np.eye(3)
+    match[:2, :2], match[:2, 2] = rot, cref - rot @ ccp
+    m = face_to_face_matrix(match, ref_pixel_size_um=PX_UM, part_pixel_size_um=PX_UM, ref_slice_spacing_um=DZ_UM,
+                            part_slice_spacing_um=DZ_UM, gap_mm=gap_mm)
+    own = {0: meshes[0], 1: transform_mesh(*meshes[1], m)}
+    v, f, labels, rep = join_seams_mesh(parts[0], "ref", [(1, parts[1], "cp", m)], own,
+                                        mesh_params={"smooth_method": "none", "decimate_ratio": 1.0},
+                                        log=logging.getLogger("test"))
+    st = rep["stats"]
+    assert st["watertight"] and st["components"] == 1
+    dz, px = DZ_UM / 1000.0, PX_UM / 1000.0
+    seam = rep["seams"][0]
+    assert seam["z_first_slices_mm"] == pytest.approx([0.0, -dz - gap_mm])
+    assert seam["gap_filled_mm"] == pytest.approx(gap_mm)
+    # known areas of the two faces' fossil: the 12 px disc on both, the annulus on the reference's only
+    assert seam["fossil_on_both_faces_mm2"] == pytest.approx(np.pi * r**2 * px**2, rel=0.04)
+    assert seam["fossil_on_reference_face_only_mm2"] == pytest.approx(np.pi * (R**2 - r**2) * px**2, rel=0.04)
+    assert seam["fossil_on_part_face_only_mm2"] < 0.02 * seam["fossil_on_both_faces_mm2"]
+    cen, nrm, area = _centroids_normals(v, f)
+    rho = np.hypot(cen[:, 0] - cref[0] * px, cen[:, 1] - cref[1] * px)
+    between = (cen[:, 2] < -0.25 * dz) & (cen[:, 2] > -0.75 * dz - gap_mm)
+    # nothing inside the 12 px cylinder across the split
+    assert not np.any(between & (rho < (r - 1.5) * px))
+    # the annulus' cap, midway between the two first slices, facing down
+    cap = between & (rho > (r + 1.5) * px) & (rho < (R - 1.5) * px) & (nrm[:, 2] < -0.9)
+    assert np.allclose(cen[cap, 2], -(dz + gap_mm) / 2, atol=0.05 * dz)  # measured within 0.005 dz
+    ring = np.pi * ((R - 1.5) ** 2 - (r + 1.5) ** 2) * px**2
+    assert area[cap].sum() == pytest.approx(ring, rel=0.08)
+    # the volume: both halves plus the gap filled (the disc over the gap, the annulus over half of it)
+    vols = [mesh_stats(*mm)["volume_mm3"] for mm in meshes]
+    expect = sum(vols) + seam["fossil_on_both_faces_mm2"] * gap_mm + seam["fossil_on_reference_face_only_mm2"] * gap_mm / 2
+    assert st["volume_mm3"] == pytest.approx(expect, rel=0.01)
+    # the caps that faced each other are not in the model: the area is the halves' less two 12 px discs
+    areas = [mesh_stats(*mm)["area_mm2"] for mm in meshes]
+    assert rep["seams"][0]["cap_area_removed_mm2"] == pytest.approx(2 * np.pi * r**2 * px**2, rel=0.08)
+    if gap_mm == 0:
+        assert st["area_mm2"] == pytest.approx(sum(areas) - seam["cap_area_removed_mm2"], rel=0.02)
+    # every vertex belongs to a part: the reference above the split, the counterpart below
+    assert set(np.unique(labels)) == {0, 1}
+    assert np.all(labels[v[:, 2] > seam["z_split_mm"]] == 0) and np.all(labels[v[:, 2] < seam["z_split_mm"]] == 1)
+
+
+def test_join_rejects_overlapping_halves(tmp_path):
+    """A placement that puts the counterpart into the reference (not face to face) is an error."""
+    from grindstack.assemble import join_seams_mesh
+    from grindstack.io import write_volume_tiff
+
+    vol = _disc_volume(6, (40, 40), (20.0, 20.0), 10.0)
+    write_volume_tiff(tmp_path / "a.tif", vol, (DZ_UM, PX_UM, PX_UM))
+    part = {"volume_tif": tmp_path / "a.tif", "threshold": 127}
+    v, f, _ = mesh_volume(vol, 127, (DZ_UM, PX_UM, PX_UM), smooth_method="none", decimate_ratio=1.0)
+    m = np.diag([-1.0, 1.0, -1.0, 1.0])
+    m[2, 3] = 0.1  # its first slice 0.1 mm into the reference
+    with pytest.raises(InputError, match="face to face"):
+        join_seams_mesh(part, "a", [(1, part, "b", m)], {0: (v, f), 1: (v, f)}, mesh_params={},
+                        log=logging.getLogger("test"))
+    m = manual_matrix("none", [0, 90, 0])
+    with pytest.raises(InputError, match="face-to-face"):
+        join_seams_mesh(part, "a", [(1, part, "b", m)], {0: (v, f), 1: (v, f)}, mesh_params={},
+                        log=logging.getLogger("test"))
 
 
 def test_faces_extrapolated_to_the_split(tmp_path):
@@ -253,6 +419,9 @@ def test_counterpart_at_twice_the_pixel_size(pair, tmp_path):
     v40, _ = read_mesh(Path(pair["doc"]["parts"][1]["placed_ply"]))
     d, _ = cKDTree(v40).query(v80)
     assert np.median(d) < 2 * VOXEL_MM
+    # joined at the split on the reference's 40 µm grid: one closed surface, volume as at 40 µm
+    assert doc["merged"]["joined"] and doc["merged"]["watertight"]
+    assert doc["merged"]["volume_mm3"] == pytest.approx(pair["doc"]["merged"]["volume_mm3"], rel=0.05)
 
 
 def test_rescale_mapping_is_pixel_edge_aligned():
@@ -279,9 +448,9 @@ def test_outputs(pair):
     colours = np.round(ms.current_mesh().vertex_color_matrix()[:, :3] * 255).astype(int)
     kinds = {tuple(c) for c in colours}
     assert len(kinds) == 2
-    n_faces = sum(p["faces"] for p in doc["parts"])
     ms.load_new_mesh(str(out / "merged.stl"))
-    assert ms.current_mesh().face_number() == n_faces
+    assert ms.current_mesh().face_number() == doc["faces"] == doc["merged"]["faces"]
+    assert sum(len(p.faces) for p in parts) == doc["faces"]  # the .glb: the merged model split by part
     placed = sorted((out / "parts").glob("*.ply"))
     assert [p.name for p in placed] == ["00_part.ply", "01_counterpart.ply"]
     v1, f1 = read_mesh(placed[1])
@@ -369,6 +538,6 @@ def test_weak_match_warns(pair, tmp_path, caplog):
     parts = [_part("part", root / "part" / "reg", pair["meshes"]["part"], PX_UM, "identity"),
              _part("stranger", rd, pair["meshes"]["counterpart"], PX_UM, "auto")]
     with caplog.at_level(logging.WARNING, logger="grindstack.assemble"):
-        doc = _assemble(parts, tmp_path / "out", icp_refine=False)
+        doc = _assemble(parts, tmp_path / "out", icp_refine=False, join_seams=False)
     assert doc["parts"][1]["quality"]["weak"]
     assert any("weak" in r.getMessage() and "stranger" in r.getMessage() for r in caplog.records)

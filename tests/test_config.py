@@ -50,17 +50,28 @@ def test_overrides(tmp_path):
 @pytest.mark.parametrize(
     "row, message",
     [
-        ("../x\traw\t30\t10\n", r"line 3, column specimen: .*does not match.*ids may hold"),
+        ("../x\traw\t30\t10\n", r"line 3, column specimen: '../x' is not allowed; expected an id of letters, "
+                                 r"digits, '.', '_' and '-' that starts with a letter or digit"),
         ("my specimen\traw\t30\t10\n", r"line 3, column specimen"),
         ("a/b\traw\t30\t10\n", r"line 3, column specimen"),
-        ("ok\traw\t-30\t10\n", r"line 3, column slice_spacing_um: -30.0 is less than or equal to the minimum of 0"),
+        ("ok\traw\t-30\t10\n", r"line 3, column slice_spacing_um: -30.0 is not allowed; expected a number greater "
+                                 r"than 0; fix the cell"),
         ("ok\traw\t30\t0\n", r"line 3, column pixel_size_um"),
         ("ok\traw\tthirty\t10\n", r"line 3, column slice_spacing_um: 'thirty' is not a number"),
-        ("ok\t\t30\t10\n", r"line 3: 'raw_dir' is a required property"),
+        ("ok\t\t30\t10\n", r"line 3: column raw_dir is empty; it is required \(fill the cell\)"),
+        # sentences with the allowed values, not the schema's regular expressions (issue 20)
+        ("ok\traw\t30\t10\t-5\n", r"line 3, column threshold: '-5' is not allowed; expected auto or a grey level "
+                                    r"of 0 or more \(e.g. 120 or 87.5\); fix the cell"),
+        ("ok\traw\t30\t10\t\tpink\n", r"column channel: 'pink' is not allowed; expected red, green, blue, "
+                                      r"luminance or three weights r,g,b"),
+        ("ok\traw\t30\t10\t\t\t1,2,3\n", r"column crop: '1,2,3' is not allowed; expected auto or a box x0,y0,x1,y1"),
+        ("ok\traw\t30\t10\t\t\t\tsideways\n", r"column register_method: 'sideways' is not allowed; expected one "
+                                             r"of .*fiducial, intensity, none"),
     ],
 )
 def test_bad_rows_name_line_and_column(tmp_path, row, message):
-    p = _sheet(tmp_path, "# a comment line\n" + HEADER + row)
+    header = HEADER.strip() + "\tthreshold\tchannel\tcrop\tregister_method\n"
+    p = _sheet(tmp_path, "# a comment line\n" + header + row)
     with pytest.raises(InputError, match=message):
         gcfg.load_sheet(p, SHEET_SCHEMA)
 
@@ -83,8 +94,77 @@ def test_config_wrong_types_name_the_key():
     cfg["render"]["samples"] = -1
     with pytest.raises(InputError) as e:
         gcfg.validate_config(cfg, CONFIG_SCHEMA)
-    assert "volume.xy_factor: 'two' is not of type 'integer'" in str(e.value)
-    assert "render.samples" in str(e.value)
+    assert "volume.xy_factor: 'two' is not allowed; expected a whole number of 1 or more" in str(e.value)
+    assert "render.samples: -1 is not allowed; expected a whole number of 1 or more" in str(e.value)
+
+
+def test_config_errors_are_sentences_with_the_allowed_values():
+    cfg = yaml.safe_load((REPO / "config" / "config.yaml").read_text())
+    cfg["register"]["method"] = "sift"
+    cfg["register"]["crop"] = [1, 2, 3]
+    cfg["threshold"]["value"] = "high"
+    cfg["render"]["roughness"] = 2
+    cfg["mesh"]["smoothness"] = 3
+    cfg["dissections"] = {"demo_part": {"whole": {"slices": [0, 5]}}}
+    cfg["assemblies"]["demo"]["parts"] = [{"part": "demo_part"}]
+    with pytest.raises(InputError) as e:
+        gcfg.validate_config(cfg, CONFIG_SCHEMA)
+    text = str(e.value)
+    for line in (
+        "register.method: 'sift' is not allowed; expected one of ",
+        "register.crop: [1, 2, 3] is not allowed; expected auto or a list of 4 items, each a whole number of 0 or more",
+        "threshold.value: 'high' is not allowed; expected auto or a number",
+        "render.roughness: 2 is not allowed; expected a number from 0 to 1",
+        "mesh: unknown key(s) 'smoothness'; allowed: close_boundary, decimate_faces",
+        "dissections.demo_part: 'whole' is a reserved name here; choose another",
+        "assemblies.demo.parts: [{'part': 'demo_part'}] has 1 item(s); expected a list of at least 2 items",
+    ):
+        assert line in text, (line, text)
+    assert "^(" not in text and "does not match" not in text
+
+
+def test_nested_mappings_get_their_defaults():
+    """Issue 20: `assemblies.<name>` without icp_refine was a KeyError while building the DAG."""
+    cfg = yaml.safe_load((REPO / "config" / "config.yaml").read_text())
+    cfg["assemblies"] = {"a": {"parts": [{"part": "demo_part"}, {"part": "demo_counterpart"}]}}
+    cfg["dissections"] = {"demo_part": {"head": {"slices": [0, 5]}}}
+    cfg["simulate"] = {"s": {"seed": 1, "n_slices": 8, "height": 64, "width": 64, "pixel_size_um": 40,
+                             "slice_spacing_um": 40}}
+    out = gcfg.validate_config(cfg, CONFIG_SCHEMA)
+    assert out["assemblies"]["a"]["icp_refine"] is True and out["assemblies"]["a"]["gap_mm"] == 0
+    assert out["dissections"]["demo_part"]["head"] == {"slices": [0, 5], "roi_mode": "keep"}
+    assert out["simulate"]["s"]["split"] == "pair" and out["simulate"]["s"]["image_format"] == "bmp"
+    assert out["assemblies"]["a"]["parts"] == [{"part": "demo_part"}, {"part": "demo_counterpart"}]
+    # given values are kept
+    cfg["assemblies"]["a"]["icp_refine"] = False
+    assert gcfg.validate_config(cfg, CONFIG_SCHEMA)["assemblies"]["a"]["icp_refine"] is False
+
+
+def test_sheet_with_a_byte_order_mark(tmp_path):
+    """Excel's "UTF-8 CSV" starts the file with a byte-order mark."""
+    p = tmp_path / "specimens.tsv"
+    p.write_bytes(b"\xef\xbb\xbf" + (HEADER + "a1\traw\t30\t10\n").encode())
+    assert list(gcfg.load_sheet(p, SHEET_SCHEMA)) == ["a1"]
+
+
+@pytest.mark.parametrize("sid", ["logs", "all", "assemblies", "simulated", "benchmarks", "qc", "LOGS", "Qc"])
+def test_reserved_specimen_ids(tmp_path, sid):
+    with pytest.raises(InputError, match=rf"line 2, column specimen: '{sid}' is reserved .*reserved ids: all, "
+                                         r"assemblies, benchmarks, logs, qc, simulated \(in any case\); rename"):
+        gcfg.load_sheet(_sheet(tmp_path, HEADER + f"{sid}\traw\t30\t10\n"), SHEET_SCHEMA)
+    gcfg.load_sheet(_sheet(tmp_path, HEADER + f"{sid}_1\traw\t30\t10\n"), SHEET_SCHEMA)  # the suggested name works
+
+
+def test_specimen_id_length_and_repetition(tmp_path):
+    ok = "A" + "".join(f"{i:02d}" for i in range(31)) + "b"
+    assert len(ok) == 64
+    assert list(gcfg.load_sheet(_sheet(tmp_path, HEADER + f"{ok}\traw\t30\t10\n"), SHEET_SCHEMA)) == [ok]
+    with pytest.raises(InputError, match=r"column specimen: .* has 65 characters; use an id .*at most 64 characters"):
+        gcfg.load_sheet(_sheet(tmp_path, HEADER + f"{ok}c\traw\t30\t10\n"), SHEET_SCHEMA)
+    # what Snakemake refuses (PeriodicWildcardError): one piece repeated 20 times at the end
+    with pytest.raises(InputError, match=r"'x' repeated 20 times.*shorten the repetition"):
+        gcfg.load_sheet(_sheet(tmp_path, HEADER + "sp" + "x" * 20 + "\traw\t30\t10\n"), SHEET_SCHEMA)
+    assert gcfg.load_sheet(_sheet(tmp_path, HEADER + "sp" + "x" * 19 + "\traw\t30\t10\n"), SHEET_SCHEMA)
 
 
 def test_config_unknown_key():

@@ -138,12 +138,15 @@ def test_turntable_poster_lit_colours_and_scale_bar(turntable):
 def test_blend_reopens_with_units_and_meshes(turntable):
     d, _, _ = turntable
     code = (
-        "import bpy, json, sys\n"
+        "import bpy, json, math, sys\n"
         f"bpy.ops.wm.open_mainfile(filepath={str(d / 'tt.blend')!r})\n"
         "s = bpy.context.scene; u = s.unit_settings\n"
+        "p = s.objects['turntable_pivot']; turn = []\n"
+        "for f in (1, 2, 3):\n"
+        "    s.frame_set(f); turn.append(math.degrees(p.rotation_euler[2]))\n"
         "print('JSON' + json.dumps({'sys': u.system, 'len': u.length_unit, 'scale': u.scale_length,\n"
         "  'meshes': sorted(o.name for o in s.objects if o.type == 'MESH'), 'end': s.frame_end,\n"
-        "  'engine': s.render.engine, 'cam': s.camera.data.type}))\n"
+        "  'engine': s.render.engine, 'cam': s.camera.data.type, 'turn': turn}))\n"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     line = next(ln for ln in out.stdout.splitlines() if ln.startswith("JSON"))
@@ -152,6 +155,8 @@ def test_blend_reopens_with_units_and_meshes(turntable):
     assert info["scale"] == pytest.approx(0.001)
     assert info["meshes"] == ["body", "knob"]
     assert info["end"] == 4 and info["engine"] == "CYCLES" and info["cam"] == "ORTHO"
+    # frame i is at 360 i / frames degrees (linear keys: Blender's default eases in and out)
+    np.testing.assert_allclose(info["turn"], [0.0, 90.0, 180.0], atol=1e-3)
     assert not list(d.glob("*.blend1")) and not list(d.glob(".*tmp*"))
 
 
@@ -161,7 +166,7 @@ def test_turntable_and_xray_turn_the_same_way(turntable):
     d, res, _ = turntable
     tt = _decode(d / "tt.mp4")
     vol = read_volume_tiff(d / "vol.tif")
-    xr = list(render.xray_frames(vol[0], vol[1], frames=4, size=96))
+    xr = list(render.xray_frames(vol[0], vol[1], frames=4, size=96, mode="mean"))
     for i, sign in ((1, 1), (3, -1)):
         img = tt[i].astype(int)
         mask, _ = _model_mask(tt[i])
@@ -171,6 +176,29 @@ def test_turntable_and_xray_turn_the_same_way(turntable):
         xr_cx = _ray_centroid_x(xr[i])  # the volume (and body) is centred on the frame
         assert np.sign(tt_cx) == sign and np.sign(xr_cx) == sign, (i, tt_cx, xr_cx)
         assert abs(tt_cx) > 2 and abs(xr_cx) > 1
+
+
+def test_xray_frames_are_the_turntable_frames(turntable):
+    """Framed on the meshes' bounding sphere like the turntable, the fossil X-ray's
+    silhouette is the turntable's in every frame: same angles (a linear turn, not
+    Blender's default ease-in/out), same centre, same scale; side by side they line up."""
+    d, res, verts = turntable
+    tt = _decode(d / "tt.mp4")
+    vol, sp = read_volume_tiff(d / "vol.tif")
+    centre, radius = render.bounding_sphere(verts)
+    xr = list(render.xray_frames(vol, sp, frames=4, resolution=(96, 96), mode="fossil", threshold=100,
+                                 keep_points_mm=verts, centre_mm=centre, radius_mm=radius))
+    assert res["centre_mm"] == pytest.approx(list(centre)) and res["radius_mm"] == pytest.approx(radius)
+    for i, (a, b) in enumerate(zip(tt, xr, strict=True)):
+        m_tt, _ = _model_mask(a)
+        m_tt[-20:, :40] = False  # scale bar
+        m_xr = b > 40  # the X-ray's edge is soft (partial voxels)
+        iou = (m_tt & m_xr).sum() / (m_tt | m_xr).sum()
+        assert iou > 0.85, f"frame {i}: turntable and X-ray silhouettes overlap by IoU {iou:.2f}"
+        (y0, x0), (y1, x1) = np.argwhere(m_tt).min(0), np.argwhere(m_tt).max(0)
+        (v0, u0), (v1, u1) = np.argwhere(m_xr).min(0), np.argwhere(m_xr).max(0)
+        assert max(abs(x0 - u0), abs(x1 - u1), abs(y0 - v0), abs(y1 - v1)) <= 3, (i, (x0, x1, y0, y1), (u0, u1, v0, v1))
+    assert max(f.max() for f in xr) == 255
 
 
 def test_bad_inputs(tmp_path):
@@ -286,16 +314,33 @@ def test_xray_video_frames_and_bright_cube(tmp_path):
     vol = np.full((24, 24, 24), 5, np.uint8)
     vol[8:16, 8:16, 8:16] = 250
     write_volume_tiff(tmp_path / "v.tif", vol, (50.0, 50.0, 50.0))
-    res = render.xray_video(tmp_path / "v.tif", tmp_path / "x.mp4", tmp_path / "x.png", frames=3, max_size=63)
+    res = render.xray_video(tmp_path / "v.tif", tmp_path / "x.mp4", tmp_path / "x.png", frames=3, max_size=63,
+                            mode="mean")
     info = probe_mp4(tmp_path / "x.mp4")
     assert (info["frames"], info["width"], info["height"]) == (3, 64, 64)
-    assert res["size"] == 64
+    assert res["size"] == 64 and res["mode"] == "mean"
     poster = read_image(tmp_path / "x.png")
     assert poster.shape == (64, 64, 3)
     for img in _decode(tmp_path / "x.mp4"):
         g = img[..., 0].astype(int)
         assert g[28:36, 28:36].mean() > 200  # the cube, centred
         assert g[:4, :4].mean() < 10  # outside the volume
+    # fossil mode (the default) with the threshold file: the matrix (5) is black, the cube
+    # bright; framed on the cube (what passes the threshold), so it fills the frame
+    (tmp_path / "t.json").write_text(json.dumps({"threshold": 100, "other": "keys are ignored"}))
+    res = render.xray_video(tmp_path / "v.tif", tmp_path / "f.mp4", tmp_path / "f.png", frames=3, max_size=64,
+                            threshold_json=tmp_path / "t.json")
+    assert res["mode"] == "fossil" and res["threshold"] == 100 and res["gamma"] == render.FOSSIL_GAMMA
+    for img in _decode(tmp_path / "f.mp4"):
+        g = img[..., 0].astype(int)
+        assert g[24:40, 24:40].mean() > 150
+        assert (g == 0).mean() > 0.3 and g[:3, :3].max() == 0 and g[-3:, -3:].max() == 0  # the matrix is black
+    with pytest.raises(InputError, match="threshold"):
+        render.xray_video(tmp_path / "v.tif", tmp_path / "g.mp4", tmp_path / "g.png", frames=3)
+    with pytest.raises(InputError, match="xray_mode"):
+        render.xray_video(tmp_path / "v.tif", tmp_path / "g.mp4", tmp_path / "g.png", frames=3, mode="sum")
+    with pytest.raises(InputError, match="above the threshold"):
+        render.xray_video(tmp_path / "v.tif", tmp_path / "g.mp4", tmp_path / "g.png", frames=3, threshold=251)
 
 
 def test_xray_mean_vs_max_and_no_flicker():
@@ -312,7 +357,7 @@ def test_xray_mean_vs_max_and_no_flicker():
     assert all(f.max() == 255 for f in mx)
     # contrast fixed for the sequence: the sphere looks the same from every side
     sphere = (np.sqrt((x - 15.5) ** 2 + (y - 15.5) ** 2 + (z - 15.5) ** 2) < 12).astype(np.uint8) * 100
-    frames = list(render.xray_frames(sphere, (20, 20, 20), frames=6, size=64))
+    frames = list(render.xray_frames(sphere, (20, 20, 20), frames=6, size=64, mode="mean"))
     means = [f.astype(float).mean() for f in frames]
     assert np.ptp(means) < 1.0
 
@@ -344,3 +389,282 @@ def test_xray_elevation_and_axes():
     img = render.XrayProjector(vol, (50, 50, 50), size=96, elevation_deg=0).project(90.0, "max")
     m = img > 100
     assert np.ptp(np.nonzero(m.any(0))[0]) > 4 * np.ptp(np.nonzero(m.any(1))[0])  # y turned to x
+
+
+def test_xray_non_square_frames_keep_the_turntable_scale():
+    """Frames of (w, h) px: mm per pixel is the orthographic scale along the longer side
+    over its pixels, as Blender's camera; the box keeps its size in px."""
+    vol, sp = _box_volume(50, 80.0)
+    sq = render.XrayProjector(vol, sp, size=96, elevation_deg=0)
+    wide = render.XrayProjector(vol, sp, resolution=(128, 96), elevation_deg=0, centre_mm=sq.centre,
+                                radius_mm=sq.radius)
+    assert wide.pix_mm == pytest.approx(render.ortho_scale_mm(sq.radius, (128, 96)) / 128)
+    assert wide.pix_mm == pytest.approx(sq.pix_mm)  # the shorter side holds the sphere in both
+    img = wide.project(0.0, "max")
+    assert img.shape == (96, 128)
+    m = img > img.max() / 2
+    cols = np.nonzero(m.any(0))[0]
+    assert abs(np.ptp(cols) + 1 - 1.5 / wide.pix_mm) <= 2
+    assert abs((cols.min() + cols.max()) / 2 - 63.5) <= 1.5  # centred
+
+
+def test_fossil_ramp_and_lut():
+    g = np.arange(256, dtype=np.float32)
+    out = render.fossil_ramp(g, 100, 4)
+    assert (out[:101] == 0).all()
+    np.testing.assert_allclose(out[104:], g[104:] - 102)  # linear, slope 1, above the ramp
+    np.testing.assert_allclose(out[101:104], (g[101:104] - 100) ** 2 / 8)  # soft start
+    assert np.all(np.diff(out) >= 0)
+    np.testing.assert_allclose(render._ramp_lut(np.uint8, 100, 4), out)
+    assert render._ramp_lut(np.uint16, 1000.5, 40).shape == (65536,)
+    assert render._ramp_lut(np.float32, 1, 1) is None
+
+
+def test_fossil_mode_shows_only_what_the_mesh_kept():
+    """Matrix speckle above the threshold that the mesh's clean-up removed stays black
+    when the mesh's vertices are given; without them it shows."""
+    vol = np.full((30, 40, 40), 20, np.uint8)
+    vol[10:20, 10:30, 10:14] = 200  # the fossil, an L seen along y
+    vol[10:13, 10:30, 10:25] = 200
+    speck = np.zeros_like(vol, bool)
+    speck[3:5, 33:35, 33:35] = True  # speckle islands: one away from the fossil ...
+    speck[16:18, 20:22, 20:22] = True  # ... one in the fossil's box, not touching it
+    body = np.where(vol == 200, 1.0, -1.0).astype(np.float32)
+    v, _ = _mesh(body, (50, 50, 50))
+    vol[speck] = 160
+    frame = render.XrayProjector(vol, (50, 50, 50), size=96)
+    kw = {"size": 96, "centre_mm": frame.centre, "radius_mm": frame.radius}
+    ang = 160.0  # the islands seen beside the fossil
+    sil = render.XrayProjector(speck.astype(np.float32), (50, 50, 50), **kw).project(ang, "max") > 0.2
+    sil &= ~(render.XrayProjector((vol == 200).astype(np.float32), (50, 50, 50), **kw).project(ang, "max") > 0)
+    assert sil.sum() > 10  # where the island projects and the fossil does not
+    clean = render.XrayProjector(vol, (50, 50, 50), mode="fossil", threshold=100, keep_points_mm=v, **kw)
+    dirty = render.XrayProjector(vol, (50, 50, 50), mode="fossil", threshold=100, **kw)
+    a, b = clean.project(ang), dirty.project(ang)
+    assert a[sil].max() < 0.002 * a.max() and b[sil].max() > 0.05 * b.max()
+    # the far island is cropped away with the mesh's box, the near one found and dropped
+    assert clean.part_info[0]["components"] == 2 and clean.part_info[0]["kept_components"] == 1
+    assert clean.part_info[0]["kept_voxels"] == (vol == 200).sum()
+    # the fossil's thickness is its brightness: the line integral of (grey - threshold) in mm
+    top = render.XrayProjector(vol, (50, 50, 50), mode="fossil", threshold=100, keep_points_mm=v, size=96,
+                               elevation_deg=90)
+    img = top.project(0.0)
+    assert img.max() == pytest.approx((200 - 102) * 10 * 0.05, rel=0.03)  # the L's foot: 10 slices of 50 µm
+    arm = np.median(img[img > 0.05 * img.max()])  # most of the L seen from above is its arm, 3 slices thick
+    assert arm == pytest.approx(0.3 * img.max(), rel=0.03)
+    with pytest.raises(InputError, match="mode"):
+        clean.project(0.0, "mean")
+    with pytest.raises(InputError, match="not of this volume"):
+        render.XrayProjector(vol, (50, 50, 50), mode="fossil", threshold=100, keep_points_mm=v + 50.0)
+
+
+def _write_placement(path, names, matrices):
+    path.write_text(json.dumps({"parts": [{"index": i, "name": n, "matrix_mm": np.asarray(m).tolist()}
+                                          for i, (n, m) in enumerate(zip(names, matrices, strict=True))]}))
+
+
+def test_assembly_xray_places_the_parts(tmp_path):
+    """Two halves of one specimen, the second stored turned over (mirrored in z) and
+    turned by 90° about z in its own frame, placed back by its matrix: the assembly's
+    X-ray equals the X-ray of the specimen whole, framed on the placed meshes."""
+    sp = (50.0, 50.0, 50.0)
+    s = 0.05
+    whole = np.full((24, 32, 40), 10, np.uint8)
+    whole[4:12, 6:26, 5:30] = 200  # lower half: a slab
+    whole[12:20, 10:20, 8:36] = 230  # upper half: a bar, longer in x
+    lower, upper = whole[:12], whole[12:]
+    # the upper half as ground from the other side: z flipped, then turned 90° about z
+    stored = np.ascontiguousarray(np.rot90(upper[::-1], k=1, axes=(1, 2)))  # (z, x', y') layout
+    # stored[k, j, i] = upper[11 - k, i, 39 - j]: part (x, y, z) = (i s, j s, k s) -> whole
+    # voxel (x, y, z) = (39 - j, i, 23 - k) in s units
+    m = np.eye(4)
+    m[:3, :3] = [[0, -1, 0], [1, 0, 0], [0, 0, -1]]
+    m[:3, 3] = [39 * s, 0.0, 23 * s]
+    assert np.array_equal(stored[2, 5, 7], upper[11 - 2, 7, 39 - 5])
+    write_volume_tiff(tmp_path / "a.tif", lower, sp)
+    write_volume_tiff(tmp_path / "b.tif", stored, sp)
+    write_volume_tiff(tmp_path / "w.tif", whole, sp)
+    field = np.where(whole > 100, 1.0, -1.0).astype(np.float32)
+    lo_f, up_f = field.copy(), field.copy()
+    lo_f[12:] = -1
+    up_f[:12] = -1
+    va, fa = _mesh(lo_f, sp)
+    vb, fb = _mesh(up_f, sp)
+    _write_ply(tmp_path / "00_a.ply", va, fa)  # placed meshes, as assemble writes parts/
+    _write_ply(tmp_path / "01_b.ply", vb, fb)
+    _write_ply(tmp_path / "w.ply", np.concatenate([va, vb]), np.concatenate([fa, fb + len(va)]))
+    _write_placement(tmp_path / "placement.json", ["a", "b"], [np.eye(4), m])
+    kw = {"frames": 6, "resolution": (96, 96), "threads": 2}
+    res = render.xray_assembly_video(tmp_path / "placement.json", [tmp_path / "a.tif", tmp_path / "b.tif"],
+                                     [100, 100], [tmp_path / "00_a.ply", tmp_path / "01_b.ply"],
+                                     tmp_path / "x.mp4", tmp_path / "x.png", part_names=["a", "b"], **kw)
+    ref = render.xray_video(tmp_path / "w.tif", tmp_path / "r.mp4", tmp_path / "r.png", threshold=100,
+                            mesh_ply=tmp_path / "w.ply", **kw)
+    assert res["centre_mm"] == pytest.approx(ref["centre_mm"]) and res["radius_mm"] == pytest.approx(ref["radius_mm"])
+    assert [p["kept_components"] for p in res["parts"]] == [1, 1]
+    for i, (a, b) in enumerate(zip(_decode(tmp_path / "x.mp4"), _decode(tmp_path / "r.mp4"), strict=True)):
+        a, b = a[..., 0].astype(int), b[..., 0].astype(int)
+        ma, mb = a > 20, b > 20
+        assert (ma & mb).sum() / (ma | mb).sum() > 0.93, i
+        assert np.abs(a - b).mean() < 3.0, i
+    with pytest.raises(InputError, match="rerun the assemble rule"):
+        render.xray_assembly_video(tmp_path / "placement.json", [tmp_path / "a.tif", tmp_path / "b.tif"],
+                                   [100, 100], [tmp_path / "00_a.ply", tmp_path / "01_b.ply"],
+                                   tmp_path / "y.mp4", tmp_path / "y.png", part_names=["a", "c"], **kw)
+
+
+def test_xray_colormap_and_gamma(tmp_path):
+    lut = render.xray_colormap_lut("inferno")
+    assert lut.shape == (256, 3) and lut.dtype == np.uint8
+    assert lut[0].max() < 20 and lut[255].min() > 150 and lut[255][0] > lut[255][2]  # black to pale yellow
+    assert render.xray_colormap_lut("grey") is None and render.xray_colormap_lut("gray") is None
+    with pytest.raises(InputError, match="not a matplotlib colormap"):
+        render.xray_colormap_lut("rainbowish")
+    img = np.array([[0.0, 0.25, 1.0, 2.0]], np.float32)
+    np.testing.assert_array_equal(render.xray_display(img, 0.0, 1.0, 0.5), [[0, 128, 255, 255]])
+    np.testing.assert_array_equal(render.xray_display(img, 0.0, 1.0, 0.5, lut)[0, 2], lut[255])
+    vol = np.zeros((16, 16, 16), np.uint8)
+    vol[4:12, 4:12, 4:12] = 200
+    write_volume_tiff(tmp_path / "v.tif", vol, (50.0, 50.0, 50.0))
+    render.xray_video(tmp_path / "v.tif", tmp_path / "x.mp4", tmp_path / "x.png", frames=2, max_size=48,
+                      threshold=100, colormap="inferno")
+    poster = read_image(tmp_path / "x.png").astype(int)
+    assert (poster[..., 0] - poster[..., 2]).max() > 60  # false colour
+    with pytest.raises(InputError, match="xray_gamma"):
+        render.xray_video(tmp_path / "v.tif", tmp_path / "x.mp4", tmp_path / "x.png", frames=2, threshold=100,
+                          gamma=0)
+
+
+def test_side_by_side_video(tmp_path):
+    from grindstack.io import Mp4Writer
+
+    def write(path, w, h, colour, n):
+        with Mp4Writer(path, fps=4) as wr:
+            for k in range(n):
+                f = np.zeros((h, w, 3), np.uint8)
+                f[:] = colour
+                f[: 4 * (k + 1), :4] = 255  # a marker that grows frame by frame
+                wr.write(f)
+
+    write(tmp_path / "l.mp4", 32, 24, (200, 40, 40), 3)
+    write(tmp_path / "r.mp4", 40, 24, (40, 40, 200), 3)
+    res = render.side_by_side_video(tmp_path / "l.mp4", tmp_path / "r.mp4", tmp_path / "s.mp4", fps=4)
+    assert res == {"frames": 3, "width": 72, "height": 24}
+    frames = _decode(tmp_path / "s.mp4")
+    assert len(frames) == 3 and frames[0].shape == (24, 72, 3)
+    for k, f in enumerate(frames):
+        f = f.astype(int)
+        assert f[20, 16, 0] > f[20, 16, 2] + 100 and f[20, 56, 2] > f[20, 56, 0] + 100  # left | right
+        assert f[4 * (k + 1) - 2, 1].min() > 200 and f[4 * (k + 1) - 2, 33].min() > 200  # in step
+    write(tmp_path / "r2.mp4", 40, 24, (40, 40, 200), 2)
+    with pytest.raises(InputError, match="frame counts"):
+        render.side_by_side_video(tmp_path / "l.mp4", tmp_path / "r2.mp4", tmp_path / "t.mp4")
+    write(tmp_path / "r3.mp4", 40, 32, (40, 40, 200), 3)
+    with pytest.raises(InputError, match="same height"):
+        render.side_by_side_video(tmp_path / "l.mp4", tmp_path / "r3.mp4", tmp_path / "t.mp4")
+    assert not (tmp_path / "t.mp4").exists()
+
+
+# ----------------------------------------------------------------------------- X-ray of a simulated run
+
+
+def _truth_registered(run_dir, crop_box, datum=0):
+    """The simulator's true fossil (bool, z, y, x) in the registered, cropped frame."""
+    from scipy import ndimage as ndi
+
+    from grindstack.geometry import warp_matrix_for_output
+    from grindstack.simulate import load_truth
+
+    truth = load_truth(run_dir)
+    x0, y0, x1, y1 = crop_box
+    m = warp_matrix_for_output(truth["jitters"][datum], x0, y0)  # registered (x, y) -> ideal
+    rc = np.array([[m[1, 1], m[1, 0]], [m[0, 1], m[0, 0]]])
+    off = np.array([m[1, 2], m[0, 2]])
+    return np.stack([ndi.affine_transform(f.astype(np.float32), rc, off, output_shape=(y1 - y0, x1 - x0), order=1)
+                     for f in truth["fossil"]]) > 0.5
+
+
+@pytest.fixture(scope="module")
+def simulated_xray(tmp_path_factory):
+    """A small simulated grinding run through the workflow's steps with the shipped settings
+    (registration, volume with the retouch masks a careful user paints, automatic
+    threshold, mesh), then the fossil X-ray and the mean X-ray of its volume."""
+    import yaml
+
+    from grindstack import config as gcfg
+    from grindstack import io
+    from grindstack.mesh import mesh_specimen
+    from grindstack.register import register_specimen
+    from grindstack.retouch import find_masks
+    from grindstack.simulate import simulate_run, truth_retouch_masks
+    from grindstack.volume import build_volume, choose_threshold
+
+    repo = __import__("pathlib").Path(__file__).resolve().parents[1]
+    cfg = gcfg.validate_config(yaml.safe_load((repo / "config" / "config.yaml").read_text()),
+                               repo / "workflow" / "schemas" / "config.schema.yaml")
+    d = tmp_path_factory.mktemp("simxray")
+    simulate_run(d / "sim", seed=3, n_slices=30, height=220, width=260, pixel_size_um=40.0, slice_spacing_um=40.0,
+                 split="none", image_format="png")
+    run, reg = d / "sim" / "whole", d / "reg"
+    register_specimen(io.discover_slices(run / "photos"), reg / "slices", transforms_tsv=reg / "transforms.tsv",
+                      crop_json=reg / "crop.json", drift_png=reg / "drift.png", residual_png=reg / "residual.png",
+                      threads=2)
+    paths, names, dropped = io.registered_stack(reg / "slices", reg / "transforms.tsv")
+    c = json.loads((reg / "crop.json").read_text())
+    box = (c["x0"], c["y0"], c["x1"], c["y1"])
+    for name, rgb in truth_retouch_masks(run, box).items():
+        io.write_image(reg / "masks" / f"{name}.png", rgb)
+    masks = find_masks(reg / "masks", names, io.read_image(paths[0]).shape[:2])
+    build_volume(paths, d / "v.tif", d / "v.nrrd", d / "v.json", pixel_size_um=40, slice_spacing_um=40,
+                 dropped_positions=dropped, masks=masks, **cfg["volume"])
+    choose_threshold(d / "v.tif", d / "threshold.json", d / "h.png", d / "c.png")
+    mesh_specimen(d / "v.tif", d / "threshold.json", out_ply=d / "m.ply", out_stl=d / "m.stl", out_obj=d / "m.obj",
+                  out_glb=d / "m.glb", stats_json=d / "m.json", **cfg["mesh"])
+    r = cfg["render"]
+    kw = {"frames": 8, "resolution": (160, 160), "mesh_ply": d / "m.ply", "threshold_json": d / "threshold.json",
+          "axis": r["axis"], "elevation_deg": r["elevation_deg"], "direction": r["direction"], "threads": 2}
+    fossil = render.xray_video(d / "v.tif", d / "f.mp4", d / "f.png", mode=r["xray_mode"], gamma=r["xray_gamma"], **kw)
+    mean = render.xray_video(d / "v.tif", d / "m.mp4", d / "m.png", mode="mean", **kw)
+    # the truth's silhouette in every frame, with the same camera
+    truth = _truth_registered(run, box)
+    vol, spacing = read_volume_tiff(d / "v.tif")
+    assert truth.shape == vol.shape
+    cam = render.XrayProjector(truth.astype(np.float32), spacing, mode="max", resolution=(160, 160),
+                               centre_mm=fossil["centre_mm"], radius_mm=fossil["radius_mm"])
+    angles = render.frame_angles_deg(8, r["direction"])
+    sil = [cam.project(a) > 0.5 for a in angles]
+    return {"dir": d, "fossil": fossil, "mean": mean, "sil": sil, "poster_sil": cam.project(r["direction"] * 45.0) > 0.5}
+
+
+def test_fossil_xray_of_a_simulated_run_shows_the_fossil_not_the_block(simulated_xray):
+    """Against the simulator's truth: in every frame the pixels where the true fossil
+    projects are brighter than the matrix pixels (where it does not), and the matrix
+    pixels stay under 10 % of full scale; on the poster the fossil stands out (among the
+    non-background pixels the 98th percentile is at least 3x the median). The old mean
+    X-ray of the same volume fails both (the block is a bright slab)."""
+    from scipy import ndimage as ndi
+
+    d, sx = simulated_xray["dir"], simulated_xray
+    assert sx["fossil"]["mode"] == "fossil" and sx["fossil"]["framed_on"] == "mesh"
+    for name, frames in (("fossil", _decode(d / "f.mp4")), ("mean", _decode(d / "m.mp4"))):
+        assert len(frames) == 8
+        ok = []
+        for i, (img, sil) in enumerate(zip(frames, sx["sil"], strict=True)):
+            g = img[..., 0].astype(float)
+            fossil_px = g[ndi.binary_erosion(sil, iterations=1)]
+            matrix_px = g[~ndi.binary_dilation(sil, iterations=2)]
+            assert fossil_px.size > 200, i
+            ok.append(np.median(fossil_px) > np.percentile(matrix_px, 99.5) and matrix_px.max() <= 25.5
+                      and fossil_px.mean() > 10 * max(matrix_px.mean(), 0.1))
+        if name == "fossil":
+            assert all(ok), f"fossil X-ray: fossil not brighter than the matrix in frames {np.flatnonzero(~np.array(ok))}"
+        else:
+            assert not any(ok), "the mean X-ray passes too: the test cannot tell them apart"
+    poster = read_image(d / "f.png")[..., 0].astype(float)
+    nb = poster[poster > 0]
+    assert np.percentile(nb, 98) >= 3 * np.median(nb), (np.percentile(nb, 98), np.median(nb))
+    outside = ~ndi.binary_dilation(sx["poster_sil"], iterations=2)
+    assert poster[outside].max() <= 25.5
+    old = read_image(d / "m.png")[..., 0].astype(float)
+    nb = old[old > 0]
+    assert np.percentile(nb, 98) < 3 * np.median(nb)  # the measure the issue reported (1.3 on the demo)

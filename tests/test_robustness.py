@@ -4,7 +4,9 @@ uninterrupted run; raw photos and masks are byte-identical after runs (failed or
 the same inputs give byte-identical transforms, volumes and meshes."""
 
 import hashlib
+import json
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -32,6 +34,9 @@ BYTE_EQUAL = [
     "results/mini_part/threshold/threshold.json",
     "results/mini_part/mesh/whole.ply",
     "results/mini_part/mesh/whole.stl",
+    "results/mini_part/mesh/whole.obj",  # its header once held the temporary file's name
+    "results/mini_part/mesh/whole.glb",
+    "results/mini_part/mesh/whole_stats.json",  # the seconds are in whole_timing.json
 ]
 
 
@@ -105,6 +110,9 @@ def test_determinism_byte_identical(reference, tmp_path):
     smk(d, "--cores", "2", *TARGETS["mesh"])
     for rel in BYTE_EQUAL:
         assert sha(d / rel) == sha(reference / rel), rel
+    timing = json.loads((d / "results/mini_part/mesh/whole_timing.json").read_text())
+    assert timing["timings_s"]["total_s"] > 0
+    assert "timings_s" not in json.loads((d / "results/mini_part/mesh/whole_stats.json").read_text())
     assert tree_hashes(d / "results/mini_part/registered/slices") == tree_hashes(
         reference / "results/mini_part/registered/slices")
 
@@ -137,3 +145,290 @@ def test_raw_photos_and_masks_untouched_by_good_and_failed_runs(reference, tmp_p
     assert "slice_0005.png" in log and f"{info.width}" in log
     after = {**tree_hashes(raw), **{f"m/{k}": v for k, v in tree_hashes(masks).items()}}
     assert after == before
+
+
+# ----------------------------------------------------------------------------- issue 20: bad input the
+# single-file checks missed (each case: the error names the file/row, the figure and the fix)
+
+SHEET_HEADER = "specimen\traw_dir\tslice_spacing_um\tpixel_size_um\n"
+
+
+@pytest.fixture(scope="module")
+def small_pair(tmp_path_factory):
+    """A small simulated split pair (6 + 6 photos of 200x240 px, BMP), registered with the
+    library (as the register rule does) into <run>/reg/."""
+    from grindstack.io import discover_slices
+    from grindstack.register import register_specimen
+    from grindstack.simulate import simulate_run
+
+    root = tmp_path_factory.mktemp("pair20")
+    simulate_run(root, seed=11, n_slices=12, height=200, width=240, pixel_size_um=40.0, slice_spacing_um=50.0)
+    for run in ("part", "counterpart"):
+        rd = root / run / "reg"
+        register_specimen(discover_slices(root / run / "photos"), rd / "slices", transforms_tsv=rd / "transforms.tsv",
+                          crop_json=rd / "crop.json", drift_png=rd / "drift.png", residual_png=rd / "residual.png")
+    return root
+
+
+def user_workdir(tmp_path: Path, rows: dict, assemblies: dict | None = None) -> Path:
+    """A workflow folder with the .test config, its own sheet (``{id: raw_dir}``, 50 µm
+    slices, 40 µm pixels) and no simulate entries, dissections or assemblies unless given."""
+    d = tmp_path / "wf"
+    shutil.copytree(REPO / ".test" / "config", d / "config")
+    (d / "config" / "specimens.tsv").write_text(
+        SHEET_HEADER + "".join(f"{sp}\t{raw}\t50\t40\n" for sp, raw in rows.items()), encoding="utf-8")
+    cfg = d / "config" / "config.yaml"
+    conf = yaml.safe_load(cfg.read_text())
+    conf["simulate"], conf["dissections"], conf["assemblies"] = {}, {}, assemblies or {}
+    cfg.write_text(yaml.safe_dump(conf))
+    return d
+
+
+def one_line_error(r) -> str:
+    """The `grindstack: ...` line of a failed parse (exactly one)."""
+    assert r.returncode != 0
+    lines = [ln for ln in (r.stdout + r.stderr).splitlines() if ln.startswith("grindstack: ")]
+    assert len(lines) == 1, r.stdout + r.stderr
+    return lines[0]
+
+
+def _copy_photos(src: Path, dst: Path) -> Path:
+    shutil.copytree(src, dst)
+    return dst
+
+
+# 1. an assembly whose parts are one specimen, or two specimens with the same photos
+
+
+def test_assembly_of_one_specimen_twice_fails_at_parse_time(small_pair, tmp_path):
+    photos = small_pair / "part" / "photos"
+    d = user_workdir(tmp_path, {"P": str(photos), "C": str(small_pair / "counterpart" / "photos")},
+                     {"self": {"parts": [{"part": "P"}, {"part": "P", "placement": "auto"}]}})
+    msg = one_line_error(smk(d, "-n", check=False))
+    assert "assemblies: self: part 'P' is listed twice" in msg and "counterpart's own specimen" in msg
+    # a different reconstruction of the same specimen, placed automatically against it
+    conf = yaml.safe_load((d / "config" / "config.yaml").read_text())
+    conf["dissections"] = {"P": {"head": {"slices": [0, 2]}}}
+    conf["assemblies"] = {"self": {"parts": [{"part": "P"}, {"part": "P/head"}]}}
+    (d / "config" / "config.yaml").write_text(yaml.safe_dump(conf))
+    msg = one_line_error(smk(d, "-n", check=False))
+    assert "'P/head' would be placed automatically against 'P'" in msg and "same specimen 'P'" in msg
+    # the real pair is accepted (and the dry run plans the assembly)
+    conf["assemblies"] = {"pair": {"parts": [{"part": "P"}, {"part": "C", "placement": "auto"}]}}
+    (d / "config" / "config.yaml").write_text(yaml.safe_dump(conf))
+    r = smk(d, "-n", "--quiet", "rules")
+    assert re.search(r"^\s*assemble\s+1\s*$", r.stdout + r.stderr, re.M)
+
+
+def test_assembly_of_two_specimens_with_the_same_photos_fails_at_parse_time(small_pair, tmp_path):
+    photos = small_pair / "part" / "photos"
+    d = user_workdir(tmp_path, {"P": str(photos), "P2": "copy of P"},
+                     {"pair": {"parts": [{"part": "P"}, {"part": "P2", "placement": "auto"}]}})
+    _copy_photos(photos, d / "copy of P")
+    msg = one_line_error(smk(d, "-n", check=False))
+    assert "specimens 'P' and 'P2' are the same grinding run" in msg
+    assert "same first and last photo" in msg and "raw_dir column" in msg
+    # the same folder under two ids
+    (d / "config" / "specimens.tsv").write_text(SHEET_HEADER + f"P\t{photos}\t50\t40\nP2\t{photos}\t50\t40\n")
+    assert "both have raw_dir" in one_line_error(smk(d, "-n", check=False))
+    # renamed copies with a recorded provenance: the recorded SHA-256 checksums match
+    shutil.rmtree(d / "copy of P")
+    (d / "copy of P").mkdir()
+    for i, p in enumerate(sorted(photos.iterdir())):
+        shutil.copy(p, d / "copy of P" / f"cp_{i:03d}.bmp")
+    (d / "config" / "specimens.tsv").write_text(SHEET_HEADER + f"P\t{photos}\t50\t40\nP2\tcopy of P\t50\t40\n")
+    assert "same first and last photo" in one_line_error(smk(d, "-n", check=False))
+
+
+def test_recorded_checksums_catch_a_copy_the_cheap_identity_misses(small_pair, tmp_path, monkeypatch):
+    """The provenance of two registrations records the same SHA-256 for most photos (the
+    last photo differs, so the cheap identity of first and last photo does not see it)."""
+    from grindstack.provenance import write_provenance
+
+    photos = small_pair / "part" / "photos"
+    d = user_workdir(tmp_path, {"P": "a", "P2": "b"},
+                     {"pair": {"parts": [{"part": "P"}, {"part": "P2", "placement": "auto"}]}})
+    _copy_photos(photos, d / "a")
+    _copy_photos(photos, d / "b")
+    last = sorted((d / "b").iterdir())[-1]
+    shutil.copy(small_pair / "counterpart" / "photos" / sorted(os.listdir(small_pair / "counterpart" / "photos"))[0],
+                last)
+    assert smk(d, "-n", check=False).returncode == 0  # no record yet: the cheap identity differs
+    monkeypatch.chdir(d)  # the paths in the record are relative to the workflow folder, as in a real run
+    for sp, raw in (("P", "a"), ("P2", "b")):
+        reg = d / "results" / sp / "registered"
+        reg.mkdir(parents=True)
+        write_provenance(reg / "transforms.provenance.json", params={},
+                         inputs=[Path(raw) / p.name for p in sorted((d / raw).iterdir())])
+    msg = one_line_error(smk(d, "-n", check=False))
+    assert "5 of their photos have the same SHA-256 in results/P/registered/transforms.provenance.json" in msg
+
+
+def _first_slice_part(name: str, reg: Path, mesh: Path, placement: str) -> dict:
+    return {"name": name, "mesh_ply": mesh, "slices_dir": reg / "slices", "transforms_tsv": reg / "transforms.tsv",
+            "pixel_size_um": 40.0, "slice_spacing_um": 50.0, "placement": placement}
+
+
+def test_face_match_refuses_a_part_matched_to_itself(small_pair, tmp_path):
+    from grindstack.assemble import _check_distinct_halves, assemble_parts
+    from grindstack.io import InputError
+    from grindstack.mesh import export_mesh
+
+    v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], float)
+    export_mesh(v, np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]]), ply=tmp_path / "m.ply")
+    part = small_pair / "part" / "reg"
+    shutil.copytree(part, tmp_path / "copy")  # the same slices in another folder
+    out = tmp_path / "out"
+    kw = dict(out_glb=out / "m.glb", out_ply=out / "m.ply", out_stl=out / "m.stl", placement_json=out / "p.json",
+              parts_dir=out / "parts")
+    for other, why in ((part, "the same folder"), (tmp_path / "copy", "identical pixels")):
+        parts = [_first_slice_part("P", part, tmp_path / "m.ply", "identity"),
+                 _first_slice_part("P2", other, tmp_path / "m.ply", "auto")]
+        with pytest.raises(InputError, match=rf"'P2': its first registered slice is the same image as that of "
+                                             rf"the reference 'P' \({why}\).*own raw_dir"):
+            assemble_parts(parts, **kw)
+    assert not out.exists() or not (out / "p.json").exists()
+    # the real counterpart passes the check
+    ref, cp = (read_image(sorted((small_pair / r / "reg" / "slices").glob("*.png"))[0]) for r in ("part", "counterpart"))
+    _check_distinct_halves({"name": "P"}, {"name": "C"}, ref, cp)
+
+
+# 2. a photo replaced by different content with an older mtime
+
+
+def test_photo_replaced_by_an_older_copy_reruns_and_verify_names_it(small_pair, tmp_path):
+    d = user_workdir(tmp_path, {"user": "photos"})
+    photos = _copy_photos(small_pair / "part" / "photos", d / "photos")
+    target = "results/user/registered/transforms.tsv"
+    smk(d, "--cores", "2", target)
+    verify = [sys.executable, "-m", "grindstack", "verify"]
+    r = subprocess.run(verify, cwd=d, capture_output=True, text=True)
+    assert r.returncode == 0 and "all 6 input files of 1 products match" in r.stdout, r.stdout + r.stderr
+    r = smk(d, "-n", target)
+    assert "Nothing to be done" in r.stdout + r.stderr
+    # restore an "older" photo: other content, its time set back (cp -p / rsync -a)
+    victim = sorted(photos.iterdir())[3]
+    old, original = victim.stat(), victim.read_bytes()
+    victim.write_bytes((small_pair / "counterpart" / "photos" / victim.name).read_bytes())
+    os.utime(victim, ns=(old.st_atime_ns - 10**12, old.st_mtime_ns - 10**12))
+    r = smk(d, target, "-n", "--quiet", "rules")
+    assert re.search(r"^\s*register\s+1\s*$", r.stdout + r.stderr, re.M), r.stdout + r.stderr
+    r = subprocess.run(verify, cwd=d, capture_output=True, text=True)
+    assert r.returncode == 1
+    assert f"CHANGED: photos/{victim.name} differs from its SHA-256 in results/user/registered/" in r.stdout
+    assert f"--forcerun {target}" in r.stdout
+    # the right photo back, again with an old time: reruns, and then everything matches
+    victim.write_bytes(original)
+    os.utime(victim, ns=(old.st_atime_ns - 2 * 10**12, old.st_mtime_ns - 2 * 10**12))
+    r = smk(d, target, "-n", "--quiet", "rules")
+    assert re.search(r"^\s*register\s+1\s*$", r.stdout + r.stderr, re.M), r.stdout + r.stderr
+    smk(d, "--cores", "2", target)
+    assert subprocess.run(verify, cwd=d, capture_output=True, text=True).returncode == 0
+
+
+# 4. schema defaults inside nested mappings
+
+
+def test_assembly_without_optional_keys_builds_the_dag(tmp_path):
+    d = fresh(tmp_path, "defaults")
+    cfg = d / "config" / "config.yaml"
+    conf = yaml.safe_load(cfg.read_text())
+    for key in ("icp_refine", "gap_mm"):
+        del conf["assemblies"]["mini"][key]
+    del conf["dissections"]["mini_part"]["head"]["roi_mode"]
+    del conf["simulate"]["mini"]["image_format"]
+    cfg.write_text(yaml.safe_dump(conf))
+    r = smk(d, "-n", "--quiet", "rules")
+    assert re.search(r"^\s*assemble\s+1\s*$", r.stdout + r.stderr, re.M), r.stdout + r.stderr
+
+
+# 5. raw_dir a multi-page TIFF file; 8. a stack of one slice; 10. a 64-character id
+
+
+def test_raw_dir_may_be_a_multipage_tiff_file(tmp_path):
+    import tifffile
+
+    long_id = "NHM-PI-" + "".join(f"{i:02d}" for i in range(28)) + "x"  # 64 characters, not periodic
+    assert len(long_id) == 64
+    d = user_workdir(tmp_path, {long_id: "ct/stack.tif", "single": "ct/one.tif", "lonely": "one photo"})
+    (d / "ct").mkdir()
+    tifffile.imwrite(d / "ct" / "stack.tif", np.zeros((5, 64, 64), np.uint16), photometric="minisblack")
+    tifffile.imwrite(d / "ct" / "one.tif", np.zeros((64, 64), np.uint16))
+    (d / "one photo").mkdir()
+    write_image(d / "one photo" / "slice_0001.png", np.zeros((64, 64, 3), np.uint8))
+    msg = one_line_error(smk(d, "-n", check=False))
+    assert "specimen 'single': raw_dir 'ct/one.tif' has 1 slice" in msg and "needs at least 2 slices" in msg
+    (d / "config" / "specimens.tsv").write_text(SHEET_HEADER + f"{long_id}\tct/stack.tif\t50\t40\n"
+                                                "lonely\tone photo\t50\t40\n")
+    msg = one_line_error(smk(d, "-n", check=False))
+    assert "specimen 'lonely': raw_dir 'one photo' has 1 slice (one photo/slice_0001.png)" in msg
+    assert "add the photos or fix the raw_dir column" in msg
+    (d / "config" / "specimens.tsv").write_text(SHEET_HEADER + f"{long_id}\tct/stack.tif\t50\t40\n"
+                                                "other\tct/notes.txt\t50\t40\n")
+    (d / "ct" / "notes.txt").write_text("x")
+    assert "raw_dir 'ct/notes.txt' is a single .txt file" in one_line_error(smk(d, "-n", check=False))
+    (d / "config" / "specimens.tsv").write_text(SHEET_HEADER + f"{long_id}\tct/stack.tif\t50\t40\n")
+    r = smk(d, f"results/{long_id}/registered/transforms.tsv", "-n", "--quiet", "rules")
+    assert re.search(r"^\s*register\s+1\s*$", r.stdout + r.stderr, re.M)
+
+
+def test_register_reads_a_multipage_tiff_raw_dir(tmp_path):
+    """The job itself: the pages of the TIFF given as raw_dir are the slices."""
+    import tifffile
+
+    from grindstack.io import discover_slices
+
+    vol = np.random.default_rng(3).integers(0, 65535, (4, 20, 24), dtype=np.uint16)
+    tifffile.imwrite(tmp_path / "stack.tif", vol, photometric="minisblack")
+    s = discover_slices(tmp_path / "stack.tif")
+    assert [x.name for x in s] == ["stack_p0001", "stack_p0002", "stack_p0003", "stack_p0004"]
+    assert np.array_equal(read_image(s[2].path, s[2].page)[:, :, 0], vol[2])
+    assert [x.page for x in discover_slices(tmp_path / "stack.tif", order="descending")] == [3, 2, 1, 0]
+
+
+# 12. a JPEG with an EXIF orientation tag is turned as a viewer shows it
+
+
+def _jpeg_with_orientation(path: Path, rgb: np.ndarray, orientation: int) -> Path:
+    from PIL import Image
+
+    im = Image.fromarray(rgb)
+    exif = im.getexif()
+    exif[0x0112] = orientation
+    im.save(path, exif=exif, quality=95)
+    return path
+
+
+def test_exif_orientation_is_honoured_as_a_viewer_shows_it(tmp_path, caplog):
+    import logging
+
+    from PIL import Image, ImageOps
+
+    from grindstack.io import check_slices, discover_slices
+
+    rgb = np.zeros((30, 40, 3), np.uint8)
+    rgb[:6, :12] = 255  # a white block at the top left, a green one at the bottom right
+    rgb[20:, 32:] = (0, 255, 0)
+    for o in range(1, 9):
+        p = _jpeg_with_orientation(tmp_path / f"o{o}.jpg", rgb, o)
+        viewer = np.asarray(ImageOps.exif_transpose(Image.open(p)))
+        ours = read_image(p)
+        assert ours.shape == viewer.shape, o
+        assert np.abs(ours.astype(int) - viewer).max() <= 2, o
+        info = image_info(p)
+        assert (info.height, info.width) == viewer.shape[:2] and info.orientation == o
+    # a camera that tags every photo "turned 90° clockwise": the stack is checked as displayed
+    run = tmp_path / "run"
+    run.mkdir()
+    for i in range(3):
+        _jpeg_with_orientation(run / f"IMG_{i + 1}.jpg", rgb, 6)
+    with caplog.at_level(logging.INFO):
+        info = check_slices(discover_slices(run), log=logging.getLogger("t"))
+    assert (info.width, info.height) == (30, 40)
+    assert "3 of 3 photos carry an orientation tag" in caplog.text and "turned 90° clockwise" in caplog.text
+    # one photo tagged, the others not: the sizes as displayed differ, and the error says why
+    _jpeg_with_orientation(run / "IMG_4.jpg", rgb, 1)
+    from grindstack.io import InputError
+
+    with pytest.raises(InputError, match=r"IMG_4.jpg \(40x30\).*carry an EXIF orientation tag.*same way up"):
+        check_slices(discover_slices(run))

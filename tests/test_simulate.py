@@ -16,13 +16,19 @@ from grindstack.simulate import (
     Placement,
     apply_jitter,
     block_distance,
+    block_mask,
+    card_mask,
     expected_registration,
     halo_mask,
+    lighting_field,
     load_truth,
     load_whole_fossil,
     phantom_from_json,
     simulate_run,
     stray_grain_mask,
+    truth_retouch_masks,
+    truth_sdf_px,
+    truth_surface_mm,
 )
 
 SIM = dict(seed=7, n_slices=24, height=210, width=250, pixel_size_um=40.0, slice_spacing_um=40.0)
@@ -319,3 +325,291 @@ def test_whole_run_and_bad_input(tmp_path):
     with pytest.raises(InputError):
         simulate_run(tmp_path / "x", image_format="gif", **SIM)
     assert math.isfinite(t["blur_sigma_px"][0])
+
+
+# ============================================================================ scenarios (issue #14)
+# Each scenario's key property, measured on its photos where that is what matters, checked
+# against the truth it writes; the demo serves as the control where a check could pass on
+# any photo.
+
+SCEN = dict(seed=5, n_slices=20, height=192, width=240, pixel_size_um=40.0, slice_spacing_um=40.0)
+
+
+@pytest.fixture(scope="module")
+def blockface(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("sim") / "blockface"
+    simulate_run(out, split="none", image_format="png", scenario="blockface", **SCEN)
+    return out / "whole"
+
+
+def _largest_filled(mask: np.ndarray) -> np.ndarray:
+    lab, n = ndimage.label(mask)
+    return ndimage.binary_fill_holes(lab == 1 + int(np.argmax(ndimage.sum(mask, lab, range(1, n + 1)))))
+
+
+def _side_residuals(mask: np.ndarray, tilt_deg: float) -> list[float]:
+    """RMS distance (px) of the outline of the largest component of ``mask`` from a
+    straight line fitted to the middle of each of its four sides (in the block's axes)."""
+    big = _largest_filled(mask)
+    ys, xs = np.nonzero(big & ~ndimage.binary_erosion(big))
+    p = np.stack([xs, ys], axis=1) - [xs.mean(), ys.mean()]
+    t = math.radians(tilt_deg)
+    u = p[:, 0] * math.cos(t) + p[:, 1] * math.sin(t)
+    v = -p[:, 0] * math.sin(t) + p[:, 1] * math.cos(t)
+    ang = np.degrees(np.arctan2(v / np.abs(v).max(), u / np.abs(u).max()))
+    out = []
+    for side in (0, 90, 180, -90):
+        q = p[np.abs((ang - side + 180) % 360 - 180) < 25]
+        q = q - q.mean(axis=0)
+        normal = np.linalg.svd(q, full_matrices=False)[2][1]
+        out.append(float(np.sqrt(np.mean((q @ normal) ** 2))))
+    return out
+
+
+def test_blockface_block_has_no_straight_edges(blockface, pair):
+    truth = load_truth(blockface)
+    assert truth["scenario"] == "blockface" and truth["fiducial"] is None
+    for k in (0, truth["n_slices"] // 2, truth["n_slices"] - 1):
+        lum = _lum(read_image(blockface / "photos" / truth["files"][k]))
+        block = _largest_filled(lum > 150)  # the white embedding around the specimen (not the card)
+        ideal = block_mask(truth, k)
+        moved = apply_jitter(ideal.astype(np.float32), truth["jitters"][k]) > 0.5
+        assert (block & moved).sum() / (block | moved).sum() > 0.9  # the photo shows the truth's block
+        res = _side_residuals(block, truth["block"]["tilt_deg"])
+        assert min(res) > 0.6, res  # every side rough and curved: no straight edge to fit
+    # control: the demo's polished corner gives two straight sides on the same measure
+    demo = load_truth(pair / "part")
+    res = sorted(_side_residuals(_lum(read_image(pair / "part" / "photos" / demo["files"][0])) > 70,
+                                 demo["block"]["tilt_deg"]))
+    assert res[1] < 0.45, res
+
+
+def test_blockface_card_present_numbered_and_moving(blockface):
+    truth = load_truth(blockface)
+    card = truth["card"]
+    assert card["text"] == [str(k + 1) for k in range(truth["n_slices"])]
+    block = [block_mask(truth, k) for k in range(truth["n_slices"])]
+    found = []
+    for k in range(truth["n_slices"]):
+        lum = _lum(read_image(blockface / "photos" / truth["files"][k]))
+        cm = card_mask(truth, k, "photo")
+        inner = ndimage.binary_erosion(cm, iterations=2)
+        assert np.median(lum[inner]) > 215  # a bright white card
+        ink = inner & (lum < 110)
+        assert 0.02 < ink.sum() / inner.sum() < 0.4  # with dark digits on it
+        assert not (card_mask(truth, k, "ideal") & ndimage.binary_dilation(block[k], iterations=3)).any()
+        # where the photo shows it: centre of the white card (digits filled in)
+        lab, _ = ndimage.label(ndimage.binary_fill_holes(ndimage.binary_dilation(cm, iterations=4) & (lum > 180)))
+        comp = ndimage.binary_fill_holes(lab == np.bincount(lab[inner]).argmax())
+        cy, cx = ndimage.center_of_mass(comp)
+        found.append(truth["jitters"][k].inverse().apply(np.array([[cx, cy]]))[0])  # back to the scene
+    found = np.array(found)
+    claimed = np.array(card["centre_xy_px"])
+    assert np.abs(found - claimed).max() < 0.8, np.abs(found - claimed).max()
+    # it moves between photos on its own (the block does not move in the scene)
+    steps = np.linalg.norm(np.diff(found, axis=0), axis=1)
+    assert np.median(steps) > 1.0 and steps.max() <= 2 * math.sqrt(2) * card["moves_px"] + 1
+    assert np.ptp(card["angle_deg"]) > 0.5
+
+
+def test_blockface_jitter_border_and_specimen(blockface):
+    truth = load_truth(blockface)
+    h, w = truth["height"], truth["width"]
+    ang = np.array([j.angle_deg for j in truth["jitters"]])
+    sh = np.array([[j.dx_px, j.dy_px] for j in truth["jitters"]])
+    assert np.abs(ang).max() < 0.5 and np.abs(sh).max() <= 3.0  # small camera jitter
+    assert np.abs(sh).max() > 1.0 and np.abs(ang).max() > 0.1
+    b = truth["frame_border"]["width_px"]
+    spec = np.zeros((3,)), np.zeros((3,))
+    for k in range(truth["n_slices"]):
+        photo = read_image(blockface / "photos" / truth["files"][k])
+        lum = _lum(photo)
+        ring = np.ones((h, w), bool)
+        ring[b:h - b, b:w - b] = False
+        assert lum[ring].mean() < 20 and lum[b + 2:h - b - 2, b + 2:w - b - 2].min() > 25  # dark, fixed border
+        fos = truth["fossil"][k]
+        assert not (fos & ~ndimage.binary_erosion(block_mask(truth, k), iterations=4)).any()  # inside the block
+        if fos.sum() > 200:
+            ideal = _to_ideal(photo, truth["jitters"][k])
+            core = ndimage.binary_erosion(fos, iterations=3)
+            emb = ndimage.binary_erosion(block_mask(truth, k), iterations=6) & ~ndimage.binary_dilation(fos, iterations=8)
+            spec[0][:] += ideal[core].mean(axis=0) - ideal[emb].mean(axis=0)
+            spec[1][:] += ideal[core].std(axis=0) + ideal[emb].std(axis=0)
+    # the specimen: large, reddish (red > green, blue) and separated from the embedding in the
+    # channel the truth names, darker there; red, the default channel, barely separates them
+    fos = truth["fossil"]
+    big = int(np.argmax(fos.sum(axis=(1, 2))))
+    ys, xs = np.nonzero(fos[big])
+    assert np.ptp(xs) > 0.3 * w and np.ptp(ys) > 0.45 * h
+    assert max(truth["specimen_frame_fraction"]) > 0.09
+    assert (fos.any(axis=(1, 2))).mean() > 0.75
+    c = truth["contrast"]
+    r, g, bl = c["specimen_mean_rgb"]
+    assert r > g + 0.15 and r > bl + 0.15
+    assert c["threshold_channel"] in ("green", "blue") and c["specimen_darker"]
+    sep = np.abs(spec[0]) / spec[1]
+    i = c["threshold_channel_index"]
+    assert spec[0][i] < 0 and sep[i] > 2.0 and sep[0] < 0.6 * sep[i], sep  # measured on the photos
+
+
+def test_blockface_truth_functions(blockface):
+    truth = load_truth(blockface)
+    assert np.array_equal(truth_sdf_px(blockface) < 0, truth["fossil"])
+    g = expected_registration(blockface, datum=3)
+    p = np.array([[30.0, 40.0], [200.0, 150.0]])
+    for gi, ji in zip(g, truth["jitters"], strict=True):
+        np.testing.assert_allclose(gi.apply(ji.apply(p)), truth["jitters"][3].apply(p), atol=1e-9)
+    assert truth_retouch_masks(blockface, (10, 10, 200, 170)) == {}  # no grains, no halo
+    v, f = truth_surface_mm(blockface)
+    px = SCEN["pixel_size_um"] / 1000
+    vol = truth["fossil"].sum() * px**3
+    assert len(f) > 1000 and abs(float(np.ptp(v[:, 0])) - np.ptp(np.nonzero(truth["fossil"].any(0))[1]) * px) < 3 * px
+    assert vol > 0
+    from grindstack.io import InputError
+
+    with pytest.raises(InputError, match="uneven"):
+        lighting_field(truth, 0)
+    with pytest.raises(InputError, match="split: none"):
+        simulate_run(blockface.parent / "x", split="pair", scenario="blockface", **SCEN)
+
+
+def test_filled_fossil_fills_the_block(tmp_path):
+    flat_sigma_px = 25  # the default background flattening
+    for split in ("none", "pair"):
+        out = tmp_path / split
+        simulate_run(out, split=split, image_format="png", scenario="filled", **dict(SIM, n_slices=20))
+        runs = ["whole"] if split == "none" else ["part", "counterpart"]
+        for run in runs:
+            truth = load_truth(out / run)
+            frac = []
+            for k in range(truth["n_slices"]):
+                blk = block_mask(truth, k)
+                assert not (truth["fossil"][k] & ~ndimage.binary_erosion(blk, iterations=3)).any()
+                frac.append(truth["fossil"][k].sum() / blk.sum())
+            np.testing.assert_allclose(frac, truth["fill"]["fraction"], atol=1e-5)
+            assert (0.6 if split == "none" else 0.55) <= max(frac) <= 0.72, max(frac)
+            k = int(np.argmax(frac))
+            # far wider than the flattening: its core is > 2 sigma from any matrix
+            assert ndimage.distance_transform_edt(truth["fossil"][k]).max() > 2 * flat_sigma_px
+            # on the photo: the dark share of the block is the fossil's share
+            ideal = _lum(_to_ideal(read_image(out / run / "photos" / truth["files"][k]), truth["jitters"][k]))
+            blk = ndimage.binary_erosion(block_mask(truth, k), iterations=3)
+            fos = truth["fossil"][k]
+            mid = 0.5 * (np.median(ideal[fos & blk]) + np.median(ideal[blk & ~fos]))
+            assert abs((ideal[blk] < mid).mean() - fos[blk].mean()) < 0.06
+            assert np.array_equal(truth_sdf_px(out / run) < 0, truth["fossil"])
+    sim = json.loads((tmp_path / "pair" / "simulation.json").read_text())
+    assert sim["scenario"] == "filled" and sim["phantom"]["kind"] == "solid"
+    assert 2.0 <= abs(sim["runs"]["counterpart"]["placement"]["rotation_deg"]) <= 6.0
+
+
+def test_tube_scenario_thin_separate_tube(tmp_path, pair):
+    out = tmp_path / "tube"
+    simulate_run(out, split="pair", image_format="png", scenario="tube", **SIM)
+    total = 0.0
+    px, dz = SIM["pixel_size_um"] / 1000, SIM["slice_spacing_um"] / 1000
+    for run in ("part", "counterpart"):
+        truth = load_truth(out / run)
+        tube, fossil = truth["thin_tube_mask"], truth["fossil"]
+        info = truth["thin_tube"]
+        assert info["radius_px"] == 1.5 and info["radius_mm"] == pytest.approx(1.5 * px)
+        assert not (tube & ~fossil).any()
+        # today's fossil, unchanged, plus the tube
+        np.testing.assert_array_equal(fossil & ~tube, load_truth(pair / run)["fossil"])
+        present = tube.any(axis=(1, 2))
+        assert present.mean() >= 0.8 and info["slices_present"] == np.flatnonzero(present).tolist()
+        for k in np.flatnonzero(present):
+            body = fossil[k] & ~tube[k]
+            # separated from the body, and a thin tube: 3 px across
+            assert ndimage.distance_transform_edt(~body)[tube[k]].min() >= 5.0
+            lab, n = ndimage.label(tube[k])
+            assert n >= 1 and 1.0 <= ndimage.distance_transform_edt(tube[k]).max() <= 2.3
+        assert info["min_gap_px"] >= 5.0
+        # the centreline runs through the mask, and through a dark line on the photos
+        cl = np.array(info["centreline_run_xyk"])
+        cl = cl[(cl[:, 2] > 0) & (cl[:, 2] < truth["n_slices"] - 1)]
+        ks = np.round(cl[:, 2]).astype(int)
+        on = [tube[k, int(round(y)), int(round(x))] for x, y, k in zip(cl[:, 0], cl[:, 1], ks, strict=True)]
+        assert np.mean(on) > 0.9
+        dark = []
+        for k in sorted(set(ks.tolist()))[::3]:
+            ideal = _lum(_to_ideal(read_image(out / run / "photos" / truth["files"][k]), truth["jitters"][k]))
+            ring = ndimage.binary_dilation(tube[k], iterations=6) & ~ndimage.binary_dilation(fossil[k], iterations=2)
+            dark.append(np.median(ideal[ring]) - ideal[ndimage.binary_erosion(tube[k]) | (tube[k] & (
+                ndimage.distance_transform_edt(tube[k]) >= 1.4))].mean())
+        assert np.median(dark) > 35, dark
+        total += tube.sum() * px * px * dz
+    assert total == pytest.approx(info["volume_mm3"], rel=0.15)  # the two halves hold the whole tube
+    sim = json.loads((out / "simulation.json").read_text())
+    assert phantom_from_json(sim["phantom"]).thin_tubes
+
+
+def test_uneven_lighting_gradient_on_photos(tmp_path, pair):
+    out = tmp_path / "uneven"
+    simulate_run(out, split="pair", image_format="png", scenario="uneven", **SIM)
+    truth = load_truth(out / "part")
+    demo = load_truth(pair / "part")
+    per = truth["uneven_lighting"]["per_slice"]
+    h, w = truth["height"], truth["width"]
+    ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
+    # slowly changing: direction, ramp and vignette move a little from slice to slice
+    d = np.diff([p["gradient_direction_deg"] for p in per])
+    assert 0 < np.abs(d).max() < 2.0 and abs(sum(d)) > 10
+    assert all(p["vignette_strength"] >= 0.4 for p in per)  # demo: 0.14
+    assert np.abs(np.diff([p["gradient_amplitude"] for p in per])).max() < 0.02
+
+    def ramp_and_vignette(sl):
+        th = math.radians(sl["gradient_direction_deg"])
+        c, s = math.cos(th), math.sin(th)
+        ramp = ((xs - (w - 1) / 2) * c + (ys - (h - 1) / 2) * s) / (0.5 * ((w - 1) * abs(c) + (h - 1) * abs(s)))
+        vx, vy = sl["vignette_centre_xy_px"]
+        return ramp, 1 - sl["vignette_strength"] * ((xs - vx) ** 2 + (ys - vy) ** 2) / (0.25 * (w * w + h * h))
+
+    for k in (0, truth["n_slices"] // 2, truth["n_slices"] - 1):
+        f = lighting_field(truth, k)
+        assert f.max() / f.min() > 2.0  # strong: ramp and vignette together
+        # measured on the photos: the ratio to the demo's photo of the same seed (same scene,
+        # jitter and noise draws; the demo's vignette is 0.14) over the matrix, the
+        # vignette divided out, fitted with c0 (1 + A/2 s)
+        fos = ndimage.binary_dilation(truth["fossil"][k] | stray_grain_mask(truth, k) | halo_mask(truth, k),
+                                      iterations=6)
+        dist, _ = block_distance(truth["block"], xs, ys, k)
+        matrix = apply_jitter(((dist > 10) & ~fos).astype(np.float32), truth["jitters"][k]) > 0.99
+        ratio = (_lum(read_image(out / "part" / "photos" / truth["files"][k]))
+                 / _lum(read_image(pair / "part" / "photos" / demo["files"][k])))
+        assert np.corrcoef(ratio[matrix], f[matrix])[0, 1] > 0.9
+        ramp, vig = ramp_and_vignette(per[k])
+        dv = truth["uneven_lighting"]["replaces_vignette"]
+        demo_vig = 1 - dv["strength"] * ((xs - dv["centre_xy_px"][0]) ** 2 + (ys - dv["centre_xy_px"][1]) ** 2) / (
+            0.25 * (w * w + h * h))
+        c1, c0 = np.polyfit(ramp[matrix], (ratio * demo_vig / vig)[matrix], 1)
+        assert abs(2 * c1 / c0 - per[k]["gradient_amplitude"]) < 0.08, (k, 2 * c1 / c0)
+        # and the vignette: c0 (1 - V rr) fitted to what the ramp leaves
+        vx, vy = per[k]["vignette_centre_xy_px"]
+        rr = ((xs - vx) ** 2 + (ys - vy) ** 2) / (0.25 * (w * w + h * h))
+        rest = ratio * demo_vig / (1 + 0.5 * per[k]["gradient_amplitude"] * ramp)
+        c1, c0 = np.polyfit(rr[matrix], rest[matrix], 1)
+        assert abs(-c1 / c0 - per[k]["vignette_strength"]) < 0.08, (k, -c1 / c0)
+    # the same fossil, blocks and jitter as the demo of this seed
+    np.testing.assert_array_equal(truth["fossil"], demo["fossil"])
+    assert [j.matrix().tolist() for j in truth["jitters"]] == [j.matrix().tolist() for j in demo["jitters"]]
+
+
+def test_scenarios_deterministic(tmp_path):
+    small = dict(SIM, n_slices=4, height=160, width=200)
+    for sc in ("blockface", "filled", "tube", "uneven"):
+        split = "none" if sc == "blockface" else "pair"
+        for name, seed in (("a", 3), ("b", 3), ("c", 4)):
+            simulate_run(tmp_path / sc / name, split=split, image_format="png", scenario=sc, **dict(small, seed=seed))
+        a = tmp_path / sc / "a"
+        files = sorted(p.relative_to(a) for p in a.rglob("*") if p.is_file())
+        assert len(files) >= 8
+        for f in files:
+            assert (a / f).read_bytes() == (tmp_path / sc / "b" / f).read_bytes(), (sc, f)
+        photo = files[[str(f).endswith("slice_0001.png") for f in files].index(True)]
+        assert (a / photo).read_bytes() != (tmp_path / sc / "c" / photo).read_bytes()
+        assert json.loads((a / "simulation.json").read_text())["scenario"] == sc
+    from grindstack.io import InputError
+
+    with pytest.raises(InputError, match="scenario"):
+        simulate_run(tmp_path / "x", scenario="atlas", **small)

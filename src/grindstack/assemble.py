@@ -47,6 +47,18 @@ and ``R(a) = [[cos a, -sin a], [sin a, cos a]]`` about the origin (pixel (0, 0)'
 centre; ``y`` points down, so a positive angle turns clockwise on screen, as in
 :mod:`grindstack.geometry`).
 
+Merged model
+------------
+Each half's own mesh is capped at its first ground slice (``close_boundary``); put face
+to face, the two caps would lie inside the fossil and the area would count the split
+twice. The reference and its ``auto`` parts are therefore joined in voxel space
+(:func:`join_fields`, :func:`join_seams_mesh`): their volumes, normalised about their own
+thresholds, go on one grid (the reference's voxels unchanged, each part resampled through
+its placement, the slab between the two first slices interpolated between them) and are
+meshed once, so the model is one closed surface that is capped only where one face alone
+shows fossil. ``placement.json`` ``merged`` gives its area, volume and topology and, per
+seam, the cap area of the halves' own meshes that is not in it and that stays.
+
 Quality: ``ncc`` is the normalised cross-correlation of the two face images at the
 optimum (over their overlap); ``second_peak_ratio`` is the best correlation of the
 coarse angle search at least :data:`PEAK_SEPARATION_DEG` away from the best angle,
@@ -891,6 +903,461 @@ def refine_seam_icp(ref_xy: np.ndarray, part_xy: np.ndarray, *, iterations: int 
     return total, before, after
 
 
+# ============================================================================ seam join (volumes)
+
+
+#: A face of a part's mesh near its split face with ``|n_z|`` above this is part of its cap.
+CAP_MIN_ABS_NZ = 0.9
+#: The joined model's volume may differ from the parts' sum (plus the gap filled) by this
+#: fraction of the sum plus :data:`JOIN_SLAB_FRACTION` of a slab of the seam's fossil area.
+JOIN_VOLUME_TOLERANCE = 0.03
+JOIN_SLAB_FRACTION = 1.0
+
+
+@dataclass
+class SeamField:
+    """A part's volume as a field for the seam join: ``(V - level) / scale`` (float32,
+    ``(z, y, x)``), so the part's surface is the field's level 0; voxel ``(k, j, i)``'s
+    centre is at ``origin_mm + (i * sx, j * sy, k * sz)`` in the part's mesh frame."""
+
+    field: np.ndarray
+    spacing_mm_zyx: tuple[float, float, float]
+    origin_mm_xyz: tuple[float, float, float]
+    level: float
+    scale: float
+    pad: float
+
+
+def seam_field(volume: np.ndarray, threshold: float, spacing_um_zyx, origin_mm_xyz=(0.0, 0.0, 0.0)) -> SeamField:
+    """The normalised field of one part's volume (see :class:`SeamField`).
+
+    The level is the one the part's own mesh used (:func:`grindstack.mesh._level_for`);
+    the scale is half the difference of the median grey above and below it, so that
+    the fossil is near +1 and the matrix near -1 in every part (an affine map: the
+    surface within each part lies exactly where its own mesh put it; only across the
+    split, where the field is interpolated between the two parts' first slices, does the
+    scale matter). ``pad`` is the field's minimum (the background that
+    :func:`grindstack.mesh.isosurface` pads with)."""
+    from grindstack.mesh import _level_for
+
+    vol = np.asarray(volume)
+    level = _level_for(vol, float(threshold))
+    sample = vol[:, ::2, ::2].astype(np.float32).ravel()
+    above, below = sample[sample > level], sample[sample <= level]
+    scale = 0.5 * (float(np.median(above)) - float(np.median(below))) if len(above) and len(below) else 0.0
+    if not np.isfinite(scale) or scale <= 0:
+        scale = max(abs(level), 1.0)
+    field = (vol.astype(np.float32) - np.float32(level)) / np.float32(scale)
+    vmin, vmax = float(field.min()), float(field.max())
+    pad = vmin if vmin < 0 else -vmax  # as isosurface: the minimum, or mirrored about the level
+    sz, sy, sx = (float(s) / 1000.0 for s in spacing_um_zyx)
+    return SeamField(field, (sz, sy, sx), tuple(float(o) for o in origin_mm_xyz), float(level), float(scale),
+                     float(pad))
+
+
+def _check_face_to_face(matrix: np.ndarray, name: str) -> None:
+    m = np.asarray(matrix, float)
+    if not (np.allclose(m[2, :3], [0.0, 0.0, -1.0], atol=1e-9) and np.allclose(m[:2, 2], 0.0, atol=1e-9)
+            and np.allclose(m[3], [0, 0, 0, 1])):
+        raise InputError(f"assembly part {name!r}: the seam join needs a face-to-face placement (turned over "
+                         f"about an in-plane axis, z' = c - z), not {m.tolist()}")
+
+
+def join_fields(ref: SeamField, parts: list[tuple[SeamField, np.ndarray]], *, margin: int = 1) -> dict:
+    """One field on the reference's voxel grid holding the reference and the parts
+    placed face to face with it, so that the two halves of a split are meshed as one.
+
+    Parameters
+    ----------
+    ref : SeamField
+        The reference part (slices ``k >= 0`` of the output grid are its slices, exactly).
+    parts : list of (SeamField, matrix)
+        Parts placed face to face with the reference: ``matrix`` (4x4, mm) maps the
+        part's mesh frame into the reference's own frame, ``z' = c - z`` with an in-plane
+        rigid (mirrored) motion (what :func:`face_to_face_matrix` and the seam ICP give).
+
+    Returns
+    -------
+    dict
+        ``field`` (float32 ``(z, y, x)``, level 0), ``spacing_mm_zyx`` (the reference's),
+        ``origin_mm_xyz`` (voxel ``(0, 0, 0)``'s centre in the reference's frame), ``pad``,
+        ``z_split_mm`` (per part: midway between the two first slices), ``seams``: per part
+        the first slices' fossil masks on the output grid at the split (``ref_first``,
+        ``part_first``; bool ``(y, x)``), the z of both first slices and the gap filled.
+
+    Notes
+    -----
+    The grid keeps the reference's voxels where they are (x, y and z spacing and phase);
+    each part's slices are resampled onto it in-plane (bilinear, through the placement)
+    and interpolated linearly in z where the grid's slices fall between the part's. Grid
+    slices between the two first slices (when the split's gap or differing slice
+    spacings leave room) are interpolated linearly between the reference's first slice and
+    the part's, as marching cubes interpolates between neighbouring slices: the halves
+    are joined where both show fossil, and where only one does its surface closes in the
+    gap (the cap that stays). Outside a part's volume the field is the background
+    (``pad``), so its crop's sides and last slice are capped as in its own mesh. Several
+    parts are combined by their maximum (the union of the solids).
+    """
+    from scipy.ndimage import affine_transform
+
+    sz, sy, sx = ref.spacing_mm_zyx
+    ox, oy, oz = ref.origin_mm_xyz
+    nzr, nyr, nxr = ref.field.shape
+    pad = float(min([ref.pad] + [p.pad for p, _ in parts]))
+    # in-plane extent: the reference's volume and each part's occupied box, placed
+    lo = np.array([0.0, 0.0])
+    hi = np.array([nxr - 1.0, nyr - 1.0])
+    k_min = 0
+    geo = []
+    for p, m in parts:
+        m = np.asarray(m, float)
+        psz, psy, psx = p.spacing_mm_zyx
+        pox, poy, poz = p.origin_mm_xyz
+        c = float(m[2, 3])
+        z0p = c - poz  # the part's first slice, in the reference frame
+        if z0p >= oz - 1e-9:
+            raise InputError(f"the seam join: a part's first slice (z = {z0p:.4f} mm) is not below the "
+                             f"reference's (z = {oz:.4f} mm): the placement does not put the halves face to face")
+        occ = np.argwhere(np.any(p.field > 0, axis=0))
+        if len(occ) == 0:
+            geo.append(None)
+            continue
+        (r0, c0), (r1, c1) = occ.min(axis=0), occ.max(axis=0)
+        corners = np.array([[c0, r0], [c1, r0], [c0, r1], [c1, r1]], float) * [psx, psy] + [pox, poy]
+        xy = corners @ m[:2, :2].T + m[:2, 3]
+        lo = np.minimum(lo, np.floor((xy.min(axis=0) - [ox, oy]) / [sx, sy]))
+        hi = np.maximum(hi, np.ceil((xy.max(axis=0) - [ox, oy]) / [sx, sy]))
+        z_deep = z0p - p.field.shape[0] * psz  # the background slice beyond its last one
+        k_min = min(k_min, int(math.floor((z_deep - oz) / sz + 1e-9)))
+        geo.append((m, z0p))
+    i0, j0 = int(lo[0]) - margin, int(lo[1]) - margin
+    ni, nj = int(hi[0]) + margin - i0 + 1, int(hi[1]) + margin - j0 + 1
+    nk = nzr - k_min
+    field = np.full((nk, nj, ni), pad, np.float32)
+    kr = -k_min  # grid slice of the reference's slice 0
+    field[kr:, -j0 : -j0 + nyr, -i0 : -i0 + nxr] = ref.field
+    x0, y0 = ox + i0 * sx, oy + j0 * sy
+    seams = []
+    for (p, _), g in zip(parts, geo, strict=True):
+        if g is None:
+            seams.append(None)
+            continue
+        m, z0p = g
+        psz, psy, psx = p.spacing_mm_zyx
+        pox, poy, _ = p.origin_mm_xyz
+        # output (i, j) -> reference (x, y) mm -> part (x, y) mm -> part (column, row)
+        grid = np.array([[sx, 0.0, x0], [0.0, sy, y0], [0.0, 0.0, 1.0]])
+        inv = np.linalg.inv(np.array([[m[0, 0], m[0, 1], m[0, 3]], [m[1, 0], m[1, 1], m[1, 3]], [0.0, 0.0, 1.0]]))
+        pix = np.array([[1.0 / psx, 0.0, -pox / psx], [0.0, 1.0 / psy, -poy / psy], [0.0, 0.0, 1.0]])
+        swap = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+        h = swap @ pix @ inv @ grid @ swap  # (row, column) of the output -> (row, column) of the part
+        cache: dict[int, np.ndarray] = {}
+
+        def plane(s: int, p=p, h=h, cache=cache) -> np.ndarray:
+            if s not in cache:
+                if len(cache) > 2:
+                    cache.pop(min(cache))
+                cache[s] = affine_transform(p.field[s], h[:2, :2], offset=h[:2, 2], output_shape=(nj, ni),
+                                            order=1, mode="grid-constant", cval=pad)
+            return cache[s]
+
+        npz = p.field.shape[0]
+        first = plane(0)
+        ref_first = field[kr].copy()
+        for k in range(kr - 1, -1, -1):
+            z = oz + (k - kr) * sz
+            s = (z0p - z) / psz  # the part's (fractional) slice index at this grid slice
+            if s < 0:  # between the two first slices: interpolated between them
+                w = (z - z0p) / (oz - z0p)
+                val = w * ref_first + (1.0 - w) * first
+            elif s < npz - 1e-9:  # within the part, or between its last slice and the background beyond
+                s0 = min(int(math.floor(s + 1e-9)), npz - 1)
+                t = s - s0
+                nxt = plane(s0 + 1) if s0 + 1 < npz else pad
+                val = plane(s0) if t < 1e-9 else (1.0 - t) * plane(s0) + t * nxt
+            else:
+                continue
+            np.maximum(field[k], val, out=field[k])
+        seams.append({"ref_first": ref_first > 0, "part_first": first > 0, "z_ref_first_mm": oz,
+                      "z_part_first_mm": z0p, "z_split_mm": 0.5 * (oz + z0p),
+                      "gap_filled_mm": (oz - z0p) - 0.5 * (sz + psz)})
+    return {"field": field, "spacing_mm_zyx": (sz, sy, sx), "origin_mm_xyz": (x0, y0, oz + k_min * sz),
+            "pad": pad, "seams": seams, "grid_index0": (i0, j0, k_min)}
+
+
+def cap_faces(verts: np.ndarray, faces: np.ndarray, z_face_mm: float, band_mm: float, facing: int) -> np.ndarray:
+    """Faces of a part's mesh that cap it at its split face: centroid within ``band_mm``
+    of ``z_face_mm`` and unit normal ``facing * n_z > CAP_MIN_ABS_NZ`` (``facing`` -1: the
+    cap looks down, towards ``-z``; +1: up). Returns a boolean mask over the faces."""
+    v = np.asarray(verts, float)
+    f = np.asarray(faces, np.int64)
+    a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+    n = np.cross(b - a, c - a)
+    ln = np.linalg.norm(n, axis=1)
+    nz = np.divide(n[:, 2], ln, out=np.zeros(len(f)), where=ln > 0)
+    zc = (a[:, 2] + b[:, 2] + c[:, 2]) / 3.0
+    return (np.abs(zc - z_face_mm) <= band_mm) & (facing * nz > CAP_MIN_ABS_NZ)
+
+
+def _cap_accounting(verts, faces, z_face_mm, band_mm, facing, other_first, grid) -> dict:
+    """Area (mm²) of a part's cap faces that face the other half's fossil (``other_first``:
+    its first slice's fossil mask on the joined grid ``(x0, y0, sx, sy)``) and of those
+    that do not, with the removed ones' bounding box (mm)."""
+    from grindstack.mesh import _face_area_volume
+
+    sel = cap_faces(verts, faces, z_face_mm, band_mm, facing)
+    area, _ = _face_area_volume(np.asarray(verts, float), np.asarray(faces, np.int64)[sel])
+    cen = np.asarray(verts, float)[np.asarray(faces, np.int64)[sel]].mean(axis=1)
+    x0, y0, sx, sy = grid
+    ii = np.rint((cen[:, 0] - x0) / sx).astype(np.int64)
+    jj = np.rint((cen[:, 1] - y0) / sy).astype(np.int64)
+    inside = (ii >= 0) & (jj >= 0) & (ii < other_first.shape[1]) & (jj < other_first.shape[0])
+    facing_other = np.zeros(len(cen), bool)
+    facing_other[inside] = other_first[jj[inside], ii[inside]]
+    removed = cen[facing_other]
+    return {"cap_faces": int(sel.sum()), "cap_area_mm2": float(area.sum()),
+            "removed_mm2": float(area[facing_other].sum()), "kept_mm2": float(area[~facing_other].sum()),
+            "removed_bbox_mm": ([removed.min(axis=0).tolist(), removed.max(axis=0).tolist()] if len(removed)
+                                else None)}
+
+
+def _keep_parts_pieces(verts, faces, part_meshes, tol_mm: float, log):
+    """Keep the components of the joined mesh that lie on the parts' own meshes (median
+    vertex distance to them at most ``tol_mm``): the pieces the parts' island rules kept.
+    Returns ``(verts, faces, report)``; the dropped pieces are counted and logged."""
+    from grindstack.mesh import compact_mesh, connected_components, point_surface_distances
+
+    n, lab = connected_components(verts, faces)
+    if n <= 1:
+        return verts, faces, {"components": int(n), "dropped": 0, "dropped_volume_mm3": 0.0, "tolerance_mm": tol_mm}
+    off = np.cumsum([0] + [len(v) for v, _ in part_meshes])
+    pv = np.concatenate([np.asarray(v, float) for v, _ in part_meshes])
+    pf = np.concatenate([np.asarray(f, np.int64) + o for (_, f), o in zip(part_meshes, off[:-1], strict=True)])
+    d = point_surface_distances(verts, pv, pf)
+    vlab = np.full(len(verts), -1, np.int64)
+    vlab[faces.reshape(-1)] = np.repeat(lab, 3)
+    med = np.array([np.median(d[vlab == c]) for c in range(n)])
+    keep = med <= tol_mm
+    _, vol = _face_area_volume_of_each(verts, faces)
+    comp_vol = np.bincount(lab, weights=vol, minlength=n)
+    dropped = np.flatnonzero(~keep)
+    rep = {"components": int(n), "kept": int(keep.sum()), "dropped": int(len(dropped)),
+           "dropped_volume_mm3": float(np.abs(comp_vol[dropped]).sum()),
+           "largest_dropped_mm3": sorted((float(abs(x)) for x in comp_vol[dropped]), reverse=True)[:5],
+           "tolerance_mm": tol_mm}
+    if len(dropped):
+        log.info("seam join: %d of %d pieces of the joined mesh (%.4g mm³ in all, the largest %s mm³) are not in "
+                 "the parts' own meshes (their island rules removed them) and are left out; %d kept", len(dropped), n,
+                 rep["dropped_volume_mm3"], ", ".join(f"{x:.3g}" for x in rep["largest_dropped_mm3"]),
+                 int(keep.sum()))
+    v2, f2 = compact_mesh(verts, faces[keep[lab]])
+    # and the other way round: every piece of the parts' meshes must be in the joined model
+    missing, missing_vol = 0, 0.0
+    for pv_, pf_ in part_meshes:
+        pf_ = np.asarray(pf_, np.int64)
+        m, plab = connected_components(pv_, pf_)
+        dp = point_surface_distances(pv_, v2, f2)
+        pvl = np.full(len(pv_), -1, np.int64)
+        pvl[pf_.reshape(-1)] = np.repeat(plab, 3)
+        _, pvol = _face_area_volume_of_each(pv_, pf_)
+        cvol = np.bincount(plab, weights=pvol, minlength=m)
+        for c in range(m):
+            if np.median(dp[pvl == c]) > tol_mm and abs(cvol[c]) > 0:
+                missing += 1
+                missing_vol += float(abs(cvol[c]))
+    rep.update(parts_pieces_missing=missing, parts_pieces_missing_volume_mm3=missing_vol)
+    if missing:
+        log.warning("seam join: %d piece(s) of the parts' own meshes (%.4g mm³ in all) are not in the joined model "
+                    "(below the island limits after the counterpart's resampling); they are in parts/", missing,
+                    missing_vol)
+    return v2, f2, rep
+
+
+def _face_area_volume_of_each(verts, faces):
+    from grindstack.mesh import _face_area_volume
+
+    return _face_area_volume(np.asarray(verts, float), np.asarray(faces, np.int64))
+
+
+def _face_area_volume_of(verts, faces) -> tuple[float, float]:
+    """Total area (mm²) and enclosed volume (mm³) of a mesh."""
+    from grindstack.mesh import _face_area_volume
+
+    a, v = _face_area_volume(np.asarray(verts, float), np.asarray(faces, np.int64))
+    return float(a.sum()), float(v.sum())
+
+
+def _check_join(report: dict, own_meshes: dict, names: list[str], log) -> None:
+    """Plausibility of the joined model against the parts' own meshes (adds the figures
+    to ``report["check"]``): its volume must be their sum plus the gap it filled, within
+    :data:`JOIN_VOLUME_TOLERANCE` of the sum plus :data:`JOIN_SLAB_FRACTION` of a slice
+    spacing's slab of the split faces' fossil (where the halves' surfaces close across
+    the split, their own caps and the joined model's lie up to a slab apart); otherwise
+    the placement or the volumes do not belong together (an error). Not watertight is a
+    warning."""
+    st = report["stats"]
+    idx = sorted(own_meshes)
+    areas, vols = zip(*(_face_area_volume_of(*own_meshes[i]) for i in idx), strict=True)
+    dz = report["field"]["spacing_mm_zyx"][0]
+    fill = sum(s.get("fossil_on_both_faces_mm2", 0.0) * s.get("gap_filled_mm", 0.0) for s in report["seams"])
+    union = sum(s.get("fossil_on_both_faces_mm2", 0.0) + s.get("fossil_on_reference_face_only_mm2", 0.0)
+                + s.get("fossil_on_part_face_only_mm2", 0.0) for s in report["seams"])
+    expected = float(sum(vols)) + fill
+    bound = JOIN_VOLUME_TOLERANCE * abs(float(sum(vols))) + JOIN_SLAB_FRACTION * union * dz
+    removed = sum(s.get("cap_area_removed_mm2", 0.0) for s in report["seams"])
+    report["check"] = {"parts_volume_mm3": list(vols), "parts_area_mm2": list(areas), "gap_fill_mm3": fill,
+                       "expected_volume_mm3": expected, "volume_mm3": st["volume_mm3"],
+                       "volume_difference_mm3": st["volume_mm3"] - expected, "volume_bound_mm3": bound,
+                       "parts_area_less_removed_caps_mm2": float(sum(areas)) - removed, "area_mm2": st["area_mm2"]}
+    log.info("seam join: joined model %.4g mm³, %.4g mm² (parts %s: %.4g mm³, %.4g mm² less %.4g mm² of facing "
+             "caps = %.4g mm²), watertight=%s, %d component(s)", st["volume_mm3"], st["area_mm2"],
+             "+".join(names[i] for i in idx), float(sum(vols)), float(sum(areas)), removed,
+             float(sum(areas)) - removed, st["watertight"], st["components"])
+    if abs(st["volume_mm3"] - expected) > bound:
+        raise InputError(f"assembly {'+'.join(names[i] for i in idx)}: the joined model encloses "
+                         f"{st['volume_mm3']:.4g} mm³, the parts' own meshes {sum(vols):.4g} mm³ plus "
+                         f"{fill:.4g} mm³ of gap filled (difference {st['volume_mm3'] - expected:.4g} mm³, limit "
+                         f"{bound:.4g} mm³): the halves overlap or the volumes are not the ones meshed; check "
+                         "the placement (placement.json, merged.glb) and the parts' volumes and thresholds")
+    if not st["watertight"]:
+        log.warning("seam join: the joined model is not watertight (%d boundary edges, %d non-manifold edges, %d "
+                    "non-manifold vertices)", st["boundary_edges"], st["non_manifold_edges"],
+                    st["non_manifold_vertices"])
+
+
+def _load_seam_field(part: dict, name: str) -> SeamField:
+    """The :class:`SeamField` of an assembly part from its ``volume_tif`` and ``threshold``
+    (a number) or ``threshold_json``; the volume's averaged-down origin from its JSON sidecar."""
+    from grindstack.io import read_volume_tiff
+    from grindstack.mesh import _block_origin_mm, _read_threshold
+
+    tif = part.get("volume_tif")
+    if tif is None or not Path(tif).is_file():
+        raise InputError(f"assembly part {name!r}: volume {tif} does not exist; the seam join meshes the halves "
+                         "from their volumes (run the volume rule, or pass join_seams=False)")
+    if part.get("threshold") is not None:
+        thr = float(part["threshold"])
+    elif part.get("threshold_json") is not None:
+        thr = _read_threshold(Path(part["threshold_json"]))
+    else:
+        raise InputError(f"assembly part {name!r}: no threshold (threshold or threshold_json) for the seam join")
+    vol, spacing_um = read_volume_tiff(Path(tif))
+    return seam_field(vol, thr, spacing_um, _block_origin_mm(Path(tif).with_suffix(".json"), spacing_um))
+
+
+def _mesh_kwargs(mesh_params: dict | None, log) -> dict:
+    """The keys of ``mesh_params`` (the ``mesh`` config) that :func:`grindstack.mesh.mesh_volume` takes."""
+    import inspect
+
+    from grindstack.mesh import mesh_volume
+
+    params = dict(mesh_params or {})
+    accepted = set(inspect.signature(mesh_volume).parameters) - {"volume", "threshold", "spacing_um_zyx", "log"}
+    unknown = sorted(set(params) - accepted)
+    if unknown:
+        log.info("seam join: mesh keys not used by the joined mesh: %s", ", ".join(unknown))
+    kw = {k: v for k, v in params.items() if k in accepted}
+    kw["close_boundary"] = True
+    return kw
+
+
+def join_seams_mesh(ref_part: dict, ref_name: str, joined: list[tuple[int, dict, str, np.ndarray]], own_meshes,
+               *, mesh_params: dict | None, log) -> dict:
+    """Mesh the reference and the parts placed face to face with it as one closed surface.
+
+    ``joined``: ``(index, part, name, matrix)`` per part, ``matrix`` into the reference's
+    own frame; ``own_meshes``: the parts' meshes (verts, faces) in the reference's own
+    frame, index 0 the reference. Returns ``(verts, faces, labels, report)`` in the
+    reference's own frame, ``labels`` per vertex the index of the part it belongs to;
+    ``report`` per seam (positions and boxes in mm in the reference's own frame): the
+    fossil area on both first slices and on one only, and per half the area of its own
+    mesh's cap that faces the other half's fossil (``removed_mm2``: not in the joined
+    model) and that does not (``kept_mm2``)."""
+    from scipy.spatial import cKDTree
+
+    from grindstack.mesh import mesh_stats, mesh_volume
+
+    t0 = time.perf_counter()
+    ref = _load_seam_field(ref_part, ref_name)
+    fields = []
+    for _, p, nm, m in joined:
+        _check_face_to_face(m, nm)
+        fields.append((_load_seam_field(p, nm), m))
+    j = join_fields(ref, fields)
+    sz, sy, sx = j["spacing_mm_zyx"]
+    log.info("seam join: one field of %s voxels (z, y, x) at %.4g x %.4g x %.4g mm from %s and %s",
+             "x".join(str(s) for s in j["field"].shape), sz, sy, sx, ref_name, ", ".join(nm for _, _, nm, _ in joined))
+    kw = _mesh_kwargs(mesh_params, log)
+    # The island rules relative to the largest piece (a fraction of it, the N largest) would
+    # judge the joined fossil, larger than either half, and drop pieces the parts' meshes
+    # keep: they are off here, and the joined model keeps the pieces the parts' meshes keep.
+    # The absolute ones are halved (the counterpart's resampling smooths a piece near the
+    # limit below it); the pieces the parts' meshes do not have are left out afterwards.
+    relative = {k: kw[k] for k in ("min_island_fraction", "keep_largest") if kw.get(k)}
+    kw.update({k: 0 for k in relative})
+    for k in ("min_island_mm3", "min_island_voxels", "min_island_faces"):
+        if kw.get(k):
+            kw[k] = type(kw[k])(kw[k] / 2)
+    spacing_um = tuple(1000.0 * s for s in j["spacing_mm_zyx"])
+    v, f, _ = mesh_volume(j["field"], 0.0, spacing_um, log=log, **kw)
+    v = v + np.asarray(j["origin_mm_xyz"])
+    del j["field"]
+    v, f, islands = _keep_parts_pieces(v, f, [own_meshes[0]] + [own_meshes[i] for i, _, _, _ in joined],
+                                       1.5 * max(sz, sy, sx, *(pf.spacing_mm_zyx[0] for pf, _ in fields)), log)
+    islands["relative_rules_replaced"] = relative
+    grid = (j["origin_mm_xyz"][0], j["origin_mm_xyz"][1], sx, sy)
+    # which part each vertex belongs to: the reference above the split, else the nearest placed part
+    labels = np.zeros(len(v), np.int64)
+    below = v[:, 2] < max((s["z_split_mm"] for s in j["seams"] if s is not None), default=-np.inf)
+    if below.any():
+        trees = [cKDTree(own_meshes[i][0]) for i, _, _, _ in joined]
+        d = np.stack([t.query(v[below])[0] for t in trees])
+        labels[below] = np.asarray([i for i, _, _, _ in joined])[np.argmin(d, axis=0)]
+    seams = []
+    for (i, _, nm, _), (pf, _), s in zip(joined, fields, j["seams"], strict=True):
+        if s is None:
+            seams.append({"part": nm, "overlap_mm2": 0.0, "note": "the part has no voxel above its threshold"})
+            continue
+        px2 = sx * sy
+        a, b = s["ref_first"], s["part_first"]
+        band = max(sz, pf.spacing_mm_zyx[0])
+        ref_cap = _cap_accounting(*own_meshes[0], s["z_ref_first_mm"] - sz / 2, band, -1, b, grid)
+        part_cap = _cap_accounting(*own_meshes[i], s["z_part_first_mm"] + pf.spacing_mm_zyx[0] / 2, band, +1, a,
+                                   grid)
+        both = a & b
+        rec = {"part": nm, "z_split_mm": s["z_split_mm"], "z_first_slices_mm": [s["z_ref_first_mm"],
+                                                                                 s["z_part_first_mm"]],
+               "gap_filled_mm": s["gap_filled_mm"],
+               "fossil_on_both_faces_mm2": float(both.sum() * px2),
+               "fossil_on_reference_face_only_mm2": float((a & ~b).sum() * px2),
+               "fossil_on_part_face_only_mm2": float((b & ~a).sum() * px2),
+               "caps": {ref_name: ref_cap, nm: part_cap},
+               "cap_area_removed_mm2": ref_cap["removed_mm2"] + part_cap["removed_mm2"],
+               "cap_area_kept_mm2": ref_cap["kept_mm2"] + part_cap["kept_mm2"]}
+        if both.any():
+            jj, ii = np.nonzero(both)
+            rec["overlap_bbox_mm"] = [[float(grid[0] + ii.min() * sx), float(grid[1] + jj.min() * sy),
+                                       s["z_split_mm"]],
+                                      [float(grid[0] + ii.max() * sx), float(grid[1] + jj.max() * sy),
+                                       s["z_split_mm"]]]
+        log.info("seam %s | %s at z = %.4f mm: fossil on both faces %.4g mm² (joined: the facing caps, %.4g mm² of "
+                 "%s's and %.4g mm² of %s's, are not in the merged model), on one face only %.4g + %.4g mm² (capped: "
+                 "%.4g mm² of caps kept)", ref_name, nm, s["z_split_mm"], rec["fossil_on_both_faces_mm2"],
+                 ref_cap["removed_mm2"], ref_name, part_cap["removed_mm2"], nm,
+                 rec["fossil_on_reference_face_only_mm2"], rec["fossil_on_part_face_only_mm2"],
+                 rec["cap_area_kept_mm2"])
+        seams.append(rec)
+    stats = mesh_stats(v, f)
+    report = {"method": "volumes joined at the split and meshed once (grindstack.assemble.join_fields)",
+              "parts": [ref_name] + [nm for _, _, nm, _ in joined], "seams": seams,
+              "field": {"spacing_mm_zyx": list(j["spacing_mm_zyx"]), "origin_mm_xyz": list(j["origin_mm_xyz"]),
+                        "reference_level": ref.level, "reference_scale": ref.scale,
+                        "part_levels": [pf.level for pf, _ in fields], "part_scales": [pf.scale for pf, _ in fields]},
+              "mesh_params": {k: v_ for k, v_ in kw.items() if k != "threads"}, "islands": islands,
+              "stats": stats, "seconds": time.perf_counter() - t0}
+    return v, f, labels, report
+
+
 # ============================================================================ entry
 
 
@@ -922,6 +1389,31 @@ def _first_slices(part: dict, what: str) -> tuple[np.ndarray, np.ndarray | None,
     return read_image(paths[0]), nxt, (0 in gone)
 
 
+#: Two first slices whose mean difference is below this fraction of the full grey range
+#: are the same photo: different grinding runs never come this close.
+SAME_FACE_FRACTION = 0.005
+
+
+def _check_distinct_halves(ref: dict, part: dict, ref_face: np.ndarray, face: np.ndarray) -> None:
+    """An automatic placement needs two different grinding runs: a part's first slice that
+    is (nearly) the reference's own image would be matched to a mirrored copy of itself,
+    with a confident score and a meaningless placement."""
+    same_dir = (ref.get("slices_dir") is not None and part.get("slices_dir") is not None
+                and Path(ref["slices_dir"]).resolve() == Path(part["slices_dir"]).resolve())
+    same = same_dir
+    if not same and ref_face.shape == face.shape:
+        full = 65535.0 if ref_face.dtype == np.uint16 or face.dtype == np.uint16 else 255.0
+        diff = np.abs(ref_face.astype(np.float32) - face.astype(np.float32)).mean() / full
+        same = bool(diff < SAME_FACE_FRACTION)
+    if same:
+        raise InputError(
+            f"assembly part {part['name']!r}: its first registered slice is the same image as that of the "
+            f"reference {ref['name']!r} ({'the same folder' if same_dir else 'identical pixels'}), so the automatic "
+            "placement would match the part to a mirrored copy of itself; the two parts must be different grinding "
+            "runs (part and counterpart): give the counterpart its own raw_dir in the specimen sheet"
+        )
+
+
 def _colour(part: dict, i: int) -> list[float]:
     c = part.get("colour")
     if c is None:
@@ -942,6 +1434,8 @@ def assemble_parts(
     parts_dir: Path,
     gap_mm: float = 0.0,
     icp_refine: bool = True,
+    join_seams: bool = True,
+    mesh_params: dict | None = None,
     log=None,
 ) -> dict:
     """Place the parts of an assembly in the first part's frame and merge their meshes.
@@ -963,13 +1457,24 @@ def assemble_parts(
         All parts concatenated in one binary STL (mm).
     placement_json : Path
         Per part: the 4x4 matrix (mm), the placement kind, the 2D match, its quality,
-        the seam mismatch and the ICP refinement.
+        the seam mismatch and the ICP refinement; ``merged``: the merged model's area,
+        volume, topology and, per seam, the cap area joined (not in the model) and kept.
     parts_dir : Path
         Created; ``{index:02d}_{name}.ply`` per part, placed, mm, binary PLY.
     gap_mm : float
         Material lost between the split faces (auto placement), mm.
     icp_refine : bool
         Refine auto placements by ICP of the walls near the contact plane.
+    join_seams : bool
+        Join the reference and the ``auto`` parts at the split (:func:`join_seams_mesh`): their
+        volumes (part keys ``volume_tif`` and ``threshold`` or ``threshold_json``) are put
+        on one grid and meshed once, so the merged model is one closed surface without
+        the two caps that each half's own mesh has face to face at the split (caps stay
+        where only one half has fossil). Other parts are added as they are. False: the
+        placed meshes are concatenated (caps included).
+    mesh_params : dict, optional
+        The ``mesh`` config keys for the joined mesh (:func:`grindstack.mesh.mesh_volume`;
+        ``close_boundary`` is always on); use the parts' own.
     log : logging.Logger, optional
 
     Returns
@@ -1027,6 +1532,7 @@ def assemble_parts(
     ref_face = None
     records = []
     placed = []
+    own_matrices = []  # into the reference's own frame (before its manual placement)
     for i, p in enumerate(parts):
         rec = {"index": i, "name": names[i], "placement": kinds[i], "mesh_ply": str(p["mesh_ply"]),
                "pixel_size_um": float(p["pixel_size_um"]), "slice_spacing_um": float(p["slice_spacing_um"]),
@@ -1044,6 +1550,7 @@ def assemble_parts(
                     log.warning("part %s: its first slice was dropped by registration; the face match uses the "
                                 "first kept slice", names[0])
             face, face_next, dropped0 = _first_slices(p, "its automatic placement")
+            _check_distinct_halves(ref, p, ref_face, face)
             if dropped0:
                 log.warning("part %s: its first slice was dropped by registration; the face match uses the "
                             "first kept slice", names[i])
@@ -1051,6 +1558,7 @@ def assemble_parts(
                                       icp_refine=icp_refine, log=log, name=names[i], ref_name=names[0],
                                       ref_next=ref_next, face_next=face_next)
             rec.update(auto_rec)
+            own_matrices.append((i, m))
             m = ref_matrix @ m
         rec["matrix_mm"] = np.asarray(m).tolist()
         pv, pf = transform_mesh(v, f, m)
@@ -1066,16 +1574,64 @@ def assemble_parts(
         path = parts_dir / f"{rec['index']:02d}_{_safe_name(rec['name'])}.ply"
         export_mesh(pv, pf, ply=path)
         rec["placed_ply"] = str(path)
-    mesh_parts = [MeshPart(rec["name"], pv, pf, (*rec["colour"], 1.0))
-                  for rec, (pv, pf) in zip(records, placed, strict=True)]
+    # the merged model: the reference and its auto parts joined at the split (one closed
+    # surface), the other parts as placed; per vertex the index of the part it belongs to
+    pieces = []  # (verts, faces, vertex part labels)
+    joined_report = None
+    if join_seams and own_matrices:
+        own_meshes = {0: meshes[0]}
+        for i, m in own_matrices:
+            own_meshes[i] = transform_mesh(*meshes[i], m)
+        jv, jf, jlab, joined_report = join_seams_mesh(
+            ref, names[0], [(i, parts[i], names[i], m) for i, m in own_matrices], own_meshes,
+            mesh_params=mesh_params, log=log)
+        jv, jf = transform_mesh(jv, jf, ref_matrix)
+        _check_join(joined_report, own_meshes, names, log)
+        pieces.append((jv, jf, jlab))
+        in_join = {0} | {i for i, _ in own_matrices}
+    else:
+        in_join = set()
+        if own_matrices:
+            log.warning("assembly: seam join off; the merged model is the placed meshes concatenated, with each "
+                        "half's cap at the split inside it (its area counts the split twice)")
+    for rec, (pv, pf) in zip(records, placed, strict=True):
+        if rec["index"] not in in_join:
+            pieces.append((pv, pf, np.full(len(pv), rec["index"], np.int64)))
+    off = np.cumsum([0] + [len(pv) for pv, _, _ in pieces])
+    all_v = np.concatenate([pv for pv, _, _ in pieces])
+    all_f = np.concatenate([pf + o for (_, pf, _), o in zip(pieces, off[:-1], strict=True)])
+    labels = np.concatenate([lab for _, _, lab in pieces])
+    rgb = np.round(np.asarray([rec["colour"] for rec in records]) * 255).astype(np.uint8)
+    colours = rgb[labels]
+    face_labels = labels[all_f[:, 0]]
+    mesh_parts = []
+    for rec in records:
+        sel = face_labels == rec["index"]
+        if sel.any():
+            from grindstack.mesh import compact_mesh
+
+            pv, pf = compact_mesh(all_v, all_f[sel])
+            mesh_parts.append(MeshPart(rec["name"], pv, pf, (*rec["colour"], 1.0)))
     export_glb(mesh_parts, Path(out_glb))
-    off = np.cumsum([0] + [len(pv) for pv, _ in placed])
-    all_v = np.concatenate([pv for pv, _ in placed])
-    all_f = np.concatenate([pf + o for (_, pf), o in zip(placed, off[:-1], strict=True)])
-    colours = np.concatenate([np.tile(np.round(np.asarray(rec["colour"]) * 255).astype(np.uint8), (len(pv), 1))
-                              for rec, (pv, _) in zip(records, placed, strict=True)])
     export_mesh(all_v, all_f, ply=Path(out_ply), vertex_colours=colours)
     export_mesh(all_v, all_f, stl=Path(out_stl))
+    from grindstack.mesh import mesh_stats
+
+    merged = mesh_stats(all_v, all_f)
+    part_area = [float(_face_area_volume_of(*meshes[rec["index"]])[0]) for rec in records]
+    part_volume = [float(_face_area_volume_of(*meshes[rec["index"]])[1]) for rec in records]
+    merged.update({"joined": joined_report is not None,
+                   "parts_area_sum_mm2": float(sum(part_area)), "parts_volume_sum_mm3": float(sum(part_volume))})
+    if joined_report is not None:
+        removed = sum(s.get("cap_area_removed_mm2", 0.0) for s in joined_report["seams"])
+        merged.update({"cap_area_removed_mm2": float(removed),
+                       "cap_area_kept_mm2": float(sum(s.get("cap_area_kept_mm2", 0.0)
+                                                      for s in joined_report["seams"])),
+                       "join": joined_report})
+    log.info("merged model: %.4g mm², %.4g mm³, watertight=%s, %d component(s) (the parts' own meshes: %.4g mm², "
+             "%.4g mm³)%s", merged["area_mm2"], merged["volume_mm3"], merged["watertight"], merged["components"],
+             merged["parts_area_sum_mm2"], merged["parts_volume_sum_mm3"],
+             f"; {merged['cap_area_removed_mm2']:.4g} mm² of facing caps joined" if joined_report else "")
     doc = {
         "reference": names[0],
         "gap_mm": gap_mm,
@@ -1087,6 +1643,7 @@ def assemble_parts(
         "vertices": int(len(all_v)),
         "faces": int(len(all_f)),
         "outputs": {"glb": str(out_glb), "ply": str(out_ply), "stl": str(out_stl), "parts_dir": str(parts_dir)},
+        "merged": merged,
         "parts": records,
     }
     write_json(placement_json, doc)

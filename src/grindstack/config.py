@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import copy
 import csv
+import re
 from pathlib import Path
 
 import jsonschema
@@ -16,8 +17,11 @@ import yaml
 
 from .io import InputError
 
-SHEET_NUMBER_COLUMNS = {"slice_spacing_um": float, "pixel_size_um": float}
+SHEET_NUMBER_COLUMNS = {"slice_spacing_um": float, "pixel_size_um": float, "flatten_sigma_px": float,
+                        "min_island_voxels": float}
 SHEET_INT_COLUMNS = {"xy_factor": int, "z_factor": int}
+SHEET_BOOL_COLUMNS = ("invert",)
+_TRUE, _FALSE = ("true", "yes", "1"), ("false", "no", "0")
 
 
 def _load_schema(path: Path) -> dict:
@@ -25,16 +29,40 @@ def _load_schema(path: Path) -> dict:
         return yaml.safe_load(fh)
 
 
-def _with_defaults(schema: dict, instance: dict) -> dict:
-    """Fill ``default`` values of the schema's object properties into ``instance``."""
+def _resolve(schema: dict, root: dict) -> dict:
+    ref = schema.get("$ref")
+    if isinstance(ref, str) and ref.startswith("#/"):
+        node = root
+        for part in ref[2:].split("/"):
+            node = node[part]
+        return node
+    return schema
+
+
+def _with_defaults(schema: dict, instance, root: dict | None = None):
+    """Fill the schema's ``default`` values into ``instance``, at every depth: object
+    properties, the values of open mappings (``additionalProperties``: simulate entries,
+    assemblies, dissections) and the items of lists (assembly parts)."""
+    root = schema if root is None else root
+    schema = _resolve(schema, root)
     out = copy.deepcopy(instance)
-    for key, sub in schema.get("properties", {}).items():
-        if "default" in sub and key not in out:
-            out[key] = copy.deepcopy(sub["default"])
-        elif sub.get("type") == "object" and key not in out:
-            out[key] = {}
-        if sub.get("type") == "object" and isinstance(out.get(key), dict):
-            out[key] = _with_defaults(sub, out[key])
+    if isinstance(out, dict):
+        props = schema.get("properties", {})
+        for key, sub in props.items():
+            sub = _resolve(sub, root)
+            if "default" in sub and key not in out:
+                out[key] = copy.deepcopy(sub["default"])
+            elif sub.get("type") == "object" and key not in out:
+                out[key] = {}
+            if key in out:
+                out[key] = _with_defaults(sub, out[key], root)
+        extra = schema.get("additionalProperties")
+        if isinstance(extra, dict):
+            for key in out:
+                if key not in props:
+                    out[key] = _with_defaults(extra, out[key], root)
+    elif isinstance(out, list) and isinstance(schema.get("items"), dict):
+        out = [_with_defaults(schema["items"], v, root) for v in out]
     return out
 
 
@@ -42,15 +70,117 @@ def _where(error: jsonschema.ValidationError) -> str:
     return ".".join(str(p) for p in error.absolute_path) or "(top level)"
 
 
+def _num(v) -> str:
+    return f"{v:g}" if isinstance(v, float) else str(v)
+
+
+def _describe(schema: dict, root: dict) -> str:
+    """What a schema accepts, in words ("a number greater than 0", "one of a, b")."""
+    schema = _resolve(schema, root)
+    if "x-expected" in schema:
+        return schema["x-expected"]
+    if "enum" in schema:
+        values = [str(v).lower() if isinstance(v, bool) else str(v) for v in schema["enum"]]
+        return values[0] if len(values) == 1 else "one of " + ", ".join(values)
+    if "const" in schema:
+        return repr(schema["const"])
+    for key in ("oneOf", "anyOf"):
+        if key in schema:
+            return " or ".join(_describe(s, root) for s in schema[key])
+    kind = schema.get("type")
+    if kind in ("number", "integer"):
+        word = "a whole number" if kind == "integer" else "a number"
+        lo, hi = schema.get("minimum"), schema.get("maximum")
+        if lo is not None and hi is not None:
+            return f"{word} from {_num(lo)} to {_num(hi)}"
+        bounds = []
+        if lo is not None:
+            bounds.append(f"of {_num(lo)} or more")
+        if "exclusiveMinimum" in schema:
+            bounds.append(f"greater than {_num(schema['exclusiveMinimum'])}")
+        if hi is not None:
+            bounds.append(f"of {_num(hi)} or less")
+        if "exclusiveMaximum" in schema:
+            bounds.append(f"less than {_num(schema['exclusiveMaximum'])}")
+        return word + (" " + " and ".join(bounds) if bounds else "")
+    if kind == "boolean":
+        return "true or false"
+    if kind == "array":
+        lo, hi = schema.get("minItems"), schema.get("maxItems")
+        items = _describe(schema["items"], root) if isinstance(schema.get("items"), dict) else "values"
+        count = f"{lo}" if lo is not None and lo == hi else (f"at least {lo}" if lo else "")
+        return f"a list of {count + ' ' if count else ''}items, each {items}"
+    if kind == "object":
+        return "a mapping (key: value)"
+    if kind == "string":
+        if "pattern" in schema:
+            return schema.get("description") or f"text matching {schema['pattern']}"
+        if "maxLength" in schema:
+            return f"text of at most {schema['maxLength']} characters"
+        return "text"
+    return schema.get("description") or "a valid value"
+
+
+def _sentence(error: jsonschema.ValidationError, root: dict, *, key_word: str = "key") -> str:
+    """A schema error as a sentence with the allowed values (not the raw regex)."""
+    v, inst, sch = error.validator, error.instance, error.schema
+
+    def shown(x):
+        return str(x).lower() if isinstance(x, bool) else repr(x)
+
+    if v == "required":
+        missing = [k for k in error.validator_value if not isinstance(inst, dict) or k not in inst]
+        return f"{key_word} {', '.join(map(repr, missing))} is required but missing"
+    if v == "additionalProperties":
+        props = set(sch.get("properties", {}))
+        extra = sorted(k for k in inst if k not in props) if isinstance(inst, dict) else []
+        allowed = ", ".join(sorted(props)) or "none"
+        return f"unknown {key_word}(s) {', '.join(map(repr, extra))}; allowed: {allowed}"
+    if v == "not" and "const" in error.validator_value:
+        return f"{shown(inst)} is a reserved name here; choose another"
+    if v in ("minLength", "maxLength"):
+        return f"{shown(inst)} has {len(inst)} characters; use {_describe(sch, root)}" if v == "maxLength" else (
+            f"{shown(inst)} is too short (at least {sch['minLength']} character(s))")
+    if v in ("minItems", "maxItems"):
+        return f"{shown(inst)} has {len(inst)} item(s); expected {_describe(sch, root)}"
+    return f"{shown(inst)} is not allowed; expected {_describe(sch, root)}"
+
+
 def validate_config(config: dict, schema_path: Path) -> dict:
     """Validate ``config`` and return a copy with the schema defaults filled in."""
     schema = _load_schema(schema_path)
     validator = jsonschema.Draft202012Validator(schema)
-    errors = sorted(validator.iter_errors(config), key=lambda e: list(e.absolute_path))
+    errors = sorted(validator.iter_errors(config), key=lambda e: [str(p) for p in e.absolute_path])
     if errors:
-        lines = [f"  {_where(e)}: {e.message}" for e in errors[:10]]
+        lines = [f"  {_where(e)}: {_sentence(e, schema)}" for e in errors[:10]]
         raise InputError("config/config.yaml is invalid:\n" + "\n".join(lines) + "\nsee config/README.md")
     return _with_defaults(schema, config)
+
+
+#: Specimen ids that would collide with the layout of ``results/`` (its top-level folders
+#: and files, and the workflow's target names); compared without regard to case, since
+#: macOS and Windows file systems ignore it.
+RESERVED_IDS = ("all", "assemblies", "benchmarks", "logs", "qc", "simulated")
+#: Longest specimen id (it is a folder name in every output path).
+MAX_ID_LENGTH = 64
+# Snakemake refuses a wildcard value that ends in one piece repeated 20 times or more
+# (its guard against endless rule recursion, PeriodicWildcardError).
+_PERIODIC = re.compile(r"((?P<piece>.+?)(?P=piece){19,})$")
+
+
+def _check_specimen_id(path: Path, rowno: int, sid: str) -> None:
+    where = f"{path}: line {rowno}, column specimen"
+    if sid.lower() in RESERVED_IDS:
+        raise InputError(f"{where}: {sid!r} is reserved (results/ uses it for its own outputs); reserved ids: "
+                         f"{', '.join(RESERVED_IDS)} (in any case); rename the specimen, e.g. {sid + '_1'!r}")
+    if len(sid) > MAX_ID_LENGTH:
+        raise InputError(f"{where}: the id is {len(sid)} characters long; ids may have at most "
+                         f"{MAX_ID_LENGTH}; shorten it")
+    m = _PERIODIC.search(sid)
+    if m:
+        raise InputError(f"{where}: {sid!r} ends in {m.group('piece')!r} repeated {len(m.group(1)) // len(m.group('piece'))} "
+                         "times, which Snakemake takes for an endless rule recursion (it allows fewer than 20 "
+                         "repeats); shorten the repetition")
 
 
 def load_sheet(path: Path, schema_path: Path) -> dict[str, dict]:
@@ -61,7 +191,8 @@ def load_sheet(path: Path, schema_path: Path) -> dict[str, dict]:
         raise InputError(f"{path}: specimen sheet not found; create it (see config/README.md)")
     schema = _load_schema(schema_path)
     allowed = set(schema["properties"])
-    with open(path, encoding="utf-8", newline="") as fh:
+    # utf-8-sig: a byte-order mark (Excel's "UTF-8 CSV" writes one) is dropped
+    with open(path, encoding="utf-8-sig", newline="") as fh:
         numbered = [(i, ln) for i, ln in enumerate(fh, start=1) if ln.strip() and not ln.lstrip().startswith("#")]
     lines = [ln for _, ln in numbered]
     reader = csv.DictReader(lines, delimiter="\t")
@@ -88,7 +219,12 @@ def load_sheet(path: Path, schema_path: Path) -> dict[str, dict]:
                 continue
             key = key.strip()
             conv = SHEET_NUMBER_COLUMNS.get(key) or SHEET_INT_COLUMNS.get(key)
-            if conv is not None:
+            if key in SHEET_BOOL_COLUMNS:
+                if value.lower() not in _TRUE + _FALSE:
+                    raise InputError(f"{path}: line {rowno}, column {key}: {value!r} is not true or false "
+                                     "(also accepted: yes/no, 1/0); fix the cell")
+                value = value.lower() in _TRUE
+            elif conv is not None:
                 try:
                     value = conv(value)
                 except ValueError:
@@ -100,12 +236,12 @@ def load_sheet(path: Path, schema_path: Path) -> dict[str, dict]:
         for e in validator.iter_errors(row):
             col = _where(e)
             if e.validator == "required":
-                raise InputError(f"{path}: line {rowno}: {e.message}")
-            hint = ""
-            if col == "specimen":
-                hint = " (ids may hold letters, digits, '.', '_' and '-', and start with a letter or digit)"
-            raise InputError(f"{path}: line {rowno}, column {col}: {e.message}{hint}")
+                missing = ", ".join(k for k in e.validator_value if k not in row)
+                raise InputError(f"{path}: line {rowno}: column {missing} is empty; it is required (fill the cell)")
+            raise InputError(f"{path}: line {rowno}, column {col}: {_sentence(e, schema, key_word='column')}; "
+                             "fix the cell")
         sid = row["specimen"]
+        _check_specimen_id(path, rowno, sid)
         if sid in specimens:
             raise InputError(f"{path}: line {rowno}: specimen {sid!r} is listed twice")
         specimens[sid] = row
@@ -138,6 +274,12 @@ def specimen_params(config: dict, row: dict) -> dict:
     for k in ("xy_factor", "z_factor"):
         if k in row:
             p["volume"][k] = int(row[k])
+    if "invert" in row:
+        p["volume"]["invert"] = bool(row["invert"])
+    if "flatten_sigma_px" in row:
+        p["volume"]["flatten_sigma_px"] = float(row["flatten_sigma_px"])
+    if "min_island_voxels" in row:
+        p["mesh"]["min_island_voxels"] = float(row["min_island_voxels"])
     if "order" in row:
         p["discovery"]["order"] = row["order"]
     p["units"] = {"slice_spacing_um": float(row["slice_spacing_um"]), "pixel_size_um": float(row["pixel_size_um"])}

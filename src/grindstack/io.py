@@ -50,10 +50,54 @@ class SliceFile:
 
 @dataclass(frozen=True)
 class ImageInfo:
+    """Header information; ``width`` and ``height`` as displayed (after the orientation
+    tag, see :func:`orient`)."""
+
     width: int
     height: int
     channels: int
     dtype: str  # "uint8" or "uint16" (float inputs are read as uint16)
+    orientation: int = 1  # EXIF/TIFF orientation tag (1 = as stored)
+
+
+#: EXIF/TIFF orientation tag -> how a photo viewer shows the stored pixels.
+ORIENTATIONS = {
+    1: "as stored",
+    2: "mirrored left-right",
+    3: "turned 180°",
+    4: "mirrored top-bottom",
+    5: "transposed",
+    6: "turned 90° clockwise",
+    7: "transversed",
+    8: "turned 90° counter-clockwise",
+}
+
+
+def orient(arr: np.ndarray, orientation: int) -> np.ndarray:
+    """The stored pixels ``(h, w, c)`` turned as a photo viewer shows them, following the
+    EXIF/TIFF orientation tag (1-8; cameras set it instead of turning the pixels). The
+    same as Pillow's ``ImageOps.exif_transpose``."""
+    o = int(orientation or 1)
+    if o == 2:
+        arr = arr[:, ::-1]
+    elif o == 3:
+        arr = arr[::-1, ::-1]
+    elif o == 4:
+        arr = arr[::-1]
+    elif o == 5:
+        arr = arr.transpose(1, 0, 2)
+    elif o == 6:
+        arr = np.rot90(arr, -1)
+    elif o == 7:
+        arr = np.rot90(arr, 2).transpose(1, 0, 2)
+    elif o == 8:
+        arr = np.rot90(arr, 1)
+    return np.ascontiguousarray(arr)
+
+
+def _orientation_of(spec: oiio.ImageSpec) -> int:
+    o = spec.get_int_attribute("Orientation", 1)
+    return o if o in ORIENTATIONS else 1
 
 
 # ----------------------------------------------------------------------------- reading
@@ -95,7 +139,9 @@ def image_info(path: Path, page: int = 0) -> ImageInfo:
         if page and not inp.seek_subimage(page, 0):
             raise InputError(f"{path}: has no page {page + 1}")
         spec = inp.spec()
-        return ImageInfo(spec.width, spec.height, spec.nchannels, _dtype_of(spec, path))
+        o = _orientation_of(spec)
+        w, h = (spec.height, spec.width) if o >= 5 else (spec.width, spec.height)
+        return ImageInfo(w, h, spec.nchannels, _dtype_of(spec, path), o)
     finally:
         inp.close()
 
@@ -145,7 +191,8 @@ def read_image(path: Path, page: int = 0, keep_alpha: bool = False) -> np.ndarra
 def read_image_oiio(path: Path, page: int = 0, keep_alpha: bool = False) -> np.ndarray:
     """Read one image as ``(height, width, channels)`` in its own bit depth (uint8 or
     uint16). Alpha channels are dropped unless ``keep_alpha`` (then grey+alpha images have
-    two channels, RGBA four); grey images have one channel."""
+    two channels, RGBA four); grey images have one channel. An EXIF/TIFF orientation tag
+    is honoured: the pixels come turned as a photo viewer shows them (:func:`orient`)."""
     inp = _open(path)
     try:
         if page and not inp.seek_subimage(page, 0):
@@ -168,7 +215,7 @@ def read_image_oiio(path: Path, page: int = 0, keep_alpha: bool = False) -> np.n
         raise InputError(f"{path}: decoded size {arr.shape[:2]} differs from its header {expected}")
     if arr.shape[2] in (2, 4) and not keep_alpha:  # grey+alpha, RGBA: drop alpha
         arr = arr[:, :, : arr.shape[2] - 1]
-    return np.ascontiguousarray(arr)
+    return orient(arr, _orientation_of(spec))
 
 
 def read_slice(s: SliceFile) -> np.ndarray:
@@ -267,7 +314,8 @@ def discover_slices(
 
     ``raw_dir`` holds one image per slice, ordered by the number in the file name
     (natural sort: ``Name001.bmp``, ``0001.png``, ``IMG_12.JPG``), or a single multi-page
-    TIFF, whose pages are the slices. Hidden and system files are skipped (logged).
+    TIFF, whose pages are the slices; ``raw_dir`` may also be that TIFF file itself.
+    Hidden and system files are skipped (logged).
 
     Raises :class:`InputError` naming the files for: a missing or empty folder, files
     without a number, duplicate numbers, and gaps in the numbering (unless
@@ -276,6 +324,15 @@ def discover_slices(
     raw_dir = Path(raw_dir)
     if order not in ("ascending", "descending"):
         raise InputError(f"discovery order must be 'ascending' or 'descending', not {order!r}")
+    if raw_dir.is_file():
+        if raw_dir.suffix.lower() not in (".tif", ".tiff"):
+            raise InputError(
+                f"{raw_dir}: raw_dir is a single {raw_dir.suffix or 'extension-less'} file; give the folder of the "
+                "photos (one image per slice) or a multi-page TIFF in the raw_dir column of the specimen sheet"
+            )
+        n = count_pages(raw_dir)
+        pages = [SliceFile(raw_dir, i + 1, i, n) for i in range(n)]
+        return pages[::-1] if order == "descending" else pages
     if not raw_dir.is_dir():
         raise InputError(
             f"{raw_dir}: raw_dir does not exist or is not a folder; fix the raw_dir column of the specimen sheet"
@@ -332,13 +389,14 @@ def discover_slices(
     return numbered[::-1] if order == "descending" else numbered
 
 
-def check_slices(slices: list[SliceFile], *, decode: bool = False) -> ImageInfo:
+def check_slices(slices: list[SliceFile], *, decode: bool = False, log=None) -> ImageInfo:
     """Check that every slice is a readable image of one size and mode.
 
     Reads the headers (and, for uncompressed BMP, checks the file is as long as the
     header says, which catches truncated copies). With ``decode=True`` every image is
     decoded fully. Returns the common :class:`ImageInfo`. Raises :class:`InputError`
-    naming the offending files.
+    naming the offending files. Photos with an orientation tag are checked as displayed
+    (turned, see :func:`orient`) and named in ``log``.
     """
     if not slices:
         raise InputError("no slices to check")
@@ -352,12 +410,23 @@ def check_slices(slices: list[SliceFile], *, decode: bool = False) -> ImageInfo:
         infos[s] = info
     first = slices[0]
     ref = infos[first]
+    turned = [s for s in slices if infos[s].orientation != 1]
+    if turned and log:
+        log.info("%d of %d photos carry an orientation tag (EXIF/TIFF) and are used turned as a photo viewer "
+                 "shows them, e.g. %s: %s", len(turned), len(slices), turned[0].name,
+                 ORIENTATIONS[infos[turned[0]].orientation])
     bad_size = [s for s in slices if (infos[s].width, infos[s].height) != (ref.width, ref.height)]
     if bad_size:
-        names = ", ".join(f"{s.path.name} ({infos[s].width}x{infos[s].height})" for s in bad_size[:5])
+        names = ", ".join(f"{s.path.name} ({infos[s].width}x{infos[s].height}"
+                          f"{', ' + ORIENTATIONS[infos[s].orientation] if infos[s].orientation != 1 else ''})"
+                          for s in bad_size[:5])
+        why = ""
+        if turned:
+            why = (f" (sizes as displayed: {len(turned)} photo(s) carry an EXIF orientation tag and are turned "
+                   "as a viewer shows them; export all photos the same way up)")
         raise InputError(
             f"mixed image sizes: {first.path.name} is {ref.width}x{ref.height} but {names}; "
-            "all photos of a run must have the same size (re-export or crop them identically)"
+            f"all photos of a run must have the same size (re-export or crop them identically){why}"
         )
     bad_mode = [s for s in slices if (infos[s].channels, infos[s].dtype) != (ref.channels, ref.dtype)]
     if bad_mode:

@@ -439,30 +439,88 @@ def mesh_stats(verts: np.ndarray, faces: np.ndarray) -> dict:
 # ----------------------------------------------------------------------------- clean-up
 
 
-def clean_mesh(
+ELONGATED_ASPECT = 6.0  # a piece this many times longer than thick is a tube/spine: kept by default
+REPORT_PIECES = 10  # the stats list this many of the largest removed pieces
+REMOVED_WARN_SHARE = 0.05  # removing more than this share of the kept volume is a warning...
+REMOVED_PIECE_WARN = 0.01  # ... and so is removing one piece of this share of the largest kept piece
+
+
+def _component_shapes(verts: np.ndarray, faces: np.ndarray, flab: np.ndarray, n: int, comp_vol: np.ndarray):
+    """Per component: bounding box (mm) and elongation (length of the longest principal
+    axis over the diameter of the cylinder of that length and the component's volume)."""
+    vlab = np.full(len(verts), -1, np.int64)
+    vlab[faces.reshape(-1)] = np.repeat(flab, 3)
+    used = vlab >= 0
+    lo = np.full((n, 3), np.inf)
+    hi = np.full((n, 3), -np.inf)
+    np.minimum.at(lo, vlab[used], verts[used])
+    np.maximum.at(hi, vlab[used], verts[used])
+    cnt = np.bincount(vlab[used], minlength=n).astype(float)
+    mean = np.stack([np.bincount(vlab[used], weights=verts[used, k], minlength=n) for k in range(3)], 1)
+    mean /= np.maximum(cnt, 1)[:, None]
+    d = verts[used] - mean[vlab[used]]
+    cov = np.zeros((n, 3, 3))
+    for a in range(3):
+        for b in range(a, 3):
+            cov[:, a, b] = cov[:, b, a] = np.bincount(vlab[used], weights=d[:, a] * d[:, b], minlength=n)
+    cov /= np.maximum(cnt, 1)[:, None, None]
+    evals = np.linalg.eigvalsh(cov)  # ascending
+    length = 2.0 * np.sqrt(3.0 * np.maximum(evals[:, -1], 0))  # extent of a uniform rod with that variance
+    length = np.maximum(length, 1e-12)
+    diameter = 2.0 * np.sqrt(np.maximum(comp_vol, 0) / (np.pi * length))
+    return lo, hi, length / np.maximum(diameter, 1e-12)
+
+
+def split_islands(
     verts: np.ndarray,
     faces: np.ndarray,
     *,
-    min_island_mm3: float = 0.01,
+    min_island_mm3: float = 0.0,
+    min_island_voxels: float = 0.0,
+    voxel_mm3: float = 0.0,
     min_island_faces: int = 0,
     min_island_fraction: float = 0.0,
     keep_largest: int = 0,
+    keep_elongated: bool = True,
     log=None,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Remove small islands.
+):
+    """Split a mesh into the pieces kept and the islands removed, and say which.
 
-    Components are found on the face-vertex graph (scipy); each one's size is the
-    absolute volume it encloses (mm³, divergence theorem; for an open component with
-    ``close_boundary=False`` this is only approximate). With ``keep_largest > 0`` the
-    N largest components are kept; otherwise a component is kept when it encloses at
-    least ``min_island_mm3``, has at least ``min_island_faces`` faces and encloses at least
-    ``min_island_fraction`` of the largest component's volume (a relative floor that
-    scales with the specimen: matrix speckle that passes the threshold makes many small
-    islands far from the fossil). The inner surface of a cavity is its own component
-    (negative signed volume): a cavity below these sizes is filled.
+    Components are found on the face-vertex graph (scipy); each one's size is the absolute
+    volume it encloses (mm³, divergence theorem; approximate for an open component). With
+    ``keep_largest > 0`` the N largest components are kept. Otherwise a component is removed
+    when it encloses less than ``min_island_voxels`` voxels of ``voxel_mm3`` (the volume
+    actually meshed), less than ``min_island_mm3``, has fewer than ``min_island_faces``
+    faces, or encloses less than ``min_island_fraction`` of the largest component's volume
+    (matrix speckle that passes the threshold makes many small islands). Elongated pieces
+    (longer than ``ELONGATED_ASPECT`` times their thickness: a detached spine, a thin tube)
+    are kept whatever their size unless ``keep_elongated`` is false. The inner surface of a
+    cavity is its own component (negative signed volume): a cavity below these sizes is
+    filled.
 
-    Returns the compacted ``(verts, faces)``; raises :class:`InputError` when nothing
-    is left.
+    Parameters
+    ----------
+    verts, faces : ndarray
+        The mesh (mm).
+    min_island_mm3, min_island_voxels, voxel_mm3, min_island_faces, min_island_fraction :
+        The size floors (see above); 0 turns a floor off.
+    keep_largest : int
+        Keep only the N largest components (0 = use the floors).
+    keep_elongated : bool
+        Keep elongated pieces below the floors.
+
+    Returns
+    -------
+    (kept_verts, kept_faces, removed_verts, removed_faces, report)
+        ``report``: ``components``, ``kept``, ``removed``, ``kept_elongated`` (pieces below
+        the floors kept for their shape), ``removed_mm3``, ``kept_mm3``, ``floor_mm3`` and
+        ``largest_removed`` (up to ``REPORT_PIECES``: ``volume_mm3``, ``faces``,
+        ``bbox_mm`` ``{"min", "max"}``, ``elongation``).
+
+    Raises
+    ------
+    InputError
+        When nothing would be left.
     """
     verts, faces = compact_mesh(np.asarray(verts, np.float64), np.asarray(faces))
     n, flab = connected_components(verts, faces)
@@ -471,32 +529,116 @@ def clean_mesh(
     _, fvol = _face_area_volume(verts, faces)
     comp_vol = np.abs(np.bincount(flab, weights=fvol, minlength=n))
     comp_faces = np.bincount(flab, minlength=n)
+    lo, hi, elong = _component_shapes(verts, faces, flab, n, comp_vol)
+    floor = max(float(min_island_mm3), float(min_island_voxels) * float(voxel_mm3),
+                float(min_island_fraction) * float(comp_vol.max()))
+    spared = np.zeros(n, bool)
     if keep_largest and keep_largest > 0:
-        order = np.argsort(-comp_vol)
         keep = np.zeros(n, bool)
-        keep[order[: int(keep_largest)]] = True
+        keep[np.argsort(-comp_vol, kind="stable")[: int(keep_largest)]] = True
     else:
-        keep = (
-            (comp_vol >= float(min_island_mm3))
-            & (comp_faces >= int(min_island_faces))
-            & (comp_vol >= float(min_island_fraction) * comp_vol.max())
-        )
-    if log:
-        log.info(
-            "clean-up: %d components, keeping %d (%.4g mm³ of %.4g mm³ enclosed)",
-            n,
-            int(keep.sum()),
-            comp_vol[keep].sum(),
-            comp_vol.sum(),
-        )
+        keep = (comp_vol >= floor) & (comp_faces >= int(min_island_faces))
+        if keep_elongated:
+            spared = ~keep & (elong >= ELONGATED_ASPECT) & (comp_faces >= 8)
+            keep |= spared
     if not keep.any():
         raise InputError(
-            f"no component is left after removing islands below min_island_mm3={min_island_mm3:g} mm³ / "
-            f"min_island_faces={min_island_faces} (the largest of the {n} components encloses "
-            f"{comp_vol.max():.3g} mm³ in {comp_faces.max()} faces); lower mesh.min_island_mm3 / "
-            "mesh.min_island_faces or the threshold"
+            f"no component is left after removing islands below {floor:.3g} mm³ (min_island_voxels="
+            f"{min_island_voxels:g}, min_island_mm3={min_island_mm3:g}, min_island_fraction={min_island_fraction:g}) "
+            f"/ min_island_faces={min_island_faces} (the largest of the {n} components encloses "
+            f"{comp_vol.max():.3g} mm³ in {comp_faces.max()} faces); lower mesh.min_island_voxels / "
+            "mesh.min_island_mm3 / mesh.min_island_faces or the threshold"
         )
-    return compact_mesh(verts, faces[keep[flab]])
+    gone = np.flatnonzero(~keep)
+    order = gone[np.argsort(-comp_vol[gone], kind="stable")]
+    report = {
+        "components": int(n), "kept": int(keep.sum()), "removed": int(len(gone)),
+        "kept_elongated": int(spared.sum()), "kept_mm3": float(comp_vol[keep].sum()),
+        "largest_kept_mm3": float(comp_vol[keep].max()),
+        "removed_mm3": float(comp_vol[gone].sum()), "floor_mm3": floor,
+        "largest_removed": [{"volume_mm3": float(comp_vol[c]), "faces": int(comp_faces[c]),
+                             "bbox_mm": {"min": lo[c].tolist(), "max": hi[c].tolist()},
+                             "elongation": float(elong[c])} for c in order[:REPORT_PIECES]],
+    }
+    if log:
+        log.info("clean-up: %d components, kept %d (%d of them below the size floor %.3g mm³ but elongated), "
+                 "removed %d enclosing %.4g mm³ in all (kept %.4g mm³)", n, report["kept"], report["kept_elongated"],
+                 floor, report["removed"], report["removed_mm3"], report["kept_mm3"])
+        for r in report["largest_removed"][:3]:
+            log.info("  removed island %.4g mm³, %d faces, bbox %s .. %s mm", r["volume_mm3"], r["faces"],
+                     np.round(r["bbox_mm"]["min"], 3).tolist(), np.round(r["bbox_mm"]["max"], 3).tolist())
+    kv, kf = compact_mesh(verts, faces[keep[flab]])
+    rv, rf = compact_mesh(verts, faces[~keep[flab]]) if len(gone) else (np.zeros((0, 3)), np.zeros((0, 3), np.int64))
+    return kv, kf, rv, rf, report
+
+
+def clean_mesh(verts: np.ndarray, faces: np.ndarray, **kwargs) -> tuple[np.ndarray, np.ndarray]:
+    """The kept pieces of :func:`split_islands` (same keywords)."""
+    v, f, _, _, _ = split_islands(verts, faces, **kwargs)
+    return v, f
+
+
+def boundary_occupancy(volume: np.ndarray, threshold: float) -> dict[str, float]:
+    """Share of each of the volume box's six faces (``z0``, ``z1``, ``y0``, ``y1``, ``x0``,
+    ``x1``) whose voxels lie above ``threshold``: a surface that runs along most of all six
+    is the block, not a fossil."""
+    v = volume
+    faces = {"z0": v[0], "z1": v[-1], "y0": v[:, 0], "y1": v[:, -1], "x0": v[:, :, 0], "x1": v[:, :, -1]}
+    return {k: float(np.mean(np.asarray(a) > threshold)) for k, a in faces.items()}
+
+
+BLOCK_FACE_SHARE = 0.5  # the mesh is the block when every face of the box is at least this much fossil
+
+
+def mesh_checks(stats: dict, islands: dict, occupancy: dict[str, float], *, close_boundary: bool,
+                figures: dict[str, str]) -> list:
+    """The mesh gates (see :mod:`grindstack.qc`): the mesh is the block, the islands removed
+    (what and how much) and whether a capped mesh is watertight.
+
+    Parameters
+    ----------
+    stats : dict
+        :func:`mesh_stats` of the final mesh.
+    islands : dict
+        The report of :func:`split_islands`.
+    occupancy : dict
+        :func:`boundary_occupancy` of the volume at the threshold.
+    close_boundary : bool
+        ``mesh.close_boundary`` (a capped mesh should be watertight).
+    figures : dict
+        ``contact_sheet`` and ``removed``: what to look at.
+    """
+    from grindstack.qc import Check, check
+
+    least = min(occupancy.values())
+    out = [check("mesh", "mesh_is_block", round(100 * least, 2),
+                 f"< {100 * BLOCK_FACE_SHARE:.0f} % fossil on at least one face of the volume box", unit="%",
+                 bad=least >= BLOCK_FACE_SHARE,
+                 message=f"the surface runs along all six faces of the volume box (each at least {100 * least:.0f} % "
+                         f"above the threshold): the mesh is the block, not the fossil",
+                 fix="change the threshold (sheet column threshold), the channel, invert or flatten_sigma_px",
+                 figure=figures.get("contact_sheet"))]
+    share = islands["removed_mm3"] / islands["kept_mm3"] if islands["kept_mm3"] else 0.0
+    big = islands["largest_removed"][0] if islands["largest_removed"] else None
+    big_share = big["volume_mm3"] / islands["largest_kept_mm3"] if big and islands.get("largest_kept_mm3") else 0.0
+    out.append(check(
+        "mesh", "islands_removed", islands["removed"],
+        f"removed volume <= {100 * REMOVED_WARN_SHARE:g} % of the kept, no removed piece >= "
+        f"{100 * REMOVED_PIECE_WARN:g} % of the largest", unit="pieces",
+        bad=share > REMOVED_WARN_SHARE or big_share >= REMOVED_PIECE_WARN, level="warning",
+        message=f"{islands['removed']} pieces below {islands['floor_mm3']:.3g} mm³ were removed, "
+                f"{islands['removed_mm3']:.3g} mm³ in all ({100 * share:.1f} % of the kept volume)"
+                + (f"; the largest {big['volume_mm3']:.3g} mm³ at {np.round(big['bbox_mm']['min'], 2).tolist()} .. "
+                   f"{np.round(big['bbox_mm']['max'], 2).tolist()} mm" if big else ""),
+        fix="look at them in the removed-islands PLY; keep them with a lower mesh.min_island_voxels / "
+            "min_island_fraction (sheet column min_island_voxels)", figure=figures.get("removed")))
+    out.append(Check("mesh", "components", stats["components"], "informative", unit="pieces"))
+    out.append(check("mesh", "watertight", bool(stats["watertight"]), "true with close_boundary",
+                     bad=close_boundary and not stats["watertight"], level="warning",
+                     message=f"the capped mesh is not watertight ({stats['boundary_edges']} boundary and "
+                             f"{stats['non_manifold_edges']} non-manifold edges)",
+                     fix="it will not print as is: repair it in a mesh editor, or report the specimen"))
+    return out
 
 
 # ----------------------------------------------------------------------------- smoothing
@@ -1034,8 +1176,15 @@ def export_mesh(
             with atomic_path(Path(stl)) as tmp:
                 ms.save_current_mesh(str(tmp), binary=True, save_face_color=False)
         if obj is not None:
-            with atomic_path(Path(obj)) as tmp:
-                ms.save_current_mesh(str(tmp), save_vertex_color=False, save_vertex_normal=True)
+            # MeshLab writes the file's name into the OBJ header ("# Object <name>"): save under
+            # the final name in a private folder, so the bytes do not depend on a temporary name
+            import os
+            import tempfile
+
+            with atomic_path(Path(obj)) as tmp, tempfile.TemporaryDirectory(prefix=".", dir=tmp.parent) as td:
+                named = Path(td) / Path(obj).name
+                ms.save_current_mesh(str(named), save_vertex_color=False, save_vertex_normal=True)
+                os.replace(named, tmp)
     if glb is not None:
         export_glb([MeshPart(name, verts, faces, rgba, vertex_colours)], Path(glb))
 
@@ -1083,9 +1232,11 @@ def mesh_volume(
     *,
     downsample: int = 1,
     keep_largest: int = 0,
-    min_island_mm3: float = 0.01,
+    min_island_mm3: float = 0.0,
+    min_island_voxels: float = 64,
     min_island_faces: int = 0,
     min_island_fraction: float = 0.0,
+    keep_elongated: bool = True,
     close_boundary: bool = True,
     smooth_method: str = "taubin",
     smooth_iterations: int = 10,
@@ -1096,15 +1247,17 @@ def mesh_volume(
 ) -> tuple[np.ndarray, np.ndarray, dict]:
     """Array-level pipeline of :func:`mesh_specimen` (same parameters; the volume is an
     array with its spacing in µm): ``(verts mm, faces, stats)``."""
-    return _mesh_pipeline(
+    v, f, stats, _ = _mesh_pipeline(
         [volume],
         threshold,
         spacing_um_zyx,
         downsample=downsample,
         keep_largest=keep_largest,
         min_island_mm3=min_island_mm3,
+        min_island_voxels=min_island_voxels,
         min_island_faces=min_island_faces,
         min_island_fraction=min_island_fraction,
+        keep_elongated=keep_elongated,
         close_boundary=close_boundary,
         smooth_method=smooth_method,
         smooth_iterations=smooth_iterations,
@@ -1112,6 +1265,7 @@ def mesh_volume(
         decimate_faces=decimate_faces,
         log=log,
     )
+    return v, f, stats
 
 
 def _mesh_pipeline(
@@ -1122,8 +1276,10 @@ def _mesh_pipeline(
     downsample,
     keep_largest,
     min_island_mm3,
+    min_island_voxels,
     min_island_faces,
     min_island_fraction,
+    keep_elongated,
     close_boundary,
     smooth_method,
     smooth_iterations,
@@ -1132,7 +1288,8 @@ def _mesh_pipeline(
     log,
 ):
     """The pipeline; ``holder`` is a one-item list with the volume, emptied after
-    marching cubes so the volume's memory can be released while the mesh is processed."""
+    marching cubes so the volume's memory can be released while the mesh is processed.
+    Returns ``(verts, faces, stats, (removed_verts, removed_faces))``."""
     if smooth_method not in SMOOTH_METHODS:
         raise InputError(
             f"mesh.smooth_method must be one of {', '.join(SMOOTH_METHODS)}, not {smooth_method!r}"
@@ -1151,6 +1308,7 @@ def _mesh_pipeline(
     v, fc = isosurface(vol, threshold, tuple(spacing_ds), close_boundary, origin_mm_xyz=origin)
     timings["marching_cubes_s"] = time.perf_counter() - t
     grey = grey_summary(volume)
+    occupancy = boundary_occupancy(vol, threshold)
     del volume, vol  # the caller's reference (if any) is all that is left
     if len(fc) < MIN_FACES:
         raise _no_surface(grey, threshold, f"a tiny surface of {len(fc)} faces")
@@ -1158,8 +1316,10 @@ def _mesh_pipeline(
         log.info("marching cubes: %d vertices, %d faces", len(v), len(fc))
 
     t = time.perf_counter()
-    v, fc = clean_mesh(v, fc, min_island_mm3=min_island_mm3, min_island_faces=min_island_faces,
-                       min_island_fraction=min_island_fraction, keep_largest=keep_largest, log=log)
+    v, fc, rv, rf, islands = split_islands(
+        v, fc, min_island_mm3=min_island_mm3, min_island_voxels=min_island_voxels,
+        voxel_mm3=float(np.prod(spacing_ds)), min_island_faces=min_island_faces,
+        min_island_fraction=min_island_fraction, keep_largest=keep_largest, keep_elongated=keep_elongated, log=log)
     timings["clean_s"] = time.perf_counter() - t
     if len(fc) < MIN_FACES:
         raise _no_surface(grey, threshold, f"only {len(fc)} faces after island removal")
@@ -1191,6 +1351,8 @@ def _mesh_pipeline(
             "volume_change_pct": 100.0 * (smooth_volume - raw_volume) / raw_volume if raw_volume else 0.0,
         },
         decimation=dev,
+        islands=islands,
+        box_occupancy=occupancy,
         timings_s=timings,
     )
     if log:
@@ -1205,7 +1367,7 @@ def _mesh_pipeline(
             dev["mean_mm"],
             dev["p95_mm"],
         )
-    return v, fc, stats
+    return v, fc, stats, (rv, rf)
 
 
 def _block_origin_mm(volume_json: Path, spacing_um_zyx) -> tuple[float, float, float]:
@@ -1230,11 +1392,19 @@ def mesh_specimen(
     out_obj: Path,
     out_glb: Path,
     stats_json: Path,
+    timing_json: Path | None = None,
+    removed_ply: Path | None = None,
+    contact_png: Path | None = None,
+    qc_strict: bool = True,
+    qc_failed_dir: Path | None = None,
+    specimen: str = "",
     downsample: int = 1,
     keep_largest: int = 0,
-    min_island_mm3: float = 0.01,
+    min_island_mm3: float = 0.0,
+    min_island_voxels: float = 64,
     min_island_faces: int = 0,
     min_island_fraction: float = 0.0,
+    keep_elongated: bool = True,
     close_boundary: bool = True,
     smooth_method: str = "taubin",
     smooth_iterations: int = 10,
@@ -1246,14 +1416,24 @@ def mesh_specimen(
     """Mesh a volume TIFF at the threshold in ``threshold_json`` and write PLY, STL, OBJ
     (mm), GLB (metres via node scale) and the stats JSON. Returns the stats.
 
+    The stats file holds only what the inputs determine (byte-identical run to run); the
+    seconds each step took go to ``timing_json`` (``{"timings_s": {...}}``) when given,
+    and are in the returned dict's ``timings_s``.
+
     The keyword parameters are the ``mesh`` config keys (see :func:`clean_mesh`,
     :func:`smooth_mesh`, :func:`decimate_mesh`). ``threads`` is accepted for the
     workflow rule; the libraries used (skimage marching cubes, fast-simplification,
     pymeshlab) run single-threaded here, so one core is enough.
 
+    Islands removed by the clean-up are written to ``removed_ply`` (same frame; an empty
+    PLY when none) and listed in the stats (``islands``). The result is checked
+    (:func:`mesh_checks`, stored under ``"qc"``): with ``qc_strict`` a mesh that is the
+    block stops here, before anything is written (the checks go to ``qc_failed_dir``).
+
     Raises :class:`InputError` naming the files when the threshold gives no usable
     surface (with the volume's grey levels and a suggested threshold)."""
     from grindstack.io import read_volume_tiff
+    from grindstack.qc import clear_failure_evidence, gate
 
     t0 = time.perf_counter()
     volume_tif, threshold_json = Path(volume_tif), Path(threshold_json)
@@ -1274,15 +1454,17 @@ def mesh_specimen(
     try:
         holder = [volume]
         del volume
-        v, f, stats = _mesh_pipeline(
+        v, f, stats, (rv, rf) = _mesh_pipeline(
             holder,
             threshold,
             spacing_um,
             downsample=downsample,
             keep_largest=keep_largest,
             min_island_mm3=min_island_mm3,
+            min_island_voxels=min_island_voxels,
             min_island_faces=min_island_faces,
             min_island_fraction=min_island_fraction,
+            keep_elongated=keep_elongated,
             close_boundary=close_boundary,
             smooth_method=smooth_method,
             smooth_iterations=smooth_iterations,
@@ -1301,8 +1483,28 @@ def mesh_specimen(
         for key in ("min", "max"):
             stats["bbox_mm"][key] = (np.asarray(stats["bbox_mm"][key]) + shift).tolist()
     stats["origin_shift_mm_xyz"] = list(shift)
+    if any(shift) and len(rv):
+        rv = rv + np.asarray(shift)
+    for r in stats["islands"]["largest_removed"]:
+        for key in ("min", "max"):
+            r["bbox_mm"][key] = (np.asarray(r["bbox_mm"][key]) + shift).tolist()
+    checks = mesh_checks(stats, stats["islands"], stats["box_occupancy"], close_boundary=close_boundary,
+                         figures={"contact_sheet": str(contact_png) if contact_png else None,
+                                  "removed": str(removed_ply) if removed_ply else None})
+    stats["qc"] = gate(checks, specimen=specimen or volume_tif.parent.parent.name, strict=qc_strict, log=log,
+                       evidence=(Path(qc_failed_dir), []) if qc_failed_dir else None)
     t = time.perf_counter()
     export_mesh(v, f, ply=out_ply, stl=out_stl, obj=out_obj, glb=out_glb, name=volume_tif.stem)
+    if removed_ply is not None:
+        if len(rf):
+            export_mesh(rv, rf, ply=removed_ply)
+        else:  # nothing removed: a valid PLY without elements
+            with atomic_path(Path(removed_ply)) as tmp:
+                tmp.write_bytes(b"ply\nformat binary_little_endian 1.0\ncomment no island was removed\n"
+                                b"element vertex 0\nproperty float x\nproperty float y\nproperty float z\n"
+                                b"element face 0\nproperty list uchar int vertex_indices\nend_header\n")
+    if qc_failed_dir:
+        clear_failure_evidence(qc_failed_dir)
     stats["timings_s"]["read_s"] = read_s
     stats["timings_s"]["export_s"] = time.perf_counter() - t
     stats["timings_s"]["total_s"] = time.perf_counter() - t0
@@ -1312,5 +1514,9 @@ def mesh_specimen(
         "ply_stl_obj": "mm",
         "glb": "m (mm vertex data, node scale 0.001, z-up rotated to glTF +Y)",
     }
+    timings = stats.pop("timings_s")
     write_json(stats_json, stats)
+    if timing_json is not None:
+        write_json(timing_json, {"volume_tif": str(volume_tif), "timings_s": timings})
+    stats["timings_s"] = timings
     return stats

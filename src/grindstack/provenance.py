@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import datetime as _dt
 import hashlib
+import json
 import platform
 from importlib import metadata
 from pathlib import Path
@@ -48,6 +49,42 @@ def file_sha256(path: Path, chunk: int = 1 << 20) -> str:
         while block := fh.read(chunk):
             h.update(block)
     return h.hexdigest()
+
+
+def verify_provenance(results: Path = Path("results"), *, workdir: Path = Path(".")) -> dict:
+    """Compare the SHA-256 recorded for every input in the ``*.provenance.json`` files under
+    ``results`` with the files as they are now (paths relative to ``workdir``, the
+    workflow folder). Each file is read once however many products used it.
+
+    Returns ``{"records": n, "files": n, "differ": [{"path", "status" ("changed" or
+    "missing"), "recorded_in": [provenance files], "products": [their first outputs]}]}``.
+    """
+    results, workdir = Path(results), Path(workdir)
+    now: dict[str, str | None] = {}
+    differ: dict[str, dict] = {}
+    records = sorted(results.rglob("*.provenance.json")) if results.is_dir() else []
+    for prov in records:
+        try:
+            rec = json.loads(prov.read_text(encoding="utf-8"))
+            inputs = [(str(i["path"]), str(i["sha256"])) for i in rec.get("inputs", [])]
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            differ[str(prov)] = {"path": str(prov), "status": f"unreadable provenance ({exc})",
+                                 "recorded_in": [str(prov)], "products": []}
+            continue
+        outs = [o.get("path") for o in rec.get("outputs", []) if isinstance(o, dict)]
+        product = outs[0] if outs else str(prov).removesuffix(".provenance.json")
+        for path, sha in inputs:
+            f = Path(path) if Path(path).is_absolute() else workdir / path
+            if path not in now:
+                now[path] = file_sha256(f) if f.is_file() else None
+            if now[path] == sha:
+                continue
+            d = differ.setdefault(path, {"path": path, "status": "missing" if now[path] is None else "changed",
+                                         "recorded_in": [], "products": []})
+            d["recorded_in"].append(str(prov))
+            if product not in d["products"]:
+                d["products"].append(product)
+    return {"records": len(records), "files": len(now), "differ": list(differ.values())}
 
 
 def versions() -> dict[str, str]:

@@ -25,6 +25,7 @@ from __future__ import annotations
 import contextlib
 import csv
 import functools
+import hashlib
 import logging
 import math
 from concurrent.futures import ThreadPoolExecutor
@@ -36,9 +37,12 @@ from scipy import ndimage as ndi
 
 from grindstack.geometry import Rigid, warp_matrix_for_output
 from grindstack.io import InputError, SliceFile, atomic_path, read_slice, write_image, write_json
+from grindstack.qc import Check, check, clear_failure_evidence, share
+from grindstack.qc import gate as qc_gate
 
 CORNERS = ("top-left", "top-right", "bottom-left", "bottom-right")
-METHODS = ("fiducial", "intensity", "none")
+METHODS = ("auto", "fiducial", "intensity", "none")
+AUTO_SAMPLE = 7  # method auto: slices (datum included) whose fiducial fits are compared
 COARSE_FACTOR = 4  # block outline and auto corner are found on a 4x average-down
 KEYFRAME_EVERY = 5  # intensity method: direct registration to the datum every k slices
 # Registered slices are lossless PNG, stored without deflate compression: writing takes
@@ -758,18 +762,7 @@ def auto_crop(footprint: np.ndarray, factor: int, *, datum_fit: FiducialFit | No
     """
     fp = ndi.binary_erosion(footprint, iterations=1, border_value=0) if factor > 1 else footprint.copy()
     if datum_fit is not None:
-        hc, wc = fp.shape
-        jy, jx = np.mgrid[0:hc, 0:wc]
-        vert, horiz = _sides_of(datum_fit.corner)
-        reach = 0.5 * factor * math.sqrt(2)  # the coarse pixel's half diagonal
-        for edge, sign in ((datum_fit.h, 1 if vert == "top" else -1), (datum_fit.v, 1 if horiz == "left" else -1)):
-            # signed distance into the block from the edge line, at coarse pixel centres (full-res px)
-            px, py = (jx + 0.5) * factor - 0.5, (jy + 0.5) * factor - 0.5
-            if edge.horizontal:
-                d = (py - (edge.a + edge.b * px)) / math.sqrt(1 + edge.b**2)
-            else:
-                d = (px - (edge.a + edge.b * py)) / math.sqrt(1 + edge.b**2)
-            fp &= sign * d - reach >= margin_px
+        fp = _fiducial_side(fp, factor, datum_fit, margin_px)
     x0, y0, x1, y1 = largest_rectangle(fp)
     if x1 <= x0 or y1 <= y0:
         raise InputError("automatic crop: the registered slices share no common block area; "
@@ -778,6 +771,25 @@ def auto_crop(footprint: np.ndarray, factor: int, *, datum_fit: FiducialFit | No
     if image_shape is not None and factor == 1:
         box = (box[0], box[1], min(box[2], image_shape[1]), min(box[3], image_shape[0]))
     return box
+
+
+def _fiducial_side(fp: np.ndarray, factor: int, datum_fit: FiducialFit, margin_px: int) -> np.ndarray:
+    """``fp`` (coarse) cut to the block side of the datum's fiducial lines, inset by
+    ``margin_px`` (full-res px)."""
+    fp = fp.copy()
+    hc, wc = fp.shape
+    jy, jx = np.mgrid[0:hc, 0:wc]
+    vert, horiz = _sides_of(datum_fit.corner)
+    reach = 0.5 * factor * math.sqrt(2)  # the coarse pixel's half diagonal
+    for edge, sign in ((datum_fit.h, 1 if vert == "top" else -1), (datum_fit.v, 1 if horiz == "left" else -1)):
+        # signed distance into the block from the edge line, at coarse pixel centres (full-res px)
+        px, py = (jx + 0.5) * factor - 0.5, (jy + 0.5) * factor - 0.5
+        if edge.horizontal:
+            d = (py - (edge.a + edge.b * px)) / math.sqrt(1 + edge.b**2)
+        else:
+            d = (px - (edge.a + edge.b * py)) / math.sqrt(1 + edge.b**2)
+        fp &= sign * d - reach >= margin_px
+    return fp
 
 
 def check_crop(box, transforms: dict[str, Rigid], shape) -> None:
@@ -800,6 +812,268 @@ def check_crop(box, transforms: dict[str, Rigid], shape) -> None:
             f"register.crop {list(box)} leaves the photo of slice {worst[0]} by {worst[1]:.1f} px after "
             f"registration (photos are {w}x{h}); choose a smaller box or crop: auto"
         )
+
+
+# ============================================================================ method choice and QC
+
+# limits of the automatic method choice (fiducial only where a consistent corner is seen)
+AUTO_CORNER_SPREAD = 0.12  # corner position across the sample: at most this share of the photo diagonal...
+AUTO_CORNER_SPREAD_MIN_PX = 60.0  # ... or this many px, whichever is larger (photos move between slices)
+AUTO_EDGE_LENGTH_RATIO = 0.65  # each edge's inlier length at least this share of the datum's
+AUTO_CROP_BLOCK_SHARE = 0.5  # the crop of the sample keeps at least this share of the datum's block
+# registration gates
+CROP_SHARE_ERROR = 0.25  # a crop keeping less of the photo than this is an error
+FALLBACK_WARN, FALLBACK_ERROR = 0.10, 0.30  # share of slices that fell back to intensity
+JUMP_PX = 3.0  # a registered slice this far (px) off the stack's smooth course is a jump
+JUMP_ERROR_SHARE = 0.05  # ... an error when more than this share of the pairs jump (and more than 2)
+RESIDUAL_WARN_SHARE = 0.10  # share of slices above register.residual_threshold_px
+SHIFT_FACTOR = 4  # neighbour shifts are measured on a 4x average-down of the registered slices
+
+
+def choose_method(slices: list[SliceFile], datum: int = 0, corner: str = "auto", *, max_angle_deg: float = 3.0,
+                  crop_margin_px: int = 6, sample: int = AUTO_SAMPLE) -> tuple[str, dict]:
+    """Decide between the fiducial and the intensity method from a sample of slices.
+
+    Fiducial is chosen only when the photos show a consistent fiducial corner: both edges
+    found on the datum and on every sampled slice (perpendicular within 2 degrees, which
+    :func:`fit_fiducial_edges` enforces), the corner within ``AUTO_CORNER_SPREAD`` of the
+    photo diagonal of the datum's, the edge angles within ``2 * max_angle_deg`` of the
+    datum's, each edge at least ``AUTO_EDGE_LENGTH_RATIO`` as long (inliers) as on the datum,
+    and an automatic crop of the sample that keeps at least ``AUTO_CROP_BLOCK_SHARE`` of the
+    datum's block. Otherwise intensity.
+
+    Parameters
+    ----------
+    slices : list of SliceFile
+        The stack, in order (dropped slices already removed).
+    datum : int
+        Index of the datum slice in ``slices``.
+    corner : str
+        ``register.corner`` (``auto`` or a corner name).
+    max_angle_deg, crop_margin_px : float, int
+        The registration settings (rotation range in degrees; crop margin in px).
+    sample : int
+        How many evenly spaced slices (the datum included) are compared.
+
+    Returns
+    -------
+    (method, figures)
+        ``"fiducial"`` or ``"intensity"``, and the figures of the decision with a
+        one-line ``reason``.
+    """
+    n = len(slices)
+    idx = sorted({datum, *np.linspace(0, n - 1, min(n, sample)).round().astype(int).tolist()})
+    f = COARSE_FACTOR
+    figures: dict = {"sample": [slices[i].name for i in idx]}
+    dimg = read_slice(slices[datum])
+    h, w = dimg.shape[:2]
+    dmask = block_mask(dimg, f)
+    try:
+        dfit = fit_fiducial_edges(dimg, corner, mask=dmask)
+    except FiducialError as e:
+        figures["reason"] = f"no fiducial corner on the datum photo {slices[datum].name} ({e})"
+        return "intensity", figures
+    fits, failed, footprints = {datum: dfit}, {}, [footprint_in_datum(dmask, Rigid.identity(image_centre(dimg.shape)),
+                                                                        f, dmask.shape)]
+    for i in idx:
+        if i == datum:
+            continue
+        img = read_slice(slices[i])
+        m = block_mask(img, f)
+        try:
+            fits[i] = fit_fiducial_edges(img, dfit.corner, mask=m)
+        except FiducialError as e:
+            failed[slices[i].name] = str(e)
+            continue
+        footprints.append(footprint_in_datum(m, rigid_from_fiducials(fits[i], dfit), f, dmask.shape))
+    diag = math.hypot(w, h)
+    spread = max(math.dist(ft.corner_xy, dfit.corner_xy) for ft in fits.values())
+    angle = max(max(abs(ft.angle_h_deg - dfit.angle_h_deg), abs(ft.angle_v_deg - dfit.angle_v_deg))
+                for ft in fits.values())
+    length = min(min(ft.h.inliers / max(1, dfit.h.inliers), ft.v.inliers / max(1, dfit.v.inliers))
+                 for ft in fits.values())
+    fp = np.logical_and.reduce(footprints)
+    try:
+        x0, y0, x1, y1 = auto_crop(fp, f, datum_fit=dfit, margin_px=crop_margin_px)
+        crop_block = (x1 - x0) * (y1 - y0) / max(1.0, float(dmask.sum()) * f * f)
+    except InputError:
+        crop_block = 0.0
+    spread_lim = max(AUTO_CORNER_SPREAD_MIN_PX, AUTO_CORNER_SPREAD * diag)
+    figures.update(corner=dfit.corner, fitted=len(fits), failed=failed, corner_spread_px=round(spread, 2),
+                   corner_spread_limit_px=round(spread_lim, 2), edge_angle_spread_deg=round(angle, 3),
+                   edge_length_ratio=round(length, 3), crop_block_share=round(crop_block, 3))
+    problems = []
+    if failed:
+        problems.append(f"edges not found on {len(failed)} of {len(idx)} sampled slices")
+    if spread > spread_lim:
+        problems.append(f"the corner moves {spread:.0f} px across the sample (limit {spread_lim:.0f} px)")
+    if angle > 2 * max_angle_deg:
+        problems.append(f"the edge angles differ by {angle:.1f} deg (limit {2 * max_angle_deg:g})")
+    if length < AUTO_EDGE_LENGTH_RATIO:
+        problems.append(f"an edge is only {100 * length:.0f} % as long as on the datum "
+                        f"(limit {100 * AUTO_EDGE_LENGTH_RATIO:.0f} %)")
+    if crop_block < AUTO_CROP_BLOCK_SHARE:
+        problems.append(f"the crop would keep {100 * crop_block:.0f} % of the block "
+                        f"(limit {100 * AUTO_CROP_BLOCK_SHARE:.0f} %)")
+    if problems:
+        figures["reason"] = "no consistent fiducial corner: " + "; ".join(problems)
+        return "intensity", figures
+    figures["reason"] = (f"a consistent {dfit.corner} corner on all {len(idx)} sampled slices (corner spread "
+                         f"{spread:.1f} px, edge angles within {angle:.2f} deg, crop keeps "
+                         f"{100 * crop_block:.0f} % of the block)")
+    return "fiducial", figures
+
+
+def neighbour_shift_px(prev_small: np.ndarray, small: np.ndarray, factor: int = SHIFT_FACTOR) -> np.ndarray:
+    """The shift ``(dy, dx)`` (px, full resolution) of a registered slice against the
+    previous one: phase correlation of their average-downs (``factor``), with a parabola
+    through the peak for the sub-pixel part. NaN for a featureless pair."""
+    a, b = _normalise(prev_small), _normalise(small)
+    if a.std() < 1e-3 or b.std() < 1e-3:
+        return np.array([np.nan, np.nan])
+    f = np.fft.rfft2(a) * np.conj(np.fft.rfft2(b))
+    f /= np.abs(f) + 1e-9
+    r = np.fft.irfft2(f, s=a.shape)
+    iy, ix = np.unravel_index(int(np.argmax(r)), r.shape)
+    shift = []
+    for axis, i in ((0, iy), (1, ix)):
+        n = r.shape[axis]
+        idx = [(i - 1) % n, i, (i + 1) % n]
+        v = r[idx, ix] if axis == 0 else r[iy, idx]
+        den = v[0] - 2 * v[1] + v[2]
+        sub = 0.5 * (v[0] - v[2]) / den if den < 0 else 0.0
+        shift.append((i if i <= n // 2 else i - n) + sub)
+    return np.asarray(shift, float) * factor
+
+
+def jump_deviation_px(shifts: np.ndarray, window: int = 7) -> np.ndarray:
+    """How far each registered slice lies off the stack's smooth course (px): the
+    neighbour shifts (``(n, 2)``, the first row zero) are summed into a position along the
+    stack, and its distance from a running median (``window`` slices) is returned. A
+    slice registered wrongly stands out; the fossil's own slow change of shape (which
+    moves the correlation peak a little from slice to slice) and drift follow the median."""
+    s = np.nan_to_num(np.asarray(shifts, float).reshape(-1, 2))
+    pos = np.cumsum(s, axis=0)
+    n, half = len(pos), window // 2
+    trend = np.array([np.median(pos[max(0, i - half): i + half + 1], axis=0) for i in range(n)])
+    return np.hypot(*(pos - trend).T) if n else np.zeros(0)
+
+
+def blame_for_crop(footprints: dict[int, np.ndarray], region: np.ndarray | None = None, *,
+                   min_share: float = 0.02) -> list[tuple[int, float]]:
+    """Slices that shrink the common area most: for each slice, the share of the photo that
+    every *other* slice covers but it does not (what dropping or correcting it would win),
+    largest first; only those above ``min_share``. ``footprints`` are coarse masks in the
+    datum frame; ``region`` limits the count (the block side of the datum's edges)."""
+    if not footprints:
+        return []
+    keys = list(footprints)
+    cover = np.zeros(next(iter(footprints.values())).shape, np.int32)
+    for k in keys:
+        cover += footprints[k]
+    almost = cover == len(keys) - 1
+    if region is not None:
+        almost &= region
+    out = []
+    for k in keys:
+        gain = float(np.mean(almost & ~footprints[k]))
+        if gain >= min_share:
+            out.append((k, gain))
+    return sorted(out, key=lambda t: -t[1])
+
+
+def registration_checks(*, rows: list[dict], method: str, choice: dict | None, box, shape,
+                        block_px: float | None, shifts: dict[int, float], duplicates: list[tuple[str, str]],
+                        residual_threshold_px: float, figures: dict[str, str], crop_blame: str = "") -> list[Check]:
+    """The registration gates (see :mod:`grindstack.qc`): method and why, fallbacks, jumps
+    between registered neighbours, residuals, the crop's share of the photo and of the block,
+    and photos that are exact copies of each other.
+
+    Parameters
+    ----------
+    rows : list of dict
+        The transforms table (one dict per slice: ``name``, ``method``, ``residual_px``,
+        ``dropped``).
+    method : str
+        The method used (after ``auto`` was resolved); ``choice`` the figures of that decision.
+    box : tuple
+        The crop ``(x0, y0, x1, y1)``; ``shape`` the photos' ``(h, w, ...)``.
+    block_px : float or None
+        The datum's block area in px (fiducial method), for the crop's share of the block.
+    shifts : dict
+        Slice index -> how far (px) the registered slice lies off the stack's smooth course
+        (:func:`jump_deviation_px`).
+    duplicates : list of (name, name)
+        Pairs of slices whose photos are identical.
+    residual_threshold_px : float
+        ``register.residual_threshold_px``.
+    figures : dict
+        ``drift``, ``residual``: the figures to name.
+    crop_blame : str
+        The slices that shrink the automatic crop most (:func:`blame_for_crop`), as text.
+    """
+    kept = [r for r in rows if not r["dropped"]]
+    n = len(kept)
+    out = [Check("registration", "method", method, "auto: fiducial only with a consistent corner",
+                 message=(choice or {}).get("reason", ""))]
+    fb = [r["name"] for r in kept if r["method"] == "intensity-fallback"]
+    fb_share = share(len(fb), n)
+    out.append(check(
+        "registration", "fallback_share", round(100 * fb_share, 2),
+        f"<= {100 * FALLBACK_WARN:.0f} % (error above {100 * FALLBACK_ERROR:.0f} %)", unit="%",
+        bad=fb_share > FALLBACK_WARN, level="error" if fb_share > FALLBACK_ERROR else "warning",
+        message=f"{len(fb)} of {n} slices ({100 * fb_share:.0f} %) fell back to intensity registration "
+                f"(first: {', '.join(fb[:5])})",
+        fix="the photos probably show no consistent fiducial corner: set register_method: intensity in the "
+            "sheet (or register.method: auto)", figure=figures.get("drift")))
+    jumps = [(i, s) for i, s in shifts.items() if np.isfinite(s) and s > JUMP_PX]
+    names = {r["slice"]: r["name"] for r in rows}
+    n_pairs = max(1, len([s for s in shifts.values() if np.isfinite(s)]))
+    worst = sorted(jumps, key=lambda t: -t[1])[:6]
+    too_many = len(jumps) > max(2, JUMP_ERROR_SHARE * n_pairs)
+    out.append(check(
+        "registration", "jumps", len(jumps), f"registered slices <= {JUMP_PX:g} px off the stack's course "
+        f"(error when more than {100 * JUMP_ERROR_SHARE:.0f} % of the pairs)", unit="slices",
+        # only the fiducial method is checked: the intensity method aligns neighbours by their content
+        # (what this measures), and the fossil's own change of shape moves it a little on CT-like stacks
+        bad=bool(jumps) and method == "fiducial", level="error" if too_many else "warning",
+        message=f"{len(jumps)} registered slice(s) lie more than {JUMP_PX:g} px off the stack's smooth course "
+                f"({', '.join(f'{names[i]} {s:.1f} px' for i, s in worst)})",
+        fix="the fiducial edges were probably found on something else: set register_method: intensity in the "
+            "sheet, or add dx_px/dy_px corrections for those slices in config/registration/<specimen>.tsv (or fix "
+            "their correction rows there)",
+        figure=figures.get("drift")))
+    res = [r["name"] for r in kept if np.isfinite(r["residual_px"]) and r["residual_px"] > residual_threshold_px]
+    out.append(check(
+        "registration", "residual_share", round(100 * share(len(res), n), 2),
+        f"<= {100 * RESIDUAL_WARN_SHARE:.0f} % of slices above {residual_threshold_px:g} px", unit="%",
+        bad=share(len(res), n) > RESIDUAL_WARN_SHARE, level="warning",
+        message=f"{len(res)} of {n} slices have a fiducial fit residual above {residual_threshold_px:g} px "
+                f"(first: {', '.join(res[:5])})",
+        fix="check those slices' edges (dust, chips) and add corrections or drop them",
+        figure=figures.get("residual")))
+    x0, y0, x1, y1 = box
+    crop_share = (x1 - x0) * (y1 - y0) / float(shape[0] * shape[1])
+    out.append(check(
+        "registration", "crop_share", round(100 * crop_share, 2), f">= {100 * CROP_SHARE_ERROR:.0f} % of the photo",
+        unit="%", bad=crop_share < CROP_SHARE_ERROR,
+        message=f"the common crop is {x1 - x0} x {y1 - y0} px, {100 * crop_share:.1f} % of the "
+                f"{shape[1]} x {shape[0]} px photo",
+        fix=crop_blame or "a few slices are probably registered wrongly (look for jumps) or the edges were found "
+            "on something else: set register_method: intensity in the sheet, drop or correct the slices named in "
+            "the log, or give an explicit crop", figure=figures.get("drift")))
+    if block_px:
+        out.append(Check("registration", "crop_block_share", round(100 * (x1 - x0) * (y1 - y0) / block_px, 2),
+                         "informative", unit="%"))
+    out.append(check(
+        "registration", "duplicate_photos", len(duplicates), "0 photos that are exact copies", unit="pairs",
+        bad=bool(duplicates),
+        message=("every photo of the stack is the same image" if len(duplicates) >= n - 1 and n > 1 else
+                 f"{len(duplicates)} photo(s) are exact copies of another: "
+                 + ", ".join(f"{a} = {b}" for a, b in duplicates[:5])),
+        fix="replace the copied photos with the right ones, or drop the copies (drop: 1 in "
+            "config/registration/<specimen>.tsv)"))
+    return out
 
 
 # ============================================================================ entry function
@@ -929,8 +1203,11 @@ def register_specimen(
     max_angle_deg: float = 3.0,
     corrections_tsv: Path | None = None,
     threads: int = 1,
+    qc_strict: bool = True,
+    qc_failed_dir: Path | None = None,
+    specimen: str = "",
     log: logging.Logger | None = None,
-) -> None:
+) -> list[dict]:
     """Register and crop a slice stack; write ``out_dir/{name}.png`` for every kept slice.
 
     Pass 1 reads one photo at a time and finds its transform ``G_i`` (photo -> datum);
@@ -941,9 +1218,16 @@ def register_specimen(
     residual_px, method, manual, dropped), ``crop_json``, ``drift_png`` and
     ``residual_png``. Dropped slices have empty (nan) transforms and no image.
 
+    ``method="auto"`` chooses fiducial or intensity per stack (:func:`choose_method`). The
+    result is checked (:func:`registration_checks`): the checks are stored under ``"qc"`` in
+    ``crop_json`` and returned; with ``qc_strict`` an error stops the registration
+    (:class:`grindstack.qc.QCError`) after copying the plots and the table to
+    ``qc_failed_dir``. ``specimen`` names the stack in the QC lines.
+
     Raises :class:`InputError` for bad parameters, a bad corrections file, a datum photo
     without findable edges (fiducial method), a slice without edges when
-    ``fallback: none``, and an explicit crop that leaves a photo.
+    ``fallback: none``, an explicit crop that leaves a photo, and slices that leave no
+    common crop (naming them).
     """
     log = log or _log
     out_dir = Path(out_dir)
@@ -989,8 +1273,14 @@ def register_specimen(
     meth: dict[int, str] = {}
     masks: dict[int, np.ndarray] = {}
     datum_fit = None
+    choice = None
+    if method == "auto":
+        method, choice = choose_method([slices[i] for i in active], active.index(datum), corner,
+                                       max_angle_deg=max_angle_deg, crop_margin_px=crop_margin_px)
+        log.info("register.method auto -> %s: %s", method, choice["reason"])
     log.info("registering %d slices (%d dropped) by %s, datum %s, threads %d",
              n, len(dropped), method, names[datum], threads)
+    specimen = specimen or out_dir.parent.name
 
     with ThreadPoolExecutor(max_workers=threads) as pool:
         # ----------------------------------------------------------- pass 1: transforms
@@ -1116,10 +1406,36 @@ def register_specimen(
                      if i in masks else np.ones(coarse_shape, bool))
                 return footprint_in_datum(m, final[i], f, coarse_shape)
 
-            fp = np.ones(coarse_shape, bool)
-            for m in pool.map(footprint_task, active):
-                fp &= m
-            box = auto_crop(fp, f, datum_fit=datum_fit, margin_px=crop_margin_px)
+            fps = dict(zip(active, pool.map(footprint_task, active), strict=True))
+            crop_blame = ""
+            fp = np.logical_and.reduce(list(fps.values()))
+            try:
+                box = auto_crop(fp, f, datum_fit=datum_fit, margin_px=crop_margin_px)
+                if (box[2] - box[0]) * (box[3] - box[1]) < CROP_SHARE_ERROR * shape[0] * shape[1]:
+                    raise InputError("small")
+            except InputError as exc:
+                blamed = blame_for_crop(fps, auto_crop_region(coarse_shape, f, datum_fit, crop_margin_px))
+                if blamed:
+                    what = ", ".join(
+                        f"{names[i]} ({100 * g:.0f} % of the photo"
+                        + (f"; it has a correction row in {corrections_tsv}" if i in manual else "") + ")"
+                        for i, g in blamed[:6])
+                    msg = (f"the common crop of the registered slices is emptied by slice(s) {what}: drop them "
+                           f"(drop: 1 in config/registration/{specimen}.tsv) or correct their transforms; "
+                           f"look at drift.png")
+                    crop_blame = msg
+                    if str(exc) != "small":
+                        _keep_registration_evidence(qc_failed_dir, final, names, slices, residual, meth, manual,
+                                                    dropped, drift_png, residual_png, residual_threshold_px, msg)
+                        raise InputError(msg) from None
+                    log.warning("%s", msg)
+                elif str(exc) != "small":
+                    _keep_registration_evidence(qc_failed_dir, final, names, slices, residual, meth, manual,
+                                                dropped, drift_png, residual_png, residual_threshold_px, str(exc))
+                    raise
+                if str(exc) == "small":
+                    box = auto_crop(fp, f, datum_fit=datum_fit, margin_px=crop_margin_px)
+            del fps
             for _ in range(16):
                 try:
                     check_crop(box, named, shape)
@@ -1157,8 +1473,6 @@ def register_specimen(
                         fh.write("\t".join(
                             f"{r[c]:.6f}" if isinstance(r[c], float) else str(r[c]) for c in cols
                         ) + "\n")
-            write_json(crop_json, {"x0": x0, "y0": y0, "x1": x1, "y1": y1, "width": x1 - x0,
-                                   "height": y1 - y0, "source": source, "datum": names[datum]})
             _plot_drift(drift_png, rows)
             _plot_residual(residual_png, rows, residual_threshold_px)
 
@@ -1167,14 +1481,39 @@ def register_specimen(
 
         def write_task(i):
             img = datum_img if i == datum else read_checked(i)
-            write_image(out_dir / f"{names[i]}.png", warp_slice(img, final[i], box), attributes=PNG_ATTRIBUTES)
+            out = warp_slice(img, final[i], box)
+            write_image(out_dir / f"{names[i]}.png", out, attributes=PNG_ATTRIBUTES)
+            small = _downsample(to_grey(out), SHIFT_FACTOR) if min(out.shape[:2]) >= 8 * SHIFT_FACTOR else None
+            return hashlib.blake2b(np.ascontiguousarray(img).tobytes(), digest_size=16).hexdigest(), small
 
         # the reports (matplotlib: mostly Python, holds the interpreter lock) run on one worker
         # while the others warp and write (Pillow, OpenImageIO and zlib release it)
         report = pool.submit(report_task)
-        for _ in pool.map(write_task, active):
-            pass
+        steps, seen, duplicates, prev = [], {}, [], None
+        for i, (digest, small) in zip(active, pool.map(write_task, active), strict=True):
+            if digest in seen:
+                duplicates.append((names[i], names[seen[digest]]))
+            seen.setdefault(digest, i)
+            ok = prev is not None and small is not None
+            steps.append(neighbour_shift_px(prev, small) if ok else np.zeros(2))
+            prev = small
         report.result()
+    dev = jump_deviation_px(np.array(steps)) if steps and prev is not None else np.zeros(len(active))
+    shifts = dict(zip(active, dev.tolist(), strict=True))
+    block_px = float(masks[datum].size and np.unpackbits(masks[datum]).sum()) * f * f if datum in masks else None
+    checks = registration_checks(rows=rows, method=method, choice=choice, box=box, shape=shape, block_px=block_px,
+                                 shifts=shifts, duplicates=duplicates, residual_threshold_px=residual_threshold_px,
+                                 figures={"drift": str(drift_png), "residual": str(residual_png)},
+                                 crop_blame=crop_blame if source == "auto" else "")
+    doc = {"x0": x0, "y0": y0, "x1": x1, "y1": y1, "width": x1 - x0, "height": y1 - y0, "source": source,
+           "datum": names[datum], "method": method, "method_choice": choice,
+           "jump_px": {names[i]: round(v, 3) for i, v in shifts.items() if np.isfinite(v)}}
+    doc["qc"] = qc_gate(checks, specimen=specimen, strict=qc_strict, log=log,
+                        evidence=(Path(qc_failed_dir), [drift_png, residual_png, transforms_tsv])
+                        if qc_failed_dir else None)
+    write_json(crop_json, doc)
+    if qc_failed_dir:
+        clear_failure_evidence(qc_failed_dir)
     for i in dropped:
         stale = out_dir / f"{names[i]}.png"
         if stale.exists():
@@ -1188,3 +1527,32 @@ def register_specimen(
         log.warning("%d slice(s) above the residual threshold: %s; check them (residual.png) and add "
                     "corrections if needed", len(high), ", ".join(nm for nm, _ in high))
     log.info("registered %d slices into %s", len(active), out_dir)
+    return doc["qc"]
+
+
+def auto_crop_region(coarse_shape, factor: int, datum_fit: FiducialFit | None, margin_px: int) -> np.ndarray | None:
+    """The coarse region the automatic crop may use (block side of the datum's fiducial
+    lines), or None without a fiducial fit."""
+    if datum_fit is None:
+        return None
+    return _fiducial_side(np.ones(coarse_shape, bool), factor, datum_fit, margin_px)
+
+
+def _keep_registration_evidence(folder, final, names, slices, residual, meth, manual, dropped, drift_png,
+                                residual_png, threshold_px, message) -> None:
+    """A failed registration: draw the drift and residual plots into ``folder`` (they are
+    what the user needs, and Snakemake removes the failed job's outputs)."""
+    if not folder:
+        return
+    folder = Path(folder)
+    rows = [{"slice": i, "name": names[i], "file": str(slices[i].path),
+             "dx_px": final[i].dx_px if i in final else float("nan"),
+             "dy_px": final[i].dy_px if i in final else float("nan"),
+             "angle_deg": final[i].angle_deg if i in final else float("nan"),
+             "residual_px": residual.get(i, float("nan")), "method": meth.get(i, "none"),
+             "manual": int(i in manual), "dropped": int(i in dropped)} for i in range(len(names))]
+    folder.mkdir(parents=True, exist_ok=True)
+    _plot_drift(folder / Path(drift_png).name, rows)
+    _plot_residual(folder / Path(residual_png).name, rows, threshold_px)
+    write_json(folder / "checks.json", [{"stage": "registration", "name": "crop", "level": "error", "value": None,
+                                        "limit": "a common crop", "message": message, "fix": "", "strict": True}])

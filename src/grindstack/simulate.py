@@ -8,6 +8,15 @@ random rigid jitter of the photo, lighting drift, vignetting, defocus, sensor no
 light reduction halo, translucent calcite that shows a ghost of the fossil a few slices
 deeper, and stray dark grains in the matrix.
 
+``scenario`` (see :func:`simulate_run`) picks what the photos look like: ``"demo"`` (the
+above; byte-identical to what it always was for a seed), or one of the ways real stacks
+differ (issue #14): ``"blockface"`` (a large pink specimen, a :class:`SolidPhantom`, in a
+clear embedding block with rough curved sides, a moving numbered card, a dark frame border,
+no fiducial corner), ``"filled"`` (a solid fossil filling most of the block), ``"tube"``
+(the demo plus a separate thin helical tube) and ``"uneven"`` (the demo under strong uneven
+lighting).  Each writes its own extra truth; scenario-only random draws come from their own
+streams, so ``"tube"`` and ``"uneven"`` keep the demo's fossil, blocks and jitter.
+
 Frames and conventions
 ----------------------
 * Physical (phantom) coordinates ``(X, Y, Z)`` in mm are those of the *part's* ideal frame
@@ -49,6 +58,7 @@ Outputs of :func:`simulate_run` (``<run>`` is ``part`` and ``counterpart``, or `
     out_dir/<run>/truth/fossil.npz     "fossil": bool (n, H, W), ideal frame, row k = photo k
     out_dir/<run>/truth/jitter.tsv     slice (0-based), file, angle_deg, dx_px, dy_px
     out_dir/<run>/truth/truth.json     see :func:`simulate_run`
+    out_dir/<run>/truth/thin_tube.npz  scenario "tube": "tube": bool (n, H, W), the thin tube alone
 """
 
 from __future__ import annotations
@@ -57,7 +67,7 @@ import json
 import logging
 import math
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -76,6 +86,7 @@ GHOST_STRENGTH = 0.30
 RUN_INDEX = {"whole": 0, "part": 1, "counterpart": 2}
 RUN_CORNER = {"whole": "top-left", "part": "top-left", "counterpart": "top-right"}
 IMAGE_FORMATS = ("bmp", "png", "jpg")
+SCENARIOS = ("demo", "blockface", "filled", "tube", "uneven")
 # Unit vectors (in an untilted block) along the two polished edges, away from the corner:
 # first the edge along the top/bottom of the photo, then the one along the left/right.
 _CORNER_DIRS = {
@@ -113,6 +124,9 @@ class Phantom:
     spine_base_mm, spine_tip_mm : diameters of the genal spines at base and tip.
     tube_points_mm : polyline of the graptolite-like tube's axis, ``(X, Y, Z)`` each.
     tube_diameter_mm : tube diameter (thecae add up to ~35 %).
+    thin_tubes : extra thin tubes of constant radius (scenario ``"tube"``), each
+        ``(points, radius_mm)`` with ``points`` a dense polyline ``((X, Y, Z), ...)`` in mm;
+        empty for the demo.
     """
 
     centre_mm: tuple[float, float, float]
@@ -124,6 +138,7 @@ class Phantom:
     spine_tip_mm: float
     tube_points_mm: tuple[tuple[float, float, float], ...]
     tube_diameter_mm: float
+    thin_tubes: tuple = ()
 
     # -------------------------------------------------------------- body geometry
     def _dims(self):
@@ -210,6 +225,14 @@ class Phantom:
         radii = 0.5 * self.tube_diameter_mm * (1 + 0.35 * np.clip(np.sin(2 * np.pi * arc / lam), 0, None) ** 2)
         return pts, radii
 
+    def thin_tube_polylines(self) -> list:
+        """The extra thin tubes as ``(points (n, 3) mm, radii (n,) mm)``."""
+        out = []
+        for pts, r in self.thin_tubes:
+            p = np.asarray(pts, dtype=float)
+            out.append((p, np.full(len(p), float(r))))
+        return out
+
     def extent_mm(self) -> float:
         """Radius (mm, in XY) around the centre that holds the whole fossil."""
         L, wc, lc, lp, u_front, u_back, u_c, u_p = self._dims()
@@ -218,7 +241,7 @@ class Phantom:
         Wd = self.half_width(u)
         for sgn in (-1, 1):
             pts.append(np.stack(self.to_global(u, sgn * Wd, 0.0)[:2], axis=1))
-        for p, r in self.spines() + [self.tube()]:
+        for p, r in self.spines() + [self.tube()] + self.thin_tube_polylines():
             pts.append(p[:, :2] + 0 * r[:, None])
         allp = np.concatenate(pts)
         d = np.hypot(allp[:, 0] - self.centre_mm[0], allp[:, 1] - self.centre_mm[1])
@@ -227,7 +250,7 @@ class Phantom:
     def z_range_mm(self) -> tuple[float, float]:
         zs = [self.centre_mm[2] - 0.5 * self.height_mm - self.shell_mm,
               self.centre_mm[2] + 0.5 * self.height_mm + self.shell_mm]
-        for p, r in self.spines() + [self.tube()]:
+        for p, r in self.spines() + [self.tube()] + self.thin_tube_polylines():
             zs += [float((p[:, 2] - r).min()), float((p[:, 2] + r).max())]
         return min(zs), max(zs)
 
@@ -254,7 +277,7 @@ class Phantom:
             L = self.length_mm
             outside = np.maximum(np.abs(v) - W, np.maximum(u - 0.5 * L, -0.5 * L - u))
             out = np.minimum(out, np.maximum(d, outside).astype(np.float32))
-        for pts, radii in self.spines() + [self.tube()]:
+        for pts, radii in self.spines() + [self.tube()] + self.thin_tube_polylines():
             out = np.minimum(out, _polyline_sdf(X, Y, Z_mm, pts, radii))
         return out
 
@@ -267,6 +290,93 @@ class Phantom:
         """
         grid = _RunGrid(self, width, height, pixel_size_um, placement)
         return np.stack([grid.sdf_px(z) < 0 for z in planes_z_mm])
+
+
+@dataclass(frozen=True)
+class SolidPhantom:
+    """A solid specimen in millimetres (scenarios ``"filled"`` and ``"blockface"``): the
+    union of superellipsoid lobes, each a tuple ``(X, Y, Z, a, b, c, heading_deg,
+    exponent, rib_count, rib_amplitude)``: centre (mm), semi-axes (mm; ``a`` along
+    ``heading_deg``, measured from +X towards +Y, ``c`` along Z), the exponent of the
+    in-plane superellipse (2 = ellipse, larger = squarer) and radial ribs (the outline's
+    radius times ``1 + rib_amplitude * cos(rib_count * phi)``).  The first lobe is the
+    main body (its centre, heading and size stand in for the trilobite's in the layout)."""
+
+    lobes: tuple[tuple[float, ...], ...]
+    kind: str = "solid"
+
+    @property
+    def centre_mm(self) -> tuple[float, float, float]:
+        return tuple(float(v) for v in self.lobes[0][:3])
+
+    @property
+    def heading_deg(self) -> float:
+        return float(self.lobes[0][6])
+
+    @property
+    def length_mm(self) -> float:
+        return 2.0 * float(max(self.lobes[0][3], self.lobes[0][4]))
+
+    @property
+    def height_mm(self) -> float:
+        return 2.0 * float(self.lobes[0][5])
+
+    def to_global(self, u, v, w):
+        h = math.radians(self.heading_deg)
+        X0, Y0, Z0 = self.centre_mm
+        return (X0 + u * math.cos(h) - v * math.sin(h), Y0 + u * math.sin(h) + v * math.cos(h), Z0 + w)
+
+    def extent_mm(self) -> float:
+        X0, Y0, _ = self.centre_mm
+        return float(max(math.hypot(lb[0] - X0, lb[1] - Y0) + max(lb[3], lb[4]) * (1 + abs(lb[9]))
+                         for lb in self.lobes))
+
+    def z_range_mm(self) -> tuple[float, float]:
+        return (float(min(lb[2] - lb[5] for lb in self.lobes)), float(max(lb[2] + lb[5] for lb in self.lobes)))
+
+    def sdf_mm(self, X: np.ndarray, Y: np.ndarray, Z_mm: float, grid_spacing_mm: float) -> np.ndarray:
+        """Approximate signed distance (mm, negative inside; first order: exact sign and
+        exact near the surface) on the plane ``Z = Z_mm`` (see :meth:`Phantom.sdf_mm`)."""
+        X = np.asarray(X, np.float32)
+        out = np.full(X.shape, 1e3, np.float32)
+        for lobe in self.lobes:
+            if abs(Z_mm - lobe[2]) < 1.5 * lobe[5]:  # beyond: far outside
+                out = np.minimum(out, _lobe_sdf(X, np.asarray(Y, np.float32), Z_mm, lobe))
+        return out
+
+    def voxelise(self, *, width: int, height: int, planes_z_mm, pixel_size_um: float,
+                 placement: Placement | None = None) -> np.ndarray:
+        """Bool mask ``(n_planes, height, width)`` (see :meth:`Phantom.voxelise`)."""
+        grid = _RunGrid(self, width, height, pixel_size_um, placement)
+        return np.stack([grid.sdf_px(z) < 0 for z in planes_z_mm])
+
+    def to_json(self) -> dict:
+        return {"kind": self.kind, "lobes": [list(lb) for lb in self.lobes],
+                "lobe_fields": ["X_mm", "Y_mm", "Z_mm", "a_mm", "b_mm", "c_mm", "heading_deg", "exponent",
+                                "rib_count", "rib_amplitude"]}
+
+
+def _lobe_sdf(X, Y, Z, lobe) -> np.ndarray:
+    """First-order signed distance ``(rho - 1) / |grad rho|`` of one superellipsoid lobe
+    (``rho = sqrt(r_xy^2 + (z / c)^2)``, ``r_xy`` the superellipse norm divided by the
+    rib factor; the ribs' own slope is left out of the gradient)."""
+    cx, cy, cz, a, b, c, hd, n, nr, ar = (float(v) for v in lobe)
+    h = math.radians(hd)
+    dx, dy = X - np.float32(cx), Y - np.float32(cy)
+    x = dx * np.float32(math.cos(h)) + dy * np.float32(math.sin(h))
+    y = -dx * np.float32(math.sin(h)) + dy * np.float32(math.cos(h))
+    zc = np.float32((Z - cz) / c)
+    f = (1.0 + ar * np.cos(nr * np.arctan2(y / b, x / a))).astype(np.float32) if nr and ar else np.float32(1.0)
+    xa = np.maximum(np.abs(x) / (a * f), 1e-6)
+    yb = np.maximum(np.abs(y) / (b * f), 1e-6)
+    r2 = (xa**n + yb**n) ** (1.0 / n)
+    r3 = np.sqrt(r2 * r2 + zc * zc)
+    common = r2 ** (1.0 - n) * r2 / r3
+    gx = xa ** (n - 1) / (a * f) * common
+    gy = yb ** (n - 1) / (b * f) * common
+    gz = abs(zc) / (c * r3)
+    gn = np.maximum(np.sqrt(gx * gx + gy * gy + gz * gz), 0.5 / max(a, b, c))
+    return ((r3 - 1.0) / gn).astype(np.float32)
 
 
 def _polyline_sdf(X, Y, Z, pts, radii):
@@ -502,8 +612,9 @@ def _smooth_noise(rng: np.random.Generator, shape, sigma_px: float) -> np.ndarra
         a = _interp_matrix(h, ch, f) @ a @ _interp_matrix(w, cw, f).T
     else:
         a = a[:h, :w]
-    a = a - a.mean()
-    return (a / (a.std() + 1e-9)).astype(np.float32)
+    # float64 statistics: numpy 2 accumulates float32 sums differently from numpy 1
+    a = a - a.mean(dtype=np.float64)
+    return (a / (a.std(dtype=np.float64) + 1e-9)).astype(np.float32)
 
 
 # ============================================================================ run layout
@@ -522,6 +633,8 @@ class _RunSpec:
     grains: list
     halo: dict
     drift: dict
+    scenario: str = "demo"
+    uneven: dict | None = None  # scenario "uneven": the slowly changing lighting (see _uneven_slice)
 
     def plane(self, k: int) -> int:
         return self.plane0 + self.step * k
@@ -571,7 +684,7 @@ def _rough_profile(block: dict, side: str, knot: int) -> np.ndarray:
         prof = np.zeros(n)
         for sigma, amp in ((45.0, 1.0), (14.0, 0.55), (4.0, 0.3), (1.2, 0.14)):
             f = ndimage.gaussian_filter1d(rng.standard_normal(n), sigma, mode="wrap")
-            prof += amp * f / (f.std() + 1e-12)
+            prof += amp * f / (f.std(dtype=np.float64) + 1e-12)
         # occasional chips: short, deeper notches
         for _ in range(max(1, n // 150)):
             c, w, d = rng.uniform(0, n), rng.uniform(3, 10), rng.uniform(0.8, 1.8)
@@ -646,6 +759,8 @@ def halo_mask(truth: dict, slice_index: int) -> np.ndarray:
     ``p, q`` are the offsets from ``centre_xy_px`` along and across ``angle_deg``.  The
     bleaching is >= half strength inside it and fades out to normalised radius 1.3."""
     h, w = int(truth["height"]), int(truth["width"])
+    if truth.get("halo") is None:  # scenario "blockface": no halo
+        return np.zeros((h, w), bool)
     ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
     return _halo_rho(truth["halo"], xs, ys, slice_index) <= 1.0
 
@@ -706,6 +821,7 @@ class _Renderer:
         vc = np.array([(width - 1) / 2, (height - 1) / 2]) + rng.uniform(-0.08, 0.08, 2) * [width, height]
         rr = ((xs - vc[0]) ** 2 + (ys - vc[1]) ** 2) / (0.25 * (width * width + height * height))
         self.vignette = (1.0 - 0.14 * rr).astype(np.float32)
+        self.vignette_centre = [float(v) for v in vc]
         self.cov_cache: dict = {}
 
     def coverage(self, k: int) -> np.ndarray:
@@ -792,7 +908,10 @@ class _Renderer:
         col = [1.0 + d["colour_amplitude"] * math.sin(2 * math.pi * t * d["colour_cycles"] + p)
                for p in d["colour_phase"]]
         g = [gain * c for c in col]
-        return render_photo(rgb, jitter, rng=rng, blur_sigma_px=blur, gain_rgb=g, vignette=self.vignette,
+        vignette = self.vignette
+        if self.run.uneven is not None:  # scenario "uneven": the strong ramp and vignette replace it
+            vignette = uneven_field(self.W, self.H, _uneven_slice(self.run.uneven, k, self.run.n))
+        return render_photo(rgb, jitter, rng=rng, blur_sigma_px=blur, gain_rgb=g, vignette=vignette,
                             noise_sigma=0.008), g
 
     def prune(self, k):
@@ -836,8 +955,9 @@ def _place_grains(rng, block, footprint, n_run, width, height, n_grains=4) -> li
         r = float(round(rng.uniform(1.6, 3.2), 3))
         span = int(rng.integers(2, 6))
         k0 = int(rng.integers(0, max(1, n_run - span)))
-        grains.append({"centre_xy_px": [float(xs.ravel()[i] + round(rng.uniform(-0.5, 0.5), 3)),
-                                        float(ys.ravel()[i] + round(rng.uniform(-0.5, 0.5), 3))],
+        # float() first: numpy 2 keeps float32 + Python float in float32 (NEP 50)
+        grains.append({"centre_xy_px": [float(xs.ravel()[i]) + round(rng.uniform(-0.5, 0.5), 3),
+                                        float(ys.ravel()[i]) + round(rng.uniform(-0.5, 0.5), 3)],
                        "radius_px": r, "slices": [k0, min(n_run - 1, k0 + span - 1)]})
     return grains
 
@@ -849,8 +969,186 @@ def _drift(rng) -> dict:
             "colour_phase": [float(v) for v in rng.uniform(0, 2 * np.pi, 3)]}
 
 
-def _layout(*, seed, n_slices, height, width, pixel_size_um, slice_spacing_um, split):
-    """Phantom, runs (blocks, placements, grains, halo) for one simulation."""
+# ----------------------------------------------------------------------------- scenario helpers
+
+THIN_TUBE_RADIUS_PX = 1.5
+HELIX_RADIUS_PX = 4.0
+HELIX_TURNS = 1.75
+HELIX_DEPTH = (0.08, 0.92)  # share of the nodule's depth the helix spans
+UNEVEN_GRADIENT = 0.40  # the lighting ramp: 1 -/+ 0.20 across the frame
+FILL_MARGIN_PX = 5.0
+
+
+def _inner_block_distance(block: dict, xs, ys):
+    """Distance (px) of points inside the block rectangle less the full rough amplitude
+    (the block's outline on every slice lies outside it); negative outside."""
+    a, b = _block_coords(block, np.asarray(xs, float), np.asarray(ys, float))
+    la, lb = block["edge_lengths_px"]
+    amp = block["rough_amplitude_px"]
+    return np.minimum(np.minimum(a, b), np.minimum(la - amp - a, lb - amp - b))
+
+
+def _filled_phantom(blocks, placements, names, *, width, height, pixel_size_um, split_z_mm, depth_mm,
+                    rng) -> SolidPhantom:
+    """Scenario "filled": one solid ribbed superellipsoid (a calcite-filled shell) aligned
+    with the part's block and scaled as large as fits every run's block with
+    ``FILL_MARGIN_PX`` to spare (about 60-70 % of the block's area at its widest)."""
+    px = pixel_size_um / 1000.0
+    b = blocks[names[0]]
+    da, db = (np.asarray(v) for v in b["edge_directions"])
+    la, lb = b["edge_lengths_px"]
+    amp = b["rough_amplitude_px"]
+    centre = np.asarray(b["corner_xy_px"]) + 0.5 * (la - amp) * da + 0.5 * (lb - amp) * db
+    heading = math.degrees(math.atan2(da[1], da[0]))
+    exponent = float(round(rng.uniform(2.4, 2.8), 4))
+    ribs, rib_amp = int(rng.integers(14, 22)), float(round(rng.uniform(0.015, 0.03), 4))
+    c_mm = 0.42 * depth_mm
+
+    def make(s):
+        return SolidPhantom(((float(centre[0] * px), float(centre[1] * px), float(split_z_mm),
+                              float(s * 0.5 * (la - amp) * px), float(s * 0.5 * (lb - amp) * px), float(c_mm),
+                              float(heading), exponent, float(ribs), rib_amp),))
+
+    def fits(ph):
+        for nm in names:
+            grid = _RunGrid(ph, width, height, pixel_size_um, placements[nm])
+            ys, xs = np.nonzero(grid.sdf_px(split_z_mm) < 0.5)
+            if xs.size == 0 or _inner_block_distance(blocks[nm], xs, ys).min() < FILL_MARGIN_PX:
+                return False
+        return True
+
+    lo, hi = 0.3, 0.9  # at most 0.9 of the block's half-sides: ~65-70 % of its area
+    if not fits(make(lo)):
+        raise InputError(f"simulate: photos of {width}x{height} px are too small for the filled scenario")
+    for _ in range(14):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if fits(make(mid)) else (lo, mid)
+    return make(round(lo, 4))
+
+
+def _place_helix(phantom, blocks, placements, names, *, width, height, pixel_size_um, n_slices, dz, rng):
+    """Scenario "tube": a thin helical tube (radius ``THIN_TUBE_RADIUS_PX``, axis along Z)
+    beside the fossil, at least 6 px from it in every plane and inside every run's block;
+    ``None`` where there is no room.  Returns ``(points, radius_mm)`` for
+    :attr:`Phantom.thin_tubes`."""
+    px = pixel_size_um / 1000.0
+    grid = _RunGrid(phantom, width, height, pixel_size_um, None)
+    body = np.zeros((height, width), bool)
+    for j in range(n_slices):
+        body |= grid.sdf_px(j * dz) < 1.0
+    need = HELIX_RADIUS_PX + THIN_TUBE_RADIUS_PX + 6.0
+    clear = ndimage.distance_transform_edt(~body) - need
+    ys, xs = np.mgrid[0:height, 0:width].astype(float)
+    room = np.full((height, width), np.inf)
+    for nm in names:
+        q = placements[nm].from_part_xy(np.stack([xs.ravel(), ys.ravel()], axis=1))
+        d = _inner_block_distance(blocks[nm], q[:, 0], q[:, 1]).reshape(height, width)
+        room = np.minimum(room, d - need - 2.0)
+    score = np.minimum(clear, room)
+    if score.max() < 0:
+        return None
+    # the best-centred spot: as far from the fossil as from the block's sides
+    iy, ix = np.unravel_index(int(np.argmax(score)), score.shape)
+    z0, z1 = (f * (n_slices - 1) * dz for f in HELIX_DEPTH)
+    phase = float(rng.uniform(0, 2 * np.pi))
+    t = np.linspace(0.0, 1.0, int(48 * HELIX_TURNS) + 1)
+    ang = phase + 2 * np.pi * HELIX_TURNS * t
+    pts = np.stack([(ix + HELIX_RADIUS_PX * np.cos(ang)) * px, (iy + HELIX_RADIUS_PX * np.sin(ang)) * px,
+                    z0 + (z1 - z0) * t], axis=1)
+    return (tuple(tuple(round(float(v), 9) for v in p) for p in pts), float(THIN_TUBE_RADIUS_PX * px))
+
+
+def _thin_tube_truth(phantom, grid: _RunGrid, run: _RunSpec, truth: np.ndarray, dz_mm: float,
+                     pixel_size_um: float, slice_spacing_um: float) -> tuple[dict, np.ndarray]:
+    """The thin tube's own truth on one run: its mask per slice and figures (see
+    :func:`simulate_run`)."""
+    (pts, radii), = phantom.thin_tube_polylines()
+    px = pixel_size_um / 1000.0
+    y0, y1, x0, x1 = grid.box
+    tube = np.zeros(truth.shape, bool)
+    gaps = []
+    for k in range(run.n):
+        d = _polyline_sdf(grid.X, grid.Y, run.plane(k) * dz_mm, pts, radii)
+        tube[k, y0:y1, x0:x1] = d < 0
+        body = truth[k] & ~tube[k]
+        if tube[k].any() and body.any():
+            gaps.append(float(ndimage.distance_transform_edt(~body)[tube[k]].min()))
+    length = float(np.linalg.norm(np.diff(pts, axis=0), axis=1).sum())
+    r = float(radii[0])
+    run_xy = run.placement.from_part_xy(pts[:, :2] / px)
+    run_k = (pts[:, 2] / dz_mm - run.plane0) / run.step
+    info = {
+        "radius_px": THIN_TUBE_RADIUS_PX, "radius_mm": r,
+        "helix": {"radius_px": HELIX_RADIUS_PX, "turns": HELIX_TURNS,
+                  "axis_xy_px_part": [float(pts[:, 0].mean() / px), float(pts[:, 1].mean() / px)]},
+        "centreline_mm_part": pts.tolist(),
+        "centreline_run_xyk": np.column_stack([run_xy, run_k]).tolist(),
+        "length_mm": length,
+        "volume_mm3": float(math.pi * r * r * length + 4.0 / 3.0 * math.pi * r**3),
+        "volume_mm3_in_run_voxels": float(tube.sum() * px * px * slice_spacing_um / 1000.0),
+        "slices_present": [int(k) for k in np.flatnonzero(tube.any(axis=(1, 2)))],
+        "min_gap_px": float(min(gaps)) if gaps else None,
+    }
+    return info, tube
+
+
+def _uneven_spec(rng, width: int, height: int) -> dict:
+    """Scenario "uneven": a lamp-side lighting ramp and a strong vignette that change
+    slowly from slice to slice (per-slice values: :func:`_uneven_slice`)."""
+    direction = float(rng.uniform(0, 360))
+    th = math.radians(direction)
+    off = float(rng.uniform(0.1, 0.16))  # the hot spot lies on the bright side of the ramp (one lamp)
+    return {"direction_deg": direction,
+            "direction_turn_deg": float(rng.uniform(15, 30) * (1 if rng.random() < 0.5 else -1)),
+            "amplitude": UNEVEN_GRADIENT, "amplitude_wobble": 0.08, "wobble_phase": float(rng.uniform(0, 2 * np.pi)),
+            "vignette_strength": float(rng.uniform(0.42, 0.5)),
+            "vignette_centre_xy_px": [float((width - 1) / 2 + off * width * math.cos(th)),
+                                      float((height - 1) / 2 + off * height * math.sin(th))],
+            "vignette_drift_xy_px": [float(rng.uniform(-0.06, 0.06) * width),
+                                     float(rng.uniform(-0.06, 0.06) * height)]}
+
+
+def _uneven_slice(u: dict, k: int, n: int) -> dict:
+    t = k / max(n - 1, 1)
+    return {"gradient_direction_deg": round(u["direction_deg"] + u["direction_turn_deg"] * t, 6),
+            "gradient_amplitude": round(u["amplitude"] * (1 + u["amplitude_wobble"]
+                                                         * math.sin(2 * math.pi * 0.7 * t + u["wobble_phase"])), 6),
+            "vignette_strength": round(u["vignette_strength"], 6),
+            "vignette_centre_xy_px": [round(c + d * t, 6)
+                                      for c, d in zip(u["vignette_centre_xy_px"], u["vignette_drift_xy_px"],
+                                                      strict=True)]}
+
+
+def uneven_field(width: int, height: int, sl: dict) -> np.ndarray:
+    """Multiplicative lighting ``(H, W)`` of one photo of scenario "uneven" (photo frame):
+    ``(1 + A/2 * s) * (1 - V * rr)`` with ``s`` in -1..1 the position along the gradient
+    direction between the frame's extreme corners (``A`` = ``gradient_amplitude``, the
+    ramp's full range) and ``rr`` the squared distance from the vignette centre over a
+    quarter of the squared frame diagonal (``V`` = ``vignette_strength``)."""
+    ys, xs = np.mgrid[0:height, 0:width].astype(np.float32)
+    th = math.radians(sl["gradient_direction_deg"])
+    c, s = math.cos(th), math.sin(th)
+    half = 0.5 * ((width - 1) * abs(c) + (height - 1) * abs(s))
+    ramp = ((xs - (width - 1) / 2) * c + (ys - (height - 1) / 2) * s) / half
+    vx, vy = sl["vignette_centre_xy_px"]
+    rr = ((xs - vx) ** 2 + (ys - vy) ** 2) / (0.25 * (width * width + height * height))
+    return ((1.0 + 0.5 * sl["gradient_amplitude"] * ramp) * (1.0 - sl["vignette_strength"] * rr)).astype(np.float32)
+
+
+def lighting_field(truth: dict, slice_index: int) -> np.ndarray:
+    """The uneven lighting of one photo of a scenario "uneven" run (see
+    :func:`uneven_field`), from its truth."""
+    sl = truth.get("uneven_lighting")
+    if sl is None:
+        raise InputError(f"simulate: run {truth.get('run')!r} (scenario {truth.get('scenario', 'demo')!r}) "
+                         "has no uneven lighting truth")
+    return uneven_field(int(truth["width"]), int(truth["height"]), sl["per_slice"][slice_index])
+
+
+def _layout(*, seed, n_slices, height, width, pixel_size_um, slice_spacing_um, split, scenario="demo"):
+    """Phantom, runs (blocks, placements, grains, halo) for one simulation.  Scenario-only
+    random draws come from their own streams, so ``"tube"`` and ``"uneven"`` show the
+    demo's fossil, blocks and jitter for the same seed."""
     rng = np.random.default_rng([seed, 99])
     px = pixel_size_um / 1000.0
     dz = slice_spacing_um / 1000.0
@@ -871,6 +1169,8 @@ def _layout(*, seed, n_slices, height, width, pixel_size_um, slice_spacing_um, s
     if split == "pair":
         rot = float(rng.uniform(12, 28) * (1 if rng.random() < 0.5 else -1))
         tr = rng.uniform(-0.03, 0.03, 2) * [width, height]
+        if scenario == "filled":  # a fossil that fills the block cannot turn far in the other block
+            rot = math.copysign(float(np.random.default_rng([seed, 99, 2]).uniform(2.0, 6.0)), rot)
         cp = Placement(True, round(rot, 6), (round(float(tr[0]), 6), round(float(tr[1]), 6)),
                        ((width - 1) / 2.0, (height - 1) / 2.0), -1, -1)
         placements["counterpart"] = cp
@@ -879,9 +1179,30 @@ def _layout(*, seed, n_slices, height, width, pixel_size_um, slice_spacing_um, s
     if radius < 10:
         raise InputError(f"simulate: photos of {width}x{height} px are too small for the phantom; use >= 120x100")
     split_z = (j_s - 0.5) * dz if split == "pair" else (n_slices / 2 - 0.5) * dz
+    state = rng.bit_generator.state
     phantom = make_phantom(width=width, height=height, n_slices=n_slices, pixel_size_um=pixel_size_um,
                            slice_spacing_um=slice_spacing_um, fit_radius_px=radius,
                            centre_px=tuple(centre_part), split_z_mm=split_z, rng=rng)
+    if scenario == "filled":
+        phantom = _filled_phantom(blocks, placements, names, width=width, height=height,
+                                  pixel_size_um=pixel_size_um, split_z_mm=split_z, depth_mm=n_slices * dz,
+                                  rng=np.random.default_rng([seed, 99, 4]))
+    elif scenario == "tube":
+        for shrink in (1.0, 0.85, 0.72, 0.6):  # the demo's fossil if the helix fits beside it
+            if shrink < 1.0:
+                rng.bit_generator.state = state
+                phantom = make_phantom(width=width, height=height, n_slices=n_slices,
+                                       pixel_size_um=pixel_size_um, slice_spacing_um=slice_spacing_um,
+                                       fit_radius_px=shrink * radius, centre_px=tuple(centre_part),
+                                       split_z_mm=split_z, rng=rng)
+            tube = _place_helix(phantom, blocks, placements, names, width=width, height=height,
+                                pixel_size_um=pixel_size_um, n_slices=n_slices, dz=dz,
+                                rng=np.random.default_rng([seed, 99, 3]))
+            if tube is not None:
+                phantom = replace(phantom, thin_tubes=(tube,))
+                break
+        else:
+            raise InputError(f"simulate: no room for the thin tube beside the fossil in {width}x{height} px")
     runs = []
     for nm in names:
         if nm == "part":
@@ -905,14 +1226,17 @@ def _layout(*, seed, n_slices, height, width, pixel_size_um, slice_spacing_um, s
         z_lo, z_hi = phantom.centre_mm[2] - 0.5 * phantom.height_mm, phantom.centre_mm[2] + 0.5 * phantom.height_mm
         ks = [k for k in range(n) if z_lo <= (plane0 + step * k) * dz <= z_hi] or list(range(n))
         ka, kb = ks[0], ks[-1]
+        hs = 0.45 if scenario == "filled" else 1.0  # (the filled fossil is ~2.5x the trilobite)
         halo = {"centre_xy_px": [float(hc[0]), float(hc[1])],
-                "semi_axes_px": [float(0.3 * L_px), float(0.2 * L_px)],
+                "semi_axes_px": [float(hs * 0.3 * L_px), float(hs * 0.2 * L_px)],
                 "angle_deg": float(rr.uniform(0, 180)),
                 "centre_slice": float(ka + rr.uniform(0.35, 0.65) * (kb - ka)),
                 "semi_axis_slices": float(max(2.0, 0.45 * (kb - ka + 1))),
                 "strength": 0.62}
+        uneven = _uneven_spec(np.random.default_rng([seed, RUN_INDEX[nm], 3]), width, height) \
+            if scenario == "uneven" else None
         runs.append(_RunSpec(nm, RUN_INDEX[nm], n, plane0, step, placements[nm], RUN_CORNER[nm], blocks[nm],
-                             grains, halo, _drift(rr)))
+                             grains, halo, _drift(rr), scenario, uneven))
     return phantom, runs, j_s
 
 
@@ -920,7 +1244,7 @@ def _layout(*, seed, n_slices, height, width, pixel_size_um, slice_spacing_um, s
 
 
 def simulate_run(out_dir: Path, *, seed: int, n_slices: int, height: int, width: int, pixel_size_um: float,
-                 slice_spacing_um: float, split: str = "pair", image_format: str = "bmp",
+                 slice_spacing_um: float, split: str = "pair", image_format: str = "bmp", scenario: str = "demo",
                  log: logging.Logger | None = None) -> None:
     """Simulate a serial-grinding run (or a part/counterpart pair) into ``out_dir``.
 
@@ -933,6 +1257,40 @@ def simulate_run(out_dir: Path, *, seed: int, n_slices: int, height: int, width:
     pixel_size_um, slice_spacing_um : sampling of the photos and of the grinding.
     split : ``"pair"`` (part + counterpart) or ``"none"`` (one run ``whole``).
     image_format : ``"bmp"`` (24-bit), ``"png"`` or ``"jpg"``.
+    scenario : ``"demo"`` (default: the demo, byte-identical to what it always was) or
+        one of the stacks real data looks like (issue #14), each with its own truth:
+
+        * ``"blockface"`` (``split="none"`` only): block-face photos of a large pink/red/white
+          solid specimen (a :class:`SolidPhantom`) in a clear white-bluish embedding block
+          with rough, curved sides and no polished corner; a dark photo-frame border fixed
+          to the sensor; a white card with the slice number in dark digits that moves up to
+          ``BF_CARD_MOVE_PX`` (and 1.5 deg) on its own; camera jitter of at most
+          ``BF_MAX_SHIFT_PX`` / ``BF_MAX_ANGLE_DEG``.  Truth keys: ``fiducial`` None,
+          ``block`` (``kind: "blockface"``, see :func:`blockface_block_distance`),
+          ``block_area_px`` and ``specimen_frame_fraction`` per slice, ``card`` (per photo:
+          ``text``, ``centre_xy_px`` / ``angle_deg`` in the ideal frame,
+          ``centre_photo_xy_px`` / ``photo_angle_offset_deg`` as photographed; see
+          :func:`card_mask`), ``frame_border`` (``width_px``), ``contrast`` (per-channel
+          means/stds of specimen and embedding, ``threshold_channel`` that separates them,
+          ``specimen_darker``), ``halo`` None, ``stray_grains`` [].
+        * ``"filled"``: a solid, ribbed calcite-filled fossil that fills ~60-70 % of the
+          block at its widest (the counterpart turns only 2-6 deg so it fits there too).
+          Truth key ``fill`` (per slice ``block_area_px``, ``fossil_area_px``,
+          ``fraction``; ``max_fraction``).
+        * ``"tube"``: the demo's fossil plus a thin helical tube (radius
+          ``THIN_TUBE_RADIUS_PX``) beside it, >= 6 px from it in every plane.  Truth key
+          ``thin_tube`` (``radius_px``/``radius_mm``, ``centreline_mm_part``,
+          ``centreline_run_xyk`` (x, y px and slice k of this run), ``length_mm``,
+          ``volume_mm3`` (whole tube, analytic), ``volume_mm3_in_run_voxels``,
+          ``slices_present``, ``min_gap_px`` (to the rest of the fossil)) and
+          ``truth/thin_tube.npz`` (``tube``: bool ``(n, H, W)``, a subset of ``fossil``).
+        * ``"uneven"``: the demo with strong uneven lighting: a ramp of
+          ``UNEVEN_GRADIENT`` (40 %: 0.8 .. 1.2) across the frame and a vignette of
+          0.42-0.5 (the demo's: 0.14), both changing slowly from slice to slice.  Truth key
+          ``uneven_lighting`` (``spec``, ``per_slice``; :func:`lighting_field` rebuilds
+          the multiplicative field of each photo).
+
+        Every non-demo truth.json (and simulation.json) holds ``scenario``.
 
     Each run's ``truth/truth.json`` holds: ``run``, ``run_index``, ``seed``,
     ``pixel_size_um``, ``slice_spacing_um``, ``width``, ``height``, ``n_slices``,
@@ -959,9 +1317,18 @@ def simulate_run(out_dir: Path, *, seed: int, n_slices: int, height: int, width:
         raise InputError(f"simulate: n_slices={n_slices} is too few (need >= 4 for a pair)")
     if pixel_size_um <= 0 or slice_spacing_um <= 0:
         raise InputError("simulate: pixel_size_um and slice_spacing_um must be positive")
+    if scenario not in SCENARIOS:
+        raise InputError(f"simulate: scenario must be one of {', '.join(SCENARIOS)}, not {scenario!r}")
+    if scenario == "blockface":
+        if split != "none":
+            raise InputError("simulate: scenario 'blockface' is one block-face run: set split: none")
+        _simulate_blockface(out_dir, seed=seed, n_slices=n_slices, height=height, width=width,
+                            pixel_size_um=pixel_size_um, slice_spacing_um=slice_spacing_um, fmt=fmt, log=log)
+        return
     t0 = time.time()
     phantom, runs, j_s = _layout(seed=seed, n_slices=n_slices, height=height, width=width,
-                                 pixel_size_um=pixel_size_um, slice_spacing_um=slice_spacing_um, split=split)
+                                 pixel_size_um=pixel_size_um, slice_spacing_um=slice_spacing_um, split=split,
+                                 scenario=scenario)
     dz = slice_spacing_um / 1000.0
     part_truth = None
     for run in runs:
@@ -983,13 +1350,15 @@ def simulate_run(out_dir: Path, *, seed: int, n_slices: int, height: int, width:
         "seed": seed, "n_slices": n_slices, "height": height, "width": width, "pixel_size_um": pixel_size_um,
         "slice_spacing_um": slice_spacing_um, "split": split, "image_format": fmt,
         "split_plane": j_s, "first_part_slice": -j_s,
-        "phantom": asdict(phantom),
+        "phantom": _phantom_json(phantom),
         "runs": {r.name: {"n_slices": r.n, "whole_planes": {"first": r.plane0, "step": r.step},
                           "placement": r.placement.to_json(pixel_size_um, slice_spacing_um),
                           "corner": r.corner} for r in runs},
         "max_shift_px": MAX_SHIFT_PX, "max_angle_deg": MAX_ANGLE_DEG,
         "ghost": {"slices": list(GHOST_SLICES), "weights": list(GHOST_WEIGHTS), "strength": GHOST_STRENGTH},
     }
+    if scenario != "demo":
+        sim["scenario"] = scenario
     write_json(out_dir / "simulation.json", sim)
     log.info("simulated %s (%d slices, %dx%d px) in %.1f s", out_dir, n_slices, width, height, time.time() - t0)
 
@@ -1036,8 +1405,368 @@ def _render_run(run_dir: Path, run: _RunSpec, phantom: Phantom, *, seed, width, 
         "max_shift_px": MAX_SHIFT_PX, "max_angle_deg": MAX_ANGLE_DEG,
         "ghost": {"slices": list(GHOST_SLICES), "weights": list(GHOST_WEIGHTS), "strength": GHOST_STRENGTH},
     }
+    if run.scenario != "demo":  # (the demo's truth stays as it always was)
+        info["scenario"] = run.scenario
+    if run.scenario == "filled":
+        ys, xs = np.mgrid[0:height, 0:width].astype(np.float32)
+        blk = [int((block_distance(b, xs, ys, k)[0] > 0).sum()) for k in range(run.n)]
+        fos = [int(v) for v in truth.sum(axis=(1, 2))]
+        info["fill"] = {"block_area_px": blk, "fossil_area_px": fos,
+                        "fraction": [round(f / max(a, 1), 6) for f, a in zip(fos, blk, strict=True)],
+                        "max_fraction": round(max(f / max(a, 1) for f, a in zip(fos, blk, strict=True)), 6)}
+    if run.scenario == "tube":
+        tinfo, tube = _thin_tube_truth(ren.grid.phantom, ren.grid, run, truth, ren.dz_mm, pixel_size_um,
+                                       slice_spacing_um)
+        info["thin_tube"] = tinfo
+        with atomic_path(tdir / "thin_tube.npz") as tmp:
+            with open(tmp, "wb") as fh:
+                np.savez_compressed(fh, tube=tube)
+    if run.uneven is not None:
+        info["uneven_lighting"] = {
+            "model": "photo = scene * gain_rgb * (1 + A/2 * s) * (1 - V * rr); see grindstack.simulate.uneven_field",
+            "spec": run.uneven, "per_slice": [_uneven_slice(run.uneven, k, run.n) for k in range(run.n)],
+            "replaces_vignette": {"strength": 0.14, "centre_xy_px": ren.vignette_centre,
+                                  "model": "1 - strength * rr (the demo's, same seed)"}}
     write_json(tdir / "truth.json", info)
     return truth
+
+
+# ============================================================================ scenario "blockface"
+
+BF_MAX_SHIFT_PX = 3.0
+BF_MAX_ANGLE_DEG = 0.4
+BF_CARD_MOVE_PX = 4.0  # the card moves up to this much from photo to photo (plus up to 1.5 deg)
+BF_EMBED_RGB = np.array([0.87, 0.90, 0.96], np.float32)  # clear, white-bluish (ice-like) embedding
+BF_RIM_RGB = np.array([0.62, 0.67, 0.74], np.float32)
+BF_SURROUND_RGB = np.array([0.28, 0.29, 0.32], np.float32)  # the stage around the block
+BF_PINK_RGB = np.array([0.88, 0.52, 0.57], np.float32)
+BF_RED_RGB = np.array([0.70, 0.17, 0.22], np.float32)
+BF_WHITE_RGB = np.array([0.92, 0.74, 0.77], np.float32)
+BF_CARD_RGB = np.array([0.97, 0.97, 0.95], np.float32)
+BF_INK_RGB = np.array([0.10, 0.10, 0.16], np.float32)
+BF_BORDER_FACTOR = 0.06  # the dark photo-frame border: light times this
+BF_GHOST_STRENGTH = 0.35
+BF_OUTLINE_SAMPLES = 4096
+CHANNELS = ("red", "green", "blue")
+
+
+def blockface_block_distance(block: dict, xs, ys, k: int) -> np.ndarray:
+    """Radial distance (px, positive inside) to the rough, curved outline of a
+    block-face scenario's embedding block on slice ``k`` (ideal frame): the outline is the
+    superellipse ``(|x/a|^n + |y/b|^n)^(1/n) = r(phi, k)`` in the block's tilted axes, with
+    ``r = 1 + sum amp * cos(m * phi + phase + rate * k)`` over ``harmonics`` ``[m, amp,
+    phase, rate]`` (``phi`` the polar angle of ``(x/a, y/b)``; ``r`` is sampled at
+    ``BF_OUTLINE_SAMPLES`` angles and interpolated linearly)."""
+    cx, cy = block["centre_xy_px"]
+    a, b = block["semi_axes_px"]
+    n = block["exponent"]
+    t = math.radians(block["tilt_deg"])
+    dx, dy = np.asarray(xs, np.float64) - cx, np.asarray(ys, np.float64) - cy
+    x = (dx * math.cos(t) + dy * math.sin(t)) / a
+    y = (-dx * math.sin(t) + dy * math.cos(t)) / b
+    rho = np.maximum((np.abs(x) ** n + np.abs(y) ** n) ** (1.0 / n), 1e-9)
+    phi = np.arctan2(y, x)
+    table = np.linspace(-np.pi, np.pi, BF_OUTLINE_SAMPLES + 1)
+    rt = np.ones_like(table)
+    for m, amp, phase, rate in block["harmonics"]:
+        rt += amp * np.cos(m * table + phase + rate * k)
+    r = np.interp(phi, table, rt)
+    return (np.hypot(dx, dy) * (r / rho - 1.0)).astype(np.float32)
+
+
+def block_mask(truth: dict, slice_index: int) -> np.ndarray:
+    """Bool ``(H, W)`` mask (ideal frame) of the block on one slice, for every scenario."""
+    h, w = int(truth["height"]), int(truth["width"])
+    ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
+    if truth["block"].get("kind") == "blockface":
+        return blockface_block_distance(truth["block"], xs, ys, slice_index) > 0
+    return block_distance(truth["block"], xs, ys, slice_index)[0] > 0
+
+
+def card_mask(truth: dict, slice_index: int, frame: str = "photo") -> np.ndarray:
+    """Bool ``(H, W)`` mask of the numbered card of a block-face run on one photo, in the
+    ``"photo"`` frame (where it is seen) or the ``"ideal"`` frame (before the camera
+    jitter)."""
+    card = truth.get("card")
+    if card is None:
+        raise InputError(f"simulate: run {truth.get('run')!r} (scenario {truth.get('scenario', 'demo')!r}) "
+                         "has no numbered card")
+    h, w = int(truth["height"]), int(truth["width"])
+    ys, xs = np.mgrid[0:h, 0:w].astype(np.float64)
+    key = "centre_photo_xy_px" if frame == "photo" else "centre_xy_px"
+    cx, cy = card[key][slice_index]
+    ang = card["angle_deg"][slice_index] + (card["photo_angle_offset_deg"][slice_index] if frame == "photo" else 0)
+    t = math.radians(ang)
+    u = (xs - cx) * math.cos(t) + (ys - cy) * math.sin(t)
+    v = -(xs - cx) * math.sin(t) + (ys - cy) * math.cos(t)
+    cw, ch = card["size_px"]
+    return (np.abs(u) <= cw / 2) & (np.abs(v) <= ch / 2)
+
+
+def _card_patch(text: str, cw: int, ch: int, rng) -> np.ndarray:
+    """RGB ``(ch, cw, 3)`` of the white card with ``text`` in dark, slanted digits."""
+    from .render import text_mask
+
+    scale = max(1, int(round(0.55 * ch / 7)))
+    m = text_mask(text, scale).astype(np.float32)
+    while m.shape[1] > cw - 6 and scale > 1:
+        scale -= 1
+        m = text_mask(text, scale).astype(np.float32)
+    pad = 4 * scale
+    m = np.pad(m, pad)
+    shear = float(rng.uniform(-0.25, 0.05))  # hand-written: slanted and a little uneven
+    rot = math.radians(float(rng.uniform(-4, 4)))
+    c0 = np.array(m.shape, float) / 2
+    mat = np.array([[math.cos(rot), -math.sin(rot)], [math.sin(rot), math.cos(rot)]]) @ np.array([[1, 0], [shear, 1]])
+    m = ndimage.affine_transform(m, mat, offset=c0 - mat @ c0, order=1)
+    m = ndimage.gaussian_filter(m, 0.45 * scale)
+    m = np.clip(1.6 * m, 0, 1)
+    patch = np.ones((ch, cw), np.float32) * 0.0
+    oy = (ch - m.shape[0]) // 2 + int(rng.integers(-1, 2))
+    ox = (cw - m.shape[1]) // 2 + int(rng.integers(-2, 3))
+    y0, x0 = max(0, oy), max(0, ox)
+    y1, x1 = min(ch, oy + m.shape[0]), min(cw, ox + m.shape[1])
+    patch[y0:y1, x0:x1] = m[y0 - oy:y1 - oy, x0 - ox:x1 - ox]
+    return BF_CARD_RGB + patch[:, :, None] * (BF_INK_RGB - BF_CARD_RGB)
+
+
+def _draw_small_jitter(rng: np.random.Generator, width: int, height: int) -> Rigid:
+    a = round(float(rng.uniform(-BF_MAX_ANGLE_DEG, BF_MAX_ANGLE_DEG)), 6)
+    dx = round(float(rng.uniform(-BF_MAX_SHIFT_PX, BF_MAX_SHIFT_PX)), 6)
+    dy = round(float(rng.uniform(-BF_MAX_SHIFT_PX, BF_MAX_SHIFT_PX)), 6)
+    return Rigid(a, dx, dy, ((width - 1) / 2.0, (height - 1) / 2.0))
+
+
+def _blockface_layout(*, seed, n_slices, height, width, pixel_size_um, slice_spacing_um) -> dict:
+    """Block, card, specimen and lighting drift of a block-face run (one run, ``whole``)."""
+    rng = np.random.default_rng([seed, 99, 1])
+    px = pixel_size_um / 1000.0
+    dz = slice_spacing_um / 1000.0
+    border = max(4, int(round(0.04 * min(width, height))))
+    cw, ch = int(round(0.17 * width)), int(round(0.13 * height))
+    if cw < 24 or ch < 14:
+        raise InputError(f"simulate: photos of {width}x{height} px are too small for the blockface scenario; "
+                         "use >= 160x120")
+    top = bool(rng.random() < 0.5)
+    card_c = [float(width - 1 - border - 0.03 * width - cw / 2),
+              float(border + 0.07 * height + ch / 2 if top else height - 1 - border - 0.07 * height - ch / 2)]
+    card_angle = float(rng.uniform(-4, 4))
+    harmonics = [[m, float(rng.uniform(0.02, 0.04)), float(rng.uniform(0, 2 * np.pi)),
+                  float(rng.normal(0, 0.01))] for m in (2, 3, 4)]
+    harmonics += [[m, float(0.012 * (5.0 / m) ** 0.8 * abs(rng.normal(0.0, 1.0))), float(rng.uniform(0, 2 * np.pi)),
+                   float(rng.normal(0, 0.04))] for m in range(5, 49)]
+    block = {"kind": "blockface",
+             "centre_xy_px": [float(0.40 * (width - 1) + rng.uniform(-0.02, 0.02) * width),
+                              float((height - 1) / 2 + rng.uniform(-0.03, 0.03) * height)],
+             "semi_axes_px": [float(0.28 * width * (1 + rng.uniform(-0.03, 0.03))),
+                              float(0.38 * height * (1 + rng.uniform(-0.03, 0.03)))],
+             "exponent": float(rng.uniform(2.1, 2.6)), "tilt_deg": float(rng.uniform(-8, 8)),
+             "harmonics": harmonics, "outline": "rough and curved (no straight polished faces)"}
+    ys, xs = np.mgrid[0:height, 0:width].astype(np.float32)
+    ks = sorted(set(np.linspace(0, n_slices - 1, min(n_slices, 10)).round().astype(int).tolist()))
+    # keep the block clear of the card and inside the frame (after the camera jitter)
+    keep_out = np.zeros((height, width), bool)
+    edge = np.minimum(np.minimum(xs, width - 1 - xs), np.minimum(ys, height - 1 - ys))
+    keep_out |= edge < border + BF_MAX_SHIFT_PX + 6
+    card_r = 0.5 * math.hypot(cw, ch) + BF_CARD_MOVE_PX + 6
+    keep_out |= np.hypot(xs - card_c[0], ys - card_c[1]) < card_r
+    for _ in range(20):
+        if not any((blockface_block_distance(block, xs, ys, k) > 0)[keep_out].any() for k in ks):
+            break
+        block["semi_axes_px"] = [0.96 * v for v in block["semi_axes_px"]]
+    else:
+        raise InputError(f"simulate: photos of {width}x{height} px leave no room for the blockface block")
+    # the specimen: a large solid body with a head, filling most of the block's middle
+    s_min = min(block["semi_axes_px"])
+    heading = float(block["tilt_deg"] + 90 + rng.uniform(-25, 25))
+    h = math.radians(heading)
+    off = rng.uniform(-0.04, 0.04, 2) * s_min
+    c0 = np.array(block["centre_xy_px"]) + off
+    depth = n_slices * dz
+    zc = (n_slices - 1) / 2 * dz
+
+    def specimen(s):
+        a, b = 0.75 * s * s_min, 0.5 * s * s_min
+        hx, hy = c0 + 0.62 * a * np.array([math.cos(h), math.sin(h)])
+        return SolidPhantom((
+            (float(c0[0] * px), float(c0[1] * px), float(zc), float(a * px), float(b * px), float(0.46 * depth),
+             heading, 2.2, 3.0, 0.05),
+            (float(hx * px), float(hy * px), float(zc + 0.05 * depth), float(0.55 * a * px), float(0.72 * b * px),
+             float(0.34 * depth), heading, 2.0, 0.0, 0.0)))
+
+    inside = [blockface_block_distance(block, xs, ys, k) > 6 for k in ks]
+    for s in np.linspace(1.0, 0.5, 11):
+        ph = specimen(float(s))
+        grid = _RunGrid(ph, width, height, pixel_size_um, None)
+        union = np.zeros((height, width), bool)
+        for z in np.linspace(0, (n_slices - 1) * dz, min(n_slices, 16)):
+            union |= grid.sdf_px(float(z)) < 1.0
+        if all(not (union & ~ins).any() for ins in inside):
+            break
+    else:
+        raise InputError(f"simulate: photos of {width}x{height} px leave no room for the blockface specimen")
+    return {"phantom": ph, "block": block, "border_px": border, "card_size_px": [cw, ch], "card_centre_xy_px": card_c,
+            "card_angle_deg": card_angle, "drift": _drift(rng)}
+
+
+def _simulate_blockface(out_dir: Path, *, seed, n_slices, height, width, pixel_size_um, slice_spacing_um, fmt,
+                        log) -> None:
+    """Scenario "blockface" (see :func:`simulate_run`)."""
+    t0 = time.time()
+    lay = _blockface_layout(seed=seed, n_slices=n_slices, height=height, width=width,
+                            pixel_size_um=pixel_size_um, slice_spacing_um=slice_spacing_um)
+    phantom, block, border = lay["phantom"], lay["block"], lay["border_px"]
+    run_dir = out_dir / "whole"
+    dz = slice_spacing_um / 1000.0
+    grid = _RunGrid(phantom, width, height, pixel_size_um, None)
+    tex = _Texture(seed, 0, (height, width))
+    ys, xs = np.mgrid[0:height, 0:width].astype(np.float32)
+    srng = np.random.default_rng([seed, 0, 5000])
+    surround = (BF_SURROUND_RGB * (1 + 0.12 * _smooth_noise(srng, (height, width), 30.0))[:, :, None]
+                + 0.015 * _smooth_noise(srng, (height, width), 1.2)[:, :, None]).astype(np.float32)
+    vc = np.array([(width - 1) / 2, (height - 1) / 2]) + srng.uniform(-0.05, 0.05, 2) * [width, height]
+    rr = ((xs - vc[0]) ** 2 + (ys - vc[1]) ** 2) / (0.25 * (width * width + height * height))
+    edge = np.minimum(np.minimum(xs, width - 1 - xs), np.minimum(ys, height - 1 - ys))
+    frame = BF_BORDER_FACTOR + (1 - BF_BORDER_FACTOR) * np.clip(edge - border + 1.0, 0.0, 1.0)
+    vignette = ((1.0 - 0.10 * rr) * frame).astype(np.float32)
+    cov_cache: dict = {}
+
+    def coverage(k):
+        if k not in cov_cache:
+            cov_cache[k] = np.clip(0.5 - grid.sdf_px(k * dz), 0.0, 1.0).astype(np.float32)
+        return cov_cache[k]
+
+    cw, ch = lay["card_size_px"]
+    truth = np.zeros((n_slices, height, width), bool)
+    rows, files, gains, blurs = [], [], [], []
+    card = {"size_px": [cw, ch], "text": [], "centre_xy_px": [], "angle_deg": [], "centre_photo_xy_px": [],
+            "photo_angle_offset_deg": [], "ink_rgb": BF_INK_RGB.tolist(), "card_rgb": BF_CARD_RGB.tolist(),
+            "moves_px": BF_CARD_MOVE_PX}
+    sums = {"specimen": np.zeros((2, 3)), "embedding": np.zeros((2, 3))}
+    counts = {"specimen": 0, "embedding": 0}
+    blk_area, spec_share = [], []
+    d = lay["drift"]
+    for k in range(n_slices):
+        rng = np.random.default_rng([seed, 0, k])
+        jit = _draw_small_jitter(rng, width, height)
+        blur = round(float(rng.uniform(0.55, 0.95)), 4)
+        cdx, cdy = (round(float(v), 4) for v in rng.uniform(-BF_CARD_MOVE_PX, BF_CARD_MOVE_PX, 2))
+        cang = round(lay["card_angle_deg"] + float(rng.uniform(-1.5, 1.5)), 4)
+        cov = coverage(k)
+        fos = cov > 0.5
+        truth[k] = fos
+        stain, blotch, mottle = tex.field("stain", k), tex.field("blotch", k), tex.field("mottle", k)
+        # the embedding: clear, white-bluish, faintly cloudy, with a ghost of the specimen below
+        emb = BF_EMBED_RGB * (1 + 0.02 * stain + 0.015 * mottle)[:, :, None]
+        emb = emb + (0.04 * np.clip(blotch - 1.0, 0, None))[:, :, None]
+        ghost = np.zeros((height, width), np.float32)
+        for dd, wgt, sg in zip(GHOST_SLICES, GHOST_WEIGHTS, GHOST_SIGMA_PX, strict=True):
+            ghost += wgt * ndimage.gaussian_filter(coverage(k + dd), 2 * sg, truncate=3.0)
+        emb += (BF_GHOST_STRENGTH * ghost)[:, :, None] * (BF_PINK_RGB - emb)
+        # the specimen: pink with red and white tissue
+        red_w = np.clip(1.5 * (blotch - 0.3) + 0.4 * mottle, 0, 1)[:, :, None]
+        white_w = np.clip(1.5 * (-stain - 0.2) + 0.2 * mottle, 0, 0.85)[:, :, None]
+        spec = BF_PINK_RGB * (1 + 0.04 * mottle)[:, :, None]
+        spec = spec + red_w * (BF_RED_RGB - spec)
+        spec = spec + white_w * (BF_WHITE_RGB - spec)
+        rgb = emb + cov[:, :, None] * (spec - emb)
+        bd = blockface_block_distance(block, xs, ys, k)
+        rgb += (0.45 * np.exp(-np.clip(bd, 0, None) / 2.5))[:, :, None] * (BF_RIM_RGB - rgb)
+        bcov = np.clip(0.5 + bd, 0.0, 1.0)[:, :, None]
+        rgb = surround + bcov * (rgb - surround)
+        inside = bd > 0
+        blk_area.append(int(inside.sum()))
+        spec_share.append(round(float(fos.sum()) / (width * height), 6))
+        core = ndimage.binary_erosion(fos, iterations=2)
+        embm = (bd > 6) & ~ndimage.binary_dilation(fos, iterations=6)
+        for key, msk in (("specimen", core), ("embedding", embm)):
+            v = rgb[msk].astype(np.float64)
+            sums[key][0] += v.sum(axis=0)
+            sums[key][1] += (v * v).sum(axis=0)
+            counts[key] += int(msk.sum())
+        # the numbered card (slice number, hand-written), moved a little on every photo
+        text = str(k + 1)
+        patch = _card_patch(text, cw, ch, rng)
+        ccx, ccy = lay["card_centre_xy_px"][0] + cdx, lay["card_centre_xy_px"][1] + cdy
+        t = math.radians(cang)
+        u = (xs - ccx) * math.cos(t) + (ys - ccy) * math.sin(t)
+        v = -(xs - ccx) * math.sin(t) + (ys - ccy) * math.cos(t)
+        alpha = (np.clip(cw / 2 + 0.5 - np.abs(u), 0, 1) * np.clip(ch / 2 + 0.5 - np.abs(v), 0, 1))
+        sel = alpha > 0
+        coords = [np.clip(v[sel] + (ch - 1) / 2, 0, ch - 1), np.clip(u[sel] + (cw - 1) / 2, 0, cw - 1)]
+        samp = np.stack([ndimage.map_coordinates(patch[:, :, c], coords, order=1) for c in range(3)], axis=1)
+        rgb[sel] += alpha[sel][:, None] * (samp - rgb[sel])
+        pc = jit.apply(np.array([[ccx, ccy]]))[0]
+        card["text"].append(text)
+        card["centre_xy_px"].append([round(float(ccx), 4), round(float(ccy), 4)])
+        card["angle_deg"].append(cang)
+        card["centre_photo_xy_px"].append([float(pc[0]), float(pc[1])])
+        card["photo_angle_offset_deg"].append(jit.angle_deg)
+        # the photo
+        tt = k / max(n_slices - 1, 1)
+        gain = 1.0 + d["amplitude"] * math.sin(2 * math.pi * tt * d["cycles"] + d["phase"]) + d["trend"] * (tt - 0.5)
+        g = [gain * (1.0 + d["colour_amplitude"] * math.sin(2 * math.pi * tt * d["colour_cycles"] + p))
+             for p in d["colour_phase"]]
+        img = render_photo(rgb, jit, rng=rng, blur_sigma_px=blur, gain_rgb=g, vignette=vignette, noise_sigma=0.008)
+        name = f"slice_{k + 1:04d}.{fmt}"
+        write_image(run_dir / "photos" / name, img)
+        rows.append(f"{k}\t{name}\t{jit.angle_deg!r}\t{jit.dx_px!r}\t{jit.dy_px!r}")
+        files.append(name)
+        gains.append([round(x, 6) for x in g])
+        blurs.append(blur)
+        for key in [q for q in cov_cache if q < k + 1]:
+            del cov_cache[key]
+        tex.prune(k + 1)
+        if (k + 1) % 20 == 0 or k + 1 == n_slices:
+            log.info("blockface: %d/%d photos (%.1f s)", k + 1, n_slices, time.time() - t0)
+    contrast = {}
+    for key in sums:
+        nn = max(counts[key], 1)
+        mean = sums[key][0] / nn
+        contrast[key + "_mean_rgb"] = [round(float(x), 5) for x in mean]
+        contrast[key + "_std_rgb"] = [round(float(x), 5) for x in np.sqrt(np.maximum(sums[key][1] / nn - mean**2, 0))]
+    diff = np.array(contrast["specimen_mean_rgb"]) - np.array(contrast["embedding_mean_rgb"])
+    spread = np.array(contrast["specimen_std_rgb"]) + np.array(contrast["embedding_std_rgb"]) + 1e-6
+    best = int(np.argmax(np.abs(diff) / spread))
+    contrast.update({"separation": [round(float(x), 4) for x in np.abs(diff) / spread],
+                     "threshold_channel": CHANNELS[best], "threshold_channel_index": best,
+                     "specimen_darker": bool(diff[best] < 0),
+                     "note": "ideal-frame scene colours (0..1, before lighting and noise); separation = "
+                             "|mean difference| / (sum of the two stds); the red channel barely separates them"})
+    tdir = run_dir / "truth"
+    with atomic_path(tdir / "fossil.npz") as tmp:
+        with open(tmp, "wb") as fh:
+            np.savez_compressed(fh, fossil=truth)
+    with atomic_path(tdir / "jitter.tsv") as tmp:
+        tmp.write_text("slice\tfile\tangle_deg\tdx_px\tdy_px\n" + "\n".join(rows) + "\n")
+    placement = Placement.identity(width, height)
+    ghost = {"slices": list(GHOST_SLICES), "weights": list(GHOST_WEIGHTS), "strength": BF_GHOST_STRENGTH}
+    info = {
+        "run": "whole", "run_index": 0, "seed": seed, "pixel_size_um": pixel_size_um,
+        "slice_spacing_um": slice_spacing_um, "width": width, "height": height, "n_slices": n_slices,
+        "image_format": fmt, "files": files, "whole_planes": {"first": 0, "step": 1}, "scenario": "blockface",
+        "fiducial": None, "block": block, "block_area_px": blk_area, "specimen_frame_fraction": spec_share,
+        "stray_grains": [], "halo": None, "placement": placement.to_json(pixel_size_um, slice_spacing_um),
+        "lighting": {"gain_rgb": gains, "drift": d, "vignette_strength": 0.10}, "blur_sigma_px": blurs,
+        "max_shift_px": BF_MAX_SHIFT_PX, "max_angle_deg": BF_MAX_ANGLE_DEG, "ghost": ghost,
+        "frame_border": {"width_px": border, "factor": BF_BORDER_FACTOR, "fixed_to": "photo (moves with nothing)"},
+        "card": card, "contrast": contrast,
+    }
+    write_json(tdir / "truth.json", info)
+    with atomic_path(out_dir / "whole_fossil.npz") as tmp:
+        with open(tmp, "wb") as fh:
+            np.savez_compressed(fh, fossil=truth, first_part_slice=np.int64(0))
+    sim = {
+        "seed": seed, "n_slices": n_slices, "height": height, "width": width, "pixel_size_um": pixel_size_um,
+        "slice_spacing_um": slice_spacing_um, "split": "none", "image_format": fmt, "split_plane": 0,
+        "first_part_slice": 0, "scenario": "blockface", "phantom": phantom.to_json(),
+        "runs": {"whole": {"n_slices": n_slices, "whole_planes": {"first": 0, "step": 1},
+                           "placement": placement.to_json(pixel_size_um, slice_spacing_um), "corner": None}},
+        "max_shift_px": BF_MAX_SHIFT_PX, "max_angle_deg": BF_MAX_ANGLE_DEG, "ghost": ghost,
+    }
+    write_json(out_dir / "simulation.json", sim)
+    log.info("simulated %s (blockface, %d slices, %dx%d px) in %.1f s", out_dir, n_slices, width, height,
+             time.time() - t0)
 
 
 # ============================================================================ reading truth
@@ -1057,13 +1786,18 @@ def read_jitter_tsv(path: Path) -> list[dict]:
 
 def load_truth(run_dir: Path) -> dict:
     """The truth of one run: ``truth.json``'s keys plus ``fossil`` (bool ``(n, H, W)``),
-    ``jitter_rows`` (the rows of ``jitter.tsv``), ``jitters`` (the ``J_i`` as
+    ``scenario`` (``"demo"`` where truth.json has none), ``thin_tube_mask`` (scenario
+    ``"tube"``: bool ``(n, H, W)``), ``jitter_rows`` (the rows of ``jitter.tsv``), ``jitters`` (the ``J_i`` as
     :class:`~grindstack.geometry.Rigid`) and ``run_dir``."""
     run_dir = Path(run_dir)
     tdir = run_dir / "truth"
     truth = json.loads((tdir / "truth.json").read_text())
     with np.load(tdir / "fossil.npz") as z:
         truth["fossil"] = z["fossil"]
+    if (tdir / "thin_tube.npz").exists():
+        with np.load(tdir / "thin_tube.npz") as z:
+            truth["thin_tube_mask"] = z["tube"]
+    truth.setdefault("scenario", "demo")
     rows = read_jitter_tsv(tdir / "jitter.tsv")
     c = ((truth["width"] - 1) / 2.0, (truth["height"] - 1) / 2.0)
     truth["jitter_rows"] = rows
@@ -1083,11 +1817,24 @@ def load_whole_fossil(out_dir: Path) -> tuple[np.ndarray, int]:
         return z["fossil"], int(z["first_part_slice"])
 
 
-def phantom_from_json(d: dict) -> Phantom:
-    """The :class:`Phantom` stored under ``"phantom"`` in ``simulation.json``."""
+def _phantom_json(phantom) -> dict:
+    if isinstance(phantom, SolidPhantom):
+        return phantom.to_json()
+    d = asdict(phantom)
+    if not d["thin_tubes"]:
+        del d["thin_tubes"]  # (the demo's simulation.json stays as it was)
+    return d
+
+
+def phantom_from_json(d: dict) -> Phantom | SolidPhantom:
+    """The phantom stored under ``"phantom"`` in ``simulation.json``: a :class:`Phantom`
+    (demo, tube, uneven) or a :class:`SolidPhantom` (``kind: "solid"``: filled, blockface)."""
+    if d.get("kind") == "solid":
+        return SolidPhantom(tuple(tuple(float(v) for v in lb) for lb in d["lobes"]))
+    thin = tuple((tuple(tuple(float(v) for v in p) for p in pts), float(r)) for pts, r in d.get("thin_tubes", ()))
     return Phantom(tuple(d["centre_mm"]), float(d["heading_deg"]), float(d["length_mm"]), float(d["height_mm"]),
                    float(d["shell_mm"]), float(d["spine_base_mm"]), float(d["spine_tip_mm"]),
-                   tuple(tuple(p) for p in d["tube_points_mm"]), float(d["tube_diameter_mm"]))
+                   tuple(tuple(p) for p in d["tube_points_mm"]), float(d["tube_diameter_mm"]), thin)
 
 
 # ----------------------------------------------------------------------------- demo retouch masks

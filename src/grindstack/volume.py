@@ -29,6 +29,7 @@ from grindstack.io import (
     write_volume_nrrd,
     write_volume_tiff,
 )
+from grindstack.qc import check, clear_failure_evidence, gate
 from grindstack.retouch import apply_mask, find_masks, load_mask
 
 _LOG = logging.getLogger("grindstack.volume")
@@ -454,6 +455,94 @@ def auto_threshold(values: np.ndarray, method: str = "yen") -> float:
     return float(funcs[method](v, **kwargs))
 
 
+FRACTION_ABOVE_MAX = 0.50  # above this share of voxels: an error unless the histogram shows a fossil mode
+FRACTION_ABOVE_ALWAYS = 0.95  # ... and above this always an error (the surface would be the block)
+FRACTION_ABOVE_MIN = 1e-5  # below this share (0.001 %) an error: nothing would be meshed
+MODE_EXCESS = 3.0  # a fossil mode: at least this many times the voxels the main mode's own tail explains
+
+
+def fossil_mode_excess(values: np.ndarray, threshold: float, bins: int = 256) -> float:
+    """How clearly the histogram has a mode of its own on the far side of ``threshold``.
+
+    The main mode is the histogram's highest peak. Its flank between the peak and the
+    threshold is fitted (log counts, a parabola: exact for a Gaussian mode, a straight line
+    when the flank is not concave) and extrapolated past the threshold; the voxels found
+    there (in bins holding at least 20 voxels and 0.01 % of them) are divided by the number
+    that extrapolation predicts, and the largest ratio is returned. A unimodal histogram
+    split in its tail gives about 1; a fossil (or matrix) mode of its own gives much more.
+    """
+    v = np.asarray(values, np.float64).ravel()
+    lo, hi = float(v.min()), float(v.max())
+    if hi <= lo:
+        return 1.0
+    counts, edges = np.histogram(v, bins=bins, range=(lo, hi))
+    centres = 0.5 * (edges[:-1] + edges[1:])
+    k = int(np.argmax(counts))
+    up = centres[k] <= threshold  # the far side lies above the threshold
+    flank = (centres >= centres[k]) & (centres <= threshold) if up else (centres <= centres[k]) & (centres > threshold)
+    far = centres > threshold if up else centres <= threshold
+    sel = flank & (counts > 0)
+    at_t = counts[min(bins - 1, int(np.searchsorted(edges, threshold, side="right")) - 1)]
+    if sel.sum() < 4 or at_t > 0.5 * counts[k]:
+        return 1.0  # the threshold cuts through the main mode itself
+    x, y, w = centres[sel], np.log(counts[sel]), np.sqrt(counts[sel])
+    coef = np.polyfit(x, y, 2, w=w)
+    if coef[0] >= 0:  # not concave: a straight line through the outer half of the flank
+        xs = np.sort(x)
+        outer = (x >= xs[len(xs) // 2]) if up else (x <= xs[(len(xs) - 1) // 2])
+        coef = np.r_[0.0, np.polyfit(x[outer], y[outer], 1, w=w[outer])]
+    if (up and coef[0] == 0 and coef[1] >= 0) or (not up and coef[0] == 0 and coef[1] <= 0):
+        return 1.0  # a flank that does not fall: no separate mode can be told apart
+    pred = np.exp(np.clip(np.polyval(coef, centres[far]), None, np.log(counts[k] + 1.0)))
+    obs = counts[far].astype(float)
+    solid = obs >= max(20.0, 1e-4 * v.size)  # bins with enough voxels to tell a mode from noise
+    if not solid.any():
+        return 1.0
+    return float(np.max(obs[solid] / (pred[solid] + 1.0)))
+
+
+def threshold_checks(fraction_above: float, excess: float, *, threshold: float, figures: dict[str, str]) -> list:
+    """The threshold gates (see :mod:`grindstack.qc`): the share of voxels above the
+    threshold and whether the histogram shows a fossil mode.
+
+    Parameters
+    ----------
+    fraction_above : float
+        Share (0..1) of the volume's voxels above the threshold.
+    excess : float
+        :func:`fossil_mode_excess` of the volume at the threshold.
+    threshold : float
+        The threshold (grey level).
+    figures : dict
+        ``histogram`` and ``contact_sheet``: the figures to name.
+    """
+    look = f"{figures.get('histogram')} and {figures.get('contact_sheet')}"
+    fix_high = ("the surface would be most of the block: try another volume channel (sheet column channel, "
+                "e.g. green or luminance), invert (sheet column invert: true if the fossil is dark, false for CT), "
+                "background flattening (sheet column flatten_sigma_px: larger than the fossil, or 0 = off) or an "
+                "explicit threshold (sheet column threshold)")
+    pct = 100 * fraction_above
+    bimodal = excess >= MODE_EXCESS
+    high = fraction_above > FRACTION_ABOVE_ALWAYS or (fraction_above > FRACTION_ABOVE_MAX and not bimodal)
+    out = [check("threshold", "fraction_above", round(pct, 4),
+                 f"{100 * FRACTION_ABOVE_MIN:g} % .. {100 * FRACTION_ABOVE_MAX:.0f} % of voxels", unit="%",
+                 bad=high or fraction_above > FRACTION_ABOVE_MAX or fraction_above < FRACTION_ABOVE_MIN,
+                 level="error" if high or fraction_above < FRACTION_ABOVE_MIN else "warning",
+                 message=f"{pct:.3g} % of the voxels lie above the threshold {threshold:.4g}"
+                 + (" (the histogram shows two modes: a fossil filling most of the block?)"
+                    if fraction_above > FRACTION_ABOVE_MAX and not high else ""),
+                 fix=fix_high if fraction_above > FRACTION_ABOVE_MAX else
+                 "almost nothing would be meshed: lower the threshold (sheet column threshold) or check the "
+                 "channel and invert", figure=look)]
+    out.append(check("threshold", "fossil_mode", round(float(excess), 2),
+                     f">= {MODE_EXCESS:g} x the main mode's tail", unit="x", bad=not bimodal, level="warning",
+                     message=f"the histogram has no separate fossil mode (the voxels beyond the threshold are "
+                             f"{excess:.2g} x what the main mode's own tail explains)",
+                     fix="the threshold may cut matrix noise: check the contact sheet; try another channel, "
+                         "invert or flattening, or give the threshold explicitly", figure=look))
+    return out
+
+
 def _sample_voxels(vol: np.ndarray, max_voxels: int = 2_000_000) -> np.ndarray:
     flat = vol.reshape(-1)
     if flat.size <= max_voxels:
@@ -471,6 +560,9 @@ def choose_threshold(
     value="auto",
     method: str = "yen",
     contact_sheet_slices: int = 12,
+    qc_strict: bool = True,
+    qc_failed_dir: Path | None = None,
+    specimen: str = "",
     log: logging.Logger | None = None,
 ) -> float:
     """Choose the grey level separating fossil (above) from matrix, and show it.
@@ -489,7 +581,10 @@ def choose_threshold(
     value : "auto" or number
         An explicit grey level (must lie in the volume's grey range) or ``auto``.
     method : str
-        ``otsu`` | ``li`` | ``triangle`` for ``auto`` (on up to 2 million sampled voxels).
+        ``yen`` | ``otsu`` | ``li`` | ``triangle`` for ``auto`` (on up to 2 million sampled voxels).
+    qc_strict, qc_failed_dir, specimen :
+        The gates (:func:`threshold_checks`, stored under ``"qc"`` in ``out_json``): with
+        ``qc_strict`` an error stops here after copying the figures to ``qc_failed_dir``.
 
     Returns
     -------
@@ -515,11 +610,19 @@ def choose_threshold(
             )
         used = "value"
     frac = float(np.mean(vol > t))
-    write_json(out_json, {"threshold": t, "method": used, "grey_range": [lo, hi], "fraction_above": frac})
+    excess = fossil_mode_excess(sample, t)
     plot_histogram(vol, t, histogram_png, title=f"{Path(volume_tif).name}: threshold {t:.4g} ({used})")
     plot_contact_sheet(vol, t, contact_png, n_slices=contact_sheet_slices, spacing_um_zyx=spacing)
-    log.info("threshold %s: %.4g (%s), grey range [%d, %d], %.2f %% of voxels above", volume_tif, t, used,
-             lo, hi, 100 * frac)
+    log.info("threshold %s: %.4g (%s), grey range [%d, %d], %.2f %% of voxels above, fossil mode %.3g x the "
+             "main mode's tail", volume_tif, t, used, lo, hi, 100 * frac, excess)
+    checks = threshold_checks(frac, excess, threshold=t,
+                              figures={"histogram": str(histogram_png), "contact_sheet": str(contact_png)})
+    qc = gate(checks, specimen=specimen or Path(out_json).parent.parent.name, strict=qc_strict, log=log,
+              evidence=(Path(qc_failed_dir), [histogram_png, contact_png]) if qc_failed_dir else None)
+    write_json(out_json, {"threshold": t, "method": used, "grey_range": [lo, hi], "fraction_above": frac,
+                          "fossil_mode_excess": excess, "qc": qc})
+    if qc_failed_dir:
+        clear_failure_evidence(qc_failed_dir)
     return t
 
 

@@ -1,10 +1,25 @@
 # Part and counterpart: two grinding runs of one split nodule merged into one model.
 
 
+def assembly_join_inputs(wildcards):
+    """The volumes and thresholds of the parts joined at the split (the first part and the
+    automatically placed ones): the merged model is meshed from them as one surface."""
+    files = {}
+    for i, p in enumerate(config["assemblies"][wildcards.assembly]["parts"]):
+        if i == 0 or p.get("placement", "auto") == "auto":
+            sp, recon = parse_part(p["part"])
+            files[f"volume{i}"] = f"{RES}/{sp}/volume/{recon}.tif"
+            files[f"volume_json{i}"] = f"{RES}/{sp}/volume/{recon}.json"
+            files[f"threshold{i}"] = f"{RES}/{sp}/threshold/threshold.json"
+    return files
+
+
 rule assemble:
-    """Place the parts of an assembly (manual or automatic placement) and merge them."""
+    """Place the parts of an assembly (manual or automatic placement) and merge them: the
+    halves of a split joined at it as one closed surface."""
     input:
         unpack(assembly_part_inputs),
+        unpack(assembly_join_inputs),
     output:
         glb=f"{RES}/assemblies/{{assembly}}/merged.glb",
         ply=f"{RES}/assemblies/{{assembly}}/merged.ply",
@@ -20,6 +35,8 @@ rule assemble:
         parts=lambda wc: assembly_parts(wc.assembly),
         gap_mm=lambda wc: config["assemblies"][wc.assembly]["gap_mm"],
         icp_refine=lambda wc: config["assemblies"][wc.assembly]["icp_refine"],
+        # the joined model is meshed with the reference part's mesh settings
+        mesh=lambda wc: PARAMS[parse_part(config["assemblies"][wc.assembly]["parts"][0]["part"])[0]]["mesh"],
         code=code_digest("assemble", "mesh", "volume", "render", "io"),
     log:
         f"{RES}/logs/assemble/{{assembly}}.log",
@@ -27,7 +44,9 @@ rule assemble:
         f"{RES}/benchmarks/assemble/{{assembly}}.tsv"
     threads: 2
     resources:
-        mem_mb=3000,
+        # the joined field: float32 of both halves' volumes (x 4 per uint8 voxel), resampled, meshed
+        mem_mb=lambda wc: int(3000 + 12 * sum(volume_mb(parse_part(p["part"])[0])
+                                              for p in config["assemblies"][wc.assembly]["parts"])),
         runtime=20,
     script:
         "../scripts/assemble.py"

@@ -1,7 +1,10 @@
 # Shared set-up: config and sheet validation, wildcard constraints, input functions and
 # resource estimates computed from each specimen's real size.
 import functools
+import hashlib
+import json
 import re
+import stat
 import sys
 from pathlib import Path
 
@@ -40,30 +43,84 @@ def simulated_source(sp):
     return None
 
 
-def _check_raw_dirs():
-    for sp, row in SPECIMENS.items():
-        if simulated_source(sp) is None:
-            d = Path(row["raw_dir"])
-            if not d.is_dir():
-                _fail(
-                    f"{config['specimens']}: specimen {sp!r}: raw_dir {str(d)!r} does not exist; "
-                    "fix the raw_dir column (paths are relative to the workflow folder)"
-                )
-
-
-_check_raw_dirs()
+TIFF_SUFFIXES = (".tif", ".tiff")
 
 
 @functools.cache
-def raw_files(sp):
+def raw_listing(sp):
+    """((path, bytes, mtime_ns), ...) of a specimen's raw photos in name order: the image
+    files of its raw_dir, or the raw_dir itself when it is a multi-page TIFF. One stat
+    per file, so the dry run stays fast."""
     d = Path(SPECIMENS[sp]["raw_dir"])
-    return tuple(
-        sorted(
-            str(p)
-            for p in d.iterdir()
-            if p.is_file() and not gio.is_hidden_or_system(p) and p.suffix.lower() in gio.IMAGE_SUFFIXES
-        )
-    )
+    if d.is_file():
+        candidates = [d]
+    else:
+        candidates = [
+            p for p in d.iterdir() if p.suffix.lower() in gio.IMAGE_SUFFIXES and not gio.is_hidden_or_system(p)
+        ]
+    out = []
+    for p in candidates:
+        try:
+            st = p.stat()
+        except OSError:
+            continue
+        if stat.S_ISREG(st.st_mode):
+            out.append((str(p), st.st_size, st.st_mtime_ns))
+    return tuple(sorted(out))
+
+
+def raw_files(sp):
+    return tuple(p for p, _, _ in raw_listing(sp))
+
+
+def raw_digest(sp):
+    """Identity of a specimen's raw photos (every file's name, size and mtime_ns), a
+    `params:` value of the rules that read them: any change of the set reruns that
+    specimen, including a photo replaced by a copy with an older time (`cp -p`,
+    `rsync -a`), which the modification-time check alone misses."""
+    sim = simulated_source(sp)
+    if sim is not None:
+        return f"simulated {sim}"  # the simulate rule's output; its params cover it
+    h = hashlib.sha256()
+    for path, size, mtime_ns in raw_listing(sp):
+        h.update(f"{Path(path).name}\t{size}\t{mtime_ns}\n".encode())
+    return f"{len(raw_listing(sp))} files {h.hexdigest()[:20]}"
+
+
+@functools.cache
+def raw_slice_count(sp):
+    """Slices of a (non-simulated) specimen: its image files, or the pages of its one TIFF."""
+    files = raw_files(sp)
+    if len(files) == 1 and Path(files[0]).suffix.lower() in TIFF_SUFFIXES:
+        try:
+            return gio.count_pages(Path(files[0]))
+        except gio.InputError as e:
+            _fail(f"specimen {sp!r}: {e}")
+    return len(files)
+
+
+def _check_raw_dirs():
+    for sp, row in SPECIMENS.items():
+        if simulated_source(sp) is not None:
+            continue
+        d = Path(row["raw_dir"])
+        where = f"{config['specimens']}: specimen {sp!r}: raw_dir {str(d)!r}"
+        if d.is_file():
+            if d.suffix.lower() not in TIFF_SUFFIXES:
+                _fail(
+                    f"{where} is a single {d.suffix or 'extension-less'} file; give the folder of the photos "
+                    "(one image per slice) or a multi-page TIFF in the raw_dir column"
+                )
+        elif not d.is_dir():
+            _fail(f"{where} does not exist; fix the raw_dir column (paths are relative to the workflow folder)")
+        files = raw_files(sp)
+        n = raw_slice_count(sp)
+        if n < 2:
+            what = "holds no slice images (BMP, PNG, JPEG or TIFF)" if n == 0 else f"has 1 slice ({files[0]})"
+            _fail(f"{where} {what}; a stack needs at least 2 slices: add the photos or fix the raw_dir column")
+
+
+_check_raw_dirs()
 
 
 def raw_inputs(wildcards):
@@ -89,7 +146,7 @@ def specimen_shape(sp):
         return 1, 1000, 800, 3, 1  # the register job reports the empty folder
     try:
         info = gio.image_info(Path(files[0]))
-        n = len(files) if len(files) > 1 else gio.count_pages(Path(files[0]))
+        n = raw_slice_count(sp)
     except gio.InputError as e:
         _fail(f"specimen {sp!r}: {e}")
     return n, info.height, info.width, info.channels, 1 if info.dtype == "uint8" else 2
@@ -160,6 +217,68 @@ def parse_part(name):
     return sp, (recon or "whole")
 
 
+def _fingerprint(path, chunk=1 << 20):
+    """SHA-256 of a file's size, first and last MiB: cheap, and never equal for two
+    different photos of a grinding run (their pixels differ everywhere)."""
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        size = fh.seek(0, 2)
+        h.update(str(size).encode())
+        fh.seek(0)
+        h.update(fh.read(chunk))
+        fh.seek(max(chunk, size - chunk))
+        h.update(fh.read(chunk))
+    return h.hexdigest()
+
+
+def raw_identity(sp):
+    """A cheap identity of a specimen's raw photos: for a simulated run the simulate entry
+    (its config) and the half; otherwise the sorted file sizes and the fingerprints of the
+    first and last photo."""
+    sim = simulated_source(sp)
+    if sim is not None:
+        half = Path(SPECIMENS[sp]["raw_dir"]).parts[3:]
+        return ("simulated", json.dumps(config["simulate"][sim], sort_keys=True), half)
+    listing = raw_listing(sp)
+    if not listing:
+        return ("empty", str(Path(SPECIMENS[sp]["raw_dir"]).resolve()))
+    return ("photos", tuple(sorted(size for _, size, _ in listing)), _fingerprint(listing[0][0]),
+            _fingerprint(listing[-1][0]))
+
+
+def _recorded_photo_checksums(sp):
+    """{sha256} of the raw photos in the specimen's registration provenance, when that
+    record matches the photos now (same paths and sizes); else None."""
+    prov = Path(RES) / sp / "registered" / "transforms.provenance.json"
+    if simulated_source(sp) is not None or not prov.is_file():
+        return None
+    try:
+        rec = json.loads(prov.read_text(encoding="utf-8"))
+        inputs = [i for i in rec["inputs"] if not Path(i["path"]).parts[:2] == ("config", "registration")]
+        recorded = sorted((i["path"], int(i["bytes"])) for i in inputs)
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    if recorded != sorted((p, size) for p, size, _ in raw_listing(sp)):
+        return None
+    return {i["sha256"] for i in inputs}
+
+
+def _same_photos(a, b):
+    """Why the raw photos of specimens a and b are the same, or None."""
+    da, db = Path(SPECIMENS[a]["raw_dir"]), Path(SPECIMENS[b]["raw_dir"])
+    if da.resolve() == db.resolve():
+        return f"both have raw_dir {str(da)!r}"
+    if raw_identity(a) == raw_identity(b):
+        return (f"their raw photos are copies of each other ({str(da)!r} and {str(db)!r}: same sizes, "
+                "same first and last photo)")
+    ra, rb = _recorded_photo_checksums(a), _recorded_photo_checksums(b)
+    if ra and rb and len(ra & rb) * 2 > min(len(ra), len(rb)):
+        pa, pb = (f"{RES}/{x}/registered/transforms.provenance.json" for x in (a, b))
+        return (f"{len(ra & rb)} of their photos have the same SHA-256 in {pa} and {pb} (if you have "
+                "replaced the photos since, delete those two provenance files)")
+    return None
+
+
 def _check_assemblies():
     for asm, a in config["assemblies"].items():
         for p in a["parts"]:
@@ -169,6 +288,27 @@ def _check_assemblies():
                     f"config: assemblies: {asm}: part {p['part']!r} is neither a specimen of "
                     f"{config['specimens']} nor a dissection of one; known: {', '.join(SPECIMENS)}"
                 )
+        # An assembly joins different grinding runs (part and counterpart): a part matched
+        # to itself gives a confident, meaningless placement.
+        names = [p["part"] for p in a["parts"]]
+        for i, name in enumerate(names):
+            if name in names[:i]:
+                _fail(f"config: assemblies: {asm}: part {name!r} is listed twice; an assembly joins different "
+                      "specimens (part and counterpart): name the counterpart's own specimen")
+        sps = [parse_part(n)[0] for n in names]
+        ref = sps[0]
+        for i, p in enumerate(a["parts"][1:], start=1):
+            if p.get("placement", "auto") == "auto" and sps[i] == ref:
+                _fail(f"config: assemblies: {asm}: part {names[i]!r} would be placed automatically against "
+                      f"{names[0]!r}, a reconstruction of the same specimen {ref!r}: its faces are the same "
+                      "photos; name the counterpart's own specimen (or give a manual placement)")
+        distinct = list(dict.fromkeys(sps))
+        for i, x in enumerate(distinct):
+            for y in distinct[i + 1 :]:
+                why = _same_photos(x, y)
+                if why:
+                    _fail(f"config: assemblies: {asm}: specimens {x!r} and {y!r} are the same grinding run: "
+                          f"{why}; fix the raw_dir column of {config['specimens']} so each part has its own photos")
 
 
 _check_assemblies()
@@ -215,8 +355,9 @@ def assembly_parts(assembly):
 
 
 def render_params():
-    # The preset supplies frames/resolution/samples unless the config sets them.
-    return {k: v for k, v in config["render"].items() if k != "xray_mode"}
+    # The preset supplies frames/resolution/samples unless the config sets them. The
+    # xray_* keys are the X-ray's (render.smk), not the turntable's.
+    return {k: v for k, v in config["render"].items() if not k.startswith("xray_")}
 
 
 def all_targets():
@@ -234,7 +375,22 @@ def all_targets():
                 f"{RES}/{sp}/mesh/{r}_stats.json",
                 f"{RES}/{sp}/render/{r}_turntable.mp4",
                 f"{RES}/{sp}/render/{r}_xray.mp4",
+                f"{RES}/{sp}/render/{r}_side_by_side.mp4",
             ]
+        t.append(f"{RES}/{sp}/qc.json")
+    t.append(f"{RES}/qc.html")
     for asm in config["assemblies"]:
         t += [f"{RES}/assemblies/{asm}/placement.json", f"{RES}/assemblies/{asm}/render/turntable.mp4"]
+        t += [f"{RES}/assemblies/{asm}/render/xray.mp4", f"{RES}/assemblies/{asm}/render/side_by_side.mp4"]
     return t
+
+
+def print_qc_summary():
+    """End of a run: each specimen's QC warnings and errors, in a few lines."""
+    from grindstack.qc import run_summary
+
+    lines = run_summary(Path(RES), SPECIMENS)
+    if lines:
+        sys.stderr.write("grindstack QC (details and figures: results/qc.html):\n" + "\n".join(lines) + "\n")
+    else:
+        sys.stderr.write("grindstack QC: no warnings or errors\n")

@@ -6,6 +6,7 @@ rule mesh:
     input:
         tif=f"{RES}/{{specimen}}/volume/{{recon}}.tif",
         threshold=f"{RES}/{{specimen}}/threshold/threshold.json",
+        contact=f"{RES}/{{specimen}}/threshold/contact_sheet.png",
     output:
         ply=f"{RES}/{{specimen}}/mesh/{{recon}}.ply",
         stl=f"{RES}/{{specimen}}/mesh/{{recon}}.stl",
@@ -17,10 +18,14 @@ rule mesh:
             category="4 Mesh",
             subcategory="{specimen}",
         ),
+        timing=f"{RES}/{{specimen}}/mesh/{{recon}}_timing.json",
+        removed=f"{RES}/{{specimen}}/mesh/{{recon}}_removed.ply",
         provenance=f"{RES}/{{specimen}}/mesh/{{recon}}.provenance.json",
     params:
         mesh=lambda wc: PARAMS[wc.specimen]["mesh"],
-        code=code_digest("mesh", "io"),
+        qc=config["qc"],
+        qc_failed_dir=lambda wc: f"{RES}/{wc.specimen}/qc/failed/mesh_{wc.recon}",
+        code=code_digest("mesh", "io", "qc"),
     log:
         f"{RES}/logs/mesh/{{specimen}}/{{recon}}.log",
     benchmark:

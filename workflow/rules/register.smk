@@ -25,9 +25,13 @@ rule register:
         provenance=f"{RES}/{{specimen}}/registered/transforms.provenance.json",
     params:
         raw_dir=lambda wc: SPECIMENS[wc.specimen]["raw_dir"],
+        # names, sizes and mtime_ns of the photos: a photo replaced by an older copy reruns too
+        raw_digest=lambda wc: raw_digest(wc.specimen),
         discovery=lambda wc: PARAMS[wc.specimen]["discovery"],
         register=lambda wc: PARAMS[wc.specimen]["register"],
-        code=code_digest("register", "io", "geometry"),
+        qc=config["qc"],
+        qc_failed_dir=lambda wc: f"{RES}/{wc.specimen}/qc/failed/register",
+        code=code_digest("register", "io", "geometry", "qc"),
     log:
         f"{RES}/logs/register/{{specimen}}.log",
     benchmark:
@@ -76,6 +80,7 @@ rule raw_video:
         video=f"{RES}/{{specimen}}/video/raw.mp4",
     params:
         raw_dir=lambda wc: SPECIMENS[wc.specimen]["raw_dir"],
+        raw_digest=lambda wc: raw_digest(wc.specimen),
         discovery=lambda wc: PARAMS[wc.specimen]["discovery"],
         video=lambda wc: PARAMS[wc.specimen]["video"],
         code=code_digest("video", "io"),

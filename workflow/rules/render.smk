@@ -1,4 +1,5 @@
-# Blender Cycles turntables (bpy) and mean-intensity "virtual X-ray" videos.
+# Blender Cycles turntables (bpy), "virtual X-ray" videos turning the same way, and the two
+# side by side.
 
 
 rule turntable:
@@ -36,10 +37,51 @@ rule turntable:
         "../scripts/turntable.py"
 
 
+def xray_resolution():
+    """The X-ray frames are the turntable's: render.resolution, else the preset's."""
+    return list(config["render"].get("resolution") or PRESETS[config["render"]["preset"]]["resolution"])
+
+
+def xray_params():
+    r = config["render"]
+    return {
+        "frames": r.get("frames", 36),
+        "fps": r.get("fps", 12),
+        "mode": r["xray_mode"],
+        "gamma": r["xray_gamma"],
+        "colormap": r["xray_colormap"],
+        "axis": r["axis"],
+        "elevation_deg": r["elevation_deg"],
+        "direction": r["direction"],
+        "resolution": xray_resolution(),
+    }
+
+
+def keep_radius_vox(sp):
+    # the mesh's vertices lie within about `downsample` voxels of the voxels they came from
+    return max(1, int(PARAMS[sp]["mesh"]["downsample"]))
+
+
+def _check_xray_colormap():
+    if str(config["render"]["xray_colormap"]).lower() not in ("grey", "gray"):
+        from grindstack.render import xray_colormap_lut
+
+        try:
+            xray_colormap_lut(config["render"]["xray_colormap"])
+        except gio.InputError as e:
+            _fail(f"config: {e}")
+
+
+_check_xray_colormap()
+
+
 rule xray:
-    """Mean- (or maximum-) intensity projection video turning like the turntable."""
+    """Virtual X-ray turning like the turntable (same frames, angles, framing and size):
+    the fossil prepared like the mesh (default), or the mean/max of the grey volume."""
     input:
         tif=f"{RES}/{{specimen}}/volume/{{recon}}.tif",
+        threshold=f"{RES}/{{specimen}}/threshold/threshold.json",
+        mesh=f"{RES}/{{specimen}}/mesh/{{recon}}.ply",
     output:
         video=report(
             f"{RES}/{{specimen}}/render/{{recon}}_xray.mp4",
@@ -50,13 +92,8 @@ rule xray:
         poster=f"{RES}/{{specimen}}/render/{{recon}}_xray_poster.png",
         provenance=f"{RES}/{{specimen}}/render/{{recon}}_xray.provenance.json",
     params:
-        frames=config["render"].get("frames", 36),
-        fps=config["render"].get("fps", 12),
-        mode=config["render"]["xray_mode"],
-        axis=config["render"]["axis"],
-        elevation_deg=config["render"]["elevation_deg"],
-        direction=config["render"]["direction"],
-        max_size=max(config["render"].get("resolution") or PRESETS[config["render"]["preset"]]["resolution"]),
+        xray=xray_params(),
+        keep_radius_vox=lambda wc: keep_radius_vox(wc.specimen),
         code=code_digest("render", "io"),
     log:
         f"{RES}/logs/xray/{{specimen}}/{{recon}}.log",
@@ -64,7 +101,110 @@ rule xray:
         f"{RES}/benchmarks/xray/{{specimen}}/{{recon}}.tsv"
     threads: 2
     resources:
-        mem_mb=lambda wc: int(600 + 6 * volume_mb(wc.specimen)),
+        mem_mb=lambda wc: int(600 + 8 * volume_mb(wc.specimen)),
         runtime=lambda wc: 10 + n_slices(wc.specimen) // 50,
     script:
         "../scripts/xray.py"
+
+
+rule side_by_side:
+    """Turntable | X-ray of one reconstruction in one video, frame for frame (for talks)."""
+    input:
+        turntable=f"{RES}/{{specimen}}/render/{{recon}}_turntable.mp4",
+        xray=f"{RES}/{{specimen}}/render/{{recon}}_xray.mp4",
+    output:
+        video=report(
+            f"{RES}/{{specimen}}/render/{{recon}}_side_by_side.mp4",
+            caption="../report/side_by_side.rst",
+            category="5 Renders",
+            subcategory="{specimen}",
+        ),
+        provenance=f"{RES}/{{specimen}}/render/{{recon}}_side_by_side.provenance.json",
+    params:
+        fps=config["render"].get("fps", 12),
+        code=code_digest("render", "io"),
+    log:
+        f"{RES}/logs/side_by_side/{{specimen}}/{{recon}}.log",
+    benchmark:
+        f"{RES}/benchmarks/side_by_side/{{specimen}}/{{recon}}.tsv"
+    threads: 1
+    resources:
+        mem_mb=800,
+        runtime=10,
+    script:
+        "../scripts/side_by_side.py"
+
+
+def assembly_xray_inputs(wildcards):
+    files = {
+        "placement": f"{RES}/assemblies/{wildcards.assembly}/placement.json",
+        "parts": f"{RES}/assemblies/{wildcards.assembly}/parts",
+    }
+    for i, p in enumerate(config["assemblies"][wildcards.assembly]["parts"]):
+        sp, recon = parse_part(p["part"])
+        files[f"volume{i}"] = f"{RES}/{sp}/volume/{recon}.tif"
+        files[f"threshold{i}"] = f"{RES}/{sp}/threshold/threshold.json"
+    return files
+
+
+def assembly_volume_mb(assembly):
+    return sum(volume_mb(parse_part(p["part"])[0]) for p in config["assemblies"][assembly]["parts"])
+
+
+rule assembly_xray:
+    """Virtual X-ray of an assembly: every part's volume placed as in placement.json,
+    projected together, framed and turned like the assembly's turntable."""
+    input:
+        unpack(assembly_xray_inputs),
+    output:
+        video=report(
+            f"{RES}/assemblies/{{assembly}}/render/xray.mp4",
+            caption="../report/assembly_xray.rst",
+            category="6 Assemblies",
+        ),
+        poster=f"{RES}/assemblies/{{assembly}}/render/xray_poster.png",
+        provenance=f"{RES}/assemblies/{{assembly}}/render/xray.provenance.json",
+    params:
+        xray=xray_params(),
+        part_names=lambda wc: [p["name"] for p in assembly_parts(wc.assembly)],
+        keep_radius_vox=lambda wc: [
+            keep_radius_vox(parse_part(p["part"])[0]) for p in config["assemblies"][wc.assembly]["parts"]
+        ],
+        code=code_digest("render", "io"),
+    log:
+        f"{RES}/logs/assembly_xray/{{assembly}}.log",
+    benchmark:
+        f"{RES}/benchmarks/assembly_xray/{{assembly}}.tsv"
+    threads: 2
+    resources:
+        mem_mb=lambda wc: int(600 + 8 * assembly_volume_mb(wc.assembly)),
+        runtime=30,
+    script:
+        "../scripts/assembly_xray.py"
+
+
+rule assembly_side_by_side:
+    """Turntable | X-ray of an assembly in one video, frame for frame (for talks)."""
+    input:
+        turntable=f"{RES}/assemblies/{{assembly}}/render/turntable.mp4",
+        xray=f"{RES}/assemblies/{{assembly}}/render/xray.mp4",
+    output:
+        video=report(
+            f"{RES}/assemblies/{{assembly}}/render/side_by_side.mp4",
+            caption="../report/assembly_side_by_side.rst",
+            category="6 Assemblies",
+        ),
+        provenance=f"{RES}/assemblies/{{assembly}}/render/side_by_side.provenance.json",
+    params:
+        fps=config["render"].get("fps", 12),
+        code=code_digest("render", "io"),
+    log:
+        f"{RES}/logs/assembly_side_by_side/{{assembly}}.log",
+    benchmark:
+        f"{RES}/benchmarks/assembly_side_by_side/{{assembly}}.tsv"
+    threads: 1
+    resources:
+        mem_mb=800,
+        runtime=10,
+    script:
+        "../scripts/side_by_side.py"

@@ -2,12 +2,14 @@
 
 
 rule simulate:
-    """Simulated grinding photos (+ ground truth) for a `simulate:` entry of the config."""
+    """Simulated grinding photos (+ ground truth) for a `simulate:` entry of the config
+    (its `scenario` key, passed through with the rest of the entry, picks demo, blockface,
+    filled, tube or uneven)."""
     output:
         directory(f"{RES}/simulated/{{sim}}"),
     params:
         cfg=lambda wc: config["simulate"][wc.sim],
-        code=code_digest("simulate", "io", "geometry"),
+        code=code_digest("simulate", "io", "geometry", "render"),  # render: the blockface card's digits
     log:
         f"{RES}/logs/simulate/{{sim}}.log",
     benchmark:

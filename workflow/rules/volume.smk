@@ -51,7 +51,9 @@ rule threshold:
         ),
     params:
         threshold=lambda wc: PARAMS[wc.specimen]["threshold"],
-        code=code_digest("volume", "io"),
+        qc=config["qc"],
+        qc_failed_dir=lambda wc: f"{RES}/{wc.specimen}/qc/failed/threshold",
+        code=code_digest("volume", "io", "qc"),
     log:
         f"{RES}/logs/threshold/{{specimen}}.log",
     benchmark:

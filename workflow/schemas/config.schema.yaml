@@ -28,10 +28,34 @@ properties:
         width: {type: integer, minimum: 64}
         pixel_size_um: {type: number, exclusiveMinimum: 0}
         slice_spacing_um: {type: number, exclusiveMinimum: 0}
-        split: {type: string, enum: [pair, none]}
-        image_format: {type: string, enum: [bmp, png, jpg]}
+        split: {type: string, enum: [pair, none], default: pair, description: "pair: part + counterpart; none: one run"}
+        image_format: {type: string, enum: [bmp, png, jpg], default: bmp, description: format of the photos}
+        scenario:
+          type: string
+          enum: [demo, blockface, filled, tube, uneven]
+          default: demo
+          description: >-
+            what the photos look like: demo (the nodule with a polished fiducial corner);
+            blockface (a large pink specimen in a clear embedding block with rough curved sides,
+            a moving numbered card, a dark frame border, no fiducial; needs split none);
+            filled (a solid fossil filling ~65 % of the block); tube (the demo plus a separate
+            thin helical tube of radius 1.5 px); uneven (the demo under a 40 % lighting ramp
+            and a strong vignette)
       required: [seed, n_slices, height, width, pixel_size_um, slice_spacing_um]
       additionalProperties: false
+  qc:
+    type: object
+    description: plausibility gates (every stage checks what it made)
+    properties:
+      strict:
+        type: boolean
+        default: true
+        description: >
+          true: an implausible result (crop < 25 % of the photo, > 50 % of voxels above the threshold,
+          the mesh is the block, ...) stops the run with the fix; false: it is reported as a warning
+          and the run goes on
+    additionalProperties: false
+    default: {}
   discovery:
     type: object
     properties:
@@ -41,7 +65,14 @@ properties:
   register:
     type: object
     properties:
-      method: {type: string, enum: [fiducial, intensity, none], default: fiducial}
+      method:
+        type: string
+        enum: [auto, fiducial, intensity, none]
+        default: auto
+        description: >
+          auto: fiducial where a sample of slices shows a consistent fiducial corner, else
+          intensity (the decision and its figures are logged and kept in crop.json); fiducial: the
+          polished edges (strict); intensity: image content; none: already aligned
       corner: {type: string, enum: [auto, top-left, top-right, bottom-left, bottom-right], default: auto}
       datum: {type: integer, minimum: 0, default: 0}
       fallback: {type: string, enum: [intensity, none], default: intensity}
@@ -96,7 +127,10 @@ properties:
     description: specimen -> dissection name -> definition
     additionalProperties:
       type: object
-      propertyNames: {pattern: "^[A-Za-z0-9][A-Za-z0-9_-]*$", not: {const: whole}}
+      propertyNames:
+        pattern: "^[A-Za-z0-9][A-Za-z0-9_-]*$"
+        not: {const: whole}
+        x-expected: "a name of letters, digits, '_' and '-' that starts with a letter or digit (not whole)"
       additionalProperties:
         type: object
         properties:
@@ -110,9 +144,27 @@ properties:
     properties:
       downsample: {type: integer, minimum: 1, default: 1}
       keep_largest: {type: integer, minimum: 0, default: 0}
-      min_island_mm3: {type: number, minimum: 0, default: 0.01}
-      min_island_faces: {type: integer, minimum: 0, default: 0}
-      min_island_fraction: {type: number, minimum: 0, maximum: 1, default: 0.0}
+      min_island_voxels:
+        type: number
+        minimum: 0
+        default: 64
+        description: >
+          islands enclosing fewer voxels than this (of the volume actually meshed) are removed
+          (kept in <recon>_removed.ply and listed in the stats); 0 = off
+      min_island_mm3: {type: number, minimum: 0, default: 0.0, description: "islands enclosing less than this (mm³) are removed; 0 = off"}
+      min_island_faces: {type: integer, minimum: 0, default: 0, description: "islands with fewer faces are removed; 0 = off"}
+      min_island_fraction:
+        type: number
+        minimum: 0
+        maximum: 1
+        default: 0.0
+        description: islands enclosing less than this fraction of the largest piece's volume are removed; 0 = off
+      keep_elongated:
+        type: boolean
+        default: true
+        description: >
+          keep pieces more than 6 times longer than thick (a detached spine, a thin tube) whatever
+          their size (false: the size floors apply to them too)
       close_boundary: {type: boolean, default: true}
       smooth_method: {type: string, enum: [taubin, hc, none], default: taubin}
       smooth_iterations: {type: integer, minimum: 0, default: 10}
@@ -170,7 +222,25 @@ properties:
           - {type: string, enum: [auto]}
           - {type: number, minimum: 0}
         default: auto
-      xray_mode: {type: string, enum: [mean, max], default: mean}
+      xray_mode:
+        type: string
+        enum: [fossil, mean, max]
+        default: fossil
+        description: >-
+          virtual X-ray: fossil (the volume prepared like the mesh: matrix black, the fossil's
+          thickness as brightness), mean or max (of the whole grey volume)
+      xray_gamma:
+        type: number
+        exclusiveMinimum: 0
+        maximum: 10
+        default: 0.7
+        description: >-
+          display gamma of the fossil X-ray, (projection / full scale)^gamma; below 1 lifts the
+          thin, faint parts (mean and max are shown linearly)
+      xray_colormap:
+        type: string
+        default: grey
+        description: X-ray colours, grey or a matplotlib colormap name (inferno, magma, bone, ...)
     additionalProperties: false
 required: [specimens]
 additionalProperties: false

@@ -7,7 +7,11 @@ properties:
   specimen:
     type: string
     pattern: "^[A-Za-z0-9][A-Za-z0-9._-]*$"
-    description: specimen id (letters, digits, '.', '_', '-'; used in output paths)
+    maxLength: 64
+    description: >
+      specimen id (letters, digits, '.', '_', '-'; used in output paths); at most 64
+      characters, not one of the reserved names all, assemblies, benchmarks, logs, qc, simulated
+    x-expected: "an id of letters, digits, '.', '_' and '-' that starts with a letter or digit (at most 64 characters)"
   raw_dir:
     type: string
     minLength: 1
@@ -24,13 +28,15 @@ properties:
     type: string
     pattern: "^(red|green|blue|luminance|[0-9.]+,[0-9.]+,[0-9.]+)$"
     description: volume channel override (red, green, blue, luminance or weights "r,g,b")
+    x-expected: "red, green, blue, luminance or three weights r,g,b (e.g. 0.5,0.5,0)"
   threshold:
     type: string
     pattern: "^(auto|[0-9]+(\\.[0-9]+)?)$"
     description: isosurface threshold override (auto or a grey level)
+    x-expected: "auto or a grey level of 0 or more (e.g. 120 or 87.5)"
   register_method:
     type: string
-    enum: [fiducial, intensity, none]
+    enum: [auto, fiducial, intensity, none]
     description: registration method override
   corner:
     type: string
@@ -40,6 +46,7 @@ properties:
     type: string
     pattern: "^(auto|[0-9]+,[0-9]+,[0-9]+,[0-9]+)$"
     description: crop box override "x0,y0,x1,y1" (datum-photo pixels) or auto
+    x-expected: "auto or a box x0,y0,x1,y1 of four whole numbers (datum-photo pixels, e.g. 10,20,900,700)"
   xy_factor:
     type: integer
     minimum: 1
@@ -52,6 +59,17 @@ properties:
     type: string
     enum: [ascending, descending]
     description: slice order override
+  invert:
+    type: boolean
+    description: volume invert override (true, false; false for CT, where bright is dense)
+  flatten_sigma_px:
+    type: number
+    minimum: 0
+    description: background flattening override (Gaussian sigma in px; 0 = off, e.g. for CT)
+  min_island_voxels:
+    type: number
+    minimum: 0
+    description: mesh island floor override (voxels of the meshed volume; 0 = off)
   description:
     type: string
     description: free text (not used)

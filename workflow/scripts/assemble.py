@@ -21,6 +21,8 @@ with rule_run(snakemake, "assemble") as log:
                 "placement": part["placement"],
                 "colour": part["colour"],
                 "channel": part["channel"],
+                "volume_tif": Path(inp[f"volume{i}"]) if f"volume{i}" in inp.keys() else None,
+                "threshold_json": Path(inp[f"threshold{i}"]) if f"threshold{i}" in inp.keys() else None,
             }
         )
     result = assemble_parts(
@@ -32,11 +34,15 @@ with rule_run(snakemake, "assemble") as log:
         parts_dir=Path(out.parts),
         gap_mm=p.gap_mm,
         icp_refine=p.icp_refine,
+        mesh_params=dict(p.mesh),
         log=log,
     )
+    joined = [str(part["volume_tif"]) for part in parts if part["volume_tif"] is not None]
+    joined += [str(part["threshold_json"]) for part in parts if part["threshold_json"] is not None]
     write_provenance(
         Path(out.provenance),
-        inputs=[inp[f"mesh{i}"] for i in range(len(parts))] + [inp[f"transforms{i}"] for i in range(len(parts))],
-        params={"parts": p.parts, "gap_mm": p.gap_mm, "icp_refine": p.icp_refine, "code": p.code},
+        inputs=[inp[f"mesh{i}"] for i in range(len(parts))] + [inp[f"transforms{i}"] for i in range(len(parts))]
+        + joined,
+        params={"parts": p.parts, "gap_mm": p.gap_mm, "icp_refine": p.icp_refine, "mesh": p.mesh, "code": p.code},
         outputs=[out.glb, out.ply, out.stl, out.placement],
     )

@@ -16,6 +16,12 @@ with rule_run(snakemake, "mesh") as log:
         out_obj=Path(out.obj),
         out_glb=Path(out.glb),
         stats_json=Path(out.stats),
+        timing_json=Path(out.timing),
+        removed_ply=Path(out.removed),
+        contact_png=Path(snakemake.input.contact),
+        qc_strict=p.qc["strict"],
+        qc_failed_dir=Path(p.qc_failed_dir),
+        specimen=snakemake.wildcards.specimen,
         threads=snakemake.threads,
         log=log,
         **p.mesh,
@@ -23,6 +29,6 @@ with rule_run(snakemake, "mesh") as log:
     write_provenance(
         Path(out.provenance),
         inputs=[snakemake.input.tif, snakemake.input.threshold],
-        params={"mesh": p.mesh, "code": p.code},
-        outputs=[out.ply, out.stl, out.obj, out.glb, out.stats],
+        params={"mesh": p.mesh, "qc": p.qc, "code": p.code},
+        outputs=[out.ply, out.stl, out.obj, out.glb, out.stats, out.removed],
     )

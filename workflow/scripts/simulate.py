@@ -1,4 +1,8 @@
-"""Rule `simulate`: make a simulated grinding run (photos + truth)."""
+"""Rule `simulate`: make a simulated grinding run (photos + truth).
+
+The config entry is passed as it is: `seed`, `n_slices`, `height`, `width`, `pixel_size_um`,
+`slice_spacing_um`, `split`, `image_format` and `scenario` (see grindstack.simulate.simulate_run).
+"""
 
 from pathlib import Path
 

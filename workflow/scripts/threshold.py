@@ -15,5 +15,8 @@ with rule_run(snakemake, "threshold") as log:
         value=t["value"],
         method=t["method"],
         contact_sheet_slices=t["contact_sheet_slices"],
+        qc_strict=snakemake.params.qc["strict"],
+        qc_failed_dir=Path(snakemake.params.qc_failed_dir),
+        specimen=snakemake.wildcards.specimen,
         log=log,
     )

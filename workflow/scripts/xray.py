@@ -1,4 +1,4 @@
-"""Rule `xray`: mean-intensity projection video of a volume."""
+"""Rule `xray`: virtual X-ray video of a volume, framed and turned like the turntable."""
 
 from pathlib import Path
 
@@ -7,13 +7,22 @@ from grindstack.render import xray_video
 from grindstack.rulekit import rule_run
 
 with rule_run(snakemake, "xray") as log:
-    out, p = snakemake.output, snakemake.params
-    kw = {k: getattr(p, k) for k in ("frames", "fps", "mode", "axis", "elevation_deg", "direction", "max_size")}
-    result = xray_video(Path(snakemake.input.tif), Path(out.video), Path(out.poster), threads=snakemake.threads, log=log, **kw)
+    inp, out, p = snakemake.input, snakemake.output, snakemake.params
+    result = xray_video(
+        Path(inp.tif),
+        Path(out.video),
+        Path(out.poster),
+        threshold_json=Path(inp.threshold),
+        mesh_ply=Path(inp.mesh),
+        keep_radius_vox=p.keep_radius_vox,
+        threads=snakemake.threads,
+        log=log,
+        **p.xray,
+    )
     write_provenance(
         Path(out.provenance),
-        inputs=[snakemake.input.tif],
-        params={**kw, "code": p.code},
+        inputs=[inp.tif, inp.threshold, inp.mesh],
+        params={**p.xray, "keep_radius_vox": p.keep_radius_vox, "code": p.code},
         outputs=[out.video, out.poster],
         extra={"result": result},
     )

@@ -1,0 +1,342 @@
+"""Plausibility gates: every stage checks what it made and says what to change.
+
+A stage computes a list of :class:`Check` records (a figure, its limit, a level and the
+one-line fix), stores them with its own outputs (``crop.json``, ``threshold.json``,
+``<recon>_stats.json``, ``placement.json``: key ``"qc"``) and passes them through
+:func:`gate`, which logs them and, when ``strict`` (config ``qc.strict``, default true),
+stops the job with every error line. With ``strict: false`` the errors are logged as
+warnings and the job goes on: either way nothing wrong passes unreported.
+
+A check that fails in a job that then stops also leaves a copy of its figures and checks in
+``results/<specimen>/qc/failed/`` (:func:`keep_failure_evidence`): Snakemake removes the
+failed job's declared outputs, but those are what the user needs to look at.
+
+The per-specimen summary ``results/<specimen>/qc.json`` and the page ``results/qc.html``
+are made by :func:`specimen_summary` and :func:`write_report` (rule ``qc``).
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import json
+import logging
+import shutil
+from collections.abc import Iterable
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from grindstack.io import InputError, atomic_path, write_json
+
+LEVELS = ("ok", "warning", "error")
+_log = logging.getLogger("grindstack.qc")
+
+
+@dataclass(frozen=True)
+class Check:
+    """One plausibility check of a stage's result.
+
+    Parameters
+    ----------
+    stage : str
+        ``registration``, ``threshold``, ``mesh`` or ``assembly``.
+    name : str
+        Short id of the figure (``crop_share``, ``fraction_above``, ...).
+    value : float, int, str or None
+        The figure itself (units in ``unit``).
+    limit : str
+        The limit, as text (``">= 25 %"``).
+    level : str
+        ``ok``, ``warning`` or ``error``.
+    message : str
+        One line: what was found, with the figure and the limit; empty when ``ok``.
+    fix : str
+        What to change (the config key or sheet column); empty when ``ok``.
+    figure : str or None
+        The picture to look at (a path relative to the workflow folder), if any.
+    unit : str
+        Unit of ``value`` (``"%"``, ``"px"``, ``"slices"``...).
+    """
+
+    stage: str
+    name: str
+    value: float | int | str | None
+    limit: str
+    level: str = "ok"
+    message: str = ""
+    fix: str = ""
+    figure: str | None = None
+    unit: str = ""
+
+    def __post_init__(self):
+        if self.level not in LEVELS:
+            raise ValueError(f"check level must be one of {LEVELS}, not {self.level!r}")
+
+    def line(self, specimen: str) -> str:
+        """The one-line report: specimen, stage, finding (figure and limit), fix, figure."""
+        text = f"{specimen}: {self.stage}: {self.message}"
+        if self.fix:
+            text += f"; {self.fix}"
+        if self.figure:
+            text += f" (look at {self.figure})"
+        return text
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        if isinstance(d["value"], np.generic):
+            d["value"] = d["value"].item()
+        return d
+
+
+class QCError(InputError):
+    """A result failed a plausibility gate (``qc.strict: true``)."""
+
+
+def check(stage: str, name: str, value, limit: str, *, bad: bool, level: str = "error", message: str = "",
+          fix: str = "", figure: str | None = None, unit: str = "") -> Check:
+    """A :class:`Check` that is ``level`` when ``bad`` and ``ok`` otherwise (message and fix
+    are kept only when it is not ok)."""
+    if not bad:
+        return Check(stage, name, value, limit, "ok", "", "", figure, unit)
+    return Check(stage, name, value, limit, level, message, fix, figure, unit)
+
+
+def gate(checks: Iterable[Check], *, specimen: str, strict: bool = True, log: logging.Logger | None = None,
+         evidence: tuple[Path, list[Path]] | None = None) -> list[dict]:
+    """Log every warning and error of ``checks``; with ``strict``, raise :class:`QCError`
+    listing every error (one line each). Returns the checks as dicts, each with
+    ``"strict"``, for the stage's JSON.
+
+    ``evidence`` = ``(folder, files)``: before raising, the files (figures, tables) are
+    copied into ``folder`` with a ``checks.json`` (:func:`keep_failure_evidence`)."""
+    log = log or _log
+    checks = [replace(c, message=c.message.replace("<specimen>", specimen), fix=c.fix.replace("<specimen>", specimen))
+              for c in checks]
+    errors = []
+    for c in checks:
+        if c.level == "warning":
+            log.warning("QC warning: %s", c.line(specimen))
+        elif c.level == "error":
+            if strict:
+                log.error("QC error: %s", c.line(specimen))
+                errors.append(c)
+            else:
+                log.warning("QC error (qc.strict is false: going on): %s", c.line(specimen))
+    out = [{**c.to_dict(), "strict": bool(strict)} for c in checks]
+    if errors:
+        if evidence is not None:
+            keep_failure_evidence(evidence[0], evidence[1], out)
+        lines = "\n".join(c.line(specimen) for c in errors)
+        raise QCError(f"{lines}\n(set qc.strict: false in config/config.yaml to go on anyway)")
+    return out
+
+
+def keep_failure_evidence(folder: Path, files: Iterable[Path], checks: list[dict]) -> None:
+    """Copy ``files`` (those that exist) and the checks into ``folder``, which Snakemake
+    does not clean when the job fails (it is not a declared output)."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    for f in files:
+        f = Path(f)
+        if f.is_file():
+            with atomic_path(folder / f.name) as tmp:
+                shutil.copyfile(f, tmp)
+    write_json(folder / "checks.json", checks)
+
+
+def clear_failure_evidence(folder: Path) -> None:
+    """Remove the evidence of an earlier failure of this stage (the stage succeeded now)."""
+    folder = Path(folder)
+    if folder.is_dir():
+        shutil.rmtree(folder)
+
+
+# ----------------------------------------------------------------------------- robust helpers
+
+
+def robust_outliers(values: np.ndarray, *, floor: float, k: float = 6.0, window: int = 7) -> np.ndarray:
+    """Indices of ``values`` far from their running median: ``|v - median_w(v)| >
+    max(floor, k * 1.4826 * MAD)``. NaNs are never outliers."""
+    v = np.asarray(values, float)
+    n = len(v)
+    if n == 0:
+        return np.zeros(0, int)
+    half = window // 2
+    trend = np.array([np.nanmedian(v[max(0, i - half): i + half + 1]) for i in range(n)])
+    dev = np.abs(v - trend)
+    finite = np.isfinite(dev)
+    if not finite.any():
+        return np.zeros(0, int)
+    mad = float(np.median(dev[finite])) * 1.4826
+    lim = max(float(floor), k * mad)
+    return np.flatnonzero(finite & (dev > lim))
+
+
+def share(n: int, total: int) -> float:
+    """``n / total`` (0 when ``total`` is 0)."""
+    return float(n) / total if total else 0.0
+
+
+# ----------------------------------------------------------------------------- summary and report
+
+
+STAGE_FILES = {
+    "registration": "registered/crop.json",
+    "threshold": "threshold/threshold.json",
+}
+
+
+def _read_json(path: Path):
+    try:
+        return json.loads(Path(path).read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def specimen_summary(specimen: str, stage_jsons: dict[str, Path], figures: dict[str, Path]) -> dict:
+    """The per-specimen QC summary: every stage's checks (from the ``"qc"`` key of its
+    JSON), the worst level per stage and overall, the key figures, and the figures'
+    paths. ``stage_jsons`` maps a stage label (``registration``, ``threshold``,
+    ``mesh whole``, ...) to its JSON file."""
+    stages = {}
+    worst = "ok"
+    for label, path in stage_jsons.items():
+        doc = _read_json(path) or {}
+        checks = doc.get("qc", [])
+        level = max((c["level"] for c in checks), key=LEVELS.index, default="ok")
+        stages[label] = {"file": str(path), "level": level, "checks": checks}
+        worst = max(worst, level, key=LEVELS.index)
+    return {"specimen": specimen, "level": worst, "stages": stages,
+            "figures": {k: str(v) for k, v in figures.items()}}
+
+
+_COLOURS = {"ok": "#2e7d32", "warning": "#f9a825", "error": "#c62828"}
+
+
+def _thumb(path: Path, max_px: int = 360) -> str:
+    """An inline ``<img>`` (base64 PNG, downsized) of ``path``, or a note when missing."""
+    from PIL import Image
+
+    p = Path(path)
+    if not p.is_file():
+        return f'<div class="missing">{html.escape(p.name)}: not made</div>'
+    with Image.open(p) as im:
+        im = im.convert("RGB")
+        im.thumbnail((max_px, max_px))
+        import io as _io
+
+        buf = _io.BytesIO()
+        im.save(buf, format="PNG", optimize=True)
+    data = base64.b64encode(buf.getvalue()).decode("ascii")
+    return f'<figure><img src="data:image/png;base64,{data}" alt="{html.escape(p.name)}"><figcaption>' \
+           f'{html.escape(p.name)}</figcaption></figure>'
+
+
+def _value(c: dict) -> str:
+    v = c.get("value")
+    if isinstance(v, float):
+        v = f"{v:.4g}"
+    return f"{v}{(' ' + c['unit']) if c.get('unit') and v is not None else ''}"
+
+
+def write_report(summaries: list[dict], out_html: Path) -> None:
+    """One self-contained page: per specimen a row of traffic lights (one per check), the
+    fix text of every warning and error, and thumbnails of its figures."""
+    rows = []
+    for s in summaries:
+        lights, fixes = [], []
+        for label, st in s["stages"].items():
+            for c in st["checks"]:
+                colour = _COLOURS[c["level"]]
+                tip = html.escape(f"{label}: {c['name']} = {_value(c)} (limit {c['limit']})")
+                lights.append(f'<span class="light" style="background:{colour}" title="{tip}"></span>'
+                              f'<span class="lab">{html.escape(c["name"])}<br><b>{html.escape(_value(c))}</b></span>')
+                if c["level"] != "ok":
+                    text = c["message"] + (f"; {c['fix']}" if c.get("fix") else "")
+                    if c["level"] == "error" and not c.get("strict", True):
+                        text += " (qc.strict is false: the run went on)"
+                    fixes.append(f'<li class="{c["level"]}"><b>{html.escape(label)}</b>: {html.escape(text)}</li>')
+        thumbs = "".join(_thumb(Path(p)) for p in s["figures"].values())
+        rows.append(
+            f'<section><h2><span class="light big" style="background:{_COLOURS[s["level"]]}"></span>'
+            f'{html.escape(s["specimen"])}</h2><div class="lights">{"".join(lights)}</div>'
+            f'<ul class="fixes">{"".join(fixes) or "<li class=ok>no warnings or errors</li>"}</ul>'
+            f'<div class="thumbs">{thumbs}</div></section>'
+        )
+    page = f"""<!doctype html>
+<html lang="en"><head><meta charset="utf-8"><title>grindstack QC report</title>
+<style>
+body {{ font-family: system-ui, sans-serif; margin: 1.5em; color: #222; }}
+section {{ border-top: 1px solid #ccc; padding: 0.6em 0; }}
+.lights {{ display: flex; flex-wrap: wrap; gap: 0.4em 1.2em; align-items: center; }}
+.light {{ display: inline-block; width: 0.9em; height: 0.9em; border-radius: 50%; margin-right: 0.3em; }}
+.light.big {{ width: 1.1em; height: 1.1em; vertical-align: -0.1em; }}
+.lab {{ font-size: 0.8em; display: inline-block; }}
+.fixes li.error {{ color: #c62828; }} .fixes li.warning {{ color: #8d6e00; }} .fixes li.ok {{ color: #2e7d32; }}
+.thumbs {{ display: flex; flex-wrap: wrap; gap: 0.6em; }}
+figure {{ margin: 0; }} figcaption {{ font-size: 0.75em; color: #555; }}
+.missing {{ font-size: 0.8em; color: #777; border: 1px dashed #aaa; padding: 1em; }}
+</style></head><body>
+<h1>grindstack QC report</h1>
+<p>One row per specimen: a light per check (green ok, amber warning, red error; hover for the limit),
+the fix for every warning and error, and the figures to look at.</p>
+{"".join(rows)}
+</body></html>
+"""
+    with atomic_path(Path(out_html)) as tmp:
+        tmp.write_text(page, encoding="utf-8")
+
+
+def run_summary(results: Path, specimens: Iterable[str]) -> list[str]:
+    """Short end-of-run lines: per specimen the warnings and errors found in its stage
+    JSONs and in ``qc/failed/*/checks.json`` (what ``onsuccess``/``onerror`` print)."""
+    results = Path(results)
+    lines = []
+    for sp in specimens:
+        found = []
+        d = results / sp
+        for path in sorted(d.glob("registered/crop.json")) + sorted(d.glob("threshold/threshold.json")) \
+                + sorted(d.glob("mesh/*_stats.json")) + sorted(d.glob("qc/failed/*/checks.json")):
+            doc = _read_json(path)
+            checks = doc if isinstance(doc, list) else (doc or {}).get("qc", [])
+            for c in checks:
+                if isinstance(c, dict) and c.get("level") in ("warning", "error"):
+                    found.append(f"  {c['level']}: {c['stage']}: {c['message']}"
+                                 + (f"; {c['fix']}" if c.get("fix") else ""))
+        if found:
+            lines.append(f"{sp}:")
+            lines.extend(dict.fromkeys(found))  # keep order, drop repeats
+    return lines
+
+
+def assembly_summary(name: str, placement_json: Path) -> dict:
+    """The QC row of an assembly, from its ``placement.json``: each automatic face match
+    (weak or ambiguous: a warning with the figure) and the merged model (watertight)."""
+    doc = _read_json(placement_json) or {}
+    checks = []
+    for part in doc.get("parts", []):
+        q = part.get("quality")
+        if not q:
+            continue
+        weak = bool(q.get("weak"))
+        checks.append(check(
+            "assembly", f"match {part.get('name')}", round(float(q.get("ncc", float("nan"))), 3),
+            f"NCC >= {q.get('weak_ncc_below')}, second peak ratio <= {q.get('ambiguous_ratio_above')}", bad=weak,
+            level="warning",
+            message=f"the automatic face match of {part.get('name')} is weak or ambiguous (NCC {q.get('ncc', 0):.3f}, "
+                    f"second peak ratio {q.get('second_peak_ratio', 0):.3f})",
+            fix="check the assembly's poster; give a manual placement in config/config.yaml "
+                "(assemblies.<name>.parts: placement {mirror, rotate_deg, translate_mm})").to_dict())
+    merged = doc.get("merged")
+    if merged:
+        checks.append(check("assembly", "merged watertight", bool(merged.get("watertight")), "true",
+                            bad=not merged.get("watertight"), level="warning",
+                            message="the merged model is not one closed surface",
+                            fix="check the seam in the assembly's poster").to_dict())
+    level = max((c["level"] for c in checks), key=LEVELS.index, default="ok")
+    poster = Path(placement_json).parent / "render" / "poster.png"
+    return {"specimen": f"assembly {name}", "level": level,
+            "stages": {"assembly": {"file": str(placement_json), "level": level, "checks": checks}},
+            "figures": {"poster": str(poster)}}

@@ -1,0 +1,17 @@
+"""Rule `qc_specimen`: gather one specimen's plausibility checks into qc.json."""
+
+from pathlib import Path
+
+from grindstack.io import write_json
+from grindstack.qc import specimen_summary
+from grindstack.rulekit import rule_run
+
+with rule_run(snakemake, "qc_specimen") as log:
+    inp = snakemake.input
+    stages = {"registration": Path(inp.crop), "threshold": Path(inp.threshold)}
+    for recon, stats in zip(snakemake.params.recons, inp.stats, strict=True):
+        stages[f"mesh {recon}"] = Path(stats)
+    figures = {k: Path(getattr(inp, k)) for k in ("drift", "histogram", "contact", "poster")}
+    summary = specimen_summary(snakemake.wildcards.specimen, stages, figures)
+    write_json(Path(snakemake.output.json), summary)
+    log.info("%s: QC %s", snakemake.wildcards.specimen, summary["level"])
