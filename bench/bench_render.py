@@ -3,8 +3,9 @@
 * Cycles turntable, preview preset (16 samples, OIDN, 480x480 px) on 2 CPU threads, for a
   mesh of about 200k faces: seconds per frame (goal <= 1.5 s). The CPU time of the render
   process is printed too, since wall time depends on what else the machine runs.
-* Virtual X-ray of a 250 x 500 x 400 (z, y, x) volume at 480 px: frames per second
-  (goal >= 5).
+* Virtual X-ray of a 250 x 500 x 400 (z, y, x) volume at 480 px, in fossil mode (threshold
+  115: the body and its inclusions, the matrix black), mean and max: frames per second
+  (goal >= 5 here; the paper-scale bar, bench/suite.py's X-ray row, is 14).
 
 Run: ``PYTHONPATH=src python bench/bench_render.py [--frames 8] [--skip-turntable]``
 """
@@ -95,9 +96,9 @@ def main() -> None:
     vol = fossil_volume()
     write_volume_tiff(out / "vol.tif", vol, (40.0, 20.0, 20.0))
     for threads in (1, 2):
-        for mode in ("mean", "max"):
+        for mode in ("fossil", "mean", "max"):
             res = render.xray_video(out / "vol.tif", out / f"xr_{mode}.mp4", out / f"xr_{mode}.png",
-                                    frames=12, max_size=480, mode=mode, threads=threads, log=log)
+                                    frames=12, max_size=480, mode=mode, threshold=115, threads=threads, log=log)
             print(
                 f"x-ray {vol.shape} -> {res['size']} px, {mode}, {threads} thread(s): "
                 f"{res['frames_per_second']:.1f} frames/s (goal >= 5); whole job {res['seconds_total']:.1f} s"

@@ -42,10 +42,11 @@ video:
 
 volume:
   channel: red            # red | green | blue | luminance | [w_r, w_g, w_b]
-  invert: true            # fossil (dark calcite) becomes bright
+  invert: auto            # true: fossil (dark calcite) becomes bright; auto: true for colour photos, false for grey (CT)
   xy_factor: 1            # integral average-down factor in x and y
   z_factor: 1             # integral average-down factor in z
-  flatten_sigma_px: 25    # background flattening: Gaussian sigma in px (0 = off). Evens out
+  flatten_sigma_px: auto  # background flattening: Gaussian sigma in px (0 = off; auto: 25 for colour photos,
+                          # off for grey stacks). Evens out
                           # lighting drift, vignetting and matrix patches, so the automatic
                           # threshold does not pick up matrix speckle; keep it well above the
                           # width of the fossil's solid parts (25 px = 1 mm at 40 um/px)

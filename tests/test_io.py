@@ -186,3 +186,21 @@ def test_registered_stack_fills_gaps_and_drops(tmp_path):
     assert [p.stem for p in paths] == ["s_001", "s_003", "s_006", "s_007"]
     assert names == ["s_001", "s_002", "s_003", "<missing 4>", "<missing 5>", "s_006", "s_007"]
     assert dropped == [1, 3, 4]  # the dropped slice and the two missing numbers keep their depth
+
+
+def test_raw_dir_file_must_be_a_tiff(tmp_path):
+    io.write_image(tmp_path / "one.png", _rgb())
+    with pytest.raises(io.InputError, match=r"one.png: raw_dir is a single .png file; give the folder of the photos"):
+        io.discover_slices(tmp_path / "one.png")
+
+
+def test_orient_matches_the_exif_definitions():
+    a = np.arange(6).reshape(2, 3, 1)  # rows [0 1 2], [3 4 5]
+    assert io.orient(a, 1)[:, :, 0].tolist() == [[0, 1, 2], [3, 4, 5]]
+    assert io.orient(a, 2)[:, :, 0].tolist() == [[2, 1, 0], [5, 4, 3]]
+    assert io.orient(a, 3)[:, :, 0].tolist() == [[5, 4, 3], [2, 1, 0]]
+    assert io.orient(a, 4)[:, :, 0].tolist() == [[3, 4, 5], [0, 1, 2]]
+    assert io.orient(a, 5)[:, :, 0].tolist() == [[0, 3], [1, 4], [2, 5]]
+    assert io.orient(a, 6)[:, :, 0].tolist() == [[3, 0], [4, 1], [5, 2]]  # turned 90° clockwise
+    assert io.orient(a, 7)[:, :, 0].tolist() == [[5, 2], [4, 1], [3, 0]]
+    assert io.orient(a, 8)[:, :, 0].tolist() == [[2, 5], [1, 4], [0, 3]]

@@ -633,7 +633,12 @@ def simulated_xray(tmp_path_factory):
                                centre_mm=fossil["centre_mm"], radius_mm=fossil["radius_mm"])
     angles = render.frame_angles_deg(8, r["direction"])
     sil = [cam.project(a) > 0.5 for a in angles]
-    return {"dir": d, "fossil": fossil, "mean": mean, "sil": sil, "poster_sil": cam.project(r["direction"] * 45.0) > 0.5}
+    # the control: today's mean X-ray of the same volume, in the same frames
+    mean_frames = list(render.xray_frames(vol, spacing, frames=8, mode="mean", resolution=(160, 160),
+                                          centre_mm=fossil["centre_mm"], radius_mm=fossil["radius_mm"],
+                                          axis=r["axis"], elevation_deg=r["elevation_deg"], direction=r["direction"]))
+    return {"dir": d, "fossil": fossil, "mean": mean, "mean_frames": mean_frames, "sil": sil,
+            "poster_sil": cam.project(r["direction"] * 45.0) > 0.5}
 
 
 def test_fossil_xray_of_a_simulated_run_shows_the_fossil_not_the_block(simulated_xray):
@@ -646,11 +651,11 @@ def test_fossil_xray_of_a_simulated_run_shows_the_fossil_not_the_block(simulated
 
     d, sx = simulated_xray["dir"], simulated_xray
     assert sx["fossil"]["mode"] == "fossil" and sx["fossil"]["framed_on"] == "mesh"
-    for name, frames in (("fossil", _decode(d / "f.mp4")), ("mean", _decode(d / "m.mp4"))):
+    for name, frames in (("fossil", [f[..., 0] for f in _decode(d / "f.mp4")]), ("mean", sx["mean_frames"])):
         assert len(frames) == 8
         ok = []
         for i, (img, sil) in enumerate(zip(frames, sx["sil"], strict=True)):
-            g = img[..., 0].astype(float)
+            g = img.astype(float)
             fossil_px = g[ndi.binary_erosion(sil, iterations=1)]
             matrix_px = g[~ndi.binary_dilation(sil, iterations=2)]
             assert fossil_px.size > 200, i
@@ -665,6 +670,32 @@ def test_fossil_xray_of_a_simulated_run_shows_the_fossil_not_the_block(simulated
     assert np.percentile(nb, 98) >= 3 * np.median(nb), (np.percentile(nb, 98), np.median(nb))
     outside = ~ndi.binary_dilation(sx["poster_sil"], iterations=2)
     assert poster[outside].max() <= 25.5
-    old = read_image(d / "m.png")[..., 0].astype(float)
+    old = read_image(d / "m.png")[..., 0].astype(float)  # today's mean X-ray poster, framed on the block
+    assert sx["mean"]["framed_on"] == "volume"
     nb = old[old > 0]
-    assert np.percentile(nb, 98) < 3 * np.median(nb)  # the measure the issue reported (1.3 on the demo)
+    assert np.percentile(nb, 98) < 3 * np.median(nb)  # fails the bar (the issue measured 1.3 on the demo)
+
+
+def test_summing_shear_warp_matches_exact_bilinear_shifts():
+    """The summing projections add each slice at its shift rounded to a quarter voxel, per
+    sub-pixel phase, and shift each phase once: the same as shifting every slice
+    bilinearly, to within that rounding."""
+    rng = np.random.default_rng(0)
+    from scipy import ndimage
+
+    vol = ndimage.gaussian_filter(rng.random((40, 30, 36)).astype(np.float32), 1.5)
+    for sigma in ((0.37, -0.81), (0.0, 0.05), (-0.99, 0.5)):
+        sigma = np.array(sigma)
+        o = -np.minimum(0.0, sigma * 39)
+        shape = (30 + int(np.ceil(abs(sigma[0]) * 39)) + 2, 36 + int(np.ceil(abs(sigma[1]) * 39)) + 2)
+        exact = np.zeros(shape, np.float64)
+        for j in range(40):
+            sh = j * sigma + o
+            ia, ib = (int(v) for v in np.floor(sh))
+            fa, fb = sh - (ia, ib)
+            for da, db, w in ((0, 0, (1 - fa) * (1 - fb)), (1, 0, fa * (1 - fb)), (0, 1, (1 - fa) * fb),
+                              (1, 1, fa * fb)):
+                exact[ia + da : ia + da + 30, ib + db : ib + db + 36] += w * vol[j]
+        fast = render._sum_sheared(vol, sigma, o, shape)
+        assert fast.sum() == pytest.approx(exact.sum(), rel=1e-5)
+        assert np.abs(fast - exact).max() < 0.01 * exact.max(), sigma

@@ -60,7 +60,7 @@ def test_default_config_dry_run_lists_every_stage():
     r = smk(REPO, "-n", "--quiet", "rules")
     out = r.stdout + r.stderr
     for rule in ("simulate", "register", "slice_video", "volume", "threshold", "mesh", "turntable", "xray",
-                 "assemble", "assembly_turntable", "all"):
+                 "side_by_side", "assemble", "assembly_turntable", "assembly_xray", "assembly_side_by_side", "all"):
         assert re.search(rf"^\s*{rule}\s+\d+\s*$", out, re.M) or "Nothing to be done" in out, rule
 
 
@@ -97,6 +97,18 @@ def test_end_to_end_outputs(run_dir):
     placement = json.loads((res / "assemblies" / "mini" / "placement.json").read_text())
     assert len(placement["parts"]) == 2
     assert (res / "assemblies" / "mini" / "render" / "turntable.mp4").stat().st_size > 0
+    # the X-rays have the turntables' frames (4 of 96x96 px here), so side by side they pair up
+    from grindstack.io import probe_mp4
+
+    for render_dir, stem in ((res / "mini_part" / "render", "whole_"), (res / "mini_part" / "render", "head_"),
+                             (res / "assemblies" / "mini" / "render", "")):
+        xray = probe_mp4(render_dir / f"{stem}xray.mp4")
+        both = probe_mp4(render_dir / f"{stem}side_by_side.mp4")
+        assert (xray["frames"], xray["width"], xray["height"]) == (4, 96, 96), render_dir
+        assert (both["frames"], both["width"], both["height"]) == (4, 192, 96), render_dir
+        assert (render_dir / f"{stem}xray_poster.png").stat().st_size > 0
+    xprov = json.loads((res / "assemblies" / "mini" / "render" / "xray.provenance.json").read_text())
+    assert xprov["parameters"]["mode"] == "fossil" and len(xprov["result"]["parts"]) == 2
 
 
 def test_meshes_lie_on_the_simulated_truth(run_dir):
@@ -156,8 +168,11 @@ def test_editing_a_mask_reruns_only_that_specimen_downstream(run_dir):
         "mesh": 2,
         "turntable": 2,
         "xray": 2,
+        "side_by_side": 2,
         "assemble": 1,
         "assembly_turntable": 1,
+        "assembly_xray": 1,
+        "assembly_side_by_side": 1,
         "all": 1,
     }, jobs
     before = hashlib.sha256(mask.read_bytes()).hexdigest()
@@ -175,7 +190,9 @@ def test_render_parameter_reruns_only_renders(run_dir):
     cfg.write_text(text.replace("samples: 4", "samples: 5"))
     try:
         jobs = planned_jobs(run_dir)
-        assert jobs == {"turntable": 3, "assembly_turntable": 1, "all": 1}, jobs
+        # the side-by-side videos hold the turntables; the X-rays do not depend on them
+        assert jobs == {"turntable": 3, "assembly_turntable": 1, "side_by_side": 3, "assembly_side_by_side": 1,
+                        "all": 1}, jobs
     finally:
         cfg.write_text(text)
 
@@ -205,7 +222,7 @@ def test_adding_a_specimen_adds_only_its_jobs(run_dir):
     try:
         jobs = planned_jobs(run_dir)
         assert jobs == {"register": 1, "slice_video": 1, "volume": 1, "threshold": 1, "mesh": 1, "turntable": 1,
-                        "xray": 1, "all": 1}, jobs
+                        "xray": 1, "side_by_side": 1, "all": 1}, jobs
     finally:
         sheet.write_text(text)
 

@@ -439,7 +439,9 @@ def mesh_stats(verts: np.ndarray, faces: np.ndarray) -> dict:
 # ----------------------------------------------------------------------------- clean-up
 
 
-ELONGATED_ASPECT = 6.0  # a piece this many times longer than thick is a tube/spine: kept by default
+ELONGATED_ASPECT = 6.0  # a piece this many times longer than thick is a tube/spine: kept by default...
+ELONGATED_AXES = 3.0  # ... when rod-shaped (longest principal axis this many times the next)...
+ELONGATED_MIN_VOXELS = 10.0  # ... and at least this many voxels long
 REPORT_PIECES = 10  # the stats list this many of the largest removed pieces
 REMOVED_WARN_SHARE = 0.05  # removing more than this share of the kept volume is a warning...
 REMOVED_PIECE_WARN = 0.01  # ... and so is removing one piece of this share of the largest kept piece
@@ -464,11 +466,11 @@ def _component_shapes(verts: np.ndarray, faces: np.ndarray, flab: np.ndarray, n:
         for b in range(a, 3):
             cov[:, a, b] = cov[:, b, a] = np.bincount(vlab[used], weights=d[:, a] * d[:, b], minlength=n)
     cov /= np.maximum(cnt, 1)[:, None, None]
-    evals = np.linalg.eigvalsh(cov)  # ascending
-    length = 2.0 * np.sqrt(3.0 * np.maximum(evals[:, -1], 0))  # extent of a uniform rod with that variance
-    length = np.maximum(length, 1e-12)
+    evals = np.maximum(np.linalg.eigvalsh(cov), 0)  # ascending
+    length = np.maximum(2.0 * np.sqrt(3.0 * evals[:, -1]), 1e-12)  # extent of a uniform rod with that variance
     diameter = 2.0 * np.sqrt(np.maximum(comp_vol, 0) / (np.pi * length))
-    return lo, hi, length / np.maximum(diameter, 1e-12)
+    rod = np.sqrt(evals[:, -1] / np.maximum(evals[:, -2], 1e-24))  # rod-like, not a plate: second axis short too
+    return lo, hi, length / np.maximum(diameter, 1e-12), length, rod
 
 
 def split_islands(
@@ -478,6 +480,7 @@ def split_islands(
     min_island_mm3: float = 0.0,
     min_island_voxels: float = 0.0,
     voxel_mm3: float = 0.0,
+    voxel_mm: float = 0.0,
     min_island_faces: int = 0,
     min_island_fraction: float = 0.0,
     keep_largest: int = 0,
@@ -493,8 +496,9 @@ def split_islands(
     actually meshed), less than ``min_island_mm3``, has fewer than ``min_island_faces``
     faces, or encloses less than ``min_island_fraction`` of the largest component's volume
     (matrix speckle that passes the threshold makes many small islands). Elongated pieces
-    (longer than ``ELONGATED_ASPECT`` times their thickness: a detached spine, a thin tube)
-    are kept whatever their size unless ``keep_elongated`` is false. The inner surface of a
+    (longer than ``ELONGATED_ASPECT`` times their thickness, rod-shaped -- the longest
+    principal axis ``ELONGATED_AXES`` times the next -- and at least ``ELONGATED_MIN_VOXELS``
+    voxels long: a detached spine, a thin tube) are kept whatever their size unless ``keep_elongated`` is false. The inner surface of a
     cavity is its own component (negative signed volume): a cavity below these sizes is
     filled.
 
@@ -504,6 +508,9 @@ def split_islands(
         The mesh (mm).
     min_island_mm3, min_island_voxels, voxel_mm3, min_island_faces, min_island_fraction :
         The size floors (see above); 0 turns a floor off.
+    voxel_mm : float
+        The largest voxel side (mm): an elongated piece must be at least
+        ``ELONGATED_MIN_VOXELS`` of them long.
     keep_largest : int
         Keep only the N largest components (0 = use the floors).
     keep_elongated : bool
@@ -529,7 +536,7 @@ def split_islands(
     _, fvol = _face_area_volume(verts, faces)
     comp_vol = np.abs(np.bincount(flab, weights=fvol, minlength=n))
     comp_faces = np.bincount(flab, minlength=n)
-    lo, hi, elong = _component_shapes(verts, faces, flab, n, comp_vol)
+    lo, hi, elong, length, rod = _component_shapes(verts, faces, flab, n, comp_vol)
     floor = max(float(min_island_mm3), float(min_island_voxels) * float(voxel_mm3),
                 float(min_island_fraction) * float(comp_vol.max()))
     spared = np.zeros(n, bool)
@@ -539,7 +546,8 @@ def split_islands(
     else:
         keep = (comp_vol >= floor) & (comp_faces >= int(min_island_faces))
         if keep_elongated:
-            spared = ~keep & (elong >= ELONGATED_ASPECT) & (comp_faces >= 8)
+            tube = (elong >= ELONGATED_ASPECT) & (rod >= ELONGATED_AXES) & (length >= ELONGATED_MIN_VOXELS * voxel_mm)
+            spared = ~keep & tube
             keep |= spared
     if not keep.any():
         raise InputError(
@@ -1318,7 +1326,7 @@ def _mesh_pipeline(
     t = time.perf_counter()
     v, fc, rv, rf, islands = split_islands(
         v, fc, min_island_mm3=min_island_mm3, min_island_voxels=min_island_voxels,
-        voxel_mm3=float(np.prod(spacing_ds)), min_island_faces=min_island_faces,
+        voxel_mm3=float(np.prod(spacing_ds)), voxel_mm=float(np.max(spacing_ds)), min_island_faces=min_island_faces,
         min_island_fraction=min_island_fraction, keep_largest=keep_largest, keep_elongated=keep_elongated, log=log)
     timings["clean_s"] = time.perf_counter() - t
     if len(fc) < MIN_FACES:

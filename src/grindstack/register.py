@@ -39,6 +39,7 @@ from grindstack.geometry import Rigid, warp_matrix_for_output
 from grindstack.io import InputError, SliceFile, atomic_path, read_slice, write_image, write_json
 from grindstack.qc import Check, check, clear_failure_evidence, share
 from grindstack.qc import gate as qc_gate
+from grindstack.volume import is_grey
 
 CORNERS = ("top-left", "top-right", "bottom-left", "bottom-right")
 METHODS = ("auto", "fiducial", "intensity", "none")
@@ -834,7 +835,9 @@ def choose_method(slices: list[SliceFile], datum: int = 0, corner: str = "auto",
                   crop_margin_px: int = 6, sample: int = AUTO_SAMPLE) -> tuple[str, dict]:
     """Decide between the fiducial and the intensity method from a sample of slices.
 
-    Fiducial is chosen only when the photos show a consistent fiducial corner: both edges
+    A grey stack (one channel, or equal colour channels: CT and other tomography) is
+    already aligned: ``none``. For photographs, fiducial is chosen only when they show a
+    consistent fiducial corner: both edges
     found on the datum and on every sampled slice (perpendicular within 2 degrees, which
     :func:`fit_fiducial_edges` enforces), the corner within ``AUTO_CORNER_SPREAD`` of the
     photo diagonal of the datum's, the edge angles within ``2 * max_angle_deg`` of the
@@ -858,7 +861,7 @@ def choose_method(slices: list[SliceFile], datum: int = 0, corner: str = "auto",
     Returns
     -------
     (method, figures)
-        ``"fiducial"`` or ``"intensity"``, and the figures of the decision with a
+        ``"fiducial"``, ``"intensity"`` or ``"none"``, and the figures of the decision with a
         one-line ``reason``.
     """
     n = len(slices)
@@ -866,6 +869,10 @@ def choose_method(slices: list[SliceFile], datum: int = 0, corner: str = "auto",
     f = COARSE_FACTOR
     figures: dict = {"sample": [slices[i].name for i in idx]}
     dimg = read_slice(slices[datum])
+    if is_grey(dimg, read_slice(slices[n // 2])):
+        figures["reason"] = ("a grey stack (CT or other tomography: already aligned), not registered; set "
+                             "register_method: intensity in the sheet for grey serial sections that need it")
+        return "none", figures
     h, w = dimg.shape[:2]
     dmask = block_mask(dimg, f)
     try:
@@ -959,6 +966,14 @@ def jump_deviation_px(shifts: np.ndarray, window: int = 7) -> np.ndarray:
     return np.hypot(*(pos - trend).T) if n else np.zeros(0)
 
 
+def is_photographic(image: np.ndarray, min_levels: int = 32) -> bool:
+    """True when an image has at least ``min_levels`` distinct values (a photograph or a
+    scan, with noise), False for a rendered or segmented image with a few flat levels."""
+    a = np.asarray(image)
+    step = max(1, a.size // 200_000)
+    return len(np.unique(a.reshape(-1)[::step])) >= min_levels
+
+
 def blame_for_crop(footprints: dict[int, np.ndarray], region: np.ndarray | None = None, *,
                    min_share: float = 0.02) -> list[tuple[int, float]]:
     """Slices that shrink the common area most: for each slice, the share of the photo that
@@ -984,7 +999,8 @@ def blame_for_crop(footprints: dict[int, np.ndarray], region: np.ndarray | None 
 
 def registration_checks(*, rows: list[dict], method: str, choice: dict | None, box, shape,
                         block_px: float | None, shifts: dict[int, float], duplicates: list[tuple[str, str]],
-                        residual_threshold_px: float, figures: dict[str, str], crop_blame: str = "") -> list[Check]:
+                        residual_threshold_px: float, figures: dict[str, str], crop_blame: str = "",
+                        crop_source: str = "auto", photographic: bool = True) -> list[Check]:
     """The registration gates (see :mod:`grindstack.qc`): method and why, fallbacks, jumps
     between registered neighbours, residuals, the crop's share of the photo and of the block,
     and photos that are exact copies of each other.
@@ -1011,6 +1027,11 @@ def registration_checks(*, rows: list[dict], method: str, choice: dict | None, b
         ``drift``, ``residual``: the figures to name.
     crop_blame : str
         The slices that shrink the automatic crop most (:func:`blame_for_crop`), as text.
+    crop_source : str
+        ``auto`` or ``explicit`` (an explicit crop is the user's choice: its share is not gated).
+    photographic : bool
+        The images have the many grey levels of a photograph (:func:`is_photographic`): exact
+        copies are then an error; in rendered or segmented stacks only when all are one image.
     """
     kept = [r for r in rows if not r["dropped"]]
     n = len(kept)
@@ -1056,7 +1077,7 @@ def registration_checks(*, rows: list[dict], method: str, choice: dict | None, b
     crop_share = (x1 - x0) * (y1 - y0) / float(shape[0] * shape[1])
     out.append(check(
         "registration", "crop_share", round(100 * crop_share, 2), f">= {100 * CROP_SHARE_ERROR:.0f} % of the photo",
-        unit="%", bad=crop_share < CROP_SHARE_ERROR,
+        unit="%", bad=crop_share < CROP_SHARE_ERROR and crop_source == "auto",
         message=f"the common crop is {x1 - x0} x {y1 - y0} px, {100 * crop_share:.1f} % of the "
                 f"{shape[1]} x {shape[0]} px photo",
         fix=crop_blame or "a few slices are probably registered wrongly (look for jumps) or the edges were found "
@@ -1065,10 +1086,13 @@ def registration_checks(*, rows: list[dict], method: str, choice: dict | None, b
     if block_px:
         out.append(Check("registration", "crop_block_share", round(100 * (x1 - x0) * (y1 - y0) / block_px, 2),
                          "informative", unit="%"))
+    all_same = len(duplicates) >= n - 1 and n > 1
     out.append(check(
         "registration", "duplicate_photos", len(duplicates), "0 photos that are exact copies", unit="pairs",
-        bad=bool(duplicates),
-        message=("every photo of the stack is the same image" if len(duplicates) >= n - 1 and n > 1 else
+        # photographs never repeat to the bit (sensor noise); rendered or segmented stacks with few grey
+        # levels (a synthetic test cube) may: there copies are only reported, unless all are one image
+        bad=bool(duplicates) and (photographic or all_same),
+        message=("every photo of the stack is the same image" if all_same else
                  f"{len(duplicates)} photo(s) are exact copies of another: "
                  + ", ".join(f"{a} = {b}" for a, b in duplicates[:5])),
         fix="replace the copied photos with the right ones, or drop the copies (drop: 1 in "
@@ -1504,7 +1528,8 @@ def register_specimen(
     checks = registration_checks(rows=rows, method=method, choice=choice, box=box, shape=shape, block_px=block_px,
                                  shifts=shifts, duplicates=duplicates, residual_threshold_px=residual_threshold_px,
                                  figures={"drift": str(drift_png), "residual": str(residual_png)},
-                                 crop_blame=crop_blame if source == "auto" else "")
+                                 crop_blame=crop_blame if source == "auto" else "", crop_source=source,
+                                 photographic=is_photographic(datum_img))
     doc = {"x0": x0, "y0": y0, "x1": x1, "y1": y1, "width": x1 - x0, "height": y1 - y0, "source": source,
            "datum": names[datum], "method": method, "method_choice": choice,
            "jump_px": {names[i]: round(v, 3) for i, v in shifts.items() if np.isfinite(v)}}

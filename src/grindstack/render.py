@@ -1064,7 +1064,6 @@ FOSSIL_RAMP_FRACTION = 4.0 / 255.0
 #: fossil over the whole turn (one contrast for the video).
 FOSSIL_FULL_SCALE_PERCENTILE = 99.5
 
-
 def _check_mode(mode: str) -> str:
     if mode not in XRAY_MODES:
         raise InputError(f"render.xray_mode must be one of {', '.join(XRAY_MODES)}, not {mode!r}")
@@ -1224,10 +1223,11 @@ class XrayProjector:
     The scene is resampled once onto a grid of (near-)isotropic voxels about the output
     pixel size (block-averaged and anti-aliased when shrinking), honouring the physical
     voxel size and each part's placement. Each projection is a shear-warp: slices along the
-    grid axis closest to the viewing direction are shifted (bilinear) and accumulated, then
-    one 2-D affine warp gives the image. Memory: the prepared part as float32 (shrunk by
-    the block average) plus up to three copies of the grid (bounded by the output size,
-    about ``(size / 1.9)^3`` voxels each).
+    grid axis closest to the viewing direction are shifted (bilinear; summed per sub-pixel
+    phase, see :func:`_sum_sheared`) and accumulated, then one 2-D affine warp gives the
+    image. Memory: the prepared part as float32 (shrunk by the block average) plus up to
+    three copies of the grid (bounded by the output size, about ``(size / 1.9)^3`` voxels
+    each).
 
     Modes: ``mean`` and ``max`` project the grey volume; ``fossil`` projects it prepared as
     for the mesh: each part's voxels mapped by :func:`fossil_ramp` around its threshold
@@ -1319,6 +1319,7 @@ class XrayProjector:
         self.part_info = []
         for reg in regions:
             self._add(reg, grid_shape, single=len(regions) == 1, ndimage=ndimage)
+        self.grid_shape = grid_shape
         self._by_axis: dict[int, np.ndarray] = {0: self.vol}
 
     def _add(self, reg: dict, grid_shape, *, single: bool, ndimage) -> None:
@@ -1417,21 +1418,16 @@ class XrayProjector:
         nk, na, nb = vol.shape
         o = -np.minimum(0.0, sigma * (nk - 1))
         ext = np.ceil(np.abs(sigma) * (nk - 1)).astype(int) + 2
-        inter = np.zeros((na + ext[0], nb + ext[1]), np.float32)
-        buf = np.empty((na, nb), np.float32)
-        for j in range(nk):
-            s = vol[j]
-            sh = j * sigma + o
-            ia, ib = (int(v) for v in np.floor(sh))
-            fa, fb = sh[0] - ia, sh[1] - ib
-            if mode != "max":
-                for da, db, w in ((0, 0, (1 - fa) * (1 - fb)), (1, 0, fa * (1 - fb)),
-                                  (0, 1, (1 - fa) * fb), (1, 1, fa * fb)):
-                    if w > 1e-6:
-                        np.multiply(s, w, out=buf)
-                        view = inter[ia + da : ia + da + na, ib + db : ib + db + nb]
-                        view += buf
-            else:
+        if mode != "max":
+            inter = _sum_sheared(vol, sigma, o, (na + ext[0], nb + ext[1]))
+        else:
+            inter = np.zeros((na + ext[0], nb + ext[1]), np.float32)
+            buf = np.empty((na, nb), np.float32)
+            for j in range(nk):
+                s = vol[j]
+                sh = j * sigma + o
+                ia, ib = (int(v) for v in np.floor(sh))
+                fa, fb = sh[0] - ia, sh[1] - ib
                 shifted = np.zeros((na + 1, nb + 1), np.float32)
                 for da, db, w in ((0, 0, (1 - fa) * (1 - fb)), (1, 0, fa * (1 - fb)),
                                   (0, 1, (1 - fa) * fb), (1, 1, fa * fb)):
@@ -1452,6 +1448,38 @@ class XrayProjector:
             inter, matrix, offset=offset, output_shape=(self.height, self.width),
             output=np.float32, order=1, mode="constant", cval=0.0,
         )
+
+
+#: Sub-pixel phases of the summing shear-warp: each slice's shift is rounded to 1/SHEAR_PHASES
+#: of a voxel (at most 1/8 voxel off) and added without interpolation to the accumulator of
+#: its phase; each accumulator is then shifted (bilinear) once. One pass per slice instead of
+#: eight, for the same image to within that rounding.
+SHEAR_PHASES = 4
+
+
+def _sum_sheared(vol: np.ndarray, sigma: np.ndarray, o: np.ndarray, shape) -> np.ndarray:
+    """``sum_j shift(vol[j], j * sigma + o)`` (bilinear shifts) into an array of ``shape``."""
+    nk, na, nb = vol.shape
+    q = SHEAR_PHASES
+    acc: dict[tuple[int, int], np.ndarray] = {}
+    for j in range(nk):
+        qa, qb = (int(v) for v in np.rint((j * sigma + o) * q))
+        ia, pa = divmod(qa, q)
+        ib, pb = divmod(qb, q)
+        a = acc.get((pa, pb))
+        if a is None:
+            a = acc[(pa, pb)] = np.zeros(shape, np.float32)
+        view = a[ia : ia + na, ib : ib + nb]
+        np.add(view, vol[j], out=view)
+    out = np.zeros(shape, np.float32)
+    tmp = np.empty(shape, np.float32)
+    for (pa, pb), a in acc.items():
+        fa, fb = pa / q, pb / q
+        for da, db, w in ((0, 0, (1 - fa) * (1 - fb)), (1, 0, fa * (1 - fb)), (0, 1, (1 - fa) * fb), (1, 1, fa * fb)):
+            if w > 1e-6:
+                np.multiply(a[: shape[0] - da, : shape[1] - db], w, out=tmp[: shape[0] - da, : shape[1] - db])
+                out[da:, db:] += tmp[: shape[0] - da, : shape[1] - db]
+    return out
 
 
 def xray_contrast(images: list[np.ndarray], mode: str = "mean") -> tuple[float, float]:
@@ -1620,7 +1648,7 @@ def _write_xray(proj: XrayProjector, angles, out_mp4: Path, out_poster: Path, *,
         "gamma": gamma,
         "centre_mm": [float(v) for v in proj.centre],
         "radius_mm": proj.radius,
-        "grid_zyx": list(proj.vol.shape),
+        "grid_zyx": list(proj.grid_shape),
         "parts": proj.part_info,
     }
 
@@ -1652,11 +1680,12 @@ def xray_video(
     ``mode`` ``fossil`` (default) needs the specimen's ``threshold`` (or its
     ``threshold_json``) and projects the volume prepared as for the mesh (see
     :class:`XrayProjector`). With ``mesh_ply`` (the reconstruction's mesh, in the
-    registered frame) the X-ray is framed exactly as :func:`render_turntable` frames that
-    mesh at the same ``resolution`` (w, h), so the two videos match frame for frame, and
-    the fossil mode keeps only the pieces the mesh kept; without it the frames are
-    ``max_size`` square, framed on the volume (its fossil, in fossil mode). Angles and view
-    directions are the turntable's for the same ``frames``, ``axis``, ``elevation_deg`` and
+    registered frame) the fossil X-ray keeps only the pieces the mesh kept and is framed
+    exactly as :func:`render_turntable` frames that mesh, so at the same ``resolution``
+    (w, h) the two videos match frame for frame; without it, it is framed on the fossil.
+    ``mean`` and ``max`` show the whole block and are framed on it (as before this mode
+    existed). Frames are ``resolution`` or ``max_size`` square. Angles and view directions
+    are the turntable's for the same ``frames``, ``axis``, ``elevation_deg`` and
     ``direction``. ``gamma`` (default :data:`FOSSIL_GAMMA` = 0.7 in fossil mode, else 1) and ``colormap`` (a
     matplotlib colormap name; ``grey``) set the display. Returns frame count, size, mm per
     pixel, frames per second achieved (projection only), the contrast and the framing.
@@ -1673,12 +1702,10 @@ def xray_video(
              f", threshold {thr:g}" if mode == "fossil" and thr is not None else "")
     centre = radius = verts = None
     origin = _volume_origin_mm(volume_tif, spacing)
-    if mesh_ply is not None:
+    if mesh_ply is not None and mode == "fossil":
         verts, _ = read_ply(Path(mesh_ply))
-        centre, radius = bounding_sphere(verts)
-        if resolution is None:
-            resolution = (max_size, max_size)
-    elif resolution is None:
+        centre, radius = bounding_sphere(verts)  # exactly the turntable's framing
+    if resolution is None:
         resolution = (max_size, max_size)
     part = XrayPart(vol, spacing, origin_mm=origin, threshold=thr,
                     keep_points_mm=verts if mode == "fossil" else None, keep_radius_vox=keep_radius_vox,
@@ -1687,10 +1714,10 @@ def xray_video(
                          axis=str(axis).lower(), elevation_deg=elevation_deg, direction=direction, log=log)
     del vol, part
     t1 = time.perf_counter()
-    log.info("resampled to %s voxels of %s mm (x, y, z) in %.2f s", proj.vol.shape, np.round(proj.h, 4), t1 - t0)
+    log.info("resampled to %s voxels of %s mm (x, y, z) in %.2f s", proj.grid_shape, np.round(proj.h, 4), t1 - t0)
     res = _write_xray(proj, angles, Path(out_mp4), Path(out_poster), fps=fps, gamma=g, lut=lut,
                       direction=direction, threads=threads, log=log, t0=t0, t1=t1)
-    res.update(colormap=colormap or "grey", threshold=thr, framed_on="mesh" if mesh_ply is not None else "volume")
+    res.update(colormap=colormap or "grey", threshold=thr, framed_on="volume" if verts is None else "mesh")
     return res
 
 
@@ -1718,8 +1745,9 @@ def xray_assembly_video(
 ) -> dict:
     """Virtual X-ray of an assembly: every part's volume placed by its ``matrix_mm`` in
     ``placement_json`` (the assembly's record, mm, registered frame -> reference frame)
-    and projected together, framed like the assembly's turntable (the bounding sphere of
-    the placed ``part_meshes``, the ``parts/`` PLYs in the order of ``placement.json``).
+    and projected together. The fossil X-ray is framed like the assembly's turntable (the
+    bounding sphere of the placed ``part_meshes``, the ``parts/`` PLYs in the order of
+    ``placement.json``); ``mean`` and ``max`` on the placed blocks.
 
     ``volumes`` and ``thresholds`` (a grey level or a ``threshold.json`` path) are per
     part, in the assembly's order; ``keep_radius_vox`` one number or one per part.
@@ -1758,16 +1786,16 @@ def xray_assembly_video(
         parts.append(XrayPart(vol, spacing, matrix_mm=m, origin_mm=_volume_origin_mm(tif, spacing), threshold=t,
                               keep_points_mm=keep, keep_radius_vox=int(r), name=f"{rec['name']} ({tif})"))
         log.info("part %s: volume %s %s, spacing %s µm, threshold %s", rec["name"], tif, vol.shape, spacing, t)
-    centre, radius = bounding_sphere(np.concatenate(allv))
+    centre, radius = bounding_sphere(np.concatenate(allv)) if mode == "fossil" else (None, None)
     proj = XrayProjector(parts=parts, mode=mode, resolution=resolution, centre_mm=centre, radius_mm=radius,
                          axis=str(axis).lower(), elevation_deg=elevation_deg, direction=direction, log=log)
     del parts
     t1 = time.perf_counter()
-    log.info("resampled %d parts to %s voxels of %s mm (x, y, z) in %.2f s", len(recs), proj.vol.shape,
+    log.info("resampled %d parts to %s voxels of %s mm (x, y, z) in %.2f s", len(recs), proj.grid_shape,
              np.round(proj.h, 4), t1 - t0)
     res = _write_xray(proj, angles, Path(out_mp4), Path(out_poster), fps=fps, gamma=g, lut=lut,
                       direction=direction, threads=threads, log=log, t0=t0, t1=t1)
-    res.update(colormap=colormap or "grey", framed_on="placed meshes")
+    res.update(colormap=colormap or "grey", framed_on="placed meshes" if mode == "fossil" else "placed volumes")
     return res
 
 

@@ -326,7 +326,7 @@ def write_templates(
         As for the volume, so that the outlined region is the one the mesh will show (the
         volume's average-down is not reproduced: templates are at the registered size).
     """
-    from grindstack.volume import flatten_background, to_grey
+    from grindstack.volume import flatten_background, resolve_modality, to_grey
     from grindstack.volume import invert as invert_grey
 
     log = log or _LOG
@@ -337,6 +337,9 @@ def write_templates(
         raise InputError(f"{out_dir}: templates must not be written into the user's retouch folder")
     out_dir.mkdir(parents=True, exist_ok=True)
     slice_paths = [Path(p) for p in slice_paths]
+    if slice_paths:  # "auto" settled as the volume settles it
+        sample = [read_image(slice_paths[0]), read_image(slice_paths[len(slice_paths) // 2])]
+        invert, flatten_sigma_px, _ = resolve_modality(sample, invert, flatten_sigma_px)
     levels = None
     if slice_paths and read_image(slice_paths[0]).dtype != np.uint8:
         # 16-bit stacks (CT) rarely use the full range: show them with the video's

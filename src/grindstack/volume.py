@@ -173,6 +173,47 @@ def flatten_background(grey_slice: np.ndarray, sigma_px: float, *, mode: str = "
     return out.astype(a.dtype)
 
 
+AUTO_FLATTEN_PX = 25.0  # flatten_sigma_px: auto on colour photographs (1 mm at 40 µm/px)
+
+
+GREY_CHROMA = 0.02  # a stack whose colour channels differ by less than this share of full scale is grey
+
+
+def is_grey(*images: np.ndarray) -> bool:
+    """One channel, or colour channels that hardly differ (mean of max - min over the pixels
+    below ``GREY_CHROMA`` of full scale): a grey stack, maybe saved as RGB. Grinding photos
+    (beige matrix, bluish resin, reddish fossils) are far above it. All ``images`` (slices of
+    one stack, e.g. the first and the middle one) must be grey."""
+    for image in images:
+        a = np.asarray(image)
+        if a.ndim == 2 or a.shape[2] == 1:
+            continue
+        step = max(1, (a.shape[0] * a.shape[1]) // 200_000)
+        flat = a.reshape(-1, a.shape[2])[::step, :3].astype(np.float64)
+        full = float(np.iinfo(a.dtype).max) if a.dtype.kind in "ui" else 1.0
+        if float(np.mean(flat.max(axis=1) - flat.min(axis=1))) > GREY_CHROMA * full:
+            return False
+    return True
+
+
+def resolve_modality(images, invert, flatten_sigma_px) -> tuple[bool, float, str]:
+    """``(invert, flatten_sigma_px, modality)`` with ``auto`` settled from ``images`` (a
+    slice or a list of slices of the stack, see :func:`is_grey`): colour
+    photographs of a ground block (dark fossil in a light matrix, uneven lighting) are
+    inverted and flattened; grey stacks (CT and other tomography, segmented stacks: bright is
+    dense, even) are not. ``modality`` is ``"colour"`` or ``"grey"``."""
+    grey = is_grey(*(images if isinstance(images, list | tuple) else [images]))
+    if isinstance(invert, str):
+        if invert != "auto":
+            raise InputError(f"volume.invert {invert!r}: must be true, false or auto")
+        invert = not grey
+    if isinstance(flatten_sigma_px, str):
+        if flatten_sigma_px != "auto":
+            raise InputError(f"volume.flatten_sigma_px {flatten_sigma_px!r}: must be a number of px or auto")
+        flatten_sigma_px = 0.0 if grey else AUTO_FLATTEN_PX
+    return bool(invert), float(flatten_sigma_px or 0), "grey" if grey else "colour"
+
+
 def fill_positions(n_total: int, dropped_positions: Sequence[int]) -> list[tuple[int, int | None, int | None]]:
     """For each stack position, where its data comes from.
 
@@ -245,10 +286,10 @@ def build_volume(
     pixel_size_um: float,
     slice_spacing_um: float,
     channel="red",
-    invert: bool = True,
+    invert: bool | str = True,
     xy_factor: int = 1,
     z_factor: int = 1,
-    flatten_sigma_px: float = 0,
+    flatten_sigma_px: float | str = 0,
     dropped_positions: Sequence[int] = (),
     masks: dict[str, Path] | None = None,
     dissection: dict | None = None,
@@ -269,12 +310,14 @@ def build_volume(
         Input pixel size and grinding step, µm.
     channel : str or list of 3 floats
         See :func:`to_grey`.
-    invert : bool
-        Invert the grey (dark calcite fossil becomes bright).
+    invert : bool or "auto"
+        Invert the grey (dark calcite fossil becomes bright); ``auto``: for colour photographs
+        yes, for grey stacks (CT, tomography: bright is dense) no (:func:`resolve_modality`).
     xy_factor, z_factor : int
         Integral average-down factors (partial edge blocks dropped).
-    flatten_sigma_px : float
-        Background flattening sigma (px of the registered slices), 0 = off.
+    flatten_sigma_px : float or "auto"
+        Background flattening sigma (px of the registered slices), 0 = off; ``auto``:
+        ``AUTO_FLATTEN_PX`` for colour photographs, off for grey stacks.
     dropped_positions : sequence of int
         0-based positions, in the full stack, of slices registration dropped. The full
         stack has ``len(slice_paths) + len(dropped_positions)`` positions; each dropped one
@@ -309,6 +352,11 @@ def build_volume(
     first = read_image(slice_paths[0])
     hw = first.shape[:2]
     dtype = first.dtype
+    middle = read_image(slice_paths[len(slice_paths) // 2]) if len(slice_paths) > 2 else first
+    invert, flatten_sigma_px, modality = resolve_modality([first, middle], invert, flatten_sigma_px)
+    del middle
+    log.info("volume of %s: %s", "a grey (tomographic) stack" if modality == "grey" else "colour photographs",
+             f"invert {invert}, background flattening sigma {flatten_sigma_px:g} px")
     names = [p.stem for p in slice_paths]
     masks = dict(masks or {})
     diss = None
@@ -406,6 +454,7 @@ def build_volume(
         "grey_range": [int(vol.min()), int(vol.max())],
         "channel": channel if isinstance(channel, str) else [float(v) for v in channel],
         "invert": bool(invert),
+        "modality": modality,
         "xy_factor": xy_factor,
         "z_factor": z_factor,
         "flatten_sigma_px": float(flatten_sigma_px or 0),
@@ -456,7 +505,7 @@ def auto_threshold(values: np.ndarray, method: str = "yen") -> float:
 
 
 FRACTION_ABOVE_MAX = 0.50  # above this share of voxels: an error unless the histogram shows a fossil mode
-FRACTION_ABOVE_ALWAYS = 0.95  # ... and above this always an error (the surface would be the block)
+FRACTION_ABOVE_ALWAYS = 0.85  # ... and above this always an error (the surface would be the block)
 FRACTION_ABOVE_MIN = 1e-5  # below this share (0.001 %) an error: nothing would be meshed
 MODE_EXCESS = 3.0  # a fossil mode: at least this many times the voxels the main mode's own tail explains
 
@@ -501,7 +550,8 @@ def fossil_mode_excess(values: np.ndarray, threshold: float, bins: int = 256) ->
     return float(np.max(obs[solid] / (pred[solid] + 1.0)))
 
 
-def threshold_checks(fraction_above: float, excess: float, *, threshold: float, figures: dict[str, str]) -> list:
+def threshold_checks(fraction_above: float, excess: float, *, threshold: float, figures: dict[str, str],
+                     automatic: bool = True) -> list:
     """The threshold gates (see :mod:`grindstack.qc`): the share of voxels above the
     threshold and whether the histogram shows a fossil mode.
 
@@ -515,6 +565,9 @@ def threshold_checks(fraction_above: float, excess: float, *, threshold: float, 
         The threshold (grey level).
     figures : dict
         ``histogram`` and ``contact_sheet``: the figures to name.
+    automatic : bool
+        The threshold was chosen automatically (the fossil-mode check is made only then: an
+        explicit threshold is the user's choice, e.g. a bone level in a CT).
     """
     look = f"{figures.get('histogram')} and {figures.get('contact_sheet')}"
     fix_high = ("the surface would be most of the block: try another volume channel (sheet column channel, "
@@ -535,7 +588,8 @@ def threshold_checks(fraction_above: float, excess: float, *, threshold: float, 
                  "almost nothing would be meshed: lower the threshold (sheet column threshold) or check the "
                  "channel and invert", figure=look)]
     out.append(check("threshold", "fossil_mode", round(float(excess), 2),
-                     f">= {MODE_EXCESS:g} x the main mode's tail", unit="x", bad=not bimodal, level="warning",
+                     f">= {MODE_EXCESS:g} x the main mode's tail", unit="x", bad=automatic and not bimodal,
+                     level="warning",
                      message=f"the histogram has no separate fossil mode (the voxels beyond the threshold are "
                              f"{excess:.2g} x what the main mode's own tail explains)",
                      fix="the threshold may cut matrix noise: check the contact sheet; try another channel, "
@@ -615,7 +669,7 @@ def choose_threshold(
     plot_contact_sheet(vol, t, contact_png, n_slices=contact_sheet_slices, spacing_um_zyx=spacing)
     log.info("threshold %s: %.4g (%s), grey range [%d, %d], %.2f %% of voxels above, fossil mode %.3g x the "
              "main mode's tail", volume_tif, t, used, lo, hi, 100 * frac, excess)
-    checks = threshold_checks(frac, excess, threshold=t,
+    checks = threshold_checks(frac, excess, threshold=t, automatic=used != "value",
                               figures={"histogram": str(histogram_png), "contact_sheet": str(contact_png)})
     qc = gate(checks, specimen=specimen or Path(out_json).parent.parent.name, strict=qc_strict, log=log,
               evidence=(Path(qc_failed_dir), [histogram_png, contact_png]) if qc_failed_dir else None)

@@ -3,6 +3,7 @@
 import functools
 import hashlib
 import json
+import os
 import re
 import stat
 import sys
@@ -53,19 +54,22 @@ def raw_listing(sp):
     per file, so the dry run stays fast."""
     d = Path(SPECIMENS[sp]["raw_dir"])
     if d.is_file():
-        candidates = [d]
-    else:
-        candidates = [
-            p for p in d.iterdir() if p.suffix.lower() in gio.IMAGE_SUFFIXES and not gio.is_hidden_or_system(p)
-        ]
+        st = d.stat()
+        return ((str(d), st.st_size, st.st_mtime_ns),)
     out = []
-    for p in candidates:
-        try:
-            st = p.stat()
-        except OSError:
-            continue
-        if stat.S_ISREG(st.st_mode):
-            out.append((str(p), st.st_size, st.st_mtime_ns))
+    with os.scandir(d) as entries:  # plain strings: 15,000 photos cost a few ms
+        for e in entries:
+            name = e.name
+            if name.startswith(".") or name.lower() in gio.SYSTEM_FILES:
+                continue
+            if os.path.splitext(name)[1].lower() not in gio.IMAGE_SUFFIXES:
+                continue
+            try:
+                st = e.stat()
+            except OSError:
+                continue
+            if stat.S_ISREG(st.st_mode):
+                out.append((os.path.join(str(d), name), st.st_size, st.st_mtime_ns))
     return tuple(sorted(out))
 
 
@@ -73,6 +77,7 @@ def raw_files(sp):
     return tuple(p for p, _, _ in raw_listing(sp))
 
 
+@functools.cache
 def raw_digest(sp):
     """Identity of a specimen's raw photos (every file's name, size and mtime_ns), a
     `params:` value of the rules that read them: any change of the set reruns that
@@ -81,10 +86,9 @@ def raw_digest(sp):
     sim = simulated_source(sp)
     if sim is not None:
         return f"simulated {sim}"  # the simulate rule's output; its params cover it
-    h = hashlib.sha256()
-    for path, size, mtime_ns in raw_listing(sp):
-        h.update(f"{Path(path).name}\t{size}\t{mtime_ns}\n".encode())
-    return f"{len(raw_listing(sp))} files {h.hexdigest()[:20]}"
+    listing = raw_listing(sp)
+    text = "".join(f"{os.path.basename(path)}\t{size}\t{mtime_ns}\n" for path, size, mtime_ns in listing)
+    return f"{len(listing)} files {hashlib.sha256(text.encode()).hexdigest()[:20]}"
 
 
 @functools.cache

@@ -101,10 +101,20 @@ properties:
           - {type: string, enum: [red, green, blue, luminance]}
           - {type: array, items: {type: number, minimum: 0}, minItems: 3, maxItems: 3}
         default: red
-      invert: {type: boolean, default: true}
+      invert:
+        oneOf: [{type: boolean}, {type: string, enum: [auto]}]
+        default: auto
+        description: >
+          invert the grey so the fossil is bright; auto: true for colour photographs (dark
+          calcite in a light matrix), false for grey stacks (CT: bright is dense)
       xy_factor: {type: integer, minimum: 1, default: 1}
       z_factor: {type: integer, minimum: 1, default: 1}
-      flatten_sigma_px: {type: number, minimum: 0, default: 0}
+      flatten_sigma_px:
+        oneOf: [{type: number, minimum: 0}, {type: string, enum: [auto]}]
+        default: auto
+        description: >
+          background flattening, Gaussian sigma in px (0 = off); auto: 25 for colour
+          photographs, off for grey stacks
     additionalProperties: false
   threshold:
     type: object

@@ -1,0 +1,403 @@
+"""Plausibility gates (#14): the automatic registration method, the registration, threshold
+and mesh checks, island reporting, the QC report, and the scenarios of real stacks run
+through the whole workflow with the shipped defaults: each ends with a correct result
+(checked against the simulator's truth or the shared real data) or with a gate error that
+names the fix, never with a silently wrong result."""
+
+import json
+import shutil
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from grindstack import mesh as M
+from grindstack import qc
+from grindstack import register as R
+from grindstack import simulate as S
+from grindstack.io import InputError, discover_slices, read_image, write_image
+from grindstack.volume import fossil_mode_excess, threshold_checks
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED = REPO.parent / "shared" / "data"
+SMK = REPO / ".venv" / "bin" / "snakemake"
+
+
+def _levels(checks):
+    return {c.name: c.level for c in checks}
+
+
+# ----------------------------------------------------------------------------- units
+
+
+def test_gate_strict_raises_with_every_error_and_not_strict_goes_on(tmp_path):
+    checks = [qc.check("threshold", "a", 1.0, "<= 0", bad=True, message="a is 1", fix="set a"),
+              qc.check("threshold", "b", 2.0, "<= 0", bad=True, level="warning", message="b is 2", fix="set b"),
+              qc.check("threshold", "c", 0.0, "<= 0", bad=False, message="never shown")]
+    with pytest.raises(qc.QCError, match=r"sp: threshold: a is 1; set a") as e:
+        qc.gate(checks, specimen="sp", strict=True, evidence=(tmp_path / "failed", []))
+    assert "b is 2" not in str(e.value)  # warnings do not stop
+    assert json.loads((tmp_path / "failed" / "checks.json").read_text())[0]["level"] == "error"
+    out = qc.gate(checks, specimen="sp", strict=False)
+    assert [c["level"] for c in out] == ["error", "warning", "ok"] and not out[0]["strict"]
+    assert out[2]["message"] == ""
+
+
+def test_fossil_mode_excess_tells_a_fossil_mode_from_a_tail():
+    rng = np.random.default_rng(0)
+    matrix = np.clip(rng.normal(100, 15, 400_000), 0, 255).round()
+    fossil = np.clip(rng.normal(190, 10, 8_000), 0, 255).round()
+    assert fossil_mode_excess(matrix, 140) < 2  # a unimodal histogram cut in its tail
+    assert fossil_mode_excess(np.r_[matrix, fossil], 140) > 20  # a fossil mode of its own
+    assert fossil_mode_excess(matrix, 100) == 1.0  # a threshold inside the main mode
+    big = np.r_[matrix[:120_000], np.clip(rng.normal(180, 12, 280_000), 0, 255).round()]
+    assert fossil_mode_excess(big, 150) > 20  # a fossil filling most of the block is a mode too
+
+
+def test_threshold_checks_levels():
+    figs = {"histogram": "h.png", "contact_sheet": "c.png"}
+    ok = threshold_checks(0.02, 50.0, threshold=100, figures=figs)
+    assert set(_levels(ok).values()) == {"ok"}
+    box = threshold_checks(0.999, 1.0, threshold=61, figures=figs)
+    assert _levels(box)["fraction_above"] == "error" and "channel" in box[0].fix and "h.png" in box[0].figure
+    filled = threshold_checks(0.6, 40.0, threshold=120, figures=figs)  # two modes: a big fossil?
+    assert _levels(filled) == {"fraction_above": "warning", "fossil_mode": "ok"}
+    unimodal = threshold_checks(0.6, 1.0, threshold=120, figures=figs)
+    assert _levels(unimodal) == {"fraction_above": "error", "fossil_mode": "warning"}
+    assert _levels(threshold_checks(1e-7, 50.0, threshold=250, figures=figs))["fraction_above"] == "error"
+    # an explicit threshold (CT bone level) is not judged by the histogram's modes
+    assert _levels(threshold_checks(0.1, 1.0, threshold=1300, figures=figs, automatic=False))["fossil_mode"] == "ok"
+
+
+def _ball(vol, c, r):
+    z, y, x = np.ogrid[: vol.shape[0], : vol.shape[1], : vol.shape[2]]
+    vol[(z - c[0]) ** 2 + (y - c[1]) ** 2 + (x - c[2]) ** 2 <= r * r] = 200
+
+
+def test_islands_are_reported_thin_tubes_kept_and_removed_pieces_written(tmp_path):
+    vol = np.zeros((60, 60, 60), np.uint8)
+    _ball(vol, (30, 30, 20), 12)  # the body
+    _ball(vol, (10, 50, 50), 1.6)  # a speck: removed
+    z = np.arange(5, 55)
+    vol[z, 52, 18] = 200  # a thin straight tube, 1 voxel across, 50 long (< 64 voxels): kept for its shape
+    v, f, st, (rv, rf) = M._mesh_pipeline(
+        [vol], 100, (1000.0, 1000.0, 1000.0), downsample=1, keep_largest=0, min_island_mm3=0, min_island_voxels=64,
+        min_island_faces=0, min_island_fraction=0.002, keep_elongated=True, close_boundary=True,
+        smooth_method="none", smooth_iterations=0, decimate_ratio=1.0, decimate_faces=0, log=None)
+    isl = st["islands"]
+    assert isl["kept"] == 2 and isl["kept_elongated"] == 1 and isl["removed"] == 1
+    piece = isl["largest_removed"][0]
+    assert np.allclose(np.array(piece["bbox_mm"]["min"]) + np.array(piece["bbox_mm"]["max"]), 2 * np.array([50, 50, 10]),
+                       atol=1.5)  # where it was (x, y, z mm)
+    assert 0 < piece["volume_mm3"] < 64 and len(rf) > 0 and rv[:, 2].max() < 14
+    # the same tube is removed when the user asks for the size floors to apply to it
+    _, _, st2, _ = M._mesh_pipeline(
+        [vol], 100, (1000.0, 1000.0, 1000.0), downsample=1, keep_largest=0, min_island_mm3=0, min_island_voxels=64,
+        min_island_faces=0, min_island_fraction=0.002, keep_elongated=False, close_boundary=True,
+        smooth_method="none", smooth_iterations=0, decimate_ratio=1.0, decimate_faces=0, log=None)
+    assert st2["islands"]["kept"] == 1 and st2["islands"]["removed"] == 2
+
+
+def test_the_block_is_not_a_fossil(tmp_path):
+    vol = np.full((20, 30, 30), 180, np.uint8)
+    vol[5:15, 10:20, 10:20] = 250
+    occ = M.boundary_occupancy(vol, 100)
+    assert min(occ.values()) == 1.0
+    stats = {"components": 1, "watertight": True, "boundary_edges": 0, "non_manifold_edges": 0}
+    isl = {"removed": 0, "removed_mm3": 0.0, "kept_mm3": 1.0, "largest_kept_mm3": 1.0, "floor_mm3": 0.0,
+           "largest_removed": []}
+    checks = M.mesh_checks(stats, isl, occ, close_boundary=True, figures={"contact_sheet": "c.png"})
+    assert _levels(checks)["mesh_is_block"] == "error" and "threshold" in checks[0].fix
+    ok = M.mesh_checks(stats, isl, M.boundary_occupancy(vol, 200), close_boundary=True, figures={})
+    assert _levels(ok)["mesh_is_block"] == "ok"
+
+
+def test_jump_deviation_finds_a_slice_off_course_not_slow_change():
+    steps = np.zeros((30, 2))
+    steps[:, 1] = 0.8  # content that moves the correlation peak steadily (growth, drift)
+    steps[12] += [7.0, 0.0]  # one slice registered 7 px off ...
+    steps[13] -= [7.0, 0.0]  # ... and back
+    dev = R.jump_deviation_px(steps)
+    assert np.argmax(dev) == 12 and dev[12] > 5 and np.delete(dev, 12).max() < 1.5
+
+
+def test_blame_names_the_slice_that_empties_the_crop():
+    fp = {i: np.ones((20, 20), bool) for i in range(6)}
+    fp[4] = np.zeros((20, 20), bool)  # a black photo: no block anywhere
+    fp[2][:, :3] = False  # a small loss
+    blamed = R.blame_for_crop(fp)
+    assert blamed[0][0] == 4 and blamed[0][1] > 0.8 and all(i != 2 or g < 0.2 for i, g in blamed)
+
+
+# ----------------------------------------------------------------------------- registration
+
+
+@pytest.fixture(scope="module")
+def demo_run(tmp_path_factory):
+    d = tmp_path_factory.mktemp("demo")
+    S.simulate_run(d, seed=11, n_slices=16, height=200, width=240, pixel_size_um=40.0, slice_spacing_um=40.0,
+                   split="none")
+    return d / "whole"
+
+
+@pytest.fixture(scope="module")
+def blockface_run(tmp_path_factory):
+    d = tmp_path_factory.mktemp("blockface")
+    S.simulate_run(d, seed=11, n_slices=16, height=200, width=240, pixel_size_um=40.0, slice_spacing_um=40.0,
+                   split="none", scenario="blockface")
+    return d / "whole"
+
+
+def _register_dir(photos: Path, out: Path, **kw):
+    sl = discover_slices(photos)
+    return R.register_specimen(sl, out / "slices", transforms_tsv=out / "t.tsv", crop_json=out / "crop.json",
+                               drift_png=out / "drift.png", residual_png=out / "residual.png", specimen="sp",
+                               qc_failed_dir=out / "failed", **kw)
+
+
+def _register(run, out, **kw):
+    return _register_dir(run / "photos", out, **kw)
+
+
+def test_auto_method_picks_fiducial_with_a_corner_and_intensity_without(demo_run, blockface_run):
+    m, fig = R.choose_method(discover_slices(demo_run / "photos"))
+    assert m == "fiducial" and fig["fitted"] == len(fig["sample"]) and fig["crop_block_share"] > 0.5
+    m, fig = R.choose_method(discover_slices(blockface_run / "photos"))
+    assert m == "intensity" and "no " in fig["reason"]
+
+
+def test_registration_records_the_choice_and_passes_on_the_demo(demo_run, tmp_path):
+    checks = _register(demo_run, tmp_path, method="auto")
+    crop = json.loads((tmp_path / "crop.json").read_text())
+    assert crop["method"] == "fiducial" and "consistent" in crop["method_choice"]["reason"]
+    assert {c["level"] for c in checks} == {"ok"} and crop["qc"] == checks
+    assert max(crop["jump_px"].values()) < 1.0  # the registered slices follow one smooth course
+    assert not (tmp_path / "failed").exists()
+
+
+def test_a_wrong_correction_is_a_named_jump(demo_run, tmp_path):
+    names = [s.name for s in discover_slices(demo_run / "photos")]
+    corr = tmp_path / "corr.tsv"
+    corr.write_text(f"slice\tdx_px\tdy_px\tangle_deg\tdrop\n{names[8]}\t9\t0\t0\t0\n")
+    checks = _register(demo_run, tmp_path / "out", method="fiducial", corrections_tsv=corr)
+    jumps = next(c for c in checks if c["name"] == "jumps")
+    assert jumps["level"] == "warning" and names[8] in jumps["message"] and "corrections" in jumps["fix"]
+
+
+def test_duplicated_and_identical_photos_stop_with_their_names(demo_run, tmp_path):
+    dup = tmp_path / "dup"
+    shutil.copytree(demo_run / "photos", dup)
+    files = sorted(dup.iterdir())
+    shutil.copyfile(files[3], files[4])
+    with pytest.raises(qc.QCError, match=rf"{files[4].stem} = {files[3].stem}.*drop: 1"):
+        _register_dir(dup, tmp_path / "o1", method="fiducial")
+    same = tmp_path / "same"
+    same.mkdir()
+    for i in range(5):
+        shutil.copyfile(files[0], same / f"s_{i:03d}.bmp")
+    with pytest.raises(qc.QCError, match="every photo of the stack is the same image"):
+        _register_dir(same, tmp_path / "o2", method="intensity")
+
+
+def test_a_black_photo_is_named_and_the_figures_survive(demo_run, tmp_path):
+    bad = tmp_path / "bad"
+    shutil.copytree(demo_run / "photos", bad)
+    black = sorted(bad.iterdir())[7]
+    write_image(black.with_suffix(".png"), np.zeros_like(read_image(black)))
+    black.unlink()
+    out = tmp_path / "out"
+    with pytest.raises(InputError, match=rf"emptied by slice\(s\) {black.stem}.*drop: 1"):
+        _register_dir(bad, out, method="fiducial")
+    assert (out / "failed" / "drift.png").stat().st_size > 0 and (out / "failed" / "residual.png").exists()
+
+
+def test_failure_evidence_is_cleared_after_a_success(demo_run, tmp_path):
+    (tmp_path / "failed").mkdir()
+    (tmp_path / "failed" / "checks.json").write_text("[]")
+    _register(demo_run, tmp_path, method="fiducial")
+    assert not (tmp_path / "failed").exists()
+
+
+def test_qc_report_has_a_light_per_check_and_the_fixes(tmp_path):
+    crop = tmp_path / "crop.json"
+    crop.write_text(json.dumps({"qc": [qc.check("registration", "crop_share", 1.3, ">= 25 %", bad=True,
+                                                message="the crop is tiny", fix="use intensity").to_dict()]}))
+    thr = tmp_path / "thr.json"
+    thr.write_text(json.dumps({"qc": [qc.check("threshold", "fraction_above", 2.0, "..", bad=False).to_dict()]}))
+    png = tmp_path / "fig.png"
+    write_image(png, np.full((40, 60, 3), 128, np.uint8))
+    s = qc.specimen_summary("sp", {"registration": crop, "threshold": thr}, {"drift": png, "poster": tmp_path / "x.png"})
+    assert s["level"] == "error" and s["stages"]["threshold"]["level"] == "ok"
+    qc.write_report([s], tmp_path / "qc.html")
+    page = (tmp_path / "qc.html").read_text()
+    assert page.count('class="light"') == 2 and "the crop is tiny; use intensity" in page
+    assert "data:image/png;base64," in page and "x.png: not made" in page
+
+
+# ----------------------------------------------------------------------------- scenarios, end to end
+
+
+def _workflow(tmp: Path, rows: list[tuple], *, simulate: dict | None = None, targets=None) -> subprocess.CompletedProcess:
+    """A scratch workflow with the shipped config (only the demo entries replaced) and the
+    given sheet rows ``(specimen, raw_dir, dz_um, px_um, {extra columns})``."""
+    (tmp / "config").mkdir(parents=True, exist_ok=True)
+    cfg = yaml.safe_load((REPO / "config" / "config.yaml").read_text())
+    cfg.update(simulate=simulate or {}, assemblies={}, dissections={})
+    (tmp / "config" / "config.yaml").write_text(yaml.safe_dump(cfg))
+    extra = sorted({k for r in rows for k in r[4]})
+    lines = ["\t".join(["specimen", "raw_dir", "slice_spacing_um", "pixel_size_um", *extra])]
+    lines += ["\t".join([str(v) for v in r[:4]] + [str(r[4].get(k, "")) for k in extra]) for r in rows]
+    (tmp / "config" / "specimens.tsv").write_text("\n".join(lines) + "\n")
+    targets = targets or [f"results/{r[0]}/mesh/whole_stats.json" for r in rows]
+    return subprocess.run([str(SMK), "-s", str(REPO / "Snakefile"), "--directory", str(tmp), "--cores", "2", *targets],
+                          capture_output=True, text=True)
+
+
+def _sim(scenario: str, n=24, px=40.0, split="none"):
+    return {"s": {"seed": 5, "n_slices": n, "height": 256, "width": 320, "pixel_size_um": px, "slice_spacing_um": 40.0,
+                  "split": split, "image_format": "bmp", "scenario": scenario}}
+
+
+def _truth_distances(tmp: Path, sp: str, run: str = "whole"):
+    """Mesh -> truth and truth -> mesh distances (voxels), away from the crop's and the
+    stack's boundary caps."""
+    crop = json.loads((tmp / f"results/{sp}/registered/crop.json").read_text())
+    box = (crop["x0"], crop["y0"], crop["x1"], crop["y1"])
+    truth = S.load_truth(tmp / f"results/simulated/s/{run}")
+    px, dz = truth["pixel_size_um"] / 1000, truth["slice_spacing_um"] / 1000
+    tv, tf = S.truth_surface_mm(tmp / f"results/simulated/s/{run}", box)
+    mv, mf = M.read_mesh(tmp / f"results/{sp}/mesh/whole.ply")
+    w, h, n = (box[2] - box[0]) * px, (box[3] - box[1]) * px, truth["n_slices"]
+
+    def inner(p):
+        return ((p[:, 0] > 2 * px) & (p[:, 0] < w - 3 * px) & (p[:, 1] > 2 * px) & (p[:, 1] < h - 3 * px)
+                & (p[:, 2] > dz) & (p[:, 2] < (n - 2) * dz))
+
+    to_truth = M.point_surface_distances(mv[inner(mv)], tv, tf) / px
+    to_mesh = M.point_surface_distances(tv[inner(tv)], mv, mf) / px
+    return to_truth, to_mesh, (tv, tf, mv, mf)
+
+
+@pytest.mark.slow
+def test_scenario_blockface_stops_with_the_fix(tmp_path):
+    """(a) No polished corner, white embedding, a moving card: auto registration picks
+    intensity; the inverted red channel makes the dark photo border the "fossil", which a
+    gate stops with the fix (channel / invert / threshold), never a box as the fossil."""
+    r = _workflow(tmp_path, [("bf", "results/simulated/s/whole/photos", 40, 40.0, {})], simulate=_sim("blockface"))
+    assert r.returncode != 0
+    assert "register.method auto -> intensity" in r.stderr
+    assert "the mesh is the block" in r.stderr or "lie above the threshold" in r.stderr
+    assert "sheet column threshold" in r.stderr and "grindstack QC" in r.stderr
+    assert not (tmp_path / "results/bf/mesh/whole.ply").exists()
+
+
+@pytest.mark.slow
+def test_scenario_filled_is_meshed_correctly(tmp_path):
+    """(b) A fossil filling most of the block: the threshold keeps it (not the whole block,
+    not erased by the flattening) and the surface lies on the truth."""
+    r = _workflow(tmp_path, [("filled", "results/simulated/s/whole/photos", 40, 40.0, {})], simulate=_sim("filled"))
+    assert r.returncode == 0, r.stderr[-3000:]
+    thr = json.loads((tmp_path / "results/filled/threshold/threshold.json").read_text())
+    assert 0.3 < thr["fraction_above"] < 0.7
+    to_truth, to_mesh, _ = _truth_distances(tmp_path, "filled")
+    assert np.median(to_truth) < 1.0 and np.median(to_mesh) < 0.5 and np.percentile(to_mesh, 95) < 2.0
+
+
+@pytest.mark.slow
+def test_scenario_thin_tube_survives_meshing(tmp_path):
+    """(c) A separate tube of radius 1.5 px is a real piece: it is in the mesh."""
+    r = _workflow(tmp_path, [("tube", "results/simulated/s/whole/photos", 40, 25.0, {})], simulate=_sim("tube", px=25.0))
+    assert r.returncode == 0, r.stderr[-3000:]
+    truth = S.load_truth(tmp_path / "results/simulated/s/whole")
+    crop = json.loads((tmp_path / "results/tube/registered/crop.json").read_text())
+    px, dz = truth["pixel_size_um"] / 1000, truth["slice_spacing_um"] / 1000
+    m = truth["jitters"][0].matrix()
+    xyk = np.asarray(truth["thin_tube"]["centreline_run_xyk"], float)
+    xy = xyk[:, :2] @ m[:2, :2].T + m[:2, 2] - np.array([crop["x0"], crop["y0"]])
+    centre = np.c_[xy * px, xyk[:, 2] * dz]
+    inside = (xyk[:, 2] > 1) & (xyk[:, 2] < truth["n_slices"] - 2)
+    mv, mf = M.read_mesh(tmp_path / "results/tube/mesh/whole.ply")
+    d = M.point_surface_distances(centre[inside], mv, mf) / px
+    assert np.percentile(d, 95) < 3.0, d.max()  # the surface runs around the tube's centreline everywhere
+    stats = json.loads((tmp_path / "results/tube/mesh/whole_stats.json").read_text())
+    assert all(p["volume_mm3"] < 0.2 * truth["thin_tube"]["volume_mm3"] for p in stats["islands"]["largest_removed"])
+
+
+@pytest.mark.slow
+def test_scenario_uneven_lighting_is_as_good_as_even_lighting(tmp_path):
+    """(d) Strong uneven lighting: the flattening evens it out; against the truth the mesh is
+    as good as that of the same fossil under the demo's lighting (both unretouched, so the
+    halo-bleached part is missing from both alike)."""
+    got = {}
+    for name, sc in (("even", "demo"), ("uneven", "uneven")):
+        r = _workflow(tmp_path / name, [(name, "results/simulated/s/whole/photos", 40, 40.0, {})], simulate=_sim(sc))
+        assert r.returncode == 0, r.stderr[-3000:]
+        to_truth, to_mesh, _ = _truth_distances(tmp_path / name, name)
+        got[name] = (np.median(to_truth), np.median(to_mesh), np.percentile(to_mesh, 90))
+    (et, em, e90), (ut, um, u90) = got["even"], got["uneven"]
+    assert ut < 0.6 and um < 0.6, got
+    assert ut <= et + 0.2 and um <= em + 0.2 and u90 <= 1.5 * e90 + 0.5, got
+
+
+def _cthead_bone_volume_mm3(level=1300):
+    """The bone volume of CThead straight from its slices: marching cubes at ``level``
+    with (2, 1, 1) mm voxels, capped."""
+    files = sorted(SHARED.joinpath("cthead").glob("CThead_*.png"), key=lambda p: int(p.stem.split("_")[1]))
+    vol = np.stack([read_image(f)[:, :, 0] for f in files])
+    v, f = M.isosurface(vol, level, (2.0, 1.0, 1.0), True)
+    return M.mesh_stats(v, f)["volume_mm3"]
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not (SHARED / "cthead").is_dir(), reason="shared CThead data not present (../shared/data)")
+def test_cthead_through_the_defaults_stops_and_with_its_overrides_is_right(tmp_path):
+    """(e) A grey 16-bit CT through the shipped defaults (inverted, flattened) is stopped by a
+    gate naming invert; with the sheet overrides a CT needs (invert false, no flattening,
+    no registration, the bone level) the bone surface matches the one made straight from
+    the slices."""
+    raw = str(SHARED / "cthead")
+    r = _workflow(tmp_path / "defaults", [("ct", raw, 2000, 1000, {})])
+    assert r.returncode != 0 and "invert" in r.stderr and "grindstack QC" in r.stderr
+    over = {"invert": "false", "flatten_sigma_px": 0, "register_method": "none", "threshold": 1300}
+    r = _workflow(tmp_path / "over", [("ct", raw, 2000, 1000, over)])
+    assert r.returncode == 0, r.stderr[-3000:]
+    stats = json.loads((tmp_path / "over/results/ct/mesh/whole_stats.json").read_text())
+    assert {c["level"] for c in stats["qc"]} <= {"ok", "warning"}
+    direct = _cthead_bone_volume_mm3()
+    removed = stats["islands"]["removed_mm3"]
+    kept_plus_removed = stats["smoothing"]["volume_before_mm3"] + removed
+    assert abs(kept_plus_removed - direct) / direct < 0.01  # nothing lost without being counted
+    assert abs(stats["volume_mm3"] - direct) / direct < 0.02
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not (SHARED / "stent").is_dir(), reason="shared stent data not present (../shared/data)")
+def test_stent_and_testcube_through_the_defaults_are_right_or_stopped(tmp_path):
+    """The shared real data through the defaults: a correct result or a named stop (the
+    stent and the cube are bright objects: inverted, they stop at the threshold's gate)."""
+    import zipfile
+
+    cube = tmp_path / "cube"
+    with zipfile.ZipFile(SHARED / "spiers_testcube" / "TestCube_1pxTo1mm.zip") as z:
+        members = [m for m in z.namelist() if m.lower().endswith(".png")]
+        cube.mkdir()
+        for m in members:
+            (cube / Path(m).name).write_bytes(z.read(m))
+    rows = [("stent", str(SHARED / "stent" / "stent.tif"), 1000, 1000, {}), ("cube", str(cube), 1000, 1000, {})]
+    for row in rows:
+        r = _workflow(tmp_path / row[0], [row])
+        stats = tmp_path / row[0] / f"results/{row[0]}/mesh/whole_stats.json"
+        if r.returncode != 0:  # a named stop: the QC line with its fix
+            assert "grindstack QC" in r.stderr and "sheet column" in r.stderr, r.stderr[-3000:]
+            continue
+        st = json.loads(stats.read_text())
+        if row[0] == "cube":  # SPIERS' cube: 100 mm on a side
+            assert abs(st["volume_mm3"] - 1e6) / 1e6 < 0.03
+    # the cube with the overrides of a bright-object scan: the right size
+    over = {"invert": "false", "flatten_sigma_px": 0}
+    r = _workflow(tmp_path / "cube2", [("cube", str(cube), 1000, 1000, over)])
+    assert r.returncode == 0, r.stderr[-3000:]
+    st = json.loads((tmp_path / "cube2/results/cube/mesh/whole_stats.json").read_text())
+    assert abs(st["volume_mm3"] - 1e6) / 1e6 < 0.03 and st["components"] == 1
