@@ -7,6 +7,7 @@ names the fix, never with a silently wrong result."""
 import json
 import shutil
 import subprocess
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -341,63 +342,77 @@ def test_scenario_uneven_lighting_is_as_good_as_even_lighting(tmp_path):
     assert ut <= et + 0.2 and um <= em + 0.2 and u90 <= 1.5 * e90 + 0.5, got
 
 
-def _cthead_bone_volume_mm3(level=1300):
-    """The bone volume of CThead straight from its slices: marching cubes at ``level``
-    with (2, 1, 1) mm voxels, capped."""
-    files = sorted(SHARED.joinpath("cthead").glob("CThead_*.png"), key=lambda p: int(p.stem.split("_")[1]))
-    vol = np.stack([read_image(f)[:, :, 0] for f in files])
-    v, f = M.isosurface(vol, level, (2.0, 1.0, 1.0), True)
+def _direct_volume_mm3(stats: dict, raw_volume) -> float:
+    """The volume marching cubes gives straight from the slices at the mesh's threshold."""
+    v, f = M.isosurface(raw_volume, stats["threshold"], tuple(stats["spacing_mm"][k] for k in "zyx"), True)
     return M.mesh_stats(v, f)["volume_mm3"]
+
+
+def _cthead():
+    files = sorted(SHARED.joinpath("cthead").glob("CThead_*.png"), key=lambda p: int(p.stem.split("_")[1]))
+    return np.stack([read_image(f)[:, :, 0] for f in files])
+
+
+def _check_against_direct(stats: dict, raw_volume):
+    """Nothing lost without being counted: the mesh before smoothing plus the islands removed
+    is the surface made straight from the slices; the final mesh is within 2 % of it, or the
+    smoothing's volume change is a warning (wire-thin structures)."""
+    direct = _direct_volume_mm3(stats, raw_volume)
+    counted = stats["smoothing"]["volume_before_mm3"] + stats["islands"]["removed_mm3"]
+    assert abs(counted - direct) / direct < 0.01, (counted, direct)
+    smoothing = next(c for c in stats["qc"] if c["name"] == "smoothing_volume_change")
+    final_ok = abs(stats["volume_mm3"] - direct) / direct < 0.02
+    assert final_ok or smoothing["level"] == "warning", (stats["volume_mm3"], direct)  # never silently
 
 
 @pytest.mark.slow
 @pytest.mark.skipif(not (SHARED / "cthead").is_dir(), reason="shared CThead data not present (../shared/data)")
-def test_cthead_through_the_defaults_stops_and_with_its_overrides_is_right(tmp_path):
-    """(e) A grey 16-bit CT through the shipped defaults (inverted, flattened) is stopped by a
-    gate naming invert; with the sheet overrides a CT needs (invert false, no flattening,
-    no registration, the bone level) the bone surface matches the one made straight from
-    the slices."""
+def test_cthead_through_the_defaults_and_with_a_bone_threshold(tmp_path):
+    """(e) A grey 16-bit CT through the shipped defaults: recognised as a grey stack (not
+    inverted, not flattened, not registered; logged), meshed at the automatic threshold;
+    with the bone level in the sheet, the bone surface. Both equal the surface made straight
+    from the slices at that level (the islands removed are counted)."""
     raw = str(SHARED / "cthead")
-    r = _workflow(tmp_path / "defaults", [("ct", raw, 2000, 1000, {})])
-    assert r.returncode != 0 and "invert" in r.stderr and "grindstack QC" in r.stderr
-    over = {"invert": "false", "flatten_sigma_px": 0, "register_method": "none", "threshold": 1300}
-    r = _workflow(tmp_path / "over", [("ct", raw, 2000, 1000, over)])
-    assert r.returncode == 0, r.stderr[-3000:]
-    stats = json.loads((tmp_path / "over/results/ct/mesh/whole_stats.json").read_text())
-    assert {c["level"] for c in stats["qc"]} <= {"ok", "warning"}
-    direct = _cthead_bone_volume_mm3()
-    removed = stats["islands"]["removed_mm3"]
-    kept_plus_removed = stats["smoothing"]["volume_before_mm3"] + removed
-    assert abs(kept_plus_removed - direct) / direct < 0.01  # nothing lost without being counted
-    assert abs(stats["volume_mm3"] - direct) / direct < 0.02
+    vol = _cthead()
+    for name, extra in (("defaults", {}), ("bone", {"threshold": 1300})):
+        r = _workflow(tmp_path / name, [("ct", raw, 2000, 1000, extra)])
+        assert r.returncode == 0, r.stderr[-3000:]
+        log = (tmp_path / name / "results/logs/volume/ct/whole.log").read_text()
+        assert "a grey (tomographic) stack" in log and "invert False" in log
+        crop = json.loads((tmp_path / name / "results/ct/registered/crop.json").read_text())
+        assert crop["method"] == "none" and "grey stack" in crop["method_choice"]["reason"]
+        stats = json.loads((tmp_path / name / "results/ct/mesh/whole_stats.json").read_text())
+        assert stats["threshold"] == (1300 if extra else stats["threshold"])
+        assert {c["level"] for c in stats["qc"]} <= {"ok", "warning"}
+        _check_against_direct(stats, vol)
 
 
 @pytest.mark.slow
 @pytest.mark.skipif(not (SHARED / "stent").is_dir(), reason="shared stent data not present (../shared/data)")
 def test_stent_and_testcube_through_the_defaults_are_right_or_stopped(tmp_path):
-    """The shared real data through the defaults: a correct result or a named stop (the
-    stent and the cube are bright objects: inverted, they stop at the threshold's gate)."""
-    import zipfile
+    """The shared real data through the defaults: a correct result or a named stop. The
+    stent (a multi-page TIFF) is meshed and every removed piece is counted; SPIERS' test
+    cube (a dark cube on white, saved as RGB) is a grey stack, so not inverted: the white
+    background is above the threshold and a gate stops it, naming invert. With invert in
+    the sheet the cube is 100 mm on a side."""
+    import tifffile
 
-    cube = tmp_path / "cube"
+    r = _workflow(tmp_path / "stent", [("stent", str(SHARED / "stent" / "stent.tif"), 1000, 1000, {})])
+    assert r.returncode == 0, r.stderr[-3000:]
+    stats = json.loads((tmp_path / "stent/results/stent/mesh/whole_stats.json").read_text())
+    _check_against_direct(stats, tifffile.imread(SHARED / "stent" / "stent.tif"))
+    assert (tmp_path / "stent/results/stent/mesh/whole_removed.ply").stat().st_size > 0
+    cube = tmp_path / "cube_photos"
+    cube.mkdir()
     with zipfile.ZipFile(SHARED / "spiers_testcube" / "TestCube_1pxTo1mm.zip") as z:
-        members = [m for m in z.namelist() if m.lower().endswith(".png")]
-        cube.mkdir()
-        for m in members:
-            (cube / Path(m).name).write_bytes(z.read(m))
-    rows = [("stent", str(SHARED / "stent" / "stent.tif"), 1000, 1000, {}), ("cube", str(cube), 1000, 1000, {})]
-    for row in rows:
-        r = _workflow(tmp_path / row[0], [row])
-        stats = tmp_path / row[0] / f"results/{row[0]}/mesh/whole_stats.json"
-        if r.returncode != 0:  # a named stop: the QC line with its fix
-            assert "grindstack QC" in r.stderr and "sheet column" in r.stderr, r.stderr[-3000:]
-            continue
-        st = json.loads(stats.read_text())
-        if row[0] == "cube":  # SPIERS' cube: 100 mm on a side
-            assert abs(st["volume_mm3"] - 1e6) / 1e6 < 0.03
-    # the cube with the overrides of a bright-object scan: the right size
-    over = {"invert": "false", "flatten_sigma_px": 0}
-    r = _workflow(tmp_path / "cube2", [("cube", str(cube), 1000, 1000, over)])
+        for m in z.namelist():
+            if m.lower().endswith(".png") and "/" not in m.strip("/"):
+                (cube / Path(m).name).write_bytes(z.read(m))
+    r = _workflow(tmp_path / "cube", [("cube", str(cube), 1000, 1000, {})])
+    assert r.returncode != 0 and "lie above the threshold" in r.stderr and "invert" in r.stderr
+    assert "grindstack QC" in r.stderr and (tmp_path / "cube/results/cube/qc/failed/threshold/histogram.png").exists()
+    r = _workflow(tmp_path / "cube2", [("cube", str(cube), 1000, 1000, {"invert": "true"})])
     assert r.returncode == 0, r.stderr[-3000:]
     st = json.loads((tmp_path / "cube2/results/cube/mesh/whole_stats.json").read_text())
     assert abs(st["volume_mm3"] - 1e6) / 1e6 < 0.03 and st["components"] == 1
+    assert all(abs(a - 100.0) < 2.0 for a in st["bbox_mm"]["size"])

@@ -596,6 +596,7 @@ def boundary_occupancy(volume: np.ndarray, threshold: float) -> dict[str, float]
 
 
 BLOCK_FACE_SHARE = 0.5  # the mesh is the block when every face of the box is at least this much fossil
+SMOOTH_WARN_PCT = 2.0  # smoothing that changes the volume by more than this (%) is a warning
 
 
 def mesh_checks(stats: dict, islands: dict, occupancy: dict[str, float], *, close_boundary: bool,
@@ -640,6 +641,12 @@ def mesh_checks(stats: dict, islands: dict, occupancy: dict[str, float], *, clos
                    f"{np.round(big['bbox_mm']['max'], 2).tolist()} mm" if big else ""),
         fix="look at them in the removed-islands PLY; keep them with a lower mesh.min_island_voxels / "
             "min_island_fraction (sheet column min_island_voxels)", figure=figures.get("removed")))
+    change = float(stats.get("smoothing", {}).get("volume_change_pct", 0.0))
+    out.append(check("mesh", "smoothing_volume_change", round(change, 3), f"within ±{SMOOTH_WARN_PCT:g} %", unit="%",
+                     bad=abs(change) > SMOOTH_WARN_PCT, level="warning",
+                     message=f"smoothing changed the enclosed volume by {change:+.1f} % (thin parts, a voxel or two "
+                             "across, shrink)",
+                     fix="lower mesh.smooth_iterations, or set mesh.smooth_method: none for wire-thin structures"))
     out.append(Check("mesh", "components", stats["components"], "informative", unit="pieces"))
     out.append(check("mesh", "watertight", bool(stats["watertight"]), "true with close_boundary",
                      bad=close_boundary and not stats["watertight"], level="warning",

@@ -1424,14 +1424,17 @@ def register_specimen(
         # ----------------------------------------------------------- crop
         box = _parse_crop(crop, shape)
         named = {names[i]: final[i] for i in active}
-        if box is None:
+        crop_blame = ""
+        if box is None and method == "none" and not manual:
+            # nothing moved: the whole frame (an already aligned CT loses no border)
+            box, source = (0, 0, shape[1], shape[0]), "auto"
+        elif box is None:
             def footprint_task(i):
                 m = (np.unpackbits(masks[i], count=coarse_shape[0] * coarse_shape[1]).reshape(coarse_shape).astype(bool)
                      if i in masks else np.ones(coarse_shape, bool))
                 return footprint_in_datum(m, final[i], f, coarse_shape)
 
             fps = dict(zip(active, pool.map(footprint_task, active), strict=True))
-            crop_blame = ""
             fp = np.logical_and.reduce(list(fps.values()))
             try:
                 box = auto_crop(fp, f, datum_fit=datum_fit, margin_px=crop_margin_px)

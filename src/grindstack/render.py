@@ -1064,6 +1064,7 @@ FOSSIL_RAMP_FRACTION = 4.0 / 255.0
 #: fossil over the whole turn (one contrast for the video).
 FOSSIL_FULL_SCALE_PERCENTILE = 99.5
 
+
 def _check_mode(mode: str) -> str:
     if mode not in XRAY_MODES:
         raise InputError(f"render.xray_mode must be one of {', '.join(XRAY_MODES)}, not {mode!r}")
@@ -1776,7 +1777,7 @@ def xray_assembly_video(
     for rec, tif, thr, ply, r in zip(recs, volumes, thresholds, part_meshes, radii, strict=True):
         m = np.asarray(rec["matrix_mm"], float)
         vol, spacing = read_volume_tiff(Path(tif))
-        t = _read_threshold(thr, None) if isinstance(thr, (int, float)) else _read_threshold(None, thr)
+        t = _read_threshold(None, thr) if isinstance(thr, (str, os.PathLike)) else _read_threshold(thr, None)
         v, _ = read_ply(Path(ply))
         allv.append(v)
         keep = None

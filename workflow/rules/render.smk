@@ -37,44 +37,6 @@ rule turntable:
         "../scripts/turntable.py"
 
 
-def xray_resolution():
-    """The X-ray frames are the turntable's: render.resolution, else the preset's."""
-    return list(config["render"].get("resolution") or PRESETS[config["render"]["preset"]]["resolution"])
-
-
-def xray_params():
-    r = config["render"]
-    return {
-        "frames": r.get("frames", 36),
-        "fps": r.get("fps", 12),
-        "mode": r["xray_mode"],
-        "gamma": r["xray_gamma"],
-        "colormap": r["xray_colormap"],
-        "axis": r["axis"],
-        "elevation_deg": r["elevation_deg"],
-        "direction": r["direction"],
-        "resolution": xray_resolution(),
-    }
-
-
-def keep_radius_vox(sp):
-    # the mesh's vertices lie within about `downsample` voxels of the voxels they came from
-    return max(1, int(PARAMS[sp]["mesh"]["downsample"]))
-
-
-def _check_xray_colormap():
-    if str(config["render"]["xray_colormap"]).lower() not in ("grey", "gray"):
-        from grindstack.render import xray_colormap_lut
-
-        try:
-            xray_colormap_lut(config["render"]["xray_colormap"])
-        except gio.InputError as e:
-            _fail(f"config: {e}")
-
-
-_check_xray_colormap()
-
-
 rule xray:
     """Virtual X-ray turning like the turntable (same frames, angles, framing and size):
     the fossil prepared like the mesh (default), or the mean/max of the grey volume."""
@@ -133,22 +95,6 @@ rule side_by_side:
         runtime=10,
     script:
         "../scripts/side_by_side.py"
-
-
-def assembly_xray_inputs(wildcards):
-    files = {
-        "placement": f"{RES}/assemblies/{wildcards.assembly}/placement.json",
-        "parts": f"{RES}/assemblies/{wildcards.assembly}/parts",
-    }
-    for i, p in enumerate(config["assemblies"][wildcards.assembly]["parts"]):
-        sp, recon = parse_part(p["part"])
-        files[f"volume{i}"] = f"{RES}/{sp}/volume/{recon}.tif"
-        files[f"threshold{i}"] = f"{RES}/{sp}/threshold/threshold.json"
-    return files
-
-
-def assembly_volume_mb(assembly):
-    return sum(volume_mb(parse_part(p["part"])[0]) for p in config["assemblies"][assembly]["parts"])
 
 
 rule assembly_xray:
