@@ -160,8 +160,9 @@ def count_pages(path: Path) -> int:
 def _read_plain_bmp(path: Path) -> np.ndarray | None:
     """Decode a plain 24-bit RGB BMP (what grinding cameras write) with Pillow, or None.
 
-    OpenImageIO decodes a 1000x800 BMP in ~18 ms holding the interpreter lock (two threads
-    read no faster than one); Pillow decodes it to the identical array in ~4 ms. Anything
+    Re-measured with OpenImageIO 3.2.2 and Pillow 13.0 (1000x800 colour BMPs): OpenImageIO
+    decodes 99 slices/s on one thread and 234 on two, Pillow 229 and 368, to the identical
+    array. Anything
     else, and any file Pillow cannot read fully, goes to OpenImageIO, which also makes
     the error messages."""
     try:

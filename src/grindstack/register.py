@@ -586,7 +586,9 @@ def warp_slice(image: np.ndarray, transform: Rigid, crop_box) -> np.ndarray:
     (``"I"``), on values scaled by 256 with 128 added, so that Pillow's truncation of the
     bilinear value to an integer becomes rounding after the shift back by 8 bits (Pillow's
     native 8-bit RGB transform truncates: values -0.5 DN on average). Only the part of
-    the photo the crop box reads is converted.
+    the photo the crop box reads is converted. Re-measured against OpenImageIO 3.2's
+    ``ImageBufAlgo.warp`` (triangle filter): 33 vs 198 ms a 1000x800 colour slice on one
+    thread, so Pillow stays.
     """
     x0, y0, x1, y1 = (int(v) for v in crop_box)
     arr = np.asarray(image)

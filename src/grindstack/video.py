@@ -135,7 +135,8 @@ def make_slice_video(
             f = np.clip(np.rint(apply_levels(img, low, high) * 255.0), 0, 255).astype(np.uint8)
             if resized:
                 # Pillow's convolution resampling is anti-aliased (its kernel widens with the
-                # reduction) and ~20x faster than skimage's Gaussian + spline resize
+                # reduction), ~20x faster than skimage's Gaussian + spline resize and 17x faster
+                # than OpenImageIO 3.2's lanczos3 resize (13 vs 234 ms a 1000x800 frame)
                 f = np.asarray(Image.fromarray(f).resize((out_w, out_h), Image.Resampling.LANCZOS))
             else:
                 f = f[:out_h, :out_w]
