@@ -173,6 +173,8 @@ def test_editing_a_mask_reruns_only_that_specimen_downstream(run_dir):
         "assembly_turntable": 1,
         "assembly_xray": 1,
         "assembly_side_by_side": 1,
+        "qc_specimen": 1,
+        "qc_report": 1,
         "all": 1,
     }, jobs
     before = hashlib.sha256(mask.read_bytes()).hexdigest()
@@ -190,9 +192,10 @@ def test_render_parameter_reruns_only_renders(run_dir):
     cfg.write_text(text.replace("samples: 4", "samples: 5"))
     try:
         jobs = planned_jobs(run_dir)
-        # the side-by-side videos hold the turntables; the X-rays do not depend on them
+        # the side-by-side videos hold the turntables; the X-rays do not depend on them; the QC
+        # page shows the posters
         assert jobs == {"turntable": 3, "assembly_turntable": 1, "side_by_side": 3, "assembly_side_by_side": 1,
-                        "all": 1}, jobs
+                        "qc_specimen": 2, "qc_report": 1, "all": 1}, jobs
     finally:
         cfg.write_text(text)
 
@@ -222,7 +225,7 @@ def test_adding_a_specimen_adds_only_its_jobs(run_dir):
     try:
         jobs = planned_jobs(run_dir)
         assert jobs == {"register": 1, "slice_video": 1, "volume": 1, "threshold": 1, "mesh": 1, "turntable": 1,
-                        "xray": 1, "side_by_side": 1, "all": 1}, jobs
+                        "xray": 1, "side_by_side": 1, "qc_specimen": 1, "qc_report": 1, "all": 1}, jobs
     finally:
         sheet.write_text(text)
 

@@ -1,19 +1,6 @@
 # Part and counterpart: two grinding runs of one split nodule merged into one model.
 
 
-def assembly_join_inputs(wildcards):
-    """The volumes and thresholds of the parts joined at the split (the first part and the
-    automatically placed ones): the merged model is meshed from them as one surface."""
-    files = {}
-    for i, p in enumerate(config["assemblies"][wildcards.assembly]["parts"]):
-        if i == 0 or p.get("placement", "auto") == "auto":
-            sp, recon = parse_part(p["part"])
-            files[f"volume{i}"] = f"{RES}/{sp}/volume/{recon}.tif"
-            files[f"volume_json{i}"] = f"{RES}/{sp}/volume/{recon}.json"
-            files[f"threshold{i}"] = f"{RES}/{sp}/threshold/threshold.json"
-    return files
-
-
 rule assemble:
     """Place the parts of an assembly (manual or automatic placement) and merge them: the
     halves of a split joined at it as one closed surface."""

@@ -384,6 +384,16 @@ def xray_params():
     }
 
 
+def xray_inputs(wildcards):
+    """The volume; in fossil mode also the threshold and the mesh (its pieces and framing)."""
+    sp, recon = wildcards.specimen, wildcards.recon
+    files = {"tif": f"{RES}/{sp}/volume/{recon}.tif"}
+    if config["render"]["xray_mode"] == "fossil":
+        files["threshold"] = f"{RES}/{sp}/threshold/threshold.json"
+        files["mesh"] = f"{RES}/{sp}/mesh/{recon}.ply"
+    return files
+
+
 def keep_radius_vox(sp):
     # the mesh's vertices lie within about `downsample` voxels of the voxels they came from
     return max(1, int(PARAMS[sp]["mesh"]["downsample"]))
@@ -410,7 +420,7 @@ def assembly_xray_inputs(wildcards):
     for i, p in enumerate(config["assemblies"][wildcards.assembly]["parts"]):
         sp, recon = parse_part(p["part"])
         files[f"volume{i}"] = f"{RES}/{sp}/volume/{recon}.tif"
-        files[f"threshold{i}"] = f"{RES}/{sp}/threshold/threshold.json"
+        files[f"threshold{i}"] = f"{RES}/{sp}/threshold/threshold.json"  # read in fossil mode only
     return files
 
 
@@ -452,3 +462,16 @@ def print_qc_summary():
         sys.stderr.write("grindstack QC (details and figures: results/qc.html):\n" + "\n".join(lines) + "\n")
     else:
         sys.stderr.write("grindstack QC: no warnings or errors\n")
+
+
+def assembly_join_inputs(wildcards):
+    """The volumes and thresholds of the parts joined at the split (the first part and the
+    automatically placed ones): the merged model is meshed from them as one surface."""
+    files = {}
+    for i, p in enumerate(config["assemblies"][wildcards.assembly]["parts"]):
+        if i == 0 or p.get("placement", "auto") == "auto":
+            sp, recon = parse_part(p["part"])
+            files[f"volume{i}"] = f"{RES}/{sp}/volume/{recon}.tif"
+            files[f"volume_json{i}"] = f"{RES}/{sp}/volume/{recon}.json"
+            files[f"threshold{i}"] = f"{RES}/{sp}/threshold/threshold.json"
+    return files

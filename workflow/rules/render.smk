@@ -38,12 +38,11 @@ rule turntable:
 
 
 rule xray:
-    """Virtual X-ray turning like the turntable (same frames, angles, framing and size):
-    the fossil prepared like the mesh (default), or the mean/max of the grey volume."""
+    """Virtual X-ray turning like the turntable (same frames, angles and size): the fossil
+    prepared like the mesh and framed like the turntable (default), or the mean/max of the
+    grey volume, framed on the block."""
     input:
-        tif=f"{RES}/{{specimen}}/volume/{{recon}}.tif",
-        threshold=f"{RES}/{{specimen}}/threshold/threshold.json",
-        mesh=f"{RES}/{{specimen}}/mesh/{{recon}}.ply",
+        unpack(xray_inputs),
     output:
         video=report(
             f"{RES}/{{specimen}}/render/{{recon}}_xray.mp4",

@@ -8,12 +8,13 @@ from grindstack.rulekit import rule_run
 
 with rule_run(snakemake, "xray") as log:
     inp, out, p = snakemake.input, snakemake.output, snakemake.params
+    fossil = "threshold" in inp.keys()  # fossil mode: the threshold and the mesh are inputs
     result = xray_video(
         Path(inp.tif),
         Path(out.video),
         Path(out.poster),
-        threshold_json=Path(inp.threshold),
-        mesh_ply=Path(inp.mesh),
+        threshold_json=Path(inp.threshold) if fossil else None,
+        mesh_ply=Path(inp.mesh) if fossil else None,
         keep_radius_vox=p.keep_radius_vox,
         threads=snakemake.threads,
         log=log,
@@ -21,7 +22,7 @@ with rule_run(snakemake, "xray") as log:
     )
     write_provenance(
         Path(out.provenance),
-        inputs=[inp.tif, inp.threshold, inp.mesh],
+        inputs=list(inp),
         params={**p.xray, "keep_radius_vox": p.keep_radius_vox, "code": p.code},
         outputs=[out.video, out.poster],
         extra={"result": result},
