@@ -253,7 +253,10 @@ def write_report(summaries: list[dict], out_html: Path) -> None:
                 tip = html.escape(f"{label}: {c['name']} = {_value(c)} (limit {c['limit']})")
                 lights.append(f'<span class="light" style="background:{colour}" title="{tip}"></span>'
                               f'<span class="lab">{html.escape(c["name"])}<br><b>{html.escape(_value(c))}</b></span>')
-                if c["level"] != "ok":
+                if c["level"] == "ok" and c.get("message"):  # a decision on record (the method and why)
+                    fixes.append(f'<li class="ok"><b>{html.escape(label)}</b>: {html.escape(c["name"])} '
+                                 f'{html.escape(_value(c))}: {html.escape(c["message"])}</li>')
+                elif c["level"] != "ok":
                     text = c["message"] + (f"; {c['fix']}" if c.get("fix") else "")
                     if c["level"] == "error" and not c.get("strict", True):
                         text += " (qc.strict is false: the run went on)"
@@ -262,7 +265,8 @@ def write_report(summaries: list[dict], out_html: Path) -> None:
         rows.append(
             f'<section><h2><span class="light big" style="background:{_COLOURS[s["level"]]}"></span>'
             f'{html.escape(s["specimen"])}</h2><div class="lights">{"".join(lights)}</div>'
-            f'<ul class="fixes">{"".join(fixes) or "<li class=ok>no warnings or errors</li>"}</ul>'
+            f'<ul class="fixes">{"".join(fixes)}'
+            f'{"" if s["level"] != "ok" else "<li class=ok>no warnings or errors</li>"}</ul>'
             f'<div class="thumbs">{thumbs}</div></section>'
         )
     page = f"""<!doctype html>
