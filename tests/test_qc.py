@@ -214,6 +214,16 @@ def test_a_black_photo_is_named_and_the_figures_survive(demo_run, tmp_path):
     assert (out / "failed" / "drift.png").stat().st_size > 0 and (out / "failed" / "residual.png").exists()
 
 
+def test_a_wild_correction_is_named_with_its_row(demo_run, tmp_path):
+    names = [s.name for s in discover_slices(demo_run / "photos")]
+    corr = tmp_path / "corr.tsv"
+    corr.write_text(f"slice\tdx_px\tdy_px\tangle_deg\tdrop\n{names[5]}\t5000\t0\t0\t0\n")
+    out = tmp_path / "out"
+    with pytest.raises(InputError, match=rf"emptied by slice\(s\) {names[5]} .*correction row in {corr}.*drop: 1"):
+        _register(demo_run, out, method="fiducial", corrections_tsv=corr)
+    assert (out / "failed" / "drift.png").exists()
+
+
 def test_failure_evidence_is_cleared_after_a_success(demo_run, tmp_path):
     (tmp_path / "failed").mkdir()
     (tmp_path / "failed" / "checks.json").write_text("[]")

@@ -568,21 +568,18 @@ def _add_area_light(name, centre, direction, distance, size, power):
 
 
 def _fcurves(obj) -> list:
-    """The F-curves of an object's action: layered actions (Blender >= 4.4) or legacy."""
+    """The F-curves of an object's action (Blender 5's layered actions)."""
     ad = obj.animation_data
     act = ad.action if ad else None
     if act is None:
         return []
-    if hasattr(act, "layers"):
-        curves = []
-        for layer in act.layers:
-            for strip in layer.strips:
-                bag = strip.channelbag(ad.action_slot)
-                if bag is not None:
-                    curves += list(bag.fcurves)
-        if curves:
-            return curves
-    return list(getattr(act, "fcurves", []))
+    curves = []
+    for layer in act.layers:
+        for strip in layer.strips:
+            bag = strip.channelbag(ad.action_slot)
+            if bag is not None:
+                curves += list(bag.fcurves)
+    return curves
 
 
 def build_scene(
@@ -716,11 +713,12 @@ def build_scene(
     c.use_denoising = bool(denoise)
     c.denoiser = "OPENIMAGEDENOISE"
     c.denoising_prefilter = denoise_prefilter
-    if hasattr(c, "denoising_quality"):
-        c.denoising_quality = denoise_quality
+    c.denoising_quality = denoise_quality
     c.use_light_tree = False  # three lights and a plain world: the tree costs ~30 % here
-    if hasattr(c, "denoising_use_gpu"):
-        c.denoising_use_gpu = False
+    c.denoising_use_gpu = False
+    # Blender 5.2's default ("AUTOMATIC", blue noise at these sample counts) renders ~6 % slower
+    # per frame here than the tabulated Sobol pattern that 5.0 used by default
+    c.sampling_pattern = "TABULATED_SOBOL"
     c.max_bounces = int(max_bounces)
     c.diffuse_bounces = max(1, int(max_bounces) // 2)
     c.glossy_bounces = max(1, int(max_bounces) // 2)
