@@ -41,6 +41,7 @@ from pathlib import Path
 import numpy as np
 
 from grindstack.io import InputError, atomic_path, write_json
+from grindstack.qc import Check, check, clear_failure_evidence, gate
 
 MIN_FACES = 100  # a surface with fewer faces is treated as "no surface"
 SMOOTH_METHODS = ("taubin", "hc", "none")
@@ -617,8 +618,6 @@ def mesh_checks(stats: dict, islands: dict, occupancy: dict[str, float], *, clos
     figures : dict
         ``contact_sheet`` and ``removed``: what to look at.
     """
-    from grindstack.qc import Check, check
-
     least = min(occupancy.values())
     out = [check("mesh", "mesh_is_block", round(100 * least, 2),
                  f"< {100 * BLOCK_FACE_SHARE:.0f} % fossil on at least one face of the volume box", unit="%",
@@ -1448,7 +1447,6 @@ def mesh_specimen(
     Raises :class:`InputError` naming the files when the threshold gives no usable
     surface (with the volume's grey levels and a suggested threshold)."""
     from grindstack.io import read_volume_tiff
-    from grindstack.qc import clear_failure_evidence, gate
 
     t0 = time.perf_counter()
     volume_tif, threshold_json = Path(volume_tif), Path(threshold_json)

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import base64
 import html
+import io
 import json
 import logging
 import shutil
@@ -27,6 +28,7 @@ from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
+from PIL import Image
 
 from grindstack.io import InputError, atomic_path, write_json
 
@@ -153,25 +155,7 @@ def clear_failure_evidence(folder: Path) -> None:
         shutil.rmtree(folder)
 
 
-# ----------------------------------------------------------------------------- robust helpers
-
-
-def robust_outliers(values: np.ndarray, *, floor: float, k: float = 6.0, window: int = 7) -> np.ndarray:
-    """Indices of ``values`` far from their running median: ``|v - median_w(v)| >
-    max(floor, k * 1.4826 * MAD)``. NaNs are never outliers."""
-    v = np.asarray(values, float)
-    n = len(v)
-    if n == 0:
-        return np.zeros(0, int)
-    half = window // 2
-    trend = np.array([np.nanmedian(v[max(0, i - half): i + half + 1]) for i in range(n)])
-    dev = np.abs(v - trend)
-    finite = np.isfinite(dev)
-    if not finite.any():
-        return np.zeros(0, int)
-    mad = float(np.median(dev[finite])) * 1.4826
-    lim = max(float(floor), k * mad)
-    return np.flatnonzero(finite & (dev > lim))
+# ----------------------------------------------------------------------------- helpers
 
 
 def share(n: int, total: int) -> float:
@@ -217,17 +201,13 @@ _COLOURS = {"ok": "#2e7d32", "warning": "#f9a825", "error": "#c62828"}
 
 def _thumb(path: Path, max_px: int = 360) -> str:
     """An inline ``<img>`` (base64 PNG, downsized) of ``path``, or a note when missing."""
-    from PIL import Image
-
     p = Path(path)
     if not p.is_file():
         return f'<div class="missing">{html.escape(p.name)}: not made</div>'
     with Image.open(p) as im:
         im = im.convert("RGB")
         im.thumbnail((max_px, max_px))
-        import io as _io
-
-        buf = _io.BytesIO()
+        buf = io.BytesIO()
         im.save(buf, format="PNG", optimize=True)
     data = base64.b64encode(buf.getvalue()).decode("ascii")
     return f'<figure><img src="data:image/png;base64,{data}" alt="{html.escape(p.name)}"><figcaption>' \

@@ -1481,16 +1481,7 @@ def register_specimen(
         log.info("crop %s: [%d, %d, %d, %d) = %d x %d px", source, x0, y0, x1, y1, x1 - x0, y1 - y0)
 
         # ----------------------------------------------------------- tables, plots
-        rows = []
-        for i in range(n):
-            g = final.get(i)
-            rows.append({
-                "slice": i, "name": names[i], "file": str(slices[i].path),
-                "dx_px": g.dx_px if g else float("nan"), "dy_px": g.dy_px if g else float("nan"),
-                "angle_deg": g.angle_deg if g else float("nan"),
-                "residual_px": residual.get(i, float("nan")),
-                "method": meth.get(i, "none"), "manual": int(i in manual), "dropped": int(i in dropped),
-            })
+        rows = _transform_rows(names, slices, final, residual, meth, manual, dropped)
 
         def report_task():
             cols = ["slice", "name", "file", "dx_px", "dy_px", "angle_deg", "residual_px", "method", "manual",
@@ -1560,6 +1551,21 @@ def register_specimen(
     return doc["qc"]
 
 
+def _transform_rows(names, slices, final, residual, meth, manual, dropped) -> list[dict]:
+    """The transforms table, one dict per slice (NaN transforms where a slice has none)."""
+    rows = []
+    for i, name in enumerate(names):
+        g = final.get(i)
+        rows.append({
+            "slice": i, "name": name, "file": str(slices[i].path),
+            "dx_px": g.dx_px if g else float("nan"), "dy_px": g.dy_px if g else float("nan"),
+            "angle_deg": g.angle_deg if g else float("nan"),
+            "residual_px": residual.get(i, float("nan")),
+            "method": meth.get(i, "none"), "manual": int(i in manual), "dropped": int(i in dropped),
+        })
+    return rows
+
+
 def auto_crop_region(coarse_shape, factor: int, datum_fit: FiducialFit | None, margin_px: int) -> np.ndarray | None:
     """The coarse region the automatic crop may use (block side of the datum's fiducial
     lines), or None without a fiducial fit."""
@@ -1575,12 +1581,7 @@ def _keep_registration_evidence(folder, final, names, slices, residual, meth, ma
     if not folder:
         return
     folder = Path(folder)
-    rows = [{"slice": i, "name": names[i], "file": str(slices[i].path),
-             "dx_px": final[i].dx_px if i in final else float("nan"),
-             "dy_px": final[i].dy_px if i in final else float("nan"),
-             "angle_deg": final[i].angle_deg if i in final else float("nan"),
-             "residual_px": residual.get(i, float("nan")), "method": meth.get(i, "none"),
-             "manual": int(i in manual), "dropped": int(i in dropped)} for i in range(len(names))]
+    rows = _transform_rows(names, slices, final, residual, meth, manual, dropped)
     folder.mkdir(parents=True, exist_ok=True)
     _plot_drift(folder / Path(drift_png).name, rows)
     _plot_residual(folder / Path(residual_png).name, rows, threshold_px)
