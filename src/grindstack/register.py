@@ -1438,32 +1438,20 @@ def register_specimen(
 
             fps = dict(zip(active, pool.map(footprint_task, active), strict=True))
             fp = np.logical_and.reduce(list(fps.values()))
+            region = auto_crop_region(coarse_shape, f, datum_fit, crop_margin_px)
             try:
                 box = auto_crop(fp, f, datum_fit=datum_fit, margin_px=crop_margin_px)
-                if (box[2] - box[0]) * (box[3] - box[1]) < CROP_SHARE_ERROR * shape[0] * shape[1]:
-                    raise InputError("small")
             except InputError as exc:
-                blamed = blame_for_crop(fps, auto_crop_region(coarse_shape, f, datum_fit, crop_margin_px))
-                if blamed:
-                    what = ", ".join(
-                        f"{names[i]} ({100 * g:.0f} % of the photo"
-                        + (f"; it has a correction row in {corrections_tsv}" if i in manual else "") + ")"
-                        for i, g in blamed[:6])
-                    msg = (f"the common crop of the registered slices is emptied by slice(s) {what}: drop them "
-                           f"(drop: 1 in config/registration/{specimen}.tsv) or correct their transforms; "
-                           f"look at drift.png")
-                    crop_blame = msg
-                    if str(exc) != "small":
-                        _keep_registration_evidence(qc_failed_dir, final, names, slices, residual, meth, manual,
-                                                    dropped, drift_png, residual_png, residual_threshold_px, msg)
-                        raise InputError(msg) from None
-                    log.warning("%s", msg)
-                elif str(exc) != "small":
-                    _keep_registration_evidence(qc_failed_dir, final, names, slices, residual, meth, manual,
-                                                dropped, drift_png, residual_png, residual_threshold_px, str(exc))
+                why = _crop_blame_text(fps, region, names, manual, corrections_tsv, specimen)
+                _keep_registration_evidence(qc_failed_dir, final, names, slices, residual, meth, manual, dropped,
+                                            drift_png, residual_png, residual_threshold_px, why or str(exc))
+                if not why:
                     raise
-                if str(exc) == "small":
-                    box = auto_crop(fp, f, datum_fit=datum_fit, margin_px=crop_margin_px)
+                raise InputError(why) from None
+            if (box[2] - box[0]) * (box[3] - box[1]) < CROP_SHARE_ERROR * shape[0] * shape[1]:
+                crop_blame = _crop_blame_text(fps, region, names, manual, corrections_tsv, specimen)
+                if crop_blame:
+                    log.warning("%s", crop_blame)
             del fps
             for _ in range(16):
                 try:
@@ -1520,7 +1508,7 @@ def register_specimen(
         report.result()
     dev = jump_deviation_px(np.array(steps)) if steps and prev is not None else np.zeros(len(active))
     shifts = dict(zip(active, dev.tolist(), strict=True))
-    block_px = float(masks[datum].size and np.unpackbits(masks[datum]).sum()) * f * f if datum in masks else None
+    block_px = float(np.unpackbits(masks[datum]).sum()) * f * f if datum in masks else None
     checks = registration_checks(rows=rows, method=method, choice=choice, box=box, shape=shape, block_px=block_px,
                                  shifts=shifts, duplicates=duplicates, residual_threshold_px=residual_threshold_px,
                                  figures={"drift": str(drift_png), "residual": str(residual_png)},
@@ -1549,6 +1537,20 @@ def register_specimen(
                     "corrections if needed", len(high), ", ".join(nm for nm, _ in high))
     log.info("registered %d slices into %s", len(active), out_dir)
     return doc["qc"]
+
+
+def _crop_blame_text(fps, region, names, manual, corrections_tsv, specimen) -> str:
+    """The slices that empty (or shrink most) the common crop, named with their correction
+    rows and the fix, or "" when no slice stands out (:func:`blame_for_crop`)."""
+    blamed = blame_for_crop(fps, region)
+    if not blamed:
+        return ""
+    what = ", ".join(
+        f"{names[i]} ({100 * g:.0f} % of the photo"
+        + (f"; it has a correction row in {corrections_tsv}" if i in manual else "") + ")"
+        for i, g in blamed[:6])
+    return (f"the common crop of the registered slices is emptied by slice(s) {what}: drop them "
+            f"(drop: 1 in config/registration/{specimen}.tsv) or correct their transforms; look at drift.png")
 
 
 def _transform_rows(names, slices, final, residual, meth, manual, dropped) -> list[dict]:

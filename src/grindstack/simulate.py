@@ -67,7 +67,7 @@ import json
 import logging
 import math
 import time
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -618,6 +618,38 @@ def _smooth_noise(rng: np.random.Generator, shape, sigma_px: float) -> np.ndarra
 
 
 # ============================================================================ run layout
+
+
+@dataclass
+class _PhotoLog:
+    """What a simulated run records of each photo it writes (the jitter table, the file
+    names, lighting gains and blur per slice) and the truth files made from it."""
+
+    run_dir: Path
+    fmt: str
+    rows: list = field(default_factory=list)
+    files: list = field(default_factory=list)
+    gains: list = field(default_factory=list)
+    blurs: list = field(default_factory=list)
+
+    def write(self, k: int, img: np.ndarray, jit: Rigid, gain_rgb, blur: float) -> None:
+        """Write photo ``k`` and note its jitter, gains and blur."""
+        name = f"slice_{k + 1:04d}.{self.fmt}"
+        write_image(self.run_dir / "photos" / name, img)
+        self.rows.append(f"{k}\t{name}\t{jit.angle_deg!r}\t{jit.dx_px!r}\t{jit.dy_px!r}")
+        self.files.append(name)
+        self.gains.append([round(v, 6) for v in gain_rgb])
+        self.blurs.append(blur)
+
+    def write_truth(self, fossil: np.ndarray) -> Path:
+        """Write ``truth/fossil.npz`` and ``truth/jitter.tsv``; returns the truth folder."""
+        tdir = self.run_dir / "truth"
+        with atomic_path(tdir / "fossil.npz") as tmp:
+            with open(tmp, "wb") as fh:
+                np.savez_compressed(fh, fossil=fossil)
+        with atomic_path(tdir / "jitter.tsv") as tmp:
+            tmp.write_text("slice\tfile\tangle_deg\tdx_px\tdy_px\n" + "\n".join(self.rows) + "\n")
+        return tdir
 
 
 @dataclass
@@ -1368,7 +1400,7 @@ def _render_run(run_dir: Path, run: _RunSpec, phantom: Phantom, *, seed, width, 
     ren = _Renderer(run, phantom, seed=seed, width=width, height=height, pixel_size_um=pixel_size_um,
                     slice_spacing_um=slice_spacing_um)
     truth = np.zeros((run.n, height, width), bool)
-    rows, files, gains, blurs = [], [], [], []
+    photos = _PhotoLog(run_dir, fmt)
     t0 = time.time()
     for k in range(run.n):
         rng = np.random.default_rng([seed, run.index, k])
@@ -1376,32 +1408,22 @@ def _render_run(run_dir: Path, run: _RunSpec, phantom: Phantom, *, seed, width, 
         blur = round(float(rng.uniform(0.55, 0.95)), 4)
         img, g = ren.photo(k, jit, rng, blur)
         truth[k] = ren.coverage(k) > 0.5
-        name = f"slice_{k + 1:04d}.{fmt}"
-        write_image(run_dir / "photos" / name, img)
-        rows.append(f"{k}\t{name}\t{jit.angle_deg!r}\t{jit.dx_px!r}\t{jit.dy_px!r}")
-        files.append(name)
-        gains.append([round(v, 6) for v in g])
-        blurs.append(blur)
+        photos.write(k, img, jit, g, blur)
         ren.prune(k + 1)
         if (k + 1) % 20 == 0 or k + 1 == run.n:
             log.info("%s: %d/%d photos (%.1f s)", run.name, k + 1, run.n, time.time() - t0)
-    tdir = run_dir / "truth"
-    with atomic_path(tdir / "fossil.npz") as tmp:
-        with open(tmp, "wb") as fh:
-            np.savez_compressed(fh, fossil=truth)
-    with atomic_path(tdir / "jitter.tsv") as tmp:
-        tmp.write_text("slice\tfile\tangle_deg\tdx_px\tdy_px\n" + "\n".join(rows) + "\n")
+    tdir = photos.write_truth(truth)
     b = run.block
     info = {
         "run": run.name, "run_index": run.index, "seed": seed, "pixel_size_um": pixel_size_um,
         "slice_spacing_um": slice_spacing_um, "width": width, "height": height, "n_slices": run.n,
-        "image_format": fmt, "files": files, "whole_planes": {"first": run.plane0, "step": run.step},
+        "image_format": fmt, "files": photos.files, "whole_planes": {"first": run.plane0, "step": run.step},
         "fiducial": {"corner": b["corner"], "corner_xy_px": b["corner_xy_px"],
                      "edge_directions": b["edge_directions"], "edge_lengths_px": b["edge_lengths_px"],
                      "tilt_deg": b["tilt_deg"]},
         "block": b, "stray_grains": run.grains, "halo": run.halo,
         "placement": run.placement.to_json(pixel_size_um, slice_spacing_um),
-        "lighting": {"gain_rgb": gains, "drift": run.drift}, "blur_sigma_px": blurs,
+        "lighting": {"gain_rgb": photos.gains, "drift": run.drift}, "blur_sigma_px": photos.blurs,
         "max_shift_px": MAX_SHIFT_PX, "max_angle_deg": MAX_ANGLE_DEG,
         "ghost": {"slices": list(GHOST_SLICES), "weights": list(GHOST_WEIGHTS), "strength": GHOST_STRENGTH},
     }
@@ -1638,7 +1660,7 @@ def _simulate_blockface(out_dir: Path, *, seed, n_slices, height, width, pixel_s
 
     cw, ch = lay["card_size_px"]
     truth = np.zeros((n_slices, height, width), bool)
-    rows, files, gains, blurs = [], [], [], []
+    photos = _PhotoLog(run_dir, fmt)
     card = {"size_px": [cw, ch], "text": [], "centre_xy_px": [], "angle_deg": [], "centre_photo_xy_px": [],
             "photo_angle_offset_deg": [], "ink_rgb": BF_INK_RGB.tolist(), "card_rgb": BF_CARD_RGB.tolist(),
             "moves_px": BF_CARD_MOVE_PX}
@@ -1708,12 +1730,7 @@ def _simulate_blockface(out_dir: Path, *, seed, n_slices, height, width, pixel_s
         g = [gain * (1.0 + d["colour_amplitude"] * math.sin(2 * math.pi * tt * d["colour_cycles"] + p))
              for p in d["colour_phase"]]
         img = render_photo(rgb, jit, rng=rng, blur_sigma_px=blur, gain_rgb=g, vignette=vignette, noise_sigma=0.008)
-        name = f"slice_{k + 1:04d}.{fmt}"
-        write_image(run_dir / "photos" / name, img)
-        rows.append(f"{k}\t{name}\t{jit.angle_deg!r}\t{jit.dx_px!r}\t{jit.dy_px!r}")
-        files.append(name)
-        gains.append([round(x, 6) for x in g])
-        blurs.append(blur)
+        photos.write(k, img, jit, g, blur)
         for key in [q for q in cov_cache if q < k + 1]:
             del cov_cache[key]
         tex.prune(k + 1)
@@ -1733,21 +1750,16 @@ def _simulate_blockface(out_dir: Path, *, seed, n_slices, height, width, pixel_s
                      "specimen_darker": bool(diff[best] < 0),
                      "note": "ideal-frame scene colours (0..1, before lighting and noise); separation = "
                              "|mean difference| / (sum of the two stds); the red channel barely separates them"})
-    tdir = run_dir / "truth"
-    with atomic_path(tdir / "fossil.npz") as tmp:
-        with open(tmp, "wb") as fh:
-            np.savez_compressed(fh, fossil=truth)
-    with atomic_path(tdir / "jitter.tsv") as tmp:
-        tmp.write_text("slice\tfile\tangle_deg\tdx_px\tdy_px\n" + "\n".join(rows) + "\n")
+    tdir = photos.write_truth(truth)
     placement = Placement.identity(width, height)
     ghost = {"slices": list(GHOST_SLICES), "weights": list(GHOST_WEIGHTS), "strength": BF_GHOST_STRENGTH}
     info = {
         "run": "whole", "run_index": 0, "seed": seed, "pixel_size_um": pixel_size_um,
         "slice_spacing_um": slice_spacing_um, "width": width, "height": height, "n_slices": n_slices,
-        "image_format": fmt, "files": files, "whole_planes": {"first": 0, "step": 1}, "scenario": "blockface",
+        "image_format": fmt, "files": photos.files, "whole_planes": {"first": 0, "step": 1}, "scenario": "blockface",
         "fiducial": None, "block": block, "block_area_px": blk_area, "specimen_frame_fraction": spec_share,
         "stray_grains": [], "halo": None, "placement": placement.to_json(pixel_size_um, slice_spacing_um),
-        "lighting": {"gain_rgb": gains, "drift": d, "vignette_strength": 0.10}, "blur_sigma_px": blurs,
+        "lighting": {"gain_rgb": photos.gains, "drift": d, "vignette_strength": 0.10}, "blur_sigma_px": photos.blurs,
         "max_shift_px": BF_MAX_SHIFT_PX, "max_angle_deg": BF_MAX_ANGLE_DEG, "ghost": ghost,
         "frame_border": {"width_px": border, "factor": BF_BORDER_FACTOR, "fixed_to": "photo (moves with nothing)"},
         "card": card, "contrast": contrast,
