@@ -12,6 +12,7 @@ configfile: "config/config.yaml"
 include: "workflow/rules/common.smk"
 include: "workflow/rules/simulate.smk"
 include: "workflow/rules/register.smk"
+include: "workflow/rules/video.smk"
 include: "workflow/rules/volume.smk"
 include: "workflow/rules/retouch.smk"
 include: "workflow/rules/mesh.smk"
@@ -24,7 +25,7 @@ include: "workflow/rules/report.smk"
 rule all:
     default_target: True
     input:
-        all_targets(),
+        P.all_targets(),
 
 
 # A short summary of every warning and error the stages' checks found (results/qc.html has

@@ -12,15 +12,8 @@ import pytest
 import tifffile
 
 from grindstack.io import InputError, read_image, read_volume_nrrd, read_volume_tiff, write_image
-from grindstack.volume import (
-    average_down,
-    build_volume,
-    choose_threshold,
-    fill_positions,
-    flatten_background,
-    invert,
-    to_grey,
-)
+from grindstack.imaging import average_down, flatten_background, invert, to_grey
+from grindstack.volume import build_volume, choose_threshold, fill_positions
 
 
 def _rgb(h=6, w=8, values=(200, 100, 50), dtype=np.uint8):

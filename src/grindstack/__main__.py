@@ -14,7 +14,7 @@ import shlex
 import sys
 from pathlib import Path
 
-from .provenance import verify_provenance
+from grindstack.provenance import verify_provenance
 
 
 def _verify(args) -> int:

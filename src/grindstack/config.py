@@ -15,7 +15,7 @@ from pathlib import Path
 import jsonschema
 import yaml
 
-from .io import InputError
+from grindstack.io import InputError
 
 SHEET_NUMBER_COLUMNS = {"slice_spacing_um": float, "pixel_size_um": float, "flatten_sigma_px": float,
                         "min_island_voxels": float}

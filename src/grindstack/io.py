@@ -8,16 +8,23 @@ atomically (temporary name in the same folder, renamed when complete).
 from __future__ import annotations
 
 import contextlib
+import csv
 import io as io_module
+import json
 import os
 import re
 import tempfile
 from collections.abc import Iterator
 from dataclasses import dataclass
+from fractions import Fraction
 from pathlib import Path
 
+import imageio_ffmpeg
+import nrrd
 import numpy as np
 import OpenImageIO as oiio
+import tifffile
+from PIL import Image
 
 IMAGE_SUFFIXES = {".bmp", ".png", ".jpg", ".jpeg", ".tif", ".tiff"}
 SYSTEM_FILES = {".ds_store", "thumbs.db", "desktop.ini", "ehthumbs.db"}
@@ -166,8 +173,6 @@ def _read_plain_bmp(path: Path) -> np.ndarray | None:
     else, and any file Pillow cannot read fully, goes to OpenImageIO, which also makes
     the error messages."""
     try:
-        from PIL import Image
-
         with Image.open(path) as im:
             if im.format == "BMP" and im.mode == "RGB" and getattr(im, "n_frames", 1) == 1:
                 arr = np.asarray(im)  # decodes; raises on truncated data
@@ -259,8 +264,6 @@ def json_default(o):
 
 def write_json(path: Path, obj, *, indent: int = 2, default=json_default) -> None:
     """Write ``obj`` as JSON (UTF-8, newline-terminated) atomically."""
-    import json
-
     with atomic_path(Path(path)) as tmp:
         tmp.write_text(json.dumps(obj, indent=indent, default=default) + "\n", encoding="utf-8")
 
@@ -464,8 +467,6 @@ def _check_bmp_length(path: Path, info: ImageInfo) -> None:
 def _pixels_per_um(size_um: float) -> tuple[int, int]:
     """The TIFF resolution rational (pixels per µm) of a pixel size, exact for decimal
     sizes (a float 1/2000 would be stored as 2147484/4294967295, read back as 1999.9997)."""
-    from fractions import Fraction
-
     f = 1 / Fraction(str(float(size_um)))
     if f.numerator > 0xFFFFFFFF or f.denominator > 0xFFFFFFFF:
         f = f.limit_denominator(0xFFFFFFFF)
@@ -476,8 +477,6 @@ def write_volume_tiff(path: Path, volume: np.ndarray, spacing_um_zyx: tuple[floa
     """Write a ``(z, y, x)`` uint8/uint16 volume as an ImageJ hyperstack TIFF that Fiji
     opens calibrated in microns (pixel width/height from the resolution tags, voxel depth
     from the ImageJ ``spacing``)."""
-    import tifffile
-
     sz, sy, sx = (float(v) for v in spacing_um_zyx)
     vol = np.ascontiguousarray(volume)
     if vol.ndim != 3 or vol.dtype not in (np.uint8, np.uint16):
@@ -495,8 +494,6 @@ def write_volume_tiff(path: Path, volume: np.ndarray, spacing_um_zyx: tuple[floa
 def read_volume_tiff(path: Path) -> tuple[np.ndarray, tuple[float, float, float]]:
     """Read a volume TIFF written by :func:`write_volume_tiff` (or any ImageJ stack).
     Returns ``(volume_zyx, (sz, sy, sx) in µm)``."""
-    import tifffile
-
     path = Path(path)
     with tifffile.TiffFile(path) as tf:
         vol = tf.asarray()
@@ -525,8 +522,6 @@ def read_volume_tiff(path: Path) -> tuple[np.ndarray, tuple[float, float, float]
 def write_volume_nrrd(path: Path, volume: np.ndarray, spacing_um_zyx: tuple[float, float, float]) -> None:
     """Write a ``(z, y, x)`` volume as NRRD for 3D Slicer: axes in x, y, z order, spacing
     in millimetres (Slicer's unit), gzip-compressed."""
-    import nrrd
-
     sz, sy, sx = (float(v) / 1000.0 for v in spacing_um_zyx)
     header = {
         "space": "left-posterior-superior",
@@ -548,8 +543,6 @@ def write_volume_nrrd(path: Path, volume: np.ndarray, spacing_um_zyx: tuple[floa
 
 def read_volume_nrrd(path: Path) -> tuple[np.ndarray, tuple[float, float, float]]:
     """Read an NRRD written by :func:`write_volume_nrrd`: ``(volume_zyx, spacing µm zyx)``."""
-    import nrrd
-
     data, header = nrrd.read(str(path), index_order="F")
     dirs = np.asarray(header["space directions"], dtype=float)
     sx, sy, sz = (float(np.linalg.norm(dirs[i])) * 1000.0 for i in range(3))
@@ -587,8 +580,6 @@ class Mp4Writer:
         return self
 
     def _start(self, h: int, w: int):
-        import imageio_ffmpeg
-
         self.size = (w + (w % 2), h + (h % 2))
         self._gen = imageio_ffmpeg.write_frames(
             str(self._tmp),
@@ -636,8 +627,6 @@ class Mp4Writer:
 def probe_mp4(path: Path) -> dict:
     """Decode an MP4 fully and return ``{"frames", "width", "height", "fps"}`` (tests use
     this to check videos decode with the stated frame count and size)."""
-    import imageio_ffmpeg
-
     gen = imageio_ffmpeg.read_frames(str(path))
     meta = gen.__next__()
     n = sum(1 for _ in gen)
@@ -658,8 +647,6 @@ def registered_stack(slices_dir: Path, transforms_tsv: Path) -> tuple[list[Path]
     their neighbours and every slice keeps its true depth. Missing numbers are named
     ``<missing N>`` (no file or mask can have that name).
     """
-    import csv
-
     slices_dir = Path(slices_dir)
     with open(transforms_tsv, encoding="utf-8", newline="") as fh:
         rows = list(csv.DictReader(fh, delimiter="\t"))

@@ -9,6 +9,7 @@ changed algorithm reruns what it produced (Snakemake itself only watches the scr
 
 from __future__ import annotations
 
+import ast
 import datetime as _dt
 import hashlib
 import json
@@ -16,7 +17,7 @@ import platform
 from importlib import metadata
 from pathlib import Path
 
-from .io import write_json
+from grindstack.io import write_json
 
 PACKAGES = (
     "numpy",
@@ -34,10 +35,41 @@ PACKAGES = (
 SRC = Path(__file__).resolve().parent
 
 
+def module_imports(name: str) -> set[str]:
+    """The grindstack modules that ``grindstack.<name>`` imports (its own source, parsed)."""
+    tree = ast.parse((SRC / f"{name}.py").read_text(encoding="utf-8"))
+    found = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom):
+            # absolute (grindstack.x) or relative (.x) imports of the package's own modules
+            parts = ("grindstack." * (node.level > 0) + (node.module or "")).strip(".").split(".")
+            if parts[0] == "grindstack":
+                found.add(parts[1] if len(parts) > 1 else None)
+                if len(parts) == 1:  # from grindstack import x
+                    found.update(a.name for a in node.names)
+        elif isinstance(node, ast.Import):
+            found.update(a.name.split(".")[1] for a in node.names if a.name.startswith("grindstack."))
+    return {m for m in found if m and (SRC / f"{m}.py").is_file()}
+
+
+def module_closure(*names: str) -> list[str]:
+    """``names`` and every grindstack module they import, directly or not, sorted."""
+    seen: set[str] = set()
+    todo = list(names)
+    while todo:
+        name = todo.pop()
+        if name not in seen:
+            seen.add(name)
+            todo.extend(module_imports(name) - seen)
+    return sorted(seen)
+
+
 def code_digest(*modules: str) -> str:
-    """SHA-256 (first 16 hex digits) of the source of ``grindstack.<module>`` files."""
+    """SHA-256 (first 16 hex digits) of the source of ``grindstack.<module>`` and of every
+    grindstack module it imports (the import graph, :func:`module_closure`): a rule gives its
+    stage module, and a changed helper anywhere below it reruns what the rule made."""
     h = hashlib.sha256()
-    for name in sorted(set(modules)):
+    for name in module_closure(*modules):
         h.update(name.encode())
         h.update((SRC / f"{name}.py").read_bytes())
     return h.hexdigest()[:16]

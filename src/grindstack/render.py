@@ -42,7 +42,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .io import InputError, Mp4Writer, atomic_path, read_image, read_volume_tiff, write_image
+from grindstack.io import InputError, Mp4Writer, atomic_path, read_image, read_volume_tiff, write_image
 
 _LOG = logging.getLogger(__name__)
 

@@ -8,7 +8,7 @@ import sys
 import time
 from contextlib import contextmanager
 
-from .io import InputError
+from grindstack.io import InputError
 
 
 def logger_for(snakemake, name: str) -> logging.Logger:

@@ -18,8 +18,13 @@ import logging
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 
+import matplotlib
+import matplotlib.pyplot as plt
 import numpy as np
+from skimage import filters
 
+from grindstack.imaging import average_down, flatten_background, resolve_modality, to_grey
+from grindstack.imaging import invert as invert_grey
 from grindstack.io import (
     InputError,
     atomic_path,
@@ -33,185 +38,6 @@ from grindstack.qc import check, clear_failure_evidence, gate
 from grindstack.retouch import apply_mask, find_masks, load_mask
 
 _LOG = logging.getLogger("grindstack.volume")
-
-#: Rec. 709 luma weights
-LUMINANCE_WEIGHTS = (0.2126, 0.7152, 0.0722)
-_CHANNELS = {"red": 0, "green": 1, "blue": 2}
-
-
-# ----------------------------------------------------------------------------- array functions
-
-
-def channel_weights(channel) -> tuple[float, float, float] | int:
-    """Resolve a ``channel`` setting: an index for red/green/blue, else 3 weights summing to 1.
-
-    ``channel`` is ``"red"``, ``"green"``, ``"blue"``, ``"luminance"`` (Rec. 709) or a list
-    of three non-negative weights ``[w_r, w_g, w_b]`` (normalised to sum 1).
-    """
-    if isinstance(channel, str):
-        key = channel.lower()
-        if key in _CHANNELS:
-            return _CHANNELS[key]
-        if key == "luminance":
-            return LUMINANCE_WEIGHTS
-        raise InputError(
-            f"volume.channel {channel!r} is not one of red, green, blue, luminance or a list of 3 weights"
-        )
-    try:
-        w = [float(v) for v in channel]
-    except TypeError:
-        raise InputError(f"volume.channel {channel!r}: expected a name or a list of 3 weights") from None
-    if len(w) != 3 or min(w) < 0 or sum(w) <= 0:
-        raise InputError(f"volume.channel {channel!r}: give 3 non-negative weights [w_r, w_g, w_b], not all 0")
-    s = sum(w)
-    return tuple(v / s for v in w)
-
-
-def to_grey(rgb: np.ndarray, channel="red") -> np.ndarray:
-    """One grey channel of a colour slice, in the input dtype (its dynamic range kept).
-
-    Parameters
-    ----------
-    rgb : ndarray ``(h, w, 3)`` (or ``(h, w)`` / ``(h, w, 1)`` grey), uint8/uint16
-    channel : str or sequence of 3 floats
-        ``red``/``green``/``blue`` (that channel, exactly), ``luminance`` (Rec. 709
-        weights 0.2126, 0.7152, 0.0722) or weights ``[w_r, w_g, w_b]`` normalised to sum 1.
-        Grey inputs are returned as they are whatever the channel.
-
-    Returns
-    -------
-    ndarray ``(h, w)``, same dtype (weighted sums rounded to the nearest integer).
-    """
-    a = np.asarray(rgb)
-    if a.ndim == 2:
-        return a.copy()
-    if a.shape[2] < 3:
-        return a[:, :, 0].copy()
-    w = channel_weights(channel)
-    if isinstance(w, int):
-        return np.ascontiguousarray(a[:, :, w])
-    g = a[:, :, 0] * w[0] + a[:, :, 1] * np.float32(w[1]) + a[:, :, 2] * np.float32(w[2])
-    if a.dtype.kind in "ui":
-        info = np.iinfo(a.dtype)
-        return np.clip(np.rint(g), info.min, info.max).astype(a.dtype)
-    return g.astype(a.dtype)
-
-
-def invert(grey: np.ndarray) -> np.ndarray:
-    """Invert a grey image in its dtype range (``max - v``), so dark calcite becomes bright."""
-    a = np.asarray(grey)
-    if a.dtype.kind in "ui":
-        return (np.iinfo(a.dtype).max - a).astype(a.dtype)
-    return 1.0 - a
-
-
-_invert = invert
-
-
-def average_down(volume_or_slice: np.ndarray, *factor: int) -> np.ndarray:
-    """Integral average-down: the mean of each block of ``factor`` samples per axis.
-
-    Parameters
-    ----------
-    volume_or_slice : ndarray
-        2-D slice or 3-D ``(z, y, x)`` volume.
-    *factor : int
-        One factor for every axis, or one per axis (``average_down(v, 2)`` or
-        ``average_down(v, 1, 2, 2)``).
-
-    Returns
-    -------
-    ndarray of float64
-        Size ``n // f`` along each axis. **Partial edge blocks are dropped** (the last
-        ``n % f`` rows/columns/slices), so every output sample is a mean of exactly
-        ``prod(factor)`` inputs and the voxel size is exactly ``f`` times the input's.
-    """
-    from skimage.measure import block_reduce
-
-    a = np.asarray(volume_or_slice)
-    if not factor:
-        factor = (1,)
-    f = tuple(int(v) for v in factor)
-    if len(f) == 1:
-        f = f * a.ndim
-    if len(f) != a.ndim or min(f) < 1:
-        raise ValueError(f"average_down: need {a.ndim} factors >= 1, got {factor}")
-    if any(n < k for n, k in zip(a.shape, f, strict=True)):
-        raise InputError(f"average-down factor {f} is larger than the data {a.shape}")
-    if all(k == 1 for k in f):
-        return a.astype(np.float64)
-    crop = tuple(slice(0, (n // k) * k) for n, k in zip(a.shape, f, strict=True))
-    return block_reduce(a[crop].astype(np.float64), block_size=f, func=np.mean)
-
-
-def flatten_background(grey_slice: np.ndarray, sigma_px: float, *, mode: str = "subtract") -> np.ndarray:
-    """Reduce slow background variations (reduction halos, uneven lighting).
-
-    A heavily blurred copy (Gaussian, ``sigma_px`` px, much larger than the fossil's
-    structures) estimates the local background; it is subtracted (``mode="subtract"``:
-    ``v - blur + mean(blur)``) or divided out (``mode="divide"``: ``v / blur * mean(blur)``).
-    The result is clipped to the dtype range and returned in the input dtype.
-    ``sigma_px <= 0`` returns the slice unchanged.
-    """
-    from scipy.ndimage import gaussian_filter
-
-    a = np.asarray(grey_slice)
-    if sigma_px is None or sigma_px <= 0:
-        return a.copy()
-    f = a.astype(np.float32)
-    blur = gaussian_filter(f, float(sigma_px), mode="reflect")
-    level = float(blur.mean(dtype=np.float64))  # float64: numpy 2 sums float32 differently
-    if mode == "subtract":
-        out = f - blur + level
-    elif mode == "divide":
-        out = f / np.maximum(blur, 1e-3) * level
-    else:
-        raise ValueError(f"flatten mode must be 'subtract' or 'divide', not {mode!r}")
-    if a.dtype.kind in "ui":
-        info = np.iinfo(a.dtype)
-        return np.clip(np.rint(out), info.min, info.max).astype(a.dtype)
-    return out.astype(a.dtype)
-
-
-AUTO_FLATTEN_PX = 25.0  # flatten_sigma_px: auto on colour photographs (1 mm at 40 µm/px)
-
-
-GREY_CHROMA = 0.02  # a stack whose colour channels differ by less than this share of full scale is grey
-
-
-def is_grey(*images: np.ndarray) -> bool:
-    """One channel, or colour channels that hardly differ (mean of max - min over the pixels
-    below ``GREY_CHROMA`` of full scale): a grey stack, maybe saved as RGB. Grinding photos
-    (beige matrix, bluish resin, reddish fossils) are far above it. All ``images`` (slices of
-    one stack, e.g. the first and the middle one) must be grey."""
-    for image in images:
-        a = np.asarray(image)
-        if a.ndim == 2 or a.shape[2] == 1:
-            continue
-        step = max(1, (a.shape[0] * a.shape[1]) // 200_000)
-        flat = a.reshape(-1, a.shape[2])[::step, :3].astype(np.float64)
-        full = float(np.iinfo(a.dtype).max) if a.dtype.kind in "ui" else 1.0
-        if float(np.mean(flat.max(axis=1) - flat.min(axis=1))) > GREY_CHROMA * full:
-            return False
-    return True
-
-
-def resolve_modality(images, invert, flatten_sigma_px) -> tuple[bool, float, str]:
-    """``(invert, flatten_sigma_px, modality)`` with ``auto`` settled from ``images`` (a
-    slice or a list of slices of the stack, see :func:`is_grey`): colour
-    photographs of a ground block (dark fossil in a light matrix, uneven lighting) are
-    inverted and flattened; grey stacks (CT and other tomography, segmented stacks: bright is
-    dense, even) are not. ``modality`` is ``"colour"`` or ``"grey"``."""
-    grey = is_grey(*(images if isinstance(images, list | tuple) else [images]))
-    if isinstance(invert, str):
-        if invert != "auto":
-            raise InputError(f"volume.invert {invert!r}: must be true, false or auto")
-        invert = not grey
-    if isinstance(flatten_sigma_px, str):
-        if flatten_sigma_px != "auto":
-            raise InputError(f"volume.flatten_sigma_px {flatten_sigma_px!r}: must be a number of px or auto")
-        flatten_sigma_px = 0.0 if grey else AUTO_FLATTEN_PX
-    return bool(invert), float(flatten_sigma_px or 0), "grey" if grey else "colour"
 
 
 def fill_positions(n_total: int, dropped_positions: Sequence[int]) -> list[tuple[int, int | None, int | None]]:
@@ -387,7 +213,7 @@ def build_volume(
             )
         grey = to_grey(img, channel)
         if invert:
-            grey = _invert(grey)
+            grey = invert_grey(grey)
         layers = []
         for source in (masks, diss_masks):
             if p.stem in source:
@@ -487,8 +313,6 @@ def auto_threshold(values: np.ndarray, method: str = "yen") -> float:
     of the block, and Otsu then tends to split the matrix's own light and dark patches
     (measured on the simulator: Dice with the true fossil 0.72-0.86 for Yen, 0.11-0.67
     for Otsu)."""
-    from skimage import filters
-
     funcs = {
         "yen": filters.threshold_yen,
         "otsu": filters.threshold_otsu,
@@ -682,10 +506,7 @@ def choose_threshold(
 
 def plot_histogram(vol: np.ndarray, threshold: float, out_png: Path, *, title: str = "") -> None:
     """Histogram of the grey values (log counts) with the threshold as a vertical line."""
-    import matplotlib
-
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
 
     v = _sample_voxels(vol, 20_000_000)
     hi = 255 if vol.dtype == np.uint8 else max(int(v.max()), 1)
@@ -721,10 +542,7 @@ def plot_contact_sheet(
     """Contact sheet: ``n_slices`` evenly spaced slices (grey), the region above
     ``threshold`` tinted (translucent cyan) and outlined (yellow), labelled ``slice k``
     (z index of the volume) and its depth in mm."""
-    import matplotlib
-
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
 
     nz = vol.shape[0]
     n = max(1, min(int(n_slices), nz))

@@ -19,21 +19,18 @@ rule assemble:
         parts=directory(f"{RES}/assemblies/{{assembly}}/parts"),
         provenance=f"{RES}/assemblies/{{assembly}}/placement.provenance.json",
     params:
-        parts=lambda wc: assembly_parts(wc.assembly),
+        parts=lambda wc: P.assembly_parts(wc.assembly),
         gap_mm=lambda wc: config["assemblies"][wc.assembly]["gap_mm"],
         icp_refine=lambda wc: config["assemblies"][wc.assembly]["icp_refine"],
-        # the joined model is meshed with the reference part's mesh settings
-        mesh=lambda wc: PARAMS[parse_part(config["assemblies"][wc.assembly]["parts"][0]["part"])[0]]["mesh"],
-        code=code_digest("assemble", "mesh", "volume", "render", "io"),
+        mesh=lambda wc: P.assembly_mesh_params(wc.assembly),
+        code=code_digest("assemble"),
     log:
         f"{RES}/logs/assemble/{{assembly}}.log",
     benchmark:
         f"{RES}/benchmarks/assemble/{{assembly}}.tsv"
     threads: 2
     resources:
-        # the joined field: float32 of both halves' volumes (x 4 per uint8 voxel), resampled, meshed
-        mem_mb=lambda wc: int(3000 + 12 * sum(volume_mb(parse_part(p["part"])[0])
-                                              for p in config["assemblies"][wc.assembly]["parts"])),
+        mem_mb=mem_mb("assemble", "assembly"),
         runtime=20,
     script:
         "../scripts/assemble.py"
@@ -54,8 +51,8 @@ rule assembly_turntable:
         blend=f"{RES}/assemblies/{{assembly}}/render/assembly.blend",
         provenance=f"{RES}/assemblies/{{assembly}}/render/turntable.provenance.json",
     params:
-        render=render_params(),
-        code=code_digest("render", "io"),
+        render=P.render_params(),
+        code=code_digest("render"),
     log:
         f"{RES}/logs/assembly_turntable/{{assembly}}.log",
     benchmark:

@@ -25,15 +25,14 @@ rule mesh:
         mesh=lambda wc: PARAMS[wc.specimen]["mesh"],
         qc=config["qc"],
         qc_failed_dir=lambda wc: f"{RES}/{wc.specimen}/qc/failed/mesh_{wc.recon}",
-        code=code_digest("mesh", "io", "qc"),
+        code=code_digest("mesh"),
     log:
         f"{RES}/logs/mesh/{{specimen}}/{{recon}}.log",
     benchmark:
         f"{RES}/benchmarks/mesh/{{specimen}}/{{recon}}.tsv"
     threads: 1
     resources:
-        # the full volume is read, then meshed (at the mesh's own average-down)
-        mem_mb=lambda wc: int(800 + volume_mb(wc.specimen) * (1 + 4 / PARAMS[wc.specimen]["mesh"]["downsample"] ** 3)),
-        runtime=lambda wc: 10 + n_slices(wc.specimen) // 50,
+        mem_mb=mem_mb("mesh"),
+        runtime=runtime_min("mesh"),
     script:
         "../scripts/mesh.py"

@@ -8,7 +8,7 @@ rule qc_specimen:
     input:
         crop=f"{RES}/{{specimen}}/registered/crop.json",
         threshold=f"{RES}/{{specimen}}/threshold/threshold.json",
-        stats=lambda wc: [f"{RES}/{wc.specimen}/mesh/{r}_stats.json" for r in recons(wc.specimen)],
+        stats=lambda wc: [f"{RES}/{wc.specimen}/mesh/{r}_stats.json" for r in P.recons(wc.specimen)],
         drift=f"{RES}/{{specimen}}/registered/drift.png",
         histogram=f"{RES}/{{specimen}}/threshold/histogram.png",
         contact=f"{RES}/{{specimen}}/threshold/contact_sheet.png",
@@ -16,8 +16,8 @@ rule qc_specimen:
     output:
         json=f"{RES}/{{specimen}}/qc.json",
     params:
-        recons=lambda wc: recons(wc.specimen),
-        code=code_digest("qc", "io"),
+        recons=lambda wc: P.recons(wc.specimen),
+        code=code_digest("qc"),
     log:
         f"{RES}/logs/qc/{{specimen}}.log",
     benchmark:
@@ -39,7 +39,7 @@ rule qc_report:
         html=report(f"{RES}/qc.html", caption="../report/qc.rst", category="0 Quality control"),
     params:
         assemblies=list(config["assemblies"]),
-        code=code_digest("qc", "io"),
+        code=code_digest("qc"),
     log:
         f"{RES}/logs/qc/report.log",
     benchmark:

@@ -22,9 +22,9 @@ rule turntable:
         blend=f"{RES}/{{specimen}}/render/{{recon}}.blend",
         provenance=f"{RES}/{{specimen}}/render/{{recon}}_turntable.provenance.json",
     params:
-        render=render_params(),
+        render=P.render_params(),
         colours=None,
-        code=code_digest("render", "io"),
+        code=code_digest("render"),
     log:
         f"{RES}/logs/turntable/{{specimen}}/{{recon}}.log",
     benchmark:
@@ -32,7 +32,7 @@ rule turntable:
     threads: 2
     resources:
         mem_mb=3000,
-        runtime=lambda wc: 10 + config["render"].get("frames", 36) // 6,
+        runtime=10 + config["render"]["frames"] // 6,
     script:
         "../scripts/turntable.py"
 
@@ -53,17 +53,17 @@ rule xray:
         poster=f"{RES}/{{specimen}}/render/{{recon}}_xray_poster.png",
         provenance=f"{RES}/{{specimen}}/render/{{recon}}_xray.provenance.json",
     params:
-        xray=xray_params(),
-        keep_radius_vox=lambda wc: keep_radius_vox(wc.specimen),
-        code=code_digest("render", "io"),
+        xray=P.xray_params(),
+        keep_radius_vox=lambda wc: P.keep_radius_vox(wc.specimen),
+        code=code_digest("render"),
     log:
         f"{RES}/logs/xray/{{specimen}}/{{recon}}.log",
     benchmark:
         f"{RES}/benchmarks/xray/{{specimen}}/{{recon}}.tsv"
     threads: 2
     resources:
-        mem_mb=lambda wc: int(600 + 8 * volume_mb(wc.specimen)),
-        runtime=lambda wc: 10 + n_slices(wc.specimen) // 50,
+        mem_mb=mem_mb("xray"),
+        runtime=runtime_min("xray"),
     script:
         "../scripts/xray.py"
 
@@ -82,8 +82,8 @@ rule side_by_side:
         ),
         provenance=f"{RES}/{{specimen}}/render/{{recon}}_side_by_side.provenance.json",
     params:
-        fps=config["render"].get("fps", 12),
-        code=code_digest("render", "io"),
+        fps=config["render"]["fps"],
+        code=code_digest("render"),
     log:
         f"{RES}/logs/side_by_side/{{specimen}}/{{recon}}.log",
     benchmark:
@@ -110,19 +110,17 @@ rule assembly_xray:
         poster=f"{RES}/assemblies/{{assembly}}/render/xray_poster.png",
         provenance=f"{RES}/assemblies/{{assembly}}/render/xray.provenance.json",
     params:
-        xray=xray_params(),
-        part_names=lambda wc: [p["name"] for p in assembly_parts(wc.assembly)],
-        keep_radius_vox=lambda wc: [
-            keep_radius_vox(parse_part(p["part"])[0]) for p in config["assemblies"][wc.assembly]["parts"]
-        ],
-        code=code_digest("render", "io"),
+        xray=P.xray_params(),
+        part_names=lambda wc: [p["name"] for p in P.assembly_parts(wc.assembly)],
+        keep_radius_vox=lambda wc: [P.keep_radius_vox(sp) for _, _, sp, _ in P.assembly_part_specs(wc.assembly)],
+        code=code_digest("render"),
     log:
         f"{RES}/logs/assembly_xray/{{assembly}}.log",
     benchmark:
         f"{RES}/benchmarks/assembly_xray/{{assembly}}.tsv"
     threads: 2
     resources:
-        mem_mb=lambda wc: int(600 + 8 * assembly_volume_mb(wc.assembly)),
+        mem_mb=mem_mb("assembly_xray", "assembly"),
         runtime=30,
     script:
         "../scripts/assembly_xray.py"
@@ -141,8 +139,8 @@ rule assembly_side_by_side:
         ),
         provenance=f"{RES}/assemblies/{{assembly}}/render/side_by_side.provenance.json",
     params:
-        fps=config["render"].get("fps", 12),
-        code=code_digest("render", "io"),
+        fps=config["render"]["fps"],
+        code=code_digest("render"),
     log:
         f"{RES}/logs/assembly_side_by_side/{{assembly}}.log",
     benchmark:

@@ -13,15 +13,15 @@ rule retouch_templates:
         directory(f"{RES}/{{specimen}}/retouch_templates"),
     params:
         volume=lambda wc: PARAMS[wc.specimen]["volume"],
-        code=code_digest("retouch", "volume", "video", "io"),
+        code=code_digest("retouch"),
     log:
         f"{RES}/logs/retouch_templates/{{specimen}}.log",
     benchmark:
         f"{RES}/benchmarks/retouch_templates/{{specimen}}.tsv"
     threads: 1
     resources:
-        mem_mb=lambda wc: int(400 + 10 * slice_mb(wc.specimen)),
-        runtime=lambda wc: 5 + n_slices(wc.specimen) // 60,
+        mem_mb=mem_mb("templates"),
+        runtime=runtime_min("templates"),
     script:
         "../scripts/retouch_templates.py"
 

@@ -9,14 +9,14 @@ rule simulate:
         directory(f"{RES}/simulated/{{sim}}"),
     params:
         cfg=lambda wc: config["simulate"][wc.sim],
-        code=code_digest("simulate", "io", "geometry", "render"),  # render: the blockface card's digits
+        code=code_digest("simulate"),
     log:
         f"{RES}/logs/simulate/{{sim}}.log",
     benchmark:
         f"{RES}/benchmarks/simulate/{{sim}}.tsv"
     threads: 1
     resources:
-        mem_mb=lambda wc: 600 + int(config["simulate"][wc.sim]["n_slices"] * config["simulate"][wc.sim]["height"] * config["simulate"][wc.sim]["width"] * 2 / 1e6),
-        runtime=lambda wc: 5 + config["simulate"][wc.sim]["n_slices"] // 20,
+        mem_mb=mem_mb("simulate", "sim"),
+        runtime=runtime_min("simulate", "sim"),
     script:
         "../scripts/simulate.py"

@@ -16,17 +16,17 @@ rule volume:
     params:
         volume=lambda wc: PARAMS[wc.specimen]["volume"],
         units=lambda wc: PARAMS[wc.specimen]["units"],
-        mask_dir=lambda wc: str(mask_dir(wc.specimen)),
-        dissection=lambda wc: dissection(wc.specimen, wc.recon),
-        code=code_digest("volume", "retouch", "io"),
+        mask_dir=lambda wc: str(P.mask_dir(wc.specimen)),
+        dissection=lambda wc: P.dissection(wc.specimen, wc.recon),
+        code=code_digest("volume"),
     log:
         f"{RES}/logs/volume/{{specimen}}/{{recon}}.log",
     benchmark:
         f"{RES}/benchmarks/volume/{{specimen}}/{{recon}}.tsv"
     threads: 1
     resources:
-        mem_mb=lambda wc: int(500 + 3 * volume_mb(wc.specimen) + 20 * slice_mb(wc.specimen)),
-        runtime=lambda wc: 5 + n_slices(wc.specimen) // 60,
+        mem_mb=mem_mb("volume"),
+        runtime=runtime_min("volume"),
     script:
         "../scripts/volume.py"
 
@@ -53,14 +53,14 @@ rule threshold:
         threshold=lambda wc: PARAMS[wc.specimen]["threshold"],
         qc=config["qc"],
         qc_failed_dir=lambda wc: f"{RES}/{wc.specimen}/qc/failed/threshold",
-        code=code_digest("volume", "io", "qc"),
+        code=code_digest("volume"),
     log:
         f"{RES}/logs/threshold/{{specimen}}.log",
     benchmark:
         f"{RES}/benchmarks/threshold/{{specimen}}.tsv"
     threads: 1
     resources:
-        mem_mb=lambda wc: int(400 + 3 * volume_mb(wc.specimen)),
+        mem_mb=mem_mb("threshold"),
         runtime=10,
     script:
         "../scripts/threshold.py"

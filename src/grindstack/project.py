@@ -1,0 +1,495 @@
+"""The project a run works on: the validated config and specimen sheet, and what the workflow
+derives from them — each specimen's raw inputs and their identity, its size and the resources
+its jobs need, its reconstructions and masks, the assemblies' part lists, the render settings
+and the targets of ``rule all``.
+
+The Snakefile's ``common.smk`` builds one :class:`Project` and keeps only the wiring (input
+functions and wildcard constraints); everything here is plain Python, tested without
+Snakemake (``tests/test_project.py``). Paths are relative to the workflow folder, outputs under
+``results/``.
+
+Layer: the top of the package (beside the rule scripts): it may import any stage module.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import json
+import os
+import stat
+from pathlib import Path
+
+from grindstack import config as gcfg
+from grindstack import io as gio
+from grindstack.render import PRESETS, xray_colormap_lut
+from grindstack.retouch import MASK_SUFFIXES
+
+RES = "results"
+TIFF_SUFFIXES = (".tif", ".tiff")
+
+
+def parse_part(name: str) -> tuple[str, str]:
+    """An assembly part is ``specimen`` or ``specimen/dissection``: ``(specimen, recon)``."""
+    sp, _, recon = name.partition("/")
+    return sp, (recon or "whole")
+
+
+def fingerprint(path, chunk: int = 1 << 20) -> str:
+    """SHA-256 of a file's size, first and last MiB: cheap, and never equal for two
+    different photos of a grinding run (their pixels differ everywhere)."""
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        size = fh.seek(0, 2)
+        h.update(str(size).encode())
+        fh.seek(0)
+        h.update(fh.read(chunk))
+        fh.seek(max(chunk, size - chunk))
+        h.update(fh.read(chunk))
+    return h.hexdigest()
+
+
+def list_raw_folder(folder: Path) -> tuple[tuple[str, int, int], ...]:
+    """``((path, bytes, mtime_ns), ...)`` of the image files of a raw folder in name order
+    (hidden and system files skipped; one ``stat`` per file, so 15,000 photos cost a few ms)."""
+    out = []
+    with os.scandir(folder) as entries:
+        for e in entries:
+            name = e.name
+            if name.startswith(".") or name.lower() in gio.SYSTEM_FILES:
+                continue
+            if os.path.splitext(name)[1].lower() not in gio.IMAGE_SUFFIXES:
+                continue
+            try:
+                st = e.stat()
+            except OSError:
+                continue
+            if stat.S_ISREG(st.st_mode):
+                out.append((os.path.join(str(folder), name), st.st_size, st.st_mtime_ns))
+    return tuple(sorted(out))
+
+
+def list_masks(folder) -> list[str]:
+    """The retouch mask files of a folder (none if it does not exist), in name order."""
+    d = Path(folder)
+    if not d.is_dir():
+        return []
+    return sorted(str(p) for p in d.iterdir()
+                  if p.is_file() and not gio.is_hidden_or_system(p) and p.suffix.lower() in MASK_SUFFIXES)
+
+
+class Project:
+    """The config and sheet of one run and everything derived from them.
+
+    Parameters
+    ----------
+    config : dict
+        The validated config (schema defaults filled in), as Snakemake holds it.
+    specimens : dict
+        ``{specimen: sheet row}`` from :func:`grindstack.config.load_sheet`.
+    """
+
+    def __init__(self, config: dict, specimens: dict):
+        self.config = config
+        self.specimens = specimens
+        self.params = {sp: gcfg.specimen_params(config, row) for sp, row in specimens.items()}
+        self.raw_listing = functools.cache(self._raw_listing)
+        self.specimen_shape = functools.cache(self._specimen_shape)
+        self.raw_slice_count = functools.cache(self._raw_slice_count)
+
+    @classmethod
+    def load(cls, config: dict, schemas: Path) -> Project:
+        """Validate ``config`` (updated in place with the defaults) and its sheet, check the
+        project (:meth:`check`) and return it; bad input raises :class:`~grindstack.io.InputError`."""
+        config.update(gcfg.validate_config(config, Path(schemas) / "config.schema.yaml"))
+        specimens = gcfg.load_sheet(config["specimens"], Path(schemas) / "specimens.schema.yaml")
+        project = cls(config, specimens)
+        project.check()
+        return project
+
+    # ------------------------------------------------------------------ raw inputs
+
+    def simulated_source(self, sp: str) -> str | None:
+        """Name of the ``simulate`` entry that produces this specimen's raw_dir, or None."""
+        parts = Path(self.specimens[sp]["raw_dir"]).parts
+        if len(parts) >= 4 and parts[0] == RES and parts[1] == "simulated" and parts[2] in self.config["simulate"]:
+            return parts[2]
+        return None
+
+    def _raw_listing(self, sp: str) -> tuple[tuple[str, int, int], ...]:
+        """``((path, bytes, mtime_ns), ...)`` of a specimen's raw photos in name order: the
+        image files of its raw_dir, or the raw_dir itself when it is a multi-page TIFF."""
+        d = Path(self.specimens[sp]["raw_dir"])
+        if d.is_file():
+            st = d.stat()
+            return ((str(d), st.st_size, st.st_mtime_ns),)
+        return list_raw_folder(d)
+
+    def raw_files(self, sp: str) -> tuple[str, ...]:
+        """The raw photo files of a specimen (or its one multi-page TIFF)."""
+        return tuple(p for p, _, _ in self.raw_listing(sp))
+
+    def raw_inputs(self, sp: str):
+        """The register rule's input: the simulate output folder, or the photos themselves
+        (so replacing one photo reruns that specimen)."""
+        sim = self.simulated_source(sp)
+        if sim is not None:
+            return f"{RES}/simulated/{sim}"
+        return list(self.raw_files(sp))
+
+    def raw_digest(self, sp: str) -> str:
+        """Identity of a specimen's raw photos (every file's name, size and mtime_ns), a
+        ``params:`` value of the rules that read them: any change of the set reruns that
+        specimen, including a photo replaced by a copy with an older time (``cp -p``,
+        ``rsync -a``), which the modification-time check alone misses."""
+        sim = self.simulated_source(sp)
+        if sim is not None:
+            return f"simulated {sim}"  # the simulate rule's output; its params cover it
+        listing = self.raw_listing(sp)
+        text = "".join(f"{os.path.basename(path)}\t{size}\t{mtime_ns}\n" for path, size, mtime_ns in listing)
+        return f"{len(listing)} files {hashlib.sha256(text.encode()).hexdigest()[:20]}"
+
+    def _raw_slice_count(self, sp: str) -> int:
+        """Slices of a (non-simulated) specimen: its image files, or the pages of its one TIFF."""
+        files = self.raw_files(sp)
+        if len(files) == 1 and Path(files[0]).suffix.lower() in TIFF_SUFFIXES:
+            try:
+                return gio.count_pages(Path(files[0]))
+            except gio.InputError as e:
+                raise gio.InputError(f"specimen {sp!r}: {e}") from None
+        return len(files)
+
+    def corrections_input(self, sp: str) -> list[str]:
+        """The specimen's manual registration corrections file, if the user wrote one."""
+        p = Path("config/registration") / f"{sp}.tsv"
+        return [str(p)] if p.exists() else []
+
+    # ------------------------------------------------------------------ size and resources
+
+    def _specimen_shape(self, sp: str) -> tuple[int, int, int, int, int]:
+        """(slices, height, width, channels, bytes per sample) from the sheet and the first
+        photo's header: cheap, so a dry run on many specimens stays fast."""
+        sim = self.simulated_source(sp)
+        if sim is not None:
+            s = self.config["simulate"][sim]
+            n = s["n_slices"] if s.get("split", "pair") == "none" else (s["n_slices"] + 1) // 2
+            return n, s["height"], s["width"], 3, 1
+        files = self.raw_files(sp)
+        if not files:
+            return 1, 1000, 800, 3, 1  # the register job reports the empty folder
+        try:
+            info = gio.image_info(Path(files[0]))
+        except gio.InputError as e:
+            raise gio.InputError(f"specimen {sp!r}: {e}") from None
+        return self.raw_slice_count(sp), info.height, info.width, info.channels, 1 if info.dtype == "uint8" else 2
+
+    def n_slices(self, sp: str) -> int:
+        """Number of slices of a specimen."""
+        return self.specimen_shape(sp)[0]
+
+    def slice_mb(self, sp: str) -> float:
+        """Size of one raw photo in memory, MB."""
+        _, h, w, c, b = self.specimen_shape(sp)
+        return h * w * c * b / 1e6
+
+    def volume_mb(self, sp: str) -> float:
+        """Size of the specimen's grey volume after the average-down, MB."""
+        n, h, w, _, b = self.specimen_shape(sp)
+        v = self.params[sp]["volume"]
+        return n * h * w * b / 1e6 / (v["xy_factor"] ** 2 * v["z_factor"])
+
+    def assembly_volume_mb(self, asm: str) -> float:
+        """Sum of the volumes of an assembly's parts, MB."""
+        return sum(self.volume_mb(parse_part(p["part"])[0]) for p in self.config["assemblies"][asm]["parts"])
+
+    def mem_mb(self, rule: str, name: str) -> int:
+        """Memory (MB) the job of ``rule`` for specimen or assembly ``name`` needs: a model of
+        what the stage holds at once (photos in flight, the volume, its float copies)."""
+        if rule == "simulate":
+            s = self.config["simulate"][name]
+            return 600 + int(s["n_slices"] * s["height"] * s["width"] * 2 / 1e6)
+        if rule == "assemble":  # the joined field: float32 of both halves (x 4 per uint8 voxel), meshed
+            return int(3000 + 12 * self.assembly_volume_mb(name))
+        if rule == "assembly_xray":
+            return int(600 + 8 * self.assembly_volume_mb(name))
+        slice_mb, volume_mb = self.slice_mb(name), self.volume_mb(name)
+        models = {
+            "register": 500 + 120 * slice_mb,
+            "video": 400 + 10 * slice_mb,
+            "templates": 400 + 10 * slice_mb,
+            "volume": 500 + 3 * volume_mb + 20 * slice_mb,
+            "threshold": 400 + 3 * volume_mb,
+            # the full volume is read, then meshed (at the mesh's own average-down)
+            "mesh": 800 + volume_mb * (1 + 4 / self.params[name]["mesh"]["downsample"] ** 3),
+            "xray": 600 + 8 * volume_mb,
+        }
+        return int(models[rule])
+
+    def runtime_min(self, rule: str, name: str) -> int:
+        """Wall time (minutes) to ask the cluster for, from the number of slices."""
+        if rule == "simulate":
+            return 5 + self.config["simulate"][name]["n_slices"] // 20
+        per_minute = {"register": 60, "video": 100, "templates": 60, "volume": 60, "mesh": 50, "xray": 50}
+        base = {"mesh": 10, "xray": 10}.get(rule, 5)
+        return base + self.n_slices(name) // per_minute[rule]
+
+    # ------------------------------------------------------------------ reconstructions
+
+    def recons(self, sp: str) -> list[str]:
+        """Reconstructions of a specimen: the whole one and its named dissections."""
+        return ["whole"] + list(self.config["dissections"].get(sp, {}))
+
+    def dissection(self, sp: str, recon: str) -> dict | None:
+        """The dissection's definition (with its name), or None for the whole specimen."""
+        if recon == "whole":
+            return None
+        d = dict(self.config["dissections"][sp][recon])
+        d["name"] = recon
+        return d
+
+    def mask_dir(self, sp: str) -> Path:
+        """The folder of a specimen's retouch masks (user data, never written)."""
+        return Path(self.config["retouch"]["dir"]) / sp
+
+    def mask_inputs(self, sp: str, recon: str) -> list[str]:
+        """The retouch masks of a reconstruction: the specimen's, plus the dissection's own."""
+        files = list_masks(self.mask_dir(sp))
+        d = self.dissection(sp, recon)
+        if d and d.get("mask_dir"):
+            files += list_masks(d["mask_dir"])
+        return files
+
+    def keep_radius_vox(self, sp: str) -> int:
+        """The mesh's vertices lie within about ``mesh.downsample`` voxels of the voxels they
+        came from: the X-ray keeps the pieces within that radius of the mesh."""
+        return max(1, int(self.params[sp]["mesh"]["downsample"]))
+
+    # ------------------------------------------------------------------ assemblies
+
+    def assembly_part_specs(self, asm: str) -> list[tuple[int, dict, str, str]]:
+        """``(index, config entry, specimen, recon)`` of each part of an assembly."""
+        return [(i, p, *parse_part(p["part"])) for i, p in enumerate(self.config["assemblies"][asm]["parts"])]
+
+    def assembly_parts(self, asm: str) -> list[dict]:
+        """The parts of an assembly as the assemble and render jobs take them."""
+        return [
+            {
+                "name": sp if recon == "whole" else f"{sp}-{recon}",
+                "specimen": sp,
+                "recon": recon,
+                "placement": p.get("placement", "identity" if i == 0 else "auto"),
+                "colour": p.get("colour"),
+                "channel": self.params[sp]["volume"]["channel"],
+                **self.params[sp]["units"],
+            }
+            for i, p, sp, recon in self.assembly_part_specs(asm)
+        ]
+
+    def assembly_part_inputs(self, asm: str) -> dict[str, str]:
+        """Each part's mesh, transforms and registered slices (keys ``mesh<i>`` ...)."""
+        files = {}
+        for i, _, sp, recon in self.assembly_part_specs(asm):
+            files[f"mesh{i}"] = f"{RES}/{sp}/mesh/{recon}.ply"
+            files[f"transforms{i}"] = f"{RES}/{sp}/registered/transforms.tsv"
+            files[f"slices{i}"] = f"{RES}/{sp}/registered/slices"
+        return files
+
+    def assembly_join_inputs(self, asm: str) -> dict[str, str]:
+        """The volumes and thresholds of the parts joined at the split (the first part and the
+        automatically placed ones): the merged model is meshed from them as one surface."""
+        files = {}
+        for i, p, sp, recon in self.assembly_part_specs(asm):
+            if i == 0 or p.get("placement", "auto") == "auto":
+                files[f"volume{i}"] = f"{RES}/{sp}/volume/{recon}.tif"
+                files[f"volume_json{i}"] = f"{RES}/{sp}/volume/{recon}.json"
+                files[f"threshold{i}"] = f"{RES}/{sp}/threshold/threshold.json"
+        return files
+
+    def assembly_xray_inputs(self, asm: str) -> dict[str, str]:
+        """The placement, the placed parts, and each part's volume and threshold."""
+        files = {"placement": f"{RES}/assemblies/{asm}/placement.json", "parts": f"{RES}/assemblies/{asm}/parts"}
+        for i, _, sp, recon in self.assembly_part_specs(asm):
+            files[f"volume{i}"] = f"{RES}/{sp}/volume/{recon}.tif"
+            files[f"threshold{i}"] = f"{RES}/{sp}/threshold/threshold.json"  # read in fossil mode only
+        return files
+
+    def assembly_mesh_params(self, asm: str) -> dict:
+        """The joined model is meshed with the reference (first) part's mesh settings."""
+        return self.params[self.assembly_part_specs(asm)[0][2]]["mesh"]
+
+    # ------------------------------------------------------------------ renders
+
+    def render_params(self) -> dict:
+        """The turntable's settings: ``render`` without the X-ray's ``xray_*`` keys (the
+        preset supplies frames/resolution/samples unless the config sets them)."""
+        return {k: v for k, v in self.config["render"].items() if not k.startswith("xray_")}
+
+    def xray_params(self) -> dict:
+        """The X-ray's settings; its frames, angles and size are the turntable's."""
+        r = self.config["render"]
+        return {
+            "frames": r["frames"],
+            "fps": r["fps"],
+            "mode": r["xray_mode"],
+            "gamma": r["xray_gamma"],
+            "colormap": r["xray_colormap"],
+            "axis": r["axis"],
+            "elevation_deg": r["elevation_deg"],
+            "direction": r["direction"],
+            "resolution": list(r.get("resolution") or PRESETS[r["preset"]]["resolution"]),
+        }
+
+    def xray_inputs(self, sp: str, recon: str) -> dict[str, str]:
+        """The volume; in fossil mode also the threshold and the mesh (its pieces and framing)."""
+        files = {"tif": f"{RES}/{sp}/volume/{recon}.tif"}
+        if self.config["render"]["xray_mode"] == "fossil":
+            files["threshold"] = f"{RES}/{sp}/threshold/threshold.json"
+            files["mesh"] = f"{RES}/{sp}/mesh/{recon}.ply"
+        return files
+
+    # ------------------------------------------------------------------ targets
+
+    def all_targets(self) -> list[str]:
+        """Everything ``rule all`` makes: per specimen, per reconstruction, per assembly."""
+        t = []
+        for sp in self.specimens:
+            t += [f"{RES}/{sp}/registered/transforms.tsv", f"{RES}/{sp}/video/slices.mp4",
+                  f"{RES}/{sp}/threshold/threshold.json"]
+            if self.params[sp]["video"]["raw"]:
+                t.append(f"{RES}/{sp}/video/raw.mp4")
+            for r in self.recons(sp):
+                t += [f"{RES}/{sp}/mesh/{r}_stats.json", f"{RES}/{sp}/render/{r}_turntable.mp4",
+                      f"{RES}/{sp}/render/{r}_xray.mp4", f"{RES}/{sp}/render/{r}_side_by_side.mp4"]
+            t.append(f"{RES}/{sp}/qc.json")
+        t.append(f"{RES}/qc.html")
+        for asm in self.config["assemblies"]:
+            t += [f"{RES}/assemblies/{asm}/{name}" for name in
+                  ("placement.json", "render/turntable.mp4", "render/xray.mp4", "render/side_by_side.mp4")]
+        return t
+
+    # ------------------------------------------------------------------ checks before any job
+
+    def check(self) -> None:
+        """Every check that needs more than the schemas, before any job runs; the first
+        problem raises :class:`~grindstack.io.InputError` naming the file and the fix."""
+        self.check_raw_dirs()
+        self.check_dissections()
+        self.check_assemblies()
+        self.check_xray_colormap()
+
+    def check_raw_dirs(self) -> None:
+        """Each raw_dir exists and holds at least 2 slices (or is a multi-page TIFF)."""
+        for sp, row in self.specimens.items():
+            if self.simulated_source(sp) is not None:
+                continue
+            d = Path(row["raw_dir"])
+            where = f"{self.config['specimens']}: specimen {sp!r}: raw_dir {str(d)!r}"
+            if d.is_file() and d.suffix.lower() not in TIFF_SUFFIXES:
+                raise gio.InputError(
+                    f"{where} is a single {d.suffix or 'extension-less'} file; give the folder of the photos "
+                    "(one image per slice) or a multi-page TIFF in the raw_dir column")
+            if not d.is_file() and not d.is_dir():
+                raise gio.InputError(f"{where} does not exist; fix the raw_dir column "
+                                     "(paths are relative to the workflow folder)")
+            n = self.raw_slice_count(sp)
+            if n < 2:
+                what = ("holds no slice images (BMP, PNG, JPEG or TIFF)" if n == 0
+                        else f"has 1 slice ({self.raw_files(sp)[0]})")
+                raise gio.InputError(f"{where} {what}; a stack needs at least 2 slices: add the photos "
+                                     "or fix the raw_dir column")
+
+    def check_dissections(self) -> None:
+        """Every dissection belongs to a specimen of the sheet."""
+        for sp in self.config["dissections"]:
+            if sp not in self.specimens:
+                raise gio.InputError(f"config: dissections: specimen {sp!r} is not in {self.config['specimens']}")
+
+    def check_xray_colormap(self) -> None:
+        """``render.xray_colormap`` is grey or a colormap matplotlib knows."""
+        if str(self.config["render"]["xray_colormap"]).lower() not in ("grey", "gray"):
+            try:
+                xray_colormap_lut(self.config["render"]["xray_colormap"])
+            except gio.InputError as e:
+                raise gio.InputError(f"config: {e}") from None
+
+    def check_assemblies(self) -> None:
+        """Each assembly names known parts, each once, and joins different grinding runs."""
+        for asm, a in self.config["assemblies"].items():
+            where = f"config: assemblies: {asm}"
+            names = [p["part"] for p in a["parts"]]
+            for i, p, sp, recon in self.assembly_part_specs(asm):
+                if sp not in self.specimens or recon not in self.recons(sp):
+                    raise gio.InputError(
+                        f"{where}: part {p['part']!r} is neither a specimen of {self.config['specimens']} "
+                        f"nor a dissection of one; known: {', '.join(self.specimens)}")
+                # an assembly joins different grinding runs: a part matched to itself gives a
+                # confident, meaningless placement
+                if p["part"] in names[:i]:
+                    raise gio.InputError(
+                        f"{where}: part {p['part']!r} is listed twice; an assembly joins different "
+                        "specimens (part and counterpart): name the counterpart's own specimen")
+            self._check_distinct_runs(asm, a)
+
+    def _check_distinct_runs(self, asm: str, a: dict) -> None:
+        where = f"config: assemblies: {asm}"
+        names = [p["part"] for p in a["parts"]]
+        sps = [parse_part(n)[0] for n in names]
+        for i, p in enumerate(a["parts"][1:], start=1):
+            if p.get("placement", "auto") == "auto" and sps[i] == sps[0]:
+                raise gio.InputError(
+                    f"{where}: part {names[i]!r} would be placed automatically against {names[0]!r}, a "
+                    f"reconstruction of the same specimen {sps[0]!r}: its faces are the same photos; name the "
+                    "counterpart's own specimen (or give a manual placement)")
+        distinct = list(dict.fromkeys(sps))
+        for i, x in enumerate(distinct):
+            for y in distinct[i + 1:]:
+                why = self.same_photos(x, y)
+                if why:
+                    raise gio.InputError(
+                        f"{where}: specimens {x!r} and {y!r} are the same grinding run: {why}; fix the raw_dir "
+                        f"column of {self.config['specimens']} so each part has its own photos")
+
+    def raw_identity(self, sp: str) -> tuple:
+        """A cheap identity of a specimen's raw photos: for a simulated run the simulate entry
+        (its config) and the half; otherwise the sorted file sizes and the fingerprints of the
+        first and last photo."""
+        sim = self.simulated_source(sp)
+        if sim is not None:
+            half = Path(self.specimens[sp]["raw_dir"]).parts[3:]
+            return ("simulated", json.dumps(self.config["simulate"][sim], sort_keys=True), half)
+        listing = self.raw_listing(sp)
+        if not listing:
+            return ("empty", str(Path(self.specimens[sp]["raw_dir"]).resolve()))
+        return ("photos", tuple(sorted(size for _, size, _ in listing)), fingerprint(listing[0][0]),
+                fingerprint(listing[-1][0]))
+
+    def recorded_photo_checksums(self, sp: str) -> set[str] | None:
+        """{sha256} of the raw photos in the specimen's registration provenance, when that
+        record matches the photos now (same paths and sizes); else None."""
+        prov = Path(RES) / sp / "registered" / "transforms.provenance.json"
+        if self.simulated_source(sp) is not None or not prov.is_file():
+            return None
+        try:
+            rec = json.loads(prov.read_text(encoding="utf-8"))
+            inputs = [i for i in rec["inputs"] if not Path(i["path"]).parts[:2] == ("config", "registration")]
+            recorded = sorted((i["path"], int(i["bytes"])) for i in inputs)
+        except (OSError, ValueError, KeyError, TypeError):
+            return None
+        if recorded != sorted((p, size) for p, size, _ in self.raw_listing(sp)):
+            return None
+        return {i["sha256"] for i in inputs}
+
+    def same_photos(self, a: str, b: str) -> str | None:
+        """Why the raw photos of specimens ``a`` and ``b`` are the same, or None."""
+        da, db = Path(self.specimens[a]["raw_dir"]), Path(self.specimens[b]["raw_dir"])
+        if da.resolve() == db.resolve():
+            return f"both have raw_dir {str(da)!r}"
+        if self.raw_identity(a) == self.raw_identity(b):
+            return (f"their raw photos are copies of each other ({str(da)!r} and {str(db)!r}: same sizes, "
+                    "same first and last photo)")
+        ra, rb = self.recorded_photo_checksums(a), self.recorded_photo_checksums(b)
+        if ra and rb and len(ra & rb) * 2 > min(len(ra), len(rb)):
+            pa, pb = (f"{RES}/{x}/registered/transforms.provenance.json" for x in (a, b))
+            return (f"{len(ra & rb)} of their photos have the same SHA-256 in {pa} and {pb} (if you have "
+                    "replaced the photos since, delete those two provenance files)")
+        return None
