@@ -5,6 +5,8 @@ rule mesh:
     """Isosurface of one reconstruction at the specimen's threshold, in mm."""
     input:
         tif=f"{RES}/{{specimen}}/volume/{{recon}}.tif",
+        # the volume's average-down origin, read beside the TIFF (mesh.mesh_specimen)
+        volume_json=f"{RES}/{{specimen}}/volume/{{recon}}.json",
         threshold=f"{RES}/{{specimen}}/threshold/threshold.json",
         contact=f"{RES}/{{specimen}}/threshold/contact_sheet.png",
     output:

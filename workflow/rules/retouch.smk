@@ -10,7 +10,8 @@ rule retouch_templates:
         transforms=f"{RES}/{{specimen}}/registered/transforms.tsv",
         threshold=f"{RES}/{{specimen}}/threshold/threshold.json",
     output:
-        directory(f"{RES}/{{specimen}}/retouch_templates"),
+        templates=directory(f"{RES}/{{specimen}}/retouch_templates"),
+        provenance=f"{RES}/{{specimen}}/retouch_templates.provenance.json",
     params:
         volume=lambda wc: PARAMS[wc.specimen]["volume"],
         code=code_digest("retouch"),

@@ -6,7 +6,8 @@ rule simulate:
     (its `scenario` key, passed through with the rest of the entry, picks demo, blockface,
     filled, tube or uneven)."""
     output:
-        directory(f"{RES}/simulated/{{sim}}"),
+        run=directory(f"{RES}/simulated/{{sim}}"),
+        provenance=f"{RES}/simulated/{{sim}}.provenance.json",
     params:
         cfg=lambda wc: config["simulate"][wc.sim],
         code=code_digest("simulate"),

@@ -36,6 +36,7 @@ rule raw_video:
         raw=raw_inputs,
     output:
         video=f"{RES}/{{specimen}}/video/raw.mp4",
+        provenance=f"{RES}/{{specimen}}/video/raw.provenance.json",
     params:
         raw_dir=lambda wc: SPECIMENS[wc.specimen]["raw_dir"],
         raw_digest=lambda wc: P.raw_digest(wc.specimen),

@@ -49,6 +49,7 @@ rule threshold:
             category="3 Threshold",
             subcategory="{specimen}",
         ),
+        provenance=f"{RES}/{{specimen}}/threshold/threshold.provenance.json",
     params:
         threshold=lambda wc: PARAMS[wc.specimen]["threshold"],
         qc=config["qc"],

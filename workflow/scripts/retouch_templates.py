@@ -3,6 +3,7 @@
 from pathlib import Path
 
 from grindstack.io import registered_stack
+from grindstack.provenance import write_provenance
 from grindstack.retouch import write_templates
 from grindstack.rulekit import rule_run
 
@@ -12,9 +13,15 @@ with rule_run(snakemake, "retouch_templates") as log:
     write_templates(
         paths,
         Path(snakemake.input.threshold),
-        Path(snakemake.output[0]),
+        Path(snakemake.output.templates),
         channel=v["channel"],
         invert=v["invert"],
         flatten_sigma_px=v["flatten_sigma_px"],
         log=log,
+    )
+    write_provenance(
+        Path(snakemake.output.provenance),
+        inputs=[snakemake.input.transforms, snakemake.input.threshold],
+        params={"volume": v, "code": snakemake.params.code},
+        outputs=[snakemake.output.templates],
     )

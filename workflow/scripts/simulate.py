@@ -6,8 +6,15 @@ The config entry is passed as it is: `seed`, `n_slices`, `height`, `width`, `pix
 
 from pathlib import Path
 
+from grindstack.provenance import write_provenance
 from grindstack.rulekit import rule_run
 from grindstack.simulate import simulate_run
 
 with rule_run(snakemake, "simulate") as log:
-    simulate_run(Path(snakemake.output[0]), log=log, **snakemake.params.cfg)
+    simulate_run(Path(snakemake.output.run), log=log, **snakemake.params.cfg)
+    write_provenance(
+        Path(snakemake.output.provenance),
+        inputs=[],
+        params={"simulate": snakemake.params.cfg, "code": snakemake.params.code},
+        outputs=[snakemake.output.run],
+    )

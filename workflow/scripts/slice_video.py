@@ -15,10 +15,10 @@ with rule_run(snakemake, snakemake.rule) as log:
     else:
         paths, _, _ = registered_stack(Path(snakemake.input.slices), Path(snakemake.input.transforms))
     make_slice_video(paths, Path(snakemake.output.video), fps=v["fps"], max_width=v["max_width"], log=log)
-    if "provenance" in snakemake.output.keys():
-        write_provenance(
-            Path(snakemake.output.provenance),
-            inputs=[snakemake.input.transforms],
-            params={"video": v, "code": snakemake.params.code},
-            outputs=[snakemake.output.video],
-        )
+    raw = snakemake.rule == "raw_video"
+    write_provenance(
+        Path(snakemake.output.provenance),
+        inputs=sorted({s.path for s in paths}) if raw else [snakemake.input.transforms],
+        params={"video": v, "code": snakemake.params.code} | ({"raw_digest": snakemake.params.raw_digest} if raw else {}),
+        outputs=[snakemake.output.video],
+    )

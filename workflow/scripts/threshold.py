@@ -2,6 +2,7 @@
 
 from pathlib import Path
 
+from grindstack.provenance import write_provenance
 from grindstack.rulekit import rule_run
 from grindstack.volume import choose_threshold
 
@@ -19,4 +20,11 @@ with rule_run(snakemake, "threshold") as log:
         qc_failed_dir=Path(snakemake.params.qc_failed_dir),
         specimen=snakemake.wildcards.specimen,
         log=log,
+    )
+    out = snakemake.output
+    write_provenance(
+        Path(out.provenance),
+        inputs=[snakemake.input.tif],
+        params={"threshold": t, "qc": snakemake.params.qc, "code": snakemake.params.code},
+        outputs=[out.json, out.histogram, out.contact],
     )

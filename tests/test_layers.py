@@ -1,0 +1,119 @@
+"""The package's layers (README "Layout"): every module imports only from its own layer or the
+ones below, there is no import cycle, imports are absolute and at module top, and each rule's
+``code_digest`` covers every module its stage imports."""
+
+import ast
+import sys
+from pathlib import Path
+
+import pytest
+
+from grindstack.provenance import code_digest, module_closure, module_imports
+
+SRC = Path(__file__).resolve().parents[1] / "src" / "grindstack"
+
+#: bottom to top; a module may import from its own layer and the layers below it
+LAYERS = [
+    ("files", {"io", "tomo"}),
+    ("foundations", {"params", "geometry", "imaging", "palette", "qc", "provenance", "config"}),
+    ("mesh files", {"meshio"}),
+    ("stages", {"register", "video", "retouch", "volume", "mesh", "assemble", "simulate"}),
+    ("outputs", {"render", "viewer"}),
+    ("workflow", {"project", "rulekit", "__main__"}),
+]
+RANK = {m: i for i, (_, mods) in enumerate(LAYERS) for m in mods}
+
+#: Imports allowed inside functions: Blender's module (bpy, with mathutils) starts Blender and is
+#: needed only in the render child process; every other import is at the module top.
+LAZY_OK = {"bpy", "mathutils"}
+
+
+def _modules() -> list[str]:
+    names = sorted(p.stem for p in SRC.glob("*.py") if p.stem != "__init__")
+    assert len(names) > 15
+    return names
+
+
+def test_every_module_has_a_layer():
+    missing = [m for m in _modules() if m not in RANK]
+    assert not missing, f"add these modules to a layer in tests/test_layers.py and the README: {missing}"
+
+
+def test_no_upward_import():
+    upward = [(m, dep) for m in _modules() for dep in sorted(module_imports(m))
+              if RANK.get(dep, -1) > RANK.get(m, len(LAYERS))]
+    assert not upward, "upward imports (module -> a module of a higher layer): " + ", ".join(
+        f"{m} -> {d}" for m, d in upward)
+
+
+def _cycle_from(start: str) -> list[str] | None:
+    path, on_path = [], set()
+
+    def visit(m):
+        if m in on_path:
+            return path[path.index(m):] + [m]
+        on_path.add(m)
+        path.append(m)
+        for dep in sorted(module_imports(m)):
+            found = visit(dep)
+            if found:
+                return found
+        path.pop()
+        on_path.discard(m)
+        return None
+
+    return visit(start)
+
+
+def test_no_import_cycle():
+    cycles = [c for m in _modules() if (c := _cycle_from(m))]
+    assert not cycles, f"import cycle: {' -> '.join(cycles[0])}"
+
+
+def test_the_cycle_finder_finds_a_cycle(monkeypatch):
+    graph = {"a": {"b"}, "b": {"c"}, "c": {"a"}}
+    monkeypatch.setattr(sys.modules[__name__], "module_imports", lambda m: graph.get(m, set()))
+    assert _cycle_from("a") == ["a", "b", "c", "a"]
+
+
+@pytest.mark.parametrize("module", _modules())
+def test_imports_are_absolute_and_at_module_top(module):
+    tree = ast.parse((SRC / f"{module}.py").read_text(encoding="utf-8"))
+    relative = [n.lineno for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.level > 0]
+    assert not relative, f"{module}.py: relative imports on lines {relative}: write `from grindstack.x import y`"
+    inner = []
+    for fn in ast.walk(tree):
+        if isinstance(fn, ast.FunctionDef | ast.AsyncFunctionDef):
+            for n in ast.walk(fn):
+                if isinstance(n, ast.Import | ast.ImportFrom):
+                    names = [n.module] if isinstance(n, ast.ImportFrom) else [a.name for a in n.names]
+                    if any(str(x).split(".")[0] not in LAZY_OK for x in names):
+                        inner.append((fn.name, n.lineno))
+    assert not inner, f"{module}.py: imports inside functions (move them to the top): {inner}"
+
+
+def test_no_function_longer_than_60_lines():
+    long = []
+    for m in _modules():
+        for n in ast.walk(ast.parse((SRC / f"{m}.py").read_text(encoding="utf-8"))):
+            if isinstance(n, ast.FunctionDef | ast.AsyncFunctionDef) and n.end_lineno - n.lineno + 1 > 60:
+                long.append(f"{m}.{n.name} ({n.end_lineno - n.lineno + 1})")
+    assert not long, "functions over 60 lines: " + ", ".join(long)
+
+
+def test_code_digest_follows_the_import_graph(tmp_path, monkeypatch):
+    assert {"register", "geometry", "imaging", "io", "qc"} <= set(module_closure("register"))
+    assert "render" not in module_closure("register")
+    # a change to a module deep below a stage changes that stage's digest, not another's
+    fake = tmp_path / "grindstack"
+    fake.mkdir()
+    for m in ("io", "imaging", "volume", "mesh"):
+        (fake / f"{m}.py").write_text((SRC / f"{m}.py").read_text(encoding="utf-8"), encoding="utf-8")
+    (fake / "top.py").write_text("from grindstack.volume import build_volume\n")
+    (fake / "other.py").write_text("import numpy\n")
+    monkeypatch.setattr("grindstack.provenance.SRC", fake)
+    before = code_digest("top"), code_digest("other")
+    with open(fake / "io.py", "a", encoding="utf-8") as fh:
+        fh.write("\n# changed\n")
+    after = code_digest("top"), code_digest("other")
+    assert before[0] != after[0] and before[1] == after[1]

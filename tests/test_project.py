@@ -1,0 +1,152 @@
+"""The project a run works on (grindstack.project): raw inputs and their identity, the checks
+before any job, resource models, part lists and targets — without Snakemake."""
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+import tifffile
+
+from grindstack.io import InputError, write_image
+from grindstack.project import Project, fingerprint, list_masks, list_raw_folder, parse_part
+
+REPO = Path(__file__).resolve().parents[1]
+SCHEMAS = REPO / "workflow" / "schemas"
+HEADER = "specimen\traw_dir\tslice_spacing_um\tpixel_size_um\n"
+
+
+def _photos(folder: Path, n: int, value: int, shape=(30, 50, 3)) -> Path:
+    folder.mkdir(parents=True)
+    rng = np.random.default_rng(value)
+    for i in range(n):
+        write_image(folder / f"s{i + 1:03d}.png", rng.integers(0, 255, shape, dtype=np.uint8))
+    return folder
+
+
+def _project(tmp_path: Path, rows: list[str], extra: dict | None = None) -> Project:
+    """A project in tmp_path (the working folder: sheet paths are relative to it)."""
+    sheet = tmp_path / "specimens.tsv"
+    sheet.write_text(HEADER + "".join(r + "\n" for r in rows), encoding="utf-8")
+    config = {"specimens": str(sheet), **(extra or {})}
+    return Project.load(config, SCHEMAS)
+
+
+@pytest.fixture()
+def workdir(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    return tmp_path
+
+
+def test_raw_folder_listing_skips_hidden_system_and_non_image_files(tmp_path):
+    d = _photos(tmp_path / "raw", 3, 1)
+    (d / ".DS_Store").write_bytes(b"x")
+    (d / "Thumbs.db").write_bytes(b"x")
+    (d / "notes.txt").write_text("x")
+    (d / "sub.png").mkdir()
+    names = [Path(p).name for p, _, _ in list_raw_folder(d)]
+    assert names == ["s001.png", "s002.png", "s003.png"]
+
+
+def test_raw_digest_changes_with_the_photos_even_with_an_older_time(workdir):
+    _photos(workdir / "raw", 3, 1)
+    p = _project(workdir, ["a\traw\t40\t40"])
+    before = p.raw_digest("a")
+    assert before.startswith("3 files ")
+    photo = workdir / "raw" / "s002.png"
+    st = photo.stat()
+    os.utime(photo, ns=(st.st_atime_ns, st.st_mtime_ns - 10**9))  # a copy with an older time
+    assert Project(p.config, p.specimens).raw_digest("a") != before
+
+
+def test_multi_page_tiff_is_one_file_with_its_pages_as_slices(workdir):
+    tifffile.imwrite(workdir / "stack.tif", np.zeros((7, 20, 30), np.uint16))
+    p = _project(workdir, ["ct\tstack.tif\t40\t40"])
+    assert p.raw_files("ct") == ("stack.tif",)
+    assert p.n_slices("ct") == 7
+    assert p.specimen_shape("ct") == (7, 20, 30, 1, 2)
+
+
+@pytest.mark.parametrize(
+    ("setup", "message"),
+    [
+        (lambda d: None, "does not exist; fix the raw_dir column"),
+        (lambda d: _photos(d / "raw", 1, 1), "has 1 slice"),
+        (lambda d: (d / "raw").mkdir(), "holds no slice images"),
+        (lambda d: (d / "raw").write_text("x"), "is a single extension-less file"),
+    ],
+)
+def test_bad_raw_dirs_are_refused_before_any_job(workdir, setup, message):
+    setup(workdir)
+    with pytest.raises(InputError, match=message) as e:
+        _project(workdir, ["a\traw\t40\t40"])
+    assert "specimen 'a'" in str(e.value)
+
+
+def test_resource_models_from_the_real_size(workdir):
+    # 120 slices of 1000 x 2000 px colour: the size comes from the first photo's header
+    _photos(workdir / "raw", 120, 1, shape=(2, 2, 3))
+    write_image(workdir / "raw" / "s001.png", np.zeros((1000, 2000, 3), np.uint8))
+    p = _project(workdir, ["a\traw\t40\t40"], {"volume": {"xy_factor": 2}})
+    assert p.slice_mb("a") == pytest.approx(6.0)
+    assert p.volume_mb("a") == pytest.approx(120 * 2.0 / 4)  # one channel, xy halved
+    assert p.mem_mb("register", "a") == 500 + 120 * 6
+    assert p.mem_mb("volume", "a") == int(500 + 3 * 60 + 20 * 6)
+    assert p.mem_mb("mesh", "a") == int(800 + 60 * 5)
+    assert p.runtime_min("register", "a") == 5 + 2
+    assert p.runtime_min("mesh", "a") == 10 + 2
+
+
+def test_parts_targets_and_render_settings(workdir):
+    _photos(workdir / "p", 3, 1)
+    _photos(workdir / "c", 3, 2)
+    extra = {
+        "dissections": {"p": {"head": {"roi": [0, 0, 10, 10]}}},
+        "assemblies": {"nodule": {"parts": [{"part": "p/head"}, {"part": "c"}]}},
+        "render": {"preset": "publication"},
+    }
+    p = _project(workdir, ["p\tp\t40\t20", "c\tc\t50\t20"], extra)
+    assert p.recons("p") == ["whole", "head"]
+    assert p.dissection("p", "head")["name"] == "head"
+    parts = p.assembly_parts("nodule")
+    assert [(x["name"], x["placement"], x["slice_spacing_um"]) for x in parts] == [
+        ("p-head", "identity", 40.0), ("c", "auto", 50.0)]
+    assert set(p.assembly_join_inputs("nodule")) == {"volume0", "volume_json0", "threshold0",
+                                                      "volume1", "volume_json1", "threshold1"}
+    targets = p.all_targets()
+    assert "results/p/mesh/head_stats.json" in targets
+    assert "results/assemblies/nodule/render/xray.mp4" in targets
+    assert "results/c/mesh/head_stats.json" not in targets
+    x = p.xray_params()
+    assert x["resolution"] == [1920, 1080] and x["frames"] == 36 and x["fps"] == 12
+
+
+def test_assemblies_of_the_same_run_are_refused(workdir):
+    _photos(workdir / "p", 3, 1)
+    (workdir / "copy").mkdir()
+    for f in (workdir / "p").iterdir():
+        (workdir / "copy" / f.name).write_bytes(f.read_bytes())
+    with pytest.raises(InputError, match="copies of each other"):
+        _project(workdir, ["p\tp\t40\t20", "c\tcopy\t40\t20"],
+                 {"assemblies": {"n": {"parts": [{"part": "p"}, {"part": "c"}]}}})
+    with pytest.raises(InputError, match="listed twice"):
+        _project(workdir, ["p\tp\t40\t20"], {"assemblies": {"n": {"parts": [{"part": "p"}, {"part": "p"}]}}})
+    with pytest.raises(InputError, match="neither a specimen"):
+        _project(workdir, ["p\tp\t40\t20"], {"assemblies": {"n": {"parts": [{"part": "p"}, {"part": "q"}]}}})
+
+
+def test_small_helpers(tmp_path):
+    assert parse_part("a/head") == ("a", "head") and parse_part("a") == ("a", "whole")
+    a, b = tmp_path / "a.bin", tmp_path / "b.bin"
+    a.write_bytes(b"\0" * 3_000_000)
+    b.write_bytes(b"\0" * 1_500_000 + b"\1" + b"\0" * 1_499_999)  # differs only in the middle
+    c = tmp_path / "c.bin"
+    c.write_bytes(b"\0" * 3_000_001)
+    assert fingerprint(a) == fingerprint(b)  # a fingerprint reads the ends only
+    assert fingerprint(a) != fingerprint(c)
+    m = tmp_path / "masks"
+    m.mkdir()
+    for name in ("s001.png", ".hidden.png", "s002.tif", "readme.txt"):
+        (m / name).write_bytes(b"x")
+    assert [Path(x).name for x in list_masks(m)] == ["s001.png", "s002.tif"]
+    assert list_masks(tmp_path / "none") == []
