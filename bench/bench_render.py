@@ -27,7 +27,7 @@ from skimage.measure import marching_cubes
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 
-from grindstack import render  # noqa: E402
+from grindstack import render, xray  # noqa: E402
 from grindstack.io import write_volume_tiff  # noqa: E402
 
 
@@ -97,7 +97,7 @@ def main() -> None:
     write_volume_tiff(out / "vol.tif", vol, (40.0, 20.0, 20.0))
     for threads in (1, 2):
         for mode in ("fossil", "mean", "max"):
-            res = render.xray_video(out / "vol.tif", out / f"xr_{mode}.mp4", out / f"xr_{mode}.png",
+            res = xray.xray_video(out / "vol.tif", out / f"xr_{mode}.mp4", out / f"xr_{mode}.png",
                                     frames=12, max_size=480, mode=mode, threshold=115, threads=threads, log=log)
             print(
                 f"x-ray {vol.shape} -> {res['size']} px, {mode}, {threads} thread(s): "

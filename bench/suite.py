@@ -265,6 +265,7 @@ def stage_threshold(a):
 
 def stage_mesh(a):
     from grindstack import mesh as M
+    from grindstack.params import MeshParams
 
     out = Path(a["out"])
     captured = {}
@@ -279,9 +280,9 @@ def stage_mesh(a):
 
     mcfg = yaml.safe_load((REPO / "config" / "config.yaml").read_text())["mesh"]  # the shipped settings
     t = time.perf_counter()
-    stats = M.mesh_specimen(Path(a["tif"]), Path(a["threshold_json"]), out_ply=out / "m.ply", out_stl=out / "m.stl",
-                            out_obj=out / "m.obj", out_glb=out / "m.glb", stats_json=out / "m_stats.json", threads=1,
-                            **mcfg)
+    stats = M.mesh_specimen(Path(a["tif"]), Path(a["threshold_json"]), MeshParams.from_dict(mcfg),
+                            out_ply=out / "m.ply", out_stl=out / "m.stl", out_obj=out / "m.obj", out_glb=out / "m.glb",
+                            stats_json=out / "m_stats.json")
     dt = time.perf_counter() - t
     peak = _peak_mb()
     M.decimate_mesh = original
@@ -326,7 +327,7 @@ def stage_mesh(a):
 def stage_xray(a):
     """The workflow's X-ray: fossil mode (the threshold; framed on, and cleaned like, the mesh)
     by default, or ``mode`` mean/max of the grey volume."""
-    from grindstack.render import xray_video
+    from grindstack.xray import xray_video
 
     out = Path(a["out"])
     mode = a.get("mode", "fossil")
@@ -362,6 +363,7 @@ def stage_pair_prep(a):
 
     from grindstack import io
     from grindstack.mesh import mesh_specimen
+    from grindstack.params import MeshParams
     from grindstack.register import register_specimen
     from grindstack.retouch import find_masks
     from grindstack.simulate import truth_retouch_masks
@@ -385,8 +387,8 @@ def stage_pair_prep(a):
                      dropped_positions=dropped, masks=masks, channel=vcfg["channel"], invert=vcfg["invert"],
                      flatten_sigma_px=vcfg["flatten_sigma_px"])
         choose_threshold(rd / "v.tif", rd / "thr.json", rd / "hist.png", rd / "contact.png")
-        mesh_specimen(rd / "v.tif", rd / "thr.json", out_ply=rd / "m.ply", out_stl=rd / "m.stl", out_obj=rd / "m.obj",
-                      out_glb=rd / "m.glb", stats_json=rd / "m_stats.json", **cfg["mesh"])
+        mesh_specimen(rd / "v.tif", rd / "thr.json", MeshParams.from_dict(cfg["mesh"]), out_ply=rd / "m.ply",
+                      out_stl=rd / "m.stl", out_obj=rd / "m.obj", out_glb=rd / "m.glb", stats_json=rd / "m_stats.json")
     return {"seconds": time.perf_counter() - t0}
 
 

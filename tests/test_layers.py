@@ -15,10 +15,10 @@ SRC = Path(__file__).resolve().parents[1] / "src" / "grindstack"
 #: bottom to top; a module may import from its own layer and the layers below it
 LAYERS = [
     ("files", {"io", "tomo"}),
-    ("foundations", {"params", "geometry", "imaging", "palette", "qc", "provenance", "config"}),
+    ("foundations", {"params", "geometry", "imaging", "framing", "palette", "qc", "provenance", "config"}),
     ("mesh files", {"meshio"}),
     ("stages", {"register", "video", "retouch", "volume", "mesh", "assemble", "simulate"}),
-    ("outputs", {"render", "viewer"}),
+    ("outputs", {"render", "xray", "viewer"}),
     ("workflow", {"project", "rulekit", "__main__"}),
 ]
 RANK = {m: i for i, (_, mods) in enumerate(LAYERS) for m in mods}

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from skimage.measure import marching_cubes
 
-from grindstack import render
+from grindstack import framing, render, video, xray
 from grindstack.io import InputError, probe_mp4, read_image, read_volume_tiff, write_volume_tiff
 
 SPACING_UM = (100.0, 100.0, 100.0)
@@ -95,6 +95,7 @@ def test_turntable_video_and_framing(turntable):
     assert (info["frames"], info["width"], info["height"]) == (4, 96, 96)
     assert res["device"] == "CPU" and res["frames"] == 4 and res["seconds_per_frame"] > 0
     frames = _decode(d / "tt.mp4")
+    assert len(frames) == 4
     for i, img in enumerate(frames):
         mask, bg = _model_mask(img)
         mask[-20:, :40] = False  # scale bar corner
@@ -166,7 +167,7 @@ def test_turntable_and_xray_turn_the_same_way(turntable):
     d, res, _ = turntable
     tt = _decode(d / "tt.mp4")
     vol = read_volume_tiff(d / "vol.tif")
-    xr = list(render.xray_frames(vol[0], vol[1], frames=4, size=96, mode="mean"))
+    xr = list(xray.xray_frames(vol[0], vol[1], frames=4, size=96, mode="mean"))
     for i, sign in ((1, 1), (3, -1)):
         img = tt[i].astype(int)
         mask, _ = _model_mask(tt[i])
@@ -185,10 +186,11 @@ def test_xray_frames_are_the_turntable_frames(turntable):
     d, res, verts = turntable
     tt = _decode(d / "tt.mp4")
     vol, sp = read_volume_tiff(d / "vol.tif")
-    centre, radius = render.bounding_sphere(verts)
-    xr = list(render.xray_frames(vol, sp, frames=4, resolution=(96, 96), mode="fossil", threshold=100,
+    centre, radius = framing.bounding_sphere(verts)
+    xr = list(xray.xray_frames(vol, sp, frames=4, resolution=(96, 96), mode="fossil", threshold=100,
                                  keep_points_mm=verts, centre_mm=centre, radius_mm=radius))
     assert res["centre_mm"] == pytest.approx(list(centre)) and res["radius_mm"] == pytest.approx(radius)
+    assert len(tt) == len(xr) == 4
     for i, (a, b) in enumerate(zip(tt, xr, strict=True)):
         m_tt, _ = _model_mask(a)
         m_tt[-20:, :40] = False  # scale bar
@@ -251,29 +253,29 @@ def test_presets_rule():
 def test_camera_conventions():
     for axis in "xyz":
         for el in (0, 20, -35):
-            r, u, b = render.camera_basis(axis, el)
+            r, u, b = framing.camera_basis(axis, el)
             np.testing.assert_allclose(np.cross(r, u), b, atol=1e-12)
             np.testing.assert_allclose([r @ r, u @ u, b @ b], 1, atol=1e-12)
-    r, u, b = render.camera_basis("z", 0)
+    r, u, b = framing.camera_basis("z", 0)
     np.testing.assert_allclose((r, u, b), ([1, 0, 0], [0, 0, 1], [0, -1, 0]), atol=1e-12)
     # +90° about z carries the front point (-y, towards the camera) to image right (+x)
-    np.testing.assert_allclose(render.axis_rotation("z", 90) @ [0, -1, 0], [1, 0, 0], atol=1e-12)
-    np.testing.assert_allclose(render.frame_angles_deg(4, -1), [0, -90, -180, -270])
+    np.testing.assert_allclose(framing.axis_rotation("z", 90) @ [0, -1, 0], [1, 0, 0], atol=1e-12)
+    np.testing.assert_allclose(framing.frame_angles_deg(4, -1), [0, -90, -180, -270])
 
 
 def test_auto_scale_bar_and_drawing():
-    assert render.auto_scale_bar_mm(23) == 5
-    assert render.auto_scale_bar_mm(4.75) == 1
-    assert render.auto_scale_bar_mm(100) == 20
-    assert render.auto_scale_bar_mm(2.2) == pytest.approx(0.5)
+    assert framing.auto_scale_bar_mm(23) == 5
+    assert framing.auto_scale_bar_mm(4.75) == 1
+    assert framing.auto_scale_bar_mm(100) == 20
+    assert framing.auto_scale_bar_mm(2.2) == pytest.approx(0.5)
     img = np.zeros((120, 200, 3), np.uint8)
-    out, info = render.draw_scale_bar(img, 2.0, 17.3)
+    out, info = framing.draw_scale_bar(img, 2.0, 17.3)
     assert info["length_px"] == 35
     rows = np.nonzero((out == 255).all(2).sum(1) == 35)[0]
     assert len(rows) >= 2  # bar thickness
     assert (out[: rows.min() - 1] == 255).any(), "label above the bar"
     with pytest.raises(InputError, match="does not fit"):
-        render.draw_scale_bar(img, 50.0, 17.3)
+        framing.draw_scale_bar(img, 50.0, 17.3)
 
 
 def test_read_ply_binary_ascii_quads(tmp_path):
@@ -314,41 +316,45 @@ def test_xray_video_frames_and_bright_cube(tmp_path):
     vol = np.full((24, 24, 24), 5, np.uint8)
     vol[8:16, 8:16, 8:16] = 250
     write_volume_tiff(tmp_path / "v.tif", vol, (50.0, 50.0, 50.0))
-    res = render.xray_video(tmp_path / "v.tif", tmp_path / "x.mp4", tmp_path / "x.png", frames=3, max_size=63,
+    res = xray.xray_video(tmp_path / "v.tif", tmp_path / "x.mp4", tmp_path / "x.png", frames=3, max_size=63,
                             mode="mean")
     info = probe_mp4(tmp_path / "x.mp4")
     assert (info["frames"], info["width"], info["height"]) == (3, 64, 64)
     assert res["size"] == 64 and res["mode"] == "mean"
     poster = read_image(tmp_path / "x.png")
     assert poster.shape == (64, 64, 3)
-    for img in _decode(tmp_path / "x.mp4"):
+    frames = _decode(tmp_path / "x.mp4")
+    assert len(frames) == 3
+    for img in frames:
         g = img[..., 0].astype(int)
         assert g[28:36, 28:36].mean() > 200  # the cube, centred
         assert g[:4, :4].mean() < 10  # outside the volume
     # fossil mode (the default) with the threshold file: the matrix (5) is black, the cube
     # bright; framed on the cube (what passes the threshold), so it fills the frame
     (tmp_path / "t.json").write_text(json.dumps({"threshold": 100, "other": "keys are ignored"}))
-    res = render.xray_video(tmp_path / "v.tif", tmp_path / "f.mp4", tmp_path / "f.png", frames=3, max_size=64,
+    res = xray.xray_video(tmp_path / "v.tif", tmp_path / "f.mp4", tmp_path / "f.png", frames=3, max_size=64,
                             threshold_json=tmp_path / "t.json")
-    assert res["mode"] == "fossil" and res["threshold"] == 100 and res["gamma"] == render.FOSSIL_GAMMA
-    for img in _decode(tmp_path / "f.mp4"):
+    assert res["mode"] == "fossil" and res["threshold"] == 100 and res["gamma"] == pytest.approx(0.7)  # the documented default (render.xray_gamma)
+    frames = _decode(tmp_path / "f.mp4")
+    assert len(frames) == 3
+    for img in frames:
         g = img[..., 0].astype(int)
         assert g[24:40, 24:40].mean() > 150
         assert (g == 0).mean() > 0.3 and g[:3, :3].max() == 0 and g[-3:, -3:].max() == 0  # the matrix is black
     with pytest.raises(InputError, match="threshold"):
-        render.xray_video(tmp_path / "v.tif", tmp_path / "g.mp4", tmp_path / "g.png", frames=3)
+        xray.xray_video(tmp_path / "v.tif", tmp_path / "g.mp4", tmp_path / "g.png", frames=3)
     with pytest.raises(InputError, match="xray_mode"):
-        render.xray_video(tmp_path / "v.tif", tmp_path / "g.mp4", tmp_path / "g.png", frames=3, mode="sum")
+        xray.xray_video(tmp_path / "v.tif", tmp_path / "g.mp4", tmp_path / "g.png", frames=3, mode="sum")
     with pytest.raises(InputError, match="above the threshold"):
-        render.xray_video(tmp_path / "v.tif", tmp_path / "g.mp4", tmp_path / "g.png", frames=3, threshold=251)
+        xray.xray_video(tmp_path / "v.tif", tmp_path / "g.mp4", tmp_path / "g.png", frames=3, threshold=251)
 
 
 def test_xray_mean_vs_max_and_no_flicker():
     z, y, x = np.mgrid[0:32, 0:32, 0:32]
     vol = (np.sqrt((x - 15.5) ** 2 + (y - 15.5) ** 2 + (z - 15.5) ** 2) < 12).astype(np.uint8) * 60
     vol[14:18, 14:18, 20:24] = 255  # small bright inclusion
-    mean = list(render.xray_frames(vol, (20, 20, 20), frames=4, size=64, mode="mean"))
-    mx = list(render.xray_frames(vol, (20, 20, 20), frames=4, size=64, mode="max"))
+    mean = list(xray.xray_frames(vol, (20, 20, 20), frames=4, size=64, mode="mean"))
+    mx = list(xray.xray_frames(vol, (20, 20, 20), frames=4, size=64, mode="max"))
     # a uniform ball: flat disc in the max projection, bright centre / dark rim in the mean
     row_mean, row_max = mean[0][32, 20:30].astype(int), mx[0][32, 20:30].astype(int)  # left of the inclusion
     assert np.ptp(row_max) <= 3 and row_max.min() > 20
@@ -357,7 +363,7 @@ def test_xray_mean_vs_max_and_no_flicker():
     assert all(f.max() == 255 for f in mx)
     # contrast fixed for the sequence: the sphere looks the same from every side
     sphere = (np.sqrt((x - 15.5) ** 2 + (y - 15.5) ** 2 + (z - 15.5) ** 2) < 12).astype(np.uint8) * 100
-    frames = list(render.xray_frames(sphere, (20, 20, 20), frames=6, size=64, mode="mean"))
+    frames = list(xray.xray_frames(sphere, (20, 20, 20), frames=6, size=64, mode="mean"))
     means = [f.astype(float).mean() for f in frames]
     assert np.ptp(means) < 1.0
 
@@ -367,7 +373,7 @@ def test_xray_honours_anisotropic_spacing_and_scale():
     aniso = _box_volume(10, 400.0)
     shapes = []
     for vol, sp in (iso, aniso):
-        proj = render.XrayProjector(vol, sp, size=96, elevation_deg=0)
+        proj = xray.XrayProjector(vol, sp, size=96, elevation_deg=0)
         img = proj.project(0.0, "max")
         m = img > img.max() / 2
         rows, cols = np.nonzero(m.any(1))[0], np.nonzero(m.any(0))[0]
@@ -383,10 +389,10 @@ def test_xray_elevation_and_axes():
     image); at 0° elevation a quarter turn lays that bar along the image's x."""
     vol = np.zeros((10, 40, 20), np.uint8)  # z, y, x
     vol[4:6, 5:35, 8:12] = 200  # long along y
-    img = render.XrayProjector(vol, (50, 50, 50), size=96, elevation_deg=90).project(0.0, "max")
+    img = xray.XrayProjector(vol, (50, 50, 50), size=96, elevation_deg=90).project(0.0, "max")
     m = img > 100
     assert np.ptp(np.nonzero(m.any(1))[0]) > 2.5 * np.ptp(np.nonzero(m.any(0))[0])
-    img = render.XrayProjector(vol, (50, 50, 50), size=96, elevation_deg=0).project(90.0, "max")
+    img = xray.XrayProjector(vol, (50, 50, 50), size=96, elevation_deg=0).project(90.0, "max")
     m = img > 100
     assert np.ptp(np.nonzero(m.any(0))[0]) > 4 * np.ptp(np.nonzero(m.any(1))[0])  # y turned to x
 
@@ -395,10 +401,10 @@ def test_xray_non_square_frames_keep_the_turntable_scale():
     """Frames of (w, h) px: mm per pixel is the orthographic scale along the longer side
     over its pixels, as Blender's camera; the box keeps its size in px."""
     vol, sp = _box_volume(50, 80.0)
-    sq = render.XrayProjector(vol, sp, size=96, elevation_deg=0)
-    wide = render.XrayProjector(vol, sp, resolution=(128, 96), elevation_deg=0, centre_mm=sq.centre,
+    sq = xray.XrayProjector(vol, sp, size=96, elevation_deg=0)
+    wide = xray.XrayProjector(vol, sp, resolution=(128, 96), elevation_deg=0, centre_mm=sq.centre,
                                 radius_mm=sq.radius)
-    assert wide.pix_mm == pytest.approx(render.ortho_scale_mm(sq.radius, (128, 96)) / 128)
+    assert wide.pix_mm == pytest.approx(framing.ortho_scale_mm(sq.radius, (128, 96)) / 128)
     assert wide.pix_mm == pytest.approx(sq.pix_mm)  # the shorter side holds the sphere in both
     img = wide.project(0.0, "max")
     assert img.shape == (96, 128)
@@ -410,14 +416,14 @@ def test_xray_non_square_frames_keep_the_turntable_scale():
 
 def test_fossil_ramp_and_lut():
     g = np.arange(256, dtype=np.float32)
-    out = render.fossil_ramp(g, 100, 4)
+    out = xray.fossil_ramp(g, 100, 4)
     assert (out[:101] == 0).all()
     np.testing.assert_allclose(out[104:], g[104:] - 102)  # linear, slope 1, above the ramp
     np.testing.assert_allclose(out[101:104], (g[101:104] - 100) ** 2 / 8)  # soft start
     assert np.all(np.diff(out) >= 0)
-    np.testing.assert_allclose(render._ramp_lut(np.uint8, 100, 4), out)
-    assert render._ramp_lut(np.uint16, 1000.5, 40).shape == (65536,)
-    assert render._ramp_lut(np.float32, 1, 1) is None
+    np.testing.assert_allclose(xray._ramp_lut(np.uint8, 100, 4), out)
+    assert xray._ramp_lut(np.uint16, 1000.5, 40).shape == (65536,)
+    assert xray._ramp_lut(np.float32, 1, 1) is None
 
 
 def test_fossil_mode_shows_only_what_the_mesh_kept():
@@ -432,21 +438,21 @@ def test_fossil_mode_shows_only_what_the_mesh_kept():
     body = np.where(vol == 200, 1.0, -1.0).astype(np.float32)
     v, _ = _mesh(body, (50, 50, 50))
     vol[speck] = 160
-    frame = render.XrayProjector(vol, (50, 50, 50), size=96)
+    frame = xray.XrayProjector(vol, (50, 50, 50), size=96)
     kw = {"size": 96, "centre_mm": frame.centre, "radius_mm": frame.radius}
     ang = 160.0  # the islands seen beside the fossil
-    sil = render.XrayProjector(speck.astype(np.float32), (50, 50, 50), **kw).project(ang, "max") > 0.2
-    sil &= ~(render.XrayProjector((vol == 200).astype(np.float32), (50, 50, 50), **kw).project(ang, "max") > 0)
+    sil = xray.XrayProjector(speck.astype(np.float32), (50, 50, 50), **kw).project(ang, "max") > 0.2
+    sil &= ~(xray.XrayProjector((vol == 200).astype(np.float32), (50, 50, 50), **kw).project(ang, "max") > 0)
     assert sil.sum() > 10  # where the island projects and the fossil does not
-    clean = render.XrayProjector(vol, (50, 50, 50), mode="fossil", threshold=100, keep_points_mm=v, **kw)
-    dirty = render.XrayProjector(vol, (50, 50, 50), mode="fossil", threshold=100, **kw)
+    clean = xray.XrayProjector(vol, (50, 50, 50), mode="fossil", threshold=100, keep_points_mm=v, **kw)
+    dirty = xray.XrayProjector(vol, (50, 50, 50), mode="fossil", threshold=100, **kw)
     a, b = clean.project(ang), dirty.project(ang)
     assert a[sil].max() < 0.002 * a.max() and b[sil].max() > 0.05 * b.max()
     # the far island is cropped away with the mesh's box, the near one found and dropped
     assert clean.part_info[0]["components"] == 2 and clean.part_info[0]["kept_components"] == 1
     assert clean.part_info[0]["kept_voxels"] == (vol == 200).sum()
     # the fossil's thickness is its brightness: the line integral of (grey - threshold) in mm
-    top = render.XrayProjector(vol, (50, 50, 50), mode="fossil", threshold=100, keep_points_mm=v, size=96,
+    top = xray.XrayProjector(vol, (50, 50, 50), mode="fossil", threshold=100, keep_points_mm=v, size=96,
                                elevation_deg=90)
     img = top.project(0.0)
     assert img.max() == pytest.approx((200 - 102) * 10 * 0.05, rel=0.03)  # the L's foot: 10 slices of 50 µm
@@ -455,7 +461,7 @@ def test_fossil_mode_shows_only_what_the_mesh_kept():
     with pytest.raises(InputError, match="mode"):
         clean.project(0.0, "mean")
     with pytest.raises(InputError, match="not of this volume"):
-        render.XrayProjector(vol, (50, 50, 50), mode="fossil", threshold=100, keep_points_mm=v + 50.0)
+        xray.XrayProjector(vol, (50, 50, 50), mode="fossil", threshold=100, keep_points_mm=v + 50.0)
 
 
 def _write_placement(path, names, matrices):
@@ -495,43 +501,45 @@ def test_assembly_xray_places_the_parts(tmp_path):
     _write_ply(tmp_path / "w.ply", np.concatenate([va, vb]), np.concatenate([fa, fb + len(va)]))
     _write_placement(tmp_path / "placement.json", ["a", "b"], [np.eye(4), m])
     kw = {"frames": 6, "resolution": (96, 96), "threads": 2}
-    res = render.xray_assembly_video(tmp_path / "placement.json", [tmp_path / "a.tif", tmp_path / "b.tif"],
+    res = xray.xray_assembly_video(tmp_path / "placement.json", [tmp_path / "a.tif", tmp_path / "b.tif"],
                                      [100, 100], [tmp_path / "00_a.ply", tmp_path / "01_b.ply"],
                                      tmp_path / "x.mp4", tmp_path / "x.png", part_names=["a", "b"], **kw)
-    ref = render.xray_video(tmp_path / "w.tif", tmp_path / "r.mp4", tmp_path / "r.png", threshold=100,
+    ref = xray.xray_video(tmp_path / "w.tif", tmp_path / "r.mp4", tmp_path / "r.png", threshold=100,
                             mesh_ply=tmp_path / "w.ply", **kw)
     assert res["centre_mm"] == pytest.approx(ref["centre_mm"]) and res["radius_mm"] == pytest.approx(ref["radius_mm"])
     assert [p["kept_components"] for p in res["parts"]] == [1, 1]
-    for i, (a, b) in enumerate(zip(_decode(tmp_path / "x.mp4"), _decode(tmp_path / "r.mp4"), strict=True)):
+    got, want = _decode(tmp_path / "x.mp4"), _decode(tmp_path / "r.mp4")
+    assert len(got) == len(want) == 6
+    for i, (a, b) in enumerate(zip(got, want, strict=True)):
         a, b = a[..., 0].astype(int), b[..., 0].astype(int)
         ma, mb = a > 20, b > 20
         assert (ma & mb).sum() / (ma | mb).sum() > 0.93, i
         assert np.abs(a - b).mean() < 3.0, i
     with pytest.raises(InputError, match="rerun the assemble rule"):
-        render.xray_assembly_video(tmp_path / "placement.json", [tmp_path / "a.tif", tmp_path / "b.tif"],
+        xray.xray_assembly_video(tmp_path / "placement.json", [tmp_path / "a.tif", tmp_path / "b.tif"],
                                    [100, 100], [tmp_path / "00_a.ply", tmp_path / "01_b.ply"],
                                    tmp_path / "y.mp4", tmp_path / "y.png", part_names=["a", "c"], **kw)
 
 
 def test_xray_colormap_and_gamma(tmp_path):
-    lut = render.xray_colormap_lut("inferno")
+    lut = xray.xray_colormap_lut("inferno")
     assert lut.shape == (256, 3) and lut.dtype == np.uint8
     assert lut[0].max() < 20 and lut[255].min() > 150 and lut[255][0] > lut[255][2]  # black to pale yellow
-    assert render.xray_colormap_lut("grey") is None and render.xray_colormap_lut("gray") is None
+    assert xray.xray_colormap_lut("grey") is None and xray.xray_colormap_lut("gray") is None
     with pytest.raises(InputError, match="not a matplotlib colormap"):
-        render.xray_colormap_lut("rainbowish")
+        xray.xray_colormap_lut("rainbowish")
     img = np.array([[0.0, 0.25, 1.0, 2.0]], np.float32)
-    np.testing.assert_array_equal(render.xray_display(img, 0.0, 1.0, 0.5), [[0, 128, 255, 255]])
-    np.testing.assert_array_equal(render.xray_display(img, 0.0, 1.0, 0.5, lut)[0, 2], lut[255])
+    np.testing.assert_array_equal(xray.xray_display(img, 0.0, 1.0, 0.5), [[0, 128, 255, 255]])
+    np.testing.assert_array_equal(xray.xray_display(img, 0.0, 1.0, 0.5, lut)[0, 2], lut[255])
     vol = np.zeros((16, 16, 16), np.uint8)
     vol[4:12, 4:12, 4:12] = 200
     write_volume_tiff(tmp_path / "v.tif", vol, (50.0, 50.0, 50.0))
-    render.xray_video(tmp_path / "v.tif", tmp_path / "x.mp4", tmp_path / "x.png", frames=2, max_size=48,
+    xray.xray_video(tmp_path / "v.tif", tmp_path / "x.mp4", tmp_path / "x.png", frames=2, max_size=48,
                       threshold=100, colormap="inferno")
     poster = read_image(tmp_path / "x.png").astype(int)
     assert (poster[..., 0] - poster[..., 2]).max() > 60  # false colour
     with pytest.raises(InputError, match="xray_gamma"):
-        render.xray_video(tmp_path / "v.tif", tmp_path / "x.mp4", tmp_path / "x.png", frames=2, threshold=100,
+        xray.xray_video(tmp_path / "v.tif", tmp_path / "x.mp4", tmp_path / "x.png", frames=2, threshold=100,
                           gamma=0)
 
 
@@ -548,7 +556,7 @@ def test_side_by_side_video(tmp_path):
 
     write(tmp_path / "l.mp4", 32, 24, (200, 40, 40), 3)
     write(tmp_path / "r.mp4", 40, 24, (40, 40, 200), 3)
-    res = render.side_by_side_video(tmp_path / "l.mp4", tmp_path / "r.mp4", tmp_path / "s.mp4", fps=4)
+    res = video.side_by_side_video(tmp_path / "l.mp4", tmp_path / "r.mp4", tmp_path / "s.mp4", fps=4)
     assert res == {"frames": 3, "width": 72, "height": 24}
     frames = _decode(tmp_path / "s.mp4")
     assert len(frames) == 3 and frames[0].shape == (24, 72, 3)
@@ -558,10 +566,10 @@ def test_side_by_side_video(tmp_path):
         assert f[4 * (k + 1) - 2, 1].min() > 200 and f[4 * (k + 1) - 2, 33].min() > 200  # in step
     write(tmp_path / "r2.mp4", 40, 24, (40, 40, 200), 2)
     with pytest.raises(InputError, match="frame counts"):
-        render.side_by_side_video(tmp_path / "l.mp4", tmp_path / "r2.mp4", tmp_path / "t.mp4")
+        video.side_by_side_video(tmp_path / "l.mp4", tmp_path / "r2.mp4", tmp_path / "t.mp4")
     write(tmp_path / "r3.mp4", 40, 32, (40, 40, 200), 3)
     with pytest.raises(InputError, match="same height"):
-        render.side_by_side_video(tmp_path / "l.mp4", tmp_path / "r3.mp4", tmp_path / "t.mp4")
+        video.side_by_side_video(tmp_path / "l.mp4", tmp_path / "r3.mp4", tmp_path / "t.mp4")
     assert not (tmp_path / "t.mp4").exists()
 
 
@@ -594,6 +602,7 @@ def simulated_xray(tmp_path_factory):
     from grindstack import config as gcfg
     from grindstack import io
     from grindstack.mesh import mesh_specimen
+    from grindstack.params import MeshParams
     from grindstack.register import register_specimen
     from grindstack.retouch import find_masks
     from grindstack.simulate import simulate_run, truth_retouch_masks
@@ -618,23 +627,23 @@ def simulated_xray(tmp_path_factory):
     build_volume(paths, d / "v.tif", d / "v.nrrd", d / "v.json", pixel_size_um=40, slice_spacing_um=40,
                  dropped_positions=dropped, masks=masks, **cfg["volume"])
     choose_threshold(d / "v.tif", d / "threshold.json", d / "h.png", d / "c.png")
-    mesh_specimen(d / "v.tif", d / "threshold.json", out_ply=d / "m.ply", out_stl=d / "m.stl", out_obj=d / "m.obj",
-                  out_glb=d / "m.glb", stats_json=d / "m.json", **cfg["mesh"])
+    mesh_specimen(d / "v.tif", d / "threshold.json", MeshParams.from_dict(cfg["mesh"]), out_ply=d / "m.ply",
+                  out_stl=d / "m.stl", out_obj=d / "m.obj", out_glb=d / "m.glb", stats_json=d / "m.json")
     r = cfg["render"]
     kw = {"frames": 8, "resolution": (160, 160), "mesh_ply": d / "m.ply", "threshold_json": d / "threshold.json",
           "axis": r["axis"], "elevation_deg": r["elevation_deg"], "direction": r["direction"], "threads": 2}
-    fossil = render.xray_video(d / "v.tif", d / "f.mp4", d / "f.png", mode=r["xray_mode"], gamma=r["xray_gamma"], **kw)
-    mean = render.xray_video(d / "v.tif", d / "m.mp4", d / "m.png", mode="mean", **kw)
+    fossil = xray.xray_video(d / "v.tif", d / "f.mp4", d / "f.png", mode=r["xray_mode"], gamma=r["xray_gamma"], **kw)
+    mean = xray.xray_video(d / "v.tif", d / "m.mp4", d / "m.png", mode="mean", **kw)
     # the truth's silhouette in every frame, with the same camera
     truth = _truth_registered(run, box)
     vol, spacing = read_volume_tiff(d / "v.tif")
     assert truth.shape == vol.shape
-    cam = render.XrayProjector(truth.astype(np.float32), spacing, mode="max", resolution=(160, 160),
+    cam = xray.XrayProjector(truth.astype(np.float32), spacing, mode="max", resolution=(160, 160),
                                centre_mm=fossil["centre_mm"], radius_mm=fossil["radius_mm"])
-    angles = render.frame_angles_deg(8, r["direction"])
+    angles = framing.frame_angles_deg(8, r["direction"])
     sil = [cam.project(a) > 0.5 for a in angles]
     # the control: today's mean X-ray of the same volume, in the same frames
-    mean_frames = list(render.xray_frames(vol, spacing, frames=8, mode="mean", resolution=(160, 160),
+    mean_frames = list(xray.xray_frames(vol, spacing, frames=8, mode="mean", resolution=(160, 160),
                                           centre_mm=fossil["centre_mm"], radius_mm=fossil["radius_mm"],
                                           axis=r["axis"], elevation_deg=r["elevation_deg"], direction=r["direction"]))
     return {"dir": d, "fossil": fossil, "mean": mean, "mean_frames": mean_frames, "sil": sil,
@@ -696,6 +705,6 @@ def test_summing_shear_warp_matches_exact_bilinear_shifts():
             for da, db, w in ((0, 0, (1 - fa) * (1 - fb)), (1, 0, fa * (1 - fb)), (0, 1, (1 - fa) * fb),
                               (1, 1, fa * fb)):
                 exact[ia + da : ia + da + 30, ib + db : ib + db + 36] += w * vol[j]
-        fast = render._sum_sheared(vol, sigma, o, shape)
+        fast = xray._sum_sheared(vol, sigma, o, shape)
         assert fast.sum() == pytest.approx(exact.sum(), rel=1e-5)
         assert np.abs(fast - exact).max() < 0.01 * exact.max(), sigma

@@ -270,3 +270,34 @@ def text_mask(text: str, scale: int = 1) -> np.ndarray:
         cols.append(np.zeros((7, 1), bool))
     m = np.concatenate(cols[:-1], axis=1) if cols else np.zeros((7, 0), bool)
     return np.kron(m, np.ones((scale, scale), bool))
+
+
+def block_origin_mm(volume_json: Path, spacing_um_zyx) -> tuple[float, float, float]:
+    """``(x, y, z)`` mm of the first voxel's centre of an averaged-down volume in the frame of
+    the registered slices.
+
+    Parameters
+    ----------
+    volume_json : Path
+        The volume's sidecar JSON (written with the TIFF by the volume rule, and an input of
+        every rule that reads it), holding its ``xy_factor`` and ``z_factor``. A volume
+        without one (a TIFF made elsewhere) is taken as not averaged down: origin 0.
+    spacing_um_zyx : sequence of 3 float
+        Voxel size of the averaged volume, µm, ``(z, y, x)``.
+
+    Raises
+    ------
+    InputError
+        The sidecar exists but is not JSON.
+    """
+    path = Path(volume_json)
+    if not path.exists():
+        return (0.0, 0.0, 0.0)
+    try:
+        meta = json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise InputError(f"{path}: the volume's sidecar JSON cannot be read ({exc}); it is written with the "
+                         "volume TIFF: rerun the volume rule") from None
+    fz, fxy = int(meta.get("z_factor", 1)), int(meta.get("xy_factor", 1))
+    sz, sy, sx = (float(v) / 1000.0 for v in spacing_um_zyx)  # mm, of the averaged volume
+    return ((fxy - 1) / 2 * sx / fxy, (fxy - 1) / 2 * sy / fxy, (fz - 1) / 2 * sz / fz)

@@ -22,8 +22,9 @@ from pathlib import Path
 
 from grindstack import config as gcfg
 from grindstack import io as gio
-from grindstack.render import PRESETS, xray_colormap_lut
+from grindstack.render import PRESETS
 from grindstack.retouch import MASK_SUFFIXES
+from grindstack.xray import xray_colormap_lut
 
 RES = "results"
 TIFF_SUFFIXES = (".tif", ".tiff")
@@ -310,6 +311,7 @@ class Project:
         files = {"placement": f"{RES}/assemblies/{asm}/placement.json", "parts": f"{RES}/assemblies/{asm}/parts"}
         for i, _, sp, recon in self.assembly_part_specs(asm):
             files[f"volume{i}"] = f"{RES}/{sp}/volume/{recon}.tif"
+            files[f"volume_json{i}"] = f"{RES}/{sp}/volume/{recon}.json"  # its average-down origin
             files[f"threshold{i}"] = f"{RES}/{sp}/threshold/threshold.json"  # read in fossil mode only
         return files
 
@@ -341,7 +343,7 @@ class Project:
 
     def xray_inputs(self, sp: str, recon: str) -> dict[str, str]:
         """The volume; in fossil mode also the threshold and the mesh (its pieces and framing)."""
-        files = {"tif": f"{RES}/{sp}/volume/{recon}.tif"}
+        files = {"tif": f"{RES}/{sp}/volume/{recon}.tif", "volume_json": f"{RES}/{sp}/volume/{recon}.json"}
         if self.config["render"]["xray_mode"] == "fossil":
             files["threshold"] = f"{RES}/{sp}/threshold/threshold.json"
             files["mesh"] = f"{RES}/{sp}/mesh/{recon}.ply"

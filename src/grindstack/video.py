@@ -10,6 +10,7 @@ time as H.264 yuv420p (plays in any browser).
 
 from __future__ import annotations
 
+import itertools
 import logging
 from pathlib import Path
 
@@ -141,3 +142,32 @@ def make_slice_video(
             else:
                 f = f[:out_h, :out_w]
             writer.write(f)
+
+
+def side_by_side_video(left_mp4: Path, right_mp4: Path, out_mp4: Path, *, fps: float = 12, log=None) -> dict:
+    """Write ``left | right`` (e.g. turntable | X-ray) frame by frame into one MP4, for talks.
+
+    Both videos must have the same number of frames and the same height (the workflow's
+    turntable and X-ray of one reconstruction do: same frames, angles and resolution)."""
+    import imageio_ffmpeg
+
+    log = log or _LOG
+    left_mp4, right_mp4 = Path(left_mp4), Path(right_mp4)
+    gl, gr = imageio_ffmpeg.read_frames(str(left_mp4)), imageio_ffmpeg.read_frames(str(right_mp4))
+    ml, mr = next(gl), next(gr)
+    (wl, hl), (wr, hr) = ml["size"], mr["size"]
+    if hl != hr:
+        raise InputError(f"{left_mp4} is {wl}x{hl} px and {right_mp4} {wr}x{hr} px: side by side needs the same "
+                         "height; render both with the same render.resolution (rerun them)")
+    n = 0
+    with Mp4Writer(Path(out_mp4), fps=fps) as w:
+        for fl, fr in itertools.zip_longest(gl, gr):
+            if fl is None or fr is None:
+                raise InputError(f"{left_mp4} and {right_mp4} have different frame counts; render both with the "
+                                 "same render.frames (rerun them)")
+            a = np.frombuffer(fl, np.uint8).reshape(hl, wl, 3)
+            b = np.frombuffer(fr, np.uint8).reshape(hr, wr, 3)
+            w.write(np.concatenate([a, b], axis=1))
+            n += 1
+    log.info("side by side: %d frames of %dx%d px -> %s", n, wl + wr, hl, out_mp4)
+    return {"frames": n, "width": wl + wr, "height": hl}

@@ -3,8 +3,8 @@
 from pathlib import Path
 
 from grindstack.provenance import write_provenance
-from grindstack.render import xray_assembly_video
 from grindstack.rulekit import rule_run
+from grindstack.xray import xray_assembly_video
 
 with rule_run(snakemake, "assembly_xray") as log:
     inp, out, p = snakemake.input, snakemake.output, snakemake.params

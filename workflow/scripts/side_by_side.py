@@ -3,8 +3,8 @@
 from pathlib import Path
 
 from grindstack.provenance import write_provenance
-from grindstack.render import side_by_side_video
 from grindstack.rulekit import rule_run
+from grindstack.video import side_by_side_video
 
 with rule_run(snakemake, snakemake.rule) as log:
     inp, out, p = snakemake.input, snakemake.output, snakemake.params
