@@ -201,6 +201,53 @@ def _block_mean(slab, shape_zyx, f_zyx: tuple[int, int, int]) -> np.ndarray:
     return out
 
 
+def _part_region(p: XrayPart, mode: str, log) -> dict:
+    """One part's checked volume, spacing, placement and the box of it to project (in fossil
+    mode the fossil's region, see :func:`_fossil_region`)."""
+    vol = np.asarray(p.volume)
+    if vol.ndim != 3 or min(vol.shape) < 1:
+        raise InputError(f"X-ray needs a 3-D volume, got shape {vol.shape} ({p.name})")
+    s_zyx = np.asarray(p.spacing_um_zyx, float) / 1000.0  # mm
+    if np.any(s_zyx <= 0):
+        raise InputError(f"voxel spacing must be positive, got {tuple(p.spacing_um_zyx)} µm ({p.name})")
+    m = np.eye(4) if p.matrix_mm is None else np.asarray(p.matrix_mm, float)
+    if mode == "fossil":
+        if p.threshold is None:
+            raise InputError(f"{p.name}: the fossil X-ray needs the specimen's threshold (threshold.json); "
+                             "give it, or set render.xray_mode to mean or max")
+        reg = _fossil_region(p, s_zyx, log)
+    else:
+        reg = {"lo": np.zeros(3, int), "hi": np.array(vol.shape), "mask": None}
+    reg.update(part=p, vol=vol, s_xyz=s_zyx[::-1], m=m, origin=np.asarray(p.origin_mm, float))
+    return reg
+
+
+def _scene_box(regions: list[dict]) -> tuple[np.ndarray, np.ndarray]:
+    """``(min, max)`` corners (x, y, z mm) of every part's (cropped) box of voxel edges, placed."""
+    corners = []
+    for reg in regions:
+        lo_xyz, hi_xyz = reg["lo"][::-1], reg["hi"][::-1]
+        a = reg["origin"] + (lo_xyz - 0.5) * reg["s_xyz"]
+        b = reg["origin"] + (hi_xyz - 0.5) * reg["s_xyz"]
+        c = np.array([[(a, b)[i][0], (a, b)[j][1], (a, b)[k][2]] for i in (0, 1) for j in (0, 1) for k in (0, 1)])
+        corners.append(c @ reg["m"][:3, :3].T + reg["m"][:3, 3])
+    corners = np.concatenate(corners)
+    return corners.min(0), corners.max(0)
+
+
+def _frame_size(radius_mm: float, voxel_mm: float, size: int | None, resolution) -> tuple[int, int]:
+    """``(width, height)`` px of the frames, even: ``resolution``, else a ``size`` square, else
+    a square of about one pixel per voxel across the bounding sphere (at most 480 px)."""
+    if resolution is None:
+        if size is None:
+            size = int(min(480, math.ceil(2 * radius_mm / voxel_mm)))
+        resolution = (size, size)
+    w, h = (int(v) + int(v) % 2 for v in resolution)
+    if min(w, h) < 2:
+        raise InputError(f"X-ray frame size {w}x{h} is too small")
+    return w, h
+
+
 class XrayProjector:
     """Orthographic projections of one volume, or of several placed volumes (an assembly),
     at turntable angles.
@@ -248,34 +295,8 @@ class XrayProjector:
         self.axis = str(axis).lower()
         self.basis = camera_basis(self.axis, elevation_deg)
         self.direction = direction
-        regions = []
-        for p in parts:
-            vol = np.asarray(p.volume)
-            if vol.ndim != 3 or min(vol.shape) < 1:
-                raise InputError(f"X-ray needs a 3-D volume, got shape {vol.shape} ({p.name})")
-            s_zyx = np.asarray(p.spacing_um_zyx, float) / 1000.0  # mm
-            if np.any(s_zyx <= 0):
-                raise InputError(f"voxel spacing must be positive, got {tuple(p.spacing_um_zyx)} µm ({p.name})")
-            m = np.eye(4) if p.matrix_mm is None else np.asarray(p.matrix_mm, float)
-            if mode == "fossil":
-                if p.threshold is None:
-                    raise InputError(f"{p.name}: the fossil X-ray needs the specimen's threshold (threshold.json); "
-                                     "give it, or set render.xray_mode to mean or max")
-                reg = _fossil_region(p, s_zyx, log)
-            else:
-                reg = {"lo": np.zeros(3, int), "hi": np.array(vol.shape), "mask": None}
-            reg.update(part=p, vol=vol, s_xyz=s_zyx[::-1], m=m, origin=np.asarray(p.origin_mm, float))
-            regions.append(reg)
-        # the scene box: every part's (cropped) box of voxel edges, placed
-        corners = []
-        for reg in regions:
-            lo_xyz, hi_xyz = reg["lo"][::-1], reg["hi"][::-1]
-            a = reg["origin"] + (lo_xyz - 0.5) * reg["s_xyz"]
-            b = reg["origin"] + (hi_xyz - 0.5) * reg["s_xyz"]
-            c = np.array([[(a, b)[i][0], (a, b)[j][1], (a, b)[k][2]] for i in (0, 1) for j in (0, 1) for k in (0, 1)])
-            corners.append(c @ reg["m"][:3, :3].T + reg["m"][:3, 3])
-        corners = np.concatenate(corners)
-        bmin, bmax = corners.min(0), corners.max(0)
+        regions = [_part_region(p, mode, log) for p in parts]
+        bmin, bmax = _scene_box(regions)
         if centre_mm is None:
             self.centre = (bmin + bmax) / 2
             self.radius = float(np.linalg.norm(bmax - bmin) / 2)
@@ -283,19 +304,11 @@ class XrayProjector:
             self.centre = np.asarray(centre_mm, float)
             self.radius = float(radius_mm)
         s_min = min(float(reg["s_xyz"].min()) for reg in regions)
-        if resolution is None:
-            if size is None:
-                size = int(min(480, math.ceil(2 * self.radius / s_min)))
-            resolution = (size, size)
-        w, h = (int(v) + int(v) % 2 for v in resolution)
-        if min(w, h) < 2:
-            raise InputError(f"X-ray frame size {w}x{h} is too small")
-        self.width, self.height = w, h
-        self.size = max(w, h)
-        self.pix_mm = ortho_scale_mm(self.radius, (w, h)) / max(w, h)
-        pitch = max(self.pix_mm, s_min)
+        self.width, self.height = _frame_size(self.radius, s_min, size, resolution)
+        self.size = max(self.width, self.height)
+        self.pix_mm = ortho_scale_mm(self.radius, (self.width, self.height)) / self.size
         extent = bmax - bmin
-        n_new = np.maximum(1, np.round(extent / pitch)).astype(int)
+        n_new = np.maximum(1, np.round(extent / max(self.pix_mm, s_min))).astype(int)
         self.h = extent / n_new  # grid pitch per axis (xyz)
         self.grid_origin = bmin + 0.5 * self.h  # centre of grid voxel (0, 0, 0), scene mm
         grid_shape = tuple(int(v) for v in n_new[::-1])
@@ -404,21 +417,7 @@ class XrayProjector:
         if mode != "max":
             inter = _sum_sheared(vol, sigma, o, (na + ext[0], nb + ext[1]))
         else:
-            inter = np.zeros((na + ext[0], nb + ext[1]), np.float32)
-            buf = np.empty((na, nb), np.float32)
-            for j in range(nk):
-                s = vol[j]
-                sh = j * sigma + o
-                ia, ib = (int(v) for v in np.floor(sh))
-                fa, fb = sh[0] - ia, sh[1] - ib
-                shifted = np.zeros((na + 1, nb + 1), np.float32)
-                for da, db, w in ((0, 0, (1 - fa) * (1 - fb)), (1, 0, fa * (1 - fb)),
-                                  (0, 1, (1 - fa) * fb), (1, 1, fa * fb)):
-                    if w > 1e-6:
-                        np.multiply(s, w, out=buf)
-                        shifted[da : da + na, db : db + nb] += buf
-                view = inter[ia : ia + na + 1, ib : ib + nb + 1]
-                np.maximum(view, shifted, out=view)
+            inter = _max_sheared(vol, sigma, o, (na + ext[0], nb + ext[1]))
         step_mm = self.h[k_xyz] / abs(back[k_xyz])  # ray length per slice
         if mode == "mean":
             inter *= step_mm / (2 * self.radius)
@@ -431,6 +430,27 @@ class XrayProjector:
             inter, matrix, offset=offset, output_shape=(self.height, self.width),
             output=np.float32, order=1, mode="constant", cval=0.0,
         )
+
+
+def _max_sheared(vol: np.ndarray, sigma: np.ndarray, o: np.ndarray, shape) -> np.ndarray:
+    """Maximum over the slices of ``vol`` (``k, a, b``), slice ``j`` shifted by ``j * sigma + o``
+    pixels (bilinear) into an image of ``shape``: the max-intensity shear step."""
+    nk, na, nb = vol.shape
+    inter = np.zeros(shape, np.float32)
+    buf = np.empty((na, nb), np.float32)
+    for j in range(nk):
+        sh = j * sigma + o
+        ia, ib = (int(v) for v in np.floor(sh))
+        fa, fb = sh[0] - ia, sh[1] - ib
+        shifted = np.zeros((na + 1, nb + 1), np.float32)
+        for da, db, w in ((0, 0, (1 - fa) * (1 - fb)), (1, 0, fa * (1 - fb)),
+                          (0, 1, (1 - fa) * fb), (1, 1, fa * fb)):
+            if w > 1e-6:
+                np.multiply(vol[j], w, out=buf)
+                shifted[da : da + na, db : db + nb] += buf
+        view = inter[ia : ia + na + 1, ib : ib + nb + 1]
+        np.maximum(view, shifted, out=view)
+    return inter
 
 
 #: Sub-pixel phases of the summing shear-warp: each slice's shift is rounded to 1/SHEAR_PHASES
@@ -622,6 +642,42 @@ def _write_xray(proj: XrayProjector, angles, out_mp4: Path, out_poster: Path, *,
     }
 
 
+def _display_settings(mode: str, gamma, colormap, frames: int, direction: int):
+    """``(mode, gamma, colour lookup table, angles in degrees)`` of an X-ray video, checked."""
+    mode = _check_mode(mode)
+    return mode, _gamma(gamma, mode), xray_colormap_lut(colormap), frame_angles_deg(frames, direction)
+
+
+def _placed_part(rec: dict, tif, thr, ply, keep_radius_vox: int, mode: str, log) -> tuple[XrayPart, np.ndarray]:
+    """One assembly part for the X-ray: its volume placed by ``rec["matrix_mm"]``, its
+    threshold (a grey level or a ``threshold.json``), and the vertices of its placed mesh."""
+    m = np.asarray(rec["matrix_mm"], float)
+    vol, spacing = read_volume_tiff(Path(tif))
+    t = _threshold_of(None, thr) if isinstance(thr, (str, os.PathLike)) else _threshold_of(thr, None)
+    v, _ = read_ply(Path(ply))
+    keep = None
+    if mode == "fossil":
+        inv = np.linalg.inv(m)
+        keep = v @ inv[:3, :3].T + inv[:3, 3]  # back to the part's registered frame
+    log.info("part %s: volume %s %s, spacing %s µm, threshold %s", rec["name"], tif, vol.shape, spacing, t)
+    part = XrayPart(vol, spacing, matrix_mm=m, origin_mm=_volume_origin_mm(tif, spacing), threshold=t,
+                    keep_points_mm=keep, keep_radius_vox=int(keep_radius_vox), name=f"{rec['name']} ({tif})")
+    return part, v
+
+
+def _placement_records(placement_json: Path, part_names, n_volumes: int, n_thresholds: int, n_meshes: int) -> list:
+    """The parts of an assembly's ``placement.json``, checked against the inputs given."""
+    recs = json.loads(placement_json.read_text())["parts"]
+    names = [r["name"] for r in recs]
+    if part_names is not None and list(part_names) != names:
+        raise InputError(f"{placement_json}: parts {names} differ from the assembly's {list(part_names)}; "
+                         "rerun the assemble rule")
+    if not (n_volumes == n_thresholds == n_meshes == len(recs)):
+        raise InputError(f"{placement_json}: {len(recs)} parts, but {n_volumes} volumes, {n_thresholds} "
+                         f"thresholds and {n_meshes} placed meshes were given")
+    return recs
+
+
 def xray_video(
     volume_tif: Path,
     out_mp4: Path,
@@ -652,8 +708,8 @@ def xray_video(
     registered frame) the fossil X-ray keeps only the pieces the mesh kept and is framed
     exactly as :func:`render_turntable` frames that mesh, so at the same ``resolution``
     (w, h) the two videos match frame for frame; without it, it is framed on the fossil.
-    ``mean`` and ``max`` show the whole block and are framed on it (as before this mode
-    existed). Frames are ``resolution`` or ``max_size`` square. Angles and view directions
+    ``mean`` and ``max`` show the whole block and are framed on it. Frames are ``resolution``
+    or ``max_size`` square. Angles and view directions
     are the turntable's for the same ``frames``, ``axis``, ``elevation_deg`` and
     ``direction``. ``gamma`` (default :data:`FOSSIL_GAMMA` = 0.7 in fossil mode, else 1) and ``colormap`` (a
     matplotlib colormap name; ``grey``) set the display. Returns frame count, size, mm per
@@ -661,19 +717,14 @@ def xray_video(
     """
     log = log or _LOG
     t0 = time.perf_counter()
-    mode = _check_mode(mode)
-    g = _gamma(gamma, mode)
-    lut = xray_colormap_lut(colormap)
-    angles = frame_angles_deg(frames, direction)
+    mode, g, lut, angles = _display_settings(mode, gamma, colormap, frames, direction)
     thr = _threshold_of(threshold, threshold_json)
     vol, spacing = read_volume_tiff(Path(volume_tif))
     log.info("X-ray of %s: shape %s, spacing %s µm, mode %s%s", volume_tif, vol.shape, spacing, mode,
              f", threshold {thr:g}" if mode == "fossil" and thr is not None else "")
-    centre = radius = verts = None
     origin = _volume_origin_mm(volume_tif, spacing)
-    if mesh_ply is not None and mode == "fossil":
-        verts, _ = read_ply(Path(mesh_ply))
-        centre, radius = bounding_sphere(verts)  # exactly the turntable's framing
+    verts = read_ply(Path(mesh_ply))[0] if mesh_ply is not None and mode == "fossil" else None
+    centre, radius = bounding_sphere(verts) if verts is not None else (None, None)  # the turntable's framing
     if resolution is None:
         resolution = (max_size, max_size)
     part = XrayPart(vol, spacing, origin_mm=origin, threshold=thr,
@@ -726,34 +777,12 @@ def xray_assembly_video(
 
     log = log or _LOG
     t0 = time.perf_counter()
-    mode = _check_mode(mode)
-    g = _gamma(gamma, mode)
-    lut = xray_colormap_lut(colormap)
-    angles = frame_angles_deg(frames, direction)
-    placement_json = Path(placement_json)
-    recs = json.loads(placement_json.read_text())["parts"]
-    names = [r["name"] for r in recs]
-    if part_names is not None and list(part_names) != names:
-        raise InputError(f"{placement_json}: parts {names} differ from the assembly's {list(part_names)}; "
-                         "rerun the assemble rule")
-    if not (len(volumes) == len(thresholds) == len(part_meshes) == len(recs)):
-        raise InputError(f"{placement_json}: {len(recs)} parts, but {len(volumes)} volumes, {len(thresholds)} "
-                         f"thresholds and {len(part_meshes)} placed meshes were given")
+    mode, g, lut, angles = _display_settings(mode, gamma, colormap, frames, direction)
+    recs = _placement_records(Path(placement_json), part_names, len(volumes), len(thresholds), len(part_meshes))
     radii = keep_radius_vox if isinstance(keep_radius_vox, (list, tuple)) else [keep_radius_vox] * len(recs)
-    parts, allv = [], []
-    for rec, tif, thr, ply, r in zip(recs, volumes, thresholds, part_meshes, radii, strict=True):
-        m = np.asarray(rec["matrix_mm"], float)
-        vol, spacing = read_volume_tiff(Path(tif))
-        t = _threshold_of(None, thr) if isinstance(thr, (str, os.PathLike)) else _threshold_of(thr, None)
-        v, _ = read_ply(Path(ply))
-        allv.append(v)
-        keep = None
-        if mode == "fossil":
-            inv = np.linalg.inv(m)
-            keep = v @ inv[:3, :3].T + inv[:3, 3]  # back to the part's registered frame
-        parts.append(XrayPart(vol, spacing, matrix_mm=m, origin_mm=_volume_origin_mm(tif, spacing), threshold=t,
-                              keep_points_mm=keep, keep_radius_vox=int(r), name=f"{rec['name']} ({tif})"))
-        log.info("part %s: volume %s %s, spacing %s µm, threshold %s", rec["name"], tif, vol.shape, spacing, t)
+    placed = [_placed_part(rec, tif, thr, ply, r, mode, log)
+              for rec, tif, thr, ply, r in zip(recs, volumes, thresholds, part_meshes, radii, strict=True)]
+    parts, allv = [x[0] for x in placed], [x[1] for x in placed]
     centre, radius = bounding_sphere(np.concatenate(allv)) if mode == "fossil" else (None, None)
     proj = XrayProjector(parts=parts, mode=mode, resolution=resolution, centre_mm=centre, radius_mm=radius,
                          axis=str(axis).lower(), elevation_deg=elevation_deg, direction=direction, log=log)
