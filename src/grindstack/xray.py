@@ -722,12 +722,10 @@ def xray_video(
     vol, spacing = read_volume_tiff(Path(volume_tif))
     log.info("X-ray of %s: shape %s, spacing %s µm, mode %s%s", volume_tif, vol.shape, spacing, mode,
              f", threshold {thr:g}" if mode == "fossil" and thr is not None else "")
-    origin = _volume_origin_mm(volume_tif, spacing)
     verts = read_ply(Path(mesh_ply))[0] if mesh_ply is not None and mode == "fossil" else None
     centre, radius = bounding_sphere(verts) if verts is not None else (None, None)  # the turntable's framing
-    if resolution is None:
-        resolution = (max_size, max_size)
-    part = XrayPart(vol, spacing, origin_mm=origin, threshold=thr,
+    resolution = resolution or (max_size, max_size)
+    part = XrayPart(vol, spacing, origin_mm=_volume_origin_mm(volume_tif, spacing), threshold=thr,
                     keep_points_mm=verts if mode == "fossil" else None, keep_radius_vox=keep_radius_vox,
                     name=str(volume_tif))
     proj = XrayProjector(parts=[part], mode=mode, resolution=resolution, centre_mm=centre, radius_mm=radius,
