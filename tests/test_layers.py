@@ -17,7 +17,7 @@ LAYERS = [
     ("files", {"io", "tomo"}),
     ("foundations", {"params", "geometry", "imaging", "framing", "palette", "qc", "provenance", "config"}),
     ("mesh files", {"meshio"}),
-    ("stages", {"register", "video", "retouch", "volume", "mesh", "assemble", "simulate"}),
+    ("stages", {"register", "video", "retouch", "volume", "tomo_volume", "mesh", "assemble", "simulate"}),
     ("outputs", {"render", "xray", "viewer"}),
     ("workflow", {"project", "rulekit", "__main__"}),
 ]
