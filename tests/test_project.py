@@ -111,8 +111,13 @@ def test_parts_targets_and_render_settings(workdir):
     parts = p.assembly_parts("nodule")
     assert [(x["name"], x["placement"], x["slice_spacing_um"]) for x in parts] == [
         ("p-head", "identity", 40.0), ("c", "auto", 50.0)]
-    assert set(p.assembly_join_inputs("nodule")) == {"volume0", "volume_json0", "threshold0",
-                                                      "volume1", "volume_json1", "threshold1"}
+    assert p.assembly_part_inputs("nodule") == {
+        "mesh0": "results/p/mesh/head.ply", "transforms0": "results/p/registered/transforms.tsv",
+        "slices0": "results/p/registered/slices", "volume0": "results/p/volume/head.tif",
+        "volume_json0": "results/p/volume/head.json", "threshold0": "results/p/threshold/threshold.json",
+        "mesh1": "results/c/mesh/whole.ply", "transforms1": "results/c/registered/transforms.tsv",
+        "slices1": "results/c/registered/slices", "volume1": "results/c/volume/whole.tif",
+        "volume_json1": "results/c/volume/whole.json", "threshold1": "results/c/threshold/threshold.json"}
     targets = p.all_targets()
     assert "results/p/mesh/head_stats.json" in targets
     assert "results/assemblies/nodule/render/xray.mp4" in targets

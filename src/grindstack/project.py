@@ -272,9 +272,13 @@ class Project:
         return [(i, p, *parse_part(p["part"])) for i, p in enumerate(self.config["assemblies"][asm]["parts"])]
 
     def assembly_parts(self, asm: str) -> list[dict]:
-        """The parts of an assembly as the assemble and render jobs take them."""
-        return [
-            {
+        """The parts of an assembly as the assemble and render jobs take them: name, placement,
+        colour, channel, units and the files each is made from (``volume_tif`` and
+        ``threshold_json`` for the parts joined at the split, else None)."""
+        parts = []
+        for i, p, sp, recon in self.assembly_part_specs(asm):
+            joined = i == 0 or p.get("placement", "auto") == "auto"
+            parts.append({
                 "name": sp if recon == "whole" else f"{sp}-{recon}",
                 "specimen": sp,
                 "recon": recon,
@@ -282,29 +286,22 @@ class Project:
                 "colour": p.get("colour"),
                 "channel": self.params[sp]["volume"]["channel"],
                 **self.params[sp]["units"],
-            }
-            for i, p, sp, recon in self.assembly_part_specs(asm)
-        ]
+                "mesh_ply": f"{RES}/{sp}/mesh/{recon}.ply",
+                "transforms_tsv": f"{RES}/{sp}/registered/transforms.tsv",
+                "slices_dir": f"{RES}/{sp}/registered/slices",
+                "volume_tif": f"{RES}/{sp}/volume/{recon}.tif" if joined else None,
+                "volume_json": f"{RES}/{sp}/volume/{recon}.json" if joined else None,
+                "threshold_json": f"{RES}/{sp}/threshold/threshold.json" if joined else None,
+            })
+        return parts
 
     def assembly_part_inputs(self, asm: str) -> dict[str, str]:
-        """Each part's mesh, transforms and registered slices (keys ``mesh<i>`` ...)."""
-        files = {}
-        for i, _, sp, recon in self.assembly_part_specs(asm):
-            files[f"mesh{i}"] = f"{RES}/{sp}/mesh/{recon}.ply"
-            files[f"transforms{i}"] = f"{RES}/{sp}/registered/transforms.tsv"
-            files[f"slices{i}"] = f"{RES}/{sp}/registered/slices"
-        return files
-
-    def assembly_join_inputs(self, asm: str) -> dict[str, str]:
-        """The volumes and thresholds of the parts joined at the split (the first part and the
-        automatically placed ones): the merged model is meshed from them as one surface."""
-        files = {}
-        for i, p, sp, recon in self.assembly_part_specs(asm):
-            if i == 0 or p.get("placement", "auto") == "auto":
-                files[f"volume{i}"] = f"{RES}/{sp}/volume/{recon}.tif"
-                files[f"volume_json{i}"] = f"{RES}/{sp}/volume/{recon}.json"
-                files[f"threshold{i}"] = f"{RES}/{sp}/threshold/threshold.json"
-        return files
+        """The files of :meth:`assembly_parts`, as named inputs of the assemble rule (``mesh0``,
+        ``volume0`` ...): the joined parts' volumes, their JSON and the threshold included."""
+        keys = {"mesh_ply": "mesh", "transforms_tsv": "transforms", "slices_dir": "slices", "volume_tif": "volume",
+                "volume_json": "volume_json", "threshold_json": "threshold"}
+        return {f"{name}{i}": part[key] for i, part in enumerate(self.assembly_parts(asm))
+                for key, name in keys.items() if part[key] is not None}
 
     def assembly_xray_inputs(self, asm: str) -> dict[str, str]:
         """The placement, the placed parts, and each part's volume and threshold."""

@@ -6,7 +6,6 @@ rule assemble:
     halves of a split joined at it as one closed surface."""
     input:
         unpack(assembly_part_inputs),
-        unpack(assembly_join_inputs),
     output:
         glb=f"{RES}/assemblies/{{assembly}}/merged.glb",
         ply=f"{RES}/assemblies/{{assembly}}/merged.ply",

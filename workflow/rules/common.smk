@@ -50,10 +50,6 @@ def assembly_part_inputs(wc):
     return P.assembly_part_inputs(wc.assembly)
 
 
-def assembly_join_inputs(wc):
-    return P.assembly_join_inputs(wc.assembly)
-
-
 def assembly_xray_inputs(wc):
     return P.assembly_xray_inputs(wc.assembly)
 
