@@ -1,4 +1,4 @@
-"""Turntable videos: Blender Cycles renders of meshes and "virtual X-ray" projections.
+"""Turntable videos: Blender Cycles renders of meshes, turning like the virtual X-ray.
 
 Two products share one rotation convention so that the same frame shows the specimen from
 the same side:
@@ -6,24 +6,10 @@ the same side:
 * :func:`render_turntable` ray-traces one mesh or several parts (PLY/STL/OBJ in mm) with
   Blender Cycles (``bpy`` as a Python module, imported lazily) and writes an MP4, a poster
   PNG and the ``.blend`` scene.
-* :func:`xray_video` projects the volume (mean or maximum intensity, numpy/scipy only) from
-  the same sequence of angles.
+* :func:`grindstack.xray.xray_video` projects the volume from the same sequence of angles.
 
-Rotation convention
--------------------
-World coordinates are the mesh coordinates in mm: ``(x, y, z) = (column * sx, row * sy,
-slice * sz)``. For rotation ``axis`` ``z`` the camera looks along ``+y`` (it stands on the
-``-y`` side), image right is ``+x`` and image up is ``+z``; for ``x`` (``y``) the roles are
-permuted cyclically: up ``+x`` (``+y``), right ``+y`` (``+z``), camera on the ``-z`` (``-x``)
-side. ``elevation_deg`` raises the camera towards the axis' ``+`` end (it looks down on the
-model). Frame ``i`` of ``frames`` shows the model rotated by ``direction * 360 * i / frames``
-degrees about the axis through the centre of its bounding sphere, right-handed (counter-
-clockwise seen from the ``+`` end of the axis for ``direction=+1``). The last frame is one step
-before 360°, so the video loops without a repeated frame.
-
-Both products use an orthographic projection framed on the bounding sphere (centre and
-radius), so the model stays inside the frame at every angle and the scale bar (turntable)
-is true everywhere in the picture.
+The rotation convention and the framing (orthographic, on the bounding sphere, so the scale
+bar is true everywhere in the picture) are :mod:`grindstack.framing`'s, shared with the X-ray.
 """
 
 from __future__ import annotations
