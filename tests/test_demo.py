@@ -11,12 +11,17 @@ import yaml
 
 from grindstack import config as gcfg
 from grindstack import io
+from grindstack.params import RegisterParams
 from grindstack.register import register_specimen
 from grindstack.retouch import find_masks
 from grindstack.simulate import halo_mask, load_truth, simulate_run, stray_grain_mask, truth_retouch_masks
 from grindstack.volume import auto_threshold, build_volume
 
 REPO = Path(__file__).resolve().parents[1]
+
+# End to end (the demo simulated and registered at full size): `pytest -m 'not slow'` skips it,
+# `make test` runs it.
+pytestmark = pytest.mark.slow
 
 
 @pytest.fixture(scope="module")
@@ -30,7 +35,8 @@ def demo(tmp_path_factory):
     slices = io.discover_slices(d / "sim" / "part" / "photos")
     reg = d / "reg"
     register_specimen(slices, reg / "slices", transforms_tsv=reg / "transforms.tsv", crop_json=reg / "crop.json",
-                      drift_png=reg / "drift.png", residual_png=reg / "residual.png", threads=2, **par["register"])
+                      drift_png=reg / "drift.png", residual_png=reg / "residual.png", threads=2,
+                      params=RegisterParams.from_dict(par["register"]))
     return {"dir": d, "par": par, "run": d / "sim" / "part", "reg": reg}
 
 
@@ -38,6 +44,7 @@ def test_shipped_masks_match_the_truth(demo):
     crop = demo["par"]["register"]["crop"]
     expected = truth_retouch_masks(demo["run"], crop)
     shipped = sorted((REPO / "retouch" / "demo_part").glob("*.png"))
+    assert expected, "the simulator's truth gives no retouch masks for the demo"
     assert [p.stem for p in shipped] == sorted(expected)
     for p in shipped:
         assert np.array_equal(io.read_image(p), expected[p.stem]), p.name

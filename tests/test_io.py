@@ -35,7 +35,7 @@ def test_hidden_and_system_files_skipped(tmp_path):
     _folder(tmp_path, ["s1.png", "s2.png"])
     (tmp_path / ".DS_Store").write_bytes(b"x")
     (tmp_path / "Thumbs.db").write_bytes(b"x")
-    assert len(io.discover_slices(tmp_path)) == 2
+    assert [s.name for s in io.discover_slices(tmp_path)] == ["s1", "s2"]
 
 
 def test_lossless_roundtrip_8_and_16_bit(tmp_path):

@@ -2,17 +2,18 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import zipfile
 from pathlib import Path
 
 import numpy as np
 import pytest
+import yaml
 
 from grindstack import mesh as M
 from grindstack.io import InputError, read_image, write_volume_tiff
-
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+from grindstack.params import MeshParams
 
 
 def _need(path: Path) -> Path:
@@ -105,7 +106,7 @@ def test_thin_spine_survives_decimation():
     ball = np.sqrt((x - 20) ** 2 + (y - 20) ** 2 + (z - 20) ** 2) - 12
     spine = np.maximum(np.sqrt((y - 20) ** 2 + (z - 20) ** 2) - 1.0, np.maximum(28 - x, x - 60))
     vol = _grey_from_distance(np.minimum(ball, spine))
-    v, f, stats = M.mesh_volume(vol, 100, (1000.0, 1000.0, 1000.0), decimate_ratio=0.10)
+    v, f, stats = M.mesh_volume(vol, 100, (1000.0, 1000.0, 1000.0), MeshParams(decimate_ratio=0.10))
     assert stats["components"] == 1
     assert stats["decimation"]["faces_after"] <= 0.11 * stats["decimation"]["faces_before"]
     assert stats["bbox_mm"]["max"][0] > 59.0  # the spine tip (x = 60 mm) is still there
@@ -178,7 +179,7 @@ def test_simulator_truth_surface_and_spines(simulated_whole):
     assert st["watertight"]
 
     phantom = phantom_from_json(json.loads((simulated_whole.parent / "simulation.json").read_text())["phantom"])
-    v10, f10, st10 = M.mesh_volume(vol, 100, (40.0, 40.0, 40.0), decimate_ratio=0.10)
+    v10, f10, st10 = M.mesh_volume(vol, 100, (40.0, 40.0, 40.0), MeshParams(decimate_ratio=0.10))
     assert st10["faces"] <= 0.11 * st10["decimation"]["faces_before"] and st10["watertight"]
     n, flab = M.connected_components(v10, f10)
     vlab = np.zeros(len(v10), np.int64)
@@ -187,7 +188,9 @@ def test_simulator_truth_surface_and_spines(simulated_whole):
     from scipy.spatial import cKDTree
 
     tree = cKDTree(v10)
-    for pts, radii in phantom.spines():  # axis points (mm, ideal frame = the mesh frame here)
+    spines = phantom.spines()
+    assert len(spines) >= 2  # the two genal spines (and the tube, where the phantom has one)
+    for pts, radii in spines:  # axis points (mm, ideal frame = the mesh frame here)
         d, i = tree.query(pts)
         assert np.all(d <= radii + 1.0 * vox), d / vox  # the surface still surrounds the axis to the tip
         assert np.all(vlab[i] == body)  # and it is the body's surface
@@ -226,8 +229,8 @@ def test_downsample_keeps_position_in_mm():
     x, y, z = _grid(shape, spacing)
     d = np.sqrt((x - 0.9) ** 2 + (y - 1.0) ** 2 + (z - 1.0) ** 2) - 0.6
     vol = _grey_from_distance(d / 0.04)
-    _, _, s1 = M.mesh_volume(vol, 100, (50, 40, 40), decimate_ratio=1.0)
-    _, _, s2 = M.mesh_volume(vol, 100, (50, 40, 40), downsample=2, decimate_ratio=1.0)
+    _, _, s1 = M.mesh_volume(vol, 100, (50, 40, 40), MeshParams(decimate_ratio=1.0))
+    _, _, s2 = M.mesh_volume(vol, 100, (50, 40, 40), MeshParams(downsample=2, decimate_ratio=1.0))
     assert s2["spacing_mm"] == {"z": 0.1, "y": 0.08, "x": 0.08}
     assert np.allclose(s1["bbox_mm"]["min"], s2["bbox_mm"]["min"], atol=0.04)
     assert np.allclose(s1["bbox_mm"]["max"], s2["bbox_mm"]["max"], atol=0.04)
@@ -237,24 +240,25 @@ def test_downsample_keeps_position_in_mm():
 # ----------------------------------------------------------------------------- real data
 
 
-def _testcube(tmp_path: Path) -> np.ndarray:
-    zpath = _need(DATA / "spiers_testcube" / "TestCube_1pxTo1mm.zip")
+def _testcube(tmp_path: Path, data: Path) -> np.ndarray:
+    zpath = _need(data / "spiers_testcube" / "TestCube_1pxTo1mm.zip")
     with zipfile.ZipFile(zpath) as zf:
         names = sorted(n for n in zf.namelist() if n.lower().endswith(".png"))
+        assert names, f"{zpath} holds no PNG slices"
         zf.extractall(tmp_path, names)
     vol = np.stack([read_image(tmp_path / n)[:, :, 0] for n in names])
     return vol
 
 
 @pytest.mark.parametrize("smooth", ["taubin", "none"])
-def test_spiers_testcube(tmp_path, smooth):
-    vol = _testcube(tmp_path)
+def test_spiers_testcube(tmp_path, smooth, shared_data):
+    vol = _testcube(tmp_path, shared_data)
     levels = np.unique(vol)
     assert len(levels) == 2
     # the cube (voxels 50-149) is the darker grey: invert so the material is bright
     vol = (levels.max() - vol).astype(np.uint8)
     thr = 0.5 * float(vol.max())
-    _, _, s = M.mesh_volume(vol, thr, (1000.0, 1000.0, 1000.0), smooth_method=smooth)
+    _, _, s = M.mesh_volume(vol, thr, (1000.0, 1000.0, 1000.0), MeshParams(smooth_method=smooth))
     assert s["volume_mm3"] == pytest.approx(1.0e6, rel=0.01)
     assert s["area_mm2"] == pytest.approx(6.0e4, rel=0.02)
     assert s["components"] == 1 and s["watertight"]
@@ -262,12 +266,12 @@ def test_spiers_testcube(tmp_path, smooth):
     assert np.allclose(s["bbox_mm"]["min"], 49.5, atol=0.5)
 
 
-def test_stent_one_component():
+def test_stent_one_component(shared_data):
     from grindstack.io import read_volume_tiff
 
-    vol, _ = read_volume_tiff(_need(DATA / "stent" / "stent.tif"))
+    vol, _ = read_volume_tiff(_need(shared_data / "stent" / "stent.tif"))
     # grey levels come in steps of 62.5: 350 keeps the wires (>= 375) connected
-    v, f, s = M.mesh_volume(vol, 350, (1000.0, 1000.0, 1000.0), downsample=2, keep_largest=1)
+    v, f, s = M.mesh_volume(vol, 350, (1000.0, 1000.0, 1000.0), MeshParams(downsample=2, keep_largest=1))
     assert s["components"] == 1 and s["watertight"]
     # the kept component is the stent (+ contrast-filled lumen), not a fragment: it
     # spans the stent's length (z ~ 35..225 mm) and its diameter
@@ -276,10 +280,11 @@ def test_stent_one_component():
     assert s["decimation"]["faces_after"] > 5000
 
 
-def test_cthead_closed_skull():
-    files = sorted((_need(DATA / "cthead")).glob("CThead_*.png"))
+def test_cthead_closed_skull(shared_data):
+    files = sorted((_need(shared_data / "cthead")).glob("CThead_*.png"))
+    assert len(files) == 113, len(files)  # the CThead stack: 113 slices
     vol = np.stack([read_image(p)[:, :, 0] for p in files])
-    v, f, s = M.mesh_volume(vol, 1400, (2000.0, 1000.0, 1000.0), downsample=2, min_island_mm3=1.0)
+    v, f, s = M.mesh_volume(vol, 1400, (2000.0, 1000.0, 1000.0), MeshParams(downsample=2, min_island_mm3=1.0))
     assert s["watertight"]
     _, lab = M.connected_components(v, f)
     assert np.bincount(lab).max() > 0.95 * len(f)  # one dominant component
@@ -417,3 +422,235 @@ def test_taubin_matches_pymeshlab_and_edge_topology():
     assert M.edge_topology(flipped)["inconsistent_edges"] == 3
     with pytest.raises(InputError, match="smooth_method"):
         M.smooth_mesh(v, f, method="laplace")
+
+
+# ----------------------------------------------------------------------------- parameters
+
+
+def test_mesh_params_defaults_are_the_schema_s():
+    """The schema is the one source of the defaults: MeshParams() has exactly its keys and defaults."""
+    schema = yaml.safe_load((Path(__file__).resolve().parents[1] / "workflow" / "schemas" / "config.schema.yaml")
+                            .read_text())
+    props = schema["properties"]["mesh"]["properties"]
+    assert [f.name for f in dataclasses.fields(MeshParams)] == list(props)
+    assert MeshParams().as_dict() == {k: v["default"] for k, v in props.items()}
+    assert MeshParams.from_dict({"downsample": 2}).downsample == 2
+    shipped = yaml.safe_load((Path(__file__).resolve().parents[1] / "config" / "config.yaml").read_text())["mesh"]
+    assert MeshParams.from_dict(shipped).as_dict() == shipped
+    with pytest.raises(InputError, match="threads"):
+        MeshParams.from_dict({"threads": 2})
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        MeshParams().downsample = 3
+
+
+# ----------------------------------------------------------------------------- isosurface steps
+
+
+def test_meshing_window_pads_the_box_of_bright_voxels():
+    vol = np.zeros((6, 7, 8), np.uint8)
+    vol[2:4, 3:5, 1:3] = 200
+    w = M.meshing_window(vol, 100.5, close_boundary=True)
+    # the box z 2..4, y 3..5, x 1..3 grown by one voxel (clipped at x = 0), padded by one
+    assert (w.z0, w.z1, w.y0, w.y1, w.x0, w.x1, w.pad, w.pad_value) == (1, 5, 2, 6, 0, 4, 1, 0.0)
+    assert w.depth == 6 and w.shape_yx == (6, 6)
+    slab = M.window_slab(vol, w, 0, 5)
+    assert slab.dtype == np.float32 and slab.shape == (6, 6, 6)
+    assert np.all(slab[0] == 0) and np.all(slab[5] == 0)  # the padding slices
+    assert np.array_equal(slab[1:5, 1:5, 1:5], vol[1:5, 2:6, 0:4])
+    assert np.array_equal(M.window_slab(vol, w, 2, 3), slab[2:4])
+    open_w = M.meshing_window(vol, 100.5, close_boundary=False)
+    assert open_w.pad == 0 and open_w.depth == 4 and open_w.shape_yx == (4, 4)
+    assert M.meshing_window(vol, 250.5, close_boundary=True) is None
+    # nothing below the level: the padding is as far below it as the brightest voxel is above
+    bright = np.full((4, 4, 4), 150, np.uint8)
+    bright[1, 1, 1] = 250
+    assert M.meshing_window(bright, 100.5, True).pad_value == 2 * 100.5 - 250
+
+
+def test_chunk_ranges_share_their_boundary_slice():
+    w = M.MeshingWindow(0, 10, 0, 8, 0, 8, 0, 0.0)
+    assert M.chunk_ranges(w, 4) == [(0, 4), (4, 8), (8, 9)]
+    assert M.chunk_ranges(w) == [(0, 9)]  # 64 voxels a slice: all in one chunk
+    big = M.MeshingWindow(0, 10, 0, 4000, 0, 4000, 0, 0.0)  # 16 million voxels a slice: 4 slices a chunk
+    assert M.chunk_ranges(big) == [(0, 4), (4, 8), (8, 9)]
+    assert M.chunk_ranges(M.MeshingWindow(0, 2, 0, 3, 0, 3, 0, 0.0), 5) == [(0, 1)]
+
+
+def test_seam_matches_and_weld_chunks():
+    top_index = np.array([10, 11])
+    top_yx = np.array([[0.0, 0.0], [1.0, 2.0]])
+    bottom_yx = np.array([[1.0, 2.0], [5.0, 5.0], [0.0, 0.0]])
+    assert M.seam_matches(top_index, top_yx, bottom_yx).tolist() == [11, -1, 10]
+    # two chunks sharing the plane z = 1: the two vertices on it are welded
+    a = (0, 1, np.array([[0.0, 0, 0], [1, 0, 0], [1, 1, 0]]), np.array([[0, 1, 2]]))
+    b = (1, 2, np.array([[1.0, 0, 0], [1, 1, 0], [2, 0, 0]]), np.array([[0, 1, 2]]))
+    v, f = M.weld_chunks([a, b])
+    assert v.tolist() == [[0, 0, 0], [1, 0, 0], [1, 1, 0], [2, 0, 0]]
+    assert f.tolist() == [[0, 1, 2], [1, 2, 3]]
+    # an empty chunk between them: nothing to weld to
+    empty = (1, 2, np.zeros((0, 3)), np.zeros((0, 3), np.int64))
+    c = (2, 3, np.array([[2.0, 0, 0], [2, 1, 0], [3, 0, 0]]), np.array([[0, 1, 2]]))
+    v, f = M.weld_chunks([a, empty, c])
+    assert len(v) == 6 and f.tolist() == [[0, 1, 2], [3, 4, 5]]
+    assert M.weld_chunks([empty]) == (None, None)
+
+
+def test_window_to_mm():
+    w = M.MeshingWindow(1, 5, 2, 6, 3, 7, 1, 0.0)
+    vz = np.array([[0.0, 0.0, 0.0], [2.0, 1.5, 0.5]])  # (virtual slice, row, column)
+    v = M.window_to_mm(vz, w, (0.05, 0.04, 0.03), (1.0, 2.0, 3.0))
+    # column 0 of the window is column x0 - pad = 2 of the volume, row 0 row 1, slice 0 slice 0
+    assert np.allclose(v[0], [2 * 0.03 + 1.0, 1 * 0.04 + 2.0, 0 * 0.05 + 3.0])
+    assert np.allclose(v[1], [2.5 * 0.03 + 1.0, 2.5 * 0.04 + 2.0, 2 * 0.05 + 3.0])
+
+
+# ----------------------------------------------------------------------------- island steps
+
+
+_CUBE_FACES = np.array([[0, 2, 3], [0, 3, 1], [4, 5, 7], [4, 7, 6], [0, 1, 5], [0, 5, 4],
+                        [2, 6, 7], [2, 7, 3], [0, 4, 6], [0, 6, 2], [1, 3, 7], [1, 7, 5]])
+
+
+def _box(lo, size):
+    """A closed box mesh (12 outward triangles) with corner ``lo`` and side lengths ``size`` (x, y, z)."""
+    corners = np.array([[i & 1, (i >> 1) & 1, (i >> 2) & 1] for i in range(8)], float)
+    return np.asarray(lo, float) + corners * np.asarray(size, float), _CUBE_FACES.copy()
+
+
+def _three_boxes():
+    """A 10 mm cube (1000 mm³), a 1 mm cube (1 mm³) and a 1 x 1 x 10 mm rod (10 mm³)."""
+    parts = [_box((0, 0, 0), (10, 10, 10)), _box((20, 0, 0), (1, 1, 1)), _box((30, 0, 0), (1, 1, 10))]
+    verts = np.concatenate([p[0] for p in parts])
+    faces = np.concatenate([p[1] + 8 * k for k, p in enumerate(parts)])
+    return verts, faces
+
+
+def test_measure_components_of_three_boxes():
+    verts, faces = _three_boxes()
+    c = M.measure_components(verts, faces)
+    assert c.n == 3 and c.face_label.tolist() == [0] * 12 + [1] * 12 + [2] * 12
+    assert np.allclose(c.volume_mm3, [1000.0, 1.0, 10.0]) and c.faces.tolist() == [12, 12, 12]
+    assert np.allclose(c.lo_mm[1], [20, 0, 0]) and np.allclose(c.hi_mm[2], [31, 1, 10])
+    # a box's 8 corners have the variance side²/4 along each side: the "uniform rod" length
+    # is 2 sqrt(3 var), the thickness the diameter of the cylinder of that length and volume
+    side = 10.0
+    length = 2 * np.sqrt(3 * side**2 / 4)
+    diameter = 2 * np.sqrt(side**3 / (np.pi * length))
+    assert c.length_mm[0] == pytest.approx(length) and c.elongation[0] == pytest.approx(length / diameter)
+    rod_length = 2 * np.sqrt(3 * 10.0**2 / 4)
+    assert c.length_mm[2] == pytest.approx(rod_length)
+    assert c.elongation[2] == pytest.approx(rod_length / (2 * np.sqrt(10.0 / (np.pi * rod_length))))
+    assert c.rod[0] == pytest.approx(1.0) and c.rod[2] == pytest.approx(10.0)  # sqrt(var 25 / var 0.25)
+    with pytest.raises(InputError, match="no faces"):
+        M.measure_components(verts, np.zeros((0, 3), np.int64))
+
+
+def test_island_floor_is_the_largest_of_the_three_floors():
+    vols = np.array([100.0, 3.0])
+    assert M.island_floor_mm3(vols, 2.0, 64, 0.001, 0.1) == pytest.approx(10.0)  # 10 % of 100 mm³
+    assert M.island_floor_mm3(vols, 20.0, 64, 0.001, 0.1) == 20.0
+    assert M.island_floor_mm3(vols, 2.0, 64, 1.0, 0.1) == 64.0  # 64 voxels of 1 mm³
+    assert M.island_floor_mm3(vols, 0.0, 0.0, 1.0, 0.0) == 0.0
+
+
+def test_classify_islands_keeps_the_body_and_the_rod():
+    verts, faces = _three_boxes()
+    c = M.measure_components(verts, faces)
+    assert M.is_elongated(c, voxel_mm=1.0).tolist() == [False, False, True]
+    assert M.is_elongated(c, voxel_mm=2.0).tolist() == [False, False, False]  # 17 mm < 10 voxels of 2 mm
+    keep, spared = M.classify_islands(c, 64.0, voxel_mm=1.0)
+    assert keep.tolist() == [True, False, True] and spared.tolist() == [False, False, True]
+    keep, spared = M.classify_islands(c, 64.0, keep_elongated=False, voxel_mm=1.0)
+    assert keep.tolist() == [True, False, False] and not spared.any()
+    keep, spared = M.classify_islands(c, 64.0, keep_largest=2, voxel_mm=1.0)  # by volume: 1000, 10
+    assert keep.tolist() == [True, False, True] and not spared.any()
+    keep, _ = M.classify_islands(c, 0.0, min_island_faces=13, keep_elongated=False)
+    assert not keep.any()
+    keep, _ = M.classify_islands(c, 0.5, voxel_mm=1.0)
+    assert keep.all()
+    report = M.island_report(c, *M.classify_islands(c, 64.0, voxel_mm=1.0), 64.0)
+    assert (report["components"], report["kept"], report["removed"], report["kept_elongated"]) == (3, 2, 1, 1)
+    assert report["kept_mm3"] == pytest.approx(1010.0) and report["largest_kept_mm3"] == pytest.approx(1000.0)
+    assert report["removed_mm3"] == pytest.approx(1.0) and report["floor_mm3"] == 64.0
+    (piece,) = report["largest_removed"]
+    assert piece["faces"] == 12 and piece["bbox_mm"] == {"min": [20.0, 0.0, 0.0], "max": [21.0, 1.0, 1.0]}
+
+
+def test_classify_islands_on_two_balls_and_a_thin_tube():
+    """Marching-cubes pieces: a ball of radius 10 voxels (body), one of radius 1.6 (speck) and
+    a straight tube one voxel across and 40 long (below 64 voxels, kept for its shape)."""
+    vol = np.zeros((50, 50, 50), np.uint8)
+    z, y, x = np.ogrid[:50, :50, :50]
+    vol[(z - 20) ** 2 + (y - 20) ** 2 + (x - 20) ** 2 <= 100] = 200
+    vol[(z - 10) ** 2 + (y - 42) ** 2 + (x - 42) ** 2 <= 1.6**2] = 200
+    vol[5:45, 42, 8] = 200
+    v, f = M.isosurface(vol, 100, (1.0, 1.0, 1.0))
+    c = M.measure_components(*M.compact_mesh(v, f))
+    order = np.argsort(c.lo_mm[:, 0])  # by x: tube (x ~ 8), body (x ~ 10), speck (x ~ 40)
+    tube, body, speck = order
+    assert c.volume_mm3[body] == pytest.approx(4 / 3 * np.pi * 10**3, rel=0.05)
+    assert c.volume_mm3[tube] < 64 and c.volume_mm3[speck] < 64
+    floor = M.island_floor_mm3(c.volume_mm3, 0.0, 64, 1.0, 0.0)
+    keep, spared = M.classify_islands(c, floor, voxel_mm=1.0)
+    assert keep[body] and keep[tube] and not keep[speck] and spared[tube] and not spared[body]
+    keep, _ = M.classify_islands(c, floor, keep_elongated=False, voxel_mm=1.0)
+    assert keep.tolist() == [i == body for i in range(3)]
+
+
+# ----------------------------------------------------------------------------- pipeline steps
+
+
+def test_decimation_target():
+    assert M.decimation_target(1000, 0.25) == 250
+    assert M.decimation_target(1001, 0.5) == 500  # 500.5 rounds to the even 500
+    assert M.decimation_target(1000, 0.25, 300) == 300
+    assert M.decimation_target(1000, 0.25, 5000) == 1000  # never more than there are
+    for bad in (0.0, 1.5):
+        with pytest.raises(InputError, match="decimate_ratio"):
+            M.decimation_target(1000, bad)
+
+
+def test_smoothing_report():
+    r = M.smoothing_report("taubin", 10, 200.0, 198.0)
+    assert r == {"method": "taubin", "iterations": 10, "volume_before_mm3": 200.0, "volume_after_mm3": 198.0,
+                 "volume_change_pct": pytest.approx(-1.0)}
+    assert M.smoothing_report("none", 0, 0.0, 0.0)["volume_change_pct"] == 0.0
+
+
+def test_shift_to_registered_frame():
+    stats = {"bbox_mm": {"min": [0.0, 0.0, 0.0], "max": [1.0, 2.0, 3.0]},
+             "islands": {"largest_removed": [{"bbox_mm": {"min": [5.0, 5.0, 5.0], "max": [6.0, 6.0, 6.0]}}]}}
+    verts, removed = np.zeros((2, 3)), np.ones((1, 3))
+    v, rv = M.shift_to_registered_frame(verts, removed, stats, (0.5, 0.25, 1.0))
+    assert v.tolist() == [[0.5, 0.25, 1.0]] * 2 and rv.tolist() == [[1.5, 1.25, 2.0]]
+    assert stats["bbox_mm"] == {"min": [0.5, 0.25, 1.0], "max": [1.5, 2.25, 4.0]}
+    assert stats["islands"]["largest_removed"][0]["bbox_mm"] == {"min": [5.5, 5.25, 6.0], "max": [6.5, 6.25, 7.0]}
+    assert stats["origin_shift_mm_xyz"] == [0.5, 0.25, 1.0] and verts.tolist() == [[0.0] * 3] * 2  # input kept
+    v, rv = M.shift_to_registered_frame(verts, removed, stats, (0.0, 0.0, 0.0))
+    assert v is verts and rv is removed and stats["origin_shift_mm_xyz"] == [0.0, 0.0, 0.0]
+
+
+def test_mesh_specimen_writes_removed_islands_and_timings(tmp_path):
+    """A cube and a speck: the speck goes to the removed-islands PLY, where it was; without
+    islands that file is an empty, valid PLY. The timings go to their own file."""
+    vol = np.zeros((30, 30, 30), np.uint8)
+    vol[5:20, 5:20, 5:20] = 200
+    vol[25:27, 25:27, 25:27] = 200  # 8 voxels < 64
+    tif = tmp_path / "whole.tif"
+    write_volume_tiff(tif, vol, (1000.0, 1000.0, 1000.0))
+    (tmp_path / "threshold.json").write_text(json.dumps({"threshold": 100}))
+    out = {k: tmp_path / f"m.{k}" for k in ("ply", "stl", "obj", "glb")}
+    kw = dict(out_ply=out["ply"], out_stl=out["stl"], out_obj=out["obj"], out_glb=out["glb"],
+              stats_json=tmp_path / "s.json", timing_json=tmp_path / "t.json", removed_ply=tmp_path / "r.ply")
+    stats = M.mesh_specimen(tif, tmp_path / "threshold.json", MeshParams(smooth_method="none"), **kw)
+    assert stats["islands"]["removed"] == 1
+    rv, rf = M.read_mesh(tmp_path / "r.ply")
+    assert len(rf) > 0 and np.all(rv > 24) and np.all(rv < 27)
+    timings = json.loads((tmp_path / "t.json").read_text())["timings_s"]
+    assert list(timings) == ["downsample_s", "marching_cubes_s", "clean_s", "smooth_s", "decimate_s", "stats_s",
+                             "read_s", "export_s", "total_s"]
+    assert "timings_s" not in json.loads((tmp_path / "s.json").read_text())
+    stats = M.mesh_specimen(tif, tmp_path / "threshold.json", MeshParams(min_island_voxels=0), **kw)
+    assert stats["islands"]["removed"] == 0
+    rv, rf = M.read_mesh(tmp_path / "r.ply")
+    assert len(rv) == 0 and len(rf) == 0

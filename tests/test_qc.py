@@ -4,9 +4,11 @@ through the whole workflow with the shipped defaults: each ends with a correct r
 (checked against the simulator's truth or the shared real data) or with a gate error that
 names the fix, never with a silently wrong result."""
 
+import dataclasses
 import json
 import shutil
 import subprocess
+import sys
 import zipfile
 from pathlib import Path
 
@@ -19,11 +21,11 @@ from grindstack import qc
 from grindstack import register as R
 from grindstack import simulate as S
 from grindstack.io import InputError, discover_slices, read_image, write_image
+from grindstack.params import MeshParams, RegisterParams
 from grindstack.volume import fossil_mode_excess, threshold_checks
 
 REPO = Path(__file__).resolve().parents[1]
-SHARED = REPO.parent / "shared" / "data"
-SMK = REPO / ".venv" / "bin" / "snakemake"
+SNAKEMAKE = [sys.executable, "-m", "snakemake"]  # the snakemake of the running environment
 
 
 def _levels(checks):
@@ -83,10 +85,10 @@ def test_islands_are_reported_thin_tubes_kept_and_removed_pieces_written(tmp_pat
     _ball(vol, (10, 50, 50), 1.6)  # a speck: removed
     z = np.arange(5, 55)
     vol[z, 52, 18] = 200  # a thin straight tube, 1 voxel across, 50 long (< 64 voxels): kept for its shape
-    v, f, st, (rv, rf) = M._mesh_pipeline(
-        [vol], 100, (1000.0, 1000.0, 1000.0), downsample=1, keep_largest=0, min_island_mm3=0, min_island_voxels=64,
-        min_island_faces=0, min_island_fraction=0.002, keep_elongated=True, close_boundary=True,
-        smooth_method="none", smooth_iterations=0, decimate_ratio=1.0, decimate_faces=0, log=None)
+    params = MeshParams(downsample=1, keep_largest=0, min_island_mm3=0, min_island_voxels=64, min_island_faces=0,
+                        min_island_fraction=0.002, keep_elongated=True, close_boundary=True, smooth_method="none",
+                        smooth_iterations=0, decimate_ratio=1.0, decimate_faces=0)
+    v, f, st, (rv, rf) = M._mesh_pipeline([vol], 100, (1000.0, 1000.0, 1000.0), params, log=None)
     isl = st["islands"]
     assert isl["kept"] == 2 and isl["kept_elongated"] == 1 and isl["removed"] == 1
     piece = isl["largest_removed"][0]
@@ -94,10 +96,8 @@ def test_islands_are_reported_thin_tubes_kept_and_removed_pieces_written(tmp_pat
                        atol=1.5)  # where it was (x, y, z mm)
     assert 0 < piece["volume_mm3"] < 64 and len(rf) > 0 and rv[:, 2].max() < 14
     # the same tube is removed when the user asks for the size floors to apply to it
-    _, _, st2, _ = M._mesh_pipeline(
-        [vol], 100, (1000.0, 1000.0, 1000.0), downsample=1, keep_largest=0, min_island_mm3=0, min_island_voxels=64,
-        min_island_faces=0, min_island_fraction=0.002, keep_elongated=False, close_boundary=True,
-        smooth_method="none", smooth_iterations=0, decimate_ratio=1.0, decimate_faces=0, log=None)
+    _, _, st2, _ = M._mesh_pipeline([vol], 100, (1000.0, 1000.0, 1000.0),
+                                    dataclasses.replace(params, keep_elongated=False), log=None)
     assert st2["islands"]["kept"] == 1 and st2["islands"]["removed"] == 2
 
 
@@ -151,11 +151,11 @@ def blockface_run(tmp_path_factory):
     return d / "whole"
 
 
-def _register_dir(photos: Path, out: Path, **kw):
+def _register_dir(photos: Path, out: Path, method: str, **kw):
     sl = discover_slices(photos)
-    return R.register_specimen(sl, out / "slices", transforms_tsv=out / "t.tsv", crop_json=out / "crop.json",
-                               drift_png=out / "drift.png", residual_png=out / "residual.png", specimen="sp",
-                               qc_failed_dir=out / "failed", **kw)
+    return R.register_specimen(sl, out / "slices", params=RegisterParams(method=method), transforms_tsv=out / "t.tsv",
+                               crop_json=out / "crop.json", drift_png=out / "drift.png",
+                               residual_png=out / "residual.png", specimen="sp", qc_failed_dir=out / "failed", **kw)
 
 
 def _register(run, out, **kw):
@@ -164,7 +164,8 @@ def _register(run, out, **kw):
 
 def test_auto_method_picks_fiducial_with_a_corner_and_intensity_without(demo_run, blockface_run):
     m, fig = R.choose_method(discover_slices(demo_run / "photos"))
-    assert m == "fiducial" and fig["fitted"] == len(fig["sample"]) and fig["crop_block_share"] > 0.5
+    assert len(fig["sample"]) == 7  # the documented sample of 7 slices (the run has 16)
+    assert m == "fiducial" and fig["fitted"] == 7 and fig["crop_block_share"] > 0.5
     m, fig = R.choose_method(discover_slices(blockface_run / "photos"))
     assert m == "intensity" and "no " in fig["reason"]
 
@@ -262,7 +263,7 @@ def _workflow(tmp: Path, rows: list[tuple], *, simulate: dict | None = None, tar
     lines += ["\t".join([str(v) for v in r[:4]] + [str(r[4].get(k, "")) for k in extra]) for r in rows]
     (tmp / "config" / "specimens.tsv").write_text("\n".join(lines) + "\n")
     targets = targets or [f"results/{r[0]}/mesh/whole_stats.json" for r in rows]
-    return subprocess.run([str(SMK), "-s", str(REPO / "Snakefile"), "--directory", str(tmp), "--cores", "2", *targets],
+    return subprocess.run([*SNAKEMAKE, "-s", str(REPO / "Snakefile"), "--directory", str(tmp), "--cores", "2", *targets],
                           capture_output=True, text=True)
 
 
@@ -358,8 +359,9 @@ def _direct_volume_mm3(stats: dict, raw_volume) -> float:
     return M.mesh_stats(v, f)["volume_mm3"]
 
 
-def _cthead():
-    files = sorted(SHARED.joinpath("cthead").glob("CThead_*.png"), key=lambda p: int(p.stem.split("_")[1]))
+def _cthead(folder: Path):
+    files = sorted(folder.glob("CThead_*.png"), key=lambda p: int(p.stem.split("_")[1]))
+    assert len(files) == 113, len(files)  # the CThead stack
     return np.stack([read_image(f)[:, :, 0] for f in files])
 
 
@@ -376,14 +378,15 @@ def _check_against_direct(stats: dict, raw_volume):
 
 
 @pytest.mark.slow
-@pytest.mark.skipif(not (SHARED / "cthead").is_dir(), reason="shared CThead data not present (../shared/data)")
-def test_cthead_through_the_defaults_and_with_a_bone_threshold(tmp_path):
+def test_cthead_through_the_defaults_and_with_a_bone_threshold(tmp_path, shared_data):
     """(e) A grey 16-bit CT through the shipped defaults: recognised as a grey stack (not
     inverted, not flattened, not registered; logged), meshed at the automatic threshold;
     with the bone level in the sheet, the bone surface. Both equal the surface made straight
     from the slices at that level (the islands removed are counted)."""
-    raw = str(SHARED / "cthead")
-    vol = _cthead()
+    if not (shared_data / "cthead").is_dir():
+        pytest.skip("shared CThead data not present (../shared/data/cthead)")
+    raw = str(shared_data / "cthead")
+    vol = _cthead(shared_data / "cthead")
     for name, extra in (("defaults", {}), ("bone", {"threshold": 1300})):
         r = _workflow(tmp_path / name, [("ct", raw, 2000, 1000, extra)])
         assert r.returncode == 0, r.stderr[-3000:]
@@ -392,14 +395,15 @@ def test_cthead_through_the_defaults_and_with_a_bone_threshold(tmp_path):
         crop = json.loads((tmp_path / name / "results/ct/registered/crop.json").read_text())
         assert crop["method"] == "none" and "grey stack" in crop["method_choice"]["reason"]
         stats = json.loads((tmp_path / name / "results/ct/mesh/whole_stats.json").read_text())
-        assert stats["threshold"] == (1300 if extra else stats["threshold"])
+        # the mesh is made at the sheet's level, else at the level the threshold stage chose
+        chosen = json.loads((tmp_path / name / "results/ct/threshold/threshold.json").read_text())["threshold"]
+        assert stats["threshold"] == pytest.approx(1300 if extra else chosen), (stats["threshold"], chosen)
         assert {c["level"] for c in stats["qc"]} <= {"ok", "warning"}
         _check_against_direct(stats, vol)
 
 
 @pytest.mark.slow
-@pytest.mark.skipif(not (SHARED / "stent").is_dir(), reason="shared stent data not present (../shared/data)")
-def test_stent_and_testcube_through_the_defaults_are_right_or_stopped(tmp_path):
+def test_stent_and_testcube_through_the_defaults_are_right_or_stopped(tmp_path, shared_data):
     """The shared real data through the defaults: a correct result or a named stop. The
     stent (a multi-page TIFF) is meshed and every removed piece is counted; SPIERS' test
     cube (a dark cube on white, saved as RGB) is a grey stack, so not inverted: the white
@@ -407,17 +411,20 @@ def test_stent_and_testcube_through_the_defaults_are_right_or_stopped(tmp_path):
     the sheet the cube is 100 mm on a side."""
     import tifffile
 
-    r = _workflow(tmp_path / "stent", [("stent", str(SHARED / "stent" / "stent.tif"), 1000, 1000, {})])
+    if not (shared_data / "stent").is_dir():
+        pytest.skip("shared stent data not present (../shared/data/stent)")
+    r = _workflow(tmp_path / "stent", [("stent", str(shared_data / "stent" / "stent.tif"), 1000, 1000, {})])
     assert r.returncode == 0, r.stderr[-3000:]
     stats = json.loads((tmp_path / "stent/results/stent/mesh/whole_stats.json").read_text())
-    _check_against_direct(stats, tifffile.imread(SHARED / "stent" / "stent.tif"))
+    _check_against_direct(stats, tifffile.imread(shared_data / "stent" / "stent.tif"))
     assert (tmp_path / "stent/results/stent/mesh/whole_removed.ply").stat().st_size > 0
     cube = tmp_path / "cube_photos"
     cube.mkdir()
-    with zipfile.ZipFile(SHARED / "spiers_testcube" / "TestCube_1pxTo1mm.zip") as z:
+    with zipfile.ZipFile(shared_data / "spiers_testcube" / "TestCube_1pxTo1mm.zip") as z:
         for m in z.namelist():
             if m.lower().endswith(".png") and "/" not in m.strip("/"):
                 (cube / Path(m).name).write_bytes(z.read(m))
+    assert len(list(cube.glob("*.png"))) == 200, "the test cube zip should hold 200 PNG slices"
     r = _workflow(tmp_path / "cube", [("cube", str(cube), 1000, 1000, {})])
     assert r.returncode != 0 and "lie above the threshold" in r.stderr and "invert" in r.stderr
     assert "grindstack QC" in r.stderr and (tmp_path / "cube/results/cube/qc/failed/threshold/histogram.png").exists()

@@ -602,7 +602,7 @@ def simulated_xray(tmp_path_factory):
     from grindstack import config as gcfg
     from grindstack import io
     from grindstack.mesh import mesh_specimen
-    from grindstack.params import MeshParams
+    from grindstack.params import MeshParams, RegisterParams
     from grindstack.register import register_specimen
     from grindstack.retouch import find_masks
     from grindstack.simulate import simulate_run, truth_retouch_masks
@@ -617,7 +617,7 @@ def simulated_xray(tmp_path_factory):
     run, reg = d / "sim" / "whole", d / "reg"
     register_specimen(io.discover_slices(run / "photos"), reg / "slices", transforms_tsv=reg / "transforms.tsv",
                       crop_json=reg / "crop.json", drift_png=reg / "drift.png", residual_png=reg / "residual.png",
-                      threads=2)
+                      threads=2, params=RegisterParams(method="fiducial"))
     paths, names, dropped = io.registered_stack(reg / "slices", reg / "transforms.tsv")
     c = json.loads((reg / "crop.json").read_text())
     box = (c["x0"], c["y0"], c["x1"], c["y1"])

@@ -85,26 +85,30 @@ def _kill_during(workdir: Path, rule: str, targets: list[str], timeout_s: float 
         proc.wait()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("rule", ["register", "mesh", "turntable"])
 def test_killed_run_completes_on_rerun_with_equal_outputs(reference, tmp_path, rule):
     d = fresh(tmp_path, "killed")
     _kill_during(d, rule, TARGETS[rule])
     # atomic outputs: nothing half-written under its final name
     leftovers = [p for p in (d / "results").rglob("*") if p.is_file() and ".tmp" in p.name]
-    for p in leftovers:  # a SIGKILL can leave a temporary, never a final name
-        assert p.name.startswith(".")
+    named = [p for p in leftovers if not p.name.startswith(".")]
+    assert not named, named  # a SIGKILL can leave a (hidden) temporary, never a final name
     # a SIGKILL leaves Snakemake's lock behind: the documented recovery is --unlock, then rerun
     smk(d, "--unlock")
     smk(d, "--cores", "2", "--rerun-incomplete", *TARGETS[rule])
-    for rel in BYTE_EQUAL:
-        if (d / rel).exists():
-            assert sha(d / rel) == sha(reference / rel), rel
+    # the rerun made every product of its target (registration alone: its transforms and crop)
+    expected = BYTE_EQUAL[:2] if rule == "register" else BYTE_EQUAL
+    assert not [rel for rel in expected if not (d / rel).exists()], [rel for rel in expected if not (d / rel).exists()]
+    for rel in expected:
+        assert sha(d / rel) == sha(reference / rel), rel
     if rule == "turntable":
         a = read_image(d / "results/mini_part/render/whole_poster.png").astype(int)
         b = read_image(reference / "results/mini_part/render/whole_poster.png").astype(int)
         assert np.abs(a - b).mean() < 2.0
 
 
+@pytest.mark.slow
 def test_determinism_byte_identical(reference, tmp_path):
     d = fresh(tmp_path, "again")
     smk(d, "--cores", "2", *TARGETS["mesh"])
@@ -113,10 +117,12 @@ def test_determinism_byte_identical(reference, tmp_path):
     timing = json.loads((d / "results/mini_part/mesh/whole_timing.json").read_text())
     assert timing["timings_s"]["total_s"] > 0
     assert "timings_s" not in json.loads((d / "results/mini_part/mesh/whole_stats.json").read_text())
-    assert tree_hashes(d / "results/mini_part/registered/slices") == tree_hashes(
-        reference / "results/mini_part/registered/slices")
+    slices = tree_hashes(reference / "results/mini_part/registered/slices")
+    assert len(slices) == 14, sorted(slices)  # mini_part: 14 slices (the 28-slice nodule split in two)
+    assert tree_hashes(d / "results/mini_part/registered/slices") == slices
 
 
+@pytest.mark.slow
 def test_raw_photos_and_masks_untouched_by_good_and_failed_runs(reference, tmp_path):
     d = fresh(tmp_path, "user data")
     raw = d / "my photos"
@@ -135,6 +141,7 @@ def test_raw_photos_and_masks_untouched_by_good_and_failed_runs(reference, tmp_p
     m[5:15, 5:15] = (255, 0, 0)
     write_image(masks / f"{first.stem}.png", m)
     before = {**tree_hashes(raw), **{f"m/{k}": v for k, v in tree_hashes(masks).items()}}
+    assert len(before) == 14 + 1, sorted(before)  # the 14 photos of mini_part and the one mask
     smk(d, "--cores", "2", "results/user/mesh/whole_stats.json")
     # a failed run: a mask of the wrong size stops the volume job with a clear message
     write_image(masks / "slice_0005.png", np.zeros((7, 9, 3), np.uint8))
@@ -158,6 +165,7 @@ def small_pair(tmp_path_factory):
     """A small simulated split pair (6 + 6 photos of 200x240 px, BMP), registered with the
     library (as the register rule does) into <run>/reg/."""
     from grindstack.io import discover_slices
+    from grindstack.params import RegisterParams
     from grindstack.register import register_specimen
     from grindstack.simulate import simulate_run
 
@@ -166,7 +174,8 @@ def small_pair(tmp_path_factory):
     for run in ("part", "counterpart"):
         rd = root / run / "reg"
         register_specimen(discover_slices(root / run / "photos"), rd / "slices", transforms_tsv=rd / "transforms.tsv",
-                          crop_json=rd / "crop.json", drift_png=rd / "drift.png", residual_png=rd / "residual.png")
+                          crop_json=rd / "crop.json", drift_png=rd / "drift.png", residual_png=rd / "residual.png",
+                          params=RegisterParams(method="fiducial"))
     return root
 
 
@@ -200,6 +209,7 @@ def _copy_photos(src: Path, dst: Path) -> Path:
 # 1. an assembly whose parts are one specimen, or two specimens with the same photos
 
 
+@pytest.mark.slow
 def test_assembly_of_one_specimen_twice_fails_at_parse_time(small_pair, tmp_path):
     photos = small_pair / "part" / "photos"
     d = user_workdir(tmp_path, {"P": str(photos), "C": str(small_pair / "counterpart" / "photos")},
@@ -220,6 +230,7 @@ def test_assembly_of_one_specimen_twice_fails_at_parse_time(small_pair, tmp_path
     assert re.search(r"^\s*assemble\s+1\s*$", r.stdout + r.stderr, re.M)
 
 
+@pytest.mark.slow
 def test_assembly_of_two_specimens_with_the_same_photos_fails_at_parse_time(small_pair, tmp_path):
     photos = small_pair / "part" / "photos"
     d = user_workdir(tmp_path, {"P": str(photos), "P2": "copy of P"},
@@ -240,6 +251,7 @@ def test_assembly_of_two_specimens_with_the_same_photos_fails_at_parse_time(smal
     assert "same first and last photo" in one_line_error(smk(d, "-n", check=False))
 
 
+@pytest.mark.slow
 def test_recorded_checksums_catch_a_copy_the_cheap_identity_misses(small_pair, tmp_path, monkeypatch):
     """The provenance of two registrations records the same SHA-256 for most photos (the
     last photo differs, so the cheap identity of first and last photo does not see it)."""
@@ -296,6 +308,7 @@ def test_face_match_refuses_a_part_matched_to_itself(small_pair, tmp_path):
 # 2. a photo replaced by different content with an older mtime
 
 
+@pytest.mark.slow
 def test_photo_replaced_by_an_older_copy_reruns_and_verify_names_it(small_pair, tmp_path):
     d = user_workdir(tmp_path, {"user": "photos"})
     photos = _copy_photos(small_pair / "part" / "photos", d / "photos")
@@ -329,6 +342,7 @@ def test_photo_replaced_by_an_older_copy_reruns_and_verify_names_it(small_pair, 
 # 4. schema defaults inside nested mappings
 
 
+@pytest.mark.slow
 def test_assembly_without_optional_keys_builds_the_dag(tmp_path):
     d = fresh(tmp_path, "defaults")
     cfg = d / "config" / "config.yaml"
@@ -345,6 +359,7 @@ def test_assembly_without_optional_keys_builds_the_dag(tmp_path):
 # 5. raw_dir a multi-page TIFF file; 8. a stack of one slice; 10. a 64-character id
 
 
+@pytest.mark.slow
 def test_raw_dir_may_be_a_multipage_tiff_file(tmp_path):
     import tifffile
 

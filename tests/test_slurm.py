@@ -10,6 +10,9 @@ import subprocess
 import pytest
 from test_workflow import REPO, smk
 
+# End to end (Snakemake runs): `pytest -m 'not slow'` skips them, `make test` runs them all.
+pytestmark = pytest.mark.slow
+
 
 def _slurm_up() -> bool:
     if not shutil.which("sinfo"):

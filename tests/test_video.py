@@ -78,6 +78,7 @@ def test_equalisation_identical_across_frames(tmp_path):
     out = tmp_path / "e.mp4"
     make_slice_video(_write(tmp_path / "s", imgs), out, max_width=0)
     frames = np.stack(_frames(out)).astype(int)
+    assert len(frames) == 5  # (np.all over the differences of fewer frames proves less)
     left = frames[:, 8:24, 4:16].mean(axis=(1, 2, 3))
     assert np.ptp(left) <= 2  # the unchanged half stays put (no per-frame re-stretch)
     right = frames[:, 8:24, 32:44].mean(axis=(1, 2, 3))
@@ -91,5 +92,6 @@ def test_video_16bit_grey(tmp_path):
     make_slice_video(_write(tmp_path / "s", imgs), out, max_width=0)
     assert probe_mp4(out)["frames"] == 4
     frames = np.stack(_frames(out)).astype(int)
+    assert len(frames) == 4
     means = frames[:, 5:15, 5:25].mean(axis=(1, 2, 3))
     assert np.all(np.diff(means) > 40)

@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 import tifffile
 
-from grindstack.io import InputError, read_image, read_volume_nrrd, read_volume_tiff, write_image
 from grindstack.imaging import average_down, flatten_background, invert, to_grey
+from grindstack.io import InputError, read_image, read_volume_nrrd, read_volume_tiff, write_image
 from grindstack.volume import build_volume, choose_threshold, fill_positions
 
 
@@ -255,21 +255,20 @@ def test_dissection_outside_volume_errors(tmp_path, bad, match):
     assert not tif.exists()
 
 
-CTHEAD = Path(__file__).resolve().parents[2] / "shared" / "data" / "cthead"
-
-
-def test_cthead_16bit_volume_and_threshold(tmp_path):
+def test_cthead_16bit_volume_and_threshold(tmp_path, shared_data):
     """Real 16-bit CT slices (grey, bone bright: no inversion): calibrated volume, Otsu
     threshold between soft tissue/air and bone."""
-    if not CTHEAD.is_dir():
-        pytest.skip(f"real data not available: {CTHEAD}")
+    cthead = shared_data / "cthead"
+    if not cthead.is_dir():
+        pytest.skip(f"real data not available: {cthead}")
     from grindstack.io import discover_slices
 
-    paths = [s.path for s in discover_slices(CTHEAD)][::8]
+    paths = [s.path for s in discover_slices(cthead)][::8]
+    assert len(paths) == 15  # 113 slices, every 8th
     tif, nrd, js = _outs(tmp_path)
     build_volume(paths, tif, nrd, js, pixel_size_um=1000, slice_spacing_um=2000 * 8, invert=False, xy_factor=2)
     vol, spacing = read_volume_tiff(tif)
-    assert vol.dtype == np.uint16 and vol.shape == (len(paths), 128, 128) and spacing == (16000, 2000, 2000)
+    assert vol.dtype == np.uint16 and vol.shape == (15, 128, 128) and spacing == (16000, 2000, 2000)
     src = read_image(paths[3])[:, :, 0].astype(float)
     assert np.abs(vol[3].astype(float) - average_down(src, 2)).max() <= 0.5
     t = choose_threshold(tif, tmp_path / "t.json", tmp_path / "h.png", tmp_path / "c.png")

@@ -17,6 +17,9 @@ import pytest
 REPO = Path(__file__).resolve().parents[1]
 SNAKEMAKE = [sys.executable, "-m", "snakemake"]
 
+# End to end (Snakemake runs): `pytest -m 'not slow'` skips them, `make test` runs them all.
+pytestmark = pytest.mark.slow
+
 
 def smk(workdir, *args, check=True):
     cmd = [*SNAKEMAKE, "-s", str(REPO / "Snakefile"), "--directory", str(workdir), *args]
@@ -38,6 +41,9 @@ def planned_jobs(workdir, *extra):
         m = re.match(r"^(\w+)\s+(\d+)$", line.strip())
         if m and m.group(1) not in ("total", "job", "count"):
             jobs[m.group(1)] = int(m.group(2))
+    # an empty plan only from "Nothing to be done": output this parser cannot read is an error,
+    # not a pass of every "nothing reruns" test
+    assert jobs, f"snakemake -n printed neither jobs nor 'Nothing to be done':\n{out[-3000:]}"
     return jobs
 
 
@@ -57,11 +63,13 @@ def run_dir(tmp_path_factory):
 
 
 def test_default_config_dry_run_lists_every_stage():
-    r = smk(REPO, "-n", "--quiet", "rules")
+    # --forceall: every job is planned even where results/ is already complete (without it,
+    # "Nothing to be done" would pass the test without checking any stage)
+    r = smk(REPO, "-n", "--forceall", "--quiet", "rules")
     out = r.stdout + r.stderr
     for rule in ("simulate", "register", "slice_video", "volume", "threshold", "mesh", "turntable", "xray",
                  "side_by_side", "assemble", "assembly_turntable", "assembly_xray", "assembly_side_by_side", "all"):
-        assert re.search(rf"^\s*{rule}\s+\d+\s*$", out, re.M) or "Nothing to be done" in out, rule
+        assert re.search(rf"^\s*{rule}\s+\d+\s*$", out, re.M), (rule, out[-3000:])
 
 
 def test_lint_only_complains_about_missing_envs():
@@ -189,6 +197,7 @@ def test_editing_a_mask_reruns_only_that_specimen_downstream(run_dir):
 def test_render_parameter_reruns_only_renders(run_dir):
     cfg = run_dir / "config" / "config.yaml"
     text = cfg.read_text()
+    assert "samples: 4" in text  # else the edit below changes nothing
     cfg.write_text(text.replace("samples: 4", "samples: 5"))
     try:
         jobs = planned_jobs(run_dir)
@@ -254,7 +263,9 @@ def test_missing_raw_dir_fails_at_parse_time(tmp_path):
 def test_unknown_assembly_part_is_an_error(tmp_path):
     d = _copy_test_config(tmp_path)
     cfg = d / "config" / "config.yaml"
-    cfg.write_text(cfg.read_text().replace("part: mini_counterpart", "part: mini_nonexistent"))
+    text = cfg.read_text()
+    assert "part: mini_counterpart" in text  # else the edit below changes nothing
+    cfg.write_text(text.replace("part: mini_counterpart", "part: mini_nonexistent"))
     r = smk(d, "-n", check=False)
     assert r.returncode != 0
     assert "part 'mini_nonexistent'" in r.stderr + r.stdout

@@ -21,15 +21,18 @@ properties:
     description: simulated grinding runs (the demo), by name
     additionalProperties:
       type: object
+      description: >-
+        one simulated grinding run; its photos and truth go to results/simulated/<name>/
+        {part,counterpart}/ (or whole/)
       properties:
-        seed: {type: integer, minimum: 0}
-        n_slices: {type: integer, minimum: 4}
-        height: {type: integer, minimum: 64}
-        width: {type: integer, minimum: 64}
-        pixel_size_um: {type: number, exclusiveMinimum: 0}
-        slice_spacing_um: {type: number, exclusiveMinimum: 0}
-        split: {type: string, enum: [pair, none], default: pair, description: "pair: part + counterpart; none: one run"}
-        image_format: {type: string, enum: [bmp, png, jpg], default: bmp, description: format of the photos}
+        seed: {type: integer, minimum: 0, description: random seed (the same seed gives the same photos)}
+        n_slices: {type: integer, minimum: 4, description: "slices of the whole (unsplit) nodule; split: pair shares them between part and counterpart"}
+        height: {type: integer, minimum: 64, description: "photo height, px"}
+        width: {type: integer, minimum: 64, description: "photo width, px"}
+        pixel_size_um: {type: number, exclusiveMinimum: 0, description: "size of one photo pixel on the block face, µm"}
+        slice_spacing_um: {type: number, exclusiveMinimum: 0, description: "grinding step between slices, µm"}
+        split: {type: string, enum: [pair, none], default: pair, description: "pair: part + counterpart (split on a plane); none: one run"}
+        image_format: {type: string, enum: [bmp, png, jpg], default: bmp, description: "file format of the photos: bmp, png or jpg"}
         scenario:
           type: string
           enum: [demo, blockface, filled, tube, uneven]
@@ -58,12 +61,14 @@ properties:
     default: {}
   discovery:
     type: object
+    description: how the photos of a raw_dir are found and put in order
     properties:
-      order: {type: string, enum: [ascending, descending], default: ascending}
-      allow_gaps: {type: boolean, default: false}
+      order: {type: string, enum: [ascending, descending], default: ascending, description: "slice order from the (last) number in the file names: ascending or descending"}
+      allow_gaps: {type: boolean, default: false, description: "true: gaps in the slice numbering are allowed; false: a missing number is an error"}
     additionalProperties: false
   register:
     type: object
+    description: registration of every slice onto the datum slice, and the common crop
     properties:
       method:
         type: string
@@ -73,42 +78,60 @@ properties:
           auto: fiducial where a sample of slices shows a consistent fiducial corner, else
           intensity (the decision and its figures are logged and kept in crop.json); fiducial: the
           polished edges (strict); intensity: image content; none: already aligned
-      corner: {type: string, enum: [auto, top-left, top-right, bottom-left, bottom-right], default: auto}
-      datum: {type: integer, minimum: 0, default: 0}
-      fallback: {type: string, enum: [intensity, none], default: intensity}
-      residual_threshold_px: {type: number, exclusiveMinimum: 0, default: 0.75}
+      corner:
+        type: string
+        enum: [auto, top-left, top-right, bottom-left, bottom-right]
+        default: auto
+        description: which corner of the block holds the two polished fiducial faces (auto - found from the photos)
+      datum: {type: integer, minimum: 0, default: 0, description: "index of the datum slice, 0-based in stack order (0 = the first)"}
+      fallback:
+        type: string
+        enum: [intensity, none]
+        default: intensity
+        description: "where the fiducial edges cannot be found: intensity (register by image content) or none (an error)"
+      residual_threshold_px: {type: number, exclusiveMinimum: 0, default: 0.75, description: "slices whose edge-fit residual exceeds this (px) are named in the log"}
       crop:
         oneOf:
           - {type: string, enum: [auto]}
           - {$ref: "#/definitions/box"}
         default: auto
-      crop_margin_px: {type: integer, minimum: 0, default: 6}
-      intensity_reference: {type: string, enum: [neighbour, datum], default: neighbour}
-      max_angle_deg: {type: number, minimum: 0, maximum: 45, default: 3.0}
+        description: >-
+          the common crop box: auto, or [x0, y0, x1, y1] in datum-photo px (x1, y1 exclusive);
+          an explicit box that leaves the image on any slice is an error
+      crop_margin_px: {type: integer, minimum: 0, default: 6, description: "auto crop: distance kept from the fiducial edges, px"}
+      intensity_reference:
+        type: string
+        enum: [neighbour, datum]
+        default: neighbour
+        description: "intensity method: register each slice to the previous one (neighbour, with drift control) or to the datum"
+      max_angle_deg: {type: number, minimum: 0, maximum: 45, default: 3.0, description: "intensity method: rotation search range, ± degrees"}
     additionalProperties: false
   video:
     type: object
+    description: the level-equalised slice videos (results/<specimen>/video/)
     properties:
-      fps: {type: number, exclusiveMinimum: 0, default: 12}
-      max_width: {type: integer, minimum: 0, default: 800}
-      raw: {type: boolean, default: false}
+      fps: {type: number, exclusiveMinimum: 0, default: 12, description: "slice-video frame rate, frames per second"}
+      max_width: {type: integer, minimum: 0, default: 800, description: "slice videos are resized to at most this width, px (0 = keep)"}
+      raw: {type: boolean, default: false, description: "also make results/<specimen>/video/raw.mp4 of the raw photos"}
     additionalProperties: false
   volume:
     type: object
+    description: the grey volume built from the registered, retouched slices
     properties:
       channel:
         oneOf:
           - {type: string, enum: [red, green, blue, luminance]}
           - {type: array, items: {type: number, minimum: 0}, minItems: 3, maxItems: 3}
         default: red
+        description: "the photo channel that becomes the volume's grey: red, green, blue, luminance or weights [w_r, w_g, w_b]"
       invert:
         oneOf: [{type: boolean}, {type: string, enum: [auto]}]
         default: auto
         description: >
           invert the grey so the fossil is bright; auto: true for colour photographs (dark
           calcite in a light matrix), false for grey stacks (CT: bright is dense)
-      xy_factor: {type: integer, minimum: 1, default: 1}
-      z_factor: {type: integer, minimum: 1, default: 1}
+      xy_factor: {type: integer, minimum: 1, default: 1, description: "integral average-down factor in x and y, px per voxel (1 = full resolution)"}
+      z_factor: {type: integer, minimum: 1, default: 1, description: "integral average-down factor in z, slices per voxel (1 = every slice)"}
       flatten_sigma_px:
         oneOf: [{type: number, minimum: 0}, {type: string, enum: [auto]}]
         default: auto
@@ -118,42 +141,59 @@ properties:
     additionalProperties: false
   threshold:
     type: object
+    description: the grey level of the isosurface and the figures to choose it
     properties:
       value:
         oneOf:
           - {type: string, enum: [auto]}
           - {type: number}
         default: auto
-      method: {type: string, enum: [yen, otsu, li, triangle], default: yen}
-      contact_sheet_slices: {type: integer, minimum: 1, maximum: 64, default: 12}
+        description: "grey level of the isosurface (in the volume's grey levels), or auto (threshold.method)"
+      method:
+        type: string
+        enum: [yen, otsu, li, triangle]
+        default: yen
+        description: "automatic method: yen (maximum entropy; robust when the fossil is a small part of the block), otsu, li, triangle"
+      contact_sheet_slices: {type: integer, minimum: 1, maximum: 64, default: 12, description: number of slices shown on the contact sheet}
     additionalProperties: false
   retouch:
     type: object
+    description: the retouch masks painted over registered slices (user data, only ever read)
     properties:
-      dir: {type: string, default: retouch}
+      dir: {type: string, default: retouch, description: "folder of the masks: <dir>/<specimen>/<slice name>.png"}
     additionalProperties: false
   dissections:
     type: object
     description: specimen -> dissection name -> definition
     additionalProperties:
       type: object
+      description: the dissections of one specimen (a specimen of the sheet), by name (not whole)
       propertyNames:
         pattern: "^[A-Za-z0-9][A-Za-z0-9_-]*$"
         not: {const: whole}
         x-expected: "a name of letters, digits, '_' and '-' that starts with a letter or digit (not whole)"
       additionalProperties:
         type: object
+        description: a named extra reconstruction (volume, mesh, renders) of the specimen
         properties:
-          mask_dir: {type: string}
-          slices: {type: array, items: {type: integer, minimum: 0}, minItems: 2, maxItems: 2}
-          roi: {$ref: "#/definitions/box"}
-          roi_mode: {type: string, enum: [keep, remove], default: keep}
+          mask_dir: {type: string, description: "folder of the dissection's own masks, applied on top of the specimen's"}
+          slices:
+            type: array
+            items: {type: integer, minimum: 0}
+            minItems: 2
+            maxItems: 2
+            description: "[first, last] slices kept, 0-based, inclusive (default: all)"
+          roi:
+            $ref: "#/definitions/box"
+            description: "[x0, y0, x1, y1] region in registered-slice px, x1, y1 exclusive (default: none)"
+          roi_mode: {type: string, enum: [keep, remove], default: keep, description: "keep the roi (blank the rest) or remove it"}
         additionalProperties: false
   mesh:
     type: object
+    description: the isosurface mesh in mm (cleaned, smoothed, decimated)
     properties:
-      downsample: {type: integer, minimum: 1, default: 1}
-      keep_largest: {type: integer, minimum: 0, default: 0}
+      downsample: {type: integer, minimum: 1, default: 1, description: "extra integral average-down factor before marching cubes, voxels (1 = none)"}
+      keep_largest: {type: integer, minimum: 0, default: 0, description: "keep the N largest components (0 = all above the island floors)"}
       min_island_voxels:
         type: number
         minimum: 0
@@ -175,63 +215,104 @@ properties:
         description: >
           keep pieces more than 6 times longer than thick (a detached spine, a thin tube) whatever
           their size (false: the size floors apply to them too)
-      close_boundary: {type: boolean, default: true}
-      smooth_method: {type: string, enum: [taubin, hc, none], default: taubin}
-      smooth_iterations: {type: integer, minimum: 0, default: 10}
-      decimate_ratio: {type: number, exclusiveMinimum: 0, maximum: 1, default: 0.25}
-      decimate_faces: {type: integer, minimum: 0, default: 0}
+      close_boundary: {type: boolean, default: true, description: "cap the surface where it meets the volume boundary (watertight for printing)"}
+      smooth_method: {type: string, enum: [taubin, hc, none], default: taubin, description: "taubin, hc (both shrink-free) or none"}
+      smooth_iterations: {type: integer, minimum: 0, default: 10, description: number of smoothing steps}
+      decimate_ratio: {type: number, exclusiveMinimum: 0, maximum: 1, default: 0.25, description: "fraction of faces kept by decimation (ignored when decimate_faces > 0)"}
+      decimate_faces: {type: integer, minimum: 0, default: 0, description: "target face count of decimation (overrides decimate_ratio when > 0)"}
     additionalProperties: false
   assemblies:
     type: object
+    description: part/counterpart assemblies, by name (results/assemblies/<name>/)
     additionalProperties:
       type: object
+      description: one assembly of different grinding runs, merged into one model
       properties:
         parts:
           type: array
           minItems: 2
+          description: >-
+            the parts (at least 2, each a different grinding run); the first is the reference
+            the others are placed against
           items:
             type: object
             properties:
-              part: {type: string}
+              part: {type: string, description: "a specimen of the sheet, or <specimen>/<dissection>"}
               placement:
                 oneOf:
                   - {type: string, enum: [auto, identity]}
                   - type: object
                     properties:
-                      mirror: {type: string, enum: [none, x, y, z]}
-                      rotate_deg: {type: array, items: {type: number}, minItems: 3, maxItems: 3}
-                      translate_mm: {type: array, items: {type: number}, minItems: 3, maxItems: 3}
+                      mirror: {type: string, enum: [none, x, y, z], description: "mirror across this axis (none, also when left out: no mirror)"}
+                      rotate_deg: {type: array, items: {type: number}, minItems: 3, maxItems: 3, description: "rotation about x, y, z, degrees (left out: 0, 0, 0)"}
+                      translate_mm: {type: array, items: {type: number}, minItems: 3, maxItems: 3, description: "translation along x, y, z, mm (left out: 0, 0, 0)"}
                     additionalProperties: false
-              colour: {$ref: "#/definitions/rgb"}
+                description: >-
+                  auto (matched to the reference at the split faces), identity, or a manual
+                  {mirror, rotate_deg, translate_mm}; by position: identity for the first part,
+                  auto for the others
+              colour:
+                $ref: "#/definitions/rgb"
+                description: "render colour [r, g, b], 0-1 each (default: the next colour of the part palette)"
             required: [part]
             additionalProperties: false
-        gap_mm: {type: number, minimum: 0, default: 0}
-        icp_refine: {type: boolean, default: true}
+        gap_mm: {type: number, minimum: 0, default: 0, description: "material lost in the split between the faces, mm"}
+        icp_refine: {type: boolean, default: true, description: refine the automatic placement by ICP}
       required: [parts]
       additionalProperties: false
   render:
     type: object
+    description: Blender Cycles turntables and the virtual X-rays that turn with them
     properties:
-      preset: {type: string, enum: [preview, publication], default: preview}
-      frames: {type: integer, minimum: 1}
-      fps: {type: number, exclusiveMinimum: 0}
-      resolution: {type: array, items: {type: integer, minimum: 16}, minItems: 2, maxItems: 2}
-      samples: {type: integer, minimum: 1}
-      denoise: {type: boolean, default: true}
-      seed: {type: integer, minimum: 0, default: 0}
-      device: {type: string, enum: [auto, cpu, gpu], default: auto}
-      base_colour: {$ref: "#/definitions/rgb"}
-      roughness: {type: number, minimum: 0, maximum: 1, default: 0.55}
-      background: {$ref: "#/definitions/rgb"}
-      shadow_catcher: {type: boolean, default: false}
-      elevation_deg: {type: number, minimum: -90, maximum: 90, default: 20}
-      axis: {type: string, enum: [x, y, z], default: z}
-      direction: {type: integer, enum: [-1, 1], default: 1}
+      preset:
+        type: string
+        enum: [preview, publication]
+        default: preview
+        description: >-
+          preview (16 samples, 480x480 px) or publication (256 samples, 1920x1080 px): supplies
+          samples and resolution where they are not set (grindstack.render.PRESETS)
+      frames: {type: integer, minimum: 1, default: 36, description: frames per full turn (turntable and X-ray)}
+      fps: {type: number, exclusiveMinimum: 0, default: 12, description: "playback rate of the turntable and X-ray videos, frames per second"}
+      resolution:
+        type: array
+        items: {type: integer, minimum: 16}
+        minItems: 2
+        maxItems: 2
+        description: >-
+          [width, height] of the frames, px; no fixed default: when not set, render.preset's
+          (preview 480x480, publication 1920x1080)
+      samples:
+        type: integer
+        minimum: 1
+        description: "Cycles samples per pixel; no fixed default: when not set, render.preset's (preview 16, publication 256)"
+      denoise: {type: boolean, default: true, description: OpenImageDenoise on the rendered frames}
+      seed: {type: integer, minimum: 0, default: 0, description: Cycles random seed}
+      device: {type: string, enum: [auto, cpu, gpu], default: auto, description: "auto (GPU via OptiX/CUDA when present, else CPU), cpu or gpu"}
+      base_colour:
+        type: array
+        items: {type: number, minimum: 0, maximum: 1}
+        minItems: 3
+        maxItems: 3
+        default: [0.8, 0.72, 0.6]
+        description: "material colour of a single mesh, [r, g, b], 0-1 each"
+      roughness: {type: number, minimum: 0, maximum: 1, default: 0.55, description: "material roughness, 0-1"}
+      background:
+        type: array
+        items: {type: number, minimum: 0, maximum: 1}
+        minItems: 3
+        maxItems: 3
+        default: [0.05, 0.05, 0.06]
+        description: "background colour, [r, g, b], 0-1 each (dark grey)"
+      shadow_catcher: {type: boolean, default: false, description: a shadow-catcher ground plane under the model}
+      elevation_deg: {type: number, minimum: -90, maximum: 90, default: 20, description: "camera elevation above the turning plane, degrees"}
+      axis: {type: string, enum: [x, y, z], default: z, description: "rotation axis of the turn, in the mesh's frame"}
+      direction: {type: integer, enum: [-1, 1], default: 1, description: "turning direction: 1 or -1 (the opposite way)"}
       scale_bar_mm:
         oneOf:
           - {type: string, enum: [auto]}
           - {type: number, minimum: 0}
         default: auto
+        description: "scale bar burned into the frames: auto, a length in mm, or 0 (off)"
       xray_mode:
         type: string
         enum: [fossil, mean, max]

@@ -27,21 +27,21 @@ properties:
   channel:
     type: string
     pattern: "^(red|green|blue|luminance|[0-9.]+,[0-9.]+,[0-9.]+)$"
-    description: volume channel override (red, green, blue, luminance or weights "r,g,b")
+    description: volume channel override (volume.channel; red, green, blue, luminance or weights "r,g,b")
     x-expected: "red, green, blue, luminance or three weights r,g,b (e.g. 0.5,0.5,0)"
   threshold:
     type: string
     pattern: "^(auto|[0-9]+(\\.[0-9]+)?)$"
-    description: isosurface threshold override (auto or a grey level)
+    description: isosurface threshold override (threshold.value; auto or a grey level)
     x-expected: "auto or a grey level of 0 or more (e.g. 120 or 87.5)"
   register_method:
     type: string
     enum: [auto, fiducial, intensity, none]
-    description: registration method override
+    description: registration method override (register.method)
   corner:
     type: string
     enum: [auto, top-left, top-right, bottom-left, bottom-right]
-    description: fiducial corner override
+    description: fiducial corner override (register.corner)
   crop:
     type: string
     pattern: "^(auto|[0-9]+,[0-9]+,[0-9]+,[0-9]+)$"
@@ -50,26 +50,26 @@ properties:
   xy_factor:
     type: integer
     minimum: 1
-    description: volume average-down factor in x/y override
+    description: volume average-down factor in x and y, px per voxel (overrides volume.xy_factor)
   z_factor:
     type: integer
     minimum: 1
-    description: volume average-down factor in z override
+    description: volume average-down factor in z, slices per voxel (overrides volume.z_factor)
   order:
     type: string
     enum: [ascending, descending]
-    description: slice order override
+    description: slice order override (discovery.order)
   invert:
     type: boolean
-    description: volume invert override (true, false; false for CT, where bright is dense)
+    description: volume invert override (volume.invert; true, false; false for CT, where bright is dense)
   flatten_sigma_px:
     type: number
     minimum: 0
-    description: background flattening override (Gaussian sigma in px; 0 = off, e.g. for CT)
+    description: background flattening override (volume.flatten_sigma_px; Gaussian sigma in px; 0 = off, e.g. for CT)
   min_island_voxels:
     type: number
     minimum: 0
-    description: mesh island floor override (voxels of the meshed volume; 0 = off)
+    description: mesh island floor override (mesh.min_island_voxels; voxels of the meshed volume; 0 = off)
   description:
     type: string
     description: free text (not used)
