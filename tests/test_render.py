@@ -239,14 +239,14 @@ def test_select_device():
 
 def test_presets_rule():
     d = {"samples": None, "resolution": None, "denoise": None}
-    p = render._resolve_params("publication", dict(d))
+    p = render.resolve_preset("publication", dict(d))
     assert p["samples"] == 256 and p["resolution"] == (1920, 1080)
-    p = render._resolve_params("publication", {**d, "samples": 64})
+    p = render.resolve_preset("publication", {**d, "samples": 64})
     assert p["samples"] == 64 and p["resolution"] == (1920, 1080)
     # an explicit value wins even when it equals the preview preset's
-    p = render._resolve_params("publication", {**d, "samples": 16, "resolution": (480, 480)})
+    p = render.resolve_preset("publication", {**d, "samples": 16, "resolution": (480, 480)})
     assert p["samples"] == 16 and p["resolution"] == (480, 480)
-    p = render._resolve_params("preview", {**d, "resolution": (95, 64)})
+    p = render.resolve_preset("preview", {**d, "resolution": (95, 64)})
     assert p["samples"] == 16 and p["resolution"] == (96, 64) and p["poster_samples"] == 64
 
 

@@ -22,7 +22,7 @@ from pathlib import Path
 
 from grindstack import config as gcfg
 from grindstack import io as gio
-from grindstack.render import PRESETS
+from grindstack.render import resolve_preset
 from grindstack.retouch import MASK_SUFFIXES
 from grindstack.xray import xray_colormap_lut
 
@@ -34,6 +34,12 @@ def parse_part(name: str) -> tuple[str, str]:
     """An assembly part is ``specimen`` or ``specimen/dissection``: ``(specimen, recon)``."""
     sp, _, recon = name.partition("/")
     return sp, (recon or "whole")
+
+
+def part_placement(index: int, part: dict):
+    """An assembly part's placement: as configured, else ``identity`` for the first part (the
+    reference frame) and ``auto`` for the others."""
+    return part.get("placement", "identity" if index == 0 else "auto")
 
 
 def fingerprint(path, chunk: int = 1 << 20) -> str:
@@ -277,12 +283,13 @@ class Project:
         ``threshold_json`` for the parts joined at the split, else None)."""
         parts = []
         for i, p, sp, recon in self.assembly_part_specs(asm):
-            joined = i == 0 or p.get("placement", "auto") == "auto"
+            placement = part_placement(i, p)
+            joined = i == 0 or placement == "auto"
             parts.append({
                 "name": sp if recon == "whole" else f"{sp}-{recon}",
                 "specimen": sp,
                 "recon": recon,
-                "placement": p.get("placement", "identity" if i == 0 else "auto"),
+                "placement": placement,
                 "colour": p.get("colour"),
                 "channel": self.params[sp]["volume"]["channel"],
                 **self.params[sp]["units"],
@@ -320,7 +327,7 @@ class Project:
 
     def render_params(self) -> dict:
         """The turntable's settings: ``render`` without the X-ray's ``xray_*`` keys (the
-        preset supplies frames/resolution/samples unless the config sets them)."""
+        preset supplies resolution and samples unless the config sets them)."""
         return {k: v for k, v in self.config["render"].items() if not k.startswith("xray_")}
 
     def xray_params(self) -> dict:
@@ -335,7 +342,8 @@ class Project:
             "axis": r["axis"],
             "elevation_deg": r["elevation_deg"],
             "direction": r["direction"],
-            "resolution": list(r.get("resolution") or PRESETS[r["preset"]]["resolution"]),
+            # the turntable's size: render.resolution, else the preset's (made even)
+            "resolution": list(resolve_preset(r["preset"], {"resolution": r.get("resolution")})["resolution"]),
         }
 
     def xray_inputs(self, sp: str, recon: str) -> dict[str, str]:
@@ -434,7 +442,7 @@ class Project:
         names = [p["part"] for p in a["parts"]]
         sps = [parse_part(n)[0] for n in names]
         for i, p in enumerate(a["parts"][1:], start=1):
-            if p.get("placement", "auto") == "auto" and sps[i] == sps[0]:
+            if part_placement(i, p) == "auto" and sps[i] == sps[0]:
                 raise gio.InputError(
                     f"{where}: part {names[i]!r} would be placed automatically against {names[0]!r}, a "
                     f"reconstruction of the same specimen {sps[0]!r}: its faces are the same photos; name the "

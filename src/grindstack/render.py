@@ -322,7 +322,7 @@ def read_mesh(path: Path) -> tuple[np.ndarray, np.ndarray]:
     return v, f
 
 
-def _resolve_params(preset: str, given: dict) -> dict:
+def resolve_preset(preset: str, given: dict) -> dict:
     """The preset's values, overridden by every value in ``given`` that is not None (an
     explicit value wins even when it equals another preset's)."""
     if preset not in PRESETS:
@@ -686,7 +686,7 @@ def render_turntable(
     axis = str(axis).lower()
     camera_basis(axis, elevation_deg)  # validates the axis
     frame_angles_deg(frames, direction)  # validates frames and direction
-    params = _resolve_params(
+    params = resolve_preset(
         preset,
         {"samples": samples, "resolution": None if resolution is None else tuple(resolution), "denoise": denoise},
     )
