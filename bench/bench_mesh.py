@@ -118,7 +118,6 @@ def main():
         out_obj=out / "bench.obj",
         out_glb=out / "bench.glb",
         stats_json=out / "bench_stats.json",
-        threads=args.threads,
         log=logging.getLogger("bench"),
     )
     total = time.perf_counter() - t

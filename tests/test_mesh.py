@@ -654,3 +654,20 @@ def test_mesh_specimen_writes_removed_islands_and_timings(tmp_path):
     assert stats["islands"]["removed"] == 0
     rv, rf = M.read_mesh(tmp_path / "r.ply")
     assert len(rv) == 0 and len(rf) == 0
+
+
+def test_downsample_volume_is_the_block_mean():
+    """A linear ramp: each block's mean is the ramp at the block's centre; trailing voxels
+    that do not fill a block are dropped; chunking does not change the result."""
+    k, j, i = np.meshgrid(np.arange(5), np.arange(5), np.arange(7), indexing="ij")
+    vol = (24 * k + 6 * j + i).astype(np.uint16)
+    out = M.downsample_volume(vol, 2, chunk_blocks=1)
+    assert out.dtype == np.float32 and out.shape == (2, 2, 3)
+    kk, jj, ii = np.meshgrid(np.arange(2), np.arange(2), np.arange(3), indexing="ij")
+    assert np.array_equal(out, 24 * (2 * kk + 0.5) + 6 * (2 * jj + 0.5) + (2 * ii + 0.5))
+    assert np.array_equal(M.downsample_volume(vol, 2, chunk_blocks=16), out)
+    assert M.downsample_volume(vol, 1) is vol
+    with pytest.raises(InputError, match="fewer than 2 voxels"):
+        M.downsample_volume(vol, 3)
+    with pytest.raises(InputError, match="integer >= 1"):
+        M.downsample_volume(vol, 0)

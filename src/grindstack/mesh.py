@@ -38,9 +38,17 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import fast_simplification
 import numpy as np
+import pymeshlab
+from scipy.sparse import coo_matrix, diags
+from scipy.sparse.csgraph import connected_components as graph_components
+from skimage.filters import threshold_otsu
+from skimage.measure import marching_cubes
 
-from grindstack.io import InputError, atomic_path, write_json
+from grindstack.imaging import block_mean, read_threshold
+from grindstack.io import InputError, atomic_path, read_volume_tiff, write_json
+from grindstack.params import MeshParams
 from grindstack.qc import Check, check, clear_failure_evidence, gate
 
 MIN_FACES = 100  # a surface with fewer faces is treated as "no surface"
@@ -69,8 +77,6 @@ class MeshPart:
 def grey_summary(volume: np.ndarray, max_samples: int = 2_000_000) -> dict:
     """Grey-level summary of a volume (min, max, percentiles, Otsu threshold), computed
     on a regular subsample of at most ``max_samples`` voxels."""
-    from skimage.filters import threshold_otsu
-
     flat = volume.reshape(-1)
     step = max(1, flat.size // max_samples)
     sample = flat[::step]
@@ -110,9 +116,17 @@ def downsample_volume(volume: np.ndarray, factor: int, chunk_blocks: int = 16) -
     fill a whole block are dropped. The voxel ``(k, j, i)`` of the result is centred at
     ``((k + (f-1)/2) * f ...)`` original voxels, i.e. spacing ``f * s`` and an origin
     offset of ``(f - 1) / 2`` original voxels (:func:`mesh_specimen` applies it).
-    Works in z-chunks so the float temporary stays small."""
-    from skimage.measure import block_reduce
+    Works in z-chunks so the float temporary stays small.
 
+    Parameters
+    ----------
+    volume : ndarray (nz, ny, nx)
+        Grey volume.
+    factor : int
+        Voxels averaged per axis (1 = the volume itself).
+    chunk_blocks : int
+        Blocks of ``factor`` slices averaged at a time.
+    """
     f = int(factor)
     if f < 1:
         raise InputError(f"mesh.downsample must be an integer >= 1, not {factor!r}")
@@ -128,7 +142,7 @@ def downsample_volume(volume: np.ndarray, factor: int, chunk_blocks: int = 16) -
     for z0 in range(0, nz * f, step):
         z1 = min(z0 + step, nz * f)
         block = volume[z0:z1, : ny * f, : nx * f]
-        out[z0 // f : z1 // f] = block_reduce(block, (f, f, f), np.mean, func_kwargs={"dtype": np.float32})
+        out[z0 // f : z1 // f] = block_mean(block, f, dtype=np.float32)
     return out
 
 
@@ -180,6 +194,184 @@ def _occupancy_box(volume: np.ndarray, level: float, chunk: int):
     return (z0, z1, y0, y1, x0, x1), vmin
 
 
+@dataclass(frozen=True)
+class MeshingWindow:
+    """The part of a volume that is meshed: the box of above-threshold voxels with one voxel
+    of their below-threshold neighbours (start inclusive, end exclusive, in voxels), seen
+    through ``pad`` slices/rows/columns of ``pad_value`` background on every side (1 with
+    ``close_boundary``, so the surface is capped there). Virtual slice ``k`` of the window is
+    original slice ``z0 + k - pad``."""
+
+    z0: int
+    z1: int
+    y0: int
+    y1: int
+    x0: int
+    x1: int
+    pad: int
+    pad_value: float
+
+    @property
+    def depth(self) -> int:
+        """Number of virtual slices (with the padding)."""
+        return (self.z1 - self.z0) + 2 * self.pad
+
+    @property
+    def shape_yx(self) -> tuple[int, int]:
+        """Rows and columns of a virtual slice (with the padding)."""
+        return (self.y1 - self.y0 + 2 * self.pad, self.x1 - self.x0 + 2 * self.pad)
+
+
+def meshing_window(volume: np.ndarray, level: float, close_boundary: bool, chunk_slices: int = 0):
+    """The :class:`MeshingWindow` of ``volume`` at the marching-cubes ``level``, or None
+    when no voxel is above it.
+
+    Parameters
+    ----------
+    volume : ndarray (nz, ny, nx)
+        Grey volume.
+    level : float
+        Marching-cubes level (:func:`_level_for`).
+    close_boundary : bool
+        Pad with one voxel of background (a capped, watertight surface).
+    chunk_slices : int
+        Slices read at a time while looking for the voxels above the level (at least 8).
+    """
+    box, vmin = _occupancy_box(volume, level, max(8, chunk_slices))
+    if box is None:
+        return None
+    nz, ny, nx = volume.shape
+    z0, z1, y0, y1, x0, x1 = box
+    # one voxel of below-threshold neighbours around the box (the surface lies between)
+    z0, y0, x0 = max(z0 - 1, 0), max(y0 - 1, 0), max(x0 - 1, 0)
+    z1, y1, x1 = min(z1 + 1, nz), min(y1 + 1, ny), min(x1 + 1, nx)
+    pad_value = vmin if vmin < level else 2.0 * level - float(volume.max())
+    return MeshingWindow(z0, z1, y0, y1, x0, x1, 1 if close_boundary else 0, pad_value)
+
+
+def window_slab(volume: np.ndarray, window: MeshingWindow, a: int, b: int) -> np.ndarray:
+    """Virtual slices ``a..b`` (inclusive) of the window as float32, padding included.
+
+    Parameters
+    ----------
+    volume : ndarray (nz, ny, nx)
+        The volume the window looks into.
+    window : MeshingWindow
+        The window (:func:`meshing_window`).
+    a, b : int
+        First and last virtual slice.
+    """
+    p = window.pad
+    out = np.full((b - a + 1,) + window.shape_yx, window.pad_value, np.float32)
+    lo, hi = max(a, p), min(b, window.depth - 1 - p)
+    if hi >= lo:
+        src = volume[window.z0 + lo - p : window.z0 + hi - p + 1, window.y0 : window.y1, window.x0 : window.x1]
+        out[lo - a : hi - a + 1, p : p + src.shape[1], p : p + src.shape[2]] = src
+    return out
+
+
+def chunk_ranges(window: MeshingWindow, chunk_slices: int = 0) -> list[tuple[int, int]]:
+    """The ``(first, last)`` virtual slices (inclusive) of each marching-cubes chunk;
+    neighbouring chunks share their boundary slice. ``chunk_slices`` slices per chunk, or
+    (0) about 16 million voxels per chunk and at least 4 slices."""
+    h, w = window.shape_yx
+    step = int(chunk_slices) if chunk_slices and chunk_slices > 0 else max(4, 16_000_000 // (h * w))
+    starts = list(range(0, max(window.depth - 1, 1), step))
+    return [(a, min(a + step, window.depth - 1)) for a in starts]
+
+
+def _march_chunk(volume: np.ndarray, window: MeshingWindow, level: float, a: int, b: int):
+    """Marching cubes on virtual slices ``a..b``: ``(a, b, verts, faces)`` with the vertices
+    as (virtual slice, window row, window column), float64; empty when no surface crosses."""
+    data = window_slab(volume, window, a, b)
+    if not (data.min() < level < data.max()):
+        return a, b, np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int64)
+    # allow_degenerate: skimage would otherwise merge float32-coincident vertices,
+    # which can make non-manifold vertices; zero-area triangles are harmless here
+    v, f, _, _ = marching_cubes(data, level=level, gradient_direction="descent", allow_degenerate=True)
+    v = v.astype(np.float64)
+    v[:, 0] += a
+    return a, b, v, f.astype(np.int64)
+
+
+def seam_matches(top_index: np.ndarray, top_yx: np.ndarray, bottom_yx: np.ndarray) -> np.ndarray:
+    """For each vertex on a chunk's bottom plane (its (row, column) in ``bottom_yx``), the
+    index ``top_index`` of the vertex at exactly the same place on the previous chunk's top
+    plane (``top_yx``), or -1 when there is none.
+
+    Parameters
+    ----------
+    top_index : ndarray of int (n,)
+        Mesh indices of the previous chunk's top-plane vertices.
+    top_yx, bottom_yx : ndarray (n, 2), (m, 2)
+        (row, column) in the window's voxels of the top-plane and the bottom-plane vertices.
+    """
+    keys = np.concatenate([top_yx, bottom_yx])
+    _, inv = np.unique(keys, axis=0, return_inverse=True)
+    inv = inv.reshape(-1)
+    owner = np.full(inv.max() + 1, -1, np.int64)
+    owner[inv[: len(top_yx)]] = top_index
+    return owner[inv[len(top_yx) :]]
+
+
+def weld_chunks(chunks) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """Join the chunks of :func:`_march_chunk` (an iterable of ``(a, b, verts, faces)``, in
+    order) into one mesh: a vertex on a chunk's first plane that the previous chunk has on
+    its last plane (same position exactly) is that vertex. Returns ``(verts, faces)``, or
+    ``(None, None)`` when no chunk has a surface."""
+    verts_list, faces_list = [], []
+    offset = 0
+    prev_top = None  # (global indices, yx keys) of the previous chunk's top-plane vertices
+    for a, b, v, f in chunks:
+        if len(v) == 0:
+            prev_top = None
+            continue
+        remap = np.arange(len(v), dtype=np.int64) + offset
+        keep = np.ones(len(v), bool)
+        if prev_top is not None and a > 0:
+            bottom = np.flatnonzero(v[:, 0] == a)
+            if len(bottom):
+                match = seam_matches(prev_top[0], prev_top[1], v[bottom, 1:])
+                found = match >= 0
+                keep[bottom[found]] = False
+                remap[bottom[found]] = match[found]
+        # compact the kept vertices
+        new_index = np.cumsum(keep) - 1 + offset
+        remap[keep] = new_index[keep]
+        verts_list.append(v[keep])
+        faces_list.append(remap[f])
+        top = np.flatnonzero(v[:, 0] == b)
+        prev_top = (remap[top], v[top, 1:])
+        offset += int(keep.sum())
+    if not verts_list:
+        return None, None
+    return np.concatenate(verts_list), np.concatenate(faces_list)
+
+
+def window_to_mm(verts_window: np.ndarray, window: MeshingWindow, spacing_mm_zyx, origin_mm_xyz) -> np.ndarray:
+    """Vertices from (virtual slice, window row, window column) to ``(x, y, z)`` mm.
+
+    Parameters
+    ----------
+    verts_window : ndarray (N, 3)
+        Vertices in the window's voxels, as :func:`weld_chunks` gives them.
+    window : MeshingWindow
+        The window they are in.
+    spacing_mm_zyx : (sz, sy, sx)
+        Voxel spacing in mm.
+    origin_mm_xyz : (x, y, z)
+        Position (mm) of the centre of the volume's voxel ``(0, 0, 0)``.
+    """
+    sz, sy, sx = (float(s) for s in spacing_mm_zyx)
+    ox, oy, oz = (float(o) for o in origin_mm_xyz)
+    p = window.pad
+    verts = np.empty_like(verts_window)
+    verts[:, 0] = (verts_window[:, 2] + (window.x0 - p)) * sx + ox
+    verts[:, 1] = (verts_window[:, 1] + (window.y0 - p)) * sy + oy
+    verts[:, 2] = (verts_window[:, 0] + (window.z0 - p)) * sz + oz
+    return verts
+
+
 def isosurface(
     volume: np.ndarray,
     threshold: float,
@@ -221,106 +413,25 @@ def isosurface(
         When the threshold gives no surface (nothing above it, or, without
         ``close_boundary``, everything above it).
     """
-    from skimage.measure import marching_cubes
-
     volume = np.asarray(volume)
     if volume.ndim != 3 or min(volume.shape) < 2:
         raise InputError(
             f"the volume must be 3-D with at least 2 voxels on every axis, got shape {volume.shape}"
         )
     level = _level_for(volume, threshold)
-    box, vmin = _occupancy_box(volume, level, max(8, chunk_slices))
-    if box is None:
+    window = meshing_window(volume, level, close_boundary, chunk_slices)
+    if window is None:
         raise _no_surface(volume, threshold, "an empty surface: no voxel is brighter than it")
-    nz, ny, nx = volume.shape
-    z0, z1, y0, y1, x0, x1 = box
-    # one voxel of below-threshold neighbours around the box (the surface lies between)
-    z0, y0, x0 = max(z0 - 1, 0), max(y0 - 1, 0), max(x0 - 1, 0)
-    z1, y1, x1 = min(z1 + 1, nz), min(y1 + 1, ny), min(x1 + 1, nx)
-    pad_value = vmin if vmin < level else 2.0 * level - float(volume.max())
-    p = 1 if close_boundary else 0
-    # virtual padded, cropped volume: index k -> original slice z0 + k - p
-    big_z = (z1 - z0) + 2 * p
-    sub_y = slice(y0, y1)
-    sub_x = slice(x0, x1)
-    shape_yx = (y1 - y0 + 2 * p, x1 - x0 + 2 * p)
-
-    def slab(a: int, b: int) -> np.ndarray:  # virtual slices a..b inclusive, float32
-        out = np.full((b - a + 1,) + shape_yx, pad_value, np.float32)
-        lo, hi = max(a, p), min(b, big_z - 1 - p)
-        if hi >= lo:
-            src = volume[z0 + lo - p : z0 + hi - p + 1, sub_y, sub_x]
-            out[lo - a : hi - a + 1, p : p + src.shape[1], p : p + src.shape[2]] = src
-        return out
-
-    step = (
-        int(chunk_slices)
-        if chunk_slices and chunk_slices > 0
-        else max(4, 16_000_000 // (shape_yx[0] * shape_yx[1]))
-    )
-    starts = list(range(0, max(big_z - 1, 1), step))
-    ranges = [(a, min(a + step, big_z - 1)) for a in starts]
-
-    def run(ab):
-        a, b = ab
-        data = slab(a, b)
-        if not (data.min() < level < data.max()):
-            return a, b, np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int64)
-        # allow_degenerate: skimage would otherwise merge float32-coincident vertices,
-        # which can make non-manifold vertices; zero-area triangles are harmless here
-        v, f, _, _ = marching_cubes(data, level=level, gradient_direction="descent", allow_degenerate=True)
-        v = v.astype(np.float64)
-        v[:, 0] += a
-        return a, b, v, f.astype(np.int64)
-
     # skimage's marching cubes holds the GIL, so chunks run one after the other (lazily:
     # one float32 chunk in memory at a time)
-    results = (run(r) for r in ranges)
-
-    verts_list, faces_list = [], []
-    offset = 0
-    prev_top = None  # (global indices, yx keys) of the previous chunk's top-plane vertices
-    for a, b, v, f in results:
-        if len(v) == 0:
-            prev_top = None
-            continue
-        remap = np.arange(len(v), dtype=np.int64) + offset
-        keep = np.ones(len(v), bool)
-        if prev_top is not None and a > 0:
-            bottom = np.flatnonzero(v[:, 0] == a)
-            if len(bottom):
-                ptop_idx, ptop_keys = prev_top
-                keys = np.concatenate([ptop_keys, v[bottom, 1:]])
-                _, inv = np.unique(keys, axis=0, return_inverse=True)
-                inv = inv.reshape(-1)
-                owner = np.full(inv.max() + 1, -1, np.int64)
-                owner[inv[: len(ptop_keys)]] = ptop_idx
-                match = owner[inv[len(ptop_keys) :]]
-                found = match >= 0
-                keep[bottom[found]] = False
-                remap[bottom[found]] = match[found]
-        # compact the kept vertices
-        new_index = np.cumsum(keep) - 1 + offset
-        remap[keep] = new_index[keep]
-        verts_list.append(v[keep])
-        faces_list.append(remap[f])
-        top = np.flatnonzero(v[:, 0] == b)
-        prev_top = (remap[top], v[top, 1:])
-        offset += int(keep.sum())
-    if not verts_list:
+    chunks = (_march_chunk(volume, window, level, a, b) for a, b in chunk_ranges(window, chunk_slices))
+    vz, faces = weld_chunks(chunks)
+    if vz is None:
         raise _no_surface(volume, threshold, "an empty surface: every voxel is brighter than it")
-    vz = np.concatenate(verts_list)
-    faces = np.concatenate(faces_list)
-    sz, sy, sx = (float(s) for s in spacing_mm_zyx)
-    ox, oy, oz = (float(o) for o in origin_mm_xyz)
-    verts = np.empty_like(vz)
-    verts[:, 0] = (vz[:, 2] + (x0 - p)) * sx + ox
-    verts[:, 1] = (vz[:, 1] + (y0 - p)) * sy + oy
-    verts[:, 2] = (vz[:, 0] + (z0 - p)) * sz + oz
     # skimage's 'descent' faces are wound for (z, y, x) with the opposite handedness; after
     # the (z, y, x) -> (x, y, z) reflection they are counter-clockwise seen from outside
     # (positive enclosed volume for bright material), so the winding is kept as it is.
-    return verts, np.ascontiguousarray(faces)
+    return window_to_mm(vz, window, spacing_mm_zyx, origin_mm_xyz), np.ascontiguousarray(faces)
 
 
 # ----------------------------------------------------------------------------- measures
@@ -350,9 +461,6 @@ def _face_area_volume(verts: np.ndarray, faces: np.ndarray, chunk: int = 1 << 18
 def connected_components(verts: np.ndarray, faces: np.ndarray) -> tuple[int, np.ndarray]:
     """Connected components of a triangle mesh (vertices joined by edges): ``(n,
     label per face)``."""
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components as cc
-
     n = len(verts)
     if len(faces) == 0:
         return 0, np.zeros(0, np.int64)
@@ -361,7 +469,7 @@ def connected_components(verts: np.ndarray, faces: np.ndarray) -> tuple[int, np.
     cols = np.concatenate([faces[:, 1], faces[:, 2]]).astype(idx, copy=False)
     g = coo_matrix((np.ones(len(rows), np.int8), (rows, cols)), shape=(n, n)).tocsr()
     del rows, cols
-    _, vlab = cc(g, directed=False)
+    _, vlab = graph_components(g, directed=False)
     flab = vlab[faces[:, 0]]
     uniq, flab = np.unique(flab, return_inverse=True)
     return len(uniq), flab.reshape(-1)
@@ -379,8 +487,6 @@ def compact_mesh(verts: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.n
 
 
 def _meshset(verts: np.ndarray, faces: np.ndarray, vertex_colours=None):
-    import pymeshlab
-
     kwargs = {}
     if vertex_colours is not None:
         kwargs["v_color_matrix"] = _colours_float(vertex_colours, len(verts))
@@ -474,44 +580,172 @@ def _component_shapes(verts: np.ndarray, faces: np.ndarray, flab: np.ndarray, n:
     return lo, hi, length / np.maximum(diameter, 1e-12), length, rod
 
 
-def split_islands(
-    verts: np.ndarray,
-    faces: np.ndarray,
-    *,
-    min_island_mm3: float = 0.0,
-    min_island_voxels: float = 0.0,
-    voxel_mm3: float = 0.0,
-    voxel_mm: float = 0.0,
-    min_island_faces: int = 0,
-    min_island_fraction: float = 0.0,
-    keep_largest: int = 0,
-    keep_elongated: bool = True,
-    log=None,
-):
+@dataclass(frozen=True)
+class Components:
+    """The connected pieces of a mesh, measured (one entry per piece in each array).
+
+    ``face_label``: the piece of each face; ``volume_mm3``: the absolute volume each encloses
+    (divergence theorem; approximate for an open piece); ``faces``: its face count;
+    ``lo_mm``/``hi_mm``: its bounding box (n, 3); ``elongation``: its length over its
+    thickness; ``length_mm``: the extent of its longest principal axis; ``rod``: how much
+    longer that axis is than the next (see :func:`_component_shapes`)."""
+
+    n: int
+    face_label: np.ndarray
+    volume_mm3: np.ndarray
+    faces: np.ndarray
+    lo_mm: np.ndarray
+    hi_mm: np.ndarray
+    elongation: np.ndarray
+    length_mm: np.ndarray
+    rod: np.ndarray
+
+
+def measure_components(verts: np.ndarray, faces: np.ndarray) -> Components:
+    """The :class:`Components` of a mesh (vertices in mm) found on its face-vertex graph.
+
+    Raises
+    ------
+    InputError
+        When the mesh has no faces.
+    """
+    n, flab = connected_components(verts, faces)
+    if n == 0:
+        raise InputError("the mesh has no faces to clean")
+    _, fvol = _face_area_volume(verts, faces)
+    comp_vol = np.abs(np.bincount(flab, weights=fvol, minlength=n))
+    comp_faces = np.bincount(flab, minlength=n)
+    lo, hi, elong, length, rod = _component_shapes(verts, faces, flab, n, comp_vol)
+    return Components(n, flab, comp_vol, comp_faces, lo, hi, elong, length, rod)
+
+
+def island_floor_mm3(volume_mm3: np.ndarray, min_island_mm3: float, min_island_voxels: float, voxel_mm3: float,
+                     min_island_fraction: float) -> float:
+    """The smallest volume (mm³) a piece must enclose to be kept: the largest of the floors.
+
+    Parameters
+    ----------
+    volume_mm3 : ndarray
+        The volume each piece encloses (mm³).
+    min_island_mm3 : float
+        Absolute floor (mm³).
+    min_island_voxels, voxel_mm3 : float
+        Floor in voxels, and the volume of one voxel (mm³).
+    min_island_fraction : float
+        Floor as a share of the largest piece's volume.
+    """
+    return max(float(min_island_mm3), float(min_island_voxels) * float(voxel_mm3),
+               float(min_island_fraction) * float(volume_mm3.max()))
+
+
+def is_elongated(comps: Components, voxel_mm: float) -> np.ndarray:
+    """Per piece: a tube or spine, i.e. longer than ``ELONGATED_ASPECT`` times its
+    thickness, rod-shaped (its longest principal axis ``ELONGATED_AXES`` times the next, not
+    a plate) and at least ``ELONGATED_MIN_VOXELS`` voxels of ``voxel_mm`` (mm) long."""
+    return ((comps.elongation >= ELONGATED_ASPECT) & (comps.rod >= ELONGATED_AXES)
+            & (comps.length_mm >= ELONGATED_MIN_VOXELS * voxel_mm))
+
+
+def classify_islands(comps: Components, floor_mm3: float, *, min_island_faces: int = 0, keep_largest: int = 0,
+                     keep_elongated: bool = True, voxel_mm: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """Which pieces are kept: ``(keep, spared)`` per piece, ``spared`` the kept pieces below
+    the floors that are kept for their shape.
+
+    Parameters
+    ----------
+    comps : Components
+        The pieces (:func:`measure_components`).
+    floor_mm3 : float
+        Smallest volume (mm³) a piece must enclose (:func:`island_floor_mm3`).
+    min_island_faces : int
+        Smallest face count of a kept piece.
+    keep_largest : int
+        Keep only the N pieces enclosing the most volume instead (0 = use the floors).
+    keep_elongated : bool
+        Keep pieces below the floors that are tubes or spines (:func:`is_elongated`).
+    voxel_mm : float
+        The largest voxel side (mm), for :func:`is_elongated`.
+    """
+    spared = np.zeros(comps.n, bool)
+    if keep_largest and keep_largest > 0:
+        keep = np.zeros(comps.n, bool)
+        keep[np.argsort(-comps.volume_mm3, kind="stable")[: int(keep_largest)]] = True
+        return keep, spared
+    keep = (comps.volume_mm3 >= floor_mm3) & (comps.faces >= int(min_island_faces))
+    if keep_elongated:
+        spared = ~keep & is_elongated(comps, voxel_mm)
+        keep |= spared
+    return keep, spared
+
+
+def island_report(comps: Components, keep: np.ndarray, spared: np.ndarray, floor_mm3: float) -> dict:
+    """The clean-up's report of the pieces ``keep`` keeps (``spared``: kept for their shape).
+
+    Parameters
+    ----------
+    comps : Components
+        The pieces (:func:`measure_components`).
+    keep, spared : ndarray of bool
+        Per piece, from :func:`classify_islands`.
+    floor_mm3 : float
+        The volume floor applied (mm³).
+
+    Returns
+    -------
+    dict
+        ``components``, ``kept``, ``removed``, ``kept_elongated`` (pieces below the floors
+        kept for their shape), ``kept_mm3``, ``largest_kept_mm3``, ``removed_mm3``,
+        ``floor_mm3`` and ``largest_removed`` (up to ``REPORT_PIECES``, largest first:
+        ``volume_mm3``, ``faces``, ``bbox_mm`` ``{"min", "max"}``, ``elongation``).
+    """
+    gone = np.flatnonzero(~keep)
+    order = gone[np.argsort(-comps.volume_mm3[gone], kind="stable")]
+    return {
+        "components": int(comps.n), "kept": int(keep.sum()), "removed": int(len(gone)),
+        "kept_elongated": int(spared.sum()), "kept_mm3": float(comps.volume_mm3[keep].sum()),
+        "largest_kept_mm3": float(comps.volume_mm3[keep].max()),
+        "removed_mm3": float(comps.volume_mm3[gone].sum()), "floor_mm3": floor_mm3,
+        "largest_removed": [{"volume_mm3": float(comps.volume_mm3[c]), "faces": int(comps.faces[c]),
+                             "bbox_mm": {"min": comps.lo_mm[c].tolist(), "max": comps.hi_mm[c].tolist()},
+                             "elongation": float(comps.elongation[c])} for c in order[:REPORT_PIECES]],
+    }
+
+
+def _log_islands(log, report: dict) -> None:
+    log.info("clean-up: %d components, kept %d (%d of them below the size floor %.3g mm³ but elongated), "
+             "removed %d enclosing %.4g mm³ in all (kept %.4g mm³)", report["components"], report["kept"],
+             report["kept_elongated"], report["floor_mm3"], report["removed"], report["removed_mm3"],
+             report["kept_mm3"])
+    for r in report["largest_removed"][:3]:
+        log.info("  removed island %.4g mm³, %d faces, bbox %s .. %s mm", r["volume_mm3"], r["faces"],
+                 np.round(r["bbox_mm"]["min"], 3).tolist(), np.round(r["bbox_mm"]["max"], 3).tolist())
+
+
+def split_islands(verts: np.ndarray, faces: np.ndarray, *, min_island_mm3: float = 0.0,
+                  min_island_voxels: float = 0.0, voxel_mm3: float = 0.0, voxel_mm: float = 0.0,
+                  min_island_faces: int = 0, min_island_fraction: float = 0.0, keep_largest: int = 0,
+                  keep_elongated: bool = True, log=None):
     """Split a mesh into the pieces kept and the islands removed, and say which.
 
-    Components are found on the face-vertex graph (scipy); each one's size is the absolute
-    volume it encloses (mm³, divergence theorem; approximate for an open component). With
-    ``keep_largest > 0`` the N largest components are kept. Otherwise a component is removed
-    when it encloses less than ``min_island_voxels`` voxels of ``voxel_mm3`` (the volume
-    actually meshed), less than ``min_island_mm3``, has fewer than ``min_island_faces``
-    faces, or encloses less than ``min_island_fraction`` of the largest component's volume
-    (matrix speckle that passes the threshold makes many small islands). Elongated pieces
-    (longer than ``ELONGATED_ASPECT`` times their thickness, rod-shaped -- the longest
-    principal axis ``ELONGATED_AXES`` times the next -- and at least ``ELONGATED_MIN_VOXELS``
-    voxels long: a detached spine, a thin tube) are kept whatever their size unless ``keep_elongated`` is false. The inner surface of a
-    cavity is its own component (negative signed volume): a cavity below these sizes is
-    filled.
+    Components are found on the face-vertex graph (:func:`measure_components`). With
+    ``keep_largest > 0`` the N largest are kept; otherwise a piece is removed when it
+    encloses less than the floor of :func:`island_floor_mm3` or has fewer than
+    ``min_island_faces`` faces (matrix speckle that passes the threshold makes many small
+    islands), unless it is a tube or spine (:func:`is_elongated`) and ``keep_elongated``.
+    The inner surface of a cavity is its own component (negative signed volume): a cavity
+    below these sizes is filled.
 
     Parameters
     ----------
     verts, faces : ndarray
         The mesh (mm).
-    min_island_mm3, min_island_voxels, voxel_mm3, min_island_faces, min_island_fraction :
-        The size floors (see above); 0 turns a floor off.
+    min_island_mm3, min_island_voxels, voxel_mm3, min_island_fraction : float
+        The volume floors (mm³; voxels of ``voxel_mm3`` mm³; share of the largest piece's
+        volume); 0 turns a floor off.
     voxel_mm : float
-        The largest voxel side (mm): an elongated piece must be at least
-        ``ELONGATED_MIN_VOXELS`` of them long.
+        The largest voxel side (mm): a tube must be at least ``ELONGATED_MIN_VOXELS`` of them long.
+    min_island_faces : int
+        The face-count floor (0 = off).
     keep_largest : int
         Keep only the N largest components (0 = use the floors).
     keep_elongated : bool
@@ -520,10 +754,7 @@ def split_islands(
     Returns
     -------
     (kept_verts, kept_faces, removed_verts, removed_faces, report)
-        ``report``: ``components``, ``kept``, ``removed``, ``kept_elongated`` (pieces below
-        the floors kept for their shape), ``removed_mm3``, ``kept_mm3``, ``floor_mm3`` and
-        ``largest_removed`` (up to ``REPORT_PIECES``: ``volume_mm3``, ``faces``,
-        ``bbox_mm`` ``{"min", "max"}``, ``elongation``).
+        ``report``: :func:`island_report` (counts, volumes in mm³ and the largest pieces removed).
 
     Raises
     ------
@@ -531,54 +762,25 @@ def split_islands(
         When nothing would be left.
     """
     verts, faces = compact_mesh(np.asarray(verts, np.float64), np.asarray(faces))
-    n, flab = connected_components(verts, faces)
-    if n == 0:
-        raise InputError("the mesh has no faces to clean")
-    _, fvol = _face_area_volume(verts, faces)
-    comp_vol = np.abs(np.bincount(flab, weights=fvol, minlength=n))
-    comp_faces = np.bincount(flab, minlength=n)
-    lo, hi, elong, length, rod = _component_shapes(verts, faces, flab, n, comp_vol)
-    floor = max(float(min_island_mm3), float(min_island_voxels) * float(voxel_mm3),
-                float(min_island_fraction) * float(comp_vol.max()))
-    spared = np.zeros(n, bool)
-    if keep_largest and keep_largest > 0:
-        keep = np.zeros(n, bool)
-        keep[np.argsort(-comp_vol, kind="stable")[: int(keep_largest)]] = True
-    else:
-        keep = (comp_vol >= floor) & (comp_faces >= int(min_island_faces))
-        if keep_elongated:
-            tube = (elong >= ELONGATED_ASPECT) & (rod >= ELONGATED_AXES) & (length >= ELONGATED_MIN_VOXELS * voxel_mm)
-            spared = ~keep & tube
-            keep |= spared
+    comps = measure_components(verts, faces)
+    floor = island_floor_mm3(comps.volume_mm3, min_island_mm3, min_island_voxels, voxel_mm3, min_island_fraction)
+    keep, spared = classify_islands(comps, floor, min_island_faces=min_island_faces, keep_largest=keep_largest,
+                                    keep_elongated=keep_elongated, voxel_mm=voxel_mm)
     if not keep.any():
         raise InputError(
             f"no component is left after removing islands below {floor:.3g} mm³ (min_island_voxels="
             f"{min_island_voxels:g}, min_island_mm3={min_island_mm3:g}, min_island_fraction={min_island_fraction:g}) "
-            f"/ min_island_faces={min_island_faces} (the largest of the {n} components encloses "
-            f"{comp_vol.max():.3g} mm³ in {comp_faces.max()} faces); lower mesh.min_island_voxels / "
+            f"/ min_island_faces={min_island_faces} (the largest of the {comps.n} components encloses "
+            f"{comps.volume_mm3.max():.3g} mm³ in {comps.faces.max()} faces); lower mesh.min_island_voxels / "
             "mesh.min_island_mm3 / mesh.min_island_faces or the threshold"
         )
-    gone = np.flatnonzero(~keep)
-    order = gone[np.argsort(-comp_vol[gone], kind="stable")]
-    report = {
-        "components": int(n), "kept": int(keep.sum()), "removed": int(len(gone)),
-        "kept_elongated": int(spared.sum()), "kept_mm3": float(comp_vol[keep].sum()),
-        "largest_kept_mm3": float(comp_vol[keep].max()),
-        "removed_mm3": float(comp_vol[gone].sum()), "floor_mm3": floor,
-        "largest_removed": [{"volume_mm3": float(comp_vol[c]), "faces": int(comp_faces[c]),
-                             "bbox_mm": {"min": lo[c].tolist(), "max": hi[c].tolist()},
-                             "elongation": float(elong[c])} for c in order[:REPORT_PIECES]],
-    }
+    report = island_report(comps, keep, spared, floor)
     if log:
-        log.info("clean-up: %d components, kept %d (%d of them below the size floor %.3g mm³ but elongated), "
-                 "removed %d enclosing %.4g mm³ in all (kept %.4g mm³)", n, report["kept"], report["kept_elongated"],
-                 floor, report["removed"], report["removed_mm3"], report["kept_mm3"])
-        for r in report["largest_removed"][:3]:
-            log.info("  removed island %.4g mm³, %d faces, bbox %s .. %s mm", r["volume_mm3"], r["faces"],
-                     np.round(r["bbox_mm"]["min"], 3).tolist(), np.round(r["bbox_mm"]["max"], 3).tolist())
-    kv, kf = compact_mesh(verts, faces[keep[flab]])
-    rv, rf = compact_mesh(verts, faces[~keep[flab]]) if len(gone) else (np.zeros((0, 3)), np.zeros((0, 3), np.int64))
-    return kv, kf, rv, rf, report
+        _log_islands(log, report)
+    kv, kf = compact_mesh(verts, faces[keep[comps.face_label]])
+    removed = compact_mesh(verts, faces[~keep[comps.face_label]]) if report["removed"] else (
+        np.zeros((0, 3)), np.zeros((0, 3), np.int64))
+    return kv, kf, *removed, report
 
 
 def clean_mesh(verts: np.ndarray, faces: np.ndarray, **kwargs) -> tuple[np.ndarray, np.ndarray]:
@@ -671,7 +873,19 @@ def smooth_mesh(
     ``apply_coord_taubin_smoothing``, ``iterations`` λ/μ step pairs) or ``hc`` (HC
     Laplacian, ``apply_coord_hc_laplacian_smoothing``, applied ``iterations`` times), or
     ``none``. Faces are unchanged; the enclosed volume changes by well under 1 % for
-    voxel-scale staircase removal (checked in the tests)."""
+    voxel-scale staircase removal (checked in the tests).
+
+    Parameters
+    ----------
+    verts, faces : ndarray
+        The mesh (mm).
+    method : str
+        ``taubin``, ``hc`` or ``none``.
+    iterations : int
+        Passes (λ/μ step pairs for Taubin); 0 = none.
+    taubin_lambda, taubin_mu : float
+        Taubin's shrinking and inflating step factors.
+    """
     if method not in SMOOTH_METHODS:
         raise InputError(f"mesh.smooth_method must be one of {', '.join(SMOOTH_METHODS)}, not {method!r}")
     if method == "none" or iterations <= 0:
@@ -689,8 +903,6 @@ def _taubin(verts, faces, lam: float, mu: float, steps: int) -> np.ndarray:
     """Taubin λ|μ smoothing with the uniform umbrella operator, as pymeshlab's
     ``apply_coord_taubin_smoothing`` (same result, checked in the tests) but with a scipy
     sparse matrix: about 10x faster and without a pymeshlab copy of a big mesh."""
-    from scipy.sparse import coo_matrix, diags
-
     n = len(verts)
     f = np.asarray(faces, np.int64)
     rows = np.concatenate([f[:, 0], f[:, 1], f[:, 2]])
@@ -713,9 +925,15 @@ def _taubin(verts, faces, lam: float, mu: float, steps: int) -> np.ndarray:
 
 def point_surface_distances(points: np.ndarray, verts: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """Distance (mm) from every point to the nearest point of the surface ``(verts,
-    faces)`` (pymeshlab ``get_hausdorff_distance``: exact point-to-triangle distances)."""
-    import pymeshlab
+    faces)`` (pymeshlab ``get_hausdorff_distance``: exact point-to-triangle distances).
 
+    Parameters
+    ----------
+    points : ndarray (n, 3)
+        Points (mm).
+    verts, faces : ndarray
+        The surface (mm).
+    """
     pts = np.ascontiguousarray(np.asarray(points, np.float64))
     if len(pts) == 0:
         return np.zeros(0)
@@ -747,7 +965,17 @@ def surface_deviation(
 ) -> dict:
     """Distance (mm) from the original vertices to the decimated *surface*
     (:func:`point_surface_distances`; at most ``max_samples`` vertices, a regular
-    subsample beyond that): mean, RMS, 95th percentile and max."""
+    subsample beyond that): mean, RMS, 95th percentile and max.
+
+    Parameters
+    ----------
+    original_verts : ndarray (n, 3)
+        Vertices of the mesh before decimation (mm).
+    decimated_verts, decimated_faces : ndarray
+        The decimated mesh (mm).
+    max_samples : int
+        Most original vertices measured.
+    """
     ov = np.asarray(original_verts, np.float64)
     if len(ov) > max_samples:
         ov = ov[:: int(np.ceil(len(ov) / max_samples))]
@@ -864,9 +1092,16 @@ def fast_simplify(
     decimate those rings and bring the count to the target (within 1 %; once the mesh has
     no more than ``max_faces`` faces, with one plain pass). Meshes up to ``max_faces``
     faces take one plain pass.
-    """
-    import fast_simplification
 
+    Parameters
+    ----------
+    verts, faces : ndarray
+        The mesh (mm).
+    target : int
+        Faces wanted.
+    max_faces : int
+        Most faces decimated in one fast-simplification call (memory).
+    """
     verts = np.asarray(verts, np.float64)
     faces = np.asarray(faces, np.int64)
     if len(faces) <= max_faces:
@@ -885,8 +1120,6 @@ def fast_simplify(
 def _slab_pass(verts, faces, target: int, max_faces: int, *, shifted: bool):
     """One pass of :func:`fast_simplify` over z-slabs (``shifted``: the first slab is half
     as thick, so the seams fall in the middle of the unshifted pass's slabs)."""
-    import fast_simplification
-
     n = len(faces)
     ratio = min(1.0, float(target) / n)
     n_slabs = int(np.ceil(n / max_faces))
@@ -934,18 +1167,52 @@ def _slab_pass(verts, faces, target: int, max_faces: int, *, shifted: bool):
     return compact_mesh(pos, np.concatenate(out))
 
 
-def decimate_mesh(
-    verts: np.ndarray,
-    faces: np.ndarray,
-    *,
-    ratio: float = 0.25,
-    target_faces: int = 0,
-    measure: bool = True,
-    method: str = "auto",
-    log=None,
-) -> tuple[np.ndarray, np.ndarray, dict]:
+DECIMATORS = ("auto", "fast", "quadric")
+_NO_DEVIATION = {"mean_mm": 0.0, "rms_mm": 0.0, "p95_mm": 0.0, "max_mm": 0.0, "samples": 0, "method": "none"}
+
+
+def decimation_target(n_faces: int, ratio: float, target_faces: int = 0) -> int:
+    """The face count to decimate to: ``target_faces`` (if > 0, at most ``n_faces``), else
+    ``ratio`` (0, 1] of ``n_faces``, rounded.
+
+    Parameters
+    ----------
+    n_faces : int
+        Faces of the mesh.
+    ratio : float
+        Share of the faces kept, used when ``target_faces`` is 0.
+    target_faces : int
+        Faces wanted (0 = use ``ratio``).
+    """
+    if target_faces and target_faces > 0:
+        return min(n_faces, int(target_faces))
+    if not (0.0 < ratio <= 1.0):
+        raise InputError(f"mesh.decimate_ratio must be in (0, 1], not {ratio!r}")
+    return int(round(n_faces * float(ratio)))
+
+
+def _fast_decimate(verts, faces, target: int):
+    """fast-simplification to ``target`` faces, then :func:`_repair_after_collapse`:
+    ``(verts, faces, closed_and_manifold)``."""
+    dv, df = fast_simplify(verts, faces, target)
+    dv, df = compact_mesh(np.asarray(dv, np.float64), np.asarray(df, np.int64))
+    return _repair_after_collapse(dv, df)
+
+
+def _quadric_decimate(verts, faces, target: int):
+    """pymeshlab's topology-preserving quadric edge collapse to ``target`` faces."""
+    ms = _meshset(verts, faces)
+    ms.meshing_decimation_quadric_edge_collapse(
+        targetfacenum=target, preservetopology=True, optimalplacement=True, autoclean=True
+    )
+    m = ms.current_mesh()
+    return compact_mesh(np.asarray(m.vertex_matrix(), np.float64), np.asarray(m.face_matrix(), np.int64))
+
+
+def decimate_mesh(verts: np.ndarray, faces: np.ndarray, *, ratio: float = 0.25, target_faces: int = 0,
+                  measure: bool = True, method: str = "auto", log=None) -> tuple[np.ndarray, np.ndarray, dict]:
     """Quadric edge-collapse decimation to ``target_faces`` faces (if > 0) or to
-    ``ratio`` of the faces kept (``ratio >= 1`` and no target: unchanged).
+    ``ratio`` of the faces kept (``ratio`` 1 and no target: unchanged).
 
     ``method``: ``fast`` = fast-simplification (fast, but its collapses are not
     topology-checked: on thin parts it can leave a few non-manifold edges, which are
@@ -954,46 +1221,45 @@ def decimate_mesh(
     ``quadric`` instead when the input was closed and manifold but the repaired fast
     result is not (a printable mesh stays printable).
 
-    Returns ``(verts, faces, deviation)``; ``deviation`` is :func:`surface_deviation`
-    (zeros when nothing was decimated or ``measure`` is false) plus the face counts
-    before and after and the method used."""
+    Parameters
+    ----------
+    verts, faces : ndarray
+        The mesh (mm).
+    ratio : float
+        Share (0, 1] of the faces kept, when ``target_faces`` is 0.
+    target_faces : int
+        Faces wanted (0 = use ``ratio``).
+    measure : bool
+        Measure the surface deviation (mm) the decimation introduced.
+    method : str
+        ``auto``, ``fast`` or ``quadric`` (above).
+    log : logging.Logger, optional
+        Told when ``auto`` falls back to ``quadric``.
 
+    Returns
+    -------
+    (verts, faces, deviation)
+        ``deviation`` is :func:`surface_deviation` (zeros when nothing was decimated or
+        ``measure`` is false) plus the face counts before and after and the method used.
+    """
     n = len(faces)
-    if target_faces and target_faces > 0:
-        target = min(n, int(target_faces))
-    else:
-        if not (0.0 < ratio <= 1.0):
-            raise InputError(f"mesh.decimate_ratio must be in (0, 1], not {ratio!r}")
-        target = int(round(n * float(ratio)))
-    zero = {"mean_mm": 0.0, "rms_mm": 0.0, "p95_mm": 0.0, "max_mm": 0.0, "samples": 0, "method": "none"}
+    target = decimation_target(n, ratio, target_faces)
     if target >= n:
-        return verts, faces, {**zero, "faces_before": n, "faces_after": n, "decimator": "none"}
-    if method not in ("auto", "fast", "quadric"):
+        return verts, faces, {**_NO_DEVIATION, "faces_before": n, "faces_after": n, "decimator": "none"}
+    if method not in DECIMATORS:
         raise InputError(f"decimation method must be auto, fast or quadric, not {method!r}")
-    used = method
     if method in ("auto", "fast"):
         input_ok = _topology_ok(np.asarray(faces)) if method == "auto" else False
-        dv, df = fast_simplify(verts, faces, target)
-        dv, df = compact_mesh(np.asarray(dv, np.float64), np.asarray(df, np.int64))
-        dv, df, ok = _repair_after_collapse(dv, df)
+        dv, df, ok = _fast_decimate(verts, faces, target)
         used = "fast-simplification"
         if method == "auto" and input_ok and not ok:
             if log:
-                log.info(
-                    "fast-simplification broke the closed surface; using pymeshlab's topology-preserving quadric"
-                )
+                log.info("fast-simplification broke the closed surface; using pymeshlab's topology-preserving quadric")
             method = "quadric"
     if method == "quadric":
-        ms = _meshset(verts, faces)
-        ms.meshing_decimation_quadric_edge_collapse(
-            targetfacenum=target, preservetopology=True, optimalplacement=True, autoclean=True
-        )
-        m = ms.current_mesh()
-        dv, df = compact_mesh(
-            np.asarray(m.vertex_matrix(), np.float64), np.asarray(m.face_matrix(), np.int64)
-        )
+        dv, df = _quadric_decimate(verts, faces, target)
         used = "pymeshlab quadric (topology preserving)"
-    dev = surface_deviation(verts, dv, df) if measure else dict(zero)
+    dev = surface_deviation(verts, dv, df) if measure else dict(_NO_DEVIATION)
     dev.update(faces_before=int(n), faces_after=int(len(df)), decimator=used)
     return dv, df, dev
 
@@ -1228,99 +1494,55 @@ def read_mesh(path: Path) -> tuple[np.ndarray, np.ndarray]:
 # ----------------------------------------------------------------------------- entry
 
 
-def _read_threshold(path: Path) -> float:
-    path = Path(path)
-    try:
-        doc = json.loads(path.read_text())
-        return float(doc["threshold"])
-    except FileNotFoundError:
-        raise InputError(f"{path}: threshold file does not exist; run the threshold step first") from None
-    except (ValueError, KeyError, TypeError) as exc:
-        raise InputError(f"{path}: not a threshold JSON with a numeric 'threshold' ({exc})") from None
-
-
 def mesh_volume(
     volume: np.ndarray,
     threshold: float,
     spacing_um_zyx: tuple[float, float, float],
+    params: MeshParams | None = None,
     *,
-    downsample: int = 1,
-    keep_largest: int = 0,
-    min_island_mm3: float = 0.0,
-    min_island_voxels: float = 64,
-    min_island_faces: int = 0,
-    min_island_fraction: float = 0.0,
-    keep_elongated: bool = True,
-    close_boundary: bool = True,
-    smooth_method: str = "taubin",
-    smooth_iterations: int = 10,
-    decimate_ratio: float = 0.25,
-    decimate_faces: int = 0,
-    threads: int = 1,
     log=None,
 ) -> tuple[np.ndarray, np.ndarray, dict]:
-    """Array-level pipeline of :func:`mesh_specimen` (same parameters; the volume is an
-    array with its spacing in µm): ``(verts mm, faces, stats)``."""
-    v, f, stats, _ = _mesh_pipeline(
-        [volume],
-        threshold,
-        spacing_um_zyx,
-        downsample=downsample,
-        keep_largest=keep_largest,
-        min_island_mm3=min_island_mm3,
-        min_island_voxels=min_island_voxels,
-        min_island_faces=min_island_faces,
-        min_island_fraction=min_island_fraction,
-        keep_elongated=keep_elongated,
-        close_boundary=close_boundary,
-        smooth_method=smooth_method,
-        smooth_iterations=smooth_iterations,
-        decimate_ratio=decimate_ratio,
-        decimate_faces=decimate_faces,
-        log=log,
-    )
+    """Array-level pipeline of :func:`mesh_specimen`: ``(verts mm, faces, stats)``.
+
+    Parameters
+    ----------
+    volume : ndarray (nz, ny, nx)
+        Grey volume; the fossil is brighter than ``threshold``.
+    threshold : float
+        Grey level of the surface.
+    spacing_um_zyx : (sz, sy, sx)
+        Voxel spacing in µm (slice spacing, row pitch, column pitch).
+    params : MeshParams, optional
+        The ``mesh`` config (default: the schema's defaults).
+    log : logging.Logger, optional
+        Where the steps report.
+    """
+    params = MeshParams() if params is None else params
+    v, f, stats, _ = _mesh_pipeline([volume], threshold, spacing_um_zyx, params, log=log)
     return v, f, stats
 
 
-def _mesh_pipeline(
-    holder: list,
-    threshold,
-    spacing_um_zyx,
-    *,
-    downsample,
-    keep_largest,
-    min_island_mm3,
-    min_island_voxels,
-    min_island_faces,
-    min_island_fraction,
-    keep_elongated,
-    close_boundary,
-    smooth_method,
-    smooth_iterations,
-    decimate_ratio,
-    decimate_faces,
-    log,
-):
-    """The pipeline; ``holder`` is a one-item list with the volume, emptied after
-    marching cubes so the volume's memory can be released while the mesh is processed.
-    Returns ``(verts, faces, stats, (removed_verts, removed_faces))``."""
-    if smooth_method not in SMOOTH_METHODS:
-        raise InputError(
-            f"mesh.smooth_method must be one of {', '.join(SMOOTH_METHODS)}, not {smooth_method!r}"
-        )
+def _timed(timings: dict, key: str, step, *args, **kwargs):
+    """``step(*args, **kwargs)``, the seconds it took stored in ``timings[key]``."""
+    t = time.perf_counter()
+    out = step(*args, **kwargs)
+    timings[key] = time.perf_counter() - t
+    return out
+
+
+def _march_volume(holder: list, threshold: float, spacing_um_zyx, params: MeshParams, timings: dict, log=None):
+    """Steps 1 and 2 (average-down, marching cubes) on the volume popped from ``holder``,
+    which is released on return. Returns ``(verts, faces, spacing_mm_zyx, grey, occupancy)``:
+    the spacing of the volume meshed, the volume's :func:`grey_summary` and the meshed
+    volume's :func:`boundary_occupancy`."""
     volume = holder.pop()
-    timings = {}
-    t0 = time.perf_counter()
-    f = int(downsample)
+    f = int(params.downsample)
     spacing_mm = np.asarray(spacing_um_zyx, np.float64) / 1000.0
-    vol = downsample_volume(volume, f)
+    vol = _timed(timings, "downsample_s", downsample_volume, volume, f)
     origin = tuple(((f - 1) / 2.0) * spacing_mm[::-1])  # x, y, z of the first block's centre
     spacing_ds = spacing_mm * f
-    timings["downsample_s"] = time.perf_counter() - t0
-
-    t = time.perf_counter()
-    v, fc = isosurface(vol, threshold, tuple(spacing_ds), close_boundary, origin_mm_xyz=origin)
-    timings["marching_cubes_s"] = time.perf_counter() - t
+    v, fc = _timed(timings, "marching_cubes_s", isosurface, vol, threshold, tuple(spacing_ds), params.close_boundary,
+                   origin_mm_xyz=origin)
     grey = grey_summary(volume)
     occupancy = boundary_occupancy(vol, threshold)
     del volume, vol  # the caller's reference (if any) is all that is left
@@ -1328,59 +1550,73 @@ def _mesh_pipeline(
         raise _no_surface(grey, threshold, f"a tiny surface of {len(fc)} faces")
     if log:
         log.info("marching cubes: %d vertices, %d faces", len(v), len(fc))
+    return v, fc, spacing_ds, grey, occupancy
 
-    t = time.perf_counter()
-    v, fc, rv, rf, islands = split_islands(
-        v, fc, min_island_mm3=min_island_mm3, min_island_voxels=min_island_voxels,
-        voxel_mm3=float(np.prod(spacing_ds)), voxel_mm=float(np.max(spacing_ds)), min_island_faces=min_island_faces,
-        min_island_fraction=min_island_fraction, keep_largest=keep_largest, keep_elongated=keep_elongated, log=log)
-    timings["clean_s"] = time.perf_counter() - t
+
+def smoothing_report(method: str, iterations: int, volume_before_mm3: float, volume_after_mm3: float) -> dict:
+    """The ``smoothing`` entry of the stats: the method, the passes, the enclosed volume
+    (mm³) before and after, and its change (% of the volume before; 0 when that is 0).
+
+    Parameters
+    ----------
+    method : str
+        Smoothing method.
+    iterations : int
+        Smoothing passes.
+    volume_before_mm3, volume_after_mm3 : float
+        Enclosed volume (mm³) before and after smoothing.
+    """
+    change = 100.0 * (volume_after_mm3 - volume_before_mm3) / volume_before_mm3 if volume_before_mm3 else 0.0
+    return {"method": method, "iterations": int(iterations), "volume_before_mm3": volume_before_mm3,
+            "volume_after_mm3": volume_after_mm3, "volume_change_pct": change}
+
+
+def _log_mesh(log, stats: dict) -> None:
+    dev = stats["decimation"]
+    log.info("mesh: %d faces, %.4g mm³, %.4g mm², watertight=%s, %d component(s); decimation deviation mean "
+             "%.3g mm, p95 %.3g mm", stats["faces"], stats["volume_mm3"], stats["area_mm2"], stats["watertight"],
+             stats["components"], dev["mean_mm"], dev["p95_mm"])
+
+
+def _mesh_pipeline(holder: list, threshold: float, spacing_um_zyx, params: MeshParams, log=None):
+    """The pipeline of :func:`mesh_volume`; ``holder`` is a one-item list with the volume,
+    emptied at the start so the volume's memory can be released after marching cubes.
+    Returns ``(verts, faces, stats, (removed_verts, removed_faces))``."""
+    if params.smooth_method not in SMOOTH_METHODS:
+        raise InputError(
+            f"mesh.smooth_method must be one of {', '.join(SMOOTH_METHODS)}, not {params.smooth_method!r}"
+        )
+    timings = {}
+    v, fc, spacing_ds, grey, occupancy = _march_volume(holder, threshold, spacing_um_zyx, params, timings, log)
+    v, fc, rv, rf, islands = _timed(
+        timings, "clean_s", split_islands, v, fc, min_island_mm3=params.min_island_mm3,
+        min_island_voxels=params.min_island_voxels, voxel_mm3=float(np.prod(spacing_ds)),
+        voxel_mm=float(np.max(spacing_ds)), min_island_faces=params.min_island_faces,
+        min_island_fraction=params.min_island_fraction, keep_largest=params.keep_largest,
+        keep_elongated=params.keep_elongated, log=log)
     if len(fc) < MIN_FACES:
         raise _no_surface(grey, threshold, f"only {len(fc)} faces after island removal")
     raw_volume = float(_face_area_volume(v, fc)[1].sum())
-
-    t = time.perf_counter()
-    v, fc = smooth_mesh(v, fc, method=smooth_method, iterations=smooth_iterations)
-    timings["smooth_s"] = time.perf_counter() - t
+    v, fc = _timed(timings, "smooth_s", smooth_mesh, v, fc, method=params.smooth_method,
+                   iterations=params.smooth_iterations)
     smooth_volume = float(_face_area_volume(v, fc)[1].sum())
-
-    t = time.perf_counter()
-    v, fc, dev = decimate_mesh(v, fc, ratio=decimate_ratio, target_faces=decimate_faces, log=log)
-    timings["decimate_s"] = time.perf_counter() - t
-
-    t = time.perf_counter()
-    stats = mesh_stats(v, fc)
-    timings["stats_s"] = time.perf_counter() - t
+    v, fc, dev = _timed(timings, "decimate_s", decimate_mesh, v, fc, ratio=params.decimate_ratio,
+                        target_faces=params.decimate_faces, log=log)
+    stats = _timed(timings, "stats_s", mesh_stats, v, fc)
     stats.update(
         threshold=float(threshold),
         spacing_mm=dict(zip(("z", "y", "x"), spacing_ds.tolist(), strict=True)),
         source_spacing_um=dict(zip(("z", "y", "x"), (float(s) for s in spacing_um_zyx), strict=True)),
-        downsample=f,
+        downsample=int(params.downsample),
         grey_levels=grey,
-        smoothing={
-            "method": smooth_method,
-            "iterations": int(smooth_iterations),
-            "volume_before_mm3": raw_volume,
-            "volume_after_mm3": smooth_volume,
-            "volume_change_pct": 100.0 * (smooth_volume - raw_volume) / raw_volume if raw_volume else 0.0,
-        },
+        smoothing=smoothing_report(params.smooth_method, params.smooth_iterations, raw_volume, smooth_volume),
         decimation=dev,
         islands=islands,
         box_occupancy=occupancy,
         timings_s=timings,
     )
     if log:
-        log.info(
-            "mesh: %d faces, %.4g mm³, %.4g mm², watertight=%s, %d component(s); decimation deviation mean "
-            "%.3g mm, p95 %.3g mm",
-            stats["faces"],
-            stats["volume_mm3"],
-            stats["area_mm2"],
-            stats["watertight"],
-            stats["components"],
-            dev["mean_mm"],
-            dev["p95_mm"],
-        )
+        _log_mesh(log, stats)
     return v, fc, stats, (rv, rf)
 
 
@@ -1397,139 +1633,147 @@ def _block_origin_mm(volume_json: Path, spacing_um_zyx) -> tuple[float, float, f
     return ((fxy - 1) / 2 * sx / fxy, (fxy - 1) / 2 * sy / fxy, (fz - 1) / 2 * sz / fz)
 
 
-def mesh_specimen(
-    volume_tif: Path,
-    threshold_json: Path,
-    *,
-    out_ply: Path,
-    out_stl: Path,
-    out_obj: Path,
-    out_glb: Path,
-    stats_json: Path,
-    timing_json: Path | None = None,
-    removed_ply: Path | None = None,
-    contact_png: Path | None = None,
-    qc_strict: bool = True,
-    qc_failed_dir: Path | None = None,
-    specimen: str = "",
-    downsample: int = 1,
-    keep_largest: int = 0,
-    min_island_mm3: float = 0.0,
-    min_island_voxels: float = 64,
-    min_island_faces: int = 0,
-    min_island_fraction: float = 0.0,
-    keep_elongated: bool = True,
-    close_boundary: bool = True,
-    smooth_method: str = "taubin",
-    smooth_iterations: int = 10,
-    decimate_ratio: float = 0.25,
-    decimate_faces: int = 0,
-    threads: int = 1,
-    log=None,
-) -> dict:
-    """Mesh a volume TIFF at the threshold in ``threshold_json`` and write PLY, STL, OBJ
-    (mm), GLB (metres via node scale) and the stats JSON. Returns the stats.
-
-    The stats file holds only what the inputs determine (byte-identical run to run); the
-    seconds each step took go to ``timing_json`` (``{"timings_s": {...}}``) when given,
-    and are in the returned dict's ``timings_s``.
-
-    The keyword parameters are the ``mesh`` config keys (see :func:`clean_mesh`,
-    :func:`smooth_mesh`, :func:`decimate_mesh`). ``threads`` is accepted for the
-    workflow rule; the libraries used (skimage marching cubes, fast-simplification,
-    pymeshlab) run single-threaded here, so one core is enough.
-
-    Islands removed by the clean-up are written to ``removed_ply`` (same frame; an empty
-    PLY when none) and listed in the stats (``islands``). The result is checked
-    (:func:`mesh_checks`, stored under ``"qc"``): with ``qc_strict`` a mesh that is the
-    block stops here, before anything is written (the checks go to ``qc_failed_dir``).
-
-    Raises :class:`InputError` naming the files when the threshold gives no usable
-    surface (with the volume's grey levels and a suggested threshold)."""
-    from grindstack.io import read_volume_tiff
-
-    t0 = time.perf_counter()
-    volume_tif, threshold_json = Path(volume_tif), Path(threshold_json)
+def _read_specimen(volume_tif: Path, threshold_json: Path, log=None):
+    """The threshold, the volume (in a one-item list, see :func:`_mesh_pipeline`) and its
+    spacing (µm, z y x)."""
     if not volume_tif.exists():
         raise InputError(f"{volume_tif}: volume file does not exist")
-    threshold = _read_threshold(threshold_json)
+    threshold = read_threshold(threshold_json)
     volume, spacing_um = read_volume_tiff(volume_tif)
     if log:
-        log.info(
-            "%s: volume %s %s, spacing %s µm (z, y, x), threshold %g",
-            volume_tif,
-            volume.shape,
-            volume.dtype,
-            spacing_um,
-            threshold,
-        )
-    read_s = time.perf_counter() - t0
-    try:
-        holder = [volume]
-        del volume
-        v, f, stats, (rv, rf) = _mesh_pipeline(
-            holder,
-            threshold,
-            spacing_um,
-            downsample=downsample,
-            keep_largest=keep_largest,
-            min_island_mm3=min_island_mm3,
-            min_island_voxels=min_island_voxels,
-            min_island_faces=min_island_faces,
-            min_island_fraction=min_island_fraction,
-            keep_elongated=keep_elongated,
-            close_boundary=close_boundary,
-            smooth_method=smooth_method,
-            smooth_iterations=smooth_iterations,
-            decimate_ratio=decimate_ratio,
-            decimate_faces=decimate_faces,
-            log=log,
-        )
-    except InputError as exc:
-        raise InputError(f"{volume_tif} with {threshold_json}: {exc}") from None
-    # A volume averaged down by (z_factor, xy_factor) has its first voxel at the centre of
-    # the first block of registered voxels: shift the mesh so that it lies in the
-    # registered frame whatever the factors (assemblies and dissections rely on it).
-    shift = _block_origin_mm(volume_tif.with_suffix(".json"), spacing_um)
+        log.info("%s: volume %s %s, spacing %s µm (z, y, x), threshold %g", volume_tif, volume.shape, volume.dtype,
+                 spacing_um, threshold)
+    return threshold, [volume], spacing_um
+
+
+def shift_to_registered_frame(verts: np.ndarray, removed_verts: np.ndarray, stats: dict, shift_mm_xyz):
+    """Move the mesh, the removed islands and the boxes in ``stats`` (updated in place, with
+    ``origin_shift_mm_xyz``) by ``shift_mm_xyz`` (:func:`_block_origin_mm`). Returns
+    ``(verts, removed_verts)``.
+
+    Parameters
+    ----------
+    verts, removed_verts : ndarray (n, 3)
+        The mesh's and the removed islands' vertices (mm).
+    stats : dict
+        The stats of :func:`_mesh_pipeline` (``bbox_mm`` and ``islands``).
+    shift_mm_xyz : (x, y, z)
+        The shift (mm).
+    """
+    shift = shift_mm_xyz
     if any(shift):
-        v = v + np.asarray(shift)
+        verts = verts + np.asarray(shift)
         for key in ("min", "max"):
             stats["bbox_mm"][key] = (np.asarray(stats["bbox_mm"][key]) + shift).tolist()
     stats["origin_shift_mm_xyz"] = list(shift)
-    if any(shift) and len(rv):
-        rv = rv + np.asarray(shift)
+    if any(shift) and len(removed_verts):
+        removed_verts = removed_verts + np.asarray(shift)
     for r in stats["islands"]["largest_removed"]:
         for key in ("min", "max"):
             r["bbox_mm"][key] = (np.asarray(r["bbox_mm"][key]) + shift).tolist()
+    return verts, removed_verts
+
+
+def _gate_mesh(stats: dict, close_boundary: bool, *, contact_png, removed_ply, specimen: str, qc_strict: bool,
+               qc_failed_dir, log=None) -> dict:
+    """:func:`mesh_checks` of the mesh through :func:`grindstack.qc.gate` (raises when strict and failing)."""
     checks = mesh_checks(stats, stats["islands"], stats["box_occupancy"], close_boundary=close_boundary,
                          figures={"contact_sheet": str(contact_png) if contact_png else None,
                                   "removed": str(removed_ply) if removed_ply else None})
-    stats["qc"] = gate(checks, specimen=specimen or volume_tif.parent.parent.name, strict=qc_strict, log=log,
-                       evidence=(Path(qc_failed_dir), []) if qc_failed_dir else None)
-    t = time.perf_counter()
-    export_mesh(v, f, ply=out_ply, stl=out_stl, obj=out_obj, glb=out_glb, name=volume_tif.stem)
-    if removed_ply is not None:
-        if len(rf):
-            export_mesh(rv, rf, ply=removed_ply)
-        else:  # nothing removed: a valid PLY without elements
-            with atomic_path(Path(removed_ply)) as tmp:
-                tmp.write_bytes(b"ply\nformat binary_little_endian 1.0\ncomment no island was removed\n"
-                                b"element vertex 0\nproperty float x\nproperty float y\nproperty float z\n"
-                                b"element face 0\nproperty list uchar int vertex_indices\nend_header\n")
-    if qc_failed_dir:
-        clear_failure_evidence(qc_failed_dir)
-    stats["timings_s"]["read_s"] = read_s
-    stats["timings_s"]["export_s"] = time.perf_counter() - t
-    stats["timings_s"]["total_s"] = time.perf_counter() - t0
+    return gate(checks, specimen=specimen, strict=qc_strict, log=log,
+                evidence=(Path(qc_failed_dir), []) if qc_failed_dir else None)
+
+
+EMPTY_PLY = (b"ply\nformat binary_little_endian 1.0\ncomment no island was removed\n"
+             b"element vertex 0\nproperty float x\nproperty float y\nproperty float z\n"
+             b"element face 0\nproperty list uchar int vertex_indices\nend_header\n")
+
+
+def write_removed_islands(verts: np.ndarray, faces: np.ndarray, path: Path) -> None:
+    """The islands the clean-up removed as a binary PLY (mm); a valid PLY without elements when none was.
+
+    Parameters
+    ----------
+    verts, faces : ndarray
+        The removed islands (mm; no faces when none was removed).
+    path : Path
+        The PLY file (written atomically).
+    """
+    if len(faces):
+        export_mesh(verts, faces, ply=path)
+    else:
+        with atomic_path(Path(path)) as tmp:
+            tmp.write_bytes(EMPTY_PLY)
+
+
+def _write_stats(stats: dict, stats_json: Path, timing_json: Path | None, volume_tif: Path, threshold_json: Path):
+    """The stats JSON (without the timings, byte-identical run to run) and the timing JSON."""
     stats["volume_tif"] = str(volume_tif)
     stats["threshold_json"] = str(threshold_json)
-    stats["units"] = {
-        "ply_stl_obj": "mm",
-        "glb": "m (mm vertex data, node scale 0.001, z-up rotated to glTF +Y)",
-    }
+    stats["units"] = {"ply_stl_obj": "mm", "glb": "m (mm vertex data, node scale 0.001, z-up rotated to glTF +Y)"}
     timings = stats.pop("timings_s")
     write_json(stats_json, stats)
     if timing_json is not None:
         write_json(timing_json, {"volume_tif": str(volume_tif), "timings_s": timings})
     stats["timings_s"] = timings
+
+
+def mesh_specimen(
+    volume_tif: Path, threshold_json: Path, params: MeshParams | None = None, *,
+    out_ply: Path, out_stl: Path, out_obj: Path, out_glb: Path, stats_json: Path, timing_json: Path | None = None,
+    removed_ply: Path | None = None, contact_png: Path | None = None, qc_strict: bool = True,
+    qc_failed_dir: Path | None = None, specimen: str = "", log=None,
+) -> dict:
+    """Mesh a volume TIFF at the threshold in ``threshold_json`` and write the mesh files and
+    the stats JSON. Returns the stats.
+
+    Parameters
+    ----------
+    volume_tif, threshold_json : Path
+        The volume (spacing in µm in the TIFF) and its ``threshold.json``.
+    params : MeshParams, optional
+        The ``mesh`` config (default: the schema's defaults).
+    out_ply, out_stl, out_obj, out_glb : Path
+        The mesh as PLY, STL, OBJ (mm) and GLB (metres via node scale).
+    stats_json, timing_json : Path
+        The stats (only what the inputs determine: byte-identical run to run) and the
+        seconds each step took (``{"timings_s": ...}``; also in the returned ``timings_s``).
+    removed_ply : Path, optional
+        The islands removed by the clean-up (same frame; an empty PLY when none).
+    contact_png : Path, optional
+        The contact sheet the QC points to.
+    qc_strict, qc_failed_dir, specimen
+        :func:`mesh_checks` go through :func:`grindstack.qc.gate` (stored under ``"qc"``):
+        strict, a mesh that is the block stops here, before anything is written, and the
+        checks go to ``qc_failed_dir``; ``specimen`` names it (default: from the path).
+
+    Raises
+    ------
+    InputError
+        Naming the files when the threshold gives no usable surface (with the volume's grey
+        levels and a suggested threshold).
+    """
+    params = MeshParams() if params is None else params
+    t0 = time.perf_counter()
+    volume_tif, threshold_json = Path(volume_tif), Path(threshold_json)
+    threshold, holder, spacing_um = _read_specimen(volume_tif, threshold_json, log)
+    read_s = time.perf_counter() - t0
+    try:
+        v, f, stats, (rv, rf) = _mesh_pipeline(holder, threshold, spacing_um, params, log=log)
+    except InputError as exc:
+        raise InputError(f"{volume_tif} with {threshold_json}: {exc}") from None
+    # A volume averaged down by (z_factor, xy_factor) has its first voxel at the centre of the first block of
+    # registered voxels: shift the mesh into the registered frame (assemblies and dissections rely on it).
+    v, rv = shift_to_registered_frame(v, rv, stats, _block_origin_mm(volume_tif.with_suffix(".json"), spacing_um))
+    stats["qc"] = _gate_mesh(stats, params.close_boundary, contact_png=contact_png, removed_ply=removed_ply,
+                             specimen=specimen or volume_tif.parent.parent.name, qc_strict=qc_strict,
+                             qc_failed_dir=qc_failed_dir, log=log)
+    t = time.perf_counter()
+    export_mesh(v, f, ply=out_ply, stl=out_stl, obj=out_obj, glb=out_glb, name=volume_tif.stem)
+    if removed_ply is not None:
+        write_removed_islands(rv, rf, removed_ply)
+    if qc_failed_dir:
+        clear_failure_evidence(qc_failed_dir)
+    stats["timings_s"].update(read_s=read_s, export_s=time.perf_counter() - t, total_s=time.perf_counter() - t0)
+    _write_stats(stats, stats_json, timing_json, volume_tif, threshold_json)
     return stats

@@ -3,6 +3,7 @@
 from pathlib import Path
 
 from grindstack.mesh import mesh_specimen
+from grindstack.params import MeshParams
 from grindstack.provenance import write_provenance
 from grindstack.rulekit import rule_run
 
@@ -11,6 +12,7 @@ with rule_run(snakemake, "mesh") as log:
     stats = mesh_specimen(
         Path(snakemake.input.tif),
         Path(snakemake.input.threshold),
+        MeshParams.from_dict(p.mesh),
         out_ply=Path(out.ply),
         out_stl=Path(out.stl),
         out_obj=Path(out.obj),
@@ -22,9 +24,7 @@ with rule_run(snakemake, "mesh") as log:
         qc_strict=p.qc["strict"],
         qc_failed_dir=Path(p.qc_failed_dir),
         specimen=snakemake.wildcards.specimen,
-        threads=snakemake.threads,
         log=log,
-        **p.mesh,
     )
     write_provenance(
         Path(out.provenance),
