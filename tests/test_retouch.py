@@ -3,6 +3,7 @@ volume, templates, and that masks are never modified."""
 
 from __future__ import annotations
 
+import ast
 import hashlib
 import json
 import logging
@@ -10,10 +11,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from scipy.ndimage import binary_dilation
 
+from grindstack import retouch
+from grindstack import simulate as sim
 from grindstack.io import InputError, read_image, read_volume_tiff, write_image
 from grindstack.retouch import apply_mask, classify_mask_pixels, find_masks, load_mask, write_templates
-from grindstack.volume import build_volume
+from grindstack.volume import build_volume, choose_threshold
 
 H, W = 20, 24
 RED, GREEN = (255, 0, 0), (0, 255, 0)
@@ -271,10 +275,6 @@ def test_simulated_stray_grains_erased_and_halo_restored(tmp_path):
     """Simulator truth: erase masks made from the stray-grain truth remove every grain from
     the above-threshold region; a brighten mask on the halo restores the fossil there.
     Works in the ideal frame (photos un-jittered with the true J_i, no registration)."""
-    sim = pytest.importorskip("grindstack.simulate")
-    from scipy.ndimage import binary_dilation
-
-    from grindstack.volume import choose_threshold
 
     sim.simulate_run(tmp_path / "sim", seed=3, n_slices=16, height=140, width=180, pixel_size_um=40,
                      slice_spacing_um=40, split="none", image_format="png")
@@ -334,3 +334,78 @@ def test_simulated_stray_grains_erased_and_halo_restored(tmp_path):
     assert (vol[halo_fossil] == 255).all()  # the halo region is fossil again
     untouched = ~np.stack([binary_dilation(g, iterations=2) for g in grains]) & ~halo_fossil
     assert (vol[untouched] == plain[untouched]).all()
+
+
+# ----------------------------------------------------------------------------- the named steps (issue #18)
+
+
+def test_mask_files_in_name_order_skipping_others(tmp_path, caplog):
+    d = tmp_path / "m"
+    (d / "head").mkdir(parents=True)  # a dissection's sub-folder
+    for name in ("b.png", "a.tif", ".hidden.png", "notes.txt", "c.bmp"):
+        (d / name).write_bytes(b"x")
+    with caplog.at_level(logging.INFO, logger="grindstack.retouch"):
+        files = list(retouch._mask_files(d, logging.getLogger("grindstack.retouch")))
+    assert [p.name for p in files] == ["a.tif", "b.png", "c.bmp"]
+    assert any("notes.txt" in r.getMessage() and r.levelno == logging.WARNING for r in caplog.records)
+    (d / "a.jpeg").write_bytes(b"x")  # refused when reached: before a.tif
+    found = retouch._mask_files(d, logging.getLogger("grindstack.retouch"))
+    with pytest.raises(InputError, match=r"a\.jpeg.*lossy"):
+        next(found)
+
+
+def test_mask_slice_name():
+    names = ["slice_0000", "slice_0001"]
+    assert retouch._mask_slice_name(Path("x/slice_0001.png"), set(names), {}, names) == "slice_0001"
+    with pytest.raises(InputError, match="no registered slice named 'slice_7'"):
+        retouch._mask_slice_name(Path("x/slice_7.png"), set(names), {}, names)
+    with pytest.raises(InputError, match=r"x/slice_0001\.tif and x/slice_0001\.png: two masks"):
+        retouch._mask_slice_name(Path("x/slice_0001.png"), set(names), {"slice_0001": Path("x/slice_0001.tif")},
+                                 names)
+
+
+def test_above_threshold_as_the_volume_sees_it():
+    img = np.zeros((2, 3, 3), np.uint8)
+    img[..., 0] = [[10, 100, 200], [250, 128, 127]]
+    # inverted red channel: 245, 155, 55 / 5, 127, 128
+    assert retouch.above_threshold(img, 127.5).tolist() == [[True, True, False], [False, False, True]]
+    assert retouch.above_threshold(img, 127.5, invert=False).tolist() == [[False, False, True], [True, True, False]]
+    # flattening subtracts the blur and adds its mean (100 + 100/81 = 101.2): one bright
+    # pixel (200) on an even grey 100 lifts the far background to 101 and lowers its
+    # neighbours (their blur is ~103: 100 - 103 + 101 = 98)
+    grey = np.full((9, 9), 100, np.uint8)
+    grey[4, 4] = 200
+    plain = retouch.above_threshold(grey, 100.5, invert=False)
+    assert plain[4, 4] and plain.sum() == 1
+    flat = retouch.above_threshold(grey, 100.5, invert=False, flatten_sigma_px=2)
+    assert flat[4, 4] and flat[0, 0] and flat[8, 8] and not flat[4, 5] and not flat[3, 4]
+
+
+def test_display_image_and_levels(tmp_path):
+    img8 = np.full((2, 2, 3), 7, np.uint8)
+    assert retouch.display_image(img8, None) is img8
+    img16 = np.array([[1000, 2000], [3000, 1500]], np.uint16)
+    low, high = np.array([1000.0]), np.array([3000.0])
+    assert retouch.display_image(img16, (low, high)).tolist() == [[[0] * 3, [128] * 3], [[255] * 3, [64] * 3]]
+    p8, p16 = tmp_path / "a.png", tmp_path / "b.tif"
+    write_image(p8, img8)
+    write_image(p16, np.repeat(img16[:, :, None], 3, axis=2))
+    assert retouch._display_levels([p8]) is None and retouch._display_levels([]) is None
+    lv = retouch._display_levels([p16, p16])
+    assert lv is not None and retouch.display_image(read_image(p16), lv).dtype == np.uint8
+
+
+def test_template_folder(tmp_path):
+    out = retouch._template_folder(tmp_path / "results" / "spec" / "retouch_templates")
+    assert out.is_dir()
+    with pytest.raises(InputError, match="user's retouch folder"):
+        retouch._template_folder(tmp_path / "retouch" / "spec")
+    assert not (tmp_path / "retouch").exists()
+
+
+def test_retouch_depends_only_on_lower_modules():
+    """No import cycle volume <-> retouch: retouch imports io, imaging and video only."""
+    tree = ast.parse(Path(retouch.__file__).read_text())
+    mods = {n.module for n in ast.walk(tree)
+            if isinstance(n, ast.ImportFrom) and (n.module or "").startswith("grindstack")}
+    assert mods == {"grindstack.io", "grindstack.imaging", "grindstack.video"}

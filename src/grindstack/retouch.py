@@ -44,13 +44,17 @@ fossil level).
 
 from __future__ import annotations
 
-import json
 import logging
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
+from skimage.segmentation import find_boundaries
 
+from grindstack.imaging import flatten_background, read_threshold, resolve_modality, to_grey
+from grindstack.imaging import invert as invert_grey
 from grindstack.io import InputError, is_hidden_or_system, read_image, write_image
+from grindstack.video import apply_levels, sample_indices, stack_levels
 
 MASK_SUFFIXES = {".png", ".tif", ".tiff", ".bmp"}
 LOSSY_SUFFIXES = {".jpg", ".jpeg"}
@@ -159,6 +163,53 @@ def load_mask(path: Path, expected_hw: tuple[int, int]) -> tuple[np.ndarray, np.
     return erase, brighten, int(unknown.sum())
 
 
+def _mask_files(mask_dir: Path, log: logging.Logger) -> Iterator[Path]:
+    """The mask images of a mask folder, in name order, one at a time: sub-folders and
+    hidden/system files are skipped, files of other formats ignored with a warning; a JPEG
+    is refused (when it is reached, so errors come in name order)."""
+    for p in sorted(mask_dir.iterdir()):
+        if p.is_dir():
+            continue
+        if is_hidden_or_system(p):
+            log.info("retouch: skipping hidden/system file %s", p)
+            continue
+        suffix = p.suffix.lower()
+        if suffix in LOSSY_SUFFIXES:
+            raise InputError(
+                f"retouch mask {p}: JPEG is lossy and smears the mask colours; save it as PNG"
+            )
+        if suffix not in MASK_SUFFIXES:
+            log.warning("retouch: ignoring %s (not a PNG/TIFF/BMP mask)", p)
+            continue
+        yield p
+
+
+def _mask_slice_name(path: Path, known: set[str], found: dict[str, Path], slice_names: list[str]) -> str:
+    """The registered slice a mask belongs to (its file stem), refused where there is no such
+    slice or where ``found`` already holds a mask for it."""
+    name = path.stem
+    if name not in known:
+        raise InputError(
+            f"retouch mask {path}: there is no registered slice named {name!r}; masks must be named "
+            f"like the registered slices: {_names_hint(slice_names)} (plus .png)"
+        )
+    if name in found:
+        raise InputError(
+            f"retouch masks {found[name]} and {path}: two masks for slice {name!r}; keep one"
+        )
+    return name
+
+
+def _check_mask_image(path: Path, expected_hw: tuple[int, int], log: logging.Logger) -> None:
+    """Read a mask once (see :func:`load_mask`) and warn about its pixels of unknown colours."""
+    _erase, _brighten, unknown = load_mask(path, expected_hw)
+    if unknown:
+        log.warning(
+            "retouch mask %s: %d pixels are neither red (erase), green (brighten), black, white "
+            "nor transparent; they are ignored", path, unknown,
+        )
+
+
 def find_masks(
     mask_dir: Path,
     slice_names: list[str],
@@ -197,36 +248,9 @@ def find_masks(
         return {}
     known = set(slice_names)
     found: dict[str, Path] = {}
-    for p in sorted(mask_dir.iterdir()):
-        if p.is_dir():
-            continue
-        if is_hidden_or_system(p):
-            log.info("retouch: skipping hidden/system file %s", p)
-            continue
-        suffix = p.suffix.lower()
-        if suffix in LOSSY_SUFFIXES:
-            raise InputError(
-                f"retouch mask {p}: JPEG is lossy and smears the mask colours; save it as PNG"
-            )
-        if suffix not in MASK_SUFFIXES:
-            log.warning("retouch: ignoring %s (not a PNG/TIFF/BMP mask)", p)
-            continue
-        name = p.stem
-        if name not in known:
-            raise InputError(
-                f"retouch mask {p}: there is no registered slice named {name!r}; masks must be named "
-                f"like the registered slices: {_names_hint(slice_names)} (plus .png)"
-            )
-        if name in found:
-            raise InputError(
-                f"retouch masks {found[name]} and {p}: two masks for slice {name!r}; keep one"
-            )
-        _erase, _brighten, unknown = load_mask(p, expected_hw)
-        if unknown:
-            log.warning(
-                "retouch mask %s: %d pixels are neither red (erase), green (brighten), black, white "
-                "nor transparent; they are ignored", p, unknown,
-            )
+    for p in _mask_files(mask_dir, log):
+        name = _mask_slice_name(p, known, found, slice_names)
+        _check_mask_image(p, expected_hw, log)
         found[name] = p
     return found
 
@@ -288,15 +312,81 @@ def template_image(
 ) -> np.ndarray:
     """The paint-ready template of one slice: ``rgb`` with the above-threshold region
     ``above`` tinted (blue) and outlined (yellow, 1 px inner boundary). Neither colour is
-    a mask colour."""
-    from skimage.segmentation import find_boundaries
+    a mask colour.
 
+    Parameters
+    ----------
+    rgb : ndarray ``(h, w)`` or ``(h, w, c)``
+        The registered slice (as :func:`to_display_rgb` takes it).
+    above : bool ndarray ``(h, w)``
+        Its above-threshold region.
+    tint_rgb, outline_rgb : (int, int, int)
+        8-bit colours of the tint and of the outline.
+    tint_alpha : float
+        Opacity of the tint (0..1).
+    """
     out = to_display_rgb(rgb).astype(np.float32)
     tint = np.asarray(tint_rgb, np.float32)
     out[above] = (1 - tint_alpha) * out[above] + tint_alpha * tint
     edge = find_boundaries(above, mode="inner")
     out[edge] = outline_rgb
     return np.clip(np.rint(out), 0, 255).astype(np.uint8)
+
+
+def _template_folder(out_dir: Path) -> Path:
+    """The templates' folder, made if missing; refused where it is the user's
+    ``retouch/<specimen>`` folder (masks are user data)."""
+    out_dir = Path(out_dir)
+    if out_dir.resolve().parts and "retouch" in out_dir.resolve().parts[-2:-1]:
+        # results/<specimen>/retouch_templates is fine; retouch/<specimen> is user data
+        raise InputError(f"{out_dir}: templates must not be written into the user's retouch folder")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    return out_dir
+
+
+def _display_levels(slice_paths: list[Path]):
+    """The slice video's stack-wide level stretch ``(low, high)`` for a 16-bit stack (CT
+    rarely uses the full range: without it the templates are black); None for 8-bit."""
+    if not slice_paths or read_image(slice_paths[0]).dtype == np.uint8:
+        return None
+    return stack_levels([read_image(slice_paths[i]) for i in sample_indices(len(slice_paths))])
+
+
+def display_image(img: np.ndarray, levels) -> np.ndarray:
+    """A registered slice as shown on its template: as it is, or (``levels`` from
+    :func:`grindstack.video.stack_levels`) stretched to 8 bits."""
+    if levels is None:
+        return img
+    return np.rint(apply_levels(img, *levels) * 255).astype(np.uint8)
+
+
+def above_threshold(img: np.ndarray, threshold: float, *, channel="red", invert: bool = True,
+                    flatten_sigma_px: float = 0) -> np.ndarray:
+    """Where a registered slice lies above the volume's threshold, as the volume sees it.
+
+    Parameters
+    ----------
+    img : ndarray ``(h, w)`` or ``(h, w, c)``
+        A registered slice.
+    threshold : float
+        Grey level of the (inverted, flattened) volume (``threshold.json``).
+    channel : str or sequence of float
+        Grey conversion (:func:`grindstack.imaging.to_grey`).
+    invert : bool
+        Invert the grey (fossil dark in the photos, bright in the volume).
+    flatten_sigma_px : float
+        Background flattening scale in px (0 = none; :func:`grindstack.imaging.flatten_background`).
+
+    Returns
+    -------
+    bool ndarray ``(h, w)``
+    """
+    grey = to_grey(img, channel)
+    if invert:
+        grey = invert_grey(grey)
+    if flatten_sigma_px:
+        grey = flatten_background(grey, flatten_sigma_px)
+    return grey > threshold
 
 
 def write_templates(
@@ -326,39 +416,16 @@ def write_templates(
         As for the volume, so that the outlined region is the one the mesh will show (the
         volume's average-down is not reproduced: templates are at the registered size).
     """
-    from grindstack.volume import flatten_background, resolve_modality, to_grey
-    from grindstack.volume import invert as invert_grey
-
     log = log or _LOG
-    threshold = float(json.loads(Path(threshold_json).read_text())["threshold"])
-    out_dir = Path(out_dir)
-    if out_dir.resolve().parts and "retouch" in out_dir.resolve().parts[-2:-1]:
-        # results/<specimen>/retouch_templates is fine; retouch/<specimen> is user data
-        raise InputError(f"{out_dir}: templates must not be written into the user's retouch folder")
-    out_dir.mkdir(parents=True, exist_ok=True)
+    threshold = read_threshold(threshold_json)
+    out_dir = _template_folder(out_dir)
     slice_paths = [Path(p) for p in slice_paths]
     if slice_paths:  # "auto" settled as the volume settles it
         sample = [read_image(slice_paths[0]), read_image(slice_paths[len(slice_paths) // 2])]
         invert, flatten_sigma_px, _ = resolve_modality(sample, invert, flatten_sigma_px)
-    levels = None
-    if slice_paths and read_image(slice_paths[0]).dtype != np.uint8:
-        # 16-bit stacks (CT) rarely use the full range: show them with the video's
-        # stack-wide level stretch so the templates are not black
-        from grindstack.video import sample_indices, stack_levels
-
-        levels = stack_levels([read_image(slice_paths[i]) for i in sample_indices(len(slice_paths))])
+    levels = _display_levels(slice_paths)
     for p in slice_paths:
         img = read_image(p)
-        grey = to_grey(img, channel)
-        if invert:
-            grey = invert_grey(grey)
-        if flatten_sigma_px:
-            grey = flatten_background(grey, flatten_sigma_px)
-        above = grey > threshold
-        shown = img
-        if levels is not None:
-            from grindstack.video import apply_levels
-
-            shown = np.rint(apply_levels(img, *levels) * 255).astype(np.uint8)
-        write_image(out_dir / f"{p.stem}.png", template_image(shown, above))
+        above = above_threshold(img, threshold, channel=channel, invert=invert, flatten_sigma_px=flatten_sigma_px)
+        write_image(out_dir / f"{p.stem}.png", template_image(display_image(img, levels), above))
     log.info("retouch: wrote %d templates to %s (threshold %g)", len(slice_paths), out_dir, threshold)

@@ -8,7 +8,7 @@ random rigid jitter of the photo, lighting drift, vignetting, defocus, sensor no
 light reduction halo, translucent calcite that shows a ghost of the fossil a few slices
 deeper, and stray dark grains in the matrix.
 
-``scenario`` (see :func:`simulate_run`) picks what the photos look like: ``"demo"`` (the
+``scenario`` (see *Scenarios* below) picks what the photos look like: ``"demo"`` (the
 above; byte-identical to what it always was for a seed), or one of the ways real stacks
 differ (issue #14): ``"blockface"`` (a large pink specimen, a :class:`SolidPhantom`, in a
 clear embedding block with rough curved sides, a moving numbered card, a dark frame border,
@@ -59,6 +59,55 @@ Outputs of :func:`simulate_run` (``<run>`` is ``part`` and ``counterpart``, or `
     out_dir/<run>/truth/jitter.tsv     slice (0-based), file, angle_deg, dx_px, dy_px
     out_dir/<run>/truth/truth.json     see :func:`simulate_run`
     out_dir/<run>/truth/thin_tube.npz  scenario "tube": "tube": bool (n, H, W), the thin tube alone
+
+truth.json
+----------
+Each run's ``truth/truth.json`` holds: ``run``, ``run_index``, ``seed``,
+``pixel_size_um``, ``slice_spacing_um``, ``width``, ``height``, ``n_slices``,
+``image_format``, ``files`` (photo names, slice order), ``whole_planes``
+(``{"first", "step"}``: whole-nodule plane of slice k is ``first + step * k``),
+``fiducial`` (``corner`` name, ``corner_xy_px`` in the ideal frame,
+``edge_directions``: unit vectors along the two polished edges away from the corner
+-- first the top/bottom edge, then the left/right one --, ``edge_lengths_px``,
+``tilt_deg``), ``block`` (the full block description incl. rough sides),
+``stray_grains`` (list of ``centre_xy_px``, ``radius_px``, ``slices`` [first, last]
+inclusive), ``halo`` (ellipsoid, see :func:`halo_mask`), ``placement`` (see
+:class:`Placement`; identity for part/whole), ``lighting`` (per-slice RGB gains),
+``blur_sigma_px`` (per slice), ``max_shift_px``, ``max_angle_deg``, ``ghost``.
+
+Scenarios
+---------
+Every non-demo truth.json (and simulation.json) holds ``scenario``.
+
+* ``"blockface"`` (``split="none"`` only): block-face photos of a large pink/red/white
+  solid specimen (a :class:`SolidPhantom`) in a clear white-bluish embedding block
+  with rough, curved sides and no polished corner; a dark photo-frame border fixed
+  to the sensor; a white card with the slice number in dark digits that moves up to
+  ``BF_CARD_MOVE_PX`` (and 1.5 deg) on its own; camera jitter of at most
+  ``BF_MAX_SHIFT_PX`` / ``BF_MAX_ANGLE_DEG``.  Truth keys: ``fiducial`` None,
+  ``block`` (``kind: "blockface"``, see :func:`blockface_block_distance`),
+  ``block_area_px`` and ``specimen_frame_fraction`` per slice, ``card`` (per photo:
+  ``text``, ``centre_xy_px`` / ``angle_deg`` in the ideal frame,
+  ``centre_photo_xy_px`` / ``photo_angle_offset_deg`` as photographed; see
+  :func:`card_mask`), ``frame_border`` (``width_px``), ``contrast`` (per-channel
+  means/stds of specimen and embedding, ``threshold_channel`` that separates them,
+  ``specimen_darker``), ``halo`` None, ``stray_grains`` [].
+* ``"filled"``: a solid, ribbed calcite-filled fossil that fills ~60-70 % of the
+  block at its widest (the counterpart turns only 2-6 deg so it fits there too).
+  Truth key ``fill`` (per slice ``block_area_px``, ``fossil_area_px``,
+  ``fraction``; ``max_fraction``).
+* ``"tube"``: the demo's fossil plus a thin helical tube (radius
+  ``THIN_TUBE_RADIUS_PX``) beside it, >= 6 px from it in every plane.  Truth key
+  ``thin_tube`` (``radius_px``/``radius_mm``, ``centreline_mm_part``,
+  ``centreline_run_xyk`` (x, y px and slice k of this run), ``length_mm``,
+  ``volume_mm3`` (whole tube, analytic), ``volume_mm3_in_run_voxels``,
+  ``slices_present``, ``min_gap_px`` (to the rest of the fossil)) and
+  ``truth/thin_tube.npz`` (``tube``: bool ``(n, H, W)``, a subset of ``fossil``).
+* ``"uneven"``: the demo with strong uneven lighting: a ramp of
+  ``UNEVEN_GRADIENT`` (40 %: 0.8 .. 1.2) across the frame and a vignette of
+  0.42-0.5 (the demo's: 0.14), both changing slowly from slice to slice.  Truth key
+  ``uneven_lighting`` (``spec``, ``per_slice``; :func:`lighting_field` rebuilds
+  the multiplicative field of each photo).
 """
 
 from __future__ import annotations
@@ -73,9 +122,11 @@ from pathlib import Path
 import numpy as np
 from scipy import ndimage
 
-from . import geometry
-from .geometry import Rigid
-from .io import InputError, atomic_path, write_image, write_json
+from grindstack import geometry
+from grindstack.geometry import Rigid, warp_matrix_for_output
+from grindstack.imaging import text_mask
+from grindstack.io import InputError, atomic_path, write_image, write_json
+from grindstack.mesh import isosurface
 
 MAX_SHIFT_PX = 15.0
 MAX_ANGLE_DEG = 2.0
@@ -155,6 +206,13 @@ class Phantom:
         return dx * math.cos(h) + dy * math.sin(h), -dx * math.sin(h) + dy * math.cos(h)
 
     def to_global(self, u, v, w):
+        """Body coordinates (mm) to the part frame (mm).
+
+        Parameters
+        ----------
+        u, v, w : float or ndarray
+            Along the body axis (towards the head), across it and along Z, in mm.
+        """
         h = math.radians(self.heading_deg)
         X0, Y0, Z0 = self.centre_mm
         return (X0 + u * math.cos(h) - v * math.sin(h), Y0 + u * math.sin(h) + v * math.cos(h), Z0 + w)
@@ -259,7 +317,17 @@ class Phantom:
         """Approximate signed distance (mm, negative inside) of the fossil on the plane
         ``Z = Z_mm``, sampled at the 2-D grids ``X``, ``Y`` (mm; a regular grid of spacing
         ``grid_spacing_mm``, possibly rotated/mirrored -- the shell's slope is estimated
-        from neighbouring grid points)."""
+        from neighbouring grid points).
+
+        Parameters
+        ----------
+        X, Y : ndarray
+            Plane coordinates in mm (part frame).
+        Z_mm : float
+            Depth of the plane in mm.
+        grid_spacing_mm : float
+            Spacing of the grid in mm.
+        """
         X = np.asarray(X, np.float32)
         Y = np.asarray(Y, np.float32)
         big = np.float32(1e3)
@@ -287,6 +355,17 @@ class Phantom:
 
         ``placement`` maps the run's pixels into the phantom's (part) frame; ``None`` is
         the identity.  A pixel is fossil where the signed distance at its centre is < 0.
+
+        Parameters
+        ----------
+        width, height : int
+            Photo size in px.
+        planes_z_mm : sequence of float
+            Depths (mm) of the planes.
+        pixel_size_um : float
+            Pixel size in µm.
+        placement : Placement, optional
+            The run's placement.
         """
         grid = _RunGrid(self, width, height, pixel_size_um, placement)
         return np.stack([grid.sdf_px(z) < 0 for z in planes_z_mm])
@@ -322,6 +401,13 @@ class SolidPhantom:
         return 2.0 * float(self.lobes[0][5])
 
     def to_global(self, u, v, w):
+        """Body coordinates (mm) to the part frame (mm).
+
+        Parameters
+        ----------
+        u, v, w : float or ndarray
+            Along the body axis (towards the head), across it and along Z, in mm.
+        """
         h = math.radians(self.heading_deg)
         X0, Y0, Z0 = self.centre_mm
         return (X0 + u * math.cos(h) - v * math.sin(h), Y0 + u * math.sin(h) + v * math.cos(h), Z0 + w)
@@ -336,7 +422,17 @@ class SolidPhantom:
 
     def sdf_mm(self, X: np.ndarray, Y: np.ndarray, Z_mm: float, grid_spacing_mm: float) -> np.ndarray:
         """Approximate signed distance (mm, negative inside; first order: exact sign and
-        exact near the surface) on the plane ``Z = Z_mm`` (see :meth:`Phantom.sdf_mm`)."""
+        exact near the surface) on the plane ``Z = Z_mm`` (see :meth:`Phantom.sdf_mm`).
+
+        Parameters
+        ----------
+        X, Y : ndarray
+            Plane coordinates in mm (part frame).
+        Z_mm : float
+            Depth of the plane in mm.
+        grid_spacing_mm : float
+            Spacing of the grid in mm (unused: the lobes' distance is analytic).
+        """
         X = np.asarray(X, np.float32)
         out = np.full(X.shape, 1e3, np.float32)
         for lobe in self.lobes:
@@ -346,7 +442,19 @@ class SolidPhantom:
 
     def voxelise(self, *, width: int, height: int, planes_z_mm, pixel_size_um: float,
                  placement: Placement | None = None) -> np.ndarray:
-        """Bool mask ``(n_planes, height, width)`` (see :meth:`Phantom.voxelise`)."""
+        """Bool mask ``(n_planes, height, width)`` (see :meth:`Phantom.voxelise`).
+
+        Parameters
+        ----------
+        width, height : int
+            Photo size in px.
+        planes_z_mm : sequence of float
+            Depths (mm) of the planes.
+        pixel_size_um : float
+            Pixel size in µm.
+        placement : Placement, optional
+            The run's placement.
+        """
         grid = _RunGrid(self, width, height, pixel_size_um, placement)
         return np.stack([grid.sdf_px(z) < 0 for z in planes_z_mm])
 
@@ -422,7 +530,25 @@ def make_phantom(*, width: int, height: int, n_slices: int, pixel_size_um: float
     """A phantom that fits a disc of ``fit_radius_px`` around ``centre_px`` (part frame),
     with its mid-height close to ``split_z_mm`` and its dome spanning about half of the
     ground depth.  Wall and spine sizes follow the sampling: wall ~4 px (and >= 2.5
-    slices), spines from ~5 px to 2 px diameter, tube ~4 px."""
+    slices), spines from ~5 px to 2 px diameter, tube ~4 px.
+
+    Parameters
+    ----------
+    width, height : int
+        Photo size in px.
+    n_slices : int
+        Whole planes of the nodule.
+    pixel_size_um, slice_spacing_um : float
+        Sampling in µm.
+    fit_radius_px : float
+        Radius (px) of the disc the fossil must fit.
+    centre_px : (float, float)
+        Centre ``(x, y)`` in px of that disc, part frame.
+    split_z_mm : float
+        Depth (mm) of the split between part and counterpart.
+    rng : numpy.random.Generator
+        Draws the heading and the side of the tube.
+    """
     px = pixel_size_um / 1000.0
     dz = slice_spacing_um / 1000.0
     depth = n_slices * dz
@@ -559,7 +685,19 @@ class Placement:
 def apply_jitter(image: np.ndarray, jitter: Rigid, *, order: int = 1, mode: str = "reflect") -> np.ndarray:
     """Resample an ideal-frame image into the photo frame of ``jitter`` (``J``): the
     output at photo pixel ``q`` is the input at ``J^-1(q)``, so an ideal point ``p``
-    appears at ``J(p)``.  ``image`` is ``(H, W)`` or ``(H, W, C)``; output float32."""
+    appears at ``J(p)``.  ``image`` is ``(H, W)`` or ``(H, W, C)``; output float32.
+
+    Parameters
+    ----------
+    image : ndarray ``(H, W)`` or ``(H, W, C)``
+        Ideal-frame image.
+    jitter : Rigid
+        The photo's jitter ``J``.
+    order : int
+        Spline order of the resampling (1 = bilinear).
+    mode : str
+        How samples outside the image are filled (:func:`scipy.ndimage.affine_transform`).
+    """
     a = np.linalg.inv(jitter.matrix())  # photo (x, y) -> ideal (x, y)
     img = np.asarray(image, dtype=np.float32)
     mat = np.eye(img.ndim)
@@ -577,6 +715,23 @@ def render_photo(ideal_rgb: np.ndarray, jitter: Rigid, *, rng: np.random.Generat
     (Gaussian, ``noise_sigma`` plus a signal-dependent part), quantised to uint8 RGB.
 
     ``ideal_rgb`` is float RGB in 0..1 in the ideal frame.
+
+    Parameters
+    ----------
+    ideal_rgb : ndarray ``(H, W, 3)``
+        Float RGB in 0..1, ideal frame.
+    jitter : Rigid
+        The photo's jitter (see :func:`apply_jitter`).
+    rng : numpy.random.Generator
+        Draws the sensor noise.
+    blur_sigma_px : float
+        Defocus blur in px.
+    gain_rgb : sequence of 3 float
+        Lighting gain per channel.
+    vignette : ndarray ``(H, W)``, optional
+        Light factor of each photo pixel.
+    noise_sigma : float
+        Signal-independent noise (0..1 scale).
     """
     img = ndimage.gaussian_filter(np.asarray(ideal_rgb, np.float32), (blur_sigma_px, blur_sigma_px, 0),
                                   mode="reflect", truncate=3.0)
@@ -644,9 +799,7 @@ class _PhotoLog:
     def write_truth(self, fossil: np.ndarray) -> Path:
         """Write ``truth/fossil.npz`` and ``truth/jitter.tsv``; returns the truth folder."""
         tdir = self.run_dir / "truth"
-        with atomic_path(tdir / "fossil.npz") as tmp:
-            with open(tmp, "wb") as fh:
-                np.savez_compressed(fh, fossil=fossil)
+        _write_npz(tdir / "fossil.npz", fossil=fossil)
         with atomic_path(tdir / "jitter.tsv") as tmp:
             tmp.write_text("slice\tfile\tangle_deg\tdx_px\tdy_px\n" + "\n".join(self.rows) + "\n")
         return tdir
@@ -670,6 +823,31 @@ class _RunSpec:
 
     def plane(self, k: int) -> int:
         return self.plane0 + self.step * k
+
+
+@dataclass(frozen=True)
+class _Setup:
+    """What every run of one simulation shares: the random seed, the number of whole
+    planes, the photo size (px), the pixel size and slice spacing (µm) and the image
+    format (``"bmp"``, ``"png"`` or ``"jpg"``)."""
+
+    seed: int
+    n_slices: int
+    height: int
+    width: int
+    pixel_size_um: float
+    slice_spacing_um: float
+    image_format: str = "bmp"
+
+    @property
+    def px_mm(self) -> float:
+        """Pixel size in mm."""
+        return self.pixel_size_um / 1000.0
+
+    @property
+    def dz_mm(self) -> float:
+        """Slice spacing in mm."""
+        return self.slice_spacing_um / 1000.0
 
 
 def _margin_px(width: int, height: int) -> float:
@@ -747,7 +925,17 @@ def _block_coords(block: dict, xs: np.ndarray, ys: np.ndarray):
 
 def block_distance(block: dict, xs: np.ndarray, ys: np.ndarray, k: int):
     """Signed distance (px, positive inside) to the block outline on slice ``k`` and the
-    distance to the rough sides alone."""
+    distance to the rough sides alone.
+
+    Parameters
+    ----------
+    block : dict
+        A demo block (``truth["block"]``).
+    xs, ys : ndarray
+        Pixel coordinates (ideal frame, px).
+    k : int
+        Slice of the run (the rough sides change slowly with depth).
+    """
     a, b = _block_coords(block, xs, ys)
     la, lb = block["edge_lengths_px"]
     ra = la - _rough_offset(block, "a", b, k) - a
@@ -933,13 +1121,7 @@ class _Renderer:
 
     def photo(self, k: int, jitter: Rigid, rng: np.random.Generator, blur: float) -> np.ndarray:
         rgb, _ = self.ideal_slice(k)
-        d = self.run.drift
-        n = max(self.run.n - 1, 1)
-        t = k / n
-        gain = 1.0 + d["amplitude"] * math.sin(2 * math.pi * t * d["cycles"] + d["phase"]) + d["trend"] * (t - 0.5)
-        col = [1.0 + d["colour_amplitude"] * math.sin(2 * math.pi * t * d["colour_cycles"] + p)
-               for p in d["colour_phase"]]
-        g = [gain * c for c in col]
+        g = _lighting_gains(self.run.drift, k / max(self.run.n - 1, 1))
         vignette = self.vignette
         if self.run.uneven is not None:  # scenario "uneven": the strong ramp and vignette replace it
             vignette = uneven_field(self.W, self.H, _uneven_slice(self.run.uneven, k, self.run.n))
@@ -956,7 +1138,15 @@ class _Renderer:
 def draw_jitter(rng: np.random.Generator, width: int, height: int) -> Rigid:
     """One photo's jitter: uniform rotation in ±MAX_ANGLE_DEG and translation in
     ±MAX_SHIFT_PX, about the image centre.  Values are rounded to 1e-6 so that the
-    table in ``jitter.tsv`` states them exactly."""
+    table in ``jitter.tsv`` states them exactly.
+
+    Parameters
+    ----------
+    rng : numpy.random.Generator
+        The photo's random stream.
+    width, height : int
+        Photo size in px (the rotation is about its centre).
+    """
     a = round(float(rng.uniform(-MAX_ANGLE_DEG, MAX_ANGLE_DEG)), 6)
     dx = round(float(rng.uniform(-MAX_SHIFT_PX, MAX_SHIFT_PX)), 6)
     dy = round(float(rng.uniform(-MAX_SHIFT_PX, MAX_SHIFT_PX)), 6)
@@ -1020,12 +1210,16 @@ def _inner_block_distance(block: dict, xs, ys):
     return np.minimum(np.minimum(a, b), np.minimum(la - amp - a, lb - amp - b))
 
 
-def _filled_phantom(blocks, placements, names, *, width, height, pixel_size_um, split_z_mm, depth_mm,
-                    rng) -> SolidPhantom:
+def _filled_phantom(blocks: dict, placements: dict, setup: _Setup, *, split_z_mm: float,
+                    rng: np.random.Generator) -> SolidPhantom:
     """Scenario "filled": one solid ribbed superellipsoid (a calcite-filled shell) aligned
     with the part's block and scaled as large as fits every run's block with
-    ``FILL_MARGIN_PX`` to spare (about 60-70 % of the block's area at its widest)."""
-    px = pixel_size_um / 1000.0
+    ``FILL_MARGIN_PX`` to spare (about 60-70 % of the block's area at its widest);
+    ``blocks`` in run order."""
+    width, height, pixel_size_um = setup.width, setup.height, setup.pixel_size_um
+    names = list(blocks)
+    px = setup.px_mm
+    depth_mm = setup.n_slices * setup.dz_mm
     b = blocks[names[0]]
     da, db = (np.asarray(v) for v in b["edge_directions"])
     la, lb = b["edge_lengths_px"]
@@ -1058,13 +1252,14 @@ def _filled_phantom(blocks, placements, names, *, width, height, pixel_size_um, 
     return make(round(lo, 4))
 
 
-def _place_helix(phantom, blocks, placements, names, *, width, height, pixel_size_um, n_slices, dz, rng):
+def _place_helix(phantom, blocks: dict, placements: dict, setup: _Setup, *, rng: np.random.Generator):
     """Scenario "tube": a thin helical tube (radius ``THIN_TUBE_RADIUS_PX``, axis along Z)
     beside the fossil, at least 6 px from it in every plane and inside every run's block;
     ``None`` where there is no room.  Returns ``(points, radius_mm)`` for
     :attr:`Phantom.thin_tubes`."""
-    px = pixel_size_um / 1000.0
-    grid = _RunGrid(phantom, width, height, pixel_size_um, None)
+    width, height, n_slices, dz = setup.width, setup.height, setup.n_slices, setup.dz_mm
+    px = setup.px_mm
+    grid = _RunGrid(phantom, width, height, setup.pixel_size_um, None)
     body = np.zeros((height, width), bool)
     for j in range(n_slices):
         body |= grid.sdf_px(j * dz) < 1.0
@@ -1072,7 +1267,7 @@ def _place_helix(phantom, blocks, placements, names, *, width, height, pixel_siz
     clear = ndimage.distance_transform_edt(~body) - need
     ys, xs = np.mgrid[0:height, 0:width].astype(float)
     room = np.full((height, width), np.inf)
-    for nm in names:
+    for nm in blocks:
         q = placements[nm].from_part_xy(np.stack([xs.ravel(), ys.ravel()], axis=1))
         d = _inner_block_distance(blocks[nm], q[:, 0], q[:, 1]).reshape(height, width)
         room = np.minimum(room, d - need - 2.0)
@@ -1156,7 +1351,15 @@ def uneven_field(width: int, height: int, sl: dict) -> np.ndarray:
     ``(1 + A/2 * s) * (1 - V * rr)`` with ``s`` in -1..1 the position along the gradient
     direction between the frame's extreme corners (``A`` = ``gradient_amplitude``, the
     ramp's full range) and ``rr`` the squared distance from the vignette centre over a
-    quarter of the squared frame diagonal (``V`` = ``vignette_strength``)."""
+    quarter of the squared frame diagonal (``V`` = ``vignette_strength``).
+
+    Parameters
+    ----------
+    width, height : int
+        Photo size in px.
+    sl : dict
+        One photo's lighting (``truth["uneven_lighting"]["per_slice"][k]``).
+    """
     ys, xs = np.mgrid[0:height, 0:width].astype(np.float32)
     th = math.radians(sl["gradient_direction_deg"])
     c, s = math.cos(th), math.sin(th)
@@ -1177,102 +1380,190 @@ def lighting_field(truth: dict, slice_index: int) -> np.ndarray:
     return uneven_field(int(truth["width"]), int(truth["height"]), sl["per_slice"][slice_index])
 
 
-def _layout(*, seed, n_slices, height, width, pixel_size_um, slice_spacing_um, split, scenario="demo"):
-    """Phantom, runs (blocks, placements, grains, halo) for one simulation.  Scenario-only
-    random draws come from their own streams, so ``"tube"`` and ``"uneven"`` show the
-    demo's fossil, blocks and jitter for the same seed."""
-    rng = np.random.default_rng([seed, 99])
-    px = pixel_size_um / 1000.0
-    dz = slice_spacing_um / 1000.0
-    j_s = n_slices // 2 if split == "pair" else 0
+def _inner_radius(block: dict, centre_xy_px) -> float:
+    """Radius (px) of the largest circle about ``centre_xy_px`` (ideal frame) that stays
+    inside the block's rectangle less its rough amplitude, with 8 px to spare."""
+    a, b = _block_coords(block, np.array(centre_xy_px[0]), np.array(centre_xy_px[1]))
+    la, lb = block["edge_lengths_px"]
+    rough = block["rough_amplitude_px"]
+    return float(min(a, b, la - rough - a, lb - rough - b)) - 8.0
+
+
+def _counterpart_placement(rng: np.random.Generator, setup: _Setup, scenario: str) -> Placement:
+    """The counterpart turned over (mirrored) in its own block: turned 12-28 deg either way
+    (2-6 deg for the block-filling fossil of scenario ``"filled"``, which cannot turn far
+    in the other block) and shifted by up to 3 % of the frame."""
+    width, height = setup.width, setup.height
+    rot = float(rng.uniform(12, 28) * (1 if rng.random() < 0.5 else -1))
+    tr = rng.uniform(-0.03, 0.03, 2) * [width, height]
+    if scenario == "filled":
+        rot = math.copysign(float(np.random.default_rng([setup.seed, 99, 2]).uniform(2.0, 6.0)), rot)
+    return Placement(True, round(rot, 6), (round(float(tr[0]), 6), round(float(tr[1]), 6)),
+                     ((width - 1) / 2.0, (height - 1) / 2.0), -1, -1)
+
+
+def _room_for_fossil_px(blocks: dict, placements: dict, centre_part_px: np.ndarray) -> float:
+    """Radius (px) the fossil may have about ``centre_part_px`` (part frame) so that it lies
+    inside every run's block (see :func:`_inner_radius`); ``blocks`` in run order."""
+    names = list(blocks)
+    radius = _inner_radius(blocks[names[0]], centre_part_px)
+    for nm in names[1:]:
+        centre = placements[nm].from_part_xy(centre_part_px[None])[0]
+        radius = min(radius, _inner_radius(blocks[nm], centre))
+    return radius
+
+
+def _trilobite(setup: _Setup, rng: np.random.Generator, *, fit_radius_px: float, centre_part_px,
+               split_z_mm: float) -> Phantom:
+    """The demo's phantom (see :func:`make_phantom`) for this simulation's sampling."""
+    return make_phantom(width=setup.width, height=setup.height, n_slices=setup.n_slices,
+                        pixel_size_um=setup.pixel_size_um, slice_spacing_um=setup.slice_spacing_um,
+                        fit_radius_px=fit_radius_px, centre_px=tuple(centre_part_px), split_z_mm=split_z_mm,
+                        rng=rng)
+
+
+def _trilobite_with_thin_tube(setup: _Setup, rng: np.random.Generator, blocks: dict, placements: dict, *,
+                              radius_px: float, centre_part_px, split_z_mm: float) -> Phantom:
+    """Scenario "tube": the demo's fossil (drawn from ``rng``, as the demo draws it) with a
+    thin helical tube beside it; where the helix does not fit, the fossil is drawn again
+    from the same random state at 85, 72 or 60 % of ``radius_px``."""
+    state = rng.bit_generator.state
+    for shrink in (1.0, 0.85, 0.72, 0.6):  # the demo's fossil if the helix fits beside it
+        if shrink < 1.0:
+            rng.bit_generator.state = state
+        phantom = _trilobite(setup, rng, fit_radius_px=shrink * radius_px,
+                             centre_part_px=centre_part_px, split_z_mm=split_z_mm)
+        tube = _place_helix(phantom, blocks, placements, setup, rng=np.random.default_rng([setup.seed, 99, 3]))
+        if tube is not None:
+            return replace(phantom, thin_tubes=(tube,))
+    raise InputError(f"simulate: no room for the thin tube beside the fossil in {setup.width}x{setup.height} px")
+
+
+def _scenario_phantom(setup: _Setup, rng: np.random.Generator, scenario: str, blocks: dict, placements: dict, *,
+                      radius_px: float, centre_part_px, split_z_mm: float) -> Phantom | SolidPhantom:
+    """The fossil of a scenario: the demo's trilobite (also for ``"uneven"``), the
+    block-filling solid of ``"filled"`` (after the trilobite's draws, so the streams stay
+    as they were) or the trilobite with a thin tube (``"tube"``)."""
+    if scenario == "tube":
+        return _trilobite_with_thin_tube(setup, rng, blocks, placements, radius_px=radius_px,
+                                         centre_part_px=centre_part_px, split_z_mm=split_z_mm)
+    phantom = _trilobite(setup, rng, fit_radius_px=radius_px, centre_part_px=centre_part_px, split_z_mm=split_z_mm)
+    if scenario == "filled":
+        phantom = _filled_phantom(blocks, placements, setup, split_z_mm=split_z_mm,
+                                  rng=np.random.default_rng([setup.seed, 99, 4]))
+    return phantom
+
+
+def _run_planes(name: str, n_slices: int, j_s: int) -> tuple[int, int, int]:
+    """``(n, plane0, step)`` of a run: its number of slices, the whole plane of its slice 0
+    and +1/-1 (the part grinds towards +Z from plane ``j_s``, the counterpart towards -Z
+    from plane ``j_s - 1``, a whole run from plane 0)."""
+    if name == "part":
+        return n_slices - j_s, j_s, 1
+    if name == "counterpart":
+        return j_s, j_s - 1, -1
+    return n_slices, 0, 1
+
+
+def _halo_slices(n: int, plane0: int, step: int, dz_mm: float, z_lo_mm: float, z_hi_mm: float) -> tuple[int, int]:
+    """First and last slice of a run whose plane depth lies in ``z_lo_mm .. z_hi_mm`` (the
+    fossil's body); the whole run where none does."""
+    ks = [k for k in range(n) if z_lo_mm <= (plane0 + step * k) * dz_mm <= z_hi_mm] or list(range(n))
+    return ks[0], ks[-1]
+
+
+def _draw_halo(rr: np.random.Generator, phantom, placement: Placement, setup: _Setup, n: int, plane0: int,
+               step: int, scenario: str) -> dict:
+    """The reduction halo of a run: an ellipsoid in ``(x, y, slice)`` around part of the
+    fossil (its cephalon side), within the slices that hold the fossil's body."""
+    px, dz = setup.px_mm, setup.dz_mm
+    L_px = phantom.length_mm / px
+    u = float(rr.uniform(0.05, 0.3)) * phantom.length_mm
+    v = float(rr.uniform(0.25, 0.45)) * phantom.length_mm * (1 if rr.random() < 0.5 else -1)
+    gx, gy, _ = phantom.to_global(u, v, 0.0)
+    hc = placement.from_part_xy(np.array([[gx / px, gy / px]]))[0]
+    z_lo, z_hi = phantom.centre_mm[2] - 0.5 * phantom.height_mm, phantom.centre_mm[2] + 0.5 * phantom.height_mm
+    ka, kb = _halo_slices(n, plane0, step, dz, z_lo, z_hi)
+    hs = 0.45 if scenario == "filled" else 1.0  # (the filled fossil is ~2.5x the trilobite)
+    return {"centre_xy_px": [float(hc[0]), float(hc[1])],
+            "semi_axes_px": [float(hs * 0.3 * L_px), float(hs * 0.2 * L_px)],
+            "angle_deg": float(rr.uniform(0, 180)),
+            "centre_slice": float(ka + rr.uniform(0.35, 0.65) * (kb - ka)),
+            "semi_axis_slices": float(max(2.0, 0.45 * (kb - ka + 1))),
+            "strength": 0.62}
+
+
+def _run_spec(name: str, setup: _Setup, j_s: int, phantom, placement: Placement, block: dict,
+              scenario: str) -> _RunSpec:
+    """One run of a simulation: its planes, stray grains (clear of the fossil), halo,
+    lighting drift and (scenario ``"uneven"``) uneven lighting, each from its own stream."""
+    n, plane0, step = _run_planes(name, setup.n_slices, j_s)
+    dz = setup.dz_mm
+    rr = np.random.default_rng([setup.seed, RUN_INDEX[name], 2])
+    grid = _RunGrid(phantom, setup.width, setup.height, setup.pixel_size_um, placement)
+    planes = [(plane0 + step * k) * dz for k in np.linspace(0, n - 1, min(n, 12)).round().astype(int)]
+    fp = _footprint(grid, planes, 6)
+    grains = _place_grains(rr, block, fp, n, setup.width, setup.height)
+    halo = _draw_halo(rr, phantom, placement, setup, n, plane0, step, scenario)
+    uneven = _uneven_spec(np.random.default_rng([setup.seed, RUN_INDEX[name], 3]), setup.width, setup.height) \
+        if scenario == "uneven" else None
+    return _RunSpec(name, RUN_INDEX[name], n, plane0, step, placement, RUN_CORNER[name], block,
+                    grains, halo, _drift(rr), scenario, uneven)
+
+
+def _layout(setup: _Setup, split: str, scenario: str = "demo"):
+    """Phantom, runs (blocks, placements, grains, halo) for one simulation; returns
+    ``(phantom, runs, j_s)`` (``j_s``: the whole plane where the part begins, 0 for a
+    single run).  Scenario-only random draws come from their own streams, so ``"tube"``
+    and ``"uneven"`` show the demo's fossil, blocks and jitter for the same seed."""
+    rng = np.random.default_rng([setup.seed, 99])
+    width, height = setup.width, setup.height
+    j_s = setup.n_slices // 2 if split == "pair" else 0
     names = ["part", "counterpart"] if split == "pair" else ["whole"]
-    blocks = {nm: _make_block(np.random.default_rng([seed, RUN_INDEX[nm], 1]), width, height, RUN_CORNER[nm])
+    blocks = {nm: _make_block(np.random.default_rng([setup.seed, RUN_INDEX[nm], 1]), width, height, RUN_CORNER[nm])
               for nm in names}
-
-    def inner_radius(block, centre):
-        a, b = _block_coords(block, np.array(centre[0]), np.array(centre[1]))
-        la, lb = block["edge_lengths_px"]
-        rough = block["rough_amplitude_px"]
-        return float(min(a, b, la - rough - a, lb - rough - b)) - 8.0
-
     centre_part = np.array([(width - 1) / 2, (height - 1) / 2]) + rng.uniform(-0.03, 0.03, 2) * [width, height]
     placements = {nm: Placement.identity(width, height) for nm in names}
-    radius = inner_radius(blocks[names[0]], centre_part)
     if split == "pair":
-        rot = float(rng.uniform(12, 28) * (1 if rng.random() < 0.5 else -1))
-        tr = rng.uniform(-0.03, 0.03, 2) * [width, height]
-        if scenario == "filled":  # a fossil that fills the block cannot turn far in the other block
-            rot = math.copysign(float(np.random.default_rng([seed, 99, 2]).uniform(2.0, 6.0)), rot)
-        cp = Placement(True, round(rot, 6), (round(float(tr[0]), 6), round(float(tr[1]), 6)),
-                       ((width - 1) / 2.0, (height - 1) / 2.0), -1, -1)
-        placements["counterpart"] = cp
-        centre_cp = cp.from_part_xy(centre_part[None])[0]
-        radius = min(radius, inner_radius(blocks["counterpart"], centre_cp))
+        placements["counterpart"] = _counterpart_placement(rng, setup, scenario)
+    radius = _room_for_fossil_px(blocks, placements, centre_part)
     if radius < 10:
         raise InputError(f"simulate: photos of {width}x{height} px are too small for the phantom; use >= 120x100")
-    split_z = (j_s - 0.5) * dz if split == "pair" else (n_slices / 2 - 0.5) * dz
-    state = rng.bit_generator.state
-    phantom = make_phantom(width=width, height=height, n_slices=n_slices, pixel_size_um=pixel_size_um,
-                           slice_spacing_um=slice_spacing_um, fit_radius_px=radius,
-                           centre_px=tuple(centre_part), split_z_mm=split_z, rng=rng)
-    if scenario == "filled":
-        phantom = _filled_phantom(blocks, placements, names, width=width, height=height,
-                                  pixel_size_um=pixel_size_um, split_z_mm=split_z, depth_mm=n_slices * dz,
-                                  rng=np.random.default_rng([seed, 99, 4]))
-    elif scenario == "tube":
-        for shrink in (1.0, 0.85, 0.72, 0.6):  # the demo's fossil if the helix fits beside it
-            if shrink < 1.0:
-                rng.bit_generator.state = state
-                phantom = make_phantom(width=width, height=height, n_slices=n_slices,
-                                       pixel_size_um=pixel_size_um, slice_spacing_um=slice_spacing_um,
-                                       fit_radius_px=shrink * radius, centre_px=tuple(centre_part),
-                                       split_z_mm=split_z, rng=rng)
-            tube = _place_helix(phantom, blocks, placements, names, width=width, height=height,
-                                pixel_size_um=pixel_size_um, n_slices=n_slices, dz=dz,
-                                rng=np.random.default_rng([seed, 99, 3]))
-            if tube is not None:
-                phantom = replace(phantom, thin_tubes=(tube,))
-                break
-        else:
-            raise InputError(f"simulate: no room for the thin tube beside the fossil in {width}x{height} px")
-    runs = []
-    for nm in names:
-        if nm == "part":
-            n, plane0, step = n_slices - j_s, j_s, 1
-        elif nm == "counterpart":
-            n, plane0, step = j_s, j_s - 1, -1
-        else:
-            n, plane0, step = n_slices, 0, 1
-        rr = np.random.default_rng([seed, RUN_INDEX[nm], 2])
-        grid = _RunGrid(phantom, width, height, pixel_size_um, placements[nm])
-        planes = [(plane0 + step * k) * dz for k in np.linspace(0, n - 1, min(n, 12)).round().astype(int)]
-        fp = _footprint(grid, planes, 6)
-        grains = _place_grains(rr, blocks[nm], fp, n, width, height)
-        # halo around part of the fossil (its cephalon side), ellipsoid in (x, y, slice)
-        L_px = phantom.length_mm / px
-        u = float(rr.uniform(0.05, 0.3)) * phantom.length_mm
-        v = float(rr.uniform(0.25, 0.45)) * phantom.length_mm * (1 if rr.random() < 0.5 else -1)
-        gx, gy, _ = phantom.to_global(u, v, 0.0)
-        hc = placements[nm].from_part_xy(np.array([[gx / px, gy / px]]))[0]
-        # the halo lies within the slices that hold the fossil's body
-        z_lo, z_hi = phantom.centre_mm[2] - 0.5 * phantom.height_mm, phantom.centre_mm[2] + 0.5 * phantom.height_mm
-        ks = [k for k in range(n) if z_lo <= (plane0 + step * k) * dz <= z_hi] or list(range(n))
-        ka, kb = ks[0], ks[-1]
-        hs = 0.45 if scenario == "filled" else 1.0  # (the filled fossil is ~2.5x the trilobite)
-        halo = {"centre_xy_px": [float(hc[0]), float(hc[1])],
-                "semi_axes_px": [float(hs * 0.3 * L_px), float(hs * 0.2 * L_px)],
-                "angle_deg": float(rr.uniform(0, 180)),
-                "centre_slice": float(ka + rr.uniform(0.35, 0.65) * (kb - ka)),
-                "semi_axis_slices": float(max(2.0, 0.45 * (kb - ka + 1))),
-                "strength": 0.62}
-        uneven = _uneven_spec(np.random.default_rng([seed, RUN_INDEX[nm], 3]), width, height) \
-            if scenario == "uneven" else None
-        runs.append(_RunSpec(nm, RUN_INDEX[nm], n, plane0, step, placements[nm], RUN_CORNER[nm], blocks[nm],
-                             grains, halo, _drift(rr), scenario, uneven))
+    dz = setup.dz_mm
+    split_z = (j_s - 0.5) * dz if split == "pair" else (setup.n_slices / 2 - 0.5) * dz
+    phantom = _scenario_phantom(setup, rng, scenario, blocks, placements, radius_px=radius,
+                                centre_part_px=centre_part, split_z_mm=split_z)
+    runs = [_run_spec(nm, setup, j_s, phantom, placements[nm], blocks[nm], scenario) for nm in names]
     return phantom, runs, j_s
 
 
 # ============================================================================ entry
+
+
+def _image_format(image_format: str) -> str:
+    """The short, lower-case name of an image format (``".JPEG"`` -> ``"jpg"``)."""
+    fmt = str(image_format).lower().lstrip(".")
+    return "jpg" if fmt == "jpeg" else fmt
+
+
+def _checked_request(*, split: str, image_format: str, n_slices: int, pixel_size_um: float,
+                     slice_spacing_um: float, scenario: str) -> str:
+    """Refuse a simulation that cannot be made (see :func:`simulate_run`); returns the
+    image format's short name (:func:`_image_format`)."""
+    if split not in ("pair", "none"):
+        raise InputError(f"simulate: split must be 'pair' or 'none', not {split!r}")
+    fmt = _image_format(image_format)
+    if fmt not in IMAGE_FORMATS:
+        raise InputError(f"simulate: image_format must be one of {', '.join(IMAGE_FORMATS)}, not {image_format!r}")
+    if n_slices < (4 if split == "pair" else 2):
+        raise InputError(f"simulate: n_slices={n_slices} is too few (need >= 4 for a pair)")
+    if pixel_size_um <= 0 or slice_spacing_um <= 0:
+        raise InputError("simulate: pixel_size_um and slice_spacing_um must be positive")
+    if scenario not in SCENARIOS:
+        raise InputError(f"simulate: scenario must be one of {', '.join(SCENARIOS)}, not {scenario!r}")
+    if scenario == "blockface" and split != "none":
+        raise InputError("simulate: scenario 'blockface' is one block-face run: set split: none")
+    return fmt
 
 
 def simulate_run(out_dir: Path, *, seed: int, n_slices: int, height: int, width: int, pixel_size_um: float,
@@ -1282,129 +1573,111 @@ def simulate_run(out_dir: Path, *, seed: int, n_slices: int, height: int, width:
 
     Parameters
     ----------
-    out_dir : output folder (see the module docstring for the layout).
-    seed : random seed; equal seeds give byte-identical outputs.
-    n_slices : slices of the whole nodule (a pair: part ``n - n//2``, counterpart ``n//2``).
-    height, width : photo size in px.
-    pixel_size_um, slice_spacing_um : sampling of the photos and of the grinding.
-    split : ``"pair"`` (part + counterpart) or ``"none"`` (one run ``whole``).
-    image_format : ``"bmp"`` (24-bit), ``"png"`` or ``"jpg"``.
-    scenario : ``"demo"`` (default: the demo, byte-identical to what it always was) or
-        one of the stacks real data looks like (issue #14), each with its own truth:
+    out_dir : Path
+        Output folder (see *Outputs* in the module docstring for the layout).
+    seed : int
+        Random seed; equal seeds give byte-identical outputs.
+    n_slices : int
+        Slices of the whole nodule (a pair: part ``n - n//2``, counterpart ``n//2``).
+    height, width : int
+        Photo size in px.
+    pixel_size_um, slice_spacing_um : float
+        Sampling of the photos and of the grinding, in µm.
+    split : {"pair", "none"}
+        ``"pair"`` (part + counterpart) or ``"none"`` (one run ``whole``).
+    image_format : {"bmp", "png", "jpg"}
+        ``"bmp"`` (24-bit), ``"png"`` or ``"jpg"``.
+    scenario : {"demo", "blockface", "filled", "tube", "uneven"}
+        ``"demo"`` (default: the demo, byte-identical to what it always was) or one of the
+        stacks real data looks like (issue #14), each with its own truth (see *Scenarios*
+        in the module docstring); ``"blockface"`` needs ``split="none"``.
+    log : logging.Logger, optional
+        Receives the progress messages.
 
-        * ``"blockface"`` (``split="none"`` only): block-face photos of a large pink/red/white
-          solid specimen (a :class:`SolidPhantom`) in a clear white-bluish embedding block
-          with rough, curved sides and no polished corner; a dark photo-frame border fixed
-          to the sensor; a white card with the slice number in dark digits that moves up to
-          ``BF_CARD_MOVE_PX`` (and 1.5 deg) on its own; camera jitter of at most
-          ``BF_MAX_SHIFT_PX`` / ``BF_MAX_ANGLE_DEG``.  Truth keys: ``fiducial`` None,
-          ``block`` (``kind: "blockface"``, see :func:`blockface_block_distance`),
-          ``block_area_px`` and ``specimen_frame_fraction`` per slice, ``card`` (per photo:
-          ``text``, ``centre_xy_px`` / ``angle_deg`` in the ideal frame,
-          ``centre_photo_xy_px`` / ``photo_angle_offset_deg`` as photographed; see
-          :func:`card_mask`), ``frame_border`` (``width_px``), ``contrast`` (per-channel
-          means/stds of specimen and embedding, ``threshold_channel`` that separates them,
-          ``specimen_darker``), ``halo`` None, ``stray_grains`` [].
-        * ``"filled"``: a solid, ribbed calcite-filled fossil that fills ~60-70 % of the
-          block at its widest (the counterpart turns only 2-6 deg so it fits there too).
-          Truth key ``fill`` (per slice ``block_area_px``, ``fossil_area_px``,
-          ``fraction``; ``max_fraction``).
-        * ``"tube"``: the demo's fossil plus a thin helical tube (radius
-          ``THIN_TUBE_RADIUS_PX``) beside it, >= 6 px from it in every plane.  Truth key
-          ``thin_tube`` (``radius_px``/``radius_mm``, ``centreline_mm_part``,
-          ``centreline_run_xyk`` (x, y px and slice k of this run), ``length_mm``,
-          ``volume_mm3`` (whole tube, analytic), ``volume_mm3_in_run_voxels``,
-          ``slices_present``, ``min_gap_px`` (to the rest of the fossil)) and
-          ``truth/thin_tube.npz`` (``tube``: bool ``(n, H, W)``, a subset of ``fossil``).
-        * ``"uneven"``: the demo with strong uneven lighting: a ramp of
-          ``UNEVEN_GRADIENT`` (40 %: 0.8 .. 1.2) across the frame and a vignette of
-          0.42-0.5 (the demo's: 0.14), both changing slowly from slice to slice.  Truth key
-          ``uneven_lighting`` (``spec``, ``per_slice``; :func:`lighting_field` rebuilds
-          the multiplicative field of each photo).
+    Each run's ``truth/truth.json`` holds the keys listed under *truth.json* in the module
+    docstring; every non-demo truth.json (and simulation.json) holds ``scenario``.
 
-        Every non-demo truth.json (and simulation.json) holds ``scenario``.
-
-    Each run's ``truth/truth.json`` holds: ``run``, ``run_index``, ``seed``,
-    ``pixel_size_um``, ``slice_spacing_um``, ``width``, ``height``, ``n_slices``,
-    ``image_format``, ``files`` (photo names, slice order), ``whole_planes``
-    (``{"first", "step"}``: whole-nodule plane of slice k is ``first + step * k``),
-    ``fiducial`` (``corner`` name, ``corner_xy_px`` in the ideal frame,
-    ``edge_directions``: unit vectors along the two polished edges away from the corner
-    -- first the top/bottom edge, then the left/right one --, ``edge_lengths_px``,
-    ``tilt_deg``), ``block`` (the full block description incl. rough sides),
-    ``stray_grains`` (list of ``centre_xy_px``, ``radius_px``, ``slices`` [first, last]
-    inclusive), ``halo`` (ellipsoid, see :func:`halo_mask`), ``placement`` (see
-    :class:`Placement`; identity for part/whole), ``lighting`` (per-slice RGB gains),
-    ``blur_sigma_px`` (per slice), ``max_shift_px``, ``max_angle_deg``, ``ghost``.
+    Raises
+    ------
+    InputError
+        An unknown split, image format or scenario, too few slices, a pixel size or slice
+        spacing that is not positive, or photos too small for the phantom.
     """
     out_dir = Path(out_dir)
     log = log or logging.getLogger("grindstack.simulate")
-    if split not in ("pair", "none"):
-        raise InputError(f"simulate: split must be 'pair' or 'none', not {split!r}")
-    fmt = str(image_format).lower().lstrip(".")
-    fmt = "jpg" if fmt == "jpeg" else fmt
-    if fmt not in IMAGE_FORMATS:
-        raise InputError(f"simulate: image_format must be one of {', '.join(IMAGE_FORMATS)}, not {image_format!r}")
-    if n_slices < (4 if split == "pair" else 2):
-        raise InputError(f"simulate: n_slices={n_slices} is too few (need >= 4 for a pair)")
-    if pixel_size_um <= 0 or slice_spacing_um <= 0:
-        raise InputError("simulate: pixel_size_um and slice_spacing_um must be positive")
-    if scenario not in SCENARIOS:
-        raise InputError(f"simulate: scenario must be one of {', '.join(SCENARIOS)}, not {scenario!r}")
+    fmt = _checked_request(split=split, image_format=image_format, n_slices=n_slices, pixel_size_um=pixel_size_um,
+                           slice_spacing_um=slice_spacing_um, scenario=scenario)
+    setup = _Setup(seed, n_slices, height, width, pixel_size_um, slice_spacing_um, fmt)
     if scenario == "blockface":
-        if split != "none":
-            raise InputError("simulate: scenario 'blockface' is one block-face run: set split: none")
-        _simulate_blockface(out_dir, seed=seed, n_slices=n_slices, height=height, width=width,
-                            pixel_size_um=pixel_size_um, slice_spacing_um=slice_spacing_um, fmt=fmt, log=log)
-        return
-    t0 = time.time()
-    phantom, runs, j_s = _layout(seed=seed, n_slices=n_slices, height=height, width=width,
-                                 pixel_size_um=pixel_size_um, slice_spacing_um=slice_spacing_um, split=split,
-                                 scenario=scenario)
-    dz = slice_spacing_um / 1000.0
-    part_truth = None
-    for run in runs:
-        truth = _render_run(out_dir / run.name, run, phantom, seed=seed, width=width, height=height,
-                            pixel_size_um=pixel_size_um, slice_spacing_um=slice_spacing_um, fmt=fmt, log=log)
-        if run.name in ("part", "whole"):
-            part_truth = truth
-    # the whole (unsplit) fossil in the part frame
-    if split == "pair":
-        grid = _RunGrid(phantom, width, height, pixel_size_um, None)
-        below = np.stack([grid.sdf_px(j * dz) < 0 for j in range(j_s)])
-        whole = np.concatenate([below, part_truth])
+        _simulate_blockface(out_dir, setup, log)
     else:
-        whole = part_truth
-    with atomic_path(out_dir / "whole_fossil.npz") as tmp:
+        _simulate_runs(out_dir, setup, split, scenario, log)
+
+
+def _simulate_runs(out_dir: Path, setup: _Setup, split: str, scenario: str, log: logging.Logger) -> None:
+    """The demo, and the scenarios photographed like it (all but ``"blockface"``): every
+    run's photos and truth, ``whole_fossil.npz`` and ``simulation.json``."""
+    t0 = time.time()
+    phantom, runs, j_s = _layout(setup, split, scenario)
+    truths = {run.name: _render_run(out_dir / run.name, run, phantom, setup, log) for run in runs}
+    whole = _whole_fossil(phantom, setup, j_s, truths["part" if split == "pair" else "whole"])
+    _write_npz(out_dir / "whole_fossil.npz", fossil=whole, first_part_slice=np.int64(-j_s))
+    write_json(out_dir / "simulation.json", _simulation_json(setup, split, scenario, j_s, phantom, runs))
+    log.info("simulated %s (%d slices, %dx%d px) in %.1f s", out_dir, setup.n_slices, setup.width, setup.height,
+             time.time() - t0)
+
+
+def _whole_fossil(phantom, setup: _Setup, j_s: int, part_truth: np.ndarray) -> np.ndarray:
+    """The whole (unsplit) fossil in the part frame: the ``j_s`` whole planes below the
+    split (none for a single run), then the part's truth."""
+    if not j_s:
+        return part_truth
+    grid = _RunGrid(phantom, setup.width, setup.height, setup.pixel_size_um, None)
+    below = np.stack([grid.sdf_px(j * setup.dz_mm) < 0 for j in range(j_s)])
+    return np.concatenate([below, part_truth])
+
+
+def _write_npz(path: Path, **arrays) -> None:
+    """Write ``arrays`` as a compressed ``.npz`` (atomically)."""
+    with atomic_path(path) as tmp:
         with open(tmp, "wb") as fh:
-            np.savez_compressed(fh, fossil=whole, first_part_slice=np.int64(-j_s))
-    sim = {
-        "seed": seed, "n_slices": n_slices, "height": height, "width": width, "pixel_size_um": pixel_size_um,
-        "slice_spacing_um": slice_spacing_um, "split": split, "image_format": fmt,
-        "split_plane": j_s, "first_part_slice": -j_s,
-        "phantom": _phantom_json(phantom),
-        "runs": {r.name: {"n_slices": r.n, "whole_planes": {"first": r.plane0, "step": r.step},
-                          "placement": r.placement.to_json(pixel_size_um, slice_spacing_um),
-                          "corner": r.corner} for r in runs},
-        "max_shift_px": MAX_SHIFT_PX, "max_angle_deg": MAX_ANGLE_DEG,
-        "ghost": {"slices": list(GHOST_SLICES), "weights": list(GHOST_WEIGHTS), "strength": GHOST_STRENGTH},
-    }
+            np.savez_compressed(fh, **arrays)
+
+
+def _setup_json(setup: _Setup) -> dict:
+    """The sampling keys that open ``simulation.json``."""
+    return {"seed": setup.seed, "n_slices": setup.n_slices, "height": setup.height, "width": setup.width,
+            "pixel_size_um": setup.pixel_size_um, "slice_spacing_um": setup.slice_spacing_um}
+
+
+def _ghost_json(strength: float) -> dict:
+    """The translucency model (``ghost``) of the truth files."""
+    return {"slices": list(GHOST_SLICES), "weights": list(GHOST_WEIGHTS), "strength": strength}
+
+
+def _simulation_json(setup: _Setup, split: str, scenario: str, j_s: int, phantom, runs: list) -> dict:
+    """``simulation.json`` of the demo and the scenarios photographed like it."""
+    ps, dz = setup.pixel_size_um, setup.slice_spacing_um
+    sim = {**_setup_json(setup), "split": split, "image_format": setup.image_format,
+           "split_plane": j_s, "first_part_slice": -j_s,
+           "phantom": _phantom_json(phantom),
+           "runs": {r.name: {"n_slices": r.n, "whole_planes": {"first": r.plane0, "step": r.step},
+                             "placement": r.placement.to_json(ps, dz), "corner": r.corner} for r in runs},
+           "max_shift_px": MAX_SHIFT_PX, "max_angle_deg": MAX_ANGLE_DEG, "ghost": _ghost_json(GHOST_STRENGTH)}
     if scenario != "demo":
         sim["scenario"] = scenario
-    write_json(out_dir / "simulation.json", sim)
-    log.info("simulated %s (%d slices, %dx%d px) in %.1f s", out_dir, n_slices, width, height, time.time() - t0)
+    return sim
 
 
-def _render_run(run_dir: Path, run: _RunSpec, phantom: Phantom, *, seed, width, height, pixel_size_um,
-                slice_spacing_um, fmt, log) -> np.ndarray:
-    ren = _Renderer(run, phantom, seed=seed, width=width, height=height, pixel_size_um=pixel_size_um,
-                    slice_spacing_um=slice_spacing_um)
-    truth = np.zeros((run.n, height, width), bool)
-    photos = _PhotoLog(run_dir, fmt)
+def _photograph_run(ren: _Renderer, run: _RunSpec, setup: _Setup, photos: _PhotoLog,
+                    log: logging.Logger) -> np.ndarray:
+    """Photograph every slice of a run (each from its own random stream); returns the
+    fossil truth, bool ``(n, H, W)``."""
+    truth = np.zeros((run.n, setup.height, setup.width), bool)
     t0 = time.time()
     for k in range(run.n):
-        rng = np.random.default_rng([seed, run.index, k])
-        jit = draw_jitter(rng, width, height)
+        rng = np.random.default_rng([setup.seed, run.index, k])
+        jit = draw_jitter(rng, setup.width, setup.height)
         blur = round(float(rng.uniform(0.55, 0.95)), 4)
         img, g = ren.photo(k, jit, rng, blur)
         truth[k] = ren.coverage(k) > 0.5
@@ -1412,43 +1685,81 @@ def _render_run(run_dir: Path, run: _RunSpec, phantom: Phantom, *, seed, width, 
         ren.prune(k + 1)
         if (k + 1) % 20 == 0 or k + 1 == run.n:
             log.info("%s: %d/%d photos (%.1f s)", run.name, k + 1, run.n, time.time() - t0)
-    tdir = photos.write_truth(truth)
+    return truth
+
+
+def _truth_head(run: str, run_index: int, setup: _Setup, n: int, files: list, plane0: int, step: int) -> dict:
+    """The keys that open every run's ``truth.json``."""
+    return {"run": run, "run_index": run_index, "seed": setup.seed, "pixel_size_um": setup.pixel_size_um,
+            "slice_spacing_um": setup.slice_spacing_um, "width": setup.width, "height": setup.height,
+            "n_slices": n, "image_format": setup.image_format, "files": files,
+            "whole_planes": {"first": plane0, "step": step}}
+
+
+def _run_truth_json(run: _RunSpec, setup: _Setup, photos: _PhotoLog) -> dict:
+    """``truth.json`` of a run of the demo (and of the scenarios photographed like it, less
+    their own keys: :func:`_scenario_truth`)."""
     b = run.block
     info = {
-        "run": run.name, "run_index": run.index, "seed": seed, "pixel_size_um": pixel_size_um,
-        "slice_spacing_um": slice_spacing_um, "width": width, "height": height, "n_slices": run.n,
-        "image_format": fmt, "files": photos.files, "whole_planes": {"first": run.plane0, "step": run.step},
+        **_truth_head(run.name, run.index, setup, run.n, photos.files, run.plane0, run.step),
         "fiducial": {"corner": b["corner"], "corner_xy_px": b["corner_xy_px"],
                      "edge_directions": b["edge_directions"], "edge_lengths_px": b["edge_lengths_px"],
                      "tilt_deg": b["tilt_deg"]},
         "block": b, "stray_grains": run.grains, "halo": run.halo,
-        "placement": run.placement.to_json(pixel_size_um, slice_spacing_um),
+        "placement": run.placement.to_json(setup.pixel_size_um, setup.slice_spacing_um),
         "lighting": {"gain_rgb": photos.gains, "drift": run.drift}, "blur_sigma_px": photos.blurs,
-        "max_shift_px": MAX_SHIFT_PX, "max_angle_deg": MAX_ANGLE_DEG,
-        "ghost": {"slices": list(GHOST_SLICES), "weights": list(GHOST_WEIGHTS), "strength": GHOST_STRENGTH},
+        "max_shift_px": MAX_SHIFT_PX, "max_angle_deg": MAX_ANGLE_DEG, "ghost": _ghost_json(GHOST_STRENGTH),
     }
     if run.scenario != "demo":  # (the demo's truth stays as it always was)
         info["scenario"] = run.scenario
+    return info
+
+
+def _fill_truth(block: dict, fossil: np.ndarray) -> dict:
+    """Scenario "filled": how much of the block the fossil fills on each slice (areas in
+    px of the block and of the fossil ``(n, H, W)``, their ratio and its maximum)."""
+    n, height, width = fossil.shape
+    ys, xs = np.mgrid[0:height, 0:width].astype(np.float32)
+    blk = [int((block_distance(block, xs, ys, k)[0] > 0).sum()) for k in range(n)]
+    fos = [int(v) for v in fossil.sum(axis=(1, 2))]
+    return {"block_area_px": blk, "fossil_area_px": fos,
+            "fraction": [round(f / max(a, 1), 6) for f, a in zip(fos, blk, strict=True)],
+            "max_fraction": round(max(f / max(a, 1) for f, a in zip(fos, blk, strict=True)), 6)}
+
+
+def _uneven_truth(uneven: dict, n: int, demo_vignette_centre: list) -> dict:
+    """Scenario "uneven": the lighting model, its spec and its values on each of ``n`` slices."""
+    return {
+        "model": "photo = scene * gain_rgb * (1 + A/2 * s) * (1 - V * rr); see grindstack.simulate.uneven_field",
+        "spec": uneven, "per_slice": [_uneven_slice(uneven, k, n) for k in range(n)],
+        "replaces_vignette": {"strength": 0.14, "centre_xy_px": demo_vignette_centre,
+                              "model": "1 - strength * rr (the demo's, same seed)"}}
+
+
+def _scenario_truth(run: _RunSpec, ren: _Renderer, fossil: np.ndarray, setup: _Setup, tdir: Path) -> dict:
+    """The truth keys of a scenario run (none for the demo); scenario ``"tube"`` also
+    writes ``truth/thin_tube.npz``."""
     if run.scenario == "filled":
-        ys, xs = np.mgrid[0:height, 0:width].astype(np.float32)
-        blk = [int((block_distance(b, xs, ys, k)[0] > 0).sum()) for k in range(run.n)]
-        fos = [int(v) for v in truth.sum(axis=(1, 2))]
-        info["fill"] = {"block_area_px": blk, "fossil_area_px": fos,
-                        "fraction": [round(f / max(a, 1), 6) for f, a in zip(fos, blk, strict=True)],
-                        "max_fraction": round(max(f / max(a, 1) for f, a in zip(fos, blk, strict=True)), 6)}
+        return {"fill": _fill_truth(run.block, fossil)}
     if run.scenario == "tube":
-        tinfo, tube = _thin_tube_truth(ren.grid.phantom, ren.grid, run, truth, ren.dz_mm, pixel_size_um,
-                                       slice_spacing_um)
-        info["thin_tube"] = tinfo
-        with atomic_path(tdir / "thin_tube.npz") as tmp:
-            with open(tmp, "wb") as fh:
-                np.savez_compressed(fh, tube=tube)
+        tinfo, tube = _thin_tube_truth(ren.grid.phantom, ren.grid, run, fossil, ren.dz_mm, setup.pixel_size_um,
+                                       setup.slice_spacing_um)
+        _write_npz(tdir / "thin_tube.npz", tube=tube)
+        return {"thin_tube": tinfo}
     if run.uneven is not None:
-        info["uneven_lighting"] = {
-            "model": "photo = scene * gain_rgb * (1 + A/2 * s) * (1 - V * rr); see grindstack.simulate.uneven_field",
-            "spec": run.uneven, "per_slice": [_uneven_slice(run.uneven, k, run.n) for k in range(run.n)],
-            "replaces_vignette": {"strength": 0.14, "centre_xy_px": ren.vignette_centre,
-                                  "model": "1 - strength * rr (the demo's, same seed)"}}
+        return {"uneven_lighting": _uneven_truth(run.uneven, run.n, ren.vignette_centre)}
+    return {}
+
+
+def _render_run(run_dir: Path, run: _RunSpec, phantom, setup: _Setup, log: logging.Logger) -> np.ndarray:
+    """Photograph one run and write its truth files; returns its fossil truth."""
+    ren = _Renderer(run, phantom, seed=setup.seed, width=setup.width, height=setup.height,
+                    pixel_size_um=setup.pixel_size_um, slice_spacing_um=setup.slice_spacing_um)
+    photos = _PhotoLog(run_dir, setup.image_format)
+    truth = _photograph_run(ren, run, setup, photos, log)
+    tdir = photos.write_truth(truth)
+    info = _run_truth_json(run, setup, photos)
+    info.update(_scenario_truth(run, ren, truth, setup, tdir))
     write_json(tdir / "truth.json", info)
     return truth
 
@@ -1478,7 +1789,17 @@ def blockface_block_distance(block: dict, xs, ys, k: int) -> np.ndarray:
     superellipse ``(|x/a|^n + |y/b|^n)^(1/n) = r(phi, k)`` in the block's tilted axes, with
     ``r = 1 + sum amp * cos(m * phi + phase + rate * k)`` over ``harmonics`` ``[m, amp,
     phase, rate]`` (``phi`` the polar angle of ``(x/a, y/b)``; ``r`` is sampled at
-    ``BF_OUTLINE_SAMPLES`` angles and interpolated linearly)."""
+    ``BF_OUTLINE_SAMPLES`` angles and interpolated linearly).
+
+    Parameters
+    ----------
+    block : dict
+        A block-face block (``truth["block"]``, ``kind: "blockface"``).
+    xs, ys : ndarray
+        Pixel coordinates (ideal frame, px).
+    k : int
+        Slice (the outline's harmonics drift with ``rate * k``).
+    """
     cx, cy = block["centre_xy_px"]
     a, b = block["semi_axes_px"]
     n = block["exponent"]
@@ -1508,7 +1829,17 @@ def block_mask(truth: dict, slice_index: int) -> np.ndarray:
 def card_mask(truth: dict, slice_index: int, frame: str = "photo") -> np.ndarray:
     """Bool ``(H, W)`` mask of the numbered card of a block-face run on one photo, in the
     ``"photo"`` frame (where it is seen) or the ``"ideal"`` frame (before the camera
-    jitter)."""
+    jitter).
+
+    Parameters
+    ----------
+    truth : dict
+        The run's truth (:func:`load_truth`).
+    slice_index : int
+        The photo (0-based).
+    frame : {"photo", "ideal"}
+        Where the mask is drawn.
+    """
     card = truth.get("card")
     if card is None:
         raise InputError(f"simulate: run {truth.get('run')!r} (scenario {truth.get('scenario', 'demo')!r}) "
@@ -1527,8 +1858,6 @@ def card_mask(truth: dict, slice_index: int, frame: str = "photo") -> np.ndarray
 
 def _card_patch(text: str, cw: int, ch: int, rng) -> np.ndarray:
     """RGB ``(ch, cw, 3)`` of the white card with ``text`` in dark, slanted digits."""
-    from .render import text_mask
-
     scale = max(1, int(round(0.55 * ch / 7)))
     m = text_mask(text, scale).astype(np.float32)
     while m.shape[1] > cw - 6 and scale > 1:
@@ -1559,183 +1888,281 @@ def _draw_small_jitter(rng: np.random.Generator, width: int, height: int) -> Rig
     return Rigid(a, dx, dy, ((width - 1) / 2.0, (height - 1) / 2.0))
 
 
-def _blockface_layout(*, seed, n_slices, height, width, pixel_size_um, slice_spacing_um) -> dict:
-    """Block, card, specimen and lighting drift of a block-face run (one run, ``whole``)."""
-    rng = np.random.default_rng([seed, 99, 1])
-    px = pixel_size_um / 1000.0
-    dz = slice_spacing_um / 1000.0
-    border = max(4, int(round(0.04 * min(width, height))))
-    cw, ch = int(round(0.17 * width)), int(round(0.13 * height))
-    if cw < 24 or ch < 14:
-        raise InputError(f"simulate: photos of {width}x{height} px are too small for the blockface scenario; "
-                         "use >= 160x120")
-    top = bool(rng.random() < 0.5)
-    card_c = [float(width - 1 - border - 0.03 * width - cw / 2),
-              float(border + 0.07 * height + ch / 2 if top else height - 1 - border - 0.07 * height - ch / 2)]
-    card_angle = float(rng.uniform(-4, 4))
+def _frame_border_px(width: int, height: int) -> int:
+    """Width (px) of the dark photo-frame border of a block-face photo: 4 % of its short
+    side, at least 4 px."""
+    return max(4, int(round(0.04 * min(width, height))))
+
+
+def _card_centre_xy_px(width: int, height: int, border_px: int, card_size_px: tuple[int, int],
+                       top: bool) -> list[float]:
+    """Where the numbered card sits (ideal frame, px): right of the block, 3 % of the width
+    inside the frame border, 7 % of the height below its top edge (``top``) or above its
+    bottom edge."""
+    cw, ch = card_size_px
+    return [float(width - 1 - border_px - 0.03 * width - cw / 2),
+            float(border_px + 0.07 * height + ch / 2 if top else height - 1 - border_px - 0.07 * height - ch / 2)]
+
+
+def _blockface_outline(rng: np.random.Generator, width: int, height: int) -> dict:
+    """The embedding block of a block-face run before it is fitted into the frame: a
+    tilted superellipse left of centre with rough, curved sides (harmonics 2-4 and a
+    fading series up to 48; see :func:`blockface_block_distance`)."""
     harmonics = [[m, float(rng.uniform(0.02, 0.04)), float(rng.uniform(0, 2 * np.pi)),
                   float(rng.normal(0, 0.01))] for m in (2, 3, 4)]
     harmonics += [[m, float(0.012 * (5.0 / m) ** 0.8 * abs(rng.normal(0.0, 1.0))), float(rng.uniform(0, 2 * np.pi)),
                    float(rng.normal(0, 0.04))] for m in range(5, 49)]
-    block = {"kind": "blockface",
-             "centre_xy_px": [float(0.40 * (width - 1) + rng.uniform(-0.02, 0.02) * width),
-                              float((height - 1) / 2 + rng.uniform(-0.03, 0.03) * height)],
-             "semi_axes_px": [float(0.28 * width * (1 + rng.uniform(-0.03, 0.03))),
-                              float(0.38 * height * (1 + rng.uniform(-0.03, 0.03)))],
-             "exponent": float(rng.uniform(2.1, 2.6)), "tilt_deg": float(rng.uniform(-8, 8)),
-             "harmonics": harmonics, "outline": "rough and curved (no straight polished faces)"}
+    return {"kind": "blockface",
+            "centre_xy_px": [float(0.40 * (width - 1) + rng.uniform(-0.02, 0.02) * width),
+                             float((height - 1) / 2 + rng.uniform(-0.03, 0.03) * height)],
+            "semi_axes_px": [float(0.28 * width * (1 + rng.uniform(-0.03, 0.03))),
+                             float(0.38 * height * (1 + rng.uniform(-0.03, 0.03)))],
+            "exponent": float(rng.uniform(2.1, 2.6)), "tilt_deg": float(rng.uniform(-8, 8)),
+            "harmonics": harmonics, "outline": "rough and curved (no straight polished faces)"}
+
+
+def _keep_out_mask(width: int, height: int, border_px: int, card_centre_xy_px, card_size_px) -> np.ndarray:
+    """Bool ``(H, W)``: where the block must not reach, so that it stays inside the frame
+    border after the camera jitter and clear of the (moving) card, with 6 px to spare."""
     ys, xs = np.mgrid[0:height, 0:width].astype(np.float32)
-    ks = sorted(set(np.linspace(0, n_slices - 1, min(n_slices, 10)).round().astype(int).tolist()))
-    # keep the block clear of the card and inside the frame (after the camera jitter)
-    keep_out = np.zeros((height, width), bool)
     edge = np.minimum(np.minimum(xs, width - 1 - xs), np.minimum(ys, height - 1 - ys))
-    keep_out |= edge < border + BF_MAX_SHIFT_PX + 6
-    card_r = 0.5 * math.hypot(cw, ch) + BF_CARD_MOVE_PX + 6
-    keep_out |= np.hypot(xs - card_c[0], ys - card_c[1]) < card_r
+    keep_out = edge < border_px + BF_MAX_SHIFT_PX + 6
+    card_r = 0.5 * math.hypot(*card_size_px) + BF_CARD_MOVE_PX + 6
+    keep_out |= np.hypot(xs - card_centre_xy_px[0], ys - card_centre_xy_px[1]) < card_r
+    return keep_out
+
+
+def _shrink_block_to_fit(block: dict, keep_out: np.ndarray, slices: list[int]) -> dict:
+    """The block with its semi-axes shrunk by 4 % at a time (at most 20 times) until it
+    stays out of ``keep_out`` on every one of ``slices``."""
+    height, width = keep_out.shape
+    ys, xs = np.mgrid[0:height, 0:width].astype(np.float32)
+    block = dict(block)
     for _ in range(20):
-        if not any((blockface_block_distance(block, xs, ys, k) > 0)[keep_out].any() for k in ks):
-            break
+        if not any((blockface_block_distance(block, xs, ys, k) > 0)[keep_out].any() for k in slices):
+            return block
         block["semi_axes_px"] = [0.96 * v for v in block["semi_axes_px"]]
-    else:
-        raise InputError(f"simulate: photos of {width}x{height} px leave no room for the blockface block")
-    # the specimen: a large solid body with a head, filling most of the block's middle
+    raise InputError(f"simulate: photos of {width}x{height} px leave no room for the blockface block")
+
+
+def _blockface_specimen(scale: float, centre_px, heading_deg: float, s_min_px: float, setup: _Setup) -> SolidPhantom:
+    """The block-face specimen at ``scale``: a large solid body (semi-axes 0.75 and 0.5 of
+    ``scale * s_min_px``) with a head towards ``heading_deg``, spanning most of the depth."""
+    px, dz = setup.px_mm, setup.dz_mm
+    depth = setup.n_slices * dz
+    zc = (setup.n_slices - 1) / 2 * dz
+    h = math.radians(heading_deg)
+    a, b = 0.75 * scale * s_min_px, 0.5 * scale * s_min_px
+    hx, hy = centre_px + 0.62 * a * np.array([math.cos(h), math.sin(h)])
+    return SolidPhantom((
+        (float(centre_px[0] * px), float(centre_px[1] * px), float(zc), float(a * px), float(b * px),
+         float(0.46 * depth), heading_deg, 2.2, 3.0, 0.05),
+        (float(hx * px), float(hy * px), float(zc + 0.05 * depth), float(0.55 * a * px), float(0.72 * b * px),
+         float(0.34 * depth), heading_deg, 2.0, 0.0, 0.0)))
+
+
+def _specimen_footprint(phantom, setup: _Setup) -> np.ndarray:
+    """Bool ``(H, W)``: where the specimen comes within 1 px on up to 16 planes through the run."""
+    grid = _RunGrid(phantom, setup.width, setup.height, setup.pixel_size_um, None)
+    union = np.zeros((setup.height, setup.width), bool)
+    for z in np.linspace(0, (setup.n_slices - 1) * setup.dz_mm, min(setup.n_slices, 16)):
+        union |= grid.sdf_px(float(z)) < 1.0
+    return union
+
+
+def _fit_specimen(block: dict, centre_px, heading_deg: float, setup: _Setup, slices: list[int]) -> SolidPhantom:
+    """The largest block-face specimen (scale 1.0 down to 0.5 in 0.05 steps) that stays
+    6 px inside the block on every one of ``slices``."""
+    ys, xs = np.mgrid[0:setup.height, 0:setup.width].astype(np.float32)
+    inside = [blockface_block_distance(block, xs, ys, k) > 6 for k in slices]
     s_min = min(block["semi_axes_px"])
-    heading = float(block["tilt_deg"] + 90 + rng.uniform(-25, 25))
-    h = math.radians(heading)
-    off = rng.uniform(-0.04, 0.04, 2) * s_min
-    c0 = np.array(block["centre_xy_px"]) + off
-    depth = n_slices * dz
-    zc = (n_slices - 1) / 2 * dz
-
-    def specimen(s):
-        a, b = 0.75 * s * s_min, 0.5 * s * s_min
-        hx, hy = c0 + 0.62 * a * np.array([math.cos(h), math.sin(h)])
-        return SolidPhantom((
-            (float(c0[0] * px), float(c0[1] * px), float(zc), float(a * px), float(b * px), float(0.46 * depth),
-             heading, 2.2, 3.0, 0.05),
-            (float(hx * px), float(hy * px), float(zc + 0.05 * depth), float(0.55 * a * px), float(0.72 * b * px),
-             float(0.34 * depth), heading, 2.0, 0.0, 0.0)))
-
-    inside = [blockface_block_distance(block, xs, ys, k) > 6 for k in ks]
     for s in np.linspace(1.0, 0.5, 11):
-        ph = specimen(float(s))
-        grid = _RunGrid(ph, width, height, pixel_size_um, None)
-        union = np.zeros((height, width), bool)
-        for z in np.linspace(0, (n_slices - 1) * dz, min(n_slices, 16)):
-            union |= grid.sdf_px(float(z)) < 1.0
+        ph = _blockface_specimen(float(s), centre_px, heading_deg, s_min, setup)
+        union = _specimen_footprint(ph, setup)
         if all(not (union & ~ins).any() for ins in inside):
-            break
-    else:
-        raise InputError(f"simulate: photos of {width}x{height} px leave no room for the blockface specimen")
+            return ph
+    raise InputError(f"simulate: photos of {setup.width}x{setup.height} px leave no room for the blockface specimen")
+
+
+def _blockface_layout(setup: _Setup) -> dict:
+    """Block, card, specimen and lighting drift of a block-face run (one run, ``whole``)."""
+    rng = np.random.default_rng([setup.seed, 99, 1])
+    width, height = setup.width, setup.height
+    border = _frame_border_px(width, height)
+    cw, ch = int(round(0.17 * width)), int(round(0.13 * height))
+    if cw < 24 or ch < 14:
+        raise InputError(f"simulate: photos of {width}x{height} px are too small for the blockface scenario; "
+                         "use >= 160x120")
+    card_c = _card_centre_xy_px(width, height, border, (cw, ch), top=bool(rng.random() < 0.5))
+    card_angle = float(rng.uniform(-4, 4))
+    ks = sorted(set(np.linspace(0, setup.n_slices - 1, min(setup.n_slices, 10)).round().astype(int).tolist()))
+    # keep the block clear of the card and inside the frame (after the camera jitter)
+    block = _shrink_block_to_fit(_blockface_outline(rng, width, height),
+                                 _keep_out_mask(width, height, border, card_c, (cw, ch)), ks)
+    # the specimen: a large solid body with a head, filling most of the block's middle
+    heading = float(block["tilt_deg"] + 90 + rng.uniform(-25, 25))
+    c0 = np.array(block["centre_xy_px"]) + rng.uniform(-0.04, 0.04, 2) * min(block["semi_axes_px"])
+    ph = _fit_specimen(block, c0, heading, setup, ks)
     return {"phantom": ph, "block": block, "border_px": border, "card_size_px": [cw, ch], "card_centre_xy_px": card_c,
             "card_angle_deg": card_angle, "drift": _drift(rng)}
 
 
-def _simulate_blockface(out_dir: Path, *, seed, n_slices, height, width, pixel_size_um, slice_spacing_um, fmt,
-                        log) -> None:
-    """Scenario "blockface" (see :func:`simulate_run`)."""
-    t0 = time.time()
-    lay = _blockface_layout(seed=seed, n_slices=n_slices, height=height, width=width,
-                            pixel_size_um=pixel_size_um, slice_spacing_um=slice_spacing_um)
-    phantom, block, border = lay["phantom"], lay["block"], lay["border_px"]
-    run_dir = out_dir / "whole"
-    dz = slice_spacing_um / 1000.0
-    grid = _RunGrid(phantom, width, height, pixel_size_um, None)
-    tex = _Texture(seed, 0, (height, width))
+class _Coverage:
+    """Anti-aliased fossil coverage (0..1, float32 ``(H, W)``) of the whole planes of a
+    single run (plane ``k`` at depth ``k * dz_mm``), cached until pruned."""
+
+    def __init__(self, grid: _RunGrid, dz_mm: float):
+        self.grid, self.dz_mm = grid, dz_mm
+        self.cache: dict = {}
+
+    def __call__(self, k: int) -> np.ndarray:
+        if k not in self.cache:
+            self.cache[k] = np.clip(0.5 - self.grid.sdf_px(k * self.dz_mm), 0.0, 1.0).astype(np.float32)
+        return self.cache[k]
+
+    def prune(self, k: int) -> None:
+        """Forget the planes before ``k``."""
+        for key in [q for q in self.cache if q < k]:
+            del self.cache[key]
+
+
+@dataclass(frozen=True)
+class _BlockfaceStage:
+    """What every photo of a block-face run shares: its layout (:func:`_blockface_layout`),
+    the ideal-frame pixel coordinates, the stage around the block, the vignette with the
+    dark frame border, the specimen's coverage and the texture fields."""
+
+    layout: dict
+    xs: np.ndarray
+    ys: np.ndarray
+    surround: np.ndarray
+    vignette: np.ndarray
+    coverage: _Coverage
+    texture: _Texture
+
+
+def _stage_surround(rng: np.random.Generator, width: int, height: int) -> np.ndarray:
+    """Float RGB ``(H, W, 3)`` of the dark, faintly mottled stage around the block."""
+    return (BF_SURROUND_RGB * (1 + 0.12 * _smooth_noise(rng, (height, width), 30.0))[:, :, None]
+            + 0.015 * _smooth_noise(rng, (height, width), 1.2)[:, :, None]).astype(np.float32)
+
+
+def _frame_border_factor(width: int, height: int, border_px: int) -> np.ndarray:
+    """``(H, W)`` light factor of the dark photo-frame border: ``BF_BORDER_FACTOR`` on the
+    outer ``border_px`` pixels of each side, 1 inside (1 px linear ramp)."""
     ys, xs = np.mgrid[0:height, 0:width].astype(np.float32)
-    srng = np.random.default_rng([seed, 0, 5000])
-    surround = (BF_SURROUND_RGB * (1 + 0.12 * _smooth_noise(srng, (height, width), 30.0))[:, :, None]
-                + 0.015 * _smooth_noise(srng, (height, width), 1.2)[:, :, None]).astype(np.float32)
-    vc = np.array([(width - 1) / 2, (height - 1) / 2]) + srng.uniform(-0.05, 0.05, 2) * [width, height]
-    rr = ((xs - vc[0]) ** 2 + (ys - vc[1]) ** 2) / (0.25 * (width * width + height * height))
     edge = np.minimum(np.minimum(xs, width - 1 - xs), np.minimum(ys, height - 1 - ys))
-    frame = BF_BORDER_FACTOR + (1 - BF_BORDER_FACTOR) * np.clip(edge - border + 1.0, 0.0, 1.0)
-    vignette = ((1.0 - 0.10 * rr) * frame).astype(np.float32)
-    cov_cache: dict = {}
+    return BF_BORDER_FACTOR + (1 - BF_BORDER_FACTOR) * np.clip(edge - border_px + 1.0, 0.0, 1.0)
 
-    def coverage(k):
-        if k not in cov_cache:
-            cov_cache[k] = np.clip(0.5 - grid.sdf_px(k * dz), 0.0, 1.0).astype(np.float32)
-        return cov_cache[k]
 
-    cw, ch = lay["card_size_px"]
-    truth = np.zeros((n_slices, height, width), bool)
-    photos = _PhotoLog(run_dir, fmt)
-    card = {"size_px": [cw, ch], "text": [], "centre_xy_px": [], "angle_deg": [], "centre_photo_xy_px": [],
-            "photo_angle_offset_deg": [], "ink_rgb": BF_INK_RGB.tolist(), "card_rgb": BF_CARD_RGB.tolist(),
-            "moves_px": BF_CARD_MOVE_PX}
-    sums = {"specimen": np.zeros((2, 3)), "embedding": np.zeros((2, 3))}
-    counts = {"specimen": 0, "embedding": 0}
-    blk_area, spec_share = [], []
-    d = lay["drift"]
-    for k in range(n_slices):
-        rng = np.random.default_rng([seed, 0, k])
-        jit = _draw_small_jitter(rng, width, height)
-        blur = round(float(rng.uniform(0.55, 0.95)), 4)
-        cdx, cdy = (round(float(v), 4) for v in rng.uniform(-BF_CARD_MOVE_PX, BF_CARD_MOVE_PX, 2))
-        cang = round(lay["card_angle_deg"] + float(rng.uniform(-1.5, 1.5)), 4)
-        cov = coverage(k)
-        fos = cov > 0.5
-        truth[k] = fos
-        stain, blotch, mottle = tex.field("stain", k), tex.field("blotch", k), tex.field("mottle", k)
-        # the embedding: clear, white-bluish, faintly cloudy, with a ghost of the specimen below
-        emb = BF_EMBED_RGB * (1 + 0.02 * stain + 0.015 * mottle)[:, :, None]
-        emb = emb + (0.04 * np.clip(blotch - 1.0, 0, None))[:, :, None]
-        ghost = np.zeros((height, width), np.float32)
-        for dd, wgt, sg in zip(GHOST_SLICES, GHOST_WEIGHTS, GHOST_SIGMA_PX, strict=True):
-            ghost += wgt * ndimage.gaussian_filter(coverage(k + dd), 2 * sg, truncate=3.0)
-        emb += (BF_GHOST_STRENGTH * ghost)[:, :, None] * (BF_PINK_RGB - emb)
-        # the specimen: pink with red and white tissue
-        red_w = np.clip(1.5 * (blotch - 0.3) + 0.4 * mottle, 0, 1)[:, :, None]
-        white_w = np.clip(1.5 * (-stain - 0.2) + 0.2 * mottle, 0, 0.85)[:, :, None]
-        spec = BF_PINK_RGB * (1 + 0.04 * mottle)[:, :, None]
-        spec = spec + red_w * (BF_RED_RGB - spec)
-        spec = spec + white_w * (BF_WHITE_RGB - spec)
-        rgb = emb + cov[:, :, None] * (spec - emb)
-        bd = blockface_block_distance(block, xs, ys, k)
-        rgb += (0.45 * np.exp(-np.clip(bd, 0, None) / 2.5))[:, :, None] * (BF_RIM_RGB - rgb)
-        bcov = np.clip(0.5 + bd, 0.0, 1.0)[:, :, None]
-        rgb = surround + bcov * (rgb - surround)
-        inside = bd > 0
-        blk_area.append(int(inside.sum()))
-        spec_share.append(round(float(fos.sum()) / (width * height), 6))
-        core = ndimage.binary_erosion(fos, iterations=2)
-        embm = (bd > 6) & ~ndimage.binary_dilation(fos, iterations=6)
-        for key, msk in (("specimen", core), ("embedding", embm)):
-            v = rgb[msk].astype(np.float64)
-            sums[key][0] += v.sum(axis=0)
-            sums[key][1] += (v * v).sum(axis=0)
-            counts[key] += int(msk.sum())
-        # the numbered card (slice number, hand-written), moved a little on every photo
-        text = str(k + 1)
-        patch = _card_patch(text, cw, ch, rng)
-        ccx, ccy = lay["card_centre_xy_px"][0] + cdx, lay["card_centre_xy_px"][1] + cdy
-        t = math.radians(cang)
-        u = (xs - ccx) * math.cos(t) + (ys - ccy) * math.sin(t)
-        v = -(xs - ccx) * math.sin(t) + (ys - ccy) * math.cos(t)
-        alpha = (np.clip(cw / 2 + 0.5 - np.abs(u), 0, 1) * np.clip(ch / 2 + 0.5 - np.abs(v), 0, 1))
-        sel = alpha > 0
-        coords = [np.clip(v[sel] + (ch - 1) / 2, 0, ch - 1), np.clip(u[sel] + (cw - 1) / 2, 0, cw - 1)]
-        samp = np.stack([ndimage.map_coordinates(patch[:, :, c], coords, order=1) for c in range(3)], axis=1)
-        rgb[sel] += alpha[sel][:, None] * (samp - rgb[sel])
-        pc = jit.apply(np.array([[ccx, ccy]]))[0]
-        card["text"].append(text)
-        card["centre_xy_px"].append([round(float(ccx), 4), round(float(ccy), 4)])
-        card["angle_deg"].append(cang)
-        card["centre_photo_xy_px"].append([float(pc[0]), float(pc[1])])
-        card["photo_angle_offset_deg"].append(jit.angle_deg)
-        # the photo
-        tt = k / max(n_slices - 1, 1)
-        gain = 1.0 + d["amplitude"] * math.sin(2 * math.pi * tt * d["cycles"] + d["phase"]) + d["trend"] * (tt - 0.5)
-        g = [gain * (1.0 + d["colour_amplitude"] * math.sin(2 * math.pi * tt * d["colour_cycles"] + p))
-             for p in d["colour_phase"]]
-        img = render_photo(rgb, jit, rng=rng, blur_sigma_px=blur, gain_rgb=g, vignette=vignette, noise_sigma=0.008)
-        photos.write(k, img, jit, g, blur)
-        for key in [q for q in cov_cache if q < k + 1]:
-            del cov_cache[key]
-        tex.prune(k + 1)
-        if (k + 1) % 20 == 0 or k + 1 == n_slices:
-            log.info("blockface: %d/%d photos (%.1f s)", k + 1, n_slices, time.time() - t0)
+def _framed_vignette(rng: np.random.Generator, width: int, height: int, border_px: int) -> np.ndarray:
+    """The block-face photos' fixed light factor ``(H, W)``: a weak vignette (0.10) about a
+    centre up to 5 % off the frame's, times the frame border."""
+    ys, xs = np.mgrid[0:height, 0:width].astype(np.float32)
+    vc = np.array([(width - 1) / 2, (height - 1) / 2]) + rng.uniform(-0.05, 0.05, 2) * [width, height]
+    rr = ((xs - vc[0]) ** 2 + (ys - vc[1]) ** 2) / (0.25 * (width * width + height * height))
+    return ((1.0 - 0.10 * rr) * _frame_border_factor(width, height, border_px)).astype(np.float32)
+
+
+def _blockface_stage(setup: _Setup) -> _BlockfaceStage:
+    """Lay out a block-face run and make what all its photos share."""
+    lay = _blockface_layout(setup)
+    width, height = setup.width, setup.height
+    grid = _RunGrid(lay["phantom"], width, height, setup.pixel_size_um, None)
+    ys, xs = np.mgrid[0:height, 0:width].astype(np.float32)
+    srng = np.random.default_rng([setup.seed, 0, 5000])
+    surround = _stage_surround(srng, width, height)
+    vignette = _framed_vignette(srng, width, height, lay["border_px"])
+    return _BlockfaceStage(lay, xs, ys, surround, vignette, _Coverage(grid, setup.dz_mm),
+                           _Texture(setup.seed, 0, (height, width)))
+
+
+def _ghost_below(coverage, k: int, sigma_scale: float) -> np.ndarray:
+    """Translucency: the blurred coverage of the ``GHOST_SLICES`` planes below plane ``k``,
+    weighted by ``GHOST_WEIGHTS`` (blur ``sigma_scale * GHOST_SIGMA_PX``)."""
+    ghost = np.zeros(coverage(k).shape, np.float32)
+    for dd, wgt, sg in zip(GHOST_SLICES, GHOST_WEIGHTS, GHOST_SIGMA_PX, strict=True):
+        ghost += wgt * ndimage.gaussian_filter(coverage(k + dd), sigma_scale * sg, truncate=3.0)
+    return ghost
+
+
+def _embedding_rgb(stain: np.ndarray, blotch: np.ndarray, mottle: np.ndarray, ghost: np.ndarray) -> np.ndarray:
+    """The clear, white-bluish, faintly cloudy embedding, with a pink ghost of the specimen below."""
+    emb = BF_EMBED_RGB * (1 + 0.02 * stain + 0.015 * mottle)[:, :, None]
+    emb = emb + (0.04 * np.clip(blotch - 1.0, 0, None))[:, :, None]
+    emb += (BF_GHOST_STRENGTH * ghost)[:, :, None] * (BF_PINK_RGB - emb)
+    return emb
+
+
+def _specimen_rgb(stain: np.ndarray, blotch: np.ndarray, mottle: np.ndarray) -> np.ndarray:
+    """The block-face specimen's tissue: pink with red (blotches) and white (unstained) parts."""
+    red_w = np.clip(1.5 * (blotch - 0.3) + 0.4 * mottle, 0, 1)[:, :, None]
+    white_w = np.clip(1.5 * (-stain - 0.2) + 0.2 * mottle, 0, 0.85)[:, :, None]
+    spec = BF_PINK_RGB * (1 + 0.04 * mottle)[:, :, None]
+    spec = spec + red_w * (BF_RED_RGB - spec)
+    return spec + white_w * (BF_WHITE_RGB - spec)
+
+
+def _block_on_stage(rgb: np.ndarray, block_distance_px: np.ndarray, surround: np.ndarray) -> np.ndarray:
+    """The block's content ``rgb`` with a grey rim along its outline, set on the stage
+    ``surround`` (anti-aliased over 1 px at the outline)."""
+    out = rgb.copy()
+    out += (0.45 * np.exp(-np.clip(block_distance_px, 0, None) / 2.5))[:, :, None] * (BF_RIM_RGB - out)
+    bcov = np.clip(0.5 + block_distance_px, 0.0, 1.0)[:, :, None]
+    return surround + bcov * (out - surround)
+
+
+def _blockface_scene(k: int, stage: _BlockfaceStage) -> tuple[np.ndarray, np.ndarray]:
+    """Float RGB ``(H, W, 3)`` of ideal block-face slice ``k`` (without the card) and the
+    block distance (px, positive inside; :func:`blockface_block_distance`)."""
+    cov = stage.coverage(k)
+    tex = stage.texture
+    stain, blotch, mottle = tex.field("stain", k), tex.field("blotch", k), tex.field("mottle", k)
+    emb = _embedding_rgb(stain, blotch, mottle, _ghost_below(stage.coverage, k, 2))
+    spec = _specimen_rgb(stain, blotch, mottle)
+    rgb = emb + cov[:, :, None] * (spec - emb)
+    bd = blockface_block_distance(stage.layout["block"], stage.xs, stage.ys, k)
+    return _block_on_stage(rgb, bd, stage.surround), bd
+
+
+def _paste_card(rgb: np.ndarray, patch: np.ndarray, centre_xy_px, angle_deg: float, xs: np.ndarray,
+                ys: np.ndarray) -> np.ndarray:
+    """``rgb`` with the card image ``patch`` ``(ch, cw, 3)`` laid on it, centred at
+    ``centre_xy_px`` and turned by ``angle_deg`` (bilinear, anti-aliased edges)."""
+    ch, cw = patch.shape[:2]
+    ccx, ccy = centre_xy_px
+    t = math.radians(angle_deg)
+    u = (xs - ccx) * math.cos(t) + (ys - ccy) * math.sin(t)
+    v = -(xs - ccx) * math.sin(t) + (ys - ccy) * math.cos(t)
+    alpha = (np.clip(cw / 2 + 0.5 - np.abs(u), 0, 1) * np.clip(ch / 2 + 0.5 - np.abs(v), 0, 1))
+    sel = alpha > 0
+    coords = [np.clip(v[sel] + (ch - 1) / 2, 0, ch - 1), np.clip(u[sel] + (cw - 1) / 2, 0, cw - 1)]
+    samp = np.stack([ndimage.map_coordinates(patch[:, :, c], coords, order=1) for c in range(3)], axis=1)
+    out = rgb.copy()
+    out[sel] += alpha[sel][:, None] * (samp - out[sel])
+    return out
+
+
+def _lighting_gains(drift: dict, t: float) -> list[float]:
+    """Per-channel RGB gains of the lighting drift (:func:`_drift`) at ``t`` (0..1 through the run)."""
+    d = drift
+    gain = 1.0 + d["amplitude"] * math.sin(2 * math.pi * t * d["cycles"] + d["phase"]) + d["trend"] * (t - 0.5)
+    return [gain * (1.0 + d["colour_amplitude"] * math.sin(2 * math.pi * t * d["colour_cycles"] + p))
+            for p in d["colour_phase"]]
+
+
+def _contrast_regions(fossil: np.ndarray, block_distance_px: np.ndarray) -> dict:
+    """Where a slice's colours are measured: ``specimen`` (the fossil eroded by 2 px) and
+    ``embedding`` (6 px inside the block and more than 6 px from the fossil)."""
+    return {"specimen": ndimage.binary_erosion(fossil, iterations=2),
+            "embedding": (block_distance_px > 6) & ~ndimage.binary_dilation(fossil, iterations=6)}
+
+
+def _contrast_truth(sums: dict, counts: dict) -> dict:
+    """The ``contrast`` truth of a block-face run from the colour sums of its regions
+    (``sums[region]`` = ``[sum, sum of squares]`` per RGB channel over ``counts[region]``
+    pixels): means, stds, the separation ``|mean difference| / (sum of the two stds)`` per
+    channel and the channel that separates specimen and embedding best."""
     contrast = {}
     for key in sums:
         nn = max(counts[key], 1)
@@ -1750,35 +2177,125 @@ def _simulate_blockface(out_dir: Path, *, seed, n_slices, height, width, pixel_s
                      "specimen_darker": bool(diff[best] < 0),
                      "note": "ideal-frame scene colours (0..1, before lighting and noise); separation = "
                              "|mean difference| / (sum of the two stds); the red channel barely separates them"})
-    tdir = photos.write_truth(truth)
-    placement = Placement.identity(width, height)
-    ghost = {"slices": list(GHOST_SLICES), "weights": list(GHOST_WEIGHTS), "strength": BF_GHOST_STRENGTH}
-    info = {
-        "run": "whole", "run_index": 0, "seed": seed, "pixel_size_um": pixel_size_um,
-        "slice_spacing_um": slice_spacing_um, "width": width, "height": height, "n_slices": n_slices,
-        "image_format": fmt, "files": photos.files, "whole_planes": {"first": 0, "step": 1}, "scenario": "blockface",
-        "fiducial": None, "block": block, "block_area_px": blk_area, "specimen_frame_fraction": spec_share,
-        "stray_grains": [], "halo": None, "placement": placement.to_json(pixel_size_um, slice_spacing_um),
-        "lighting": {"gain_rgb": photos.gains, "drift": d, "vignette_strength": 0.10}, "blur_sigma_px": photos.blurs,
-        "max_shift_px": BF_MAX_SHIFT_PX, "max_angle_deg": BF_MAX_ANGLE_DEG, "ghost": ghost,
-        "frame_border": {"width_px": border, "factor": BF_BORDER_FACTOR, "fixed_to": "photo (moves with nothing)"},
-        "card": card, "contrast": contrast,
+    return contrast
+
+
+@dataclass
+class _BlockfaceRecord:
+    """What a block-face run notes photo by photo for its truth: the fossil, the block's
+    area and the specimen's share of the frame, the colour sums of specimen and embedding
+    and the card's place on each photo."""
+
+    truth: np.ndarray
+    card: dict
+    sums: dict = field(default_factory=lambda: {"specimen": np.zeros((2, 3)), "embedding": np.zeros((2, 3))})
+    counts: dict = field(default_factory=lambda: {"specimen": 0, "embedding": 0})
+    block_area_px: list = field(default_factory=list)
+    specimen_share: list = field(default_factory=list)
+
+    @classmethod
+    def empty(cls, n_slices: int, height: int, width: int, card_size_px) -> _BlockfaceRecord:
+        cw, ch = card_size_px
+        card = {"size_px": [cw, ch], "text": [], "centre_xy_px": [], "angle_deg": [], "centre_photo_xy_px": [],
+                "photo_angle_offset_deg": [], "ink_rgb": BF_INK_RGB.tolist(), "card_rgb": BF_CARD_RGB.tolist(),
+                "moves_px": BF_CARD_MOVE_PX}
+        return cls(np.zeros((n_slices, height, width), bool), card)
+
+    def note_scene(self, k: int, rgb: np.ndarray, fossil: np.ndarray, block_distance_px: np.ndarray) -> None:
+        """Note slice ``k``'s fossil, block area and colour sums (scene before the card)."""
+        height, width = fossil.shape
+        self.truth[k] = fossil
+        self.block_area_px.append(int((block_distance_px > 0).sum()))
+        self.specimen_share.append(round(float(fossil.sum()) / (width * height), 6))
+        for key, msk in _contrast_regions(fossil, block_distance_px).items():
+            v = rgb[msk].astype(np.float64)
+            self.sums[key][0] += v.sum(axis=0)
+            self.sums[key][1] += (v * v).sum(axis=0)
+            self.counts[key] += int(msk.sum())
+
+    def note_card(self, text: str, centre_xy_px, angle_deg: float, jit: Rigid) -> None:
+        """Note the card of a photo: its text, place in the ideal frame and as photographed."""
+        ccx, ccy = centre_xy_px
+        pc = jit.apply(np.array([[ccx, ccy]]))[0]
+        self.card["text"].append(text)
+        self.card["centre_xy_px"].append([round(float(ccx), 4), round(float(ccy), 4)])
+        self.card["angle_deg"].append(angle_deg)
+        self.card["centre_photo_xy_px"].append([float(pc[0]), float(pc[1])])
+        self.card["photo_angle_offset_deg"].append(jit.angle_deg)
+
+
+def _photograph_blockface_slice(k: int, stage: _BlockfaceStage, setup: _Setup, rec: _BlockfaceRecord,
+                                photos: _PhotoLog) -> None:
+    """Photograph block-face slice ``k`` (its own random stream: jitter, blur, card move,
+    card writing, noise) and note it in ``rec`` and ``photos``."""
+    lay = stage.layout
+    rng = np.random.default_rng([setup.seed, 0, k])
+    jit = _draw_small_jitter(rng, setup.width, setup.height)
+    blur = round(float(rng.uniform(0.55, 0.95)), 4)
+    cdx, cdy = (round(float(v), 4) for v in rng.uniform(-BF_CARD_MOVE_PX, BF_CARD_MOVE_PX, 2))
+    cang = round(lay["card_angle_deg"] + float(rng.uniform(-1.5, 1.5)), 4)
+    fossil = stage.coverage(k) > 0.5
+    rgb, bd = _blockface_scene(k, stage)
+    rec.note_scene(k, rgb, fossil, bd)
+    # the numbered card (slice number, hand-written), moved a little on every photo
+    text = str(k + 1)
+    centre = (lay["card_centre_xy_px"][0] + cdx, lay["card_centre_xy_px"][1] + cdy)
+    rgb = _paste_card(rgb, _card_patch(text, *lay["card_size_px"], rng), centre, cang, stage.xs, stage.ys)
+    rec.note_card(text, centre, cang, jit)
+    g = _lighting_gains(lay["drift"], k / max(setup.n_slices - 1, 1))
+    img = render_photo(rgb, jit, rng=rng, blur_sigma_px=blur, gain_rgb=g, vignette=stage.vignette, noise_sigma=0.008)
+    photos.write(k, img, jit, g, blur)
+    stage.coverage.prune(k + 1)
+    stage.texture.prune(k + 1)
+
+
+def _blockface_truth_json(setup: _Setup, lay: dict, photos: _PhotoLog, rec: _BlockfaceRecord) -> dict:
+    """``truth.json`` of a block-face run (see *Scenarios* in the module docstring)."""
+    placement = Placement.identity(setup.width, setup.height)
+    return {
+        **_truth_head("whole", 0, setup, setup.n_slices, photos.files, 0, 1), "scenario": "blockface",
+        "fiducial": None, "block": lay["block"], "block_area_px": rec.block_area_px,
+        "specimen_frame_fraction": rec.specimen_share, "stray_grains": [], "halo": None,
+        "placement": placement.to_json(setup.pixel_size_um, setup.slice_spacing_um),
+        "lighting": {"gain_rgb": photos.gains, "drift": lay["drift"], "vignette_strength": 0.10},
+        "blur_sigma_px": photos.blurs, "max_shift_px": BF_MAX_SHIFT_PX, "max_angle_deg": BF_MAX_ANGLE_DEG,
+        "ghost": _ghost_json(BF_GHOST_STRENGTH),
+        "frame_border": {"width_px": lay["border_px"], "factor": BF_BORDER_FACTOR,
+                         "fixed_to": "photo (moves with nothing)"},
+        "card": rec.card, "contrast": _contrast_truth(rec.sums, rec.counts),
     }
-    write_json(tdir / "truth.json", info)
-    with atomic_path(out_dir / "whole_fossil.npz") as tmp:
-        with open(tmp, "wb") as fh:
-            np.savez_compressed(fh, fossil=truth, first_part_slice=np.int64(0))
-    sim = {
-        "seed": seed, "n_slices": n_slices, "height": height, "width": width, "pixel_size_um": pixel_size_um,
-        "slice_spacing_um": slice_spacing_um, "split": "none", "image_format": fmt, "split_plane": 0,
+
+
+def _blockface_simulation_json(setup: _Setup, phantom: SolidPhantom) -> dict:
+    """``simulation.json`` of a block-face run."""
+    placement = Placement.identity(setup.width, setup.height)
+    return {
+        **_setup_json(setup), "split": "none", "image_format": setup.image_format, "split_plane": 0,
         "first_part_slice": 0, "scenario": "blockface", "phantom": phantom.to_json(),
-        "runs": {"whole": {"n_slices": n_slices, "whole_planes": {"first": 0, "step": 1},
-                           "placement": placement.to_json(pixel_size_um, slice_spacing_um), "corner": None}},
-        "max_shift_px": BF_MAX_SHIFT_PX, "max_angle_deg": BF_MAX_ANGLE_DEG, "ghost": ghost,
+        "runs": {"whole": {"n_slices": setup.n_slices, "whole_planes": {"first": 0, "step": 1},
+                           "placement": placement.to_json(setup.pixel_size_um, setup.slice_spacing_um),
+                           "corner": None}},
+        "max_shift_px": BF_MAX_SHIFT_PX, "max_angle_deg": BF_MAX_ANGLE_DEG, "ghost": _ghost_json(BF_GHOST_STRENGTH),
     }
-    write_json(out_dir / "simulation.json", sim)
-    log.info("simulated %s (blockface, %d slices, %dx%d px) in %.1f s", out_dir, n_slices, width, height,
-             time.time() - t0)
+
+
+def _simulate_blockface(out_dir: Path, setup: _Setup, log: logging.Logger) -> None:
+    """Scenario "blockface" (see :func:`simulate_run`): its photos, truth,
+    ``whole_fossil.npz`` and ``simulation.json``."""
+    t0 = time.time()
+    stage = _blockface_stage(setup)
+    rec = _BlockfaceRecord.empty(setup.n_slices, setup.height, setup.width, stage.layout["card_size_px"])
+    photos = _PhotoLog(out_dir / "whole", setup.image_format)
+    for k in range(setup.n_slices):
+        _photograph_blockface_slice(k, stage, setup, rec, photos)
+        if (k + 1) % 20 == 0 or k + 1 == setup.n_slices:
+            log.info("blockface: %d/%d photos (%.1f s)", k + 1, setup.n_slices, time.time() - t0)
+    tdir = photos.write_truth(rec.truth)
+    write_json(tdir / "truth.json", _blockface_truth_json(setup, stage.layout, photos, rec))
+    _write_npz(out_dir / "whole_fossil.npz", fossil=rec.truth, first_part_slice=np.int64(0))
+    write_json(out_dir / "simulation.json", _blockface_simulation_json(setup, stage.layout["phantom"]))
+    log.info("simulated %s (blockface, %d slices, %dx%d px) in %.1f s", out_dir, setup.n_slices, setup.width,
+             setup.height, time.time() - t0)
 
 
 # ============================================================================ reading truth
@@ -1867,11 +2384,18 @@ def truth_retouch_masks(
     jitter ``J_datum``) cut to ``crop_box = (x0, y0, x1, y1)``. Returns ``{slice name:
     RGB uint8 mask}`` for the slices that need one (the demo ships these in
     ``retouch/demo_part/``).
+
+    Parameters
+    ----------
+    run_dir : Path
+        A simulated run (``out_dir/<run>``).
+    crop_box : (int, int, int, int)
+        ``(x0, y0, x1, y1)`` in px of the registered crop.
+    datum : int
+        The registration's datum slice.
+    grain_dilate_px : int
+        Dilation (px) of the stray grains' erase masks.
     """
-    from scipy import ndimage as ndi
-
-    from .geometry import warp_matrix_for_output
-
     truth = load_truth(Path(run_dir))
     x0, y0, x1, y1 = (int(v) for v in crop_box)
     m = warp_matrix_for_output(truth["jitters"][datum], x0, y0)  # registered q -> ideal p, (x, y)
@@ -1880,14 +2404,14 @@ def truth_retouch_masks(
     shape = (y1 - y0, x1 - x0)
 
     def to_registered(ideal: np.ndarray) -> np.ndarray:
-        return ndi.affine_transform(ideal.astype(np.float32), rc, off, output_shape=shape, order=1) > 0.5
+        return ndimage.affine_transform(ideal.astype(np.float32), rc, off, output_shape=shape, order=1) > 0.5
 
     masks = {}
     for k, name in enumerate(Path(f).stem for f in truth["files"]):
         erase = to_registered(stray_grain_mask(truth, k))
         brighten = to_registered(halo_mask(truth, k) & truth["fossil"][k])
         if grain_dilate_px and erase.any():
-            erase = ndi.binary_dilation(erase, iterations=grain_dilate_px)
+            erase = ndimage.binary_dilation(erase, iterations=grain_dilate_px)
         if not (erase.any() or brighten.any()):
             continue
         rgb = np.zeros(shape + (3,), np.uint8)
@@ -1925,9 +2449,17 @@ def truth_surface_mm(run_dir: Path, crop_box: tuple[int, int, int, int] | None =
     With ``crop_box = (x0, y0, x1, y1)`` the vertices are in the frame of grindstack's
     meshes of the registered, cropped slices (``x = column * px``, ``y = row * px``,
     ``z = slice * dz``; the ideal frame moved by the datum's jitter ``J_datum``, minus the
-    crop origin); without it, in the run's ideal frame."""
-    from .mesh import isosurface
+    crop origin); without it, in the run's ideal frame.
 
+    Parameters
+    ----------
+    run_dir : Path
+        A simulated run (``out_dir/<run>``).
+    crop_box : (int, int, int, int), optional
+        ``(x0, y0, x1, y1)`` in px of the registered crop.
+    datum : int
+        The registration's datum slice.
+    """
     run_dir = Path(run_dir)
     truth = load_truth(run_dir)
     px = float(truth["pixel_size_um"]) / 1000.0
@@ -1947,9 +2479,17 @@ def unsplit_truth_surface_mm(out_dir: Path, crop_box: tuple[int, int, int, int] 
     """The true surface of the whole, unsplit fossil of a simulated pair (or of a single
     run), as :func:`truth_surface_mm` gives it for one run, in the part's frame: part slice
     ``k`` at ``z = k * dz`` (the counterpart's planes at negative ``k``). With ``crop_box``
-    in the frame of the part's registered, cropped slices (the part's datum jitter)."""
-    from .mesh import isosurface
+    in the frame of the part's registered, cropped slices (the part's datum jitter).
 
+    Parameters
+    ----------
+    out_dir : Path
+        A simulation's output folder.
+    crop_box : (int, int, int, int), optional
+        ``(x0, y0, x1, y1)`` in px of the part's registered crop.
+    datum : int
+        The part's registration datum slice.
+    """
     out_dir = Path(out_dir)
     sim = json.loads((out_dir / "simulation.json").read_text())
     phantom = phantom_from_json(sim["phantom"])
