@@ -9,15 +9,54 @@ import shutil
 from pathlib import Path
 
 import numpy as np
+import pymeshlab
 import pytest
 from scipy.spatial import cKDTree
+from skimage.transform import downscale_local_mean
 
 from grindstack.assemble import (
+    SeamField,
+    _angle_peaks,
+    _average_down_factor,
+    _averaged_down,
+    _check_parts,
+    _column_mirror,
+    _concatenated,
+    _correction_in_pixels,
+    _deepest_grid_slice,
+    _DepthFaces,
+    _extrapolated_ncc,
+    _extrapolation_grid,
+    _first_slice_z_mm,
+    _fossil_bbox_mm,
+    _grid_to_part_rc,
+    _icp_improves,
+    _in_plane_4x4,
+    _interpolated_part_slice,
+    _joined_mesh_kwargs,
+    _match_pixels,
+    _mesh_parts,
+    _ncc_of_centred,
+    _placed_box_voxels,
+    _placement_kind,
+    _placement_kinds,
+    _refine,
+    _refine_transform,
+    _rotation_angle_deg,
+    _seam_band_mm,
+    _second_peak_ratio,
+    _slab_weight,
+    _vertex_colours,
+    _vertex_part_labels,
     assemble_parts,
+    face_to_face_matrix,
+    join_fields,
+    join_seams_mesh,
     manual_matrix,
     match_faces,
     match_parameters,
     rescale_to_pixel_size,
+    transform_mesh,
     warp_image,
 )
 from grindstack.io import (
@@ -27,8 +66,10 @@ from grindstack.io import (
     read_volume_tiff,
     registered_stack,
     write_image,
+    write_volume_tiff,
 )
 from grindstack.mesh import export_mesh, mesh_stats, mesh_volume, point_surface_distances, read_glb, read_mesh
+from grindstack.params import MeshParams, RegisterParams
 from grindstack.register import register_specimen
 from grindstack.retouch import find_masks
 from grindstack.simulate import load_truth, simulate_run, truth_retouch_masks, unsplit_truth_surface_mm
@@ -72,9 +113,9 @@ def _simulate_and_register(root: Path, **sim) -> None:
     simulate_run(root, pixel_size_um=PX_UM, slice_spacing_um=DZ_UM, image_format="png", **sim)
     for run in ("part", "counterpart"):
         rd = root / run / "reg"
-        register_specimen(discover_slices(root / run / "photos"), rd / "slices", transforms_tsv=rd / "transforms.tsv",
-                          crop_json=rd / "crop.json", drift_png=rd / "drift.png", residual_png=rd / "residual.png",
-                          method="fiducial")
+        register_specimen(discover_slices(root / run / "photos"), rd / "slices", params=RegisterParams(method="fiducial"),
+                          transforms_tsv=rd / "transforms.tsv", crop_json=rd / "crop.json", drift_png=rd / "drift.png",
+                          residual_png=rd / "residual.png")
 
 
 def _mesh_run(rd: Path, pixel_size_um: float, truth_run: Path, masks: bool = True) -> Path:
@@ -95,7 +136,7 @@ def _mesh_run(rd: Path, pixel_size_um: float, truth_run: Path, masks: bool = Tru
     # the run's true fossil has (Otsu puts the vignetted matrix above its threshold on this phantom).
     frac = load_truth(truth_run)["fossil"].sum() * (pixel_size_um / PX_UM) ** -2 / vol.size
     thr = float(np.quantile(vol, 1.0 - frac))
-    v, f, _ = mesh_volume(vol, thr, spacing, **MESH)
+    v, f, _ = mesh_volume(vol, thr, spacing, MeshParams(**MESH))
     export_mesh(v, f, ply=rd / "mesh.ply")
     (rd / "threshold.json").write_text(json.dumps({"threshold": thr}))
     return rd / "mesh.ply"
@@ -120,8 +161,6 @@ def pair(tmp_path_factory):
     _simulate_and_register(root, seed=7, n_slices=28, height=200, width=240)
     meshes = {run: _mesh_run(root / run / "reg", PX_UM, root / run) for run in ("part", "counterpart")}
     # the counterpart at 80 µm: its registered slices averaged down 2x (pixel j = original 2j + 0.5)
-    from skimage.transform import downscale_local_mean
-
     src, dst = root / "counterpart" / "reg", root / "counterpart80" / "reg"
     (dst / "slices").mkdir(parents=True)
     shutil.copy(src / "transforms.tsv", dst / "transforms.tsv")
@@ -196,8 +235,6 @@ def test_merged_mesh_matches_unsplit_truth(pair):
 def _signed_distances(points, verts, faces):
     """Signed distance (mm) of points to a closed, outward-oriented surface: negative inside
     (pymeshlab, sign from the normal at the closest point)."""
-    import pymeshlab
-
     ms = pymeshlab.MeshSet()
     ms.add_mesh(pymeshlab.Mesh(vertex_matrix=np.ascontiguousarray(points, np.float64)))
     ms.add_mesh(pymeshlab.Mesh(vertex_matrix=np.asarray(verts, np.float64), face_matrix=np.asarray(faces, np.int32)))
@@ -278,9 +315,6 @@ def test_join_known_answer(tmp_path, gap_mm):
     Where both faces show the fossil (the 12 px disc) the halves are joined (no faces
     inside), the annulus between 12 and 20 px keeps its cap (only the reference has fossil
     there, closed midway across the split); the volume is the halves' plus the gap filled."""
-    from grindstack.assemble import face_to_face_matrix, join_seams_mesh, transform_mesh
-    from grindstack.io import write_volume_tiff
-
     n, shape, R, r = 10, (64, 72), 20.0, 12.0
     cref, ccp = np.array([33.0, 30.0]), np.array([40.0, 34.0])
     spacing = (DZ_UM, PX_UM, PX_UM)
@@ -288,7 +322,7 @@ def test_join_known_answer(tmp_path, gap_mm):
     for name, centre, radius in (("ref", cref, R), ("cp", ccp, r)):
         vol = _disc_volume(n, shape, centre, radius)
         write_volume_tiff(tmp_path / f"{name}.tif", vol, spacing)
-        v, f, _ = mesh_volume(vol, 127, spacing, smooth_method="none", decimate_ratio=1.0)
+        v, f, _ = mesh_volume(vol, 127, spacing, MeshParams(smooth_method="none", decimate_ratio=1.0))
         parts.append({"volume_tif": tmp_path / f"{name}.tif", "threshold": 127})
         meshes.append((v, f))
     a = np.deg2rad(30.0)
@@ -337,13 +371,10 @@ def test_join_known_answer(tmp_path, gap_mm):
 
 def test_join_rejects_overlapping_halves(tmp_path):
     """A placement that puts the counterpart into the reference (not face to face) is an error."""
-    from grindstack.assemble import join_seams_mesh
-    from grindstack.io import write_volume_tiff
-
     vol = _disc_volume(6, (40, 40), (20.0, 20.0), 10.0)
     write_volume_tiff(tmp_path / "a.tif", vol, (DZ_UM, PX_UM, PX_UM))
     part = {"volume_tif": tmp_path / "a.tif", "threshold": 127}
-    v, f, _ = mesh_volume(vol, 127, (DZ_UM, PX_UM, PX_UM), smooth_method="none", decimate_ratio=1.0)
+    v, f, _ = mesh_volume(vol, 127, (DZ_UM, PX_UM, PX_UM), MeshParams(smooth_method="none", decimate_ratio=1.0))
     m = np.diag([-1.0, 1.0, -1.0, 1.0])
     m[2, 3] = 0.1  # its first slice 0.1 mm into the reference
     with pytest.raises(InputError, match="face to face"):
@@ -441,8 +472,6 @@ def test_outputs(pair):
     gltf, parts = read_glb(out / "merged.glb")
     assert len(gltf["meshes"]) == 2 and len(gltf["materials"]) == 2
     assert [p.name for p in parts] == ["part", "counterpart"]
-    import pymeshlab
-
     ms = pymeshlab.MeshSet()
     ms.load_new_mesh(str(out / "merged.ply"))
     colours = np.round(ms.current_mesh().vertex_color_matrix()[:, :3] * 255).astype(int)
@@ -541,3 +570,251 @@ def test_weak_match_warns(pair, tmp_path, caplog):
         doc = _assemble(parts, tmp_path / "out", icp_refine=False, join_seams=False)
     assert doc["parts"][1]["quality"]["weak"]
     assert any("weak" in r.getMessage() and "stranger" in r.getMessage() for r in caplog.records)
+
+
+# ----------------------------------------------------------------------------- the named steps, known answers
+
+
+def _blobs(h, w, centres, sigma_px=4.0):
+    """Sum of unit Gaussian blobs (``sigma_px``) at ``centres`` ``(x, y)``, on an ``(h, w)`` grid."""
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
+    return sum(np.exp(-((xx - cx) ** 2 + (yy - cy) ** 2) / (2 * sigma_px**2)) for cx, cy in centres)
+
+
+def test_match_faces_recovers_a_known_placement():
+    """Two synthetic split faces: the counterpart's first slice is the reference's seen from
+    the other side (mirrored), turned by 35 degrees and shifted; the match recovers that
+    placement to a small fraction of a pixel over the counterpart's face (measured 0.13 px,
+    0.03 deg; the part is resampled from the rounded reference, so not exactly its copy)."""
+    rng = np.random.default_rng(11)
+    h, w = 150, 170
+    centres = rng.uniform([20, 20], [w - 20, h - 20], (12, 2))
+    grey = 210.0 - 120.0 * np.clip(_blobs(h, w, centres, 5.0), 0, 1)  # dark calcite on a pale matrix
+    ref = np.clip(np.rint(np.stack([grey, 0.9 * grey, 0.8 * grey], axis=2)), 1, 255).astype(np.uint8)
+    a = np.deg2rad(35.0)
+    lin = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]]) @ np.diag([-1.0, 1.0])
+    hp, wp = 76, 84
+    truth = np.eye(3)  # counterpart pixel -> reference pixel (mirror included)
+    truth[:2, :2] = lin
+    truth[:2, 2] = np.array([(w - 1) / 2, (h - 1) / 2]) - lin @ np.array([(wp - 1) / 2, (hp - 1) / 2]) + [3.3, -2.6]
+    part = np.stack([warp_image(ref[:, :, c].astype(np.float32), truth, (hp, wp), order=3) for c in range(3)], axis=2)
+    part = np.clip(np.rint(part), 1, 255).astype(np.uint8)
+    m = match_faces(ref, part, reference_pixel_size_um=PX_UM, part_pixel_size_um=PX_UM)
+    err_px, err_deg = _errors(m.matrix_px, truth, (hp, wp))
+    assert err_px < 0.2 and err_deg < 0.1, (err_px, err_deg)
+    assert m.ncc > 0.95 and m.mirror == "x" and m.extrapolation_slices == 0.0
+    assert m.angle_deg == pytest.approx(35.0, abs=0.1)
+
+
+def test_refine_recovers_shift_and_extrapolation():
+    """_refine from the identity: a moving face that is the fixed one shifted by (1.3, -0.7) px
+    is placed back by that shift; with depth changes (different patterns on the two faces,
+    weighted by 0.8) it finds the extrapolation e = 0.8 where both faces are the same."""
+    h, w = 60, 70
+    rng = np.random.default_rng(5)
+    c_face, c_g, c_h = (rng.uniform([10, 10], [w - 10, h - 10], (8, 2)) for _ in range(3))
+    s = np.array([1.3, -0.7])
+    face = _blobs(h, w, c_face)
+    moved = _blobs(h, w, c_face - s)  # moved(q) = face(q + s): T(q) = q + s
+    sel = np.ones((h, w), bool)
+    t, ncc, e = _refine(face, sel, moved, sel, np.eye(3), xatol=1e-4)
+    assert t[:2, 2] == pytest.approx(s, abs=0.01) and t[:2, :2] == pytest.approx(np.eye(2), abs=1e-3)
+    assert ncc > 0.999 and e == 0.0
+    g, hh = _blobs(h, w, c_g), _blobs(h, w, c_h)
+    t, ncc, e = _refine(face + 0.8 * g, sel, moved + 0.8 * hh, sel, np.eye(3), fix_depth=g, mov_depth=hh,
+                        extrapolation=(0.0, 2.0), xatol=1e-4)
+    assert e == pytest.approx(0.8, abs=0.011) and ncc > 0.999
+    assert t[:2, 2] == pytest.approx(s, abs=0.02)
+
+
+def test_extrapolated_ncc_known_answer():
+    """a = (1, -1, -e, e), b = (0, 0, 1, -1): NCC = -e / sqrt(1 + e²)."""
+    a0, ad = np.array([1.0, -1.0, 0.0, 0.0]), np.array([0.0, 0.0, 1.0, -1.0])
+    b0, bd = np.array([0.0, 0.0, 1.0, -1.0]), np.zeros(4)
+    es = np.array([-1.0, 0.0, 1.0, 3.0])
+    ncc = _extrapolated_ncc(a0, b0, ad, bd, np.stack([np.ones_like(es), es, es * es]))
+    assert ncc == pytest.approx([1 / np.sqrt(2), 0.0, -1 / np.sqrt(2), -3 / np.sqrt(10)], abs=1e-9)
+    assert _ncc_of_centred(a0, -a0) == pytest.approx(-1.0)
+
+
+def test_refine_transform_turns_about_the_centroid():
+    centroid = np.array([2.0, 3.0])
+    t = _refine_transform(np.array([90.0 * 100, 0.0, 0.0]), centroid, np.eye(3))  # 90 degrees, in 0.01 degree
+    assert t @ [2.0, 3.0, 1.0] == pytest.approx([2.0, 3.0, 1.0])
+    assert t @ [3.0, 3.0, 1.0] == pytest.approx([2.0, 4.0, 1.0])
+    t = _refine_transform(np.array([0.0, 1.5, -2.0]), centroid, _shift(10.0, 0.0))
+    assert t @ [0.0, 0.0, 1.0] == pytest.approx([11.5, -2.0, 1.0])
+    assert list(_extrapolation_grid((0.0, 2.0), True)[[0, 80, 200]]) == pytest.approx([0.0, 0.8, 2.0])
+    assert list(_extrapolation_grid((0.5, 2.0), False)) == [0.5]
+
+
+def test_angle_peaks_and_second_peak_ratio():
+    """Peaks of a circular search: best first, those within 20 degrees of a better one
+    (40 deg next to 30 deg; 350 deg next to 0 deg across the wrap) left out."""
+    angles = np.arange(0.0, 360.0, 5.0)
+    scores = np.full(len(angles), -1.0)  # a flat floor (every floor sample is a plateau maximum, scoring last)
+    for deg, v in ((30, 1.0), (35, 0.5), (40, 0.9), (200, 0.8), (0, 0.7), (355, 0.1), (350, 0.65), (300, 0.6)):
+        scores[int(deg // 5)] = v
+    assert _angle_peaks(angles, scores, 4) == [6, 40, 0, 60]
+    assert _angle_peaks(angles, scores, 2) == [6, 40]
+    assert _second_peak_ratio(scores, [6, 40]) == pytest.approx((1.0, 0.8))
+    assert _second_peak_ratio(scores, [6]) == (1.0, 0.0)
+    assert _second_peak_ratio(np.array([-0.5, -0.6]), [0, 1]) == (-0.5, 1.0)
+
+
+def test_average_down_factor_and_column_mirror():
+    assert _average_down_factor((200, 240, 100, 110), 100) == 2
+    assert _average_down_factor((40, 50, 30, 20), 100) == 1
+    assert _average_down_factor((330, 100), 100) == 3
+    mirror = _column_mirror(5)
+    assert mirror @ [0.0, 3.0, 1.0] == pytest.approx([4.0, 3.0, 1.0])
+    img = np.arange(10.0).reshape(2, 5)
+    x, y, _ = mirror @ [1.0, 1.0, 1.0]
+    assert img[:, ::-1][int(y), int(x)] == img[1, 1]
+    image, mask = _averaged_down(np.arange(16.0).reshape(4, 4), np.array([[1, 1, 1, 1]] * 3 + [[1, 0, 1, 1]], bool), 2)
+    assert image.tolist() == [[2.5, 4.5], [10.5, 12.5]] and mask.tolist() == [[True, True], [False, True]]
+
+
+def test_match_pixels_is_the_fossil_of_either_face():
+    ref_structure = np.zeros((30, 30), bool)
+    ref_structure[0:10, 0:10] = True
+    part_structure = ref_structure.copy()  # placed 15 px to the right
+    everything = np.ones((30, 30), bool)
+    z = np.zeros((30, 30))
+
+    def depth(min_pixels):
+        return _DepthFaces(z, z, everything, z, z, everything, ref_structure, part_structure, min_pixels)
+
+    sel = _match_pixels(depth(150), _shift(15.0, 0.0))
+    expect = ref_structure.copy()
+    expect[0:10, 15:25] = True
+    assert sel.sum() == 200 and np.array_equal(sel, expect)
+    assert np.array_equal(_match_pixels(depth(250), _shift(15.0, 0.0)), everything)  # too few: all
+
+
+def _seam_field(field, spacing=(1.0, 1.0, 1.0), origin=(0.0, 0.0, 0.0)):
+    return SeamField(np.asarray(field, np.float32), spacing, origin, 0.0, 1.0, -1.0)
+
+
+def test_join_fields_known_answer():
+    """A 2x4x4 reference (1 inside) and a part turned over onto it (mirrored in x about
+    x = 1.5 mm) with its first slice 2 mm below the reference's (1 mm spacings): the grid
+    slice between the two first slices holds their mean, the part's slices follow below, the
+    background slice beyond its last one stays the background; the part's gradient in x
+    comes out reversed; a part with nothing above its level adds nothing."""
+    part = np.zeros((2, 4, 4), np.float32)
+    part[0] = [0.0, 0.1, 0.2, 0.3]  # per column
+    part[1] = 0.25
+    m = np.diag([-1.0, 1.0, -1.0, 1.0])
+    m[0, 3], m[2, 3] = 3.0, -2.0
+    j = join_fields(_seam_field(np.ones((2, 4, 4))), [(_seam_field(part), m), (_seam_field(np.full((2, 4, 4), -0.5)), m)])
+    f = j["field"]
+    assert f.shape == (6, 6, 6) and j["grid_index0"] == (-1, -1, -4) and j["origin_mm_xyz"] == (-1.0, -1.0, -4.0)
+    reversed_gradient = np.array([0.3, 0.2, 0.1, 0.0])
+    assert np.all(f[4:, 1:5, 1:5] == 1.0)  # the reference, unchanged
+    assert np.allclose(f[3, 1:5, 1:5], 0.5 + 0.5 * reversed_gradient, atol=1e-6)  # z = -1: between the first slices
+    assert np.allclose(f[2, 1:5, 1:5], reversed_gradient, atol=1e-6)  # z = -2: the part's first slice
+    assert np.allclose(f[1, 1:5, 1:5], 0.25, atol=1e-6)  # z = -3: its second
+    assert np.all(f[0] == -1.0) and np.all(f[:, 0] == -1.0) and np.all(f[:, :, 5] == -1.0)  # background
+    seam = j["seams"][0]
+    assert seam["z_split_mm"] == -1.0 and seam["gap_filled_mm"] == 1.0 and seam["z_part_first_mm"] == -2.0
+    assert seam["part_first"][1:5, 1:5].tolist() == [[True, True, True, False]] * 4
+    assert seam["ref_first"].sum() == 16 and j["seams"][1] is None
+
+
+def test_join_grid_steps_known_answers():
+    ref = _seam_field(np.ones((2, 4, 4)))
+    part = np.full((2, 4, 4), -1.0)
+    part[1, 1:3, 2:4] = 1.0  # rows 1..2, columns 2..3
+    m = np.diag([-1.0, 1.0, -1.0, 1.0])
+    m[0, 3], m[2, 3] = 3.0, -2.0
+    lo, hi = _placed_box_voxels(_seam_field(part), m, ref)  # x -> 3 - x: columns 1..0
+    assert lo.tolist() == [0.0, 1.0] and hi.tolist() == [1.0, 2.0]
+    assert _placed_box_voxels(_seam_field(-np.ones((2, 4, 4))), m, ref) is None
+    assert _first_slice_z_mm(_seam_field(part), m, ref) == -2.0
+    assert _deepest_grid_slice(_seam_field(part, (0.5, 1.0, 1.0)), -2.0, _seam_field(np.ones((2, 4, 4)), (0.4, 1, 1)))\
+        == -8  # the background slice beyond the last at z = -3 mm: grid slice -7.5 -> -8
+    m[2, 3] = 0.1
+    with pytest.raises(InputError, match="face to face"):
+        _first_slice_z_mm(_seam_field(part), m, ref)
+    # joined grid (row 3, column 5) at 0.04 mm from (0.2, 0.6) mm -> part (x, y) = (1 - x', y' - 0.5) mm,
+    # 0.08 mm pixels from (0.01, 0.02) mm: (row, column) = (2.5, 7.375)
+    mm = np.diag([-1.0, 1.0, -1.0, 1.0])
+    mm[0, 3], mm[1, 3] = 1.0, 0.5
+    h = _grid_to_part_rc(mm, _seam_field(part, (0.08, 0.08, 0.08), (0.01, 0.02, 0.0)), 0.2, 0.6, 0.04, 0.04)
+    assert h @ [3.0, 5.0, 1.0] == pytest.approx([2.5, 7.375, 1.0])
+    assert _slab_weight(-1.0, 0.0, -2.0) == 0.5 and _slab_weight(0.0, 0.0, -2.0) == 1.0
+    assert _slab_weight(-2.0, 0.0, -2.0) == 0.0
+
+    def plane(s):
+        return np.full(2, 10.0 * s)
+
+    assert _interpolated_part_slice(1.25, 3, plane, -1.0).tolist() == [12.5, 12.5]
+    assert _interpolated_part_slice(2.0, 3, plane, -1.0).tolist() == [20.0, 20.0]
+    assert _interpolated_part_slice(2.5, 3, plane, -1.0).tolist() == [9.5, 9.5]  # halfway to the background
+
+
+def test_vertex_labels_and_overlap_box():
+    verts = np.array([[0.0, 0.0, 1.0], [9.0, 0.0, -1.0], [1.0, 0.0, -1.0], [9.0, 0.0, 0.0]])
+    labels = _vertex_part_labels(verts, 0.0, [1, 2], [np.array([[10.0, 0, -1]]), np.array([[0.0, 0, -1]])])
+    assert labels.tolist() == [0, 1, 2, 0]
+    fossil = np.zeros((5, 8), bool)
+    fossil[1, 2] = fossil[3, 5] = True
+    assert _fossil_bbox_mm(fossil, (1.0, 2.0, 0.5, 0.25), -0.02) == [[2.0, 2.25, -0.02], [3.5, 2.75, -0.02]]
+
+
+def test_joined_mesh_kwargs_halve_the_absolute_island_rules(caplog):
+    params = {"min_island_fraction": 0.1, "keep_largest": 2, "min_island_mm3": 0.01, "min_island_voxels": 9,
+              "min_island_faces": 0, "smooth_method": "none", "bogus": 1}
+    with caplog.at_level(logging.INFO):
+        kw, relative = _joined_mesh_kwargs(params, logging.getLogger("test"))
+    assert relative == {"min_island_fraction": 0.1, "keep_largest": 2}
+    assert kw == {"min_island_fraction": 0, "keep_largest": 0, "min_island_mm3": 0.005, "min_island_voxels": 4,
+                  "min_island_faces": 0, "smooth_method": "none", "close_boundary": True}
+    assert any("bogus" in r.getMessage() for r in caplog.records)
+
+
+def test_seam_icp_steps_known_answers():
+    assert _seam_band_mm(40.0, 80.0) == (-0.02, 0.16)
+    corr = np.eye(3)
+    corr[:2, :2] = [[0.0, -1.0], [1.0, 0.0]]  # 90 degrees
+    corr[:2, 2] = [0.1, -0.04]
+    px = _correction_in_pixels(corr, 0.04)
+    assert px[:2, :2] == pytest.approx(corr[:2, :2]) and px[:2, 2] == pytest.approx([2.5, -1.0])
+    assert _in_plane_4x4(corr) @ [1.0, 0.0, 5.0, 1.0] == pytest.approx([0.1, 0.96, 5.0, 1.0])
+    assert _rotation_angle_deg(corr) == pytest.approx(90.0)
+    assert _icp_improves(0.1, 0.05, 0.798, 0.8)  # the face NCC drops by less than the tolerance
+    assert not _icp_improves(0.1, 0.05, 0.79, 0.8)
+    assert not _icp_improves(0.1, 0.12, 0.9, 0.8)
+    assert not _icp_improves(0.1, float("nan"), 0.9, 0.8)
+
+
+def test_placement_kinds_and_checks(tmp_path):
+    assert [_placement_kind("identity", 0, "a"), _placement_kind("auto", 1, "b"),
+            _placement_kind({"mirror": "x"}, 1, "c")] == ["identity", "auto", "manual"]
+    for placement, index, match in (("auto", 0, "reference"), ("sideways", 1, "identity, auto"),
+                                    ({"scale": 2}, 1, "unknown placement keys"), (5, 1, "mapping")):
+        with pytest.raises(InputError, match=match):
+            _placement_kind(placement, index, "x")
+    assert _placement_kinds([{}, {}], ["a", "b"]) == ["identity", "auto"]
+    _box_mesh(tmp_path / "a.ply")
+    parts = [{"mesh_ply": tmp_path / "a.ply", "pixel_size_um": 40, "slice_spacing_um": 40}] * 1
+    names, gap = _check_parts(parts, "0.5")
+    assert names == ["part0"] and parts[0]["name"] == "part0" and gap == 0.5
+    with pytest.raises(InputError, match="gap_mm"):
+        _check_parts(parts, -0.1)
+    with pytest.raises(InputError, match="no parts"):
+        _check_parts([], 0.0)
+    with pytest.raises(InputError, match="slice_spacing_um"):
+        _check_parts([{"name": "z", "mesh_ply": tmp_path / "a.ply", "pixel_size_um": 40}], 0.0)
+
+
+def test_merged_pieces_concatenated_and_coloured():
+    tri = np.array([[0, 1, 2]])
+    v0, v1 = np.zeros((3, 3)), np.ones((3, 3))
+    verts, faces, labels = _concatenated([(v0, tri, np.zeros(3, np.int64)), (v1, tri, np.ones(3, np.int64))])
+    assert faces.tolist() == [[0, 1, 2], [3, 4, 5]] and labels.tolist() == [0, 0, 0, 1, 1, 1] and len(verts) == 6
+    records = [{"index": 0, "name": "a", "colour": [1.0, 0.0, 0.0]}, {"index": 1, "name": "b", "colour": [0.0, 0.5, 1.0]}]
+    assert _vertex_colours(records, np.array([1, 0])).tolist() == [[0, 128, 255], [255, 0, 0]]
+    pieces = _mesh_parts(records, verts, faces, labels)
+    assert [p.name for p in pieces] == ["a", "b"] and np.all(pieces[1].verts == 1.0)

@@ -47,6 +47,44 @@ and ``R(a) = [[cos a, -sin a], [sin a, cos a]]`` about the origin (pixel (0, 0)'
 centre; ``y`` points down, so a positive angle turns clockwise on screen, as in
 :mod:`grindstack.geometry`).
 
+Face match
+----------
+:func:`match_faces` finds that match in six steps:
+
+1. Both slices become :func:`face_image` (inverted red, background removed); the part's
+   is resampled to the reference's pixel size (:func:`rescale_to_pixel_size`) and
+   mirrored (columns reversed) (:func:`_face_pair`).
+2. Coarse search on average-downs of about ``coarse_size_px``: every ``coarse_step_deg``
+   over 360 degrees, the rotated image is correlated with the reference by masked
+   normalised cross-correlation over all shifts (scikit-image's masked FFT correlation,
+   overlap at least ``overlap_ratio``); the two images may differ in size
+   (:func:`_coarse_search`).
+3. The ``n_candidates`` best angle peaks (at least :data:`PEAK_SEPARATION_DEG` apart,
+   scoring at least :data:`CANDIDATE_FRACTION` of the best; :func:`_angle_peaks`) are
+   refined by maximising the NCC (cubic-spline resampling, Nelder-Mead over the angle
+   about the matched pixels' centroid and the shift; :func:`_refine`) on average-downs
+   of about :data:`MEDIUM_SIZE_PX`.
+4. With the next registered slices (``reference_next_rgb``, ``part_next_rgb``), each is
+   then refined at full resolution between the two faces extrapolated linearly to ``e``
+   slice spacings in front of their first slices (:func:`face_depth_images`; the same
+   ``e`` for both, fitted in ``extrapolation_slices`` with the angle and shift) and
+   over the pixels where either first slice shows the fossil (:func:`_structure_mask`
+   of both, the part's placed by the medium match; :func:`_extrapolated_match`). The
+   first slices are not the split plane but lie one slice spacing apart across it, and
+   each shows translucent ghosts of the slices behind it, on opposite sides of the
+   split: the fossil's change with depth biases a match of the first slices (mostly its
+   angle), and so does the rest of the faces (matrix texture, grains, block edges),
+   which differs between the two halves. Extrapolated, both faces stand for the same
+   plane. This match is kept only if the two faces change alike with depth
+   (:func:`_depth_consistency` at least :data:`DEPTH_CONSISTENCY_MIN`; not so where, say,
+   a reduction halo appears in one next slice, or the fossil changes faster than
+   linearly from slice to slice).
+5. Otherwise (or without the next slices) the whole first-slice face images are
+   matched at full resolution, as they are (``e = 0``).
+6. The candidate with the best NCC of the two first-slice face images over their whole
+   overlap under its full-resolution match wins; that NCC is ``ncc``
+   (:func:`_face_match_result`).
+
 Merged model
 ------------
 Each half's own mesh is capped at its first ground slice (``close_boundary``); put face
@@ -77,8 +115,31 @@ from pathlib import Path
 
 import numpy as np
 from scipy import ndimage as ndi
+from scipy.optimize import minimize
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
+from skimage.filters import threshold_otsu
+from skimage.registration._masked_phase_cross_correlation import cross_correlate_masked
+from skimage.transform import rescale
 
-from grindstack.io import InputError, read_image, registered_stack, write_json
+from grindstack.imaging import average_down, read_threshold, to_grey
+from grindstack.io import InputError, read_image, read_volume_tiff, registered_stack, write_json
+from grindstack.mesh import (
+    MeshPart,
+    _block_origin_mm,
+    _face_area_volume,
+    _level_for,
+    compact_mesh,
+    connected_components,
+    export_glb,
+    export_mesh,
+    mesh_stats,
+    mesh_volume,
+    point_surface_distances,
+    read_mesh,
+    vertex_normals,
+)
+from grindstack.params import MeshParams
 from grindstack.render import PART_PALETTE
 
 _LOG = logging.getLogger("grindstack.assemble")
@@ -140,8 +201,6 @@ def manual_matrix(mirror: str = "none", rotate_deg=(0.0, 0.0, 0.0), translate_mm
     ndarray (4, 4)
         ``T @ R @ S`` acting on column vectors ``(x, y, z, 1)`` in mm.
     """
-    from scipy.spatial.transform import Rotation
-
     mirror = "none" if mirror in (None, False) else str(mirror).lower()
     if mirror not in MIRRORS:
         raise InputError(f"placement mirror {mirror!r}: must be one of {', '.join(MIRRORS)}")
@@ -169,7 +228,17 @@ def transform_points(verts: np.ndarray, matrix: np.ndarray) -> np.ndarray:
 
 def transform_mesh(verts: np.ndarray, faces: np.ndarray, matrix: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Apply a 4x4 matrix to a mesh; a mirroring matrix (negative determinant) re-winds
-    the triangles so that normals keep pointing out of the material."""
+    the triangles so that normals keep pointing out of the material.
+
+    Parameters
+    ----------
+    verts : ndarray (N, 3)
+        Vertices, mm.
+    faces : ndarray (M, 3)
+        Triangles (vertex indices).
+    matrix : ndarray (4, 4)
+        Acting on column vectors ``(x, y, z, 1)`` in mm.
+    """
     v = transform_points(verts, matrix)
     f = np.asarray(faces, np.int64)
     if np.linalg.det(np.asarray(matrix, float)[:3, :3]) < 0:
@@ -259,6 +328,17 @@ def face_image(
     ``background_sigma_px`` (default 8 % of the larger image side). Pixels that are 0 in
     every channel (outside the photo after registration) are invalid.
 
+    Parameters
+    ----------
+    rgb : ndarray (h, w, 3) or (h, w)
+        A registered slice (uint8/uint16 or float 0..1).
+    channel : str or sequence of 3 floats
+        The grey channel (:func:`grindstack.imaging.to_grey`).
+    smooth_sigma_px : float
+        Gaussian smoothing (px); 0 = none.
+    background_sigma_px : float, optional
+        Gaussian (px) of the background removed.
+
     Returns
     -------
     image : float32 (h, w)
@@ -281,8 +361,6 @@ def _normalised(f: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray
 
 def _face_unnormalised(rgb, channel, smooth_sigma_px, background_sigma_px) -> tuple[np.ndarray, np.ndarray]:
     """:func:`face_image` before its normalisation (inverted, smoothed, background removed)."""
-    from grindstack.volume import to_grey
-
     a = np.asarray(rgb)
     grey = to_grey(a, channel).astype(np.float32)
     top = float(np.iinfo(a.dtype).max) if a.dtype.kind in "ui" else 1.0
@@ -334,6 +412,13 @@ def face_depth_images(
     the same scale as ``image``, so that ``image - e * depth_change`` is the face
     extrapolated linearly to ``e`` slice spacings in front of the first slice (towards the
     split); ``mask`` the pixels valid in both slices.
+
+    Parameters
+    ----------
+    rgb, next_rgb : ndarray (h, w, 3)
+        The first registered slice and the next one (one slice spacing deeper), one size.
+    channel, smooth_sigma_px, background_sigma_px
+        As :func:`face_image` (px).
     """
     return _depth_pair(_face_unnormalised(rgb, channel, smooth_sigma_px, background_sigma_px),
                        _face_unnormalised(next_rgb, channel, smooth_sigma_px, background_sigma_px))
@@ -358,10 +443,20 @@ def rescale_to_pixel_size(image: np.ndarray, from_um: float, to_um: float) -> tu
     """Resample a ``(h, w)`` image from pixel size ``from_um`` to ``to_um``
     (:func:`skimage.transform.rescale`, bilinear, anti-aliased).
 
-    Returns the image and the 3x3 matrix mapping source pixel ``(x, y, 1)`` to resampled
-    pixel coordinates (rescale aligns pixel edges: ``x' = (x + 0.5) * w' / w - 0.5``)."""
-    from skimage.transform import rescale
+    Parameters
+    ----------
+    image : ndarray (h, w) or (h, w, c)
+    from_um, to_um : float
+        Pixel sizes (µm) of the image and of the result.
 
+    Returns
+    -------
+    image : ndarray
+        Resampled, in the input dtype (the input itself if the sizes are equal).
+    matrix : ndarray (3, 3)
+        Source pixel ``(x, y, 1)`` -> resampled pixel coordinates (rescale aligns pixel
+        edges: ``x' = (x + 0.5) * w' / w - 0.5``).
+    """
     factor = float(from_um) / float(to_um)
     if abs(factor - 1.0) < 1e-9:
         return image, np.eye(3)
@@ -373,7 +468,21 @@ def rescale_to_pixel_size(image: np.ndarray, from_um: float, to_um: float) -> tu
 def warp_image(image: np.ndarray, out_to_in_xy: np.ndarray, out_shape, *, order: int = 1, cval: float = 0.0,
                prefiltered: bool = False) -> np.ndarray:
     """Resample ``image`` at ``A(p)`` for every output pixel ``p = (x, y)``, where ``A`` is
-    the 3x3 matrix ``out_to_in_xy`` (scipy ``affine_transform``; row/column order handled)."""
+    the 3x3 matrix ``out_to_in_xy`` (scipy ``affine_transform``; row/column order handled).
+
+    Parameters
+    ----------
+    image : ndarray (h, w)
+    out_to_in_xy : ndarray (3, 3)
+        Output pixel ``(x, y, 1)`` -> input pixel (x the column, y the row).
+    out_shape : (rows, columns)
+    order : int
+        Spline order of the interpolation.
+    cval : float
+        Value outside the input.
+    prefiltered : bool
+        ``image`` already holds the spline coefficients (:func:`scipy.ndimage.spline_filter`).
+    """
     m = np.asarray(out_to_in_xy, float)
     m_rc = np.array([[m[1, 1], m[1, 0]], [m[0, 1], m[0, 0]]])
     off = np.array([m[1, 2], m[0, 2]])
@@ -422,8 +531,6 @@ class FaceMatch:
 
 
 def _masked_ncc_map(mov, mov_mask, fix, fix_mask, overlap_ratio):
-    from skimage.registration._masked_phase_cross_correlation import cross_correlate_masked
-
     return cross_correlate_masked(mov, fix, mov_mask, fix_mask, mode="full", axes=(0, 1),
                                   overlap_ratio=overlap_ratio)
 
@@ -486,6 +593,118 @@ def _ncc_objective(fix, fix_mask, mov_filtered, mov_mask, order, general=None):
     return value
 
 
+#: The angle of :func:`_refine` is searched in hundredths of a degree (~ a tenth of a pixel at 500 px).
+_ANGLE_UNITS_PER_DEG = 100.0
+
+
+@dataclass(frozen=True)
+class _RefineProblem:
+    """What :func:`_refine` maximises the NCC over: the fixed pixels ``pts`` (``(2, n)``,
+    x and y) with their ``centroid`` and values ``fixed`` (and depth changes
+    ``fixed_depth``), the moving image ``moving`` and its depth change ``moving_depth``
+    (spline-prefiltered to ``order``), the moving mask ``moving_mask`` (float32), the
+    extrapolations tried (``extrapolations``, slice spacings, with their ``powers``
+    ``1, e, e²``) and the start ``t0`` (3x3, moving -> fixed pixels)."""
+
+    pts: np.ndarray
+    centroid: np.ndarray
+    fixed: np.ndarray
+    fixed_depth: np.ndarray | None
+    moving: np.ndarray
+    moving_depth: np.ndarray | None
+    moving_mask: np.ndarray
+    order: int
+    extrapolations: np.ndarray
+    powers: np.ndarray
+    t0: np.ndarray
+
+
+def _spline_prefiltered(img: np.ndarray, order: int) -> np.ndarray:
+    """``img`` as float64, spline-prefiltered for interpolation of ``order`` (> 1)."""
+    return ndi.spline_filter(img.astype(np.float64), order=order) if order > 1 else img.astype(np.float64)
+
+
+def _extrapolation_grid(extrapolation, depth: bool) -> np.ndarray:
+    """The extrapolations ``e`` (slice spacings) tried: 201 from ``extrapolation[0]`` to
+    ``extrapolation[1]`` with depth changes, else ``extrapolation[0]`` alone."""
+    if depth:
+        return np.linspace(extrapolation[0], extrapolation[1], 201)
+    return np.array([float(extrapolation[0])])
+
+
+def _refine_problem(fix, sel, mov, mov_mask, t0, fix_depth, mov_depth, extrapolation, order) -> _RefineProblem:
+    """The :class:`_RefineProblem` of :func:`_refine`'s arguments (depth changes used only
+    if both are given and the extrapolation range is not empty)."""
+    yy, xx = np.nonzero(sel)
+    pts = np.stack([xx, yy]).astype(np.float64)
+    centroid = pts.mean(axis=1) if pts.shape[1] else np.zeros(2)
+    depth = fix_depth is not None and mov_depth is not None and extrapolation[1] > extrapolation[0]
+    es = _extrapolation_grid(extrapolation, depth)
+    return _RefineProblem(
+        pts=pts, centroid=centroid, fixed=fix[yy, xx].astype(np.float64),
+        fixed_depth=fix_depth[yy, xx].astype(np.float64) if depth else None,
+        moving=_spline_prefiltered(mov, order),
+        moving_depth=_spline_prefiltered(mov_depth, order) if depth else None,
+        moving_mask=mov_mask.astype(np.float32), order=order, extrapolations=es,
+        powers=np.stack([np.ones_like(es), es, es * es]), t0=np.asarray(t0, float))
+
+
+def _refine_transform(x: np.ndarray, centroid: np.ndarray, t0: np.ndarray) -> np.ndarray:
+    """``t0`` followed by a rotation by ``x[0]`` hundredths of a degree about ``centroid``
+    and a shift by ``x[1:]`` pixels (3x3, moving -> fixed pixels)."""
+    r = _rot2(x[0] / _ANGLE_UNITS_PER_DEG)
+    return _affine(r, centroid - r @ centroid + x[1:]) @ t0
+
+
+def _matched_samples(problem: _RefineProblem, transform: np.ndarray):
+    """Indices of the fixed pixels whose preimage under ``transform`` lies inside the
+    moving image and its mask, with those preimages ``[rows, columns]``; None below 50."""
+    inv = np.linalg.inv(transform)
+    q = inv[:2, :2] @ problem.pts + inv[:2, 2:3]
+    mh, mw = problem.moving.shape
+    idx = np.nonzero((q[0] >= 0) & (q[0] <= mw - 1) & (q[1] >= 0) & (q[1] <= mh - 1))[0]
+    if idx.size < 50:
+        return None
+    idx = idx[ndi.map_coordinates(problem.moving_mask, [q[1, idx], q[0, idx]], order=1) > 0.999]
+    if idx.size < 50:
+        return None
+    return idx, [q[1, idx], q[0, idx]]
+
+
+def _ncc_of_centred(a: np.ndarray, b: np.ndarray) -> float:
+    """Normalised cross-correlation of two zero-mean vectors."""
+    return float(a @ b / (math.sqrt(float(a @ a) * float(b @ b)) + 1e-12))
+
+
+def _extrapolated_ncc(a0, b0, ad, bd, powers: np.ndarray) -> np.ndarray:
+    """NCC of ``a0 - e ad`` and ``b0 - e bd`` (zero-mean vectors) for every ``e`` of
+    ``powers = (1, e, e²)``: ``a.b``, ``a.a`` and ``b.b`` are quadratics in ``e``."""
+    ab = np.array([a0 @ b0, -(a0 @ bd + ad @ b0), ad @ bd]) @ powers
+    aa = np.array([a0 @ a0, -2.0 * (a0 @ ad), ad @ ad]) @ powers
+    bb = np.array([b0 @ b0, -2.0 * (b0 @ bd), bd @ bd]) @ powers
+    return ab / (np.sqrt(np.maximum(aa * bb, 0.0)) + 1e-12)
+
+
+def _refine_cost(problem: _RefineProblem, x: np.ndarray) -> tuple[float, float]:
+    """``(-NCC, e)`` of :func:`_refine` at the parameters ``x`` (best ``e`` of the grid)."""
+    es = problem.extrapolations
+    samples = _matched_samples(problem, _refine_transform(x, problem.centroid, problem.t0))
+    if samples is None:
+        return 1.0, float(es[0])
+    idx, coords = samples
+    a0 = problem.fixed[idx] - problem.fixed[idx].mean()
+    b0 = ndi.map_coordinates(problem.moving, coords, order=problem.order, prefilter=False)
+    b0 -= b0.mean()
+    if problem.fixed_depth is None:
+        return -_ncc_of_centred(a0, b0), float(es[0])
+    ad = problem.fixed_depth[idx] - problem.fixed_depth[idx].mean()
+    bd = ndi.map_coordinates(problem.moving_depth, coords, order=problem.order, prefilter=False)
+    bd -= bd.mean()
+    ncc = _extrapolated_ncc(a0, b0, ad, bd, problem.powers)
+    k = int(np.argmax(ncc))
+    return -float(ncc[k]), float(es[k])
+
+
 def _refine(fix, sel, mov, mov_mask, t0: np.ndarray, *, fix_depth=None, mov_depth=None,
             extrapolation=(0.0, 0.0), order: int = 3, step=(0.5, 0.7), xatol: float = 1e-3,
             fatol: float = 1e-9) -> tuple[np.ndarray, float, float]:
@@ -504,66 +723,13 @@ def _refine(fix, sel, mov, mov_mask, t0: np.ndarray, *, fix_depth=None, mov_dept
 
     Returns ``(T, ncc, e)``.
     """
-    from scipy.optimize import minimize
-
-    yy, xx = np.nonzero(sel)
-    pts = np.stack([xx, yy]).astype(np.float64)
-    centre = pts.mean(axis=1) if pts.shape[1] else np.zeros(2)
-    f0 = fix[yy, xx].astype(np.float64)
-    depth = fix_depth is not None and mov_depth is not None and extrapolation[1] > extrapolation[0]
-    fd = fix_depth[yy, xx].astype(np.float64) if depth else None
-
-    def prefiltered(img):
-        return ndi.spline_filter(img.astype(np.float64), order=order) if order > 1 else img.astype(np.float64)
-
-    m0 = prefiltered(mov)
-    md = prefiltered(mov_depth) if depth else None
-    if depth:
-        es = np.linspace(extrapolation[0], extrapolation[1], 201)
-    else:
-        es = np.array([float(extrapolation[0])])
-    powers = np.stack([np.ones_like(es), es, es * es])
-    mmask = mov_mask.astype(np.float32)
-    mh, mw = mov.shape
-    t0 = np.asarray(t0, float)
-    scale_deg = 100.0  # the angle is searched in units of 0.01 degree (~ a pixel's tenth at 500 px)
-
-    def transform(x):
-        r = _rot2(x[0] / scale_deg)
-        return _affine(r, centre - r @ centre + x[1:]) @ t0
-
-    def evaluate(x):
-        inv = np.linalg.inv(transform(x))
-        q = inv[:2, :2] @ pts + inv[:2, 2:3]
-        idx = np.nonzero((q[0] >= 0) & (q[0] <= mw - 1) & (q[1] >= 0) & (q[1] <= mh - 1))[0]
-        if idx.size < 50:
-            return 1.0, float(es[0])
-        idx = idx[ndi.map_coordinates(mmask, [q[1, idx], q[0, idx]], order=1) > 0.999]
-        if idx.size < 50:
-            return 1.0, float(es[0])
-        coords = [q[1, idx], q[0, idx]]
-        a0 = f0[idx] - f0[idx].mean()
-        b0 = ndi.map_coordinates(m0, coords, order=order, prefilter=False)
-        b0 -= b0.mean()
-        if not depth:
-            return -float(a0 @ b0 / (math.sqrt(float(a0 @ a0) * float(b0 @ b0)) + 1e-12)), float(es[0])
-        ad = fd[idx] - fd[idx].mean()
-        bd = ndi.map_coordinates(md, coords, order=order, prefilter=False)
-        bd -= bd.mean()
-        # a = a0 - e ad, b = b0 - e bd: a.b, a.a, b.b are quadratics in e
-        ab = np.array([a0 @ b0, -(a0 @ bd + ad @ b0), ad @ bd]) @ powers
-        aa = np.array([a0 @ a0, -2.0 * (a0 @ ad), ad @ ad]) @ powers
-        bb = np.array([b0 @ b0, -2.0 * (b0 @ bd), bd @ bd]) @ powers
-        ncc = ab / (np.sqrt(np.maximum(aa * bb, 0.0)) + 1e-12)
-        k = int(np.argmax(ncc))
-        return -float(ncc[k]), float(es[k])
-
+    problem = _refine_problem(fix, sel, mov, mov_mask, t0, fix_depth, mov_depth, extrapolation, order)
     x0 = np.zeros(3)
-    simplex = np.array([x0, [step[0] * scale_deg, 0, 0], [0, step[1], 0], [0, 0, step[1]]])
-    res = minimize(lambda x: evaluate(x)[0], x0, method="Nelder-Mead",
+    simplex = np.array([x0, [step[0] * _ANGLE_UNITS_PER_DEG, 0, 0], [0, step[1], 0], [0, 0, step[1]]])
+    res = minimize(lambda x: _refine_cost(problem, x)[0], x0, method="Nelder-Mead",
                    options={"initial_simplex": simplex, "xatol": xatol, "fatol": fatol, "maxiter": 1000})
-    value, e = evaluate(res.x)
-    return transform(res.x), -value, e
+    value, e = _refine_cost(problem, res.x)
+    return _refine_transform(res.x, problem.centroid, problem.t0), -value, e
 
 
 def _structure_mask(img: np.ndarray, mask: np.ndarray) -> np.ndarray:
@@ -579,8 +745,6 @@ def _structure_mask(img: np.ndarray, mask: np.ndarray) -> np.ndarray:
 
 def _downscale(img: np.ndarray, f: int) -> np.ndarray:
     """Block mean by ``f`` (partial edge blocks dropped), as float32."""
-    from grindstack.volume import average_down
-
     return average_down(np.asarray(img, np.float32), f).astype(np.float32)
 
 
@@ -589,70 +753,41 @@ def _coarse_to_full(f: int) -> np.ndarray:
     return np.array([[f, 0, (f - 1) / 2.0], [0, f, (f - 1) / 2.0], [0, 0, 1.0]])
 
 
-def match_faces(
-    reference_rgb: np.ndarray,
-    part_rgb: np.ndarray,
-    *,
-    reference_pixel_size_um: float,
-    part_pixel_size_um: float,
-    channel="red",
-    coarse_size_px: int = 100,
-    coarse_step_deg: float = 2.0,
-    overlap_ratio: float = 0.3,
-    n_candidates: int = 3,
-    reference_next_rgb: np.ndarray | None = None,
-    part_next_rgb: np.ndarray | None = None,
-    extrapolation_slices: tuple[float, float] = EXTRAPOLATION_SLICES,
-    log=None,
-) -> FaceMatch:
-    """Register the mirrored first slice of a part (e.g. the counterpart) onto the
-    reference's first slice: rigid 2D over the full circle.
+@dataclass(frozen=True)
+class _FacePair:
+    """The two first-slice face images as :func:`match_faces` matches them.
 
-    1. Both slices become :func:`face_image` (inverted red, background removed); the part's
-       is resampled to the reference's pixel size (:func:`rescale_to_pixel_size`) and
-       mirrored (columns reversed).
-    2. Coarse search on average-downs of about ``coarse_size_px``: every ``coarse_step_deg``
-       over 360 degrees, the rotated image is correlated with the reference by masked
-       normalised cross-correlation over all shifts (scikit-image's masked FFT correlation,
-       overlap at least ``overlap_ratio``); the two images may differ in size.
-    3. The ``n_candidates`` best angle peaks (at least :data:`PEAK_SEPARATION_DEG` apart,
-       scoring at least :data:`CANDIDATE_FRACTION` of the best) are refined by maximising
-       the NCC (cubic-spline resampling, Nelder-Mead over the angle about the matched
-       pixels' centroid and the shift) on average-downs of about :data:`MEDIUM_SIZE_PX`.
-    4. With the next registered slices (``reference_next_rgb``, ``part_next_rgb``), each is
-       then refined at full resolution between the two faces extrapolated linearly to ``e``
-       slice spacings in front of their first slices (:func:`face_depth_images`; the same
-       ``e`` for both, fitted in ``extrapolation_slices`` with the angle and shift) and
-       over the pixels where either first slice shows the fossil (:func:`_structure_mask`
-       of both, the part's placed by the medium match). The first slices are not the split
-       plane but lie one slice spacing apart across it, and each shows translucent ghosts
-       of the slices behind it, on opposite sides of the split: the fossil's change with
-       depth biases a match of the first slices (mostly its angle), and so does the rest of
-       the faces (matrix texture, grains, block edges), which differs between the two
-       halves. Extrapolated, both faces stand for the same plane. This match is kept only
-       if the two faces change alike with depth (:func:`_depth_consistency` at least
-       :data:`DEPTH_CONSISTENCY_MIN`; not so where, say, a reduction halo appears in one
-       next slice, or the fossil changes faster than linearly from slice to slice).
-    5. Otherwise (or without the next slices) the whole first-slice face images are
-       matched at full resolution, as they are (``e = 0``).
-    6. The candidate with the best NCC of the two first-slice face images over their whole
-       overlap under its full-resolution match wins; that NCC is ``ncc``.
+    ``reference``, ``reference_mask``: the reference's :func:`face_image` and valid
+    pixels; ``part``, ``part_mask``: the part's, resampled to the reference's pixel size
+    and mirrored (columns reversed), with ``part_filtered`` its cubic-spline
+    coefficients; ``part_to_matched`` (3x3) maps a part pixel ``(x, y, 1)`` to that
+    mirrored, resampled image; ``scale`` is the part's pixel size over the reference's.
+    The unnormalised faces, the part's background sigma (px), the pixel sizes (µm) and
+    the channel are kept for the next slices (:func:`_depth_faces`)."""
 
-    Parameters
-    ----------
-    reference_rgb, part_rgb : ndarray (h, w, 3)
-        First registered slices (any sizes).
-    reference_pixel_size_um, part_pixel_size_um : float
-        Their pixel sizes.
-    reference_next_rgb, part_next_rgb : ndarray (h, w, 3), optional
-        The next registered slice of each (one slice spacing further from the split, the
-        size of the first). Both or neither.
+    reference: np.ndarray
+    reference_mask: np.ndarray
+    part: np.ndarray
+    part_mask: np.ndarray
+    part_filtered: np.ndarray
+    part_to_matched: np.ndarray
+    scale: float
+    reference_unnormalised: tuple[np.ndarray, np.ndarray]
+    part_unnormalised: tuple[np.ndarray, np.ndarray]
+    background_sigma_px: float
+    reference_pixel_size_um: float
+    part_pixel_size_um: float
+    channel: object
 
-    Returns
-    -------
-    FaceMatch
-    """
-    log = log or _LOG
+
+def _column_mirror(width_px: int) -> np.ndarray:
+    """3x3: pixel ``(x, y, 1)`` of an image ``width_px`` wide -> the same pixel of the
+    image with its columns reversed (``x -> width_px - 1 - x``)."""
+    return np.array([[-1.0, 0, width_px - 1], [0, 1, 0], [0, 0, 1]])
+
+
+def _face_pair(reference_rgb, part_rgb, reference_pixel_size_um, part_pixel_size_um, channel) -> _FacePair:
+    """The :class:`_FacePair` of two first registered slices (step 1 of :func:`match_faces`)."""
     ref_u = _face_unnormalised(reference_rgb, channel, 1.0, None)
     fix, fix_mask = _normalised(*ref_u)
     grey_part = np.asarray(part_rgb)
@@ -664,98 +799,181 @@ def match_faces(
     part_u = _face_unnormalised(resampled, channel, 1.0, bg_sigma)
     mov, mov_mask = _normalised(*part_u)
     mov, mov_mask = mov[:, ::-1].copy(), mov_mask[:, ::-1].copy()
-    w_r = mov.shape[1]
-    mirror = np.array([[-1.0, 0, w_r - 1], [0, 1, 0], [0, 0, 1]])
-    pre = mirror @ s_mat  # part pixel -> mirrored resampled pixel
+    return _FacePair(
+        reference=fix, reference_mask=fix_mask, part=mov, part_mask=mov_mask,
+        part_filtered=ndi.spline_filter(mov.astype(np.float64), order=3),
+        part_to_matched=_column_mirror(mov.shape[1]) @ s_mat, scale=scale, reference_unnormalised=ref_u,
+        part_unnormalised=part_u, background_sigma_px=bg_sigma, reference_pixel_size_um=reference_pixel_size_um,
+        part_pixel_size_um=part_pixel_size_um, channel=channel)
 
-    depth = None
-    if reference_next_rgb is not None and part_next_rgb is not None:
-        ref_next, part_next = np.asarray(reference_next_rgb), np.asarray(part_next_rgb)
-        if ref_next.shape != np.asarray(reference_rgb).shape or part_next.shape != grey_part.shape:
-            log.warning("face match: the next slices differ in size from the first ones (%s, %s vs %s, %s); "
-                        "matching the first slices as they are", ref_next.shape, part_next.shape,
-                        np.asarray(reference_rgb).shape, grey_part.shape)
-        else:
-            fe, fd, fem = _depth_pair(ref_u, _face_unnormalised(ref_next, channel, 1.0, None))
-            nxt, _ = rescale_to_pixel_size(part_next, part_pixel_size_um, reference_pixel_size_um)
-            part_next_u = _face_unnormalised(nxt.astype(part_next.dtype), channel, 1.0, bg_sigma)
-            me, md, mem = _depth_pair(part_u, part_next_u)
-            depth = (fe, fd, fem, me[:, ::-1].copy(), md[:, ::-1].copy(), mem[:, ::-1].copy())
 
-    f = max(1, int(round(max(fix.shape + mov.shape) / float(coarse_size_px))))
-    cf, cfm = _downscale(fix, f), _downscale(fix_mask, f) > 0.999
-    cm, cmm = _downscale(mov, f), _downscale(mov_mask, f) > 0.999
-    t0 = time.perf_counter()
-    angles, scores, mats = _coarse_search(cf, cfm, cm, cmm, coarse_step_deg, overlap_ratio)
-    t1 = time.perf_counter()
-    # angle peaks, best first, separated by PEAK_SEPARATION_DEG
+@dataclass(frozen=True)
+class _DepthFaces:
+    """Both faces with their change with depth (:func:`face_depth_images`), for the
+    extrapolation to the split (step 4 of :func:`match_faces`).
+
+    Per face (the part's resampled and mirrored as in :class:`_FacePair`): the face image,
+    its depth change (next slice minus first, same scale) and the pixels valid in both
+    slices; where each first slice shows the fossil (:func:`_structure_mask`), and the
+    fewest pixels a match over the fossil needs (else the whole faces are used)."""
+
+    reference_face: np.ndarray
+    reference_depth_change: np.ndarray
+    reference_mask: np.ndarray
+    part_face: np.ndarray
+    part_depth_change: np.ndarray
+    part_mask: np.ndarray
+    reference_structure: np.ndarray
+    part_structure: np.ndarray
+    min_structure_pixels: float
+
+
+def _depth_faces(pair: _FacePair, reference_rgb, part_rgb, reference_next_rgb, part_next_rgb,
+                 log) -> _DepthFaces | None:
+    """The :class:`_DepthFaces` of the two first slices and their next ones; None without
+    both next slices, or (a warning) if they differ in size from the first ones."""
+    if reference_next_rgb is None or part_next_rgb is None:
+        return None
+    ref_next, part_next = np.asarray(reference_next_rgb), np.asarray(part_next_rgb)
+    ref_shape, part_shape = np.asarray(reference_rgb).shape, np.asarray(part_rgb).shape
+    if ref_next.shape != ref_shape or part_next.shape != part_shape:
+        log.warning("face match: the next slices differ in size from the first ones (%s, %s vs %s, %s); "
+                    "matching the first slices as they are", ref_next.shape, part_next.shape, ref_shape, part_shape)
+        return None
+    ref_face, ref_change, ref_mask = _depth_pair(pair.reference_unnormalised,
+                                                 _face_unnormalised(ref_next, pair.channel, 1.0, None))
+    nxt, _ = rescale_to_pixel_size(part_next, pair.part_pixel_size_um, pair.reference_pixel_size_um)
+    part_next_u = _face_unnormalised(nxt.astype(part_next.dtype), pair.channel, 1.0, pair.background_sigma_px)
+    part_face, part_change, part_mask = _depth_pair(pair.part_unnormalised, part_next_u)
+    return _DepthFaces(
+        reference_face=ref_face, reference_depth_change=ref_change, reference_mask=ref_mask,
+        part_face=part_face[:, ::-1].copy(), part_depth_change=part_change[:, ::-1].copy(),
+        part_mask=part_mask[:, ::-1].copy(),
+        reference_structure=_structure_mask(pair.reference, pair.reference_mask),
+        part_structure=_structure_mask(pair.part, pair.part_mask),
+        min_structure_pixels=max(STRUCTURE_MIN_PIXELS, STRUCTURE_MIN_FRACTION * float(ref_mask.sum())))
+
+
+def _average_down_factor(shape_px: tuple[int, ...], size_px: float) -> int:
+    """The average-down factor (>= 1) that brings the largest of the sizes ``shape_px``
+    (the sides of both images) to about ``size_px``."""
+    return max(1, int(round(max(shape_px) / float(size_px))))
+
+
+def _averaged_down(image: np.ndarray, mask: np.ndarray, factor: int) -> tuple[np.ndarray, np.ndarray]:
+    """A face image and its mask averaged down by ``factor``; a coarse pixel is valid only
+    if all its full-resolution pixels are."""
+    return _downscale(image, factor), _downscale(mask, factor) > 0.999
+
+
+def _angle_peaks(angles_deg: np.ndarray, scores: np.ndarray, n_peaks: int) -> list[int]:
+    """Indices of the local maxima of a circular angle search, best first, each at least
+    :data:`PEAK_SEPARATION_DEG` from the better ones, at most ``n_peaks``."""
     is_max = (scores >= np.roll(scores, 1)) & (scores >= np.roll(scores, -1))
     order = [i for i in np.argsort(scores)[::-1] if is_max[i]]
     peaks = []
     for i in order:
-        d = [abs((angles[i] - angles[j] + 180) % 360 - 180) for j in peaks]
+        d = [abs((angles_deg[i] - angles_deg[j] + 180) % 360 - 180) for j in peaks]
         if all(x >= PEAK_SEPARATION_DEG for x in d):
             peaks.append(int(i))
-        if len(peaks) >= max(2, n_candidates):
+        if len(peaks) >= n_peaks:
             break
-    best_coarse = float(scores[peaks[0]])
+    return peaks
+
+
+def _second_peak_ratio(scores: np.ndarray, peaks: list[int]) -> tuple[float, float]:
+    """``(best, ratio)``: the best peak's score and the second peak's over it (0 without a
+    second peak; 1, ambiguous, if the best is not positive)."""
+    best = float(scores[peaks[0]])
     second = float(scores[peaks[1]]) if len(peaks) > 1 else 0.0
-    ratio = second / best_coarse if best_coarse > 0 else 1.0
-    d = _coarse_to_full(f)
-    fmed = max(1, int(round(max(fix.shape + mov.shape) / float(MEDIUM_SIZE_PX))))
-    dm = _coarse_to_full(fmed)
-    if fmed > 1:
-        med = (_downscale(fix, fmed), _downscale(fix_mask, fmed) > 0.999,
-               _downscale(mov, fmed), _downscale(mov_mask, fmed) > 0.999)
-    else:
-        med = (fix, fix_mask, mov, mov_mask)
+    return best, (second / best if best > 0 else 1.0)
+
+
+def _medium_images(pair: _FacePair) -> tuple[int, tuple]:
+    """``(factor, (reference, reference_mask, part, part_mask))``: the faces averaged down
+    to about :data:`MEDIUM_SIZE_PX` (as they are if that is no reduction)."""
+    factor = _average_down_factor(pair.reference.shape + pair.part.shape, MEDIUM_SIZE_PX)
+    if factor > 1:
+        return factor, (*_averaged_down(pair.reference, pair.reference_mask, factor),
+                        *_averaged_down(pair.part, pair.part_mask, factor))
+    return factor, (pair.reference, pair.reference_mask, pair.part, pair.part_mask)
+
+
+def _match_pixels(depth: _DepthFaces, t_full: np.ndarray) -> np.ndarray:
+    """The reference pixels the extrapolated faces are matched over: where either face
+    shows the fossil (the part's placed by ``t_full``, moving -> reference pixels) and both
+    slices of the reference are valid; all of those if the fossil covers too few."""
+    placed = warp_image(depth.part_structure.astype(np.float32), np.linalg.inv(t_full),
+                        depth.reference_face.shape, order=1) > 0.5
+    sel = (depth.reference_structure | placed) & depth.reference_mask
+    if sel.sum() < depth.min_structure_pixels:
+        sel = depth.reference_mask
+    return sel
+
+
+def _extrapolated_match(depth: _DepthFaces, t_full: np.ndarray, extrapolation_slices, angle_deg: float, log):
+    """Step 4 of :func:`match_faces` for one candidate: the faces extrapolated to the
+    split (the same ``e`` for both, fitted in ``extrapolation_slices`` with the angle and
+    shift) matched over the fossil from ``t_full``. The first slices lie one slice spacing
+    apart across the split, with translucent ghosts of deeper slices on opposite sides;
+    the fossil's change with depth biases a match of the first slices as they are.
+
+    Returns ``(t, refine_ncc, e, pixels, consistency)``; ``t`` is None (not extrapolated)
+    if the two faces do not change alike with depth (:func:`_depth_consistency` below
+    :data:`DEPTH_CONSISTENCY_MIN`)."""
+    sel = _match_pixels(depth, t_full)
+    t_x, ncc_x, e_x = _refine(depth.reference_face, sel, depth.part_face, depth.part_mask, t_full,
+                              fix_depth=depth.reference_depth_change, mov_depth=depth.part_depth_change,
+                              extrapolation=extrapolation_slices, step=(0.1, 0.5), xatol=0.005)
+    consistency = _depth_consistency(depth.reference_depth_change, depth.part_depth_change, depth.part_mask, sel, t_x)
+    if consistency >= DEPTH_CONSISTENCY_MIN:
+        return t_x, ncc_x, e_x, int(sel.sum()), consistency
+    log.info("face match candidate %.1f deg: the two faces do not change alike with depth "
+             "(consistency %.3f < %.2f), so they are not extrapolated to the split; the first "
+             "slices are matched as they are", angle_deg, consistency, DEPTH_CONSISTENCY_MIN)
+    return None, ncc_x, 0.0, 0, consistency
+
+
+def _match_candidate(pair: _FacePair, depth: _DepthFaces | None, medium, t_coarse: np.ndarray, *, angle_deg: float,
+                     coarse_ncc: float, extrapolation_slices, log) -> dict:
+    """One coarse angle peak refined (steps 3 to 5 of :func:`match_faces`): on the medium
+    images, then at full resolution (extrapolated, or the first slices as they are).
+    ``t_coarse``: the coarse match at full resolution (3x3, moving -> reference pixels)."""
+    factor, images = medium
+    dm = _coarse_to_full(factor)
+    t_med, ncc_med, _ = _refine(*images, np.linalg.inv(dm) @ t_coarse @ dm, xatol=0.02, fatol=1e-6)
+    t_full = dm @ t_med @ np.linalg.inv(dm)
+    t, e, consistency, n_px = None, 0.0, float("nan"), int(pair.reference_mask.sum())
     if depth is not None:
-        fe, fd, fem, me, md, mem = depth
-        fix_structure, mov_structure = _structure_mask(fix, fix_mask), _structure_mask(mov, mov_mask)
-        min_pixels = max(STRUCTURE_MIN_PIXELS, STRUCTURE_MIN_FRACTION * float(fem.sum()))
-    movf = ndi.spline_filter(mov.astype(np.float64), order=3)
-    cands = []
-    for i in peaks[:n_candidates]:
-        if scores[i] < CANDIDATE_FRACTION * best_coarse:
-            continue
-        t_coarse = d @ mats[i] @ np.linalg.inv(d)  # at full resolution
-        t_med, ncc_med, _ = _refine(*med, np.linalg.inv(dm) @ t_coarse @ dm, xatol=0.02, fatol=1e-6)
-        t_full = dm @ t_med @ np.linalg.inv(dm)
-        t = None
-        e, consistency, n_px = 0.0, float("nan"), int(fix_mask.sum())
-        if depth is not None:
-            placed = warp_image(mov_structure.astype(np.float32), np.linalg.inv(t_full), fix.shape,
-                                order=1) > 0.5
-            sel = (fix_structure | placed) & fem
-            if sel.sum() < min_pixels:
-                sel = fem
-            t_x, ncc_x, e_x = _refine(fe, sel, me, mem, t_full, fix_depth=fd, mov_depth=md,
-                                      extrapolation=extrapolation_slices, step=(0.1, 0.5), xatol=0.005)
-            consistency = _depth_consistency(fd, md, mem, sel, t_x)
-            if consistency >= DEPTH_CONSISTENCY_MIN:
-                t, e, n_px = t_x, e_x, int(sel.sum())
-            else:
-                log.info("face match candidate %.1f deg: the two faces do not change alike with depth "
-                         "(consistency %.3f < %.2f), so they are not extrapolated to the split; the first "
-                         "slices are matched as they are", angles[i], consistency, DEPTH_CONSISTENCY_MIN)
-        if t is None:
-            t, ncc_x, _ = _refine(fix, fix_mask, mov, mov_mask, t_full, step=(0.1, 0.5), xatol=0.005)
-            ncc = ncc_x
-        else:
-            ncc = -_ncc_objective(fix, fix_mask, movf, mov_mask, 3, general=t)(None)
-        cands.append({"t": t, "ncc": float(ncc), "coarse_angle_deg": float(angles[i]),
-                      "extrapolation_slices": e, "depth_consistency": consistency, "refine_ncc": float(ncc_x),
-                      "refine_pixels": n_px})
-        log.debug("face match candidate %.1f deg (coarse NCC %.3f): medium NCC %.4f; refined NCC %.4f over "
-                  "%d px, faces extrapolated %.2f slices (depth consistency %.3f); face NCC %.4f", angles[i],
-                  scores[i], ncc_med, ncc_x, n_px, e, consistency, ncc)
+        t, ncc_x, e_x, n_x, consistency = _extrapolated_match(depth, t_full, extrapolation_slices, angle_deg, log)
+        if t is not None:
+            e, n_px = e_x, n_x
+    if t is None:
+        t, ncc_x, _ = _refine(pair.reference, pair.reference_mask, pair.part, pair.part_mask, t_full,
+                              step=(0.1, 0.5), xatol=0.005)
+        ncc = ncc_x
+    else:
+        ncc = -_ncc_objective(pair.reference, pair.reference_mask, pair.part_filtered, pair.part_mask, 3,
+                              general=t)(None)
+    log.debug("face match candidate %.1f deg (coarse NCC %.3f): medium NCC %.4f; refined NCC %.4f over "
+              "%d px, faces extrapolated %.2f slices (depth consistency %.3f); face NCC %.4f", angle_deg,
+              coarse_ncc, ncc_med, ncc_x, n_px, e, consistency, ncc)
+    return {"t": t, "ncc": float(ncc), "coarse_angle_deg": float(angle_deg), "extrapolation_slices": e,
+            "depth_consistency": consistency, "refine_ncc": float(ncc_x), "refine_pixels": n_px}
+
+
+def _face_match_result(cands: list[dict], pair: _FacePair, coarse_ncc: float, ratio: float,
+                       coarse_factor: int) -> FaceMatch:
+    """The :class:`FaceMatch` of the candidate with the best face NCC (step 6 of
+    :func:`match_faces`), in the part's own first-slice pixels."""
     best = max(cands, key=lambda c: c["ncc"])
-    log.debug("face match: coarse search %.2f s, refinement %.2f s", t1 - t0, time.perf_counter() - t1)
+    pre, scale = pair.part_to_matched, pair.scale
     matrix = best["t"] @ pre
     par = match_parameters(matrix, scale)
     return FaceMatch(
         matrix_px=matrix, angle_deg=par["angle_deg"], dx_px=par["dx_px"], dy_px=par["dy_px"], mirror="x",
-        ncc=best["ncc"], coarse_ncc=best_coarse, second_peak_ratio=float(ratio), coarse_factor=f, scale=scale,
+        ncc=best["ncc"], coarse_ncc=coarse_ncc, second_peak_ratio=float(ratio), coarse_factor=coarse_factor,
+        scale=scale,
         candidates=[{"coarse_angle_deg": c["coarse_angle_deg"],
                      "angle_deg": match_parameters(c["t"] @ pre, scale)["angle_deg"],
                      **{k: (None if isinstance(v, float) and not math.isfinite(v) else v)
@@ -763,6 +981,62 @@ def match_faces(
         extrapolation_slices=best["extrapolation_slices"], depth_consistency=best["depth_consistency"],
         refine_ncc=best["refine_ncc"], refine_pixels=best["refine_pixels"],
     )
+
+
+def match_faces(
+    reference_rgb: np.ndarray, part_rgb: np.ndarray, *, reference_pixel_size_um: float, part_pixel_size_um: float,
+    channel="red", coarse_size_px: int = 100, coarse_step_deg: float = 2.0, overlap_ratio: float = 0.3,
+    n_candidates: int = 3, reference_next_rgb: np.ndarray | None = None, part_next_rgb: np.ndarray | None = None,
+    extrapolation_slices: tuple[float, float] = EXTRAPOLATION_SLICES, log=None,
+) -> FaceMatch:
+    """Register the mirrored first slice of a part (e.g. the counterpart) onto the
+    reference's first slice: rigid 2D over the full circle (the steps: *Face match* in
+    the module docstring).
+
+    Parameters
+    ----------
+    reference_rgb, part_rgb : ndarray (h, w, 3)
+        First registered slices (any sizes).
+    reference_pixel_size_um, part_pixel_size_um : float
+        Their pixel sizes (µm).
+    channel : str or sequence of 3 floats
+        The grey channel of the face images (:func:`grindstack.imaging.to_grey`).
+    coarse_size_px : int
+        Larger side (px) of the average-downs of the coarse search.
+    coarse_step_deg : float
+        Angle step (degrees) of the coarse search over the full circle.
+    overlap_ratio : float
+        Least overlap of the two images (fraction) for a coarse shift.
+    n_candidates : int
+        How many coarse angle peaks are refined.
+    reference_next_rgb, part_next_rgb : ndarray (h, w, 3), optional
+        The next registered slice of each (one slice spacing further from the split, the
+        size of the first). Both or neither.
+    extrapolation_slices : (float, float)
+        Range of the extrapolation of both faces towards the split (slice spacings).
+    log : logging.Logger, optional
+
+    Returns
+    -------
+    FaceMatch
+    """
+    log = log or _LOG
+    pair = _face_pair(reference_rgb, part_rgb, reference_pixel_size_um, part_pixel_size_um, channel)
+    depth = _depth_faces(pair, reference_rgb, part_rgb, reference_next_rgb, part_next_rgb, log)
+    f = _average_down_factor(pair.reference.shape + pair.part.shape, coarse_size_px)
+    coarse = (*_averaged_down(pair.reference, pair.reference_mask, f), *_averaged_down(pair.part, pair.part_mask, f))
+    t0 = time.perf_counter()
+    angles, scores, mats = _coarse_search(*coarse, coarse_step_deg, overlap_ratio)
+    t1 = time.perf_counter()
+    peaks = _angle_peaks(angles, scores, max(2, n_candidates))
+    best_coarse, ratio = _second_peak_ratio(scores, peaks)
+    d, medium = _coarse_to_full(f), _medium_images(pair)
+    cands = [_match_candidate(pair, depth, medium, d @ mats[i] @ np.linalg.inv(d), angle_deg=angles[i],
+                              coarse_ncc=scores[i], extrapolation_slices=extrapolation_slices, log=log)
+             for i in peaks[:n_candidates] if not scores[i] < CANDIDATE_FRACTION * best_coarse]
+    result = _face_match_result(cands, pair, best_coarse, ratio, f)
+    log.debug("face match: coarse search %.2f s, refinement %.2f s", t1 - t0, time.perf_counter() - t1)
+    return result
 
 
 def _depth_consistency(fix_depth, mov_depth, mov_mask, sel, t) -> float:
@@ -787,8 +1061,19 @@ def _depth_consistency(fix_depth, mov_depth, mov_mask, sel, t) -> float:
 
 def face_ncc(reference_rgb: np.ndarray, part_rgb: np.ndarray, matrix_px: np.ndarray, *,
              reference_pixel_size_um: float, part_pixel_size_um: float, channel="red") -> float:
-    """Normalised cross-correlation of the two :func:`face_image` under a given 2D match
-    (``matrix_px``: part first-slice pixel -> reference pixel, mirror included)."""
+    """Normalised cross-correlation of the two :func:`face_image` under a given 2D match.
+
+    Parameters
+    ----------
+    reference_rgb, part_rgb : ndarray (h, w, 3)
+        The first registered slices.
+    matrix_px : ndarray (3, 3)
+        Part first-slice pixel -> reference pixel, mirror included.
+    reference_pixel_size_um, part_pixel_size_um : float
+        Their pixel sizes (µm).
+    channel : str or sequence of 3 floats
+        The grey channel (:func:`grindstack.imaging.to_grey`).
+    """
     fix, fix_mask = face_image(reference_rgb, channel=channel)
     resampled, s_mat = rescale_to_pixel_size(np.asarray(part_rgb), part_pixel_size_um, reference_pixel_size_um)
     mov, mov_mask = face_image(resampled.astype(np.asarray(part_rgb).dtype), channel=channel,
@@ -801,7 +1086,17 @@ def face_ncc(reference_rgb: np.ndarray, part_rgb: np.ndarray, matrix_px: np.ndar
 def place_face(reference_rgb: np.ndarray, part_rgb: np.ndarray, matrix_px: np.ndarray,
                reference_pixel_size_um: float, part_pixel_size_um: float) -> np.ndarray:
     """The part's first slice (all channels) resampled into the reference's first-slice
-    pixels by the 2D match (for overlays and the seam cross-section)."""
+    pixels by the 2D match (for overlays and the seam cross-section); NaN outside it.
+
+    Parameters
+    ----------
+    reference_rgb, part_rgb : ndarray (h, w, 3)
+        The first registered slices (the reference's gives the output size).
+    matrix_px : ndarray (3, 3)
+        Part first-slice pixel -> reference pixel, mirror included.
+    reference_pixel_size_um, part_pixel_size_um : float
+        Their pixel sizes (µm; the match already holds their ratio).
+    """
     a = np.asarray(part_rgb, np.float32)
     if a.ndim == 2:
         a = a[:, :, None]
@@ -818,9 +1113,19 @@ def seam_cross_section(reference_rgb: np.ndarray, part_rgb: np.ndarray, matrix_p
     Each face is thresholded (Otsu on the background-flattened, inverted grey of
     :func:`face_image`, computed on the reference's pixels and the placed part's), over
     the pixels both faces cover. Returns ``xor_mm2`` (area that is fossil on one face
-    only), ``union_mm2`` and ``xor_fraction`` (xor / union)."""
-    from skimage.filters import threshold_otsu
+    only), ``union_mm2`` and ``xor_fraction`` (xor / union).
 
+    Parameters
+    ----------
+    reference_rgb, part_rgb : ndarray (h, w, 3)
+        The first registered slices.
+    matrix_px : ndarray (3, 3)
+        Part first-slice pixel -> reference pixel, mirror included.
+    reference_pixel_size_um, part_pixel_size_um : float
+        Their pixel sizes (µm; the areas are in the reference's pixels).
+    channel : str or sequence of 3 floats
+        The grey channel (:func:`grindstack.imaging.to_grey`).
+    """
     placed = place_face(reference_rgb, part_rgb, matrix_px, reference_pixel_size_um, part_pixel_size_um)
     valid = np.all(np.isfinite(placed), axis=2)
     placed = np.nan_to_num(placed)
@@ -844,8 +1149,6 @@ def seam_cross_section(reference_rgb: np.ndarray, part_rgb: np.ndarray, matrix_p
 
 def _seam_walls(verts, faces, z_lo, z_hi, max_abs_nz=0.8):
     """``(x, y)`` of the wall vertices (not the flat caps) with ``z_lo <= z <= z_hi``."""
-    from grindstack.mesh import vertex_normals
-
     v = np.asarray(verts, float)
     sel = (v[:, 2] >= z_lo) & (v[:, 2] <= z_hi)
     if not sel.any():
@@ -858,8 +1161,6 @@ def _seam_walls(verts, faces, z_lo, z_hi, max_abs_nz=0.8):
 def seam_distance_mm(ref_xy: np.ndarray, part_xy: np.ndarray) -> float:
     """Symmetric mean nearest-neighbour distance (mm) between two point sets in the
     contact plane (the fossil walls of both parts just beside the seam)."""
-    from scipy.spatial import cKDTree
-
     if len(ref_xy) < 3 or len(part_xy) < 3:
         return float("nan")
     d1, _ = cKDTree(ref_xy).query(part_xy)
@@ -875,10 +1176,17 @@ def refine_seam_icp(ref_xy: np.ndarray, part_xy: np.ndarray, *, iterations: int 
     Nearest neighbours by :class:`scipy.spatial.cKDTree`, pairs farther than
     ``reject_factor`` x the median distance rejected, the best rotation by
     :meth:`scipy.spatial.transform.Rotation.align_vectors` (Kabsch). Returns the 3x3
-    correction (in mm, acting on ``(x, y, 1)``), and the seam distance before and after."""
-    from scipy.spatial import cKDTree
-    from scipy.spatial.transform import Rotation
+    correction (in mm, acting on ``(x, y, 1)``), and the seam distance before and after.
 
+    Parameters
+    ----------
+    ref_xy, part_xy : ndarray (N, 2)
+        Wall points (mm) of the reference and of the placed part near the seam.
+    iterations : int
+        At most this many ICP steps.
+    reject_factor : float
+        Pairs farther apart than this times the median pair distance are left out.
+    """
     before = seam_distance_mm(ref_xy, part_xy)
     tree = cKDTree(ref_xy)
     total = np.eye(3)
@@ -937,9 +1245,19 @@ def seam_field(volume: np.ndarray, threshold: float, spacing_um_zyx, origin_mm_x
     surface within each part lies exactly where its own mesh put it; only across the
     split, where the field is interpolated between the two parts' first slices, does the
     scale matter). ``pad`` is the field's minimum (the background that
-    :func:`grindstack.mesh.isosurface` pads with)."""
-    from grindstack.mesh import _level_for
+    :func:`grindstack.mesh.isosurface` pads with).
 
+    Parameters
+    ----------
+    volume : ndarray (z, y, x)
+        The part's grey volume.
+    threshold : float
+        The grey level its own mesh used.
+    spacing_um_zyx : (sz, sy, sx)
+        Voxel spacing, µm.
+    origin_mm_xyz : (x, y, z)
+        Voxel ``(0, 0, 0)``'s centre in the part's mesh frame, mm.
+    """
     vol = np.asarray(volume)
     level = _level_for(vol, float(threshold))
     sample = vol[:, ::2, ::2].astype(np.float32).ravel()
@@ -963,6 +1281,151 @@ def _check_face_to_face(matrix: np.ndarray, name: str) -> None:
                          f"about an in-plane axis, z' = c - z), not {m.tolist()}")
 
 
+def _first_slice_z_mm(part: SeamField, matrix: np.ndarray, ref: SeamField) -> float:
+    """z (mm, the reference's frame) of a part's first slice placed by ``matrix``
+    (``z' = c - z``); an error unless it lies below the reference's first slice."""
+    z0p = float(matrix[2, 3]) - part.origin_mm_xyz[2]
+    oz = ref.origin_mm_xyz[2]
+    if z0p >= oz - 1e-9:
+        raise InputError(f"the seam join: a part's first slice (z = {z0p:.4f} mm) is not below the "
+                         f"reference's (z = {oz:.4f} mm): the placement does not put the halves face to face")
+    return z0p
+
+
+def _placed_box_voxels(part: SeamField, matrix: np.ndarray, ref: SeamField):
+    """``(lo, hi)``: the in-plane box of the part's voxels above its level (any slice),
+    placed by ``matrix``, in the reference's voxel indices ``(i, j)`` (floor, ceil); None
+    if the part has no such voxel."""
+    occ = np.argwhere(np.any(part.field > 0, axis=0))
+    if len(occ) == 0:
+        return None
+    _, psy, psx = part.spacing_mm_zyx
+    pox, poy, _ = part.origin_mm_xyz
+    _, sy, sx = ref.spacing_mm_zyx
+    ox, oy, _ = ref.origin_mm_xyz
+    (r0, c0), (r1, c1) = occ.min(axis=0), occ.max(axis=0)
+    corners = np.array([[c0, r0], [c1, r0], [c0, r1], [c1, r1]], float) * [psx, psy] + [pox, poy]
+    xy = corners @ matrix[:2, :2].T + matrix[:2, 3]
+    return np.floor((xy.min(axis=0) - [ox, oy]) / [sx, sy]), np.ceil((xy.max(axis=0) - [ox, oy]) / [sx, sy])
+
+
+def _deepest_grid_slice(part: SeamField, z0p: float, ref: SeamField) -> int:
+    """The reference grid's slice index (0 = the reference's first slice, negative below)
+    at or below the background slice beyond the part's last one (its first at ``z0p`` mm)."""
+    z_deep = z0p - part.field.shape[0] * part.spacing_mm_zyx[0]
+    return int(math.floor((z_deep - ref.origin_mm_xyz[2]) / ref.spacing_mm_zyx[0] + 1e-9))
+
+
+@dataclass(frozen=True)
+class _JoinGrid:
+    """The joined field's grid: index ``(i0, j0, k_min)`` of its voxel ``(0, 0, 0)`` on the
+    reference's grid, its size ``(ni, nj, nk)`` and per part ``(matrix, z of its first
+    slice in mm)`` (None for a part with no voxel above its level)."""
+
+    i0: int
+    j0: int
+    k_min: int
+    ni: int
+    nj: int
+    nk: int
+    placements: list
+
+
+def _join_grid(ref: SeamField, parts: list[tuple[SeamField, np.ndarray]], margin: int) -> _JoinGrid:
+    """The grid of :func:`join_fields`: the reference's voxels, extended in-plane to each
+    part's placed box (plus ``margin`` voxels) and in z down to below each part's last slice."""
+    nzr, nyr, nxr = ref.field.shape
+    lo, hi = np.array([0.0, 0.0]), np.array([nxr - 1.0, nyr - 1.0])
+    k_min = 0
+    placements = []
+    for p, m in parts:
+        m = np.asarray(m, float)
+        z0p = _first_slice_z_mm(p, m, ref)
+        box = _placed_box_voxels(p, m, ref)
+        if box is None:
+            placements.append(None)
+            continue
+        lo, hi = np.minimum(lo, box[0]), np.maximum(hi, box[1])
+        k_min = min(k_min, _deepest_grid_slice(p, z0p, ref))
+        placements.append((m, z0p))
+    i0, j0 = int(lo[0]) - margin, int(lo[1]) - margin
+    return _JoinGrid(i0=i0, j0=j0, k_min=k_min, ni=int(hi[0]) + margin - i0 + 1, nj=int(hi[1]) + margin - j0 + 1,
+                     nk=nzr - k_min, placements=placements)
+
+
+def _grid_to_part_rc(matrix: np.ndarray, part: SeamField, x0_mm: float, y0_mm: float, sx_mm: float,
+                     sy_mm: float) -> np.ndarray:
+    """3x3: ``(row, column)`` of the joined grid (voxel ``(0, 0)`` at ``(x0_mm, y0_mm)``,
+    spacing ``sx_mm``, ``sy_mm``) -> ``(row, column)`` of the part's slices, through the
+    in-plane part of ``matrix`` (part frame -> reference frame, mm)."""
+    m = matrix
+    _, psy, psx = part.spacing_mm_zyx
+    pox, poy, _ = part.origin_mm_xyz
+    # output (i, j) -> reference (x, y) mm -> part (x, y) mm -> part (column, row)
+    grid = np.array([[sx_mm, 0.0, x0_mm], [0.0, sy_mm, y0_mm], [0.0, 0.0, 1.0]])
+    inv = np.linalg.inv(np.array([[m[0, 0], m[0, 1], m[0, 3]], [m[1, 0], m[1, 1], m[1, 3]], [0.0, 0.0, 1.0]]))
+    pix = np.array([[1.0 / psx, 0.0, -pox / psx], [0.0, 1.0 / psy, -poy / psy], [0.0, 0.0, 1.0]])
+    swap = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    return swap @ pix @ inv @ grid @ swap
+
+
+def _part_plane_sampler(part_field: np.ndarray, grid_to_part_rc: np.ndarray, shape_yx, pad: float):
+    """``plane(s)``: the part's slice ``s`` resampled onto the joined grid's plane (bilinear,
+    ``pad`` outside it), the last three kept."""
+    cache: dict[int, np.ndarray] = {}
+    h = grid_to_part_rc
+
+    def plane(s: int) -> np.ndarray:
+        if s not in cache:
+            if len(cache) > 2:
+                cache.pop(min(cache))
+            cache[s] = ndi.affine_transform(part_field[s], h[:2, :2], offset=h[:2, 2], output_shape=shape_yx,
+                                            order=1, mode="grid-constant", cval=pad)
+        return cache[s]
+
+    return plane
+
+
+def _slab_weight(z_mm: float, z_ref_first_mm: float, z_part_first_mm: float) -> float:
+    """Weight of the reference's first slice at ``z_mm`` between the two first slices
+    (1 at the reference's, 0 at the part's; the part's weight is 1 minus it)."""
+    return (z_mm - z_part_first_mm) / (z_ref_first_mm - z_part_first_mm)
+
+
+def _interpolated_part_slice(s: float, n_slices: int, plane, pad: float):
+    """The part's field at fractional slice index ``0 <= s < n_slices`` (linear between
+    slices; beyond the last one towards the background ``pad``)."""
+    s0 = min(int(math.floor(s + 1e-9)), n_slices - 1)
+    t = s - s0
+    nxt = plane(s0 + 1) if s0 + 1 < n_slices else pad
+    return plane(s0) if t < 1e-9 else (1.0 - t) * plane(s0) + t * nxt
+
+
+def _join_part(field: np.ndarray, k_ref: int, ref: SeamField, part: SeamField, matrix: np.ndarray, z0p: float,
+               xy0_mm: tuple[float, float], pad: float) -> dict:
+    """Put one part into the joined ``field`` below the reference's first slice (grid slice
+    ``k_ref``), by the maximum; its first slice is at ``z0p`` mm. Returns its seam record."""
+    sz, sy, sx = ref.spacing_mm_zyx
+    oz = ref.origin_mm_xyz[2]
+    psz, npz = part.spacing_mm_zyx[0], part.field.shape[0]
+    plane = _part_plane_sampler(part.field, _grid_to_part_rc(matrix, part, *xy0_mm, sx, sy), field.shape[1:], pad)
+    first = plane(0)
+    ref_first = field[k_ref].copy()
+    for k in range(k_ref - 1, -1, -1):
+        z = oz + (k - k_ref) * sz
+        s = (z0p - z) / psz  # the part's (fractional) slice index at this grid slice
+        if s < 0:  # between the two first slices: interpolated between them
+            w = _slab_weight(z, oz, z0p)
+            val = w * ref_first + (1.0 - w) * first
+        elif s < npz - 1e-9:  # within the part, or between its last slice and the background beyond
+            val = _interpolated_part_slice(s, npz, plane, pad)
+        else:
+            continue
+        np.maximum(field[k], val, out=field[k])
+    return {"ref_first": ref_first > 0, "part_first": first > 0, "z_ref_first_mm": oz, "z_part_first_mm": z0p,
+            "z_split_mm": 0.5 * (oz + z0p), "gap_filled_mm": (oz - z0p) - 0.5 * (sz + psz)}
+
+
 def join_fields(ref: SeamField, parts: list[tuple[SeamField, np.ndarray]], *, margin: int = 1) -> dict:
     """One field on the reference's voxel grid holding the reference and the parts
     placed face to face with it, so that the two halves of a split are meshed as one.
@@ -975,120 +1438,63 @@ def join_fields(ref: SeamField, parts: list[tuple[SeamField, np.ndarray]], *, ma
         Parts placed face to face with the reference: ``matrix`` (4x4, mm) maps the
         part's mesh frame into the reference's own frame, ``z' = c - z`` with an in-plane
         rigid (mirrored) motion (what :func:`face_to_face_matrix` and the seam ICP give).
+    margin : int
+        Background voxels added around the parts' boxes in-plane.
 
     Returns
     -------
     dict
         ``field`` (float32 ``(z, y, x)``, level 0), ``spacing_mm_zyx`` (the reference's),
         ``origin_mm_xyz`` (voxel ``(0, 0, 0)``'s centre in the reference's frame), ``pad``,
-        ``z_split_mm`` (per part: midway between the two first slices), ``seams``: per part
-        the first slices' fossil masks on the output grid at the split (``ref_first``,
-        ``part_first``; bool ``(y, x)``), the z of both first slices and the gap filled.
+        ``grid_index0`` (that voxel's index on the reference's grid), ``seams``: per part
+        (None if it has no voxel above its level) the first slices' fossil masks on the
+        output grid at the split (``ref_first``, ``part_first``; bool ``(y, x)``), the z
+        of both first slices, ``z_split_mm`` (midway between them) and the gap filled.
 
     Notes
     -----
     The grid keeps the reference's voxels where they are (x, y and z spacing and phase);
     each part's slices are resampled onto it in-plane (bilinear, through the placement)
     and interpolated linearly in z where the grid's slices fall between the part's. Grid
-    slices between the two first slices (when the split's gap or differing slice
-    spacings leave room) are interpolated linearly between the reference's first slice and
-    the part's, as marching cubes interpolates between neighbouring slices: the halves
-    are joined where both show fossil, and where only one does its surface closes in the
-    gap (the cap that stays). Outside a part's volume the field is the background
-    (``pad``), so its crop's sides and last slice are capped as in its own mesh. Several
-    parts are combined by their maximum (the union of the solids).
+    slices between the two first slices are interpolated linearly between the reference's
+    first slice and the part's, as marching cubes interpolates between neighbouring
+    slices: the halves are joined where both show fossil, and where only one does its
+    surface closes in the gap (the cap that stays). Outside a part's volume the field is
+    the background (``pad``), so its crop's sides and last slice are capped as in its own
+    mesh. Several parts are combined by their maximum (the union of the solids).
     """
-    from scipy.ndimage import affine_transform
-
     sz, sy, sx = ref.spacing_mm_zyx
     ox, oy, oz = ref.origin_mm_xyz
     nzr, nyr, nxr = ref.field.shape
     pad = float(min([ref.pad] + [p.pad for p, _ in parts]))
-    # in-plane extent: the reference's volume and each part's occupied box, placed
-    lo = np.array([0.0, 0.0])
-    hi = np.array([nxr - 1.0, nyr - 1.0])
-    k_min = 0
-    geo = []
-    for p, m in parts:
-        m = np.asarray(m, float)
-        psz, psy, psx = p.spacing_mm_zyx
-        pox, poy, poz = p.origin_mm_xyz
-        c = float(m[2, 3])
-        z0p = c - poz  # the part's first slice, in the reference frame
-        if z0p >= oz - 1e-9:
-            raise InputError(f"the seam join: a part's first slice (z = {z0p:.4f} mm) is not below the "
-                             f"reference's (z = {oz:.4f} mm): the placement does not put the halves face to face")
-        occ = np.argwhere(np.any(p.field > 0, axis=0))
-        if len(occ) == 0:
-            geo.append(None)
-            continue
-        (r0, c0), (r1, c1) = occ.min(axis=0), occ.max(axis=0)
-        corners = np.array([[c0, r0], [c1, r0], [c0, r1], [c1, r1]], float) * [psx, psy] + [pox, poy]
-        xy = corners @ m[:2, :2].T + m[:2, 3]
-        lo = np.minimum(lo, np.floor((xy.min(axis=0) - [ox, oy]) / [sx, sy]))
-        hi = np.maximum(hi, np.ceil((xy.max(axis=0) - [ox, oy]) / [sx, sy]))
-        z_deep = z0p - p.field.shape[0] * psz  # the background slice beyond its last one
-        k_min = min(k_min, int(math.floor((z_deep - oz) / sz + 1e-9)))
-        geo.append((m, z0p))
-    i0, j0 = int(lo[0]) - margin, int(lo[1]) - margin
-    ni, nj = int(hi[0]) + margin - i0 + 1, int(hi[1]) + margin - j0 + 1
-    nk = nzr - k_min
-    field = np.full((nk, nj, ni), pad, np.float32)
-    kr = -k_min  # grid slice of the reference's slice 0
-    field[kr:, -j0 : -j0 + nyr, -i0 : -i0 + nxr] = ref.field
-    x0, y0 = ox + i0 * sx, oy + j0 * sy
-    seams = []
-    for (p, _), g in zip(parts, geo, strict=True):
-        if g is None:
-            seams.append(None)
-            continue
-        m, z0p = g
-        psz, psy, psx = p.spacing_mm_zyx
-        pox, poy, _ = p.origin_mm_xyz
-        # output (i, j) -> reference (x, y) mm -> part (x, y) mm -> part (column, row)
-        grid = np.array([[sx, 0.0, x0], [0.0, sy, y0], [0.0, 0.0, 1.0]])
-        inv = np.linalg.inv(np.array([[m[0, 0], m[0, 1], m[0, 3]], [m[1, 0], m[1, 1], m[1, 3]], [0.0, 0.0, 1.0]]))
-        pix = np.array([[1.0 / psx, 0.0, -pox / psx], [0.0, 1.0 / psy, -poy / psy], [0.0, 0.0, 1.0]])
-        swap = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
-        h = swap @ pix @ inv @ grid @ swap  # (row, column) of the output -> (row, column) of the part
-        cache: dict[int, np.ndarray] = {}
-
-        def plane(s: int, p=p, h=h, cache=cache) -> np.ndarray:
-            if s not in cache:
-                if len(cache) > 2:
-                    cache.pop(min(cache))
-                cache[s] = affine_transform(p.field[s], h[:2, :2], offset=h[:2, 2], output_shape=(nj, ni),
-                                            order=1, mode="grid-constant", cval=pad)
-            return cache[s]
-
-        npz = p.field.shape[0]
-        first = plane(0)
-        ref_first = field[kr].copy()
-        for k in range(kr - 1, -1, -1):
-            z = oz + (k - kr) * sz
-            s = (z0p - z) / psz  # the part's (fractional) slice index at this grid slice
-            if s < 0:  # between the two first slices: interpolated between them
-                w = (z - z0p) / (oz - z0p)
-                val = w * ref_first + (1.0 - w) * first
-            elif s < npz - 1e-9:  # within the part, or between its last slice and the background beyond
-                s0 = min(int(math.floor(s + 1e-9)), npz - 1)
-                t = s - s0
-                nxt = plane(s0 + 1) if s0 + 1 < npz else pad
-                val = plane(s0) if t < 1e-9 else (1.0 - t) * plane(s0) + t * nxt
-            else:
-                continue
-            np.maximum(field[k], val, out=field[k])
-        seams.append({"ref_first": ref_first > 0, "part_first": first > 0, "z_ref_first_mm": oz,
-                      "z_part_first_mm": z0p, "z_split_mm": 0.5 * (oz + z0p),
-                      "gap_filled_mm": (oz - z0p) - 0.5 * (sz + psz)})
-    return {"field": field, "spacing_mm_zyx": (sz, sy, sx), "origin_mm_xyz": (x0, y0, oz + k_min * sz),
-            "pad": pad, "seams": seams, "grid_index0": (i0, j0, k_min)}
+    g = _join_grid(ref, parts, margin)
+    field = np.full((g.nk, g.nj, g.ni), pad, np.float32)
+    kr = -g.k_min  # grid slice of the reference's slice 0
+    field[kr:, -g.j0 : -g.j0 + nyr, -g.i0 : -g.i0 + nxr] = ref.field
+    x0, y0 = ox + g.i0 * sx, oy + g.j0 * sy
+    seams = [None if pl is None else _join_part(field, kr, ref, p, *pl, (x0, y0), pad)
+             for (p, _), pl in zip(parts, g.placements, strict=True)]
+    return {"field": field, "spacing_mm_zyx": (sz, sy, sx), "origin_mm_xyz": (x0, y0, oz + g.k_min * sz),
+            "pad": pad, "seams": seams, "grid_index0": (g.i0, g.j0, g.k_min)}
 
 
 def cap_faces(verts: np.ndarray, faces: np.ndarray, z_face_mm: float, band_mm: float, facing: int) -> np.ndarray:
     """Faces of a part's mesh that cap it at its split face: centroid within ``band_mm``
     of ``z_face_mm`` and unit normal ``facing * n_z > CAP_MIN_ABS_NZ`` (``facing`` -1: the
-    cap looks down, towards ``-z``; +1: up). Returns a boolean mask over the faces."""
+    cap looks down, towards ``-z``; +1: up). Returns a boolean mask over the faces.
+
+    Parameters
+    ----------
+    verts : ndarray (N, 3)
+        Vertices, mm.
+    faces : ndarray (M, 3)
+    z_face_mm : float
+        The split face's z, mm.
+    band_mm : float
+        Half-depth of the band around it, mm.
+    facing : {-1, +1}
+        Which way the cap looks.
+    """
     v = np.asarray(verts, float)
     f = np.asarray(faces, np.int64)
     a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
@@ -1103,8 +1509,6 @@ def _cap_accounting(verts, faces, z_face_mm, band_mm, facing, other_first, grid)
     """Area (mm²) of a part's cap faces that face the other half's fossil (``other_first``:
     its first slice's fossil mask on the joined grid ``(x0, y0, sx, sy)``) and of those
     that do not, with the removed ones' bounding box (mm)."""
-    from grindstack.mesh import _face_area_volume
-
     sel = cap_faces(verts, faces, z_face_mm, band_mm, facing)
     area, _ = _face_area_volume(np.asarray(verts, float), np.asarray(faces, np.int64)[sel])
     cen = np.asarray(verts, float)[np.asarray(faces, np.int64)[sel]].mean(axis=1)
@@ -1125,8 +1529,6 @@ def _keep_parts_pieces(verts, faces, part_meshes, tol_mm: float, log):
     """Keep the components of the joined mesh that lie on the parts' own meshes (median
     vertex distance to them at most ``tol_mm``): the pieces the parts' island rules kept.
     Returns ``(verts, faces, report)``; the dropped pieces are counted and logged."""
-    from grindstack.mesh import compact_mesh, connected_components, point_surface_distances
-
     n, lab = connected_components(verts, faces)
     if n <= 1:
         return verts, faces, {"components": int(n), "dropped": 0, "dropped_volume_mm3": 0.0, "tolerance_mm": tol_mm}
@@ -1174,15 +1576,11 @@ def _keep_parts_pieces(verts, faces, part_meshes, tol_mm: float, log):
 
 
 def _face_area_volume_of_each(verts, faces):
-    from grindstack.mesh import _face_area_volume
-
     return _face_area_volume(np.asarray(verts, float), np.asarray(faces, np.int64))
 
 
 def _face_area_volume_of(verts, faces) -> tuple[float, float]:
     """Total area (mm²) and enclosed volume (mm³) of a mesh."""
-    from grindstack.mesh import _face_area_volume
-
     a, v = _face_area_volume(np.asarray(verts, float), np.asarray(faces, np.int64))
     return float(a.sum()), float(v.sum())
 
@@ -1228,9 +1626,6 @@ def _check_join(report: dict, own_meshes: dict, names: list[str], log) -> None:
 def _load_seam_field(part: dict, name: str) -> SeamField:
     """The :class:`SeamField` of an assembly part from its ``volume_tif`` and ``threshold``
     (a number) or ``threshold_json``; the volume's averaged-down origin from its JSON sidecar."""
-    from grindstack.io import read_volume_tiff
-    from grindstack.mesh import _block_origin_mm, _read_threshold
-
     tif = part.get("volume_tif")
     if tif is None or not Path(tif).is_file():
         raise InputError(f"assembly part {name!r}: volume {tif} does not exist; the seam join meshes the halves "
@@ -1238,7 +1633,7 @@ def _load_seam_field(part: dict, name: str) -> SeamField:
     if part.get("threshold") is not None:
         thr = float(part["threshold"])
     elif part.get("threshold_json") is not None:
-        thr = _read_threshold(Path(part["threshold_json"]))
+        thr = read_threshold(Path(part["threshold_json"]))
     else:
         raise InputError(f"assembly part {name!r}: no threshold (threshold or threshold_json) for the seam join")
     vol, spacing_um = read_volume_tiff(Path(tif))
@@ -1246,13 +1641,9 @@ def _load_seam_field(part: dict, name: str) -> SeamField:
 
 
 def _mesh_kwargs(mesh_params: dict | None, log) -> dict:
-    """The keys of ``mesh_params`` (the ``mesh`` config) that :func:`grindstack.mesh.mesh_volume` takes."""
-    import inspect
-
-    from grindstack.mesh import mesh_volume
-
+    """The keys of ``mesh_params`` (the ``mesh`` config) that :class:`grindstack.params.MeshParams` has."""
     params = dict(mesh_params or {})
-    accepted = set(inspect.signature(mesh_volume).parameters) - {"volume", "threshold", "spacing_um_zyx", "log"}
+    accepted = set(MeshParams().as_dict())
     unknown = sorted(set(params) - accepted)
     if unknown:
         log.info("seam join: mesh keys not used by the joined mesh: %s", ", ".join(unknown))
@@ -1261,22 +1652,124 @@ def _mesh_kwargs(mesh_params: dict | None, log) -> dict:
     return kw
 
 
+def _joined_mesh_kwargs(mesh_params: dict | None, log) -> tuple[dict, dict]:
+    """``(kwargs, relative)``: the :func:`grindstack.mesh.mesh_volume` keywords of the joined
+    mesh and the relative island rules they switch off.
+
+    The island rules relative to the largest piece (a fraction of it, the N largest) would
+    judge the joined fossil, larger than either half, and drop pieces the parts' meshes
+    keep: they are off here, and the joined model keeps the pieces the parts' meshes keep.
+    The absolute ones are halved (the counterpart's resampling smooths a piece near the
+    limit below it); the pieces the parts' meshes do not have are left out afterwards."""
+    kw = _mesh_kwargs(mesh_params, log)
+    relative = {k: kw[k] for k in ("min_island_fraction", "keep_largest") if kw.get(k)}
+    kw.update({k: 0 for k in relative})
+    for k in ("min_island_mm3", "min_island_voxels", "min_island_faces"):
+        if kw.get(k):
+            kw[k] = type(kw[k])(kw[k] / 2)
+    return kw, relative
+
+
+def _vertex_part_labels(verts: np.ndarray, z_split_mm: float, part_indices: list[int],
+                        part_verts: list[np.ndarray]) -> np.ndarray:
+    """Per vertex the index of the part it belongs to: the reference (0) at or above
+    ``z_split_mm``, else the part (``part_indices``) whose own mesh's vertices
+    (``part_verts``, the reference's frame) are nearest."""
+    labels = np.zeros(len(verts), np.int64)
+    below = verts[:, 2] < z_split_mm
+    if below.any():
+        trees = [cKDTree(pv) for pv in part_verts]
+        d = np.stack([t.query(verts[below])[0] for t in trees])
+        labels[below] = np.asarray(part_indices)[np.argmin(d, axis=0)]
+    return labels
+
+
+def _fossil_bbox_mm(fossil: np.ndarray, grid, z_mm: float) -> list[list[float]]:
+    """Bounding box ``[[x, y, z], [x, y, z]]`` (mm) of a non-empty mask on the joined grid
+    ``(x0, y0, sx, sy)`` (mm) at height ``z_mm``."""
+    jj, ii = np.nonzero(fossil)
+    return [[float(grid[0] + ii.min() * grid[2]), float(grid[1] + jj.min() * grid[3]), z_mm],
+            [float(grid[0] + ii.max() * grid[2]), float(grid[1] + jj.max() * grid[3]), z_mm]]
+
+
+def _seam_record(seam: dict, ref_mesh, part_mesh, ref_dz_mm: float, part_dz_mm: float, grid, names, log) -> dict:
+    """The report of one seam (logged): the fossil area (mm²) on both first slices and on
+    one only, and each half's cap that faces the other half's fossil (removed) or not
+    (kept). ``grid``: ``(x0, y0, sx, sy)`` mm of the joined grid; ``names``: (reference, part)."""
+    ref_name, nm = names
+    px2 = grid[2] * grid[3]
+    a, b = seam["ref_first"], seam["part_first"]
+    band = max(ref_dz_mm, part_dz_mm)
+    ref_cap = _cap_accounting(*ref_mesh, seam["z_ref_first_mm"] - ref_dz_mm / 2, band, -1, b, grid)
+    part_cap = _cap_accounting(*part_mesh, seam["z_part_first_mm"] + part_dz_mm / 2, band, +1, a, grid)
+    both = a & b
+    rec = {"part": nm, "z_split_mm": seam["z_split_mm"],
+           "z_first_slices_mm": [seam["z_ref_first_mm"], seam["z_part_first_mm"]],
+           "gap_filled_mm": seam["gap_filled_mm"],
+           "fossil_on_both_faces_mm2": float(both.sum() * px2),
+           "fossil_on_reference_face_only_mm2": float((a & ~b).sum() * px2),
+           "fossil_on_part_face_only_mm2": float((b & ~a).sum() * px2),
+           "caps": {ref_name: ref_cap, nm: part_cap},
+           "cap_area_removed_mm2": ref_cap["removed_mm2"] + part_cap["removed_mm2"],
+           "cap_area_kept_mm2": ref_cap["kept_mm2"] + part_cap["kept_mm2"]}
+    if both.any():
+        rec["overlap_bbox_mm"] = _fossil_bbox_mm(both, grid, seam["z_split_mm"])
+    _log_seam(rec, ref_cap, part_cap, ref_name, log)
+    return rec
+
+
+def _log_seam(rec: dict, ref_cap: dict, part_cap: dict, ref_name: str, log) -> None:
+    """Log one seam record of :func:`_seam_record` with the two halves' caps."""
+    nm = rec["part"]
+    log.info("seam %s | %s at z = %.4f mm: fossil on both faces %.4g mm² (joined: the facing caps, %.4g mm² of "
+             "%s's and %.4g mm² of %s's, are not in the merged model), on one face only %.4g + %.4g mm² (capped: "
+             "%.4g mm² of caps kept)", ref_name, nm, rec["z_split_mm"], rec["fossil_on_both_faces_mm2"],
+             ref_cap["removed_mm2"], ref_name, part_cap["removed_mm2"], nm,
+             rec["fossil_on_reference_face_only_mm2"], rec["fossil_on_part_face_only_mm2"], rec["cap_area_kept_mm2"])
+
+
+def _seam_records(j: dict, joined, fields, own_meshes, ref_name: str, log) -> list[dict]:
+    """The seam reports of :func:`join_seams_mesh`, one per joined part, logged."""
+    sz, sy, sx = j["spacing_mm_zyx"]
+    grid = (j["origin_mm_xyz"][0], j["origin_mm_xyz"][1], sx, sy)
+    seams = []
+    for (i, _, nm, _), (pf, _), s in zip(joined, fields, j["seams"], strict=True):
+        if s is None:
+            seams.append({"part": nm, "overlap_mm2": 0.0, "note": "the part has no voxel above its threshold"})
+            continue
+        seams.append(_seam_record(s, own_meshes[0], own_meshes[i], sz, pf.spacing_mm_zyx[0], grid, (ref_name, nm),
+                                  log))
+    return seams
+
+
 def join_seams_mesh(ref_part: dict, ref_name: str, joined: list[tuple[int, dict, str, np.ndarray]], own_meshes,
-               *, mesh_params: dict | None, log) -> dict:
+                    *, mesh_params: dict | None, log) -> tuple:
     """Mesh the reference and the parts placed face to face with it as one closed surface.
 
-    ``joined``: ``(index, part, name, matrix)`` per part, ``matrix`` into the reference's
-    own frame; ``own_meshes``: the parts' meshes (verts, faces) in the reference's own
-    frame, index 0 the reference. Returns ``(verts, faces, labels, report)`` in the
-    reference's own frame, ``labels`` per vertex the index of the part it belongs to;
-    ``report`` per seam (positions and boxes in mm in the reference's own frame): the
-    fossil area on both first slices and on one only, and per half the area of its own
-    mesh's cap that faces the other half's fossil (``removed_mm2``: not in the joined
-    model) and that does not (``kept_mm2``)."""
-    from scipy.spatial import cKDTree
+    Parameters
+    ----------
+    ref_part : dict
+        The reference part (``volume_tif`` and ``threshold`` or ``threshold_json``).
+    ref_name : str
+    joined : list of (index, part, name, matrix)
+        The parts joined to it, ``matrix`` (4x4, mm) into the reference's own frame.
+    own_meshes : dict
+        The parts' meshes ``(verts, faces)`` (mm) in the reference's own frame, by index,
+        0 the reference.
+    mesh_params : dict or None
+        The ``mesh`` config (:func:`_joined_mesh_kwargs`).
+    log : logging.Logger
 
-    from grindstack.mesh import mesh_stats, mesh_volume
-
+    Returns
+    -------
+    tuple
+        ``(verts, faces, labels, report)`` in the reference's own frame, ``labels`` per
+        vertex the index of the part it belongs to; ``report`` per seam (positions and
+        boxes in mm in the reference's own frame): the fossil area on both first slices
+        and on one only, and per half the area of its own mesh's cap that faces the other
+        half's fossil (``removed_mm2``: not in the joined model) and that does not
+        (``kept_mm2``).
+    """
     t0 = time.perf_counter()
     ref = _load_seam_field(ref_part, ref_name)
     fields = []
@@ -1287,74 +1780,23 @@ def join_seams_mesh(ref_part: dict, ref_name: str, joined: list[tuple[int, dict,
     sz, sy, sx = j["spacing_mm_zyx"]
     log.info("seam join: one field of %s voxels (z, y, x) at %.4g x %.4g x %.4g mm from %s and %s",
              "x".join(str(s) for s in j["field"].shape), sz, sy, sx, ref_name, ", ".join(nm for _, _, nm, _ in joined))
-    kw = _mesh_kwargs(mesh_params, log)
-    # The island rules relative to the largest piece (a fraction of it, the N largest) would
-    # judge the joined fossil, larger than either half, and drop pieces the parts' meshes
-    # keep: they are off here, and the joined model keeps the pieces the parts' meshes keep.
-    # The absolute ones are halved (the counterpart's resampling smooths a piece near the
-    # limit below it); the pieces the parts' meshes do not have are left out afterwards.
-    relative = {k: kw[k] for k in ("min_island_fraction", "keep_largest") if kw.get(k)}
-    kw.update({k: 0 for k in relative})
-    for k in ("min_island_mm3", "min_island_voxels", "min_island_faces"):
-        if kw.get(k):
-            kw[k] = type(kw[k])(kw[k] / 2)
-    spacing_um = tuple(1000.0 * s for s in j["spacing_mm_zyx"])
-    v, f, _ = mesh_volume(j["field"], 0.0, spacing_um, log=log, **kw)
+    kw, relative = _joined_mesh_kwargs(mesh_params, log)
+    v, f, _ = mesh_volume(j["field"], 0.0, tuple(1000.0 * s for s in j["spacing_mm_zyx"]), MeshParams(**kw), log=log)
     v = v + np.asarray(j["origin_mm_xyz"])
     del j["field"]
     v, f, islands = _keep_parts_pieces(v, f, [own_meshes[0]] + [own_meshes[i] for i, _, _, _ in joined],
                                        1.5 * max(sz, sy, sx, *(pf.spacing_mm_zyx[0] for pf, _ in fields)), log)
     islands["relative_rules_replaced"] = relative
-    grid = (j["origin_mm_xyz"][0], j["origin_mm_xyz"][1], sx, sy)
-    # which part each vertex belongs to: the reference above the split, else the nearest placed part
-    labels = np.zeros(len(v), np.int64)
-    below = v[:, 2] < max((s["z_split_mm"] for s in j["seams"] if s is not None), default=-np.inf)
-    if below.any():
-        trees = [cKDTree(own_meshes[i][0]) for i, _, _, _ in joined]
-        d = np.stack([t.query(v[below])[0] for t in trees])
-        labels[below] = np.asarray([i for i, _, _, _ in joined])[np.argmin(d, axis=0)]
-    seams = []
-    for (i, _, nm, _), (pf, _), s in zip(joined, fields, j["seams"], strict=True):
-        if s is None:
-            seams.append({"part": nm, "overlap_mm2": 0.0, "note": "the part has no voxel above its threshold"})
-            continue
-        px2 = sx * sy
-        a, b = s["ref_first"], s["part_first"]
-        band = max(sz, pf.spacing_mm_zyx[0])
-        ref_cap = _cap_accounting(*own_meshes[0], s["z_ref_first_mm"] - sz / 2, band, -1, b, grid)
-        part_cap = _cap_accounting(*own_meshes[i], s["z_part_first_mm"] + pf.spacing_mm_zyx[0] / 2, band, +1, a,
-                                   grid)
-        both = a & b
-        rec = {"part": nm, "z_split_mm": s["z_split_mm"], "z_first_slices_mm": [s["z_ref_first_mm"],
-                                                                                 s["z_part_first_mm"]],
-               "gap_filled_mm": s["gap_filled_mm"],
-               "fossil_on_both_faces_mm2": float(both.sum() * px2),
-               "fossil_on_reference_face_only_mm2": float((a & ~b).sum() * px2),
-               "fossil_on_part_face_only_mm2": float((b & ~a).sum() * px2),
-               "caps": {ref_name: ref_cap, nm: part_cap},
-               "cap_area_removed_mm2": ref_cap["removed_mm2"] + part_cap["removed_mm2"],
-               "cap_area_kept_mm2": ref_cap["kept_mm2"] + part_cap["kept_mm2"]}
-        if both.any():
-            jj, ii = np.nonzero(both)
-            rec["overlap_bbox_mm"] = [[float(grid[0] + ii.min() * sx), float(grid[1] + jj.min() * sy),
-                                       s["z_split_mm"]],
-                                      [float(grid[0] + ii.max() * sx), float(grid[1] + jj.max() * sy),
-                                       s["z_split_mm"]]]
-        log.info("seam %s | %s at z = %.4f mm: fossil on both faces %.4g mm² (joined: the facing caps, %.4g mm² of "
-                 "%s's and %.4g mm² of %s's, are not in the merged model), on one face only %.4g + %.4g mm² (capped: "
-                 "%.4g mm² of caps kept)", ref_name, nm, s["z_split_mm"], rec["fossil_on_both_faces_mm2"],
-                 ref_cap["removed_mm2"], ref_name, part_cap["removed_mm2"], nm,
-                 rec["fossil_on_reference_face_only_mm2"], rec["fossil_on_part_face_only_mm2"],
-                 rec["cap_area_kept_mm2"])
-        seams.append(rec)
-    stats = mesh_stats(v, f)
+    z_split = max((s["z_split_mm"] for s in j["seams"] if s is not None), default=-np.inf)
+    labels = _vertex_part_labels(v, z_split, [i for i, _, _, _ in joined], [own_meshes[i][0] for i, _, _, _ in joined])
+    seams = _seam_records(j, joined, fields, own_meshes, ref_name, log)
     report = {"method": "volumes joined at the split and meshed once (grindstack.assemble.join_fields)",
               "parts": [ref_name] + [nm for _, _, nm, _ in joined], "seams": seams,
               "field": {"spacing_mm_zyx": list(j["spacing_mm_zyx"]), "origin_mm_xyz": list(j["origin_mm_xyz"]),
                         "reference_level": ref.level, "reference_scale": ref.scale,
                         "part_levels": [pf.level for pf, _ in fields], "part_scales": [pf.scale for pf, _ in fields]},
               "mesh_params": {k: v_ for k, v_ in kw.items() if k != "threads"}, "islands": islands,
-              "stats": stats, "seconds": time.perf_counter() - t0}
+              "stats": mesh_stats(v, f), "seconds": time.perf_counter() - t0}
     return v, f, labels, report
 
 
@@ -1424,68 +1866,45 @@ def _colour(part: dict, i: int) -> list[float]:
     return c
 
 
-def assemble_parts(
-    parts: list[dict],
-    *,
-    out_glb: Path,
-    out_ply: Path,
-    out_stl: Path,
-    placement_json: Path,
-    parts_dir: Path,
-    gap_mm: float = 0.0,
-    icp_refine: bool = True,
-    join_seams: bool = True,
-    mesh_params: dict | None = None,
-    log=None,
-) -> dict:
-    """Place the parts of an assembly in the first part's frame and merge their meshes.
+@dataclass(frozen=True)
+class _AssemblyOptions:
+    """The options of :func:`assemble_parts`: ``gap_mm`` (mm), ``icp_refine``,
+    ``join_seams``, ``mesh_params`` (the ``mesh`` config, or None)."""
 
-    Parameters
-    ----------
-    parts : list of dict
-        ``{"name", "mesh_ply", "slices_dir", "transforms_tsv", "pixel_size_um",
-        "slice_spacing_um", "placement", "colour"}`` each; ``placement`` is
-        ``"identity"``, ``"auto"`` (relative to the first part) or
-        ``{"mirror", "rotate_deg", "translate_mm"}`` (see :func:`manual_matrix`);
-        ``colour`` ``[r, g, b]`` (0..1) or None (then :data:`PALETTE`). The first part is
-        the reference and may not be ``auto``.
-    out_glb : Path
-        Merged model, one object and material per part (glTF binary).
-    out_ply : Path
-        Merged mesh (binary PLY, mm) with per-vertex colours (each part its colour).
-    out_stl : Path
-        All parts concatenated in one binary STL (mm).
-    placement_json : Path
-        Per part: the 4x4 matrix (mm), the placement kind, the 2D match, its quality,
-        the seam mismatch and the ICP refinement; ``merged``: the merged model's area,
-        volume, topology and, per seam, the cap area joined (not in the model) and kept.
-    parts_dir : Path
-        Created; ``{index:02d}_{name}.ply`` per part, placed, mm, binary PLY.
-    gap_mm : float
-        Material lost between the split faces (auto placement), mm.
-    icp_refine : bool
-        Refine auto placements by ICP of the walls near the contact plane.
-    join_seams : bool
-        Join the reference and the ``auto`` parts at the split (:func:`join_seams_mesh`): their
-        volumes (part keys ``volume_tif`` and ``threshold`` or ``threshold_json``) are put
-        on one grid and meshed once, so the merged model is one closed surface without
-        the two caps that each half's own mesh has face to face at the split (caps stay
-        where only one half has fossil). Other parts are added as they are. False: the
-        placed meshes are concatenated (caps included).
-    mesh_params : dict, optional
-        The ``mesh`` config keys for the joined mesh (:func:`grindstack.mesh.mesh_volume`;
-        ``close_boundary`` is always on); use the parts' own.
-    log : logging.Logger, optional
+    gap_mm: float
+    icp_refine: bool
+    join_seams: bool
+    mesh_params: dict | None
 
-    Returns
-    -------
-    dict
-        The content of ``placement_json``.
-    """
-    from grindstack.mesh import MeshPart, export_glb, export_mesh, read_mesh
 
-    log = log or _LOG
-    parts = list(parts)
+@dataclass(frozen=True)
+class _AssemblyOutputs:
+    """The output paths of :func:`assemble_parts` (as given; ``parts_dir`` a Path)."""
+
+    glb: Path
+    ply: Path
+    stl: Path
+    placement_json: Path
+    parts_dir: Path
+
+
+@dataclass(frozen=True)
+class _Placements:
+    """The parts placed: ``ref_matrix`` (the reference's own placement, 4x4 mm), per part
+    its ``records`` (``placement.json``) and ``placed`` mesh ``(verts, faces)`` (mm, the
+    reference's frame), and ``own_matrices`` ``(index, matrix)`` of the automatic
+    placements into the reference's own frame (before its placement)."""
+
+    ref_matrix: np.ndarray
+    records: list[dict]
+    placed: list[tuple[np.ndarray, np.ndarray]]
+    own_matrices: list[tuple[int, np.ndarray]]
+
+
+def _check_parts(parts: list[dict], gap_mm) -> tuple[list[str], float]:
+    """``(names, gap_mm)`` of an assembly after checking it: at least one part, a gap
+    ``>= 0`` mm, every part's mesh a file and its pixel size and slice spacing positive.
+    A part without a name gets ``part<i>`` (set in its dict)."""
     if len(parts) < 1:
         raise InputError("assembly: no parts")
     gap_mm = float(gap_mm)
@@ -1500,25 +1919,36 @@ def assemble_parts(
         for key in ("pixel_size_um", "slice_spacing_um"):
             if float(p.get(key, 0) or 0) <= 0:
                 raise InputError(f"assembly part {names[i]!r}: {key} must be a positive number, not {p.get(key)!r}")
-    kinds = []
-    for i, p in enumerate(parts):
-        pl = p.get("placement", "identity" if i == 0 else "auto")
-        if isinstance(pl, str):
-            if pl not in ("identity", "auto"):
-                raise InputError(f"assembly part {names[i]!r}: placement {pl!r} must be identity, auto or "
-                                 "{mirror, rotate_deg, translate_mm}")
-            if pl == "auto" and i == 0:
-                raise InputError(f"assembly part {names[i]!r}: the first part is the reference and cannot be "
-                                 "placed automatically; give it placement identity (or a manual placement)")
-            kinds.append(pl)
-        elif isinstance(pl, dict):
-            unknown = set(pl) - {"mirror", "rotate_deg", "translate_mm"}
-            if unknown:
-                raise InputError(f"assembly part {names[i]!r}: unknown placement keys {sorted(unknown)}")
-            kinds.append("manual")
-        else:
-            raise InputError(f"assembly part {names[i]!r}: placement {pl!r} must be identity, auto or a mapping")
+    return names, gap_mm
 
+
+def _placement_kind(placement, index: int, name: str) -> str:
+    """``"identity"``, ``"auto"`` or ``"manual"`` (a mapping) of a part's ``placement``
+    setting; ``index`` 0 is the reference, which cannot be ``auto``."""
+    if isinstance(placement, str):
+        if placement not in ("identity", "auto"):
+            raise InputError(f"assembly part {name!r}: placement {placement!r} must be identity, auto or "
+                             "{mirror, rotate_deg, translate_mm}")
+        if placement == "auto" and index == 0:
+            raise InputError(f"assembly part {name!r}: the first part is the reference and cannot be "
+                             "placed automatically; give it placement identity (or a manual placement)")
+        return placement
+    if isinstance(placement, dict):
+        unknown = set(placement) - {"mirror", "rotate_deg", "translate_mm"}
+        if unknown:
+            raise InputError(f"assembly part {name!r}: unknown placement keys {sorted(unknown)}")
+        return "manual"
+    raise InputError(f"assembly part {name!r}: placement {placement!r} must be identity, auto or a mapping")
+
+
+def _placement_kinds(parts: list[dict], names: list[str]) -> list[str]:
+    """Each part's :func:`_placement_kind` (default: the first ``identity``, the others ``auto``)."""
+    return [_placement_kind(p.get("placement", "identity" if i == 0 else "auto"), i, names[i])
+            for i, p in enumerate(parts)]
+
+
+def _read_part_meshes(parts: list[dict], names: list[str], kinds: list[str], log) -> list[tuple]:
+    """Each part's own mesh ``(verts, faces)`` (mm); an error if one has no faces."""
     meshes = []
     for i, p in enumerate(parts):
         v, f = read_mesh(Path(p["mesh_ply"]))
@@ -1526,98 +1956,156 @@ def assemble_parts(
             raise InputError(f"assembly part {names[i]!r}: mesh {p['mesh_ply']} has no faces")
         meshes.append((v, f))
         log.info("part %d %s: %d vertices, %d faces, placement %s", i, names[i], len(v), len(f), kinds[i])
+    return meshes
 
-    ref = parts[0]
-    ref_matrix = np.eye(4) if kinds[0] == "identity" else manual_matrix(**_manual_args(ref["placement"]))
-    ref_face = None
-    records = []
-    placed = []
-    own_matrices = []  # into the reference's own frame (before its manual placement)
+
+def _warn_first_slice_dropped(name: str, log) -> None:
+    log.warning("part %s: its first slice was dropped by registration; the face match uses the "
+                "first kept slice", name)
+
+
+def _reference_slices(ref: dict, ref_name: str, for_name: str, log) -> tuple:
+    """The reference's first registered slice and the next (or None), read for the
+    automatic placement of part ``for_name``."""
+    ref_face, ref_next, dropped0 = _first_slices(ref, f"the automatic placement of {for_name!r}")
+    if dropped0:
+        _warn_first_slice_dropped(ref_name, log)
+    return ref_face, ref_next
+
+
+def _auto_matrix(parts, i: int, ref_slices, meshes, names, options: _AssemblyOptions, log):
+    """The automatic placement of part ``i`` (:func:`_auto_place`) from its first
+    registered slices and the reference's (``ref_slices``): ``(matrix, record)``."""
+    ref, p = parts[0], parts[i]
+    face, face_next, dropped0 = _first_slices(p, "its automatic placement")
+    _check_distinct_halves(ref, p, ref_slices[0], face)
+    if dropped0:
+        _warn_first_slice_dropped(names[i], log)
+    return _auto_place(ref, p, ref_slices[0], face, meshes[0], meshes[i], gap_mm=options.gap_mm,
+                       icp_refine=options.icp_refine, log=log, name=names[i], ref_name=names[0],
+                       ref_next=ref_slices[1], face_next=face_next)
+
+
+def _part_record(part: dict, index: int, name: str, kind: str) -> dict:
+    """The start of a part's ``placement.json`` record: what it is and how it is placed."""
+    return {"index": index, "name": name, "placement": kind, "mesh_ply": str(part["mesh_ply"]),
+            "pixel_size_um": float(part["pixel_size_um"]), "slice_spacing_um": float(part["slice_spacing_um"]),
+            "colour": _colour(part, index)}
+
+
+def _place_parts(parts, names, kinds, meshes, options: _AssemblyOptions, log) -> _Placements:
+    """Every part's placement and placed mesh (see the module docstring, *Frames*)."""
+    ref_matrix = np.eye(4) if kinds[0] == "identity" else manual_matrix(**_manual_args(parts[0]["placement"]))
+    ref_slices = None
+    records, placed, own_matrices = [], [], []
     for i, p in enumerate(parts):
-        rec = {"index": i, "name": names[i], "placement": kinds[i], "mesh_ply": str(p["mesh_ply"]),
-               "pixel_size_um": float(p["pixel_size_um"]), "slice_spacing_um": float(p["slice_spacing_um"]),
-               "colour": _colour(p, i)}
-        v, f = meshes[i]
+        rec = _part_record(p, i, names[i], kinds[i])
         if kinds[i] == "identity":
             m = np.eye(4)
         elif kinds[i] == "manual":
             rec["manual"] = _manual_args(p["placement"])
             m = manual_matrix(**rec["manual"])
         else:
-            if ref_face is None:
-                ref_face, ref_next, dropped0 = _first_slices(ref, f"the automatic placement of {names[i]!r}")
-                if dropped0:
-                    log.warning("part %s: its first slice was dropped by registration; the face match uses the "
-                                "first kept slice", names[0])
-            face, face_next, dropped0 = _first_slices(p, "its automatic placement")
-            _check_distinct_halves(ref, p, ref_face, face)
-            if dropped0:
-                log.warning("part %s: its first slice was dropped by registration; the face match uses the "
-                            "first kept slice", names[i])
-            m, auto_rec = _auto_place(ref, p, ref_face, face, meshes[0], meshes[i], gap_mm=gap_mm,
-                                      icp_refine=icp_refine, log=log, name=names[i], ref_name=names[0],
-                                      ref_next=ref_next, face_next=face_next)
+            if ref_slices is None:
+                ref_slices = _reference_slices(parts[0], names[0], names[i], log)
+            m, auto_rec = _auto_matrix(parts, i, ref_slices, meshes, names, options, log)
             rec.update(auto_rec)
             own_matrices.append((i, m))
             m = ref_matrix @ m
         rec["matrix_mm"] = np.asarray(m).tolist()
-        pv, pf = transform_mesh(v, f, m)
+        pv, pf = transform_mesh(*meshes[i], m)
         rec["vertices"], rec["faces"] = int(len(pv)), int(len(pf))
         rec["bounds_mm"] = [pv.min(axis=0).tolist(), pv.max(axis=0).tolist()]
         placed.append((pv, pf))
         records.append(rec)
+    return _Placements(ref_matrix=ref_matrix, records=records, placed=placed, own_matrices=own_matrices)
 
-    # ------------------------------------------------------------------ outputs
-    parts_dir = Path(parts_dir)
+
+def _write_placed_parts(placements: _Placements, parts_dir: Path) -> None:
+    """``{index:02d}_{name}.ply`` per placed part into ``parts_dir`` (created); the path
+    goes into the part's record as ``placed_ply``."""
     parts_dir.mkdir(parents=True, exist_ok=True)
-    for rec, (pv, pf) in zip(records, placed, strict=True):
+    for rec, (pv, pf) in zip(placements.records, placements.placed, strict=True):
         path = parts_dir / f"{rec['index']:02d}_{_safe_name(rec['name'])}.ply"
         export_mesh(pv, pf, ply=path)
         rec["placed_ply"] = str(path)
-    # the merged model: the reference and its auto parts joined at the split (one closed
-    # surface), the other parts as placed; per vertex the index of the part it belongs to
-    pieces = []  # (verts, faces, vertex part labels)
+
+
+def _joined_piece(parts, names, meshes, placements: _Placements, options: _AssemblyOptions, log):
+    """The reference and its automatic parts joined at the split (:func:`join_seams_mesh`),
+    in the reference's frame, checked (:func:`_check_join`): ``((verts, faces, labels), report)``."""
+    own_meshes = {0: meshes[0]}
+    for i, m in placements.own_matrices:
+        own_meshes[i] = transform_mesh(*meshes[i], m)
+    jv, jf, jlab, report = join_seams_mesh(
+        parts[0], names[0], [(i, parts[i], names[i], m) for i, m in placements.own_matrices], own_meshes,
+        mesh_params=options.mesh_params, log=log)
+    jv, jf = transform_mesh(jv, jf, placements.ref_matrix)
+    _check_join(report, own_meshes, names, log)
+    return (jv, jf, jlab), report
+
+
+def _merged_pieces(parts, names, meshes, placements: _Placements, options: _AssemblyOptions, log):
+    """``(pieces, join_report)``: the merged model's pieces ``(verts, faces, vertex part
+    labels)``: the reference and its automatic parts joined at the split (one closed
+    surface; unless ``join_seams`` is off), the other parts as placed."""
+    pieces = []
     joined_report = None
-    if join_seams and own_matrices:
-        own_meshes = {0: meshes[0]}
-        for i, m in own_matrices:
-            own_meshes[i] = transform_mesh(*meshes[i], m)
-        jv, jf, jlab, joined_report = join_seams_mesh(
-            ref, names[0], [(i, parts[i], names[i], m) for i, m in own_matrices], own_meshes,
-            mesh_params=mesh_params, log=log)
-        jv, jf = transform_mesh(jv, jf, ref_matrix)
-        _check_join(joined_report, own_meshes, names, log)
-        pieces.append((jv, jf, jlab))
-        in_join = {0} | {i for i, _ in own_matrices}
+    if options.join_seams and placements.own_matrices:
+        piece, joined_report = _joined_piece(parts, names, meshes, placements, options, log)
+        pieces.append(piece)
+        in_join = {0} | {i for i, _ in placements.own_matrices}
     else:
         in_join = set()
-        if own_matrices:
+        if placements.own_matrices:
             log.warning("assembly: seam join off; the merged model is the placed meshes concatenated, with each "
                         "half's cap at the split inside it (its area counts the split twice)")
-    for rec, (pv, pf) in zip(records, placed, strict=True):
+    for rec, (pv, pf) in zip(placements.records, placements.placed, strict=True):
         if rec["index"] not in in_join:
             pieces.append((pv, pf, np.full(len(pv), rec["index"], np.int64)))
+    return pieces, joined_report
+
+
+def _concatenated(pieces) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(verts, faces, labels)`` of mesh pieces ``(verts, faces, labels)`` put into one mesh."""
     off = np.cumsum([0] + [len(pv) for pv, _, _ in pieces])
     all_v = np.concatenate([pv for pv, _, _ in pieces])
     all_f = np.concatenate([pf + o for (_, pf, _), o in zip(pieces, off[:-1], strict=True)])
     labels = np.concatenate([lab for _, _, lab in pieces])
+    return all_v, all_f, labels
+
+
+def _vertex_colours(records: list[dict], labels: np.ndarray) -> np.ndarray:
+    """uint8 RGB per vertex: the colour (0..1) of the part of its label, times 255, rounded."""
     rgb = np.round(np.asarray([rec["colour"] for rec in records]) * 255).astype(np.uint8)
-    colours = rgb[labels]
-    face_labels = labels[all_f[:, 0]]
+    return rgb[labels]
+
+
+def _mesh_parts(records: list[dict], verts, faces, labels) -> list[MeshPart]:
+    """The merged mesh split by part (a face belongs to its first vertex's part), one
+    :class:`grindstack.mesh.MeshPart` per part that has faces, in its colour."""
+    face_labels = labels[faces[:, 0]]
     mesh_parts = []
     for rec in records:
         sel = face_labels == rec["index"]
         if sel.any():
-            from grindstack.mesh import compact_mesh
-
-            pv, pf = compact_mesh(all_v, all_f[sel])
+            pv, pf = compact_mesh(verts, faces[sel])
             mesh_parts.append(MeshPart(rec["name"], pv, pf, (*rec["colour"], 1.0)))
-    export_glb(mesh_parts, Path(out_glb))
-    export_mesh(all_v, all_f, ply=Path(out_ply), vertex_colours=colours)
-    export_mesh(all_v, all_f, stl=Path(out_stl))
-    from grindstack.mesh import mesh_stats
+    return mesh_parts
 
-    merged = mesh_stats(all_v, all_f)
+
+def _write_merged(records, verts, faces, labels, outputs: _AssemblyOutputs) -> None:
+    """The merged model as glTF binary (one object per part), PLY (vertex colours) and STL."""
+    colours = _vertex_colours(records, labels)
+    export_glb(_mesh_parts(records, verts, faces, labels), Path(outputs.glb))
+    export_mesh(verts, faces, ply=Path(outputs.ply), vertex_colours=colours)
+    export_mesh(verts, faces, stl=Path(outputs.stl))
+
+
+def _merged_summary(verts, faces, records, meshes, joined_report, log) -> dict:
+    """``placement.json``'s ``merged``: the merged model's :func:`grindstack.mesh.mesh_stats`,
+    the parts' own meshes' area (mm²) and volume (mm³) summed and the seam join (logged)."""
+    merged = mesh_stats(verts, faces)
     part_area = [float(_face_area_volume_of(*meshes[rec["index"]])[0]) for rec in records]
     part_volume = [float(_face_area_volume_of(*meshes[rec["index"]])[1]) for rec in records]
     merged.update({"joined": joined_report is not None,
@@ -1632,22 +2120,88 @@ def assemble_parts(
              "%.4g mm³)%s", merged["area_mm2"], merged["volume_mm3"], merged["watertight"], merged["components"],
              merged["parts_area_sum_mm2"], merged["parts_volume_sum_mm3"],
              f"; {merged['cap_area_removed_mm2']:.4g} mm² of facing caps joined" if joined_report else "")
-    doc = {
+    return merged
+
+
+def _placement_doc(names, options: _AssemblyOptions, verts, faces, outputs: _AssemblyOutputs, merged: dict,
+                   records: list[dict]) -> dict:
+    """The content of ``placement.json``."""
+    return {
         "reference": names[0],
-        "gap_mm": gap_mm,
-        "icp_refine": bool(icp_refine),
+        "gap_mm": options.gap_mm,
+        "icp_refine": bool(options.icp_refine),
         "units": {"matrix_mm": "4x4 on column vectors (x, y, z, 1) in mm: part frame -> reference frame",
                   "match_2d": "part first-slice pixel q -> reference pixel p = R(angle) diag(-1,1) (s q) + (dx, dy)",
                   "seam": "mm (distances), mm2 (areas)"},
-        "bounds_mm": [all_v.min(axis=0).tolist(), all_v.max(axis=0).tolist()],
-        "vertices": int(len(all_v)),
-        "faces": int(len(all_f)),
-        "outputs": {"glb": str(out_glb), "ply": str(out_ply), "stl": str(out_stl), "parts_dir": str(parts_dir)},
+        "bounds_mm": [verts.min(axis=0).tolist(), verts.max(axis=0).tolist()],
+        "vertices": int(len(verts)),
+        "faces": int(len(faces)),
+        "outputs": {"glb": str(outputs.glb), "ply": str(outputs.ply), "stl": str(outputs.stl),
+                    "parts_dir": str(outputs.parts_dir)},
         "merged": merged,
         "parts": records,
     }
+
+
+def assemble_parts(parts: list[dict], *, out_glb: Path, out_ply: Path, out_stl: Path, placement_json: Path,
+                   parts_dir: Path, gap_mm: float = 0.0, icp_refine: bool = True, join_seams: bool = True,
+                   mesh_params: dict | None = None, log=None) -> dict:
+    """Place the parts of an assembly in the first part's frame and merge their meshes.
+
+    Parameters
+    ----------
+    parts : list of dict
+        ``{"name", "mesh_ply", "slices_dir", "transforms_tsv", "pixel_size_um",
+        "slice_spacing_um", "placement", "colour", "channel"}`` each, and for the seam join
+        ``volume_tif`` and ``threshold`` or ``threshold_json``; ``placement`` is
+        ``"identity"``, ``"auto"`` (relative to the first part) or
+        ``{"mirror", "rotate_deg", "translate_mm"}`` (see :func:`manual_matrix`);
+        ``colour`` ``[r, g, b]`` (0..1) or None (then :data:`PALETTE`). The first part is
+        the reference and may not be ``auto``.
+    out_glb, out_ply, out_stl : Path
+        The merged model (mm): glTF binary with one object and material per part, binary
+        PLY with per-vertex colours (each part its colour), binary STL.
+    placement_json : Path
+        Per part: the 4x4 matrix (mm), the placement kind, the 2D match, its quality,
+        the seam mismatch and the ICP refinement; ``merged``: the merged model's area,
+        volume, topology and, per seam, the cap area joined (not in the model) and kept.
+    parts_dir : Path
+        Created; ``{index:02d}_{name}.ply`` per part, placed, mm, binary PLY.
+    gap_mm : float
+        Material lost between the split faces (auto placement), mm.
+    icp_refine : bool
+        Refine auto placements by ICP of the walls near the contact plane.
+    join_seams : bool
+        Join the reference and the ``auto`` parts at the split (:func:`join_seams_mesh`; the
+        module docstring, *Merged model*): one closed surface without the facing caps.
+        Other parts are added as they are. False: the placed meshes are concatenated.
+    mesh_params : dict, optional
+        The ``mesh`` config keys for the joined mesh (:func:`grindstack.mesh.mesh_volume`;
+        ``close_boundary`` is always on); use the parts' own.
+    log : logging.Logger, optional
+
+    Returns
+    -------
+    dict
+        The content of ``placement_json``.
+    """
+    log = log or _LOG
+    parts = list(parts)
+    names, gap_mm = _check_parts(parts, gap_mm)
+    kinds = _placement_kinds(parts, names)
+    meshes = _read_part_meshes(parts, names, kinds, log)
+    options = _AssemblyOptions(gap_mm=gap_mm, icp_refine=icp_refine, join_seams=join_seams, mesh_params=mesh_params)
+    placements = _place_parts(parts, names, kinds, meshes, options, log)
+    outputs = _AssemblyOutputs(out_glb, out_ply, out_stl, placement_json, Path(parts_dir))
+    _write_placed_parts(placements, outputs.parts_dir)
+    pieces, joined_report = _merged_pieces(parts, names, meshes, placements, options, log)
+    all_v, all_f, labels = _concatenated(pieces)
+    _write_merged(placements.records, all_v, all_f, labels, outputs)
+    merged = _merged_summary(all_v, all_f, placements.records, meshes, joined_report, log)
+    doc = _placement_doc(names, options, all_v, all_f, outputs, merged, placements.records)
     write_json(placement_json, doc)
-    log.info("assembly: %d parts, %d vertices, %d faces -> %s", len(records), len(all_v), len(all_f), out_glb)
+    log.info("assembly: %d parts, %d vertices, %d faces -> %s", len(placements.records), len(all_v), len(all_f),
+             out_glb)
     return doc
 
 
@@ -1657,59 +2211,84 @@ def _manual_args(pl: dict) -> dict:
             "translate_mm": [float(v) for v in pl.get("translate_mm", (0.0, 0.0, 0.0))]}
 
 
-def _auto_place(ref, part, ref_face, face, ref_mesh, part_mesh, *, gap_mm, icp_refine, log, name, ref_name,
-                ref_next=None, face_next=None):
-    """Automatic placement of ``part`` relative to the reference's own frame (``ref_next``,
-    ``face_next``: the next registered slices, for the extrapolation of the faces to the
-    split; see :func:`match_faces`)."""
-    px_r, px_p = float(ref["pixel_size_um"]), float(part["pixel_size_um"])
-    dz_r, dz_p = float(ref["slice_spacing_um"]), float(part["slice_spacing_um"])
-    channel = ref.get("channel") or "red"  # the volume channel: where the fossil stands out
-    if ref_next is None or face_next is None:
-        log.info("part %s: no adjacent second registered slice on %s; the face match uses the first slices "
-                 "as they are", name, ref_name if ref_next is None else name)
-        ref_next = face_next = None
-    match = match_faces(ref_face, face, reference_pixel_size_um=px_r, part_pixel_size_um=px_p, channel=channel,
-                        reference_next_rgb=ref_next, part_next_rgb=face_next, log=log)
+def _is_weak_match(match: FaceMatch) -> bool:
+    """A face match below :data:`WEAK_NCC` or above :data:`AMBIGUOUS_RATIO` (check it)."""
+    return match.ncc < WEAK_NCC or match.second_peak_ratio > AMBIGUOUS_RATIO
+
+
+def _log_face_match(match: FaceMatch, name: str, ref_name: str, weak: bool, log) -> None:
+    """Log the face match of part ``name`` onto ``ref_name``, with a warning if it is weak."""
     log.info("part %s onto %s: face match angle %.3f deg, shift (%.2f, %.2f) px, mirror x, NCC %.3f, "
              "second peak ratio %.3f (faces extrapolated %.2f slices towards the split, depth consistency "
              "%.3f; refined NCC %.3f over %d px)", name, ref_name, match.angle_deg, match.dx_px, match.dy_px,
              match.ncc, match.second_peak_ratio, match.extrapolation_slices, match.depth_consistency,
              match.refine_ncc, match.refine_pixels)
-    weak = match.ncc < WEAK_NCC or match.second_peak_ratio > AMBIGUOUS_RATIO
     if weak:
         log.warning("part %s: the automatic face match is weak (NCC %.3f, bound %.2f; second peak ratio %.3f, "
                     "bound %.2f): check the assembly and give a manual placement if it is wrong",
                     name, match.ncc, WEAK_NCC, match.second_peak_ratio, AMBIGUOUS_RATIO)
-    m = face_to_face_matrix(match.matrix_px, ref_pixel_size_um=px_r, part_pixel_size_um=px_p,
-                            ref_slice_spacing_um=dz_r, part_slice_spacing_um=dz_p, gap_mm=gap_mm)
-    cross = seam_cross_section(ref_face, face, match.matrix_px, reference_pixel_size_um=px_r,
-                               part_pixel_size_um=px_p, channel=channel)
-    # walls of both meshes within `band` of the split face
-    z_seam = -dz_r / 2000.0
-    band = 2.0 * max(dz_r, dz_p) / 1000.0
-    ref_xy = _seam_walls(*ref_mesh, z_seam, z_seam + band)
-    pv, pf = transform_mesh(*part_mesh, m)
-    part_xy = _seam_walls(pv, pf, z_seam - gap_mm - band, z_seam - gap_mm)
+
+
+def _seam_band_mm(ref_slice_spacing_um: float, part_slice_spacing_um: float) -> tuple[float, float]:
+    """``(z_seam, band)`` (mm): the reference's split face (half a slice spacing in front of
+    its first slice) and the depth of the walls compared on either side (two slice spacings)."""
+    return -ref_slice_spacing_um / 2000.0, 2.0 * max(ref_slice_spacing_um, part_slice_spacing_um) / 1000.0
+
+
+def _seam_wall_points(ref_mesh, part_mesh, matrix: np.ndarray, z_seam_mm: float, band_mm: float,
+                      gap_mm: float) -> tuple[np.ndarray, np.ndarray]:
+    """``(x, y)`` (mm) of the walls of both meshes within ``band_mm`` of the split: the
+    reference's above ``z_seam_mm``, the part's (placed by ``matrix``) below the gap."""
+    ref_xy = _seam_walls(*ref_mesh, z_seam_mm, z_seam_mm + band_mm)
+    pv, pf = transform_mesh(*part_mesh, matrix)
+    return ref_xy, _seam_walls(pv, pf, z_seam_mm - gap_mm - band_mm, z_seam_mm - gap_mm)
+
+
+def _rotation_angle_deg(matrix: np.ndarray) -> float:
+    """Angle (degrees) of the rotation of a 2D rigid 3x3 matrix."""
+    return math.degrees(math.atan2(matrix[1, 0], matrix[0, 0]))
+
+
+def _correction_in_pixels(corr_mm: np.ndarray, pixel_mm: float) -> np.ndarray:
+    """A 3x3 correction in mm as the same correction in pixels of ``pixel_mm``."""
+    return np.diag([1 / pixel_mm, 1 / pixel_mm, 1.0]) @ corr_mm @ np.diag([pixel_mm, pixel_mm, 1.0])
+
+
+def _in_plane_4x4(corr_mm: np.ndarray) -> np.ndarray:
+    """A 3x3 in-plane rigid correction (mm) as a 4x4 matrix that leaves z alone."""
+    c4 = np.eye(4)
+    c4[:2, :2] = corr_mm[:2, :2]
+    c4[:2, 3] = corr_mm[:2, 2]
+    return c4
+
+
+def _icp_improves(seam_before_mm: float, seam_after_mm: float, face_ncc_after: float, face_ncc_before: float) -> bool:
+    """An ICP correction is kept if it lowers the seam mismatch and the face NCC drops by
+    less than :data:`ICP_NCC_TOLERANCE`."""
+    return bool(np.isfinite(seam_after_mm) and seam_after_mm < seam_before_mm
+                and face_ncc_after >= face_ncc_before - ICP_NCC_TOLERANCE)
+
+
+def _seam_icp(ref_xy, part_xy, matrix, match: FaceMatch, faces, *, pixel_sizes_um, channel, icp_refine: bool,
+              band_mm: float, name: str, log) -> tuple[np.ndarray, dict]:
+    """The placement ``matrix`` refined by the seam ICP (:func:`refine_seam_icp`) if asked
+    and if it improves (:func:`_icp_improves`), and the ICP record. ``faces``: the two
+    first slices (reference, part); ``pixel_sizes_um``: theirs."""
     seam_before = seam_distance_mm(ref_xy, part_xy)
     icp = {"applied": False, "requested": bool(icp_refine), "delta_angle_deg": 0.0, "delta_translation_mm": [0.0, 0.0],
-           "seam_mismatch_mm_before": seam_before, "seam_mismatch_mm_after": seam_before, "band_mm": band,
+           "seam_mismatch_mm_before": seam_before, "seam_mismatch_mm_after": seam_before, "band_mm": band_mm,
            "points": [int(len(ref_xy)), int(len(part_xy))]}
     if icp_refine and len(ref_xy) >= 20 and len(part_xy) >= 20:
         corr, before, after = refine_seam_icp(ref_xy, part_xy)
-        dang = math.degrees(math.atan2(corr[1, 0], corr[0, 0]))
+        dang = _rotation_angle_deg(corr)
         icp.update(delta_angle_deg=dang, delta_translation_mm=corr[:2, 2].tolist(), seam_mismatch_mm_after=after)
         # the correction in the reference's first-slice pixels, composed after the 2D match
-        px_mm = px_r / 1000.0
-        corr_px = np.diag([1 / px_mm, 1 / px_mm, 1.0]) @ corr @ np.diag([px_mm, px_mm, 1.0])
-        ncc_icp = face_ncc(ref_face, face, corr_px @ match.matrix_px, reference_pixel_size_um=px_r,
-                           part_pixel_size_um=px_p, channel=channel)
+        corr_px = _correction_in_pixels(corr, pixel_sizes_um[0] / 1000.0)
+        ncc_icp = face_ncc(*faces, corr_px @ match.matrix_px, reference_pixel_size_um=pixel_sizes_um[0],
+                           part_pixel_size_um=pixel_sizes_um[1], channel=channel)
         icp["face_ncc_after"] = ncc_icp
-        if np.isfinite(after) and after < before and ncc_icp >= match.ncc - ICP_NCC_TOLERANCE:
-            c4 = np.eye(4)
-            c4[:2, :2] = corr[:2, :2]
-            c4[:2, 3] = corr[:2, 2]
-            m = c4 @ m
+        if _icp_improves(before, after, ncc_icp, match.ncc):
+            matrix = _in_plane_4x4(corr) @ matrix
             icp["applied"] = True
             log.info("part %s: seam ICP applied (%.3f deg, %.4f mm): seam mismatch %.4f -> %.4f mm", name, dang,
                      float(np.linalg.norm(corr[:2, 2])), before, after)
@@ -1720,18 +2299,51 @@ def _auto_place(ref, part, ref_face, face, ref_mesh, part_mesh, *, gap_mm, icp_r
     elif icp_refine:
         log.warning("part %s: too few wall vertices near the seam for ICP (%d, %d); not refined", name,
                     len(ref_xy), len(part_xy))
-    seam_final = icp["seam_mismatch_mm_after"] if icp["applied"] else seam_before
-    rec = {
+    return matrix, icp
+
+
+def _auto_record(match: FaceMatch, pixel_sizes_um, weak: bool, seam: dict, icp: dict) -> dict:
+    """The ``placement.json`` record of an automatic placement: the 2D match, its quality,
+    the seam and the ICP. ``pixel_sizes_um``: (reference, part)."""
+    return {
         "match_2d": {"angle_deg": match.angle_deg, "dx_px": match.dx_px, "dy_px": match.dy_px, "mirror": "x",
                      "scale": match.scale, "matrix_px": match.matrix_px.tolist(),
-                     "reference_pixel_size_um": px_r, "part_pixel_size_um": px_p,
+                     "reference_pixel_size_um": pixel_sizes_um[0], "part_pixel_size_um": pixel_sizes_um[1],
                      "extrapolation_slices": match.extrapolation_slices,
                      "depth_consistency": (match.depth_consistency if np.isfinite(match.depth_consistency)
                                            else None), "refine_ncc": match.refine_ncc,
                      "refine_pixels": match.refine_pixels, "candidates": match.candidates},
         "quality": {"ncc": match.ncc, "coarse_ncc": match.coarse_ncc, "second_peak_ratio": match.second_peak_ratio,
                     "weak": bool(weak), "weak_ncc_below": WEAK_NCC, "ambiguous_ratio_above": AMBIGUOUS_RATIO},
-        "seam": {"mismatch_mm": seam_final, "cross_section": cross, "z_mm": z_seam, "gap_mm": gap_mm},
+        "seam": seam,
         "icp": icp,
     }
-    return m, rec
+
+
+def _auto_place(ref, part, ref_face, face, ref_mesh, part_mesh, *, gap_mm, icp_refine, log, name, ref_name,
+                ref_next=None, face_next=None):
+    """Automatic placement of ``part`` relative to the reference's own frame (``ref_next``,
+    ``face_next``: the next registered slices, for the extrapolation of the faces to the
+    split; see :func:`match_faces`). Returns the 4x4 matrix (mm) and the part's record."""
+    px_r, px_p = float(ref["pixel_size_um"]), float(part["pixel_size_um"])
+    dz_r, dz_p = float(ref["slice_spacing_um"]), float(part["slice_spacing_um"])
+    channel = ref.get("channel") or "red"  # the volume channel: where the fossil stands out
+    if ref_next is None or face_next is None:
+        log.info("part %s: no adjacent second registered slice on %s; the face match uses the first slices "
+                 "as they are", name, ref_name if ref_next is None else name)
+        ref_next = face_next = None
+    match = match_faces(ref_face, face, reference_pixel_size_um=px_r, part_pixel_size_um=px_p, channel=channel,
+                        reference_next_rgb=ref_next, part_next_rgb=face_next, log=log)
+    weak = _is_weak_match(match)
+    _log_face_match(match, name, ref_name, weak, log)
+    m = face_to_face_matrix(match.matrix_px, ref_pixel_size_um=px_r, part_pixel_size_um=px_p,
+                            ref_slice_spacing_um=dz_r, part_slice_spacing_um=dz_p, gap_mm=gap_mm)
+    cross = seam_cross_section(ref_face, face, match.matrix_px, reference_pixel_size_um=px_r,
+                               part_pixel_size_um=px_p, channel=channel)
+    z_seam, band = _seam_band_mm(dz_r, dz_p)
+    ref_xy, part_xy = _seam_wall_points(ref_mesh, part_mesh, m, z_seam, band, gap_mm)
+    m, icp = _seam_icp(ref_xy, part_xy, m, match, (ref_face, face), pixel_sizes_um=(px_r, px_p), channel=channel,
+                       icp_refine=icp_refine, band_mm=band, name=name, log=log)
+    seam_final = icp["seam_mismatch_mm_after"] if icp["applied"] else icp["seam_mismatch_mm_before"]
+    seam = {"mismatch_mm": seam_final, "cross_section": cross, "z_mm": z_seam, "gap_mm": gap_mm}
+    return m, _auto_record(match, (px_r, px_p), weak, seam, icp)
