@@ -34,7 +34,11 @@ from grindstack.volume import build_volume, choose_threshold
 from grindstack.mesh import mesh_specimen
 run, out, baseline = Path(sys.argv[1]), Path(sys.argv[2]), sys.argv[3] == "1"
 sl = discover_slices(run / "photos")
-kw = {"method": "fiducial"} if baseline else {"method": "auto", "specimen": "bench"}
+if baseline:  # the baseline revision takes the register config as keywords
+    kw = {"method": "fiducial"}
+else:
+    from grindstack.params import RegisterParams
+    kw = {"params": RegisterParams(method="auto"), "specimen": "bench"}
 t = {}
 t0 = time.perf_counter()
 register_specimen(sl, out / "slices", transforms_tsv=out / "t.tsv", crop_json=out / "crop.json",
@@ -47,9 +51,14 @@ t0 = time.perf_counter()
 choose_threshold(out / "v.tif", out / "thr.json", out / "h.png", out / "c.png")
 t["threshold"] = time.perf_counter() - t0
 t0 = time.perf_counter()
-mkw = {} if baseline else {"removed_ply": out / "removed.ply", "min_island_voxels": 64, "min_island_mm3": 0}
+if baseline:  # the baseline revision takes the mesh config as keywords
+    mkw = {"min_island_fraction": 0.002}
+else:
+    from grindstack.params import MeshParams
+    mkw = {"params": MeshParams(min_island_fraction=0.002, min_island_voxels=64, min_island_mm3=0),
+           "removed_ply": out / "removed.ply"}
 mesh_specimen(out / "v.tif", out / "thr.json", out_ply=out / "m.ply", out_stl=out / "m.stl", out_obj=out / "m.obj",
-              out_glb=out / "m.glb", stats_json=out / "s.json", min_island_fraction=0.002, **mkw)
+              out_glb=out / "m.glb", stats_json=out / "s.json", **mkw)
 t["mesh"] = time.perf_counter() - t0
 print("RESULT " + json.dumps(t))
 """

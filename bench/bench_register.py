@@ -33,6 +33,7 @@ import numpy as np
 from grindstack import io
 from grindstack import register as R
 from grindstack.geometry import Rigid
+from grindstack.params import RegisterParams
 
 
 def errors(est: list[Rigid], truth: list[Rigid], box) -> dict:
@@ -124,7 +125,8 @@ def main(argv=None):
         t, c = time.perf_counter(), time.process_time()
         R.register_specimen(slices, out / "slices", transforms_tsv=out / "transforms.tsv",
                             crop_json=out / "crop.json", drift_png=out / "drift.png",
-                            residual_png=out / "residual.png", method=method, threads=args.threads)
+                            residual_png=out / "residual.png", params=RegisterParams(method=method),
+                            threads=args.threads)
         dt, dc = time.perf_counter() - t, time.process_time() - c
         cpu[method] = dc
         rss[method] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024

@@ -22,6 +22,7 @@ STAGE = r"""
 import json, resource, sys, time
 from pathlib import Path
 from grindstack import io
+from grindstack.params import RegisterParams
 from grindstack.register import register_specimen
 from grindstack.volume import build_volume
 stage, run, out = sys.argv[1], Path(sys.argv[2]), Path(sys.argv[3])
@@ -30,7 +31,8 @@ if stage == "register":
     slices = io.discover_slices(run / "photos")
     io.check_slices(slices)
     register_specimen(slices, out / "slices", transforms_tsv=out / "transforms.tsv", crop_json=out / "crop.json",
-                      drift_png=out / "drift.png", residual_png=out / "residual.png", threads=2)
+                      drift_png=out / "drift.png", residual_png=out / "residual.png", threads=2,
+                      params=RegisterParams(method="fiducial"))
 else:
     paths, names, dropped = io.registered_stack(out / "slices", out / "transforms.tsv")
     build_volume(paths, out / "v.tif", out / "v.nrrd", out / "v.json", pixel_size_um=25, slice_spacing_um=40,

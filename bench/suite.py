@@ -155,6 +155,7 @@ def stage_read(a):
 def stage_register(a):
     from grindstack import io
     from grindstack import register as R
+    from grindstack.params import RegisterParams
 
     run, out = Path(a["run"]), Path(a["out"])
     shutil.rmtree(out, ignore_errors=True)
@@ -163,7 +164,8 @@ def stage_register(a):
     import matplotlib.pyplot  # noqa: F401  (import cost outside the timing)
 
     t = time.perf_counter()
-    R.register_specimen(slices, out / "slices", **_reg_paths(out), threads=a["threads"])
+    R.register_specimen(slices, out / "slices", **_reg_paths(out), threads=a["threads"],
+                        params=RegisterParams(method="fiducial"))
     dt = time.perf_counter() - t
     peak = _peak_mb()
     import bench_register
@@ -363,7 +365,7 @@ def stage_pair_prep(a):
 
     from grindstack import io
     from grindstack.mesh import mesh_specimen
-    from grindstack.params import MeshParams
+    from grindstack.params import MeshParams, RegisterParams
     from grindstack.register import register_specimen
     from grindstack.retouch import find_masks
     from grindstack.simulate import truth_retouch_masks
@@ -377,7 +379,7 @@ def stage_pair_prep(a):
         rd = root / run / "reg"
         shutil.rmtree(rd, ignore_errors=True)
         register_specimen(io.discover_slices(root / run / "photos"), rd / "slices", **_reg_paths(rd),
-                          threads=a["threads"])
+                          threads=a["threads"], params=RegisterParams(method="fiducial"))
         paths, names, dropped = io.registered_stack(rd / "slices", rd / "transforms.tsv")
         for name, rgb in truth_retouch_masks(root / run, _crop_box(rd)).items():
             io.write_image(rd / "masks" / f"{name}.png", rgb)

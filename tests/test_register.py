@@ -4,6 +4,7 @@ function (fallback, corrections, crop, drop), CThead and a small simulated run."
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import logging
 import math
@@ -16,7 +17,9 @@ from scipy.special import erf
 
 from grindstack import io
 from grindstack import register as R
+from grindstack import simulate as sim
 from grindstack.geometry import Rigid
+from grindstack.params import RegisterParams
 
 H, W = 240, 320
 C = ((W - 1) / 2, (H - 1) / 2)
@@ -160,10 +163,17 @@ def make_stack(tmp_path: Path, hide_edge_of: int | None = None, n=4) -> list[io.
     return io.discover_slices(d)
 
 
-def run_stack(tmp_path, slices, name="out", **kw):
+REGISTER_KEYS = {f.name for f in dataclasses.fields(RegisterParams)}
+
+
+def run_stack(tmp_path, slices, name="out", method="fiducial", **kw):
+    """Register ``slices`` into ``tmp_path/name``: the ``register`` settings among ``kw`` go
+    into :class:`RegisterParams` (method fiducial unless given), the rest to the call."""
     out = tmp_path / name
-    R.register_specimen(slices, out / "slices", transforms_tsv=out / "transforms.tsv", crop_json=out / "crop.json",
-                        drift_png=out / "drift.png", residual_png=out / "residual.png", **kw)
+    params = RegisterParams(method=method, **{k: v for k, v in kw.items() if k in REGISTER_KEYS})
+    R.register_specimen(slices, out / "slices", params=params, transforms_tsv=out / "transforms.tsv",
+                        crop_json=out / "crop.json", drift_png=out / "drift.png", residual_png=out / "residual.png",
+                        **{k: v for k, v in kw.items() if k not in REGISTER_KEYS})
     return out
 
 
@@ -295,7 +305,6 @@ def test_cthead_stack_intensity_near_zero(tmp_path):
 
 
 def test_simulated_run_matches_truth(tmp_path):
-    sim = pytest.importorskip("grindstack.simulate")
     sim.simulate_run(tmp_path / "sim", seed=3, n_slices=5, height=256, width=320, pixel_size_um=40.0,
                      slice_spacing_um=40.0, split="none")
     run = tmp_path / "sim" / "whole"
@@ -324,3 +333,214 @@ def test_outputs_deterministic_across_runs_and_threads(tmp_path):
     crop = json.loads((ref / "crop.json").read_text())
     img = io.read_image(ref / "slices" / f"{slices[0].name}.png")
     assert np.array_equal(img, io.read_image(slices[0].path)[crop["y0"]:crop["y1"], crop["x0"]:crop["x1"]])
+
+
+# ----------------------------------------------------------------------------- parameters
+
+
+def test_register_params_are_the_schema_section():
+    import yaml
+
+    schema = yaml.safe_load((Path(__file__).resolve().parents[1] / "workflow" / "schemas"
+                             / "config.schema.yaml").read_text())["properties"]["register"]["properties"]
+    fields = {f.name: f.default for f in dataclasses.fields(RegisterParams)}
+    assert list(fields) == list(schema)  # same keys, same order
+    assert fields == {k: v["default"] for k, v in schema.items()}
+    p = RegisterParams.from_dict({"method": "intensity", "crop": [1, 2, 30, 40]})
+    assert (p.method, p.crop, p.datum) == ("intensity", [1, 2, 30, 40], 0)
+    with pytest.raises(io.InputError, match="unknown key.*cropp"):
+        RegisterParams.from_dict({"cropp": "auto"})
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        p.method = "none"
+
+
+@pytest.mark.parametrize(("params", "n", "match"), [
+    (RegisterParams(method="fiducal"), 3, "register.method 'fiducal'"),
+    (RegisterParams(corner="top"), 3, "register.corner 'top'"),
+    (RegisterParams(fallback="fiducial"), 3, "register.fallback"),
+    (RegisterParams(intensity_reference="first"), 3, "register.intensity_reference"),
+    (RegisterParams(), 0, "no slices"),
+    (RegisterParams(datum=3), 3, "from 0 to 2"),
+])
+def test_check_register_params_names_the_bad_setting(params, n, match):
+    with pytest.raises(io.InputError, match=match):
+        R.check_register_params(params, n)
+
+
+def test_check_register_params_accepts_the_defaults_and_the_last_datum():
+    R.check_register_params(RegisterParams(), 1)
+    R.check_register_params(RegisterParams(datum=2, corner="bottom-right", method="none"), 3)
+
+
+# ----------------------------------------------------------------------------- steps: edge fits
+
+
+def test_edge_lines_keep_away_from_corner_and_border():
+    # a top edge seen on all 40 columns (10 coarse lines of 4), corner at x = 5: columns
+    # past 5 + 2*4 + 4 = 17, eroded twice (20..37), the last 3 columns off (20..36)
+    ok = R._edge_lines(40, "top", np.ones(10, bool), (5.0, 5.0), 4, "top-left")
+    assert np.array_equal(np.flatnonzero(ok), np.arange(20, 37))
+    # the right edge of a bottom-right corner at y = 30: rows above 30 - 12 (0..17), eroded
+    # twice (2..15), the first 3 rows off (3..15)
+    ok = R._edge_lines(40, "right", np.ones(10, bool), (5.0, 30.0), 4, "bottom-right")
+    assert np.array_equal(np.flatnonzero(ok), np.arange(3, 16))
+    # coarse lines that are not inliers are not used (with the two lines eroded next to them)
+    inl = np.ones(10, bool)
+    inl[7] = False  # columns 28..31
+    ok = R._edge_lines(40, "top", inl, (5.0, 5.0), 4, "top-left")
+    assert np.array_equal(np.flatnonzero(ok), np.r_[20:26, 34:37])
+
+
+def test_subpixel_edge_positions_are_exact_on_gaussian_peaks():
+    # the gradient of a blurred step is a Gaussian: the log-parabola finds its centre exactly
+    tt = np.arange(25)
+    truth = 12.3 + 0.04 * tt
+    x = np.arange(30.0)
+    g = np.exp(-((x[None, :] - truth[:, None]) ** 2) / (2 * 1.5**2))
+    pos, good = R._subpixel_edge_positions(g, tt, np.rint(truth), 0, 5, "top")
+    assert good.all() and np.allclose(pos, truth, atol=1e-9)
+    # a strip that starts at lo = 100: positions come back in image coordinates
+    pos, _ = R._subpixel_edge_positions(g, tt, np.rint(truth) + 100, 100, 5, "top")
+    assert np.allclose(pos, truth + 100, atol=1e-9)
+    with pytest.raises(R.FiducialError, match="no contrast"):
+        R._subpixel_edge_positions(-g, tt, np.rint(truth), 0, 5, "left")
+
+
+def test_robust_edge_fit_ignores_chipped_lines():
+    tt = np.arange(100.0)
+    pos = 5.0 + 0.02 * tt
+    pos[[10, 11, 12, 50, 80]] += 3.0  # a chip and dust on five lines
+    aa, bb, inl = R._robust_edge_fit(tt, pos, 5.5, 0.0, "top")
+    assert abs(aa - 5.0) < 1e-9 and abs(bb - 0.02) < 1e-11
+    assert np.array_equal(np.flatnonzero(~inl), [10, 11, 12, 50, 80])
+    with pytest.raises(R.FiducialError, match="not straight"):
+        R._robust_edge_fit(tt[:15], pos[:15], 5.0, 0.02, "top")
+
+
+def test_edge_line_residual_and_angle_variance():
+    tt = np.arange(100.0)
+    pos = 7.0 + np.where(np.arange(100) % 2, 0.1, -0.1)  # +-0.1 px about y = 7
+    e = R._edge_line("top", tt, pos, 7.0, 0.0, np.ones(100, bool), 120)
+    assert (e.side, e.a, e.b, e.inliers, e.candidates) == ("top", 7.0, 0.0, 100, 120)
+    assert abs(e.residual_px - 0.1) < 1e-12
+    sxx = 100 * (100**2 - 1) / 12  # sum of (t - mean)^2 over 0..99
+    assert math.isclose(e.angle_var_deg2, (180 / math.pi) ** 2 * 0.1**2 / sxx, rel_tol=1e-12)
+
+
+def _fit(corner_xy, bh, bv, inl_h, inl_v, cand=(300, 300), res=(0.1, 0.1)):
+    h = R.EdgeLine("top", 30.0, bh, res[0], inl_h, cand[0], 1e-4)
+    v = R.EdgeLine("left", 40.0, bv, res[1], inl_v, cand[1], 1e-4)
+    return R.FiducialFit("top-left", corner_xy, h, v, (240, 320))
+
+
+def test_corner_fit_score_known_answer():
+    # (200 + 150) of 500 candidates, length 350 / 560 (counted fully from 280), residual 0.1
+    fit = _fit((40.0, 30.0), 0.0, 0.0, 200, 150, cand=(250, 250))
+    assert math.isclose(R.corner_fit_score(fit), 0.7 * 1.0 / 0.15, rel_tol=1e-12)
+    short = _fit((40.0, 30.0), 0.0, 0.0, 100, 40, cand=(250, 250))  # 140 / 560: half of full length
+    assert math.isclose(R.corner_fit_score(short), (140 / 500) * 0.5 / 0.15, rel_tol=1e-12)
+
+
+def test_corner_consistency_known_answer():
+    datum = _fit((40.0, 30.0), 0.0, 0.0, 200, 150)
+    moved = _fit((43.0, 34.0), math.tan(math.radians(1.0)), -math.tan(math.radians(0.5)), 100, 150)
+    spread, angle, length = R.corner_consistency({0: datum, 3: moved}, datum)
+    assert math.isclose(spread, 5.0) and math.isclose(angle, 1.0) and math.isclose(length, 0.5)
+
+
+def test_sample_indices():
+    assert R.sample_indices(10, 3, 4) == [0, 3, 6, 9]
+    assert R.sample_indices(10, 4, 4) == [0, 3, 4, 6, 9]
+    assert R.sample_indices(3, 0, 7) == [0, 1, 2]
+
+
+def test_fiducial_problems_one_phrase_per_limit():
+    ok = dict(n_failed=0, n_sampled=7, spread_px=10.0, spread_limit_px=60.0, angle_deg=1.0, max_angle_deg=3.0,
+              length_ratio=0.9, block_share=0.8)
+    assert R.fiducial_problems(**ok) == []
+    bad = R.fiducial_problems(n_failed=2, n_sampled=7, spread_px=75.0, spread_limit_px=60.0, angle_deg=6.5,
+                              max_angle_deg=3.0, length_ratio=0.5, block_share=0.3)
+    assert bad == ["edges not found on 2 of 7 sampled slices",
+                   "the corner moves 75 px across the sample (limit 60 px)",
+                   "the edge angles differ by 6.5 deg (limit 6)",
+                   "an edge is only 50 % as long as on the datum (limit 65 %)",
+                   "the crop would keep 30 % of the block (limit 50 %)"]
+
+
+# ----------------------------------------------------------------------------- steps: intensity chain
+
+
+def test_runs_from_datum_and_keyframes():
+    active = [0, 1, 2, 3, 5, 6, 7, 8, 9, 10, 11, 12, 13]  # slice 4 dropped
+    assert R.runs_from_datum(active, 6) == [(1, [7, 8, 9, 10, 11, 12, 13]), (-1, [5, 3, 2, 1, 0])]
+    # the 5th slice each way from the datum: 11 up, 0 down (the dropped slice is not counted)
+    assert R.keyframes(active, 6) == [0, 11]
+    assert R.keyframes(list(range(12)), 0) == [5, 10]
+    assert R.keyframes(list(range(12)), 0, every=4) == [4, 8]
+    assert R.keyframes([0, 1, 2], 1) == []
+
+
+def test_spread_drift_correction_known_answer():
+    # the chain drifted 2 px in x by its 4th slice: 1/4, 2/4, 3/4 and all of it is taken off
+    c = (10.0, 10.0)
+    chain = [Rigid(0.0, float(k), 0.0, c) for k in (1, 2, 3, 4)]
+    out = R.spread_drift_correction(chain, Rigid(0.0, 6.0, 1.0, c))
+    assert [(g.dx_px, g.dy_px) for g in out] == [(1.5, 0.25), (3.0, 0.5), (4.5, 0.75), (6.0, 1.0)]
+    # a rotation error is spread in the same fractions, about the centre
+    out = R.spread_drift_correction([Rigid.identity(c), Rigid.identity(c)], Rigid(1.0, 0.0, 0.0, c))
+    assert [g.angle_deg for g in out] == [0.5, 1.0]
+    assert np.allclose(out[1].apply([c]), [c], atol=1e-12)
+
+
+# ----------------------------------------------------------------------------- steps: corrections, crop
+
+
+def test_apply_corrections_known_answer():
+    c = (100.0, 50.0)
+    auto = {0: Rigid(0.0, 1.0, 2.0, c), 1: Rigid(0.0, -1.0, 0.5, c), 3: Rigid(90.0, 0.0, 0.0, c)}
+    corr = {"b": R.Correction(3.0, -0.5), "c": R.Correction(drop=True), "d": R.Correction(angle_deg=-90.0),
+            "a": R.Correction()}
+    final, manual = R.apply_corrections(auto, corr, ["a", "b", "c", "d"], [0, 1, 3], c)
+    assert manual == {1, 3} and list(final) == [0, 1, 3]
+    assert final[0] is auto[0]  # an all-zero row leaves the transform alone
+    assert (final[1].angle_deg, final[1].dx_px, final[1].dy_px) == (0.0, 2.0, 0.0)
+    # a quarter turn undone about the same centre: the identity
+    assert abs(final[3].angle_deg) < 1e-12 and np.allclose(final[3].apply([[0.0, 0.0], [7.0, 3.0]]),
+                                                           [[0.0, 0.0], [7.0, 3.0]], atol=1e-9)
+
+
+def test_shrink_crop_to_photos_known_answer():
+    shape = (100, 200)
+    c = ((200 - 1) / 2, (100 - 1) / 2)
+    # slice b's photo sits 4 px right of the datum's: the box's left edge reads 3 px left of it
+    named = {"a": Rigid.identity(c), "b": Rigid(0.0, 4.0, 0.0, c)}
+    assert R.shrink_crop_to_photos((1, 5, 150, 80), named, shape) == (4, 8, 147, 77)
+    assert R.shrink_crop_to_photos((10, 5, 150, 80), named, shape) == (10, 5, 150, 80)  # inside: kept
+    # 40 px off: 16 steps shrink the box to [17, 21, 134, 64), which still reads 23 px outside
+    with pytest.raises(io.InputError, match=r"\[17, 21, 134, 64\] leaves the photo of slice b by 23\.0 px"):
+        R.shrink_crop_to_photos((1, 5, 150, 80), {"b": Rigid(0.0, 40.0, 0.0, c)}, shape)
+    with pytest.raises(io.InputError, match="slice b by 3.0 px"):
+        R.shrink_crop_to_photos((1, 5, 150, 80), named, shape, max_steps=0)
+
+
+def test_write_transforms_tsv_known_text(tmp_path):
+    rows = [{"slice": 0, "name": "s1", "file": "p/s1.bmp", "dx_px": 1.5, "dy_px": -0.25, "angle_deg": 1 / 3,
+             "residual_px": float("nan"), "method": "fiducial", "manual": 0, "dropped": 0}]
+    R.write_transforms_tsv(tmp_path / "t.tsv", rows)
+    assert (tmp_path / "t.tsv").read_text() == (
+        "slice\tname\tfile\tdx_px\tdy_px\tangle_deg\tresidual_px\tmethod\tmanual\tdropped\n"
+        "0\ts1\tp/s1.bmp\t1.500000\t-0.250000\t0.333333\tnan\tfiducial\t0\t0\n")
+
+
+def test_stack_continuity_names_copies_and_the_slice_off_course():
+    names = [f"s{i}" for i in range(7)]
+    tex = ndi.gaussian_filter(np.random.default_rng(5).standard_normal((40, 48)), 2).astype(np.float32)
+    smalls = [tex.copy() for _ in range(7)]
+    smalls[3] = np.roll(tex, 2, axis=1)  # slice 3 lies 2 coarse px = 8 px (x4) off the others
+    digests = ["a", "b", "a", "c", "b", "d", "e"]
+    dups, dev = R.stack_continuity(names, list(range(7)), zip(digests, smalls, strict=True))
+    assert dups == [("s2", "s0"), ("s4", "s1")]
+    assert np.allclose(dev, [0, 0, 0, 8, 0, 0, 0], atol=1e-3)
+    # no average-downs (slices too small): no deviations, all zero
+    dups, dev = R.stack_continuity(names[:3], [0, 1, 2], [("x", None), ("y", None), ("x", None)])
+    assert dups == [("s2", "s0")] and np.array_equal(dev, np.zeros(3))

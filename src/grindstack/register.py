@@ -18,6 +18,13 @@ Every photo of a grinding run is aligned to a datum photo before anything else.
 
 Transforms follow :mod:`grindstack.geometry`: ``G_i`` maps photo ``i`` onto the datum
 photo, about the image centre.
+
+:func:`register_specimen` runs these steps in order: :func:`check_register_params`, the
+method (``auto``: :func:`choose_method`), pass 1 (the fiducial fits with the intensity
+fallback, or the intensity chain with :func:`keyframes` and :func:`spread_drift_correction`),
+:func:`apply_corrections`, the crop (explicit, or automatic and
+:func:`shrink_crop_to_photos`), the table (:func:`write_transforms_tsv`) and plots, pass 2
+(warp and write, :func:`stack_continuity`), and the gates (:func:`registration_checks`).
 """
 
 from __future__ import annotations
@@ -29,17 +36,23 @@ import hashlib
 import logging
 import math
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from matplotlib.figure import Figure  # the object-oriented API (no pyplot state): safe in a worker thread
+from PIL import Image
 from scipy import ndimage as ndi
+from skimage.filters import threshold_otsu, window
+from skimage.measure import LineModelND, ransac
+from threadpoolctl import threadpool_limits
 
 from grindstack.geometry import Rigid, warp_matrix_for_output
+from grindstack.imaging import is_grey
 from grindstack.io import InputError, SliceFile, atomic_path, read_slice, write_image, write_json
+from grindstack.params import RegisterParams
 from grindstack.qc import Check, check, clear_failure_evidence, share
 from grindstack.qc import gate as qc_gate
-from grindstack.volume import is_grey
 
 CORNERS = ("top-left", "top-right", "bottom-left", "bottom-right")
 METHODS = ("auto", "fiducial", "intensity", "none")
@@ -88,8 +101,6 @@ def single_threaded_blas():
     machine takes a core away from the registration's own thread pool (measured: the
     process used twice the CPU time of its working thread). threadpoolctl restores the
     previous thread counts afterwards."""
-    from threadpoolctl import threadpool_limits
-
     with threadpool_limits(limits=1, user_api="blas"):
         yield
 
@@ -121,8 +132,6 @@ def block_mask(grey: np.ndarray, factor: int = COARSE_FACTOR) -> np.ndarray:
     """Coarse mask of the light block (Otsu threshold on an average-down, holes filled,
     largest component). Shape ``(h // factor, w // factor)``. ``grey`` may also be a
     ``(h, w, c)`` photo (then every ``factor``-th pixel is used: faster)."""
-    from skimage.filters import threshold_otsu
-
     small = _downsample(grey, factor) if grey.ndim == 2 else coarse_grey(grey, factor)
     small = ndi.uniform_filter(small, 3)
     if float(small.max() - small.min()) < 1e-6:
@@ -202,6 +211,7 @@ class FiducialFit:
 
 
 def _sides_of(corner: str) -> tuple[str, str]:
+    """The two sides of the block a corner joins: ``("top"|"bottom", "left"|"right")``."""
     vert, horiz = corner.split("-")
     return vert, horiz  # ("top"|"bottom", "left"|"right")
 
@@ -227,8 +237,6 @@ def _coarse_boundary(mask: np.ndarray, side: str, factor: int):
 def _coarse_line(mask: np.ndarray, side: str, factor: int, rng_seed: int = 0):
     """RANSAC line through the coarse boundary. Returns (a, b, inlier mask over lines,
     score) with ``pos = a + b t``; ``None`` when there are too few points."""
-    from skimage.measure import LineModelND, ransac
-
     t, pos, valid, has = _coarse_boundary(mask, side, factor)
     idx = np.flatnonzero(valid)
     if idx.size < 8 or has.sum() == 0:
@@ -263,16 +271,13 @@ def _intersect(h: tuple[float, float], v: tuple[float, float]) -> tuple[float, f
     return float(x), float(y)
 
 
-def _refine_edge(grey, side, a, b, line_idx_ok, corner_xy, factor, corner, sigma_px=1.0):
-    """Sub-pixel edge positions along full-res lines near the coarse line
-    ``pos = a + b t`` and a robust least-squares line fit."""
-    h, w = grey.shape[:2]
+def _edge_lines(n_lines: int, side: str, line_idx_ok: np.ndarray, corner_xy, factor: int, corner: str) -> np.ndarray:
+    """Which full-res lines (columns for a horizontal edge, rows for a vertical one) to look
+    for the edge on: those of the coarse line's inliers, away from the corner (the other
+    edge), from the ends of the inlier run and from the image border (3 lines)."""
     horizontal = side in ("top", "bottom")
-    n_lines = w if horizontal else h
-    n_along = h if horizontal else w
     t = np.arange(n_lines)
     ok = line_idx_ok[np.minimum(t // factor, line_idx_ok.size - 1)] & (t // factor < line_idx_ok.size)
-    # keep away from the corner (the other edge) and from the ends of the inlier run
     margin = 2 * factor + 4
     tc = corner_xy[0] if horizontal else corner_xy[1]
     vert, horiz = _sides_of(corner)
@@ -282,16 +287,13 @@ def _refine_edge(grey, side, a, b, line_idx_ok, corner_xy, factor, corner, sigma
     ok &= ndi.binary_erosion(ok, iterations=2)
     ok[:3] = False
     ok[-3:] = False
-    tt = t[ok]
-    if tt.size < 20:
-        raise FiducialError(f"the {side} edge is visible on only {tt.size} lines")
-    half = factor + 3
-    pred = a + b * tt
-    lo = int(max(0, np.floor(pred.min()) - half - 4))
-    hi = int(min(n_along, np.ceil(pred.max()) + half + 5))
-    if hi - lo < 2 * half + 3:
-        raise FiducialError(f"the {side} edge lies at the image border")
-    if horizontal:
+    return ok
+
+
+def _edge_gradient(grey: np.ndarray, side: str, lo: int, hi: int, sigma_px: float) -> np.ndarray:
+    """The smoothed gradient across the edge in the strip ``[lo, hi)`` (along the normal),
+    as ``(lines, along)``, signed so that the step from resin into the block is positive."""
+    if side in ("top", "bottom"):
         strip = to_grey(grey[lo:hi, :])
         g = ndi.gaussian_filter(strip, (sigma_px, 1.0), order=(1, 0), mode="nearest")
         g = g.T  # (lines, along)
@@ -300,6 +302,23 @@ def _refine_edge(grey, side, a, b, line_idx_ok, corner_xy, factor, corner, sigma
         g = ndi.gaussian_filter(strip, (1.0, sigma_px), order=(0, 1), mode="nearest")
     if side in ("bottom", "right"):
         g = -g
+    return g
+
+
+def _subpixel_edge_positions(g: np.ndarray, tt: np.ndarray, pred: np.ndarray, lo: int, half: int,
+                             side: str) -> tuple[np.ndarray, np.ndarray]:
+    """The edge position (px, image coordinates) on each line ``tt``: the peak of the
+    gradient ``g`` (:func:`_edge_gradient`, strip starting at ``lo``) within ``half`` px of
+    the predicted position ``pred``, interpolated by a parabola through the logarithms of
+    the three values at the peak (exact for a Gaussian-blurred step), or through the values
+    where one is not positive. Returns the positions and which lines have a clear peak (not
+    at the window's end, and at least 0.35 of the median peak height).
+
+    Raises
+    ------
+    FiducialError
+        Fewer than 20 lines with a positive peak.
+    """
     centre = np.rint(pred).astype(int) - lo
     offs = np.arange(-half, half + 1)
     cols = np.clip(centre[:, None] + offs[None, :], 0, g.shape[1] - 1)
@@ -321,9 +340,19 @@ def _refine_edge(grey, side, a, b, line_idx_ok, corner_xy, factor, corner, sigma
         den_lin = y0 - 2 * y1 + y2
         d = np.where(pos_log & (den_log < 0), 0.5 * (l0 - l2) / den_log, 0.5 * (y0 - y2) / den_lin)
     d = np.clip(np.nan_to_num(d), -0.5, 0.5)
-    pos = cols[rows, kk] + d + lo
-    tt, pos = tt[good].astype(float), pos[good]
-    # robust fit: start from the coarse line, iterate inliers
+    return cols[rows, kk] + d + lo, good
+
+
+def _robust_edge_fit(tt: np.ndarray, pos: np.ndarray, a: float, b: float, side: str) -> tuple[float, float, np.ndarray]:
+    """Least-squares line ``pos = aa + bb tt`` through the edge positions, starting from the
+    coarse line ``a + b tt`` and iterating the inliers (within 3.5 robust sigmas, at least
+    0.15 px) until they no longer change (at most 12 rounds). Returns ``(aa, bb, inliers)``.
+
+    Raises
+    ------
+    FiducialError
+        Fewer than 20 inlier lines.
+    """
     r = pos - (a + b * tt)
     inl = np.abs(r - np.median(r)) < 2.0
     for _ in range(12):
@@ -337,13 +366,71 @@ def _refine_edge(grey, side, a, b, line_idx_ok, corner_xy, factor, corner, sigma
             break
         inl = new
     bb, aa = np.polyfit(tt[inl], pos[inl], 1)
+    return aa, bb, inl
+
+
+def _edge_line(side: str, tt: np.ndarray, pos: np.ndarray, aa: float, bb: float, inl: np.ndarray,
+               candidates: int) -> EdgeLine:
+    """The :class:`EdgeLine` of a fit: RMS perpendicular residual (px) of the inliers and
+    the variance (deg²) of the edge angle from the slope's least-squares variance (the
+    residual taken as at least 0.01 px)."""
     r = (pos - (aa + bb * tt))[inl] / math.sqrt(1 + bb * bb)
     rms = float(np.sqrt(np.mean(r**2)))
     ti = tt[inl]
     sxx = float(np.sum((ti - ti.mean()) ** 2))
     var_b = max(rms, 0.01) ** 2 / max(sxx, 1e-9)
     var_deg2 = math.degrees(1.0) ** 2 * var_b / (1 + bb * bb) ** 2
-    return EdgeLine(side, float(aa), float(bb), rms, int(inl.sum()), int(ok.sum()), float(var_deg2))
+    return EdgeLine(side, float(aa), float(bb), rms, int(inl.sum()), candidates, float(var_deg2))
+
+
+def _refine_edge(grey, side, a, b, line_idx_ok, corner_xy, factor, corner, sigma_px=1.0):
+    """Sub-pixel edge positions along full-res lines near the coarse line
+    ``pos = a + b t`` and a robust least-squares line fit."""
+    h, w = grey.shape[:2]
+    horizontal = side in ("top", "bottom")
+    n_along = h if horizontal else w
+    ok = _edge_lines(w if horizontal else h, side, line_idx_ok, corner_xy, factor, corner)
+    tt = np.flatnonzero(ok)
+    if tt.size < 20:
+        raise FiducialError(f"the {side} edge is visible on only {tt.size} lines")
+    half = factor + 3
+    pred = a + b * tt
+    lo = int(max(0, np.floor(pred.min()) - half - 4))
+    hi = int(min(n_along, np.ceil(pred.max()) + half + 5))
+    if hi - lo < 2 * half + 3:
+        raise FiducialError(f"the {side} edge lies at the image border")
+    g = _edge_gradient(grey, side, lo, hi, sigma_px)
+    pos, good = _subpixel_edge_positions(g, tt, pred, lo, half, side)
+    tt, pos = tt[good].astype(float), pos[good]
+    aa, bb, inl = _robust_edge_fit(tt, pos, a, b, side)
+    return _edge_line(side, tt, pos, aa, bb, inl, int(ok.sum()))
+
+
+def corner_fit_score(fit: FiducialFit) -> float:
+    """How good a pair of fiducial edges is, to choose the corner: the share of the
+    candidate lines that are inliers, times the edges' length (inliers over the photo's
+    height + width, counted fully from half of it), over the RMS residual + 0.05 px."""
+    frac = (fit.h.inliers + fit.v.inliers) / max(1, fit.h.candidates + fit.v.candidates)
+    length = (fit.h.inliers + fit.v.inliers) / (fit.shape[0] + fit.shape[1])
+    return frac * min(1.0, 2 * length) / (fit.residual_px + 0.05)
+
+
+def _best_corner_fit(grey: np.ndarray, factor: int, mask: np.ndarray) -> FiducialFit:
+    """:func:`fit_fiducial_edges` at every corner; the fit with the best
+    :func:`corner_fit_score` (the first of equals, in the order of ``CORNERS``)."""
+    best, errors = None, []
+    for cand in CORNERS:
+        try:
+            fit = fit_fiducial_edges(grey, cand, factor=factor, mask=mask)
+        except FiducialError as e:
+            errors.append(f"{cand}: {e}")
+            continue
+        score = corner_fit_score(fit)
+        if best is None or score > best[0]:
+            best = (score, fit)
+    if best is None:
+        raise FiducialError("no corner with two straight perpendicular edges (" + "; ".join(errors) + ")")
+    return best[1]
 
 
 def fit_fiducial_edges(image: np.ndarray, corner: str = "auto", *, factor: int = COARSE_FACTOR,
@@ -376,22 +463,7 @@ def fit_fiducial_edges(image: np.ndarray, corner: str = "auto", *, factor: int =
     if mask is None:
         mask = block_mask(grey, factor)
     if corner == "auto":
-        # try every corner; keep the straightest, most complete pair of edges
-        best, errors = None, []
-        for cand in CORNERS:
-            try:
-                fit = fit_fiducial_edges(grey, cand, factor=factor, mask=mask)
-            except FiducialError as e:
-                errors.append(f"{cand}: {e}")
-                continue
-            frac = (fit.h.inliers + fit.v.inliers) / max(1, fit.h.candidates + fit.v.candidates)
-            length = (fit.h.inliers + fit.v.inliers) / (grey.shape[0] + grey.shape[1])
-            score = frac * min(1.0, 2 * length) / (fit.residual_px + 0.05)
-            if best is None or score > best[0]:
-                best = (score, fit)
-        if best is None:
-            raise FiducialError("no corner with two straight perpendicular edges (" + "; ".join(errors) + ")")
-        return best[1]
+        return _best_corner_fit(grey, factor, mask)
     if corner not in CORNERS:
         raise ValueError(f"corner must be auto or one of {', '.join(CORNERS)}, not {corner!r}")
     vside, hside = _sides_of(corner)
@@ -459,6 +531,7 @@ def _warp_grey(img: np.ndarray, a: Rigid, centre_s, scale: float) -> np.ndarray:
 
 
 def _normalise(g: np.ndarray) -> np.ndarray:
+    """``g`` as float32 with mean 0 and standard deviation 1."""
     g = g.astype(np.float32)
     return (g - g.mean()) / (g.std() + 1e-6)
 
@@ -521,7 +594,15 @@ def _lk_refine(ref: np.ndarray, mov: np.ndarray, a: Rigid, scale: float, centre_
 
 def register_intensity_detail(moving: np.ndarray, reference: np.ndarray, max_angle_deg: float = 3.0) -> tuple[Rigid, float]:
     """:func:`register_intensity` that also returns the final normalised cross-correlation
-    of the overlap (a quality score in [-1, 1])."""
+    of the overlap (a quality score in [-1, 1]).
+
+    Parameters
+    ----------
+    moving, reference : ndarray
+        The two photos, ``(h, w)`` or ``(h, w, c)``, of one size.
+    max_angle_deg : float
+        The rotations searched, ``±max_angle_deg`` degrees.
+    """
     gm, gr = to_grey(moving), to_grey(reference)
     if gm.shape != gr.shape:
         raise ValueError(f"images differ in size: {gm.shape} vs {gr.shape}")
@@ -529,8 +610,6 @@ def register_intensity_detail(moving: np.ndarray, reference: np.ndarray, max_ang
     big = max(gm.shape)
     f0 = max(1, int(round(big / 256)))
     rs, ms = _normalise(_downsample(gr, f0)), _normalise(_downsample(gm, f0))
-    from skimage.filters import window
-
     win = window("hann", rs.shape).astype(np.float32)
     f_ref = np.fft.rfft2(rs * win)
     cs = ((centre[0] + 0.5) / f0 - 0.5, (centre[1] + 0.5) / f0 - 0.5)
@@ -569,6 +648,13 @@ def register_intensity(moving: np.ndarray, reference: np.ndarray, max_angle_deg:
     phase correlation (Hann-windowed, 256 px average-down), which also gives the shift;
     a robust Gauss-Newton (Lucas-Kanade, Huber weights) fit on 4x and 2x average-downs
     refines angle and shift to sub-pixel precision.
+
+    Parameters
+    ----------
+    moving, reference : ndarray
+        The two photos, ``(h, w)`` or ``(h, w, c)``, of one size.
+    max_angle_deg : float
+        The rotations searched, ``±max_angle_deg`` degrees.
     """
     return register_intensity_detail(moving, reference, max_angle_deg)[0]
 
@@ -589,6 +675,15 @@ def warp_slice(image: np.ndarray, transform: Rigid, crop_box) -> np.ndarray:
     the photo the crop box reads is converted. Re-measured against OpenImageIO 3.2's
     ``ImageBufAlgo.warp`` (triangle filter): 33 vs 198 ms a 1000x800 colour slice on one
     thread, so Pillow stays.
+
+    Parameters
+    ----------
+    image : ndarray
+        The photo, uint8 or uint16, ``(h, w)`` or ``(h, w, c)``.
+    transform : Rigid
+        ``G`` (photo -> datum, about the image centre).
+    crop_box : tuple of int
+        ``(x0, y0, x1, y1)`` in datum pixels.
     """
     x0, y0, x1, y1 = (int(v) for v in crop_box)
     arr = np.asarray(image)
@@ -614,24 +709,13 @@ def warp_slice(image: np.ndarray, transform: Rigid, crop_box) -> np.ndarray:
     # source coordinates relative to the cut-out; Pillow samples at pixel centres (+0.5)
     t = m[:2, 2] - np.array([sx0, sy0], float) + 0.5 - a @ np.array([0.5, 0.5])
     coeffs = (a[0, 0], a[0, 1], t[0], a[1, 0], a[1, 1], t[1])
-    try:
-        from PIL import Image
-    except ImportError:  # pragma: no cover - Pillow comes with matplotlib
-        Image = None
     for c in range(arr.shape[2]):
-        if Image is not None:
-            scaled = src[:, :, c].astype(np.int32)
-            scaled <<= 8
-            scaled += 128
-            im = Image.fromarray(scaled, mode="I")
-            f = np.asarray(im.transform((ow, oh), Image.AFFINE, coeffs, resample=Image.BILINEAR))
-            out[:, :, c] = f >> 8  # 0 outside the photo (128 >> 8 = 0 would need a source pixel)
-        else:  # pragma: no cover
-            m_rc = np.array([[m[1, 1], m[1, 0]], [m[0, 1], m[0, 0]]])
-            off = np.array([m[1, 2] - sy0, m[0, 2] - sx0])
-            f = ndi.affine_transform(src[:, :, c].astype(np.float32), m_rc, offset=off, output_shape=(oh, ow),
-                                     order=1)
-            out[:, :, c] = np.clip(np.rint(f), 0, np.iinfo(arr.dtype).max)
+        scaled = src[:, :, c].astype(np.int32)
+        scaled <<= 8
+        scaled += 128
+        im = Image.fromarray(scaled, mode="I")
+        f = np.asarray(im.transform((ow, oh), Image.AFFINE, coeffs, resample=Image.BILINEAR))
+        out[:, :, c] = f >> 8  # 0 outside the photo (128 >> 8 = 0 would need a source pixel)
     return out[:, :, 0] if squeeze else out
 
 
@@ -740,7 +824,19 @@ def largest_rectangle(mask: np.ndarray) -> tuple[int, int, int, int]:
 
 def footprint_in_datum(mask_coarse: np.ndarray, transform: Rigid, factor: int, out_shape) -> np.ndarray:
     """Warp a coarse mask of photo ``i`` into the datum frame (coarse grid of
-    ``out_shape``), nearest neighbour, False outside the photo."""
+    ``out_shape``), nearest neighbour, False outside the photo.
+
+    Parameters
+    ----------
+    mask_coarse : ndarray of bool
+        The photo's mask on the coarse grid (pixel centres at ``(j + 0.5) factor - 0.5``).
+    transform : Rigid
+        ``G`` (photo -> datum, full-res px).
+    factor : int
+        The coarse grid's average-down factor.
+    out_shape : tuple of int
+        The coarse datum grid ``(h // factor, w // factor)``.
+    """
     m = warp_matrix_for_output(transform)  # datum (x, y) -> photo (x, y), full-res
     # coarse datum j -> full p = (j + 0.5) f - 0.5 -> photo q = M p -> coarse (q + 0.5)/f - 0.5
     s = np.diag([factor, factor, 1.0])
@@ -762,6 +858,19 @@ def auto_crop(footprint: np.ndarray, factor: int, *, datum_fit: FiducialFit | No
     otherwise). It is eroded by one coarse pixel (conservative), cut to the block side of
     the datum's fiducial lines inset by ``margin_px`` (if ``datum_fit`` is given), and
     the largest axis-aligned rectangle inside is returned in full-res pixels.
+
+    Parameters
+    ----------
+    footprint : ndarray of bool
+        The coarse common footprint.
+    factor : int
+        Its average-down factor.
+    datum_fit : FiducialFit, optional
+        The datum's fiducial edges (fiducial method).
+    margin_px : int
+        Inset (full-res px) from the datum's edges.
+    image_shape : tuple, optional
+        The photo's ``(h, w, ...)``: with ``factor == 1`` the box is clipped to it.
     """
     fp = ndi.binary_erosion(footprint, iterations=1, border_value=0) if factor > 1 else footprint.copy()
     if datum_fit is not None:
@@ -797,7 +906,17 @@ def _fiducial_side(fp: np.ndarray, factor: int, datum_fit: FiducialFit, margin_p
 
 def check_crop(box, transforms: dict[str, Rigid], shape) -> None:
     """Raise :class:`InputError` if the crop box (datum pixels) reads outside any slice's
-    photo after warping, naming the slice and by how much."""
+    photo after warping, naming the slice and by how much.
+
+    Parameters
+    ----------
+    box : tuple of int
+        ``(x0, y0, x1, y1)`` in datum pixels.
+    transforms : dict of str to Rigid
+        Slice name -> ``G`` (photo -> datum).
+    shape : tuple
+        The photos' ``(h, w, ...)``.
+    """
     x0, y0, x1, y1 = box
     h, w = shape[:2]
     if not (x1 > x0 and y1 > y0):
@@ -831,6 +950,139 @@ JUMP_PX = 3.0  # a registered slice this far (px) off the stack's smooth course 
 JUMP_ERROR_SHARE = 0.05  # ... an error when more than this share of the pairs jump (and more than 2)
 RESIDUAL_WARN_SHARE = 0.10  # share of slices above register.residual_threshold_px
 SHIFT_FACTOR = 4  # neighbour shifts are measured on a 4x average-down of the registered slices
+
+
+def sample_indices(n: int, datum: int, sample: int) -> list[int]:
+    """``sample`` evenly spaced slice indices of a stack of ``n`` (first and last
+    included), and the datum, sorted without repeats.
+
+    Parameters
+    ----------
+    n : int
+        Slices in the stack.
+    datum : int
+        The datum's index.
+    sample : int
+        How many evenly spaced indices.
+    """
+    return sorted({datum, *np.linspace(0, n - 1, min(n, sample)).round().astype(int).tolist()})
+
+
+def _fit_sample(slices: list[SliceFile], idx: list[int], datum: int, dmask: np.ndarray,
+                dfit: FiducialFit) -> tuple[dict[int, FiducialFit], dict[str, str], list[np.ndarray]]:
+    """Fit the datum's corner on the sampled slices ``idx``: the fits (index -> fit, the
+    datum's included), the slices whose edges are not found (name -> why) and the coarse
+    block footprints in the datum frame (the datum's first)."""
+    f = COARSE_FACTOR
+    fits, failed = {datum: dfit}, {}
+    footprints = [footprint_in_datum(dmask, Rigid.identity(image_centre(dfit.shape)), f, dmask.shape)]
+    for i in idx:
+        if i == datum:
+            continue
+        img = read_slice(slices[i])
+        m = block_mask(img, f)
+        try:
+            fits[i] = fit_fiducial_edges(img, dfit.corner, mask=m)
+        except FiducialError as e:
+            failed[slices[i].name] = str(e)
+            continue
+        footprints.append(footprint_in_datum(m, rigid_from_fiducials(fits[i], dfit), f, dmask.shape))
+    return fits, failed, footprints
+
+
+def corner_consistency(fits: dict[int, FiducialFit], dfit: FiducialFit) -> tuple[float, float, float]:
+    """How consistent the sampled fiducial fits are with the datum's ``dfit``: the largest
+    distance (px) of a corner from the datum's, the largest difference (degrees) of an edge
+    angle from the datum's, and the smallest ratio of an edge's inlier count to the datum's."""
+    spread = max(math.dist(ft.corner_xy, dfit.corner_xy) for ft in fits.values())
+    angle = max(max(abs(ft.angle_h_deg - dfit.angle_h_deg), abs(ft.angle_v_deg - dfit.angle_v_deg))
+                for ft in fits.values())
+    length = min(min(ft.h.inliers / max(1, dfit.h.inliers), ft.v.inliers / max(1, dfit.v.inliers))
+                 for ft in fits.values())
+    return spread, angle, length
+
+
+def crop_block_share(footprints: list[np.ndarray], dmask: np.ndarray, dfit: FiducialFit, crop_margin_px: int) -> float:
+    """The share of the datum's block (coarse mask ``dmask``) that the automatic crop of the
+    footprints keeps; 0 when they leave no crop.
+
+    Parameters
+    ----------
+    footprints : list of ndarray of bool
+        The sampled slices' coarse block footprints in the datum frame.
+    dmask : ndarray of bool
+        The datum's coarse block mask (``COARSE_FACTOR``).
+    dfit : FiducialFit
+        The datum's fiducial edges.
+    crop_margin_px : int
+        Inset (px) of the crop from the datum's edges.
+    """
+    f = COARSE_FACTOR
+    fp = np.logical_and.reduce(footprints)
+    try:
+        x0, y0, x1, y1 = auto_crop(fp, f, datum_fit=dfit, margin_px=crop_margin_px)
+        return (x1 - x0) * (y1 - y0) / max(1.0, float(dmask.sum()) * f * f)
+    except InputError:
+        return 0.0
+
+
+def fiducial_problems(*, n_failed: int, n_sampled: int, spread_px: float, spread_limit_px: float,
+                      angle_deg: float, max_angle_deg: float, length_ratio: float, block_share: float) -> list[str]:
+    """Why a sample shows no consistent fiducial corner, one phrase per limit exceeded
+    (empty: consistent).
+
+    Parameters
+    ----------
+    n_failed, n_sampled : int
+        Sampled slices whose edges are not found, and all sampled slices.
+    spread_px, spread_limit_px : float
+        The corner's largest distance from the datum's (px), and its limit.
+    angle_deg, max_angle_deg : float
+        The largest edge angle difference (degrees), and ``register.max_angle_deg`` (the
+        limit is twice that).
+    length_ratio : float
+        The shortest edge's inliers over the datum's (limit ``AUTO_EDGE_LENGTH_RATIO``).
+    block_share : float
+        The share of the datum's block the crop keeps (limit ``AUTO_CROP_BLOCK_SHARE``).
+    """
+    problems = []
+    if n_failed:
+        problems.append(f"edges not found on {n_failed} of {n_sampled} sampled slices")
+    if spread_px > spread_limit_px:
+        problems.append(f"the corner moves {spread_px:.0f} px across the sample (limit {spread_limit_px:.0f} px)")
+    if angle_deg > 2 * max_angle_deg:
+        problems.append(f"the edge angles differ by {angle_deg:.1f} deg (limit {2 * max_angle_deg:g})")
+    if length_ratio < AUTO_EDGE_LENGTH_RATIO:
+        problems.append(f"an edge is only {100 * length_ratio:.0f} % as long as on the datum "
+                        f"(limit {100 * AUTO_EDGE_LENGTH_RATIO:.0f} %)")
+    if block_share < AUTO_CROP_BLOCK_SHARE:
+        problems.append(f"the crop would keep {100 * block_share:.0f} % of the block "
+                        f"(limit {100 * AUTO_CROP_BLOCK_SHARE:.0f} %)")
+    return problems
+
+
+def _judge_fiducial_sample(slices, idx, datum, dimg, dmask, dfit, max_angle_deg, crop_margin_px,
+                           figures: dict) -> str:
+    """Fit the sample, fill ``figures`` with the measures and the reason, and return
+    ``"fiducial"`` or ``"intensity"`` (:func:`choose_method`)."""
+    fits, failed, footprints = _fit_sample(slices, idx, datum, dmask, dfit)
+    h, w = dimg.shape[:2]
+    spread, angle, length = corner_consistency(fits, dfit)
+    crop_block = crop_block_share(footprints, dmask, dfit, crop_margin_px)
+    spread_lim = max(AUTO_CORNER_SPREAD_MIN_PX, AUTO_CORNER_SPREAD * math.hypot(w, h))
+    figures.update(corner=dfit.corner, fitted=len(fits), failed=failed, corner_spread_px=round(spread, 2),
+                   corner_spread_limit_px=round(spread_lim, 2), edge_angle_spread_deg=round(angle, 3),
+                   edge_length_ratio=round(length, 3), crop_block_share=round(crop_block, 3))
+    problems = fiducial_problems(n_failed=len(failed), n_sampled=len(idx), spread_px=spread,
+                                 spread_limit_px=spread_lim, angle_deg=angle, max_angle_deg=max_angle_deg,
+                                 length_ratio=length, block_share=crop_block)
+    if problems:
+        figures["reason"] = "no consistent fiducial corner: " + "; ".join(problems)
+        return "intensity"
+    figures["reason"] = (f"a consistent {dfit.corner} corner on all {len(idx)} sampled slices (corner spread "
+                         f"{spread:.1f} px, edge angles within {angle:.2f} deg, crop keeps "
+                         f"{100 * crop_block:.0f} % of the block)")
+    return "fiducial"
 
 
 def choose_method(slices: list[SliceFile], datum: int = 0, corner: str = "auto", *, max_angle_deg: float = 3.0,
@@ -867,76 +1119,35 @@ def choose_method(slices: list[SliceFile], datum: int = 0, corner: str = "auto",
         one-line ``reason``.
     """
     n = len(slices)
-    idx = sorted({datum, *np.linspace(0, n - 1, min(n, sample)).round().astype(int).tolist()})
-    f = COARSE_FACTOR
+    idx = sample_indices(n, datum, sample)
     figures: dict = {"sample": [slices[i].name for i in idx]}
     dimg = read_slice(slices[datum])
     if is_grey(dimg, read_slice(slices[n // 2])):
         figures["reason"] = ("a grey stack (CT or other tomography: already aligned), not registered; set "
                              "register_method: intensity in the sheet for grey serial sections that need it")
         return "none", figures
-    h, w = dimg.shape[:2]
-    dmask = block_mask(dimg, f)
+    dmask = block_mask(dimg, COARSE_FACTOR)
     try:
         dfit = fit_fiducial_edges(dimg, corner, mask=dmask)
     except FiducialError as e:
         figures["reason"] = f"no fiducial corner on the datum photo {slices[datum].name} ({e})"
         return "intensity", figures
-    fits, failed, footprints = {datum: dfit}, {}, [footprint_in_datum(dmask, Rigid.identity(image_centre(dimg.shape)),
-                                                                        f, dmask.shape)]
-    for i in idx:
-        if i == datum:
-            continue
-        img = read_slice(slices[i])
-        m = block_mask(img, f)
-        try:
-            fits[i] = fit_fiducial_edges(img, dfit.corner, mask=m)
-        except FiducialError as e:
-            failed[slices[i].name] = str(e)
-            continue
-        footprints.append(footprint_in_datum(m, rigid_from_fiducials(fits[i], dfit), f, dmask.shape))
-    diag = math.hypot(w, h)
-    spread = max(math.dist(ft.corner_xy, dfit.corner_xy) for ft in fits.values())
-    angle = max(max(abs(ft.angle_h_deg - dfit.angle_h_deg), abs(ft.angle_v_deg - dfit.angle_v_deg))
-                for ft in fits.values())
-    length = min(min(ft.h.inliers / max(1, dfit.h.inliers), ft.v.inliers / max(1, dfit.v.inliers))
-                 for ft in fits.values())
-    fp = np.logical_and.reduce(footprints)
-    try:
-        x0, y0, x1, y1 = auto_crop(fp, f, datum_fit=dfit, margin_px=crop_margin_px)
-        crop_block = (x1 - x0) * (y1 - y0) / max(1.0, float(dmask.sum()) * f * f)
-    except InputError:
-        crop_block = 0.0
-    spread_lim = max(AUTO_CORNER_SPREAD_MIN_PX, AUTO_CORNER_SPREAD * diag)
-    figures.update(corner=dfit.corner, fitted=len(fits), failed=failed, corner_spread_px=round(spread, 2),
-                   corner_spread_limit_px=round(spread_lim, 2), edge_angle_spread_deg=round(angle, 3),
-                   edge_length_ratio=round(length, 3), crop_block_share=round(crop_block, 3))
-    problems = []
-    if failed:
-        problems.append(f"edges not found on {len(failed)} of {len(idx)} sampled slices")
-    if spread > spread_lim:
-        problems.append(f"the corner moves {spread:.0f} px across the sample (limit {spread_lim:.0f} px)")
-    if angle > 2 * max_angle_deg:
-        problems.append(f"the edge angles differ by {angle:.1f} deg (limit {2 * max_angle_deg:g})")
-    if length < AUTO_EDGE_LENGTH_RATIO:
-        problems.append(f"an edge is only {100 * length:.0f} % as long as on the datum "
-                        f"(limit {100 * AUTO_EDGE_LENGTH_RATIO:.0f} %)")
-    if crop_block < AUTO_CROP_BLOCK_SHARE:
-        problems.append(f"the crop would keep {100 * crop_block:.0f} % of the block "
-                        f"(limit {100 * AUTO_CROP_BLOCK_SHARE:.0f} %)")
-    if problems:
-        figures["reason"] = "no consistent fiducial corner: " + "; ".join(problems)
-        return "intensity", figures
-    figures["reason"] = (f"a consistent {dfit.corner} corner on all {len(idx)} sampled slices (corner spread "
-                         f"{spread:.1f} px, edge angles within {angle:.2f} deg, crop keeps "
-                         f"{100 * crop_block:.0f} % of the block)")
-    return "fiducial", figures
+    method = _judge_fiducial_sample(slices, idx, datum, dimg, dmask, dfit, max_angle_deg, crop_margin_px, figures)
+    return method, figures
 
 
 def neighbour_shift_px(prev_small: np.ndarray, small: np.ndarray, factor: int = SHIFT_FACTOR) -> np.ndarray:
     """The shift ``(dy, dx)`` (px, full resolution) of a registered slice against the
     previous one: phase correlation of their average-downs (``factor``), with a parabola
-    through the peak for the sub-pixel part. NaN for a featureless pair."""
+    through the peak for the sub-pixel part. NaN for a featureless pair.
+
+    Parameters
+    ----------
+    prev_small, small : ndarray
+        The grey average-downs of the previous and of this registered slice.
+    factor : int
+        Their average-down factor (the shift is returned in full-res px).
+    """
     a, b = _normalise(prev_small), _normalise(small)
     if a.std() < 1e-3 or b.std() < 1e-3:
         return np.array([np.nan, np.nan])
@@ -981,7 +1192,17 @@ def blame_for_crop(footprints: dict[int, np.ndarray], region: np.ndarray | None 
     """Slices that shrink the common area most: for each slice, the share of the photo that
     every *other* slice covers but it does not (what dropping or correcting it would win),
     largest first; only those above ``min_share``. ``footprints`` are coarse masks in the
-    datum frame; ``region`` limits the count (the block side of the datum's edges)."""
+    datum frame; ``region`` limits the count (the block side of the datum's edges).
+
+    Parameters
+    ----------
+    footprints : dict of int to ndarray of bool
+        Slice index -> coarse footprint in the datum frame.
+    region : ndarray of bool, optional
+        Where the crop may lie.
+    min_share : float
+        The smallest share of the photo (0..1) worth naming.
+    """
     if not footprints:
         return []
     keys = list(footprints)
@@ -997,6 +1218,86 @@ def blame_for_crop(footprints: dict[int, np.ndarray], region: np.ndarray | None 
         if gain >= min_share:
             out.append((k, gain))
     return sorted(out, key=lambda t: -t[1])
+
+
+def _fallback_check(kept: list[dict], figures: dict[str, str]) -> Check:
+    """The share of the kept slices that fell back to intensity registration."""
+    n = len(kept)
+    fb = [r["name"] for r in kept if r["method"] == "intensity-fallback"]
+    fb_share = share(len(fb), n)
+    return check(
+        "registration", "fallback_share", round(100 * fb_share, 2),
+        f"<= {100 * FALLBACK_WARN:.0f} % (error above {100 * FALLBACK_ERROR:.0f} %)", unit="%",
+        bad=fb_share > FALLBACK_WARN, level="error" if fb_share > FALLBACK_ERROR else "warning",
+        message=f"{len(fb)} of {n} slices ({100 * fb_share:.0f} %) fell back to intensity registration "
+                f"(first: {', '.join(fb[:5])})",
+        fix="the photos probably show no consistent fiducial corner: set register_method: intensity in the "
+            "sheet (or register.method: auto)", figure=figures.get("drift"))
+
+
+def _jump_check(rows: list[dict], shifts: dict[int, float], method: str, figures: dict[str, str]) -> Check:
+    """The registered slices more than ``JUMP_PX`` off the stack's smooth course (the worst
+    six named); gated for the fiducial method only."""
+    jumps = [(i, s) for i, s in shifts.items() if np.isfinite(s) and s > JUMP_PX]
+    names = {r["slice"]: r["name"] for r in rows}
+    n_pairs = max(1, len([s for s in shifts.values() if np.isfinite(s)]))
+    worst = sorted(jumps, key=lambda t: -t[1])[:6]
+    too_many = len(jumps) > max(2, JUMP_ERROR_SHARE * n_pairs)
+    return check(
+        "registration", "jumps", len(jumps), f"registered slices <= {JUMP_PX:g} px off the stack's course "
+        f"(error when more than {100 * JUMP_ERROR_SHARE:.0f} % of the pairs)", unit="slices",
+        # only the fiducial method is checked: the intensity method aligns neighbours by their content
+        # (what this measures), and the fossil's own change of shape moves it a little on CT-like stacks
+        bad=bool(jumps) and method == "fiducial", level="error" if too_many else "warning",
+        message=f"{len(jumps)} registered slice(s) lie more than {JUMP_PX:g} px off the stack's smooth course "
+                f"({', '.join(f'{names[i]} {s:.1f} px' for i, s in worst)})",
+        fix="the fiducial edges were probably found on something else: set register_method: intensity in the "
+            "sheet, or add dx_px/dy_px corrections for those slices in config/registration/<specimen>.tsv (or fix "
+            "their correction rows there)",
+        figure=figures.get("drift"))
+
+
+def _residual_check(kept: list[dict], residual_threshold_px: float, figures: dict[str, str]) -> Check:
+    """The share of the kept slices whose fiducial fit residual exceeds the threshold (px)."""
+    n = len(kept)
+    res = [r["name"] for r in kept if np.isfinite(r["residual_px"]) and r["residual_px"] > residual_threshold_px]
+    return check(
+        "registration", "residual_share", round(100 * share(len(res), n), 2),
+        f"<= {100 * RESIDUAL_WARN_SHARE:.0f} % of slices above {residual_threshold_px:g} px", unit="%",
+        bad=share(len(res), n) > RESIDUAL_WARN_SHARE, level="warning",
+        message=f"{len(res)} of {n} slices have a fiducial fit residual above {residual_threshold_px:g} px "
+                f"(first: {', '.join(res[:5])})",
+        fix="check those slices' edges (dust, chips) and add corrections or drop them",
+        figure=figures.get("residual"))
+
+
+def _crop_share_check(box, shape, crop_source: str, crop_blame: str, figures: dict[str, str]) -> Check:
+    """The crop's share of the photo (an automatic crop below ``CROP_SHARE_ERROR`` is an error)."""
+    x0, y0, x1, y1 = box
+    crop_share = (x1 - x0) * (y1 - y0) / float(shape[0] * shape[1])
+    return check(
+        "registration", "crop_share", round(100 * crop_share, 2), f">= {100 * CROP_SHARE_ERROR:.0f} % of the photo",
+        unit="%", bad=crop_share < CROP_SHARE_ERROR and crop_source == "auto",
+        message=f"the common crop is {x1 - x0} x {y1 - y0} px, {100 * crop_share:.1f} % of the "
+                f"{shape[1]} x {shape[0]} px photo",
+        fix=crop_blame or "a few slices are probably registered wrongly (look for jumps) or the edges were found "
+            "on something else: set register_method: intensity in the sheet, drop or correct the slices named in "
+            "the log, or give an explicit crop", figure=figures.get("drift"))
+
+
+def _duplicate_check(duplicates: list[tuple[str, str]], n: int, photographic: bool) -> Check:
+    """Photos that are exact copies of another (``n`` kept slices)."""
+    all_same = len(duplicates) >= n - 1 and n > 1
+    return check(
+        "registration", "duplicate_photos", len(duplicates), "0 photos that are exact copies", unit="pairs",
+        # photographs never repeat to the bit (sensor noise); rendered or segmented stacks with few grey
+        # levels (a synthetic test cube) may: there copies are only reported, unless all are one image
+        bad=bool(duplicates) and (photographic or all_same),
+        message=("every photo of the stack is the same image" if all_same else
+                 f"{len(duplicates)} photo(s) are exact copies of another: "
+                 + ", ".join(f"{a} = {b}" for a, b in duplicates[:5])),
+        fix="replace the copied photos with the right ones, or drop the copies (drop: 1 in "
+            "config/registration/<specimen>.tsv)")
 
 
 def registration_checks(*, rows: list[dict], method: str, choice: dict | None, box, shape,
@@ -1036,69 +1337,17 @@ def registration_checks(*, rows: list[dict], method: str, choice: dict | None, b
         copies are then an error; in rendered or segmented stacks only when all are one image.
     """
     kept = [r for r in rows if not r["dropped"]]
-    n = len(kept)
     out = [Check("registration", "method", method, "auto: fiducial only with a consistent corner",
-                 message=(choice or {}).get("reason", ""))]
-    fb = [r["name"] for r in kept if r["method"] == "intensity-fallback"]
-    fb_share = share(len(fb), n)
-    out.append(check(
-        "registration", "fallback_share", round(100 * fb_share, 2),
-        f"<= {100 * FALLBACK_WARN:.0f} % (error above {100 * FALLBACK_ERROR:.0f} %)", unit="%",
-        bad=fb_share > FALLBACK_WARN, level="error" if fb_share > FALLBACK_ERROR else "warning",
-        message=f"{len(fb)} of {n} slices ({100 * fb_share:.0f} %) fell back to intensity registration "
-                f"(first: {', '.join(fb[:5])})",
-        fix="the photos probably show no consistent fiducial corner: set register_method: intensity in the "
-            "sheet (or register.method: auto)", figure=figures.get("drift")))
-    jumps = [(i, s) for i, s in shifts.items() if np.isfinite(s) and s > JUMP_PX]
-    names = {r["slice"]: r["name"] for r in rows}
-    n_pairs = max(1, len([s for s in shifts.values() if np.isfinite(s)]))
-    worst = sorted(jumps, key=lambda t: -t[1])[:6]
-    too_many = len(jumps) > max(2, JUMP_ERROR_SHARE * n_pairs)
-    out.append(check(
-        "registration", "jumps", len(jumps), f"registered slices <= {JUMP_PX:g} px off the stack's course "
-        f"(error when more than {100 * JUMP_ERROR_SHARE:.0f} % of the pairs)", unit="slices",
-        # only the fiducial method is checked: the intensity method aligns neighbours by their content
-        # (what this measures), and the fossil's own change of shape moves it a little on CT-like stacks
-        bad=bool(jumps) and method == "fiducial", level="error" if too_many else "warning",
-        message=f"{len(jumps)} registered slice(s) lie more than {JUMP_PX:g} px off the stack's smooth course "
-                f"({', '.join(f'{names[i]} {s:.1f} px' for i, s in worst)})",
-        fix="the fiducial edges were probably found on something else: set register_method: intensity in the "
-            "sheet, or add dx_px/dy_px corrections for those slices in config/registration/<specimen>.tsv (or fix "
-            "their correction rows there)",
-        figure=figures.get("drift")))
-    res = [r["name"] for r in kept if np.isfinite(r["residual_px"]) and r["residual_px"] > residual_threshold_px]
-    out.append(check(
-        "registration", "residual_share", round(100 * share(len(res), n), 2),
-        f"<= {100 * RESIDUAL_WARN_SHARE:.0f} % of slices above {residual_threshold_px:g} px", unit="%",
-        bad=share(len(res), n) > RESIDUAL_WARN_SHARE, level="warning",
-        message=f"{len(res)} of {n} slices have a fiducial fit residual above {residual_threshold_px:g} px "
-                f"(first: {', '.join(res[:5])})",
-        fix="check those slices' edges (dust, chips) and add corrections or drop them",
-        figure=figures.get("residual")))
-    x0, y0, x1, y1 = box
-    crop_share = (x1 - x0) * (y1 - y0) / float(shape[0] * shape[1])
-    out.append(check(
-        "registration", "crop_share", round(100 * crop_share, 2), f">= {100 * CROP_SHARE_ERROR:.0f} % of the photo",
-        unit="%", bad=crop_share < CROP_SHARE_ERROR and crop_source == "auto",
-        message=f"the common crop is {x1 - x0} x {y1 - y0} px, {100 * crop_share:.1f} % of the "
-                f"{shape[1]} x {shape[0]} px photo",
-        fix=crop_blame or "a few slices are probably registered wrongly (look for jumps) or the edges were found "
-            "on something else: set register_method: intensity in the sheet, drop or correct the slices named in "
-            "the log, or give an explicit crop", figure=figures.get("drift")))
+                 message=(choice or {}).get("reason", "")),
+           _fallback_check(kept, figures),
+           _jump_check(rows, shifts, method, figures),
+           _residual_check(kept, residual_threshold_px, figures),
+           _crop_share_check(box, shape, crop_source, crop_blame, figures)]
     if block_px:
+        x0, y0, x1, y1 = box
         out.append(Check("registration", "crop_block_share", round(100 * (x1 - x0) * (y1 - y0) / block_px, 2),
                          "informative", unit="%"))
-    all_same = len(duplicates) >= n - 1 and n > 1
-    out.append(check(
-        "registration", "duplicate_photos", len(duplicates), "0 photos that are exact copies", unit="pairs",
-        # photographs never repeat to the bit (sensor noise); rendered or segmented stacks with few grey
-        # levels (a synthetic test cube) may: there copies are only reported, unless all are one image
-        bad=bool(duplicates) and (photographic or all_same),
-        message=("every photo of the stack is the same image" if all_same else
-                 f"{len(duplicates)} photo(s) are exact copies of another: "
-                 + ", ".join(f"{a} = {b}" for a, b in duplicates[:5])),
-        fix="replace the copied photos with the right ones, or drop the copies (drop: 1 in "
-            "config/registration/<specimen>.tsv)"))
+    out.append(_duplicate_check(duplicates, len(kept), photographic))
     return out
 
 
@@ -1106,6 +1355,7 @@ def registration_checks(*, rows: list[dict], method: str, choice: dict | None, b
 
 
 def _parse_crop(crop, shape) -> tuple[int, int, int, int] | None:
+    """``register.crop`` as a box inside the datum photo, or None for ``auto``."""
     if crop is None or (isinstance(crop, str) and crop.strip().lower() == "auto"):
         return None
     if isinstance(crop, str):
@@ -1129,6 +1379,7 @@ def _parse_crop(crop, shape) -> tuple[int, int, int, int] | None:
 
 
 def _toward_datum(i: int, datum: int, active: set[int]) -> int | None:
+    """The nearest active slice from ``i`` towards the datum (the datum itself at most)."""
     step = -1 if i > datum else 1
     j = i + step
     while j != datum + step and 0 <= j:
@@ -1139,19 +1390,19 @@ def _toward_datum(i: int, datum: int, active: set[int]) -> int | None:
 
 
 def _displacement_px(a: Rigid, b: Rigid, shape) -> float:
+    """How far apart (px) two transforms put the photo's corners, at most."""
     h, w = shape[:2]
     pts = np.array([[0, 0], [w - 1, 0], [0, h - 1], [w - 1, h - 1]], float)
     return float(np.max(np.linalg.norm(a.apply(pts) - b.apply(pts), axis=1)))
 
 
 def _scaled(r: Rigid, alpha: float) -> Rigid:
+    """The fraction ``alpha`` of a transform (angle and shift scaled, same centre)."""
     return Rigid(r.angle_deg * alpha, r.dx_px * alpha, r.dy_px * alpha, r.centre)
 
 
 def _plot_drift(path: Path, rows: list[dict]) -> None:
-    # the object-oriented API (no pyplot state): safe in a worker thread
-    from matplotlib.figure import Figure
-
+    """``drift.png``: dx, dy and angle of every slice's transform, fallbacks circled."""
     idx = np.array([r["slice"] for r in rows])
     keep = np.array([not r["dropped"] for r in rows])
     fig = Figure(figsize=(8, 6.5))
@@ -1173,8 +1424,7 @@ def _plot_drift(path: Path, rows: list[dict]) -> None:
 
 
 def _plot_residual(path: Path, rows: list[dict], threshold_px: float) -> None:
-    from matplotlib.figure import Figure
-
+    """``residual.png``: every slice's fiducial fit residual against the threshold (px)."""
     idx = np.array([r["slice"] for r in rows])
     res = np.array([r["residual_px"] for r in rows], float)
     fig = Figure(figsize=(8, 3.5))
@@ -1209,334 +1459,634 @@ def _blas_single_threaded(func):
     return wrapper
 
 
-@_blas_single_threaded
-def register_specimen(
-    slices: list[SliceFile],
-    out_dir: Path,
-    *,
-    transforms_tsv: Path,
-    crop_json: Path,
-    drift_png: Path,
-    residual_png: Path,
-    method: str = "fiducial",
-    corner: str = "auto",
-    datum: int = 0,
-    fallback: str = "intensity",
-    residual_threshold_px: float = 0.75,
-    crop="auto",
-    crop_margin_px: int = 6,
-    intensity_reference: str = "neighbour",
-    max_angle_deg: float = 3.0,
-    corrections_tsv: Path | None = None,
-    threads: int = 1,
-    qc_strict: bool = True,
-    qc_failed_dir: Path | None = None,
-    specimen: str = "",
-    log: logging.Logger | None = None,
-) -> list[dict]:
-    """Register and crop a slice stack; write ``out_dir/{name}.png`` for every kept slice.
+@dataclass(frozen=True)
+class _Stack:
+    """The photos of one run as the registration sees them: the slices in order, the datum
+    (index and photo), the manual corrections and the slices they drop (``active``: the
+    indices of the others, in order)."""
 
-    Pass 1 reads one photo at a time and finds its transform ``G_i`` (photo -> datum);
-    pass 2 reads each photo again, warps it into the common crop box and writes a
-    lossless PNG. At most ``threads`` photos are in memory at once (plus the datum).
+    slices: list[SliceFile]
+    names: list[str]
+    datum: int
+    datum_img: np.ndarray
+    corrections: dict[str, Correction]
+    corrections_tsv: Path | None
+    dropped: set[int]
+    active: list[int]
 
-    Outputs: ``transforms_tsv`` (columns slice, name, file, dx_px, dy_px, angle_deg,
-    residual_px, method, manual, dropped), ``crop_json``, ``drift_png`` and
-    ``residual_png``. Dropped slices have empty (nan) transforms and no image.
+    @property
+    def shape(self) -> tuple[int, ...]:
+        return self.datum_img.shape
 
-    ``method="auto"`` chooses fiducial or intensity per stack (:func:`choose_method`). The
-    result is checked (:func:`registration_checks`): the checks are stored under ``"qc"`` in
-    ``crop_json`` and returned; with ``qc_strict`` an error stops the registration
-    (:class:`grindstack.qc.QCError`) after copying the plots and the table to
-    ``qc_failed_dir``. ``specimen`` names the stack in the QC lines.
+    @property
+    def centre(self) -> tuple[float, float]:
+        return image_centre(self.shape)
 
-    Raises :class:`InputError` for bad parameters, a bad corrections file, a datum photo
-    without findable edges (fiducial method), a slice without edges when
-    ``fallback: none``, an explicit crop that leaves a photo, and slices that leave no
-    common crop (naming them).
-    """
-    log = log or _log
-    out_dir = Path(out_dir)
-    if method not in METHODS:
-        raise InputError(f"register.method {method!r}: must be one of {', '.join(METHODS)}")
-    if corner != "auto" and corner not in CORNERS:
-        raise InputError(f"register.corner {corner!r}: must be auto or one of {', '.join(CORNERS)}")
-    if fallback not in ("intensity", "none"):
-        raise InputError(f"register.fallback {fallback!r}: must be intensity or none")
-    if intensity_reference not in ("neighbour", "datum"):
-        raise InputError(f"register.intensity_reference {intensity_reference!r}: must be neighbour or datum")
-    n = len(slices)
-    if n == 0:
+    def read(self, i: int) -> np.ndarray:
+        """Read the photo of slice ``i``, which must have the datum photo's size."""
+        img = read_slice(self.slices[i])
+        shape = self.shape
+        if img.shape != shape:
+            raise InputError(f"{self.slices[i].path}: size {img.shape[1]}x{img.shape[0]}x{img.shape[2]} differs "
+                             f"from the datum photo's {shape[1]}x{shape[0]}x{shape[2]}")
+        return img
+
+    def photo(self, i: int) -> np.ndarray:
+        """The photo of slice ``i`` (the datum's from memory)."""
+        return self.datum_img if i == self.datum else self.read(i)
+
+
+@dataclass(frozen=True)
+class _Outputs:
+    """Where the registration writes (:func:`register_specimen`)."""
+
+    slices_dir: Path
+    transforms_tsv: Path
+    crop_json: Path
+    drift_png: Path
+    residual_png: Path
+    qc_failed_dir: Path | None
+
+
+@dataclass
+class _Found:
+    """Pass 1, per active slice: the automatic transform ``G_i`` (photo -> datum), how it was
+    found, the fiducial fit residual (px; fiducial slices only) and the packed coarse block
+    mask (fiducial method); and the datum's fiducial fit (fiducial method)."""
+
+    auto: dict[int, Rigid]
+    method: dict[int, str]
+    residual: dict[int, float] = field(default_factory=dict)
+    masks: dict[int, np.ndarray] = field(default_factory=dict)
+    datum_fit: FiducialFit | None = None
+
+
+@dataclass(frozen=True)
+class _Registered:
+    """What pass 1, the corrections, the crop and pass 2 found (:func:`register_specimen`)."""
+
+    found: _Found
+    rows: list[dict]
+    box: tuple[int, int, int, int]
+    source: str
+    crop_blame: str
+    duplicates: list[tuple[str, str]]
+    deviations: np.ndarray
+
+
+def check_register_params(params: RegisterParams, n_slices: int) -> None:
+    """Raise :class:`InputError` for a setting of ``register`` outside its allowed values,
+    or a datum that is not a slice index (``n_slices`` in the stack)."""
+    if params.method not in METHODS:
+        raise InputError(f"register.method {params.method!r}: must be one of {', '.join(METHODS)}")
+    if params.corner != "auto" and params.corner not in CORNERS:
+        raise InputError(f"register.corner {params.corner!r}: must be auto or one of {', '.join(CORNERS)}")
+    if params.fallback not in ("intensity", "none"):
+        raise InputError(f"register.fallback {params.fallback!r}: must be intensity or none")
+    if params.intensity_reference not in ("neighbour", "datum"):
+        raise InputError(f"register.intensity_reference {params.intensity_reference!r}: must be neighbour or datum")
+    if n_slices == 0:
         raise InputError("register: no slices")
-    if not (0 <= int(datum) < n):
-        raise InputError(f"register.datum {datum}: must be a slice index from 0 to {n - 1}")
-    datum = int(datum)
-    threads = max(1, int(threads))
+    if not (0 <= int(params.datum) < n_slices):
+        raise InputError(f"register.datum {params.datum}: must be a slice index from 0 to {n_slices - 1}")
+
+
+def _open_stack(slices: list[SliceFile], datum: int, corrections_tsv: Path | None) -> _Stack:
+    """Read the corrections and the datum photo (a dropped datum is an :class:`InputError`)."""
     names = [s.name for s in slices]
     corrections = read_corrections(Path(corrections_tsv), names) if corrections_tsv else {}
     dropped = {i for i, nm in enumerate(names) if corrections.get(nm, Correction()).drop}
     if datum in dropped:
         raise InputError(f"{corrections_tsv}: the datum slice {names[datum]} is dropped; "
                          "choose another register.datum or keep it")
-    active = [i for i in range(n) if i not in dropped]
-    active_set = set(active)
+    active = [i for i in range(len(slices)) if i not in dropped]
+    return _Stack(slices, names, datum, read_slice(slices[datum]), corrections, corrections_tsv, dropped, active)
 
-    datum_img = read_slice(slices[datum])
-    shape = datum_img.shape
-    centre = image_centre(shape)
-    f = COARSE_FACTOR
-    coarse_shape = (shape[0] // f, shape[1] // f)
 
-    def read_checked(i: int) -> np.ndarray:
-        img = read_slice(slices[i])
-        if img.shape != shape:
-            raise InputError(f"{slices[i].path}: size {img.shape[1]}x{img.shape[0]}x{img.shape[2]} differs "
-                             f"from the datum photo's {shape[1]}x{shape[0]}x{shape[2]}")
-        return img
+def _resolve_method(stack: _Stack, params: RegisterParams, log: logging.Logger) -> tuple[str, dict | None]:
+    """``register.method``, with ``auto`` decided by :func:`choose_method` (and its figures)."""
+    if params.method != "auto":
+        return params.method, None
+    method, choice = choose_method([stack.slices[i] for i in stack.active], stack.active.index(stack.datum),
+                                   params.corner, max_angle_deg=params.max_angle_deg,
+                                   crop_margin_px=params.crop_margin_px)
+    log.info("register.method auto -> %s: %s", method, choice["reason"])
+    return method, choice
 
-    auto: dict[int, Rigid] = {}
-    residual: dict[int, float] = {}
-    meth: dict[int, str] = {}
-    masks: dict[int, np.ndarray] = {}
-    datum_fit = None
-    choice = None
-    if method == "auto":
-        method, choice = choose_method([slices[i] for i in active], active.index(datum), corner,
-                                       max_angle_deg=max_angle_deg, crop_margin_px=crop_margin_px)
-        log.info("register.method auto -> %s: %s", method, choice["reason"])
-    log.info("registering %d slices (%d dropped) by %s, datum %s, threads %d",
-             n, len(dropped), method, names[datum], threads)
-    specimen = specimen or out_dir.parent.name
 
-    with ThreadPoolExecutor(max_workers=threads) as pool:
-        # ----------------------------------------------------------- pass 1: transforms
-        if method == "none":
-            for i in active:
-                auto[i], meth[i] = Rigid.identity(centre), "none"
-        elif method == "fiducial":
-            dgrey = datum_img
-            dmask = block_mask(dgrey, f)
-            try:
-                datum_fit = fit_fiducial_edges(dgrey, corner, mask=dmask)
-            except FiducialError as e:
-                raise InputError(
-                    f"{slices[datum].path}: the fiducial edges of the datum photo are not found ({e}); "
-                    "set register.corner, choose another register.datum, or use register.method: intensity"
-                ) from None
-            corner_used = datum_fit.corner
-            log.info("datum %s: corner %s at (%.2f, %.2f), edges %.4f / %.4f deg, residual %.3f px",
-                     names[datum], corner_used, *datum_fit.corner_xy, datum_fit.angle_h_deg,
-                     datum_fit.angle_v_deg, datum_fit.residual_px)
+# ---------------------------------------------------------------------------- pass 1: transforms
 
-            def fit_task(i):
-                g = dgrey if i == datum else read_checked(i)
-                m = dmask if i == datum else block_mask(g, f)
-                try:
-                    return i, fit_fiducial_edges(g, corner_used, mask=m), m, None
-                except FiducialError as e:
-                    return i, None, m, str(e)
 
-            failed = {}
-            for i, fit, m, err in pool.map(fit_task, active):
-                masks[i] = np.packbits(m)
-                if fit is None:
-                    failed[i] = err
-                    continue
-                auto[i] = rigid_from_fiducials(fit, datum_fit)
-                residual[i] = fit.residual_px
-                meth[i] = "fiducial"
-            for i in sorted(failed, key=lambda k: abs(k - datum)):
-                if fallback == "none":
-                    raise InputError(
-                        f"{slices[i].path}: fiducial edges not found ({failed[i]}); set register.fallback: "
-                        f"intensity, or drop the slice in the corrections file"
-                    )
-                j = _toward_datum(i, datum, active_set)
-                t = register_intensity(read_checked(i), read_checked(j), max_angle_deg)
-                auto[i] = auto[j].compose(t)
-                meth[i] = "intensity-fallback"
-                log.warning("slice %s: fiducial edges not found (%s); registered by intensity against "
-                            "slice %s instead (method intensity-fallback)", names[i], failed[i], names[j])
-        else:  # intensity
-            dgrey = to_grey(datum_img)
-            others = [i for i in active if i != datum]
+def _find_transforms(stack: _Stack, method: str, params: RegisterParams, pool: ThreadPoolExecutor,
+                     log: logging.Logger) -> _Found:
+    """Pass 1: the automatic transform of every active slice by ``method``."""
+    if method == "none":
+        return _Found({i: Rigid.identity(stack.centre) for i in stack.active}, {i: "none" for i in stack.active})
+    if method == "fiducial":
+        return _register_by_fiducials(stack, params, pool, log)
+    return _register_by_intensity(stack, params, pool, log)
 
-            def pair_task(i):
-                ref_i = datum if intensity_reference == "datum" else _toward_datum(i, datum, active_set)
-                ref = dgrey if ref_i == datum else read_checked(ref_i)
-                t, ncc = register_intensity_detail(read_checked(i), ref, max_angle_deg)
-                return i, ref_i, t, ncc
 
-            pair = {i: (j, t, ncc) for i, j, t, ncc in pool.map(pair_task, others)}
-            auto[datum] = Rigid.identity(centre)
-            meth[datum] = "intensity"
-            if intensity_reference == "datum":
-                for i in others:
-                    auto[i], meth[i] = pair[i][1], "intensity"
-            else:
-                # keyframes: every k-th step from the datum, register directly to the datum
-                steps = {}
-                for direction in (1, -1):
-                    run = [i for i in (active if direction == 1 else active[::-1])
-                           if (i - datum) * direction > 0]
-                    for s, i in enumerate(run, start=1):
-                        steps[i] = (direction, s)
-                keys = [i for i in others if steps[i][1] % KEYFRAME_EVERY == 0]
+def _fit_datum(stack: _Stack, corner: str, log: logging.Logger) -> tuple[FiducialFit, np.ndarray]:
+    """The datum photo's fiducial fit and coarse block mask (:class:`InputError` without edges)."""
+    dmask = block_mask(stack.datum_img, COARSE_FACTOR)
+    try:
+        datum_fit = fit_fiducial_edges(stack.datum_img, corner, mask=dmask)
+    except FiducialError as e:
+        raise InputError(
+            f"{stack.slices[stack.datum].path}: the fiducial edges of the datum photo are not found ({e}); "
+            "set register.corner, choose another register.datum, or use register.method: intensity"
+        ) from None
+    log.info("datum %s: corner %s at (%.2f, %.2f), edges %.4f / %.4f deg, residual %.3f px",
+             stack.names[stack.datum], datum_fit.corner, *datum_fit.corner_xy, datum_fit.angle_h_deg,
+             datum_fit.angle_v_deg, datum_fit.residual_px)
+    return datum_fit, dmask
 
-                def key_task(i):
-                    return (i, *register_intensity_detail(read_checked(i), dgrey, max_angle_deg))
 
-                direct = {i: (t, ncc) for i, t, ncc in pool.map(key_task, keys)}
-                for direction in (1, -1):
-                    run = [i for i in (active if direction == 1 else active[::-1]) if (i - datum) * direction > 0]
-                    since = []
-                    for i in run:
-                        j, t, ncc = pair[i]
-                        auto[i] = auto[j].compose(t)
-                        meth[i] = "intensity"
-                        since.append(i)
-                        if i in direct:
-                            d, dncc = direct[i]
-                            disc = _displacement_px(d, auto[i], shape)
-                            chain_ncc = float(np.median([pair[m_i][2] for m_i in since]))
-                            if dncc >= 0.5 and disc <= 2.0:
-                                e = d.compose(auto[i].inverse())
-                                for k, m_i in enumerate(since, start=1):
-                                    auto[m_i] = _scaled(e, k / len(since)).compose(auto[m_i])
-                                log.info("keyframe %s: chained drift %.2f px corrected against the datum",
-                                         names[i], disc)
-                            else:
-                                log.info("keyframe %s: direct registration to the datum not trusted "
-                                         "(ncc %.3f vs %.3f between neighbours, discrepancy %.1f px); chain kept",
-                                         names[i], dncc, chain_ncc, disc)
-                            since = []
+def _fit_slice(stack: _Stack, corner: str, dmask: np.ndarray, i: int):
+    """Slice ``i``'s fiducial fit at ``corner`` (None and why where the edges are not
+    found) and its coarse block mask: ``(i, fit, mask, error)``."""
+    g = stack.photo(i)
+    m = dmask if i == stack.datum else block_mask(g, COARSE_FACTOR)
+    try:
+        return i, fit_fiducial_edges(g, corner, mask=m), m, None
+    except FiducialError as e:
+        return i, None, m, str(e)
 
-        # ----------------------------------------------------------- corrections
-        final: dict[int, Rigid] = {}
-        manual = set()
-        for i in active:
-            c = corrections.get(names[i])
-            g = auto[i]
-            if c is not None and (c.dx_px or c.dy_px or c.angle_deg):
-                g = Rigid(c.angle_deg, c.dx_px, c.dy_px, centre).compose(g)
-                manual.add(i)
-            final[i] = g
-        manual |= dropped
 
-        # ----------------------------------------------------------- crop
-        box = _parse_crop(crop, shape)
-        named = {names[i]: final[i] for i in active}
-        crop_blame = ""
-        if box is None and method == "none" and not manual:
-            # nothing moved: the whole frame (an already aligned CT loses no border)
-            box, source = (0, 0, shape[1], shape[0]), "auto"
-        elif box is None:
-            def footprint_task(i):
-                m = (np.unpackbits(masks[i], count=coarse_shape[0] * coarse_shape[1]).reshape(coarse_shape).astype(bool)
-                     if i in masks else np.ones(coarse_shape, bool))
-                return footprint_in_datum(m, final[i], f, coarse_shape)
+def _register_by_fiducials(stack: _Stack, params: RegisterParams, pool: ThreadPoolExecutor,
+                           log: logging.Logger) -> _Found:
+    """The fiducial method: every slice's edges against the datum's; slices without edges
+    fall back to intensity (:func:`_fall_back_to_intensity`)."""
+    datum_fit, dmask = _fit_datum(stack, params.corner, log)
+    found = _Found({}, {}, datum_fit=datum_fit)
+    failed = {}
+    for i, fit, m, err in pool.map(functools.partial(_fit_slice, stack, datum_fit.corner, dmask), stack.active):
+        found.masks[i] = np.packbits(m)
+        if fit is None:
+            failed[i] = err
+            continue
+        found.auto[i] = rigid_from_fiducials(fit, datum_fit)
+        found.residual[i] = fit.residual_px
+        found.method[i] = "fiducial"
+    _fall_back_to_intensity(stack, found, failed, params, log)
+    return found
 
-            fps = dict(zip(active, pool.map(footprint_task, active), strict=True))
-            fp = np.logical_and.reduce(list(fps.values()))
-            region = auto_crop_region(coarse_shape, f, datum_fit, crop_margin_px)
-            try:
-                box = auto_crop(fp, f, datum_fit=datum_fit, margin_px=crop_margin_px)
-            except InputError as exc:
-                why = _crop_blame_text(fps, region, names, manual, corrections_tsv, specimen)
-                _keep_registration_evidence(qc_failed_dir, final, names, slices, residual, meth, manual, dropped,
-                                            drift_png, residual_png, residual_threshold_px, why or str(exc))
-                if not why:
-                    raise
-                raise InputError(why) from None
-            if (box[2] - box[0]) * (box[3] - box[1]) < CROP_SHARE_ERROR * shape[0] * shape[1]:
-                crop_blame = _crop_blame_text(fps, region, names, manual, corrections_tsv, specimen)
-                if crop_blame:
-                    log.warning("%s", crop_blame)
-            del fps
-            for _ in range(16):
-                try:
-                    check_crop(box, named, shape)
-                    break
-                except InputError:
-                    box = (box[0] + 1, box[1] + 1, box[2] - 1, box[3] - 1)
-            check_crop(box, named, shape)
-            source = "auto"
+
+def _fall_back_to_intensity(stack: _Stack, found: _Found, failed: dict[int, str], params: RegisterParams,
+                            log: logging.Logger) -> None:
+    """Register the slices whose edges were not found (``failed``: index -> why) by
+    intensity against their neighbour towards the datum, nearest the datum first (an
+    :class:`InputError` with ``register.fallback: none``)."""
+    active = set(stack.active)
+    for i in sorted(failed, key=lambda k: abs(k - stack.datum)):
+        if params.fallback == "none":
+            raise InputError(
+                f"{stack.slices[i].path}: fiducial edges not found ({failed[i]}); set register.fallback: "
+                f"intensity, or drop the slice in the corrections file"
+            )
+        j = _toward_datum(i, stack.datum, active)
+        t = register_intensity(stack.read(i), stack.read(j), params.max_angle_deg)
+        found.auto[i] = found.auto[j].compose(t)
+        found.method[i] = "intensity-fallback"
+        log.warning("slice %s: fiducial edges not found (%s); registered by intensity against "
+                    "slice %s instead (method intensity-fallback)", stack.names[i], failed[i], stack.names[j])
+
+
+def runs_from_datum(active: list[int], datum: int) -> list[tuple[int, list[int]]]:
+    """The active slices after the datum (going up) and before it (going down), each in
+    the order they are chained from the datum: ``[(1, up), (-1, down)]``."""
+    return [(direction, [i for i in (active if direction == 1 else active[::-1]) if (i - datum) * direction > 0])
+            for direction in (1, -1)]
+
+
+def keyframes(active: list[int], datum: int, every: int = KEYFRAME_EVERY) -> list[int]:
+    """The slices registered directly to the datum as well (every ``every``-th active slice
+    along each run from the datum), in the order of ``active``.
+
+    Parameters
+    ----------
+    active : list of int
+        The slices kept, in order.
+    datum : int
+        The datum's index.
+    every : int
+        Keyframe spacing, in active slices.
+    """
+    step = {i: s for _, run in runs_from_datum(active, datum) for s, i in enumerate(run, start=1)}
+    return [i for i in active if i != datum and step[i] % every == 0]
+
+
+def spread_drift_correction(chain: list[Rigid], keyframe: Rigid) -> list[Rigid]:
+    """Correct the chained transforms since the last keyframe (``chain``, the keyframe's
+    own last) by the drift their end shows against the keyframe's direct registration: the
+    error ``E = keyframe o chain[-1]^-1`` is applied in equal fractions, ``k / n`` of it to
+    the ``k``-th of ``n`` (so the last becomes the keyframe's transform)."""
+    e = keyframe.compose(chain[-1].inverse())
+    return [_scaled(e, k / len(chain)).compose(g) for k, g in enumerate(chain, start=1)]
+
+
+def _pair_registration(stack: _Stack, dgrey: np.ndarray, params: RegisterParams, i: int):
+    """Slice ``i`` registered by intensity to its reference (the datum, or its neighbour
+    towards the datum): ``(i, reference index, transform, ncc)``."""
+    if params.intensity_reference == "datum":
+        ref_i = stack.datum
+    else:
+        ref_i = _toward_datum(i, stack.datum, set(stack.active))
+    ref = dgrey if ref_i == stack.datum else stack.read(ref_i)
+    t, ncc = register_intensity_detail(stack.read(i), ref, params.max_angle_deg)
+    return i, ref_i, t, ncc
+
+
+def _direct_registration(stack: _Stack, dgrey: np.ndarray, max_angle_deg: float, i: int):
+    """Slice ``i`` registered by intensity to the datum: ``(i, transform, ncc)``."""
+    return (i, *register_intensity_detail(stack.read(i), dgrey, max_angle_deg))
+
+
+def _register_by_intensity(stack: _Stack, params: RegisterParams, pool: ThreadPoolExecutor,
+                           log: logging.Logger) -> _Found:
+    """The intensity method: each slice to the datum, or chained through its neighbours
+    towards the datum with keyframes correcting the drift (:func:`_chain_run`)."""
+    dgrey = to_grey(stack.datum_img)
+    others = [i for i in stack.active if i != stack.datum]
+    pair = {i: (j, t, ncc) for i, j, t, ncc in
+            pool.map(functools.partial(_pair_registration, stack, dgrey, params), others)}
+    found = _Found({stack.datum: Rigid.identity(stack.centre)}, {stack.datum: "intensity"})
+    if params.intensity_reference == "datum":
+        for i in others:
+            found.auto[i], found.method[i] = pair[i][1], "intensity"
+        return found
+    keys = keyframes(stack.active, stack.datum)
+    direct = {i: (t, ncc) for i, t, ncc in
+              pool.map(functools.partial(_direct_registration, stack, dgrey, params.max_angle_deg), keys)}
+    for _, run in runs_from_datum(stack.active, stack.datum):
+        _chain_run(stack, run, pair, direct, found, log)
+    return found
+
+
+def _chain_run(stack: _Stack, run: list[int], pair: dict, direct: dict, found: _Found, log: logging.Logger) -> None:
+    """Chain the neighbour registrations along ``run`` (away from the datum); at each
+    keyframe whose direct registration is trusted (ncc >= 0.5, within 2 px of the chain),
+    spread the drift since the last keyframe (:func:`spread_drift_correction`)."""
+    since = []
+    for i in run:
+        j, t, _ = pair[i]
+        found.auto[i] = found.auto[j].compose(t)
+        found.method[i] = "intensity"
+        since.append(i)
+        if i not in direct:
+            continue
+        d, dncc = direct[i]
+        disc = _displacement_px(d, found.auto[i], stack.shape)
+        chain_ncc = float(np.median([pair[m_i][2] for m_i in since]))
+        if dncc >= 0.5 and disc <= 2.0:
+            corrected = spread_drift_correction([found.auto[m_i] for m_i in since], d)
+            found.auto.update(zip(since, corrected, strict=True))
+            log.info("keyframe %s: chained drift %.2f px corrected against the datum", stack.names[i], disc)
         else:
-            check_crop(box, named, shape)
-            source = "explicit"
-        box = tuple(int(v) for v in box)
-        x0, y0, x1, y1 = box
-        log.info("crop %s: [%d, %d, %d, %d) = %d x %d px", source, x0, y0, x1, y1, x1 - x0, y1 - y0)
+            log.info("keyframe %s: direct registration to the datum not trusted "
+                     "(ncc %.3f vs %.3f between neighbours, discrepancy %.1f px); chain kept",
+                     stack.names[i], dncc, chain_ncc, disc)
+        since = []
 
-        # ----------------------------------------------------------- tables, plots
-        rows = _transform_rows(names, slices, final, residual, meth, manual, dropped)
 
-        def report_task():
-            cols = ["slice", "name", "file", "dx_px", "dy_px", "angle_deg", "residual_px", "method", "manual",
-                    "dropped"]
-            with atomic_path(transforms_tsv) as tmp:
-                with open(tmp, "w", encoding="utf-8") as fh:
-                    fh.write("\t".join(cols) + "\n")
-                    for r in rows:
-                        fh.write("\t".join(
-                            f"{r[c]:.6f}" if isinstance(r[c], float) else str(r[c]) for c in cols
-                        ) + "\n")
-            _plot_drift(drift_png, rows)
-            _plot_residual(residual_png, rows, residual_threshold_px)
+# ---------------------------------------------------------------------------- corrections and crop
 
-        # ----------------------------------------------------------- pass 2: warp + write
-        out_dir.mkdir(parents=True, exist_ok=True)
 
-        def write_task(i):
-            img = datum_img if i == datum else read_checked(i)
-            out = warp_slice(img, final[i], box)
-            write_image(out_dir / f"{names[i]}.png", out, attributes=PNG_ATTRIBUTES)
-            small = _downsample(to_grey(out), SHIFT_FACTOR) if min(out.shape[:2]) >= 8 * SHIFT_FACTOR else None
-            return hashlib.blake2b(np.ascontiguousarray(img).tobytes(), digest_size=16).hexdigest(), small
+def apply_corrections(auto: dict[int, Rigid], corrections: dict[str, Correction], names: list[str],
+                      active: list[int], centre: tuple[float, float]) -> tuple[dict[int, Rigid], set[int]]:
+    """Compose each slice's manual correction after its automatic transform.
 
-        # the reports (matplotlib: mostly Python, holds the interpreter lock) run on one worker
-        # while the others warp and write (Pillow, OpenImageIO and zlib release it)
-        report = pool.submit(report_task)
-        steps, seen, duplicates, prev = [], {}, [], None
-        for i, (digest, small) in zip(active, pool.map(write_task, active), strict=True):
-            if digest in seen:
-                duplicates.append((names[i], names[seen[digest]]))
-            seen.setdefault(digest, i)
-            ok = prev is not None and small is not None
-            steps.append(neighbour_shift_px(prev, small) if ok else np.zeros(2))
-            prev = small
-        report.result()
+    Parameters
+    ----------
+    auto : dict of int to Rigid
+        Slice index -> automatic transform ``G_i`` (photo -> datum).
+    corrections : dict of str to Correction
+        Slice name -> manual correction (:func:`read_corrections`).
+    names : list of str
+        The slice names, by index.
+    active : list of int
+        The slices kept (not dropped), in order.
+    centre : (float, float)
+        The image centre (px) the corrections turn about.
+
+    Returns
+    -------
+    (final, manual)
+        Slice index -> final transform ``C_i o G_i``, and the slices with a non-zero correction.
+    """
+    final: dict[int, Rigid] = {}
+    manual = set()
+    for i in active:
+        c = corrections.get(names[i])
+        g = auto[i]
+        if c is not None and (c.dx_px or c.dy_px or c.angle_deg):
+            g = Rigid(c.angle_deg, c.dx_px, c.dy_px, centre).compose(g)
+            manual.add(i)
+        final[i] = g
+    return final, manual
+
+
+def shrink_crop_to_photos(box, transforms: dict[str, Rigid], shape, max_steps: int = 16) -> tuple[int, ...]:
+    """The automatic crop box (datum px) shrunk by one pixel on every side at a time, at
+    most ``max_steps`` times, until it reads inside every slice's photo (the coarse
+    footprints are conservative but not exact); an :class:`InputError` naming the slice
+    when it still leaves one (:func:`check_crop`).
+
+    Parameters
+    ----------
+    box : tuple of int
+        ``(x0, y0, x1, y1)`` in datum pixels.
+    transforms : dict of str to Rigid
+        Slice name -> final ``G`` (photo -> datum).
+    shape : tuple
+        The photos' ``(h, w, ...)``.
+    max_steps : int
+        How many 1 px steps at most.
+    """
+    for _ in range(max_steps):
+        try:
+            check_crop(box, transforms, shape)
+            return box
+        except InputError:
+            box = (box[0] + 1, box[1] + 1, box[2] - 1, box[3] - 1)
+    check_crop(box, transforms, shape)
+    return box
+
+
+def _unpacked_footprint(masks: dict[int, np.ndarray], final: dict[int, Rigid], coarse_shape, i: int) -> np.ndarray:
+    """Slice ``i``'s coarse footprint in the datum frame: its block mask (fiducial method)
+    or its whole photo, warped by its final transform."""
+    m = (np.unpackbits(masks[i], count=coarse_shape[0] * coarse_shape[1]).reshape(coarse_shape).astype(bool)
+         if i in masks else np.ones(coarse_shape, bool))
+    return footprint_in_datum(m, final[i], COARSE_FACTOR, coarse_shape)
+
+
+def _automatic_crop(stack: _Stack, found: _Found, final: dict[int, Rigid], margin_px: int,
+                    pool: ThreadPoolExecutor, *, blame, keep_evidence, log: logging.Logger):
+    """The automatic crop box and, when it keeps less than ``CROP_SHARE_ERROR`` of the
+    photo, the slices to blame (text). ``blame(footprints, region)`` names the slices that
+    shrink the crop (:func:`_crop_blame_text`); ``keep_evidence(message)`` saves the plots
+    when there is no common crop (then an :class:`InputError`)."""
+    f, shape = COARSE_FACTOR, stack.shape
+    coarse_shape = (shape[0] // f, shape[1] // f)
+    task = functools.partial(_unpacked_footprint, found.masks, final, coarse_shape)
+    fps = dict(zip(stack.active, pool.map(task, stack.active), strict=True))
+    fp = np.logical_and.reduce(list(fps.values()))
+    region = auto_crop_region(coarse_shape, f, found.datum_fit, margin_px)
+    try:
+        box = auto_crop(fp, f, datum_fit=found.datum_fit, margin_px=margin_px)
+    except InputError as exc:
+        why = blame(fps, region)
+        keep_evidence(why or str(exc))
+        if not why:
+            raise
+        raise InputError(why) from None
+    crop_blame = ""
+    if (box[2] - box[0]) * (box[3] - box[1]) < CROP_SHARE_ERROR * shape[0] * shape[1]:
+        crop_blame = blame(fps, region)
+        if crop_blame:
+            log.warning("%s", crop_blame)
+    del fps
+    named = {stack.names[i]: final[i] for i in stack.active}
+    return shrink_crop_to_photos(box, named, shape), crop_blame
+
+
+def _choose_crop(stack: _Stack, method: str, params: RegisterParams, found: _Found, final: dict[int, Rigid],
+                 manual: set[int], pool: ThreadPoolExecutor, *, blame, keep_evidence, log: logging.Logger):
+    """The crop box (datum px), its source (``auto`` or ``explicit``) and the slices blamed
+    for a small automatic crop (text): the whole frame when nothing moved (method none, no
+    corrections: an already aligned CT loses no border), else ``register.crop`` checked
+    against every photo, or the automatic crop (:func:`_automatic_crop`)."""
+    shape = stack.shape
+    box = _parse_crop(params.crop, shape)
+    crop_blame = ""
+    if box is None and method == "none" and not manual:
+        box, source = (0, 0, shape[1], shape[0]), "auto"
+    elif box is None:
+        box, crop_blame = _automatic_crop(stack, found, final, params.crop_margin_px, pool, blame=blame,
+                                          keep_evidence=keep_evidence, log=log)
+        source = "auto"
+    else:
+        check_crop(box, {stack.names[i]: final[i] for i in stack.active}, shape)
+        source = "explicit"
+    box = tuple(int(v) for v in box)
+    x0, y0, x1, y1 = box
+    log.info("crop %s: [%d, %d, %d, %d) = %d x %d px", source, x0, y0, x1, y1, x1 - x0, y1 - y0)
+    return box, source, crop_blame
+
+
+# ---------------------------------------------------------------------------- tables, plots, pass 2
+
+TRANSFORM_COLUMNS = ("slice", "name", "file", "dx_px", "dy_px", "angle_deg", "residual_px", "method", "manual",
+                     "dropped")
+
+
+def write_transforms_tsv(path: Path, rows: list[dict]) -> None:
+    """Write the transforms table (:func:`_transform_rows`): a header of
+    ``TRANSFORM_COLUMNS``, floats with 6 decimals (``nan`` where a slice has none)."""
+    with atomic_path(path) as tmp:
+        with open(tmp, "w", encoding="utf-8") as fh:
+            fh.write("\t".join(TRANSFORM_COLUMNS) + "\n")
+            for r in rows:
+                fh.write("\t".join(
+                    f"{r[c]:.6f}" if isinstance(r[c], float) else str(r[c]) for c in TRANSFORM_COLUMNS
+                ) + "\n")
+
+
+def _write_reports(rows: list[dict], out: _Outputs, threshold_px: float) -> None:
+    """The transforms table and the drift and residual plots."""
+    write_transforms_tsv(out.transforms_tsv, rows)
+    _plot_drift(out.drift_png, rows)
+    _plot_residual(out.residual_png, rows, threshold_px)
+
+
+def _warp_and_write(stack: _Stack, final: dict[int, Rigid], box, slices_dir: Path, i: int):
+    """Pass 2 for slice ``i``: warp its photo into the crop, write the PNG; return the
+    photo's digest and a grey average-down (``SHIFT_FACTOR``) of the registered slice
+    (None when too small) for the neighbour shifts."""
+    img = stack.photo(i)
+    out = warp_slice(img, final[i], box)
+    write_image(slices_dir / f"{stack.names[i]}.png", out, attributes=PNG_ATTRIBUTES)
+    small = _downsample(to_grey(out), SHIFT_FACTOR) if min(out.shape[:2]) >= 8 * SHIFT_FACTOR else None
+    return hashlib.blake2b(np.ascontiguousarray(img).tobytes(), digest_size=16).hexdigest(), small
+
+
+def stack_continuity(names: list[str], active: list[int], written) -> tuple[list[tuple[str, str]], np.ndarray]:
+    """Photos that are exact copies, and how far each registered slice lies off the stack's
+    smooth course (px, :func:`jump_deviation_px`).
+
+    Parameters
+    ----------
+    names : list of str
+        The slice names, by index.
+    active : list of int
+        The slices kept, in order.
+    written : iterable of (str, ndarray or None)
+        Per active slice, in order: the photo's digest and the registered slice's grey
+        average-down (None when too small), as :func:`_warp_and_write` returns them.
+
+    Returns
+    -------
+    (duplicates, deviations)
+        ``(copy, original)`` name pairs; one deviation per active slice (zeros when the
+        last slice has no average-down).
+    """
+    steps, seen, duplicates, prev = [], {}, [], None
+    for i, (digest, small) in zip(active, written, strict=True):
+        if digest in seen:
+            duplicates.append((names[i], names[seen[digest]]))
+        seen.setdefault(digest, i)
+        ok = prev is not None and small is not None
+        steps.append(neighbour_shift_px(prev, small) if ok else np.zeros(2))
+        prev = small
     dev = jump_deviation_px(np.array(steps)) if steps and prev is not None else np.zeros(len(active))
-    shifts = dict(zip(active, dev.tolist(), strict=True))
-    block_px = float(np.unpackbits(masks[datum]).sum()) * f * f if datum in masks else None
-    checks = registration_checks(rows=rows, method=method, choice=choice, box=box, shape=shape, block_px=block_px,
-                                 shifts=shifts, duplicates=duplicates, residual_threshold_px=residual_threshold_px,
-                                 figures={"drift": str(drift_png), "residual": str(residual_png)},
-                                 crop_blame=crop_blame if source == "auto" else "", crop_source=source,
-                                 photographic=is_photographic(datum_img))
-    doc = {"x0": x0, "y0": y0, "x1": x1, "y1": y1, "width": x1 - x0, "height": y1 - y0, "source": source,
-           "datum": names[datum], "method": method, "method_choice": choice,
-           "jump_px": {names[i]: round(v, 3) for i, v in shifts.items() if np.isfinite(v)}}
-    doc["qc"] = qc_gate(checks, specimen=specimen, strict=qc_strict, log=log,
-                        evidence=(Path(qc_failed_dir), [drift_png, residual_png, transforms_tsv])
-                        if qc_failed_dir else None)
-    write_json(crop_json, doc)
-    if qc_failed_dir:
-        clear_failure_evidence(qc_failed_dir)
-    for i in dropped:
-        stale = out_dir / f"{names[i]}.png"
+    return duplicates, dev
+
+
+def _register_stack(stack: _Stack, method: str, params: RegisterParams, out: _Outputs, pool: ThreadPoolExecutor,
+                    specimen: str, log: logging.Logger) -> _Registered:
+    """Pass 1, the corrections, the crop, the reports and pass 2 (on ``pool``)."""
+    found = _find_transforms(stack, method, params, pool, log)
+    final, manual = apply_corrections(found.auto, stack.corrections, stack.names, stack.active, stack.centre)
+    manual |= stack.dropped
+    keep_evidence = functools.partial(
+        _keep_registration_evidence, out.qc_failed_dir, final, stack.names, stack.slices, found.residual,
+        found.method, manual, stack.dropped, out.drift_png, out.residual_png, params.residual_threshold_px)
+    blame = functools.partial(_crop_blame_text, names=stack.names, manual=manual,
+                              corrections_tsv=stack.corrections_tsv, specimen=specimen)
+    box, source, crop_blame = _choose_crop(stack, method, params, found, final, manual, pool, blame=blame,
+                                           keep_evidence=keep_evidence, log=log)
+    rows = _transform_rows(stack.names, stack.slices, final, found.residual, found.method, manual, stack.dropped)
+    out.slices_dir.mkdir(parents=True, exist_ok=True)
+    # the reports (matplotlib: mostly Python, holds the interpreter lock) run on one worker
+    # while the others warp and write (Pillow, OpenImageIO and zlib release it)
+    report = pool.submit(_write_reports, rows, out, params.residual_threshold_px)
+    written = pool.map(functools.partial(_warp_and_write, stack, final, box, out.slices_dir), stack.active)
+    duplicates, deviations = stack_continuity(stack.names, stack.active, written)
+    report.result()
+    return _Registered(found, rows, box, source, crop_blame, duplicates, deviations)
+
+
+# ---------------------------------------------------------------------------- checks and records
+
+
+def _crop_document(stack: _Stack, method: str, choice: dict | None, reg: _Registered,
+                   shifts: dict[int, float]) -> dict:
+    """``crop.json`` without its ``qc``: the box, its source, the datum, the method and
+    why, and each slice's jump off the stack's course (px)."""
+    x0, y0, x1, y1 = reg.box
+    return {"x0": x0, "y0": y0, "x1": x1, "y1": y1, "width": x1 - x0, "height": y1 - y0, "source": reg.source,
+            "datum": stack.names[stack.datum], "method": method, "method_choice": choice,
+            "jump_px": {stack.names[i]: round(v, 3) for i, v in shifts.items() if np.isfinite(v)}}
+
+
+def _remove_dropped_images(slices_dir: Path, stack: _Stack) -> None:
+    """Delete the registered images of dropped slices left from an earlier run."""
+    for i in stack.dropped:
+        stale = slices_dir / f"{stack.names[i]}.png"
         if stale.exists():
             stale.unlink()
 
-    high = [(names[i], residual[i]) for i in active if residual.get(i, 0.0) > residual_threshold_px]
+
+def _warn_high_residuals(stack: _Stack, residual: dict[int, float], threshold_px: float,
+                         log: logging.Logger) -> None:
+    """Log the slices whose fiducial fit residual exceeds the threshold (px)."""
+    high = [(stack.names[i], residual[i]) for i in stack.active if residual.get(i, 0.0) > threshold_px]
     for nm, r in high:
         log.warning("slice %s: fiducial fit residual %.3f px exceeds register.residual_threshold_px %.3g",
-                    nm, r, residual_threshold_px)
+                    nm, r, threshold_px)
     if high:
         log.warning("%d slice(s) above the residual threshold: %s; check them (residual.png) and add "
                     "corrections if needed", len(high), ", ".join(nm for nm, _ in high))
-    log.info("registered %d slices into %s", len(active), out_dir)
+
+
+def _check_and_record(stack: _Stack, method: str, choice: dict | None, params: RegisterParams, reg: _Registered,
+                      out: _Outputs, *, qc_strict: bool, specimen: str, log: logging.Logger) -> list[dict]:
+    """Run the registration gates, write ``crop.json`` (with them), tidy up; the checks."""
+    shifts = dict(zip(stack.active, reg.deviations.tolist(), strict=True))
+    f, masks = COARSE_FACTOR, reg.found.masks
+    block_px = float(np.unpackbits(masks[stack.datum]).sum()) * f * f if stack.datum in masks else None
+    checks = registration_checks(
+        rows=reg.rows, method=method, choice=choice, box=reg.box, shape=stack.shape, block_px=block_px,
+        shifts=shifts, duplicates=reg.duplicates, residual_threshold_px=params.residual_threshold_px,
+        figures={"drift": str(out.drift_png), "residual": str(out.residual_png)},
+        crop_blame=reg.crop_blame if reg.source == "auto" else "", crop_source=reg.source,
+        photographic=is_photographic(stack.datum_img))
+    doc = _crop_document(stack, method, choice, reg, shifts)
+    doc["qc"] = qc_gate(checks, specimen=specimen, strict=qc_strict, log=log,
+                        evidence=(Path(out.qc_failed_dir), [out.drift_png, out.residual_png, out.transforms_tsv])
+                        if out.qc_failed_dir else None)
+    write_json(out.crop_json, doc)
+    if out.qc_failed_dir:
+        clear_failure_evidence(out.qc_failed_dir)
+    _remove_dropped_images(out.slices_dir, stack)
+    _warn_high_residuals(stack, reg.found.residual, params.residual_threshold_px, log)
+    log.info("registered %d slices into %s", len(stack.active), out.slices_dir)
     return doc["qc"]
+
+
+@_blas_single_threaded
+def register_specimen(slices: list[SliceFile], out_dir: Path, *, params: RegisterParams, transforms_tsv: Path,
+                      crop_json: Path, drift_png: Path, residual_png: Path, corrections_tsv: Path | None = None,
+                      threads: int = 1, qc_strict: bool = True, qc_failed_dir: Path | None = None,
+                      specimen: str = "", log: logging.Logger | None = None) -> list[dict]:
+    """Register and crop a slice stack; write ``out_dir/{name}.png`` for every kept slice.
+
+    Pass 1 reads one photo at a time and finds its transform ``G_i`` (photo -> datum);
+    pass 2 reads each photo again, warps it into the common crop box and writes a
+    lossless PNG. At most ``threads`` photos are in memory at once (plus the datum).
+    ``method="auto"`` chooses fiducial or intensity per stack (:func:`choose_method`); the
+    result is checked (:func:`registration_checks`). Dropped slices have empty (nan)
+    transforms and no image.
+
+    Parameters
+    ----------
+    slices : list of SliceFile
+        The photos, in stack order.
+    out_dir : Path
+        Folder of the registered slices.
+    params : RegisterParams
+        The ``register`` section (method, corner, datum, fallback, crop, ...).
+    transforms_tsv, crop_json, drift_png, residual_png : Path
+        The transforms table (columns ``TRANSFORM_COLUMNS``), the crop and the checks (under
+        ``"qc"``), and the two QC plots.
+    corrections_tsv : Path, optional
+        The manual corrections (:func:`read_corrections`).
+    threads : int
+        Worker threads.
+    qc_strict : bool
+        An error of the checks stops the registration (:class:`grindstack.qc.QCError`) after
+        copying the plots and the table to ``qc_failed_dir``.
+    specimen : str
+        Names the stack in the QC lines (default: the parent folder of ``out_dir``).
+    log : logging.Logger, optional
+
+    Returns
+    -------
+    list of dict
+        The checks, as stored in ``crop_json``.
+
+    Raises
+    ------
+    InputError
+        Bad parameters, a bad corrections file, a datum photo without findable edges
+        (fiducial method), a slice without edges when ``fallback: none``, an explicit crop
+        that leaves a photo, and slices that leave no common crop (naming them).
+    """
+    log = log or _log
+    out_dir = Path(out_dir)
+    check_register_params(params, len(slices))
+    stack = _open_stack(slices, int(params.datum), corrections_tsv)
+    threads = max(1, int(threads))
+    method, choice = _resolve_method(stack, params, log)
+    log.info("registering %d slices (%d dropped) by %s, datum %s, threads %d",
+             len(slices), len(stack.dropped), method, stack.names[stack.datum], threads)
+    specimen = specimen or out_dir.parent.name
+    out = _Outputs(out_dir, transforms_tsv, crop_json, drift_png, residual_png, qc_failed_dir)
+    with ThreadPoolExecutor(max_workers=threads) as pool:
+        reg = _register_stack(stack, method, params, out, pool, specimen, log)
+    return _check_and_record(stack, method, choice, params, reg, out, qc_strict=qc_strict, specimen=specimen, log=log)
 
 
 def _crop_blame_text(fps, region, names, manual, corrections_tsv, specimen) -> str:
@@ -1570,7 +2120,19 @@ def _transform_rows(names, slices, final, residual, meth, manual, dropped) -> li
 
 def auto_crop_region(coarse_shape, factor: int, datum_fit: FiducialFit | None, margin_px: int) -> np.ndarray | None:
     """The coarse region the automatic crop may use (block side of the datum's fiducial
-    lines), or None without a fiducial fit."""
+    lines), or None without a fiducial fit.
+
+    Parameters
+    ----------
+    coarse_shape : tuple of int
+        The coarse datum grid.
+    factor : int
+        Its average-down factor.
+    datum_fit : FiducialFit or None
+        The datum's fiducial edges.
+    margin_px : int
+        Inset (full-res px) from the edges.
+    """
     if datum_fit is None:
         return None
     return _fiducial_side(np.ones(coarse_shape, bool), factor, datum_fit, margin_px)

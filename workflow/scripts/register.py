@@ -4,6 +4,7 @@ import json
 from pathlib import Path
 
 from grindstack.io import check_slices, discover_slices
+from grindstack.params import RegisterParams
 from grindstack.provenance import write_provenance
 from grindstack.register import register_specimen
 from grindstack.rulekit import rule_run
@@ -18,6 +19,7 @@ with rule_run(snakemake, "register") as log:
     checks = register_specimen(
         slices,
         Path(out.slices),
+        params=RegisterParams.from_dict(snakemake.params.register),
         transforms_tsv=Path(out.transforms),
         crop_json=Path(out.crop),
         drift_png=Path(out.drift),
@@ -28,7 +30,6 @@ with rule_run(snakemake, "register") as log:
         qc_failed_dir=Path(snakemake.params.qc_failed_dir),
         specimen=snakemake.wildcards.specimen,
         log=log,
-        **snakemake.params.register,
     )
     crop = json.loads(Path(out.crop).read_text())
     write_provenance(
