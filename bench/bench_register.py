@@ -33,6 +33,7 @@ import numpy as np
 from grindstack import io
 from grindstack import register as R
 from grindstack.geometry import Rigid
+from grindstack.imaging import channel_mean
 from grindstack.params import RegisterParams
 
 
@@ -66,7 +67,7 @@ def run_pystackreg(slices, centre) -> list[Rigid]:
     out = [Rigid.identity(centre)]
     acc = np.eye(3)
     for i, s in enumerate(slices):
-        grey = R.to_grey(io.read_slice(s)).astype(np.float64)
+        grey = channel_mean(io.read_slice(s)).astype(np.float64)
         if i > 0:
             # tmat maps output (reference) coordinates to moving-image coordinates
             tmat = sr.register(prev, grey)

@@ -122,17 +122,16 @@ from skimage.filters import threshold_otsu
 from skimage.registration._masked_phase_cross_correlation import cross_correlate_masked
 from skimage.transform import rescale
 
-from grindstack.imaging import average_down, read_threshold, to_grey
+from grindstack.imaging import average_down, block_origin_mm, read_threshold, to_grey
 from grindstack.io import InputError, read_image, read_volume_tiff, registered_stack, write_json
 from grindstack.mesh import (
     MeshPart,
-    _block_origin_mm,
-    _face_area_volume,
-    _level_for,
     compact_mesh,
     connected_components,
     export_glb,
     export_mesh,
+    face_area_volume,
+    level_for,
     mesh_stats,
     mesh_volume,
     point_surface_distances,
@@ -1239,7 +1238,7 @@ class SeamField:
 def seam_field(volume: np.ndarray, threshold: float, spacing_um_zyx, origin_mm_xyz=(0.0, 0.0, 0.0)) -> SeamField:
     """The normalised field of one part's volume (see :class:`SeamField`).
 
-    The level is the one the part's own mesh used (:func:`grindstack.mesh._level_for`);
+    The level is the one the part's own mesh used (:func:`grindstack.mesh.level_for`);
     the scale is half the difference of the median grey above and below it, so that
     the fossil is near +1 and the matrix near -1 in every part (an affine map: the
     surface within each part lies exactly where its own mesh put it; only across the
@@ -1259,7 +1258,7 @@ def seam_field(volume: np.ndarray, threshold: float, spacing_um_zyx, origin_mm_x
         Voxel ``(0, 0, 0)``'s centre in the part's mesh frame, mm.
     """
     vol = np.asarray(volume)
-    level = _level_for(vol, float(threshold))
+    level = level_for(vol, float(threshold))
     sample = vol[:, ::2, ::2].astype(np.float32).ravel()
     above, below = sample[sample > level], sample[sample <= level]
     scale = 0.5 * (float(np.median(above)) - float(np.median(below))) if len(above) and len(below) else 0.0
@@ -1510,7 +1509,7 @@ def _cap_accounting(verts, faces, z_face_mm, band_mm, facing, other_first, grid)
     its first slice's fossil mask on the joined grid ``(x0, y0, sx, sy)``) and of those
     that do not, with the removed ones' bounding box (mm)."""
     sel = cap_faces(verts, faces, z_face_mm, band_mm, facing)
-    area, _ = _face_area_volume(np.asarray(verts, float), np.asarray(faces, np.int64)[sel])
+    area, _ = face_area_volume(np.asarray(verts, float), np.asarray(faces, np.int64)[sel])
     cen = np.asarray(verts, float)[np.asarray(faces, np.int64)[sel]].mean(axis=1)
     x0, y0, sx, sy = grid
     ii = np.rint((cen[:, 0] - x0) / sx).astype(np.int64)
@@ -1576,12 +1575,12 @@ def _keep_parts_pieces(verts, faces, part_meshes, tol_mm: float, log):
 
 
 def _face_area_volume_of_each(verts, faces):
-    return _face_area_volume(np.asarray(verts, float), np.asarray(faces, np.int64))
+    return face_area_volume(np.asarray(verts, float), np.asarray(faces, np.int64))
 
 
 def _face_area_volume_of(verts, faces) -> tuple[float, float]:
     """Total area (mm²) and enclosed volume (mm³) of a mesh."""
-    a, v = _face_area_volume(np.asarray(verts, float), np.asarray(faces, np.int64))
+    a, v = face_area_volume(np.asarray(verts, float), np.asarray(faces, np.int64))
     return float(a.sum()), float(v.sum())
 
 
@@ -1637,7 +1636,7 @@ def _load_seam_field(part: dict, name: str) -> SeamField:
     else:
         raise InputError(f"assembly part {name!r}: no threshold (threshold or threshold_json) for the seam join")
     vol, spacing_um = read_volume_tiff(Path(tif))
-    return seam_field(vol, thr, spacing_um, _block_origin_mm(Path(tif).with_suffix(".json"), spacing_um))
+    return seam_field(vol, thr, spacing_um, block_origin_mm(Path(tif).with_suffix(".json"), spacing_um))
 
 
 def _mesh_kwargs(mesh_params: dict | None, log) -> dict:

@@ -46,7 +46,7 @@ from scipy.sparse.csgraph import connected_components as graph_components
 from skimage.filters import threshold_otsu
 from skimage.measure import marching_cubes
 
-from grindstack.imaging import block_mean, read_threshold
+from grindstack.imaging import block_mean, block_origin_mm, read_threshold
 from grindstack.io import InputError, atomic_path, read_volume_tiff, write_json
 from grindstack.params import MeshParams
 from grindstack.qc import Check, check, clear_failure_evidence, gate
@@ -149,7 +149,7 @@ def downsample_volume(volume: np.ndarray, factor: int, chunk_blocks: int = 16) -
 # ----------------------------------------------------------------------------- isosurface
 
 
-def _level_for(volume: np.ndarray, threshold: float) -> float:
+def level_for(volume: np.ndarray, threshold: float) -> float:
     """The marching-cubes level. For integer volumes and an integral threshold the level
     is ``threshold + 0.5``: it classifies the voxels exactly as ``volume > threshold``
     does, and no vertex falls on (or within float32 rounding of) a voxel corner, which
@@ -231,7 +231,7 @@ def meshing_window(volume: np.ndarray, level: float, close_boundary: bool, chunk
     volume : ndarray (nz, ny, nx)
         Grey volume.
     level : float
-        Marching-cubes level (:func:`_level_for`).
+        Marching-cubes level (:func:`level_for`).
     close_boundary : bool
         Pad with one voxel of background (a capped, watertight surface).
     chunk_slices : int
@@ -418,7 +418,7 @@ def isosurface(
         raise InputError(
             f"the volume must be 3-D with at least 2 voxels on every axis, got shape {volume.shape}"
         )
-    level = _level_for(volume, threshold)
+    level = level_for(volume, threshold)
     window = meshing_window(volume, level, close_boundary, chunk_slices)
     if window is None:
         raise _no_surface(volume, threshold, "an empty surface: no voxel is brighter than it")
@@ -446,7 +446,7 @@ def _face_terms(verts: np.ndarray, faces: np.ndarray):
     return area, vol, cross
 
 
-def _face_area_volume(verts: np.ndarray, faces: np.ndarray, chunk: int = 1 << 18):
+def face_area_volume(verts: np.ndarray, faces: np.ndarray, chunk: int = 1 << 18):
     """Per-face area (mm²) and signed volume term (mm³) of :func:`_face_terms`, computed
     in chunks of faces so the temporaries stay small for big meshes."""
     n = len(faces)
@@ -519,7 +519,7 @@ def mesh_stats(verts: np.ndarray, faces: np.ndarray) -> dict:
     topological measures report no boundary edge and no non-manifold edge or vertex."""
     verts = np.asarray(verts, np.float64)
     faces = np.asarray(faces)
-    area, vol = _face_area_volume(verts, faces)
+    area, vol = face_area_volume(verts, faces)
     topo = _meshset(verts, faces).get_topological_measures()
     n_comp, _ = connected_components(verts, faces)
     lo, hi = verts.min(axis=0), verts.max(axis=0)
@@ -612,7 +612,7 @@ def measure_components(verts: np.ndarray, faces: np.ndarray) -> Components:
     n, flab = connected_components(verts, faces)
     if n == 0:
         raise InputError("the mesh has no faces to clean")
-    _, fvol = _face_area_volume(verts, faces)
+    _, fvol = face_area_volume(verts, faces)
     comp_vol = np.abs(np.bincount(flab, weights=fvol, minlength=n))
     comp_faces = np.bincount(flab, minlength=n)
     lo, hi, elong, length, rod = _component_shapes(verts, faces, flab, n, comp_vol)
@@ -1596,10 +1596,10 @@ def _mesh_pipeline(holder: list, threshold: float, spacing_um_zyx, params: MeshP
         keep_elongated=params.keep_elongated, log=log)
     if len(fc) < MIN_FACES:
         raise _no_surface(grey, threshold, f"only {len(fc)} faces after island removal")
-    raw_volume = float(_face_area_volume(v, fc)[1].sum())
+    raw_volume = float(face_area_volume(v, fc)[1].sum())
     v, fc = _timed(timings, "smooth_s", smooth_mesh, v, fc, method=params.smooth_method,
                    iterations=params.smooth_iterations)
-    smooth_volume = float(_face_area_volume(v, fc)[1].sum())
+    smooth_volume = float(face_area_volume(v, fc)[1].sum())
     v, fc, dev = _timed(timings, "decimate_s", decimate_mesh, v, fc, ratio=params.decimate_ratio,
                         target_faces=params.decimate_faces, log=log)
     stats = _timed(timings, "stats_s", mesh_stats, v, fc)
@@ -1620,19 +1620,6 @@ def _mesh_pipeline(holder: list, threshold: float, spacing_um_zyx, params: MeshP
     return v, fc, stats, (rv, rf)
 
 
-def _block_origin_mm(volume_json: Path, spacing_um_zyx) -> tuple[float, float, float]:
-    """(x, y, z) mm of the first voxel's centre of an averaged-down volume in the frame of
-    the registered slices, from the ``xy_factor``/``z_factor`` in the volume's JSON
-    sidecar (0 when there is none or the factors are 1)."""
-    try:
-        meta = json.loads(Path(volume_json).read_text())
-    except (OSError, ValueError):
-        return (0.0, 0.0, 0.0)
-    fz, fxy = int(meta.get("z_factor", 1)), int(meta.get("xy_factor", 1))
-    sz, sy, sx = (float(v) / 1000.0 for v in spacing_um_zyx)  # mm, of the averaged volume
-    return ((fxy - 1) / 2 * sx / fxy, (fxy - 1) / 2 * sy / fxy, (fz - 1) / 2 * sz / fz)
-
-
 def _read_specimen(volume_tif: Path, threshold_json: Path, log=None):
     """The threshold, the volume (in a one-item list, see :func:`_mesh_pipeline`) and its
     spacing (µm, z y x)."""
@@ -1648,7 +1635,7 @@ def _read_specimen(volume_tif: Path, threshold_json: Path, log=None):
 
 def shift_to_registered_frame(verts: np.ndarray, removed_verts: np.ndarray, stats: dict, shift_mm_xyz):
     """Move the mesh, the removed islands and the boxes in ``stats`` (updated in place, with
-    ``origin_shift_mm_xyz``) by ``shift_mm_xyz`` (:func:`_block_origin_mm`). Returns
+    ``origin_shift_mm_xyz``) by ``shift_mm_xyz`` (:func:`grindstack.imaging.block_origin_mm`). Returns
     ``(verts, removed_verts)``.
 
     Parameters
@@ -1764,7 +1751,7 @@ def mesh_specimen(
         raise InputError(f"{volume_tif} with {threshold_json}: {exc}") from None
     # A volume averaged down by (z_factor, xy_factor) has its first voxel at the centre of the first block of
     # registered voxels: shift the mesh into the registered frame (assemblies and dissections rely on it).
-    v, rv = shift_to_registered_frame(v, rv, stats, _block_origin_mm(volume_tif.with_suffix(".json"), spacing_um))
+    v, rv = shift_to_registered_frame(v, rv, stats, block_origin_mm(volume_tif.with_suffix(".json"), spacing_um))
     stats["qc"] = _gate_mesh(stats, params.close_boundary, contact_png=contact_png, removed_ply=removed_ply,
                              specimen=specimen or volume_tif.parent.parent.name, qc_strict=qc_strict,
                              qc_failed_dir=qc_failed_dir, log=log)

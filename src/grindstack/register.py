@@ -48,7 +48,7 @@ from skimage.measure import LineModelND, ransac
 from threadpoolctl import threadpool_limits
 
 from grindstack.geometry import Rigid, warp_matrix_for_output
-from grindstack.imaging import is_grey
+from grindstack.imaging import block_mean, channel_mean, is_grey
 from grindstack.io import InputError, SliceFile, atomic_path, read_slice, write_image, write_json
 from grindstack.params import RegisterParams
 from grindstack.qc import Check, check, clear_failure_evidence, share
@@ -76,22 +76,6 @@ class FiducialError(ValueError):
 # ============================================================================ helpers
 
 
-def to_grey(image: np.ndarray) -> np.ndarray:
-    """Mean of the channels as float32 ``(h, w)``."""
-    a = np.asarray(image)
-    if a.ndim == 2:
-        return a.astype(np.float32)
-    if a.shape[2] == 1:
-        return a[:, :, 0].astype(np.float32)
-    # = a.mean(axis=2, dtype=float32) bit for bit (integer sums are exact in float32 up to
-    # 2**24), but ~5x faster than numpy's reduction over a short last axis
-    s = a[:, :, 0].astype(np.float32)
-    for c in range(1, a.shape[2]):
-        s += a[:, :, c]
-    s /= np.float32(a.shape[2])
-    return s
-
-
 @contextlib.contextmanager
 def single_threaded_blas():
     """Run a block with the BLAS (numpy's and scipy's OpenBLAS) limited to one thread.
@@ -105,14 +89,9 @@ def single_threaded_blas():
         yield
 
 
-def _downsample(grey: np.ndarray, factor: int) -> np.ndarray:
-    """Block mean by an integer factor (the image is trimmed to a multiple)."""
-    if factor <= 1:
-        return grey
-    h, w = grey.shape
-    h2, w2 = h // factor, w // factor
-    g = grey[: h2 * factor, : w2 * factor]
-    return g.reshape(h2, factor, w2, factor).mean(axis=(1, 3), dtype=np.float32)
+def _block_mean_f32(grey: np.ndarray, factor: int) -> np.ndarray:
+    """Block mean by an integer factor as float32 (the image trimmed to a multiple)."""
+    return grey if factor <= 1 else block_mean(grey, factor, dtype=np.float32)
 
 
 def image_centre(shape) -> tuple[float, float]:
@@ -125,14 +104,14 @@ def coarse_grey(image: np.ndarray, factor: int) -> np.ndarray:
     a cheap ``(h // factor, w // factor)`` preview of a colour photo."""
     h, w = image.shape[:2]
     o = factor // 2
-    return to_grey(image[o::factor, o::factor][: h // factor, : w // factor])
+    return channel_mean(image[o::factor, o::factor][: h // factor, : w // factor])
 
 
 def block_mask(grey: np.ndarray, factor: int = COARSE_FACTOR) -> np.ndarray:
     """Coarse mask of the light block (Otsu threshold on an average-down, holes filled,
     largest component). Shape ``(h // factor, w // factor)``. ``grey`` may also be a
     ``(h, w, c)`` photo (then every ``factor``-th pixel is used: faster)."""
-    small = _downsample(grey, factor) if grey.ndim == 2 else coarse_grey(grey, factor)
+    small = _block_mean_f32(grey, factor) if grey.ndim == 2 else coarse_grey(grey, factor)
     small = ndi.uniform_filter(small, 3)
     if float(small.max() - small.min()) < 1e-6:
         return np.zeros(small.shape, bool)
@@ -294,11 +273,11 @@ def _edge_gradient(grey: np.ndarray, side: str, lo: int, hi: int, sigma_px: floa
     """The smoothed gradient across the edge in the strip ``[lo, hi)`` (along the normal),
     as ``(lines, along)``, signed so that the step from resin into the block is positive."""
     if side in ("top", "bottom"):
-        strip = to_grey(grey[lo:hi, :])
+        strip = channel_mean(grey[lo:hi, :])
         g = ndi.gaussian_filter(strip, (sigma_px, 1.0), order=(1, 0), mode="nearest")
         g = g.T  # (lines, along)
     else:
-        strip = to_grey(grey[:, lo:hi])
+        strip = channel_mean(grey[:, lo:hi])
         g = ndi.gaussian_filter(strip, (1.0, sigma_px), order=(0, 1), mode="nearest")
     if side in ("bottom", "right"):
         g = -g
@@ -603,13 +582,13 @@ def register_intensity_detail(moving: np.ndarray, reference: np.ndarray, max_ang
     max_angle_deg : float
         The rotations searched, ``±max_angle_deg`` degrees.
     """
-    gm, gr = to_grey(moving), to_grey(reference)
+    gm, gr = channel_mean(moving), channel_mean(reference)
     if gm.shape != gr.shape:
         raise ValueError(f"images differ in size: {gm.shape} vs {gr.shape}")
     centre = image_centre(gm.shape)
     big = max(gm.shape)
     f0 = max(1, int(round(big / 256)))
-    rs, ms = _normalise(_downsample(gr, f0)), _normalise(_downsample(gm, f0))
+    rs, ms = _normalise(_block_mean_f32(gr, f0)), _normalise(_block_mean_f32(gm, f0))
     win = window("hann", rs.shape).astype(np.float32)
     f_ref = np.fft.rfft2(rs * win)
     cs = ((centre[0] + 0.5) / f0 - 0.5, (centre[1] + 0.5) / f0 - 0.5)
@@ -632,11 +611,11 @@ def register_intensity_detail(moving: np.ndarray, reference: np.ndarray, max_ang
     # refine from the phase-correlation estimate and from the identity (a strong artefact
     # can win the phase correlation); keep the start that ends with the better correlation
     s = scales[0]
-    r_s, m_s = _normalise(_downsample(gr, s)), _normalise(_downsample(gm, s))
+    r_s, m_s = _normalise(_block_mean_f32(gr, s)), _normalise(_block_mean_f32(gm, s))
     a, ncc = max((_lk_refine(r_s, m_s, start, float(s), centre) for start in (a, Rigid.identity(centre))),
                  key=lambda r: r[1])
     for s in scales[1:]:
-        r_s, m_s = _normalise(_downsample(gr, s)), _normalise(_downsample(gm, s))
+        r_s, m_s = _normalise(_block_mean_f32(gr, s)), _normalise(_block_mean_f32(gm, s))
         a, ncc = _lk_refine(r_s, m_s, a, float(s), centre)
     return a.inverse(), ncc
 
@@ -1707,7 +1686,7 @@ def _register_by_intensity(stack: _Stack, params: RegisterParams, pool: ThreadPo
                            log: logging.Logger) -> _Found:
     """The intensity method: each slice to the datum, or chained through its neighbours
     towards the datum with keyframes correcting the drift (:func:`_chain_run`)."""
-    dgrey = to_grey(stack.datum_img)
+    dgrey = channel_mean(stack.datum_img)
     others = [i for i in stack.active if i != stack.datum]
     pair = {i: (j, t, ncc) for i, j, t, ncc in
             pool.map(functools.partial(_pair_registration, stack, dgrey, params), others)}
@@ -1908,7 +1887,7 @@ def _warp_and_write(stack: _Stack, final: dict[int, Rigid], box, slices_dir: Pat
     img = stack.photo(i)
     out = warp_slice(img, final[i], box)
     write_image(slices_dir / f"{stack.names[i]}.png", out, attributes=PNG_ATTRIBUTES)
-    small = _downsample(to_grey(out), SHIFT_FACTOR) if min(out.shape[:2]) >= 8 * SHIFT_FACTOR else None
+    small = _block_mean_f32(channel_mean(out), SHIFT_FACTOR) if min(out.shape[:2]) >= 8 * SHIFT_FACTOR else None
     return hashlib.blake2b(np.ascontiguousarray(img).tobytes(), digest_size=16).hexdigest(), small
 
 

@@ -15,11 +15,15 @@ bar is true everywhere in the picture) are :mod:`grindstack.framing`'s, shared w
 from __future__ import annotations
 
 import contextlib
+import json
 import logging
 import math
 import os
+import subprocess
+import sys
 import tempfile
 import time
+import traceback
 from pathlib import Path
 
 import numpy as np
@@ -747,9 +751,6 @@ def _run_blender_job(job: dict, log) -> dict:
     that clash with modules a caller may already have loaded (pymeshlab), so the render
     runs in a fresh interpreter. Its log lines are relayed to ``log``.
     """
-    import json
-    import subprocess
-    import sys
 
     with tempfile.TemporaryDirectory(prefix="grindstack_blender_") as tmpdir:
         job_path = Path(tmpdir) / "job.json"
@@ -870,8 +871,6 @@ def _turntable_job(job: dict) -> dict:
 
 
 def _child_main(job_path: str) -> int:
-    import json
-    import traceback
 
     handler = logging.StreamHandler()
     handler.setFormatter(logging.Formatter("GSLOG %(message)s"))
@@ -890,6 +889,4 @@ def _child_main(job_path: str) -> int:
 
 
 if __name__ == "__main__":
-    import sys
-
     sys.exit(_child_main(sys.argv[1]))

@@ -14,7 +14,9 @@ import itertools
 import logging
 from pathlib import Path
 
+import imageio_ffmpeg
 import numpy as np
+from PIL import Image
 
 from grindstack.io import InputError, Mp4Writer, SliceFile, read_image, read_slice
 
@@ -105,8 +107,6 @@ def make_slice_video(
     low_percent, high_percent : float
         Percentiles of the stack-wide level equalisation (per channel).
     """
-    from PIL import Image
-
     log = log or _LOG
     paths = [p if isinstance(p, SliceFile) else Path(p) for p in image_paths]
 
@@ -149,8 +149,6 @@ def side_by_side_video(left_mp4: Path, right_mp4: Path, out_mp4: Path, *, fps: f
 
     Both videos must have the same number of frames and the same height (the workflow's
     turntable and X-ray of one reconstruction do: same frames, angles and resolution)."""
-    import imageio_ffmpeg
-
     log = log or _LOG
     left_mp4, right_mp4 = Path(left_mp4), Path(right_mp4)
     gl, gr = imageio_ffmpeg.read_frames(str(left_mp4)), imageio_ffmpeg.read_frames(str(right_mp4))
