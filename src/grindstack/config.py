@@ -15,12 +15,16 @@ from pathlib import Path
 import jsonschema
 import yaml
 
-from .io import InputError
+from grindstack.io import NIFTI_SUFFIXES, NRRD_SUFFIXES, InputError, is_signed_or_float, tomo_kind
 
 SHEET_NUMBER_COLUMNS = {"slice_spacing_um": float, "pixel_size_um": float, "flatten_sigma_px": float,
                         "min_island_voxels": float}
 SHEET_INT_COLUMNS = {"xy_factor": int, "z_factor": int}
 SHEET_BOOL_COLUMNS = ("invert",)
+#: Columns a specimen of photographs needs; tomographic inputs take them from the header.
+PHOTO_SPACING_COLUMNS = ("slice_spacing_um", "pixel_size_um")
+#: Registration methods a tomographic input accepts (it is one aligned volume).
+TOMO_REGISTER_METHODS = ("auto", "none")
 _TRUE, _FALSE = ("true", "yes", "1"), ("false", "no", "0")
 
 
@@ -240,6 +244,7 @@ def load_sheet(path: Path, schema_path: Path) -> dict[str, dict]:
                 raise InputError(f"{path}: line {rowno}: column {missing} is empty; it is required (fill the cell)")
             raise InputError(f"{path}: line {rowno}, column {col}: {_sentence(e, schema, key_word='column')}; "
                              "fix the cell")
+        _check_photo_spacing(path, rowno, row, columns)
         sid = row["specimen"]
         _check_specimen_id(path, rowno, sid)
         if sid in specimens:
@@ -248,6 +253,54 @@ def load_sheet(path: Path, schema_path: Path) -> dict[str, dict]:
     if not specimens:
         raise InputError(f"{path}: the specimen sheet lists no specimens")
     return specimens
+
+
+def input_kind(raw_dir: str | Path) -> str | None:
+    """The tomographic reader a ``raw_dir`` needs (``dicom``, ``nifti``, ``nrrd``, ``tiff``)
+    or None for photographs: a folder of images, or an unsigned multi-page TIFF (read page by
+    page as slices, as before). A signed or float multi-page TIFF is tomographic.
+
+    Parameters
+    ----------
+    raw_dir : str or Path
+        The sheet's ``raw_dir`` (relative to the workflow folder).
+    """
+    p = Path(raw_dir)
+    kind = tomo_kind(p) if p.exists() else None
+    if kind == "tiff":
+        try:
+            return "tiff" if is_signed_or_float(p) else None
+        except Exception:  # noqa: BLE001 - an unreadable TIFF: the photo path's checks explain it
+            return None
+    return kind
+
+
+def _check_photo_spacing(path: Path, rowno: int, row: dict, columns: list[str]) -> None:
+    """Photographs need both spacing columns; tomographic inputs may leave them empty. The
+    ``window`` column is checked (low below high) and is for tomographic inputs only."""
+    tomographic = input_kind(row["raw_dir"]) is not None
+    named_tomo = str(row["raw_dir"]).lower().endswith((*NIFTI_SUFFIXES, *NRRD_SUFFIXES, ".dcm"))
+    if not tomographic and named_tomo and not Path(row["raw_dir"]).exists():
+        return  # a missing file: the workflow says "does not exist", not "fill the spacing"
+    if "window" in row:
+        low, high = _parse_list(row["window"], float)
+        if not tomographic:
+            raise InputError(f"{path}: line {rowno}, column window: a display window is for tomographic inputs "
+                             "(DICOM, NIfTI, NRRD, signed or float TIFF); empty the cell")
+        if low >= high:
+            raise InputError(f"{path}: line {rowno}, column window: {row['window']!r} has low >= high; "
+                             "give low,high with low below high (e.g. -160,240)")
+    if tomographic:
+        return
+    absent = [c for c in PHOTO_SPACING_COLUMNS if c not in columns]
+    if absent:
+        raise InputError(f"{path}: missing required column(s) {', '.join(absent)} (raw_dir {row['raw_dir']!r} "
+                         f"of line {rowno} is a folder of photos; DICOM, NIfTI and NRRD inputs take the spacing "
+                         "from their header)")
+    for c in PHOTO_SPACING_COLUMNS:
+        if c not in row:
+            raise InputError(f"{path}: line {rowno}: column {c} is empty; it is required for photographs "
+                             "(fill the cell; DICOM, NIfTI and NRRD inputs take it from their header)")
 
 
 def _parse_list(text: str, conv):
@@ -282,5 +335,9 @@ def specimen_params(config: dict, row: dict) -> dict:
         p["mesh"]["min_island_voxels"] = float(row["min_island_voxels"])
     if "order" in row:
         p["discovery"]["order"] = row["order"]
-    p["units"] = {"slice_spacing_um": float(row["slice_spacing_um"]), "pixel_size_um": float(row["pixel_size_um"])}
+    kind = input_kind(row["raw_dir"])
+    # photographs always have both (load_sheet); a tomographic input may take them from its header
+    p["units"] = {k: float(row[k]) if k in row else None for k in PHOTO_SPACING_COLUMNS}
+    p["tomo"] = None if kind is None else {"kind": kind, "raw_dir": str(row["raw_dir"]),
+                                           "window": _parse_list(row["window"], float) if "window" in row else None}
     return p

@@ -56,7 +56,7 @@ class ImageInfo:
     width: int
     height: int
     channels: int
-    dtype: str  # "uint8" or "uint16" (float inputs are read as uint16)
+    dtype: str  # "uint8" or "uint16" (signed and float stacks are read by grindstack.tomo)
     orientation: int = 1  # EXIF/TIFF orientation tag (1 = as stored)
 
 
@@ -126,9 +126,9 @@ def _dtype_of(spec: oiio.ImageSpec, path: Path | None = None) -> str:
         return "uint16"
     kind = "signed integer" if base in (oiio.INT8, oiio.INT16, oiio.INT32) else "floating-point"
     raise InputError(
-        f"{path}: {kind} pixels ({spec.format}) are not supported: grindstack reads 8- and 16-bit "
-        "unsigned images; convert the stack to unsigned 16-bit first (e.g. Fiji: Image > Type > 16-bit, "
-        "which maps the data range to 0-65535)"
+        f"{path}: {kind} pixels ({spec.format}) are not supported in a folder of photos (8- and 16-bit "
+        "unsigned images); give the stack as a single multi-page TIFF, NIfTI or NRRD file, or a DICOM series "
+        "folder, as raw_dir: those keep signed and float values"
     )
 
 
@@ -390,6 +390,91 @@ def discover_slices(
     return numbered[::-1] if order == "descending" else numbered
 
 
+# ----------------------------------------------------------------------------- tomographic inputs
+
+#: ``raw_dir`` files read as one tomographic volume by :mod:`grindstack.tomo` (a DICOM
+#: series is a folder; a multi-page TIFF is tomographic when its pixels are signed or float).
+NIFTI_SUFFIXES = (".nii", ".nii.gz")
+NRRD_SUFFIXES = (".nrrd", ".nhdr")
+TIFF_SUFFIXES = (".tif", ".tiff")
+
+
+def is_dicom_file(path: Path) -> bool:
+    """A DICOM Part 10 file: ``DICM`` after the 128-byte preamble.
+
+    Parameters
+    ----------
+    path : Path
+        Any file.
+    """
+    try:
+        with open(path, "rb") as fh:
+            fh.seek(128)
+            return fh.read(4) == b"DICM"
+    except OSError:
+        return False
+
+
+def visible_files(folder: Path) -> list[Path]:
+    """The regular files of ``folder`` in name order, hidden and system files left out.
+
+    Parameters
+    ----------
+    folder : Path
+        A folder.
+    """
+    return sorted(p for p in Path(folder).iterdir() if p.is_file() and not is_hidden_or_system(p))
+
+
+def is_signed_or_float(path: Path) -> bool:
+    """Whether an image's pixels are signed integers or floating point (header only).
+
+    Parameters
+    ----------
+    path : Path
+        An image file (e.g. a multi-page TIFF).
+    """
+    inp = _open(path)
+    try:
+        base = inp.spec().format.basetype
+    finally:
+        inp.close()
+    return base in (oiio.INT8, oiio.INT16, oiio.INT32, oiio.HALF, oiio.FLOAT, oiio.DOUBLE)
+
+
+def tomo_kind(raw_dir: Path) -> str | None:
+    """Which tomographic reader a ``raw_dir`` needs, or None for photographs.
+
+    Parameters
+    ----------
+    raw_dir : Path
+        The sheet's ``raw_dir``: a folder (photos, or a DICOM series when its first file is
+        DICOM) or a single file (NIfTI ``.nii``/``.nii.gz``, NRRD ``.nrrd``/``.nhdr``, a DICOM
+        file, a multi-page TIFF).
+
+    Returns
+    -------
+    str or None
+        ``dicom``, ``nifti``, ``nrrd``, ``tiff`` (any multi-page TIFF: the caller decides with
+        :func:`is_signed_or_float` whether it is read as photos or as a volume) or None.
+    """
+    p = Path(raw_dir)
+    name = p.name.lower()
+    if p.is_file():
+        if name.endswith(NIFTI_SUFFIXES):
+            return "nifti"
+        if name.endswith(NRRD_SUFFIXES):
+            return "nrrd"
+        if name.endswith(TIFF_SUFFIXES):
+            return "tiff"
+        return "dicom" if is_dicom_file(p) else None
+    if p.is_dir():
+        files = visible_files(p)
+        if files and is_dicom_file(files[0]):
+            return "dicom"
+    return None
+
+
 def check_slices(slices: list[SliceFile], *, decode: bool = False, log=None) -> ImageInfo:
     """Check that every slice is a readable image of one size and mode.
 
@@ -472,24 +557,71 @@ def _pixels_per_um(size_um: float) -> tuple[int, int]:
     return f.numerator, f.denominator
 
 
-def write_volume_tiff(path: Path, volume: np.ndarray, spacing_um_zyx: tuple[float, float, float]) -> None:
-    """Write a ``(z, y, x)`` uint8/uint16 volume as an ImageJ hyperstack TIFF that Fiji
-    opens calibrated in microns (pixel width/height from the resolution tags, voxel depth
-    from the ImageJ ``spacing``)."""
+#: Volume types written: photographs' uint8/uint16, and tomography's int16 (HU) and float32.
+VOLUME_DTYPES = (np.uint8, np.uint16, np.int16, np.float32)
+
+
+def write_volume_tiff(path: Path, volume: np.ndarray, spacing_um_zyx: tuple[float, float, float], *,
+                      window: tuple[float, float] | None = None, values: str | None = None) -> None:
+    """Write a ``(z, y, x)`` volume as an ImageJ hyperstack TIFF that Fiji opens calibrated
+    in microns (pixel width/height from the resolution tags, voxel depth from the ImageJ
+    ``spacing``).
+
+    Parameters
+    ----------
+    path : Path
+        The TIFF (written atomically).
+    volume : ndarray (z, y, x)
+        uint8 or uint16 (photographs), int16 (CT in HU) or float32 (reconstructions).
+    spacing_um_zyx : tuple of 3 float
+        Voxel size, µm.
+    window : (low, high), optional
+        Display range in the volume's units (ImageJ ``min``/``max``: Fiji opens it so).
+    values : str, optional
+        The voxel values' units (e.g. ``HU``), stored as ImageJ metadata ``values``.
+    """
     import tifffile
 
     sz, sy, sx = (float(v) for v in spacing_um_zyx)
     vol = np.ascontiguousarray(volume)
-    if vol.ndim != 3 or vol.dtype not in (np.uint8, np.uint16):
-        raise TypeError(f"volume must be 3-D uint8/uint16, got {vol.shape} {vol.dtype}")
+    if vol.ndim != 3 or vol.dtype not in VOLUME_DTYPES:
+        raise TypeError(f"volume must be 3-D uint8/uint16/int16/float32, got {vol.shape} {vol.dtype}")
+    metadata = {"spacing": sz, "unit": "micron", "axes": "ZYX"}
+    if window is not None:
+        metadata.update(min=float(window[0]), max=float(window[1]))
+    if values is not None:
+        metadata["values"] = str(values)
     with atomic_path(path) as tmp:
         tifffile.imwrite(
             tmp,
             vol,
             imagej=True,
             resolution=(_pixels_per_um(sx), _pixels_per_um(sy)),
-            metadata={"spacing": sz, "unit": "micron", "axes": "ZYX"},
+            metadata=metadata,
         )
+
+
+def read_volume_display(path: Path) -> tuple[tuple[float, float] | None, str | None]:
+    """The display window and value units stored by :func:`write_volume_tiff`.
+
+    Parameters
+    ----------
+    path : Path
+        A volume TIFF.
+
+    Returns
+    -------
+    (window, values)
+        ``(low, high)`` or None, and the units (``HU``, ``grey``) or None (photographs'
+        volumes store neither).
+    """
+    import tifffile
+
+    with tifffile.TiffFile(Path(path)) as tf:
+        meta = tf.imagej_metadata or {}
+    window = (float(meta["min"]), float(meta["max"])) if "min" in meta and "max" in meta else None
+    values = str(meta["values"]) if "values" in meta else None
+    return window, values
 
 
 def read_volume_tiff(path: Path) -> tuple[np.ndarray, tuple[float, float, float]]:

@@ -14,6 +14,7 @@ import logging
 from pathlib import Path
 
 import numpy as np
+from PIL import Image
 
 from grindstack.io import InputError, Mp4Writer, SliceFile, read_image, read_slice
 
@@ -104,8 +105,6 @@ def make_slice_video(
     low_percent, high_percent : float
         Percentiles of the stack-wide level equalisation (per channel).
     """
-    from PIL import Image
-
     log = log or _LOG
     paths = [p if isinstance(p, SliceFile) else Path(p) for p in image_paths]
 
@@ -141,3 +140,54 @@ def make_slice_video(
             else:
                 f = f[:out_h, :out_w]
             writer.write(f)
+
+
+def window_frame(slice_2d: np.ndarray, window: tuple[float, float]) -> np.ndarray:
+    """One slice of a tomographic volume as an RGB uint8 frame: ``window`` (low, high), in
+    the volume's units (e.g. HU), stretched to 0..255 and clipped.
+
+    Parameters
+    ----------
+    slice_2d : ndarray (y, x)
+        Any real type.
+    window : (low, high)
+        Display window in the slice's units.
+    """
+    lo, hi = float(window[0]), float(window[1])
+    g = np.clip((np.asarray(slice_2d, np.float32) - lo) / max(hi - lo, 1e-12), 0.0, 1.0)
+    return np.repeat(np.rint(g * 255.0).astype(np.uint8)[:, :, None], 3, axis=2)
+
+
+def make_volume_video(volume: np.ndarray, out_mp4: Path, *, window: tuple[float, float], fps: float = 12,
+                      max_width: int = 800, log: logging.Logger | None = None) -> None:
+    """Write an MP4 of a ``(z, y, x)`` volume's slices through a display window.
+
+    Parameters
+    ----------
+    volume : ndarray (z, y, x)
+        A tomographic volume in its own type and units.
+    out_mp4 : Path
+        The video (H.264 yuv420p, written atomically).
+    window : (low, high)
+        Display window in the volume's units (the volume's own: sheet, header or data).
+    fps : float
+        Frames (slices) per second.
+    max_width : int
+        Frames wider than this (px) are resized (anti-aliased), aspect kept; 0 = keep.
+    log : logging.Logger, optional
+    """
+    log = log or _LOG
+    vol = np.asarray(volume)
+    if vol.ndim != 3 or vol.shape[0] == 0:
+        raise InputError(f"{out_mp4}: no slices to make a video of")
+    h0, w0 = vol.shape[1:]
+    out_h, out_w = frame_size(h0, w0, max_width)
+    resized = (out_h, out_w) != (h0 - h0 % 2, w0 - w0 % 2) or (max_width and w0 > max_width)
+    log.info("video %s: %d frames, window %g .. %g, %dx%d -> %dx%d px", out_mp4, vol.shape[0], *window,
+             w0, h0, out_w, out_h)
+    with Mp4Writer(out_mp4, fps=fps) as writer:
+        for sl in vol:
+            f = window_frame(sl, window)
+            if resized:
+                f = np.asarray(Image.fromarray(f).resize((out_w, out_h), Image.Resampling.LANCZOS))
+            writer.write(np.ascontiguousarray(f[:out_h, :out_w]))

@@ -24,6 +24,7 @@ from grindstack.io import (
     InputError,
     atomic_path,
     read_image,
+    read_volume_display,
     read_volume_tiff,
     write_json,
     write_volume_nrrd,
@@ -647,7 +648,8 @@ def choose_threshold(
     """
     log = log or _LOG
     vol, spacing = read_volume_tiff(Path(volume_tif))
-    lo, hi = int(vol.min()), int(vol.max())
+    window, units = read_volume_display(Path(volume_tif))  # tomographic volumes only (None for photographs)
+    lo, hi = (int(vol.min()), int(vol.max())) if vol.dtype.kind in "ui" else (float(vol.min()), float(vol.max()))
     sample = _sample_voxels(vol)
     if value is None or (isinstance(value, str) and value.lower() == "auto"):
         t = auto_threshold(sample, method)
@@ -665,40 +667,73 @@ def choose_threshold(
         used = "value"
     frac = float(np.mean(vol > t))
     excess = fossil_mode_excess(sample, t)
-    plot_histogram(vol, t, histogram_png, title=f"{Path(volume_tif).name}: threshold {t:.4g} ({used})")
-    plot_contact_sheet(vol, t, contact_png, n_slices=contact_sheet_slices, spacing_um_zyx=spacing)
-    log.info("threshold %s: %.4g (%s), grey range [%d, %d], %.2f %% of voxels above, fossil mode %.3g x the "
-             "main mode's tail", volume_tif, t, used, lo, hi, 100 * frac, excess)
+    in_units = f" {units}" if units else ""
+    plot_histogram(vol, t, histogram_png, title=f"{Path(volume_tif).name}: threshold {t:.4g}{in_units} ({used})",
+                   units=units)
+    plot_contact_sheet(vol, t, contact_png, n_slices=contact_sheet_slices, spacing_um_zyx=spacing, window=window,
+                       units=units)
+    log.info("threshold %s: %.4g%s (%s), grey range [%s, %s], %.2f %% of voxels above, fossil mode %.3g x the "
+             "main mode's tail", volume_tif, t, in_units, used, lo, hi, 100 * frac, excess)
     checks = threshold_checks(frac, excess, threshold=t, automatic=used != "value",
                               figures={"histogram": str(histogram_png), "contact_sheet": str(contact_png)})
     qc = gate(checks, specimen=specimen or Path(out_json).parent.parent.name, strict=qc_strict, log=log,
               evidence=(Path(qc_failed_dir), [histogram_png, contact_png]) if qc_failed_dir else None)
-    write_json(out_json, {"threshold": t, "method": used, "grey_range": [lo, hi], "fraction_above": frac,
-                          "fossil_mode_excess": excess, "qc": qc})
+    doc = {"threshold": t, "method": used, "grey_range": [lo, hi], "fraction_above": frac,
+           "fossil_mode_excess": excess, "qc": qc}
+    if units:
+        doc.update(units=units, window=list(window) if window else None)
+    write_json(out_json, doc)
     if qc_failed_dir:
         clear_failure_evidence(qc_failed_dir)
     return t
 
 
-def plot_histogram(vol: np.ndarray, threshold: float, out_png: Path, *, title: str = "") -> None:
-    """Histogram of the grey values (log counts) with the threshold as a vertical line."""
+def _histogram_bins(v: np.ndarray, dtype: np.dtype) -> tuple[np.ndarray, np.ndarray, float, float]:
+    """Counts, edges and x range: whole grey levels from 0 for unsigned volumes (photographs),
+    512 bins over the data's range for signed and float ones (HU, reconstructions)."""
+    if dtype.kind == "u":
+        hi = 255 if dtype == np.uint8 else max(int(v.max()), 1)
+        width = 1 if dtype == np.uint8 else max(1, int(np.ceil((hi + 1) / 512)))  # whole grey levels per bin
+        bins = int(np.ceil((hi + 1) / width))
+        counts, edges = np.histogram(v, bins=bins, range=(0, bins * width))
+        return counts, edges, 0.0, float(hi + 1)
+    lo, hi = float(v.min()), float(v.max())
+    hi = hi if hi > lo else lo + 1
+    counts, edges = np.histogram(v, bins=512, range=(lo, hi))
+    return counts, edges, lo, hi
+
+
+def plot_histogram(vol: np.ndarray, threshold: float, out_png: Path, *, title: str = "",
+                   units: str | None = None) -> None:
+    """Histogram of the grey values (log counts) with the threshold as a vertical line.
+
+    Parameters
+    ----------
+    vol : ndarray
+        The volume (any real type; signed and float values are binned over their range).
+    threshold : float
+        The threshold, in the volume's units.
+    out_png : Path
+        The figure.
+    title : str
+        Figure title.
+    units : str, optional
+        The values' units (``HU``); the x axis says them.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     v = _sample_voxels(vol, 20_000_000)
-    hi = 255 if vol.dtype == np.uint8 else max(int(v.max()), 1)
-    width = 1 if vol.dtype == np.uint8 else max(1, int(np.ceil((hi + 1) / 512)))  # whole grey levels per bin
-    bins = int(np.ceil((hi + 1) / width))
-    counts, edges = np.histogram(v, bins=bins, range=(0, bins * width))
+    counts, edges, x0, x1 = _histogram_bins(v, vol.dtype)
     fig, ax = plt.subplots(figsize=(7, 3.6), dpi=110)
     ax.stairs(np.maximum(counts, 0.8), edges, fill=True, color="0.45", baseline=0.8)
     ax.set_yscale("log")
-    ax.axvline(threshold, color="tab:red", lw=1.5, label=f"threshold {threshold:.4g}")
-    ax.set_xlabel("grey level")
+    ax.axvline(threshold, color="tab:red", lw=1.5, label=f"threshold {threshold:.4g}" + (f" {units}" if units else ""))
+    ax.set_xlabel(f"value ({units})" if units else "grey level")
     ax.set_ylabel("voxels" + (" (sampled)" if v.size < vol.size else ""))
-    ax.set_xlim(0, hi + 1)
+    ax.set_xlim(x0, x1)
     ax.legend(loc="upper right")
     if title:
         ax.set_title(title, fontsize=9)
@@ -717,10 +752,33 @@ def plot_contact_sheet(
     spacing_um_zyx: tuple[float, float, float] | None = None,
     colour=(0.1, 0.9, 1.0),
     outline=(1.0, 0.85, 0.0),
+    window: tuple[float, float] | None = None,
+    units: str | None = None,
 ) -> None:
     """Contact sheet: ``n_slices`` evenly spaced slices (grey), the region above
     ``threshold`` tinted (translucent cyan) and outlined (yellow), labelled ``slice k``
-    (z index of the volume) and its depth in mm."""
+    (z index of the volume) and its depth in mm.
+
+    Parameters
+    ----------
+    vol : ndarray (z, y, x)
+        The volume.
+    threshold : float
+        In the volume's units.
+    out_png : Path
+        The figure.
+    n_slices : int
+        Slices shown.
+    spacing_um_zyx : tuple of 3 float, optional
+        Voxel size in µm (labels the depth in mm).
+    colour, outline : RGB
+        Tint and outline colours.
+    window : (low, high), optional
+        Display range in the volume's units (tomography: the header's or the sheet's window);
+        default 0 to the maximum.
+    units : str, optional
+        The values' units, named in the title.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
@@ -735,13 +793,13 @@ def plot_contact_sheet(
     panel_w = 2.6
     panel_h = panel_w * h / w + 0.3
     fig, axes = plt.subplots(rows, cols, figsize=(cols * panel_w, rows * panel_h), dpi=100, squeeze=False)
-    vmax = 255 if vol.dtype == np.uint8 else max(int(vol.max()), 1)
+    vmin, vmax = (0, 255 if vol.dtype == np.uint8 else max(int(vol.max()), 1)) if window is None else window
     for ax in axes.ravel():
         ax.axis("off")
     for ax, z in zip(axes.ravel(), zs, strict=False):
         sl = vol[z]
         above = sl > threshold
-        ax.imshow(sl, cmap="gray", vmin=0, vmax=vmax, interpolation="nearest")
+        ax.imshow(sl, cmap="gray", vmin=vmin, vmax=vmax, interpolation="nearest")
         overlay = np.zeros((h, w, 4), np.float32)
         overlay[above] = (*colour, 0.35)
         ax.imshow(overlay, interpolation="nearest")
@@ -751,7 +809,9 @@ def plot_contact_sheet(
         if spacing_um_zyx is not None:
             label += f"  (z = {z * spacing_um_zyx[0] / 1000:.2f} mm)"
         ax.set_title(label, fontsize=8)
-    fig.suptitle(f"above threshold {threshold:.4g}: cyan, outlined yellow", fontsize=9)
+    shown = "" if window is None else f"; window {window[0]:g} .. {window[1]:g}"
+    fig.suptitle(f"above threshold {threshold:.4g}{' ' + units if units else ''}: cyan, outlined yellow{shown}",
+                 fontsize=9)
     fig.tight_layout()
     with atomic_path(Path(out_png)) as tmp:
         fig.savefig(tmp, format="png")

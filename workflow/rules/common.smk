@@ -34,6 +34,13 @@ except gio.InputError as e:
     _fail(e)
 
 PARAMS = {sp: gcfg.specimen_params(config, row) for sp, row in SPECIMENS.items()}
+# Tomographic inputs (DICOM series, NIfTI, NRRD, signed/float TIFF): read once into the
+# volume by the tomo_volume rule (tomo.smk); the photo rules never see them.
+TOMO = {sp: PARAMS[sp]["tomo"] for sp in SPECIMENS if PARAMS[sp]["tomo"]}
+PHOTO_RE = "|".join(re.escape(sp) for sp in SPECIMENS if sp not in TOMO) or "^$"
+TOMO_RE = "|".join(map(re.escape, TOMO)) or "^$"
+if TOMO:  # the readers (pydicom, nibabel) are only imported when a tomographic input is listed
+    from grindstack.tomo import probe_tomo  # noqa: E402
 
 
 def simulated_source(sp):
@@ -62,8 +69,8 @@ def raw_listing(sp):
             name = e.name
             if name.startswith(".") or name.lower() in gio.SYSTEM_FILES:
                 continue
-            if os.path.splitext(name)[1].lower() not in gio.IMAGE_SUFFIXES:
-                continue
+            if sp not in TOMO and os.path.splitext(name)[1].lower() not in gio.IMAGE_SUFFIXES:
+                continue  # a DICOM series folder: every file is a slice
             try:
                 st = e.stat()
             except OSError:
@@ -103,10 +110,24 @@ def raw_slice_count(sp):
     return len(files)
 
 
+def _check_tomo(sp):
+    """A tomographic input is one aligned volume: no registration method, no masks, no assembly."""
+    where = f"{config['specimens']}: specimen {sp!r}"
+    method = PARAMS[sp]["register"]["method"]
+    if method not in gcfg.TOMO_REGISTER_METHODS:
+        _fail(f"{where}: register_method {method!r} is not available for a {TOMO[sp]['kind']} input, which is one "
+              "aligned volume; empty the register_method cell (or set it to none)")
+    if _mask_files(mask_dir(sp)):
+        _fail(f"{where}: {mask_dir(sp)} holds retouch masks, which are not supported for a {TOMO[sp]['kind']} "
+              "input yet; move them away (dissections with slices and roi work)")
+
+
 def _check_raw_dirs():
     for sp, row in SPECIMENS.items():
         if simulated_source(sp) is not None:
             continue
+        if sp in TOMO:
+            continue  # read and checked by tomo_volume; _check_tomo below
         d = Path(row["raw_dir"])
         where = f"{config['specimens']}: specimen {sp!r}: raw_dir {str(d)!r}"
         if d.is_file():
@@ -145,6 +166,9 @@ def specimen_shape(sp):
         s = config["simulate"][sim]
         n = s["n_slices"] if s.get("split", "pair") == "none" else (s["n_slices"] + 1) // 2
         return n, s["height"], s["width"], 3, 1
+    if sp in TOMO:
+        n, h, w, b = probe_tomo(Path(SPECIMENS[sp]["raw_dir"]))
+        return n, h, w, 1, b
     files = raw_files(sp)
     if not files:
         return 1, 1000, 800, 3, 1  # the register job reports the empty folder
@@ -213,6 +237,8 @@ def _check_dissections():
 
 
 _check_dissections()
+for _sp in TOMO:
+    _check_tomo(_sp)
 
 
 def parse_part(name):
@@ -287,6 +313,9 @@ def _check_assemblies():
     for asm, a in config["assemblies"].items():
         for p in a["parts"]:
             sp, recon = parse_part(p["part"])
+            if sp in TOMO:
+                _fail(f"config: assemblies: {asm}: part {p['part']!r} is a tomographic input ({TOMO[sp]['kind']}); "
+                      "assemblies join ground part and counterpart photographs: remove it from the assembly")
             if sp not in SPECIMENS or recon not in recons(sp):
                 _fail(
                     f"config: assemblies: {asm}: part {p['part']!r} is neither a specimen of "
@@ -435,8 +464,8 @@ def all_targets():
             f"{RES}/{sp}/registered/transforms.tsv",
             f"{RES}/{sp}/video/slices.mp4",
             f"{RES}/{sp}/threshold/threshold.json",
-        ]
-        if PARAMS[sp]["video"]["raw"]:
+        ][sp in TOMO :]  # a tomographic input is not registered
+        if PARAMS[sp]["video"]["raw"] and sp not in TOMO:
             t.append(f"{RES}/{sp}/video/raw.mp4")
         for r in recons(sp):
             t += [

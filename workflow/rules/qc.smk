@@ -6,10 +6,11 @@ rule qc_specimen:
     """One specimen's checks from every stage (registration, threshold, each mesh), with the
     figures to look at."""
     input:
-        crop=f"{RES}/{{specimen}}/registered/crop.json",
+        # a tomographic input is not registered: its volume record stands in
+        crop=lambda wc: f"{RES}/{wc.specimen}/" + ("volume/whole.json" if wc.specimen in TOMO else "registered/crop.json"),
         threshold=f"{RES}/{{specimen}}/threshold/threshold.json",
         stats=lambda wc: [f"{RES}/{wc.specimen}/mesh/{r}_stats.json" for r in recons(wc.specimen)],
-        drift=f"{RES}/{{specimen}}/registered/drift.png",
+        drift=lambda wc: [] if wc.specimen in TOMO else f"{RES}/{wc.specimen}/registered/drift.png",
         histogram=f"{RES}/{{specimen}}/threshold/histogram.png",
         contact=f"{RES}/{{specimen}}/threshold/contact_sheet.png",
         poster=f"{RES}/{{specimen}}/render/whole_poster.png",

@@ -3,6 +3,8 @@
 
 rule register:
     """Register every slice of a specimen to the datum and crop all slices identically."""
+    wildcard_constraints:
+        specimen=PHOTO_RE,  # tomographic inputs: tomo.smk
     input:
         raw=raw_inputs,
         corrections=corrections_input,
@@ -46,6 +48,8 @@ rule register:
 
 rule slice_video:
     """Level-equalised video of the registered slices, to leaf through the stack."""
+    wildcard_constraints:
+        specimen=PHOTO_RE,  # tomographic inputs: tomo.smk
     input:
         slices=f"{RES}/{{specimen}}/registered/slices",
         transforms=f"{RES}/{{specimen}}/registered/transforms.tsv",
@@ -74,6 +78,8 @@ rule slice_video:
 
 rule raw_video:
     """Video of the raw photos (for checking the registration); `video: raw: true`."""
+    wildcard_constraints:
+        specimen=PHOTO_RE,  # tomographic inputs: tomo.smk
     input:
         raw=raw_inputs,
     output:

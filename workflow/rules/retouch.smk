@@ -5,6 +5,8 @@
 rule retouch_templates:
     """Registered slices with the threshold overlay, at the exact registered size, to paint
     retouch masks on. Written to results/, never into retouch/."""
+    wildcard_constraints:
+        specimen=PHOTO_RE,  # tomographic inputs: tomo.smk
     input:
         slices=f"{RES}/{{specimen}}/registered/slices",
         transforms=f"{RES}/{{specimen}}/registered/transforms.tsv",
@@ -30,4 +32,4 @@ rule templates:
     """Target: paint-ready templates for every specimen (`snakemake --cores 2 templates`)."""
     localrule: True
     input:
-        expand(f"{RES}/{{specimen}}/retouch_templates", specimen=SPECIMENS),
+        expand(f"{RES}/{{specimen}}/retouch_templates", specimen=[sp for sp in SPECIMENS if sp not in TOMO]),

@@ -4,6 +4,8 @@
 rule volume:
     """Grey volume of one reconstruction (whole specimen or a dissection), retouched by the
     user's masks, average-down by integral factors, with the real voxel size."""
+    wildcard_constraints:
+        specimen=PHOTO_RE,  # tomographic inputs: tomo.smk
     input:
         slices=f"{RES}/{{specimen}}/registered/slices",
         transforms=f"{RES}/{{specimen}}/registered/transforms.tsv",

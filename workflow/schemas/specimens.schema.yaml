@@ -15,15 +15,21 @@ properties:
   raw_dir:
     type: string
     minLength: 1
-    description: folder of the raw photos (one image per slice) or of one multi-page TIFF
+    description: >
+      folder of the raw photos (one image per slice), a folder holding one DICOM series, or a
+      single file: multi-page TIFF, NIfTI (.nii, .nii.gz) or NRRD (.nrrd, .nhdr)
   slice_spacing_um:
     type: number
     exclusiveMinimum: 0
-    description: grinding step between slices, in µm
+    description: >
+      grinding step between slices, in µm; required for photographs, optional for DICOM,
+      NIfTI, NRRD and calibrated TIFF inputs (taken from the header, checked to 1 % when given)
   pixel_size_um:
     type: number
     exclusiveMinimum: 0
-    description: size of one photo pixel on the block face, in µm
+    description: >
+      size of one photo pixel on the block face, in µm; required for photographs, optional for
+      DICOM, NIfTI, NRRD and calibrated TIFF inputs (taken from the header, checked to 1 % when given)
   channel:
     type: string
     pattern: "^(red|green|blue|luminance|[0-9.]+,[0-9.]+,[0-9.]+)$"
@@ -31,9 +37,11 @@ properties:
     x-expected: "red, green, blue, luminance or three weights r,g,b (e.g. 0.5,0.5,0)"
   threshold:
     type: string
-    pattern: "^(auto|[0-9]+(\\.[0-9]+)?)$"
-    description: isosurface threshold override (auto or a grey level)
-    x-expected: "auto or a grey level of 0 or more (e.g. 120 or 87.5)"
+    pattern: "^(auto|-?[0-9]+(\\.[0-9]+)?)$"
+    description: >
+      isosurface threshold override (auto or a level in the volume's own units: grey level of
+      photographs, HU of a CT DICOM series, the values of a NIfTI/NRRD/float TIFF)
+    x-expected: "auto or a grey level (e.g. 120 or 87.5; -400 or 226 for a CT in HU)"
   register_method:
     type: string
     enum: [auto, fiducial, intensity, none]
@@ -70,8 +78,16 @@ properties:
     type: number
     minimum: 0
     description: mesh island floor override (voxels of the meshed volume; 0 = off)
+  window:
+    type: string
+    pattern: "^-?[0-9]+(\\.[0-9]+)?,-?[0-9]+(\\.[0-9]+)?$"
+    description: >
+      display window "low,high" in the volume's units for the contact sheet and slice video of
+      a tomographic input (e.g. -160,240 for HU); empty: the header's window (DICOM) or the
+      0.5th-99.5th percentile of the data
+    x-expected: "two levels low,high (e.g. -160,240), low below high"
   description:
     type: string
     description: free text (not used)
-required: [specimen, raw_dir, slice_spacing_um, pixel_size_um]
+required: [specimen, raw_dir]
 additionalProperties: false

@@ -11,7 +11,8 @@ with rule_run(snakemake, "qc_specimen") as log:
     stages = {"registration": Path(inp.crop), "threshold": Path(inp.threshold)}
     for recon, stats in zip(snakemake.params.recons, inp.stats, strict=True):
         stages[f"mesh {recon}"] = Path(stats)
-    figures = {k: Path(getattr(inp, k)) for k in ("drift", "histogram", "contact", "poster")}
+    # no drift plot for a tomographic input (not registered)
+    figures = {k: Path(getattr(inp, k)) for k in ("drift", "histogram", "contact", "poster") if getattr(inp, k)}
     summary = specimen_summary(snakemake.wildcards.specimen, stages, figures)
     write_json(Path(snakemake.output.json), summary)
     log.info("%s: QC %s", snakemake.wildcards.specimen, summary["level"])

@@ -1,0 +1,458 @@
+"""Tomographic inputs as they come: DICOM series, NIfTI, NRRD and multi-page TIFF.
+
+A tomographic ``raw_dir`` is read once into a ``(z, y, x)`` volume in its own type
+(int16 Hounsfield units, float32 reconstructions, uint16 grey) with its voxel spacing
+from the file's header. The field's readers do the work: pydicom (DICOM), nibabel
+(NIfTI), pynrrd (NRRD) and tifffile (ImageJ / OME TIFF).
+
+Units: spacings are returned in µm, ``(z, y, x)``, whatever the file uses (DICOM and
+NIfTI/NRRD are usually mm). Arrays are ``(z, y, x)``: x is the file's first (fastest)
+image axis, the DICOM column / NIfTI ``i`` / NRRD first axis; z is the slice axis.
+
+This module sits at the io layer: it imports only :mod:`grindstack.io` and third-party
+libraries.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import nibabel
+import nrrd
+import numpy as np
+import pydicom
+import tifffile
+from pydicom.errors import InvalidDicomError
+
+from grindstack.io import InputError, tomo_kind, visible_files
+
+#: Relative tolerance of spacing checks: sheet vs header, and even slice steps in a series.
+SPACING_TOLERANCE = 0.01
+#: µm per unit of length, for the unit names the formats use.
+UM_PER_UNIT = {"mm": 1000.0, "millimeter": 1000.0, "millimetre": 1000.0, "um": 1.0, "µm": 1.0,
+               "micron": 1.0, "micrometer": 1.0, "\\u00b5m": 1.0, "m": 1e6, "meter": 1e6, "nm": 1e-3,
+               "cm": 1e4}
+
+
+@dataclass(frozen=True)
+class TomoVolume:
+    """A tomographic volume as read from its file(s).
+
+    Attributes
+    ----------
+    volume : ndarray (z, y, x) in the file's own type and units.
+    spacing_um_zyx : voxel size in µm; None where the file has no spacing.
+    kind : ``dicom``, ``nifti``, ``nrrd`` or ``tiff``.
+    path : the ``raw_dir`` (folder of a DICOM series, else the file).
+    files : the files read, in slice order.
+    units : the voxel values' units (``HU`` for CT DICOM, else ``grey``).
+    window : display range ``(low, high)`` in those units from the header, or None.
+    notes : what was decided while reading (for the log).
+    """
+
+    volume: np.ndarray
+    spacing_um_zyx: tuple[float, float, float] | None
+    kind: str
+    path: Path
+    files: tuple[Path, ...]
+    units: str = "grey"
+    window: tuple[float, float] | None = None
+    notes: tuple[str, ...] = field(default_factory=tuple)
+
+
+# ----------------------------------------------------------------------------- DICOM
+
+
+def _slice_normal(ds) -> np.ndarray | None:
+    iop = getattr(ds, "ImageOrientationPatient", None)
+    if iop is None or len(iop) != 6:
+        return None
+    row, col = np.asarray(iop[:3], float), np.asarray(iop[3:], float)
+    n = np.cross(row, col)
+    return n / np.linalg.norm(n) if np.linalg.norm(n) > 0 else None
+
+
+def _dicom_position_mm(ds, normal: np.ndarray | None) -> float | None:
+    ipp = getattr(ds, "ImagePositionPatient", None)
+    if ipp is None or normal is None:
+        return None
+    return float(np.dot(np.asarray(ipp, float), normal))
+
+
+def _read_dicom_files(files: list[Path]) -> list[tuple[Path, pydicom.Dataset]]:
+    out = []
+    for f in files:
+        try:
+            out.append((f, pydicom.dcmread(f)))
+        except (InvalidDicomError, OSError, ValueError, EOFError) as e:
+            raise InputError(f"{f}: not a readable DICOM file ({e}); move it out of the DICOM series folder") from None
+    return out
+
+
+def _check_one_series(folder: Path, datasets) -> None:
+    series = {}
+    for f, ds in datasets:
+        series.setdefault(str(getattr(ds, "SeriesInstanceUID", "")), []).append(f.name)
+    if len(series) > 1:
+        shown = "; ".join(f"{uid or '(no UID)'}: {len(n)} files, e.g. {n[0]}" for uid, n in series.items())
+        raise InputError(f"{folder}: holds {len(series)} DICOM series ({shown}); give each series a folder of its own")
+    shapes = {(int(ds.Rows), int(ds.Columns)) for _, ds in datasets}
+    if len(shapes) > 1:
+        raise InputError(f"{folder}: the DICOM slices have different sizes {sorted(shapes)}; a series has one size")
+
+
+def _order_dicom(folder: Path, datasets) -> tuple[list, list[float] | None, str]:
+    """The series in slice order (positions along the slice normal; else InstanceNumber)."""
+    normal = _slice_normal(datasets[0][1])
+    pos = [_dicom_position_mm(ds, normal) for _, ds in datasets]
+    if None not in pos:
+        order = np.argsort(pos, kind="stable")
+        return [datasets[i] for i in order], [pos[i] for i in order], "ImagePositionPatient"
+    numbers = [getattr(ds, "InstanceNumber", None) for _, ds in datasets]
+    if None in numbers:
+        raise InputError(f"{folder}: the DICOM files have neither ImagePositionPatient/ImageOrientationPatient nor "
+                         "InstanceNumber, so their order is unknown; export the series with positions")
+    order = np.argsort([int(n) for n in numbers], kind="stable")
+    return [datasets[i] for i in order], None, "InstanceNumber"
+
+
+def check_even_steps(positions_mm: list[float], names: list[str], where: Path) -> float:
+    """The slice step of a series (mm), or an error naming the slices of a gap or uneven step.
+
+    Parameters
+    ----------
+    positions_mm : list of float
+        Slice positions along the slice normal, ascending, in mm.
+    names : list of str
+        The slices' file names, in the same order.
+    where : Path
+        The series folder (for the message).
+
+    Returns
+    -------
+    float
+        The median step in mm.
+    """
+    steps = np.diff(np.asarray(positions_mm, float))
+    if steps.size == 0:
+        raise InputError(f"{where}: a DICOM series needs at least 2 slices")
+    dup = [f"{names[i]} and {names[i + 1]}" for i in np.flatnonzero(steps <= 1e-6)]
+    if dup:
+        raise InputError(f"{where}: slices at the same position: {'; '.join(dup[:5])}; remove the duplicates")
+    step = float(np.median(steps))
+    bad = np.flatnonzero(np.abs(steps - step) > SPACING_TOLERANCE * step)
+    if bad.size:
+        shown = "; ".join(f"{names[i]} -> {names[i + 1]}: {steps[i]:.4g} mm" for i in bad[:5])
+        raise InputError(f"{where}: the slice positions are not evenly spaced (step {step:.4g} mm; {shown}); "
+                         "a slice is missing or the series mixes spacings: export the complete series")
+    return step
+
+
+def _dicom_dtype(stored: np.dtype, slope: float, intercept: float, lo: int, hi: int) -> np.dtype:
+    """The smallest type that holds ``stored * slope + intercept`` exactly (float32 else)."""
+    if slope != int(slope) or intercept != int(intercept):
+        return np.dtype(np.float32)
+    a, b = sorted((lo * slope + intercept, hi * slope + intercept))
+    for dt in (stored, np.dtype(np.int16), np.dtype(np.int32)):
+        info = np.iinfo(dt)
+        if info.min <= a and b <= info.max:
+            return np.dtype(dt)
+    return np.dtype(np.float32)
+
+
+def _dicom_window(ds) -> tuple[float, float] | None:
+    c, w = getattr(ds, "WindowCenter", None), getattr(ds, "WindowWidth", None)
+    if c is None or w is None:
+        return None
+    c = float(c[0] if isinstance(c, pydicom.multival.MultiValue) else c)
+    w = float(w[0] if isinstance(w, pydicom.multival.MultiValue) else w)
+    return (c - w / 2, c + w / 2) if w > 0 else None
+
+
+def _dicom_pixels(ordered) -> np.ndarray:
+    """The slices' pixel data stacked and rescaled (RescaleSlope/Intercept) in a type
+    that keeps the values exactly."""
+    first = ordered[0][1]
+    slope = float(getattr(first, "RescaleSlope", 1) or 1)
+    intercept = float(getattr(first, "RescaleIntercept", 0) or 0)
+    raw = np.stack([ds.pixel_array for _, ds in ordered])
+    for f, ds in ordered:
+        if (float(getattr(ds, "RescaleSlope", 1) or 1), float(getattr(ds, "RescaleIntercept", 0) or 0)) != (
+                slope, intercept):
+            raise InputError(f"{f}: its RescaleSlope/RescaleIntercept differ from {ordered[0][0].name}'s; "
+                             "the series has no common value scale")
+    if slope == 1 and intercept == 0:
+        return raw
+    dt = _dicom_dtype(raw.dtype, slope, intercept, int(raw.min()), int(raw.max()))
+    out = raw.astype(dt)
+    if slope != 1:
+        out *= dt.type(slope)
+    if intercept:
+        out += dt.type(intercept)
+    return out
+
+
+def read_dicom_series(folder: Path) -> TomoVolume:
+    """Read a DICOM series (one folder) into a volume with its spacing.
+
+    Parameters
+    ----------
+    folder : Path
+        Folder of one series' files (any names; hidden and system files are skipped).
+
+    Returns
+    -------
+    TomoVolume
+        Slices ordered by their position along the slice normal (not by file name); values
+        rescaled to modality units (HU for CT) in int16 when they fit; spacing
+        (slice step, PixelSpacing row, PixelSpacing column) in µm.
+    """
+    folder = Path(folder)
+    files = visible_files(folder)
+    datasets = _read_dicom_files(files)
+    _check_one_series(folder, datasets)
+    ordered, positions, how = _order_dicom(folder, datasets)
+    names = [f.name for f, _ in ordered]
+    first = ordered[0][1]
+    notes = [f"{len(ordered)} DICOM slices ordered by {how}"]
+    if positions is not None:
+        dz_mm = check_even_steps(positions, names, folder)
+    else:
+        dz = getattr(first, "SpacingBetweenSlices", None) or getattr(first, "SliceThickness", None)
+        dz_mm = float(dz) if dz is not None else None
+        notes.append("no slice positions: slice step from SpacingBetweenSlices/SliceThickness")
+    ps = getattr(first, "PixelSpacing", None)
+    spacing = None
+    if ps is not None and dz_mm:
+        spacing = (dz_mm * 1000.0, float(ps[0]) * 1000.0, float(ps[1]) * 1000.0)
+    units = "HU" if str(getattr(first, "Modality", "")).upper() == "CT" else "grey"
+    return TomoVolume(_dicom_pixels(ordered), spacing, "dicom", folder, tuple(f for f, _ in ordered), units,
+                      _dicom_window(first), tuple(notes))
+
+
+# ----------------------------------------------------------------------------- NIfTI, NRRD, TIFF
+
+
+def _um_per(unit, path: Path, default: str = "mm") -> float:
+    u = str(unit or default).strip().lower()
+    if u in ("unknown", ""):
+        u = default
+    if u not in UM_PER_UNIT:
+        raise InputError(f"{path}: unknown length unit {unit!r} in the header; expected mm, um or m")
+    return UM_PER_UNIT[u]
+
+
+def _as_zyx(data: np.ndarray, path: Path) -> np.ndarray:
+    """An (x, y, z[, 1]) array as (z, y, x)."""
+    a = np.asarray(data)
+    while a.ndim > 3 and a.shape[-1] == 1:
+        a = a[..., 0]
+    if a.ndim != 3:
+        raise InputError(f"{path}: holds a {a.ndim}-D image of shape {a.shape}; grindstack reads 3-D volumes "
+                         "(one channel, one time point)")
+    return np.ascontiguousarray(np.transpose(a, (2, 1, 0)))
+
+
+def read_nifti(path: Path) -> TomoVolume:
+    """Read a NIfTI volume (``.nii``, ``.nii.gz``) with nibabel.
+
+    Parameters
+    ----------
+    path : Path
+        The file. Voxel values are scaled by ``scl_slope``/``scl_inter`` when the header
+        sets them (float then), else kept in their stored type; spacing from ``pixdim`` in
+        the header's length unit (mm when unset).
+    """
+    path = Path(path)
+    try:
+        img = nibabel.load(str(path))
+    except Exception as e:  # noqa: BLE001 - nibabel raises several types for a bad file
+        raise InputError(f"{path}: not a readable NIfTI file ({e}); export it again") from None
+    vol = _as_zyx(np.asanyarray(img.dataobj), path)
+    dx, dy, dz = (float(v) for v in img.header.get_zooms()[:3])
+    scale = _um_per(img.header.get_xyzt_units()[0], path)
+    spacing = (dz * scale, dy * scale, dx * scale) if min(dx, dy, dz) > 0 else None
+    spacing = None if spacing is None else tuple(round(v, 4) for v in spacing)
+    return TomoVolume(vol, spacing, "nifti", path, (path,), notes=(f"NIfTI {vol.shape} {vol.dtype}",))
+
+
+def read_nrrd(path: Path) -> TomoVolume:
+    """Read an NRRD volume (``.nrrd``, or a detached ``.nhdr`` header) with pynrrd.
+
+    Parameters
+    ----------
+    path : Path
+        The file. Spacing from ``space directions`` (lengths of the axis vectors, in
+        ``space units``, mm when unset) or ``spacings``.
+    """
+    path = Path(path)
+    try:
+        data, header = nrrd.read(str(path), index_order="F")
+    except Exception as e:  # noqa: BLE001 - pynrrd raises several types for a bad file
+        raise InputError(f"{path}: not a readable NRRD file ({e}); export it again") from None
+    vol = _as_zyx(data, path)
+    units = header.get("space units")
+    scale = _um_per(units[0] if units is not None and len(units) else None, path)
+    spacing = None
+    if header.get("space directions") is not None:
+        dirs = [np.asarray(d, float) for d in header["space directions"]]
+        lengths = [float(np.linalg.norm(d)) for d in dirs if np.all(np.isfinite(d))]
+        if len(lengths) >= 3:
+            spacing = (lengths[2] * scale, lengths[1] * scale, lengths[0] * scale)
+    elif header.get("spacings") is not None:
+        sx, sy, sz = (float(v) for v in header["spacings"][:3])
+        spacing = (sz * scale, sy * scale, sx * scale)
+    return TomoVolume(vol, spacing, "nrrd", path, (path,), notes=(f"NRRD {vol.shape} {vol.dtype}",))
+
+
+def tiff_spacing_um(tf: tifffile.TiffFile) -> tuple[float, float, float] | None:
+    """The voxel size of an ImageJ or OME TIFF in µm ``(z, y, x)``, or None.
+
+    Parameters
+    ----------
+    tf : tifffile.TiffFile
+        The open file.
+    """
+    if tf.is_ome and tf.ome_metadata:
+        meta = tifffile.xml2dict(tf.ome_metadata).get("OME", {}).get("Image", {})
+        pixels = (meta[0] if isinstance(meta, list) else meta).get("Pixels", {})
+        try:
+            sizes = [float(pixels[f"PhysicalSize{a}"]) * _um_per(pixels.get(f"PhysicalSize{a}Unit", "µm"), Path(
+                tf.filename), "um") for a in "ZYX"]
+        except KeyError:
+            return None
+        return tuple(sizes)
+    meta = tf.imagej_metadata
+    if not meta or "spacing" not in meta:
+        return None
+    page = tf.pages[0]
+    scale = _um_per(meta.get("unit", "micron"), Path(tf.filename), "um")
+    xr, yr = (page.tags.get(t) for t in ("XResolution", "YResolution"))
+    if xr is None or yr is None or not xr.value[0] or not yr.value[0]:
+        return None
+    return (round(float(meta["spacing"]) * scale, 6), round(yr.value[1] / yr.value[0] * scale, 6),
+            round(xr.value[1] / xr.value[0] * scale, 6))
+
+
+def read_tiff_stack(path: Path) -> TomoVolume:
+    """Read a multi-page grey TIFF (any pixel type) with tifffile, spacing from its
+    ImageJ or OME metadata.
+
+    Parameters
+    ----------
+    path : Path
+        The file.
+    """
+    path = Path(path)
+    with tifffile.TiffFile(path) as tf:
+        vol = tf.asarray()
+        spacing = tiff_spacing_um(tf)
+    if vol.ndim != 3:
+        raise InputError(f"{path}: is a {vol.ndim}-D TIFF of shape {vol.shape}; a tomographic TIFF is a grey "
+                         "stack of pages (z, y, x)")
+    return TomoVolume(np.ascontiguousarray(vol), spacing, "tiff", path, (path,), notes=(f"TIFF {vol.shape} {vol.dtype}",))
+
+
+#: Bytes per voxel of NRRD's ``type`` names (for resource estimates).
+NRRD_TYPE_BYTES = {**dict.fromkeys(("uchar", "signed char", "int8", "uint8", "char"), 1),
+                   **dict.fromkeys(("short", "ushort", "int16", "uint16", "unsigned short", "short int"), 2),
+                   **dict.fromkeys(("int", "uint", "int32", "uint32", "float", "unsigned int"), 4),
+                   **dict.fromkeys(("double", "int64", "uint64", "longlong"), 8)}
+
+READERS = {"dicom": read_dicom_series, "nifti": read_nifti, "nrrd": read_nrrd, "tiff": read_tiff_stack}
+
+
+# ----------------------------------------------------------------------------- spacing
+
+
+def resolve_spacing(header_um_zyx, *, slice_spacing_um: float | None, pixel_size_um: float | None,
+                    where: str) -> tuple[tuple[float, float, float], str]:
+    """The voxel size to use: the header's, checked against the sheet's, or the sheet's.
+
+    Parameters
+    ----------
+    header_um_zyx : tuple of 3 float or None
+        Spacing from the file, µm ``(z, y, x)``.
+    slice_spacing_um, pixel_size_um : float or None
+        The sheet's columns (µm), when filled.
+    where : str
+        What to name in errors (the file and specimen).
+
+    Returns
+    -------
+    (spacing_um_zyx, source)
+        ``source`` is ``header``, ``sheet`` or ``header and sheet``.
+    """
+    sheet = None
+    if slice_spacing_um is not None and pixel_size_um is not None:
+        sheet = (float(slice_spacing_um), float(pixel_size_um), float(pixel_size_um))
+    elif (slice_spacing_um is None) != (pixel_size_um is None) and header_um_zyx is None:
+        raise InputError(f"{where}: the file has no voxel spacing and the sheet gives only one of slice_spacing_um "
+                         "and pixel_size_um; fill both columns")
+    if header_um_zyx is None:
+        if sheet is None:
+            raise InputError(f"{where}: the file has no voxel spacing; fill the sheet columns slice_spacing_um "
+                             "and pixel_size_um (µm)")
+        return sheet, "sheet"
+    head = tuple(float(v) for v in header_um_zyx)
+    given = [("slice_spacing_um", slice_spacing_um, head[0]), ("pixel_size_um", pixel_size_um, head[1]),
+             ("pixel_size_um", pixel_size_um, head[2])]
+    for col, value, h in given:
+        if value is not None and abs(float(value) - h) > SPACING_TOLERANCE * h:
+            raise InputError(f"{where}: the sheet's {col} {float(value):g} µm disagrees with the file's header "
+                             f"({h:g} µm; voxel z, y, x = {head[0]:g}, {head[1]:g}, {head[2]:g} µm) by more than "
+                             f"{100 * SPACING_TOLERANCE:g} %; empty the column to use the header, or fix it")
+    return head, "header and sheet" if slice_spacing_um is not None or pixel_size_um is not None else "header"
+
+
+def read_tomo(raw_dir: Path, *, slice_spacing_um: float | None = None,
+              pixel_size_um: float | None = None) -> tuple[TomoVolume, tuple[float, float, float], str]:
+    """Read a tomographic ``raw_dir`` and settle its voxel size.
+
+    Parameters
+    ----------
+    raw_dir : Path
+        A DICOM series folder, or a NIfTI, NRRD or multi-page TIFF file.
+    slice_spacing_um, pixel_size_um : float, optional
+        The sheet's spacing columns (µm); checked against the header (1 %).
+
+    Returns
+    -------
+    (TomoVolume, spacing_um_zyx, spacing_source)
+    """
+    kind = tomo_kind(Path(raw_dir))
+    if kind is None:
+        raise InputError(f"{raw_dir}: not a DICOM series, NIfTI, NRRD or TIFF file; fix the raw_dir column")
+    tv = READERS[kind](Path(raw_dir))
+    spacing, source = resolve_spacing(tv.spacing_um_zyx, slice_spacing_um=slice_spacing_um,
+                                      pixel_size_um=pixel_size_um, where=str(raw_dir))
+    return tv, spacing, source
+
+
+def probe_tomo(raw_dir: Path) -> tuple[int, int, int, int]:
+    """``(slices, height, width, bytes per voxel)`` of a tomographic input from its
+    header(s) alone (cheap: for resource estimates when the workflow is planned).
+
+    Parameters
+    ----------
+    raw_dir : Path
+        A DICOM series folder, or a NIfTI, NRRD or TIFF file.
+    """
+    p = Path(raw_dir)
+    kind = tomo_kind(p)
+    if kind == "dicom":
+        files = visible_files(p) if p.is_dir() else [p]
+        ds = pydicom.dcmread(files[0], stop_before_pixels=True)
+        return len(files), int(ds.Rows), int(ds.Columns), max(1, int(getattr(ds, "BitsAllocated", 16)) // 8)
+    if kind == "nifti":
+        img = nibabel.load(str(p))
+        x, y, z = (int(v) for v in img.shape[:3])
+        return z, y, x, np.dtype(img.get_data_dtype()).itemsize
+    if kind == "nrrd":
+        h = nrrd.read_header(str(p))
+        x, y, z = (int(v) for v in h["sizes"][:3])
+        return z, y, x, NRRD_TYPE_BYTES.get(str(h.get("type", "")).lower(), 4)
+    with tifffile.TiffFile(p) as tf:
+        page = tf.pages[0]
+        return len(tf.pages), int(page.shape[0]), int(page.shape[1]), np.dtype(page.dtype).itemsize
