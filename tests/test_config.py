@@ -60,8 +60,8 @@ def test_overrides(tmp_path):
         ("ok\traw\tthirty\t10\n", r"line 3, column slice_spacing_um: 'thirty' is not a number"),
         ("ok\t\t30\t10\n", r"line 3: column raw_dir is empty; it is required \(fill the cell\)"),
         # sentences with the allowed values, not the schema's regular expressions (issue 20)
-        ("ok\traw\t30\t10\t-5\n", r"line 3, column threshold: '-5' is not allowed; expected auto or a grey level "
-                                    r"of 0 or more \(e.g. 120 or 87.5\); fix the cell"),
+        ("ok\traw\t30\t10\t5 HU\n", r"line 3, column threshold: '5 HU' is not allowed; expected auto or a grey "
+                                      r"level \(e.g. 120 or 87.5; -400 or 226 for a CT in HU\); fix the cell"),
         ("ok\traw\t30\t10\t\tpink\n", r"column channel: 'pink' is not allowed; expected red, green, blue, "
                                       r"luminance or three weights r,g,b"),
         ("ok\traw\t30\t10\t\t\t1,2,3\n", r"column crop: '1,2,3' is not allowed; expected auto or a box x0,y0,x1,y1"),

@@ -1,0 +1,286 @@
+"""Tomographic inputs (grindstack.tomo, grindstack.tomo_volume): DICOM series, NIfTI, NRRD
+and TIFF written in the tests by pydicom, nibabel, pynrrd and tifffile with known spacing
+and values; the shared CThead and stent through the readers; the workflow end to end."""
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import tifffile
+import yaml
+from tomo_files import box_volume, write_dicom_series, write_nifti, write_nrrd
+
+from grindstack import config as gcfg
+from grindstack import mesh as M
+from grindstack.io import InputError, read_image, read_volume_display, read_volume_tiff, tomo_kind
+from grindstack.tomo import read_tomo, resolve_spacing
+from grindstack.tomo_volume import build_tomo_volume, prepare_tomo_array
+from grindstack.volume import choose_threshold
+
+REPO = Path(__file__).resolve().parents[1]
+DATA = REPO.parent / "shared" / "data"
+SHEET_SCHEMA = REPO / "workflow" / "schemas" / "specimens.schema.yaml"
+SPACING_MM = (1.5, 0.9, 1.1)  # z, y, x: every axis different, so a swapped axis shows
+SPACING_UM = (1500.0, 900.0, 1100.0)
+
+
+def _hu_volume():
+    """A box of bone (700 HU) in air (-1000 HU), with a gradient so values are distinct."""
+    vol = box_volume(shape=(12, 14, 16), box=((3, 9), (4, 11), (5, 13)), inside=700, outside=-1000)
+    vol[:, 0, 0] = np.arange(-1024, -1024 + 12)  # the lowest value a CT stores, and then some
+    return vol
+
+
+def _need(path: Path) -> Path:
+    if not path.exists():
+        pytest.skip(f"shared dataset {path} is absent")
+    return path
+
+
+def _surface_mm3(vol, threshold, spacing_um_zyx):
+    v, f = M.isosurface(vol, threshold, tuple(s / 1000.0 for s in spacing_um_zyx))
+    return M.mesh_stats(v, f)["volume_mm3"]
+
+
+# ----------------------------------------------------------------------------- DICOM
+
+
+def test_dicom_spacing_and_hounsfield_units_from_the_header(tmp_path):
+    hu = _hu_volume()
+    write_dicom_series(tmp_path / "ct", hu, SPACING_MM, window=(-160, 240))
+    assert tomo_kind(tmp_path / "ct") == "dicom"
+    tv, spacing, source = read_tomo(tmp_path / "ct")
+    assert tv.volume.dtype == np.int16 and tv.volume.shape == hu.shape
+    np.testing.assert_array_equal(tv.volume, hu)  # RescaleIntercept -1024 applied, negatives kept
+    assert tv.volume.min() == -1024 and tv.units == "HU"
+    assert spacing == pytest.approx(SPACING_UM) and source == "header"
+    assert tv.window == (-160.0, 240.0)
+
+
+def test_dicom_order_comes_from_positions_not_file_names(tmp_path):
+    hu = _hu_volume()
+    hu[:, 2, 2] = np.arange(hu.shape[0]) * 10  # each slice tells its depth
+    rng = np.random.default_rng(3)
+    names = [f"IM{n:04d}" for n in rng.permutation(hu.shape[0])]  # no extension, shuffled numbers
+    write_dicom_series(tmp_path / "ct", hu, SPACING_MM, names=names)
+    assert sorted(names) != names
+    tv, _, _ = read_tomo(tmp_path / "ct")
+    np.testing.assert_array_equal(tv.volume[:, 2, 2], np.arange(hu.shape[0]) * 10)
+    assert [p.name for p in tv.files] == names
+
+
+def test_dicom_gap_is_an_error_naming_the_slices(tmp_path):
+    hu = _hu_volume()
+    z = [k * 1.5 for k in range(hu.shape[0])]
+    z[6:] = [v + 1.5 for v in z[6:]]  # slice 6 missing: a 3 mm step between files 5 and 6
+    write_dicom_series(tmp_path / "ct", hu, SPACING_MM, positions_mm=z)
+    with pytest.raises(InputError, match=r"not evenly spaced .*slice_0005.dcm -> slice_0006.dcm: 3 mm"):
+        read_tomo(tmp_path / "ct")
+
+
+def test_dicom_uneven_spacing_is_an_error(tmp_path):
+    hu = _hu_volume()
+    z = [k * 1.5 for k in range(hu.shape[0])]
+    z[3] += 0.2
+    write_dicom_series(tmp_path / "ct", hu, SPACING_MM, positions_mm=z)
+    with pytest.raises(InputError, match=r"slice_0002.dcm -> slice_0003.dcm: 1.7 mm; slice_0003.dcm -> "
+                                         r"slice_0004.dcm: 1.3 mm"):
+        read_tomo(tmp_path / "ct")
+
+
+def test_dicom_folder_with_two_series_is_an_error(tmp_path):
+    hu = _hu_volume()
+    write_dicom_series(tmp_path / "ct", hu[:4], SPACING_MM, names=[f"a{k}.dcm" for k in range(4)])
+    write_dicom_series(tmp_path / "ct", hu[:4], SPACING_MM, names=[f"b{k}.dcm" for k in range(4)])
+    with pytest.raises(InputError, match=r"holds 2 DICOM series"):
+        read_tomo(tmp_path / "ct")
+
+
+# ----------------------------------------------------------------------------- spacing
+
+
+def test_sheet_spacing_disagreeing_with_the_header_is_an_error_naming_both(tmp_path):
+    write_dicom_series(tmp_path / "ct", _hu_volume(), SPACING_MM)
+    with pytest.raises(InputError, match=r"slice_spacing_um 1600 µm disagrees with the file's header \(1500 µm"):
+        read_tomo(tmp_path / "ct", slice_spacing_um=1600)
+    with pytest.raises(InputError, match=r"pixel_size_um 900 µm disagrees with the file's header \(1100 µm"):
+        read_tomo(tmp_path / "ct", pixel_size_um=900)  # y is 900, x is 1100: one pixel size cannot be both
+    _, spacing, source = read_tomo(tmp_path / "ct", slice_spacing_um=1510)  # within 1 %
+    assert spacing == pytest.approx(SPACING_UM) and source == "header and sheet"
+
+
+def test_sheet_spacing_fills_a_header_without_one():
+    assert resolve_spacing(None, slice_spacing_um=50, pixel_size_um=20, where="x") == ((50.0, 20.0, 20.0), "sheet")
+    with pytest.raises(InputError, match="has no voxel spacing; fill the sheet columns"):
+        resolve_spacing(None, slice_spacing_um=None, pixel_size_um=None, where="x")
+
+
+# ----------------------------------------------------------------------------- NIfTI, NRRD, TIFF
+
+
+def test_nifti_keeps_int16_and_spacing(tmp_path):
+    hu = _hu_volume()
+    p = write_nifti(tmp_path / "ct.nii.gz", hu, SPACING_MM)
+    assert tomo_kind(p) == "nifti"
+    tv, spacing, _ = read_tomo(p)
+    assert tv.volume.dtype == np.int16
+    np.testing.assert_array_equal(tv.volume, hu)  # (x, y, z) on disk, (z, y, x) here
+    assert spacing == pytest.approx(SPACING_UM)
+
+
+def test_nrrd_keeps_float32_and_spacing(tmp_path):
+    vol = (_hu_volume() / 1000.0).astype(np.float32)
+    p = write_nrrd(tmp_path / "recon.nrrd", vol, SPACING_MM)
+    tv, spacing, _ = read_tomo(p)
+    assert tv.volume.dtype == np.float32
+    np.testing.assert_array_equal(tv.volume, vol)
+    assert spacing == pytest.approx(SPACING_UM)
+
+
+def test_imagej_tiff_spacing_and_float_pixels(tmp_path):
+    vol = (_hu_volume() / 1000.0).astype(np.float32)
+    p = tmp_path / "recon.tif"
+    tifffile.imwrite(p, vol, imagej=True, resolution=(1 / 0.9, 1 / 1.1),  # pixels per mm: x 0.9, y 1.1 mm
+                     metadata={"spacing": 1.5, "unit": "mm", "axes": "ZYX"})
+    tv, spacing, _ = read_tomo(p)
+    assert tv.volume.dtype == np.float32
+    assert spacing == pytest.approx((1500.0, 1100.0, 900.0))
+    assert gcfg.input_kind(p) == "tiff"  # float pixels: read as one volume, not page by page
+
+
+# ----------------------------------------------------------------------------- the volume and the threshold
+
+
+def test_volume_and_threshold_in_hounsfield_units(tmp_path):
+    hu = _hu_volume()
+    write_dicom_series(tmp_path / "ct", hu, SPACING_MM)
+    out = tmp_path / "vol"
+    out.mkdir()
+    summary = build_tomo_volume(tmp_path / "ct", out / "whole.tif", out / "whole.nrrd", out / "whole.json")
+    vol, spacing = read_volume_tiff(out / "whole.tif")
+    assert vol.dtype == np.int16 and vol.min() == -1024
+    np.testing.assert_array_equal(vol, hu)
+    assert spacing == pytest.approx(SPACING_UM)
+    assert summary["invert"] is False and summary["flatten_sigma_px"] == 0 and summary["register_method"] == "none"
+    window, values = read_volume_display(out / "whole.tif")
+    assert values == "HU" and window[0] < window[1]
+    t = choose_threshold(out / "whole.tif", out / "t.json", out / "h.png", out / "c.png", value=226)
+    doc = json.loads((out / "t.json").read_text())
+    assert t == 226 and doc["units"] == "HU" and doc["grey_range"] == [-1024, 700]
+    assert doc["fraction_above"] == pytest.approx(6 * 7 * 8 / hu.size)
+    assert (out / "h.png").stat().st_size > 1000 and (out / "c.png").stat().st_size > 1000
+
+
+def test_average_down_keeps_the_type():
+    hu = _hu_volume()
+    out = prepare_tomo_array(hu, invert=False, flatten_sigma_px=0, xy_factor=2, z_factor=2, dissection=None)
+    assert out.dtype == np.int16 and out.shape == (6, 7, 8)
+    assert out[2, 3, 4] == 700 and out[0, 6, 7] == -1000
+
+
+def test_only_auto_or_none_registration(tmp_path):
+    write_dicom_series(tmp_path / "ct", _hu_volume(), SPACING_MM)
+    with pytest.raises(InputError, match="register_method 'intensity' is not available for a tomographic input"):
+        build_tomo_volume(tmp_path / "ct", tmp_path / "a.tif", tmp_path / "a.nrrd", tmp_path / "a.json",
+                          register_method="intensity")
+
+
+# ----------------------------------------------------------------------------- the sheet
+
+
+def test_sheet_needs_only_specimen_raw_dir_and_threshold_for_tomography(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    write_dicom_series(tmp_path / "ct", _hu_volume(), SPACING_MM)
+    write_nifti(tmp_path / "ct.nii.gz", _hu_volume(), SPACING_MM)
+    (tmp_path / "photos").mkdir()
+    sheet = tmp_path / "s.tsv"
+    sheet.write_text("specimen\traw_dir\tthreshold\nd\tct\t-400\nn\tct.nii.gz\t226\n")
+    rows = gcfg.load_sheet(sheet, SHEET_SCHEMA)
+    assert rows["d"]["threshold"] == "-400"
+    cfg = gcfg.validate_config(yaml.safe_load((REPO / "config" / "config.yaml").read_text()),
+                               REPO / "workflow" / "schemas" / "config.schema.yaml")
+    p = gcfg.specimen_params(cfg, rows["d"])
+    assert p["tomo"]["kind"] == "dicom" and p["threshold"]["value"] == -400.0
+    assert p["units"] == {"slice_spacing_um": None, "pixel_size_um": None}
+    sheet.write_text("specimen\traw_dir\tthreshold\np\tphotos\t100\n")
+    with pytest.raises(InputError, match=r"missing required column\(s\) slice_spacing_um, pixel_size_um"):
+        gcfg.load_sheet(sheet, SHEET_SCHEMA)
+
+
+# ----------------------------------------------------------------------------- shared real scans
+
+
+def test_cthead_as_dicom_series_gives_the_direct_array_surface(tmp_path):
+    files = sorted(_need(DATA / "cthead").glob("CThead_*.png"))
+    raw = np.stack([read_image(p)[:, :, 0] for p in files]).astype(np.int32)  # 0..3272
+    hu = (raw - 1024).astype(np.int16)  # as a scanner stores it: HU with intercept -1024
+    write_dicom_series(tmp_path / "cthead", hu, (2.0, 1.0, 1.0))
+    tv, spacing, _ = read_tomo(tmp_path / "cthead")
+    assert tv.volume.dtype == np.int16 and spacing == pytest.approx((2000.0, 1000.0, 1000.0))
+    direct = _surface_mm3(raw.astype(np.uint16), 1400, (2000.0, 1000.0, 1000.0))  # bone
+    through = _surface_mm3(tv.volume, 1400 - 1024, spacing)  # the same level in HU
+    assert direct > 1e5
+    assert through == pytest.approx(direct, rel=0.01)
+
+
+def test_stent_as_nrrd_and_tiff_gives_the_direct_array_surface(tmp_path):
+    vol, _ = read_volume_tiff(_need(DATA / "stent" / "stent.tif"))
+    direct = _surface_mm3(vol, 350, (1000.0, 1000.0, 1000.0))
+    p = write_nrrd(tmp_path / "stent.nrrd", vol, (1.0, 1.0, 1.0))
+    tv, spacing, _ = read_tomo(p)
+    assert spacing == pytest.approx((1000.0, 1000.0, 1000.0))
+    assert _surface_mm3(tv.volume, 350, spacing) == pytest.approx(direct, rel=0.01)
+    tv, spacing, _ = read_tomo(DATA / "stent" / "stent.tif", slice_spacing_um=1000, pixel_size_um=1000)
+    assert tv.volume.shape == (256, 128, 128)
+    assert _surface_mm3(tv.volume, 350, spacing) == pytest.approx(direct, rel=0.01)
+
+
+# ----------------------------------------------------------------------------- the workflow
+
+
+def _smk(workdir, *args):
+    cmd = [sys.executable, "-m", "snakemake", "-s", str(REPO / "Snakefile"), "--directory", str(workdir), *args]
+    env = dict(os.environ, MPLBACKEND="Agg")
+    return subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=workdir)
+
+
+def test_workflow_meshes_dicom_nifti_and_nrrd_in_mm(tmp_path):
+    """Only specimen, raw_dir and threshold in the sheet: a box of 16 x 20 x 24 voxels of
+    1.5 x 0.9 x 1.1 mm (z, y, x) becomes a 26.4 x 18 x 24 mm (x, y, z) mesh."""
+    vol = box_volume(shape=(24, 30, 36), box=((4, 20), (5, 25), (6, 30)), inside=700, outside=-1000)
+    write_dicom_series(tmp_path / "ct_dicom", vol, SPACING_MM)
+    write_nifti(tmp_path / "ct.nii.gz", vol, SPACING_MM)
+    write_nrrd(tmp_path / "ct.nrrd", (vol / 1000.0).astype(np.float32), SPACING_MM)
+    (tmp_path / "config").mkdir()
+    (tmp_path / "config" / "specimens.tsv").write_text(
+        "specimen\traw_dir\tthreshold\ndcm\tct_dicom\t-150\nnii\tct.nii.gz\t-150\nnrd\tct.nrrd\t-0.15\n")
+    shutil.copy(REPO / ".test" / "config" / "config.yaml", tmp_path / "config" / "config.yaml")
+    cfg = yaml.safe_load((tmp_path / "config" / "config.yaml").read_text())
+    cfg.update(simulate={}, dissections={}, assemblies={})
+    (tmp_path / "config" / "config.yaml").write_text(yaml.safe_dump(cfg))
+    r = _smk(tmp_path, "--cores", "2")
+    assert r.returncode == 0, r.stderr[-4000:]
+    for sp in ("dcm", "nii", "nrd"):
+        stats = json.loads((tmp_path / "results" / sp / "mesh" / "whole_stats.json").read_text())
+        assert stats["watertight"] and stats["components"] == 1
+        assert stats["volume_mm3"] == pytest.approx(24 * 0.9 * 20 * 1.1 * 16 * 1.5, rel=0.01)
+        np.testing.assert_allclose(stats["bbox_mm"]["size"], [26.4, 18.0, 24.0], atol=0.5)
+        meta = json.loads((tmp_path / "results" / sp / "volume" / "whole.json").read_text())
+        assert meta["spacing_source"] == "header" and meta["register_method"] == "none"
+        assert (tmp_path / "results" / sp / "video" / "slices.mp4").stat().st_size > 0
+        assert not (tmp_path / "results" / sp / "registered").exists()
+    assert json.loads((tmp_path / "results" / "dcm" / "volume" / "whole.json").read_text())["dtype"] == "int16"
+    assert json.loads((tmp_path / "results" / "nrd" / "volume" / "whole.json").read_text())["dtype"] == "float32"
+    log = (tmp_path / "results" / "logs" / "tomo_volume" / "dcm" / "whole.log").read_text()
+    assert "registration: none" in log and "invert: False (auto" in log
+    # a sheet spacing that disagrees with the header stops the job, naming both
+    (tmp_path / "config" / "specimens.tsv").write_text(
+        "specimen\traw_dir\tthreshold\tpixel_size_um\ndcm\tct_dicom\t-150\t500\n")
+    r = _smk(tmp_path, "--cores", "1", "--forcerun", "tomo_volume", "results/dcm/volume/whole.tif")
+    assert r.returncode != 0
+    assert "pixel_size_um 500 µm disagrees with the file's header (900 µm" in r.stderr + r.stdout
