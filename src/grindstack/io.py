@@ -449,8 +449,8 @@ def tomo_kind(raw_dir: Path) -> str | None:
     ----------
     raw_dir : Path
         The sheet's ``raw_dir``: a folder (photos, or a DICOM series when its first file is
-        DICOM) or a single file (NIfTI ``.nii``/``.nii.gz``, NRRD ``.nrrd``/``.nhdr``, a DICOM
-        file, a multi-page TIFF).
+        DICOM) or a single file (NIfTI ``.nii``/``.nii.gz``, NRRD ``.nrrd``/``.nhdr``, a
+        multi-page TIFF).
 
     Returns
     -------
@@ -467,7 +467,7 @@ def tomo_kind(raw_dir: Path) -> str | None:
             return "nrrd"
         if name.endswith(TIFF_SUFFIXES):
             return "tiff"
-        return "dicom" if is_dicom_file(p) else None
+        return None  # a single DICOM file is one slice: the series is its folder
     if p.is_dir():
         files = visible_files(p)
         if files and is_dicom_file(files[0]):

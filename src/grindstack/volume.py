@@ -700,7 +700,8 @@ def _histogram_bins(v: np.ndarray, dtype: np.dtype) -> tuple[np.ndarray, np.ndar
     lo, hi = float(v.min()), float(v.max())
     hi = hi if hi > lo else lo + 1
     counts, edges = np.histogram(v, bins=512, range=(lo, hi))
-    return counts, edges, lo, hi
+    pad = 0.02 * (hi - lo)  # the end bins stay visible
+    return counts, edges, lo - pad, hi + pad
 
 
 def plot_histogram(vol: np.ndarray, threshold: float, out_png: Path, *, title: str = "",

@@ -134,7 +134,8 @@ def _check_raw_dirs():
             if d.suffix.lower() not in TIFF_SUFFIXES:
                 _fail(
                     f"{where} is a single {d.suffix or 'extension-less'} file; give the folder of the photos "
-                    "(one image per slice) or a multi-page TIFF in the raw_dir column"
+                    "(one image per slice), the folder of a DICOM series, or a multi-page TIFF, NIfTI (.nii, "
+                    ".nii.gz) or NRRD (.nrrd, .nhdr) file in the raw_dir column"
                 )
         elif not d.is_dir():
             _fail(f"{where} does not exist; fix the raw_dir column (paths are relative to the workflow folder)")
@@ -178,6 +179,12 @@ def specimen_shape(sp):
     except gio.InputError as e:
         _fail(f"specimen {sp!r}: {e}")
     return n, info.height, info.width, info.channels, 1 if info.dtype == "uint8" else 2
+
+
+def tomo_mb(sp):
+    """The volume of a tomographic input in MB (from its header), before average-down."""
+    n, h, w, _, b = specimen_shape(sp)
+    return n * h * w * b / 1e6
 
 
 def slice_mb(sp):

@@ -4,12 +4,6 @@
 # volume.smk instead (the rules' specimen wildcards keep the two apart).
 
 
-def tomo_mb(sp):
-    """The volume of a tomographic input in MB (from its header), before average-down."""
-    n, h, w, _, b = specimen_shape(sp)
-    return n * h * w * b / 1e6
-
-
 rule tomo_volume:
     """A tomographic input to the volume of one reconstruction (whole or a dissection's
     slices and roi): spacing from the header (checked against the sheet), values kept."""
