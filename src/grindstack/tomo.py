@@ -170,18 +170,44 @@ def _dicom_window(ds) -> tuple[float, float] | None:
     return (c - w / 2, c + w / 2) if w > 0 else None
 
 
+def _rescale_of(ordered) -> tuple[float, float]:
+    """The series' common (RescaleSlope, RescaleIntercept), or an error naming the file that differs."""
+    scales = [(float(ds.get("RescaleSlope", 1) or 1), float(ds.get("RescaleIntercept", 0) or 0)) for _, ds in ordered]
+    for (f, _), sc in zip(ordered, scales, strict=True):
+        if sc != scales[0]:
+            raise InputError(f"{f}: its RescaleSlope/RescaleIntercept {sc} differ from {ordered[0][0].name}'s "
+                             f"{scales[0]}; the series has no common value scale")
+    return scales[0]
+
+
+def _pixels_int16(ordered, intercept: int) -> np.ndarray | None:
+    """Fast path (slope 1, whole intercept): every slice decoded straight into one int16
+    array with the intercept added, or None when a value does not fit int16."""
+    first = ordered[0][1]
+    out = np.empty((len(ordered), int(first.Rows), int(first.Columns)), np.int16)
+    for k, (_, ds) in enumerate(ordered):
+        a = ds.pixel_array
+        lo, hi = int(a.min()), int(a.max())
+        if a.dtype.kind not in "iu" or lo + intercept < -32768 or hi + intercept > 32767:
+            return None
+        if a.dtype.itemsize <= 2 and hi <= 32767:  # the stored values are int16 values too
+            np.add(a.view(np.int16) if a.dtype == np.uint16 else a, np.int16(intercept), out=out[k],
+                   casting="unsafe")
+        else:
+            np.add(a, np.int64(intercept), out=out[k], casting="unsafe")
+    return out
+
+
 def _dicom_pixels(ordered) -> np.ndarray:
     """The slices' pixel data stacked and rescaled (RescaleSlope/Intercept) in a type
-    that keeps the values exactly."""
-    first = ordered[0][1]
-    slope = float(getattr(first, "RescaleSlope", 1) or 1)
-    intercept = float(getattr(first, "RescaleIntercept", 0) or 0)
+    that keeps the values exactly: int16 when they fit (CT in HU), else a wider integer
+    or float32."""
+    slope, intercept = _rescale_of(ordered)
+    if slope == 1 and intercept == int(intercept):
+        out = _pixels_int16(ordered, int(intercept))
+        if out is not None:
+            return out
     raw = np.stack([ds.pixel_array for _, ds in ordered])
-    for f, ds in ordered:
-        if (float(getattr(ds, "RescaleSlope", 1) or 1), float(getattr(ds, "RescaleIntercept", 0) or 0)) != (
-                slope, intercept):
-            raise InputError(f"{f}: its RescaleSlope/RescaleIntercept differ from {ordered[0][0].name}'s; "
-                             "the series has no common value scale")
     if slope == 1 and intercept == 0:
         return raw
     dt = _dicom_dtype(raw.dtype, slope, intercept, int(raw.min()), int(raw.max()))
