@@ -153,6 +153,17 @@ def test_imagej_tiff_spacing_and_float_pixels(tmp_path):
     assert gcfg.input_kind(p) == "tiff"  # float pixels: read as one volume, not page by page
 
 
+def test_calibrated_unsigned_tiff_without_sheet_spacing_is_read_as_a_volume(tmp_path):
+    vol = (_hu_volume() + 1024).astype(np.uint16)
+    p = tmp_path / "stack.tif"
+    tifffile.imwrite(p, vol, imagej=True, resolution=(1 / 0.9, 1 / 0.9), metadata={"spacing": 1.5, "unit": "mm"})
+    assert gcfg.input_kind(p) is None  # unsigned: pages are slices when the sheet gives the spacing ...
+    assert gcfg.row_input_kind({"raw_dir": str(p), "slice_spacing_um": 50.0, "pixel_size_um": 20.0}) is None
+    assert gcfg.row_input_kind({"raw_dir": str(p)}) == "tiff"  # ... and one calibrated volume when it does not
+    tv, spacing, source = read_tomo(p)
+    assert tv.volume.dtype == np.uint16 and spacing == pytest.approx((1500.0, 900.0, 900.0)) and source == "header"
+
+
 # ----------------------------------------------------------------------------- the volume and the threshold
 
 

@@ -15,7 +15,14 @@ from pathlib import Path
 import jsonschema
 import yaml
 
-from grindstack.io import NIFTI_SUFFIXES, NRRD_SUFFIXES, InputError, is_signed_or_float, tomo_kind
+from grindstack.io import (
+    NIFTI_SUFFIXES,
+    NRRD_SUFFIXES,
+    TIFF_SUFFIXES,
+    InputError,
+    is_signed_or_float,
+    tomo_kind,
+)
 
 SHEET_NUMBER_COLUMNS = {"slice_spacing_um": float, "pixel_size_um": float, "flatten_sigma_px": float,
                         "min_island_voxels": float}
@@ -275,10 +282,28 @@ def input_kind(raw_dir: str | Path) -> str | None:
     return kind
 
 
+def row_input_kind(row: dict) -> str | None:
+    """:func:`input_kind` of a sheet row; an unsigned multi-page TIFF whose row leaves both
+    spacing columns empty is read as one calibrated volume too (``tiff``: its ImageJ or OME
+    spacing; without one the job asks for the columns).
+
+    Parameters
+    ----------
+    row : dict
+        A row of :func:`load_sheet` (``raw_dir`` and the filled cells).
+    """
+    kind = input_kind(row["raw_dir"])
+    p = Path(row["raw_dir"])
+    if kind is None and p.name.lower().endswith(TIFF_SUFFIXES) and p.is_file() and not any(
+            c in row for c in PHOTO_SPACING_COLUMNS):
+        return "tiff"
+    return kind
+
+
 def _check_photo_spacing(path: Path, rowno: int, row: dict, columns: list[str]) -> None:
     """Photographs need both spacing columns; tomographic inputs may leave them empty. The
     ``window`` column is checked (low below high) and is for tomographic inputs only."""
-    tomographic = input_kind(row["raw_dir"]) is not None
+    tomographic = row_input_kind(row) is not None
     named_tomo = str(row["raw_dir"]).lower().endswith((*NIFTI_SUFFIXES, *NRRD_SUFFIXES, ".dcm"))
     if not tomographic and named_tomo and not Path(row["raw_dir"]).exists():
         return  # a missing file: the workflow says "does not exist", not "fill the spacing"
@@ -335,7 +360,7 @@ def specimen_params(config: dict, row: dict) -> dict:
         p["mesh"]["min_island_voxels"] = float(row["min_island_voxels"])
     if "order" in row:
         p["discovery"]["order"] = row["order"]
-    kind = input_kind(row["raw_dir"])
+    kind = row_input_kind(row)
     # photographs always have both (load_sheet); a tomographic input may take them from its header
     p["units"] = {k: float(row[k]) if k in row else None for k in PHOTO_SPACING_COLUMNS}
     p["tomo"] = None if kind is None else {"kind": kind, "raw_dir": str(row["raw_dir"]),

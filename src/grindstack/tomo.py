@@ -376,7 +376,8 @@ def read_tiff_stack(path: Path) -> TomoVolume:
         spacing = tiff_spacing_um(tf)
     if vol.ndim != 3:
         raise InputError(f"{path}: is a {vol.ndim}-D TIFF of shape {vol.shape}; a tomographic TIFF is a grey "
-                         "stack of pages (z, y, x)")
+                         "stack of pages (z, y, x): for colour pages fill the sheet columns slice_spacing_um and "
+                         "pixel_size_um, so that its pages are read as photographs")
     return TomoVolume(np.ascontiguousarray(vol), spacing, "tiff", path, (path,), notes=(f"TIFF {vol.shape} {vol.dtype}",))
 
 

@@ -17,7 +17,8 @@ properties:
     minLength: 1
     description: >
       folder of the raw photos (one image per slice), a folder holding one DICOM series, or a
-      single file: multi-page TIFF, NIfTI (.nii, .nii.gz) or NRRD (.nrrd, .nhdr)
+      single file: multi-page TIFF, NIfTI (.nii, .nii.gz) or NRRD (.nrrd, .nhdr); DICOM, NIfTI,
+      NRRD, signed/float TIFF and a TIFF without the spacing columns are read as one volume
   slice_spacing_um:
     type: number
     exclusiveMinimum: 0
