@@ -24,6 +24,7 @@ from grindstack import config as gcfg
 from grindstack import io as gio
 from grindstack.render import resolve_preset
 from grindstack.retouch import MASK_SUFFIXES
+from grindstack.tomo import probe_tomo
 from grindstack.xray import xray_colormap_lut
 
 RES = "results"
@@ -56,16 +57,17 @@ def fingerprint(path, chunk: int = 1 << 20) -> str:
     return h.hexdigest()
 
 
-def list_raw_folder(folder: Path) -> tuple[tuple[str, int, int], ...]:
-    """``((path, bytes, mtime_ns), ...)`` of the image files of a raw folder in name order
-    (hidden and system files skipped; one ``stat`` per file, so 15,000 photos cost a few ms)."""
+def list_raw_folder(folder: Path, *, any_suffix: bool = False) -> tuple[tuple[str, int, int], ...]:
+    """``((path, bytes, mtime_ns), ...)`` of the image files of a raw folder (every file with
+    ``any_suffix``: a DICOM series) in name order (hidden and system files skipped; one
+    ``stat`` per file, so 15,000 photos cost a few ms)."""
     out = []
     with os.scandir(folder) as entries:
         for e in entries:
             name = e.name
             if name.startswith(".") or name.lower() in gio.SYSTEM_FILES:
                 continue
-            if os.path.splitext(name)[1].lower() not in gio.IMAGE_SUFFIXES:
+            if not any_suffix and os.path.splitext(name)[1].lower() not in gio.IMAGE_SUFFIXES:
                 continue
             try:
                 st = e.stat()
@@ -100,6 +102,9 @@ class Project:
         self.config = config
         self.specimens = specimens
         self.params = {sp: gcfg.specimen_params(config, row) for sp, row in specimens.items()}
+        #: tomographic inputs (DICOM series, NIfTI, NRRD, signed/float TIFF): read once into the
+        #: volume by the tomo_volume rule; the photo rules never see them
+        self.tomo = {sp: self.params[sp]["tomo"] for sp in specimens if self.params[sp]["tomo"]}
         self.raw_listing = functools.cache(self._raw_listing)
         self.specimen_shape = functools.cache(self._specimen_shape)
         self.raw_slice_count = functools.cache(self._raw_slice_count)
@@ -130,7 +135,7 @@ class Project:
         if d.is_file():
             st = d.stat()
             return ((str(d), st.st_size, st.st_mtime_ns),)
-        return list_raw_folder(d)
+        return list_raw_folder(d, any_suffix=sp in self.tomo)
 
     def raw_files(self, sp: str) -> tuple[str, ...]:
         """The raw photo files of a specimen (or its one multi-page TIFF)."""
@@ -181,6 +186,9 @@ class Project:
             s = self.config["simulate"][sim]
             n = s["n_slices"] if s.get("split", "pair") == "none" else (s["n_slices"] + 1) // 2
             return n, s["height"], s["width"], 3, 1
+        if sp in self.tomo:
+            n, h, w, b = probe_tomo(Path(self.specimens[sp]["raw_dir"]))
+            return n, h, w, 1, b
         files = self.raw_files(sp)
         if not files:
             return 1, 1000, 800, 3, 1  # the register job reports the empty folder
@@ -205,6 +213,11 @@ class Project:
         v = self.params[sp]["volume"]
         return n * h * w * b / 1e6 / (v["xy_factor"] ** 2 * v["z_factor"])
 
+    def tomo_mb(self, sp: str) -> float:
+        """The volume of a tomographic input in MB (from its header), before average-down."""
+        n, h, w, _, b = self.specimen_shape(sp)
+        return n * h * w * b / 1e6
+
     def assembly_volume_mb(self, asm: str) -> float:
         """Sum of the volumes of an assembly's parts, MB."""
         return sum(self.volume_mb(parse_part(p["part"])[0]) for p in self.config["assemblies"][asm]["parts"])
@@ -219,6 +232,8 @@ class Project:
             return int(3000 + 12 * self.assembly_volume_mb(name))
         if rule == "assembly_xray":
             return int(600 + 8 * self.assembly_volume_mb(name))
+        if rule in ("tomo_volume", "tomo_video"):  # the whole volume in its type, and float copies
+            return int(500 + 12 * self.tomo_mb(name) if rule == "tomo_volume" else 400 + 2 * self.tomo_mb(name))
         slice_mb, volume_mb = self.slice_mb(name), self.volume_mb(name)
         models = {
             "register": 500 + 120 * slice_mb,
@@ -236,6 +251,8 @@ class Project:
         """Wall time (minutes) to ask the cluster for, from the number of slices."""
         if rule == "simulate":
             return 5 + self.config["simulate"][name]["n_slices"] // 20
+        if rule in ("tomo_volume", "tomo_video"):
+            return 5 + int(self.tomo_mb(name) // (200 if rule == "tomo_volume" else 500))
         per_minute = {"register": 60, "video": 100, "templates": 60, "volume": 60, "mesh": 50, "xray": 50}
         base = {"mesh": 10, "xray": 10}.get(rule, 5)
         return base + self.n_slices(name) // per_minute[rule]
@@ -360,9 +377,10 @@ class Project:
         """Everything ``rule all`` makes: per specimen, per reconstruction, per assembly."""
         t = []
         for sp in self.specimens:
-            t += [f"{RES}/{sp}/registered/transforms.tsv", f"{RES}/{sp}/video/slices.mp4",
-                  f"{RES}/{sp}/threshold/threshold.json"]
-            if self.params[sp]["video"]["raw"]:
+            if sp not in self.tomo:  # a tomographic input is not registered
+                t.append(f"{RES}/{sp}/registered/transforms.tsv")
+            t += [f"{RES}/{sp}/video/slices.mp4", f"{RES}/{sp}/threshold/threshold.json"]
+            if self.params[sp]["video"]["raw"] and sp not in self.tomo:
                 t.append(f"{RES}/{sp}/video/raw.mp4")
             for r in self.recons(sp):
                 t += [f"{RES}/{sp}/mesh/{r}_stats.json", f"{RES}/{sp}/render/{r}_turntable.mp4",
@@ -380,6 +398,8 @@ class Project:
         """Every check that needs more than the schemas, before any job runs; the first
         problem raises :class:`~grindstack.io.InputError` naming the file and the fix."""
         self.check_raw_dirs()
+        for sp in self.tomo:
+            self.check_tomo(sp)
         self.check_dissections()
         self.check_assemblies()
         self.check_xray_colormap()
@@ -387,8 +407,8 @@ class Project:
     def check_raw_dirs(self) -> None:
         """Each raw_dir exists and holds at least 2 slices (or is a multi-page TIFF)."""
         for sp, row in self.specimens.items():
-            if self.simulated_source(sp) is not None:
-                continue
+            if self.simulated_source(sp) is not None or sp in self.tomo:
+                continue  # tomographic inputs: read and checked by tomo_volume, and check_tomo
             d = Path(row["raw_dir"])
             where = f"{self.config['specimens']}: specimen {sp!r}: raw_dir {str(d)!r}"
             if d.is_file() and d.suffix.lower() not in TIFF_SUFFIXES:
@@ -404,6 +424,18 @@ class Project:
                         else f"has 1 slice ({self.raw_files(sp)[0]})")
                 raise gio.InputError(f"{where} {what}; a stack needs at least 2 slices: add the photos "
                                      "or fix the raw_dir column")
+
+    def check_tomo(self, sp: str) -> None:
+        """A tomographic input is one aligned volume: no registration method, no masks."""
+        where = f"{self.config['specimens']}: specimen {sp!r}"
+        kind = self.tomo[sp]["kind"]
+        method = self.params[sp]["register"]["method"]
+        if method not in gcfg.TOMO_REGISTER_METHODS:
+            raise gio.InputError(f"{where}: register_method {method!r} is not available for a {kind} input, which "
+                                 "is one aligned volume; empty the register_method cell (or set it to none)")
+        if list_masks(self.mask_dir(sp)):
+            raise gio.InputError(f"{where}: {self.mask_dir(sp)} holds retouch masks, which are not supported for a "
+                                 f"{kind} input yet; move them away (dissections with slices and roi work)")
 
     def check_dissections(self) -> None:
         """Every dissection belongs to a specimen of the sheet."""
@@ -425,6 +457,10 @@ class Project:
             where = f"config: assemblies: {asm}"
             names = [p["part"] for p in a["parts"]]
             for i, p, sp, recon in self.assembly_part_specs(asm):
+                if sp in self.tomo:
+                    raise gio.InputError(
+                        f"{where}: part {p['part']!r} is a tomographic input ({self.tomo[sp]['kind']}); assemblies "
+                        "join ground part and counterpart photographs: remove it from the assembly")
                 if sp not in self.specimens or recon not in self.recons(sp):
                     raise gio.InputError(
                         f"{where}: part {p['part']!r} is neither a specimen of {self.config['specimens']} "

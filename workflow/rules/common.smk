@@ -21,6 +21,11 @@ except InputError as e:
 
 SPECIMENS = P.specimens
 PARAMS = P.params
+# Tomographic inputs (DICOM series, NIfTI, NRRD, signed/float TIFF) are read once into the
+# volume by the tomo_volume rule (tomo.smk); the photo rules never see them.
+TOMO = P.tomo
+PHOTO_RE = "|".join(re.escape(sp) for sp in SPECIMENS if sp not in TOMO) or "^$"
+TOMO_RE = "|".join(map(re.escape, TOMO)) or "^$"
 
 
 wildcard_constraints:

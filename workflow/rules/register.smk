@@ -3,6 +3,8 @@
 
 rule register:
     """Register every slice of a specimen to the datum and crop all slices identically."""
+    wildcard_constraints:
+        specimen=PHOTO_RE,  # tomographic inputs: tomo.smk
     input:
         raw=raw_inputs,
         corrections=corrections_input,

@@ -4,6 +4,8 @@
 
 rule slice_video:
     """Level-equalised video of the registered slices, to leaf through the stack."""
+    wildcard_constraints:
+        specimen=PHOTO_RE,  # tomographic inputs: tomo.smk
     input:
         slices=f"{RES}/{{specimen}}/registered/slices",
         transforms=f"{RES}/{{specimen}}/registered/transforms.tsv",
@@ -32,6 +34,8 @@ rule slice_video:
 
 rule raw_video:
     """Video of the raw photos (for checking the registration); `video: raw: true`."""
+    wildcard_constraints:
+        specimen=PHOTO_RE,  # tomographic inputs: tomo.smk
     input:
         raw=raw_inputs,
     output:
