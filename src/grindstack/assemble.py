@@ -79,7 +79,7 @@ import numpy as np
 from scipy import ndimage as ndi
 
 from grindstack.io import InputError, read_image, registered_stack, write_json
-from grindstack.render import PART_PALETTE
+from grindstack.palette import PALETTE
 
 _LOG = logging.getLogger("grindstack.assemble")
 
@@ -114,7 +114,6 @@ DEPTH_CONSISTENCY_MIN = 0.05
 DEPTH_CONSISTENCY_SIGMA_PX = 3.0
 #: Colours (linear RGB 0..1) of parts without a configured colour, in order: the
 #: renderer's palette, so a part has the same colour in the .glb/.ply and the turntable.
-PALETTE = PART_PALETTE
 MIRRORS = ("none", "x", "y", "z")
 
 

@@ -33,14 +33,21 @@ specimen upright and at its true size in metres.
 from __future__ import annotations
 
 import json
-import struct
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from grindstack.io import InputError, atomic_path, write_json
+from grindstack.meshio import (  # noqa: F401 - mesh file I/O lives in meshio; still importable from here
+    MeshPart,
+    export_glb,
+    export_mesh,
+    read_glb,
+    read_mesh,
+    vertex_normals,
+)
+from grindstack.meshio import pymeshlab_meshset as _meshset
 from grindstack.qc import Check, check, clear_failure_evidence, gate
 
 MIN_FACES = 100  # a surface with fewer faces is treated as "no surface"
@@ -48,19 +55,6 @@ SMOOTH_METHODS = ("taubin", "hc", "none")
 
 
 # ----------------------------------------------------------------------------- parts
-
-
-@dataclass
-class MeshPart:
-    """One named mesh of an assembly: vertices ``(N, 3)`` in mm, faces ``(M, 3)``, an
-    optional RGBA colour (floats 0..1, the part's material) and optional per-vertex
-    colours ``(N, 3|4)`` (uint8, or floats 0..1)."""
-
-    name: str
-    verts: np.ndarray
-    faces: np.ndarray
-    rgba: tuple[float, float, float, float] | None = None
-    vertex_colours: np.ndarray | None = field(default=None, repr=False)
 
 
 # ----------------------------------------------------------------------------- grey levels
@@ -376,35 +370,6 @@ def compact_mesh(verts: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.n
     used[faces.reshape(-1)] = True
     idx = np.cumsum(used) - 1
     return np.ascontiguousarray(verts[used]), np.ascontiguousarray(idx[faces])
-
-
-def _meshset(verts: np.ndarray, faces: np.ndarray, vertex_colours=None):
-    import pymeshlab
-
-    kwargs = {}
-    if vertex_colours is not None:
-        kwargs["v_color_matrix"] = _colours_float(vertex_colours, len(verts))
-    ms = pymeshlab.MeshSet()
-    ms.add_mesh(
-        pymeshlab.Mesh(
-            vertex_matrix=np.asarray(verts, np.float64),
-            face_matrix=np.asarray(faces, np.int32),
-            **kwargs,
-        )
-    )
-    return ms
-
-
-def _colours_float(colours, n: int) -> np.ndarray:
-    c = np.asarray(colours)
-    if c.ndim == 1:
-        c = np.broadcast_to(c, (n, c.shape[0]))
-    c = c.astype(np.float64) / 255.0 if np.issubdtype(c.dtype, np.integer) else c.astype(np.float64)
-    if c.shape[1] == 3:
-        c = np.concatenate([c, np.ones((len(c), 1))], axis=1)
-    if c.shape != (n, 4):
-        raise ValueError(f"vertex colours must be (N, 3|4) for N={n} vertices, got {np.shape(colours)}")
-    return np.ascontiguousarray(np.clip(c, 0.0, 1.0))
 
 
 def mesh_stats(verts: np.ndarray, faces: np.ndarray) -> dict:
@@ -999,230 +964,6 @@ def decimate_mesh(
 
 
 # ----------------------------------------------------------------------------- export
-
-
-def vertex_normals(verts: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """Area-weighted unit vertex normals (float32)."""
-    _, _, cross = _face_terms(np.asarray(verts, np.float64), faces)
-    n = np.zeros((len(verts), 3))
-    for k in range(3):
-        np.add.at(n, faces[:, k], cross)
-    norm = np.linalg.norm(n, axis=1, keepdims=True)
-    norm[norm == 0] = 1.0
-    return (n / norm).astype(np.float32)
-
-
-_GLTF_ROTATION = [-np.sqrt(0.5), 0.0, 0.0, np.sqrt(0.5)]  # -90° about x: +z (grinding) -> +Y up
-
-
-def export_glb(parts: list[MeshPart], path: Path) -> None:
-    """Write a glTF 2.0 binary (``.glb``) with one mesh + node per part.
-
-    Vertex data are float32 mm in grindstack axes (POSITION with min/max, NORMAL), indices
-    uint32, optional ``COLOR_0`` (per-vertex RGBA, unsigned byte normalised), one
-    material per part (``baseColorFactor`` = the part's ``rgba``, default light stone).
-    Each node has ``scale`` 0.001 (mm -> m, glTF's unit) and a -90° rotation about x
-    (grindstack +z -> glTF +Y up)."""
-    if not parts:
-        raise ValueError("export_glb needs at least one part")
-    bin_chunks: list[bytes] = []
-    buffer_views, accessors, meshes, nodes, materials = [], [], [], [], []
-    offset = 0
-
-    def add_view(data: bytes, target: int | None) -> int:
-        nonlocal offset
-        pad = (-offset) % 4
-        if pad:
-            bin_chunks.append(b"\x00" * pad)
-            offset += pad
-        view = {"buffer": 0, "byteOffset": offset, "byteLength": len(data)}
-        if target:
-            view["target"] = target
-        buffer_views.append(view)
-        bin_chunks.append(data)
-        offset += len(data)
-        return len(buffer_views) - 1
-
-    def add_accessor(arr: np.ndarray, ctype: int, atype: str, target: int, minmax=False, normalized=False):
-        view = add_view(np.ascontiguousarray(arr).tobytes(), target)
-        acc = {"bufferView": view, "componentType": ctype, "count": int(arr.shape[0]), "type": atype}
-        if normalized:
-            acc["normalized"] = True
-        if minmax:
-            acc["min"] = [float(x) for x in arr.min(axis=0)]
-            acc["max"] = [float(x) for x in arr.max(axis=0)]
-        accessors.append(acc)
-        return len(accessors) - 1
-
-    for part in parts:
-        v = np.asarray(part.verts, np.float32)
-        f = np.asarray(part.faces, np.uint32)
-        if len(v) == 0 or len(f) == 0:
-            raise ValueError(f"part {part.name!r} is empty")
-        attrs = {
-            "POSITION": add_accessor(v, 5126, "VEC3", 34962, minmax=True),
-            "NORMAL": add_accessor(vertex_normals(v, f.astype(np.int64)), 5126, "VEC3", 34962),
-        }
-        if part.vertex_colours is not None:
-            c = np.round(_colours_float(part.vertex_colours, len(v)) * 255).astype(np.uint8)
-            attrs["COLOR_0"] = add_accessor(c, 5121, "VEC4", 34962, normalized=True)
-        idx = add_accessor(f.reshape(-1, 1), 5125, "SCALAR", 34963)
-        accessors[idx]["min"] = [int(f.min())]
-        accessors[idx]["max"] = [int(f.max())]
-        rgba = list(part.rgba) if part.rgba is not None else [0.80, 0.72, 0.60, 1.0]
-        if len(rgba) == 3:
-            rgba.append(1.0)
-        mat = {
-            "name": f"{part.name}_material",
-            "pbrMetallicRoughness": {
-                "baseColorFactor": [float(x) for x in rgba],
-                "metallicFactor": 0.0,
-                "roughnessFactor": 0.6,
-            },
-        }
-        if rgba[3] < 1.0:
-            mat["alphaMode"] = "BLEND"
-        materials.append(mat)
-        meshes.append(
-            {
-                "name": part.name,
-                "primitives": [{"attributes": attrs, "indices": idx, "material": len(materials) - 1}],
-            }
-        )
-        nodes.append(
-            {"name": part.name, "mesh": len(meshes) - 1, "scale": [0.001] * 3, "rotation": _GLTF_ROTATION}
-        )
-    binary = b"".join(bin_chunks)
-    binary += b"\x00" * ((-len(binary)) % 4)
-    doc = {
-        "asset": {"version": "2.0", "generator": "grindstack.mesh"},
-        "extras": {"units": "vertex data in mm (grindstack x, y, z); node scale 0.001 -> metres"},
-        "scene": 0,
-        "scenes": [{"nodes": list(range(len(nodes)))}],
-        "nodes": nodes,
-        "meshes": meshes,
-        "materials": materials,
-        "accessors": accessors,
-        "bufferViews": buffer_views,
-        "buffers": [{"byteLength": len(binary)}],
-    }
-    js = json.dumps(doc, separators=(",", ":")).encode("utf-8")
-    js += b" " * ((-len(js)) % 4)
-    total = 12 + 8 + len(js) + 8 + len(binary)
-    with atomic_path(Path(path)) as tmp:
-        with open(tmp, "wb") as fh:
-            fh.write(struct.pack("<4sII", b"glTF", 2, total))
-            fh.write(struct.pack("<I4s", len(js), b"JSON"))
-            fh.write(js)
-            fh.write(struct.pack("<I4s", len(binary), b"BIN\x00"))
-            fh.write(binary)
-
-
-def read_glb(path: Path) -> tuple[dict, list[MeshPart]]:
-    """Read a ``.glb`` written by :func:`export_glb`: ``(gltf json, parts)`` with the
-    parts' vertices as stored (mm)."""
-    data = Path(path).read_bytes()
-    magic, version, total = struct.unpack_from("<4sII", data, 0)
-    if magic != b"glTF" or version != 2:
-        raise InputError(f"{path}: not a glTF 2.0 binary file")
-    jlen, jtype = struct.unpack_from("<I4s", data, 12)
-    doc = json.loads(data[20 : 20 + jlen].decode("utf-8"))
-    boff = 20 + jlen
-    blen, _ = struct.unpack_from("<I4s", data, boff)
-    binary = data[boff + 8 : boff + 8 + blen]
-    ncomp = {"SCALAR": 1, "VEC3": 3, "VEC4": 4}
-    dtypes = {5126: np.float32, 5125: np.uint32, 5121: np.uint8, 5123: np.uint16}
-
-    def accessor(i):
-        a = doc["accessors"][i]
-        bv = doc["bufferViews"][a["bufferView"]]
-        dt = dtypes[a["componentType"]]
-        k = ncomp[a["type"]]
-        start = bv.get("byteOffset", 0) + a.get("byteOffset", 0)
-        return np.frombuffer(binary, dt, a["count"] * k, start).reshape(a["count"], k)
-
-    parts = []
-    for node in doc.get("nodes", []):
-        if "mesh" not in node:
-            continue
-        mesh = doc["meshes"][node["mesh"]]
-        prim = mesh["primitives"][0]
-        v = accessor(prim["attributes"]["POSITION"]).astype(np.float64)
-        f = accessor(prim["indices"]).reshape(-1, 3).astype(np.int64)
-        rgba = None
-        if "material" in prim:
-            rgba = tuple(
-                doc["materials"][prim["material"]]["pbrMetallicRoughness"].get("baseColorFactor", [1] * 4)
-            )
-        col = accessor(prim["attributes"]["COLOR_0"]).copy() if "COLOR_0" in prim["attributes"] else None
-        parts.append(MeshPart(mesh.get("name", node.get("name", "")), v, f, rgba, col))
-    return doc, parts
-
-
-def export_mesh(
-    verts: np.ndarray,
-    faces: np.ndarray,
-    *,
-    ply: Path | None = None,
-    stl: Path | None = None,
-    obj: Path | None = None,
-    glb: Path | None = None,
-    vertex_colours: np.ndarray | None = None,
-    name: str = "mesh",
-    rgba: tuple[float, float, float, float] | None = None,
-) -> None:
-    """Write a mesh (mm) as binary PLY (with per-vertex colours if given), binary STL,
-    OBJ and/or glTF binary; every file is written atomically."""
-    verts = np.asarray(verts, np.float64)
-    faces = np.asarray(faces, np.int64)
-    if ply is not None or stl is not None or obj is not None:
-        ms = _meshset(verts, faces, vertex_colours)
-        ms.compute_normal_per_vertex()
-        if ply is not None:
-            with atomic_path(Path(ply)) as tmp:
-                ms.save_current_mesh(
-                    str(tmp),
-                    binary=True,
-                    save_vertex_color=vertex_colours is not None,
-                    save_vertex_normal=True,
-                )
-        if stl is not None:
-            with atomic_path(Path(stl)) as tmp:
-                ms.save_current_mesh(str(tmp), binary=True, save_face_color=False)
-        if obj is not None:
-            # MeshLab writes the file's name into the OBJ header ("# Object <name>"): save under
-            # the final name in a private folder, so the bytes do not depend on a temporary name
-            import os
-            import tempfile
-
-            with atomic_path(Path(obj)) as tmp, tempfile.TemporaryDirectory(prefix=".", dir=tmp.parent) as td:
-                named = Path(td) / Path(obj).name
-                ms.save_current_mesh(str(named), save_vertex_color=False, save_vertex_normal=True)
-                os.replace(named, tmp)
-    if glb is not None:
-        export_glb([MeshPart(name, verts, faces, rgba, vertex_colours)], Path(glb))
-
-
-def read_mesh(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    """Read a PLY/STL/OBJ (pymeshlab; STL vertices are merged) or ``.glb`` (all parts
-    concatenated) as ``(verts mm float64, faces int64)``."""
-    path = Path(path)
-    if path.suffix.lower() == ".glb":
-        _, parts = read_glb(path)
-        off = np.cumsum([0] + [len(p.verts) for p in parts])
-        v = np.concatenate([p.verts for p in parts])
-        f = np.concatenate([p.faces + o for p, o in zip(parts, off[:-1], strict=True)])
-        return v, f
-    import pymeshlab
-
-    if not path.exists():
-        raise InputError(f"{path}: mesh file does not exist")
-    ms = pymeshlab.MeshSet()
-    ms.load_new_mesh(str(path))
-    if path.suffix.lower() == ".stl":
-        ms.meshing_merge_close_vertices(threshold=pymeshlab.PercentageValue(0.0))
-    m = ms.current_mesh()
-    return np.asarray(m.vertex_matrix(), np.float64), np.asarray(m.face_matrix(), np.int64)
 
 
 # ----------------------------------------------------------------------------- entry

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import importlib
 import itertools
 import logging
 import math
@@ -41,6 +42,10 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
+
+from grindstack import meshio
+from grindstack.meshio import read_ply
+from grindstack.palette import palette_colour
 
 from .io import InputError, Mp4Writer, atomic_path, read_image, read_volume_tiff, write_image
 
@@ -75,15 +80,6 @@ PRESETS: dict[str, dict] = {
 
 GPU_BACKENDS = ("OPTIX", "CUDA", "HIP", "ONEAPI", "METAL")
 
-#: Colours for parts beyond the first when ``part_colours`` is not given (linear RGB).
-PART_PALETTE = [
-    (0.80, 0.72, 0.60),
-    (0.42, 0.58, 0.78),
-    (0.78, 0.42, 0.36),
-    (0.48, 0.72, 0.44),
-    (0.70, 0.52, 0.78),
-    (0.85, 0.75, 0.35),
-]
 
 
 # ============================================================================ geometry
@@ -335,149 +331,19 @@ def _quiet():
 # ============================================================================ meshes
 
 
-_PLY_TYPES = {
-    "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2",
-    "ushort": "u2", "uint16": "u2", "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
-    "float": "f4", "float32": "f4", "double": "f8", "float64": "f8",
-}
-
-
-def read_ply(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    """Vertices ``(n, 3)`` float64 and triangles ``(m, 3)`` int64 of a PLY file (binary
-    little/big endian or ASCII; polygons are fan-triangulated).
-
-    A small reader of its own: pymeshlab and Blender bundle different Embree builds that
-    cannot share one process, and the renderer runs inside Blender's.
-    """
-    path = Path(path)
-    with open(path, "rb") as fh:
-        if fh.readline().strip() != b"ply":
-            raise InputError(f"{path}: not a PLY file (no 'ply' magic); re-export it as binary PLY")
-        fmt, elements = None, []
-        while True:
-            line = fh.readline()
-            if not line:
-                raise InputError(f"{path}: PLY header has no end_header; the file is truncated")
-            words = line.decode("ascii", "replace").split()
-            if not words or words[0] in ("comment", "obj_info"):
-                continue
-            if words[0] == "format":
-                fmt = words[1]
-            elif words[0] == "element":
-                elements.append((words[1], int(words[2]), []))
-            elif words[0] == "property":
-                if words[1] == "list":
-                    elements[-1][2].append((words[4], ("list", _PLY_TYPES[words[2]], _PLY_TYPES[words[3]])))
-                else:
-                    elements[-1][2].append((words[2], _PLY_TYPES[words[1]]))
-            elif words[0] == "end_header":
-                break
-        body = fh.read()
-    if fmt not in ("binary_little_endian", "binary_big_endian", "ascii"):
-        raise InputError(f"{path}: unsupported PLY format {fmt!r}")
-    end = "<" if fmt == "binary_little_endian" else ">"
-    verts = faces = None
-    pos = 0
-    tokens = body.split() if fmt == "ascii" else None
-    for name, count, props in elements:
-        is_list = any(isinstance(t, tuple) for _, t in props)
-        if fmt == "ascii":
-            rows = []
-            for _ in range(count):
-                row = []
-                for _pname, t in props:
-                    if isinstance(t, tuple):
-                        n = int(tokens[pos])
-                        row.append([float(x) for x in tokens[pos + 1 : pos + 1 + n]])
-                        pos += 1 + n
-                    else:
-                        row.append(float(tokens[pos]))
-                        pos += 1
-                rows.append(row)
-            if name == "vertex":
-                idx = [i for i, (p, _) in enumerate(props) if p in ("x", "y", "z")]
-                verts = np.array([[r[i] for i in idx] for r in rows], float)
-            elif name == "face":
-                li = next(i for i, (_, t) in enumerate(props) if isinstance(t, tuple))
-                faces = _triangulate([r[li] for r in rows])
-            continue
-        if not is_list:
-            dt = np.dtype([(p, end + t) for p, t in props])
-            arr = np.frombuffer(body, dt, count, pos)
-            pos += dt.itemsize * count
-            if name == "vertex":
-                verts = np.stack([arr["x"], arr["y"], arr["z"]], 1).astype(np.float64)
-        else:
-            # fast path: every list has 3 entries and it is the only non-scalar property
-            fields = []
-            for p, t in props:
-                if isinstance(t, tuple):
-                    fields += [(p + "_n", end + t[1]), (p, end + t[2], (3,))]
-                else:
-                    fields.append((p, end + t))
-            dt = np.dtype(fields)
-            lname = next(p for p, t in props if isinstance(t, tuple))
-            arr = np.frombuffer(body, dt, count, pos) if len(body) - pos >= dt.itemsize * count else None
-            if arr is not None and np.all(arr[lname + "_n"] == 3):
-                pos += dt.itemsize * count
-                if name == "face":
-                    faces = arr[lname].astype(np.int64)
-            else:  # general polygons: walk the records
-                polys = []
-                for _ in range(count):
-                    for _p, t in props:
-                        if isinstance(t, tuple):
-                            ct, it = np.dtype(end + t[1]), np.dtype(end + t[2])
-                            n = int(np.frombuffer(body, ct, 1, pos)[0])
-                            pos += ct.itemsize
-                            polys.append(np.frombuffer(body, it, n, pos))
-                            pos += it.itemsize * n
-                        else:
-                            pos += np.dtype(t).itemsize
-                if name == "face":
-                    faces = _triangulate(polys)
-        if name == "face":
-            break
-    if verts is None or faces is None or len(verts) == 0 or len(faces) == 0:
-        raise InputError(f"{path}: the mesh is empty; check the threshold of its reconstruction")
-    if faces.max() >= len(verts) or faces.min() < 0:
-        raise InputError(f"{path}: face indices point outside the vertex list; the file is corrupt")
-    return verts, faces
-
-
-def _triangulate(polys) -> np.ndarray:
-    tris = []
-    for p in polys:
-        p = [int(i) for i in p]
-        tris += [(p[0], p[k], p[k + 1]) for k in range(1, len(p) - 1)]
-    return np.array(tris, np.int64).reshape(-1, 3)
-
-
 def read_mesh(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    """Vertices ``(n, 3)`` float (mm) and triangles ``(m, 3)`` int of a PLY, STL or OBJ file.
+    """Vertices ``(n, 3)`` float (mm) and triangles ``(m, 3)`` int of a PLY, STL, OBJ or
+    ``.glb`` file (:func:`grindstack.meshio.read_mesh`), with ``bpy`` loaded first, as
+    pymeshlab (STL, OBJ) must come after it in a process that renders.
 
-    PLY is read by :func:`read_ply`; other formats by pymeshlab, which must be imported
-    after ``bpy`` in a process that renders (this function does so).
+    Parameters
+    ----------
+    path : Path
+        The mesh file.
     """
-    path = Path(path)
-    if not path.exists():
-        raise InputError(f"{path}: mesh file does not exist (make it with the mesh rule first)")
-    if path.suffix.lower() == ".ply":
-        return read_ply(path)
-    import bpy  # noqa: F401 - must load before pymeshlab (Embree symbol clash)
-    import pymeshlab
-
-    ms = pymeshlab.MeshSet()
-    try:
-        ms.load_new_mesh(str(path))
-    except pymeshlab.PyMeshLabException as e:
-        raise InputError(f"{path}: cannot read the mesh ({e}); re-export it as binary PLY") from None
-    m = ms.current_mesh()
-    v = np.asarray(m.vertex_matrix(), dtype=np.float64)
-    f = np.asarray(m.face_matrix(), dtype=np.int64)
-    if len(v) == 0 or len(f) == 0:
-        raise InputError(f"{path}: the mesh is empty; check the threshold of its reconstruction")
-    return v, f
+    if Path(path).suffix.lower() not in (".ply", ".glb"):
+        importlib.import_module("bpy")  # must load before pymeshlab (Embree symbol clash)
+    return meshio.read_mesh(Path(path))
 
 
 def _resolve_params(preset: str, given: dict) -> dict:
@@ -858,7 +724,7 @@ def render_turntable(
         if part_colours is not None:
             colours.append([float(c) for c in part_colours[i]][:3])
         else:
-            colours.append(list(base_colour) if i == 0 else list(PART_PALETTE[i % len(PART_PALETTE)]))
+            colours.append(list(base_colour) if i == 0 else list(palette_colour(i)))
     bar = str(scale_bar_mm).strip().lower()
     if scale_bar_mm in (None, False) or bar in ("0", "0.0", "off", "none", "false"):
         bar_mm = 0.0
