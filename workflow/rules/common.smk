@@ -450,6 +450,8 @@ def all_targets():
     for asm in config["assemblies"]:
         t += [f"{RES}/assemblies/{asm}/placement.json", f"{RES}/assemblies/{asm}/render/turntable.mp4"]
         t += [f"{RES}/assemblies/{asm}/render/xray.mp4", f"{RES}/assemblies/{asm}/render/side_by_side.mp4"]
+        t.append(f"{RES}/assemblies/{asm}/viewer.html")
+    t += [f"{RES}/{sp}/viewer.html" for sp in SPECIMENS]
     return t
 
 

@@ -23,7 +23,7 @@ rule turntable:
         provenance=f"{RES}/{{specimen}}/render/{{recon}}_turntable.provenance.json",
     params:
         render=render_params(),
-        colours=None,
+        colours=turntable_colours,  # a dissection in its object colour (viewer.smk)
         code=code_digest("render", "io"),
     log:
         f"{RES}/logs/turntable/{{specimen}}/{{recon}}.log",

@@ -148,7 +148,39 @@ properties:
           slices: {type: array, items: {type: integer, minimum: 0}, minItems: 2, maxItems: 2}
           roi: {$ref: "#/definitions/box"}
           roi_mode: {type: string, enum: [keep, remove], default: keep}
+          colour:
+            description: >-
+              the dissection's colour in objects.glb, the viewer and its turntable: "#RRGGBB"
+              (sRGB, as a colour picker gives it) or [r, g, b] linear 0..1 (like
+              render.base_colour); default the next colour of the colour-blind-safe palette
+              (grindstack.palette: Okabe-Ito orange, sky blue, bluish green, ...)
+            oneOf:
+              - {type: string, pattern: "^#[0-9A-Fa-f]{6}$", x-expected: "a colour #RRGGBB"}
+              - {$ref: "#/definitions/rgb"}
         additionalProperties: false
+  viewer:
+    type: object
+    description: the self-contained 3D viewer pages (results/<specimen>/viewer.html, results/assemblies/<name>/viewer.html)
+    properties:
+      max_faces:
+        type: integer
+        minimum: 0
+        default: 300000
+        description: >-
+          faces of all objects of one page together; the objects are decimated for the page
+          (in proportion to their size) so it stays light; 0 = no limit
+      slice_max_px:
+        type: integer
+        minimum: 0
+        default: 512
+        description: longer side (px) of the slice photos shown on the grinding plane (JPEG); 0 = full size
+      jpeg_quality:
+        type: integer
+        minimum: 1
+        maximum: 95
+        default: 80
+        description: JPEG quality of the slice photos
+    additionalProperties: false
   mesh:
     type: object
     properties:

@@ -1,0 +1,135 @@
+# The self-contained 3D viewer pages: every reconstruction of a specimen as a coloured
+# object (objects.glb), and one viewer.html per specimen and assembly (three.js inlined:
+# opens from disk, can be e-mailed). `snakemake viewer` refreshes meshes and pages without
+# rendering turntables: the fast look-again loop after a mask edit.
+from grindstack.palette import object_colours as _object_colours  # noqa: E402
+from grindstack.viewer import assets_digest as _viewer_assets_digest  # noqa: E402
+
+
+def specimen_colours(sp):
+    """{recon: linear RGB} of a specimen's objects: the whole in render.base_colour, each
+    dissection in its configured colour or the next colour of the palette."""
+    given = {name: d.get("colour") for name, d in config["dissections"].get(sp, {}).items()}
+    return {k: list(v) for k, v in _object_colours(recons(sp), given, config["render"].get("base_colour")).items()}
+
+
+def turntable_colours(wc):
+    """The turntable's colour of a dissection (None for the whole: render.base_colour)."""
+    if wc.recon == "whole":
+        return None
+    return [specimen_colours(wc.specimen)[wc.recon]]
+
+
+def viewer_targets():
+    pages = [f"{RES}/{sp}/viewer.html" for sp in SPECIMENS]
+    return pages + [f"{RES}/assemblies/{a}/viewer.html" for a in config["assemblies"]]
+
+
+def assembly_viewer_inputs(wildcards):
+    files = {"glb": f"{RES}/assemblies/{wildcards.assembly}/merged.glb",
+             "placement": f"{RES}/assemblies/{wildcards.assembly}/placement.json"}
+    for i, p in enumerate(config["assemblies"][wildcards.assembly]["parts"]):
+        sp, _ = parse_part(p["part"])
+        files[f"slices{i}"] = f"{RES}/{sp}/registered/slices"
+        files[f"transforms{i}"] = f"{RES}/{sp}/registered/transforms.tsv"
+    return files
+
+
+def assembly_viewer_runs(assembly):
+    runs = []
+    for p in config["assemblies"][assembly]["parts"]:
+        sp, _ = parse_part(p["part"])
+        runs.append({"specimen": sp, "slices_dir": f"{RES}/{sp}/registered/slices",
+                     "transforms_tsv": f"{RES}/{sp}/registered/transforms.tsv", **PARAMS[sp]["units"]})
+    return runs
+
+
+rule viewer:
+    """Every viewer page (and the meshes they show), no renders."""
+    input:
+        viewer_targets(),
+
+
+rule objects:
+    """All reconstructions of a specimen as named, coloured objects in one glTF (mm, the
+    PLYs' frame)."""
+    input:
+        meshes=lambda wc: [f"{RES}/{wc.specimen}/mesh/{r}.ply" for r in recons(wc.specimen)],
+    output:
+        glb=f"{RES}/{{specimen}}/mesh/objects.glb",
+        provenance=f"{RES}/{{specimen}}/mesh/objects.provenance.json",
+    params:
+        recons=lambda wc: recons(wc.specimen),
+        colours=lambda wc: specimen_colours(wc.specimen),
+        code=code_digest("viewer", "meshio", "palette"),
+    log:
+        f"{RES}/logs/objects/{{specimen}}.log",
+    benchmark:
+        f"{RES}/benchmarks/objects/{{specimen}}.tsv"
+    threads: 1
+    resources:
+        mem_mb=lambda wc: 1000 + 200 * len(recons(wc.specimen)),
+        runtime=10,
+    script:
+        "../scripts/viewer.py"
+
+
+rule viewer_page:
+    """A specimen's self-contained 3D viewer: objects, grinding plane with the slice photos,
+    measurements."""
+    input:
+        glb=f"{RES}/{{specimen}}/mesh/objects.glb",
+        slices=f"{RES}/{{specimen}}/registered/slices",
+        transforms=f"{RES}/{{specimen}}/registered/transforms.tsv",
+    output:
+        html=report(
+            f"{RES}/{{specimen}}/viewer.html",
+            caption="../report/viewer.rst",
+            category="7 Viewer",
+            labels={"page": "{specimen}"},
+        ),
+        provenance=f"{RES}/{{specimen}}/viewer.provenance.json",
+    params:
+        viewer=config["viewer"],
+        units=lambda wc: PARAMS[wc.specimen]["units"],
+        assets=_viewer_assets_digest(),
+        code=code_digest("viewer", "meshio", "palette", "mesh", "io"),
+    log:
+        f"{RES}/logs/viewer/{{specimen}}.log",
+    benchmark:
+        f"{RES}/benchmarks/viewer/{{specimen}}.tsv"
+    threads: 1
+    resources:
+        mem_mb=lambda wc: int(1500 + 4 * slice_mb(wc.specimen)),
+        runtime=lambda wc: 10 + n_slices(wc.specimen) // 100,
+    script:
+        "../scripts/viewer.py"
+
+
+rule assembly_viewer_page:
+    """An assembly's viewer: one object per part, every part's slice photos placed with it."""
+    input:
+        unpack(assembly_viewer_inputs),
+    output:
+        html=report(
+            f"{RES}/assemblies/{{assembly}}/viewer.html",
+            caption="../report/viewer.rst",
+            category="7 Viewer",
+            labels={"page": "assembly {assembly}"},
+        ),
+        provenance=f"{RES}/assemblies/{{assembly}}/viewer.provenance.json",
+    params:
+        viewer=config["viewer"],
+        runs=lambda wc: assembly_viewer_runs(wc.assembly),
+        assets=_viewer_assets_digest(),
+        code=code_digest("viewer", "meshio", "palette", "mesh", "io"),
+    log:
+        f"{RES}/logs/viewer/assembly_{{assembly}}.log",
+    benchmark:
+        f"{RES}/benchmarks/viewer/assembly_{{assembly}}.tsv"
+    threads: 1
+    resources:
+        mem_mb=2500,
+        runtime=15,
+    script:
+        "../scripts/viewer.py"
