@@ -20,7 +20,7 @@ SLURM_STAMP := $(VENV)/.grindstack-slurm-installed
 CORES  ?= 2
 PIP    := $(BIN)/python -m pip install --quiet --disable-pip-version-check
 
-.PHONY: run test lint venv slurm lock dryrun report clean-results
+.PHONY: run test lint venv slurm lock dryrun report clean-results browser viewer-bundle
 
 venv: $(STAMP)
 
@@ -59,9 +59,23 @@ dryrun: $(STAMP)
 report: $(STAMP)
 	$(BIN)/snakemake --report results/report.html --workflow-profile profiles/default
 
-test: $(STAMP)
+test: $(STAMP) browser
 	$(BIN)/ruff check .
 	$(BIN)/python -m pytest
+
+# Headless Chromium and its driver for the viewer's browser tests (tests/test_viewer.py):
+# installed with apt-get when missing and we are root; otherwise the tests fail (not skip).
+browser:
+	@if [ -x /usr/bin/chromium ] && [ -x /usr/bin/chromedriver ]; then :; \
+	elif [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
+	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium chromium-driver; \
+	else echo "make browser: the viewer tests need the Debian packages chromium and chromium-driver:" \
+	  "run 'sudo apt-get install chromium chromium-driver' (the browser tests fail without them)"; fi
+
+# Rebuild the vendored three.js bundle (src/grindstack/vendor/three-bundle.js) from the
+# exact npm versions of viewer/package-lock.json (needs Node.js and the npm registry).
+viewer-bundle:
+	cd viewer && npm ci --no-audit --no-fund && npm run build
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

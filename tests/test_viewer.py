@@ -25,10 +25,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 from PIL import Image
+from selenium import webdriver
+from selenium.webdriver import ActionChains
+from selenium.webdriver.chrome.service import Service
 
 from grindstack import palette, viewer
 from grindstack.mesh import isosurface
-from grindstack.meshio import MeshPart, read_glb, read_mesh
+from grindstack.meshio import MeshPart, export_mesh, read_glb, read_mesh
 
 REPO = Path(__file__).resolve().parents[1]
 CHROMIUM = Path("/usr/bin/chromium")
@@ -60,6 +63,17 @@ def test_face_budget_is_proportional_and_keeps_small_meshes():
     assert viewer.face_budget([5, 7], 0) == [5, 7]
 
 
+def test_orbit_copies_only_for_heavy_pages():
+    v, f = isosurface(np.pad(np.ones((20, 20, 20)), 2), 0.5, (1.0, 1.0, 1.0), True)
+    obj = [MeshPart("whole", v, f, (0.8, 0.72, 0.6, 1.0))]
+    assert viewer.orbit_copies(obj, len(f)) is None and viewer.orbit_copies(obj, 0) is None
+    copies = viewer.orbit_copies(obj, len(f) // 4)
+    assert [c.name for c in copies] == ["whole"] and len(copies[0].faces) <= len(f) // 4 + 2
+    html = viewer.build_page(obj, [], title="t", orbit_objects=copies)
+    meta = json.loads(html.split('id="gs-meta">', 1)[1].split("</script>", 1)[0])
+    assert meta["objects"][0]["orbit_faces"] == len(copies[0].faces)
+
+
 def _box(lo, hi):
     v = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])], float)
     f = np.array([[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
@@ -68,8 +82,6 @@ def _box(lo, hi):
 
 
 def test_objects_glb_one_named_coloured_node_per_object_in_mm(tmp_path):
-    from grindstack.meshio import export_mesh
-
     meshes = {}
     for name, lo in (("whole", (0, 0, 0)), ("head", (1, 1, 1))):
         v, f = _box(lo, (lo[0] + 2.5, lo[1] + 1.5, lo[2] + 0.5))
@@ -135,9 +147,6 @@ def test_page_is_self_contained(tmp_path):
 
 def _driver():
     """Headless Chromium with software WebGL (SwiftShader) at an 800x600 canvas."""
-    from selenium import webdriver
-    from selenium.webdriver.chrome.service import Service
-
     missing = [str(p) for p in (CHROMIUM, CHROMEDRIVER) if not p.exists()]
     if missing:
         pytest.fail(f"browser tests need {', '.join(missing)}: run `make browser` (apt-get install chromium "
@@ -329,8 +338,6 @@ def test_measure_the_testcube_edge(browser, shared_data, tmp_path):
     canvas = browser.find_element("css selector", "#gs-view canvas")
     rect = browser.execute_script("return arguments[0].getBoundingClientRect().toJSON()", canvas)
     browser.execute_script("window.gsViewer.setMeasuring(true)")
-    from selenium.webdriver import ActionChains
-
     for p in (a, b):
         x, y = browser.execute_script("return window.gsViewer.project(...arguments)", *p)
         dx, dy = round(x - rect["left"] - rect["width"] / 2), round(y - rect["top"] - rect["height"] / 2)

@@ -42,6 +42,8 @@ BUNDLE_VERSION = "three 0.187.0 (OrbitControls, GLTFLoader), esbuild 0.28.2"
 APP_JS = PACKAGE / "viewer_page" / "app.js"
 PAGE_HTML = PACKAGE / "viewer_page" / "page.html"
 DEFAULT_MAX_FACES = 300_000
+DEFAULT_ORBIT_FACES = 20_000
+ORBIT_SUFFIX = "@orbit"  # node name suffix of an object's lighter copy drawn while the view turns
 DEFAULT_SLICE_MAX_PX = 512
 DEFAULT_JPEG_QUALITY = 80
 
@@ -158,6 +160,24 @@ def decimate_for_viewer(objects: list[MeshPart], max_faces: int, log=None) -> li
     return out
 
 
+def orbit_copies(objects: list[MeshPart], orbit_faces: int, log=None) -> list[MeshPart] | None:
+    """Lighter copies of the objects for drawing while the view turns, or None when the
+    objects have no more than ``orbit_faces`` faces together (0 = never).
+
+    Parameters
+    ----------
+    objects : list of MeshPart
+        The objects as shown at rest (mm).
+    orbit_faces : int
+        Total faces of the copies (``viewer.orbit_faces``).
+    log : logging.Logger, optional
+        Gets one line per decimated object.
+    """
+    if orbit_faces <= 0 or sum(len(o.faces) for o in objects) <= orbit_faces:
+        return None
+    return decimate_for_viewer(objects, orbit_faces, log)
+
+
 def glb_bytes(objects: list[MeshPart]) -> bytes:
     """The objects as one glTF binary, as :func:`grindstack.meshio.export_glb` writes it.
 
@@ -268,7 +288,8 @@ def _script_safe(js: str) -> str:
     return js.replace("</script", "<\\/script")
 
 
-def page_meta(objects: list[MeshPart], layers: list[PhotoLayer], *, title: str, kind: str) -> dict:
+def page_meta(objects: list[MeshPart], layers: list[PhotoLayer], *, title: str, kind: str,
+              orbit: dict[str, int] | None = None) -> dict:
     """The page's description of its content (read by ``app.js``).
 
     Parameters
@@ -281,7 +302,10 @@ def page_meta(objects: list[MeshPart], layers: list[PhotoLayer], *, title: str, 
         Shown on the page (specimen or assembly name).
     kind : str
         ``specimen`` or ``assembly``.
+    orbit : dict of str to int, optional
+        Faces of each object's lighter copy drawn while the view turns (none: no copies).
     """
+    orbit = orbit or {}
     allv = np.concatenate([o.verts for o in objects])
     return {
         "title": title,
@@ -290,7 +314,7 @@ def page_meta(objects: list[MeshPart], layers: list[PhotoLayer], *, title: str, 
         "frame": "x = column, y = row of the registered slices, z = grinding depth (stack position x spacing)",
         "bbox_mm": [allv.min(axis=0).tolist(), allv.max(axis=0).tolist()],
         "objects": [{"name": o.name, "colour": linear_to_hex(o.rgba[:3]), "faces": int(len(o.faces)),
-                     "vertices": int(len(o.verts))} for o in objects],
+                     "vertices": int(len(o.verts)), "orbit_faces": orbit.get(o.name, 0)} for o in objects],
         "layers": [{"name": lay.name, "spacing_mm": lay.spacing_mm, "extent_mm": lay.extent_mm,
                     "matrix_mm": lay.matrix_mm, "n_positions": len(lay.image_of_position),
                     "image_of_position": lay.image_of_position, "slice_names": lay.slice_names}
@@ -299,7 +323,8 @@ def page_meta(objects: list[MeshPart], layers: list[PhotoLayer], *, title: str, 
     }
 
 
-def build_page(objects: list[MeshPart], layers: list[PhotoLayer], *, title: str, kind: str = "specimen") -> str:
+def build_page(objects: list[MeshPart], layers: list[PhotoLayer], *, title: str, kind: str = "specimen",
+               orbit_objects: list[MeshPart] | None = None) -> str:
     """The viewer page as one HTML string (nothing loaded from the network).
 
     Parameters
@@ -312,13 +337,17 @@ def build_page(objects: list[MeshPart], layers: list[PhotoLayer], *, title: str,
         Page title (specimen or assembly name).
     kind : str
         ``specimen`` or ``assembly``.
+    orbit_objects : list of MeshPart, optional
+        Lighter copies of the objects (same names), drawn while the view turns.
     """
-    glb = zlib.compress(glb_bytes(objects), 9)
+    copies = [MeshPart(o.name + ORBIT_SUFFIX, o.verts, o.faces, o.rgba) for o in orbit_objects or []]
+    glb = zlib.compress(glb_bytes(objects + copies), 9)
     images = []
     for li, lay in enumerate(layers):
         for k, jpeg in enumerate(lay.jpegs):
             images.append(f'<script type="text/plain" id="gs-img-{li}-{k}">{_b64(jpeg)}</script>')
-    meta = json.dumps(page_meta(objects, layers, title=title, kind=kind), separators=(",", ":"))
+    orbit = {o.name: int(len(o.faces)) for o in orbit_objects or []}
+    meta = json.dumps(page_meta(objects, layers, title=title, kind=kind, orbit=orbit), separators=(",", ":"))
     parts = {
         "@@TITLE@@": _html_escape(title),
         "@@META@@": meta.replace("</", "<\\/"),
@@ -365,7 +394,7 @@ def assets_digest() -> str:
 
 def specimen_viewer(objects_glb: Path, slices_dir: Path, transforms_tsv: Path, out_html: Path, *, specimen: str,
                     pixel_size_um: float, slice_spacing_um: float, max_faces: int = DEFAULT_MAX_FACES,
-                    slice_max_px: int = DEFAULT_SLICE_MAX_PX, jpeg_quality: int = DEFAULT_JPEG_QUALITY,
+                    orbit_faces: int = DEFAULT_ORBIT_FACES, slice_max_px: int = DEFAULT_SLICE_MAX_PX, jpeg_quality: int = DEFAULT_JPEG_QUALITY,
                     log=None) -> dict:
     """Write a specimen's ``viewer.html`` from its ``objects.glb`` and registered slices.
 
@@ -383,6 +412,8 @@ def specimen_viewer(objects_glb: Path, slices_dir: Path, transforms_tsv: Path, o
         The specimen's pixel size and slice spacing (µm).
     max_faces : int
         Faces of all objects together in the page (``viewer.max_faces``).
+    orbit_faces : int
+        Faces of the lighter copies drawn while the view turns (``viewer.orbit_faces``).
     slice_max_px, jpeg_quality : int
         Size (longer side, px) and quality of the slice JPEGs.
     log : logging.Logger, optional
@@ -392,7 +423,8 @@ def specimen_viewer(objects_glb: Path, slices_dir: Path, transforms_tsv: Path, o
     objects = decimate_for_viewer(parts, max_faces, log)
     layer = photo_layer(slices_dir, transforms_tsv, name=specimen, pixel_size_um=pixel_size_um,
                         slice_spacing_um=slice_spacing_um, max_px=slice_max_px, quality=jpeg_quality)
-    html = build_page(objects, [layer], title=specimen, kind="specimen")
+    html = build_page(objects, [layer], title=specimen, kind="specimen",
+                      orbit_objects=orbit_copies(objects, orbit_faces, log))
     write_page(html, out_html)
     return _summary(objects, [layer], html)
 
@@ -408,7 +440,8 @@ def _summary(objects: list[MeshPart], layers: list[PhotoLayer], html: str) -> di
 
 
 def assembly_viewer(merged_glb: Path, placement_json: Path, runs: list[dict], out_html: Path, *, assembly: str,
-                    max_faces: int = DEFAULT_MAX_FACES, slice_max_px: int = DEFAULT_SLICE_MAX_PX,
+                    max_faces: int = DEFAULT_MAX_FACES, orbit_faces: int = DEFAULT_ORBIT_FACES,
+                    slice_max_px: int = DEFAULT_SLICE_MAX_PX,
                     jpeg_quality: int = DEFAULT_JPEG_QUALITY, log=None) -> dict:
     """Write an assembly's ``viewer.html``: one object per part (as placed in
     ``merged.glb``) and every part's slice photos placed by its ``matrix_mm``.
@@ -426,7 +459,7 @@ def assembly_viewer(merged_glb: Path, placement_json: Path, runs: list[dict], ou
         The page to write.
     assembly : str
         Its name (page title).
-    max_faces, slice_max_px, jpeg_quality, log
+    max_faces, orbit_faces, slice_max_px, jpeg_quality, log
         As in :func:`specimen_viewer`.
     """
     _, parts = read_glb(Path(merged_glb))
@@ -437,6 +470,7 @@ def assembly_viewer(merged_glb: Path, placement_json: Path, runs: list[dict], ou
         layers.append(photo_layer(run["slices_dir"], run["transforms_tsv"], name=part["name"],
                                   pixel_size_um=run["pixel_size_um"], slice_spacing_um=run["slice_spacing_um"],
                                   matrix_mm=part["matrix_mm"], max_px=slice_max_px, quality=jpeg_quality))
-    html = build_page(objects, layers, title=assembly, kind="assembly")
+    html = build_page(objects, layers, title=assembly, kind="assembly",
+                      orbit_objects=orbit_copies(objects, orbit_faces, log))
     write_page(html, out_html)
     return _summary(objects, layers, html)

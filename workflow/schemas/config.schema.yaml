@@ -169,6 +169,14 @@ properties:
         description: >-
           faces of all objects of one page together; the objects are decimated for the page
           (in proportion to their size) so it stays light; 0 = no limit
+      orbit_faces:
+        type: integer
+        minimum: 0
+        default: 20000
+        description: >-
+          faces (all objects together) of the lighter copies the page draws while the view
+          turns, so it stays fluid with software WebGL; the full detail returns when it stops;
+          0 = always draw the full detail
       slice_max_px:
         type: integer
         minimum: 0

@@ -15,7 +15,7 @@
 
   // ------------------------------------------------------------------ scene
   const host = document.getElementById('gs-view');
-  const renderer = new THREE.WebGLRenderer({ antialias: true, preserveDrawingBuffer: true });
+  const renderer = new THREE.WebGLRenderer({ antialias: false, preserveDrawingBuffer: true });
   renderer.setPixelRatio(1);
   renderer.localClippingEnabled = true;
   renderer.setClearColor(0x0d0d0f, 1);
@@ -41,6 +41,17 @@
   const controls = new OrbitControls(camera, renderer.domElement);
   controls.enableDamping = false;
   controls.addEventListener('change', requestRender);
+  // While the view turns, objects are drawn from their lighter "orbit" copies (viewer.orbit_faces),
+  // so the page stays fluid with software WebGL; the full detail comes back when it stops.
+  let moving = false;
+  function showDetail() {
+    for (const o of Object.values(api.objects)) {
+      o.mesh.visible = o.on && !(moving && o.proxy);
+      if (o.proxy) o.proxy.visible = o.on && moving;
+    }
+  }
+  controls.addEventListener('start', () => { moving = true; showDetail(); });
+  controls.addEventListener('end', () => { moving = false; showDetail(); requestRender(); });
 
   const clipPlane = new THREE.Plane(new THREE.Vector3(0, 0, 1), 0);
   let cutOn = false;
@@ -112,6 +123,7 @@
   document.getElementById('gs-reset').onclick = resetView;
   document.getElementById('gs-top').onclick = photoView;
   api.resetView = resetView; api.photoView = photoView;
+  api.setView = (dir, up, zoom = 1) => setView(new THREE.Vector3(...dir), new THREE.Vector3(...up), centre, zoom);
 
   // ------------------------------------------------------------------ axes
   function label(text, pos, colour) {
@@ -160,7 +172,7 @@
   // ------------------------------------------------------------------ objects and layer list
   function material(colour) {
     return new THREE.MeshStandardMaterial({ color: new THREE.Color(colour), roughness: 0.6, metalness: 0.0,
-      side: THREE.DoubleSide, clippingPlanes: [], clipShadows: true });
+      side: THREE.FrontSide, clippingPlanes: [], clipShadows: true });
   }
   function layerRow(name, obj) {
     const row = document.createElement('div'); row.className = 'gs-row';
@@ -170,19 +182,20 @@
     const op = document.createElement('input'); op.type = 'range'; op.min = 0.05; op.max = 1; op.step = 0.05;
     op.value = 1; op.title = 'opacity';
     vis.onchange = () => api.setVisible(name, vis.checked);
-    col.oninput = () => { obj.mesh.material.color.set(col.value); requestRender(); };
+    col.oninput = () => { obj.mesh.material.color.set(col.value); requestRender(); };  // shared by the orbit copy
     op.oninput = () => api.setOpacity(name, Number(op.value));
     row.append(vis, col, lab, op);
     document.getElementById('gs-layers').append(row);
     obj.inputs = { vis, col, op };
   }
   api.setVisible = (name, on) => {
-    const o = api.objects[name]; o.mesh.visible = on; o.inputs.vis.checked = on; requestRender();
+    const o = api.objects[name]; o.on = on; o.inputs.vis.checked = on; showDetail(); requestRender();
   };
   api.setOpacity = (name, a) => {
     const o = api.objects[name], m = o.mesh.material;
     m.opacity = a; m.transparent = a < 1; m.depthWrite = a >= 1; o.inputs.op.value = a;
-    o.mesh.renderOrder = a < 1 ? 1 : 0; m.needsUpdate = true; requestRender();
+    o.mesh.renderOrder = a < 1 ? 1 : 0; if (o.proxy) o.proxy.renderOrder = o.mesh.renderOrder;
+    m.needsUpdate = true; requestRender();
   };
   async function loadObjects() {
     const buf = await inflate(b64bytes(document.getElementById('gs-glb').textContent));
@@ -195,7 +208,12 @@
       const mesh = new THREE.Mesh(src.geometry, material(info.colour));
       mesh.name = info.name;  // the glTF node's mm -> m scale and z-up rotation are not applied
       scene.add(mesh);
-      api.objects[info.name] = { mesh, colour: info.colour, faces: info.faces };
+      let proxy = null;
+      if (info.orbit_faces && byName[info.name + '@orbit']) {
+        proxy = new THREE.Mesh(byName[info.name + '@orbit'].geometry, mesh.material);
+        proxy.visible = false; scene.add(proxy);
+      }
+      api.objects[info.name] = { mesh, proxy, on: true, colour: info.colour, faces: info.faces };
       layerRow(info.name, api.objects[info.name]);
       i++;
     }
@@ -297,7 +315,7 @@
     const r = renderer.domElement.getBoundingClientRect();
     const ndc = new THREE.Vector2(((clientX - r.left) / r.width) * 2 - 1, -((clientY - r.top) / r.height) * 2 + 1);
     raycaster.setFromCamera(ndc, camera);
-    const targets = Object.values(api.objects).map((o) => o.mesh).filter((m) => m.visible);
+    const targets = Object.values(api.objects).filter((o) => o.on).map((o) => o.mesh);
     const hits = raycaster.intersectObjects(targets, false)
       .filter((h) => !cutOn || h.point.z >= -clipPlane.constant - 1e-9);
     return hits.length ? hits[0].point.clone() : null;
@@ -352,18 +370,21 @@
   api.savePng = savePng;
 
   // frames per second while orbiting (a full turn in `frames` frames)
-  api.orbitFps = (frames) => new Promise((ok) => {
-    const start = performance.now(); let i = 0;
-    const step = () => {
+  // (each frame drawn and finished before the next; the page's own loop draws on demand)
+  api.orbitFps = (frames, detail = 'orbit') => new Promise((ok) => {
+    const gl = renderer.getContext();
+    moving = detail === 'orbit'; showDetail();
+    const start = performance.now();
+    for (let i = 0; i < frames; i++) {
       const a = (2 * Math.PI * i) / frames;
-      controls.target.copy(centre);
       camera.position.copy(centre).add(new THREE.Vector3(Math.cos(a) * radius * 4, Math.sin(a) * radius * 4, -radius * 2));
       camera.lookAt(centre); renderer.render(scene, camera);
-      renderer.getContext().finish();
-      if (++i < frames) requestAnimationFrame(step);
-      else { const s = (performance.now() - start) / 1000; resetView(); ok(frames / s); }
-    };
-    requestAnimationFrame(step);
+      gl.readPixels(0, 0, 1, 1, gl.RGBA, gl.UNSIGNED_BYTE, new Uint8Array(4));  // wait for the frame
+    }
+    const s = (performance.now() - start) / 1000;
+    moving = false; showDetail();
+    resetView();
+    ok(frames / s);
   });
 
   // ------------------------------------------------------------------ start
