@@ -60,7 +60,8 @@ def test_default_config_dry_run_lists_every_stage():
     r = smk(REPO, "-n", "--quiet", "rules")
     out = r.stdout + r.stderr
     for rule in ("simulate", "register", "slice_video", "volume", "threshold", "mesh", "turntable", "xray",
-                 "side_by_side", "assemble", "assembly_turntable", "assembly_xray", "assembly_side_by_side", "all"):
+                 "side_by_side", "assemble", "assembly_turntable", "assembly_xray", "assembly_side_by_side",
+                 "objects", "viewer_page", "assembly_viewer_page", "all"):
         assert re.search(rf"^\s*{rule}\s+\d+\s*$", out, re.M) or "Nothing to be done" in out, rule
 
 
@@ -175,6 +176,9 @@ def test_editing_a_mask_reruns_only_that_specimen_downstream(run_dir):
         "assembly_side_by_side": 1,
         "qc_specimen": 1,
         "qc_report": 1,
+        "objects": 1,  # the viewer pages of the specimen and of the assembly
+        "viewer_page": 1,
+        "assembly_viewer_page": 1,
         "all": 1,
     }, jobs
     before = hashlib.sha256(mask.read_bytes()).hexdigest()
@@ -225,7 +229,8 @@ def test_adding_a_specimen_adds_only_its_jobs(run_dir):
     try:
         jobs = planned_jobs(run_dir)
         assert jobs == {"register": 1, "slice_video": 1, "volume": 1, "threshold": 1, "mesh": 1, "turntable": 1,
-                        "xray": 1, "side_by_side": 1, "qc_specimen": 1, "qc_report": 1, "all": 1}, jobs
+                        "xray": 1, "side_by_side": 1, "qc_specimen": 1, "qc_report": 1, "objects": 1,
+                        "viewer_page": 1, "all": 1}, jobs
     finally:
         sheet.write_text(text)
 
