@@ -324,7 +324,8 @@ def test_measure_the_testcube_edge(browser, shared_data, tmp_path):
     jpegs = [viewer.slice_jpeg(im) for im in images]
     lay = viewer.PhotoLayer("TestCube", 1.0, [-0.5, -0.5, 199.5, 199.5], jpegs, list(range(len(images))),
                             [str(i) for i in range(len(images))])
-    html = viewer.build_page([MeshPart("cube", v, f, (0.8, 0.72, 0.6, 1.0))], [lay], title="TestCube")
+    cube = [MeshPart("cube", v, f, (0.8, 0.72, 0.6, 1.0))]
+    html = viewer.build_page(cube, [lay], title="TestCube", orbit_objects=viewer.orbit_copies(cube, 5000))
     page = tmp_path / "testcube.html"
     viewer.write_page(html, page)
     open_page(browser, page)
@@ -348,4 +349,8 @@ def test_measure_the_testcube_edge(browser, shared_data, tmp_path):
     assert len(got) == 1
     assert got[0]["mm"] == pytest.approx(100.0, abs=1.0)
     assert browser.find_element("id", "gs-measure-out").text == f"{got[0]['mm']:.2f} mm"
+    # turning draws the lighter copy, and the full detail comes back afterwards
+    assert browser.execute_async_script("window.gsViewer.orbitFps(4).then(arguments[0])") > 0
+    assert browser.execute_script("const o = window.gsViewer.objects.cube; return [o.mesh.visible, o.proxy.visible]") \
+        == [True, False]
     assert console_errors(browser) == []

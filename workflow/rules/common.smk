@@ -14,8 +14,10 @@ sys.path.insert(0, str(Path(workflow.basedir) / "src"))
 from grindstack import config as gcfg  # noqa: E402
 from grindstack import io as gio  # noqa: E402
 from grindstack.provenance import code_digest  # noqa: E402
+from grindstack.palette import object_colours as _object_colours  # noqa: E402
 from grindstack.render import PRESETS  # noqa: E402
 from grindstack.retouch import MASK_SUFFIXES  # noqa: E402
+from grindstack.viewer import assets_digest as _viewer_assets_digest  # noqa: E402
 
 SCHEMAS = Path(workflow.basedir) / "workflow" / "schemas"
 RES = "results"
@@ -477,3 +479,44 @@ def assembly_join_inputs(wildcards):
             files[f"volume_json{i}"] = f"{RES}/{sp}/volume/{recon}.json"
             files[f"threshold{i}"] = f"{RES}/{sp}/threshold/threshold.json"
     return files
+
+
+# ----------------------------------------------------------------------------- viewer (viewer.smk)
+
+
+def specimen_colours(sp):
+    """{recon: linear RGB} of a specimen's objects: the whole in render.base_colour, each
+    dissection in its configured colour or the next colour of the palette."""
+    given = {name: d.get("colour") for name, d in config["dissections"].get(sp, {}).items()}
+    return {k: list(v) for k, v in _object_colours(recons(sp), given, config["render"].get("base_colour")).items()}
+
+
+def turntable_colours(wc):
+    """The turntable's colour of a dissection (None for the whole: render.base_colour)."""
+    if wc.recon == "whole":
+        return None
+    return [specimen_colours(wc.specimen)[wc.recon]]
+
+
+def viewer_targets():
+    pages = [f"{RES}/{sp}/viewer.html" for sp in SPECIMENS]
+    return pages + [f"{RES}/assemblies/{a}/viewer.html" for a in config["assemblies"]]
+
+
+def assembly_viewer_inputs(wildcards):
+    files = {"glb": f"{RES}/assemblies/{wildcards.assembly}/merged.glb",
+             "placement": f"{RES}/assemblies/{wildcards.assembly}/placement.json"}
+    for i, p in enumerate(config["assemblies"][wildcards.assembly]["parts"]):
+        sp, _ = parse_part(p["part"])
+        files[f"slices{i}"] = f"{RES}/{sp}/registered/slices"
+        files[f"transforms{i}"] = f"{RES}/{sp}/registered/transforms.tsv"
+    return files
+
+
+def assembly_viewer_runs(assembly):
+    runs = []
+    for p in config["assemblies"][assembly]["parts"]:
+        sp, _ = parse_part(p["part"])
+        runs.append({"specimen": sp, "slices_dir": f"{RES}/{sp}/registered/slices",
+                     "transforms_tsv": f"{RES}/{sp}/registered/transforms.tsv", **PARAMS[sp]["units"]})
+    return runs

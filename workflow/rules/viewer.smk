@@ -2,46 +2,6 @@
 # object (objects.glb), and one viewer.html per specimen and assembly (three.js inlined:
 # opens from disk, can be e-mailed). `snakemake viewer` refreshes meshes and pages without
 # rendering turntables: the fast look-again loop after a mask edit.
-from grindstack.palette import object_colours as _object_colours  # noqa: E402
-from grindstack.viewer import assets_digest as _viewer_assets_digest  # noqa: E402
-
-
-def specimen_colours(sp):
-    """{recon: linear RGB} of a specimen's objects: the whole in render.base_colour, each
-    dissection in its configured colour or the next colour of the palette."""
-    given = {name: d.get("colour") for name, d in config["dissections"].get(sp, {}).items()}
-    return {k: list(v) for k, v in _object_colours(recons(sp), given, config["render"].get("base_colour")).items()}
-
-
-def turntable_colours(wc):
-    """The turntable's colour of a dissection (None for the whole: render.base_colour)."""
-    if wc.recon == "whole":
-        return None
-    return [specimen_colours(wc.specimen)[wc.recon]]
-
-
-def viewer_targets():
-    pages = [f"{RES}/{sp}/viewer.html" for sp in SPECIMENS]
-    return pages + [f"{RES}/assemblies/{a}/viewer.html" for a in config["assemblies"]]
-
-
-def assembly_viewer_inputs(wildcards):
-    files = {"glb": f"{RES}/assemblies/{wildcards.assembly}/merged.glb",
-             "placement": f"{RES}/assemblies/{wildcards.assembly}/placement.json"}
-    for i, p in enumerate(config["assemblies"][wildcards.assembly]["parts"]):
-        sp, _ = parse_part(p["part"])
-        files[f"slices{i}"] = f"{RES}/{sp}/registered/slices"
-        files[f"transforms{i}"] = f"{RES}/{sp}/registered/transforms.tsv"
-    return files
-
-
-def assembly_viewer_runs(assembly):
-    runs = []
-    for p in config["assemblies"][assembly]["parts"]:
-        sp, _ = parse_part(p["part"])
-        runs.append({"specimen": sp, "slices_dir": f"{RES}/{sp}/registered/slices",
-                     "transforms_tsv": f"{RES}/{sp}/registered/transforms.tsv", **PARAMS[sp]["units"]})
-    return runs
 
 
 rule viewer:
