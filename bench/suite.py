@@ -421,7 +421,8 @@ def stage_assemble(a):
     est = TA._placed_2d_px(rec["matrix_mm"], PX_UM / 1000, PX_UM / 1000)
     err_px, err_deg = TA._errors(est, TA.true_match_px(root), shape)
     # the merged model against the unsplit fossil's true surface, both ways
-    from grindstack.mesh import point_surface_distances, read_mesh
+    from grindstack.mesh import point_surface_distances
+    from grindstack.meshio import read_mesh
     from grindstack.simulate import unsplit_truth_surface_mm
 
     vt, ft = unsplit_truth_surface_mm(root, _crop_box(root / "part" / "reg"))

@@ -68,7 +68,8 @@ from grindstack.io import (
     write_image,
     write_volume_tiff,
 )
-from grindstack.mesh import export_mesh, mesh_stats, mesh_volume, point_surface_distances, read_glb, read_mesh
+from grindstack.mesh import mesh_stats, mesh_volume, point_surface_distances
+from grindstack.meshio import export_mesh, read_glb, read_mesh
 from grindstack.params import MeshParams, RegisterParams
 from grindstack.register import register_specimen
 from grindstack.retouch import find_masks

@@ -284,7 +284,7 @@ def _first_slice_part(name: str, reg: Path, mesh: Path, placement: str) -> dict:
 def test_face_match_refuses_a_part_matched_to_itself(small_pair, tmp_path):
     from grindstack.assemble import _check_distinct_halves, assemble_parts
     from grindstack.io import InputError
-    from grindstack.mesh import export_mesh
+    from grindstack.meshio import export_mesh
 
     v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], float)
     export_mesh(v, np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]]), ply=tmp_path / "m.ply")

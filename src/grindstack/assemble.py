@@ -125,21 +125,18 @@ from skimage.transform import rescale
 from grindstack.imaging import average_down, block_origin_mm, read_threshold, to_grey
 from grindstack.io import InputError, read_image, read_volume_tiff, registered_stack, write_json
 from grindstack.mesh import (
-    MeshPart,
     compact_mesh,
     connected_components,
-    export_glb,
-    export_mesh,
     face_area_volume,
     level_for,
     mesh_stats,
     mesh_volume,
     point_surface_distances,
-    read_mesh,
     vertex_normals,
 )
+from grindstack.meshio import MeshPart, export_glb, export_mesh, read_mesh
+from grindstack.palette import PALETTE
 from grindstack.params import MeshParams
-from grindstack.render import PART_PALETTE
 
 _LOG = logging.getLogger("grindstack.assemble")
 
@@ -174,7 +171,6 @@ DEPTH_CONSISTENCY_MIN = 0.05
 DEPTH_CONSISTENCY_SIGMA_PX = 3.0
 #: Colours (linear RGB 0..1) of parts without a configured colour, in order: the
 #: renderer's palette, so a part has the same colour in the .glb/.ply and the turntable.
-PALETTE = PART_PALETTE
 MIRRORS = ("none", "x", "y", "z")
 
 

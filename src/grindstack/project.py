@@ -23,6 +23,7 @@ from pathlib import Path
 from grindstack import config as gcfg
 from grindstack import io as gio
 from grindstack.render import resolve_preset
+from grindstack.palette import object_colours
 from grindstack.retouch import MASK_SUFFIXES
 from grindstack.tomo import probe_tomo
 from grindstack.xray import xray_colormap_lut
@@ -244,6 +245,8 @@ class Project:
             # the full volume is read, then meshed (at the mesh's own average-down)
             "mesh": 800 + volume_mb * (1 + 4 / self.params[name]["mesh"]["downsample"] ** 3),
             "xray": 600 + 8 * volume_mb,
+            "objects": 1000 + 200 * len(self.recons(name)),
+            "viewer_page": 1500 + 4 * slice_mb,
         }
         return int(models[rule])
 
@@ -253,8 +256,9 @@ class Project:
             return 5 + self.config["simulate"][name]["n_slices"] // 20
         if rule in ("tomo_volume", "tomo_video"):
             return 5 + int(self.tomo_mb(name) // (200 if rule == "tomo_volume" else 500))
-        per_minute = {"register": 60, "video": 100, "templates": 60, "volume": 60, "mesh": 50, "xray": 50}
-        base = {"mesh": 10, "xray": 10}.get(rule, 5)
+        per_minute = {"register": 60, "video": 100, "templates": 60, "volume": 60, "mesh": 50, "xray": 50,
+                      "viewer_page": 100}
+        base = {"mesh": 10, "xray": 10, "viewer_page": 10}.get(rule, 5)
         return base + self.n_slices(name) // per_minute[rule]
 
     # ------------------------------------------------------------------ reconstructions
@@ -390,7 +394,39 @@ class Project:
         for asm in self.config["assemblies"]:
             t += [f"{RES}/assemblies/{asm}/{name}" for name in
                   ("placement.json", "render/turntable.mp4", "render/xray.mp4", "render/side_by_side.mp4")]
-        return t
+        return t + self.viewer_targets()
+
+    # ------------------------------------------------------------------ viewer
+
+    def viewer_targets(self) -> list[str]:
+        """The viewer pages: one per specimen and one per assembly."""
+        return ([f"{RES}/{sp}/viewer.html" for sp in self.specimens]
+                + [f"{RES}/assemblies/{a}/viewer.html" for a in self.config["assemblies"]])
+
+    def specimen_colours(self, sp: str) -> dict[str, list[float]]:
+        """``{recon: linear RGB}`` of a specimen's objects: the whole in ``render.base_colour``,
+        each dissection in its configured colour or the next colour of the palette."""
+        given = {name: d.get("colour") for name, d in self.config["dissections"].get(sp, {}).items()}
+        colours = object_colours(self.recons(sp), given, self.config["render"]["base_colour"])
+        return {k: list(v) for k, v in colours.items()}
+
+    def turntable_colours(self, sp: str, recon: str) -> list | None:
+        """The turntable's colour of a dissection (None for the whole: ``render.base_colour``)."""
+        return None if recon == "whole" else [self.specimen_colours(sp)[recon]]
+
+    def assembly_viewer_inputs(self, asm: str) -> dict[str, str]:
+        """The merged model, its placement, and every part's registered slices."""
+        files = {"glb": f"{RES}/assemblies/{asm}/merged.glb", "placement": f"{RES}/assemblies/{asm}/placement.json"}
+        for i, part in enumerate(self.assembly_parts(asm)):
+            files[f"slices{i}"] = part["slices_dir"]
+            files[f"transforms{i}"] = part["transforms_tsv"]
+        return files
+
+    def assembly_viewer_runs(self, asm: str) -> list[dict]:
+        """Each part's grinding run for the assembly's viewer: its slices and units."""
+        return [{"specimen": part["specimen"], "slices_dir": part["slices_dir"],
+                 "transforms_tsv": part["transforms_tsv"], **self.params[part["specimen"]]["units"]}
+                for part in self.assembly_parts(asm)]
 
     # ------------------------------------------------------------------ checks before any job
 

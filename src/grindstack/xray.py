@@ -30,7 +30,7 @@ from scipy import ndimage
 from grindstack.framing import axis_rotation, bounding_sphere, camera_basis, frame_angles_deg, ortho_scale_mm
 from grindstack.imaging import block_origin_mm, read_threshold
 from grindstack.io import InputError, Mp4Writer, read_volume_tiff, write_image
-from grindstack.render import read_ply
+from grindstack.meshio import read_ply
 
 _LOG = logging.getLogger(__name__)
 

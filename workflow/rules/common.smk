@@ -11,6 +11,7 @@ from grindstack.io import InputError  # noqa: E402
 from grindstack.project import RES, Project, parse_part  # noqa: E402
 from grindstack.provenance import code_digest  # noqa: E402
 from grindstack.qc import run_summary  # noqa: E402
+from grindstack.viewer import assets_digest as _viewer_assets_digest  # noqa: E402
 
 try:
     P = Project.load(config, Path(workflow.basedir) / "workflow" / "schemas")

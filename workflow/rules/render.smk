@@ -23,7 +23,7 @@ rule turntable:
         provenance=f"{RES}/{{specimen}}/render/{{recon}}_turntable.provenance.json",
     params:
         render=P.render_params(),
-        colours=None,
+        colours=lambda wc: P.turntable_colours(wc.specimen, wc.recon),  # a dissection in its object colour
         code=code_digest("render"),
     log:
         f"{RES}/logs/turntable/{{specimen}}/{{recon}}.log",

@@ -187,7 +187,47 @@ properties:
             $ref: "#/definitions/box"
             description: "[x0, y0, x1, y1] region in registered-slice px, x1, y1 exclusive (default: none)"
           roi_mode: {type: string, enum: [keep, remove], default: keep, description: "keep the roi (blank the rest) or remove it"}
+          colour:
+            description: >-
+              the dissection's colour in objects.glb, the viewer and its turntable: "#RRGGBB"
+              (sRGB, as a colour picker gives it) or [r, g, b] linear 0..1 (like
+              render.base_colour); default the next colour of the colour-blind-safe palette
+              (grindstack.palette: Okabe-Ito orange, sky blue, bluish green, ...)
+            oneOf:
+              - {type: string, pattern: "^#[0-9A-Fa-f]{6}$", x-expected: "a colour #RRGGBB"}
+              - {$ref: "#/definitions/rgb"}
         additionalProperties: false
+  viewer:
+    type: object
+    description: the self-contained 3D viewer pages (results/<specimen>/viewer.html, results/assemblies/<name>/viewer.html)
+    properties:
+      max_faces:
+        type: integer
+        minimum: 0
+        default: 300000
+        description: >-
+          faces of all objects of one page together; the objects are decimated for the page
+          (in proportion to their size) so it stays light; 0 = no limit
+      orbit_faces:
+        type: integer
+        minimum: 0
+        default: 20000
+        description: >-
+          faces (all objects together) of the lighter copies the page draws while the view
+          turns, so it stays fluid with software WebGL; the full detail returns when it stops;
+          0 = always draw the full detail
+      slice_max_px:
+        type: integer
+        minimum: 0
+        default: 512
+        description: longer side (px) of the slice photos shown on the grinding plane (JPEG); 0 = full size
+      jpeg_quality:
+        type: integer
+        minimum: 1
+        maximum: 95
+        default: 80
+        description: JPEG quality of the slice photos
+    additionalProperties: false
   mesh:
     type: object
     description: the isosurface mesh in mm (cleaned, smoothed, decimated)
