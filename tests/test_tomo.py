@@ -10,9 +10,11 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pydicom
 import pytest
 import tifffile
 import yaml
+from pydicom.uid import JPEGBaseline8Bit
 from tomo_files import box_volume, write_dicom_series, write_nifti, write_nrrd
 
 from grindstack import config as gcfg
@@ -98,6 +100,16 @@ def test_dicom_folder_with_two_series_is_an_error(tmp_path):
     write_dicom_series(tmp_path / "ct", hu[:4], SPACING_MM, names=[f"a{k}.dcm" for k in range(4)])
     write_dicom_series(tmp_path / "ct", hu[:4], SPACING_MM, names=[f"b{k}.dcm" for k in range(4)])
     with pytest.raises(InputError, match=r"holds 2 DICOM series"):
+        read_tomo(tmp_path / "ct")
+
+
+def test_undecodable_dicom_pixels_name_the_file_and_transfer_syntax(tmp_path):
+    files = write_dicom_series(tmp_path / "ct", _hu_volume(), SPACING_MM)
+    ds = pydicom.dcmread(files[3])
+    ds.file_meta.TransferSyntaxUID = JPEGBaseline8Bit  # says JPEG, holds raw bytes
+    ds.PixelData = pydicom.encaps.encapsulate([b"not a jpeg"])
+    ds.save_as(files[3])
+    with pytest.raises(InputError, match=r"slice_0003.dcm: its pixel data cannot be decoded \(transfer syntax JPEG"):
         read_tomo(tmp_path / "ct")
 
 

@@ -180,13 +180,24 @@ def _rescale_of(ordered) -> tuple[float, float]:
     return scales[0]
 
 
+def _decoded(f: Path, ds) -> np.ndarray:
+    """One file's pixel data, or an error naming the file and its transfer syntax."""
+    try:
+        return ds.pixel_array
+    except (NotImplementedError, RuntimeError, ValueError, AttributeError) as e:
+        syntax = getattr(getattr(ds, "file_meta", None), "TransferSyntaxUID", None)
+        name = getattr(syntax, "name", syntax) or "unknown"
+        raise InputError(f"{f}: its pixel data cannot be decoded (transfer syntax {name}: {e}); export the series "
+                         "uncompressed, or install the pydicom decoder plugin the message names") from None
+
+
 def _pixels_int16(ordered, intercept: int) -> np.ndarray | None:
     """Fast path (slope 1, whole intercept): every slice decoded straight into one int16
     array with the intercept added, or None when a value does not fit int16."""
     first = ordered[0][1]
     out = np.empty((len(ordered), int(first.Rows), int(first.Columns)), np.int16)
-    for k, (_, ds) in enumerate(ordered):
-        a = ds.pixel_array
+    for k, (f, ds) in enumerate(ordered):
+        a = _decoded(f, ds)
         lo, hi = int(a.min()), int(a.max())
         if a.dtype.kind not in "iu" or lo + intercept < -32768 or hi + intercept > 32767:
             return None
@@ -207,7 +218,7 @@ def _dicom_pixels(ordered) -> np.ndarray:
         out = _pixels_int16(ordered, int(intercept))
         if out is not None:
             return out
-    raw = np.stack([ds.pixel_array for _, ds in ordered])
+    raw = np.stack([_decoded(f, ds) for f, ds in ordered])
     if slope == 1 and intercept == 0:
         return raw
     dt = _dicom_dtype(raw.dtype, slope, intercept, int(raw.min()), int(raw.max()))
