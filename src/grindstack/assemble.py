@@ -132,9 +132,8 @@ from grindstack.mesh import (
     mesh_stats,
     mesh_volume,
     point_surface_distances,
-    vertex_normals,
 )
-from grindstack.meshio import MeshPart, export_glb, export_mesh, read_mesh
+from grindstack.meshio import MeshPart, export_glb, export_mesh, read_mesh, vertex_normals
 from grindstack.palette import PALETTE
 from grindstack.params import MeshParams
 
