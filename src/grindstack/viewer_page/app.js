@@ -171,7 +171,8 @@
 
   // ------------------------------------------------------------------ objects and layer list
   function material(colour) {
-    return new THREE.MeshStandardMaterial({ color: new THREE.Color(colour), roughness: 0.6, metalness: 0.0,
+    // Lambert (diffuse) shading: relief from the lights, and fast to compile and draw with software WebGL
+    return new THREE.MeshLambertMaterial({ color: new THREE.Color(colour),
       side: THREE.FrontSide, clippingPlanes: [], clipShadows: true });
   }
   function layerRow(name, obj) {
