@@ -134,9 +134,11 @@ def test_page_is_self_contained(tmp_path):
     v, f = _box((0, 0, 0), (1, 1, 1))
     d = _registered(tmp_path)
     lay = viewer.photo_layer(d / "slices", d / "transforms.tsv", name="sp", pixel_size_um=40, slice_spacing_um=50)
+    lay.slice_names[0] = "@@GLB@@"  # a placeholder in the data is not filled in
     html = viewer.build_page([MeshPart("whole", v, f, (0.8, 0.72, 0.6, 1.0))], [lay], title="a<b")
+    assert html.count("@@GLB@@") == 1 and html.count('id="gs-glb">') == 1
     assert "<script src" not in html and "<link" not in html and "@import" not in html
-    assert "a&lt;b" in html and "@@" not in html.replace("@@TITLE", "")
+    assert "a&lt;b" in html and html.count("a&lt;b") == 2
     assert 'id="gs-img-0-3"' in html and 'id="gs-img-0-4"' not in html
     meta = json.loads(html.split('id="gs-meta">', 1)[1].split("</script>", 1)[0])
     assert meta["layers"][0]["n_positions"] == 5 and meta["objects"][0]["faces"] == 12

@@ -23,6 +23,7 @@ import base64
 import hashlib
 import io as io_module
 import json
+import re
 import tempfile
 import zlib
 from dataclasses import dataclass, field
@@ -46,6 +47,7 @@ DEFAULT_ORBIT_FACES = 20_000
 ORBIT_SUFFIX = "@orbit"  # node name suffix of an object's lighter copy drawn while the view turns
 DEFAULT_SLICE_MAX_PX = 512
 DEFAULT_JPEG_QUALITY = 80
+_PLACEHOLDER = re.compile(r"@@(TITLE|META|GLB|IMAGES|BUNDLE|APP)@@")
 
 
 @dataclass
@@ -356,10 +358,8 @@ def build_page(objects: list[MeshPart], layers: list[PhotoLayer], *, title: str,
         "@@BUNDLE@@": _script_safe(BUNDLE.read_text(encoding="utf-8")),
         "@@APP@@": _script_safe(APP_JS.read_text(encoding="utf-8")),
     }
-    html = PAGE_HTML.read_text(encoding="utf-8")
-    for key in ("@@TITLE@@", "@@META@@", "@@GLB@@", "@@IMAGES@@", "@@APP@@", "@@BUNDLE@@"):
-        html = html.replace(key, parts[key], 1) if key != "@@TITLE@@" else html.replace(key, parts[key])
-    return html
+    # one pass over the template: what is put in is never searched for placeholders again
+    return _PLACEHOLDER.sub(lambda m: parts[m.group(0)], PAGE_HTML.read_text(encoding="utf-8"))
 
 
 def _html_escape(text: str) -> str:
