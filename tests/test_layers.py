@@ -23,9 +23,14 @@ LAYERS = [
 ]
 RANK = {m: i for i, (_, mods) in enumerate(LAYERS) for m in mods}
 
-#: Imports allowed inside functions: Blender's module (bpy, with mathutils) starts Blender and is
-#: needed only in the render child process; every other import is at the module top.
-LAZY_OK = {"bpy", "mathutils"}
+#: Third-party modules that may be imported inside functions, each for a reason that holds
+#: whatever the code around it does; every other import is at the module top:
+#: - bpy, mathutils: Blender starts with its module; only the render child process needs it;
+#: - pymeshlab: it must load after bpy in the render process (their Embree builds clash), and
+#:   the renderer imports meshio for its PLY reader;
+#: - pydicom, nibabel: the tomographic readers, on first use only: the workflow's planning
+#:   imports grindstack.tomo for its header probe, and they would add ~0.5 s to every dry run.
+LAZY_OK = {"bpy", "mathutils", "pymeshlab", "pydicom", "nibabel"}
 
 
 def _modules() -> list[str]:

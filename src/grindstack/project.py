@@ -22,8 +22,8 @@ from pathlib import Path
 
 from grindstack import config as gcfg
 from grindstack import io as gio
-from grindstack.render import resolve_preset
 from grindstack.palette import object_colours
+from grindstack.render import resolve_preset
 from grindstack.retouch import MASK_SUFFIXES
 from grindstack.tomo import probe_tomo
 from grindstack.xray import xray_colormap_lut
@@ -413,6 +413,16 @@ class Project:
     def turntable_colours(self, sp: str, recon: str) -> list | None:
         """The turntable's colour of a dissection (None for the whole: ``render.base_colour``)."""
         return None if recon == "whole" else [self.specimen_colours(sp)[recon]]
+
+    def viewer_page_inputs(self, sp: str) -> dict[str, str]:
+        """The objects and the slices on the grinding plane: the registered photos, or the
+        volume of a tomographic input (which is not registered)."""
+        files = {"glb": f"{RES}/{sp}/mesh/objects.glb"}
+        if sp in self.tomo:
+            files.update(volume=f"{RES}/{sp}/volume/whole.tif", volume_json=f"{RES}/{sp}/volume/whole.json")
+        else:
+            files.update(slices=f"{RES}/{sp}/registered/slices", transforms=f"{RES}/{sp}/registered/transforms.tsv")
+        return files
 
     def assembly_viewer_inputs(self, asm: str) -> dict[str, str]:
         """The merged model, its placement, and every part's registered slices."""

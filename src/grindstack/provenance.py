@@ -75,6 +75,18 @@ def code_digest(*modules: str) -> str:
     return h.hexdigest()[:16]
 
 
+def data_digest(*folders: str) -> str:
+    """SHA-256 (first 16 hex digits) of every file under ``src/grindstack/<folder>`` (the
+    package's data: the viewer page's template and script, the vendored three.js): a rule
+    parameter, so a new page design rebuilds the pages."""
+    h = hashlib.sha256()
+    for folder in folders:
+        for f in sorted(p for p in (SRC / folder).rglob("*") if p.is_file()):
+            h.update(str(f.relative_to(SRC)).encode())
+            h.update(f.read_bytes())
+    return h.hexdigest()[:16]
+
+
 def file_sha256(path: Path, chunk: int = 1 << 20) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as fh:

@@ -18,14 +18,30 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import nibabel
 import nrrd
 import numpy as np
-import pydicom
 import tifffile
-from pydicom.errors import InvalidDicomError
 
 from grindstack.io import InputError, tomo_kind, visible_files
+
+
+# The readers are imported on first use, not with this module: the workflow's planning
+# (grindstack.project) imports it for the header probe, and pydicom and nibabel together
+# would add about half a second to every `snakemake -n` of a project that has no CT at all.
+def _pydicom():
+    """The pydicom module (imported on first use, see above)."""
+    import pydicom
+    import pydicom.errors
+    import pydicom.multival
+
+    return pydicom
+
+
+def _nibabel():
+    """The nibabel module (imported on first use, see above)."""
+    import nibabel
+
+    return nibabel
 
 #: Relative tolerance of spacing checks: sheet vs header, and even slice steps in a series.
 SPACING_TOLERANCE = 0.01
@@ -80,12 +96,12 @@ def _dicom_position_mm(ds, normal: np.ndarray | None) -> float | None:
     return float(np.dot(np.asarray(ipp, float), normal))
 
 
-def _read_dicom_files(files: list[Path]) -> list[tuple[Path, pydicom.Dataset]]:
+def _read_dicom_files(files: list[Path]) -> list[tuple[Path, object]]:
     out = []
     for f in files:
         try:
-            out.append((f, pydicom.dcmread(f)))
-        except (InvalidDicomError, OSError, ValueError, EOFError) as e:
+            out.append((f, _pydicom().dcmread(f)))
+        except (_pydicom().errors.InvalidDicomError, OSError, ValueError, EOFError) as e:
             raise InputError(f"{f}: not a readable DICOM file ({e}); move it out of the DICOM series folder") from None
     return out
 
@@ -165,8 +181,8 @@ def _dicom_window(ds) -> tuple[float, float] | None:
     c, w = getattr(ds, "WindowCenter", None), getattr(ds, "WindowWidth", None)
     if c is None or w is None:
         return None
-    c = float(c[0] if isinstance(c, pydicom.multival.MultiValue) else c)
-    w = float(w[0] if isinstance(w, pydicom.multival.MultiValue) else w)
+    c = float(c[0] if isinstance(c, _pydicom().multival.MultiValue) else c)
+    w = float(w[0] if isinstance(w, _pydicom().multival.MultiValue) else w)
     return (c - w / 2, c + w / 2) if w > 0 else None
 
 
@@ -303,7 +319,7 @@ def read_nifti(path: Path) -> TomoVolume:
     """
     path = Path(path)
     try:
-        img = nibabel.load(str(path))
+        img = _nibabel().load(str(path))
     except Exception as e:  # noqa: BLE001 - nibabel raises several types for a bad file
         raise InputError(f"{path}: not a readable NIfTI file ({e}); export it again") from None
     vol = _as_zyx(np.asanyarray(img.dataobj), path)
@@ -481,10 +497,10 @@ def probe_tomo(raw_dir: Path) -> tuple[int, int, int, int]:
     kind = tomo_kind(p)
     if kind == "dicom":
         files = visible_files(p) if p.is_dir() else [p]
-        ds = pydicom.dcmread(files[0], stop_before_pixels=True)
+        ds = _pydicom().dcmread(files[0], stop_before_pixels=True)
         return len(files), int(ds.Rows), int(ds.Columns), max(1, int(getattr(ds, "BitsAllocated", 16)) // 8)
     if kind == "nifti":
-        img = nibabel.load(str(p))
+        img = _nibabel().load(str(p))
         x, y, z = (int(v) for v in img.shape[:3])
         return z, y, x, np.dtype(img.get_data_dtype()).itemsize
     if kind == "nrrd":

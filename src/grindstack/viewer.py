@@ -20,7 +20,6 @@ An assembly's parts are placed in the reference part's frame by the 4x4 ``matrix
 from __future__ import annotations
 
 import base64
-import hashlib
 import io as io_module
 import json
 import re
@@ -32,10 +31,19 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
-from grindstack.io import InputError, atomic_path, read_image, registered_stack
+from grindstack.imaging import block_origin_mm
+from grindstack.io import (
+    InputError,
+    atomic_path,
+    read_image,
+    read_volume_display,
+    read_volume_tiff,
+    registered_stack,
+)
 from grindstack.mesh import decimate_mesh
 from grindstack.meshio import MeshPart, export_glb, read_glb, read_mesh, write_objects_glb
 from grindstack.palette import linear_to_hex, object_colours
+from grindstack.video import window_frame
 
 PACKAGE = Path(__file__).resolve().parent
 BUNDLE = PACKAGE / "vendor" / "three-bundle.js"
@@ -380,49 +388,68 @@ def write_page(html: str, out_html: Path) -> None:
         tmp.write_text(html, encoding="utf-8")
 
 
-def assets_digest() -> str:
-    """SHA-256 (16 hex digits) of the page's template, script and three.js bundle: a rule
-    parameter, so a new page design rebuilds the pages."""
-    h = hashlib.sha256()
-    for p in (PAGE_HTML, APP_JS, BUNDLE):
-        h.update(p.read_bytes())
-    return h.hexdigest()[:16]
-
-
 # ----------------------------------------------------------------------------- entry points
 
 
-def specimen_viewer(objects_glb: Path, slices_dir: Path, transforms_tsv: Path, out_html: Path, *, specimen: str,
-                    pixel_size_um: float, slice_spacing_um: float, max_faces: int = DEFAULT_MAX_FACES,
-                    orbit_faces: int = DEFAULT_ORBIT_FACES, slice_max_px: int = DEFAULT_SLICE_MAX_PX, jpeg_quality: int = DEFAULT_JPEG_QUALITY,
-                    log=None) -> dict:
-    """Write a specimen's ``viewer.html`` from its ``objects.glb`` and registered slices.
+def volume_layer(volume_tif: Path, *, name: str, max_px: int = DEFAULT_SLICE_MAX_PX,
+                 quality: int = DEFAULT_JPEG_QUALITY) -> PhotoLayer:
+    """The slices of a tomographic volume as a :class:`PhotoLayer`, through its display window,
+    placed where the mesh of that volume lies (voxel centres at ``index x spacing`` plus the
+    average-down origin, :func:`grindstack.imaging.block_origin_mm`).
+
+    Parameters
+    ----------
+    volume_tif : Path
+        The volume TIFF (with its JSON sidecar beside it), spacing in µm.
+    name : str
+        The specimen's name.
+    max_px, quality : int
+        JPEG size and quality (:func:`slice_jpeg`).
+    """
+    vol, (sz, sy, sx) = read_volume_tiff(Path(volume_tif))
+    window, _ = read_volume_display(Path(volume_tif))
+    if window is None:  # a volume without a stored window: its full range
+        window = (float(vol.min()), float(vol.max()))
+    origin = block_origin_mm(Path(volume_tif).with_suffix(".json"), (sz, sy, sx))
+    matrix = np.eye(4)
+    matrix[:3, 3] = origin
+    h, w = vol.shape[1:]
+    px, py = sx / 1000.0, sy / 1000.0
+    return PhotoLayer(
+        name=name,
+        spacing_mm=sz / 1000.0,
+        extent_mm=[-px / 2, -py / 2, (w - 0.5) * px, (h - 0.5) * py],
+        jpegs=[slice_jpeg(window_frame(sl, window), max_px, quality) for sl in vol],
+        image_of_position=list(range(len(vol))),
+        slice_names=[f"slice {k}" for k in range(len(vol))],
+        matrix_mm=matrix.tolist(),
+    )
+
+
+def specimen_viewer(objects_glb: Path, layer: PhotoLayer, out_html: Path, *, specimen: str,
+                    max_faces: int = DEFAULT_MAX_FACES, orbit_faces: int = DEFAULT_ORBIT_FACES, log=None) -> dict:
+    """Write a specimen's ``viewer.html`` from its ``objects.glb`` and its slices.
 
     Parameters
     ----------
     objects_glb : Path
         The specimen's objects (:func:`write_specimen_objects`), mm.
-    slices_dir, transforms_tsv : Path
-        The registered slices and their table.
+    layer : PhotoLayer
+        The slices on the grinding plane: the registered photos (:func:`photo_layer`) or a
+        tomographic volume's slices (:func:`volume_layer`).
     out_html : Path
         The page to write.
     specimen : str
         Its name (page title).
-    pixel_size_um, slice_spacing_um : float
-        The specimen's pixel size and slice spacing (µm).
     max_faces : int
         Faces of all objects together in the page (``viewer.max_faces``).
     orbit_faces : int
         Faces of the lighter copies drawn while the view turns (``viewer.orbit_faces``).
-    slice_max_px, jpeg_quality : int
-        Size (longer side, px) and quality of the slice JPEGs.
     log : logging.Logger, optional
         Progress lines.
     """
     _, parts = read_glb(Path(objects_glb))
     objects = decimate_for_viewer(parts, max_faces, log)
-    layer = photo_layer(slices_dir, transforms_tsv, name=specimen, pixel_size_um=pixel_size_um,
-                        slice_spacing_um=slice_spacing_um, max_px=slice_max_px, quality=jpeg_quality)
     html = build_page(objects, [layer], title=specimen, kind="specimen",
                       orbit_objects=orbit_copies(objects, orbit_faces, log))
     write_page(html, out_html)

@@ -9,9 +9,8 @@ sys.path.insert(0, str(Path(workflow.basedir) / "src"))
 
 from grindstack.io import InputError  # noqa: E402
 from grindstack.project import RES, Project, parse_part  # noqa: E402
-from grindstack.provenance import code_digest  # noqa: E402
+from grindstack.provenance import code_digest, data_digest  # noqa: E402
 from grindstack.qc import run_summary  # noqa: E402
-from grindstack.viewer import assets_digest as _viewer_assets_digest  # noqa: E402
 
 try:
     P = Project.load(config, Path(workflow.basedir) / "workflow" / "schemas")
@@ -31,7 +30,7 @@ TOMO_RE = "|".join(map(re.escape, TOMO)) or "^$"
 
 wildcard_constraints:
     specimen="|".join(map(re.escape, SPECIMENS)) if SPECIMENS else "^$",
-    recon="[A-Za-z0-9][A-Za-z0-9_-]*",
+    recon="|".join(sorted({re.escape(r) for sp in SPECIMENS for r in P.recons(sp)})) or "^$",
     sim="|".join(map(re.escape, config["simulate"])) or "^$",
     assembly="|".join(map(re.escape, config["assemblies"])) or "^$",
 

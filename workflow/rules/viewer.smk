@@ -38,9 +38,7 @@ rule viewer_page:
     """A specimen's self-contained 3D viewer: objects, grinding plane with the slice photos,
     measurements."""
     input:
-        glb=f"{RES}/{{specimen}}/mesh/objects.glb",
-        slices=f"{RES}/{{specimen}}/registered/slices",
-        transforms=f"{RES}/{{specimen}}/registered/transforms.tsv",
+        unpack(lambda wc: P.viewer_page_inputs(wc.specimen)),
     output:
         html=report(
             f"{RES}/{{specimen}}/viewer.html",
@@ -52,7 +50,7 @@ rule viewer_page:
     params:
         viewer=config["viewer"],
         units=lambda wc: PARAMS[wc.specimen]["units"],
-        assets=_viewer_assets_digest(),
+        assets=data_digest("viewer_page", "vendor"),
         code=code_digest("viewer"),
     log:
         f"{RES}/logs/viewer/{{specimen}}.log",
@@ -81,7 +79,7 @@ rule assembly_viewer_page:
     params:
         viewer=config["viewer"],
         runs=lambda wc: P.assembly_viewer_runs(wc.assembly),
-        assets=_viewer_assets_digest(),
+        assets=data_digest("viewer_page", "vendor"),
         code=code_digest("viewer"),
     log:
         f"{RES}/logs/viewer/assembly_{{assembly}}.log",

@@ -167,11 +167,11 @@ properties:
     description: specimen -> dissection name -> definition
     additionalProperties:
       type: object
-      description: the dissections of one specimen (a specimen of the sheet), by name (not whole)
+      description: the dissections of one specimen (a specimen of the sheet), by name (not whole or objects)
       propertyNames:
         pattern: "^[A-Za-z0-9][A-Za-z0-9_-]*$"
-        not: {const: whole}
-        x-expected: "a name of letters, digits, '_' and '-' that starts with a letter or digit (not whole)"
+        not: {enum: [whole, objects]}
+        x-expected: "a name of letters, digits, '_' and '-' that starts with a letter or digit (not whole or objects: mesh/objects.glb holds them all)"
       additionalProperties:
         type: object
         description: a named extra reconstruction (volume, mesh, renders) of the specimen

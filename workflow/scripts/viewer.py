@@ -5,7 +5,13 @@ from pathlib import Path
 
 from grindstack.provenance import write_provenance
 from grindstack.rulekit import rule_run
-from grindstack.viewer import assembly_viewer, specimen_viewer, write_specimen_objects
+from grindstack.viewer import (
+    assembly_viewer,
+    photo_layer,
+    specimen_viewer,
+    volume_layer,
+    write_specimen_objects,
+)
 
 with rule_run(snakemake, snakemake.rule) as log:
     inp, out, p = snakemake.input, snakemake.output, snakemake.params
@@ -15,9 +21,17 @@ with rule_run(snakemake, snakemake.rule) as log:
                                         colours=p.colours)
         inputs, outputs, params = list(inp.meshes), [out.glb], {"colours": p.colours, "code": p.code}
     elif snakemake.rule == "viewer_page":
-        result = specimen_viewer(Path(inp.glb), Path(inp.slices), Path(inp.transforms), Path(out.html),
-                                 specimen=snakemake.wildcards.specimen, log=log, **p.units, **p.viewer)
-        inputs, outputs = [inp.glb, inp.transforms], [out.html]
+        sp, v = snakemake.wildcards.specimen, p.viewer
+        jpeg = {"max_px": v["slice_max_px"], "quality": v["jpeg_quality"]}
+        if "volume" in inp.keys():  # a tomographic input: its volume's slices, windowed
+            layer = volume_layer(Path(inp.volume), name=sp, **jpeg)
+            slices_record = [inp.volume, inp.volume_json]
+        else:
+            layer = photo_layer(Path(inp.slices), Path(inp.transforms), name=sp, **p.units, **jpeg)
+            slices_record = [inp.transforms]
+        result = specimen_viewer(Path(inp.glb), layer, Path(out.html), specimen=sp, max_faces=v["max_faces"],
+                                 orbit_faces=v["orbit_faces"], log=log)
+        inputs, outputs = [inp.glb, *slices_record], [out.html]
         params = {"viewer": p.viewer, "units": p.units, "assets": p.assets, "code": p.code}
     else:
         result = assembly_viewer(Path(inp.glb), Path(inp.placement), p.runs, Path(out.html),
