@@ -29,6 +29,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 
 from grindstack import render, xray  # noqa: E402
 from grindstack.io import write_volume_tiff  # noqa: E402
+from grindstack.meshio import export_mesh  # noqa: E402
+from grindstack.params import RenderParams  # noqa: E402
 
 
 def bumpy_mesh(n: int = 210, spacing_mm: float = 0.036):
@@ -43,8 +45,6 @@ def bumpy_mesh(n: int = 210, spacing_mm: float = 0.036):
 
 
 def write_ply(path: Path, v: np.ndarray, f: np.ndarray) -> None:
-    from grindstack.mesh import export_mesh  # binary PLY in mm, as the mesh stage writes it
-
     export_mesh(np.asarray(v, float), np.asarray(f), ply=path)
 
 
@@ -80,7 +80,7 @@ def main() -> None:
         t0 = time.perf_counter()
         res = render.render_turntable(
             [out / "fossil.ply"], out / "tt.mp4", out / "tt_poster.png", out / "tt.blend",
-            preset="preview", frames=args.frames, threads=2, log=log,
+            RenderParams(preset="preview", frames=args.frames), threads=2, log=log,
         )
         wall = time.perf_counter() - t0
         c1 = resource.getrusage(resource.RUSAGE_CHILDREN)

@@ -207,6 +207,7 @@ def stage_video(a):
 
 def stage_volume(a):
     from grindstack import io
+    from grindstack.params import VolumeParams
     from grindstack.retouch import find_masks
     from grindstack.volume import build_volume
 
@@ -220,9 +221,9 @@ def stage_volume(a):
 
     vcfg = yaml.safe_load((REPO / "config" / "config.yaml").read_text())["volume"]  # the shipped settings
     t = time.perf_counter()
-    build_volume(paths, out / "v.tif", out / "v.nrrd", out / "v.json", pixel_size_um=PX_UM, slice_spacing_um=DZ_UM,
-                 dropped_positions=dropped, masks=masks, channel=vcfg["channel"], invert=vcfg["invert"],
-                 flatten_sigma_px=vcfg["flatten_sigma_px"])
+    build_volume(paths, out / "v.tif", out / "v.nrrd", out / "v.json",
+                 VolumeParams(channel=vcfg["channel"], invert=vcfg["invert"], flatten_sigma_px=vcfg["flatten_sigma_px"]),
+                 pixel_size_um=PX_UM, slice_spacing_um=DZ_UM, dropped_positions=dropped, masks=masks)
     dt = time.perf_counter() - t
     summ = json.loads((out / "v.json").read_text())
     px = summ["masked_pixels"]
@@ -345,12 +346,13 @@ def stage_xray(a):
 
 
 def stage_turntable(a):
+    from grindstack.params import RenderParams
     from grindstack.render import render_turntable
 
     out = Path(a["out"])
     t = time.perf_counter()
-    r = render_turntable([Path(a["mesh"])], out / "tt.mp4", out / "tt.png", out / "tt.blend", preset="preview",
-                         frames=a["frames"], resolution=(480, 480), threads=a["threads"])
+    r = render_turntable([Path(a["mesh"])], out / "tt.mp4", out / "tt.png", out / "tt.blend",
+                         RenderParams(preset="preview", frames=a["frames"], resolution=[480, 480]), threads=a["threads"])
     dt = time.perf_counter() - t
     return {"seconds": dt, "accuracy": (f"{r['frames']} frames {r['resolution'][0]}x{r['resolution'][1]}, "
                                         f"{r['samples']} samples, {r['seconds_per_frame']:.2f} s/frame, "
@@ -365,7 +367,7 @@ def stage_pair_prep(a):
 
     from grindstack import io
     from grindstack.mesh import mesh_specimen
-    from grindstack.params import MeshParams, RegisterParams
+    from grindstack.params import MeshParams, RegisterParams, VolumeParams
     from grindstack.register import register_specimen
     from grindstack.retouch import find_masks
     from grindstack.simulate import truth_retouch_masks
@@ -385,9 +387,9 @@ def stage_pair_prep(a):
             io.write_image(rd / "masks" / f"{name}.png", rgb)
         info = io.image_info(paths[0])
         masks = find_masks(rd / "masks", names, (info.height, info.width))
-        build_volume(paths, rd / "v.tif", rd / "v.nrrd", rd / "v.json", pixel_size_um=PX_UM, slice_spacing_um=DZ_UM,
-                     dropped_positions=dropped, masks=masks, channel=vcfg["channel"], invert=vcfg["invert"],
-                     flatten_sigma_px=vcfg["flatten_sigma_px"])
+        build_volume(paths, rd / "v.tif", rd / "v.nrrd", rd / "v.json",
+                     VolumeParams(channel=vcfg["channel"], invert=vcfg["invert"], flatten_sigma_px=vcfg["flatten_sigma_px"]),
+                     pixel_size_um=PX_UM, slice_spacing_um=DZ_UM, dropped_positions=dropped, masks=masks)
         choose_threshold(rd / "v.tif", rd / "thr.json", rd / "hist.png", rd / "contact.png")
         mesh_specimen(rd / "v.tif", rd / "thr.json", MeshParams.from_dict(cfg["mesh"]), out_ply=rd / "m.ply",
                       out_stl=rd / "m.stl", out_obj=rd / "m.obj", out_glb=rd / "m.glb", stats_json=rd / "m_stats.json")

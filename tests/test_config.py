@@ -172,3 +172,52 @@ def test_config_unknown_key():
     cfg["mesh"]["smoothness"] = 3
     with pytest.raises(InputError, match="smoothness"):
         gcfg.validate_config(cfg, CONFIG_SCHEMA)
+
+
+# ----------------------------------------------------------------------------- the sheet's steps
+
+
+def test_sheet_lines_keep_line_numbers_and_drop_comments_and_bom(tmp_path):
+    p = tmp_path / "s.tsv"
+    p.write_bytes("\ufeff# note\nspecimen\traw_dir\n\n  # indented\na1\traw\n \t \nb2\traw\n".encode())
+    assert gcfg.sheet_lines(p) == [(2, "specimen\traw_dir\n"), (5, "a1\traw\n"), (7, "b2\traw\n")]
+
+
+def test_check_sheet_columns_names_unknown_then_missing():
+    schema = {"properties": {"specimen": {}, "raw_dir": {}, "invert": {}}, "required": ["specimen", "raw_dir"]}
+    gcfg.check_sheet_columns(Path("s.tsv"), ["specimen", "raw_dir"], schema)
+    with pytest.raises(InputError, match=r"^s.tsv: unknown column\(s\) 'colour', 'x'; allowed columns: invert, "
+                                         r"raw_dir, specimen \(is the file tab-separated\?\)$"):
+        gcfg.check_sheet_columns(Path("s.tsv"), ["specimen", "colour", "x"], schema)
+    with pytest.raises(InputError, match=r"^s.tsv: missing required column\(s\) raw_dir$"):
+        gcfg.check_sheet_columns(Path("s.tsv"), ["specimen", "invert"], schema)
+
+
+@pytest.mark.parametrize(("key", "text", "value"), [
+    ("invert", "Yes", True), ("invert", "0", False), ("invert", "FALSE", False),
+    ("slice_spacing_um", "12.5", 12.5), ("pixel_size_um", "1e1", 10.0), ("z_factor", "3", 3),
+    ("channel", "red", "red"), ("threshold", "120", "120"),
+])
+def test_sheet_cell_converts_by_column(key, text, value):
+    got = gcfg.sheet_cell(Path("s.tsv"), 4, key, text)
+    assert got == value and type(got) is type(value)
+
+
+@pytest.mark.parametrize(("key", "text", "message"), [
+    ("invert", "maybe", "s.tsv: line 4, column invert: 'maybe' is not true or false (also accepted: yes/no, 1/0); "
+                        "fix the cell"),
+    ("slice_spacing_um", "thirty", "s.tsv: line 4, column slice_spacing_um: 'thirty' is not a number"),
+    ("xy_factor", "2.5", "s.tsv: line 4, column xy_factor: '2.5' is not a whole number"),
+])
+def test_sheet_cell_errors_name_line_and_column(key, text, message):
+    with pytest.raises(InputError) as e:
+        gcfg.sheet_cell(Path("s.tsv"), 4, key, text)
+    assert str(e.value) == message
+
+
+def test_sheet_row_strips_converts_and_drops_empty_cells():
+    row = gcfg.sheet_row(Path("s.tsv"), 3, {"specimen": " a1 ", " invert ": "yes", "channel": "  ", "order": None,
+                                            "z_factor": "2"})
+    assert row == {"specimen": "a1", "invert": True, "z_factor": 2}
+    with pytest.raises(InputError, match=r"^s.tsv: line 3 has more cells than the header has columns$"):
+        gcfg.sheet_row(Path("s.tsv"), 3, {"specimen": "a1", None: ["extra"]})

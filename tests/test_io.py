@@ -1,5 +1,8 @@
 """Slice discovery, input checks and image/volume/video I/O (grindstack.io)."""
 
+import logging
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -204,3 +207,86 @@ def test_orient_matches_the_exif_definitions():
     assert io.orient(a, 6)[:, :, 0].tolist() == [[3, 0], [4, 1], [5, 2]]  # turned 90° clockwise
     assert io.orient(a, 7)[:, :, 0].tolist() == [[5, 2], [4, 1], [3, 0]]
     assert io.orient(a, 8)[:, :, 0].tolist() == [[2, 5], [1, 4], [0, 3]]
+
+
+# ----------------------------------------------------------------------------- discovery steps
+
+
+def test_in_stack_order_reverses_only_descending():
+    s = [io.SliceFile(Path(f"s{i}.png"), i) for i in (1, 2, 3)]
+    assert io.in_stack_order(s, "ascending") == s
+    assert [x.number for x in io.in_stack_order(s, "descending")] == [3, 2, 1]
+
+
+def test_tiff_pages_are_numbered_from_one_and_named_by_page():
+    pages = io.tiff_pages(Path("raw/stack.tif"), 3)
+    assert [(p.number, p.page, p.pages_in_file) for p in pages] == [(1, 0, 3), (2, 1, 3), (3, 2, 3)]
+    assert [p.name for p in pages] == ["stack_p0001", "stack_p0002", "stack_p0003"]
+    assert io.tiff_pages(Path("one.tif"), 1)[0].name == "one"
+
+
+def test_slice_image_files_skips_hidden_and_refuses_others(tmp_path, caplog):
+    for n in ("b2.png", "a1.bmp", ".a0.png", "Thumbs.db"):
+        (tmp_path / n).write_bytes(b"x")  # only the names are looked at
+    (tmp_path / "sub").mkdir()
+    log = logging.getLogger("test_io.files")
+    with caplog.at_level(logging.INFO, logger=log.name):
+        files = io.slice_image_files(tmp_path, log=log)
+    assert [p.name for p in files] == ["a1.bmp", "b2.png"]
+    assert sorted(r.getMessage().rsplit("/", 1)[1] for r in caplog.records) == [".a0.png", "Thumbs.db"]
+    (tmp_path / "notes.txt").write_text("x")
+    with pytest.raises(io.InputError, match=r"notes.txt: not an image file \(expected .bmp, .jpeg, .jpg, .png, "
+                                            r".tif, .tiff\); move it out of the slice folder"):
+        io.slice_image_files(tmp_path)
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(io.InputError, match="empty: folder holds no slice images"):
+        io.slice_image_files(tmp_path / "empty")
+
+
+def test_numbered_slices_sort_by_number_then_name():
+    s = io.numbered_slices([Path("IMG_10.bmp"), Path("b_9.bmp"), Path("a_9.bmp"), Path("x2y_3.png")])
+    assert [(x.path.name, x.number) for x in s] == [("x2y_3.png", 3), ("a_9.bmp", 9), ("b_9.bmp", 9),
+                                                    ("IMG_10.bmp", 10)]
+    with pytest.raises(io.InputError, match=r"cover.jpg: file name has no slice number; rename it like "
+                                            r"slice_0001.jpg"):
+        io.numbered_slices([Path("s1.jpg"), Path("cover.jpg")])
+
+
+def test_duplicate_and_missing_numbers():
+    s = io.numbered_slices([Path(n) for n in ("a1.png", "b1.png", "c1.png", "a2.png", "a4.png")])
+    assert io.duplicate_numbers(s) == ["a1.png and b1.png", "b1.png and c1.png"]
+    assert io.duplicate_numbers(s[3:]) == []
+    assert io.missing_numbers([1, 2, 4, 7]) == [3, 5, 6]
+    assert io.missing_numbers([5]) == []
+
+
+def test_more_than_ten_missing_numbers_are_cut_short(tmp_path):
+    _folder(tmp_path, ["s1.png", "s20.png"], size=(4, 4))
+    with pytest.raises(io.InputError, match=r"slice numbers 2, 3, 4, 5, 6, 7, 8, 9, 10, 11 … are missing between "
+                                            r"s1.png and s20.png"):
+        io.discover_slices(tmp_path)
+    assert [s.number for s in io.discover_slices(tmp_path, allow_gaps=True)] == [1, 20]
+
+
+# ----------------------------------------------------------------------------- transforms table
+
+
+def test_write_transforms_tsv_known_text(tmp_path):
+    rows = [{"slice": 0, "name": "s1", "file": "p/s1.bmp", "dx_px": 1.5, "dy_px": -0.25, "angle_deg": 1 / 3,
+             "residual_px": float("nan"), "method": "fiducial", "manual": 0, "dropped": 0}]
+    io.write_transforms_tsv(tmp_path / "t.tsv", rows)
+    assert (tmp_path / "t.tsv").read_text() == (
+        "slice\tname\tfile\tdx_px\tdy_px\tangle_deg\tresidual_px\tmethod\tmanual\tdropped\n"
+        "0\ts1\tp/s1.bmp\t1.500000\t-0.250000\t0.333333\tnan\tfiducial\t0\t0\n")
+
+
+def test_transforms_table_reads_back_in_registered_stack(tmp_path):
+    rows = [{"slice": i, "name": f"s_{n}", "file": f"s_{n}.bmp", "dx_px": 0.0, "dy_px": 0.0, "angle_deg": 0.0,
+             "residual_px": 0.0, "method": "none", "manual": 0, "dropped": int(n == 2)}
+            for i, n in enumerate((1, 2, 4))]
+    for n in (1, 4):
+        io.write_image(tmp_path / f"s_{n}.png", _rgb(4, 4))
+    io.write_transforms_tsv(tmp_path / "t.tsv", rows)
+    paths, names, dropped = io.registered_stack(tmp_path, tmp_path / "t.tsv")
+    assert [p.name for p in paths] == ["s_1.png", "s_4.png"]
+    assert names == ["s_1", "s_2", "<missing 3>", "s_4"] and dropped == [1, 2]

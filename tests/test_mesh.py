@@ -12,6 +12,7 @@ import pytest
 import yaml
 
 from grindstack import mesh as M
+from grindstack import meshio as MIO
 from grindstack.io import InputError, read_image, write_volume_tiff
 from grindstack.params import MeshParams
 
@@ -93,7 +94,7 @@ def test_sphere_normals_point_outward_and_chunks_weld():
     assert s2["watertight"] and s2["components"] == 1
     assert s1["volume_mm3"] == pytest.approx(s2["volume_mm3"], rel=1e-6)
     assert s1["volume_mm3"] == pytest.approx(4 / 3 * np.pi * 0.7**3, rel=0.02)  # positive: outward
-    n = M.vertex_normals(v2, f2)
+    n = MIO.vertex_normals(v2, f2)
     radial = (v2 - c) / np.linalg.norm(v2 - c, axis=1, keepdims=True)
     assert np.mean(np.einsum("ij,ij->i", n, radial) > 0.9) > 0.99
 
@@ -357,11 +358,11 @@ def test_mesh_specimen_exports_read_back(tmp_path):
     lo, hi = np.array(stats["bbox_mm"]["min"]), np.array(stats["bbox_mm"]["max"])
     assert np.allclose(lo, [0.2, 0.3, 0.25], atol=0.05) and np.allclose(hi, [1.8, 1.3, 1.25], atol=0.05)
     for k in ("ply", "stl", "obj", "glb"):
-        v, f = M.read_mesh(out[k])
+        v, f = MIO.read_mesh(out[k])
         assert len(f) == stats["faces"], k
         assert len(v) == stats["vertices"], k
         assert np.allclose(v.min(axis=0), lo, atol=1e-4) and np.allclose(v.max(axis=0), hi, atol=1e-4), k
-    doc, parts = M.read_glb(out["glb"])
+    doc, parts = MIO.read_glb(out["glb"])
     acc = doc["accessors"][doc["meshes"][0]["primitives"][0]["attributes"]["POSITION"]]
     assert acc["count"] == stats["vertices"]
     assert np.allclose(acc["min"], lo, atol=1e-4) and np.allclose(acc["max"], hi, atol=1e-4)
@@ -380,11 +381,11 @@ def test_multipart_glb_and_coloured_ply(tmp_path):
     v, f = M.isosurface(vol, 100, (1, 1, 1))
     colours = np.tile(np.array([[255, 0, 0, 255]], np.uint8), (len(v), 1))
     parts = [
-        M.MeshPart("part", v, f, (0.8, 0.7, 0.6, 1.0), colours),
-        M.MeshPart("counterpart", v + [20.0, 0, 0], f, (0.3, 0.4, 0.9, 1.0)),
+        MIO.MeshPart("part", v, f, (0.8, 0.7, 0.6, 1.0), colours),
+        MIO.MeshPart("counterpart", v + [20.0, 0, 0], f, (0.3, 0.4, 0.9, 1.0)),
     ]
-    M.export_glb(parts, tmp_path / "pair.glb")
-    doc, back = M.read_glb(tmp_path / "pair.glb")
+    MIO.export_glb(parts, tmp_path / "pair.glb")
+    doc, back = MIO.read_glb(tmp_path / "pair.glb")
     assert len(doc["meshes"]) == 2 and len(doc["materials"]) == 2 and len(doc["nodes"]) == 2
     assert [p.name for p in back] == ["part", "counterpart"]
     assert doc["materials"][1]["pbrMetallicRoughness"]["baseColorFactor"] == [0.3, 0.4, 0.9, 1.0]
@@ -392,7 +393,7 @@ def test_multipart_glb_and_coloured_ply(tmp_path):
     assert np.array_equal(back[0].vertex_colours[:, :3], colours[:, :3])
     acc = doc["accessors"][doc["meshes"][1]["primitives"][0]["attributes"]["POSITION"]]
     assert acc["min"][0] == pytest.approx(22.5, abs=0.01) and acc["max"][0] == pytest.approx(28.5, abs=0.01)
-    M.export_mesh(v, f, ply=tmp_path / "c.ply", vertex_colours=colours)
+    MIO.export_mesh(v, f, ply=tmp_path / "c.ply", vertex_colours=colours)
     ms = pymeshlab.MeshSet()
     ms.load_new_mesh(str(tmp_path / "c.ply"))
     col = ms.current_mesh().vertex_color_matrix()
@@ -644,7 +645,7 @@ def test_mesh_specimen_writes_removed_islands_and_timings(tmp_path):
               stats_json=tmp_path / "s.json", timing_json=tmp_path / "t.json", removed_ply=tmp_path / "r.ply")
     stats = M.mesh_specimen(tif, tmp_path / "threshold.json", MeshParams(smooth_method="none"), **kw)
     assert stats["islands"]["removed"] == 1
-    rv, rf = M.read_mesh(tmp_path / "r.ply")
+    rv, rf = MIO.read_mesh(tmp_path / "r.ply")
     assert len(rf) > 0 and np.all(rv > 24) and np.all(rv < 27)
     timings = json.loads((tmp_path / "t.json").read_text())["timings_s"]
     assert list(timings) == ["downsample_s", "marching_cubes_s", "clean_s", "smooth_s", "decimate_s", "stats_s",
@@ -652,7 +653,7 @@ def test_mesh_specimen_writes_removed_islands_and_timings(tmp_path):
     assert "timings_s" not in json.loads((tmp_path / "s.json").read_text())
     stats = M.mesh_specimen(tif, tmp_path / "threshold.json", MeshParams(min_island_voxels=0), **kw)
     assert stats["islands"]["removed"] == 0
-    rv, rf = M.read_mesh(tmp_path / "r.ply")
+    rv, rf = MIO.read_mesh(tmp_path / "r.ply")
     assert len(rv) == 0 and len(rf) == 0
 
 

@@ -523,15 +523,6 @@ def test_shrink_crop_to_photos_known_answer():
         R.shrink_crop_to_photos((1, 5, 150, 80), named, shape, max_steps=0)
 
 
-def test_write_transforms_tsv_known_text(tmp_path):
-    rows = [{"slice": 0, "name": "s1", "file": "p/s1.bmp", "dx_px": 1.5, "dy_px": -0.25, "angle_deg": 1 / 3,
-             "residual_px": float("nan"), "method": "fiducial", "manual": 0, "dropped": 0}]
-    R.write_transforms_tsv(tmp_path / "t.tsv", rows)
-    assert (tmp_path / "t.tsv").read_text() == (
-        "slice\tname\tfile\tdx_px\tdy_px\tangle_deg\tresidual_px\tmethod\tmanual\tdropped\n"
-        "0\ts1\tp/s1.bmp\t1.500000\t-0.250000\t0.333333\tnan\tfiducial\t0\t0\n")
-
-
 def test_stack_continuity_names_copies_and_the_slice_off_course():
     names = [f"s{i}" for i in range(7)]
     tex = ndi.gaussian_filter(np.random.default_rng(5).standard_normal((40, 48)), 2).astype(np.float32)

@@ -2,16 +2,23 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import subprocess
 import sys
+from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
+import yaml
 from skimage.measure import marching_cubes
 
 from grindstack import framing, render, video, xray
 from grindstack.io import InputError, probe_mp4, read_image, read_volume_tiff, write_volume_tiff
+from grindstack.meshio import export_mesh
+from grindstack.palette import palette_colour
+from grindstack.params import RenderParams
 
 SPACING_UM = (100.0, 100.0, 100.0)
 N = 40
@@ -32,8 +39,6 @@ def _fields(n=N):
 
 
 def _write_ply(path, v, f):
-    from grindstack.mesh import export_mesh  # binary PLY in mm, as the mesh stage writes it
-
     export_mesh(np.asarray(v, float), np.asarray(f), ply=path)
 
 
@@ -79,11 +84,8 @@ def turntable(tmp_path_factory):
         d / "tt.mp4",
         d / "poster.png",
         d / "tt.blend",
+        RenderParams(frames=4, resolution=[96, 96], samples=4, scale_bar_mm="auto"),
         part_colours=[(0.8, 0.15, 0.1), (0.1, 0.25, 0.85)],
-        frames=4,
-        resolution=(96, 96),
-        samples=4,
-        scale_bar_mm="auto",
         threads=2,
     )
     return d, res, np.concatenate([vb, vk])
@@ -204,18 +206,23 @@ def test_xray_frames_are_the_turntable_frames(turntable):
 
 
 def test_bad_inputs(tmp_path):
+    outs = (tmp_path / "a.mp4", tmp_path / "a.png", tmp_path / "a.blend")
     with pytest.raises(InputError, match="does not exist"):
-        render.render_turntable([tmp_path / "none.ply"], tmp_path / "a.mp4", tmp_path / "a.png", tmp_path / "a.blend")
+        render.render_turntable([tmp_path / "none.ply"], *outs, RenderParams())
+    with pytest.raises(InputError, match="at least one mesh"):
+        render.render_turntable([], *outs, RenderParams())
     _write_ply(tmp_path / "m.ply", np.eye(3), np.array([[0, 1, 2]]))
     with pytest.raises(InputError, match="preset"):
-        render.render_turntable([tmp_path / "m.ply"], tmp_path / "a.mp4", tmp_path / "a.png", tmp_path / "a.blend",
-                                preset="fancy")
+        render.render_turntable([tmp_path / "m.ply"], *outs, RenderParams(preset="fancy"))
     with pytest.raises(InputError, match="part_colours"):
-        render.render_turntable([tmp_path / "m.ply"], tmp_path / "a.mp4", tmp_path / "a.png", tmp_path / "a.blend",
-                                part_colours=[(1, 0, 0), (0, 1, 0)])
+        render.render_turntable([tmp_path / "m.ply"], *outs, RenderParams(), part_colours=[(1, 0, 0), (0, 1, 0)])
     with pytest.raises(InputError, match="axis"):
-        render.render_turntable([tmp_path / "m.ply"], tmp_path / "a.mp4", tmp_path / "a.png", tmp_path / "a.blend",
-                                axis="w")
+        render.render_turntable([tmp_path / "m.ply"], *outs, RenderParams(axis="w"))
+    with pytest.raises(InputError, match="scale_bar_mm"):
+        render.render_turntable([tmp_path / "m.ply"], *outs, RenderParams(scale_bar_mm="big"))
+    with pytest.raises(InputError, match="device"):
+        render.render_turntable([tmp_path / "m.ply"], *outs, RenderParams(device="fast"))
+    assert not any(p.exists() for p in outs)
 
 
 # ----------------------------------------------------------------------------- pure helpers
@@ -248,6 +255,208 @@ def test_presets_rule():
     assert p["samples"] == 16 and p["resolution"] == (480, 480)
     p = render.resolve_preset("preview", {**d, "resolution": (95, 64)})
     assert p["samples"] == 16 and p["resolution"] == (96, 64) and p["poster_samples"] == 64
+
+
+def test_render_params_are_the_schema_section():
+    """RenderParams has exactly the turntable's keys of the schema's render section (not the
+    X-ray's xray_* keys), in order, with its defaults (None where the preset supplies them)."""
+    root = Path(__file__).resolve().parents[1]
+    schema = yaml.safe_load((root / "workflow" / "schemas" / "config.schema.yaml").read_text())
+    props = {k: v for k, v in schema["properties"]["render"]["properties"].items() if not k.startswith("xray_")}
+    assert [f.name for f in dataclasses.fields(RenderParams)] == list(props)
+    assert RenderParams().as_dict() == {k: v.get("default") for k, v in props.items()}
+    assert RenderParams().resolution is None and RenderParams().samples is None
+    shipped = {k: v for k, v in yaml.safe_load((root / "config" / "config.yaml").read_text())["render"].items()
+               if not k.startswith("xray_")}
+    assert RenderParams.from_dict(shipped).as_dict() == {**RenderParams().as_dict(), **shipped}
+    assert RenderParams.from_dict({"samples": 8, "resolution": [64, 32]}).resolution == [64, 32]
+    with pytest.raises(InputError, match="xray_mode"):
+        RenderParams.from_dict({"xray_mode": "fossil"})
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        RenderParams().frames = 3
+
+
+def test_checked_preset_validates_the_turn_and_applies_the_preset():
+    p = render.checked_preset(RenderParams(resolution=[95, 64], axis="Y"))
+    assert p == {**render.PRESETS["preview"], "resolution": (96, 64), "denoise": True}
+    p = render.checked_preset(RenderParams(preset="publication", samples=8, denoise=False))
+    assert (p["samples"], p["resolution"], p["denoise"], p["poster_samples"]) == (8, (1920, 1080), False, 32)
+    for bad, match in (({"axis": "w"}, "axis"), ({"frames": 0}, "frames"), ({"direction": 2}, "direction"),
+                       ({"preset": "fancy"}, "preset"), ({"samples": 0}, "samples")):
+        with pytest.raises(InputError, match=match):
+            render.checked_preset(RenderParams(**bad))
+
+
+def test_existing_mesh_paths(tmp_path):
+    (tmp_path / "a.ply").write_text("")
+    assert render.existing_mesh_paths([str(tmp_path / "a.ply")]) == [tmp_path / "a.ply"]
+    with pytest.raises(InputError, match="at least one"):
+        render.existing_mesh_paths([])
+    with pytest.raises(InputError, match="b.ply: mesh file does not exist"):
+        render.existing_mesh_paths([tmp_path / "a.ply", tmp_path / "b.ply"])
+
+
+def test_part_colour_list():
+    assert render.part_colour_list(1, None, (0.8, 0.72, 0.6)) == [[0.8, 0.72, 0.6]]
+    assert render.part_colour_list(3, None, [0.1, 0.2, 0.3]) == [
+        [0.1, 0.2, 0.3], list(palette_colour(1)), list(palette_colour(2))]
+    assert render.part_colour_list(2, [(1, 0, 0, 1), [0, 0.5, 1]], None) == [[1.0, 0.0, 0.0], [0.0, 0.5, 1.0]]
+    with pytest.raises(InputError, match="2 colours for 3 parts"):
+        render.part_colour_list(3, [(1, 0, 0), (0, 1, 0)], (0.8, 0.72, 0.6))
+
+
+@pytest.mark.parametrize("value, expected", [
+    ("auto", "auto"), (" AUTO ", "auto"), (0, 0.0), (0.0, 0.0), ("0", 0.0), ("off", 0.0), ("none", 0.0),
+    (None, 0.0), (False, 0.0), (2, 2.0), ("2.5", 2.5), (0.25, 0.25),
+])
+def test_parse_scale_bar_mm(value, expected):
+    assert render.parse_scale_bar_mm(value) == expected
+
+
+def test_parse_scale_bar_mm_refuses_a_word():
+    with pytest.raises(InputError, match="scale_bar_mm must be auto"):
+        render.parse_scale_bar_mm("big")
+
+
+def test_turntable_job_is_the_child_processes_json_format(tmp_path):
+    """The job keeps the format the child reads (one key per setting, the resolved preset)."""
+    params = RenderParams(frames=4, fps=24, resolution=[95, 64], seed=3, device="cpu", roughness=0.4,
+                          background=[0.1, 0.2, 0.3], shadow_catcher=True, elevation_deg=10, axis="X",
+                          direction=-1, scale_bar_mm=2)
+    preset = render.checked_preset(params)
+    job = render.turntable_job([tmp_path / "a.ply"], (tmp_path / "v.mp4", tmp_path / "p.png", tmp_path / "s.blend"),
+                               params, preset, [[0.8, 0.72, 0.6]], 2.0, 3)
+    assert job == {
+        "mesh_paths": [str(tmp_path / "a.ply")],
+        "out_mp4": str(tmp_path / "v.mp4"), "out_poster": str(tmp_path / "p.png"),
+        "out_blend": str(tmp_path / "s.blend"),
+        "colours": [[0.8, 0.72, 0.6]],
+        "params": {"samples": 16, "resolution": [96, 64], "denoise": True, "max_bounces": 2,
+                   "poster_samples": 64, "denoise_prefilter": "FAST", "denoise_quality": "FAST"},
+        "frames": 4, "fps": 24.0, "seed": 3, "device": "cpu", "roughness": 0.4, "background": [0.1, 0.2, 0.3],
+        "shadow_catcher": True, "elevation_deg": 10.0, "axis": "x", "direction": -1, "scale_bar_mm": 2.0,
+        "threads": 3, "preset": "preview",
+    }
+    settings = render.SceneSettings.from_job(json.loads(json.dumps(job)))
+    assert settings == render.SceneSettings(
+        frames=4, fps=24.0, resolution=(96, 64), samples=16, denoise=True, denoise_prefilter="FAST",
+        denoise_quality="FAST", max_bounces=2, seed=3, roughness=0.4, background=(0.1, 0.2, 0.3),
+        shadow_catcher=True, elevation_deg=10.0, axis="x", direction=-1, threads=3)
+
+
+def test_scene_framing_known_answer():
+    v = np.array([[0.0, 0.0, 0.0], [6.0, 0.0, 0.0], [0.0, 8.0, 0.0]])
+    f = render.scene_framing(v, (200, 100))
+    # box centre (3, 4, 0); every corner point 5 mm from it; 2 r (1 + margin) * 200 / 100 wide
+    assert f["centre_mm"] == [3.0, 4.0, 0.0] and f["radius_mm"] == pytest.approx(5.0)
+    assert f["model_size_mm"] == 8.0
+    assert f["ortho_scale_mm"] == pytest.approx(2 * 5 * (1 + render.FRAME_MARGIN) * 2)
+    assert f["px_per_mm"] == pytest.approx(200 / f["ortho_scale_mm"])
+
+
+def test_turn_keyframes_and_playback_rate():
+    assert render.turn_keyframes("z", 1) == (2, [0.0, 0.0, 2 * np.pi])
+    assert render.turn_keyframes("y", -1) == (1, [0.0, -2 * np.pi, 0.0])
+    assert render.playback_rate(12) == (12, 1.0)
+    rate, base = render.playback_rate(29.97)
+    assert rate == 30 and rate / base == pytest.approx(29.97)
+    assert render.playback_rate(0.4) == (1, 2.5)
+
+
+def test_camera_placement_known_answer():
+    cam = render.camera_placement(np.array([3.0, 4.0, 0.0]), 5.0, "z", 0.0)
+    # axis z at zero elevation: right +x, up +z, the camera on -y looking along +y
+    np.testing.assert_allclose(cam["right"], [1, 0, 0])
+    np.testing.assert_allclose(cam["up"], [0, 0, 1])
+    np.testing.assert_allclose(cam["back"], [0, -1, 0])
+    np.testing.assert_allclose(cam["location"], [3.0, -16.0, 0.0])
+    assert (cam["clip_start"], cam["clip_end"]) == (0.25, 200.0)
+    assert render.camera_placement(np.zeros(3), 0.01, "z", 20)["clip_start"] == 1e-3
+
+
+def test_studio_lights_known_answer():
+    ex, ey, ez = np.eye(3)
+    lights = render.studio_lights(2.0, ex, ez, -ey)
+    assert [name for name, *_ in lights] == ["key", "fill", "rim"]
+    expect = {"key": ([-0.75, -0.9, 0.75], 4.0, 300 * np.pi), "fill": ([1.0, -0.7, -0.05], 8.0, 90 * np.pi),
+              "rim": ([0.4, 1.0, 0.8], 3.0, 360 * np.pi)}
+    for name, direction, distance, size, power in lights:
+        d, s, w = expect[name]
+        np.testing.assert_allclose(direction, d)
+        assert distance == 10.0 and size == s and power == pytest.approx(w)
+
+
+def test_area_light_pose_known_answer():
+    direction = np.array([0.0, 3.0, 0.0])
+    pos, x, y, z = render.area_light_pose([1.0, 2.0, 3.0], direction, 2.0)
+    np.testing.assert_allclose(pos, [1.0, 4.0, 3.0])
+    np.testing.assert_allclose(np.stack([x, y, z]), [[-1, 0, 0], [0, 0, 1], [0, 1, 0]], atol=1e-12)
+    np.testing.assert_array_equal(direction, [0.0, 3.0, 0.0])  # not normalised in place
+    pos, x, y, z = render.area_light_pose(np.zeros(3), [0.0, 0.0, -5.0], 1.0)  # near the z axis: other helper
+    np.testing.assert_allclose(np.stack([pos, x, y, z]), [[0, 0, -1], [0, 1, 0], [1, 0, 0], [0, 0, -1]], atol=1e-12)
+    np.testing.assert_allclose(np.cross(x, y), z, atol=1e-12)  # right-handed: the light shines along -z
+
+
+def test_shadow_plane_known_answer():
+    size, loc, rot = render.shadow_plane(np.array([1.0, 2.0, 3.0]), 2.0, 2)
+    assert size == 80.0 and rot == (0, 0, 0)
+    np.testing.assert_allclose(loc, [1.0, 2.0, 0.98])
+    size, loc, rot = render.shadow_plane(np.array([1.0, 2.0, 3.0]), 2.0, 0)
+    np.testing.assert_allclose(loc, [-1.02, 2.0, 3.0])
+    assert rot == (0, np.pi / 2, 0)
+
+
+def test_render_and_cycles_settings_known_answer():
+    s = render.SceneSettings(frames=4, fps=12.0, resolution=(96, 64), samples=64, denoise=False,
+                             denoise_prefilter="ACCURATE", denoise_quality="HIGH", max_bounces=8, seed=5, threads=0)
+    r = render.render_settings(s)
+    assert list(r) == ["engine", "resolution_x", "resolution_y", "resolution_percentage", "film_transparent",
+                       "use_persistent_data", "threads_mode", "threads", "image_settings", "filepath"]
+    assert (r["engine"], r["resolution_x"], r["resolution_y"], r["threads"]) == ("CYCLES", 96, 64, 1)
+    assert r["image_settings"] == {"file_format": "PNG", "color_mode": "RGB", "color_depth": "8"}
+    c = render.cycles_settings(s)
+    assert (c["samples"], c["preview_samples"], c["seed"], c["use_denoising"]) == (64, 32, 5, False)
+    assert (c["denoising_prefilter"], c["denoising_quality"]) == ("ACCURATE", "HIGH")
+    assert (c["max_bounces"], c["diffuse_bounces"], c["glossy_bounces"], c["transmission_bounces"]) == (8, 4, 4, 0)
+    c = render.cycles_settings(dataclasses.replace(s, samples=4, max_bounces=1))
+    assert (c["preview_samples"], c["diffuse_bounces"], c["glossy_bounces"]) == (4, 1, 1)
+
+
+def test_apply_settings_sets_nested_attributes_in_order():
+    order = []
+
+    class Target(SimpleNamespace):
+        def __setattr__(self, name, value):
+            order.append(name)
+            super().__setattr__(name, value)
+
+    t = Target()
+    object.__setattr__(t, "image_settings", Target())
+    order.clear()
+    render._apply_settings(t, {"b": 1, "image_settings": {"file_format": "PNG"}, "a": 2})
+    assert order == ["b", "file_format", "a"]
+    assert (t.b, t.a, t.image_settings.file_format) == (1, 2, "PNG")
+
+
+def test_scale_bar_length_and_burn():
+    assert render.scale_bar_length_mm("auto", 9.0) == framing.auto_scale_bar_mm(9.0) == 2.0
+    assert render.scale_bar_length_mm(1.5, 9.0) == 1.5
+    img = np.zeros((64, 64, 3), np.uint8)
+    same, info = render.burn_scale_bar(img, 0.0, 10.0)
+    assert same is img and info is None
+    drawn, info = render.burn_scale_bar(img, 2.0, 10.0)
+    assert info["length_px"] == 20 and drawn.max() == 255 and img.max() == 0
+
+
+def test_turntable_result_known_answer():
+    job = {"frames": 4, "fps": 12.0, "preset": "preview",
+           "params": {"samples": 4, "poster_samples": 16, "resolution": [96, 96], "denoise": 1}}
+    fr = {"centre_mm": [0.0, 0.0, 0.0], "radius_mm": 1.0, "ortho_scale_mm": 2.12, "px_per_mm": 96 / 2.12,
+          "model_size_mm": 1.5}
+    assert render.turntable_result(job, ("GPU", "OPTIX"), 0.5, 2, {"length_px": 9}, fr) == {
+        "device": "GPU", "backend": "OPTIX", "frames": 4, "fps": 12.0, "seconds_per_frame": 0.5, "samples": 4,
+        "poster_samples": 16, "resolution": [96, 96], "denoise": True, "preset": "preview", "scale_bar_mm": 2.0,
+        "scale_bar": {"length_px": 9}, **fr}
 
 
 def test_camera_conventions():
@@ -286,18 +495,18 @@ def test_read_ply_binary_ascii_quads(tmp_path):
         + "".join(f"{a} {b} {c}\n" for a, b, c in v)
         + "4 0 1 2 3\n"
     )
-    vv, ff = render.read_ply(tmp_path / "q.ply")
+    vv, ff = render.read_mesh(tmp_path / "q.ply")
     np.testing.assert_allclose(vv, v)
     np.testing.assert_array_equal(ff, [[0, 1, 2], [0, 2, 3]])
     body, _ = _fields(16)
     v2, f2 = _mesh(body)
     _write_ply(tmp_path / "b.ply", v2, f2)
-    vv, ff = render.read_ply(tmp_path / "b.ply")
+    vv, ff = render.read_mesh(tmp_path / "b.ply")
     np.testing.assert_allclose(vv, v2, rtol=1e-6)
     np.testing.assert_array_equal(ff, f2)
     (tmp_path / "bad.ply").write_bytes(b"solid x\n")
     with pytest.raises(InputError, match="not a PLY"):
-        render.read_ply(tmp_path / "bad.ply")
+        render.read_mesh(tmp_path / "bad.ply")
 
 
 # ----------------------------------------------------------------------------- X-ray
@@ -602,7 +811,7 @@ def simulated_xray(tmp_path_factory):
     from grindstack import config as gcfg
     from grindstack import io
     from grindstack.mesh import mesh_specimen
-    from grindstack.params import MeshParams, RegisterParams
+    from grindstack.params import MeshParams, RegisterParams, VolumeParams
     from grindstack.register import register_specimen
     from grindstack.retouch import find_masks
     from grindstack.simulate import simulate_run, truth_retouch_masks
@@ -624,8 +833,8 @@ def simulated_xray(tmp_path_factory):
     for name, rgb in truth_retouch_masks(run, box).items():
         io.write_image(reg / "masks" / f"{name}.png", rgb)
     masks = find_masks(reg / "masks", names, io.read_image(paths[0]).shape[:2])
-    build_volume(paths, d / "v.tif", d / "v.nrrd", d / "v.json", pixel_size_um=40, slice_spacing_um=40,
-                 dropped_positions=dropped, masks=masks, **cfg["volume"])
+    build_volume(paths, d / "v.tif", d / "v.nrrd", d / "v.json", VolumeParams.from_dict(cfg["volume"]),
+                 pixel_size_um=40, slice_spacing_um=40, dropped_positions=dropped, masks=masks)
     choose_threshold(d / "v.tif", d / "threshold.json", d / "h.png", d / "c.png")
     mesh_specimen(d / "v.tif", d / "threshold.json", MeshParams.from_dict(cfg["mesh"]), out_ply=d / "m.ply",
                   out_stl=d / "m.stl", out_obj=d / "m.obj", out_glb=d / "m.glb", stats_json=d / "m.json")

@@ -7,9 +7,19 @@ from pathlib import Path
 
 import imageio_ffmpeg
 import numpy as np
+import tifffile
 
-from grindstack.io import probe_mp4, write_image
-from grindstack.video import apply_levels, frame_size, make_slice_video, sample_indices, stack_levels
+from grindstack.io import SliceFile, probe_mp4, write_image
+from grindstack.video import (
+    apply_levels,
+    frame_size,
+    load_slice_image,
+    make_slice_video,
+    needs_resize,
+    sample_indices,
+    slice_frame,
+    stack_levels,
+)
 
 
 def _frames(path: Path) -> list[np.ndarray]:
@@ -95,3 +105,35 @@ def test_video_16bit_grey(tmp_path):
     assert len(frames) == 4
     means = frames[:, 5:15, 5:25].mean(axis=(1, 2, 3))
     assert np.all(np.diff(means) > 40)
+
+
+def test_load_slice_image_reads_a_file_or_a_page(tmp_path):
+    img = np.arange(2 * 3 * 3, dtype=np.uint8).reshape(2, 3, 3)
+    write_image(tmp_path / "a.png", img)
+    assert np.array_equal(load_slice_image(tmp_path / "a.png"), img)
+    for k in range(2):
+        tifffile.imwrite(tmp_path / "st.tif", np.full((2, 3), 7 * k, np.uint8), append=True)
+    page = load_slice_image(SliceFile(tmp_path / "st.tif", 2, 1, 2))
+    assert page.shape == (2, 3, 1) and page.max() == 7 and page.min() == 7
+
+
+def test_needs_resize_only_when_not_a_crop_to_even():
+    assert not needs_resize(67, 101, (66, 100), 800)  # odd sizes: one row and column cropped
+    assert not needs_resize(67, 101, (66, 100), 0)
+    assert not needs_resize(66, 100, (66, 100), 100)  # exactly max_width
+    assert needs_resize(801, 1001, (640, 800), 800)
+    assert needs_resize(66, 101, (66, 100), 100)  # 101 > 100: resized, though only one column narrower
+    assert needs_resize(10, 10, (8, 8), 0)
+
+
+def test_slice_frame_levels_then_crop_or_resize():
+    img = np.zeros((5, 7, 3), np.uint8)
+    img[:, 3:] = 200
+    lo, hi = np.array([0.0, 0, 0]), np.array([200.0, 200, 200])
+    f = slice_frame(img, lo, hi, (4, 6), resized=False)
+    assert f.dtype == np.uint8 and f.shape == (4, 6, 3)
+    assert f[0, :, 0].tolist() == [0, 0, 0, 255, 255, 255]
+    g = slice_frame(img.astype(np.uint16) * 100, lo * 100, hi * 100, (4, 6), resized=False)
+    assert np.array_equal(g, f)  # levels in the slice's own grey values
+    r = slice_frame(img, lo, hi, (2, 4), resized=True)
+    assert r.shape == (2, 4, 3) and r[:, 0].max() < 60 and r[:, -1].min() > 200

@@ -147,7 +147,7 @@ def _sentence(error: jsonschema.ValidationError, root: dict, *, key_word: str = 
         extra = sorted(k for k in inst if k not in props) if isinstance(inst, dict) else []
         allowed = ", ".join(sorted(props)) or "none"
         return f"unknown {key_word}(s) {', '.join(map(repr, extra))}; allowed: {allowed}"
-    if v == "not" and "const" in error.validator_value:
+    if v == "not" and ("const" in error.validator_value or "enum" in error.validator_value):
         return f"{shown(inst)} is a reserved name here; choose another"
     if v in ("minLength", "maxLength"):
         return f"{shown(inst)} has {len(inst)} characters; use {_describe(sch, root)}" if v == "maxLength" else (
@@ -196,18 +196,65 @@ def _check_specimen_id(path: Path, rowno: int, sid: str) -> None:
 
 def load_sheet(path: Path, schema_path: Path) -> dict[str, dict]:
     """Read and validate the specimen sheet (TSV). Returns ``{specimen: row}`` with numbers
-    converted and empty optional cells dropped. Errors name the row and column."""
+    converted and empty optional cells dropped. Errors name the row and column.
+
+    Parameters
+    ----------
+    path : Path
+        The specimen sheet (tab-separated; ``#`` lines and blank lines are skipped).
+    schema_path : Path
+        Its JSON schema (``workflow/schemas/specimens.schema.yaml``).
+    """
     path = Path(path)
     if not path.is_file():
         raise InputError(f"{path}: specimen sheet not found; create it (see config/README.md)")
     schema = _load_schema(schema_path)
-    allowed = set(schema["properties"])
+    numbered = sheet_lines(path)
+    reader = csv.DictReader([ln for _, ln in numbered], delimiter="\t")
+    columns = [c.strip() for c in (reader.fieldnames or [])]
+    check_sheet_columns(path, columns, schema)
+    validator = jsonschema.Draft202012Validator(schema)
+    specimens: dict[str, dict] = {}
+    for index, raw in enumerate(reader, start=1):
+        rowno = numbered[index][0]  # the line number in the file
+        row = sheet_row(path, rowno, raw)
+        _check_sheet_row(path, rowno, row, columns, validator, schema)
+        sid = row["specimen"]
+        if sid in specimens:
+            raise InputError(f"{path}: line {rowno}: specimen {sid!r} is listed twice")
+        specimens[sid] = row
+    if not specimens:
+        raise InputError(f"{path}: the specimen sheet lists no specimens")
+    return specimens
+
+
+def sheet_lines(path: Path) -> list[tuple[int, str]]:
+    """The lines of a sheet that hold cells, with their line numbers (from 1): blank lines
+    and ``#`` comment lines left out, a UTF-8 byte-order mark dropped.
+
+    Parameters
+    ----------
+    path : Path
+        The specimen sheet.
+    """
     # utf-8-sig: a byte-order mark (Excel's "UTF-8 CSV" writes one) is dropped
     with open(path, encoding="utf-8-sig", newline="") as fh:
-        numbered = [(i, ln) for i, ln in enumerate(fh, start=1) if ln.strip() and not ln.lstrip().startswith("#")]
-    lines = [ln for _, ln in numbered]
-    reader = csv.DictReader(lines, delimiter="\t")
-    columns = [c.strip() for c in (reader.fieldnames or [])]
+        return [(i, ln) for i, ln in enumerate(fh, start=1) if ln.strip() and not ln.lstrip().startswith("#")]
+
+
+def check_sheet_columns(path: Path, columns: list[str], schema: dict) -> None:
+    """Every column of the header is known to the schema, and every required one is there.
+
+    Parameters
+    ----------
+    path : Path
+        The sheet (named in the error).
+    columns : list of str
+        The header's column names (stripped).
+    schema : dict
+        The sheet's schema (``properties``, ``required``).
+    """
+    allowed = set(schema["properties"])
     unknown = [c for c in columns if c not in allowed]
     if unknown:
         raise InputError(
@@ -217,49 +264,76 @@ def load_sheet(path: Path, schema_path: Path) -> dict[str, dict]:
     missing = [c for c in schema["required"] if c not in columns]
     if missing:
         raise InputError(f"{path}: missing required column(s) {', '.join(missing)}")
-    validator = jsonschema.Draft202012Validator(schema)
-    specimens: dict[str, dict] = {}
-    for index, raw in enumerate(reader, start=1):
-        rowno = numbered[index][0]  # the line number in the file
-        row = {}
-        for key, value in raw.items():
-            if key is None:
-                raise InputError(f"{path}: line {rowno} has more cells than the header has columns")
-            value = (value or "").strip()
-            if value == "":
-                continue
-            key = key.strip()
-            conv = SHEET_NUMBER_COLUMNS.get(key) or SHEET_INT_COLUMNS.get(key)
-            if key in SHEET_BOOL_COLUMNS:
-                if value.lower() not in _TRUE + _FALSE:
-                    raise InputError(f"{path}: line {rowno}, column {key}: {value!r} is not true or false "
-                                     "(also accepted: yes/no, 1/0); fix the cell")
-                value = value.lower() in _TRUE
-            elif conv is not None:
-                try:
-                    value = conv(value)
-                except ValueError:
-                    raise InputError(
-                        f"{path}: line {rowno}, column {key}: {value!r} is not a "
-                        f"{'number' if conv is float else 'whole number'}"
-                    ) from None
-            row[key] = value
-        for e in validator.iter_errors(row):
-            col = _where(e)
-            if e.validator == "required":
-                missing = ", ".join(k for k in e.validator_value if k not in row)
-                raise InputError(f"{path}: line {rowno}: column {missing} is empty; it is required (fill the cell)")
-            raise InputError(f"{path}: line {rowno}, column {col}: {_sentence(e, schema, key_word='column')}; "
-                             "fix the cell")
-        _check_photo_spacing(path, rowno, row, columns)
-        sid = row["specimen"]
-        _check_specimen_id(path, rowno, sid)
-        if sid in specimens:
-            raise InputError(f"{path}: line {rowno}: specimen {sid!r} is listed twice")
-        specimens[sid] = row
-    if not specimens:
-        raise InputError(f"{path}: the specimen sheet lists no specimens")
-    return specimens
+
+
+def sheet_cell(path: Path, rowno: int, key: str, value: str):
+    """One non-empty cell converted: a bool for ``SHEET_BOOL_COLUMNS`` (true/yes/1,
+    false/no/0), a float or int for the number columns, else the text.
+
+    Parameters
+    ----------
+    path : Path
+        The sheet (named in the error).
+    rowno : int
+        The cell's line number in the file.
+    key : str
+        The column (stripped).
+    value : str
+        The cell (stripped, not empty).
+    """
+    conv = SHEET_NUMBER_COLUMNS.get(key) or SHEET_INT_COLUMNS.get(key)
+    if key in SHEET_BOOL_COLUMNS:
+        if value.lower() not in _TRUE + _FALSE:
+            raise InputError(f"{path}: line {rowno}, column {key}: {value!r} is not true or false "
+                             "(also accepted: yes/no, 1/0); fix the cell")
+        return value.lower() in _TRUE
+    if conv is not None:
+        try:
+            return conv(value)
+        except ValueError:
+            raise InputError(
+                f"{path}: line {rowno}, column {key}: {value!r} is not a "
+                f"{'number' if conv is float else 'whole number'}"
+            ) from None
+    return value
+
+
+def sheet_row(path: Path, rowno: int, raw: dict) -> dict:
+    """A row of the sheet as ``{column: value}``: cells stripped and converted
+    (:func:`sheet_cell`), empty cells left out.
+
+    Parameters
+    ----------
+    path : Path
+        The sheet (named in the error).
+    rowno : int
+        The row's line number in the file.
+    raw : dict
+        The row as ``csv.DictReader`` gives it (key None: cells beyond the header).
+    """
+    row = {}
+    for key, value in raw.items():
+        if key is None:
+            raise InputError(f"{path}: line {rowno} has more cells than the header has columns")
+        value = (value or "").strip()
+        if value == "":
+            continue
+        key = key.strip()
+        row[key] = sheet_cell(path, rowno, key, value)
+    return row
+
+
+def _check_sheet_row(path: Path, rowno: int, row: dict, columns: list[str], validator, schema: dict) -> None:
+    """A converted row against the schema, the photographs' spacing columns and the id rules."""
+    for e in validator.iter_errors(row):
+        col = _where(e)
+        if e.validator == "required":
+            missing = ", ".join(k for k in e.validator_value if k not in row)
+            raise InputError(f"{path}: line {rowno}: column {missing} is empty; it is required (fill the cell)")
+        raise InputError(f"{path}: line {rowno}, column {col}: {_sentence(e, schema, key_word='column')}; "
+                         "fix the cell")
+    _check_photo_spacing(path, rowno, row, columns)
+    _check_specimen_id(path, rowno, row["specimen"])
 
 
 def input_kind(raw_dir: str | Path) -> str | None:

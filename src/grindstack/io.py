@@ -321,6 +321,17 @@ def discover_slices(
     TIFF, whose pages are the slices; ``raw_dir`` may also be that TIFF file itself.
     Hidden and system files are skipped (logged).
 
+    Parameters
+    ----------
+    raw_dir : Path
+        The sheet's ``raw_dir``: a folder of photos, or a multi-page TIFF.
+    order : str
+        ``ascending`` (the first slice has the lowest number) or ``descending``.
+    allow_gaps : bool
+        Accept numbers missing from the numbering (``discovery.allow_gaps``).
+    log : logging.Logger, optional
+        Told about every hidden or system file skipped.
+
     Raises :class:`InputError` naming the files for: a missing or empty folder, files
     without a number, duplicate numbers, and gaps in the numbering (unless
     ``allow_gaps``).
@@ -329,18 +340,68 @@ def discover_slices(
     if order not in ("ascending", "descending"):
         raise InputError(f"discovery order must be 'ascending' or 'descending', not {order!r}")
     if raw_dir.is_file():
-        if raw_dir.suffix.lower() not in (".tif", ".tiff"):
-            raise InputError(
-                f"{raw_dir}: raw_dir is a single {raw_dir.suffix or 'extension-less'} file; give the folder of the "
-                "photos (one image per slice) or a multi-page TIFF in the raw_dir column of the specimen sheet"
-            )
-        n = count_pages(raw_dir)
-        pages = [SliceFile(raw_dir, i + 1, i, n) for i in range(n)]
-        return pages[::-1] if order == "descending" else pages
+        return in_stack_order(_single_file_pages(raw_dir), order)
     if not raw_dir.is_dir():
         raise InputError(
             f"{raw_dir}: raw_dir does not exist or is not a folder; fix the raw_dir column of the specimen sheet"
         )
+    files = slice_image_files(raw_dir, log=log)
+    if len(files) == 1 and files[0].suffix.lower() in (".tif", ".tiff"):
+        n = count_pages(files[0])
+        if n > 1:
+            return in_stack_order(tiff_pages(files[0], n), order)
+    numbered = numbered_slices(files)
+    _check_numbering(raw_dir, numbered, allow_gaps)
+    return in_stack_order(numbered, order)
+
+
+def in_stack_order(slices: list[SliceFile], order: str) -> list[SliceFile]:
+    """Slices sorted by number (or page) put in stack order.
+
+    Parameters
+    ----------
+    slices : list of SliceFile
+        In ascending number (or page) order.
+    order : str
+        ``ascending`` (kept) or ``descending`` (reversed).
+    """
+    return slices[::-1] if order == "descending" else slices
+
+
+def tiff_pages(path: Path, pages: int) -> list[SliceFile]:
+    """The pages of a multi-page TIFF as slices, numbered from 1.
+
+    Parameters
+    ----------
+    path : Path
+        The TIFF.
+    pages : int
+        Its number of pages (:func:`count_pages`).
+    """
+    return [SliceFile(Path(path), i + 1, i, pages) for i in range(pages)]
+
+
+def _single_file_pages(raw_dir: Path) -> list[SliceFile]:
+    """The pages of a ``raw_dir`` that is one file (it must be a TIFF)."""
+    if raw_dir.suffix.lower() not in (".tif", ".tiff"):
+        raise InputError(
+            f"{raw_dir}: raw_dir is a single {raw_dir.suffix or 'extension-less'} file; give the folder of the "
+            "photos (one image per slice) or a multi-page TIFF in the raw_dir column of the specimen sheet"
+        )
+    return tiff_pages(raw_dir, count_pages(raw_dir))
+
+
+def slice_image_files(raw_dir: Path, *, log=None) -> list[Path]:
+    """The image files of a folder of photos, in name order; hidden and system files are
+    skipped (and logged), any other file that is not an image is an error.
+
+    Parameters
+    ----------
+    raw_dir : Path
+        The folder.
+    log : logging.Logger, optional
+        Told about every hidden or system file skipped.
+    """
     files = []
     for p in sorted(raw_dir.iterdir()):
         if not p.is_file():
@@ -357,13 +418,17 @@ def discover_slices(
         files.append(p)
     if not files:
         raise InputError(f"{raw_dir}: folder holds no slice images (BMP, PNG, JPEG or TIFF)")
+    return files
 
-    if len(files) == 1 and files[0].suffix.lower() in (".tif", ".tiff"):
-        n = count_pages(files[0])
-        if n > 1:
-            pages = [SliceFile(files[0], i + 1, i, n) for i in range(n)]
-            return pages[::-1] if order == "descending" else pages
 
+def numbered_slices(files: list[Path]) -> list[SliceFile]:
+    """One slice per file, numbered by :func:`slice_number`, sorted by number (then name).
+
+    Parameters
+    ----------
+    files : list of Path
+        Image files (only their names are read).
+    """
     numbered = []
     for p in files:
         num = slice_number(p)
@@ -371,26 +436,53 @@ def discover_slices(
             raise InputError(f"{p}: file name has no slice number; rename it like slice_0001{p.suffix}")
         numbered.append(SliceFile(p, num))
     numbered.sort(key=lambda s: (s.number, s.path.name))
+    return numbered
+
+
+def duplicate_numbers(slices: list[SliceFile]) -> list[str]:
+    """The files that share a slice number, as ``"<earlier> and <later>"`` per repeat.
+
+    Parameters
+    ----------
+    slices : list of SliceFile
+        Sorted by number (:func:`numbered_slices`).
+    """
     seen: dict[int, Path] = {}
     dups = []
-    for s in numbered:
+    for s in slices:
         if s.number in seen:
             dups.append(f"{seen[s.number].name} and {s.path.name}")
         seen[s.number] = s.path
+    return dups
+
+
+def missing_numbers(numbers: list[int]) -> list[int]:
+    """The numbers between the first and the last of ``numbers`` that it lacks, in order.
+
+    Parameters
+    ----------
+    numbers : list of int
+        Slice numbers in ascending order.
+    """
+    return sorted(set(range(numbers[0], numbers[-1] + 1)) - set(numbers))
+
+
+def _check_numbering(raw_dir: Path, numbered: list[SliceFile], allow_gaps: bool) -> None:
+    """No slice number twice; no number missing between the first and last (unless
+    ``allow_gaps``)."""
+    dups = duplicate_numbers(numbered)
     if dups:
         raise InputError(
             f"{raw_dir}: duplicate slice numbers: {'; '.join(dups)}; keep one photo per slice"
         )
     if not allow_gaps:
-        nums = [s.number for s in numbered]
-        missing = sorted(set(range(nums[0], nums[-1] + 1)) - set(nums))
+        missing = missing_numbers([s.number for s in numbered])
         if missing:
             shown = ", ".join(map(str, missing[:10])) + (" …" if len(missing) > 10 else "")
             raise InputError(
                 f"{raw_dir}: slice numbers {shown} are missing between {numbered[0].path.name} "
                 f"and {numbered[-1].path.name}; add the photos or set discovery.allow_gaps: true"
             )
-    return numbered[::-1] if order == "descending" else numbered
 
 
 # ----------------------------------------------------------------------------- tomographic inputs
@@ -765,6 +857,33 @@ def probe_mp4(path: Path) -> dict:
 
 
 # ----------------------------------------------------------------------------- registered stacks
+
+
+#: The columns of registration's ``transforms.tsv``, in order (:func:`write_transforms_tsv`).
+TRANSFORM_COLUMNS = ("slice", "name", "file", "dx_px", "dy_px", "angle_deg", "residual_px", "method", "manual",
+                     "dropped")
+
+
+def write_transforms_tsv(path: Path, rows: list[dict]) -> None:
+    """Write registration's transforms table (read back by :func:`registered_stack`): a
+    header of ``TRANSFORM_COLUMNS``, floats with 6 decimals (``nan`` where a slice has none).
+
+    Parameters
+    ----------
+    path : Path
+        The ``transforms.tsv`` (written atomically).
+    rows : list of dict
+        One per slice, in stack order, keyed by ``TRANSFORM_COLUMNS``: the slice index, its
+        name and photo, shifts ``dx_px``, ``dy_px`` and ``residual_px`` in px, ``angle_deg``
+        in degrees, the method, and the ``manual`` and ``dropped`` flags (0/1).
+    """
+    with atomic_path(path) as tmp:
+        with open(tmp, "w", encoding="utf-8") as fh:
+            fh.write("\t".join(TRANSFORM_COLUMNS) + "\n")
+            for r in rows:
+                fh.write("\t".join(
+                    f"{r[c]:.6f}" if isinstance(r[c], float) else str(r[c]) for c in TRANSFORM_COLUMNS
+                ) + "\n")
 
 
 def registered_stack(slices_dir: Path, transforms_tsv: Path) -> tuple[list[Path], list[str], list[int]]:

@@ -26,7 +26,6 @@ must be loaded first; the renderer imports this module for :func:`read_ply`.
 
 from __future__ import annotations
 
-import importlib
 import json
 import os
 import struct
@@ -41,7 +40,11 @@ from grindstack.io import InputError, atomic_path
 
 def _pymeshlab():
     """The pymeshlab module, imported on first use (see the module docstring)."""
-    return importlib.import_module("pymeshlab")
+    # Lazy on purpose: pymeshlab and Blender's bpy bundle different Embree builds, and in the
+    # renderer's process (which imports this module for read_ply) bpy must load first.
+    import pymeshlab
+
+    return pymeshlab
 
 
 @dataclass
@@ -139,67 +142,24 @@ def export_glb(parts: list[MeshPart], path: Path, *, extras: dict | None = None)
     uint32, optional ``COLOR_0`` (per-vertex RGBA, unsigned byte normalised), one
     material per part (``baseColorFactor`` = the part's ``rgba``, default light stone).
     Each node has ``scale`` 0.001 (mm -> m, glTF's unit) and a -90° rotation about x
-    (grindstack +z -> glTF +Y up)."""
+    (grindstack +z -> glTF +Y up).
+
+    Parameters
+    ----------
+    parts : list of MeshPart
+        At least one; vertices in mm.
+    path : Path
+        The ``.glb`` (written atomically).
+    extras : dict, optional
+        Recorded in the glTF's ``extras``, beside the units note.
+    """
     if not parts:
         raise ValueError("export_glb needs at least one part")
-    bin_chunks: list[bytes] = []
-    buffer_views, accessors, meshes, nodes, materials = [], [], [], [], []
-    offset = 0
-
-    def add_view(data: bytes, target: int | None) -> int:
-        nonlocal offset
-        pad = (-offset) % 4
-        if pad:
-            bin_chunks.append(b"\x00" * pad)
-            offset += pad
-        view = {"buffer": 0, "byteOffset": offset, "byteLength": len(data)}
-        if target:
-            view["target"] = target
-        buffer_views.append(view)
-        bin_chunks.append(data)
-        offset += len(data)
-        return len(buffer_views) - 1
-
-    def add_accessor(arr: np.ndarray, ctype: int, atype: str, target: int, minmax=False, normalized=False):
-        view = add_view(np.ascontiguousarray(arr).tobytes(), target)
-        acc = {"bufferView": view, "componentType": ctype, "count": int(arr.shape[0]), "type": atype}
-        if normalized:
-            acc["normalized"] = True
-        if minmax:
-            acc["min"] = [float(x) for x in arr.min(axis=0)]
-            acc["max"] = [float(x) for x in arr.max(axis=0)]
-        accessors.append(acc)
-        return len(accessors) - 1
-
+    buf = _GlbBuffer()
+    meshes, nodes, materials = [], [], []
     for part in parts:
-        v = np.asarray(part.verts, np.float32)
-        f = np.asarray(part.faces, np.uint32)
-        if len(v) == 0 or len(f) == 0:
-            raise ValueError(f"part {part.name!r} is empty")
-        attrs = {
-            "POSITION": add_accessor(v, 5126, "VEC3", 34962, minmax=True),
-            "NORMAL": add_accessor(vertex_normals(v, f.astype(np.int64)), 5126, "VEC3", 34962),
-        }
-        if part.vertex_colours is not None:
-            c = np.round(colours_float(part.vertex_colours, len(v)) * 255).astype(np.uint8)
-            attrs["COLOR_0"] = add_accessor(c, 5121, "VEC4", 34962, normalized=True)
-        idx = add_accessor(f.reshape(-1, 1), 5125, "SCALAR", 34963)
-        accessors[idx]["min"] = [int(f.min())]
-        accessors[idx]["max"] = [int(f.max())]
-        rgba = list(part.rgba) if part.rgba is not None else [0.80, 0.72, 0.60, 1.0]
-        if len(rgba) == 3:
-            rgba.append(1.0)
-        mat = {
-            "name": f"{part.name}_material",
-            "pbrMetallicRoughness": {
-                "baseColorFactor": [float(x) for x in rgba],
-                "metallicFactor": 0.0,
-                "roughnessFactor": 0.6,
-            },
-        }
-        if rgba[3] < 1.0:
-            mat["alphaMode"] = "BLEND"
-        materials.append(mat)
+        attrs, idx = _add_part_accessors(buf, part)
+        materials.append(part_material(part))
         meshes.append(
             {
                 "name": part.name,
@@ -209,9 +169,116 @@ def export_glb(parts: list[MeshPart], path: Path, *, extras: dict | None = None)
         nodes.append(
             {"name": part.name, "mesh": len(meshes) - 1, "scale": [0.001] * 3, "rotation": _GLTF_ROTATION}
         )
-    binary = b"".join(bin_chunks)
-    binary += b"\x00" * ((-len(binary)) % 4)
-    doc = {
+    binary = buf.binary()
+    doc = gltf_document(nodes, meshes, materials, buf, len(binary), extras)
+    with atomic_path(Path(path)) as tmp:
+        with open(tmp, "wb") as fh:
+            fh.write(glb_bytes(doc, binary))
+
+
+class _GlbBuffer:
+    """The binary chunk of a ``.glb`` being built, with its buffer views and accessors."""
+
+    def __init__(self):
+        self.chunks: list[bytes] = []
+        self.views: list[dict] = []
+        self.accessors: list[dict] = []
+        self.offset = 0
+
+    def add_view(self, data: bytes, target: int | None) -> int:
+        """Append ``data`` (4-byte aligned) as a buffer view; return its index."""
+        pad = (-self.offset) % 4
+        if pad:
+            self.chunks.append(b"\x00" * pad)
+            self.offset += pad
+        view = {"buffer": 0, "byteOffset": self.offset, "byteLength": len(data)}
+        if target:
+            view["target"] = target
+        self.views.append(view)
+        self.chunks.append(data)
+        self.offset += len(data)
+        return len(self.views) - 1
+
+    def add_accessor(self, arr: np.ndarray, ctype: int, atype: str, target: int, minmax=False,
+                     normalized=False) -> int:
+        """Append ``arr`` (rows = elements) as a view and an accessor; return its index."""
+        view = self.add_view(np.ascontiguousarray(arr).tobytes(), target)
+        acc = {"bufferView": view, "componentType": ctype, "count": int(arr.shape[0]), "type": atype}
+        if normalized:
+            acc["normalized"] = True
+        if minmax:
+            acc["min"] = [float(x) for x in arr.min(axis=0)]
+            acc["max"] = [float(x) for x in arr.max(axis=0)]
+        self.accessors.append(acc)
+        return len(self.accessors) - 1
+
+    def binary(self) -> bytes:
+        """The chunk's bytes, zero-padded to a multiple of 4."""
+        binary = b"".join(self.chunks)
+        return binary + b"\x00" * ((-len(binary)) % 4)
+
+
+def _add_part_accessors(buf: _GlbBuffer, part: MeshPart) -> tuple[dict, int]:
+    """A part's POSITION, NORMAL, optional COLOR_0 and index accessors, added to ``buf`` in
+    that order; returns the primitive's ``attributes`` and its index accessor."""
+    v = np.asarray(part.verts, np.float32)
+    f = np.asarray(part.faces, np.uint32)
+    if len(v) == 0 or len(f) == 0:
+        raise ValueError(f"part {part.name!r} is empty")
+    attrs = {
+        "POSITION": buf.add_accessor(v, 5126, "VEC3", 34962, minmax=True),
+        "NORMAL": buf.add_accessor(vertex_normals(v, f.astype(np.int64)), 5126, "VEC3", 34962),
+    }
+    if part.vertex_colours is not None:
+        c = np.round(colours_float(part.vertex_colours, len(v)) * 255).astype(np.uint8)
+        attrs["COLOR_0"] = buf.add_accessor(c, 5121, "VEC4", 34962, normalized=True)
+    idx = buf.add_accessor(f.reshape(-1, 1), 5125, "SCALAR", 34963)
+    buf.accessors[idx]["min"] = [int(f.min())]
+    buf.accessors[idx]["max"] = [int(f.max())]
+    return attrs, idx
+
+
+def part_material(part: MeshPart) -> dict:
+    """A part's glTF material: ``baseColorFactor`` its ``rgba`` (default light stone; RGB
+    gets alpha 1), not metallic, roughness 0.6, blended when translucent.
+
+    Parameters
+    ----------
+    part : MeshPart
+        Its ``name`` and ``rgba`` (linear floats 0..1) are used.
+    """
+    rgba = list(part.rgba) if part.rgba is not None else [0.80, 0.72, 0.60, 1.0]
+    if len(rgba) == 3:
+        rgba.append(1.0)
+    mat = {
+        "name": f"{part.name}_material",
+        "pbrMetallicRoughness": {
+            "baseColorFactor": [float(x) for x in rgba],
+            "metallicFactor": 0.0,
+            "roughnessFactor": 0.6,
+        },
+    }
+    if rgba[3] < 1.0:
+        mat["alphaMode"] = "BLEND"
+    return mat
+
+
+def gltf_document(nodes: list[dict], meshes: list[dict], materials: list[dict], buf: _GlbBuffer,
+                  binary_bytes: int, extras: dict | None) -> dict:
+    """The glTF JSON of a ``.glb``: one scene of all ``nodes``, the units note in ``extras``.
+
+    Parameters
+    ----------
+    nodes, meshes, materials : list of dict
+        The glTF objects, one per part.
+    buf : _GlbBuffer
+        The accessors and buffer views.
+    binary_bytes : int
+        Length of the (padded) binary chunk, bytes.
+    extras : dict, optional
+        More ``extras`` beside the units note.
+    """
+    return {
         "asset": {"version": "2.0", "generator": "grindstack.mesh"},
         "extras": {"units": "vertex data in mm (grindstack x, y, z); node scale 0.001 -> metres", **(extras or {})},
         "scene": 0,
@@ -219,20 +286,32 @@ def export_glb(parts: list[MeshPart], path: Path, *, extras: dict | None = None)
         "nodes": nodes,
         "meshes": meshes,
         "materials": materials,
-        "accessors": accessors,
-        "bufferViews": buffer_views,
-        "buffers": [{"byteLength": len(binary)}],
+        "accessors": buf.accessors,
+        "bufferViews": buf.views,
+        "buffers": [{"byteLength": binary_bytes}],
     }
+
+
+def glb_bytes(doc: dict, binary: bytes) -> bytes:
+    """A ``.glb`` file: the 12-byte header, the JSON chunk (space-padded) and the binary chunk.
+
+    Parameters
+    ----------
+    doc : dict
+        The glTF JSON (written compact).
+    binary : bytes
+        The binary chunk, its length a multiple of 4.
+    """
     js = json.dumps(doc, separators=(",", ":")).encode("utf-8")
     js += b" " * ((-len(js)) % 4)
     total = 12 + 8 + len(js) + 8 + len(binary)
-    with atomic_path(Path(path)) as tmp:
-        with open(tmp, "wb") as fh:
-            fh.write(struct.pack("<4sII", b"glTF", 2, total))
-            fh.write(struct.pack("<I4s", len(js), b"JSON"))
-            fh.write(js)
-            fh.write(struct.pack("<I4s", len(binary), b"BIN\x00"))
-            fh.write(binary)
+    return b"".join([
+        struct.pack("<4sII", b"glTF", 2, total),
+        struct.pack("<I4s", len(js), b"JSON"),
+        js,
+        struct.pack("<I4s", len(binary), b"BIN\x00"),
+        binary,
+    ])
 
 
 def read_glb(path: Path) -> tuple[dict, list[MeshPart]]:
@@ -330,101 +409,160 @@ def read_ply(path: Path) -> tuple[np.ndarray, np.ndarray]:
 
     A small reader of its own: pymeshlab and Blender bundle different Embree builds that
     cannot share one process, and the renderer runs inside Blender's.
+
+    Parameters
+    ----------
+    path : Path
+        The PLY (vertex coordinates as stored, mm for grindstack's meshes).
     """
     path = Path(path)
     with open(path, "rb") as fh:
         if fh.readline().strip() != b"ply":
             raise InputError(f"{path}: not a PLY file (no 'ply' magic); re-export it as binary PLY")
-        fmt, elements = None, []
-        while True:
-            line = fh.readline()
-            if not line:
-                raise InputError(f"{path}: PLY header has no end_header; the file is truncated")
-            words = line.decode("ascii", "replace").split()
-            if not words or words[0] in ("comment", "obj_info"):
-                continue
-            if words[0] == "format":
-                fmt = words[1]
-            elif words[0] == "element":
-                elements.append((words[1], int(words[2]), []))
-            elif words[0] == "property":
-                if words[1] == "list":
-                    elements[-1][2].append((words[4], ("list", _PLY_TYPES[words[2]], _PLY_TYPES[words[3]])))
-                else:
-                    elements[-1][2].append((words[2], _PLY_TYPES[words[1]]))
-            elif words[0] == "end_header":
-                break
+        fmt, elements = _read_ply_header(fh, path)
         body = fh.read()
     if fmt not in ("binary_little_endian", "binary_big_endian", "ascii"):
         raise InputError(f"{path}: unsupported PLY format {fmt!r}")
-    end = "<" if fmt == "binary_little_endian" else ">"
+    if fmt == "ascii":
+        verts, faces = _ascii_ply_mesh(body, elements)
+    else:
+        verts, faces = _binary_ply_mesh(body, elements, "<" if fmt == "binary_little_endian" else ">")
+    if verts is None or faces is None or len(verts) == 0 or len(faces) == 0:
+        raise InputError(f"{path}: the mesh is empty; check the threshold of its reconstruction")
+    if faces.max() >= len(verts) or faces.min() < 0:
+        raise InputError(f"{path}: face indices point outside the vertex list; the file is corrupt")
+    return verts, faces
+
+
+def _read_ply_header(fh, path: Path) -> tuple[str | None, list]:
+    """The header after the ``ply`` line, read up to ``end_header``: the format and the
+    elements as ``(name, count, [(property, type)])`` (:func:`ply_property`)."""
+    fmt, elements = None, []
+    while True:
+        line = fh.readline()
+        if not line:
+            raise InputError(f"{path}: PLY header has no end_header; the file is truncated")
+        words = line.decode("ascii", "replace").split()
+        if not words or words[0] in ("comment", "obj_info"):
+            continue
+        if words[0] == "format":
+            fmt = words[1]
+        elif words[0] == "element":
+            elements.append((words[1], int(words[2]), []))
+        elif words[0] == "property":
+            elements[-1][2].append(ply_property(words))
+        elif words[0] == "end_header":
+            return fmt, elements
+
+
+def ply_property(words: list[str]) -> tuple[str, str | tuple[str, str, str]]:
+    """A PLY header ``property`` line as ``(name, numpy type code)``, or for a list
+    ``(name, ("list", count type code, item type code))``.
+
+    Parameters
+    ----------
+    words : list of str
+        The line split on white space (``property float x``,
+        ``property list uchar int vertex_indices``).
+    """
+    if words[1] == "list":
+        return words[4], ("list", _PLY_TYPES[words[2]], _PLY_TYPES[words[3]])
+    return words[2], _PLY_TYPES[words[1]]
+
+
+def _ascii_ply_mesh(body: bytes, elements: list) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """Vertices and triangles of an ASCII PLY body (every element is read)."""
+    verts = faces = None
+    tokens, pos = body.split(), 0
+    for name, count, props in elements:
+        rows, pos = ascii_ply_rows(tokens, pos, count, props)
+        if name == "vertex":
+            idx = [i for i, (p, _) in enumerate(props) if p in ("x", "y", "z")]
+            verts = np.array([[r[i] for i in idx] for r in rows], float)
+        elif name == "face":
+            li = next(i for i, (_, t) in enumerate(props) if isinstance(t, tuple))
+            faces = _triangulate([r[li] for r in rows])
+    return verts, faces
+
+
+def ascii_ply_rows(tokens: list[bytes], pos: int, count: int, props: list) -> tuple[list[list], int]:
+    """``count`` records of an ASCII PLY element from ``tokens[pos:]``: one value per
+    property (a list of values for a list property); returns the rows and the next position.
+
+    Parameters
+    ----------
+    tokens : list of bytes
+        The body split on white space.
+    pos : int
+        The first token of the element.
+    count : int
+        Records in the element.
+    props : list of (name, type)
+        The element's properties (:func:`ply_property`).
+    """
+    rows = []
+    for _ in range(count):
+        row = []
+        for _pname, t in props:
+            if isinstance(t, tuple):
+                n = int(tokens[pos])
+                row.append([float(x) for x in tokens[pos + 1 : pos + 1 + n]])
+                pos += 1 + n
+            else:
+                row.append(float(tokens[pos]))
+                pos += 1
+        rows.append(row)
+    return rows, pos
+
+
+def _binary_ply_mesh(body: bytes, elements: list, end: str) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """Vertices and triangles of a binary PLY body (byte order ``end``), read up to the
+    face element."""
     verts = faces = None
     pos = 0
-    tokens = body.split() if fmt == "ascii" else None
     for name, count, props in elements:
-        is_list = any(isinstance(t, tuple) for _, t in props)
-        if fmt == "ascii":
-            rows = []
-            for _ in range(count):
-                row = []
-                for _pname, t in props:
-                    if isinstance(t, tuple):
-                        n = int(tokens[pos])
-                        row.append([float(x) for x in tokens[pos + 1 : pos + 1 + n]])
-                        pos += 1 + n
-                    else:
-                        row.append(float(tokens[pos]))
-                        pos += 1
-                rows.append(row)
-            if name == "vertex":
-                idx = [i for i, (p, _) in enumerate(props) if p in ("x", "y", "z")]
-                verts = np.array([[r[i] for i in idx] for r in rows], float)
-            elif name == "face":
-                li = next(i for i, (_, t) in enumerate(props) if isinstance(t, tuple))
-                faces = _triangulate([r[li] for r in rows])
-            continue
-        if not is_list:
+        if not any(isinstance(t, tuple) for _, t in props):
             dt = np.dtype([(p, end + t) for p, t in props])
             arr = np.frombuffer(body, dt, count, pos)
             pos += dt.itemsize * count
             if name == "vertex":
                 verts = np.stack([arr["x"], arr["y"], arr["z"]], 1).astype(np.float64)
         else:
-            # fast path: every list has 3 entries and it is the only non-scalar property
-            fields = []
-            for p, t in props:
-                if isinstance(t, tuple):
-                    fields += [(p + "_n", end + t[1]), (p, end + t[2], (3,))]
-                else:
-                    fields.append((p, end + t))
-            dt = np.dtype(fields)
-            lname = next(p for p, t in props if isinstance(t, tuple))
-            arr = np.frombuffer(body, dt, count, pos) if len(body) - pos >= dt.itemsize * count else None
-            if arr is not None and np.all(arr[lname + "_n"] == 3):
-                pos += dt.itemsize * count
-                if name == "face":
-                    faces = arr[lname].astype(np.int64)
-            else:  # general polygons: walk the records
-                polys = []
-                for _ in range(count):
-                    for _p, t in props:
-                        if isinstance(t, tuple):
-                            ct, it = np.dtype(end + t[1]), np.dtype(end + t[2])
-                            n = int(np.frombuffer(body, ct, 1, pos)[0])
-                            pos += ct.itemsize
-                            polys.append(np.frombuffer(body, it, n, pos))
-                            pos += it.itemsize * n
-                        else:
-                            pos += np.dtype(t).itemsize
-                if name == "face":
-                    faces = _triangulate(polys)
+            triangles, polys, pos = _binary_ply_lists(body, pos, count, props, end)
+            if name == "face":
+                faces = triangles.astype(np.int64) if triangles is not None else _triangulate(polys)
         if name == "face":
             break
-    if verts is None or faces is None or len(verts) == 0 or len(faces) == 0:
-        raise InputError(f"{path}: the mesh is empty; check the threshold of its reconstruction")
-    if faces.max() >= len(verts) or faces.min() < 0:
-        raise InputError(f"{path}: face indices point outside the vertex list; the file is corrupt")
     return verts, faces
+
+
+def _binary_ply_lists(body: bytes, pos: int, count: int, props: list, end: str):
+    """A binary element with a list property: ``(triangles, None, next position)`` when
+    every list has 3 entries (the fast path: one numpy read), else ``(None, polygons, next
+    position)`` from walking the records."""
+    fields = []
+    for p, t in props:
+        if isinstance(t, tuple):
+            fields += [(p + "_n", end + t[1]), (p, end + t[2], (3,))]
+        else:
+            fields.append((p, end + t))
+    dt = np.dtype(fields)
+    lname = next(p for p, t in props if isinstance(t, tuple))
+    arr = np.frombuffer(body, dt, count, pos) if len(body) - pos >= dt.itemsize * count else None
+    if arr is not None and np.all(arr[lname + "_n"] == 3):
+        return arr[lname], None, pos + dt.itemsize * count
+    polys = []
+    for _ in range(count):
+        for _p, t in props:
+            if isinstance(t, tuple):
+                ct, it = np.dtype(end + t[1]), np.dtype(end + t[2])
+                n = int(np.frombuffer(body, ct, 1, pos)[0])
+                pos += ct.itemsize
+                polys.append(np.frombuffer(body, it, n, pos))
+                pos += it.itemsize * n
+            else:
+                pos += np.dtype(t).itemsize
+    return None, polys, pos
 
 
 def _triangulate(polys) -> np.ndarray:

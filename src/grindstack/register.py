@@ -49,7 +49,15 @@ from threadpoolctl import threadpool_limits
 
 from grindstack.geometry import Rigid, warp_matrix_for_output
 from grindstack.imaging import block_mean, channel_mean, is_grey
-from grindstack.io import InputError, SliceFile, atomic_path, read_slice, write_image, write_json
+from grindstack.io import (
+    InputError,
+    SliceFile,
+    atomic_path,
+    read_slice,
+    write_image,
+    write_json,
+    write_transforms_tsv,
+)
 from grindstack.params import RegisterParams
 from grindstack.qc import Check, check, clear_failure_evidence, share
 from grindstack.qc import gate as qc_gate
@@ -1857,22 +1865,6 @@ def _choose_crop(stack: _Stack, method: str, params: RegisterParams, found: _Fou
 
 # ---------------------------------------------------------------------------- tables, plots, pass 2
 
-TRANSFORM_COLUMNS = ("slice", "name", "file", "dx_px", "dy_px", "angle_deg", "residual_px", "method", "manual",
-                     "dropped")
-
-
-def write_transforms_tsv(path: Path, rows: list[dict]) -> None:
-    """Write the transforms table (:func:`_transform_rows`): a header of
-    ``TRANSFORM_COLUMNS``, floats with 6 decimals (``nan`` where a slice has none)."""
-    with atomic_path(path) as tmp:
-        with open(tmp, "w", encoding="utf-8") as fh:
-            fh.write("\t".join(TRANSFORM_COLUMNS) + "\n")
-            for r in rows:
-                fh.write("\t".join(
-                    f"{r[c]:.6f}" if isinstance(r[c], float) else str(r[c]) for c in TRANSFORM_COLUMNS
-                ) + "\n")
-
-
 def _write_reports(rows: list[dict], out: _Outputs, threshold_px: float) -> None:
     """The transforms table and the drift and residual plots."""
     write_transforms_tsv(out.transforms_tsv, rows)
@@ -2028,7 +2020,7 @@ def register_specimen(slices: list[SliceFile], out_dir: Path, *, params: Registe
     params : RegisterParams
         The ``register`` section (method, corner, datum, fallback, crop, ...).
     transforms_tsv, crop_json, drift_png, residual_png : Path
-        The transforms table (columns ``TRANSFORM_COLUMNS``), the crop and the checks (under
+        The transforms table (columns ``grindstack.io.TRANSFORM_COLUMNS``), the crop and the checks (under
         ``"qc"``), and the two QC plots.
     corrections_tsv : Path, optional
         The manual corrections (:func:`read_corrections`).

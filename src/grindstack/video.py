@@ -109,14 +109,10 @@ def make_slice_video(
     """
     log = log or _LOG
     paths = [p if isinstance(p, SliceFile) else Path(p) for p in image_paths]
-
-    def load(p):  # a page of a multi-page TIFF stack, or an image file
-        return read_slice(p) if isinstance(p, SliceFile) else read_image(p)
-
     if not paths:
         raise InputError(f"{out_mp4}: no slices to make a video of")
     idx = sample_indices(len(paths))
-    sample = [load(paths[i]) for i in idx]
+    sample = [load_slice_image(paths[i]) for i in idx]
     low, high = stack_levels(sample, low_percent=low_percent, high_percent=high_percent)
     h0, w0 = sample[0].shape[:2]
     del sample
@@ -124,24 +120,69 @@ def make_slice_video(
     log.info("video %s: %d frames, levels low %s high %s (from %d slices), %dx%d -> %dx%d px",
              out_mp4, len(paths), np.round(low, 1).tolist(), np.round(high, 1).tolist(), len(idx),
              w0, h0, out_w, out_h)
-    resized = (out_h, out_w) != (h0 - h0 % 2, w0 - w0 % 2) or (max_width and w0 > max_width)
+    resized = needs_resize(h0, w0, (out_h, out_w), max_width)
     with Mp4Writer(out_mp4, fps=fps) as writer:
         for p in paths:
-            img = load(p)
+            img = load_slice_image(p)
             if img.shape[:2] != (h0, w0):
                 raise InputError(
                     f"{p}: is {img.shape[1]}x{img.shape[0]} px but {paths[0].name} is {w0}x{h0}; "
                     "all slices of a video must have one size"
                 )
-            f = np.clip(np.rint(apply_levels(img, low, high) * 255.0), 0, 255).astype(np.uint8)
-            if resized:
-                # Pillow's convolution resampling is anti-aliased (its kernel widens with the
-                # reduction), ~20x faster than skimage's Gaussian + spline resize and 17x faster
-                # than OpenImageIO 3.2's lanczos3 resize (13 vs 234 ms a 1000x800 frame)
-                f = np.asarray(Image.fromarray(f).resize((out_w, out_h), Image.Resampling.LANCZOS))
-            else:
-                f = f[:out_h, :out_w]
-            writer.write(f)
+            writer.write(slice_frame(img, low, high, (out_h, out_w), resized))
+
+
+def load_slice_image(p: Path | SliceFile) -> np.ndarray:
+    """A slice's pixels: a page of a multi-page TIFF stack, or an image file.
+
+    Parameters
+    ----------
+    p : Path or grindstack.io.SliceFile
+        The image file, or the slice (file and page).
+    """
+    return read_slice(p) if isinstance(p, SliceFile) else read_image(p)
+
+
+def needs_resize(height: int, width: int, out_hw: tuple[int, int], max_width: int) -> bool:
+    """Whether frames of ``height`` x ``width`` px are resized to ``out_hw`` (not just
+    cropped by one row or column to even dimensions).
+
+    Parameters
+    ----------
+    height, width : int
+        The slices' size, px.
+    out_hw : (int, int)
+        The frame size, px (:func:`frame_size`).
+    max_width : int
+        The widest frame, px (0 = keep).
+    """
+    return bool(tuple(out_hw) != (height - height % 2, width - width % 2) or (max_width and width > max_width))
+
+
+def slice_frame(img: np.ndarray, low: np.ndarray, high: np.ndarray, out_hw: tuple[int, int],
+                resized: bool) -> np.ndarray:
+    """One video frame of a slice: levels applied (:func:`apply_levels`), as uint8 RGB of
+    ``out_hw`` px, resized (anti-aliased) or cropped to it.
+
+    Parameters
+    ----------
+    img : ndarray (h, w[, c])
+        The slice (uint8 or uint16, grey or RGB).
+    low, high : ndarray (3,)
+        The stack's levels (:func:`stack_levels`), in the slice's grey values.
+    out_hw : (int, int)
+        The frame's height and width, px.
+    resized : bool
+        Resize (:func:`needs_resize`), else crop the last row/column of odd sizes.
+    """
+    out_h, out_w = out_hw
+    f = np.clip(np.rint(apply_levels(img, low, high) * 255.0), 0, 255).astype(np.uint8)
+    if resized:
+        # Pillow's convolution resampling is anti-aliased (its kernel widens with the
+        # reduction), ~20x faster than skimage's Gaussian + spline resize and 17x faster
+        # than OpenImageIO 3.2's lanczos3 resize (13 vs 234 ms a 1000x800 frame)
+        return np.asarray(Image.fromarray(f).resize((out_w, out_h), Image.Resampling.LANCZOS))
+    return f[:out_h, :out_w]
 
 
 def window_frame(slice_2d: np.ndarray, window: tuple[float, float]) -> np.ndarray:

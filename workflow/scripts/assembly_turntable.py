@@ -3,6 +3,7 @@
 import json
 from pathlib import Path
 
+from grindstack.params import RenderParams
 from grindstack.provenance import write_provenance
 from grindstack.render import render_turntable
 from grindstack.rulekit import rule_run
@@ -17,10 +18,10 @@ with rule_run(snakemake, "assembly_turntable") as log:
         Path(out.video),
         Path(out.poster),
         Path(out.blend),
+        RenderParams.from_dict(p.render),
         part_colours=colours,
         threads=snakemake.threads,
         log=log,
-        **p.render,
     )
     write_provenance(
         Path(out.provenance),

@@ -2,6 +2,7 @@
 
 from pathlib import Path
 
+from grindstack.params import RenderParams
 from grindstack.provenance import write_provenance
 from grindstack.render import render_turntable
 from grindstack.rulekit import rule_run
@@ -14,10 +15,10 @@ with rule_run(snakemake, snakemake.rule) as log:
         Path(out.video),
         Path(out.poster),
         Path(out.blend),
+        RenderParams.from_dict(p.render),
         part_colours=p.colours,
         threads=snakemake.threads,
         log=log,
-        **p.render,
     )
     write_provenance(
         Path(out.provenance),
