@@ -29,8 +29,10 @@ RANK = {m: i for i, (_, mods) in enumerate(LAYERS) for m in mods}
 #: - pymeshlab: it must load after bpy in the render process (their Embree builds clash), and
 #:   the renderer imports meshio for its PLY reader;
 #: - pydicom, nibabel: the tomographic readers, on first use only: the workflow's planning
-#:   imports grindstack.tomo for its header probe, and they would add ~0.5 s to every dry run.
-LAZY_OK = {"bpy", "mathutils", "pymeshlab", "pydicom", "nibabel"}
+#:   imports grindstack.tomo for its header probe, and they would add ~0.5 s to every dry run;
+#: - matplotlib in palette.xray_colormap_lut: planning checks render.xray_colormap, and the
+#:   default (grey) needs no colormap table.
+LAZY_OK = {"bpy", "mathutils", "pymeshlab", "pydicom", "nibabel", "matplotlib"}
 
 
 def _modules() -> list[str]:

@@ -14,7 +14,7 @@ import pytest
 import yaml
 from skimage.measure import marching_cubes
 
-from grindstack import framing, render, video, xray
+from grindstack import framing, palette, params, render, video, xray
 from grindstack.io import InputError, probe_mp4, read_image, read_volume_tiff, write_volume_tiff
 from grindstack.meshio import export_mesh
 from grindstack.palette import palette_colour
@@ -246,14 +246,14 @@ def test_select_device():
 
 def test_presets_rule():
     d = {"samples": None, "resolution": None, "denoise": None}
-    p = render.resolve_preset("publication", dict(d))
+    p = params.resolve_preset("publication", dict(d))
     assert p["samples"] == 256 and p["resolution"] == (1920, 1080)
-    p = render.resolve_preset("publication", {**d, "samples": 64})
+    p = params.resolve_preset("publication", {**d, "samples": 64})
     assert p["samples"] == 64 and p["resolution"] == (1920, 1080)
     # an explicit value wins even when it equals the preview preset's
-    p = render.resolve_preset("publication", {**d, "samples": 16, "resolution": (480, 480)})
+    p = params.resolve_preset("publication", {**d, "samples": 16, "resolution": (480, 480)})
     assert p["samples"] == 16 and p["resolution"] == (480, 480)
-    p = render.resolve_preset("preview", {**d, "resolution": (95, 64)})
+    p = params.resolve_preset("preview", {**d, "resolution": (95, 64)})
     assert p["samples"] == 16 and p["resolution"] == (96, 64) and p["poster_samples"] == 64
 
 
@@ -278,7 +278,7 @@ def test_render_params_are_the_schema_section():
 
 def test_checked_preset_validates_the_turn_and_applies_the_preset():
     p = render.checked_preset(RenderParams(resolution=[95, 64], axis="Y"))
-    assert p == {**render.PRESETS["preview"], "resolution": (96, 64), "denoise": True}
+    assert p == {**params.PRESETS["preview"], "resolution": (96, 64), "denoise": True}
     p = render.checked_preset(RenderParams(preset="publication", samples=8, denoise=False))
     assert (p["samples"], p["resolution"], p["denoise"], p["poster_samples"]) == (8, (1920, 1080), False, 32)
     for bad, match in (({"axis": "w"}, "axis"), ({"frames": 0}, "frames"), ({"direction": 2}, "direction"),
@@ -731,12 +731,12 @@ def test_assembly_xray_places_the_parts(tmp_path):
 
 
 def test_xray_colormap_and_gamma(tmp_path):
-    lut = xray.xray_colormap_lut("inferno")
+    lut = palette.xray_colormap_lut("inferno")
     assert lut.shape == (256, 3) and lut.dtype == np.uint8
     assert lut[0].max() < 20 and lut[255].min() > 150 and lut[255][0] > lut[255][2]  # black to pale yellow
-    assert xray.xray_colormap_lut("grey") is None and xray.xray_colormap_lut("gray") is None
+    assert palette.xray_colormap_lut("grey") is None and palette.xray_colormap_lut("gray") is None
     with pytest.raises(InputError, match="not a matplotlib colormap"):
-        xray.xray_colormap_lut("rainbowish")
+        palette.xray_colormap_lut("rainbowish")
     img = np.array([[0.0, 0.25, 1.0, 2.0]], np.float32)
     np.testing.assert_array_equal(xray.xray_display(img, 0.0, 1.0, 0.5), [[0, 128, 255, 255]])
     np.testing.assert_array_equal(xray.xray_display(img, 0.0, 1.0, 0.5, lut)[0, 2], lut[255])

@@ -27,6 +27,8 @@ import tifffile
 from PIL import Image
 
 IMAGE_SUFFIXES = {".bmp", ".png", ".jpg", ".jpeg", ".tif", ".tiff"}
+#: retouch masks: lossless images only (a JPEG mask would paint compression noise)
+MASK_SUFFIXES = {".png", ".tif", ".tiff", ".bmp"}
 SYSTEM_FILES = {".ds_store", "thumbs.db", "desktop.ini", "ehthumbs.db"}
 _NUMBER = re.compile(r"(\d+)")
 _UMASK = os.umask(0o022)  # read the process umask once, at import (os.umask can only set it)

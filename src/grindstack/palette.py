@@ -15,6 +15,10 @@ from __future__ import annotations
 
 import re
 
+import numpy as np
+
+from grindstack.io import InputError
+
 #: sRGB hex of the palette, in order: stone, then Okabe–Ito without black.
 PALETTE_HEX = (
     "#E7DDCB",  # stone: linear (0.80, 0.72, 0.60), the render's base colour
@@ -140,3 +144,20 @@ def object_colours(names: list[str], configured: dict | None = None, first=None)
         else:
             out[name] = palette_colour(i)
     return out
+
+
+def xray_colormap_lut(name: str | None) -> np.ndarray | None:
+    """(256, 3) uint8 RGB table of a matplotlib colormap, or None for ``grey``/``gray``."""
+    if name is None or str(name).lower() in ("grey", "gray", "greys_r", "gray_r"):
+        return None
+
+    import matplotlib  # on first use: the workflow's planning checks a colormap only when one is set
+
+    try:
+        cmap = matplotlib.colormaps[str(name)]
+    except KeyError:
+        raise InputError(
+            f"render.xray_colormap {name!r} is not a matplotlib colormap; use grey or one such as inferno, "
+            "magma, viridis, bone, hot (https://matplotlib.org/stable/users/explain/colors/colormaps.html)"
+        ) from None
+    return (np.asarray(cmap(np.linspace(0.0, 1.0, 256)))[:, :3] * 255.0 + 0.5).astype(np.uint8)

@@ -158,3 +158,185 @@ class MeshParams(StageParams):
     smooth_iterations: int = 10
     decimate_ratio: float = 0.25
     decimate_faces: int = 0
+
+
+@dataclasses.dataclass(frozen=True)
+class VolumeParams(StageParams):
+    """The ``volume`` section: how the registered slices become the calibrated grey volume.
+
+    The defaults are the schema's (a test compares them), for callers outside the workflow.
+
+    Parameters
+    ----------
+    channel : str or list of 3 float
+        The photo channel that becomes the grey: ``red``, ``green``, ``blue``, ``luminance``
+        or weights ``[w_r, w_g, w_b]`` (see :func:`grindstack.imaging.to_grey`).
+    invert : bool or "auto"
+        Invert the grey so the fossil is bright; ``auto``: yes for colour photographs (dark
+        calcite in a light matrix), no for grey stacks (CT: bright is dense).
+    xy_factor : int
+        Integral average-down factor in x and y (px per voxel; 1 = full resolution).
+    z_factor : int
+        Integral average-down factor in z (slices per voxel; 1 = every slice).
+    flatten_sigma_px : float or "auto"
+        Background flattening, Gaussian sigma in px of the registered slices (0 = off);
+        ``auto``: :data:`grindstack.imaging.AUTO_FLATTEN_PX` for colour photographs, off for
+        grey stacks.
+    """
+
+    section: ClassVar[str] = "volume"
+
+    channel: str | list[float] = "red"
+    invert: bool | str = "auto"
+    xy_factor: int = 1
+    z_factor: int = 1
+    flatten_sigma_px: float | str = "auto"
+
+
+@dataclasses.dataclass(frozen=True)
+class ThresholdParams(StageParams):
+    """The ``threshold`` section: the grey level of the isosurface and the figures to choose it.
+
+    The defaults are the schema's (a test compares them), for callers outside the workflow.
+
+    Parameters
+    ----------
+    value : "auto" or float
+        Grey level of the isosurface, in the volume's grey levels (or its units: HU for a
+        CT), or ``auto`` (``method``).
+    method : str
+        Automatic method: ``yen`` (maximum entropy; robust when the fossil is a small part of
+        the block), ``otsu``, ``li`` or ``triangle``.
+    contact_sheet_slices : int
+        Number of slices shown on the contact sheet.
+    """
+
+    section: ClassVar[str] = "threshold"
+
+    value: str | float = "auto"
+    method: str = "yen"
+    contact_sheet_slices: int = 12
+
+
+#: Presets. A preset supplies the values of ``samples``, ``resolution`` and ``denoise``
+#: that :func:`render_turntable` is not given (None), plus light-path bounces and the
+#: poster's sample count.
+PRESETS: dict[str, dict] = {
+    "preview": {
+        "samples": 16,
+        "resolution": (480, 480),
+        "denoise": True,
+        "max_bounces": 2,
+        "poster_samples": 64,
+        "denoise_prefilter": "FAST",
+        "denoise_quality": "FAST",
+    },
+    "publication": {
+        "samples": 256,
+        "resolution": (1920, 1080),
+        "denoise": True,
+        "max_bounces": 8,
+        "poster_samples": 512,
+        "denoise_prefilter": "ACCURATE",
+        "denoise_quality": "HIGH",
+    },
+}
+
+
+def resolve_preset(preset: str, given: dict) -> dict:
+    """The preset's values, overridden by every value in ``given`` that is not None (an
+    explicit value wins even when it equals another preset's).
+
+    Parameters
+    ----------
+    preset : str
+        A key of :data:`PRESETS`.
+    given : dict
+        ``samples``, ``resolution`` (px) and ``denoise``, each None (the preset's) or a value.
+
+    Returns
+    -------
+    dict of :data:`PRESETS`' keys; the resolution made even (px), the poster's samples at
+    least the frames' and at most 4 times them.
+    """
+    if preset not in PRESETS:
+        raise InputError(f"render.preset must be one of {', '.join(PRESETS)}, not {preset!r}")
+    p = dict(PRESETS[preset])
+    p.update({key: value for key, value in given.items() if value is not None})
+    if int(p["samples"]) < 1:
+        raise InputError(f"render.samples must be at least 1, not {p['samples']}")
+    w, h = (int(v) for v in p["resolution"])
+    if w < 16 or h < 16:
+        raise InputError(f"render.resolution {w}x{h} is too small (at least 16x16 px)")
+    p["resolution"] = (w + w % 2, h + h % 2)
+    p["poster_samples"] = max(int(p["samples"]), min(4 * int(p["samples"]), int(p["poster_samples"])))
+    return p
+
+
+@dataclasses.dataclass(frozen=True)
+class RenderParams(StageParams):
+    """The turntable's keys of the ``render`` section: how Blender Cycles renders the meshes.
+
+    The section's ``xray_*`` keys are the virtual X-ray's (:meth:`grindstack.project.Project.
+    render_params` leaves them out). The defaults are the schema's (a test compares them), for
+    callers outside the workflow.
+
+    Parameters
+    ----------
+    preset : str
+        ``preview`` (16 samples, 480x480 px) or ``publication`` (256 samples, 1920x1080 px,
+        deeper light paths, a 512-sample poster); supplies ``resolution`` and ``samples`` where
+        they are None (``grindstack.render.PRESETS``).
+    frames : int
+        Frames per full turn; frame ``i`` is at ``direction * 360 * i / frames`` degrees.
+    fps : float
+        Playback rate of the video, frames per second.
+    resolution : list of int or None
+        ``[width, height]`` of the frames, px (made even); None: the preset's.
+    samples : int or None
+        Cycles path-tracing samples per pixel; None: the preset's.
+    denoise : bool
+        OpenImageDenoise on the rendered frames.
+    seed : int
+        Cycles noise seed.
+    device : str
+        ``auto`` (a GPU if Cycles finds one, else the CPU), ``cpu`` or ``gpu`` (the schema's
+        choices); outside the workflow also a backend name (``grindstack.render.select_device``).
+    base_colour : list of float
+        Material colour of a single mesh (of the first part when the parts have no colours),
+        linear ``[r, g, b]``, 0-1 each.
+    roughness : float
+        Principled BSDF roughness, 0-1 (subsurface weight is 0).
+    background : list of float
+        World colour seen behind the model, linear ``[r, g, b]``, 0-1 each.
+    shadow_catcher : bool
+        A ground plane under the bounding sphere that shows only the shadows.
+    elevation_deg : float
+        Camera elevation above the turning plane, degrees.
+    axis : str
+        Rotation axis of the turn in the mesh's frame: ``x``, ``y`` or ``z``.
+    direction : int
+        Turning direction, 1 or -1 (the opposite way).
+    scale_bar_mm : str or float
+        Scale bar burned into the frames and the poster (bottom left): ``auto`` (a round length
+        near a fifth to a quarter of the model's largest extent), a length in mm, or 0 (off).
+    """
+
+    section: ClassVar[str] = "render"
+
+    preset: str = "preview"
+    frames: int = 36
+    fps: float = 12
+    resolution: list[int] | None = None
+    samples: int | None = None
+    denoise: bool = True
+    seed: int = 0
+    device: str = "auto"
+    base_colour: list[float] = dataclasses.field(default_factory=lambda: [0.8, 0.72, 0.6])
+    roughness: float = 0.55
+    background: list[float] = dataclasses.field(default_factory=lambda: [0.05, 0.05, 0.06])
+    shadow_catcher: bool = False
+    elevation_deg: float = 20
+    axis: str = "z"
+    direction: int = 1
+    scale_bar_mm: str | float = "auto"

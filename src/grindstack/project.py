@@ -22,11 +22,9 @@ from pathlib import Path
 
 from grindstack import config as gcfg
 from grindstack import io as gio
-from grindstack.palette import object_colours
-from grindstack.render import resolve_preset
-from grindstack.retouch import MASK_SUFFIXES
+from grindstack.palette import object_colours, xray_colormap_lut
+from grindstack.params import resolve_preset
 from grindstack.tomo import probe_tomo
-from grindstack.xray import xray_colormap_lut
 
 RES = "results"
 TIFF_SUFFIXES = (".tif", ".tiff")
@@ -85,7 +83,7 @@ def list_masks(folder) -> list[str]:
     if not d.is_dir():
         return []
     return sorted(str(p) for p in d.iterdir()
-                  if p.is_file() and not gio.is_hidden_or_system(p) and p.suffix.lower() in MASK_SUFFIXES)
+                  if p.is_file() and not gio.is_hidden_or_system(p) and p.suffix.lower() in gio.MASK_SUFFIXES)
 
 
 class Project:

@@ -40,36 +40,13 @@ from grindstack.framing import (
 )
 from grindstack.io import InputError, Mp4Writer, atomic_path, read_image, write_image
 from grindstack.palette import palette_colour
-from grindstack.params import RenderParams
+from grindstack.params import RenderParams, resolve_preset
 
 _LOG = logging.getLogger(__name__)
 
 #: Framing margin: the bounding sphere's diameter is this fraction smaller than the frame.
 FRAME_MARGIN = 0.06
 
-#: Presets. A preset supplies the values of ``samples``, ``resolution`` and ``denoise``
-#: that :func:`render_turntable` is not given (None), plus light-path bounces and the
-#: poster's sample count.
-PRESETS: dict[str, dict] = {
-    "preview": {
-        "samples": 16,
-        "resolution": (480, 480),
-        "denoise": True,
-        "max_bounces": 2,
-        "poster_samples": 64,
-        "denoise_prefilter": "FAST",
-        "denoise_quality": "FAST",
-    },
-    "publication": {
-        "samples": 256,
-        "resolution": (1920, 1080),
-        "denoise": True,
-        "max_bounces": 8,
-        "poster_samples": 512,
-        "denoise_prefilter": "ACCURATE",
-        "denoise_quality": "HIGH",
-    },
-}
 
 GPU_BACKENDS = ("OPTIX", "CUDA", "HIP", "ONEAPI", "METAL")
 
@@ -189,36 +166,6 @@ def read_mesh(path: Path) -> tuple[np.ndarray, np.ndarray]:
     if Path(path).suffix.lower() not in (".ply", ".glb"):
         import bpy  # noqa: F401  # must load before pymeshlab (Embree symbol clash)
     return meshio.read_mesh(Path(path))
-
-
-def resolve_preset(preset: str, given: dict) -> dict:
-    """The preset's values, overridden by every value in ``given`` that is not None (an
-    explicit value wins even when it equals another preset's).
-
-    Parameters
-    ----------
-    preset : str
-        A key of :data:`PRESETS`.
-    given : dict
-        ``samples``, ``resolution`` (px) and ``denoise``, each None (the preset's) or a value.
-
-    Returns
-    -------
-    dict of :data:`PRESETS`' keys; the resolution made even (px), the poster's samples at
-    least the frames' and at most 4 times them.
-    """
-    if preset not in PRESETS:
-        raise InputError(f"render.preset must be one of {', '.join(PRESETS)}, not {preset!r}")
-    p = dict(PRESETS[preset])
-    p.update({key: value for key, value in given.items() if value is not None})
-    if int(p["samples"]) < 1:
-        raise InputError(f"render.samples must be at least 1, not {p['samples']}")
-    w, h = (int(v) for v in p["resolution"])
-    if w < 16 or h < 16:
-        raise InputError(f"render.resolution {w}x{h} is too small (at least 16x16 px)")
-    p["resolution"] = (w + w % 2, h + h % 2)
-    p["poster_samples"] = max(int(p["samples"]), min(4 * int(p["samples"]), int(p["poster_samples"])))
-    return p
 
 
 # ============================================================================ Blender scene

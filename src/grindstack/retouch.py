@@ -53,10 +53,9 @@ from skimage.segmentation import find_boundaries
 
 from grindstack.imaging import flatten_background, read_threshold, resolve_modality, to_grey
 from grindstack.imaging import invert as invert_grey
-from grindstack.io import InputError, is_hidden_or_system, read_image, write_image
+from grindstack.io import MASK_SUFFIXES, InputError, is_hidden_or_system, read_image, write_image
 from grindstack.video import apply_levels, sample_indices, stack_levels
 
-MASK_SUFFIXES = {".png", ".tif", ".tiff", ".bmp"}
 LOSSY_SUFFIXES = {".jpg", ".jpeg"}
 
 #: colour classification thresholds (8-bit)

@@ -23,7 +23,6 @@ from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-import matplotlib
 import numpy as np
 from scipy import ndimage
 
@@ -31,6 +30,7 @@ from grindstack.framing import axis_rotation, bounding_sphere, camera_basis, fra
 from grindstack.imaging import block_origin_mm, read_threshold
 from grindstack.io import InputError, Mp4Writer, read_volume_tiff, write_image
 from grindstack.meshio import read_ply
+from grindstack.palette import xray_colormap_lut
 
 _LOG = logging.getLogger(__name__)
 
@@ -500,21 +500,6 @@ def xray_contrast(images: list[np.ndarray], mode: str = "mean") -> tuple[float, 
     if hi <= lo:
         lo, hi = 0.0, float(vals.max()) or 1.0
     return float(lo), float(hi)
-
-
-def xray_colormap_lut(name: str | None) -> np.ndarray | None:
-    """(256, 3) uint8 RGB table of a matplotlib colormap, or None for ``grey``/``gray``."""
-    if name is None or str(name).lower() in ("grey", "gray", "greys_r", "gray_r"):
-        return None
-
-    try:
-        cmap = matplotlib.colormaps[str(name)]
-    except KeyError:
-        raise InputError(
-            f"render.xray_colormap {name!r} is not a matplotlib colormap; use grey or one such as inferno, "
-            "magma, viridis, bone, hot (https://matplotlib.org/stable/users/explain/colors/colormaps.html)"
-        ) from None
-    return (np.asarray(cmap(np.linspace(0.0, 1.0, 256)))[:, :3] * 255.0 + 0.5).astype(np.uint8)
 
 
 def xray_display(img: np.ndarray, lo: float, hi: float, gamma: float = 1.0, lut: np.ndarray | None = None):

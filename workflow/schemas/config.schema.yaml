@@ -310,7 +310,7 @@ properties:
         default: preview
         description: >-
           preview (16 samples, 480x480 px) or publication (256 samples, 1920x1080 px): supplies
-          samples and resolution where they are not set (grindstack.render.PRESETS)
+          samples and resolution where they are not set (grindstack.params.PRESETS)
       frames: {type: integer, minimum: 1, default: 36, description: frames per full turn (turntable and X-ray)}
       fps: {type: number, exclusiveMinimum: 0, default: 12, description: "playback rate of the turntable and X-ray videos, frames per second"}
       resolution:
