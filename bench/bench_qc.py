@@ -46,7 +46,12 @@ register_specimen(sl, out / "slices", transforms_tsv=out / "t.tsv", crop_json=ou
 t["register"] = time.perf_counter() - t0
 names = sorted((out / "slices").glob("*.png"))
 vkw = {"invert": True, "flatten_sigma_px": 25}
-build_volume(names, out / "v.tif", out / "v.nrrd", out / "v.json", pixel_size_um=40, slice_spacing_um=40, **vkw)
+if baseline:  # the baseline revision takes the volume config as keywords
+    build_volume(names, out / "v.tif", out / "v.nrrd", out / "v.json", pixel_size_um=40, slice_spacing_um=40, **vkw)
+else:
+    from grindstack.params import VolumeParams
+    build_volume(names, out / "v.tif", out / "v.nrrd", out / "v.json", VolumeParams(**vkw), pixel_size_um=40,
+                 slice_spacing_um=40)
 t0 = time.perf_counter()
 choose_threshold(out / "v.tif", out / "thr.json", out / "h.png", out / "c.png")
 t["threshold"] = time.perf_counter() - t0

@@ -22,7 +22,7 @@ STAGE = r"""
 import json, resource, sys, time
 from pathlib import Path
 from grindstack import io
-from grindstack.params import RegisterParams
+from grindstack.params import RegisterParams, VolumeParams
 from grindstack.register import register_specimen
 from grindstack.volume import build_volume
 stage, run, out = sys.argv[1], Path(sys.argv[2]), Path(sys.argv[3])
@@ -35,8 +35,8 @@ if stage == "register":
                       params=RegisterParams(method="fiducial"))
 else:
     paths, names, dropped = io.registered_stack(out / "slices", out / "transforms.tsv")
-    build_volume(paths, out / "v.tif", out / "v.nrrd", out / "v.json", pixel_size_um=25, slice_spacing_um=40,
-                 dropped_positions=dropped)
+    build_volume(paths, out / "v.tif", out / "v.nrrd", out / "v.json", VolumeParams(invert=True, flatten_sigma_px=0),
+                 pixel_size_um=25, slice_spacing_um=40, dropped_positions=dropped)
 print(json.dumps({"seconds": time.perf_counter() - t0,
                   "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
 """

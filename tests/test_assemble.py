@@ -70,7 +70,7 @@ from grindstack.io import (
 )
 from grindstack.mesh import mesh_stats, mesh_volume, point_surface_distances
 from grindstack.meshio import export_mesh, read_glb, read_mesh
-from grindstack.params import MeshParams, RegisterParams
+from grindstack.params import MeshParams, RegisterParams, VolumeParams
 from grindstack.register import register_specimen
 from grindstack.retouch import find_masks
 from grindstack.simulate import load_truth, simulate_run, truth_retouch_masks, unsplit_truth_surface_mm
@@ -129,9 +129,9 @@ def _mesh_run(rd: Path, pixel_size_um: float, truth_run: Path, masks: bool = Tru
         for name, rgb in truth_retouch_masks(truth_run, (c["x0"], c["y0"], c["x1"], c["y1"])).items():
             write_image(rd / "masks" / f"{name}.png", rgb)
         found = find_masks(rd / "masks", names, read_image(paths[0]).shape[:2])
-    build_volume(paths, rd / "vol.tif", rd / "vol.nrrd", rd / "vol.json", pixel_size_um=pixel_size_um,
-                 slice_spacing_um=DZ_UM, dropped_positions=dropped, flatten_sigma_px=8 * PX_UM / pixel_size_um,
-                 masks=found)
+    build_volume(paths, rd / "vol.tif", rd / "vol.nrrd", rd / "vol.json",
+                 VolumeParams(invert=True, flatten_sigma_px=8 * PX_UM / pixel_size_um), pixel_size_um=pixel_size_um,
+                 slice_spacing_um=DZ_UM, dropped_positions=dropped, masks=found)
     vol, spacing = read_volume_tiff(rd / "vol.tif")
     # This tests the assembly, not the threshold: the grey level above which lie as many voxels as
     # the run's true fossil has (Otsu puts the vignetted matrix above its threshold on this phantom).

@@ -11,7 +11,7 @@ import yaml
 
 from grindstack import config as gcfg
 from grindstack import io
-from grindstack.params import RegisterParams
+from grindstack.params import RegisterParams, VolumeParams
 from grindstack.register import register_specimen
 from grindstack.retouch import find_masks
 from grindstack.simulate import halo_mask, load_truth, simulate_run, stray_grain_mask, truth_retouch_masks
@@ -54,8 +54,8 @@ def _volume(demo, masks, name):
     paths, names, dropped = io.registered_stack(demo["reg"] / "slices", demo["reg"] / "transforms.tsv")
     out = demo["dir"] / name
     v = demo["par"]["volume"]
-    build_volume(paths, out / "v.tif", out / "v.nrrd", out / "v.json", pixel_size_um=40, slice_spacing_um=40,
-                 dropped_positions=dropped, masks=masks, **v)
+    build_volume(paths, out / "v.tif", out / "v.nrrd", out / "v.json", VolumeParams.from_dict(v),
+                 pixel_size_um=40, slice_spacing_um=40, dropped_positions=dropped, masks=masks)
     return io.read_volume_tiff(out / "v.tif")[0], names
 
 

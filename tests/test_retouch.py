@@ -16,6 +16,7 @@ from scipy.ndimage import binary_dilation
 from grindstack import retouch
 from grindstack import simulate as sim
 from grindstack.io import InputError, read_image, read_volume_tiff, write_image
+from grindstack.params import VolumeParams
 from grindstack.retouch import apply_mask, classify_mask_pixels, find_masks, load_mask, write_templates
 from grindstack.volume import build_volume, choose_threshold
 
@@ -109,13 +110,14 @@ def test_erase_and_brighten_in_volume_and_masks_untouched(tmp_path, caplog):
     assert set(masks) == {"slice_0001", "slice_0002"}
 
     out = tmp_path / "vol"
-    build_volume(paths, out / "w.tif", out / "w.nrrd", out / "w.json", pixel_size_um=10, slice_spacing_um=10)
+    build_volume(paths, out / "w.tif", out / "w.nrrd", out / "w.json",
+                 VolumeParams(invert=True, flatten_sigma_px=0), pixel_size_um=10, slice_spacing_um=10)
     plain, _ = read_volume_tiff(out / "w.tif")
     assert plain[1, 3, 20] == 245  # stray grain is bright (fossil-like) after inversion
     assert plain[2, 16, 10] == 105  # faint part below any sensible threshold
 
-    build_volume(paths, out / "r.tif", out / "r.nrrd", out / "r.json", pixel_size_um=10, slice_spacing_um=10,
-                 masks=masks)
+    build_volume(paths, out / "r.tif", out / "r.nrrd", out / "r.json",
+                 VolumeParams(invert=True, flatten_sigma_px=0), pixel_size_um=10, slice_spacing_um=10, masks=masks)
     vol, _ = read_volume_tiff(out / "r.tif")
     assert vol[1, 2:5, 19:22].max() == 0  # grain erased
     assert (vol[2, 15:18, 8:13] == 255).all()  # part restored
@@ -205,8 +207,9 @@ def test_dissection_masks_on_top(tmp_path):
     masks = find_masks(spec, names, (H, W))
     out = tmp_path / "vol"
     d = {"name": "head", "mask_dir": diss_dir, "slices": None, "roi": None, "roi_mode": "keep"}
-    build_volume(paths, out / "h.tif", out / "h.nrrd", out / "h.json", pixel_size_um=10, slice_spacing_um=10,
-                 masks=masks, dissection=d)
+    build_volume(paths, out / "h.tif", out / "h.nrrd", out / "h.json",
+                 VolumeParams(invert=True, flatten_sigma_px=0), pixel_size_um=10, slice_spacing_um=10, masks=masks,
+                 dissection=d)
     vol, _ = read_volume_tiff(out / "h.tif")
     assert (vol[2, 15:18, 8:13] == 0).all()
     assert (vol[0, 5:15, 6:10] == 0).all() and (vol[0, 5:15, 10:18] == 235).all()
@@ -247,8 +250,9 @@ def test_premade_dissection_masks_and_dropped_slice_mask(tmp_path, caplog):
     diss = {"name": "x", "mask_dir": d, "masks": {"slice_0000": masks["slice_0000"]}, "slices": None,
             "roi": None, "roi_mode": "keep"}
     with caplog.at_level(logging.WARNING, logger="grindstack.volume"):
-        build_volume(paths, out / "x.tif", out / "x.nrrd", out / "x.json", pixel_size_um=10,
-                     slice_spacing_um=10, masks={"slice_0004": masks["slice_0004"]}, dissection=diss,
+        build_volume(paths, out / "x.tif", out / "x.nrrd", out / "x.json",
+                     VolumeParams(invert=True, flatten_sigma_px=0), pixel_size_um=10, slice_spacing_um=10,
+                     masks={"slice_0004": masks["slice_0004"]}, dissection=diss,
                      dropped_positions=[4])
     assert any("slice_0004" in r.getMessage() and "not in the volume" in r.getMessage() for r in caplog.records)
     vol, _ = read_volume_tiff(out / "x.tif")
@@ -264,8 +268,8 @@ def test_masks_exact_after_flattening(tmp_path):
     _mask(d / "slice_0002.png", [(slice(15, 18), slice(8, 13), GREEN)])
     masks = find_masks(d, [p.stem for p in paths], (H, W))
     out = tmp_path / "vol"
-    build_volume(paths, out / "f.tif", out / "f.nrrd", out / "f.json", pixel_size_um=10, slice_spacing_um=10,
-                 masks=masks, flatten_sigma_px=6)
+    build_volume(paths, out / "f.tif", out / "f.nrrd", out / "f.json",
+                 VolumeParams(invert=True, flatten_sigma_px=6), pixel_size_um=10, slice_spacing_um=10, masks=masks)
     vol, _ = read_volume_tiff(out / "f.tif")
     assert (vol[1, 1:6, 18:23] == 0).all() and (vol[2, 15:18, 8:13] == 255).all()
     assert json.loads((out / "f.json").read_text())["flatten_sigma_px"] == 6.0
@@ -307,7 +311,8 @@ def test_simulated_stray_grains_erased_and_halo_restored(tmp_path):
     assert grains.any() and halo_fossil.any()
 
     out = tmp_path / "vol"
-    build_volume(paths, out / "w.tif", out / "w.nrrd", out / "w.json", pixel_size_um=40, slice_spacing_um=40)
+    build_volume(paths, out / "w.tif", out / "w.nrrd", out / "w.json",
+                 VolumeParams(invert=True, flatten_sigma_px=0), pixel_size_um=40, slice_spacing_um=40)
     t = choose_threshold(out / "w.tif", out / "t.json", out / "h.png", out / "c.png")
     plain, _ = read_volume_tiff(out / "w.tif")
     above = plain > t
@@ -326,8 +331,8 @@ def test_simulated_stray_grains_erased_and_halo_restored(tmp_path):
             write_image(mdir / f"{names[k]}.png", m)
     before = _hashes(mdir)
     masks = find_masks(mdir, names, hw)
-    build_volume(paths, out / "r.tif", out / "r.nrrd", out / "r.json", pixel_size_um=40, slice_spacing_um=40,
-                 masks=masks)
+    build_volume(paths, out / "r.tif", out / "r.nrrd", out / "r.json",
+                 VolumeParams(invert=True, flatten_sigma_px=0), pixel_size_um=40, slice_spacing_um=40, masks=masks)
     assert _hashes(mdir) == before
     vol, _ = read_volume_tiff(out / "r.tif")
     assert not (vol > t)[core].any()  # every stray grain is gone

@@ -20,6 +20,7 @@ from tomo_files import box_volume, write_dicom_series, write_nifti, write_nrrd
 from grindstack import config as gcfg
 from grindstack import mesh as M
 from grindstack.io import InputError, read_image, read_volume_display, read_volume_tiff, tomo_kind
+from grindstack.params import ThresholdParams
 from grindstack.tomo import read_tomo, resolve_spacing
 from grindstack.tomo_volume import build_tomo_volume, prepare_tomo_array
 from grindstack.volume import choose_threshold
@@ -192,7 +193,7 @@ def test_volume_and_threshold_in_hounsfield_units(tmp_path):
     assert summary["invert"] is False and summary["flatten_sigma_px"] == 0 and summary["register_method"] == "none"
     window, values = read_volume_display(out / "whole.tif")
     assert values == "HU" and window[0] < window[1]
-    t = choose_threshold(out / "whole.tif", out / "t.json", out / "h.png", out / "c.png", value=226)
+    t = choose_threshold(out / "whole.tif", out / "t.json", out / "h.png", out / "c.png", ThresholdParams(value=226))
     doc = json.loads((out / "t.json").read_text())
     assert t == 226 and doc["units"] == "HU" and doc["grey_range"] == [-1024, 700]
     assert doc["fraction_above"] == pytest.approx(6 * 7 * 8 / hu.size)

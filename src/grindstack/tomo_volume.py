@@ -19,9 +19,10 @@ from pathlib import Path
 import numpy as np
 
 from grindstack.config import TOMO_REGISTER_METHODS
+from grindstack.imaging import average_down, flatten_background
 from grindstack.io import InputError, write_json, write_volume_nrrd, write_volume_tiff
 from grindstack.tomo import TomoVolume, read_tomo
-from grindstack.volume import _check_dissection, average_down, flatten_background
+from grindstack.volume import check_dissection
 
 _LOG = logging.getLogger("grindstack.tomo_volume")
 
@@ -193,7 +194,7 @@ def build_tomo_volume(raw_dir: Path, out_tif: Path, out_nrrd: Path, out_json: Pa
         if dissection.get("mask_dir") or dissection.get("masks"):
             raise InputError(f"dissection {dissection.get('name')!r}: retouch masks are not supported for a "
                              f"tomographic input ({where}); use slices and roi")
-        diss = _check_dissection(dissection, tv.volume.shape[0], tv.volume.shape[1:])
+        diss = check_dissection(dissection, tv.volume.shape[0], tv.volume.shape[1:])
     vol = prepare_tomo_array(tv.volume, invert=inv, flatten_sigma_px=sigma, xy_factor=int(xy_factor),
                              z_factor=int(z_factor), dissection=diss)
     spacing = (spacing_in[0] * z_factor, spacing_in[1] * xy_factor, spacing_in[2] * xy_factor)

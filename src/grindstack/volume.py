@@ -7,6 +7,15 @@ Pipeline of :func:`build_volume`, one slice at a time (the colour stack is never
       -> dissection ROI -> xy average-down -> fill dropped slices -> dissection slice range
       -> z average-down -> round -> TIFF (Fiji) + NRRD (3D Slicer) + JSON
 
+as named steps: :func:`check_stack`, :func:`settle_modality` (``auto`` invert and flattening),
+:func:`check_dissection`, :func:`masks_of_kept_slices`, then per slice :func:`grey_slice`
+(:func:`retouch_slice`, :func:`cut_to_roi`), :func:`fill_stack`, :func:`average_z_blocks`,
+:func:`voxel_size_um` and :func:`volume_summary`. The threshold (:func:`choose_threshold`):
+:func:`grey_range`, :func:`pick_threshold`, :func:`fossil_mode_excess`, the figures
+(:func:`plot_histogram`, :func:`plot_contact_sheet`), :func:`threshold_checks` and
+:func:`threshold_record`. The parameters come whole, as :class:`grindstack.params.VolumeParams`
+and :class:`grindstack.params.ThresholdParams`.
+
 Units: pixel size and slice spacing in µm; the voxel size of the output is
 ``(slice_spacing_um * z_factor, pixel_size_um * xy_factor, pixel_size_um * xy_factor)``
 (z, y, x) µm. Arrays are ``(z, y, x)``.
@@ -14,8 +23,10 @@ Units: pixel size and slice spacing in µm; the voxel size of the output is
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import logging
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from pathlib import Path
 
 import matplotlib
@@ -35,6 +46,7 @@ from grindstack.io import (
     write_volume_nrrd,
     write_volume_tiff,
 )
+from grindstack.params import ThresholdParams, VolumeParams
 from grindstack.qc import check, clear_failure_evidence, gate
 from grindstack.retouch import apply_mask, find_masks, load_mask
 
@@ -44,9 +56,19 @@ _LOG = logging.getLogger("grindstack.volume")
 def fill_positions(n_total: int, dropped_positions: Sequence[int]) -> list[tuple[int, int | None, int | None]]:
     """For each stack position, where its data comes from.
 
-    Returns a list of ``(position, kept_index_below, kept_index_above)``: for kept slices
-    both are the slice's own index in the kept list; for dropped ones the nearest kept
-    neighbours below and above (``None`` at the ends of the stack).
+    Parameters
+    ----------
+    n_total : int
+        Positions in the full stack (kept and dropped slices).
+    dropped_positions : sequence of int
+        0-based positions of the slices registration dropped.
+
+    Returns
+    -------
+    list of (int, int or None, int or None)
+        ``(position, kept_index_below, kept_index_above)``: for kept slices both are the
+        slice's own index in the kept list; for dropped ones the nearest kept neighbours
+        below and above (``None`` at the ends of the stack).
     """
     dropped = set(int(p) for p in dropped_positions)
     kept = [p for p in range(n_total) if p not in dropped]
@@ -66,63 +88,444 @@ def fill_positions(n_total: int, dropped_positions: Sequence[int]) -> list[tuple
 # ----------------------------------------------------------------------------- dissection
 
 
-def _check_dissection(dissection: dict, n_total: int, hw: tuple[int, int]) -> dict:
-    name = dissection.get("name", "?")
+def dissection_slice_range(name: str, slices, n_total: int) -> list[int] | None:
+    """The ``[first, last]`` stack positions of a dissection, checked against the stack.
+
+    Parameters
+    ----------
+    name : str
+        The dissection's name (for the message).
+    slices : [first, last] or None
+        0-based stack positions, both included; None: the whole stack.
+    n_total : int
+        Positions in the full stack (kept and dropped slices).
+
+    Raises
+    ------
+    InputError
+        Not two integers, or not ``0 <= first <= last < n_total``.
+    """
+    if slices is None:
+        return None
+    try:
+        first, last = (int(v) for v in slices)
+    except (TypeError, ValueError):
+        raise InputError(f"dissection {name!r}: slices must be [first, last], not {slices!r}") from None
+    if not (0 <= first <= last < n_total):
+        raise InputError(
+            f"dissection {name!r}: slices [{first}, {last}] lie outside the stack, which has "
+            f"{n_total} slices (positions 0..{n_total - 1}, first <= last)"
+        )
+    return [first, last]
+
+
+def dissection_roi_px(name: str, roi, hw: tuple[int, int]) -> list[int] | None:
+    """The ``[x0, y0, x1, y1)`` box (px of the registered slices) of a dissection, checked.
+
+    Parameters
+    ----------
+    name : str
+        The dissection's name (for the message).
+    roi : [x0, y0, x1, y1] or None
+        The box in px, x1 and y1 exclusive; None: no box.
+    hw : (int, int)
+        Height and width of the registered slices, px.
+
+    Raises
+    ------
+    InputError
+        Not four integers, an empty box or one reaching outside the slices.
+    """
+    if roi is None:
+        return None
     h, w = hw
-    out = {"name": name, "mask_dir": dissection.get("mask_dir"), "slices": None, "roi": None,
-           "roi_mode": dissection.get("roi_mode") or "keep"}
-    if out["roi_mode"] not in ("keep", "remove"):
-        raise InputError(f"dissection {name!r}: roi_mode must be 'keep' or 'remove', not {out['roi_mode']!r}")
-    sl = dissection.get("slices")
-    if sl is not None:
-        try:
-            first, last = (int(v) for v in sl)
-        except (TypeError, ValueError):
-            raise InputError(f"dissection {name!r}: slices must be [first, last], not {sl!r}") from None
-        if not (0 <= first <= last < n_total):
-            raise InputError(
-                f"dissection {name!r}: slices [{first}, {last}] lie outside the stack, which has "
-                f"{n_total} slices (positions 0..{n_total - 1}, first <= last)"
-            )
-        out["slices"] = [first, last]
-    roi = dissection.get("roi")
-    if roi is not None:
-        try:
-            x0, y0, x1, y1 = (int(v) for v in roi)
-        except (TypeError, ValueError):
-            raise InputError(f"dissection {name!r}: roi must be [x0, y0, x1, y1], not {roi!r}") from None
-        if not (0 <= x0 < x1 <= w and 0 <= y0 < y1 <= h):
-            raise InputError(
-                f"dissection {name!r}: roi [x0, y0, x1, y1] = [{x0}, {y0}, {x1}, {y1}] lies (partly) outside "
-                f"the registered slices, which are {w}x{h} px (x in 0..{w}, y in 0..{h}, x1/y1 exclusive, "
-                "x0 < x1, y0 < y1)"
-            )
-        out["roi"] = [x0, y0, x1, y1]
-    return out
+    try:
+        x0, y0, x1, y1 = (int(v) for v in roi)
+    except (TypeError, ValueError):
+        raise InputError(f"dissection {name!r}: roi must be [x0, y0, x1, y1], not {roi!r}") from None
+    if not (0 <= x0 < x1 <= w and 0 <= y0 < y1 <= h):
+        raise InputError(
+            f"dissection {name!r}: roi [x0, y0, x1, y1] = [{x0}, {y0}, {x1}, {y1}] lies (partly) outside "
+            f"the registered slices, which are {w}x{h} px (x in 0..{w}, y in 0..{h}, x1/y1 exclusive, "
+            "x0 < x1, y0 < y1)"
+        )
+    return [x0, y0, x1, y1]
+
+
+def check_dissection(dissection: dict, n_total: int, hw: tuple[int, int]) -> dict:
+    """A dissection of the sheet, checked against the stack it cuts.
+
+    Parameters
+    ----------
+    dissection : dict
+        ``{"name", "mask_dir", "slices", "roi", "roi_mode"}`` (see :func:`build_volume`).
+    n_total : int
+        Positions in the full stack (kept and dropped slices).
+    hw : (int, int)
+        Height and width of the registered slices, px.
+
+    Returns
+    -------
+    dict
+        ``{"name", "mask_dir", "slices", "roi", "roi_mode"}``: slices ``[first, last]`` or None
+        (:func:`dissection_slice_range`), roi ``[x0, y0, x1, y1]`` px or None
+        (:func:`dissection_roi_px`), roi_mode ``keep`` (the default) or ``remove``.
+    """
+    name = dissection.get("name", "?")
+    roi_mode = dissection.get("roi_mode") or "keep"
+    if roi_mode not in ("keep", "remove"):
+        raise InputError(f"dissection {name!r}: roi_mode must be 'keep' or 'remove', not {roi_mode!r}")
+    return {"name": name, "mask_dir": dissection.get("mask_dir"),
+            "slices": dissection_slice_range(name, dissection.get("slices"), n_total),
+            "roi": dissection_roi_px(name, dissection.get("roi"), hw), "roi_mode": roi_mode}
+
+
+def cut_to_roi(grey: np.ndarray, roi: list[int] | None, roi_mode: str) -> np.ndarray:
+    """A slice with the background (0) outside (``keep``) or inside (``remove``) a box.
+
+    Parameters
+    ----------
+    grey : ndarray (y, x)
+        The grey slice.
+    roi : [x0, y0, x1, y1] or None
+        The box in px (x1, y1 exclusive); None returns ``grey`` itself.
+    roi_mode : str
+        ``keep`` (the box is kept, the rest cleared) or ``remove`` (the box is cleared).
+    """
+    if roi is None:
+        return grey
+    x0, y0, x1, y1 = roi
+    if roi_mode == "keep":
+        kept = np.zeros_like(grey)
+        kept[y0:y1, x0:x1] = grey[y0:y1, x0:x1]
+        return kept
+    grey = grey.copy()
+    grey[y0:y1, x0:x1] = 0
+    return grey
+
+
+# ----------------------------------------------------------------------------- one slice
+
+
+def retouch_slice(grey: np.ndarray, layers: list[tuple[np.ndarray, np.ndarray]], fossil_level: int) -> np.ndarray:
+    """Apply retouch masks to a grey slice: erased pixels become 0, brightened ones ``fossil_level``.
+
+    Parameters
+    ----------
+    grey : ndarray (y, x)
+        The grey slice (fossil bright).
+    layers : list of (erase, brighten)
+        Boolean masks of the slice, applied in order (whole specimen, then dissection).
+    fossil_level : int
+        Grey level of brightened pixels.
+    """
+    for erase, brighten in layers:
+        grey = apply_mask(grey, erase, brighten, background=0, fossil_level=fossil_level)
+    return grey
+
+
+def grey_slice(image: np.ndarray, params: VolumeParams, layers: list[tuple[np.ndarray, np.ndarray]],
+               fossil_level: int, dissection: dict | None) -> np.ndarray:
+    """One registered slice to its plane of the volume (before the z average-down).
+
+    grey (channel) -> invert -> retouch masks -> background flattening (masks re-applied, so
+    masked pixels end exactly at their level) -> dissection ROI -> xy average-down.
+
+    Parameters
+    ----------
+    image : ndarray (y, x) or (y, x, c)
+        The registered slice.
+    params : VolumeParams
+        Settled (no ``auto``: see :func:`settle_modality`).
+    layers : list of (erase, brighten)
+        The slice's retouch masks (:func:`retouch_slice`).
+    fossil_level : int
+        Grey level of brightened mask pixels.
+    dissection : dict or None
+        Of :func:`check_dissection` (its ``roi`` and ``roi_mode``).
+
+    Returns
+    -------
+    ndarray (y // xy_factor, x // xy_factor), float32
+    """
+    grey = to_grey(image, params.channel)
+    if params.invert:
+        grey = invert_grey(grey)
+    grey = retouch_slice(grey, layers, fossil_level)
+    if params.flatten_sigma_px and params.flatten_sigma_px > 0:
+        grey = flatten_background(grey, params.flatten_sigma_px)
+        grey = retouch_slice(grey, layers, fossil_level)
+    if dissection is not None:
+        grey = cut_to_roi(grey, dissection["roi"], dissection["roi_mode"])
+    return average_down(grey, int(params.xy_factor)).astype(np.float32)
+
+
+# ----------------------------------------------------------------------------- the stack
+
+
+def check_stack(n_kept: int, dropped_positions: Sequence[int], params: VolumeParams) -> tuple[list[int], int]:
+    """The dropped positions (sorted, unique) and the number of positions of the full stack.
+
+    Parameters
+    ----------
+    n_kept : int
+        Slices registration kept.
+    dropped_positions : sequence of int
+        0-based positions, in the full stack, of the slices it dropped.
+    params : VolumeParams
+        Its ``xy_factor`` and ``z_factor`` (voxels) are checked too.
+
+    Raises
+    ------
+    InputError
+        No slices, a factor below 1, a dropped position outside the stack or a z factor larger
+        than the stack.
+    """
+    if not n_kept:
+        raise InputError("build_volume: no registered slices")
+    xy_factor, z_factor = int(params.xy_factor), int(params.z_factor)
+    if xy_factor < 1 or z_factor < 1:
+        raise InputError(f"volume.xy_factor/z_factor must be integers >= 1, got {xy_factor}, {z_factor}")
+    dropped = sorted(set(int(p) for p in dropped_positions))
+    n_total = n_kept + len(dropped)
+    if dropped and (dropped[0] < 0 or dropped[-1] >= n_total):
+        raise InputError(f"dropped slice positions {dropped} lie outside the stack of {n_total} positions")
+    if n_total < z_factor:
+        raise InputError(f"volume.z_factor {z_factor} is larger than the stack ({n_total} slices)")
+    return dropped, n_total
+
+
+def settle_modality(slice_paths: list[Path], first: np.ndarray, params: VolumeParams) -> tuple[VolumeParams, str]:
+    """``params`` with ``invert`` and ``flatten_sigma_px`` settled from the first and middle slices.
+
+    Parameters
+    ----------
+    slice_paths : list of Path
+        The kept slices (the middle one is read when there are more than two).
+    first : ndarray
+        The first slice, already read.
+    params : VolumeParams
+        As configured (``auto`` allowed).
+
+    Returns
+    -------
+    (VolumeParams, str)
+        The settled parameters (``invert`` bool, ``flatten_sigma_px`` float px) and the
+        modality, ``colour`` or ``grey`` (:func:`grindstack.imaging.resolve_modality`).
+    """
+    middle = read_image(slice_paths[len(slice_paths) // 2]) if len(slice_paths) > 2 else first
+    invert, sigma, modality = resolve_modality([first, middle], params.invert, params.flatten_sigma_px)
+    return dataclasses.replace(params, invert=invert, flatten_sigma_px=sigma), modality
+
+
+def masks_of_kept_slices(masks: dict[str, Path], names: list[str], log: logging.Logger) -> dict[str, Path]:
+    """The retouch masks whose slice is in the volume; the others (of dropped slices) are logged.
+
+    Parameters
+    ----------
+    masks : dict
+        ``{slice name: mask path}`` (:func:`grindstack.retouch.find_masks` accepts the names of
+        dropped slices too: there is nothing to apply those to).
+    names : list of str
+        Names (stems) of the kept slices.
+    log : logging.Logger
+    """
+    for name in sorted(set(masks) - set(names)):
+        log.warning("retouch mask %s: slice %r is not in the volume (dropped by registration?); ignored",
+                    masks[name], name)
+    kept = set(names)
+    return {k: v for k, v in masks.items() if k in kept}
+
+
+def fill_stack(n_total: int, dropped: Sequence[int], plane: Callable[[int], np.ndarray]
+               ) -> Iterator[tuple[int, np.ndarray]]:
+    """Each position of the full stack with its plane, a dropped one the mean of its neighbours.
+
+    Parameters
+    ----------
+    n_total : int
+        Positions in the full stack.
+    dropped : sequence of int
+        The dropped positions (:func:`fill_positions`).
+    plane : callable
+        ``plane(k)``: the float plane of kept slice ``k``; each is asked for once (the two
+        neighbours of a gap are held, nothing more).
+
+    Yields
+    ------
+    (int, ndarray)
+        The position and its plane.
+    """
+    cache: dict[int, np.ndarray] = {}
+    for pos, lo, hi in fill_positions(n_total, dropped):
+        for k in list(cache):
+            if k not in (lo, hi):
+                del cache[k]
+        for k in (lo, hi):
+            if k is not None and k not in cache:
+                cache[k] = plane(k)
+        parts = [cache[k] for k in {lo, hi} if k is not None]
+        yield pos, parts[0] if len(parts) == 1 else (parts[0] + parts[1]) / 2
+
+
+def average_z_blocks(planes: Iterable[tuple[int, np.ndarray]], z_factor: int, dtype: np.dtype,
+                     slice_range: list[int] | None = None) -> tuple[list[np.ndarray], int]:
+    """Average every ``z_factor`` consecutive planes into one slice of ``dtype`` (rounded, clipped).
+
+    Parameters
+    ----------
+    planes : iterable of (position, ndarray)
+        The full stack's planes in order (:func:`fill_stack`).
+    z_factor : int
+        Planes (slices) per output slice.
+    dtype : numpy dtype
+        Integer type of the output.
+    slice_range : [first, last], optional
+        Positions outside it (a dissection's slices) become background (0) before averaging.
+
+    Returns
+    -------
+    (list of ndarray, int)
+        The output slices and the number of planes left over at the end (a partial block,
+        dropped).
+    """
+    info = np.iinfo(dtype)
+    out, acc, count = [], None, 0
+    for pos, data in planes:
+        if slice_range is not None and not (slice_range[0] <= pos <= slice_range[1]):
+            data = np.zeros_like(data)
+        acc = data.astype(np.float64) if acc is None else acc + data
+        count += 1
+        if count == z_factor:
+            out.append(np.clip(np.rint(acc / z_factor), info.min, info.max).astype(dtype))
+            acc, count = None, 0
+    return out, count
+
+
+def voxel_size_um(params: VolumeParams, pixel_size_um: float, slice_spacing_um: float) -> tuple[float, float, float]:
+    """The output voxel size ``(z, y, x)`` in µm.
+
+    Parameters
+    ----------
+    params : VolumeParams
+        Its ``xy_factor`` and ``z_factor`` (px and slices per voxel).
+    pixel_size_um : float
+        Pixel size of the registered slices, µm.
+    slice_spacing_um : float
+        Grinding step, µm.
+    """
+    xy_factor, z_factor = int(params.xy_factor), int(params.z_factor)
+    return (float(slice_spacing_um) * z_factor, float(pixel_size_um) * xy_factor, float(pixel_size_um) * xy_factor)
 
 
 # ----------------------------------------------------------------------------- pipeline
 
 
-def build_volume(
-    slice_paths: list[Path],
-    out_tif: Path,
-    out_nrrd: Path,
-    out_json: Path,
-    *,
-    pixel_size_um: float,
-    slice_spacing_um: float,
-    channel="red",
-    invert: bool | str = True,
-    xy_factor: int = 1,
-    z_factor: int = 1,
-    flatten_sigma_px: float | str = 0,
-    dropped_positions: Sequence[int] = (),
-    masks: dict[str, Path] | None = None,
-    dissection: dict | None = None,
-    fossil_level: int | None = None,
-    log: logging.Logger | None = None,
-) -> None:
+@dataclasses.dataclass
+class _KeptSlices:
+    """The kept slices and what each gets on its way into the volume (one build's state)."""
+
+    paths: list[Path]
+    first: np.ndarray
+    params: VolumeParams  # settled
+    sources: tuple[dict[str, Path], dict[str, Path]]  # whole-specimen and dissection masks
+    fossil_level: int
+    dissection: dict | None
+    log: logging.Logger
+    counts: dict[str, int] = dataclasses.field(default_factory=lambda: {"erase": 0, "brighten": 0})
+
+
+def _read_kept_slice(kept: _KeptSlices, i: int) -> np.ndarray:
+    p, first = kept.paths[i], kept.first
+    img = first if i == 0 else read_image(p)
+    if img.shape[:2] != first.shape[:2] or img.dtype != first.dtype:
+        h, w = first.shape[:2]
+        raise InputError(
+            f"{p}: is {img.shape[1]}x{img.shape[0]} {img.dtype} but {kept.paths[0].name} is "
+            f"{w}x{h} {first.dtype}; all registered slices must have one size and bit depth"
+        )
+    return img
+
+
+def _mask_layers(kept: _KeptSlices, name: str) -> list[tuple[np.ndarray, np.ndarray]]:
+    layers = []
+    for source in kept.sources:
+        if name in source:
+            erase, brighten, unknown = load_mask(source[name], kept.first.shape[:2])
+            layers.append((erase, brighten))
+            kept.counts["erase"] += int(erase.sum())
+            kept.counts["brighten"] += int(brighten.sum())
+            kept.log.info("mask %s: erase %d px, brighten %d px, other colours %d px (ignored)",
+                          source[name], erase.sum(), brighten.sum(), unknown)
+    return layers
+
+
+def _kept_plane(kept: _KeptSlices, i: int) -> np.ndarray:
+    img = _read_kept_slice(kept, i)
+    layers = _mask_layers(kept, kept.paths[i].stem)
+    return grey_slice(img, kept.params, layers, kept.fossil_level, kept.dissection)
+
+
+def _gather_masks(masks: dict[str, Path] | None, dissection: dict | None, names: list[str], n_total: int,
+                  hw: tuple[int, int], log: logging.Logger) -> tuple[dict | None, dict, dict]:
+    diss, diss_masks = None, {}
+    if dissection:
+        diss = check_dissection(dissection, n_total, hw)
+        if dissection.get("masks") is not None:
+            diss_masks = dict(dissection["masks"])
+        elif diss["mask_dir"]:
+            diss_masks = find_masks(Path(diss["mask_dir"]), names, hw, log=log)
+    return diss, masks_of_kept_slices(dict(masks or {}), names, log), masks_of_kept_slices(diss_masks, names, log)
+
+
+def volume_summary(vol: np.ndarray, spacing_um: tuple[float, float, float], kept: _KeptSlices, modality: str,
+                   dropped: list[int]) -> dict:
+    """The volume's JSON summary (shape, voxel size in µm, grey range, settings, masks, dissection).
+
+    Parameters
+    ----------
+    vol : ndarray (z, y, x)
+        The volume written.
+    spacing_um : tuple of 3 float
+        Its voxel size ``(z, y, x)``, µm (:func:`voxel_size_um`).
+    kept : _KeptSlices
+        The build's slices, settled parameters, masks, dissection and masked pixel counts.
+    modality : str
+        ``colour`` or ``grey``.
+    dropped : list of int
+        The dropped positions that were filled.
+    """
+    p, diss = kept.params, kept.dissection
+    return {
+        "shape_zyx": [int(v) for v in vol.shape],
+        "spacing_um_zyx": list(spacing_um),
+        "dtype": str(vol.dtype),
+        "grey_range": [int(vol.min()), int(vol.max())],
+        "channel": p.channel if isinstance(p.channel, str) else [float(v) for v in p.channel],
+        "invert": bool(p.invert),
+        "modality": modality,
+        "xy_factor": int(p.xy_factor),
+        "z_factor": int(p.z_factor),
+        "flatten_sigma_px": float(p.flatten_sigma_px or 0),
+        "n_slices_in": len(kept.paths),
+        "dropped_positions": dropped,
+        "n_masks": len(kept.sources[0]) + len(kept.sources[1]),
+        "masked_pixels": kept.counts,
+        "dissection": None if diss is None else {
+            "name": diss["name"],
+            "mask_dir": str(diss["mask_dir"]) if diss["mask_dir"] else None,
+            "n_masks": len(kept.sources[1]),
+            "slices": diss["slices"],
+            "roi": diss["roi"],
+            "roi_mode": diss["roi_mode"],
+        },
+    }
+
+
+def build_volume(slice_paths: list[Path], out_tif: Path, out_nrrd: Path, out_json: Path, params: VolumeParams, *,
+                 pixel_size_um: float, slice_spacing_um: float, dropped_positions: Sequence[int] = (),
+                 masks: dict[str, Path] | None = None, dissection: dict | None = None,
+                 fossil_level: int | None = None, log: logging.Logger | None = None) -> None:
     """Build the calibrated grey volume of a specimen (or of one of its dissections).
 
     Parameters
@@ -132,19 +535,12 @@ def build_volume(
         that registration kept.
     out_tif, out_nrrd, out_json : Path
         Outputs: ImageJ TIFF (Fiji opens it calibrated in µm), NRRD (3D Slicer, mm) and a
-        JSON summary.
+        JSON summary (:func:`volume_summary`).
+    params : VolumeParams
+        Channel, invert, xy/z average-down factors and background flattening (``auto``
+        settled by :func:`settle_modality`).
     pixel_size_um, slice_spacing_um : float
         Input pixel size and grinding step, µm.
-    channel : str or list of 3 floats
-        See :func:`to_grey`.
-    invert : bool or "auto"
-        Invert the grey (dark calcite fossil becomes bright); ``auto``: for colour photographs
-        yes, for grey stacks (CT, tomography: bright is dense) no (:func:`resolve_modality`).
-    xy_factor, z_factor : int
-        Integral average-down factors (partial edge blocks dropped).
-    flatten_sigma_px : float or "auto"
-        Background flattening sigma (px of the registered slices), 0 = off; ``auto``:
-        ``AUTO_FLATTEN_PX`` for colour photographs, off for grey stacks.
     dropped_positions : sequence of int
         0-based positions, in the full stack, of slices registration dropped. The full
         stack has ``len(slice_paths) + len(dropped_positions)`` positions; each dropped one
@@ -154,153 +550,36 @@ def build_volume(
     dissection : dict, optional
         ``{"name", "mask_dir", "slices": [first, last] or None, "roi": [x0, y0, x1, y1] or
         None, "roi_mode": "keep"|"remove"}``, optionally ``"masks"`` (``{slice name: path}``
-        already found by :func:`grindstack.retouch.find_masks`; else they are found in
-        ``mask_dir``). Its masks are applied on top of ``masks``;
-        voxels outside the slice range and outside (keep) / inside (remove) the ROI become
-        background. The volume keeps the whole specimen's shape and spacing.
+        already found; else they are found in ``mask_dir``). Its masks are applied on top of
+        ``masks``; voxels outside the slice range and outside (keep) / inside (remove) the
+        ROI become background. The volume keeps the whole specimen's shape and spacing.
     fossil_level : int, optional
         Grey level of brightened mask pixels (default the dtype maximum).
     log : logging.Logger, optional
     """
     log = log or _LOG
     slice_paths = [Path(p) for p in slice_paths]
-    if not slice_paths:
-        raise InputError("build_volume: no registered slices")
-    xy_factor, z_factor = int(xy_factor), int(z_factor)
-    if xy_factor < 1 or z_factor < 1:
-        raise InputError(f"volume.xy_factor/z_factor must be integers >= 1, got {xy_factor}, {z_factor}")
-    dropped = sorted(set(int(p) for p in dropped_positions))
-    n_total = len(slice_paths) + len(dropped)
-    if dropped and (dropped[0] < 0 or dropped[-1] >= n_total):
-        raise InputError(f"dropped slice positions {dropped} lie outside the stack of {n_total} positions")
-    if n_total < z_factor:
-        raise InputError(f"volume.z_factor {z_factor} is larger than the stack ({n_total} slices)")
-
+    dropped, n_total = check_stack(len(slice_paths), dropped_positions, params)
     first = read_image(slice_paths[0])
-    hw = first.shape[:2]
-    dtype = first.dtype
-    middle = read_image(slice_paths[len(slice_paths) // 2]) if len(slice_paths) > 2 else first
-    invert, flatten_sigma_px, modality = resolve_modality([first, middle], invert, flatten_sigma_px)
-    del middle
+    settled, modality = settle_modality(slice_paths, first, params)
     log.info("volume of %s: %s", "a grey (tomographic) stack" if modality == "grey" else "colour photographs",
-             f"invert {invert}, background flattening sigma {flatten_sigma_px:g} px")
+             f"invert {settled.invert}, background flattening sigma {settled.flatten_sigma_px:g} px")
     names = [p.stem for p in slice_paths]
-    masks = dict(masks or {})
-    diss = None
-    diss_masks: dict[str, Path] = {}
-    if dissection:
-        diss = _check_dissection(dissection, n_total, hw)
-        if dissection.get("masks") is not None:
-            diss_masks = dict(dissection["masks"])
-        elif diss["mask_dir"]:
-            diss_masks = find_masks(Path(diss["mask_dir"]), names, hw, log=log)
-    for source in (masks, diss_masks):
-        for name in sorted(set(source) - set(names)):
-            # find_masks accepts the names of dropped slices too: nothing to apply them to
-            log.warning("retouch mask %s: slice %r is not in the volume (dropped by registration?); ignored",
-                        source[name], name)
-            del source[name]
-    info = np.iinfo(dtype)
-    fossil = info.max if fossil_level is None else int(fossil_level)
-    counts = {"erase": 0, "brighten": 0}
-
-    def process(i: int) -> np.ndarray:
-        p = slice_paths[i]
-        img = first if i == 0 else read_image(p)
-        if img.shape[:2] != hw or img.dtype != dtype:
-            raise InputError(
-                f"{p}: is {img.shape[1]}x{img.shape[0]} {img.dtype} but {slice_paths[0].name} is "
-                f"{hw[1]}x{hw[0]} {dtype}; all registered slices must have one size and bit depth"
-            )
-        grey = to_grey(img, channel)
-        if invert:
-            grey = invert_grey(grey)
-        layers = []
-        for source in (masks, diss_masks):
-            if p.stem in source:
-                erase, brighten, unknown = load_mask(source[p.stem], hw)
-                layers.append((erase, brighten))
-                counts["erase"] += int(erase.sum())
-                counts["brighten"] += int(brighten.sum())
-                log.info("mask %s: erase %d px, brighten %d px, other colours %d px (ignored)",
-                         source[p.stem], erase.sum(), brighten.sum(), unknown)
-        for erase, brighten in layers:
-            grey = apply_mask(grey, erase, brighten, background=0, fossil_level=fossil)
-        if flatten_sigma_px and flatten_sigma_px > 0:
-            grey = flatten_background(grey, flatten_sigma_px)
-            for erase, brighten in layers:  # masked pixels end exactly at their level
-                grey = apply_mask(grey, erase, brighten, background=0, fossil_level=fossil)
-        if diss is not None and diss["roi"] is not None:
-            x0, y0, x1, y1 = diss["roi"]
-            if diss["roi_mode"] == "keep":
-                kept = np.zeros_like(grey)
-                kept[y0:y1, x0:x1] = grey[y0:y1, x0:x1]
-                grey = kept
-            else:
-                grey = grey.copy()
-                grey[y0:y1, x0:x1] = 0
-        return average_down(grey, xy_factor).astype(np.float32)
-
-    def positions() -> Iterator[tuple[int, np.ndarray]]:
-        cache: dict[int, np.ndarray] = {}
-        for pos, lo, hi in fill_positions(n_total, dropped):
-            for k in list(cache):
-                if k not in (lo, hi):
-                    del cache[k]
-            for k in (lo, hi):
-                if k is not None and k not in cache:
-                    cache[k] = process(k)
-            parts = [cache[k] for k in {lo, hi} if k is not None]
-            yield pos, parts[0] if len(parts) == 1 else (parts[0] + parts[1]) / 2
-
-    out_slices = []
-    acc = None
-    count = 0
-    rng = diss["slices"] if diss is not None else None
-    for pos, data in positions():
-        if rng is not None and not (rng[0] <= pos <= rng[1]):
-            data = np.zeros_like(data)
-        acc = data.astype(np.float64) if acc is None else acc + data
-        count += 1
-        if count == z_factor:
-            out_slices.append(np.clip(np.rint(acc / z_factor), info.min, info.max).astype(dtype))
-            acc, count = None, 0
-    if count:
-        log.info("volume: the last %d stack position(s) do not fill a z block of %d and are dropped",
-                 count, z_factor)
+    diss, masks, diss_masks = _gather_masks(masks, dissection, names, n_total, first.shape[:2], log)
+    fossil = np.iinfo(first.dtype).max if fossil_level is None else int(fossil_level)
+    kept = _KeptSlices(slice_paths, first, settled, (masks, diss_masks), fossil, diss, log)
+    planes = fill_stack(n_total, dropped, functools.partial(_kept_plane, kept))
+    z_factor = int(params.z_factor)
+    out_slices, left = average_z_blocks(planes, z_factor, first.dtype, diss["slices"] if diss is not None else None)
+    if left:
+        log.info("volume: the last %d stack position(s) do not fill a z block of %d and are dropped", left, z_factor)
     vol = np.stack(out_slices)
-    spacing = (float(slice_spacing_um) * z_factor, float(pixel_size_um) * xy_factor,
-               float(pixel_size_um) * xy_factor)
+    spacing = voxel_size_um(params, pixel_size_um, slice_spacing_um)
     write_volume_tiff(out_tif, vol, spacing)
     write_volume_nrrd(out_nrrd, vol, spacing)
-    n_masks = len(masks) + len(diss_masks)
-    summary = {
-        "shape_zyx": [int(v) for v in vol.shape],
-        "spacing_um_zyx": list(spacing),
-        "dtype": str(vol.dtype),
-        "grey_range": [int(vol.min()), int(vol.max())],
-        "channel": channel if isinstance(channel, str) else [float(v) for v in channel],
-        "invert": bool(invert),
-        "modality": modality,
-        "xy_factor": xy_factor,
-        "z_factor": z_factor,
-        "flatten_sigma_px": float(flatten_sigma_px or 0),
-        "n_slices_in": len(slice_paths),
-        "dropped_positions": dropped,
-        "n_masks": n_masks,
-        "masked_pixels": counts,
-        "dissection": None if diss is None else {
-            "name": diss["name"],
-            "mask_dir": str(diss["mask_dir"]) if diss["mask_dir"] else None,
-            "n_masks": len(diss_masks),
-            "slices": diss["slices"],
-            "roi": diss["roi"],
-            "roi_mode": diss["roi_mode"],
-        },
-    }
-    write_json(out_json, summary)
+    write_json(out_json, volume_summary(vol, spacing, kept, modality, dropped))
     log.info("volume %s: shape %s, voxel %.3g x %.3g x %.3g um (z, y, x), %d masks, %d dropped slices filled",
-             out_tif, vol.shape, *spacing, n_masks, len(dropped))
+             out_tif, vol.shape, *spacing, len(masks) + len(diss_masks), len(dropped))
 
 
 # ----------------------------------------------------------------------------- threshold
@@ -313,7 +592,20 @@ def auto_threshold(values: np.ndarray, method: str = "yen") -> float:
     Yen's maximum-entropy threshold is the default: a fossil is usually a small fraction
     of the block, and Otsu then tends to split the matrix's own light and dark patches
     (measured on the simulator: Dice with the true fossil 0.72-0.86 for Yen, 0.11-0.67
-    for Otsu)."""
+    for Otsu).
+
+    Parameters
+    ----------
+    values : ndarray
+        Grey values (any shape; uint8 ones are binned by whole grey levels).
+    method : str
+        ``yen``, ``otsu``, ``li`` or ``triangle``.
+
+    Returns
+    -------
+    float
+        The threshold (grey level); the value itself for a constant input.
+    """
     funcs = {
         "yen": filters.threshold_yen,
         "otsu": filters.threshold_otsu,
@@ -344,6 +636,15 @@ def fossil_mode_excess(values: np.ndarray, threshold: float, bins: int = 256) ->
     there (in bins holding at least 20 voxels and 0.01 % of them) are divided by the number
     that extrapolation predicts, and the largest ratio is returned. A unimodal histogram
     split in its tail gives about 1; a fossil (or matrix) mode of its own gives much more.
+
+    Parameters
+    ----------
+    values : ndarray
+        Grey values (sampled voxels).
+    threshold : float
+        The threshold (grey level).
+    bins : int
+        Histogram bins over the values' range.
     """
     v = np.asarray(values, np.float64).ravel()
     lo, hi = float(v.min()), float(v.max())
@@ -430,15 +731,96 @@ def _sample_voxels(vol: np.ndarray, max_voxels: int = 2_000_000) -> np.ndarray:
     return flat[::step]
 
 
+def grey_range(vol: np.ndarray) -> tuple[int, int] | tuple[float, float]:
+    """The volume's lowest and highest value (ints for integer volumes, floats otherwise).
+
+    Parameters
+    ----------
+    vol : ndarray
+        The volume (grey levels, or its units: HU for a CT).
+    """
+    if vol.dtype.kind in "ui":
+        return int(vol.min()), int(vol.max())
+    return float(vol.min()), float(vol.max())
+
+
+def pick_threshold(sample: np.ndarray, grey_limits: tuple[float, float], params: ThresholdParams,
+                   where: Path | str = "the volume") -> tuple[float, str]:
+    """The threshold and how it was chosen: ``params.value`` when given, else ``params.method``.
+
+    Parameters
+    ----------
+    sample : ndarray
+        Voxels the automatic method sees (grey levels).
+    grey_limits : (low, high)
+        The volume's grey range (:func:`grey_range`); an explicit value must lie in it.
+    params : ThresholdParams
+        ``value`` (``auto`` or a grey level) and ``method``.
+    where : Path or str
+        The volume (for the message).
+
+    Returns
+    -------
+    (float, str)
+        The threshold (grey level) and ``value`` or the method's name.
+
+    Raises
+    ------
+    InputError
+        A value that is not a number, or one outside the grey range.
+    """
+    value = params.value
+    if value is None or (isinstance(value, str) and value.lower() == "auto"):
+        return auto_threshold(sample, params.method), params.method
+    try:
+        t = float(value)
+    except (TypeError, ValueError):
+        raise InputError(f"threshold.value {value!r}: give 'auto' or a grey level") from None
+    lo, hi = grey_limits
+    if not (lo <= t <= hi):
+        raise InputError(
+            f"threshold.value {value} lies outside the grey range [{lo}, {hi}] of {where}; "
+            f"choose a level between {lo} and {hi} (see the histogram) or 'auto'"
+        )
+    return t, "value"
+
+
+def threshold_record(threshold: float, method: str, grey_limits, fraction_above: float, excess: float, qc,
+                     units: str | None, window) -> dict:
+    """The ``threshold.json`` document.
+
+    Parameters
+    ----------
+    threshold : float
+        Grey level (fossil is ``grey > threshold``).
+    method : str
+        ``value`` or the automatic method.
+    grey_limits : (low, high)
+        The volume's grey range.
+    fraction_above : float
+        Share (0..1) of voxels above the threshold.
+    excess : float
+        :func:`fossil_mode_excess` at the threshold.
+    qc : dict
+        The gates' record (:func:`grindstack.qc.gate`).
+    units, window :
+        The values' units and display window (tomographic volumes only; recorded when
+        ``units`` is given).
+    """
+    doc = {"threshold": threshold, "method": method, "grey_range": list(grey_limits),
+           "fraction_above": fraction_above, "fossil_mode_excess": excess, "qc": qc}
+    if units:
+        doc.update(units=units, window=list(window) if window else None)
+    return doc
+
+
 def choose_threshold(
     volume_tif: Path,
     out_json: Path,
     histogram_png: Path,
     contact_png: Path,
+    params: ThresholdParams | None = None,
     *,
-    value="auto",
-    method: str = "yen",
-    contact_sheet_slices: int = 12,
     qc_strict: bool = True,
     qc_failed_dir: Path | None = None,
     specimen: str = "",
@@ -450,17 +832,13 @@ def choose_threshold(
     ----------
     volume_tif : Path
         The volume of :func:`build_volume`.
-    out_json : Path
-        ``{"threshold", "method", "grey_range", "fraction_above"}``.
-    histogram_png : Path
-        Grey histogram (log counts) with the threshold marked.
-    contact_png : Path
-        ``contact_sheet_slices`` evenly spaced slices, the above-threshold region tinted
-        and outlined, each labelled with its slice number (z index of the volume).
-    value : "auto" or number
-        An explicit grey level (must lie in the volume's grey range) or ``auto``.
-    method : str
-        ``yen`` | ``otsu`` | ``li`` | ``triangle`` for ``auto`` (on up to 2 million sampled voxels).
+    out_json, histogram_png, contact_png : Path
+        :func:`threshold_record`; the grey histogram (log counts) with the threshold marked;
+        ``params.contact_sheet_slices`` evenly spaced slices, the above-threshold region
+        tinted and outlined (:func:`plot_contact_sheet`).
+    params : ThresholdParams, optional
+        ``value`` (``auto`` or a grey level in the volume's range), ``method`` (for ``auto``,
+        on up to 2 million sampled voxels) and ``contact_sheet_slices``; default the schema's.
     qc_strict, qc_failed_dir, specimen :
         The gates (:func:`threshold_checks`, stored under ``"qc"`` in ``out_json``): with
         ``qc_strict`` an error stops here after copying the figures to ``qc_failed_dir``.
@@ -470,43 +848,27 @@ def choose_threshold(
     float
         The threshold (grey level; fossil is ``grey > threshold``).
     """
+    params = ThresholdParams() if params is None else params
     log = log or _LOG
     vol, spacing = read_volume_tiff(Path(volume_tif))
     window, units = read_volume_display(Path(volume_tif))  # tomographic volumes only (None for photographs)
-    lo, hi = (int(vol.min()), int(vol.max())) if vol.dtype.kind in "ui" else (float(vol.min()), float(vol.max()))
+    lo, hi = grey_range(vol)
     sample = _sample_voxels(vol)
-    if value is None or (isinstance(value, str) and value.lower() == "auto"):
-        t = auto_threshold(sample, method)
-        used = method
-    else:
-        try:
-            t = float(value)
-        except (TypeError, ValueError):
-            raise InputError(f"threshold.value {value!r}: give 'auto' or a grey level") from None
-        if not (lo <= t <= hi):
-            raise InputError(
-                f"threshold.value {value} lies outside the grey range [{lo}, {hi}] of {volume_tif}; "
-                f"choose a level between {lo} and {hi} (see the histogram) or 'auto'"
-            )
-        used = "value"
+    t, used = pick_threshold(sample, (lo, hi), params, volume_tif)
     frac = float(np.mean(vol > t))
     excess = fossil_mode_excess(sample, t)
     in_units = f" {units}" if units else ""
     plot_histogram(vol, t, histogram_png, title=f"{Path(volume_tif).name}: threshold {t:.4g}{in_units} ({used})",
                    units=units)
-    plot_contact_sheet(vol, t, contact_png, n_slices=contact_sheet_slices, spacing_um_zyx=spacing, window=window,
-                       units=units)
+    plot_contact_sheet(vol, t, contact_png, n_slices=params.contact_sheet_slices, spacing_um_zyx=spacing,
+                       window=window, units=units)
     log.info("threshold %s: %.4g%s (%s), grey range [%s, %s], %.2f %% of voxels above, fossil mode %.3g x the "
              "main mode's tail", volume_tif, t, in_units, used, lo, hi, 100 * frac, excess)
     checks = threshold_checks(frac, excess, threshold=t, automatic=used != "value",
                               figures={"histogram": str(histogram_png), "contact_sheet": str(contact_png)})
     qc = gate(checks, specimen=specimen or Path(out_json).parent.parent.name, strict=qc_strict, log=log,
               evidence=(Path(qc_failed_dir), [histogram_png, contact_png]) if qc_failed_dir else None)
-    doc = {"threshold": t, "method": used, "grey_range": [lo, hi], "fraction_above": frac,
-           "fossil_mode_excess": excess, "qc": qc}
-    if units:
-        doc.update(units=units, window=list(window) if window else None)
-    write_json(out_json, doc)
+    write_json(out_json, threshold_record(t, used, (lo, hi), frac, excess, qc, units, window))
     if qc_failed_dir:
         clear_failure_evidence(qc_failed_dir)
     return t
@@ -565,6 +927,76 @@ def plot_histogram(vol: np.ndarray, threshold: float, out_png: Path, *, title: s
     plt.close(fig)
 
 
+def contact_sheet_zs(nz: int, n_slices: int) -> np.ndarray:
+    """The slice numbers (z indices) a contact sheet shows: ``n_slices`` evenly spaced, ends included.
+
+    Parameters
+    ----------
+    nz : int
+        Slices in the volume.
+    n_slices : int
+        Slices asked for (at least 1, at most ``nz`` are shown; repeats are dropped).
+    """
+    n = max(1, min(int(n_slices), nz))
+    return np.unique(np.linspace(0, nz - 1, n).round().astype(int))
+
+
+def contact_sheet_grid(n_panels: int) -> tuple[int, int]:
+    """``(rows, columns)`` of a contact sheet of ``n_panels`` panels (a little wider than tall).
+
+    Parameters
+    ----------
+    n_panels : int
+        Panels (slices) shown.
+    """
+    cols = int(np.ceil(np.sqrt(n_panels * 1.3)))
+    return int(np.ceil(n_panels / cols)), cols
+
+
+def display_range(vol: np.ndarray, window: tuple[float, float] | None) -> tuple[float, float]:
+    """The grey range a slice is shown in: ``window`` if given, else 0 to the maximum (255 for 8 bit).
+
+    Parameters
+    ----------
+    vol : ndarray
+        The volume.
+    window : (low, high), optional
+        Display range in the volume's units.
+    """
+    if window is not None:
+        return window
+    return 0, 255 if vol.dtype == np.uint8 else max(int(vol.max()), 1)
+
+
+def slice_label(z: int, spacing_um_zyx: tuple[float, float, float] | None) -> str:
+    """``slice k``, with its depth in mm when the voxel size (µm) is known.
+
+    Parameters
+    ----------
+    z : int
+        Slice number (z index of the volume).
+    spacing_um_zyx : tuple of 3 float, optional
+        Voxel size in µm.
+    """
+    label = f"slice {z}"
+    if spacing_um_zyx is not None:
+        label += f"  (z = {z * spacing_um_zyx[0] / 1000:.2f} mm)"
+    return label
+
+
+def _draw_slice_panel(ax, sl: np.ndarray, threshold: float, vrange: tuple[float, float], colour, outline,
+                      label: str) -> None:
+    h, w = sl.shape
+    above = sl > threshold
+    ax.imshow(sl, cmap="gray", vmin=vrange[0], vmax=vrange[1], interpolation="nearest")
+    overlay = np.zeros((h, w, 4), np.float32)
+    overlay[above] = (*colour, 0.35)
+    ax.imshow(overlay, interpolation="nearest")
+    if above.any() and not above.all():
+        ax.contour(above.astype(np.float32), levels=[0.5], colors=[outline], linewidths=0.8)
+    ax.set_title(label, fontsize=8)
+
+
 def plot_contact_sheet(
     vol: np.ndarray,
     threshold: float,
@@ -577,9 +1009,9 @@ def plot_contact_sheet(
     window: tuple[float, float] | None = None,
     units: str | None = None,
 ) -> None:
-    """Contact sheet: ``n_slices`` evenly spaced slices (grey), the region above
-    ``threshold`` tinted (translucent cyan) and outlined (yellow), labelled ``slice k``
-    (z index of the volume) and its depth in mm.
+    """Contact sheet: ``n_slices`` evenly spaced slices (grey, :func:`contact_sheet_zs`), the
+    region above ``threshold`` tinted (translucent cyan) and outlined (yellow), labelled
+    ``slice k`` (z index of the volume) and its depth in mm.
 
     Parameters
     ----------
@@ -603,31 +1035,17 @@ def plot_contact_sheet(
     """
     matplotlib.use("Agg")
 
-    nz = vol.shape[0]
-    n = max(1, min(int(n_slices), nz))
-    zs = np.unique(np.linspace(0, nz - 1, n).round().astype(int))
-    cols = int(np.ceil(np.sqrt(len(zs) * 1.3)))
-    rows = int(np.ceil(len(zs) / cols))
+    zs = contact_sheet_zs(vol.shape[0], n_slices)
+    rows, cols = contact_sheet_grid(len(zs))
     h, w = vol.shape[1:]
     panel_w = 2.6
     panel_h = panel_w * h / w + 0.3
     fig, axes = plt.subplots(rows, cols, figsize=(cols * panel_w, rows * panel_h), dpi=100, squeeze=False)
-    vmin, vmax = (0, 255 if vol.dtype == np.uint8 else max(int(vol.max()), 1)) if window is None else window
+    vrange = display_range(vol, window)
     for ax in axes.ravel():
         ax.axis("off")
     for ax, z in zip(axes.ravel(), zs, strict=False):
-        sl = vol[z]
-        above = sl > threshold
-        ax.imshow(sl, cmap="gray", vmin=vmin, vmax=vmax, interpolation="nearest")
-        overlay = np.zeros((h, w, 4), np.float32)
-        overlay[above] = (*colour, 0.35)
-        ax.imshow(overlay, interpolation="nearest")
-        if above.any() and not above.all():
-            ax.contour(above.astype(np.float32), levels=[0.5], colors=[outline], linewidths=0.8)
-        label = f"slice {z}"
-        if spacing_um_zyx is not None:
-            label += f"  (z = {z * spacing_um_zyx[0] / 1000:.2f} mm)"
-        ax.set_title(label, fontsize=8)
+        _draw_slice_panel(ax, vol[z], threshold, vrange, colour, outline, slice_label(z, spacing_um_zyx))
     shown = "" if window is None else f"; window {window[0]:g} .. {window[1]:g}"
     fig.suptitle(f"above threshold {threshold:.4g}{' ' + units if units else ''}: cyan, outlined yellow{shown}",
                  fontsize=9)

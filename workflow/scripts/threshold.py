@@ -2,6 +2,7 @@
 
 from pathlib import Path
 
+from grindstack.params import ThresholdParams
 from grindstack.provenance import write_provenance
 from grindstack.rulekit import rule_run
 from grindstack.volume import choose_threshold
@@ -13,9 +14,7 @@ with rule_run(snakemake, "threshold") as log:
         Path(snakemake.output.json),
         Path(snakemake.output.histogram),
         Path(snakemake.output.contact),
-        value=t["value"],
-        method=t["method"],
-        contact_sheet_slices=t["contact_sheet_slices"],
+        ThresholdParams.from_dict(t),
         qc_strict=snakemake.params.qc["strict"],
         qc_failed_dir=Path(snakemake.params.qc_failed_dir),
         specimen=snakemake.wildcards.specimen,

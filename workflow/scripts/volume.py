@@ -3,6 +3,7 @@
 from pathlib import Path
 
 from grindstack.io import image_info, registered_stack
+from grindstack.params import VolumeParams
 from grindstack.provenance import write_provenance
 from grindstack.retouch import find_masks
 from grindstack.rulekit import rule_run
@@ -23,13 +24,13 @@ with rule_run(snakemake, "volume") as log:
         Path(out.tif),
         Path(out.nrrd),
         Path(out.json),
+        VolumeParams.from_dict(p.volume),
         pixel_size_um=p.units["pixel_size_um"],
         slice_spacing_um=p.units["slice_spacing_um"],
         dropped_positions=dropped,
         masks=masks,
         dissection=dissection,
         log=log,
-        **p.volume,
     )
     write_provenance(
         Path(out.provenance),
