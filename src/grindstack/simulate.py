@@ -440,23 +440,8 @@ class SolidPhantom:
                 out = np.minimum(out, _lobe_sdf(X, np.asarray(Y, np.float32), Z_mm, lobe))
         return out
 
-    def voxelise(self, *, width: int, height: int, planes_z_mm, pixel_size_um: float,
-                 placement: Placement | None = None) -> np.ndarray:
-        """Bool mask ``(n_planes, height, width)`` (see :meth:`Phantom.voxelise`).
-
-        Parameters
-        ----------
-        width, height : int
-            Photo size in px.
-        planes_z_mm : sequence of float
-            Depths (mm) of the planes.
-        pixel_size_um : float
-            Pixel size in µm.
-        placement : Placement, optional
-            The run's placement.
-        """
-        grid = _RunGrid(self, width, height, pixel_size_um, placement)
-        return np.stack([grid.sdf_px(z) < 0 for z in planes_z_mm])
+    #: the same voxelisation as the trilobite's (its signed distance on the photo grid)
+    voxelise = Phantom.voxelise
 
     def to_json(self) -> dict:
         return {"kind": self.kind, "lobes": [list(lb) for lb in self.lobes],

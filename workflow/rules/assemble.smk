@@ -61,4 +61,4 @@ rule assembly_turntable:
         mem_mb=3000,
         runtime=30,
     script:
-        "../scripts/assembly_turntable.py"
+        "../scripts/turntable.py"
