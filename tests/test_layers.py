@@ -108,6 +108,11 @@ def test_no_function_longer_than_60_lines():
     assert not long, "functions over 60 lines: " + ", ".join(long)
 
 
+def _forget_digests():
+    code_digest.cache_clear()
+    module_imports.cache_clear()
+
+
 def test_code_digest_follows_the_import_graph(tmp_path, monkeypatch):
     assert {"register", "geometry", "imaging", "io", "qc"} <= set(module_closure("register"))
     assert "render" not in module_closure("register")
@@ -119,8 +124,31 @@ def test_code_digest_follows_the_import_graph(tmp_path, monkeypatch):
     (fake / "top.py").write_text("from grindstack.volume import build_volume\n")
     (fake / "other.py").write_text("import numpy\n")
     monkeypatch.setattr("grindstack.provenance.SRC", fake)
+    _forget_digests()
     before = code_digest("top"), code_digest("other")
     with open(fake / "io.py", "a", encoding="utf-8") as fh:
         fh.write("\n# changed\n")
+    _forget_digests()  # the digests are cached per process (a workflow's files do not change mid-run)
     after = code_digest("top"), code_digest("other")
+    _forget_digests()
     assert before[0] != after[0] and before[1] == after[1]
+
+
+def _imports_by_parsing(module: str) -> set[str]:
+    tree = ast.parse((SRC / f"{module}.py").read_text(encoding="utf-8"))
+    found = set()
+    for n in ast.walk(tree):
+        if isinstance(n, ast.ImportFrom) and n.module and n.module.split(".")[0] == "grindstack":
+            parts = n.module.split(".")
+            found.update([parts[1]] if len(parts) > 1 else [a.name for a in n.names])
+        elif isinstance(n, ast.Import):
+            found.update(a.name.split(".")[1] for a in n.names if a.name.startswith("grindstack."))
+    return {m for m in found if (SRC / f"{m}.py").is_file()}
+
+
+def test_the_fast_import_reader_agrees_with_a_full_parse():
+    """module_imports reads import lines with a regular expression (planning is faster so);
+    it must find exactly what Python's parser finds, in every module."""
+    modules = _modules()
+    assert sum(len(_imports_by_parsing(m)) for m in modules) > 40
+    assert {m: set(module_imports(m)) for m in modules} == {m: _imports_by_parsing(m) for m in modules}

@@ -9,11 +9,12 @@ changed algorithm reruns what it produced (Snakemake itself only watches the scr
 
 from __future__ import annotations
 
-import ast
 import datetime as _dt
+import functools
 import hashlib
 import json
 import platform
+import re
 from importlib import metadata
 from pathlib import Path
 
@@ -35,21 +36,24 @@ PACKAGES = (
 SRC = Path(__file__).resolve().parent
 
 
-def module_imports(name: str) -> set[str]:
-    """The grindstack modules that ``grindstack.<name>`` imports (its own source, parsed)."""
-    tree = ast.parse((SRC / f"{name}.py").read_text(encoding="utf-8"))
+_IMPORT_RE = re.compile(
+    r"^from grindstack\.(\w+)|^import grindstack\.(\w+)|^from grindstack import (?:\(([^)]*)\)|([^\n]*))", re.M)
+
+
+@functools.cache
+def module_imports(name: str) -> frozenset[str]:
+    """The grindstack modules that ``grindstack.<name>`` imports.
+
+    Read from the module-level import statements of its source (a regular expression, not a
+    parse: planning the workflow computes these for every rule, and imports inside
+    functions are not allowed in the package, tests/test_layers.py).
+    """
     found = set()
-    for node in ast.walk(tree):
-        if isinstance(node, ast.ImportFrom):
-            # absolute (grindstack.x) or relative (.x) imports of the package's own modules
-            parts = ("grindstack." * (node.level > 0) + (node.module or "")).strip(".").split(".")
-            if parts[0] == "grindstack":
-                found.add(parts[1] if len(parts) > 1 else None)
-                if len(parts) == 1:  # from grindstack import x
-                    found.update(a.name for a in node.names)
-        elif isinstance(node, ast.Import):
-            found.update(a.name.split(".")[1] for a in node.names if a.name.startswith("grindstack."))
-    return {m for m in found if m and (SRC / f"{m}.py").is_file()}
+    for module, imported, names_in_parens, names in _IMPORT_RE.findall((SRC / f"{name}.py").read_text("utf-8")):
+        found.update((module, imported))
+        for entry in (names_in_parens or names).split(","):  # from grindstack import x as y, z
+            found.add(entry.split("#")[0].strip().split(" ")[0])
+    return frozenset(m for m in found if m and (SRC / f"{m}.py").is_file())
 
 
 def module_closure(*names: str) -> list[str]:
@@ -64,6 +68,7 @@ def module_closure(*names: str) -> list[str]:
     return sorted(seen)
 
 
+@functools.cache
 def code_digest(*modules: str) -> str:
     """SHA-256 (first 16 hex digits) of the source of ``grindstack.<module>`` and of every
     grindstack module it imports (the import graph, :func:`module_closure`): a rule gives its
