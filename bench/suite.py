@@ -306,9 +306,10 @@ def stage_mesh(a):
     # accuracy: the decimated mesh against the true fossil surface (zero level of the phantom's
     # signed distance on the slice planes, in the registered frame), both ways, and the volume
     # against the truth's voxel count
+    from grindstack.meshio import read_mesh
     from grindstack.simulate import load_truth, truth_surface_mm
 
-    vm, fm = M.read_mesh(out / "m.ply")
+    vm, fm = read_mesh(out / "m.ply")
     vt, ft = truth_surface_mm(Path(a["run"]), _crop_box(Path(a["reg"])))
     rng = np.random.default_rng(0)
     qm = vm[rng.choice(len(vm), min(len(vm), 300_000), replace=False)]

@@ -3,6 +3,7 @@ ones below, there is no import cycle, imports are absolute and at module top, an
 ``code_digest`` covers every module its stage imports."""
 
 import ast
+import re
 import sys
 from pathlib import Path
 
@@ -152,3 +153,34 @@ def test_the_fast_import_reader_agrees_with_a_full_parse():
     modules = _modules()
     assert sum(len(_imports_by_parsing(m)) for m in modules) > 40
     assert {m: set(module_imports(m)) for m in modules} == {m: _imports_by_parsing(m) for m in modules}
+
+
+RULES = Path(__file__).resolve().parents[1] / "workflow" / "rules"
+SCRIPTS = RULES.parent / "scripts"
+
+
+def _rules_with_digest_and_script() -> list[tuple[str, str, str]]:
+    """``(rule, digest module, script)`` of every rule that has both."""
+    found = []
+    for smk in sorted(RULES.glob("*.smk")):
+        for block in re.split(r"^rule ", smk.read_text(encoding="utf-8"), flags=re.M)[1:]:
+            digest = re.search(r'code=code_digest\("(\w+)"\)', block)
+            script = re.search(r'"\.\./scripts/(\w+)\.py"', block)
+            if digest and script:
+                found.append((block.split(":")[0], digest.group(1), script.group(1)))
+    return found
+
+
+def test_each_rule_digest_covers_the_modules_its_script_uses():
+    """A rule reruns when the code it runs changes: its code_digest module, with everything
+    that imports, includes every grindstack module its script imports."""
+    rules = _rules_with_digest_and_script()
+    assert len(rules) > 20
+    missing = []
+    for rule, digest, script in rules:
+        text = (SCRIPTS / f"{script}.py").read_text(encoding="utf-8")
+        used = set(re.findall(r"^from grindstack\.(\w+) import", text, re.M)) - {"rulekit", "provenance"}
+        lacking = used - set(module_closure(digest))
+        if lacking:
+            missing.append(f"{rule} ({script}.py): {sorted(lacking)} not in code_digest({digest!r})")
+    assert not missing, missing

@@ -4,9 +4,11 @@ before any job, resource models, part lists and targets — without Snakemake.""
 import os
 from pathlib import Path
 
+import nrrd
 import numpy as np
 import pytest
 import tifffile
+from tomo_files import box_volume, write_nrrd
 
 from grindstack.io import InputError, write_image
 from grindstack.project import Project, fingerprint, list_masks, list_raw_folder, parse_part
@@ -155,3 +157,32 @@ def test_small_helpers(tmp_path):
         (m / name).write_bytes(b"x")
     assert [Path(x).name for x in list_masks(m)] == ["s001.png", "s002.tif"]
     assert list_masks(tmp_path / "none") == []
+
+
+def test_a_dissections_colour_is_display_only_and_names_are_checked(workdir):
+    _photos(workdir / "p", 3, 1)
+    extra = {"dissections": {"p": {"head": {"roi": [0, 0, 10, 10], "colour": "#ff8000"}}}}
+    p = _project(workdir, ["p\tp\t40\t20"], extra)
+    assert p.dissection("p", "head") == {"roi": [0, 0, 10, 10], "roi_mode": "keep", "name": "head"}
+    assert p.turntable_colours("p", "head") == [p.specimen_colours("p")["head"]]
+    for bad in ("Objects", "whole_removed", "tail_xray"):
+        with pytest.raises(InputError, match="would share file names"):
+            _project(workdir, ["p\tp\t40\t20"], {"dissections": {"p": {bad: {"roi": [0, 0, 10, 10]}}}})
+
+
+def test_tomographic_inputs_list_their_data_and_refuse_masks(workdir):
+    vol = box_volume()
+    nrrd.write(str(workdir / "ct.nhdr"), vol.transpose(2, 1, 0), {"space directions": np.eye(3) * 0.5,
+                                                                  "space": "left-posterior-superior"},
+               detached_header=True)
+    write_nrrd(workdir / "one.nrrd", vol, (0.5, 0.5, 0.5))
+    p = _project(workdir, ["ct\tct.nhdr\t\t", "one\tone.nrrd\t\t"])
+    assert set(p.tomo) == {"ct", "one"}
+    assert [Path(f).name for f in p.raw_files("ct")] == ["ct.nhdr", "ct.raw.gz"]  # the detached data too
+    assert p.raw_files("one") == ("one.nrrd",)
+    assert "results/ct/registered/transforms.tsv" not in p.all_targets()
+    assert set(p.viewer_page_inputs("ct")) == {"glb", "volume", "volume_json"}
+    (workdir / "masks").mkdir()
+    (workdir / "masks" / "s001.png").write_bytes(b"x")
+    with pytest.raises(InputError, match="masks/ holds retouch masks|masks holds retouch masks"):
+        _project(workdir, ["ct\tct.nhdr\t\t"], {"dissections": {"ct": {"part": {"mask_dir": "masks"}}}})

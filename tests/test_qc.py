@@ -21,6 +21,7 @@ from grindstack import qc
 from grindstack import register as R
 from grindstack import simulate as S
 from grindstack.io import InputError, discover_slices, read_image, write_image
+from grindstack.meshio import read_mesh
 from grindstack.params import MeshParams, RegisterParams
 from grindstack.volume import fossil_mode_excess, threshold_checks
 
@@ -280,7 +281,7 @@ def _truth_distances(tmp: Path, sp: str, run: str = "whole"):
     truth = S.load_truth(tmp / f"results/simulated/s/{run}")
     px, dz = truth["pixel_size_um"] / 1000, truth["slice_spacing_um"] / 1000
     tv, tf = S.truth_surface_mm(tmp / f"results/simulated/s/{run}", box)
-    mv, mf = M.read_mesh(tmp / f"results/{sp}/mesh/whole.ply")
+    mv, mf = read_mesh(tmp / f"results/{sp}/mesh/whole.ply")
     w, h, n = (box[2] - box[0]) * px, (box[3] - box[1]) * px, truth["n_slices"]
 
     def inner(p):
@@ -330,7 +331,7 @@ def test_scenario_thin_tube_survives_meshing(tmp_path):
     xy = xyk[:, :2] @ m[:2, :2].T + m[:2, 2] - np.array([crop["x0"], crop["y0"]])
     centre = np.c_[xy * px, xyk[:, 2] * dz]
     inside = (xyk[:, 2] > 1) & (xyk[:, 2] < truth["n_slices"] - 2)
-    mv, mf = M.read_mesh(tmp_path / "results/tube/mesh/whole.ply")
+    mv, mf = read_mesh(tmp_path / "results/tube/mesh/whole.ply")
     d = M.point_surface_distances(centre[inside], mv, mf) / px
     assert np.percentile(d, 95) < 3.0, d.max()  # the surface runs around the tube's centreline everywhere
     stats = json.loads((tmp_path / "results/tube/mesh/whole_stats.json").read_text())

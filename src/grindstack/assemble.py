@@ -2077,7 +2077,7 @@ def _vertex_colours(records: list[dict], labels: np.ndarray) -> np.ndarray:
 
 def _mesh_parts(records: list[dict], verts, faces, labels) -> list[MeshPart]:
     """The merged mesh split by part (a face belongs to its first vertex's part), one
-    :class:`grindstack.mesh.MeshPart` per part that has faces, in its colour."""
+    :class:`grindstack.meshio.MeshPart` per part that has faces, in its colour."""
     face_labels = labels[faces[:, 0]]
     mesh_parts = []
     for rec in records:

@@ -286,7 +286,7 @@ class RenderParams(StageParams):
     preset : str
         ``preview`` (16 samples, 480x480 px) or ``publication`` (256 samples, 1920x1080 px,
         deeper light paths, a 512-sample poster); supplies ``resolution`` and ``samples`` where
-        they are None (``grindstack.render.PRESETS``).
+        they are None (:data:`PRESETS`).
     frames : int
         Frames per full turn; frame ``i`` is at ``direction * 360 * i / frames`` degrees.
     fps : float

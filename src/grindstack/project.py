@@ -24,10 +24,12 @@ from grindstack import config as gcfg
 from grindstack import io as gio
 from grindstack.palette import object_colours, xray_colormap_lut
 from grindstack.params import resolve_preset
-from grindstack.tomo import probe_tomo
+from grindstack.tomo import probe_tomo, source_files
 
 RES = "results"
 TIFF_SUFFIXES = (".tif", ".tiff")
+#: a dissection named like this would share file names with another reconstruction's outputs
+RESERVED_RECON_SUFFIXES = ("_removed", "_xray", "_turntable", "_side_by_side", "_stats", "_timing", "_poster")
 
 
 def parse_part(name: str) -> tuple[str, str]:
@@ -131,9 +133,9 @@ class Project:
         """``((path, bytes, mtime_ns), ...)`` of a specimen's raw photos in name order: the
         image files of its raw_dir, or the raw_dir itself when it is a multi-page TIFF."""
         d = Path(self.specimens[sp]["raw_dir"])
-        if d.is_file():
-            st = d.stat()
-            return ((str(d), st.st_size, st.st_mtime_ns),)
+        if d.is_file():  # a multi-page TIFF, or a NIfTI/NRRD volume (with an .nhdr's data file)
+            files = source_files(d) if sp in self.tomo else [d]
+            return tuple((str(f), f.stat().st_size, f.stat().st_mtime_ns) for f in files if f.is_file())
         return list_raw_folder(d, any_suffix=sp in self.tomo)
 
     def raw_files(self, sp: str) -> tuple[str, ...]:
@@ -269,7 +271,7 @@ class Project:
         """The dissection's definition (with its name), or None for the whole specimen."""
         if recon == "whole":
             return None
-        d = dict(self.config["dissections"][sp][recon])
+        d = {k: v for k, v in self.config["dissections"][sp][recon].items() if k != "colour"}  # colour: display only
         d["name"] = recon
         return d
 
@@ -335,7 +337,8 @@ class Project:
         for i, _, sp, recon in self.assembly_part_specs(asm):
             files[f"volume{i}"] = f"{RES}/{sp}/volume/{recon}.tif"
             files[f"volume_json{i}"] = f"{RES}/{sp}/volume/{recon}.json"  # its average-down origin
-            files[f"threshold{i}"] = f"{RES}/{sp}/threshold/threshold.json"  # read in fossil mode only
+            if self.config["render"]["xray_mode"] == "fossil":  # mean and max show the whole grey volume
+                files[f"threshold{i}"] = f"{RES}/{sp}/threshold/threshold.json"
         return files
 
     def assembly_mesh_params(self, asm: str) -> dict:
@@ -477,15 +480,23 @@ class Project:
         if method not in gcfg.TOMO_REGISTER_METHODS:
             raise gio.InputError(f"{where}: register_method {method!r} is not available for a {kind} input, which "
                                  "is one aligned volume; empty the register_method cell (or set it to none)")
-        if list_masks(self.mask_dir(sp)):
-            raise gio.InputError(f"{where}: {self.mask_dir(sp)} holds retouch masks, which are not supported for a "
-                                 f"{kind} input yet; move them away (dissections with slices and roi work)")
+        mask_dirs = [self.mask_dir(sp)] + [Path(d["mask_dir"]) for d in self.config["dissections"].get(sp, {}).values()
+                                           if d.get("mask_dir")]
+        for folder in mask_dirs:
+            if list_masks(folder):
+                raise gio.InputError(f"{where}: {folder} holds retouch masks, which are not supported for a {kind} "
+                                     "input yet; move them away (dissections with slices and roi work)")
 
     def check_dissections(self) -> None:
         """Every dissection belongs to a specimen of the sheet."""
-        for sp in self.config["dissections"]:
+        for sp, dissections in self.config["dissections"].items():
             if sp not in self.specimens:
                 raise gio.InputError(f"config: dissections: specimen {sp!r} is not in {self.config['specimens']}")
+            for name in dissections:
+                if name.lower() in ("whole", "objects") or name.lower().endswith(RESERVED_RECON_SUFFIXES):
+                    raise gio.InputError(
+                        f"config: dissections: {sp}: {name!r} would share file names with the outputs of another "
+                        f"reconstruction (whole, objects.glb, <name>_removed.ply, <name>_xray.mp4, ...); rename it")
 
     def check_xray_colormap(self) -> None:
         """``render.xray_colormap`` is grey or a colormap matplotlib knows."""

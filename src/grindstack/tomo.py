@@ -484,6 +484,26 @@ def read_tomo(raw_dir: Path, *, slice_spacing_um: float | None = None,
     return tv, spacing, source
 
 
+def source_files(raw_dir: Path) -> list[Path]:
+    """The files a tomographic input is read from: the file itself, and for a detached NRRD
+    header (``.nhdr``) also its data file (so replacing the data reruns the specimen).
+
+    Parameters
+    ----------
+    raw_dir : Path
+        A DICOM series folder, or a NIfTI, NRRD or TIFF file.
+    """
+    p = Path(raw_dir)
+    if p.is_dir():
+        return visible_files(p)
+    files = [p]
+    if p.suffix.lower() == ".nhdr":
+        data = nrrd.read_header(str(p)).get("data file")
+        if isinstance(data, str) and " " not in data.strip() and data.strip().upper() != "LIST":
+            files.append(p.parent / data.strip())  # relative to the header, as NRRD says
+    return files
+
+
 def probe_tomo(raw_dir: Path) -> tuple[int, int, int, int]:
     """``(slices, height, width, bytes per voxel)`` of a tomographic input from its
     header(s) alone (cheap: for resource estimates when the workflow is planned).
