@@ -653,8 +653,8 @@ def test_mesh_specimen_writes_removed_islands_and_timings(tmp_path):
     assert "timings_s" not in json.loads((tmp_path / "s.json").read_text())
     stats = M.mesh_specimen(tif, tmp_path / "threshold.json", MeshParams(min_island_voxels=0), **kw)
     assert stats["islands"]["removed"] == 0
-    rv, rf = MIO.read_mesh(tmp_path / "r.ply")
-    assert len(rv) == 0 and len(rf) == 0
+    header = (tmp_path / "r.ply").read_bytes().split(b"end_header")[0]  # readers refuse an empty mesh
+    assert header.startswith(b"ply") and b"element vertex 0" in header and b"element face 0" in header
 
 
 def test_downsample_volume_is_the_block_mean():

@@ -118,7 +118,8 @@ def test_determinism_byte_identical(reference, tmp_path):
     assert timing["timings_s"]["total_s"] > 0
     assert "timings_s" not in json.loads((d / "results/mini_part/mesh/whole_stats.json").read_text())
     slices = tree_hashes(reference / "results/mini_part/registered/slices")
-    assert len(slices) == 14, sorted(slices)  # mini_part: 14 slices (the 28-slice nodule split in two)
+    pngs = [name for name in slices if name.endswith(".png")]  # (and Snakemake's .snakemake_timestamp)
+    assert len(pngs) == 14, sorted(slices)  # mini_part: 14 slices (the 28-slice nodule split in two)
     assert tree_hashes(d / "results/mini_part/registered/slices") == slices
 
 

@@ -34,6 +34,7 @@ import pytest
 import yaml
 
 from grindstack import config as gcfg
+from grindstack.config import PHOTO_SPACING_COLUMNS
 
 REPO = Path(__file__).resolve().parents[1]
 CONFIG_SCHEMA = REPO / "workflow" / "schemas" / "config.schema.yaml"
@@ -244,7 +245,12 @@ def test_readme_sheet_table_matches_the_schema(sheet_keys):
     assert len(listed) == len(rows), "config/README.md lists a sheet column twice"
     schema = {k.path: k for k in sheet_keys}
     assert set(listed) == set(schema), (sorted(set(listed) - set(schema)), sorted(set(schema) - set(listed)))
-    wrong = {c: cell for c, cell in listed.items() if cell != ("yes" if schema[c].required else "no")}
+    # the spacing columns are required for photographs only (config.PHOTO_SPACING_COLUMNS): the
+    # schema cannot say so, the code checks it, and the README says "photos: yes"
+    expected = {c: "yes" if schema[c].required else ("photos: yes" if c in PHOTO_SPACING_COLUMNS else "no")
+                for c in listed}
+    assert set(PHOTO_SPACING_COLUMNS) <= set(listed)
+    wrong = {c: cell for c, cell in listed.items() if cell != expected[c]}
     assert not wrong, f"config/README.md: the required cell is wrong for {wrong}"
 
 
