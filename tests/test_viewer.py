@@ -30,6 +30,7 @@ from selenium.webdriver import ActionChains
 from selenium.webdriver.chrome.service import Service
 
 from grindstack import palette, viewer
+from grindstack.io import write_volume_tiff
 from grindstack.mesh import isosurface
 from grindstack.meshio import MeshPart, export_mesh, read_glb, read_mesh
 
@@ -356,3 +357,24 @@ def test_measure_the_testcube_edge(browser, shared_data, tmp_path):
     assert browser.execute_script("const o = window.gsViewer.objects.cube; return [o.mesh.visible, o.proxy.visible]") \
         == [True, False]
     assert console_errors(browser) == []
+
+
+def test_volume_layer_places_a_ct_volumes_slices_like_its_mesh(tmp_path):
+    """A tomographic volume (int16 HU, averaged down 2x in x/y and 3x in z, so its first
+    voxel's centre is shifted): one JPEG per slice through the stored window, the extent of
+    the voxel edges, and the average-down origin as the layer's translation."""
+    vol = np.full((5, 6, 8), -1000, np.int16)
+    vol[2, 2:4, 3:6] = 400
+    tif = tmp_path / "whole.tif"
+    write_volume_tiff(tif, vol, (1500.0, 500.0, 250.0), window=(-1000.0, 1000.0), values="HU")
+    (tmp_path / "whole.json").write_text(json.dumps({"xy_factor": 2, "z_factor": 3}))
+    lay = viewer.volume_layer(tif, name="ct")
+    assert len(lay.jpegs) == 5 and lay.image_of_position == [0, 1, 2, 3, 4]
+    assert lay.spacing_mm == pytest.approx(1.5)
+    np.testing.assert_allclose(lay.extent_mm, [-0.125, -0.25, 7.5 * 0.25, 5.5 * 0.5])
+    # origin = (f - 1) / 2 of the original voxels: x 0.5 * 0.125 mm, y 0.5 * 0.25 mm, z 1 * 0.5 mm
+    np.testing.assert_allclose(np.asarray(lay.matrix_mm)[:3, 3], [0.0625, 0.125, 0.5])
+    bright = np.asarray(Image.open(io_module.BytesIO(lay.jpegs[2])).convert("L"), float)
+    dark = np.asarray(Image.open(io_module.BytesIO(lay.jpegs[0])).convert("L"), float)
+    assert dark.max() < 20 and bright.max() > 150  # -1000 HU black, 400 HU at 70 % of the window
+    assert "volume" in lay.frame

@@ -75,6 +75,8 @@ class PhotoLayer:
     image_of_position: list[int]
     slice_names: list[str]
     matrix_mm: list[list[float]] = field(default_factory=lambda: np.eye(4).tolist())
+    #: what the page's axes mean, in words
+    frame: str = "x = column, y = row of the registered slices, z = grinding depth (stack position x spacing)"
 
 
 # ----------------------------------------------------------------------------- objects
@@ -321,7 +323,7 @@ def page_meta(objects: list[MeshPart], layers: list[PhotoLayer], *, title: str, 
         "title": title,
         "kind": kind,
         "units": "mm",
-        "frame": "x = column, y = row of the registered slices, z = grinding depth (stack position x spacing)",
+        "frame": layers[0].frame if layers else PhotoLayer.frame,
         "bbox_mm": [allv.min(axis=0).tolist(), allv.max(axis=0).tolist()],
         "objects": [{"name": o.name, "colour": linear_to_hex(o.rgba[:3]), "faces": int(len(o.faces)),
                      "vertices": int(len(o.verts)), "orbit_faces": orbit.get(o.name, 0)} for o in objects],
@@ -423,6 +425,7 @@ def volume_layer(volume_tif: Path, *, name: str, max_px: int = DEFAULT_SLICE_MAX
         image_of_position=list(range(len(vol))),
         slice_names=[f"slice {k}" for k in range(len(vol))],
         matrix_mm=matrix.tolist(),
+        frame="x = column, y = row of the volume's slices, z = slice position x spacing (the file's axes)",
     )
 
 
