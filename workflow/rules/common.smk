@@ -8,7 +8,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(workflow.basedir) / "src"))
 
 from grindstack.io import InputError  # noqa: E402
-from grindstack.project import RES, Project, parse_part  # noqa: E402
+from grindstack.project import RES, Project  # noqa: E402
 from grindstack.provenance import code_digest, data_digest  # noqa: E402
 from grindstack.qc import run_summary  # noqa: E402
 

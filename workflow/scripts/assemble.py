@@ -7,24 +7,11 @@ from grindstack.provenance import write_provenance
 from grindstack.rulekit import rule_run
 
 with rule_run(snakemake, "assemble") as log:
-    out, p, inp = snakemake.output, snakemake.params, snakemake.input
-    parts = []
-    for i, part in enumerate(p.parts):
-        parts.append(
-            {
-                "name": part["name"],
-                "mesh_ply": Path(inp[f"mesh{i}"]),
-                "slices_dir": Path(inp[f"slices{i}"]),
-                "transforms_tsv": Path(inp[f"transforms{i}"]),
-                "pixel_size_um": part["pixel_size_um"],
-                "slice_spacing_um": part["slice_spacing_um"],
-                "placement": part["placement"],
-                "colour": part["colour"],
-                "channel": part["channel"],
-                "volume_tif": Path(inp[f"volume{i}"]) if f"volume{i}" in inp.keys() else None,
-                "threshold_json": Path(inp[f"threshold{i}"]) if f"threshold{i}" in inp.keys() else None,
-            }
-        )
+    out, p = snakemake.output, snakemake.params
+    # the parts as grindstack.project.Project.assembly_parts lists them, with the files each is
+    # made from (the same paths are the rule's declared inputs)
+    files = ("mesh_ply", "slices_dir", "transforms_tsv", "volume_tif", "threshold_json")
+    parts = [{k: Path(v) if k in files and v is not None else v for k, v in part.items()} for part in p.parts]
     result = assemble_parts(
         parts,
         out_glb=Path(out.glb),
@@ -37,12 +24,10 @@ with rule_run(snakemake, "assemble") as log:
         mesh_params=dict(p.mesh),
         log=log,
     )
-    joined = [str(part["volume_tif"]) for part in parts if part["volume_tif"] is not None]
-    joined += [str(part["threshold_json"]) for part in parts if part["threshold_json"] is not None]
     write_provenance(
         Path(out.provenance),
-        inputs=[inp[f"mesh{i}"] for i in range(len(parts))] + [inp[f"transforms{i}"] for i in range(len(parts))]
-        + joined,
+        inputs=[part[k] for k in ("mesh_ply", "transforms_tsv") for part in parts]
+        + [part[k] for k in ("volume_tif", "threshold_json") for part in parts if part[k] is not None],
         params={"parts": p.parts, "gap_mm": p.gap_mm, "icp_refine": p.icp_refine, "mesh": p.mesh, "code": p.code},
         outputs=[out.glb, out.ply, out.stl, out.placement],
     )
