@@ -134,7 +134,7 @@ from grindstack.mesh import (
     point_surface_distances,
 )
 from grindstack.meshio import MeshPart, export_glb, export_mesh, read_mesh, vertex_normals
-from grindstack.palette import PALETTE
+from grindstack.palette import palette_colour
 from grindstack.params import MeshParams
 
 _LOG = logging.getLogger("grindstack.assemble")
@@ -1853,7 +1853,7 @@ def _check_distinct_halves(ref: dict, part: dict, ref_face: np.ndarray, face: np
 def _colour(part: dict, i: int) -> list[float]:
     c = part.get("colour")
     if c is None:
-        return [float(v) for v in PALETTE[i % len(PALETTE)]]
+        return [float(v) for v in palette_colour(i)]
     c = [float(v) for v in c]
     if len(c) != 3 or min(c) < 0 or max(c) > 1:
         raise InputError(f"assembly part {part['name']!r}: colour {part.get('colour')!r} must be [r, g, b] in 0..1")
@@ -2150,8 +2150,9 @@ def assemble_parts(parts: list[dict], *, out_glb: Path, out_ply: Path, out_stl: 
         ``volume_tif`` and ``threshold`` or ``threshold_json``; ``placement`` is
         ``"identity"``, ``"auto"`` (relative to the first part) or
         ``{"mirror", "rotate_deg", "translate_mm"}`` (see :func:`manual_matrix`);
-        ``colour`` ``[r, g, b]`` (0..1) or None (then :data:`PALETTE`). The first part is
-        the reference and may not be ``auto``.
+        ``colour`` ``[r, g, b]`` (0..1) or None (then
+        :func:`grindstack.palette.palette_colour`). The first part is the reference and may
+        not be ``auto``.
     out_glb, out_ply, out_stl : Path
         The merged model (mm): glTF binary with one object and material per part, binary
         PLY with per-vertex colours (each part its colour), binary STL.
