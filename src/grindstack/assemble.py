@@ -2150,9 +2150,8 @@ def assemble_parts(parts: list[dict], *, out_glb: Path, out_ply: Path, out_stl: 
         ``volume_tif`` and ``threshold`` or ``threshold_json``; ``placement`` is
         ``"identity"``, ``"auto"`` (relative to the first part) or
         ``{"mirror", "rotate_deg", "translate_mm"}`` (see :func:`manual_matrix`);
-        ``colour`` ``[r, g, b]`` (0..1) or None (then
-        :func:`grindstack.palette.palette_colour`). The first part is the reference and may
-        not be ``auto``.
+        ``colour`` ``[r, g, b]`` (0..1) or None (the palette's). The first part is the
+        reference and may not be ``auto``.
     out_glb, out_ply, out_stl : Path
         The merged model (mm): glTF binary with one object and material per part, binary
         PLY with per-vertex colours (each part its colour), binary STL.
