@@ -35,6 +35,9 @@ register:
   intensity_reference: neighbour  # neighbour | datum
   max_angle_deg: 3.0      # rotation search range of the intensity method
 
+scale:
+  slab_slices: 50        # slices per registration and volume job: N jobs run one specimen on N cores or nodes
+
 video:
   fps: 12
   max_width: 800          # slice videos are resized to at most this width (px), 0 = keep

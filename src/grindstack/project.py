@@ -109,6 +109,7 @@ class Project:
         self.raw_listing = functools.cache(self._raw_listing)
         self.specimen_shape = functools.cache(self._specimen_shape)
         self.raw_slice_count = functools.cache(self._raw_slice_count)
+        self.slice_names = functools.cache(self._slice_names)
 
     @classmethod
     def load(cls, config: dict, schemas: Path) -> Project:
@@ -260,6 +261,52 @@ class Project:
                       "viewer_page": 100}
         base = {"mesh": 10, "xray": 10, "viewer_page": 10}.get(rule, 5)
         return base + self.n_slices(name) // per_minute[rule]
+
+    # ------------------------------------------------------------------ slabs
+
+    def slab_size(self, sp: str) -> int:
+        """Slices per slab (``scale.slab_slices``), rounded up to a multiple of the specimen's
+        ``volume.z_factor`` so that no z block of the volume straddles two slabs."""
+        zf = int(self.params[sp]["volume"]["z_factor"])
+        return -(-int(self.config["scale"]["slab_slices"]) // zf) * zf
+
+    def slabs(self, sp: str) -> list[str]:
+        """The slab wildcards of a photo specimen (``0000``, ``0001``, ...): one registration
+        and one volume job each."""
+        n = max(1, self.n_slices(sp))
+        return [f"{k:04d}" for k in range(-(-n // self.slab_size(sp)))]
+
+    def slab_positions(self, sp: str, slab: str) -> range:
+        """The stack positions (0-based, dropped slices included) of one slab."""
+        s = self.slab_size(sp)
+        k = int(slab)
+        return range(k * s, min((k + 1) * s, self.n_slices(sp)))
+
+    def _slice_names(self, sp: str) -> tuple[str, ...] | None:
+        """The photos' slice names in stack order, or None while unknown (simulated photos not
+        made yet, or a folder the register job will refuse with its own error)."""
+        if self.simulated_source(sp) is not None:  # the simulator's names (simulate.py), known before it runs
+            return tuple(f"slice_{k + 1:04d}" for k in range(self.n_slices(sp)))
+        disc = self.params[sp]["discovery"]
+        try:
+            slices = gio.discover_slices(Path(self.specimens[sp]["raw_dir"]), order=disc["order"],
+                                         allow_gaps=disc["allow_gaps"])
+        except (gio.InputError, OSError):
+            return None
+        return tuple(s.name for s in slices)
+
+    def slab_mask_inputs(self, sp: str, recon: str, slab: str) -> list[str]:
+        """The retouch masks a volume slab reads: those of its slices (every mask of the
+        reconstruction while the slice names are not known yet), so that editing one mask
+        reruns one slab."""
+        files = self.mask_inputs(sp, recon)
+        names = self.slice_names(sp)
+        if names is None:
+            return files
+        inside = {names[i] for i in self.slab_positions(sp, slab) if i < len(names)}
+        known = set(names)
+        # a mask named like no slice goes to every slab: its job refuses it, naming the file
+        return [f for f in files if Path(f).stem in inside or Path(f).stem not in known]
 
     # ------------------------------------------------------------------ reconstructions
 

@@ -106,6 +106,13 @@ properties:
         description: "intensity method: register each slice to the previous one (neighbour, with drift control) or to the datum"
       max_angle_deg: {type: number, minimum: 0, maximum: 45, default: 3.0, description: "intensity method: rotation search range, ± degrees"}
     additionalProperties: false
+  scale:
+    type: object
+    description: splitting one specimen over several jobs (registration and volume run one job per slab of slices)
+    properties:
+      slab_slices: {type: integer, minimum: 1, default: 50, description: "slices per registration and volume job (a slab; rounded up to a multiple of the specimen's volume.z_factor)"}
+    additionalProperties: false
+    default: {}
   video:
     type: object
     description: the level-equalised slice videos (results/<specimen>/video/)
