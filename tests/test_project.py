@@ -92,11 +92,37 @@ def test_resource_models_from_the_real_size(workdir):
     p = _project(workdir, ["a\traw\t40\t40"], {"volume": {"xy_factor": 2}})
     assert p.slice_mb("a") == pytest.approx(6.0)
     assert p.volume_mb("a") == pytest.approx(120 * 2.0 / 4)  # one channel, xy halved
-    assert p.mem_mb("register", "a") == 500 + 120 * 6
-    assert p.mem_mb("volume", "a") == int(500 + 3 * 60 + 20 * 6)
-    assert p.mem_mb("mesh", "a") == int(800 + 60 * 5)
-    assert p.runtime_min("register", "a") == 5 + 2
-    assert p.runtime_min("mesh", "a") == 10 + 2
+    # slabs of 50 slices (the default): 50, 50 and the last 20
+    assert p.slabs("a") == ["0000", "0001", "0002"]
+    assert [len(p.slab_positions("a", s)) for s in p.slabs("a")] == [50, 50, 20]
+    assert p.mem_mb("register_fit", "a", "0000") == 500 + 40 * 6
+    assert p.mem_mb("volume_slab", "a", "0000") == int(500 + 3 * 25 + 20 * 6)
+    assert p.mem_mb("volume_slab", "a", "0002") == int(500 + 3 * 10 + 20 * 6)
+    # the gather streams slab by slab: bounded by the largest slab, not the specimen
+    assert p.mem_mb("volume", "a") == int(600 + 4 * 25)
+    assert p.mem_mb("mesh", "a") == int(800 + 4 * 25 + 60)  # mesh.downsample 1: the mesh of the whole volume
+    # minutes: photos of 6 MB count 2.5 times a 1000x800 photo
+    assert p.runtime_min("register_fit", "a", "0000") == 5 + int(50 * 2.5 // 60)
+    assert p.runtime_min("register_fit", "a", "0002") == 5 + int(20 * 2.5 // 60)
+    assert p.runtime_min("mesh", "a") == 10 + int(120 * 2.5 // 50)
+
+
+def test_slabs_follow_the_z_factor_and_masks_go_to_their_slab(workdir):
+    _photos(workdir / "raw", 23, 1)
+    (workdir / "retouch" / "a").mkdir(parents=True)
+    p = _project(workdir, ["a\traw\t40\t40"], {"scale": {"slab_slices": 7}, "volume": {"z_factor": 3}})
+    names = p.slice_names("a")
+    assert len(names) == 23
+    # 7 rounded up to 9 (a multiple of z_factor 3): no z block straddles two slabs
+    assert p.slab_size("a") == 9 and p.slabs("a") == ["0000", "0001", "0002"]
+    assert list(p.slab_positions("a", "0002")) == list(range(18, 23))
+    for i in (2, 12):
+        write_image(workdir / "retouch" / "a" / f"{names[i]}.png", np.zeros((2, 2, 3), np.uint8))
+    write_image(workdir / "retouch" / "a" / "nonsense.png", np.zeros((2, 2, 3), np.uint8))
+    got = {s: sorted(Path(f).stem for f in p.slab_mask_inputs("a", "whole", s)) for s in p.slabs("a")}
+    # a mask named like no slice goes to every slab, whose job refuses it by name
+    assert got == {"0000": sorted([names[2], "nonsense"]), "0001": sorted([names[12], "nonsense"]),
+                   "0002": ["nonsense"]}
 
 
 def test_parts_targets_and_render_settings(workdir):

@@ -224,9 +224,21 @@ class Project:
         """Sum of the volumes of an assembly's parts, MB."""
         return sum(self.volume_mb(parse_part(p["part"])[0]) for p in self.config["assemblies"][asm]["parts"])
 
-    def mem_mb(self, rule: str, name: str) -> int:
-        """Memory (MB) the job of ``rule`` for specimen or assembly ``name`` needs: a model of
-        what the stage holds at once (photos in flight, the volume, its float copies)."""
+    def slab_slices(self, sp: str, slab: str | None) -> int:
+        """Slices a job of ``sp`` works on: its slab's (the last one may be shorter), or the
+        whole stack's for a specimen-wide job (``slab`` None)."""
+        return self.n_slices(sp) if slab is None else len(self.slab_positions(sp, slab))
+
+    def slab_volume_mb(self, sp: str, slab: str | None = None) -> float:
+        """The grey volume of one slab (or of the whole specimen) after the average-down, MB."""
+        return self.volume_mb(sp) * self.slab_slices(sp, slab) / max(1, self.n_slices(sp))
+
+    def mem_mb(self, rule: str, name: str, slab: str | None = None) -> int:
+        """Memory (MB) the job of ``rule`` for specimen or assembly ``name`` (and ``slab``, for
+        the slab jobs) needs: a model of what the stage holds at once (photos in flight, a
+        slab of the volume and its float copies, the mesh), so a cluster run asks for what the
+        data need. The slab jobs and the jobs that stream the volume slab by slab are bounded
+        by the slab, not by the specimen."""
         if rule == "simulate":
             s = self.config["simulate"][name]
             return 600 + int(s["n_slices"] * s["height"] * s["width"] * 2 / 1e6)
@@ -236,31 +248,50 @@ class Project:
             return int(600 + 8 * self.assembly_volume_mb(name))
         if rule in ("tomo_volume", "tomo_video"):  # the whole volume in its type, and float copies
             return int(500 + 12 * self.tomo_mb(name) if rule == "tomo_volume" else 400 + 2 * self.tomo_mb(name))
-        slice_mb, volume_mb = self.slice_mb(name), self.volume_mb(name)
-        models = {
-            "register": 500 + 120 * slice_mb,
+        return int(self._photo_mem_models(name, slab)[rule])
+
+    def _photo_mem_models(self, sp: str, slab: str | None) -> dict[str, float]:
+        """:meth:`mem_mb` of the photo specimens' rules (MB), from one photo's size, the
+        slab's volume and the specimen's volume."""
+        slice_mb, volume_mb = self.slice_mb(sp), self.volume_mb(sp)
+        slab_mb = self.slab_volume_mb(sp, slab)
+        largest_slab_mb = max(self.slab_volume_mb(sp, s) for s in self.slabs(sp))
+        return {
+            # photos in flight (one per thread, with their grey float copies) and the datum
+            "register_datum": 500 + 40 * slice_mb,
+            "register_fit": 500 + 40 * slice_mb,
+            "register_plan": 500 + 4 * slice_mb,
+            "register_warp": 500 + 20 * slice_mb,
+            "register": 500 + 4 * slice_mb,
             "video": 400 + 10 * slice_mb,
             "templates": 400 + 10 * slice_mb,
-            "volume": 500 + 3 * volume_mb + 20 * slice_mb,
-            "threshold": 400 + 3 * volume_mb,
-            # the full volume is read, then meshed (at the mesh's own average-down)
-            "mesh": 800 + volume_mb * (1 + 4 / self.params[name]["mesh"]["downsample"] ** 3),
+            # the slab's planes and their stack, plus photos in flight
+            "volume_slab": 500 + 3 * slab_mb + 20 * slice_mb,
+            # streamed from the slab stores into the OME-Zarr, its levels and the exports
+            "volume": 600 + 4 * largest_slab_mb,
+            "threshold": 600 + 3 * largest_slab_mb,
+            # the volume is read slab by slab, averaged down and meshed; the mesh is held whole
+            "mesh": 800 + 4 * largest_slab_mb + volume_mb / self.params[sp]["mesh"]["downsample"] ** 2,
             "xray": 600 + 8 * volume_mb,
-            "objects": 1000 + 200 * len(self.recons(name)),
+            "objects": 1000 + 200 * len(self.recons(sp)),
             "viewer_page": 1500 + 4 * slice_mb,
         }
-        return int(models[rule])
 
-    def runtime_min(self, rule: str, name: str) -> int:
-        """Wall time (minutes) to ask the cluster for, from the number of slices."""
+    def runtime_min(self, rule: str, name: str, slab: str | None = None) -> int:
+        """Wall time (minutes) to ask the cluster for, from the number of slices of the job
+        (its slab's, for the slab jobs) and the photo size (rates measured on 1000x800 photos,
+        2.4 MB, with a safety margin)."""
         if rule == "simulate":
             return 5 + self.config["simulate"][name]["n_slices"] // 20
         if rule in ("tomo_volume", "tomo_video"):
             return 5 + int(self.tomo_mb(name) // (200 if rule == "tomo_volume" else 500))
-        per_minute = {"register": 60, "video": 100, "templates": 60, "volume": 60, "mesh": 50, "xray": 50,
-                      "viewer_page": 100}
+        # photos (of 2.4 MB) per minute
+        per_minute = {"register_datum": 60, "register_fit": 60, "register_plan": 600, "register_warp": 60,
+                      "register": 600, "video": 100, "templates": 60, "volume_slab": 60, "volume": 300,
+                      "threshold": 300, "mesh": 50, "xray": 50, "viewer_page": 100}
         base = {"mesh": 10, "xray": 10, "viewer_page": 10}.get(rule, 5)
-        return base + self.n_slices(name) // per_minute[rule]
+        photos = self.slab_slices(name, slab) * max(1.0, self.slice_mb(name) / 2.4)
+        return base + int(photos // per_minute[rule])
 
     # ------------------------------------------------------------------ slabs
 

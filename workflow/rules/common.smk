@@ -33,6 +33,7 @@ wildcard_constraints:
     recon="|".join(sorted({re.escape(r) for sp in SPECIMENS for r in P.recons(sp)})) or "^$",
     sim="|".join(map(re.escape, config["simulate"])) or "^$",
     assembly="|".join(map(re.escape, config["assemblies"])) or "^$",
+    slab="[0-9]{4}",
 
 
 def raw_inputs(wc):
@@ -45,6 +46,11 @@ def corrections_input(wc):
 
 def mask_inputs(wc):
     return P.mask_inputs(wc.specimen, wc.recon)
+
+
+def slab_mask_inputs(wc):
+    """The masks of one volume slab's slices: a mask edit reruns that slab only."""
+    return P.slab_mask_inputs(wc.specimen, wc.recon, wc.slab)
 
 
 def xray_inputs(wc):
@@ -60,13 +66,13 @@ def assembly_xray_inputs(wc):
 
 
 def mem_mb(rule_name, key="specimen"):
-    """The `resources: mem_mb` of a rule, from the model in Project.mem_mb."""
-    return lambda wc: P.mem_mb(rule_name, getattr(wc, key))
+    """The `resources: mem_mb` of a rule, from the model in Project.mem_mb (a slab job's from its slab)."""
+    return lambda wc: P.mem_mb(rule_name, getattr(wc, key), getattr(wc, "slab", None))
 
 
 def runtime_min(rule_name, key="specimen"):
     """The `resources: runtime` (minutes) of a rule, from the model in Project.runtime_min."""
-    return lambda wc: P.runtime_min(rule_name, getattr(wc, key))
+    return lambda wc: P.runtime_min(rule_name, getattr(wc, key), getattr(wc, "slab", None))
 
 
 def print_qc_summary():
