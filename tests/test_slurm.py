@@ -2,6 +2,7 @@
 outputs equal those of a local run. CI brings Slurm up (.ci/slurm-up) and sets
 GRINDSTACK_SLURM=required; elsewhere the test skips when no Slurm is running."""
 
+import collections
 import filecmp
 import os
 import shutil
@@ -42,8 +43,19 @@ def test_slurm_run_matches_local_run(slurm, tmp_path):
     smk(local, "--cores", "2", *targets)
     smk(viaslurm, "--workflow-profile", str(REPO / "profiles" / "slurm-ci"), *targets)
     logs = list((viaslurm / ".snakemake" / "slurm_logs").rglob("*.log"))
-    rules = {p.relative_to(viaslurm / ".snakemake" / "slurm_logs").parts[0] for p in logs}
-    assert {"rule_simulate", "rule_register", "rule_volume", "rule_threshold"} <= rules, rules
-    for rel in ["results/mini_part/registered/transforms.tsv", "results/mini_part/volume/whole.tif",
-                "results/mini_part/threshold/threshold.json", "results/mini_part/registered/crop.json"]:
+    per_rule = collections.Counter(p.relative_to(viaslurm / ".snakemake" / "slurm_logs").parts[0] for p in logs)
+    # one specimen (14 slices, scale.slab_slices 5) ran as several Slurm jobs: one per slab
+    assert per_rule["rule_register_fit"] == 3 and per_rule["rule_register_warp"] == 3, per_rule
+    assert per_rule["rule_volume_slab"] == 3, per_rule
+    assert {"rule_simulate", "rule_register_datum", "rule_register_plan", "rule_register", "rule_volume",
+            "rule_threshold"} <= set(per_rule), per_rule
+    same = ["results/mini_part/registered/transforms.tsv", "results/mini_part/registered/crop.json",
+            "results/mini_part/volume/whole.tif", "results/mini_part/volume/whole.nrrd",
+            "results/mini_part/threshold/threshold.json"]
+    slices = sorted(p.relative_to(local) for p in (local / "results/mini_part/registered/slices").glob("*.png"))
+    assert len(slices) == 14
+    zarr_files = sorted(p.relative_to(local) for p in (local / "results/mini_part/volume/whole.ome.zarr").rglob("*")
+                        if p.is_file())
+    assert zarr_files, "no OME-Zarr written"
+    for rel in [*same, *map(str, slices), *map(str, zarr_files)]:
         assert filecmp.cmp(local / rel, viaslurm / rel, shallow=False), rel

@@ -10,6 +10,8 @@ simulate:
     slice_spacing_um: 50.0
     split: pair
     image_format: bmp
+scale:
+  slab_slices: 5          # mini_part's 14 slices in 3 slabs: registration and volume run as 3 jobs each
 dissections:
   mini_part:
     head:                 # the first half of the stack, a box around the cephalon
