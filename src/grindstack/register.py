@@ -33,10 +33,13 @@ import contextlib
 import csv
 import functools
 import hashlib
+import json
 import logging
 import math
+import os
+import shutil
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -53,6 +56,7 @@ from grindstack.io import (
     InputError,
     SliceFile,
     atomic_path,
+    json_default,
     read_slice,
     write_image,
     write_json,
@@ -1448,22 +1452,19 @@ def _blas_single_threaded(func):
 
 @dataclass(frozen=True)
 class _Stack:
-    """The photos of one run as the registration sees them: the slices in order, the datum
-    (index and photo), the manual corrections and the slices they drop (``active``: the
-    indices of the others, in order)."""
+    """The photos of one run as the registration sees them: the slices in order, their names,
+    the datum's index, the photos' shape (the datum photo's), the manual corrections and the
+    slices they drop (``active``: the indices of the others, in order). Photos are read when
+    needed (:meth:`read`)."""
 
     slices: list[SliceFile]
     names: list[str]
     datum: int
-    datum_img: np.ndarray
+    shape: tuple[int, ...]
     corrections: dict[str, Correction]
-    corrections_tsv: Path | None
+    corrections_tsv: Path | str | None
     dropped: set[int]
     active: list[int]
-
-    @property
-    def shape(self) -> tuple[int, ...]:
-        return self.datum_img.shape
 
     @property
     def centre(self) -> tuple[float, float]:
@@ -1478,22 +1479,6 @@ class _Stack:
                              f"from the datum photo's {shape[1]}x{shape[0]}x{shape[2]}")
         return img
 
-    def photo(self, i: int) -> np.ndarray:
-        """The photo of slice ``i`` (the datum's from memory)."""
-        return self.datum_img if i == self.datum else self.read(i)
-
-
-@dataclass(frozen=True)
-class _Outputs:
-    """Where the registration writes (:func:`register_specimen`)."""
-
-    slices_dir: Path
-    transforms_tsv: Path
-    crop_json: Path
-    drift_png: Path
-    residual_png: Path
-    qc_failed_dir: Path | None
-
 
 @dataclass
 class _Found:
@@ -1506,19 +1491,6 @@ class _Found:
     residual: dict[int, float] = field(default_factory=dict)
     masks: dict[int, np.ndarray] = field(default_factory=dict)
     datum_fit: FiducialFit | None = None
-
-
-@dataclass(frozen=True)
-class _Registered:
-    """What pass 1, the corrections, the crop and pass 2 found (:func:`register_specimen`)."""
-
-    found: _Found
-    rows: list[dict]
-    box: tuple[int, int, int, int]
-    source: str
-    crop_blame: str
-    duplicates: list[tuple[str, str]]
-    deviations: np.ndarray
 
 
 def check_register_params(params: RegisterParams, n_slices: int) -> None:
@@ -1538,8 +1510,100 @@ def check_register_params(params: RegisterParams, n_slices: int) -> None:
         raise InputError(f"register.datum {params.datum}: must be a slice index from 0 to {n_slices - 1}")
 
 
-def _open_stack(slices: list[SliceFile], datum: int, corrections_tsv: Path | None) -> _Stack:
-    """Read the corrections and the datum photo (a dropped datum is an :class:`InputError`)."""
+# ============================================================================ phase documents
+#
+# The registration runs in five phases (register_specimen runs them in one process; the
+# workflow runs the slab phases as one job per slab):
+#   register_datum  (per specimen) -> datum document (JSON)
+#   register_fit    (per slab)     -> fit document (.npz): pass 1 for the slab's slices
+#   register_plan   (per specimen) -> plan document (JSON): chains, corrections, crop, table, plots
+#   register_warp   (per slab)     -> the slab's PNGs and its warp document (.npz)
+#   register_finish (per specimen) -> continuity, checks and gate, crop.json, the slices folder
+# A document handed over in memory is exactly the one its file reads back as (JSON round
+# trip; arrays), so the workflow's results are register_specimen's, byte for byte.
+
+
+def _jsonable(doc: dict) -> dict:
+    """``doc`` as it reads back from its JSON file (numpy scalars as numbers, tuples as lists)."""
+    return json.loads(json.dumps(doc, default=json_default))
+
+
+def _rigid_row(r: Rigid) -> list[float]:
+    """A transform as ``[angle_deg, dx_px, dy_px, centre x, centre y]``."""
+    return [float(r.angle_deg), float(r.dx_px), float(r.dy_px), float(r.centre[0]), float(r.centre[1])]
+
+
+def _rigid_of(row) -> Rigid:
+    """The transform of a :func:`_rigid_row` (a list or an array row)."""
+    a, dx, dy, cx, cy = (float(v) for v in row)
+    return Rigid(a, dx, dy, (cx, cy))
+
+
+def fiducial_fit_from_document(doc: dict) -> FiducialFit:
+    """The :class:`FiducialFit` of its document (``dataclasses.asdict`` of it, as JSON)."""
+    return FiducialFit(**{**doc, "corner_xy": tuple(doc["corner_xy"]), "h": EdgeLine(**doc["h"]),
+                          "v": EdgeLine(**doc["v"]), "shape": tuple(doc["shape"])})
+
+
+def _save_npz(path: Path, doc: dict[str, np.ndarray]) -> None:
+    """Write arrays as one ``.npz`` (uncompressed, no pickle), atomically."""
+    with atomic_path(Path(path)) as tmp, open(tmp, "wb") as fh:
+        np.savez(fh, **doc)
+
+
+def _load_npz(path: Path, kind: str) -> dict[str, np.ndarray]:
+    """Read a ``.npz`` document of ``kind`` (``fit`` or ``warp``) whole, without pickle."""
+    try:
+        with np.load(Path(path), allow_pickle=False) as z:
+            doc = {k: z[k] for k in z.files}
+    except (OSError, ValueError) as e:
+        raise InputError(f"{path}: not a registration {kind} document ({e}); delete it and rerun") from None
+    if str(doc.get("kind", "")) != kind:
+        raise InputError(f"{path}: not a registration {kind} document; delete it and rerun")
+    return doc
+
+
+def save_fit(path: Path, doc: dict[str, np.ndarray]) -> None:
+    """Write a :func:`register_fit` document (``registered/plan/fit_<slab>.npz``) atomically."""
+    _save_npz(path, doc)
+
+
+def load_fit(path: Path) -> dict[str, np.ndarray]:
+    """Read a :func:`register_fit` document (what :func:`save_fit` wrote)."""
+    return _load_npz(path, "fit")
+
+
+def save_warp(path: Path, doc: dict[str, np.ndarray]) -> None:
+    """Write a :func:`register_warp` document (``registered/plan/warp_<slab>.npz``) atomically."""
+    _save_npz(path, doc)
+
+
+def load_warp(path: Path) -> dict[str, np.ndarray]:
+    """Read a :func:`register_warp` document (what :func:`save_warp` wrote)."""
+    return _load_npz(path, "warp")
+
+
+def _stack_of(slices: list[SliceFile], doc: dict) -> _Stack:
+    """The stack a datum or plan document describes, on the photos ``slices`` (an
+    :class:`InputError` when they are not those the document was made from)."""
+    names = [s.name for s in slices]
+    if names != list(doc["names"]):
+        raise InputError(f"the photos ({len(names)}: {', '.join(names[:3])} ...) are not those the registration's "
+                         f"documents were made from ({len(doc['names'])}: {', '.join(doc['names'][:3])} ...); "
+                         "rerun the registration from its first step (register_datum)")
+    corrections = {nm: Correction(**c) for nm, c in doc.get("corrections", {}).items()}
+    dropped = {int(i) for i in doc["dropped"]}
+    active = [i for i in range(len(names)) if i not in dropped]
+    return _Stack(slices, names, int(doc["datum"]), tuple(int(v) for v in doc["shape"]), corrections,
+                  doc.get("corrections_tsv"), dropped, active)
+
+
+# ============================================================================ phase 1: the datum
+
+
+def _open_stack(slices: list[SliceFile], datum: int, corrections_tsv: Path | None) -> tuple[_Stack, np.ndarray]:
+    """Read the corrections and the datum photo (a dropped datum is an :class:`InputError`):
+    the stack and the datum photo."""
     names = [s.name for s in slices]
     corrections = read_corrections(Path(corrections_tsv), names) if corrections_tsv else {}
     dropped = {i for i, nm in enumerate(names) if corrections.get(nm, Correction()).drop}
@@ -1547,7 +1611,9 @@ def _open_stack(slices: list[SliceFile], datum: int, corrections_tsv: Path | Non
         raise InputError(f"{corrections_tsv}: the datum slice {names[datum]} is dropped; "
                          "choose another register.datum or keep it")
     active = [i for i in range(len(slices)) if i not in dropped]
-    return _Stack(slices, names, datum, read_slice(slices[datum]), corrections, corrections_tsv, dropped, active)
+    img = read_slice(slices[datum])
+    tsv = str(corrections_tsv) if corrections_tsv else None
+    return _Stack(slices, names, datum, tuple(img.shape), corrections, tsv, dropped, active), img
 
 
 def _resolve_method(stack: _Stack, params: RegisterParams, log: logging.Logger) -> tuple[str, dict | None]:
@@ -1561,24 +1627,11 @@ def _resolve_method(stack: _Stack, params: RegisterParams, log: logging.Logger) 
     return method, choice
 
 
-# ---------------------------------------------------------------------------- pass 1: transforms
-
-
-def _find_transforms(stack: _Stack, method: str, params: RegisterParams, pool: ThreadPoolExecutor,
-                     log: logging.Logger) -> _Found:
-    """Pass 1: the automatic transform of every active slice by ``method``."""
-    if method == "none":
-        return _Found({i: Rigid.identity(stack.centre) for i in stack.active}, {i: "none" for i in stack.active})
-    if method == "fiducial":
-        return _register_by_fiducials(stack, params, pool, log)
-    return _register_by_intensity(stack, params, pool, log)
-
-
-def _fit_datum(stack: _Stack, corner: str, log: logging.Logger) -> tuple[FiducialFit, np.ndarray]:
-    """The datum photo's fiducial fit and coarse block mask (:class:`InputError` without edges)."""
-    dmask = block_mask(stack.datum_img, COARSE_FACTOR)
+def _fit_datum(stack: _Stack, datum_img: np.ndarray, corner: str, log: logging.Logger) -> FiducialFit:
+    """The datum photo's fiducial fit (:class:`InputError` without edges)."""
+    dmask = block_mask(datum_img, COARSE_FACTOR)
     try:
-        datum_fit = fit_fiducial_edges(stack.datum_img, corner, mask=dmask)
+        datum_fit = fit_fiducial_edges(datum_img, corner, mask=dmask)
     except FiducialError as e:
         raise InputError(
             f"{stack.slices[stack.datum].path}: the fiducial edges of the datum photo are not found ({e}); "
@@ -1587,57 +1640,183 @@ def _fit_datum(stack: _Stack, corner: str, log: logging.Logger) -> tuple[Fiducia
     log.info("datum %s: corner %s at (%.2f, %.2f), edges %.4f / %.4f deg, residual %.3f px",
              stack.names[stack.datum], datum_fit.corner, *datum_fit.corner_xy, datum_fit.angle_h_deg,
              datum_fit.angle_v_deg, datum_fit.residual_px)
-    return datum_fit, dmask
+    return datum_fit
 
 
-def _fit_slice(stack: _Stack, corner: str, dmask: np.ndarray, i: int):
+@_blas_single_threaded
+def register_datum(slices: list[SliceFile], *, params: RegisterParams, corrections_tsv: Path | None = None,
+                   threads: int = 1, log: logging.Logger | None = None) -> dict:
+    """Phase 1 of the registration (one job per specimen): check the settings, read the
+    corrections and the datum photo, resolve the method (``auto``: :func:`choose_method`)
+    and fit the datum's fiducial edges (fiducial method).
+
+    Parameters
+    ----------
+    slices : list of SliceFile
+        The photos, in stack order.
+    params : RegisterParams
+        The ``register`` section.
+    corrections_tsv : Path, optional
+        The manual corrections (:func:`read_corrections`).
+    threads : int
+        Worker threads (named in the log; the later phases use them).
+    log : logging.Logger, optional
+
+    Returns
+    -------
+    dict
+        The datum document (JSON-able): the slice ``names``, the ``datum``, the photos'
+        ``shape``, the ``corrections`` and the slices they drop (``dropped``), the
+        ``method`` and its ``choice``, the datum's fiducial fit (``datum_fit``,
+        ``dataclasses.asdict``; None but for the fiducial method) and ``photographic``
+        (:func:`is_photographic` of the datum photo).
+    """
+    log = log or _log
+    check_register_params(params, len(slices))
+    stack, datum_img = _open_stack(slices, int(params.datum), corrections_tsv)
+    method, choice = _resolve_method(stack, params, log)
+    log.info("registering %d slices (%d dropped) by %s, datum %s, threads %d",
+             len(slices), len(stack.dropped), method, stack.names[stack.datum], max(1, int(threads)))
+    datum_fit = _fit_datum(stack, datum_img, params.corner, log) if method == "fiducial" else None
+    return _jsonable({
+        "names": stack.names, "datum": stack.datum, "shape": list(stack.shape),
+        "corrections": {nm: asdict(c) for nm, c in stack.corrections.items()},
+        "corrections_tsv": stack.corrections_tsv, "dropped": sorted(stack.dropped),
+        "method": method, "choice": choice, "datum_fit": None if datum_fit is None else asdict(datum_fit),
+        "photographic": is_photographic(datum_img)})
+
+
+# ============================================================================ phase 2: pass 1 by slab
+
+
+def _fit_slice(stack: _Stack, corner: str, i: int):
     """Slice ``i``'s fiducial fit at ``corner`` (None and why where the edges are not
     found) and its coarse block mask: ``(i, fit, mask, error)``."""
-    g = stack.photo(i)
-    m = dmask if i == stack.datum else block_mask(g, COARSE_FACTOR)
+    g = stack.read(i)
+    m = block_mask(g, COARSE_FACTOR)
     try:
         return i, fit_fiducial_edges(g, corner, mask=m), m, None
     except FiducialError as e:
         return i, None, m, str(e)
 
 
-def _register_by_fiducials(stack: _Stack, params: RegisterParams, pool: ThreadPoolExecutor,
-                           log: logging.Logger) -> _Found:
-    """The fiducial method: every slice's edges against the datum's; slices without edges
-    fall back to intensity (:func:`_fall_back_to_intensity`)."""
-    datum_fit, dmask = _fit_datum(stack, params.corner, log)
-    found = _Found({}, {}, datum_fit=datum_fit)
-    failed = {}
-    for i, fit, m, err in pool.map(functools.partial(_fit_slice, stack, datum_fit.corner, dmask), stack.active):
-        found.masks[i] = np.packbits(m)
-        if fit is None:
-            failed[i] = err
-            continue
-        found.auto[i] = rigid_from_fiducials(fit, datum_fit)
-        found.residual[i] = fit.residual_px
-        found.method[i] = "fiducial"
-    _fall_back_to_intensity(stack, found, failed, params, log)
-    return found
+def _fallback_registration(stack: _Stack, max_angle_deg: float, i: int):
+    """Slice ``i`` (its edges not found) registered by intensity to its neighbour towards
+    the datum (which may lie in another slab): ``(i, neighbour, transform)``."""
+    j = _toward_datum(i, stack.datum, set(stack.active))
+    return i, j, register_intensity(stack.read(i), stack.read(j), max_angle_deg)
 
 
-def _fall_back_to_intensity(stack: _Stack, found: _Found, failed: dict[int, str], params: RegisterParams,
-                            log: logging.Logger) -> None:
-    """Register the slices whose edges were not found (``failed``: index -> why) by
-    intensity against their neighbour towards the datum, nearest the datum first (an
-    :class:`InputError` with ``register.fallback: none``)."""
-    active = set(stack.active)
-    for i in sorted(failed, key=lambda k: abs(k - stack.datum)):
-        if params.fallback == "none":
-            raise InputError(
-                f"{stack.slices[i].path}: fiducial edges not found ({failed[i]}); set register.fallback: "
-                f"intensity, or drop the slice in the corrections file"
-            )
-        j = _toward_datum(i, stack.datum, active)
-        t = register_intensity(stack.read(i), stack.read(j), params.max_angle_deg)
-        found.auto[i] = found.auto[j].compose(t)
-        found.method[i] = "intensity-fallback"
-        log.warning("slice %s: fiducial edges not found (%s); registered by intensity against "
-                    "slice %s instead (method intensity-fallback)", stack.names[i], failed[i], stack.names[j])
+def _fit_fiducial_slab(stack: _Stack, datum_fit: FiducialFit, inside: list[int], params: RegisterParams,
+                       pool: ThreadPoolExecutor) -> dict[str, np.ndarray]:
+    """Pass 1 of the fiducial method for the slices ``inside``: each one's transform
+    (:func:`rigid_from_fiducials`), fit residual and packed coarse block mask, or why its
+    edges are not found; for those (with ``fallback: intensity``) the intensity transform to
+    the neighbour towards the datum, which :func:`register_plan` composes after the
+    neighbour's."""
+    n = len(inside)
+    transform, residual = np.full((n, 5), np.nan), np.full(n, np.nan)
+    ok, masks, errors = np.zeros(n, bool), [], []
+    for k, (_, fit, m, err) in enumerate(pool.map(functools.partial(_fit_slice, stack, datum_fit.corner), inside)):
+        masks.append(np.packbits(m))
+        errors.append(err or "")
+        if fit is not None:
+            ok[k] = True
+            transform[k] = _rigid_row(rigid_from_fiducials(fit, datum_fit))
+            residual[k] = fit.residual_px
+    failed = [i for i, good in zip(inside, ok, strict=True) if not good] if params.fallback == "intensity" else []
+    towards, relative = np.full(n, -1, np.int64), np.full((n, 5), np.nan)
+    row = {i: k for k, i in enumerate(inside)}
+    for i, j, t in pool.map(functools.partial(_fallback_registration, stack, params.max_angle_deg), failed):
+        towards[row[i]], relative[row[i]] = j, _rigid_row(t)
+    packed = -(-(stack.shape[0] // COARSE_FACTOR) * (stack.shape[1] // COARSE_FACTOR) // 8)
+    return {"index": np.array(inside, np.int64), "ok": ok, "transform": transform, "residual": residual,
+            "error": np.array(errors, dtype=str), "mask": np.array(masks, np.uint8).reshape(n, packed),
+            "towards": towards, "relative": relative}
+
+
+def _pair_registration(stack: _Stack, dgrey: np.ndarray, params: RegisterParams, i: int):
+    """Slice ``i`` registered by intensity to its reference (the datum, or its neighbour
+    towards the datum): ``(i, reference index, transform, ncc)``."""
+    if params.intensity_reference == "datum":
+        ref_i = stack.datum
+    else:
+        ref_i = _toward_datum(i, stack.datum, set(stack.active))
+    ref = dgrey if ref_i == stack.datum else stack.read(ref_i)
+    t, ncc = register_intensity_detail(stack.read(i), ref, params.max_angle_deg)
+    return i, ref_i, t, ncc
+
+
+def _direct_registration(stack: _Stack, dgrey: np.ndarray, max_angle_deg: float, i: int):
+    """Slice ``i`` registered by intensity to the datum: ``(i, transform, ncc)``."""
+    return (i, *register_intensity_detail(stack.read(i), dgrey, max_angle_deg))
+
+
+def _fit_intensity_slab(stack: _Stack, inside: list[int], positions: range, params: RegisterParams,
+                        pool: ThreadPoolExecutor) -> dict[str, np.ndarray]:
+    """Pass 1 of the intensity method for the slices ``inside``: each one (but the datum)
+    registered to its reference (:func:`_pair_registration`) and, with ``intensity_reference:
+    neighbour``, the keyframes among them (:func:`keyframes`) to the datum directly."""
+    others = [i for i in inside if i != stack.datum]
+    keys = ([i for i in keyframes(stack.active, stack.datum) if i in positions]
+            if params.intensity_reference == "neighbour" else [])
+    dgrey = channel_mean(stack.read(stack.datum)) if others else None
+    pair = list(pool.map(functools.partial(_pair_registration, stack, dgrey, params), others))
+    direct = list(pool.map(functools.partial(_direct_registration, stack, dgrey, params.max_angle_deg), keys))
+    return {"index": np.array(others, np.int64), "reference": np.array([p[1] for p in pair], np.int64),
+            "pair": np.array([_rigid_row(p[2]) for p in pair], float).reshape(-1, 5),
+            "ncc": np.array([p[3] for p in pair], float),
+            "key_index": np.array(keys, np.int64),
+            "direct": np.array([_rigid_row(d[1]) for d in direct], float).reshape(-1, 5),
+            "direct_ncc": np.array([d[2] for d in direct], float)}
+
+
+@_blas_single_threaded
+def register_fit(slices: list[SliceFile], positions: range, datum_doc: dict, *, params: RegisterParams,
+                 threads: int = 1, log: logging.Logger | None = None) -> dict[str, np.ndarray]:
+    """Phase 2 of the registration (one job per slab): pass 1 for the kept slices at the stack
+    ``positions`` (reading the photos of neighbours and of the datum wherever they lie).
+
+    Parameters
+    ----------
+    slices : list of SliceFile
+        The photos, in stack order (all of them).
+    positions : range
+        The slab's stack positions ``[a, b)`` (dropped slices included).
+    datum_doc : dict
+        :func:`register_datum`'s document.
+    params : RegisterParams
+        The ``register`` section.
+    threads : int
+        Worker threads.
+    log : logging.Logger, optional
+
+    Returns
+    -------
+    dict of str to ndarray
+        The fit document (:func:`save_fit`): per slice fitted (``index``), for the fiducial
+        method the transform ``[angle, dx, dy, cx, cy]``, residual, packed coarse mask, or
+        the error text and the fallback's neighbour (``towards``) and ``relative``
+        transform; for the intensity method the ``reference`` and ``pair`` transform (and
+        ``ncc``), and the keyframes' (``key_index``) ``direct`` transforms.
+    """
+    log = log or _log
+    stack = _stack_of(slices, datum_doc)
+    inside = [i for i in stack.active if i in positions]
+    method = datum_doc["method"]
+    doc = {"kind": np.array("fit"), "method": np.array(method),
+           "positions": np.array([positions.start, positions.stop], np.int64)}
+    with ThreadPoolExecutor(max_workers=max(1, int(threads))) as pool:
+        if method == "fiducial":
+            doc |= _fit_fiducial_slab(stack, fiducial_fit_from_document(datum_doc["datum_fit"]), inside, params, pool)
+        elif method == "intensity":
+            doc |= _fit_intensity_slab(stack, inside, positions, params, pool)
+    log.info("pass 1 (%s) of %d slices at positions %d-%d", method, len(inside), positions.start,
+             positions.stop - 1)
+    return doc
+
+
+# ============================================================================ phase 3: the plan
 
 
 def runs_from_datum(active: list[int], datum: int) -> list[tuple[int, list[int]]]:
@@ -1673,42 +1852,6 @@ def spread_drift_correction(chain: list[Rigid], keyframe: Rigid) -> list[Rigid]:
     return [_scaled(e, k / len(chain)).compose(g) for k, g in enumerate(chain, start=1)]
 
 
-def _pair_registration(stack: _Stack, dgrey: np.ndarray, params: RegisterParams, i: int):
-    """Slice ``i`` registered by intensity to its reference (the datum, or its neighbour
-    towards the datum): ``(i, reference index, transform, ncc)``."""
-    if params.intensity_reference == "datum":
-        ref_i = stack.datum
-    else:
-        ref_i = _toward_datum(i, stack.datum, set(stack.active))
-    ref = dgrey if ref_i == stack.datum else stack.read(ref_i)
-    t, ncc = register_intensity_detail(stack.read(i), ref, params.max_angle_deg)
-    return i, ref_i, t, ncc
-
-
-def _direct_registration(stack: _Stack, dgrey: np.ndarray, max_angle_deg: float, i: int):
-    """Slice ``i`` registered by intensity to the datum: ``(i, transform, ncc)``."""
-    return (i, *register_intensity_detail(stack.read(i), dgrey, max_angle_deg))
-
-
-def _register_by_intensity(stack: _Stack, params: RegisterParams, pool: ThreadPoolExecutor,
-                           log: logging.Logger) -> _Found:
-    """The intensity method: each slice to the datum, or chained through its neighbours
-    towards the datum with keyframes correcting the drift (:func:`_chain_run`)."""
-    dgrey = channel_mean(stack.datum_img)
-    others = [i for i in stack.active if i != stack.datum]
-    pair = {i: (j, t, ncc) for i, j, t, ncc in
-            pool.map(functools.partial(_pair_registration, stack, dgrey, params), others)}
-    found = _Found({stack.datum: Rigid.identity(stack.centre)}, {stack.datum: "intensity"})
-    if params.intensity_reference == "datum":
-        for i in others:
-            found.auto[i], found.method[i] = pair[i][1], "intensity"
-        return found
-    keys = keyframes(stack.active, stack.datum)
-    direct = {i: (t, ncc) for i, t, ncc in
-              pool.map(functools.partial(_direct_registration, stack, dgrey, params.max_angle_deg), keys)}
-    for _, run in runs_from_datum(stack.active, stack.datum):
-        _chain_run(stack, run, pair, direct, found, log)
-    return found
 
 
 def _chain_run(stack: _Stack, run: list[int], pair: dict, direct: dict, found: _Found, log: logging.Logger) -> None:
@@ -1863,24 +2006,268 @@ def _choose_crop(stack: _Stack, method: str, params: RegisterParams, found: _Fou
     return box, source, crop_blame
 
 
-# ---------------------------------------------------------------------------- tables, plots, pass 2
 
-def _write_reports(rows: list[dict], out: _Outputs, threshold_px: float) -> None:
+
+def _check_fit_coverage(stack: _Stack, method: str, docs: list[dict], params: RegisterParams) -> None:
+    """An :class:`InputError` unless the fit documents hold, once each, every slice pass 1
+    fits by ``method`` (and every keyframe): a missing or stale slab document."""
+    want = stack.active if method == "fiducial" else [i for i in stack.active if i != stack.datum]
+    keys = keyframes(stack.active, stack.datum) if method == "intensity" and params.intensity_reference == "neighbour" else []
+    got = [i for d in docs for i in d["index"].tolist()]
+    got_keys = [i for d in docs for i in d.get("key_index", np.zeros(0, np.int64)).tolist()]
+    methods = {str(d["method"]) for d in docs}
+    if sorted(got) != want or sorted(got_keys) != keys or methods - {method}:
+        missing = sorted(set(want) - set(got)) or sorted(set(keys) - set(got_keys))
+        raise InputError(f"the registration's fit documents (methods {sorted(methods)}) do not hold pass 1 of "
+                         f"the {len(want)} slices to fit by {method} ({len(got)} fitted; missing "
+                         f"{[stack.names[i] for i in missing[:5]]}): rerun register_fit for every slab")
+
+
+def _fall_back_to_intensity(stack: _Stack, found: _Found, failed: dict[int, str], relative: dict[int, tuple],
+                            params: RegisterParams, log: logging.Logger) -> None:
+    """Register the slices whose edges were not found (``failed``: index -> why) by
+    intensity against their neighbour towards the datum (``relative``: index -> (neighbour,
+    transform)), nearest the datum first (an :class:`InputError` with ``register.fallback: none``)."""
+    for i in sorted(failed, key=lambda k: abs(k - stack.datum)):
+        if params.fallback == "none":
+            raise InputError(
+                f"{stack.slices[i].path}: fiducial edges not found ({failed[i]}); set register.fallback: "
+                f"intensity, or drop the slice in the corrections file"
+            )
+        j, t = relative[i]
+        if j < 0:
+            raise InputError(f"slice {stack.names[i]}: its fit document has no intensity fallback (made with "
+                             "register.fallback: none); rerun register_fit")
+        found.auto[i] = found.auto[j].compose(t)
+        found.method[i] = "intensity-fallback"
+        log.warning("slice %s: fiducial edges not found (%s); registered by intensity against "
+                    "slice %s instead (method intensity-fallback)", stack.names[i], failed[i], stack.names[j])
+
+
+def _fiducial_found(stack: _Stack, datum_fit: FiducialFit, docs: list[dict], params: RegisterParams,
+                    log: logging.Logger) -> _Found:
+    """Pass 1 of the fiducial method from the slabs' fit documents, with the fallback
+    slices chained towards the datum (:func:`_fall_back_to_intensity`)."""
+    found = _Found({}, {}, datum_fit=datum_fit)
+    failed, relative = {}, {}
+    for d in docs:
+        for k, i in enumerate(d["index"].tolist()):
+            found.masks[i] = d["mask"][k]
+            if d["ok"][k]:
+                found.auto[i] = _rigid_of(d["transform"][k])
+                found.residual[i] = float(d["residual"][k])
+                found.method[i] = "fiducial"
+            else:
+                failed[i] = str(d["error"][k])
+                relative[i] = (int(d["towards"][k]), _rigid_of(d["relative"][k]))
+    _fall_back_to_intensity(stack, found, failed, relative, params, log)
+    return found
+
+
+def _intensity_found(stack: _Stack, docs: list[dict], params: RegisterParams, log: logging.Logger) -> _Found:
+    """Pass 1 of the intensity method from the slabs' fit documents: each slice to the
+    datum, or chained through its neighbours towards the datum with keyframes correcting
+    the drift (:func:`_chain_run`)."""
+    pair, direct = {}, {}
+    for d in docs:
+        for k, i in enumerate(d["index"].tolist()):
+            pair[i] = (int(d["reference"][k]), _rigid_of(d["pair"][k]), float(d["ncc"][k]))
+        for k, i in enumerate(d["key_index"].tolist()):
+            direct[i] = (_rigid_of(d["direct"][k]), float(d["direct_ncc"][k]))
+    found = _Found({stack.datum: Rigid.identity(stack.centre)}, {stack.datum: "intensity"})
+    if params.intensity_reference == "datum":
+        for i in stack.active:
+            if i != stack.datum:
+                found.auto[i], found.method[i] = pair[i][1], "intensity"
+        return found
+    for _, run in runs_from_datum(stack.active, stack.datum):
+        _chain_run(stack, run, pair, direct, found, log)
+    return found
+
+
+def _found_from_fits(stack: _Stack, method: str, datum_fit: FiducialFit | None, fit_docs, params: RegisterParams,
+                     log: logging.Logger) -> _Found:
+    """Pass 1's result (every kept slice's automatic transform) from the fit documents
+    (dicts, or paths read with :func:`load_fit`)."""
+    if method == "none":
+        return _Found({i: Rigid.identity(stack.centre) for i in stack.active}, {i: "none" for i in stack.active})
+    docs = [load_fit(d) if isinstance(d, str | Path) else d for d in fit_docs]
+    _check_fit_coverage(stack, method, docs, params)
+    if method == "fiducial":
+        return _fiducial_found(stack, datum_fit, docs, params, log)
+    return _intensity_found(stack, docs, params, log)
+
+
+def _write_reports(rows: list[dict], transforms_tsv: Path, drift_png: Path, residual_png: Path,
+                   threshold_px: float) -> None:
     """The transforms table and the drift and residual plots."""
-    write_transforms_tsv(out.transforms_tsv, rows)
-    _plot_drift(out.drift_png, rows)
-    _plot_residual(out.residual_png, rows, threshold_px)
+    write_transforms_tsv(transforms_tsv, rows)
+    _plot_drift(drift_png, rows)
+    _plot_residual(residual_png, rows, threshold_px)
+
+
+def _correct_and_crop(stack: _Stack, method: str, params: RegisterParams, found: _Found, pool: ThreadPoolExecutor,
+                      reports: tuple, specimen: str, log: logging.Logger):
+    """The corrections (:func:`apply_corrections`) and the crop (:func:`_choose_crop`; on a
+    failure the plots go to ``qc_failed_dir``): ``final, manual, (box, source, crop_blame)``.
+    ``reports`` = ``(drift_png, residual_png, qc_failed_dir)``."""
+    final, manual = apply_corrections(found.auto, stack.corrections, stack.names, stack.active, stack.centre)
+    manual |= stack.dropped
+    drift_png, residual_png, qc_failed_dir = reports
+    keep_evidence = functools.partial(
+        _keep_registration_evidence, qc_failed_dir, final, stack.names, stack.slices, found.residual,
+        found.method, manual, stack.dropped, drift_png, residual_png, params.residual_threshold_px)
+    blame = functools.partial(_crop_blame_text, names=stack.names, manual=manual,
+                              corrections_tsv=stack.corrections_tsv, specimen=specimen)
+    crop = _choose_crop(stack, method, params, found, final, manual, pool, blame=blame,
+                        keep_evidence=keep_evidence, log=log)
+    return final, manual, crop
+
+
+def _plan_document(stack: _Stack, datum_doc: dict, found: _Found, final: dict[int, Rigid], manual: set[int],
+                   crop: tuple) -> dict:
+    """The plan document (JSON-able): what :func:`register_warp` and :func:`register_finish` need."""
+    box, source, crop_blame = crop
+    f, masks = COARSE_FACTOR, found.masks
+    block_px = float(np.unpackbits(masks[stack.datum]).sum()) * f * f if stack.datum in masks else None
+    return _jsonable({
+        "names": stack.names, "datum": stack.datum, "shape": list(stack.shape), "dropped": sorted(stack.dropped),
+        "method": datum_doc["method"], "choice": datum_doc["choice"], "photographic": datum_doc["photographic"],
+        "active": stack.active, "final": [_rigid_row(final[i]) for i in stack.active],
+        "residual": [found.residual.get(i) for i in stack.active],
+        "methods": [found.method[i] for i in stack.active], "manual": sorted(manual),
+        "box": list(box), "source": source, "crop_blame": crop_blame, "block_px": block_px})
+
+
+def _plan_parts(plan: dict) -> tuple[dict[int, Rigid], dict[int, float], dict[int, str], set[int]]:
+    """A plan document's final transforms, residuals, methods (by slice index) and manual slices."""
+    active = plan["active"]
+    final = {i: _rigid_of(r) for i, r in zip(active, plan["final"], strict=True)}
+    residual = {i: r for i, r in zip(active, plan["residual"], strict=True) if r is not None}
+    return final, residual, dict(zip(active, plan["methods"], strict=True)), set(plan["manual"])
+
+
+@_blas_single_threaded
+def register_plan(slices: list[SliceFile], datum_doc: dict, fit_docs, *, params: RegisterParams,
+                  transforms_tsv: Path, drift_png: Path, residual_png: Path, qc_failed_dir: Path | None = None,
+                  specimen: str = "", threads: int = 1, log: logging.Logger | None = None) -> dict:
+    """Phase 3 of the registration (one job per specimen; it reads no photo): every kept
+    slice's transform from the fit documents (fallbacks chained nearest the datum first,
+    intensity runs chained with keyframe drift correction), the corrections, the crop, and
+    the transforms table and drift and residual plots.
+
+    Parameters
+    ----------
+    slices : list of SliceFile
+        The photos, in stack order (only their names and paths are used).
+    datum_doc : dict
+        :func:`register_datum`'s document.
+    fit_docs : list of dict or Path
+        Every slab's :func:`register_fit` document (or its file).
+    params : RegisterParams
+        The ``register`` section.
+    transforms_tsv, drift_png, residual_png : Path
+        The transforms table and the two QC plots, written here.
+    qc_failed_dir : Path, optional
+        Where the plots go when no common crop is found.
+    specimen : str
+        Names the specimen in the crop's messages.
+    threads : int
+        Worker threads (the crop's footprints).
+    log : logging.Logger, optional
+
+    Returns
+    -------
+    dict
+        The plan document (JSON-able): ``active`` slices, their ``final`` transforms
+        ``[angle, dx, dy, cx, cy]``, ``residual`` (None where none), ``methods``, the
+        ``manual`` and ``dropped`` slices, the crop ``box``, its ``source`` and
+        ``crop_blame``, ``block_px``, and the datum document's names, datum, shape, method,
+        choice and photographic.
+    """
+    log = log or _log
+    stack = _stack_of(slices, datum_doc)
+    method = datum_doc["method"]
+    datum_fit = fiducial_fit_from_document(datum_doc["datum_fit"]) if datum_doc["datum_fit"] else None
+    found = _found_from_fits(stack, method, datum_fit, fit_docs, params, log)
+    with ThreadPoolExecutor(max_workers=max(1, int(threads))) as pool:
+        final, manual, crop = _correct_and_crop(stack, method, params, found, pool,
+                                                (drift_png, residual_png, qc_failed_dir), specimen, log)
+    rows = _transform_rows(stack.names, stack.slices, final, found.residual, found.method, manual, stack.dropped)
+    _write_reports(rows, transforms_tsv, drift_png, residual_png, params.residual_threshold_px)
+    return _plan_document(stack, datum_doc, found, final, manual, crop)
+
+
+# ============================================================================ phase 4: pass 2 by slab
 
 
 def _warp_and_write(stack: _Stack, final: dict[int, Rigid], box, slices_dir: Path, i: int):
     """Pass 2 for slice ``i``: warp its photo into the crop, write the PNG; return the
     photo's digest and a grey average-down (``SHIFT_FACTOR``) of the registered slice
     (None when too small) for the neighbour shifts."""
-    img = stack.photo(i)
+    img = stack.read(i)
     out = warp_slice(img, final[i], box)
     write_image(slices_dir / f"{stack.names[i]}.png", out, attributes=PNG_ATTRIBUTES)
     small = _block_mean_f32(channel_mean(out), SHIFT_FACTOR) if min(out.shape[:2]) >= 8 * SHIFT_FACTOR else None
     return hashlib.blake2b(np.ascontiguousarray(img).tobytes(), digest_size=16).hexdigest(), small
+
+
+def _warp_document(inside: list[int], written: list, box, positions: range) -> dict[str, np.ndarray]:
+    """The warp document of a slab: per slice warped (``index``) the photo's ``digest`` and
+    the registered slice's grey average-down (``small``, stacked; empty when the crop is too
+    small for one, ``has_small`` false)."""
+    w, h = box[2] - box[0], box[3] - box[1]
+    has_small = min(h, w) >= 8 * SHIFT_FACTOR
+    if has_small and written:
+        small = np.stack([s for _, s in written])
+    else:
+        small = np.zeros((len(written), *((h // SHIFT_FACTOR, w // SHIFT_FACTOR) if has_small else (0, 0))), np.float32)
+    return {"kind": np.array("warp"), "positions": np.array([positions.start, positions.stop], np.int64),
+            "index": np.array(inside, np.int64), "digest": np.array([d for d, _ in written], dtype=str),
+            "small": small, "has_small": np.array(has_small)}
+
+
+@_blas_single_threaded
+def register_warp(slices: list[SliceFile], positions: range, plan: dict, out_dir: Path, *, threads: int = 1,
+                  log: logging.Logger | None = None) -> dict[str, np.ndarray]:
+    """Phase 4 of the registration (one job per slab): pass 2 for the kept slices at the
+    stack ``positions``: each photo warped into the crop and written to ``out_dir/{name}.png``.
+
+    Parameters
+    ----------
+    slices : list of SliceFile
+        The photos, in stack order (all of them).
+    positions : range
+        The slab's stack positions ``[a, b)``.
+    plan : dict
+        :func:`register_plan`'s document.
+    out_dir : Path
+        The slab's folder of registered slices.
+    threads : int
+        Worker threads (at most this many photos in memory at once).
+    log : logging.Logger, optional
+
+    Returns
+    -------
+    dict of str to ndarray
+        The warp document (:func:`save_warp`): the continuity evidence of the slab's slices
+        (photo digests and grey average-downs) for :func:`stack_continuity`.
+    """
+    log = log or _log
+    stack = _stack_of(slices, plan)
+    final, _, _, _ = _plan_parts(plan)
+    box = tuple(int(v) for v in plan["box"])
+    inside = [i for i in stack.active if i in positions]
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    with ThreadPoolExecutor(max_workers=max(1, int(threads))) as pool:
+        written = list(pool.map(functools.partial(_warp_and_write, stack, final, box, out_dir), inside))
+    log.info("pass 2: %d slices at positions %d-%d into %s", len(inside), positions.start, positions.stop - 1,
+             out_dir)
+    return _warp_document(inside, written, box, positions)
+
+
+# ============================================================================ phase 5: checks and records
 
 
 def stack_continuity(names: list[str], active: list[int], written) -> tuple[list[tuple[str, str]], np.ndarray]:
@@ -1915,40 +2302,71 @@ def stack_continuity(names: list[str], active: list[int], written) -> tuple[list
     return duplicates, dev
 
 
-def _register_stack(stack: _Stack, method: str, params: RegisterParams, out: _Outputs, pool: ThreadPoolExecutor,
-                    specimen: str, log: logging.Logger) -> _Registered:
-    """Pass 1, the corrections, the crop, the reports and pass 2 (on ``pool``)."""
-    found = _find_transforms(stack, method, params, pool, log)
-    final, manual = apply_corrections(found.auto, stack.corrections, stack.names, stack.active, stack.centre)
-    manual |= stack.dropped
-    keep_evidence = functools.partial(
-        _keep_registration_evidence, out.qc_failed_dir, final, stack.names, stack.slices, found.residual,
-        found.method, manual, stack.dropped, out.drift_png, out.residual_png, params.residual_threshold_px)
-    blame = functools.partial(_crop_blame_text, names=stack.names, manual=manual,
-                              corrections_tsv=stack.corrections_tsv, specimen=specimen)
-    box, source, crop_blame = _choose_crop(stack, method, params, found, final, manual, pool, blame=blame,
-                                           keep_evidence=keep_evidence, log=log)
-    rows = _transform_rows(stack.names, stack.slices, final, found.residual, found.method, manual, stack.dropped)
-    out.slices_dir.mkdir(parents=True, exist_ok=True)
-    # the reports (matplotlib: mostly Python, holds the interpreter lock) run on one worker
-    # while the others warp and write (Pillow, OpenImageIO and zlib release it)
-    report = pool.submit(_write_reports, rows, out, params.residual_threshold_px)
-    written = pool.map(functools.partial(_warp_and_write, stack, final, box, out.slices_dir), stack.active)
-    duplicates, deviations = stack_continuity(stack.names, stack.active, written)
-    report.result()
-    return _Registered(found, rows, box, source, crop_blame, duplicates, deviations)
+def _continuity_evidence(warp_docs, active: list[int]):
+    """Per kept slice in stack order, the photo's digest and the registered slice's grey
+    average-down (None when too small), from the slabs' warp documents in stack order
+    (dicts, or paths read one at a time with :func:`load_warp`)."""
+    expected = iter(active)
+    for n, d in enumerate(warp_docs):
+        doc = load_warp(d) if isinstance(d, str | Path) else d
+        has_small = bool(doc["has_small"])
+        for k, i in enumerate(doc["index"].tolist()):
+            if i != next(expected, None):
+                raise InputError(f"{d if isinstance(d, str | Path) else f'warp document {n}'}: slice {i} is not the "
+                                 "next kept slice of the plan (the slabs' warp documents out of order or stale); "
+                                 "rerun register_warp for every slab")
+            yield str(doc["digest"][k]), (doc["small"][k] if has_small else None)
+    rest = next(expected, None)
+    if rest is not None:
+        raise InputError(f"the slabs' warp documents lack slice {rest} and after: rerun register_warp for every slab")
 
 
-# ---------------------------------------------------------------------------- checks and records
+def link_slices(slab_dirs: list[Path], names: list[str], slices_dir: Path) -> None:
+    """Make ``slices_dir`` the folder of registered slices: a hard link to each slice's PNG in
+    the slab folders (a copy where the file system refuses the link). It is made beside
+    ``slices_dir`` and renamed into place, replacing an earlier one.
+
+    Parameters
+    ----------
+    slab_dirs : list of Path
+        The slabs' folders (:func:`register_warp`).
+    names : list of str
+        The kept slices: each has one ``{name}.png`` among the slab folders.
+    slices_dir : Path
+        The folder to make.
+    """
+    found: dict[str, list[Path]] = {}
+    for d in map(Path, slab_dirs):
+        for png in d.glob("*.png"):
+            found.setdefault(png.stem, []).append(png)
+    bad = [nm for nm in names if len(found.get(nm, ())) != 1]
+    if bad:
+        where = "in two slab folders" if found.get(bad[0]) else "missing from the slab folders"
+        raise InputError(f"registered slice {bad[0]}.png {where} ({Path(slab_dirs[0]).parent} ...); "
+                         "rerun register_warp for every slab")
+    slices_dir = Path(slices_dir)
+    tmp = slices_dir.with_name(f".{slices_dir.name}.tmp{os.getpid()}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    try:
+        for nm in names:
+            src = found[nm][0]
+            try:
+                os.link(src, tmp / src.name)
+            except OSError:
+                shutil.copy2(src, tmp / src.name)
+        shutil.rmtree(slices_dir, ignore_errors=True)
+        os.replace(tmp, slices_dir)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
 
 
-def _crop_document(stack: _Stack, method: str, choice: dict | None, reg: _Registered,
-                   shifts: dict[int, float]) -> dict:
+def _crop_document(stack: _Stack, plan: dict, shifts: dict[int, float]) -> dict:
     """``crop.json`` without its ``qc``: the box, its source, the datum, the method and
     why, and each slice's jump off the stack's course (px)."""
-    x0, y0, x1, y1 = reg.box
-    return {"x0": x0, "y0": y0, "x1": x1, "y1": y1, "width": x1 - x0, "height": y1 - y0, "source": reg.source,
-            "datum": stack.names[stack.datum], "method": method, "method_choice": choice,
+    x0, y0, x1, y1 = plan["box"]
+    return {"x0": x0, "y0": y0, "x1": x1, "y1": y1, "width": x1 - x0, "height": y1 - y0, "source": plan["source"],
+            "datum": stack.names[stack.datum], "method": plan["method"], "method_choice": plan["choice"],
             "jump_px": {stack.names[i]: round(v, 3) for i, v in shifts.items() if np.isfinite(v)}}
 
 
@@ -1972,29 +2390,78 @@ def _warn_high_residuals(stack: _Stack, residual: dict[int, float], threshold_px
                     "corrections if needed", len(high), ", ".join(nm for nm, _ in high))
 
 
-def _check_and_record(stack: _Stack, method: str, choice: dict | None, params: RegisterParams, reg: _Registered,
-                      out: _Outputs, *, qc_strict: bool, specimen: str, log: logging.Logger) -> list[dict]:
-    """Run the registration gates, write ``crop.json`` (with them), tidy up; the checks."""
-    shifts = dict(zip(stack.active, reg.deviations.tolist(), strict=True))
-    f, masks = COARSE_FACTOR, reg.found.masks
-    block_px = float(np.unpackbits(masks[stack.datum]).sum()) * f * f if stack.datum in masks else None
+def _plan_checks(stack: _Stack, plan: dict, warp_docs, params: RegisterParams, figures: dict[str, str]):
+    """The continuity over the whole stack (:func:`stack_continuity`) and the registration
+    checks (:func:`registration_checks`): ``(checks, shifts)``."""
+    final, residual, methods, manual = _plan_parts(plan)
+    duplicates, deviations = stack_continuity(stack.names, stack.active, _continuity_evidence(warp_docs, stack.active))
+    shifts = dict(zip(stack.active, deviations.tolist(), strict=True))
+    rows = _transform_rows(stack.names, stack.slices, final, residual, methods, manual, stack.dropped)
     checks = registration_checks(
-        rows=reg.rows, method=method, choice=choice, box=reg.box, shape=stack.shape, block_px=block_px,
-        shifts=shifts, duplicates=reg.duplicates, residual_threshold_px=params.residual_threshold_px,
-        figures={"drift": str(out.drift_png), "residual": str(out.residual_png)},
-        crop_blame=reg.crop_blame if reg.source == "auto" else "", crop_source=reg.source,
-        photographic=is_photographic(stack.datum_img))
-    doc = _crop_document(stack, method, choice, reg, shifts)
-    doc["qc"] = qc_gate(checks, specimen=specimen, strict=qc_strict, log=log,
-                        evidence=(Path(out.qc_failed_dir), [out.drift_png, out.residual_png, out.transforms_tsv])
-                        if out.qc_failed_dir else None)
-    write_json(out.crop_json, doc)
-    if out.qc_failed_dir:
-        clear_failure_evidence(out.qc_failed_dir)
-    _remove_dropped_images(out.slices_dir, stack)
-    _warn_high_residuals(stack, reg.found.residual, params.residual_threshold_px, log)
-    log.info("registered %d slices into %s", len(stack.active), out.slices_dir)
+        rows=rows, method=plan["method"], choice=plan["choice"], box=tuple(plan["box"]), shape=stack.shape,
+        block_px=plan["block_px"], shifts=shifts, duplicates=duplicates,
+        residual_threshold_px=params.residual_threshold_px, figures=figures,
+        crop_blame=plan["crop_blame"] if plan["source"] == "auto" else "", crop_source=plan["source"],
+        photographic=plan["photographic"])
+    return checks, shifts
+
+
+def register_finish(slices: list[SliceFile], plan: dict, warp_docs, *, params: RegisterParams, slices_dir: Path,
+                    crop_json: Path, transforms_tsv: Path, drift_png: Path, residual_png: Path,
+                    slab_dirs: list[Path] | None = None, qc_strict: bool = True, qc_failed_dir: Path | None = None,
+                    specimen: str = "", log: logging.Logger | None = None) -> list[dict]:
+    """Phase 5 of the registration (one job per specimen): the continuity over all slabs in
+    stack order, the registration checks and their gate, ``crop.json`` and (given
+    ``slab_dirs``) ``slices_dir`` made of hard links to the slabs' PNGs (:func:`link_slices`).
+
+    Parameters
+    ----------
+    slices : list of SliceFile
+        The photos, in stack order.
+    plan : dict
+        :func:`register_plan`'s document.
+    warp_docs : list of dict or Path
+        Every slab's :func:`register_warp` document (or its file), in stack order.
+    params : RegisterParams
+        The ``register`` section.
+    slices_dir : Path
+        The folder of registered slices (the slabs' folder itself without ``slab_dirs``).
+    crop_json, transforms_tsv, drift_png, residual_png : Path
+        The crop and checks (written), the table and the plots (named, and kept on a failure).
+    slab_dirs : list of Path, optional
+        The slabs' folders of PNGs, linked into ``slices_dir``.
+    qc_strict : bool
+        An error of the checks stops the registration (:class:`grindstack.qc.QCError`) after
+        copying the plots and the table to ``qc_failed_dir``.
+    specimen : str
+        Names the stack in the QC lines (default: the parent folder of ``slices_dir``).
+    log : logging.Logger, optional
+
+    Returns
+    -------
+    list of dict
+        The checks, as stored in ``crop_json``.
+    """
+    log, slices_dir = log or _log, Path(slices_dir)
+    stack = _stack_of(slices, plan)
+    checks, shifts = _plan_checks(stack, plan, warp_docs, params, {"drift": str(drift_png), "residual": str(residual_png)})
+    doc = _crop_document(stack, plan, shifts)
+    doc["qc"] = qc_gate(checks, specimen=specimen or slices_dir.parent.name, strict=qc_strict, log=log,
+                        evidence=(Path(qc_failed_dir), [drift_png, residual_png, transforms_tsv])
+                        if qc_failed_dir else None)
+    if slab_dirs is not None:
+        link_slices(slab_dirs, [stack.names[i] for i in stack.active], slices_dir)
+    write_json(crop_json, doc)
+    if qc_failed_dir:
+        clear_failure_evidence(qc_failed_dir)
+    if slab_dirs is None:
+        _remove_dropped_images(slices_dir, stack)
+    _warn_high_residuals(stack, _plan_parts(plan)[1], params.residual_threshold_px, log)
+    log.info("registered %d slices into %s", len(stack.active), slices_dir)
     return doc["qc"]
+
+
+# ============================================================================ entry function
 
 
 @_blas_single_threaded
@@ -2004,12 +2471,14 @@ def register_specimen(slices: list[SliceFile], out_dir: Path, *, params: Registe
                       specimen: str = "", log: logging.Logger | None = None) -> list[dict]:
     """Register and crop a slice stack; write ``out_dir/{name}.png`` for every kept slice.
 
-    Pass 1 reads one photo at a time and finds its transform ``G_i`` (photo -> datum);
-    pass 2 reads each photo again, warps it into the common crop box and writes a
-    lossless PNG. At most ``threads`` photos are in memory at once (plus the datum).
-    ``method="auto"`` chooses fiducial or intensity per stack (:func:`choose_method`); the
-    result is checked (:func:`registration_checks`). Dropped slices have empty (nan)
-    transforms and no image.
+    The five phases in one process, one slab holding the whole stack (:func:`register_datum`,
+    :func:`register_fit`, :func:`register_plan`, :func:`register_warp`,
+    :func:`register_finish`): pass 1 reads one photo at a time and finds its transform
+    ``G_i`` (photo -> datum); pass 2 reads each photo again, warps it into the common crop
+    box and writes a lossless PNG. At most ``threads`` photos are in memory at once (plus
+    the datum). ``method="auto"`` chooses fiducial or intensity per stack
+    (:func:`choose_method`); the result is checked (:func:`registration_checks`). Dropped
+    slices have empty (nan) transforms and no image.
 
     Parameters
     ----------
@@ -2045,19 +2514,17 @@ def register_specimen(slices: list[SliceFile], out_dir: Path, *, params: Registe
         (fiducial method), a slice without edges when ``fallback: none``, an explicit crop
         that leaves a photo, and slices that leave no common crop (naming them).
     """
-    log = log or _log
-    out_dir = Path(out_dir)
-    check_register_params(params, len(slices))
-    stack = _open_stack(slices, int(params.datum), corrections_tsv)
-    threads = max(1, int(threads))
-    method, choice = _resolve_method(stack, params, log)
-    log.info("registering %d slices (%d dropped) by %s, datum %s, threads %d",
-             len(slices), len(stack.dropped), method, stack.names[stack.datum], threads)
+    out_dir, whole = Path(out_dir), range(len(slices))
     specimen = specimen or out_dir.parent.name
-    out = _Outputs(out_dir, transforms_tsv, crop_json, drift_png, residual_png, qc_failed_dir)
-    with ThreadPoolExecutor(max_workers=threads) as pool:
-        reg = _register_stack(stack, method, params, out, pool, specimen, log)
-    return _check_and_record(stack, method, choice, params, reg, out, qc_strict=qc_strict, specimen=specimen, log=log)
+    datum = register_datum(slices, params=params, corrections_tsv=corrections_tsv, threads=threads, log=log)
+    fit = register_fit(slices, whole, datum, params=params, threads=threads, log=log)
+    plan = register_plan(slices, datum, [fit], params=params, transforms_tsv=transforms_tsv, drift_png=drift_png,
+                         residual_png=residual_png, qc_failed_dir=qc_failed_dir, specimen=specimen, threads=threads,
+                         log=log)
+    warp = register_warp(slices, whole, plan, out_dir, threads=threads, log=log)
+    return register_finish(slices, plan, [warp], params=params, slices_dir=out_dir, crop_json=crop_json,
+                           transforms_tsv=transforms_tsv, drift_png=drift_png, residual_png=residual_png,
+                           qc_strict=qc_strict, qc_failed_dir=qc_failed_dir, specimen=specimen, log=log)
 
 
 def _crop_blame_text(fps, region, names, manual, corrections_tsv, specimen) -> str:
