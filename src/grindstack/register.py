@@ -2342,8 +2342,8 @@ def link_slices(slab_dirs: list[Path], names: list[str], slices_dir: Path) -> No
     bad = [nm for nm in names if len(found.get(nm, ())) != 1]
     if bad:
         where = "in two slab folders" if found.get(bad[0]) else "missing from the slab folders"
-        raise InputError(f"registered slice {bad[0]}.png {where} ({Path(slab_dirs[0]).parent} ...); "
-                         "rerun register_warp for every slab")
+        folders = f" under {Path(slab_dirs[0]).parent}" if slab_dirs else ""
+        raise InputError(f"registered slice {bad[0]}.png {where}{folders}; rerun register_warp for every slab")
     slices_dir = Path(slices_dir)
     tmp = slices_dir.with_name(f".{slices_dir.name}.tmp{os.getpid()}")
     shutil.rmtree(tmp, ignore_errors=True)
