@@ -14,7 +14,8 @@ import json
 import os
 import re
 import tempfile
-from collections.abc import Iterator
+import zlib
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from fractions import Fraction
 from pathlib import Path
@@ -656,6 +657,11 @@ def _pixels_per_um(size_um: float) -> tuple[int, int]:
 VOLUME_DTYPES = (np.uint8, np.uint16, np.int16, np.float32)
 
 
+def _check_volume(shape, dtype) -> None:
+    if len(shape) != 3 or np.dtype(dtype) not in VOLUME_DTYPES:
+        raise TypeError(f"volume must be 3-D uint8/uint16/int16/float32, got {tuple(shape)} {np.dtype(dtype)}")
+
+
 def write_volume_tiff(path: Path, volume: np.ndarray, spacing_um_zyx: tuple[float, float, float], *,
                       window: tuple[float, float] | None = None, values: str | None = None) -> None:
     """Write a ``(z, y, x)`` volume as an ImageJ hyperstack TIFF that Fiji opens calibrated
@@ -675,10 +681,33 @@ def write_volume_tiff(path: Path, volume: np.ndarray, spacing_um_zyx: tuple[floa
     values : str, optional
         The voxel values' units (e.g. ``HU``), stored as ImageJ metadata ``values``.
     """
-    sz, sy, sx = (float(v) for v in spacing_um_zyx)
     vol = np.ascontiguousarray(volume)
-    if vol.ndim != 3 or vol.dtype not in VOLUME_DTYPES:
-        raise TypeError(f"volume must be 3-D uint8/uint16/int16/float32, got {vol.shape} {vol.dtype}")
+    _check_volume(vol.shape, vol.dtype)
+    write_volume_tiff_pages(path, iter(vol), vol.shape, vol.dtype, spacing_um_zyx, window=window, values=values)
+
+
+def write_volume_tiff_pages(path: Path, pages: Iterable[np.ndarray], shape: tuple[int, int, int], dtype,
+                            spacing_um_zyx: tuple[float, float, float], *, window: tuple[float, float] | None = None,
+                            values: str | None = None) -> None:
+    """:func:`write_volume_tiff` from the volume's slices, one at a time (the same bytes; the
+    volume is never held). Above 4 GB tifffile writes ImageJ's own large-stack layout (one
+    IFD, the slices contiguous after it), which Fiji opens natively.
+
+    Parameters
+    ----------
+    path : Path
+        The TIFF (written atomically).
+    pages : iterable of ndarray (y, x)
+        The ``shape[0]`` slices in z order, each of ``dtype``.
+    shape : (int, int, int)
+        The volume's shape ``(z, y, x)``.
+    dtype : numpy dtype
+        One of :data:`VOLUME_DTYPES`.
+    spacing_um_zyx, window, values :
+        As for :func:`write_volume_tiff`.
+    """
+    _check_volume(shape, dtype)
+    sz, sy, sx = (float(v) for v in spacing_um_zyx)
     metadata = {"spacing": sz, "unit": "micron", "axes": "ZYX"}
     if window is not None:
         metadata.update(min=float(window[0]), max=float(window[1]))
@@ -687,7 +716,9 @@ def write_volume_tiff(path: Path, volume: np.ndarray, spacing_um_zyx: tuple[floa
     with atomic_path(path) as tmp:
         tifffile.imwrite(
             tmp,
-            vol,
+            (np.ascontiguousarray(p, dtype=dtype) for p in pages),
+            shape=tuple(int(v) for v in shape),
+            dtype=np.dtype(dtype),
             imagej=True,
             resolution=(_pixels_per_um(sx), _pixels_per_um(sy)),
             metadata=metadata,
@@ -746,6 +777,13 @@ def read_volume_tiff(path: Path) -> tuple[np.ndarray, tuple[float, float, float]
 def write_volume_nrrd(path: Path, volume: np.ndarray, spacing_um_zyx: tuple[float, float, float]) -> None:
     """Write a ``(z, y, x)`` volume as NRRD for 3D Slicer: axes in x, y, z order, spacing
     in millimetres (Slicer's unit), gzip-compressed."""
+    vol = np.ascontiguousarray(volume)
+    write_volume_nrrd_planes(path, iter(vol), vol.shape, vol.dtype, spacing_um_zyx)
+
+
+def _nrrd_header(shape: tuple[int, int, int], dtype, spacing_um_zyx) -> bytes:
+    """The header :func:`write_volume_nrrd` writes, without pynrrd's time stamp (so that the
+    same volume always gives the same bytes; provenance, with its time, is in the sidecar)."""
     sz, sy, sx = (float(v) / 1000.0 for v in spacing_um_zyx)
     header = {
         "space": "left-posterior-superior",
@@ -755,14 +793,43 @@ def write_volume_nrrd(path: Path, volume: np.ndarray, spacing_um_zyx: tuple[floa
         "kinds": ["domain", "domain", "domain"],
         "encoding": "gzip",
     }
+    nz, ny, nx = (int(v) for v in shape)
+    # pynrrd's own header fields (type, endian, dimension, sizes) from a zero-strided stand-in of
+    # the (x, y, z) array: its shape and dtype are all they read
+    stand_in = np.lib.stride_tricks.as_strided(np.zeros(1, dtype), shape=(nx, ny, nz), strides=(0, 0, 0))
     buf = io_module.BytesIO()
-    nrrd.write(buf, np.ascontiguousarray(np.transpose(volume, (2, 1, 0))), header, index_order="F",
-               compression_level=6)
-    # pynrrd stamps the write time into a comment line: drop it so that the same volume
-    # always gives the same bytes (provenance, with its time, is kept in the sidecar).
-    data = re.sub(rb"\n# on [^\n]*\(GMT\)\.\n", b"\n", buf.getvalue(), count=1)
+    nrrd.writer._write_header(buf, nrrd.writer._handle_header(stand_in, header, "F"))
+    return re.sub(rb"\n# on [^\n]*\(GMT\)\.\n", b"\n", buf.getvalue(), count=1)
+
+
+def write_volume_nrrd_planes(path: Path, planes: Iterable[np.ndarray], shape: tuple[int, int, int], dtype,
+                             spacing_um_zyx: tuple[float, float, float]) -> None:
+    """:func:`write_volume_nrrd` from the volume's slices, one at a time: pynrrd's header, then
+    the slices (x fastest, then y, then z: the NRRD's Fortran order of ``(x, y, z)``) through one
+    gzip stream at pynrrd's level 6. The bytes are those of the whole-array write: deflate's
+    output does not depend on how its input is cut (checked by the tests).
+
+    Parameters
+    ----------
+    path : Path
+        The NRRD (written atomically).
+    planes : iterable of ndarray (y, x)
+        The ``shape[0]`` slices in z order.
+    shape : (int, int, int)
+        The volume's shape ``(z, y, x)``.
+    dtype : numpy dtype
+        The voxels' type.
+    spacing_um_zyx : tuple of 3 float
+        Voxel size, µm.
+    """
+    dtype = np.dtype(dtype)
     with atomic_path(path) as tmp:
-        tmp.write_bytes(data)
+        with open(tmp, "wb") as fh:
+            fh.write(_nrrd_header(shape, dtype, spacing_um_zyx))
+            gz = zlib.compressobj(6, zlib.DEFLATED, zlib.MAX_WBITS | 16)
+            for plane in planes:
+                fh.write(gz.compress(np.ascontiguousarray(plane, dtype=dtype).tobytes()))
+            fh.write(gz.flush())
 
 
 def read_volume_nrrd(path: Path) -> tuple[np.ndarray, tuple[float, float, float]]:

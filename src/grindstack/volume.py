@@ -26,6 +26,8 @@ from __future__ import annotations
 import dataclasses
 import functools
 import logging
+import shutil
+import tempfile
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from pathlib import Path
 
@@ -45,6 +47,18 @@ from grindstack.io import (
     write_json,
     write_volume_nrrd,
     write_volume_tiff,
+)
+from grindstack.omezarr import (
+    open_level,
+    open_volume,
+    read_slab,
+    slab_writer,
+    stacked_shape,
+    stream_nrrd,
+    stream_tiff,
+    volume_display,
+    write_ome_zarr,
+    z_blocks,
 )
 from grindstack.params import ThresholdParams, VolumeParams
 from grindstack.qc import check, clear_failure_evidence, gate
@@ -337,8 +351,8 @@ def masks_of_kept_slices(masks: dict[str, Path], names: list[str], log: logging.
     return {k: v for k, v in masks.items() if k in kept}
 
 
-def fill_stack(n_total: int, dropped: Sequence[int], plane: Callable[[int], np.ndarray]
-               ) -> Iterator[tuple[int, np.ndarray]]:
+def fill_stack(n_total: int, dropped: Sequence[int], plane: Callable[[int], np.ndarray],
+               positions: range | None = None) -> Iterator[tuple[int, np.ndarray]]:
     """Each position of the full stack with its plane, a dropped one the mean of its neighbours.
 
     Parameters
@@ -350,6 +364,9 @@ def fill_stack(n_total: int, dropped: Sequence[int], plane: Callable[[int], np.n
     plane : callable
         ``plane(k)``: the float plane of kept slice ``k``; each is asked for once (the two
         neighbours of a gap are held, nothing more).
+    positions : range, optional
+        Only these positions (a slab; default all): a dropped one at its edge still takes
+        the kept neighbours beyond the edge.
 
     Yields
     ------
@@ -357,7 +374,8 @@ def fill_stack(n_total: int, dropped: Sequence[int], plane: Callable[[int], np.n
         The position and its plane.
     """
     cache: dict[int, np.ndarray] = {}
-    for pos, lo, hi in fill_positions(n_total, dropped):
+    sources = fill_positions(n_total, dropped)
+    for pos, lo, hi in (sources if positions is None else [sources[p] for p in positions]):
         for k in list(cache):
             if k not in (lo, hi):
                 del cache[k]
@@ -389,17 +407,43 @@ def average_z_blocks(planes: Iterable[tuple[int, np.ndarray]], z_factor: int, dt
         The output slices and the number of planes left over at the end (a partial block,
         dropped).
     """
+    n = [0]
+
+    def counted():
+        for item in planes:
+            n[0] += 1
+            yield item
+
+    out = list(iter_z_blocks(counted(), z_factor, dtype, slice_range))
+    return out, n[0] % int(z_factor)
+
+
+def iter_z_blocks(planes: Iterable[tuple[int, np.ndarray]], z_factor: int, dtype: np.dtype,
+                  slice_range: list[int] | None = None) -> Iterator[np.ndarray]:
+    """:func:`average_z_blocks` one output slice at a time (the planes of a partial block at
+    the end are read, and dropped).
+
+    Parameters
+    ----------
+    planes : iterable of (position, ndarray)
+        The planes in order (:func:`fill_stack`).
+    z_factor : int
+        Planes (slices) per output slice.
+    dtype : numpy dtype
+        Integer type of the output.
+    slice_range : [first, last], optional
+        Positions outside it become background (0) before averaging.
+    """
     info = np.iinfo(dtype)
-    out, acc, count = [], None, 0
+    acc, count = None, 0
     for pos, data in planes:
         if slice_range is not None and not (slice_range[0] <= pos <= slice_range[1]):
             data = np.zeros_like(data)
         acc = data.astype(np.float64) if acc is None else acc + data
         count += 1
         if count == z_factor:
-            out.append(np.clip(np.rint(acc / z_factor), info.min, info.max).astype(dtype))
+            yield np.clip(np.rint(acc / z_factor), info.min, info.max).astype(dtype)
             acc, count = None, 0
-    return out, count
 
 
 def voxel_size_um(params: VolumeParams, pixel_size_um: float, slice_spacing_um: float) -> tuple[float, float, float]:
@@ -433,6 +477,7 @@ class _KeptSlices:
     dissection: dict | None
     log: logging.Logger
     counts: dict[str, int] = dataclasses.field(default_factory=lambda: {"erase": 0, "brighten": 0})
+    counted: set[int] | None = None  # kept slices whose masked pixels are counted (a slab's own); None: all
 
 
 def _read_kept_slice(kept: _KeptSlices, i: int) -> np.ndarray:
@@ -447,14 +492,16 @@ def _read_kept_slice(kept: _KeptSlices, i: int) -> np.ndarray:
     return img
 
 
-def _mask_layers(kept: _KeptSlices, name: str) -> list[tuple[np.ndarray, np.ndarray]]:
-    layers = []
+def _mask_layers(kept: _KeptSlices, i: int) -> list[tuple[np.ndarray, np.ndarray]]:
+    layers, name = [], kept.paths[i].stem
+    count = kept.counted is None or i in kept.counted
     for source in kept.sources:
         if name in source:
             erase, brighten, unknown = load_mask(source[name], kept.first.shape[:2])
             layers.append((erase, brighten))
-            kept.counts["erase"] += int(erase.sum())
-            kept.counts["brighten"] += int(brighten.sum())
+            if count:
+                kept.counts["erase"] += int(erase.sum())
+                kept.counts["brighten"] += int(brighten.sum())
             kept.log.info("mask %s: erase %d px, brighten %d px, other colours %d px (ignored)",
                           source[name], erase.sum(), brighten.sum(), unknown)
     return layers
@@ -462,7 +509,7 @@ def _mask_layers(kept: _KeptSlices, name: str) -> list[tuple[np.ndarray, np.ndar
 
 def _kept_plane(kept: _KeptSlices, i: int) -> np.ndarray:
     img = _read_kept_slice(kept, i)
-    layers = _mask_layers(kept, kept.paths[i].stem)
+    layers = _mask_layers(kept, i)
     return grey_slice(img, kept.params, layers, kept.fossil_level, kept.dissection)
 
 
@@ -478,55 +525,246 @@ def _gather_masks(masks: dict[str, Path] | None, dissection: dict | None, names:
     return diss, masks_of_kept_slices(dict(masks or {}), names, log), masks_of_kept_slices(diss_masks, names, log)
 
 
-def volume_summary(vol: np.ndarray, spacing_um: tuple[float, float, float], kept: _KeptSlices, modality: str,
-                   dropped: list[int]) -> dict:
-    """The volume's JSON summary (shape, voxel size in µm, grey range, settings, masks, dissection).
+def _prepare(slice_paths: list[Path], params: VolumeParams, dropped_positions: Sequence[int], masks, dissection,
+             fossil_level, log: logging.Logger) -> tuple[_KeptSlices, list[int], int, str]:
+    """The build's state from the whole stack (every slab job settles the same modality from the
+    same first and middle slices)."""
+    dropped, n_total = check_stack(len(slice_paths), dropped_positions, params)
+    first = read_image(slice_paths[0])
+    settled, modality = settle_modality(slice_paths, first, params)
+    log.info("volume of %s: %s", "a grey (tomographic) stack" if modality == "grey" else "colour photographs",
+             f"invert {settled.invert}, background flattening sigma {settled.flatten_sigma_px:g} px")
+    names = [p.stem for p in slice_paths]
+    diss, masks, diss_masks = _gather_masks(masks, dissection, names, n_total, first.shape[:2], log)
+    fossil = np.iinfo(first.dtype).max if fossil_level is None else int(fossil_level)
+    return _KeptSlices(slice_paths, first, settled, (masks, diss_masks), fossil, diss, log), dropped, n_total, modality
+
+
+def slab_range(positions, n_total: int, z_factor: int) -> range:
+    """The stack positions ``[a, b)`` of a slab, checked: inside the stack, starting on a z
+    block and a whole number of z blocks long except at the end of the stack.
 
     Parameters
     ----------
-    vol : ndarray (z, y, x)
-        The volume written.
-    spacing_um : tuple of 3 float
-        Its voxel size ``(z, y, x)``, µm (:func:`voxel_size_um`).
+    positions : (int, int) or range or None
+        ``[a, b)``; None: the whole stack.
+    n_total : int
+        Positions in the full stack.
+    z_factor : int
+        Slices per z block of the volume.
+    """
+    if positions is None:
+        return range(0, n_total)
+    a, b = (positions.start, positions.stop) if isinstance(positions, range) else (int(v) for v in positions)
+    if not (0 <= a < b <= n_total) or a % z_factor or ((b - a) % z_factor and b != n_total):
+        raise InputError(f"volume slab positions [{a}, {b}) do not fit a stack of {n_total} positions in z blocks "
+                         f"of {z_factor} (0 <= a < b <= {n_total}, a and b - a multiples of {z_factor} except at "
+                         "the end); the slab size (scale.slab_slices) must be a multiple of volume.z_factor")
+    return range(a, b)
+
+
+def slab_summary(kept: _KeptSlices, own: range, kept_positions: list[int], modality: str, dropped: list[int],
+                 spacing_um: tuple[float, float, float]) -> dict:
+    """A slab store's attrs: its positions, the volume's settings (the same in every slab) and
+    its own share of the masks (those of the kept slices at its positions; a neighbour read to
+    fill a dropped slice at its edge counts in its own slab).
+
+    Parameters
+    ----------
     kept : _KeptSlices
-        The build's slices, settled parameters, masks, dissection and masked pixel counts.
+        The build's state (its ``counts`` are the slab's own).
+    own : range
+        The slab's positions.
+    kept_positions : list of int
+        The stack position of each kept slice.
     modality : str
         ``colour`` or ``grey``.
     dropped : list of int
-        The dropped positions that were filled.
+        The whole stack's dropped positions.
+    spacing_um : tuple of 3 float
+        The volume's voxel size, µm.
     """
     p, diss = kept.params, kept.dissection
+    names = {kept.paths[i].stem for i, pos in enumerate(kept_positions) if pos in own}
+    n_own = [sum(1 for name in source if name in names) for source in kept.sources]
     return {
-        "shape_zyx": [int(v) for v in vol.shape],
-        "spacing_um_zyx": list(spacing_um),
-        "dtype": str(vol.dtype),
-        "grey_range": [int(vol.min()), int(vol.max())],
-        "channel": p.channel if isinstance(p.channel, str) else [float(v) for v in p.channel],
-        "invert": bool(p.invert),
-        "modality": modality,
-        "xy_factor": int(p.xy_factor),
-        "z_factor": int(p.z_factor),
-        "flatten_sigma_px": float(p.flatten_sigma_px or 0),
-        "n_slices_in": len(kept.paths),
-        "dropped_positions": dropped,
-        "n_masks": len(kept.sources[0]) + len(kept.sources[1]),
-        "masked_pixels": kept.counts,
+        "positions": [own.start, own.stop], "spacing_um_zyx": list(spacing_um),
+        "settings": {"channel": p.channel if isinstance(p.channel, str) else [float(v) for v in p.channel],
+                     "invert": bool(p.invert), "modality": modality, "xy_factor": int(p.xy_factor),
+                     "z_factor": int(p.z_factor), "flatten_sigma_px": float(p.flatten_sigma_px or 0),
+                     "n_slices_in": len(kept.paths), "dropped_positions": dropped},
+        "n_masks": n_own[0] + n_own[1], "n_dissection_masks": n_own[1], "masked_pixels": dict(kept.counts),
         "dissection": None if diss is None else {
-            "name": diss["name"],
-            "mask_dir": str(diss["mask_dir"]) if diss["mask_dir"] else None,
-            "n_masks": len(kept.sources[1]),
-            "slices": diss["slices"],
-            "roi": diss["roi"],
-            "roi_mode": diss["roi_mode"],
-        },
+            "name": diss["name"], "mask_dir": str(diss["mask_dir"]) if diss["mask_dir"] else None,
+            "slices": diss["slices"], "roi": diss["roi"], "roi_mode": diss["roi_mode"]},
     }
+
+
+def _write_slab_planes(out_store: Path, slices: Iterator[np.ndarray], shape: tuple[int, int, int], dtype,
+                       summary: Callable[[], dict]) -> dict:
+    """Write the slab's slices a chunk at a time; its attrs: ``summary()`` (made once the slices
+    are read) with the grey range and the count of planes left over."""
+    lo, hi = None, None
+    with slab_writer(out_store, shape, dtype) as arr:
+        z, run = 0, []
+        for sl in slices:
+            lo = int(sl.min()) if lo is None else min(lo, int(sl.min()))
+            hi = int(sl.max()) if hi is None else max(hi, int(sl.max()))
+            run.append(sl)
+            if len(run) == arr.chunks[0]:
+                arr[z:z + len(run)] = np.stack(run)
+                z, run = z + len(run), []
+        if run:
+            arr[z:z + len(run)] = np.stack(run)
+        attrs = dict(summary(), grey_range=None if lo is None else [lo, hi])
+        arr.attrs.update(attrs)
+    return attrs
+
+
+def build_volume_slab(slice_paths: list[Path], positions, out_store: Path, params: VolumeParams, *,
+                      pixel_size_um: float, slice_spacing_um: float, dropped_positions: Sequence[int] = (),
+                      masks: dict[str, Path] | None = None, dissection: dict | None = None,
+                      fossil_level: int | None = None, log: logging.Logger | None = None) -> dict:
+    """The slices of one slab of the volume, to a slab store (:func:`grindstack.omezarr.write_slab`).
+
+    The planes of the stack positions ``[a, b)`` go through :func:`build_volume`'s steps (grey,
+    invert, masks, flattening, dissection, xy average-down, dropped positions filled from their
+    kept neighbours, read beyond the slab's edge where needed, z average-down) and are written
+    with :func:`slab_summary` and the slab's grey range as attrs. :func:`gather_volume` joins
+    the slabs.
+
+    Parameters
+    ----------
+    slice_paths : list of Path
+        All kept registered slices of the stack (not only the slab's), in stack order.
+    positions : (int, int), range or None
+        The slab's positions ``[a, b)`` (:func:`slab_range`); None: the whole stack.
+    out_store : Path
+        The slab's ``.zarr`` folder (written atomically).
+    params, pixel_size_um, slice_spacing_um, dropped_positions, masks, dissection, fossil_level, log :
+        As for :func:`build_volume` (the whole stack's: every slab job passes the same).
+
+    Returns
+    -------
+    dict
+        The slab's attrs.
+    """
+    log = log or _LOG
+    slice_paths = [Path(p) for p in slice_paths]
+    kept, dropped, n_total, modality = _prepare(slice_paths, params, dropped_positions, masks, dissection,
+                                                fossil_level, log)
+    z_factor, xy = int(params.z_factor), int(params.xy_factor)
+    own = slab_range(positions, n_total, z_factor)
+    kept_positions = [q for q in range(n_total) if q not in set(dropped)]
+    kept.counted = {i for i, q in enumerate(kept_positions) if q in own}
+    planes = fill_stack(n_total, dropped, functools.partial(_kept_plane, kept), positions=own)
+    slices = iter_z_blocks(planes, z_factor, kept.first.dtype, kept.dissection["slices"] if kept.dissection else None)
+    h, w = kept.first.shape[:2]
+    spacing = voxel_size_um(params, pixel_size_um, slice_spacing_um)
+    attrs = _write_slab_planes(Path(out_store), slices, (len(own) // z_factor, h // xy, w // xy), kept.first.dtype,
+                               lambda: slab_summary(kept, own, kept_positions, modality, dropped, spacing))
+    log.info("volume slab %s: positions [%d, %d), %d slices", out_store, own.start, own.stop, len(own) // z_factor)
+    return attrs
+
+
+def _check_slabs(attrs: list[dict], stores: list[Path]) -> None:
+    """The slabs cover the stack once, in order, and were made with one set of settings."""
+    end = 0
+    for a, store in zip(attrs, stores, strict=True):
+        same = all(a[k] == attrs[0][k] for k in ("settings", "spacing_um_zyx", "dissection"))
+        if a["positions"][0] != end or not same:
+            raise InputError(f"{store}: slab at positions {a['positions']} does not follow the slab ending at {end} "
+                             "with the same settings; rebuild the volume slabs (snakemake --forcerun volume_slab)")
+        end = a["positions"][1]
+    n_total = attrs[0]["settings"]["n_slices_in"] + len(attrs[0]["settings"]["dropped_positions"])
+    if end != n_total:
+        raise InputError(f"the volume slabs {stores[0]} .. {stores[-1]} end at position {end}, the stack has "
+                         f"{n_total}; rebuild them (snakemake --forcerun volume_slab)")
+
+
+def summary_of_slabs(attrs: list[dict], shape: Sequence[int], dtype) -> dict:
+    """The volume's JSON summary from its slabs' attrs (shape, voxel size in µm, grey range,
+    settings, masks, dissection).
+
+    Parameters
+    ----------
+    attrs : list of dict
+        The slabs' attrs (:func:`slab_summary`), in stack order.
+    shape : (int, int, int)
+        The volume's shape.
+    dtype : numpy dtype
+        Its type.
+    """
+    ranges = [a["grey_range"] for a in attrs if a["grey_range"] is not None]
+    counts = {k: sum(a["masked_pixels"][k] for a in attrs) for k in ("erase", "brighten")}
+    diss = attrs[0]["dissection"]
+    if diss is not None:
+        diss = {"name": diss["name"], "mask_dir": diss["mask_dir"],
+                "n_masks": sum(a["n_dissection_masks"] for a in attrs),
+                "slices": diss["slices"], "roi": diss["roi"], "roi_mode": diss["roi_mode"]}
+    return {"shape_zyx": [int(v) for v in shape], "spacing_um_zyx": list(attrs[0]["spacing_um_zyx"]),
+            "dtype": str(np.dtype(dtype)), "grey_range": [min(r[0] for r in ranges), max(r[1] for r in ranges)],
+            **attrs[0]["settings"], "n_masks": sum(a["n_masks"] for a in attrs), "masked_pixels": counts,
+            "dissection": diss}
+
+
+def gather_volume(slab_stores: Sequence[Path], out_zarr: Path | None, out_tif: Path, out_nrrd: Path, out_json: Path,
+                  *, log: logging.Logger | None = None) -> dict:
+    """Join a volume's slabs: the OME-Zarr, the TIFF and NRRD streamed from it, the JSON summary.
+
+    Parameters
+    ----------
+    slab_stores : sequence of Path
+        The slab stores of :func:`build_volume_slab`, covering the stack (any order).
+    out_zarr : Path or None
+        The ``<recon>.ome.zarr`` folder (:func:`grindstack.omezarr.write_ome_zarr`); None:
+        none (the exports are streamed from the slabs).
+    out_tif, out_nrrd, out_json : Path
+        As for :func:`build_volume`; the JSON (:func:`summary_of_slabs`) names the OME-Zarr
+        (``ome_zarr``) and its ``levels`` when there is one.
+    log : logging.Logger, optional
+
+    Returns
+    -------
+    dict
+        The summary.
+    """
+    log = log or _LOG
+    slabs = sorted(((*read_slab(Path(p)), Path(p)) for p in slab_stores), key=lambda s: s[1]["positions"][0])
+    if not slabs:
+        raise InputError("gather_volume: no volume slabs")
+    arrays, attrs, stores = (list(v) for v in zip(*slabs, strict=True))
+    _check_slabs(attrs, stores)
+    shape, dtype = stacked_shape(arrays)
+    summary = summary_of_slabs(attrs, shape, dtype)
+    spacing = tuple(summary["spacing_um_zyx"])
+    source, levels = arrays, None
+    if out_zarr is not None:
+        levels = write_ome_zarr(Path(out_zarr), arrays, spacing)
+        source = open_level(Path(out_zarr), 0)
+    stream_tiff(source, Path(out_tif), spacing)
+    stream_nrrd(source, Path(out_nrrd), spacing)
+    if levels is not None:
+        summary.update(ome_zarr=str(out_zarr), levels=levels)
+    write_json(out_json, summary)
+    left = (attrs[-1]["positions"][1] - attrs[-1]["positions"][0]) % summary["z_factor"]
+    if left:
+        log.info("volume: the last %d stack position(s) do not fill a z block of %d and are dropped", left,
+                 summary["z_factor"])
+    log.info("volume %s: shape %s, voxel %.3g x %.3g x %.3g um (z, y, x), %d masks, %d dropped slices filled",
+             out_tif, tuple(shape), *spacing, summary["n_masks"], len(summary["dropped_positions"]))
+    return summary
 
 
 def build_volume(slice_paths: list[Path], out_tif: Path, out_nrrd: Path, out_json: Path, params: VolumeParams, *,
                  pixel_size_um: float, slice_spacing_um: float, dropped_positions: Sequence[int] = (),
                  masks: dict[str, Path] | None = None, dissection: dict | None = None,
-                 fossil_level: int | None = None, log: logging.Logger | None = None) -> None:
+                 fossil_level: int | None = None, log: logging.Logger | None = None,
+                 out_zarr: Path | None = None) -> None:
     """Build the calibrated grey volume of a specimen (or of one of its dissections).
+
+    One slab (:func:`build_volume_slab`) of the whole stack in a temporary store beside
+    ``out_tif``, gathered by :func:`gather_volume`.
 
     Parameters
     ----------
@@ -535,7 +773,7 @@ def build_volume(slice_paths: list[Path], out_tif: Path, out_nrrd: Path, out_jso
         that registration kept.
     out_tif, out_nrrd, out_json : Path
         Outputs: ImageJ TIFF (Fiji opens it calibrated in µm), NRRD (3D Slicer, mm) and a
-        JSON summary (:func:`volume_summary`).
+        JSON summary (:func:`summary_of_slabs`).
     params : VolumeParams
         Channel, invert, xy/z average-down factors and background flattening (``auto``
         settled by :func:`settle_modality`).
@@ -556,30 +794,20 @@ def build_volume(slice_paths: list[Path], out_tif: Path, out_nrrd: Path, out_jso
     fossil_level : int, optional
         Grey level of brightened mask pixels (default the dtype maximum).
     log : logging.Logger, optional
+    out_zarr : Path, optional
+        Also the OME-Zarr volume (``<recon>.ome.zarr``); default none.
     """
-    log = log or _LOG
-    slice_paths = [Path(p) for p in slice_paths]
-    dropped, n_total = check_stack(len(slice_paths), dropped_positions, params)
-    first = read_image(slice_paths[0])
-    settled, modality = settle_modality(slice_paths, first, params)
-    log.info("volume of %s: %s", "a grey (tomographic) stack" if modality == "grey" else "colour photographs",
-             f"invert {settled.invert}, background flattening sigma {settled.flatten_sigma_px:g} px")
-    names = [p.stem for p in slice_paths]
-    diss, masks, diss_masks = _gather_masks(masks, dissection, names, n_total, first.shape[:2], log)
-    fossil = np.iinfo(first.dtype).max if fossil_level is None else int(fossil_level)
-    kept = _KeptSlices(slice_paths, first, settled, (masks, diss_masks), fossil, diss, log)
-    planes = fill_stack(n_total, dropped, functools.partial(_kept_plane, kept))
-    z_factor = int(params.z_factor)
-    out_slices, left = average_z_blocks(planes, z_factor, first.dtype, diss["slices"] if diss is not None else None)
-    if left:
-        log.info("volume: the last %d stack position(s) do not fill a z block of %d and are dropped", left, z_factor)
-    vol = np.stack(out_slices)
-    spacing = voxel_size_um(params, pixel_size_um, slice_spacing_um)
-    write_volume_tiff(out_tif, vol, spacing)
-    write_volume_nrrd(out_nrrd, vol, spacing)
-    write_json(out_json, volume_summary(vol, spacing, kept, modality, dropped))
-    log.info("volume %s: shape %s, voxel %.3g x %.3g x %.3g um (z, y, x), %d masks, %d dropped slices filled",
-             out_tif, vol.shape, *spacing, len(masks) + len(diss_masks), len(dropped))
+    parent = Path(out_tif).parent
+    parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{Path(out_tif).stem}.slab.", dir=parent))
+    try:
+        store = tmp / "whole.zarr"
+        build_volume_slab(slice_paths, None, store, params, pixel_size_um=pixel_size_um,
+                          slice_spacing_um=slice_spacing_um, dropped_positions=dropped_positions, masks=masks,
+                          dissection=dissection, fossil_level=fossil_level, log=log)
+        gather_volume([store], out_zarr, out_tif, out_nrrd, out_json, log=log)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
 
 
 # ----------------------------------------------------------------------------- threshold
@@ -731,6 +959,84 @@ def _sample_voxels(vol: np.ndarray, max_voxels: int = 2_000_000) -> np.ndarray:
     return flat[::step]
 
 
+@dataclasses.dataclass
+class VolumeStats:
+    """What the threshold needs of a volume, from one pass over it a few slices at a time
+    (:func:`volume_stats`): its grey range, the voxels the automatic method sees (every
+    voxel up to 2 million, else every ``step``-th in memory order, exactly as
+    ``vol.reshape(-1)[::step]``), and the range of the histogram's sample (up to 20 million)."""
+
+    size: int
+    grey_range: tuple[int, int] | tuple[float, float]
+    sample: np.ndarray
+    hist_step: int
+    hist_range: tuple[float, float]
+
+
+def _sample_step(size: int, max_voxels: int) -> int:
+    return 1 if size <= max_voxels else int(np.ceil(size / max_voxels))
+
+
+def _strided(block: np.ndarray, offset: int, step: int) -> np.ndarray:
+    """The voxels of ``block`` (starting at flat index ``offset``) whose flat index is a multiple of ``step``."""
+    return block.reshape(-1)[(-offset) % step::step]
+
+
+def volume_stats(vol, max_sample: int = 2_000_000, max_hist: int = 20_000_000) -> VolumeStats:
+    """:class:`VolumeStats` of a volume read a few slices at a time.
+
+    Parameters
+    ----------
+    vol : array ``(z, y, x)``
+        numpy or Zarr (:func:`grindstack.omezarr.z_blocks`).
+    max_sample, max_hist : int
+        Voxels sampled for the automatic threshold and for the histogram.
+    """
+    size = int(np.prod(vol.shape))
+    step, hstep = _sample_step(size, max_sample), _sample_step(size, max_hist)
+    lo = hi = hlo = hhi = None
+    parts, offset = [], 0
+    for block in z_blocks(vol):
+        h = _strided(block, offset, hstep)
+        blo, bhi = block.min(), block.max()
+        lo, hi = (blo, bhi) if lo is None else (min(lo, blo), max(hi, bhi))
+        if h.size:
+            hlo, hhi = (h.min(), h.max()) if hlo is None else (min(hlo, h.min()), max(hhi, h.max()))
+        parts.append(_strided(block, offset, step).copy())
+        offset += block.size
+    rng = (int(lo), int(hi)) if np.dtype(vol.dtype).kind in "ui" else (float(lo), float(hi))
+    return VolumeStats(size, rng, np.concatenate(parts), hstep, (hlo, hhi))
+
+
+def histogram_and_above(vol, threshold: float, stats: VolumeStats) -> tuple[np.ndarray, np.ndarray, float, float,
+                                                                             float]:
+    """The histogram of the sampled voxels (:func:`plot_histogram`'s bins) and the share of all
+    voxels above ``threshold``, from a second pass a few slices at a time.
+
+    Parameters
+    ----------
+    vol : array ``(z, y, x)``
+        numpy or Zarr.
+    threshold : float
+        The threshold.
+    stats : VolumeStats
+        Of the first pass.
+
+    Returns
+    -------
+    (counts, edges, x0, x1, fraction_above)
+    """
+    edges, x0, x1 = _histogram_edges(stats.hist_range, np.dtype(vol.dtype))
+    counts = np.zeros(len(edges) - 1, np.int64)
+    above, offset = 0, 0
+    for block in z_blocks(vol):
+        counts += np.histogram(_strided(block, offset, stats.hist_step), bins=len(edges) - 1,
+                               range=(edges[0], edges[-1]))[0]
+        above += int(np.count_nonzero(block > threshold))
+        offset += block.size
+    return counts, edges, x0, x1, above / stats.size
+
+
 def grey_range(vol: np.ndarray) -> tuple[int, int] | tuple[float, float]:
     """The volume's lowest and highest value (ints for integer volumes, floats otherwise).
 
@@ -814,6 +1120,27 @@ def threshold_record(threshold: float, method: str, grey_limits, fraction_above:
     return doc
 
 
+def open_threshold_volume(path: Path) -> tuple[object, tuple[float, float, float], tuple[float, float] | None,
+                                                str | None]:
+    """``(volume, spacing_um_zyx, window, units)`` of an OME-Zarr volume (a folder ``*.zarr``:
+    level 0, opened lazily) or a volume TIFF (read whole); window and units are those of a
+    tomographic volume (None for photographs').
+
+    Parameters
+    ----------
+    path : Path
+        ``<recon>.ome.zarr`` or ``<recon>.tif``.
+    """
+    path = Path(path)
+    if path.suffix == ".zarr" or path.is_dir():
+        vol, spacing = open_volume(path, 0)
+        window, units = volume_display(path)
+        return vol, tuple(spacing), window, units
+    vol, spacing = read_volume_tiff(path)
+    window, units = read_volume_display(path)  # tomographic volumes only (None for photographs)
+    return vol, spacing, window, units
+
+
 def choose_threshold(
     volume_tif: Path,
     out_json: Path,
@@ -831,7 +1158,8 @@ def choose_threshold(
     Parameters
     ----------
     volume_tif : Path
-        The volume of :func:`build_volume`.
+        The volume of :func:`build_volume`: its ``<recon>.ome.zarr`` (read a few slices at a
+        time, level 0) or its TIFF (read whole); see :func:`open_threshold_volume`.
     out_json, histogram_png, contact_png : Path
         :func:`threshold_record`; the grey histogram (log counts) with the threshold marked;
         ``params.contact_sheet_slices`` evenly spaced slices, the above-threshold region
@@ -850,18 +1178,18 @@ def choose_threshold(
     """
     params = ThresholdParams() if params is None else params
     log = log or _LOG
-    vol, spacing = read_volume_tiff(Path(volume_tif))
-    window, units = read_volume_display(Path(volume_tif))  # tomographic volumes only (None for photographs)
-    lo, hi = grey_range(vol)
-    sample = _sample_voxels(vol)
+    vol, spacing, window, units = open_threshold_volume(Path(volume_tif))
+    stats = volume_stats(vol)
+    lo, hi = stats.grey_range
+    sample = stats.sample
     t, used = pick_threshold(sample, (lo, hi), params, volume_tif)
-    frac = float(np.mean(vol > t))
+    counts, edges, x0, x1, frac = histogram_and_above(vol, t, stats)
     excess = fossil_mode_excess(sample, t)
     in_units = f" {units}" if units else ""
-    plot_histogram(vol, t, histogram_png, title=f"{Path(volume_tif).name}: threshold {t:.4g}{in_units} ({used})",
-                   units=units)
+    plot_histogram_counts(counts, edges, (x0, x1), t, histogram_png, sampled=stats.hist_step > 1,
+                          title=f"{Path(volume_tif).name}: threshold {t:.4g}{in_units} ({used})", units=units)
     plot_contact_sheet(vol, t, contact_png, n_slices=params.contact_sheet_slices, spacing_um_zyx=spacing,
-                       window=window, units=units)
+                       window=window, units=units, grey_max=hi)
     log.info("threshold %s: %.4g%s (%s), grey range [%s, %s], %.2f %% of voxels above, fossil mode %.3g x the "
              "main mode's tail", volume_tif, t, in_units, used, lo, hi, 100 * frac, excess)
     checks = threshold_checks(frac, excess, threshold=t, automatic=used != "value",
@@ -874,20 +1202,25 @@ def choose_threshold(
     return t
 
 
-def _histogram_bins(v: np.ndarray, dtype: np.dtype) -> tuple[np.ndarray, np.ndarray, float, float]:
-    """Counts, edges and x range: whole grey levels from 0 for unsigned volumes (photographs),
-    512 bins over the data's range for signed and float ones (HU, reconstructions)."""
+def _histogram_edges(sample_range: tuple[float, float], dtype: np.dtype) -> tuple[np.ndarray, float, float]:
+    """Edges and x range: whole grey levels from 0 for unsigned volumes (photographs), 512 bins
+    over the sample's range for signed and float ones (HU, reconstructions)."""
     if dtype.kind == "u":
-        hi = 255 if dtype == np.uint8 else max(int(v.max()), 1)
+        hi = 255 if dtype == np.uint8 else max(int(sample_range[1]), 1)
         width = 1 if dtype == np.uint8 else max(1, int(np.ceil((hi + 1) / 512)))  # whole grey levels per bin
         bins = int(np.ceil((hi + 1) / width))
-        counts, edges = np.histogram(v, bins=bins, range=(0, bins * width))
-        return counts, edges, 0.0, float(hi + 1)
-    lo, hi = float(v.min()), float(v.max())
+        return np.histogram_bin_edges([], bins=bins, range=(0, bins * width)), 0.0, float(hi + 1)
+    lo, hi = float(sample_range[0]), float(sample_range[1])
     hi = hi if hi > lo else lo + 1
-    counts, edges = np.histogram(v, bins=512, range=(lo, hi))
     pad = 0.02 * (hi - lo)  # the end bins stay visible
-    return counts, edges, lo - pad, hi + pad
+    return np.histogram_bin_edges([], bins=512, range=(lo, hi)), lo - pad, hi + pad
+
+
+def _histogram_bins(v: np.ndarray, dtype: np.dtype) -> tuple[np.ndarray, np.ndarray, float, float]:
+    """Counts, edges and x range of :func:`_histogram_edges`."""
+    edges, x0, x1 = _histogram_edges((v.min(), v.max()), dtype)
+    counts, edges = np.histogram(v, bins=len(edges) - 1, range=(edges[0], edges[-1]))
+    return counts, edges, x0, x1
 
 
 def plot_histogram(vol: np.ndarray, threshold: float, out_png: Path, *, title: str = "",
@@ -907,17 +1240,42 @@ def plot_histogram(vol: np.ndarray, threshold: float, out_png: Path, *, title: s
     units : str, optional
         The values' units (``HU``); the x axis says them.
     """
-    matplotlib.use("Agg")
-
     v = _sample_voxels(vol, 20_000_000)
     counts, edges, x0, x1 = _histogram_bins(v, vol.dtype)
+    plot_histogram_counts(counts, edges, (x0, x1), threshold, out_png, sampled=v.size < vol.size, title=title,
+                          units=units)
+
+
+def plot_histogram_counts(counts: np.ndarray, edges: np.ndarray, x_range: tuple[float, float], threshold: float,
+                          out_png: Path, *, sampled: bool = False, title: str = "", units: str | None = None) -> None:
+    """The histogram figure of :func:`plot_histogram` from its counts.
+
+    Parameters
+    ----------
+    counts, edges : ndarray
+        Voxels per bin and the bins' edges.
+    x_range : (float, float)
+        The x axis' range.
+    threshold : float
+        The threshold, in the volume's units.
+    out_png : Path
+        The figure.
+    sampled : bool
+        The counts are of sampled voxels (the y axis says so).
+    title : str
+        Figure title.
+    units : str, optional
+        The values' units (``HU``); the x axis says them.
+    """
+    matplotlib.use("Agg")
+
     fig, ax = plt.subplots(figsize=(7, 3.6), dpi=110)
     ax.stairs(np.maximum(counts, 0.8), edges, fill=True, color="0.45", baseline=0.8)
     ax.set_yscale("log")
     ax.axvline(threshold, color="tab:red", lw=1.5, label=f"threshold {threshold:.4g}" + (f" {units}" if units else ""))
     ax.set_xlabel(f"value ({units})" if units else "grey level")
-    ax.set_ylabel("voxels" + (" (sampled)" if v.size < vol.size else ""))
-    ax.set_xlim(x0, x1)
+    ax.set_ylabel("voxels" + (" (sampled)" if sampled else ""))
+    ax.set_xlim(*x_range)
     ax.legend(loc="upper right")
     if title:
         ax.set_title(title, fontsize=9)
@@ -953,19 +1311,21 @@ def contact_sheet_grid(n_panels: int) -> tuple[int, int]:
     return int(np.ceil(n_panels / cols)), cols
 
 
-def display_range(vol: np.ndarray, window: tuple[float, float] | None) -> tuple[float, float]:
+def display_range(vol: np.ndarray, window: tuple[float, float] | None, grey_max=None) -> tuple[float, float]:
     """The grey range a slice is shown in: ``window`` if given, else 0 to the maximum (255 for 8 bit).
 
     Parameters
     ----------
     vol : ndarray
-        The volume.
+        The volume (numpy, or Zarr when ``grey_max`` is given).
     window : (low, high), optional
         Display range in the volume's units.
+    grey_max : number, optional
+        The volume's maximum, when known (else it is read from ``vol``).
     """
     if window is not None:
         return window
-    return 0, 255 if vol.dtype == np.uint8 else max(int(vol.max()), 1)
+    return 0, 255 if vol.dtype == np.uint8 else max(int(vol.max() if grey_max is None else grey_max), 1)
 
 
 def slice_label(z: int, spacing_um_zyx: tuple[float, float, float] | None) -> str:
@@ -1008,6 +1368,7 @@ def plot_contact_sheet(
     outline=(1.0, 0.85, 0.0),
     window: tuple[float, float] | None = None,
     units: str | None = None,
+    grey_max=None,
 ) -> None:
     """Contact sheet: ``n_slices`` evenly spaced slices (grey, :func:`contact_sheet_zs`), the
     region above ``threshold`` tinted (translucent cyan) and outlined (yellow), labelled
@@ -1032,6 +1393,9 @@ def plot_contact_sheet(
         default 0 to the maximum.
     units : str, optional
         The values' units, named in the title.
+    grey_max : number, optional
+        The volume's maximum when known (:func:`display_range`); ``vol`` may then be a Zarr
+        array, of which only the shown slices are read.
     """
     matplotlib.use("Agg")
 
@@ -1041,11 +1405,11 @@ def plot_contact_sheet(
     panel_w = 2.6
     panel_h = panel_w * h / w + 0.3
     fig, axes = plt.subplots(rows, cols, figsize=(cols * panel_w, rows * panel_h), dpi=100, squeeze=False)
-    vrange = display_range(vol, window)
+    vrange = display_range(vol, window, grey_max)
     for ax in axes.ravel():
         ax.axis("off")
     for ax, z in zip(axes.ravel(), zs, strict=False):
-        _draw_slice_panel(ax, vol[z], threshold, vrange, colour, outline, slice_label(z, spacing_um_zyx))
+        _draw_slice_panel(ax, np.asarray(vol[z]), threshold, vrange, colour, outline, slice_label(z, spacing_um_zyx))
     shown = "" if window is None else f"; window {window[0]:g} .. {window[1]:g}"
     fig.suptitle(f"above threshold {threshold:.4g}{' ' + units if units else ''}: cyan, outlined yellow{shown}",
                  fontsize=9)
