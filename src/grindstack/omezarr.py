@@ -202,10 +202,11 @@ def _rounded(mean: np.ndarray, dtype: np.dtype) -> np.ndarray:
 
 
 def _xy_sums(a: np.ndarray, by: int, bx: int) -> np.ndarray:
+    """Block sums (float64: exact for integer samples) over ``by`` x ``bx`` px, partial blocks dropped."""
     ny, nx = a.shape[0] // by, a.shape[1] // bx
     if by == bx == 1:
-        return a
-    return a[: ny * by, : nx * bx].reshape(ny, by, nx, bx).sum(axis=(1, 3))
+        return a.astype(np.float64)
+    return a[: ny * by, : nx * bx].reshape(ny, by, nx, bx).sum(axis=(1, 3), dtype=np.float64)
 
 
 class _Level:
@@ -217,32 +218,38 @@ class _Level:
         self.n_voxels = factor[0] * factor[1] * factor[2]
         self.acc: np.ndarray | None = None
         self.count = 0
-        self.pending: list[np.ndarray] = []
+        self.pending = np.empty((array.chunks[0], *array.shape[1:]), array.dtype)  # the current chunk run
+        self.n_pending = 0
         self.written = 0
 
     def add(self, sums: np.ndarray, dtype: np.dtype) -> None:
         """Add the block sums (level 0: the slice itself) of the next level-0 slice."""
-        if self.written + len(self.pending) >= self.array.shape[0]:
+        if self.written + self.n_pending >= self.array.shape[0]:
             return  # the trailing level-0 slices of a partial z block
         if self.n_voxels == 1:
-            self.pending.append(sums)
-            if len(self.pending) == self.array.chunks[0]:
-                self.flush()
+            self._push(sums)
             return
-        self.acc = sums.copy() if self.acc is None else self.acc + sums
+        if self.acc is None:
+            self.acc = sums.copy()
+        else:
+            self.acc += sums
         self.count += 1
         if self.count == self.factor[0]:
-            self.pending.append(_rounded(self.acc / self.n_voxels, dtype))
+            self._push(_rounded(self.acc / self.n_voxels, dtype))
             self.acc, self.count = None, 0
-            if len(self.pending) == self.array.chunks[0]:
-                self.flush()
+
+    def _push(self, plane: np.ndarray) -> None:
+        self.pending[self.n_pending] = plane
+        self.n_pending += 1
+        if self.n_pending == self.pending.shape[0]:
+            self.flush()
 
     def flush(self) -> None:
         """Write the slices made so far."""
-        if self.pending:
-            self.array[self.written:self.written + len(self.pending)] = np.stack(self.pending)
-            self.written += len(self.pending)
-            self.pending = []
+        if self.n_pending:
+            self.array[self.written:self.written + self.n_pending] = self.pending[:self.n_pending]
+            self.written += self.n_pending
+            self.n_pending = 0
 
 
 class OmeZarrWriter:
@@ -291,11 +298,11 @@ class OmeZarrWriter:
         if block.ndim != 3 or block.shape[1:] != self.shape[1:] or self._z + block.shape[0] > self.shape[0]:
             raise ValueError(f"{self.path}: slices {block.shape} do not continue a volume of {self.shape} at z {self._z}")
         for plane in block.astype(self.dtype, copy=False):
-            sums = plane.astype(np.float64)
-            prev = (1, 1, 1)
-            for level, f in zip(self.levels, self.factors, strict=True):
+            self.levels[0].add(plane, self.dtype)
+            sums, prev = plane, (1, 1, 1)
+            for level, f in zip(self.levels[1:], self.factors[1:], strict=True):
                 sums = _xy_sums(sums, f[1] // prev[1], f[2] // prev[2])
-                level.add(sums if f != (1, 1, 1) else plane, self.dtype)
+                level.add(sums, self.dtype)
                 prev = f
         self._z += block.shape[0]
 
