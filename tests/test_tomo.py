@@ -200,6 +200,33 @@ def test_volume_and_threshold_in_hounsfield_units(tmp_path):
     assert (out / "h.png").stat().st_size > 1000 and (out / "c.png").stat().st_size > 1000
 
 
+def test_tomographic_volume_as_ome_zarr_in_hounsfield_units(tmp_path):
+    """The tomographic volume's OME-Zarr (what threshold and mesh read): the TIFF's int16 HU
+    voxels at level 0, the voxel size in µm, the display window and units; the threshold
+    from it is the TIFF's."""
+    from grindstack import omezarr
+
+    hu = _hu_volume()
+    write_dicom_series(tmp_path / "ct", hu, SPACING_MM)
+    out = tmp_path / "vol"
+    zarr_path = out / "whole.ome.zarr"
+    summary = build_tomo_volume(tmp_path / "ct", out / "whole.tif", out / "whole.nrrd", out / "whole.json",
+                                out_zarr=zarr_path)
+    vol, spacing = read_volume_tiff(out / "whole.tif")
+    level, zspacing = omezarr.open_volume(zarr_path, 0)
+    assert level.dtype == np.int16 and zspacing == pytest.approx(spacing)
+    np.testing.assert_array_equal(level[...], vol)
+    assert omezarr.volume_display(zarr_path) == read_volume_display(out / "whole.tif")
+    assert summary["ome_zarr"] == str(zarr_path) and summary["levels"][0]["shape_zyx"] == list(vol.shape)
+    assert json.loads((out / "whole.json").read_text())["levels"] == summary["levels"]
+    docs = []
+    for src, d in ((out / "whole.tif", "t"), (zarr_path, "z")):
+        choose_threshold(src, out / d / "t.json", out / d / "h.png", out / d / "c.png", ThresholdParams(value=226))
+        docs.append(json.loads((out / d / "t.json").read_text()))
+    assert {k: v for k, v in docs[0].items() if k != "qc"} == {k: v for k, v in docs[1].items() if k != "qc"}
+    assert docs[1]["units"] == "HU" and docs[1]["window"] == list(read_volume_display(out / "whole.tif")[0])
+
+
 def test_average_down_keeps_the_type():
     hu = _hu_volume()
     out = prepare_tomo_array(hu, invert=False, flatten_sigma_px=0, xy_factor=2, z_factor=2, dissection=None)

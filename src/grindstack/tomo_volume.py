@@ -21,6 +21,7 @@ import numpy as np
 from grindstack.config import TOMO_REGISTER_METHODS
 from grindstack.imaging import average_down, flatten_background
 from grindstack.io import InputError, write_json, write_volume_nrrd, write_volume_tiff
+from grindstack.omezarr import write_ome_zarr
 from grindstack.tomo import TomoVolume, read_tomo
 from grindstack.volume import check_dissection
 
@@ -153,8 +154,8 @@ def build_tomo_volume(raw_dir: Path, out_tif: Path, out_nrrd: Path, out_json: Pa
                       slice_spacing_um: float | None = None, pixel_size_um: float | None = None,
                       invert="auto", flatten_sigma_px="auto", register_method: str = "auto",
                       xy_factor: int = 1, z_factor: int = 1, window=None, dissection: dict | None = None,
-                      log: logging.Logger | None = None) -> dict:
-    """Read a tomographic input and write its calibrated volume (TIFF, NRRD, JSON).
+                      log: logging.Logger | None = None, out_zarr: Path | None = None) -> dict:
+    """Read a tomographic input and write its calibrated volume (TIFF, NRRD, JSON, OME-Zarr).
 
     Parameters
     ----------
@@ -174,6 +175,10 @@ def build_tomo_volume(raw_dir: Path, out_tif: Path, out_nrrd: Path, out_json: Pa
     dissection : dict, optional
         ``slices``/``roi``/``roi_mode`` as for photographs; masks are not supported.
     log : logging.Logger, optional
+    out_zarr : Path, optional
+        Also the OME-Zarr volume (:func:`grindstack.omezarr.write_ome_zarr`, the layout of the
+        photographs' volumes, in the volume's own type, with the display window and units);
+        the JSON then names it (``ome_zarr``) and its ``levels``.
 
     Returns
     -------
@@ -204,5 +209,8 @@ def build_tomo_volume(raw_dir: Path, out_tif: Path, out_nrrd: Path, out_json: Pa
     write_volume_nrrd(out_nrrd, vol, spacing)
     summary = _summary(tv, vol, spacing, spacing_source, win, win_source, invert=inv, flatten_sigma_px=sigma,
                        xy_factor=int(xy_factor), z_factor=int(z_factor), diss=diss, notes=notes)
+    if out_zarr is not None:
+        summary.update(ome_zarr=str(out_zarr), levels=write_ome_zarr(Path(out_zarr), vol, spacing, window=win,
+                                                                     values=tv.units))
     write_json(out_json, summary)
     return summary

@@ -45,8 +45,6 @@ from grindstack.io import (
     read_volume_display,
     read_volume_tiff,
     write_json,
-    write_volume_nrrd,
-    write_volume_tiff,
 )
 from grindstack.omezarr import (
     open_level,

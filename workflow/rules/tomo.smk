@@ -12,6 +12,7 @@ rule tomo_volume:
     input:
         raw=raw_inputs,
     output:
+        zarr=directory(f"{RES}/{{specimen}}/volume/{{recon}}.ome.zarr"),
         tif=f"{RES}/{{specimen}}/volume/{{recon}}.tif",
         nrrd=f"{RES}/{{specimen}}/volume/{{recon}}.nrrd",
         json=f"{RES}/{{specimen}}/volume/{{recon}}.json",

@@ -1,16 +1,60 @@
-# Volumes in real units (TIFF for Fiji, NRRD for 3D Slicer) and the threshold.
+# Volumes in real units, built slab by slab: one volume_slab job per slab of the stack
+# (Project.slab_positions), joined by the volume job into the OME-Zarr (chunked, multiscale:
+# threshold and mesh read it), the TIFF (Fiji) and the NRRD (3D Slicer), and the threshold.
 
 
-rule volume:
-    """Grey volume of one reconstruction (whole specimen or a dissection), retouched by the
-    user's masks, average-down by integral factors, with the real voxel size."""
+if "slab_mask_inputs" not in globals():  # common.smk's (the lead's); this one until it is merged
+
+    def slab_mask_inputs(wc):
+        return P.slab_mask_inputs(wc.specimen, wc.recon, wc.slab)
+
+
+def volume_slab_stores(wc):
+    """The slab stores of one reconstruction, in stack order (Project.slabs)."""
+    return [f"{RES}/{wc.specimen}/volume/slabs/{wc.recon}/{slab}.zarr" for slab in P.slabs(wc.specimen)]
+
+
+rule volume_slab:
+    """The slices of one slab of the grey volume (stack positions [a, b), a whole number of z
+    blocks), retouched by the user's masks, averaged down by integral factors; a dropped
+    slice at the slab's edge is filled from its neighbours in the next slab."""
     wildcard_constraints:
         specimen=PHOTO_RE,  # tomographic inputs: tomo.smk
+        slab=r"\d{4}",
     input:
         slices=f"{RES}/{{specimen}}/registered/slices",
         transforms=f"{RES}/{{specimen}}/registered/transforms.tsv",
-        masks=mask_inputs,
+        masks=slab_mask_inputs,
     output:
+        store=directory(f"{RES}/{{specimen}}/volume/slabs/{{recon}}/{{slab}}.zarr"),
+    params:
+        positions=lambda wc: [P.slab_positions(wc.specimen, wc.slab).start, P.slab_positions(wc.specimen, wc.slab).stop],
+        volume=lambda wc: PARAMS[wc.specimen]["volume"],
+        units=lambda wc: PARAMS[wc.specimen]["units"],
+        mask_dir=lambda wc: str(P.mask_dir(wc.specimen)),
+        dissection=lambda wc: P.dissection(wc.specimen, wc.recon),
+        code=code_digest("volume"),
+    log:
+        f"{RES}/logs/volume_slab/{{specimen}}/{{recon}}/{{slab}}.log",
+    benchmark:
+        f"{RES}/benchmarks/volume_slab/{{specimen}}/{{recon}}/{{slab}}.tsv"
+    threads: 1
+    resources:
+        mem_mb=mem_mb("volume_slab"),
+        runtime=runtime_min("volume_slab"),
+    script:
+        "../scripts/volume_slab.py"
+
+
+rule volume:
+    """Grey volume of one reconstruction (whole specimen or a dissection) from its slabs: the
+    OME-Zarr (levels averaged down by 2), and the TIFF and NRRD streamed from it."""
+    wildcard_constraints:
+        specimen=PHOTO_RE,  # tomographic inputs: tomo.smk
+    input:
+        slabs=volume_slab_stores,
+    output:
+        zarr=directory(f"{RES}/{{specimen}}/volume/{{recon}}.ome.zarr"),
         tif=f"{RES}/{{specimen}}/volume/{{recon}}.tif",
         nrrd=f"{RES}/{{specimen}}/volume/{{recon}}.nrrd",
         json=f"{RES}/{{specimen}}/volume/{{recon}}.json",
@@ -18,7 +62,6 @@ rule volume:
     params:
         volume=lambda wc: PARAMS[wc.specimen]["volume"],
         units=lambda wc: PARAMS[wc.specimen]["units"],
-        mask_dir=lambda wc: str(P.mask_dir(wc.specimen)),
         dissection=lambda wc: P.dissection(wc.specimen, wc.recon),
         code=code_digest("volume"),
     log:
@@ -34,9 +77,10 @@ rule volume:
 
 
 rule threshold:
-    """Isosurface threshold (explicit or automatic), histogram and contact sheet."""
+    """Isosurface threshold (explicit or automatic), histogram and contact sheet, from the
+    OME-Zarr volume read a few slices at a time."""
     input:
-        tif=f"{RES}/{{specimen}}/volume/whole.tif",
+        zarr=f"{RES}/{{specimen}}/volume/whole.ome.zarr",
     output:
         json=f"{RES}/{{specimen}}/threshold/threshold.json",
         histogram=report(

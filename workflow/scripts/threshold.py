@@ -10,7 +10,7 @@ from grindstack.volume import choose_threshold
 with rule_run(snakemake, "threshold") as log:
     t = snakemake.params.threshold
     choose_threshold(
-        Path(snakemake.input.tif),
+        Path(snakemake.input.zarr),
         Path(snakemake.output.json),
         Path(snakemake.output.histogram),
         Path(snakemake.output.contact),
@@ -23,7 +23,7 @@ with rule_run(snakemake, "threshold") as log:
     out = snakemake.output
     write_provenance(
         Path(out.provenance),
-        inputs=[snakemake.input.tif],
+        inputs=[snakemake.input.zarr],
         params={"threshold": t, "qc": snakemake.params.qc, "code": snakemake.params.code},
         outputs=[out.json, out.histogram, out.contact],
     )

@@ -24,6 +24,7 @@ with rule_run(snakemake, "tomo_volume") as log:
         window=p.window,
         dissection=dict(p.dissection) if p.dissection else None,
         log=log,
+        out_zarr=Path(out.zarr),
     )
     write_provenance(
         Path(out.provenance),
@@ -31,5 +32,5 @@ with rule_run(snakemake, "tomo_volume") as log:
         params={"volume": v, "units": p.units, "register_method": p.register_method, "window": p.window,
                 "dissection": p.dissection, "raw_digest": p.raw_digest, "code": p.code,
                 "spacing_um_zyx": summary["spacing_um_zyx"], "spacing_source": summary["spacing_source"]},
-        outputs=[out.tif, out.nrrd, out.json],
+        outputs=[Path(out.zarr) / ".zattrs", out.tif, out.nrrd, out.json],
     )

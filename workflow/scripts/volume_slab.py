@@ -1,0 +1,34 @@
+"""Rule `volume_slab`: registered slices (+ retouch masks, dissection) -> one slab of the volume."""
+
+from pathlib import Path
+
+from grindstack.io import image_info, registered_stack
+from grindstack.params import VolumeParams
+from grindstack.retouch import find_masks
+from grindstack.rulekit import rule_run
+from grindstack.volume import build_volume_slab
+
+with rule_run(snakemake, "volume_slab") as log:
+    p = snakemake.params
+    # the whole stack (every slab job settles the modality from the same slices, and a dropped
+    # slice at the slab's edge is filled from the next slab's first kept slice)
+    paths, names, dropped = registered_stack(Path(snakemake.input.slices), Path(snakemake.input.transforms))
+    info = image_info(paths[0])
+    hw = (info.height, info.width)
+    # Masks are checked (names, sizes, readability) before any work is done.
+    masks = find_masks(Path(p.mask_dir), names, hw, log=log)
+    dissection = dict(p.dissection) if p.dissection else None
+    if dissection and dissection.get("mask_dir"):
+        dissection["masks"] = find_masks(Path(dissection["mask_dir"]), names, hw, log=log)
+    build_volume_slab(
+        paths,
+        tuple(p.positions),
+        Path(snakemake.output.store),
+        VolumeParams.from_dict(p.volume),
+        pixel_size_um=p.units["pixel_size_um"],
+        slice_spacing_um=p.units["slice_spacing_um"],
+        dropped_positions=dropped,
+        masks=masks,
+        dissection=dissection,
+        log=log,
+    )
