@@ -150,6 +150,18 @@ def _summary(tv: TomoVolume, vol: np.ndarray, spacing, spacing_source: str, wind
             "dissection": diss, "decisions": list(notes)}
 
 
+def _write_volume(vol: np.ndarray, spacing, window, units: str, outs, summary: dict) -> None:
+    """The TIFF (with the display window and units), the NRRD, the OME-Zarr if asked for (the
+    summary then names it and its levels) and the JSON summary."""
+    out_tif, out_nrrd, out_json, out_zarr = outs
+    write_volume_tiff(out_tif, vol, spacing, window=window, values=units)
+    write_volume_nrrd(out_nrrd, vol, spacing)
+    if out_zarr is not None:
+        summary.update(ome_zarr=str(out_zarr),
+                       levels=write_ome_zarr(Path(out_zarr), vol, spacing, window=window, values=units))
+    write_json(out_json, summary)
+
+
 def build_tomo_volume(raw_dir: Path, out_tif: Path, out_nrrd: Path, out_json: Path, *,
                       slice_spacing_um: float | None = None, pixel_size_um: float | None = None,
                       invert="auto", flatten_sigma_px="auto", register_method: str = "auto",
@@ -205,12 +217,7 @@ def build_tomo_volume(raw_dir: Path, out_tif: Path, out_nrrd: Path, out_json: Pa
     spacing = (spacing_in[0] * z_factor, spacing_in[1] * xy_factor, spacing_in[2] * xy_factor)
     win, win_source = display_window(vol, window, tv.window)
     log.info("%s: display window %g .. %g %s (from the %s)", where, *win, tv.units, win_source)
-    write_volume_tiff(out_tif, vol, spacing, window=win, values=tv.units)
-    write_volume_nrrd(out_nrrd, vol, spacing)
     summary = _summary(tv, vol, spacing, spacing_source, win, win_source, invert=inv, flatten_sigma_px=sigma,
                        xy_factor=int(xy_factor), z_factor=int(z_factor), diss=diss, notes=notes)
-    if out_zarr is not None:
-        summary.update(ome_zarr=str(out_zarr), levels=write_ome_zarr(Path(out_zarr), vol, spacing, window=win,
-                                                                     values=tv.units))
-    write_json(out_json, summary)
+    _write_volume(vol, spacing, win, tv.units, (out_tif, out_nrrd, out_json, out_zarr), summary)
     return summary
