@@ -7,10 +7,19 @@ Pipeline of :func:`build_volume`, one slice at a time (the colour stack is never
       -> dissection ROI -> xy average-down -> fill dropped slices -> dissection slice range
       -> z average-down -> round -> TIFF (Fiji) + NRRD (3D Slicer) + JSON
 
-as named steps: :func:`check_stack`, :func:`settle_modality` (``auto`` invert and flattening),
+built slab by slab: :func:`build_volume_slab` makes the slices of one slab of stack positions
+``[a, b)`` (a whole number of z blocks; a dropped slice at its edge is filled from kept
+neighbours beyond it) into a slab store, :func:`gather_volume` joins the slabs into the
+OME-Zarr (:mod:`grindstack.omezarr`, levels averaged down by 2) and streams the TIFF and NRRD
+from it; :func:`build_volume` is the two on one slab of the whole stack. No step holds more
+than a few slices (the old build's TIFF, NRRD and JSON bytes are kept exactly).
+
+The steps: :func:`check_stack`, :func:`settle_modality` (``auto`` invert and flattening),
 :func:`check_dissection`, :func:`masks_of_kept_slices`, then per slice :func:`grey_slice`
 (:func:`retouch_slice`, :func:`cut_to_roi`), :func:`fill_stack`, :func:`average_z_blocks`,
-:func:`voxel_size_um` and :func:`volume_summary`. The threshold (:func:`choose_threshold`):
+:func:`iter_z_blocks`, :func:`voxel_size_um`, :func:`slab_summary` and :func:`summary_of_slabs`.
+The threshold (:func:`choose_threshold`, on the OME-Zarr in two passes a few slices at a
+time, :func:`volume_stats` and :func:`histogram_and_above`):
 :func:`grey_range`, :func:`pick_threshold`, :func:`fossil_mode_excess`, the figures
 (:func:`plot_histogram`, :func:`plot_contact_sheet`), :func:`threshold_checks` and
 :func:`threshold_record`. The parameters come whole, as :class:`grindstack.params.VolumeParams`
