@@ -322,7 +322,7 @@ def test_threshold_from_the_ome_zarr_as_before(tmp_path, old_volume, shape):
 # ----------------------------------------------------------------------------- memory
 
 _MEMORY_SCRIPT = textwrap.dedent('''
-    import resource, sys, json, tracemalloc
+    import sys, json, tracemalloc
     from pathlib import Path
     import numpy as np
     from grindstack import omezarr
@@ -346,28 +346,32 @@ _MEMORY_SCRIPT = textwrap.dedent('''
         del planes
     if sys.argv[6] == "make":
         sys.exit(0)
-    base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    def status_mb(key):  # this process's own RSS (ru_maxrss would keep the forking parent's peak)
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith(key + ":"):
+                return int(line.split()[1]) / 1024
+    Path("/proc/self/clear_refs").write_text("5")  # VmHWM := VmRSS (Linux >= 4.0)
+    base = status_mb("VmRSS")
     tracemalloc.start()
     gather_volume(stores, d / "whole.ome.zarr", d / "whole.tif", d / "whole.nrrd", d / "whole.json")
     peak = tracemalloc.get_traced_memory()[1]
-    print(json.dumps({"traced_peak_mb": peak / 2**20, "rss_before_mb": base / 1024,
-                      "rss_peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+    print(json.dumps({"traced_peak_mb": peak / 2**20, "rss_before_mb": base, "rss_peak_mb": status_mb("VmHWM"),
                       "slab_mb": per * ny * nx / 2**20, "volume_mb": nz * ny * nx / 2**20}))
 ''')
 
 
 def test_gather_volume_memory_is_about_one_slab(tmp_path):
-    """A 286 MB volume in 5 slabs of 50 slices (57 MB): gather's allocations (numpy's included,
+    """A 229 MB volume in 4 slabs of 50 slices (57 MB): gather's allocations (numpy's included,
     which tracemalloc sees) peak below one slab (a few z chunks of 8 slices being read, written
     and encoded, and the pyramid's sums of one slice), whatever the volume's depth."""
     script = tmp_path / "mem.py"
     script.write_text(_MEMORY_SCRIPT)
     env = {"PYTHONPATH": str(REPO / "src"), "PATH": "/usr/bin"}
     for mode in ("make", "gather"):  # the slabs made by another process: the gather's RSS is its own
-        out = subprocess.run([sys.executable, str(script), str(tmp_path), "250", "1000", "1200", "50", mode],
+        out = subprocess.run([sys.executable, str(script), str(tmp_path), "200", "1000", "1200", "50", mode],
                              check=True, capture_output=True, text=True, env=env)
     m = json.loads(out.stdout.strip().splitlines()[-1])
     print(m)
-    assert m["volume_mb"] > 280
+    assert m["volume_mb"] > 220
     assert m["traced_peak_mb"] < 1.25 * m["slab_mb"]
     assert m["rss_peak_mb"] - m["rss_before_mb"] < 0.5 * m["volume_mb"]
