@@ -21,6 +21,7 @@ import numpy as np
 from grindstack.config import TOMO_REGISTER_METHODS
 from grindstack.imaging import average_down, flatten_background
 from grindstack.io import InputError, write_json, write_volume_nrrd, write_volume_tiff
+from grindstack.omezarr import write_ome_zarr
 from grindstack.tomo import TomoVolume, read_tomo
 from grindstack.volume import check_dissection
 
@@ -149,12 +150,24 @@ def _summary(tv: TomoVolume, vol: np.ndarray, spacing, spacing_source: str, wind
             "dissection": diss, "decisions": list(notes)}
 
 
+def _write_volume(vol: np.ndarray, spacing, window, units: str, outs, summary: dict) -> None:
+    """The TIFF (with the display window and units), the NRRD, the OME-Zarr if asked for (the
+    summary then names it and its levels) and the JSON summary."""
+    out_tif, out_nrrd, out_json, out_zarr = outs
+    write_volume_tiff(out_tif, vol, spacing, window=window, values=units)
+    write_volume_nrrd(out_nrrd, vol, spacing)
+    if out_zarr is not None:
+        summary.update(ome_zarr=str(out_zarr),
+                       levels=write_ome_zarr(Path(out_zarr), vol, spacing, window=window, values=units))
+    write_json(out_json, summary)
+
+
 def build_tomo_volume(raw_dir: Path, out_tif: Path, out_nrrd: Path, out_json: Path, *,
                       slice_spacing_um: float | None = None, pixel_size_um: float | None = None,
                       invert="auto", flatten_sigma_px="auto", register_method: str = "auto",
                       xy_factor: int = 1, z_factor: int = 1, window=None, dissection: dict | None = None,
-                      log: logging.Logger | None = None) -> dict:
-    """Read a tomographic input and write its calibrated volume (TIFF, NRRD, JSON).
+                      log: logging.Logger | None = None, out_zarr: Path | None = None) -> dict:
+    """Read a tomographic input and write its calibrated volume (TIFF, NRRD, JSON, OME-Zarr).
 
     Parameters
     ----------
@@ -174,6 +187,10 @@ def build_tomo_volume(raw_dir: Path, out_tif: Path, out_nrrd: Path, out_json: Pa
     dissection : dict, optional
         ``slices``/``roi``/``roi_mode`` as for photographs; masks are not supported.
     log : logging.Logger, optional
+    out_zarr : Path, optional
+        Also the OME-Zarr volume (:func:`grindstack.omezarr.write_ome_zarr`, the layout of the
+        photographs' volumes, in the volume's own type, with the display window and units);
+        the JSON then names it (``ome_zarr``) and its ``levels``.
 
     Returns
     -------
@@ -200,9 +217,7 @@ def build_tomo_volume(raw_dir: Path, out_tif: Path, out_nrrd: Path, out_json: Pa
     spacing = (spacing_in[0] * z_factor, spacing_in[1] * xy_factor, spacing_in[2] * xy_factor)
     win, win_source = display_window(vol, window, tv.window)
     log.info("%s: display window %g .. %g %s (from the %s)", where, *win, tv.units, win_source)
-    write_volume_tiff(out_tif, vol, spacing, window=win, values=tv.units)
-    write_volume_nrrd(out_nrrd, vol, spacing)
     summary = _summary(tv, vol, spacing, spacing_source, win, win_source, invert=inv, flatten_sigma_px=sigma,
                        xy_factor=int(xy_factor), z_factor=int(z_factor), diss=diss, notes=notes)
-    write_json(out_json, summary)
+    _write_volume(vol, spacing, win, tv.units, (out_tif, out_nrrd, out_json, out_zarr), summary)
     return summary
