@@ -67,7 +67,8 @@ def test_default_config_dry_run_lists_every_stage():
     # "Nothing to be done" would pass the test without checking any stage)
     r = smk(REPO, "-n", "--forceall", "--quiet", "rules")
     out = r.stdout + r.stderr
-    for rule in ("simulate", "register", "slice_video", "volume", "threshold", "mesh", "turntable", "xray",
+    for rule in ("simulate", "register_datum", "register_fit", "register_plan", "register_warp", "register",
+                 "slice_video", "volume_slab", "volume", "threshold", "mesh", "turntable", "xray",
                  "side_by_side", "assemble", "assembly_turntable", "assembly_xray", "assembly_side_by_side",
                  "objects", "viewer_page", "assembly_viewer_page", "all"):
         assert re.search(rf"^\s*{rule}\s+\d+\s*$", out, re.M), (rule, out[-3000:])
@@ -173,6 +174,7 @@ def test_editing_a_mask_reruns_only_that_specimen_downstream(run_dir):
     mask = _mask_for(run_dir, "mini_part")
     jobs = planned_jobs(run_dir)
     assert jobs == {  # the whole specimen and its dissection "head"; not registration
+        "volume_slab": 2,  # the first slab of each (the mask's slice is the first): not the other 2 x 2
         "volume": 2,
         "threshold": 1,
         "mesh": 2,
@@ -238,7 +240,9 @@ def test_adding_a_specimen_adds_only_its_jobs(run_dir):
     sheet.write_text(text + "extra\textra_photos\t50\t40\n")
     try:
         jobs = planned_jobs(run_dir)
-        assert jobs == {"register": 1, "slice_video": 1, "volume": 1, "threshold": 1, "mesh": 1, "turntable": 1,
+        # 14 slices in slabs of 5: three of each slab job
+        assert jobs == {"register_datum": 1, "register_fit": 3, "register_plan": 1, "register_warp": 3, "register": 1,
+                        "slice_video": 1, "volume_slab": 3, "volume": 1, "threshold": 1, "mesh": 1, "turntable": 1,
                         "xray": 1, "side_by_side": 1, "qc_specimen": 1, "qc_report": 1, "objects": 1,
                         "viewer_page": 1, "all": 1}, jobs
     finally:

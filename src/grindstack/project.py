@@ -313,6 +313,13 @@ class Project:
         k = int(slab)
         return range(k * s, min((k + 1) * s, self.n_slices(sp)))
 
+    def volume_slab_bounds(self, sp: str, slab: str) -> list[int | None]:
+        """``[a, b]`` of a volume slab in the volume's stack positions; the last slab's ``b`` is
+        None (to the end): with ``discovery.allow_gaps`` the missing numbers are positions too
+        (filled from their neighbours), so the stack can be longer than the photo count."""
+        r = self.slab_positions(sp, slab)
+        return [r.start, None if slab == self.slabs(sp)[-1] else r.stop]
+
     def _slice_names(self, sp: str) -> tuple[str, ...] | None:
         """The photos' slice names in stack order, or None while unknown (simulated photos not
         made yet, or a folder the register job will refuse with its own error)."""
@@ -332,8 +339,8 @@ class Project:
         reruns one slab."""
         files = self.mask_inputs(sp, recon)
         names = self.slice_names(sp)
-        if names is None:
-            return files
+        if names is None or self.params[sp]["discovery"]["allow_gaps"]:
+            return files  # names unknown, or gaps shift the volume's positions: every slab reads every mask
         inside = {names[i] for i in self.slab_positions(sp, slab) if i < len(names)}
         known = set(names)
         # a mask named like no slice goes to every slab: its job refuses it, naming the file

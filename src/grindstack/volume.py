@@ -553,8 +553,8 @@ def slab_range(positions, n_total: int, z_factor: int) -> range:
 
     Parameters
     ----------
-    positions : (int, int) or range or None
-        ``[a, b)``; None: the whole stack.
+    positions : (int, int or None) or range or None
+        ``[a, b)`` (``b`` None: to the end of the stack); None: the whole stack.
     n_total : int
         Positions in the full stack.
     z_factor : int
@@ -562,7 +562,8 @@ def slab_range(positions, n_total: int, z_factor: int) -> range:
     """
     if positions is None:
         return range(0, n_total)
-    a, b = (positions.start, positions.stop) if isinstance(positions, range) else (int(v) for v in positions)
+    a, b = (positions.start, positions.stop) if isinstance(positions, range) else positions
+    a, b = int(a), (n_total if b is None else int(b))  # b None: to the end of the stack
     if not (0 <= a < b <= n_total) or a % z_factor or ((b - a) % z_factor and b != n_total):
         raise InputError(f"volume slab positions [{a}, {b}) do not fit a stack of {n_total} positions in z blocks "
                          f"of {z_factor} (0 <= a < b <= {n_total}, a and b - a multiples of {z_factor} except at "

@@ -3,12 +3,6 @@
 # threshold and mesh read it), the TIFF (Fiji) and the NRRD (3D Slicer), and the threshold.
 
 
-if "slab_mask_inputs" not in globals():  # common.smk's (the lead's); this one until it is merged
-
-    def slab_mask_inputs(wc):
-        return P.slab_mask_inputs(wc.specimen, wc.recon, wc.slab)
-
-
 def volume_slab_stores(wc):
     """The slab stores of one reconstruction, in stack order (Project.slabs)."""
     return [f"{RES}/{wc.specimen}/volume/slabs/{wc.recon}/{slab}.zarr" for slab in P.slabs(wc.specimen)]
@@ -28,7 +22,7 @@ rule volume_slab:
     output:
         store=directory(f"{RES}/{{specimen}}/volume/slabs/{{recon}}/{{slab}}.zarr"),
     params:
-        positions=lambda wc: [P.slab_positions(wc.specimen, wc.slab).start, P.slab_positions(wc.specimen, wc.slab).stop],
+        positions=lambda wc: P.volume_slab_bounds(wc.specimen, wc.slab),
         volume=lambda wc: PARAMS[wc.specimen]["volume"],
         units=lambda wc: PARAMS[wc.specimen]["units"],
         mask_dir=lambda wc: str(P.mask_dir(wc.specimen)),
