@@ -1,30 +1,43 @@
-"""Benchmark of grindstack.register on a simulated grinding run.
+"""Registration throughput against the read-only decode of the same photos, side by side.
 
-    PYTHONPATH=src python bench/bench_register.py --slices 60 --width 1000 --height 800
+    PYTHONPATH=src python bench/bench_register.py                       # 120 slices 1000x800, 2 threads
+    PYTHONPATH=src python bench/bench_register.py --baseline-module /tmp/old_register.py
 
-Generates (once, cached under --workdir) a seeded simulated run (split: none), then
-registers it with the fiducial and the intensity method (threads = --threads) and with
-pystackreg (rigid body, each slice to the previous, on a grey version) as a baseline,
-compares every result with the simulator's truth (``expected_registration``) and prints
-a markdown table: RMS / max displacement error at the image centre, RMS over the crop
-(the transform difference evaluated on a grid over the crop), RMS angle error, time and
-slices per second, CPU time per slice (less sensitive to other processes on a shared
-machine than the wall time) and the peak resident memory. Also the plain read-only
-throughput of the same files (grindstack.io.read_slice, i.e. OpenImageIO, and the BMP
-fast path registration uses), and whether the goals are met:
+In ONE process, on the same seeded simulated run (``grindstack.simulate``, seed 2026,
+split none, 24-bit colour BMP, generated once and cached under ``--workdir``), with the same
+thread count, in this order:
 
-* fiducial: >= 20 slices/s end to end with 2 threads, RMS error <= 0.25 px / 0.02 deg,
-  peak memory <= ~20 slices.
+(a) read-only: decode every photo with ``io.read_slice`` (the reader registration uses) on a
+    pool of ``--threads`` (the page cache is warmed first);
+(b) ``register_specimen`` fiducial; (c) ``register_specimen`` intensity;
+(a) again (the machine may be shared: the ratios use the mean of both read-only runs).
+
+It prints slices/s of each, the ratios (b)/(a) and (c)/(a) (issue #19 asks >= 0.5), the
+error of (b) against the simulator's truth (RMS over a 9x9 grid on the crop, as the suite's
+"RMS px over crop"), and the CPU time per slice of every step (``time.thread_time`` of the
+calling worker, summed over the run, divided by the slices; nested steps are listed "of
+which"). The steps are timed by wrapping the register module's functions for the run.
+
+``--baseline-module FILE`` also runs (b) and (c) with another copy of the register module
+(e.g. ``git show 631718f:src/grindstack/register.py > FILE``), interleaved with the current
+one, so that before and after are measured side by side; their outputs are then compared
+byte for byte (registered PNGs, ``transforms.tsv``, ``crop.json``). ``--pystackreg`` adds
+the pystackreg baseline (slow: ~0.65 s a slice).
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
+import filecmp
+import hashlib
+import importlib.util
+import json
 import logging
-import resource
 import shutil
+import sys
 import time
+import types
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -36,8 +49,29 @@ from grindstack.geometry import Rigid
 from grindstack.imaging import channel_mean
 from grindstack.params import RegisterParams
 
+# (step name, function name in the register module, parent step or None)
+STEPS = [
+    ("decode (read_slice, both passes)", "read_slice", None),
+    ("block_mask", "block_mask", None),
+    ("fiducial fit (fit_fiducial_edges)", "fit_fiducial_edges", None),
+    ("  fit: coarse lines (RANSAC)", "_coarse_line", "fit"),
+    ("  fit: edge gradient strips", "_edge_gradient", "fit"),
+    ("  fit: sub-pixel peaks", "_subpixel_edge_positions", "fit"),
+    ("  fit: robust line fits", "_robust_edge_fit", "fit"),
+    ("intensity registration", "register_intensity_detail", None),
+    ("pass 2 per slice (_warp_and_write)", "_warp_and_write", None),
+    ("  warp (warp_slice)", "warp_slice", "pass2"),
+    ("  PNG encode + write (write_image)", "write_image", "pass2"),
+    ("  digest (blake2b of the photo)", "hashlib.blake2b", "pass2"),
+    ("crop (footprints, auto crop, checks)", "_automatic_crop", None),
+    ("reports (table, drift/residual plots)", "_write_reports", None),
+]
+
 
 def errors(est: list[Rigid], truth: list[Rigid], box) -> dict:
+    """Errors of the estimated transforms against the truth: at the image centre (RMS, max,
+    px), over a 9x9 grid on the crop (RMS, px; points of the datum frame mapped back to the
+    photo by each transform) and of the angle (RMS, max, degrees)."""
     c = truth[0].centre
     x0, y0, x1, y1 = box
     gx, gy = np.meshgrid(np.linspace(x0, x1 - 1, 9), np.linspace(y0, y1 - 1, 9))
@@ -45,7 +79,6 @@ def errors(est: list[Rigid], truth: list[Rigid], box) -> dict:
     ec, eg, ea = [], [], []
     for g, t in zip(est, truth, strict=True):
         ec.append(float(np.linalg.norm(g.apply([c]) - t.apply([c]))))
-        # points of the datum frame (crop) mapped back to the photo by each transform
         eg.append(float(np.sqrt(np.mean(np.sum((g.inverse().apply(grid) - t.inverse().apply(grid)) ** 2, axis=1)))))
         ea.append(g.angle_deg - t.angle_deg)
     return {"rms_centre": float(np.sqrt(np.mean(np.square(ec)))), "max_centre": float(np.max(ec)),
@@ -54,12 +87,14 @@ def errors(est: list[Rigid], truth: list[Rigid], box) -> dict:
 
 
 def read_tsv(path: Path, centre) -> list[Rigid]:
+    """The transforms of a ``transforms.tsv``, as :class:`Rigid` about ``centre``."""
     with open(path) as fh:
         return [Rigid(float(r["angle_deg"]), float(r["dx_px"]), float(r["dy_px"]), centre)
                 for r in csv.DictReader(fh, delimiter="\t")]
 
 
 def run_pystackreg(slices, centre) -> list[Rigid]:
+    """pystackreg RIGID_BODY, each slice to the previous, chained (read + fit only)."""
     from pystackreg import StackReg
 
     sr = StackReg(StackReg.RIGID_BODY)
@@ -69,116 +104,193 @@ def run_pystackreg(slices, centre) -> list[Rigid]:
     for i, s in enumerate(slices):
         grey = channel_mean(io.read_slice(s)).astype(np.float64)
         if i > 0:
-            # tmat maps output (reference) coordinates to moving-image coordinates
-            tmat = sr.register(prev, grey)
-            acc = acc @ tmat  # reference 0 -> photo i
+            tmat = sr.register(prev, grey)  # output (reference) coordinates -> moving-image coordinates
+            acc = acc @ tmat
             out.append(Rigid.from_matrix(np.linalg.inv(acc), centre))
         prev = grey
     return out
 
 
+class StepTimer:
+    """Wrap functions of a register module to sum the CPU time of the calling thread per step
+    (restored by :meth:`restore`)."""
+
+    def __init__(self, module):
+        self.module = module
+        self.seconds: dict[str, float] = {}
+        self.calls: dict[str, int] = {}
+        self._saved: list[tuple[object, str, object]] = []
+        for label, name, _ in STEPS:
+            if name.startswith("hashlib."):
+                proxy = types.SimpleNamespace(**{k: getattr(hashlib, k) for k in dir(hashlib) if not k.startswith("__")})
+                proxy.blake2b = self._wrap(label, hashlib.blake2b)
+                self._swap(module, "hashlib", proxy)
+            elif hasattr(module, name):
+                self._swap(module, name, self._wrap(label, getattr(module, name)))
+
+    def _swap(self, owner, name, value):
+        self._saved.append((owner, name, getattr(owner, name)))
+        setattr(owner, name, value)
+
+    def _wrap(self, label, fn):
+        def timed(*a, **k):
+            t = time.thread_time()
+            try:
+                return fn(*a, **k)
+            finally:
+                self.seconds[label] = self.seconds.get(label, 0.0) + time.thread_time() - t
+                self.calls[label] = self.calls.get(label, 0) + 1
+        return timed
+
+    def restore(self):
+        for owner, name, value in reversed(self._saved):
+            setattr(owner, name, value)
+
+
+def load_module(path: Path, name: str = "baseline_register"):
+    """Import another copy of the register module from a file (it imports the rest of grindstack)."""
+    spec = importlib.util.spec_from_file_location(name, path)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[name] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def simulated_run(workdir: Path, n: int, width: int, height: int, seed: int) -> Path:
+    """The ``whole`` folder of a cached simulated run (generated on first use)."""
+    from grindstack import simulate
+
+    root = workdir / f"sim_none_{n}_{width}x{height}_seed{seed}"
+    if not (root / "simulation.json").exists():
+        t = time.perf_counter()
+        shutil.rmtree(root, ignore_errors=True)
+        simulate.simulate_run(root, seed=seed, n_slices=n, height=height, width=width, pixel_size_um=40.0,
+                              slice_spacing_um=40.0, split="none", image_format="bmp")
+        print(f"(simulated {n} slices {width}x{height} in {time.perf_counter() - t:.0f} s, cached in {root})")
+    return root / "whole"
+
+
+def read_only(slices, threads: int) -> dict:
+    """Decode every photo with ``io.read_slice`` on ``threads`` workers: wall and CPU seconds."""
+    t, c = time.perf_counter(), time.process_time()
+    with ThreadPoolExecutor(threads) as pool:
+        for _ in pool.map(io.read_slice, slices):
+            pass
+    return {"wall": time.perf_counter() - t, "cpu": time.process_time() - c}
+
+
+def register_once(module, slices, out: Path, method: str, threads: int) -> dict:
+    """``module.register_specimen`` into ``out`` with the steps timed: wall, CPU, steps."""
+    shutil.rmtree(out, ignore_errors=True)
+    timer = StepTimer(module)
+    try:
+        t, c = time.perf_counter(), time.process_time()
+        module.register_specimen(slices, out / "slices", transforms_tsv=out / "transforms.tsv",
+                                 crop_json=out / "crop.json", drift_png=out / "drift.png",
+                                 residual_png=out / "residual.png", params=RegisterParams(method=method),
+                                 threads=threads)
+        wall, cpu = time.perf_counter() - t, time.process_time() - c
+    finally:
+        timer.restore()
+    return {"wall": wall, "cpu": cpu, "steps": dict(timer.seconds), "out": out}
+
+
+def compare_outputs(a: Path, b: Path) -> str:
+    """Byte comparison of two registration outputs: PNGs, transforms.tsv, crop.json."""
+    names = sorted(p.name for p in (a / "slices").glob("*.png"))
+    same = [n for n in names if (b / "slices" / n).is_file() and filecmp.cmp(a / "slices" / n, b / "slices" / n,
+                                                                           shallow=False)]
+    px = 0
+    for n in sorted(set(names) - set(same)):
+        px += int(np.count_nonzero(io.read_image(a / "slices" / n) != io.read_image(b / "slices" / n)))
+    tsv = filecmp.cmp(a / "transforms.tsv", b / "transforms.tsv", shallow=False)
+    # crop.json names its figures by path: compare with each run's folder taken out
+    crop = (a / "crop.json").read_text().replace(str(a), "OUT") == (b / "crop.json").read_text().replace(str(b), "OUT")
+    return (f"{len(same)}/{len(names)} PNGs byte-identical ({px} differing values in the others), "
+            f"transforms.tsv {'identical' if tsv else 'DIFFERS'}, crop.json {'identical' if crop else 'DIFFERS'}")
+
+
+def _step_table(results: dict[str, dict], n: int) -> None:
+    cols = list(results)
+    print("\nCPU ms per slice of each step (thread time of the worker that ran it; indented: of which)\n")
+    print("| step | " + " | ".join(cols) + " |")
+    print("|---|" + "---:|" * len(cols))
+    for label, _, _ in STEPS:
+        vals = [results[c]["steps"].get(label) for c in cols]
+        if all(v is None for v in vals):
+            continue
+        print(f"| {label} | " + " | ".join("" if v is None else f"{v / n * 1e3:.2f}" for v in vals) + " |")
+    print("| **whole run: process CPU** | " + " | ".join(f"**{results[c]['cpu'] / n * 1e3:.2f}**" for c in cols) + " |")
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--slices", type=int, default=60)
+    ap.add_argument("--slices", type=int, default=120)
     ap.add_argument("--width", type=int, default=1000)
     ap.add_argument("--height", type=int, default=800)
-    ap.add_argument("--seed", type=int, default=20261213)
+    ap.add_argument("--seed", type=int, default=2026)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--workdir", type=Path, default=Path("/tmp/grindstack_bench_register"))
-    ap.add_argument("--no-baseline", action="store_true", help="skip pystackreg")
+    ap.add_argument("--run", type=Path, help="an existing simulated run's whole/ folder (instead of --workdir's)")
     ap.add_argument("--methods", default="fiducial,intensity")
+    ap.add_argument("--baseline-module", type=Path, help="another register.py to run side by side (before/after)")
+    ap.add_argument("--pystackreg", action="store_true", help="also the pystackreg baseline (slow)")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     from grindstack import simulate
 
-    run_root = args.workdir / f"sim_{args.seed}_{args.slices}_{args.width}x{args.height}"
-    run = run_root / "whole"
-    if not (run / "truth").exists():
-        t = time.perf_counter()
-        simulate.simulate_run(run_root, seed=args.seed, n_slices=args.slices, height=args.height, width=args.width,
-                              pixel_size_um=40.0, slice_spacing_um=40.0, split="none", image_format="bmp")
-        print(f"simulated {args.slices} slices {args.width}x{args.height} in {time.perf_counter() - t:.1f} s")
+    run = args.run or simulated_run(args.workdir, args.slices, args.width, args.height, args.seed)
     slices = io.discover_slices(run / "photos")
     truth = simulate.expected_registration(run, datum=0)
     centre = truth[0].centre
     n = len(slices)
+    import matplotlib.figure  # noqa: F401  (import cost outside the timings)
 
-    import matplotlib.pyplot  # noqa: F401  (import cost outside the timings)
+    modules = {"current": R}
+    if args.baseline_module:
+        modules["baseline"] = load_module(args.baseline_module)
+    methods = [m for m in args.methods.split(",") if m]
+    read_only(slices, args.threads)  # page cache warm
+    reads = [read_only(slices, args.threads)]
+    results: dict[str, dict] = {}
+    for method in methods:
+        for tag, mod in modules.items():
+            results[f"{method} ({tag})"] = register_once(mod, slices, args.workdir / f"out_{method}_{tag}", method,
+                                                         args.threads)
+    reads.append(read_only(slices, args.threads))
+    t_read = float(np.mean([r["wall"] for r in reads]))
 
-    def read_only(reader) -> tuple[float, float]:
-        t, c = time.perf_counter(), time.process_time()
-        with ThreadPoolExecutor(args.threads) as pool:
-            for _ in pool.map(reader, slices):
-                pass
-        return time.perf_counter() - t, time.process_time() - c
-
-    read_only(io.read_slice)  # page cache warm
-    t_read, c_read = read_only(lambda sl: io.read_image_oiio(sl.path, sl.page))
-    t_fast, c_fast = read_only(io.read_slice)
-    slice_bytes = io.read_slice(slices[0]).nbytes
-    rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
-    rows = []
-    cpu, rss, sizes = {}, {}, {}
-    box_for_errors = None
-    for method in [m for m in args.methods.split(",") if m]:
-        out = args.workdir / f"out_{method}"
-        shutil.rmtree(out, ignore_errors=True)
-        t, c = time.perf_counter(), time.process_time()
-        R.register_specimen(slices, out / "slices", transforms_tsv=out / "transforms.tsv",
-                            crop_json=out / "crop.json", drift_png=out / "drift.png",
-                            residual_png=out / "residual.png", params=RegisterParams(method=method),
-                            threads=args.threads)
-        dt, dc = time.perf_counter() - t, time.process_time() - c
-        cpu[method] = dc
-        rss[method] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
-        sizes[method] = float(np.mean([p.stat().st_size for p in (out / "slices").glob("*.png")]))
-        import json
-
-        crop = json.loads((out / "crop.json").read_text())
-        box = (crop["x0"], crop["y0"], crop["x1"], crop["y1"])
-        box_for_errors = box_for_errors or box
-        e = errors(read_tsv(out / "transforms.tsv", centre), truth, box_for_errors)
-        rows.append((f"grindstack {method} (read+fit+warp+write)", e, dt))
-    if not args.no_baseline:
+    print(f"\n{n} slices {args.width}x{args.height} 24-bit colour BMP ({run}), threads={args.threads}\n")
+    print("| run | time (s) | slices/s | ratio to read-only | CPU ms/slice | cores busy | RMS err over crop (px) "
+          "| max err centre (px) | RMS angle err (deg) |")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|")
+    for k, r in enumerate(reads):
+        print(f"| (a) read-only decode, io.read_slice, run {k + 1} | {r['wall']:.2f} | {n / r['wall']:.1f} | | "
+              f"{r['cpu'] / n * 1e3:.2f} | {r['cpu'] / r['wall']:.2f} | | | |")
+    box = None
+    for name, r in results.items():
+        if box is None:
+            c = json.loads((r["out"] / "crop.json").read_text())
+            box = (c["x0"], c["y0"], c["x1"], c["y1"])
+        e = errors(read_tsv(r["out"] / "transforms.tsv", centre), truth, box)
+        r["errors"] = e
+        print(f"| ({'b' if name.startswith('fiducial') else 'c'}) register_specimen {name} | {r['wall']:.2f} | "
+              f"{n / r['wall']:.1f} | **{t_read / r['wall']:.3f}** | {r['cpu'] / n * 1e3:.2f} | "
+              f"{r['cpu'] / r['wall']:.2f} | {e['rms_crop']:.4f} | {e['max_centre']:.4f} | {e['rms_angle']:.5f} |")
+    if args.pystackreg:
         t = time.perf_counter()
-        est = run_pystackreg(slices, centre)
+        e = errors(run_pystackreg(slices, centre), truth, box)
         dt = time.perf_counter() - t
-        rows.append(("pystackreg RIGID_BODY, previous (read+fit only)", errors(est, truth, box_for_errors), dt))
-
-    print(f"\n{n} slices, {args.width}x{args.height} colour BMP, threads={args.threads}; crop {box_for_errors}\n")
-    print("| method | RMS err centre (px) | max err centre (px) | RMS err over crop (px) | RMS angle err (deg) "
-          "| max angle err (deg) | time (s) | slices/s |")
-    print("|---|---|---|---|---|---|---|---|")
-    for name, e, dt in rows:
-        print(f"| {name} | {e['rms_centre']:.3f} | {e['max_centre']:.3f} | {e['rms_crop']:.3f} | "
-              f"{e['rms_angle']:.4f} | {e['max_angle']:.4f} | {dt:.2f} | {n / dt:.1f} |")
-    print(f"| plain read-only, OpenImageIO ({args.threads} threads) | | | | | | {t_read:.2f} | "
-          f"{n / t_read:.1f} |")
-    print(f"| plain read-only, io.read_slice (Pillow BMP path) ({args.threads} threads) | | | | | | {t_fast:.2f} | "
-          f"{n / t_fast:.1f} |")
-    print(f"\nread-only CPU: OpenImageIO {c_read / n * 1e3:.1f} ms/slice, io.read_slice {c_fast / n * 1e3:.1f} ms/slice")
-    for name, e, dt in rows:
-        if not name.startswith("grindstack"):
-            continue
-        method = name.split()[1]
-        print(f"\n{name}: {n / dt:.1f} slices/s, wall {dt / n * 1e3:.1f} ms/slice, CPU {cpu[method] / n * 1e3:.1f} ms/slice "
-              f"({cpu[method] / dt:.2f} cores busy); {t_read / dt:.2f} x OpenImageIO read-only throughput, "
-              f"{t_fast / dt:.2f} x io.read_slice read-only throughput; peak RSS {rss[method] / 2**20:.0f} MiB "
-              f"(= {rss[method] / slice_bytes:.1f} photos; {rss0 / 2**20:.0f} MiB before registering); "
-              f"mean PNG {sizes[method] / 1e6:.2f} MB")
-        if method == "fiducial":
-            goals = [
-                (f"speed >= 20 slices/s (threads={args.threads})", n / dt >= 20, f"{n / dt:.1f} slices/s"),
-                ("CPU <= 100 ms/slice (= 20 slices/s on 2 fully used cores)", cpu[method] / n <= 0.100,
-                 f"{cpu[method] / n * 1e3:.1f} ms/slice"),
-                ("RMS error at the centre <= 0.25 px", e["rms_centre"] <= 0.25, f"{e['rms_centre']:.3f} px"),
-                ("RMS angle error <= 0.02 deg", e["rms_angle"] <= 0.02, f"{e['rms_angle']:.4f} deg"),
-                ("peak memory <= ~20 photos", rss[method] <= 20 * slice_bytes + rss0,
-                 f"{(rss[method] - rss0) / slice_bytes:.1f} photos above the {rss0 / 2**20:.0f} MiB before"),
-            ]
-            print("\nGOALS (fiducial):")
-            for label, ok, value in goals:
-                print(f"  [{'MET' if ok else 'NOT MET'}] {label}: {value}")
+        print(f"| pystackreg RIGID_BODY to previous (read + fit only, 1 thread) | {dt:.2f} | {n / dt:.1f} | "
+              f"{t_read / dt:.3f} | | | {e['rms_crop']:.4f} | {e['max_centre']:.4f} | {e['rms_angle']:.5f} |")
+    print(f"\nratio = read-only time (mean of the {len(reads)} runs, {t_read:.2f} s) / registration time; "
+          "goal (issue #19) >= 0.5 with an RMS error over the crop <= 0.02 px (fiducial)")
+    _step_table(results, n)
+    if "baseline" in modules:
+        print()
+        for method in methods:
+            print(f"{method}: current vs baseline outputs: "
+                  + compare_outputs(results[f"{method} (current)"]["out"], results[f"{method} (baseline)"]["out"]))
 
 
 if __name__ == "__main__":

@@ -146,6 +146,60 @@ def test_warp_slice_matches_ndimage_and_keeps_dtype(dtype):
     assert np.array_equal(R.warp_slice(img, Rigid.identity(C), box), img[40:200, 50:250])
 
 
+@pytest.mark.parametrize("dtype", [np.uint8, np.uint16])
+def test_warp_slice_integer_shift_is_exact(dtype):
+    img = synth(dtype=dtype, colour=True)
+    # G moves the photo by (+7, -3) px: the output at datum (x, y) is the photo at (x - 7, y + 3)
+    out = R.warp_slice(img, Rigid(0.0, 7.0, -3.0, C), (20, 10, 300, 200))
+    assert np.array_equal(out, img[13:203, 13:293])
+    grey = img[:, :, 0]
+    assert np.array_equal(R.warp_slice(grey, Rigid(0.0, -5.0, 4.0, C), (0, 10, 310, 230)), grey[6:226, 5:315])
+
+
+def test_warp_slice_half_pixel_shift_rounds_the_mean():
+    # a ramp 0, 1, 2, ... along x shifted by half a pixel: every value is the mean k + 0.5 of two
+    # neighbours, a tie rounded up (half away from zero); an odd step 3: means k + 1.5 -> k + 2
+    for step in (1, 3):
+        ramp = np.tile((np.arange(W) * step % 256).astype(np.uint8), (H, 1))
+        img = np.stack([ramp, ramp[:, ::-1], np.full_like(ramp, 77)], -1)
+        out = R.warp_slice(img, Rigid(0.0, -0.5, 0.0, C), (0, 0, 80, 50))  # reads photo x + 0.5
+        exact = (img[:50, 0:80].astype(float) + img[:50, 1:81]) / 2
+        assert np.array_equal(out, np.floor(exact + 0.5).astype(np.uint8)), step
+        # a quarter pixel: 0.25 / 0.75 of the way, rounded to the nearest
+        out = R.warp_slice(img, Rigid(0.0, -0.25, 0.0, C), (0, 0, 80, 50))
+        exact = 0.75 * img[:50, 0:80].astype(float) + 0.25 * img[:50, 1:81]
+        assert np.array_equal(out, np.floor(exact + 0.5).astype(np.uint8)), step
+
+
+def test_warp_slice_outside_the_photo_is_zero():
+    img = np.full((60, 80, 3), 200, np.uint8)
+    out = R.warp_slice(img, Rigid(0.0, 30.0, 0.0, ((79) / 2, (59) / 2)), (0, 0, 80, 60))
+    assert (out[:, :29] == 0).all() and (out[:, 31:] == 200).all()
+    assert not R.warp_slice(img, Rigid(0.0, 500.0, 0.0, (39.5, 29.5)), (0, 0, 80, 60)).any()
+
+
+def test_block_mean_f32_is_imaging_block_mean_bit_for_bit():
+    from grindstack.imaging import block_mean
+
+    rng = np.random.default_rng(5)
+    for f in (2, 3, 4, 5, 8):
+        for shape in ((592, 812), (37, 53), (2 * f, 2 * f), (f, 9 * f), (300, f + 1)):
+            x = (rng.standard_normal(shape) * 100).astype(np.float32)
+            for a in (x, x[1:, 2:]):  # contiguous and a strided view
+                got, want = R._block_mean_f32(a, f), block_mean(a, f, dtype=np.float32)
+                assert got.dtype == np.float32 and np.array_equal(got.view(np.uint32), want.view(np.uint32)), (f, shape)
+
+
+def test_block_mask_helpers_are_the_ndimage_operations():
+    rng = np.random.default_rng(8)
+    for k in range(300):
+        m = rng.random(tuple(rng.integers(1, 40, 2))) < rng.random()
+        if k % 2:
+            m = ndi.binary_dilation(m, iterations=2)
+        assert np.array_equal(R._open_cross(m), ndi.binary_opening(m, iterations=1))
+        assert np.array_equal(R._fill_holes(m), ndi.binary_fill_holes(m))
+
+
 # ----------------------------------------------------------------------------- the stack
 
 
@@ -322,7 +376,7 @@ def test_simulated_run_matches_truth(tmp_path):
 
 def test_outputs_deterministic_across_runs_and_threads(tmp_path):
     slices = make_stack(tmp_path)
-    outs = [run_stack(tmp_path, slices, name=f"run{k}", threads=t) for k, t in enumerate((2, 2, 1))]
+    outs = [run_stack(tmp_path, slices, name=f"run{k}", threads=t) for k, t in enumerate((2, 2, 1, 4))]
     ref = outs[0]
     tsv = (ref / "transforms.tsv").read_bytes()
     assert all((o / "transforms.tsv").read_bytes() == tsv for o in outs[1:])

@@ -98,8 +98,28 @@ def single_threaded_blas():
 
 
 def _block_mean_f32(grey: np.ndarray, factor: int) -> np.ndarray:
-    """Block mean by an integer factor as float32 (the image trimmed to a multiple)."""
-    return grey if factor <= 1 else block_mean(grey, factor, dtype=np.float32)
+    """Block mean by an integer factor as float32 (the image trimmed to a multiple).
+
+    Bit for bit :func:`grindstack.imaging.block_mean` (``dtype=float32``; numpy's reduction
+    adds each block row left to right, then the rows top to bottom, then divides), ~7x faster
+    for the small factors registration uses: the sums run as whole-array float32 additions of
+    strided views, in that order. Other factors, and an average-down one block wide or high
+    (where numpy reorders the sum), go to ``block_mean``. ``tests/test_register.py`` checks
+    the identity."""
+    if factor <= 1:
+        return grey
+    h, w = grey.shape[0] // factor, grey.shape[1] // factor
+    if factor > 5 or h < 2 or w < 2 or grey.ndim != 2 or grey.dtype != np.float32 or grey.strides[1] != 4:
+        return block_mean(grey, factor, dtype=np.float32)
+    v = grey[: h * factor, : w * factor].reshape(h, factor, w, factor)
+    rows = v[:, :, :, 0].copy()
+    for col in range(1, factor):
+        rows += v[:, :, :, col]
+    out = rows[:, 0].copy()
+    for row in range(1, factor):
+        out += rows[:, row]
+    out /= np.float32(factor * factor)
+    return out
 
 
 def image_centre(shape) -> tuple[float, float]:
@@ -123,15 +143,44 @@ def block_mask(grey: np.ndarray, factor: int = COARSE_FACTOR) -> np.ndarray:
     small = ndi.uniform_filter(small, 3)
     if float(small.max() - small.min()) < 1e-6:
         return np.zeros(small.shape, bool)
-    mask = small > threshold_otsu(small)
-    mask = ndi.binary_opening(mask, iterations=1)
+    mask = _open_cross(small > threshold_otsu(small))
     lab, n = ndi.label(mask)
     if n == 0:
         return mask
     sizes = np.bincount(lab.ravel())
     sizes[0] = 0
-    mask = lab == int(np.argmax(sizes))
-    return ndi.binary_fill_holes(mask)
+    return _fill_holes(lab == int(np.argmax(sizes)))
+
+
+def _open_cross(mask: np.ndarray) -> np.ndarray:
+    """``ndi.binary_opening(mask, iterations=1)`` (the 4-neighbour cross, outside = False)
+    as whole-array boolean operations on shifted views: the same pixels, ~10x faster on the
+    coarse masks registration makes."""
+    if min(mask.shape) < 3:
+        return ndi.binary_opening(mask, iterations=1)
+    ero = mask.copy()
+    ero[0, :] = ero[-1, :] = ero[:, 0] = ero[:, -1] = False  # a neighbour outside is False
+    ero[1:-1, 1:-1] &= mask[:-2, 1:-1] & mask[2:, 1:-1] & mask[1:-1, :-2] & mask[1:-1, 2:]
+    out = ero.copy()
+    out[1:] |= ero[:-1]
+    out[:-1] |= ero[1:]
+    out[:, 1:] |= ero[:, :-1]
+    out[:, :-1] |= ero[:, 1:]
+    return out
+
+
+def _fill_holes(mask: np.ndarray) -> np.ndarray:
+    """``ndi.binary_fill_holes(mask)``: the background parts not 4-connected to the image
+    border become True. By labelling the background once instead of growing the outside
+    (``binary_fill_holes`` dilates from the border until nothing changes)."""
+    lab, n = ndi.label(~mask)
+    if n == 0:
+        return mask
+    outside = np.zeros(n + 1, bool)
+    for edge in (lab[0], lab[-1], lab[:, 0], lab[:, -1]):
+        outside[edge] = True
+    outside[0] = True  # label 0: the mask itself
+    return ~outside[lab] | mask
 
 
 # ============================================================================ fiducial edges
@@ -696,13 +745,13 @@ def warp_slice(image: np.ndarray, transform: Rigid, crop_box) -> np.ndarray:
     # source coordinates relative to the cut-out; Pillow samples at pixel centres (+0.5)
     t = m[:2, 2] - np.array([sx0, sy0], float) + 0.5 - a @ np.array([0.5, 0.5])
     coeffs = (a[0, 0], a[0, 1], t[0], a[1, 0], a[1, 1], t[1])
+    scaled = np.empty(src.shape[:2], np.int32)  # one buffer for every channel (Pillow copies it)
     for c in range(arr.shape[2]):
-        scaled = src[:, :, c].astype(np.int32)
-        scaled <<= 8
+        np.left_shift(src[:, :, c], 8, out=scaled, dtype=np.int32)
         scaled += 128
-        im = Image.fromarray(scaled, mode="I")
-        f = np.asarray(im.transform((ow, oh), Image.AFFINE, coeffs, resample=Image.BILINEAR))
-        out[:, :, c] = f >> 8  # 0 outside the photo (128 >> 8 = 0 would need a source pixel)
+        f = np.asarray(Image.fromarray(scaled).transform((ow, oh), Image.AFFINE, coeffs, resample=Image.BILINEAR))
+        # 0 outside the photo (128 >> 8 = 0 would need a source pixel); straight into the output
+        np.right_shift(f, 8, out=out[:, :, c], casting="unsafe")
     return out[:, :, 0] if squeeze else out
 
 
