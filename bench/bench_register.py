@@ -170,11 +170,11 @@ def simulated_run(workdir: Path, n: int, width: int, height: int, seed: int) -> 
     return root / "whole"
 
 
-def read_only(slices, threads: int) -> dict:
-    """Decode every photo with ``io.read_slice`` on ``threads`` workers: wall and CPU seconds."""
+def read_only(slices, threads: int, reader=io.read_slice) -> dict:
+    """Decode every photo with ``reader`` on ``threads`` workers: wall and CPU seconds."""
     t, c = time.perf_counter(), time.process_time()
     with ThreadPoolExecutor(threads) as pool:
-        for _ in pool.map(io.read_slice, slices):
+        for _ in pool.map(reader, slices):
             pass
     return {"wall": time.perf_counter() - t, "cpu": time.process_time() - c}
 
@@ -234,7 +234,11 @@ def main(argv=None):
     ap.add_argument("--run", type=Path, help="an existing simulated run's whole/ folder (instead of --workdir's)")
     ap.add_argument("--methods", default="fiducial,intensity")
     ap.add_argument("--baseline-module", type=Path, help="another register.py to run side by side (before/after)")
+    ap.add_argument("--baseline-io", type=Path, help="another io.py: its read_slice and write_image for the baseline "
+                                                     "module, and its read_slice for a read-only baseline run")
     ap.add_argument("--pystackreg", action="store_true", help="also the pystackreg baseline (slow)")
+    ap.add_argument("--check-threads", default="", help="e.g. 1,4: rerun fiducial (current) with these thread "
+                                                        "counts and compare the outputs byte for byte")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     from grindstack import simulate
@@ -247,26 +251,35 @@ def main(argv=None):
     import matplotlib.figure  # noqa: F401  (import cost outside the timings)
 
     modules = {"current": R}
+    readers = {"current": io.read_slice}
     if args.baseline_module:
         modules["baseline"] = load_module(args.baseline_module)
+    if args.baseline_io:
+        old_io = load_module(args.baseline_io, "baseline_io")
+        readers["baseline"] = old_io.read_slice
+        if "baseline" in modules:
+            modules["baseline"].read_slice, modules["baseline"].write_image = old_io.read_slice, old_io.write_image
     methods = [m for m in args.methods.split(",") if m]
     read_only(slices, args.threads)  # page cache warm
-    reads = [read_only(slices, args.threads)]
+    reads = {tag: [read_only(slices, args.threads, reader)] for tag, reader in readers.items()}
     results: dict[str, dict] = {}
     for method in methods:
         for tag, mod in modules.items():
             results[f"{method} ({tag})"] = register_once(mod, slices, args.workdir / f"out_{method}_{tag}", method,
                                                          args.threads)
-    reads.append(read_only(slices, args.threads))
-    t_read = float(np.mean([r["wall"] for r in reads]))
+            results[f"{method} ({tag})"]["tag"] = tag
+    for tag, reader in readers.items():
+        reads[tag].append(read_only(slices, args.threads, reader))
+    t_read = {tag: float(np.mean([r["wall"] for r in rr])) for tag, rr in reads.items()}
 
     print(f"\n{n} slices {args.width}x{args.height} 24-bit colour BMP ({run}), threads={args.threads}\n")
     print("| run | time (s) | slices/s | ratio to read-only | CPU ms/slice | cores busy | RMS err over crop (px) "
           "| max err centre (px) | RMS angle err (deg) |")
     print("|---|---:|---:|---:|---:|---:|---:|---:|---:|")
-    for k, r in enumerate(reads):
-        print(f"| (a) read-only decode, io.read_slice, run {k + 1} | {r['wall']:.2f} | {n / r['wall']:.1f} | | "
-              f"{r['cpu'] / n * 1e3:.2f} | {r['cpu'] / r['wall']:.2f} | | | |")
+    for tag, rr in reads.items():
+        for k, r in enumerate(rr):
+            print(f"| (a) read-only decode, read_slice ({tag}), run {k + 1} | {r['wall']:.2f} | {n / r['wall']:.1f} | | "
+                  f"{r['cpu'] / n * 1e3:.2f} | {r['cpu'] / r['wall']:.2f} | | | |")
     box = None
     for name, r in results.items():
         if box is None:
@@ -275,17 +288,23 @@ def main(argv=None):
         e = errors(read_tsv(r["out"] / "transforms.tsv", centre), truth, box)
         r["errors"] = e
         print(f"| ({'b' if name.startswith('fiducial') else 'c'}) register_specimen {name} | {r['wall']:.2f} | "
-              f"{n / r['wall']:.1f} | **{t_read / r['wall']:.3f}** | {r['cpu'] / n * 1e3:.2f} | "
+              f"{n / r['wall']:.1f} | **{t_read.get(r['tag'], t_read['current']) / r['wall']:.3f}** | {r['cpu'] / n * 1e3:.2f} | "
               f"{r['cpu'] / r['wall']:.2f} | {e['rms_crop']:.4f} | {e['max_centre']:.4f} | {e['rms_angle']:.5f} |")
     if args.pystackreg:
         t = time.perf_counter()
         e = errors(run_pystackreg(slices, centre), truth, box)
         dt = time.perf_counter() - t
         print(f"| pystackreg RIGID_BODY to previous (read + fit only, 1 thread) | {dt:.2f} | {n / dt:.1f} | "
-              f"{t_read / dt:.3f} | | | {e['rms_crop']:.4f} | {e['max_centre']:.4f} | {e['rms_angle']:.5f} |")
-    print(f"\nratio = read-only time (mean of the {len(reads)} runs, {t_read:.2f} s) / registration time; "
-          "goal (issue #19) >= 0.5 with an RMS error over the crop <= 0.02 px (fiducial)")
+              f"{t_read['current'] / dt:.3f} | | | {e['rms_crop']:.4f} | {e['max_centre']:.4f} | {e['rms_angle']:.5f} |")
+    print("\nratio = read-only time with the same reader (current: io.read_slice; baseline: --baseline-io's, if given; "
+          "mean of the runs before and after: " + ", ".join(f"{k} {v:.2f} s" for k, v in t_read.items())
+          + ") / registration time; goal (issue #19) >= 0.5 with an RMS error over the crop <= 0.02 px (fiducial)")
     _step_table(results, n)
+    for k in [int(v) for v in args.check_threads.split(",") if v]:
+        r = register_once(R, slices, args.workdir / f"out_fiducial_threads{k}", "fiducial", k)
+        print(f"\nfiducial (current) with threads={k}: {r['wall']:.2f} s ({n / r['wall']:.1f} slices/s, CPU "
+              f"{r['cpu'] / n * 1e3:.2f} ms/slice) vs threads={args.threads}: "
+              + compare_outputs(r["out"], results["fiducial (current)"]["out"]))
     if "baseline" in modules:
         print()
         for method in methods:

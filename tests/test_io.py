@@ -178,6 +178,31 @@ def test_fast_bmp_reader_gives_the_oiio_array(tmp_path):
         io.read_image(tmp_path / "t.bmp")
 
 
+def test_numpy_bmp_reader_known_answer(tmp_path):
+    from PIL import Image
+
+    rng = np.random.default_rng(4)
+    for w, h in ((1, 1), (37, 5), (38, 3), (40, 2)):  # every row padding 0..3 bytes
+        img = rng.integers(0, 256, (h, w, 3), dtype=np.uint8)
+        Image.fromarray(img).save(tmp_path / "b.bmp")  # bottom-up, BGR
+        data = bytearray((tmp_path / "b.bmp").read_bytes())
+        assert int.from_bytes(data[28:30], "little") == 24
+        got = io.read_image(tmp_path / "b.bmp")
+        assert got.flags.c_contiguous and np.array_equal(got, img) and np.array_equal(got, io.read_image_oiio(tmp_path / "b.bmp"))
+        # the same pixels stored top-down (negative height, rows in the other order)
+        off, stride = int.from_bytes(data[10:14], "little"), (w * 3 + 3) // 4 * 4
+        rows = [bytes(data[off + k * stride: off + (k + 1) * stride]) for k in range(h)]
+        data[22:26] = (-h).to_bytes(4, "little", signed=True)
+        data[off: off + stride * h] = b"".join(rows[::-1])
+        (tmp_path / "t.bmp").write_bytes(bytes(data))
+        assert np.array_equal(io.read_image(tmp_path / "t.bmp"), img)
+    # 32-bit and palette BMPs are not the numpy path's: Pillow / OpenImageIO still read them
+    Image.fromarray(img).convert("RGBA").save(tmp_path / "a.bmp")
+    Image.fromarray(img[:, :, 0]).save(tmp_path / "l.bmp")
+    assert np.array_equal(io.read_image(tmp_path / "a.bmp"), img)
+    assert np.array_equal(io.read_image(tmp_path / "l.bmp"), img[:, :, :1])
+
+
 def test_registered_stack_fills_gaps_and_drops(tmp_path):
     rows = ["slice\tname\tfile\tdx_px\tdy_px\tangle_deg\tresidual_px\tmethod\tmanual\tdropped"]
     for i, (num, dropped) in enumerate([(1, 0), (2, 1), (3, 0), (6, 0), (7, 0)]):

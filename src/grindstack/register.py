@@ -158,15 +158,22 @@ def _open_cross(mask: np.ndarray) -> np.ndarray:
     coarse masks registration makes."""
     if min(mask.shape) < 3:
         return ndi.binary_opening(mask, iterations=1)
-    ero = mask.copy()
-    ero[0, :] = ero[-1, :] = ero[:, 0] = ero[:, -1] = False  # a neighbour outside is False
-    ero[1:-1, 1:-1] &= mask[:-2, 1:-1] & mask[2:, 1:-1] & mask[1:-1, :-2] & mask[1:-1, 2:]
+    ero = _erode_cross(mask)
     out = ero.copy()
     out[1:] |= ero[:-1]
     out[:-1] |= ero[1:]
     out[:, 1:] |= ero[:, :-1]
     out[:, :-1] |= ero[:, 1:]
     return out
+
+
+def _erode_cross(mask: np.ndarray) -> np.ndarray:
+    """``ndi.binary_erosion(mask, iterations=1)`` (the 4-neighbour cross, outside = False) of
+    a 2-d mask at least 3 px on each side, as whole-array boolean operations."""
+    ero = mask.copy()
+    ero[0, :] = ero[-1, :] = ero[:, 0] = ero[:, -1] = False  # a neighbour outside is False
+    ero[1:-1, 1:-1] &= mask[:-2, 1:-1] & mask[2:, 1:-1] & mask[1:-1, :-2] & mask[1:-1, 2:]
+    return ero
 
 
 def _fill_holes(mask: np.ndarray) -> np.ndarray:
@@ -586,7 +593,7 @@ def _lk_refine(ref: np.ndarray, mov: np.ndarray, a: Rigid, scale: float, centre_
     border = 2
     inner = np.zeros(ref.shape, bool)
     inner[border:-border, border:-border] = True
-    ncc = 0.0
+    ncc, last = 0.0, None
     gain = bias = 0.0
     for it in range(iters):
         out = _warp_grey(mov, a, cs, scale)
@@ -596,7 +603,7 @@ def _lk_refine(ref: np.ndarray, mov: np.ndarray, a: Rigid, scale: float, centre_
         gx = 0.5 * (gx_r + gx_o)
         gy = 0.5 * (gy_r + gy_o)
         valid &= np.isfinite(gx) & np.isfinite(gy)
-        v = valid & ndi.binary_erosion(valid, iterations=1)
+        v = valid & (_erode_cross(valid) if min(valid.shape) >= 3 else ndi.binary_erosion(valid, iterations=1))
         rv = ref[v]
         e = o[v] - (1.0 + gain) * rv - bias  # photometric gain/offset fitted alongside
         ang = math.radians(a.angle_deg)
@@ -621,10 +628,12 @@ def _lk_refine(ref: np.ndarray, mov: np.ndarray, a: Rigid, scale: float, centre_
                   a.centre)
         gain += delta[3]
         bias += delta[4]
-        ov = o[v]
-        ncc = float(np.corrcoef(rv, ov)[0, 1]) if rv.size > 10 else 0.0
+        last = (rv, o, v)  # the correlation of the last completed step is computed once, after the loop
         if it >= 4 and abs(delta[1]) < 1e-3 and abs(delta[2]) < 1e-3 and abs(delta[0]) * max(h, w) < 1e-3:
             break
+    if last is not None:
+        rv, o, v = last
+        ncc = float(np.corrcoef(rv, o[v])[0, 1]) if rv.size > 10 else 0.0
     return a, ncc
 
 
