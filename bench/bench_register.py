@@ -10,7 +10,8 @@ thread count, in this order:
 (a) read-only: decode every photo with ``io.read_slice`` (the reader registration uses) on a
     pool of ``--threads`` (the page cache is warmed first);
 (b) ``register_specimen`` fiducial; (c) ``register_specimen`` intensity;
-(a) again (the machine may be shared: the ratios use the mean of both read-only runs).
+(a) again (the machine may be shared: ``--repeat`` interleaves the runs; the ratios use the
+    median registration run and the median of the read-only runs).
 
 It prints slices/s of each, the ratios (b)/(a) and (c)/(a) (issue #19 asks >= 0.5), the
 error of (b) against the simulator's truth (RMS over a 9x9 grid on the crop, as the suite's
@@ -237,6 +238,7 @@ def main(argv=None):
     ap.add_argument("--baseline-io", type=Path, help="another io.py: its read_slice and write_image for the baseline "
                                                      "module, and its read_slice for a read-only baseline run")
     ap.add_argument("--pystackreg", action="store_true", help="also the pystackreg baseline (slow)")
+    ap.add_argument("--repeat", type=int, default=1, help="registration runs per configuration (median shown)")
     ap.add_argument("--check-threads", default="", help="e.g. 1,4: rerun fiducial (current) with these thread "
                                                         "counts and compare the outputs byte for byte")
     args = ap.parse_args(argv)
@@ -262,15 +264,17 @@ def main(argv=None):
     methods = [m for m in args.methods.split(",") if m]
     read_only(slices, args.threads)  # page cache warm
     reads = {tag: [read_only(slices, args.threads, reader)] for tag, reader in readers.items()}
-    results: dict[str, dict] = {}
-    for method in methods:
-        for tag, mod in modules.items():
-            results[f"{method} ({tag})"] = register_once(mod, slices, args.workdir / f"out_{method}_{tag}", method,
-                                                         args.threads)
-            results[f"{method} ({tag})"]["tag"] = tag
-    for tag, reader in readers.items():
-        reads[tag].append(read_only(slices, args.threads, reader))
-    t_read = {tag: float(np.mean([r["wall"] for r in rr])) for tag, rr in reads.items()}
+    runs: dict[str, list[dict]] = {}
+    for _ in range(args.repeat):  # interleaved: current and baseline see the same machine load
+        for method in methods:
+            for tag, mod in modules.items():
+                r = register_once(mod, slices, args.workdir / f"out_{method}_{tag}", method, args.threads)
+                runs.setdefault(f"{method} ({tag})", []).append({**r, "tag": tag})
+        for tag, reader in readers.items():
+            reads[tag].append(read_only(slices, args.threads, reader))
+    # each configuration's median run (by wall time); read-only: the median of its runs
+    results = {name: sorted(rr, key=lambda r: r["wall"])[len(rr) // 2] for name, rr in runs.items()}
+    t_read = {tag: float(np.median([r["wall"] for r in rr])) for tag, rr in reads.items()}
 
     print(f"\n{n} slices {args.width}x{args.height} 24-bit colour BMP ({run}), threads={args.threads}\n")
     print("| run | time (s) | slices/s | ratio to read-only | CPU ms/slice | cores busy | RMS err over crop (px) "
@@ -297,7 +301,7 @@ def main(argv=None):
         print(f"| pystackreg RIGID_BODY to previous (read + fit only, 1 thread) | {dt:.2f} | {n / dt:.1f} | "
               f"{t_read['current'] / dt:.3f} | | | {e['rms_crop']:.4f} | {e['max_centre']:.4f} | {e['rms_angle']:.5f} |")
     print("\nratio = read-only time with the same reader (current: io.read_slice; baseline: --baseline-io's, if given; "
-          "mean of the runs before and after: " + ", ".join(f"{k} {v:.2f} s" for k, v in t_read.items())
+          "median of the runs before, between and after: " + ", ".join(f"{k} {v:.2f} s" for k, v in t_read.items())
           + ") / registration time; goal (issue #19) >= 0.5 with an RMS error over the crop <= 0.02 px (fiducial)")
     _step_table(results, n)
     for k in [int(v) for v in args.check_threads.split(",") if v]:

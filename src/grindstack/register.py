@@ -717,9 +717,14 @@ def warp_slice(image: np.ndarray, transform: Rigid, crop_box) -> np.ndarray:
     (``"I"``), on values scaled by 256 with 128 added, so that Pillow's truncation of the
     bilinear value to an integer becomes rounding after the shift back by 8 bits (Pillow's
     native 8-bit RGB transform truncates: values -0.5 DN on average). Only the part of
-    the photo the crop box reads is converted. Re-measured against OpenImageIO 3.2's
-    ``ImageBufAlgo.warp`` (triangle filter): 33 vs 198 ms a 1000x800 colour slice on one
-    thread, so Pillow stays.
+    the photo the crop box reads is converted, through one int32 buffer, and Pillow's
+    result is shifted straight into the output. Pillow's per-pixel work (~7 ms a channel of
+    an 812x592 crop, 2/3 of the whole call) is the floor of every exact path measured
+    (one thread, 1000x800 colour slice): OpenImageIO 3.2 ``ImageBufAlgo.warp`` (triangle)
+    198 ms; ``scipy.ndimage.affine_transform(order=1)`` 18 ms a channel (106 ms on the
+    3-d array); scikit-image's ``_warp_fast`` 7.3 ms a channel plus the float conversion;
+    a numpy gather in float32 67 ms. Pillow's 8-bit RGB transform (13 ms for all three
+    channels) truncates, and its ``I;16`` bilinear is not exact, so neither can be used.
 
     Parameters
     ----------
