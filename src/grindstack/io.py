@@ -191,9 +191,10 @@ def _read_plain_bmp(path: Path) -> np.ndarray | None:
     """Decode a plain 24-bit RGB BMP (what grinding cameras write), or None.
 
     Uncompressed 24-bit files are read with one ``np.fromfile`` and their rows copied into
-    an RGB array channel by channel (the rows flipped, BGR reordered): 1000x800 in ~1.5 ms,
-    ~3x faster than Pillow's decoder (which decodes into its 4-byte pixels and copies those
-    out again) and ~10x faster than OpenImageIO 3.2 (one thread), to the identical array.
+    an RGB array channel by channel (the rows flipped, BGR reordered): 1000x800 in 1.7 ms
+    cache-hot, 2.2-4 ms over a stack of files on a loaded machine: 1.6-3.5x faster than
+    Pillow 13's decoder (which decodes into its 4-byte pixels and copies those out again)
+    and ~4x faster than OpenImageIO 3.2 (one thread), to the identical array.
     Other BMPs that Pillow reads as plain RGB (32-bit) take Pillow; anything else, and any
     file too short for its header, goes to OpenImageIO, which also makes the error
     messages."""
