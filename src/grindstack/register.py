@@ -102,8 +102,28 @@ def single_threaded_blas():
 
 
 def _block_mean_f32(grey: np.ndarray, factor: int) -> np.ndarray:
-    """Block mean by an integer factor as float32 (the image trimmed to a multiple)."""
-    return grey if factor <= 1 else block_mean(grey, factor, dtype=np.float32)
+    """Block mean by an integer factor as float32 (the image trimmed to a multiple).
+
+    Bit for bit :func:`grindstack.imaging.block_mean` (``dtype=float32``; numpy's reduction
+    adds each block row left to right, then the rows top to bottom, then divides), ~7x faster
+    for the small factors registration uses: the sums run as whole-array float32 additions of
+    strided views, in that order. Other factors, and an average-down one block wide or high
+    (where numpy reorders the sum), go to ``block_mean``. ``tests/test_register.py`` checks
+    the identity."""
+    if factor <= 1:
+        return grey
+    h, w = grey.shape[0] // factor, grey.shape[1] // factor
+    if factor > 5 or h < 2 or w < 2 or grey.ndim != 2 or grey.dtype != np.float32 or grey.strides[1] != 4:
+        return block_mean(grey, factor, dtype=np.float32)
+    v = grey[: h * factor, : w * factor].reshape(h, factor, w, factor)
+    rows = v[:, :, :, 0].copy()
+    for col in range(1, factor):
+        rows += v[:, :, :, col]
+    out = rows[:, 0].copy()
+    for row in range(1, factor):
+        out += rows[:, row]
+    out /= np.float32(factor * factor)
+    return out
 
 
 def image_centre(shape) -> tuple[float, float]:
@@ -127,15 +147,51 @@ def block_mask(grey: np.ndarray, factor: int = COARSE_FACTOR) -> np.ndarray:
     small = ndi.uniform_filter(small, 3)
     if float(small.max() - small.min()) < 1e-6:
         return np.zeros(small.shape, bool)
-    mask = small > threshold_otsu(small)
-    mask = ndi.binary_opening(mask, iterations=1)
+    mask = _open_cross(small > threshold_otsu(small))
     lab, n = ndi.label(mask)
     if n == 0:
         return mask
     sizes = np.bincount(lab.ravel())
     sizes[0] = 0
-    mask = lab == int(np.argmax(sizes))
-    return ndi.binary_fill_holes(mask)
+    return _fill_holes(lab == int(np.argmax(sizes)))
+
+
+def _open_cross(mask: np.ndarray) -> np.ndarray:
+    """``ndi.binary_opening(mask, iterations=1)`` (the 4-neighbour cross, outside = False)
+    as whole-array boolean operations on shifted views: the same pixels, ~10x faster on the
+    coarse masks registration makes."""
+    if min(mask.shape) < 3:
+        return ndi.binary_opening(mask, iterations=1)
+    ero = _erode_cross(mask)
+    out = ero.copy()
+    out[1:] |= ero[:-1]
+    out[:-1] |= ero[1:]
+    out[:, 1:] |= ero[:, :-1]
+    out[:, :-1] |= ero[:, 1:]
+    return out
+
+
+def _erode_cross(mask: np.ndarray) -> np.ndarray:
+    """``ndi.binary_erosion(mask, iterations=1)`` (the 4-neighbour cross, outside = False) of
+    a 2-d mask at least 3 px on each side, as whole-array boolean operations."""
+    ero = mask.copy()
+    ero[0, :] = ero[-1, :] = ero[:, 0] = ero[:, -1] = False  # a neighbour outside is False
+    ero[1:-1, 1:-1] &= mask[:-2, 1:-1] & mask[2:, 1:-1] & mask[1:-1, :-2] & mask[1:-1, 2:]
+    return ero
+
+
+def _fill_holes(mask: np.ndarray) -> np.ndarray:
+    """``ndi.binary_fill_holes(mask)``: the background parts not 4-connected to the image
+    border become True. By labelling the background once instead of growing the outside
+    (``binary_fill_holes`` dilates from the border until nothing changes)."""
+    lab, n = ndi.label(~mask)
+    if n == 0:
+        return mask
+    outside = np.zeros(n + 1, bool)
+    for edge in (lab[0], lab[-1], lab[:, 0], lab[:, -1]):
+        outside[edge] = True
+    outside[0] = True  # label 0: the mask itself
+    return ~outside[lab] | mask
 
 
 # ============================================================================ fiducial edges
@@ -541,7 +597,7 @@ def _lk_refine(ref: np.ndarray, mov: np.ndarray, a: Rigid, scale: float, centre_
     border = 2
     inner = np.zeros(ref.shape, bool)
     inner[border:-border, border:-border] = True
-    ncc = 0.0
+    ncc, last = 0.0, None
     gain = bias = 0.0
     for it in range(iters):
         out = _warp_grey(mov, a, cs, scale)
@@ -551,7 +607,7 @@ def _lk_refine(ref: np.ndarray, mov: np.ndarray, a: Rigid, scale: float, centre_
         gx = 0.5 * (gx_r + gx_o)
         gy = 0.5 * (gy_r + gy_o)
         valid &= np.isfinite(gx) & np.isfinite(gy)
-        v = valid & ndi.binary_erosion(valid, iterations=1)
+        v = valid & (_erode_cross(valid) if min(valid.shape) >= 3 else ndi.binary_erosion(valid, iterations=1))
         rv = ref[v]
         e = o[v] - (1.0 + gain) * rv - bias  # photometric gain/offset fitted alongside
         ang = math.radians(a.angle_deg)
@@ -576,10 +632,12 @@ def _lk_refine(ref: np.ndarray, mov: np.ndarray, a: Rigid, scale: float, centre_
                   a.centre)
         gain += delta[3]
         bias += delta[4]
-        ov = o[v]
-        ncc = float(np.corrcoef(rv, ov)[0, 1]) if rv.size > 10 else 0.0
+        last = (rv, o, v)  # the correlation of the last completed step is computed once, after the loop
         if it >= 4 and abs(delta[1]) < 1e-3 and abs(delta[2]) < 1e-3 and abs(delta[0]) * max(h, w) < 1e-3:
             break
+    if last is not None:
+        rv, o, v = last
+        ncc = float(np.corrcoef(rv, o[v])[0, 1]) if rv.size > 10 else 0.0
     return a, ncc
 
 
@@ -663,9 +721,14 @@ def warp_slice(image: np.ndarray, transform: Rigid, crop_box) -> np.ndarray:
     (``"I"``), on values scaled by 256 with 128 added, so that Pillow's truncation of the
     bilinear value to an integer becomes rounding after the shift back by 8 bits (Pillow's
     native 8-bit RGB transform truncates: values -0.5 DN on average). Only the part of
-    the photo the crop box reads is converted. Re-measured against OpenImageIO 3.2's
-    ``ImageBufAlgo.warp`` (triangle filter): 33 vs 198 ms a 1000x800 colour slice on one
-    thread, so Pillow stays.
+    the photo the crop box reads is converted, through one int32 buffer, and Pillow's
+    result is shifted straight into the output. Pillow's per-pixel work (~7 ms a channel of
+    an 812x592 crop, 2/3 of the whole call) is the floor of every exact path measured
+    (one thread, 1000x800 colour slice): OpenImageIO 3.2 ``ImageBufAlgo.warp`` (triangle)
+    198 ms; ``scipy.ndimage.affine_transform(order=1)`` 18 ms a channel (106 ms on the
+    3-d array); scikit-image's ``_warp_fast`` 7.3 ms a channel plus the float conversion;
+    a numpy gather in float32 67 ms. Pillow's 8-bit RGB transform (13 ms for all three
+    channels) truncates, and its ``I;16`` bilinear is not exact, so neither can be used.
 
     Parameters
     ----------
@@ -700,13 +763,13 @@ def warp_slice(image: np.ndarray, transform: Rigid, crop_box) -> np.ndarray:
     # source coordinates relative to the cut-out; Pillow samples at pixel centres (+0.5)
     t = m[:2, 2] - np.array([sx0, sy0], float) + 0.5 - a @ np.array([0.5, 0.5])
     coeffs = (a[0, 0], a[0, 1], t[0], a[1, 0], a[1, 1], t[1])
+    scaled = np.empty(src.shape[:2], np.int32)  # one buffer for every channel (Pillow copies it)
     for c in range(arr.shape[2]):
-        scaled = src[:, :, c].astype(np.int32)
-        scaled <<= 8
+        np.left_shift(src[:, :, c], 8, out=scaled, dtype=np.int32)
         scaled += 128
-        im = Image.fromarray(scaled, mode="I")
-        f = np.asarray(im.transform((ow, oh), Image.AFFINE, coeffs, resample=Image.BILINEAR))
-        out[:, :, c] = f >> 8  # 0 outside the photo (128 >> 8 = 0 would need a source pixel)
+        f = np.asarray(Image.fromarray(scaled).transform((ow, oh), Image.AFFINE, coeffs, resample=Image.BILINEAR))
+        # 0 outside the photo (128 >> 8 = 0 would need a source pixel); straight into the output
+        np.right_shift(f, 8, out=out[:, :, c], casting="unsafe")
     return out[:, :, 0] if squeeze else out
 
 
