@@ -48,6 +48,7 @@ from grindstack.imaging import block_mean, block_origin_mm, read_threshold
 from grindstack.io import InputError, atomic_path, read_volume_tiff, write_json
 from grindstack.meshio import export_mesh
 from grindstack.meshio import pymeshlab_meshset as _meshset
+from grindstack.omezarr import open_volume
 from grindstack.params import MeshParams
 from grindstack.qc import Check, check, clear_failure_evidence, gate
 
@@ -61,20 +62,76 @@ SMOOTH_METHODS = ("taubin", "hc", "none")
 # ----------------------------------------------------------------------------- grey levels
 
 
-def grey_summary(volume: np.ndarray, max_samples: int = 2_000_000) -> dict:
+#: Voxels read at a time by every pass over a volume that touches voxels (grey levels,
+#: occupancy box, boundary occupancy, level search; the results do not depend on it): the
+#: slab budget. A pass over an OME-Zarr volume holds one slab of its voxels (uint8: 16 MB),
+#: never the volume.
+SLAB_VOXELS = 16_000_000
+
+#: Voxels per marching-cubes chunk by default (:func:`chunk_ranges`): a chunk is held as
+#: float32 (64 MB) with marching cubes' own arrays. The chunking sets the vertex order, so
+#: changing it changes the files (not the surface).
+MARCH_CHUNK_VOXELS = 16_000_000
+
+
+def is_lazy(volume) -> bool:
+    """True for a volume read slab by slab on demand (a ``zarr.Array``, a
+    :class:`BlockMeanView`): anything with ``shape``, ``dtype`` and slicing that is not an
+    ndarray."""
+    return not isinstance(volume, np.ndarray) and all(hasattr(volume, a) for a in ("shape", "dtype", "__getitem__"))
+
+
+def slab_step(volume) -> int:
+    """Slices of ``volume`` per slab of :data:`SLAB_VOXELS` voxels read (a
+    :class:`BlockMeanView` reads ``factor³`` source voxels per voxel)."""
+    per_slice = int(volume.shape[1]) * int(volume.shape[2]) * int(getattr(volume, "read_factor", 1))
+    return max(1, SLAB_VOXELS // max(1, per_slice))
+
+
+def iter_slabs(volume, step: int = 0):
+    """``(z0, slab)`` of consecutive z-slabs ``volume[z0:z0 + step]`` (ndarray, zarr array or
+    view); ``step`` 0 = :func:`slab_step`."""
+    step = int(step) if step and step > 0 else slab_step(volume)
+    for z0 in range(0, int(volume.shape[0]), step):
+        yield z0, np.asarray(volume[z0 : z0 + step])
+
+
+def _extremes(volume) -> tuple[float, float]:
+    """``(min, max)`` of a volume, slab by slab."""
+    lo, hi = np.inf, -np.inf
+    for _, sub in iter_slabs(volume):
+        lo, hi = min(lo, float(sub.min())), max(hi, float(sub.max()))
+    return lo, hi
+
+
+def grey_sample(volume, max_samples: int = 2_000_000) -> np.ndarray:
+    """Every ``step``-th voxel of the volume in C order (``volume.reshape(-1)[::step]``,
+    ``step = max(1, size // max_samples)``), gathered slab by slab."""
+    nz, ny, nx = (int(n) for n in volume.shape)
+    per_slice = ny * nx
+    step = max(1, (nz * per_slice) // max_samples)
+    parts = []
+    for z0, sub in iter_slabs(volume):
+        first = z0 * per_slice
+        start = -(-first // step) * step - first  # the first sampled flat index in this slab
+        parts.append(sub.reshape(-1)[start::step])
+    return np.concatenate(parts)
+
+
+def grey_summary(volume, max_samples: int = 2_000_000) -> dict:
     """Grey-level summary of a volume (min, max, percentiles, Otsu threshold), computed
-    on a regular subsample of at most ``max_samples`` voxels."""
-    flat = volume.reshape(-1)
-    step = max(1, flat.size // max_samples)
-    sample = flat[::step]
+    on a regular subsample of at most ``max_samples`` voxels (:func:`grey_sample`); read
+    slab by slab (an ndarray, a ``zarr.Array`` or a :class:`BlockMeanView`)."""
+    sample = grey_sample(volume, max_samples)
     p = np.percentile(sample, [1, 5, 50, 95, 99])
     try:
         otsu = float(threshold_otsu(sample))
     except ValueError:  # a single grey level
         otsu = float(sample[0])
+    vmin, vmax = _extremes(volume)
     return {
-        "min": float(volume.min()),
-        "max": float(volume.max()),
+        "min": vmin,
+        "max": vmax,
         "p1": float(p[0]),
         "p5": float(p[1]),
         "p50": float(p[2]),
@@ -97,17 +154,50 @@ def _no_surface(volume, threshold: float, why: str) -> InputError:
 # ----------------------------------------------------------------------------- volume
 
 
-def downsample_volume(volume: np.ndarray, factor: int, chunk_blocks: int = 16) -> np.ndarray:
+class BlockMeanView:
+    """A ``(z, y, x)`` volume averaged down by ``factor`` on every axis, computed on demand:
+    ``view[z0:z1, y0:y1, x0:x1]`` reads only the source blocks under it
+    (``source[z0*f:z1*f, y0*f:y1*f, x0*f:x1*f]``) and averages them as
+    :func:`downsample_volume` does (float32, the same values: every block is averaged on
+    its own). Trailing voxels that do not fill a whole block are dropped."""
+
+    def __init__(self, source, factor: int):
+        self.source = source
+        self.factor = int(factor)
+        self.shape = tuple(int(n) // self.factor for n in source.shape)
+        self.dtype = np.dtype(np.float32)
+        self.ndim = 3
+        self.read_factor = self.factor**3  # source voxels read per voxel
+
+    def __getitem__(self, key) -> np.ndarray:
+        key = key if isinstance(key, tuple) else (key,)
+        key = key + (slice(None),) * (3 - len(key))
+        f, src, squeeze = self.factor, [], []
+        for axis, (k, n) in enumerate(zip(key, self.shape, strict=True)):
+            if isinstance(k, (int, np.integer)):
+                i = int(k) + n if k < 0 else int(k)
+                k = slice(i, i + 1)
+                squeeze.append(axis)
+            start, stop, step = k.indices(n)
+            if step != 1:
+                raise ValueError("BlockMeanView takes contiguous slices only")
+            src.append(slice(start * f, max(start, stop) * f))
+        out = block_mean(np.asarray(self.source[tuple(src)]), f, dtype=np.float32)
+        return out.squeeze(axis=tuple(squeeze)) if squeeze else out
+
+
+def downsample_volume(volume, factor: int, chunk_blocks: int = 16):
     """Average down a ``(z, y, x)`` volume by an integral ``factor`` on every axis
     (``skimage.measure.block_reduce`` mean, float32 result). Trailing voxels that do not
     fill a whole block are dropped. The voxel ``(k, j, i)`` of the result is centred at
     ``((k + (f-1)/2) * f ...)`` original voxels, i.e. spacing ``f * s`` and an origin
     offset of ``(f - 1) / 2`` original voxels (:func:`mesh_specimen` applies it).
-    Works in z-chunks so the float temporary stays small.
+    Works in z-chunks so the float temporary stays small. A lazy volume (:func:`is_lazy`:
+    a ``zarr.Array``) gives a :class:`BlockMeanView` of it, computed slab by slab when read.
 
     Parameters
     ----------
-    volume : ndarray (nz, ny, nx)
+    volume : ndarray (nz, ny, nx) or zarr.Array
         Grey volume.
     factor : int
         Voxels averaged per axis (1 = the volume itself).
@@ -122,8 +212,10 @@ def downsample_volume(volume: np.ndarray, factor: int, chunk_blocks: int = 16) -
     nz, ny, nx = (n // f for n in volume.shape)
     if min(nz, ny, nx) < 2:
         raise InputError(
-            f"mesh.downsample {f} leaves fewer than 2 voxels on an axis of a {volume.shape} volume"
+            f"mesh.downsample {f} leaves fewer than 2 voxels on an axis of a {tuple(volume.shape)} volume"
         )
+    if is_lazy(volume):
+        return BlockMeanView(volume, f)
     out = np.empty((nz, ny, nx), np.float32)
     step = f * chunk_blocks
     for z0 in range(0, nz * f, step):
@@ -149,7 +241,7 @@ def level_for(volume: np.ndarray, threshold: float) -> float:
     # (marching cubes works in float32 and pinches the surface there)
     for _ in range(8):
         lv = np.float32(t)
-        if not any(np.any(volume[z : z + 32] == lv) for z in range(0, volume.shape[0], 32)):
+        if not any(np.any(sub == lv) for _, sub in iter_slabs(volume)):
             break
         t = float(lv) + max(abs(float(lv)), 1.0) * 1e-5
     return t
@@ -157,14 +249,13 @@ def level_for(volume: np.ndarray, threshold: float) -> float:
 
 def _occupancy_box(volume: np.ndarray, level: float, chunk: int):
     """Bounding box (z0, z1, y0, y1, x0, x1; exclusive ends) of voxels > level, and the
-    volume's minimum, in one chunked pass."""
+    volume's minimum, in one pass of ``chunk`` slices at a time."""
     nz, ny, nx = volume.shape
     zany = np.zeros(nz, bool)
     yany = np.zeros(ny, bool)
     xany = np.zeros(nx, bool)
     vmin = np.inf
-    for z0 in range(0, nz, chunk):
-        sub = volume[z0 : z0 + chunk]
+    for z0, sub in iter_slabs(volume, chunk):
         m = sub > level
         zany[z0 : z0 + chunk] = m.any(axis=(1, 2))
         yany |= m.any(axis=(0, 2))
@@ -222,9 +313,10 @@ def meshing_window(volume: np.ndarray, level: float, close_boundary: bool, chunk
     close_boundary : bool
         Pad with one voxel of background (a capped, watertight surface).
     chunk_slices : int
-        Slices read at a time while looking for the voxels above the level (at least 8).
+        Slices read at a time while looking for the voxels above the level (at least 8, and
+        at least a slab of :data:`SLAB_VOXELS`; the window does not depend on it).
     """
-    box, vmin = _occupancy_box(volume, level, max(8, chunk_slices))
+    box, vmin = _occupancy_box(volume, level, max(8, chunk_slices, slab_step(volume)))
     if box is None:
         return None
     nz, ny, nx = volume.shape
@@ -232,7 +324,7 @@ def meshing_window(volume: np.ndarray, level: float, close_boundary: bool, chunk
     # one voxel of below-threshold neighbours around the box (the surface lies between)
     z0, y0, x0 = max(z0 - 1, 0), max(y0 - 1, 0), max(x0 - 1, 0)
     z1, y1, x1 = min(z1 + 1, nz), min(y1 + 1, ny), min(x1 + 1, nx)
-    pad_value = vmin if vmin < level else 2.0 * level - float(volume.max())
+    pad_value = vmin if vmin < level else 2.0 * level - _extremes(volume)[1]
     return MeshingWindow(z0, z1, y0, y1, x0, x1, 1 if close_boundary else 0, pad_value)
 
 
@@ -260,9 +352,9 @@ def window_slab(volume: np.ndarray, window: MeshingWindow, a: int, b: int) -> np
 def chunk_ranges(window: MeshingWindow, chunk_slices: int = 0) -> list[tuple[int, int]]:
     """The ``(first, last)`` virtual slices (inclusive) of each marching-cubes chunk;
     neighbouring chunks share their boundary slice. ``chunk_slices`` slices per chunk, or
-    (0) about 16 million voxels per chunk and at least 4 slices."""
+    (0) about :data:`MARCH_CHUNK_VOXELS` (16 million) voxels per chunk and at least 4 slices."""
     h, w = window.shape_yx
-    step = int(chunk_slices) if chunk_slices and chunk_slices > 0 else max(4, 16_000_000 // (h * w))
+    step = int(chunk_slices) if chunk_slices and chunk_slices > 0 else max(4, MARCH_CHUNK_VOXELS // (h * w))
     starts = list(range(0, max(window.depth - 1, 1), step))
     return [(a, min(a + step, window.depth - 1)) for a in starts]
 
@@ -372,8 +464,9 @@ def isosurface(
 
     Parameters
     ----------
-    volume : ndarray (nz, ny, nx)
-        Grey volume (any real dtype); the material is brighter than ``threshold``.
+    volume : ndarray (nz, ny, nx), zarr.Array or BlockMeanView
+        Grey volume (any real dtype), material brighter than ``threshold``; a lazy one
+        (:func:`is_lazy`) is read slab by slab.
     threshold : float
         Grey level of the surface.
     spacing_mm_zyx : (sz, sy, sx)
@@ -397,13 +490,12 @@ def isosurface(
     Raises
     ------
     InputError
-        When the threshold gives no surface (nothing above it, or, without
-        ``close_boundary``, everything above it).
+        When the threshold gives no surface (nothing, or without ``close_boundary`` all, above it).
     """
-    volume = np.asarray(volume)
+    volume = volume if is_lazy(volume) else np.asarray(volume)
     if volume.ndim != 3 or min(volume.shape) < 2:
         raise InputError(
-            f"the volume must be 3-D with at least 2 voxels on every axis, got shape {volume.shape}"
+            f"the volume must be 3-D with at least 2 voxels on every axis, got shape {tuple(volume.shape)}"
         )
     level = level_for(volume, threshold)
     window = meshing_window(volume, level, close_boundary, chunk_slices)
@@ -749,13 +841,22 @@ def clean_mesh(verts: np.ndarray, faces: np.ndarray, **kwargs) -> tuple[np.ndarr
     return v, f
 
 
-def boundary_occupancy(volume: np.ndarray, threshold: float) -> dict[str, float]:
+def boundary_occupancy(volume, threshold: float) -> dict[str, float]:
     """Share of each of the volume box's six faces (``z0``, ``z1``, ``y0``, ``y1``, ``x0``,
     ``x1``) whose voxels lie above ``threshold``: a surface that runs along most of all six
-    is the block, not a fossil."""
-    v = volume
-    faces = {"z0": v[0], "z1": v[-1], "y0": v[:, 0], "y1": v[:, -1], "x0": v[:, :, 0], "x1": v[:, :, -1]}
-    return {k: float(np.mean(np.asarray(a) > threshold)) for k, a in faces.items()}
+    is the block, not a fossil. Read slab by slab."""
+    nz, ny, nx = (int(n) for n in volume.shape)
+    count = dict.fromkeys(("z0", "z1", "y0", "y1", "x0", "x1"), 0)
+    for z0, sub in iter_slabs(volume):
+        m = sub > threshold
+        if z0 == 0:
+            count["z0"] = int(np.count_nonzero(m[0]))
+        if z0 + len(m) == nz:
+            count["z1"] = int(np.count_nonzero(m[-1]))
+        for key, face in (("y0", m[:, 0]), ("y1", m[:, -1]), ("x0", m[:, :, 0]), ("x1", m[:, :, -1])):
+            count[key] += int(np.count_nonzero(face))
+    size = {"z0": ny * nx, "z1": ny * nx, "y0": nz * nx, "y1": nz * nx, "x0": nz * ny, "x1": nz * ny}
+    return {k: float(np.float64(count[k]) / size[k]) for k in count}
 
 
 BLOCK_FACE_SHARE = 0.5  # the mesh is the block when every face of the box is at least this much fossil
@@ -1356,16 +1457,45 @@ def _mesh_pipeline(holder: list, threshold: float, spacing_um_zyx, params: MeshP
     return v, fc, stats, (rv, rf)
 
 
-def _read_specimen(volume_tif: Path, threshold_json: Path, log=None):
+def is_omezarr(path: Path) -> bool:
+    """True when ``path`` is an OME-Zarr volume (a ``.zarr`` folder), not a TIFF."""
+    path = Path(path)
+    return path.suffix == ".zarr" or path.is_dir()
+
+
+def volume_name(path: Path) -> str:
+    """The reconstruction's name of a volume file: ``whole`` for ``whole.tif`` and
+    ``whole.ome.zarr`` (the mesh's object name in the OBJ and GLB)."""
+    name = Path(path).name
+    for suffix in (".ome.zarr", ".zarr"):
+        if name.endswith(suffix):
+            return name[: -len(suffix)]
+    return Path(path).stem
+
+
+def _input_paths(volume_path, threshold_json, volume_json) -> tuple[Path, Path, Path]:
+    """``(volume, threshold JSON, volume JSON)`` of :func:`mesh_specimen` as paths, the
+    volume's JSON beside a TIFF by default (an OME-Zarr volume must name it)."""
+    volume_path = Path(volume_path)
+    if volume_json is None and is_omezarr(volume_path):
+        raise InputError(f"{volume_path}: an OME-Zarr volume needs its summary JSON (volume_json=<recon>.json)")
+    return volume_path, Path(threshold_json), volume_path.with_suffix(".json") if volume_json is None else Path(volume_json)
+
+
+def _read_specimen(volume_path: Path, threshold_json: Path, log=None):
     """The threshold, the volume (in a one-item list, see :func:`_mesh_pipeline`) and its
-    spacing (µm, z y x)."""
-    if not volume_tif.exists():
-        raise InputError(f"{volume_tif}: volume file does not exist")
+    spacing (µm, z y x). An OME-Zarr volume is its level 0 opened, not read: every step
+    reads slabs of it."""
+    if not volume_path.exists():
+        raise InputError(f"{volume_path}: volume file does not exist")
     threshold = read_threshold(threshold_json)
-    volume, spacing_um = read_volume_tiff(volume_tif)
+    if is_omezarr(volume_path):
+        volume, spacing_um = open_volume(volume_path, 0)
+    else:
+        volume, spacing_um = read_volume_tiff(volume_path)
     if log:
-        log.info("%s: volume %s %s, spacing %s µm (z, y, x), threshold %g", volume_tif, volume.shape, volume.dtype,
-                 spacing_um, threshold)
+        log.info("%s: volume %s %s, spacing %s µm (z, y, x), threshold %g", volume_path, tuple(volume.shape),
+                 volume.dtype, spacing_um, threshold)
     return threshold, [volume], spacing_um
 
 
@@ -1429,8 +1559,18 @@ def write_removed_islands(verts: np.ndarray, faces: np.ndarray, path: Path) -> N
             tmp.write_bytes(EMPTY_PLY)
 
 
+def _write_side_files(removed_verts, removed_faces, removed_ply: Path | None, qc_failed_dir: Path | None) -> None:
+    """The removed islands' PLY (when asked for), and the QC failure evidence of an earlier
+    run cleared (the mesh passed)."""
+    if removed_ply is not None:
+        write_removed_islands(removed_verts, removed_faces, removed_ply)
+    if qc_failed_dir:
+        clear_failure_evidence(qc_failed_dir)
+
+
 def _write_stats(stats: dict, stats_json: Path, timing_json: Path | None, volume_tif: Path, threshold_json: Path):
-    """The stats JSON (without the timings, byte-identical run to run) and the timing JSON."""
+    """The stats JSON (without the timings, byte-identical run to run) and the timing JSON
+    (the key ``volume_tif`` names the volume read, a TIFF or an OME-Zarr folder)."""
     stats["volume_tif"] = str(volume_tif)
     stats["threshold_json"] = str(threshold_json)
     stats["units"] = {"ply_stl_obj": "mm", "glb": "m (mm vertex data, node scale 0.001, z-up rotated to glTF +Y)"}
@@ -1442,18 +1582,19 @@ def _write_stats(stats: dict, stats_json: Path, timing_json: Path | None, volume
 
 
 def mesh_specimen(
-    volume_tif: Path, threshold_json: Path, params: MeshParams | None = None, *,
+    volume_path: Path, threshold_json: Path, params: MeshParams | None = None, *,
     out_ply: Path, out_stl: Path, out_obj: Path, out_glb: Path, stats_json: Path, timing_json: Path | None = None,
     removed_ply: Path | None = None, contact_png: Path | None = None, qc_strict: bool = True,
-    qc_failed_dir: Path | None = None, specimen: str = "", log=None,
+    qc_failed_dir: Path | None = None, specimen: str = "", volume_json: Path | None = None, log=None,
 ) -> dict:
-    """Mesh a volume TIFF at the threshold in ``threshold_json`` and write the mesh files and
-    the stats JSON. Returns the stats.
+    """Mesh a volume at the threshold in ``threshold_json``; write the mesh files and the
+    stats JSON. Returns the stats. An OME-Zarr volume is read slab by slab (level 0,
+    :data:`SLAB_VOXELS`), never whole; a TIFF whole. The same array gives the same files.
 
     Parameters
     ----------
-    volume_tif, threshold_json : Path
-        The volume (spacing in µm in the TIFF) and its ``threshold.json``.
+    volume_path, threshold_json : Path
+        The volume (``<recon>.ome.zarr``, or a TIFF; spacing in µm) and its ``threshold.json``.
     params : MeshParams, optional
         The ``mesh`` config (default: the schema's defaults).
     out_ply, out_stl, out_obj, out_glb : Path
@@ -1469,6 +1610,10 @@ def mesh_specimen(
         :func:`mesh_checks` go through :func:`grindstack.qc.gate` (stored under ``"qc"``):
         strict, a mesh that is the block stops here, before anything is written, and the
         checks go to ``qc_failed_dir``; ``specimen`` names it (default: from the path).
+    volume_json : Path, optional
+        The volume's ``<recon>.json`` (its average-down places the mesh in the registered
+        frame, :func:`grindstack.imaging.block_origin_mm`; required with an OME-Zarr, default
+        beside a TIFF; a missing file = not averaged down).
 
     Raises
     ------
@@ -1478,25 +1623,21 @@ def mesh_specimen(
     """
     params = MeshParams() if params is None else params
     t0 = time.perf_counter()
-    volume_tif, threshold_json = Path(volume_tif), Path(threshold_json)
-    threshold, holder, spacing_um = _read_specimen(volume_tif, threshold_json, log)
+    volume_path, threshold_json, volume_json = _input_paths(volume_path, threshold_json, volume_json)
+    threshold, holder, spacing_um = _read_specimen(volume_path, threshold_json, log)
     read_s = time.perf_counter() - t0
     try:
         v, f, stats, (rv, rf) = _mesh_pipeline(holder, threshold, spacing_um, params, log=log)
     except InputError as exc:
-        raise InputError(f"{volume_tif} with {threshold_json}: {exc}") from None
-    # A volume averaged down by (z_factor, xy_factor) has its first voxel at the centre of the first block of
-    # registered voxels: shift the mesh into the registered frame (assemblies and dissections rely on it).
-    v, rv = shift_to_registered_frame(v, rv, stats, block_origin_mm(volume_tif.with_suffix(".json"), spacing_um))
+        raise InputError(f"{volume_path} with {threshold_json}: {exc}") from None
+    # an averaged-down volume's first voxel is at the centre of a block of registered voxels: into that frame
+    v, rv = shift_to_registered_frame(v, rv, stats, block_origin_mm(volume_json, spacing_um))
     stats["qc"] = _gate_mesh(stats, params.close_boundary, contact_png=contact_png, removed_ply=removed_ply,
-                             specimen=specimen or volume_tif.parent.parent.name, qc_strict=qc_strict,
+                             specimen=specimen or volume_path.parent.parent.name, qc_strict=qc_strict,
                              qc_failed_dir=qc_failed_dir, log=log)
     t = time.perf_counter()
-    export_mesh(v, f, ply=out_ply, stl=out_stl, obj=out_obj, glb=out_glb, name=volume_tif.stem)
-    if removed_ply is not None:
-        write_removed_islands(rv, rf, removed_ply)
-    if qc_failed_dir:
-        clear_failure_evidence(qc_failed_dir)
+    export_mesh(v, f, ply=out_ply, stl=out_stl, obj=out_obj, glb=out_glb, name=volume_name(volume_path))
+    _write_side_files(rv, rf, removed_ply, qc_failed_dir)
     stats["timings_s"].update(read_s=read_s, export_s=time.perf_counter() - t, total_s=time.perf_counter() - t0)
-    _write_stats(stats, stats_json, timing_json, volume_tif, threshold_json)
+    _write_stats(stats, stats_json, timing_json, volume_path, threshold_json)
     return stats
