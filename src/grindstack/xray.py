@@ -24,12 +24,14 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
+import zarr
 from scipy import ndimage
 
 from grindstack.framing import axis_rotation, bounding_sphere, camera_basis, frame_angles_deg, ortho_scale_mm
 from grindstack.imaging import block_origin_mm, read_threshold
 from grindstack.io import InputError, Mp4Writer, read_volume_tiff, write_image
 from grindstack.meshio import read_ply
+from grindstack.omezarr import level_spacing_um, open_level
 from grindstack.palette import xray_colormap_lut
 
 _LOG = logging.getLogger(__name__)
@@ -40,6 +42,12 @@ _LOG = logging.getLogger(__name__)
 #: the mesh (matrix black, the fossil's thickness as brightness), ``mean`` and ``max`` the
 #: whole grey volume.
 XRAY_MODES = ("fossil", "mean", "max")
+
+#: The X-ray reads an OME-Zarr volume's level 0 when it has at most this many voxels, else
+#: the finest level within it (its spacing and translation from the NGFF metadata, so the
+#: X-ray keeps its size in mm): 256 Mi voxels, 256 MiB of uint8 (a few times that while
+#: it is resampled).
+XRAY_MAX_VOXELS = 2**28
 
 #: Fossil mode: width of the soft ramp above the threshold, as a fraction of the volume's
 #: grey range (4 grey levels of an 8-bit volume).
@@ -587,10 +595,56 @@ def _threshold_of(threshold, threshold_json) -> float | None:
     return None if threshold_json is None else read_threshold(Path(threshold_json))
 
 
-def _volume_origin_mm(volume_tif: Path, spacing_um_zyx) -> tuple[float, float, float]:
-    """(x, y, z) mm of voxel (0, 0, 0)'s centre in the registered frame, exactly as the mesh
-    stage places an averaged-down volume's mesh (from the volume's JSON sidecar)."""
-    return block_origin_mm(Path(volume_tif).with_suffix(".json"), spacing_um_zyx)
+def _level_translation_um(path: Path, level: int) -> np.ndarray:
+    """The NGFF ``translation`` (µm, z y x) of one level of an OME-Zarr volume (0 without one)."""
+    ds = zarr.open_group(str(path), mode="r").attrs["multiscales"][0]["datasets"][level]
+    t = [c["translation"] for c in ds["coordinateTransformations"] if c["type"] == "translation"]
+    return np.asarray(t[0] if t else (0.0, 0.0, 0.0), float)
+
+
+def xray_level(volume_path: Path, max_voxels: int = XRAY_MAX_VOXELS) -> int:
+    """The level of an OME-Zarr volume the X-ray reads: 0 when it has at most ``max_voxels``
+    voxels, else the finest level within it (the coarsest when none is)."""
+    n = len(level_spacing_um(Path(volume_path)))
+    for level in range(n):
+        if math.prod(open_level(Path(volume_path), level).shape) <= max_voxels:
+            return level
+    return n - 1
+
+
+def read_xray_volume(volume_path: Path, volume_json: Path | None = None, max_voxels: int = XRAY_MAX_VOXELS, log=None):
+    """``(volume, spacing_um_zyx, origin_mm_xyz)`` the X-ray projects: a TIFF read whole, or
+    the level of an OME-Zarr folder :func:`xray_level` picks (only that level is read).
+    ``origin_mm_xyz`` is voxel (0, 0, 0)'s centre in the registered frame, exactly as the
+    mesh stage places an averaged-down volume's mesh (from ``volume_json``), plus the
+    level's NGFF translation.
+
+    Parameters
+    ----------
+    volume_path : Path
+        ``<recon>.ome.zarr`` (or a volume TIFF).
+    volume_json : Path, optional
+        The volume's ``<recon>.json`` (its average-down factors); default beside a TIFF
+        (required with an OME-Zarr); a missing file = not averaged down.
+    max_voxels : int
+        The voxel budget (:data:`XRAY_MAX_VOXELS`).
+    log : logging.Logger, optional
+        Told which level is read.
+    """
+    path = Path(volume_path)
+    if path.suffix != ".zarr" and not path.is_dir():
+        vol, spacing = read_volume_tiff(path)
+        return vol, spacing, block_origin_mm(path.with_suffix(".json") if volume_json is None else volume_json, spacing)
+    if volume_json is None:
+        raise InputError(f"{path}: an OME-Zarr volume needs its summary JSON (volume_json=<recon>.json)")
+    level = xray_level(path, max_voxels)
+    spacing = level_spacing_um(path)
+    origin = np.asarray(block_origin_mm(Path(volume_json), spacing[0]))  # voxel (0, 0, 0) of level 0
+    origin = origin + _level_translation_um(path, level)[::-1] / 1000.0
+    vol = open_level(path, level)[...]
+    if log and level:
+        log.info("%s: level %d of %s voxels read (level 0 has more than %d)", path, level, vol.shape, max_voxels)
+    return vol, spacing[level], tuple(float(v) for v in origin)
 
 
 def _write_xray(proj: XrayProjector, angles, out_mp4: Path, out_poster: Path, *, fps, gamma, lut, direction,
@@ -633,11 +687,13 @@ def _display_settings(mode: str, gamma, colormap, frames: int, direction: int):
     return mode, _gamma(gamma, mode), xray_colormap_lut(colormap), frame_angles_deg(frames, direction)
 
 
-def _placed_part(rec: dict, tif, thr, ply, keep_radius_vox: int, mode: str, log) -> tuple[XrayPart, np.ndarray]:
-    """One assembly part for the X-ray: its volume placed by ``rec["matrix_mm"]``, its
-    threshold (a grey level or a ``threshold.json``), and the vertices of its placed mesh."""
+def _placed_part(rec: dict, tif, thr, ply, keep_radius_vox: int, mode: str, log,
+                 volume_json=None) -> tuple[XrayPart, np.ndarray]:
+    """One assembly part for the X-ray: its volume (:func:`read_xray_volume`) placed by
+    ``rec["matrix_mm"]``, its threshold (a grey level or a ``threshold.json``), and the
+    vertices of its placed mesh."""
     m = np.asarray(rec["matrix_mm"], float)
-    vol, spacing = read_volume_tiff(Path(tif))
+    vol, spacing, origin = read_xray_volume(Path(tif), volume_json, log=log)
     t = _threshold_of(None, thr) if isinstance(thr, (str, os.PathLike)) else _threshold_of(thr, None)
     v, _ = read_ply(Path(ply))
     keep = None
@@ -645,7 +701,7 @@ def _placed_part(rec: dict, tif, thr, ply, keep_radius_vox: int, mode: str, log)
         inv = np.linalg.inv(m)
         keep = v @ inv[:3, :3].T + inv[:3, 3]  # back to the part's registered frame
     log.info("part %s: volume %s %s, spacing %s µm, threshold %s", rec["name"], tif, vol.shape, spacing, t)
-    part = XrayPart(vol, spacing, matrix_mm=m, origin_mm=_volume_origin_mm(tif, spacing), threshold=t,
+    part = XrayPart(vol, spacing, matrix_mm=m, origin_mm=origin, threshold=t,
                     keep_points_mm=keep, keep_radius_vox=int(keep_radius_vox), name=f"{rec['name']} ({tif})")
     return part, v
 
@@ -683,9 +739,11 @@ def xray_video(
     gamma: float | None = None,
     colormap: str | None = "grey",
     threads: int = 1,
+    volume_json: Path | None = None,
     log=None,
 ) -> dict:
-    """Write a virtual X-ray turntable of a volume TIFF: MP4 and a poster PNG (1/8 turn).
+    """Write a virtual X-ray turntable of a volume (read by :func:`read_xray_volume` with
+    ``volume_json``): MP4 and a poster PNG (1/8 turn).
 
     ``mode`` ``fossil`` (default) needs the specimen's ``threshold`` (or its
     ``threshold_json``) and projects the volume prepared as for the mesh (see
@@ -694,9 +752,8 @@ def xray_video(
     exactly as :func:`render_turntable` frames that mesh, so at the same ``resolution``
     (w, h) the two videos match frame for frame; without it, it is framed on the fossil.
     ``mean`` and ``max`` show the whole block and are framed on it. Frames are ``resolution``
-    or ``max_size`` square. Angles and view directions
-    are the turntable's for the same ``frames``, ``axis``, ``elevation_deg`` and
-    ``direction``. ``gamma`` (default :data:`FOSSIL_GAMMA` = 0.7 in fossil mode, else 1) and ``colormap`` (a
+    or ``max_size`` square. Angles and view directions are the turntable's for the same
+    ``frames``, ``axis``, ``elevation_deg`` and ``direction``. ``gamma`` (default :data:`FOSSIL_GAMMA` = 0.7 in fossil mode, else 1) and ``colormap`` (a
     matplotlib colormap name; ``grey``) set the display. Returns frame count, size, mm per
     pixel, frames per second achieved (projection only), the contrast and the framing.
     """
@@ -704,13 +761,13 @@ def xray_video(
     t0 = time.perf_counter()
     mode, g, lut, angles = _display_settings(mode, gamma, colormap, frames, direction)
     thr = _threshold_of(threshold, threshold_json)
-    vol, spacing = read_volume_tiff(Path(volume_tif))
+    vol, spacing, origin = read_xray_volume(Path(volume_tif), volume_json, log=log)
     log.info("X-ray of %s: shape %s, spacing %s µm, mode %s%s", volume_tif, vol.shape, spacing, mode,
              f", threshold {thr:g}" if mode == "fossil" and thr is not None else "")
     verts = read_ply(Path(mesh_ply))[0] if mesh_ply is not None and mode == "fossil" else None
     centre, radius = bounding_sphere(verts) if verts is not None else (None, None)  # the turntable's framing
     resolution = resolution or (max_size, max_size)
-    part = XrayPart(vol, spacing, origin_mm=_volume_origin_mm(volume_tif, spacing), threshold=thr,
+    part = XrayPart(vol, spacing, origin_mm=origin, threshold=thr,
                     keep_points_mm=verts if mode == "fossil" else None, keep_radius_vox=keep_radius_vox,
                     name=str(volume_tif))
     proj = XrayProjector(parts=[part], mode=mode, resolution=resolution, centre_mm=centre, radius_mm=radius,
@@ -744,6 +801,7 @@ def xray_assembly_video(
     gamma: float | None = None,
     colormap: str | None = "grey",
     threads: int = 1,
+    volume_jsons: list[Path] | None = None,
     log=None,
 ) -> dict:
     """Virtual X-ray of an assembly: every part's volume placed by its ``matrix_mm`` in
@@ -753,7 +811,8 @@ def xray_assembly_video(
     ``placement.json``); ``mean`` and ``max`` on the placed blocks.
 
     ``volumes`` and ``thresholds`` (a grey level or a ``threshold.json`` path) are per
-    part, in the assembly's order; ``keep_radius_vox`` one number or one per part.
+    part, in the assembly's order (``volume_jsons`` their ``<recon>.json``, needed with
+    OME-Zarr volumes, see :func:`read_xray_volume`); ``keep_radius_vox`` one number or one per part.
     ``part_names``, when given, must equal the names in ``placement_json`` (a stale
     placement is an error). Other parameters as :func:`xray_video`.
     """
@@ -763,8 +822,9 @@ def xray_assembly_video(
     mode, g, lut, angles = _display_settings(mode, gamma, colormap, frames, direction)
     recs = _placement_records(Path(placement_json), part_names, len(volumes), len(thresholds), len(part_meshes))
     radii = keep_radius_vox if isinstance(keep_radius_vox, (list, tuple)) else [keep_radius_vox] * len(recs)
-    placed = [_placed_part(rec, tif, thr, ply, r, mode, log)
-              for rec, tif, thr, ply, r in zip(recs, volumes, thresholds, part_meshes, radii, strict=True)]
+    jsons = [None] * len(recs) if volume_jsons is None else volume_jsons
+    placed = [_placed_part(rec, tif, thr, ply, r, mode, log, js)
+              for rec, tif, thr, ply, r, js in zip(recs, volumes, thresholds, part_meshes, radii, jsons, strict=True)]
     parts, allv = [x[0] for x in placed], [x[1] for x in placed]
     centre, radius = bounding_sphere(np.concatenate(allv)) if mode == "fossil" else (None, None)
     proj = XrayProjector(parts=parts, mode=mode, resolution=resolution, centre_mm=centre, radius_mm=radius,

@@ -4,8 +4,9 @@
 rule mesh:
     """Isosurface of one reconstruction at the specimen's threshold, in mm."""
     input:
-        tif=f"{RES}/{{specimen}}/volume/{{recon}}.tif",
-        # the volume's average-down origin, read beside the TIFF (mesh.mesh_specimen)
+        # the OME-Zarr folder, read slab by slab (mesh.mesh_specimen)
+        vol=f"{RES}/{{specimen}}/volume/{{recon}}.ome.zarr",
+        # the volume's summary: its average-down origin
         volume_json=f"{RES}/{{specimen}}/volume/{{recon}}.json",
         threshold=f"{RES}/{{specimen}}/threshold/threshold.json",
         contact=f"{RES}/{{specimen}}/threshold/contact_sheet.png",

@@ -42,7 +42,9 @@ rule xray:
     prepared like the mesh and framed like the turntable (default), or the mean/max of the
     grey volume, framed on the block."""
     input:
-        unpack(xray_inputs),
+        # the volume as its OME-Zarr folder (key vol), where Project.xray_inputs still names the TIFF
+        unpack(lambda wc: {("vol" if k == "tif" else k): v[: -len(".tif")] + ".ome.zarr" if v.endswith(".tif") else v
+                            for k, v in xray_inputs(wc).items()}),
     output:
         video=report(
             f"{RES}/{{specimen}}/render/{{recon}}_xray.mp4",
@@ -100,7 +102,9 @@ rule assembly_xray:
     """Virtual X-ray of an assembly: every part's volume placed as in placement.json,
     projected together, framed and turned like the assembly's turntable."""
     input:
-        unpack(assembly_xray_inputs),
+        # each part's volume as its OME-Zarr folder, where Project.assembly_xray_inputs still names the TIFF
+        unpack(lambda wc: {("vol" if k == "tif" else k): v[: -len(".tif")] + ".ome.zarr" if v.endswith(".tif") else v
+                            for k, v in assembly_xray_inputs(wc).items()}),
     output:
         video=report(
             f"{RES}/assemblies/{{assembly}}/render/xray.mp4",

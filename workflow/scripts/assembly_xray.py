@@ -10,7 +10,8 @@ from grindstack.xray import xray_assembly_video
 with rule_run(snakemake, "assembly_xray") as log:
     inp, out, p = snakemake.input, snakemake.output, snakemake.params
     n = len(p.part_names)
-    volumes = [Path(inp[f"volume{i}"]) for i in range(n)]
+    volumes = [Path(inp[f"volume{i}"]) for i in range(n)]  # OME-Zarr folders
+    volume_jsons = [Path(inp[f"volume_json{i}"]) for i in range(n)]  # their average-down
     # the thresholds are inputs in fossil mode only (mean and max show the whole grey volume)
     thresholds = [Path(inp[f"threshold{i}"]) if f"threshold{i}" in inp.keys() else None for i in range(n)]
     # the placed meshes in the assembly's order, as the assembly turntable takes them
@@ -25,12 +26,13 @@ with rule_run(snakemake, "assembly_xray") as log:
         part_names=p.part_names,
         keep_radius_vox=p.keep_radius_vox,
         threads=snakemake.threads,
+        volume_jsons=volume_jsons,
         log=log,
         **p.xray,
     )
     write_provenance(
         Path(out.provenance),
-        inputs=[inp.placement, *volumes, *[t for t in thresholds if t is not None], *meshes],
+        inputs=[inp.placement, *volumes, *volume_jsons, *[t for t in thresholds if t is not None], *meshes],
         params={**p.xray, "part_names": p.part_names, "keep_radius_vox": p.keep_radius_vox, "code": p.code},
         outputs=[out.video, out.poster],
         extra={"result": result},

@@ -10,9 +10,10 @@ from grindstack.rulekit import rule_run
 with rule_run(snakemake, "mesh") as log:
     out, p = snakemake.output, snakemake.params
     stats = mesh_specimen(
-        Path(snakemake.input.tif),
+        Path(snakemake.input.vol),
         Path(snakemake.input.threshold),
         MeshParams.from_dict(p.mesh),
+        volume_json=Path(snakemake.input.volume_json),
         out_ply=Path(out.ply),
         out_stl=Path(out.stl),
         out_obj=Path(out.obj),
@@ -28,7 +29,7 @@ with rule_run(snakemake, "mesh") as log:
     )
     write_provenance(
         Path(out.provenance),
-        inputs=[snakemake.input.tif, snakemake.input.threshold],
+        inputs=[snakemake.input.vol, snakemake.input.volume_json, snakemake.input.threshold],
         params={"mesh": p.mesh, "qc": p.qc, "code": p.code},
         outputs=[out.ply, out.stl, out.obj, out.glb, out.stats, out.removed],
     )

@@ -10,13 +10,14 @@ with rule_run(snakemake, "xray") as log:
     inp, out, p = snakemake.input, snakemake.output, snakemake.params
     fossil = "threshold" in inp.keys()  # fossil mode: the threshold and the mesh are inputs
     result = xray_video(
-        Path(inp.tif),
+        Path(inp.vol),
         Path(out.video),
         Path(out.poster),
         threshold_json=Path(inp.threshold) if fossil else None,
         mesh_ply=Path(inp.mesh) if fossil else None,
         keep_radius_vox=p.keep_radius_vox,
         threads=snakemake.threads,
+        volume_json=Path(inp.volume_json),
         log=log,
         **p.xray,
     )
