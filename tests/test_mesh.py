@@ -672,3 +672,186 @@ def test_downsample_volume_is_the_block_mean():
         M.downsample_volume(vol, 3)
     with pytest.raises(InputError, match="integer >= 1"):
         M.downsample_volume(vol, 0)
+
+
+# ----------------------------------------------------------------------------- OME-Zarr, slab by slab
+
+
+def _zarr_case(tmp_path, shape=(37, 45, 51), seed=1):
+    """A grey ellipsoid touching the box's faces, specks (islands) and an empty slab; as a
+    volume TIFF and as an OME-Zarr of the same array (8 x 16 x 16 chunks)."""
+    from zarr_files import write_omezarr
+
+    rng = np.random.default_rng(seed)
+    z, y, x = np.mgrid[: shape[0], : shape[1], : shape[2]]
+    r = np.sqrt(((z - 18) / 22.0) ** 2 + ((y - 22) / 26.0) ** 2 + ((x - 25) / 29.0) ** 2)
+    vol = np.clip(255 * (1.2 - r) * 2 + rng.normal(0, 8, r.shape), 0, 255).astype(np.uint8)
+    vol[2:4, 2:4, 2:4] = 250
+    vol[30:33] = 0
+    vol[31, 20, 20] = 240
+    write_volume_tiff(tmp_path / "whole.tif", vol, (50.0, 40.0, 40.0))
+    write_omezarr(tmp_path / "whole.ome.zarr", vol, (50.0, 40.0, 40.0), chunks=(8, 16, 16))
+    (tmp_path / "threshold.json").write_text(json.dumps({"threshold": 120}))
+    (tmp_path / "whole.json").write_text(json.dumps({"z_factor": 2, "xy_factor": 3}))
+    return vol
+
+
+def _mesh_files(tmp_path, volume, out, params, **kw):
+    out.mkdir()
+    M.mesh_specimen(volume, tmp_path / "threshold.json", params, out_ply=out / "whole.ply", out_stl=out / "whole.stl",
+                    out_obj=out / "whole.obj", out_glb=out / "whole.glb", stats_json=out / "whole_stats.json",
+                    removed_ply=out / "whole_removed.ply", qc_strict=False, specimen="sp", **kw)
+    return {p.name: p.read_bytes().replace(str(volume).encode(), b"VOL").replace(str(out).encode(), b"OUT")
+            for p in sorted(out.iterdir())}
+
+
+@pytest.mark.parametrize("params", [MeshParams(), MeshParams(downsample=2, close_boundary=False)])
+def test_mesh_specimen_from_omezarr_is_byte_identical_to_the_tiff(tmp_path, monkeypatch, params):
+    """The same array meshed from its TIFF (read whole) and from its OME-Zarr (slabs of 2000
+    voxels, misaligned with the chunks): the same bytes in every file (the stats name the
+    volume read); the mesh is shifted by the volume JSON named explicitly."""
+    _zarr_case(tmp_path)
+    monkeypatch.setattr(M, "SLAB_VOXELS", 2000)
+    tif = _mesh_files(tmp_path, tmp_path / "whole.tif", tmp_path / "tif", params)
+    zarr = _mesh_files(tmp_path, tmp_path / "whole.ome.zarr", tmp_path / "zarr", params,
+                       volume_json=tmp_path / "whole.json")
+    assert list(zarr) == ["whole.glb", "whole.obj", "whole.ply", "whole.stl", "whole_removed.ply", "whole_stats.json"]
+    assert zarr == tif
+    stats = json.loads(zarr["whole_stats.json"])
+    assert stats["origin_shift_mm_xyz"] == pytest.approx([0.04 / 3, 0.04 / 3, 0.0125 * params.downsample ** 0])
+    assert stats["islands"]["removed"] >= 1 and b"o whole" in zarr["whole.obj"] or b"whole" in zarr["whole.glb"]
+
+
+def test_omezarr_needs_its_volume_json(tmp_path):
+    _zarr_case(tmp_path)
+    with pytest.raises(InputError, match=r"whole\.ome\.zarr.*volume_json"):
+        _mesh_files(tmp_path, tmp_path / "whole.ome.zarr", tmp_path / "o", MeshParams())
+    assert M.volume_name(tmp_path / "whole.ome.zarr") == "whole" == M.volume_name(tmp_path / "whole.tif")
+
+
+def test_slab_passes_equal_the_whole_volume_formulas(tmp_path, monkeypatch):
+    """Grey summary, boundary occupancy and meshing window of a Zarr read in slabs of 2000
+    voxels equal the whole-array formulas (flat[::step] sample, face means, box)."""
+    from grindstack.omezarr import open_level
+
+    vol = _zarr_case(tmp_path)
+    arr = open_level(tmp_path / "whole.ome.zarr", 0)
+    monkeypatch.setattr(M, "SLAB_VOXELS", 2000)
+    step = max(1, vol.size // 5000)
+    assert np.array_equal(M.grey_sample(arr, 5000), vol.reshape(-1)[::step])
+    g = M.grey_summary(arr, 5000)
+    assert g["min"] == 0.0 and g["max"] == float(vol.max()) and g["p50"] == float(np.percentile(vol.reshape(-1)[::step], 50))
+    occ = M.boundary_occupancy(arr, 120)
+    faces = {"z0": vol[0], "z1": vol[-1], "y0": vol[:, 0], "y1": vol[:, -1], "x0": vol[:, :, 0], "x1": vol[:, :, -1]}
+    assert occ == {k: float(np.mean(a > 120)) for k, a in faces.items()} and 0 < occ["x0"] < 1
+    assert M.meshing_window(arr, 120.5, True) == M.meshing_window(vol, 120.5, True)
+    above = np.argwhere(vol > 120.5)
+    w = M.meshing_window(arr, 120.5, False)
+    assert (w.z0, w.y0, w.x0) == tuple(np.maximum(above.min(0) - 1, 0))
+
+
+def test_block_mean_view_is_the_average_down(tmp_path):
+    from grindstack.omezarr import open_level
+
+    vol = _zarr_case(tmp_path)
+    view = M.downsample_volume(open_level(tmp_path / "whole.ome.zarr", 0), 2)
+    assert isinstance(view, M.BlockMeanView) and view.shape == (18, 22, 25) and view.read_factor == 8
+    full = M.downsample_volume(vol, 2)
+    assert np.array_equal(view[3:11, 5:9, 2:20], full[3:11, 5:9, 2:20])
+    assert np.array_equal(view[-1], full[-1]) and np.array_equal(view[:, 0], full[:, 0])
+    assert full[1, 2, 3] == np.float32(vol[2:4, 4:6, 6:8].mean())
+
+
+def test_isosurface_of_a_zarr_with_seams_equals_the_array(tmp_path):
+    from grindstack.omezarr import open_level
+
+    vol = _zarr_case(tmp_path)
+    arr = open_level(tmp_path / "whole.ome.zarr", 0)
+    for a, b in ((vol, arr), (M.downsample_volume(vol, 2), M.downsample_volume(arr, 2))):
+        v1, f1 = M.isosurface(a, 120, (0.05, 0.04, 0.04), chunk_slices=3)
+        v2, f2 = M.isosurface(b, 120, (0.05, 0.04, 0.04), chunk_slices=3)
+        assert np.array_equal(v1, v2) and np.array_equal(f1, f2) and len(f1) > 1000
+
+
+class _CountingArray:
+    """An array that records the voxels of every read (``arr[...]``)."""
+
+    def __init__(self, a):
+        self.a, self.shape, self.dtype, self.ndim, self.reads = a, a.shape, a.dtype, a.ndim, []
+
+    def __getitem__(self, key):
+        out = self.a[key]
+        self.reads.append(out.size)
+        return out
+
+
+def test_the_pipeline_reads_a_lazy_volume_in_slabs(tmp_path, monkeypatch):
+    """No read of a lazy volume is larger than a slab (or a marching-cubes chunk): the
+    volume is never held whole."""
+    vol = _zarr_case(tmp_path, shape=(60, 45, 51))
+    monkeypatch.setattr(M, "SLAB_VOXELS", 5000)
+    monkeypatch.setattr(M, "MARCH_CHUNK_VOXELS", 5000)
+    for f in (1, 2):
+        src = _CountingArray(vol)
+        _, fc, stats, _ = M._mesh_pipeline([src], 120, (50.0, 40.0, 40.0), MeshParams(downsample=f))
+        # slabs of 2 source slices (4590 voxels); marching-cubes chunks of 5000 meshed voxels, at least 5
+        # slices of the window (f³ source voxels each): f=1 11475, f=2 35200 voxels; the volume 137700
+        assert len(src.reads) > 20 and max(src.reads) <= (11475, 35200)[f - 1], (f, max(src.reads))
+        assert stats["faces"] > 100
+
+
+_MEMORY_CHILD = r"""
+import json, sys
+from pathlib import Path
+import pymeshlab, skimage.measure  # the libraries, loaded before the baseline
+from grindstack import mesh as M
+from grindstack.params import MeshParams
+def vm(key):
+    line = next(l for l in Path("/proc/self/status").read_text().splitlines() if l.startswith(key + ":"))
+    return int(line.split()[1]) * 1024
+d = Path(sys.argv[1])
+M.SLAB_VOXELS = M.MARCH_CHUNK_VOXELS = 2_000_000
+base = vm("VmRSS")
+stats = M.mesh_specimen(d / "v.ome.zarr", d / "threshold.json", MeshParams(downsample=int(sys.argv[2])),
+                        out_ply=d / "m.ply", out_stl=d / "m.stl", out_obj=d / "m.obj", out_glb=d / "m.glb",
+                        stats_json=d / "s.json", volume_json=d / "v.json", qc_strict=False)
+print(json.dumps({"base": base, "peak": vm("VmHWM"), "faces": stats["decimation"]["faces_before"]}))
+"""
+
+
+def test_meshing_an_omezarr_holds_a_slab_not_the_volume(tmp_path):
+    """A 160 MB uint8 OME-Zarr (a few blobs) meshed in a child process with slabs of 2 M
+    voxels: its memory grows by less than half the volume plus the mesh's working set (400
+    bytes per marching-cubes face: measured 300-400 with the clean-up, the decimation and its
+    deviation; the TIFF path holds the whole volume: growth > 1 x volume)."""
+    import subprocess
+    import sys
+
+    import zarr
+
+    shape = (160, 1000, 1000)
+    g = zarr.open_group(str(tmp_path / "v.ome.zarr"), mode="w", zarr_format=2)
+    a = g.create_array("0", shape=shape, dtype="uint8", chunks=(8, 256, 256))
+    y, x = np.ogrid[: shape[1], : shape[2]]
+    for z0 in range(0, shape[0], 16):
+        z = np.arange(z0, z0 + 16)[:, None, None]
+        slab = np.full((16,) + shape[1:], 20, np.uint8)
+        for cz, cy, cx, r in ((40, 300, 300, 25), (100, 600, 700, 35), (64, 800, 250, 20)):
+            slab[((z - cz) ** 2 + (y - cy) ** 2 + (x - cx) ** 2) < r * r] = 200
+        a[z0 : z0 + 16] = slab
+    g.attrs["multiscales"] = [{"version": "0.4", "axes": [{"name": n, "type": "space", "unit": "micrometer"}
+                                                          for n in "zyx"],
+                               "datasets": [{"path": "0", "coordinateTransformations": [
+                                   {"type": "scale", "scale": [50.0, 40.0, 40.0]}]}]}]
+    (tmp_path / "threshold.json").write_text(json.dumps({"threshold": 110}))
+    (tmp_path / "v.json").write_text(json.dumps({"z_factor": 1, "xy_factor": 1}))
+    volume = float(np.prod(shape))
+    for f in (1, 2):
+        r = subprocess.run([sys.executable, "-c", _MEMORY_CHILD, str(tmp_path), str(f)], capture_output=True,
+                           text=True, check=True)
+        m = json.loads(r.stdout.strip().splitlines()[-1])
+        mesh = m["faces"] * 400.0
+        print(f"downsample {f}: growth {(m['peak'] - m['base']) / 2**20:.0f} MiB = {(m['peak'] - m['base']) / volume:.2f}"
+              f" x volume, {m['faces']} marching-cubes faces")
+        assert m["faces"] > 10_000
+        assert m["peak"] - m["base"] < 0.5 * volume + mesh, (f, (m["peak"] - m["base"]) / volume, mesh / volume)

@@ -917,3 +917,56 @@ def test_summing_shear_warp_matches_exact_bilinear_shifts():
         fast = xray._sum_sheared(vol, sigma, o, shape)
         assert fast.sum() == pytest.approx(exact.sum(), rel=1e-5)
         assert np.abs(fast - exact).max() < 0.01 * exact.max(), sigma
+
+
+# ----------------------------------------------------------------------------- X-ray from OME-Zarr
+
+
+def test_xray_of_the_omezarr_is_byte_identical_to_the_tiffs(simulated_xray, tmp_path):
+    """The simulated run's volume as an OME-Zarr (within the voxel budget: level 0 is read)
+    gives the same fossil and mean X-ray files, byte for byte, as its TIFF."""
+    from zarr_files import write_omezarr
+
+    d = simulated_xray["dir"]
+    vol, spacing = read_volume_tiff(d / "v.tif")
+    write_omezarr(tmp_path / "v.ome.zarr", vol, spacing, levels=2)
+    kw = {"frames": 8, "resolution": (160, 160), "mesh_ply": d / "m.ply", "threshold_json": d / "threshold.json",
+          "threads": 2, "volume_json": d / "v.json"}
+    r = yaml.safe_load((Path(__file__).resolve().parents[1] / "config" / "config.yaml").read_text())["render"]
+    kw.update(axis=r["axis"], elevation_deg=r["elevation_deg"], direction=r["direction"])
+    assert xray.xray_level(tmp_path / "v.ome.zarr") == 0
+    fossil = xray.xray_video(tmp_path / "v.ome.zarr", tmp_path / "f.mp4", tmp_path / "f.png", mode=r["xray_mode"],
+                             gamma=r["xray_gamma"], **kw)
+    xray.xray_video(tmp_path / "v.ome.zarr", tmp_path / "m.mp4", tmp_path / "m.png", mode="mean", **kw)
+    for name in ("f.mp4", "f.png", "m.mp4", "m.png"):
+        assert (tmp_path / name).read_bytes() == (d / name).read_bytes(), name
+    assert fossil["centre_mm"] == simulated_xray["fossil"]["centre_mm"]
+    with pytest.raises(InputError, match="volume_json"):
+        xray.read_xray_volume(tmp_path / "v.ome.zarr")
+
+
+def test_xray_reads_the_finest_level_within_the_budget(tmp_path, monkeypatch):
+    """Over the voxel budget the X-ray reads the finest level within it, with that level's
+    spacing and NGFF translation: the volume keeps its place and size in mm."""
+    from zarr_files import write_omezarr
+
+    vol, spacing = _box_volume(40, 100.0)  # 40 x 20 x 30 voxels
+    write_omezarr(tmp_path / "v.ome.zarr", vol, spacing, levels=3, chunks=(8, 8, 8))
+    (tmp_path / "v.json").write_text(json.dumps({"z_factor": 2, "xy_factor": 1}))
+    n0 = vol.size
+    assert [xray.xray_level(tmp_path / "v.ome.zarr", m) for m in (n0, n0 - 1, n0 // 8, n0 // 8 - 1, 1)] == [0, 1, 1, 2, 2]
+    v0, s0, o0 = xray.read_xray_volume(tmp_path / "v.ome.zarr", tmp_path / "v.json")
+    v1, s1, o1 = xray.read_xray_volume(tmp_path / "v.ome.zarr", tmp_path / "v.json", max_voxels=n0 // 2)
+    assert v0.shape == (40, 20, 30) and v1.shape == (20, 10, 15) and isinstance(v1, np.ndarray)
+    assert s1 == tuple(2 * s for s in s0)
+    # z: the average-down origin (z_factor 2: half a slice of the level-0 spacing, (2-1)/2 * 50 µm) and the
+    # level's translation (half a level-0 voxel) on every axis
+    assert o0 == pytest.approx((0.0, 0.0, 0.025)) and o1 == pytest.approx((0.05, 0.05, 0.025 + 0.05))
+    kw = {"frames": 2, "max_size": 48, "mode": "mean", "volume_json": tmp_path / "v.json"}
+    fine = xray.xray_video(tmp_path / "v.ome.zarr", tmp_path / "a.mp4", tmp_path / "a.png", **kw)
+    monkeypatch.setattr(xray, "XRAY_MAX_VOXELS", n0 // 2)
+    coarse = xray.xray_video(tmp_path / "v.ome.zarr", tmp_path / "b.mp4", tmp_path / "b.png", **kw)
+    assert coarse["grid_zyx"] != fine["grid_zyx"]
+    # the same block in mm: the framing (centre, radius) agrees to a fraction of a voxel
+    assert np.allclose(coarse["centre_mm"], fine["centre_mm"], atol=1e-9)
+    assert coarse["radius_mm"] == pytest.approx(fine["radius_mm"], rel=1e-9)

@@ -104,31 +104,36 @@ def _extremes(volume) -> tuple[float, float]:
     return lo, hi
 
 
-def grey_sample(volume, max_samples: int = 2_000_000) -> np.ndarray:
-    """Every ``step``-th voxel of the volume in C order (``volume.reshape(-1)[::step]``,
-    ``step = max(1, size // max_samples)``), gathered slab by slab."""
+def _grey_pass(volume, max_samples: int):
+    """One pass over the volume: ``(sample, min, max)`` of :func:`grey_sample`."""
     nz, ny, nx = (int(n) for n in volume.shape)
     per_slice = ny * nx
     step = max(1, (nz * per_slice) // max_samples)
-    parts = []
+    parts, lo, hi = [], np.inf, -np.inf
     for z0, sub in iter_slabs(volume):
         first = z0 * per_slice
         start = -(-first // step) * step - first  # the first sampled flat index in this slab
-        parts.append(sub.reshape(-1)[start::step])
-    return np.concatenate(parts)
+        parts.append(sub.reshape(-1)[start::step].copy())  # a copy: a view would keep the slab
+        lo, hi = min(lo, float(sub.min())), max(hi, float(sub.max()))
+    return np.concatenate(parts), lo, hi
+
+
+def grey_sample(volume, max_samples: int = 2_000_000) -> np.ndarray:
+    """Every ``step``-th voxel of the volume in C order (``volume.reshape(-1)[::step]``,
+    ``step = max(1, size // max_samples)``), gathered slab by slab."""
+    return _grey_pass(volume, max_samples)[0]
 
 
 def grey_summary(volume, max_samples: int = 2_000_000) -> dict:
     """Grey-level summary of a volume (min, max, percentiles, Otsu threshold), computed
     on a regular subsample of at most ``max_samples`` voxels (:func:`grey_sample`); read
-    slab by slab (an ndarray, a ``zarr.Array`` or a :class:`BlockMeanView`)."""
-    sample = grey_sample(volume, max_samples)
+    slab by slab, in one pass (an ndarray, a ``zarr.Array`` or a :class:`BlockMeanView`)."""
+    sample, vmin, vmax = _grey_pass(volume, max_samples)
     p = np.percentile(sample, [1, 5, 50, 95, 99])
     try:
         otsu = float(threshold_otsu(sample))
     except ValueError:  # a single grey level
         otsu = float(sample[0])
-    vmin, vmax = _extremes(volume)
     return {
         "min": vmin,
         "max": vmax,
@@ -313,10 +318,10 @@ def meshing_window(volume: np.ndarray, level: float, close_boundary: bool, chunk
     close_boundary : bool
         Pad with one voxel of background (a capped, watertight surface).
     chunk_slices : int
-        Slices read at a time while looking for the voxels above the level (at least 8, and
-        at least a slab of :data:`SLAB_VOXELS`; the window does not depend on it).
+        Slices read at a time while looking for the voxels above the level (0 = a slab of
+        :data:`SLAB_VOXELS`; the window does not depend on it).
     """
-    box, vmin = _occupancy_box(volume, level, max(8, chunk_slices, slab_step(volume)))
+    box, vmin = _occupancy_box(volume, level, chunk_slices if chunk_slices and chunk_slices > 0 else slab_step(volume))
     if box is None:
         return None
     nz, ny, nx = volume.shape

@@ -602,9 +602,11 @@ def _level_translation_um(path: Path, level: int) -> np.ndarray:
     return np.asarray(t[0] if t else (0.0, 0.0, 0.0), float)
 
 
-def xray_level(volume_path: Path, max_voxels: int = XRAY_MAX_VOXELS) -> int:
+def xray_level(volume_path: Path, max_voxels: int | None = None) -> int:
     """The level of an OME-Zarr volume the X-ray reads: 0 when it has at most ``max_voxels``
-    voxels, else the finest level within it (the coarsest when none is)."""
+    (default :data:`XRAY_MAX_VOXELS`) voxels, else the finest level within it (the coarsest
+    when none is)."""
+    max_voxels = XRAY_MAX_VOXELS if max_voxels is None else int(max_voxels)
     n = len(level_spacing_um(Path(volume_path)))
     for level in range(n):
         if math.prod(open_level(Path(volume_path), level).shape) <= max_voxels:
@@ -612,7 +614,7 @@ def xray_level(volume_path: Path, max_voxels: int = XRAY_MAX_VOXELS) -> int:
     return n - 1
 
 
-def read_xray_volume(volume_path: Path, volume_json: Path | None = None, max_voxels: int = XRAY_MAX_VOXELS, log=None):
+def read_xray_volume(volume_path: Path, volume_json: Path | None = None, max_voxels: int | None = None, log=None):
     """``(volume, spacing_um_zyx, origin_mm_xyz)`` the X-ray projects: a TIFF read whole, or
     the level of an OME-Zarr folder :func:`xray_level` picks (only that level is read).
     ``origin_mm_xyz`` is voxel (0, 0, 0)'s centre in the registered frame, exactly as the
@@ -626,8 +628,8 @@ def read_xray_volume(volume_path: Path, volume_json: Path | None = None, max_vox
     volume_json : Path, optional
         The volume's ``<recon>.json`` (its average-down factors); default beside a TIFF
         (required with an OME-Zarr); a missing file = not averaged down.
-    max_voxels : int
-        The voxel budget (:data:`XRAY_MAX_VOXELS`).
+    max_voxels : int, optional
+        The voxel budget (default :data:`XRAY_MAX_VOXELS`).
     log : logging.Logger, optional
         Told which level is read.
     """
@@ -643,7 +645,7 @@ def read_xray_volume(volume_path: Path, volume_json: Path | None = None, max_vox
     origin = origin + _level_translation_um(path, level)[::-1] / 1000.0
     vol = open_level(path, level)[...]
     if log and level:
-        log.info("%s: level %d of %s voxels read (level 0 has more than %d)", path, level, vol.shape, max_voxels)
+        log.info("%s: level %d, %s voxels, read (level 0 is over the X-ray's voxel budget)", path, level, vol.shape)
     return vol, spacing[level], tuple(float(v) for v in origin)
 
 
