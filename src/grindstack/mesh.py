@@ -2,7 +2,12 @@
 
 Pipeline (:func:`mesh_specimen` runs all of it on files):
 
-1. optional average-down of the volume (:func:`downsample_volume`),
+0. the volume is an ndarray (a TIFF read whole) or a lazy one read slab by slab
+   (:func:`is_lazy`: an OME-Zarr level, ``zarr.Array``): every pass over its voxels (grey
+   levels, occupancy box, boundary occupancy) reads slabs of :data:`SLAB_VOXELS`, so an
+   OME-Zarr volume is never held whole; the files are the same bytes either way,
+1. optional average-down of the volume (:func:`downsample_volume`; of a lazy volume a
+   :class:`BlockMeanView`, averaged when read),
 2. marching cubes at the threshold with the true anisotropic voxel spacing
    (:func:`isosurface`): vertex coordinates are ``(x, y, z)`` in mm =
    ``(column * sx, row * sy, slice * sz)``; faces wind counter-clockwise seen from
