@@ -100,7 +100,7 @@ def test_resource_models_from_the_real_size(workdir):
     assert p.mem_mb("volume_slab", "a", "0002") == int(500 + 3 * 10 + 20 * 6)
     # the gather streams slab by slab: bounded by the largest slab, not the specimen
     assert p.mem_mb("volume", "a") == int(600 + 4 * 25)
-    assert p.mem_mb("mesh", "a") == int(800 + 4 * 25 + 60)  # mesh.downsample 1: the mesh of the whole volume
+    assert p.mem_mb("mesh", "a") == int(800 + 16 * 5 + 3 * 60)  # mesh.downsample 1: slabs of 16 M voxels, the mesh
     # minutes: photos of 6 MB count 2.5 times a 1000x800 photo
     assert p.runtime_min("register_fit", "a", "0000") == 5 + int(50 * 2.5 // 60)
     assert p.runtime_min("register_fit", "a", "0002") == 5 + int(20 * 2.5 // 60)

@@ -255,6 +255,7 @@ class Project:
         slab's volume and the specimen's volume."""
         slice_mb, volume_mb = self.slice_mb(sp), self.volume_mb(sp)
         slab_mb = self.slab_volume_mb(sp, slab)
+        f = int(self.params[sp]["mesh"]["downsample"])
         largest_slab_mb = max(self.slab_volume_mb(sp, s) for s in self.slabs(sp))
         return {
             # photos in flight (one per thread, with their grey float copies) and the datum
@@ -270,8 +271,10 @@ class Project:
             # streamed from the slab stores into the OME-Zarr, its levels and the exports
             "volume": 600 + 4 * largest_slab_mb,
             "threshold": 600 + 3 * largest_slab_mb,
-            # the volume is read slab by slab, averaged down and meshed; the mesh is held whole
-            "mesh": 800 + 4 * largest_slab_mb + volume_mb / self.params[sp]["mesh"]["downsample"] ** 2,
+            # the volume is read in slabs of mesh.SLAB_VOXELS (16 M voxels; f^3 times that through the
+            # average-down), the mesh is held whole: ~130 bytes a face, a surface that grows as the
+            # volume over f^2 (measured: 480 MiB for a 1.1 GB volume with 1.1 M faces)
+            "mesh": 800 + 16 * (f ** 3 + 4) + 3 * volume_mb / f ** 2,
             "xray": 600 + 8 * volume_mb,
             "objects": 1000 + 200 * len(self.recons(sp)),
             "viewer_page": 1500 + 4 * slice_mb,
@@ -420,7 +423,7 @@ class Project:
         """The placement, the placed parts, and each part's volume and threshold."""
         files = {"placement": f"{RES}/assemblies/{asm}/placement.json", "parts": f"{RES}/assemblies/{asm}/parts"}
         for i, _, sp, recon in self.assembly_part_specs(asm):
-            files[f"volume{i}"] = f"{RES}/{sp}/volume/{recon}.tif"
+            files[f"volume{i}"] = f"{RES}/{sp}/volume/{recon}.ome.zarr"
             files[f"volume_json{i}"] = f"{RES}/{sp}/volume/{recon}.json"  # its average-down origin
             if self.config["render"]["xray_mode"] == "fossil":  # mean and max show the whole grey volume
                 files[f"threshold{i}"] = f"{RES}/{sp}/threshold/threshold.json"
@@ -455,7 +458,7 @@ class Project:
 
     def xray_inputs(self, sp: str, recon: str) -> dict[str, str]:
         """The volume; in fossil mode also the threshold and the mesh (its pieces and framing)."""
-        files = {"tif": f"{RES}/{sp}/volume/{recon}.tif", "volume_json": f"{RES}/{sp}/volume/{recon}.json"}
+        files = {"vol": f"{RES}/{sp}/volume/{recon}.ome.zarr", "volume_json": f"{RES}/{sp}/volume/{recon}.json"}
         if self.config["render"]["xray_mode"] == "fossil":
             files["threshold"] = f"{RES}/{sp}/threshold/threshold.json"
             files["mesh"] = f"{RES}/{sp}/mesh/{recon}.ply"

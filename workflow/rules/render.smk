@@ -42,9 +42,7 @@ rule xray:
     prepared like the mesh and framed like the turntable (default), or the mean/max of the
     grey volume, framed on the block."""
     input:
-        # the volume as its OME-Zarr folder (key vol), where Project.xray_inputs still names the TIFF
-        unpack(lambda wc: {("vol" if k == "tif" else k): v[: -len(".tif")] + ".ome.zarr" if v.endswith(".tif") else v
-                            for k, v in xray_inputs(wc).items()}),
+        unpack(xray_inputs),  # the volume's OME-Zarr (vol) and JSON; in fossil mode the threshold and mesh
     output:
         video=report(
             f"{RES}/{{specimen}}/render/{{recon}}_xray.mp4",
@@ -102,9 +100,7 @@ rule assembly_xray:
     """Virtual X-ray of an assembly: every part's volume placed as in placement.json,
     projected together, framed and turned like the assembly's turntable."""
     input:
-        # each part's volume as its OME-Zarr folder, where Project.assembly_xray_inputs still names the TIFF
-        unpack(lambda wc: {("vol" if k == "tif" else k): v[: -len(".tif")] + ".ome.zarr" if v.endswith(".tif") else v
-                            for k, v in assembly_xray_inputs(wc).items()}),
+        unpack(assembly_xray_inputs),  # placement, parts, each part's OME-Zarr, JSON (and threshold)
     output:
         video=report(
             f"{RES}/assemblies/{{assembly}}/render/xray.mp4",
