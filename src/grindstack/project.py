@@ -316,6 +316,11 @@ class Project:
         k = int(slab)
         return range(k * s, min((k + 1) * s, self.n_slices(sp)))
 
+    def slab_outputs(self, sp: str, pattern: str, **fields) -> list[str]:
+        """One path per slab of ``sp``, in stack order: ``results/<sp>/`` + ``pattern`` with
+        ``{slab}`` (and ``fields``) filled in — the inputs of the jobs that gather the slabs."""
+        return [f"{RES}/{sp}/" + pattern.format(slab=slab, **fields) for slab in self.slabs(sp)]
+
     def volume_slab_bounds(self, sp: str, slab: str) -> list[int | None]:
         """``[a, b]`` of a volume slab in the volume's stack positions; the last slab's ``b`` is
         None (to the end): with ``discovery.allow_gaps`` the missing numbers are positions too

@@ -53,6 +53,28 @@ def slab_mask_inputs(wc):
     return P.slab_mask_inputs(wc.specimen, wc.recon, wc.slab)
 
 
+def slab_fit_files(wc):
+    return P.slab_outputs(wc.specimen, "registered/plan/fit_{slab}.npz")
+
+
+def slab_warp_files(wc):
+    return P.slab_outputs(wc.specimen, "registered/plan/warp_{slab}.npz")
+
+
+def slab_dirs(wc):
+    return P.slab_outputs(wc.specimen, "registered/slabs/{slab}")
+
+
+def volume_slab_stores(wc):
+    return P.slab_outputs(wc.specimen, "volume/slabs/{recon}/{slab}.zarr", recon=wc.recon)
+
+
+def register_slab_positions(wc):
+    """The slab's photo positions [a, b) (dropped slices included), as a params value."""
+    pos = P.slab_positions(wc.specimen, wc.slab)
+    return [pos.start, pos.stop]
+
+
 def xray_inputs(wc):
     return P.xray_inputs(wc.specimen, wc.recon)
 

@@ -8,24 +8,6 @@
 REGISTERED = f"{RES}/{{specimen}}/registered"
 
 
-def slab_fit_files(wc):
-    return [f"{RES}/{wc.specimen}/registered/plan/fit_{slab}.npz" for slab in P.slabs(wc.specimen)]
-
-
-def slab_warp_files(wc):
-    return [f"{RES}/{wc.specimen}/registered/plan/warp_{slab}.npz" for slab in P.slabs(wc.specimen)]
-
-
-def slab_dirs(wc):
-    return [f"{RES}/{wc.specimen}/registered/slabs/{slab}" for slab in P.slabs(wc.specimen)]
-
-
-def register_slab_positions(wc):
-    """The slab's stack positions [a, b) (dropped slices included), as a params value."""
-    pos = P.slab_positions(wc.specimen, wc.slab)
-    return [pos.start, pos.stop]
-
-
 rule register_datum:
     """Registration, phase 1: the settings and corrections checked, the photos checked, the
     method chosen (auto), the datum photo's fiducial edges fitted."""

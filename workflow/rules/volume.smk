@@ -3,11 +3,6 @@
 # threshold and mesh read it), the TIFF (Fiji) and the NRRD (3D Slicer), and the threshold.
 
 
-def volume_slab_stores(wc):
-    """The slab stores of one reconstruction, in stack order (Project.slabs)."""
-    return [f"{RES}/{wc.specimen}/volume/slabs/{wc.recon}/{slab}.zarr" for slab in P.slabs(wc.specimen)]
-
-
 rule volume_slab:
     """The slices of one slab of the grey volume (stack positions [a, b), a whole number of z
     blocks), retouched by the user's masks, averaged down by integral factors; a dropped
