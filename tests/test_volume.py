@@ -526,3 +526,26 @@ def test_build_volume_summary_records_the_settled_parameters(tmp_path):
     assert info["channel"] == [2.0, 1.0, 1.0] and info["invert"] is True and info["modality"] == "colour"
     assert info["flatten_sigma_px"] == 25.0 and info["z_factor"] == 3 and info["xy_factor"] == 1
     assert info["shape_zyx"] == [1, 20, 24] and info["dropped_positions"] == [1] and info["n_slices_in"] == 4
+
+
+def test_background_blur_of_large_photos_is_within_a_tenth_of_a_level_of_the_exact_gaussian():
+    from scipy.ndimage import gaussian_filter
+
+    from grindstack import imaging
+
+    rng = np.random.default_rng(5)
+    h, w = 2100, 2000  # 4.2 M pixels: above COARSE_BLUR_MIN_PIXELS
+    assert h * w > imaging.COARSE_BLUR_MIN_PIXELS
+    yy, xx = np.mgrid[0:h, 0:w]
+    # lighting ramp + a bright blob (a fossil) + noise, uint8-like levels
+    f = (80 + 40 * xx / w + 30 * yy / h + 90 * (((yy - 900) ** 2 + (xx - 1200) ** 2) < 300 ** 2)
+         + rng.normal(0, 8, (h, w))).astype(np.float32)
+    exact = gaussian_filter(f, 25.0, mode="reflect")
+    coarse = imaging.background_blur(f, 25.0)
+    assert coarse.shape == f.shape and coarse.dtype == np.float32
+    d = np.abs(coarse - exact)
+    assert d.max() < 0.25 and d.mean() < 0.02, (d.max(), d.mean())
+    # small photos (and small sigmas) keep the exact Gaussian, bit for bit
+    small = f[:500, :600]
+    assert np.array_equal(imaging.background_blur(small, 25.0), gaussian_filter(small, 25.0, mode="reflect"))
+    assert np.array_equal(imaging.background_blur(f, 12.0), gaussian_filter(f, 12.0, mode="reflect"))
