@@ -9,7 +9,7 @@ photos (then give ``--pixel-size-um`` and ``--slice-spacing-um``). Each size N i
 N consecutive photos of it, linked (symlinks) into ``<work>/photos<N>/``, so the sizes are one
 specimen cut short. ``--window centre`` (default) takes the N photos around the middle of the
 stack, ``first`` the first N: the simulated fossil sits in the middle of the block (in the
-600-slice run of bench/README.md at slices 233-381), so the first 150 photos hold no fossil.
+600-slice run of bench/README.md on positions 232-383), so the first 150 photos hold no fossil.
 
 For each size a fresh workflow folder ``<work>/scale<N>/`` (the repo's Snakefile, workflow/,
 profiles/ and src/ linked, a config/ of its own: the repo's config.yaml with no assemblies or
