@@ -22,7 +22,7 @@ from test_workflow import REPO, smk
 from grindstack.io import image_info, read_image, write_image
 
 TARGETS = {
-    "register": ["results/mini_part/registered/transforms.tsv"],
+    "register_warp": ["results/mini_part/registered/crop.json"],
     "mesh": ["results/mini_part/mesh/whole_stats.json"],
     "turntable": ["results/mini_part/render/whole_turntable.mp4"],
 }
@@ -86,7 +86,7 @@ def _kill_during(workdir: Path, rule: str, targets: list[str], timeout_s: float 
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("rule", ["register", "mesh", "turntable"])
+@pytest.mark.parametrize("rule", ["register_warp", "mesh", "turntable"])
 def test_killed_run_completes_on_rerun_with_equal_outputs(reference, tmp_path, rule):
     d = fresh(tmp_path, "killed")
     _kill_during(d, rule, TARGETS[rule])
@@ -98,7 +98,7 @@ def test_killed_run_completes_on_rerun_with_equal_outputs(reference, tmp_path, r
     smk(d, "--unlock")
     smk(d, "--cores", "2", "--rerun-incomplete", *TARGETS[rule])
     # the rerun made every product of its target (registration alone: its transforms and crop)
-    expected = BYTE_EQUAL[:2] if rule == "register" else BYTE_EQUAL
+    expected = BYTE_EQUAL[:2] if rule == "register_warp" else BYTE_EQUAL
     assert not [rel for rel in expected if not (d / rel).exists()], [rel for rel in expected if not (d / rel).exists()]
     for rel in expected:
         assert sha(d / rel) == sha(reference / rel), rel
@@ -149,7 +149,8 @@ def test_raw_photos_and_masks_untouched_by_good_and_failed_runs(reference, tmp_p
     before["m/slice_0005.png"] = sha(masks / "slice_0005.png")
     r = smk(d, "--cores", "2", "results/user/mesh/whole_stats.json", check=False)
     assert r.returncode != 0
-    log = (d / "results/logs/volume/user/whole.log").read_text()
+    # the mask's slice is in the first slab (slabs of 5): its volume_slab job stops
+    log = (d / "results/logs/volume_slab/user/whole/0000.log").read_text()
     assert "slice_0005.png" in log and f"{info.width}" in log
     after = {**tree_hashes(raw), **{f"m/{k}": v for k, v in tree_hashes(masks).items()}}
     assert after == before
@@ -313,7 +314,7 @@ def test_face_match_refuses_a_part_matched_to_itself(small_pair, tmp_path):
 def test_photo_replaced_by_an_older_copy_reruns_and_verify_names_it(small_pair, tmp_path):
     d = user_workdir(tmp_path, {"user": "photos"})
     photos = _copy_photos(small_pair / "part" / "photos", d / "photos")
-    target = "results/user/registered/transforms.tsv"
+    target = "results/user/registered/crop.json"
     smk(d, "--cores", "2", target)
     verify = [sys.executable, "-m", "grindstack", "verify"]
     r = subprocess.run(verify, cwd=d, capture_output=True, text=True)
@@ -330,7 +331,9 @@ def test_photo_replaced_by_an_older_copy_reruns_and_verify_names_it(small_pair, 
     r = subprocess.run(verify, cwd=d, capture_output=True, text=True)
     assert r.returncode == 1
     assert f"CHANGED: photos/{victim.name} differs from its SHA-256 in results/user/registered/" in r.stdout
-    assert f"--forcerun {target}" in r.stdout
+    # --forcerun of the datum document reruns every registration job that read the photos
+    forcerun = r.stdout[r.stdout.index("--forcerun"):].split()
+    assert "results/user/registered/plan/datum.json" in forcerun, r.stdout
     # the right photo back, again with an old time: reruns, and then everything matches
     victim.write_bytes(original)
     os.utime(victim, ns=(old.st_atime_ns - 2 * 10**12, old.st_mtime_ns - 2 * 10**12))
@@ -384,7 +387,7 @@ def test_raw_dir_may_be_a_multipage_tiff_file(tmp_path):
     (d / "ct" / "notes.txt").write_text("x")
     assert "raw_dir 'ct/notes.txt' is a single .txt file" in one_line_error(smk(d, "-n", check=False))
     (d / "config" / "specimens.tsv").write_text(SHEET_HEADER + f"{long_id}\tct/stack.tif\t50\t40\n")
-    r = smk(d, f"results/{long_id}/registered/transforms.tsv", "-n", "--quiet", "rules")
+    r = smk(d, f"results/{long_id}/registered/crop.json", "-n", "--quiet", "rules")
     assert re.search(r"^\s*register\s+1\s*$", r.stdout + r.stderr, re.M)
 
 

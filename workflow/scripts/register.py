@@ -46,5 +46,7 @@ with rule_run(snakemake, "register") as log:
         params={"discovery": disc, "register": snakemake.params.register, "raw_digest": snakemake.params.raw_digest,
                 "code": snakemake.params.code, "qc": snakemake.params.qc,
                 "method_used": crop["method"], "method_choice": crop["method_choice"]},
-        outputs=[inp.transforms, out.crop],
+        # the datum document first: `--forcerun` of it (what `python -m grindstack verify` prints when a
+        # photo changed) reruns every registration job that read the photos, and what follows
+        outputs=[str(Path(inp.plan).with_name("datum.json")), inp.transforms, out.crop],
     )
