@@ -391,7 +391,7 @@ def test_cthead_through_the_defaults_and_with_a_bone_threshold(tmp_path, shared_
     for name, extra in (("defaults", {}), ("bone", {"threshold": 1300})):
         r = _workflow(tmp_path / name, [("ct", raw, 2000, 1000, extra)])
         assert r.returncode == 0, r.stderr[-3000:]
-        log = (tmp_path / name / "results/logs/volume/ct/whole.log").read_text()
+        log = (tmp_path / name / "results/logs/volume_slab/ct/whole/0000.log").read_text()  # each slab job settles it
         assert "a grey (tomographic) stack" in log and "invert False" in log
         crop = json.loads((tmp_path / name / "results/ct/registered/crop.json").read_text())
         assert crop["method"] == "none" and "grey stack" in crop["method_choice"]["reason"]
