@@ -261,7 +261,8 @@ class Project:
             # photos in flight (one per thread, with their grey float copies) and the datum
             "register_datum": 500 + 40 * slice_mb,
             "register_fit": 500 + 40 * slice_mb,
-            "register_plan": 500 + 4 * slice_mb,
+            # every slice's coarse footprint (0.45 MB for a 3000x2400 photo: measured 720 MiB at 600 slices)
+            "register_plan": 500 + 4 * slice_mb + self.n_slices(sp) * slice_mb / 40,
             "register_warp": 500 + 20 * slice_mb,
             "register": 500 + 4 * slice_mb,
             "video": 400 + 10 * slice_mb,
@@ -270,7 +271,7 @@ class Project:
             "volume_slab": 500 + 3 * slab_mb + 20 * slice_mb,
             # streamed from the slab stores into the OME-Zarr, its levels and the exports
             "volume": 600 + 4 * largest_slab_mb,
-            "threshold": 600 + 3 * largest_slab_mb,
+            "threshold": 700 + 3 * largest_slab_mb,
             # the volume is read in slabs of mesh.SLAB_VOXELS (16 M voxels; f^3 times that through the
             # average-down), the mesh is held whole: ~130 bytes a face, a surface that grows as the
             # volume over f^2 (measured: 480 MiB for a 1.1 GB volume with 1.1 M faces)
