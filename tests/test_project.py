@@ -125,6 +125,28 @@ def test_slabs_follow_the_z_factor_and_masks_go_to_their_slab(workdir):
                    "0002": ["nonsense"]}
 
 
+def test_a_slab_reads_the_masks_of_the_neighbours_it_fills_a_dropped_edge_slice_from(workdir):
+    _photos(workdir / "raw", 12, 1)
+    (workdir / "retouch" / "a").mkdir(parents=True)
+    p = _project(workdir, ["a\traw\t40\t40"], {"scale": {"slab_slices": 4}})
+    names = p.slice_names("a")
+    for n in names:
+        write_image(workdir / "retouch" / "a" / f"{n}.png", np.zeros((2, 2, 3), np.uint8))
+    # slices 4 and 5 dropped: slab 0001 (positions 4-7) fills them from slices 3 (slab 0000) and 6;
+    # slice 7 dropped: slab 0001 also reads slice 8 (slab 0002)
+    (workdir / "config" / "registration").mkdir(parents=True)
+    (workdir / "config" / "registration" / "a.tsv").write_text(
+        "slice\tdrop\n" + "".join(f"{names[i]}\t1\n" for i in (4, 5, 7)))
+    assert p.dropped_slices("a") == frozenset(names[i] for i in (4, 5, 7))
+    got = {s: sorted(Path(f).stem for f in p.slab_mask_inputs("a", "whole", s)) for s in p.slabs("a")}
+    assert got == {"0000": list(names[0:4]), "0001": list(names[3:9]), "0002": list(names[8:12])}
+    # a corrections file registration will refuse: every slab reads every mask (registration names the file)
+    q = _project(workdir, ["a\traw\t40\t40"], {"scale": {"slab_slices": 4}})
+    (workdir / "config" / "registration" / "a.tsv").write_text("slice\tdrop\nno_such_slice\t1\n")
+    assert q.dropped_slices("a") is None
+    assert all(len(q.slab_mask_inputs("a", "whole", s)) == 12 for s in q.slabs("a"))
+
+
 def test_parts_targets_and_render_settings(workdir):
     _photos(workdir / "p", 3, 1)
     _photos(workdir / "c", 3, 2)

@@ -180,6 +180,25 @@ def test_find_masks_errors(tmp_path):
         find_masks(d, names, (H, W))
 
 
+def test_find_masks_only_reads_the_jobs_own_masks(tmp_path):
+    """A volume slab job checks every mask's name but reads (and returns) only its own."""
+    paths = _stack(tmp_path / "slices", n=3)
+    names = [p.stem for p in paths]
+    d = tmp_path / "masks"
+    d.mkdir()
+    own = _mask(d / "slice_0000.png", [(slice(0, 2), slice(0, 2), RED)])
+    (d / "slice_0002.png").write_bytes(b"not a png, and not this job's")
+    assert find_masks(d, names, (H, W), only=[own]) == {"slice_0000": own}
+    assert find_masks(d, names, (H, W), only=[]) == {}
+    with pytest.raises(InputError, match=r"slice_0002\.png"):  # read when it is the job's own
+        find_masks(d, names, (H, W), only=[own, d / "slice_0002.png"])
+    with pytest.raises(InputError, match=r"slice_0002\.png"):  # and by a job of every mask
+        find_masks(d, names, (H, W))
+    _mask(d / "slice_7777.png", [])
+    with pytest.raises(InputError, match=r"slice_7777\.png.*no registered slice"):  # names: always all
+        find_masks(d, names, (H, W), only=[own])
+
+
 def test_unknown_colours_warn_with_count(tmp_path, caplog):
     paths = _stack(tmp_path / "slices", n=2)
     d = tmp_path / "m"

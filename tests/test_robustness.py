@@ -343,6 +343,46 @@ def test_photo_replaced_by_an_older_copy_reruns_and_verify_names_it(small_pair, 
     assert subprocess.run(verify, cwd=d, capture_output=True, text=True).returncode == 0
 
 
+@pytest.mark.slow
+def test_mask_replaced_by_an_older_copy_verify_names_it_and_the_slab_to_remake(small_pair, tmp_path):
+    """Each volume slab records the masks it read: a mask repainted and given an old time
+    (which Snakemake's time check does not see) is named by verify with its slab store."""
+    d = user_workdir(tmp_path, {"user": "photos"})
+    _copy_photos(small_pair / "part" / "photos", d / "photos")
+    smk(d, "--cores", "2", "results/user/registered/crop.json")
+    first = sorted((d / "results" / "user" / "registered" / "slices").glob("*.png"))[0]
+    h, w = read_image(first).shape[:2]
+    mask = d / "retouch" / "user" / first.name
+    mask.parent.mkdir(parents=True)
+    m = np.zeros((h, w, 3), np.uint8)
+    m[: h // 4, : w // 4] = (255, 0, 0)
+    write_image(mask, m)
+    target = "results/user/volume/whole.json"
+    smk(d, "--cores", "2", target)
+    verify = [sys.executable, "-m", "grindstack", "verify"]
+    r = subprocess.run(verify, cwd=d, capture_output=True, text=True)
+    assert r.returncode == 0, r.stdout + r.stderr
+    slab0 = json.loads((d / "results/user/volume/slabs/whole/0000.provenance.json").read_text())
+    assert f"retouch/user/{first.name}" in [i["path"] for i in slab0["inputs"]]
+    slab1 = json.loads((d / "results/user/volume/slabs/whole/0001.provenance.json").read_text())
+    assert not any(i["path"].startswith("retouch/") for i in slab1["inputs"])  # the other slab's masks only
+    # repaint the mask, its time set back: Snakemake sees nothing to do, verify sees the change
+    old = mask.stat()
+    m[: h // 4, : w // 4] = (0, 255, 0)
+    write_image(mask, m)
+    os.utime(mask, ns=(old.st_atime_ns - 10**12, old.st_mtime_ns - 10**12))
+    assert "Nothing to be done" in (lambda r: r.stdout + r.stderr)(smk(d, "-n", target))
+    r = subprocess.run(verify, cwd=d, capture_output=True, text=True)
+    assert r.returncode == 1
+    assert f"CHANGED: retouch/user/{first.name} differs from its SHA-256 in results/user/volume/slabs/whole/" in r.stdout
+    forcerun = r.stdout[r.stdout.index("--forcerun"):].split()[1:]
+    assert forcerun == ["results/user/volume/slabs/whole/0000.zarr"], r.stdout
+    r = smk(d, target, "-n", "--quiet", "rules", "--forcerun", *forcerun)
+    assert re.search(r"^\s*volume_slab\s+1\s*$", r.stdout + r.stderr, re.M), r.stdout + r.stderr
+    smk(d, "--cores", "2", target, "--forcerun", *forcerun)
+    assert subprocess.run(verify, cwd=d, capture_output=True, text=True).returncode == 0
+
+
 # 4. schema defaults inside nested mappings
 
 

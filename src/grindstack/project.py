@@ -110,6 +110,7 @@ class Project:
         self.specimen_shape = functools.cache(self._specimen_shape)
         self.raw_slice_count = functools.cache(self._raw_slice_count)
         self.slice_names = functools.cache(self._slice_names)
+        self.dropped_slices = functools.cache(self._dropped_slices)
 
     @classmethod
     def load(cls, config: dict, schemas: Path) -> Project:
@@ -177,6 +178,23 @@ class Project:
         """The specimen's manual registration corrections file, if the user wrote one."""
         p = Path("config/registration") / f"{sp}.tsv"
         return [str(p)] if p.exists() else []
+
+    def _dropped_slices(self, sp: str) -> frozenset[str] | None:
+        """The slice names the corrections file drops (empty without one), or None where the
+        file or the slice names cannot be read (registration refuses the file, naming it)."""
+        files = self.corrections_input(sp)
+        if not files:
+            return frozenset()
+        names = self.slice_names(sp)
+        if names is None:
+            return None
+        from grindstack.register import read_corrections  # only for specimens with corrections
+
+        try:
+            corrections = read_corrections(Path(files[0]), list(names))
+        except (gio.InputError, OSError, ValueError):
+            return None
+        return frozenset(n for n, c in corrections.items() if c.drop)
 
     # ------------------------------------------------------------------ size and resources
 
@@ -348,9 +366,17 @@ class Project:
         reruns one slab."""
         files = self.mask_inputs(sp, recon)
         names = self.slice_names(sp)
-        if names is None or self.params[sp]["discovery"]["allow_gaps"]:
+        dropped = self.dropped_slices(sp)
+        if names is None or dropped is None or self.params[sp]["discovery"]["allow_gaps"]:
             return files  # names unknown, or gaps shift the volume's positions: every slab reads every mask
         inside = {names[i] for i in self.slab_positions(sp, slab) if i < len(names)}
+        # a slice dropped by the corrections is filled from its nearest kept neighbours, which
+        # may lie beyond the slab's edge: their masks are read by this slab too
+        for i in self.slab_positions(sp, slab):
+            if i < len(names) and names[i] in dropped:
+                below = next((names[j] for j in range(i - 1, -1, -1) if names[j] not in dropped), None)
+                above = next((names[j] for j in range(i + 1, len(names)) if names[j] not in dropped), None)
+                inside |= {n for n in (below, above) if n is not None}
         known = set(names)
         # a mask named like no slice goes to every slab: its job refuses it, naming the file
         return [f for f in files if Path(f).stem in inside or Path(f).stem not in known]

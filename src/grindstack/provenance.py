@@ -121,7 +121,7 @@ def verify_provenance(results: Path = Path("results"), *, workdir: Path = Path("
                                  "recorded_in": [str(prov)], "products": []}
             continue
         outs = [o.get("path") for o in rec.get("outputs", []) if isinstance(o, dict)]
-        product = outs[0] if outs else str(prov).removesuffix(".provenance.json")
+        product = rec.get("product") or (outs[0] if outs else str(prov).removesuffix(".provenance.json"))
         for path, sha in inputs:
             f = Path(path) if Path(path).is_absolute() else workdir / path
             if path not in now:
@@ -161,7 +161,9 @@ def write_provenance(path: Path, *, inputs, params: dict, outputs=(), extra: dic
     """Write the provenance sidecar ``path`` (JSON) and return its content.
 
     ``inputs`` and ``outputs`` are files or folders (folders are listed file by file);
-    inputs get checksums, outputs their names and sizes.
+    inputs get checksums, outputs their names and sizes. ``extra`` adds keys; ``product``
+    among them names the output that ``verify`` tells the user to remake (default: the first
+    output file; a folder output such as a slab store is named this way).
     """
     record = {
         "created": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),

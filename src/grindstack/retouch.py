@@ -215,6 +215,7 @@ def find_masks(
     expected_hw: tuple[int, int],
     *,
     log: logging.Logger | None = None,
+    only=None,
 ) -> dict[str, Path]:
     """Find and validate every retouch mask of a specimen (or dissection) before any work.
 
@@ -228,6 +229,9 @@ def find_masks(
         Registered slice size ``(height, width)`` in px.
     log : logging.Logger, optional
         Receives a warning for each mask with pixels of unknown colours.
+    only : collection of path, optional
+        The masks a job reads (a volume slab's): every file of the folder has its name
+        checked, but only these are read, checked and returned. Default: all.
 
     Returns
     -------
@@ -246,12 +250,14 @@ def find_masks(
     if not mask_dir.is_dir():
         return {}
     known = set(slice_names)
+    wanted = None if only is None else {Path(q).resolve() for q in only}
     found: dict[str, Path] = {}
     for p in _mask_files(mask_dir, log):
         name = _mask_slice_name(p, known, found, slice_names)
-        _check_mask_image(p, expected_hw, log)
         found[name] = p
-    return found
+        if wanted is None or p.resolve() in wanted:
+            _check_mask_image(p, expected_hw, log)
+    return found if wanted is None else {k: p for k, p in found.items() if p.resolve() in wanted}
 
 
 def apply_mask(

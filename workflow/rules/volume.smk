@@ -16,6 +16,7 @@ rule volume_slab:
         masks=slab_mask_inputs,
     output:
         store=directory(f"{RES}/{{specimen}}/volume/slabs/{{recon}}/{{slab}}.zarr"),
+        provenance=f"{RES}/{{specimen}}/volume/slabs/{{recon}}/{{slab}}.provenance.json",
     params:
         positions=lambda wc: P.volume_slab_bounds(wc.specimen, wc.slab),
         volume=lambda wc: PARAMS[wc.specimen]["volume"],

@@ -4,6 +4,7 @@ from pathlib import Path
 
 from grindstack.io import image_info, registered_stack
 from grindstack.params import VolumeParams
+from grindstack.provenance import write_provenance
 from grindstack.retouch import find_masks
 from grindstack.rulekit import rule_run
 from grindstack.volume import build_volume_slab
@@ -15,11 +16,13 @@ with rule_run(snakemake, "volume_slab") as log:
     paths, names, dropped = registered_stack(Path(snakemake.input.slices), Path(snakemake.input.transforms))
     info = image_info(paths[0])
     hw = (info.height, info.width)
-    # Masks are checked (names, sizes, readability) before any work is done.
-    masks = find_masks(Path(p.mask_dir), names, hw, log=log)
+    # Masks are checked before any work is done: every name, and the sizes and pixels of the
+    # slab's own (its inputs: those of its slices and of the neighbours it fills dropped ones from).
+    mine = [Path(m) for m in snakemake.input.masks]
+    masks = find_masks(Path(p.mask_dir), names, hw, log=log, only=mine)
     dissection = dict(p.dissection) if p.dissection else None
     if dissection and dissection.get("mask_dir"):
-        dissection["masks"] = find_masks(Path(dissection["mask_dir"]), names, hw, log=log)
+        dissection["masks"] = find_masks(Path(dissection["mask_dir"]), names, hw, log=log, only=mine)
     build_volume_slab(
         paths,
         tuple(p.positions),
@@ -31,4 +34,15 @@ with rule_run(snakemake, "volume_slab") as log:
         masks=masks,
         dissection=dissection,
         log=log,
+    )
+    out = snakemake.output
+    # the masks and corrections this slab was made from (verify names a mask whose pixels
+    # changed under the same name and time); the product to remake is the slab store
+    write_provenance(
+        Path(out.provenance),
+        inputs=[snakemake.input.transforms, *mine],
+        params={"positions": p.positions, "volume": p.volume, "units": p.units, "dissection": p.dissection,
+                "code": p.code},
+        outputs=[Path(out.store) / ".zattrs"],
+        extra={"product": str(out.store)},
     )
