@@ -11,7 +11,9 @@ thread count, in this order:
     pool of ``--threads`` (the page cache is warmed first);
 (b) ``register_specimen`` fiducial; (c) ``register_specimen`` intensity;
 (a) again (the machine may be shared: ``--repeat`` interleaves the runs; the ratios use the
-    median registration run and the median of the read-only runs).
+    median registration run and the median of the read-only runs);
+(d) the floor of any registration that writes its slices: each photo decoded (once, and twice
+    as the slab jobs do) and its crop written as the registered PNG, with no fit and no warp.
 
 It prints slices/s of each, the ratios (b)/(a) and (c)/(a) (issue #19 asks >= 0.5), the
 error of (b) against the simulator's truth (RMS over a 9x9 grid on the crop, as the suite's
@@ -180,6 +182,27 @@ def read_only(slices, threads: int, reader=io.read_slice) -> dict:
     return {"wall": time.perf_counter() - t, "cpu": time.process_time() - c}
 
 
+def floor_run(slices, threads: int, box, out: Path, decodes: int = 1) -> dict:
+    """The floor of any registration that writes its slices: each photo decoded ``decodes``
+    times and its crop box (no fit, no warp) written as the registered PNG is, on ``threads``
+    workers: wall and CPU seconds."""
+    shutil.rmtree(out, ignore_errors=True)
+    out.mkdir(parents=True)
+    x0, y0, x1, y1 = box
+
+    def one(s):
+        for _ in range(decodes - 1):
+            io.read_slice(s)
+        img = io.read_slice(s)
+        io.write_image(out / f"{s.name}.png", np.ascontiguousarray(img[y0:y1, x0:x1]), attributes=R.PNG_ATTRIBUTES)
+
+    t, c = time.perf_counter(), time.process_time()
+    with ThreadPoolExecutor(threads) as pool:
+        for _ in pool.map(one, slices):
+            pass
+    return {"wall": time.perf_counter() - t, "cpu": time.process_time() - c}
+
+
 def register_once(module, slices, out: Path, method: str, threads: int) -> dict:
     """``module.register_specimen`` into ``out`` with the steps timed: wall, CPU, steps."""
     shutil.rmtree(out, ignore_errors=True)
@@ -294,6 +317,12 @@ def main(argv=None):
         print(f"| ({'b' if name.startswith('fiducial') else 'c'}) register_specimen {name} | {r['wall']:.2f} | "
               f"{n / r['wall']:.1f} | **{t_read.get(r['tag'], t_read['current']) / r['wall']:.3f}** | {r['cpu'] / n * 1e3:.2f} | "
               f"{r['cpu'] / r['wall']:.2f} | {e['rms_crop']:.4f} | {e['max_centre']:.4f} | {e['rms_angle']:.5f} |")
+    # the floor: what registration costs at the least, with fitting and warping free
+    for decodes, what in ((1, "one decode"), (2, "two decodes, as the slab jobs (fit, warp) read each photo")):
+        r = floor_run(slices, args.threads, box, args.workdir / f"out_floor_{decodes}", decodes)
+        print(f"| (d) floor: decode + write the cropped PNG, no fit, no warp ({what}) | {r['wall']:.2f} | "
+              f"{n / r['wall']:.1f} | {t_read['current'] / r['wall']:.3f} | {r['cpu'] / n * 1e3:.2f} | "
+              f"{r['cpu'] / r['wall']:.2f} | | | |")
     if args.pystackreg:
         t = time.perf_counter()
         e = errors(run_pystackreg(slices, centre), truth, box)
