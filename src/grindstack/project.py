@@ -23,7 +23,7 @@ from pathlib import Path
 from grindstack import config as gcfg
 from grindstack import io as gio
 from grindstack.palette import object_colours, xray_colormap_lut
-from grindstack.params import resolve_preset
+from grindstack.params import read_corrections, resolve_preset
 from grindstack.tomo import probe_tomo, source_files
 
 RES = "results"
@@ -188,8 +188,6 @@ class Project:
         names = self.slice_names(sp)
         if names is None:
             return None
-        from grindstack.register import read_corrections  # only for specimens with corrections
-
         try:
             corrections = read_corrections(Path(files[0]), list(names))
         except (gio.InputError, OSError, ValueError):
