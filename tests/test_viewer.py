@@ -33,6 +33,7 @@ from grindstack import palette, viewer
 from grindstack.io import write_volume_tiff
 from grindstack.mesh import isosurface
 from grindstack.meshio import MeshPart, export_mesh, read_glb, read_mesh
+from grindstack.omezarr import write_ome_zarr
 
 REPO = Path(__file__).resolve().parents[1]
 CHROMIUM = Path("/usr/bin/chromium")
@@ -378,3 +379,13 @@ def test_volume_layer_places_a_ct_volumes_slices_like_its_mesh(tmp_path):
     dark = np.asarray(Image.open(io_module.BytesIO(lay.jpegs[0])).convert("L"), float)
     assert dark.max() < 20 and bright.max() > 150  # -1000 HU black, 400 HU at 70 % of the window
     assert "volume" in lay.frame
+    # the workflow's OME-Zarr (read a z chunk at a time) gives the same layer
+    zpath = tmp_path / "whole.ome.zarr"
+    write_ome_zarr(zpath, vol, (1500.0, 500.0, 250.0), window=(-1000.0, 1000.0), values="HU")
+    z = viewer.volume_layer(zpath, name="ct", volume_json=tmp_path / "whole.json")
+    assert z == lay
+    # without a stored window: the volume's full range, the same from either file
+    write_volume_tiff(tif, vol, (1500.0, 500.0, 250.0))
+    write_ome_zarr(tmp_path / "nowin.ome.zarr", vol, (1500.0, 500.0, 250.0))
+    assert viewer.volume_layer(tmp_path / "nowin.ome.zarr", name="ct", volume_json=tmp_path / "whole.json") \
+        == viewer.volume_layer(tif, name="ct")

@@ -538,7 +538,7 @@ class Project:
         volume of a tomographic input (which is not registered)."""
         files = {"glb": f"{RES}/{sp}/mesh/objects.glb"}
         if sp in self.tomo:
-            files.update(volume=f"{RES}/{sp}/volume/whole.tif", volume_json=f"{RES}/{sp}/volume/whole.json")
+            files.update(volume=f"{RES}/{sp}/volume/whole.ome.zarr", volume_json=f"{RES}/{sp}/volume/whole.json")
         else:
             files.update(slices=f"{RES}/{sp}/registered/slices", transforms=f"{RES}/{sp}/registered/transforms.tsv")
         return files

@@ -42,6 +42,7 @@ from grindstack.io import (
 )
 from grindstack.mesh import decimate_mesh
 from grindstack.meshio import MeshPart, export_glb, read_glb, read_mesh, write_objects_glb
+from grindstack.omezarr import level_spacing_um, open_level, volume_display, z_blocks
 from grindstack.palette import linear_to_hex, object_colours
 from grindstack.video import window_frame
 
@@ -393,37 +394,49 @@ def write_page(html: str, out_html: Path) -> None:
 # ----------------------------------------------------------------------------- entry points
 
 
-def volume_layer(volume_tif: Path, *, name: str, max_px: int = DEFAULT_SLICE_MAX_PX,
+def volume_layer(volume: Path, *, name: str, volume_json: Path | None = None, max_px: int = DEFAULT_SLICE_MAX_PX,
                  quality: int = DEFAULT_JPEG_QUALITY) -> PhotoLayer:
     """The slices of a tomographic volume as a :class:`PhotoLayer`, through its display window,
     placed where the mesh of that volume lies (voxel centres at ``index x spacing`` plus the
     average-down origin, :func:`grindstack.imaging.block_origin_mm`).
 
+    An OME-Zarr (level 0) is read a z chunk at a time, so a volume larger than memory makes
+    its page with a few slices in memory; a TIFF is read whole.
+
     Parameters
     ----------
-    volume_tif : Path
-        The volume TIFF (with its JSON sidecar beside it), spacing in µm.
+    volume : Path
+        The volume: ``<recon>.ome.zarr`` (the workflow's) or a volume TIFF, spacing in µm.
     name : str
         The specimen's name.
+    volume_json : Path, optional
+        Its JSON sidecar (average-down factors); default: beside a TIFF, none for a Zarr.
     max_px, quality : int
         JPEG size and quality (:func:`slice_jpeg`).
     """
-    vol, (sz, sy, sx) = read_volume_tiff(Path(volume_tif))
-    window, _ = read_volume_display(Path(volume_tif))
+    volume = Path(volume)
+    if volume.suffix == ".zarr":
+        vol = open_level(volume, 0)
+        (sz, sy, sx), (window, _) = level_spacing_um(volume)[0], volume_display(volume)
+    else:
+        vol, (sz, sy, sx) = read_volume_tiff(volume)
+        window, _ = read_volume_display(volume)
+        volume_json = volume.with_suffix(".json") if volume_json is None else volume_json
     if window is None:  # a volume without a stored window: its full range
-        window = (float(vol.min()), float(vol.max()))
-    origin = block_origin_mm(Path(volume_tif).with_suffix(".json"), (sz, sy, sx))
+        lo_hi = [(float(b.min()), float(b.max())) for b in z_blocks(vol)]
+        window = (min(v[0] for v in lo_hi), max(v[1] for v in lo_hi))
+    origin = block_origin_mm(Path(volume_json), (sz, sy, sx)) if volume_json is not None else (0.0, 0.0, 0.0)
     matrix = np.eye(4)
     matrix[:3, 3] = origin
-    h, w = vol.shape[1:]
+    n, h, w = (int(v) for v in vol.shape)
     px, py = sx / 1000.0, sy / 1000.0
     return PhotoLayer(
         name=name,
         spacing_mm=sz / 1000.0,
         extent_mm=[-px / 2, -py / 2, (w - 0.5) * px, (h - 0.5) * py],
-        jpegs=[slice_jpeg(window_frame(sl, window), max_px, quality) for sl in vol],
-        image_of_position=list(range(len(vol))),
-        slice_names=[f"slice {k}" for k in range(len(vol))],
+        jpegs=[slice_jpeg(window_frame(sl, window), max_px, quality) for block in z_blocks(vol) for sl in block],
+        image_of_position=list(range(n)),
+        slice_names=[f"slice {k}" for k in range(n)],
         matrix_mm=matrix.tolist(),
         frame="x = column, y = row of the volume's slices, z = slice position x spacing (the file's axes)",
     )

@@ -24,7 +24,7 @@ with rule_run(snakemake, snakemake.rule) as log:
         sp, v = snakemake.wildcards.specimen, p.viewer
         jpeg = {"max_px": v["slice_max_px"], "quality": v["jpeg_quality"]}
         if "volume" in inp.keys():  # a tomographic input: its volume's slices, windowed
-            layer = volume_layer(Path(inp.volume), name=sp, **jpeg)
+            layer = volume_layer(Path(inp.volume), name=sp, volume_json=Path(inp.volume_json), **jpeg)
             slices_record = [inp.volume, inp.volume_json]
         else:
             layer = photo_layer(Path(inp.slices), Path(inp.transforms), name=sp, **p.units, **jpeg)
