@@ -1,0 +1,339 @@
+/* grindstack._warp: the exact bilinear affine warp of registration's pass 2.
+ *
+ * affine_bilinear(src, out, coeffs) resamples the photo cut-out ``src`` (uint8 or uint16,
+ * (h, w) or (h, w, c), pixels and channels packed, any row stride) into ``out`` (C-contiguous,
+ * same dtype and channels) with the inverse affine map ``coeffs`` = (a0, a1, a2, a3, a4, a5):
+ * output pixel (x, y) reads the source at (a0 x' + a1 y' + a2, a3 x' + a4 y' + a5) with
+ * x' = x + 0.5, y' = y + 0.5.
+ *
+ * It reproduces bit for bit what grindstack.register._warp_slice_pillow computes with Pillow
+ * (13.0, src/libImaging/Geometry.c: ImagingGenericTransform + affine_transform +
+ * bilinear_filter32I, mode "I") on the scaled values v * 256 + 128, shifted back by 8 bits:
+ * the same double expressions, evaluated in the same order, per output pixel:
+ *
+ *   xin = a0 * (x + 0.5) + a1 * (y + 0.5) + a2     (likewise yin with a3, a4, a5)
+ *   outside (xin < 0 || xin >= w || yin < 0 || yin >= h): 0
+ *   xin -= 0.5; ix = FLOOR(xin); dx = xin - ix      (likewise y)
+ *   x0 = XCLIP(ix), x1 = XCLIP(ix + 1); rows YCLIP(iy) and iy + 1 (or the same row again
+ *   when iy + 1 is outside: Pillow's v2 = v1 gives the same value)
+ *   v1 = a + (b - a) * dx on each row (b - a in integers), v = v1 + (v2 - v1) * dy
+ *   out = ((INT32)v) >> 8
+ *
+ * Only hoisting that leaves every floating-point result unchanged is done: the products
+ * a0 * (x + 0.5) and a3 * (x + 0.5) are tabulated per column and a1 * (y + 0.5), a4 * (y + 0.5)
+ * computed once per row (the same products, then the same two additions in the same order);
+ * the coordinates are never accumulated incrementally. Build with -ffp-contract=off (no fused
+ * multiply-add) and without -ffast-math, as setup.py does.
+ *
+ * The GIL is released around the pixel loop.
+ */
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+
+#include <math.h>
+#include <stdint.h>
+#include <stdlib.h>
+#include <string.h>
+
+/* Per output row: the source coordinates of every output pixel, computed in a loop with no
+ * data-dependent memory access (vectorisable), then used by the sampling loop. */
+typedef struct {
+    double *ax, *ay;  /* per column: a0 * (x + 0.5), a3 * (x + 0.5) */
+    double *dx, *dy;  /* per pixel of the row: the fractions */
+    int *ix, *iy;     /* per pixel of the row: FLOOR of the shifted coordinates */
+    unsigned char *ok;  /* per pixel of the row: inside the source */
+} Scratch;
+
+static void
+row_coordinates(const Scratch *s, Py_ssize_t ow, double b1, double b4, double a2, double a5,
+                double xsize, double ysize) {
+    for (Py_ssize_t x = 0; x < ow; x++) {
+        /* Pillow: xout = a0 * xin + a1 * yin + a2 (left to right); here ax[x] = a0 * xin and
+         * b1 = a1 * yin, likewise for y */
+        double xin = s->ax[x] + b1 + a2;
+        double yin = s->ay[x] + b4 + a5;
+        /* Pillow's !(xin < 0 || xin >= xsize || ...), which is the same for every number; a NaN
+         * (undefined behaviour in Pillow) is outside here */
+        int inside = xin >= 0.0 && xin < xsize && yin >= 0.0 && yin < ysize;
+        /* outside pixels get a harmless coordinate (never read) so that the conversions
+         * below stay in range */
+        double xs = inside ? xin - 0.5 : 0.0;
+        double ys = inside ? yin - 0.5 : 0.0;
+        /* FLOOR(v) = v < 0 ? (int)floor(v) : (int)v; here v >= -0.5, so floor(v) = -1 exactly
+         * when v < 0 */
+        int fx = (int)xs - (xs < 0.0);
+        int fy = (int)ys - (ys < 0.0);
+        s->ix[x] = fx;
+        s->iy[x] = fy;
+        s->dx[x] = xs - fx;
+        s->dy[x] = ys - fy;
+        s->ok[x] = (unsigned char)inside;
+    }
+}
+
+/* One output row for pixel type T and `nc` channels (a compile-time constant for the common
+ * channel counts, so that the channel loop is unrolled). Pillow's INT32 arithmetic on the
+ * scaled values: a = v * 256 + 128, (b - a) in integers, lerps in double, truncation. */
+#define SAMPLE_ROW(T, NC)                                                                  \
+    do {                                                                                   \
+        const int nc_ = (NC);                                                              \
+        T *o = (T *)orow;                                                                  \
+        for (Py_ssize_t x = 0; x < ow; x++, o += nc_) {                                    \
+            if (!s->ok[x]) {                                                               \
+                for (int c = 0; c < nc_; c++) {                                            \
+                    o[c] = 0;                                                              \
+                }                                                                          \
+                continue;                                                                  \
+            }                                                                              \
+            int fx = s->ix[x], fy = s->iy[x];                                              \
+            double dx = s->dx[x], dy = s->dy[x];                                           \
+            Py_ssize_t x0 = (fx < 0 ? 0 : fx) * (Py_ssize_t)nc_;                           \
+            Py_ssize_t x1 = (fx + 1 < xs ? fx + 1 : xs - 1) * (Py_ssize_t)nc_;             \
+            const T *r0 = (const T *)(base + (Py_ssize_t)(fy < 0 ? 0 : fy) * rstride);     \
+            const T *r1 = (const T *)(base + (Py_ssize_t)(fy + 1 < ys ? fy + 1 : ys - 1)   \
+                                                 * rstride);                               \
+            for (int c = 0; c < nc_; c++) {                                                \
+                int32_t p00 = ((int32_t)r0[x0 + c] << 8) + 128;                            \
+                int32_t p01 = ((int32_t)r0[x1 + c] << 8) + 128;                            \
+                int32_t p10 = ((int32_t)r1[x0 + c] << 8) + 128;                            \
+                int32_t p11 = ((int32_t)r1[x1 + c] << 8) + 128;                            \
+                double v1 = p00 + (p01 - p00) * dx;                                        \
+                double v2 = p10 + (p11 - p10) * dx;                                        \
+                v1 = v1 + (v2 - v1) * dy;                                                  \
+                o[c] = (T)(((int32_t)v1) >> 8);                                            \
+            }                                                                              \
+        }                                                                                  \
+    } while (0)
+
+#define SAMPLE_ROW_ANY(T)                \
+    do {                                 \
+        switch (nc) {                    \
+            case 1:                      \
+                SAMPLE_ROW(T, 1);        \
+                break;                   \
+            case 3:                      \
+                SAMPLE_ROW(T, 3);        \
+                break;                   \
+            case 4:                      \
+                SAMPLE_ROW(T, 4);        \
+                break;                   \
+            default:                     \
+                SAMPLE_ROW(T, nc);       \
+        }                                \
+    } while (0)
+
+static void
+sample_row(const Scratch *s, int wide, int nc, Py_ssize_t ow, const char *base, Py_ssize_t rstride,
+           int xs, int ys, char *orow) {
+    if (wide) {
+        SAMPLE_ROW_ANY(uint16_t);
+    } else {
+        SAMPLE_ROW_ANY(uint8_t);
+    }
+}
+
+static void
+warp(const double a[6], int wide, int nc, const char *base, Py_ssize_t rstride, int xs, int ys,
+     char *obase, Py_ssize_t ow, Py_ssize_t oh, const Scratch *s) {
+    Py_ssize_t ostride = ow * nc * (wide ? 2 : 1);
+    for (Py_ssize_t x = 0; x < ow; x++) {
+        double xin = x + 0.5;  /* Pillow: double xin = x + 0.5 */
+        s->ax[x] = a[0] * xin;
+        s->ay[x] = a[3] * xin;
+    }
+    for (Py_ssize_t y = 0; y < oh; y++) {
+        double yin = y + 0.5;
+        row_coordinates(s, ow, a[1] * yin, a[4] * yin, a[2], a[5], (double)xs, (double)ys);
+        sample_row(s, wide, nc, ow, base, rstride, xs, ys, obase + y * ostride);
+    }
+}
+
+/* The pixel type of a buffer: 0 uint8, 1 uint16, -1 otherwise. */
+static int
+pixel_kind(const Py_buffer *b) {
+    const char *f = b->format ? b->format : "B";
+    if (*f == '@' || *f == '=') {
+        f++;
+    }
+    if (!strcmp(f, "B") && b->itemsize == 1) {
+        return 0;
+    }
+    if (!strcmp(f, "H") && b->itemsize == 2) {
+        return 1;
+    }
+    return -1;
+}
+
+static int
+read_coeffs(PyObject *obj, double a[6]) {
+    PyObject *seq = PySequence_Fast(obj, "coeffs must be a sequence of 6 floats");
+    if (!seq) {
+        return -1;
+    }
+    if (PySequence_Fast_GET_SIZE(seq) != 6) {
+        PyErr_Format(PyExc_ValueError, "coeffs must have 6 entries, got %zd", PySequence_Fast_GET_SIZE(seq));
+        Py_DECREF(seq);
+        return -1;
+    }
+    for (int i = 0; i < 6; i++) {
+        a[i] = PyFloat_AsDouble(PySequence_Fast_GET_ITEM(seq, i));
+        if (a[i] == -1.0 && PyErr_Occurred()) {
+            Py_DECREF(seq);
+            return -1;
+        }
+        if (!isfinite(a[i])) {
+            PyErr_SetString(PyExc_ValueError, "coeffs must be finite");
+            Py_DECREF(seq);
+            return -1;
+        }
+    }
+    Py_DECREF(seq);
+    return 0;
+}
+
+/* Validate the source and output buffers; on success *nc is the channel count. */
+static int
+check_buffers(const Py_buffer *src, const Py_buffer *out, int *nc) {
+    int kind = pixel_kind(src);
+    if (kind < 0) {
+        PyErr_Format(PyExc_TypeError, "src must be uint8 or uint16 (native byte order), got format '%s'",
+                     src->format ? src->format : "B");
+        return -1;
+    }
+    if (pixel_kind(out) != kind) {
+        PyErr_Format(PyExc_TypeError, "out must have the dtype of src (format '%s'), got '%s'",
+                     src->format ? src->format : "B", out->format ? out->format : "B");
+        return -1;
+    }
+    if (src->ndim != 2 && src->ndim != 3) {
+        PyErr_Format(PyExc_ValueError, "src must be (h, w) or (h, w, c), got %d dimensions", src->ndim);
+        return -1;
+    }
+    if (out->ndim != src->ndim) {
+        PyErr_Format(PyExc_ValueError, "out must have %d dimensions like src, got %d", src->ndim, out->ndim);
+        return -1;
+    }
+    Py_ssize_t c = src->ndim == 3 ? src->shape[2] : 1;
+    if (c < 1 || c > 64 || (out->ndim == 3 && out->shape[2] != c)) {
+        PyErr_Format(PyExc_ValueError, "src and out must have the same number of channels (1 to 64), got %zd and %zd",
+                     c, out->ndim == 3 ? out->shape[2] : 1);
+        return -1;
+    }
+    if (src->shape[0] > INT_MAX / 2 || src->shape[1] > INT_MAX / 2) {
+        PyErr_SetString(PyExc_ValueError, "src is too large");
+        return -1;
+    }
+    if ((src->ndim == 3 && src->strides[2] != src->itemsize) || src->strides[1] != c * src->itemsize) {
+        PyErr_SetString(PyExc_ValueError, "src must have its pixels and channels packed (each row contiguous)");
+        return -1;
+    }
+    if (!PyBuffer_IsContiguous(out, 'C')) {
+        PyErr_SetString(PyExc_ValueError, "out must be C-contiguous");
+        return -1;
+    }
+    *nc = (int)c;
+    return 0;
+}
+
+static int
+scratch_alloc(Scratch *s, Py_ssize_t ow) {
+    size_t n = (size_t)(ow > 0 ? ow : 1);
+    s->ax = malloc(4 * n * sizeof(double));
+    s->ix = malloc(2 * n * sizeof(int));
+    s->ok = malloc(n);
+    if (!s->ax || !s->ix || !s->ok) {
+        free(s->ax);
+        free(s->ix);
+        free(s->ok);
+        return -1;
+    }
+    s->ay = s->ax + n;
+    s->dx = s->ax + 2 * n;
+    s->dy = s->ax + 3 * n;
+    s->iy = s->ix + n;
+    return 0;
+}
+
+PyDoc_STRVAR(affine_bilinear_doc,
+"affine_bilinear(src, out, coeffs)\n--\n\n"
+"Warp ``src`` (uint8/uint16, (h, w) or (h, w, c), rows with packed pixels) into ``out``\n"
+"(C-contiguous, same dtype and channels) with the inverse affine map ``coeffs`` =\n"
+"(a0, a1, a2, a3, a4, a5) (output pixel centre -> source coordinates), bilinear, exactly\n"
+"as Pillow's mode \"I\" transform of the values v * 256 + 128, shifted back by 8 bits.\n"
+"Pixels reading outside ``src`` are 0. Releases the GIL.");
+
+static PyObject *
+affine_bilinear(PyObject *self, PyObject *args) {
+    PyObject *src_obj, *out_obj, *coeff_obj;
+    if (!PyArg_ParseTuple(args, "OOO:affine_bilinear", &src_obj, &out_obj, &coeff_obj)) {
+        return NULL;
+    }
+    double a[6];
+    if (read_coeffs(coeff_obj, a) < 0) {
+        return NULL;
+    }
+    Py_buffer src, out;
+    if (PyObject_GetBuffer(src_obj, &src, PyBUF_RECORDS_RO) < 0) {
+        return NULL;
+    }
+    if (PyObject_GetBuffer(out_obj, &out, PyBUF_RECORDS) < 0) {
+        PyBuffer_Release(&src);
+        return NULL;
+    }
+    PyObject *result = NULL;
+    int nc;
+    if (check_buffers(&src, &out, &nc) < 0) {
+        goto done;
+    }
+    Py_ssize_t oh = out.shape[0], ow = out.shape[1];
+    int ys = (int)src.shape[0], xs = (int)src.shape[1];
+    if (oh > 0 && ow > 0 && (xs == 0 || ys == 0)) {
+        memset(out.buf, 0, (size_t)out.len);  /* nothing to read: every pixel is outside */
+    } else if (oh > 0 && ow > 0) {
+        Scratch s;
+        if (scratch_alloc(&s, ow) < 0) {
+            PyErr_NoMemory();
+            goto done;
+        }
+        Py_BEGIN_ALLOW_THREADS
+        warp(a, pixel_kind(&src), nc, (const char *)src.buf, src.strides[0], xs, ys, (char *)out.buf, ow, oh, &s);
+        Py_END_ALLOW_THREADS
+        free(s.ax);
+        free(s.ix);
+        free(s.ok);
+    }
+    result = Py_NewRef(Py_None);
+done:
+    PyBuffer_Release(&out);
+    PyBuffer_Release(&src);
+    return result;
+}
+
+static PyMethodDef methods[] = {
+    {"affine_bilinear", affine_bilinear, METH_VARARGS, affine_bilinear_doc},
+    {NULL, NULL, 0, NULL},
+};
+
+static PyModuleDef_Slot slots[] = {
+#ifdef Py_mod_multiple_interpreters
+    {Py_mod_multiple_interpreters, Py_MOD_PER_INTERPRETER_GIL_SUPPORTED},
+#endif
+#ifdef Py_mod_gil
+    {Py_mod_gil, Py_MOD_GIL_NOT_USED},
+#endif
+    {0, NULL},
+};
+
+static struct PyModuleDef module = {
+    PyModuleDef_HEAD_INIT,
+    .m_name = "grindstack._warp",
+    .m_doc = "The exact bilinear affine warp of registration's pass 2 (see grindstack.register.warp_slice).",
+    .m_size = 0,
+    .m_methods = methods,
+    .m_slots = slots,
+};
+
+PyMODINIT_FUNC
+PyInit__warp(void) {
+    return PyModuleDef_Init(&module);
+}
