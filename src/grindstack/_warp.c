@@ -22,8 +22,12 @@
  * Only hoisting that leaves every floating-point result unchanged is done: the products
  * a0 * (x + 0.5) and a3 * (x + 0.5) are tabulated per column and a1 * (y + 0.5), a4 * (y + 0.5)
  * computed once per row (the same products, then the same two additions in the same order);
- * the coordinates are never accumulated incrementally. Build with -ffp-contract=off (no fused
- * multiply-add) and without -ffast-math, as setup.py does.
+ * the coordinates are never accumulated incrementally. For speed: the coordinates of a row are
+ * computed first, two pixels at a time with SSE2 (the same IEEE double operations lane by lane),
+ * then sampled; the two row lerps are the two lanes of one SSE2 vector; a uint8 pixel's scaled
+ * value comes from a table of the exact doubles; pixels one pixel inside the cut-out skip the
+ * clamping (which changes nothing there). Without SSE2 the same arithmetic is plain C. Build
+ * with -ffp-contract=off (no fused multiply-add) and without -ffast-math, as setup.py does.
  *
  * The GIL is released around the pixel loop.
  */
@@ -34,6 +38,9 @@
 #include <stdint.h>
 #include <stdlib.h>
 #include <string.h>
+#if defined(__SSE2__)
+#include <emmintrin.h>
+#endif
 
 /* Per output row: the source coordinates of every output pixel, computed in a loop with no
  * data-dependent memory access (vectorisable), then used by the sampling loop. */
@@ -41,94 +48,162 @@ typedef struct {
     double *ax, *ay;  /* per column: a0 * (x + 0.5), a3 * (x + 0.5) */
     double *dx, *dy;  /* per pixel of the row: the fractions */
     int *ix, *iy;     /* per pixel of the row: FLOOR of the shifted coordinates */
-    unsigned char *ok;  /* per pixel of the row: inside the source */
+    int *ok;          /* per pixel of the row: inside the source */
 } Scratch;
 
 static void
 row_coordinates(const Scratch *s, Py_ssize_t ow, double b1, double b4, double a2, double a5,
                 double xsize, double ysize) {
-    for (Py_ssize_t x = 0; x < ow; x++) {
+    /* restrict: the stores must not force reloads of the inputs, so that the loop vectorises */
+    const double *restrict ax = s->ax, *restrict ay = s->ay;
+    double *restrict dxs = s->dx, *restrict dys = s->dy;
+    int *restrict ixs = s->ix, *restrict iys = s->iy;
+    int *restrict ok = s->ok;
+    Py_ssize_t x = 0;
+#if defined(__SSE2__)
+    /* two pixels at a time, the same IEEE double operations lane by lane */
+    const __m128d vb1 = _mm_set1_pd(b1), vb4 = _mm_set1_pd(b4), va2 = _mm_set1_pd(a2), va5 = _mm_set1_pd(a5);
+    const __m128d vxs = _mm_set1_pd(xsize), vys = _mm_set1_pd(ysize), zero = _mm_setzero_pd();
+    const __m128d half = _mm_set1_pd(0.5);
+    for (; x + 2 <= ow; x += 2) {
+        __m128d xin = _mm_add_pd(_mm_add_pd(_mm_loadu_pd(ax + x), vb1), va2);
+        __m128d yin = _mm_add_pd(_mm_add_pd(_mm_loadu_pd(ay + x), vb4), va5);
+        __m128d in = _mm_and_pd(_mm_and_pd(_mm_cmpge_pd(xin, zero), _mm_cmplt_pd(xin, vxs)),
+                                _mm_and_pd(_mm_cmpge_pd(yin, zero), _mm_cmplt_pd(yin, vys)));
+        __m128d xs = _mm_and_pd(_mm_sub_pd(xin, half), in);  /* outside: +0.0 */
+        __m128d ys = _mm_and_pd(_mm_sub_pd(yin, half), in);
+        /* the 64-bit lane masks as two 32-bit integers (-1 or 0) */
+        __m128i xneg = _mm_shuffle_epi32(_mm_castpd_si128(_mm_cmplt_pd(xs, zero)), _MM_SHUFFLE(2, 0, 2, 0));
+        __m128i yneg = _mm_shuffle_epi32(_mm_castpd_si128(_mm_cmplt_pd(ys, zero)), _MM_SHUFFLE(2, 0, 2, 0));
+        __m128i fx = _mm_add_epi32(_mm_cvttpd_epi32(xs), xneg);
+        __m128i fy = _mm_add_epi32(_mm_cvttpd_epi32(ys), yneg);
+        _mm_storel_epi64((__m128i *)(ixs + x), fx);
+        _mm_storel_epi64((__m128i *)(iys + x), fy);
+        _mm_storeu_pd(dxs + x, _mm_sub_pd(xs, _mm_cvtepi32_pd(fx)));
+        _mm_storeu_pd(dys + x, _mm_sub_pd(ys, _mm_cvtepi32_pd(fy)));
+        _mm_storel_epi64((__m128i *)(ok + x),
+                         _mm_sub_epi32(_mm_setzero_si128(),
+                                       _mm_shuffle_epi32(_mm_castpd_si128(in), _MM_SHUFFLE(2, 0, 2, 0))));
+    }
+#endif
+    for (; x < ow; x++) {
         /* Pillow: xout = a0 * xin + a1 * yin + a2 (left to right); here ax[x] = a0 * xin and
          * b1 = a1 * yin, likewise for y */
-        double xin = s->ax[x] + b1 + a2;
-        double yin = s->ay[x] + b4 + a5;
+        double xin = ax[x] + b1 + a2;
+        double yin = ay[x] + b4 + a5;
         /* Pillow's !(xin < 0 || xin >= xsize || ...), which is the same for every number; a NaN
          * (undefined behaviour in Pillow) is outside here */
-        int inside = xin >= 0.0 && xin < xsize && yin >= 0.0 && yin < ysize;
+        int inside = (xin >= 0.0) & (xin < xsize) & (yin >= 0.0) & (yin < ysize);  /* no branch */
         /* outside pixels get a harmless coordinate (never read) so that the conversions
          * below stay in range */
-        double xs = inside ? xin - 0.5 : 0.0;
-        double ys = inside ? yin - 0.5 : 0.0;
+        double xs = xin - 0.5, ys = yin - 0.5;  /* Pillow: xin -= 0.5 */
+        xs = inside ? xs : 0.0;
+        ys = inside ? ys : 0.0;
         /* FLOOR(v) = v < 0 ? (int)floor(v) : (int)v; here v >= -0.5, so floor(v) = -1 exactly
          * when v < 0 */
         int fx = (int)xs - (xs < 0.0);
         int fy = (int)ys - (ys < 0.0);
-        s->ix[x] = fx;
-        s->iy[x] = fy;
-        s->dx[x] = xs - fx;
-        s->dy[x] = ys - fy;
-        s->ok[x] = (unsigned char)inside;
+        ixs[x] = fx;
+        iys[x] = fy;
+        dxs[x] = xs - fx;
+        dys[x] = ys - fy;
+        ok[x] = inside;
     }
 }
 
+/* Pillow's three lerps: v1 = a + (b - a) * dx on row 0 and v2 likewise on row 1, then
+ * v1 + (v2 - v1) * dy. With SSE2 the two rows are the two lanes of one vector (the same IEEE
+ * double operations). */
+#if defined(__SSE2__)
+static inline double
+lerp3(double p00, double p01, double p10, double p11, double dx, double dy) {
+    __m128d a = _mm_set_pd(p10, p00), b = _mm_set_pd(p11, p01);
+    __m128d v = _mm_add_pd(a, _mm_mul_pd(_mm_sub_pd(b, a), _mm_set1_pd(dx)));
+    double v1 = _mm_cvtsd_f64(v), v2 = _mm_cvtsd_f64(_mm_unpackhi_pd(v, v));
+    return v1 + (v2 - v1) * dy;
+}
+#else
+static inline double
+lerp3(double p00, double p01, double p10, double p11, double dx, double dy) {
+    double v1 = p00 + (p01 - p00) * dx;
+    double v2 = p10 + (p11 - p10) * dx;
+    return v1 + (v2 - v1) * dy;
+}
+#endif
 /* One output row for pixel type T and `nc` channels (a compile-time constant for the common
  * channel counts, so that the channel loop is unrolled). Pillow's INT32 arithmetic on the
  * scaled values: a = v * 256 + 128, (b - a) in integers, lerps in double, truncation. */
-#define SAMPLE_ROW(T, NC)                                                                  \
+#define SAMPLE_ROW(T, NC, SCALED)                                                          \
     do {                                                                                   \
         const int nc_ = (NC);                                                              \
-        T *o = (T *)orow;                                                                  \
+        T *restrict o = (T *)orow;                                                         \
         for (Py_ssize_t x = 0; x < ow; x++, o += nc_) {                                    \
-            if (!s->ok[x]) {                                                               \
+            if (!ok[x]) {                                                                  \
                 for (int c = 0; c < nc_; c++) {                                            \
                     o[c] = 0;                                                              \
                 }                                                                          \
                 continue;                                                                  \
             }                                                                              \
-            int fx = s->ix[x], fy = s->iy[x];                                              \
-            double dx = s->dx[x], dy = s->dy[x];                                           \
-            Py_ssize_t x0 = (fx < 0 ? 0 : fx) * (Py_ssize_t)nc_;                           \
-            Py_ssize_t x1 = (fx + 1 < xs ? fx + 1 : xs - 1) * (Py_ssize_t)nc_;             \
-            const T *r0 = (const T *)(base + (Py_ssize_t)(fy < 0 ? 0 : fy) * rstride);     \
-            const T *r1 = (const T *)(base + (Py_ssize_t)(fy + 1 < ys ? fy + 1 : ys - 1)   \
-                                                 * rstride);                               \
+            int fx = ixs[x], fy = iys[x];                                                  \
+            double dx = dxs[x], dy = dys[x];                                               \
+            const T *r0, *r1;                                                              \
+            Py_ssize_t x0, x1;                                                             \
+            if ((unsigned)fx < (unsigned)(xs - 1) && (unsigned)fy < (unsigned)(ys - 1)) {  \
+                /* inside by a pixel: no clamping */                                       \
+                x0 = (Py_ssize_t)fx * nc_;                                                 \
+                x1 = x0 + nc_;                                                             \
+                r0 = (const T *)(base + (Py_ssize_t)fy * rstride);                         \
+                r1 = (const T *)((const char *)r0 + rstride);                              \
+            } else {                                                                       \
+                /* Pillow's XCLIP, YCLIP, and row y + 1 outside: v2 = v1 (the same row     \
+                 * again gives that value) */                                              \
+                x0 = (Py_ssize_t)(fx < 0 ? 0 : fx) * nc_;                                  \
+                x1 = (Py_ssize_t)(fx + 1 < xs ? fx + 1 : xs - 1) * nc_;                    \
+                r0 = (const T *)(base + (Py_ssize_t)(fy < 0 ? 0 : fy) * rstride);          \
+                r1 = (const T *)(base + (Py_ssize_t)(fy + 1 < ys ? fy + 1 : ys - 1) * rstride); \
+            }                                                                              \
             for (int c = 0; c < nc_; c++) {                                                \
-                int32_t p00 = ((int32_t)r0[x0 + c] << 8) + 128;                            \
-                int32_t p01 = ((int32_t)r0[x1 + c] << 8) + 128;                            \
-                int32_t p10 = ((int32_t)r1[x0 + c] << 8) + 128;                            \
-                int32_t p11 = ((int32_t)r1[x1 + c] << 8) + 128;                            \
-                double v1 = p00 + (p01 - p00) * dx;                                        \
-                double v2 = p10 + (p11 - p10) * dx;                                        \
-                v1 = v1 + (v2 - v1) * dy;                                                  \
-                o[c] = (T)(((int32_t)v1) >> 8);                                            \
+                double v = lerp3(SCALED(r0[x0 + c]), SCALED(r0[x1 + c]),                   \
+                                 SCALED(r1[x0 + c]), SCALED(r1[x1 + c]), dx, dy);          \
+                o[c] = (T)(((int32_t)v) >> 8);                                             \
             }                                                                              \
         }                                                                                  \
     } while (0)
 
-#define SAMPLE_ROW_ANY(T)                \
-    do {                                 \
-        switch (nc) {                    \
-            case 1:                      \
-                SAMPLE_ROW(T, 1);        \
-                break;                   \
-            case 3:                      \
-                SAMPLE_ROW(T, 3);        \
-                break;                   \
-            case 4:                      \
-                SAMPLE_ROW(T, 4);        \
-                break;                   \
-            default:                     \
-                SAMPLE_ROW(T, nc);       \
-        }                                \
+#define SAMPLE_ROW_ANY(T, SCALED)           \
+    do {                                    \
+        switch (nc) {                       \
+            case 1:                         \
+                SAMPLE_ROW(T, 1, SCALED);   \
+                break;                      \
+            case 3:                         \
+                SAMPLE_ROW(T, 3, SCALED);   \
+                break;                      \
+            case 4:                         \
+                SAMPLE_ROW(T, 4, SCALED);   \
+                break;                      \
+            default:                        \
+                SAMPLE_ROW(T, nc, SCALED);  \
+        }                                   \
     } while (0)
+
+/* Pillow's INT32 pixel v * 256 + 128 as a double (exact: below 2^24); for uint8 a table. The
+ * differences (b - a) Pillow takes in integers are then differences of these doubles, which are
+ * exact too (integers below 2^25), so every value is Pillow's. */
+static double scaled8[256];
+#define SCALED8(v) (scaled8[(v)])
+#define SCALED16(v) ((double)(((int32_t)(v) << 8) + 128))
 
 static void
 sample_row(const Scratch *s, int wide, int nc, Py_ssize_t ow, const char *base, Py_ssize_t rstride,
            int xs, int ys, char *orow) {
+    const double *restrict dxs = s->dx, *restrict dys = s->dy;
+    const int *restrict ixs = s->ix, *restrict iys = s->iy;
+    const int *restrict ok = s->ok;
     if (wide) {
-        SAMPLE_ROW_ANY(uint16_t);
+        SAMPLE_ROW_ANY(uint16_t, SCALED16);
     } else {
-        SAMPLE_ROW_ANY(uint8_t);
+        SAMPLE_ROW_ANY(uint8_t, SCALED8);
     }
 }
 
@@ -239,18 +314,17 @@ static int
 scratch_alloc(Scratch *s, Py_ssize_t ow) {
     size_t n = (size_t)(ow > 0 ? ow : 1);
     s->ax = malloc(4 * n * sizeof(double));
-    s->ix = malloc(2 * n * sizeof(int));
-    s->ok = malloc(n);
-    if (!s->ax || !s->ix || !s->ok) {
+    s->ix = malloc(3 * n * sizeof(int));
+    if (!s->ax || !s->ix) {
         free(s->ax);
         free(s->ix);
-        free(s->ok);
         return -1;
     }
     s->ay = s->ax + n;
     s->dx = s->ax + 2 * n;
     s->dy = s->ax + 3 * n;
     s->iy = s->ix + n;
+    s->ok = s->ix + 2 * n;
     return 0;
 }
 
@@ -300,7 +374,6 @@ affine_bilinear(PyObject *self, PyObject *args) {
         Py_END_ALLOW_THREADS
         free(s.ax);
         free(s.ix);
-        free(s.ok);
     }
     result = Py_NewRef(Py_None);
 done:
@@ -335,5 +408,8 @@ static struct PyModuleDef module = {
 
 PyMODINIT_FUNC
 PyInit__warp(void) {
+    for (int v = 0; v < 256; v++) {
+        scaled8[v] = (double)((v << 8) + 128);
+    }
     return PyModuleDef_Init(&module);
 }

@@ -1,0 +1,180 @@
+"""The compiled warp kernel ``grindstack._warp`` (registration's pass 2): it is built, it is
+what :func:`grindstack.register.warp_slice` runs, and it gives byte for byte what the Pillow
+reference :func:`grindstack.register._warp_slice_pillow` gives, in every corner (dtypes,
+channel counts, angles, shifts, crop boxes inside, across and outside the photo, tiny and odd
+sizes), at any thread count; its arguments are checked."""
+
+from __future__ import annotations
+
+import importlib
+import logging
+from concurrent.futures import ThreadPoolExecutor
+
+import numpy as np
+import pytest
+
+from grindstack import register as R
+from grindstack.geometry import Rigid
+
+
+def test_the_kernel_is_built_and_used():
+    # CI must prove the fast path is what runs: this fails where the extension is not built
+    warp = importlib.import_module("grindstack._warp")
+    assert R._warp is warp and callable(warp.affine_bilinear)
+
+
+def _assert_same(img, g, box):
+    got, ref = R.warp_slice(img, g, box), R._warp_slice_pillow(img, g, box)
+    assert got.dtype == ref.dtype and got.shape == ref.shape
+    assert got.tobytes() == ref.tobytes(), f"{img.shape} {img.dtype} {g} {box}: {(got != ref).sum()} values differ"
+
+
+def _photo(rng, h, w, channels, dtype):
+    shape = (h, w) if channels == 0 else (h, w, channels)
+    top = np.iinfo(dtype).max
+    pattern = rng.integers(0, 4)
+    if pattern == 0:  # checkerboard of the extremes: the largest differences (b - a)
+        board = ((np.indices((h, w)).sum(0) % 2) * int(top)).astype(dtype)
+        return np.repeat(board[:, :, None], channels, axis=2) if channels else board
+    return rng.integers(0, int(top) + 1, shape, dtype=dtype)  # the full range, 65535 included
+
+
+def _box(rng, h, w, where):
+    """A crop box inside the photo, partly outside it, or wholly outside it."""
+    if where == "inside":
+        x0, y0 = int(rng.integers(0, w)), int(rng.integers(0, h))
+        return x0, y0, int(rng.integers(x0 + 1, w + 1)), int(rng.integers(y0 + 1, h + 1))
+    if where == "across":
+        x0, y0 = int(rng.integers(-w, w)), int(rng.integers(-h, h))
+        return x0, y0, x0 + int(rng.integers(1, 2 * w + 2)), y0 + int(rng.integers(1, 2 * h + 2))
+    x0 = int(rng.choice([-3 * w - 5, w + 4]))  # beyond the photo on the left or the right
+    return x0, 0, x0 + int(rng.integers(1, w + 2)), int(rng.integers(1, h + 2))
+
+
+def _rigid(rng, h, w):
+    kind = rng.integers(0, 5)
+    angle = [0.0, float(rng.uniform(-10, 10)), float(rng.uniform(-1, 1)), float(rng.choice([-10.0, 10.0])),
+             float(rng.uniform(-0.05, 0.05))][kind]
+    if rng.integers(0, 2):  # sub-pixel shifts, exact halves and quarters among them
+        dx, dy = (float(rng.choice([0.5, -0.25, 0.75, rng.uniform(-2, 2)])) for _ in range(2))
+    else:  # large shifts
+        dx, dy = float(rng.uniform(-1.5 * w, 1.5 * w)), float(rng.uniform(-1.5 * h, 1.5 * h))
+    return Rigid(angle, dx, dy, ((w - 1) / 2, (h - 1) / 2))
+
+
+SIZES = [(1, 1), (2, 3), (3, 2), (1, 7), (5, 1), (7, 11), (13, 17), (31, 29), (48, 64), (101, 77)]
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_the_kernel_equals_pillow_on_random_cases(seed):
+    rng = np.random.default_rng(1000 + seed)
+    for _ in range(120):
+        h, w = SIZES[rng.integers(0, len(SIZES))]
+        dtype = [np.uint8, np.uint16][rng.integers(0, 2)]
+        img = _photo(rng, h, w, int(rng.choice([0, 1, 3, 4])), dtype)
+        where = ["inside", "inside", "across", "outside"][rng.integers(0, 4)]
+        _assert_same(img, _rigid(rng, h, w), _box(rng, h, w, where))
+
+
+@pytest.mark.parametrize("dtype", [np.uint8, np.uint16])
+@pytest.mark.parametrize("angle", [0.0, 0.7, -0.7, 3.0, -10.0, 10.0, 45.0, 90.0, 180.0])
+def test_the_kernel_equals_pillow_on_a_photo(dtype, angle):
+    # a 1000x800 colour photo into a crop box like the pipeline's, and one across the edges
+    rng = np.random.default_rng(7)
+    img = rng.integers(0, int(np.iinfo(dtype).max) + 1, (800, 1000, 3), dtype=dtype)
+    g = Rigid(angle, 3.3, -2.1, (499.5, 399.5))
+    _assert_same(img, g, (94, 104, 906, 696))
+    _assert_same(img[:, :, 1], g, (-40, -30, 1040, 830))
+
+
+def test_the_kernel_equals_pillow_at_exact_coordinates():
+    # integer and half-pixel shifts put the source coordinates exactly on pixel centres, pixel
+    # edges and the photo's border (xin == 0, xin == xsize: inside and outside by a hair)
+    rng = np.random.default_rng(3)
+    for dtype in (np.uint8, np.uint16):
+        img = _photo(rng, 9, 12, 3, dtype)
+        for dx in (-12.0, -11.5, -11.0, -0.5, 0.0, 0.5, 1.0, 11.0, 11.5, 12.0):
+            for dy in (-9.0, -8.5, -0.5, 0.0, 0.5, 8.5, 9.0):
+                _assert_same(img, Rigid(0.0, dx, dy, (5.5, 4.0)), (-2, -2, 14, 11))
+
+
+def test_a_channel_view_and_a_strided_photo_give_the_same_bytes():
+    rng = np.random.default_rng(5)
+    img = rng.integers(0, 256, (120, 160, 3), dtype=np.uint8)
+    g = Rigid(1.3, 2.2, -4.1, (79.5, 59.5))
+    _assert_same(img[:, :, ::-1], g, (10, 10, 150, 110))  # BGR view: channels not packed
+    _assert_same(img[::2, ::3], g, (0, 0, 50, 60))  # every other row, every third column
+    _assert_same(np.asfortranarray(img[:, :, 0]), g, (5, 5, 100, 100))
+
+
+def test_the_result_does_not_depend_on_the_thread_count():
+    rng = np.random.default_rng(11)
+    photos = [rng.integers(0, 256, (300, 400, 3), dtype=np.uint8) for _ in range(8)]
+    photos += [rng.integers(0, 65536, (300, 400), dtype=np.uint16) for _ in range(4)]
+    rigids = [Rigid(float(rng.uniform(-3, 3)), float(rng.uniform(-9, 9)), float(rng.uniform(-9, 9)), (199.5, 149.5))
+              for _ in photos]
+    box = (20, 15, 380, 290)
+
+    def warp_all(threads):
+        with ThreadPoolExecutor(threads) as pool:
+            return [o.tobytes() for o in pool.map(R.warp_slice, photos, rigids, [box] * len(photos))]
+
+    one, four = warp_all(1), warp_all(4)
+    assert one == four
+    assert one == [R._warp_slice_pillow(p, g, box).tobytes() for p, g in zip(photos, rigids, strict=True)]
+
+
+def test_without_the_kernel_pillow_gives_the_same_bytes_with_one_warning(monkeypatch, caplog):
+    rng = np.random.default_rng(2)
+    img = rng.integers(0, 256, (50, 70, 3), dtype=np.uint8)
+    g = Rigid(2.0, 1.5, -0.5, (34.5, 24.5))
+    fast = R.warp_slice(img, g, (3, 4, 60, 45))
+    monkeypatch.setattr(R, "_warp", None)
+    R._warn_no_kernel.cache_clear()
+    with caplog.at_level(logging.WARNING, logger="grindstack.register"):
+        slow = [R.warp_slice(img, g, (3, 4, 60, 45)) for _ in range(3)]
+    R._warn_no_kernel.cache_clear()
+    assert all(s.tobytes() == fast.tobytes() for s in slow)
+    assert sum("not built" in r.getMessage() for r in caplog.records) == 1
+
+
+def test_signed_images_take_the_pillow_path():
+    img = np.arange(-60, 60, dtype=np.int16).reshape(10, 12)
+    g = Rigid(1.0, 0.3, 0.2, (5.5, 4.5))
+    assert np.array_equal(R.warp_slice(img, g, (0, 0, 12, 10)), R._warp_slice_pillow(img, g, (0, 0, 12, 10)))
+
+
+def test_the_kernel_checks_its_arguments():
+    warp = R._warp
+    src = np.zeros((10, 12, 3), np.uint8)
+    out = np.zeros((4, 5, 3), np.uint8)
+    co = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0)
+    warp.affine_bilinear(src, out, co)  # the good call
+    with pytest.raises(TypeError, match="uint8 or uint16"):
+        warp.affine_bilinear(src.astype(np.float32), out, co)
+    with pytest.raises(TypeError, match="uint8 or uint16"):
+        warp.affine_bilinear(src.astype(np.int16), out.astype(np.int16), co)
+    with pytest.raises(TypeError, match="uint8 or uint16"):
+        warp.affine_bilinear(src.astype(">u2"), out.astype(">u2"), co)
+    with pytest.raises(TypeError, match="dtype of src"):
+        warp.affine_bilinear(src, out.astype(np.uint16), co)
+    with pytest.raises(ValueError, match="dimensions"):
+        warp.affine_bilinear(src.ravel(), out.ravel(), co)
+    with pytest.raises(ValueError, match="dimensions like src"):
+        warp.affine_bilinear(src, out[:, :, 0], co)
+    with pytest.raises(ValueError, match="channels"):
+        warp.affine_bilinear(src, out[:, :, :2].copy(), co)
+    with pytest.raises(ValueError, match="packed"):
+        warp.affine_bilinear(src[:, ::2], out, co)
+    with pytest.raises(ValueError, match="C-contiguous"):
+        warp.affine_bilinear(src, np.zeros((5, 4, 3), np.uint8).transpose(1, 0, 2), co)
+    frozen = out.copy()
+    frozen.flags.writeable = False
+    with pytest.raises(ValueError, match="read-only"):
+        warp.affine_bilinear(src, frozen, co)
+    with pytest.raises(ValueError, match="6 entries"):
+        warp.affine_bilinear(src, out, co[:5])
+    with pytest.raises(ValueError, match="finite"):
+        warp.affine_bilinear(src, out, (*co[:5], float("nan")))
+    with pytest.raises(TypeError):
+        warp.affine_bilinear(src, out, "abcdef")
