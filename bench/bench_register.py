@@ -63,7 +63,7 @@ STEPS = [
     ("pass 2 per slice (_warp_and_write)", "_warp_and_write", None),
     ("  warp (warp_slice)", "warp_slice", "pass2"),
     ("  PNG encode + write (write_image)", "write_image", "pass2"),
-    ("  digest (blake2b of the photo)", "hashlib.blake2b", "pass2"),
+    ("  digest (hash of the photo)", "hashlib.sha1", "pass2"),
     ("crop (footprints, auto crop, checks)", "_automatic_crop", None),
     ("reports (table, drift/residual plots)", "_write_reports", None),
 ]
@@ -124,6 +124,8 @@ class StepTimer:
         for label, name, _ in STEPS:
             if name.startswith("hashlib."):
                 proxy = types.SimpleNamespace(**{k: getattr(hashlib, k) for k in dir(hashlib) if not k.startswith("__")})
+                # the digest's hash: SHA-1 now, BLAKE2b before (a --baseline-module may use it)
+                proxy.sha1 = self._wrap(label, hashlib.sha1)
                 proxy.blake2b = self._wrap(label, hashlib.blake2b)
                 self._swap(module, "hashlib", proxy)
             elif hasattr(module, name):
