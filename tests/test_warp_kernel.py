@@ -104,6 +104,8 @@ def test_a_channel_view_and_a_strided_photo_give_the_same_bytes():
     g = Rigid(1.3, 2.2, -4.1, (79.5, 59.5))
     _assert_same(img[:, :, ::-1], g, (10, 10, 150, 110))  # BGR view: channels not packed
     _assert_same(img[::2, ::3], g, (0, 0, 50, 60))  # every other row, every third column
+    _assert_same(img[::-1], g, (10, 10, 150, 110))  # rows upside down: a negative row stride
+    _assert_same(img[:, :, :0], g, (10, 10, 150, 110))  # no channel at all
     _assert_same(np.asfortranarray(img[:, :, 0]), g, (5, 5, 100, 100))
 
 

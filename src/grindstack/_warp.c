@@ -190,7 +190,11 @@ lerp3(double p00, double p01, double p10, double p11, double dx, double dy) {
 /* Pillow's INT32 pixel v * 256 + 128 as a double (exact: below 2^24); for uint8 a table. The
  * differences (b - a) Pillow takes in integers are then differences of these doubles, which are
  * exact too (integers below 2^25), so every value is Pillow's. */
-static double scaled8[256];
+#define SCALED8_1(v) ((double)(((v) << 8) + 128))
+#define SCALED8_4(v) SCALED8_1(v), SCALED8_1(v + 1), SCALED8_1(v + 2), SCALED8_1(v + 3)
+#define SCALED8_16(v) SCALED8_4(v), SCALED8_4(v + 4), SCALED8_4(v + 8), SCALED8_4(v + 12)
+#define SCALED8_64(v) SCALED8_16(v), SCALED8_16(v + 16), SCALED8_16(v + 32), SCALED8_16(v + 48)
+static const double scaled8[256] = {SCALED8_64(0), SCALED8_64(64), SCALED8_64(128), SCALED8_64(192)};
 #define SCALED8(v) (scaled8[(v)])
 #define SCALED16(v) ((double)(((int32_t)(v) << 8) + 128))
 
@@ -289,8 +293,8 @@ check_buffers(const Py_buffer *src, const Py_buffer *out, int *nc) {
         return -1;
     }
     Py_ssize_t c = src->ndim == 3 ? src->shape[2] : 1;
-    if (c < 1 || c > 64 || (out->ndim == 3 && out->shape[2] != c)) {
-        PyErr_Format(PyExc_ValueError, "src and out must have the same number of channels (1 to 64), got %zd and %zd",
+    if (out->ndim == 3 && out->shape[2] != c) {
+        PyErr_Format(PyExc_ValueError, "src and out must have the same number of channels, got %zd and %zd",
                      c, out->ndim == 3 ? out->shape[2] : 1);
         return -1;
     }
@@ -408,8 +412,5 @@ static struct PyModuleDef module = {
 
 PyMODINIT_FUNC
 PyInit__warp(void) {
-    for (int v = 0; v < 256; v++) {
-        scaled8[v] = (double)((v << 8) + 128);
-    }
     return PyModuleDef_Init(&module);
 }
