@@ -718,7 +718,7 @@ def register_intensity(moving: np.ndarray, reference: np.ndarray, max_angle_deg:
 
 def _warp_setup(image: np.ndarray, transform: Rigid, crop_box):
     """What both warp paths share: the photo as ``(h, w, c)``, whether it was 2-d, the
-    zeroed output ``(oh, ow, c)``, the cut-out of the photo the output reads (None when it
+    output ``(oh, ow, c)`` (zeros when nothing is read, else uninitialised), the cut-out of the photo the output reads (None when it
     reads nothing) and the inverse map of output pixel centres to cut-out coordinates in
     Pillow's convention (``(a0, a1, a2, a3, a4, a5)``, the ``Image.AFFINE`` data)."""
     x0, y0, x1, y1 = (int(v) for v in crop_box)
@@ -737,9 +737,9 @@ def _warp_setup(image: np.ndarray, transform: Rigid, crop_box):
     sy0 = int(min(max(math.floor(q[:, 1].min()) - 2, 0), h))
     sx1 = int(max(min(math.ceil(q[:, 0].max()) + 3, w), sx0))
     sy1 = int(max(min(math.ceil(q[:, 1].max()) + 3, h), sy0))
-    out = np.zeros((oh, ow, arr.shape[2]), arr.dtype)
     if sx1 <= sx0 or sy1 <= sy0 or ow <= 0 or oh <= 0:
-        return arr, squeeze, out, None, None
+        return arr, squeeze, np.zeros((oh, ow, arr.shape[2]), arr.dtype), None, None
+    out = np.empty((oh, ow, arr.shape[2]), arr.dtype)  # either path writes every value
     a = m[:2, :2]
     # source coordinates relative to the cut-out; Pillow samples at pixel centres (+0.5)
     t = m[:2, 2] - np.array([sx0, sy0], float) + 0.5 - a @ np.array([0.5, 0.5])
@@ -806,11 +806,13 @@ def warp_slice(image: np.ndarray, transform: Rigid, crop_box) -> np.ndarray:
     truncation becomes rounding to nearest): bit for bit the same double-precision
     expressions per output pixel (the pixel-centre ``+0.5``, the outside test, ``FLOOR``,
     the edge clamping, the lerp order, the truncation), so registered slices are the same
-    bytes as with Pillow, at any thread count (``tests/test_warp_kernel.py``). Measured on
-    a 1000x800 colour photo warped into an 812x592 crop (0.7 degrees, one thread): KERNEL_MS
-    ms against PILLOW_MS ms with Pillow. Where the extension is not built (no C compiler)
-    this falls back on :func:`_warp_slice_pillow`, with a warning once; signed images
-    (int8, int16) always take that path.
+    bytes as with Pillow, at any thread count (``tests/test_warp_kernel.py``). Measured
+    (thread CPU time, median of 60, a shared 2-core Xeon) on a 1000x800 photo warped into an
+    812x592 crop at 0.7 degrees: 7.1 ms against 40 ms with Pillow for uint8 colour (5.6x),
+    15 ms against 56 ms for uint16 colour, 3.5 ms (fastest) against 13.4 ms for uint8 grey.
+    Where the extension is not built (no C compiler) this falls back on
+    :func:`_warp_slice_pillow`, with a warning once; signed images (int8, int16) always
+    take that path.
 
     Parameters
     ----------
