@@ -807,9 +807,9 @@ def warp_slice(image: np.ndarray, transform: Rigid, crop_box) -> np.ndarray:
     expressions per output pixel (the pixel-centre ``+0.5``, the outside test, ``FLOOR``,
     the edge clamping, the lerp order, the truncation), so registered slices are the same
     bytes as with Pillow, at any thread count (``tests/test_warp_kernel.py``). Measured
-    (thread CPU time, median of 60, a shared 2-core Xeon) on a 1000x800 photo warped into an
-    812x592 crop at 0.7 degrees: 7.1 ms against 40 ms with Pillow for uint8 colour (5.6x),
-    15 ms against 56 ms for uint16 colour, 3.5 ms (fastest) against 13.4 ms for uint8 grey.
+    (thread CPU time, median of 100, a shared 2-core Xeon) on a 1000x800 photo warped into an
+    812x592 crop at 0.7 degrees: 6.6 ms against 39 ms with Pillow for uint8 colour (5.9x),
+    9.3 ms against 38 ms for uint16 colour (4.0x), 3.7 ms against 13.9 ms for uint8 grey (3.8x).
     Where the extension is not built (no C compiler) this falls back on
     :func:`_warp_slice_pillow`, with a warning once; signed images (int8, int16) always
     take that path.
