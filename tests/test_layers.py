@@ -135,6 +135,24 @@ def test_code_digest_follows_the_import_graph(tmp_path, monkeypatch):
     assert before[0] != after[0] and before[1] == after[1]
 
 
+def test_code_digest_covers_the_c_source_of_the_warp_kernel(tmp_path, monkeypatch):
+    """Registration imports the compiled kernel (in a try): an edit of _warp.c reruns it."""
+    assert "_warp" in module_closure("register")
+    fake = tmp_path / "grindstack"
+    fake.mkdir()
+    (fake / "_warp.c").write_text((SRC / "_warp.c").read_text(encoding="utf-8"), encoding="utf-8")
+    (fake / "top.py").write_text("try:\n    from grindstack import _warp\nexcept ImportError:\n    _warp = None\n")
+    monkeypatch.setattr("grindstack.provenance.SRC", fake)
+    _forget_digests()
+    before = code_digest("top")
+    with open(fake / "_warp.c", "a", encoding="utf-8") as fh:
+        fh.write("\n/* changed */\n")
+    _forget_digests()
+    after = code_digest("top")
+    _forget_digests()
+    assert module_closure("top") == ["_warp", "top"] and before != after
+
+
 def _imports_by_parsing(module: str) -> set[str]:
     tree = ast.parse((SRC / f"{module}.py").read_text(encoding="utf-8"))
     found = set()
@@ -144,7 +162,7 @@ def _imports_by_parsing(module: str) -> set[str]:
             found.update([parts[1]] if len(parts) > 1 else [a.name for a in n.names])
         elif isinstance(n, ast.Import):
             found.update(a.name.split(".")[1] for a in n.names if a.name.startswith("grindstack."))
-    return {m for m in found if (SRC / f"{m}.py").is_file()}
+    return {m for m in found if (SRC / f"{m}.py").is_file() or (SRC / f"{m}.c").is_file()}
 
 
 def test_the_fast_import_reader_agrees_with_a_full_parse():

@@ -37,7 +37,17 @@ SRC = Path(__file__).resolve().parent
 
 
 _IMPORT_RE = re.compile(
-    r"^from grindstack\.(\w+)|^import grindstack\.(\w+)|^from grindstack import (?:\(([^)]*)\)|([^\n]*))", re.M)
+    r"^[ \t]*from grindstack\.(\w+)|^[ \t]*import grindstack\.(\w+)"
+    r"|^[ \t]*from grindstack import (?:\(([^)]*)\)|([^\n]*))", re.M)
+
+
+def _source(name: str) -> Path | None:
+    """The source file of ``grindstack.<name>``: its ``.py``, or the ``.c`` of a compiled
+    extension (``_warp``), or None."""
+    for suffix in (".py", ".c"):
+        if (SRC / f"{name}{suffix}").is_file():
+            return SRC / f"{name}{suffix}"
+    return None
 
 
 @functools.cache
@@ -46,14 +56,19 @@ def module_imports(name: str) -> frozenset[str]:
 
     Read from the module-level import statements of its source (a regular expression, not a
     parse: planning the workflow computes these for every rule, and imports inside
-    functions are not allowed in the package, tests/test_layers.py).
+    functions are not allowed in the package, tests/test_layers.py), indented ones included
+    (an optional compiled extension is imported in a ``try``). A compiled extension's C
+    source imports nothing.
     """
+    src = _source(name)
+    if src is None or src.suffix != ".py":
+        return frozenset()
     found = set()
-    for module, imported, names_in_parens, names in _IMPORT_RE.findall((SRC / f"{name}.py").read_text("utf-8")):
+    for module, imported, names_in_parens, names in _IMPORT_RE.findall(src.read_text("utf-8")):
         found.update((module, imported))
         for entry in (names_in_parens or names).split(","):  # from grindstack import x as y, z
             found.add(entry.split("#")[0].strip().split(" ")[0])
-    return frozenset(m for m in found if m and (SRC / f"{m}.py").is_file())
+    return frozenset(m for m in found if m and _source(m) is not None)
 
 
 def module_closure(*names: str) -> list[str]:
@@ -72,11 +87,12 @@ def module_closure(*names: str) -> list[str]:
 def code_digest(*modules: str) -> str:
     """SHA-256 (first 16 hex digits) of the source of ``grindstack.<module>`` and of every
     grindstack module it imports (the import graph, :func:`module_closure`): a rule gives its
-    stage module, and a changed helper anywhere below it reruns what the rule made."""
+    stage module, and a changed helper anywhere below it reruns what the rule made (the C
+    source of a compiled extension it imports included)."""
     h = hashlib.sha256()
     for name in module_closure(*modules):
         h.update(name.encode())
-        h.update((SRC / f"{name}.py").read_bytes())
+        h.update(_source(name).read_bytes())
     return h.hexdigest()[:16]
 
 
