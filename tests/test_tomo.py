@@ -329,6 +329,11 @@ def test_workflow_meshes_dicom_nifti_and_nrrd_in_mm(tmp_path):
     assert json.loads((tmp_path / "results" / "nrd" / "volume" / "whole.json").read_text())["dtype"] == "float32"
     log = (tmp_path / "results" / "logs" / "tomo_volume" / "dcm" / "whole.log").read_text()
     assert "registration: none" in log and "invert: False (auto" in log
+    # the viewer's slice layer is made from the OME-Zarr (a z chunk at a time), one slice per voxel layer
+    prov = json.loads((tmp_path / "results" / "dcm" / "viewer.provenance.json").read_text())
+    assert any(i["path"].startswith("results/dcm/volume/whole.ome.zarr/") for i in prov["inputs"])
+    html = (tmp_path / "results" / "dcm" / "viewer.html").read_text()
+    assert html.count("slice 23") >= 1 and "slice 24" not in html
     # a sheet spacing that disagrees with the header stops the job, naming both
     (tmp_path / "config" / "specimens.tsv").write_text(
         "specimen\traw_dir\tthreshold\tpixel_size_um\ndcm\tct_dicom\t-150\t500\n")
