@@ -15,7 +15,7 @@ import os
 import re
 import tempfile
 import zlib
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from fractions import Fraction
 from pathlib import Path
@@ -1018,3 +1018,35 @@ def registered_stack(slices_dir: Path, transforms_tsv: Path) -> tuple[list[Path]
             raise InputError(f"{p}: registered slice missing; rerun the register rule for this specimen")
         paths.append(p)
     return paths, names, dropped
+
+
+def fill_positions(n_total: int, dropped_positions: Sequence[int]) -> list[tuple[int, int | None, int | None]]:
+    """For each stack position, where its data comes from.
+
+    Parameters
+    ----------
+    n_total : int
+        Positions in the full stack (kept and dropped slices).
+    dropped_positions : sequence of int
+        0-based positions of the slices registration dropped.
+
+    Returns
+    -------
+    list of (int, int or None, int or None)
+        ``(position, kept_index_below, kept_index_above)``: for kept slices both are the
+        slice's own index in the kept list; for dropped ones the nearest kept neighbours
+        below and above (``None`` at the ends of the stack).
+    """
+    dropped = set(int(p) for p in dropped_positions)
+    kept = [p for p in range(n_total) if p not in dropped]
+    index = {p: i for i, p in enumerate(kept)}
+    out = []
+    below = None
+    for p in range(n_total):
+        if p in index:
+            below = index[p]
+            out.append((p, below, below))
+        else:
+            above = next((index[q] for q in range(p + 1, n_total) if q in index), None)
+            out.append((p, below, above))
+    return out

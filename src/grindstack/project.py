@@ -367,14 +367,14 @@ class Project:
         dropped = self.dropped_slices(sp)
         if names is None or dropped is None or self.params[sp]["discovery"]["allow_gaps"]:
             return files  # names unknown, or gaps shift the volume's positions: every slab reads every mask
-        inside = {names[i] for i in self.slab_positions(sp, slab) if i < len(names)}
-        # a slice dropped by the corrections is filled from its nearest kept neighbours, which
-        # may lie beyond the slab's edge: their masks are read by this slab too
-        for i in self.slab_positions(sp, slab):
-            if i < len(names) and names[i] in dropped:
-                below = next((names[j] for j in range(i - 1, -1, -1) if names[j] not in dropped), None)
-                above = next((names[j] for j in range(i + 1, len(names)) if names[j] not in dropped), None)
-                inside |= {n for n in (below, above) if n is not None}
+        positions = [i for i in self.slab_positions(sp, slab) if i < len(names)]
+        inside = {names[i] for i in positions}
+        # a slice dropped by the corrections is filled from its nearest kept neighbours (the
+        # volume's own rule, gio.fill_positions), which may lie beyond the slab's edge: their
+        # masks are read by this slab too
+        kept = [n for n in names if n not in dropped]
+        sources = gio.fill_positions(len(names), [i for i, n in enumerate(names) if n in dropped])
+        inside |= {kept[k] for i in positions for k in sources[i][1:] if k is not None}
         known = set(names)
         # a mask named like no slice goes to every slab: its job refuses it, naming the file
         return [f for f in files if Path(f).stem in inside or Path(f).stem not in known]
