@@ -717,9 +717,10 @@ def register_intensity(moving: np.ndarray, reference: np.ndarray, max_angle_deg:
 
 def _warp_setup(image: np.ndarray, transform: Rigid, crop_box):
     """What both warp paths share: the photo as ``(h, w, c)``, whether it was 2-d, the
-    output ``(oh, ow, c)`` (zeros when nothing is read, else uninitialised), the cut-out of the photo the output reads (None when it
-    reads nothing) and the inverse map of output pixel centres to cut-out coordinates in
-    Pillow's convention (``(a0, a1, a2, a3, a4, a5)``, the ``Image.AFFINE`` data)."""
+    output ``(oh, ow, c)`` (zeros when nothing is read, else uninitialised), the cut-out of
+    the photo the output reads (None when it reads nothing) and the inverse map of output
+    pixel centres to cut-out coordinates in Pillow's convention (``(a0, a1, a2, a3, a4,
+    a5)``, the ``Image.AFFINE`` data)."""
     x0, y0, x1, y1 = (int(v) for v in crop_box)
     arr = np.asarray(image)
     squeeze = arr.ndim == 2

@@ -251,13 +251,15 @@ def find_masks(
         return {}
     known = set(slice_names)
     wanted = None if only is None else {Path(q).resolve() for q in only}
-    found: dict[str, Path] = {}
+    found: dict[str, Path] = {}  # every mask (the names check)
+    read: dict[str, Path] = {}  # the job's own, read and checked
     for p in _mask_files(mask_dir, log):
         name = _mask_slice_name(p, known, found, slice_names)
         found[name] = p
         if wanted is None or p.resolve() in wanted:
             _check_mask_image(p, expected_hw, log)
-    return found if wanted is None else {k: p for k, p in found.items() if p.resolve() in wanted}
+            read[name] = p
+    return read
 
 
 def apply_mask(
