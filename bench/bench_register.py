@@ -13,7 +13,9 @@ thread count, in this order:
 (a) again (the machine may be shared: ``--repeat`` interleaves the runs; the ratios use the
     median registration run and the median of the read-only runs);
 (d) the floor of any registration that writes its slices: each photo decoded (once, and twice
-    as the slab jobs do) and its crop written as the registered PNG, with no fit and no warp.
+    as the slab jobs do) and its crop written as the registered PNG, with no fit and no warp
+    (interleaved with the others, median of ``--repeat``). Each ratio is also given in CPU
+    time, which a shared machine disturbs less than the short read-only wall times.
 
 It prints slices/s of each, the ratios (b)/(a) and (c)/(a) (issue #19 asks >= 0.5), the
 error of (b) against the simulator's truth (RMS over a 9x9 grid on the crop, as the suite's
@@ -198,11 +200,7 @@ def floor_run(slices, threads: int, box, out: Path, decodes: int = 1) -> dict:
         img = io.read_slice(s)
         io.write_image(out / f"{s.name}.png", np.ascontiguousarray(img[y0:y1, x0:x1]), attributes=R.PNG_ATTRIBUTES)
 
-    t, c = time.perf_counter(), time.process_time()
-    with ThreadPoolExecutor(threads) as pool:
-        for _ in pool.map(one, slices):
-            pass
-    return {"wall": time.perf_counter() - t, "cpu": time.process_time() - c}
+    return read_only(slices, threads, one)  # the same pool and timing as the read-only run
 
 
 def register_once(module, slices, out: Path, method: str, threads: int) -> dict:
@@ -290,16 +288,25 @@ def main(argv=None):
     read_only(slices, args.threads)  # page cache warm
     reads = {tag: [read_only(slices, args.threads, reader)] for tag, reader in readers.items()}
     runs: dict[str, list[dict]] = {}
-    for _ in range(args.repeat):  # interleaved: current and baseline see the same machine load
+    floors: dict[int, list[dict]] = {1: [], 2: []}  # the floor, by decodes per photo
+    box = None
+    for _ in range(args.repeat):  # interleaved: current, baseline and floor see the same machine load
         for method in methods:
             for tag, mod in modules.items():
                 r = register_once(mod, slices, args.workdir / f"out_{method}_{tag}", method, args.threads)
                 runs.setdefault(f"{method} ({tag})", []).append({**r, "tag": tag})
+                if box is None:
+                    c = json.loads((r["out"] / "crop.json").read_text())
+                    box = (c["x0"], c["y0"], c["x1"], c["y1"])
+        for decodes, rr in floors.items():
+            rr.append(floor_run(slices, args.threads, box, args.workdir / f"out_floor_{decodes}", decodes))
         for tag, reader in readers.items():
             reads[tag].append(read_only(slices, args.threads, reader))
     # each configuration's median run (by wall time); read-only: the median of its runs
     results = {name: sorted(rr, key=lambda r: r["wall"])[len(rr) // 2] for name, rr in runs.items()}
+    floor = {d: sorted(rr, key=lambda r: r["wall"])[len(rr) // 2] for d, rr in floors.items()}
     t_read = {tag: float(np.median([r["wall"] for r in rr])) for tag, rr in reads.items()}
+    c_read = float(np.median([r["cpu"] for r in reads["current"]]))  # CPU: steadier on a shared machine
 
     print(f"\n{n} slices {args.width}x{args.height} 24-bit colour BMP ({run}), threads={args.threads}\n")
     print("| run | time (s) | slices/s | ratio to read-only | CPU ms/slice | cores busy | RMS err over crop (px) "
@@ -309,22 +316,19 @@ def main(argv=None):
         for k, r in enumerate(rr):
             print(f"| (a) read-only decode, read_slice ({tag}), run {k + 1} | {r['wall']:.2f} | {n / r['wall']:.1f} | | "
                   f"{r['cpu'] / n * 1e3:.2f} | {r['cpu'] / r['wall']:.2f} | | | |")
-    box = None
     for name, r in results.items():
-        if box is None:
-            c = json.loads((r["out"] / "crop.json").read_text())
-            box = (c["x0"], c["y0"], c["x1"], c["y1"])
         e = errors(read_tsv(r["out"] / "transforms.tsv", centre), truth, box)
         r["errors"] = e
         print(f"| ({'b' if name.startswith('fiducial') else 'c'}) register_specimen {name} | {r['wall']:.2f} | "
-              f"{n / r['wall']:.1f} | **{t_read.get(r['tag'], t_read['current']) / r['wall']:.3f}** | {r['cpu'] / n * 1e3:.2f} | "
+              f"{n / r['wall']:.1f} | **{t_read.get(r['tag'], t_read['current']) / r['wall']:.3f}** "
+              f"(CPU {c_read / r['cpu']:.3f}) | {r['cpu'] / n * 1e3:.2f} | "
               f"{r['cpu'] / r['wall']:.2f} | {e['rms_crop']:.4f} | {e['max_centre']:.4f} | {e['rms_angle']:.5f} |")
     # the floor: what registration costs at the least, with fitting and warping free
     for decodes, what in ((1, "one decode"), (2, "two decodes, as the slab jobs (fit, warp) read each photo")):
-        r = floor_run(slices, args.threads, box, args.workdir / f"out_floor_{decodes}", decodes)
+        r = floor[decodes]
         print(f"| (d) floor: decode + write the cropped PNG, no fit, no warp ({what}) | {r['wall']:.2f} | "
-              f"{n / r['wall']:.1f} | {t_read['current'] / r['wall']:.3f} | {r['cpu'] / n * 1e3:.2f} | "
-              f"{r['cpu'] / r['wall']:.2f} | | | |")
+              f"{n / r['wall']:.1f} | {t_read['current'] / r['wall']:.3f} (CPU {c_read / r['cpu']:.3f}) | "
+              f"{r['cpu'] / n * 1e3:.2f} | {r['cpu'] / r['wall']:.2f} | | | |")
     if args.pystackreg:
         t = time.perf_counter()
         e = errors(run_pystackreg(slices, centre), truth, box)
@@ -333,7 +337,8 @@ def main(argv=None):
               f"{t_read['current'] / dt:.3f} | | | {e['rms_crop']:.4f} | {e['max_centre']:.4f} | {e['rms_angle']:.5f} |")
     print("\nratio = read-only time with the same reader (current: io.read_slice; baseline: --baseline-io's, if given; "
           "median of the runs before, between and after: " + ", ".join(f"{k} {v:.2f} s" for k, v in t_read.items())
-          + ") / registration time; goal (issue #19) >= 0.5 with an RMS error over the crop <= 0.02 px (fiducial)")
+          + ") / registration time (CPU: the read-only run's median CPU time / the run's); goal (issue #19) >= 0.5 "
+          "with an RMS error over the crop <= 0.02 px (fiducial)")
     _step_table(results, n)
     for k in [int(v) for v in args.check_threads.split(",") if v]:
         r = register_once(R, slices, args.workdir / f"out_fiducial_threads{k}", "fiducial", k)
