@@ -234,3 +234,55 @@ def test_tomographic_inputs_list_their_data_and_refuse_masks(workdir):
     (workdir / "masks" / "s001.png").write_bytes(b"x")
     with pytest.raises(InputError, match="masks/ holds retouch masks|masks holds retouch masks"):
         _project(workdir, ["ct\tct.nhdr\t\t"], {"dissections": {"ct": {"part": {"mask_dir": "masks"}}}})
+
+
+def test_a_dissection_mask_dir_that_does_not_exist_is_refused(workdir):
+    _photos(workdir / "raw", 3, 1)
+    diss = {"dissections": {"a": {"head": {"mask_dir": "retouch/a/hed"}}}}
+    with pytest.raises(InputError, match=r"dissections: a: head: mask_dir 'retouch/a/hed' does not exist "
+                                         r"\(the dissection would equal the whole specimen\); create the folder"):
+        _project(workdir, ["a\traw\t40\t40"], diss)
+    (workdir / "retouch" / "a").mkdir(parents=True)
+    (workdir / "retouch" / "a" / "hed").write_text("x")
+    with pytest.raises(InputError, match="mask_dir 'retouch/a/hed' is a file, not a folder"):
+        _project(workdir, ["a\traw\t40\t40"], diss)
+    (workdir / "retouch" / "a" / "hed").unlink()
+    (workdir / "retouch" / "a" / "hed").mkdir()  # an empty folder is a dissection still to be painted
+    assert _project(workdir, ["a\traw\t40\t40"], diss).mask_inputs("a", "head") == []
+    # the volume job refuses it too (a config changed after planning)
+    from grindstack.volume import check_dissection
+
+    with pytest.raises(InputError, match="mask_dir 'nope' is not a folder"):
+        check_dissection({"name": "head", "mask_dir": "nope"}, 3, (30, 50))
+
+
+@pytest.mark.parametrize(
+    ("rows", "extra", "where"),
+    [
+        (["a\tresults/a/registered/slices\t40\t40"], {}, "specimen 'a': raw_dir 'results/a/registered/slices'"),
+        (["a\tresults\t40\t40"], {}, "specimen 'a': raw_dir 'results'"),
+        (["a\t./results/../results/simulated/demo/x\t40\t40"], {}, "raw_dir 'results/../results/simulated/demo/x'"),
+        (["a\t.snakemake/shadow\t40\t40"], {}, "raw_dir '.snakemake/shadow' lies inside .snakemake/"),
+        (["a\traw\t40\t40"], {"retouch": {"dir": "results/retouch"}}, "config: retouch.dir 'results/retouch'"),
+        (["a\traw\t40\t40"], {"dissections": {"a": {"head": {"mask_dir": "results/a/qc"}}}},
+         "config: dissections: a: head: mask_dir 'results/a/qc'"),
+    ],
+)
+def test_inputs_inside_the_workflow_outputs_are_refused(workdir, rows, extra, where):
+    _photos(workdir / "raw", 3, 1)
+    _photos(workdir / "results" / "a" / "registered" / "slices", 3, 2)
+    (workdir / ".snakemake" / "shadow").mkdir(parents=True)
+    (workdir / "results" / "a" / "qc").mkdir()
+    with pytest.raises(InputError) as e:
+        _project(workdir, rows, extra)
+    msg = str(e.value)
+    assert where in msg and "lies inside" in msg and "\n" not in msg
+    assert "copy those files to a folder outside" in msg
+
+
+def test_inputs_beside_the_outputs_and_the_simulators_own_are_accepted(workdir):
+    _photos(workdir / "results_old" / "raw", 3, 1)  # a name that starts like results/ is not inside it
+    p = _project(workdir, ["a\tresults_old/raw\t40\t40", "demo_part\tresults/simulated/demo/part\t40\t40"],
+                 {"simulate": {"demo": {"seed": 1, "n_slices": 6, "height": 64, "width": 64,
+                                            "pixel_size_um": 40, "slice_spacing_um": 40}}})
+    assert p.simulated_source("demo_part") == "demo" and p.raw_files("a")

@@ -491,3 +491,13 @@ def test_exif_orientation_is_honoured_as_a_viewer_shows_it(tmp_path, caplog):
 
     with pytest.raises(InputError, match=r"IMG_4.jpg \(40x30\).*carry an EXIF orientation tag.*same way up"):
         check_slices(discover_slices(run))
+
+
+@pytest.mark.slow
+def test_raw_dir_inside_the_results_fails_at_parse_time(tmp_path):
+    """Issue #29, 8: a raw_dir inside results/ (deleted by Snakemake as an output) is refused."""
+    d = user_workdir(tmp_path, {"again": "results/mini_part/registered/slices"})
+    (d / "results" / "mini_part" / "registered" / "slices").mkdir(parents=True)
+    msg = one_line_error(smk(d, "-n", check=False))
+    assert "specimen 'again': raw_dir 'results/mini_part/registered/slices' lies inside results/" in msg
+    assert "copy those files to a folder outside results/" in msg

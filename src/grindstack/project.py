@@ -562,12 +562,39 @@ class Project:
     def check(self) -> None:
         """Every check that needs more than the schemas, before any job runs; the first
         problem raises :class:`~grindstack.io.InputError` naming the file and the fix."""
+        self.check_outside_outputs()
         self.check_raw_dirs()
         for sp in self.tomo:
             self.check_tomo(sp)
         self.check_dissections()
         self.check_assemblies()
         self.check_xray_colormap()
+
+    def input_folders(self) -> list[tuple[str, Path]]:
+        """``(where, folder)`` of every user input folder: each raw_dir (the simulator's own
+        outputs left out), the retouch folder and each specimen's masks, each dissection's mask_dir."""
+        sheet = self.config["specimens"]
+        out = [(f"{sheet}: specimen {sp!r}: raw_dir", Path(row["raw_dir"])) for sp, row in self.specimens.items()
+               if self.simulated_source(sp) is None]
+        out.append(("config: retouch.dir", Path(self.config["retouch"]["dir"])))
+        out += [(f"config: retouch.dir: the masks of specimen {sp!r}", self.mask_dir(sp)) for sp in self.specimens]
+        out += [(f"config: dissections: {sp}: {name}: mask_dir", Path(d["mask_dir"]))
+                for sp, ds in self.config["dissections"].items() for name, d in ds.items() if d.get("mask_dir")]
+        return out
+
+    def check_outside_outputs(self) -> None:
+        """No input folder is, or lies inside, the workflow's outputs (``results/``) or
+        Snakemake's own folder (``.snakemake/``): Snakemake deletes an output folder before the
+        job that makes it, so the inputs would be gone (and the job fail)."""
+        roots = [(Path(RES).resolve(), f"{RES}/, the workflow's outputs"),
+                 (Path(".snakemake").resolve(), ".snakemake/, Snakemake's own folder")]
+        for where, folder in self.input_folders():
+            full = folder.resolve()
+            for root, what in roots:
+                if full == root or root in full.parents:
+                    raise gio.InputError(
+                        f"{where} {str(folder)!r} lies inside {what} (Snakemake deletes and rewrites what is "
+                        f"there); copy those files to a folder outside {root.name}/ and point the path there")
 
     def check_raw_dirs(self) -> None:
         """Each raw_dir exists and holds at least 2 slices (or is a multi-page TIFF)."""
@@ -606,11 +633,17 @@ class Project:
                                      "input yet; move them away (dissections with slices and roi work)")
 
     def check_dissections(self) -> None:
-        """Every dissection belongs to a specimen of the sheet."""
+        """Every dissection belongs to a specimen of the sheet, and its mask_dir exists."""
         for sp, dissections in self.config["dissections"].items():
             if sp not in self.specimens:
                 raise gio.InputError(f"config: dissections: specimen {sp!r} is not in {self.config['specimens']}")
-            for name in dissections:
+            for name, d in dissections.items():
+                if d.get("mask_dir") and not Path(d["mask_dir"]).is_dir():
+                    what = "is a file, not a folder" if Path(d["mask_dir"]).exists() else "does not exist"
+                    raise gio.InputError(
+                        f"config: dissections: {sp}: {name}: mask_dir {d['mask_dir']!r} {what} (the dissection would "
+                        "equal the whole specimen); create the folder with its masks, fix the path (relative to the "
+                        "workflow folder) or remove the mask_dir key")
                 if name.lower() in ("whole", "objects") or name.lower().endswith(RESERVED_RECON_SUFFIXES):
                     raise gio.InputError(
                         f"config: dissections: {sp}: {name!r} would share file names with the outputs of another "

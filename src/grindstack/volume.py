@@ -165,6 +165,9 @@ def check_dissection(dissection: dict, n_total: int, hw: tuple[int, int]) -> dic
     roi_mode = dissection.get("roi_mode") or "keep"
     if roi_mode not in ("keep", "remove"):
         raise InputError(f"dissection {name!r}: roi_mode must be 'keep' or 'remove', not {roi_mode!r}")
+    if dissection.get("mask_dir") and not Path(dissection["mask_dir"]).is_dir():
+        raise InputError(f"dissection {name!r}: mask_dir {str(dissection['mask_dir'])!r} is not a folder (the "
+                         "dissection would equal the whole specimen); create it with the masks or fix the path")
     return {"name": name, "mask_dir": dissection.get("mask_dir"),
             "slices": dissection_slice_range(name, dissection.get("slices"), n_total),
             "roi": dissection_roi_px(name, dissection.get("roi"), hw), "roi_mode": roi_mode}
