@@ -23,6 +23,7 @@ qc:
 discovery:
   order: ascending        # ascending | descending: slice order from the number in file names
   allow_gaps: false       # true: gaps in the slice numbering are allowed
+  max_image_mpx: 400      # images (photos, masks) above this many megapixels are refused before decoding
 
 register:
   method: auto            # auto | fiducial | intensity | none (auto: fiducial where a consistent corner is seen)

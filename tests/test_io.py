@@ -315,3 +315,91 @@ def test_transforms_table_reads_back_in_registered_stack(tmp_path):
     paths, names, dropped = io.registered_stack(tmp_path, tmp_path / "t.tsv")
     assert [p.name for p in paths] == ["s_1.png", "s_4.png"]
     assert names == ["s_1", "s_2", "<missing 3>", "s_4"] and dropped == [1, 2]
+
+
+def _png_bytes(w: int, h: int, bit_depth: int, colour_type: int, row: bytes) -> bytes:
+    """A PNG of ``h`` identical rows (``row``: the filter byte and the packed pixels), the
+    rows streamed through zlib (a 30000x30000 1-bit PNG is made in a fraction of a second)."""
+    import struct
+    import zlib
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+
+    z = zlib.compressobj(9)
+    idat = b"".join(z.compress(row) for _ in range(h)) + z.flush()
+    ihdr = struct.pack(">IIBBBBB", w, h, bit_depth, colour_type, 0, 0, 0)
+    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", idat) + chunk(b"IEND", b"")
+
+
+def test_alpha_is_dropped_and_colour_read_straight(tmp_path):
+    """Issue #29, 6: RGB 200 with alpha 128 reads 200, not 100 (8- and 16-bit, PNG and TIFF)."""
+    import tifffile
+    from PIL import Image
+
+    rgba = np.zeros((3, 4, 4), np.uint8)
+    rgba[..., :3], rgba[..., 3] = 200, 128
+    Image.fromarray(rgba, "RGBA").save(tmp_path / "a8.png")
+    assert io.read_image(tmp_path / "a8.png").tolist() == np.full((3, 4, 3), 200).tolist()
+    assert io.read_image(tmp_path / "a8.png", keep_alpha=True)[0, 0].tolist() == [200, 200, 200, 128]
+    Image.fromarray(np.dstack([np.full((3, 4), 200, np.uint8), np.full((3, 4), 128, np.uint8)]), "LA").save(
+        tmp_path / "la.png")
+    assert io.read_image(tmp_path / "la.png").tolist() == np.full((3, 4, 1), 200).tolist()
+    px16 = (50000).to_bytes(2, "big") * 3 + (32768).to_bytes(2, "big")
+    (tmp_path / "a16.png").write_bytes(_png_bytes(4, 3, 16, 6, b"\x00" + px16 * 4))  # 16-bit RGBA
+    assert io.read_image(tmp_path / "a16.png").dtype == np.uint16
+    assert io.read_image(tmp_path / "a16.png").tolist() == np.full((3, 4, 3), 50000).tolist()
+    tifffile.imwrite(tmp_path / "a16.tif", np.dstack([np.full((3, 4, 3), 50000, np.uint16),
+                                                      np.full((3, 4, 1), 32768, np.uint16)]),
+                     photometric="rgb", extrasamples=["unassalpha"])
+    assert io.read_image(tmp_path / "a16.tif").tolist() == np.full((3, 4, 3), 50000).tolist()
+    # and written as given: the writer does not divide the alpha out of the colour
+    io.write_image(tmp_path / "w.png", np.dstack([np.full((3, 4, 3), 100, np.uint8), np.full((3, 4, 1), 128, np.uint8)]))
+    assert np.asarray(Image.open(tmp_path / "w.png"))[0, 0].tolist() == [100, 100, 100, 128]
+
+
+BOMB_READER = r"""
+import resource, sys, time
+from pathlib import Path
+from grindstack.io import InputError, check_slices, discover_slices, read_image
+from grindstack.retouch import load_mask
+d = Path(sys.argv[1])
+t0, errors = time.perf_counter(), []
+for call in ([lambda p=p: read_image(p) for p in sorted(d.glob("*.png"))]
+             + [lambda: load_mask(d / "s001.png", (10, 10)), lambda: check_slices(discover_slices(d), decode=True)]):
+    try:
+        call()
+    except InputError as e:
+        errors.append(str(e))
+print(time.perf_counter() - t0, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
+print("\n".join(errors))
+"""
+
+
+def test_decompression_bomb_png_is_refused_from_its_header(tmp_path):
+    """Issue #29, 5: three 30000x30000 1-bit PNGs (~110 KB each, 900 MB decoded) are refused
+    by every reader before decoding: within 5 s, in at most 300 MB (measured in a subprocess)."""
+    import subprocess
+    import sys
+
+    bomb = _png_bytes(30000, 30000, 1, 0, bytes(1 + 30000 // 8))
+    assert len(bomb) < 150_000
+    for i in range(3):
+        (tmp_path / f"s{i + 1:03d}.png").write_bytes(bomb)
+    r = subprocess.run([sys.executable, "-c", BOMB_READER, str(tmp_path)], capture_output=True, text=True,
+                       check=True)
+    seconds, peak_mb = (float(v) for v in r.stdout.splitlines()[0].split())
+    errors = r.stdout.splitlines()[1:]
+    assert len(errors) == 5, r.stdout + r.stderr
+    assert all("its header says 30000x30000 px (900 Mpx" in e and "discovery.max_image_mpx (400 Mpx)" in e
+               for e in errors)
+    assert errors[0].startswith(str(tmp_path / "s001.png")) and "retouch mask" in errors[3]
+    assert seconds < 5 and peak_mb <= 300, (seconds, peak_mb)
+    # the limit is the config's: raised above the image, the header passes (nothing is decoded here)
+    try:
+        io.set_max_image_mpx(1000)
+        assert io.image_info(tmp_path / "s001.png").width == 30000
+    finally:
+        io.set_max_image_mpx(None)
+    with pytest.raises(io.InputError, match="900 Mpx"):
+        io.image_info(tmp_path / "s001.png")

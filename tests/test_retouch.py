@@ -76,7 +76,7 @@ def test_load_mask_png_with_alpha(tmp_path):
     p = _mask(tmp_path / "m.png", [(slice(0, 2), slice(0, 3), RED), (slice(5, 6), slice(0, 24), GREEN)])
     erase, brighten, unknown = load_mask(p, (H, W))
     assert erase.sum() == 6 and brighten.sum() == 24 and unknown == 0
-    # half-transparent red is still red after OIIO's alpha association
+    # half-transparent red is still red (the colour is read as stored, not multiplied by alpha)
     m = np.zeros((H, W, 4), np.uint8)
     m[0, 0] = (255, 0, 0, 160)
     write_image(tmp_path / "half.png", m)

@@ -32,6 +32,12 @@ IMAGE_SUFFIXES = {".bmp", ".png", ".jpg", ".jpeg", ".tif", ".tiff"}
 MASK_SUFFIXES = {".png", ".tif", ".tiff", ".bmp"}
 SYSTEM_FILES = {".ds_store", "thumbs.db", "desktop.ini", "ehthumbs.db"}
 _NUMBER = re.compile(r"(\d+)")
+#: the largest image read (megapixels, width x height from its header; config key
+#: ``discovery.max_image_mpx``): a bigger one is refused before it is decoded. A corrupt header
+#: or a decompression bomb (a 30000x30000 1-bit PNG is 110 KB on disk and 900 MB decoded) would
+#: otherwise fill the memory before any error.
+DEFAULT_MAX_IMAGE_MPX = 400.0
+_limits = {"max_image_mpx": DEFAULT_MAX_IMAGE_MPX}
 _UMASK = os.umask(0o022)  # read the process umask once, at import (os.umask can only set it)
 os.umask(_UMASK)
 
@@ -113,19 +119,63 @@ def _orientation_of(spec: oiio.ImageSpec) -> int:
 # ----------------------------------------------------------------------------- reading
 
 
+def set_max_image_mpx(mpx: float | None) -> None:
+    """Set the largest image read (megapixels; None: :data:`DEFAULT_MAX_IMAGE_MPX`), from the
+    config's ``discovery.max_image_mpx`` (the planning and every rule script set it)."""
+    _limits["max_image_mpx"] = DEFAULT_MAX_IMAGE_MPX if mpx is None else float(mpx)
+
+
+def check_image_size(path: Path, width: int, height: int, channels: int = 1, bytes_per_sample: int = 1) -> None:
+    """Refuse an image whose header gives more than ``discovery.max_image_mpx`` megapixels,
+    before decoding it (:class:`InputError` naming the file, its size and the fix)."""
+    mpx, limit = width * height / 1e6, _limits["max_image_mpx"]
+    if mpx > limit:
+        raise InputError(
+            f"{path}: its header says {width}x{height} px ({mpx:.0f} Mpx, {mpx * channels * bytes_per_sample:.0f} MB "
+            f"decoded), more than discovery.max_image_mpx ({limit:g} Mpx): a corrupt file or a decompression bomb; "
+            "re-export it from the original, or raise discovery.max_image_mpx in config/config.yaml if the images "
+            "really are this large")
+
+
+def _check_spec(path: Path, spec: oiio.ImageSpec) -> None:
+    check_image_size(path, spec.width, spec.height, spec.nchannels, 2 if spec.format.basetype == oiio.UINT16 else 1)
+
+
+def _read_config() -> oiio.ImageSpec:
+    """The open hints of every image read: colour as stored ("oiio:UnassociatedAlpha"), so
+    an RGBA photo's colour is not multiplied by its alpha (which is then dropped)."""
+    cfg = oiio.ImageSpec()
+    cfg.attribute("oiio:UnassociatedAlpha", 1)
+    return cfg
+
+
 def _open(path: Path) -> oiio.ImageInput:
     path = Path(path)
     if not path.exists():
         raise InputError(f"{path}: file does not exist")
     if path.stat().st_size == 0:
         raise InputError(f"{path}: file is empty (0 bytes); delete it or replace it with the photo")
-    inp = oiio.ImageInput.open(str(path))
+    inp = oiio.ImageInput.open(str(path), _read_config())
     if inp is None:
         raise InputError(
             f"{path}: not a readable image ({oiio.geterror().strip() or 'unknown format'}); "
             "remove it from the folder or re-export it as BMP, PNG, JPEG or TIFF"
         )
+    try:
+        _check_spec(path, inp.spec())
+    except InputError:
+        inp.close()
+        raise
     return inp
+
+
+def _seek(inp: oiio.ImageInput, path: Path, page: int) -> oiio.ImageSpec:
+    """The spec of page ``page`` of an open image (checked like the first page's in :func:`_open`)."""
+    if page:
+        if not inp.seek_subimage(page, 0):
+            raise InputError(f"{path}: has no page {page + 1}")
+        _check_spec(path, inp.spec())
+    return inp.spec()
 
 
 def _dtype_of(spec: oiio.ImageSpec, path: Path | None = None) -> str:
@@ -146,9 +196,7 @@ def image_info(path: Path, page: int = 0) -> ImageInfo:
     """Header information of an image (no pixel decoding)."""
     inp = _open(path)
     try:
-        if page and not inp.seek_subimage(page, 0):
-            raise InputError(f"{path}: has no page {page + 1}")
-        spec = inp.spec()
+        spec = _seek(inp, path, page)
         o = _orientation_of(spec)
         w, h = (spec.height, spec.width) if o >= 5 else (spec.width, spec.height)
         return ImageInfo(w, h, spec.nchannels, _dtype_of(spec, path), o)
@@ -181,6 +229,8 @@ def _bmp_rgb24_rows(data: np.ndarray) -> np.ndarray | None:
     compression = int.from_bytes(hdr[30:34], "little")
     if dib < 40 or planes != 1 or bpp != 24 or compression != 0 or width <= 0 or height == 0 or offset < 54:
         return None
+    if width * abs(height) > _limits["max_image_mpx"] * 1e6:
+        return None  # OpenImageIO refuses it, naming the limit
     h, stride = abs(height), (width * 3 + 3) // 4 * 4  # rows are padded to 4 bytes
     if data.size < offset + stride * h:
         return None
@@ -207,6 +257,8 @@ def _read_plain_bmp(path: Path) -> np.ndarray | None:
                 out[:, :, c] = rows[:, :, 2 - c]
             return out
         with Image.open(path) as im:
+            if im.width * im.height > _limits["max_image_mpx"] * 1e6:
+                return None  # OpenImageIO refuses it (header only), naming the limit
             if im.format == "BMP" and im.mode == "RGB" and getattr(im, "n_frames", 1) == 1:
                 arr = np.asarray(im)  # decodes; raises on truncated data
                 if arr.shape == (im.height, im.width, 3) and arr.dtype == np.uint8:
@@ -230,13 +282,12 @@ def read_image(path: Path, page: int = 0, keep_alpha: bool = False) -> np.ndarra
 def read_image_oiio(path: Path, page: int = 0, keep_alpha: bool = False) -> np.ndarray:
     """Read one image as ``(height, width, channels)`` in its own bit depth (uint8 or
     uint16). Alpha channels are dropped unless ``keep_alpha`` (then grey+alpha images have
-    two channels, RGBA four); grey images have one channel. An EXIF/TIFF orientation tag
+    two channels, RGBA four); grey images have one channel. Colour is read as stored, never
+    multiplied by alpha (RGB 200 with alpha 128 reads 200). An EXIF/TIFF orientation tag
     is honoured: the pixels come turned as a photo viewer shows them (:func:`orient`)."""
     inp = _open(path)
     try:
-        if page and not inp.seek_subimage(page, 0):
-            raise InputError(f"{path}: has no page {page + 1}")
-        spec = inp.spec()
+        spec = _seek(inp, path, page)
         dtype = _dtype_of(spec, path)
         data = inp.read_image(page, 0, 0, spec.nchannels, oiio.UINT8 if dtype == "uint8" else oiio.UINT16)
         if data is None or (hasattr(data, "size") and data.size == 0):
@@ -303,7 +354,8 @@ def write_json(path: Path, obj, *, indent: int = 2, default=json_default) -> Non
 
 def write_image(path: Path, image: np.ndarray, *, attributes: dict | None = None) -> None:
     """Write ``image`` (``(h, w)`` or ``(h, w, c)``, uint8 or uint16) atomically; the
-    format follows the suffix. PNG and TIFF are lossless."""
+    format follows the suffix. PNG and TIFF are lossless. Colour is written as given (an
+    alpha channel is not divided out of it, the counterpart of :func:`read_image_oiio`)."""
     path = Path(path)
     arr = np.asarray(image)
     if arr.ndim == 2:
@@ -312,6 +364,7 @@ def write_image(path: Path, image: np.ndarray, *, attributes: dict | None = None
         raise TypeError(f"write_image expects uint8 or uint16, got {arr.dtype}")
     fmt = oiio.UINT8 if arr.dtype == np.uint8 else oiio.UINT16
     spec = oiio.ImageSpec(arr.shape[1], arr.shape[0], arr.shape[2], fmt)
+    spec.attribute("oiio:UnassociatedAlpha", 1)
     for key, value in (attributes or {}).items():
         spec.attribute(key, value)
     with atomic_path(path) as tmp:

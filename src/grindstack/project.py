@@ -102,6 +102,7 @@ class Project:
     def __init__(self, config: dict, specimens: dict):
         self.config = config
         self.specimens = specimens
+        gio.set_max_image_mpx((config.get("discovery") or {}).get("max_image_mpx"))  # the headers read here
         self.params = {sp: gcfg.specimen_params(config, row) for sp, row in specimens.items()}
         #: tomographic inputs (DICOM series, NIfTI, NRRD, signed/float TIFF): read once into the
         #: volume by the tomo_volume rule; the photo rules never see them

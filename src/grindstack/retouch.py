@@ -102,14 +102,7 @@ def classify_mask_pixels(image: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.
     opaque = np.ones(img.shape[:2], bool)
     if c in (2, 4):
         alpha = img[:, :, -1]
-        opaque = alpha >= 128
-        # OpenImageIO hands over associated (premultiplied) colour: undo it for the
-        # partly transparent pixels so that a 60 %-alpha red is still red.
-        part = opaque & (alpha < 255)
-        if part.any():
-            rgbf = rgb.astype(np.float32)
-            rgbf[part] = np.clip(rgbf[part] * 255.0 / alpha[part, None], 0, 255)
-            rgb = rgbf.astype(np.uint8)
+        opaque = alpha >= 128  # colour as stored (grindstack.io reads it un-premultiplied)
     r, g, b = (rgb[:, :, i].astype(np.int16) for i in range(3))
     erase = opaque & (r >= STRONG) & (g <= WEAK) & (b <= WEAK)
     brighten = opaque & (g >= STRONG) & (r <= WEAK) & (b <= WEAK)

@@ -65,6 +65,13 @@ properties:
     properties:
       order: {type: string, enum: [ascending, descending], default: ascending, description: "slice order from the (last) number in the file names: ascending or descending"}
       allow_gaps: {type: boolean, default: false, description: "true: gaps in the slice numbering are allowed; false: a missing number is an error"}
+      max_image_mpx:
+        type: number
+        exclusiveMinimum: 0
+        default: 400
+        description: >-
+          the largest image read, megapixels (width x height from its header): a photo, mask or page
+          above it is refused before it is decoded (a corrupt file or a decompression bomb)
     additionalProperties: false
   register:
     type: object
