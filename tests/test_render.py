@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -19,6 +20,8 @@ from grindstack.io import InputError, probe_mp4, read_image, read_volume_tiff, w
 from grindstack.meshio import export_mesh
 from grindstack.palette import palette_colour
 from grindstack.params import RenderParams
+
+REPO = Path(__file__).resolve().parents[1]
 
 SPACING_UM = (100.0, 100.0, 100.0)
 N = 40
@@ -970,3 +973,53 @@ def test_xray_reads_the_finest_level_within_the_budget(tmp_path, monkeypatch):
     # the same block in mm: the framing (centre, radius) agrees to a fraction of a voxel
     assert np.allclose(coarse["centre_mm"], fine["centre_mm"], atol=1e-9)
     assert coarse["radius_mm"] == pytest.approx(fine["radius_mm"], rel=1e-9)
+
+
+BUILD_AND_SAVE = r"""
+import sys
+from pathlib import Path
+import bpy
+import numpy as np
+from grindstack import render
+from grindstack.params import RenderParams
+out = Path(sys.argv[1])
+v = np.array([[0, 0, 0], [10, 0, 0], [0, 10, 0], [0, 0, 10]], float)
+f = np.array([[0, 1, 2], [0, 1, 3], [0, 2, 3], [1, 2, 3]])
+params = RenderParams(frames=4, resolution=[32, 32], samples=1, shadow_catcher=True)
+job = render.turntable_job([out / "t.ply"], (out / "t.mp4", out / "t.png", out / "t.blend"), params,
+                           render.checked_preset(params), [(0.8, 0.2, 0.1)], 0, 1)
+render.build_scene([("t", v, f, (0.8, 0.2, 0.1))], render.SceneSettings.from_job(job))
+bpy.context.scene.frame_set(1)
+render._save_blend(out / "t.blend")
+bpy.ops.wm.save_as_mainfile(filepath=str(out / "blender.blend"), copy=True, compress=False)
+"""
+
+
+def test_blend_is_byte_identical_between_runs(tmp_path):
+    """Issue #29, 15: the same scene built in two processes saves the same .blend bytes.
+    stable_blend changes only the fields Blender fills from the clock (node identifiers, mesh
+    face-set seeds) and the screen edges' vertex pairs it orders by memory address (nothing
+    is rendered)."""
+    import gzip
+
+    env = dict(os.environ, PYTHONPATH=str(REPO / "src"))
+    runs = [tmp_path / "run0", tmp_path / "run1"]  # different folders: no path is kept in the file either
+    procs = []
+    for d in runs:  # the two processes at once
+        d.mkdir()
+        procs.append(subprocess.Popen([sys.executable, "-c", BUILD_AND_SAVE, str(d)], env=env,
+                                      stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True))
+    for proc, d in zip(procs, runs, strict=True):
+        _, err = proc.communicate(timeout=120)
+        assert proc.returncode == 0, err[-3000:]
+        assert sorted(p.name for p in d.iterdir()) == ["blender.blend", "t.blend"]  # no temporary file left
+    ours = [(d / "t.blend").read_bytes() for d in runs]
+    assert ours[0] == ours[1]
+    for d, saved in zip(runs, ours, strict=True):
+        raw = (d / "blender.blend").read_bytes()
+        stable = render.stable_blend(raw)
+        assert gzip.decompress(saved) == stable and len(stable) == len(raw)
+        blocks = render.blend_blocks(raw)
+        structs = render.blend_struct_fields(raw, next(b[4] for b in blocks if b[0] == b"DNA1"))
+        patched = {structs[b[1]][0] for b in blocks if raw[b[4]:b[4] + b[2]] != stable[b[4]:b[4] + b[2]]}
+        assert patched <= {"bNode", "Mesh", "ScrEdge"} and "bNode" in patched  # those fields, nothing else

@@ -103,6 +103,8 @@ def test_killed_run_completes_on_rerun_with_equal_outputs(reference, tmp_path, r
     for rel in expected:
         assert sha(d / rel) == sha(reference / rel), rel
     if rule == "turntable":
+        blend = "results/mini_part/render/whole.blend"  # issue #29, 15: the same scene bytes
+        assert sha(d / blend) == sha(reference / blend)
         a = read_image(d / "results/mini_part/render/whole_poster.png").astype(int)
         b = read_image(reference / "results/mini_part/render/whole_poster.png").astype(int)
         assert np.abs(a - b).mean() < 2.0
