@@ -684,6 +684,7 @@ CLOCK_FIELDS = (("bNode", "identifier"), ("Mesh", "face_sets_color_seed"))
 #: two vertices of each edge of the window layout. :func:`stable_blend` orders them by their
 #: (reproducible) value in the file; Blender sorts them again when it reads the file.
 ADDRESS_ORDERED = (("ScrEdge", "v1", "v2"),)
+_STABLE_STRUCTS = {f[0] for f in CLOCK_FIELDS + ADDRESS_ORDERED}
 _BHEAD = struct.Struct("<4siQqq")  # file format 1 (Blender 5): code, SDNA index, old address, length, count
 
 
@@ -750,8 +751,8 @@ def stable_blend(data: bytes) -> bytes:
     out, counter = bytearray(data), 0
     for _, sdna, length, count, offset in blocks:
         name, size, fields = structs[sdna] if 0 <= sdna < len(structs) else ("", 0, {})
-        if size * count > length:
-            continue
+        if name not in _STABLE_STRUCTS or size * count > length:
+            continue  # (the big blocks, a mesh's arrays, are none of these)
         for k in range(count):
             base = offset + k * size
             for struct_name, field in CLOCK_FIELDS:
