@@ -190,7 +190,7 @@ properties:
         type: object
         description: a named extra reconstruction (volume, mesh, renders) of the specimen
         properties:
-          mask_dir: {type: string, description: "folder of the dissection's own masks, applied on top of the specimen's"}
+          mask_dir: {type: string, description: "folder of the dissection's own masks, applied on top of the specimen's (it must exist; not in results/ or .snakemake/)"}
           slices:
             type: array
             items: {type: integer, minimum: 0}
