@@ -987,16 +987,19 @@ v = np.array([[0, 0, 0], [10, 0, 0], [0, 10, 0], [0, 0, 10]], float)
 f = np.array([[0, 1, 2], [0, 1, 3], [0, 2, 3], [1, 2, 3]])
 params = RenderParams(frames=4, resolution=[32, 32], samples=1, shadow_catcher=True)
 job = render.turntable_job([out / "t.ply"], (out / "t.mp4", out / "t.png", out / "t.blend"), params,
-                           render.checked_preset(params), [(0.8, 0.2, 0.1)], 0, 1)
+                           render.checked_preset(params), [(0.8, 0.2, 0.1)], 0, int(sys.argv[2]))
 render.build_scene([("t", v, f, (0.8, 0.2, 0.1))], render.SceneSettings.from_job(job))
 bpy.context.scene.frame_set(1)
 render._save_blend(out / "t.blend")
-bpy.ops.wm.save_as_mainfile(filepath=str(out / "blender.blend"), copy=True, compress=False)
+assert (bpy.context.scene.render.threads_mode, bpy.context.scene.render.threads) == ("FIXED", int(sys.argv[2]))
+with render._automatic_threads(bpy.context.scene):
+    bpy.ops.wm.save_as_mainfile(filepath=str(out / "blender.blend"), copy=True, compress=False)
 """
 
 
 def test_blend_is_byte_identical_between_runs(tmp_path):
-    """Issue #29, 15: the same scene built in two processes saves the same .blend bytes.
+    """Issue #29, 15: the same scene built in two processes (with 1 and 2 render threads)
+    saves the same .blend bytes.
     stable_blend changes only the fields Blender fills from the clock (node identifiers, mesh
     face-set seeds) and the screen edges' vertex pairs it orders by memory address (nothing
     is rendered)."""
@@ -1005,9 +1008,9 @@ def test_blend_is_byte_identical_between_runs(tmp_path):
     env = dict(os.environ, PYTHONPATH=str(REPO / "src"))
     runs = [tmp_path / "run0", tmp_path / "run1"]  # different folders: no path is kept in the file either
     procs = []
-    for d in runs:  # the two processes at once
+    for threads, d in enumerate(runs, start=1):  # the two processes at once, with 1 and 2 render threads
         d.mkdir()
-        procs.append(subprocess.Popen([sys.executable, "-c", BUILD_AND_SAVE, str(d)], env=env,
+        procs.append(subprocess.Popen([sys.executable, "-c", BUILD_AND_SAVE, str(d), str(threads)], env=env,
                                       stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True))
     for proc, d in zip(procs, runs, strict=True):
         _, err = proc.communicate(timeout=120)

@@ -769,16 +769,29 @@ def stable_blend(data: bytes) -> bytes:
     return bytes(out)
 
 
+@contextlib.contextmanager
+def _automatic_threads(scene):
+    """The scene set to Blender's automatic thread count for the while (the .blend then does
+    not depend on the job's threads, and opened elsewhere uses that machine's cores)."""
+    mode, threads = scene.render.threads_mode, scene.render.threads
+    scene.render.threads_mode, scene.render.threads = "AUTO", 1
+    try:
+        yield
+    finally:
+        scene.render.threads_mode, scene.render.threads = mode, threads
+
+
 def _save_blend(path: Path) -> None:
-    """Save the scene as ``path``, the same bytes for the same scene: saved uncompressed, the
-    clock's fields numbered (:func:`stable_blend`), then gzip-compressed with no time stamp
-    (Blender reads gzip .blend files; its own zstd compression is not in Python 3.13)."""
+    """Save the scene as ``path``, the same bytes for the same scene whatever the job's
+    threads: saved uncompressed (:func:`_automatic_threads`), the clock's fields numbered
+    (:func:`stable_blend`), then gzip-compressed with no time stamp (Blender reads gzip
+    .blend files; its own zstd compression is not in Python 3.13)."""
     import bpy
 
     with atomic_path(path) as tmp:
         raw = tmp.with_name(f"{tmp.stem}.raw.blend")
         try:
-            with _quiet():
+            with _quiet(), _automatic_threads(bpy.context.scene):
                 bpy.ops.wm.save_as_mainfile(filepath=str(raw), copy=True, compress=False)
             data = stable_blend(raw.read_bytes())
         finally:
