@@ -403,3 +403,16 @@ def test_decompression_bomb_png_is_refused_from_its_header(tmp_path):
         io.set_max_image_mpx(None)
     with pytest.raises(io.InputError, match="900 Mpx"):
         io.image_info(tmp_path / "s001.png")
+    # the BMP decoders (numpy for 24-bit, Pillow for 32-bit) keep to the same limit
+    from PIL import Image
+
+    Image.fromarray(_rgb()).save(tmp_path / "b24.bmp")
+    Image.fromarray(_rgb()).convert("RGBA").save(tmp_path / "b32.bmp")
+    try:
+        io.set_max_image_mpx(0.001)  # 1000 px: less than 40x30
+        for name in ("b24.bmp", "b32.bmp"):
+            with pytest.raises(io.InputError, match=r"b\d\d.bmp: its header says 40x30 px"):
+                io.read_image(tmp_path / name)
+    finally:
+        io.set_max_image_mpx(None)
+    assert io.read_image(tmp_path / "b24.bmp").shape == (30, 40, 3)
