@@ -705,7 +705,8 @@ def blend_blocks(data: bytes) -> list[tuple[bytes, int, int, int, int]]:
 
 def _dna_strings(data: bytes, p: int, tag: bytes) -> tuple[list[str], int]:
     """The NUL-terminated strings of a DNA1 section (``NAME``, ``TYPE``) at ``p``, and the offset after them."""
-    assert data[p:p + 4] == tag, tag
+    if data[p:p + 4] != tag:
+        raise ValueError(f"the .blend's DNA1 block has no {tag.decode()} section where expected")
     (n,), p, out = struct.unpack_from("<i", data, p + 4), p + 8, []
     for _ in range(n):
         end = data.index(b"\0", p)
@@ -732,7 +733,7 @@ def blend_struct_fields(data: bytes, dna_offset: int) -> list[tuple[str, int, di
             name = names[fn]
             size = 8 if name.startswith(("*", "(*")) else sizes[ft]
             size *= math.prod(int(d) for d in re.findall(r"\[(\d+)\]", name))
-            fields[re.sub(r"^[*(]+|[\[(].*$", "", name)] = (off, size)
+            fields[re.sub(r"^[*(]+|[\[()].*$", "", name)] = (off, size)  # *next, name[64], (*func)()
             off += size
         out.append((types[t], sizes[t], fields))
     return out
@@ -753,19 +754,16 @@ def stable_blend(data: bytes) -> bytes:
         name, size, fields = structs[sdna] if 0 <= sdna < len(structs) else ("", 0, {})
         if name not in _STABLE_STRUCTS or size * count > length:
             continue  # (the big blocks, a mesh's arrays, are none of these)
-        for k in range(count):
-            base = offset + k * size
-            for struct_name, field in CLOCK_FIELDS:
-                if name == struct_name and field in fields:
-                    at, width = fields[field]
-                    counter += 1
-                    out[base + at: base + at + width] = counter.to_bytes(width, "little")
-            for struct_name, a, b in ADDRESS_ORDERED:
-                if name == struct_name and a in fields and b in fields:
-                    (pa, wa), (pb, wb) = fields[a], fields[b]
-                    va, vb = bytes(out[base + pa: base + pa + wa]), bytes(out[base + pb: base + pb + wb])
-                    if wa == wb and int.from_bytes(va, "little") > int.from_bytes(vb, "little"):
-                        out[base + pa: base + pa + wa], out[base + pb: base + pb + wb] = vb, va
+        numbered = [fields[f] for s, f in CLOCK_FIELDS if s == name and f in fields]
+        ordered = [(fields[a], fields[b]) for s, a, b in ADDRESS_ORDERED if s == name and a in fields and b in fields]
+        for base in range(offset, offset + count * size, size):
+            for at, width in numbered:
+                counter += 1
+                out[base + at: base + at + width] = counter.to_bytes(width, "little")
+            for (pa, width), (pb, _) in ordered:
+                va, vb = bytes(out[base + pa: base + pa + width]), bytes(out[base + pb: base + pb + width])
+                if int.from_bytes(va, "little") > int.from_bytes(vb, "little"):
+                    out[base + pa: base + pa + width], out[base + pb: base + pb + width] = vb, va
     return bytes(out)
 
 
