@@ -234,3 +234,31 @@ def test_tomographic_inputs_list_their_data_and_refuse_masks(workdir):
     (workdir / "masks" / "s001.png").write_bytes(b"x")
     with pytest.raises(InputError, match="masks/ holds retouch masks|masks holds retouch masks"):
         _project(workdir, ["ct\tct.nhdr\t\t"], {"dissections": {"ct": {"part": {"mask_dir": "masks"}}}})
+
+
+HOSTILE = 'x"><img src=x onerror=alert(1)><!--<script ><svg onload=alert(2) >_0001.png'
+
+
+@pytest.mark.parametrize("bad", ["<script>_0002.png", HOSTILE, "mask"])
+def test_a_name_with_angle_brackets_is_refused_naming_the_file_and_the_rename(workdir, bad):
+    """Snakemake reads `<word>` in an input path as a path variable (UndefinedPathvarException
+    when it plans the jobs): the sheet check names the photo (or mask) and the rename."""
+    _photos(workdir / "raw", 3, 1)
+    if bad == "mask":
+        write_image(workdir / "retouch" / "a" / "<s002>.png", np.zeros((30, 50), np.uint8))
+        bad, what = "<s002>.png", "retouch mask"
+    else:
+        (workdir / "raw" / "s003.png").rename(workdir / "raw" / bad)
+        what = "photo"
+    with pytest.raises(InputError) as e:
+        _project(workdir, ["a\traw\t40\t40"])
+    msg = str(e.value)
+    assert msg.startswith(f"{workdir / 'specimens.tsv'}: specimen 'a': {what} ") and "\n" not in msg
+    assert bad in msg
+    assert "rename it without '<' and '>'" in msg and repr(bad.replace("<", "").replace(">", "")) in msg
+
+
+def test_a_raw_dir_with_angle_brackets_is_refused(workdir):
+    _photos(workdir / "<raw>", 3, 1)
+    with pytest.raises(InputError, match=r"specimen 'a': raw_dir '<raw>' has '<' or '>' in its name"):
+        _project(workdir, ["a\t<raw>\t40\t40"])

@@ -79,6 +79,20 @@ def list_raw_folder(folder: Path, *, any_suffix: bool = False) -> tuple[tuple[st
     return tuple(sorted(out))
 
 
+MARKUP_FIX = ("has '<' or '>' in its name, which Snakemake reads as a path variable and a web page as "
+              "markup; rename it without '<' and '>'")
+
+
+def has_markup(name: str) -> bool:
+    """Whether a file or folder name holds ``<`` or ``>`` (:meth:`Project.check_names`)."""
+    return "<" in name or ">" in name
+
+
+def strip_markup(name: str) -> str:
+    """A name without its ``<`` and ``>`` (the rename a check error suggests)."""
+    return name.replace("<", "").replace(">", "")
+
+
 def list_masks(folder) -> list[str]:
     """The retouch mask files of a folder (none if it does not exist), in name order."""
     d = Path(folder)
@@ -563,6 +577,7 @@ class Project:
         """Every check that needs more than the schemas, before any job runs; the first
         problem raises :class:`~grindstack.io.InputError` naming the file and the fix."""
         self.check_raw_dirs()
+        self.check_names()
         for sp in self.tomo:
             self.check_tomo(sp)
         self.check_dissections()
@@ -589,6 +604,23 @@ class Project:
                         else f"has 1 slice ({self.raw_files(sp)[0]})")
                 raise gio.InputError(f"{where} {what}; a stack needs at least 2 slices: add the photos "
                                      "or fix the raw_dir column")
+
+    def check_names(self) -> None:
+        """No ``<`` or ``>`` in a raw_dir, photo or mask name: Snakemake reads ``<word>`` in a
+        path as a path variable (it stops the plan with ``UndefinedPathvarException``) and a
+        page that shows the name would read it as markup."""
+        for sp, row in self.specimens.items():
+            if self.simulated_source(sp) is not None:
+                continue
+            where = f"{self.config['specimens']}: specimen {sp!r}"
+            if has_markup(row["raw_dir"]):
+                raise gio.InputError(f"{where}: raw_dir {row['raw_dir']!r} {MARKUP_FIX}")
+            photos = self.raw_files(sp) if Path(row["raw_dir"]).exists() else ()
+            named = [("photo", p) for p in photos] + [("retouch mask", p) for p in list_masks(self.mask_dir(sp))]
+            for what, path in named:
+                if has_markup(Path(path).name):
+                    raise gio.InputError(f"{where}: {what} {path!r} {MARKUP_FIX} "
+                                         f"(e.g. {strip_markup(Path(path).name)!r})")
 
     def check_tomo(self, sp: str) -> None:
         """A tomographic input is one aligned volume: no registration method, no masks."""

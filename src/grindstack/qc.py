@@ -18,7 +18,6 @@ are made by :func:`specimen_summary` and :func:`write_report` (rule ``qc``).
 from __future__ import annotations
 
 import base64
-import html
 import io
 import json
 import logging
@@ -31,6 +30,7 @@ import numpy as np
 from PIL import Image
 
 from grindstack.io import InputError, atomic_path, write_json
+from grindstack.pagetext import html_text
 
 LEVELS = ("ok", "warning", "error")
 _log = logging.getLogger("grindstack.qc")
@@ -203,15 +203,15 @@ def _thumb(path: Path, max_px: int = 360) -> str:
     """An inline ``<img>`` (base64 PNG, downsized) of ``path``, or a note when missing."""
     p = Path(path)
     if not p.is_file():
-        return f'<div class="missing">{html.escape(p.name)}: not made</div>'
+        return f'<div class="missing">{html_text(p.name)}: not made</div>'
     with Image.open(p) as im:
         im = im.convert("RGB")
         im.thumbnail((max_px, max_px))
         buf = io.BytesIO()
         im.save(buf, format="PNG", optimize=True)
     data = base64.b64encode(buf.getvalue()).decode("ascii")
-    return f'<figure><img src="data:image/png;base64,{data}" alt="{html.escape(p.name)}"><figcaption>' \
-           f'{html.escape(p.name)}</figcaption></figure>'
+    return f'<figure><img src="data:image/png;base64,{data}" alt="{html_text(p.name)}"><figcaption>' \
+           f'{html_text(p.name)}</figcaption></figure>'
 
 
 def _value(c: dict) -> str:
@@ -230,21 +230,21 @@ def write_report(summaries: list[dict], out_html: Path) -> None:
         for label, st in s["stages"].items():
             for c in st["checks"]:
                 colour = _COLOURS[c["level"]]
-                tip = html.escape(f"{label}: {c['name']} = {_value(c)} (limit {c['limit']})")
+                tip = html_text(f"{label}: {c['name']} = {_value(c)} (limit {c['limit']})")
                 lights.append(f'<span class="light" style="background:{colour}" title="{tip}"></span>'
-                              f'<span class="lab">{html.escape(c["name"])}<br><b>{html.escape(_value(c))}</b></span>')
+                              f'<span class="lab">{html_text(c["name"])}<br><b>{html_text(_value(c))}</b></span>')
                 if c["level"] == "ok" and c.get("message"):  # a decision on record (the method and why)
-                    fixes.append(f'<li class="ok"><b>{html.escape(label)}</b>: {html.escape(c["name"])} '
-                                 f'{html.escape(_value(c))}: {html.escape(c["message"])}</li>')
+                    fixes.append(f'<li class="ok"><b>{html_text(label)}</b>: {html_text(c["name"])} '
+                                 f'{html_text(_value(c))}: {html_text(c["message"])}</li>')
                 elif c["level"] != "ok":
                     text = c["message"] + (f"; {c['fix']}" if c.get("fix") else "")
                     if c["level"] == "error" and not c.get("strict", True):
                         text += " (qc.strict is false: the run went on)"
-                    fixes.append(f'<li class="{c["level"]}"><b>{html.escape(label)}</b>: {html.escape(text)}</li>')
+                    fixes.append(f'<li class="{c["level"]}"><b>{html_text(label)}</b>: {html_text(text)}</li>')
         thumbs = "".join(_thumb(Path(p)) for p in s["figures"].values())
         rows.append(
             f'<section><h2><span class="light big" style="background:{_COLOURS[s["level"]]}"></span>'
-            f'{html.escape(s["specimen"])}</h2><div class="lights">{"".join(lights)}</div>'
+            f'{html_text(s["specimen"])}</h2><div class="lights">{"".join(lights)}</div>'
             f'<ul class="fixes">{"".join(fixes)}'
             f'{"" if s["level"] != "ok" else "<li class=ok>no warnings or errors</li>"}</ul>'
             f'<div class="thumbs">{thumbs}</div></section>'

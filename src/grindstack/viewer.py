@@ -43,6 +43,7 @@ from grindstack.io import (
 from grindstack.mesh import decimate_mesh
 from grindstack.meshio import MeshPart, export_glb, read_glb, read_mesh, write_objects_glb
 from grindstack.omezarr import level_spacing_um, open_level, volume_display, z_blocks
+from grindstack.pagetext import html_text, script_code, script_json
 from grindstack.palette import linear_to_hex, object_colours
 from grindstack.video import window_frame
 
@@ -296,11 +297,6 @@ def _b64(data: bytes) -> str:
     return base64.b64encode(data).decode("ascii")
 
 
-def _script_safe(js: str) -> str:
-    """JavaScript safe to inline in ``<script>`` (no closing tag inside)."""
-    return js.replace("</script", "<\\/script")
-
-
 def page_meta(objects: list[MeshPart], layers: list[PhotoLayer], *, title: str, kind: str,
               orbit: dict[str, int] | None = None) -> dict:
     """The page's description of its content (read by ``app.js``).
@@ -360,21 +356,17 @@ def build_page(objects: list[MeshPart], layers: list[PhotoLayer], *, title: str,
         for k, jpeg in enumerate(lay.jpegs):
             images.append(f'<script type="text/plain" id="gs-img-{li}-{k}">{_b64(jpeg)}</script>')
     orbit = {o.name: int(len(o.faces)) for o in orbit_objects or []}
-    meta = json.dumps(page_meta(objects, layers, title=title, kind=kind, orbit=orbit), separators=(",", ":"))
+    meta = script_json(page_meta(objects, layers, title=title, kind=kind, orbit=orbit))
     parts = {
-        "@@TITLE@@": _html_escape(title),
-        "@@META@@": meta.replace("</", "<\\/"),
+        "@@TITLE@@": html_text(title),
+        "@@META@@": meta,
         "@@GLB@@": _b64(glb),
         "@@IMAGES@@": "\n".join(images),
-        "@@BUNDLE@@": _script_safe(BUNDLE.read_text(encoding="utf-8")),
-        "@@APP@@": _script_safe(APP_JS.read_text(encoding="utf-8")),
+        "@@BUNDLE@@": script_code(BUNDLE.read_text(encoding="utf-8")),
+        "@@APP@@": script_code(APP_JS.read_text(encoding="utf-8")),
     }
     # one pass over the template: what is put in is never searched for placeholders again
     return _PLACEHOLDER.sub(lambda m: parts[m.group(0)], PAGE_HTML.read_text(encoding="utf-8"))
-
-
-def _html_escape(text: str) -> str:
-    return text.replace("&", "&amp;").replace("<", "&lt;").replace(">", "&gt;").replace('"', "&quot;")
 
 
 def write_page(html: str, out_html: Path) -> None:
