@@ -29,7 +29,7 @@ from selenium import webdriver
 from selenium.webdriver import ActionChains
 from selenium.webdriver.chrome.service import Service
 
-from grindstack import palette, viewer
+from grindstack import pagetext, palette, viewer
 from grindstack.io import write_volume_tiff
 from grindstack.mesh import isosurface
 from grindstack.meshio import MeshPart, export_mesh, read_glb, read_mesh
@@ -41,6 +41,8 @@ CHROMEDRIVER = Path("/usr/bin/chromedriver")
 ARTEFACTS = Path(os.environ.get("GRINDSTACK_ARTEFACTS", REPO / "test-artefacts")) / "viewer"
 CANVAS_W, CANVAS_H = 800, 600
 PANEL_W = 260  # the layer panel left of the canvas (page.html)
+#: a photo name from issue #29: once it ended the page's data block and swallowed the page
+HOSTILE = 'x"><img src=x onerror=alert(1)><!--<script ><svg onload=alert(2) >_0001.png'
 
 
 # ----------------------------------------------------------------------------- no browser
@@ -146,6 +148,16 @@ def test_page_is_self_contained(tmp_path):
     assert meta["layers"][0]["n_positions"] == 5 and meta["objects"][0]["faces"] == 12
 
 
+def test_page_text_and_embedded_json_escape_a_hostile_name():
+    js = pagetext.script_json({"name": HOSTILE, "and": "a&b"})
+    assert js == ('{"name":"x\\"\\u003e\\u003cimg src=x onerror=alert(1)\\u003e\\u003c!--\\u003cscript '
+                  '\\u003e\\u003csvg onload=alert(2) \\u003e_0001.png","and":"a\\u0026b"}')
+    assert json.loads(js) == {"name": HOSTILE, "and": "a&b"}  # JSON.parse reads the same string back
+    assert pagetext.html_text(HOSTILE) == ("x&quot;&gt;&lt;img src=x onerror=alert(1)&gt;&lt;!--&lt;script &gt;"
+                                           "&lt;svg onload=alert(2) &gt;_0001.png")
+    assert pagetext.script_code("a('</script>')") == "a('<\\/script>')"
+
+
 # ----------------------------------------------------------------------------- browser
 
 
@@ -208,6 +220,27 @@ def settle(drv):
 
 def console_errors(drv) -> list[str]:
     return [e["message"] for e in drv.get_log("browser") if e["level"] == "SEVERE"]
+
+
+def test_a_page_of_hostile_names_reaches_ready_and_shows_them_as_text(browser, tmp_path):
+    """Every text the page carries (title, object name, slice names) holds markup that once
+    ended the page's data block: the page still loads, makes no element of it and shows it."""
+    v, f = _box((0, 0, 0), (1, 1, 1))
+    d = _registered(tmp_path)
+    lay = viewer.photo_layer(d / "slices", d / "transforms.tsv", name=HOSTILE, pixel_size_um=40, slice_spacing_um=50)
+    lay.slice_names = [f"{HOSTILE} {k}" for k in range(5)]
+    html = viewer.build_page([MeshPart(HOSTILE, v, f, (0.8, 0.72, 0.6, 1.0))], [lay], title=HOSTILE)
+    viewer.write_page(html, tmp_path / "viewer.html")
+    open_page(browser, tmp_path / "viewer.html")
+    assert browser.execute_script("return document.title") == f"{HOSTILE} — grindstack viewer (ready)"
+    # meta, glb, the 4 kept photos, three.js and the page's script; nothing made from the names
+    assert browser.execute_script("return document.querySelectorAll('script').length") == 8
+    assert browser.execute_script("return document.querySelectorAll('img, svg').length") == 0
+    assert browser.find_element("id", "gs-title").text == HOSTILE
+    assert browser.execute_script("return Object.keys(window.gsViewer.objects)") == [HOSTILE]
+    shown = browser.execute_async_script("const done = arguments[0]; window.gsViewer.setCut(true, 0.1).then(done)")
+    assert shown[0]["slice"] == f"{HOSTILE} 2" and shown[0]["layer"] == HOSTILE
+    assert console_errors(browser) == []
 
 
 # ----------------------------------------------------------------------------- the demo's page
