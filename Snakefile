@@ -30,11 +30,12 @@ rule all:
         P.all_targets(),
 
 
-# A short summary of every warning and error the stages' checks found (results/qc.html has
-# them all, with the figures).
+# A short summary: whether the run failed and in which rule (its log and the error), then
+# every warning and error the stages' checks found (results/qc.html has them all, with the
+# figures). `log` is Snakemake's own log file(s) of this run.
 onsuccess:
-    print_qc_summary()
+    print_run_summary(log, failed=False)
 
 
 onerror:
-    print_qc_summary()
+    print_run_summary(log, failed=True)

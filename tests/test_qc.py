@@ -22,6 +22,7 @@ from grindstack import register as R
 from grindstack import simulate as S
 from grindstack.io import InputError, discover_slices, read_image, write_image
 from grindstack.meshio import read_mesh
+from grindstack.pagetext import html_text
 from grindstack.params import MeshParams, RegisterParams
 from grindstack.volume import fossil_mode_excess, threshold_checks
 
@@ -233,10 +234,15 @@ def test_failure_evidence_is_cleared_after_a_success(demo_run, tmp_path):
     assert not (tmp_path / "failed").exists()
 
 
+HOSTILE = 'x"><img src=x onerror=alert(1)><!--<script ><svg onload=alert(2) >_0001.png'
+
+
 def test_qc_report_has_a_light_per_check_and_the_fixes(tmp_path):
     crop = tmp_path / "crop.json"
     crop.write_text(json.dumps({"qc": [qc.check("registration", "crop_share", 1.3, ">= 25 %", bad=True,
-                                                message="the crop is tiny", fix="use intensity").to_dict()]}))
+                                                message="the crop is tiny", fix="use intensity").to_dict(),
+                                       qc.check("registration", "jumps", 2, "<= 0", bad=True, level="warning",
+                                                message=f"slice {HOSTILE} jumps", fix="drop it").to_dict()]}))
     thr = tmp_path / "thr.json"
     thr.write_text(json.dumps({"qc": [qc.check("threshold", "fraction_above", 2.0, "..", bad=False).to_dict()]}))
     png = tmp_path / "fig.png"
@@ -245,8 +251,39 @@ def test_qc_report_has_a_light_per_check_and_the_fixes(tmp_path):
     assert s["level"] == "error" and s["stages"]["threshold"]["level"] == "ok"
     qc.write_report([s], tmp_path / "qc.html")
     page = (tmp_path / "qc.html").read_text()
-    assert page.count('class="light"') == 2 and "the crop is tiny; use intensity" in page
+    assert page.count('class="light"') == 3 and "the crop is tiny; use intensity" in page
+    # a slice name with markup is text on the page: no element made from it
+    assert f"slice {html_text(HOSTILE)} jumps; drop it" in page and "<img src=x" not in page and "<svg" not in page
     assert "data:image/png;base64," in page and "x.png: not made" in page
+
+
+SNAKEMAKE_LOG = """Error in rule register_datum:
+    message: None
+    jobid: 0
+    output: results/u/registered/plan/datum.json
+    log: results/logs/register_datum/u.log (check log file(s) for error details)
+Logfile results/logs/register_datum/u.log:
+"""
+
+
+def test_end_of_run_says_a_failed_run_failed_and_where(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # the job logs are relative to the workflow folder, where the hooks run
+    (tmp_path / "results" / "logs" / "register_datum").mkdir(parents=True)
+    (tmp_path / "results" / "logs" / "register_datum" / "u.log").write_text(
+        "2026-12-23 22:14:55,241 INFO grindstack.register_datum: start register_datum\n"
+        "2026-12-23 22:14:55,251 ERROR grindstack.register_datum: mixed image sizes: s001.png is 200x160\n")
+    smk_log = tmp_path / "run.snakemake.log"
+    smk_log.write_text(SNAKEMAKE_LOG)
+    results = tmp_path / "results"
+    failed = qc.end_of_run(results, ["u"], failed=True, snakemake_logs=[smk_log])
+    assert failed == ("grindstack: the run FAILED in rule register_datum (log results/logs/register_datum/u.log): "
+                      "mixed image sizes: s001.png is 200x160\n")
+    assert qc.failed_jobs([smk_log]) == [{"rule": "register_datum", "logs": ["results/logs/register_datum/u.log"]}]
+    assert qc.last_logged_error(results / "logs" / "register_datum" / "u.log") == "mixed image sizes: s001.png is 200x160"
+    smk_log.write_text("Exiting because a job execution failed.\n")  # no job reported: the Snakemake log
+    assert qc.end_of_run(results, ["u"], failed=True, snakemake_logs=[smk_log]) == \
+        f"grindstack: the run FAILED; see the Snakemake log {smk_log}\n"
+    assert qc.end_of_run(results, ["u"], failed=False) == "grindstack QC: no warnings or errors\n"
 
 
 # ----------------------------------------------------------------------------- scenarios, end to end

@@ -491,3 +491,40 @@ def test_exif_orientation_is_honoured_as_a_viewer_shows_it(tmp_path, caplog):
 
     with pytest.raises(InputError, match=r"IMG_4.jpg \(40x30\).*carry an EXIF orientation tag.*same way up"):
         check_slices(discover_slices(run))
+
+
+# issue #29: 9. a photo name with `<word>` in it; 14. the end-of-run summary of a failed run
+
+
+def _tiny_photos(folder: Path, names: list[str], heights: list[int]) -> None:
+    rng = np.random.default_rng(29)
+    for name, h in zip(names, heights, strict=True):
+        write_image(folder / name, rng.integers(0, 255, (h, 200, 3), dtype=np.uint8))
+
+
+@pytest.mark.slow
+def test_a_photo_name_with_a_path_variable_stops_the_plan_in_one_line(tmp_path):
+    """Snakemake reads `<script>` in an input path as a path variable and used to stop with
+    UndefinedPathvarException; the sheet check names the photo and the rename first."""
+    d = user_workdir(tmp_path, {"u": "photos"})
+    _tiny_photos(d / "photos", ["s001.png", "<script>_0002.png", "s003.png"], [160] * 3)
+    r = smk(d, "-n", check=False)
+    assert "Pathvar" not in r.stdout + r.stderr
+    assert one_line_error(r) == (
+        "grindstack: config/specimens.tsv: specimen 'u': photo 'photos/<script>_0002.png' has '<' or '>' in its "
+        "name, which Snakemake reads as a path variable and a web page as markup; rename it without '<' and '>' "
+        "(e.g. 'script_0002.png')")
+
+
+@pytest.mark.slow
+def test_a_run_that_fails_on_bad_input_says_so_and_where(tmp_path):
+    """A photo of another size stops register_datum before any check: the end-of-run summary
+    says the run failed, in which rule, its log and the error, and claims no clean QC."""
+    d = user_workdir(tmp_path, {"u": "photos"})
+    _tiny_photos(d / "photos", ["s001.png", "s002.png", "s003.png"], [160, 150, 160])
+    r = smk(d, "--cores", "1", "results/u/registered/plan/datum.json", check=False)
+    assert r.returncode != 0
+    out = r.stdout + r.stderr
+    assert ("grindstack: the run FAILED in rule register_datum (log results/logs/register_datum/u.log): mixed "
+            "image sizes: s001.png is 200x160 but s002.png (200x150)") in out
+    assert "no warnings or errors" not in out

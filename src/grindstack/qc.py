@@ -21,6 +21,7 @@ import base64
 import io
 import json
 import logging
+import re
 import shutil
 from collections.abc import Iterable
 from dataclasses import asdict, dataclass, replace
@@ -293,6 +294,63 @@ def run_summary(results: Path, specimens: Iterable[str]) -> list[str]:
             lines.append(f"{sp}:")
             lines.extend(dict.fromkeys(found))  # keep order, drop repeats
     return lines
+
+
+_FAILED_RULE = re.compile(r"^Error in rule (\S+):\s*$")
+_JOB_LOG = re.compile(r"^\s+log: (.*?)(?: \(check log file\(s\) for error details\))?\s*$")
+_LOGGED_ERROR = re.compile(r" (?:ERROR|CRITICAL) [\w.]+: (.*)$")
+
+
+def failed_jobs(snakemake_logs: Iterable[Path]) -> list[dict]:
+    """The jobs a run's Snakemake log files report as failed (``Error in rule <name>:``
+    blocks): ``{"rule", "logs" (the job's log files)}`` each, in the order reported."""
+    jobs: list[dict] = []
+    for path in snakemake_logs:
+        try:
+            text = Path(path).read_text(encoding="utf-8", errors="replace")
+        except OSError:
+            continue
+        for line in text.splitlines():
+            if m := _FAILED_RULE.match(line):
+                jobs.append({"rule": m.group(1), "logs": []})
+            elif jobs and not jobs[-1]["logs"] and (m := _JOB_LOG.match(line)):
+                jobs[-1]["logs"] = [s.strip() for s in m.group(1).split(",") if s.strip()]
+    return jobs
+
+
+def last_logged_error(log: Path) -> str | None:
+    """The message of the last ERROR line of a job's log (the one-line error), or None."""
+    try:
+        lines = Path(log).read_text(encoding="utf-8", errors="replace").splitlines()
+    except OSError:
+        return None
+    found = [m.group(1) for ln in lines if (m := _LOGGED_ERROR.search(ln))]
+    return found[-1] if found else None
+
+
+def end_of_run(results: Path, specimens: Iterable[str], *, failed: bool = False,
+               snakemake_logs: Iterable[Path] = ()) -> str:
+    """What a run prints when it ends (``onsuccess``/``onerror``): when it failed, that it
+    failed and where (each failed rule, its log and the error logged there); then the QC
+    warnings and errors (:func:`run_summary`), and "no warnings or errors" only after a run
+    that did not fail."""
+    out = []
+    if failed:
+        logs = [str(p) for p in snakemake_logs]
+        jobs = failed_jobs(logs)
+        for job in jobs:
+            where = f" (log {', '.join(job['logs'])})" if job["logs"] else ""
+            error = next((e for e in map(last_logged_error, job["logs"]) if e), None)
+            out.append(f"grindstack: the run FAILED in rule {job['rule']}{where}" + (f": {error}" if error else ""))
+        if not jobs:
+            out.append("grindstack: the run FAILED" + (f"; see the Snakemake log {logs[-1]}" if logs else ""))
+    lines = run_summary(Path(results), specimens)
+    if lines:
+        out.append("grindstack QC (details and figures: results/qc.html):")
+        out.extend(lines)
+    elif not failed:
+        out.append("grindstack QC: no warnings or errors")
+    return "\n".join(out) + "\n"
 
 
 def assembly_summary(name: str, placement_json: Path) -> dict:

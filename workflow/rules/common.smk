@@ -10,7 +10,7 @@ sys.path.insert(0, str(Path(workflow.basedir) / "src"))
 from grindstack.io import InputError  # noqa: E402
 from grindstack.project import RES, Project  # noqa: E402
 from grindstack.provenance import code_digest, data_digest  # noqa: E402
-from grindstack.qc import run_summary  # noqa: E402
+from grindstack.qc import end_of_run  # noqa: E402
 
 try:
     P = Project.load(config, Path(workflow.basedir) / "workflow" / "schemas")
@@ -97,10 +97,6 @@ def runtime_min(rule_name, key="specimen"):
     return lambda wc: P.runtime_min(rule_name, getattr(wc, key), getattr(wc, "slab", None))
 
 
-def print_qc_summary():
-    """End of a run: each specimen's QC warnings and errors, in a few lines."""
-    lines = run_summary(Path(RES), SPECIMENS)
-    if lines:
-        sys.stderr.write("grindstack QC (details and figures: results/qc.html):\n" + "\n".join(lines) + "\n")
-    else:
-        sys.stderr.write("grindstack QC: no warnings or errors\n")
+def print_run_summary(log, failed):
+    """End of a run: whether it failed and where, then each specimen's QC warnings and errors."""
+    sys.stderr.write(end_of_run(Path(RES), SPECIMENS, failed=failed, snakemake_logs=log or []))
