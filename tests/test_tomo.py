@@ -21,6 +21,7 @@ from grindstack import config as gcfg
 from grindstack import mesh as M
 from grindstack.io import InputError, read_image, read_volume_display, read_volume_tiff, tomo_kind
 from grindstack.params import ThresholdParams
+from grindstack.provenance import output_target, verify_provenance
 from grindstack.tomo import read_tomo, resolve_spacing
 from grindstack.tomo_volume import build_tomo_volume, prepare_tomo_array
 from grindstack.volume import choose_threshold
@@ -294,6 +295,21 @@ def test_stent_as_nrrd_and_tiff_gives_the_direct_array_surface(tmp_path):
 # ----------------------------------------------------------------------------- the workflow
 
 
+def test_verify_names_the_zarr_store_a_changed_input_went_into(tmp_path):
+    """A volume's provenance lists ``<recon>.ome.zarr/.zattrs`` first among its outputs;
+    Snakemake's --forcerun takes only outputs, so verify names the store (a directory output)."""
+    (tmp_path / "ct.nrrd").write_bytes(b"now")
+    prov = tmp_path / "results" / "sp" / "volume" / "whole.provenance.json"
+    prov.parent.mkdir(parents=True)
+    prov.write_text(json.dumps({"inputs": [{"path": "ct.nrrd", "sha256": "0" * 64}],
+                                "outputs": [{"path": "results/sp/volume/whole.ome.zarr/.zattrs"},
+                                            {"path": "results/sp/volume/whole.tif"}]}))
+    out = verify_provenance(tmp_path / "results", workdir=tmp_path)
+    assert out["differ"][0]["products"] == ["results/sp/volume/whole.ome.zarr"]
+    assert output_target("results/sp/volume/whole.tif") == "results/sp/volume/whole.tif"
+    assert output_target("results/sp/volume/slabs/whole/0000.zarr/0/c/0") == "results/sp/volume/slabs/whole/0000.zarr"
+
+
 def _smk(workdir, *args):
     cmd = [sys.executable, "-m", "snakemake", "-s", str(REPO / "Snakefile"), "--directory", str(workdir), *args]
     env = dict(os.environ, MPLBACKEND="Agg")
@@ -334,6 +350,14 @@ def test_workflow_meshes_dicom_nifti_and_nrrd_in_mm(tmp_path):
     assert any(i["path"].startswith("results/dcm/volume/whole.ome.zarr/") for i in prov["inputs"])
     html = (tmp_path / "results" / "dcm" / "viewer.html").read_text()
     assert html.count("slice 23") >= 1 and "slice 24" not in html
+    # a changed input: verify names the volume's store, an output that --forcerun accepts
+    write_nrrd(tmp_path / "ct.nrrd", (vol / 999.0).astype(np.float32), SPACING_MM)
+    v = subprocess.run([sys.executable, "-m", "grindstack", "verify"], cwd=tmp_path, capture_output=True, text=True)
+    assert v.returncode == 1 and "CHANGED: ct.nrrd differs" in v.stdout, v.stdout + v.stderr
+    forcerun = v.stdout[v.stdout.index("--forcerun"):].split()[1:]
+    assert forcerun == ["results/nrd/volume/whole.ome.zarr"], v.stdout
+    r = _smk(tmp_path, "-n", "--forcerun", *forcerun)
+    assert r.returncode == 0 and "tomo_volume" in r.stdout + r.stderr, r.stdout[-3000:] + r.stderr[-3000:]
     # a sheet spacing that disagrees with the header stops the job, naming both
     (tmp_path / "config" / "specimens.tsv").write_text(
         "specimen\traw_dir\tthreshold\tpixel_size_um\ndcm\tct_dicom\t-150\t500\n")

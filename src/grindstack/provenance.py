@@ -116,6 +116,17 @@ def file_sha256(path: Path, chunk: int = 1 << 20) -> str:
     return h.hexdigest()
 
 
+def output_target(path: str) -> str:
+    """The Snakemake output a recorded output file belongs to: the file itself, or the
+    ``.zarr`` store (a ``directory()`` output) it lies in: ``results/sp/volume/whole.ome.zarr``
+    for ``results/sp/volume/whole.ome.zarr/.zattrs`` (``--forcerun`` takes outputs only)."""
+    parts = Path(path).parts
+    for i, part in enumerate(parts[:-1]):
+        if part.endswith(".zarr"):
+            return str(Path(*parts[: i + 1]))
+    return str(path)
+
+
 def verify_provenance(results: Path = Path("results"), *, workdir: Path = Path(".")) -> dict:
     """Compare the SHA-256 recorded for every input in the ``*.provenance.json`` files under
     ``results`` with the files as they are now (paths relative to ``workdir``, the
@@ -137,7 +148,8 @@ def verify_provenance(results: Path = Path("results"), *, workdir: Path = Path("
                                  "recorded_in": [str(prov)], "products": []}
             continue
         outs = [o.get("path") for o in rec.get("outputs", []) if isinstance(o, dict)]
-        product = rec.get("product") or (outs[0] if outs else str(prov).removesuffix(".provenance.json"))
+        product = rec.get("product") or (output_target(outs[0]) if outs
+                                          else str(prov).removesuffix(".provenance.json"))
         for path, sha in inputs:
             f = Path(path) if Path(path).is_absolute() else workdir / path
             if path not in now:
@@ -179,7 +191,8 @@ def write_provenance(path: Path, *, inputs, params: dict, outputs=(), extra: dic
     ``inputs`` and ``outputs`` are files or folders (folders are listed file by file);
     inputs get checksums, outputs their names and sizes. ``extra`` adds keys; ``product``
     among them names the output that ``verify`` tells the user to remake (default: the first
-    output file; a folder output such as a slab store is named this way).
+    output file, or the ``.zarr`` store it lies in, :func:`output_target`; another folder
+    output is named this way).
     """
     record = {
         "created": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
