@@ -3,7 +3,11 @@ ones below, there is no import cycle, imports are absolute and at module top, an
 ``code_digest`` covers every module its stage imports."""
 
 import ast
+import json
+import os
 import re
+import shutil
+import subprocess
 import sys
 from pathlib import Path
 
@@ -153,6 +157,48 @@ def test_code_digest_covers_the_c_source_of_the_warp_kernel(tmp_path, monkeypatc
     assert module_closure("top") == ["_warp", "top"] and before != after
 
 
+def _source_copy(root: Path) -> Path:
+    """The package's sources and the rule scripts, copied under ``root`` as a clone has them."""
+    (root / "src").mkdir(parents=True)
+    shutil.copytree(SRC, root / "src" / "grindstack", ignore=shutil.ignore_patterns("__pycache__", "*.so"))
+    shutil.copytree(SRC.parents[1] / "workflow" / "scripts", root / "workflow" / "scripts")
+    return root
+
+
+_DIGESTS = """
+import json, sys
+from pathlib import Path
+from grindstack import provenance as p
+def digest():
+    p.code_digest.cache_clear(); p.module_imports.cache_clear()
+    return p.code_digest("register", script="register_datum")
+out = {"src": str(p.SRC), "digest": digest()}
+if sys.argv[1:] == ["edit"]:
+    with open(p.SRC / "geometry.py", "a") as fh:
+        fh.write("# changed\\n")
+    out["module_edited"] = digest()
+    with open(p.SCRIPTS / "register_datum.py", "a") as fh:
+        fh.write("# changed\\n")
+    out["script_edited"] = digest()
+print(json.dumps(out))
+"""
+
+
+def test_code_digest_is_the_same_from_a_copy_elsewhere_and_follows_its_edits(tmp_path):
+    """A clone at another path (results/ and .snakemake/ copied along) must not rerun: the
+    digest of the copy that is imported depends on contents only, and still changes with them."""
+    runs = {}
+    for name, root, args in (("a", tmp_path / "a", []), ("b", tmp_path / "deeper" / "b c", ["edit"])):
+        src = _source_copy(root) / "src"
+        r = subprocess.run([sys.executable, "-c", _DIGESTS, *args], capture_output=True, text=True,
+                           env=dict(os.environ, PYTHONPATH=str(src)), cwd=tmp_path)
+        assert r.returncode == 0, r.stderr
+        runs[name] = json.loads(r.stdout)
+        assert runs[name]["src"] == str(src / "grindstack")  # the copy itself was imported
+    assert runs["a"]["digest"] == runs["b"]["digest"] == code_digest("register", script="register_datum")
+    assert len({runs["b"]["digest"], runs["b"]["module_edited"], runs["b"]["script_edited"]}) == 3
+
+
 def _imports_by_parsing(module: str) -> set[str]:
     tree = ast.parse((SRC / f"{module}.py").read_text(encoding="utf-8"))
     found = set()
@@ -178,14 +224,21 @@ SCRIPTS = RULES.parent / "scripts"
 
 
 def _rules_with_digest_and_script() -> list[tuple[str, str, str]]:
-    """``(rule, digest module, script)`` of every rule that has both."""
-    found = []
+    """``(rule, digest module, script)`` of every rule that has both; the digest covers that
+    script too (``code_digest(module, script=...)``)."""
+    found, wrong = [], []
     for smk in sorted(RULES.glob("*.smk")):
         for block in re.split(r"^rule ", smk.read_text(encoding="utf-8"), flags=re.M)[1:]:
-            digest = re.search(r'code=code_digest\("(\w+)"\)', block)
+            digest = re.search(r'code=code_digest\("(\w+)"(?:, script="(\w+)")?\)', block)
             script = re.search(r'"\.\./scripts/(\w+)\.py"', block)
             if digest and script:
                 found.append((block.split(":")[0], digest.group(1), script.group(1)))
+                if digest.group(2) != script.group(1):
+                    wrong.append(f"{block.split(':')[0]}: code_digest(script={digest.group(2)!r}), runs {script.group(1)}")
+            elif script:
+                wrong.append(f"{block.split(':')[0]}: runs {script.group(1)}.py without a code_digest parameter")
+    assert not wrong, "each rule's code parameter must cover its own script (no Snakemake code trigger): " + \
+        "; ".join(wrong)
     return found
 
 

@@ -528,3 +528,34 @@ def test_a_run_that_fails_on_bad_input_says_so_and_where(tmp_path):
     assert ("grindstack: the run FAILED in rule register_datum (log results/logs/register_datum/u.log): mixed "
             "image sizes: s001.png is 200x160 but s002.png (200x150)") in out
     assert "no warnings or errors" not in out
+
+
+# issue #29, 16: results/ and .snakemake/ copied into another clone of the same commit
+
+
+@pytest.mark.slow
+def test_a_project_moved_to_another_clone_does_not_rerun(tmp_path):
+    """The clone's files all have fresh times (as `git clone` gives them); the workflow
+    folder is copied with its times (`cp -a`). Snakemake's own code trigger, which compares
+    a script's time with its outputs', would rerun everything; the profile turns it off and
+    the rules' code digests (contents, not paths) agree."""
+    d = user_workdir(tmp_path, {"u": "photos"})
+    _tiny_photos(d / "photos", ["s001.png", "s002.png", "s003.png"], [160] * 3)
+    target = "results/u/registered/plan/datum.json"
+    smk(d, "--cores", "1", target)
+    clone = tmp_path / "clone"
+    clone.mkdir()
+    shutil.copy(REPO / "Snakefile", clone / "Snakefile")
+    for part in ("workflow", "src", "profiles"):
+        shutil.copytree(REPO / part, clone / part, copy_function=shutil.copy,
+                        ignore=shutil.ignore_patterns("__pycache__"))
+    moved = tmp_path / "moved"
+    shutil.copytree(d, moved)  # copy2: the times are kept
+    cmd = [sys.executable, "-m", "snakemake", "-s", str(clone / "Snakefile"), "--directory", str(moved), "-n", target]
+    env = dict(os.environ, MPLBACKEND="Agg")
+    r = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=moved)
+    assert r.returncode == 0 and "Nothing to be done" in r.stdout + r.stderr, r.stdout + r.stderr
+    # the case it guards: with Snakemake's code trigger the copy reruns register_datum
+    r = subprocess.run([*cmd, "--rerun-triggers", "mtime", "params", "input", "software-env", "code"],
+                       capture_output=True, text=True, env=env, cwd=moved)
+    assert "Code has changed since last execution" in r.stdout + r.stderr, r.stdout + r.stderr

@@ -14,3 +14,8 @@ default-resources:
   slurm_partition: "your_partition"
   mem_mb: 2000
   runtime: 60
+# No `code` trigger: Snakemake's compares each script's modification time with its outputs',
+# so a clone (fresh times) given a copy of results/ and .snakemake/ would rerun everything.
+# Each rule's `code` parameter (its modules and its script, by content) reruns what a changed
+# script or algorithm made instead.
+rerun-triggers: [mtime, params, input, software-env]

@@ -34,6 +34,8 @@ PACKAGES = (
     "snakemake",
 )
 SRC = Path(__file__).resolve().parent
+#: the rule scripts of the workflow this package belongs to (the workflow imports its own src/)
+SCRIPTS = SRC.parents[1] / "workflow" / "scripts"
 
 
 _IMPORT_RE = re.compile(
@@ -84,15 +86,25 @@ def module_closure(*names: str) -> list[str]:
 
 
 @functools.cache
-def code_digest(*modules: str) -> str:
+def code_digest(*modules: str, script: str | None = None) -> str:
     """SHA-256 (first 16 hex digits) of the source of ``grindstack.<module>`` and of every
     grindstack module it imports (the import graph, :func:`module_closure`): a rule gives its
     stage module, and a changed helper anywhere below it reruns what the rule made (the C
-    source of a compiled extension it imports included)."""
+    source of a compiled extension it imports included). ``script`` adds the rule's own
+    script, ``workflow/scripts/<script>.py`` beside the package's ``src/``.
+
+    Only names and file contents go in, never a path or a time: a project moved or cloned
+    elsewhere (its ``results/`` and ``.snakemake/`` copied along) has the same digests. The
+    workflow profiles turn Snakemake's own ``code`` trigger off (it compares the script's
+    modification time, which a fresh clone resets), so this digest is what reruns a rule
+    whose script changed."""
     h = hashlib.sha256()
     for name in module_closure(*modules):
         h.update(name.encode())
         h.update(_source(name).read_bytes())
+    if script is not None:
+        h.update(f"script {script}".encode())
+        h.update((SCRIPTS / f"{script}.py").read_bytes())
     return h.hexdigest()[:16]
 
 

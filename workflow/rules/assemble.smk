@@ -22,7 +22,7 @@ rule assemble:
         gap_mm=lambda wc: config["assemblies"][wc.assembly]["gap_mm"],
         icp_refine=lambda wc: config["assemblies"][wc.assembly]["icp_refine"],
         mesh=lambda wc: P.assembly_mesh_params(wc.assembly),
-        code=code_digest("assemble"),
+        code=code_digest("assemble", script="assemble"),
     log:
         f"{RES}/logs/assemble/{{assembly}}.log",
     benchmark:
@@ -51,7 +51,7 @@ rule assembly_turntable:
         provenance=f"{RES}/assemblies/{{assembly}}/render/turntable.provenance.json",
     params:
         render=P.render_params(),
-        code=code_digest("render"),
+        code=code_digest("render", script="turntable"),
     log:
         f"{RES}/logs/assembly_turntable/{{assembly}}.log",
     benchmark:

@@ -28,7 +28,7 @@ rule mesh:
         mesh=lambda wc: PARAMS[wc.specimen]["mesh"],
         qc=config["qc"],
         qc_failed_dir=lambda wc: f"{RES}/{wc.specimen}/qc/failed/mesh_{wc.recon}",
-        code=code_digest("mesh"),
+        code=code_digest("mesh", script="mesh"),
     log:
         f"{RES}/logs/mesh/{{specimen}}/{{recon}}.log",
     benchmark:

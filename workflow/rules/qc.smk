@@ -18,7 +18,7 @@ rule qc_specimen:
         json=f"{RES}/{{specimen}}/qc.json",
     params:
         recons=lambda wc: P.recons(wc.specimen),
-        code=code_digest("qc"),
+        code=code_digest("qc", script="qc_specimen"),
     log:
         f"{RES}/logs/qc/{{specimen}}.log",
     benchmark:
@@ -40,7 +40,7 @@ rule qc_report:
         html=report(f"{RES}/qc.html", caption="../report/qc.rst", category="0 Quality control"),
     params:
         assemblies=list(config["assemblies"]),
-        code=code_digest("qc"),
+        code=code_digest("qc", script="qc_report"),
     log:
         f"{RES}/logs/qc/report.log",
     benchmark:

@@ -24,7 +24,7 @@ rule register_datum:
         raw_digest=lambda wc: P.raw_digest(wc.specimen),
         discovery=lambda wc: PARAMS[wc.specimen]["discovery"],
         register=lambda wc: PARAMS[wc.specimen]["register"],
-        code=code_digest("register"),
+        code=code_digest("register", script="register_datum"),
     log:
         f"{RES}/logs/register_datum/{{specimen}}.log",
     benchmark:
@@ -54,7 +54,7 @@ rule register_fit:
         discovery=lambda wc: PARAMS[wc.specimen]["discovery"],
         register=lambda wc: PARAMS[wc.specimen]["register"],
         positions=register_slab_positions,
-        code=code_digest("register"),
+        code=code_digest("register", script="register_fit"),
     log:
         f"{RES}/logs/register_fit/{{specimen}}/{{slab}}.log",
     benchmark:
@@ -97,7 +97,7 @@ rule register_plan:
         discovery=lambda wc: PARAMS[wc.specimen]["discovery"],
         register=lambda wc: PARAMS[wc.specimen]["register"],
         qc_failed_dir=lambda wc: f"{RES}/{wc.specimen}/qc/failed/register",
-        code=code_digest("register"),
+        code=code_digest("register", script="register_plan"),
     log:
         f"{RES}/logs/register_plan/{{specimen}}.log",
     benchmark:
@@ -127,7 +127,7 @@ rule register_warp:
         raw_digest=lambda wc: P.raw_digest(wc.specimen),
         discovery=lambda wc: PARAMS[wc.specimen]["discovery"],
         positions=register_slab_positions,
-        code=code_digest("register"),
+        code=code_digest("register", script="register_warp"),
     log:
         f"{RES}/logs/register_warp/{{specimen}}/{{slab}}.log",
     benchmark:
@@ -165,7 +165,7 @@ rule register:
         register=lambda wc: PARAMS[wc.specimen]["register"],
         qc=config["qc"],
         qc_failed_dir=lambda wc: f"{RES}/{wc.specimen}/qc/failed/register",
-        code=code_digest("register"),
+        code=code_digest("register", script="register"),
     log:
         f"{RES}/logs/register/{{specimen}}.log",
     benchmark:

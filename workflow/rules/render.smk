@@ -24,7 +24,7 @@ rule turntable:
     params:
         render=P.render_params(),
         colours=lambda wc: P.turntable_colours(wc.specimen, wc.recon),  # a dissection in its object colour
-        code=code_digest("render"),
+        code=code_digest("render", script="turntable"),
     log:
         f"{RES}/logs/turntable/{{specimen}}/{{recon}}.log",
     benchmark:
@@ -55,7 +55,7 @@ rule xray:
     params:
         xray=P.xray_params(),
         keep_radius_vox=lambda wc: P.keep_radius_vox(wc.specimen),
-        code=code_digest("xray"),
+        code=code_digest("xray", script="xray"),
     log:
         f"{RES}/logs/xray/{{specimen}}/{{recon}}.log",
     benchmark:
@@ -83,7 +83,7 @@ rule side_by_side:
         provenance=f"{RES}/{{specimen}}/render/{{recon}}_side_by_side.provenance.json",
     params:
         fps=config["render"]["fps"],
-        code=code_digest("video"),
+        code=code_digest("video", script="side_by_side"),
     log:
         f"{RES}/logs/side_by_side/{{specimen}}/{{recon}}.log",
     benchmark:
@@ -113,7 +113,7 @@ rule assembly_xray:
         xray=P.xray_params(),
         part_names=lambda wc: [p["name"] for p in P.assembly_parts(wc.assembly)],
         keep_radius_vox=lambda wc: [P.keep_radius_vox(sp) for _, _, sp, _ in P.assembly_part_specs(wc.assembly)],
-        code=code_digest("xray"),
+        code=code_digest("xray", script="assembly_xray"),
     log:
         f"{RES}/logs/assembly_xray/{{assembly}}.log",
     benchmark:
@@ -140,7 +140,7 @@ rule assembly_side_by_side:
         provenance=f"{RES}/assemblies/{{assembly}}/render/side_by_side.provenance.json",
     params:
         fps=config["render"]["fps"],
-        code=code_digest("video"),
+        code=code_digest("video", script="side_by_side"),
     log:
         f"{RES}/logs/assembly_side_by_side/{{assembly}}.log",
     benchmark:

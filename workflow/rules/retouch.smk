@@ -16,7 +16,7 @@ rule retouch_templates:
         provenance=f"{RES}/{{specimen}}/retouch_templates.provenance.json",
     params:
         volume=lambda wc: PARAMS[wc.specimen]["volume"],
-        code=code_digest("retouch"),
+        code=code_digest("retouch", script="retouch_templates"),
     log:
         f"{RES}/logs/retouch_templates/{{specimen}}.log",
     benchmark:

@@ -10,7 +10,7 @@ rule simulate:
         provenance=f"{RES}/simulated/{{sim}}.provenance.json",
     params:
         cfg=lambda wc: config["simulate"][wc.sim],
-        code=code_digest("simulate"),
+        code=code_digest("simulate", script="simulate"),
     log:
         f"{RES}/logs/simulate/{{sim}}.log",
     benchmark:

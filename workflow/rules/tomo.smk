@@ -25,7 +25,7 @@ rule tomo_volume:
         register_method=lambda wc: PARAMS[wc.specimen]["register"]["method"],
         window=lambda wc: TOMO[wc.specimen]["window"],
         dissection=lambda wc: P.dissection(wc.specimen, wc.recon),
-        code=code_digest("tomo_volume"),
+        code=code_digest("tomo_volume", script="tomo_volume"),
     log:
         f"{RES}/logs/tomo_volume/{{specimen}}/{{recon}}.log",
     benchmark:
@@ -54,7 +54,7 @@ rule tomo_video:
         provenance=f"{RES}/{{specimen}}/video/slices.provenance.json",
     params:
         video=lambda wc: PARAMS[wc.specimen]["video"],
-        code=code_digest("video"),
+        code=code_digest("video", script="tomo_video"),
     log:
         f"{RES}/logs/tomo_video/{{specimen}}.log",
     benchmark:

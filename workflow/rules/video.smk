@@ -19,7 +19,7 @@ rule slice_video:
         provenance=f"{RES}/{{specimen}}/video/slices.provenance.json",
     params:
         video=lambda wc: PARAMS[wc.specimen]["video"],
-        code=code_digest("video"),
+        code=code_digest("video", script="slice_video"),
     log:
         f"{RES}/logs/slice_video/{{specimen}}.log",
     benchmark:
@@ -46,7 +46,7 @@ rule raw_video:
         raw_digest=lambda wc: P.raw_digest(wc.specimen),
         discovery=lambda wc: PARAMS[wc.specimen]["discovery"],
         video=lambda wc: PARAMS[wc.specimen]["video"],
-        code=code_digest("video"),
+        code=code_digest("video", script="slice_video"),
     log:
         f"{RES}/logs/raw_video/{{specimen}}.log",
     benchmark:

@@ -21,7 +21,7 @@ rule objects:
     params:
         recons=lambda wc: P.recons(wc.specimen),
         colours=lambda wc: P.specimen_colours(wc.specimen),
-        code=code_digest("viewer"),
+        code=code_digest("viewer", script="viewer"),
     log:
         f"{RES}/logs/objects/{{specimen}}.log",
     benchmark:
@@ -51,7 +51,7 @@ rule viewer_page:
         viewer=config["viewer"],
         units=lambda wc: PARAMS[wc.specimen]["units"],
         assets=data_digest("viewer_page", "vendor"),
-        code=code_digest("viewer"),
+        code=code_digest("viewer", script="viewer"),
     log:
         f"{RES}/logs/viewer/{{specimen}}.log",
     benchmark:
@@ -80,7 +80,7 @@ rule assembly_viewer_page:
         viewer=config["viewer"],
         runs=lambda wc: P.assembly_viewer_runs(wc.assembly),
         assets=data_digest("viewer_page", "vendor"),
-        code=code_digest("viewer"),
+        code=code_digest("viewer", script="viewer"),
     log:
         f"{RES}/logs/viewer/assembly_{{assembly}}.log",
     benchmark:

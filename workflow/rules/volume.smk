@@ -23,7 +23,7 @@ rule volume_slab:
         units=lambda wc: PARAMS[wc.specimen]["units"],
         mask_dir=lambda wc: str(P.mask_dir(wc.specimen)),
         dissection=lambda wc: P.dissection(wc.specimen, wc.recon),
-        code=code_digest("volume"),
+        code=code_digest("volume", script="volume_slab"),
     log:
         f"{RES}/logs/volume_slab/{{specimen}}/{{recon}}/{{slab}}.log",
     benchmark:
@@ -53,7 +53,7 @@ rule volume:
         volume=lambda wc: PARAMS[wc.specimen]["volume"],
         units=lambda wc: PARAMS[wc.specimen]["units"],
         dissection=lambda wc: P.dissection(wc.specimen, wc.recon),
-        code=code_digest("volume"),
+        code=code_digest("volume", script="volume"),
     log:
         f"{RES}/logs/volume/{{specimen}}/{{recon}}.log",
     benchmark:
@@ -90,7 +90,7 @@ rule threshold:
         threshold=lambda wc: PARAMS[wc.specimen]["threshold"],
         qc=config["qc"],
         qc_failed_dir=lambda wc: f"{RES}/{wc.specimen}/qc/failed/threshold",
-        code=code_digest("volume"),
+        code=code_digest("volume", script="threshold"),
     log:
         f"{RES}/logs/threshold/{{specimen}}.log",
     benchmark:
