@@ -262,3 +262,14 @@ def test_a_raw_dir_with_angle_brackets_is_refused(workdir):
     _photos(workdir / "<raw>", 3, 1)
     with pytest.raises(InputError, match=r"specimen 'a': raw_dir '<raw>' has '<' or '>' in its name"):
         _project(workdir, ["a\t<raw>\t40\t40"])
+
+
+def test_an_assembly_name_with_markup_is_refused(workdir):
+    """An assembly's name is a folder of results/assemblies/, a page title and a report
+    caption: like specimen ids, letters, digits, '.', '_' and '-' only."""
+    for sp in ("a", "b"):
+        _photos(workdir / sp, 3, ord(sp))
+    parts = {"parts": [{"part": "a"}, {"part": "b"}]}
+    with pytest.raises(InputError) as e:
+        _project(workdir, ["a\ta\t40\t40", "b\tb\t40\t40"], {"assemblies": {'x"><img src=x>': parts}})
+    assert "assemblies" in str(e.value) and "a name of letters, digits, '.', '_' and '-'" in str(e.value)

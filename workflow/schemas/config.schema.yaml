@@ -271,6 +271,9 @@ properties:
   assemblies:
     type: object
     description: part/counterpart assemblies, by name (results/assemblies/<name>/)
+    propertyNames:
+      pattern: "^[A-Za-z0-9][A-Za-z0-9._-]*$"
+      x-expected: "a name of letters, digits, '.', '_' and '-' that starts with a letter or digit (it is a folder of results/assemblies/ and a page title)"
     additionalProperties:
       type: object
       description: one assembly of different grinding runs, merged into one model
