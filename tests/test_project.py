@@ -286,3 +286,42 @@ def test_inputs_beside_the_outputs_and_the_simulators_own_are_accepted(workdir):
                  {"simulate": {"demo": {"seed": 1, "n_slices": 6, "height": 64, "width": 64,
                                             "pixel_size_um": 40, "slice_spacing_um": 40}}})
     assert p.simulated_source("demo_part") == "demo" and p.raw_files("a")
+
+
+HOSTILE = 'x"><img src=x onerror=alert(1)><!--<script ><svg onload=alert(2) >_0001.png'
+
+
+@pytest.mark.parametrize("bad", ["<script>_0002.png", HOSTILE, "mask"])
+def test_a_name_with_angle_brackets_is_refused_naming_the_file_and_the_rename(workdir, bad):
+    """Snakemake reads `<word>` in an input path as a path variable (UndefinedPathvarException
+    when it plans the jobs): the sheet check names the photo (or mask) and the rename."""
+    _photos(workdir / "raw", 3, 1)
+    if bad == "mask":
+        write_image(workdir / "retouch" / "a" / "<s002>.png", np.zeros((30, 50), np.uint8))
+        bad, what = "<s002>.png", "retouch mask"
+    else:
+        (workdir / "raw" / "s003.png").rename(workdir / "raw" / bad)
+        what = "photo"
+    with pytest.raises(InputError) as e:
+        _project(workdir, ["a\traw\t40\t40"])
+    msg = str(e.value)
+    assert msg.startswith(f"{workdir / 'specimens.tsv'}: specimen 'a': {what} ") and "\n" not in msg
+    assert bad in msg
+    assert "rename it without '<' and '>'" in msg and repr(bad.replace("<", "").replace(">", "")) in msg
+
+
+def test_a_raw_dir_with_angle_brackets_is_refused(workdir):
+    _photos(workdir / "<raw>", 3, 1)
+    with pytest.raises(InputError, match=r"specimen 'a': raw_dir '<raw>' has '<' or '>' in its name"):
+        _project(workdir, ["a\t<raw>\t40\t40"])
+
+
+def test_an_assembly_name_with_markup_is_refused(workdir):
+    """An assembly's name is a folder of results/assemblies/, a page title and a report
+    caption: like specimen ids, letters, digits, '.', '_' and '-' only."""
+    for sp in ("a", "b"):
+        _photos(workdir / sp, 3, ord(sp))
+    parts = {"parts": [{"part": "a"}, {"part": "b"}]}
+    with pytest.raises(InputError) as e:
+        _project(workdir, ["a\ta\t40\t40", "b\tb\t40\t40"], {"assemblies": {'x"><img src=x>': parts}})
+    assert "assemblies" in str(e.value) and "a name of letters, digits, '.', '_' and '-'" in str(e.value)

@@ -503,3 +503,71 @@ def test_raw_dir_inside_the_results_fails_at_parse_time(tmp_path):
     msg = one_line_error(smk(d, "-n", check=False))
     assert "specimen 'again': raw_dir 'results/mini_part/registered/slices' lies inside results/" in msg
     assert "copy those files to a folder outside results/" in msg
+
+
+# issue #29: 9. a photo name with `<word>` in it; 14. the end-of-run summary of a failed run
+
+
+def _tiny_photos(folder: Path, names: list[str], heights: list[int]) -> None:
+    rng = np.random.default_rng(29)
+    for name, h in zip(names, heights, strict=True):
+        write_image(folder / name, rng.integers(0, 255, (h, 200, 3), dtype=np.uint8))
+
+
+@pytest.mark.slow
+def test_a_photo_name_with_a_path_variable_stops_the_plan_in_one_line(tmp_path):
+    """Snakemake reads `<script>` in an input path as a path variable and used to stop with
+    UndefinedPathvarException; the sheet check names the photo and the rename first."""
+    d = user_workdir(tmp_path, {"u": "photos"})
+    _tiny_photos(d / "photos", ["s001.png", "<script>_0002.png", "s003.png"], [160] * 3)
+    r = smk(d, "-n", check=False)
+    assert "Pathvar" not in r.stdout + r.stderr
+    assert one_line_error(r) == (
+        "grindstack: config/specimens.tsv: specimen 'u': photo 'photos/<script>_0002.png' has '<' or '>' in its "
+        "name, which Snakemake reads as a path variable and a web page as markup; rename it without '<' and '>' "
+        "(e.g. 'script_0002.png')")
+
+
+@pytest.mark.slow
+def test_a_run_that_fails_on_bad_input_says_so_and_where(tmp_path):
+    """A photo of another size stops register_datum before any check: the end-of-run summary
+    says the run failed, in which rule, its log and the error, and claims no clean QC."""
+    d = user_workdir(tmp_path, {"u": "photos"})
+    _tiny_photos(d / "photos", ["s001.png", "s002.png", "s003.png"], [160, 150, 160])
+    r = smk(d, "--cores", "1", "results/u/registered/plan/datum.json", check=False)
+    assert r.returncode != 0
+    out = r.stdout + r.stderr
+    assert ("grindstack: the run FAILED in rule register_datum (log results/logs/register_datum/u.log): mixed "
+            "image sizes: s001.png is 200x160 but s002.png (200x150)") in out
+    assert "no warnings or errors" not in out
+
+
+# issue #29, 16: results/ and .snakemake/ copied into another clone of the same commit
+
+
+@pytest.mark.slow
+def test_a_project_moved_to_another_clone_does_not_rerun(tmp_path):
+    """The clone's files all have fresh times (as `git clone` gives them); the workflow
+    folder is copied with its times (`cp -a`). Snakemake's own code trigger, which compares
+    a script's time with its outputs', would rerun everything; the profile turns it off and
+    the rules' code digests (contents, not paths) agree."""
+    d = user_workdir(tmp_path, {"u": "photos"})
+    _tiny_photos(d / "photos", ["s001.png", "s002.png", "s003.png"], [160] * 3)
+    target = "results/u/registered/plan/datum.json"
+    smk(d, "--cores", "1", target)
+    clone = tmp_path / "clone"
+    clone.mkdir()
+    shutil.copy(REPO / "Snakefile", clone / "Snakefile")
+    for part in ("workflow", "src", "profiles"):
+        shutil.copytree(REPO / part, clone / part, copy_function=shutil.copy,
+                        ignore=shutil.ignore_patterns("__pycache__"))
+    moved = tmp_path / "moved"
+    shutil.copytree(d, moved)  # copy2: the times are kept
+    cmd = [sys.executable, "-m", "snakemake", "-s", str(clone / "Snakefile"), "--directory", str(moved), "-n", target]
+    env = dict(os.environ, MPLBACKEND="Agg")
+    r = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=moved)
+    assert r.returncode == 0 and "Nothing to be done" in r.stdout + r.stderr, r.stdout + r.stderr
+    # the case it guards: with Snakemake's code trigger the copy reruns register_datum
+    r = subprocess.run([*cmd, "--rerun-triggers", "mtime", "params", "input", "software-env", "code"],
+                       capture_output=True, text=True, env=env, cwd=moved)
+    assert "Code has changed since last execution" in r.stdout + r.stderr, r.stdout + r.stderr

@@ -34,6 +34,8 @@ PACKAGES = (
     "snakemake",
 )
 SRC = Path(__file__).resolve().parent
+#: the rule scripts of the workflow this package belongs to (the workflow imports its own src/)
+SCRIPTS = SRC.parents[1] / "workflow" / "scripts"
 
 
 _IMPORT_RE = re.compile(
@@ -84,15 +86,25 @@ def module_closure(*names: str) -> list[str]:
 
 
 @functools.cache
-def code_digest(*modules: str) -> str:
+def code_digest(*modules: str, script: str | None = None) -> str:
     """SHA-256 (first 16 hex digits) of the source of ``grindstack.<module>`` and of every
     grindstack module it imports (the import graph, :func:`module_closure`): a rule gives its
     stage module, and a changed helper anywhere below it reruns what the rule made (the C
-    source of a compiled extension it imports included)."""
+    source of a compiled extension it imports included). ``script`` adds the rule's own
+    script, ``workflow/scripts/<script>.py`` beside the package's ``src/``.
+
+    Only names and file contents go in, never a path or a time: a project moved or cloned
+    elsewhere (its ``results/`` and ``.snakemake/`` copied along) has the same digests. The
+    workflow profiles turn Snakemake's own ``code`` trigger off (it compares the script's
+    modification time, which a fresh clone resets), so this digest is what reruns a rule
+    whose script changed."""
     h = hashlib.sha256()
     for name in module_closure(*modules):
         h.update(name.encode())
         h.update(_source(name).read_bytes())
+    if script is not None:
+        h.update(f"script {script}".encode())
+        h.update((SCRIPTS / f"{script}.py").read_bytes())
     return h.hexdigest()[:16]
 
 
@@ -116,6 +128,17 @@ def file_sha256(path: Path, chunk: int = 1 << 20) -> str:
     return h.hexdigest()
 
 
+def output_target(path: str) -> str:
+    """The Snakemake output a recorded output file belongs to: the file itself, or the
+    ``.zarr`` store (a ``directory()`` output) it lies in: ``results/sp/volume/whole.ome.zarr``
+    for ``results/sp/volume/whole.ome.zarr/.zattrs`` (``--forcerun`` takes outputs only)."""
+    parts = Path(path).parts
+    for i, part in enumerate(parts[:-1]):
+        if part.endswith(".zarr"):
+            return str(Path(*parts[: i + 1]))
+    return str(path)
+
+
 def verify_provenance(results: Path = Path("results"), *, workdir: Path = Path(".")) -> dict:
     """Compare the SHA-256 recorded for every input in the ``*.provenance.json`` files under
     ``results`` with the files as they are now (paths relative to ``workdir``, the
@@ -137,7 +160,8 @@ def verify_provenance(results: Path = Path("results"), *, workdir: Path = Path("
                                  "recorded_in": [str(prov)], "products": []}
             continue
         outs = [o.get("path") for o in rec.get("outputs", []) if isinstance(o, dict)]
-        product = rec.get("product") or (outs[0] if outs else str(prov).removesuffix(".provenance.json"))
+        product = rec.get("product") or (output_target(outs[0]) if outs
+                                          else str(prov).removesuffix(".provenance.json"))
         for path, sha in inputs:
             f = Path(path) if Path(path).is_absolute() else workdir / path
             if path not in now:
@@ -179,7 +203,8 @@ def write_provenance(path: Path, *, inputs, params: dict, outputs=(), extra: dic
     ``inputs`` and ``outputs`` are files or folders (folders are listed file by file);
     inputs get checksums, outputs their names and sizes. ``extra`` adds keys; ``product``
     among them names the output that ``verify`` tells the user to remake (default: the first
-    output file; a folder output such as a slab store is named this way).
+    output file, or the ``.zarr`` store it lies in, :func:`output_target`; another folder
+    output is named this way).
     """
     record = {
         "created": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),

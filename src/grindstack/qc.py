@@ -18,10 +18,10 @@ are made by :func:`specimen_summary` and :func:`write_report` (rule ``qc``).
 from __future__ import annotations
 
 import base64
-import html
 import io
 import json
 import logging
+import re
 import shutil
 from collections.abc import Iterable
 from dataclasses import asdict, dataclass, replace
@@ -31,6 +31,7 @@ import numpy as np
 from PIL import Image
 
 from grindstack.io import InputError, atomic_path, write_json
+from grindstack.pagetext import html_text
 
 LEVELS = ("ok", "warning", "error")
 _log = logging.getLogger("grindstack.qc")
@@ -203,15 +204,15 @@ def _thumb(path: Path, max_px: int = 360) -> str:
     """An inline ``<img>`` (base64 PNG, downsized) of ``path``, or a note when missing."""
     p = Path(path)
     if not p.is_file():
-        return f'<div class="missing">{html.escape(p.name)}: not made</div>'
+        return f'<div class="missing">{html_text(p.name)}: not made</div>'
     with Image.open(p) as im:
         im = im.convert("RGB")
         im.thumbnail((max_px, max_px))
         buf = io.BytesIO()
         im.save(buf, format="PNG", optimize=True)
     data = base64.b64encode(buf.getvalue()).decode("ascii")
-    return f'<figure><img src="data:image/png;base64,{data}" alt="{html.escape(p.name)}"><figcaption>' \
-           f'{html.escape(p.name)}</figcaption></figure>'
+    return f'<figure><img src="data:image/png;base64,{data}" alt="{html_text(p.name)}"><figcaption>' \
+           f'{html_text(p.name)}</figcaption></figure>'
 
 
 def _value(c: dict) -> str:
@@ -230,21 +231,21 @@ def write_report(summaries: list[dict], out_html: Path) -> None:
         for label, st in s["stages"].items():
             for c in st["checks"]:
                 colour = _COLOURS[c["level"]]
-                tip = html.escape(f"{label}: {c['name']} = {_value(c)} (limit {c['limit']})")
+                tip = html_text(f"{label}: {c['name']} = {_value(c)} (limit {c['limit']})")
                 lights.append(f'<span class="light" style="background:{colour}" title="{tip}"></span>'
-                              f'<span class="lab">{html.escape(c["name"])}<br><b>{html.escape(_value(c))}</b></span>')
+                              f'<span class="lab">{html_text(c["name"])}<br><b>{html_text(_value(c))}</b></span>')
                 if c["level"] == "ok" and c.get("message"):  # a decision on record (the method and why)
-                    fixes.append(f'<li class="ok"><b>{html.escape(label)}</b>: {html.escape(c["name"])} '
-                                 f'{html.escape(_value(c))}: {html.escape(c["message"])}</li>')
+                    fixes.append(f'<li class="ok"><b>{html_text(label)}</b>: {html_text(c["name"])} '
+                                 f'{html_text(_value(c))}: {html_text(c["message"])}</li>')
                 elif c["level"] != "ok":
                     text = c["message"] + (f"; {c['fix']}" if c.get("fix") else "")
                     if c["level"] == "error" and not c.get("strict", True):
                         text += " (qc.strict is false: the run went on)"
-                    fixes.append(f'<li class="{c["level"]}"><b>{html.escape(label)}</b>: {html.escape(text)}</li>')
+                    fixes.append(f'<li class="{c["level"]}"><b>{html_text(label)}</b>: {html_text(text)}</li>')
         thumbs = "".join(_thumb(Path(p)) for p in s["figures"].values())
         rows.append(
             f'<section><h2><span class="light big" style="background:{_COLOURS[s["level"]]}"></span>'
-            f'{html.escape(s["specimen"])}</h2><div class="lights">{"".join(lights)}</div>'
+            f'{html_text(s["specimen"])}</h2><div class="lights">{"".join(lights)}</div>'
             f'<ul class="fixes">{"".join(fixes)}'
             f'{"" if s["level"] != "ok" else "<li class=ok>no warnings or errors</li>"}</ul>'
             f'<div class="thumbs">{thumbs}</div></section>'
@@ -293,6 +294,63 @@ def run_summary(results: Path, specimens: Iterable[str]) -> list[str]:
             lines.append(f"{sp}:")
             lines.extend(dict.fromkeys(found))  # keep order, drop repeats
     return lines
+
+
+_FAILED_RULE = re.compile(r"^Error in rule (\S+):\s*$")
+_JOB_LOG = re.compile(r"^\s+log: (.*?)(?: \(check log file\(s\) for error details\))?\s*$")
+_LOGGED_ERROR = re.compile(r" (?:ERROR|CRITICAL) [\w.]+: (.*)$")
+
+
+def failed_jobs(snakemake_logs: Iterable[Path]) -> list[dict]:
+    """The jobs a run's Snakemake log files report as failed (``Error in rule <name>:``
+    blocks): ``{"rule", "logs" (the job's log files)}`` each, in the order reported."""
+    jobs: list[dict] = []
+    for path in snakemake_logs:
+        try:
+            text = Path(path).read_text(encoding="utf-8", errors="replace")
+        except OSError:
+            continue
+        for line in text.splitlines():
+            if m := _FAILED_RULE.match(line):
+                jobs.append({"rule": m.group(1), "logs": []})
+            elif jobs and not jobs[-1]["logs"] and (m := _JOB_LOG.match(line)):
+                jobs[-1]["logs"] = [s.strip() for s in m.group(1).split(",") if s.strip()]
+    return jobs
+
+
+def last_logged_error(log: Path) -> str | None:
+    """The message of the last ERROR line of a job's log (the one-line error), or None."""
+    try:
+        lines = Path(log).read_text(encoding="utf-8", errors="replace").splitlines()
+    except OSError:
+        return None
+    found = [m.group(1) for ln in lines if (m := _LOGGED_ERROR.search(ln))]
+    return found[-1] if found else None
+
+
+def end_of_run(results: Path, specimens: Iterable[str], *, failed: bool = False,
+               snakemake_logs: Iterable[Path] = ()) -> str:
+    """What a run prints when it ends (``onsuccess``/``onerror``): when it failed, that it
+    failed and where (each failed rule, its log and the error logged there); then the QC
+    warnings and errors (:func:`run_summary`), and "no warnings or errors" only after a run
+    that did not fail."""
+    out = []
+    if failed:
+        logs = [str(p) for p in snakemake_logs]
+        jobs = failed_jobs(logs)
+        for job in jobs:
+            where = f" (log {', '.join(job['logs'])})" if job["logs"] else ""
+            error = next((e for e in map(last_logged_error, job["logs"]) if e), None)
+            out.append(f"grindstack: the run FAILED in rule {job['rule']}{where}" + (f": {error}" if error else ""))
+        if not jobs:
+            out.append("grindstack: the run FAILED" + (f"; see the Snakemake log {logs[-1]}" if logs else ""))
+    lines = run_summary(Path(results), specimens)
+    if lines:
+        out.append("grindstack QC (details and figures: results/qc.html):")
+        out.extend(lines)
+    elif not failed:
+        out.append("grindstack QC: no warnings or errors")
+    return "\n".join(out) + "\n"
 
 
 def assembly_summary(name: str, placement_json: Path) -> dict:
