@@ -31,9 +31,10 @@ RANK = {m: i for i, (_, mods) in enumerate(LAYERS) for m in mods}
 #:   the renderer imports meshio for its PLY reader;
 #: - pydicom, nibabel: the tomographic readers, on first use only: the workflow's planning
 #:   imports grindstack.tomo for its header probe, and they would add ~0.5 s to every dry run;
+#: - scipy (scipy.ndimage in grindstack.tomo's gantry-tilt correction): the same, ~0.4 s;
 #: - matplotlib in palette.xray_colormap_lut: planning checks render.xray_colormap, and the
 #:   default (grey) needs no colormap table.
-LAZY_OK = {"bpy", "mathutils", "pymeshlab", "pydicom", "nibabel", "matplotlib"}
+LAZY_OK = {"bpy", "mathutils", "pymeshlab", "pydicom", "nibabel", "scipy", "matplotlib"}
 
 
 def _modules() -> list[str]:

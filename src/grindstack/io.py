@@ -113,7 +113,14 @@ def _orientation_of(spec: oiio.ImageSpec) -> int:
 # ----------------------------------------------------------------------------- reading
 
 
-def _open(path: Path) -> oiio.ImageInput:
+#: What to do about a photo OpenImageIO cannot open (the end of :func:`_open`'s message).
+PHOTO_FIX = "remove it from the folder or re-export it as BMP, PNG, JPEG or TIFF"
+
+
+def _open(path: Path, fix: str = PHOTO_FIX) -> oiio.ImageInput:
+    """The file open in OpenImageIO, whose header checks (a header that claims more pixels
+    than the file can hold, or more than ``limits:imagesize_MB``) run here; else an error
+    naming the file, what OpenImageIO found and ``fix``."""
     path = Path(path)
     if not path.exists():
         raise InputError(f"{path}: file does not exist")
@@ -121,11 +128,51 @@ def _open(path: Path) -> oiio.ImageInput:
         raise InputError(f"{path}: file is empty (0 bytes); delete it or replace it with the photo")
     inp = oiio.ImageInput.open(str(path))
     if inp is None:
-        raise InputError(
-            f"{path}: not a readable image ({oiio.geterror().strip() or 'unknown format'}); "
-            "remove it from the folder or re-export it as BMP, PNG, JPEG or TIFF"
-        )
+        raise InputError(f"{path}: not a readable image ({oiio.geterror().strip() or 'unknown format'}); {fix}")
     return inp
+
+
+def check_image_header(path: Path, fix: str = PHOTO_FIX) -> None:
+    """The photo path's header checks (:func:`_open`) for a file read by another reader
+    (a tomographic TIFF stack): an implausible header is an error naming the file.
+
+    Parameters
+    ----------
+    path : Path
+        An image file.
+    fix : str
+        What the message tells the user to do.
+    """
+    _open(path, fix).close()
+
+
+def image_size_limit_mb() -> int:
+    """The largest image an input's header may claim, MiB: OpenImageIO's
+    ``limits:imagesize_MB`` (by default half the machine's memory, at most 32 GiB), which every
+    photo's header is checked against (:func:`_open`); the tomographic readers check their
+    headers against it too (:func:`check_claimed_size`)."""
+    return int(oiio.get_int_attribute("limits:imagesize_MB"))
+
+
+def check_claimed_size(where, nbytes: int, claim: str, fix: str) -> None:
+    """An error naming ``where`` when a header claims more than :func:`image_size_limit_mb`.
+
+    Parameters
+    ----------
+    where : Path or str
+        The file or folder (for the message).
+    nbytes : int
+        Bytes the header claims (the whole volume).
+    claim : str
+        What the header claims, in words (``"12 slices of 60000×60000 16-bit pixels"``).
+    fix : str
+        What the message tells the user to do.
+    """
+    limit = image_size_limit_mb()
+    if nbytes > limit * 2**20:
+        raise InputError(f"{where}: the header claims {claim} = {nbytes / 2**20:,.0f} MiB, more than the limit of "
+                         f"{limit:,} MiB (OpenImageIO's limits:imagesize_MB, which photo headers are checked against); "
+                         f"{fix}")
 
 
 def _dtype_of(spec: oiio.ImageSpec, path: Path | None = None) -> str:

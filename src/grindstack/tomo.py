@@ -15,14 +15,15 @@ libraries.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+import math
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import nrrd
 import numpy as np
 import tifffile
 
-from grindstack.io import InputError, tomo_kind, visible_files
+from grindstack.io import InputError, check_claimed_size, check_image_header, tomo_kind, visible_files
 
 
 # The readers are imported on first use, not with this module: the workflow's planning
@@ -40,8 +41,21 @@ def _pydicom():
 def _nibabel():
     """The nibabel module (imported on first use, see above)."""
     import nibabel
+    import nibabel.orientations
 
     return nibabel
+
+
+def _ndimage():
+    """scipy.ndimage (imported on first use, see above: it adds ~0.4 s; only a gantry-tilted
+    DICOM series needs it)."""
+    import scipy.ndimage
+
+    return scipy.ndimage
+
+#: What ``tomography.gantry_tilt`` and ``tomography.non_finite`` accept (first: the default).
+GANTRY_TILT_POLICIES = ("correct", "refuse")
+NON_FINITE_POLICIES = ("refuse", "minimum")
 
 #: Relative tolerance of spacing checks: sheet vs header, and even slice steps in a series.
 SPACING_TOLERANCE = 0.01
@@ -65,6 +79,8 @@ class TomoVolume:
     units : the voxel values' units (``HU`` for CT DICOM, else ``grey``).
     window : display range ``(low, high)`` in those units from the header, or None.
     notes : what was decided while reading (for the log).
+    record : what the reader changed, for the volume's JSON (``gantry_tilt``, ``orientation``,
+        ``non_finite``; each only where it applies).
     """
 
     volume: np.ndarray
@@ -75,6 +91,7 @@ class TomoVolume:
     units: str = "grey"
     window: tuple[float, float] | None = None
     notes: tuple[str, ...] = field(default_factory=tuple)
+    record: dict = field(default_factory=dict)
 
 
 # ----------------------------------------------------------------------------- DICOM
@@ -246,13 +263,169 @@ def _dicom_pixels(ordered) -> np.ndarray:
     return out
 
 
-def read_dicom_series(folder: Path) -> TomoVolume:
+def dicom_claim(ds) -> tuple[int, str]:
+    """The bytes of pixel data one DICOM file's header claims (Rows × Columns ×
+    SamplesPerPixel × BitsAllocated × NumberOfFrames), and that claim in words."""
+    rows, cols = int(ds.Rows), int(ds.Columns)
+    spp, bits = int(ds.get("SamplesPerPixel", 1) or 1), int(ds.get("BitsAllocated", 16) or 16)
+    frames = int(ds.get("NumberOfFrames", 1) or 1)
+    words = f"{rows}×{cols} pixels × {spp} sample(s) × {bits} bits" + (f" × {frames} frames" if frames > 1 else "")
+    return -(-rows * cols * spp * bits * frames // 8), words
+
+
+def _pixel_bytes(ds) -> int | None:
+    """Length of a dataset's pixel data element (bytes), None when it has none."""
+    for tag in ("PixelData", "FloatPixelData", "DoubleFloatPixelData"):
+        if tag in ds:
+            return len(ds[tag].value or b"")
+    return None
+
+
+def check_dicom_claims(where: Path, datasets, data_bytes, n_slices: int) -> None:
+    """Before any pixel is decoded or allocated: every file holds the pixel data its header
+    claims (uncompressed transfer syntaxes; compressed data have no fixed length), and the
+    series' claimed size is within :func:`grindstack.io.image_size_limit_mb`.
+
+    Parameters
+    ----------
+    where : Path
+        The series folder.
+    datasets : list of (Path, Dataset)
+        The files, read (the pixel data may be left out).
+    data_bytes : list of int or None
+        Bytes of pixel data each file holds (at most: its file size), None where unknown.
+    n_slices : int
+        Slices of the series.
+    """
+    for (f, ds), have in zip(datasets, data_bytes, strict=True):
+        need, words = dicom_claim(ds)
+        syntax = getattr(getattr(ds, "file_meta", None), "TransferSyntaxUID", None)
+        native = syntax is None or not _pydicom().uid.UID(syntax).is_encapsulated
+        if have is not None and native and have < need:
+            raise InputError(f"{f}: its header claims {words} = {need:,} bytes of pixel data, but the file holds "
+                             f"{have:,}; it is truncated or its Rows/Columns are wrong: export the series again")
+    need, words = dicom_claim(datasets[0][1])
+    check_claimed_size(where, need * n_slices, f"{n_slices} slices of {words}",
+                       "export the series again (its Rows/Columns may be wrong), or a cropped or binned copy")
+
+
+def inplane_offsets_mm(ordered) -> np.ndarray | None:
+    """Each slice's ImagePositionPatient relative to the first's, in the image plane.
+
+    Parameters
+    ----------
+    ordered : list of (Path, Dataset)
+        The series in slice order.
+
+    Returns
+    -------
+    ndarray (n, 2) or None
+        mm along the column direction (y, down the rows) and the row direction (x); zero for
+        a series stacked straight along its slice normal; None without positions.
+    """
+    iop = getattr(ordered[0][1], "ImageOrientationPatient", None)
+    ipps = [getattr(ds, "ImagePositionPatient", None) for _, ds in ordered]
+    if iop is None or len(iop) != 6 or any(p is None or len(p) != 3 for p in ipps):
+        return None
+    row, col = np.asarray(iop[:3], float), np.asarray(iop[3:], float)
+    d = np.asarray(ipps, float) - np.asarray(ipps[0], float)
+    return np.stack([d @ (col / np.linalg.norm(col)), d @ (row / np.linalg.norm(row))], axis=1)
+
+
+def settle_gantry_tilt(where: Path, offsets_mm, positions_mm, pixel_mm_yx, policy: str):
+    """The in-plane shift of each slice (px) that puts a gantry-tilted series on its true
+    geometry, or an error naming the tilt (``policy`` ``refuse``).
+
+    Parameters
+    ----------
+    where : Path
+        The series folder.
+    offsets_mm : ndarray (n, 2) or None
+        :func:`inplane_offsets_mm`.
+    positions_mm : list of float or None
+        Slice positions along the slice normal, ascending.
+    pixel_mm_yx : (float, float) or None
+        PixelSpacing (row, column), mm.
+    policy : str
+        ``correct`` or ``refuse`` (``tomography.gantry_tilt``).
+
+    Returns
+    -------
+    (shifts_px_yx, record, note)
+        All None for a series stacked straight (offsets below 1 % of a pixel).
+    """
+    if offsets_mm is None or positions_mm is None:
+        return None, None, None
+    scale = np.asarray(pixel_mm_yx if pixel_mm_yx is not None else (1.0, 1.0), float)
+    shifts = np.round(offsets_mm / scale, 6)
+    if np.abs(shifts).max() <= SPACING_TOLERANCE:
+        return None, None, None
+    per_slice = (offsets_mm[-1] - offsets_mm[0]) / (len(offsets_mm) - 1)
+    angle = math.degrees(math.atan2(float(np.hypot(*per_slice)), (positions_mm[-1] - positions_mm[0]) /
+                                    (len(positions_mm) - 1)))
+    words = (f"gantry-tilted by {angle:.2f}° (ImagePositionPatient moves {per_slice[0]:.4g} mm in y and "
+             f"{per_slice[1]:.4g} mm in x per slice, off the slice normal)")
+    if policy == "refuse" or pixel_mm_yx is None:
+        fix = ("set tomography.gantry_tilt: correct to resample it onto the true geometry, or export it with the "
+               "scanner's tilt correction" if pixel_mm_yx is not None else "it has no PixelSpacing to correct it "
+               "with: export it with the scanner's tilt correction")
+        raise InputError(f"{where}: the series is {words}, so its slices are sheared; {fix}")
+    record = {"angle_deg": round(angle, 4), "corrected": True, "shift_mm_per_slice_yx": [round(float(v), 6) for v in
+              per_slice], "method": "each slice shifted in its plane (linear interpolation) onto a grid holding "
+              "every slice whole"}
+    return shifts, record, f"{words}: each slice shifted in its plane onto the true geometry"
+
+
+def shear_onto_grid(vol: np.ndarray, shifts_px_yx: np.ndarray, fill) -> tuple[np.ndarray, tuple[int, int]]:
+    """Each slice moved in its plane by its shift, onto one grid that holds every slice whole.
+
+    Parameters
+    ----------
+    vol : ndarray (z, y, x)
+        The slices as stored.
+    shifts_px_yx : ndarray (z, 2)
+        Where each slice's first pixel lies on the true grid, px (y, x), slice 0's at 0.
+    fill : number
+        The value of the grid outside a slice (the background: the volume's minimum).
+
+    Returns
+    -------
+    (volume, origin_px_yx)
+        The volume in ``vol``'s type (linear interpolation, rounded for integers; values stay
+        within the slices' range) and the grid's first pixel in slice 0's pixels (y, x).
+    """
+    shifts = np.asarray(shifts_px_yx, float)
+    lo, hi = np.floor(shifts.min(axis=0)).astype(int), np.ceil(shifts.max(axis=0)).astype(int)
+    shape = (vol.shape[1] + int(hi[0] - lo[0]), vol.shape[2] + int(hi[1] - lo[1]))
+    out = np.empty((vol.shape[0], *shape), vol.dtype)
+    for k in range(vol.shape[0]):
+        moved = _ndimage().affine_transform(vol[k].astype(np.float32), np.eye(2), offset=lo - shifts[k],
+                                            output_shape=shape, order=1, mode="grid-constant", cval=float(fill))
+        out[k] = np.rint(moved) if vol.dtype.kind in "iu" else moved
+    return out, (int(lo[0]), int(lo[1]))
+
+
+def _dicom_step_mm(folder: Path, ordered, positions, notes: list[str]) -> float | None:
+    """The slice step (mm): from the positions (checked even), else the header's."""
+    if positions is not None:
+        return check_even_steps(positions, [f.name for f, _ in ordered], folder)
+    first = ordered[0][1]
+    dz = getattr(first, "SpacingBetweenSlices", None) or getattr(first, "SliceThickness", None)
+    notes.append("no slice positions: slice step from SpacingBetweenSlices/SliceThickness")
+    return float(dz) if dz is not None else None
+
+
+def read_dicom_series(folder: Path, *, gantry_tilt: str = "correct") -> TomoVolume:
     """Read a DICOM series (one folder) into a volume with its spacing.
 
     Parameters
     ----------
     folder : Path
         Folder of one series' files (any names; hidden and system files are skipped).
+    gantry_tilt : str
+        ``correct``: a gantry-tilted series (slice positions moving in the image plane) is
+        resampled onto its true geometry (:func:`shear_onto_grid`); ``refuse``: an error
+        naming the tilt angle.
 
     Returns
     -------
@@ -262,26 +435,26 @@ def read_dicom_series(folder: Path) -> TomoVolume:
         (slice step, PixelSpacing row, PixelSpacing column) in µm.
     """
     folder = Path(folder)
-    files = visible_files(folder)
-    datasets = _read_dicom_files(files)
+    datasets = _read_dicom_files(visible_files(folder))
     _check_one_series(folder, datasets)
+    check_dicom_claims(folder, datasets, [_pixel_bytes(ds) for _, ds in datasets], len(datasets))
     ordered, positions, how = _order_dicom(folder, datasets)
-    names = [f.name for f, _ in ordered]
     first = ordered[0][1]
     notes = [f"{len(ordered)} DICOM slices ordered by {how}"]
-    if positions is not None:
-        dz_mm = check_even_steps(positions, names, folder)
-    else:
-        dz = getattr(first, "SpacingBetweenSlices", None) or getattr(first, "SliceThickness", None)
-        dz_mm = float(dz) if dz is not None else None
-        notes.append("no slice positions: slice step from SpacingBetweenSlices/SliceThickness")
+    dz_mm = _dicom_step_mm(folder, ordered, positions, notes)
     ps = getattr(first, "PixelSpacing", None)
-    spacing = None
-    if ps is not None and dz_mm:
-        spacing = (dz_mm * 1000.0, float(ps[0]) * 1000.0, float(ps[1]) * 1000.0)
+    pixel_mm = None if ps is None else (float(ps[0]), float(ps[1]))
+    spacing = None if pixel_mm is None or not dz_mm else (dz_mm * 1000.0, pixel_mm[0] * 1000.0, pixel_mm[1] * 1000.0)
+    shifts, tilt, note = settle_gantry_tilt(folder, inplane_offsets_mm(ordered), positions, pixel_mm, gantry_tilt)
+    vol = _dicom_pixels(ordered)
+    record = {}
+    if shifts is not None:
+        vol, origin = shear_onto_grid(vol, shifts, vol.min())
+        record["gantry_tilt"] = {**tilt, "grid_origin_px_yx": list(origin), "shape_zyx": list(vol.shape)}
+        notes.append(f"{note} (grid {vol.shape[1]}x{vol.shape[2]} px, its first pixel at {origin} px of slice 0's)")
     units = "HU" if str(getattr(first, "Modality", "")).upper() == "CT" else "grey"
-    return TomoVolume(_dicom_pixels(ordered), spacing, "dicom", folder, tuple(f for f, _ in ordered), units,
-                      _dicom_window(first), tuple(notes))
+    return TomoVolume(vol, spacing, "dicom", folder, tuple(f for f, _ in ordered), units, _dicom_window(first),
+                      tuple(notes), record)
 
 
 # ----------------------------------------------------------------------------- NIfTI, NRRD, TIFF
@@ -296,15 +469,68 @@ def _um_per(unit, path: Path, default: str = "mm") -> float:
     return UM_PER_UNIT[u]
 
 
-def _as_zyx(data: np.ndarray, path: Path) -> np.ndarray:
-    """An (x, y, z[, 1]) array as (z, y, x)."""
+def _as_3d(data: np.ndarray, path: Path) -> np.ndarray:
+    """An (x, y, z[, 1]) array as (x, y, z), or an error for other shapes."""
     a = np.asarray(data)
     while a.ndim > 3 and a.shape[-1] == 1:
         a = a[..., 0]
     if a.ndim != 3:
         raise InputError(f"{path}: holds a {a.ndim}-D image of shape {a.shape}; grindstack reads 3-D volumes "
                          "(one channel, one time point)")
-    return np.ascontiguousarray(np.transpose(a, (2, 1, 0)))
+    return a
+
+
+def _as_zyx(data: np.ndarray, path: Path) -> np.ndarray:
+    """An (x, y, z[, 1]) array as (z, y, x)."""
+    return np.ascontiguousarray(np.transpose(_as_3d(data, path), (2, 1, 0)))
+
+
+def _nifti_affine(img) -> np.ndarray | None:
+    """The header's voxel-to-world affine (the sform, else the qform), None where it sets neither."""
+    for get in (img.get_sform, img.get_qform):
+        affine, code = get(coded=True)
+        if code and affine is not None and np.all(np.isfinite(affine)):
+            return affine
+    return None
+
+
+def to_ras(data_xyz: np.ndarray, zooms_xyz, affine: np.ndarray) -> tuple[np.ndarray, tuple, dict, str]:
+    """A NIfTI volume turned to RAS+ (nibabel's closest canonical orientation: x to the right,
+    y anterior, z superior, as NIfTI viewers show it), so that a file with a mirrored axis
+    (negative determinant) gives the object and not its mirror image.
+
+    Parameters
+    ----------
+    data_xyz : ndarray (x, y, z)
+        The voxels as stored (file axes i, j, k).
+    zooms_xyz : tuple of 3 float
+        Voxel size along i, j, k.
+    affine : ndarray (4, 4)
+        Voxel-to-world (RAS) affine of the header.
+
+    Returns
+    -------
+    (data_xyz, zooms_xyz, record, note)
+        Axes reversed and reordered (no resampling: an oblique affine is turned to its
+        closest axes); the stored orientation (``LAS``, ...) and what was done.
+    """
+    orient = _nibabel().orientations
+    ornt = orient.io_orientation(affine)
+    stored = "".join(str(c) for c in orient.ornt2axcodes(ornt))
+    det = float(np.linalg.det(affine[:3, :3]))
+    record = {"stored": stored, "volume": "RAS", "determinant": "negative" if det < 0 else "positive",
+              "reversed": [], "reordered": False}
+    if stored == "RAS":
+        return data_xyz, tuple(zooms_xyz), record, "orientation RAS+ (x right, y anterior, z superior) as stored"
+    zooms = [0.0, 0.0, 0.0]
+    for i, (axis, _) in enumerate(ornt):
+        zooms[int(axis)] = float(zooms_xyz[i])
+    record.update(reversed=["ijk"[i] for i in range(3) if ornt[i, 1] < 0],
+                  reordered=bool(np.any(ornt[:, 0] != np.arange(3))))
+    why = "a negative determinant: one axis mirrored" if det < 0 else "a positive determinant"
+    note = (f"orientation {stored} ({why}) turned to RAS+ (x right, y anterior, z superior): file axes "
+            f"{', '.join(record['reversed']) or 'none'} reversed{', axes reordered' if record['reordered'] else ''}")
+    return orient.apply_orientation(data_xyz, ornt), tuple(zooms), record, note
 
 
 def read_nifti(path: Path) -> TomoVolume:
@@ -322,12 +548,21 @@ def read_nifti(path: Path) -> TomoVolume:
         img = _nibabel().load(str(path))
     except Exception as e:  # noqa: BLE001 - nibabel raises several types for a bad file
         raise InputError(f"{path}: not a readable NIfTI file ({e}); export it again") from None
-    vol = _as_zyx(np.asanyarray(img.dataobj), path)
-    dx, dy, dz = (float(v) for v in img.header.get_zooms()[:3])
+    data = _as_3d(np.asanyarray(img.dataobj), path)
+    zooms = tuple(float(v) for v in img.header.get_zooms()[:3])
+    affine = _nifti_affine(img)
+    if affine is None:
+        orientation = {"stored": None, "volume": "as stored"}
+        note = "the header sets no orientation (sform_code and qform_code 0): read as stored, x = the file's i axis"
+    else:
+        data, zooms, orientation, note = to_ras(data, zooms, affine)
+    vol = np.ascontiguousarray(np.transpose(data, (2, 1, 0)))
+    dx, dy, dz = zooms
     scale = _um_per(img.header.get_xyzt_units()[0], path)
     spacing = (dz * scale, dy * scale, dx * scale) if min(dx, dy, dz) > 0 else None
     spacing = None if spacing is None else tuple(round(v, 4) for v in spacing)
-    return TomoVolume(vol, spacing, "nifti", path, (path,), notes=(f"NIfTI {vol.shape} {vol.dtype}",))
+    return TomoVolume(vol, spacing, "nifti", path, (path,), notes=(f"NIfTI {vol.shape} {vol.dtype}", note),
+                      record={"orientation": orientation})
 
 
 def read_nrrd(path: Path) -> TomoVolume:
@@ -398,7 +633,12 @@ def read_tiff_stack(path: Path) -> TomoVolume:
         The file.
     """
     path = Path(path)
+    fix = "export the stack again (as a multi-page TIFF, NIfTI or NRRD file)"
+    check_image_header(path, fix)  # the photo path's header checks (a header claiming more than the file holds)
     with tifffile.TiffFile(path) as tf:
+        series = tf.series[0]
+        check_claimed_size(path, int(np.prod(series.shape, dtype=np.int64)) * series.dtype.itemsize,
+                           f"{' × '.join(str(v) for v in series.shape)} pixels of {series.dtype}", fix)
         vol = tf.asarray()
         spacing = tiff_spacing_um(tf)
     if vol.ndim != 3:
@@ -460,8 +700,40 @@ def resolve_spacing(header_um_zyx, *, slice_spacing_um: float | None, pixel_size
     return head, "header and sheet" if slice_spacing_um is not None or pixel_size_um is not None else "header"
 
 
-def read_tomo(raw_dir: Path, *, slice_spacing_um: float | None = None,
-              pixel_size_um: float | None = None) -> tuple[TomoVolume, tuple[float, float, float], str]:
+def settle_non_finite(tv: TomoVolume, policy: str) -> TomoVolume:
+    """A float volume's NaN and ±inf voxels: an error naming their count (``refuse``), or
+    set to the volume's lowest finite value (``minimum``), logged and recorded.
+
+    Parameters
+    ----------
+    tv : TomoVolume
+        The volume as read.
+    policy : str
+        ``refuse`` or ``minimum`` (``tomography.non_finite``).
+    """
+    if tv.volume.dtype.kind != "f":
+        return tv
+    bad = ~np.isfinite(tv.volume)
+    n = int(np.count_nonzero(bad))
+    if n == 0:
+        return tv
+    n_nan = int(np.count_nonzero(np.isnan(tv.volume)))
+    what = f"{n:,} of {tv.volume.size:,} voxels are not finite ({n_nan:,} NaN, {n - n_nan:,} ±inf)"
+    if policy == "refuse" or n == tv.volume.size:
+        fix = ("set tomography.non_finite: minimum to give them the volume's lowest finite value, or fix the file"
+               if n < tv.volume.size else "no voxel has a value: export the volume again")
+        raise InputError(f"{tv.path}: {what}; they have no grey level for the threshold and the mesh: {fix}")
+    vol = tv.volume if tv.volume.flags.writeable else tv.volume.copy()
+    low = float(np.min(vol, where=~bad, initial=np.inf))
+    vol[bad] = low
+    record = {**tv.record, "non_finite": {"voxels": n, "nan": n_nan, "inf": n - n_nan, "set_to": low}}
+    return replace(tv, volume=vol, notes=(*tv.notes, f"{what}: set to the lowest finite value {low:g}"),
+                   record=record)
+
+
+def read_tomo(raw_dir: Path, *, slice_spacing_um: float | None = None, pixel_size_um: float | None = None,
+              gantry_tilt: str = GANTRY_TILT_POLICIES[0],
+              non_finite: str = NON_FINITE_POLICIES[0]) -> tuple[TomoVolume, tuple[float, float, float], str]:
     """Read a tomographic ``raw_dir`` and settle its voxel size.
 
     Parameters
@@ -470,6 +742,11 @@ def read_tomo(raw_dir: Path, *, slice_spacing_um: float | None = None,
         A DICOM series folder, or a NIfTI, NRRD or multi-page TIFF file.
     slice_spacing_um, pixel_size_um : float, optional
         The sheet's spacing columns (µm); checked against the header (1 %).
+    gantry_tilt : str
+        A gantry-tilted DICOM series: ``correct`` (resampled) or ``refuse``
+        (:func:`read_dicom_series`).
+    non_finite : str
+        NaN/±inf voxels of a float volume: ``refuse`` or ``minimum`` (:func:`settle_non_finite`).
 
     Returns
     -------
@@ -478,7 +755,11 @@ def read_tomo(raw_dir: Path, *, slice_spacing_um: float | None = None,
     kind = tomo_kind(Path(raw_dir))
     if kind is None:
         raise InputError(f"{raw_dir}: not a DICOM series, NIfTI, NRRD or TIFF file; fix the raw_dir column")
-    tv = READERS[kind](Path(raw_dir))
+    if kind == "dicom":
+        tv = read_dicom_series(Path(raw_dir), gantry_tilt=gantry_tilt)
+    else:
+        tv = READERS[kind](Path(raw_dir))
+    tv = settle_non_finite(tv, non_finite)
     spacing, source = resolve_spacing(tv.spacing_um_zyx, slice_spacing_um=slice_spacing_um,
                                       pixel_size_um=pixel_size_um, where=str(raw_dir))
     return tv, spacing, source
@@ -518,6 +799,7 @@ def probe_tomo(raw_dir: Path) -> tuple[int, int, int, int]:
     if kind == "dicom":
         files = visible_files(p) if p.is_dir() else [p]
         ds = _pydicom().dcmread(files[0], stop_before_pixels=True)
+        check_dicom_claims(p, [(files[0], ds)], [files[0].stat().st_size], len(files))
         return len(files), int(ds.Rows), int(ds.Columns), max(1, int(getattr(ds, "BitsAllocated", 16)) // 8)
     if kind == "nifti":
         img = _nibabel().load(str(p))
@@ -527,6 +809,7 @@ def probe_tomo(raw_dir: Path) -> tuple[int, int, int, int]:
         h = nrrd.read_header(str(p))
         x, y, z = (int(v) for v in h["sizes"][:3])
         return z, y, x, NRRD_TYPE_BYTES.get(str(h.get("type", "")).lower(), 4)
+    check_image_header(p, "export the stack again (as a multi-page TIFF, NIfTI or NRRD file)")
     with tifffile.TiffFile(p) as tf:
         page = tf.pages[0]
         return len(tf.pages), int(page.shape[0]), int(page.shape[1]), np.dtype(page.dtype).itemsize

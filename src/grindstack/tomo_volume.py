@@ -147,7 +147,7 @@ def _summary(tv: TomoVolume, vol: np.ndarray, spacing, spacing_source: str, wind
             "window": list(window), "window_source": window_source, "invert": bool(invert),
             "flatten_sigma_px": float(flatten_sigma_px), "register_method": "none", "xy_factor": xy_factor,
             "z_factor": z_factor, "n_slices_in": int(tv.volume.shape[0]), "dropped_positions": [], "n_masks": 0,
-            "dissection": diss, "decisions": list(notes)}
+            "dissection": diss, "decisions": list(notes), "reading": dict(tv.record)}
 
 
 def _write_volume(vol: np.ndarray, spacing, window, units: str, outs, summary: dict) -> None:
@@ -162,11 +162,22 @@ def _write_volume(vol: np.ndarray, spacing, window, units: str, outs, summary: d
     write_json(out_json, summary)
 
 
+def _tomo_dissection(dissection: dict | None, shape, where: str) -> dict | None:
+    """The dissection checked against the volume (slices and roi; masks are for photographs)."""
+    if not dissection:
+        return None
+    if dissection.get("mask_dir") or dissection.get("masks"):
+        raise InputError(f"dissection {dissection.get('name')!r}: retouch masks are not supported for a "
+                         f"tomographic input ({where}); use slices and roi")
+    return check_dissection(dissection, shape[0], shape[1:])
+
+
 def build_tomo_volume(raw_dir: Path, out_tif: Path, out_nrrd: Path, out_json: Path, *,
                       slice_spacing_um: float | None = None, pixel_size_um: float | None = None,
                       invert="auto", flatten_sigma_px="auto", register_method: str = "auto",
                       xy_factor: int = 1, z_factor: int = 1, window=None, dissection: dict | None = None,
-                      log: logging.Logger | None = None, out_zarr: Path | None = None) -> dict:
+                      log: logging.Logger | None = None, out_zarr: Path | None = None,
+                      tomography: dict | None = None) -> dict:
     """Read a tomographic input and write its calibrated volume (TIFF, NRRD, JSON, OME-Zarr).
 
     Parameters
@@ -191,6 +202,10 @@ def build_tomo_volume(raw_dir: Path, out_tif: Path, out_nrrd: Path, out_json: Pa
         Also the OME-Zarr volume (:func:`grindstack.omezarr.write_ome_zarr`, the layout of the
         photographs' volumes, in the volume's own type, with the display window and units);
         the JSON then names it (``ome_zarr``) and its ``levels``.
+    tomography : dict, optional
+        ``gantry_tilt`` (``correct`` or ``refuse``) and ``non_finite`` (``refuse`` or
+        ``minimum``), the config's ``tomography`` section (:func:`grindstack.tomo.read_tomo`);
+        what the reader changed is logged and recorded in the JSON (``reading``).
 
     Returns
     -------
@@ -201,17 +216,12 @@ def build_tomo_volume(raw_dir: Path, out_tif: Path, out_nrrd: Path, out_json: Pa
     where = str(raw_dir)
     inv, sigma, notes = tomo_decisions(invert, flatten_sigma_px, register_method, where=where)
     tv, spacing_in, spacing_source = read_tomo(Path(raw_dir), slice_spacing_um=slice_spacing_um,
-                                               pixel_size_um=pixel_size_um)
+                                               pixel_size_um=pixel_size_um, **(tomography or {}))
     for note in (*tv.notes, *notes):
         log.info("%s: %s", where, note)
     log.info("%s: %s volume %s %s, voxel %s µm (z, y, x) from the %s", where, tv.kind, tv.volume.shape,
              tv.volume.dtype, tuple(round(v, 4) for v in spacing_in), spacing_source)
-    diss = None
-    if dissection:
-        if dissection.get("mask_dir") or dissection.get("masks"):
-            raise InputError(f"dissection {dissection.get('name')!r}: retouch masks are not supported for a "
-                             f"tomographic input ({where}); use slices and roi")
-        diss = check_dissection(dissection, tv.volume.shape[0], tv.volume.shape[1:])
+    diss = _tomo_dissection(dissection, tv.volume.shape, where)
     vol = prepare_tomo_array(tv.volume, invert=inv, flatten_sigma_px=sigma, xy_factor=int(xy_factor),
                              z_factor=int(z_factor), dissection=diss)
     spacing = (spacing_in[0] * z_factor, spacing_in[1] * xy_factor, spacing_in[2] * xy_factor)
