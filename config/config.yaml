@@ -54,6 +54,10 @@ volume:
                           # threshold does not pick up matrix speckle; keep it well above the
                           # width of the fossil's solid parts (25 px = 1 mm at 40 um/px)
 
+tomography:               # tomographic inputs (DICOM, NIfTI, NRRD, signed or float TIFF)
+  gantry_tilt: correct    # correct | refuse: a gantry-tilted DICOM series is resampled onto its true geometry
+  non_finite: refuse      # refuse | minimum: NaN/inf voxels stop the job, or take the lowest finite value
+
 threshold:
   value: auto             # auto, or a grey level of the volume
   method: yen             # yen | otsu | li | triangle (for auto)

@@ -9,19 +9,21 @@ import subprocess
 import sys
 from pathlib import Path
 
+import nibabel
 import numpy as np
 import pydicom
 import pytest
 import tifffile
 import yaml
 from pydicom.uid import JPEGBaseline8Bit
-from tomo_files import box_volume, write_dicom_series, write_nifti, write_nrrd
+from tomo_files import box_volume, write_dicom_series, write_nifti, write_nrrd, write_tiff_claiming
 
 from grindstack import config as gcfg
+from grindstack import io as gio
 from grindstack import mesh as M
 from grindstack.io import InputError, read_image, read_volume_display, read_volume_tiff, tomo_kind
 from grindstack.params import ThresholdParams
-from grindstack.tomo import read_tomo, resolve_spacing
+from grindstack.tomo import probe_tomo, read_tomo, resolve_spacing
 from grindstack.tomo_volume import build_tomo_volume, prepare_tomo_array
 from grindstack.volume import choose_threshold
 
@@ -114,6 +116,52 @@ def test_undecodable_dicom_pixels_name_the_file_and_transfer_syntax(tmp_path):
         read_tomo(tmp_path / "ct")
 
 
+@pytest.mark.parametrize("drift_mm", [0.8, -0.8])
+def test_gantry_tilted_dicom_is_resampled_onto_its_true_geometry(tmp_path, drift_mm):
+    """A box imaged by a tilted gantry: slice k's ImagePositionPatient is 0.8 mm (one row of
+    0.8 mm) further along y, so the stored slices show the box sheared, one row per slice.
+    Read back, the box is a box again, at its true place on a grid tall enough for every
+    slice; the tilt (atan(0.8 / 1.5) = 28.07°) is logged and recorded. With
+    tomography.gantry_tilt refuse, the error names the angle."""
+    n, h, w = 8, 10, 12
+    true = box_volume(shape=(n, h + n - 1, w), box=((2, 6), (7, 10), (3, 8)), inside=700, outside=-1000)
+    # what the scanner stores: slice k sees the grid's rows from k (from 7 - k when moving up)
+    rows = np.arange(h)[:, None] + (np.arange(n) if drift_mm > 0 else (n - 1) - np.arange(n))
+    stored = np.stack([true[k, rows[:, k]] for k in range(n)])
+    write_dicom_series(tmp_path / "ct", stored, (1.5, 0.8, 1.1), drift_mm_yx=(drift_mm, 0.0))
+    tv, spacing, _ = read_tomo(tmp_path / "ct")
+    np.testing.assert_array_equal(tv.volume, true)
+    assert spacing == pytest.approx((1500.0, 800.0, 1100.0))
+    tilt = tv.record["gantry_tilt"]
+    assert tilt["angle_deg"] == pytest.approx(np.degrees(np.arctan(0.8 / 1.5)), abs=1e-3)
+    assert tilt["corrected"] and tilt["grid_origin_px_yx"] == [0 if drift_mm > 0 else -(n - 1), 0]
+    assert any("gantry-tilted by 28.07°" in note for note in tv.notes)
+    with pytest.raises(InputError, match=r"ct: the series is gantry-tilted by 28.07° \(ImagePositionPatient moves "
+                                         r"-?0.8 mm in y .*set tomography.gantry_tilt: correct"):
+        read_tomo(tmp_path / "ct", gantry_tilt="refuse")
+
+
+def test_dicom_header_claiming_more_pixels_than_it_holds_names_the_file(tmp_path, monkeypatch):
+    """Rows and Columns of 60000 over 16 x 14 pixels of data: an error naming the file
+    before the 80 GiB array is allocated, at planning (probe) and in the job; a claim within
+    the file but over OpenImageIO's image size limit names the limit."""
+    files = write_dicom_series(tmp_path / "ct", _hu_volume(), SPACING_MM)
+    for f in files:
+        ds = pydicom.dcmread(f)
+        ds.Rows = ds.Columns = 60000
+        ds.save_as(f)
+    match = r"slice_0000.dcm: its header claims 60000×60000 pixels × 1 sample\(s\) × 16 bits = 7,200,000,000 bytes"
+    with pytest.raises(InputError, match=match + r" of pixel data, but the file holds only 448 bytes"):
+        read_tomo(tmp_path / "ct")
+    with pytest.raises(InputError, match=match):
+        probe_tomo(tmp_path / "ct")
+    write_dicom_series(tmp_path / "ok", _hu_volume(), SPACING_MM)
+    monkeypatch.setattr(gio, "image_size_limit_mb", lambda: 0)
+    with pytest.raises(InputError, match=r"ok: the header claims 12 slices of 14×16 pixels .* more than the limit of "
+                                         r"0 MiB \(OpenImageIO's limits:imagesize_MB"):
+        read_tomo(tmp_path / "ok")
+
+
 # ----------------------------------------------------------------------------- spacing
 
 
@@ -144,6 +192,68 @@ def test_nifti_keeps_int16_and_spacing(tmp_path):
     assert tv.volume.dtype == np.int16
     np.testing.assert_array_equal(tv.volume, hu)  # (x, y, z) on disk, (z, y, x) here
     assert spacing == pytest.approx(SPACING_UM)
+
+
+def test_nifti_stored_mirrored_or_turned_gives_the_same_volume(tmp_path):
+    """One asymmetric object stored with a positive (RAS, LPS) and a negative determinant
+    (LAS: x mirrored; ARS: x and y swapped; RAI): each file's affine puts the marked voxel at
+    the same world point, and each is read back as the same RAS+ volume (and so the same
+    mesh), its stored orientation recorded. A header without orientation is read as stored."""
+    vol = np.zeros((4, 5, 6), np.int16)
+    vol[1, 2, 3], vol[0, 0, 0], vol[3, 4, 1] = 7, 1, 2  # no symmetry: a mirror image differs
+    world = np.array([3 * 1.1, 2 * 0.9, 1 * 1.5])  # the voxel of 7 (x, y, z mm)
+    for axes in ("RAS", "LAS", "ARS", "LPS", "RAI"):
+        p = write_nifti(tmp_path / f"v_{axes}.nii.gz", vol, SPACING_MM, axes=axes)
+        img = nibabel.load(p)
+        ijk = np.argwhere(np.asarray(img.dataobj) == 7)[0]
+        np.testing.assert_allclose(img.affine[:3, :3] @ ijk + img.affine[:3, 3], world, atol=1e-6)
+        assert (np.linalg.det(img.affine[:3, :3]) < 0) == (axes in ("LAS", "ARS", "RAI"))
+        tv, spacing, _ = read_tomo(p)
+        np.testing.assert_array_equal(tv.volume, vol)
+        assert spacing == pytest.approx(SPACING_UM)
+        assert tv.record["orientation"]["stored"] == axes and tv.record["orientation"]["volume"] == "RAS"
+    assert tv.record["orientation"]["determinant"] == "negative" and tv.record["orientation"]["reversed"] == ["k"]
+    img = nibabel.load(tmp_path / "v_LAS.nii.gz")
+    img.set_sform(None, code=0)
+    img.set_qform(None, code=0)
+    nibabel.save(img, str(tmp_path / "bare.nii.gz"))
+    tv, _, _ = read_tomo(tmp_path / "bare.nii.gz")
+    np.testing.assert_array_equal(tv.volume, vol[:, :, ::-1])  # no orientation: as stored
+    assert tv.record["orientation"]["stored"] is None
+
+
+def test_nan_and_inf_voxels_are_refused_or_set_to_the_minimum(tmp_path):
+    vol = (_hu_volume() / 1000.0).astype(np.float32)
+    vol[0, 1, 1:4] = np.nan
+    vol[5, 5, 5], vol[6, 6, 6] = np.inf, -np.inf
+    p = write_nifti(tmp_path / "recon.nii.gz", vol, SPACING_MM)
+    with pytest.raises(InputError, match=r"recon.nii.gz: 5 of 2,688 voxels are not finite \(3 NaN, 2 ±inf\); .* set "
+                                         r"tomography.non_finite: minimum"):
+        read_tomo(p)
+    out = tmp_path / "vol"
+    summary = build_tomo_volume(p, out / "v.tif", out / "v.nrrd", out / "v.json", tomography={"non_finite": "minimum"})
+    got, _ = read_volume_tiff(out / "v.tif")
+    bad = ~np.isfinite(vol)
+    assert np.isfinite(got).all() and (got[bad] == -1.024).all()
+    np.testing.assert_array_equal(got[~bad], vol[~bad])
+    assert summary["reading"]["non_finite"] == {"voxels": 5, "nan": 3, "inf": 2, "set_to": pytest.approx(-1.024)}
+    assert summary["grey_range"] == [pytest.approx(-1.024), pytest.approx(0.7)]
+
+
+def test_tiff_stack_header_claiming_100000_squared_is_refused_as_photos_are(tmp_path):
+    """A few hundred bytes whose pages claim 100000 x 100000 int16 pixels: read as a
+    tomographic stack (no spacing columns), it is refused with the photo path's message, at
+    planning (probe) and in the job, before anything is allocated."""
+    p = write_tiff_claiming(tmp_path / "huge.tif", 100000, 100000)
+    assert p.stat().st_size < 1000
+    assert gcfg.row_input_kind({"raw_dir": str(p)}) == "tiff"
+    match = r"huge.tif: not a readable image \(tiff header claims a 19073 MB image from a \d+ byte file"
+    with pytest.raises(InputError, match=match):
+        gio.image_info(p)  # the photo path
+    with pytest.raises(InputError, match=match + r".*export the stack again"):
+        read_tomo(p)
+    with pytest.raises(InputError, match=match):
+        probe_tomo(p)
 
 
 def test_nrrd_keeps_float32_and_spacing(tmp_path):

@@ -1,5 +1,5 @@
 """Tomographic test files written by the field's own libraries: a DICOM CT series
-(pydicom), NIfTI (nibabel) and NRRD (pynrrd), with known spacing and values."""
+(pydicom), NIfTI (nibabel), NRRD (pynrrd) and TIFF (tifffile), with known spacing and values."""
 
 from __future__ import annotations
 
@@ -8,16 +8,19 @@ from pathlib import Path
 import nibabel
 import nrrd
 import numpy as np
+import tifffile
 from pydicom.dataset import FileDataset, FileMetaDataset
 from pydicom.uid import CTImageStorage, ExplicitVRLittleEndian, generate_uid
 
 
 def write_dicom_series(folder: Path, hu: np.ndarray, spacing_mm_zyx, *, names=None, intercept: float = -1024.0,
-                       positions_mm=None, window=None, series_uid: str | None = None) -> list[Path]:
+                       positions_mm=None, window=None, series_uid: str | None = None,
+                       drift_mm_yx=(0.0, 0.0)) -> list[Path]:
     """Write ``hu`` (z, y, x; HU) as a CT series of uint16 pixels with RescaleIntercept.
 
     ``names`` gives each slice's file name (default slice order), ``positions_mm`` each
-    slice's z position (default ``k * spacing``)."""
+    slice's z position (default ``k * spacing``); ``drift_mm_yx`` moves slice k's
+    ImagePositionPatient by ``k * drift`` in y and x (a gantry-tilted series)."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     dz, dy, dx = (float(v) for v in spacing_mm_zyx)
@@ -37,7 +40,7 @@ def write_dicom_series(folder: Path, hu: np.ndarray, spacing_mm_zyx, *, names=No
         ds.Modality, ds.SeriesInstanceUID, ds.StudyInstanceUID = "CT", series_uid, study_uid
         ds.InstanceNumber = k + 1
         z = positions_mm[k] if positions_mm is not None else k * dz
-        ds.ImagePositionPatient = [0.0, 0.0, float(z)]
+        ds.ImagePositionPatient = [k * float(drift_mm_yx[1]), k * float(drift_mm_yx[0]), float(z)]
         ds.ImageOrientationPatient = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0]
         ds.PixelSpacing = [dy, dx]
         ds.SliceThickness = dz
@@ -53,12 +56,20 @@ def write_dicom_series(folder: Path, hu: np.ndarray, spacing_mm_zyx, *, names=No
     return out
 
 
-def write_nifti(path: Path, vol_zyx: np.ndarray, spacing_mm_zyx) -> Path:
-    """``vol_zyx`` as NIfTI (array axes x, y, z; pixdim in mm), in its own dtype."""
+def write_nifti(path: Path, vol_zyx: np.ndarray, spacing_mm_zyx, *, axes: str = "RAS") -> Path:
+    """``vol_zyx`` as NIfTI (array axes x, y, z; pixdim in mm), in its own dtype.
+
+    ``axes`` stores the same object another way: the file's axes i, j, k point along these
+    world directions (``LAS``: i mirrored, a negative determinant; ``ARS``: i and j swapped),
+    the voxels reordered to match, so every ``axes`` describes one object in the world."""
     dz, dy, dx = (float(v) for v in spacing_mm_zyx)
-    img = nibabel.Nifti1Image(np.transpose(vol_zyx, (2, 1, 0)), np.diag([dx, dy, dz, 1.0]))
+    data = np.transpose(vol_zyx, (2, 1, 0))  # (x, y, z) = RAS
+    ornt = nibabel.orientations.axcodes2ornt(tuple(axes))
+    to_file = nibabel.orientations.ornt_transform(nibabel.orientations.axcodes2ornt(("R", "A", "S")), ornt)
+    data = nibabel.orientations.apply_orientation(data, to_file)
+    affine = np.diag([dx, dy, dz, 1.0]) @ nibabel.orientations.inv_ornt_aff(to_file, vol_zyx.shape[::-1])
+    img = nibabel.Nifti1Image(np.ascontiguousarray(data), affine)
     img.header.set_xyzt_units("mm")
-    img.header.set_zooms((dx, dy, dz))
     nibabel.save(img, str(path))
     return Path(path)
 
@@ -78,3 +89,15 @@ def box_volume(shape=(20, 24, 28), box=((4, 14), (5, 17), (6, 22)), inside=700, 
     (z0, z1), (y0, y1), (x0, x1) = box
     vol[z0:z1, y0:y1, x0:x1] = inside
     return vol
+
+
+def write_tiff_claiming(path: Path, height: int, width: int, dtype=np.int16, pages: int = 2) -> Path:
+    """A tiny multi-page TIFF whose every page's header claims ``height`` x ``width`` pixels
+    (a corrupt or malicious header: a few hundred bytes claiming gigabytes)."""
+    tifffile.imwrite(path, np.zeros((pages, 2, 2), dtype))
+    with tifffile.TiffFile(path, mode="r+") as tf:
+        for page in tf.pages:
+            page.tags["ImageWidth"].overwrite(width)
+            page.tags["ImageLength"].overwrite(height)
+            page.tags["RowsPerStrip"].overwrite(height)
+    return Path(path)

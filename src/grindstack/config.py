@@ -409,7 +409,8 @@ def _parse_list(text: str, conv):
 def specimen_params(config: dict, row: dict) -> dict:
     """The parameters of every stage for one specimen: config values with the sheet's
     per-specimen overrides applied. Returns ``{stage: {key: value}}``."""
-    p = {k: copy.deepcopy(config[k]) for k in ("discovery", "register", "video", "volume", "threshold", "mesh")}
+    p = {k: copy.deepcopy(config[k])
+         for k in ("discovery", "register", "video", "volume", "tomography", "threshold", "mesh")}
     if "channel" in row:
         ch = row["channel"]
         p["volume"]["channel"] = _parse_list(ch, float) if "," in ch else ch

@@ -303,7 +303,7 @@ def check_dicom_claims(where: Path, datasets, data_bytes, n_slices: int) -> None
         native = syntax is None or not _pydicom().uid.UID(syntax).is_encapsulated
         if have is not None and native and have < need:
             raise InputError(f"{f}: its header claims {words} = {need:,} bytes of pixel data, but the file holds "
-                             f"{have:,}; it is truncated or its Rows/Columns are wrong: export the series again")
+                             f"only {have:,} bytes; it is truncated or its Rows/Columns are wrong: export the series again")
     need, words = dicom_claim(datasets[0][1])
     check_claimed_size(where, need * n_slices, f"{n_slices} slices of {words}",
                        "export the series again (its Rows/Columns may be wrong), or a cropped or binned copy")

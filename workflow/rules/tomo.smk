@@ -24,6 +24,7 @@ rule tomo_volume:
         units=lambda wc: PARAMS[wc.specimen]["units"],
         register_method=lambda wc: PARAMS[wc.specimen]["register"]["method"],
         window=lambda wc: TOMO[wc.specimen]["window"],
+        tomography=lambda wc: PARAMS[wc.specimen]["tomography"],
         dissection=lambda wc: P.dissection(wc.specimen, wc.recon),
         code=code_digest("tomo_volume"),
     log:

@@ -146,6 +146,27 @@ properties:
           background flattening, Gaussian sigma in px (0 = off); auto: 25 for colour
           photographs, off for grey stacks
     additionalProperties: false
+  tomography:
+    type: object
+    description: how tomographic inputs (DICOM series, NIfTI, NRRD, signed or float TIFF) are read
+    properties:
+      gantry_tilt:
+        type: string
+        enum: [correct, refuse]
+        default: correct
+        description: >
+          a gantry-tilted DICOM series (slice positions moving in the image plane, off the
+          slice normal): correct (each slice shifted in its plane onto the true geometry; the
+          angle is logged and recorded in the volume JSON) or refuse (an error naming the angle)
+      non_finite:
+        type: string
+        enum: [refuse, minimum]
+        default: refuse
+        description: >
+          NaN and ±inf voxels of a float volume: refuse (an error naming their count) or
+          minimum (set to the volume's lowest finite value, logged and recorded)
+    additionalProperties: false
+    default: {}
   threshold:
     type: object
     description: the grey level of the isosurface and the figures to choose it

@@ -25,12 +25,14 @@ with rule_run(snakemake, "tomo_volume") as log:
         dissection=dict(p.dissection) if p.dissection else None,
         log=log,
         out_zarr=Path(out.zarr),
+        tomography=dict(p.tomography),
     )
     write_provenance(
         Path(out.provenance),
         inputs=list(snakemake.input.raw),
         params={"volume": v, "units": p.units, "register_method": p.register_method, "window": p.window,
-                "dissection": p.dissection, "raw_digest": p.raw_digest, "code": p.code,
-                "spacing_um_zyx": summary["spacing_um_zyx"], "spacing_source": summary["spacing_source"]},
+                "dissection": p.dissection, "raw_digest": p.raw_digest, "code": p.code, "tomography": p.tomography,
+                "spacing_um_zyx": summary["spacing_um_zyx"], "spacing_source": summary["spacing_source"],
+                "reading": summary["reading"]},
         outputs=[Path(out.zarr) / ".zattrs", out.tif, out.nrrd, out.json],
     )
