@@ -444,9 +444,14 @@ def test_workflow_meshes_dicom_nifti_and_nrrd_in_mm(tmp_path):
     assert any(i["path"].startswith("results/dcm/volume/whole.ome.zarr/") for i in prov["inputs"])
     html = (tmp_path / "results" / "dcm" / "viewer.html").read_text()
     assert html.count("slice 23") >= 1 and "slice 24" not in html
-    # a sheet spacing that disagrees with the header stops the job, naming both
+    # a sheet spacing that disagrees with the header stops the job, naming both; so does a
+    # gantry-tilted series under tomography.gantry_tilt: refuse (the config reaches the job)
+    write_dicom_series(tmp_path / "ct_tilt", vol[:4], SPACING_MM, drift_mm_yx=(0.8, 0.0))
+    (tmp_path / "config" / "config.yaml").write_text(yaml.safe_dump({**cfg, "tomography": {"gantry_tilt": "refuse"}}))
     (tmp_path / "config" / "specimens.tsv").write_text(
-        "specimen\traw_dir\tthreshold\tpixel_size_um\ndcm\tct_dicom\t-150\t500\n")
-    r = _smk(tmp_path, "--cores", "1", "--forcerun", "tomo_volume", "results/dcm/volume/whole.tif")
+        "specimen\traw_dir\tthreshold\tpixel_size_um\ndcm\tct_dicom\t-150\t500\ntlt\tct_tilt\t-150\t\n")
+    r = _smk(tmp_path, "--cores", "1", "--keep-going", "--forcerun", "tomo_volume", "results/dcm/volume/whole.tif",
+             "results/tlt/volume/whole.tif")
     assert r.returncode != 0
     assert "pixel_size_um 500 µm disagrees with the file's header (900 µm" in r.stderr + r.stdout
+    assert "ct_tilt: the series is gantry-tilted by 28.07°" in r.stderr + r.stdout

@@ -205,7 +205,10 @@ class Project:
             n = s["n_slices"] if s.get("split", "pair") == "none" else (s["n_slices"] + 1) // 2
             return n, s["height"], s["width"], 3, 1
         if sp in self.tomo:
-            n, h, w, b = probe_tomo(Path(self.specimens[sp]["raw_dir"]))
+            try:  # the header's claims are checked here too (a 60000x60000 DICOM, a corrupt TIFF)
+                n, h, w, b = probe_tomo(Path(self.specimens[sp]["raw_dir"]))
+            except gio.InputError as e:
+                raise gio.InputError(f"specimen {sp!r}: {e}") from None
             return n, h, w, 1, b
         files = self.raw_files(sp)
         if not files:
