@@ -148,7 +148,7 @@ def check_image_header(path: Path, fix: str = PHOTO_FIX) -> None:
 
 def image_size_limit_mb() -> int:
     """The largest image an input's header may claim, MiB: OpenImageIO's
-    ``limits:imagesize_MB`` (by default half the machine's memory, at most 32 GiB), which every
+    ``limits:imagesize_MB`` (by default the machine's memory, at most 32 GiB), which every
     photo's header is checked against (:func:`_open`); the tomographic readers check their
     headers against it too (:func:`check_claimed_size`)."""
     return int(oiio.get_int_attribute("limits:imagesize_MB"))
