@@ -141,6 +141,24 @@ def test_gantry_tilted_dicom_is_resampled_onto_its_true_geometry(tmp_path, drift
         read_tomo(tmp_path / "ct", gantry_tilt="refuse")
 
 
+def test_gantry_tilt_of_a_fraction_of_a_pixel_gives_a_round_ball_at_its_place(tmp_path):
+    """A ball (r 5 mm, centre x 6, y 8, z 8 mm) imaged with a drift of 0.35 mm (0.7 px) per
+    slice: stored, its y-z section is a slanted ellipse (centre 2.8 mm off in y); read, the
+    ball is round again (no y-z correlation) at its true centre, with as many voxels (2 %)."""
+    n, h, w, d = 16, 40, 24, 0.5  # slices of 1 mm, pixels of 0.5 mm
+    z, y, x = np.meshgrid(np.arange(n) * 1.0, np.arange(h) * d, np.arange(w) * d, indexing="ij")
+    y_world = y + 0.35 * np.arange(n)[:, None, None]  # where slice k's row i lies
+    stored = np.where((x - 6) ** 2 + (y_world - 8) ** 2 + (z - 8) ** 2 <= 25, 700, -1000).astype(np.int16)
+    write_dicom_series(tmp_path / "ct", stored, (1.0, d, d), drift_mm_yx=(0.35, 0.0))
+    tv, _, _ = read_tomo(tmp_path / "ct")
+    zs, ys, _ = np.nonzero(stored > -150)
+    assert ys.mean() * d == pytest.approx(8 - 0.35 * 8, abs=0.1) and np.corrcoef(zs, ys)[0, 1] < -0.3  # slanted
+    zz, yy, xx = np.nonzero(tv.volume > -150)
+    np.testing.assert_allclose([zz.mean(), yy.mean() * d, xx.mean() * d], [8, 8, 6], atol=0.05)
+    assert abs(np.corrcoef(zz, yy)[0, 1]) < 0.02  # round: no slant left
+    assert zz.size == pytest.approx(zs.size, rel=0.02)  # the shift moves voxels, it neither adds nor removes
+
+
 def test_dicom_header_claiming_more_pixels_than_it_holds_names_the_file(tmp_path, monkeypatch):
     """Rows and Columns of 60000 over 16 x 14 pixels of data: an error naming the file
     before the 80 GiB array is allocated, at planning (probe) and in the job; a claim within
