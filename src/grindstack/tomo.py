@@ -399,7 +399,7 @@ def shear_onto_grid(vol: np.ndarray, shifts_px_yx: np.ndarray, fill) -> tuple[np
     shape = (vol.shape[1] + int(hi[0] - lo[0]), vol.shape[2] + int(hi[1] - lo[1]))
     out = np.empty((vol.shape[0], *shape), vol.dtype)
     for k in range(vol.shape[0]):
-        moved = _ndimage().affine_transform(vol[k].astype(np.float32), np.eye(2), offset=lo - shifts[k],
+        moved = _ndimage().affine_transform(vol[k].astype(np.float32), np.ones(2), offset=lo - shifts[k],
                                             output_shape=shape, order=1, mode="grid-constant", cval=float(fill))
         out[k] = np.rint(moved) if vol.dtype.kind in "iu" else moved
     return out, (int(lo[0]), int(lo[1]))
