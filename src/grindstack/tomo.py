@@ -7,7 +7,10 @@ from the file's header. The field's readers do the work: pydicom (DICOM), nibabe
 
 Units: spacings are returned in µm, ``(z, y, x)``, whatever the file uses (DICOM and
 NIfTI/NRRD are usually mm). Arrays are ``(z, y, x)``: x is the file's first (fastest)
-image axis, the DICOM column / NIfTI ``i`` / NRRD first axis; z is the slice axis.
+image axis, the DICOM column / NRRD first axis; z is the slice axis. A NIfTI volume is
+turned to RAS+ first (:func:`to_ras`: x right, y anterior, z superior), so a mirrored
+affine does not mirror the object; a gantry-tilted DICOM series is resampled onto its true
+geometry (:func:`shear_onto_grid`). What a reader changes is in ``TomoVolume.record``.
 
 This module sits at the io layer: it imports only :mod:`grindstack.io` and third-party
 libraries.
@@ -52,6 +55,7 @@ def _ndimage():
     import scipy.ndimage
 
     return scipy.ndimage
+
 
 #: What ``tomography.gantry_tilt`` and ``tomography.non_finite`` accept (first: the default).
 GANTRY_TILT_POLICIES = ("correct", "refuse")
@@ -270,6 +274,8 @@ def dicom_claim(ds) -> tuple[int, str]:
     spp, bits = int(ds.get("SamplesPerPixel", 1) or 1), int(ds.get("BitsAllocated", 16) or 16)
     frames = int(ds.get("NumberOfFrames", 1) or 1)
     words = f"{rows}×{cols} pixels × {spp} sample(s) × {bits} bits" + (f" × {frames} frames" if frames > 1 else "")
+    if spp == 3 and str(ds.get("PhotometricInterpretation", "")) == "YBR_FULL_422":
+        spp = 2  # chroma subsampled 2:1 in rows: 2 samples per pixel on average
     return -(-rows * cols * spp * bits * frames // 8), words
 
 
