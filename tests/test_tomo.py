@@ -141,22 +141,31 @@ def test_gantry_tilted_dicom_is_resampled_onto_its_true_geometry(tmp_path, drift
         read_tomo(tmp_path / "ct", gantry_tilt="refuse")
 
 
-def test_gantry_tilt_of_a_fraction_of_a_pixel_gives_a_round_ball_at_its_place(tmp_path):
-    """A ball (r 5 mm, centre x 6, y 8, z 8 mm) imaged with a drift of 0.35 mm (0.7 px) per
-    slice: stored, its y-z section is a slanted ellipse (centre 2.8 mm off in y); read, the
-    ball is round again (no y-z correlation) at its true centre, with as many voxels (2 %)."""
-    n, h, w, d = 16, 40, 24, 0.5  # slices of 1 mm, pixels of 0.5 mm
-    z, y, x = np.meshgrid(np.arange(n) * 1.0, np.arange(h) * d, np.arange(w) * d, indexing="ij")
-    y_world = y + 0.35 * np.arange(n)[:, None, None]  # where slice k's row i lies
-    stored = np.where((x - 6) ** 2 + (y_world - 8) ** 2 + (z - 8) ** 2 <= 25, 700, -1000).astype(np.int16)
-    write_dicom_series(tmp_path / "ct", stored, (1.0, d, d), drift_mm_yx=(0.35, 0.0))
-    tv, _, _ = read_tomo(tmp_path / "ct")
+@pytest.mark.parametrize("tilt", ["drift", "tilted rows"])
+def test_gantry_tilt_of_a_fraction_of_a_pixel_gives_a_round_ball_at_its_place(tmp_path, tilt):
+    """A ball (r 5 mm at x 6, y 10, z 9 mm) on 1 mm slices of 0.5 mm pixels from a tilted
+    gantry, written the two ways scanners do: rows along y with ImagePositionPatient drifting
+    0.35 mm (0.7 px) per slice in y (19.3°), or the rows' direction tilted by 20° about x with
+    the positions moving along z only (the table). Stored, its section is a slanted ellipse;
+    read, the ball is round again (no z-y correlation), with as many voxels (2 %), and its
+    centre maps back to the true world point (0.1 mm)."""
+    n, h, w, d = 16, 44, 24, 0.5
+    a = np.radians(20) if tilt == "tilted rows" else 0.0
+    row, col = np.array([1.0, 0, 0]), np.array([0, np.cos(a), np.sin(a)])
+    drift = 0.35 if tilt == "drift" else 0.0
+    k, i, j = np.meshgrid(np.arange(n), np.arange(h), np.arange(w), indexing="ij")
+    world = (k[..., None] * np.array([0, drift, 1.0]) + i[..., None] * d * col + j[..., None] * d * row)
+    stored = np.where(((world - [6, 10, 9]) ** 2).sum(-1) <= 25, 700, -1000).astype(np.int16)
+    write_dicom_series(tmp_path / "ct", stored, (1.0, d, d), drift_mm_yx=(drift, 0.0), orientation=(*row, *col))
+    tv, spacing, _ = read_tomo(tmp_path / "ct")
+    assert tv.record["gantry_tilt"]["angle_deg"] == pytest.approx(20.0 if a else np.degrees(np.arctan(0.35)), abs=0.01)
     zs, ys, _ = np.nonzero(stored > -150)
-    assert ys.mean() * d == pytest.approx(8 - 0.35 * 8, abs=0.1) and np.corrcoef(zs, ys)[0, 1] < -0.3  # slanted
+    assert np.corrcoef(zs, ys)[0, 1] < -0.3  # stored: slanted
     zz, yy, xx = np.nonzero(tv.volume > -150)
-    np.testing.assert_allclose([zz.mean(), yy.mean() * d, xx.mean() * d], [8, 8, 6], atol=0.05)
-    assert abs(np.corrcoef(zz, yy)[0, 1]) < 0.02  # round: no slant left
-    assert zz.size == pytest.approx(zs.size, rel=0.02)  # the shift moves voxels, it neither adds nor removes
+    assert abs(np.corrcoef(zz, yy)[0, 1]) < 0.02 and zz.size == pytest.approx(zs.size, rel=0.02)
+    y0 = tv.record["gantry_tilt"]["grid_origin_px_yx"][0]
+    centre = (zz.mean() * spacing[0] / 1000 * np.cross(row, col) + (yy.mean() + y0) * d * col + xx.mean() * d * row)
+    np.testing.assert_allclose(centre, [6, 10, 9], atol=0.1)  # a fifth of a pixel (uncorrected: ~3 mm off in y)
 
 
 def test_dicom_header_claiming_more_pixels_than_it_holds_names_the_file(tmp_path, monkeypatch):

@@ -15,12 +15,13 @@ from pydicom.uid import CTImageStorage, ExplicitVRLittleEndian, generate_uid
 
 def write_dicom_series(folder: Path, hu: np.ndarray, spacing_mm_zyx, *, names=None, intercept: float = -1024.0,
                        positions_mm=None, window=None, series_uid: str | None = None,
-                       drift_mm_yx=(0.0, 0.0)) -> list[Path]:
+                       drift_mm_yx=(0.0, 0.0), orientation=(1.0, 0.0, 0.0, 0.0, 1.0, 0.0)) -> list[Path]:
     """Write ``hu`` (z, y, x; HU) as a CT series of uint16 pixels with RescaleIntercept.
 
     ``names`` gives each slice's file name (default slice order), ``positions_mm`` each
     slice's z position (default ``k * spacing``); ``drift_mm_yx`` moves slice k's
-    ImagePositionPatient by ``k * drift`` in y and x (a gantry-tilted series)."""
+    ImagePositionPatient by ``k * drift`` in y and x (a gantry-tilted series), ``orientation``
+    is the ImageOrientationPatient (row direction, then column direction)."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     dz, dy, dx = (float(v) for v in spacing_mm_zyx)
@@ -41,7 +42,7 @@ def write_dicom_series(folder: Path, hu: np.ndarray, spacing_mm_zyx, *, names=No
         ds.InstanceNumber = k + 1
         z = positions_mm[k] if positions_mm is not None else k * dz
         ds.ImagePositionPatient = [k * float(drift_mm_yx[1]), k * float(drift_mm_yx[0]), float(z)]
-        ds.ImageOrientationPatient = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0]
+        ds.ImageOrientationPatient = [float(v) for v in orientation]
         ds.PixelSpacing = [dy, dx]
         ds.SliceThickness = dz
         ds.Rows, ds.Columns = hu.shape[1], hu.shape[2]
