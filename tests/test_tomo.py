@@ -9,20 +9,22 @@ import subprocess
 import sys
 from pathlib import Path
 
+import nibabel
 import numpy as np
 import pydicom
 import pytest
 import tifffile
 import yaml
 from pydicom.uid import JPEGBaseline8Bit
-from tomo_files import box_volume, write_dicom_series, write_nifti, write_nrrd
+from tomo_files import box_volume, write_dicom_series, write_nifti, write_nrrd, write_tiff_claiming
 
 from grindstack import config as gcfg
+from grindstack import io as gio
 from grindstack import mesh as M
 from grindstack.io import InputError, read_image, read_volume_display, read_volume_tiff, tomo_kind
 from grindstack.params import ThresholdParams
 from grindstack.provenance import output_target, verify_provenance
-from grindstack.tomo import read_tomo, resolve_spacing
+from grindstack.tomo import probe_tomo, read_tomo, resolve_spacing
 from grindstack.tomo_volume import build_tomo_volume, prepare_tomo_array
 from grindstack.volume import choose_threshold
 
@@ -115,6 +117,79 @@ def test_undecodable_dicom_pixels_name_the_file_and_transfer_syntax(tmp_path):
         read_tomo(tmp_path / "ct")
 
 
+@pytest.mark.parametrize("drift_mm", [0.8, -0.8])
+def test_gantry_tilted_dicom_is_resampled_onto_its_true_geometry(tmp_path, drift_mm):
+    """A box imaged by a tilted gantry: slice k's ImagePositionPatient is 0.8 mm (one row of
+    0.8 mm) further along y, so the stored slices show the box sheared, one row per slice.
+    Read back, the box is a box again, at its true place on a grid tall enough for every
+    slice; the tilt (atan(0.8 / 1.5) = 28.07°) is logged and recorded. With
+    tomography.gantry_tilt refuse, the error names the angle."""
+    n, h, w = 8, 10, 12
+    true = box_volume(shape=(n, h + n - 1, w), box=((2, 6), (7, 10), (3, 8)), inside=700, outside=-1000)
+    # what the scanner stores: slice k sees the grid's rows from k (from 7 - k when moving up)
+    rows = np.arange(h)[:, None] + (np.arange(n) if drift_mm > 0 else (n - 1) - np.arange(n))
+    stored = np.stack([true[k, rows[:, k]] for k in range(n)])
+    write_dicom_series(tmp_path / "ct", stored, (1.5, 0.8, 1.1), drift_mm_yx=(drift_mm, 0.0))
+    tv, spacing, _ = read_tomo(tmp_path / "ct")
+    np.testing.assert_array_equal(tv.volume, true)
+    assert spacing == pytest.approx((1500.0, 800.0, 1100.0))
+    tilt = tv.record["gantry_tilt"]
+    assert tilt["angle_deg"] == pytest.approx(np.degrees(np.arctan(0.8 / 1.5)), abs=1e-3)
+    assert tilt["corrected"] and tilt["grid_origin_px_yx"] == [0 if drift_mm > 0 else -(n - 1), 0]
+    assert any("gantry-tilted by 28.07°" in note for note in tv.notes)
+    with pytest.raises(InputError, match=r"ct: the series is gantry-tilted by 28.07° \(ImagePositionPatient moves "
+                                         r"-?0.8 mm in y .*set tomography.gantry_tilt: correct"):
+        read_tomo(tmp_path / "ct", gantry_tilt="refuse")
+
+
+@pytest.mark.parametrize("tilt", ["drift", "tilted rows"])
+def test_gantry_tilt_of_a_fraction_of_a_pixel_gives_a_round_ball_at_its_place(tmp_path, tilt):
+    """A ball (r 5 mm at x 6, y 10, z 9 mm) on 1 mm slices of 0.5 mm pixels from a tilted
+    gantry, written the two ways scanners do: rows along y with ImagePositionPatient drifting
+    0.35 mm (0.7 px) per slice in y (19.3°), or the rows' direction tilted by 20° about x with
+    the positions moving along z only (the table). Stored, its section is a slanted ellipse;
+    read, the ball is round again (no z-y correlation), with as many voxels (2 %), and its
+    centre maps back to the true world point (0.1 mm)."""
+    n, h, w, d = 16, 44, 24, 0.5
+    a = np.radians(20) if tilt == "tilted rows" else 0.0
+    row, col = np.array([1.0, 0, 0]), np.array([0, np.cos(a), np.sin(a)])
+    drift = 0.35 if tilt == "drift" else 0.0
+    k, i, j = np.meshgrid(np.arange(n), np.arange(h), np.arange(w), indexing="ij")
+    world = (k[..., None] * np.array([0, drift, 1.0]) + i[..., None] * d * col + j[..., None] * d * row)
+    stored = np.where(((world - [6, 10, 9]) ** 2).sum(-1) <= 25, 700, -1000).astype(np.int16)
+    write_dicom_series(tmp_path / "ct", stored, (1.0, d, d), drift_mm_yx=(drift, 0.0), orientation=(*row, *col))
+    tv, spacing, _ = read_tomo(tmp_path / "ct")
+    assert tv.record["gantry_tilt"]["angle_deg"] == pytest.approx(20.0 if a else np.degrees(np.arctan(0.35)), abs=0.01)
+    zs, ys, _ = np.nonzero(stored > -150)
+    assert np.corrcoef(zs, ys)[0, 1] < -0.3  # stored: slanted
+    zz, yy, xx = np.nonzero(tv.volume > -150)
+    assert abs(np.corrcoef(zz, yy)[0, 1]) < 0.02 and zz.size == pytest.approx(zs.size, rel=0.02)
+    y0 = tv.record["gantry_tilt"]["grid_origin_px_yx"][0]
+    centre = (zz.mean() * spacing[0] / 1000 * np.cross(row, col) + (yy.mean() + y0) * d * col + xx.mean() * d * row)
+    np.testing.assert_allclose(centre, [6, 10, 9], atol=0.1)  # a fifth of a pixel (uncorrected: ~3 mm off in y)
+
+
+def test_dicom_header_claiming_more_pixels_than_it_holds_names_the_file(tmp_path, monkeypatch):
+    """Rows and Columns of 60000 over 16 x 14 pixels of data: an error naming the file
+    before the 80 GiB array is allocated, at planning (probe) and in the job; a claim within
+    the file but over OpenImageIO's image size limit names the limit."""
+    files = write_dicom_series(tmp_path / "ct", _hu_volume(), SPACING_MM)
+    for f in files:
+        ds = pydicom.dcmread(f)
+        ds.Rows = ds.Columns = 60000
+        ds.save_as(f)
+    match = r"slice_0000.dcm: its header claims 60000×60000 pixels × 1 sample\(s\) × 16 bits = 7,200,000,000 bytes"
+    with pytest.raises(InputError, match=match + r" of pixel data, but the file holds only 448 bytes"):
+        read_tomo(tmp_path / "ct")
+    with pytest.raises(InputError, match=match):
+        probe_tomo(tmp_path / "ct")
+    write_dicom_series(tmp_path / "ok", _hu_volume(), SPACING_MM)
+    monkeypatch.setattr(gio, "image_size_limit_mb", lambda: 0)
+    with pytest.raises(InputError, match=r"ok: the header claims 12 slices of 14×16 pixels .* more than the limit of "
+                                         r"0 MiB \(OpenImageIO's limits:imagesize_MB"):
+        read_tomo(tmp_path / "ok")
+
+
 # ----------------------------------------------------------------------------- spacing
 
 
@@ -145,6 +220,68 @@ def test_nifti_keeps_int16_and_spacing(tmp_path):
     assert tv.volume.dtype == np.int16
     np.testing.assert_array_equal(tv.volume, hu)  # (x, y, z) on disk, (z, y, x) here
     assert spacing == pytest.approx(SPACING_UM)
+
+
+def test_nifti_stored_mirrored_or_turned_gives_the_same_volume(tmp_path):
+    """One asymmetric object stored with a positive (RAS, LPS) and a negative determinant
+    (LAS: x mirrored; ARS: x and y swapped; RAI): each file's affine puts the marked voxel at
+    the same world point, and each is read back as the same RAS+ volume (and so the same
+    mesh), its stored orientation recorded. A header without orientation is read as stored."""
+    vol = np.zeros((4, 5, 6), np.int16)
+    vol[1, 2, 3], vol[0, 0, 0], vol[3, 4, 1] = 7, 1, 2  # no symmetry: a mirror image differs
+    world = np.array([3 * 1.1, 2 * 0.9, 1 * 1.5])  # the voxel of 7 (x, y, z mm)
+    for axes in ("RAS", "LAS", "ARS", "LPS", "RAI"):
+        p = write_nifti(tmp_path / f"v_{axes}.nii.gz", vol, SPACING_MM, axes=axes)
+        img = nibabel.load(p)
+        ijk = np.argwhere(np.asarray(img.dataobj) == 7)[0]
+        np.testing.assert_allclose(img.affine[:3, :3] @ ijk + img.affine[:3, 3], world, atol=1e-6)
+        assert (np.linalg.det(img.affine[:3, :3]) < 0) == (axes in ("LAS", "ARS", "RAI"))
+        tv, spacing, _ = read_tomo(p)
+        np.testing.assert_array_equal(tv.volume, vol)
+        assert spacing == pytest.approx(SPACING_UM)
+        assert tv.record["orientation"]["stored"] == axes and tv.record["orientation"]["volume"] == "RAS"
+    assert tv.record["orientation"]["determinant"] == "negative" and tv.record["orientation"]["reversed"] == ["k"]
+    img = nibabel.load(tmp_path / "v_LAS.nii.gz")
+    img.set_sform(None, code=0)
+    img.set_qform(None, code=0)
+    nibabel.save(img, str(tmp_path / "bare.nii.gz"))
+    tv, _, _ = read_tomo(tmp_path / "bare.nii.gz")
+    np.testing.assert_array_equal(tv.volume, vol[:, :, ::-1])  # no orientation: as stored
+    assert tv.record["orientation"]["stored"] is None
+
+
+def test_nan_and_inf_voxels_are_refused_or_set_to_the_minimum(tmp_path):
+    vol = (_hu_volume() / 1000.0).astype(np.float32)
+    vol[0, 1, 1:4] = np.nan
+    vol[5, 5, 5], vol[6, 6, 6] = np.inf, -np.inf
+    p = write_nifti(tmp_path / "recon.nii.gz", vol, SPACING_MM)
+    with pytest.raises(InputError, match=r"recon.nii.gz: 5 of 2,688 voxels are not finite \(3 NaN, 2 ±inf\); .* set "
+                                         r"tomography.non_finite: minimum"):
+        read_tomo(p)
+    out = tmp_path / "vol"
+    summary = build_tomo_volume(p, out / "v.tif", out / "v.nrrd", out / "v.json", tomography={"non_finite": "minimum"})
+    got, _ = read_volume_tiff(out / "v.tif")
+    bad = ~np.isfinite(vol)
+    assert np.isfinite(got).all() and (got[bad] == -1.024).all()
+    np.testing.assert_array_equal(got[~bad], vol[~bad])
+    assert summary["reading"]["non_finite"] == {"voxels": 5, "nan": 3, "inf": 2, "set_to": pytest.approx(-1.024)}
+    assert summary["grey_range"] == [pytest.approx(-1.024), pytest.approx(0.7)]
+
+
+def test_tiff_stack_header_claiming_100000_squared_is_refused_as_photos_are(tmp_path):
+    """A few hundred bytes whose pages claim 100000 x 100000 int16 pixels: read as a
+    tomographic stack (no spacing columns), it is refused with the photo path's message, at
+    planning (probe) and in the job, before anything is allocated."""
+    p = write_tiff_claiming(tmp_path / "huge.tif", 100000, 100000)
+    assert p.stat().st_size < 1000
+    assert gcfg.row_input_kind({"raw_dir": str(p)}) == "tiff"
+    match = r"huge.tif: not a readable image \(tiff header claims a 19073 MB image from a \d+ byte file"
+    with pytest.raises(InputError, match=match):
+        gio.image_info(p)  # the photo path
+    with pytest.raises(InputError, match=match + r".*export the stack again"):
+        read_tomo(p)
+    with pytest.raises(InputError, match=match):
+        probe_tomo(p)
 
 
 def test_nrrd_keeps_float32_and_spacing(tmp_path):
@@ -358,9 +495,14 @@ def test_workflow_meshes_dicom_nifti_and_nrrd_in_mm(tmp_path):
     assert forcerun == ["results/nrd/volume/whole.ome.zarr"], v.stdout
     r = _smk(tmp_path, "-n", "--forcerun", *forcerun)
     assert r.returncode == 0 and "tomo_volume" in r.stdout + r.stderr, r.stdout[-3000:] + r.stderr[-3000:]
-    # a sheet spacing that disagrees with the header stops the job, naming both
+    # a sheet spacing that disagrees with the header stops the job, naming both; so does a
+    # gantry-tilted series under tomography.gantry_tilt: refuse (the config reaches the job)
+    write_dicom_series(tmp_path / "ct_tilt", vol[:4], SPACING_MM, drift_mm_yx=(0.8, 0.0))
+    (tmp_path / "config" / "config.yaml").write_text(yaml.safe_dump({**cfg, "tomography": {"gantry_tilt": "refuse"}}))
     (tmp_path / "config" / "specimens.tsv").write_text(
-        "specimen\traw_dir\tthreshold\tpixel_size_um\ndcm\tct_dicom\t-150\t500\n")
-    r = _smk(tmp_path, "--cores", "1", "--forcerun", "tomo_volume", "results/dcm/volume/whole.tif")
+        "specimen\traw_dir\tthreshold\tpixel_size_um\ndcm\tct_dicom\t-150\t500\ntlt\tct_tilt\t-150\t\n")
+    r = _smk(tmp_path, "--cores", "1", "--keep-going", "--forcerun", "tomo_volume", "results/dcm/volume/whole.tif",
+             "results/tlt/volume/whole.tif")
     assert r.returncode != 0
     assert "pixel_size_um 500 µm disagrees with the file's header (900 µm" in r.stderr + r.stdout
+    assert "ct_tilt: the series is gantry-tilted by 28.07°" in r.stderr + r.stdout
