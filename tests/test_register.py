@@ -20,6 +20,7 @@ from grindstack import register as R
 from grindstack import simulate as sim
 from grindstack.geometry import Rigid
 from grindstack.params import RegisterParams
+from grindstack.qc import QCError
 
 H, W = 240, 320
 C = ((W - 1) / 2, (H - 1) / 2)
@@ -356,6 +357,7 @@ def test_cthead_stack_intensity_near_zero(tmp_path):
         assert abs(float(r["dx_px"])) < 0.5 and abs(float(r["dy_px"])) < 0.5, r
         assert abs(float(r["angle_deg"])) < 0.6, r
         assert r["method"] == "intensity"
+    assert_continuity_clean(out)
 
 
 def test_simulated_run_matches_truth(tmp_path):
@@ -372,6 +374,14 @@ def test_simulated_run_matches_truth(tmp_path):
     ang = [float(r["angle_deg"]) - t.angle_deg for r, t in zip(rows, truth, strict=True)]
     assert math.sqrt(np.mean(np.square(err))) < 0.25
     assert math.sqrt(np.mean(np.square(ang))) < 0.02
+    assert_continuity_clean(out)
+
+
+def assert_continuity_clean(out: Path) -> None:
+    """A correctly registered stack: its neighbours correlate, no fit left its search."""
+    qc = {c["name"]: c for c in json.loads((out / "crop.json").read_text())["qc"]}
+    assert qc["continuity"]["level"] == "ok" and qc["continuity"]["value"] > 0.8, qc["continuity"]
+    assert qc["search_range"]["level"] == "ok" and qc["search_range"]["value"] == 0
 
 
 def test_outputs_deterministic_across_runs_and_threads(tmp_path):
@@ -583,9 +593,58 @@ def test_stack_continuity_names_copies_and_the_slice_off_course():
     smalls = [tex.copy() for _ in range(7)]
     smalls[3] = np.roll(tex, 2, axis=1)  # slice 3 lies 2 coarse px = 8 px (x4) off the others
     digests = ["a", "b", "a", "c", "b", "d", "e"]
-    dups, dev = R.stack_continuity(names, list(range(7)), zip(digests, smalls, strict=True))
+    dups, dev, corr = R.stack_continuity(names, list(range(7)), zip(digests, smalls, strict=True))
     assert dups == [("s2", "s0"), ("s4", "s1")]
     assert np.allclose(dev, [0, 0, 0, 8, 0, 0, 0], atol=1e-3)
-    # no average-downs (slices too small): no deviations, all zero
-    dups, dev = R.stack_continuity(names[:3], [0, 1, 2], [("x", None), ("y", None), ("x", None)])
-    assert dups == [("s2", "s0")] and np.array_equal(dev, np.zeros(3))
+    # slice 3 correlates less with both neighbours (the texture moved by its 2 px blur scale)
+    assert np.isnan(corr[0]) and np.allclose(corr[[1, 2, 5, 6]], 1, atol=1e-5)
+    assert corr[3] == pytest.approx(corr[4]) and 0.2 < corr[3] < 0.8
+    # no average-downs (slices too small): no deviations, all zero, no correlation
+    dups, dev, corr = R.stack_continuity(names[:3], [0, 1, 2], [("x", None), ("y", None), ("x", None)])
+    assert dups == [("s2", "s0")] and np.array_equal(dev, np.zeros(3)) and np.isnan(corr).all()
+
+
+def test_continuity_breaks_name_the_outlier_and_the_far_side_of_a_break():
+    active = list(range(8))
+    r = [np.nan, 0.95, 0.96, 0.1, 0.05, 0.94, 0.95, 0.93]  # slice 3 unlike both of its neighbours
+    typical, outliers, breaks = R.continuity_breaks(active, r, datum=0)
+    assert typical == pytest.approx(0.94) and outliers == [3] and breaks == []
+    r = [np.nan, 0.0, 0.97, 0.96, 0.95]  # the jump 0 -> 1: slices 1-4 turned against the datum
+    assert R.continuity_breaks(active[:5], r, datum=0)[1:] == ([], [(1, [1, 2, 3, 4])])
+    assert R.continuity_breaks(active[:5], r, datum=4)[1:] == ([], [(1, [0])])  # seen from the datum
+    r = [np.nan, 0.9, 0.7, 0.85, 0.8]  # the fossil changes: no break
+    assert R.continuity_breaks(active[:5], r, datum=0)[1:] == ([], [])
+
+
+def test_fit_outside_its_search_range_is_an_error_naming_the_slices():
+    shape, c = (160, 200, 3), (99.5, 79.5)
+    assert R.outside_search_range(Rigid(3.2, 5, -4, c), 3.0, shape) == ""  # within one search step (0.25)
+    assert R.outside_search_range(Rigid(-20.4, 5, -4, c), 3.0, shape) == "angle -20.4 deg (search ±3)"
+    assert "shift (120, 0) px (search ±100, ±80)" in R.outside_search_range(Rigid(0, 120, 0, c), 3.0, shape)
+    plan = {"searched": [[1, 0, 20.1, 1.0, 2.0, *c], [2, 1, 0.1, 0.0, 0.0, *c], [3, 2, -19.0, 0.0, 0.0, *c]]}
+    out = R._fits_out_of_range(plan, 3.0, shape, manual={3})  # slice 3 corrected by hand: the user's
+    assert out == [(1, 0, "angle 20.1 deg (search ±3)")]
+    rows = [{"slice": i, "name": f"s{i + 1:02d}"} for i in range(4)]
+    chk = R._search_range_check(rows, out, {})
+    assert chk.level == "error" and chk.value == 1 and "s02 against s01: angle 20.1 deg" in chk.message
+
+
+def test_stack_turned_90_deg_after_the_datum_is_a_continuity_error(tmp_path):
+    """Issue #29 case 7 (there 12 slices): slices 2-8 of an 8-slice 200 x 160 stack turned
+    90 deg against slice 1. The intensity search (±3 deg) cannot find the turn; the registered 1 -> 2 pair
+    does not correlate, and the continuity check names the break and the slices beyond it."""
+    h, w = 160, 200
+    rng = np.random.default_rng(1)
+    field = ndi.gaussian_filter(rng.standard_normal((400, 400)), 4)
+    d = tmp_path / "photos"
+    d.mkdir()
+    for i in range(8):
+        f = (field if i == 0 else np.rot90(field))[200 - h // 2: 200 + h // 2, 200 - w // 2: 200 + w // 2]
+        img = np.clip(128 + 30 * f / field.std() + rng.normal(0, 2, f.shape), 0, 255).astype(np.uint8)
+        io.write_image(d / f"s{i + 1:02d}.png", img)
+    out = run_stack(tmp_path, io.discover_slices(d), method="intensity", qc_strict=False)
+    qc = {c["name"]: c for c in json.loads((out / "crop.json").read_text())["qc"]}
+    assert qc["continuity"]["level"] == "error" and qc["continuity"]["value"] > 0.9
+    assert "s01 -> s02" in qc["continuity"]["message"] and "s02-s08 (7 slices)" in qc["continuity"]["message"]
+    with pytest.raises(QCError, match="s01 -> s02"):  # strict: the registration stops
+        run_stack(tmp_path, io.discover_slices(d), name="strict", method="intensity")

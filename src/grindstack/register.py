@@ -645,6 +645,32 @@ def _lk_refine(ref: np.ndarray, mov: np.ndarray, a: Rigid, scale: float, centre_
     return a, ncc
 
 
+def angle_search_step(max_angle_deg: float) -> float:
+    """The step (degrees) of the intensity method's angle search over ``±max_angle_deg``."""
+    max_angle = abs(float(max_angle_deg))
+    return max(0.25, 2 * max_angle / 24) if max_angle > 0 else 1.0
+
+
+def search_range_px(shape) -> tuple[float, float]:
+    """The largest shift ``(x, y)`` (px) the intensity method's phase correlation can tell
+    from its wrapped alias: half the photo on each axis."""
+    return shape[1] / 2.0, shape[0] / 2.0
+
+
+def outside_search_range(t: Rigid, max_angle_deg: float, shape) -> str:
+    """Why an intensity fit ``t`` lies outside its own search (its angle more than one search
+    step beyond ``±max_angle_deg``, the refinement's reach; its shift beyond
+    :func:`search_range_px`), or "" inside it: such a fit has failed."""
+    lim = abs(float(max_angle_deg)) + angle_search_step(max_angle_deg)
+    sx, sy = search_range_px(shape)
+    why = []
+    if abs(t.angle_deg) > lim:
+        why.append(f"angle {t.angle_deg:.1f} deg (search ±{abs(float(max_angle_deg)):g})")
+    if abs(t.dx_px) > sx or abs(t.dy_px) > sy:
+        why.append(f"shift ({t.dx_px:.0f}, {t.dy_px:.0f}) px (search ±{sx:g}, ±{sy:g})")
+    return ", ".join(why)
+
+
 def register_intensity_detail(moving: np.ndarray, reference: np.ndarray, max_angle_deg: float = 3.0) -> tuple[Rigid, float]:
     """:func:`register_intensity` that also returns the final normalised cross-correlation
     of the overlap (a quality score in [-1, 1]).
@@ -667,7 +693,7 @@ def register_intensity_detail(moving: np.ndarray, reference: np.ndarray, max_ang
     f_ref = np.fft.rfft2(rs * win)
     cs = ((centre[0] + 0.5) / f0 - 0.5, (centre[1] + 0.5) / f0 - 0.5)
     max_angle = abs(float(max_angle_deg))
-    step = max(0.25, 2 * max_angle / 24) if max_angle > 0 else 1.0
+    step = angle_search_step(max_angle)
     angles = np.arange(-max_angle, max_angle + 1e-9, step) if max_angle > 0 else np.array([0.0])
     best = (-1.0, 0.0, np.zeros(2))
     for ang in angles:
@@ -988,6 +1014,10 @@ JUMP_PX = 3.0  # a registered slice this far (px) off the stack's smooth course 
 JUMP_ERROR_SHARE = 0.05  # ... an error when more than this share of the pairs jump (and more than 2)
 RESIDUAL_WARN_SHARE = 0.10  # share of slices above register.residual_threshold_px
 SHIFT_FACTOR = 4  # neighbour shifts are measured on a 4x average-down of the registered slices
+# continuity: the correlation of each registered slice's average-down with its neighbour's
+CONTINUITY_DROP = 0.3  # a neighbour pair correlating this much less than the stack's median is a break...
+CONTINUITY_ERROR_R = 0.25  # ... an error when it correlates less than this (unrelated images)
+CONTINUITY_MIN_TYPICAL = 0.5  # below this median correlation the stack has too little continuity to check
 
 
 def sample_indices(n: int, datum: int, sample: int) -> list[int]:
@@ -1295,6 +1325,65 @@ def _jump_check(rows: list[dict], shifts: dict[int, float], method: str, figures
         figure=figures.get("drift"))
 
 
+def continuity_breaks(active: list[int], corr, datum: int) -> tuple[float, list[int], list[tuple[int, list[int]]]]:
+    """Where the registered stack breaks: the neighbour pairs whose correlation
+    (:func:`stack_continuity`, per active slice with the previous one) lies more than
+    ``CONTINUITY_DROP`` below the stack's median.
+
+    Returns
+    -------
+    (typical, outliers, breaks)
+        The median pair correlation (NaN without pairs); the slices unlike both neighbours
+        (low pairs on either side: one slice registered wrongly); and the other low pairs
+        as ``(k, far side)``: ``k`` indexes ``active`` (the pair ``active[k-1], active[k]``)
+        and ``far side`` lists the slices beyond it seen from the datum, which moved together.
+    """
+    c = np.asarray(corr, float)
+    pairs = c[1:] if len(c) > 1 else np.zeros(0)
+    typical = float(np.nanmedian(pairs)) if np.isfinite(pairs).any() else float("nan")
+    low = np.zeros(len(c), bool)
+    if np.isfinite(typical):
+        low[1:] = np.nan_to_num(pairs, nan=np.inf) < typical - CONTINUITY_DROP
+    inner = [k for k in range(1, len(c) - 1) if low[k] and low[k + 1]]
+    outliers = [active[k] for k in inner]
+    breaks = []
+    for k in np.flatnonzero(low).tolist():
+        if k in inner or k - 1 in inner:
+            continue
+        far = active[k:] if active[k - 1] >= datum else active[:k]
+        breaks.append((k, far))
+    return typical, outliers, breaks
+
+
+def _continuity_check(rows: list[dict], active: list[int], corr, datum: int, figures: dict[str, str]) -> Check:
+    """The registered neighbours that correlate far less than the stack's typical pair
+    (:func:`continuity_breaks`): a slice unlike both neighbours, or a break after which
+    the slices are turned or moved against those before."""
+    names = {r["slice"]: r["name"] for r in rows}
+    typical, outliers, breaks = continuity_breaks(active, corr, datum)
+    c = np.asarray(corr, float)
+    checkable = np.isfinite(typical) and typical >= CONTINUITY_MIN_TYPICAL
+    low_r = [c[active.index(i)] for i in outliers] + [c[k] for k, _ in breaks]
+    what = [f"{names[i]} is unlike both neighbours (r = {c[active.index(i)]:.2f})" for i in outliers[:6]]
+    what += [f"{names[active[k - 1]]} -> {names[active[k]]} (r = {c[k]:.2f}): "
+             f"{_name_range([names[i] for i in far])} moved against the rest" for k, far in breaks[:4]]
+    return check(
+        "registration", "continuity", None if not np.isfinite(typical) else round(typical, 3),
+        f"each registered slice correlates with a neighbour within {CONTINUITY_DROP:g} of the stack's median "
+        f"pair (error below r = {CONTINUITY_ERROR_R:g})", unit="r",
+        bad=bool(checkable and (outliers or breaks)),
+        level="error" if low_r and min(low_r) < CONTINUITY_ERROR_R else "warning",
+        message=f"registered neighbours that do not match (the stack's median r = {typical:.2f}): " + "; ".join(what),
+        fix="those slices were registered wrongly (or are not of this stack): drop them (drop: 1 in "
+            "config/registration/<specimen>.tsv), correct their transforms there (angle_deg, dx_px, dy_px), or "
+            "try the other register_method in the sheet; look at drift.png", figure=figures.get("drift"))
+
+
+def _name_range(names: list[str]) -> str:
+    """``a`` or ``a-b (n slices)``: a run of slice names, for a message."""
+    return names[0] if len(names) == 1 else f"{names[0]}-{names[-1]} ({len(names)} slices)"
+
+
 def _residual_check(kept: list[dict], residual_threshold_px: float, figures: dict[str, str]) -> Check:
     """The share of the kept slices whose fiducial fit residual exceeds the threshold (px)."""
     n = len(kept)
@@ -1341,10 +1430,12 @@ def _duplicate_check(duplicates: list[tuple[str, str]], n: int, photographic: bo
 def registration_checks(*, rows: list[dict], method: str, choice: dict | None, box, shape,
                         block_px: float | None, shifts: dict[int, float], duplicates: list[tuple[str, str]],
                         residual_threshold_px: float, figures: dict[str, str], crop_blame: str = "",
-                        crop_source: str = "auto", photographic: bool = True) -> list[Check]:
+                        crop_source: str = "auto", photographic: bool = True, continuity=None,
+                        out_of_range: list[tuple[int, int, str]] = ()) -> list[Check]:
     """The registration gates (see :mod:`grindstack.qc`): method and why, fallbacks, jumps
     between registered neighbours, residuals, the crop's share of the photo and of the block,
-    and photos that are exact copies of each other.
+    photos that are exact copies of each other, the continuity of registered neighbours and
+    the fits outside their search range.
 
     Parameters
     ----------
@@ -1373,6 +1464,12 @@ def registration_checks(*, rows: list[dict], method: str, choice: dict | None, b
     photographic : bool
         The images have the many grey levels of a photograph (:func:`is_photographic`): exact
         copies are then an error; in rendered or segmented stacks only when all are one image.
+    continuity : (list of int, ndarray, int), optional
+        The active slices, each one's correlation with the previous (:func:`stack_continuity`)
+        and the datum, for :func:`continuity_breaks`.
+    out_of_range : list of (int, int, str)
+        The intensity fits outside their search, ``(slice, reference, why)``
+        (:func:`outside_search_range`).
     """
     kept = [r for r in rows if not r["dropped"]]
     out = [Check("registration", "method", method, "auto: fiducial only with a consistent corner",
@@ -1386,7 +1483,23 @@ def registration_checks(*, rows: list[dict], method: str, choice: dict | None, b
         out.append(Check("registration", "crop_block_share", round(100 * (x1 - x0) * (y1 - y0) / block_px, 2),
                          "informative", unit="%"))
     out.append(_duplicate_check(duplicates, len(kept), photographic))
+    if continuity is not None:
+        out.append(_continuity_check(rows, *continuity, figures))
+    out.append(_search_range_check(rows, out_of_range, figures))
     return out
+
+
+def _search_range_check(rows: list[dict], out_of_range: list[tuple[int, int, str]], figures: dict[str, str]) -> Check:
+    """The intensity fits that lie outside their own search range: failed fits (an error)."""
+    names = {r["slice"]: r["name"] for r in rows}
+    what = "; ".join(f"{names[i]} against {names[j]}: {why}" for i, j, why in out_of_range[:6])
+    return check(
+        "registration", "search_range", len(out_of_range), "0 intensity fits outside register.max_angle_deg "
+        "(one search step of slack) or beyond half the photo's shift", unit="fits", bad=bool(out_of_range),
+        message=f"{len(out_of_range)} intensity fit(s) lie outside their own search range, so they failed: {what}",
+        fix="those slices are turned or moved further than the search covers (or are not of this stack): drop "
+            "them (drop: 1 in config/registration/<specimen>.tsv), correct them there (angle_deg, dx_px, dy_px), "
+            "or raise register.max_angle_deg if the photos really turn that much", figure=figures.get("drift"))
 
 
 # ============================================================================ entry function
@@ -1531,13 +1644,16 @@ class _Stack:
 class _Found:
     """Pass 1, per active slice: the automatic transform ``G_i`` (photo -> datum), how it was
     found, the fiducial fit residual (px; fiducial slices only) and the packed coarse block
-    mask (fiducial method); and the datum's fiducial fit (fiducial method)."""
+    mask (fiducial method); the datum's fiducial fit (fiducial method); and every intensity
+    fit the transforms were made of, ``(slice, reference, transform)`` (``searched``: each
+    one the result of a search, see :func:`outside_search_range`)."""
 
     auto: dict[int, Rigid]
     method: dict[int, str]
     residual: dict[int, float] = field(default_factory=dict)
     masks: dict[int, np.ndarray] = field(default_factory=dict)
     datum_fit: FiducialFit | None = None
+    searched: list[tuple[int, int, Rigid]] = field(default_factory=list)
 
 
 def check_register_params(params: RegisterParams, n_slices: int) -> None:
@@ -1910,6 +2026,7 @@ def _chain_run(stack: _Stack, run: list[int], pair: dict, direct: dict, found: _
         j, t, _ = pair[i]
         found.auto[i] = found.auto[j].compose(t)
         found.method[i] = "intensity"
+        found.searched.append((i, j, t))
         since.append(i)
         if i not in direct:
             continue
@@ -1919,6 +2036,7 @@ def _chain_run(stack: _Stack, run: list[int], pair: dict, direct: dict, found: _
         if dncc >= 0.5 and disc <= 2.0:
             corrected = spread_drift_correction([found.auto[m_i] for m_i in since], d)
             found.auto.update(zip(since, corrected, strict=True))
+            found.searched.append((i, stack.datum, d))
             log.info("keyframe %s: chained drift %.2f px corrected against the datum", stack.names[i], disc)
         else:
             log.info("keyframe %s: direct registration to the datum not trusted "
@@ -2087,6 +2205,7 @@ def _fall_back_to_intensity(stack: _Stack, found: _Found, failed: dict[int, str]
                              "register.fallback: none); rerun register_fit")
         found.auto[i] = found.auto[j].compose(t)
         found.method[i] = "intensity-fallback"
+        found.searched.append((i, j, t))
         log.warning("slice %s: fiducial edges not found (%s); registered by intensity against "
                     "slice %s instead (method intensity-fallback)", stack.names[i], failed[i], stack.names[j])
 
@@ -2126,6 +2245,7 @@ def _intensity_found(stack: _Stack, docs: list[dict], params: RegisterParams, lo
         for i in stack.active:
             if i != stack.datum:
                 found.auto[i], found.method[i] = pair[i][1], "intensity"
+                found.searched.append((i, pair[i][0], pair[i][1]))
         return found
     for _, run in runs_from_datum(stack.active, stack.datum):
         _chain_run(stack, run, pair, direct, found, log)
@@ -2183,7 +2303,8 @@ def _plan_document(stack: _Stack, datum_doc: dict, found: _Found, final: dict[in
         "active": stack.active, "final": [_rigid_row(final[i]) for i in stack.active],
         "residual": [found.residual.get(i) for i in stack.active],
         "methods": [found.method[i] for i in stack.active], "manual": sorted(manual),
-        "box": list(box), "source": source, "crop_blame": crop_blame, "block_px": block_px})
+        "box": list(box), "source": source, "crop_blame": crop_blame, "block_px": block_px,
+        "searched": [[i, j, *_rigid_row(t)] for i, j, t in found.searched]})
 
 
 def _plan_parts(plan: dict) -> tuple[dict[int, Rigid], dict[int, float], dict[int, str], set[int]]:
@@ -2229,8 +2350,9 @@ def register_plan(slices: list[SliceFile], datum_doc: dict, fit_docs, *, params:
         The plan document (JSON-able): ``active`` slices, their ``final`` transforms
         ``[angle, dx, dy, cx, cy]``, ``residual`` (None where none), ``methods``, the
         ``manual`` and ``dropped`` slices, the crop ``box``, its ``source`` and
-        ``crop_blame``, ``block_px``, and the datum document's names, datum, shape, method,
-        choice and photographic.
+        ``crop_blame``, ``block_px``, the intensity fits used (``searched``: ``[slice,
+        reference, angle, dx, dy, cx, cy]``), and the datum document's names, datum, shape,
+        method, choice and photographic.
     """
     log = log or _log
     stack = _stack_of(slices, datum_doc)
@@ -2321,9 +2443,21 @@ def register_warp(slices: list[SliceFile], positions: range, plan: dict, out_dir
 # ============================================================================ phase 5: checks and records
 
 
-def stack_continuity(names: list[str], active: list[int], written) -> tuple[list[tuple[str, str]], np.ndarray]:
-    """Photos that are exact copies, and how far each registered slice lies off the stack's
-    smooth course (px, :func:`jump_deviation_px`).
+def neighbour_correlation(prev_small: np.ndarray, small: np.ndarray) -> float:
+    """The Pearson correlation of two registered neighbours' grey average-downs (NaN for a
+    featureless pair): near 1 for neighbours that show the same rock in the same place,
+    near 0 for a slice turned or moved against its neighbour."""
+    a, b = _normalise(prev_small), _normalise(small)
+    if a.std() < 1e-3 or b.std() < 1e-3:
+        return float("nan")
+    return float(np.mean(a * b))
+
+
+def stack_continuity(names: list[str], active: list[int], written) -> tuple[list[tuple[str, str]], np.ndarray,
+                                                                               np.ndarray]:
+    """Photos that are exact copies, how far each registered slice lies off the stack's
+    smooth course (px, :func:`jump_deviation_px`), and how well it correlates with the
+    previous one (:func:`neighbour_correlation`).
 
     Parameters
     ----------
@@ -2337,20 +2471,22 @@ def stack_continuity(names: list[str], active: list[int], written) -> tuple[list
 
     Returns
     -------
-    (duplicates, deviations)
+    (duplicates, deviations, correlation)
         ``(copy, original)`` name pairs; one deviation per active slice (zeros when the
-        last slice has no average-down).
+        last slice has no average-down); per active slice the correlation with the previous
+        kept slice (NaN for the first, and where there are no average-downs).
     """
-    steps, seen, duplicates, prev = [], {}, [], None
+    steps, seen, duplicates, corr, prev = [], {}, [], [], None
     for i, (digest, small) in zip(active, written, strict=True):
         if digest in seen:
             duplicates.append((names[i], names[seen[digest]]))
         seen.setdefault(digest, i)
         ok = prev is not None and small is not None
         steps.append(neighbour_shift_px(prev, small) if ok else np.zeros(2))
+        corr.append(neighbour_correlation(prev, small) if ok else float("nan"))
         prev = small
     dev = jump_deviation_px(np.array(steps)) if steps and prev is not None else np.zeros(len(active))
-    return duplicates, dev
+    return duplicates, dev, np.array(corr, float)
 
 
 def _continuity_evidence(warp_docs, active: list[int]):
@@ -2445,7 +2581,8 @@ def _plan_checks(stack: _Stack, plan: dict, warp_docs, params: RegisterParams, f
     """The continuity over the whole stack (:func:`stack_continuity`) and the registration
     checks (:func:`registration_checks`): ``(checks, shifts)``."""
     final, residual, methods, manual = _plan_parts(plan)
-    duplicates, deviations = stack_continuity(stack.names, stack.active, _continuity_evidence(warp_docs, stack.active))
+    duplicates, deviations, corr = stack_continuity(stack.names, stack.active,
+                                                    _continuity_evidence(warp_docs, stack.active))
     shifts = dict(zip(stack.active, deviations.tolist(), strict=True))
     rows = _transform_rows(stack.names, stack.slices, final, residual, methods, manual, stack.dropped)
     checks = registration_checks(
@@ -2453,8 +2590,20 @@ def _plan_checks(stack: _Stack, plan: dict, warp_docs, params: RegisterParams, f
         block_px=plan["block_px"], shifts=shifts, duplicates=duplicates,
         residual_threshold_px=params.residual_threshold_px, figures=figures,
         crop_blame=plan["crop_blame"] if plan["source"] == "auto" else "", crop_source=plan["source"],
-        photographic=plan["photographic"])
+        photographic=plan["photographic"], continuity=(stack.active, corr, stack.datum),
+        out_of_range=_fits_out_of_range(plan, params.max_angle_deg, stack.shape, manual))
     return checks, shifts
+
+
+def _fits_out_of_range(plan: dict, max_angle_deg: float, shape, manual: set[int]) -> list[tuple[int, int, str]]:
+    """The plan's intensity fits outside their own search (:func:`outside_search_range`),
+    ``(slice, reference, why)``; slices with a manual correction are the user's."""
+    out = []
+    for i, j, *row in plan.get("searched", []):
+        why = outside_search_range(_rigid_of(row), max_angle_deg, shape)
+        if why and i not in manual:
+            out.append((int(i), int(j), why))
+    return out
 
 
 def register_finish(slices: list[SliceFile], plan: dict, warp_docs, *, params: RegisterParams, slices_dir: Path,
