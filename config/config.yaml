@@ -53,6 +53,7 @@ volume:
                           # lighting drift, vignetting and matrix patches, so the automatic
                           # threshold does not pick up matrix speckle; keep it well above the
                           # width of the fossil's solid parts (25 px = 1 mm at 40 um/px)
+  equalise_resampling: true  # every registered slice gets the noise gain of a half-pixel warp, the datum included
 
 threshold:
   value: auto             # auto, or a grey level of the volume

@@ -338,3 +338,56 @@ def block_origin_mm(volume_json: Path, spacing_um_zyx) -> tuple[float, float, fl
     fz, fxy = int(meta.get("z_factor", 1)), int(meta.get("xy_factor", 1))
     sz, sy, sx = (float(v) / 1000.0 for v in spacing_um_zyx)  # mm, of the averaged volume
     return ((fxy - 1) / 2 * sx / fxy, (fxy - 1) / 2 * sy / fxy, (fz - 1) / 2 * sz / fz)
+
+
+# ----------------------------------------------------------------------------- resampling noise
+
+#: The noise gain (output variance over input variance, per axis) every registered slice is
+#: brought to: bilinear weights ``(1 - f, f)`` give ``(1 - f)^2 + f^2``, least (0.5) at a
+#: half-pixel offset, so 0.5 is the gain no slice can avoid.
+BILINEAR_TARGET_GAIN = 0.5
+
+
+def bilinear_fractions(inverse_map: np.ndarray, shape) -> tuple[np.ndarray, np.ndarray]:
+    """The sub-pixel parts ``(fx, fy)`` (float32, ``shape``) of the photo coordinates each
+    output pixel of a bilinear warp reads: ``inverse_map`` (3x3, ``(x, y)`` order, pixel
+    centres at integers) maps output pixel ``(x, y)`` to the photo pixel it samples
+    (:func:`grindstack.geometry.warp_matrix_for_output`). Zero for an identity or an
+    integral shift; with a rotation they vary across the slice."""
+    m = np.asarray(inverse_map, float)
+    h, w = int(shape[0]), int(shape[1])
+    ys, xs = np.arange(h, dtype=float)[:, None], np.arange(w, dtype=float)[None, :]
+    u = m[0, 0] * xs + m[0, 1] * ys + m[0, 2]
+    v = m[1, 0] * xs + m[1, 1] * ys + m[1, 2]
+    return (u - np.floor(u)).astype(np.float32), (v - np.floor(v)).astype(np.float32)
+
+
+def compensation_weight(f: np.ndarray, target_gain: float = BILINEAR_TARGET_GAIN) -> np.ndarray:
+    """The side weight ``a`` of the symmetric filter ``[a, 1 - 2a, a]`` that brings a bilinear
+    resampling at sub-pixel offset ``f`` to the noise gain ``target_gain`` per axis (white
+    noise): the cascade's taps ``[a p, p + a (q - 2p), q + a (p - 2q), a q]`` (``p = 1 - f``,
+    ``q = f``) have squares summing to the target. 0 at ``f = 0.5``, 1/6 at ``f = 0``."""
+    q = np.asarray(f, np.float64)
+    p = 1.0 - q
+    a2 = p * p + (q - 2 * p) ** 2 + (p - 2 * q) ** 2 + q * q
+    a1 = 4.0 * (p * q - p * p - q * q)
+    a0 = p * p + q * q - float(target_gain)
+    disc = np.sqrt(np.maximum(a1 * a1 - 4 * a2 * a0, 0.0))
+    return np.clip((-a1 - disc) / (2 * a2), 0.0, 0.25)
+
+
+def equalise_bilinear_noise(grey: np.ndarray, fx: np.ndarray, fy: np.ndarray,
+                            target_gain: float = BILINEAR_TARGET_GAIN) -> np.ndarray:
+    """A bilinearly resampled slice (sub-pixel parts ``fx``, ``fy`` per pixel,
+    :func:`bilinear_fractions`) filtered so its noise gain is ``target_gain`` on each axis
+    whatever its offsets: a symmetric 3-tap filter per pixel and axis
+    (:func:`compensation_weight`; the border pixels repeat). Symmetric, so edges stay where
+    they are; float32."""
+    g = np.asarray(grey, np.float32)
+    for axis, f in ((1, fx), (0, fy)):
+        a = compensation_weight(f, target_gain).astype(np.float32)
+        pad = np.pad(g, [(1, 1) if k == axis else (0, 0) for k in range(2)], mode="edge")
+        lo = pad[:, :-2] if axis == 1 else pad[:-2]
+        hi = pad[:, 2:] if axis == 1 else pad[2:]
+        g = (1 - 2 * a) * g + a * (lo + hi)
+    return g

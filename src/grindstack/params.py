@@ -187,6 +187,10 @@ class VolumeParams(StageParams):
         Background flattening, Gaussian sigma in px of the registered slices (0 = off);
         ``auto``: :data:`grindstack.imaging.AUTO_FLATTEN_PX` for colour photographs, off for
         grey stacks.
+    equalise_resampling : bool
+        Filter each registered slice so its noise gain is that of a half-pixel bilinear warp
+        whatever its own sub-pixel offset (:func:`grindstack.imaging.equalise_bilinear_noise`):
+        the datum and every warped slice then show the same speckle.
     """
 
     section: ClassVar[str] = "volume"
@@ -196,6 +200,7 @@ class VolumeParams(StageParams):
     xy_factor: int = 1
     z_factor: int = 1
     flatten_sigma_px: float | str = "auto"
+    equalise_resampling: bool = True
 
 
 @dataclasses.dataclass(frozen=True)

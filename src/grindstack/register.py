@@ -2549,10 +2549,11 @@ def link_slices(slab_dirs: list[Path], names: list[str], slices_dir: Path) -> No
 
 
 def _crop_document(stack: _Stack, plan: dict, shifts: dict[int, float]) -> dict:
-    """``crop.json`` without its ``qc``: the box, its source, the datum, the method and
-    why, and each slice's jump off the stack's course (px)."""
+    """``crop.json`` without its ``qc``: the box, the photos' size (the transforms' centre),
+    its source, the datum, the method and why, and each slice's jump off the stack's course (px)."""
     x0, y0, x1, y1 = plan["box"]
-    return {"x0": x0, "y0": y0, "x1": x1, "y1": y1, "width": x1 - x0, "height": y1 - y0, "source": plan["source"],
+    return {"x0": x0, "y0": y0, "x1": x1, "y1": y1, "width": x1 - x0, "height": y1 - y0,
+            "photo_width": stack.shape[1], "photo_height": stack.shape[0], "source": plan["source"],
             "datum": stack.names[stack.datum], "method": plan["method"], "method_choice": plan["choice"],
             "jump_px": {stack.names[i]: round(v, 3) for i, v in shifts.items() if np.isfinite(v)}}
 

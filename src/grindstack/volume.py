@@ -32,8 +32,10 @@ Units: pixel size and slice spacing in µm; the voxel size of the output is
 
 from __future__ import annotations
 
+import csv
 import dataclasses
 import functools
+import json
 import logging
 import shutil
 import tempfile
@@ -45,7 +47,16 @@ import matplotlib.pyplot as plt
 import numpy as np
 from skimage import filters
 
-from grindstack.imaging import average_down, flatten_background, resolve_modality, to_grey
+from grindstack.geometry import Rigid, warp_matrix_for_output
+from grindstack.imaging import (
+    BILINEAR_TARGET_GAIN,
+    average_down,
+    bilinear_fractions,
+    equalise_bilinear_noise,
+    flatten_background,
+    resolve_modality,
+    to_grey,
+)
 from grindstack.imaging import invert as invert_grey
 from grindstack.io import (
     InputError,
@@ -215,11 +226,12 @@ def retouch_slice(grey: np.ndarray, layers: list[tuple[np.ndarray, np.ndarray]],
 
 
 def grey_slice(image: np.ndarray, params: VolumeParams, layers: list[tuple[np.ndarray, np.ndarray]],
-               fossil_level: int, dissection: dict | None) -> np.ndarray:
+               fossil_level: int, dissection: dict | None, resampled=None) -> np.ndarray:
     """One registered slice to its plane of the volume (before the z average-down).
 
-    grey (channel) -> invert -> retouch masks -> background flattening (masks re-applied, so
-    masked pixels end exactly at their level) -> dissection ROI -> xy average-down.
+    grey (channel) -> invert -> resampling noise equalised (given ``resampled``) -> retouch
+    masks -> background flattening (masks re-applied, so masked pixels end exactly at their
+    level) -> dissection ROI -> xy average-down.
 
     Parameters
     ----------
@@ -233,6 +245,10 @@ def grey_slice(image: np.ndarray, params: VolumeParams, layers: list[tuple[np.nd
         Grey level of brightened mask pixels.
     dissection : dict or None
         Of :func:`check_dissection` (its ``roi`` and ``roi_mode``).
+    resampled : (ndarray, ndarray), optional
+        The sub-pixel parts ``(fx, fy)`` of the slice's registration warp
+        (:func:`grindstack.imaging.bilinear_fractions`): the slice is brought to the noise gain
+        of a half-pixel warp (:func:`grindstack.imaging.equalise_bilinear_noise`).
 
     Returns
     -------
@@ -241,6 +257,8 @@ def grey_slice(image: np.ndarray, params: VolumeParams, layers: list[tuple[np.nd
     grey = to_grey(image, params.channel)
     if params.invert:
         grey = invert_grey(grey)
+    if resampled is not None:
+        grey = equalise_bilinear_noise(grey, *resampled)
     grey = retouch_slice(grey, layers, fossil_level)
     if params.flatten_sigma_px and params.flatten_sigma_px > 0:
         grey = flatten_background(grey, params.flatten_sigma_px)
@@ -454,6 +472,7 @@ class _KeptSlices:
     log: logging.Logger
     counts: dict[str, int] = dataclasses.field(default_factory=lambda: {"erase": 0, "brighten": 0})
     counted: set[int] | None = None  # kept slices whose masked pixels are counted (a slab's own); None: all
+    warps: list[np.ndarray] | None = None  # per kept slice its warp's inverse map (resampling noise equalised)
 
 
 def _read_kept_slice(kept: _KeptSlices, i: int) -> np.ndarray:
@@ -486,7 +505,36 @@ def _mask_layers(kept: _KeptSlices, i: int) -> list[tuple[np.ndarray, np.ndarray
 def _kept_plane(kept: _KeptSlices, i: int) -> np.ndarray:
     img = _read_kept_slice(kept, i)
     layers = _mask_layers(kept, i)
-    return grey_slice(img, kept.params, layers, kept.fossil_level, kept.dissection)
+    resampled = bilinear_fractions(kept.warps[i], img.shape[:2]) if kept.warps is not None else None
+    return grey_slice(img, kept.params, layers, kept.fossil_level, kept.dissection, resampled)
+
+
+def resampling_maps(transforms_tsv: Path, crop_json: Path) -> list[np.ndarray] | None:
+    """Per kept slice of ``transforms_tsv`` (in order) the inverse map of its registration warp
+    into the crop of ``crop_json`` (:func:`grindstack.geometry.warp_matrix_for_output`, about
+    the photo's centre), or None when no kept slice was resampled off the pixel grid (every
+    transform an integral shift: ``register.method: none``): nothing to equalise."""
+    crop = json.loads(Path(crop_json).read_text(encoding="utf-8"))
+    if "photo_width" not in crop:
+        raise InputError(f"{crop_json}: has no photo_width/photo_height (made by an older registration); "
+                         "rerun the register rule for this specimen")
+    centre = ((crop["photo_width"] - 1) / 2.0, (crop["photo_height"] - 1) / 2.0)
+    with open(transforms_tsv, encoding="utf-8", newline="") as fh:
+        rows = [r for r in csv.DictReader(fh, delimiter="\t") if str(r["dropped"]).strip().lower() not in ("1", "true")]
+    rigid = [Rigid(float(r["angle_deg"]), float(r["dx_px"]), float(r["dy_px"]), centre) for r in rows]
+    maps = [warp_matrix_for_output(t, int(crop["x0"]), int(crop["y0"])) for t in rigid]
+    on_grid = all(abs(t.angle_deg) < 1e-9 and float(t.dx_px).is_integer() and float(t.dy_px).is_integer()
+                  for t in rigid)
+    return None if on_grid else maps
+
+
+def _resampling_record(kept: _KeptSlices) -> dict:
+    """What the volume did about the resampling's low-pass (its JSON's ``resampling``)."""
+    if kept.warps is None:
+        return {"equalised": False, "reason": "no registration warps off the pixel grid"
+                if kept.params.equalise_resampling else "volume.equalise_resampling: false"}
+    return {"equalised": True, "target_noise_gain_per_axis": BILINEAR_TARGET_GAIN,
+            "filter": "symmetric 3-tap [a, 1-2a, a] per pixel and axis from the warp's sub-pixel offset"}
 
 
 def _gather_masks(masks: dict[str, Path] | None, dissection: dict | None, names: list[str], n_total: int,
@@ -569,7 +617,8 @@ def slab_summary(kept: _KeptSlices, own: range, kept_positions: list[int], modal
         "settings": {"channel": p.channel if isinstance(p.channel, str) else [float(v) for v in p.channel],
                      "invert": bool(p.invert), "modality": modality, "xy_factor": int(p.xy_factor),
                      "z_factor": int(p.z_factor), "flatten_sigma_px": float(p.flatten_sigma_px or 0),
-                     "n_slices_in": len(kept.paths), "dropped_positions": dropped},
+                     "n_slices_in": len(kept.paths), "dropped_positions": dropped,
+                     "resampling": _resampling_record(kept)},
         "n_masks": n_own[0] + n_own[1], "n_dissection_masks": n_own[1], "masked_pixels": dict(kept.counts),
         "dissection": None if diss is None else {
             "name": diss["name"], "mask_dir": str(diss["mask_dir"]) if diss["mask_dir"] else None,
@@ -601,7 +650,8 @@ def _write_slab_planes(out_store: Path, slices: Iterator[np.ndarray], shape: tup
 def build_volume_slab(slice_paths: list[Path], positions, out_store: Path, params: VolumeParams, *,
                       pixel_size_um: float, slice_spacing_um: float, dropped_positions: Sequence[int] = (),
                       masks: dict[str, Path] | None = None, dissection: dict | None = None,
-                      fossil_level: int | None = None, log: logging.Logger | None = None) -> dict:
+                      fossil_level: int | None = None, log: logging.Logger | None = None,
+                      warps: Sequence[np.ndarray] | None = None) -> dict:
     """The slices of one slab of the volume, to a slab store (:func:`grindstack.omezarr.write_slab`).
 
     The planes of the stack positions ``[a, b)`` go through :func:`build_volume`'s steps (grey,
@@ -618,7 +668,7 @@ def build_volume_slab(slice_paths: list[Path], positions, out_store: Path, param
         The slab's positions ``[a, b)`` (:func:`slab_range`); None: the whole stack.
     out_store : Path
         The slab's ``.zarr`` folder (written atomically).
-    params, pixel_size_um, slice_spacing_um, dropped_positions, masks, dissection, fossil_level, log :
+    params, pixel_size_um, slice_spacing_um, dropped_positions, masks, dissection, fossil_level, log, warps :
         As for :func:`build_volume` (the whole stack's: every slab job passes the same).
 
     Returns
@@ -630,6 +680,7 @@ def build_volume_slab(slice_paths: list[Path], positions, out_store: Path, param
     slice_paths = [Path(p) for p in slice_paths]
     kept, dropped, n_total, modality = _prepare(slice_paths, params, dropped_positions, masks, dissection,
                                                 fossil_level, log)
+    kept.warps = _checked_warps(warps, params, len(slice_paths))
     z_factor, xy = int(params.z_factor), int(params.xy_factor)
     own = slab_range(positions, n_total, z_factor)
     kept_positions = [q for q in range(n_total) if q not in set(dropped)]
@@ -642,6 +693,16 @@ def build_volume_slab(slice_paths: list[Path], positions, out_store: Path, param
                                lambda: slab_summary(kept, own, kept_positions, modality, dropped, spacing))
     log.info("volume slab %s: positions [%d, %d), %d slices", out_store, own.start, own.stop, len(own) // z_factor)
     return attrs
+
+
+def _checked_warps(warps, params: VolumeParams, n_kept: int) -> list[np.ndarray] | None:
+    """The warps' inverse maps to equalise the resampling noise with (None: off, or none given)."""
+    if warps is None or not params.equalise_resampling:
+        return None
+    if len(warps) != n_kept:
+        raise InputError(f"{len(warps)} registration warps for {n_kept} kept slices: the transforms table does not "
+                         "match the registered slices; rerun the register rule for this specimen")
+    return [np.asarray(m, float) for m in warps]
 
 
 def _check_slabs(attrs: list[dict], stores: list[Path]) -> None:
@@ -737,7 +798,7 @@ def build_volume(slice_paths: list[Path], out_tif: Path, out_nrrd: Path, out_jso
                  pixel_size_um: float, slice_spacing_um: float, dropped_positions: Sequence[int] = (),
                  masks: dict[str, Path] | None = None, dissection: dict | None = None,
                  fossil_level: int | None = None, log: logging.Logger | None = None,
-                 out_zarr: Path | None = None) -> None:
+                 out_zarr: Path | None = None, warps: Sequence[np.ndarray] | None = None) -> None:
     """Build the calibrated grey volume of a specimen (or of one of its dissections).
 
     One slab (:func:`build_volume_slab`) of the whole stack in a temporary store beside
@@ -773,6 +834,10 @@ def build_volume(slice_paths: list[Path], out_tif: Path, out_nrrd: Path, out_jso
     log : logging.Logger, optional
     out_zarr : Path, optional
         Also the OME-Zarr volume (``<recon>.ome.zarr``); default none.
+    warps : sequence of ndarray, optional
+        Per kept slice the inverse map of its registration warp (:func:`resampling_maps`):
+        with ``params.equalise_resampling`` every slice is brought to the noise gain of a
+        half-pixel warp (README "Volumes and the threshold"); None: the slices as they are.
     """
     parent = Path(out_tif).parent
     parent.mkdir(parents=True, exist_ok=True)
@@ -781,7 +846,7 @@ def build_volume(slice_paths: list[Path], out_tif: Path, out_nrrd: Path, out_jso
         store = tmp / "whole.zarr"
         build_volume_slab(slice_paths, None, store, params, pixel_size_um=pixel_size_um,
                           slice_spacing_um=slice_spacing_um, dropped_positions=dropped_positions, masks=masks,
-                          dissection=dissection, fossil_level=fossil_level, log=log)
+                          dissection=dissection, fossil_level=fossil_level, log=log, warps=warps)
         gather_volume([store], out_zarr, out_tif, out_nrrd, out_json, log=log)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)

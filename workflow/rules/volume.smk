@@ -13,6 +13,7 @@ rule volume_slab:
     input:
         slices=f"{RES}/{{specimen}}/registered/slices",
         transforms=f"{RES}/{{specimen}}/registered/transforms.tsv",
+        crop=f"{RES}/{{specimen}}/registered/crop.json",
         masks=slab_mask_inputs,
     output:
         store=directory(f"{RES}/{{specimen}}/volume/slabs/{{recon}}/{{slab}}.zarr"),

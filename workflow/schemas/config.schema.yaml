@@ -145,6 +145,13 @@ properties:
         description: >
           background flattening, Gaussian sigma in px (0 = off); auto: 25 for colour
           photographs, off for grey stacks
+      equalise_resampling:
+        type: boolean
+        default: true
+        description: >
+          filter each registered slice so its noise gain equals a half-pixel bilinear warp's,
+          whatever its own sub-pixel offset (the datum and warped slices then show the same
+          speckle); off without sub-pixel registration (method none, tomographic inputs)
     additionalProperties: false
   threshold:
     type: object

@@ -7,7 +7,7 @@ from grindstack.params import VolumeParams
 from grindstack.provenance import write_provenance
 from grindstack.retouch import find_masks
 from grindstack.rulekit import rule_run
-from grindstack.volume import build_volume_slab
+from grindstack.volume import build_volume_slab, resampling_maps
 
 with rule_run(snakemake, "volume_slab") as log:
     p = snakemake.params
@@ -34,13 +34,14 @@ with rule_run(snakemake, "volume_slab") as log:
         masks=masks,
         dissection=dissection,
         log=log,
+        warps=resampling_maps(Path(snakemake.input.transforms), Path(snakemake.input.crop)),
     )
     out = snakemake.output
     # the masks and corrections this slab was made from (verify names a mask whose pixels
     # changed under the same name and time); the product to remake is the slab store
     write_provenance(
         Path(out.provenance),
-        inputs=[snakemake.input.transforms, *mine],
+        inputs=[snakemake.input.transforms, snakemake.input.crop, *mine],
         params={"positions": p.positions, "volume": p.volume, "units": p.units, "dissection": p.dissection,
                 "code": p.code},
         outputs=[Path(out.store) / ".zattrs"],
