@@ -14,7 +14,16 @@ import pytest
 import tifffile
 import yaml
 
-from grindstack.imaging import average_down, flatten_background, invert, to_grey
+from grindstack.geometry import Rigid
+from grindstack.imaging import (
+    average_down,
+    bilinear_fractions,
+    compensation_weight,
+    equalise_bilinear_noise,
+    flatten_background,
+    invert,
+    to_grey,
+)
 from grindstack.io import (
     InputError,
     discover_slices,
@@ -43,6 +52,7 @@ from grindstack.volume import (
     grey_slice,
     masks_of_kept_slices,
     pick_threshold,
+    resampling_maps,
     retouch_slice,
     settle_modality,
     slice_label,
@@ -549,3 +559,72 @@ def test_background_blur_of_large_photos_is_within_a_tenth_of_a_level_of_the_exa
     small = f[:500, :600]
     assert np.array_equal(imaging.background_blur(small, 25.0), gaussian_filter(small, 25.0, mode="reflect"))
     assert np.array_equal(imaging.background_blur(f, 12.0), gaussian_filter(f, 12.0, mode="reflect"))
+
+
+# ----------------------------------------------------------------------------- resampling noise
+
+
+def _noise_slices(offsets, size=160, seed=4):
+    """Pure white noise (sd 20) warped by the registration kernel at each ``Rigid``; the
+    inverse maps of the warps."""
+    from grindstack.geometry import warp_matrix_for_output
+    from grindstack.register import image_centre, warp_slice
+
+    photo = np.clip(128 + 20 * np.random.default_rng(seed).standard_normal((size, size)), 0, 255).astype(np.uint8)
+    box = (20, 20, size - 20, size - 20)
+    c = image_centre(photo.shape)
+    rigid = [Rigid(a, dx, dy, c) for a, dx, dy in offsets]
+    return ([warp_slice(photo, t, box) for t in rigid], [warp_matrix_for_output(t, box[0], box[1]) for t in rigid],
+            rigid, box, photo.shape)
+
+
+OFFSETS = [(0.0, 0.0, 0.0), (0.0, 0.5, 0.5), (0.0, 0.25, 0.0), (1.5, 0.3, -0.2)]  # datum, half px, 1/4 px, turned
+
+
+def test_compensation_weight_and_the_equalised_noise_of_white_noise():
+    assert compensation_weight(np.array([0.0, 0.5, 1.0])) == pytest.approx([1 / 6, 0.0, 1 / 6], abs=1e-9)
+    slices, maps, *_ = _noise_slices(OFFSETS)
+    before = [s.astype(float).std() for s in slices]
+    assert before[0] / before[1] == pytest.approx(2.0, rel=0.05)  # variance gains 1 and 0.5 x 0.5
+    fx, fy = bilinear_fractions(maps[1], slices[1].shape)
+    assert np.allclose(fx, 0.5) and np.allclose(fy, 0.5)
+    after = [equalise_bilinear_noise(s, *bilinear_fractions(m, s.shape)).std() for s, m in zip(slices, maps)]
+    assert max(after) / min(after) < 1.05, after
+    assert after[1] == pytest.approx(before[1], rel=1e-6)  # the half-pixel slice is left as it is
+    # symmetric: a straight edge (at a sub-pixel position) stays where it is (its gradient's centroid)
+    edge = np.tile(np.clip(np.arange(40) - 19.7, 0, 1)[None, :], (8, 1)) * 100
+    out = equalise_bilinear_noise(edge, np.zeros_like(edge), np.zeros_like(edge))
+    where = [float((np.arange(39) + 0.5) @ np.diff(e[4]) / np.diff(e[4]).sum()) for e in (edge, out)]
+    assert where[1] == pytest.approx(where[0], abs=1e-4) and out[4, 20] != edge[4, 20]
+
+
+def test_volume_slices_get_one_noise_whatever_their_registration_offset(tmp_path):
+    slices, _, rigid, box, shape = _noise_slices(OFFSETS)
+    d = tmp_path / "reg"
+    d.mkdir()
+    rows = ["slice\tname\tfile\tdx_px\tdy_px\tangle_deg\tresidual_px\tmethod\tmanual\tdropped"]
+    for k, (s, t) in enumerate(zip(slices, rigid, strict=True)):
+        write_image(d / f"s{k}.png", s)
+        rows.append(f"{k}\ts{k}\tx\t{t.dx_px}\t{t.dy_px}\t{t.angle_deg}\tnan\tintensity\t0\t0")
+    (tmp_path / "t.tsv").write_text("\n".join(rows + ["4\tgone\tx\tnan\tnan\tnan\tnan\tnone\t1\t1"]) + "\n")
+    (tmp_path / "crop.json").write_text(json.dumps({"x0": box[0], "y0": box[1], "photo_width": shape[1],
+                                                    "photo_height": shape[0]}))
+    maps = resampling_maps(tmp_path / "t.tsv", tmp_path / "crop.json")
+    assert len(maps) == 4 and np.allclose(maps[2][:2, 2], [box[0] - 0.25, box[1]])
+    paths = [d / f"s{k}.png" for k in range(4)]
+    spreads = {}
+    for tag, warps in (("off", None), ("on", maps)):
+        tif, nrd, js = _outs(tmp_path / tag)
+        build_volume(paths, tif, nrd, js, VolumeParams(flatten_sigma_px=0, invert=False), pixel_size_um=10,
+                     slice_spacing_um=10, warps=warps)
+        spreads[tag] = read_volume_tiff(tif)[0].astype(float).std(axis=(1, 2))
+        assert json.loads(js.read_text())["resampling"]["equalised"] is (warps is not None)
+    assert spreads["off"].max() / spreads["off"].min() > 1.9
+    assert spreads["on"].max() / spreads["on"].min() < 1.05, spreads["on"]
+    # integral shifts only (register.method none): nothing to equalise; an old crop.json: rerun register
+    (tmp_path / "t.tsv").write_text("\n".join(rows[:1] + ["0\ts0\tx\t0\t0\t0\tnan\tnone\t0\t0",
+                                                          "1\ts1\tx\t2\t-1\t0\tnan\tnone\t0\t0"]) + "\n")
+    assert resampling_maps(tmp_path / "t.tsv", tmp_path / "crop.json") is None
+    (tmp_path / "crop.json").write_text(json.dumps({"x0": 0, "y0": 0}))
+    with pytest.raises(InputError, match="crop.json.*rerun the register rule"):
+        resampling_maps(tmp_path / "t.tsv", tmp_path / "crop.json")
