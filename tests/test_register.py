@@ -648,3 +648,23 @@ def test_stack_turned_90_deg_after_the_datum_is_a_continuity_error(tmp_path):
     assert "s01 -> s02" in qc["continuity"]["message"] and "s02-s08 (7 slices)" in qc["continuity"]["message"]
     with pytest.raises(QCError, match="s01 -> s02"):  # strict: the registration stops
         run_stack(tmp_path, io.discover_slices(d), name="strict", method="intensity")
+
+
+def test_stack_turned_beyond_the_search_is_a_search_range_error(tmp_path):
+    """Slices 2-6 turned 6 deg against slice 1, searched over ±3 deg: the pair fit s02 -> s01
+    and the keyframe s06 -> datum end outside their search and are named (the refinement
+    happens to reach the turn here: the neighbours match, so only the range says it)."""
+    h, w = 160, 200
+    rng = np.random.default_rng(1)
+    field = ndi.gaussian_filter(rng.standard_normal((400, 400)), 4)
+    turned = ndi.rotate(field, 6.0, reshape=False, order=1)
+    d = tmp_path / "photos"
+    d.mkdir()
+    for i in range(6):
+        f = (field if i == 0 else turned)[200 - h // 2: 200 + h // 2, 200 - w // 2: 200 + w // 2]
+        io.write_image(d / f"s{i + 1:02d}.png", np.clip(128 + 30 * f / field.std(), 0, 255).astype(np.uint8))
+    out = run_stack(tmp_path, io.discover_slices(d), method="intensity", qc_strict=False)
+    qc = {c["name"]: c for c in json.loads((out / "crop.json").read_text())["qc"]}
+    assert qc["search_range"]["level"] == "error" and qc["search_range"]["value"] == 2
+    assert "s02 against s01: angle 6.0 deg (search ±3)" in qc["search_range"]["message"]
+    assert "s06 against s01" in qc["search_range"]["message"] and qc["continuity"]["level"] == "ok"

@@ -588,7 +588,7 @@ def test_compensation_weight_and_the_equalised_noise_of_white_noise():
     assert before[0] / before[1] == pytest.approx(2.0, rel=0.05)  # variance gains 1 and 0.5 x 0.5
     fx, fy = bilinear_fractions(maps[1], slices[1].shape)
     assert np.allclose(fx, 0.5) and np.allclose(fy, 0.5)
-    after = [equalise_bilinear_noise(s, *bilinear_fractions(m, s.shape)).std() for s, m in zip(slices, maps)]
+    after = [equalise_bilinear_noise(s, *bilinear_fractions(m, s.shape)).std() for s, m in zip(slices, maps, strict=True)]
     assert max(after) / min(after) < 1.05, after
     assert after[1] == pytest.approx(before[1], rel=1e-6)  # the half-pixel slice is left as it is
     # symmetric: a straight edge (at a sub-pixel position) stays where it is (its gradient's centroid)

@@ -1370,7 +1370,7 @@ def _continuity_check(rows: list[dict], active: list[int], corr, datum: int, fig
     return check(
         "registration", "continuity", None if not np.isfinite(typical) else round(typical, 3),
         f"each registered slice correlates with a neighbour within {CONTINUITY_DROP:g} of the stack's median "
-        f"pair (error below r = {CONTINUITY_ERROR_R:g})", unit="r",
+        f"pair (error below r = {CONTINUITY_ERROR_R:g})", unit="r (median)",
         bad=bool(checkable and (outliers or breaks)),
         level="error" if low_r and min(low_r) < CONTINUITY_ERROR_R else "warning",
         message=f"registered neighbours that do not match (the stack's median r = {typical:.2f}): " + "; ".join(what),
@@ -1496,10 +1496,12 @@ def _search_range_check(rows: list[dict], out_of_range: list[tuple[int, int, str
     return check(
         "registration", "search_range", len(out_of_range), "0 intensity fits outside register.max_angle_deg "
         "(one search step of slack) or beyond half the photo's shift", unit="fits", bad=bool(out_of_range),
-        message=f"{len(out_of_range)} intensity fit(s) lie outside their own search range, so they failed: {what}",
-        fix="those slices are turned or moved further than the search covers (or are not of this stack): drop "
-            "them (drop: 1 in config/registration/<specimen>.tsv), correct them there (angle_deg, dx_px, dy_px), "
-            "or raise register.max_angle_deg if the photos really turn that much", figure=figures.get("drift"))
+        message=f"{len(out_of_range)} intensity fit(s) lie outside their own search range (the search did not find "
+                f"them, the refinement ran beyond it: failed fits, right only by chance): {what}",
+        fix="look at those registered slices: if the photos really turn or move that much, raise "
+            "register.max_angle_deg so the search covers it; otherwise drop them (drop: 1 in "
+            "config/registration/<specimen>.tsv) or correct them there (angle_deg, dx_px, dy_px)",
+        figure=figures.get("drift"))
 
 
 # ============================================================================ entry function
