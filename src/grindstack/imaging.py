@@ -12,6 +12,7 @@ Layer: above :mod:`grindstack.io`; imports nothing else from grindstack.
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 from pathlib import Path
@@ -356,10 +357,15 @@ def bilinear_fractions(inverse_map: np.ndarray, shape) -> tuple[np.ndarray, np.n
     integral shift; with a rotation they vary across the slice."""
     m = np.asarray(inverse_map, float)
     h, w = int(shape[0]), int(shape[1])
-    ys, xs = np.arange(h, dtype=float)[:, None], np.arange(w, dtype=float)[None, :]
-    u = m[0, 0] * xs + m[0, 1] * ys + m[0, 2]
-    v = m[1, 0] * xs + m[1, 1] * ys + m[1, 2]
-    return (u - np.floor(u)).astype(np.float32), (v - np.floor(v)).astype(np.float32)
+    out = []
+    for row in m[:2]:
+        # the constant's sub-pixel part first: float32 then holds the rest to ~1e-4 px
+        c = row[2] - math.floor(row[2])
+        u = (np.arange(w, dtype=np.float32) * np.float32(row[0]))[None, :] + \
+            (np.arange(h, dtype=np.float32) * np.float32(row[1]) + np.float32(c))[:, None]
+        u -= np.floor(u)
+        out.append(u)
+    return out[0], out[1]
 
 
 def compensation_weight(f: np.ndarray, target_gain: float = BILINEAR_TARGET_GAIN) -> np.ndarray:
@@ -376,18 +382,32 @@ def compensation_weight(f: np.ndarray, target_gain: float = BILINEAR_TARGET_GAIN
     return np.clip((-a1 - disc) / (2 * a2), 0.0, 0.25)
 
 
+_WEIGHT_STEPS = 1024  # the weight is looked up at f in steps of 1/1024 (a changes < 4e-4 a step)
+
+
+@functools.lru_cache(maxsize=4)
+def _weight_table(target_gain: float) -> np.ndarray:
+    return compensation_weight(np.arange(_WEIGHT_STEPS + 1) / _WEIGHT_STEPS, target_gain).astype(np.float32)
+
+
 def equalise_bilinear_noise(grey: np.ndarray, fx: np.ndarray, fy: np.ndarray,
                             target_gain: float = BILINEAR_TARGET_GAIN) -> np.ndarray:
     """A bilinearly resampled slice (sub-pixel parts ``fx``, ``fy`` per pixel,
     :func:`bilinear_fractions`) filtered so its noise gain is ``target_gain`` on each axis
     whatever its offsets: a symmetric 3-tap filter per pixel and axis
-    (:func:`compensation_weight`; the border pixels repeat). Symmetric, so edges stay where
-    they are; float32."""
+    (:func:`compensation_weight`, from a table; the border pixels repeat). Symmetric, so
+    edges stay where they are; float32."""
+    table = _weight_table(float(target_gain))
     g = np.asarray(grey, np.float32)
     for axis, f in ((1, fx), (0, fy)):
-        a = compensation_weight(f, target_gain).astype(np.float32)
-        pad = np.pad(g, [(1, 1) if k == axis else (0, 0) for k in range(2)], mode="edge")
-        lo = pad[:, :-2] if axis == 1 else pad[:-2]
-        hi = pad[:, 2:] if axis == 1 else pad[2:]
-        g = (1 - 2 * a) * g + a * (lo + hi)
+        idx = np.multiply(f, _WEIGHT_STEPS, dtype=np.float32)
+        idx += 0.5
+        a = table[idx.astype(np.intp)]
+        gt = g if axis == 1 else g.T  # the neighbours along the axis, on the last axis
+        lap = np.empty_like(gt)  # left + right - 2 centre (the border pixels repeat)
+        np.add(gt[:, :-2], gt[:, 2:], out=lap[:, 1:-1])
+        lap[:, 1:-1] -= 2 * gt[:, 1:-1]
+        lap[:, 0], lap[:, -1] = gt[:, 1] - gt[:, 0], gt[:, -2] - gt[:, -1]
+        lap *= a if axis == 1 else a.T
+        g = g + (lap if axis == 1 else lap.T)  # (1 - 2a) g + a (left + right)
     return g
