@@ -612,6 +612,8 @@ def test_continuity_breaks_name_the_outlier_and_the_far_side_of_a_break():
     r = [np.nan, 0.0, 0.97, 0.96, 0.95]  # the jump 0 -> 1: slices 1-4 turned against the datum
     assert R.continuity_breaks(active[:5], r, datum=0)[1:] == ([], [(1, [1, 2, 3, 4])])
     assert R.continuity_breaks(active[:5], r, datum=4)[1:] == ([], [(1, [0])])  # seen from the datum
+    r = [np.nan, 0.95, 0.05, 0.96, 0.04, 0.95, 0.96]  # slices 2 and 3 turned alike: two breaks
+    assert R.continuity_breaks(active[:7], r, datum=0)[1:] == ([], [(2, [2, 3]), (4, [4, 5, 6])])
     r = [np.nan, 0.9, 0.7, 0.85, 0.8]  # the fossil changes: no break
     assert R.continuity_breaks(active[:5], r, datum=0)[1:] == ([], [])
 

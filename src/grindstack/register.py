@@ -1336,7 +1336,8 @@ def continuity_breaks(active: list[int], corr, datum: int) -> tuple[float, list[
         The median pair correlation (NaN without pairs); the slices unlike both neighbours
         (low pairs on either side: one slice registered wrongly); and the other low pairs
         as ``(k, far side)``: ``k`` indexes ``active`` (the pair ``active[k-1], active[k]``)
-        and ``far side`` lists the slices beyond it seen from the datum, which moved together.
+        and ``far side`` lists the slices beyond it seen from the datum (up to the next
+        break), which moved together.
     """
     c = np.asarray(corr, float)
     pairs = c[1:] if len(c) > 1 else np.zeros(0)
@@ -1345,14 +1346,15 @@ def continuity_breaks(active: list[int], corr, datum: int) -> tuple[float, list[
     if np.isfinite(typical):
         low[1:] = np.nan_to_num(pairs, nan=np.inf) < typical - CONTINUITY_DROP
     inner = [k for k in range(1, len(c) - 1) if low[k] and low[k + 1]]
-    outliers = [active[k] for k in inner]
+    ks = [k for k in np.flatnonzero(low).tolist() if k not in inner and k - 1 not in inner]
     breaks = []
-    for k in np.flatnonzero(low).tolist():
-        if k in inner or k - 1 in inner:
-            continue
-        far = active[k:] if active[k - 1] >= datum else active[:k]
+    for k in ks:  # the far side runs to the next break away from the datum
+        if active[k - 1] >= datum:
+            far = active[k:min([j for j in ks if j > k], default=len(c))]
+        else:
+            far = active[max([j for j in ks if j < k], default=0):k]
         breaks.append((k, far))
-    return typical, outliers, breaks
+    return typical, [active[k] for k in inner], breaks
 
 
 def _continuity_check(rows: list[dict], active: list[int], corr, datum: int, figures: dict[str, str]) -> Check:
