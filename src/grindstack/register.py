@@ -1485,10 +1485,8 @@ def registration_checks(*, rows: list[dict], method: str, choice: dict | None, b
         out.append(Check("registration", "crop_block_share", round(100 * (x1 - x0) * (y1 - y0) / block_px, 2),
                          "informative", unit="%"))
     out.append(_duplicate_check(duplicates, len(kept), photographic))
-    if continuity is not None:
-        out.append(_continuity_check(rows, *continuity, figures))
-    out.append(_search_range_check(rows, out_of_range, figures))
-    return out
+    out += [_continuity_check(rows, *continuity, figures)] if continuity is not None else []
+    return out + [_search_range_check(rows, out_of_range, figures)]
 
 
 def _search_range_check(rows: list[dict], out_of_range: list[tuple[int, int, str]], figures: dict[str, str]) -> Check:
