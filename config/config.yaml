@@ -54,6 +54,7 @@ volume:
                           # lighting drift, vignetting and matrix patches, so the automatic
                           # threshold does not pick up matrix speckle; keep it well above the
                           # width of the fossil's solid parts (25 px = 1 mm at 40 um/px)
+  equalise_resampling: true  # every registered slice gets the noise gain of a half-pixel warp, the datum included
 
 tomography:               # tomographic inputs (DICOM, NIfTI, NRRD, signed or float TIFF)
   gantry_tilt: correct    # correct | refuse: a gantry-tilted DICOM series is resampled onto its true geometry
