@@ -66,11 +66,13 @@ threshold:
 
 retouch:
   dir: retouch            # masks: <dir>/<specimen>/<slice name>.png (user data, never written)
+  interpolate: false      # true: masks are key slices; the slices between two get interpolated masks
 
 # Named extra reconstructions of a specimen:
 # dissections:
 #   demo_part:
-#     pygidium: {mask_dir: retouch/demo_part/pygidium, slices: [10, 60], roi: [x0, y0, x1, y1], roi_mode: keep}
+#     pygidium: {mask_dir: retouch/demo_part/pygidium, slices: [10, 60], roi: [x0, y0, x1, y1], roi_mode: keep,
+#                interpolate: false}
 dissections: {}
 
 mesh:

@@ -379,12 +379,12 @@ class Project:
     def slab_mask_inputs(self, sp: str, recon: str, slab: str) -> list[str]:
         """The retouch masks a volume slab reads: those of its slices (every mask of the
         reconstruction while the slice names are not known yet), so that editing one mask
-        reruns one slab."""
-        files = self.mask_inputs(sp, recon)
+        reruns one slab; from a folder that interpolates (:meth:`mask_folders`), also the
+        nearest key mask before and after them (a key mask reruns the slabs it reaches)."""
         names = self.slice_names(sp)
         dropped = self.dropped_slices(sp)
         if names is None or dropped is None or self.params[sp]["discovery"]["allow_gaps"]:
-            return files  # names unknown, or gaps shift the volume's positions: every slab reads every mask
+            return self.mask_inputs(sp, recon)  # names unknown, or gaps shift the volume's positions: all masks
         positions = [i for i in self.slab_positions(sp, slab) if i < len(names)]
         inside = {names[i] for i in positions}
         # a slice dropped by the corrections is filled from its nearest kept neighbours (the
@@ -393,9 +393,37 @@ class Project:
         kept = [n for n in names if n not in dropped]
         sources = gio.fill_positions(len(names), [i for i, n in enumerate(names) if n in dropped])
         inside |= {kept[k] for i in positions for k in sources[i][1:] if k is not None}
-        known = set(names)
-        # a mask named like no slice goes to every slab: its job refuses it, naming the file
-        return [f for f in files if Path(f).stem in inside or Path(f).stem not in known]
+        out = []
+        for folder, interpolate in self.mask_folders(sp, recon):
+            files = list_masks(folder)
+            wanted = set(inside) | (self._key_neighbours(files, names, dropped, inside) if interpolate else set())
+            # a mask named like no slice goes to every slab: its job refuses it, naming the file
+            out += [f for f in files if Path(f).stem in wanted or Path(f).stem not in set(names)]
+        return out
+
+    @staticmethod
+    def _key_neighbours(files: list[str], names, dropped, inside: set[str]) -> set[str]:
+        """The nearest key slices (masks of kept slices) before and after the slices ``inside``."""
+        where = {n: i for i, n in enumerate(names)}
+        keys = sorted(where[Path(f).stem] for f in files if Path(f).stem in where and Path(f).stem not in dropped)
+        span = [where[n] for n in inside]
+        before = [k for k in keys if k < min(span)]
+        after = [k for k in keys if k > max(span)]
+        return {names[k] for k in before[-1:] + after[:1]}
+
+    def interpolates(self, sp: str) -> bool:
+        """Whether the specimen's own retouch masks are key slices to interpolate between
+        (``retouch.interpolate``)."""
+        return bool(self.config["retouch"].get("interpolate", False))
+
+    def mask_folders(self, sp: str, recon: str) -> list[tuple[Path, bool]]:
+        """The mask folders of a reconstruction, each with whether it interpolates: the
+        specimen's (``retouch.interpolate``), then the dissection's (its ``interpolate``)."""
+        out = [(self.mask_dir(sp), self.interpolates(sp))]
+        d = self.dissection(sp, recon)
+        if d and d.get("mask_dir"):
+            out.append((Path(d["mask_dir"]), bool(d.get("interpolate", False))))
+        return out
 
     # ------------------------------------------------------------------ reconstructions
 
@@ -417,11 +445,7 @@ class Project:
 
     def mask_inputs(self, sp: str, recon: str) -> list[str]:
         """The retouch masks of a reconstruction: the specimen's, plus the dissection's own."""
-        files = list_masks(self.mask_dir(sp))
-        d = self.dissection(sp, recon)
-        if d and d.get("mask_dir"):
-            files += list_masks(d["mask_dir"])
-        return files
+        return [f for folder, _ in self.mask_folders(sp, recon) for f in list_masks(folder)]
 
     def keep_radius_vox(self, sp: str) -> int:
         """The mesh's vertices lie within about ``mesh.downsample`` voxels of the voxels they

@@ -40,6 +40,16 @@ Masks are applied to the inverted grey slice (fossil bright) at the registered
 resolution, before background flattening and xy/z averaging (and once more after
 flattening, so that erased voxels are exactly background and brightened ones exactly the
 fossil level).
+
+Key-slice interpolation
+-----------------------
+With ``interpolate`` on (``retouch.interpolate`` for the specimen's folder, ``interpolate:
+true`` in a dissection's entry for its folder), the masks of a folder are **key slices**: a
+slice between two keys that has no mask of its own gets one interpolated from the two
+(:mod:`grindstack.interpolate`, red and green separately, :class:`KeyMasks`). A slice with
+its own mask is a key and keeps it as painted; slices before the first key or after the last
+get nothing. The interpolated masks are computed in the volume job; nothing is written
+into the mask folder.
 """
 
 from __future__ import annotations
@@ -53,6 +63,7 @@ from skimage.segmentation import find_boundaries
 
 from grindstack.imaging import flatten_background, read_threshold, resolve_modality, to_grey
 from grindstack.imaging import invert as invert_grey
+from grindstack.interpolate import mask_at, prepare_pair
 from grindstack.io import MASK_SUFFIXES, InputError, is_hidden_or_system, read_image, write_image
 from grindstack.video import apply_levels, sample_indices, stack_levels
 
@@ -253,6 +264,59 @@ def find_masks(
             _check_mask_image(p, expected_hw, log)
             read[name] = p
     return read
+
+
+class KeyMasks:
+    """The masks of one folder as key slices: each slice's own mask, or (``interpolate``) the
+    mask interpolated between its nearest keys, red (erase) and green (brighten) separately.
+
+    Parameters
+    ----------
+    masks : dict
+        ``{slice name: mask path}`` (:func:`find_masks`): the key slices. For a job that
+        builds part of the stack, they must include the nearest key on each side of it.
+    positions : dict
+        ``{slice name: stack position}`` of every slice that may be asked for (the keys' too).
+    hw : (int, int)
+        The registered slice size ``(height, width)``, px.
+    interpolate : bool
+        Off: a slice without a mask gets none.
+    """
+
+    def __init__(self, masks: dict[str, Path], positions: dict[str, int], hw: tuple[int, int], *,
+                 interpolate: bool = False):
+        self.masks, self.positions, self.hw, self.interpolate = dict(masks), dict(positions), hw, interpolate
+        self._keys = sorted((positions[n], n) for n in self.masks if n in positions)
+        self._pair: tuple[tuple[str, str], tuple] | None = None
+
+    def interval(self, name: str) -> tuple[str, str] | None:
+        """The key slices around a slice without a mask (None: it is a key, lies outside the
+        keys, or interpolation is off)."""
+        if not self.interpolate or name in self.masks or name not in self.positions:
+            return None
+        p = self.positions[name]
+        before = [n for q, n in self._keys if q < p]
+        after = [n for q, n in self._keys if q > p]
+        return (before[-1], after[0]) if before and after else None
+
+    def _prepared(self, lo: str, hi: str) -> tuple:
+        if self._pair is None or self._pair[0] != (lo, hi):  # one pair at a time: slices come in order
+            (ea, ba, _), (eb, bb, _) = load_mask(self.masks[lo], self.hw), load_mask(self.masks[hi], self.hw)
+            self._pair = ((lo, hi), (prepare_pair(ea, eb), prepare_pair(ba, bb)))
+        return self._pair[1]
+
+    def layer(self, name: str) -> tuple[np.ndarray, np.ndarray, bool] | None:
+        """``(erase, brighten, interpolated)`` of a slice, or None where it gets no mask."""
+        if name in self.masks:
+            erase, brighten, _ = load_mask(self.masks[name], self.hw)
+            return erase, brighten, False
+        between = self.interval(name)
+        if between is None:
+            return None
+        lo, hi = between
+        t = (self.positions[name] - self.positions[lo]) / (self.positions[hi] - self.positions[lo])
+        erase, brighten = self._prepared(lo, hi)
+        return mask_at(erase, t), mask_at(brighten, t), True
 
 
 def apply_mask(

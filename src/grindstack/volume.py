@@ -70,7 +70,7 @@ from grindstack.omezarr import (
 )
 from grindstack.params import ThresholdParams, VolumeParams
 from grindstack.qc import check, clear_failure_evidence, gate
-from grindstack.retouch import apply_mask, find_masks, load_mask
+from grindstack.retouch import KeyMasks, apply_mask, find_masks
 
 _LOG = logging.getLogger("grindstack.volume")
 
@@ -148,7 +148,8 @@ def check_dissection(dissection: dict, n_total: int, hw: tuple[int, int]) -> dic
     Parameters
     ----------
     dissection : dict
-        ``{"name", "mask_dir", "slices", "roi", "roi_mode"}`` (see :func:`build_volume`).
+        ``{"name", "mask_dir", "slices", "roi", "roi_mode"}``, optionally ``"interpolate"``
+        (see :func:`build_volume`).
     n_total : int
         Positions in the full stack (kept and dropped slices).
     hw : (int, int)
@@ -157,7 +158,7 @@ def check_dissection(dissection: dict, n_total: int, hw: tuple[int, int]) -> dic
     Returns
     -------
     dict
-        ``{"name", "mask_dir", "slices", "roi", "roi_mode"}``: slices ``[first, last]`` or None
+        ``{"name", "mask_dir", "interpolate", "slices", "roi", "roi_mode"}``: slices ``[first, last]`` or None
         (:func:`dissection_slice_range`), roi ``[x0, y0, x1, y1]`` px or None
         (:func:`dissection_roi_px`), roi_mode ``keep`` (the default) or ``remove``.
     """
@@ -168,7 +169,7 @@ def check_dissection(dissection: dict, n_total: int, hw: tuple[int, int]) -> dic
     if dissection.get("mask_dir") and not Path(dissection["mask_dir"]).is_dir():
         raise InputError(f"dissection {name!r}: mask_dir {str(dissection['mask_dir'])!r} is not a folder (the "
                          "dissection would equal the whole specimen); create it with the masks or fix the path")
-    return {"name": name, "mask_dir": dissection.get("mask_dir"),
+    return {"name": name, "mask_dir": dissection.get("mask_dir"), "interpolate": bool(dissection.get("interpolate")),
             "slices": dissection_slice_range(name, dissection.get("slices"), n_total),
             "roi": dissection_roi_px(name, dissection.get("roi"), hw), "roi_mode": roi_mode}
 
@@ -455,8 +456,10 @@ class _KeptSlices:
     fossil_level: int
     dissection: dict | None
     log: logging.Logger
+    keys: tuple[KeyMasks, KeyMasks]  # the sources as key slices (interpolated between where asked)
     counts: dict[str, int] = dataclasses.field(default_factory=lambda: {"erase": 0, "brighten": 0})
     counted: set[int] | None = None  # kept slices whose masked pixels are counted (a slab's own); None: all
+    interpolated: int = 0  # (counted) slices that got an interpolated mask
 
 
 def _read_kept_slice(kept: _KeptSlices, i: int) -> np.ndarray:
@@ -474,15 +477,21 @@ def _read_kept_slice(kept: _KeptSlices, i: int) -> np.ndarray:
 def _mask_layers(kept: _KeptSlices, i: int) -> list[tuple[np.ndarray, np.ndarray]]:
     layers, name = [], kept.paths[i].stem
     count = kept.counted is None or i in kept.counted
-    for source in kept.sources:
-        if name in source:
-            erase, brighten, unknown = load_mask(source[name], kept.first.shape[:2])
-            layers.append((erase, brighten))
-            if count:
-                kept.counts["erase"] += int(erase.sum())
-                kept.counts["brighten"] += int(brighten.sum())
-            kept.log.info("mask %s: erase %d px, brighten %d px, other colours %d px (ignored)",
-                          source[name], erase.sum(), brighten.sum(), unknown)
+    for source, keys in zip(kept.sources, kept.keys, strict=True):
+        layer = keys.layer(name)
+        if layer is None:
+            continue
+        erase, brighten, interpolated = layer
+        layers.append((erase, brighten))
+        if count:
+            kept.counts["erase"] += int(erase.sum())
+            kept.counts["brighten"] += int(brighten.sum())
+            kept.interpolated += int(interpolated)
+        if interpolated:
+            kept.log.info("slice %s: mask interpolated between key masks %s and %s: erase %d px, brighten %d px",
+                          name, *(source[k] for k in keys.interval(name)), erase.sum(), brighten.sum())
+        else:
+            kept.log.info("mask %s: erase %d px, brighten %d px", source[name], erase.sum(), brighten.sum())
     return layers
 
 
@@ -505,7 +514,7 @@ def _gather_masks(masks: dict[str, Path] | None, dissection: dict | None, names:
 
 
 def _prepare(slice_paths: list[Path], params: VolumeParams, dropped_positions: Sequence[int], masks, dissection,
-             fossil_level, log: logging.Logger) -> tuple[_KeptSlices, list[int], int, str]:
+             fossil_level, log: logging.Logger, interpolate: bool = False) -> tuple[_KeptSlices, list[int], int, str]:
     """The build's state from the whole stack (every slab job settles the same modality from the
     same first and middle slices)."""
     dropped, n_total = check_stack(len(slice_paths), dropped_positions, params)
@@ -514,9 +523,14 @@ def _prepare(slice_paths: list[Path], params: VolumeParams, dropped_positions: S
     log.info("volume of %s: %s", "a grey (tomographic) stack" if modality == "grey" else "colour photographs",
              f"invert {settled.invert}, background flattening sigma {settled.flatten_sigma_px:g} px")
     names = [p.stem for p in slice_paths]
-    diss, masks, diss_masks = _gather_masks(masks, dissection, names, n_total, first.shape[:2], log)
+    hw = first.shape[:2]
+    diss, masks, diss_masks = _gather_masks(masks, dissection, names, n_total, hw, log)
     fossil = np.iinfo(first.dtype).max if fossil_level is None else int(fossil_level)
-    return _KeptSlices(slice_paths, first, settled, (masks, diss_masks), fossil, diss, log), dropped, n_total, modality
+    where = dict(zip(names, (q for q in range(n_total) if q not in set(dropped)), strict=False))
+    keys = (KeyMasks(masks, where, hw, interpolate=interpolate),
+            KeyMasks(diss_masks, where, hw, interpolate=bool(diss and diss["interpolate"])))
+    kept = _KeptSlices(slice_paths, first, settled, (masks, diss_masks), fossil, diss, log, keys)
+    return kept, dropped, n_total, modality
 
 
 def slab_range(positions, n_total: int, z_factor: int) -> range:
@@ -572,11 +586,14 @@ def slab_summary(kept: _KeptSlices, own: range, kept_positions: list[int], modal
         "settings": {"channel": p.channel if isinstance(p.channel, str) else [float(v) for v in p.channel],
                      "invert": bool(p.invert), "modality": modality, "xy_factor": int(p.xy_factor),
                      "z_factor": int(p.z_factor), "flatten_sigma_px": float(p.flatten_sigma_px or 0),
-                     "n_slices_in": len(kept.paths), "dropped_positions": dropped},
+                     "n_slices_in": len(kept.paths), "dropped_positions": dropped,
+                     "interpolate": kept.keys[0].interpolate},
         "n_masks": n_own[0] + n_own[1], "n_dissection_masks": n_own[1], "masked_pixels": dict(kept.counts),
+        "n_interpolated": kept.interpolated,
         "dissection": None if diss is None else {
             "name": diss["name"], "mask_dir": str(diss["mask_dir"]) if diss["mask_dir"] else None,
-            "slices": diss["slices"], "roi": diss["roi"], "roi_mode": diss["roi_mode"]},
+            "interpolate": diss["interpolate"], "slices": diss["slices"], "roi": diss["roi"],
+            "roi_mode": diss["roi_mode"]},
     }
 
 
@@ -604,7 +621,8 @@ def _write_slab_planes(out_store: Path, slices: Iterator[np.ndarray], shape: tup
 def build_volume_slab(slice_paths: list[Path], positions, out_store: Path, params: VolumeParams, *,
                       pixel_size_um: float, slice_spacing_um: float, dropped_positions: Sequence[int] = (),
                       masks: dict[str, Path] | None = None, dissection: dict | None = None,
-                      fossil_level: int | None = None, log: logging.Logger | None = None) -> dict:
+                      fossil_level: int | None = None, log: logging.Logger | None = None,
+                      interpolate: bool = False) -> dict:
     """The slices of one slab of the volume, to a slab store (:func:`grindstack.omezarr.write_slab`).
 
     The planes of the stack positions ``[a, b)`` go through :func:`build_volume`'s steps (grey,
@@ -621,8 +639,10 @@ def build_volume_slab(slice_paths: list[Path], positions, out_store: Path, param
         The slab's positions ``[a, b)`` (:func:`slab_range`); None: the whole stack.
     out_store : Path
         The slab's ``.zarr`` folder (written atomically).
-    params, pixel_size_um, slice_spacing_um, dropped_positions, masks, dissection, fossil_level, log :
-        As for :func:`build_volume` (the whole stack's: every slab job passes the same).
+    params, pixel_size_um, slice_spacing_um, dropped_positions, masks, dissection, fossil_level, log, interpolate :
+        As for :func:`build_volume` (the whole stack's: every slab job passes the same; ``masks``
+        and the dissection's ``masks`` may be only the slab's own, with the nearest key masks
+        on each side where interpolating).
 
     Returns
     -------
@@ -632,7 +652,7 @@ def build_volume_slab(slice_paths: list[Path], positions, out_store: Path, param
     log = log or _LOG
     slice_paths = [Path(p) for p in slice_paths]
     kept, dropped, n_total, modality = _prepare(slice_paths, params, dropped_positions, masks, dissection,
-                                                fossil_level, log)
+                                                fossil_level, log, interpolate)
     z_factor, xy = int(params.z_factor), int(params.xy_factor)
     own = slab_range(positions, n_total, z_factor)
     kept_positions = [q for q in range(n_total) if q not in set(dropped)]
@@ -679,13 +699,13 @@ def summary_of_slabs(attrs: list[dict], shape: Sequence[int], dtype) -> dict:
     counts = {k: sum(a["masked_pixels"][k] for a in attrs) for k in ("erase", "brighten")}
     diss = attrs[0]["dissection"]
     if diss is not None:
-        diss = {"name": diss["name"], "mask_dir": diss["mask_dir"],
+        diss = {"name": diss["name"], "mask_dir": diss["mask_dir"], "interpolate": diss.get("interpolate", False),
                 "n_masks": sum(a["n_dissection_masks"] for a in attrs),
                 "slices": diss["slices"], "roi": diss["roi"], "roi_mode": diss["roi_mode"]}
     return {"shape_zyx": [int(v) for v in shape], "spacing_um_zyx": list(attrs[0]["spacing_um_zyx"]),
             "dtype": str(np.dtype(dtype)), "grey_range": [min(r[0] for r in ranges), max(r[1] for r in ranges)],
             **attrs[0]["settings"], "n_masks": sum(a["n_masks"] for a in attrs), "masked_pixels": counts,
-            "dissection": diss}
+            "n_interpolated": sum(a.get("n_interpolated", 0) for a in attrs), "dissection": diss}
 
 
 def gather_volume(slab_stores: Sequence[Path], out_zarr: Path | None, out_tif: Path, out_nrrd: Path, out_json: Path,
@@ -740,7 +760,7 @@ def build_volume(slice_paths: list[Path], out_tif: Path, out_nrrd: Path, out_jso
                  pixel_size_um: float, slice_spacing_um: float, dropped_positions: Sequence[int] = (),
                  masks: dict[str, Path] | None = None, dissection: dict | None = None,
                  fossil_level: int | None = None, log: logging.Logger | None = None,
-                 out_zarr: Path | None = None) -> None:
+                 out_zarr: Path | None = None, interpolate: bool = False) -> None:
     """Build the calibrated grey volume of a specimen (or of one of its dissections).
 
     One slab (:func:`build_volume_slab`) of the whole stack in a temporary store beside
@@ -768,7 +788,8 @@ def build_volume(slice_paths: list[Path], out_tif: Path, out_nrrd: Path, out_jso
     dissection : dict, optional
         ``{"name", "mask_dir", "slices": [first, last] or None, "roi": [x0, y0, x1, y1] or
         None, "roi_mode": "keep"|"remove"}``, optionally ``"masks"`` (``{slice name: path}``
-        already found; else they are found in ``mask_dir``). Its masks are applied on top of
+        already found; else they are found in ``mask_dir``) and ``"interpolate"`` (its masks
+        are key slices, as ``interpolate`` makes the specimen's). Its masks are applied on top of
         ``masks``; voxels outside the slice range and outside (keep) / inside (remove) the
         ROI become background. The volume keeps the whole specimen's shape and spacing.
     fossil_level : int, optional
@@ -776,6 +797,10 @@ def build_volume(slice_paths: list[Path], out_tif: Path, out_nrrd: Path, out_jso
     log : logging.Logger, optional
     out_zarr : Path, optional
         Also the OME-Zarr volume (``<recon>.ome.zarr``); default none.
+    interpolate : bool
+        ``masks`` are key slices: a slice between two keys without a mask of its own gets one
+        interpolated between them (:class:`grindstack.retouch.KeyMasks`); a dissection's own
+        masks are interpolated where its ``interpolate`` is true.
     """
     parent = Path(out_tif).parent
     parent.mkdir(parents=True, exist_ok=True)
@@ -784,7 +809,7 @@ def build_volume(slice_paths: list[Path], out_tif: Path, out_nrrd: Path, out_jso
         store = tmp / "whole.zarr"
         build_volume_slab(slice_paths, None, store, params, pixel_size_um=pixel_size_um,
                           slice_spacing_um=slice_spacing_um, dropped_positions=dropped_positions, masks=masks,
-                          dissection=dissection, fossil_level=fossil_level, log=log)
+                          dissection=dissection, fossil_level=fossil_level, log=log, interpolate=interpolate)
         gather_volume([store], out_zarr, out_tif, out_nrrd, out_json, log=log)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)

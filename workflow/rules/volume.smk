@@ -5,8 +5,9 @@
 
 rule volume_slab:
     """The slices of one slab of the grey volume (stack positions [a, b), a whole number of z
-    blocks), retouched by the user's masks, averaged down by integral factors; a dropped
-    slice at the slab's edge is filled from its neighbours in the next slab."""
+    blocks), retouched by the user's masks (interpolated between key masks where asked: the
+    nearest key mask on each side is an input too), averaged down by integral factors; a
+    dropped slice at the slab's edge is filled from its neighbours in the next slab."""
     wildcard_constraints:
         specimen=PHOTO_RE,  # tomographic inputs: tomo.smk
         slab=r"\d{4}",
@@ -22,6 +23,7 @@ rule volume_slab:
         volume=lambda wc: PARAMS[wc.specimen]["volume"],
         units=lambda wc: PARAMS[wc.specimen]["units"],
         mask_dir=lambda wc: str(P.mask_dir(wc.specimen)),
+        interpolate=lambda wc: P.interpolates(wc.specimen),  # the dissection's own: in its entry
         dissection=lambda wc: P.dissection(wc.specimen, wc.recon),
         code=code_digest("volume", script="volume_slab"),
     log:

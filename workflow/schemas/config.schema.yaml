@@ -196,6 +196,12 @@ properties:
     description: the retouch masks painted over registered slices (user data, only ever read)
     properties:
       dir: {type: string, default: retouch, description: "folder of the masks: <dir>/<specimen>/<slice name>.png"}
+      interpolate:
+        type: boolean
+        default: false
+        description: >
+          the masks are key slices: a slice between two painted ones without a mask of its own
+          gets one interpolated from them (shape-based, piece by piece; red and green separately)
     additionalProperties: false
   dissections:
     type: object
@@ -222,6 +228,7 @@ properties:
             $ref: "#/definitions/box"
             description: "[x0, y0, x1, y1] region in registered-slice px, x1, y1 exclusive (default: none)"
           roi_mode: {type: string, enum: [keep, remove], default: keep, description: "keep the roi (blank the rest) or remove it"}
+          interpolate: {type: boolean, default: false, description: "the mask_dir's masks are key slices, interpolated between (as retouch.interpolate)"}
           colour:
             description: >-
               the dissection's colour in objects.glb, the viewer and its turntable: "#RRGGBB"

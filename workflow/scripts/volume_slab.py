@@ -34,6 +34,7 @@ with rule_run(snakemake, "volume_slab") as log:
         masks=masks,
         dissection=dissection,
         log=log,
+        interpolate=bool(p.interpolate),
     )
     out = snakemake.output
     # the masks and corrections this slab was made from (verify names a mask whose pixels
@@ -42,7 +43,7 @@ with rule_run(snakemake, "volume_slab") as log:
         Path(out.provenance),
         inputs=[snakemake.input.transforms, *mine],
         params={"positions": p.positions, "volume": p.volume, "units": p.units, "dissection": p.dissection,
-                "code": p.code},
+                "interpolate": bool(p.interpolate), "code": p.code},
         outputs=[Path(out.store) / ".zattrs"],
         extra={"product": str(out.store)},
     )
