@@ -20,7 +20,8 @@ SRC = Path(__file__).resolve().parents[1] / "src" / "grindstack"
 #: bottom to top; a module may import from its own layer and the layers below it
 LAYERS = [
     ("files", {"io", "tomo", "omezarr"}),
-    ("foundations", {"params", "geometry", "imaging", "framing", "palette", "pagetext", "qc", "provenance", "config"}),
+    ("foundations", {"params", "geometry", "imaging", "framing", "palette", "pagetext", "qc", "provenance", "config",
+                     "interpolate"}),
     ("mesh files", {"meshio"}),
     ("stages", {"register", "video", "retouch", "volume", "tomo_volume", "mesh", "assemble", "simulate"}),
     ("outputs", {"render", "xray", "viewer"}),

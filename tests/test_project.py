@@ -125,6 +125,35 @@ def test_slabs_follow_the_z_factor_and_masks_go_to_their_slab(workdir):
                    "0002": ["nonsense"]}
 
 
+def test_an_interpolated_key_mask_reaches_exactly_the_slabs_between_it_and_the_next_keys(workdir):
+    _photos(workdir / "raw", 30, 1)
+    for d in ("retouch/a", "retouch/a_legs"):
+        (workdir / d).mkdir(parents=True)
+    dissections = {"a": {"legs": {"mask_dir": "retouch/a_legs", "interpolate": True}}}
+    p = _project(workdir, ["a\traw\t40\t40"], {"scale": {"slab_slices": 5}, "retouch": {"interpolate": True},
+                                                "dissections": dissections})
+    names = p.slice_names("a")
+    for i in (10, 20):
+        write_image(workdir / "retouch" / "a" / f"{names[i]}.png", np.zeros((2, 2, 3), np.uint8))
+    write_image(workdir / "retouch" / "a_legs" / f"{names[3]}.png", np.zeros((2, 2, 3), np.uint8))
+    write_image(workdir / "retouch" / "a_legs" / f"{names[27]}.png", np.zeros((2, 2, 3), np.uint8))
+
+    def reading(recon, i):
+        return [s for s in p.slabs("a") if names[i] in {Path(f).stem for f in p.slab_mask_inputs("a", recon, s)}]
+
+    # slab 0002 (10-14) and 0003 (15-19) lie between the keys; 0004 (20-24) holds key 20 and
+    # nothing after it to interpolate; 0001 (5-9) lies before the first key
+    assert reading("whole", 10) == ["0002", "0003"]
+    assert reading("whole", 20) == ["0002", "0003", "0004"]
+    # the dissection's keys 3 and 27 reach every slab of its own recon, not the whole's
+    assert reading("legs", 3) == ["0000", "0001", "0002", "0003", "0004", "0005"]
+    assert reading("whole", 3) == []
+    # interpolation off: a mask reaches its own slab only
+    q = _project(workdir, ["a\traw\t40\t40"], {"scale": {"slab_slices": 5}})
+    assert [s for s in q.slabs("a") if names[20] in {Path(f).stem for f in q.slab_mask_inputs("a", "whole", s)}] \
+        == ["0004"]
+
+
 def test_a_slab_reads_the_masks_of_the_neighbours_it_fills_a_dropped_edge_slice_from(workdir):
     _photos(workdir / "raw", 12, 1)
     (workdir / "retouch" / "a").mkdir(parents=True)

@@ -13,6 +13,7 @@ Layer: the top of the package (beside the rule scripts): it may import any stage
 
 from __future__ import annotations
 
+import bisect
 import functools
 import hashlib
 import json
@@ -403,13 +404,18 @@ class Project:
 
     @staticmethod
     def _key_neighbours(files: list[str], names, dropped, inside: set[str]) -> set[str]:
-        """The nearest key slices (masks of kept slices) before and after the slices ``inside``."""
+        """The key slices (masks of kept slices) a slab's slices ``inside`` are interpolated
+        between: for each of them without a mask, the nearest key before and after it."""
         where = {n: i for i, n in enumerate(names)}
         keys = sorted(where[Path(f).stem] for f in files if Path(f).stem in where and Path(f).stem not in dropped)
-        span = [where[n] for n in inside]
-        before = [k for k in keys if k < min(span)]
-        after = [k for k in keys if k > max(span)]
-        return {names[k] for k in before[-1:] + after[:1]}
+        out = set()
+        for p in sorted(where[n] for n in inside if n not in dropped):
+            k = bisect.bisect_left(keys, p)
+            if k < len(keys) and keys[k] == p:
+                continue  # a key: its own mask
+            if 0 < k < len(keys):
+                out |= {names[keys[k - 1]], names[keys[k]]}
+        return out
 
     def interpolates(self, sp: str) -> bool:
         """Whether the specimen's own retouch masks are key slices to interpolate between

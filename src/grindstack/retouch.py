@@ -373,6 +373,7 @@ def template_image(
     tint_rgb: tuple[int, int, int] = (40, 120, 255),
     tint_alpha: float = 0.35,
     outline_rgb: tuple[int, int, int] = (255, 230, 0),
+    marks: tuple[np.ndarray, np.ndarray, bool] | None = None,
 ) -> np.ndarray:
     """The paint-ready template of one slice: ``rgb`` with the above-threshold region
     ``above`` tinted (blue) and outlined (yellow, 1 px inner boundary). Neither colour is
@@ -388,13 +389,34 @@ def template_image(
         8-bit colours of the tint and of the outline.
     tint_alpha : float
         Opacity of the tint (0..1).
+    marks : (erase, brighten, interpolated), optional
+        The slice's masks, outlined (:func:`draw_mask_outlines`); default none.
     """
     out = to_display_rgb(rgb).astype(np.float32)
     tint = np.asarray(tint_rgb, np.float32)
     out[above] = (1 - tint_alpha) * out[above] + tint_alpha * tint
     edge = find_boundaries(above, mode="inner")
     out[edge] = outline_rgb
+    if marks is not None:
+        draw_mask_outlines(out, *marks)
     return np.clip(np.rint(out), 0, 255).astype(np.uint8)
+
+
+#: outline colours of the masks on a template: erase (red) masks in magenta, brighten (green)
+#: ones in cyan (neither is a mask colour): solid on key slices, dashed where interpolated
+ERASE_OUTLINE = (255, 0, 255)
+BRIGHTEN_OUTLINE = (0, 255, 255)
+
+
+def draw_mask_outlines(out: np.ndarray, erase: np.ndarray, brighten: np.ndarray, interpolated: bool) -> None:
+    """Outline a slice's masks on its template ``out`` (float RGB, changed in place): the erase
+    mask in :data:`ERASE_OUTLINE`, the brighten mask in :data:`BRIGHTEN_OUTLINE`; dashed
+    (2 px on, 2 px off) where the masks are ``interpolated``, solid on a key slice."""
+    h, w = out.shape[:2]
+    yy, xx = np.mgrid[0:h, 0:w]
+    dash = ((yy + xx) // 2) % 2 == 0 if interpolated else np.ones((h, w), bool)
+    for mask, colour in ((erase, ERASE_OUTLINE), (brighten, BRIGHTEN_OUTLINE)):
+        out[find_boundaries(mask, mode="inner") & dash] = colour
 
 
 def _template_folder(out_dir: Path) -> Path:
@@ -462,6 +484,7 @@ def write_templates(
     invert: bool = True,
     flatten_sigma_px: float = 0,
     log: logging.Logger | None = None,
+    keys: KeyMasks | None = None,
 ) -> None:
     """Write a paint-ready retouch template per registered slice.
 
@@ -479,6 +502,9 @@ def write_templates(
     channel, invert, flatten_sigma_px
         As for the volume, so that the outlined region is the one the mesh will show (the
         volume's average-down is not reproduced: templates are at the registered size).
+    keys : KeyMasks, optional
+        The specimen's masks as key slices (with ``interpolate`` on): each template shows its
+        slice's masks, solid on a key slice, dashed where interpolated (:func:`draw_mask_outlines`).
     """
     log = log or _LOG
     threshold = read_threshold(threshold_json)
@@ -491,5 +517,6 @@ def write_templates(
     for p in slice_paths:
         img = read_image(p)
         above = above_threshold(img, threshold, channel=channel, invert=invert, flatten_sigma_px=flatten_sigma_px)
-        write_image(out_dir / f"{p.stem}.png", template_image(display_image(img, levels), above))
+        marks = None if keys is None else keys.layer(p.stem)
+        write_image(out_dir / f"{p.stem}.png", template_image(display_image(img, levels), above, marks=marks))
     log.info("retouch: wrote %d templates to %s (threshold %g)", len(slice_paths), out_dir, threshold)

@@ -4,18 +4,23 @@
 
 rule retouch_templates:
     """Registered slices with the threshold overlay, at the exact registered size, to paint
-    retouch masks on. Written to results/, never into retouch/."""
+    retouch masks on (with retouch.interpolate, also the masks' outlines: solid on key slices,
+    dashed where interpolated). Written to results/, never into retouch/."""
     wildcard_constraints:
         specimen=PHOTO_RE,  # tomographic inputs: tomo.smk
     input:
         slices=f"{RES}/{{specimen}}/registered/slices",
         transforms=f"{RES}/{{specimen}}/registered/transforms.tsv",
         threshold=f"{RES}/{{specimen}}/threshold/threshold.json",
+        # with retouch.interpolate the templates outline the masks (dashed where interpolated)
+        masks=lambda wc: P.mask_inputs(wc.specimen, "whole") if P.interpolates(wc.specimen) else [],
     output:
         templates=directory(f"{RES}/{{specimen}}/retouch_templates"),
         provenance=f"{RES}/{{specimen}}/retouch_templates.provenance.json",
     params:
         volume=lambda wc: PARAMS[wc.specimen]["volume"],
+        mask_dir=lambda wc: str(P.mask_dir(wc.specimen)),
+        interpolate=lambda wc: P.interpolates(wc.specimen),
         code=code_digest("retouch", script="retouch_templates"),
     log:
         f"{RES}/logs/retouch_templates/{{specimen}}.log",

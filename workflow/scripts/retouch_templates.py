@@ -2,14 +2,22 @@
 
 from pathlib import Path
 
-from grindstack.io import registered_stack
+from grindstack.io import image_info, registered_stack
 from grindstack.provenance import write_provenance
-from grindstack.retouch import write_templates
+from grindstack.retouch import KeyMasks, find_masks, write_templates
 from grindstack.rulekit import rule_run
 
 with rule_run(snakemake, "retouch_templates") as log:
-    paths, _, _ = registered_stack(Path(snakemake.input.slices), Path(snakemake.input.transforms))
-    v = snakemake.params.volume
+    p = snakemake.params
+    paths, names, _ = registered_stack(Path(snakemake.input.slices), Path(snakemake.input.transforms))
+    keys = None
+    if p.interpolate:  # the masks' outlines, interpolated between the key slices
+        info = image_info(paths[0])
+        hw = (info.height, info.width)
+        kept = {q.stem for q in paths}
+        masks = {n: m for n, m in find_masks(Path(p.mask_dir), names, hw, log=log).items() if n in kept}
+        keys = KeyMasks(masks, {n: i for i, n in enumerate(names) if n in kept}, hw, interpolate=True)
+    v = p.volume
     write_templates(
         paths,
         Path(snakemake.input.threshold),
@@ -18,10 +26,11 @@ with rule_run(snakemake, "retouch_templates") as log:
         invert=v["invert"],
         flatten_sigma_px=v["flatten_sigma_px"],
         log=log,
+        keys=keys,
     )
     write_provenance(
         Path(snakemake.output.provenance),
-        inputs=[snakemake.input.transforms, snakemake.input.threshold],
-        params={"volume": v, "code": snakemake.params.code},
+        inputs=[snakemake.input.transforms, snakemake.input.threshold, *snakemake.input.masks],
+        params={"volume": v, "interpolate": bool(p.interpolate), "code": p.code},
         outputs=[snakemake.output.templates],
     )
