@@ -361,7 +361,7 @@ def test_dissection_slice_range_and_roi():
     with pytest.raises(InputError, match="roi must be"):
         dissection_roi_px("d", "all", (20, 24))
     assert check_dissection({"name": "head", "slices": [1, 2]}, 4, (20, 24)) == {
-        "name": "head", "mask_dir": None, "slices": [1, 2], "roi": None, "roi_mode": "keep"}
+        "name": "head", "mask_dir": None, "interpolate": False, "slices": [1, 2], "roi": None, "roi_mode": "keep"}
     with pytest.raises(InputError, match="roi_mode must be 'keep' or 'remove', not 'cut'"):
         check_dissection({"name": "head", "roi_mode": "cut"}, 4, (20, 24))
 
