@@ -411,10 +411,10 @@ BRIGHTEN_OUTLINE = (0, 255, 255)
 def draw_mask_outlines(out: np.ndarray, erase: np.ndarray, brighten: np.ndarray, interpolated: bool) -> None:
     """Outline a slice's masks on its template ``out`` (float RGB, changed in place): the erase
     mask in :data:`ERASE_OUTLINE`, the brighten mask in :data:`BRIGHTEN_OUTLINE`; dashed
-    (2 px on, 2 px off) where the masks are ``interpolated``, solid on a key slice."""
+    (3 px on, 3 px off) where the masks are ``interpolated``, solid on a key slice."""
     h, w = out.shape[:2]
     yy, xx = np.mgrid[0:h, 0:w]
-    dash = ((yy + xx) // 2) % 2 == 0 if interpolated else np.ones((h, w), bool)
+    dash = (yy // 3 + xx // 3) % 2 == 0 if interpolated else np.ones((h, w), bool)  # 3 px on, 3 off
     for mask, colour in ((erase, ERASE_OUTLINE), (brighten, BRIGHTEN_OUTLINE)):
         out[find_boundaries(mask, mode="inner") & dash] = colour
 
