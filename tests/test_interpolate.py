@@ -72,6 +72,7 @@ def test_a_piece_that_splits_stays_one_group_and_one_that_appears_grows_from_the
     groups = match_pieces(a, b)
     assert groups == [([1], [2, 3]), ([], [1])]
     pair = prepare_pair(a, b)
+    assert pair.counts() == {"matched": 1, "ends": 0, "starts": 1}
     assert (mask_at(pair, 0) == a).all() and (mask_at(pair, 1) == b).all()
     areas = [int((mask_at(pair, t) & (XX > 120)).sum()) for t in (0.25, 0.5, 0.6, 0.8, 1.0)]
     assert areas[0] == areas[1] == 0 and 0 < areas[2] < areas[3] < areas[4] == _disc(10, 140, 5).sum()

@@ -154,6 +154,13 @@ class PairInterpolation:
     shape: tuple[int, int]
     groups: list[_Group]
 
+    def counts(self) -> dict[str, int]:
+        """``{"matched", "ends", "starts"}``: groups carried from key to key, pieces of the
+        earlier key with no partner (they shrink away), pieces of the later key with none."""
+        ends = sum(g.sdf_b is None for g in self.groups)
+        starts = sum(g.sdf_a is None for g in self.groups)
+        return {"matched": len(self.groups) - ends - starts, "ends": ends, "starts": starts}
+
 
 def _window(boxes: list[tuple[slice, slice]], shape: tuple[int, int]) -> tuple[slice, slice]:
     y0, x0 = min(b[0].start for b in boxes), min(b[1].start for b in boxes)

@@ -281,11 +281,14 @@ class KeyMasks:
         The registered slice size ``(height, width)``, px.
     interpolate : bool
         Off: a slice without a mask gets none.
+    log : logging.Logger, optional
+        Gets a line per pair of keys: its pieces matched, and those that end or start between them.
     """
 
     def __init__(self, masks: dict[str, Path], positions: dict[str, int], hw: tuple[int, int], *,
-                 interpolate: bool = False):
+                 interpolate: bool = False, log: logging.Logger | None = None):
         self.masks, self.positions, self.hw, self.interpolate = dict(masks), dict(positions), hw, interpolate
+        self.log = log or _LOG
         self._keys = sorted((positions[n], n) for n in self.masks if n in positions)
         self._pair: tuple[tuple[str, str], tuple] | None = None
 
@@ -303,6 +306,14 @@ class KeyMasks:
         if self._pair is None or self._pair[0] != (lo, hi):  # one pair at a time: slices come in order
             (ea, ba, _), (eb, bb, _) = load_mask(self.masks[lo], self.hw), load_mask(self.masks[hi], self.hw)
             self._pair = ((lo, hi), (prepare_pair(ea, eb), prepare_pair(ba, bb)))
+            for colour, pair in zip(("red", "green"), self._pair[1], strict=True):
+                c = pair.counts()
+                if sum(c.values()):
+                    self.log.info(
+                        "key masks %s and %s, %s: %d pieces carried between them, %d end and %d start between "
+                        "them (no partner within reach: they shrink to nothing at the middle slice; paint a key "
+                        "in between where a piece moves far)", self.masks[lo], self.masks[hi], colour,
+                        c["matched"], c["ends"], c["starts"])
         return self._pair[1]
 
     def layer(self, name: str) -> tuple[np.ndarray, np.ndarray, bool] | None:

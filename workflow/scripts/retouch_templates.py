@@ -16,7 +16,7 @@ with rule_run(snakemake, "retouch_templates") as log:
         hw = (info.height, info.width)
         kept = {q.stem for q in paths}
         masks = {n: m for n, m in find_masks(Path(p.mask_dir), names, hw, log=log).items() if n in kept}
-        keys = KeyMasks(masks, {n: i for i, n in enumerate(names) if n in kept}, hw, interpolate=True)
+        keys = KeyMasks(masks, {n: i for i, n in enumerate(names) if n in kept}, hw, interpolate=True, log=log)
     v = p.volume
     write_templates(
         paths,
