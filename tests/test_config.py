@@ -132,7 +132,7 @@ def test_nested_mappings_get_their_defaults():
                              "slice_spacing_um": 40}}
     out = gcfg.validate_config(cfg, CONFIG_SCHEMA)
     assert out["assemblies"]["a"]["icp_refine"] is True and out["assemblies"]["a"]["gap_mm"] == 0
-    assert out["dissections"]["demo_part"]["head"] == {"slices": [0, 5], "roi_mode": "keep"}
+    assert out["dissections"]["demo_part"]["head"] == {"slices": [0, 5], "roi_mode": "keep", "interpolate": False}
     assert out["simulate"]["s"]["split"] == "pair" and out["simulate"]["s"]["image_format"] == "bmp"
     assert out["assemblies"]["a"]["parts"] == [{"part": "demo_part"}, {"part": "demo_counterpart"}]
     # given values are kept
