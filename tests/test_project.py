@@ -240,7 +240,8 @@ def test_a_dissections_colour_is_display_only_and_names_are_checked(workdir):
     _photos(workdir / "p", 3, 1)
     extra = {"dissections": {"p": {"head": {"roi": [0, 0, 10, 10], "colour": "#ff8000"}}}}
     p = _project(workdir, ["p\tp\t40\t20"], extra)
-    assert p.dissection("p", "head") == {"roi": [0, 0, 10, 10], "roi_mode": "keep", "name": "head"}
+    assert p.dissection("p", "head") == {"roi": [0, 0, 10, 10], "roi_mode": "keep", "interpolate": False,
+                                         "name": "head"}
     assert p.turntable_colours("p", "head") == [p.specimen_colours("p")["head"]]
     for bad in ("Objects", "whole_removed", "tail_xray"):
         with pytest.raises(InputError, match="would share file names"):
