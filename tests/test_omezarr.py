@@ -150,8 +150,14 @@ def test_build_volume_bytes_as_before_the_slabs(tmp_path, old_volume, name):
     old_volume.build_volume(case["paths"], *_outs(tmp_path / "old"), case["params"], **kw)
     _run_new(case, tmp_path / "new")
     old, new = _bytes(_outs(tmp_path / "old")), _bytes(_outs(tmp_path / "new"))
-    assert [o == n for o, n in zip(old, new, strict=True)] == [True, True, True]
+    assert [o == n for o, n in zip(old[:2], new[:2], strict=True)] == [True, True]
     info = json.loads(new[2])
+    # the JSON as before, less the keys added since (key-slice interpolation: off in every case)
+    later = {k: info.pop(k) for k in ("interpolate", "n_interpolated")}
+    assert later == {"interpolate": False, "n_interpolated": 0}
+    if info["dissection"] is not None:
+        assert info["dissection"].pop("interpolate") is False
+    assert info == json.loads(old[2])
     assert info["n_slices_in"] == len(case["paths"])
     if name in ("masks", "dissection"):
         assert info["n_masks"] >= 1 and sum(info["masked_pixels"].values()) > 0
