@@ -78,7 +78,7 @@ def test_a_piece_that_splits_stays_one_group_and_one_that_appears_grows_from_the
     assert areas[0] == areas[1] == 0 and 0 < areas[2] < areas[3] < areas[4] == _disc(10, 140, 5).sum()
     # the split is a blend of the two: midway it lies within both keys' hull and covers the centre
     half = mask_at(pair, 0.5)
-    assert half[40, 40] and half[40, 80] and not (half & ~(a | b)).sum() > 0.2 * half.sum()
+    assert half[40, 40] and half[40, 80] and (half & ~(a | b)).sum() <= 0.2 * half.sum()
 
 
 def _key_files(folder, names, paint):
