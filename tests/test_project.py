@@ -148,6 +148,9 @@ def test_an_interpolated_key_mask_reaches_exactly_the_slabs_between_it_and_the_n
     # the dissection's keys 3 and 27 reach every slab of its own recon, not the whole's
     assert reading("legs", 3) == ["0000", "0001", "0002", "0003", "0004", "0005"]
     assert reading("whole", 3) == []
+    # interpolate without a mask_dir of its own: refused, naming the dissection and the fix
+    with pytest.raises(InputError, match=r"dissections: a: arms: interpolate: true but no mask_dir.*add the mask_dir"):
+        _project(workdir, ["a\traw\t40\t40"], {"dissections": {"a": {"arms": {"interpolate": True, "slices": [0, 3]}}}})
     # interpolation off: a mask reaches its own slab only
     q = _project(workdir, ["a\traw\t40\t40"], {"scale": {"slab_slices": 5}})
     assert [s for s in q.slabs("a") if names[20] in {Path(f).stem for f in q.slab_mask_inputs("a", "whole", s)}] \

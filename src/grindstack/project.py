@@ -699,7 +699,8 @@ class Project:
                                      "input yet; move them away (dissections with slices and roi work)")
 
     def check_dissections(self) -> None:
-        """Every dissection belongs to a specimen of the sheet, and its mask_dir exists."""
+        """Every dissection belongs to a specimen of the sheet, its mask_dir exists, and it has one
+        where it interpolates."""
         for sp, dissections in self.config["dissections"].items():
             if sp not in self.specimens:
                 raise gio.InputError(f"config: dissections: specimen {sp!r} is not in {self.config['specimens']}")
@@ -710,6 +711,11 @@ class Project:
                         f"config: dissections: {sp}: {name}: mask_dir {d['mask_dir']!r} {what} (the dissection would "
                         "equal the whole specimen); create the folder with its masks, fix the path (relative to the "
                         "workflow folder) or remove the mask_dir key")
+                if d.get("interpolate") and not d.get("mask_dir"):
+                    raise gio.InputError(
+                        f"config: dissections: {sp}: {name}: interpolate: true but no mask_dir (what it interpolates "
+                        "are the dissection's own masks; the specimen's follow retouch.interpolate); add the "
+                        "mask_dir of its key masks or remove the interpolate key")
                 if name.lower() in ("whole", "objects") or name.lower().endswith(RESERVED_RECON_SUFFIXES):
                     raise gio.InputError(
                         f"config: dissections: {sp}: {name!r} would share file names with the outputs of another "
