@@ -526,7 +526,8 @@ def _prepare(slice_paths: list[Path], params: VolumeParams, dropped_positions: S
     hw = first.shape[:2]
     diss, masks, diss_masks = _gather_masks(masks, dissection, names, n_total, hw, log)
     fossil = np.iinfo(first.dtype).max if fossil_level is None else int(fossil_level)
-    where = dict(zip(names, (q for q in range(n_total) if q not in set(dropped)), strict=False))
+    gone = set(dropped)
+    where = dict(zip(names, (q for q in range(n_total) if q not in gone), strict=False))  # stack positions
     keys = (KeyMasks(masks, where, hw, interpolate=interpolate, log=log),
             KeyMasks(diss_masks, where, hw, interpolate=bool(diss and diss["interpolate"]), log=log))
     kept = _KeptSlices(slice_paths, first, settled, (masks, diss_masks), fossil, diss, log, keys)
