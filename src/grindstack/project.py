@@ -13,6 +13,7 @@ Layer: the top of the package (beside the rule scripts): it may import any stage
 
 from __future__ import annotations
 
+import bisect
 import functools
 import hashlib
 import json
@@ -379,12 +380,12 @@ class Project:
     def slab_mask_inputs(self, sp: str, recon: str, slab: str) -> list[str]:
         """The retouch masks a volume slab reads: those of its slices (every mask of the
         reconstruction while the slice names are not known yet), so that editing one mask
-        reruns one slab."""
-        files = self.mask_inputs(sp, recon)
+        reruns one slab; from a folder that interpolates (:meth:`mask_folders`), also the
+        nearest key mask before and after them (a key mask reruns the slabs it reaches)."""
         names = self.slice_names(sp)
         dropped = self.dropped_slices(sp)
         if names is None or dropped is None or self.params[sp]["discovery"]["allow_gaps"]:
-            return files  # names unknown, or gaps shift the volume's positions: every slab reads every mask
+            return self.mask_inputs(sp, recon)  # names unknown, or gaps shift the volume's positions: all masks
         positions = [i for i in self.slab_positions(sp, slab) if i < len(names)]
         inside = {names[i] for i in positions}
         # a slice dropped by the corrections is filled from its nearest kept neighbours (the
@@ -393,9 +394,42 @@ class Project:
         kept = [n for n in names if n not in dropped]
         sources = gio.fill_positions(len(names), [i for i, n in enumerate(names) if n in dropped])
         inside |= {kept[k] for i in positions for k in sources[i][1:] if k is not None}
-        known = set(names)
-        # a mask named like no slice goes to every slab: its job refuses it, naming the file
-        return [f for f in files if Path(f).stem in inside or Path(f).stem not in known]
+        out = []
+        for folder, interpolate in self.mask_folders(sp, recon):
+            files = list_masks(folder)
+            wanted = set(inside) | (self._key_neighbours(files, names, dropped, inside) if interpolate else set())
+            # a mask named like no slice goes to every slab: its job refuses it, naming the file
+            out += [f for f in files if Path(f).stem in wanted or Path(f).stem not in set(names)]
+        return out
+
+    @staticmethod
+    def _key_neighbours(files: list[str], names, dropped, inside: set[str]) -> set[str]:
+        """The key slices (masks of kept slices) a slab's slices ``inside`` are interpolated
+        between: for each of them without a mask, the nearest key before and after it."""
+        where = {n: i for i, n in enumerate(names)}
+        keys = sorted(where[Path(f).stem] for f in files if Path(f).stem in where and Path(f).stem not in dropped)
+        out = set()
+        for p in sorted(where[n] for n in inside if n not in dropped):
+            k = bisect.bisect_left(keys, p)
+            if k < len(keys) and keys[k] == p:
+                continue  # a key: its own mask
+            if 0 < k < len(keys):
+                out |= {names[keys[k - 1]], names[keys[k]]}
+        return out
+
+    def interpolates(self, sp: str) -> bool:
+        """Whether the specimen's own retouch masks are key slices to interpolate between
+        (``retouch.interpolate``)."""
+        return bool(self.config["retouch"].get("interpolate", False))
+
+    def mask_folders(self, sp: str, recon: str) -> list[tuple[Path, bool]]:
+        """The mask folders of a reconstruction, each with whether it interpolates: the
+        specimen's (``retouch.interpolate``), then the dissection's (its ``interpolate``)."""
+        out = [(self.mask_dir(sp), self.interpolates(sp))]
+        d = self.dissection(sp, recon)
+        if d and d.get("mask_dir"):
+            out.append((Path(d["mask_dir"]), bool(d.get("interpolate", False))))
+        return out
 
     # ------------------------------------------------------------------ reconstructions
 
@@ -417,11 +451,7 @@ class Project:
 
     def mask_inputs(self, sp: str, recon: str) -> list[str]:
         """The retouch masks of a reconstruction: the specimen's, plus the dissection's own."""
-        files = list_masks(self.mask_dir(sp))
-        d = self.dissection(sp, recon)
-        if d and d.get("mask_dir"):
-            files += list_masks(d["mask_dir"])
-        return files
+        return [f for folder, _ in self.mask_folders(sp, recon) for f in list_masks(folder)]
 
     def keep_radius_vox(self, sp: str) -> int:
         """The mesh's vertices lie within about ``mesh.downsample`` voxels of the voxels they
@@ -669,7 +699,8 @@ class Project:
                                      "input yet; move them away (dissections with slices and roi work)")
 
     def check_dissections(self) -> None:
-        """Every dissection belongs to a specimen of the sheet, and its mask_dir exists."""
+        """Every dissection belongs to a specimen of the sheet, its mask_dir exists, and it has one
+        where it interpolates."""
         for sp, dissections in self.config["dissections"].items():
             if sp not in self.specimens:
                 raise gio.InputError(f"config: dissections: specimen {sp!r} is not in {self.config['specimens']}")
@@ -680,6 +711,11 @@ class Project:
                         f"config: dissections: {sp}: {name}: mask_dir {d['mask_dir']!r} {what} (the dissection would "
                         "equal the whole specimen); create the folder with its masks, fix the path (relative to the "
                         "workflow folder) or remove the mask_dir key")
+                if d.get("interpolate") and not d.get("mask_dir"):
+                    raise gio.InputError(
+                        f"config: dissections: {sp}: {name}: interpolate: true but no mask_dir (what it interpolates "
+                        "are the dissection's own masks; the specimen's follow retouch.interpolate); add the "
+                        "mask_dir of its key masks or remove the interpolate key")
                 if name.lower() in ("whole", "objects") or name.lower().endswith(RESERVED_RECON_SUFFIXES):
                     raise gio.InputError(
                         f"config: dissections: {sp}: {name!r} would share file names with the outputs of another "

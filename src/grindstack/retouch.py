@@ -40,6 +40,16 @@ Masks are applied to the inverted grey slice (fossil bright) at the registered
 resolution, before background flattening and xy/z averaging (and once more after
 flattening, so that erased voxels are exactly background and brightened ones exactly the
 fossil level).
+
+Key-slice interpolation
+-----------------------
+With ``interpolate`` on (``retouch.interpolate`` for the specimen's folder, ``interpolate:
+true`` in a dissection's entry for its folder), the masks of a folder are **key slices**: a
+slice between two keys that has no mask of its own gets one interpolated from the two
+(:mod:`grindstack.interpolate`, red and green separately, :class:`KeyMasks`). A slice with
+its own mask is a key and keeps it as painted; slices before the first key or after the last
+get nothing. The interpolated masks are computed in the volume job; nothing is written
+into the mask folder.
 """
 
 from __future__ import annotations
@@ -53,6 +63,7 @@ from skimage.segmentation import find_boundaries
 
 from grindstack.imaging import flatten_background, read_threshold, resolve_modality, to_grey
 from grindstack.imaging import invert as invert_grey
+from grindstack.interpolate import mask_at, prepare_pair
 from grindstack.io import MASK_SUFFIXES, InputError, is_hidden_or_system, read_image, write_image
 from grindstack.video import apply_levels, sample_indices, stack_levels
 
@@ -255,6 +266,70 @@ def find_masks(
     return read
 
 
+class KeyMasks:
+    """The masks of one folder as key slices: each slice's own mask, or (``interpolate``) the
+    mask interpolated between its nearest keys, red (erase) and green (brighten) separately.
+
+    Parameters
+    ----------
+    masks : dict
+        ``{slice name: mask path}`` (:func:`find_masks`): the key slices. For a job that
+        builds part of the stack, they must include the nearest key on each side of it.
+    positions : dict
+        ``{slice name: stack position}`` of every slice that may be asked for (the keys' too).
+    hw : (int, int)
+        The registered slice size ``(height, width)``, px.
+    interpolate : bool
+        Off: a slice without a mask gets none.
+    log : logging.Logger, optional
+        Gets a line per pair of keys: its pieces matched, and those that end or start between them.
+    """
+
+    def __init__(self, masks: dict[str, Path], positions: dict[str, int], hw: tuple[int, int], *,
+                 interpolate: bool = False, log: logging.Logger | None = None):
+        self.masks, self.positions, self.hw, self.interpolate = dict(masks), dict(positions), hw, interpolate
+        self.log = log or _LOG
+        self._keys = sorted((positions[n], n) for n in self.masks if n in positions)
+        self._pair: tuple[tuple[str, str], tuple] | None = None
+
+    def interval(self, name: str) -> tuple[str, str] | None:
+        """The key slices around a slice without a mask (None: it is a key, lies outside the
+        keys, or interpolation is off)."""
+        if not self.interpolate or name in self.masks or name not in self.positions:
+            return None
+        p = self.positions[name]
+        before = [n for q, n in self._keys if q < p]
+        after = [n for q, n in self._keys if q > p]
+        return (before[-1], after[0]) if before and after else None
+
+    def _prepared(self, lo: str, hi: str) -> tuple:
+        if self._pair is None or self._pair[0] != (lo, hi):  # one pair at a time: slices come in order
+            (ea, ba, _), (eb, bb, _) = load_mask(self.masks[lo], self.hw), load_mask(self.masks[hi], self.hw)
+            self._pair = ((lo, hi), (prepare_pair(ea, eb), prepare_pair(ba, bb)))
+            for colour, pair in zip(("red", "green"), self._pair[1], strict=True):
+                c = pair.counts()
+                if sum(c.values()):
+                    self.log.info(
+                        "key masks %s and %s, %s: %d pieces carried between them, %d end and %d start between "
+                        "them (no partner within reach: they shrink to nothing at the middle slice; paint a key "
+                        "in between where a piece moves far)", self.masks[lo], self.masks[hi], colour,
+                        c["matched"], c["ends"], c["starts"])
+        return self._pair[1]
+
+    def layer(self, name: str) -> tuple[np.ndarray, np.ndarray, bool] | None:
+        """``(erase, brighten, interpolated)`` of a slice, or None where it gets no mask."""
+        if name in self.masks:
+            erase, brighten, _ = load_mask(self.masks[name], self.hw)
+            return erase, brighten, False
+        between = self.interval(name)
+        if between is None:
+            return None
+        lo, hi = between
+        t = (self.positions[name] - self.positions[lo]) / (self.positions[hi] - self.positions[lo])
+        erase, brighten = self._prepared(lo, hi)
+        return mask_at(erase, t), mask_at(brighten, t), True
+
+
 def apply_mask(
     grey_slice: np.ndarray,
     erase: np.ndarray | None,
@@ -309,6 +384,7 @@ def template_image(
     tint_rgb: tuple[int, int, int] = (40, 120, 255),
     tint_alpha: float = 0.35,
     outline_rgb: tuple[int, int, int] = (255, 230, 0),
+    marks: tuple[np.ndarray, np.ndarray, bool] | None = None,
 ) -> np.ndarray:
     """The paint-ready template of one slice: ``rgb`` with the above-threshold region
     ``above`` tinted (blue) and outlined (yellow, 1 px inner boundary). Neither colour is
@@ -324,13 +400,34 @@ def template_image(
         8-bit colours of the tint and of the outline.
     tint_alpha : float
         Opacity of the tint (0..1).
+    marks : (erase, brighten, interpolated), optional
+        The slice's masks, outlined (:func:`draw_mask_outlines`); default none.
     """
     out = to_display_rgb(rgb).astype(np.float32)
     tint = np.asarray(tint_rgb, np.float32)
     out[above] = (1 - tint_alpha) * out[above] + tint_alpha * tint
     edge = find_boundaries(above, mode="inner")
     out[edge] = outline_rgb
+    if marks is not None:
+        draw_mask_outlines(out, *marks)
     return np.clip(np.rint(out), 0, 255).astype(np.uint8)
+
+
+#: outline colours of the masks on a template: erase (red) masks in magenta, brighten (green)
+#: ones in cyan (neither is a mask colour): solid on key slices, dashed where interpolated
+ERASE_OUTLINE = (255, 0, 255)
+BRIGHTEN_OUTLINE = (0, 255, 255)
+
+
+def draw_mask_outlines(out: np.ndarray, erase: np.ndarray, brighten: np.ndarray, interpolated: bool) -> None:
+    """Outline a slice's masks on its template ``out`` (float RGB, changed in place): the erase
+    mask in :data:`ERASE_OUTLINE`, the brighten mask in :data:`BRIGHTEN_OUTLINE`; dashed
+    (3 px on, 3 px off) where the masks are ``interpolated``, solid on a key slice."""
+    h, w = out.shape[:2]
+    yy, xx = np.mgrid[0:h, 0:w]
+    dash = (yy // 3 + xx // 3) % 2 == 0 if interpolated else np.ones((h, w), bool)  # 3 px on, 3 off
+    for mask, colour in ((erase, ERASE_OUTLINE), (brighten, BRIGHTEN_OUTLINE)):
+        out[find_boundaries(mask, mode="inner") & dash] = colour
 
 
 def _template_folder(out_dir: Path) -> Path:
@@ -398,6 +495,7 @@ def write_templates(
     invert: bool = True,
     flatten_sigma_px: float = 0,
     log: logging.Logger | None = None,
+    keys: KeyMasks | None = None,
 ) -> None:
     """Write a paint-ready retouch template per registered slice.
 
@@ -415,6 +513,9 @@ def write_templates(
     channel, invert, flatten_sigma_px
         As for the volume, so that the outlined region is the one the mesh will show (the
         volume's average-down is not reproduced: templates are at the registered size).
+    keys : KeyMasks, optional
+        The specimen's masks as key slices (with ``interpolate`` on): each template shows its
+        slice's masks, solid on a key slice, dashed where interpolated (:func:`draw_mask_outlines`).
     """
     log = log or _LOG
     threshold = read_threshold(threshold_json)
@@ -427,5 +528,6 @@ def write_templates(
     for p in slice_paths:
         img = read_image(p)
         above = above_threshold(img, threshold, channel=channel, invert=invert, flatten_sigma_px=flatten_sigma_px)
-        write_image(out_dir / f"{p.stem}.png", template_image(display_image(img, levels), above))
+        marks = None if keys is None else keys.layer(p.stem)
+        write_image(out_dir / f"{p.stem}.png", template_image(display_image(img, levels), above, marks=marks))
     log.info("retouch: wrote %d templates to %s (threshold %g)", len(slice_paths), out_dir, threshold)

@@ -35,6 +35,7 @@ with rule_run(snakemake, "volume_slab") as log:
         dissection=dissection,
         log=log,
         warps=resampling_maps(Path(snakemake.input.transforms), Path(snakemake.input.crop)),
+        interpolate=bool(p.interpolate),
     )
     out = snakemake.output
     # the masks and corrections this slab was made from (verify names a mask whose pixels
@@ -43,7 +44,7 @@ with rule_run(snakemake, "volume_slab") as log:
         Path(out.provenance),
         inputs=[snakemake.input.transforms, snakemake.input.crop, *mine],
         params={"positions": p.positions, "volume": p.volume, "units": p.units, "dissection": p.dissection,
-                "code": p.code},
+                "interpolate": bool(p.interpolate), "code": p.code},
         outputs=[Path(out.store) / ".zattrs"],
         extra={"product": str(out.store)},
     )
