@@ -26,6 +26,7 @@ from grindstack.imaging import invert as invert_grey
 from grindstack.io import read_image
 from grindstack.mesh import isosurface
 from grindstack.simulate import artefact_masks, block_distance, load_truth, simulate_run, truth_surface_mm
+from grindstack.suggest import suggest
 from grindstack.volume import auto_threshold
 
 
@@ -74,6 +75,23 @@ def voxel_scores(above: np.ndarray, run_dir: Path) -> dict:
             "voxels": {nm: int(a.sum()) for nm, a in art.items()} | {"fossil": int(fossil.sum())}}
 
 
+def suggestion_scores(red: np.ndarray, green: np.ndarray, above: np.ndarray, run_dir: Path) -> dict:
+    """Suggestions against the truth: red's cover of grain and ghost voxels (all of them and
+    those above the threshold) and of fossil voxels; green's recovery of the halo-lost
+    fossil (green or kept above the threshold, not red) and the share of green on matrix;
+    and the threshold's Dice before and after the suggestions are applied."""
+    fossil = np.load(Path(run_dir) / "truth" / "fossil.npz")["fossil"]
+    art = artefact_masks(run_dir)
+    junk = art["grain"] | art["ghost"]
+    after = (above & ~red) | green
+    dice = (lambda m: float(2 * (m & fossil).sum() / (m.sum() + fossil.sum())))
+    return {"red_on_grain_ghost": float(red[junk].mean()), "red_on_grain_ghost_above": float(red[junk & above].mean()),
+            "red_on_grain": float(red[art["grain"]].mean()), "red_on_ghost": float(red[art["ghost"]].mean()),
+            "red_on_fossil": float(red[fossil].mean()), "green_recovers_halo_lost": float(after[art["halo_lost"]].mean()),
+            "green_on_matrix": float((green & ~fossil).sum() / max(green.sum(), 1)),
+            "dice_before": dice(above), "dice_after": dice(after)}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, default=Path("/tmp/bench_artefacts"))
@@ -94,6 +112,12 @@ def main(argv=None) -> int:
     print(f"yen threshold {t:.1f}")
     print("voxels:", voxel_scores(vol > t, run))
     print("surface:", surface_scores(vol, t, run))
+    t0 = time.time()
+    red, green = suggest(vol, t)
+    print(f"suggested in {time.time() - t0:.1f} s")
+    print("suggestions:", suggestion_scores(red, green, vol > t, run))
+    after = np.where(red, 0.0, np.where(green, 255.0, vol))
+    print("surface after suggestions:", surface_scores(after, t, run))
     return 0
 
 

@@ -1,0 +1,196 @@
+"""Suggested retouching for threshold users (issue #27): where one threshold is fooled.
+
+From the grey volume *before* retouch masks (fossil bright, as the volume and the retouch
+templates see it) and its threshold, three kinds of artefacts of serial grinding are
+found and suggested in the retouch colours (:mod:`grindstack.retouch`):
+
+* **red (erase) -- stray grains**: small bright blobs above the threshold (dark in the
+  photo) that do not continue into the neighbouring slices;
+* **red (erase) -- ghosts**: above-threshold matrix that repeats the fossil of the next
+  slices (1-3 beneath the ground surface, seen through translucent calcite) at a lower
+  contrast than that fossil has there;
+* **green (brighten) -- halo losses**: below-threshold regions locally brighter than their
+  surroundings (darker in the photo) that continue the above-threshold fossil of this or
+  the neighbouring slices (fossil bleached in a reduction halo).
+
+Everything here works on numpy arrays ``(z, y, x)``; :func:`write_suggestions` writes the
+paint layers (RGBA PNG, pure red / green, transparent elsewhere) for review -- never into
+the user's ``retouch/`` folder.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from scipy import ndimage
+
+from grindstack.imaging import flatten_background, to_grey
+from grindstack.imaging import invert as invert_grey
+from grindstack.io import InputError, read_image, write_image
+
+__all__ = ["SuggestParams", "contrast_levels", "grey_stack", "suggest", "suggest_ghosts", "suggest_grains",
+           "suggest_halo", "suggestion_rgba", "write_suggestions"]
+
+RED = (255, 0, 0, 255)
+GREEN = (0, 255, 0, 255)
+
+
+@dataclass(frozen=True)
+class SuggestParams:
+    """How the suggestions are found (the config's ``suggest`` section).
+
+    grain_radius_px : largest stray grain (px of the registered slices)
+    grain_slices : a blob above the threshold on at most this many consecutive slices is a grain
+    ghost_depth : how many slices beneath a ghost may come from
+    ghost_drop : a ghost is at least this share of the fossil-matrix contrast fainter than the fossil beneath
+    halo_contrast : a halo loss is at least this share of the contrast above its surroundings
+    background_px : Gaussian scale (px) of the local surroundings
+    """
+
+    grain_radius_px: float = 4.0
+    grain_slices: int = 2
+    ghost_depth: int = 3
+    ghost_drop: float = 0.3
+    halo_contrast: float = 0.2
+    background_px: float = 8.0
+
+
+def grey_stack(slice_paths: list[Path], *, channel="red", invert: bool = True, flatten_sigma_px: float = 0
+               ) -> np.ndarray:
+    """The registered slices as the volume sees them before masks: grey ``channel``,
+    inverted (fossil bright), background-flattened; float32 ``(n, h, w)``."""
+    planes = []
+    for p in slice_paths:
+        g = to_grey(read_image(p), channel)
+        g = invert_grey(g) if invert else g
+        planes.append((flatten_background(g, flatten_sigma_px) if flatten_sigma_px else g).astype(np.float32))
+    return np.stack(planes)
+
+
+def contrast_levels(vol: np.ndarray, threshold: float) -> tuple[float, float]:
+    """Typical matrix and fossil grey levels: the medians below and above ``threshold``."""
+    above = vol > threshold
+    if not above.any() or above.all():
+        raise InputError(f"suggest: no voxel lies on one side of the threshold {threshold:g}; "
+                         "set threshold.value between the matrix and the fossil first")
+    return float(np.median(vol[~above])), float(np.median(vol[above]))
+
+
+def _persistence(above: np.ndarray, reach: int) -> np.ndarray:
+    """For each voxel, on how many of the slices ``k - reach .. k + reach`` the threshold
+    holds there (within 1 px, for the drift of a surface between slices)."""
+    near = ndimage.binary_dilation(above, _plane_only())
+    pad = np.pad(near, ((reach, reach), (0, 0), (0, 0)))
+    return sum(pad[i:i + len(above)].astype(np.uint8) for i in range(2 * reach + 1))
+
+
+def suggest_grains(above: np.ndarray, p: SuggestParams) -> np.ndarray:
+    """Red for stray grains: above-threshold pixels that the threshold holds on at most
+    ``p.grain_slices`` of the slices around them, in blobs no larger than a disc of
+    ``p.grain_radius_px``; grown by 1 px over the blob's above-threshold rim."""
+    brief = above & (_persistence(above, p.grain_slices) <= p.grain_slices)
+    lab, _ = ndimage.label(brief, ndimage.generate_binary_structure(3, 1) & _plane_only())
+    sizes = np.bincount(lab.ravel())
+    small = sizes <= np.pi * p.grain_radius_px ** 2
+    small[0] = False
+    red = small[lab]
+    return ndimage.binary_dilation(red, _plane_only(), iterations=1) & above
+
+
+def _plane_only() -> np.ndarray:
+    """A 3x3x3 structure connecting pixels within a slice only (8-connected)."""
+    s = np.zeros((3, 3, 3), bool)
+    s[1] = True
+    return s
+
+
+def suggest_ghosts(vol: np.ndarray, above: np.ndarray, levels: tuple[float, float], p: SuggestParams
+                   ) -> np.ndarray:
+    """Red for ghosts: above-threshold pixels at least ``p.ghost_drop`` of the contrast
+    fainter than the above-threshold fossil at the same place 1..``p.ghost_depth`` slices
+    beneath (both smoothed by 1 px)."""
+    contrast = levels[1] - levels[0]
+    sm = ndimage.gaussian_filter(vol, (0, 1.0, 1.0))
+    ghost = np.zeros_like(above)
+    n = len(vol)
+    for d in range(1, p.ghost_depth + 1):
+        if d >= n:
+            break
+        beneath = sm[d:] - sm[:-d]
+        ghost[:-d] |= above[:-d] & above[d:] & (beneath >= p.ghost_drop * contrast)
+    ghost = ndimage.binary_opening(ghost, _plane_only())
+    lab, _ = ndimage.label(above, _plane_only())
+    hit = np.zeros(lab.max() + 1, bool)
+    hit[np.unique(lab[ghost])] = True
+    hit[0] = False
+    return ghost | (hit[lab] & (sm < levels[1] - p.ghost_drop * contrast))
+
+
+def _local_background(vol: np.ndarray, below: np.ndarray, sigma_px: float) -> np.ndarray:
+    """Each slice's local matrix level: a Gaussian mean of its below-threshold pixels."""
+    w = below.astype(np.float32)
+    num = ndimage.gaussian_filter(vol * w, (0, sigma_px, sigma_px))
+    den = ndimage.gaussian_filter(w, (0, sigma_px, sigma_px))
+    return num / np.maximum(den, 1e-3)
+
+
+def suggest_halo(vol: np.ndarray, above: np.ndarray, red: np.ndarray, levels: tuple[float, float],
+                 p: SuggestParams) -> np.ndarray:
+    """Green for halo losses: below-threshold pixels at least ``p.halo_contrast`` of the
+    contrast brighter than their surroundings (:func:`_local_background`, computed twice,
+    the second time without the candidates) in 3-D pieces that touch the kept fossil
+    (above the threshold and not red) in this or the neighbouring slices."""
+    contrast = levels[1] - levels[0]
+    below = ~above
+    sm = ndimage.gaussian_filter(vol, (0, 0.7, 0.7))
+    matrix = below
+    for _ in range(2):
+        bg = _local_background(sm, matrix, p.background_px)
+        cand = below & (sm - bg >= p.halo_contrast * contrast)
+        matrix = below & ~cand
+    fossil = above & ~red
+    lab, _ = ndimage.label(cand, np.ones((3, 3, 3), bool))
+    touch = ndimage.binary_dilation(fossil, np.ones((3, 3, 3), bool)) & cand
+    hit = np.zeros(lab.max() + 1, bool)
+    hit[np.unique(lab[touch])] = True
+    hit[0] = False
+    return hit[lab]
+
+
+def suggest(vol: np.ndarray, threshold: float, p: SuggestParams | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Suggested retouching of a grey volume ``(z, y, x)`` (fossil bright, before masks) at
+    its ``threshold``: bool ``(red, green)`` of the same shape (red: erase grains and
+    ghosts; green: brighten halo losses)."""
+    p = p or SuggestParams()
+    vol = np.asarray(vol, np.float32)
+    above = vol > threshold
+    levels = contrast_levels(vol, threshold)
+    red = suggest_grains(above, p) | suggest_ghosts(vol, above, levels, p)
+    green = suggest_halo(vol, above, red, levels, p) & ~red
+    return red, green
+
+
+def suggestion_rgba(red: np.ndarray, green: np.ndarray) -> np.ndarray:
+    """One slice's paint layer: pure red / green (the retouch colours), transparent elsewhere."""
+    out = np.zeros(red.shape + (4,), np.uint8)
+    out[green] = GREEN
+    out[red] = RED
+    return out
+
+
+def write_suggestions(names: list[str], red: np.ndarray, green: np.ndarray, out_dir: Path) -> dict:
+    """Write ``out_dir/<name>.png`` for every slice with a suggestion; returns the counts
+    (``slices``: ``{name: {"red_px", "green_px"}}``, totals ``red_px``, ``green_px``)."""
+    out_dir = Path(out_dir)
+    if "retouch" in out_dir.resolve().parts[-2:-1]:
+        raise InputError(f"{out_dir}: suggestions must not be written into the user's retouch folder")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    slices = {}
+    for k, name in enumerate(names):
+        r, g = int(red[k].sum()), int(green[k].sum())
+        if r or g:
+            write_image(out_dir / f"{name}.png", suggestion_rgba(red[k], green[k]))
+            slices[name] = {"red_px": r, "green_px": g}
+    return {"slices": slices, "red_px": int(red.sum()), "green_px": int(green.sum())}
