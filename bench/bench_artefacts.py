@@ -84,7 +84,10 @@ def suggestion_scores(red: np.ndarray, green: np.ndarray, above: np.ndarray, run
     art = artefact_masks(run_dir)
     junk = art["grain"] | art["ghost"]
     after = (above & ~red) | green
-    dice = (lambda m: float(2 * (m & fossil).sum() / (m.sum() + fossil.sum())))
+
+    def dice(m):
+        return float(2 * (m & fossil).sum() / (m.sum() + fossil.sum()))
+
     return {"red_on_grain_ghost": float(red[junk].mean()), "red_on_grain_ghost_above": float(red[junk & above].mean()),
             "red_on_grain": float(red[art["grain"]].mean()), "red_on_ghost": float(red[art["ghost"]].mean()),
             "red_on_fossil": float(red[fossil].mean()), "green_recovers_halo_lost": float(after[art["halo_lost"]].mean()),

@@ -301,6 +301,8 @@ class Project:
             "register": 500 + 4 * slice_mb,
             "video": 400 + 10 * slice_mb,
             "templates": 400 + 10 * slice_mb,
+            # suggest: the whole grey stack in float32 and ~6 working copies (labels, filters)
+            "suggest": 500 + 8 * self.n_slices(sp) * slice_mb,
             # the slab's planes and their stack, plus photos in flight
             "volume_slab": 500 + 3 * slab_mb + 20 * slice_mb,
             # streamed from the slab stores into the OME-Zarr, its levels and the exports
@@ -325,7 +327,7 @@ class Project:
             return 5 + int(self.tomo_mb(name) // (200 if rule == "tomo_volume" else 500))
         # photos (of 2.4 MB) per minute
         per_minute = {"register_datum": 60, "register_fit": 60, "register_plan": 600, "register_warp": 60,
-                      "register": 600, "video": 100, "templates": 60, "volume_slab": 60, "volume": 300,
+                      "register": 600, "video": 100, "templates": 60, "suggest": 60, "volume_slab": 60, "volume": 300,
                       "threshold": 300, "mesh": 50, "xray": 50, "viewer_page": 100}
         base = {"mesh": 10, "xray": 10, "viewer_page": 10}.get(rule, 5)
         photos = self.slab_slices(name, slab) * max(1.0, self.slice_mb(name) / 2.4)

@@ -31,7 +31,7 @@ from grindstack.imaging import invert as invert_grey
 from grindstack.io import InputError, read_image, write_image
 
 __all__ = ["SuggestParams", "contrast_levels", "grey_stack", "suggest", "suggest_ghosts", "suggest_grains",
-           "suggest_halo", "suggestion_rgba", "write_suggestions"]
+           "suggest_halo", "suggestion_rgba", "suggestion_sheet", "write_suggestions"]
 
 RED = (255, 0, 0, 255)
 GREEN = (0, 255, 0, 255)
@@ -52,7 +52,7 @@ class SuggestParams:
     grain_radius_px: float = 4.0
     grain_slices: int = 2
     ghost_depth: int = 3
-    ghost_drop: float = 0.3
+    ghost_drop: float = 0.2
     halo_contrast: float = 0.2
     background_px: float = 8.0
 
@@ -194,3 +194,30 @@ def write_suggestions(names: list[str], red: np.ndarray, green: np.ndarray, out_
             write_image(out_dir / f"{name}.png", suggestion_rgba(red[k], green[k]))
             slices[name] = {"red_px": r, "green_px": g}
     return {"slices": slices, "red_px": int(red.sum()), "green_px": int(green.sum())}
+
+
+def _thumbnail(grey: np.ndarray, red: np.ndarray, green: np.ndarray, lo: float, hi: float, step: int) -> np.ndarray:
+    """One slice's thumbnail: the grey (as photographed: fossil dark) with red and green laid over it."""
+    g = 1.0 - np.clip((grey[::step, ::step] - lo) / max(hi - lo, 1e-6), 0, 1)
+    rgb = np.repeat((g * 255).astype(np.uint8)[:, :, None], 3, axis=2)
+    rgb[green[::step, ::step]] = (0, 200, 0)
+    rgb[red[::step, ::step]] = (230, 0, 0)
+    return rgb
+
+
+def suggestion_sheet(vol: np.ndarray, red: np.ndarray, green: np.ndarray, names: list[str], counts: dict,
+                     out_png: Path, n_panels: int = 6, width_px: int = 240) -> list[str]:
+    """Thumbnails (side by side, ``width_px`` wide each) of the ``n_panels`` slices with the
+    most suggested pixels, for the QC report; returns their names in the sheet's order."""
+    order = sorted(counts["slices"], key=lambda nm: -(counts["slices"][nm]["red_px"] + counts["slices"][nm]["green_px"]))
+    picked = sorted(order[:n_panels], key=names.index)
+    lo, hi = np.percentile(vol[:: max(1, len(vol) // 8)], [1, 99])
+    step = max(1, int(np.ceil(vol.shape[2] / width_px)))
+    panels = [_thumbnail(vol[names.index(nm)], red[names.index(nm)], green[names.index(nm)], lo, hi, step)
+              for nm in picked]
+    if not panels:
+        panels = [np.zeros((8, 8, 3), np.uint8)]
+    gap = np.full((panels[0].shape[0], 4, 3), 255, np.uint8)
+    sheet = np.concatenate([x for pnl in panels for x in (pnl, gap)][:-1], axis=1)
+    write_image(Path(out_png), sheet)
+    return picked
