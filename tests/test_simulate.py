@@ -591,7 +591,7 @@ def test_uneven_lighting_gradient_on_photos(tmp_path, pair):
 
 def test_scenarios_deterministic(tmp_path):
     small = dict(SIM, n_slices=4, height=160, width=200)
-    for sc in ("blockface", "filled", "tube", "uneven"):
+    for sc in ("blockface", "filled", "tube", "uneven", "artefacts"):
         split = "none" if sc == "blockface" else "pair"
         for name, seed in (("a", 3), ("b", 3), ("c", 4)):
             simulate_run(tmp_path / sc / name, split=split, image_format="png", scenario=sc, **dict(small, seed=seed))

@@ -279,6 +279,28 @@ def resolve_preset(preset: str, given: dict) -> dict:
 
 
 @dataclasses.dataclass(frozen=True)
+class SuggestParams(StageParams):
+    """How the suggestions are found (the config's ``suggest`` section).
+
+    grain_radius_px : largest stray grain (px of the registered slices)
+    grain_slices : a blob above the threshold on at most this many consecutive slices is a grain
+    ghost_depth : how many slices beneath a ghost may come from
+    ghost_drop : a ghost is at least this share of the fossil-matrix contrast fainter than the fossil beneath
+    halo_contrast : a halo loss is at least this share of the contrast above its surroundings
+    background_px : Gaussian scale (px) of the local surroundings
+    """
+
+    section: ClassVar[str] = "suggest"
+
+    grain_radius_px: float = 4.0
+    grain_slices: int = 2
+    ghost_depth: int = 3
+    ghost_drop: float = 0.2
+    halo_contrast: float = 0.2
+    background_px: float = 8.0
+
+
+@dataclasses.dataclass(frozen=True)
 class RenderParams(StageParams):
     """The turntable's keys of the ``render`` section: how Blender Cycles renders the meshes.
 

@@ -20,7 +20,6 @@ the user's ``retouch/`` folder.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -29,32 +28,13 @@ from scipy import ndimage
 from grindstack.imaging import flatten_background, to_grey
 from grindstack.imaging import invert as invert_grey
 from grindstack.io import InputError, read_image, write_image
+from grindstack.params import SuggestParams
 
 __all__ = ["SuggestParams", "contrast_levels", "grey_stack", "suggest", "suggest_ghosts", "suggest_grains",
            "suggest_halo", "suggestion_rgba", "suggestion_sheet", "write_suggestions"]
 
 RED = (255, 0, 0, 255)
 GREEN = (0, 255, 0, 255)
-
-
-@dataclass(frozen=True)
-class SuggestParams:
-    """How the suggestions are found (the config's ``suggest`` section).
-
-    grain_radius_px : largest stray grain (px of the registered slices)
-    grain_slices : a blob above the threshold on at most this many consecutive slices is a grain
-    ghost_depth : how many slices beneath a ghost may come from
-    ghost_drop : a ghost is at least this share of the fossil-matrix contrast fainter than the fossil beneath
-    halo_contrast : a halo loss is at least this share of the contrast above its surroundings
-    background_px : Gaussian scale (px) of the local surroundings
-    """
-
-    grain_radius_px: float = 4.0
-    grain_slices: int = 2
-    ghost_depth: int = 3
-    ghost_drop: float = 0.2
-    halo_contrast: float = 0.2
-    background_px: float = 8.0
 
 
 def grey_stack(slice_paths: list[Path], *, channel="red", invert: bool = True, flatten_sigma_px: float = 0

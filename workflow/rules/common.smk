@@ -9,9 +9,8 @@ sys.path.insert(0, str(Path(workflow.basedir) / "src"))
 
 from grindstack.io import InputError  # noqa: E402
 from grindstack.project import RES, Project  # noqa: E402
-import dataclasses  # noqa: E402
 from grindstack.provenance import code_digest, data_digest  # noqa: E402
-from grindstack.suggest import SuggestParams  # noqa: E402
+from grindstack.params import SuggestParams  # noqa: E402
 from grindstack.qc import end_of_run  # noqa: E402
 
 try:
@@ -23,7 +22,7 @@ except InputError as e:
 
 SPECIMENS = P.specimens
 PARAMS = P.params
-SUGGEST_PARAMS = dataclasses.asdict(SuggestParams())  # suggest.smk: how suggestions are found
+SUGGEST_PARAMS = SuggestParams().as_dict()  # suggest.smk: how suggestions are found
 # Tomographic inputs (DICOM series, NIfTI, NRRD, signed/float TIFF) are read once into the
 # volume by the tomo_volume rule (tomo.smk); the photo rules never see them.
 TOMO = P.tomo
