@@ -286,6 +286,7 @@ class SuggestParams(StageParams):
     grain_slices : a blob above the threshold on at most this many consecutive slices is a grain
     ghost_depth : how many slices beneath a ghost may come from
     ghost_drop : a ghost is at least this share of the fossil-matrix contrast fainter than the fossil beneath
+    ghost_faint : a ghost grows over the above-threshold pixels fainter than this share of the contrast
     halo_contrast : a halo loss is at least this share of the contrast above its surroundings
     background_px : Gaussian scale (px) of the local surroundings
     """
@@ -296,6 +297,7 @@ class SuggestParams(StageParams):
     grain_slices: int = 2
     ghost_depth: int = 3
     ghost_drop: float = 0.2
+    ghost_faint: float = 0.65
     halo_contrast: float = 0.2
     background_px: float = 8.0
 

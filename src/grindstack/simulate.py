@@ -1893,8 +1893,9 @@ def _artefact_slice(ren: _Renderer, k: int) -> tuple[np.ndarray, np.ndarray]:
     truth = cov > 0.5
     inside = dist > 0
     masks = getattr(ren, "art_masks", {})
+    apart = ~ndimage.binary_dilation(cov > 0, np.ones((3, 3), bool))  # the fossil's own blurred edge is no ghost
     masks[k] = (truth & (amount >= ART_HALO_LOST_AMOUNT) & inside,
-                ~truth & (pyrite <= 0.5) & (ghost >= ART_GHOST_TRUTH_MIN) & inside, ~truth & (pyrite > 0.5) & inside)
+                apart & (pyrite <= 0.5) & (ghost >= ART_GHOST_TRUTH_MIN) & inside, ~truth & (pyrite > 0.5) & inside)
     ren.art_masks = masks
     return rgb, truth
 

@@ -90,22 +90,19 @@ def suggest_ghosts(vol: np.ndarray, above: np.ndarray, levels: tuple[float, floa
                    ) -> np.ndarray:
     """Red for ghosts: above-threshold pixels at least ``p.ghost_drop`` of the contrast
     fainter than the above-threshold fossil at the same place 1..``p.ghost_depth`` slices
-    beneath (both smoothed by 1 px)."""
+    beneath (both smoothed by 0.7 px; seeds of at least 3x3 px), grown over the faint
+    above-threshold pixels (under ``p.ghost_faint`` of the contrast) connected to them."""
     contrast = levels[1] - levels[0]
-    sm = ndimage.gaussian_filter(vol, (0, 1.0, 1.0))
-    ghost = np.zeros_like(above)
-    n = len(vol)
-    for d in range(1, p.ghost_depth + 1):
-        if d >= n:
-            break
-        beneath = sm[d:] - sm[:-d]
-        ghost[:-d] |= above[:-d] & above[d:] & (beneath >= p.ghost_drop * contrast)
-    ghost = ndimage.binary_opening(ghost, _plane_only())
-    lab, _ = ndimage.label(above, _plane_only())
+    sm = ndimage.gaussian_filter(vol, (0, 0.7, 0.7))
+    seed = np.zeros_like(above)
+    for d in range(1, min(p.ghost_depth, len(vol) - 1) + 1):
+        seed[:-d] |= above[:-d] & above[d:] & (sm[d:] - sm[:-d] >= p.ghost_drop * contrast)
+    seed = ndimage.binary_opening(seed, _plane_only())
+    lab, _ = ndimage.label(seed | (above & (sm < levels[0] + p.ghost_faint * contrast)), _plane_only())
     hit = np.zeros(lab.max() + 1, bool)
-    hit[np.unique(lab[ghost])] = True
+    hit[np.unique(lab[seed])] = True
     hit[0] = False
-    return ghost | (hit[lab] & (sm < levels[1] - p.ghost_drop * contrast))
+    return hit[lab]
 
 
 def _local_background(vol: np.ndarray, below: np.ndarray, sigma_px: float) -> np.ndarray:
