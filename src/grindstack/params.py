@@ -298,7 +298,7 @@ class SuggestParams(StageParams):
     ghost_depth: int = 3
     ghost_drop: float = 0.2
     ghost_faint: float = 0.65
-    halo_contrast: float = 0.2
+    halo_contrast: float = 0.25
     background_px: float = 8.0
 
 

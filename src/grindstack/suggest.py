@@ -20,6 +20,7 @@ the user's ``retouch/`` folder.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -113,27 +114,47 @@ def _local_background(vol: np.ndarray, below: np.ndarray, sigma_px: float) -> np
     return num / np.maximum(den, 1e-3)
 
 
+def _local_contrast(sm: np.ndarray, below: np.ndarray, p: _Scaled) -> np.ndarray:
+    """How far each pixel lies above its slice's local matrix level, in grey levels: the
+    level is the Gaussian mean (``p.background_px``) of the below-threshold pixels, taken
+    four times, each time without the pixels more than ``0.4 * p.halo_scale`` grey levels
+    above the previous level."""
+    matrix, lc = below, np.zeros_like(sm)
+    for _ in range(4):
+        lc = sm - _local_background(sm, matrix, p.background_px)
+        matrix = below & (lc < 0.4 * p.halo_scale)
+    return lc
+
+
 def suggest_halo(vol: np.ndarray, above: np.ndarray, red: np.ndarray, levels: tuple[float, float],
                  p: SuggestParams) -> np.ndarray:
     """Green for halo losses: below-threshold pixels at least ``p.halo_contrast`` of the
-    contrast brighter than their surroundings (:func:`_local_background`, computed twice,
-    the second time without the candidates) in 3-D pieces that touch the kept fossil
-    (above the threshold and not red) in this or the neighbouring slices."""
+    contrast above their local matrix level (:func:`_local_contrast`), opened by a 3x3
+    cross (matrix texture is finer), in 3-D pieces that touch the kept fossil (above the
+    threshold and not red) in this or a neighbouring slice; grown back by 1 px over pixels
+    at half that contrast."""
     contrast = levels[1] - levels[0]
     below = ~above
     sm = ndimage.gaussian_filter(vol, (0, 0.7, 0.7))
-    matrix = below
-    for _ in range(2):
-        bg = _local_background(sm, matrix, p.background_px)
-        cand = below & (sm - bg >= p.halo_contrast * contrast)
-        matrix = below & ~cand
-    fossil = above & ~red
+    h = p.halo_contrast * contrast
+    lc = _local_contrast(sm, below, _Scaled(p.background_px, h))
+    cross = np.zeros((3, 3, 3), bool)
+    cross[1] = ndimage.generate_binary_structure(2, 1)
+    cand = ndimage.binary_opening(below & (lc >= h), cross)
     lab, _ = ndimage.label(cand, np.ones((3, 3, 3), bool))
-    touch = ndimage.binary_dilation(fossil, np.ones((3, 3, 3), bool)) & cand
+    touch = ndimage.binary_dilation(above & ~red, np.ones((3, 3, 3), bool)) & cand
     hit = np.zeros(lab.max() + 1, bool)
     hit[np.unique(lab[touch])] = True
     hit[0] = False
-    return hit[lab]
+    return ndimage.binary_dilation(hit[lab], _plane_only()) & below & (lc >= 0.5 * h) & ~red
+
+
+@dataclass(frozen=True)
+class _Scaled:
+    """:func:`_local_contrast`'s settings in grey levels."""
+
+    background_px: float
+    halo_scale: float
 
 
 def suggest(vol: np.ndarray, threshold: float, p: SuggestParams | None = None) -> tuple[np.ndarray, np.ndarray]:
