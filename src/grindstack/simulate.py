@@ -1797,7 +1797,8 @@ def _art_matrix_grains(rng, block, fp, n_grains: int, n_run: int, shape) -> list
 
 
 def _art_touching_grains(rng, grid: _RunGrid, block, n_grains: int, run_planes, dz_mm: float) -> list:
-    """Pyrite grains touching the fossil (their disc meets its outline) on one slice each."""
+    """Pyrite grains touching the fossil on one slice each: the disc's centre lies its
+    radius (+-0.3 px) from the fossil's surface, within ``radius + 1.5`` px of a fossil pixel."""
     n, plane0, step = run_planes
     ys, xs = np.mgrid[0:grid.shape[0], 0:grid.shape[1]].astype(np.float32)
     inside = block_distance(block, xs, ys, 0)[0] > 12
@@ -1807,7 +1808,8 @@ def _art_touching_grains(rng, grid: _RunGrid, block, n_grains: int, run_planes, 
         for _try in range(8):
             k = int(rng.integers(0, n))
             sdf = grid.sdf_px((plane0 + step * k) * dz_mm)
-            cand = np.flatnonzero((np.abs(sdf - r) < 0.3).ravel() & inside.ravel())
+            gap = ndimage.distance_transform_edt(sdf >= 0)  # to the nearest fossil pixel (not a sub-px tube)
+            cand = np.flatnonzero(((np.abs(sdf - r) < 0.3) & (gap <= r + 1.5)).ravel() & inside.ravel())
             if cand.size:
                 i = int(cand[rng.integers(cand.size)])
                 grains.append({"centre_xy_px": [float(xs.ravel()[i]), float(ys.ravel()[i])], "radius_px": r,

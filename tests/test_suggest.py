@@ -1,0 +1,129 @@
+"""Scenario "artefacts" (issue #27 item 8) and the suggested retouching (item 7), against the
+simulator's truth masks: the default threshold fails measurably on the scenario, and the
+suggestions find its grains, ghosts and halo losses (bench/bench_artefacts.py measures more)."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy import ndimage
+from scipy.spatial import cKDTree
+
+from grindstack.geometry import warp_matrix_for_output
+from grindstack.imaging import flatten_background, to_grey
+from grindstack.imaging import invert as invert_grey
+from grindstack.io import InputError, read_image
+from grindstack.mesh import isosurface
+from grindstack.params import SuggestParams
+from grindstack.retouch import classify_mask_pixels
+from grindstack.simulate import (
+    ART_TOUCHING,
+    artefact_masks,
+    block_distance,
+    load_truth,
+    simulate_run,
+    stray_grain_mask,
+    truth_surface_mm,
+)
+from grindstack.suggest import suggest, suggest_grains, suggestion_rgba, write_suggestions
+from grindstack.volume import auto_threshold
+
+ART = dict(seed=7, n_slices=40, height=200, width=240, pixel_size_um=40.0, slice_spacing_um=40.0)
+
+
+def _ideal_grey(run: Path) -> tuple[np.ndarray, np.ndarray]:
+    """The default grey volume (red, inverted, 25 px flattening) in the ideal frame (the
+    photos un-jittered by the truth: registration is not under test) and the block's inside."""
+    truth = load_truth(run)
+    ys, xs = np.mgrid[0:ART["height"], 0:ART["width"]].astype(np.float32)
+    vol, inside = [], []
+    for k, name in enumerate(truth["files"]):
+        m = warp_matrix_for_output(truth["jitters"][k].inverse())
+        grey = invert_grey(to_grey(read_image(run / "photos" / name), "red")).astype(np.float32)
+        grey = ndimage.affine_transform(grey, [[m[1, 1], m[1, 0]], [m[0, 1], m[0, 0]]], [m[1, 2], m[0, 2]],
+                                        order=1, mode="nearest")
+        blk = block_distance(truth["block"], xs, ys, k)[0] > 6
+        vol.append(flatten_background(np.where(blk, grey, np.median(grey[blk])), 25.0))
+        inside.append(blk)
+    return np.stack(vol), np.stack(inside)
+
+
+@pytest.fixture(scope="module")
+def artefacts(tmp_path_factory) -> dict:
+    out = tmp_path_factory.mktemp("sim") / "artefacts"
+    simulate_run(out, split="none", image_format="png", scenario="artefacts", **ART)
+    run = out / "whole"
+    vol, inside = _ideal_grey(run)
+    t = auto_threshold(vol[inside], "yen")
+    fossil = np.load(run / "truth" / "fossil.npz")["fossil"]
+    return {"run": run, "vol": vol, "t": t, "fossil": fossil, "truth": load_truth(run), **artefact_masks(run)}
+
+
+def test_artefact_truth(artefacts):
+    """The truth masks are what they say: halo losses are fossil, ghosts and grains are not;
+    a quarter of the grains touch the fossil; the halo covers part of the fossil only."""
+    a, truth = artefacts, artefacts["truth"]
+    assert (a["halo_lost"] <= a["fossil"]).all() and not (a["ghost"] & a["fossil"]).any()
+    assert not (a["grain"] & a["fossil"]).any() and not (a["ghost"] & a["grain"]).any()
+    assert 0.2 < a["halo_lost"].sum() / a["fossil"].sum() < 0.6
+    grains = truth["stray_grains"]
+    touching = [g for g in grains if g["touching"]]
+    assert len(touching) == round(ART_TOUCHING * len(grains)) >= 2
+    assert all(1.5 <= g["radius_px"] <= 3.5 for g in grains)
+    for g in touching:  # the disc meets the fossil's outline on its slice (the pixels within 2 px)
+        k = g["slices"][0]
+        disc = stray_grain_mask({**truth, "stray_grains": [g]}, k)
+        assert (ndimage.binary_dilation(disc, np.ones((3, 3), bool), iterations=2) & a["fossil"][k]).any()
+    assert truth["artefacts"]["voxels"] == {nm: int(a[nm].sum()) for nm in ("halo_lost", "ghost", "grain")}
+
+
+def test_default_threshold_fails_on_artefacts(artefacts):
+    """One threshold (the default, Yen on the flattened red) loses the halo's fossil, keeps
+    the grains, and its mesh misses > 25 % of the true surface (measured: 36 %)."""
+    a = artefacts
+    above = a["vol"] > a["t"]
+    assert above[a["halo_lost"]].mean() < 0.05
+    assert above[a["grain"]].mean() > 0.8
+    px = ART["pixel_size_um"] / 1000.0
+    v, _ = isosurface(a["vol"], a["t"], (px, px, px), True)
+    tv, _ = truth_surface_mm(a["run"])
+    lost = (cKDTree(v).query(tv)[0] / px > 3).mean()
+    assert lost > 0.25, lost
+
+
+def test_suggestions_find_the_artefacts(artefacts):
+    """Issue #27's figures: red covers >= 80 % of the grain and ghost voxels the threshold
+    keeps and <= 5 % of the fossil; green (with the kept fossil) recovers >= 80 % of the
+    halo-lost fossil (measured: 91 %, 2.3 %, 83 %)."""
+    a = artefacts
+    above = a["vol"] > a["t"]
+    red, green = suggest(a["vol"], a["t"])
+    junk = (a["grain"] | a["ghost"]) & above
+    assert red[junk].mean() >= 0.8
+    assert red[a["fossil"]].mean() <= 0.05
+    assert ((above & ~red) | green)[a["halo_lost"]].mean() >= 0.8
+    assert not (red & green).any()
+
+
+def test_grain_is_brief_blob_not_continuing_structure():
+    """A small blob on one slice is a grain; a rod of the same section through every slice is not."""
+    above = np.zeros((7, 30, 30), bool)
+    above[3, 5:8, 5:8] = True  # grain
+    above[:, 20:23, 20:23] = True  # continues: fossil
+    red = suggest_grains(above, SuggestParams())
+    assert red[3, 5:8, 5:8].all() and not red[:, 18:25, 18:25].any()
+
+
+def test_suggestion_pngs_are_retouch_colours(tmp_path):
+    """The paint layers read back as exactly the retouch reader's erase and brighten."""
+    red = np.zeros((2, 8, 9), bool)
+    green = np.zeros_like(red)
+    red[0, 1:3, 1:3] = True
+    green[0, 5:7, 4:8] = True
+    counts = write_suggestions(["a", "b"], red, green, tmp_path / "suggest")
+    assert counts["slices"] == {"a": {"red_px": 4, "green_px": 8}} and not (tmp_path / "suggest" / "b.png").exists()
+    erase, brighten, unknown = classify_mask_pixels(read_image(tmp_path / "suggest" / "a.png", keep_alpha=True))
+    assert (erase == red[0]).all() and (brighten == green[0]).all() and not unknown.any()
+    assert (suggestion_rgba(red[1], green[1])[..., 3] == 0).all()
+    with pytest.raises(InputError, match="retouch folder"):
+        write_suggestions(["a"], red, green, tmp_path / "retouch" / "demo_part")
