@@ -2,6 +2,7 @@
 simulator's truth masks: the default threshold fails measurably on the scenario, and the
 suggestions find its grains, ghosts and halo losses (bench/bench_artefacts.py measures more)."""
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -9,6 +10,7 @@ import pytest
 from scipy import ndimage
 from scipy.spatial import cKDTree
 
+from grindstack import qc
 from grindstack.geometry import warp_matrix_for_output
 from grindstack.imaging import flatten_background, to_grey
 from grindstack.imaging import invert as invert_grey
@@ -25,7 +27,7 @@ from grindstack.simulate import (
     stray_grain_mask,
     truth_surface_mm,
 )
-from grindstack.suggest import suggest, suggest_grains, suggestion_rgba, write_suggestions
+from grindstack.suggest import suggest, suggest_grains, suggestion_rgba, suggestion_sheet, write_suggestions
 from grindstack.volume import auto_threshold
 
 ART = dict(seed=7, n_slices=40, height=200, width=240, pixel_size_um=40.0, slice_spacing_um=40.0)
@@ -127,3 +129,24 @@ def test_suggestion_pngs_are_retouch_colours(tmp_path):
     assert (suggestion_rgba(red[1], green[1])[..., 3] == 0).all()
     with pytest.raises(InputError, match="retouch folder"):
         write_suggestions(["a"], red, green, tmp_path / "retouch" / "demo_part")
+
+
+def test_qc_report_lists_the_suggestions(tmp_path):
+    """qc.html shows the counts and the thumbnail sheet; a hostile specimen name stays text."""
+    red = np.zeros((3, 20, 30), bool)
+    green = np.zeros_like(red)
+    red[1, 2:4, 2:4] = True
+    green[2, 10:12, 5:15] = True
+    names = ["s1", "s2", "s3"]
+    counts = write_suggestions(names, red, green, tmp_path / "sp" / "suggest")
+    (tmp_path / "sp" / "suggest.json").write_text(json.dumps(counts))
+    picked = suggestion_sheet(np.zeros(red.shape, np.float32), red, green, names, counts, tmp_path / "sp" / "sheet.png")
+    assert picked == ["s2", "s3"]
+    hostile = "<script>x</script>"
+    s = qc.specimen_summary(hostile, {}, {"suggest": tmp_path / "sp" / "sheet.png"})
+    s["suggest"] = qc.suggest_summary(tmp_path / "sp" / "suggest.json")
+    assert (s["suggest"]["slices"], s["suggest"]["red_px"], s["suggest"]["green_px"]) == (2, 4, 20)
+    qc.write_report([s], tmp_path / "qc.html")
+    page = (tmp_path / "qc.html").read_text()
+    assert "suggested retouching: 2 slices, 4 px red (grains, ghosts), 20 px green" in page
+    assert "data:image/png;base64," in page and "<script>x" not in page

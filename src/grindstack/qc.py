@@ -197,6 +197,25 @@ def specimen_summary(specimen: str, stage_jsons: dict[str, Path], figures: dict[
             "figures": {k: str(v) for k, v in figures.items()}}
 
 
+def suggest_summary(suggest_json: Path) -> dict:
+    """The QC report's record of a specimen's suggested retouching (``suggest.json`` of
+    :func:`grindstack.suggest.write_suggestions`): its folder, slice and pixel counts."""
+    doc = _read_json(suggest_json) or {}
+    return {"dir": str(Path(suggest_json).with_suffix("")), "slices": len(doc.get("slices", {})),
+            "red_px": int(doc.get("red_px", 0)), "green_px": int(doc.get("green_px", 0))}
+
+
+def _suggest_item(s: dict) -> str:
+    """The report's line on a specimen's suggested retouching (none if not asked for)."""
+    sg = s.get("suggest")
+    if not sg:
+        return ""
+    text = (f"suggested retouching: {sg['slices']} slices, {sg['red_px']} px red (grains, ghosts), "
+            f"{sg['green_px']} px green (halo losses) in {sg['dir']}/; review them, then copy the ones "
+            f"you keep into retouch/{s['specimen']}/")
+    return f'<li class="suggest">{html_text(text)}</li>'
+
+
 _COLOURS = {"ok": "#2e7d32", "warning": "#f9a825", "error": "#c62828"}
 
 
@@ -247,7 +266,7 @@ def write_report(summaries: list[dict], out_html: Path) -> None:
             f'<section><h2><span class="light big" style="background:{_COLOURS[s["level"]]}"></span>'
             f'{html_text(s["specimen"])}</h2><div class="lights">{"".join(lights)}</div>'
             f'<ul class="fixes">{"".join(fixes)}'
-            f'{"" if s["level"] != "ok" else "<li class=ok>no warnings or errors</li>"}</ul>'
+            f'{"" if s["level"] != "ok" else "<li class=ok>no warnings or errors</li>"}{_suggest_item(s)}</ul>'
             f'<div class="thumbs">{thumbs}</div></section>'
         )
     page = f"""<!doctype html>
