@@ -288,6 +288,7 @@ class SuggestParams(StageParams):
     ghost_drop : a ghost is at least this share of the fossil-matrix contrast fainter than the fossil beneath
     ghost_faint : a ghost grows over the above-threshold pixels fainter than this share of the contrast
     halo_contrast : a halo loss is at least this share of the contrast above its surroundings
+    halo_seed : ... and reaches this share somewhere in its piece of the slice
     background_px : Gaussian scale (px) of the local surroundings
     """
 
@@ -299,6 +300,7 @@ class SuggestParams(StageParams):
     ghost_drop: float = 0.2
     ghost_faint: float = 0.65
     halo_contrast: float = 0.25
+    halo_seed: float = 0.4
     background_px: float = 8.0
 
 

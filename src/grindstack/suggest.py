@@ -130,9 +130,10 @@ def suggest_halo(vol: np.ndarray, above: np.ndarray, red: np.ndarray, levels: tu
                  p: SuggestParams) -> np.ndarray:
     """Green for halo losses: below-threshold pixels at least ``p.halo_contrast`` of the
     contrast above their local matrix level (:func:`_local_contrast`), opened by a 3x3
-    cross (matrix texture is finer), in 3-D pieces that touch the kept fossil (above the
-    threshold and not red) in this or a neighbouring slice; grown back by 1 px over pixels
-    at half that contrast."""
+    cross (matrix texture is finer), in pieces of a slice that touch the kept fossil
+    (above the threshold and not red) in this or a neighbouring slice and reach
+    ``p.halo_seed`` of the contrast somewhere; grown back by 1 px over pixels at half
+    ``p.halo_contrast``."""
     contrast = levels[1] - levels[0]
     below = ~above
     sm = ndimage.gaussian_filter(vol, (0, 0.7, 0.7))
@@ -141,10 +142,13 @@ def suggest_halo(vol: np.ndarray, above: np.ndarray, red: np.ndarray, levels: tu
     cross = np.zeros((3, 3, 3), bool)
     cross[1] = ndimage.generate_binary_structure(2, 1)
     cand = ndimage.binary_opening(below & (lc >= h), cross)
-    lab, _ = ndimage.label(cand, np.ones((3, 3, 3), bool))
+    lab, _ = ndimage.label(cand, _plane_only())
     touch = ndimage.binary_dilation(above & ~red, np.ones((3, 3, 3), bool)) & cand
     hit = np.zeros(lab.max() + 1, bool)
     hit[np.unique(lab[touch])] = True
+    strong = np.zeros_like(hit)
+    strong[np.unique(lab[cand & (lc >= p.halo_seed * contrast)])] = True
+    hit &= strong
     hit[0] = False
     return ndimage.binary_dilation(hit[lab], _plane_only()) & below & (lc >= 0.5 * h) & ~red
 
