@@ -96,7 +96,7 @@ def test_default_threshold_fails_on_artefacts(artefacts):
 def test_suggestions_find_the_artefacts(artefacts):
     """Issue #27's figures: red covers >= 80 % of the grain and ghost voxels the threshold
     keeps and <= 5 % of the fossil; green (with the kept fossil) recovers >= 80 % of the
-    halo-lost fossil (measured: 91 %, 2.3 %, 83 %)."""
+    halo-lost fossil (measured: 90 %, 2.3 %, 81.4 %)."""
     a = artefacts
     above = a["vol"] > a["t"]
     red, green = suggest(a["vol"], a["t"])
