@@ -13,8 +13,9 @@ above; byte-identical to what it always was for a seed), or one of the ways real
 differ (issue #14): ``"blockface"`` (a large pink specimen, a :class:`SolidPhantom`, in a
 clear embedding block with rough curved sides, a moving numbered card, a dark frame border,
 no fiducial corner), ``"filled"`` (a solid fossil filling most of the block), ``"tube"``
-(the demo plus a separate thin helical tube) and ``"uneven"`` (the demo under strong uneven
-lighting).  Each writes its own extra truth; scenario-only random draws come from their own
+(the demo plus a separate thin helical tube), ``"uneven"`` (the demo under strong uneven
+lighting) and ``"artefacts"`` (the demo's fossil with the seed paper's three artefacts at
+strengths where one threshold fails, issue #27).  Each writes its own extra truth; scenario-only random draws come from their own
 streams, so ``"tube"`` and ``"uneven"`` keep the demo's fossil, blocks and jitter.
 
 Frames and conventions
@@ -108,6 +109,15 @@ Every non-demo truth.json (and simulation.json) holds ``scenario``.
   0.42-0.5 (the demo's: 0.14), both changing slowly from slice to slice.  Truth key
   ``uneven_lighting`` (``spec``, ``per_slice``; :func:`lighting_field` rebuilds
   the multiplicative field of each photo).
+* ``"artefacts"``: the demo's fossil; a reduction halo (an ellipsoid over the cephalon
+  side, ``halo["model"] == "uniform"``) bleaching matrix and fossil alike by
+  ``1 - ART_HALO_KEEP`` in its core (the fossil keeps 40 % of its contrast); a translucent
+  region (``artefacts["translucent"]``, an ellipse over the pygidium side) where the
+  fossil 1, 2, 3 slices beneath shows at ``ART_GHOST_CONTRAST`` (40, 27, 15 %) of its
+  contrast; dark bluish pyrite grains (``ART_PYRITE_RGB``, radius 1.5-3.5 px, 1-2 slices,
+  a quarter touching the fossil: ``stray_grains[i]["touching"]``).  Truth key
+  ``artefacts`` (the model, ``voxels`` per mask) and ``truth/artefacts.npz`` (see
+  :func:`artefact_masks`).
 """
 
 from __future__ import annotations
@@ -1580,7 +1590,7 @@ def simulate_run(out_dir: Path, *, seed: int, n_slices: int, height: int, width:
         ``"pair"`` (part + counterpart) or ``"none"`` (one run ``whole``).
     image_format : {"bmp", "png", "jpg"}
         ``"bmp"`` (24-bit), ``"png"`` or ``"jpg"``.
-    scenario : {"demo", "blockface", "filled", "tube", "uneven"}
+    scenario : {"demo", "blockface", "filled", "tube", "uneven", "artefacts"}
         ``"demo"`` (default: the demo, byte-identical to what it always was) or one of the
         stacks real data looks like (issue #14), each with its own truth (see *Scenarios*
         in the module docstring); ``"blockface"`` needs ``split="none"``.
