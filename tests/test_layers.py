@@ -23,7 +23,7 @@ LAYERS = [
     ("foundations", {"params", "geometry", "imaging", "framing", "palette", "pagetext", "qc", "provenance", "config",
                      "interpolate"}),
     ("mesh files", {"meshio"}),
-    ("stages", {"register", "video", "retouch", "volume", "tomo_volume", "mesh", "assemble", "simulate"}),
+    ("stages", {"register", "video", "retouch", "volume", "tomo_volume", "mesh", "assemble", "simulate", "suggest"}),
     ("outputs", {"render", "xray", "viewer"}),
     ("workflow", {"project", "rulekit", "__main__"}),
 ]
