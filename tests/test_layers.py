@@ -141,6 +141,26 @@ def test_code_digest_follows_the_import_graph(tmp_path, monkeypatch):
     assert before[0] != after[0] and before[1] == after[1]
 
 
+def test_code_digest_covers_the_modules_a_rule_script_imports(tmp_path, monkeypatch):
+    """A rule's script imports helpers of its own (rulekit, provenance): an edit of one of
+    them reruns the rule, as Snakemake's own code trigger (turned off) no longer does."""
+    fake, scripts = tmp_path / "grindstack", tmp_path / "scripts"
+    fake.mkdir()
+    scripts.mkdir()
+    (fake / "top.py").write_text("import numpy\n")
+    (fake / "helper.py").write_text("X = 1\n")
+    (scripts / "rule.py").write_text("from grindstack.helper import X\nfrom grindstack import top\n")
+    monkeypatch.setattr("grindstack.provenance.SRC", fake)
+    monkeypatch.setattr("grindstack.provenance.SCRIPTS", scripts)
+    _forget_digests()
+    before, plain = code_digest("top", script="rule"), code_digest("top")
+    (fake / "helper.py").write_text("X = 2\n")
+    _forget_digests()
+    after, plain_after = code_digest("top", script="rule"), code_digest("top")
+    _forget_digests()
+    assert before != after and plain == plain_after
+
+
 def test_code_digest_covers_the_c_source_of_the_warp_kernel(tmp_path, monkeypatch):
     """Registration imports the compiled kernel (in a try): an edit of _warp.c reruns it."""
     assert "_warp" in module_closure("register")

@@ -343,6 +343,15 @@ def test_a_name_with_angle_brackets_is_refused_naming_the_file_and_the_rename(wo
     assert "rename it without '<' and '>'" in msg and repr(bad.replace("<", "").replace(">", "")) in msg
 
 
+def test_a_dissection_mask_with_angle_brackets_is_refused(workdir):
+    """A dissection's masks are Snakemake inputs too (its slab jobs read them)."""
+    _photos(workdir / "raw", 3, 1)
+    write_image(workdir / "diss" / "<s002>.png", np.zeros((30, 50), np.uint8))
+    diss = {"dissections": {"a": {"head": {"mask_dir": "diss"}}}}
+    with pytest.raises(InputError, match=r"specimen 'a': retouch mask 'diss/<s002>.png' has '<' or '>'"):
+        _project(workdir, ["a\traw\t40\t40"], diss)
+
+
 def test_a_raw_dir_with_angle_brackets_is_refused(workdir):
     _photos(workdir / "<raw>", 3, 1)
     with pytest.raises(InputError, match=r"specimen 'a': raw_dir '<raw>' has '<' or '>' in its name"):

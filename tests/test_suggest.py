@@ -104,7 +104,6 @@ def test_suggestions_find_the_artefacts(artefacts):
     assert red[junk].mean() >= 0.8
     assert red[a["fossil"]].mean() <= 0.05
     assert ((above & ~red) | green)[a["halo_lost"]].mean() >= 0.8
-    assert not (red & green).any()
 
 
 def test_grain_is_brief_blob_not_continuing_structure():

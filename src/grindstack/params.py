@@ -285,7 +285,8 @@ def resolve_preset(preset: str, given: dict) -> dict:
 
 @dataclasses.dataclass(frozen=True)
 class SuggestParams(StageParams):
-    """How the suggestions are found (the config's ``suggest`` section).
+    """How the suggestions are found (the shipped values; not a config section yet: every
+    value reaches the rule through its ``params:``, so a change here reruns it).
 
     grain_radius_px : largest stray grain (px of the registered slices)
     grain_slices : a blob above the threshold on at most this many consecutive slices is a grain

@@ -244,6 +244,11 @@ class Project:
         _, h, w, c, b = self.specimen_shape(sp)
         return h * w * c * b / 1e6
 
+    def slice_mpx(self, sp: str) -> float:
+        """Pixels of one raw photo, millions."""
+        _, h, w, _, _ = self.specimen_shape(sp)
+        return h * w / 1e6
+
     def volume_mb(self, sp: str) -> float:
         """Size of the specimen's grey volume after the average-down, MB."""
         n, h, w, _, b = self.specimen_shape(sp)
@@ -302,8 +307,9 @@ class Project:
             "register": 500 + 4 * slice_mb,
             "video": 400 + 10 * slice_mb,
             "templates": 400 + 10 * slice_mb,
-            # suggest: the whole grey stack in float32 and ~6 working copies (labels, filters)
-            "suggest": 500 + 8 * self.n_slices(sp) * slice_mb,
+            # suggest: the whole grey stack in float32 and its working copies (labels, filters):
+            # ~32 bytes a voxel measured at the peak (tracemalloc), whatever the photos' depth
+            "suggest": 500 + 40 * self.n_slices(sp) * self.slice_mpx(sp),
             # the slab's planes and their stack, plus photos in flight
             "volume_slab": 500 + 3 * slab_mb + 20 * slice_mb,
             # streamed from the slab stores into the OME-Zarr, its levels and the exports
@@ -679,7 +685,12 @@ class Project:
             if has_markup(row["raw_dir"]):
                 raise gio.InputError(f"{where}: raw_dir {row['raw_dir']!r} {MARKUP_FIX}")
             photos = self.raw_files(sp) if Path(row["raw_dir"]).exists() else ()
-            named = [("photo", p) for p in photos] + [("retouch mask", p) for p in list_masks(self.mask_dir(sp))]
+            folders = {folder for recon in self.recons(sp) for folder, _ in self.mask_folders(sp, recon)}
+            for folder in sorted(folders):
+                if has_markup(str(folder)):
+                    raise gio.InputError(f"{where}: mask folder {str(folder)!r} {MARKUP_FIX}")
+            named = [("photo", p) for p in photos]
+            named += [("retouch mask", p) for folder in sorted(folders) for p in list_masks(folder)]
             for what, path in named:
                 if has_markup(Path(path).name):
                     raise gio.InputError(f"{where}: {what} {path!r} {MARKUP_FIX} "

@@ -65,12 +65,7 @@ def module_imports(name: str) -> frozenset[str]:
     src = _source(name)
     if src is None or src.suffix != ".py":
         return frozenset()
-    found = set()
-    for module, imported, names_in_parens, names in _IMPORT_RE.findall(src.read_text("utf-8")):
-        found.update((module, imported))
-        for entry in (names_in_parens or names).split(","):  # from grindstack import x as y, z
-            found.add(entry.split("#")[0].strip().split(" ")[0])
-    return frozenset(m for m in found if m and _source(m) is not None)
+    return frozenset(_text_imports(src.read_text("utf-8")))
 
 
 def module_closure(*names: str) -> list[str]:
@@ -99,13 +94,25 @@ def code_digest(*modules: str, script: str | None = None) -> str:
     modification time, which a fresh clone resets), so this digest is what reruns a rule
     whose script changed."""
     h = hashlib.sha256()
-    for name in module_closure(*modules):
+    script_bytes = (SCRIPTS / f"{script}.py").read_bytes() if script is not None else b""
+    for name in module_closure(*modules, *_text_imports(script_bytes.decode("utf-8"))):
         h.update(name.encode())
         h.update(_source(name).read_bytes())
     if script is not None:
         h.update(f"script {script}".encode())
-        h.update((SCRIPTS / f"{script}.py").read_bytes())
+        h.update(script_bytes)
     return h.hexdigest()[:16]
+
+
+def _text_imports(text: str) -> set[str]:
+    """The grindstack modules a source text imports (:data:`_IMPORT_RE`; a rule script's own
+    imports, e.g. ``rulekit`` and ``provenance``, are part of the rule's code)."""
+    found = set()
+    for module, imported, names_in_parens, names in _IMPORT_RE.findall(text):
+        found.update((module, imported))
+        for entry in (names_in_parens or names).split(","):  # from grindstack import x as y, z
+            found.add(entry.split("#")[0].strip().split(" ")[0])
+    return {m for m in found if m and _source(m) is not None}
 
 
 def data_digest(*folders: str) -> str:

@@ -229,6 +229,15 @@ def retouch_slice(grey: np.ndarray, layers: list[tuple[np.ndarray, np.ndarray]],
     return grey
 
 
+def _as_dtype(values: np.ndarray, dtype) -> np.ndarray:
+    """``values`` rounded and clipped into an integer ``dtype``'s range (float dtypes: cast)."""
+    dtype = np.dtype(dtype)
+    if dtype.kind in "ui":
+        info = np.iinfo(dtype)
+        return np.clip(np.rint(values), info.min, info.max).astype(dtype)
+    return values.astype(dtype)
+
+
 def grey_slice(image: np.ndarray, params: VolumeParams, layers: list[tuple[np.ndarray, np.ndarray]],
                fossil_level: int, dissection: dict | None, resampled=None) -> np.ndarray:
     """One registered slice to its plane of the volume (before the z average-down).
@@ -261,8 +270,8 @@ def grey_slice(image: np.ndarray, params: VolumeParams, layers: list[tuple[np.nd
     grey = to_grey(image, params.channel)
     if params.invert:
         grey = invert_grey(grey)
-    if resampled is not None:
-        grey = equalise_bilinear_noise(grey, *resampled)
+    if resampled is not None:  # back to the slice's own dtype: the steps below clip as they did
+        grey = _as_dtype(equalise_bilinear_noise(grey, *resampled), grey.dtype)
     grey = retouch_slice(grey, layers, fossil_level)
     if params.flatten_sigma_px and params.flatten_sigma_px > 0:
         grey = flatten_background(grey, params.flatten_sigma_px)
@@ -496,6 +505,7 @@ def _read_kept_slice(kept: _KeptSlices, i: int) -> np.ndarray:
 def _mask_layers(kept: _KeptSlices, i: int) -> list[tuple[np.ndarray, np.ndarray]]:
     layers, name = [], kept.paths[i].stem
     count = kept.counted is None or i in kept.counted
+    any_interpolated = False
     for source, keys in zip(kept.sources, kept.keys, strict=True):
         layer = keys.layer(name)
         if layer is None:
@@ -505,12 +515,14 @@ def _mask_layers(kept: _KeptSlices, i: int) -> list[tuple[np.ndarray, np.ndarray
         if count:
             kept.counts["erase"] += int(erase.sum())
             kept.counts["brighten"] += int(brighten.sum())
-            kept.interpolated += int(interpolated)
+        any_interpolated |= bool(interpolated)
         if interpolated:
             kept.log.info("slice %s: mask interpolated between key masks %s and %s: erase %d px, brighten %d px",
                           name, *(source[k] for k in keys.interval(name)), erase.sum(), brighten.sum())
         else:
             kept.log.info("mask %s: erase %d px, brighten %d px", source[name], erase.sum(), brighten.sum())
+    if count and any_interpolated:  # a slice, once, whichever of its sources were interpolated
+        kept.interpolated += 1
     return layers
 
 
@@ -532,7 +544,7 @@ def resampling_maps(transforms_tsv: Path, crop_json: Path) -> list[np.ndarray] |
                          "rerun the register rule for this specimen")
     centre = ((crop["photo_width"] - 1) / 2.0, (crop["photo_height"] - 1) / 2.0)
     with open(transforms_tsv, encoding="utf-8", newline="") as fh:
-        rows = [r for r in csv.DictReader(fh, delimiter="\t") if str(r["dropped"]).strip().lower() not in ("1", "true")]
+        rows = [r for r in csv.DictReader(fh, delimiter="\t") if str(r.get("dropped", "0")).strip().lower() not in ("1", "true")]
     rigid = [Rigid(float(r["angle_deg"]), float(r["dx_px"]), float(r["dy_px"]), centre) for r in rows]
     maps = [warp_matrix_for_output(t, int(crop["x0"]), int(crop["y0"])) for t in rigid]
     on_grid = all(abs(t.angle_deg) < 1e-9 and float(t.dx_px).is_integer() and float(t.dy_px).is_integer()
@@ -859,13 +871,10 @@ def build_volume(slice_paths: list[Path], out_tif: Path, out_nrrd: Path, out_jso
     out_zarr : Path, optional
         Also the OME-Zarr volume (``<recon>.ome.zarr``); default none.
     warps : sequence of ndarray, optional
-        Per kept slice the inverse map of its registration warp (:func:`resampling_maps`):
-        with ``params.equalise_resampling`` every slice is brought to the noise gain of a
-        half-pixel warp (README "Volumes and the threshold"); None: the slices as they are.
+        Per kept slice its warp's inverse map (:func:`resampling_maps`): with
+        ``params.equalise_resampling`` each slice gets the noise gain of a half-pixel warp.
     interpolate : bool
-        ``masks`` are key slices: a slice between two keys without a mask of its own gets one
-        interpolated between them (:class:`grindstack.retouch.KeyMasks`); a dissection's own
-        masks are interpolated where its ``interpolate`` is true.
+        ``masks`` are key slices, interpolated between (:class:`grindstack.retouch.KeyMasks`).
     """
     parent = Path(out_tif).parent
     parent.mkdir(parents=True, exist_ok=True)

@@ -33,4 +33,5 @@ with rule_run(snakemake, "retouch_templates") as log:
         inputs=[snakemake.input.transforms, snakemake.input.threshold, *snakemake.input.masks],
         params={"volume": v, "interpolate": bool(p.interpolate), "code": p.code},
         outputs=[snakemake.output.templates],
+        extra={"product": str(snakemake.output.templates)},  # verify's --forcerun: the directory() output
     )

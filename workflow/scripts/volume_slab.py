@@ -34,7 +34,8 @@ with rule_run(snakemake, "volume_slab") as log:
         masks=masks,
         dissection=dissection,
         log=log,
-        warps=resampling_maps(Path(snakemake.input.transforms), Path(snakemake.input.crop)),
+        warps=(resampling_maps(Path(snakemake.input.transforms), Path(snakemake.input.crop))
+               if p.volume.get("equalise_resampling", True) else None),
         interpolate=bool(p.interpolate),
     )
     out = snakemake.output
