@@ -137,7 +137,7 @@ GHOST_STRENGTH = 0.30
 RUN_INDEX = {"whole": 0, "part": 1, "counterpart": 2}
 RUN_CORNER = {"whole": "top-left", "part": "top-left", "counterpart": "top-right"}
 IMAGE_FORMATS = ("bmp", "png", "jpg")
-SCENARIOS = ("demo", "blockface", "filled", "tube", "uneven")
+SCENARIOS = ("demo", "blockface", "filled", "tube", "uneven", "spines")
 # Unit vectors (in an untilted block) along the two polished edges, away from the corner:
 # first the edge along the top/bottom of the photo, then the one along the left/right.
 _CORNER_DIRS = {
@@ -175,9 +175,11 @@ class Phantom:
     spine_base_mm, spine_tip_mm : diameters of the genal spines at base and tip.
     tube_points_mm : polyline of the graptolite-like tube's axis, ``(X, Y, Z)`` each.
     tube_diameter_mm : tube diameter (thecae add up to ~35 %).
-    thin_tubes : extra thin tubes of constant radius (scenario ``"tube"``), each
-        ``(points, radius_mm)`` with ``points`` a dense polyline ``((X, Y, Z), ...)`` in mm;
-        empty for the demo.
+    thin_tubes : extra thin tubes of constant radius (scenarios ``"tube"`` and
+        ``"spines"``), each ``(points, radius_mm)`` with ``points`` a dense polyline
+        ``((X, Y, Z), ...)`` in mm; empty for the demo.
+    thin_spines : extra thin spines on the body's margin (scenario ``"spines"``), in the
+        format of ``thin_tubes``; empty for the demo.
     """
 
     centre_mm: tuple[float, float, float]
@@ -190,6 +192,7 @@ class Phantom:
     tube_points_mm: tuple[tuple[float, float, float], ...]
     tube_diameter_mm: float
     thin_tubes: tuple = ()
+    thin_spines: tuple = ()
 
     # -------------------------------------------------------------- body geometry
     def _dims(self):
@@ -291,6 +294,14 @@ class Phantom:
             out.append((p, np.full(len(p), float(r))))
         return out
 
+    def thin_spine_polylines(self) -> list:
+        """The extra thin spines as ``(points (n, 3) mm, radii (n,) mm)``."""
+        return [(np.asarray(pts, dtype=float), np.full(len(pts), float(r))) for pts, r in self.thin_spines]
+
+    def polylines(self) -> list:
+        """Every tube-like part: genal spines, the graptolite tube, thin tubes and thin spines."""
+        return self.spines() + [self.tube()] + self.thin_tube_polylines() + self.thin_spine_polylines()
+
     def extent_mm(self) -> float:
         """Radius (mm, in XY) around the centre that holds the whole fossil."""
         L, wc, lc, lp, u_front, u_back, u_c, u_p = self._dims()
@@ -299,7 +310,7 @@ class Phantom:
         Wd = self.half_width(u)
         for sgn in (-1, 1):
             pts.append(np.stack(self.to_global(u, sgn * Wd, 0.0)[:2], axis=1))
-        for p, r in self.spines() + [self.tube()] + self.thin_tube_polylines():
+        for p, r in self.polylines():
             pts.append(p[:, :2] + 0 * r[:, None])
         allp = np.concatenate(pts)
         d = np.hypot(allp[:, 0] - self.centre_mm[0], allp[:, 1] - self.centre_mm[1])
@@ -308,7 +319,7 @@ class Phantom:
     def z_range_mm(self) -> tuple[float, float]:
         zs = [self.centre_mm[2] - 0.5 * self.height_mm - self.shell_mm,
               self.centre_mm[2] + 0.5 * self.height_mm + self.shell_mm]
-        for p, r in self.spines() + [self.tube()] + self.thin_tube_polylines():
+        for p, r in self.polylines():
             zs += [float((p[:, 2] - r).min()), float((p[:, 2] + r).max())]
         return min(zs), max(zs)
 
@@ -345,7 +356,7 @@ class Phantom:
             L = self.length_mm
             outside = np.maximum(np.abs(v) - W, np.maximum(u - 0.5 * L, -0.5 * L - u))
             out = np.minimum(out, np.maximum(d, outside).astype(np.float32))
-        for pts, radii in self.spines() + [self.tube()] + self.thin_tube_polylines():
+        for pts, radii in self.polylines():
             out = np.minimum(out, _polyline_sdf(X, Y, Z_mm, pts, radii))
         return out
 
@@ -1184,6 +1195,10 @@ HELIX_TURNS = 1.75
 HELIX_DEPTH = (0.08, 0.92)  # share of the nodule's depth the helix spans
 UNEVEN_GRADIENT = 0.40  # the lighting ramp: 1 -/+ 0.20 across the frame
 FILL_MARGIN_PX = 5.0
+THIN_SPINE_RADIUS_PX = 1.6
+THIN_SPINES = 6
+THIN_SPINE_LENGTH = 0.24  # share of the body length
+SPINES_GRAINS = 12  # stray dark grains per run in scenario "spines" (the demo: 4)
 
 
 def _inner_block_distance(block: dict, xs, ys):
@@ -1424,14 +1439,61 @@ def _trilobite_with_thin_tube(setup: _Setup, rng: np.random.Generator, blocks: d
     raise InputError(f"simulate: no room for the thin tube beside the fossil in {setup.width}x{setup.height} px")
 
 
+def _thin_spines(phantom: Phantom, px_mm: float) -> tuple:
+    """Scenario "spines": ``THIN_SPINES`` thin spines of radius ``THIN_SPINE_RADIUS_PX``,
+    three on each side of the thorax, from inside the shell near its margin outwards and
+    backwards (``THIN_SPINE_LENGTH`` of the body long), sinking towards the margin's depth
+    so each crosses a few slices. Returns ``((points, radius_mm), ...)``."""
+    L, wc, lc, lp, u_front, u_back, u_c, u_p = phantom._dims()
+    H = phantom.height_mm
+    out = []
+    s = np.linspace(0.0, 1.0, 24)[:, None]
+    for side in (-1.0, 1.0):
+        for t in np.linspace(0.2, 0.8, THIN_SPINES // 2):
+            u = float(u_p + t * (u_c - u_p))
+            W = float(phantom.half_width(u))
+            h, _ = phantom.dome(np.float32([u]), np.float32([side * 0.86 * W]))
+            p0 = np.array([u, side * 0.86 * W, H * (0.5 - float(h[0]))])
+            p2 = np.array([u - 0.45 * THIN_SPINE_LENGTH * L, side * (W + 0.9 * THIN_SPINE_LENGTH * L), 0.45 * H])
+            p1 = 0.5 * (p0 + p2) + np.array([0.0, 0.0, 0.1 * H])
+            local = (1 - s) ** 2 * p0 + 2 * s * (1 - s) * p1 + s * s * p2
+            pts = np.stack(phantom.to_global(local[:, 0], local[:, 1], local[:, 2]), axis=1)
+            out.append((tuple(tuple(round(float(v), 9) for v in p) for p in pts), float(THIN_SPINE_RADIUS_PX * px_mm)))
+    return tuple(out)
+
+
+def _trilobite_with_spines(setup: _Setup, rng: np.random.Generator, blocks: dict, placements: dict, *,
+                           radius_px: float, centre_part_px, split_z_mm: float) -> Phantom:
+    """Scenario "spines": the demo's fossil with six thin spines (:func:`_thin_spines`) and
+    the thin helical tube of ``"tube"`` beside it; drawn smaller (from the same random
+    state) until spines and helix fit inside every run's block."""
+    state = rng.bit_generator.state
+    for shrink in (0.8, 0.7, 0.6, 0.5, 0.42):
+        rng.bit_generator.state = state
+        phantom = _trilobite(setup, rng, fit_radius_px=shrink * radius_px,
+                             centre_part_px=centre_part_px, split_z_mm=split_z_mm)
+        phantom = replace(phantom, thin_spines=_thin_spines(phantom, setup.px_mm))
+        if phantom.extent_mm() > radius_px * setup.px_mm:
+            continue
+        tube = _place_helix(phantom, blocks, placements, setup, rng=np.random.default_rng([setup.seed, 99, 3]))
+        if tube is not None:
+            return replace(phantom, thin_tubes=(tube,))
+    raise InputError(f"simulate: no room for the spined fossil and its tube in {setup.width}x{setup.height} px; "
+                     "use larger photos")
+
+
 def _scenario_phantom(setup: _Setup, rng: np.random.Generator, scenario: str, blocks: dict, placements: dict, *,
                       radius_px: float, centre_part_px, split_z_mm: float) -> Phantom | SolidPhantom:
     """The fossil of a scenario: the demo's trilobite (also for ``"uneven"``), the
     block-filling solid of ``"filled"`` (after the trilobite's draws, so the streams stay
-    as they were) or the trilobite with a thin tube (``"tube"``)."""
+    as they were), the trilobite with a thin tube (``"tube"``) or with thin spines and a
+    thin tube (``"spines"``)."""
     if scenario == "tube":
         return _trilobite_with_thin_tube(setup, rng, blocks, placements, radius_px=radius_px,
                                          centre_part_px=centre_part_px, split_z_mm=split_z_mm)
+    if scenario == "spines":
+        return _trilobite_with_spines(setup, rng, blocks, placements, radius_px=radius_px,
+                                      centre_part_px=centre_part_px, split_z_mm=split_z_mm)
     phantom = _trilobite(setup, rng, fit_radius_px=radius_px, centre_part_px=centre_part_px, split_z_mm=split_z_mm)
     if scenario == "filled":
         phantom = _filled_phantom(blocks, placements, setup, split_z_mm=split_z_mm,
@@ -1488,7 +1550,8 @@ def _run_spec(name: str, setup: _Setup, j_s: int, phantom, placement: Placement,
     grid = _RunGrid(phantom, setup.width, setup.height, setup.pixel_size_um, placement)
     planes = [(plane0 + step * k) * dz for k in np.linspace(0, n - 1, min(n, 12)).round().astype(int)]
     fp = _footprint(grid, planes, 6)
-    grains = _place_grains(rr, block, fp, n, setup.width, setup.height)
+    grains = _place_grains(rr, block, fp, n, setup.width, setup.height,
+                           n_grains=SPINES_GRAINS if scenario == "spines" else 4)
     halo = _draw_halo(rr, phantom, placement, setup, n, plane0, step, scenario)
     uneven = _uneven_spec(np.random.default_rng([setup.seed, RUN_INDEX[name], 3]), setup.width, setup.height) \
         if scenario == "uneven" else None
@@ -1721,15 +1784,30 @@ def _uneven_truth(uneven: dict, n: int, demo_vignette_centre: list) -> dict:
                               "model": "1 - strength * rr (the demo's, same seed)"}}
 
 
+def _thin_spines_truth(phantom: Phantom, run: _RunSpec, setup: _Setup) -> dict:
+    """Scenario "spines": the thin spines' radius and centrelines (mm, part frame; and
+    ``(x, y, k)`` of this run)."""
+    px, dz = setup.px_mm, setup.dz_mm
+    lines = []
+    for pts, _ in phantom.thin_spine_polylines():
+        xy = run.placement.from_part_xy(pts[:, :2] / px)
+        lines.append({"centreline_mm_part": pts.tolist(),
+                      "centreline_run_xyk": np.column_stack([xy, (pts[:, 2] / dz - run.plane0) / run.step]).tolist()})
+    return {"radius_px": THIN_SPINE_RADIUS_PX, "radius_mm": THIN_SPINE_RADIUS_PX * px, "count": len(lines),
+            "spines": lines}
+
+
 def _scenario_truth(run: _RunSpec, ren: _Renderer, fossil: np.ndarray, setup: _Setup, tdir: Path) -> dict:
     """The truth keys of a scenario run (none for the demo); scenario ``"tube"`` also
     writes ``truth/thin_tube.npz``."""
     if run.scenario == "filled":
         return {"fill": _fill_truth(run.block, fossil)}
-    if run.scenario == "tube":
+    if run.scenario in ("tube", "spines"):
         tinfo, tube = _thin_tube_truth(ren.grid.phantom, ren.grid, run, fossil, ren.dz_mm, setup.pixel_size_um,
                                        setup.slice_spacing_um)
         _write_npz(tdir / "thin_tube.npz", tube=tube)
+        if run.scenario == "spines":
+            return {"thin_tube": tinfo, "thin_spines": _thin_spines_truth(ren.grid.phantom, run, setup)}
         return {"thin_tube": tinfo}
     if run.uneven is not None:
         return {"uneven_lighting": _uneven_truth(run.uneven, run.n, ren.vignette_centre)}
@@ -2335,8 +2413,9 @@ def _phantom_json(phantom) -> dict:
     if isinstance(phantom, SolidPhantom):
         return phantom.to_json()
     d = asdict(phantom)
-    if not d["thin_tubes"]:
-        del d["thin_tubes"]  # (the demo's simulation.json stays as it was)
+    for key in ("thin_tubes", "thin_spines"):
+        if not d[key]:
+            del d[key]  # (the demo's simulation.json stays as it was)
     return d
 
 
@@ -2345,10 +2424,11 @@ def phantom_from_json(d: dict) -> Phantom | SolidPhantom:
     (demo, tube, uneven) or a :class:`SolidPhantom` (``kind: "solid"``: filled, blockface)."""
     if d.get("kind") == "solid":
         return SolidPhantom(tuple(tuple(float(v) for v in lb) for lb in d["lobes"]))
-    thin = tuple((tuple(tuple(float(v) for v in p) for p in pts), float(r)) for pts, r in d.get("thin_tubes", ()))
+    thin, spines = (tuple((tuple(tuple(float(v) for v in p) for p in pts), float(r)) for pts, r in d.get(key, ()))
+                    for key in ("thin_tubes", "thin_spines"))
     return Phantom(tuple(d["centre_mm"]), float(d["heading_deg"]), float(d["length_mm"]), float(d["height_mm"]),
                    float(d["shell_mm"]), float(d["spine_base_mm"]), float(d["spine_tip_mm"]),
-                   tuple(tuple(p) for p in d["tube_points_mm"]), float(d["tube_diameter_mm"]), thin)
+                   tuple(tuple(p) for p in d["tube_points_mm"]), float(d["tube_diameter_mm"]), thin, spines)
 
 
 # ----------------------------------------------------------------------------- demo retouch masks

@@ -35,7 +35,7 @@ properties:
         image_format: {type: string, enum: [bmp, png, jpg], default: bmp, description: "file format of the photos: bmp, png or jpg"}
         scenario:
           type: string
-          enum: [demo, blockface, filled, tube, uneven]
+          enum: [demo, blockface, filled, tube, uneven, spines]
           default: demo
           description: >-
             what the photos look like: demo (the nodule with a polished fiducial corner);
@@ -43,7 +43,8 @@ properties:
             a moving numbered card, a dark frame border, no fiducial; needs split none);
             filled (a solid fossil filling ~65 % of the block); tube (the demo plus a separate
             thin helical tube of radius 1.5 px); uneven (the demo under a 40 % lighting ramp
-            and a strong vignette)
+            and a strong vignette); spines (the demo fossil with six thin spines of radius
+            1.6 px on its margin, the thin helical tube and 12 stray dark grains per run)
       required: [seed, n_slices, height, width, pixel_size_um, slice_spacing_um]
       additionalProperties: false
   qc:
