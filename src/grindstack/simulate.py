@@ -2489,10 +2489,14 @@ def truth_retouch_masks(
 # ----------------------------------------------------------------------------- true surface
 
 
-def truth_sdf_px(run_dir: Path) -> np.ndarray:
+def truth_sdf_px(run_dir: Path, z_oversample: int = 1) -> np.ndarray:
     """Signed distance (pixels, negative inside; float32 ``(n, H, W)``) of the phantom
     fossil on every slice plane of a simulated run, in the run's ideal frame. Its sign is
-    exactly the run's ``truth/fossil.npz`` (a pixel is fossil where it is < 0)."""
+    exactly the run's ``truth/fossil.npz`` (a pixel is fossil where it is < 0).
+
+    With ``z_oversample = m > 1`` it is sampled on ``m`` planes per slice spacing (slice
+    ``k`` is row ``m * k``; ``(n - 1) * m + 1`` rows): a finer truth for thin parts that
+    lie along the slices."""
     run_dir = Path(run_dir)
     truth = json.loads((run_dir / "truth" / "truth.json").read_text())
     sim = json.loads((run_dir.parent / "simulation.json").read_text())
@@ -2501,11 +2505,13 @@ def truth_sdf_px(run_dir: Path) -> np.ndarray:
                     Placement.from_json(truth["placement"]))
     dz = float(truth["slice_spacing_um"]) / 1000.0
     first, step = int(truth["whole_planes"]["first"]), int(truth["whole_planes"]["step"])
-    return np.stack([grid.sdf_px((first + step * k) * dz) for k in range(int(truth["n_slices"]))])
+    m = max(1, int(z_oversample))
+    ks = np.arange((int(truth["n_slices"]) - 1) * m + 1) / m
+    return np.stack([grid.sdf_px((first + step * k) * dz) for k in ks])
 
 
 def truth_surface_mm(run_dir: Path, crop_box: tuple[int, int, int, int] | None = None, *,
-                     datum: int = 0) -> tuple[np.ndarray, np.ndarray]:
+                     datum: int = 0, z_oversample: int = 1) -> tuple[np.ndarray, np.ndarray]:
     """The true fossil surface of a simulated run as a mesh ``(verts mm, faces)``: the
     zero level of :func:`truth_sdf_px` by marching cubes (linear interpolation of the
     signed distance between voxel centres: sub-voxel accurate where the fossil is
@@ -2524,13 +2530,17 @@ def truth_surface_mm(run_dir: Path, crop_box: tuple[int, int, int, int] | None =
         ``(x0, y0, x1, y1)`` in px of the registered crop.
     datum : int
         The registration's datum slice.
+    z_oversample : int
+        Planes of the signed distance per slice spacing (:func:`truth_sdf_px`; the caps
+        then lie ``dz / (2 m)`` beyond the first and last slice).
     """
     run_dir = Path(run_dir)
     truth = load_truth(run_dir)
     px = float(truth["pixel_size_um"]) / 1000.0
+    m = max(1, int(z_oversample))
     dz = float(truth["slice_spacing_um"]) / 1000.0
-    sdf = truth_sdf_px(run_dir)
-    v, f = isosurface(-sdf, 0.0, (dz, px, px), True)
+    sdf = truth_sdf_px(run_dir, m)
+    v, f = isosurface(-sdf, 0.0, (dz / m, px, px), True)
     if crop_box is not None:
         m = truth["jitters"][datum].matrix().copy()
         m[:2, 2] -= np.asarray(crop_box[:2], float)
@@ -2540,7 +2550,7 @@ def truth_surface_mm(run_dir: Path, crop_box: tuple[int, int, int, int] | None =
 
 
 def unsplit_truth_surface_mm(out_dir: Path, crop_box: tuple[int, int, int, int] | None = None, *,
-                             datum: int = 0) -> tuple[np.ndarray, np.ndarray]:
+                             datum: int = 0, z_oversample: int = 1) -> tuple[np.ndarray, np.ndarray]:
     """The true surface of the whole, unsplit fossil of a simulated pair (or of a single
     run), as :func:`truth_surface_mm` gives it for one run, in the part's frame: part slice
     ``k`` at ``z = k * dz`` (the counterpart's planes at negative ``k``). With ``crop_box``
@@ -2554,6 +2564,8 @@ def unsplit_truth_surface_mm(out_dir: Path, crop_box: tuple[int, int, int, int] 
         ``(x0, y0, x1, y1)`` in px of the part's registered crop.
     datum : int
         The part's registration datum slice.
+    z_oversample : int
+        Planes of the signed distance per slice spacing (see :func:`truth_surface_mm`).
     """
     out_dir = Path(out_dir)
     sim = json.loads((out_dir / "simulation.json").read_text())
@@ -2563,8 +2575,9 @@ def unsplit_truth_surface_mm(out_dir: Path, crop_box: tuple[int, int, int, int] 
     dz = float(sim["slice_spacing_um"]) / 1000.0
     first = int(sim["first_part_slice"])
     grid = _RunGrid(phantom, width, height, float(sim["pixel_size_um"]), None)
-    sdf = np.stack([grid.sdf_px(j * dz) for j in range(int(sim["n_slices"]))])
-    v, f = isosurface(-sdf, 0.0, (dz, px, px), True, origin_mm_xyz=(0.0, 0.0, first * dz))
+    m = max(1, int(z_oversample))
+    sdf = np.stack([grid.sdf_px(j * dz) for j in np.arange((int(sim["n_slices"]) - 1) * m + 1) / m])
+    v, f = isosurface(-sdf, 0.0, (dz / m, px, px), True, origin_mm_xyz=(0.0, 0.0, first * dz))
     if crop_box is not None:
         ref = "part" if sim["split"] == "pair" else "whole"
         m = load_truth(out_dir / ref)["jitters"][datum].matrix().copy()
