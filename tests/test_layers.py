@@ -19,7 +19,7 @@ LAYERS = [
     ("foundations", {"params", "geometry", "imaging", "framing", "palette", "qc", "provenance", "config"}),
     ("mesh files", {"meshio"}),
     ("stages", {"register", "video", "retouch", "volume", "tomo_volume", "mesh", "assemble", "simulate"}),
-    ("outputs", {"render", "xray", "viewer"}),
+    ("outputs", {"render", "xray", "viewer", "fidelity"}),
     ("workflow", {"project", "rulekit", "__main__"}),
 ]
 RANK = {m: i for i, (_, mods) in enumerate(LAYERS) for m in mods}
