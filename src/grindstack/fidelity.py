@@ -32,10 +32,13 @@ finer than the slices with ``z_oversample``), never a surface built from a recon
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
 from grindstack import mesh as M
+from grindstack.imaging import block_origin_mm, read_threshold
+from grindstack.omezarr import open_volume
 from grindstack.params import MeshParams
 
 __all__ = [
@@ -47,6 +50,7 @@ __all__ = [
     "component_figures",
     "compare_surfaces",
     "stage_meshes",
+    "specimen_stages",
     "measure_stages",
     "stage_table",
 ]
@@ -214,6 +218,26 @@ def stage_meshes(volume: np.ndarray, threshold: float, spacing_um_zyx, params: M
     dv, df, _ = M.decimate_mesh(sv, sf, ratio=p.decimate_ratio, target_faces=p.decimate_faces, measure=False)
     out["decimated"] = (dv, df)
     return out
+
+
+def specimen_stages(volume_path: Path, threshold_json: Path, volume_json: Path,
+                    params: MeshParams | None = None) -> dict:
+    """:func:`stage_meshes` of a workflow volume (``<recon>.ome.zarr``, level 0, read slab
+    by slab) at the threshold in ``threshold_json``, moved into the registered frame as
+    :func:`grindstack.mesh.mesh_specimen` moves its mesh (the ``<recon>.json``'s
+    average-down origin): the frame of the exported mesh files.
+
+    Parameters
+    ----------
+    volume_path, threshold_json, volume_json : Path
+        The workflow's volume, its threshold and its summary.
+    params : MeshParams, optional
+        The specimen's ``mesh`` settings.
+    """
+    volume, spacing_um = open_volume(Path(volume_path), 0)
+    stages = stage_meshes(volume, read_threshold(Path(threshold_json)), spacing_um, params)
+    shift = np.asarray(block_origin_mm(Path(volume_json), spacing_um), np.float64)
+    return {k: (v + shift, f) for k, (v, f) in stages.items()}
 
 
 def measure_stages(stages: dict, truth_verts: np.ndarray, truth_faces: np.ndarray, px_mm: float, *,

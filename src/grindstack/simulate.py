@@ -2494,9 +2494,10 @@ def truth_sdf_px(run_dir: Path, z_oversample: int = 1) -> np.ndarray:
     fossil on every slice plane of a simulated run, in the run's ideal frame. Its sign is
     exactly the run's ``truth/fossil.npz`` (a pixel is fossil where it is < 0).
 
-    With ``z_oversample = m > 1`` it is sampled on ``m`` planes per slice spacing (slice
-    ``k`` is row ``m * k``; ``(n - 1) * m + 1`` rows): a finer truth for thin parts that
-    lie along the slices."""
+    With ``z_oversample = m > 1`` it is sampled on ``m`` planes per slice, spread evenly
+    over the slice's thickness (:func:`oversampled_planes`: ``n * m`` rows, row ``i`` at
+    slice ``(i + 0.5) / m - 0.5``; for odd ``m`` slice ``k`` is row ``m * k + (m - 1) / 2``):
+    a finer truth for thin parts that lie along the slices."""
     run_dir = Path(run_dir)
     truth = json.loads((run_dir / "truth" / "truth.json").read_text())
     sim = json.loads((run_dir.parent / "simulation.json").read_text())
@@ -2505,9 +2506,17 @@ def truth_sdf_px(run_dir: Path, z_oversample: int = 1) -> np.ndarray:
                     Placement.from_json(truth["placement"]))
     dz = float(truth["slice_spacing_um"]) / 1000.0
     first, step = int(truth["whole_planes"]["first"]), int(truth["whole_planes"]["step"])
-    m = max(1, int(z_oversample))
-    ks = np.arange((int(truth["n_slices"]) - 1) * m + 1) / m
+    ks = oversampled_planes(int(truth["n_slices"]), z_oversample)
     return np.stack([grid.sdf_px((first + step * k) * dz) for k in ks])
+
+
+def oversampled_planes(n: int, z_oversample: int = 1) -> np.ndarray:
+    """Slice positions (in slices) of ``m = z_oversample`` planes per slice spread evenly
+    over each of ``n`` slices' thickness: ``(i + 0.5) / m - 0.5`` for ``i < n * m`` (``m = 1``:
+    the slices themselves), so a surface capped half a plane beyond the first and last
+    row is capped at the stack's outer faces, half a slice out, as grindstack's meshes are."""
+    m = max(1, int(z_oversample))
+    return (np.arange(n * m) + 0.5) / m - 0.5
 
 
 def truth_surface_mm(run_dir: Path, crop_box: tuple[int, int, int, int] | None = None, *,
@@ -2531,8 +2540,8 @@ def truth_surface_mm(run_dir: Path, crop_box: tuple[int, int, int, int] | None =
     datum : int
         The registration's datum slice.
     z_oversample : int
-        Planes of the signed distance per slice spacing (:func:`truth_sdf_px`; the caps
-        then lie ``dz / (2 m)`` beyond the first and last slice).
+        Planes of the signed distance per slice (:func:`truth_sdf_px`; the caps lie half a
+        slice beyond the first and last slice whatever it is).
     """
     run_dir = Path(run_dir)
     truth = load_truth(run_dir)
@@ -2540,7 +2549,7 @@ def truth_surface_mm(run_dir: Path, crop_box: tuple[int, int, int, int] | None =
     m = max(1, int(z_oversample))
     dz = float(truth["slice_spacing_um"]) / 1000.0
     sdf = truth_sdf_px(run_dir, m)
-    v, f = isosurface(-sdf, 0.0, (dz / m, px, px), True)
+    v, f = isosurface(-sdf, 0.0, (dz / m, px, px), True, origin_mm_xyz=(0.0, 0.0, float(oversampled_planes(1, m)[0]) * dz))
     if crop_box is not None:
         m = truth["jitters"][datum].matrix().copy()
         m[:2, 2] -= np.asarray(crop_box[:2], float)
@@ -2576,8 +2585,9 @@ def unsplit_truth_surface_mm(out_dir: Path, crop_box: tuple[int, int, int, int] 
     first = int(sim["first_part_slice"])
     grid = _RunGrid(phantom, width, height, float(sim["pixel_size_um"]), None)
     m = max(1, int(z_oversample))
-    sdf = np.stack([grid.sdf_px(j * dz) for j in np.arange((int(sim["n_slices"]) - 1) * m + 1) / m])
-    v, f = isosurface(-sdf, 0.0, (dz / m, px, px), True, origin_mm_xyz=(0.0, 0.0, first * dz))
+    planes = oversampled_planes(int(sim["n_slices"]), m)
+    sdf = np.stack([grid.sdf_px(j * dz) for j in planes])
+    v, f = isosurface(-sdf, 0.0, (dz / m, px, px), True, origin_mm_xyz=(0.0, 0.0, (first + planes[0]) * dz))
     if crop_box is not None:
         ref = "part" if sim["split"] == "pair" else "whole"
         m = load_truth(out_dir / ref)["jitters"][datum].matrix().copy()
