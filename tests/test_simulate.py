@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -832,3 +833,40 @@ def test_coverage_cache():
 def test_whole_fossil_of_a_single_run_is_its_truth():
     part = np.ones((3, 4, 5), bool)
     assert S._whole_fossil(None, None, 0, part) is part
+
+
+def test_spines_scenario_thin_spines_tube_and_grains(tmp_path):
+    """Scenario "spines" (issue #28): six thin spines of radius 1.6 px that start inside the
+    shell and reach beyond it, the thin helical tube apart from the body, twelve stray grains
+    per run; the truth of both runs holds spines and tube; the phantom survives its JSON."""
+    sim = dict(seed=5, n_slices=12, height=208, width=256, pixel_size_um=12.0, slice_spacing_um=30.0)
+    out = tmp_path / "sp"
+    simulate_run(out, split="pair", image_format="png", scenario="spines", **sim)
+    ph = phantom_from_json(json.loads((out / "simulation.json").read_text())["phantom"])
+    px, dz = 0.012, 0.030
+    assert len(ph.thin_spines) == S.THIN_SPINES == 6 and len(ph.thin_tubes) == 1
+    body = replace(ph, thin_spines=(), thin_tubes=())
+    grid = S._RunGrid(body, sim["width"], sim["height"], sim["pixel_size_um"], None)
+    tips = []
+    for pts, radii in ph.thin_spine_polylines():
+        assert radii[0] / px == pytest.approx(1.6)
+        length = np.linalg.norm(np.diff(pts, axis=0), axis=1).sum()
+        assert 0.25 * ph.length_mm < length < 0.4 * ph.length_mm
+        # the base inside the shell (attached), the tip off the body
+        base, tip = (grid.sdf_px(p[2])[int(round(p[1] / px)), int(round(p[0] / px))] for p in (pts[0], pts[-1]))
+        assert base < 0 and tip > 1.0, (base, tip)
+        tips.append(tip)
+    assert np.median(tips) > 3.0, tips  # (on this tiny stack the genal spines run close by)
+    on = []
+    for run in ("part", "counterpart"):
+        truth = load_truth(out / run)
+        info = truth["thin_spines"]
+        assert info["count"] == 6 and info["radius_px"] == 1.6 and len(truth["stray_grains"]) == S.SPINES_GRAINS
+        assert truth["thin_tube"]["min_gap_px"] >= 5.0 and not (truth["thin_tube_mask"] & ~truth["fossil"]).any()
+        # the spines' centrelines run through the truth mask where they cross a slice plane
+        for sp in info["spines"]:
+            cl = np.asarray(sp["centreline_run_xyk"])
+            cl = cl[(np.abs(cl[:, 2] - np.round(cl[:, 2])) < 0.15) & (cl[:, 2] > -0.5)
+                    & (cl[:, 2] < truth["n_slices"] - 0.5)]
+            on += [truth["fossil"][int(round(k)), int(round(y)), int(round(x))] for x, y, k in cl]
+    assert len(on) >= 6 and np.mean(on) > 0.9, on

@@ -1454,7 +1454,7 @@ def _thin_spines(phantom: Phantom, px_mm: float) -> tuple:
             W = float(phantom.half_width(u))
             h, _ = phantom.dome(np.float32([u]), np.float32([side * 0.86 * W]))
             p0 = np.array([u, side * 0.86 * W, H * (0.5 - float(h[0]))])
-            p2 = np.array([u - 0.45 * THIN_SPINE_LENGTH * L, side * (W + 0.9 * THIN_SPINE_LENGTH * L), 0.45 * H])
+            p2 = np.array([u - 0.25 * THIN_SPINE_LENGTH * L, side * (W + 0.95 * THIN_SPINE_LENGTH * L), 0.45 * H])
             p1 = 0.5 * (p0 + p2) + np.array([0.0, 0.0, 0.1 * H])
             local = (1 - s) ** 2 * p0 + 2 * s * (1 - s) * p1 + s * s * p2
             pts = np.stack(phantom.to_global(local[:, 0], local[:, 1], local[:, 2]), axis=1)
