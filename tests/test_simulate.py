@@ -843,7 +843,7 @@ def test_spines_scenario_thin_spines_tube_and_grains(tmp_path):
     out = tmp_path / "sp"
     simulate_run(out, split="pair", image_format="png", scenario="spines", **sim)
     ph = phantom_from_json(json.loads((out / "simulation.json").read_text())["phantom"])
-    px, dz = 0.012, 0.030
+    px = 0.012
     assert len(ph.thin_spines) == S.THIN_SPINES == 6 and len(ph.thin_tubes) == 1
     body = replace(ph, thin_spines=(), thin_tubes=())
     grid = S._RunGrid(body, sim["width"], sim["height"], sim["pixel_size_um"], None)
