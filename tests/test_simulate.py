@@ -837,8 +837,8 @@ def test_whole_fossil_of_a_single_run_is_its_truth():
 
 def test_spines_scenario_thin_spines_tube_and_grains(tmp_path):
     """Scenario "spines" (issue #28): six thin spines of radius 1.6 px that start inside the
-    shell and reach beyond it, the thin helical tube apart from the body, twelve stray grains
-    per run; the truth of both runs holds spines and tube; the phantom survives its JSON."""
+    shell and reach beyond it, the thin helical tube apart from the body, the demo's four stray
+    grains per run; the truth of both runs holds spines and tube; the phantom survives its JSON."""
     sim = dict(seed=5, n_slices=12, height=208, width=256, pixel_size_um=12.0, slice_spacing_um=30.0)
     out = tmp_path / "sp"
     simulate_run(out, split="pair", image_format="png", scenario="spines", **sim)
@@ -861,7 +861,7 @@ def test_spines_scenario_thin_spines_tube_and_grains(tmp_path):
     for run in ("part", "counterpart"):
         truth = load_truth(out / run)
         info = truth["thin_spines"]
-        assert info["count"] == 6 and info["radius_px"] == 1.6 and len(truth["stray_grains"]) == S.SPINES_GRAINS
+        assert info["count"] == 6 and info["radius_px"] == 1.6 and len(truth["stray_grains"]) == 4
         assert truth["thin_tube"]["min_gap_px"] >= 5.0 and not (truth["thin_tube_mask"] & ~truth["fossil"]).any()
         # the spines' centrelines run through the truth mask where they cross a slice plane
         for sp in info["spines"]:

@@ -249,13 +249,15 @@ def measure_stages(stages: dict, truth_verts: np.ndarray, truth_faces: np.ndarra
 
 def stage_table(figures: dict, title: str = "") -> str:
     """A Markdown table of :func:`measure_stages`' figures: per stage, both directions'
-    mean, p95 and share beyond ``far_px`` (px), the pieces and the far ones."""
+    mean, p95 and share beyond ``far_px`` (px), the largest piece's own mesh -> truth mean
+    ("body"), the pieces and the far ones."""
     lines = [f"**{title}**", ""] if title else []
-    lines += ["| stage | mesh→truth mean px | p95 px | > 3 px % | truth→mesh mean px | p95 px | lost > 3 px % "
-              "| pieces | far pieces |", "|---|---|---|---|---|---|---|---|---|"]
+    lines += ["| stage | mesh→truth mean px | p95 px | > 3 px % | body mean px | truth→mesh mean px | p95 px "
+              "| lost > 3 px % | pieces | far pieces |", "|---|---|---|---|---|---|---|---|---|---|"]
     for name, r in figures.items():
         a, b = r["mesh_to_truth"], r["truth_to_mesh"]
-        lines.append(f"| {name} | {a['mean_px']:.2f} | {a['p95_px']:.2f} | {100 * a['far_share']:.2f} | "
+        body = r["components"][0]["mean_px"] if r["components"] else float("nan")
+        lines.append(f"| {name} | {a['mean_px']:.2f} | {a['p95_px']:.2f} | {100 * a['far_share']:.2f} | {body:.2f} | "
                      f"{b['mean_px']:.2f} | {b['p95_px']:.2f} | {100 * b['far_share']:.2f} | "
                      f"{len(r['components'])} | {r['far_pieces']} |")
     return "\n".join(lines) + "\n"

@@ -1198,7 +1198,6 @@ FILL_MARGIN_PX = 5.0
 THIN_SPINE_RADIUS_PX = 1.6
 THIN_SPINES = 6
 THIN_SPINE_LENGTH = 0.24  # share of the body length
-SPINES_GRAINS = 12  # stray dark grains per run in scenario "spines" (the demo: 4)
 
 
 def _inner_block_distance(block: dict, xs, ys):
@@ -1550,8 +1549,7 @@ def _run_spec(name: str, setup: _Setup, j_s: int, phantom, placement: Placement,
     grid = _RunGrid(phantom, setup.width, setup.height, setup.pixel_size_um, placement)
     planes = [(plane0 + step * k) * dz for k in np.linspace(0, n - 1, min(n, 12)).round().astype(int)]
     fp = _footprint(grid, planes, 6)
-    grains = _place_grains(rr, block, fp, n, setup.width, setup.height,
-                           n_grains=SPINES_GRAINS if scenario == "spines" else 4)
+    grains = _place_grains(rr, block, fp, n, setup.width, setup.height)
     halo = _draw_halo(rr, phantom, placement, setup, n, plane0, step, scenario)
     uneven = _uneven_spec(np.random.default_rng([setup.seed, RUN_INDEX[name], 3]), setup.width, setup.height) \
         if scenario == "uneven" else None
