@@ -155,10 +155,12 @@ def simulated_whole(tmp_path_factory):
 
 
 def test_simulator_truth_surface_and_spines(simulated_whole):
-    """Simulator truth. The true surface is the zero level of the phantom's signed distance
-    on the slice planes (grindstack.simulate.truth_surface_mm); the perfectly segmented
-    volume (the truth fossil, 0/200) goes through the whole mesh pipeline with the
-    shipped settings (Taubin, decimation to 25 %). Bars: mean distance <= 0.5 voxel and
+    """Simulator truth. The true surface is the zero level of the phantom's own signed
+    distance sampled on three planes per slice (grindstack.simulate.truth_surface_mm with
+    z_oversample=3: not the slice grid the mesh is made on, so a bias of marching cubes on
+    that grid does not cancel); the perfectly segmented volume (the truth fossil, 0/200)
+    goes through the whole mesh pipeline with the shipped settings (Taubin, decimation to
+    25 %). Bars, area-weighted (grindstack.fidelity): mean distance <= 0.5 voxel and
     95th percentile <= 1.5 voxels, from the mesh to the true surface and back; volume
     within 3 % of the truth's voxel-count volume (the unbiased estimate: the two surface
     estimates of this 4-voxel-thick shell differ by ~5 % in volume, the mesh lies between
@@ -168,14 +170,15 @@ def test_simulator_truth_surface_and_spines(simulated_whole):
 
     fossil = load_truth(simulated_whole)["fossil"]
     assert np.array_equal(fossil, truth_sdf_px(simulated_whole) < 0)
-    tv, tf = truth_surface_mm(simulated_whole)
+    from grindstack.fidelity import compare_surfaces
+
+    tv, tf = truth_surface_mm(simulated_whole, z_oversample=3)
     vol = np.where(fossil, 200, 0).astype(np.uint8)
     vox = 0.04
     v, f, st = M.mesh_volume(vol, 100, (40.0, 40.0, 40.0))
-    d_mt = M.point_surface_distances(v, tv, tf) / vox
-    d_tm = M.point_surface_distances(tv, v, f) / vox
-    assert d_mt.mean() <= 0.5 and np.percentile(d_mt, 95) <= 1.5, (d_mt.mean(), np.percentile(d_mt, 95))
-    assert d_tm.mean() <= 0.5 and np.percentile(d_tm, 95) <= 1.5, (d_tm.mean(), np.percentile(d_tm, 95))
+    r = compare_surfaces(v, f, tv, tf, vox)
+    for side in ("mesh_to_truth", "truth_to_mesh"):
+        assert r[side]["mean_px"] <= 0.5 and r[side]["p95_px"] <= 1.5, (side, r[side])
     assert st["volume_mm3"] == pytest.approx(fossil.sum() * vox**3, rel=0.03)
     assert st["watertight"]
 

@@ -35,6 +35,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from grindstack import mesh as M
 from grindstack.imaging import block_origin_mm, read_threshold
@@ -46,6 +47,7 @@ __all__ = [
     "Distances",
     "surface_samples",
     "directed_distances",
+    "point_distances_mm",
     "summarise",
     "component_figures",
     "compare_surfaces",
@@ -56,6 +58,7 @@ __all__ = [
 ]
 
 FAR_PX = 3.0  # farther than this from the other surface counts as "far" / "lost"
+EXACT_WITHIN_PX = 6.0  # distances up to this are exact point-to-triangle ones (:func:`point_distances_mm`)
 _BARY = np.array([[1 / 3, 1 / 3, 1 / 3], [2 / 3, 1 / 6, 1 / 6], [1 / 6, 2 / 3, 1 / 6], [1 / 6, 1 / 6, 2 / 3]])
 
 
@@ -109,8 +112,37 @@ def directed_distances(verts: np.ndarray, faces: np.ndarray, target_verts: np.nd
         See :func:`surface_samples`.
     """
     pts, w, face = surface_samples(verts, faces, max_samples)
-    d = M.point_surface_distances(pts, target_verts, target_faces) / float(px_mm)
+    d = point_distances_mm(pts, target_verts, target_faces, EXACT_WITHIN_PX * float(px_mm)) / float(px_mm)
     return Distances(d, w, face)
+
+
+def point_distances_mm(points: np.ndarray, verts: np.ndarray, faces: np.ndarray, exact_within_mm: float) -> np.ndarray:
+    """Distance (mm) from points to a surface: exact point-to-triangle distances
+    (:func:`grindstack.mesh.point_surface_distances`) for every point that may lie within
+    ``exact_within_mm`` of it, and for the rest the distance to the nearest of the
+    surface's vertices and :func:`surface_samples` (a cKDTree; too long by at most
+    ``gap``, the farthest any point of a face lies from its nearest sample, under half the
+    longest edge). The exact search is slow for far points (pymeshlab widens its grid
+    search until it finds a face), which matter only as "far".
+
+    Parameters
+    ----------
+    points : ndarray (n, 3)
+        Points (mm).
+    verts, faces : ndarray
+        The surface (mm).
+    exact_within_mm : float
+        Points nearer than this (by the samples' lower bound) get exact distances.
+    """
+    pts = np.asarray(points, np.float64)
+    v, f = np.asarray(verts, np.float64), np.asarray(faces, np.int64)
+    samples = np.concatenate([surface_samples(v, f)[0], v])
+    d, _ = cKDTree(samples).query(pts)
+    edges = np.linalg.norm(v[f] - v[np.roll(f, 1, axis=1)], axis=2)
+    gap = 0.5 * float(edges.max()) if len(f) else 0.0
+    near = d - gap <= exact_within_mm
+    d[near] = M.point_surface_distances(pts[near], v, f)
+    return d
 
 
 def _weighted_percentile(d: np.ndarray, w: np.ndarray, q: float) -> float:
