@@ -233,6 +233,22 @@ def test_merged_mesh_matches_unsplit_truth(pair):
     assert point_surface_distances(moved, vt, ft).mean() > VOXEL_MM
 
 
+def test_merged_pair_fidelity(pair):
+    """Issue #28, the seam join: the merged model against the unsplit fossil's own signed
+    distance (three planes per slice), area-weighted both ways (grindstack.fidelity), in px:
+    the issue's targets for a pair, mean <= 0.8 px both ways and <= 1 % of the true surface
+    farther than 3 px (measured 2026-12-23: 0.32 / 0.43 px, 0.83 %), and no piece off the
+    fossil."""
+    from grindstack.fidelity import compare_surfaces
+
+    root = pair["root"]
+    c = json.loads((root / "part" / "reg" / "crop.json").read_text())
+    vt, ft = unsplit_truth_surface_mm(root, (c["x0"], c["y0"], c["x1"], c["y1"]), z_oversample=3)
+    r = compare_surfaces(*read_mesh(pair["out"] / "merged.ply"), vt, ft, VOXEL_MM)
+    assert r["mesh_to_truth"]["mean_px"] <= 0.8 and r["truth_to_mesh"]["mean_px"] <= 0.8, r
+    assert r["truth_to_mesh"]["far_share"] <= 0.01 and r["far_pieces"] == 0, r
+
+
 def _signed_distances(points, verts, faces):
     """Signed distance (mm) of points to a closed, outward-oriented surface: negative inside
     (pymeshlab, sign from the normal at the closest point)."""

@@ -81,3 +81,52 @@ def test_stage_meshes_end_as_mesh_volume():
     assert r["marching_cubes"]["far_pieces"] == 1 and r["islands"]["far_pieces"] == 0
     assert r["decimated"]["mesh_to_truth"]["mean_px"] < 0.5
     assert "| decimated |" in F.stage_table(r, "sphere")
+
+
+# ----------------------------------------------------------------------------- the stages on the "spines" phantom
+
+SPINES = dict(seed=7, n_slices=20, height=256, width=320, pixel_size_um=12.0, slice_spacing_um=30.0)
+
+
+@pytest.fixture(scope="module")
+def spines_stages(tmp_path_factory):
+    """The "spines" phantom (split none) through the workflow's own stage functions with the
+    shipped config: registration, volume, the automatic threshold (as the threshold rule
+    picks it, without its plots), then every mesh stage (fidelity.specimen_stages), each
+    measured against the simulator's true surface (three planes per slice)."""
+    import json
+
+    import yaml
+
+    from grindstack.imaging import block_origin_mm  # noqa: F401  (the frame specimen_stages uses)
+    from grindstack.io import discover_slices, registered_stack, write_json
+    from grindstack.params import MeshParams, RegisterParams, ThresholdParams, VolumeParams
+    from grindstack.register import register_specimen
+    from grindstack.simulate import simulate_run, truth_surface_mm
+    from grindstack.volume import build_volume, pick_threshold, volume_stats
+
+    from .conftest import REPO
+
+    cfg = yaml.safe_load((REPO / "config" / "config.yaml").read_text())
+    root = tmp_path_factory.mktemp("spines")
+    simulate_run(root, split="none", image_format="png", scenario="spines", **SPINES)
+    rd, vd = root / "reg", root / "vol"
+    register_specimen(discover_slices(root / "whole" / "photos"), rd / "slices",
+                      params=RegisterParams.from_dict(cfg["register"]), transforms_tsv=rd / "transforms.tsv",
+                      crop_json=rd / "crop.json", drift_png=rd / "drift.png", residual_png=rd / "residual.png")
+    paths, _, dropped = registered_stack(rd / "slices", rd / "transforms.tsv")
+    build_volume(paths, vd / "whole.tif", vd / "whole.nrrd", vd / "whole.json", VolumeParams.from_dict(cfg["volume"]),
+                 pixel_size_um=SPINES["pixel_size_um"], slice_spacing_um=SPINES["slice_spacing_um"],
+                 dropped_positions=dropped, out_zarr=vd / "whole.ome.zarr")
+    from grindstack.omezarr import open_volume
+
+    stats = volume_stats(open_volume(vd / "whole.ome.zarr", 0)[0])
+    t, _ = pick_threshold(stats.sample, stats.grey_range, ThresholdParams.from_dict(cfg["threshold"]))
+    write_json(vd / "threshold.json", {"threshold": t})
+    stages = F.specimen_stages(vd / "whole.ome.zarr", vd / "threshold.json", vd / "whole.json",
+                               MeshParams.from_dict(cfg["mesh"]))
+    c = json.loads((rd / "crop.json").read_text())
+    tv, tf = truth_surface_mm(root / "whole", (c["x0"], c["y0"], c["x1"], c["y1"]), z_oversample=3)
+    figs = F.measure_stages(stages, tv, tf, SPINES["pixel_size_um"] / 1000.0)
+    print(F.stage_table(figs, "spines, 20 slices of 320x256"))
+    return figs
