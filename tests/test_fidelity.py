@@ -3,12 +3,23 @@ truth-based figures of the mesh stages on the "spines" phantom (issue #28)."""
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
+
 import numpy as np
 import pytest
+import yaml
 
 from grindstack import fidelity as F
 from grindstack import mesh as M
+from grindstack.io import discover_slices, registered_stack, write_json
+from grindstack.omezarr import open_volume
+from grindstack.params import MeshParams, RegisterParams, ThresholdParams, VolumeParams
+from grindstack.register import register_specimen
+from grindstack.simulate import simulate_run, truth_surface_mm
+from grindstack.volume import build_volume, pick_threshold, volume_stats
 
+REPO = Path(__file__).resolve().parents[1]
 PX = 0.01  # mm: the unit of the figures below
 
 
@@ -94,19 +105,6 @@ def spines_stages(tmp_path_factory):
     shipped config: registration, volume, the automatic threshold (as the threshold rule
     picks it, without its plots), then every mesh stage (fidelity.specimen_stages), each
     measured against the simulator's true surface (three planes per slice)."""
-    import json
-
-    import yaml
-
-    from grindstack.imaging import block_origin_mm  # noqa: F401  (the frame specimen_stages uses)
-    from grindstack.io import discover_slices, registered_stack, write_json
-    from grindstack.params import MeshParams, RegisterParams, ThresholdParams, VolumeParams
-    from grindstack.register import register_specimen
-    from grindstack.simulate import simulate_run, truth_surface_mm
-    from grindstack.volume import build_volume, pick_threshold, volume_stats
-
-    from .conftest import REPO
-
     cfg = yaml.safe_load((REPO / "config" / "config.yaml").read_text())
     root = tmp_path_factory.mktemp("spines")
     simulate_run(root, split="none", image_format="png", scenario="spines", **SPINES)
@@ -118,8 +116,6 @@ def spines_stages(tmp_path_factory):
     build_volume(paths, vd / "whole.tif", vd / "whole.nrrd", vd / "whole.json", VolumeParams.from_dict(cfg["volume"]),
                  pixel_size_um=SPINES["pixel_size_um"], slice_spacing_um=SPINES["slice_spacing_um"],
                  dropped_positions=dropped, out_zarr=vd / "whole.ome.zarr")
-    from grindstack.omezarr import open_volume
-
     stats = volume_stats(open_volume(vd / "whole.ome.zarr", 0)[0])
     t, _ = pick_threshold(stats.sample, stats.grey_range, ThresholdParams.from_dict(cfg["threshold"]))
     write_json(vd / "threshold.json", {"threshold": t})
@@ -130,3 +126,49 @@ def spines_stages(tmp_path_factory):
     figs = F.measure_stages(stages, tv, tf, SPINES["pixel_size_um"] / 1000.0)
     print(F.stage_table(figs, "spines, 20 slices of 320x256"))
     return figs
+
+
+# Today's figures (2026-12-23, this stack): see bench/results.md "Mesh fidelity" for the
+# full-size ones. The regression bars sit a little above today's figures; the issue's
+# targets are asserted where today's figures meet them and marked xfail (strict) where
+# they do not, so they flip when the mesh stages are fixed.
+TODAY = "measured 2026-12-23 on 20 slices of 320x256 px (12 um / 30 um)"
+
+
+def test_spines_stage_figures_hold(spines_stages):
+    """Regression bars at today's figures, stage by stage; and what already meets the
+    issue's targets: mesh -> truth p95 <= 2 px; smoothing and decimation add <= 0.1 px mean
+    to the marching-cubes mesh they start from (both ways, and on the body alone)."""
+    mc, lp, isl, dec = (spines_stages[k] for k in ("marching_cubes", "largest_piece", "islands", "decimated"))
+    # marching cubes keeps the speckle (hundreds of far pieces), its largest piece lies on the truth
+    assert mc["far_pieces"] > 50 and lp["mesh_to_truth"]["mean_px"] <= 0.5
+    assert mc["truth_to_mesh"]["mean_px"] <= 1.3 and mc["truth_to_mesh"]["far_share"] <= 0.12
+    # today's final mesh (1.42 / 1.26 px mean, 13.0 % lost, two far pieces): bars above it
+    assert dec["mesh_to_truth"]["mean_px"] <= 1.6 and dec["truth_to_mesh"]["mean_px"] <= 1.4, dec
+    assert dec["truth_to_mesh"]["far_share"] <= 0.145 and dec["far_pieces"] <= 2, dec
+    assert dec["components"][0]["mean_px"] <= 0.5  # the body
+    assert dec["mesh_to_truth"]["p95_px"] <= 2.0  # target met
+    for side in ("mesh_to_truth", "truth_to_mesh"):
+        assert dec[side]["mean_px"] - isl[side]["mean_px"] <= 0.1, (side, dec[side], isl[side])
+    assert dec["components"][0]["mean_px"] - lp["mesh_to_truth"]["mean_px"] <= 0.1
+
+
+@pytest.mark.xfail(strict=True, reason=f"mesh->truth mean 1.42 px (two far pieces kept), {TODAY}")
+def test_spines_target_mesh_to_truth_mean(spines_stages):
+    assert spines_stages["decimated"]["mesh_to_truth"]["mean_px"] <= 0.6
+
+
+@pytest.mark.xfail(strict=True, reason=f"truth->mesh mean 1.26 px, p95 6.05 px, {TODAY}")
+def test_spines_target_truth_to_mesh(spines_stages):
+    r = spines_stages["decimated"]["truth_to_mesh"]
+    assert r["mean_px"] <= 0.6 and r["p95_px"] <= 2.0
+
+
+@pytest.mark.xfail(strict=True, reason=f"13.0 % of the true surface farther than 3 px from the mesh, {TODAY}")
+def test_spines_target_surface_lost(spines_stages):
+    assert spines_stages["decimated"]["truth_to_mesh"]["far_share"] <= 0.005
+
+
+@pytest.mark.xfail(strict=True, reason=f"two kept pieces lie 25 and 45 px from any true surface, {TODAY}")
+def test_spines_target_no_far_piece(spines_stages):
+    assert spines_stages["decimated"]["far_pieces"] == 0
