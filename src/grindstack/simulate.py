@@ -13,8 +13,9 @@ above; byte-identical to what it always was for a seed), or one of the ways real
 differ (issue #14): ``"blockface"`` (a large pink specimen, a :class:`SolidPhantom`, in a
 clear embedding block with rough curved sides, a moving numbered card, a dark frame border,
 no fiducial corner), ``"filled"`` (a solid fossil filling most of the block), ``"tube"``
-(the demo plus a separate thin helical tube) and ``"uneven"`` (the demo under strong uneven
-lighting).  Each writes its own extra truth; scenario-only random draws come from their own
+(the demo plus a separate thin helical tube), ``"uneven"`` (the demo under strong uneven
+lighting) and ``"spines"`` (the demo with six thin spines and the thin tube: the mesh-fidelity
+phantom).  Each writes its own extra truth; scenario-only random draws come from their own
 streams, so ``"tube"`` and ``"uneven"`` keep the demo's fossil, blocks and jitter.
 
 Frames and conventions
@@ -103,6 +104,12 @@ Every non-demo truth.json (and simulation.json) holds ``scenario``.
   ``volume_mm3`` (whole tube, analytic), ``volume_mm3_in_run_voxels``,
   ``slices_present``, ``min_gap_px`` (to the rest of the fossil)) and
   ``truth/thin_tube.npz`` (``tube``: bool ``(n, H, W)``, a subset of ``fossil``).
+* ``"spines"`` (issue #28): the demo's fossil with ``THIN_SPINES`` thin spines of radius
+  ``THIN_SPINE_RADIUS_PX`` from inside the shell's thoracic margin outwards
+  (:func:`_thin_spines`) and the thin helical tube of ``"tube"``, drawn smaller where they
+  do not fit.  Truth keys ``thin_tube`` (as ``"tube"``, with ``truth/thin_tube.npz``) and
+  ``thin_spines`` (``radius_px``/``radius_mm``, ``count``, per spine
+  ``centreline_mm_part`` and ``centreline_run_xyk``).
 * ``"uneven"``: the demo with strong uneven lighting: a ramp of
   ``UNEVEN_GRADIENT`` (40 %: 0.8 .. 1.2) across the frame and a vignette of
   0.42-0.5 (the demo's: 0.14), both changing slowly from slice to slice.  Truth key
@@ -1633,7 +1640,7 @@ def simulate_run(out_dir: Path, *, seed: int, n_slices: int, height: int, width:
         ``"pair"`` (part + counterpart) or ``"none"`` (one run ``whole``).
     image_format : {"bmp", "png", "jpg"}
         ``"bmp"`` (24-bit), ``"png"`` or ``"jpg"``.
-    scenario : {"demo", "blockface", "filled", "tube", "uneven"}
+    scenario : {"demo", "blockface", "filled", "tube", "uneven", "spines"}
         ``"demo"`` (default: the demo, byte-identical to what it always was) or one of the
         stacks real data looks like (issue #14), each with its own truth (see *Scenarios*
         in the module docstring); ``"blockface"`` needs ``split="none"``.
