@@ -163,7 +163,9 @@ def main(argv=None) -> int:
     params = MeshParams.from_dict(yaml.safe_load((a.out / "config" / "config.yaml").read_text())["mesh"])
     figures = {}
     for sp, case, run in _specimens(a.cases):
+        t = time.time()
         figures[sp] = measure_specimen(a, sp, case, run, params)
+        print(f"measured {sp} in {time.time() - t:.0f} s", file=sys.stderr, flush=True)
     for c in a.cases:
         if CASES[c][1] == "pair":
             figures[f"{c} (merged)"] = measure_merged(a, c)

@@ -170,14 +170,17 @@ def component_figures(verts: np.ndarray, faces: np.ndarray, dist: Distances, far
     (its median is beyond ``far_px``: no true surface near the piece)."""
     n, flab = M.connected_components(np.asarray(verts), np.asarray(faces))
     lab = flab[dist.face]
+    n_faces = np.bincount(flab, minlength=n)
+    order = np.argsort(lab, kind="stable")
+    bounds = np.searchsorted(lab[order], np.arange(n + 1))
     out = []
     for c in range(n):
-        sel = lab == c
+        sel = order[bounds[c]:bounds[c + 1]]
         d, w = dist.d_px[sel], dist.weight[sel]
         if d.size == 0:
             continue
         med = _weighted_percentile(d, w, 50.0)
-        out.append({"component": int(c), "faces": int((flab == c).sum()), "area_mm2": float(w.sum()),
+        out.append({"component": int(c), "faces": int(n_faces[c]), "area_mm2": float(w.sum()),
                     "mean_px": float((d * w).sum() / max(w.sum(), 1e-300)), "median_px": med,
                     "max_px": float(d.max()), "far": bool(med > far_px)})
     return sorted(out, key=lambda r: -r["area_mm2"])
