@@ -35,6 +35,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import yaml
 
 from grindstack import fidelity as F
@@ -110,8 +111,14 @@ def measure_specimen(a, sp: str, case: str, run: str, params: MeshParams) -> dic
     stages = F.specimen_stages(res / "volume" / "whole.ome.zarr", res / "threshold" / "threshold.json",
                                res / "volume" / "whole.json", params)
     stages["exported_ply"] = read_mesh(res / "mesh" / "whole.ply")
-    stages["exported_glb"] = read_mesh(res / "mesh" / "whole.glb")
-    return F.measure_stages(stages, tv, tf, px)
+    glb = read_mesh(res / "mesh" / "whole.glb")
+    figs = F.measure_stages(stages, tv, tf, px)
+    ply = stages["exported_ply"]
+    same = glb[1].shape == ply[1].shape and np.array_equal(glb[1], ply[1]) and np.allclose(glb[0], ply[0], atol=1e-6)
+    # the GLB read back: measured only where it differs from the PLY (float32 vertices, same faces)
+    figs["exported_glb (= PLY)" if same else "exported_glb"] = figs["exported_ply"] if same else \
+        F.compare_surfaces(*glb, tv, tf, px)
+    return figs
 
 
 def measure_merged(a, case: str) -> dict | None:

@@ -72,7 +72,7 @@ class Distances:
     face: np.ndarray
 
 
-def surface_samples(verts: np.ndarray, faces: np.ndarray, max_samples: int = 4_000_000):
+def surface_samples(verts: np.ndarray, faces: np.ndarray, max_samples: int = 1_000_000):
     """Area-weighted sample points of a triangle mesh: four points inside every face (its
     centroid and three points towards its corners) each weighing a quarter of the face's
     area, or only the centroid (the whole area) where four per face would exceed
@@ -96,7 +96,7 @@ def surface_samples(verts: np.ndarray, faces: np.ndarray, max_samples: int = 4_0
 
 
 def directed_distances(verts: np.ndarray, faces: np.ndarray, target_verts: np.ndarray, target_faces: np.ndarray,
-                       px_mm: float, max_samples: int = 4_000_000) -> Distances:
+                       px_mm: float, max_samples: int = 1_000_000) -> Distances:
     """Distances (in-plane px) from the surface ``(verts, faces)`` (sampled by
     :func:`surface_samples`) to the surface ``(target_verts, target_faces)``.
 
@@ -119,11 +119,12 @@ def directed_distances(verts: np.ndarray, faces: np.ndarray, target_verts: np.nd
 def point_distances_mm(points: np.ndarray, verts: np.ndarray, faces: np.ndarray, exact_within_mm: float) -> np.ndarray:
     """Distance (mm) from points to a surface: exact point-to-triangle distances
     (:func:`grindstack.mesh.point_surface_distances`) for every point that may lie within
-    ``exact_within_mm`` of it, and for the rest the distance to the nearest of the
-    surface's vertices and :func:`surface_samples` (a cKDTree; too long by at most
-    ``gap``, the farthest any point of a face lies from its nearest sample, under half the
-    longest edge). The exact search is slow for far points (pymeshlab widens its grid
-    search until it finds a face), which matter only as "far".
+    ``exact_within_mm`` of it; for the rest (far pieces, lost parts: they matter only as
+    far) the distance to the nearest of a coarse sample of the surface's vertices and face
+    centroids (one per cube of ``exact_within_mm / 4``; a cKDTree), too long by at most
+    ``sqrt(3)`` such cubes plus half the surface's longest edge (about 2.6 + 1.5 px for the
+    default 6 px on a marching-cubes mesh of 2.5 px slices). Exact searches are slow for far
+    points (pymeshlab widens its grid search until it meets a face).
 
     Parameters
     ----------
@@ -136,11 +137,17 @@ def point_distances_mm(points: np.ndarray, verts: np.ndarray, faces: np.ndarray,
     """
     pts = np.asarray(points, np.float64)
     v, f = np.asarray(verts, np.float64), np.asarray(faces, np.int64)
-    samples = np.concatenate([surface_samples(v, f)[0], v])
-    d, _ = cKDTree(samples).query(pts)
+    samples = np.concatenate([v[f].mean(axis=1), v])
     edges = np.linalg.norm(v[f] - v[np.roll(f, 1, axis=1)], axis=2)
     gap = 0.5 * float(edges.max()) if len(f) else 0.0
-    near = d - gap <= exact_within_mm
+    cell = 0.25 * float(exact_within_mm)
+    ijk = np.floor(samples / cell).astype(np.int64)
+    ijk -= ijk.min(axis=0) if len(ijk) else 0
+    span = ijk.max(axis=0) + 1 if len(ijk) else np.ones(3, np.int64)
+    _, first = np.unique((ijk[:, 0] * span[1] + ijk[:, 1]) * span[2] + ijk[:, 2], return_index=True)
+    d_coarse, _ = cKDTree(samples[first]).query(pts)  # >= the fine distance, by at most sqrt(3) cells
+    near = d_coarse - np.sqrt(3.0) * cell - gap <= exact_within_mm
+    d = d_coarse
     d[near] = M.point_surface_distances(pts[near], v, f)
     return d
 
@@ -187,7 +194,7 @@ def component_figures(verts: np.ndarray, faces: np.ndarray, dist: Distances, far
 
 
 def compare_surfaces(verts: np.ndarray, faces: np.ndarray, truth_verts: np.ndarray, truth_faces: np.ndarray,
-                     px_mm: float, *, far_px: float = FAR_PX, max_samples: int = 4_000_000) -> dict:
+                     px_mm: float, *, far_px: float = FAR_PX, max_samples: int = 1_000_000) -> dict:
     """A mesh against the true surface, both ways (see the module docstring):
     ``{"mesh_to_truth", "truth_to_mesh"}`` (each :func:`summarise`), ``components``
     (:func:`component_figures`), ``far_pieces`` (how many are ``far``) and ``far_px``.
