@@ -107,7 +107,8 @@ Every non-demo truth.json (and simulation.json) holds ``scenario``.
 * ``"spines"`` (issue #28): the demo's fossil with ``THIN_SPINES`` thin spines of radius
   ``THIN_SPINE_RADIUS_PX`` from inside the shell's thoracic margin outwards
   (:func:`_thin_spines`) and the thin helical tube of ``"tube"``, drawn smaller where they
-  do not fit.  Truth keys ``thin_tube`` (as ``"tube"``, with ``truth/thin_tube.npz``) and
+  do not fit; no reduction halo (its ``strength`` is 0), so what the mesh misses is the
+  mesh's and the threshold's doing.  Truth keys ``thin_tube`` (as ``"tube"``, with ``truth/thin_tube.npz``) and
   ``thin_spines`` (``radius_px``/``radius_mm``, ``count``, per spine
   ``centreline_mm_part`` and ``centreline_run_xyk``).
 * ``"uneven"``: the demo with strong uneven lighting: a ramp of
@@ -1543,7 +1544,7 @@ def _draw_halo(rr: np.random.Generator, phantom, placement: Placement, setup: _S
             "angle_deg": float(rr.uniform(0, 180)),
             "centre_slice": float(ka + rr.uniform(0.35, 0.65) * (kb - ka)),
             "semi_axis_slices": float(max(2.0, 0.45 * (kb - ka + 1))),
-            "strength": 0.62}
+            "strength": 0.0 if scenario == "spines" else 0.62}  # (the fidelity phantom: no halo)
 
 
 def _run_spec(name: str, setup: _Setup, j_s: int, phantom, placement: Placement, block: dict,

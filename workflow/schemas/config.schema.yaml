@@ -44,7 +44,7 @@ properties:
             filled (a solid fossil filling ~65 % of the block); tube (the demo plus a separate
             thin helical tube of radius 1.5 px); uneven (the demo under a 40 % lighting ramp
             and a strong vignette); spines (the demo fossil with six thin spines of radius
-            1.6 px on its margin and the thin helical tube)
+            1.6 px on its margin and the thin helical tube, no reduction halo)
       required: [seed, n_slices, height, width, pixel_size_um, slice_spacing_um]
       additionalProperties: false
   qc:
