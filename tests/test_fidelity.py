@@ -142,33 +142,33 @@ def test_spines_stage_figures_hold(spines_stages):
     mc, lp, isl, dec = (spines_stages[k] for k in ("marching_cubes", "largest_piece", "islands", "decimated"))
     # marching cubes keeps the speckle (hundreds of far pieces), its largest piece lies on the truth
     assert mc["far_pieces"] > 50 and lp["mesh_to_truth"]["mean_px"] <= 0.5
-    assert mc["truth_to_mesh"]["mean_px"] <= 1.3 and mc["truth_to_mesh"]["far_share"] <= 0.12
-    # today's final mesh (1.42 / 1.26 px mean, 13.0 % lost, two far pieces): bars above it
-    assert dec["mesh_to_truth"]["mean_px"] <= 1.6 and dec["truth_to_mesh"]["mean_px"] <= 1.4, dec
-    assert dec["truth_to_mesh"]["far_share"] <= 0.145 and dec["far_pieces"] <= 2, dec
-    assert dec["components"][0]["mean_px"] <= 0.5  # the body
+    assert mc["truth_to_mesh"]["mean_px"] <= 0.9 and mc["truth_to_mesh"]["far_share"] <= 0.065  # 0.76 px, 5.2 %
+    # today's final mesh (1.32 / 0.88 px mean, 7.3 % lost, two far pieces): bars above it
+    assert dec["mesh_to_truth"]["mean_px"] <= 1.5 and dec["truth_to_mesh"]["mean_px"] <= 1.0, dec
+    assert dec["truth_to_mesh"]["far_share"] <= 0.085 and dec["far_pieces"] <= 2, dec
+    assert dec["components"][0]["mean_px"] <= 0.45  # the body (0.36)
     assert dec["mesh_to_truth"]["p95_px"] <= 2.0  # target met
     for side in ("mesh_to_truth", "truth_to_mesh"):
         assert dec[side]["mean_px"] - isl[side]["mean_px"] <= 0.1, (side, dec[side], isl[side])
     assert dec["components"][0]["mean_px"] - lp["mesh_to_truth"]["mean_px"] <= 0.1
 
 
-@pytest.mark.xfail(strict=True, reason=f"mesh->truth mean 1.42 px (two far pieces kept), {TODAY}")
+@pytest.mark.xfail(strict=True, reason=f"mesh->truth mean 1.32 px (two far pieces kept), {TODAY}")
 def test_spines_target_mesh_to_truth_mean(spines_stages):
     assert spines_stages["decimated"]["mesh_to_truth"]["mean_px"] <= 0.6
 
 
-@pytest.mark.xfail(strict=True, reason=f"truth->mesh mean 1.26 px, p95 6.05 px, {TODAY}")
+@pytest.mark.xfail(strict=True, reason=f"truth->mesh mean 0.88 px, p95 4.05 px, {TODAY}")
 def test_spines_target_truth_to_mesh(spines_stages):
     r = spines_stages["decimated"]["truth_to_mesh"]
     assert r["mean_px"] <= 0.6 and r["p95_px"] <= 2.0
 
 
-@pytest.mark.xfail(strict=True, reason=f"13.0 % of the true surface farther than 3 px from the mesh, {TODAY}")
+@pytest.mark.xfail(strict=True, reason=f"7.3 % of the true surface farther than 3 px from the mesh (5.2 % at marching cubes), {TODAY}")
 def test_spines_target_surface_lost(spines_stages):
     assert spines_stages["decimated"]["truth_to_mesh"]["far_share"] <= 0.005
 
 
-@pytest.mark.xfail(strict=True, reason=f"two kept pieces lie 25 and 45 px from any true surface, {TODAY}")
+@pytest.mark.xfail(strict=True, reason=f"two kept pieces lie (median) > 3 px from any true surface, {TODAY}")
 def test_spines_target_no_far_piece(spines_stages):
     assert spines_stages["decimated"]["far_pieces"] == 0
