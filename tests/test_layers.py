@@ -24,7 +24,7 @@ LAYERS = [
                      "interpolate"}),
     ("mesh files", {"meshio"}),
     ("stages", {"register", "video", "retouch", "volume", "tomo_volume", "mesh", "assemble", "simulate", "suggest"}),
-    ("outputs", {"render", "xray", "viewer"}),
+    ("outputs", {"render", "xray", "viewer", "fidelity"}),
     ("workflow", {"project", "rulekit", "__main__"}),
 ]
 RANK = {m: i for i, (_, mods) in enumerate(LAYERS) for m in mods}

@@ -14,8 +14,9 @@ differ (issue #14): ``"blockface"`` (a large pink specimen, a :class:`SolidPhant
 clear embedding block with rough curved sides, a moving numbered card, a dark frame border,
 no fiducial corner), ``"filled"`` (a solid fossil filling most of the block), ``"tube"``
 (the demo plus a separate thin helical tube), ``"uneven"`` (the demo under strong uneven
-lighting) and ``"artefacts"`` (the demo's fossil with the seed paper's three artefacts at
-strengths where one threshold fails, issue #27).  Each writes its own extra truth; scenario-only random draws come from their own
+lighting), ``"artefacts"`` (the demo's fossil with the seed paper's three artefacts at
+strengths where one threshold fails, issue #27) and ``"spines"`` (the demo with six thin
+spines and the thin tube: the mesh-fidelity phantom).  Each writes its own extra truth; scenario-only random draws come from their own
 streams, so ``"tube"`` and ``"uneven"`` keep the demo's fossil, blocks and jitter.
 
 Frames and conventions
@@ -104,6 +105,13 @@ Every non-demo truth.json (and simulation.json) holds ``scenario``.
   ``volume_mm3`` (whole tube, analytic), ``volume_mm3_in_run_voxels``,
   ``slices_present``, ``min_gap_px`` (to the rest of the fossil)) and
   ``truth/thin_tube.npz`` (``tube``: bool ``(n, H, W)``, a subset of ``fossil``).
+* ``"spines"`` (issue #28): the demo's fossil with ``THIN_SPINES`` thin spines of radius
+  ``THIN_SPINE_RADIUS_PX`` from inside the shell's thoracic margin outwards
+  (:func:`_thin_spines`) and the thin helical tube of ``"tube"``, drawn smaller where they
+  do not fit; no reduction halo (its ``strength`` is 0), so what the mesh misses is the
+  mesh's and the threshold's doing.  Truth keys ``thin_tube`` (as ``"tube"``, with ``truth/thin_tube.npz``) and
+  ``thin_spines`` (``radius_px``/``radius_mm``, ``count``, per spine
+  ``centreline_mm_part`` and ``centreline_run_xyk``).
 * ``"uneven"``: the demo with strong uneven lighting: a ramp of
   ``UNEVEN_GRADIENT`` (40 %: 0.8 .. 1.2) across the frame and a vignette of
   0.42-0.5 (the demo's: 0.14), both changing slowly from slice to slice.  Truth key
@@ -147,7 +155,7 @@ GHOST_STRENGTH = 0.30
 RUN_INDEX = {"whole": 0, "part": 1, "counterpart": 2}
 RUN_CORNER = {"whole": "top-left", "part": "top-left", "counterpart": "top-right"}
 IMAGE_FORMATS = ("bmp", "png", "jpg")
-SCENARIOS = ("demo", "blockface", "filled", "tube", "uneven", "artefacts")
+SCENARIOS = ("demo", "blockface", "filled", "tube", "uneven", "artefacts", "spines")
 # Unit vectors (in an untilted block) along the two polished edges, away from the corner:
 # first the edge along the top/bottom of the photo, then the one along the left/right.
 _CORNER_DIRS = {
@@ -185,9 +193,11 @@ class Phantom:
     spine_base_mm, spine_tip_mm : diameters of the genal spines at base and tip.
     tube_points_mm : polyline of the graptolite-like tube's axis, ``(X, Y, Z)`` each.
     tube_diameter_mm : tube diameter (thecae add up to ~35 %).
-    thin_tubes : extra thin tubes of constant radius (scenario ``"tube"``), each
-        ``(points, radius_mm)`` with ``points`` a dense polyline ``((X, Y, Z), ...)`` in mm;
-        empty for the demo.
+    thin_tubes : extra thin tubes of constant radius (scenarios ``"tube"`` and
+        ``"spines"``), each ``(points, radius_mm)`` with ``points`` a dense polyline
+        ``((X, Y, Z), ...)`` in mm; empty for the demo.
+    thin_spines : extra thin spines on the body's margin (scenario ``"spines"``), in the
+        format of ``thin_tubes``; empty for the demo.
     """
 
     centre_mm: tuple[float, float, float]
@@ -200,6 +210,7 @@ class Phantom:
     tube_points_mm: tuple[tuple[float, float, float], ...]
     tube_diameter_mm: float
     thin_tubes: tuple = ()
+    thin_spines: tuple = ()
 
     # -------------------------------------------------------------- body geometry
     def _dims(self):
@@ -301,6 +312,14 @@ class Phantom:
             out.append((p, np.full(len(p), float(r))))
         return out
 
+    def thin_spine_polylines(self) -> list:
+        """The extra thin spines as ``(points (n, 3) mm, radii (n,) mm)``."""
+        return [(np.asarray(pts, dtype=float), np.full(len(pts), float(r))) for pts, r in self.thin_spines]
+
+    def polylines(self) -> list:
+        """Every tube-like part: genal spines, the graptolite tube, thin tubes and thin spines."""
+        return self.spines() + [self.tube()] + self.thin_tube_polylines() + self.thin_spine_polylines()
+
     def extent_mm(self) -> float:
         """Radius (mm, in XY) around the centre that holds the whole fossil."""
         L, wc, lc, lp, u_front, u_back, u_c, u_p = self._dims()
@@ -309,7 +328,7 @@ class Phantom:
         Wd = self.half_width(u)
         for sgn in (-1, 1):
             pts.append(np.stack(self.to_global(u, sgn * Wd, 0.0)[:2], axis=1))
-        for p, r in self.spines() + [self.tube()] + self.thin_tube_polylines():
+        for p, r in self.polylines():
             pts.append(p[:, :2] + 0 * r[:, None])
         allp = np.concatenate(pts)
         d = np.hypot(allp[:, 0] - self.centre_mm[0], allp[:, 1] - self.centre_mm[1])
@@ -318,7 +337,7 @@ class Phantom:
     def z_range_mm(self) -> tuple[float, float]:
         zs = [self.centre_mm[2] - 0.5 * self.height_mm - self.shell_mm,
               self.centre_mm[2] + 0.5 * self.height_mm + self.shell_mm]
-        for p, r in self.spines() + [self.tube()] + self.thin_tube_polylines():
+        for p, r in self.polylines():
             zs += [float((p[:, 2] - r).min()), float((p[:, 2] + r).max())]
         return min(zs), max(zs)
 
@@ -355,7 +374,7 @@ class Phantom:
             L = self.length_mm
             outside = np.maximum(np.abs(v) - W, np.maximum(u - 0.5 * L, -0.5 * L - u))
             out = np.minimum(out, np.maximum(d, outside).astype(np.float32))
-        for pts, radii in self.spines() + [self.tube()] + self.thin_tube_polylines():
+        for pts, radii in self.polylines():
             out = np.minimum(out, _polyline_sdf(X, Y, Z_mm, pts, radii))
         return out
 
@@ -1197,6 +1216,9 @@ HELIX_TURNS = 1.75
 HELIX_DEPTH = (0.08, 0.92)  # share of the nodule's depth the helix spans
 UNEVEN_GRADIENT = 0.40  # the lighting ramp: 1 -/+ 0.20 across the frame
 FILL_MARGIN_PX = 5.0
+THIN_SPINE_RADIUS_PX = 1.6
+THIN_SPINES = 6
+THIN_SPINE_LENGTH = 0.24  # share of the body length
 
 
 def _inner_block_distance(block: dict, xs, ys):
@@ -1437,14 +1459,61 @@ def _trilobite_with_thin_tube(setup: _Setup, rng: np.random.Generator, blocks: d
     raise InputError(f"simulate: no room for the thin tube beside the fossil in {setup.width}x{setup.height} px")
 
 
+def _thin_spines(phantom: Phantom, px_mm: float) -> tuple:
+    """Scenario "spines": ``THIN_SPINES`` thin spines of radius ``THIN_SPINE_RADIUS_PX``,
+    three on each side of the thorax, from inside the shell near its margin outwards and
+    backwards (``THIN_SPINE_LENGTH`` of the body long), sinking towards the margin's depth
+    so each crosses a few slices. Returns ``((points, radius_mm), ...)``."""
+    L, wc, lc, lp, u_front, u_back, u_c, u_p = phantom._dims()
+    H = phantom.height_mm
+    out = []
+    s = np.linspace(0.0, 1.0, 24)[:, None]
+    for side in (-1.0, 1.0):
+        for t in np.linspace(0.2, 0.8, THIN_SPINES // 2):
+            u = float(u_p + t * (u_c - u_p))
+            W = float(phantom.half_width(u))
+            h, _ = phantom.dome(np.float32([u]), np.float32([side * 0.86 * W]))
+            p0 = np.array([u, side * 0.86 * W, H * (0.5 - float(h[0]))])
+            p2 = np.array([u - 0.25 * THIN_SPINE_LENGTH * L, side * (W + 0.95 * THIN_SPINE_LENGTH * L), 0.45 * H])
+            p1 = 0.5 * (p0 + p2) + np.array([0.0, 0.0, 0.1 * H])
+            local = (1 - s) ** 2 * p0 + 2 * s * (1 - s) * p1 + s * s * p2
+            pts = np.stack(phantom.to_global(local[:, 0], local[:, 1], local[:, 2]), axis=1)
+            out.append((tuple(tuple(round(float(v), 9) for v in p) for p in pts), float(THIN_SPINE_RADIUS_PX * px_mm)))
+    return tuple(out)
+
+
+def _trilobite_with_spines(setup: _Setup, rng: np.random.Generator, blocks: dict, placements: dict, *,
+                           radius_px: float, centre_part_px, split_z_mm: float) -> Phantom:
+    """Scenario "spines": the demo's fossil with six thin spines (:func:`_thin_spines`) and
+    the thin helical tube of ``"tube"`` beside it; drawn smaller (from the same random
+    state) until spines and helix fit inside every run's block."""
+    state = rng.bit_generator.state
+    for shrink in (0.8, 0.7, 0.6, 0.5, 0.42):
+        rng.bit_generator.state = state
+        phantom = _trilobite(setup, rng, fit_radius_px=shrink * radius_px,
+                             centre_part_px=centre_part_px, split_z_mm=split_z_mm)
+        phantom = replace(phantom, thin_spines=_thin_spines(phantom, setup.px_mm))
+        if phantom.extent_mm() > radius_px * setup.px_mm:
+            continue
+        tube = _place_helix(phantom, blocks, placements, setup, rng=np.random.default_rng([setup.seed, 99, 3]))
+        if tube is not None:
+            return replace(phantom, thin_tubes=(tube,))
+    raise InputError(f"simulate: no room for the spined fossil and its tube in {setup.width}x{setup.height} px; "
+                     "use larger photos")
+
+
 def _scenario_phantom(setup: _Setup, rng: np.random.Generator, scenario: str, blocks: dict, placements: dict, *,
                       radius_px: float, centre_part_px, split_z_mm: float) -> Phantom | SolidPhantom:
     """The fossil of a scenario: the demo's trilobite (also for ``"uneven"``), the
     block-filling solid of ``"filled"`` (after the trilobite's draws, so the streams stay
-    as they were) or the trilobite with a thin tube (``"tube"``)."""
+    as they were), the trilobite with a thin tube (``"tube"``) or with thin spines and a
+    thin tube (``"spines"``)."""
     if scenario == "tube":
         return _trilobite_with_thin_tube(setup, rng, blocks, placements, radius_px=radius_px,
                                          centre_part_px=centre_part_px, split_z_mm=split_z_mm)
+    if scenario == "spines":
+        return _trilobite_with_spines(setup, rng, blocks, placements, radius_px=radius_px,
+                                      centre_part_px=centre_part_px, split_z_mm=split_z_mm)
     phantom = _trilobite(setup, rng, fit_radius_px=radius_px, centre_part_px=centre_part_px, split_z_mm=split_z_mm)
     if scenario == "filled":
         phantom = _filled_phantom(blocks, placements, setup, split_z_mm=split_z_mm,
@@ -1488,7 +1557,7 @@ def _draw_halo(rr: np.random.Generator, phantom, placement: Placement, setup: _S
             "angle_deg": float(rr.uniform(0, 180)),
             "centre_slice": float(ka + rr.uniform(0.35, 0.65) * (kb - ka)),
             "semi_axis_slices": float(max(2.0, 0.45 * (kb - ka + 1))),
-            "strength": 0.62}
+            "strength": 0.0 if scenario == "spines" else 0.62}  # (the fidelity phantom: no halo)
 
 
 def _run_spec(name: str, setup: _Setup, j_s: int, phantom, placement: Placement, block: dict,
@@ -1590,7 +1659,7 @@ def simulate_run(out_dir: Path, *, seed: int, n_slices: int, height: int, width:
         ``"pair"`` (part + counterpart) or ``"none"`` (one run ``whole``).
     image_format : {"bmp", "png", "jpg"}
         ``"bmp"`` (24-bit), ``"png"`` or ``"jpg"``.
-    scenario : {"demo", "blockface", "filled", "tube", "uneven", "artefacts"}
+    scenario : {"demo", "blockface", "filled", "tube", "uneven", "artefacts", "spines"}
         ``"demo"`` (default: the demo, byte-identical to what it always was) or one of the
         stacks real data looks like (issue #14), each with its own truth (see *Scenarios*
         in the module docstring); ``"blockface"`` needs ``split="none"``.
@@ -1739,15 +1808,30 @@ def _uneven_truth(uneven: dict, n: int, demo_vignette_centre: list) -> dict:
                               "model": "1 - strength * rr (the demo's, same seed)"}}
 
 
+def _thin_spines_truth(phantom: Phantom, run: _RunSpec, setup: _Setup) -> dict:
+    """Scenario "spines": the thin spines' radius and centrelines (mm, part frame; and
+    ``(x, y, k)`` of this run)."""
+    px, dz = setup.px_mm, setup.dz_mm
+    lines = []
+    for pts, _ in phantom.thin_spine_polylines():
+        xy = run.placement.from_part_xy(pts[:, :2] / px)
+        lines.append({"centreline_mm_part": pts.tolist(),
+                      "centreline_run_xyk": np.column_stack([xy, (pts[:, 2] / dz - run.plane0) / run.step]).tolist()})
+    return {"radius_px": THIN_SPINE_RADIUS_PX, "radius_mm": THIN_SPINE_RADIUS_PX * px, "count": len(lines),
+            "spines": lines}
+
+
 def _scenario_truth(run: _RunSpec, ren: _Renderer, fossil: np.ndarray, setup: _Setup, tdir: Path) -> dict:
     """The truth keys of a scenario run (none for the demo); scenario ``"tube"`` also
     writes ``truth/thin_tube.npz``."""
     if run.scenario == "filled":
         return {"fill": _fill_truth(run.block, fossil)}
-    if run.scenario == "tube":
+    if run.scenario in ("tube", "spines"):
         tinfo, tube = _thin_tube_truth(ren.grid.phantom, ren.grid, run, fossil, ren.dz_mm, setup.pixel_size_um,
                                        setup.slice_spacing_um)
         _write_npz(tdir / "thin_tube.npz", tube=tube)
+        if run.scenario == "spines":
+            return {"thin_tube": tinfo, "thin_spines": _thin_spines_truth(ren.grid.phantom, run, setup)}
         return {"thin_tube": tinfo}
     if run.uneven is not None:
         return {"uneven_lighting": _uneven_truth(run.uneven, run.n, ren.vignette_centre)}
@@ -2519,8 +2603,9 @@ def _phantom_json(phantom) -> dict:
     if isinstance(phantom, SolidPhantom):
         return phantom.to_json()
     d = asdict(phantom)
-    if not d["thin_tubes"]:
-        del d["thin_tubes"]  # (the demo's simulation.json stays as it was)
+    for key in ("thin_tubes", "thin_spines"):
+        if not d[key]:
+            del d[key]  # (the demo's simulation.json stays as it was)
     return d
 
 
@@ -2529,10 +2614,11 @@ def phantom_from_json(d: dict) -> Phantom | SolidPhantom:
     (demo, tube, uneven) or a :class:`SolidPhantom` (``kind: "solid"``: filled, blockface)."""
     if d.get("kind") == "solid":
         return SolidPhantom(tuple(tuple(float(v) for v in lb) for lb in d["lobes"]))
-    thin = tuple((tuple(tuple(float(v) for v in p) for p in pts), float(r)) for pts, r in d.get("thin_tubes", ()))
+    thin, spines = (tuple((tuple(tuple(float(v) for v in p) for p in pts), float(r)) for pts, r in d.get(key, ()))
+                    for key in ("thin_tubes", "thin_spines"))
     return Phantom(tuple(d["centre_mm"]), float(d["heading_deg"]), float(d["length_mm"]), float(d["height_mm"]),
                    float(d["shell_mm"]), float(d["spine_base_mm"]), float(d["spine_tip_mm"]),
-                   tuple(tuple(p) for p in d["tube_points_mm"]), float(d["tube_diameter_mm"]), thin)
+                   tuple(tuple(p) for p in d["tube_points_mm"]), float(d["tube_diameter_mm"]), thin, spines)
 
 
 # ----------------------------------------------------------------------------- demo retouch masks
@@ -2593,10 +2679,15 @@ def truth_retouch_masks(
 # ----------------------------------------------------------------------------- true surface
 
 
-def truth_sdf_px(run_dir: Path) -> np.ndarray:
+def truth_sdf_px(run_dir: Path, z_oversample: int = 1) -> np.ndarray:
     """Signed distance (pixels, negative inside; float32 ``(n, H, W)``) of the phantom
     fossil on every slice plane of a simulated run, in the run's ideal frame. Its sign is
-    exactly the run's ``truth/fossil.npz`` (a pixel is fossil where it is < 0)."""
+    exactly the run's ``truth/fossil.npz`` (a pixel is fossil where it is < 0).
+
+    With ``z_oversample = m > 1`` it is sampled on ``m`` planes per slice, spread evenly
+    over the slice's thickness (:func:`oversampled_planes`: ``n * m`` rows, row ``i`` at
+    slice ``(i + 0.5) / m - 0.5``; for odd ``m`` slice ``k`` is row ``m * k + (m - 1) / 2``):
+    a finer truth for thin parts that lie along the slices."""
     run_dir = Path(run_dir)
     truth = json.loads((run_dir / "truth" / "truth.json").read_text())
     sim = json.loads((run_dir.parent / "simulation.json").read_text())
@@ -2605,11 +2696,21 @@ def truth_sdf_px(run_dir: Path) -> np.ndarray:
                     Placement.from_json(truth["placement"]))
     dz = float(truth["slice_spacing_um"]) / 1000.0
     first, step = int(truth["whole_planes"]["first"]), int(truth["whole_planes"]["step"])
-    return np.stack([grid.sdf_px((first + step * k) * dz) for k in range(int(truth["n_slices"]))])
+    ks = oversampled_planes(int(truth["n_slices"]), z_oversample)
+    return np.stack([grid.sdf_px((first + step * k) * dz) for k in ks])
+
+
+def oversampled_planes(n: int, z_oversample: int = 1) -> np.ndarray:
+    """Slice positions (in slices) of ``m = z_oversample`` planes per slice spread evenly
+    over each of ``n`` slices' thickness: ``(i + 0.5) / m - 0.5`` for ``i < n * m`` (``m = 1``:
+    the slices themselves), so a surface capped half a plane beyond the first and last
+    row is capped at the stack's outer faces, half a slice out, as grindstack's meshes are."""
+    m = max(1, int(z_oversample))
+    return (np.arange(n * m) + 0.5) / m - 0.5
 
 
 def truth_surface_mm(run_dir: Path, crop_box: tuple[int, int, int, int] | None = None, *,
-                     datum: int = 0) -> tuple[np.ndarray, np.ndarray]:
+                     datum: int = 0, z_oversample: int = 1) -> tuple[np.ndarray, np.ndarray]:
     """The true fossil surface of a simulated run as a mesh ``(verts mm, faces)``: the
     zero level of :func:`truth_sdf_px` by marching cubes (linear interpolation of the
     signed distance between voxel centres: sub-voxel accurate where the fossil is
@@ -2628,13 +2729,17 @@ def truth_surface_mm(run_dir: Path, crop_box: tuple[int, int, int, int] | None =
         ``(x0, y0, x1, y1)`` in px of the registered crop.
     datum : int
         The registration's datum slice.
+    z_oversample : int
+        Planes of the signed distance per slice (:func:`truth_sdf_px`; the caps lie half a
+        slice beyond the first and last slice whatever it is).
     """
     run_dir = Path(run_dir)
     truth = load_truth(run_dir)
     px = float(truth["pixel_size_um"]) / 1000.0
+    m = max(1, int(z_oversample))
     dz = float(truth["slice_spacing_um"]) / 1000.0
-    sdf = truth_sdf_px(run_dir)
-    v, f = isosurface(-sdf, 0.0, (dz, px, px), True)
+    sdf = truth_sdf_px(run_dir, m)
+    v, f = isosurface(-sdf, 0.0, (dz / m, px, px), True, origin_mm_xyz=(0.0, 0.0, float(oversampled_planes(1, m)[0]) * dz))
     if crop_box is not None:
         m = truth["jitters"][datum].matrix().copy()
         m[:2, 2] -= np.asarray(crop_box[:2], float)
@@ -2644,7 +2749,7 @@ def truth_surface_mm(run_dir: Path, crop_box: tuple[int, int, int, int] | None =
 
 
 def unsplit_truth_surface_mm(out_dir: Path, crop_box: tuple[int, int, int, int] | None = None, *,
-                             datum: int = 0) -> tuple[np.ndarray, np.ndarray]:
+                             datum: int = 0, z_oversample: int = 1) -> tuple[np.ndarray, np.ndarray]:
     """The true surface of the whole, unsplit fossil of a simulated pair (or of a single
     run), as :func:`truth_surface_mm` gives it for one run, in the part's frame: part slice
     ``k`` at ``z = k * dz`` (the counterpart's planes at negative ``k``). With ``crop_box``
@@ -2658,6 +2763,8 @@ def unsplit_truth_surface_mm(out_dir: Path, crop_box: tuple[int, int, int, int] 
         ``(x0, y0, x1, y1)`` in px of the part's registered crop.
     datum : int
         The part's registration datum slice.
+    z_oversample : int
+        Planes of the signed distance per slice spacing (see :func:`truth_surface_mm`).
     """
     out_dir = Path(out_dir)
     sim = json.loads((out_dir / "simulation.json").read_text())
@@ -2667,8 +2774,10 @@ def unsplit_truth_surface_mm(out_dir: Path, crop_box: tuple[int, int, int, int] 
     dz = float(sim["slice_spacing_um"]) / 1000.0
     first = int(sim["first_part_slice"])
     grid = _RunGrid(phantom, width, height, float(sim["pixel_size_um"]), None)
-    sdf = np.stack([grid.sdf_px(j * dz) for j in range(int(sim["n_slices"]))])
-    v, f = isosurface(-sdf, 0.0, (dz, px, px), True, origin_mm_xyz=(0.0, 0.0, first * dz))
+    m = max(1, int(z_oversample))
+    planes = oversampled_planes(int(sim["n_slices"]), m)
+    sdf = np.stack([grid.sdf_px(j * dz) for j in planes])
+    v, f = isosurface(-sdf, 0.0, (dz / m, px, px), True, origin_mm_xyz=(0.0, 0.0, (first + planes[0]) * dz))
     if crop_box is not None:
         ref = "part" if sim["split"] == "pair" else "whole"
         m = load_truth(out_dir / ref)["jitters"][datum].matrix().copy()

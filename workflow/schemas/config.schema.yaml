@@ -35,7 +35,7 @@ properties:
         image_format: {type: string, enum: [bmp, png, jpg], default: bmp, description: "file format of the photos: bmp, png or jpg"}
         scenario:
           type: string
-          enum: [demo, blockface, filled, tube, uneven, artefacts]
+          enum: [demo, blockface, filled, tube, uneven, artefacts, spines]
           default: demo
           description: >-
             what the photos look like: demo (the nodule with a polished fiducial corner);
@@ -45,7 +45,9 @@ properties:
             thin helical tube of radius 1.5 px); uneven (the demo under a 40 % lighting ramp
             and a strong vignette); artefacts (the demo's fossil with the seed paper's three
             artefacts at strengths where one threshold fails: a strong reduction halo,
-            ghosts through translucent calcite, bluish pyrite grains)
+            ghosts through translucent calcite, bluish pyrite grains);
+            spines (the demo fossil with six thin spines of radius
+            1.6 px on its margin and the thin helical tube, no reduction halo)
       required: [seed, n_slices, height, width, pixel_size_um, slice_spacing_um]
       additionalProperties: false
   qc:
