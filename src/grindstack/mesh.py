@@ -37,8 +37,9 @@ specimen upright and at its true size in metres.
 
 from __future__ import annotations
 
+import shutil
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import fast_simplification
@@ -46,6 +47,7 @@ import numpy as np
 import pymeshlab
 from scipy.sparse import coo_matrix, diags
 from scipy.sparse.csgraph import connected_components as graph_components
+from scipy.spatial import cKDTree
 from skimage.filters import threshold_otsu
 from skimage.measure import marching_cubes
 
@@ -55,6 +57,7 @@ from grindstack.meshio import export_mesh
 from grindstack.meshio import pymeshlab_meshset as _meshset
 from grindstack.omezarr import open_volume
 from grindstack.params import MeshParams
+from grindstack.pieces import VolumeView, matrix_spread, piece_evidence, save_png, verdict
 from grindstack.qc import Check, check, clear_failure_evidence, gate
 
 MIN_FACES = 100  # a surface with fewer faces is treated as "no surface"
@@ -133,7 +136,11 @@ def grey_summary(volume, max_samples: int = 2_000_000) -> dict:
     """Grey-level summary of a volume (min, max, percentiles, Otsu threshold), computed
     on a regular subsample of at most ``max_samples`` voxels (:func:`grey_sample`); read
     slab by slab, in one pass (an ndarray, a ``zarr.Array`` or a :class:`BlockMeanView`)."""
-    sample, vmin, vmax = _grey_pass(volume, max_samples)
+    return summary_of_sample(*_grey_pass(volume, max_samples))
+
+
+def summary_of_sample(sample: np.ndarray, vmin: float, vmax: float) -> dict:
+    """:func:`grey_summary` of a sample of the volume's voxels and the volume's extremes."""
     p = np.percentile(sample, [1, 5, 50, 95, 99])
     try:
         otsu = float(threshold_otsu(sample))
@@ -709,9 +716,9 @@ def is_elongated(comps: Components, voxel_mm: float) -> np.ndarray:
 
 
 def classify_islands(comps: Components, floor_mm3: float, *, min_island_faces: int = 0, keep_largest: int = 0,
-                     keep_elongated: bool = True, voxel_mm: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+                     keep_elongated: bool = True, voxel_mm: float = 0.0, judge=None) -> tuple[np.ndarray, np.ndarray]:
     """Which pieces are kept: ``(keep, spared)`` per piece, ``spared`` the kept pieces below
-    the floors that are kept for their shape.
+    the floors that are kept by the rule (their shape, and the evidence ``judge`` finds).
 
     Parameters
     ----------
@@ -724,9 +731,14 @@ def classify_islands(comps: Components, floor_mm3: float, *, min_island_faces: i
     keep_largest : int
         Keep only the N pieces enclosing the most volume instead (0 = use the floors).
     keep_elongated : bool
-        Keep pieces below the floors that are tubes or spines (:func:`is_elongated`).
+        Judge pieces below the floors that are tubes or spines (:func:`is_elongated`).
     voxel_mm : float
         The largest voxel side (mm), for :func:`is_elongated`.
+    judge : callable, optional
+        ``judge(candidates, keep)`` -> bool per candidate (indices of the elongated pieces
+        below the floors; ``keep`` the pieces kept by size): which of them the volume shows
+        to be fossil (:func:`judge_pieces`). None: the shape alone decides (a mesh without
+        its volume).
     """
     spared = np.zeros(comps.n, bool)
     if keep_largest and keep_largest > 0:
@@ -735,13 +747,60 @@ def classify_islands(comps: Components, floor_mm3: float, *, min_island_faces: i
         return keep, spared
     keep = (comps.volume_mm3 >= floor_mm3) & (comps.faces >= int(min_island_faces))
     if keep_elongated:
-        spared = ~keep & is_elongated(comps, voxel_mm)
+        candidates = np.flatnonzero(~keep & is_elongated(comps, voxel_mm))
+        if judge is not None and len(candidates):
+            candidates = candidates[np.asarray(judge(candidates, keep.copy()), bool)]
+        spared[candidates] = True
         keep |= spared
     return keep, spared
 
 
-def island_report(comps: Components, keep: np.ndarray, spared: np.ndarray, floor_mm3: float) -> dict:
-    """The clean-up's report of the pieces ``keep`` keeps (``spared``: kept for their shape).
+def piece_vertices(verts: np.ndarray, faces: np.ndarray, comps: Components, c: int) -> np.ndarray:
+    """The vertices (mm) of piece ``c``."""
+    return verts[np.unique(faces[comps.face_label == c])]
+
+
+def judge_pieces(view: VolumeView, verts: np.ndarray, faces: np.ndarray, comps: Components, px_mm: float,
+                 records: dict):
+    """A ``judge`` for :func:`classify_islands`: each candidate's
+    :func:`grindstack.pieces.piece_evidence` in ``view`` (its distance to the kept piece
+    enclosing the most volume, in in-plane pixels of ``px_mm``) and
+    :func:`grindstack.pieces.verdict`, stored in ``records[c]`` (with ``kept`` and ``why``)."""
+    def judge(candidates, keep):
+        sized = np.flatnonzero(keep)
+        body = sized[np.argmax(comps.volume_mm3[sized])] if len(sized) else int(np.argmax(comps.volume_mm3))
+        tree = cKDTree(piece_vertices(verts, faces, comps, body))
+        out = []
+        for c in candidates:
+            pv = piece_vertices(verts, faces, comps, int(c))
+            ev = piece_evidence(view, pv, float(tree.query(pv)[0].min()) / px_mm)
+            ev["kept"], ev["why"] = verdict(ev)
+            records[int(c)] = ev
+            out.append(ev["kept"])
+        return out
+
+    return judge
+
+
+def _piece_record(comps: Components, c: int) -> dict:
+    return {"volume_mm3": float(comps.volume_mm3[c]), "faces": int(comps.faces[c]),
+            "bbox_mm": {"min": comps.lo_mm[c].tolist(), "max": comps.hi_mm[c].tolist()},
+            "elongation": float(comps.elongation[c])}
+
+
+def judged_records(comps: Components, records: dict, kept: bool) -> list[dict]:
+    """The pieces the rule judged (``records``: :func:`judge_pieces`' evidence by piece) and
+    kept (or removed), largest first: :func:`_piece_record` with the evidence and the
+    verdict (``why``); the thumbnail stays an array (``thumbnail``) until it is written."""
+    chosen = [c for c, ev in records.items() if bool(ev["kept"]) == kept]
+    chosen.sort(key=lambda c: (-comps.volume_mm3[c], c))
+    return [{**_piece_record(comps, c), **{k: v for k, v in records[c].items() if k != "kept"}}
+            for c in chosen[:REPORT_PIECES]]
+
+
+def island_report(comps: Components, keep: np.ndarray, spared: np.ndarray, floor_mm3: float,
+                  records: dict | None = None) -> dict:
+    """The clean-up's report of the pieces ``keep`` keeps (``spared``: kept by the rule).
 
     Parameters
     ----------
@@ -751,49 +810,64 @@ def island_report(comps: Components, keep: np.ndarray, spared: np.ndarray, floor
         Per piece, from :func:`classify_islands`.
     floor_mm3 : float
         The volume floor applied (mm³).
+    records : dict, optional
+        The evidence of the pieces the rule judged (:func:`judge_pieces`).
 
     Returns
     -------
     dict
         ``components``, ``kept``, ``removed``, ``kept_elongated`` (pieces below the floors
-        kept for their shape), ``kept_mm3``, ``largest_kept_mm3``, ``removed_mm3``,
-        ``floor_mm3`` and ``largest_removed`` (up to ``REPORT_PIECES``, largest first:
-        ``volume_mm3``, ``faces``, ``bbox_mm`` ``{"min", "max"}``, ``elongation``).
+        kept by the rule), ``kept_mm3``, ``largest_kept_mm3``, ``removed_mm3``,
+        ``floor_mm3``, ``largest_removed`` (up to ``REPORT_PIECES``, largest first:
+        ``volume_mm3``, ``faces``, ``bbox_mm`` ``{"min", "max"}``, ``elongation``), and
+        ``kept_by_rule`` / ``rejected_by_rule``: the pieces the rule judged and kept or
+        removed (:func:`judged_records`; ``rule``: ``evidence``, or ``shape`` when no
+        volume was there to judge by).
     """
+    records = records or {}
     gone = np.flatnonzero(~keep)
     order = gone[np.argsort(-comps.volume_mm3[gone], kind="stable")]
+    by_rule = judged_records(comps, records, True) if records else [
+        _piece_record(comps, int(c)) for c in np.flatnonzero(spared)[:REPORT_PIECES]]
     return {
         "components": int(comps.n), "kept": int(keep.sum()), "removed": int(len(gone)),
         "kept_elongated": int(spared.sum()), "kept_mm3": float(comps.volume_mm3[keep].sum()),
         "largest_kept_mm3": float(comps.volume_mm3[keep].max()),
         "removed_mm3": float(comps.volume_mm3[gone].sum()), "floor_mm3": floor_mm3,
-        "largest_removed": [{"volume_mm3": float(comps.volume_mm3[c]), "faces": int(comps.faces[c]),
-                             "bbox_mm": {"min": comps.lo_mm[c].tolist(), "max": comps.hi_mm[c].tolist()},
-                             "elongation": float(comps.elongation[c])} for c in order[:REPORT_PIECES]],
+        "largest_removed": [_piece_record(comps, int(c)) for c in order[:REPORT_PIECES]],
+        "rule": "evidence" if records or not spared.any() else "shape",
+        "kept_by_rule": by_rule, "rejected_by_rule": judged_records(comps, records, False),
     }
 
 
 def _log_islands(log, report: dict) -> None:
-    log.info("clean-up: %d components, kept %d (%d of them below the size floor %.3g mm³ but elongated), "
+    log.info("clean-up: %d components, kept %d (%d of them below the size floor %.3g mm³ but kept by the rule), "
              "removed %d enclosing %.4g mm³ in all (kept %.4g mm³)", report["components"], report["kept"],
              report["kept_elongated"], report["floor_mm3"], report["removed"], report["removed_mm3"],
              report["kept_mm3"])
     for r in report["largest_removed"][:3]:
         log.info("  removed island %.4g mm³, %d faces, bbox %s .. %s mm", r["volume_mm3"], r["faces"],
                  np.round(r["bbox_mm"]["min"], 3).tolist(), np.round(r["bbox_mm"]["max"], 3).tolist())
+    for label, key in (("kept", "kept_by_rule"), ("removed", "rejected_by_rule")):
+        for r in report[key]:
+            log.info("  %s by the rule: %.4g mm³ at %s .. %s mm: %s", label, r["volume_mm3"],
+                     np.round(r["bbox_mm"]["min"], 3).tolist(), np.round(r["bbox_mm"]["max"], 3).tolist(),
+                     r.get("why", "elongated (no volume to judge by)"))
 
 
 def split_islands(verts: np.ndarray, faces: np.ndarray, *, min_island_mm3: float = 0.0,
                   min_island_voxels: float = 0.0, voxel_mm3: float = 0.0, voxel_mm: float = 0.0,
                   min_island_faces: int = 0, min_island_fraction: float = 0.0, keep_largest: int = 0,
-                  keep_elongated: bool = True, log=None):
+                  keep_elongated: bool = True, view: VolumeView | None = None, log=None):
     """Split a mesh into the pieces kept and the islands removed, and say which.
 
     Components are found on the face-vertex graph (:func:`measure_components`). With
     ``keep_largest > 0`` the N largest are kept; otherwise a piece is removed when it
     encloses less than the floor of :func:`island_floor_mm3` or has fewer than
     ``min_island_faces`` faces (matrix speckle that passes the threshold makes many small
-    islands), unless it is a tube or spine (:func:`is_elongated`) and ``keep_elongated``.
+    islands), unless it is a tube or spine (:func:`is_elongated`), ``keep_elongated``, and
+    (given the ``view`` of the volume) the volume shows it is fossil
+    (:mod:`grindstack.pieces`: contrast against the matrix, steady cross-sections).
     The inner surface of a cavity is its own component (negative signed volume): a cavity
     below these sizes is filled.
 
@@ -811,12 +885,15 @@ def split_islands(verts: np.ndarray, faces: np.ndarray, *, min_island_mm3: float
     keep_largest : int
         Keep only the N largest components (0 = use the floors).
     keep_elongated : bool
-        Keep elongated pieces below the floors.
+        Keep elongated pieces below the floors (with ``view``: those the volume shows to be fossil).
+    view : VolumeView, optional
+        The volume the mesh was made from (None: the shape alone decides).
 
     Returns
     -------
     (kept_verts, kept_faces, removed_verts, removed_faces, report)
-        ``report``: :func:`island_report` (counts, volumes in mm³ and the largest pieces removed).
+        ``report``: :func:`island_report` (counts, volumes in mm³, the largest pieces removed
+        and the pieces the rule judged).
 
     Raises
     ------
@@ -826,8 +903,10 @@ def split_islands(verts: np.ndarray, faces: np.ndarray, *, min_island_mm3: float
     verts, faces = compact_mesh(np.asarray(verts, np.float64), np.asarray(faces))
     comps = measure_components(verts, faces)
     floor = island_floor_mm3(comps.volume_mm3, min_island_mm3, min_island_voxels, voxel_mm3, min_island_fraction)
+    records = {}
+    judge = judge_pieces(view, verts, faces, comps, float(view.spacing_mm_zyx[2]), records) if view else None
     keep, spared = classify_islands(comps, floor, min_island_faces=min_island_faces, keep_largest=keep_largest,
-                                    keep_elongated=keep_elongated, voxel_mm=voxel_mm)
+                                    keep_elongated=keep_elongated, voxel_mm=voxel_mm, judge=judge)
     if not keep.any():
         raise InputError(
             f"no component is left after removing islands below {floor:.3g} mm³ (min_island_voxels="
@@ -836,7 +915,7 @@ def split_islands(verts: np.ndarray, faces: np.ndarray, *, min_island_mm3: float
             f"{comps.volume_mm3.max():.3g} mm³ in {comps.faces.max()} faces); lower mesh.min_island_voxels / "
             "mesh.min_island_mm3 / mesh.min_island_faces or the threshold"
         )
-    report = island_report(comps, keep, spared, floor)
+    report = island_report(comps, keep, spared, floor, records)
     if log:
         _log_islands(log, report)
     kv, kf = compact_mesh(verts, faces[keep[comps.face_label]])
@@ -867,6 +946,28 @@ def boundary_occupancy(volume, threshold: float) -> dict[str, float]:
             count[key] += int(np.count_nonzero(face))
     size = {"z0": ny * nx, "z1": ny * nx, "y0": nz * nx, "y1": nz * nx, "x0": nz * ny, "x1": nz * ny}
     return {k: float(np.float64(count[k]) / size[k]) for k in count}
+
+
+KEPT_FAR_PX = 10.0  # a piece kept by the rule farther than this (in-plane px) from the body is a warning
+
+
+def kept_by_rule_check(islands: dict, figure: str | None) -> Check:
+    """The ``kept_by_rule`` check: how many pieces below the size floors the island rule
+    kept (:func:`split_islands`), each listed with its box (mm), evidence and thumbnail in
+    the stats; a warning when one lies farther than :data:`KEPT_FAR_PX` from the main body
+    or was kept by its shape alone (no volume to judge by), otherwise ok with the record."""
+    kept = islands.get("kept_by_rule", [])
+    far = [r for r in kept if r.get("body_distance_px", np.inf) > KEPT_FAR_PX]
+    where = "; ".join(f"{np.round(r['bbox_mm']['min'], 2).tolist()} .. {np.round(r['bbox_mm']['max'], 2).tolist()} mm"
+                      + (f" ({r['body_distance_px']:.0f} px from the body)" if "body_distance_px" in r else "")
+                      for r in kept)
+    bad = bool(far) or (bool(kept) and islands.get("rule") == "shape")
+    message = (f"{len(kept)} piece(s) below the size floors kept as thin tubes or spines: {where}" if kept else "")
+    c = check("mesh", "kept_by_rule", len(kept), f"kept pieces within {KEPT_FAR_PX:g} px of the body", unit="pieces",
+              bad=bad, level="warning", message=message,
+              fix="look at their thumbnails in the QC report (mesh/<recon>_pieces/); if they are not fossil, set "
+                  "mesh.keep_elongated: false or raise the threshold", figure=figure)
+    return c if bad or not kept else replace(c, message=message)  # ok: the decision stays on record
 
 
 BLOCK_FACE_SHARE = 0.5  # the mesh is the block when every face of the box is at least this much fossil
@@ -908,11 +1009,13 @@ def mesh_checks(stats: dict, islands: dict, occupancy: dict[str, float], *, clos
         f"{100 * REMOVED_PIECE_WARN:g} % of the largest", unit="pieces",
         bad=share > REMOVED_WARN_SHARE or big_share >= REMOVED_PIECE_WARN, level="warning",
         message=f"{islands['removed']} pieces below {islands['floor_mm3']:.3g} mm³ were removed, "
-                f"{islands['removed_mm3']:.3g} mm³ in all ({100 * share:.1f} % of the kept volume)"
+                f"{islands['removed_mm3']:.3g} mm³ in all ({100 * share:.1f} % of the kept volume; "
+                f"{islands.get('kept_elongated', 0)} below the floors kept by the rule)"
                 + (f"; the largest {big['volume_mm3']:.3g} mm³ at {np.round(big['bbox_mm']['min'], 2).tolist()} .. "
                    f"{np.round(big['bbox_mm']['max'], 2).tolist()} mm" if big else ""),
         fix="look at them in the removed-islands PLY; keep them with a lower mesh.min_island_voxels / "
             "min_island_fraction (sheet column min_island_voxels)", figure=figures.get("removed")))
+    out.append(kept_by_rule_check(islands, figures.get("pieces")))
     change = float(stats.get("smoothing", {}).get("volume_change_pct", 0.0))
     out.append(check("mesh", "smoothing_volume_change", round(change, 3), f"within ±{SMOOTH_WARN_PCT:g} %", unit="%",
                      bad=abs(change) > SMOOTH_WARN_PCT, level="warning",
@@ -1366,6 +1469,7 @@ def mesh_volume(
     """
     params = MeshParams() if params is None else params
     v, f, stats, _ = _mesh_pipeline([volume], threshold, spacing_um_zyx, params, log=log)
+    pop_thumbnails(stats["islands"])
     return v, f, stats
 
 
@@ -1378,10 +1482,11 @@ def _timed(timings: dict, key: str, step, *args, **kwargs):
 
 
 def _march_volume(holder: list, threshold: float, spacing_um_zyx, params: MeshParams, timings: dict, log=None):
-    """Steps 1 and 2 (average-down, marching cubes) on the volume popped from ``holder``,
-    which is released on return. Returns ``(verts, faces, spacing_mm_zyx, grey, occupancy)``:
-    the spacing of the volume meshed, the volume's :func:`grey_summary` and the meshed
-    volume's :func:`boundary_occupancy`."""
+    """Steps 1 and 2 (average-down, marching cubes) on the volume popped from ``holder``.
+    Returns ``(verts, faces, spacing_mm_zyx, grey, occupancy, view)``: the spacing of the
+    volume meshed, the volume's :func:`grey_summary`, the meshed volume's
+    :func:`boundary_occupancy` and its :class:`grindstack.pieces.VolumeView` (the only
+    reference left to the volume: the caller drops it after the clean-up)."""
     volume = holder.pop()
     f = int(params.downsample)
     spacing_mm = np.asarray(spacing_um_zyx, np.float64) / 1000.0
@@ -1390,14 +1495,18 @@ def _march_volume(holder: list, threshold: float, spacing_um_zyx, params: MeshPa
     spacing_ds = spacing_mm * f
     v, fc = _timed(timings, "marching_cubes_s", isosurface, vol, threshold, tuple(spacing_ds), params.close_boundary,
                    origin_mm_xyz=origin)
-    grey = grey_summary(volume)
+    sample, lo, hi = _grey_pass(volume, 2_000_000)
+    grey = summary_of_sample(sample, lo, hi)
+    # the matrix's spread in the volume meshed (an average-down lowers it)
+    spread = matrix_spread(sample if f == 1 else grey_sample(vol), threshold)
     occupancy = boundary_occupancy(vol, threshold)
-    del volume, vol  # the caller's reference (if any) is all that is left
+    view = VolumeView(vol, float(threshold), tuple(float(s) for s in spacing_ds), origin, spread)
+    del volume, vol, sample
     if len(fc) < MIN_FACES:
         raise _no_surface(grey, threshold, f"a tiny surface of {len(fc)} faces")
     if log:
         log.info("marching cubes: %d vertices, %d faces", len(v), len(fc))
-    return v, fc, spacing_ds, grey, occupancy
+    return v, fc, spacing_ds, grey, occupancy, view
 
 
 def smoothing_report(method: str, iterations: int, volume_before_mm3: float, volume_after_mm3: float) -> dict:
@@ -1434,13 +1543,15 @@ def _mesh_pipeline(holder: list, threshold: float, spacing_um_zyx, params: MeshP
             f"mesh.smooth_method must be one of {', '.join(SMOOTH_METHODS)}, not {params.smooth_method!r}"
         )
     timings = {}
-    v, fc, spacing_ds, grey, occupancy = _march_volume(holder, threshold, spacing_um_zyx, params, timings, log)
+    v, fc, spacing_ds, grey, occupancy, view = _march_volume(holder, threshold, spacing_um_zyx, params, timings, log)
     v, fc, rv, rf, islands = _timed(
         timings, "clean_s", split_islands, v, fc, min_island_mm3=params.min_island_mm3,
         min_island_voxels=params.min_island_voxels, voxel_mm3=float(np.prod(spacing_ds)),
         voxel_mm=float(np.max(spacing_ds)), min_island_faces=params.min_island_faces,
         min_island_fraction=params.min_island_fraction, keep_largest=params.keep_largest,
-        keep_elongated=params.keep_elongated, log=log)
+        keep_elongated=params.keep_elongated, view=view, log=log)
+    islands["matrix"] = view.spread
+    del view  # the volume's memory can go now
     if len(fc) < MIN_FACES:
         raise _no_surface(grey, threshold, f"only {len(fc)} faces after island removal")
     raw_volume = float(face_area_volume(v, fc)[1].sum())
@@ -1531,18 +1642,54 @@ def shift_to_registered_frame(verts: np.ndarray, removed_verts: np.ndarray, stat
     stats["origin_shift_mm_xyz"] = list(shift)
     if any(shift) and len(removed_verts):
         removed_verts = removed_verts + np.asarray(shift)
-    for r in stats["islands"]["largest_removed"]:
+    isl = stats["islands"]
+    for r in isl["largest_removed"] + isl.get("kept_by_rule", []) + isl.get("rejected_by_rule", []):
         for key in ("min", "max"):
             r["bbox_mm"][key] = (np.asarray(r["bbox_mm"][key]) + shift).tolist()
     return verts, removed_verts
 
 
+def pop_thumbnails(islands: dict) -> list[tuple[dict, np.ndarray]]:
+    """Take the thumbnails (RGB arrays) out of the pieces the rule judged in ``islands``
+    (:func:`island_report`): ``[(record, image), ...]``, kept pieces first."""
+    out = []
+    for r in islands.get("kept_by_rule", []) + islands.get("rejected_by_rule", []):
+        img = r.pop("thumbnail", None)
+        if img is not None:
+            out.append((r, img))
+    return out
+
+
+def write_piece_thumbnails(islands: dict, folder: Path) -> None:
+    """Write the thumbnail of every piece the rule judged (kept: ``kept_01.png``...,
+    removed: ``removed_01.png``...) into ``folder``, replaced whole (written beside it
+    first: a killed job leaves the old folder or none), and record each file's path in its
+    piece's ``thumbnail``."""
+    folder = Path(folder)
+    tmp = folder.with_name(folder.name + ".partial")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir(parents=True)
+    counts = {"kept": 0, "removed": 0}
+    kept_ids = {id(r) for r in islands.get("kept_by_rule", [])}
+    for r, img in pop_thumbnails(islands):
+        kind = "kept" if id(r) in kept_ids else "removed"
+        counts[kind] += 1
+        name = f"{kind}_{counts[kind]:02d}.png"
+        save_png(img, tmp / name)
+        r["thumbnail"] = str(folder / name)
+    if folder.exists():
+        shutil.rmtree(folder)
+    tmp.rename(folder)
+
+
 def _gate_mesh(stats: dict, close_boundary: bool, *, contact_png, removed_ply, specimen: str, qc_strict: bool,
-               qc_failed_dir, log=None) -> dict:
+               qc_failed_dir, pieces_dir=None, log=None) -> dict:
     """:func:`mesh_checks` of the mesh through :func:`grindstack.qc.gate` (raises when strict and failing)."""
     checks = mesh_checks(stats, stats["islands"], stats["box_occupancy"], close_boundary=close_boundary,
                          figures={"contact_sheet": str(contact_png) if contact_png else None,
-                                  "removed": str(removed_ply) if removed_ply else None})
+                                  "removed": str(removed_ply) if removed_ply else None,
+                                  "pieces": str(pieces_dir) if pieces_dir else None})
     return gate(checks, specimen=specimen, strict=qc_strict, log=log,
                 evidence=(Path(qc_failed_dir), []) if qc_failed_dir else None)
 
@@ -1595,7 +1742,8 @@ def mesh_specimen(
     volume_path: Path, threshold_json: Path, params: MeshParams | None = None, *,
     out_ply: Path, out_stl: Path, out_obj: Path, out_glb: Path, stats_json: Path, timing_json: Path | None = None,
     removed_ply: Path | None = None, contact_png: Path | None = None, qc_strict: bool = True,
-    qc_failed_dir: Path | None = None, specimen: str = "", volume_json: Path | None = None, log=None,
+    qc_failed_dir: Path | None = None, specimen: str = "", volume_json: Path | None = None,
+    pieces_dir: Path | None = None, log=None,
 ) -> dict:
     """Mesh a volume at the threshold in ``threshold_json``; write the mesh files and the
     stats JSON. Returns the stats. An OME-Zarr volume is read slab by slab (level 0,
@@ -1624,6 +1772,9 @@ def mesh_specimen(
         The volume's ``<recon>.json`` (its average-down places the mesh in the registered
         frame, :func:`grindstack.imaging.block_origin_mm`; required with an OME-Zarr, default
         beside a TIFF; a missing file = not averaged down).
+    pieces_dir : Path, optional
+        The folder of the thumbnails of the pieces the island rule judged
+        (:func:`write_piece_thumbnails`; their paths go into the stats); None: none written.
 
     Raises
     ------
@@ -1642,9 +1793,12 @@ def mesh_specimen(
         raise InputError(f"{volume_path} with {threshold_json}: {exc}") from None
     # an averaged-down volume's first voxel is at the centre of a block of registered voxels: into that frame
     v, rv = shift_to_registered_frame(v, rv, stats, block_origin_mm(volume_json, spacing_um))
+    if pieces_dir is not None:
+        write_piece_thumbnails(stats["islands"], pieces_dir)
+    pop_thumbnails(stats["islands"])
     stats["qc"] = _gate_mesh(stats, params.close_boundary, contact_png=contact_png, removed_ply=removed_ply,
                              specimen=specimen or volume_path.parent.parent.name, qc_strict=qc_strict,
-                             qc_failed_dir=qc_failed_dir, log=log)
+                             qc_failed_dir=qc_failed_dir, pieces_dir=pieces_dir, log=log)
     t = time.perf_counter()
     export_mesh(v, f, ply=out_ply, stl=out_stl, obj=out_obj, glb=out_glb, name=volume_name(volume_path))
     _write_side_files(rv, rf, removed_ply, qc_failed_dir)
