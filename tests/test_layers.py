@@ -18,7 +18,7 @@ LAYERS = [
     ("files", {"io", "tomo", "omezarr"}),
     ("foundations", {"params", "geometry", "imaging", "framing", "palette", "qc", "provenance", "config"}),
     ("mesh files", {"meshio"}),
-    ("stages", {"register", "video", "retouch", "volume", "tomo_volume", "mesh", "assemble", "simulate"}),
+    ("stages", {"register", "video", "retouch", "volume", "tomo_volume", "pieces", "mesh", "assemble", "simulate"}),
     ("outputs", {"render", "xray", "viewer", "fidelity"}),
     ("workflow", {"project", "rulekit", "__main__"}),
 ]

@@ -855,3 +855,92 @@ def test_meshing_an_omezarr_holds_a_slab_not_the_volume(tmp_path):
               f" x volume, {m['faces']} marching-cubes faces")
         assert m["faces"] > 10_000
         assert m["peak"] - m["base"] < 0.5 * volume + mesh, (f, (m["peak"] - m["base"]) / volume, mesh / volume)
+
+
+# ----------------------------------------------------------------------------- pieces kept by rule
+
+
+def _tube_and_speckle_chain(seed: int = 0) -> np.ndarray:
+    """A noisy matrix (80 ± 8) holding a body (a ball of radius 12 voxels, 220), a detached
+    thin tube (radius 1.6 voxels, through every slice, at column 44, 220, blurred by 0.6
+    voxel in the slice plane) and a speckle chain (a wandering line of voxels just above the
+    threshold 120, at 121..130: matrix speckle, not fossil) at column ~56, row ~10."""
+    from scipy import ndimage
+
+    rng = np.random.default_rng(seed)
+    shape = (40, 48, 64)
+    z, y, x = np.ogrid[: shape[0], : shape[1], : shape[2]]
+    ideal = ((z - 20) ** 2 + (y - 24) ** 2 + (x - 20) ** 2 <= 12**2) | ((y - 24 + 0 * z) ** 2 + (x - 44) ** 2 <= 1.6**2)
+    vol = 80 + 140 * ndimage.gaussian_filter(ideal.astype(float), (0, 0.6, 0.6)) + rng.normal(0, 8, shape)
+    cy, cx = 10.0, 56.0
+    for k in range(8, 32):
+        cy, cx = cy + rng.uniform(-0.7, 0.7), cx + rng.uniform(-0.7, 0.7)
+        j, i = int(round(cy)), int(round(cx))
+        vol[k, j, i] = rng.uniform(124, 130)
+        if rng.random() < 0.5:
+            vol[k, j, i + 1] = rng.uniform(121, 127)
+    return np.clip(np.round(vol), 0, 255).astype(np.uint8)
+
+
+def test_speckle_chain_removed_and_thin_tube_kept_by_rule_with_thumbnails(tmp_path):
+    """Both are long and thin and below the floors (1000 voxels); the volume tells them
+    apart: the tube's core is ~13 matrix sigmas above the threshold through all 40 slices
+    with a steady cross-section, the chain's < 1.5 sigma. The tube is kept and listed as kept
+    by the rule (box in mm, thumbnail, evidence), the chain removed (in the removed PLY) and
+    listed as rejected; the QC page shows both, escaped."""
+    from PIL import Image
+
+    from grindstack.qc import specimen_summary, write_report
+
+    vol = _tube_and_speckle_chain()
+    tif = tmp_path / "whole.tif"
+    write_volume_tiff(tif, vol, (1000.0, 1000.0, 1000.0))
+    (tmp_path / "threshold.json").write_text(json.dumps({"threshold": 120}))
+    out = {k: tmp_path / f"m.{k}" for k in ("ply", "stl", "obj", "glb")}
+    pieces = tmp_path / "whole_pieces"
+    st = M.mesh_specimen(tif, tmp_path / "threshold.json",
+                         MeshParams(min_island_voxels=1000, smooth_method="none", decimate_ratio=1.0),
+                         out_ply=out["ply"], out_stl=out["stl"], out_obj=out["obj"], out_glb=out["glb"],
+                         stats_json=tmp_path / "s.json", removed_ply=tmp_path / "r.ply", pieces_dir=pieces)
+    isl = st["islands"]
+    assert isl["matrix"]["median"] == pytest.approx(80, abs=1) and isl["matrix"]["sigma"] == pytest.approx(8, rel=0.1)
+    (tube,) = isl["kept_by_rule"]
+    assert isl["kept"] == 2 and isl["kept_elongated"] == 1
+    lo, hi = np.array(tube["bbox_mm"]["min"]), np.array(tube["bbox_mm"]["max"])
+    assert np.allclose((lo + hi)[:2] / 2, [44, 24], atol=0.5) and hi[2] - lo[2] > 39  # x, y mm; every slice
+    assert tube["contrast_sigma"] > 8 and tube["bins"] >= 38 and tube["cross_section_cv"] < 0.2
+    chain = isl["rejected_by_rule"][0]
+    assert chain["contrast_sigma"] < 1.5 and "too faint" in chain["why"]
+    assert np.allclose(np.array(chain["bbox_mm"]["min"])[:2], [56, 10], atol=3)
+    rv, _ = MIO.read_mesh(tmp_path / "r.ply")
+    assert np.any(np.all(np.abs(rv[:, :2] - np.array(chain["bbox_mm"]["min"])[:2]) < 2, axis=1))  # removed
+    assert not np.any(np.hypot(rv[:, 0] - 44, rv[:, 1] - 24) < 2)  # the tube is not among the removed
+    for p in (tube, chain):
+        with Image.open(p["thumbnail"]) as im:
+            assert im.size[1] >= 96 and Path(p["thumbnail"]).parent == pieces
+    checks = {c["name"]: c for c in st["qc"]}
+    assert checks["kept_by_rule"]["value"] == 1 and checks["kept_by_rule"]["level"] == "ok"
+    assert "kept as thin tubes" in checks["kept_by_rule"]["message"]
+    # qc.json lists them; the page shows their thumbnails, the text escaped
+    summary = specimen_summary("a<b", {"mesh whole": tmp_path / "s.json"}, {})
+    listed = summary["stages"]["mesh whole"]["pieces"]
+    assert [p["verdict"] for p in listed][:2] == ["kept", "removed"] and listed[0]["bbox_mm"] == tube["bbox_mm"]
+    listed[0]["why"] += " <script>"
+    write_report([summary], tmp_path / "qc.html")
+    page = (tmp_path / "qc.html").read_text()
+    assert page.count("data:image/png;base64") >= 2 and "&lt;script&gt;" in page and "<script>" not in page
+
+
+def test_piece_verdict_and_matrix_spread():
+    from grindstack import pieces as P
+
+    rng = np.random.default_rng(1)
+    spread = P.matrix_spread(np.concatenate([rng.normal(50, 5, 20000), np.full(500, 200.0)]), 100.0)
+    assert spread["median"] == pytest.approx(50, abs=0.3) and spread["sigma"] == pytest.approx(5, rel=0.05)
+    assert P.matrix_spread(np.zeros(100, np.uint8), 100)["sigma"] == 1.0  # a flat matrix: one grey step
+    ok = {"contrast_sigma": 4.0, "bins": 10, "cross_section_cv": 0.2, "body_distance_px": 40.0}
+    assert P.verdict(ok)[0]
+    assert not P.verdict({**ok, "contrast_sigma": 2.5})[0]  # faint, far from the body
+    assert P.verdict({**ok, "contrast_sigma": 2.5, "body_distance_px": 2.0})[0]  # faint, next to it
+    assert "not a steady tube" in P.verdict({**ok, "cross_section_cv": 0.9})[1]
+    assert not P.verdict({**ok, "bins": 2})[0]

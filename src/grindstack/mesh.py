@@ -855,6 +855,12 @@ def _log_islands(log, report: dict) -> None:
                      r.get("why", "elongated (no volume to judge by)"))
 
 
+def _largest_note(comps: Components) -> str:
+    return (f"(the largest of the {comps.n} components encloses {comps.volume_mm3.max():.3g} mm³ in "
+            f"{comps.faces.max()} faces); lower mesh.min_island_voxels / mesh.min_island_mm3 / "
+            "mesh.min_island_faces or the threshold")
+
+
 def split_islands(verts: np.ndarray, faces: np.ndarray, *, min_island_mm3: float = 0.0,
                   min_island_voxels: float = 0.0, voxel_mm3: float = 0.0, voxel_mm: float = 0.0,
                   min_island_faces: int = 0, min_island_fraction: float = 0.0, keep_largest: int = 0,
@@ -865,11 +871,9 @@ def split_islands(verts: np.ndarray, faces: np.ndarray, *, min_island_mm3: float
     ``keep_largest > 0`` the N largest are kept; otherwise a piece is removed when it
     encloses less than the floor of :func:`island_floor_mm3` or has fewer than
     ``min_island_faces`` faces (matrix speckle that passes the threshold makes many small
-    islands), unless it is a tube or spine (:func:`is_elongated`), ``keep_elongated``, and
-    (given the ``view`` of the volume) the volume shows it is fossil
-    (:mod:`grindstack.pieces`: contrast against the matrix, steady cross-sections).
-    The inner surface of a cavity is its own component (negative signed volume): a cavity
-    below these sizes is filled.
+    islands), unless it is a tube or spine (:func:`is_elongated`), ``keep_elongated``, and the
+    ``view`` of the volume shows it is fossil (:mod:`grindstack.pieces`). The inner surface of
+    a cavity is its own component (negative signed volume): a cavity below these sizes is filled.
 
     Parameters
     ----------
@@ -880,10 +884,8 @@ def split_islands(verts: np.ndarray, faces: np.ndarray, *, min_island_mm3: float
         volume); 0 turns a floor off.
     voxel_mm : float
         The largest voxel side (mm): a tube must be at least ``ELONGATED_MIN_VOXELS`` of them long.
-    min_island_faces : int
-        The face-count floor (0 = off).
-    keep_largest : int
-        Keep only the N largest components (0 = use the floors).
+    min_island_faces, keep_largest : int
+        The face-count floor (0 = off); keep only the N largest components (0 = use the floors).
     keep_elongated : bool
         Keep elongated pieces below the floors (with ``view``: those the volume shows to be fossil).
     view : VolumeView, optional
@@ -892,8 +894,7 @@ def split_islands(verts: np.ndarray, faces: np.ndarray, *, min_island_mm3: float
     Returns
     -------
     (kept_verts, kept_faces, removed_verts, removed_faces, report)
-        ``report``: :func:`island_report` (counts, volumes in mm³, the largest pieces removed
-        and the pieces the rule judged).
+        ``report``: :func:`island_report`.
 
     Raises
     ------
@@ -903,7 +904,7 @@ def split_islands(verts: np.ndarray, faces: np.ndarray, *, min_island_mm3: float
     verts, faces = compact_mesh(np.asarray(verts, np.float64), np.asarray(faces))
     comps = measure_components(verts, faces)
     floor = island_floor_mm3(comps.volume_mm3, min_island_mm3, min_island_voxels, voxel_mm3, min_island_fraction)
-    records = {}
+    records = {}  # the evidence of the pieces the rule judged (filled by the judge)
     judge = judge_pieces(view, verts, faces, comps, float(view.spacing_mm_zyx[2]), records) if view else None
     keep, spared = classify_islands(comps, floor, min_island_faces=min_island_faces, keep_largest=keep_largest,
                                     keep_elongated=keep_elongated, voxel_mm=voxel_mm, judge=judge)
@@ -911,10 +912,7 @@ def split_islands(verts: np.ndarray, faces: np.ndarray, *, min_island_mm3: float
         raise InputError(
             f"no component is left after removing islands below {floor:.3g} mm³ (min_island_voxels="
             f"{min_island_voxels:g}, min_island_mm3={min_island_mm3:g}, min_island_fraction={min_island_fraction:g}) "
-            f"/ min_island_faces={min_island_faces} (the largest of the {comps.n} components encloses "
-            f"{comps.volume_mm3.max():.3g} mm³ in {comps.faces.max()} faces); lower mesh.min_island_voxels / "
-            "mesh.min_island_mm3 / mesh.min_island_faces or the threshold"
-        )
+            f"/ min_island_faces={min_island_faces} " + _largest_note(comps))
     report = island_report(comps, keep, spared, floor, records)
     if log:
         _log_islands(log, report)
@@ -1758,29 +1756,24 @@ def mesh_specimen(
     out_ply, out_stl, out_obj, out_glb : Path
         The mesh as PLY, STL, OBJ (mm) and GLB (metres via node scale).
     stats_json, timing_json : Path
-        The stats (only what the inputs determine: byte-identical run to run) and the
-        seconds each step took (``{"timings_s": ...}``; also in the returned ``timings_s``).
-    removed_ply : Path, optional
-        The islands removed by the clean-up (same frame; an empty PLY when none).
+        The stats (byte-identical run to run) and the seconds each step took (``{"timings_s": ...}``).
+    removed_ply, pieces_dir : Path, optional
+        The islands removed by the clean-up (same frame; an empty PLY when none), and the
+        thumbnails of the pieces the island rule judged (:func:`write_piece_thumbnails`).
     contact_png : Path, optional
         The contact sheet the QC points to.
     qc_strict, qc_failed_dir, specimen
-        :func:`mesh_checks` go through :func:`grindstack.qc.gate` (stored under ``"qc"``):
-        strict, a mesh that is the block stops here, before anything is written, and the
-        checks go to ``qc_failed_dir``; ``specimen`` names it (default: from the path).
+        :func:`mesh_checks` go through :func:`grindstack.qc.gate` (under ``"qc"``): strict, a mesh that is the
+        block stops here, the checks go to ``qc_failed_dir``; ``specimen`` names it (default: from the path).
     volume_json : Path, optional
         The volume's ``<recon>.json`` (its average-down places the mesh in the registered
         frame, :func:`grindstack.imaging.block_origin_mm`; required with an OME-Zarr, default
         beside a TIFF; a missing file = not averaged down).
-    pieces_dir : Path, optional
-        The folder of the thumbnails of the pieces the island rule judged
-        (:func:`write_piece_thumbnails`; their paths go into the stats); None: none written.
 
     Raises
     ------
     InputError
-        Naming the files when the threshold gives no usable surface (with the volume's grey
-        levels and a suggested threshold).
+        Naming the files when the threshold gives no usable surface (grey levels, a suggestion).
     """
     params = MeshParams() if params is None else params
     t0 = time.perf_counter()
@@ -1793,9 +1786,7 @@ def mesh_specimen(
         raise InputError(f"{volume_path} with {threshold_json}: {exc}") from None
     # an averaged-down volume's first voxel is at the centre of a block of registered voxels: into that frame
     v, rv = shift_to_registered_frame(v, rv, stats, block_origin_mm(volume_json, spacing_um))
-    if pieces_dir is not None:
-        write_piece_thumbnails(stats["islands"], pieces_dir)
-    pop_thumbnails(stats["islands"])
+    write_piece_thumbnails(stats["islands"], pieces_dir) if pieces_dir is not None else pop_thumbnails(stats["islands"])
     stats["qc"] = _gate_mesh(stats, params.close_boundary, contact_png=contact_png, removed_ply=removed_ply,
                              specimen=specimen or volume_path.parent.parent.name, qc_strict=qc_strict,
                              qc_failed_dir=qc_failed_dir, pieces_dir=pieces_dir, log=log)

@@ -191,12 +191,37 @@ def specimen_summary(specimen: str, stage_jsons: dict[str, Path], figures: dict[
         checks = doc.get("qc", [])
         level = max((c["level"] for c in checks), key=LEVELS.index, default="ok")
         stages[label] = {"file": str(path), "level": level, "checks": checks}
+        pieces = judged_pieces(doc.get("islands") or {})
+        if pieces:
+            stages[label]["pieces"] = pieces
         worst = max(worst, level, key=LEVELS.index)
     return {"specimen": specimen, "level": worst, "stages": stages,
             "figures": {k: str(v) for k, v in figures.items()}}
 
 
 _COLOURS = {"ok": "#2e7d32", "warning": "#f9a825", "error": "#c62828"}
+_PIECE_KEYS = ("bbox_mm", "volume_mm3", "faces", "contrast_sigma", "bins", "cross_section_cv", "body_distance_px",
+               "why", "thumbnail")
+
+
+def judged_pieces(islands: dict) -> list[dict]:
+    """The pieces a mesh's island rule judged (its stats' ``islands``: ``kept_by_rule`` and
+    ``rejected_by_rule``), each with ``verdict`` (``kept``/``removed``), its box (mm), its
+    evidence and its thumbnail's path, for ``qc.json`` and the page."""
+    out = []
+    for key, verdict in (("kept_by_rule", "kept"), ("rejected_by_rule", "removed")):
+        for r in islands.get(key, []):
+            out.append({"verdict": verdict, **{k: r[k] for k in _PIECE_KEYS if k in r}})
+    return out
+
+
+def _piece_html(label: str, p: dict) -> str:
+    """One judged piece on the page: its thumbnail and an escaped caption (verdict, box, why)."""
+    box = p.get("bbox_mm", {})
+    where = " .. ".join(str(np.round(box[k], 2).tolist()) for k in ("min", "max") if k in box)
+    text = f"{label}: {p['verdict']} by the island rule, {where} mm: {p.get('why', 'elongated')}"
+    img = _thumb(Path(p["thumbnail"]), 160) if p.get("thumbnail") else ""
+    return f'<div class="piece {html.escape(p["verdict"])}">{img}<p>{html.escape(text)}</p></div>'
 
 
 def _thumb(path: Path, max_px: int = 360) -> str:
@@ -242,12 +267,15 @@ def write_report(summaries: list[dict], out_html: Path) -> None:
                         text += " (qc.strict is false: the run went on)"
                     fixes.append(f'<li class="{c["level"]}"><b>{html.escape(label)}</b>: {html.escape(text)}</li>')
         thumbs = "".join(_thumb(Path(p)) for p in s["figures"].values())
+        pieces = "".join(_piece_html(label, p) for label, st in s["stages"].items() for p in st.get("pieces", []))
         rows.append(
             f'<section><h2><span class="light big" style="background:{_COLOURS[s["level"]]}"></span>'
             f'{html.escape(s["specimen"])}</h2><div class="lights">{"".join(lights)}</div>'
             f'<ul class="fixes">{"".join(fixes)}'
             f'{"" if s["level"] != "ok" else "<li class=ok>no warnings or errors</li>"}</ul>'
-            f'<div class="thumbs">{thumbs}</div></section>'
+            f'<div class="thumbs">{thumbs}</div>'
+            + (f'<h3>Pieces below the size floors judged by the island rule</h3><div class="pieces">{pieces}</div>'
+               if pieces else "") + '</section>'
         )
     page = f"""<!doctype html>
 <html lang="en"><head><meta charset="utf-8"><title>grindstack QC report</title>
@@ -260,6 +288,8 @@ section {{ border-top: 1px solid #ccc; padding: 0.6em 0; }}
 .lab {{ font-size: 0.8em; display: inline-block; }}
 .fixes li.error {{ color: #c62828; }} .fixes li.warning {{ color: #8d6e00; }} .fixes li.ok {{ color: #2e7d32; }}
 .thumbs {{ display: flex; flex-wrap: wrap; gap: 0.6em; }}
+.pieces {{ display: flex; flex-wrap: wrap; gap: 0.8em; }}
+.piece {{ max-width: 22em; font-size: 0.8em; }} .piece.kept p {{ color: #8d6e00; }} .piece.removed p {{ color: #555; }}
 figure {{ margin: 0; }} figcaption {{ font-size: 0.75em; color: #555; }}
 .missing {{ font-size: 0.8em; color: #777; border: 1px dashed #aaa; padding: 1em; }}
 </style></head><body>

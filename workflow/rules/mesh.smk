@@ -23,6 +23,8 @@ rule mesh:
         ),
         timing=f"{RES}/{{specimen}}/mesh/{{recon}}_timing.json",
         removed=f"{RES}/{{specimen}}/mesh/{{recon}}_removed.ply",
+        # thumbnails of the pieces the island rule judged (listed in the stats and the QC report)
+        pieces=directory(f"{RES}/{{specimen}}/mesh/{{recon}}_pieces"),
         provenance=f"{RES}/{{specimen}}/mesh/{{recon}}.provenance.json",
     params:
         mesh=lambda wc: PARAMS[wc.specimen]["mesh"],

@@ -21,6 +21,7 @@ with rule_run(snakemake, "mesh") as log:
         stats_json=Path(out.stats),
         timing_json=Path(out.timing),
         removed_ply=Path(out.removed),
+        pieces_dir=Path(out.pieces),
         contact_png=Path(snakemake.input.contact),
         qc_strict=p.qc["strict"],
         qc_failed_dir=Path(p.qc_failed_dir),
