@@ -1032,6 +1032,9 @@ def mesh_checks(stats: dict, islands: dict, occupancy: dict[str, float], *, clos
 # ----------------------------------------------------------------------------- smoothing
 
 
+SMOOTH_MAX_SHIFT_VOXELS = 0.25  # the pipeline's smoothing moves no vertex further than this (smallest voxel side)
+
+
 def smooth_mesh(
     verts: np.ndarray,
     faces: np.ndarray,
@@ -1040,12 +1043,20 @@ def smooth_mesh(
     iterations: int = 10,
     taubin_lambda: float = 0.5,
     taubin_mu: float = -0.53,
+    max_shift_mm: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Shrink-free smoothing with pymeshlab: ``taubin`` (λ|μ smoothing,
     ``apply_coord_taubin_smoothing``, ``iterations`` λ/μ step pairs) or ``hc`` (HC
     Laplacian, ``apply_coord_hc_laplacian_smoothing``, applied ``iterations`` times), or
     ``none``. Faces are unchanged; the enclosed volume changes by well under 1 % for
     voxel-scale staircase removal (checked in the tests).
+
+    With ``max_shift_mm`` > 0 the smoothing is constrained: no vertex ends further than
+    that from where marching cubes put it (Taubin: after every λ/μ step pair, so the
+    surface relaxes within the band; HC: at the end). Marching cubes' vertices lie on
+    the true surface within a fraction of a voxel; unconstrained smoothing pulls thin
+    tubes and spine tips in by more than that (the pipeline uses
+    :data:`SMOOTH_MAX_SHIFT_VOXELS` of the smallest voxel side).
 
     Parameters
     ----------
@@ -1057,24 +1068,39 @@ def smooth_mesh(
         Passes (λ/μ step pairs for Taubin); 0 = none.
     taubin_lambda, taubin_mu : float
         Taubin's shrinking and inflating step factors.
+    max_shift_mm : float
+        Largest distance (mm) a vertex may move (0 = unconstrained).
     """
     if method not in SMOOTH_METHODS:
         raise InputError(f"mesh.smooth_method must be one of {', '.join(SMOOTH_METHODS)}, not {method!r}")
     if method == "none" or iterations <= 0:
         return verts, faces
     if method == "taubin":
-        return _taubin(verts, faces, taubin_lambda, taubin_mu, int(iterations)), np.asarray(faces)
+        return _taubin(verts, faces, taubin_lambda, taubin_mu, int(iterations), max_shift_mm), np.asarray(faces)
     ms = _meshset(verts, faces)
     for _ in range(int(iterations)):
         ms.apply_coord_hc_laplacian_smoothing()
     m = ms.current_mesh()
-    return np.asarray(m.vertex_matrix(), np.float64), np.asarray(faces)
+    return clamp_shift(np.asarray(verts, np.float64), np.asarray(m.vertex_matrix(), np.float64),
+                       max_shift_mm), np.asarray(faces)
 
 
-def _taubin(verts, faces, lam: float, mu: float, steps: int) -> np.ndarray:
+def clamp_shift(start: np.ndarray, moved: np.ndarray, max_shift_mm: float) -> np.ndarray:
+    """``moved`` with every vertex's displacement from ``start`` shortened to at most
+    ``max_shift_mm`` (0 = unchanged), in place."""
+    if max_shift_mm and max_shift_mm > 0:
+        d = moved - start
+        n = np.sqrt(np.einsum("ij,ij->i", d, d))
+        far = n > max_shift_mm
+        moved[far] = start[far] + d[far] * (max_shift_mm / n[far])[:, None]
+    return moved
+
+
+def _taubin(verts, faces, lam: float, mu: float, steps: int, max_shift_mm: float = 0.0) -> np.ndarray:
     """Taubin λ|μ smoothing with the uniform umbrella operator, as pymeshlab's
     ``apply_coord_taubin_smoothing`` (same result, checked in the tests) but with a scipy
-    sparse matrix: about 10x faster and without a pymeshlab copy of a big mesh."""
+    sparse matrix: about 10x faster and without a pymeshlab copy of a big mesh; with
+    ``max_shift_mm`` the vertices are held within that of their start (:func:`clamp_shift`)."""
     n = len(verts)
     f = np.asarray(faces, np.int64)
     rows = np.concatenate([f[:, 0], f[:, 1], f[:, 2]])
@@ -1085,10 +1111,12 @@ def _taubin(verts, faces, lam: float, mu: float, steps: int) -> np.ndarray:
     deg = np.asarray(adj.sum(axis=1)).reshape(-1)
     deg[deg == 0] = 1.0
     w = (diags(1.0 / deg) @ adj).tocsr()
-    v = np.array(verts, np.float64)
+    start = np.asarray(verts, np.float64)
+    v = start.copy()
     for _ in range(steps):
         v += lam * (w @ v - v)
         v += mu * (w @ v - v)
+        clamp_shift(start, v, max_shift_mm)
     return v
 
 
@@ -1436,6 +1464,45 @@ def decimate_mesh(verts: np.ndarray, faces: np.ndarray, *, ratio: float = 0.25, 
     return dv, df, dev
 
 
+DECIMATE_MAX_MEAN_VOXELS = 0.08  # decimation may move the surface by this much on average (smallest voxel side)...
+DECIMATE_RETRIES = 2  # ... else it keeps twice the faces, at most this many times (0.25 -> 0.5 -> 1)
+
+
+def bounded_decimate(verts: np.ndarray, faces: np.ndarray, *, ratio: float = 0.25, target_faces: int = 0,
+                     max_mean_mm: float = 0.0, log=None) -> tuple[np.ndarray, np.ndarray, dict]:
+    """:func:`decimate_mesh` with an error bound: when the surface deviation it measures
+    (mean, original vertices to the decimated surface) exceeds ``max_mean_mm``, the mesh is
+    decimated again from the original to twice the faces kept, at most
+    :data:`DECIMATE_RETRIES` times (the last: no decimation). The deviation gains
+    ``bound_mm`` and ``targets`` (the face counts tried).
+
+    Parameters
+    ----------
+    verts, faces : ndarray
+        The mesh (mm).
+    ratio, target_faces
+        As :func:`decimate_mesh`.
+    max_mean_mm : float
+        Largest mean deviation (mm) accepted (0 = no bound).
+    log : logging.Logger, optional
+    """
+    n = len(faces)
+    target = decimation_target(n, ratio, target_faces)
+    targets = []
+    for attempt in range(DECIMATE_RETRIES + 1):
+        targets.append(int(target))
+        dv, df, dev = decimate_mesh(verts, faces, target_faces=target if target < n else 0,
+                                    ratio=1.0 if target >= n else ratio, log=log)
+        if not max_mean_mm or dev["mean_mm"] <= max_mean_mm or target >= n:
+            break
+        if log:
+            log.info("decimation to %d faces moved the surface by %.3g mm on average (> %.3g mm): keeping more faces",
+                     len(df), dev["mean_mm"], max_mean_mm)
+        target = n if attempt + 1 == DECIMATE_RETRIES else min(n, 2 * target)
+    dev.update(bound_mm=float(max_mean_mm), targets=targets)
+    return dv, df, dev
+
+
 # ----------------------------------------------------------------------------- export
 
 
@@ -1554,10 +1621,11 @@ def _mesh_pipeline(holder: list, threshold: float, spacing_um_zyx, params: MeshP
         raise _no_surface(grey, threshold, f"only {len(fc)} faces after island removal")
     raw_volume = float(face_area_volume(v, fc)[1].sum())
     v, fc = _timed(timings, "smooth_s", smooth_mesh, v, fc, method=params.smooth_method,
-                   iterations=params.smooth_iterations)
+                   iterations=params.smooth_iterations, max_shift_mm=SMOOTH_MAX_SHIFT_VOXELS * float(spacing_ds.min()))
     smooth_volume = float(face_area_volume(v, fc)[1].sum())
-    v, fc, dev = _timed(timings, "decimate_s", decimate_mesh, v, fc, ratio=params.decimate_ratio,
-                        target_faces=params.decimate_faces, log=log)
+    v, fc, dev = _timed(timings, "decimate_s", bounded_decimate, v, fc, ratio=params.decimate_ratio,
+                        target_faces=params.decimate_faces,
+                        max_mean_mm=DECIMATE_MAX_MEAN_VOXELS * float(spacing_ds.min()), log=log)
     stats = _timed(timings, "stats_s", mesh_stats, v, fc)
     stats.update(
         threshold=float(threshold),
