@@ -77,12 +77,17 @@ mesh:
   min_island_fraction: 0.002  # ... and islands below this fraction of the largest one's volume
                           # (matrix speckle above the threshold; 0 = off)
   keep_elongated: true    # pieces > 6x longer than thick (detached spines, thin tubes) are kept
-                          # whatever their size; removed islands go to <recon>_removed.ply
+                          # below the floors when the volume shows fossil contrast and steady
+                          # cross-sections (listed in the QC report with thumbnails);
+                          # removed islands go to <recon>_removed.ply
   close_boundary: true    # cap the surface where it meets the volume boundary
   smooth_method: taubin   # taubin | hc | none
   smooth_iterations: 10
+  smooth_max_shift_voxels: 0.25  # no vertex moves further than this from marching cubes (0 = off)
   decimate_ratio: 0.25    # fraction of faces kept (ignored if decimate_faces > 0)
   decimate_faces: 0
+  decimate_max_mean_voxels: 0.08  # error bound: keep twice the faces when decimation moves the
+                          # surface further than this on average (at most twice; 0 = off)
 
 # Part/counterpart assemblies:
 # assemblies:

@@ -180,7 +180,8 @@ def test_simulator_truth_surface_and_spines(simulated_whole):
     assert st["watertight"]
 
     phantom = phantom_from_json(json.loads((simulated_whole.parent / "simulation.json").read_text())["phantom"])
-    v10, f10, st10 = M.mesh_volume(vol, 100, (40.0, 40.0, 40.0), MeshParams(decimate_ratio=0.10))
+    v10, f10, st10 = M.mesh_volume(vol, 100, (40.0, 40.0, 40.0),
+                                   MeshParams(decimate_ratio=0.10, decimate_max_mean_voxels=0.0))  # no bound
     assert st10["faces"] <= 0.11 * st10["decimation"]["faces_before"] and st10["watertight"]
     n, flab = M.connected_components(v10, f10)
     vlab = np.zeros(len(v10), np.int64)
@@ -944,3 +945,45 @@ def test_piece_verdict_and_matrix_spread():
     assert P.verdict({**ok, "contrast_sigma": 2.5, "body_distance_px": 2.0})[0]  # faint, next to it
     assert "not a steady tube" in P.verdict({**ok, "cross_section_cv": 0.9})[1]
     assert not P.verdict({**ok, "bins": 2})[0]
+
+
+# ----------------------------------------------------------------------------- smoothing and decimation fidelity
+
+
+def _ball_and_thin_spine_sdf(z_mm, y_mm, x_mm):
+    """Signed distance (mm) of a ball (radius 0.22 mm) with a thin spine (radius 0.0192 mm =
+    1.6 px of 12 µm) sticking out along x, the union of the two."""
+    ball = np.sqrt((x_mm - 0.30) ** 2 + (y_mm - 0.29) ** 2 + (z_mm - 0.36) ** 2) - 0.22
+    along = np.clip(x_mm, 0.30, 0.70)
+    spine = np.sqrt((x_mm - along) ** 2 + (y_mm - 0.29) ** 2 + (z_mm - 0.36) ** 2) - 0.0192
+    return np.minimum(ball, spine)
+
+
+def test_smoothing_and_decimation_keep_marching_cubes_fidelity():
+    """12 µm pixels, 30 µm slices (2.5 px): each slice is the shape's cross-section blurred
+    in the slice plane (a staircase across slices, as photographed). The shipped smoothing
+    (Taubin, at most 0.25 voxel per vertex) and decimation (to 25 % under the 0.08-voxel
+    bound) add at most 0.1 px (in-plane pixels) to raw marching cubes' mean distance from
+    the analytic surface, either way; no vertex moves more than the bound."""
+    from scipy import ndimage
+
+    from grindstack.fidelity import compare_surfaces
+
+    px, dz = 0.012, 0.030
+    z, y, x = np.ogrid[:24, :48, :64]
+    ideal = _ball_and_thin_spine_sdf(z * dz, y * px, x * px) < 0
+    vol = np.round(40 + 160 * ndimage.gaussian_filter(ideal.astype(float), (0, 0.7, 0.7))).astype(np.uint8)
+    zf, yf, xf = np.ogrid[:24 * 5, :48 * 2, :64 * 2]  # the truth: the analytic surface on a finer grid
+    tv, tf = M.isosurface(-_ball_and_thin_spine_sdf(zf * dz / 5, yf * px / 2, xf * px / 2), 0.0,
+                          (dz / 5, px / 2, px / 2))
+    p = MeshParams()
+    rv, rf = M.isosurface(vol, 120, (dz, px, px))
+    sv, sf = M.smooth_mesh(rv, rf, max_shift_mm=p.smooth_max_shift_voxels * px)
+    assert np.linalg.norm(sv - rv, axis=1).max() <= p.smooth_max_shift_voxels * px * (1 + 1e-9)
+    dv, df, dev = M.bounded_decimate(sv, sf, ratio=p.decimate_ratio, max_mean_mm=p.decimate_max_mean_voxels * px)
+    assert dev["mean_mm"] <= p.decimate_max_mean_voxels * px and len(df) < 0.6 * len(rf)
+    raw = compare_surfaces(rv, rf, tv, tf, px)
+    out = compare_surfaces(dv, df, tv, tf, px)
+    for way in ("mesh_to_truth", "truth_to_mesh"):
+        assert raw[way]["mean_px"] < 0.6, raw[way]
+        assert out[way]["mean_px"] - raw[way]["mean_px"] <= 0.1, (way, raw[way], out[way])

@@ -211,11 +211,15 @@ def stage_meshes(volume: np.ndarray, threshold: float, spacing_um_zyx, params: M
     kv, kf, _, _, _ = M.split_islands(
         v, fc, min_island_mm3=p.min_island_mm3, min_island_voxels=p.min_island_voxels,
         voxel_mm3=float(np.prod(spacing)), voxel_mm=float(np.max(spacing)), min_island_faces=p.min_island_faces,
-        min_island_fraction=p.min_island_fraction, keep_largest=p.keep_largest, keep_elongated=p.keep_elongated)
+        min_island_fraction=p.min_island_fraction, keep_largest=p.keep_largest, keep_elongated=p.keep_elongated,
+        view=M.volume_view(vol, threshold, spacing, origin))
     out["islands"] = (kv, kf)
-    sv, sf = M.smooth_mesh(kv, kf, method=p.smooth_method, iterations=p.smooth_iterations)
+    vox = float(spacing.min())  # the pipeline's bounds on smoothing and decimation (grindstack.mesh)
+    sv, sf = M.smooth_mesh(kv, kf, method=p.smooth_method, iterations=p.smooth_iterations,
+                           max_shift_mm=p.smooth_max_shift_voxels * vox)
     out["smoothed"] = (sv, sf)
-    dv, df, _ = M.decimate_mesh(sv, sf, ratio=p.decimate_ratio, target_faces=p.decimate_faces, measure=False)
+    dv, df, _ = M.bounded_decimate(sv, sf, ratio=p.decimate_ratio, target_faces=p.decimate_faces,
+                                   max_mean_mm=p.decimate_max_mean_voxels * vox)
     out["decimated"] = (dv, df)
     return out
 

@@ -1032,9 +1032,6 @@ def mesh_checks(stats: dict, islands: dict, occupancy: dict[str, float], *, clos
 # ----------------------------------------------------------------------------- smoothing
 
 
-SMOOTH_MAX_SHIFT_VOXELS = 0.25  # the pipeline's smoothing moves no vertex further than this (smallest voxel side)
-
-
 def smooth_mesh(
     verts: np.ndarray,
     faces: np.ndarray,
@@ -1055,8 +1052,8 @@ def smooth_mesh(
     that from where marching cubes put it (Taubin: after every λ/μ step pair, so the
     surface relaxes within the band; HC: at the end). Marching cubes' vertices lie on
     the true surface within a fraction of a voxel; unconstrained smoothing pulls thin
-    tubes and spine tips in by more than that (the pipeline uses
-    :data:`SMOOTH_MAX_SHIFT_VOXELS` of the smallest voxel side).
+    tubes and spine tips in by more than that (the pipeline uses ``mesh.smooth_max_shift_voxels``
+    of the smallest voxel side).
 
     Parameters
     ----------
@@ -1464,8 +1461,7 @@ def decimate_mesh(verts: np.ndarray, faces: np.ndarray, *, ratio: float = 0.25, 
     return dv, df, dev
 
 
-DECIMATE_MAX_MEAN_VOXELS = 0.08  # decimation may move the surface by this much on average (smallest voxel side)...
-DECIMATE_RETRIES = 2  # ... else it keeps twice the faces, at most this many times (0.25 -> 0.5 -> 1)
+DECIMATE_RETRIES = 2  # beyond its error bound decimation keeps twice the faces, at most this often (0.25 -> 0.5 -> 1)
 
 
 def bounded_decimate(verts: np.ndarray, faces: np.ndarray, *, ratio: float = 0.25, target_faces: int = 0,
@@ -1546,6 +1542,14 @@ def _timed(timings: dict, key: str, step, *args, **kwargs):
     return out
 
 
+def volume_view(volume, threshold: float, spacing_mm_zyx, origin_mm_xyz, sample=None) -> VolumeView:
+    """The :class:`grindstack.pieces.VolumeView` of a meshed volume, for :func:`split_islands`:
+    the matrix's spread from ``sample`` (voxels of it) or from :func:`grey_sample`."""
+    spread = matrix_spread(grey_sample(volume) if sample is None else sample, threshold)
+    return VolumeView(volume, float(threshold), tuple(float(s) for s in spacing_mm_zyx),
+                      tuple(float(o) for o in origin_mm_xyz), spread)
+
+
 def _march_volume(holder: list, threshold: float, spacing_um_zyx, params: MeshParams, timings: dict, log=None):
     """Steps 1 and 2 (average-down, marching cubes) on the volume popped from ``holder``.
     Returns ``(verts, faces, spacing_mm_zyx, grey, occupancy, view)``: the spacing of the
@@ -1562,10 +1566,9 @@ def _march_volume(holder: list, threshold: float, spacing_um_zyx, params: MeshPa
                    origin_mm_xyz=origin)
     sample, lo, hi = _grey_pass(volume, 2_000_000)
     grey = summary_of_sample(sample, lo, hi)
-    # the matrix's spread in the volume meshed (an average-down lowers it)
-    spread = matrix_spread(sample if f == 1 else grey_sample(vol), threshold)
     occupancy = boundary_occupancy(vol, threshold)
-    view = VolumeView(vol, float(threshold), tuple(float(s) for s in spacing_ds), origin, spread)
+    # the matrix's spread in the volume meshed (an average-down lowers it)
+    view = volume_view(vol, threshold, spacing_ds, origin, sample if f == 1 else None)
     del volume, vol, sample
     if len(fc) < MIN_FACES:
         raise _no_surface(grey, threshold, f"a tiny surface of {len(fc)} faces")
@@ -1621,11 +1624,12 @@ def _mesh_pipeline(holder: list, threshold: float, spacing_um_zyx, params: MeshP
         raise _no_surface(grey, threshold, f"only {len(fc)} faces after island removal")
     raw_volume = float(face_area_volume(v, fc)[1].sum())
     v, fc = _timed(timings, "smooth_s", smooth_mesh, v, fc, method=params.smooth_method,
-                   iterations=params.smooth_iterations, max_shift_mm=SMOOTH_MAX_SHIFT_VOXELS * float(spacing_ds.min()))
+                   iterations=params.smooth_iterations,
+                   max_shift_mm=float(params.smooth_max_shift_voxels) * float(spacing_ds.min()))
     smooth_volume = float(face_area_volume(v, fc)[1].sum())
     v, fc, dev = _timed(timings, "decimate_s", bounded_decimate, v, fc, ratio=params.decimate_ratio,
                         target_faces=params.decimate_faces,
-                        max_mean_mm=DECIMATE_MAX_MEAN_VOXELS * float(spacing_ds.min()), log=log)
+                        max_mean_mm=float(params.decimate_max_mean_voxels) * float(spacing_ds.min()), log=log)
     stats = _timed(timings, "stats_s", mesh_stats, v, fc)
     stats.update(
         threshold=float(threshold),

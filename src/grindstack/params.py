@@ -133,8 +133,9 @@ class MeshParams(StageParams):
         Remove islands enclosing less than this fraction (0..1) of the largest piece's volume;
         0 = off.
     keep_elongated : bool
-        Keep pieces more than 6 times longer than thick (a detached spine, a thin tube)
-        whatever their size (false: the size floors apply to them too).
+        Keep pieces more than 6 times longer than thick (a detached spine, a thin tube) below
+        the size floors when the volume shows they are fossil (:mod:`grindstack.pieces`;
+        false: the size floors apply to them too).
     close_boundary : bool
         Cap the surface where the fossil meets the first/last ground slice or the crop's sides
         (a watertight, printable mesh).
@@ -147,6 +148,11 @@ class MeshParams(StageParams):
         ``decimate_faces`` is 0.
     decimate_faces : int
         Decimate to this many triangles instead (0 = use ``decimate_ratio``).
+    smooth_max_shift_voxels : float
+        No vertex moves further than this (voxels of the smallest side) in the smoothing; 0 = unconstrained.
+    decimate_max_mean_voxels : float
+        Error bound of the decimation (mean deviation, voxels of the smallest side): beyond it
+        twice the faces are kept, at most twice; 0 = no bound.
     """
 
     section: ClassVar[str] = "mesh"
@@ -161,8 +167,10 @@ class MeshParams(StageParams):
     close_boundary: bool = True
     smooth_method: str = "taubin"
     smooth_iterations: int = 10
+    smooth_max_shift_voxels: float = 0.25
     decimate_ratio: float = 0.25
     decimate_faces: int = 0
+    decimate_max_mean_voxels: float = 0.08
 
 
 @dataclasses.dataclass(frozen=True)
