@@ -36,22 +36,25 @@ NEAR_CONTRAST_SIGMA = 2.0  # ... and a fainter one this far above it, when near 
 NEAR_BODY_PX = 3.0  # within this many in-plane pixels of the main body
 MIN_BINS = 3  # cross-sections (bins of the largest voxel side along its axis) a kept piece runs through
 MAX_CV = 0.5  # the inner cross-sections' area varies by at most this (coefficient of variation)
+SPREAD_SAMPLES = 200_000  # voxels of the sample the matrix's spread is measured on, at most
 THUMB_MARGIN_PX = 6  # voxels of context around a piece in its thumbnail
 THUMB_MIN_PX = 96  # the thumbnail's panels are enlarged (nearest) to at least this height
 
 
 def matrix_spread(sample: np.ndarray, threshold: float) -> dict:
-    """The matrix's grey level and spread from a sample of the volume's voxels: ``median``
-    and ``sigma`` (1.4826 x the median absolute deviation, a robust standard deviation) of
-    the voxels at or below ``threshold``; ``sigma`` is at least one grey step of an integer
+    """The matrix's grey level and spread from a sample of the volume's voxels (at most
+    :data:`SPREAD_SAMPLES` of them, a regular subsample): ``median`` and ``sigma`` (1.4826 x
+    the median absolute deviation, a robust standard deviation) of the voxels at or below
+    ``threshold``; ``sigma`` is at least one grey step of an integer
     volume (a flat synthetic matrix), or 1e-6 of the threshold's magnitude."""
-    s = np.asarray(sample, np.float64).reshape(-1)
+    s = np.asarray(sample).reshape(-1)
+    s = s[:: max(1, len(s) // SPREAD_SAMPLES)].astype(np.float32)  # a regular subsample is enough (memory)
     below = s[s <= threshold]
     below = below if len(below) >= 10 else s
     med = float(np.median(below)) if len(below) else 0.0
     mad = float(np.median(np.abs(below - med))) if len(below) else 0.0
     floor = 1.0 if np.issubdtype(np.asarray(sample).dtype, np.integer) else max(abs(float(threshold)), 1.0) * 1e-6
-    return {"median": med, "sigma": max(1.4826 * mad, floor), "samples": int(len(below)),
+    return {"median": med, "sigma": float(max(1.4826 * mad, floor)), "samples": int(len(below)),
             "method": "median and 1.4826 x MAD of the voxels at or below the threshold"}
 
 
