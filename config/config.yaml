@@ -83,7 +83,7 @@ mesh:
   close_boundary: true    # cap the surface where it meets the volume boundary
   smooth_method: taubin   # taubin | hc | none
   smooth_iterations: 10
-  smooth_max_shift_voxels: 0.25  # no vertex moves further than this from marching cubes (0 = off)
+  smooth_max_shift_voxels: 0  # > 0: no vertex moves further than this (voxels) from marching cubes
   decimate_ratio: 0.25    # fraction of faces kept (ignored if decimate_faces > 0)
   decimate_faces: 0
   decimate_max_mean_voxels: 0.08  # error bound: keep twice the faces when decimation moves the

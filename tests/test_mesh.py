@@ -962,9 +962,9 @@ def _ball_and_thin_spine_sdf(z_mm, y_mm, x_mm):
 def test_smoothing_and_decimation_keep_marching_cubes_fidelity():
     """12 µm pixels, 30 µm slices (2.5 px): each slice is the shape's cross-section blurred
     in the slice plane (a staircase across slices, as photographed). The shipped smoothing
-    (Taubin, at most 0.25 voxel per vertex) and decimation (to 25 % under the 0.08-voxel
-    bound) add at most 0.1 px (in-plane pixels) to raw marching cubes' mean distance from
-    the analytic surface, either way; no vertex moves more than the bound."""
+    (Taubin; and constrained to 0.25 voxel per vertex) and decimation (to 25 % under the
+    0.08-voxel bound) add at most 0.1 px (in-plane pixels) to raw marching cubes' mean
+    distance from the analytic surface, either way; no vertex moves more than the constraint."""
     from scipy import ndimage
 
     from grindstack.fidelity import compare_surfaces
@@ -978,12 +978,14 @@ def test_smoothing_and_decimation_keep_marching_cubes_fidelity():
                           (dz / 5, px / 2, px / 2))
     p = MeshParams()
     rv, rf = M.isosurface(vol, 120, (dz, px, px))
-    sv, sf = M.smooth_mesh(rv, rf, max_shift_mm=p.smooth_max_shift_voxels * px)
-    assert np.linalg.norm(sv - rv, axis=1).max() <= p.smooth_max_shift_voxels * px * (1 + 1e-9)
-    dv, df, dev = M.bounded_decimate(sv, sf, ratio=p.decimate_ratio, max_mean_mm=p.decimate_max_mean_voxels * px)
-    assert dev["mean_mm"] <= p.decimate_max_mean_voxels * px and len(df) < 0.6 * len(rf)
     raw = compare_surfaces(rv, rf, tv, tf, px)
-    out = compare_surfaces(dv, df, tv, tf, px)
-    for way in ("mesh_to_truth", "truth_to_mesh"):
-        assert raw[way]["mean_px"] < 0.6, raw[way]
-        assert out[way]["mean_px"] - raw[way]["mean_px"] <= 0.1, (way, raw[way], out[way])
+    for shift in (p.smooth_max_shift_voxels, 0.25):  # the shipped smoothing, and constrained
+        sv, sf = M.smooth_mesh(rv, rf, max_shift_mm=shift * px)
+        if shift:
+            assert np.linalg.norm(sv - rv, axis=1).max() <= shift * px * (1 + 1e-9)
+        dv, df, dev = M.bounded_decimate(sv, sf, ratio=p.decimate_ratio, max_mean_mm=p.decimate_max_mean_voxels * px)
+        assert dev["mean_mm"] <= p.decimate_max_mean_voxels * px and len(df) < 0.6 * len(rf)
+        out = compare_surfaces(dv, df, tv, tf, px)
+        for way in ("mesh_to_truth", "truth_to_mesh"):
+            assert raw[way]["mean_px"] < 0.6, raw[way]
+            assert out[way]["mean_px"] - raw[way]["mean_px"] <= 0.1, (shift, way, raw[way], out[way])

@@ -1416,7 +1416,7 @@ def decimate_mesh(verts: np.ndarray, faces: np.ndarray, *, ratio: float = 0.25, 
     repaired); ``quadric`` = pymeshlab ``meshing_decimation_quadric_edge_collapse`` with
     topology preservation (about 10x slower); ``auto`` (default) = ``fast``, and
     ``quadric`` instead when the input was closed and manifold but the repaired fast
-    result is not, or has more pieces (a printable mesh stays printable, a thin wire whole).
+    result is not (a printable mesh stays printable).
 
     Parameters
     ----------
@@ -1449,11 +1449,9 @@ def decimate_mesh(verts: np.ndarray, faces: np.ndarray, *, ratio: float = 0.25, 
         input_ok = _topology_ok(np.asarray(faces)) if method == "auto" else False
         dv, df, ok = _fast_decimate(verts, faces, target)
         used = "fast-simplification"
-        if input_ok and ok:  # closed, but a thin part may have been cut off (more pieces)
-            ok = connected_components(dv, df)[0] <= connected_components(verts, faces)[0]
         if method == "auto" and input_ok and not ok:
             if log:
-                log.info("fast-simplification broke the closed surface or cut it into more pieces; using pymeshlab's "
+                log.info("fast-simplification broke the closed surface; using pymeshlab's "
                          "topology-preserving quadric")
             method = "quadric"
     if method == "quadric":

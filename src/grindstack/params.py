@@ -167,7 +167,7 @@ class MeshParams(StageParams):
     close_boundary: bool = True
     smooth_method: str = "taubin"
     smooth_iterations: int = 10
-    smooth_max_shift_voxels: float = 0.25
+    smooth_max_shift_voxels: float = 0.0
     decimate_ratio: float = 0.25
     decimate_faces: int = 0
     decimate_max_mean_voxels: float = 0.08

@@ -267,7 +267,7 @@ properties:
       close_boundary: {type: boolean, default: true, description: "cap the surface where it meets the volume boundary (watertight for printing)"}
       smooth_method: {type: string, enum: [taubin, hc, none], default: taubin, description: "taubin, hc (both shrink-free) or none"}
       smooth_iterations: {type: integer, minimum: 0, default: 10, description: number of smoothing steps}
-      smooth_max_shift_voxels: {type: number, minimum: 0, default: 0.25, description: "smoothing moves no vertex further than this from where marching cubes put it (voxels of the smallest side; 0 = unconstrained)"}
+      smooth_max_shift_voxels: {type: number, minimum: 0, default: 0.0, description: "smoothing moves no vertex further than this from where marching cubes put it (voxels of the smallest side; 0 = unconstrained)"}
       decimate_ratio: {type: number, exclusiveMinimum: 0, maximum: 1, default: 0.25, description: "fraction of faces kept by decimation (ignored when decimate_faces > 0)"}
       decimate_faces: {type: integer, minimum: 0, default: 0, description: "target face count of decimation (overrides decimate_ratio when > 0)"}
       decimate_max_mean_voxels: {type: number, minimum: 0, default: 0.08, description: "error bound of decimation: when the decimated surface lies on average further than this (voxels of the smallest side) from the smoothed one, twice the faces are kept (at most twice); 0 = no bound"}
