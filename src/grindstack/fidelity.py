@@ -35,6 +35,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from grindstack import mesh as M
 from grindstack.imaging import block_origin_mm, read_threshold
@@ -46,6 +47,7 @@ __all__ = [
     "Distances",
     "surface_samples",
     "directed_distances",
+    "point_distances_mm",
     "summarise",
     "component_figures",
     "compare_surfaces",
@@ -56,6 +58,7 @@ __all__ = [
 ]
 
 FAR_PX = 3.0  # farther than this from the other surface counts as "far" / "lost"
+EXACT_WITHIN_PX = 6.0  # distances up to this are exact point-to-triangle ones (:func:`point_distances_mm`)
 _BARY = np.array([[1 / 3, 1 / 3, 1 / 3], [2 / 3, 1 / 6, 1 / 6], [1 / 6, 2 / 3, 1 / 6], [1 / 6, 1 / 6, 2 / 3]])
 
 
@@ -69,7 +72,7 @@ class Distances:
     face: np.ndarray
 
 
-def surface_samples(verts: np.ndarray, faces: np.ndarray, max_samples: int = 4_000_000):
+def surface_samples(verts: np.ndarray, faces: np.ndarray, max_samples: int = 1_000_000):
     """Area-weighted sample points of a triangle mesh: four points inside every face (its
     centroid and three points towards its corners) each weighing a quarter of the face's
     area, or only the centroid (the whole area) where four per face would exceed
@@ -93,7 +96,7 @@ def surface_samples(verts: np.ndarray, faces: np.ndarray, max_samples: int = 4_0
 
 
 def directed_distances(verts: np.ndarray, faces: np.ndarray, target_verts: np.ndarray, target_faces: np.ndarray,
-                       px_mm: float, max_samples: int = 4_000_000) -> Distances:
+                       px_mm: float, max_samples: int = 1_000_000) -> Distances:
     """Distances (in-plane px) from the surface ``(verts, faces)`` (sampled by
     :func:`surface_samples`) to the surface ``(target_verts, target_faces)``.
 
@@ -109,8 +112,44 @@ def directed_distances(verts: np.ndarray, faces: np.ndarray, target_verts: np.nd
         See :func:`surface_samples`.
     """
     pts, w, face = surface_samples(verts, faces, max_samples)
-    d = M.point_surface_distances(pts, target_verts, target_faces) / float(px_mm)
+    d = point_distances_mm(pts, target_verts, target_faces, EXACT_WITHIN_PX * float(px_mm)) / float(px_mm)
     return Distances(d, w, face)
+
+
+def point_distances_mm(points: np.ndarray, verts: np.ndarray, faces: np.ndarray, exact_within_mm: float) -> np.ndarray:
+    """Distance (mm) from points to a surface: exact point-to-triangle distances
+    (:func:`grindstack.mesh.point_surface_distances`) for every point that may lie within
+    ``exact_within_mm`` of it; for the rest (far pieces, lost parts: they matter only as
+    far) the distance to the nearest of a coarse sample of the surface's vertices and face
+    centroids (one per cube of ``exact_within_mm / 4``; a cKDTree), too long by at most
+    ``sqrt(3)`` such cubes plus half the surface's longest edge (about 2.6 + 1.5 px for the
+    default 6 px on a marching-cubes mesh of 2.5 px slices). Exact searches are slow for far
+    points (pymeshlab widens its grid search until it meets a face).
+
+    Parameters
+    ----------
+    points : ndarray (n, 3)
+        Points (mm).
+    verts, faces : ndarray
+        The surface (mm).
+    exact_within_mm : float
+        Points nearer than this (by the samples' lower bound) get exact distances.
+    """
+    pts = np.asarray(points, np.float64)
+    v, f = np.asarray(verts, np.float64), np.asarray(faces, np.int64)
+    samples = np.concatenate([v[f].mean(axis=1), v])
+    edges = np.linalg.norm(v[f] - v[np.roll(f, 1, axis=1)], axis=2)
+    gap = 0.5 * float(edges.max()) if len(f) else 0.0
+    cell = 0.25 * float(exact_within_mm)
+    ijk = np.floor(samples / cell).astype(np.int64)
+    ijk -= ijk.min(axis=0) if len(ijk) else 0
+    span = ijk.max(axis=0) + 1 if len(ijk) else np.ones(3, np.int64)
+    _, first = np.unique((ijk[:, 0] * span[1] + ijk[:, 1]) * span[2] + ijk[:, 2], return_index=True)
+    d_coarse, _ = cKDTree(samples[first]).query(pts)  # >= the fine distance, by at most sqrt(3) cells
+    near = d_coarse - np.sqrt(3.0) * cell - gap <= exact_within_mm
+    d = d_coarse
+    d[near] = M.point_surface_distances(pts[near], v, f)
+    return d
 
 
 def _weighted_percentile(d: np.ndarray, w: np.ndarray, q: float) -> float:
@@ -138,21 +177,24 @@ def component_figures(verts: np.ndarray, faces: np.ndarray, dist: Distances, far
     (its median is beyond ``far_px``: no true surface near the piece)."""
     n, flab = M.connected_components(np.asarray(verts), np.asarray(faces))
     lab = flab[dist.face]
+    n_faces = np.bincount(flab, minlength=n)
+    order = np.argsort(lab, kind="stable")
+    bounds = np.searchsorted(lab[order], np.arange(n + 1))
     out = []
     for c in range(n):
-        sel = lab == c
+        sel = order[bounds[c]:bounds[c + 1]]
         d, w = dist.d_px[sel], dist.weight[sel]
         if d.size == 0:
             continue
         med = _weighted_percentile(d, w, 50.0)
-        out.append({"component": int(c), "faces": int((flab == c).sum()), "area_mm2": float(w.sum()),
+        out.append({"component": int(c), "faces": int(n_faces[c]), "area_mm2": float(w.sum()),
                     "mean_px": float((d * w).sum() / max(w.sum(), 1e-300)), "median_px": med,
                     "max_px": float(d.max()), "far": bool(med > far_px)})
     return sorted(out, key=lambda r: -r["area_mm2"])
 
 
 def compare_surfaces(verts: np.ndarray, faces: np.ndarray, truth_verts: np.ndarray, truth_faces: np.ndarray,
-                     px_mm: float, *, far_px: float = FAR_PX, max_samples: int = 4_000_000) -> dict:
+                     px_mm: float, *, far_px: float = FAR_PX, max_samples: int = 1_000_000) -> dict:
     """A mesh against the true surface, both ways (see the module docstring):
     ``{"mesh_to_truth", "truth_to_mesh"}`` (each :func:`summarise`), ``components``
     (:func:`component_figures`), ``far_pieces`` (how many are ``far``) and ``far_px``.
@@ -253,13 +295,15 @@ def measure_stages(stages: dict, truth_verts: np.ndarray, truth_faces: np.ndarra
 
 def stage_table(figures: dict, title: str = "") -> str:
     """A Markdown table of :func:`measure_stages`' figures: per stage, both directions'
-    mean, p95 and share beyond ``far_px`` (px), the pieces and the far ones."""
+    mean, p95 and share beyond ``far_px`` (px), the largest piece's own mesh -> truth mean
+    ("body"), the pieces and the far ones."""
     lines = [f"**{title}**", ""] if title else []
-    lines += ["| stage | mesh→truth mean px | p95 px | > 3 px % | truth→mesh mean px | p95 px | lost > 3 px % "
-              "| pieces | far pieces |", "|---|---|---|---|---|---|---|---|---|"]
+    lines += ["| stage | mesh→truth mean px | p95 px | > 3 px % | body mean px | truth→mesh mean px | p95 px "
+              "| lost > 3 px % | pieces | far pieces |", "|---|---|---|---|---|---|---|---|---|---|"]
     for name, r in figures.items():
         a, b = r["mesh_to_truth"], r["truth_to_mesh"]
-        lines.append(f"| {name} | {a['mean_px']:.2f} | {a['p95_px']:.2f} | {100 * a['far_share']:.2f} | "
+        body = r["components"][0]["mean_px"] if r["components"] else float("nan")
+        lines.append(f"| {name} | {a['mean_px']:.2f} | {a['p95_px']:.2f} | {100 * a['far_share']:.2f} | {body:.2f} | "
                      f"{b['mean_px']:.2f} | {b['p95_px']:.2f} | {100 * b['far_share']:.2f} | "
                      f"{len(r['components'])} | {r['far_pieces']} |")
     return "\n".join(lines) + "\n"
