@@ -23,7 +23,7 @@ LAYERS = [
     ("foundations", {"params", "geometry", "imaging", "framing", "palette", "pagetext", "qc", "provenance", "config",
                      "interpolate"}),
     ("mesh files", {"meshio"}),
-    ("stages", {"register", "video", "retouch", "volume", "tomo_volume", "mesh", "assemble", "simulate", "suggest"}),
+    ("stages", {"register", "video", "retouch", "volume", "tomo_volume", "pieces", "mesh", "assemble", "simulate", "suggest"}),
     ("outputs", {"render", "xray", "viewer", "fidelity"}),
     ("workflow", {"project", "rulekit", "__main__"}),
 ]

@@ -183,7 +183,8 @@ def test_simulator_truth_surface_and_spines(simulated_whole):
     assert st["watertight"]
 
     phantom = phantom_from_json(json.loads((simulated_whole.parent / "simulation.json").read_text())["phantom"])
-    v10, f10, st10 = M.mesh_volume(vol, 100, (40.0, 40.0, 40.0), MeshParams(decimate_ratio=0.10))
+    v10, f10, st10 = M.mesh_volume(vol, 100, (40.0, 40.0, 40.0),
+                                   MeshParams(decimate_ratio=0.10, decimate_max_mean_voxels=0.0))  # no bound
     assert st10["faces"] <= 0.11 * st10["decimation"]["faces_before"] and st10["watertight"]
     n, flab = M.connected_components(v10, f10)
     vlab = np.zeros(len(v10), np.int64)
@@ -858,3 +859,136 @@ def test_meshing_an_omezarr_holds_a_slab_not_the_volume(tmp_path):
               f" x volume, {m['faces']} marching-cubes faces")
         assert m["faces"] > 10_000
         assert m["peak"] - m["base"] < 0.5 * volume + mesh, (f, (m["peak"] - m["base"]) / volume, mesh / volume)
+
+
+# ----------------------------------------------------------------------------- pieces kept by rule
+
+
+def _tube_and_speckle_chain(seed: int = 0) -> np.ndarray:
+    """A noisy matrix (80 ± 8) holding a body (a ball of radius 12 voxels, 220), a detached
+    thin tube (radius 1.6 voxels, through every slice, at column 44, 220, blurred by 0.6
+    voxel in the slice plane) and a speckle chain (a wandering line of voxels just above the
+    threshold 120, at 121..130: matrix speckle, not fossil) at column ~56, row ~10."""
+    from scipy import ndimage
+
+    rng = np.random.default_rng(seed)
+    shape = (40, 48, 64)
+    z, y, x = np.ogrid[: shape[0], : shape[1], : shape[2]]
+    ideal = ((z - 20) ** 2 + (y - 24) ** 2 + (x - 20) ** 2 <= 12**2) | ((y - 24 + 0 * z) ** 2 + (x - 44) ** 2 <= 1.6**2)
+    vol = 80 + 140 * ndimage.gaussian_filter(ideal.astype(float), (0, 0.6, 0.6)) + rng.normal(0, 8, shape)
+    cy, cx = 10.0, 56.0
+    for k in range(8, 32):
+        cy, cx = cy + rng.uniform(-0.7, 0.7), cx + rng.uniform(-0.7, 0.7)
+        j, i = int(round(cy)), int(round(cx))
+        vol[k, j, i] = rng.uniform(124, 130)
+        if rng.random() < 0.5:
+            vol[k, j, i + 1] = rng.uniform(121, 127)
+    return np.clip(np.round(vol), 0, 255).astype(np.uint8)
+
+
+def test_speckle_chain_removed_and_thin_tube_kept_by_rule_with_thumbnails(tmp_path):
+    """Both are long and thin and below the floors (1000 voxels); the volume tells them
+    apart: the tube's core is ~13 matrix sigmas above the threshold through all 40 slices
+    with a steady cross-section, the chain's < 1.5 sigma. The tube is kept and listed as kept
+    by the rule (box in mm, thumbnail, evidence), the chain removed (in the removed PLY) and
+    listed as rejected; the QC page shows both, escaped."""
+    from PIL import Image
+
+    from grindstack.qc import specimen_summary, write_report
+
+    vol = _tube_and_speckle_chain()
+    tif = tmp_path / "whole.tif"
+    write_volume_tiff(tif, vol, (1000.0, 1000.0, 1000.0))
+    (tmp_path / "threshold.json").write_text(json.dumps({"threshold": 120}))
+    out = {k: tmp_path / f"m.{k}" for k in ("ply", "stl", "obj", "glb")}
+    pieces = tmp_path / "whole_pieces"
+    st = M.mesh_specimen(tif, tmp_path / "threshold.json",
+                         MeshParams(min_island_voxels=1000, smooth_method="none", decimate_ratio=1.0),
+                         out_ply=out["ply"], out_stl=out["stl"], out_obj=out["obj"], out_glb=out["glb"],
+                         stats_json=tmp_path / "s.json", removed_ply=tmp_path / "r.ply", pieces_dir=pieces)
+    isl = st["islands"]
+    assert isl["matrix"]["median"] == pytest.approx(80, abs=1) and isl["matrix"]["sigma"] == pytest.approx(8, rel=0.1)
+    (tube,) = isl["kept_by_rule"]
+    assert isl["kept"] == 2 and isl["kept_elongated"] == 1
+    lo, hi = np.array(tube["bbox_mm"]["min"]), np.array(tube["bbox_mm"]["max"])
+    assert np.allclose((lo + hi)[:2] / 2, [44, 24], atol=0.5) and hi[2] - lo[2] > 39  # x, y mm; every slice
+    assert tube["contrast_sigma"] > 8 and tube["bins"] >= 38 and tube["cross_section_cv"] < 0.2
+    chain = isl["rejected_by_rule"][0]
+    assert chain["contrast_sigma"] < 1.5 and "too faint" in chain["why"]
+    assert np.allclose(np.array(chain["bbox_mm"]["min"])[:2], [56, 10], atol=3)
+    rv, _ = MIO.read_mesh(tmp_path / "r.ply")
+    assert np.any(np.all(np.abs(rv[:, :2] - np.array(chain["bbox_mm"]["min"])[:2]) < 2, axis=1))  # removed
+    assert not np.any(np.hypot(rv[:, 0] - 44, rv[:, 1] - 24) < 2)  # the tube is not among the removed
+    for p in (tube, chain):
+        with Image.open(p["thumbnail"]) as im:
+            assert im.size[1] >= 96 and Path(p["thumbnail"]).parent == pieces
+    checks = {c["name"]: c for c in st["qc"]}
+    assert checks["kept_by_rule"]["value"] == 1 and checks["kept_by_rule"]["level"] == "ok"
+    assert "kept as thin tubes" in checks["kept_by_rule"]["message"]
+    # qc.json lists them; the page shows their thumbnails, the text escaped
+    summary = specimen_summary("a<b", {"mesh whole": tmp_path / "s.json"}, {})
+    listed = summary["stages"]["mesh whole"]["pieces"]
+    assert [p["verdict"] for p in listed][:2] == ["kept", "removed"] and listed[0]["bbox_mm"] == tube["bbox_mm"]
+    listed[0]["why"] += " <script>"
+    write_report([summary], tmp_path / "qc.html")
+    page = (tmp_path / "qc.html").read_text()
+    assert page.count("data:image/png;base64") >= 2 and "&lt;script&gt;" in page and "<script>" not in page
+
+
+def test_piece_verdict_and_matrix_spread():
+    from grindstack import pieces as P
+
+    rng = np.random.default_rng(1)
+    spread = P.matrix_spread(np.concatenate([rng.normal(50, 5, 20000), np.full(500, 200.0)]), 100.0)
+    assert spread["median"] == pytest.approx(50, abs=0.3) and spread["sigma"] == pytest.approx(5, rel=0.05)
+    assert P.matrix_spread(np.zeros(100, np.uint8), 100)["sigma"] == 1.0  # a flat matrix: one grey step
+    ok = {"contrast_sigma": 4.0, "bins": 10, "cross_section_cv": 0.2, "body_distance_px": 40.0}
+    assert P.verdict(ok)[0]
+    assert not P.verdict({**ok, "contrast_sigma": 2.5})[0]  # faint, far from the body
+    assert P.verdict({**ok, "contrast_sigma": 2.5, "body_distance_px": 2.0})[0]  # faint, next to it
+    assert "not a steady tube" in P.verdict({**ok, "cross_section_cv": 0.9})[1]
+    assert not P.verdict({**ok, "bins": 2})[0]
+
+
+# ----------------------------------------------------------------------------- smoothing and decimation fidelity
+
+
+def _ball_and_thin_spine_sdf(z_mm, y_mm, x_mm):
+    """Signed distance (mm) of a ball (radius 0.22 mm) with a thin spine (radius 0.0192 mm =
+    1.6 px of 12 µm) sticking out along x, the union of the two."""
+    ball = np.sqrt((x_mm - 0.30) ** 2 + (y_mm - 0.29) ** 2 + (z_mm - 0.36) ** 2) - 0.22
+    along = np.clip(x_mm, 0.30, 0.70)
+    spine = np.sqrt((x_mm - along) ** 2 + (y_mm - 0.29) ** 2 + (z_mm - 0.36) ** 2) - 0.0192
+    return np.minimum(ball, spine)
+
+
+def test_smoothing_and_decimation_keep_marching_cubes_fidelity():
+    """12 µm pixels, 30 µm slices (2.5 px): each slice is the shape's cross-section blurred
+    in the slice plane (a staircase across slices, as photographed). The shipped smoothing
+    (Taubin; and constrained to 0.25 voxel per vertex) and decimation (to 25 % under the
+    0.08-voxel bound) add at most 0.1 px (in-plane pixels) to raw marching cubes' mean
+    distance from the analytic surface, either way; no vertex moves more than the constraint."""
+    from scipy import ndimage
+
+    from grindstack.fidelity import compare_surfaces
+
+    px, dz = 0.012, 0.030
+    z, y, x = np.ogrid[:24, :48, :64]
+    ideal = _ball_and_thin_spine_sdf(z * dz, y * px, x * px) < 0
+    vol = np.round(40 + 160 * ndimage.gaussian_filter(ideal.astype(float), (0, 0.7, 0.7))).astype(np.uint8)
+    zf, yf, xf = np.ogrid[:24 * 5, :48 * 2, :64 * 2]  # the truth: the analytic surface on a finer grid
+    tv, tf = M.isosurface(-_ball_and_thin_spine_sdf(zf * dz / 5, yf * px / 2, xf * px / 2), 0.0,
+                          (dz / 5, px / 2, px / 2))
+    p = MeshParams()
+    rv, rf = M.isosurface(vol, 120, (dz, px, px))
+    raw = compare_surfaces(rv, rf, tv, tf, px)
+    for shift in (p.smooth_max_shift_voxels, 0.25):  # the shipped smoothing, and constrained
+        sv, sf = M.smooth_mesh(rv, rf, max_shift_mm=shift * px)
+        if shift:
+            assert np.linalg.norm(sv - rv, axis=1).max() <= shift * px * (1 + 1e-9)
+        dv, df, dev = M.bounded_decimate(sv, sf, ratio=p.decimate_ratio, max_mean_mm=p.decimate_max_mean_voxels * px)
+        assert dev["mean_mm"] <= p.decimate_max_mean_voxels * px and len(df) < 0.6 * len(rf)
+        out = compare_surfaces(dv, df, tv, tf, px)
+        for way in ("mesh_to_truth", "truth_to_mesh"):
+            assert raw[way]["mean_px"] < 0.6, raw[way]
+            assert out[way]["mean_px"] - raw[way]["mean_px"] <= 0.1, (shift, way, raw[way], out[way])
