@@ -1,0 +1,324 @@
+"""Trained segmentation: fossil from matrix by a classifier trained on a few painted strokes.
+
+Where one grey threshold cannot separate the fossil (a reduction halo bleaches it to the
+matrix's grey, ghosts of the slices beneath shine through translucent calcite, dark grains
+threshold as fossil), ``segment.method: trained`` learns it from the retouch strokes: the
+**green** pixels of ``retouch/<specimen>/<slice>.png`` are fossil samples, the **red** ones
+matrix samples (:func:`stroke_labels`); slices without a mask file are unlabelled.
+
+Features (:func:`slice_features`, computed once per slice and reused for its neighbours)
+-------------------------------------------------------------------------------------
+Per pixel of the registered colour slice, every channel (0..1):
+
+* ``skimage.feature.multiscale_basic_features`` at σ = 1, 2, 4, 8, 16 px: Gaussian
+  intensity, gradient magnitude and the two Hessian eigenvalues (texture);
+* local contrast: the Gaussian at σ 1 and 4 px minus the neighbourhood mean at σ 32 px
+  (bleached fossil in a halo is still darker than the halo around it);
+* of the slices ±1 and ±2 (a ghost is the next slices' fossil showing through): their
+  intensities and local contrasts (:func:`neighbour_features`).
+
+Classifier (:func:`train_classifier`)
+-------------------------------------
+scikit-learn's ``RandomForestClassifier`` (60 trees, leaves of at least 2 samples) with
+balanced class weights (strokes hold more matrix than fossil; unbalanced, the 0.5 surface
+shrinks), seeded, on at most ``samples_per_class`` pixels per class drawn evenly from the
+stroked slices. Chosen over ``HistGradientBoostingClassifier`` (60 iterations) by a measured
+comparison on the halo phantom of ``tests/test_segment.py`` (2 shared cores): accuracy on an
+unstroked slice 0.95 (forest) against 0.98 (boosting), but fitting 0.75 s against 2.7 s and
+predicting 442,368 pixels of 150 features 3.3 s against 31 s: prediction runs over every pixel
+of every slice, so it decides (the forest's trees are evaluated in parallel by the job's
+threads; the boosting's per-sample loop was not competitive here).
+
+Prediction (:class:`ProbabilityPlanes`) gives the fossil probability 0..255 of every pixel
+of a slice; the volume is then made of these planes (threshold 128 unless set).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import numpy as np
+from scipy import ndimage as ndi
+from skimage.feature import multiscale_basic_features
+
+from grindstack.io import InputError
+
+__all__ = [
+    "CONTRAST_SIGMAS",
+    "NEIGHBOURS",
+    "SIGMAS",
+    "ProbabilityPlanes",
+    "leave_one_slice_out",
+    "make_classifier",
+    "neighbour_features",
+    "paint_next",
+    "pixel_features",
+    "predict_probability",
+    "slice_features",
+    "stroke_labels",
+    "train_classifier",
+    "training_samples",
+]
+
+_LOG = logging.getLogger("grindstack.segment")
+
+#: σ (px) of the multiscale features
+SIGMAS = (1.0, 2.0, 4.0, 8.0, 16.0)
+#: (fine σ, neighbourhood σ) pairs of the local contrast features, px
+CONTRAST_SIGMAS = ((1.0, 32.0), (4.0, 32.0))
+#: the neighbouring slices whose features every pixel also gets (offsets in the stack)
+NEIGHBOURS = (-2, -1, 1, 2)
+#: pixels predicted per batch (bounds the feature matrix held at once)
+_BATCH = 200_000
+
+
+def _unit(image: np.ndarray) -> np.ndarray:
+    """A slice as float32 ``(h, w, c)`` in 0..1 (integer types scaled by their maximum)."""
+    img = np.asarray(image)
+    if img.ndim == 2:
+        img = img[:, :, None]
+    if np.issubdtype(img.dtype, np.integer):
+        return img.astype(np.float32) / float(np.iinfo(img.dtype).max)
+    return img.astype(np.float32)
+
+
+@dataclasses.dataclass(frozen=True)
+class SliceFeatures:
+    """The features of one slice: ``own`` (h, w, n_own) and the reduced ``shared`` set
+    (h, w, n_shared) that its neighbours use, both float32."""
+
+    own: np.ndarray
+    shared: np.ndarray
+
+
+def slice_features(image: np.ndarray, *, threads: int = 1) -> SliceFeatures:
+    """The per-pixel features of one registered slice (see the module docstring).
+
+    Parameters
+    ----------
+    image : ndarray (h, w) or (h, w, c)
+        The registered slice (uint8/uint16 or float 0..1).
+    threads : int
+        Worker threads of the filter bank.
+    """
+    img = _unit(image)
+    base = multiscale_basic_features(img, intensity=True, edges=True, texture=True, sigma_min=SIGMAS[0],
+                                     sigma_max=SIGMAS[-1], num_sigma=len(SIGMAS), channel_axis=-1,
+                                     workers=max(1, int(threads)))
+    contrast = []
+    for fine, wide in CONTRAST_SIGMAS:
+        for c in range(img.shape[2]):
+            ch = img[:, :, c]
+            contrast.append(ndi.gaussian_filter(ch, fine) - ndi.gaussian_filter(ch, wide))
+    contrast = np.stack(contrast, axis=-1).astype(np.float32)
+    # multiscale_basic_features: per channel, the intensities (one per σ) come first
+    per_channel = base.shape[-1] // img.shape[2]
+    intensity = base[..., [c * per_channel + k for c in range(img.shape[2]) for k in range(len(SIGMAS))]]
+    shared = np.concatenate([intensity, contrast], axis=-1).astype(np.float32)
+    return SliceFeatures(np.concatenate([base.astype(np.float32), contrast], axis=-1), shared)
+
+
+def neighbour_features(n: int, i: int) -> list[int]:
+    """The stack indices whose shared features slice ``i`` of ``n`` gets (:data:`NEIGHBOURS`),
+    clamped at the stack's ends (the first slice uses itself for its missing ones)."""
+    return [min(max(i + d, 0), n - 1) for d in NEIGHBOURS]
+
+
+def pixel_features(feats: Callable[[int], SliceFeatures], n: int, i: int,
+                   where: tuple[np.ndarray, np.ndarray] | slice | None = None) -> np.ndarray:
+    """The feature matrix ``(pixels, n_features)`` of slice ``i``: its own features and its
+    neighbours' shared ones, at the pixels ``where`` (row/col index arrays, a row slice of
+    the slice, or None: every pixel)."""
+    def pick(a):
+        if where is None:
+            return a.reshape(-1, a.shape[-1])
+        if isinstance(where, slice):
+            return a[where].reshape(-1, a.shape[-1])
+        return a[where]
+    parts = [pick(feats(i).own)] + [pick(feats(j).shared) for j in neighbour_features(n, i)]
+    return np.concatenate(parts, axis=1)
+
+
+def stroke_labels(erase: np.ndarray, brighten: np.ndarray) -> np.ndarray:
+    """Labels of a mask's pixels: 0 = matrix (red), 1 = fossil (green), -1 = unlabelled."""
+    labels = np.full(erase.shape, -1, np.int8)
+    labels[erase] = 0
+    labels[brighten] = 1
+    return labels
+
+
+def training_samples(labels: dict[int, np.ndarray], feats: Callable[[int], SliceFeatures], n: int, *,
+                     samples_per_class: int, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The training pixels: at most ``samples_per_class`` per class, drawn (seeded) evenly
+    from the labelled slices. Returns ``X (m, n_features)``, ``y (m,)`` and the slice index
+    of each sample."""
+    rng = np.random.default_rng(seed)
+    per_slice = max(1, samples_per_class // max(1, len(labels)))
+    xs, ys, ss = [], [], []
+    for i in sorted(labels):
+        lab = labels[i]
+        for cls in (0, 1):
+            r, c = np.nonzero(lab == cls)
+            if len(r) > per_slice:
+                pick = np.sort(rng.choice(len(r), per_slice, replace=False))
+                r, c = r[pick], c[pick]
+            if len(r):
+                xs.append(pixel_features(feats, n, i, (r, c)))
+                ys.append(np.full(len(r), cls, np.int8))
+                ss.append(np.full(len(r), i, np.int32))
+    if not xs:
+        return np.zeros((0, 0), np.float32), np.zeros(0, np.int8), np.zeros(0, np.int32)
+    return np.concatenate(xs), np.concatenate(ys), np.concatenate(ss)
+
+
+def make_classifier(kind: str = "rf", *, seed: int = 0, threads: int = 1, trees: int = 60):
+    """A fresh, seeded classifier with balanced class weights: ``rf``
+    (RandomForestClassifier, the default) or ``hgb`` (HistGradientBoostingClassifier)."""
+    if kind == "rf":
+        from sklearn.ensemble import RandomForestClassifier
+
+        return RandomForestClassifier(n_estimators=int(trees), min_samples_leaf=2, class_weight="balanced",
+                                      random_state=seed, n_jobs=max(1, int(threads)))
+    from sklearn.ensemble import HistGradientBoostingClassifier
+
+    return HistGradientBoostingClassifier(max_iter=int(trees), learning_rate=0.1, max_leaf_nodes=31,
+                                          class_weight="balanced", early_stopping=False, random_state=seed)
+
+
+def check_classes(y: np.ndarray, where: str) -> None:
+    """Both classes need strokes: else a one-line error naming the folder and the fix."""
+    missing = [name for cls, name in ((1, "fossil (green)"), (0, "matrix (red)")) if not np.any(y == cls)]
+    if missing:
+        raise InputError(f"{where}: segment.method trained, but no {' and no '.join(missing)} strokes were found; "
+                         "paint a few strokes of each class (green on fossil, red on matrix) on 1-3 slices")
+
+
+def train_classifier(X: np.ndarray, y: np.ndarray, *, kind: str = "rf", seed: int = 0, threads: int = 1,
+                     trees: int = 60):
+    """Fit :func:`make_classifier` on the samples (threads limited to ``threads``)."""
+    from threadpoolctl import threadpool_limits
+
+    model = make_classifier(kind, seed=seed, threads=threads, trees=trees)
+    with threadpool_limits(limits=max(1, int(threads))):
+        model.fit(X, y)
+    return model
+
+
+def leave_one_slice_out(X: np.ndarray, y: np.ndarray, s: np.ndarray, *, kind: str = "rf", seed: int = 0,
+                        threads: int = 1, trees: int = 20) -> dict:
+    """Accuracy on each labelled slice of a model trained on the others' strokes (a lighter
+    model of ``trees`` trees: one fit per labelled slice; the check asks whether the strokes
+    agree, not how good the final model is).
+
+    Returns ``{"per_class": {"matrix": a, "fossil": a} or None, "per_slice": {i: a}}``
+    (shares 0..1 of the held-out stroke pixels classified as painted; None with fewer than
+    two labelled slices)."""
+    slices = sorted(set(s.tolist()))
+    if len(slices) < 2:
+        return {"per_class": None, "per_slice": {}}
+    right = {0: [0, 0], 1: [0, 0]}
+    per_slice = {}
+    for i in slices:
+        test = s == i
+        if len(set(y[~test].tolist())) < 2:
+            continue
+        pred = train_classifier(X[~test], y[~test], kind=kind, seed=seed, threads=threads,
+                                trees=trees).predict(X[test])
+        ok = pred == y[test]
+        per_slice[int(i)] = float(ok.mean())
+        for cls in (0, 1):
+            m = y[test] == cls
+            right[cls][0] += int(ok[m].sum())
+            right[cls][1] += int(m.sum())
+    per_class = {name: (right[c][0] / right[c][1] if right[c][1] else None)
+                 for c, name in ((0, "matrix"), (1, "fossil"))}
+    return {"per_class": per_class, "per_slice": per_slice}
+
+
+def predict_probability(model, feats: Callable[[int], SliceFeatures], n: int, i: int, *,
+                        threads: int = 1) -> np.ndarray:
+    """The fossil probability of every pixel of slice ``i``, float32 ``(h, w)`` in 0..255,
+    predicted a batch of rows at a time."""
+    from threadpoolctl import threadpool_limits
+
+    h, w = feats(i).own.shape[:2]
+    rows = max(1, _BATCH // max(1, w))
+    out = np.empty((h, w), np.float32)
+    fossil = list(model.classes_).index(1)
+    with threadpool_limits(limits=max(1, int(threads))):
+        for r0 in range(0, h, rows):
+            sl = slice(r0, min(h, r0 + rows))
+            out[sl] = model.predict_proba(pixel_features(feats, n, i, sl))[:, fossil].reshape(-1, w) * 255.0
+    return out
+
+
+class ProbabilityPlanes:
+    """Fossil probability planes of a stack, each slice's features computed once and kept
+    while its neighbours need them (the last ``2 * max(NEIGHBOURS) + 1`` slices).
+
+    Parameters
+    ----------
+    read : callable
+        ``read(i) -> ndarray``: the registered slice ``i`` (0-based, kept slices).
+    n : int
+        Number of kept slices.
+    model
+        A fitted classifier of :func:`train_classifier`.
+    threads : int
+        The job's threads.
+    """
+
+    def __init__(self, read: Callable[[int], np.ndarray], n: int, model, *, threads: int = 1):
+        self.read, self.n, self.model, self.threads = read, n, model, int(threads)
+        self._cache: dict[int, SliceFeatures] = {}
+
+    def features(self, i: int) -> SliceFeatures:
+        if i not in self._cache:
+            self._cache[i] = slice_features(self.read(i), threads=self.threads)
+        return self._cache[i]
+
+    def __call__(self, i: int) -> np.ndarray:
+        """The probability plane (0..255, float32) of kept slice ``i`` (slices are asked for
+        in stack order: the features of those no neighbour needs any more are dropped)."""
+        reach = max(abs(d) for d in NEIGHBOURS)
+        for j in [j for j in self._cache if abs(j - i) > reach]:
+            del self._cache[j]
+        return predict_probability(self.model, self.features, self.n, i, threads=self.threads)
+
+
+def paint_next(uncertain: Sequence[tuple[str, int]], n: int = 5) -> list[dict]:
+    """The slices to paint next: the ``n`` with the most voxels near probability 0.5,
+    from ``(slice name, count)`` pairs, most uncertain first."""
+    ranked = sorted(uncertain, key=lambda t: (-int(t[1]), t[0]))
+    return [{"slice": name, "uncertain_voxels": int(k)} for name, k in ranked[:n] if k > 0]
+
+
+def uncertain_count(plane: np.ndarray, band: float = 0.15) -> int:
+    """Pixels of a probability plane (0..255) within ``band`` of 0.5."""
+    return int(np.count_nonzero(np.abs(np.asarray(plane, np.float32) / 255.0 - 0.5) < band))
+
+
+def write_model(model, path: Path) -> None:
+    """Save a fitted classifier with joblib (atomically; scikit-learn's version is recorded
+    in the training JSON: a model loads only under the same version)."""
+    import joblib
+
+    from grindstack.io import atomic_path
+
+    with atomic_path(Path(path)) as tmp:
+        joblib.dump(model, tmp)
+
+
+def read_model(path: Path, version: str | None = None):
+    """Load a classifier of :func:`write_model`; ``version`` (the scikit-learn that made it)
+    must be the installed one."""
+    import joblib
+    import sklearn
+
+    if version is not None and version != sklearn.__version__:
+        raise InputError(f"{path}: made by scikit-learn {version} but {sklearn.__version__} is installed; "
+                         "rerun segment_train (delete the file)")
+    return joblib.load(Path(path))
