@@ -22,7 +22,7 @@ LAYERS = [
     ("files", {"io", "tomo", "omezarr"}),
     ("foundations", {"params", "geometry", "imaging", "framing", "palette", "pagetext", "qc", "provenance", "config"}),
     ("mesh files", {"meshio"}),
-    ("stages", {"register", "video", "retouch", "volume", "tomo_volume", "mesh", "assemble", "simulate"}),
+    ("stages", {"register", "video", "retouch", "segment", "volume", "tomo_volume", "mesh", "assemble", "simulate"}),
     ("outputs", {"render", "xray", "viewer"}),
     ("workflow", {"project", "rulekit", "__main__"}),
 ]

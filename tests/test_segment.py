@@ -4,8 +4,16 @@ import numpy as np
 import pytest
 
 from grindstack.io import InputError
-from grindstack.segment import (ProbabilityPlanes, check_classes, leave_one_slice_out, paint_next,
-                                slice_features, stroke_labels, train_classifier, training_samples)
+from grindstack.qc import paint_next
+from grindstack.segment import (
+    ProbabilityPlanes,
+    check_classes,
+    leave_one_slice_out,
+    slice_features,
+    stroke_labels,
+    train_classifier,
+    training_samples,
+)
 
 N, H, W = 6, 72, 96
 

@@ -410,13 +410,17 @@ def specimen_params(config: dict, row: dict) -> dict:
     """The parameters of every stage for one specimen: config values with the sheet's
     per-specimen overrides applied. Returns ``{stage: {key: value}}``."""
     p = {k: copy.deepcopy(config[k])
-         for k in ("discovery", "register", "video", "volume", "tomography", "threshold", "mesh")}
+         for k in ("discovery", "register", "video", "volume", "tomography", "threshold", "mesh", "segment")}
     if "channel" in row:
         ch = row["channel"]
         p["volume"]["channel"] = _parse_list(ch, float) if "," in ch else ch
     if "threshold" in row:
         t = row["threshold"]
         p["threshold"]["value"] = t if t == "auto" else float(t)
+    if "segment" in row:
+        p["segment"]["method"] = row["segment"]
+    if p["segment"]["method"] == "trained" and p["threshold"]["value"] == "auto":
+        p["threshold"]["value"] = 128.0  # the volume is the fossil probability 0..255
     if "register_method" in row:
         p["register"]["method"] = row["register_method"]
     if "corner" in row:

@@ -223,6 +223,36 @@ class ThresholdParams(StageParams):
     contact_sheet_slices: int = 12
 
 
+@dataclasses.dataclass(frozen=True)
+class SegmentParams(StageParams):
+    """The ``segment`` section: how the fossil is told from the matrix.
+
+    The defaults are the schema's (a test compares them), for callers outside the workflow.
+
+    Parameters
+    ----------
+    method : str
+        ``threshold`` (one grey level of the volume) or ``trained`` (a random forest trained
+        on the retouch strokes makes the volume the fossil probability 0..255).
+    samples_per_class : int
+        Stroke pixels drawn (seeded) per class for training, evenly from the stroked slices.
+    trees : int
+        Trees of the random forest.
+    seed : int
+        Seed of the sampling and of the forest.
+    min_accuracy : float
+        Share (0..1): a QC warning when the leave-one-slice-out accuracy of a class is below it.
+    """
+
+    section: ClassVar[str] = "segment"
+
+    method: str = "threshold"
+    samples_per_class: int = 20000
+    trees: int = 60
+    seed: int = 0
+    min_accuracy: float = 0.9
+
+
 #: Presets. A preset supplies the values of ``samples``, ``resolution`` and ``denoise``
 #: that :func:`render_turntable` is not given (None), plus light-path bounces and the
 #: poster's sample count.

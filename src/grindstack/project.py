@@ -291,6 +291,9 @@ class Project:
         slab_mb = self.slab_volume_mb(sp, slab)
         f = int(self.params[sp]["mesh"]["downsample"])
         largest_slab_mb = max(self.slab_volume_mb(sp, s) for s in self.slabs(sp))
+        # segment.method trained: the features (87 float32 a pixel, ~116 MB a MB of RGB photo) of the
+        # slices a prediction needs (itself and 4 neighbours) plus a batch of 200,000 pixels'
+        trained = 600 * slice_mb + 200 if self.params[sp]["segment"]["method"] == "trained" else 0
         return {
             # photos in flight (one per thread, with their grey float copies) and the datum
             "register_datum": 500 + 40 * slice_mb,
@@ -302,7 +305,9 @@ class Project:
             "video": 400 + 10 * slice_mb,
             "templates": 400 + 10 * slice_mb,
             # the slab's planes and their stack, plus photos in flight
-            "volume_slab": 500 + 3 * slab_mb + 20 * slice_mb,
+            "volume_slab": 500 + 3 * slab_mb + 20 * slice_mb + trained,
+            # the features of every slice it reads (the stroked ones and their neighbours ±2)
+            "segment_train": 500 + 120 * slice_mb * min(self.n_slices(sp), 15),
             # streamed from the slab stores into the OME-Zarr, its levels and the exports
             "volume": 600 + 4 * largest_slab_mb,
             "threshold": 700 + 3 * largest_slab_mb,
@@ -326,7 +331,7 @@ class Project:
         # photos (of 2.4 MB) per minute
         per_minute = {"register_datum": 60, "register_fit": 60, "register_plan": 600, "register_warp": 60,
                       "register": 600, "video": 100, "templates": 60, "volume_slab": 60, "volume": 300,
-                      "threshold": 300, "mesh": 50, "xray": 50, "viewer_page": 100}
+                      "threshold": 300, "mesh": 50, "xray": 50, "viewer_page": 100, "segment_train": 10}
         base = {"mesh": 10, "xray": 10, "viewer_page": 10}.get(rule, 5)
         photos = self.slab_slices(name, slab) * max(1.0, self.slice_mb(name) / 2.4)
         return base + int(photos // per_minute[rule])
@@ -410,6 +415,13 @@ class Project:
         d = {k: v for k, v in self.config["dissections"][sp][recon].items() if k != "colour"}  # colour: display only
         d["name"] = recon
         return d
+
+    def segment_model(self, sp: str) -> list[str]:
+        """A trained specimen's model and its training record (``segment_train``), which its
+        volume slabs read; none for ``segment.method: threshold``."""
+        if self.params[sp]["segment"]["method"] != "trained":
+            return []
+        return [f"{RES}/{sp}/segment/model.joblib", f"{RES}/{sp}/segment/train.json"]
 
     def mask_dir(self, sp: str) -> Path:
         """The folder of a specimen's retouch masks (user data, never written)."""

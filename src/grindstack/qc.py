@@ -23,7 +23,7 @@ import json
 import logging
 import re
 import shutil
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
@@ -136,6 +136,24 @@ def gate(checks: Iterable[Check], *, specimen: str, strict: bool = True, log: lo
     return out
 
 
+def paint_next(uncertain: Sequence[tuple[str, int]], n: int = 5) -> list[dict]:
+    """The slices to paint next: the ``n`` with the most voxels near probability 0.5,
+    from ``(slice name, count)`` pairs, most uncertain first."""
+    ranked = sorted(uncertain, key=lambda t: (-int(t[1]), t[0]))
+    return [{"slice": name, "uncertain_voxels": int(k)} for name, k in ranked[:n] if k > 0]
+
+
+def paint_next_check(uncertain_pixels: dict[str, int], n: int = 5):
+    """The QC record of the slices to paint next (an ``ok`` check whose message names them,
+    shown in ``qc.html``), from the volume's ``uncertain_pixels`` (slice -> pixels whose
+    fossil probability lies within 0.15 of 0.5)."""
+    ranked = paint_next(list(uncertain_pixels.items()), n)
+    text = ", ".join(f"{r['slice']} ({r['uncertain_voxels']} px near 0.5)" for r in ranked)
+    return replace(
+        check("segment", "paint_next", ranked[0]["uncertain_voxels"] if ranked else 0, "few", bad=False, unit="px"),
+        message=f"slices to paint next: {text}" if ranked else "no pixel is near probability 0.5")
+
+
 def keep_failure_evidence(folder: Path, files: Iterable[Path], checks: list[dict]) -> None:
     """Copy ``files`` (those that exist) and the checks into ``folder``, which Snakemake
     does not clean when the job fails (it is not a declared output)."""
@@ -180,16 +198,17 @@ def _read_json(path: Path):
         return None
 
 
-def specimen_summary(specimen: str, stage_jsons: dict[str, Path], figures: dict[str, Path]) -> dict:
+def specimen_summary(specimen: str, stage_jsons: dict[str, Path], figures: dict[str, Path],
+                     extra: dict[str, list[dict]] | None = None) -> dict:
     """The per-specimen QC summary: every stage's checks (from the ``"qc"`` key of its
     JSON), the worst level per stage and overall, the key figures, and the figures'
     paths. ``stage_jsons`` maps a stage label (``registration``, ``threshold``,
-    ``mesh whole``, ...) to its JSON file."""
+    ``mesh whole``, ...) to its JSON file; ``extra`` adds checks (as dicts) to a stage's."""
     stages = {}
     worst = "ok"
     for label, path in stage_jsons.items():
         doc = _read_json(path) or {}
-        checks = doc.get("qc", [])
+        checks = doc.get("qc", []) + list((extra or {}).get(label, []))
         level = max((c["level"] for c in checks), key=LEVELS.index, default="ok")
         stages[label] = {"file": str(path), "level": level, "checks": checks}
         worst = max(worst, level, key=LEVELS.index)

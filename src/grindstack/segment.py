@@ -36,15 +36,23 @@ of a slice; the volume is then made of these planes (threshold 128 unless set).
 from __future__ import annotations
 
 import dataclasses
+import json
 import logging
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
+import joblib
 import numpy as np
+import sklearn
 from scipy import ndimage as ndi
 from skimage.feature import multiscale_basic_features
+from sklearn.ensemble import HistGradientBoostingClassifier, RandomForestClassifier
+from threadpoolctl import threadpool_limits
 
-from grindstack.io import InputError
+from grindstack.io import InputError, atomic_path, read_image, write_json
+from grindstack.params import SegmentParams
+from grindstack.qc import check, gate
+from grindstack.retouch import load_mask
 
 __all__ = [
     "CONTRAST_SIGMAS",
@@ -54,12 +62,13 @@ __all__ = [
     "leave_one_slice_out",
     "make_classifier",
     "neighbour_features",
-    "paint_next",
+    "probability_planes",
     "pixel_features",
     "predict_probability",
     "slice_features",
     "stroke_labels",
     "train_classifier",
+    "train_from_strokes",
     "training_samples",
 ]
 
@@ -178,12 +187,8 @@ def make_classifier(kind: str = "rf", *, seed: int = 0, threads: int = 1, trees:
     """A fresh, seeded classifier with balanced class weights: ``rf``
     (RandomForestClassifier, the default) or ``hgb`` (HistGradientBoostingClassifier)."""
     if kind == "rf":
-        from sklearn.ensemble import RandomForestClassifier
-
         return RandomForestClassifier(n_estimators=int(trees), min_samples_leaf=2, class_weight="balanced",
                                       random_state=seed, n_jobs=max(1, int(threads)))
-    from sklearn.ensemble import HistGradientBoostingClassifier
-
     return HistGradientBoostingClassifier(max_iter=int(trees), learning_rate=0.1, max_leaf_nodes=31,
                                           class_weight="balanced", early_stopping=False, random_state=seed)
 
@@ -199,8 +204,6 @@ def check_classes(y: np.ndarray, where: str) -> None:
 def train_classifier(X: np.ndarray, y: np.ndarray, *, kind: str = "rf", seed: int = 0, threads: int = 1,
                      trees: int = 60):
     """Fit :func:`make_classifier` on the samples (threads limited to ``threads``)."""
-    from threadpoolctl import threadpool_limits
-
     model = make_classifier(kind, seed=seed, threads=threads, trees=trees)
     with threadpool_limits(limits=max(1, int(threads))):
         model.fit(X, y)
@@ -242,8 +245,6 @@ def predict_probability(model, feats: Callable[[int], SliceFeatures], n: int, i:
                         threads: int = 1) -> np.ndarray:
     """The fossil probability of every pixel of slice ``i``, float32 ``(h, w)`` in 0..255,
     predicted a batch of rows at a time."""
-    from threadpoolctl import threadpool_limits
-
     h, w = feats(i).own.shape[:2]
     rows = max(1, _BATCH // max(1, w))
     out = np.empty((h, w), np.float32)
@@ -289,25 +290,9 @@ class ProbabilityPlanes:
         return predict_probability(self.model, self.features, self.n, i, threads=self.threads)
 
 
-def paint_next(uncertain: Sequence[tuple[str, int]], n: int = 5) -> list[dict]:
-    """The slices to paint next: the ``n`` with the most voxels near probability 0.5,
-    from ``(slice name, count)`` pairs, most uncertain first."""
-    ranked = sorted(uncertain, key=lambda t: (-int(t[1]), t[0]))
-    return [{"slice": name, "uncertain_voxels": int(k)} for name, k in ranked[:n] if k > 0]
-
-
-def uncertain_count(plane: np.ndarray, band: float = 0.15) -> int:
-    """Pixels of a probability plane (0..255) within ``band`` of 0.5."""
-    return int(np.count_nonzero(np.abs(np.asarray(plane, np.float32) / 255.0 - 0.5) < band))
-
-
 def write_model(model, path: Path) -> None:
     """Save a fitted classifier with joblib (atomically; scikit-learn's version is recorded
     in the training JSON: a model loads only under the same version)."""
-    import joblib
-
-    from grindstack.io import atomic_path
-
     with atomic_path(Path(path)) as tmp:
         joblib.dump(model, tmp)
 
@@ -315,10 +300,110 @@ def write_model(model, path: Path) -> None:
 def read_model(path: Path, version: str | None = None):
     """Load a classifier of :func:`write_model`; ``version`` (the scikit-learn that made it)
     must be the installed one."""
-    import joblib
-    import sklearn
-
     if version is not None and version != sklearn.__version__:
         raise InputError(f"{path}: made by scikit-learn {version} but {sklearn.__version__} is installed; "
                          "rerun segment_train (delete the file)")
     return joblib.load(Path(path))
+
+
+# ----------------------------------------------------------------------------- the train job
+
+
+def stroked_slices(masks: dict[str, Path], names: list[str], hw: tuple[int, int]) -> dict[int, np.ndarray]:
+    """The labels (:func:`stroke_labels`) of every slice with a mask that holds strokes, by
+    stack index (kept slices)."""
+    index = {n: i for i, n in enumerate(names)}
+    labels = {}
+    for name, path in sorted(masks.items()):
+        if name in index:
+            erase, brighten, _ = load_mask(Path(path), hw)
+            if erase.any() or brighten.any():
+                labels[index[name]] = stroke_labels(erase, brighten)
+    return labels
+
+
+def accuracy_checks(loso: dict, names: list[str], min_accuracy: float, where: str) -> list:
+    """QC of the leave-one-slice-out accuracy: a warning when a class is below ``min_accuracy``
+    (naming the slices whose strokes the model disagrees with) or when it cannot be measured."""
+    per_class = loso["per_class"]
+    if per_class is None:
+        return [check("segment", "loso_accuracy", None, f">= {100 * min_accuracy:g} %", bad=True, level="warning",
+                      message="strokes on one slice only: the leave-one-slice-out accuracy cannot be measured",
+                      fix=f"paint strokes on a second slice ({where})")]
+    worst = min((a for a in per_class.values() if a is not None), default=None)
+    bad_slices = [names[i] for i, a in sorted(loso["per_slice"].items()) if a < min_accuracy]
+    return [check("segment", "loso_accuracy", None if worst is None else round(100 * worst, 2),
+                  f">= {100 * min_accuracy:g} %", unit="%", bad=worst is None or worst < min_accuracy,
+                  level="warning",
+                  message=(f"leave-one-slice-out accuracy (matrix {_pct(per_class['matrix'])}, fossil "
+                           f"{_pct(per_class['fossil'])}) is below {100 * min_accuracy:g} %; the model disagrees "
+                           f"with the strokes of {', '.join(bad_slices) or 'no single slice'}"),
+                  fix=f"check those strokes (red = matrix, green = fossil) or paint more on other slices ({where})")]
+
+
+def _pct(a) -> str:
+    return "n/a" if a is None else f"{100 * a:.1f} %"
+
+
+def _reader(paths: list[Path]) -> Callable[[int], SliceFeatures]:
+    cache: dict[int, SliceFeatures] = {}
+
+    def feats(i: int) -> SliceFeatures:
+        if i not in cache:
+            cache[i] = slice_features(read_image(paths[i]), threads=feats.threads)
+        return cache[i]
+    feats.threads = 1
+    return feats
+
+
+def train_from_strokes(slice_paths: list[Path], masks: dict[str, Path], params: SegmentParams, out_model: Path,
+                       out_json: Path, *, where: str, specimen: str, threads: int = 1,
+                       log: logging.Logger | None = None) -> dict:
+    """The ``segment_train`` job: read the stroked slices and their neighbours ±2 only, train
+    the classifier, write it (:func:`write_model`) and its record (class counts, feature
+    importances, leave-one-slice-out accuracy per class and per slice, QC checks).
+
+    Raises
+    ------
+    InputError
+        No strokes of a class (fossil or matrix), before any training.
+    """
+    log = log or _LOG
+    paths = [Path(p) for p in slice_paths]
+    names = [p.stem for p in paths]
+    hw = read_image(paths[0]).shape[:2]
+    labels = stroked_slices(masks, names, hw)
+    check_classes(np.concatenate([lab[lab >= 0] for lab in labels.values()]) if labels else np.zeros(0), where)
+    feats = _reader(paths)
+    feats.threads = threads
+    X, y, s = training_samples(labels, feats, len(paths), samples_per_class=params.samples_per_class,
+                               seed=params.seed)
+    log.info("training on %d fossil and %d matrix pixels of %d slices (%s), %d features", (y == 1).sum(),
+             (y == 0).sum(), len(labels), ", ".join(names[i] for i in sorted(labels)), X.shape[1])
+    model = train_classifier(X, y, seed=params.seed, threads=threads, trees=params.trees)
+    loso = leave_one_slice_out(X, y, s, seed=params.seed, threads=threads)
+    checks = accuracy_checks(loso, names, params.min_accuracy, where)
+    write_model(model, out_model)
+    record = {
+        "classifier": "RandomForestClassifier", "scikit_learn": sklearn.__version__, "params": params.as_dict(),
+        "stroked_slices": [names[i] for i in sorted(labels)],
+        "class_counts": {"matrix": int((y == 0).sum()), "fossil": int((y == 1).sum())},
+        "stroke_pixels": {names[i]: {"matrix": int((lab == 0).sum()), "fossil": int((lab == 1).sum())}
+                          for i, lab in sorted(labels.items())},
+        "n_features": int(X.shape[1]), "feature_importances": [round(float(v), 6) for v in model.feature_importances_],
+        "loso_accuracy": {"per_class": loso["per_class"],
+                          "per_slice": {names[i]: a for i, a in sorted(loso["per_slice"].items())}},
+        "qc": gate(checks, specimen=specimen, log=log),
+    }
+    write_json(Path(out_json), record)
+    return record
+
+
+def probability_planes(slice_paths: Sequence[Path], model_files: Sequence[Path], *, threads: int = 1
+                       ) -> ProbabilityPlanes:
+    """The probability planes of a stack from the ``segment_train`` outputs ``(model, record)``
+    (the record names the scikit-learn that made the model)."""
+    paths = [Path(p) for p in slice_paths]
+    version = json.loads(Path(model_files[1]).read_text())["scikit_learn"]
+    model = read_model(Path(model_files[0]), version)
+    return ProbabilityPlanes(lambda i: read_image(paths[i]), len(paths), model, threads=threads)

@@ -71,6 +71,7 @@ from grindstack.omezarr import (
 from grindstack.params import ThresholdParams, VolumeParams
 from grindstack.qc import check, clear_failure_evidence, gate
 from grindstack.retouch import apply_mask, find_masks, load_mask
+from grindstack.segment import probability_planes
 
 _LOG = logging.getLogger("grindstack.volume")
 
@@ -457,6 +458,8 @@ class _KeptSlices:
     log: logging.Logger
     counts: dict[str, int] = dataclasses.field(default_factory=lambda: {"erase": 0, "brighten": 0})
     counted: set[int] | None = None  # kept slices whose masked pixels are counted (a slab's own); None: all
+    probability: Callable[[int], np.ndarray] | None = None  # segment.method trained: kept index -> 0..255 plane
+    uncertain: dict[str, int] = dataclasses.field(default_factory=dict)  # slice -> pixels near probability 0.5
 
 
 def _read_kept_slice(kept: _KeptSlices, i: int) -> np.ndarray:
@@ -487,9 +490,23 @@ def _mask_layers(kept: _KeptSlices, i: int) -> list[tuple[np.ndarray, np.ndarray
 
 
 def _kept_plane(kept: _KeptSlices, i: int) -> np.ndarray:
+    if kept.probability is not None:
+        return _probability_plane(kept, i)
     img = _read_kept_slice(kept, i)
     layers = _mask_layers(kept, i)
     return grey_slice(img, kept.params, layers, kept.fossil_level, kept.dissection)
+
+
+def _probability_plane(kept: _KeptSlices, i: int) -> np.ndarray:
+    """A trained specimen's plane: the fossil probability (0..255) of the kept slice, the
+    painted pixels forced (red 0, green 255), the dissection's ROI, the xy average-down."""
+    prob = kept.probability(i)
+    if kept.counted is None or i in kept.counted:
+        kept.uncertain[kept.paths[i].stem] = int(np.count_nonzero(np.abs(prob - 127.5) < 0.15 * 255))
+    prob = retouch_slice(prob, _mask_layers(kept, i), 255)
+    if kept.dissection is not None:
+        prob = cut_to_roi(prob, kept.dissection["roi"], kept.dissection["roi_mode"])
+    return average_down(prob, int(kept.params.xy_factor)).astype(np.float32)
 
 
 def _gather_masks(masks: dict[str, Path] | None, dissection: dict | None, names: list[str], n_total: int,
@@ -574,6 +591,7 @@ def slab_summary(kept: _KeptSlices, own: range, kept_positions: list[int], modal
                      "z_factor": int(p.z_factor), "flatten_sigma_px": float(p.flatten_sigma_px or 0),
                      "n_slices_in": len(kept.paths), "dropped_positions": dropped},
         "n_masks": n_own[0] + n_own[1], "n_dissection_masks": n_own[1], "masked_pixels": dict(kept.counts),
+        "segment": "threshold" if kept.probability is None else "trained", "uncertain_pixels": dict(kept.uncertain),
         "dissection": None if diss is None else {
             "name": diss["name"], "mask_dir": str(diss["mask_dir"]) if diss["mask_dir"] else None,
             "slices": diss["slices"], "roi": diss["roi"], "roi_mode": diss["roi_mode"]},
@@ -604,7 +622,8 @@ def _write_slab_planes(out_store: Path, slices: Iterator[np.ndarray], shape: tup
 def build_volume_slab(slice_paths: list[Path], positions, out_store: Path, params: VolumeParams, *,
                       pixel_size_um: float, slice_spacing_um: float, dropped_positions: Sequence[int] = (),
                       masks: dict[str, Path] | None = None, dissection: dict | None = None,
-                      fossil_level: int | None = None, log: logging.Logger | None = None) -> dict:
+                      fossil_level: int | None = None, model: Sequence[Path] = (), threads: int = 1,
+                      log: logging.Logger | None = None) -> dict:
     """The slices of one slab of the volume, to a slab store (:func:`grindstack.omezarr.write_slab`).
 
     The planes of the stack positions ``[a, b)`` go through :func:`build_volume`'s steps (grey,
@@ -623,6 +642,14 @@ def build_volume_slab(slice_paths: list[Path], positions, out_store: Path, param
         The slab's ``.zarr`` folder (written atomically).
     params, pixel_size_um, slice_spacing_um, dropped_positions, masks, dissection, fossil_level, log :
         As for :func:`build_volume` (the whole stack's: every slab job passes the same).
+    model : (Path, Path), optional
+        ``segment.method: trained``: the ``segment_train`` model and record; each plane is
+        then the fossil probability (0..255, :func:`grindstack.segment.probability_planes`)
+        instead of the grey (channel, inversion and flattening do not apply; the masks still
+        force their pixels, to 0 and 255; ``fossil_level`` is 255). The attrs count each
+        slice's pixels near probability 0.5 (``uncertain_pixels``: the slices to paint next).
+    threads : int
+        The prediction's threads (trained only).
 
     Returns
     -------
@@ -632,7 +659,9 @@ def build_volume_slab(slice_paths: list[Path], positions, out_store: Path, param
     log = log or _LOG
     slice_paths = [Path(p) for p in slice_paths]
     kept, dropped, n_total, modality = _prepare(slice_paths, params, dropped_positions, masks, dissection,
-                                                fossil_level, log)
+                                                255 if model else fossil_level, log)
+    if model:
+        kept.probability = probability_planes(slice_paths, model, threads=threads)
     z_factor, xy = int(params.z_factor), int(params.xy_factor)
     own = slab_range(positions, n_total, z_factor)
     kept_positions = [q for q in range(n_total) if q not in set(dropped)]
@@ -685,6 +714,8 @@ def summary_of_slabs(attrs: list[dict], shape: Sequence[int], dtype) -> dict:
     return {"shape_zyx": [int(v) for v in shape], "spacing_um_zyx": list(attrs[0]["spacing_um_zyx"]),
             "dtype": str(np.dtype(dtype)), "grey_range": [min(r[0] for r in ranges), max(r[1] for r in ranges)],
             **attrs[0]["settings"], "n_masks": sum(a["n_masks"] for a in attrs), "masked_pixels": counts,
+            "segment": attrs[0].get("segment", "threshold"),
+            "uncertain_pixels": {k: v for a in attrs for k, v in a.get("uncertain_pixels", {}).items()},
             "dissection": diss}
 
 

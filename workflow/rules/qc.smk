@@ -14,6 +14,9 @@ rule qc_specimen:
         histogram=f"{RES}/{{specimen}}/threshold/histogram.png",
         contact=f"{RES}/{{specimen}}/threshold/contact_sheet.png",
         poster=f"{RES}/{{specimen}}/render/whole_poster.png",
+        # segment.method trained: the training record and the volume's pixels near probability 0.5
+        segment=lambda wc: P.segment_model(wc.specimen)[1:],
+        volume_json=lambda wc: [f"{RES}/{wc.specimen}/volume/whole.json"] if P.segment_model(wc.specimen) else [],
     output:
         json=f"{RES}/{{specimen}}/qc.json",
     params:

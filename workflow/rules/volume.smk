@@ -14,6 +14,7 @@ rule volume_slab:
         slices=f"{RES}/{{specimen}}/registered/slices",
         transforms=f"{RES}/{{specimen}}/registered/transforms.tsv",
         masks=slab_mask_inputs,
+        model=lambda wc: P.segment_model(wc.specimen),  # segment.method trained: the classifier
     output:
         store=directory(f"{RES}/{{specimen}}/volume/slabs/{{recon}}/{{slab}}.zarr"),
         provenance=f"{RES}/{{specimen}}/volume/slabs/{{recon}}/{{slab}}.provenance.json",
@@ -23,17 +24,47 @@ rule volume_slab:
         units=lambda wc: PARAMS[wc.specimen]["units"],
         mask_dir=lambda wc: str(P.mask_dir(wc.specimen)),
         dissection=lambda wc: P.dissection(wc.specimen, wc.recon),
+        segment=lambda wc: PARAMS[wc.specimen]["segment"],
         code=code_digest("volume", script="volume_slab"),
     log:
         f"{RES}/logs/volume_slab/{{specimen}}/{{recon}}/{{slab}}.log",
     benchmark:
         f"{RES}/benchmarks/volume_slab/{{specimen}}/{{recon}}/{{slab}}.tsv"
-    threads: 1
+    threads: lambda wc: 2 if P.segment_model(wc.specimen) else 1  # trained: the prediction's threads
     resources:
         mem_mb=mem_mb("volume_slab"),
         runtime=runtime_min("volume_slab"),
     script:
         "../scripts/volume_slab.py"
+
+
+rule segment_train:
+    """segment.method trained: the classifier of one specimen from its retouch strokes (red =
+    matrix, green = fossil), reading only the stroked slices and their neighbours ±2; the
+    model, the class counts, feature importances and leave-one-slice-out accuracy (JSON)."""
+    wildcard_constraints:
+        specimen=PHOTO_RE,
+    input:
+        slices=f"{RES}/{{specimen}}/registered/slices",
+        transforms=f"{RES}/{{specimen}}/registered/transforms.tsv",
+        masks=lambda wc: P.mask_inputs(wc.specimen, "whole"),
+    output:
+        model=f"{RES}/{{specimen}}/segment/model.joblib",
+        json=f"{RES}/{{specimen}}/segment/train.json",
+    params:
+        segment=lambda wc: PARAMS[wc.specimen]["segment"],
+        mask_dir=lambda wc: str(P.mask_dir(wc.specimen)),
+        code=code_digest("segment", script="segment_train"),
+    log:
+        f"{RES}/logs/segment_train/{{specimen}}.log",
+    benchmark:
+        f"{RES}/benchmarks/segment_train/{{specimen}}.tsv"
+    threads: 2
+    resources:
+        mem_mb=mem_mb("segment_train"),
+        runtime=runtime_min("segment_train"),
+    script:
+        "../scripts/segment_train.py"
 
 
 rule volume:

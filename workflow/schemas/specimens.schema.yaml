@@ -43,6 +43,10 @@ properties:
       isosurface threshold override (threshold.value; auto or a level in the volume's own units: grey level of
       photographs, HU of a CT DICOM series, the values of a NIfTI/NRRD/float TIFF)
     x-expected: "auto or a grey level (e.g. 120 or 87.5; -400 or 226 for a CT in HU)"
+  segment:
+    type: string
+    enum: [threshold, trained]
+    description: segmentation method override (segment.method; threshold or trained from the retouch strokes)
   register_method:
     type: string
     enum: [auto, fiducial, intensity, none]

@@ -33,6 +33,8 @@ with rule_run(snakemake, "volume_slab") as log:
         dropped_positions=dropped,
         masks=masks,
         dissection=dissection,
+        model=[Path(m) for m in snakemake.input.model],  # segment.method trained: probability planes
+        threads=snakemake.threads,
         log=log,
     )
     out = snakemake.output
@@ -40,9 +42,9 @@ with rule_run(snakemake, "volume_slab") as log:
     # changed under the same name and time); the product to remake is the slab store
     write_provenance(
         Path(out.provenance),
-        inputs=[snakemake.input.transforms, *mine],
+        inputs=[snakemake.input.transforms, *mine, *snakemake.input.model],
         params={"positions": p.positions, "volume": p.volume, "units": p.units, "dissection": p.dissection,
-                "code": p.code},
+                "segment": p.segment, "code": p.code},
         outputs=[Path(out.store) / ".zattrs"],
         extra={"product": str(out.store)},
     )
