@@ -3,12 +3,12 @@ slices painted from the simulator's truth, the mesh against the true surface, an
 after editing one stroke file (exact job sets from `snakemake -n`)."""
 
 import json
+import re
 
 import numpy as np
 import pytest
 from scipy import ndimage
-
-from test_workflow import planned_jobs, smk
+from test_workflow import smk
 
 pytestmark = pytest.mark.slow
 
@@ -110,10 +110,13 @@ def test_editing_one_stroke_file_reruns_train_predict_and_downstream_only(traine
 
     img = read_image(mask)
     before = img.copy()
-    img[0:3, 0:3] = (255, 0, 0)
+    img[0:3, 0:3] = 0  # a few red pixels rubbed out
     write_image(mask, img)
     try:
-        jobs = planned_jobs(d, MESH)
+        r = smk(d, MESH, "-n", "--quiet", "rules")  # the target first: --quiet takes several values
+        out = r.stdout + r.stderr
+        jobs = {m.group(1): int(m.group(2)) for m in re.finditer(r"^(\w+)\s+(\d+)$", out, re.M)
+                if m.group(1) != "total"}
         # the model changes: every slab of the specimen is predicted again; no registration
         assert jobs == {"segment_train": 1, "volume_slab": 2, "volume": 1, "threshold": 1, "mesh": 1}, jobs
     finally:
