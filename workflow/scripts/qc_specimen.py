@@ -4,7 +4,7 @@ import json
 from pathlib import Path
 
 from grindstack.io import write_json
-from grindstack.qc import paint_next_check, specimen_summary
+from grindstack.qc import paint_next_check, specimen_summary, suggest_summary
 from grindstack.rulekit import rule_run
 
 with rule_run(snakemake, "qc_specimen") as log:
@@ -19,6 +19,10 @@ with rule_run(snakemake, "qc_specimen") as log:
         stages["segment"] = Path(inp.segment[0])
         uncertain = json.loads(Path(inp.volume_json[0]).read_text()).get("uncertain_pixels", {})
         extra["segment"] = [paint_next_check(uncertain).to_dict()]
+    if inp.suggest:  # suggested retouching, once asked for (`snakemake suggest`)
+        figures["suggest"] = Path(inp.suggest[1])
     summary = specimen_summary(snakemake.wildcards.specimen, stages, figures, extra)
+    if inp.suggest:
+        summary["suggest"] = suggest_summary(Path(inp.suggest[0]))
     write_json(Path(snakemake.output.json), summary)
     log.info("%s: QC %s", snakemake.wildcards.specimen, summary["level"])
