@@ -109,3 +109,25 @@ def test_features_of_neighbours_and_paint_next():
     assert np.allclose(f.shared[..., :5], f.own[..., :5])  # the intensities of the red channel
     assert paint_next([("a", 3), ("b", 10), ("c", 0)]) == [{"slice": "b", "uncertain_voxels": 10},
                                                            {"slice": "a", "uncertain_voxels": 3}]
+
+
+def test_segment_params_are_the_schema_s_and_trained_sets_threshold_128():
+    from pathlib import Path
+
+    import yaml
+
+    from grindstack.config import specimen_params, validate_config
+    from grindstack.params import SegmentParams
+
+    root = Path(__file__).resolve().parents[1]
+    props = yaml.safe_load((root / "workflow" / "schemas" / "config.schema.yaml").read_text())["properties"][
+        "segment"]["properties"]
+    assert SegmentParams().as_dict() == {k: v["default"] for k, v in props.items()}
+    shipped = yaml.safe_load((root / "config" / "config.yaml").read_text())["segment"]
+    assert SegmentParams.from_dict(shipped) == SegmentParams()
+    cfg = validate_config({"specimens": "x.tsv"}, root / "workflow" / "schemas" / "config.schema.yaml")
+    row = {"raw_dir": "photos", "slice_spacing_um": "50", "pixel_size_um": "40"}
+    assert specimen_params(cfg, row)["threshold"]["value"] == "auto"
+    p = specimen_params(cfg, dict(row, segment="trained"))
+    assert p["segment"]["method"] == "trained" and p["threshold"]["value"] == 128.0  # the probability's middle
+    assert specimen_params(cfg, dict(row, segment="trained", threshold="100"))["threshold"]["value"] == 100.0
