@@ -24,9 +24,14 @@ from bench_artefacts import ideal_volume, surface_scores  # noqa: E402
 
 from grindstack.geometry import warp_matrix_for_output  # noqa: E402
 from grindstack.io import read_image  # noqa: E402
+from grindstack.segment import (  # noqa: E402
+    ProbabilityPlanes,
+    leave_one_slice_out,
+    slice_features,
+    train_classifier,
+    training_samples,
+)
 from grindstack.simulate import artefact_masks, load_truth, simulate_run  # noqa: E402
-from grindstack.segment import (ProbabilityPlanes, leave_one_slice_out, slice_features,  # noqa: E402
-                                train_classifier, training_samples)
 from grindstack.volume import auto_threshold  # noqa: E402
 
 
