@@ -85,7 +85,8 @@ def main(argv=None) -> int:
     fossil = np.load(run / "truth" / "fossil.npz")["fossil"]
     art = artefact_masks(run)
     n = len(photos)
-    stroked = [n // 6, n // 2, (5 * n) // 6]
+    zs = np.nonzero(fossil.any(axis=(1, 2)))[0]  # the slices that hold fossil, spread over them
+    stroked = [int(zs[len(zs) // 6]), int(zs[len(zs) // 2]), int(zs[(5 * len(zs)) // 6])]
     labels = {k: strokes(fossil[k], art["grain"][k] | art["ghost"][k]) for k in stroked}
     t0 = time.time()
     cache = {}
