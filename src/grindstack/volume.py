@@ -82,6 +82,7 @@ from grindstack.omezarr import (
 from grindstack.params import ThresholdParams, VolumeParams
 from grindstack.qc import check, clear_failure_evidence, gate
 from grindstack.retouch import KeyMasks, apply_mask, find_masks
+from grindstack.segment import probability_planes
 
 _LOG = logging.getLogger("grindstack.volume")
 
@@ -488,6 +489,8 @@ class _KeptSlices:
     counted: set[int] | None = None  # kept slices whose masked pixels are counted (a slab's own); None: all
     warps: list[np.ndarray] | None = None  # per kept slice its warp's inverse map (resampling noise equalised)
     interpolated: int = 0  # (counted) slices that got an interpolated mask
+    probability: Callable[[int], np.ndarray] | None = None  # segment.method trained: kept index -> 0..255 plane
+    uncertain: dict[str, int] = dataclasses.field(default_factory=dict)  # slice -> pixels near probability 0.5
 
 
 def _read_kept_slice(kept: _KeptSlices, i: int) -> np.ndarray:
@@ -527,6 +530,8 @@ def _mask_layers(kept: _KeptSlices, i: int) -> list[tuple[np.ndarray, np.ndarray
 
 
 def _kept_plane(kept: _KeptSlices, i: int) -> np.ndarray:
+    if kept.probability is not None:
+        return _probability_plane(kept, i)
     img = _read_kept_slice(kept, i)
     layers = _mask_layers(kept, i)
     resampled = bilinear_fractions(kept.warps[i], img.shape[:2]) if kept.warps is not None else None
@@ -559,6 +564,18 @@ def _resampling_record(kept: _KeptSlices) -> dict:
                 if kept.params.equalise_resampling else "volume.equalise_resampling: false"}
     return {"equalised": True, "target_noise_gain_per_axis": BILINEAR_TARGET_GAIN,
             "filter": "symmetric 3-tap [a, 1-2a, a] per pixel and axis from the warp's sub-pixel offset"}
+
+
+def _probability_plane(kept: _KeptSlices, i: int) -> np.ndarray:
+    """A trained specimen's plane: the fossil probability (0..255) of the kept slice, the
+    painted pixels forced (red 0, green 255), the dissection's ROI, the xy average-down."""
+    prob = kept.probability(i)
+    if kept.counted is None or i in kept.counted:
+        kept.uncertain[kept.paths[i].stem] = int(np.count_nonzero(np.abs(prob - 127.5) < 0.15 * 255))
+    prob = retouch_slice(prob, _mask_layers(kept, i), 255)
+    if kept.dissection is not None:
+        prob = cut_to_roi(prob, kept.dissection["roi"], kept.dissection["roi_mode"])
+    return average_down(prob, int(kept.params.xy_factor)).astype(np.float32)
 
 
 def _gather_masks(masks: dict[str, Path] | None, dissection: dict | None, names: list[str], n_total: int,
@@ -651,6 +668,7 @@ def slab_summary(kept: _KeptSlices, own: range, kept_positions: list[int], modal
                      "resampling": _resampling_record(kept), "interpolate": kept.keys[0].interpolate},
         "n_masks": n_own[0] + n_own[1], "n_dissection_masks": n_own[1], "masked_pixels": dict(kept.counts),
         "n_interpolated": kept.interpolated,
+        "segment": "threshold" if kept.probability is None else "trained", "uncertain_pixels": dict(kept.uncertain),
         "dissection": None if diss is None else {
             "name": diss["name"], "mask_dir": str(diss["mask_dir"]) if diss["mask_dir"] else None,
             "interpolate": diss["interpolate"], "slices": diss["slices"], "roi": diss["roi"],
@@ -683,7 +701,8 @@ def build_volume_slab(slice_paths: list[Path], positions, out_store: Path, param
                       pixel_size_um: float, slice_spacing_um: float, dropped_positions: Sequence[int] = (),
                       masks: dict[str, Path] | None = None, dissection: dict | None = None,
                       fossil_level: int | None = None, log: logging.Logger | None = None,
-                      warps: Sequence[np.ndarray] | None = None, interpolate: bool = False) -> dict:
+                      warps: Sequence[np.ndarray] | None = None, interpolate: bool = False,
+                      model: Sequence[Path] = (), threads: int = 1) -> dict:
     """The slices of one slab of the volume, to a slab store (:func:`grindstack.omezarr.write_slab`).
 
     The planes of the stack positions ``[a, b)`` go through :func:`build_volume`'s steps (grey,
@@ -704,6 +723,14 @@ def build_volume_slab(slice_paths: list[Path], positions, out_store: Path, param
         As for :func:`build_volume` (the whole stack's: every slab job passes the same; ``masks``
         and the dissection's ``masks`` may be only the slab's own, with the nearest key masks
         on each side where interpolating).
+    model : (Path, Path), optional
+        ``segment.method: trained``: the ``segment_train`` model and record; each plane is
+        then the fossil probability (0..255, :func:`grindstack.segment.probability_planes`)
+        instead of the grey (channel, inversion and flattening do not apply; the masks still
+        force their pixels, to 0 and 255; ``fossil_level`` is 255). The attrs count each
+        slice's pixels near probability 0.5 (``uncertain_pixels``: the slices to paint next).
+    threads : int
+        The prediction's threads (trained only).
 
     Returns
     -------
@@ -713,8 +740,10 @@ def build_volume_slab(slice_paths: list[Path], positions, out_store: Path, param
     log = log or _LOG
     slice_paths = [Path(p) for p in slice_paths]
     kept, dropped, n_total, modality = _prepare(slice_paths, params, dropped_positions, masks, dissection,
-                                                fossil_level, log, interpolate)
+                                                255 if model else fossil_level, log, interpolate)
     kept.warps = _checked_warps(warps, params, len(slice_paths))
+    if model:
+        kept.probability = probability_planes(slice_paths, model, threads=threads)
     z_factor, xy = int(params.z_factor), int(params.xy_factor)
     own = slab_range(positions, n_total, z_factor)
     kept_positions = [q for q in range(n_total) if q not in set(dropped)]
@@ -777,7 +806,10 @@ def summary_of_slabs(attrs: list[dict], shape: Sequence[int], dtype) -> dict:
     return {"shape_zyx": [int(v) for v in shape], "spacing_um_zyx": list(attrs[0]["spacing_um_zyx"]),
             "dtype": str(np.dtype(dtype)), "grey_range": [min(r[0] for r in ranges), max(r[1] for r in ranges)],
             **attrs[0]["settings"], "n_masks": sum(a["n_masks"] for a in attrs), "masked_pixels": counts,
-            "n_interpolated": sum(a.get("n_interpolated", 0) for a in attrs), "dissection": diss}
+            "n_interpolated": sum(a.get("n_interpolated", 0) for a in attrs),
+            "segment": attrs[0].get("segment", "threshold"),
+            "uncertain_pixels": {k: v for a in attrs for k, v in a.get("uncertain_pixels", {}).items()},
+            "dissection": diss}
 
 
 def gather_volume(slab_stores: Sequence[Path], out_zarr: Path | None, out_tif: Path, out_nrrd: Path, out_json: Path,

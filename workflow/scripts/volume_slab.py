@@ -33,6 +33,8 @@ with rule_run(snakemake, "volume_slab") as log:
         dropped_positions=dropped,
         masks=masks,
         dissection=dissection,
+        model=[Path(m) for m in snakemake.input.model],  # segment.method trained: probability planes
+        threads=snakemake.threads,
         log=log,
         warps=(resampling_maps(Path(snakemake.input.transforms), Path(snakemake.input.crop))
                if p.volume.get("equalise_resampling", True) else None),
@@ -43,9 +45,9 @@ with rule_run(snakemake, "volume_slab") as log:
     # changed under the same name and time); the product to remake is the slab store
     write_provenance(
         Path(out.provenance),
-        inputs=[snakemake.input.transforms, snakemake.input.crop, *mine],
+        inputs=[snakemake.input.transforms, snakemake.input.crop, *mine, *snakemake.input.model],
         params={"positions": p.positions, "volume": p.volume, "units": p.units, "dissection": p.dissection,
-                "interpolate": bool(p.interpolate), "code": p.code},
+                "interpolate": bool(p.interpolate), "segment": p.segment, "code": p.code},
         outputs=[Path(out.store) / ".zattrs"],
         extra={"product": str(out.store)},
     )
