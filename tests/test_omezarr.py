@@ -153,10 +153,12 @@ def test_build_volume_bytes_as_before_the_slabs(tmp_path, old_volume, name):
     assert [o == n for o, n in zip(old[:2], new[:2], strict=True)] == [True, True]
     info = json.loads(new[2])
     # the JSON as before, less the keys added since (key-slice interpolation: off in every case;
-    # the resampling noise equalisation: no warps given, so nothing equalised)
-    later = {k: info.pop(k) for k in ("interpolate", "n_interpolated", "resampling")}
+    # the resampling noise equalisation: no warps given, so nothing equalised; the segmentation:
+    # the threshold's)
+    later = {k: info.pop(k) for k in ("interpolate", "n_interpolated", "resampling", "segment", "uncertain_pixels")}
     assert later == {"interpolate": False, "n_interpolated": 0,
-                     "resampling": {"equalised": False, "reason": "no registration warps off the pixel grid"}}
+                     "resampling": {"equalised": False, "reason": "no registration warps off the pixel grid"},
+                     "segment": "threshold", "uncertain_pixels": {}}
     if info["dissection"] is not None:
         assert info["dissection"].pop("interpolate") is False
     assert info == json.loads(old[2])
