@@ -359,7 +359,7 @@ def test_alpha_is_dropped_and_colour_read_straight(tmp_path):
 
 
 BOMB_READER = r"""
-import resource, sys, time
+import sys, time
 from pathlib import Path
 from grindstack.io import InputError, check_slices, discover_slices, read_image
 from grindstack.retouch import load_mask
@@ -371,7 +371,10 @@ for call in ([lambda p=p: read_image(p) for p in sorted(d.glob("*.png"))]
         call()
     except InputError as e:
         errors.append(str(e))
-print(time.perf_counter() - t0, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
+# this process's own peak (VmHWM starts anew at exec; ru_maxrss would carry the parent's
+# peak over from the fork, which in a long test session is pytest's)
+hwm = next(int(line.split()[1]) for line in open("/proc/self/status") if line.startswith("VmHWM:"))
+print(time.perf_counter() - t0, hwm / 1024)
 print("\n".join(errors))
 """
 

@@ -102,3 +102,10 @@ def runtime_min(rule_name, key="specimen"):
 def print_run_summary(log, failed):
     """End of a run: whether it failed and where, then each specimen's QC warnings and errors."""
     sys.stderr.write(end_of_run(Path(RES), SPECIMENS, failed=failed, snakemake_logs=log or []))
+
+
+def suggest_outputs(wc):
+    """The specimen's suggested retouching (suggest.smk) once it has been asked for (its
+    suggest.json exists): then the QC report shows it and keeps it up to date."""
+    made = Path(f"{RES}/{wc.specimen}/suggest.json")
+    return [str(made), f"{RES}/{wc.specimen}/suggest.png"] if made.exists() and wc.specimen not in TOMO else []

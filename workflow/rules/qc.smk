@@ -2,13 +2,6 @@
 # one page for the whole run (results/qc.html, also in `snakemake --report`).
 
 
-def suggest_outputs(wc):
-    """The specimen's suggested retouching (suggest.smk) once it has been asked for (its
-    suggest.json exists): then the QC report shows it and keeps it up to date."""
-    made = Path(f"{RES}/{wc.specimen}/suggest.json")
-    return [str(made), f"{RES}/{wc.specimen}/suggest.png"] if made.exists() and wc.specimen not in TOMO else []
-
-
 rule qc_specimen:
     """One specimen's checks from every stage (registration, threshold, each mesh), with the
     figures to look at."""
