@@ -243,27 +243,11 @@ def stage_meshes(volume: np.ndarray, threshold: float, spacing_um_zyx, params: M
     params : MeshParams, optional
         The specimen's ``mesh`` settings (default: the schema's defaults).
     """
-    p = MeshParams() if params is None else params
-    f = int(p.downsample)
-    spacing = np.asarray(spacing_um_zyx, np.float64) / 1000.0 * f
-    vol = M.downsample_volume(volume, f)
-    origin = tuple(((f - 1) / 2.0) * (spacing / f)[::-1])
-    v, fc = M.isosurface(vol, threshold, tuple(spacing), p.close_boundary, origin_mm_xyz=origin)
-    out = {"marching_cubes": (v, fc), "largest_piece": _largest_piece(v, fc)}
-    kv, kf, _, _, _ = M.split_islands(
-        v, fc, min_island_mm3=p.min_island_mm3, min_island_voxels=p.min_island_voxels,
-        voxel_mm3=float(np.prod(spacing)), voxel_mm=float(np.max(spacing)), min_island_faces=p.min_island_faces,
-        min_island_fraction=p.min_island_fraction, keep_largest=p.keep_largest, keep_elongated=p.keep_elongated,
-        view=M.volume_view(vol, threshold, spacing, origin))
-    out["islands"] = (kv, kf)
-    vox = float(spacing.min())  # the pipeline's bounds on smoothing and decimation (grindstack.mesh)
-    sv, sf = M.smooth_mesh(kv, kf, method=p.smooth_method, iterations=p.smooth_iterations,
-                           max_shift_mm=p.smooth_max_shift_voxels * vox)
-    out["smoothed"] = (sv, sf)
-    dv, df, _ = M.bounded_decimate(sv, sf, ratio=p.decimate_ratio, target_faces=p.decimate_faces,
-                                   max_mean_mm=p.decimate_max_mean_voxels * vox)
-    out["decimated"] = (dv, df)
-    return out
+    stages: dict = {}
+    M.mesh_volume(volume, threshold, spacing_um_zyx, params, stages=stages)  # the pipeline itself
+    v, fc = stages["marching_cubes"]
+    return {"marching_cubes": (v, fc), "largest_piece": _largest_piece(v, fc),
+            **{k: stages[k] for k in ("islands", "smoothed", "decimated")}}
 
 
 def specimen_stages(volume_path: Path, threshold_json: Path, volume_json: Path,

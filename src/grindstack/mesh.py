@@ -1513,8 +1513,10 @@ def mesh_volume(
     params: MeshParams | None = None,
     *,
     log=None,
+    stages: dict | None = None,
 ) -> tuple[np.ndarray, np.ndarray, dict]:
-    """Array-level pipeline of :func:`mesh_specimen`: ``(verts mm, faces, stats)``.
+    """Array-level pipeline of :func:`mesh_specimen`: ``(verts mm, faces, stats)``;
+    ``stages``, where given, gets each step's mesh (:func:`grindstack.fidelity.stage_meshes`).
 
     Parameters
     ----------
@@ -1530,7 +1532,7 @@ def mesh_volume(
         Where the steps report.
     """
     params = MeshParams() if params is None else params
-    v, f, stats, _ = _mesh_pipeline([volume], threshold, spacing_um_zyx, params, log=log)
+    v, f, stats, _ = _mesh_pipeline([volume], threshold, spacing_um_zyx, params, log=log, stages=stages)
     pop_thumbnails(stats["islands"])
     return v, f, stats
 
@@ -1603,16 +1605,20 @@ def _log_mesh(log, stats: dict) -> None:
              stats["components"], dev["mean_mm"], dev["p95_mm"])
 
 
-def _mesh_pipeline(holder: list, threshold: float, spacing_um_zyx, params: MeshParams, log=None):
+def _mesh_pipeline(holder: list, threshold: float, spacing_um_zyx, params: MeshParams, log=None,
+                   stages: dict | None = None):
     """The pipeline of :func:`mesh_volume`; ``holder`` is a one-item list with the volume,
     emptied at the start so the volume's memory can be released after marching cubes.
-    Returns ``(verts, faces, stats, (removed_verts, removed_faces))``."""
+    ``stages``, where given, gets each step's mesh (``marching_cubes``, ``islands``,
+    ``smoothed``, ``decimated``). Returns ``(verts, faces, stats, (removed_verts, removed_faces))``."""
+    stages = {} if stages is None else stages
     if params.smooth_method not in SMOOTH_METHODS:
         raise InputError(
             f"mesh.smooth_method must be one of {', '.join(SMOOTH_METHODS)}, not {params.smooth_method!r}"
         )
     timings = {}
     v, fc, spacing_ds, grey, occupancy, view = _march_volume(holder, threshold, spacing_um_zyx, params, timings, log)
+    stages["marching_cubes"] = (v, fc)
     v, fc, rv, rf, islands = _timed(
         timings, "clean_s", split_islands, v, fc, min_island_mm3=params.min_island_mm3,
         min_island_voxels=params.min_island_voxels, voxel_mm3=float(np.prod(spacing_ds)),
@@ -1623,14 +1629,17 @@ def _mesh_pipeline(holder: list, threshold: float, spacing_um_zyx, params: MeshP
     del view  # the volume's memory can go now
     if len(fc) < MIN_FACES:
         raise _no_surface(grey, threshold, f"only {len(fc)} faces after island removal")
+    stages["islands"] = (v, fc)
     raw_volume = float(face_area_volume(v, fc)[1].sum())
     v, fc = _timed(timings, "smooth_s", smooth_mesh, v, fc, method=params.smooth_method,
                    iterations=params.smooth_iterations,
                    max_shift_mm=float(params.smooth_max_shift_voxels) * float(spacing_ds.min()))
+    stages["smoothed"] = (v, fc)
     smooth_volume = float(face_area_volume(v, fc)[1].sum())
     v, fc, dev = _timed(timings, "decimate_s", bounded_decimate, v, fc, ratio=params.decimate_ratio,
                         target_faces=params.decimate_faces,
                         max_mean_mm=float(params.decimate_max_mean_voxels) * float(spacing_ds.min()), log=log)
+    stages["decimated"] = (v, fc)
     stats = _timed(timings, "stats_s", mesh_stats, v, fc)
     stats.update(
         threshold=float(threshold),
