@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from grindstack.provenance import code_digest, module_closure, module_imports
+from grindstack.provenance import _source, code_digest, module_closure, module_imports
 
 SRC = Path(__file__).resolve().parents[1] / "src" / "grindstack"
 
@@ -29,6 +29,9 @@ LAYERS = [
     ("workflow", {"project", "rulekit", "__main__"}),
 ]
 RANK = {m: i for i, (_, mods) in enumerate(LAYERS) for m in mods}
+#: no source file of the package is longer than this (a stage too wide becomes a package of
+#: modules along its sections, e.g. ``grindstack/register/{fiducial,warp,...}.py``)
+MAX_MODULE_LINES = 800
 
 #: Third-party modules that may be imported inside functions, each for a reason that holds
 #: whatever the code around it does; every other import is at the module top:
@@ -44,21 +47,138 @@ LAZY_OK = {"bpy", "mathutils", "pymeshlab", "pydicom", "nibabel", "scipy", "matp
 
 
 def _modules() -> list[str]:
-    names = sorted(p.stem for p in SRC.glob("*.py") if p.stem != "__init__")
+    """Every module of the package, dotted inside a stage package (``register.fiducial``;
+    ``register`` is the package's ``__init__``)."""
+    names = []
+    for path in sorted(SRC.rglob("*.py")):
+        parts = path.relative_to(SRC).with_suffix("").parts
+        if parts == ("__init__",) or "vendor" in parts:
+            continue
+        names.append(".".join(parts[:-1] if parts[-1] == "__init__" else parts))
     assert len(names) > 15
     return names
 
 
+def _top(module: str) -> str:
+    return module.split(".")[0]
+
+
+def _path(module: str) -> Path:
+    base = SRC.joinpath(*module.split("."))
+    return base / "__init__.py" if base.is_dir() else base.with_name(base.name + ".py")
+
+
+def _tree(module: str) -> ast.Module:
+    return ast.parse(_path(module).read_text(encoding="utf-8"))
+
+
+def _top_level() -> list[str]:
+    """The package's stages and helpers as the rest of the code sees them: its top-level
+    modules and packages."""
+    return sorted({_top(m) for m in _modules()})
+
+
+def _declared_api(module: str) -> list[str] | None:
+    """The literal ``__all__`` of a top-level module or package, or None."""
+    for n in _tree(module).body:
+        if isinstance(n, ast.Assign) and any(isinstance(t, ast.Name) and t.id == "__all__" for t in n.targets):
+            return list(ast.literal_eval(n.value))
+    return None
+
+
 def test_every_module_has_a_layer():
-    missing = [m for m in _modules() if m not in RANK]
+    missing = [m for m in _top_level() if m not in RANK]
     assert not missing, f"add these modules to a layer in tests/test_layers.py and the README: {missing}"
 
 
 def test_no_upward_import():
     upward = [(m, dep) for m in _modules() for dep in sorted(module_imports(m))
-              if RANK.get(dep, -1) > RANK.get(m, len(LAYERS))]
+              if RANK.get(_top(dep), -1) > RANK.get(_top(m), len(LAYERS))]
     assert not upward, "upward imports (module -> a module of a higher layer): " + ", ".join(
         f"{m} -> {d}" for m, d in upward)
+
+
+def test_no_module_longer_than_800_lines():
+    long = {m: n for m in _modules() if (n := len(_path(m).read_text(encoding="utf-8").splitlines())) > MAX_MODULE_LINES}
+    assert not long, f"modules over {MAX_MODULE_LINES} lines (split them along their sections into a package): {long}"
+
+
+def test_every_stage_declares_its_api():
+    """Each top-level module and package says which names are its API (``__all__``), and
+    every name it lists exists."""
+    missing, absent = [], []
+    for m in _top_level():
+        if m.startswith("_"):
+            continue
+        api = _declared_api(m)
+        if api is None:
+            missing.append(m)
+            continue
+        defined = _defined_names(_tree(m))
+        absent += [f"{m}.{name}" for name in api if name not in defined]
+    assert not missing, f"modules without __all__: {missing}"
+    assert not absent, f"__all__ names that are not defined or imported there: {absent}"
+
+
+def _defined_names(tree: ast.Module) -> set[str]:
+    names = set()
+    for n in tree.body:
+        if isinstance(n, ast.FunctionDef | ast.AsyncFunctionDef | ast.ClassDef):
+            names.add(n.name)
+        elif isinstance(n, ast.Assign | ast.AnnAssign):
+            for t in (n.targets if isinstance(n, ast.Assign) else [n.target]):
+                names.update(x.id for x in ast.walk(t) if isinstance(x, ast.Name))
+        elif isinstance(n, ast.ImportFrom | ast.Import):
+            names.update((a.asname or a.name).split(".")[0] for a in n.names)
+        elif isinstance(n, ast.Try | ast.If):
+            names |= _defined_names(ast.Module(body=n.body + getattr(n, "orelse", []) +
+                                               [h for x in getattr(n, "handlers", []) for h in x.body],
+                                               type_ignores=[]))
+    return names
+
+
+def _api_uses(tree: ast.Module, own: str | None) -> list[tuple[str, str, int]]:
+    """``(module, name, line)`` for every name this file takes from another grindstack
+    module: ``from grindstack.x import name`` and ``from grindstack import x as X`` ... ``X.name``."""
+    uses, aliases = [], {}
+    for n in ast.walk(tree):
+        if isinstance(n, ast.ImportFrom) and n.module and n.module.startswith("grindstack."):
+            target = n.module.split(".", 1)[1]
+            if _top(target) != own:
+                uses += [(target, a.name, n.lineno) for a in n.names]
+        elif isinstance(n, ast.ImportFrom) and n.module == "grindstack":
+            aliases.update({a.asname or a.name: a.name for a in n.names if _top(a.name) != own})
+    for n in ast.walk(tree):
+        if isinstance(n, ast.Attribute) and isinstance(n.value, ast.Name) and n.value.id in aliases:
+            uses.append((aliases[n.value.id], n.attr, n.lineno))
+    return uses
+
+
+def test_stages_use_each_others_api_only():
+    """A module (or rule script) outside a stage takes only the names that stage lists in
+    ``__all__``, and only from the stage itself, never from one of its inner modules."""
+    files = [(m, _tree(m), _top(m)) for m in _modules()]
+    files += [(f"workflow/scripts/{p.name}", ast.parse(p.read_text(encoding="utf-8")), None)
+              for p in sorted(SCRIPTS.glob("*.py"))]
+    for smk in [RULES.parents[1] / "Snakefile", *sorted(RULES.glob("*.smk"))]:  # their import lines
+        lines = [ln for ln in smk.read_text(encoding="utf-8").splitlines() if ln.startswith(("from grindstack", "import grindstack"))]
+        files.append((str(smk.relative_to(RULES.parents[1])), ast.parse("\n".join(lines)), None))
+    apis = {m: _declared_api(m) for m in _top_level() if not m.startswith("_")}
+    wrong = []
+    for where, tree, own in files:
+        for target, name, line in _api_uses(tree, own):
+            if target != _top(target):
+                wrong.append(f"{where}:{line} imports from grindstack.{target} (a stage's inner module): "
+                             f"take {name} from grindstack.{_top(target)}")
+            elif target in apis and apis[target] is not None and name not in apis[target]:
+                wrong.append(f"{where}:{line} uses grindstack.{target}.{name}, which is not in its __all__")
+    assert not wrong, "\n".join(wrong)
+
+
+def _top_imports(top: str) -> set[str]:
+    """The top-level modules and packages that the modules of ``top`` import (a package's
+    modules import each other and their ``__init__``: that is not a cycle between stages)."""
+    return {_top(d) for m in _modules() if _top(m) == top for d in module_imports(m)} - {top}
 
 
 def _cycle_from(start: str) -> list[str] | None:
@@ -69,7 +189,7 @@ def _cycle_from(start: str) -> list[str] | None:
             return path[path.index(m):] + [m]
         on_path.add(m)
         path.append(m)
-        for dep in sorted(module_imports(m)):
+        for dep in sorted(module_imports(m) if m not in _top_level() else _top_imports(m)):
             found = visit(dep)
             if found:
                 return found
@@ -81,7 +201,7 @@ def _cycle_from(start: str) -> list[str] | None:
 
 
 def test_no_import_cycle():
-    cycles = [c for m in _modules() if (c := _cycle_from(m))]
+    cycles = [c for m in _top_level() if (c := _cycle_from(m))]
     assert not cycles, f"import cycle: {' -> '.join(cycles[0])}"
 
 
@@ -93,9 +213,9 @@ def test_the_cycle_finder_finds_a_cycle(monkeypatch):
 
 @pytest.mark.parametrize("module", _modules())
 def test_imports_are_absolute_and_at_module_top(module):
-    tree = ast.parse((SRC / f"{module}.py").read_text(encoding="utf-8"))
+    tree = _tree(module)
     relative = [n.lineno for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.level > 0]
-    assert not relative, f"{module}.py: relative imports on lines {relative}: write `from grindstack.x import y`"
+    assert not relative, f"{module}: relative imports on lines {relative}: write `from grindstack.x import y`"
     inner = []
     for fn in ast.walk(tree):
         if isinstance(fn, ast.FunctionDef | ast.AsyncFunctionDef):
@@ -104,13 +224,13 @@ def test_imports_are_absolute_and_at_module_top(module):
                     names = [n.module] if isinstance(n, ast.ImportFrom) else [a.name for a in n.names]
                     if any(str(x).split(".")[0] not in LAZY_OK for x in names):
                         inner.append((fn.name, n.lineno))
-    assert not inner, f"{module}.py: imports inside functions (move them to the top): {inner}"
+    assert not inner, f"{module}: imports inside functions (move them to the top): {inner}"
 
 
 def test_no_function_longer_than_60_lines():
     long = []
     for m in _modules():
-        for n in ast.walk(ast.parse((SRC / f"{m}.py").read_text(encoding="utf-8"))):
+        for n in ast.walk(_tree(m)):
             if isinstance(n, ast.FunctionDef | ast.AsyncFunctionDef) and n.end_lineno - n.lineno + 1 > 60:
                 long.append(f"{m}.{n.name} ({n.end_lineno - n.lineno + 1})")
     assert not long, "functions over 60 lines: " + ", ".join(long)
@@ -126,15 +246,13 @@ def test_code_digest_follows_the_import_graph(tmp_path, monkeypatch):
     assert "render" not in module_closure("register")
     # a change to a module deep below a stage changes that stage's digest, not another's
     fake = tmp_path / "grindstack"
-    fake.mkdir()
-    for m in ("io", "imaging", "volume", "mesh"):
-        (fake / f"{m}.py").write_text((SRC / f"{m}.py").read_text(encoding="utf-8"), encoding="utf-8")
+    shutil.copytree(SRC, fake, ignore=shutil.ignore_patterns("__pycache__", "*.so", "vendor"))
     (fake / "top.py").write_text("from grindstack.volume import build_volume\n")
     (fake / "other.py").write_text("import numpy\n")
     monkeypatch.setattr("grindstack.provenance.SRC", fake)
     _forget_digests()
     before = code_digest("top"), code_digest("other")
-    with open(fake / "io.py", "a", encoding="utf-8") as fh:
+    with open(_source("io"), "a", encoding="utf-8") as fh:  # io.py, or io/__init__.py of a package
         fh.write("\n# changed\n")
     _forget_digests()  # the digests are cached per process (a workflow's files do not change mid-run)
     after = code_digest("top"), code_digest("other")
@@ -223,15 +341,17 @@ def test_code_digest_is_the_same_from_a_copy_elsewhere_and_follows_its_edits(tmp
 
 
 def _imports_by_parsing(module: str) -> set[str]:
-    tree = ast.parse((SRC / f"{module}.py").read_text(encoding="utf-8"))
     found = set()
-    for n in ast.walk(tree):
+    for n in ast.walk(_tree(module)):
         if isinstance(n, ast.ImportFrom) and n.module and n.module.split(".")[0] == "grindstack":
             parts = n.module.split(".")
-            found.update([parts[1]] if len(parts) > 1 else [a.name for a in n.names])
+            found.update([".".join(parts[1:])] if len(parts) > 1 else [a.name for a in n.names])
         elif isinstance(n, ast.Import):
-            found.update(a.name.split(".")[1] for a in n.names if a.name.startswith("grindstack."))
-    return {m for m in found if (SRC / f"{m}.py").is_file() or (SRC / f"{m}.c").is_file()}
+            found.update(a.name.split(".", 1)[1] for a in n.names if a.name.startswith("grindstack."))
+    parts = module.split(".")
+    found |= {".".join(parts[:i]) for i in range(1, len(parts))}  # a package's __init__ runs first
+    found |= {".".join(m.split(".")[:i]) for m in set(found) for i in range(1, len(m.split(".")))}
+    return {m for m in found if m != module and (_path(m).is_file() or (SRC / f"{m}.c").is_file())}
 
 
 def test_the_fast_import_reader_agrees_with_a_full_parse():

@@ -24,6 +24,8 @@ from grindstack.io import (
     tomo_kind,
 )
 
+__all__ = ["TOMO_REGISTER_METHODS", "load_sheet", "specimen_params", "validate_config"]
+
 SHEET_NUMBER_COLUMNS = {"slice_spacing_um": float, "pixel_size_um": float, "flatten_sigma_px": float,
                         "min_island_voxels": float}
 SHEET_INT_COLUMNS = {"xy_factor": int, "z_factor": int}

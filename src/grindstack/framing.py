@@ -29,6 +29,9 @@ import numpy as np
 from grindstack.imaging import text_mask
 from grindstack.io import InputError
 
+__all__ = ["auto_scale_bar_mm", "axis_rotation", "bounding_sphere", "camera_basis", "draw_scale_bar",
+           "frame_angles_deg", "ortho_scale_mm"]
+
 #: Framing margin: the bounding sphere's diameter is this fraction smaller than the frame.
 FRAME_MARGIN = 0.06
 

@@ -28,6 +28,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+__all__ = ["Rigid", "registration_from_jitter", "warp_matrix_for_output"]
+
 
 @dataclass(frozen=True)
 class Rigid:

@@ -23,6 +23,10 @@ from skimage.measure import block_reduce
 
 from grindstack.io import InputError
 
+__all__ = ["BILINEAR_TARGET_GAIN", "average_down", "bilinear_fractions", "block_mean", "block_origin_mm",
+           "channel_mean", "equalise_bilinear_noise", "flatten_background", "invert", "is_grey",
+           "read_threshold", "resolve_modality", "text_mask", "to_grey"]
+
 #: Rec. 709 luma weights
 LUMINANCE_WEIGHTS = (0.2126, 0.7152, 0.0722)
 _CHANNELS = {"red": 0, "green": 1, "blue": 2}

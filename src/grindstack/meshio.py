@@ -37,6 +37,9 @@ import numpy as np
 
 from grindstack.io import InputError, atomic_path
 
+__all__ = ["MeshPart", "export_glb", "export_mesh", "pymeshlab_meshset", "read_glb", "read_mesh",
+           "read_ply", "vertex_normals", "write_objects_glb"]
+
 
 def _pymeshlab():
     """The pymeshlab module, imported on first use (see the module docstring)."""

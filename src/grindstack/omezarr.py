@@ -48,6 +48,9 @@ from ome_zarr.writer import write_multiscales_metadata
 
 from grindstack.io import InputError, write_volume_nrrd_planes, write_volume_tiff_pages
 
+__all__ = ["level_spacing_um", "open_level", "open_volume", "read_slab", "slab_writer", "stacked_shape",
+           "stream_nrrd", "stream_tiff", "volume_display", "write_ome_zarr", "z_blocks"]
+
 NGFF_VERSION = "0.4"
 #: Chunk shape (z, y, x) of every level, clipped to the level's shape.
 CHUNK_ZYX = (8, 512, 512)

@@ -17,6 +17,8 @@ from __future__ import annotations
 import html
 import json
 
+__all__ = ["html_text", "script_code", "script_json"]
+
 _SCRIPT_JSON = str.maketrans({"<": "\\u003c", ">": "\\u003e", "&": "\\u0026",
                               "\u2028": "\\u2028", "\u2029": "\\u2029"})
 

@@ -19,6 +19,8 @@ import numpy as np
 
 from grindstack.io import InputError
 
+__all__ = ["linear_to_hex", "object_colours", "palette_colour", "xray_colormap_lut"]
+
 #: sRGB hex of the palette, in order: stone, then Okabe–Ito without black.
 PALETTE_HEX = (
     "#E7DDCB",  # stone: linear (0.80, 0.72, 0.60), the render's base colour

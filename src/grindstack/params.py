@@ -22,6 +22,9 @@ from typing import Any, ClassVar, Self
 
 from grindstack.io import InputError
 
+__all__ = ["Correction", "MeshParams", "RegisterParams", "RenderParams", "SegmentParams", "SuggestParams",
+           "ThresholdParams", "VolumeParams", "read_corrections", "resolve_preset"]
+
 
 @dataclasses.dataclass(frozen=True)
 class StageParams:

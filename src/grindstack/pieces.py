@@ -31,6 +31,8 @@ import numpy as np
 from PIL import Image
 from scipy import ndimage
 
+__all__ = ["VolumeView", "matrix_spread", "piece_evidence", "save_png", "verdict"]
+
 MIN_CONTRAST_SIGMA = 3.0  # a piece's core this many matrix sigmas above the threshold is fossil ...
 NEAR_CONTRAST_SIGMA = 2.0  # ... and a fainter one this far above it, when near the body:
 NEAR_BODY_PX = 3.0  # within this many in-plane pixels of the main body

@@ -20,6 +20,8 @@ from pathlib import Path
 
 from grindstack.io import write_json
 
+__all__ = ["code_digest", "data_digest", "verify_provenance", "write_provenance"]
+
 PACKAGES = (
     "numpy",
     "scipy",
@@ -39,17 +41,26 @@ SCRIPTS = SRC.parents[1] / "workflow" / "scripts"
 
 
 _IMPORT_RE = re.compile(
-    r"^[ \t]*from grindstack\.(\w+)|^[ \t]*import grindstack\.(\w+)"
+    r"^[ \t]*from grindstack\.([\w.]+) import|^[ \t]*import grindstack\.([\w.]+)"
     r"|^[ \t]*from grindstack import (?:\(([^)]*)\)|([^\n]*))", re.M)
 
 
 def _source(name: str) -> Path | None:
-    """The source file of ``grindstack.<name>``: its ``.py``, or the ``.c`` of a compiled
-    extension (``_warp``), or None."""
-    for suffix in (".py", ".c"):
-        if (SRC / f"{name}{suffix}").is_file():
-            return SRC / f"{name}{suffix}"
+    """The source file of ``grindstack.<name>`` (``name`` dotted for a module of a stage
+    package, ``register.fiducial``): its ``.py``, a package's ``__init__.py``, or the ``.c`` of
+    a compiled extension (``_warp``), or None."""
+    base = SRC.joinpath(*name.split("."))
+    for path in (base.with_name(base.name + ".py"), base / "__init__.py", base.with_name(base.name + ".c")):
+        if path.is_file():
+            return path
     return None
+
+
+def _parents(name: str) -> set[str]:
+    """The packages Python imports before ``grindstack.<name>``: ``register`` for
+    ``register.fiducial`` (a package's ``__init__`` runs first)."""
+    parts = name.split(".")
+    return {".".join(parts[:i]) for i in range(1, len(parts))}
 
 
 @functools.cache
@@ -65,7 +76,7 @@ def module_imports(name: str) -> frozenset[str]:
     src = _source(name)
     if src is None or src.suffix != ".py":
         return frozenset()
-    return frozenset(_text_imports(src.read_text("utf-8")))
+    return frozenset((_text_imports(src.read_text("utf-8")) | _parents(name)) - {name})
 
 
 def module_closure(*names: str) -> list[str]:
@@ -106,13 +117,17 @@ def code_digest(*modules: str, script: str | None = None) -> str:
 
 def _text_imports(text: str) -> set[str]:
     """The grindstack modules a source text imports (:data:`_IMPORT_RE`; a rule script's own
-    imports, e.g. ``rulekit`` and ``provenance``, are part of the rule's code)."""
+    imports, e.g. ``rulekit`` and ``provenance``, are part of the rule's code), dotted for the
+    modules of a stage package, with the packages they lie in. A package imports its own
+    modules by their full names (``from grindstack.register.fiducial import fit_edges``,
+    tests/test_layers.py), so each is found here."""
     found = set()
     for module, imported, names_in_parens, names in _IMPORT_RE.findall(text):
         found.update((module, imported))
         for entry in (names_in_parens or names).split(","):  # from grindstack import x as y, z
             found.add(entry.split("#")[0].strip().split(" ")[0])
-    return {m for m in found if m and _source(m) is not None}
+    found = {m for m in found if m and _source(m) is not None}
+    return found | {p for m in found for p in _parents(m)}
 
 
 def data_digest(*folders: str) -> str:

@@ -33,6 +33,9 @@ from PIL import Image
 from grindstack.io import InputError, atomic_path, write_json
 from grindstack.pagetext import html_text
 
+__all__ = ["Check", "assembly_summary", "check", "clear_failure_evidence", "end_of_run", "gate", "paint_next_check",
+           "share", "specimen_summary", "suggest_summary", "write_report"]
+
 LEVELS = ("ok", "warning", "error")
 _log = logging.getLogger("grindstack.qc")
 

@@ -67,6 +67,8 @@ from grindstack.interpolate import mask_at, prepare_pair
 from grindstack.io import MASK_SUFFIXES, InputError, is_hidden_or_system, read_image, write_image
 from grindstack.video import apply_levels, sample_indices, stack_levels
 
+__all__ = ["KeyMasks", "apply_mask", "find_masks", "load_mask", "write_templates"]
+
 LOSSY_SUFFIXES = {".jpg", ".jpeg"}
 
 #: colour classification thresholds (8-bit)

@@ -10,6 +10,8 @@ from contextlib import contextmanager
 
 from grindstack.io import InputError, set_max_image_mpx
 
+__all__ = ["rule_run"]
+
 
 def logger_for(snakemake, name: str) -> logging.Logger:
     """A logger writing to the rule's ``log:`` file (and to stderr)."""

@@ -25,6 +25,8 @@ from grindstack.omezarr import write_ome_zarr
 from grindstack.tomo import TomoVolume, read_tomo
 from grindstack.volume import check_dissection
 
+__all__ = ["build_tomo_volume"]
+
 _LOG = logging.getLogger("grindstack.tomo_volume")
 
 #: Display window from the data when neither the sheet nor the header gives one (percentiles).

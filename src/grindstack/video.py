@@ -20,6 +20,9 @@ from PIL import Image
 
 from grindstack.io import InputError, Mp4Writer, SliceFile, read_image, read_slice
 
+__all__ = ["apply_levels", "make_slice_video", "make_volume_video", "sample_indices", "side_by_side_video",
+           "stack_levels", "window_frame"]
+
 _LOG = logging.getLogger("grindstack.video")
 
 

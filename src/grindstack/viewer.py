@@ -47,6 +47,8 @@ from grindstack.pagetext import html_text, script_code, script_json
 from grindstack.palette import linear_to_hex, object_colours
 from grindstack.video import window_frame
 
+__all__ = ["assembly_viewer", "photo_layer", "specimen_viewer", "volume_layer", "write_specimen_objects"]
+
 PACKAGE = Path(__file__).resolve().parent
 BUNDLE = PACKAGE / "vendor" / "three-bundle.js"
 BUNDLE_VERSION = "three 0.187.0 (OrbitControls, GLTFLoader), esbuild 0.28.2"
