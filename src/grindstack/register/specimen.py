@@ -1,0 +1,77 @@
+""":func:`register_specimen`: the five phases in one process, one slab holding the whole stack
+(the workflow runs the same phases as jobs; the results are the same bytes)."""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+from grindstack.io import SliceFile
+from grindstack.params import RegisterParams
+from grindstack.register.helpers import _blas_single_threaded
+from grindstack.register.pass1 import register_datum, register_fit
+from grindstack.register.pass2 import register_finish, register_warp
+from grindstack.register.plan import register_plan
+
+
+@_blas_single_threaded
+def register_specimen(slices: list[SliceFile], out_dir: Path, *, params: RegisterParams, transforms_tsv: Path,
+                      crop_json: Path, drift_png: Path, residual_png: Path, corrections_tsv: Path | None = None,
+                      threads: int = 1, qc_strict: bool = True, qc_failed_dir: Path | None = None,
+                      specimen: str = "", log: logging.Logger | None = None) -> list[dict]:
+    """Register and crop a slice stack; write ``out_dir/{name}.png`` for every kept slice.
+
+    The five phases in one process, one slab holding the whole stack (:func:`register_datum`,
+    :func:`register_fit`, :func:`register_plan`, :func:`register_warp`,
+    :func:`register_finish`): pass 1 reads one photo at a time and finds its transform
+    ``G_i`` (photo -> datum); pass 2 reads each photo again, warps it into the common crop
+    box and writes a lossless PNG. At most ``threads`` photos are in memory at once (plus
+    the datum). ``method="auto"`` chooses fiducial or intensity per stack
+    (:func:`choose_method`); the result is checked (:func:`registration_checks`). Dropped
+    slices have empty (nan) transforms and no image.
+
+    Parameters
+    ----------
+    slices : list of SliceFile
+        The photos, in stack order.
+    out_dir : Path
+        Folder of the registered slices.
+    params : RegisterParams
+        The ``register`` section (method, corner, datum, fallback, crop, ...).
+    transforms_tsv, crop_json, drift_png, residual_png : Path
+        The transforms table (columns ``grindstack.io.TRANSFORM_COLUMNS``), the crop and the checks (under
+        ``"qc"``), and the two QC plots.
+    corrections_tsv : Path, optional
+        The manual corrections (:func:`read_corrections`).
+    threads : int
+        Worker threads.
+    qc_strict : bool
+        An error of the checks stops the registration (:class:`grindstack.qc.QCError`) after
+        copying the plots and the table to ``qc_failed_dir``.
+    specimen : str
+        Names the stack in the QC lines (default: the parent folder of ``out_dir``).
+    log : logging.Logger, optional
+
+    Returns
+    -------
+    list of dict
+        The checks, as stored in ``crop_json``.
+
+    Raises
+    ------
+    InputError
+        Bad parameters, a bad corrections file, a datum photo without findable edges
+        (fiducial method), a slice without edges when ``fallback: none``, an explicit crop
+        that leaves a photo, and slices that leave no common crop (naming them).
+    """
+    out_dir, whole = Path(out_dir), range(len(slices))
+    specimen = specimen or out_dir.parent.name
+    datum = register_datum(slices, params=params, corrections_tsv=corrections_tsv, threads=threads, log=log)
+    fit = register_fit(slices, whole, datum, params=params, threads=threads, log=log)
+    plan = register_plan(slices, datum, [fit], params=params, transforms_tsv=transforms_tsv, drift_png=drift_png,
+                         residual_png=residual_png, qc_failed_dir=qc_failed_dir, specimen=specimen, threads=threads,
+                         log=log)
+    warp = register_warp(slices, whole, plan, out_dir, threads=threads, log=log)
+    return register_finish(slices, plan, [warp], params=params, slices_dir=out_dir, crop_json=crop_json,
+                           transforms_tsv=transforms_tsv, drift_png=drift_png, residual_png=residual_png,
+                           qc_strict=qc_strict, qc_failed_dir=qc_failed_dir, specimen=specimen, log=log)
