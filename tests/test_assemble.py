@@ -71,7 +71,7 @@ from grindstack.io import (
 from grindstack.mesh import mesh_stats, mesh_volume, point_surface_distances
 from grindstack.meshio import export_mesh, read_glb, read_mesh
 from grindstack.params import MeshParams, RegisterParams, VolumeParams
-from grindstack.register import register_specimen
+from grindstack.register.specimen import register_specimen
 from grindstack.retouch import find_masks
 from grindstack.simulate import load_truth, simulate_run, truth_retouch_masks, unsplit_truth_surface_mm
 from grindstack.volume import build_volume

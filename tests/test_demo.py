@@ -12,7 +12,7 @@ import yaml
 from grindstack import config as gcfg
 from grindstack import io
 from grindstack.params import RegisterParams, VolumeParams
-from grindstack.register import register_specimen
+from grindstack.register.specimen import register_specimen
 from grindstack.retouch import find_masks
 from grindstack.simulate import halo_mask, load_truth, simulate_run, stray_grain_mask, truth_retouch_masks
 from grindstack.volume import auto_threshold, build_volume

@@ -18,12 +18,14 @@ import yaml
 
 from grindstack import mesh as M
 from grindstack import qc
-from grindstack import register as R
 from grindstack import simulate as S
 from grindstack.io import InputError, discover_slices, read_image, write_image
 from grindstack.meshio import read_mesh
 from grindstack.pagetext import html_text
 from grindstack.params import MeshParams, RegisterParams
+from grindstack.register.checks import blame_for_crop, jump_deviation_px
+from grindstack.register.method import choose_method
+from grindstack.register.specimen import register_specimen
 from grindstack.volume import fossil_mode_excess, threshold_checks
 
 REPO = Path(__file__).resolve().parents[1]
@@ -122,7 +124,7 @@ def test_jump_deviation_finds_a_slice_off_course_not_slow_change():
     steps[:, 1] = 0.8  # content that moves the correlation peak steadily (growth, drift)
     steps[12] += [7.0, 0.0]  # one slice registered 7 px off ...
     steps[13] -= [7.0, 0.0]  # ... and back
-    dev = R.jump_deviation_px(steps)
+    dev = jump_deviation_px(steps)
     assert np.argmax(dev) == 12 and dev[12] > 5 and np.delete(dev, 12).max() < 1.5
 
 
@@ -130,7 +132,7 @@ def test_blame_names_the_slice_that_empties_the_crop():
     fp = {i: np.ones((20, 20), bool) for i in range(6)}
     fp[4] = np.zeros((20, 20), bool)  # a black photo: no block anywhere
     fp[2][:, :3] = False  # a small loss
-    blamed = R.blame_for_crop(fp)
+    blamed = blame_for_crop(fp)
     assert blamed[0][0] == 4 and blamed[0][1] > 0.8 and all(i != 2 or g < 0.2 for i, g in blamed)
 
 
@@ -155,9 +157,9 @@ def blockface_run(tmp_path_factory):
 
 def _register_dir(photos: Path, out: Path, method: str, **kw):
     sl = discover_slices(photos)
-    return R.register_specimen(sl, out / "slices", params=RegisterParams(method=method), transforms_tsv=out / "t.tsv",
-                               crop_json=out / "crop.json", drift_png=out / "drift.png",
-                               residual_png=out / "residual.png", specimen="sp", qc_failed_dir=out / "failed", **kw)
+    return register_specimen(sl, out / "slices", params=RegisterParams(method=method), transforms_tsv=out / "t.tsv",
+                             crop_json=out / "crop.json", drift_png=out / "drift.png",
+                             residual_png=out / "residual.png", specimen="sp", qc_failed_dir=out / "failed", **kw)
 
 
 def _register(run, out, **kw):
@@ -165,10 +167,10 @@ def _register(run, out, **kw):
 
 
 def test_auto_method_picks_fiducial_with_a_corner_and_intensity_without(demo_run, blockface_run):
-    m, fig = R.choose_method(discover_slices(demo_run / "photos"))
+    m, fig = choose_method(discover_slices(demo_run / "photos"))
     assert len(fig["sample"]) == 7  # the documented sample of 7 slices (the run has 16)
     assert m == "fiducial" and fig["fitted"] == 7 and fig["crop_block_share"] > 0.5
-    m, fig = R.choose_method(discover_slices(blockface_run / "photos"))
+    m, fig = choose_method(discover_slices(blockface_run / "photos"))
     assert m == "intensity" and "no " in fig["reason"]
 
 

@@ -16,11 +16,33 @@ from scipy import ndimage as ndi
 from scipy.special import erf
 
 from grindstack import io
-from grindstack import register as R
 from grindstack import simulate as sim
 from grindstack.geometry import Rigid
-from grindstack.params import RegisterParams
+from grindstack.params import Correction, RegisterParams, read_corrections
 from grindstack.qc import QCError
+from grindstack.register.checks import _search_range_check, continuity_breaks
+from grindstack.register.crop import shrink_crop_to_photos
+from grindstack.register.fiducial import (
+    CORNERS,
+    EdgeLine,
+    FiducialError,
+    FiducialFit,
+    _edge_line,
+    _edge_lines,
+    _robust_edge_fit,
+    _subpixel_edge_positions,
+    corner_fit_score,
+    fit_fiducial_edges,
+    rigid_from_fiducials,
+)
+from grindstack.register.helpers import _block_mean_f32, _fill_holes, _open_cross
+from grindstack.register.intensity import keyframes, outside_search_range, register_intensity, runs_from_datum
+from grindstack.register.method import corner_consistency, fiducial_problems, sample_indices
+from grindstack.register.pass2 import _fits_out_of_range, stack_continuity
+from grindstack.register.plan import apply_corrections, spread_drift_correction
+from grindstack.register.specimen import register_specimen
+from grindstack.register.stack import check_register_params
+from grindstack.register.warp import warp_slice
 
 H, W = 240, 320
 C = ((W - 1) / 2, (H - 1) / 2)
@@ -70,15 +92,15 @@ def rigid_of(row) -> Rigid:
 # ----------------------------------------------------------------------------- fits
 
 
-@pytest.mark.parametrize("corner", R.CORNERS)
+@pytest.mark.parametrize("corner", CORNERS)
 def test_fiducial_known_answer_every_corner(corner):
     j = Rigid(1.3, 4.2, -3.7, C)
     datum, moving = synth(corner), synth(corner, j, seed=1)
-    fd = R.fit_fiducial_edges(datum, corner)
-    fm = R.fit_fiducial_edges(moving, "auto")
-    assert fm.corner == corner and R.fit_fiducial_edges(datum, "auto").corner == corner
+    fd = fit_fiducial_edges(datum, corner)
+    fm = fit_fiducial_edges(moving, "auto")
+    assert fm.corner == corner and fit_fiducial_edges(datum, "auto").corner == corner
     assert abs(fm.angle_h_deg - 1.3) < 0.03 and abs(fm.angle_v_deg - 1.3) < 0.03
-    g = R.rigid_from_fiducials(fm, fd)
+    g = rigid_from_fiducials(fm, fd)
     truth = j.inverse()  # G = J_d o J_i^-1 with J_d = identity
     assert abs(g.angle_deg - truth.angle_deg) < 0.005
     assert max_err_px(g, truth) < 0.05
@@ -90,7 +112,7 @@ def test_corner_point_and_angle_exact():
     # finds the corner within 0.05 px and the angles within 0.005 deg (no texture)
     j = Rigid(0.5, 0.0, 0.0, C)
     j = Rigid(0.5, *(np.array([40.0, 30.0]) - j.apply([[40.0, 30.0]])[0]), C)  # about the corner
-    fit = R.fit_fiducial_edges(synth(jitter=j, noise=1.0, texture=0.0), "top-left")
+    fit = fit_fiducial_edges(synth(jitter=j, noise=1.0, texture=0.0), "top-left")
     assert np.allclose(fit.corner_xy, (40.0, 30.0), atol=0.05)
     assert abs(fit.angle_h_deg - 0.5) < 0.005 and abs(fit.angle_v_deg - 0.5) < 0.005
 
@@ -105,10 +127,10 @@ def test_edges_partly_hidden_by_dust_and_chip():
     moving[(xx - top_y[0]) ** 2 + (yy - top_y[1]) ** 2 < 12**2] = 25
     left = j.apply([[40, 140]])[0]
     moving[(xx - left[0]) ** 2 + (yy - left[1]) ** 2 < 9**2] = 200
-    fm = R.fit_fiducial_edges(moving, "auto")
+    fm = fit_fiducial_edges(moving, "auto")
     # the blob's lines are rejected: the edges are ~265 and ~195 lines long
     assert 150 < fm.h.inliers < 250 and 120 < fm.v.inliers < 185
-    g = R.rigid_from_fiducials(fm, R.fit_fiducial_edges(datum))
+    g = rigid_from_fiducials(fm, fit_fiducial_edges(datum))
     assert max_err_px(g, j.inverse()) < 0.05
     assert abs(g.angle_deg - j.inverse().angle_deg) < 0.005
 
@@ -116,14 +138,14 @@ def test_edges_partly_hidden_by_dust_and_chip():
 def test_hidden_edge_raises():
     img = synth()
     img[:, :60] = img[120, 150]  # block colour over the whole left edge
-    with pytest.raises(R.FiducialError):
-        R.fit_fiducial_edges(img, "top-left")
+    with pytest.raises(FiducialError):
+        fit_fiducial_edges(img, "top-left")
 
 
 def test_register_intensity_known_answer():
     j = Rigid(0.8, 3.3, -2.6, C)
     ref, mov = synth(seed=3), synth(jitter=j, seed=4)
-    g = R.register_intensity(mov, ref, max_angle_deg=3.0)
+    g = register_intensity(mov, ref, max_angle_deg=3.0)
     assert max_err_px(g, j.inverse()) < 0.2
     assert abs(g.angle_deg + 0.8) < 0.03
 
@@ -133,7 +155,7 @@ def test_warp_slice_matches_ndimage_and_keeps_dtype(dtype):
     img = synth(dtype=dtype, colour=True)
     g = Rigid(0.9, 2.25, -1.5, C)
     box = (50, 40, 250, 200)
-    out = R.warp_slice(img, g, box)
+    out = warp_slice(img, g, box)
     assert out.dtype == dtype and out.shape == (160, 200, 3)
     m = np.linalg.inv(g.matrix())
     ys, xs = np.mgrid[40:200, 50:250].astype(float)
@@ -144,17 +166,17 @@ def test_warp_slice_matches_ndimage_and_keeps_dtype(dtype):
     # rounded, not truncated: within 0.5 DN (+ arithmetic) of the exact bilinear value, no bias
     err = out.astype(float) - ref
     assert np.abs(err).max() <= 0.5 + 1e-6 and abs(err.mean()) < 0.01
-    assert np.array_equal(R.warp_slice(img, Rigid.identity(C), box), img[40:200, 50:250])
+    assert np.array_equal(warp_slice(img, Rigid.identity(C), box), img[40:200, 50:250])
 
 
 @pytest.mark.parametrize("dtype", [np.uint8, np.uint16])
 def test_warp_slice_integer_shift_is_exact(dtype):
     img = synth(dtype=dtype, colour=True)
     # G moves the photo by (+7, -3) px: the output at datum (x, y) is the photo at (x - 7, y + 3)
-    out = R.warp_slice(img, Rigid(0.0, 7.0, -3.0, C), (20, 10, 300, 200))
+    out = warp_slice(img, Rigid(0.0, 7.0, -3.0, C), (20, 10, 300, 200))
     assert np.array_equal(out, img[13:203, 13:293])
     grey = img[:, :, 0]
-    assert np.array_equal(R.warp_slice(grey, Rigid(0.0, -5.0, 4.0, C), (0, 10, 310, 230)), grey[6:226, 5:315])
+    assert np.array_equal(warp_slice(grey, Rigid(0.0, -5.0, 4.0, C), (0, 10, 310, 230)), grey[6:226, 5:315])
 
 
 def test_warp_slice_half_pixel_shift_rounds_the_mean():
@@ -163,20 +185,20 @@ def test_warp_slice_half_pixel_shift_rounds_the_mean():
     for step in (1, 3):
         ramp = np.tile((np.arange(W) * step % 256).astype(np.uint8), (H, 1))
         img = np.stack([ramp, ramp[:, ::-1], np.full_like(ramp, 77)], -1)
-        out = R.warp_slice(img, Rigid(0.0, -0.5, 0.0, C), (0, 0, 80, 50))  # reads photo x + 0.5
+        out = warp_slice(img, Rigid(0.0, -0.5, 0.0, C), (0, 0, 80, 50))  # reads photo x + 0.5
         exact = (img[:50, 0:80].astype(float) + img[:50, 1:81]) / 2
         assert np.array_equal(out, np.floor(exact + 0.5).astype(np.uint8)), step
         # a quarter pixel: 0.25 / 0.75 of the way, rounded to the nearest
-        out = R.warp_slice(img, Rigid(0.0, -0.25, 0.0, C), (0, 0, 80, 50))
+        out = warp_slice(img, Rigid(0.0, -0.25, 0.0, C), (0, 0, 80, 50))
         exact = 0.75 * img[:50, 0:80].astype(float) + 0.25 * img[:50, 1:81]
         assert np.array_equal(out, np.floor(exact + 0.5).astype(np.uint8)), step
 
 
 def test_warp_slice_outside_the_photo_is_zero():
     img = np.full((60, 80, 3), 200, np.uint8)
-    out = R.warp_slice(img, Rigid(0.0, 30.0, 0.0, ((79) / 2, (59) / 2)), (0, 0, 80, 60))
+    out = warp_slice(img, Rigid(0.0, 30.0, 0.0, ((79) / 2, (59) / 2)), (0, 0, 80, 60))
     assert (out[:, :29] == 0).all() and (out[:, 31:] == 200).all()
-    assert not R.warp_slice(img, Rigid(0.0, 500.0, 0.0, (39.5, 29.5)), (0, 0, 80, 60)).any()
+    assert not warp_slice(img, Rigid(0.0, 500.0, 0.0, (39.5, 29.5)), (0, 0, 80, 60)).any()
 
 
 def test_block_mean_f32_is_imaging_block_mean_bit_for_bit():
@@ -187,7 +209,7 @@ def test_block_mean_f32_is_imaging_block_mean_bit_for_bit():
         for shape in ((592, 812), (37, 53), (2 * f, 2 * f), (f, 9 * f), (300, f + 1)):
             x = (rng.standard_normal(shape) * 100).astype(np.float32)
             for a in (x, x[1:, 2:]):  # contiguous and a strided view
-                got, want = R._block_mean_f32(a, f), block_mean(a, f, dtype=np.float32)
+                got, want = _block_mean_f32(a, f), block_mean(a, f, dtype=np.float32)
                 assert got.dtype == np.float32 and np.array_equal(got.view(np.uint32), want.view(np.uint32)), (f, shape)
 
 
@@ -197,8 +219,8 @@ def test_block_mask_helpers_are_the_ndimage_operations():
         m = rng.random(tuple(rng.integers(1, 40, 2))) < rng.random()
         if k % 2:
             m = ndi.binary_dilation(m, iterations=2)
-        assert np.array_equal(R._open_cross(m), ndi.binary_opening(m, iterations=1))
-        assert np.array_equal(R._fill_holes(m), ndi.binary_fill_holes(m))
+        assert np.array_equal(_open_cross(m), ndi.binary_opening(m, iterations=1))
+        assert np.array_equal(_fill_holes(m), ndi.binary_fill_holes(m))
 
 
 # ----------------------------------------------------------------------------- the stack
@@ -226,9 +248,9 @@ def run_stack(tmp_path, slices, name="out", method="fiducial", **kw):
     into :class:`RegisterParams` (method fiducial unless given), the rest to the call."""
     out = tmp_path / name
     params = RegisterParams(method=method, **{k: v for k, v in kw.items() if k in REGISTER_KEYS})
-    R.register_specimen(slices, out / "slices", params=params, transforms_tsv=out / "transforms.tsv",
-                        crop_json=out / "crop.json", drift_png=out / "drift.png", residual_png=out / "residual.png",
-                        **{k: v for k, v in kw.items() if k not in REGISTER_KEYS})
+    register_specimen(slices, out / "slices", params=params, transforms_tsv=out / "transforms.tsv",
+                      crop_json=out / "crop.json", drift_png=out / "drift.png", residual_png=out / "residual.png",
+                      **{k: v for k, v in kw.items() if k not in REGISTER_KEYS})
     return out
 
 
@@ -283,7 +305,7 @@ def test_manual_corrections_and_drop(tmp_path):
     # (``got`` is read back from the TSV, rounded to 1e-6: a pixel whose value lies within
     # ~1e-4 DN of a rounding boundary may come out 1 DN apart)
     img = io.read_image(slices[1].path)
-    diff = io.read_image(out / "slices" / "slice_0002.png").astype(int) - R.warp_slice(img, got, (60, 50, 260, 200))
+    diff = io.read_image(out / "slices" / "slice_0002.png").astype(int) - warp_slice(img, got, (60, 50, 260, 200))
     assert np.abs(diff).max() <= 1 and np.count_nonzero(diff) <= 0.001 * diff.size
     assert not (out / "slices" / "slice_0004.png").exists()
     assert sorted(p.name for p in (out / "slices").iterdir()) == ["slice_0001.png", "slice_0002.png", "slice_0003.png"]
@@ -298,15 +320,15 @@ def test_bad_corrections_rejected(tmp_path):
     p = tmp_path / "c.tsv"
     p.write_text("slice\tdx_px\nslice_0009\t1\n")
     with pytest.raises(io.InputError, match=r"c\.tsv.*row 2.*slice_0009"):
-        R.read_corrections(p, names)
+        read_corrections(p, names)
     p.write_text("slice\tdx_px\nslice_0002\tabc\n")
     with pytest.raises(io.InputError, match=r"row 2.*dx_px 'abc'"):
-        R.read_corrections(p, names)
+        read_corrections(p, names)
     p.write_text("slice\tdrop\nslice_0001\tmaybe\n")
     with pytest.raises(io.InputError, match="drop"):
-        R.read_corrections(p, names)
+        read_corrections(p, names)
     p.write_text("slice\tdx_px\tdy_px\tangle_deg\tdrop\nslice_0002\t1.5\t-2\t0.25\t1\n")
-    assert R.read_corrections(p, names) == {"slice_0002": R.Correction(1.5, -2.0, 0.25, True)}
+    assert read_corrections(p, names) == {"slice_0002": Correction(1.5, -2.0, 0.25, True)}
 
 
 def test_explicit_crop_out_of_bounds(tmp_path):
@@ -337,7 +359,7 @@ def test_cthead_neighbour_pairs_near_zero():
     # already aligned CT slices: each neighbour registration is near zero
     files = _cthead_files()
     for k in range(40, 50):
-        g = R.register_intensity(io.read_image(files[k + 1]), io.read_image(files[k]), max_angle_deg=2.0)
+        g = register_intensity(io.read_image(files[k + 1]), io.read_image(files[k]), max_angle_deg=2.0)
         assert abs(g.dx_px) < 0.5 and abs(g.dy_px) < 0.5 and abs(g.angle_deg) < 0.2, (k, g)
 
 
@@ -428,12 +450,12 @@ def test_register_params_are_the_schema_section():
 ])
 def test_check_register_params_names_the_bad_setting(params, n, match):
     with pytest.raises(io.InputError, match=match):
-        R.check_register_params(params, n)
+        check_register_params(params, n)
 
 
 def test_check_register_params_accepts_the_defaults_and_the_last_datum():
-    R.check_register_params(RegisterParams(), 1)
-    R.check_register_params(RegisterParams(datum=2, corner="bottom-right", method="none"), 3)
+    check_register_params(RegisterParams(), 1)
+    check_register_params(RegisterParams(datum=2, corner="bottom-right", method="none"), 3)
 
 
 # ----------------------------------------------------------------------------- steps: edge fits
@@ -442,16 +464,16 @@ def test_check_register_params_accepts_the_defaults_and_the_last_datum():
 def test_edge_lines_keep_away_from_corner_and_border():
     # a top edge seen on all 40 columns (10 coarse lines of 4), corner at x = 5: columns
     # past 5 + 2*4 + 4 = 17, eroded twice (20..37), the last 3 columns off (20..36)
-    ok = R._edge_lines(40, "top", np.ones(10, bool), (5.0, 5.0), 4, "top-left")
+    ok = _edge_lines(40, "top", np.ones(10, bool), (5.0, 5.0), 4, "top-left")
     assert np.array_equal(np.flatnonzero(ok), np.arange(20, 37))
     # the right edge of a bottom-right corner at y = 30: rows above 30 - 12 (0..17), eroded
     # twice (2..15), the first 3 rows off (3..15)
-    ok = R._edge_lines(40, "right", np.ones(10, bool), (5.0, 30.0), 4, "bottom-right")
+    ok = _edge_lines(40, "right", np.ones(10, bool), (5.0, 30.0), 4, "bottom-right")
     assert np.array_equal(np.flatnonzero(ok), np.arange(3, 16))
     # coarse lines that are not inliers are not used (with the two lines eroded next to them)
     inl = np.ones(10, bool)
     inl[7] = False  # columns 28..31
-    ok = R._edge_lines(40, "top", inl, (5.0, 5.0), 4, "top-left")
+    ok = _edge_lines(40, "top", inl, (5.0, 5.0), 4, "top-left")
     assert np.array_equal(np.flatnonzero(ok), np.r_[20:26, 34:37])
 
 
@@ -461,30 +483,30 @@ def test_subpixel_edge_positions_are_exact_on_gaussian_peaks():
     truth = 12.3 + 0.04 * tt
     x = np.arange(30.0)
     g = np.exp(-((x[None, :] - truth[:, None]) ** 2) / (2 * 1.5**2))
-    pos, good = R._subpixel_edge_positions(g, tt, np.rint(truth), 0, 5, "top")
+    pos, good = _subpixel_edge_positions(g, tt, np.rint(truth), 0, 5, "top")
     assert good.all() and np.allclose(pos, truth, atol=1e-9)
     # a strip that starts at lo = 100: positions come back in image coordinates
-    pos, _ = R._subpixel_edge_positions(g, tt, np.rint(truth) + 100, 100, 5, "top")
+    pos, _ = _subpixel_edge_positions(g, tt, np.rint(truth) + 100, 100, 5, "top")
     assert np.allclose(pos, truth + 100, atol=1e-9)
-    with pytest.raises(R.FiducialError, match="no contrast"):
-        R._subpixel_edge_positions(-g, tt, np.rint(truth), 0, 5, "left")
+    with pytest.raises(FiducialError, match="no contrast"):
+        _subpixel_edge_positions(-g, tt, np.rint(truth), 0, 5, "left")
 
 
 def test_robust_edge_fit_ignores_chipped_lines():
     tt = np.arange(100.0)
     pos = 5.0 + 0.02 * tt
     pos[[10, 11, 12, 50, 80]] += 3.0  # a chip and dust on five lines
-    aa, bb, inl = R._robust_edge_fit(tt, pos, 5.5, 0.0, "top")
+    aa, bb, inl = _robust_edge_fit(tt, pos, 5.5, 0.0, "top")
     assert abs(aa - 5.0) < 1e-9 and abs(bb - 0.02) < 1e-11
     assert np.array_equal(np.flatnonzero(~inl), [10, 11, 12, 50, 80])
-    with pytest.raises(R.FiducialError, match="not straight"):
-        R._robust_edge_fit(tt[:15], pos[:15], 5.0, 0.02, "top")
+    with pytest.raises(FiducialError, match="not straight"):
+        _robust_edge_fit(tt[:15], pos[:15], 5.0, 0.02, "top")
 
 
 def test_edge_line_residual_and_angle_variance():
     tt = np.arange(100.0)
     pos = 7.0 + np.where(np.arange(100) % 2, 0.1, -0.1)  # +-0.1 px about y = 7
-    e = R._edge_line("top", tt, pos, 7.0, 0.0, np.ones(100, bool), 120)
+    e = _edge_line("top", tt, pos, 7.0, 0.0, np.ones(100, bool), 120)
     assert (e.side, e.a, e.b, e.inliers, e.candidates) == ("top", 7.0, 0.0, 100, 120)
     assert abs(e.residual_px - 0.1) < 1e-12
     sxx = 100 * (100**2 - 1) / 12  # sum of (t - mean)^2 over 0..99
@@ -492,38 +514,38 @@ def test_edge_line_residual_and_angle_variance():
 
 
 def _fit(corner_xy, bh, bv, inl_h, inl_v, cand=(300, 300), res=(0.1, 0.1)):
-    h = R.EdgeLine("top", 30.0, bh, res[0], inl_h, cand[0], 1e-4)
-    v = R.EdgeLine("left", 40.0, bv, res[1], inl_v, cand[1], 1e-4)
-    return R.FiducialFit("top-left", corner_xy, h, v, (240, 320))
+    h = EdgeLine("top", 30.0, bh, res[0], inl_h, cand[0], 1e-4)
+    v = EdgeLine("left", 40.0, bv, res[1], inl_v, cand[1], 1e-4)
+    return FiducialFit("top-left", corner_xy, h, v, (240, 320))
 
 
 def test_corner_fit_score_known_answer():
     # (200 + 150) of 500 candidates, length 350 / 560 (counted fully from 280), residual 0.1
     fit = _fit((40.0, 30.0), 0.0, 0.0, 200, 150, cand=(250, 250))
-    assert math.isclose(R.corner_fit_score(fit), 0.7 * 1.0 / 0.15, rel_tol=1e-12)
+    assert math.isclose(corner_fit_score(fit), 0.7 * 1.0 / 0.15, rel_tol=1e-12)
     short = _fit((40.0, 30.0), 0.0, 0.0, 100, 40, cand=(250, 250))  # 140 / 560: half of full length
-    assert math.isclose(R.corner_fit_score(short), (140 / 500) * 0.5 / 0.15, rel_tol=1e-12)
+    assert math.isclose(corner_fit_score(short), (140 / 500) * 0.5 / 0.15, rel_tol=1e-12)
 
 
 def test_corner_consistency_known_answer():
     datum = _fit((40.0, 30.0), 0.0, 0.0, 200, 150)
     moved = _fit((43.0, 34.0), math.tan(math.radians(1.0)), -math.tan(math.radians(0.5)), 100, 150)
-    spread, angle, length = R.corner_consistency({0: datum, 3: moved}, datum)
+    spread, angle, length = corner_consistency({0: datum, 3: moved}, datum)
     assert math.isclose(spread, 5.0) and math.isclose(angle, 1.0) and math.isclose(length, 0.5)
 
 
 def test_sample_indices():
-    assert R.sample_indices(10, 3, 4) == [0, 3, 6, 9]
-    assert R.sample_indices(10, 4, 4) == [0, 3, 4, 6, 9]
-    assert R.sample_indices(3, 0, 7) == [0, 1, 2]
+    assert sample_indices(10, 3, 4) == [0, 3, 6, 9]
+    assert sample_indices(10, 4, 4) == [0, 3, 4, 6, 9]
+    assert sample_indices(3, 0, 7) == [0, 1, 2]
 
 
 def test_fiducial_problems_one_phrase_per_limit():
     ok = dict(n_failed=0, n_sampled=7, spread_px=10.0, spread_limit_px=60.0, angle_deg=1.0, max_angle_deg=3.0,
               length_ratio=0.9, block_share=0.8)
-    assert R.fiducial_problems(**ok) == []
-    bad = R.fiducial_problems(n_failed=2, n_sampled=7, spread_px=75.0, spread_limit_px=60.0, angle_deg=6.5,
-                              max_angle_deg=3.0, length_ratio=0.5, block_share=0.3)
+    assert fiducial_problems(**ok) == []
+    bad = fiducial_problems(n_failed=2, n_sampled=7, spread_px=75.0, spread_limit_px=60.0, angle_deg=6.5,
+                            max_angle_deg=3.0, length_ratio=0.5, block_share=0.3)
     assert bad == ["edges not found on 2 of 7 sampled slices",
                    "the corner moves 75 px across the sample (limit 60 px)",
                    "the edge angles differ by 6.5 deg (limit 6)",
@@ -536,22 +558,22 @@ def test_fiducial_problems_one_phrase_per_limit():
 
 def test_runs_from_datum_and_keyframes():
     active = [0, 1, 2, 3, 5, 6, 7, 8, 9, 10, 11, 12, 13]  # slice 4 dropped
-    assert R.runs_from_datum(active, 6) == [(1, [7, 8, 9, 10, 11, 12, 13]), (-1, [5, 3, 2, 1, 0])]
+    assert runs_from_datum(active, 6) == [(1, [7, 8, 9, 10, 11, 12, 13]), (-1, [5, 3, 2, 1, 0])]
     # the 5th slice each way from the datum: 11 up, 0 down (the dropped slice is not counted)
-    assert R.keyframes(active, 6) == [0, 11]
-    assert R.keyframes(list(range(12)), 0) == [5, 10]
-    assert R.keyframes(list(range(12)), 0, every=4) == [4, 8]
-    assert R.keyframes([0, 1, 2], 1) == []
+    assert keyframes(active, 6) == [0, 11]
+    assert keyframes(list(range(12)), 0) == [5, 10]
+    assert keyframes(list(range(12)), 0, every=4) == [4, 8]
+    assert keyframes([0, 1, 2], 1) == []
 
 
 def test_spread_drift_correction_known_answer():
     # the chain drifted 2 px in x by its 4th slice: 1/4, 2/4, 3/4 and all of it is taken off
     c = (10.0, 10.0)
     chain = [Rigid(0.0, float(k), 0.0, c) for k in (1, 2, 3, 4)]
-    out = R.spread_drift_correction(chain, Rigid(0.0, 6.0, 1.0, c))
+    out = spread_drift_correction(chain, Rigid(0.0, 6.0, 1.0, c))
     assert [(g.dx_px, g.dy_px) for g in out] == [(1.5, 0.25), (3.0, 0.5), (4.5, 0.75), (6.0, 1.0)]
     # a rotation error is spread in the same fractions, about the centre
-    out = R.spread_drift_correction([Rigid.identity(c), Rigid.identity(c)], Rigid(1.0, 0.0, 0.0, c))
+    out = spread_drift_correction([Rigid.identity(c), Rigid.identity(c)], Rigid(1.0, 0.0, 0.0, c))
     assert [g.angle_deg for g in out] == [0.5, 1.0]
     assert np.allclose(out[1].apply([c]), [c], atol=1e-12)
 
@@ -562,9 +584,9 @@ def test_spread_drift_correction_known_answer():
 def test_apply_corrections_known_answer():
     c = (100.0, 50.0)
     auto = {0: Rigid(0.0, 1.0, 2.0, c), 1: Rigid(0.0, -1.0, 0.5, c), 3: Rigid(90.0, 0.0, 0.0, c)}
-    corr = {"b": R.Correction(3.0, -0.5), "c": R.Correction(drop=True), "d": R.Correction(angle_deg=-90.0),
-            "a": R.Correction()}
-    final, manual = R.apply_corrections(auto, corr, ["a", "b", "c", "d"], [0, 1, 3], c)
+    corr = {"b": Correction(3.0, -0.5), "c": Correction(drop=True), "d": Correction(angle_deg=-90.0),
+            "a": Correction()}
+    final, manual = apply_corrections(auto, corr, ["a", "b", "c", "d"], [0, 1, 3], c)
     assert manual == {1, 3} and list(final) == [0, 1, 3]
     assert final[0] is auto[0]  # an all-zero row leaves the transform alone
     assert (final[1].angle_deg, final[1].dx_px, final[1].dy_px) == (0.0, 2.0, 0.0)
@@ -578,13 +600,13 @@ def test_shrink_crop_to_photos_known_answer():
     c = ((200 - 1) / 2, (100 - 1) / 2)
     # slice b's photo sits 4 px right of the datum's: the box's left edge reads 3 px left of it
     named = {"a": Rigid.identity(c), "b": Rigid(0.0, 4.0, 0.0, c)}
-    assert R.shrink_crop_to_photos((1, 5, 150, 80), named, shape) == (4, 8, 147, 77)
-    assert R.shrink_crop_to_photos((10, 5, 150, 80), named, shape) == (10, 5, 150, 80)  # inside: kept
+    assert shrink_crop_to_photos((1, 5, 150, 80), named, shape) == (4, 8, 147, 77)
+    assert shrink_crop_to_photos((10, 5, 150, 80), named, shape) == (10, 5, 150, 80)  # inside: kept
     # 40 px off: 16 steps shrink the box to [17, 21, 134, 64), which still reads 23 px outside
     with pytest.raises(io.InputError, match=r"\[17, 21, 134, 64\] leaves the photo of slice b by 23\.0 px"):
-        R.shrink_crop_to_photos((1, 5, 150, 80), {"b": Rigid(0.0, 40.0, 0.0, c)}, shape)
+        shrink_crop_to_photos((1, 5, 150, 80), {"b": Rigid(0.0, 40.0, 0.0, c)}, shape)
     with pytest.raises(io.InputError, match="slice b by 3.0 px"):
-        R.shrink_crop_to_photos((1, 5, 150, 80), named, shape, max_steps=0)
+        shrink_crop_to_photos((1, 5, 150, 80), named, shape, max_steps=0)
 
 
 def test_stack_continuity_names_copies_and_the_slice_off_course():
@@ -593,41 +615,41 @@ def test_stack_continuity_names_copies_and_the_slice_off_course():
     smalls = [tex.copy() for _ in range(7)]
     smalls[3] = np.roll(tex, 2, axis=1)  # slice 3 lies 2 coarse px = 8 px (x4) off the others
     digests = ["a", "b", "a", "c", "b", "d", "e"]
-    dups, dev, corr = R.stack_continuity(names, list(range(7)), zip(digests, smalls, strict=True))
+    dups, dev, corr = stack_continuity(names, list(range(7)), zip(digests, smalls, strict=True))
     assert dups == [("s2", "s0"), ("s4", "s1")]
     assert np.allclose(dev, [0, 0, 0, 8, 0, 0, 0], atol=1e-3)
     # slice 3 correlates less with both neighbours (the texture moved by its 2 px blur scale)
     assert np.isnan(corr[0]) and np.allclose(corr[[1, 2, 5, 6]], 1, atol=1e-5)
     assert corr[3] == pytest.approx(corr[4]) and 0.2 < corr[3] < 0.8
     # no average-downs (slices too small): no deviations, all zero, no correlation
-    dups, dev, corr = R.stack_continuity(names[:3], [0, 1, 2], [("x", None), ("y", None), ("x", None)])
+    dups, dev, corr = stack_continuity(names[:3], [0, 1, 2], [("x", None), ("y", None), ("x", None)])
     assert dups == [("s2", "s0")] and np.array_equal(dev, np.zeros(3)) and np.isnan(corr).all()
 
 
 def test_continuity_breaks_name_the_outlier_and_the_far_side_of_a_break():
     active = list(range(8))
     r = [np.nan, 0.95, 0.96, 0.1, 0.05, 0.94, 0.95, 0.93]  # slice 3 unlike both of its neighbours
-    typical, outliers, breaks = R.continuity_breaks(active, r, datum=0)
+    typical, outliers, breaks = continuity_breaks(active, r, datum=0)
     assert typical == pytest.approx(0.94) and outliers == [3] and breaks == []
     r = [np.nan, 0.0, 0.97, 0.96, 0.95]  # the jump 0 -> 1: slices 1-4 turned against the datum
-    assert R.continuity_breaks(active[:5], r, datum=0)[1:] == ([], [(1, [1, 2, 3, 4])])
-    assert R.continuity_breaks(active[:5], r, datum=4)[1:] == ([], [(1, [0])])  # seen from the datum
+    assert continuity_breaks(active[:5], r, datum=0)[1:] == ([], [(1, [1, 2, 3, 4])])
+    assert continuity_breaks(active[:5], r, datum=4)[1:] == ([], [(1, [0])])  # seen from the datum
     r = [np.nan, 0.95, 0.05, 0.96, 0.04, 0.95, 0.96]  # slices 2 and 3 turned alike: two breaks
-    assert R.continuity_breaks(active[:7], r, datum=0)[1:] == ([], [(2, [2, 3]), (4, [4, 5, 6])])
+    assert continuity_breaks(active[:7], r, datum=0)[1:] == ([], [(2, [2, 3]), (4, [4, 5, 6])])
     r = [np.nan, 0.9, 0.7, 0.85, 0.8]  # the fossil changes: no break
-    assert R.continuity_breaks(active[:5], r, datum=0)[1:] == ([], [])
+    assert continuity_breaks(active[:5], r, datum=0)[1:] == ([], [])
 
 
 def test_fit_outside_its_search_range_is_an_error_naming_the_slices():
     shape, c = (160, 200, 3), (99.5, 79.5)
-    assert R.outside_search_range(Rigid(3.2, 5, -4, c), 3.0, shape) == ""  # within one search step (0.25)
-    assert R.outside_search_range(Rigid(-20.4, 5, -4, c), 3.0, shape) == "angle -20.4 deg (search ±3)"
-    assert "shift (120, 0) px (search ±100, ±80)" in R.outside_search_range(Rigid(0, 120, 0, c), 3.0, shape)
+    assert outside_search_range(Rigid(3.2, 5, -4, c), 3.0, shape) == ""  # within one search step (0.25)
+    assert outside_search_range(Rigid(-20.4, 5, -4, c), 3.0, shape) == "angle -20.4 deg (search ±3)"
+    assert "shift (120, 0) px (search ±100, ±80)" in outside_search_range(Rigid(0, 120, 0, c), 3.0, shape)
     plan = {"searched": [[1, 0, 20.1, 1.0, 2.0, *c], [2, 1, 0.1, 0.0, 0.0, *c], [3, 2, -19.0, 0.0, 0.0, *c]]}
-    out = R._fits_out_of_range(plan, 3.0, shape, manual={3})  # slice 3 corrected by hand: the user's
+    out = _fits_out_of_range(plan, 3.0, shape, manual={3})  # slice 3 corrected by hand: the user's
     assert out == [(1, 0, "angle 20.1 deg (search ±3)")]
     rows = [{"slice": i, "name": f"s{i + 1:02d}"} for i in range(4)]
-    chk = R._search_range_check(rows, out, {})
+    chk = _search_range_check(rows, out, {})
     assert chk.level == "error" and chk.value == 1 and "s02 against s01: angle 20.1 deg" in chk.message
 
 

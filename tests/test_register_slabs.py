@@ -3,18 +3,32 @@ gives register_specimen's results byte for byte, whatever the slab size."""
 
 from __future__ import annotations
 
+import importlib
 import json
 import os
+import pkgutil
 from pathlib import Path
 
 import numpy as np
 import pytest
 from test_register import JITTERS, synth
 
+import grindstack.register
 from grindstack import io
-from grindstack import register as R
 from grindstack.geometry import Rigid
 from grindstack.params import RegisterParams
+from grindstack.register import (
+    register_datum,
+    register_finish,
+    register_fit,
+    register_plan,
+    register_warp,
+    save_fit,
+    save_warp,
+)
+from grindstack.register.pass2 import link_slices
+from grindstack.register.specimen import register_specimen
+from grindstack.register.stack import fiducial_fit_from_document, load_fit
 
 N = 15
 DATUM = 6
@@ -47,8 +61,8 @@ def _outputs(root: Path) -> dict:
 
 def _whole(slices, params, root: Path, corrections, threads=2) -> Path:
     """register_specimen into ``root/slices``."""
-    R.register_specimen(slices, root / "slices", params=params, crop_json=root / "crop.json",
-                        corrections_tsv=corrections, threads=threads, qc_strict=False, specimen="S", **_outputs(root))
+    register_specimen(slices, root / "slices", params=params, crop_json=root / "crop.json",
+                      corrections_tsv=corrections, threads=threads, qc_strict=False, specimen="S", **_outputs(root))
     return root
 
 
@@ -57,23 +71,23 @@ def _by_slabs(slices, params, root: Path, corrections, size: int, threads=2) -> 
     pass 2 slab by slab (``size`` positions each), the slices folder linked from the slabs'."""
     plan_dir = root / "plan"
     slabs = [range(a, min(a + size, len(slices))) for a in range(0, len(slices), size)]
-    io.write_json(plan_dir / "datum.json", R.register_datum(slices, params=params, corrections_tsv=corrections,
-                                                            threads=threads))
+    io.write_json(plan_dir / "datum.json", register_datum(slices, params=params, corrections_tsv=corrections,
+                                                          threads=threads))
     datum = json.loads((plan_dir / "datum.json").read_text())
     fits = []
     for k, pos in enumerate(slabs):
         fits.append(plan_dir / f"fit_{k:04d}.npz")
-        R.save_fit(fits[-1], R.register_fit(slices, pos, datum, params=params, threads=threads))
-    io.write_json(plan_dir / "plan.json", R.register_plan(slices, datum, fits, params=params, specimen="S",
-                                                          threads=threads, **_outputs(root)))
+        save_fit(fits[-1], register_fit(slices, pos, datum, params=params, threads=threads))
+    io.write_json(plan_dir / "plan.json", register_plan(slices, datum, fits, params=params, specimen="S",
+                                                        threads=threads, **_outputs(root)))
     plan = json.loads((plan_dir / "plan.json").read_text())
     warps, dirs = [], []
     for k, pos in enumerate(slabs):
         dirs.append(root / "slabs" / f"{k:04d}")
         warps.append(plan_dir / f"warp_{k:04d}.npz")
-        R.save_warp(warps[-1], R.register_warp(slices, pos, plan, dirs[-1], threads=threads))
-    R.register_finish(slices, plan, warps, params=params, slices_dir=root / "slices", crop_json=root / "crop.json",
-                      slab_dirs=dirs, qc_strict=False, specimen="S", **_outputs(root))
+        save_warp(warps[-1], register_warp(slices, pos, plan, dirs[-1], threads=threads))
+    register_finish(slices, plan, warps, params=params, slices_dir=root / "slices", crop_json=root / "crop.json",
+                    slab_dirs=dirs, qc_strict=False, specimen="S", **_outputs(root))
     return root
 
 
@@ -128,54 +142,67 @@ def test_intensity_chain_across_slabs(tmp_path):
     assert got.keys() == ref.keys() and [k for k in ref if got[k] != ref[k]] == []
 
 
+def _photo_readers() -> list:
+    """The registration's modules that read photos (each looks ``read_slice`` up itself)."""
+    found = []
+    for info in pkgutil.iter_modules(grindstack.register.__path__, "grindstack.register."):
+        module = importlib.import_module(info.name)
+        if getattr(module, "read_slice", None) is io.read_slice:
+            found.append(module)
+    assert found
+    return found
+
+
 def test_plan_and_finish_read_no_photo(fiducial_stack, monkeypatch, tmp_path):
     """The specimen-wide phases after pass 1 work from the documents alone."""
     _, slices, params, corrections, ref = fiducial_stack
-    datum = R.register_datum(slices, params=params, corrections_tsv=corrections)
-    fits = [R.register_fit(slices, range(a, min(a + 5, N)), datum, params=params) for a in range(0, N, 5)]
+    datum = register_datum(slices, params=params, corrections_tsv=corrections)
+    fits = [register_fit(slices, range(a, min(a + 5, N)), datum, params=params) for a in range(0, N, 5)]
     warps = []
 
     def no_photo(*_):
         raise AssertionError("a photo was read")
 
     with monkeypatch.context() as m:
-        m.setattr(R, "read_slice", no_photo)
-        plan = R.register_plan(slices, datum, fits, params=params, specimen="S", **_outputs(tmp_path))
-    warps = [R.register_warp(slices, range(0, N), plan, tmp_path / "slices")]
-    monkeypatch.setattr(R, "read_slice", no_photo)
-    R.register_finish(slices, plan, warps, params=params, slices_dir=tmp_path / "slices", crop_json=tmp_path / "crop.json",
-                      qc_strict=False, specimen="S", **_outputs(tmp_path))
+        for module in _photo_readers():
+            m.setattr(module, "read_slice", no_photo)
+        plan = register_plan(slices, datum, fits, params=params, specimen="S", **_outputs(tmp_path))
+    warps = [register_warp(slices, range(0, N), plan, tmp_path / "slices")]
+    for module in _photo_readers():
+        monkeypatch.setattr(module, "read_slice", no_photo)
+    register_finish(slices, plan, warps, params=params, slices_dir=tmp_path / "slices", crop_json=tmp_path / "crop.json",
+                    qc_strict=False, specimen="S", **_outputs(tmp_path))
     assert (tmp_path / "transforms.tsv").read_bytes() == ref["transforms.tsv"]
 
 
 def test_missing_slab_and_stale_documents_are_refused(fiducial_stack, tmp_path):
     _, slices, params, corrections, _ = fiducial_stack
-    datum = R.register_datum(slices, params=params, corrections_tsv=corrections)
-    fits = [R.register_fit(slices, range(a, min(a + 5, N)), datum, params=params) for a in range(0, N, 5)]
+    datum = register_datum(slices, params=params, corrections_tsv=corrections)
+    fits = [register_fit(slices, range(a, min(a + 5, N)), datum, params=params) for a in range(0, N, 5)]
     with pytest.raises(io.InputError, match=r"missing \['slice_0011'.*rerun register_fit"):
-        R.register_plan(slices, datum, fits[:2], params=params, **_outputs(tmp_path))
+        register_plan(slices, datum, fits[:2], params=params, **_outputs(tmp_path))
     with pytest.raises(io.InputError, match="not those the registration's documents were made from"):
-        R.register_fit(slices[:-1], range(0, 5), datum, params=params)
+        register_fit(slices[:-1], range(0, 5), datum, params=params)
     (tmp_path / "bad.npz").write_bytes(b"not a zip")
     with pytest.raises(io.InputError, match=r"bad\.npz: not a registration fit document"):
-        R.load_fit(tmp_path / "bad.npz")
-    R.save_warp(tmp_path / "w.npz", {"kind": np.array("warp")})
+        load_fit(tmp_path / "bad.npz")
+    save_warp(tmp_path / "w.npz", {"kind": np.array("warp")})
     with pytest.raises(io.InputError, match=r"w\.npz: not a registration fit document"):
-        R.load_fit(tmp_path / "w.npz")
+        load_fit(tmp_path / "w.npz")
 
 
 def test_fit_document_round_trip(fiducial_stack, tmp_path):
     _, slices, params, corrections, _ = fiducial_stack
-    datum = R.register_datum(slices, params=params, corrections_tsv=corrections)
-    doc = R.register_fit(slices, range(9, 12), datum, params=params)
-    R.save_fit(tmp_path / "f.npz", doc)
-    back = R.load_fit(tmp_path / "f.npz")
+    datum = register_datum(slices, params=params, corrections_tsv=corrections)
+    doc = register_fit(slices, range(9, 12), datum, params=params)
+    save_fit(tmp_path / "f.npz", doc)
+    back = load_fit(tmp_path / "f.npz")
     assert back.keys() == doc.keys()
     assert all(np.array_equal(back[k], doc[k], equal_nan=back[k].dtype.kind == "f") for k in doc)
     assert back["index"].tolist() == [9, 10, 11] and back["ok"].tolist() == [False, False, True]
     assert back["towards"].tolist() == [6, 9, -1]  # 9's neighbour towards the datum lies in another slab
     assert str(back["error"][0]) and str(back["error"][2]) == ""
-    assert R.fiducial_fit_from_document(datum["datum_fit"]).corner == "top-left"
+    assert fiducial_fit_from_document(datum["datum_fit"]).corner == "top-left"
 
 
 def test_link_slices_copies_where_links_fail(tmp_path, monkeypatch):
@@ -189,14 +216,14 @@ def test_link_slices_copies_where_links_fail(tmp_path, monkeypatch):
     def refuse(*_):
         raise OSError("cross-device link")
 
-    monkeypatch.setattr(R.os, "link", refuse)
-    R.link_slices([a, b], ["s1", "s2"], tmp_path / "slices")
+    monkeypatch.setattr(os, "link", refuse)
+    link_slices([a, b], ["s1", "s2"], tmp_path / "slices")
     assert sorted(p.name for p in (tmp_path / "slices").iterdir()) == ["s1.png", "s2.png"]
     assert (tmp_path / "slices" / "s2.png").read_bytes() == b"two"
     assert os.stat(tmp_path / "slices" / "s2.png").st_nlink == 1
     (a / "s2.png").write_bytes(b"again")
     with pytest.raises(io.InputError, match="s2.png in two slab folders"):
-        R.link_slices([a, b], ["s1", "s2"], tmp_path / "slices")
+        link_slices([a, b], ["s1", "s2"], tmp_path / "slices")
     with pytest.raises(io.InputError, match="s3.png missing"):
-        R.link_slices([a, b], ["s1", "s3"], tmp_path / "slices")
+        link_slices([a, b], ["s1", "s3"], tmp_path / "slices")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["0000", "0001", "slices"]  # no temporary folder left

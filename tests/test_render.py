@@ -815,7 +815,7 @@ def simulated_xray(tmp_path_factory):
     from grindstack import io
     from grindstack.mesh import mesh_specimen
     from grindstack.params import MeshParams, RegisterParams, VolumeParams
-    from grindstack.register import register_specimen
+    from grindstack.register.specimen import register_specimen
     from grindstack.retouch import find_masks
     from grindstack.simulate import simulate_run, truth_retouch_masks
     from grindstack.volume import build_volume, choose_threshold

@@ -170,7 +170,7 @@ def small_pair(tmp_path_factory):
     library (as the register rule does) into <run>/reg/."""
     from grindstack.io import discover_slices
     from grindstack.params import RegisterParams
-    from grindstack.register import register_specimen
+    from grindstack.register.specimen import register_specimen
     from grindstack.simulate import simulate_run
 
     root = tmp_path_factory.mktemp("pair20")

@@ -568,7 +568,8 @@ def _noise_slices(offsets, size=160, seed=4):
     """Pure white noise (sd 20) warped by the registration kernel at each ``Rigid``; the
     inverse maps of the warps."""
     from grindstack.geometry import warp_matrix_for_output
-    from grindstack.register import image_centre, warp_slice
+    from grindstack.register.helpers import image_centre
+    from grindstack.register.warp import warp_slice
 
     photo = np.clip(128 + 20 * np.random.default_rng(seed).standard_normal((size, size)), 0, 255).astype(np.uint8)
     box = (20, 20, size - 20, size - 20)

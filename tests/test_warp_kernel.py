@@ -1,6 +1,6 @@
 """The compiled warp kernel ``grindstack._warp`` (registration's pass 2): it is built, it is
-what :func:`grindstack.register.warp_slice` runs, and it gives byte for byte what the Pillow
-reference :func:`grindstack.register._warp_slice_pillow` gives, in every corner (dtypes,
+what :func:`grindstack.register.warp.warp_slice` runs, and it gives byte for byte what the Pillow
+reference :func:`grindstack.register.warp._warp_slice_pillow` gives, in every corner (dtypes,
 channel counts, angles, shifts, crop boxes inside, across and outside the photo, tiny and odd
 sizes), at any thread count; its arguments are checked."""
 
@@ -13,18 +13,18 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 import pytest
 
-from grindstack import register as R
+import grindstack.register.warp as W
 from grindstack.geometry import Rigid
 
 
 def test_the_kernel_is_built_and_used():
     # CI must prove the fast path is what runs: this fails where the extension is not built
     warp = importlib.import_module("grindstack._warp")
-    assert R._warp is warp and callable(warp.affine_bilinear)
+    assert W._warp is warp and callable(warp.affine_bilinear)
 
 
 def _assert_same(img, g, box):
-    got, ref = R.warp_slice(img, g, box), R._warp_slice_pillow(img, g, box)
+    got, ref = W.warp_slice(img, g, box), W._warp_slice_pillow(img, g, box)
     assert got.dtype == ref.dtype and got.shape == ref.shape
     assert got.tobytes() == ref.tobytes(), f"{img.shape} {img.dtype} {g} {box}: {(got != ref).sum()} values differ"
 
@@ -119,23 +119,23 @@ def test_the_result_does_not_depend_on_the_thread_count():
 
     def warp_all(threads):
         with ThreadPoolExecutor(threads) as pool:
-            return [o.tobytes() for o in pool.map(R.warp_slice, photos, rigids, [box] * len(photos))]
+            return [o.tobytes() for o in pool.map(W.warp_slice, photos, rigids, [box] * len(photos))]
 
     one, four = warp_all(1), warp_all(4)
     assert one == four
-    assert one == [R._warp_slice_pillow(p, g, box).tobytes() for p, g in zip(photos, rigids, strict=True)]
+    assert one == [W._warp_slice_pillow(p, g, box).tobytes() for p, g in zip(photos, rigids, strict=True)]
 
 
 def test_without_the_kernel_pillow_gives_the_same_bytes_with_one_warning(monkeypatch, caplog):
     rng = np.random.default_rng(2)
     img = rng.integers(0, 256, (50, 70, 3), dtype=np.uint8)
     g = Rigid(2.0, 1.5, -0.5, (34.5, 24.5))
-    fast = R.warp_slice(img, g, (3, 4, 60, 45))
-    monkeypatch.setattr(R, "_warp", None)
-    R._warn_no_kernel.cache_clear()
+    fast = W.warp_slice(img, g, (3, 4, 60, 45))
+    monkeypatch.setattr(W, "_warp", None)
+    W._warn_no_kernel.cache_clear()
     with caplog.at_level(logging.WARNING, logger="grindstack.register"):
-        slow = [R.warp_slice(img, g, (3, 4, 60, 45)) for _ in range(3)]
-    R._warn_no_kernel.cache_clear()
+        slow = [W.warp_slice(img, g, (3, 4, 60, 45)) for _ in range(3)]
+    W._warn_no_kernel.cache_clear()
     assert all(s.tobytes() == fast.tobytes() for s in slow)
     assert sum("not built" in r.getMessage() for r in caplog.records) == 1
 
@@ -143,11 +143,11 @@ def test_without_the_kernel_pillow_gives_the_same_bytes_with_one_warning(monkeyp
 def test_signed_images_take_the_pillow_path():
     img = np.arange(-60, 60, dtype=np.int16).reshape(10, 12)
     g = Rigid(1.0, 0.3, 0.2, (5.5, 4.5))
-    assert np.array_equal(R.warp_slice(img, g, (0, 0, 12, 10)), R._warp_slice_pillow(img, g, (0, 0, 12, 10)))
+    assert np.array_equal(W.warp_slice(img, g, (0, 0, 12, 10)), W._warp_slice_pillow(img, g, (0, 0, 12, 10)))
 
 
 def test_the_kernel_checks_its_arguments():
-    warp = R._warp
+    warp = W._warp
     src = np.zeros((10, 12, 3), np.uint8)
     out = np.zeros((4, 5, 3), np.uint8)
     co = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0)
