@@ -1,5 +1,5 @@
 """Build of grindstack's one C extension, ``grindstack._warp`` (the exact bilinear warp of
-registration's pass 2, :func:`grindstack.register.warp_slice`); every other setting is in
+registration's pass 2, :func:`grindstack.register.warp.warp_slice`); every other setting is in
 pyproject.toml. The extension is optional: without a C compiler the package installs and
 registration uses Pillow instead (the same bytes, slower)."""
 

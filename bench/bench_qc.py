@@ -29,7 +29,7 @@ CHILD = r"""
 import json, sys, time
 from pathlib import Path
 from grindstack.io import discover_slices
-from grindstack.register import register_specimen
+from grindstack.register.specimen import register_specimen
 from grindstack.volume import build_volume, choose_threshold
 from grindstack.mesh import mesh_specimen
 run, out, baseline = Path(sys.argv[1]), Path(sys.argv[2]), sys.argv[3] == "1"

@@ -24,7 +24,8 @@ calling worker, summed over the run, divided by the slices; nested steps are lis
 which"). The steps are timed by wrapping the register module's functions for the run.
 
 ``--baseline-module FILE`` also runs (b) and (c) with another copy of the register module
-(e.g. ``git show 631718f:src/grindstack/register.py > FILE``), interleaved with the current
+(a one-file register.py of a commit before it became a package, e.g. ``git show
+631718f:src/grindstack/register.py > FILE``), interleaved with the current
 one, so that before and after are measured side by side; their outputs are then compared
 byte for byte (registered PNGs, ``transforms.tsv``, ``crop.json``). ``--pystackreg`` adds
 the pystackreg baseline (slow: ~0.65 s a slice).
@@ -53,6 +54,7 @@ from grindstack import register as R
 from grindstack.geometry import Rigid
 from grindstack.imaging import channel_mean
 from grindstack.params import RegisterParams
+from grindstack.register.pass2 import PNG_ATTRIBUTES
 
 # (step name, function name in the register module, parent step or None)
 STEPS = [
@@ -131,9 +133,13 @@ class StepTimer:
                 # the digest's hash: SHA-1 now, BLAKE2b before (a --baseline-module may use it)
                 proxy.sha1 = self._wrap(label, hashlib.sha1)
                 proxy.blake2b = self._wrap(label, hashlib.blake2b)
-                self._swap(module, "hashlib", proxy)
-            elif hasattr(module, name):
-                self._swap(module, name, self._wrap(label, getattr(module, name)))
+                for owner in owners(module):
+                    if hasattr(owner, "hashlib"):
+                        self._swap(owner, "hashlib", proxy)
+                continue
+            for owner in owners(module):
+                if hasattr(owner, name):
+                    self._swap(owner, name, self._wrap(label, getattr(owner, name)))
 
     def _swap(self, owner, name, value):
         self._saved.append((owner, name, getattr(owner, name)))
@@ -152,6 +158,22 @@ class StepTimer:
     def restore(self):
         for owner, name, value in reversed(self._saved):
             setattr(owner, name, value)
+
+
+def owners(module) -> list:
+    """Where a register module's functions are looked up: the module itself (a one-file
+    register.py, as before the package), or each module of the package ``grindstack.register``
+    (a function is looked up in the module that calls it)."""
+    if not hasattr(module, "__path__"):
+        return [module]
+    return [m for n, m in sorted(sys.modules.items()) if n.startswith(module.__name__ + ".")]
+
+
+def entry(module):
+    """The module's ``register_specimen`` (the package has it in ``grindstack.register.specimen``)."""
+    if hasattr(module, "register_specimen"):
+        return module.register_specimen
+    return importlib.import_module(f"{module.__name__}.specimen").register_specimen
 
 
 def load_module(path: Path, name: str = "baseline_register"):
@@ -198,21 +220,21 @@ def floor_run(slices, threads: int, box, out: Path, decodes: int = 1) -> dict:
         for _ in range(decodes - 1):
             io.read_slice(s)
         img = io.read_slice(s)
-        io.write_image(out / f"{s.name}.png", np.ascontiguousarray(img[y0:y1, x0:x1]), attributes=R.PNG_ATTRIBUTES)
+        io.write_image(out / f"{s.name}.png", np.ascontiguousarray(img[y0:y1, x0:x1]), attributes=PNG_ATTRIBUTES)
 
     return read_only(slices, threads, one)  # the same pool and timing as the read-only run
 
 
 def register_once(module, slices, out: Path, method: str, threads: int) -> dict:
-    """``module.register_specimen`` into ``out`` with the steps timed: wall, CPU, steps."""
+    """``register_specimen`` of ``module`` (:func:`entry`) into ``out`` with the steps timed: wall, CPU, steps."""
     shutil.rmtree(out, ignore_errors=True)
     timer = StepTimer(module)
     try:
         t, c = time.perf_counter(), time.process_time()
-        module.register_specimen(slices, out / "slices", transforms_tsv=out / "transforms.tsv",
-                                 crop_json=out / "crop.json", drift_png=out / "drift.png",
-                                 residual_png=out / "residual.png", params=RegisterParams(method=method),
-                                 threads=threads)
+        entry(module)(slices, out / "slices", transforms_tsv=out / "transforms.tsv",
+                      crop_json=out / "crop.json", drift_png=out / "drift.png",
+                      residual_png=out / "residual.png", params=RegisterParams(method=method),
+                      threads=threads)
         wall, cpu = time.perf_counter() - t, time.process_time() - c
     finally:
         timer.restore()

@@ -82,11 +82,13 @@ def _peak_mb() -> float:
 class _Timer:
     """Wraps module functions to add up the wall time spent in them (main thread calls)."""
 
-    def __init__(self, module, names):
+    def __init__(self, modules, names):
         self.seconds = 0.0
         self.calls = 0
-        for nm in names:
-            setattr(module, nm, self._wrap(getattr(module, nm)))
+        for module in modules:  # each module that calls them looks them up itself
+            for nm in names:
+                if hasattr(module, nm):
+                    setattr(module, nm, self._wrap(getattr(module, nm)))
 
     def _wrap(self, fn):
         def inner(*a, **k):
@@ -154,24 +156,26 @@ def stage_read(a):
 
 def stage_register(a):
     from grindstack import io
-    from grindstack import register as R
     from grindstack.params import RegisterParams
+    from grindstack.register.helpers import image_centre
+    from grindstack.register.specimen import register_specimen
 
     run, out = Path(a["run"]), Path(a["out"])
     shutil.rmtree(out, ignore_errors=True)
     slices = io.discover_slices(run / "photos")
-    crop = _Timer(R, ["footprint_in_datum", "auto_crop", "check_crop"])
+    crop = _Timer([m for n, m in sorted(sys.modules.items()) if n.startswith("grindstack.register.")],
+                  ["footprint_in_datum", "auto_crop", "check_crop"])
     import matplotlib.pyplot  # noqa: F401  (import cost outside the timing)
 
     t = time.perf_counter()
-    R.register_specimen(slices, out / "slices", **_reg_paths(out), threads=a["threads"],
-                        params=RegisterParams(method="fiducial"))
+    register_specimen(slices, out / "slices", **_reg_paths(out), threads=a["threads"],
+                      params=RegisterParams(method="fiducial"))
     dt = time.perf_counter() - t
     peak = _peak_mb()
     import bench_register
 
     box = _crop_box(out)
-    est = bench_register.read_tsv(out / "transforms.tsv", R.image_centre((H, W)))
+    est = bench_register.read_tsv(out / "transforms.tsv", image_centre((H, W)))
     return {"seconds": dt, "peak_mb": peak, "crop_seconds": crop.seconds,
             "crop": f"box {box[2] - box[0]}x{box[3] - box[1]} px at ({box[0]}, {box[1]})",
             **_registration_accuracy(run, est, box)}
@@ -181,12 +185,12 @@ def stage_pystackreg(a):
     import bench_register
 
     from grindstack import io
-    from grindstack import register as R
+    from grindstack.register.helpers import image_centre
 
     run, reg = Path(a["run"]), Path(a["reg"])
     slices = io.discover_slices(run / "photos")
     t = time.perf_counter()
-    est = bench_register.run_pystackreg(slices, R.image_centre((H, W)))
+    est = bench_register.run_pystackreg(slices, image_centre((H, W)))
     dt = time.perf_counter() - t
     return {"seconds": dt, "peak_mb": _peak_mb(), **_registration_accuracy(run, est, _crop_box(reg))}
 
@@ -369,7 +373,7 @@ def stage_pair_prep(a):
     from grindstack import io
     from grindstack.mesh import mesh_specimen
     from grindstack.params import MeshParams, RegisterParams, VolumeParams
-    from grindstack.register import register_specimen
+    from grindstack.register.specimen import register_specimen
     from grindstack.retouch import find_masks
     from grindstack.simulate import truth_retouch_masks
     from grindstack.volume import build_volume, choose_threshold

@@ -3,7 +3,7 @@
 # pass 1) -> register_plan (per specimen: chains, corrections, crop, table, plots) ->
 # register_warp (per slab: pass 2, the slab's PNGs) -> register (per specimen: continuity,
 # checks, crop.json, registered/slices as hard links to the slabs' PNGs). The results are
-# those of grindstack.register.register_specimen, byte for byte, whatever the slab size.
+# those of grindstack.register.specimen.register_specimen, byte for byte, whatever the slab size.
 
 REGISTERED = f"{RES}/{{specimen}}/registered"
 
