@@ -14,6 +14,34 @@ import yaml
 from grindstack import mesh as M
 from grindstack import meshio as MIO
 from grindstack.io import InputError, read_image, write_volume_tiff
+from grindstack.mesh.checks import boundary_occupancy
+from grindstack.mesh.decimation import (
+    bounded_decimate,
+    decimation_target,
+    edge_topology,
+    fast_simplify,
+    surface_deviation,
+)
+from grindstack.mesh.islands import (
+    classify_islands,
+    clean_mesh,
+    is_elongated,
+    island_floor_mm3,
+    island_report,
+    measure_components,
+)
+from grindstack.mesh.pipeline import _mesh_pipeline, shift_to_registered_frame, smoothing_report, volume_name
+from grindstack.mesh.slabs import BlockMeanView, downsample_volume, grey_sample, grey_summary
+from grindstack.mesh.smoothing import smooth_mesh
+from grindstack.mesh.surface import (
+    MeshingWindow,
+    chunk_ranges,
+    meshing_window,
+    seam_matches,
+    weld_chunks,
+    window_slab,
+    window_to_mm,
+)
 from grindstack.params import MeshParams
 
 
@@ -123,16 +151,16 @@ def test_slab_decimation_stays_closed_and_on_target():
     x, y, z = _grid(shape, (1.0, 1.0, 1.0))
     torus = np.hypot(np.hypot(x - 25, y - 25) - 14, z - 30) - 6
     v, f = M.isosurface(_grey_from_distance(torus), 100, (1.0, 1.0, 1.0))
-    v, f = M.smooth_mesh(v, f)
+    v, f = smooth_mesh(v, f)
     target = len(f) // 5
-    plain_v, plain_f = M.fast_simplify(v, f, target)  # fewer faces than max_faces: one pass
-    slab_v, slab_f = M.fast_simplify(v, f, target, max_faces=len(f) // 4)
-    topo = M.edge_topology(slab_f)
+    plain_v, plain_f = fast_simplify(v, f, target)  # fewer faces than max_faces: one pass
+    slab_v, slab_f = fast_simplify(v, f, target, max_faces=len(f) // 4)
+    topo = edge_topology(slab_f)
     assert topo["boundary_edges"] == 0 and topo["inconsistent_edges"] == 0
-    assert topo["non_manifold_edges"] <= M.edge_topology(plain_f)["non_manifold_edges"] + 2
+    assert topo["non_manifold_edges"] <= edge_topology(plain_f)["non_manifold_edges"] + 2
     assert abs(len(slab_f) - target) <= 0.01 * target
-    dev_slab = M.surface_deviation(v, slab_v, slab_f)
-    dev_plain = M.surface_deviation(v, plain_v, plain_f)
+    dev_slab = surface_deviation(v, slab_v, slab_f)
+    dev_plain = surface_deviation(v, plain_v, plain_f)
     assert dev_slab["mean_mm"] <= 1.3 * dev_plain["mean_mm"] + 1e-3
     assert dev_slab["max_mm"] < 0.5
     vol = M.mesh_stats(slab_v, slab_f)["volume_mm3"]
@@ -211,21 +239,21 @@ def test_boundary_capped_and_islands_removed():
     s = M.mesh_stats(v, f)
     assert s["watertight"] and s["components"] == 2
     assert s["bbox_mm"]["min"][2] == pytest.approx(-0.5, abs=0.01)  # cap half a voxel outside slice 0
-    vc, fc = M.clean_mesh(v, f, min_island_mm3=20.0)
+    vc, fc = clean_mesh(v, f, min_island_mm3=20.0)
     sc = M.mesh_stats(vc, fc)
     assert sc["components"] == 1 and sc["volume_mm3"] == pytest.approx(12 * 20 * 20, rel=0.02)
-    vk, fk = M.clean_mesh(v, f, min_island_mm3=0.0, keep_largest=1)
+    vk, fk = clean_mesh(v, f, min_island_mm3=0.0, keep_largest=1)
     assert M.mesh_stats(vk, fk)["faces"] == sc["faces"]
     island_faces = s["faces"] - sc["faces"]
     fraction = (s["volume_mm3"] - sc["volume_mm3"]) / sc["volume_mm3"]  # island / block
     for kw in ({"min_island_faces": island_faces + 1}, {"min_island_fraction": 1.01 * fraction}):
-        vi, fi = M.clean_mesh(v, f, min_island_mm3=0.0, **kw)
+        vi, fi = clean_mesh(v, f, min_island_mm3=0.0, **kw)
         assert len(fi) == sc["faces"], kw
     for kw in ({"min_island_faces": island_faces}, {"min_island_fraction": 0.99 * fraction}):
-        vi, fi = M.clean_mesh(v, f, min_island_mm3=0.0, **kw)
+        vi, fi = clean_mesh(v, f, min_island_mm3=0.0, **kw)
         assert len(fi) == s["faces"], kw
     with pytest.raises(InputError, match="min_island_mm3"):
-        M.clean_mesh(v, f, min_island_mm3=1e9)
+        clean_mesh(v, f, min_island_mm3=1e9)
 
 
 def test_downsample_keeps_position_in_mm():
@@ -408,25 +436,25 @@ def test_taubin_matches_pymeshlab_and_edge_topology():
     x, y, z = _grid((30, 30, 30), (1.0, 1.0, 1.0))
     vol = _grey_from_distance(np.sqrt((x - 15) ** 2 + (y - 14) ** 2 + (z - 15) ** 2) - 10)
     v, f = M.isosurface(vol, 100, (1, 1, 1))
-    ours, _ = M.smooth_mesh(v, f, method="taubin", iterations=10)
-    ms = M._meshset(v, f)
+    ours, _ = smooth_mesh(v, f, method="taubin", iterations=10)
+    ms = MIO.pymeshlab_meshset(v, f)
     ms.apply_coord_taubin_smoothing(lambda_=0.5, mu=-0.53, stepsmoothnum=10)
     assert np.abs(ours - ms.current_mesh().vertex_matrix()).max() < 1e-5
     assert np.abs(ours - v).max() > 0.1  # it did smooth
     vol0 = M.mesh_stats(v, f)["volume_mm3"]
     assert M.mesh_stats(ours, f)["volume_mm3"] == pytest.approx(vol0, rel=0.005)  # Taubin: shrink-free
-    hc, _ = M.smooth_mesh(v, f, method="hc", iterations=3)
+    hc, _ = smooth_mesh(v, f, method="hc", iterations=3)
     # HC shrinks a 10-voxel ball by ~4 % in 3 passes (so Taubin is the default)
     assert M.mesh_stats(hc, f)["volume_mm3"] == pytest.approx(vol0, rel=0.06)
-    t = M.edge_topology(f)
+    t = edge_topology(f)
     assert t["boundary_edges"] == 0 and t["non_manifold_edges"] == 0 and t["inconsistent_edges"] == 0
-    t = M.edge_topology(f[1:])
+    t = edge_topology(f[1:])
     assert t["boundary_edges"] == 3
     flipped = f.copy()
     flipped[0] = flipped[0, ::-1]
-    assert M.edge_topology(flipped)["inconsistent_edges"] == 3
+    assert edge_topology(flipped)["inconsistent_edges"] == 3
     with pytest.raises(InputError, match="smooth_method"):
-        M.smooth_mesh(v, f, method="laplace")
+        smooth_mesh(v, f, method="laplace")
 
 
 # ----------------------------------------------------------------------------- parameters
@@ -454,56 +482,56 @@ def test_mesh_params_defaults_are_the_schema_s():
 def test_meshing_window_pads_the_box_of_bright_voxels():
     vol = np.zeros((6, 7, 8), np.uint8)
     vol[2:4, 3:5, 1:3] = 200
-    w = M.meshing_window(vol, 100.5, close_boundary=True)
+    w = meshing_window(vol, 100.5, close_boundary=True)
     # the box z 2..4, y 3..5, x 1..3 grown by one voxel (clipped at x = 0), padded by one
     assert (w.z0, w.z1, w.y0, w.y1, w.x0, w.x1, w.pad, w.pad_value) == (1, 5, 2, 6, 0, 4, 1, 0.0)
     assert w.depth == 6 and w.shape_yx == (6, 6)
-    slab = M.window_slab(vol, w, 0, 5)
+    slab = window_slab(vol, w, 0, 5)
     assert slab.dtype == np.float32 and slab.shape == (6, 6, 6)
     assert np.all(slab[0] == 0) and np.all(slab[5] == 0)  # the padding slices
     assert np.array_equal(slab[1:5, 1:5, 1:5], vol[1:5, 2:6, 0:4])
-    assert np.array_equal(M.window_slab(vol, w, 2, 3), slab[2:4])
-    open_w = M.meshing_window(vol, 100.5, close_boundary=False)
+    assert np.array_equal(window_slab(vol, w, 2, 3), slab[2:4])
+    open_w = meshing_window(vol, 100.5, close_boundary=False)
     assert open_w.pad == 0 and open_w.depth == 4 and open_w.shape_yx == (4, 4)
-    assert M.meshing_window(vol, 250.5, close_boundary=True) is None
+    assert meshing_window(vol, 250.5, close_boundary=True) is None
     # nothing below the level: the padding is as far below it as the brightest voxel is above
     bright = np.full((4, 4, 4), 150, np.uint8)
     bright[1, 1, 1] = 250
-    assert M.meshing_window(bright, 100.5, True).pad_value == 2 * 100.5 - 250
+    assert meshing_window(bright, 100.5, True).pad_value == 2 * 100.5 - 250
 
 
 def test_chunk_ranges_share_their_boundary_slice():
-    w = M.MeshingWindow(0, 10, 0, 8, 0, 8, 0, 0.0)
-    assert M.chunk_ranges(w, 4) == [(0, 4), (4, 8), (8, 9)]
-    assert M.chunk_ranges(w) == [(0, 9)]  # 64 voxels a slice: all in one chunk
-    big = M.MeshingWindow(0, 10, 0, 4000, 0, 4000, 0, 0.0)  # 16 million voxels a slice: 4 slices a chunk
-    assert M.chunk_ranges(big) == [(0, 4), (4, 8), (8, 9)]
-    assert M.chunk_ranges(M.MeshingWindow(0, 2, 0, 3, 0, 3, 0, 0.0), 5) == [(0, 1)]
+    w = MeshingWindow(0, 10, 0, 8, 0, 8, 0, 0.0)
+    assert chunk_ranges(w, 4) == [(0, 4), (4, 8), (8, 9)]
+    assert chunk_ranges(w) == [(0, 9)]  # 64 voxels a slice: all in one chunk
+    big = MeshingWindow(0, 10, 0, 4000, 0, 4000, 0, 0.0)  # 16 million voxels a slice: 4 slices a chunk
+    assert chunk_ranges(big) == [(0, 4), (4, 8), (8, 9)]
+    assert chunk_ranges(MeshingWindow(0, 2, 0, 3, 0, 3, 0, 0.0), 5) == [(0, 1)]
 
 
 def test_seam_matches_and_weld_chunks():
     top_index = np.array([10, 11])
     top_yx = np.array([[0.0, 0.0], [1.0, 2.0]])
     bottom_yx = np.array([[1.0, 2.0], [5.0, 5.0], [0.0, 0.0]])
-    assert M.seam_matches(top_index, top_yx, bottom_yx).tolist() == [11, -1, 10]
+    assert seam_matches(top_index, top_yx, bottom_yx).tolist() == [11, -1, 10]
     # two chunks sharing the plane z = 1: the two vertices on it are welded
     a = (0, 1, np.array([[0.0, 0, 0], [1, 0, 0], [1, 1, 0]]), np.array([[0, 1, 2]]))
     b = (1, 2, np.array([[1.0, 0, 0], [1, 1, 0], [2, 0, 0]]), np.array([[0, 1, 2]]))
-    v, f = M.weld_chunks([a, b])
+    v, f = weld_chunks([a, b])
     assert v.tolist() == [[0, 0, 0], [1, 0, 0], [1, 1, 0], [2, 0, 0]]
     assert f.tolist() == [[0, 1, 2], [1, 2, 3]]
     # an empty chunk between them: nothing to weld to
     empty = (1, 2, np.zeros((0, 3)), np.zeros((0, 3), np.int64))
     c = (2, 3, np.array([[2.0, 0, 0], [2, 1, 0], [3, 0, 0]]), np.array([[0, 1, 2]]))
-    v, f = M.weld_chunks([a, empty, c])
+    v, f = weld_chunks([a, empty, c])
     assert len(v) == 6 and f.tolist() == [[0, 1, 2], [3, 4, 5]]
-    assert M.weld_chunks([empty]) == (None, None)
+    assert weld_chunks([empty]) == (None, None)
 
 
 def test_window_to_mm():
-    w = M.MeshingWindow(1, 5, 2, 6, 3, 7, 1, 0.0)
+    w = MeshingWindow(1, 5, 2, 6, 3, 7, 1, 0.0)
     vz = np.array([[0.0, 0.0, 0.0], [2.0, 1.5, 0.5]])  # (virtual slice, row, column)
-    v = M.window_to_mm(vz, w, (0.05, 0.04, 0.03), (1.0, 2.0, 3.0))
+    v = window_to_mm(vz, w, (0.05, 0.04, 0.03), (1.0, 2.0, 3.0))
     # column 0 of the window is column x0 - pad = 2 of the volume, row 0 row 1, slice 0 slice 0
     assert np.allclose(v[0], [2 * 0.03 + 1.0, 1 * 0.04 + 2.0, 0 * 0.05 + 3.0])
     assert np.allclose(v[1], [2.5 * 0.03 + 1.0, 2.5 * 0.04 + 2.0, 2 * 0.05 + 3.0])
@@ -532,7 +560,7 @@ def _three_boxes():
 
 def test_measure_components_of_three_boxes():
     verts, faces = _three_boxes()
-    c = M.measure_components(verts, faces)
+    c = measure_components(verts, faces)
     assert c.n == 3 and c.face_label.tolist() == [0] * 12 + [1] * 12 + [2] * 12
     assert np.allclose(c.volume_mm3, [1000.0, 1.0, 10.0]) and c.faces.tolist() == [12, 12, 12]
     assert np.allclose(c.lo_mm[1], [20, 0, 0]) and np.allclose(c.hi_mm[2], [31, 1, 10])
@@ -547,33 +575,33 @@ def test_measure_components_of_three_boxes():
     assert c.elongation[2] == pytest.approx(rod_length / (2 * np.sqrt(10.0 / (np.pi * rod_length))))
     assert c.rod[0] == pytest.approx(1.0) and c.rod[2] == pytest.approx(10.0)  # sqrt(var 25 / var 0.25)
     with pytest.raises(InputError, match="no faces"):
-        M.measure_components(verts, np.zeros((0, 3), np.int64))
+        measure_components(verts, np.zeros((0, 3), np.int64))
 
 
 def test_island_floor_is_the_largest_of_the_three_floors():
     vols = np.array([100.0, 3.0])
-    assert M.island_floor_mm3(vols, 2.0, 64, 0.001, 0.1) == pytest.approx(10.0)  # 10 % of 100 mm³
-    assert M.island_floor_mm3(vols, 20.0, 64, 0.001, 0.1) == 20.0
-    assert M.island_floor_mm3(vols, 2.0, 64, 1.0, 0.1) == 64.0  # 64 voxels of 1 mm³
-    assert M.island_floor_mm3(vols, 0.0, 0.0, 1.0, 0.0) == 0.0
+    assert island_floor_mm3(vols, 2.0, 64, 0.001, 0.1) == pytest.approx(10.0)  # 10 % of 100 mm³
+    assert island_floor_mm3(vols, 20.0, 64, 0.001, 0.1) == 20.0
+    assert island_floor_mm3(vols, 2.0, 64, 1.0, 0.1) == 64.0  # 64 voxels of 1 mm³
+    assert island_floor_mm3(vols, 0.0, 0.0, 1.0, 0.0) == 0.0
 
 
 def test_classify_islands_keeps_the_body_and_the_rod():
     verts, faces = _three_boxes()
-    c = M.measure_components(verts, faces)
-    assert M.is_elongated(c, voxel_mm=1.0).tolist() == [False, False, True]
-    assert M.is_elongated(c, voxel_mm=2.0).tolist() == [False, False, False]  # 17 mm < 10 voxels of 2 mm
-    keep, spared = M.classify_islands(c, 64.0, voxel_mm=1.0)
+    c = measure_components(verts, faces)
+    assert is_elongated(c, voxel_mm=1.0).tolist() == [False, False, True]
+    assert is_elongated(c, voxel_mm=2.0).tolist() == [False, False, False]  # 17 mm < 10 voxels of 2 mm
+    keep, spared = classify_islands(c, 64.0, voxel_mm=1.0)
     assert keep.tolist() == [True, False, True] and spared.tolist() == [False, False, True]
-    keep, spared = M.classify_islands(c, 64.0, keep_elongated=False, voxel_mm=1.0)
+    keep, spared = classify_islands(c, 64.0, keep_elongated=False, voxel_mm=1.0)
     assert keep.tolist() == [True, False, False] and not spared.any()
-    keep, spared = M.classify_islands(c, 64.0, keep_largest=2, voxel_mm=1.0)  # by volume: 1000, 10
+    keep, spared = classify_islands(c, 64.0, keep_largest=2, voxel_mm=1.0)  # by volume: 1000, 10
     assert keep.tolist() == [True, False, True] and not spared.any()
-    keep, _ = M.classify_islands(c, 0.0, min_island_faces=13, keep_elongated=False)
+    keep, _ = classify_islands(c, 0.0, min_island_faces=13, keep_elongated=False)
     assert not keep.any()
-    keep, _ = M.classify_islands(c, 0.5, voxel_mm=1.0)
+    keep, _ = classify_islands(c, 0.5, voxel_mm=1.0)
     assert keep.all()
-    report = M.island_report(c, *M.classify_islands(c, 64.0, voxel_mm=1.0), 64.0)
+    report = island_report(c, *classify_islands(c, 64.0, voxel_mm=1.0), 64.0)
     assert (report["components"], report["kept"], report["removed"], report["kept_elongated"]) == (3, 2, 1, 1)
     assert report["kept_mm3"] == pytest.approx(1010.0) and report["largest_kept_mm3"] == pytest.approx(1000.0)
     assert report["removed_mm3"] == pytest.approx(1.0) and report["floor_mm3"] == 64.0
@@ -590,15 +618,15 @@ def test_classify_islands_on_two_balls_and_a_thin_tube():
     vol[(z - 10) ** 2 + (y - 42) ** 2 + (x - 42) ** 2 <= 1.6**2] = 200
     vol[5:45, 42, 8] = 200
     v, f = M.isosurface(vol, 100, (1.0, 1.0, 1.0))
-    c = M.measure_components(*M.compact_mesh(v, f))
+    c = measure_components(*M.compact_mesh(v, f))
     order = np.argsort(c.lo_mm[:, 0])  # by x: tube (x ~ 8), body (x ~ 10), speck (x ~ 40)
     tube, body, speck = order
     assert c.volume_mm3[body] == pytest.approx(4 / 3 * np.pi * 10**3, rel=0.05)
     assert c.volume_mm3[tube] < 64 and c.volume_mm3[speck] < 64
-    floor = M.island_floor_mm3(c.volume_mm3, 0.0, 64, 1.0, 0.0)
-    keep, spared = M.classify_islands(c, floor, voxel_mm=1.0)
+    floor = island_floor_mm3(c.volume_mm3, 0.0, 64, 1.0, 0.0)
+    keep, spared = classify_islands(c, floor, voxel_mm=1.0)
     assert keep[body] and keep[tube] and not keep[speck] and spared[tube] and not spared[body]
-    keep, _ = M.classify_islands(c, floor, keep_elongated=False, voxel_mm=1.0)
+    keep, _ = classify_islands(c, floor, keep_elongated=False, voxel_mm=1.0)
     assert keep.tolist() == [i == body for i in range(3)]
 
 
@@ -606,32 +634,32 @@ def test_classify_islands_on_two_balls_and_a_thin_tube():
 
 
 def test_decimation_target():
-    assert M.decimation_target(1000, 0.25) == 250
-    assert M.decimation_target(1001, 0.5) == 500  # 500.5 rounds to the even 500
-    assert M.decimation_target(1000, 0.25, 300) == 300
-    assert M.decimation_target(1000, 0.25, 5000) == 1000  # never more than there are
+    assert decimation_target(1000, 0.25) == 250
+    assert decimation_target(1001, 0.5) == 500  # 500.5 rounds to the even 500
+    assert decimation_target(1000, 0.25, 300) == 300
+    assert decimation_target(1000, 0.25, 5000) == 1000  # never more than there are
     for bad in (0.0, 1.5):
         with pytest.raises(InputError, match="decimate_ratio"):
-            M.decimation_target(1000, bad)
+            decimation_target(1000, bad)
 
 
 def test_smoothing_report():
-    r = M.smoothing_report("taubin", 10, 200.0, 198.0)
+    r = smoothing_report("taubin", 10, 200.0, 198.0)
     assert r == {"method": "taubin", "iterations": 10, "volume_before_mm3": 200.0, "volume_after_mm3": 198.0,
                  "volume_change_pct": pytest.approx(-1.0)}
-    assert M.smoothing_report("none", 0, 0.0, 0.0)["volume_change_pct"] == 0.0
+    assert smoothing_report("none", 0, 0.0, 0.0)["volume_change_pct"] == 0.0
 
 
 def test_shift_to_registered_frame():
     stats = {"bbox_mm": {"min": [0.0, 0.0, 0.0], "max": [1.0, 2.0, 3.0]},
              "islands": {"largest_removed": [{"bbox_mm": {"min": [5.0, 5.0, 5.0], "max": [6.0, 6.0, 6.0]}}]}}
     verts, removed = np.zeros((2, 3)), np.ones((1, 3))
-    v, rv = M.shift_to_registered_frame(verts, removed, stats, (0.5, 0.25, 1.0))
+    v, rv = shift_to_registered_frame(verts, removed, stats, (0.5, 0.25, 1.0))
     assert v.tolist() == [[0.5, 0.25, 1.0]] * 2 and rv.tolist() == [[1.5, 1.25, 2.0]]
     assert stats["bbox_mm"] == {"min": [0.5, 0.25, 1.0], "max": [1.5, 2.25, 4.0]}
     assert stats["islands"]["largest_removed"][0]["bbox_mm"] == {"min": [5.5, 5.25, 6.0], "max": [6.5, 6.25, 7.0]}
     assert stats["origin_shift_mm_xyz"] == [0.5, 0.25, 1.0] and verts.tolist() == [[0.0] * 3] * 2  # input kept
-    v, rv = M.shift_to_registered_frame(verts, removed, stats, (0.0, 0.0, 0.0))
+    v, rv = shift_to_registered_frame(verts, removed, stats, (0.0, 0.0, 0.0))
     assert v is verts and rv is removed and stats["origin_shift_mm_xyz"] == [0.0, 0.0, 0.0]
 
 
@@ -666,16 +694,16 @@ def test_downsample_volume_is_the_block_mean():
     that do not fill a block are dropped; chunking does not change the result."""
     k, j, i = np.meshgrid(np.arange(5), np.arange(5), np.arange(7), indexing="ij")
     vol = (24 * k + 6 * j + i).astype(np.uint16)
-    out = M.downsample_volume(vol, 2, chunk_blocks=1)
+    out = downsample_volume(vol, 2, chunk_blocks=1)
     assert out.dtype == np.float32 and out.shape == (2, 2, 3)
     kk, jj, ii = np.meshgrid(np.arange(2), np.arange(2), np.arange(3), indexing="ij")
     assert np.array_equal(out, 24 * (2 * kk + 0.5) + 6 * (2 * jj + 0.5) + (2 * ii + 0.5))
-    assert np.array_equal(M.downsample_volume(vol, 2, chunk_blocks=16), out)
-    assert M.downsample_volume(vol, 1) is vol
+    assert np.array_equal(downsample_volume(vol, 2, chunk_blocks=16), out)
+    assert downsample_volume(vol, 1) is vol
     with pytest.raises(InputError, match="fewer than 2 voxels"):
-        M.downsample_volume(vol, 3)
+        downsample_volume(vol, 3)
     with pytest.raises(InputError, match="integer >= 1"):
-        M.downsample_volume(vol, 0)
+        downsample_volume(vol, 0)
 
 
 # ----------------------------------------------------------------------------- OME-Zarr, slab by slab
@@ -715,7 +743,7 @@ def test_mesh_specimen_from_omezarr_is_byte_identical_to_the_tiff(tmp_path, monk
     voxels, misaligned with the chunks): the same bytes in every file (the stats name the
     volume read); the mesh is shifted by the volume JSON named explicitly."""
     _zarr_case(tmp_path)
-    monkeypatch.setattr(M, "SLAB_VOXELS", 2000)
+    monkeypatch.setattr("grindstack.mesh.slabs.SLAB_VOXELS", 2000)
     tif = _mesh_files(tmp_path, tmp_path / "whole.tif", tmp_path / "tif", params)
     zarr = _mesh_files(tmp_path, tmp_path / "whole.ome.zarr", tmp_path / "zarr", params,
                        volume_json=tmp_path / "whole.json")
@@ -730,7 +758,7 @@ def test_omezarr_needs_its_volume_json(tmp_path):
     _zarr_case(tmp_path)
     with pytest.raises(InputError, match=r"whole\.ome\.zarr.*volume_json"):
         _mesh_files(tmp_path, tmp_path / "whole.ome.zarr", tmp_path / "o", MeshParams())
-    assert M.volume_name(tmp_path / "whole.ome.zarr") == "whole" == M.volume_name(tmp_path / "whole.tif")
+    assert volume_name(tmp_path / "whole.ome.zarr") == "whole" == volume_name(tmp_path / "whole.tif")
 
 
 def test_slab_passes_equal_the_whole_volume_formulas(tmp_path, monkeypatch):
@@ -740,17 +768,17 @@ def test_slab_passes_equal_the_whole_volume_formulas(tmp_path, monkeypatch):
 
     vol = _zarr_case(tmp_path)
     arr = open_level(tmp_path / "whole.ome.zarr", 0)
-    monkeypatch.setattr(M, "SLAB_VOXELS", 2000)
+    monkeypatch.setattr("grindstack.mesh.slabs.SLAB_VOXELS", 2000)
     step = max(1, vol.size // 5000)
-    assert np.array_equal(M.grey_sample(arr, 5000), vol.reshape(-1)[::step])
-    g = M.grey_summary(arr, 5000)
+    assert np.array_equal(grey_sample(arr, 5000), vol.reshape(-1)[::step])
+    g = grey_summary(arr, 5000)
     assert g["min"] == 0.0 and g["max"] == float(vol.max()) and g["p50"] == float(np.percentile(vol.reshape(-1)[::step], 50))
-    occ = M.boundary_occupancy(arr, 120)
+    occ = boundary_occupancy(arr, 120)
     faces = {"z0": vol[0], "z1": vol[-1], "y0": vol[:, 0], "y1": vol[:, -1], "x0": vol[:, :, 0], "x1": vol[:, :, -1]}
     assert occ == {k: float(np.mean(a > 120)) for k, a in faces.items()} and 0 < occ["x0"] < 1
-    assert M.meshing_window(arr, 120.5, True) == M.meshing_window(vol, 120.5, True)
+    assert meshing_window(arr, 120.5, True) == meshing_window(vol, 120.5, True)
     above = np.argwhere(vol > 120.5)
-    w = M.meshing_window(arr, 120.5, False)
+    w = meshing_window(arr, 120.5, False)
     assert (w.z0, w.y0, w.x0) == tuple(np.maximum(above.min(0) - 1, 0))
 
 
@@ -758,9 +786,9 @@ def test_block_mean_view_is_the_average_down(tmp_path):
     from grindstack.omezarr import open_level
 
     vol = _zarr_case(tmp_path)
-    view = M.downsample_volume(open_level(tmp_path / "whole.ome.zarr", 0), 2)
-    assert isinstance(view, M.BlockMeanView) and view.shape == (18, 22, 25) and view.read_factor == 8
-    full = M.downsample_volume(vol, 2)
+    view = downsample_volume(open_level(tmp_path / "whole.ome.zarr", 0), 2)
+    assert isinstance(view, BlockMeanView) and view.shape == (18, 22, 25) and view.read_factor == 8
+    full = downsample_volume(vol, 2)
     assert np.array_equal(view[3:11, 5:9, 2:20], full[3:11, 5:9, 2:20])
     assert np.array_equal(view[-1], full[-1]) and np.array_equal(view[:, 0], full[:, 0])
     assert full[1, 2, 3] == np.float32(vol[2:4, 4:6, 6:8].mean())
@@ -771,7 +799,7 @@ def test_isosurface_of_a_zarr_with_seams_equals_the_array(tmp_path):
 
     vol = _zarr_case(tmp_path)
     arr = open_level(tmp_path / "whole.ome.zarr", 0)
-    for a, b in ((vol, arr), (M.downsample_volume(vol, 2), M.downsample_volume(arr, 2))):
+    for a, b in ((vol, arr), (downsample_volume(vol, 2), downsample_volume(arr, 2))):
         v1, f1 = M.isosurface(a, 120, (0.05, 0.04, 0.04), chunk_slices=3)
         v2, f2 = M.isosurface(b, 120, (0.05, 0.04, 0.04), chunk_slices=3)
         assert np.array_equal(v1, v2) and np.array_equal(f1, f2) and len(f1) > 1000
@@ -793,11 +821,11 @@ def test_the_pipeline_reads_a_lazy_volume_in_slabs(tmp_path, monkeypatch):
     """No read of a lazy volume is larger than a slab (or a marching-cubes chunk): the
     volume is never held whole."""
     vol = _zarr_case(tmp_path, shape=(60, 45, 51))
-    monkeypatch.setattr(M, "SLAB_VOXELS", 5000)
-    monkeypatch.setattr(M, "MARCH_CHUNK_VOXELS", 5000)
+    monkeypatch.setattr("grindstack.mesh.slabs.SLAB_VOXELS", 5000)
+    monkeypatch.setattr("grindstack.mesh.surface.MARCH_CHUNK_VOXELS", 5000)
     for f in (1, 2):
         src = _CountingArray(vol)
-        _, fc, stats, _ = M._mesh_pipeline([src], 120, (50.0, 40.0, 40.0), MeshParams(downsample=f))
+        _, fc, stats, _ = _mesh_pipeline([src], 120, (50.0, 40.0, 40.0), MeshParams(downsample=f))
         # slabs of 2 source slices (4590 voxels); marching-cubes chunks of 5000 meshed voxels, at least 5
         # slices of the window (f³ source voxels each): f=1 11475, f=2 35200 voxels; the volume 137700
         assert len(src.reads) > 20 and max(src.reads) <= (11475, 35200)[f - 1], (f, max(src.reads))
@@ -809,12 +837,13 @@ import json, sys
 from pathlib import Path
 import pymeshlab, skimage.measure  # the libraries, loaded before the baseline
 from grindstack import mesh as M
+from grindstack.mesh import slabs, surface
 from grindstack.params import MeshParams
 def vm(key):
     line = next(l for l in Path("/proc/self/status").read_text().splitlines() if l.startswith(key + ":"))
     return int(line.split()[1]) * 1024
 d = Path(sys.argv[1])
-M.SLAB_VOXELS = M.MARCH_CHUNK_VOXELS = 2_000_000
+slabs.SLAB_VOXELS = surface.MARCH_CHUNK_VOXELS = 2_000_000
 base = vm("VmRSS")
 stats = M.mesh_specimen(d / "v.ome.zarr", d / "threshold.json", MeshParams(downsample=int(sys.argv[2])),
                         out_ply=d / "m.ply", out_stl=d / "m.stl", out_obj=d / "m.obj", out_glb=d / "m.glb",
@@ -983,10 +1012,10 @@ def test_smoothing_and_decimation_keep_marching_cubes_fidelity():
     rv, rf = M.isosurface(vol, 120, (dz, px, px))
     raw = compare_surfaces(rv, rf, tv, tf, px)
     for shift in (p.smooth_max_shift_voxels, 0.25):  # the shipped smoothing, and constrained
-        sv, sf = M.smooth_mesh(rv, rf, max_shift_mm=shift * px)
+        sv, sf = smooth_mesh(rv, rf, max_shift_mm=shift * px)
         if shift:
             assert np.linalg.norm(sv - rv, axis=1).max() <= shift * px * (1 + 1e-9)
-        dv, df, dev = M.bounded_decimate(sv, sf, ratio=p.decimate_ratio, max_mean_mm=p.decimate_max_mean_voxels * px)
+        dv, df, dev = bounded_decimate(sv, sf, ratio=p.decimate_ratio, max_mean_mm=p.decimate_max_mean_voxels * px)
         assert dev["mean_mm"] <= p.decimate_max_mean_voxels * px and len(df) < 0.6 * len(rf)
         out = compare_surfaces(dv, df, tv, tf, px)
         for way in ("mesh_to_truth", "truth_to_mesh"):

@@ -21,6 +21,8 @@ from grindstack import qc
 from grindstack import register as R
 from grindstack import simulate as S
 from grindstack.io import InputError, discover_slices, read_image, write_image
+from grindstack.mesh.checks import boundary_occupancy, mesh_checks
+from grindstack.mesh.pipeline import _mesh_pipeline
 from grindstack.meshio import read_mesh
 from grindstack.pagetext import html_text
 from grindstack.params import MeshParams, RegisterParams
@@ -90,7 +92,7 @@ def test_islands_are_reported_thin_tubes_kept_and_removed_pieces_written(tmp_pat
     params = MeshParams(downsample=1, keep_largest=0, min_island_mm3=0, min_island_voxels=64, min_island_faces=0,
                         min_island_fraction=0.002, keep_elongated=True, close_boundary=True, smooth_method="none",
                         smooth_iterations=0, decimate_ratio=1.0, decimate_faces=0)
-    v, f, st, (rv, rf) = M._mesh_pipeline([vol], 100, (1000.0, 1000.0, 1000.0), params, log=None)
+    v, f, st, (rv, rf) = _mesh_pipeline([vol], 100, (1000.0, 1000.0, 1000.0), params, log=None)
     isl = st["islands"]
     assert isl["kept"] == 2 and isl["kept_elongated"] == 1 and isl["removed"] == 1
     piece = isl["largest_removed"][0]
@@ -98,7 +100,7 @@ def test_islands_are_reported_thin_tubes_kept_and_removed_pieces_written(tmp_pat
                        atol=1.5)  # where it was (x, y, z mm)
     assert 0 < piece["volume_mm3"] < 64 and len(rf) > 0 and rv[:, 2].max() < 14
     # the same tube is removed when the user asks for the size floors to apply to it
-    _, _, st2, _ = M._mesh_pipeline([vol], 100, (1000.0, 1000.0, 1000.0),
+    _, _, st2, _ = _mesh_pipeline([vol], 100, (1000.0, 1000.0, 1000.0),
                                     dataclasses.replace(params, keep_elongated=False), log=None)
     assert st2["islands"]["kept"] == 1 and st2["islands"]["removed"] == 2
 
@@ -106,14 +108,14 @@ def test_islands_are_reported_thin_tubes_kept_and_removed_pieces_written(tmp_pat
 def test_the_block_is_not_a_fossil(tmp_path):
     vol = np.full((20, 30, 30), 180, np.uint8)
     vol[5:15, 10:20, 10:20] = 250
-    occ = M.boundary_occupancy(vol, 100)
+    occ = boundary_occupancy(vol, 100)
     assert min(occ.values()) == 1.0
     stats = {"components": 1, "watertight": True, "boundary_edges": 0, "non_manifold_edges": 0}
     isl = {"removed": 0, "removed_mm3": 0.0, "kept_mm3": 1.0, "largest_kept_mm3": 1.0, "floor_mm3": 0.0,
            "largest_removed": []}
-    checks = M.mesh_checks(stats, isl, occ, close_boundary=True, figures={"contact_sheet": "c.png"})
+    checks = mesh_checks(stats, isl, occ, close_boundary=True, figures={"contact_sheet": "c.png"})
     assert _levels(checks)["mesh_is_block"] == "error" and "threshold" in checks[0].fix
-    ok = M.mesh_checks(stats, isl, M.boundary_occupancy(vol, 200), close_boundary=True, figures={})
+    ok = mesh_checks(stats, isl, boundary_occupancy(vol, 200), close_boundary=True, figures={})
     assert _levels(ok)["mesh_is_block"] == "ok"
 
 
