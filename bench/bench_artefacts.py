@@ -27,7 +27,7 @@ from grindstack.io import read_image
 from grindstack.mesh import isosurface
 from grindstack.simulate import artefact_masks, block_distance, load_truth, simulate_run, truth_surface_mm
 from grindstack.suggest import suggest
-from grindstack.volume import auto_threshold
+from grindstack.volume.threshold import auto_threshold
 
 
 def ideal_volume(run_dir: Path, flatten_px: float = 25.0) -> tuple[np.ndarray, np.ndarray]:

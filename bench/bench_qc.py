@@ -30,7 +30,11 @@ import json, sys, time
 from pathlib import Path
 from grindstack.io import discover_slices
 from grindstack.register import register_specimen
-from grindstack.volume import build_volume, choose_threshold
+from grindstack.volume import choose_threshold
+try:
+    from grindstack.volume.build import build_volume
+except ImportError:  # a baseline revision before the volume package
+    from grindstack.volume import build_volume
 from grindstack.mesh import mesh_specimen
 run, out, baseline = Path(sys.argv[1]), Path(sys.argv[2]), sys.argv[3] == "1"
 sl = discover_slices(run / "photos")

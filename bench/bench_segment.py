@@ -32,7 +32,7 @@ from grindstack.segment import (  # noqa: E402
     training_samples,
 )
 from grindstack.simulate import artefact_masks, load_truth, simulate_run  # noqa: E402
-from grindstack.volume import auto_threshold  # noqa: E402
+from grindstack.volume.threshold import auto_threshold  # noqa: E402
 
 
 def ideal_photos(run_dir: Path) -> list[np.ndarray]:

@@ -209,7 +209,7 @@ def stage_volume(a):
     from grindstack import io
     from grindstack.params import VolumeParams
     from grindstack.retouch import find_masks
-    from grindstack.volume import build_volume
+    from grindstack.volume.build import build_volume
 
     reg, out = Path(a["reg"]), Path(a["out"])
     paths, names, dropped = io.registered_stack(reg / "slices", reg / "transforms.tsv")
@@ -372,7 +372,8 @@ def stage_pair_prep(a):
     from grindstack.register import register_specimen
     from grindstack.retouch import find_masks
     from grindstack.simulate import truth_retouch_masks
-    from grindstack.volume import build_volume, choose_threshold
+    from grindstack.volume import choose_threshold
+    from grindstack.volume.build import build_volume
 
     cfg = yaml.safe_load((REPO / "config" / "config.yaml").read_text())
     vcfg = cfg["volume"]

@@ -74,7 +74,7 @@ from grindstack.params import MeshParams, RegisterParams, VolumeParams
 from grindstack.register import register_specimen
 from grindstack.retouch import find_masks
 from grindstack.simulate import load_truth, simulate_run, truth_retouch_masks, unsplit_truth_surface_mm
-from grindstack.volume import build_volume
+from grindstack.volume.build import build_volume
 
 PX_UM = 40.0
 DZ_UM = 40.0

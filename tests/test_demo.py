@@ -15,7 +15,8 @@ from grindstack.params import RegisterParams, VolumeParams
 from grindstack.register import register_specimen
 from grindstack.retouch import find_masks
 from grindstack.simulate import halo_mask, load_truth, simulate_run, stray_grain_mask, truth_retouch_masks
-from grindstack.volume import auto_threshold, build_volume
+from grindstack.volume.build import build_volume
+from grindstack.volume.threshold import auto_threshold
 
 REPO = Path(__file__).resolve().parents[1]
 

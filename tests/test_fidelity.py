@@ -17,7 +17,8 @@ from grindstack.omezarr import open_volume
 from grindstack.params import MeshParams, RegisterParams, ThresholdParams, VolumeParams
 from grindstack.register import register_specimen
 from grindstack.simulate import simulate_run, truth_surface_mm
-from grindstack.volume import build_volume, pick_threshold, volume_stats
+from grindstack.volume.build import build_volume
+from grindstack.volume.threshold import pick_threshold, volume_stats
 
 REPO = Path(__file__).resolve().parents[1]
 PX = 0.01  # mm: the unit of the figures below

@@ -12,7 +12,7 @@ from grindstack.interpolate import interpolate_stack, mask_at, match_pieces, pre
 from grindstack.io import read_volume_tiff, write_image
 from grindstack.params import VolumeParams
 from grindstack.retouch import BRIGHTEN_OUTLINE, ERASE_OUTLINE, KeyMasks, template_image
-from grindstack.volume import build_volume
+from grindstack.volume.build import build_volume
 
 H, W = 80, 160
 YY, XX = np.mgrid[0:H, 0:W]

@@ -21,7 +21,8 @@ from grindstack import omezarr
 from grindstack.imaging import block_mean
 from grindstack.io import InputError, read_volume_tiff, write_image, write_volume_nrrd, write_volume_tiff
 from grindstack.params import ThresholdParams, VolumeParams
-from grindstack.volume import build_volume, build_volume_slab, choose_threshold, gather_volume
+from grindstack.volume import build_volume_slab, choose_threshold, gather_volume
+from grindstack.volume.build import build_volume
 
 REPO = Path(__file__).resolve().parents[1]
 BASE = "631718f"  # the volume module before the slabs

@@ -283,7 +283,7 @@ def test_a_dissection_mask_dir_that_does_not_exist_is_refused(workdir):
     (workdir / "retouch" / "a" / "hed").mkdir()  # an empty folder is a dissection still to be painted
     assert _project(workdir, ["a\traw\t40\t40"], diss).mask_inputs("a", "head") == []
     # the volume job refuses it too (a config changed after planning)
-    from grindstack.volume import check_dissection
+    from grindstack.params import check_dissection
 
     with pytest.raises(InputError, match="mask_dir 'nope' is not a folder"):
         check_dissection({"name": "head", "mask_dir": "nope"}, 3, (30, 50))

@@ -26,7 +26,7 @@ from grindstack.mesh.pipeline import _mesh_pipeline
 from grindstack.meshio import read_mesh
 from grindstack.pagetext import html_text
 from grindstack.params import MeshParams, RegisterParams
-from grindstack.volume import fossil_mode_excess, threshold_checks
+from grindstack.volume.threshold import fossil_mode_excess, threshold_checks
 
 REPO = Path(__file__).resolve().parents[1]
 SNAKEMAKE = [sys.executable, "-m", "snakemake"]  # the snakemake of the running environment

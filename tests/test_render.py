@@ -818,7 +818,8 @@ def simulated_xray(tmp_path_factory):
     from grindstack.register import register_specimen
     from grindstack.retouch import find_masks
     from grindstack.simulate import simulate_run, truth_retouch_masks
-    from grindstack.volume import build_volume, choose_threshold
+    from grindstack.volume import choose_threshold
+    from grindstack.volume.build import build_volume
 
     repo = __import__("pathlib").Path(__file__).resolve().parents[1]
     cfg = gcfg.validate_config(yaml.safe_load((repo / "config" / "config.yaml").read_text()),

@@ -18,7 +18,8 @@ from grindstack import simulate as sim
 from grindstack.io import InputError, read_image, read_volume_tiff, write_image
 from grindstack.params import VolumeParams
 from grindstack.retouch import apply_mask, classify_mask_pixels, find_masks, load_mask, write_templates
-from grindstack.volume import build_volume, choose_threshold
+from grindstack.volume import choose_threshold
+from grindstack.volume.build import build_volume
 
 H, W = 20, 24
 RED, GREEN = (255, 0, 0), (0, 255, 0)

@@ -28,7 +28,7 @@ from grindstack.simulate import (
     truth_surface_mm,
 )
 from grindstack.suggest import suggest, suggest_grains, suggestion_rgba, suggestion_sheet, write_suggestions
-from grindstack.volume import auto_threshold
+from grindstack.volume.threshold import auto_threshold
 
 ART = dict(seed=7, n_slices=40, height=200, width=240, pixel_size_um=40.0, slice_spacing_um=40.0)
 

@@ -27,38 +27,35 @@ from grindstack.imaging import (
 from grindstack.io import (
     InputError,
     discover_slices,
+    fill_positions,
     read_image,
     read_volume_nrrd,
     read_volume_tiff,
     write_image,
     write_volume_tiff,
 )
-from grindstack.params import ThresholdParams, VolumeParams
-from grindstack.volume import (
-    average_z_blocks,
-    build_volume,
+from grindstack.params import (
+    ThresholdParams,
+    VolumeParams,
     check_dissection,
-    check_stack,
-    choose_threshold,
-    contact_sheet_grid,
-    contact_sheet_zs,
-    cut_to_roi,
-    display_range,
     dissection_roi_px,
     dissection_slice_range,
-    fill_positions,
+)
+from grindstack.volume import choose_threshold, resampling_maps
+from grindstack.volume.build import build_volume
+from grindstack.volume.figures import contact_sheet_grid, contact_sheet_zs, display_range, slice_label
+from grindstack.volume.slices import (
+    average_z_blocks,
+    check_stack,
+    cut_to_roi,
     fill_stack,
-    grey_range,
     grey_slice,
     masks_of_kept_slices,
-    pick_threshold,
-    resampling_maps,
     retouch_slice,
     settle_modality,
-    slice_label,
-    threshold_record,
     voxel_size_um,
 )
+from grindstack.volume.threshold import grey_range, pick_threshold, threshold_record
 
 #: photographs inverted (fossil bright), no background flattening: settings whose known answers are
 #: easy to work out by hand (the schema's defaults would flatten colour photographs)

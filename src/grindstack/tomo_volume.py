@@ -22,8 +22,8 @@ from grindstack.config import TOMO_REGISTER_METHODS
 from grindstack.imaging import average_down, flatten_background
 from grindstack.io import InputError, write_json, write_volume_nrrd, write_volume_tiff
 from grindstack.omezarr import write_ome_zarr
+from grindstack.params import check_dissection
 from grindstack.tomo import TomoVolume, read_tomo
-from grindstack.volume import check_dissection
 
 __all__ = ["build_tomo_volume"]
 
