@@ -193,6 +193,7 @@ def stage_pystackreg(a):
 
 def stage_video(a):
     from grindstack import io
+    from grindstack.io.mp4 import probe_mp4
     from grindstack.video import make_slice_video
 
     reg = Path(a["reg"])
@@ -201,7 +202,7 @@ def stage_video(a):
     t = time.perf_counter()
     make_slice_video(paths, out / "slices.mp4")
     dt = time.perf_counter() - t
-    p = io.probe_mp4(out / "slices.mp4")
+    p = probe_mp4(out / "slices.mp4")
     return {"seconds": dt, "accuracy": f"{p.get('frames', '?')} frames {p.get('width', '?')}x{p.get('height', '?')}"}
 
 

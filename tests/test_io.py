@@ -7,6 +7,17 @@ import numpy as np
 import pytest
 
 from grindstack import io
+from grindstack.io.discovery import (
+    duplicate_numbers,
+    in_stack_order,
+    missing_numbers,
+    numbered_slices,
+    slice_image_files,
+    tiff_pages,
+)
+from grindstack.io.images import orient, read_image_oiio
+from grindstack.io.mp4 import probe_mp4
+from grindstack.io.volumes import read_volume_nrrd
 
 
 def _rgb(h=30, w=40, seed=0):
@@ -151,7 +162,7 @@ def test_volume_tiff_and_nrrd_spacing(tmp_path):
     data, header = nrrd.read(str(tmp_path / "v.nrrd"))
     assert data.shape == (6, 5, 4)  # x, y, z
     assert np.allclose(np.diag(header["space directions"]), [0.03, 0.04, 0.05])  # mm
-    back, sp = io.read_volume_nrrd(tmp_path / "v.nrrd")
+    back, sp = read_volume_nrrd(tmp_path / "v.nrrd")
     assert np.array_equal(back, v) and sp == pytest.approx((50.0, 40.0, 30.0))
 
 
@@ -159,7 +170,7 @@ def test_mp4_writer_even_size_and_frame_count(tmp_path):
     with io.Mp4Writer(tmp_path / "v.mp4", fps=8) as w:
         for i in range(5):
             w.write(np.full((33, 47, 3), 40 * i, np.uint8))
-    meta = io.probe_mp4(tmp_path / "v.mp4")
+    meta = probe_mp4(tmp_path / "v.mp4")
     assert (meta["frames"], meta["width"], meta["height"]) == (5, 48, 34)
     assert meta["pix_fmt"].startswith("yuv420p")
 
@@ -170,7 +181,7 @@ def test_fast_bmp_reader_gives_the_oiio_array(tmp_path):
     for name, img in (("c.bmp", colour), ("g.bmp", grey), ("c.png", colour)):
         io.write_image(tmp_path / name, img)
         got = io.read_image(tmp_path / name)
-        assert got.dtype == np.uint8 and np.array_equal(got, io.read_image_oiio(tmp_path / name)), name
+        assert got.dtype == np.uint8 and np.array_equal(got, read_image_oiio(tmp_path / name)), name
     # a truncated BMP: the error still comes from OpenImageIO's path (names the file and the fix)
     data = (tmp_path / "c.bmp").read_bytes()
     (tmp_path / "t.bmp").write_bytes(data[: len(data) // 2])
@@ -188,7 +199,7 @@ def test_numpy_bmp_reader_known_answer(tmp_path):
         data = bytearray((tmp_path / "b.bmp").read_bytes())
         assert int.from_bytes(data[28:30], "little") == 24
         got = io.read_image(tmp_path / "b.bmp")
-        assert got.flags.c_contiguous and np.array_equal(got, img) and np.array_equal(got, io.read_image_oiio(tmp_path / "b.bmp"))
+        assert got.flags.c_contiguous and np.array_equal(got, img) and np.array_equal(got, read_image_oiio(tmp_path / "b.bmp"))
         # the same pixels stored top-down (negative height, rows in the other order)
         off, stride = int.from_bytes(data[10:14], "little"), (w * 3 + 3) // 4 * 4
         rows = [bytes(data[off + k * stride: off + (k + 1) * stride]) for k in range(h)]
@@ -224,14 +235,14 @@ def test_raw_dir_file_must_be_a_tiff(tmp_path):
 
 def test_orient_matches_the_exif_definitions():
     a = np.arange(6).reshape(2, 3, 1)  # rows [0 1 2], [3 4 5]
-    assert io.orient(a, 1)[:, :, 0].tolist() == [[0, 1, 2], [3, 4, 5]]
-    assert io.orient(a, 2)[:, :, 0].tolist() == [[2, 1, 0], [5, 4, 3]]
-    assert io.orient(a, 3)[:, :, 0].tolist() == [[5, 4, 3], [2, 1, 0]]
-    assert io.orient(a, 4)[:, :, 0].tolist() == [[3, 4, 5], [0, 1, 2]]
-    assert io.orient(a, 5)[:, :, 0].tolist() == [[0, 3], [1, 4], [2, 5]]
-    assert io.orient(a, 6)[:, :, 0].tolist() == [[3, 0], [4, 1], [5, 2]]  # turned 90° clockwise
-    assert io.orient(a, 7)[:, :, 0].tolist() == [[5, 2], [4, 1], [3, 0]]
-    assert io.orient(a, 8)[:, :, 0].tolist() == [[2, 5], [1, 4], [0, 3]]
+    assert orient(a, 1)[:, :, 0].tolist() == [[0, 1, 2], [3, 4, 5]]
+    assert orient(a, 2)[:, :, 0].tolist() == [[2, 1, 0], [5, 4, 3]]
+    assert orient(a, 3)[:, :, 0].tolist() == [[5, 4, 3], [2, 1, 0]]
+    assert orient(a, 4)[:, :, 0].tolist() == [[3, 4, 5], [0, 1, 2]]
+    assert orient(a, 5)[:, :, 0].tolist() == [[0, 3], [1, 4], [2, 5]]
+    assert orient(a, 6)[:, :, 0].tolist() == [[3, 0], [4, 1], [5, 2]]  # turned 90° clockwise
+    assert orient(a, 7)[:, :, 0].tolist() == [[5, 2], [4, 1], [3, 0]]
+    assert orient(a, 8)[:, :, 0].tolist() == [[2, 5], [1, 4], [0, 3]]
 
 
 # ----------------------------------------------------------------------------- discovery steps
@@ -239,15 +250,15 @@ def test_orient_matches_the_exif_definitions():
 
 def test_in_stack_order_reverses_only_descending():
     s = [io.SliceFile(Path(f"s{i}.png"), i) for i in (1, 2, 3)]
-    assert io.in_stack_order(s, "ascending") == s
-    assert [x.number for x in io.in_stack_order(s, "descending")] == [3, 2, 1]
+    assert in_stack_order(s, "ascending") == s
+    assert [x.number for x in in_stack_order(s, "descending")] == [3, 2, 1]
 
 
 def test_tiff_pages_are_numbered_from_one_and_named_by_page():
-    pages = io.tiff_pages(Path("raw/stack.tif"), 3)
+    pages = tiff_pages(Path("raw/stack.tif"), 3)
     assert [(p.number, p.page, p.pages_in_file) for p in pages] == [(1, 0, 3), (2, 1, 3), (3, 2, 3)]
     assert [p.name for p in pages] == ["stack_p0001", "stack_p0002", "stack_p0003"]
-    assert io.tiff_pages(Path("one.tif"), 1)[0].name == "one"
+    assert tiff_pages(Path("one.tif"), 1)[0].name == "one"
 
 
 def test_slice_image_files_skips_hidden_and_refuses_others(tmp_path, caplog):
@@ -256,33 +267,33 @@ def test_slice_image_files_skips_hidden_and_refuses_others(tmp_path, caplog):
     (tmp_path / "sub").mkdir()
     log = logging.getLogger("test_io.files")
     with caplog.at_level(logging.INFO, logger=log.name):
-        files = io.slice_image_files(tmp_path, log=log)
+        files = slice_image_files(tmp_path, log=log)
     assert [p.name for p in files] == ["a1.bmp", "b2.png"]
     assert sorted(r.getMessage().rsplit("/", 1)[1] for r in caplog.records) == [".a0.png", "Thumbs.db"]
     (tmp_path / "notes.txt").write_text("x")
     with pytest.raises(io.InputError, match=r"notes.txt: not an image file \(expected .bmp, .jpeg, .jpg, .png, "
                                             r".tif, .tiff\); move it out of the slice folder"):
-        io.slice_image_files(tmp_path)
+        slice_image_files(tmp_path)
     (tmp_path / "empty").mkdir()
     with pytest.raises(io.InputError, match="empty: folder holds no slice images"):
-        io.slice_image_files(tmp_path / "empty")
+        slice_image_files(tmp_path / "empty")
 
 
 def test_numbered_slices_sort_by_number_then_name():
-    s = io.numbered_slices([Path("IMG_10.bmp"), Path("b_9.bmp"), Path("a_9.bmp"), Path("x2y_3.png")])
+    s = numbered_slices([Path("IMG_10.bmp"), Path("b_9.bmp"), Path("a_9.bmp"), Path("x2y_3.png")])
     assert [(x.path.name, x.number) for x in s] == [("x2y_3.png", 3), ("a_9.bmp", 9), ("b_9.bmp", 9),
                                                     ("IMG_10.bmp", 10)]
     with pytest.raises(io.InputError, match=r"cover.jpg: file name has no slice number; rename it like "
                                             r"slice_0001.jpg"):
-        io.numbered_slices([Path("s1.jpg"), Path("cover.jpg")])
+        numbered_slices([Path("s1.jpg"), Path("cover.jpg")])
 
 
 def test_duplicate_and_missing_numbers():
-    s = io.numbered_slices([Path(n) for n in ("a1.png", "b1.png", "c1.png", "a2.png", "a4.png")])
-    assert io.duplicate_numbers(s) == ["a1.png and b1.png", "b1.png and c1.png"]
-    assert io.duplicate_numbers(s[3:]) == []
-    assert io.missing_numbers([1, 2, 4, 7]) == [3, 5, 6]
-    assert io.missing_numbers([5]) == []
+    s = numbered_slices([Path(n) for n in ("a1.png", "b1.png", "c1.png", "a2.png", "a4.png")])
+    assert duplicate_numbers(s) == ["a1.png and b1.png", "b1.png and c1.png"]
+    assert duplicate_numbers(s[3:]) == []
+    assert missing_numbers([1, 2, 4, 7]) == [3, 5, 6]
+    assert missing_numbers([5]) == []
 
 
 def test_more_than_ten_missing_numbers_are_cut_short(tmp_path):

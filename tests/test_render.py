@@ -16,7 +16,8 @@ import yaml
 from skimage.measure import marching_cubes
 
 from grindstack import framing, palette, params, render, video, xray
-from grindstack.io import InputError, probe_mp4, read_image, read_volume_tiff, write_volume_tiff
+from grindstack.io import InputError, read_image, read_volume_tiff, write_volume_tiff
+from grindstack.io.mp4 import probe_mp4
 from grindstack.meshio import export_mesh
 from grindstack.palette import palette_colour
 from grindstack.params import RenderParams

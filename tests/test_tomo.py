@@ -184,7 +184,7 @@ def test_dicom_header_claiming_more_pixels_than_it_holds_names_the_file(tmp_path
     with pytest.raises(InputError, match=match):
         probe_tomo(tmp_path / "ct")
     write_dicom_series(tmp_path / "ok", _hu_volume(), SPACING_MM)
-    monkeypatch.setattr(gio, "image_size_limit_mb", lambda: 0)
+    monkeypatch.setattr("grindstack.io.images.image_size_limit_mb", lambda: 0)  # where check_claimed_size looks it up
     with pytest.raises(InputError, match=r"ok: the header claims 12 slices of 14×16 pixels .* more than the limit of "
                                          r"0 MiB \(OpenImageIO's limits:imagesize_MB"):
         read_tomo(tmp_path / "ok")

@@ -9,7 +9,8 @@ import imageio_ffmpeg
 import numpy as np
 import tifffile
 
-from grindstack.io import SliceFile, probe_mp4, write_image
+from grindstack.io import SliceFile, write_image
+from grindstack.io.mp4 import probe_mp4
 from grindstack.video import (
     apply_levels,
     frame_size,

@@ -28,11 +28,11 @@ from grindstack.io import (
     InputError,
     discover_slices,
     read_image,
-    read_volume_nrrd,
     read_volume_tiff,
     write_image,
     write_volume_tiff,
 )
+from grindstack.io.volumes import read_volume_nrrd
 from grindstack.params import ThresholdParams, VolumeParams
 from grindstack.volume import (
     average_z_blocks,

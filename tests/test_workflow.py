@@ -108,7 +108,7 @@ def test_end_to_end_outputs(run_dir):
     assert len(placement["parts"]) == 2
     assert (res / "assemblies" / "mini" / "render" / "turntable.mp4").stat().st_size > 0
     # the X-rays have the turntables' frames (4 of 96x96 px here), so side by side they pair up
-    from grindstack.io import probe_mp4
+    from grindstack.io.mp4 import probe_mp4
 
     for render_dir, stem in ((res / "mini_part" / "render", "whole_"), (res / "mini_part" / "render", "head_"),
                              (res / "assemblies" / "mini" / "render", "")):
