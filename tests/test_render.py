@@ -21,6 +21,32 @@ from grindstack.io.mp4 import probe_mp4
 from grindstack.meshio import export_mesh
 from grindstack.palette import palette_colour
 from grindstack.params import RenderParams
+from grindstack.render.blend import blend_blocks, blend_struct_fields, stable_blend
+from grindstack.render.devices import select_device
+from grindstack.render.scene import _apply_settings, read_mesh
+from grindstack.render.scene_plan import (
+    FRAME_MARGIN,
+    SceneSettings,
+    area_light_pose,
+    camera_placement,
+    cycles_settings,
+    playback_rate,
+    render_settings,
+    scene_framing,
+    shadow_plane,
+    studio_lights,
+    turn_keyframes,
+)
+from grindstack.render.turntable import (
+    burn_scale_bar,
+    checked_preset,
+    existing_mesh_paths,
+    parse_scale_bar_mm,
+    part_colour_list,
+    scale_bar_length_mm,
+    turntable_job,
+    turntable_result,
+)
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -233,19 +259,19 @@ def test_bad_inputs(tmp_path):
 
 
 def test_select_device():
-    assert render.select_device("auto", {"OPTIX": ["RTX 4090"], "CUDA": ["RTX 4090"]}) == ("GPU", "OPTIX")
-    assert render.select_device("auto", {"OPTIX": [], "CUDA": ["A100"]}) == ("GPU", "CUDA")
-    assert render.select_device("auto", {}) == ("CPU", None)
-    assert render.select_device("AUTO", {"CUDA": []}) == ("CPU", None)
-    assert render.select_device("cpu", {"OPTIX": ["RTX"]}) == ("CPU", None)
-    assert render.select_device("gpu", {"HIP": ["W7900"]}) == ("GPU", "HIP")
-    assert render.select_device("cuda", {"OPTIX": ["RTX"], "CUDA": ["RTX"]}) == ("GPU", "CUDA")
+    assert select_device("auto", {"OPTIX": ["RTX 4090"], "CUDA": ["RTX 4090"]}) == ("GPU", "OPTIX")
+    assert select_device("auto", {"OPTIX": [], "CUDA": ["A100"]}) == ("GPU", "CUDA")
+    assert select_device("auto", {}) == ("CPU", None)
+    assert select_device("AUTO", {"CUDA": []}) == ("CPU", None)
+    assert select_device("cpu", {"OPTIX": ["RTX"]}) == ("CPU", None)
+    assert select_device("gpu", {"HIP": ["W7900"]}) == ("GPU", "HIP")
+    assert select_device("cuda", {"OPTIX": ["RTX"], "CUDA": ["RTX"]}) == ("GPU", "CUDA")
     with pytest.raises(InputError, match="no GPU"):
-        render.select_device("gpu", {})
+        select_device("gpu", {})
     with pytest.raises(InputError, match="no OPTIX"):
-        render.select_device("optix", {"CUDA": ["RTX"]})
+        select_device("optix", {"CUDA": ["RTX"]})
     with pytest.raises(InputError, match="auto, cpu, gpu"):
-        render.select_device("fast", {})
+        select_device("fast", {})
 
 
 def test_presets_rule():
@@ -281,32 +307,32 @@ def test_render_params_are_the_schema_section():
 
 
 def test_checked_preset_validates_the_turn_and_applies_the_preset():
-    p = render.checked_preset(RenderParams(resolution=[95, 64], axis="Y"))
+    p = checked_preset(RenderParams(resolution=[95, 64], axis="Y"))
     assert p == {**params.PRESETS["preview"], "resolution": (96, 64), "denoise": True}
-    p = render.checked_preset(RenderParams(preset="publication", samples=8, denoise=False))
+    p = checked_preset(RenderParams(preset="publication", samples=8, denoise=False))
     assert (p["samples"], p["resolution"], p["denoise"], p["poster_samples"]) == (8, (1920, 1080), False, 32)
     for bad, match in (({"axis": "w"}, "axis"), ({"frames": 0}, "frames"), ({"direction": 2}, "direction"),
                        ({"preset": "fancy"}, "preset"), ({"samples": 0}, "samples")):
         with pytest.raises(InputError, match=match):
-            render.checked_preset(RenderParams(**bad))
+            checked_preset(RenderParams(**bad))
 
 
 def test_existing_mesh_paths(tmp_path):
     (tmp_path / "a.ply").write_text("")
-    assert render.existing_mesh_paths([str(tmp_path / "a.ply")]) == [tmp_path / "a.ply"]
+    assert existing_mesh_paths([str(tmp_path / "a.ply")]) == [tmp_path / "a.ply"]
     with pytest.raises(InputError, match="at least one"):
-        render.existing_mesh_paths([])
+        existing_mesh_paths([])
     with pytest.raises(InputError, match="b.ply: mesh file does not exist"):
-        render.existing_mesh_paths([tmp_path / "a.ply", tmp_path / "b.ply"])
+        existing_mesh_paths([tmp_path / "a.ply", tmp_path / "b.ply"])
 
 
 def test_part_colour_list():
-    assert render.part_colour_list(1, None, (0.8, 0.72, 0.6)) == [[0.8, 0.72, 0.6]]
-    assert render.part_colour_list(3, None, [0.1, 0.2, 0.3]) == [
+    assert part_colour_list(1, None, (0.8, 0.72, 0.6)) == [[0.8, 0.72, 0.6]]
+    assert part_colour_list(3, None, [0.1, 0.2, 0.3]) == [
         [0.1, 0.2, 0.3], list(palette_colour(1)), list(palette_colour(2))]
-    assert render.part_colour_list(2, [(1, 0, 0, 1), [0, 0.5, 1]], None) == [[1.0, 0.0, 0.0], [0.0, 0.5, 1.0]]
+    assert part_colour_list(2, [(1, 0, 0, 1), [0, 0.5, 1]], None) == [[1.0, 0.0, 0.0], [0.0, 0.5, 1.0]]
     with pytest.raises(InputError, match="2 colours for 3 parts"):
-        render.part_colour_list(3, [(1, 0, 0), (0, 1, 0)], (0.8, 0.72, 0.6))
+        part_colour_list(3, [(1, 0, 0), (0, 1, 0)], (0.8, 0.72, 0.6))
 
 
 @pytest.mark.parametrize("value, expected", [
@@ -314,12 +340,12 @@ def test_part_colour_list():
     (None, 0.0), (False, 0.0), (2, 2.0), ("2.5", 2.5), (0.25, 0.25),
 ])
 def test_parse_scale_bar_mm(value, expected):
-    assert render.parse_scale_bar_mm(value) == expected
+    assert parse_scale_bar_mm(value) == expected
 
 
 def test_parse_scale_bar_mm_refuses_a_word():
     with pytest.raises(InputError, match="scale_bar_mm must be auto"):
-        render.parse_scale_bar_mm("big")
+        parse_scale_bar_mm("big")
 
 
 def test_turntable_job_is_the_child_processes_json_format(tmp_path):
@@ -327,8 +353,8 @@ def test_turntable_job_is_the_child_processes_json_format(tmp_path):
     params = RenderParams(frames=4, fps=24, resolution=[95, 64], seed=3, device="cpu", roughness=0.4,
                           background=[0.1, 0.2, 0.3], shadow_catcher=True, elevation_deg=10, axis="X",
                           direction=-1, scale_bar_mm=2)
-    preset = render.checked_preset(params)
-    job = render.turntable_job([tmp_path / "a.ply"], (tmp_path / "v.mp4", tmp_path / "p.png", tmp_path / "s.blend"),
+    preset = checked_preset(params)
+    job = turntable_job([tmp_path / "a.ply"], (tmp_path / "v.mp4", tmp_path / "p.png", tmp_path / "s.blend"),
                                params, preset, [[0.8, 0.72, 0.6]], 2.0, 3)
     assert job == {
         "mesh_paths": [str(tmp_path / "a.ply")],
@@ -341,8 +367,8 @@ def test_turntable_job_is_the_child_processes_json_format(tmp_path):
         "shadow_catcher": True, "elevation_deg": 10.0, "axis": "x", "direction": -1, "scale_bar_mm": 2.0,
         "threads": 3, "preset": "preview",
     }
-    settings = render.SceneSettings.from_job(json.loads(json.dumps(job)))
-    assert settings == render.SceneSettings(
+    settings = SceneSettings.from_job(json.loads(json.dumps(job)))
+    assert settings == SceneSettings(
         frames=4, fps=24.0, resolution=(96, 64), samples=16, denoise=True, denoise_prefilter="FAST",
         denoise_quality="FAST", max_bounces=2, seed=3, roughness=0.4, background=(0.1, 0.2, 0.3),
         shadow_catcher=True, elevation_deg=10.0, axis="x", direction=-1, threads=3)
@@ -350,37 +376,37 @@ def test_turntable_job_is_the_child_processes_json_format(tmp_path):
 
 def test_scene_framing_known_answer():
     v = np.array([[0.0, 0.0, 0.0], [6.0, 0.0, 0.0], [0.0, 8.0, 0.0]])
-    f = render.scene_framing(v, (200, 100))
+    f = scene_framing(v, (200, 100))
     # box centre (3, 4, 0); every corner point 5 mm from it; 2 r (1 + margin) * 200 / 100 wide
     assert f["centre_mm"] == [3.0, 4.0, 0.0] and f["radius_mm"] == pytest.approx(5.0)
     assert f["model_size_mm"] == 8.0
-    assert f["ortho_scale_mm"] == pytest.approx(2 * 5 * (1 + render.FRAME_MARGIN) * 2)
+    assert f["ortho_scale_mm"] == pytest.approx(2 * 5 * (1 + FRAME_MARGIN) * 2)
     assert f["px_per_mm"] == pytest.approx(200 / f["ortho_scale_mm"])
 
 
 def test_turn_keyframes_and_playback_rate():
-    assert render.turn_keyframes("z", 1) == (2, [0.0, 0.0, 2 * np.pi])
-    assert render.turn_keyframes("y", -1) == (1, [0.0, -2 * np.pi, 0.0])
-    assert render.playback_rate(12) == (12, 1.0)
-    rate, base = render.playback_rate(29.97)
+    assert turn_keyframes("z", 1) == (2, [0.0, 0.0, 2 * np.pi])
+    assert turn_keyframes("y", -1) == (1, [0.0, -2 * np.pi, 0.0])
+    assert playback_rate(12) == (12, 1.0)
+    rate, base = playback_rate(29.97)
     assert rate == 30 and rate / base == pytest.approx(29.97)
-    assert render.playback_rate(0.4) == (1, 2.5)
+    assert playback_rate(0.4) == (1, 2.5)
 
 
 def test_camera_placement_known_answer():
-    cam = render.camera_placement(np.array([3.0, 4.0, 0.0]), 5.0, "z", 0.0)
+    cam = camera_placement(np.array([3.0, 4.0, 0.0]), 5.0, "z", 0.0)
     # axis z at zero elevation: right +x, up +z, the camera on -y looking along +y
     np.testing.assert_allclose(cam["right"], [1, 0, 0])
     np.testing.assert_allclose(cam["up"], [0, 0, 1])
     np.testing.assert_allclose(cam["back"], [0, -1, 0])
     np.testing.assert_allclose(cam["location"], [3.0, -16.0, 0.0])
     assert (cam["clip_start"], cam["clip_end"]) == (0.25, 200.0)
-    assert render.camera_placement(np.zeros(3), 0.01, "z", 20)["clip_start"] == 1e-3
+    assert camera_placement(np.zeros(3), 0.01, "z", 20)["clip_start"] == 1e-3
 
 
 def test_studio_lights_known_answer():
     ex, ey, ez = np.eye(3)
-    lights = render.studio_lights(2.0, ex, ez, -ey)
+    lights = studio_lights(2.0, ex, ez, -ey)
     assert [name for name, *_ in lights] == ["key", "fill", "rim"]
     expect = {"key": ([-0.75, -0.9, 0.75], 4.0, 300 * np.pi), "fill": ([1.0, -0.7, -0.05], 8.0, 90 * np.pi),
               "rim": ([0.4, 1.0, 0.8], 3.0, 360 * np.pi)}
@@ -392,37 +418,37 @@ def test_studio_lights_known_answer():
 
 def test_area_light_pose_known_answer():
     direction = np.array([0.0, 3.0, 0.0])
-    pos, x, y, z = render.area_light_pose([1.0, 2.0, 3.0], direction, 2.0)
+    pos, x, y, z = area_light_pose([1.0, 2.0, 3.0], direction, 2.0)
     np.testing.assert_allclose(pos, [1.0, 4.0, 3.0])
     np.testing.assert_allclose(np.stack([x, y, z]), [[-1, 0, 0], [0, 0, 1], [0, 1, 0]], atol=1e-12)
     np.testing.assert_array_equal(direction, [0.0, 3.0, 0.0])  # not normalised in place
-    pos, x, y, z = render.area_light_pose(np.zeros(3), [0.0, 0.0, -5.0], 1.0)  # near the z axis: other helper
+    pos, x, y, z = area_light_pose(np.zeros(3), [0.0, 0.0, -5.0], 1.0)  # near the z axis: other helper
     np.testing.assert_allclose(np.stack([pos, x, y, z]), [[0, 0, -1], [0, 1, 0], [1, 0, 0], [0, 0, -1]], atol=1e-12)
     np.testing.assert_allclose(np.cross(x, y), z, atol=1e-12)  # right-handed: the light shines along -z
 
 
 def test_shadow_plane_known_answer():
-    size, loc, rot = render.shadow_plane(np.array([1.0, 2.0, 3.0]), 2.0, 2)
+    size, loc, rot = shadow_plane(np.array([1.0, 2.0, 3.0]), 2.0, 2)
     assert size == 80.0 and rot == (0, 0, 0)
     np.testing.assert_allclose(loc, [1.0, 2.0, 0.98])
-    size, loc, rot = render.shadow_plane(np.array([1.0, 2.0, 3.0]), 2.0, 0)
+    size, loc, rot = shadow_plane(np.array([1.0, 2.0, 3.0]), 2.0, 0)
     np.testing.assert_allclose(loc, [-1.02, 2.0, 3.0])
     assert rot == (0, np.pi / 2, 0)
 
 
 def test_render_and_cycles_settings_known_answer():
-    s = render.SceneSettings(frames=4, fps=12.0, resolution=(96, 64), samples=64, denoise=False,
+    s = SceneSettings(frames=4, fps=12.0, resolution=(96, 64), samples=64, denoise=False,
                              denoise_prefilter="ACCURATE", denoise_quality="HIGH", max_bounces=8, seed=5, threads=0)
-    r = render.render_settings(s)
+    r = render_settings(s)
     assert list(r) == ["engine", "resolution_x", "resolution_y", "resolution_percentage", "film_transparent",
                        "use_persistent_data", "threads_mode", "threads", "image_settings", "filepath"]
     assert (r["engine"], r["resolution_x"], r["resolution_y"], r["threads"]) == ("CYCLES", 96, 64, 1)
     assert r["image_settings"] == {"file_format": "PNG", "color_mode": "RGB", "color_depth": "8"}
-    c = render.cycles_settings(s)
+    c = cycles_settings(s)
     assert (c["samples"], c["preview_samples"], c["seed"], c["use_denoising"]) == (64, 32, 5, False)
     assert (c["denoising_prefilter"], c["denoising_quality"]) == ("ACCURATE", "HIGH")
     assert (c["max_bounces"], c["diffuse_bounces"], c["glossy_bounces"], c["transmission_bounces"]) == (8, 4, 4, 0)
-    c = render.cycles_settings(dataclasses.replace(s, samples=4, max_bounces=1))
+    c = cycles_settings(dataclasses.replace(s, samples=4, max_bounces=1))
     assert (c["preview_samples"], c["diffuse_bounces"], c["glossy_bounces"]) == (4, 1, 1)
 
 
@@ -437,18 +463,18 @@ def test_apply_settings_sets_nested_attributes_in_order():
     t = Target()
     object.__setattr__(t, "image_settings", Target())
     order.clear()
-    render._apply_settings(t, {"b": 1, "image_settings": {"file_format": "PNG"}, "a": 2})
+    _apply_settings(t, {"b": 1, "image_settings": {"file_format": "PNG"}, "a": 2})
     assert order == ["b", "file_format", "a"]
     assert (t.b, t.a, t.image_settings.file_format) == (1, 2, "PNG")
 
 
 def test_scale_bar_length_and_burn():
-    assert render.scale_bar_length_mm("auto", 9.0) == framing.auto_scale_bar_mm(9.0) == 2.0
-    assert render.scale_bar_length_mm(1.5, 9.0) == 1.5
+    assert scale_bar_length_mm("auto", 9.0) == framing.auto_scale_bar_mm(9.0) == 2.0
+    assert scale_bar_length_mm(1.5, 9.0) == 1.5
     img = np.zeros((64, 64, 3), np.uint8)
-    same, info = render.burn_scale_bar(img, 0.0, 10.0)
+    same, info = burn_scale_bar(img, 0.0, 10.0)
     assert same is img and info is None
-    drawn, info = render.burn_scale_bar(img, 2.0, 10.0)
+    drawn, info = burn_scale_bar(img, 2.0, 10.0)
     assert info["length_px"] == 20 and drawn.max() == 255 and img.max() == 0
 
 
@@ -457,7 +483,7 @@ def test_turntable_result_known_answer():
            "params": {"samples": 4, "poster_samples": 16, "resolution": [96, 96], "denoise": 1}}
     fr = {"centre_mm": [0.0, 0.0, 0.0], "radius_mm": 1.0, "ortho_scale_mm": 2.12, "px_per_mm": 96 / 2.12,
           "model_size_mm": 1.5}
-    assert render.turntable_result(job, ("GPU", "OPTIX"), 0.5, 2, {"length_px": 9}, fr) == {
+    assert turntable_result(job, ("GPU", "OPTIX"), 0.5, 2, {"length_px": 9}, fr) == {
         "device": "GPU", "backend": "OPTIX", "frames": 4, "fps": 12.0, "seconds_per_frame": 0.5, "samples": 4,
         "poster_samples": 16, "resolution": [96, 96], "denoise": True, "preset": "preview", "scale_bar_mm": 2.0,
         "scale_bar": {"length_px": 9}, **fr}
@@ -499,18 +525,18 @@ def test_read_ply_binary_ascii_quads(tmp_path):
         + "".join(f"{a} {b} {c}\n" for a, b, c in v)
         + "4 0 1 2 3\n"
     )
-    vv, ff = render.read_mesh(tmp_path / "q.ply")
+    vv, ff = read_mesh(tmp_path / "q.ply")
     np.testing.assert_allclose(vv, v)
     np.testing.assert_array_equal(ff, [[0, 1, 2], [0, 2, 3]])
     body, _ = _fields(16)
     v2, f2 = _mesh(body)
     _write_ply(tmp_path / "b.ply", v2, f2)
-    vv, ff = render.read_mesh(tmp_path / "b.ply")
+    vv, ff = read_mesh(tmp_path / "b.ply")
     np.testing.assert_allclose(vv, v2, rtol=1e-6)
     np.testing.assert_array_equal(ff, f2)
     (tmp_path / "bad.ply").write_bytes(b"solid x\n")
     with pytest.raises(InputError, match="not a PLY"):
-        render.read_mesh(tmp_path / "bad.ply")
+        read_mesh(tmp_path / "bad.ply")
 
 
 # ----------------------------------------------------------------------------- X-ray
@@ -987,9 +1013,9 @@ out = Path(sys.argv[1])
 v = np.array([[0, 0, 0], [10, 0, 0], [0, 10, 0], [0, 0, 10]], float)
 f = np.array([[0, 1, 2], [0, 1, 3], [0, 2, 3], [1, 2, 3]])
 params = RenderParams(frames=4, resolution=[32, 32], samples=1, shadow_catcher=True)
-job = render.turntable_job([out / "t.ply"], (out / "t.mp4", out / "t.png", out / "t.blend"), params,
-                           render.checked_preset(params), [(0.8, 0.2, 0.1)], 0, int(sys.argv[2]))
-render.build_scene([("t", v, f, (0.8, 0.2, 0.1))], render.SceneSettings.from_job(job))
+job = turntable_job([out / "t.ply"], (out / "t.mp4", out / "t.png", out / "t.blend"), params,
+                           checked_preset(params), [(0.8, 0.2, 0.1)], 0, int(sys.argv[2]))
+render.build_scene([("t", v, f, (0.8, 0.2, 0.1))], SceneSettings.from_job(job))
 bpy.context.scene.frame_set(1)
 render._save_blend(out / "t.blend")
 assert (bpy.context.scene.render.threads_mode, bpy.context.scene.render.threads) == ("FIXED", int(sys.argv[2]))
@@ -1021,9 +1047,9 @@ def test_blend_is_byte_identical_between_runs(tmp_path):
     assert ours[0] == ours[1]
     for d, saved in zip(runs, ours, strict=True):
         raw = (d / "blender.blend").read_bytes()
-        stable = render.stable_blend(raw)
+        stable = stable_blend(raw)
         assert gzip.decompress(saved) == stable and len(stable) == len(raw)
-        blocks = render.blend_blocks(raw)
-        structs = render.blend_struct_fields(raw, next(b[4] for b in blocks if b[0] == b"DNA1"))
+        blocks = blend_blocks(raw)
+        structs = blend_struct_fields(raw, next(b[4] for b in blocks if b[0] == b"DNA1"))
         patched = {structs[b[1]][0] for b in blocks if raw[b[4]:b[4] + b[2]] != stable[b[4]:b[4] + b[2]]}
         assert patched <= {"bNode", "Mesh", "ScrEdge"} and "bNode" in patched  # those fields, nothing else
