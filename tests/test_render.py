@@ -47,6 +47,10 @@ from grindstack.render.turntable import (
     turntable_job,
     turntable_result,
 )
+from grindstack.xray.frames import xray_display, xray_frames
+from grindstack.xray.parts import _ramp_lut, fossil_ramp
+from grindstack.xray.projector import XrayProjector, _sum_sheared
+from grindstack.xray.videos import read_xray_volume, xray_level
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -199,7 +203,7 @@ def test_turntable_and_xray_turn_the_same_way(turntable):
     d, res, _ = turntable
     tt = _decode(d / "tt.mp4")
     vol = read_volume_tiff(d / "vol.tif")
-    xr = list(xray.xray_frames(vol[0], vol[1], frames=4, size=96, mode="mean"))
+    xr = list(xray_frames(vol[0], vol[1], frames=4, size=96, mode="mean"))
     for i, sign in ((1, 1), (3, -1)):
         img = tt[i].astype(int)
         mask, _ = _model_mask(tt[i])
@@ -219,7 +223,7 @@ def test_xray_frames_are_the_turntable_frames(turntable):
     tt = _decode(d / "tt.mp4")
     vol, sp = read_volume_tiff(d / "vol.tif")
     centre, radius = framing.bounding_sphere(verts)
-    xr = list(xray.xray_frames(vol, sp, frames=4, resolution=(96, 96), mode="fossil", threshold=100,
+    xr = list(xray_frames(vol, sp, frames=4, resolution=(96, 96), mode="fossil", threshold=100,
                                  keep_points_mm=verts, centre_mm=centre, radius_mm=radius))
     assert res["centre_mm"] == pytest.approx(list(centre)) and res["radius_mm"] == pytest.approx(radius)
     assert len(tt) == len(xr) == 4
@@ -592,8 +596,8 @@ def test_xray_mean_vs_max_and_no_flicker():
     z, y, x = np.mgrid[0:32, 0:32, 0:32]
     vol = (np.sqrt((x - 15.5) ** 2 + (y - 15.5) ** 2 + (z - 15.5) ** 2) < 12).astype(np.uint8) * 60
     vol[14:18, 14:18, 20:24] = 255  # small bright inclusion
-    mean = list(xray.xray_frames(vol, (20, 20, 20), frames=4, size=64, mode="mean"))
-    mx = list(xray.xray_frames(vol, (20, 20, 20), frames=4, size=64, mode="max"))
+    mean = list(xray_frames(vol, (20, 20, 20), frames=4, size=64, mode="mean"))
+    mx = list(xray_frames(vol, (20, 20, 20), frames=4, size=64, mode="max"))
     # a uniform ball: flat disc in the max projection, bright centre / dark rim in the mean
     row_mean, row_max = mean[0][32, 20:30].astype(int), mx[0][32, 20:30].astype(int)  # left of the inclusion
     assert np.ptp(row_max) <= 3 and row_max.min() > 20
@@ -602,7 +606,7 @@ def test_xray_mean_vs_max_and_no_flicker():
     assert all(f.max() == 255 for f in mx)
     # contrast fixed for the sequence: the sphere looks the same from every side
     sphere = (np.sqrt((x - 15.5) ** 2 + (y - 15.5) ** 2 + (z - 15.5) ** 2) < 12).astype(np.uint8) * 100
-    frames = list(xray.xray_frames(sphere, (20, 20, 20), frames=6, size=64, mode="mean"))
+    frames = list(xray_frames(sphere, (20, 20, 20), frames=6, size=64, mode="mean"))
     means = [f.astype(float).mean() for f in frames]
     assert np.ptp(means) < 1.0
 
@@ -612,7 +616,7 @@ def test_xray_honours_anisotropic_spacing_and_scale():
     aniso = _box_volume(10, 400.0)
     shapes = []
     for vol, sp in (iso, aniso):
-        proj = xray.XrayProjector(vol, sp, size=96, elevation_deg=0)
+        proj = XrayProjector(vol, sp, size=96, elevation_deg=0)
         img = proj.project(0.0, "max")
         m = img > img.max() / 2
         rows, cols = np.nonzero(m.any(1))[0], np.nonzero(m.any(0))[0]
@@ -628,10 +632,10 @@ def test_xray_elevation_and_axes():
     image); at 0° elevation a quarter turn lays that bar along the image's x."""
     vol = np.zeros((10, 40, 20), np.uint8)  # z, y, x
     vol[4:6, 5:35, 8:12] = 200  # long along y
-    img = xray.XrayProjector(vol, (50, 50, 50), size=96, elevation_deg=90).project(0.0, "max")
+    img = XrayProjector(vol, (50, 50, 50), size=96, elevation_deg=90).project(0.0, "max")
     m = img > 100
     assert np.ptp(np.nonzero(m.any(1))[0]) > 2.5 * np.ptp(np.nonzero(m.any(0))[0])
-    img = xray.XrayProjector(vol, (50, 50, 50), size=96, elevation_deg=0).project(90.0, "max")
+    img = XrayProjector(vol, (50, 50, 50), size=96, elevation_deg=0).project(90.0, "max")
     m = img > 100
     assert np.ptp(np.nonzero(m.any(0))[0]) > 4 * np.ptp(np.nonzero(m.any(1))[0])  # y turned to x
 
@@ -640,8 +644,8 @@ def test_xray_non_square_frames_keep_the_turntable_scale():
     """Frames of (w, h) px: mm per pixel is the orthographic scale along the longer side
     over its pixels, as Blender's camera; the box keeps its size in px."""
     vol, sp = _box_volume(50, 80.0)
-    sq = xray.XrayProjector(vol, sp, size=96, elevation_deg=0)
-    wide = xray.XrayProjector(vol, sp, resolution=(128, 96), elevation_deg=0, centre_mm=sq.centre,
+    sq = XrayProjector(vol, sp, size=96, elevation_deg=0)
+    wide = XrayProjector(vol, sp, resolution=(128, 96), elevation_deg=0, centre_mm=sq.centre,
                                 radius_mm=sq.radius)
     assert wide.pix_mm == pytest.approx(framing.ortho_scale_mm(sq.radius, (128, 96)) / 128)
     assert wide.pix_mm == pytest.approx(sq.pix_mm)  # the shorter side holds the sphere in both
@@ -655,14 +659,14 @@ def test_xray_non_square_frames_keep_the_turntable_scale():
 
 def test_fossil_ramp_and_lut():
     g = np.arange(256, dtype=np.float32)
-    out = xray.fossil_ramp(g, 100, 4)
+    out = fossil_ramp(g, 100, 4)
     assert (out[:101] == 0).all()
     np.testing.assert_allclose(out[104:], g[104:] - 102)  # linear, slope 1, above the ramp
     np.testing.assert_allclose(out[101:104], (g[101:104] - 100) ** 2 / 8)  # soft start
     assert np.all(np.diff(out) >= 0)
-    np.testing.assert_allclose(xray._ramp_lut(np.uint8, 100, 4), out)
-    assert xray._ramp_lut(np.uint16, 1000.5, 40).shape == (65536,)
-    assert xray._ramp_lut(np.float32, 1, 1) is None
+    np.testing.assert_allclose(_ramp_lut(np.uint8, 100, 4), out)
+    assert _ramp_lut(np.uint16, 1000.5, 40).shape == (65536,)
+    assert _ramp_lut(np.float32, 1, 1) is None
 
 
 def test_fossil_mode_shows_only_what_the_mesh_kept():
@@ -677,21 +681,21 @@ def test_fossil_mode_shows_only_what_the_mesh_kept():
     body = np.where(vol == 200, 1.0, -1.0).astype(np.float32)
     v, _ = _mesh(body, (50, 50, 50))
     vol[speck] = 160
-    frame = xray.XrayProjector(vol, (50, 50, 50), size=96)
+    frame = XrayProjector(vol, (50, 50, 50), size=96)
     kw = {"size": 96, "centre_mm": frame.centre, "radius_mm": frame.radius}
     ang = 160.0  # the islands seen beside the fossil
-    sil = xray.XrayProjector(speck.astype(np.float32), (50, 50, 50), **kw).project(ang, "max") > 0.2
-    sil &= ~(xray.XrayProjector((vol == 200).astype(np.float32), (50, 50, 50), **kw).project(ang, "max") > 0)
+    sil = XrayProjector(speck.astype(np.float32), (50, 50, 50), **kw).project(ang, "max") > 0.2
+    sil &= ~(XrayProjector((vol == 200).astype(np.float32), (50, 50, 50), **kw).project(ang, "max") > 0)
     assert sil.sum() > 10  # where the island projects and the fossil does not
-    clean = xray.XrayProjector(vol, (50, 50, 50), mode="fossil", threshold=100, keep_points_mm=v, **kw)
-    dirty = xray.XrayProjector(vol, (50, 50, 50), mode="fossil", threshold=100, **kw)
+    clean = XrayProjector(vol, (50, 50, 50), mode="fossil", threshold=100, keep_points_mm=v, **kw)
+    dirty = XrayProjector(vol, (50, 50, 50), mode="fossil", threshold=100, **kw)
     a, b = clean.project(ang), dirty.project(ang)
     assert a[sil].max() < 0.002 * a.max() and b[sil].max() > 0.05 * b.max()
     # the far island is cropped away with the mesh's box, the near one found and dropped
     assert clean.part_info[0]["components"] == 2 and clean.part_info[0]["kept_components"] == 1
     assert clean.part_info[0]["kept_voxels"] == (vol == 200).sum()
     # the fossil's thickness is its brightness: the line integral of (grey - threshold) in mm
-    top = xray.XrayProjector(vol, (50, 50, 50), mode="fossil", threshold=100, keep_points_mm=v, size=96,
+    top = XrayProjector(vol, (50, 50, 50), mode="fossil", threshold=100, keep_points_mm=v, size=96,
                                elevation_deg=90)
     img = top.project(0.0)
     assert img.max() == pytest.approx((200 - 102) * 10 * 0.05, rel=0.03)  # the L's foot: 10 slices of 50 µm
@@ -700,7 +704,7 @@ def test_fossil_mode_shows_only_what_the_mesh_kept():
     with pytest.raises(InputError, match="mode"):
         clean.project(0.0, "mean")
     with pytest.raises(InputError, match="not of this volume"):
-        xray.XrayProjector(vol, (50, 50, 50), mode="fossil", threshold=100, keep_points_mm=v + 50.0)
+        XrayProjector(vol, (50, 50, 50), mode="fossil", threshold=100, keep_points_mm=v + 50.0)
 
 
 def _write_placement(path, names, matrices):
@@ -768,8 +772,8 @@ def test_xray_colormap_and_gamma(tmp_path):
     with pytest.raises(InputError, match="not a matplotlib colormap"):
         palette.xray_colormap_lut("rainbowish")
     img = np.array([[0.0, 0.25, 1.0, 2.0]], np.float32)
-    np.testing.assert_array_equal(xray.xray_display(img, 0.0, 1.0, 0.5), [[0, 128, 255, 255]])
-    np.testing.assert_array_equal(xray.xray_display(img, 0.0, 1.0, 0.5, lut)[0, 2], lut[255])
+    np.testing.assert_array_equal(xray_display(img, 0.0, 1.0, 0.5), [[0, 128, 255, 255]])
+    np.testing.assert_array_equal(xray_display(img, 0.0, 1.0, 0.5, lut)[0, 2], lut[255])
     vol = np.zeros((16, 16, 16), np.uint8)
     vol[4:12, 4:12, 4:12] = 200
     write_volume_tiff(tmp_path / "v.tif", vol, (50.0, 50.0, 50.0))
@@ -877,12 +881,12 @@ def simulated_xray(tmp_path_factory):
     truth = _truth_registered(run, box)
     vol, spacing = read_volume_tiff(d / "v.tif")
     assert truth.shape == vol.shape
-    cam = xray.XrayProjector(truth.astype(np.float32), spacing, mode="max", resolution=(160, 160),
+    cam = XrayProjector(truth.astype(np.float32), spacing, mode="max", resolution=(160, 160),
                                centre_mm=fossil["centre_mm"], radius_mm=fossil["radius_mm"])
     angles = framing.frame_angles_deg(8, r["direction"])
     sil = [cam.project(a) > 0.5 for a in angles]
     # the control: today's mean X-ray of the same volume, in the same frames
-    mean_frames = list(xray.xray_frames(vol, spacing, frames=8, mode="mean", resolution=(160, 160),
+    mean_frames = list(xray_frames(vol, spacing, frames=8, mode="mean", resolution=(160, 160),
                                           centre_mm=fossil["centre_mm"], radius_mm=fossil["radius_mm"],
                                           axis=r["axis"], elevation_deg=r["elevation_deg"], direction=r["direction"]))
     return {"dir": d, "fossil": fossil, "mean": mean, "mean_frames": mean_frames, "sil": sil,
@@ -944,7 +948,7 @@ def test_summing_shear_warp_matches_exact_bilinear_shifts():
             for da, db, w in ((0, 0, (1 - fa) * (1 - fb)), (1, 0, fa * (1 - fb)), (0, 1, (1 - fa) * fb),
                               (1, 1, fa * fb)):
                 exact[ia + da : ia + da + 30, ib + db : ib + db + 36] += w * vol[j]
-        fast = xray._sum_sheared(vol, sigma, o, shape)
+        fast = _sum_sheared(vol, sigma, o, shape)
         assert fast.sum() == pytest.approx(exact.sum(), rel=1e-5)
         assert np.abs(fast - exact).max() < 0.01 * exact.max(), sigma
 
@@ -964,7 +968,7 @@ def test_xray_of_the_omezarr_is_byte_identical_to_the_tiffs(simulated_xray, tmp_
           "threads": 2, "volume_json": d / "v.json"}
     r = yaml.safe_load((Path(__file__).resolve().parents[1] / "config" / "config.yaml").read_text())["render"]
     kw.update(axis=r["axis"], elevation_deg=r["elevation_deg"], direction=r["direction"])
-    assert xray.xray_level(tmp_path / "v.ome.zarr") == 0
+    assert xray_level(tmp_path / "v.ome.zarr") == 0
     fossil = xray.xray_video(tmp_path / "v.ome.zarr", tmp_path / "f.mp4", tmp_path / "f.png", mode=r["xray_mode"],
                              gamma=r["xray_gamma"], **kw)
     xray.xray_video(tmp_path / "v.ome.zarr", tmp_path / "m.mp4", tmp_path / "m.png", mode="mean", **kw)
@@ -972,7 +976,7 @@ def test_xray_of_the_omezarr_is_byte_identical_to_the_tiffs(simulated_xray, tmp_
         assert (tmp_path / name).read_bytes() == (d / name).read_bytes(), name
     assert fossil["centre_mm"] == simulated_xray["fossil"]["centre_mm"]
     with pytest.raises(InputError, match="volume_json"):
-        xray.read_xray_volume(tmp_path / "v.ome.zarr")
+        read_xray_volume(tmp_path / "v.ome.zarr")
 
 
 def test_xray_reads_the_finest_level_within_the_budget(tmp_path, monkeypatch):
@@ -984,9 +988,9 @@ def test_xray_reads_the_finest_level_within_the_budget(tmp_path, monkeypatch):
     write_omezarr(tmp_path / "v.ome.zarr", vol, spacing, levels=3, chunks=(8, 8, 8))
     (tmp_path / "v.json").write_text(json.dumps({"z_factor": 2, "xy_factor": 1}))
     n0 = vol.size
-    assert [xray.xray_level(tmp_path / "v.ome.zarr", m) for m in (n0, n0 - 1, n0 // 8, n0 // 8 - 1, 1)] == [0, 1, 1, 2, 2]
-    v0, s0, o0 = xray.read_xray_volume(tmp_path / "v.ome.zarr", tmp_path / "v.json")
-    v1, s1, o1 = xray.read_xray_volume(tmp_path / "v.ome.zarr", tmp_path / "v.json", max_voxels=n0 // 2)
+    assert [xray_level(tmp_path / "v.ome.zarr", m) for m in (n0, n0 - 1, n0 // 8, n0 // 8 - 1, 1)] == [0, 1, 1, 2, 2]
+    v0, s0, o0 = read_xray_volume(tmp_path / "v.ome.zarr", tmp_path / "v.json")
+    v1, s1, o1 = read_xray_volume(tmp_path / "v.ome.zarr", tmp_path / "v.json", max_voxels=n0 // 2)
     assert v0.shape == (40, 20, 30) and v1.shape == (20, 10, 15) and isinstance(v1, np.ndarray)
     assert s1 == tuple(2 * s for s in s0)
     # z: the average-down origin (z_factor 2: half a slice of the level-0 spacing, (2-1)/2 * 50 µm) and the
@@ -994,7 +998,7 @@ def test_xray_reads_the_finest_level_within_the_budget(tmp_path, monkeypatch):
     assert o0 == pytest.approx((0.0, 0.0, 0.025)) and o1 == pytest.approx((0.05, 0.05, 0.025 + 0.05))
     kw = {"frames": 2, "max_size": 48, "mode": "mean", "volume_json": tmp_path / "v.json"}
     fine = xray.xray_video(tmp_path / "v.ome.zarr", tmp_path / "a.mp4", tmp_path / "a.png", **kw)
-    monkeypatch.setattr(xray, "XRAY_MAX_VOXELS", n0 // 2)
+    monkeypatch.setattr("grindstack.xray.videos.XRAY_MAX_VOXELS", n0 // 2)  # where xray_level looks it up
     coarse = xray.xray_video(tmp_path / "v.ome.zarr", tmp_path / "b.mp4", tmp_path / "b.png", **kw)
     assert coarse["grid_zyx"] != fine["grid_zyx"]
     # the same block in mm: the framing (centre, radius) agrees to a fraction of a voxel
