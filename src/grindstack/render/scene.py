@@ -248,3 +248,4 @@ def build_scene(parts: list[tuple[str, np.ndarray, np.ndarray, tuple]], settings
         _add_shadow_catcher(centre, radius, "xyz".index(settings.axis))
     _add_world(scene, settings.background)
     _set_render_and_colour(scene, settings)
+    return framing
