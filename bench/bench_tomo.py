@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 import pydicom
 
-from grindstack.tomo import read_dicom_series
+from grindstack.tomo.dicom import read_dicom_series
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 from tomo_files import write_dicom_series  # noqa: E402 - the tests' DICOM writer

@@ -24,7 +24,8 @@ from grindstack import mesh as M
 from grindstack.io import InputError, read_image, read_volume_display, read_volume_tiff, tomo_kind
 from grindstack.params import ThresholdParams
 from grindstack.provenance import output_target, verify_provenance
-from grindstack.tomo import probe_tomo, read_tomo, resolve_spacing
+from grindstack.tomo import probe_tomo, read_tomo
+from grindstack.tomo.reading import resolve_spacing
 from grindstack.tomo_volume import build_tomo_volume, prepare_tomo_array
 from grindstack.volume import choose_threshold
 
