@@ -1011,19 +1011,22 @@ import sys
 from pathlib import Path
 import bpy
 import numpy as np
-from grindstack import render
 from grindstack.params import RenderParams
+from grindstack.render.blend import _automatic_threads, _save_blend
+from grindstack.render.scene import build_scene
+from grindstack.render.scene_plan import SceneSettings
+from grindstack.render.turntable import checked_preset, turntable_job
 out = Path(sys.argv[1])
 v = np.array([[0, 0, 0], [10, 0, 0], [0, 10, 0], [0, 0, 10]], float)
 f = np.array([[0, 1, 2], [0, 1, 3], [0, 2, 3], [1, 2, 3]])
 params = RenderParams(frames=4, resolution=[32, 32], samples=1, shadow_catcher=True)
 job = turntable_job([out / "t.ply"], (out / "t.mp4", out / "t.png", out / "t.blend"), params,
-                           checked_preset(params), [(0.8, 0.2, 0.1)], 0, int(sys.argv[2]))
-render.build_scene([("t", v, f, (0.8, 0.2, 0.1))], SceneSettings.from_job(job))
+                    checked_preset(params), [(0.8, 0.2, 0.1)], 0, int(sys.argv[2]))
+build_scene([("t", v, f, (0.8, 0.2, 0.1))], SceneSettings.from_job(job))
 bpy.context.scene.frame_set(1)
-render._save_blend(out / "t.blend")
+_save_blend(out / "t.blend")
 assert (bpy.context.scene.render.threads_mode, bpy.context.scene.render.threads) == ("FIXED", int(sys.argv[2]))
-with render._automatic_threads(bpy.context.scene):
+with _automatic_threads(bpy.context.scene):
     bpy.ops.wm.save_as_mainfile(filepath=str(out / "blender.blend"), copy=True, compress=False)
 """
 
