@@ -27,9 +27,6 @@ from grindstack.tomo.files import NRRD_TYPE_BYTES, read_nifti, read_nrrd, read_t
 READERS = {"dicom": read_dicom_series, "nifti": read_nifti, "nrrd": read_nrrd, "tiff": read_tiff_stack}
 
 
-# ----------------------------------------------------------------------------- spacing
-
-
 def resolve_spacing(header_um_zyx, *, slice_spacing_um: float | None, pixel_size_um: float | None,
                     where: str) -> tuple[tuple[float, float, float], str]:
     """The voxel size to use: the header's, checked against the sheet's, or the sheet's.
