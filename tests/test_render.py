@@ -16,10 +16,41 @@ import yaml
 from skimage.measure import marching_cubes
 
 from grindstack import framing, palette, params, render, video, xray
-from grindstack.io import InputError, probe_mp4, read_image, read_volume_tiff, write_volume_tiff
+from grindstack.io import InputError, read_image, read_volume_tiff, write_volume_tiff
+from grindstack.io.mp4 import probe_mp4
 from grindstack.meshio import export_mesh
 from grindstack.palette import palette_colour
 from grindstack.params import RenderParams
+from grindstack.render.blend import blend_blocks, blend_struct_fields, stable_blend
+from grindstack.render.devices import select_device
+from grindstack.render.scene import _apply_settings, read_mesh
+from grindstack.render.scene_plan import (
+    FRAME_MARGIN,
+    SceneSettings,
+    area_light_pose,
+    camera_placement,
+    cycles_settings,
+    playback_rate,
+    render_settings,
+    scene_framing,
+    shadow_plane,
+    studio_lights,
+    turn_keyframes,
+)
+from grindstack.render.turntable import (
+    burn_scale_bar,
+    checked_preset,
+    existing_mesh_paths,
+    parse_scale_bar_mm,
+    part_colour_list,
+    scale_bar_length_mm,
+    turntable_job,
+    turntable_result,
+)
+from grindstack.xray.frames import xray_display, xray_frames
+from grindstack.xray.parts import _ramp_lut, fossil_ramp
+from grindstack.xray.projector import XrayProjector, _sum_sheared
+from grindstack.xray.videos import read_xray_volume, xray_level
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -172,7 +203,7 @@ def test_turntable_and_xray_turn_the_same_way(turntable):
     d, res, _ = turntable
     tt = _decode(d / "tt.mp4")
     vol = read_volume_tiff(d / "vol.tif")
-    xr = list(xray.xray_frames(vol[0], vol[1], frames=4, size=96, mode="mean"))
+    xr = list(xray_frames(vol[0], vol[1], frames=4, size=96, mode="mean"))
     for i, sign in ((1, 1), (3, -1)):
         img = tt[i].astype(int)
         mask, _ = _model_mask(tt[i])
@@ -192,7 +223,7 @@ def test_xray_frames_are_the_turntable_frames(turntable):
     tt = _decode(d / "tt.mp4")
     vol, sp = read_volume_tiff(d / "vol.tif")
     centre, radius = framing.bounding_sphere(verts)
-    xr = list(xray.xray_frames(vol, sp, frames=4, resolution=(96, 96), mode="fossil", threshold=100,
+    xr = list(xray_frames(vol, sp, frames=4, resolution=(96, 96), mode="fossil", threshold=100,
                                  keep_points_mm=verts, centre_mm=centre, radius_mm=radius))
     assert res["centre_mm"] == pytest.approx(list(centre)) and res["radius_mm"] == pytest.approx(radius)
     assert len(tt) == len(xr) == 4
@@ -232,19 +263,19 @@ def test_bad_inputs(tmp_path):
 
 
 def test_select_device():
-    assert render.select_device("auto", {"OPTIX": ["RTX 4090"], "CUDA": ["RTX 4090"]}) == ("GPU", "OPTIX")
-    assert render.select_device("auto", {"OPTIX": [], "CUDA": ["A100"]}) == ("GPU", "CUDA")
-    assert render.select_device("auto", {}) == ("CPU", None)
-    assert render.select_device("AUTO", {"CUDA": []}) == ("CPU", None)
-    assert render.select_device("cpu", {"OPTIX": ["RTX"]}) == ("CPU", None)
-    assert render.select_device("gpu", {"HIP": ["W7900"]}) == ("GPU", "HIP")
-    assert render.select_device("cuda", {"OPTIX": ["RTX"], "CUDA": ["RTX"]}) == ("GPU", "CUDA")
+    assert select_device("auto", {"OPTIX": ["RTX 4090"], "CUDA": ["RTX 4090"]}) == ("GPU", "OPTIX")
+    assert select_device("auto", {"OPTIX": [], "CUDA": ["A100"]}) == ("GPU", "CUDA")
+    assert select_device("auto", {}) == ("CPU", None)
+    assert select_device("AUTO", {"CUDA": []}) == ("CPU", None)
+    assert select_device("cpu", {"OPTIX": ["RTX"]}) == ("CPU", None)
+    assert select_device("gpu", {"HIP": ["W7900"]}) == ("GPU", "HIP")
+    assert select_device("cuda", {"OPTIX": ["RTX"], "CUDA": ["RTX"]}) == ("GPU", "CUDA")
     with pytest.raises(InputError, match="no GPU"):
-        render.select_device("gpu", {})
+        select_device("gpu", {})
     with pytest.raises(InputError, match="no OPTIX"):
-        render.select_device("optix", {"CUDA": ["RTX"]})
+        select_device("optix", {"CUDA": ["RTX"]})
     with pytest.raises(InputError, match="auto, cpu, gpu"):
-        render.select_device("fast", {})
+        select_device("fast", {})
 
 
 def test_presets_rule():
@@ -280,32 +311,32 @@ def test_render_params_are_the_schema_section():
 
 
 def test_checked_preset_validates_the_turn_and_applies_the_preset():
-    p = render.checked_preset(RenderParams(resolution=[95, 64], axis="Y"))
+    p = checked_preset(RenderParams(resolution=[95, 64], axis="Y"))
     assert p == {**params.PRESETS["preview"], "resolution": (96, 64), "denoise": True}
-    p = render.checked_preset(RenderParams(preset="publication", samples=8, denoise=False))
+    p = checked_preset(RenderParams(preset="publication", samples=8, denoise=False))
     assert (p["samples"], p["resolution"], p["denoise"], p["poster_samples"]) == (8, (1920, 1080), False, 32)
     for bad, match in (({"axis": "w"}, "axis"), ({"frames": 0}, "frames"), ({"direction": 2}, "direction"),
                        ({"preset": "fancy"}, "preset"), ({"samples": 0}, "samples")):
         with pytest.raises(InputError, match=match):
-            render.checked_preset(RenderParams(**bad))
+            checked_preset(RenderParams(**bad))
 
 
 def test_existing_mesh_paths(tmp_path):
     (tmp_path / "a.ply").write_text("")
-    assert render.existing_mesh_paths([str(tmp_path / "a.ply")]) == [tmp_path / "a.ply"]
+    assert existing_mesh_paths([str(tmp_path / "a.ply")]) == [tmp_path / "a.ply"]
     with pytest.raises(InputError, match="at least one"):
-        render.existing_mesh_paths([])
+        existing_mesh_paths([])
     with pytest.raises(InputError, match="b.ply: mesh file does not exist"):
-        render.existing_mesh_paths([tmp_path / "a.ply", tmp_path / "b.ply"])
+        existing_mesh_paths([tmp_path / "a.ply", tmp_path / "b.ply"])
 
 
 def test_part_colour_list():
-    assert render.part_colour_list(1, None, (0.8, 0.72, 0.6)) == [[0.8, 0.72, 0.6]]
-    assert render.part_colour_list(3, None, [0.1, 0.2, 0.3]) == [
+    assert part_colour_list(1, None, (0.8, 0.72, 0.6)) == [[0.8, 0.72, 0.6]]
+    assert part_colour_list(3, None, [0.1, 0.2, 0.3]) == [
         [0.1, 0.2, 0.3], list(palette_colour(1)), list(palette_colour(2))]
-    assert render.part_colour_list(2, [(1, 0, 0, 1), [0, 0.5, 1]], None) == [[1.0, 0.0, 0.0], [0.0, 0.5, 1.0]]
+    assert part_colour_list(2, [(1, 0, 0, 1), [0, 0.5, 1]], None) == [[1.0, 0.0, 0.0], [0.0, 0.5, 1.0]]
     with pytest.raises(InputError, match="2 colours for 3 parts"):
-        render.part_colour_list(3, [(1, 0, 0), (0, 1, 0)], (0.8, 0.72, 0.6))
+        part_colour_list(3, [(1, 0, 0), (0, 1, 0)], (0.8, 0.72, 0.6))
 
 
 @pytest.mark.parametrize("value, expected", [
@@ -313,12 +344,12 @@ def test_part_colour_list():
     (None, 0.0), (False, 0.0), (2, 2.0), ("2.5", 2.5), (0.25, 0.25),
 ])
 def test_parse_scale_bar_mm(value, expected):
-    assert render.parse_scale_bar_mm(value) == expected
+    assert parse_scale_bar_mm(value) == expected
 
 
 def test_parse_scale_bar_mm_refuses_a_word():
     with pytest.raises(InputError, match="scale_bar_mm must be auto"):
-        render.parse_scale_bar_mm("big")
+        parse_scale_bar_mm("big")
 
 
 def test_turntable_job_is_the_child_processes_json_format(tmp_path):
@@ -326,8 +357,8 @@ def test_turntable_job_is_the_child_processes_json_format(tmp_path):
     params = RenderParams(frames=4, fps=24, resolution=[95, 64], seed=3, device="cpu", roughness=0.4,
                           background=[0.1, 0.2, 0.3], shadow_catcher=True, elevation_deg=10, axis="X",
                           direction=-1, scale_bar_mm=2)
-    preset = render.checked_preset(params)
-    job = render.turntable_job([tmp_path / "a.ply"], (tmp_path / "v.mp4", tmp_path / "p.png", tmp_path / "s.blend"),
+    preset = checked_preset(params)
+    job = turntable_job([tmp_path / "a.ply"], (tmp_path / "v.mp4", tmp_path / "p.png", tmp_path / "s.blend"),
                                params, preset, [[0.8, 0.72, 0.6]], 2.0, 3)
     assert job == {
         "mesh_paths": [str(tmp_path / "a.ply")],
@@ -340,8 +371,8 @@ def test_turntable_job_is_the_child_processes_json_format(tmp_path):
         "shadow_catcher": True, "elevation_deg": 10.0, "axis": "x", "direction": -1, "scale_bar_mm": 2.0,
         "threads": 3, "preset": "preview",
     }
-    settings = render.SceneSettings.from_job(json.loads(json.dumps(job)))
-    assert settings == render.SceneSettings(
+    settings = SceneSettings.from_job(json.loads(json.dumps(job)))
+    assert settings == SceneSettings(
         frames=4, fps=24.0, resolution=(96, 64), samples=16, denoise=True, denoise_prefilter="FAST",
         denoise_quality="FAST", max_bounces=2, seed=3, roughness=0.4, background=(0.1, 0.2, 0.3),
         shadow_catcher=True, elevation_deg=10.0, axis="x", direction=-1, threads=3)
@@ -349,37 +380,37 @@ def test_turntable_job_is_the_child_processes_json_format(tmp_path):
 
 def test_scene_framing_known_answer():
     v = np.array([[0.0, 0.0, 0.0], [6.0, 0.0, 0.0], [0.0, 8.0, 0.0]])
-    f = render.scene_framing(v, (200, 100))
+    f = scene_framing(v, (200, 100))
     # box centre (3, 4, 0); every corner point 5 mm from it; 2 r (1 + margin) * 200 / 100 wide
     assert f["centre_mm"] == [3.0, 4.0, 0.0] and f["radius_mm"] == pytest.approx(5.0)
     assert f["model_size_mm"] == 8.0
-    assert f["ortho_scale_mm"] == pytest.approx(2 * 5 * (1 + render.FRAME_MARGIN) * 2)
+    assert f["ortho_scale_mm"] == pytest.approx(2 * 5 * (1 + FRAME_MARGIN) * 2)
     assert f["px_per_mm"] == pytest.approx(200 / f["ortho_scale_mm"])
 
 
 def test_turn_keyframes_and_playback_rate():
-    assert render.turn_keyframes("z", 1) == (2, [0.0, 0.0, 2 * np.pi])
-    assert render.turn_keyframes("y", -1) == (1, [0.0, -2 * np.pi, 0.0])
-    assert render.playback_rate(12) == (12, 1.0)
-    rate, base = render.playback_rate(29.97)
+    assert turn_keyframes("z", 1) == (2, [0.0, 0.0, 2 * np.pi])
+    assert turn_keyframes("y", -1) == (1, [0.0, -2 * np.pi, 0.0])
+    assert playback_rate(12) == (12, 1.0)
+    rate, base = playback_rate(29.97)
     assert rate == 30 and rate / base == pytest.approx(29.97)
-    assert render.playback_rate(0.4) == (1, 2.5)
+    assert playback_rate(0.4) == (1, 2.5)
 
 
 def test_camera_placement_known_answer():
-    cam = render.camera_placement(np.array([3.0, 4.0, 0.0]), 5.0, "z", 0.0)
+    cam = camera_placement(np.array([3.0, 4.0, 0.0]), 5.0, "z", 0.0)
     # axis z at zero elevation: right +x, up +z, the camera on -y looking along +y
     np.testing.assert_allclose(cam["right"], [1, 0, 0])
     np.testing.assert_allclose(cam["up"], [0, 0, 1])
     np.testing.assert_allclose(cam["back"], [0, -1, 0])
     np.testing.assert_allclose(cam["location"], [3.0, -16.0, 0.0])
     assert (cam["clip_start"], cam["clip_end"]) == (0.25, 200.0)
-    assert render.camera_placement(np.zeros(3), 0.01, "z", 20)["clip_start"] == 1e-3
+    assert camera_placement(np.zeros(3), 0.01, "z", 20)["clip_start"] == 1e-3
 
 
 def test_studio_lights_known_answer():
     ex, ey, ez = np.eye(3)
-    lights = render.studio_lights(2.0, ex, ez, -ey)
+    lights = studio_lights(2.0, ex, ez, -ey)
     assert [name for name, *_ in lights] == ["key", "fill", "rim"]
     expect = {"key": ([-0.75, -0.9, 0.75], 4.0, 300 * np.pi), "fill": ([1.0, -0.7, -0.05], 8.0, 90 * np.pi),
               "rim": ([0.4, 1.0, 0.8], 3.0, 360 * np.pi)}
@@ -391,37 +422,37 @@ def test_studio_lights_known_answer():
 
 def test_area_light_pose_known_answer():
     direction = np.array([0.0, 3.0, 0.0])
-    pos, x, y, z = render.area_light_pose([1.0, 2.0, 3.0], direction, 2.0)
+    pos, x, y, z = area_light_pose([1.0, 2.0, 3.0], direction, 2.0)
     np.testing.assert_allclose(pos, [1.0, 4.0, 3.0])
     np.testing.assert_allclose(np.stack([x, y, z]), [[-1, 0, 0], [0, 0, 1], [0, 1, 0]], atol=1e-12)
     np.testing.assert_array_equal(direction, [0.0, 3.0, 0.0])  # not normalised in place
-    pos, x, y, z = render.area_light_pose(np.zeros(3), [0.0, 0.0, -5.0], 1.0)  # near the z axis: other helper
+    pos, x, y, z = area_light_pose(np.zeros(3), [0.0, 0.0, -5.0], 1.0)  # near the z axis: other helper
     np.testing.assert_allclose(np.stack([pos, x, y, z]), [[0, 0, -1], [0, 1, 0], [1, 0, 0], [0, 0, -1]], atol=1e-12)
     np.testing.assert_allclose(np.cross(x, y), z, atol=1e-12)  # right-handed: the light shines along -z
 
 
 def test_shadow_plane_known_answer():
-    size, loc, rot = render.shadow_plane(np.array([1.0, 2.0, 3.0]), 2.0, 2)
+    size, loc, rot = shadow_plane(np.array([1.0, 2.0, 3.0]), 2.0, 2)
     assert size == 80.0 and rot == (0, 0, 0)
     np.testing.assert_allclose(loc, [1.0, 2.0, 0.98])
-    size, loc, rot = render.shadow_plane(np.array([1.0, 2.0, 3.0]), 2.0, 0)
+    size, loc, rot = shadow_plane(np.array([1.0, 2.0, 3.0]), 2.0, 0)
     np.testing.assert_allclose(loc, [-1.02, 2.0, 3.0])
     assert rot == (0, np.pi / 2, 0)
 
 
 def test_render_and_cycles_settings_known_answer():
-    s = render.SceneSettings(frames=4, fps=12.0, resolution=(96, 64), samples=64, denoise=False,
+    s = SceneSettings(frames=4, fps=12.0, resolution=(96, 64), samples=64, denoise=False,
                              denoise_prefilter="ACCURATE", denoise_quality="HIGH", max_bounces=8, seed=5, threads=0)
-    r = render.render_settings(s)
+    r = render_settings(s)
     assert list(r) == ["engine", "resolution_x", "resolution_y", "resolution_percentage", "film_transparent",
                        "use_persistent_data", "threads_mode", "threads", "image_settings", "filepath"]
     assert (r["engine"], r["resolution_x"], r["resolution_y"], r["threads"]) == ("CYCLES", 96, 64, 1)
     assert r["image_settings"] == {"file_format": "PNG", "color_mode": "RGB", "color_depth": "8"}
-    c = render.cycles_settings(s)
+    c = cycles_settings(s)
     assert (c["samples"], c["preview_samples"], c["seed"], c["use_denoising"]) == (64, 32, 5, False)
     assert (c["denoising_prefilter"], c["denoising_quality"]) == ("ACCURATE", "HIGH")
     assert (c["max_bounces"], c["diffuse_bounces"], c["glossy_bounces"], c["transmission_bounces"]) == (8, 4, 4, 0)
-    c = render.cycles_settings(dataclasses.replace(s, samples=4, max_bounces=1))
+    c = cycles_settings(dataclasses.replace(s, samples=4, max_bounces=1))
     assert (c["preview_samples"], c["diffuse_bounces"], c["glossy_bounces"]) == (4, 1, 1)
 
 
@@ -436,18 +467,18 @@ def test_apply_settings_sets_nested_attributes_in_order():
     t = Target()
     object.__setattr__(t, "image_settings", Target())
     order.clear()
-    render._apply_settings(t, {"b": 1, "image_settings": {"file_format": "PNG"}, "a": 2})
+    _apply_settings(t, {"b": 1, "image_settings": {"file_format": "PNG"}, "a": 2})
     assert order == ["b", "file_format", "a"]
     assert (t.b, t.a, t.image_settings.file_format) == (1, 2, "PNG")
 
 
 def test_scale_bar_length_and_burn():
-    assert render.scale_bar_length_mm("auto", 9.0) == framing.auto_scale_bar_mm(9.0) == 2.0
-    assert render.scale_bar_length_mm(1.5, 9.0) == 1.5
+    assert scale_bar_length_mm("auto", 9.0) == framing.auto_scale_bar_mm(9.0) == 2.0
+    assert scale_bar_length_mm(1.5, 9.0) == 1.5
     img = np.zeros((64, 64, 3), np.uint8)
-    same, info = render.burn_scale_bar(img, 0.0, 10.0)
+    same, info = burn_scale_bar(img, 0.0, 10.0)
     assert same is img and info is None
-    drawn, info = render.burn_scale_bar(img, 2.0, 10.0)
+    drawn, info = burn_scale_bar(img, 2.0, 10.0)
     assert info["length_px"] == 20 and drawn.max() == 255 and img.max() == 0
 
 
@@ -456,7 +487,7 @@ def test_turntable_result_known_answer():
            "params": {"samples": 4, "poster_samples": 16, "resolution": [96, 96], "denoise": 1}}
     fr = {"centre_mm": [0.0, 0.0, 0.0], "radius_mm": 1.0, "ortho_scale_mm": 2.12, "px_per_mm": 96 / 2.12,
           "model_size_mm": 1.5}
-    assert render.turntable_result(job, ("GPU", "OPTIX"), 0.5, 2, {"length_px": 9}, fr) == {
+    assert turntable_result(job, ("GPU", "OPTIX"), 0.5, 2, {"length_px": 9}, fr) == {
         "device": "GPU", "backend": "OPTIX", "frames": 4, "fps": 12.0, "seconds_per_frame": 0.5, "samples": 4,
         "poster_samples": 16, "resolution": [96, 96], "denoise": True, "preset": "preview", "scale_bar_mm": 2.0,
         "scale_bar": {"length_px": 9}, **fr}
@@ -498,18 +529,18 @@ def test_read_ply_binary_ascii_quads(tmp_path):
         + "".join(f"{a} {b} {c}\n" for a, b, c in v)
         + "4 0 1 2 3\n"
     )
-    vv, ff = render.read_mesh(tmp_path / "q.ply")
+    vv, ff = read_mesh(tmp_path / "q.ply")
     np.testing.assert_allclose(vv, v)
     np.testing.assert_array_equal(ff, [[0, 1, 2], [0, 2, 3]])
     body, _ = _fields(16)
     v2, f2 = _mesh(body)
     _write_ply(tmp_path / "b.ply", v2, f2)
-    vv, ff = render.read_mesh(tmp_path / "b.ply")
+    vv, ff = read_mesh(tmp_path / "b.ply")
     np.testing.assert_allclose(vv, v2, rtol=1e-6)
     np.testing.assert_array_equal(ff, f2)
     (tmp_path / "bad.ply").write_bytes(b"solid x\n")
     with pytest.raises(InputError, match="not a PLY"):
-        render.read_mesh(tmp_path / "bad.ply")
+        read_mesh(tmp_path / "bad.ply")
 
 
 # ----------------------------------------------------------------------------- X-ray
@@ -565,8 +596,8 @@ def test_xray_mean_vs_max_and_no_flicker():
     z, y, x = np.mgrid[0:32, 0:32, 0:32]
     vol = (np.sqrt((x - 15.5) ** 2 + (y - 15.5) ** 2 + (z - 15.5) ** 2) < 12).astype(np.uint8) * 60
     vol[14:18, 14:18, 20:24] = 255  # small bright inclusion
-    mean = list(xray.xray_frames(vol, (20, 20, 20), frames=4, size=64, mode="mean"))
-    mx = list(xray.xray_frames(vol, (20, 20, 20), frames=4, size=64, mode="max"))
+    mean = list(xray_frames(vol, (20, 20, 20), frames=4, size=64, mode="mean"))
+    mx = list(xray_frames(vol, (20, 20, 20), frames=4, size=64, mode="max"))
     # a uniform ball: flat disc in the max projection, bright centre / dark rim in the mean
     row_mean, row_max = mean[0][32, 20:30].astype(int), mx[0][32, 20:30].astype(int)  # left of the inclusion
     assert np.ptp(row_max) <= 3 and row_max.min() > 20
@@ -575,7 +606,7 @@ def test_xray_mean_vs_max_and_no_flicker():
     assert all(f.max() == 255 for f in mx)
     # contrast fixed for the sequence: the sphere looks the same from every side
     sphere = (np.sqrt((x - 15.5) ** 2 + (y - 15.5) ** 2 + (z - 15.5) ** 2) < 12).astype(np.uint8) * 100
-    frames = list(xray.xray_frames(sphere, (20, 20, 20), frames=6, size=64, mode="mean"))
+    frames = list(xray_frames(sphere, (20, 20, 20), frames=6, size=64, mode="mean"))
     means = [f.astype(float).mean() for f in frames]
     assert np.ptp(means) < 1.0
 
@@ -585,7 +616,7 @@ def test_xray_honours_anisotropic_spacing_and_scale():
     aniso = _box_volume(10, 400.0)
     shapes = []
     for vol, sp in (iso, aniso):
-        proj = xray.XrayProjector(vol, sp, size=96, elevation_deg=0)
+        proj = XrayProjector(vol, sp, size=96, elevation_deg=0)
         img = proj.project(0.0, "max")
         m = img > img.max() / 2
         rows, cols = np.nonzero(m.any(1))[0], np.nonzero(m.any(0))[0]
@@ -601,10 +632,10 @@ def test_xray_elevation_and_axes():
     image); at 0° elevation a quarter turn lays that bar along the image's x."""
     vol = np.zeros((10, 40, 20), np.uint8)  # z, y, x
     vol[4:6, 5:35, 8:12] = 200  # long along y
-    img = xray.XrayProjector(vol, (50, 50, 50), size=96, elevation_deg=90).project(0.0, "max")
+    img = XrayProjector(vol, (50, 50, 50), size=96, elevation_deg=90).project(0.0, "max")
     m = img > 100
     assert np.ptp(np.nonzero(m.any(1))[0]) > 2.5 * np.ptp(np.nonzero(m.any(0))[0])
-    img = xray.XrayProjector(vol, (50, 50, 50), size=96, elevation_deg=0).project(90.0, "max")
+    img = XrayProjector(vol, (50, 50, 50), size=96, elevation_deg=0).project(90.0, "max")
     m = img > 100
     assert np.ptp(np.nonzero(m.any(0))[0]) > 4 * np.ptp(np.nonzero(m.any(1))[0])  # y turned to x
 
@@ -613,8 +644,8 @@ def test_xray_non_square_frames_keep_the_turntable_scale():
     """Frames of (w, h) px: mm per pixel is the orthographic scale along the longer side
     over its pixels, as Blender's camera; the box keeps its size in px."""
     vol, sp = _box_volume(50, 80.0)
-    sq = xray.XrayProjector(vol, sp, size=96, elevation_deg=0)
-    wide = xray.XrayProjector(vol, sp, resolution=(128, 96), elevation_deg=0, centre_mm=sq.centre,
+    sq = XrayProjector(vol, sp, size=96, elevation_deg=0)
+    wide = XrayProjector(vol, sp, resolution=(128, 96), elevation_deg=0, centre_mm=sq.centre,
                                 radius_mm=sq.radius)
     assert wide.pix_mm == pytest.approx(framing.ortho_scale_mm(sq.radius, (128, 96)) / 128)
     assert wide.pix_mm == pytest.approx(sq.pix_mm)  # the shorter side holds the sphere in both
@@ -628,14 +659,14 @@ def test_xray_non_square_frames_keep_the_turntable_scale():
 
 def test_fossil_ramp_and_lut():
     g = np.arange(256, dtype=np.float32)
-    out = xray.fossil_ramp(g, 100, 4)
+    out = fossil_ramp(g, 100, 4)
     assert (out[:101] == 0).all()
     np.testing.assert_allclose(out[104:], g[104:] - 102)  # linear, slope 1, above the ramp
     np.testing.assert_allclose(out[101:104], (g[101:104] - 100) ** 2 / 8)  # soft start
     assert np.all(np.diff(out) >= 0)
-    np.testing.assert_allclose(xray._ramp_lut(np.uint8, 100, 4), out)
-    assert xray._ramp_lut(np.uint16, 1000.5, 40).shape == (65536,)
-    assert xray._ramp_lut(np.float32, 1, 1) is None
+    np.testing.assert_allclose(_ramp_lut(np.uint8, 100, 4), out)
+    assert _ramp_lut(np.uint16, 1000.5, 40).shape == (65536,)
+    assert _ramp_lut(np.float32, 1, 1) is None
 
 
 def test_fossil_mode_shows_only_what_the_mesh_kept():
@@ -650,21 +681,21 @@ def test_fossil_mode_shows_only_what_the_mesh_kept():
     body = np.where(vol == 200, 1.0, -1.0).astype(np.float32)
     v, _ = _mesh(body, (50, 50, 50))
     vol[speck] = 160
-    frame = xray.XrayProjector(vol, (50, 50, 50), size=96)
+    frame = XrayProjector(vol, (50, 50, 50), size=96)
     kw = {"size": 96, "centre_mm": frame.centre, "radius_mm": frame.radius}
     ang = 160.0  # the islands seen beside the fossil
-    sil = xray.XrayProjector(speck.astype(np.float32), (50, 50, 50), **kw).project(ang, "max") > 0.2
-    sil &= ~(xray.XrayProjector((vol == 200).astype(np.float32), (50, 50, 50), **kw).project(ang, "max") > 0)
+    sil = XrayProjector(speck.astype(np.float32), (50, 50, 50), **kw).project(ang, "max") > 0.2
+    sil &= ~(XrayProjector((vol == 200).astype(np.float32), (50, 50, 50), **kw).project(ang, "max") > 0)
     assert sil.sum() > 10  # where the island projects and the fossil does not
-    clean = xray.XrayProjector(vol, (50, 50, 50), mode="fossil", threshold=100, keep_points_mm=v, **kw)
-    dirty = xray.XrayProjector(vol, (50, 50, 50), mode="fossil", threshold=100, **kw)
+    clean = XrayProjector(vol, (50, 50, 50), mode="fossil", threshold=100, keep_points_mm=v, **kw)
+    dirty = XrayProjector(vol, (50, 50, 50), mode="fossil", threshold=100, **kw)
     a, b = clean.project(ang), dirty.project(ang)
     assert a[sil].max() < 0.002 * a.max() and b[sil].max() > 0.05 * b.max()
     # the far island is cropped away with the mesh's box, the near one found and dropped
     assert clean.part_info[0]["components"] == 2 and clean.part_info[0]["kept_components"] == 1
     assert clean.part_info[0]["kept_voxels"] == (vol == 200).sum()
     # the fossil's thickness is its brightness: the line integral of (grey - threshold) in mm
-    top = xray.XrayProjector(vol, (50, 50, 50), mode="fossil", threshold=100, keep_points_mm=v, size=96,
+    top = XrayProjector(vol, (50, 50, 50), mode="fossil", threshold=100, keep_points_mm=v, size=96,
                                elevation_deg=90)
     img = top.project(0.0)
     assert img.max() == pytest.approx((200 - 102) * 10 * 0.05, rel=0.03)  # the L's foot: 10 slices of 50 µm
@@ -673,7 +704,7 @@ def test_fossil_mode_shows_only_what_the_mesh_kept():
     with pytest.raises(InputError, match="mode"):
         clean.project(0.0, "mean")
     with pytest.raises(InputError, match="not of this volume"):
-        xray.XrayProjector(vol, (50, 50, 50), mode="fossil", threshold=100, keep_points_mm=v + 50.0)
+        XrayProjector(vol, (50, 50, 50), mode="fossil", threshold=100, keep_points_mm=v + 50.0)
 
 
 def _write_placement(path, names, matrices):
@@ -741,8 +772,8 @@ def test_xray_colormap_and_gamma(tmp_path):
     with pytest.raises(InputError, match="not a matplotlib colormap"):
         palette.xray_colormap_lut("rainbowish")
     img = np.array([[0.0, 0.25, 1.0, 2.0]], np.float32)
-    np.testing.assert_array_equal(xray.xray_display(img, 0.0, 1.0, 0.5), [[0, 128, 255, 255]])
-    np.testing.assert_array_equal(xray.xray_display(img, 0.0, 1.0, 0.5, lut)[0, 2], lut[255])
+    np.testing.assert_array_equal(xray_display(img, 0.0, 1.0, 0.5), [[0, 128, 255, 255]])
+    np.testing.assert_array_equal(xray_display(img, 0.0, 1.0, 0.5, lut)[0, 2], lut[255])
     vol = np.zeros((16, 16, 16), np.uint8)
     vol[4:12, 4:12, 4:12] = 200
     write_volume_tiff(tmp_path / "v.tif", vol, (50.0, 50.0, 50.0))
@@ -851,12 +882,12 @@ def simulated_xray(tmp_path_factory):
     truth = _truth_registered(run, box)
     vol, spacing = read_volume_tiff(d / "v.tif")
     assert truth.shape == vol.shape
-    cam = xray.XrayProjector(truth.astype(np.float32), spacing, mode="max", resolution=(160, 160),
+    cam = XrayProjector(truth.astype(np.float32), spacing, mode="max", resolution=(160, 160),
                                centre_mm=fossil["centre_mm"], radius_mm=fossil["radius_mm"])
     angles = framing.frame_angles_deg(8, r["direction"])
     sil = [cam.project(a) > 0.5 for a in angles]
     # the control: today's mean X-ray of the same volume, in the same frames
-    mean_frames = list(xray.xray_frames(vol, spacing, frames=8, mode="mean", resolution=(160, 160),
+    mean_frames = list(xray_frames(vol, spacing, frames=8, mode="mean", resolution=(160, 160),
                                           centre_mm=fossil["centre_mm"], radius_mm=fossil["radius_mm"],
                                           axis=r["axis"], elevation_deg=r["elevation_deg"], direction=r["direction"]))
     return {"dir": d, "fossil": fossil, "mean": mean, "mean_frames": mean_frames, "sil": sil,
@@ -918,7 +949,7 @@ def test_summing_shear_warp_matches_exact_bilinear_shifts():
             for da, db, w in ((0, 0, (1 - fa) * (1 - fb)), (1, 0, fa * (1 - fb)), (0, 1, (1 - fa) * fb),
                               (1, 1, fa * fb)):
                 exact[ia + da : ia + da + 30, ib + db : ib + db + 36] += w * vol[j]
-        fast = xray._sum_sheared(vol, sigma, o, shape)
+        fast = _sum_sheared(vol, sigma, o, shape)
         assert fast.sum() == pytest.approx(exact.sum(), rel=1e-5)
         assert np.abs(fast - exact).max() < 0.01 * exact.max(), sigma
 
@@ -938,7 +969,7 @@ def test_xray_of_the_omezarr_is_byte_identical_to_the_tiffs(simulated_xray, tmp_
           "threads": 2, "volume_json": d / "v.json"}
     r = yaml.safe_load((Path(__file__).resolve().parents[1] / "config" / "config.yaml").read_text())["render"]
     kw.update(axis=r["axis"], elevation_deg=r["elevation_deg"], direction=r["direction"])
-    assert xray.xray_level(tmp_path / "v.ome.zarr") == 0
+    assert xray_level(tmp_path / "v.ome.zarr") == 0
     fossil = xray.xray_video(tmp_path / "v.ome.zarr", tmp_path / "f.mp4", tmp_path / "f.png", mode=r["xray_mode"],
                              gamma=r["xray_gamma"], **kw)
     xray.xray_video(tmp_path / "v.ome.zarr", tmp_path / "m.mp4", tmp_path / "m.png", mode="mean", **kw)
@@ -946,7 +977,7 @@ def test_xray_of_the_omezarr_is_byte_identical_to_the_tiffs(simulated_xray, tmp_
         assert (tmp_path / name).read_bytes() == (d / name).read_bytes(), name
     assert fossil["centre_mm"] == simulated_xray["fossil"]["centre_mm"]
     with pytest.raises(InputError, match="volume_json"):
-        xray.read_xray_volume(tmp_path / "v.ome.zarr")
+        read_xray_volume(tmp_path / "v.ome.zarr")
 
 
 def test_xray_reads_the_finest_level_within_the_budget(tmp_path, monkeypatch):
@@ -958,9 +989,9 @@ def test_xray_reads_the_finest_level_within_the_budget(tmp_path, monkeypatch):
     write_omezarr(tmp_path / "v.ome.zarr", vol, spacing, levels=3, chunks=(8, 8, 8))
     (tmp_path / "v.json").write_text(json.dumps({"z_factor": 2, "xy_factor": 1}))
     n0 = vol.size
-    assert [xray.xray_level(tmp_path / "v.ome.zarr", m) for m in (n0, n0 - 1, n0 // 8, n0 // 8 - 1, 1)] == [0, 1, 1, 2, 2]
-    v0, s0, o0 = xray.read_xray_volume(tmp_path / "v.ome.zarr", tmp_path / "v.json")
-    v1, s1, o1 = xray.read_xray_volume(tmp_path / "v.ome.zarr", tmp_path / "v.json", max_voxels=n0 // 2)
+    assert [xray_level(tmp_path / "v.ome.zarr", m) for m in (n0, n0 - 1, n0 // 8, n0 // 8 - 1, 1)] == [0, 1, 1, 2, 2]
+    v0, s0, o0 = read_xray_volume(tmp_path / "v.ome.zarr", tmp_path / "v.json")
+    v1, s1, o1 = read_xray_volume(tmp_path / "v.ome.zarr", tmp_path / "v.json", max_voxels=n0 // 2)
     assert v0.shape == (40, 20, 30) and v1.shape == (20, 10, 15) and isinstance(v1, np.ndarray)
     assert s1 == tuple(2 * s for s in s0)
     # z: the average-down origin (z_factor 2: half a slice of the level-0 spacing, (2-1)/2 * 50 µm) and the
@@ -968,7 +999,7 @@ def test_xray_reads_the_finest_level_within_the_budget(tmp_path, monkeypatch):
     assert o0 == pytest.approx((0.0, 0.0, 0.025)) and o1 == pytest.approx((0.05, 0.05, 0.025 + 0.05))
     kw = {"frames": 2, "max_size": 48, "mode": "mean", "volume_json": tmp_path / "v.json"}
     fine = xray.xray_video(tmp_path / "v.ome.zarr", tmp_path / "a.mp4", tmp_path / "a.png", **kw)
-    monkeypatch.setattr(xray, "XRAY_MAX_VOXELS", n0 // 2)
+    monkeypatch.setattr("grindstack.xray.videos.XRAY_MAX_VOXELS", n0 // 2)  # where xray_level looks it up
     coarse = xray.xray_video(tmp_path / "v.ome.zarr", tmp_path / "b.mp4", tmp_path / "b.png", **kw)
     assert coarse["grid_zyx"] != fine["grid_zyx"]
     # the same block in mm: the framing (centre, radius) agrees to a fraction of a voxel
@@ -981,19 +1012,22 @@ import sys
 from pathlib import Path
 import bpy
 import numpy as np
-from grindstack import render
 from grindstack.params import RenderParams
+from grindstack.render.blend import _automatic_threads, _save_blend
+from grindstack.render.scene import build_scene
+from grindstack.render.scene_plan import SceneSettings
+from grindstack.render.turntable import checked_preset, turntable_job
 out = Path(sys.argv[1])
 v = np.array([[0, 0, 0], [10, 0, 0], [0, 10, 0], [0, 0, 10]], float)
 f = np.array([[0, 1, 2], [0, 1, 3], [0, 2, 3], [1, 2, 3]])
 params = RenderParams(frames=4, resolution=[32, 32], samples=1, shadow_catcher=True)
-job = render.turntable_job([out / "t.ply"], (out / "t.mp4", out / "t.png", out / "t.blend"), params,
-                           render.checked_preset(params), [(0.8, 0.2, 0.1)], 0, int(sys.argv[2]))
-render.build_scene([("t", v, f, (0.8, 0.2, 0.1))], render.SceneSettings.from_job(job))
+job = turntable_job([out / "t.ply"], (out / "t.mp4", out / "t.png", out / "t.blend"), params,
+                    checked_preset(params), [(0.8, 0.2, 0.1)], 0, int(sys.argv[2]))
+build_scene([("t", v, f, (0.8, 0.2, 0.1))], SceneSettings.from_job(job))
 bpy.context.scene.frame_set(1)
-render._save_blend(out / "t.blend")
+_save_blend(out / "t.blend")
 assert (bpy.context.scene.render.threads_mode, bpy.context.scene.render.threads) == ("FIXED", int(sys.argv[2]))
-with render._automatic_threads(bpy.context.scene):
+with _automatic_threads(bpy.context.scene):
     bpy.ops.wm.save_as_mainfile(filepath=str(out / "blender.blend"), copy=True, compress=False)
 """
 
@@ -1021,9 +1055,9 @@ def test_blend_is_byte_identical_between_runs(tmp_path):
     assert ours[0] == ours[1]
     for d, saved in zip(runs, ours, strict=True):
         raw = (d / "blender.blend").read_bytes()
-        stable = render.stable_blend(raw)
+        stable = stable_blend(raw)
         assert gzip.decompress(saved) == stable and len(stable) == len(raw)
-        blocks = render.blend_blocks(raw)
-        structs = render.blend_struct_fields(raw, next(b[4] for b in blocks if b[0] == b"DNA1"))
+        blocks = blend_blocks(raw)
+        structs = blend_struct_fields(raw, next(b[4] for b in blocks if b[0] == b"DNA1"))
         patched = {structs[b[1]][0] for b in blocks if raw[b[4]:b[4] + b[2]] != stable[b[4]:b[4] + b[2]]}
         assert patched <= {"bNode", "Mesh", "ScrEdge"} and "bNode" in patched  # those fields, nothing else

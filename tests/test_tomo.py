@@ -24,7 +24,8 @@ from grindstack import mesh as M
 from grindstack.io import InputError, read_image, read_volume_display, read_volume_tiff, tomo_kind
 from grindstack.params import ThresholdParams
 from grindstack.provenance import output_target, verify_provenance
-from grindstack.tomo import probe_tomo, read_tomo, resolve_spacing
+from grindstack.tomo import probe_tomo, read_tomo
+from grindstack.tomo.reading import resolve_spacing
 from grindstack.tomo_volume import build_tomo_volume, prepare_tomo_array
 from grindstack.volume import choose_threshold
 
@@ -184,7 +185,7 @@ def test_dicom_header_claiming_more_pixels_than_it_holds_names_the_file(tmp_path
     with pytest.raises(InputError, match=match):
         probe_tomo(tmp_path / "ct")
     write_dicom_series(tmp_path / "ok", _hu_volume(), SPACING_MM)
-    monkeypatch.setattr(gio, "image_size_limit_mb", lambda: 0)
+    monkeypatch.setattr("grindstack.io.images.image_size_limit_mb", lambda: 0)  # where check_claimed_size looks it up
     with pytest.raises(InputError, match=r"ok: the header claims 12 slices of 14×16 pixels .* more than the limit of "
                                          r"0 MiB \(OpenImageIO's limits:imagesize_MB"):
         read_tomo(tmp_path / "ok")

@@ -29,11 +29,11 @@ from grindstack.io import (
     discover_slices,
     fill_positions,
     read_image,
-    read_volume_nrrd,
     read_volume_tiff,
     write_image,
     write_volume_tiff,
 )
+from grindstack.io.volumes import read_volume_nrrd
 from grindstack.params import (
     ThresholdParams,
     VolumeParams,
