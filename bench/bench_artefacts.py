@@ -25,7 +25,10 @@ from grindstack.imaging import flatten_background, to_grey
 from grindstack.imaging import invert as invert_grey
 from grindstack.io import read_image
 from grindstack.mesh import isosurface
-from grindstack.simulate import artefact_masks, block_distance, load_truth, simulate_run, truth_surface_mm
+from grindstack.simulate import simulate_run
+from grindstack.simulate.artefacts import artefact_masks
+from grindstack.simulate.runs import block_distance
+from grindstack.simulate.truth import load_truth, truth_surface_mm
 from grindstack.suggest import suggest
 from grindstack.volume import auto_threshold
 

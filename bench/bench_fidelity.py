@@ -11,9 +11,9 @@ re-runs the mesh stages on the workflow's volume at its threshold with the shipp
 settings -- marching cubes, its largest piece alone (the reference), island removal,
 smoothing, decimation -- and the exported ``whole.ply`` and ``whole.glb`` are read back;
 each is compared (:func:`grindstack.fidelity.compare_surfaces`) with the run's true surface
-(:func:`grindstack.simulate.truth_surface_mm`, the phantom's signed distance sampled on
+(:func:`grindstack.simulate.truth.truth_surface_mm`, the phantom's signed distance sampled on
 ``--z-oversample`` planes per slice, in the registered, cropped frame). The pair's merged
-model is compared with the whole, unsplit fossil (:func:`grindstack.simulate.unsplit_truth_surface_mm`).
+model is compared with the whole, unsplit fossil (:func:`grindstack.simulate.truth.unsplit_truth_surface_mm`).
 
 Cases: demo, tube, filled, uneven and spines as single runs, spines as a part/counterpart
 pair (``spines_pair``). ``blockface`` is left out: its shipped defaults stop at the
@@ -41,7 +41,7 @@ import yaml
 from grindstack import fidelity as F
 from grindstack.meshio import read_mesh
 from grindstack.params import MeshParams
-from grindstack.simulate import load_truth, truth_surface_mm, unsplit_truth_surface_mm
+from grindstack.simulate.truth import load_truth, truth_surface_mm, unsplit_truth_surface_mm
 
 REPO = Path(__file__).resolve().parents[1]
 CASES = {  # name: (scenario, split)

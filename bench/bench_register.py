@@ -266,11 +266,11 @@ def main(argv=None):
                                                         "counts and compare the outputs byte for byte")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
-    from grindstack import simulate
+    from grindstack.simulate.truth import expected_registration
 
     run = args.run or simulated_run(args.workdir, args.slices, args.width, args.height, args.seed)
     slices = io.discover_slices(run / "photos")
-    truth = simulate.expected_registration(run, datum=0)
+    truth = expected_registration(run, datum=0)
     centre = truth[0].centre
     n = len(slices)
     import matplotlib.figure  # noqa: F401  (import cost outside the timings)

@@ -31,7 +31,9 @@ from grindstack.segment import (  # noqa: E402
     train_classifier,
     training_samples,
 )
-from grindstack.simulate import artefact_masks, load_truth, simulate_run  # noqa: E402
+from grindstack.simulate import simulate_run  # noqa: E402
+from grindstack.simulate.artefacts import artefact_masks  # noqa: E402
+from grindstack.simulate.truth import load_truth  # noqa: E402
 from grindstack.volume import auto_threshold  # noqa: E402
 
 

@@ -112,7 +112,7 @@ def _crop_box(reg: Path) -> tuple[int, int, int, int]:
 def _registration_accuracy(run: Path, est, box) -> dict:
     import bench_register
 
-    from grindstack.simulate import expected_registration
+    from grindstack.simulate.truth import expected_registration
 
     e = bench_register.errors(est, expected_registration(run, datum=0), box)
     return {"accuracy": f"RMS {e['rms_crop']:.3f} px over crop, max {e['max_centre']:.3f} px at centre, "
@@ -235,7 +235,7 @@ def stage_volume(a):
 def stage_retouch_effect(a):
     """Not timed: what the masks did (grain voxels above the threshold before/after)."""
     from grindstack import io
-    from grindstack.simulate import truth_retouch_masks
+    from grindstack.simulate.truth import truth_retouch_masks
 
     thr = json.loads(Path(a["threshold_json"]).read_text())["threshold"]
     raw = io.read_volume_tiff(Path(a["plain_tif"]))[0]
@@ -307,7 +307,7 @@ def stage_mesh(a):
     # signed distance on the slice planes, in the registered frame), both ways, and the volume
     # against the truth's voxel count
     from grindstack.meshio import read_mesh
-    from grindstack.simulate import load_truth, truth_surface_mm
+    from grindstack.simulate.truth import load_truth, truth_surface_mm
 
     vm, fm = read_mesh(out / "m.ply")
     vt, ft = truth_surface_mm(Path(a["run"]), _crop_box(Path(a["reg"])))
@@ -371,7 +371,7 @@ def stage_pair_prep(a):
     from grindstack.params import MeshParams, RegisterParams, VolumeParams
     from grindstack.register import register_specimen
     from grindstack.retouch import find_masks
-    from grindstack.simulate import truth_retouch_masks
+    from grindstack.simulate.truth import truth_retouch_masks
     from grindstack.volume import build_volume, choose_threshold
 
     cfg = yaml.safe_load((REPO / "config" / "config.yaml").read_text())
@@ -426,7 +426,7 @@ def stage_assemble(a):
     # the merged model against the unsplit fossil's true surface, both ways
     from grindstack.mesh import point_surface_distances
     from grindstack.meshio import read_mesh
-    from grindstack.simulate import unsplit_truth_surface_mm
+    from grindstack.simulate.truth import unsplit_truth_surface_mm
 
     vt, ft = unsplit_truth_surface_mm(root, _crop_box(root / "part" / "reg"))
     vm, fm = read_mesh(out / "merged.ply")
@@ -683,7 +683,7 @@ def main(argv=None):
         note("slice video", n, vid.get("seconds"))
         # retouch masks a careful user would paint (from the truth), written as PNGs
         from grindstack.io import write_image
-        from grindstack.simulate import truth_retouch_masks
+        from grindstack.simulate.truth import truth_retouch_masks
 
         masks = truth_retouch_masks(run, _crop_box(reg))
         md = wd / "masks"
@@ -754,7 +754,7 @@ def main(argv=None):
     wfd = work / "workflow"
     run = simulated(nw, "none", a.seed) / "whole"
     if not first_masks:
-        from grindstack.simulate import truth_retouch_masks
+        from grindstack.simulate.truth import truth_retouch_masks
 
         first_masks = truth_retouch_masks(run, _crop_box(work / f"n{nw}" / "reg"))
     mask = _write_workflow_dir(wfd, run, first_masks, a.frames)

@@ -73,7 +73,8 @@ from grindstack.meshio import export_mesh, read_glb, read_mesh
 from grindstack.params import MeshParams, RegisterParams, VolumeParams
 from grindstack.register import register_specimen
 from grindstack.retouch import find_masks
-from grindstack.simulate import load_truth, simulate_run, truth_retouch_masks, unsplit_truth_surface_mm
+from grindstack.simulate import simulate_run
+from grindstack.simulate.truth import load_truth, truth_retouch_masks, unsplit_truth_surface_mm
 from grindstack.volume import build_volume
 
 PX_UM = 40.0

@@ -14,7 +14,9 @@ from grindstack import io
 from grindstack.params import RegisterParams, VolumeParams
 from grindstack.register import register_specimen
 from grindstack.retouch import find_masks
-from grindstack.simulate import halo_mask, load_truth, simulate_run, stray_grain_mask, truth_retouch_masks
+from grindstack.simulate import simulate_run
+from grindstack.simulate.runs import halo_mask, stray_grain_mask
+from grindstack.simulate.truth import load_truth, truth_retouch_masks
 from grindstack.volume import auto_threshold, build_volume
 
 REPO = Path(__file__).resolve().parents[1]

@@ -16,7 +16,8 @@ from grindstack.io import discover_slices, registered_stack, write_json
 from grindstack.omezarr import open_volume
 from grindstack.params import MeshParams, RegisterParams, ThresholdParams, VolumeParams
 from grindstack.register import register_specimen
-from grindstack.simulate import simulate_run, truth_surface_mm
+from grindstack.simulate import simulate_run
+from grindstack.simulate.truth import truth_surface_mm
 from grindstack.volume import build_volume, pick_threshold, volume_stats
 
 REPO = Path(__file__).resolve().parents[1]

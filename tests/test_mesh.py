@@ -166,7 +166,8 @@ def test_simulator_truth_surface_and_spines(simulated_whole):
     estimates of this 4-voxel-thick shell differ by ~5 % in volume, the mesh lies between
     them); the genal spines (5 -> 2 voxels thick) stay attached to the body through
     decimation to 10 % of the faces."""
-    from grindstack.simulate import load_truth, phantom_from_json, truth_sdf_px, truth_surface_mm
+    from grindstack.simulate.phantom import phantom_from_json
+    from grindstack.simulate.truth import load_truth, truth_sdf_px, truth_surface_mm
 
     fossil = load_truth(simulated_whole)["fossil"]
     assert np.array_equal(fossil, truth_sdf_px(simulated_whole) < 0)

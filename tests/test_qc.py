@@ -19,11 +19,12 @@ import yaml
 from grindstack import mesh as M
 from grindstack import qc
 from grindstack import register as R
-from grindstack import simulate as S
 from grindstack.io import InputError, discover_slices, read_image, write_image
 from grindstack.meshio import read_mesh
 from grindstack.pagetext import html_text
 from grindstack.params import MeshParams, RegisterParams
+from grindstack.simulate import simulate_run
+from grindstack.simulate.truth import load_truth, truth_surface_mm
 from grindstack.volume import fossil_mode_excess, threshold_checks
 
 REPO = Path(__file__).resolve().parents[1]
@@ -140,7 +141,7 @@ def test_blame_names_the_slice_that_empties_the_crop():
 @pytest.fixture(scope="module")
 def demo_run(tmp_path_factory):
     d = tmp_path_factory.mktemp("demo")
-    S.simulate_run(d, seed=11, n_slices=16, height=200, width=240, pixel_size_um=40.0, slice_spacing_um=40.0,
+    simulate_run(d, seed=11, n_slices=16, height=200, width=240, pixel_size_um=40.0, slice_spacing_um=40.0,
                    split="none")
     return d / "whole"
 
@@ -148,7 +149,7 @@ def demo_run(tmp_path_factory):
 @pytest.fixture(scope="module")
 def blockface_run(tmp_path_factory):
     d = tmp_path_factory.mktemp("blockface")
-    S.simulate_run(d, seed=11, n_slices=16, height=200, width=240, pixel_size_um=40.0, slice_spacing_um=40.0,
+    simulate_run(d, seed=11, n_slices=16, height=200, width=240, pixel_size_um=40.0, slice_spacing_um=40.0,
                    split="none", scenario="blockface")
     return d / "whole"
 
@@ -315,9 +316,9 @@ def _truth_distances(tmp: Path, sp: str, run: str = "whole"):
     stack's boundary caps."""
     crop = json.loads((tmp / f"results/{sp}/registered/crop.json").read_text())
     box = (crop["x0"], crop["y0"], crop["x1"], crop["y1"])
-    truth = S.load_truth(tmp / f"results/simulated/s/{run}")
+    truth = load_truth(tmp / f"results/simulated/s/{run}")
     px, dz = truth["pixel_size_um"] / 1000, truth["slice_spacing_um"] / 1000
-    tv, tf = S.truth_surface_mm(tmp / f"results/simulated/s/{run}", box)
+    tv, tf = truth_surface_mm(tmp / f"results/simulated/s/{run}", box)
     mv, mf = read_mesh(tmp / f"results/{sp}/mesh/whole.ply")
     w, h, n = (box[2] - box[0]) * px, (box[3] - box[1]) * px, truth["n_slices"]
 
@@ -360,7 +361,7 @@ def test_scenario_thin_tube_survives_meshing(tmp_path):
     """(c) A separate tube of radius 1.5 px is a real piece: it is in the mesh."""
     r = _workflow(tmp_path, [("tube", "results/simulated/s/whole/photos", 40, 25.0, {})], simulate=_sim("tube", px=25.0))
     assert r.returncode == 0, r.stderr[-3000:]
-    truth = S.load_truth(tmp_path / "results/simulated/s/whole")
+    truth = load_truth(tmp_path / "results/simulated/s/whole")
     crop = json.loads((tmp_path / "results/tube/registered/crop.json").read_text())
     px, dz = truth["pixel_size_um"] / 1000, truth["slice_spacing_um"] / 1000
     m = truth["jitters"][0].matrix()

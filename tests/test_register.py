@@ -17,10 +17,11 @@ from scipy.special import erf
 
 from grindstack import io
 from grindstack import register as R
-from grindstack import simulate as sim
 from grindstack.geometry import Rigid
 from grindstack.params import RegisterParams
 from grindstack.qc import QCError
+from grindstack.simulate import simulate_run
+from grindstack.simulate.truth import expected_registration
 
 H, W = 240, 320
 C = ((W - 1) / 2, (H - 1) / 2)
@@ -361,12 +362,12 @@ def test_cthead_stack_intensity_near_zero(tmp_path):
 
 
 def test_simulated_run_matches_truth(tmp_path):
-    sim.simulate_run(tmp_path / "sim", seed=3, n_slices=5, height=256, width=320, pixel_size_um=40.0,
+    simulate_run(tmp_path / "sim", seed=3, n_slices=5, height=256, width=320, pixel_size_um=40.0,
                      slice_spacing_um=40.0, split="none")
     run = tmp_path / "sim" / "whole"
     slices = io.discover_slices(run / "photos")
     out = run_stack(tmp_path, slices, threads=2)
-    truth = sim.expected_registration(run, datum=0)
+    truth = expected_registration(run, datum=0)
     rows = read_tsv(out / "transforms.tsv")
     cc = truth[0].centre
     err = [np.linalg.norm(Rigid(float(r["angle_deg"]), float(r["dx_px"]), float(r["dy_px"]), cc).apply([cc])

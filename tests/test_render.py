@@ -793,7 +793,7 @@ def _truth_registered(run_dir, crop_box, datum=0):
     from scipy import ndimage as ndi
 
     from grindstack.geometry import warp_matrix_for_output
-    from grindstack.simulate import load_truth
+    from grindstack.simulate.truth import load_truth
 
     truth = load_truth(run_dir)
     x0, y0, x1, y1 = crop_box
@@ -817,7 +817,8 @@ def simulated_xray(tmp_path_factory):
     from grindstack.params import MeshParams, RegisterParams, VolumeParams
     from grindstack.register import register_specimen
     from grindstack.retouch import find_masks
-    from grindstack.simulate import simulate_run, truth_retouch_masks
+    from grindstack.simulate import simulate_run
+    from grindstack.simulate.truth import truth_retouch_masks
     from grindstack.volume import build_volume, choose_threshold
 
     repo = __import__("pathlib").Path(__file__).resolve().parents[1]

@@ -14,10 +14,13 @@ import pytest
 from scipy.ndimage import binary_dilation
 
 from grindstack import retouch
-from grindstack import simulate as sim
 from grindstack.io import InputError, read_image, read_volume_tiff, write_image
 from grindstack.params import VolumeParams
 from grindstack.retouch import apply_mask, classify_mask_pixels, find_masks, load_mask, write_templates
+from grindstack.simulate import simulate_run
+from grindstack.simulate.photo import apply_jitter
+from grindstack.simulate.runs import block_distance, halo_mask, stray_grain_mask
+from grindstack.simulate.truth import load_truth
 from grindstack.volume import build_volume, choose_threshold
 
 H, W = 20, 24
@@ -299,14 +302,14 @@ def test_simulated_stray_grains_erased_and_halo_restored(tmp_path):
     the above-threshold region; a brighten mask on the halo restores the fossil there.
     Works in the ideal frame (photos un-jittered with the true J_i, no registration)."""
 
-    sim.simulate_run(tmp_path / "sim", seed=3, n_slices=16, height=140, width=180, pixel_size_um=40,
+    simulate_run(tmp_path / "sim", seed=3, n_slices=16, height=140, width=180, pixel_size_um=40,
                      slice_spacing_um=40, split="none", image_format="png")
     run = tmp_path / "sim" / "whole"
-    truth = sim.load_truth(run)
+    truth = load_truth(run)
     n, h, w = truth["n_slices"], truth["height"], truth["width"]
     # crop inside the block on every slice, as registration does (the resin is not rock)
     ys, xs = np.mgrid[0:h, 0:w]
-    inside = np.logical_and.reduce([sim.block_distance(truth["block"], xs, ys, k)[0] > 4 for k in range(n)])
+    inside = np.logical_and.reduce([block_distance(truth["block"], xs, ys, k)[0] > 4 for k in range(n)])
     y0, y1, x0, x1 = 0, h, 0, w
     while not inside[y0:y1, x0:x1].all():  # shrink the side with most outside pixels
         box = ~inside[y0:y1, x0:x1]
@@ -317,16 +320,16 @@ def test_simulated_stray_grains_erased_and_halo_restored(tmp_path):
     paths = []
     for k, name in enumerate(truth["files"]):
         photo = read_image(run / "photos" / name).astype(np.float32)
-        ideal = sim.apply_jitter(photo, truth["jitters"][k].inverse())  # ideal pixel p <- photo J_k(p)
+        ideal = apply_jitter(photo, truth["jitters"][k].inverse())  # ideal pixel p <- photo J_k(p)
         p = tmp_path / "ideal" / f"{Path(name).stem}.png"
         write_image(p, np.clip(np.rint(ideal[crop]), 0, 255).astype(np.uint8))
         paths.append(p)
     names = [p.stem for p in paths]
     hw = (y1 - y0, x1 - x0)
     assert hw[0] > h // 2 and hw[1] > w // 2
-    grains = np.stack([sim.stray_grain_mask(truth, k)[crop] for k in range(n)])
+    grains = np.stack([stray_grain_mask(truth, k)[crop] for k in range(n)])
     fossil = truth["fossil"][:, y0:y1, x0:x1]
-    halo_fossil = np.stack([sim.halo_mask(truth, k)[crop] for k in range(n)]) & fossil
+    halo_fossil = np.stack([halo_mask(truth, k)[crop] for k in range(n)]) & fossil
     assert grains.any() and halo_fossil.any()
 
     out = tmp_path / "vol"

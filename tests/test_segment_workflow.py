@@ -34,7 +34,9 @@ MESH = "results/seg_whole/mesh/whole.ply"
 
 def _registered_truth(run_dir, crop):
     """The simulator's fossil and stray grains in the registered, cropped frame, per slice."""
-    from grindstack.simulate import load_truth, stray_grain_mask, warp_matrix_for_output
+    from grindstack.geometry import warp_matrix_for_output
+    from grindstack.simulate.runs import stray_grain_mask
+    from grindstack.simulate.truth import load_truth
 
     truth = load_truth(run_dir)
     x0, y0, x1, y1 = crop
@@ -86,7 +88,7 @@ def trained_run(tmp_path_factory):
 def test_trained_mesh_lies_on_the_truth(trained_run):
     from grindstack.mesh import point_surface_distances
     from grindstack.meshio import read_mesh
-    from grindstack.simulate import truth_surface_mm
+    from grindstack.simulate.truth import truth_surface_mm
 
     d, crop, _ = trained_run
     res = d / "results" / "seg_whole"

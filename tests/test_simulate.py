@@ -12,23 +12,53 @@ import pytest
 from scipy import ndimage
 from skimage.morphology import skeletonize
 
-from grindstack import simulate as S
 from grindstack.geometry import Rigid
 from grindstack.io import InputError, read_image
-from grindstack.simulate import (
-    Placement,
-    apply_jitter,
-    block_distance,
+from grindstack.simulate import simulate_run
+from grindstack.simulate.blockface import (
+    BF_BORDER_FACTOR,
+    BF_EMBED_RGB,
+    BF_GHOST_STRENGTH,
+    BF_PINK_RGB,
+    BF_RED_RGB,
+    BF_RIM_RGB,
+    BF_WHITE_RGB,
+    _block_on_stage,
+    _blockface_specimen,
+    _BlockfaceRecord,
+    _card_centre_xy_px,
+    _contrast_regions,
+    _contrast_truth,
+    _Coverage,
+    _embedding_rgb,
+    _frame_border_factor,
+    _frame_border_px,
+    _ghost_below,
+    _keep_out_mask,
+    _paste_card,
+    _shrink_block_to_fit,
+    _specimen_rgb,
     block_mask,
     card_mask,
-    expected_registration,
-    halo_mask,
+)
+from grindstack.simulate.phantom import Placement, _RunGrid, phantom_from_json
+from grindstack.simulate.photo import apply_jitter
+from grindstack.simulate.run import _checked_request, _fill_truth, _image_format, _whole_fossil
+from grindstack.simulate.runs import _lighting_gains, _Setup, block_distance, halo_mask, stray_grain_mask
+from grindstack.simulate.scenarios import (
+    THIN_SPINES,
+    _counterpart_placement,
+    _halo_slices,
+    _inner_radius,
+    _layout,
+    _room_for_fossil_px,
+    _run_planes,
     lighting_field,
+)
+from grindstack.simulate.truth import (
+    expected_registration,
     load_truth,
     load_whole_fossil,
-    phantom_from_json,
-    simulate_run,
-    stray_grain_mask,
     truth_retouch_masks,
     truth_sdf_px,
     truth_surface_mm,
@@ -275,7 +305,7 @@ def test_masks_and_grains(pair):
 
 
 def test_spines_thin_but_present():
-    ph, _, _ = S._layout(S._Setup(**SIM), "none")
+    ph, _, _ = _layout(_Setup(**SIM), "none")
     px = SIM["pixel_size_um"] / 1000
     dz = SIM["slice_spacing_um"] / 1000
     assert 3.5 <= ph.shell_mm / px <= 4.5  # the shell wall is a few px thick
@@ -621,22 +651,22 @@ def _rect_block(corner_xy, lengths=(100.0, 60.0), rough=4.0) -> dict:
 def test_inner_radius_and_room_for_fossil():
     # centre (30, 20): 30 and 20 px from the polished edges, 100-4-30 = 66 and 60-4-20 = 36
     # from the rough sides; less 8 px
-    assert S._inner_radius(_rect_block((0, 0)), (30.0, 20.0)) == pytest.approx(12.0)
+    assert _inner_radius(_rect_block((0, 0)), (30.0, 20.0)) == pytest.approx(12.0)
     # the counterpart's block is seen through its placement (run x = part x - 10): (20, 20)
     # in a block whose corner is at (5, 0): 15 px from its edge -> 7 px
-    cp = S.Placement(False, 0.0, (10.0, 0.0), (49.5, 29.5), -1, -1)
+    cp = Placement(False, 0.0, (10.0, 0.0), (49.5, 29.5), -1, -1)
     blocks = {"part": _rect_block((0, 0)), "counterpart": _rect_block((5, 0))}
-    placements = {"part": S.Placement.identity(100, 60), "counterpart": cp}
-    assert S._room_for_fossil_px(blocks, placements, np.array([30.0, 20.0])) == pytest.approx(7.0)
-    assert S._room_for_fossil_px({"whole": blocks["part"]}, placements, np.array([30.0, 20.0])) \
+    placements = {"part": Placement.identity(100, 60), "counterpart": cp}
+    assert _room_for_fossil_px(blocks, placements, np.array([30.0, 20.0])) == pytest.approx(7.0)
+    assert _room_for_fossil_px({"whole": blocks["part"]}, placements, np.array([30.0, 20.0])) \
         == pytest.approx(12.0)
 
 
 def test_counterpart_placement_turn_and_mirror():
-    setup = S._Setup(seed=11, n_slices=8, height=100, width=120, pixel_size_um=40.0, slice_spacing_um=40.0)
+    setup = _Setup(seed=11, n_slices=8, height=100, width=120, pixel_size_um=40.0, slice_spacing_um=40.0)
     for seed in range(6):
-        demo = S._counterpart_placement(np.random.default_rng([seed, 99]), setup, "demo")
-        filled = S._counterpart_placement(np.random.default_rng([seed, 99]), setup, "filled")
+        demo = _counterpart_placement(np.random.default_rng([seed, 99]), setup, "demo")
+        filled = _counterpart_placement(np.random.default_rng([seed, 99]), setup, "filled")
         assert demo.mirror_x and (demo.z_sign, demo.z_offset_slices) == (-1, -1)
         assert demo.centre_px == (59.5, 49.5)
         assert 12 <= abs(demo.rotation_deg) <= 28 and 2 <= abs(filled.rotation_deg) <= 6
@@ -646,23 +676,23 @@ def test_counterpart_placement_turn_and_mirror():
 
 
 def test_run_planes():
-    assert S._run_planes("part", 10, 5) == (5, 5, 1)  # planes 5, 6, ... 9
-    assert S._run_planes("counterpart", 10, 5) == (5, 4, -1)  # planes 4, 3, ... 0
-    assert S._run_planes("whole", 10, 0) == (10, 0, 1)
+    assert _run_planes("part", 10, 5) == (5, 5, 1)  # planes 5, 6, ... 9
+    assert _run_planes("counterpart", 10, 5) == (5, 4, -1)  # planes 4, 3, ... 0
+    assert _run_planes("whole", 10, 0) == (10, 0, 1)
 
 
 def test_halo_slices():
     # planes 0, 0.1, ... 0.5 mm: 0.2, 0.3, 0.4 lie in 0.15 .. 0.42
-    assert S._halo_slices(6, 0, 1, 0.1, 0.15, 0.42) == (2, 4)
+    assert _halo_slices(6, 0, 1, 0.1, 0.15, 0.42) == (2, 4)
     # a counterpart from plane 5 down: slice k at (5 - k) * 0.1 mm -> slices 1, 2, 3
-    assert S._halo_slices(6, 5, -1, 0.1, 0.15, 0.42) == (1, 3)
-    assert S._halo_slices(6, 0, 1, 0.1, 2.0, 3.0) == (0, 5)  # no slice in the body: the whole run
+    assert _halo_slices(6, 5, -1, 0.1, 0.15, 0.42) == (1, 3)
+    assert _halo_slices(6, 0, 1, 0.1, 2.0, 3.0) == (0, 5)  # no slice in the body: the whole run
 
 
 def test_image_format_names():
-    assert [S._image_format(f) for f in (".JPEG", "jpg", "PNG", "bmp")] == ["jpg", "jpg", "png", "bmp"]
+    assert [_image_format(f) for f in (".JPEG", "jpg", "PNG", "bmp")] == ["jpg", "jpg", "png", "bmp"]
     with pytest.raises(InputError, match="split: none"):
-        S._checked_request(split="pair", image_format="png", n_slices=6, pixel_size_um=10.0, slice_spacing_um=10.0,
+        _checked_request(split="pair", image_format="png", n_slices=6, pixel_size_um=10.0, slice_spacing_um=10.0,
                            scenario="blockface")
 
 
@@ -673,7 +703,7 @@ def test_fill_truth_areas():
     fossil = np.zeros((2, 60, 70), bool)
     fossil[0] = inside  # fills the block
     fossil[1, 20:25, 20:30] = True  # 50 px
-    fill = S._fill_truth(block, fossil)
+    fill = _fill_truth(block, fossil)
     area = int(inside.sum())
     assert 0 < area < 60 * 70
     assert fill["block_area_px"] == [area, area] and fill["fossil_area_px"] == [area, 50]
@@ -681,21 +711,21 @@ def test_fill_truth_areas():
 
 
 def test_frame_border_and_card_place():
-    assert S._frame_border_px(200, 160) == 6  # 4 % of 160 = 6.4
-    assert S._frame_border_px(50, 40) == 4  # at least 4
+    assert _frame_border_px(200, 160) == 6  # 4 % of 160 = 6.4
+    assert _frame_border_px(50, 40) == 4  # at least 4
     # 200 - 1 - 5 - 6 - 15 = 173; 5 + 7 + 10 = 22 (top) or 99 - 5 - 7 - 10 = 77
-    assert S._card_centre_xy_px(200, 100, 5, (30, 20), top=True) == [173.0, 22.0]
-    assert S._card_centre_xy_px(200, 100, 5, (30, 20), top=False) == [173.0, 77.0]
-    f = S._frame_border_factor(10, 8, 2)
-    assert f[0, 5] == pytest.approx(S.BF_BORDER_FACTOR) and f[4, 1] == pytest.approx(S.BF_BORDER_FACTOR)
+    assert _card_centre_xy_px(200, 100, 5, (30, 20), top=True) == [173.0, 22.0]
+    assert _card_centre_xy_px(200, 100, 5, (30, 20), top=False) == [173.0, 77.0]
+    f = _frame_border_factor(10, 8, 2)
+    assert f[0, 5] == pytest.approx(BF_BORDER_FACTOR) and f[4, 1] == pytest.approx(BF_BORDER_FACTOR)
     assert f[4, 2] == pytest.approx(1.0) and f[2, 5] == pytest.approx(1.0)
-    assert f[4, 8] == pytest.approx(S.BF_BORDER_FACTOR) and f[6, 4] == pytest.approx(S.BF_BORDER_FACTOR)
+    assert f[4, 8] == pytest.approx(BF_BORDER_FACTOR) and f[6, 4] == pytest.approx(BF_BORDER_FACTOR)
 
 
 def test_keep_out_mask():
     # frame 100x80, border 4: within 4 + 3 (jitter) + 6 = 13 px of the frame's edge; card of
     # 6x8 px (diagonal 10) at (70, 40): within 5 + 4 (card move) + 6 = 15 px of its centre
-    m = S._keep_out_mask(100, 80, 4, (70.0, 40.0), (6, 8))
+    m = _keep_out_mask(100, 80, 4, (70.0, 40.0), (6, 8))
     assert m[40, 12] and not m[40, 13] and m[12, 40] and not m[13, 40] and m[40, 87] and not m[40, 86]
     assert m[40, 56] and not m[40, 54] and m[40, 70]
 
@@ -706,21 +736,21 @@ def _ellipse_block(semi_axes) -> dict:
 
 
 def test_shrink_block_to_fit():
-    keep_out = S._keep_out_mask(100, 80, 4, (-100.0, -100.0), (6, 8))  # the frame edge only: x, y < 13
-    fits = S._shrink_block_to_fit(_ellipse_block((30.0, 20.0)), keep_out, [0])
+    keep_out = _keep_out_mask(100, 80, 4, (-100.0, -100.0), (6, 8))  # the frame edge only: x, y < 13
+    fits = _shrink_block_to_fit(_ellipse_block((30.0, 20.0)), keep_out, [0])
     assert fits["semi_axes_px"] == [30.0, 20.0]
     # 40 px reaches x = 10; 38.4 still x = 11.6 < 13; 36.864 stays at x > 13.1: two shrinks
     big = _ellipse_block((40.0, 20.0))
-    shrunk = S._shrink_block_to_fit(big, keep_out, [0, 3])
+    shrunk = _shrink_block_to_fit(big, keep_out, [0, 3])
     assert shrunk["semi_axes_px"] == pytest.approx([40 * 0.96**2, 20 * 0.96**2])
     assert big["semi_axes_px"] == [40.0, 20.0]  # the input is left as it was
     with pytest.raises(InputError, match="no room"):
-        S._shrink_block_to_fit(big, np.ones((80, 100), bool), [0])
+        _shrink_block_to_fit(big, np.ones((80, 100), bool), [0])
 
 
 def test_blockface_specimen_lobes():
-    setup = S._Setup(seed=1, n_slices=10, height=100, width=200, pixel_size_um=40.0, slice_spacing_um=40.0)
-    body, head = S._blockface_specimen(1.0, np.array([100.0, 50.0]), 0.0, 40.0, setup).lobes
+    setup = _Setup(seed=1, n_slices=10, height=100, width=200, pixel_size_um=40.0, slice_spacing_um=40.0)
+    body, head = _blockface_specimen(1.0, np.array([100.0, 50.0]), 0.0, 40.0, setup).lobes
     # body: semi-axes 0.75 * 40 = 30 px and 20 px (1.2, 0.8 mm); depth 10 * 0.04 = 0.4 mm,
     # centre plane (10 - 1) / 2 * 0.04 = 0.18 mm
     assert body == pytest.approx((4.0, 2.0, 0.18, 1.2, 0.8, 0.184, 0.0, 2.2, 3.0, 0.05))
@@ -730,26 +760,26 @@ def test_blockface_specimen_lobes():
 
 def test_ghost_below_weights():
     ones, zeros = np.ones((9, 9), np.float32), np.zeros((9, 9), np.float32)
-    assert S._ghost_below(lambda k: ones, 0, 2) == pytest.approx(np.ones((9, 9)))  # weights sum to 1
-    assert S._ghost_below(lambda k: ones if k == 2 else zeros, 0, 2) == pytest.approx(np.full((9, 9), 0.33))
-    assert not S._ghost_below(lambda k: ones if k == 0 else zeros, 0, 2).any()  # the plane itself is not a ghost
+    assert _ghost_below(lambda k: ones, 0, 2) == pytest.approx(np.ones((9, 9)))  # weights sum to 1
+    assert _ghost_below(lambda k: ones if k == 2 else zeros, 0, 2) == pytest.approx(np.full((9, 9), 0.33))
+    assert not _ghost_below(lambda k: ones if k == 0 else zeros, 0, 2).any()  # the plane itself is not a ghost
 
 
 def test_blockface_colours():
     z = np.zeros((3, 4), np.float32)
-    assert S._embedding_rgb(z, z, z, z) == pytest.approx(np.broadcast_to(S.BF_EMBED_RGB, (3, 4, 3)))
-    full_ghost = np.full((3, 4), 1 / S.BF_GHOST_STRENGTH, np.float32)
-    assert S._embedding_rgb(z, z, z, full_ghost) == pytest.approx(np.broadcast_to(S.BF_PINK_RGB, (3, 4, 3)))
-    assert S._specimen_rgb(z, z, z) == pytest.approx(np.broadcast_to(S.BF_PINK_RGB, (3, 4, 3)))
-    red = S._specimen_rgb(z, z + 10, z)  # blotches: all red
-    assert red == pytest.approx(np.broadcast_to(S.BF_RED_RGB, (3, 4, 3)))
-    whitish = S._specimen_rgb(z - 10, z + 10, z)  # unstained: 85 % of the way to white
-    assert whitish[0, 0] == pytest.approx(S.BF_RED_RGB + 0.85 * (S.BF_WHITE_RGB - S.BF_RED_RGB), abs=1e-6)
+    assert _embedding_rgb(z, z, z, z) == pytest.approx(np.broadcast_to(BF_EMBED_RGB, (3, 4, 3)))
+    full_ghost = np.full((3, 4), 1 / BF_GHOST_STRENGTH, np.float32)
+    assert _embedding_rgb(z, z, z, full_ghost) == pytest.approx(np.broadcast_to(BF_PINK_RGB, (3, 4, 3)))
+    assert _specimen_rgb(z, z, z) == pytest.approx(np.broadcast_to(BF_PINK_RGB, (3, 4, 3)))
+    red = _specimen_rgb(z, z + 10, z)  # blotches: all red
+    assert red == pytest.approx(np.broadcast_to(BF_RED_RGB, (3, 4, 3)))
+    whitish = _specimen_rgb(z - 10, z + 10, z)  # unstained: 85 % of the way to white
+    assert whitish[0, 0] == pytest.approx(BF_RED_RGB + 0.85 * (BF_WHITE_RGB - BF_RED_RGB), abs=1e-6)
     rgb, surround = np.full((1, 3, 3), 0.8, np.float32), np.zeros((1, 3, 3), np.float32)
     bd = np.array([[-50.0, 0.0, 50.0]], np.float32)
-    out = S._block_on_stage(rgb, bd, surround)
+    out = _block_on_stage(rgb, bd, surround)
     assert out[0, 0] == pytest.approx([0, 0, 0])  # outside: the stage
-    assert out[0, 1] == pytest.approx(0.5 * (0.8 + 0.45 * (S.BF_RIM_RGB - 0.8)))  # on the outline: half, rim 0.45
+    assert out[0, 1] == pytest.approx(0.5 * (0.8 + 0.45 * (BF_RIM_RGB - 0.8)))  # on the outline: half, rim 0.45
     assert out[0, 2] == pytest.approx([0.8, 0.8, 0.8])  # deep inside: the block's content
     assert rgb[0, 1] == pytest.approx([0.8, 0.8, 0.8])
 
@@ -758,39 +788,39 @@ def test_paste_card():
     ys, xs = np.mgrid[0:21, 0:21].astype(np.float32)
     rgb = np.zeros((21, 21, 3), np.float32)
     patch = np.full((4, 6, 3), 0.9, np.float32)  # 6 px wide, 4 px high
-    out = S._paste_card(rgb, patch, (10.0, 10.0), 0.0, xs, ys)
+    out = _paste_card(rgb, patch, (10.0, 10.0), 0.0, xs, ys)
     assert out[10, 8:13, 0] == pytest.approx([0.9] * 5) and out[9:12, 10, 0] == pytest.approx([0.9] * 3)
     assert out[10, 13, 0] == pytest.approx(0.45) and out[10, 7, 0] == pytest.approx(0.45)  # half-covered edge
     assert out[12, 10, 0] == pytest.approx(0.45) and out[10, 14, 0] == 0 and out[13, 10, 0] == 0
     assert not rgb.any()
-    turned = S._paste_card(rgb, patch, (10.0, 10.0), 90.0, xs, ys)  # now 4 px wide, 6 px high
+    turned = _paste_card(rgb, patch, (10.0, 10.0), 90.0, xs, ys)  # now 4 px wide, 6 px high
     assert turned[13, 10, 0] == pytest.approx(0.45) and turned[10, 12, 0] == pytest.approx(0.45)
 
 
 def test_lighting_gains():
     d = {"amplitude": 0.0, "cycles": 1.0, "phase": 0.0, "trend": 0.1, "colour_amplitude": 0.0, "colour_cycles": 1.0,
          "colour_phase": [0.0, 1.0, 2.0]}
-    assert S._lighting_gains(d, 1.0) == pytest.approx([1.05] * 3)  # 1 + 0.1 * (1 - 0.5)
+    assert _lighting_gains(d, 1.0) == pytest.approx([1.05] * 3)  # 1 + 0.1 * (1 - 0.5)
     d = dict(d, trend=0.0, colour_amplitude=0.1, colour_cycles=0.25, colour_phase=[0.0, math.pi / 2, math.pi])
-    assert S._lighting_gains(d, 1.0) == pytest.approx([1.1, 1.0, 0.9])  # sin(pi/2 + phase)
+    assert _lighting_gains(d, 1.0) == pytest.approx([1.1, 1.0, 0.9])  # sin(pi/2 + phase)
     d = dict(d, amplitude=0.2, cycles=0.25, colour_amplitude=0.0)
-    assert S._lighting_gains(d, 1.0) == pytest.approx([1.2] * 3)
+    assert _lighting_gains(d, 1.0) == pytest.approx([1.2] * 3)
 
 
 def test_contrast_regions_and_truth():
     fossil = np.zeros((40, 40), bool)
     fossil[15:25, 15:25] = True
-    reg = S._contrast_regions(fossil, np.full((40, 40), 100.0, np.float32))
+    reg = _contrast_regions(fossil, np.full((40, 40), 100.0, np.float32))
     # eroded by 2 px: 6 x 6; dilated by 6 px (city block): 100 + 4 * 10 * 6 + 4 * 15 = 400
     assert reg["specimen"].sum() == 36 and reg["embedding"].sum() == 1600 - 400
-    rec = S._BlockfaceRecord.empty(1, 1, 4, (30, 20))
+    rec = _BlockfaceRecord.empty(1, 1, 4, (30, 20))
     rec.sums = {"specimen": np.zeros((2, 3)), "embedding": np.zeros((2, 3))}
     for key, pixels in (("specimen", [[0.2, 0.5, 0.1], [0.4, 0.5, 0.3]]),
                         ("embedding", [[0.9, 0.5, 0.9], [0.7, 0.5, 0.7]])):
         v = np.array(pixels)
         rec.sums[key] += [v.sum(axis=0), (v * v).sum(axis=0)]
         rec.counts[key] = 2
-    c = S._contrast_truth(rec.sums, rec.counts)
+    c = _contrast_truth(rec.sums, rec.counts)
     assert c["specimen_mean_rgb"] == pytest.approx([0.3, 0.5, 0.2]) and c["embedding_mean_rgb"] == [0.8, 0.5, 0.8]
     assert c["specimen_std_rgb"] == pytest.approx([0.1, 0.0, 0.1], abs=1e-5)
     # |diff| / (sum of stds): 0.5 / 0.2, 0 / 0, 0.6 / 0.2
@@ -799,7 +829,7 @@ def test_contrast_regions_and_truth():
 
 
 def test_blockface_record_notes():
-    rec = S._BlockfaceRecord.empty(2, 10, 10, (6, 4))
+    rec = _BlockfaceRecord.empty(2, 10, 10, (6, 4))
     fossil = np.zeros((10, 10), bool)
     fossil[2:6, 2:7] = True  # 20 px
     bd = np.full((10, 10), -1.0, np.float32)
@@ -824,7 +854,7 @@ class _PlaneGrid:
 
 
 def test_coverage_cache():
-    cov = S._Coverage(_PlaneGrid(), 0.25)
+    cov = _Coverage(_PlaneGrid(), 0.25)
     assert [float(cov(k)[0, 0]) for k in range(4)] == [0.5, 0.75, 1.0, 1.0]
     cov.prune(2)
     assert sorted(cov.cache) == [2, 3]
@@ -832,7 +862,7 @@ def test_coverage_cache():
 
 def test_whole_fossil_of_a_single_run_is_its_truth():
     part = np.ones((3, 4, 5), bool)
-    assert S._whole_fossil(None, None, 0, part) is part
+    assert _whole_fossil(None, None, 0, part) is part
 
 
 def test_spines_scenario_thin_spines_tube_and_grains(tmp_path):
@@ -844,9 +874,9 @@ def test_spines_scenario_thin_spines_tube_and_grains(tmp_path):
     simulate_run(out, split="pair", image_format="png", scenario="spines", **sim)
     ph = phantom_from_json(json.loads((out / "simulation.json").read_text())["phantom"])
     px = 0.012
-    assert len(ph.thin_spines) == S.THIN_SPINES == 6 and len(ph.thin_tubes) == 1
+    assert len(ph.thin_spines) == THIN_SPINES == 6 and len(ph.thin_tubes) == 1
     body = replace(ph, thin_spines=(), thin_tubes=())
-    grid = S._RunGrid(body, sim["width"], sim["height"], sim["pixel_size_um"], None)
+    grid = _RunGrid(body, sim["width"], sim["height"], sim["pixel_size_um"], None)
     tips = []
     for pts, radii in ph.thin_spine_polylines():
         assert radii[0] / px == pytest.approx(1.6)

@@ -18,15 +18,10 @@ from grindstack.io import InputError, read_image
 from grindstack.mesh import isosurface
 from grindstack.params import SuggestParams
 from grindstack.retouch import classify_mask_pixels
-from grindstack.simulate import (
-    ART_TOUCHING,
-    artefact_masks,
-    block_distance,
-    load_truth,
-    simulate_run,
-    stray_grain_mask,
-    truth_surface_mm,
-)
+from grindstack.simulate import simulate_run
+from grindstack.simulate.artefacts import ART_TOUCHING, artefact_masks
+from grindstack.simulate.runs import block_distance, stray_grain_mask
+from grindstack.simulate.truth import load_truth, truth_surface_mm
 from grindstack.suggest import suggest, suggest_grains, suggestion_rgba, suggestion_sheet, write_suggestions
 from grindstack.volume import auto_threshold
 

@@ -129,7 +129,7 @@ def test_meshes_lie_on_the_simulated_truth(run_dir):
     median and the truth -> mesh direction are not affected by them)."""
     from grindstack.mesh import point_surface_distances
     from grindstack.meshio import read_mesh
-    from grindstack.simulate import truth_surface_mm
+    from grindstack.simulate.truth import truth_surface_mm
 
     res = run_dir / "results"
     for sp, run in (("mini_part", "part"), ("mini_counterpart", "counterpart")):

@@ -14,7 +14,8 @@ import yaml
 
 from grindstack import config as gcfg
 from grindstack.io import write_image
-from grindstack.simulate import simulate_run, truth_retouch_masks
+from grindstack.simulate import simulate_run
+from grindstack.simulate.truth import truth_retouch_masks
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -25,7 +25,7 @@ piece alone (a reference: no island rule, no smoothing, no decimation), island r
 smoothing and decimation (the mesh the workflow writes, before the frame shift and export).
 
 The true surface of a simulated run is the simulator's own
-(:func:`grindstack.simulate.truth_surface_mm`, the phantom's signed distance, sampled
+(:func:`grindstack.simulate.truth.truth_surface_mm`, the phantom's signed distance, sampled
 finer than the slices with ``z_oversample``), never a surface built from a reconstruction.
 """
 
