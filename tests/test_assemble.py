@@ -14,50 +14,56 @@ import pytest
 from scipy.spatial import cKDTree
 from skimage.transform import downscale_local_mean
 
-from grindstack.assemble import (
+from grindstack.assemble import assemble_parts
+from grindstack.assemble.assembly import (
+    _check_parts,
+    _concatenated,
+    _mesh_parts,
+    _placement_kind,
+    _placement_kinds,
+    _vertex_colours,
+)
+from grindstack.assemble.auto import (
+    _correction_in_pixels,
+    _icp_improves,
+    _in_plane_4x4,
+    _rotation_angle_deg,
+    _seam_band_mm,
+)
+from grindstack.assemble.faces import rescale_to_pixel_size, warp_image
+from grindstack.assemble.join import (
     SeamField,
+    _deepest_grid_slice,
+    _first_slice_z_mm,
+    _grid_to_part_rc,
+    _interpolated_part_slice,
+    _placed_box_voxels,
+    _slab_weight,
+    join_fields,
+)
+from grindstack.assemble.match import (
     _angle_peaks,
     _average_down_factor,
     _averaged_down,
-    _check_parts,
     _column_mirror,
-    _concatenated,
-    _correction_in_pixels,
-    _deepest_grid_slice,
     _DepthFaces,
+    _match_pixels,
+    _second_peak_ratio,
+    match_faces,
+)
+from grindstack.assemble.matrices import face_to_face_matrix, manual_matrix, match_parameters, transform_mesh
+from grindstack.assemble.ncc import (
     _extrapolated_ncc,
     _extrapolation_grid,
-    _first_slice_z_mm,
-    _fossil_bbox_mm,
-    _grid_to_part_rc,
-    _icp_improves,
-    _in_plane_4x4,
-    _interpolated_part_slice,
-    _joined_mesh_kwargs,
-    _match_pixels,
-    _mesh_parts,
     _ncc_of_centred,
-    _placed_box_voxels,
-    _placement_kind,
-    _placement_kinds,
     _refine,
     _refine_transform,
-    _rotation_angle_deg,
-    _seam_band_mm,
-    _second_peak_ratio,
-    _slab_weight,
-    _vertex_colours,
+)
+from grindstack.assemble.seams import (
+    _fossil_bbox_mm,
+    _joined_mesh_kwargs,
     _vertex_part_labels,
-    assemble_parts,
-    face_to_face_matrix,
-    join_fields,
     join_seams_mesh,
-    manual_matrix,
-    match_faces,
-    match_parameters,
-    rescale_to_pixel_size,
-    transform_mesh,
-    warp_image,
 )
 from grindstack.io import (
     InputError,

@@ -286,7 +286,8 @@ def _first_slice_part(name: str, reg: Path, mesh: Path, placement: str) -> dict:
 
 
 def test_face_match_refuses_a_part_matched_to_itself(small_pair, tmp_path):
-    from grindstack.assemble import _check_distinct_halves, assemble_parts
+    from grindstack.assemble import assemble_parts
+    from grindstack.assemble.assembly import _check_distinct_halves
     from grindstack.io import InputError
     from grindstack.meshio import export_mesh
 
