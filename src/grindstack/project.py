@@ -23,11 +23,11 @@ from pathlib import Path
 
 from grindstack import config as gcfg
 from grindstack import io as gio
+from grindstack import layout
 from grindstack.palette import object_colours, xray_colormap_lut
 from grindstack.params import read_corrections, resolve_preset
 from grindstack.tomo import probe_tomo, source_files
 
-RES = "results"
 TIFF_SUFFIXES = (".tif", ".tiff")
 #: a dissection named like this would share file names with another reconstruction's outputs
 RESERVED_RECON_SUFFIXES = ("_removed", "_xray", "_turntable", "_side_by_side", "_stats", "_timing", "_poster")
@@ -143,7 +143,7 @@ class Project:
     def simulated_source(self, sp: str) -> str | None:
         """Name of the ``simulate`` entry that produces this specimen's raw_dir, or None."""
         parts = Path(self.specimens[sp]["raw_dir"]).parts
-        if len(parts) >= 4 and parts[0] == RES and parts[1] == "simulated" and parts[2] in self.config["simulate"]:
+        if len(parts) >= 4 and Path(*parts[:3]) == Path(layout.simulated(parts[2])) and parts[2] in self.config["simulate"]:
             return parts[2]
         return None
 
@@ -165,7 +165,7 @@ class Project:
         (so replacing one photo reruns that specimen)."""
         sim = self.simulated_source(sp)
         if sim is not None:
-            return f"{RES}/simulated/{sim}"
+            return layout.simulated(sim)
         return list(self.raw_files(sp))
 
     def raw_digest(self, sp: str) -> str:
@@ -365,10 +365,10 @@ class Project:
         k = int(slab)
         return range(k * s, min((k + 1) * s, self.n_slices(sp)))
 
-    def slab_outputs(self, sp: str, pattern: str, **fields) -> list[str]:
-        """One path per slab of ``sp``, in stack order: ``results/<sp>/`` + ``pattern`` with
-        ``{slab}`` (and ``fields``) filled in — the inputs of the jobs that gather the slabs."""
-        return [f"{RES}/{sp}/" + pattern.format(slab=slab, **fields) for slab in self.slabs(sp)]
+    def slab_outputs(self, sp: str, path, **fields) -> list[str]:
+        """One path per slab of ``sp``, in stack order: ``path(sp, slab=..., **fields)`` of a
+        :mod:`grindstack.layout` function — the inputs of the jobs that gather the slabs."""
+        return [path(sp, slab=slab, **fields) for slab in self.slabs(sp)]
 
     def volume_slab_bounds(self, sp: str, slab: str) -> list[int | None]:
         """``[a, b]`` of a volume slab in the volume's stack positions; the last slab's ``b`` is
@@ -463,7 +463,7 @@ class Project:
         volume slabs read; none for ``segment.method: threshold``."""
         if self.params[sp]["segment"]["method"] != "trained":
             return []
-        return [f"{RES}/{sp}/segment/model.joblib", f"{RES}/{sp}/segment/train.json"]
+        return [layout.segment_model(sp), layout.segment_training(sp)]
 
     def mask_dir(self, sp: str) -> Path:
         """The folder of a specimen's retouch masks (user data, never written)."""
@@ -500,12 +500,12 @@ class Project:
                 "colour": p.get("colour"),
                 "channel": self.params[sp]["volume"]["channel"],
                 **self.params[sp]["units"],
-                "mesh_ply": f"{RES}/{sp}/mesh/{recon}.ply",
-                "transforms_tsv": f"{RES}/{sp}/registered/transforms.tsv",
-                "slices_dir": f"{RES}/{sp}/registered/slices",
-                "volume_tif": f"{RES}/{sp}/volume/{recon}.tif" if joined else None,
-                "volume_json": f"{RES}/{sp}/volume/{recon}.json" if joined else None,
-                "threshold_json": f"{RES}/{sp}/threshold/threshold.json" if joined else None,
+                "mesh_ply": layout.mesh(sp, recon),
+                "transforms_tsv": layout.transforms(sp),
+                "slices_dir": layout.registered_slices(sp),
+                "volume_tif": layout.volume_tif(sp, recon) if joined else None,
+                "volume_json": layout.volume_json(sp, recon) if joined else None,
+                "threshold_json": layout.threshold(sp) if joined else None,
             })
         return parts
 
@@ -519,12 +519,12 @@ class Project:
 
     def assembly_xray_inputs(self, asm: str) -> dict[str, str]:
         """The placement, the placed parts, and each part's volume and threshold."""
-        files = {"placement": f"{RES}/assemblies/{asm}/placement.json", "parts": f"{RES}/assemblies/{asm}/parts"}
+        files = {"placement": layout.placement(asm), "parts": layout.placed_parts(asm)}
         for i, _, sp, recon in self.assembly_part_specs(asm):
-            files[f"volume{i}"] = f"{RES}/{sp}/volume/{recon}.ome.zarr"
-            files[f"volume_json{i}"] = f"{RES}/{sp}/volume/{recon}.json"  # its average-down origin
+            files[f"volume{i}"] = layout.volume(sp, recon)
+            files[f"volume_json{i}"] = layout.volume_json(sp, recon)  # its average-down origin
             if self.config["render"]["xray_mode"] == "fossil":  # mean and max show the whole grey volume
-                files[f"threshold{i}"] = f"{RES}/{sp}/threshold/threshold.json"
+                files[f"threshold{i}"] = layout.threshold(sp)
         return files
 
     def assembly_mesh_params(self, asm: str) -> dict:
@@ -556,10 +556,10 @@ class Project:
 
     def xray_inputs(self, sp: str, recon: str) -> dict[str, str]:
         """The volume; in fossil mode also the threshold and the mesh (its pieces and framing)."""
-        files = {"vol": f"{RES}/{sp}/volume/{recon}.ome.zarr", "volume_json": f"{RES}/{sp}/volume/{recon}.json"}
+        files = {"vol": layout.volume(sp, recon), "volume_json": layout.volume_json(sp, recon)}
         if self.config["render"]["xray_mode"] == "fossil":
-            files["threshold"] = f"{RES}/{sp}/threshold/threshold.json"
-            files["mesh"] = f"{RES}/{sp}/mesh/{recon}.ply"
+            files["threshold"] = layout.threshold(sp)
+            files["mesh"] = layout.mesh(sp, recon)
         return files
 
     # ------------------------------------------------------------------ targets
@@ -569,26 +569,25 @@ class Project:
         t = []
         for sp in self.specimens:
             if sp not in self.tomo:  # a tomographic input is not registered
-                t.append(f"{RES}/{sp}/registered/transforms.tsv")
-            t += [f"{RES}/{sp}/video/slices.mp4", f"{RES}/{sp}/threshold/threshold.json"]
+                t.append(layout.transforms(sp))
+            t += [layout.slice_video(sp), layout.threshold(sp)]
             if self.params[sp]["video"]["raw"] and sp not in self.tomo:
-                t.append(f"{RES}/{sp}/video/raw.mp4")
+                t.append(layout.raw_video(sp))
             for r in self.recons(sp):
-                t += [f"{RES}/{sp}/mesh/{r}_stats.json", f"{RES}/{sp}/render/{r}_turntable.mp4",
-                      f"{RES}/{sp}/render/{r}_xray.mp4", f"{RES}/{sp}/render/{r}_side_by_side.mp4"]
-            t.append(f"{RES}/{sp}/qc.json")
-        t.append(f"{RES}/qc.html")
+                t += [f(sp, r) for f in (layout.mesh_stats, layout.turntable, layout.xray, layout.side_by_side)]
+            t.append(layout.specimen_qc(sp))
+        t.append(layout.qc_page())
         for asm in self.config["assemblies"]:
-            t += [f"{RES}/assemblies/{asm}/{name}" for name in
-                  ("placement.json", "render/turntable.mp4", "render/xray.mp4", "render/side_by_side.mp4")]
+            t += [f(asm) for f in (layout.placement, layout.assembly_turntable, layout.assembly_xray,
+                                   layout.assembly_side_by_side)]
         return t + self.viewer_targets()
 
     # ------------------------------------------------------------------ viewer
 
     def viewer_targets(self) -> list[str]:
         """The viewer pages: one per specimen and one per assembly."""
-        return ([f"{RES}/{sp}/viewer.html" for sp in self.specimens]
-                + [f"{RES}/assemblies/{a}/viewer.html" for a in self.config["assemblies"]])
+        return ([layout.viewer_page(sp) for sp in self.specimens]
+                + [layout.assembly_viewer_page(a) for a in self.config["assemblies"]])
 
     def specimen_colours(self, sp: str) -> dict[str, list[float]]:
         """``{recon: linear RGB}`` of a specimen's objects: the whole in ``render.base_colour``,
@@ -604,16 +603,16 @@ class Project:
     def viewer_page_inputs(self, sp: str) -> dict[str, str]:
         """The objects and the slices on the grinding plane: the registered photos, or the
         volume of a tomographic input (which is not registered)."""
-        files = {"glb": f"{RES}/{sp}/mesh/objects.glb"}
+        files = {"glb": layout.objects(sp)}
         if sp in self.tomo:
-            files.update(volume=f"{RES}/{sp}/volume/whole.ome.zarr", volume_json=f"{RES}/{sp}/volume/whole.json")
+            files.update(volume=layout.volume(sp, "whole"), volume_json=layout.volume_json(sp, "whole"))
         else:
-            files.update(slices=f"{RES}/{sp}/registered/slices", transforms=f"{RES}/{sp}/registered/transforms.tsv")
+            files.update(slices=layout.registered_slices(sp), transforms=layout.transforms(sp))
         return files
 
     def assembly_viewer_inputs(self, asm: str) -> dict[str, str]:
         """The merged model, its placement, and every part's registered slices."""
-        files = {"glb": f"{RES}/assemblies/{asm}/merged.glb", "placement": f"{RES}/assemblies/{asm}/placement.json"}
+        files = {"glb": layout.merged(asm), "placement": layout.placement(asm)}
         for i, part in enumerate(self.assembly_parts(asm)):
             files[f"slices{i}"] = part["slices_dir"]
             files[f"transforms{i}"] = part["transforms_tsv"]
@@ -655,7 +654,7 @@ class Project:
         """No input folder is, or lies inside, the workflow's outputs (``results/``) or
         Snakemake's own folder (``.snakemake/``): Snakemake deletes an output folder before the
         job that makes it, so the inputs would be gone (and the job fail)."""
-        roots = [(Path(RES).resolve(), f"{RES}/, the workflow's outputs"),
+        roots = [(Path(layout.RES).resolve(), f"{layout.RES}/, the workflow's outputs"),
                  (Path(".snakemake").resolve(), ".snakemake/, Snakemake's own folder")]
         for where, folder in self.input_folders():
             full = folder.resolve()
@@ -812,7 +811,7 @@ class Project:
     def recorded_photo_checksums(self, sp: str) -> set[str] | None:
         """{sha256} of the raw photos in the specimen's registration provenance, when that
         record matches the photos now (same paths and sizes); else None."""
-        prov = Path(RES) / sp / "registered" / "transforms.provenance.json"
+        prov = Path(layout.registration_provenance(sp))
         if self.simulated_source(sp) is not None or not prov.is_file():
             return None
         try:
@@ -835,7 +834,7 @@ class Project:
                     "same first and last photo)")
         ra, rb = self.recorded_photo_checksums(a), self.recorded_photo_checksums(b)
         if ra and rb and len(ra & rb) * 2 > min(len(ra), len(rb)):
-            pa, pb = (f"{RES}/{x}/registered/transforms.provenance.json" for x in (a, b))
+            pa, pb = (layout.registration_provenance(x) for x in (a, b))
             return (f"{len(ra & rb)} of their photos have the same SHA-256 in {pa} and {pb} (if you have "
                     "replaced the photos since, delete those two provenance files)")
         return None

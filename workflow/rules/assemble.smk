@@ -7,16 +7,16 @@ rule assemble:
     input:
         unpack(assembly_part_inputs),
     output:
-        glb=f"{RES}/assemblies/{{assembly}}/merged.glb",
-        ply=f"{RES}/assemblies/{{assembly}}/merged.ply",
-        stl=f"{RES}/assemblies/{{assembly}}/merged.stl",
+        glb=layout.merged(),
+        ply=layout.merged(fmt="ply"),
+        stl=layout.merged(fmt="stl"),
         placement=report(
-            f"{RES}/assemblies/{{assembly}}/placement.json",
+            layout.placement(),
             caption="../report/assembly.rst",
             category="6 Assemblies",
         ),
-        parts=directory(f"{RES}/assemblies/{{assembly}}/parts"),
-        provenance=f"{RES}/assemblies/{{assembly}}/placement.provenance.json",
+        parts=directory(layout.placed_parts()),
+        provenance=layout.provenance(layout.placement()),
     params:
         parts=lambda wc: P.assembly_parts(wc.assembly),
         gap_mm=lambda wc: config["assemblies"][wc.assembly]["gap_mm"],
@@ -24,9 +24,9 @@ rule assemble:
         mesh=lambda wc: P.assembly_mesh_params(wc.assembly),
         code=code_digest("assemble", script="assemble"),
     log:
-        f"{RES}/logs/assemble/{{assembly}}.log",
+        layout.log("assemble/{assembly}"),
     benchmark:
-        f"{RES}/benchmarks/assemble/{{assembly}}.tsv"
+        layout.benchmark("assemble/{assembly}")
     threads: 2
     resources:
         mem_mb=mem_mb("assemble", "assembly"),
@@ -38,24 +38,24 @@ rule assemble:
 rule assembly_turntable:
     """Cycles turntable of an assembly, each part in its own colour."""
     input:
-        parts=f"{RES}/assemblies/{{assembly}}/parts",
-        placement=f"{RES}/assemblies/{{assembly}}/placement.json",
+        parts=rules.assemble.output.parts,
+        placement=rules.assemble.output.placement,
     output:
         video=report(
-            f"{RES}/assemblies/{{assembly}}/render/turntable.mp4",
+            layout.assembly_turntable(),
             caption="../report/assembly.rst",
             category="6 Assemblies",
         ),
-        poster=f"{RES}/assemblies/{{assembly}}/render/poster.png",
-        blend=f"{RES}/assemblies/{{assembly}}/render/assembly.blend",
-        provenance=f"{RES}/assemblies/{{assembly}}/render/turntable.provenance.json",
+        poster=layout.assembly_poster(),
+        blend=layout.assembly_blend(),
+        provenance=layout.provenance(layout.assembly_turntable()),
     params:
         render=P.render_params(),
         code=code_digest("render", script="turntable"),
     log:
-        f"{RES}/logs/assembly_turntable/{{assembly}}.log",
+        layout.log("assembly_turntable/{assembly}"),
     benchmark:
-        f"{RES}/benchmarks/assembly_turntable/{{assembly}}.tsv"
+        layout.benchmark("assembly_turntable/{assembly}")
     threads: 2
     resources:
         mem_mb=3000,

@@ -7,8 +7,9 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(workflow.basedir) / "src"))
 
+from grindstack import layout  # noqa: E402
 from grindstack.io import InputError  # noqa: E402
-from grindstack.project import RES, Project  # noqa: E402
+from grindstack.project import Project  # noqa: E402
 from grindstack.provenance import code_digest, data_digest  # noqa: E402
 from grindstack.params import SuggestParams  # noqa: E402
 from grindstack.qc import end_of_run  # noqa: E402
@@ -56,19 +57,19 @@ def slab_mask_inputs(wc):
 
 
 def slab_fit_files(wc):
-    return P.slab_outputs(wc.specimen, "registered/plan/fit_{slab}.npz")
+    return P.slab_outputs(wc.specimen, layout.slab_fit)
 
 
 def slab_warp_files(wc):
-    return P.slab_outputs(wc.specimen, "registered/plan/warp_{slab}.npz")
+    return P.slab_outputs(wc.specimen, layout.slab_warp)
 
 
 def slab_dirs(wc):
-    return P.slab_outputs(wc.specimen, "registered/slabs/{slab}")
+    return P.slab_outputs(wc.specimen, layout.registered_slab)
 
 
 def volume_slab_stores(wc):
-    return P.slab_outputs(wc.specimen, "volume/slabs/{recon}/{slab}.zarr", recon=wc.recon)
+    return P.slab_outputs(wc.specimen, layout.volume_slab, recon=wc.recon)
 
 
 def register_slab_positions(wc):
@@ -101,11 +102,11 @@ def runtime_min(rule_name, key="specimen"):
 
 def print_run_summary(log, failed):
     """End of a run: whether it failed and where, then each specimen's QC warnings and errors."""
-    sys.stderr.write(end_of_run(Path(RES), SPECIMENS, failed=failed, snakemake_logs=log or []))
+    sys.stderr.write(end_of_run(Path(layout.RES), SPECIMENS, failed=failed, snakemake_logs=log or []))
 
 
 def suggest_outputs(wc):
     """The specimen's suggested retouching (suggest.smk) once it has been asked for (its
     suggest.json exists): then the QC report shows it and keeps it up to date."""
-    made = Path(f"{RES}/{wc.specimen}/suggest.json")
-    return [str(made), f"{RES}/{wc.specimen}/suggest.png"] if made.exists() and wc.specimen not in TOMO else []
+    made = Path(layout.suggest_json(wc.specimen))
+    return [str(made), layout.suggest_sheet(wc.specimen)] if made.exists() and wc.specimen not in TOMO else []

@@ -5,36 +5,36 @@ rule mesh:
     """Isosurface of one reconstruction at the specimen's threshold, in mm."""
     input:
         # the OME-Zarr folder, read slab by slab (mesh.mesh_specimen)
-        vol=f"{RES}/{{specimen}}/volume/{{recon}}.ome.zarr",
+        vol=layout.volume(),
         # the volume's summary: its average-down origin
-        volume_json=f"{RES}/{{specimen}}/volume/{{recon}}.json",
-        threshold=f"{RES}/{{specimen}}/threshold/threshold.json",
-        contact=f"{RES}/{{specimen}}/threshold/contact_sheet.png",
+        volume_json=layout.volume_json(),
+        threshold=rules.threshold.output.json,
+        contact=rules.threshold.output.contact,
     output:
-        ply=f"{RES}/{{specimen}}/mesh/{{recon}}.ply",
-        stl=f"{RES}/{{specimen}}/mesh/{{recon}}.stl",
-        obj=f"{RES}/{{specimen}}/mesh/{{recon}}.obj",
-        glb=f"{RES}/{{specimen}}/mesh/{{recon}}.glb",
+        ply=layout.mesh(),
+        stl=layout.mesh(fmt="stl"),
+        obj=layout.mesh(fmt="obj"),
+        glb=layout.mesh(fmt="glb"),
         stats=report(
-            f"{RES}/{{specimen}}/mesh/{{recon}}_stats.json",
+            layout.mesh_stats(),
             caption="../report/mesh_stats.rst",
             category="4 Mesh",
             subcategory="{specimen}",
         ),
-        timing=f"{RES}/{{specimen}}/mesh/{{recon}}_timing.json",
-        removed=f"{RES}/{{specimen}}/mesh/{{recon}}_removed.ply",
+        timing=layout.mesh_timing(),
+        removed=layout.removed_pieces(),
         # thumbnails of the pieces the island rule judged (listed in the stats and the QC report)
-        pieces=directory(f"{RES}/{{specimen}}/mesh/{{recon}}_pieces"),
-        provenance=f"{RES}/{{specimen}}/mesh/{{recon}}.provenance.json",
+        pieces=directory(layout.piece_thumbnails()),
+        provenance=layout.provenance(layout.mesh()),
     params:
         mesh=lambda wc: PARAMS[wc.specimen]["mesh"],
         qc=config["qc"],
-        qc_failed_dir=lambda wc: f"{RES}/{wc.specimen}/qc/failed/mesh_{wc.recon}",
+        qc_failed_dir=lambda wc: layout.qc_failed(wc.specimen, f"mesh_{wc.recon}"),
         code=code_digest("mesh", script="mesh"),
     log:
-        f"{RES}/logs/mesh/{{specimen}}/{{recon}}.log",
+        layout.log("mesh/{specimen}/{recon}"),
     benchmark:
-        f"{RES}/benchmarks/mesh/{{specimen}}/{{recon}}.tsv"
+        layout.benchmark("mesh/{specimen}/{recon}")
     threads: 1
     resources:
         mem_mb=mem_mb("mesh"),

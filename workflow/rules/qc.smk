@@ -7,26 +7,26 @@ rule qc_specimen:
     figures to look at."""
     input:
         # a tomographic input is not registered: its volume record stands in
-        crop=lambda wc: f"{RES}/{wc.specimen}/" + ("volume/whole.json" if wc.specimen in TOMO else "registered/crop.json"),
-        threshold=f"{RES}/{{specimen}}/threshold/threshold.json",
-        stats=lambda wc: [f"{RES}/{wc.specimen}/mesh/{r}_stats.json" for r in P.recons(wc.specimen)],
-        drift=lambda wc: [] if wc.specimen in TOMO else f"{RES}/{wc.specimen}/registered/drift.png",
-        histogram=f"{RES}/{{specimen}}/threshold/histogram.png",
-        contact=f"{RES}/{{specimen}}/threshold/contact_sheet.png",
-        poster=f"{RES}/{{specimen}}/render/whole_poster.png",
+        crop=lambda wc: layout.volume_json(wc.specimen, "whole") if wc.specimen in TOMO else layout.crop(wc.specimen),
+        threshold=layout.threshold(),
+        stats=lambda wc: [layout.mesh_stats(wc.specimen, r) for r in P.recons(wc.specimen)],
+        drift=lambda wc: [] if wc.specimen in TOMO else layout.drift_plot(wc.specimen),
+        histogram=layout.histogram(),
+        contact=layout.contact_sheet(),
+        poster=layout.poster(recon="whole"),
         # segment.method trained: the training record and the volume's pixels near probability 0.5
         segment=lambda wc: P.segment_model(wc.specimen)[1:],
-        volume_json=lambda wc: [f"{RES}/{wc.specimen}/volume/whole.json"] if P.segment_model(wc.specimen) else [],
+        volume_json=lambda wc: [layout.volume_json(wc.specimen, "whole")] if P.segment_model(wc.specimen) else [],
         suggest=suggest_outputs,
     output:
-        json=f"{RES}/{{specimen}}/qc.json",
+        json=layout.specimen_qc(),
     params:
         recons=lambda wc: P.recons(wc.specimen),
         code=code_digest("qc", script="qc_specimen"),
     log:
-        f"{RES}/logs/qc/{{specimen}}.log",
+        layout.log("qc/{specimen}"),
     benchmark:
-        f"{RES}/benchmarks/qc/{{specimen}}.tsv"
+        layout.benchmark("qc/{specimen}")
     threads: 1
     resources:
         mem_mb=300,
@@ -38,17 +38,17 @@ rule qc_specimen:
 rule qc_report:
     """The QC page of the whole run: a row of traffic lights per specimen and assembly."""
     input:
-        specimens=lambda wc: [f"{RES}/{sp}/qc.json" for sp in SPECIMENS],
-        placements=lambda wc: [f"{RES}/assemblies/{a}/placement.json" for a in config["assemblies"]],
+        specimens=lambda wc: [layout.specimen_qc(sp) for sp in SPECIMENS],
+        placements=lambda wc: [layout.placement(a) for a in config["assemblies"]],
     output:
-        html=report(f"{RES}/qc.html", caption="../report/qc.rst", category="0 Quality control"),
+        html=report(layout.qc_page(), caption="../report/qc.rst", category="0 Quality control"),
     params:
         assemblies=list(config["assemblies"]),
         code=code_digest("qc", script="qc_report"),
     log:
-        f"{RES}/logs/qc/report.log",
+        layout.log("qc/report"),
     benchmark:
-        f"{RES}/benchmarks/qc/report.tsv"
+        layout.benchmark("qc/report")
     threads: 1
     resources:
         mem_mb=500,

@@ -5,9 +5,6 @@
 # checks, crop.json, registered/slices as hard links to the slabs' PNGs). The results are
 # those of grindstack.register.register_specimen, byte for byte, whatever the slab size.
 
-REGISTERED = f"{RES}/{{specimen}}/registered"
-
-
 rule register_datum:
     """Registration, phase 1: the settings and corrections checked, the photos checked, the
     method chosen (auto), the datum photo's fiducial edges fitted."""
@@ -17,7 +14,7 @@ rule register_datum:
         raw=raw_inputs,
         corrections=corrections_input,
     output:
-        datum=f"{REGISTERED}/plan/datum.json",
+        datum=layout.registration_datum(),
     params:
         raw_dir=lambda wc: SPECIMENS[wc.specimen]["raw_dir"],
         # names, sizes and mtime_ns of the photos: a photo replaced by an older copy reruns too
@@ -26,9 +23,9 @@ rule register_datum:
         register=lambda wc: PARAMS[wc.specimen]["register"],
         code=code_digest("register", script="register_datum"),
     log:
-        f"{RES}/logs/register_datum/{{specimen}}.log",
+        layout.log("register_datum/{specimen}"),
     benchmark:
-        f"{RES}/benchmarks/register_datum/{{specimen}}.tsv"
+        layout.benchmark("register_datum/{specimen}")
     threads: 1
     resources:
         mem_mb=mem_mb("register_datum"),
@@ -45,9 +42,9 @@ rule register_fit:
         slab="[0-9]{4}",
     input:
         raw=raw_inputs,
-        datum=f"{REGISTERED}/plan/datum.json",
+        datum=rules.register_datum.output.datum,
     output:
-        fit=f"{REGISTERED}/plan/fit_{{slab}}.npz",
+        fit=layout.slab_fit(),
     params:
         raw_dir=lambda wc: SPECIMENS[wc.specimen]["raw_dir"],
         raw_digest=lambda wc: P.raw_digest(wc.specimen),
@@ -56,9 +53,9 @@ rule register_fit:
         positions=register_slab_positions,
         code=code_digest("register", script="register_fit"),
     log:
-        f"{RES}/logs/register_fit/{{specimen}}/{{slab}}.log",
+        layout.log("register_fit/{specimen}/{slab}"),
     benchmark:
-        f"{RES}/benchmarks/register_fit/{{specimen}}/{{slab}}.tsv"
+        layout.benchmark("register_fit/{specimen}/{slab}")
     threads: 2
     resources:
         mem_mb=mem_mb("register_fit"),
@@ -74,19 +71,19 @@ rule register_plan:
     wildcard_constraints:
         specimen=PHOTO_RE,
     input:
-        datum=f"{REGISTERED}/plan/datum.json",
+        datum=rules.register_datum.output.datum,
         fits=slab_fit_files,
     output:
-        plan=f"{REGISTERED}/plan/plan.json",
-        transforms=f"{REGISTERED}/transforms.tsv",
+        plan=layout.registration_plan(),
+        transforms=layout.transforms(),
         drift=report(
-            f"{REGISTERED}/drift.png",
+            layout.drift_plot(),
             caption="../report/drift.rst",
             category="1 Registration",
             subcategory="{specimen}",
         ),
         residual=report(
-            f"{REGISTERED}/residual.png",
+            layout.residual_plot(),
             caption="../report/residual.rst",
             category="1 Registration",
             subcategory="{specimen}",
@@ -96,12 +93,12 @@ rule register_plan:
         raw_digest=lambda wc: P.raw_digest(wc.specimen),
         discovery=lambda wc: PARAMS[wc.specimen]["discovery"],
         register=lambda wc: PARAMS[wc.specimen]["register"],
-        qc_failed_dir=lambda wc: f"{RES}/{wc.specimen}/qc/failed/register",
+        qc_failed_dir=lambda wc: layout.qc_failed(wc.specimen, "register"),
         code=code_digest("register", script="register_plan"),
     log:
-        f"{RES}/logs/register_plan/{{specimen}}.log",
+        layout.log("register_plan/{specimen}"),
     benchmark:
-        f"{RES}/benchmarks/register_plan/{{specimen}}.tsv"
+        layout.benchmark("register_plan/{specimen}")
     threads: 2
     resources:
         mem_mb=mem_mb("register_plan"),
@@ -118,10 +115,10 @@ rule register_warp:
         slab="[0-9]{4}",
     input:
         raw=raw_inputs,
-        plan=f"{REGISTERED}/plan/plan.json",
+        plan=rules.register_plan.output.plan,
     output:
-        slab=directory(f"{REGISTERED}/slabs/{{slab}}"),
-        warp=f"{REGISTERED}/plan/warp_{{slab}}.npz",
+        slab=directory(layout.registered_slab()),
+        warp=layout.slab_warp(),
     params:
         raw_dir=lambda wc: SPECIMENS[wc.specimen]["raw_dir"],
         raw_digest=lambda wc: P.raw_digest(wc.specimen),
@@ -129,9 +126,9 @@ rule register_warp:
         positions=register_slab_positions,
         code=code_digest("register", script="register_warp"),
     log:
-        f"{RES}/logs/register_warp/{{specimen}}/{{slab}}.log",
+        layout.log("register_warp/{specimen}/{slab}"),
     benchmark:
-        f"{RES}/benchmarks/register_warp/{{specimen}}/{{slab}}.tsv"
+        layout.benchmark("register_warp/{specimen}/{slab}")
     threads: 2
     resources:
         mem_mb=mem_mb("register_warp"),
@@ -148,28 +145,28 @@ rule register:
     input:
         raw=raw_inputs,
         corrections=corrections_input,
-        plan=f"{REGISTERED}/plan/plan.json",
+        plan=rules.register_plan.output.plan,
         warps=slab_warp_files,
         slabs=slab_dirs,
-        transforms=f"{REGISTERED}/transforms.tsv",
-        drift=f"{REGISTERED}/drift.png",
-        residual=f"{REGISTERED}/residual.png",
+        transforms=rules.register_plan.output.transforms,
+        drift=rules.register_plan.output.drift,
+        residual=rules.register_plan.output.residual,
     output:
-        slices=directory(f"{REGISTERED}/slices"),
-        crop=f"{REGISTERED}/crop.json",
-        provenance=f"{REGISTERED}/transforms.provenance.json",
+        slices=directory(layout.registered_slices()),
+        crop=layout.crop(),
+        provenance=layout.registration_provenance(),
     params:
         raw_dir=lambda wc: SPECIMENS[wc.specimen]["raw_dir"],
         raw_digest=lambda wc: P.raw_digest(wc.specimen),
         discovery=lambda wc: PARAMS[wc.specimen]["discovery"],
         register=lambda wc: PARAMS[wc.specimen]["register"],
         qc=config["qc"],
-        qc_failed_dir=lambda wc: f"{RES}/{wc.specimen}/qc/failed/register",
+        qc_failed_dir=lambda wc: layout.qc_failed(wc.specimen, "register"),
         code=code_digest("register", script="register"),
     log:
-        f"{RES}/logs/register/{{specimen}}.log",
+        layout.log("register/{specimen}"),
     benchmark:
-        f"{RES}/benchmarks/register/{{specimen}}.tsv"
+        layout.benchmark("register/{specimen}")
     threads: 1
     resources:
         mem_mb=mem_mb("register"),

@@ -5,30 +5,30 @@
 rule turntable:
     """Cycles turntable of one reconstruction's mesh, a poster still and the .blend scene."""
     input:
-        ply=f"{RES}/{{specimen}}/mesh/{{recon}}.ply",
+        ply=rules.mesh.output.ply,
     output:
         video=report(
-            f"{RES}/{{specimen}}/render/{{recon}}_turntable.mp4",
+            layout.turntable(),
             caption="../report/turntable.rst",
             category="5 Renders",
             subcategory="{specimen}",
         ),
         poster=report(
-            f"{RES}/{{specimen}}/render/{{recon}}_poster.png",
+            layout.poster(),
             caption="../report/poster.rst",
             category="5 Renders",
             subcategory="{specimen}",
         ),
-        blend=f"{RES}/{{specimen}}/render/{{recon}}.blend",
-        provenance=f"{RES}/{{specimen}}/render/{{recon}}_turntable.provenance.json",
+        blend=layout.blend(),
+        provenance=layout.provenance(layout.turntable()),
     params:
         render=P.render_params(),
         colours=lambda wc: P.turntable_colours(wc.specimen, wc.recon),  # a dissection in its object colour
         code=code_digest("render", script="turntable"),
     log:
-        f"{RES}/logs/turntable/{{specimen}}/{{recon}}.log",
+        layout.log("turntable/{specimen}/{recon}"),
     benchmark:
-        f"{RES}/benchmarks/turntable/{{specimen}}/{{recon}}.tsv"
+        layout.benchmark("turntable/{specimen}/{recon}")
     threads: 2
     resources:
         mem_mb=3000,
@@ -45,21 +45,21 @@ rule xray:
         unpack(xray_inputs),  # the volume's OME-Zarr (vol) and JSON; in fossil mode the threshold and mesh
     output:
         video=report(
-            f"{RES}/{{specimen}}/render/{{recon}}_xray.mp4",
+            layout.xray(),
             caption="../report/xray.rst",
             category="5 Renders",
             subcategory="{specimen}",
         ),
-        poster=f"{RES}/{{specimen}}/render/{{recon}}_xray_poster.png",
-        provenance=f"{RES}/{{specimen}}/render/{{recon}}_xray.provenance.json",
+        poster=layout.xray_poster(),
+        provenance=layout.provenance(layout.xray()),
     params:
         xray=P.xray_params(),
         keep_radius_vox=lambda wc: P.keep_radius_vox(wc.specimen),
         code=code_digest("xray", script="xray"),
     log:
-        f"{RES}/logs/xray/{{specimen}}/{{recon}}.log",
+        layout.log("xray/{specimen}/{recon}"),
     benchmark:
-        f"{RES}/benchmarks/xray/{{specimen}}/{{recon}}.tsv"
+        layout.benchmark("xray/{specimen}/{recon}")
     threads: 2
     resources:
         mem_mb=mem_mb("xray"),
@@ -71,23 +71,23 @@ rule xray:
 rule side_by_side:
     """Turntable | X-ray of one reconstruction in one video, frame for frame (for talks)."""
     input:
-        turntable=f"{RES}/{{specimen}}/render/{{recon}}_turntable.mp4",
-        xray=f"{RES}/{{specimen}}/render/{{recon}}_xray.mp4",
+        turntable=rules.turntable.output.video,
+        xray=rules.xray.output.video,
     output:
         video=report(
-            f"{RES}/{{specimen}}/render/{{recon}}_side_by_side.mp4",
+            layout.side_by_side(),
             caption="../report/side_by_side.rst",
             category="5 Renders",
             subcategory="{specimen}",
         ),
-        provenance=f"{RES}/{{specimen}}/render/{{recon}}_side_by_side.provenance.json",
+        provenance=layout.provenance(layout.side_by_side()),
     params:
         fps=config["render"]["fps"],
         code=code_digest("video", script="side_by_side"),
     log:
-        f"{RES}/logs/side_by_side/{{specimen}}/{{recon}}.log",
+        layout.log("side_by_side/{specimen}/{recon}"),
     benchmark:
-        f"{RES}/benchmarks/side_by_side/{{specimen}}/{{recon}}.tsv"
+        layout.benchmark("side_by_side/{specimen}/{recon}")
     threads: 1
     resources:
         mem_mb=800,
@@ -103,21 +103,21 @@ rule assembly_xray:
         unpack(assembly_xray_inputs),  # placement, parts, each part's OME-Zarr, JSON (and threshold)
     output:
         video=report(
-            f"{RES}/assemblies/{{assembly}}/render/xray.mp4",
+            layout.assembly_xray(),
             caption="../report/assembly_xray.rst",
             category="6 Assemblies",
         ),
-        poster=f"{RES}/assemblies/{{assembly}}/render/xray_poster.png",
-        provenance=f"{RES}/assemblies/{{assembly}}/render/xray.provenance.json",
+        poster=layout.assembly_xray_poster(),
+        provenance=layout.provenance(layout.assembly_xray()),
     params:
         xray=P.xray_params(),
         part_names=lambda wc: [p["name"] for p in P.assembly_parts(wc.assembly)],
         keep_radius_vox=lambda wc: [P.keep_radius_vox(sp) for _, _, sp, _ in P.assembly_part_specs(wc.assembly)],
         code=code_digest("xray", script="assembly_xray"),
     log:
-        f"{RES}/logs/assembly_xray/{{assembly}}.log",
+        layout.log("assembly_xray/{assembly}"),
     benchmark:
-        f"{RES}/benchmarks/assembly_xray/{{assembly}}.tsv"
+        layout.benchmark("assembly_xray/{assembly}")
     threads: 2
     resources:
         mem_mb=mem_mb("assembly_xray", "assembly"),
@@ -129,22 +129,22 @@ rule assembly_xray:
 rule assembly_side_by_side:
     """Turntable | X-ray of an assembly in one video, frame for frame (for talks)."""
     input:
-        turntable=f"{RES}/assemblies/{{assembly}}/render/turntable.mp4",
-        xray=f"{RES}/assemblies/{{assembly}}/render/xray.mp4",
+        turntable=rules.assembly_turntable.output.video,
+        xray=rules.assembly_xray.output.video,
     output:
         video=report(
-            f"{RES}/assemblies/{{assembly}}/render/side_by_side.mp4",
+            layout.assembly_side_by_side(),
             caption="../report/assembly_side_by_side.rst",
             category="6 Assemblies",
         ),
-        provenance=f"{RES}/assemblies/{{assembly}}/render/side_by_side.provenance.json",
+        provenance=layout.provenance(layout.assembly_side_by_side()),
     params:
         fps=config["render"]["fps"],
         code=code_digest("video", script="side_by_side"),
     log:
-        f"{RES}/logs/assembly_side_by_side/{{assembly}}.log",
+        layout.log("assembly_side_by_side/{assembly}"),
     benchmark:
-        f"{RES}/benchmarks/assembly_side_by_side/{{assembly}}.tsv"
+        layout.benchmark("assembly_side_by_side/{assembly}")
     threads: 1
     resources:
         mem_mb=800,

@@ -9,23 +9,23 @@ rule retouch_templates:
     wildcard_constraints:
         specimen=PHOTO_RE,  # tomographic inputs: tomo.smk
     input:
-        slices=f"{RES}/{{specimen}}/registered/slices",
-        transforms=f"{RES}/{{specimen}}/registered/transforms.tsv",
-        threshold=f"{RES}/{{specimen}}/threshold/threshold.json",
+        slices=rules.register.output.slices,
+        transforms=rules.register_plan.output.transforms,
+        threshold=rules.threshold.output.json,
         # with retouch.interpolate the templates outline the masks (dashed where interpolated)
         masks=lambda wc: P.mask_inputs(wc.specimen, "whole") if P.interpolates(wc.specimen) else [],
     output:
-        templates=directory(f"{RES}/{{specimen}}/retouch_templates"),
-        provenance=f"{RES}/{{specimen}}/retouch_templates.provenance.json",
+        templates=directory(layout.retouch_templates()),
+        provenance=layout.provenance(layout.retouch_templates()),
     params:
         volume=lambda wc: PARAMS[wc.specimen]["volume"],
         mask_dir=lambda wc: str(P.mask_dir(wc.specimen)),
         interpolate=lambda wc: P.interpolates(wc.specimen),
         code=code_digest("retouch", script="retouch_templates"),
     log:
-        f"{RES}/logs/retouch_templates/{{specimen}}.log",
+        layout.log("retouch_templates/{specimen}"),
     benchmark:
-        f"{RES}/benchmarks/retouch_templates/{{specimen}}.tsv"
+        layout.benchmark("retouch_templates/{specimen}")
     threads: 1
     resources:
         mem_mb=mem_mb("templates"),
@@ -38,4 +38,4 @@ rule templates:
     """Target: paint-ready templates for every specimen (`snakemake --cores 2 templates`)."""
     localrule: True
     input:
-        expand(f"{RES}/{{specimen}}/retouch_templates", specimen=[sp for sp in SPECIMENS if sp not in TOMO]),
+        expand(layout.retouch_templates(), specimen=[sp for sp in SPECIMENS if sp not in TOMO]),

@@ -6,15 +6,15 @@ rule simulate:
     (its `scenario` key, passed through with the rest of the entry, picks demo, blockface,
     filled, tube or uneven)."""
     output:
-        run=directory(f"{RES}/simulated/{{sim}}"),
-        provenance=f"{RES}/simulated/{{sim}}.provenance.json",
+        run=directory(layout.simulated()),
+        provenance=layout.provenance(layout.simulated()),
     params:
         cfg=lambda wc: config["simulate"][wc.sim],
         code=code_digest("simulate", script="simulate"),
     log:
-        f"{RES}/logs/simulate/{{sim}}.log",
+        layout.log("simulate/{sim}"),
     benchmark:
-        f"{RES}/benchmarks/simulate/{{sim}}.tsv"
+        layout.benchmark("simulate/{sim}")
     threads: 1
     resources:
         mem_mb=mem_mb("simulate", "sim"),

@@ -8,21 +8,21 @@ rule suggest_retouch:
     wildcard_constraints:
         specimen=PHOTO_RE,  # tomographic inputs: tomo.smk
     input:
-        slices=f"{RES}/{{specimen}}/registered/slices",
-        transforms=f"{RES}/{{specimen}}/registered/transforms.tsv",
-        threshold=f"{RES}/{{specimen}}/threshold/threshold.json",
+        slices=rules.register.output.slices,
+        transforms=rules.register_plan.output.transforms,
+        threshold=rules.threshold.output.json,
     output:
-        masks=directory(f"{RES}/{{specimen}}/suggest"),
-        json=f"{RES}/{{specimen}}/suggest.json",
-        sheet=f"{RES}/{{specimen}}/suggest.png",
+        masks=directory(layout.suggested_masks()),
+        json=layout.suggest_json(),
+        sheet=layout.suggest_sheet(),
     params:
         volume=lambda wc: PARAMS[wc.specimen]["volume"],
         suggest=SUGGEST_PARAMS,
         code=code_digest("suggest", script="suggest"),
     log:
-        f"{RES}/logs/suggest/{{specimen}}.log",
+        layout.log("suggest/{specimen}"),
     benchmark:
-        f"{RES}/benchmarks/suggest/{{specimen}}.tsv"
+        layout.benchmark("suggest/{specimen}")
     threads: 1
     resources:
         mem_mb=mem_mb("suggest"),
@@ -35,4 +35,4 @@ rule suggest:
     """Target: suggested retouching for every photo specimen (`snakemake --cores 2 suggest`)."""
     localrule: True
     input:
-        expand(f"{RES}/{{specimen}}/suggest.json", specimen=[sp for sp in SPECIMENS if sp not in TOMO]),
+        expand(layout.suggest_json(), specimen=[sp for sp in SPECIMENS if sp not in TOMO]),

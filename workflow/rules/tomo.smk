@@ -12,11 +12,11 @@ rule tomo_volume:
     input:
         raw=raw_inputs,
     output:
-        zarr=directory(f"{RES}/{{specimen}}/volume/{{recon}}.ome.zarr"),
-        tif=f"{RES}/{{specimen}}/volume/{{recon}}.tif",
-        nrrd=f"{RES}/{{specimen}}/volume/{{recon}}.nrrd",
-        json=f"{RES}/{{specimen}}/volume/{{recon}}.json",
-        provenance=f"{RES}/{{specimen}}/volume/{{recon}}.provenance.json",
+        zarr=directory(layout.volume()),
+        tif=layout.volume_tif(),
+        nrrd=layout.volume_nrrd(),
+        json=layout.volume_json(),
+        provenance=layout.provenance(layout.volume()),
     params:
         raw_dir=lambda wc: SPECIMENS[wc.specimen]["raw_dir"],
         raw_digest=lambda wc: P.raw_digest(wc.specimen),
@@ -28,9 +28,9 @@ rule tomo_volume:
         dissection=lambda wc: P.dissection(wc.specimen, wc.recon),
         code=code_digest("tomo_volume", script="tomo_volume"),
     log:
-        f"{RES}/logs/tomo_volume/{{specimen}}/{{recon}}.log",
+        layout.log("tomo_volume/{specimen}/{recon}"),
     benchmark:
-        f"{RES}/benchmarks/tomo_volume/{{specimen}}/{{recon}}.tsv"
+        layout.benchmark("tomo_volume/{specimen}/{recon}")
     threads: 1
     resources:
         mem_mb=mem_mb("tomo_volume"),
@@ -44,22 +44,22 @@ rule tomo_video:
     wildcard_constraints:
         specimen=TOMO_RE,
     input:
-        tif=f"{RES}/{{specimen}}/volume/whole.tif",
+        tif=layout.volume_tif(recon="whole"),
     output:
         video=report(
-            f"{RES}/{{specimen}}/video/slices.mp4",
+            layout.slice_video(),
             caption="../report/slice_video.rst",
             category="2 Slices",
             subcategory="{specimen}",
         ),
-        provenance=f"{RES}/{{specimen}}/video/slices.provenance.json",
+        provenance=layout.provenance(layout.slice_video()),
     params:
         video=lambda wc: PARAMS[wc.specimen]["video"],
         code=code_digest("video", script="tomo_video"),
     log:
-        f"{RES}/logs/tomo_video/{{specimen}}.log",
+        layout.log("tomo_video/{specimen}"),
     benchmark:
-        f"{RES}/benchmarks/tomo_video/{{specimen}}.tsv"
+        layout.benchmark("tomo_video/{specimen}")
     threads: 1
     resources:
         mem_mb=mem_mb("tomo_video"),

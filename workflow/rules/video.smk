@@ -7,23 +7,23 @@ rule slice_video:
     wildcard_constraints:
         specimen=PHOTO_RE,  # tomographic inputs: tomo.smk
     input:
-        slices=f"{RES}/{{specimen}}/registered/slices",
-        transforms=f"{RES}/{{specimen}}/registered/transforms.tsv",
+        slices=rules.register.output.slices,
+        transforms=rules.register_plan.output.transforms,
     output:
         video=report(
-            f"{RES}/{{specimen}}/video/slices.mp4",
+            layout.slice_video(),
             caption="../report/slice_video.rst",
             category="2 Slices",
             subcategory="{specimen}",
         ),
-        provenance=f"{RES}/{{specimen}}/video/slices.provenance.json",
+        provenance=layout.provenance(layout.slice_video()),
     params:
         video=lambda wc: PARAMS[wc.specimen]["video"],
         code=code_digest("video", script="slice_video"),
     log:
-        f"{RES}/logs/slice_video/{{specimen}}.log",
+        layout.log("slice_video/{specimen}"),
     benchmark:
-        f"{RES}/benchmarks/slice_video/{{specimen}}.tsv"
+        layout.benchmark("slice_video/{specimen}")
     threads: 1
     resources:
         mem_mb=mem_mb("video"),
@@ -39,8 +39,8 @@ rule raw_video:
     input:
         raw=raw_inputs,
     output:
-        video=f"{RES}/{{specimen}}/video/raw.mp4",
-        provenance=f"{RES}/{{specimen}}/video/raw.provenance.json",
+        video=layout.raw_video(),
+        provenance=layout.provenance(layout.raw_video()),
     params:
         raw_dir=lambda wc: SPECIMENS[wc.specimen]["raw_dir"],
         raw_digest=lambda wc: P.raw_digest(wc.specimen),
@@ -48,9 +48,9 @@ rule raw_video:
         video=lambda wc: PARAMS[wc.specimen]["video"],
         code=code_digest("video", script="slice_video"),
     log:
-        f"{RES}/logs/raw_video/{{specimen}}.log",
+        layout.log("raw_video/{specimen}"),
     benchmark:
-        f"{RES}/benchmarks/raw_video/{{specimen}}.tsv"
+        layout.benchmark("raw_video/{specimen}")
     threads: 1
     resources:
         mem_mb=mem_mb("video"),

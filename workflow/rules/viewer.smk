@@ -14,18 +14,18 @@ rule objects:
     """All reconstructions of a specimen as named, coloured objects in one glTF (mm, the
     PLYs' frame)."""
     input:
-        meshes=lambda wc: [f"{RES}/{wc.specimen}/mesh/{r}.ply" for r in P.recons(wc.specimen)],
+        meshes=lambda wc: [layout.mesh(wc.specimen, r) for r in P.recons(wc.specimen)],
     output:
-        glb=f"{RES}/{{specimen}}/mesh/objects.glb",
-        provenance=f"{RES}/{{specimen}}/mesh/objects.provenance.json",
+        glb=layout.objects(),
+        provenance=layout.provenance(layout.objects()),
     params:
         recons=lambda wc: P.recons(wc.specimen),
         colours=lambda wc: P.specimen_colours(wc.specimen),
         code=code_digest("viewer", script="viewer"),
     log:
-        f"{RES}/logs/objects/{{specimen}}.log",
+        layout.log("objects/{specimen}"),
     benchmark:
-        f"{RES}/benchmarks/objects/{{specimen}}.tsv"
+        layout.benchmark("objects/{specimen}")
     threads: 1
     resources:
         mem_mb=mem_mb("objects"),
@@ -41,21 +41,21 @@ rule viewer_page:
         unpack(lambda wc: P.viewer_page_inputs(wc.specimen)),
     output:
         html=report(
-            f"{RES}/{{specimen}}/viewer.html",
+            layout.viewer_page(),
             caption="../report/viewer.rst",
             category="7 Viewer",
             labels={"page": "{specimen}"},
         ),
-        provenance=f"{RES}/{{specimen}}/viewer.provenance.json",
+        provenance=layout.provenance(layout.viewer_page()),
     params:
         viewer=config["viewer"],
         units=lambda wc: PARAMS[wc.specimen]["units"],
         assets=data_digest("viewer_page", "vendor"),
         code=code_digest("viewer", script="viewer"),
     log:
-        f"{RES}/logs/viewer/{{specimen}}.log",
+        layout.log("viewer/{specimen}"),
     benchmark:
-        f"{RES}/benchmarks/viewer/{{specimen}}.tsv"
+        layout.benchmark("viewer/{specimen}")
     threads: 1
     resources:
         mem_mb=mem_mb("viewer_page"),
@@ -70,21 +70,21 @@ rule assembly_viewer_page:
         unpack(lambda wc: P.assembly_viewer_inputs(wc.assembly)),
     output:
         html=report(
-            f"{RES}/assemblies/{{assembly}}/viewer.html",
+            layout.assembly_viewer_page(),
             caption="../report/viewer.rst",
             category="7 Viewer",
             labels={"page": "assembly {assembly}"},
         ),
-        provenance=f"{RES}/assemblies/{{assembly}}/viewer.provenance.json",
+        provenance=layout.provenance(layout.assembly_viewer_page()),
     params:
         viewer=config["viewer"],
         runs=lambda wc: P.assembly_viewer_runs(wc.assembly),
         assets=data_digest("viewer_page", "vendor"),
         code=code_digest("viewer", script="viewer"),
     log:
-        f"{RES}/logs/viewer/assembly_{{assembly}}.log",
+        layout.log("viewer/assembly_{assembly}"),
     benchmark:
-        f"{RES}/benchmarks/viewer/assembly_{{assembly}}.tsv"
+        layout.benchmark("viewer/assembly_{assembly}")
     threads: 1
     resources:
         mem_mb=2500,

@@ -12,14 +12,14 @@ rule volume_slab:
         specimen=PHOTO_RE,  # tomographic inputs: tomo.smk
         slab=r"\d{4}",
     input:
-        slices=f"{RES}/{{specimen}}/registered/slices",
-        transforms=f"{RES}/{{specimen}}/registered/transforms.tsv",
-        crop=f"{RES}/{{specimen}}/registered/crop.json",
+        slices=rules.register.output.slices,
+        transforms=rules.register_plan.output.transforms,
+        crop=rules.register.output.crop,
         masks=slab_mask_inputs,
         model=lambda wc: P.segment_model(wc.specimen),  # segment.method trained: the classifier
     output:
-        store=directory(f"{RES}/{{specimen}}/volume/slabs/{{recon}}/{{slab}}.zarr"),
-        provenance=f"{RES}/{{specimen}}/volume/slabs/{{recon}}/{{slab}}.provenance.json",
+        store=directory(layout.volume_slab()),
+        provenance=layout.provenance(layout.volume_slab()),
     params:
         positions=lambda wc: P.volume_slab_bounds(wc.specimen, wc.slab),
         volume=lambda wc: PARAMS[wc.specimen]["volume"],
@@ -30,9 +30,9 @@ rule volume_slab:
         segment=lambda wc: PARAMS[wc.specimen]["segment"],
         code=code_digest("volume", script="volume_slab"),
     log:
-        f"{RES}/logs/volume_slab/{{specimen}}/{{recon}}/{{slab}}.log",
+        layout.log("volume_slab/{specimen}/{recon}/{slab}"),
     benchmark:
-        f"{RES}/benchmarks/volume_slab/{{specimen}}/{{recon}}/{{slab}}.tsv"
+        layout.benchmark("volume_slab/{specimen}/{recon}/{slab}")
     threads: lambda wc: 2 if P.segment_model(wc.specimen) else 1  # trained: the prediction's threads
     resources:
         mem_mb=mem_mb("volume_slab"),
@@ -48,20 +48,20 @@ rule segment_train:
     wildcard_constraints:
         specimen=PHOTO_RE,
     input:
-        slices=f"{RES}/{{specimen}}/registered/slices",
-        transforms=f"{RES}/{{specimen}}/registered/transforms.tsv",
+        slices=rules.register.output.slices,
+        transforms=rules.register_plan.output.transforms,
         masks=lambda wc: P.mask_inputs(wc.specimen, "whole"),
     output:
-        model=f"{RES}/{{specimen}}/segment/model.joblib",
-        json=f"{RES}/{{specimen}}/segment/train.json",
+        model=layout.segment_model(),
+        json=layout.segment_training(),
     params:
         segment=lambda wc: PARAMS[wc.specimen]["segment"],
         mask_dir=lambda wc: str(P.mask_dir(wc.specimen)),
         code=code_digest("segment", script="segment_train"),
     log:
-        f"{RES}/logs/segment_train/{{specimen}}.log",
+        layout.log("segment_train/{specimen}"),
     benchmark:
-        f"{RES}/benchmarks/segment_train/{{specimen}}.tsv"
+        layout.benchmark("segment_train/{specimen}")
     threads: 2
     resources:
         mem_mb=mem_mb("segment_train"),
@@ -78,20 +78,20 @@ rule volume:
     input:
         slabs=volume_slab_stores,
     output:
-        zarr=directory(f"{RES}/{{specimen}}/volume/{{recon}}.ome.zarr"),
-        tif=f"{RES}/{{specimen}}/volume/{{recon}}.tif",
-        nrrd=f"{RES}/{{specimen}}/volume/{{recon}}.nrrd",
-        json=f"{RES}/{{specimen}}/volume/{{recon}}.json",
-        provenance=f"{RES}/{{specimen}}/volume/{{recon}}.provenance.json",
+        zarr=directory(layout.volume()),
+        tif=layout.volume_tif(),
+        nrrd=layout.volume_nrrd(),
+        json=layout.volume_json(),
+        provenance=layout.provenance(layout.volume()),
     params:
         volume=lambda wc: PARAMS[wc.specimen]["volume"],
         units=lambda wc: PARAMS[wc.specimen]["units"],
         dissection=lambda wc: P.dissection(wc.specimen, wc.recon),
         code=code_digest("volume", script="volume"),
     log:
-        f"{RES}/logs/volume/{{specimen}}/{{recon}}.log",
+        layout.log("volume/{specimen}/{recon}"),
     benchmark:
-        f"{RES}/benchmarks/volume/{{specimen}}/{{recon}}.tsv"
+        layout.benchmark("volume/{specimen}/{recon}")
     threads: 1
     resources:
         mem_mb=mem_mb("volume"),
@@ -104,31 +104,31 @@ rule threshold:
     """Isosurface threshold (explicit or automatic), histogram and contact sheet, from the
     OME-Zarr volume read a few slices at a time."""
     input:
-        zarr=f"{RES}/{{specimen}}/volume/whole.ome.zarr",
+        zarr=layout.volume(recon="whole"),
     output:
-        json=f"{RES}/{{specimen}}/threshold/threshold.json",
+        json=layout.threshold(),
         histogram=report(
-            f"{RES}/{{specimen}}/threshold/histogram.png",
+            layout.histogram(),
             caption="../report/histogram.rst",
             category="3 Threshold",
             subcategory="{specimen}",
         ),
         contact=report(
-            f"{RES}/{{specimen}}/threshold/contact_sheet.png",
+            layout.contact_sheet(),
             caption="../report/contact_sheet.rst",
             category="3 Threshold",
             subcategory="{specimen}",
         ),
-        provenance=f"{RES}/{{specimen}}/threshold/threshold.provenance.json",
+        provenance=layout.provenance(layout.threshold()),
     params:
         threshold=lambda wc: PARAMS[wc.specimen]["threshold"],
         qc=config["qc"],
-        qc_failed_dir=lambda wc: f"{RES}/{wc.specimen}/qc/failed/threshold",
+        qc_failed_dir=lambda wc: layout.qc_failed(wc.specimen, "threshold"),
         code=code_digest("volume", script="threshold"),
     log:
-        f"{RES}/logs/threshold/{{specimen}}.log",
+        layout.log("threshold/{specimen}"),
     benchmark:
-        f"{RES}/benchmarks/threshold/{{specimen}}.tsv"
+        layout.benchmark("threshold/{specimen}")
     threads: 1
     resources:
         mem_mb=mem_mb("threshold"),
