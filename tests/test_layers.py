@@ -21,7 +21,7 @@ SRC = Path(__file__).resolve().parents[1] / "src" / "grindstack"
 LAYERS = [
     ("files", {"io", "tomo", "omezarr"}),
     ("foundations", {"params", "geometry", "imaging", "framing", "palette", "pagetext", "qc", "provenance", "config",
-                     "interpolate"}),
+                     "interpolate", "layout"}),
     ("mesh files", {"meshio"}),
     ("stages", {"register", "video", "retouch", "segment", "volume", "tomo_volume", "pieces", "mesh", "assemble",
                 "simulate", "suggest"}),

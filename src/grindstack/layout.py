@@ -39,13 +39,16 @@ SP, RECON, SLAB, SIM, ASM = "{specimen}", "{recon}", "{slab}", "{sim}", "{assemb
 
 #: ``(pattern function, rule(s), what it holds)`` of every product, in the workflow's order
 PRODUCTS: list[tuple[Callable[..., str], str, str]] = []
+#: the arguments the table shows a product function with (``{fn name: kwargs}``)
+_SHOWN: dict[str, dict] = {}
 
 
 def _product(rule: str, holds: str, **shown):
     """Record a product function in :data:`PRODUCTS` (the docs' table shows it called with
     ``shown``, e.g. every format of a mesh)."""
     def register(fn):
-        PRODUCTS.append((lambda: fn(**shown), rule, holds))
+        PRODUCTS.append((fn, rule, holds))
+        _SHOWN[fn.__name__] = shown
         return fn
     return register
 
@@ -380,7 +383,7 @@ def qc_page() -> str:
 
 def products_table() -> str:
     """The Markdown table of every product (``docs/products.md``): pattern, rule, what it holds."""
-    rows = [f"| `{fn()}` | {rule} | {holds} |" for fn, rule, holds in PRODUCTS]
+    rows = [f"| `{fn(**_SHOWN[fn.__name__])}` | {rule} | {holds} |" for fn, rule, holds in PRODUCTS]
     return "\n".join([
         "# Products",
         "",

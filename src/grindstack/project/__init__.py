@@ -6,7 +6,9 @@ and the targets of ``rule all``.
 The Snakefile's ``common.smk`` builds one :class:`Project` and keeps only the wiring (input
 functions and wildcard constraints); everything here is plain Python, tested without
 Snakemake (``tests/test_project.py``). Paths are relative to the workflow folder, outputs under
-``results/``.
+``results/`` (from :mod:`grindstack.layout`). The package's modules: ``inputs`` (raw folders,
+fingerprints, masks, names), ``resources`` (sizes, memory and time models), ``checks`` (before
+any job); this ``__init__`` the :class:`Project` itself.
 
 Layer: the top of the package (beside the rule scripts): it may import any stage module.
 """
@@ -16,95 +18,33 @@ from __future__ import annotations
 import bisect
 import functools
 import hashlib
-import json
 import os
-import stat
 from pathlib import Path
 
 from grindstack import config as gcfg
 from grindstack import io as gio
 from grindstack import layout
-from grindstack.palette import object_colours, xray_colormap_lut
+from grindstack.palette import object_colours
 from grindstack.params import read_corrections, resolve_preset
-from grindstack.tomo import probe_tomo, source_files
+from grindstack.project.checks import ProjectChecks
+from grindstack.project.inputs import (
+    TIFF_SUFFIXES,
+    fingerprint,
+    list_masks,
+    list_raw_folder,
+    parse_part,
+    part_placement,
+)
+from grindstack.project.resources import ProjectResources
+from grindstack.tomo import source_files
 
-TIFF_SUFFIXES = (".tif", ".tiff")
-#: a dissection named like this would share file names with another reconstruction's outputs
-RESERVED_RECON_SUFFIXES = ("_removed", "_xray", "_turntable", "_side_by_side", "_stats", "_timing", "_poster")
-
-
-def parse_part(name: str) -> tuple[str, str]:
-    """An assembly part is ``specimen`` or ``specimen/dissection``: ``(specimen, recon)``."""
-    sp, _, recon = name.partition("/")
-    return sp, (recon or "whole")
-
-
-def part_placement(index: int, part: dict):
-    """An assembly part's placement: as configured, else ``identity`` for the first part (the
-    reference frame) and ``auto`` for the others."""
-    return part.get("placement", "identity" if index == 0 else "auto")
+__all__ = ["Project", "parse_part", "part_placement", "fingerprint", "list_raw_folder", "list_masks"]
 
 
-def fingerprint(path, chunk: int = 1 << 20) -> str:
-    """SHA-256 of a file's size, first and last MiB: cheap, and never equal for two
-    different photos of a grinding run (their pixels differ everywhere)."""
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        size = fh.seek(0, 2)
-        h.update(str(size).encode())
-        fh.seek(0)
-        h.update(fh.read(chunk))
-        fh.seek(max(chunk, size - chunk))
-        h.update(fh.read(chunk))
-    return h.hexdigest()
-
-
-def list_raw_folder(folder: Path, *, any_suffix: bool = False) -> tuple[tuple[str, int, int], ...]:
-    """``((path, bytes, mtime_ns), ...)`` of the image files of a raw folder (every file with
-    ``any_suffix``: a DICOM series) in name order (hidden and system files skipped; one
-    ``stat`` per file, so 15,000 photos cost a few ms)."""
-    out = []
-    with os.scandir(folder) as entries:
-        for e in entries:
-            name = e.name
-            if name.startswith(".") or name.lower() in gio.SYSTEM_FILES:
-                continue
-            if not any_suffix and os.path.splitext(name)[1].lower() not in gio.IMAGE_SUFFIXES:
-                continue
-            try:
-                st = e.stat()
-            except OSError:
-                continue
-            if stat.S_ISREG(st.st_mode):
-                out.append((os.path.join(str(folder), name), st.st_size, st.st_mtime_ns))
-    return tuple(sorted(out))
-
-
-MARKUP_FIX = ("has '<' or '>' in its name, which Snakemake reads as a path variable and a web page as "
-              "markup; rename it without '<' and '>'")
-
-
-def has_markup(name: str) -> bool:
-    """Whether a file or folder name holds ``<`` or ``>`` (:meth:`Project.check_names`)."""
-    return "<" in name or ">" in name
-
-
-def strip_markup(name: str) -> str:
-    """A name without its ``<`` and ``>`` (the rename a check error suggests)."""
-    return name.replace("<", "").replace(">", "")
-
-
-def list_masks(folder) -> list[str]:
-    """The retouch mask files of a folder (none if it does not exist), in name order."""
-    d = Path(folder)
-    if not d.is_dir():
-        return []
-    return sorted(str(p) for p in d.iterdir()
-                  if p.is_file() and not gio.is_hidden_or_system(p) and p.suffix.lower() in gio.MASK_SUFFIXES)
-
-
-class Project:
-    """The config and sheet of one run and everything derived from them.
+class Project(ProjectChecks, ProjectResources):
+    """The config and sheet of one run and everything derived from them (its sizes and
+    resource models in :class:`~grindstack.project.resources.ProjectResources`, its checks
+    before any job in :class:`~grindstack.project.checks.ProjectChecks`).
 
     Parameters
     ----------
@@ -209,141 +149,6 @@ class Project:
         except (gio.InputError, OSError, ValueError):
             return None
         return frozenset(n for n, c in corrections.items() if c.drop)
-
-    # ------------------------------------------------------------------ size and resources
-
-    def _specimen_shape(self, sp: str) -> tuple[int, int, int, int, int]:
-        """(slices, height, width, channels, bytes per sample) from the sheet and the first
-        photo's header: cheap, so a dry run on many specimens stays fast."""
-        sim = self.simulated_source(sp)
-        if sim is not None:
-            s = self.config["simulate"][sim]
-            n = s["n_slices"] if s.get("split", "pair") == "none" else (s["n_slices"] + 1) // 2
-            return n, s["height"], s["width"], 3, 1
-        if sp in self.tomo:
-            try:  # the header's claims are checked here too (a 60000x60000 DICOM, a corrupt TIFF)
-                n, h, w, b = probe_tomo(Path(self.specimens[sp]["raw_dir"]))
-            except gio.InputError as e:
-                raise gio.InputError(f"specimen {sp!r}: {e}") from None
-            return n, h, w, 1, b
-        files = self.raw_files(sp)
-        if not files:
-            return 1, 1000, 800, 3, 1  # the register job reports the empty folder
-        try:
-            info = gio.image_info(Path(files[0]))
-        except gio.InputError as e:
-            raise gio.InputError(f"specimen {sp!r}: {e}") from None
-        return self.raw_slice_count(sp), info.height, info.width, info.channels, 1 if info.dtype == "uint8" else 2
-
-    def n_slices(self, sp: str) -> int:
-        """Number of slices of a specimen."""
-        return self.specimen_shape(sp)[0]
-
-    def slice_mb(self, sp: str) -> float:
-        """Size of one raw photo in memory, MB."""
-        _, h, w, c, b = self.specimen_shape(sp)
-        return h * w * c * b / 1e6
-
-    def slice_mpx(self, sp: str) -> float:
-        """Pixels of one raw photo, millions."""
-        _, h, w, _, _ = self.specimen_shape(sp)
-        return h * w / 1e6
-
-    def volume_mb(self, sp: str) -> float:
-        """Size of the specimen's grey volume after the average-down, MB."""
-        n, h, w, _, b = self.specimen_shape(sp)
-        v = self.params[sp]["volume"]
-        return n * h * w * b / 1e6 / (v["xy_factor"] ** 2 * v["z_factor"])
-
-    def tomo_mb(self, sp: str) -> float:
-        """The volume of a tomographic input in MB (from its header), before average-down."""
-        n, h, w, _, b = self.specimen_shape(sp)
-        return n * h * w * b / 1e6
-
-    def assembly_volume_mb(self, asm: str) -> float:
-        """Sum of the volumes of an assembly's parts, MB."""
-        return sum(self.volume_mb(parse_part(p["part"])[0]) for p in self.config["assemblies"][asm]["parts"])
-
-    def slab_slices(self, sp: str, slab: str | None) -> int:
-        """Slices a job of ``sp`` works on: its slab's (the last one may be shorter), or the
-        whole stack's for a specimen-wide job (``slab`` None)."""
-        return self.n_slices(sp) if slab is None else len(self.slab_positions(sp, slab))
-
-    def slab_volume_mb(self, sp: str, slab: str | None = None) -> float:
-        """The grey volume of one slab (or of the whole specimen) after the average-down, MB."""
-        return self.volume_mb(sp) * self.slab_slices(sp, slab) / max(1, self.n_slices(sp))
-
-    def mem_mb(self, rule: str, name: str, slab: str | None = None) -> int:
-        """Memory (MB) the job of ``rule`` for specimen or assembly ``name`` (and ``slab``, for
-        the slab jobs) needs: a model of what the stage holds at once (photos in flight, a
-        slab of the volume and its float copies, the mesh), so a cluster run asks for what the
-        data need. The slab jobs and the jobs that stream the volume slab by slab are bounded
-        by the slab, not by the specimen."""
-        if rule == "simulate":
-            s = self.config["simulate"][name]
-            return 600 + int(s["n_slices"] * s["height"] * s["width"] * 2 / 1e6)
-        if rule == "assemble":  # the joined field: float32 of both halves (x 4 per uint8 voxel), meshed
-            return int(3000 + 12 * self.assembly_volume_mb(name))
-        if rule == "assembly_xray":
-            return int(600 + 8 * self.assembly_volume_mb(name))
-        if rule in ("tomo_volume", "tomo_video"):  # the whole volume in its type, and float copies
-            return int(500 + 12 * self.tomo_mb(name) if rule == "tomo_volume" else 400 + 2 * self.tomo_mb(name))
-        return int(self._photo_mem_models(name, slab)[rule])
-
-    def _photo_mem_models(self, sp: str, slab: str | None) -> dict[str, float]:
-        """:meth:`mem_mb` of the photo specimens' rules (MB), from one photo's size, the
-        slab's volume and the specimen's volume."""
-        slice_mb, volume_mb = self.slice_mb(sp), self.volume_mb(sp)
-        slab_mb = self.slab_volume_mb(sp, slab)
-        f = int(self.params[sp]["mesh"]["downsample"])
-        largest_slab_mb = max(self.slab_volume_mb(sp, s) for s in self.slabs(sp))
-        # segment.method trained: the features (87 float32 a pixel, ~116 MB a MB of RGB photo) of the
-        # slices a prediction needs (itself and 4 neighbours) plus a batch of 200,000 pixels'
-        trained = 600 * slice_mb + 200 if self.params[sp]["segment"]["method"] == "trained" else 0
-        return {
-            # photos in flight (one per thread, with their grey float copies) and the datum
-            "register_datum": 500 + 40 * slice_mb,
-            "register_fit": 500 + 40 * slice_mb,
-            # every slice's coarse footprint (0.45 MB for a 3000x2400 photo: measured 720 MiB at 600 slices)
-            "register_plan": 500 + 4 * slice_mb + self.n_slices(sp) * slice_mb / 40,
-            "register_warp": 500 + 20 * slice_mb,
-            "register": 500 + 4 * slice_mb,
-            "video": 400 + 10 * slice_mb,
-            "templates": 400 + 10 * slice_mb,
-            # suggest: the whole grey stack in float32 and its working copies (labels, filters):
-            # ~32 bytes a voxel measured at the peak (tracemalloc), whatever the photos' depth
-            "suggest": 500 + 40 * self.n_slices(sp) * self.slice_mpx(sp),
-            # the slab's planes and their stack, plus photos in flight
-            "volume_slab": 500 + 3 * slab_mb + 20 * slice_mb + trained,
-            # the features of every slice it reads (the stroked ones and their neighbours ±2)
-            "segment_train": 500 + 120 * slice_mb * min(self.n_slices(sp), 15),
-            # streamed from the slab stores into the OME-Zarr, its levels and the exports
-            "volume": 600 + 4 * largest_slab_mb,
-            "threshold": 700 + 3 * largest_slab_mb,
-            # the volume is read in slabs of mesh.SLAB_VOXELS (16 M voxels; f^3 times that through the
-            # average-down), the mesh is held whole: ~130 bytes a face, a surface that grows as the
-            # volume over f^2 (measured: 480 MiB for a 1.1 GB volume with 1.1 M faces)
-            "mesh": 800 + 16 * (f ** 3 + 4) + 3 * volume_mb / f ** 2,
-            "xray": 600 + 8 * volume_mb,
-            "objects": 1000 + 200 * len(self.recons(sp)),
-            "viewer_page": 1500 + 4 * slice_mb,
-        }
-
-    def runtime_min(self, rule: str, name: str, slab: str | None = None) -> int:
-        """Wall time (minutes) to ask the cluster for, from the number of slices of the job
-        (its slab's, for the slab jobs) and the photo size (rates measured on 1000x800 photos,
-        2.4 MB, with a safety margin)."""
-        if rule == "simulate":
-            return 5 + self.config["simulate"][name]["n_slices"] // 20
-        if rule in ("tomo_volume", "tomo_video"):
-            return 5 + int(self.tomo_mb(name) // (200 if rule == "tomo_volume" else 500))
-        # photos (of 2.4 MB) per minute
-        per_minute = {"register_datum": 60, "register_fit": 60, "register_plan": 600, "register_warp": 60,
-                      "register": 600, "video": 100, "templates": 60, "suggest": 60, "volume_slab": 60, "volume": 300,
-                      "threshold": 300, "mesh": 50, "xray": 50, "viewer_page": 100, "segment_train": 10}
-        base = {"mesh": 10, "xray": 10, "viewer_page": 10}.get(rule, 5)
-        photos = self.slab_slices(name, slab) * max(1.0, self.slice_mb(name) / 2.4)
-        return base + int(photos // per_minute[rule])
 
     # ------------------------------------------------------------------ slabs
 
@@ -623,218 +428,3 @@ class Project:
         return [{"specimen": part["specimen"], "slices_dir": part["slices_dir"],
                  "transforms_tsv": part["transforms_tsv"], **self.params[part["specimen"]]["units"]}
                 for part in self.assembly_parts(asm)]
-
-    # ------------------------------------------------------------------ checks before any job
-
-    def check(self) -> None:
-        """Every check that needs more than the schemas, before any job runs; the first
-        problem raises :class:`~grindstack.io.InputError` naming the file and the fix."""
-        self.check_outside_outputs()
-        self.check_raw_dirs()
-        self.check_names()
-        for sp in self.tomo:
-            self.check_tomo(sp)
-        self.check_dissections()
-        self.check_assemblies()
-        self.check_xray_colormap()
-
-    def input_folders(self) -> list[tuple[str, Path]]:
-        """``(where, folder)`` of every user input folder: each raw_dir (the simulator's own
-        outputs left out), the retouch folder and each specimen's masks, each dissection's mask_dir."""
-        sheet = self.config["specimens"]
-        out = [(f"{sheet}: specimen {sp!r}: raw_dir", Path(row["raw_dir"])) for sp, row in self.specimens.items()
-               if self.simulated_source(sp) is None]
-        out.append(("config: retouch.dir", Path(self.config["retouch"]["dir"])))
-        out += [(f"config: retouch.dir: the masks of specimen {sp!r}", self.mask_dir(sp)) for sp in self.specimens]
-        out += [(f"config: dissections: {sp}: {name}: mask_dir", Path(d["mask_dir"]))
-                for sp, ds in self.config["dissections"].items() for name, d in ds.items() if d.get("mask_dir")]
-        return out
-
-    def check_outside_outputs(self) -> None:
-        """No input folder is, or lies inside, the workflow's outputs (``results/``) or
-        Snakemake's own folder (``.snakemake/``): Snakemake deletes an output folder before the
-        job that makes it, so the inputs would be gone (and the job fail)."""
-        roots = [(Path(layout.RES).resolve(), f"{layout.RES}/, the workflow's outputs"),
-                 (Path(".snakemake").resolve(), ".snakemake/, Snakemake's own folder")]
-        for where, folder in self.input_folders():
-            full = folder.resolve()
-            for root, what in roots:
-                if full == root or root in full.parents:
-                    raise gio.InputError(
-                        f"{where} {str(folder)!r} lies inside {what} (Snakemake deletes and rewrites what is "
-                        f"there); copy those files to a folder outside {root.name}/ and point the path there")
-
-    def check_raw_dirs(self) -> None:
-        """Each raw_dir exists and holds at least 2 slices (or is a multi-page TIFF)."""
-        for sp, row in self.specimens.items():
-            if self.simulated_source(sp) is not None or sp in self.tomo:
-                continue  # tomographic inputs: read and checked by tomo_volume, and check_tomo
-            d = Path(row["raw_dir"])
-            where = f"{self.config['specimens']}: specimen {sp!r}: raw_dir {str(d)!r}"
-            if d.is_file() and d.suffix.lower() not in TIFF_SUFFIXES:
-                raise gio.InputError(
-                    f"{where} is a single {d.suffix or 'extension-less'} file; give the folder of the photos "
-                    "(one image per slice) or a multi-page TIFF in the raw_dir column")
-            if not d.is_file() and not d.is_dir():
-                raise gio.InputError(f"{where} does not exist; fix the raw_dir column "
-                                     "(paths are relative to the workflow folder)")
-            n = self.raw_slice_count(sp)
-            if n < 2:
-                what = ("holds no slice images (BMP, PNG, JPEG or TIFF)" if n == 0
-                        else f"has 1 slice ({self.raw_files(sp)[0]})")
-                raise gio.InputError(f"{where} {what}; a stack needs at least 2 slices: add the photos "
-                                     "or fix the raw_dir column")
-
-    def check_names(self) -> None:
-        """No ``<`` or ``>`` in a raw_dir, photo or mask name: Snakemake reads ``<word>`` in a
-        path as a path variable (it stops the plan with ``UndefinedPathvarException``) and a
-        page that shows the name would read it as markup."""
-        for sp, row in self.specimens.items():
-            if self.simulated_source(sp) is not None:
-                continue
-            where = f"{self.config['specimens']}: specimen {sp!r}"
-            if has_markup(row["raw_dir"]):
-                raise gio.InputError(f"{where}: raw_dir {row['raw_dir']!r} {MARKUP_FIX}")
-            photos = self.raw_files(sp) if Path(row["raw_dir"]).exists() else ()
-            folders = {folder for recon in self.recons(sp) for folder, _ in self.mask_folders(sp, recon)}
-            for folder in sorted(folders):
-                if has_markup(str(folder)):
-                    raise gio.InputError(f"{where}: mask folder {str(folder)!r} {MARKUP_FIX}")
-            named = [("photo", p) for p in photos]
-            named += [("retouch mask", p) for folder in sorted(folders) for p in list_masks(folder)]
-            for what, path in named:
-                if has_markup(Path(path).name):
-                    raise gio.InputError(f"{where}: {what} {path!r} {MARKUP_FIX} "
-                                         f"(e.g. {strip_markup(Path(path).name)!r})")
-
-    def check_tomo(self, sp: str) -> None:
-        """A tomographic input is one aligned volume: no registration method, no masks."""
-        where = f"{self.config['specimens']}: specimen {sp!r}"
-        kind = self.tomo[sp]["kind"]
-        method = self.params[sp]["register"]["method"]
-        if method not in gcfg.TOMO_REGISTER_METHODS:
-            raise gio.InputError(f"{where}: register_method {method!r} is not available for a {kind} input, which "
-                                 "is one aligned volume; empty the register_method cell (or set it to none)")
-        mask_dirs = [self.mask_dir(sp)] + [Path(d["mask_dir"]) for d in self.config["dissections"].get(sp, {}).values()
-                                           if d.get("mask_dir")]
-        for folder in mask_dirs:
-            if list_masks(folder):
-                raise gio.InputError(f"{where}: {folder} holds retouch masks, which are not supported for a {kind} "
-                                     "input yet; move them away (dissections with slices and roi work)")
-
-    def check_dissections(self) -> None:
-        """Every dissection belongs to a specimen of the sheet, its mask_dir exists, and it has one
-        where it interpolates."""
-        for sp, dissections in self.config["dissections"].items():
-            if sp not in self.specimens:
-                raise gio.InputError(f"config: dissections: specimen {sp!r} is not in {self.config['specimens']}")
-            for name, d in dissections.items():
-                if d.get("mask_dir") and not Path(d["mask_dir"]).is_dir():
-                    what = "is a file, not a folder" if Path(d["mask_dir"]).exists() else "does not exist"
-                    raise gio.InputError(
-                        f"config: dissections: {sp}: {name}: mask_dir {d['mask_dir']!r} {what} (the dissection would "
-                        "equal the whole specimen); create the folder with its masks, fix the path (relative to the "
-                        "workflow folder) or remove the mask_dir key")
-                if d.get("interpolate") and not d.get("mask_dir"):
-                    raise gio.InputError(
-                        f"config: dissections: {sp}: {name}: interpolate: true but no mask_dir (what it interpolates "
-                        "are the dissection's own masks; the specimen's follow retouch.interpolate); add the "
-                        "mask_dir of its key masks or remove the interpolate key")
-                if name.lower() in ("whole", "objects") or name.lower().endswith(RESERVED_RECON_SUFFIXES):
-                    raise gio.InputError(
-                        f"config: dissections: {sp}: {name!r} would share file names with the outputs of another "
-                        f"reconstruction (whole, objects.glb, <name>_removed.ply, <name>_xray.mp4, ...); rename it")
-
-    def check_xray_colormap(self) -> None:
-        """``render.xray_colormap`` is grey or a colormap matplotlib knows."""
-        if str(self.config["render"]["xray_colormap"]).lower() not in ("grey", "gray"):
-            try:
-                xray_colormap_lut(self.config["render"]["xray_colormap"])
-            except gio.InputError as e:
-                raise gio.InputError(f"config: {e}") from None
-
-    def check_assemblies(self) -> None:
-        """Each assembly names known parts, each once, and joins different grinding runs."""
-        for asm, a in self.config["assemblies"].items():
-            where = f"config: assemblies: {asm}"
-            names = [p["part"] for p in a["parts"]]
-            for i, p, sp, recon in self.assembly_part_specs(asm):
-                if sp in self.tomo:
-                    raise gio.InputError(
-                        f"{where}: part {p['part']!r} is a tomographic input ({self.tomo[sp]['kind']}); assemblies "
-                        "join ground part and counterpart photographs: remove it from the assembly")
-                if sp not in self.specimens or recon not in self.recons(sp):
-                    raise gio.InputError(
-                        f"{where}: part {p['part']!r} is neither a specimen of {self.config['specimens']} "
-                        f"nor a dissection of one; known: {', '.join(self.specimens)}")
-                # an assembly joins different grinding runs: a part matched to itself gives a
-                # confident, meaningless placement
-                if p["part"] in names[:i]:
-                    raise gio.InputError(
-                        f"{where}: part {p['part']!r} is listed twice; an assembly joins different "
-                        "specimens (part and counterpart): name the counterpart's own specimen")
-            self._check_distinct_runs(asm, a)
-
-    def _check_distinct_runs(self, asm: str, a: dict) -> None:
-        where = f"config: assemblies: {asm}"
-        names = [p["part"] for p in a["parts"]]
-        sps = [parse_part(n)[0] for n in names]
-        for i, p in enumerate(a["parts"][1:], start=1):
-            if part_placement(i, p) == "auto" and sps[i] == sps[0]:
-                raise gio.InputError(
-                    f"{where}: part {names[i]!r} would be placed automatically against {names[0]!r}, a "
-                    f"reconstruction of the same specimen {sps[0]!r}: its faces are the same photos; name the "
-                    "counterpart's own specimen (or give a manual placement)")
-        distinct = list(dict.fromkeys(sps))
-        for i, x in enumerate(distinct):
-            for y in distinct[i + 1:]:
-                why = self.same_photos(x, y)
-                if why:
-                    raise gio.InputError(
-                        f"{where}: specimens {x!r} and {y!r} are the same grinding run: {why}; fix the raw_dir "
-                        f"column of {self.config['specimens']} so each part has its own photos")
-
-    def raw_identity(self, sp: str) -> tuple:
-        """A cheap identity of a specimen's raw photos: for a simulated run the simulate entry
-        (its config) and the half; otherwise the sorted file sizes and the fingerprints of the
-        first and last photo."""
-        sim = self.simulated_source(sp)
-        if sim is not None:
-            half = Path(self.specimens[sp]["raw_dir"]).parts[3:]
-            return ("simulated", json.dumps(self.config["simulate"][sim], sort_keys=True), half)
-        listing = self.raw_listing(sp)
-        if not listing:
-            return ("empty", str(Path(self.specimens[sp]["raw_dir"]).resolve()))
-        return ("photos", tuple(sorted(size for _, size, _ in listing)), fingerprint(listing[0][0]),
-                fingerprint(listing[-1][0]))
-
-    def recorded_photo_checksums(self, sp: str) -> set[str] | None:
-        """{sha256} of the raw photos in the specimen's registration provenance, when that
-        record matches the photos now (same paths and sizes); else None."""
-        prov = Path(layout.registration_provenance(sp))
-        if self.simulated_source(sp) is not None or not prov.is_file():
-            return None
-        try:
-            rec = json.loads(prov.read_text(encoding="utf-8"))
-            inputs = [i for i in rec["inputs"] if not Path(i["path"]).parts[:2] == ("config", "registration")]
-            recorded = sorted((i["path"], int(i["bytes"])) for i in inputs)
-        except (OSError, ValueError, KeyError, TypeError):
-            return None
-        if recorded != sorted((p, size) for p, size, _ in self.raw_listing(sp)):
-            return None
-        return {i["sha256"] for i in inputs}
-
-    def same_photos(self, a: str, b: str) -> str | None:
-        """Why the raw photos of specimens ``a`` and ``b`` are the same, or None."""
-        da, db = Path(self.specimens[a]["raw_dir"]), Path(self.specimens[b]["raw_dir"])
-        if da.resolve() == db.resolve():
-            return f"both have raw_dir {str(da)!r}"
-        if self.raw_identity(a) == self.raw_identity(b):
-            return (f"their raw photos are copies of each other ({str(da)!r} and {str(db)!r}: same sizes, "
-                    "same first and last photo)")
-        ra, rb = self.recorded_photo_checksums(a), self.recorded_photo_checksums(b)
-        if ra and rb and len(ra & rb) * 2 > min(len(ra), len(rb)):
-            pa, pb = (layout.registration_provenance(x) for x in (a, b))
-            return (f"{len(ra & rb)} of their photos have the same SHA-256 in {pa} and {pb} (if you have "
-                    "replaced the photos since, delete those two provenance files)")
-        return None
