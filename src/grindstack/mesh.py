@@ -1805,16 +1805,16 @@ def _write_side_files(removed_verts, removed_faces, removed_ply: Path | None, qc
         clear_failure_evidence(qc_failed_dir)
 
 
-def _write_stats(stats: dict, stats_json: Path, timing_json: Path | None, volume_tif: Path, threshold_json: Path):
+def _write_stats(stats: dict, stats_json: Path, timing_json: Path | None, volume_path: Path, threshold_json: Path):
     """The stats JSON (without the timings, byte-identical run to run) and the timing JSON
-    (the key ``volume_tif`` names the volume read, a TIFF or an OME-Zarr folder)."""
-    stats["volume_tif"] = str(volume_tif)
+    (the key ``volume_path`` names the volume read, a TIFF or an OME-Zarr folder)."""
+    stats["volume_path"] = str(volume_path)
     stats["threshold_json"] = str(threshold_json)
     stats["units"] = {"ply_stl_obj": "mm", "glb": "m (mm vertex data, node scale 0.001, z-up rotated to glTF +Y)"}
     timings = stats.pop("timings_s")
     write_json(stats_json, stats)
     if timing_json is not None:
-        write_json(timing_json, {"volume_tif": str(volume_tif), "timings_s": timings})
+        write_json(timing_json, {"volume_path": str(volume_path), "timings_s": timings})
     stats["timings_s"] = timings
 
 

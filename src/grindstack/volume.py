@@ -1254,7 +1254,7 @@ def open_threshold_volume(path: Path) -> tuple[object, tuple[float, float, float
 
 
 def choose_threshold(
-    volume_tif: Path,
+    volume_path: Path,
     out_json: Path,
     histogram_png: Path,
     contact_png: Path,
@@ -1269,7 +1269,7 @@ def choose_threshold(
 
     Parameters
     ----------
-    volume_tif : Path
+    volume_path : Path
         The volume of :func:`build_volume`: its ``<recon>.ome.zarr`` (read a few slices at a
         time, level 0) or its TIFF (read whole); see :func:`open_threshold_volume`.
     out_json, histogram_png, contact_png : Path
@@ -1290,20 +1290,20 @@ def choose_threshold(
     """
     params = ThresholdParams() if params is None else params
     log = log or _LOG
-    vol, spacing, window, units = open_threshold_volume(Path(volume_tif))
+    vol, spacing, window, units = open_threshold_volume(Path(volume_path))
     stats = volume_stats(vol)
     lo, hi = stats.grey_range
     sample = stats.sample
-    t, used = pick_threshold(sample, (lo, hi), params, volume_tif)
+    t, used = pick_threshold(sample, (lo, hi), params, volume_path)
     counts, edges, x0, x1, frac = histogram_and_above(vol, t, stats)
     excess = fossil_mode_excess(sample, t)
     in_units = f" {units}" if units else ""
     plot_histogram_counts(counts, edges, (x0, x1), t, histogram_png, sampled=stats.hist_step > 1,
-                          title=f"{Path(volume_tif).name}: threshold {t:.4g}{in_units} ({used})", units=units)
+                          title=f"{Path(volume_path).name}: threshold {t:.4g}{in_units} ({used})", units=units)
     plot_contact_sheet(vol, t, contact_png, n_slices=params.contact_sheet_slices, spacing_um_zyx=spacing,
                        window=window, units=units, grey_max=hi)
     log.info("threshold %s: %.4g%s (%s), grey range [%s, %s], %.2f %% of voxels above, fossil mode %.3g x the "
-             "main mode's tail", volume_tif, t, in_units, used, lo, hi, 100 * frac, excess)
+             "main mode's tail", volume_path, t, in_units, used, lo, hi, 100 * frac, excess)
     checks = threshold_checks(frac, excess, threshold=t, automatic=used != "value",
                               figures={"histogram": str(histogram_png), "contact_sheet": str(contact_png)})
     qc = gate(checks, specimen=specimen or Path(out_json).parent.parent.name, strict=qc_strict, log=log,

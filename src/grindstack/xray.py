@@ -722,7 +722,7 @@ def _placement_records(placement_json: Path, part_names, n_volumes: int, n_thres
 
 
 def xray_video(
-    volume_tif: Path,
+    volume_path: Path,
     out_mp4: Path,
     out_poster: Path,
     *,
@@ -763,15 +763,15 @@ def xray_video(
     t0 = time.perf_counter()
     mode, g, lut, angles = _display_settings(mode, gamma, colormap, frames, direction)
     thr = _threshold_of(threshold, threshold_json)
-    vol, spacing, origin = read_xray_volume(Path(volume_tif), volume_json, log=log)
-    log.info("X-ray of %s: shape %s, spacing %s µm, mode %s%s", volume_tif, vol.shape, spacing, mode,
+    vol, spacing, origin = read_xray_volume(Path(volume_path), volume_json, log=log)
+    log.info("X-ray of %s: shape %s, spacing %s µm, mode %s%s", volume_path, vol.shape, spacing, mode,
              f", threshold {thr:g}" if mode == "fossil" and thr is not None else "")
     verts = read_ply(Path(mesh_ply))[0] if mesh_ply is not None and mode == "fossil" else None
     centre, radius = bounding_sphere(verts) if verts is not None else (None, None)  # the turntable's framing
     resolution = resolution or (max_size, max_size)
     part = XrayPart(vol, spacing, origin_mm=origin, threshold=thr,
                     keep_points_mm=verts if mode == "fossil" else None, keep_radius_vox=keep_radius_vox,
-                    name=str(volume_tif))
+                    name=str(volume_path))
     proj = XrayProjector(parts=[part], mode=mode, resolution=resolution, centre_mm=centre, radius_mm=radius,
                          axis=str(axis).lower(), elevation_deg=elevation_deg, direction=direction, log=log)
     del vol, part
