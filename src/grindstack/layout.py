@@ -21,7 +21,7 @@ import sys
 from collections.abc import Callable
 
 __all__ = [
-    "RES", "PRODUCTS", "specimen_dir", "log", "benchmark", "provenance", "qc_failed",
+    "RES", "PRODUCTS", "log", "benchmark", "provenance", "qc_failed",
     "simulated", "registration_datum", "slab_fit", "registration_plan", "transforms", "drift_plot", "residual_plot",
     "registered_slab", "slab_warp", "registered_slices", "crop", "registration_provenance",
     "slice_video", "raw_video", "volume_slab", "segment_model", "segment_training", "volume", "volume_tif",
@@ -51,11 +51,6 @@ def _product(rule: str, holds: str, **shown):
         _SHOWN[fn.__name__] = shown
         return fn
     return register
-
-
-def specimen_dir(sp: str = SP) -> str:
-    """A specimen's folder of results."""
-    return f"{RES}/{sp}"
 
 
 def _assembly_dir(asm: str) -> str:

@@ -5,6 +5,7 @@ crop.json, registered/slices (hard links to the slabs' PNGs) and the provenance
 import json
 from pathlib import Path
 
+from grindstack import layout
 from grindstack.io import discover_slices
 from grindstack.params import RegisterParams
 from grindstack.provenance import write_provenance
@@ -48,5 +49,5 @@ with rule_run(snakemake, "register") as log:
                 "method_used": crop["method"], "method_choice": crop["method_choice"]},
         # the datum document first: `--forcerun` of it (what `python -m grindstack verify` prints when a
         # photo changed) reruns every registration job that read the photos, and what follows
-        outputs=[str(Path(inp.plan).with_name("datum.json")), inp.transforms, out.crop],
+        outputs=[layout.registration_datum(snakemake.wildcards.specimen), inp.transforms, out.crop],
     )
