@@ -14,6 +14,7 @@ import shlex
 import sys
 from pathlib import Path
 
+from grindstack import layout
 from grindstack.provenance import verify_provenance
 
 
@@ -47,7 +48,7 @@ def main(argv=None) -> int:
     sub = ap.add_subparsers(dest="command", required=True)
     v = sub.add_parser("verify", help="compare the recorded SHA-256 of every input with the files now")
     v.add_argument("--directory", "-d", default=".", help="the workflow folder (default: the current one)")
-    v.add_argument("--results", default="results", help="results folder, relative to --directory")
+    v.add_argument("--results", default=layout.RES, help="results folder, relative to --directory")
     args = ap.parse_args(argv)
     return _verify(args)
 
