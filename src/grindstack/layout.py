@@ -378,7 +378,8 @@ def qc_page() -> str:
 
 def products_table() -> str:
     """The Markdown table of every product (``docs/products.md``): pattern, rule, what it holds."""
-    rows = [f"| `{fn(**_SHOWN[fn.__name__])}` | {rule} | {holds} |" for fn, rule, holds in PRODUCTS]
+    rows = [f"| `{fn(**_SHOWN[fn.__name__])}` | {rule} | {holds.replace('|', chr(92) + '|')} |"
+            for fn, rule, holds in PRODUCTS]
     return "\n".join([
         "# Products",
         "",
