@@ -378,8 +378,10 @@ def qc_page() -> str:
 
 def products_table() -> str:
     """The Markdown table of every product (``docs/products.md``): pattern, rule, what it holds."""
-    rows = [f"| `{fn(**_SHOWN[fn.__name__])}` | {rule} | {holds.replace('|', chr(92) + '|')} |"
-            for fn, rule, holds in PRODUCTS]
+    rows = []
+    for fn, rule, holds in PRODUCTS:
+        cell = holds.replace("|", "\\|")  # a '|' would end the table's cell
+        rows.append(f"| `{fn(**_SHOWN[fn.__name__])}` | {rule} | {cell} |")
     return "\n".join([
         "# Products",
         "",
