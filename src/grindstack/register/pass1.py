@@ -43,6 +43,9 @@ def _toward_datum(i: int, datum: int, active: set[int]) -> int | None:
     return None
 
 
+# ============================================================================ phase 1: the datum
+
+
 def _open_stack(slices: list[SliceFile], datum: int, corrections_tsv: Path | None) -> tuple[_Stack, np.ndarray]:
     """Read the corrections and the datum photo (a dropped datum is an :class:`InputError`):
     the stack and the datum photo."""
@@ -126,6 +129,9 @@ def register_datum(slices: list[SliceFile], *, params: RegisterParams, correctio
         "corrections_tsv": stack.corrections_tsv, "dropped": sorted(stack.dropped),
         "method": method, "choice": choice, "datum_fit": None if datum_fit is None else asdict(datum_fit),
         "photographic": is_photographic(datum_img)})
+
+
+# ============================================================================ phase 2: pass 1 by slab
 
 
 def _fit_slice(stack: _Stack, corner: str, i: int):

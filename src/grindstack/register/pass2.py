@@ -42,6 +42,9 @@ _log = logging.getLogger("grindstack.register")  # the whole stage logs as one
 PNG_ATTRIBUTES = {"png:compressionLevel": 0, "png:filter": 8}  # filter 8 = NONE
 
 
+# ============================================================================ phase 4: pass 2 by slab
+
+
 def _warp_and_write(stack: _Stack, final: dict[int, Rigid], box, slices_dir: Path, i: int):
     """Pass 2 for slice ``i``: warp its photo into the crop, write the PNG; return the
     photo's digest and a grey average-down (``SHIFT_FACTOR``) of the registered slice
@@ -110,6 +113,9 @@ def register_warp(slices: list[SliceFile], positions: range, plan: dict, out_dir
     log.info("pass 2: %d slices at positions %d-%d into %s", len(inside), positions.start, positions.stop - 1,
              out_dir)
     return _warp_document(inside, written, box, positions)
+
+
+# ============================================================================ phase 5: checks and records
 
 
 def neighbour_correlation(prev_small: np.ndarray, small: np.ndarray) -> float:
