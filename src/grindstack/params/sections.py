@@ -1,77 +1,26 @@
-"""The parameters of each stage as frozen dataclasses, built once from the validated config.
+"""The parameters of each config section as frozen dataclasses, their defaults the schema's.
 
-The JSON schema (``workflow/schemas/config.schema.yaml``) is the one source of the defaults and
-of the allowed values; :func:`grindstack.config.specimen_params` merges the config with the
-sheet's per-specimen overrides into plain dicts (what Snakemake compares to decide a rerun), and
-each stage turns its dict into one of these objects with :meth:`StageParams.from_dict` and
-passes it whole. A key the dataclass does not know, or a missing one, is an error there, so the
-schema and the code cannot drift apart silently. The registration's manual corrections file
-(:func:`read_corrections`) is read here too: planning reads its drops (a volume slab's masks)
-without the registration module.
-
-This module is at the bottom of the package: it imports nothing from grindstack but ``io``.
+Each class body declares the section's keys (name and type, no value); :func:`grindstack.params.
+schema.from_schema` fills in the defaults from ``workflow/schemas/config.schema.yaml``.
 """
 
 from __future__ import annotations
 
-import csv
 import dataclasses
-import math
-from pathlib import Path
-from typing import Any, ClassVar, Self
+from typing import ClassVar
 
 from grindstack.io import InputError
+from grindstack.params.schema import StageParams, from_schema
 
-__all__ = ["Correction", "MeshParams", "RegisterParams", "RenderParams", "SegmentParams", "SuggestParams",
-           "ThresholdParams", "VolumeParams", "read_corrections", "resolve_preset"]
-
-
-@dataclasses.dataclass(frozen=True)
-class StageParams:
-    """Base of the stage parameter classes: construction from and back to a plain dict."""
-
-    #: the config section these parameters come from (for error messages)
-    section: ClassVar[str] = ""
-
-    @classmethod
-    def from_dict(cls, values: dict[str, Any]) -> Self:
-        """Build the parameters from a stage's config dict.
-
-        Parameters
-        ----------
-        values : dict
-            The stage's section of :func:`grindstack.config.specimen_params` (schema defaults
-            filled in).
-
-        Raises
-        ------
-        InputError
-            A key that this stage does not know, or one it needs that is missing.
-        """
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(values) - names)
-        if unknown:
-            raise InputError(
-                f"config section '{cls.section}' has unknown key(s) {', '.join(unknown)}: "
-                f"remove them (known keys: {', '.join(sorted(names))})"
-            )
-        missing = sorted(f.name for f in dataclasses.fields(cls)
-                         if f.name not in values and f.default is dataclasses.MISSING
-                         and f.default_factory is dataclasses.MISSING)
-        if missing:
-            raise InputError(f"config section '{cls.section}' lacks key(s) {', '.join(missing)}: add them")
-        return cls(**values)
-
-    def as_dict(self) -> dict[str, Any]:
-        """The parameters as a plain dict (for provenance records)."""
-        return dataclasses.asdict(self)
+__all__ = ["PRESETS", "AssemblyParams", "DiscoveryParams", "DissectionParams", "MeshParams", "QcParams",
+           "RegisterParams", "RenderParams", "RetouchParams", "ScaleParams", "SegmentParams", "SimulateParams",
+           "SuggestParams", "ThresholdParams", "TomographyParams", "VideoParams", "ViewerParams", "VolumeParams",
+           "XrayParams", "resolve_preset"]
 
 
-@dataclasses.dataclass(frozen=True)
+@from_schema("register")
 class RegisterParams(StageParams):
     """The ``register`` section: how the photos of a run are aligned to the datum and cropped.
-
-    The defaults are the schema's (a test compares them), for callers outside the workflow.
 
     Parameters
     ----------
@@ -100,24 +49,20 @@ class RegisterParams(StageParams):
         Largest rotation (degrees) the intensity search tries, either way.
     """
 
-    section: ClassVar[str] = "register"
-
-    method: str = "auto"
-    corner: str = "auto"
-    datum: int = 0
-    fallback: str = "intensity"
-    residual_threshold_px: float = 0.75
-    crop: str | list[int] = "auto"
-    crop_margin_px: int = 6
-    intensity_reference: str = "neighbour"
-    max_angle_deg: float = 3.0
+    method: str
+    corner: str
+    datum: int
+    fallback: str
+    residual_threshold_px: float
+    crop: str | list[int]
+    crop_margin_px: int
+    intensity_reference: str
+    max_angle_deg: float
 
 
-@dataclasses.dataclass(frozen=True)
+@from_schema("mesh")
 class MeshParams(StageParams):
     """The ``mesh`` section: how a volume becomes a cleaned, smoothed, decimated mesh in mm.
-
-    The defaults are the schema's (a test compares them), for callers outside the workflow.
 
     Parameters
     ----------
@@ -158,29 +103,25 @@ class MeshParams(StageParams):
         twice the faces are kept, at most twice; 0 = no bound.
     """
 
-    section: ClassVar[str] = "mesh"
-
-    downsample: int = 1
-    keep_largest: int = 0
-    min_island_voxels: float = 64.0
-    min_island_mm3: float = 0.0
-    min_island_faces: int = 0
-    min_island_fraction: float = 0.0
-    keep_elongated: bool = True
-    close_boundary: bool = True
-    smooth_method: str = "taubin"
-    smooth_iterations: int = 10
-    smooth_max_shift_voxels: float = 0.0
-    decimate_ratio: float = 0.25
-    decimate_faces: int = 0
-    decimate_max_mean_voxels: float = 0.08
+    downsample: int
+    keep_largest: int
+    min_island_voxels: float
+    min_island_mm3: float
+    min_island_faces: int
+    min_island_fraction: float
+    keep_elongated: bool
+    close_boundary: bool
+    smooth_method: str
+    smooth_iterations: int
+    smooth_max_shift_voxels: float
+    decimate_ratio: float
+    decimate_faces: int
+    decimate_max_mean_voxels: float
 
 
-@dataclasses.dataclass(frozen=True)
+@from_schema("volume")
 class VolumeParams(StageParams):
     """The ``volume`` section: how the registered slices become the calibrated grey volume.
-
-    The defaults are the schema's (a test compares them), for callers outside the workflow.
 
     Parameters
     ----------
@@ -204,21 +145,17 @@ class VolumeParams(StageParams):
         the datum and every warped slice then show the same speckle.
     """
 
-    section: ClassVar[str] = "volume"
-
-    channel: str | list[float] = "red"
-    invert: bool | str = "auto"
-    xy_factor: int = 1
-    z_factor: int = 1
-    flatten_sigma_px: float | str = "auto"
-    equalise_resampling: bool = True
+    channel: str | list[float]
+    invert: bool | str
+    xy_factor: int
+    z_factor: int
+    flatten_sigma_px: float | str
+    equalise_resampling: bool
 
 
-@dataclasses.dataclass(frozen=True)
+@from_schema("threshold")
 class ThresholdParams(StageParams):
     """The ``threshold`` section: the grey level of the isosurface and the figures to choose it.
-
-    The defaults are the schema's (a test compares them), for callers outside the workflow.
 
     Parameters
     ----------
@@ -232,18 +169,14 @@ class ThresholdParams(StageParams):
         Number of slices shown on the contact sheet.
     """
 
-    section: ClassVar[str] = "threshold"
-
-    value: str | float = "auto"
-    method: str = "yen"
-    contact_sheet_slices: int = 12
+    value: str | float
+    method: str
+    contact_sheet_slices: int
 
 
-@dataclasses.dataclass(frozen=True)
+@from_schema("segment")
 class SegmentParams(StageParams):
     """The ``segment`` section: how the fossil is told from the matrix.
-
-    The defaults are the schema's (a test compares them), for callers outside the workflow.
 
     Parameters
     ----------
@@ -260,13 +193,11 @@ class SegmentParams(StageParams):
         Share (0..1): a QC warning when the leave-one-slice-out accuracy of a class is below it.
     """
 
-    section: ClassVar[str] = "segment"
-
-    method: str = "threshold"
-    samples_per_class: int = 20000
-    trees: int = 60
-    seed: int = 0
-    min_accuracy: float = 0.9
+    method: str
+    samples_per_class: int
+    trees: int
+    seed: int
+    min_accuracy: float
 
 
 #: Presets. A preset supplies the values of ``samples``, ``resolution`` and ``denoise``
@@ -351,7 +282,7 @@ class SuggestParams(StageParams):
     background_px: float = 8.0
 
 
-@dataclasses.dataclass(frozen=True)
+@from_schema("render", skip_prefix="xray_")
 class RenderParams(StageParams):
     """The turntable's keys of the ``render`` section: how Blender Cycles renders the meshes.
 
@@ -400,100 +331,248 @@ class RenderParams(StageParams):
         near a fifth to a quarter of the model's largest extent), a length in mm, or 0 (off).
     """
 
-    section: ClassVar[str] = "render"
-
-    preset: str = "preview"
-    frames: int = 36
-    fps: float = 12
-    resolution: list[int] | None = None
-    samples: int | None = None
-    denoise: bool = True
-    seed: int = 0
-    device: str = "auto"
-    base_colour: list[float] = dataclasses.field(default_factory=lambda: [0.8, 0.72, 0.6])
-    roughness: float = 0.55
-    background: list[float] = dataclasses.field(default_factory=lambda: [0.05, 0.05, 0.06])
-    shadow_catcher: bool = False
-    elevation_deg: float = 20
-    axis: str = "z"
-    direction: int = 1
-    scale_bar_mm: str | float = "auto"
+    preset: str
+    frames: int
+    fps: float
+    resolution: list[int] | None
+    samples: int | None
+    denoise: bool
+    seed: int
+    device: str
+    base_colour: list[float]
+    roughness: float
+    background: list[float]
+    shadow_catcher: bool
+    elevation_deg: float
+    axis: str
+    direction: int
+    scale_bar_mm: str | float
 
 
-# ----------------------------------------------------------------------------- corrections
+@from_schema("qc")
+class QcParams(StageParams):
+    """The ``qc`` section: the plausibility gates.
 
-
-@dataclasses.dataclass(frozen=True)
-class Correction:
-    """A manual correction: an extra rigid transform (about the image centre) composed
-    after the automatic one, and/or dropping the slice."""
-
-    dx_px: float = 0.0
-    dy_px: float = 0.0
-    angle_deg: float = 0.0
-    drop: bool = False
-
-
-_TRUE = {"1", "true", "yes", "y"}
-_FALSE = {"0", "false", "no", "n", ""}
-
-
-def read_corrections(path: Path, names: list[str]) -> dict[str, Correction]:
-    """Read a manual-corrections TSV.
-
-    Columns: ``slice`` (the slice name = file stem), and any of ``dx_px``, ``dy_px``,
-    ``angle_deg`` (numbers, default 0), ``drop`` (0/1 or true/false, default 0). Lines
-    starting with ``#`` are comments.
-
-    Raises
-    ------
-    InputError
-        Naming the file, the row and the problem: a missing ``slice`` column, an unknown
-        column, a slice name that is not in the stack, a duplicate, a bad number.
+    Parameters
+    ----------
+    strict : bool
+        An implausible result stops the run with the fix (false: a warning, the run goes on).
     """
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(f"{path}: corrections file does not exist; fix register.corrections or create it")
-    known = set(names)
-    allowed = {"slice", "dx_px", "dy_px", "angle_deg", "drop"}
-    with open(path, newline="", encoding="utf-8-sig") as fh:
-        lines = [ln for ln in fh if ln.strip() and not ln.lstrip().startswith("#")]
-    if not lines:
-        return {}
-    reader = csv.DictReader(lines, delimiter="\t")
-    cols = [c.strip() for c in (reader.fieldnames or [])]
-    if "slice" not in cols:
-        raise InputError(f"{path}: the header has no 'slice' column (columns: {', '.join(cols)}); "
-                         "the first line must be: slice<TAB>dx_px<TAB>dy_px<TAB>angle_deg<TAB>drop")
-    extra = [c for c in cols if c not in allowed]
-    if extra:
-        raise InputError(f"{path}: unknown column(s) {', '.join(extra)}; allowed: {', '.join(sorted(allowed))}")
-    out: dict[str, Correction] = {}
-    for rowno, row in enumerate(reader, start=2):
-        row = {(k or "").strip(): (v or "").strip() for k, v in row.items() if k is not None}
-        name = row.get("slice", "")
-        if name not in known:
-            near = [n for n in names if n.lower() == name.lower()]
-            hint = f" (did you mean {near[0]}?)" if near else f" (slices are named like {names[0]})"
-            raise InputError(f"{path}: row {rowno}: slice {name!r} is not in the stack{hint}")
-        if name in out:
-            raise InputError(f"{path}: row {rowno}: slice {name!r} is listed twice; keep one row per slice")
-        vals = {}
-        for key in ("dx_px", "dy_px", "angle_deg"):
-            txt = row.get(key, "") or "0"
-            try:
-                v = float(txt)
-            except ValueError:
-                raise InputError(f"{path}: row {rowno} ({name}): {key} {txt!r} is not a number") from None
-            if not math.isfinite(v):
-                raise InputError(f"{path}: row {rowno} ({name}): {key} {txt!r} is not a finite number")
-            vals[key] = v
-        drop_txt = row.get("drop", "").lower()
-        if drop_txt in _TRUE:
-            drop = True
-        elif drop_txt in _FALSE:
-            drop = False
-        else:
-            raise InputError(f"{path}: row {rowno} ({name}): drop {row.get('drop')!r} must be 0/1 or true/false")
-        out[name] = Correction(vals["dx_px"], vals["dy_px"], vals["angle_deg"], drop)
-    return out
+
+    strict: bool
+
+
+@from_schema("discovery")
+class DiscoveryParams(StageParams):
+    """The ``discovery`` section: how the photos of a ``raw_dir`` are found and put in order.
+
+    Parameters
+    ----------
+    order : str
+        ``ascending`` or ``descending`` slice order, from the last number in the file names.
+    allow_gaps : bool
+        Gaps in the numbering are allowed (false: a missing number is an error).
+    max_image_mpx : float
+        The largest image read, megapixels from its header (a larger one is refused).
+    """
+
+    order: str
+    allow_gaps: bool
+    max_image_mpx: float
+
+
+@from_schema("scale")
+class ScaleParams(StageParams):
+    """The ``scale`` section: one specimen over several jobs.
+
+    Parameters
+    ----------
+    slab_slices : int
+        Slices per registration and volume job (rounded up to a multiple of ``z_factor``).
+    """
+
+    slab_slices: int
+
+
+@from_schema("video")
+class VideoParams(StageParams):
+    """The ``video`` section: the level-equalised slice videos.
+
+    Parameters
+    ----------
+    fps : float
+        Frame rate, frames per second.
+    max_width : int
+        Frames are resized to at most this width, px (0 = keep).
+    raw : bool
+        Also make a video of the raw photos.
+    """
+
+    fps: float
+    max_width: int
+    raw: bool
+
+
+@from_schema("tomography")
+class TomographyParams(StageParams):
+    """The ``tomography`` section: how tomographic inputs are read.
+
+    Parameters
+    ----------
+    gantry_tilt : str
+        A gantry-tilted DICOM series: ``correct`` (resampled onto its true geometry) or ``refuse``.
+    non_finite : str
+        NaN and ±inf voxels of a float volume: ``refuse`` or ``minimum`` (the lowest finite value).
+    """
+
+    gantry_tilt: str
+    non_finite: str
+
+
+@from_schema("retouch")
+class RetouchParams(StageParams):
+    """The ``retouch`` section: the retouch masks (user data, only ever read).
+
+    Parameters
+    ----------
+    dir : str
+        Folder of the masks, ``<dir>/<specimen>/<slice name>.png``.
+    interpolate : bool
+        The masks are key slices, interpolated between.
+    """
+
+    dir: str
+    interpolate: bool
+
+
+@from_schema("viewer")
+class ViewerParams(StageParams):
+    """The ``viewer`` section: the self-contained 3D viewer pages.
+
+    Parameters
+    ----------
+    max_faces : int
+        Faces of all objects of one page together (0 = no limit).
+    orbit_faces : int
+        Faces of the lighter copies drawn while the view turns (0 = always the full detail).
+    slice_max_px : int
+        Longer side (px) of the slice photos on the grinding plane (0 = full size).
+    jpeg_quality : int
+        JPEG quality of those photos, 1-95.
+    """
+
+    max_faces: int
+    orbit_faces: int
+    slice_max_px: int
+    jpeg_quality: int
+
+
+@from_schema("simulate.<*>")
+class SimulateParams(StageParams):
+    """An entry of the ``simulate`` section: one simulated grinding run.
+
+    Parameters
+    ----------
+    seed : int
+        Random seed (the same seed gives the same photos).
+    n_slices : int
+        Slices of the whole (unsplit) nodule.
+    height, width : int
+        Photo size, px.
+    pixel_size_um : float
+        Size of one photo pixel on the block face, µm.
+    slice_spacing_um : float
+        Grinding step between slices, µm.
+    split : str
+        ``pair`` (part + counterpart) or ``none`` (one run).
+    image_format : str
+        ``bmp``, ``png`` or ``jpg``.
+    scenario : str
+        What the photos look like (``demo``, ``blockface``, ... :func:`grindstack.simulate.simulate_run`).
+    """
+
+    seed: int
+    n_slices: int
+    height: int
+    width: int
+    pixel_size_um: float
+    slice_spacing_um: float
+    split: str
+    image_format: str
+    scenario: str
+
+
+@from_schema("assemblies.<*>")
+class AssemblyParams(StageParams):
+    """An entry of the ``assemblies`` section: part and counterpart merged into one model.
+
+    Parameters
+    ----------
+    parts : list of dict
+        The parts (``part``, optional ``placement`` and ``colour``), the first the reference.
+    gap_mm : float
+        Material lost in the split, mm.
+    icp_refine : bool
+        Refine the automatic placement by ICP.
+    """
+
+    parts: list[dict]
+    gap_mm: float
+    icp_refine: bool
+
+
+@from_schema("dissections.<*>.<*>")
+class DissectionParams(StageParams):
+    """An entry of ``dissections.<specimen>``: a named extra reconstruction of a specimen.
+
+    Parameters
+    ----------
+    mask_dir : str or None
+        Folder of the dissection's own masks.
+    slices : list of int or None
+        ``[first, last]`` slices kept (None: all).
+    roi : list of int or None
+        ``[x0, y0, x1, y1]`` region in registered-slice px (None: none).
+    roi_mode : str
+        ``keep`` the roi (blank the rest) or ``remove`` it.
+    interpolate : bool
+        The ``mask_dir``'s masks are key slices, interpolated between.
+    colour : str or list of float or None
+        ``#RRGGBB`` or linear ``[r, g, b]``; None: the next palette colour.
+    """
+
+    mask_dir: str | None
+    slices: list[int] | None
+    roi: list[int] | None
+    roi_mode: str
+    interpolate: bool
+    colour: str | list[float] | None
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class XrayParams(StageParams):
+    """The virtual X-ray's settings, made from the ``render`` section by
+    :meth:`grindstack.project.Project.xray_params` (no defaults of its own: every value is
+    the section's).
+
+    Parameters
+    ----------
+    frames, fps, axis, elevation_deg, direction
+        The turntable's (``render.*``): the X-ray turns with it.
+    mode, gamma, colormap
+        ``render.xray_mode``, ``render.xray_gamma``, ``render.xray_colormap``.
+    resolution : list of int
+        The turntable's frame size, px (``render.resolution``, else the preset's, made even).
+    """
+
+    section: ClassVar[str] = "render (xray)"
+
+    frames: int
+    fps: float
+    mode: str
+    gamma: float
+    colormap: str
+    axis: str
+    elevation_deg: float
+    direction: int
+    resolution: list[int]
