@@ -3,12 +3,14 @@
 import json
 from pathlib import Path
 
+from grindstack.params import XrayParams
 from grindstack.provenance import write_provenance
 from grindstack.rulekit import rule_run
 from grindstack.xray import xray_assembly_video
 
 with rule_run(snakemake, "assembly_xray") as log:
     inp, out, p = snakemake.input, snakemake.output, snakemake.params
+    x = XrayParams.from_dict(p.xray)
     n = len(p.part_names)
     volumes = [Path(inp[f"volume{i}"]) for i in range(n)]  # OME-Zarr folders
     volume_jsons = [Path(inp[f"volume_json{i}"]) for i in range(n)]  # their average-down
@@ -28,7 +30,15 @@ with rule_run(snakemake, "assembly_xray") as log:
         threads=snakemake.threads,
         volume_jsons=volume_jsons,
         log=log,
-        **p.xray,
+        frames=x.frames,
+        fps=x.fps,
+        mode=x.mode,
+        gamma=x.gamma,
+        colormap=x.colormap,
+        axis=x.axis,
+        elevation_deg=x.elevation_deg,
+        direction=x.direction,
+        resolution=x.resolution,
     )
     write_provenance(
         Path(out.provenance),

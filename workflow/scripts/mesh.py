@@ -3,7 +3,7 @@
 from pathlib import Path
 
 from grindstack.mesh import mesh_specimen
-from grindstack.params import MeshParams
+from grindstack.params import MeshParams, QcParams
 from grindstack.provenance import write_provenance
 from grindstack.rulekit import rule_run
 
@@ -23,7 +23,7 @@ with rule_run(snakemake, "mesh") as log:
         removed_ply=Path(out.removed),
         pieces_dir=Path(out.pieces),
         contact_png=Path(snakemake.input.contact),
-        qc_strict=p.qc["strict"],
+        qc_strict=QcParams.from_dict(p.qc).strict,
         qc_failed_dir=Path(p.qc_failed_dir),
         specimen=snakemake.wildcards.specimen,
         log=log,

@@ -6,7 +6,7 @@ import json
 from pathlib import Path
 
 from grindstack.io import discover_slices
-from grindstack.params import RegisterParams
+from grindstack.params import DiscoveryParams, QcParams, RegisterParams
 from grindstack.provenance import write_provenance
 from grindstack.register import register_finish
 from grindstack.rulekit import rule_run
@@ -19,8 +19,8 @@ def _paths(named) -> list[Path]:
 
 with rule_run(snakemake, "register") as log:
     inp, out = snakemake.input, snakemake.output
-    disc = snakemake.params.discovery
-    slices = discover_slices(Path(snakemake.params.raw_dir), order=disc["order"], allow_gaps=disc["allow_gaps"])
+    disc = DiscoveryParams.from_dict(snakemake.params.discovery)
+    slices = discover_slices(Path(snakemake.params.raw_dir), order=disc.order, allow_gaps=disc.allow_gaps)
     plan = json.loads(Path(inp.plan).read_text(encoding="utf-8"))
     register_finish(
         slices,
@@ -33,7 +33,7 @@ with rule_run(snakemake, "register") as log:
         drift_png=Path(inp.drift),
         residual_png=Path(inp.residual),
         slab_dirs=_paths(inp.slabs),
-        qc_strict=snakemake.params.qc["strict"],
+        qc_strict=QcParams.from_dict(snakemake.params.qc).strict,
         qc_failed_dir=Path(snakemake.params.qc_failed_dir),
         specimen=snakemake.wildcards.specimen,
         log=log,
@@ -43,7 +43,7 @@ with rule_run(snakemake, "register") as log:
     write_provenance(
         Path(out.provenance),
         inputs=[s.path for s in slices] + ([corrections] if corrections else []),
-        params={"discovery": disc, "register": snakemake.params.register, "raw_digest": snakemake.params.raw_digest,
+        params={"discovery": snakemake.params.discovery, "register": snakemake.params.register, "raw_digest": snakemake.params.raw_digest,
                 "code": snakemake.params.code, "qc": snakemake.params.qc,
                 "method_used": crop["method"], "method_choice": crop["method_choice"]},
         # the datum document first: `--forcerun` of it (what `python -m grindstack verify` prints when a

@@ -5,14 +5,14 @@ import json
 from pathlib import Path
 
 from grindstack.io import discover_slices, write_json
-from grindstack.params import RegisterParams
+from grindstack.params import DiscoveryParams, RegisterParams
 from grindstack.register import register_plan
 from grindstack.rulekit import rule_run
 
 with rule_run(snakemake, "register_plan") as log:
     out = snakemake.output
-    disc = snakemake.params.discovery
-    slices = discover_slices(Path(snakemake.params.raw_dir), order=disc["order"], allow_gaps=disc["allow_gaps"])
+    disc = DiscoveryParams.from_dict(snakemake.params.discovery)
+    slices = discover_slices(Path(snakemake.params.raw_dir), order=disc.order, allow_gaps=disc.allow_gaps)
     datum = json.loads(Path(snakemake.input.datum).read_text(encoding="utf-8"))
     fits = snakemake.input.fits
     plan = register_plan(

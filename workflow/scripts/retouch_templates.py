@@ -3,6 +3,7 @@
 from pathlib import Path
 
 from grindstack.io import image_info, registered_stack
+from grindstack.params import VolumeParams
 from grindstack.provenance import write_provenance
 from grindstack.retouch import KeyMasks, find_masks, write_templates
 from grindstack.rulekit import rule_run
@@ -17,21 +18,21 @@ with rule_run(snakemake, "retouch_templates") as log:
         kept = {q.stem for q in paths}
         masks = {n: m for n, m in find_masks(Path(p.mask_dir), names, hw, log=log).items() if n in kept}
         keys = KeyMasks(masks, {n: i for i, n in enumerate(names) if n in kept}, hw, interpolate=True, log=log)
-    v = p.volume
+    v = VolumeParams.from_dict(p.volume)
     write_templates(
         paths,
         Path(snakemake.input.threshold),
         Path(snakemake.output.templates),
-        channel=v["channel"],
-        invert=v["invert"],
-        flatten_sigma_px=v["flatten_sigma_px"],
+        channel=v.channel,
+        invert=v.invert,
+        flatten_sigma_px=v.flatten_sigma_px,
         log=log,
         keys=keys,
     )
     write_provenance(
         Path(snakemake.output.provenance),
         inputs=[snakemake.input.transforms, snakemake.input.threshold, *snakemake.input.masks],
-        params={"volume": v, "interpolate": bool(p.interpolate), "code": p.code},
+        params={"volume": p.volume, "interpolate": bool(p.interpolate), "code": p.code},
         outputs=[snakemake.output.templates],
         extra={"product": str(snakemake.output.templates)},  # verify's --forcerun: the directory() output
     )

@@ -6,12 +6,16 @@ The config entry is passed as it is: `seed`, `n_slices`, `height`, `width`, `pix
 
 from pathlib import Path
 
+from grindstack.params import SimulateParams
 from grindstack.provenance import write_provenance
 from grindstack.rulekit import rule_run
 from grindstack.simulate import simulate_run
 
 with rule_run(snakemake, "simulate") as log:
-    simulate_run(Path(snakemake.output.run), log=log, **snakemake.params.cfg)
+    s = SimulateParams.from_dict(snakemake.params.cfg)
+    simulate_run(Path(snakemake.output.run), seed=s.seed, n_slices=s.n_slices, height=s.height, width=s.width,
+                 pixel_size_um=s.pixel_size_um, slice_spacing_um=s.slice_spacing_um, split=s.split,
+                 image_format=s.image_format, scenario=s.scenario, log=log)
     write_provenance(
         Path(snakemake.output.provenance),
         inputs=[],

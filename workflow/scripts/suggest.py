@@ -4,17 +4,18 @@ from pathlib import Path
 
 from grindstack.imaging import read_threshold, resolve_modality
 from grindstack.io import read_image, registered_stack, write_json
+from grindstack.params import VolumeParams
 from grindstack.rulekit import rule_run
 from grindstack.suggest import SuggestParams, grey_stack, suggest, suggestion_sheet, write_suggestions
 
 with rule_run(snakemake, "suggest_retouch") as log:
     paths, _, _ = registered_stack(Path(snakemake.input.slices), Path(snakemake.input.transforms))
-    v = snakemake.params.volume
+    v = VolumeParams.from_dict(snakemake.params.volume)
     invert, flatten, _ = resolve_modality([read_image(paths[0]), read_image(paths[len(paths) // 2])],
-                                          v["invert"], v["flatten_sigma_px"])
-    vol = grey_stack(paths, channel=v["channel"], invert=invert, flatten_sigma_px=flatten)
+                                          v.invert, v.flatten_sigma_px)
+    vol = grey_stack(paths, channel=v.channel, invert=invert, flatten_sigma_px=flatten)
     threshold = read_threshold(Path(snakemake.input.threshold))
-    red, green = suggest(vol, threshold, SuggestParams(**snakemake.params.suggest))
+    red, green = suggest(vol, threshold, SuggestParams.from_dict(snakemake.params.suggest))
     names = [p.stem for p in paths]
     counts = write_suggestions(names, red, green, Path(snakemake.output.masks))
     suggestion_sheet(vol, red, green, names, counts, Path(snakemake.output.sheet))

@@ -2,7 +2,7 @@
 
 from pathlib import Path
 
-from grindstack.params import ThresholdParams
+from grindstack.params import QcParams, ThresholdParams
 from grindstack.provenance import write_provenance
 from grindstack.rulekit import rule_run
 from grindstack.volume import choose_threshold
@@ -15,7 +15,7 @@ with rule_run(snakemake, "threshold") as log:
         Path(snakemake.output.histogram),
         Path(snakemake.output.contact),
         ThresholdParams.from_dict(t),
-        qc_strict=snakemake.params.qc["strict"],
+        qc_strict=QcParams.from_dict(snakemake.params.qc).strict,
         qc_failed_dir=Path(snakemake.params.qc_failed_dir),
         specimen=snakemake.wildcards.specimen,
         log=log,

@@ -2,13 +2,14 @@
 
 from pathlib import Path
 
+from grindstack.params import TomographyParams, VolumeParams
 from grindstack.provenance import write_provenance
 from grindstack.rulekit import rule_run
 from grindstack.tomo_volume import build_tomo_volume
 
 with rule_run(snakemake, "tomo_volume") as log:
     out, p = snakemake.output, snakemake.params
-    v = p.volume
+    v = VolumeParams.from_dict(p.volume)
     summary = build_tomo_volume(
         Path(p.raw_dir),
         Path(out.tif),
@@ -16,21 +17,21 @@ with rule_run(snakemake, "tomo_volume") as log:
         Path(out.json),
         slice_spacing_um=p.units["slice_spacing_um"],
         pixel_size_um=p.units["pixel_size_um"],
-        invert=v["invert"],
-        flatten_sigma_px=v["flatten_sigma_px"],
+        invert=v.invert,
+        flatten_sigma_px=v.flatten_sigma_px,
         register_method=p.register_method,
-        xy_factor=v["xy_factor"],
-        z_factor=v["z_factor"],
+        xy_factor=v.xy_factor,
+        z_factor=v.z_factor,
         window=p.window,
         dissection=dict(p.dissection) if p.dissection else None,
         log=log,
         out_zarr=Path(out.zarr),
-        tomography=dict(p.tomography),
+        tomography=TomographyParams.from_dict(p.tomography).as_dict(),
     )
     write_provenance(
         Path(out.provenance),
         inputs=list(snakemake.input.raw),
-        params={"volume": v, "units": p.units, "register_method": p.register_method, "window": p.window,
+        params={"volume": p.volume, "units": p.units, "register_method": p.register_method, "window": p.window,
                 "dissection": p.dissection, "raw_digest": p.raw_digest, "code": p.code, "tomography": p.tomography,
                 "spacing_um_zyx": summary["spacing_um_zyx"], "spacing_source": summary["spacing_source"],
                 "reading": summary["reading"]},

@@ -3,6 +3,7 @@ specimen (objects.glb) and the self-contained viewer pages."""
 
 from pathlib import Path
 
+from grindstack.params import ViewerParams
 from grindstack.provenance import write_provenance
 from grindstack.rulekit import rule_run
 from grindstack.viewer import (
@@ -21,21 +22,26 @@ with rule_run(snakemake, snakemake.rule) as log:
                                         colours=p.colours)
         inputs, outputs, params = list(inp.meshes), [out.glb], {"colours": p.colours, "code": p.code}
     elif snakemake.rule == "viewer_page":
-        sp, v = snakemake.wildcards.specimen, p.viewer
-        jpeg = {"max_px": v["slice_max_px"], "quality": v["jpeg_quality"]}
+        sp, v = snakemake.wildcards.specimen, ViewerParams.from_dict(p.viewer)
         if "volume" in inp.keys():  # a tomographic input: its volume's slices, windowed
-            layer = volume_layer(Path(inp.volume), name=sp, volume_json=Path(inp.volume_json), **jpeg)
+            layer = volume_layer(Path(inp.volume), name=sp, volume_json=Path(inp.volume_json),
+                                 max_px=v.slice_max_px, quality=v.jpeg_quality)
             slices_record = [inp.volume, inp.volume_json]
         else:
-            layer = photo_layer(Path(inp.slices), Path(inp.transforms), name=sp, **p.units, **jpeg)
+            layer = photo_layer(Path(inp.slices), Path(inp.transforms), name=sp,
+                                pixel_size_um=p.units["pixel_size_um"], slice_spacing_um=p.units["slice_spacing_um"],
+                                max_px=v.slice_max_px, quality=v.jpeg_quality)
             slices_record = [inp.transforms]
-        result = specimen_viewer(Path(inp.glb), layer, Path(out.html), specimen=sp, max_faces=v["max_faces"],
-                                 orbit_faces=v["orbit_faces"], log=log)
+        result = specimen_viewer(Path(inp.glb), layer, Path(out.html), specimen=sp, max_faces=v.max_faces,
+                                 orbit_faces=v.orbit_faces, log=log)
         inputs, outputs = [inp.glb, *slices_record], [out.html]
         params = {"viewer": p.viewer, "units": p.units, "assets": p.assets, "code": p.code}
     else:
+        v = ViewerParams.from_dict(p.viewer)
         result = assembly_viewer(Path(inp.glb), Path(inp.placement), p.runs, Path(out.html),
-                                 assembly=snakemake.wildcards.assembly, log=log, **p.viewer)
+                                 assembly=snakemake.wildcards.assembly, log=log, max_faces=v.max_faces,
+                                 orbit_faces=v.orbit_faces, slice_max_px=v.slice_max_px,
+                                 jpeg_quality=v.jpeg_quality)
         inputs, outputs = [inp.glb, inp.placement], [out.html]
         params = {"viewer": p.viewer, "runs": p.runs, "assets": p.assets, "code": p.code}
     log.info("%s: %s", snakemake.rule, result)

@@ -11,6 +11,7 @@ from grindstack.volume import build_volume_slab, resampling_maps
 
 with rule_run(snakemake, "volume_slab") as log:
     p = snakemake.params
+    volume = VolumeParams.from_dict(p.volume)
     # the whole stack (every slab job settles the modality from the same slices, and a dropped
     # slice at the slab's edge is filled from the next slab's first kept slice)
     paths, names, dropped = registered_stack(Path(snakemake.input.slices), Path(snakemake.input.transforms))
@@ -27,7 +28,7 @@ with rule_run(snakemake, "volume_slab") as log:
         paths,
         tuple(p.positions),
         Path(snakemake.output.store),
-        VolumeParams.from_dict(p.volume),
+        volume,
         pixel_size_um=p.units["pixel_size_um"],
         slice_spacing_um=p.units["slice_spacing_um"],
         dropped_positions=dropped,
@@ -37,7 +38,7 @@ with rule_run(snakemake, "volume_slab") as log:
         threads=snakemake.threads,
         log=log,
         warps=(resampling_maps(Path(snakemake.input.transforms), Path(snakemake.input.crop))
-               if p.volume.get("equalise_resampling", True) else None),
+               if volume.equalise_resampling else None),
         interpolate=bool(p.interpolate),
     )
     out = snakemake.output

@@ -2,12 +2,14 @@
 
 from pathlib import Path
 
+from grindstack.params import XrayParams
 from grindstack.provenance import write_provenance
 from grindstack.rulekit import rule_run
 from grindstack.xray import xray_video
 
 with rule_run(snakemake, "xray") as log:
     inp, out, p = snakemake.input, snakemake.output, snakemake.params
+    x = XrayParams.from_dict(p.xray)
     fossil = "threshold" in inp.keys()  # fossil mode: the threshold and the mesh are inputs
     result = xray_video(
         Path(inp.vol),
@@ -19,7 +21,15 @@ with rule_run(snakemake, "xray") as log:
         threads=snakemake.threads,
         volume_json=Path(inp.volume_json),
         log=log,
-        **p.xray,
+        frames=x.frames,
+        fps=x.fps,
+        mode=x.mode,
+        gamma=x.gamma,
+        colormap=x.colormap,
+        axis=x.axis,
+        elevation_deg=x.elevation_deg,
+        direction=x.direction,
+        resolution=x.resolution,
     )
     write_provenance(
         Path(out.provenance),
