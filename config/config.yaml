@@ -118,7 +118,7 @@ assemblies:
 
 render:
   preset: preview         # preview | publication: sets resolution, samples, denoising
-  # frames: 36            # frames per turn (default 36) and playback rate (default 12)
+  # frames: 36            # frames per turn and playback rate, at their defaults
   # fps: 12
   #                       # optional overrides of the preset:
   # resolution: [480, 480]

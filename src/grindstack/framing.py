@@ -28,15 +28,18 @@ import numpy as np
 
 from grindstack.imaging import text_mask
 from grindstack.io import InputError
+from grindstack.params import RenderParams
 
 __all__ = ["auto_scale_bar_mm", "axis_rotation", "bounding_sphere", "camera_basis", "draw_scale_bar",
            "frame_angles_deg", "ortho_scale_mm"]
+
+_RENDER = RenderParams()  # the defaults: the config schema's
 
 #: Framing margin: the bounding sphere's diameter is this fraction smaller than the frame.
 FRAME_MARGIN = 0.06
 
 
-def camera_basis(axis: str = "z", elevation_deg: float = 20.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def camera_basis(axis: str = _RENDER.axis, elevation_deg: float = _RENDER.elevation_deg) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The camera's right, up and back unit vectors in world coordinates.
 
     ``back`` points from the model towards the camera (the camera looks along ``-back``).
@@ -74,7 +77,7 @@ def axis_rotation(axis: str, angle_deg: float) -> np.ndarray:
     return r
 
 
-def frame_angles_deg(frames: int, direction: int = 1) -> np.ndarray:
+def frame_angles_deg(frames: int, direction: int = _RENDER.direction) -> np.ndarray:
     """Model rotation of each frame: ``direction * 360 * i / frames`` degrees."""
     if int(frames) < 1:
         raise InputError(f"render frames must be at least 1, not {frames}")

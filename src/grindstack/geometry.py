@@ -28,7 +28,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from grindstack.params import RegisterParams
+
 __all__ = ["Rigid", "registration_from_jitter", "warp_matrix_for_output"]
+
+_REGISTER = RegisterParams()  # the defaults: the config schema's
 
 
 @dataclass(frozen=True)
@@ -77,7 +81,7 @@ class Rigid:
         return Rigid.from_matrix(self.matrix() @ other.matrix(), self.centre)
 
 
-def registration_from_jitter(jitters: list[Rigid], datum: int = 0) -> list[Rigid]:
+def registration_from_jitter(jitters: list[Rigid], datum: int = _REGISTER.datum) -> list[Rigid]:
     """The registration transforms ``G_i = J_d o J_i^-1`` that undo simulator jitter."""
     jd = jitters[datum]
     return [jd.compose(j.inverse()) for j in jitters]

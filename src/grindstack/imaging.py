@@ -22,10 +22,13 @@ from scipy.ndimage import gaussian_filter
 from skimage.measure import block_reduce
 
 from grindstack.io import InputError
+from grindstack.params import VolumeParams
 
 __all__ = ["BILINEAR_TARGET_GAIN", "average_down", "bilinear_fractions", "block_mean", "block_origin_mm",
            "channel_mean", "equalise_bilinear_noise", "flatten_background", "invert", "is_grey",
            "read_threshold", "resolve_modality", "text_mask", "to_grey"]
+
+_VOLUME = VolumeParams()  # the defaults: the config schema's
 
 #: Rec. 709 luma weights
 LUMINANCE_WEIGHTS = (0.2126, 0.7152, 0.0722)
@@ -57,7 +60,7 @@ def channel_weights(channel) -> tuple[float, float, float] | int:
     return tuple(v / s for v in w)
 
 
-def to_grey(rgb: np.ndarray, channel="red") -> np.ndarray:
+def to_grey(rgb: np.ndarray, channel=_VOLUME.channel) -> np.ndarray:
     """One grey channel of a colour slice, in the input dtype (its dynamic range kept).
 
     Parameters

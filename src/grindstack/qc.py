@@ -32,9 +32,12 @@ from PIL import Image
 
 from grindstack.io import InputError, atomic_path, write_json
 from grindstack.pagetext import html_text
+from grindstack.params import QcParams
 
 __all__ = ["Check", "assembly_summary", "check", "clear_failure_evidence", "end_of_run", "gate", "paint_next_check",
            "share", "specimen_summary", "suggest_summary", "write_report"]
+
+_QC = QcParams()  # the defaults: the config schema's
 
 LEVELS = ("ok", "warning", "error")
 _log = logging.getLogger("grindstack.qc")
@@ -109,7 +112,7 @@ def check(stage: str, name: str, value, limit: str, *, bad: bool, level: str = "
     return Check(stage, name, value, limit, level, message, fix, figure, unit)
 
 
-def gate(checks: Iterable[Check], *, specimen: str, strict: bool = True, log: logging.Logger | None = None,
+def gate(checks: Iterable[Check], *, specimen: str, strict: bool = _QC.strict, log: logging.Logger | None = None,
          evidence: tuple[Path, list[Path]] | None = None) -> list[dict]:
     """Log every warning and error of ``checks``; with ``strict``, raise :class:`QCError`
     listing every error (one line each). Returns the checks as dicts, each with
@@ -305,7 +308,7 @@ def write_report(summaries: list[dict], out_html: Path) -> None:
                                  f'{html_text(_value(c))}: {html_text(c["message"])}</li>')
                 elif c["level"] != "ok":
                     text = c["message"] + (f"; {c['fix']}" if c.get("fix") else "")
-                    if c["level"] == "error" and not c.get("strict", True):
+                    if c["level"] == "error" and not c.get("strict", _QC.strict):
                         text += " (qc.strict is false: the run went on)"
                     fixes.append(f'<li class="{c["level"]}"><b>{html_text(label)}</b>: {html_text(text)}</li>')
         thumbs = "".join(_thumb(Path(p)) for p in s["figures"].values())

@@ -65,9 +65,12 @@ from grindstack.imaging import flatten_background, read_threshold, resolve_modal
 from grindstack.imaging import invert as invert_grey
 from grindstack.interpolate import mask_at, prepare_pair
 from grindstack.io import MASK_SUFFIXES, InputError, is_hidden_or_system, read_image, write_image
+from grindstack.params import RetouchParams, VolumeParams
 from grindstack.video import apply_levels, sample_indices, stack_levels
 
 __all__ = ["KeyMasks", "apply_mask", "find_masks", "load_mask", "write_templates"]
+
+_VOLUME, _RETOUCH = VolumeParams(), RetouchParams()  # the defaults: the config schema's
 
 LOSSY_SUFFIXES = {".jpg", ".jpeg"}
 
@@ -288,7 +291,7 @@ class KeyMasks:
     """
 
     def __init__(self, masks: dict[str, Path], positions: dict[str, int], hw: tuple[int, int], *,
-                 interpolate: bool = False, log: logging.Logger | None = None):
+                 interpolate: bool = _RETOUCH.interpolate, log: logging.Logger | None = None):
         self.masks, self.positions, self.hw, self.interpolate = dict(masks), dict(positions), hw, interpolate
         self.log = log or _LOG
         self._keys = sorted((positions[n], n) for n in self.masks if n in positions)
@@ -459,7 +462,7 @@ def display_image(img: np.ndarray, levels) -> np.ndarray:
     return np.rint(apply_levels(img, *levels) * 255).astype(np.uint8)
 
 
-def above_threshold(img: np.ndarray, threshold: float, *, channel="red", invert: bool = True,
+def above_threshold(img: np.ndarray, threshold: float, *, channel=_VOLUME.channel, invert: bool = True,
                     flatten_sigma_px: float = 0) -> np.ndarray:
     """Where a registered slice lies above the volume's threshold, as the volume sees it.
 
@@ -493,7 +496,7 @@ def write_templates(
     threshold_json: Path,
     out_dir: Path,
     *,
-    channel="red",
+    channel=_VOLUME.channel,
     invert: bool = True,
     flatten_sigma_px: float = 0,
     log: logging.Logger | None = None,

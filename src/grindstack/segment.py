@@ -72,6 +72,8 @@ __all__ = [
     "training_samples",
 ]
 
+_SEGMENT = SegmentParams()  # the defaults: the config schema's
+
 _LOG = logging.getLogger("grindstack.segment")
 
 #: σ (px) of the multiscale features
@@ -183,7 +185,8 @@ def training_samples(labels: dict[int, np.ndarray], feats: Callable[[int], Slice
     return np.concatenate(xs), np.concatenate(ys), np.concatenate(ss)
 
 
-def make_classifier(kind: str = "rf", *, seed: int = 0, threads: int = 1, trees: int = 60):
+def make_classifier(kind: str = "rf", *, seed: int = _SEGMENT.seed, threads: int = 1,
+                    trees: int = _SEGMENT.trees):
     """A fresh, seeded classifier with balanced class weights: ``rf``
     (RandomForestClassifier, the default) or ``hgb`` (HistGradientBoostingClassifier)."""
     if kind == "rf":
@@ -201,8 +204,8 @@ def check_classes(y: np.ndarray, where: str) -> None:
                          "paint a few strokes of each class (green on fossil, red on matrix) on 1-3 slices")
 
 
-def train_classifier(X: np.ndarray, y: np.ndarray, *, kind: str = "rf", seed: int = 0, threads: int = 1,
-                     trees: int = 60):
+def train_classifier(X: np.ndarray, y: np.ndarray, *, kind: str = "rf", seed: int = _SEGMENT.seed,
+                     threads: int = 1, trees: int = _SEGMENT.trees):
     """Fit :func:`make_classifier` on the samples (threads limited to ``threads``)."""
     model = make_classifier(kind, seed=seed, threads=threads, trees=trees)
     with threadpool_limits(limits=max(1, int(threads))):
@@ -210,8 +213,8 @@ def train_classifier(X: np.ndarray, y: np.ndarray, *, kind: str = "rf", seed: in
     return model
 
 
-def leave_one_slice_out(X: np.ndarray, y: np.ndarray, s: np.ndarray, *, kind: str = "rf", seed: int = 0,
-                        threads: int = 1, trees: int = 20) -> dict:
+def leave_one_slice_out(X: np.ndarray, y: np.ndarray, s: np.ndarray, *, kind: str = "rf",
+                        seed: int = _SEGMENT.seed, threads: int = 1, trees: int = 20) -> dict:
     """Accuracy on each labelled slice of a model trained on the others' strokes (a lighter
     model of ``trees`` trees: one fit per labelled slice; the check asks whether the strokes
     agree, not how good the final model is).

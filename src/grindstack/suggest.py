@@ -29,16 +29,18 @@ from scipy import ndimage
 from grindstack.imaging import flatten_background, to_grey
 from grindstack.imaging import invert as invert_grey
 from grindstack.io import InputError, read_image, write_image
-from grindstack.params import SuggestParams
+from grindstack.params import SuggestParams, VolumeParams
 
 __all__ = ["SuggestParams", "contrast_levels", "grey_stack", "suggest", "suggest_ghosts", "suggest_grains",
            "suggest_halo", "suggestion_rgba", "suggestion_sheet", "write_suggestions"]
+
+_VOLUME = VolumeParams()  # the defaults: the config schema's
 
 RED = (255, 0, 0, 255)
 GREEN = (0, 255, 0, 255)
 
 
-def grey_stack(slice_paths: list[Path], *, channel="red", invert: bool = True, flatten_sigma_px: float = 0
+def grey_stack(slice_paths: list[Path], *, channel=_VOLUME.channel, invert: bool = True, flatten_sigma_px: float = 0
                ) -> np.ndarray:
     """The registered slices as the volume sees them before masks: grey ``channel``,
     inverted (fossil bright), background-flattened; float32 ``(n, h, w)``."""

@@ -22,10 +22,13 @@ from grindstack.config import TOMO_REGISTER_METHODS
 from grindstack.imaging import average_down, flatten_background
 from grindstack.io import InputError, write_json, write_volume_nrrd, write_volume_tiff
 from grindstack.omezarr import write_ome_zarr
+from grindstack.params import VolumeParams
 from grindstack.tomo import TomoVolume, read_tomo
 from grindstack.volume import check_dissection
 
 __all__ = ["build_tomo_volume"]
+
+_VOLUME = VolumeParams()  # the defaults: the config schema's
 
 _LOG = logging.getLogger("grindstack.tomo_volume")
 
@@ -176,8 +179,9 @@ def _tomo_dissection(dissection: dict | None, shape, where: str) -> dict | None:
 
 def build_tomo_volume(raw_dir: Path, out_tif: Path, out_nrrd: Path, out_json: Path, *,
                       slice_spacing_um: float | None = None, pixel_size_um: float | None = None,
-                      invert="auto", flatten_sigma_px="auto", register_method: str = "auto",
-                      xy_factor: int = 1, z_factor: int = 1, window=None, dissection: dict | None = None,
+                      invert=_VOLUME.invert, flatten_sigma_px=_VOLUME.flatten_sigma_px,
+                      register_method: str = "auto", xy_factor: int = _VOLUME.xy_factor,
+                      z_factor: int = _VOLUME.z_factor, window=None, dissection: dict | None = None,
                       log: logging.Logger | None = None, out_zarr: Path | None = None,
                       tomography: dict | None = None) -> dict:
     """Read a tomographic input and write its calibrated volume (TIFF, NRRD, JSON, OME-Zarr).

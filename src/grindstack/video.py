@@ -19,9 +19,12 @@ import numpy as np
 from PIL import Image
 
 from grindstack.io import InputError, Mp4Writer, SliceFile, read_image, read_slice
+from grindstack.params import RenderParams, VideoParams
 
 __all__ = ["apply_levels", "make_slice_video", "make_volume_video", "sample_indices", "side_by_side_video",
            "stack_levels", "window_frame"]
+
+_VIDEO, _RENDER = VideoParams(), RenderParams()  # the defaults: the config schema's
 
 _LOG = logging.getLogger("grindstack.video")
 
@@ -88,8 +91,8 @@ def make_slice_video(
     image_paths: list[Path],
     out_mp4: Path,
     *,
-    fps: float = 12,
-    max_width: int = 800,
+    fps: float = _VIDEO.fps,
+    max_width: int = _VIDEO.max_width,
     low_percent: float = 0.5,
     high_percent: float = 99.5,
     log: logging.Logger | None = None,
@@ -204,8 +207,8 @@ def window_frame(slice_2d: np.ndarray, window: tuple[float, float]) -> np.ndarra
     return np.repeat(np.rint(g * 255.0).astype(np.uint8)[:, :, None], 3, axis=2)
 
 
-def make_volume_video(volume: np.ndarray, out_mp4: Path, *, window: tuple[float, float], fps: float = 12,
-                      max_width: int = 800, log: logging.Logger | None = None) -> None:
+def make_volume_video(volume: np.ndarray, out_mp4: Path, *, window: tuple[float, float], fps: float = _VIDEO.fps,
+                      max_width: int = _VIDEO.max_width, log: logging.Logger | None = None) -> None:
     """Write an MP4 of a ``(z, y, x)`` volume's slices through a display window.
 
     Parameters
@@ -237,7 +240,7 @@ def make_volume_video(volume: np.ndarray, out_mp4: Path, *, window: tuple[float,
             if resized:
                 f = np.asarray(Image.fromarray(f).resize((out_w, out_h), Image.Resampling.LANCZOS))
             writer.write(np.ascontiguousarray(f[:out_h, :out_w]))
-def side_by_side_video(left_mp4: Path, right_mp4: Path, out_mp4: Path, *, fps: float = 12, log=None) -> dict:
+def side_by_side_video(left_mp4: Path, right_mp4: Path, out_mp4: Path, *, fps: float = _RENDER.fps, log=None) -> dict:
     """Write ``left | right`` (e.g. turntable | X-ray) frame by frame into one MP4, for talks.
 
     Both videos must have the same number of frames and the same height (the workflow's

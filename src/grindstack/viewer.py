@@ -45,6 +45,7 @@ from grindstack.meshio import MeshPart, export_glb, read_glb, read_mesh, write_o
 from grindstack.omezarr import level_spacing_um, open_level, volume_display, z_blocks
 from grindstack.pagetext import html_text, script_code, script_json
 from grindstack.palette import linear_to_hex, object_colours
+from grindstack.params import ViewerParams
 from grindstack.video import window_frame
 
 __all__ = ["assembly_viewer", "photo_layer", "specimen_viewer", "volume_layer", "write_specimen_objects"]
@@ -54,11 +55,11 @@ BUNDLE = PACKAGE / "vendor" / "three-bundle.js"
 BUNDLE_VERSION = "three 0.187.0 (OrbitControls, GLTFLoader), esbuild 0.28.2"
 APP_JS = PACKAGE / "viewer_page" / "app.js"
 PAGE_HTML = PACKAGE / "viewer_page" / "page.html"
-DEFAULT_MAX_FACES = 300_000
-DEFAULT_ORBIT_FACES = 20_000
+DEFAULT_MAX_FACES = ViewerParams().max_faces  # the viewer section's defaults (the schema's)
+DEFAULT_ORBIT_FACES = ViewerParams().orbit_faces
 ORBIT_SUFFIX = "@orbit"  # node name suffix of an object's lighter copy drawn while the view turns
-DEFAULT_SLICE_MAX_PX = 512
-DEFAULT_JPEG_QUALITY = 80
+DEFAULT_SLICE_MAX_PX = ViewerParams().slice_max_px
+DEFAULT_JPEG_QUALITY = ViewerParams().jpeg_quality
 _PLACEHOLDER = re.compile(r"@@(TITLE|META|GLB|IMAGES|BUNDLE|APP)@@")
 
 
