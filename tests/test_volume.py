@@ -34,13 +34,8 @@ from grindstack.io import (
     write_volume_tiff,
 )
 from grindstack.io.volumes import read_volume_nrrd
-from grindstack.params import (
-    ThresholdParams,
-    VolumeParams,
-    check_dissection,
-    dissection_roi_px,
-    dissection_slice_range,
-)
+from grindstack.params import ThresholdParams, VolumeParams, check_dissection
+from grindstack.params.dissection import dissection_roi_px, dissection_slice_range
 from grindstack.volume import choose_threshold, resampling_maps
 from grindstack.volume.build import build_volume
 from grindstack.volume.figures import contact_sheet_grid, contact_sheet_zs, display_range, slice_label
