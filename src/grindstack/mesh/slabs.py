@@ -110,7 +110,7 @@ def _no_surface(volume, threshold: float, why: str) -> InputError:
 
 
 
-# ----------------------------------------------------------------------------- volume
+# ----------------------------------------------------------------------------- average-down
 
 
 class BlockMeanView:
