@@ -166,13 +166,24 @@ def test_simulator_truth_surface_and_spines(simulated_whole):
     estimates of this 4-voxel-thick shell differ by ~5 % in volume, the mesh lies between
     them); the genal spines (5 -> 2 voxels thick) stay attached to the body through
     decimation to 10 % of the faces."""
+    from scipy import ndimage
+
+    from grindstack.fidelity import compare_surfaces
     from grindstack.simulate import load_truth, phantom_from_json, truth_sdf_px, truth_surface_mm
 
     fossil = load_truth(simulated_whole)["fossil"]
     assert np.array_equal(fossil, truth_sdf_px(simulated_whole) < 0)
-    from grindstack.fidelity import compare_surfaces
-
     tv, tf = truth_surface_mm(simulated_whole, z_oversample=3)
+    # the truth mesh is made by the isosurface under test: it must lie on the phantom's own
+    # signed distance (planes (i + 0.5) / 3 - 0.5 slices, trilinear: zero at marching cubes'
+    # vertices, which lie on the grid's edges), or a fault of isosurface (frame, spacing,
+    # interpolation) would move truth and mesh alike and cancel out
+    sdf3 = truth_sdf_px(simulated_whole, z_oversample=3)
+    rows = (tv[:, 2] / 0.04 + 0.5) * 3 - 0.5
+    inside = (rows > 0) & (rows < len(sdf3) - 1)  # not the caps beyond the first and last plane
+    at = ndimage.map_coordinates(sdf3, [rows[inside], tv[inside, 1] / 0.04, tv[inside, 0] / 0.04], order=1)
+    # (measured: median 1e-6 px, max 0.07 px)
+    assert inside.mean() > 0.9 and np.median(np.abs(at)) < 1e-3 and np.abs(at).max() < 0.15, np.abs(at).max()
     vol = np.where(fossil, 200, 0).astype(np.uint8)
     vox = 0.04
     v, f, st = M.mesh_volume(vol, 100, (40.0, 40.0, 40.0))
@@ -962,33 +973,72 @@ def _ball_and_thin_spine_sdf(z_mm, y_mm, x_mm):
     return np.minimum(ball, spine)
 
 
+def _ball_and_thin_spine_samples(step_mm=0.0015):
+    """Area-weighted points on the analytic surface of :func:`_ball_and_thin_spine_sdf`
+    (not a mesh of it): the ball's sphere outside the spine, the spine's cylinder outside
+    the ball and its hemispherical tip, about one point per ``step_mm`` squared. Returns
+    ``(points (n, 3) x y z mm, weights (n,) mm²)``."""
+    parts = []
+
+    def sphere(c, r, keep):
+        n = int(4 * np.pi * r * r / step_mm**2) + 1
+        i = np.arange(n) + 0.5  # Fibonacci points: equal areas
+        phi, theta = np.arccos(1 - 2 * i / n), np.pi * (1 + 5**0.5) * i
+        p = np.asarray(c) + r * np.stack([np.cos(phi), np.sin(phi) * np.cos(theta), np.sin(phi) * np.sin(theta)], 1)
+        parts.append((p[keep(p)], np.full(int(keep(p).sum()), 4 * np.pi * r * r / n)))
+
+    r = 0.0192
+    sphere((0.30, 0.29, 0.36), 0.22, lambda p: _ball_and_thin_spine_sdf(p[:, 2], p[:, 1], p[:, 0]) > -1e-12)
+    sphere((0.70, 0.29, 0.36), r, lambda p: p[:, 0] > 0.70)
+    xs = np.arange(0.30, 0.70, step_mm) + step_mm / 2
+    nt = int(2 * np.pi * r / step_mm) + 1
+    t = 2 * np.pi * (np.arange(nt) + 0.5) / nt
+    x, t = np.meshgrid(xs, t, indexing="ij")
+    p = np.stack([x.ravel(), 0.29 + r * np.cos(t.ravel()), 0.36 + r * np.sin(t.ravel())], 1)
+    outside = np.linalg.norm(p - [0.30, 0.29, 0.36], axis=1) > 0.22
+    parts.append((p[outside], np.full(int(outside.sum()), 2 * np.pi * r * step_mm / nt)))
+    return np.concatenate([q for q, _ in parts]), np.concatenate([w for _, w in parts])
+
+
+def _against_ball_and_thin_spine(verts, faces, px):
+    """Area-weighted mean distances (px) of a mesh to the analytic surface and back: mesh
+    -> truth the analytic signed distance at the mesh's samples (exact outside the shape
+    and inside away from the spine's root), truth -> mesh from
+    :func:`_ball_and_thin_spine_samples` to the mesh's triangles."""
+    from grindstack.fidelity import point_distances_mm, surface_samples
+
+    q, wq, _ = surface_samples(verts, faces)
+    d_mt = np.abs(_ball_and_thin_spine_sdf(q[:, 2], q[:, 1], q[:, 0])) / px
+    t, wt = _ball_and_thin_spine_samples()
+    d_tm = point_distances_mm(t, verts, faces, 6 * px) / px
+    return {"mesh_to_truth": {"mean_px": float((d_mt * wq).sum() / wq.sum())},
+            "truth_to_mesh": {"mean_px": float((d_tm * wt).sum() / wt.sum())}}
+
+
 def test_smoothing_and_decimation_keep_marching_cubes_fidelity():
     """12 µm pixels, 30 µm slices (2.5 px): each slice is the shape's cross-section blurred
     in the slice plane (a staircase across slices, as photographed). The shipped smoothing
     (Taubin; and constrained to 0.25 voxel per vertex) and decimation (to 25 % under the
     0.08-voxel bound) add at most 0.1 px (in-plane pixels) to raw marching cubes' mean
-    distance from the analytic surface, either way; no vertex moves more than the constraint."""
+    distance from the analytic surface, either way; no vertex moves more than the constraint.
+    The truth is the analytic surface itself (its distance function and points on it), not
+    a mesh of it made by the isosurface under test."""
     from scipy import ndimage
-
-    from grindstack.fidelity import compare_surfaces
 
     px, dz = 0.012, 0.030
     z, y, x = np.ogrid[:24, :48, :64]
     ideal = _ball_and_thin_spine_sdf(z * dz, y * px, x * px) < 0
     vol = np.round(40 + 160 * ndimage.gaussian_filter(ideal.astype(float), (0, 0.7, 0.7))).astype(np.uint8)
-    zf, yf, xf = np.ogrid[:24 * 5, :48 * 2, :64 * 2]  # the truth: the analytic surface on a finer grid
-    tv, tf = M.isosurface(-_ball_and_thin_spine_sdf(zf * dz / 5, yf * px / 2, xf * px / 2), 0.0,
-                          (dz / 5, px / 2, px / 2))
     p = MeshParams()
     rv, rf = M.isosurface(vol, 120, (dz, px, px))
-    raw = compare_surfaces(rv, rf, tv, tf, px)
+    raw = _against_ball_and_thin_spine(rv, rf, px)
     for shift in (p.smooth_max_shift_voxels, 0.25):  # the shipped smoothing, and constrained
         sv, sf = M.smooth_mesh(rv, rf, max_shift_mm=shift * px)
         if shift:
             assert np.linalg.norm(sv - rv, axis=1).max() <= shift * px * (1 + 1e-9)
         dv, df, dev = M.bounded_decimate(sv, sf, ratio=p.decimate_ratio, max_mean_mm=p.decimate_max_mean_voxels * px)
         assert dev["mean_mm"] <= p.decimate_max_mean_voxels * px and len(df) < 0.6 * len(rf)
-        out = compare_surfaces(dv, df, tv, tf, px)
+        out = _against_ball_and_thin_spine(dv, df, px)
         for way in ("mesh_to_truth", "truth_to_mesh"):
             assert raw[way]["mean_px"] < 0.6, raw[way]
             assert out[way]["mean_px"] - raw[way]["mean_px"] <= 0.1, (shift, way, raw[way], out[way])

@@ -15,6 +15,7 @@ from skimage.morphology import skeletonize
 from grindstack import simulate as S
 from grindstack.geometry import Rigid
 from grindstack.io import InputError, read_image
+from grindstack.mesh import mesh_stats
 from grindstack.simulate import (
     Placement,
     apply_jitter,
@@ -459,9 +460,17 @@ def test_blockface_truth_functions(blockface):
     assert truth_retouch_masks(blockface, (10, 10, 200, 170)) == {}  # no grains, no halo
     v, f = truth_surface_mm(blockface)
     px = SCEN["pixel_size_um"] / 1000
-    vol = truth["fossil"].sum() * px**3
-    assert len(f) > 1000 and abs(float(np.ptp(v[:, 0])) - np.ptp(np.nonzero(truth["fossil"].any(0))[1]) * px) < 3 * px
-    assert vol > 0
+    assert SCEN["slice_spacing_um"] == SCEN["pixel_size_um"]  # cubic voxels: a voxel is px**3
+    # the surface lies where the truth's fossil voxels are: its box in x and y is theirs (in
+    # mm, from the first pixel), and the closed surface holds their volume (measured: 4.343
+    # against 4.349 mm³, 0.15 %)
+    fos = truth["fossil"]
+    for axis, (lo, hi) in ((0, (v[:, 0].min(), v[:, 0].max())), (1, (v[:, 1].min(), v[:, 1].max()))):
+        cols = np.nonzero(fos.any(axis=(0, 1 + axis)))[0] * px
+        assert abs(lo - cols.min()) < 1.5 * px and abs(hi - cols.max()) < 1.5 * px, (axis, lo, hi, cols.min(), cols.max())
+    st = mesh_stats(v, f)
+    assert len(f) > 1000 and st["watertight"] and st["components"] == 1
+    assert st["volume_mm3"] == pytest.approx(fos.sum() * px**3, rel=0.01), (st["volume_mm3"], fos.sum() * px**3)
     with pytest.raises(InputError, match="uneven"):
         lighting_field(truth, 0)
     with pytest.raises(InputError, match="split: none"):
