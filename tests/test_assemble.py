@@ -56,6 +56,7 @@ from grindstack.assemble import (
     match_faces,
     match_parameters,
     rescale_to_pixel_size,
+    seam_cross_section,
     transform_mesh,
     warp_image,
 )
@@ -209,7 +210,25 @@ def test_auto_placement_matches_truth(pair):
     assert m[2, 2] == -1.0 and m[2, 3] == pytest.approx(-DZ_UM / 1000.0)
     assert np.linalg.det(m[:3, :3]) == pytest.approx(1.0)
     assert rec["quality"]["ncc"] > 0.5 and rec["quality"]["second_peak_ratio"] < 0.9 and not rec["quality"]["weak"]
-    assert np.isfinite(rec["seam"]["mismatch_mm"]) and rec["seam"]["cross_section"]["xor_mm2"] >= 0
+    assert np.isfinite(rec["seam"]["mismatch_mm"])
+    # the seam's cross-sections: the record is seam_cross_section of the two first faces at
+    # the match; it covers the true fossil of the split face (measured: union 2.82 mm² for
+    # 2.05 true: Otsu takes in some vignetted matrix, see the threshold note in _mesh_run);
+    # and it is least at the match: the same faces 3 px off in any direction have more
+    # fossil on one face only (measured 1.33 mm² at the match, 1.56 .. 1.89 at 3 px, 2.47 ..
+    # 2.52 at 6 px)
+    cross = rec["seam"]["cross_section"]
+    true_mm2 = load_truth(pair["root"] / "part")["fossil"][0].sum() * VOXEL_MM**2
+    faces = [read_image(sorted((pair["root"] / run / "reg" / "slices").glob("*.png"))[0]) for run in ("part", "counterpart")]
+
+    def xor_at(dx, dy):
+        m = np.asarray(rec["match_2d"]["matrix_px"], float) + [[0, 0, dx], [0, 0, dy], [0, 0, 0]]
+        return seam_cross_section(*faces, m, reference_pixel_size_um=PX_UM, part_pixel_size_um=PX_UM)["xor_mm2"]
+    assert cross["xor_mm2"] == pytest.approx(xor_at(0, 0), rel=1e-9)
+    assert 0.9 * true_mm2 < cross["union_mm2"] < 1.6 * true_mm2, (cross, true_mm2)
+    for dx, dy in ((3, 0), (-3, 0), (0, 3), (0, -3)):
+        assert xor_at(dx, dy) > 1.1 * cross["xor_mm2"], (dx, dy, xor_at(dx, dy), cross)
+    assert min(xor_at(6, 0), xor_at(0, 6)) > 1.5 * cross["xor_mm2"]
 
 
 def test_merged_mesh_matches_unsplit_truth(pair):

@@ -1040,5 +1040,5 @@ def test_smoothing_and_decimation_keep_marching_cubes_fidelity():
         assert dev["mean_mm"] <= p.decimate_max_mean_voxels * px and len(df) < 0.6 * len(rf)
         out = _against_ball_and_thin_spine(dv, df, px)
         for way in ("mesh_to_truth", "truth_to_mesh"):
-            assert raw[way]["mean_px"] < 0.6, raw[way]
+            assert raw[way]["mean_px"] < 0.3, raw[way]  # measured 0.18 px both ways
             assert out[way]["mean_px"] - raw[way]["mean_px"] <= 0.1, (shift, way, raw[way], out[way])

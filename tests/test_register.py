@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import yaml
 from scipy import ndimage as ndi
 from scipy.special import erf
 
@@ -403,8 +404,6 @@ def test_outputs_deterministic_across_runs_and_threads(tmp_path):
 
 
 def test_register_params_are_the_schema_section():
-    import yaml
-
     schema = yaml.safe_load((Path(__file__).resolve().parents[1] / "workflow" / "schemas"
                              / "config.schema.yaml").read_text())["properties"]["register"]["properties"]
     fields = {f.name: f.default for f in dataclasses.fields(RegisterParams)}
@@ -431,9 +430,20 @@ def test_check_register_params_names_the_bad_setting(params, n, match):
         R.check_register_params(params, n)
 
 
-def test_check_register_params_accepts_the_defaults_and_the_last_datum():
-    R.check_register_params(RegisterParams(), 1)
-    R.check_register_params(RegisterParams(datum=2, corner="bottom-right", method="none"), 3)
+def test_check_register_params_accepts_every_allowed_value_and_the_last_datum():
+    # every value the schema allows passes; the datum's range is exactly 0 .. n - 1 (one
+    # past either end is refused: an off-by-one either way fails here)
+    schema = yaml.safe_load((Path(__file__).resolve().parents[1] / "workflow" / "schemas"
+                             / "config.schema.yaml").read_text())["properties"]["register"]["properties"]
+    allowed = {k: schema[k]["enum"] for k in ("method", "corner", "fallback", "intensity_reference")}
+    assert all(len(v) >= 2 for v in allowed.values()), allowed
+    for key, values in allowed.items():
+        for value in values:
+            assert R.check_register_params(RegisterParams(**{key: value}), 1) is None, (key, value)
+    assert R.check_register_params(RegisterParams(datum=2, corner="bottom-right", method="none"), 3) is None
+    for datum in (-1, 3):
+        with pytest.raises(io.InputError, match="from 0 to 2"):
+            R.check_register_params(RegisterParams(datum=datum), 3)
 
 
 # ----------------------------------------------------------------------------- steps: edge fits
