@@ -2,6 +2,7 @@ import os
 from pathlib import Path
 
 import pytest
+from workflow_run import smk, test_config
 
 os.environ.setdefault("MPLBACKEND", "Agg")
 
@@ -14,3 +15,16 @@ def shared_data():
     if not SHARED.is_dir():
         pytest.skip(f"shared test data not found at {SHARED}")
     return SHARED
+
+
+@pytest.fixture(scope="session")
+def demo_run(tmp_path_factory):
+    """The small `.test` workflow run once per session, whole (every rule, both specimens,
+    the dissection and the assembly), in a folder whose path has a space and non-ASCII
+    characters (it must work). Tests only read it; a test that changes files copies it
+    first (workflow_run.copy_run)."""
+    d = tmp_path_factory.mktemp("wf") / "run dir ü"
+    d.mkdir()
+    test_config(d)
+    smk(d, "--cores", "2")
+    return d

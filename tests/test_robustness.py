@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
-from test_workflow import REPO, smk
+from workflow_run import REPO, copy_run, smk
 
 from grindstack.io import image_info, read_image, write_image
 
@@ -54,17 +54,16 @@ def fresh(tmp_path: Path, name: str) -> Path:
     return d
 
 
-@pytest.fixture(scope="module")
-def reference(tmp_path_factory):
-    d = fresh(tmp_path_factory.mktemp("ref"), "ref")
-    smk(d, "--cores", "2", *TARGETS["turntable"], *TARGETS["mesh"])
-    return d
+@pytest.fixture
+def reference(demo_run):
+    """The session's uninterrupted `.test` run (conftest.demo_run): only read here."""
+    return demo_run
 
 
-def _kill_during(workdir: Path, rule: str, targets: list[str], timeout_s: float = 240):
+def _kill_during(workdir: Path, rule: str, targets: list[str], timeout_s: float = 240, extra=()):
     """Start snakemake, wait until `rule` has started its work, SIGKILL the whole run."""
     cmd = [sys.executable, "-m", "snakemake", "-s", str(REPO / "Snakefile"), "--directory", str(workdir),
-           "--cores", "1", *targets]
+           "--cores", "1", *extra, *targets]
     proc = subprocess.Popen(cmd, cwd=workdir, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                             start_new_session=True, env=dict(os.environ, MPLBACKEND="Agg"))
     logs = workdir / "results" / "logs" / rule
@@ -88,8 +87,12 @@ def _kill_during(workdir: Path, rule: str, targets: list[str], timeout_s: float 
 @pytest.mark.slow
 @pytest.mark.parametrize("rule", ["register_warp", "mesh", "turntable"])
 def test_killed_run_completes_on_rerun_with_equal_outputs(reference, tmp_path, rule):
-    d = fresh(tmp_path, "killed")
-    _kill_during(d, rule, TARGETS[rule])
+    # a copy of the complete run with `rule` forced to run again (its jobs and what follows
+    # for the target), killed while it works: the stages before it are not recomputed (a
+    # fresh run to the target is test_determinism_byte_identical's)
+    d = copy_run(reference, tmp_path / "killed")
+    shutil.rmtree(d / "results" / "logs" / rule)  # the run's own start lines, not the copy's
+    _kill_during(d, rule, TARGETS[rule], extra=("--forcerun", rule))
     # atomic outputs: nothing half-written under its final name
     leftovers = [p for p in (d / "results").rglob("*") if p.is_file() and ".tmp" in p.name]
     named = [p for p in leftovers if not p.name.startswith(".")]

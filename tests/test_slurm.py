@@ -9,7 +9,7 @@ import shutil
 import subprocess
 
 import pytest
-from test_workflow import REPO, smk
+from workflow_run import REPO, smk
 
 # End to end (Snakemake runs): `pytest -m 'not slow'` skips them, `make test` runs them all.
 pytestmark = pytest.mark.slow
@@ -34,13 +34,11 @@ def slurm():
         pytest.fail("snakemake-executor-plugin-slurm is not installed: run `make slurm` (requirements-slurm.txt)")
 
 
-def test_slurm_run_matches_local_run(slurm, tmp_path):
-    local = tmp_path / "local"
+def test_slurm_run_matches_local_run(slurm, demo_run, tmp_path):
+    local = demo_run  # the session's local run of the same configuration (conftest.demo_run)
     viaslurm = tmp_path / "slurm"
-    for d in (local, viaslurm):
-        shutil.copytree(REPO / ".test" / "config", d / "config")
+    shutil.copytree(REPO / ".test" / "config", viaslurm / "config")
     targets = ["results/mini_part/volume/whole.tif", "results/mini_part/threshold/threshold.json"]
-    smk(local, "--cores", "2", *targets)
     smk(viaslurm, "--workflow-profile", str(REPO / "profiles" / "slurm-ci"), *targets)
     logs = list((viaslurm / ".snakemake" / "slurm_logs").rglob("*.log"))
     per_rule = collections.Counter(p.relative_to(viaslurm / ".snakemake" / "slurm_logs").parts[0] for p in logs)

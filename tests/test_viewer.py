@@ -15,9 +15,7 @@ import csv
 import io as io_module
 import json
 import os
-import shutil
-import subprocess
-import sys
+import re
 import time
 import zipfile
 from pathlib import Path
@@ -28,6 +26,7 @@ from PIL import Image
 from selenium import webdriver
 from selenium.webdriver import ActionChains
 from selenium.webdriver.chrome.service import Service
+from workflow_run import smk
 
 from grindstack import pagetext, palette, viewer
 from grindstack.io import write_volume_tiff
@@ -246,24 +245,19 @@ def test_a_page_of_hostile_names_reaches_ready_and_shows_them_as_text(browser, t
 # ----------------------------------------------------------------------------- the demo's page
 
 
-def _smk(workdir, *args):
-    cmd = [sys.executable, "-m", "snakemake", "-s", str(REPO / "Snakefile"), "--directory", str(workdir), *args]
-    r = subprocess.run(cmd, capture_output=True, text=True, cwd=workdir, env=dict(os.environ, MPLBACKEND="Agg"))
-    assert r.returncode == 0, f"snakemake failed:\n{r.stdout[-3000:]}\n{r.stderr[-5000:]}"
-    return r
-
-
-@pytest.fixture(scope="module")
-def mini_run(tmp_path_factory):
-    """The small CI demo (.test) run to the `viewer` target only: meshes and pages, no renders."""
-    d = tmp_path_factory.mktemp("viewer_wf")
-    shutil.copytree(REPO / ".test" / "config", d / "config")
-    r = _smk(d, "--cores", "2", "viewer")
-    assert "rule turntable" not in r.stdout + r.stderr and "rule xray" not in r.stdout + r.stderr
-    return d / "results"
+@pytest.fixture
+def mini_run(demo_run):
+    """The small CI demo (.test) run of the session (conftest.demo_run), only read here."""
+    return demo_run / "results"
 
 
 def test_viewer_target_makes_every_page(mini_run):
+    # the `viewer` target is meshes and pages: every job it needs, planned from scratch,
+    # and none of them a render
+    r = smk(mini_run.parent, "-n", "--forceall", "--quiet", "rules", "viewer")
+    planned = {m.group(1) for m in re.finditer(r"^(\w+)\s+\d+$", r.stdout + r.stderr, re.M)}
+    assert {"mesh", "objects", "viewer_page", "assembly_viewer_page"} <= planned, r.stdout + r.stderr
+    assert not planned & {"turntable", "xray", "side_by_side", "assembly_turntable", "assembly_xray"}, planned
     for page in ("mini_part/viewer.html", "mini_counterpart/viewer.html", "assemblies/mini/viewer.html"):
         assert (mini_run / page).stat().st_size > 500_000, page
     doc, _ = read_glb(mini_run / "mini_part" / "mesh" / "objects.glb")

@@ -7,27 +7,14 @@ import json
 import os
 import re
 import shutil
-import subprocess
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
-
-REPO = Path(__file__).resolve().parents[1]
-SNAKEMAKE = [sys.executable, "-m", "snakemake"]
+from workflow_run import REPO, copy_run, smk
+from workflow_run import test_config as _copy_test_config
 
 # End to end (Snakemake runs): `pytest -m 'not slow'` skips them, `make test` runs them all.
 pytestmark = pytest.mark.slow
-
-
-def smk(workdir, *args, check=True):
-    cmd = [*SNAKEMAKE, "-s", str(REPO / "Snakefile"), "--directory", str(workdir), *args]
-    env = dict(os.environ, MPLBACKEND="Agg")
-    r = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=workdir)
-    if check and r.returncode != 0:
-        raise AssertionError(f"snakemake {' '.join(args)} failed:\n{r.stdout[-4000:]}\n{r.stderr[-6000:]}")
-    return r
 
 
 def planned_jobs(workdir, *extra):
@@ -47,19 +34,11 @@ def planned_jobs(workdir, *extra):
     return jobs
 
 
-def _copy_test_config(dst):
-    shutil.copytree(REPO / ".test" / "config", dst / "config")
-    return dst
-
-
-@pytest.fixture(scope="module")
-def run_dir(tmp_path_factory):
-    # A path with a space and non-ASCII characters: must work.
-    d = tmp_path_factory.mktemp("wf") / "run dir ü"
-    d.mkdir()
-    _copy_test_config(d)
-    smk(d, "--cores", "2")
-    return d
+@pytest.fixture
+def run_dir(demo_run):
+    """The session's `.test` run (conftest.demo_run): the dry-run tests below edit its
+    config or sheet and put it back (a `finally`), so that it stays complete."""
+    return demo_run
 
 
 def test_default_config_dry_run_lists_every_stage():
@@ -145,9 +124,9 @@ def test_meshes_lie_on_the_simulated_truth(run_dir):
         assert np.median(point_surface_distances(shifted, vt, ft) / 0.04) > 1.8 * np.median(d_mt)  # 2.2 / 2.7
 
 
-def test_html_report(run_dir):
-    smk(run_dir, "--report", "results/report.html")
-    html = (run_dir / "results" / "report.html").read_text(errors="replace")
+def test_html_report(run_dir, tmp_path):
+    smk(run_dir, "--report", str(tmp_path / "report.html"))  # written outside the shared run
+    html = (tmp_path / "report.html").read_text(errors="replace")
     for text in ("Registration", "Threshold", "Mesh", "Renders", "mini_part", "mini_counterpart"):
         assert text in html, text
 
@@ -170,7 +149,9 @@ def _mask_for(run_dir, specimen):
     return d / f"{first.stem}.png"
 
 
-def test_editing_a_mask_reruns_only_that_specimen_downstream(run_dir):
+def test_editing_a_mask_reruns_only_that_specimen_downstream(run_dir, tmp_path):
+    run_dir = copy_run(run_dir, tmp_path / "run copy")  # this test runs jobs: on its own copy
+    assert planned_jobs(run_dir) == {}  # the copy is complete where it lies
     mask = _mask_for(run_dir, "mini_part")
     jobs = planned_jobs(run_dir)
     assert jobs == {  # the whole specimen and its dissection "head"; not registration
@@ -247,6 +228,7 @@ def test_adding_a_specimen_adds_only_its_jobs(run_dir):
                         "viewer_page": 1, "all": 1}, jobs
     finally:
         sheet.write_text(text)
+        shutil.rmtree(extra)
 
 
 def test_bad_sheet_fails_before_any_job(tmp_path):
