@@ -8,7 +8,7 @@ import re
 import numpy as np
 import pytest
 from scipy import ndimage
-from test_workflow import smk
+from workflow_run import smk
 
 pytestmark = pytest.mark.slow
 
