@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
+from workflow_run import copy_run
 
 from grindstack import mesh as M
 from grindstack import qc
@@ -426,7 +427,11 @@ def test_cthead_through_the_defaults_and_with_a_bone_threshold(tmp_path, shared_
     raw = str(shared_data / "cthead")
     vol = _cthead(shared_data / "cthead")
     for name, extra in (("defaults", {}), ("bone", {"threshold": 1300})):
+        if extra:  # the same stack and volume: the threshold and mesh are made again, from a copy
+            copy_run(tmp_path / "defaults", tmp_path / name)
         r = _workflow(tmp_path / name, [("ct", raw, 2000, 1000, extra)])
+        if extra:
+            assert "rule volume_slab" not in r.stdout + r.stderr and "rule threshold" in r.stdout + r.stderr
         assert r.returncode == 0, r.stderr[-3000:]
         log = (tmp_path / name / "results/logs/volume_slab/ct/whole/0000.log").read_text()  # each slab job settles it
         assert "a grey (tomographic) stack" in log and "invert False" in log

@@ -254,7 +254,7 @@ def mini_run(demo_run):
 def test_viewer_target_makes_every_page(mini_run):
     # the `viewer` target is meshes and pages: every job it needs, planned from scratch,
     # and none of them a render
-    r = smk(mini_run.parent, "-n", "--forceall", "--quiet", "rules", "viewer")
+    r = smk(mini_run.parent, "viewer", "-n", "--forceall", "--quiet", "rules")  # the target first: --quiet takes several values
     planned = {m.group(1) for m in re.finditer(r"^(\w+)\s+\d+$", r.stdout + r.stderr, re.M)}
     assert {"mesh", "objects", "viewer_page", "assembly_viewer_page"} <= planned, r.stdout + r.stderr
     assert not planned & {"turntable", "xray", "side_by_side", "assembly_turntable", "assembly_xray"}, planned

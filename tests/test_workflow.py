@@ -19,7 +19,7 @@ pytestmark = pytest.mark.slow
 
 def planned_jobs(workdir, *extra):
     """{rule: set of wildcard-strings} that `snakemake -n` would run."""
-    r = smk(workdir, "-n", "--quiet", "rules", *extra)
+    r = smk(workdir, *extra, "-n", "--quiet", "rules")  # targets first: --quiet takes several values
     out = r.stdout + r.stderr
     if "Nothing to be done" in out:
         return {}
@@ -173,13 +173,19 @@ def test_editing_a_mask_reruns_only_that_specimen_downstream(run_dir, tmp_path):
         "assembly_viewer_page": 1,
         "all": 1,
     }, jobs
+    # the jobs that read the mask (the first slab of each: the rest above only follow from
+    # theirs) run; they read it and leave it as it was, and then have nothing left to do
+    slabs = [f"results/mini_part/volume/slabs/{recon}/0000.provenance.json" for recon in ("whole", "head")]
     before = hashlib.sha256(mask.read_bytes()).hexdigest()
-    smk(run_dir, "--cores", "2")
+    smk(run_dir, "--cores", "2", *slabs)
     assert hashlib.sha256(mask.read_bytes()).hexdigest() == before  # masks are never written
-    assert planned_jobs(run_dir) == {}
+    for slab in slabs:
+        inputs = [i["path"] for i in json.loads((run_dir / slab).read_text())["inputs"]]
+        assert f"retouch/mini_part/{mask.name}" in inputs, (slab, inputs)
+    assert planned_jobs(run_dir, *slabs) == {}
     # touching without changing the pixels reruns nothing (checksum comparison)
     os.utime(mask)
-    assert planned_jobs(run_dir) == {}
+    assert planned_jobs(run_dir, *slabs) == {}
 
 
 def test_render_parameter_reruns_only_renders(run_dir):
