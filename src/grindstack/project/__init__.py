@@ -185,7 +185,7 @@ class Project(ProjectChecks, ProjectResources):
     def _slice_names(self, sp: str) -> tuple[str, ...] | None:
         """The photos' slice names in stack order, or None while unknown (simulated photos not
         made yet, or a folder the register job will refuse with its own error)."""
-        if self.simulated_source(sp) is not None:  # the simulator's names (simulate.py), known before it runs
+        if self.simulated_source(sp) is not None:  # the simulator's names (grindstack.simulate), known before it runs
             return tuple(f"slice_{k + 1:04d}" for k in range(self.n_slices(sp)))
         disc = self.params[sp]["discovery"]
         try:

@@ -129,7 +129,7 @@ class ProjectResources:
             # streamed from the slab stores into the OME-Zarr, its levels and the exports
             "volume": 600 + 4 * largest_slab_mb,
             "threshold": 700 + 3 * largest_slab_mb,
-            # the volume is read in slabs of mesh.SLAB_VOXELS (16 M voxels; f^3 times that through the
+            # the volume is read in slabs of mesh.slabs.SLAB_VOXELS (16 M voxels; f^3 times that through the
             # average-down), the mesh is held whole: ~130 bytes a face, a surface that grows as the
             # volume over f^2 (measured: 480 MiB for a 1.1 GB volume with 1.1 M faces)
             "mesh": 800 + 16 * (f ** 3 + 4) + 3 * volume_mb / f ** 2,

@@ -39,7 +39,7 @@ def register_specimen(slices: list[SliceFile], out_dir: Path, *, params: Registe
     params : RegisterParams
         The ``register`` section (method, corner, datum, fallback, crop, ...).
     transforms_tsv, crop_json, drift_png, residual_png : Path
-        The transforms table (columns ``grindstack.io.TRANSFORM_COLUMNS``), the crop and the checks (under
+        The transforms table (columns ``grindstack.io.stacks.TRANSFORM_COLUMNS``), the crop and the checks (under
         ``"qc"``), and the two QC plots.
     corrections_tsv : Path, optional
         The manual corrections (:func:`read_corrections`).
