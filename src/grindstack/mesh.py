@@ -57,7 +57,7 @@ from grindstack.meshio import export_mesh
 from grindstack.meshio import pymeshlab_meshset as _meshset
 from grindstack.omezarr import open_volume
 from grindstack.params import MeshParams
-from grindstack.pieces import VolumeView, matrix_spread, piece_evidence, save_png, verdict
+from grindstack.pieces import VolumeView, matrix_spread, piece_evidence, save_png, screen_compact, verdict
 from grindstack.qc import Check, check, clear_failure_evidence, gate
 
 MIN_FACES = 100  # a surface with fewer faces is treated as "no surface"
@@ -716,7 +716,8 @@ def is_elongated(comps: Components, voxel_mm: float) -> np.ndarray:
 
 
 def classify_islands(comps: Components, floor_mm3: float, *, min_island_faces: int = 0, keep_largest: int = 0,
-                     keep_elongated: bool = True, voxel_mm: float = 0.0, judge=None) -> tuple[np.ndarray, np.ndarray]:
+                     keep_elongated: bool = True, voxel_mm: float = 0.0, judge=None,
+                     screen=None) -> tuple[np.ndarray, np.ndarray]:
     """Which pieces are kept: ``(keep, spared)`` per piece, ``spared`` the kept pieces below
     the floors that are kept by the rule (their shape, and the evidence ``judge`` finds).
 
@@ -739,6 +740,9 @@ def classify_islands(comps: Components, floor_mm3: float, *, min_island_faces: i
         below the floors; ``keep`` the pieces kept by size): which of them the volume shows
         to be fossil (:func:`judge_pieces`). None: the shape alone decides (a mesh without
         its volume).
+    screen : callable, optional
+        ``screen(keep)`` -> the pieces kept by size that stay kept (stray grains out:
+        :func:`grindstack.pieces.screen_compact`); None: size alone.
     """
     spared = np.zeros(comps.n, bool)
     if keep_largest and keep_largest > 0:
@@ -746,6 +750,7 @@ def classify_islands(comps: Components, floor_mm3: float, *, min_island_faces: i
         keep[np.argsort(-comps.volume_mm3, kind="stable")[: int(keep_largest)]] = True
         return keep, spared
     keep = (comps.volume_mm3 >= floor_mm3) & (comps.faces >= int(min_island_faces))
+    keep = screen(keep) if screen is not None else keep
     if keep_elongated:
         candidates = np.flatnonzero(~keep & is_elongated(comps, voxel_mm))
         if judge is not None and len(candidates):
@@ -872,7 +877,9 @@ def split_islands(verts: np.ndarray, faces: np.ndarray, *, min_island_mm3: float
     encloses less than the floor of :func:`island_floor_mm3` or has fewer than
     ``min_island_faces`` faces (matrix speckle that passes the threshold makes many small
     islands), unless it is a tube or spine (:func:`is_elongated`), ``keep_elongated``, and the
-    ``view`` of the volume shows it is fossil (:mod:`grindstack.pieces`). The inner surface of
+    ``view`` of the volume shows it is fossil (:mod:`grindstack.pieces`); with ``view``, a small
+    compact piece kept by size away from the body must show it too, or goes as a stray grain
+    (:func:`grindstack.pieces.screen_compact`). The inner surface of
     a cavity is its own component (negative signed volume): a cavity below these sizes is filled.
 
     Parameters
@@ -906,8 +913,10 @@ def split_islands(verts: np.ndarray, faces: np.ndarray, *, min_island_mm3: float
     floor = island_floor_mm3(comps.volume_mm3, min_island_mm3, min_island_voxels, voxel_mm3, min_island_fraction)
     records = {}  # the evidence of the pieces the rule judged (filled by the judge)
     judge = judge_pieces(view, verts, faces, comps, float(view.spacing_mm_zyx[2]), records) if view else None
+    screen = (lambda k: screen_compact(view, verts, faces, comps.face_label, comps.volume_mm3, k,
+                                       is_elongated(comps, voxel_mm), records)) if view else None
     keep, spared = classify_islands(comps, floor, min_island_faces=min_island_faces, keep_largest=keep_largest,
-                                    keep_elongated=keep_elongated, voxel_mm=voxel_mm, judge=judge)
+                                    keep_elongated=keep_elongated, voxel_mm=voxel_mm, judge=judge, screen=screen)
     if not keep.any():
         raise InputError(
             f"no component is left after removing islands below {floor:.3g} mm³ (min_island_voxels="

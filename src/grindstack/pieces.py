@@ -19,6 +19,17 @@ measures what the piece carries, from the voxels of the volume under it:
 :func:`verdict` keeps a piece with a strong core (>= :data:`MIN_CONTRAST_SIGMA`), or a faint
 one (>= :data:`NEAR_CONTRAST_SIGMA`) within :data:`NEAR_BODY_PX` of the body, when it runs
 through at least :data:`MIN_BINS` cross-sections with a steady area (CV <= :data:`MAX_CV`).
+A piece the size floors keep can still be a stray grain of the matrix: a compact inclusion
+(pyrite, a dark mineral grain) stands as far above the threshold as fossil and has a steady
+cross-section, but it is small, round and seen in a few slices only, away from the body.
+:func:`screen_compact` judges every kept piece that is compact (not a tube or spine), encloses
+less than :data:`GRAIN_MAX_SHARE` of the main body's volume and lies farther than
+:data:`NEAR_BODY_PX` from it; :func:`compact_verdict` keeps it when the stack's first or last
+slice cuts it (its continuation lies beyond the stack, e.g. across a part/counterpart split) or
+when it has a fossil core (>= :data:`MIN_CONTRAST_SIGMA`) and runs through more than
+:data:`GRAIN_MAX_SLICES` slices; otherwise it is removed and reported with its figures. A
+cavity's inner surface (negative signed volume) is never screened.
+
 Every piece judged this way gets a thumbnail (:func:`piece_thumbnail`: maximum projections of
 the volume around it, the piece outlined) for the QC report.
 """
@@ -30,14 +41,17 @@ from dataclasses import dataclass
 import numpy as np
 from PIL import Image
 from scipy import ndimage
+from scipy.spatial import cKDTree
 
-__all__ = ["VolumeView", "matrix_spread", "piece_evidence", "save_png", "verdict"]
+__all__ = ["VolumeView", "compact_verdict", "matrix_spread", "piece_evidence", "save_png", "screen_compact", "verdict"]
 
 MIN_CONTRAST_SIGMA = 3.0  # a piece's core this many matrix sigmas above the threshold is fossil ...
 NEAR_CONTRAST_SIGMA = 2.0  # ... and a fainter one this far above it, when near the body:
 NEAR_BODY_PX = 3.0  # within this many in-plane pixels of the main body
 MIN_BINS = 3  # cross-sections (bins of the largest voxel side along its axis) a kept piece runs through
 MAX_CV = 0.5  # the inner cross-sections' area varies by at most this (coefficient of variation)
+GRAIN_MAX_SHARE = 0.05  # a compact piece enclosing less than this share of the body's volume is screened ...
+GRAIN_MAX_SLICES = 5  # ... and removed as a stray grain when it runs through this many slices or fewer
 SPREAD_SAMPLES = 200_000  # voxels of the sample the matrix's spread is measured on, at most
 THUMB_MARGIN_PX = 6  # voxels of context around a piece in its thumbnail
 THUMB_MIN_PX = 96  # the thumbnail's panels are enlarged (nearest) to at least this height
@@ -117,16 +131,20 @@ def cross_sections(mask: np.ndarray, crop: np.ndarray, spacing_mm_zyx) -> tuple[
 def piece_evidence(view: VolumeView, verts_mm: np.ndarray, body_distance_px: float) -> dict:
     """What the volume says about one piece (see the module docstring): ``contrast_sigma``,
     ``bins`` (cross-sections along its axis), ``cross_section_cv`` (of the inner ones; the
-    ends of a piece are partial), ``voxels``, ``body_distance_px`` and the thumbnail
+    ends of a piece are partial), ``voxels``, ``body_distance_px``, ``slices`` (the voxel
+    planes its voxels lie in), ``at_stack_end`` (they include the volume's first or last) and the thumbnail
     (``thumbnail``: an RGB ndarray, :func:`piece_thumbnail`)."""
     crop, mask, lo = piece_voxels(view, verts_mm, margin=THUMB_MARGIN_PX)
     counts, peak = cross_sections(mask, crop, view.spacing_mm_zyx)
+    planes = np.flatnonzero(mask.any(axis=(1, 2))) + lo[0]
     sigma = float(view.spread["sigma"])
     contrast = float((np.median(peak) - view.threshold) / sigma) if len(peak) else 0.0
     inner = counts[1:-1] if len(counts) >= 3 else counts
     cv = float(inner.std() / inner.mean()) if len(inner) and inner.mean() > 0 else float("inf")
     return {"contrast_sigma": round(contrast, 3), "bins": int(len(counts)), "cross_section_cv": round(cv, 3),
             "voxels": int(mask.sum()), "body_distance_px": round(float(body_distance_px), 2),
+            "slices": int(len(planes)),
+            "at_stack_end": bool(len(planes) and (planes[0] == 0 or planes[-1] == int(view.volume.shape[0]) - 1)),
             "thumbnail": piece_thumbnail(crop, mask, view.threshold, sigma)}
 
 
@@ -143,6 +161,59 @@ def verdict(evidence: dict) -> tuple[bool, str]:
     if bins < MIN_BINS or not cv <= MAX_CV:
         return False, "not a steady tube: " + figures
     return True, "a steady thin tube with a fossil core: " + figures
+
+
+def compact_verdict(evidence: dict) -> tuple[bool, str]:
+    """``(kept, why)`` of a compact piece kept by size far from the body (:func:`screen_compact`),
+    from its :func:`piece_evidence`: kept when the stack's end cuts it, or with a fossil core
+    (>= :data:`MIN_CONTRAST_SIGMA`) through more than :data:`GRAIN_MAX_SLICES` slices."""
+    c, n, d = evidence["contrast_sigma"], evidence["slices"], evidence["body_distance_px"]
+    figures = (f"core {c:.1f} sigma above the threshold (needs {MIN_CONTRAST_SIGMA:g}), in {n} slices (needs more "
+               f"than {GRAIN_MAX_SLICES}), {d:.1f} px from the main body")
+    if evidence["at_stack_end"]:
+        return True, "a compact piece cut by the end of the stack: " + figures
+    if c < MIN_CONTRAST_SIGMA:
+        return False, "a compact piece too faint for fossil (matrix speckle): " + figures
+    if n <= GRAIN_MAX_SLICES:
+        return False, "a compact piece in a few slices only, away from the body (a stray grain): " + figures
+    return True, "a compact piece with a fossil core through many slices: " + figures
+
+
+def _signed_volume(verts: np.ndarray, faces: np.ndarray) -> float:
+    a, b, c = (verts[faces[:, i]] for i in range(3))
+    return float(np.einsum("ij,ij->i", a, np.cross(b, c)).sum() / 6.0)
+
+
+def screen_compact(view: VolumeView, verts: np.ndarray, faces: np.ndarray, face_label: np.ndarray,
+                   volume_mm3: np.ndarray, keep: np.ndarray, elongated: np.ndarray, records: dict) -> np.ndarray:
+    """The pieces the size floors keep (``keep``, per piece of ``face_label``) that stay kept:
+    each compact one (not ``elongated``) enclosing less than :data:`GRAIN_MAX_SHARE` of the
+    body's ``volume_mm3`` (the largest kept piece), outward (not a cavity) and farther than
+    :data:`NEAR_BODY_PX` in-plane px from the body is judged by :func:`compact_verdict`;
+    the removed ones' evidence goes into ``records`` (``kept`` False, ``why``, ``rule``
+    ``compact``). Returns the new ``keep``."""
+    keep = np.asarray(keep, bool).copy()
+    if keep.sum() < 2:
+        return keep
+    body = int(np.flatnonzero(keep)[np.argmax(volume_mm3[keep])])
+    small = np.flatnonzero(keep & ~np.asarray(elongated, bool) & (volume_mm3 < GRAIN_MAX_SHARE * volume_mm3[body]))
+    tree = None
+    for c in small:
+        pf = faces[face_label == c]
+        pv = verts[np.unique(pf)]
+        if _signed_volume(verts, pf) <= 0:
+            continue  # a cavity's inner surface: filled or kept by the floors alone
+        if tree is None:
+            tree = cKDTree(verts[np.unique(faces[face_label == body])])
+        d = float(tree.query(pv)[0].min()) / float(view.spacing_mm_zyx[2])
+        if d <= NEAR_BODY_PX:
+            continue
+        ev = piece_evidence(view, pv, d)
+        kept, why = compact_verdict(ev)
+        if not kept:
+            keep[c] = False
+            records[int(c)] = {**ev, "kept": False, "why": why, "rule": "compact"}
+    return keep
 
 
 def piece_thumbnail(crop: np.ndarray, mask: np.ndarray, threshold: float, sigma: float) -> np.ndarray:
