@@ -24,10 +24,9 @@ A piece the size floors keep can still be a stray grain of the matrix: a compact
 cross-section, but it is small, round and seen in a few slices only, away from the body.
 :func:`screen_compact` judges every kept piece that is compact (not a tube or spine), encloses
 less than :data:`GRAIN_MAX_SHARE` of the main body's volume and lies farther than
-:data:`NEAR_BODY_PX` from it; :func:`compact_verdict` keeps it when the stack's first or last
-slice cuts it (its continuation lies beyond the stack, e.g. across a part/counterpart split) or
-when it has a fossil core (>= :data:`MIN_CONTRAST_SIGMA`) and runs through more than
-:data:`GRAIN_MAX_SLICES` slices; otherwise it is removed and reported with its figures. A
+:data:`NEAR_BODY_PX` from it; :func:`compact_verdict` keeps it when it has a fossil core
+(>= :data:`MIN_CONTRAST_SIGMA`) and runs through more than :data:`GRAIN_MAX_SLICES` slices;
+otherwise it is removed and reported with its figures. A
 cavity's inner surface (negative signed volume) is never screened.
 
 Every piece judged this way gets a thumbnail (:func:`piece_thumbnail`: maximum projections of
@@ -165,13 +164,13 @@ def verdict(evidence: dict) -> tuple[bool, str]:
 
 def compact_verdict(evidence: dict) -> tuple[bool, str]:
     """``(kept, why)`` of a compact piece kept by size far from the body (:func:`screen_compact`),
-    from its :func:`piece_evidence`: kept when the stack's end cuts it, or with a fossil core
-    (>= :data:`MIN_CONTRAST_SIGMA`) through more than :data:`GRAIN_MAX_SLICES` slices."""
+    from its :func:`piece_evidence`: kept with a fossil core (>= :data:`MIN_CONTRAST_SIGMA`)
+    through more than :data:`GRAIN_MAX_SLICES` slices. The stack's ends do not excuse a piece
+    (a grain in the first slices looks like one cut by a part/counterpart split); the record
+    says ``at_stack_end``, and a real piece cut so is removed from one half only."""
     c, n, d = evidence["contrast_sigma"], evidence["slices"], evidence["body_distance_px"]
     figures = (f"core {c:.1f} sigma above the threshold (needs {MIN_CONTRAST_SIGMA:g}), in {n} slices (needs more "
                f"than {GRAIN_MAX_SLICES}), {d:.1f} px from the main body")
-    if evidence["at_stack_end"]:
-        return True, "a compact piece cut by the end of the stack: " + figures
     if c < MIN_CONTRAST_SIGMA:
         return False, "a compact piece too faint for fossil (matrix speckle): " + figures
     if n <= GRAIN_MAX_SLICES:
