@@ -1,0 +1,78 @@
+"""Compact pieces kept by size but away from the body (issue #28): a stray grain of the
+matrix (bright, steady, seen in a few slices) and faint speckle go, reported with their
+evidence; a compact fossil piece through many slices, a piece next to the body and a
+cavity stay (grindstack.pieces.screen_compact through grindstack.mesh.split_islands)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from grindstack import mesh as M
+from grindstack import pieces as P
+
+THRESHOLD = 120.0
+
+
+def _disc(shape, z0, z1, cy, cx, r):
+    z, y, x = np.ogrid[: shape[0], : shape[1], : shape[2]]
+    return ((y - cy) ** 2 + (x - cx) ** 2 <= r * r) & (z >= z0) & (z <= z1)
+
+
+def _grains_volume(seed: int = 0) -> np.ndarray:
+    """Matrix 80 ± 8 (1 mm voxels), a ball of radius 12 (220) at x 20 with a cavity of
+    radius 5 inside, and four short discs of radius 3: a grain (220, slices 18-20, far), a
+    faint blob (126, 0.75 sigma above the threshold, slices 10-22, far), a fossil piece
+    (220, slices 14-26, far) and a grain 2 voxels from the ball (220, slices 19-21)."""
+    rng = np.random.default_rng(seed)
+    shape = (40, 64, 96)
+    z, y, x = np.ogrid[: shape[0], : shape[1], : shape[2]]
+    r2 = (z - 20) ** 2 + (y - 32) ** 2 + (x - 20) ** 2
+    vol = rng.normal(80, 8, shape)
+    vol[(r2 <= 144) & (r2 > 25)] = 220
+    vol[_disc(shape, 18, 20, 10, 60, 3)] = 220
+    vol[_disc(shape, 10, 22, 50, 60, 3)] = 126
+    vol[_disc(shape, 14, 26, 32, 80, 3)] = 220
+    vol[_disc(shape, 19, 21, 32, 37, 3)] = 220
+    return np.clip(np.round(vol), 0, 255).astype(np.uint8)
+
+
+def _split(vol, view=True):
+    v, f = M.isosurface(vol, THRESHOLD, (1.0, 1.0, 1.0), True)
+    vv = M.volume_view(vol, THRESHOLD, (1.0, 1.0, 1.0), (0.0, 0.0, 0.0)) if view else None
+    return M.split_islands(v, f, min_island_voxels=40, voxel_mm3=1.0, voxel_mm=1.0, view=vv)
+
+
+def _centres(verts, faces):
+    n, lab = M.connected_components(verts, faces)
+    return [verts[np.unique(faces[lab == c])].mean(axis=0) for c in range(n)]  # x, y, z mm
+
+
+def test_stray_grain_and_faint_blob_removed_fossil_piece_near_grain_and_cavity_kept():
+    kv, kf, rv, rf, rep = _split(_grains_volume())
+    kept = np.array(_centres(kv, kf))
+    near = lambda pts, xy: bool(np.any(np.hypot(pts[:, 0] - xy[0], pts[:, 1] - xy[1]) < 2))  # noqa: E731
+    assert rep["kept"] == 4, rep  # the ball, its cavity, the fossil piece, the grain next to the ball
+    assert near(kept, (80, 32)) and near(kept, (37, 32)) and near(kept, (20, 32))
+    assert not near(kept, (60, 10)) and not near(kept, (60, 50))
+    gone = {round((r["bbox_mm"]["min"][1] + r["bbox_mm"]["max"][1]) / 2): r for r in rep["rejected_by_rule"]}
+    grain, faint = gone[10], gone[50]  # by the y of their boxes' centres (mm)
+    assert "stray grain" in grain["why"] and grain["slices"] <= P.GRAIN_MAX_SLICES and grain["rule"] == "compact"
+    assert grain["contrast_sigma"] > 10 and grain["body_distance_px"] > 20
+    assert "too faint" in faint["why"] and faint["contrast_sigma"] < 1.5 and faint["slices"] > P.GRAIN_MAX_SLICES
+    assert grain["thumbnail"].ndim == 3 and rep["kept_by_rule"] == []  # removed only, nothing kept by the rule
+    removed = np.array(_centres(rv, rf))  # both are in the removed mesh, where the user can look
+    assert near(removed, (60, 10)) and near(removed, (60, 50))
+
+
+def test_without_the_volume_size_alone_decides():
+    _, _, _, _, rep = _split(_grains_volume(), view=False)
+    assert rep["kept"] == 6 and rep["rejected_by_rule"] == []
+
+
+@pytest.mark.parametrize("contrast, slices, kept", [(8.0, 3, False), (8.0, 6, True), (2.0, 12, False),
+                                                    (3.0, 6, True)])
+def test_compact_verdict(contrast, slices, kept):
+    ev = {"contrast_sigma": contrast, "slices": slices, "body_distance_px": 30.0, "at_stack_end": True}
+    ok, why = P.compact_verdict(ev)
+    assert ok is kept and f"{slices} slices" in why and "30.0 px" in why
