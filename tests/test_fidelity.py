@@ -128,24 +128,27 @@ def spines_stages(tmp_path_factory):
     return figs
 
 
-# Today's figures (2026-12-23, this stack): see bench/results.md "Mesh fidelity" for the
+# Today's figures (2026-12-24, this stack): see bench/results.md "Mesh fidelity" for the
 # full-size ones. The regression bars sit a little above today's figures; the issue's
 # targets are asserted where today's figures meet them and marked xfail (strict) where
 # they do not, so they flip when the mesh stages are fixed.
-TODAY = "measured 2026-12-23 on 20 slices of 320x256 px (12 um / 30 um)"
+TODAY = "measured 2026-12-24 on 20 slices of 320x256 px (12 um / 30 um)"
 
 
 def test_spines_stage_figures_hold(spines_stages):
     """Regression bars at today's figures, stage by stage; and what already meets the
-    issue's targets: mesh -> truth p95 <= 2 px; smoothing and decimation add <= 0.1 px mean
-    to the marching-cubes mesh they start from (both ways, and on the body alone)."""
+    issue's targets: mesh -> truth mean <= 0.6 px and p95 <= 2 px, no kept piece far from the
+    truth (the two stray grains kept by size go: grindstack.pieces.screen_compact); smoothing
+    and decimation add <= 0.1 px mean to the marching-cubes mesh they start from (both ways,
+    and on the body alone)."""
     mc, lp, isl, dec = (spines_stages[k] for k in ("marching_cubes", "largest_piece", "islands", "decimated"))
     # marching cubes keeps the speckle (hundreds of far pieces), its largest piece lies on the truth
     assert mc["far_pieces"] > 50 and lp["mesh_to_truth"]["mean_px"] <= 0.5
     assert mc["truth_to_mesh"]["mean_px"] <= 0.9 and mc["truth_to_mesh"]["far_share"] <= 0.065  # 0.76 px, 5.2 %
-    # today's final mesh (1.32 / 0.88 px mean, 7.3 % lost, two far pieces): bars above it
-    assert dec["mesh_to_truth"]["mean_px"] <= 1.5 and dec["truth_to_mesh"]["mean_px"] <= 1.0, dec
-    assert dec["truth_to_mesh"]["far_share"] <= 0.085 and dec["far_pieces"] <= 2, dec
+    # today's final mesh (0.35 / 0.88 px mean, 7.3 % lost, no far piece): bars above it
+    assert dec["truth_to_mesh"]["mean_px"] <= 1.0, dec
+    assert dec["truth_to_mesh"]["far_share"] <= 0.085, dec
+    assert dec["mesh_to_truth"]["mean_px"] <= 0.6 and dec["far_pieces"] == 0, dec  # targets met
     assert dec["components"][0]["mean_px"] <= 0.45  # the body (0.36)
     assert dec["mesh_to_truth"]["p95_px"] <= 2.0  # target met
     for side in ("mesh_to_truth", "truth_to_mesh"):
@@ -153,11 +156,13 @@ def test_spines_stage_figures_hold(spines_stages):
     assert dec["components"][0]["mean_px"] - lp["mesh_to_truth"]["mean_px"] <= 0.1
 
 
-@pytest.mark.xfail(strict=True, reason=f"mesh->truth mean 1.32 px (two far pieces kept), {TODAY}")
 def test_spines_target_mesh_to_truth_mean(spines_stages):
+    """Was 1.32 px with two stray grains kept by size (2026-12-23); 0.35 px without them."""
     assert spines_stages["decimated"]["mesh_to_truth"]["mean_px"] <= 0.6
 
 
+# Not met: the thin spines are lost at the threshold (5.2 % at marching cubes). A lower level,
+# globally or by hysteresis, joins the matrix speckle to the body (bench/results.md, #28 round 4).
 @pytest.mark.xfail(strict=True, reason=f"truth->mesh mean 0.88 px, p95 4.05 px, {TODAY}")
 def test_spines_target_truth_to_mesh(spines_stages):
     r = spines_stages["decimated"]["truth_to_mesh"]
@@ -169,6 +174,7 @@ def test_spines_target_surface_lost(spines_stages):
     assert spines_stages["decimated"]["truth_to_mesh"]["far_share"] <= 0.005
 
 
-@pytest.mark.xfail(strict=True, reason=f"two kept pieces lie (median) > 3 px from any true surface, {TODAY}")
 def test_spines_target_no_far_piece(spines_stages):
+    """Was two stray grains 25 and 45 px from the truth (2026-12-23), kept by size."""
     assert spines_stages["decimated"]["far_pieces"] == 0
+    assert all(c["median_px"] <= 3 for c in spines_stages["islands"]["components"])
