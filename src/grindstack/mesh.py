@@ -40,6 +40,7 @@ from __future__ import annotations
 import shutil
 import time
 from dataclasses import dataclass, replace
+from functools import partial
 from pathlib import Path
 
 import fast_simplification
@@ -787,6 +788,16 @@ def judge_pieces(view: VolumeView, verts: np.ndarray, faces: np.ndarray, comps: 
     return judge
 
 
+def island_judges(view: VolumeView, verts: np.ndarray, faces: np.ndarray, comps: Components, voxel_mm: float,
+                  records: dict):
+    """``(judge, screen)`` for :func:`classify_islands` from the ``view`` of the volume:
+    :func:`judge_pieces` and :func:`grindstack.pieces.screen_compact` (stray grains kept by
+    size), both filling ``records``."""
+    screen = partial(screen_compact, view, verts, faces, comps.face_label, comps.volume_mm3,
+                     elongated=is_elongated(comps, voxel_mm), records=records)
+    return judge_pieces(view, verts, faces, comps, float(view.spacing_mm_zyx[2]), records), screen
+
+
 def _piece_record(comps: Components, c: int) -> dict:
     return {"volume_mm3": float(comps.volume_mm3[c]), "faces": int(comps.faces[c]),
             "bbox_mm": {"min": comps.lo_mm[c].tolist(), "max": comps.hi_mm[c].tolist()},
@@ -877,9 +888,7 @@ def split_islands(verts: np.ndarray, faces: np.ndarray, *, min_island_mm3: float
     encloses less than the floor of :func:`island_floor_mm3` or has fewer than
     ``min_island_faces`` faces (matrix speckle that passes the threshold makes many small
     islands), unless it is a tube or spine (:func:`is_elongated`), ``keep_elongated``, and the
-    ``view`` of the volume shows it is fossil (:mod:`grindstack.pieces`); with ``view``, a small
-    compact piece kept by size away from the body must show it too, or goes as a stray grain
-    (:func:`grindstack.pieces.screen_compact`). The inner surface of
+    ``view`` of the volume shows it is fossil (:mod:`grindstack.pieces`; it screens stray grains too). The inner surface of
     a cavity is its own component (negative signed volume): a cavity below these sizes is filled.
 
     Parameters
@@ -912,9 +921,7 @@ def split_islands(verts: np.ndarray, faces: np.ndarray, *, min_island_mm3: float
     comps = measure_components(verts, faces)
     floor = island_floor_mm3(comps.volume_mm3, min_island_mm3, min_island_voxels, voxel_mm3, min_island_fraction)
     records = {}  # the evidence of the pieces the rule judged (filled by the judge)
-    judge = judge_pieces(view, verts, faces, comps, float(view.spacing_mm_zyx[2]), records) if view else None
-    screen = (lambda k: screen_compact(view, verts, faces, comps.face_label, comps.volume_mm3, k,
-                                       is_elongated(comps, voxel_mm), records)) if view else None
+    judge, screen = island_judges(view, verts, faces, comps, voxel_mm, records) if view else (None, None)
     keep, spared = classify_islands(comps, floor, min_island_faces=min_island_faces, keep_largest=keep_largest,
                                     keep_elongated=keep_elongated, voxel_mm=voxel_mm, judge=judge, screen=screen)
     if not keep.any():
