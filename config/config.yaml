@@ -95,6 +95,8 @@ mesh:
                           # below the floors when the volume shows fossil contrast and steady
                           # cross-sections (listed in the QC report with thumbnails);
                           # removed islands go to <recon>_removed.ply
+  screen_grains: true     # compact pieces kept by size > 3 px from the body are removed when the
+                          # volume shows a stray grain (<= 5 slices) or speckle (core < 3 sigma)
   close_boundary: true    # cap the surface where it meets the volume boundary
   smooth_method: taubin   # taubin | hc | none
   smooth_iterations: 10

@@ -655,7 +655,7 @@ def test_mesh_specimen_writes_removed_islands_and_timings(tmp_path):
     assert list(timings) == ["downsample_s", "marching_cubes_s", "clean_s", "smooth_s", "decimate_s", "stats_s",
                              "read_s", "export_s", "total_s"]
     assert "timings_s" not in json.loads((tmp_path / "s.json").read_text())
-    stats = M.mesh_specimen(tif, tmp_path / "threshold.json", MeshParams(min_island_voxels=0), **kw)
+    stats = M.mesh_specimen(tif, tmp_path / "threshold.json", MeshParams(min_island_voxels=0, screen_grains=False), **kw)
     assert stats["islands"]["removed"] == 0
     header = (tmp_path / "r.ply").read_bytes().split(b"end_header")[0]  # readers refuse an empty mesh
     assert header.startswith(b"ply") and b"element vertex 0" in header and b"element face 0" in header

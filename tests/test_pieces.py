@@ -37,10 +37,10 @@ def _grains_volume(seed: int = 0) -> np.ndarray:
     return np.clip(np.round(vol), 0, 255).astype(np.uint8)
 
 
-def _split(vol, view=True):
+def _split(vol, view=True, **kw):
     v, f = M.isosurface(vol, THRESHOLD, (1.0, 1.0, 1.0), True)
     vv = M.volume_view(vol, THRESHOLD, (1.0, 1.0, 1.0), (0.0, 0.0, 0.0)) if view else None
-    return M.split_islands(v, f, min_island_voxels=40, voxel_mm3=1.0, voxel_mm=1.0, view=vv)
+    return M.split_islands(v, f, min_island_voxels=40, voxel_mm3=1.0, voxel_mm=1.0, view=vv, **kw)
 
 
 def _centres(verts, faces):
@@ -65,9 +65,10 @@ def test_stray_grain_and_faint_blob_removed_fossil_piece_near_grain_and_cavity_k
     assert near(removed, (60, 10)) and near(removed, (60, 50))
 
 
-def test_without_the_volume_size_alone_decides():
-    _, _, _, _, rep = _split(_grains_volume(), view=False)
-    assert rep["kept"] == 6 and rep["rejected_by_rule"] == []
+def test_without_the_volume_or_switched_off_size_alone_decides():
+    for kw in ({"view": False}, {"screen_grains": False}):
+        _, _, _, _, rep = _split(_grains_volume(), **kw)
+        assert rep["kept"] == 6 and rep["rejected_by_rule"] == [], kw
 
 
 @pytest.mark.parametrize("contrast, slices, kept", [(8.0, 3, False), (8.0, 6, True), (2.0, 12, False),

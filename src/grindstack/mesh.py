@@ -789,12 +789,12 @@ def judge_pieces(view: VolumeView, verts: np.ndarray, faces: np.ndarray, comps: 
 
 
 def island_judges(view: VolumeView, verts: np.ndarray, faces: np.ndarray, comps: Components, voxel_mm: float,
-                  records: dict):
+                  records: dict, screen_grains: bool = True):
     """``(judge, screen)`` for :func:`classify_islands` from the ``view`` of the volume:
     :func:`judge_pieces` and :func:`grindstack.pieces.screen_compact` (stray grains kept by
-    size), both filling ``records``."""
+    size; None without ``screen_grains``), both filling ``records``."""
     screen = partial(screen_compact, view, verts, faces, comps.face_label, comps.volume_mm3,
-                     elongated=is_elongated(comps, voxel_mm), records=records)
+                     elongated=is_elongated(comps, voxel_mm), records=records) if screen_grains else None
     return judge_pieces(view, verts, faces, comps, float(view.spacing_mm_zyx[2]), records), screen
 
 
@@ -880,7 +880,7 @@ def _largest_note(comps: Components) -> str:
 def split_islands(verts: np.ndarray, faces: np.ndarray, *, min_island_mm3: float = 0.0,
                   min_island_voxels: float = 0.0, voxel_mm3: float = 0.0, voxel_mm: float = 0.0,
                   min_island_faces: int = 0, min_island_fraction: float = 0.0, keep_largest: int = 0,
-                  keep_elongated: bool = True, view: VolumeView | None = None, log=None):
+                  keep_elongated: bool = True, view: VolumeView | None = None, log=None, screen_grains: bool = True):
     """Split a mesh into the pieces kept and the islands removed, and say which.
 
     Components are found on the face-vertex graph (:func:`measure_components`). With
@@ -902,8 +902,9 @@ def split_islands(verts: np.ndarray, faces: np.ndarray, *, min_island_mm3: float
         The largest voxel side (mm): a tube must be at least ``ELONGATED_MIN_VOXELS`` of them long.
     min_island_faces, keep_largest : int
         The face-count floor (0 = off); keep only the N largest components (0 = use the floors).
-    keep_elongated : bool
-        Keep elongated pieces below the floors (with ``view``: those the volume shows to be fossil).
+    keep_elongated, screen_grains : bool
+        Keep elongated pieces below the floors (with ``view``: those the volume shows to be fossil); screen
+        compact pieces kept by size for stray grains (with ``view``: :func:`grindstack.pieces.screen_compact`).
     view : VolumeView, optional
         The volume the mesh was made from (None: the shape alone decides).
 
@@ -921,7 +922,7 @@ def split_islands(verts: np.ndarray, faces: np.ndarray, *, min_island_mm3: float
     comps = measure_components(verts, faces)
     floor = island_floor_mm3(comps.volume_mm3, min_island_mm3, min_island_voxels, voxel_mm3, min_island_fraction)
     records = {}  # the evidence of the pieces the rule judged (filled by the judge)
-    judge, screen = island_judges(view, verts, faces, comps, voxel_mm, records) if view else (None, None)
+    judge, screen = island_judges(view, verts, faces, comps, voxel_mm, records, screen_grains) if view else (None, None)
     keep, spared = classify_islands(comps, floor, min_island_faces=min_island_faces, keep_largest=keep_largest,
                                     keep_elongated=keep_elongated, voxel_mm=voxel_mm, judge=judge, screen=screen)
     if not keep.any():
@@ -1640,7 +1641,7 @@ def _mesh_pipeline(holder: list, threshold: float, spacing_um_zyx, params: MeshP
         min_island_voxels=params.min_island_voxels, voxel_mm3=float(np.prod(spacing_ds)),
         voxel_mm=float(np.max(spacing_ds)), min_island_faces=params.min_island_faces,
         min_island_fraction=params.min_island_fraction, keep_largest=params.keep_largest,
-        keep_elongated=params.keep_elongated, view=view, log=log)
+        keep_elongated=params.keep_elongated, view=view, log=log, screen_grains=params.screen_grains)
     islands["matrix"] = view.spread
     del view  # the volume's memory can go now
     if len(fc) < MIN_FACES:

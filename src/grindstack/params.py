@@ -139,6 +139,11 @@ class MeshParams(StageParams):
         Keep pieces more than 6 times longer than thick (a detached spine, a thin tube) below
         the size floors when the volume shows they are fossil (:mod:`grindstack.pieces`;
         false: the size floors apply to them too).
+    screen_grains : bool
+        Remove a compact piece the size floors keep when it lies away from the main body and
+        the volume shows a stray grain or speckle, not fossil (seen in at most 5 slices, or a
+        core < 3 matrix sigmas above the threshold: :func:`grindstack.pieces.screen_compact`);
+        false: the size floors alone decide.
     close_boundary : bool
         Cap the surface where the fossil meets the first/last ground slice or the crop's sides
         (a watertight, printable mesh).
@@ -167,6 +172,7 @@ class MeshParams(StageParams):
     min_island_faces: int = 0
     min_island_fraction: float = 0.0
     keep_elongated: bool = True
+    screen_grains: bool = True
     close_boundary: bool = True
     smooth_method: str = "taubin"
     smooth_iterations: int = 10

@@ -323,6 +323,14 @@ properties:
           keep pieces more than 6 times longer than thick (a detached spine, a thin tube) below the
           size floors when the volume shows they are fossil (contrast against the matrix, steady
           cross-sections; listed with thumbnails in the QC report) (false: the size floors apply to them too)
+      screen_grains:
+        type: boolean
+        default: true
+        description: >
+          remove a compact piece kept by size that lies more than 3 px from the main body when the
+          volume shows a stray grain or speckle, not fossil (seen in at most 5 slices, or a core less
+          than 3 matrix sigmas above the threshold; listed with thumbnails in the QC report) (false:
+          the size floors alone decide)
       close_boundary: {type: boolean, default: true, description: "cap the surface where it meets the volume boundary (watertight for printing)"}
       smooth_method: {type: string, enum: [taubin, hc, none], default: taubin, description: "taubin, hc (both shrink-free) or none"}
       smooth_iterations: {type: integer, minimum: 0, default: 10, description: number of smoothing steps}
