@@ -72,6 +72,7 @@ PENDING = {
     "isosurface.close_boundary", "classify_islands.min_island_faces", "classify_islands.keep_largest",
     "classify_islands.keep_elongated", "split_islands.min_island_mm3", "split_islands.min_island_faces",
     "split_islands.min_island_fraction", "split_islands.keep_largest", "split_islands.keep_elongated",
+    "split_islands.screen_grains",
     "fit_fiducial_edges.corner", "register_intensity_detail.max_angle_deg", "register_intensity.max_angle_deg",
     "choose_method.datum", "choose_method.corner", "choose_method.max_angle_deg", "choose_method.crop_margin_px",
     "SceneSettings.seed", "SceneSettings.roughness", "SceneSettings.background", "SceneSettings.shadow_catcher",

@@ -229,7 +229,7 @@ def stage_meshes(volume: np.ndarray, threshold: float, spacing_um_zyx, params: M
     """The mesh after each stage of the pipeline (:func:`grindstack.mesh.mesh_volume`'s own
     steps and ``params``), in mm, in the volume's frame: ``marching_cubes`` (after the
     average-down), ``largest_piece`` (marching cubes' largest piece alone, the reference),
-    ``islands`` (:func:`~grindstack.mesh.split_islands`' kept pieces), ``smoothed`` and
+    ``islands`` (:func:`~grindstack.mesh.islands.split_islands`' kept pieces), ``smoothed`` and
     ``decimated`` (what the workflow exports). Returns ``{stage: (verts, faces)}``.
 
     Parameters

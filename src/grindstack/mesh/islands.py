@@ -7,13 +7,14 @@ small ones removed and the long thin ones (tubes, spines) spared or judged again
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import partial
 
 import numpy as np
 from scipy.spatial import cKDTree
 
 from grindstack.io import InputError
 from grindstack.mesh.measures import compact_mesh, connected_components, face_area_volume
-from grindstack.pieces import VolumeView, piece_evidence, verdict
+from grindstack.pieces import VolumeView, piece_evidence, screen_compact, verdict
 
 ELONGATED_ASPECT = 6.0  # a piece this many times longer than thick is a tube/spine: kept by default...
 ELONGATED_AXES = 3.0  # ... when rod-shaped (longest principal axis this many times the next)...
@@ -116,7 +117,8 @@ def is_elongated(comps: Components, voxel_mm: float) -> np.ndarray:
 
 
 def classify_islands(comps: Components, floor_mm3: float, *, min_island_faces: int = 0, keep_largest: int = 0,
-                     keep_elongated: bool = True, voxel_mm: float = 0.0, judge=None) -> tuple[np.ndarray, np.ndarray]:
+                     keep_elongated: bool = True, voxel_mm: float = 0.0, judge=None,
+                     screen=None) -> tuple[np.ndarray, np.ndarray]:
     """Which pieces are kept: ``(keep, spared)`` per piece, ``spared`` the kept pieces below
     the floors that are kept by the rule (their shape, and the evidence ``judge`` finds).
 
@@ -139,6 +141,9 @@ def classify_islands(comps: Components, floor_mm3: float, *, min_island_faces: i
         below the floors; ``keep`` the pieces kept by size): which of them the volume shows
         to be fossil (:func:`judge_pieces`). None: the shape alone decides (a mesh without
         its volume).
+    screen : callable, optional
+        ``screen(keep)`` -> the pieces kept by size that stay kept (stray grains out:
+        :func:`grindstack.pieces.screen_compact`); None: size alone.
     """
     spared = np.zeros(comps.n, bool)
     if keep_largest and keep_largest > 0:
@@ -146,6 +151,7 @@ def classify_islands(comps: Components, floor_mm3: float, *, min_island_faces: i
         keep[np.argsort(-comps.volume_mm3, kind="stable")[: int(keep_largest)]] = True
         return keep, spared
     keep = (comps.volume_mm3 >= floor_mm3) & (comps.faces >= int(min_island_faces))
+    keep = screen(keep) if screen is not None else keep
     if keep_elongated:
         candidates = np.flatnonzero(~keep & is_elongated(comps, voxel_mm))
         if judge is not None and len(candidates):
@@ -180,6 +186,16 @@ def judge_pieces(view: VolumeView, verts: np.ndarray, faces: np.ndarray, comps: 
         return out
 
     return judge
+
+
+def island_judges(view: VolumeView, verts: np.ndarray, faces: np.ndarray, comps: Components, voxel_mm: float,
+                  records: dict, screen_grains: bool):
+    """``(judge, screen)`` for :func:`classify_islands` from the ``view`` of the volume:
+    :func:`judge_pieces` and :func:`grindstack.pieces.screen_compact` (stray grains kept by
+    size; None without ``screen_grains``), both filling ``records``."""
+    screen = partial(screen_compact, view, verts, faces, comps.face_label, comps.volume_mm3,
+                     elongated=is_elongated(comps, voxel_mm), records=records) if screen_grains else None
+    return judge_pieces(view, verts, faces, comps, float(view.spacing_mm_zyx[2]), records), screen
 
 
 def _piece_record(comps: Components, c: int) -> dict:
@@ -264,7 +280,7 @@ def _largest_note(comps: Components) -> str:
 def split_islands(verts: np.ndarray, faces: np.ndarray, *, min_island_mm3: float = 0.0,
                   min_island_voxels: float = 0.0, voxel_mm3: float = 0.0, voxel_mm: float = 0.0,
                   min_island_faces: int = 0, min_island_fraction: float = 0.0, keep_largest: int = 0,
-                  keep_elongated: bool = True, view: VolumeView | None = None, log=None):
+                  keep_elongated: bool = True, view: VolumeView | None = None, log=None, screen_grains: bool = True):
     """Split a mesh into the pieces kept and the islands removed, and say which.
 
     Components are found on the face-vertex graph (:func:`measure_components`). With
@@ -272,7 +288,7 @@ def split_islands(verts: np.ndarray, faces: np.ndarray, *, min_island_mm3: float
     encloses less than the floor of :func:`island_floor_mm3` or has fewer than
     ``min_island_faces`` faces (matrix speckle that passes the threshold makes many small
     islands), unless it is a tube or spine (:func:`is_elongated`), ``keep_elongated``, and the
-    ``view`` of the volume shows it is fossil (:mod:`grindstack.pieces`). The inner surface of
+    ``view`` of the volume shows it is fossil (:mod:`grindstack.pieces`; it screens stray grains too). The inner surface of
     a cavity is its own component (negative signed volume): a cavity below these sizes is filled.
 
     Parameters
@@ -286,8 +302,9 @@ def split_islands(verts: np.ndarray, faces: np.ndarray, *, min_island_mm3: float
         The largest voxel side (mm): a tube must be at least ``ELONGATED_MIN_VOXELS`` of them long.
     min_island_faces, keep_largest : int
         The face-count floor (0 = off); keep only the N largest components (0 = use the floors).
-    keep_elongated : bool
-        Keep elongated pieces below the floors (with ``view``: those the volume shows to be fossil).
+    keep_elongated, screen_grains : bool
+        Keep elongated pieces below the floors (with ``view``: those the volume shows to be fossil); screen
+        compact pieces kept by size for stray grains (with ``view``: :func:`grindstack.pieces.screen_compact`).
     view : VolumeView, optional
         The volume the mesh was made from (None: the shape alone decides).
 
@@ -305,9 +322,9 @@ def split_islands(verts: np.ndarray, faces: np.ndarray, *, min_island_mm3: float
     comps = measure_components(verts, faces)
     floor = island_floor_mm3(comps.volume_mm3, min_island_mm3, min_island_voxels, voxel_mm3, min_island_fraction)
     records = {}  # the evidence of the pieces the rule judged (filled by the judge)
-    judge = judge_pieces(view, verts, faces, comps, float(view.spacing_mm_zyx[2]), records) if view else None
+    judge, screen = island_judges(view, verts, faces, comps, voxel_mm, records, screen_grains) if view else (None, None)
     keep, spared = classify_islands(comps, floor, min_island_faces=min_island_faces, keep_largest=keep_largest,
-                                    keep_elongated=keep_elongated, voxel_mm=voxel_mm, judge=judge)
+                                    keep_elongated=keep_elongated, voxel_mm=voxel_mm, judge=judge, screen=screen)
     if not keep.any():
         raise InputError(
             f"no component is left after removing islands below {floor:.3g} mm³ (min_island_voxels="

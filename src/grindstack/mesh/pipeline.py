@@ -148,7 +148,7 @@ def _mesh_pipeline(holder: list, threshold: float, spacing_um_zyx, params: MeshP
         min_island_voxels=params.min_island_voxels, voxel_mm3=float(np.prod(spacing_ds)),
         voxel_mm=float(np.max(spacing_ds)), min_island_faces=params.min_island_faces,
         min_island_fraction=params.min_island_fraction, keep_largest=params.keep_largest,
-        keep_elongated=params.keep_elongated, view=view, log=log)
+        keep_elongated=params.keep_elongated, view=view, log=log, screen_grains=params.screen_grains)
     islands["matrix"] = view.spread
     del view  # the volume's memory can go now
     if len(fc) < MIN_FACES:
