@@ -42,8 +42,11 @@ MAX_MODULE_LINES = 800
 #:   imports grindstack.tomo for its header probe, and they would add ~0.5 s to every dry run;
 #: - scipy (scipy.ndimage in grindstack.tomo's gantry-tilt correction): the same, ~0.4 s;
 #: - matplotlib in palette.xray_colormap_lut: planning checks render.xray_colormap, and the
-#:   default (grey) needs no colormap table.
-LAZY_OK = {"bpy", "mathutils", "pymeshlab", "pydicom", "nibabel", "scipy", "matplotlib"}
+#:   default (grey) needs no colormap table; in register.reports: of the registration's jobs
+#:   only the plan draws (drift.png, residual.png), and every job imports the package;
+#: - skimage (skimage.filters.window in register.intensity): it imports scipy.signal and
+#:   scipy.stats (~1.6 s at start-up), and only intensity registration needs the window.
+LAZY_OK = {"bpy", "mathutils", "pymeshlab", "pydicom", "nibabel", "scipy", "matplotlib", "skimage"}
 
 
 def _modules() -> list[str]:

@@ -11,7 +11,6 @@ import math
 
 import numpy as np
 from scipy import ndimage as ndi
-from skimage.filters import window
 
 from grindstack.geometry import Rigid
 from grindstack.imaging import channel_mean
@@ -155,6 +154,8 @@ def register_intensity_detail(moving: np.ndarray, reference: np.ndarray, max_ang
     big = max(gm.shape)
     f0 = max(1, int(round(big / 256)))
     rs, ms = _normalise(_block_mean_f32(gr, f0)), _normalise(_block_mean_f32(gm, f0))
+    from skimage.filters import window  # lazily: it imports scipy.signal and scipy.stats (~1.6 s), which
+    # every registration job would pay for at start-up, though only intensity registration uses it
     win = window("hann", rs.shape).astype(np.float32)
     f_ref = np.fft.rfft2(rs * win)
     cs = ((centre[0] + 0.5) / f0 - 0.5, (centre[1] + 0.5) / f0 - 0.5)

@@ -6,17 +6,25 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-from matplotlib.figure import Figure  # the object-oriented API (no pyplot state): safe in a worker thread
 
 from grindstack.io import atomic_path, write_json, write_transforms_tsv
 from grindstack.register.checks import blame_for_crop
+
+
+def _figure(**kw):
+    """A matplotlib ``Figure`` (the object-oriented API, no pyplot state: safe in a worker
+    thread), imported here: only the plan job draws, and every other registration job would
+    pay ~0.7 s at start-up for matplotlib."""
+    from matplotlib.figure import Figure
+
+    return Figure(**kw)
 
 
 def _plot_drift(path: Path, rows: list[dict]) -> None:
     """``drift.png``: dx, dy and angle of every slice's transform, fallbacks circled."""
     idx = np.array([r["slice"] for r in rows])
     keep = np.array([not r["dropped"] for r in rows])
-    fig = Figure(figsize=(8, 6.5))
+    fig = _figure(figsize=(8, 6.5))
     axes = fig.subplots(3, 1, sharex=True)
     for ax, key, label in zip(axes, ("dx_px", "dy_px", "angle_deg"), ("dx (px)", "dy (px)", "angle (deg)"), strict=True):
         v = np.array([r[key] for r in rows], float)
@@ -38,7 +46,7 @@ def _plot_residual(path: Path, rows: list[dict], threshold_px: float) -> None:
     """``residual.png``: every slice's fiducial fit residual against the threshold (px)."""
     idx = np.array([r["slice"] for r in rows])
     res = np.array([r["residual_px"] for r in rows], float)
-    fig = Figure(figsize=(8, 3.5))
+    fig = _figure(figsize=(8, 3.5))
     ax = fig.subplots()
     ok = np.isfinite(res)
     ax.plot(idx[ok], res[ok], ".-", lw=1, ms=4, label="fiducial fit residual (RMS of inliers)")
