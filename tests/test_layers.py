@@ -45,8 +45,11 @@ MAX_MODULE_LINES = 800
 #:   default (grey) needs no colormap table; in register.reports: of the registration's jobs
 #:   only the plan draws (drift.png, residual.png), and every job imports the package;
 #: - skimage (skimage.filters.window in register.intensity): it imports scipy.signal and
-#:   scipy.stats (~1.6 s at start-up), and only intensity registration needs the window.
-LAZY_OK = {"bpy", "mathutils", "pymeshlab", "pydicom", "nibabel", "scipy", "matplotlib", "skimage"}
+#:   scipy.stats (~1.6 s at start-up), and only intensity registration needs the window;
+#: - matplotlib in volume.figures: of the volume's jobs only the threshold draws;
+#: - sklearn (its ensembles, ~1.5 s) in segment.make_classifier: the volume stage imports
+#:   segment for its trained specimens, and every slab job of the others would pay for it.
+LAZY_OK = {"bpy", "mathutils", "pymeshlab", "pydicom", "nibabel", "scipy", "matplotlib", "skimage", "sklearn"}
 
 
 def _modules() -> list[str]:

@@ -36,6 +36,7 @@ of a slice; the volume is then made of these planes (threshold 128 unless set).
 from __future__ import annotations
 
 import dataclasses
+import importlib.metadata
 import json
 import logging
 from collections.abc import Callable, Sequence
@@ -43,10 +44,8 @@ from pathlib import Path
 
 import joblib
 import numpy as np
-import sklearn
 from scipy import ndimage as ndi
 from skimage.feature import multiscale_basic_features
-from sklearn.ensemble import HistGradientBoostingClassifier, RandomForestClassifier
 from threadpoolctl import threadpool_limits
 
 from grindstack.io import InputError, atomic_path, read_image, write_json
@@ -189,6 +188,10 @@ def make_classifier(kind: str = "rf", *, seed: int = _SEGMENT.seed, threads: int
                     trees: int = _SEGMENT.trees):
     """A fresh, seeded classifier with balanced class weights: ``rf``
     (RandomForestClassifier, the default) or ``hgb`` (HistGradientBoostingClassifier)."""
+    # imported here: scikit-learn's ensembles take ~1.5 s to import, which every volume slab job
+    # (the volume stage imports this module) would pay, though only trained specimens use them
+    from sklearn.ensemble import HistGradientBoostingClassifier, RandomForestClassifier
+
     if kind == "rf":
         return RandomForestClassifier(n_estimators=int(trees), min_samples_leaf=2, class_weight="balanced",
                                       random_state=seed, n_jobs=max(1, int(threads)))
@@ -293,6 +296,11 @@ class ProbabilityPlanes:
         return predict_probability(self.model, self.features, self.n, i, threads=self.threads)
 
 
+def _sklearn_version() -> str:
+    """The installed scikit-learn's version, read without importing it."""
+    return importlib.metadata.version("scikit-learn")
+
+
 def write_model(model, path: Path) -> None:
     """Save a fitted classifier with joblib (atomically; scikit-learn's version is recorded
     in the training JSON: a model loads only under the same version)."""
@@ -303,8 +311,8 @@ def write_model(model, path: Path) -> None:
 def read_model(path: Path, version: str | None = None):
     """Load a classifier of :func:`write_model`; ``version`` (the scikit-learn that made it)
     must be the installed one."""
-    if version is not None and version != sklearn.__version__:
-        raise InputError(f"{path}: made by scikit-learn {version} but {sklearn.__version__} is installed; "
+    if version is not None and version != _sklearn_version():
+        raise InputError(f"{path}: made by scikit-learn {version} but {_sklearn_version()} is installed; "
                          "rerun segment_train (delete the file)")
     return joblib.load(Path(path))
 
@@ -388,7 +396,7 @@ def train_from_strokes(slice_paths: list[Path], masks: dict[str, Path], params: 
     checks = accuracy_checks(loso, names, params.min_accuracy, where)
     write_model(model, out_model)
     record = {
-        "classifier": "RandomForestClassifier", "scikit_learn": sklearn.__version__, "params": params.as_dict(),
+        "classifier": "RandomForestClassifier", "scikit_learn": _sklearn_version(), "params": params.as_dict(),
         "stroked_slices": [names[i] for i in sorted(labels)],
         "class_counts": {"matrix": int((y == 0).sum()), "fossil": int((y == 1).sum())},
         "stroke_pixels": {names[i]: {"matrix": int((lab == 0).sum()), "fossil": int((lab == 1).sum())}

@@ -7,12 +7,20 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import matplotlib
-import matplotlib.pyplot as plt
 import numpy as np
 
 from grindstack.io import atomic_path
 
+
+def _pyplot():
+    """matplotlib's pyplot on the Agg backend, imported when a figure is drawn: of the volume's
+    jobs only the threshold draws, and every slab job would pay ~0.6 s at start-up for it."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
 
 def _sample_voxels(vol: np.ndarray, max_voxels: int = 2_000_000) -> np.ndarray:
     flat = vol.reshape(-1)
@@ -88,7 +96,7 @@ def plot_histogram_counts(counts: np.ndarray, edges: np.ndarray, x_range: tuple[
     units : str, optional
         The values' units (``HU``); the x axis says them.
     """
-    matplotlib.use("Agg")
+    plt = _pyplot()
 
     fig, ax = plt.subplots(figsize=(7, 3.6), dpi=110)
     ax.stairs(np.maximum(counts, 0.8), edges, fill=True, color="0.45", baseline=0.8)
@@ -218,7 +226,7 @@ def plot_contact_sheet(
         The volume's maximum when known (:func:`display_range`); ``vol`` may then be a Zarr
         array, of which only the shown slices are read.
     """
-    matplotlib.use("Agg")
+    plt = _pyplot()
 
     zs = contact_sheet_zs(vol.shape[0], n_slices)
     rows, cols = contact_sheet_grid(len(zs))
