@@ -78,8 +78,8 @@ def config_schema() -> dict:
     if not CONFIG_SCHEMA.is_file():
         raise InputError(f"{CONFIG_SCHEMA}: the config schema is missing; the parameter defaults are read from it "
                          "(run from a checkout of grindstack, or install it editable: pip install -e .)")
-    with open(CONFIG_SCHEMA, encoding="utf-8") as fh:
-        return yaml.safe_load(fh)
+    with open(CONFIG_SCHEMA, encoding="utf-8") as fh:  # libyaml's safe loader where built (every job reads it)
+        return yaml.load(fh, Loader=getattr(yaml, "CSafeLoader", yaml.SafeLoader))
 
 
 def _resolved(node: dict, root: dict) -> dict:
