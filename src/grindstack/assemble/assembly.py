@@ -19,6 +19,7 @@ from grindstack.io import InputError, read_image, registered_stack, write_json
 from grindstack.mesh import compact_mesh, mesh_stats
 from grindstack.meshio import MeshPart, export_glb, export_mesh, read_mesh
 from grindstack.palette import palette_colour
+from grindstack.params import AssemblyParams
 
 # ============================================================================ entry
 
@@ -364,7 +365,8 @@ def _placement_doc(names, options: _AssemblyOptions, verts, faces, outputs: _Ass
 
 
 def assemble_parts(parts: list[dict], *, out_glb: Path, out_ply: Path, out_stl: Path, placement_json: Path,
-                   parts_dir: Path, gap_mm: float = 0.0, icp_refine: bool = True, join_seams: bool = True,
+                   parts_dir: Path, gap_mm: float = AssemblyParams.gap_mm,
+                   icp_refine: bool = AssemblyParams.icp_refine, join_seams: bool = True,
                    mesh_params: dict | None = None, log=None) -> dict:
     """Place the parts of an assembly in the first part's frame and merge their meshes.
 

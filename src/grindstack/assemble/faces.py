@@ -11,6 +11,7 @@ from scipy import ndimage as ndi
 from skimage.transform import rescale
 
 from grindstack.imaging import to_grey
+from grindstack.params import VolumeParams
 
 # ============================================================================ face images
 
@@ -18,7 +19,7 @@ from grindstack.imaging import to_grey
 def face_image(
     rgb: np.ndarray,
     *,
-    channel="red",
+    channel=VolumeParams.channel,
     smooth_sigma_px: float = 1.0,
     background_sigma_px: float | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -103,7 +104,7 @@ def face_depth_images(
     rgb: np.ndarray,
     next_rgb: np.ndarray,
     *,
-    channel="red",
+    channel=VolumeParams.channel,
     smooth_sigma_px: float = 1.0,
     background_sigma_px: float | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -27,6 +27,7 @@ from grindstack.assemble.faces import (
 from grindstack.assemble.matrices import match_parameters
 from grindstack.assemble.ncc import _coarse_search, _ncc_objective, _refine
 from grindstack.imaging import average_down
+from grindstack.params import VolumeParams
 
 _LOG = logging.getLogger("grindstack.assemble")
 #: Coarse angle peaks below this fraction of the best are not refined.
@@ -347,7 +348,7 @@ def _face_match_result(cands: list[dict], pair: _FacePair, coarse_ncc: float, ra
 
 def match_faces(
     reference_rgb: np.ndarray, part_rgb: np.ndarray, *, reference_pixel_size_um: float, part_pixel_size_um: float,
-    channel="red", coarse_size_px: int = 100, coarse_step_deg: float = 2.0, overlap_ratio: float = 0.3,
+    channel=VolumeParams.channel, coarse_size_px: int = 100, coarse_step_deg: float = 2.0, overlap_ratio: float = 0.3,
     n_candidates: int = 3, reference_next_rgb: np.ndarray | None = None, part_next_rgb: np.ndarray | None = None,
     extrapolation_slices: tuple[float, float] = EXTRAPOLATION_SLICES, log=None,
 ) -> FaceMatch:
@@ -422,7 +423,7 @@ def _depth_consistency(fix_depth, mov_depth, mov_mask, sel, t) -> float:
 
 
 def face_ncc(reference_rgb: np.ndarray, part_rgb: np.ndarray, matrix_px: np.ndarray, *,
-             reference_pixel_size_um: float, part_pixel_size_um: float, channel="red") -> float:
+             reference_pixel_size_um: float, part_pixel_size_um: float, channel=VolumeParams.channel) -> float:
     """Normalised cross-correlation of the two :func:`face_image` under a given 2D match.
 
     Parameters
@@ -469,7 +470,7 @@ def place_face(reference_rgb: np.ndarray, part_rgb: np.ndarray, matrix_px: np.nd
 
 
 def seam_cross_section(reference_rgb: np.ndarray, part_rgb: np.ndarray, matrix_px: np.ndarray, *,
-                       reference_pixel_size_um: float, part_pixel_size_um: float, channel="red") -> dict:
+                       reference_pixel_size_um: float, part_pixel_size_um: float, channel=VolumeParams.channel) -> dict:
     """Compare the fossil cross-sections of the two split faces after the 2D match.
 
     Each face is thresholded (Otsu on the background-flattened, inverted grey of

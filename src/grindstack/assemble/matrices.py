@@ -12,6 +12,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from grindstack.io import InputError
+from grindstack.params import AssemblyParams
 
 #: Colours (linear RGB 0..1) of parts without a configured colour, in order: the
 #: renderer's palette, so a part has the same colour in the .glb/.ply and the turntable.
@@ -92,7 +93,7 @@ def face_to_face_matrix(
     part_pixel_size_um: float,
     ref_slice_spacing_um: float,
     part_slice_spacing_um: float,
-    gap_mm: float = 0.0,
+    gap_mm: float = AssemblyParams.gap_mm,
 ) -> np.ndarray:
     """The 4x4 placement (mm) of a part turned over onto the reference, face to face.
 
