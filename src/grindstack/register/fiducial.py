@@ -17,6 +17,7 @@ from skimage.measure import LineModelND, ransac
 
 from grindstack.geometry import Rigid
 from grindstack.imaging import channel_mean
+from grindstack.params import RegisterParams
 from grindstack.register.helpers import COARSE_FACTOR, block_mask, image_centre
 
 CORNERS = ("top-left", "top-right", "bottom-left", "bottom-right")
@@ -311,7 +312,7 @@ def _best_corner_fit(grey: np.ndarray, factor: int, mask: np.ndarray) -> Fiducia
     return best[1]
 
 
-def fit_fiducial_edges(image: np.ndarray, corner: str = "auto", *, factor: int = COARSE_FACTOR,
+def fit_fiducial_edges(image: np.ndarray, corner: str = RegisterParams.corner, *, factor: int = COARSE_FACTOR,
                        mask: np.ndarray | None = None) -> FiducialFit:
     """Find the two perpendicular fiducial edges of a photo and fit them.
 

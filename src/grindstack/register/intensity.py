@@ -15,6 +15,7 @@ from skimage.filters import window
 
 from grindstack.geometry import Rigid
 from grindstack.imaging import channel_mean
+from grindstack.params import RegisterParams
 from grindstack.register.helpers import _block_mean_f32, _erode_cross, image_centre
 
 KEYFRAME_EVERY = 5  # intensity method: direct registration to the datum every k slices
@@ -137,7 +138,8 @@ def outside_search_range(t: Rigid, max_angle_deg: float, shape) -> str:
     return ", ".join(why)
 
 
-def register_intensity_detail(moving: np.ndarray, reference: np.ndarray, max_angle_deg: float = 3.0) -> tuple[Rigid, float]:
+def register_intensity_detail(moving: np.ndarray, reference: np.ndarray,
+                              max_angle_deg: float = RegisterParams.max_angle_deg) -> tuple[Rigid, float]:
     """:func:`register_intensity` that also returns the final normalised cross-correlation
     of the overlap (a quality score in [-1, 1]).
 
@@ -186,7 +188,8 @@ def register_intensity_detail(moving: np.ndarray, reference: np.ndarray, max_ang
     return a.inverse(), ncc
 
 
-def register_intensity(moving: np.ndarray, reference: np.ndarray, max_angle_deg: float = 3.0) -> Rigid:
+def register_intensity(moving: np.ndarray, reference: np.ndarray,
+                       max_angle_deg: float = RegisterParams.max_angle_deg) -> Rigid:
     """Rigid transform (about the image centre) that maps ``moving`` onto ``reference``.
 
     A coarse search over angles in ``±max_angle_deg`` scores each angle by the peak of the

@@ -11,6 +11,7 @@ import numpy as np
 from grindstack.geometry import Rigid
 from grindstack.imaging import is_grey
 from grindstack.io import InputError, SliceFile, read_slice
+from grindstack.params import RegisterParams
 from grindstack.register.crop import auto_crop, footprint_in_datum
 from grindstack.register.fiducial import FiducialError, FiducialFit, fit_fiducial_edges, rigid_from_fiducials
 from grindstack.register.helpers import COARSE_FACTOR, block_mask, image_centre
@@ -157,8 +158,9 @@ def _judge_fiducial_sample(slices, idx, datum, dimg, dmask, dfit, max_angle_deg,
     return "fiducial"
 
 
-def choose_method(slices: list[SliceFile], datum: int = 0, corner: str = "auto", *, max_angle_deg: float = 3.0,
-                  crop_margin_px: int = 6, sample: int = AUTO_SAMPLE) -> tuple[str, dict]:
+def choose_method(slices: list[SliceFile], datum: int = RegisterParams.datum, corner: str = RegisterParams.corner, *,
+                  max_angle_deg: float = RegisterParams.max_angle_deg, crop_margin_px: int = RegisterParams.crop_margin_px,
+                  sample: int = AUTO_SAMPLE) -> tuple[str, dict]:
     """Decide between the fiducial and the intensity method from a sample of slices.
 
     A grey stack (one channel, or equal colour channels: CT and other tomography) is
