@@ -442,7 +442,9 @@ def test_shadow_plane_known_answer():
 
 def test_render_and_cycles_settings_known_answer():
     s = SceneSettings(frames=4, fps=12.0, resolution=(96, 64), samples=64, denoise=False,
-                             denoise_prefilter="ACCURATE", denoise_quality="HIGH", max_bounces=8, seed=5, threads=0)
+                             denoise_prefilter="ACCURATE", denoise_quality="HIGH", max_bounces=8, seed=5, threads=0,
+                      roughness=0.55, background=(0.05, 0.05, 0.06), shadow_catcher=False, elevation_deg=20.0,
+                      axis="z", direction=1)
     r = render_settings(s)
     assert list(r) == ["engine", "resolution_x", "resolution_y", "resolution_percentage", "film_transparent",
                        "use_persistent_data", "threads_mode", "threads", "image_settings", "filepath"]

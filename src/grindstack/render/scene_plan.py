@@ -20,7 +20,7 @@ from grindstack.framing import (
 FRAME_MARGIN = 0.06
 
 
-@dataclasses.dataclass(frozen=True)
+@dataclasses.dataclass(frozen=True, kw_only=True)
 class SceneSettings:
     """The resolved settings of one turntable scene: the render parameters with the preset
     applied, as the child process reads them from its JSON job (:meth:`from_job`).
@@ -67,13 +67,13 @@ class SceneSettings:
     denoise_prefilter: str = "FAST"
     denoise_quality: str = "HIGH"
     max_bounces: int = 4
-    seed: int = 0
-    roughness: float = 0.55
-    background: tuple[float, ...] = (0.05, 0.05, 0.06)
-    shadow_catcher: bool = False
-    elevation_deg: float = 20.0
-    axis: str = "z"
-    direction: int = 1
+    seed: int
+    roughness: float
+    background: tuple[float, ...]
+    shadow_catcher: bool
+    elevation_deg: float
+    axis: str
+    direction: int
     threads: int = 1
 
     @classmethod
