@@ -19,6 +19,7 @@ from scipy import ndimage
 from grindstack.geometry import Rigid
 from grindstack.imaging import text_mask
 from grindstack.io import InputError, write_json
+from grindstack.params import SimulateParams
 from grindstack.simulate.phantom import Placement, SolidPhantom, _RunGrid
 from grindstack.simulate.photo import GHOST_SIGMA_PX, GHOST_SLICES, GHOST_WEIGHTS, _smooth_noise, render_photo
 from grindstack.simulate.renderer import _Texture
@@ -112,7 +113,7 @@ def card_mask(truth: dict, slice_index: int, frame: str = "photo") -> np.ndarray
     """
     card = truth.get("card")
     if card is None:
-        raise InputError(f"simulate: run {truth.get('run')!r} (scenario {truth.get('scenario', 'demo')!r}) "
+        raise InputError(f"simulate: run {truth.get('run')!r} (scenario {truth.get('scenario', SimulateParams.scenario)!r}) "
                          "has no numbered card")
     h, w = int(truth["height"]), int(truth["width"])
     ys, xs = np.mgrid[0:h, 0:w].astype(np.float64)

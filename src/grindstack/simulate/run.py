@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from grindstack.io import InputError, write_json
+from grindstack.params import SimulateParams
 from grindstack.simulate.artefacts import _artefact_truth
 from grindstack.simulate.blockface import _simulate_blockface
 from grindstack.simulate.phantom import Phantom, _phantom_json, _RunGrid
@@ -64,7 +65,8 @@ def _checked_request(*, split: str, image_format: str, n_slices: int, pixel_size
 
 
 def simulate_run(out_dir: Path, *, seed: int, n_slices: int, height: int, width: int, pixel_size_um: float,
-                 slice_spacing_um: float, split: str = "pair", image_format: str = "bmp", scenario: str = "demo",
+                 slice_spacing_um: float, split: str = SimulateParams.split,
+                 image_format: str = SimulateParams.image_format, scenario: str = SimulateParams.scenario,
                  log: logging.Logger | None = None) -> None:
     """Simulate a serial-grinding run (or a part/counterpart pair) into ``out_dir``.
 

@@ -17,6 +17,7 @@ from scipy import ndimage
 
 from grindstack.geometry import Rigid
 from grindstack.io import atomic_path, write_image
+from grindstack.params import SimulateParams
 from grindstack.simulate.phantom import Placement, _RunGrid
 from grindstack.simulate.photo import GHOST_SLICES, GHOST_WEIGHTS, MAX_ANGLE_DEG, MAX_SHIFT_PX
 
@@ -78,7 +79,7 @@ class _RunSpec:
     grains: list
     halo: dict
     drift: dict
-    scenario: str = "demo"
+    scenario: str = SimulateParams.scenario
     uneven: dict | None = None  # scenario "uneven": the slowly changing lighting (see _uneven_slice)
     artefacts: dict | None = None  # scenario "artefacts": its translucent region (see _artefact_layout)
 
@@ -98,7 +99,7 @@ class _Setup:
     width: int
     pixel_size_um: float
     slice_spacing_um: float
-    image_format: str = "bmp"
+    image_format: str = SimulateParams.image_format
 
     @property
     def px_mm(self) -> float:

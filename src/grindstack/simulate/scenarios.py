@@ -15,6 +15,7 @@ import numpy as np
 from scipy import ndimage
 
 from grindstack.io import InputError
+from grindstack.params import SimulateParams
 from grindstack.simulate.artefacts import _artefact_layout
 from grindstack.simulate.phantom import (
     Phantom,
@@ -223,7 +224,7 @@ def lighting_field(truth: dict, slice_index: int) -> np.ndarray:
     :func:`uneven_field`), from its truth."""
     sl = truth.get("uneven_lighting")
     if sl is None:
-        raise InputError(f"simulate: run {truth.get('run')!r} (scenario {truth.get('scenario', 'demo')!r}) "
+        raise InputError(f"simulate: run {truth.get('run')!r} (scenario {truth.get('scenario', SimulateParams.scenario)!r}) "
                          "has no uneven lighting truth")
     return uneven_field(int(truth["width"]), int(truth["height"]), sl["per_slice"][slice_index])
 
@@ -411,7 +412,7 @@ def _run_spec(name: str, setup: _Setup, j_s: int, phantom, placement: Placement,
                     grains, halo, _drift(rr), scenario, uneven, art)
 
 
-def _layout(setup: _Setup, split: str, scenario: str = "demo"):
+def _layout(setup: _Setup, split: str, scenario: str = SimulateParams.scenario):
     """Phantom, runs (blocks, placements, grains, halo) for one simulation; returns
     ``(phantom, runs, j_s)`` (``j_s``: the whole plane where the part begins, 0 for a
     single run).  Scenario-only random draws come from their own streams, so ``"tube"``

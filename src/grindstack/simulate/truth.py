@@ -16,6 +16,7 @@ from scipy import ndimage
 from grindstack import geometry
 from grindstack.geometry import Rigid, warp_matrix_for_output
 from grindstack.mesh import isosurface
+from grindstack.params import RegisterParams
 from grindstack.simulate.phantom import Placement, _RunGrid, phantom_from_json
 from grindstack.simulate.runs import halo_mask, stray_grain_mask
 
@@ -56,7 +57,7 @@ def load_truth(run_dir: Path) -> dict:
     return truth
 
 
-def expected_registration(run_dir: Path, datum: int = 0) -> list[Rigid]:
+def expected_registration(run_dir: Path, datum: int = RegisterParams.datum) -> list[Rigid]:
     """The registration a perfect method reports for the run: ``G_i = J_datum o J_i^-1``."""
     return geometry.registration_from_jitter(load_truth(run_dir)["jitters"], datum)
 
@@ -74,7 +75,7 @@ def truth_retouch_masks(
     run_dir: Path,
     crop_box: tuple[int, int, int, int],
     *,
-    datum: int = 0,
+    datum: int = RegisterParams.datum,
     grain_dilate_px: int = 2,
 ) -> dict[str, np.ndarray]:
     """Retouch masks a careful user would paint on a simulated run, made from its truth.
@@ -156,7 +157,7 @@ def oversampled_planes(n: int, z_oversample: int = 1) -> np.ndarray:
 
 
 def truth_surface_mm(run_dir: Path, crop_box: tuple[int, int, int, int] | None = None, *,
-                     datum: int = 0, z_oversample: int = 1) -> tuple[np.ndarray, np.ndarray]:
+                     datum: int = RegisterParams.datum, z_oversample: int = 1) -> tuple[np.ndarray, np.ndarray]:
     """The true fossil surface of a simulated run as a mesh ``(verts mm, faces)``: the
     zero level of :func:`truth_sdf_px` by marching cubes (linear interpolation of the
     signed distance between voxel centres: sub-voxel accurate where the fossil is
@@ -195,7 +196,7 @@ def truth_surface_mm(run_dir: Path, crop_box: tuple[int, int, int, int] | None =
 
 
 def unsplit_truth_surface_mm(out_dir: Path, crop_box: tuple[int, int, int, int] | None = None, *,
-                             datum: int = 0, z_oversample: int = 1) -> tuple[np.ndarray, np.ndarray]:
+                             datum: int = RegisterParams.datum, z_oversample: int = 1) -> tuple[np.ndarray, np.ndarray]:
     """The true surface of the whole, unsplit fossil of a simulated pair (or of a single
     run), as :func:`truth_surface_mm` gives it for one run, in the part's frame: part slice
     ``k`` at ``z = k * dz`` (the counterpart's planes at negative ``k``). With ``crop_box``
