@@ -31,7 +31,7 @@ from grindstack.omezarr import (
     stream_tiff,
     write_ome_zarr,
 )
-from grindstack.params import VolumeParams, check_dissection
+from grindstack.params import DissectionParams, RetouchParams, VolumeParams, check_dissection
 from grindstack.retouch import KeyMasks, find_masks
 from grindstack.segment import probability_planes
 from grindstack.volume.slices import (
@@ -166,7 +166,7 @@ def _gather_masks(masks: dict[str, Path] | None, dissection: dict | None, names:
 
 
 def _prepare(slice_paths: list[Path], params: VolumeParams, dropped_positions: Sequence[int], masks, dissection,
-             fossil_level, log: logging.Logger, interpolate: bool = False) -> tuple[_KeptSlices, list[int], int, str]:
+             fossil_level, log: logging.Logger, interpolate: bool = RetouchParams.interpolate) -> tuple[_KeptSlices, list[int], int, str]:
     """The build's state from the whole stack (every slab job settles the same modality from the
     same first and middle slices)."""
     dropped, n_total = check_stack(len(slice_paths), dropped_positions, params)
@@ -276,7 +276,7 @@ def build_volume_slab(slice_paths: list[Path], positions, out_store: Path, param
                       pixel_size_um: float, slice_spacing_um: float, dropped_positions: Sequence[int] = (),
                       masks: dict[str, Path] | None = None, dissection: dict | None = None,
                       fossil_level: int | None = None, log: logging.Logger | None = None,
-                      warps: Sequence[np.ndarray] | None = None, interpolate: bool = False,
+                      warps: Sequence[np.ndarray] | None = None, interpolate: bool = RetouchParams.interpolate,
                       model: Sequence[Path] = (), threads: int = 1) -> dict:
     """The slices of one slab of the volume, to a slab store (:func:`grindstack.omezarr.write_slab`).
 
@@ -375,7 +375,7 @@ def summary_of_slabs(attrs: list[dict], shape: Sequence[int], dtype) -> dict:
     counts = {k: sum(a["masked_pixels"][k] for a in attrs) for k in ("erase", "brighten")}
     diss = attrs[0]["dissection"]
     if diss is not None:
-        diss = {"name": diss["name"], "mask_dir": diss["mask_dir"], "interpolate": diss.get("interpolate", False),
+        diss = {"name": diss["name"], "mask_dir": diss["mask_dir"], "interpolate": diss.get("interpolate", DissectionParams.interpolate),
                 "n_masks": sum(a["n_dissection_masks"] for a in attrs),
                 "slices": diss["slices"], "roi": diss["roi"], "roi_mode": diss["roi_mode"]}
     return {"shape_zyx": [int(v) for v in shape], "spacing_um_zyx": list(attrs[0]["spacing_um_zyx"]),
@@ -440,7 +440,7 @@ def build_volume(slice_paths: list[Path], out_tif: Path, out_nrrd: Path, out_jso
                  masks: dict[str, Path] | None = None, dissection: dict | None = None,
                  fossil_level: int | None = None, log: logging.Logger | None = None,
                  out_zarr: Path | None = None, warps: Sequence[np.ndarray] | None = None,
-                 interpolate: bool = False) -> None:
+                 interpolate: bool = RetouchParams.interpolate) -> None:
     """Build the calibrated grey volume of a specimen (or of one of its dissections).
 
     One slab (:func:`build_volume_slab`) of the whole stack in a temporary store beside

@@ -25,7 +25,7 @@ from grindstack.volume.figures import _histogram_edges, plot_contact_sheet, plot
 
 _LOG = logging.getLogger("grindstack.volume")
 
-def auto_threshold(values: np.ndarray, method: str = "yen") -> float:
+def auto_threshold(values: np.ndarray, method: str = ThresholdParams.method) -> float:
     """Automatic fossil/matrix threshold of grey values (``yen`` | ``otsu`` | ``li`` |
     ``triangle``), computed by scikit-image. Foreground (fossil) is ``value > threshold``.
 
