@@ -25,7 +25,7 @@ from grindstack import config as gcfg
 from grindstack import io as gio
 from grindstack import layout
 from grindstack.palette import object_colours
-from grindstack.params import read_corrections, resolve_preset
+from grindstack.params import DissectionParams, RetouchParams, read_corrections, resolve_preset
 from grindstack.project.checks import ProjectChecks
 from grindstack.project.inputs import (
     TIFF_SUFFIXES,
@@ -238,7 +238,7 @@ class Project(ProjectChecks, ProjectResources):
     def interpolates(self, sp: str) -> bool:
         """Whether the specimen's own retouch masks are key slices to interpolate between
         (``retouch.interpolate``)."""
-        return bool(self.config["retouch"].get("interpolate", False))
+        return bool(self.config["retouch"].get("interpolate", RetouchParams.interpolate))
 
     def mask_folders(self, sp: str, recon: str) -> list[tuple[Path, bool]]:
         """The mask folders of a reconstruction, each with whether it interpolates: the
@@ -246,7 +246,7 @@ class Project(ProjectChecks, ProjectResources):
         out = [(self.mask_dir(sp), self.interpolates(sp))]
         d = self.dissection(sp, recon)
         if d and d.get("mask_dir"):
-            out.append((Path(d["mask_dir"]), bool(d.get("interpolate", False))))
+            out.append((Path(d["mask_dir"]), bool(d.get("interpolate", DissectionParams.interpolate))))
         return out
 
     # ------------------------------------------------------------------ reconstructions

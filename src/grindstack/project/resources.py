@@ -10,6 +10,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from grindstack import io as gio
+from grindstack.params import SimulateParams
 from grindstack.project.inputs import parse_part
 from grindstack.tomo import probe_tomo
 
@@ -27,7 +28,7 @@ class ProjectResources:
         sim = self.simulated_source(sp)
         if sim is not None:
             s = self.config["simulate"][sim]
-            n = s["n_slices"] if s.get("split", "pair") == "none" else (s["n_slices"] + 1) // 2
+            n = s["n_slices"] if s.get("split", SimulateParams.split) == "none" else (s["n_slices"] + 1) // 2
             return n, s["height"], s["width"], 3, 1
         if sp in self.tomo:
             try:  # the header's claims are checked here too (a 60000x60000 DICOM, a corrupt TIFF)
