@@ -12,6 +12,7 @@ import numpy as np
 from grindstack.framing import frame_angles_deg
 from grindstack.io import InputError
 from grindstack.palette import xray_colormap_lut
+from grindstack.params import RenderParams, schema_defaults
 from grindstack.xray.parts import _check_mode
 from grindstack.xray.projector import XrayProjector
 
@@ -60,14 +61,16 @@ def _project_all(proj: XrayProjector, angles, mode: str | None, threads: int, lo
     return [proj.project(a, mode) for a in angles]
 
 
-#: Display gamma of the fossil X-ray: (projection / full scale) ** gamma. Below 1 it lifts
-#: the faint thin parts (spines, a shell seen face-on); 0.7 keeps the matrix speckle the
-#: mesh kept near the fossil under 10 % of full scale on the demo.
-FOSSIL_GAMMA = 0.7
+#: The virtual X-ray's defaults, ``{"mode", "gamma", "colormap"}``: the schema's ``render.xray_*``
+#: (:class:`grindstack.params.XrayParams` has none of its own). The fossil gamma,
+#: (projection / full scale) ** gamma, below 1 lifts the faint thin parts (spines, a shell seen
+#: face-on); the default 0.7 keeps the matrix speckle the mesh kept near the fossil under 10 % of
+#: full scale on the demo.
+XRAY_DEFAULTS = {k.removeprefix("xray_"): v for k, (_, v) in schema_defaults("render").items() if k.startswith("xray_")}
 
 
 def _gamma(gamma, mode: str) -> float:
-    g = (FOSSIL_GAMMA if mode == "fossil" else 1.0) if gamma is None else float(gamma)
+    g = (XRAY_DEFAULTS["gamma"] if mode == "fossil" else 1.0) if gamma is None else float(gamma)
     if not 0 < g <= 10:
         raise InputError(f"render.xray_gamma must be a number in (0, 10], not {gamma!r}")
     return g
@@ -78,10 +81,10 @@ def xray_frames(
     spacing_um_zyx,
     *,
     frames: int,
-    axis: str = "z",
-    elevation_deg: float = 20,
-    direction: int = 1,
-    mode: str = "fossil",
+    axis: str = RenderParams.axis,
+    elevation_deg: float = RenderParams.elevation_deg,
+    direction: int = RenderParams.direction,
+    mode: str = XRAY_DEFAULTS["mode"],
     threshold: float | None = None,
     keep_points_mm: np.ndarray | None = None,
     size: int | None = None,
@@ -100,7 +103,7 @@ def xray_frames(
     ``threshold``/``keep_points_mm``, the framing ``centre_mm``/``radius_mm`` and
     ``size``/``resolution``). The contrast is set once for the whole sequence
     (:func:`xray_contrast`), so the video does not flicker; ``gamma`` (default
-    :data:`FOSSIL_GAMMA` in fossil mode, else 1) brightens the thin, faint parts.
+    ``render.xray_gamma``'s in fossil mode, else 1) brightens the thin, faint parts.
     """
     mode = _check_mode(mode)
     g = _gamma(gamma, mode)

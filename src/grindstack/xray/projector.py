@@ -11,6 +11,7 @@ from scipy import ndimage
 
 from grindstack.framing import axis_rotation, camera_basis, ortho_scale_mm
 from grindstack.io import InputError
+from grindstack.params import RenderParams
 from grindstack.xray.parts import (
     XrayPart,
     _block_mean,
@@ -63,8 +64,9 @@ class XrayProjector:
     """
 
     def __init__(self, volume=None, spacing_um_zyx=None, *, parts=None, mode="mean", threshold=None,
-                 keep_points_mm=None, size=None, resolution=None, centre_mm=None, radius_mm=None, axis="z",
-                 elevation_deg=20.0, direction=1, log=None):
+                 keep_points_mm=None, size=None, resolution=None, centre_mm=None, radius_mm=None,
+                 axis=RenderParams.axis, elevation_deg=RenderParams.elevation_deg, direction=RenderParams.direction,
+                 log=None):
 
         self.mode = _check_mode(mode)
         if parts is None:

@@ -21,7 +21,8 @@ from grindstack.io import InputError, Mp4Writer, read_volume_tiff, write_image
 from grindstack.meshio import read_ply
 from grindstack.omezarr import level_spacing_um, open_level
 from grindstack.palette import xray_colormap_lut
-from grindstack.xray.frames import _gamma, _project_all, xray_contrast, xray_display
+from grindstack.params import RenderParams
+from grindstack.xray.frames import XRAY_DEFAULTS, _gamma, _project_all, xray_contrast, xray_display
 from grindstack.xray.parts import XrayPart, _check_mode
 from grindstack.xray.projector import XrayProjector
 
@@ -173,20 +174,20 @@ def xray_video(
     out_mp4: Path,
     out_poster: Path,
     *,
-    frames: int = 36,
-    fps: float = 12,
-    mode: str = "fossil",
+    frames: int = RenderParams.frames,
+    fps: float = RenderParams.fps,
+    mode: str = XRAY_DEFAULTS["mode"],
     threshold: float | None = None,
     threshold_json: Path | None = None,
     mesh_ply: Path | None = None,
     keep_radius_vox: int = 1,
-    axis: str = "z",
-    elevation_deg: float = 20,
-    direction: int = 1,
+    axis: str = RenderParams.axis,
+    elevation_deg: float = RenderParams.elevation_deg,
+    direction: int = RenderParams.direction,
     resolution=None,
     max_size: int = 480,
     gamma: float | None = None,
-    colormap: str | None = "grey",
+    colormap: str | None = XRAY_DEFAULTS["colormap"],
     threads: int = 1,
     volume_json: Path | None = None,
     log=None,
@@ -202,7 +203,7 @@ def xray_video(
     (w, h) the two videos match frame for frame; without it, it is framed on the fossil.
     ``mean`` and ``max`` show the whole block and are framed on it. Frames are ``resolution``
     or ``max_size`` square. Angles and view directions are the turntable's for the same
-    ``frames``, ``axis``, ``elevation_deg`` and ``direction``. ``gamma`` (default :data:`FOSSIL_GAMMA` = 0.7 in fossil mode, else 1) and ``colormap`` (a
+    ``frames``, ``axis``, ``elevation_deg`` and ``direction``. ``gamma`` (default ``render.xray_gamma``'s, 0.7, in fossil mode, else 1) and ``colormap`` (a
     matplotlib colormap name; ``grey``) set the display. Returns frame count, size, mm per
     pixel, frames per second achieved (projection only), the contrast and the framing.
     """
@@ -239,16 +240,16 @@ def xray_assembly_video(
     out_poster: Path,
     *,
     part_names: list[str] | None = None,
-    frames: int = 36,
-    fps: float = 12,
-    mode: str = "fossil",
+    frames: int = RenderParams.frames,
+    fps: float = RenderParams.fps,
+    mode: str = XRAY_DEFAULTS["mode"],
     keep_radius_vox=1,
-    axis: str = "z",
-    elevation_deg: float = 20,
-    direction: int = 1,
+    axis: str = RenderParams.axis,
+    elevation_deg: float = RenderParams.elevation_deg,
+    direction: int = RenderParams.direction,
     resolution=(480, 480),
     gamma: float | None = None,
-    colormap: str | None = "grey",
+    colormap: str | None = XRAY_DEFAULTS["colormap"],
     threads: int = 1,
     volume_jsons: list[Path] | None = None,
     log=None,
