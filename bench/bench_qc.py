@@ -37,7 +37,7 @@ except ImportError:  # a baseline revision before the volume package
     from grindstack.volume import build_volume
 from grindstack.mesh import mesh_specimen
 run, out, baseline = Path(sys.argv[1]), Path(sys.argv[2]), sys.argv[3] == "1"
-sl = discover_slices(run / "photos")
+sl = discover_slices(run / "photos", order="ascending", allow_gaps=False)
 if baseline:  # the baseline revision takes the register config as keywords
     kw = {"method": "fiducial"}
 else:

@@ -291,7 +291,7 @@ def main(argv=None):
     from grindstack.simulate.truth import expected_registration
 
     run = args.run or simulated_run(args.workdir, args.slices, args.width, args.height, args.seed)
-    slices = io.discover_slices(run / "photos")
+    slices = io.discover_slices(run / "photos", order="ascending", allow_gaps=False)
     truth = expected_registration(run, datum=0)
     centre = truth[0].centre
     n = len(slices)

@@ -132,7 +132,7 @@ def stage_discover(a):
     from grindstack import io
 
     t = time.perf_counter()
-    slices = io.discover_slices(Path(a["run"]) / "photos")
+    slices = io.discover_slices(Path(a["run"]) / "photos", order="ascending", allow_gaps=False)
     info = io.check_slices(slices)
     dt = time.perf_counter() - t
     return {"seconds": dt, "accuracy": f"{len(slices)} slices found, {info.width}x{info.height}"}
@@ -144,7 +144,7 @@ def stage_read(a):
 
     from grindstack import io
 
-    slices = io.discover_slices(Path(a["run"]) / "photos")
+    slices = io.discover_slices(Path(a["run"]) / "photos", order="ascending", allow_gaps=False)
     mb = sum(s.path.stat().st_size for s in slices) / 1e6
     t = time.perf_counter()
     with ThreadPoolExecutor(a["threads"]) as pool:
@@ -162,7 +162,7 @@ def stage_register(a):
 
     run, out = Path(a["run"]), Path(a["out"])
     shutil.rmtree(out, ignore_errors=True)
-    slices = io.discover_slices(run / "photos")
+    slices = io.discover_slices(run / "photos", order="ascending", allow_gaps=False)
     crop = _Timer([m for n, m in sorted(sys.modules.items()) if n.startswith("grindstack.register.")],
                   ["footprint_in_datum", "auto_crop", "check_crop"])
     import matplotlib.pyplot  # noqa: F401  (import cost outside the timing)
@@ -188,7 +188,7 @@ def stage_pystackreg(a):
     from grindstack.register.helpers import image_centre
 
     run, reg = Path(a["run"]), Path(a["reg"])
-    slices = io.discover_slices(run / "photos")
+    slices = io.discover_slices(run / "photos", order="ascending", allow_gaps=False)
     t = time.perf_counter()
     est = bench_register.run_pystackreg(slices, image_centre((H, W)))
     dt = time.perf_counter() - t
@@ -387,7 +387,7 @@ def stage_pair_prep(a):
     for run in ("part", "counterpart"):
         rd = root / run / "reg"
         shutil.rmtree(rd, ignore_errors=True)
-        register_specimen(io.discover_slices(root / run / "photos"), rd / "slices", **_reg_paths(rd),
+        register_specimen(io.discover_slices(root / run / "photos", order="ascending", allow_gaps=False), rd / "slices", **_reg_paths(rd),
                           threads=a["threads"], params=RegisterParams(method="fiducial"))
         paths, names, dropped = io.registered_stack(rd / "slices", rd / "transforms.tsv")
         for name, rgb in truth_retouch_masks(root / run, _crop_box(rd)).items():

@@ -121,7 +121,7 @@ def _simulate_and_register(root: Path, **sim) -> None:
     simulate_run(root, pixel_size_um=PX_UM, slice_spacing_um=DZ_UM, image_format="png", **sim)
     for run in ("part", "counterpart"):
         rd = root / run / "reg"
-        register_specimen(discover_slices(root / run / "photos"), rd / "slices", params=RegisterParams(method="fiducial"),
+        register_specimen(discover_slices(root / run / "photos", order="ascending", allow_gaps=False), rd / "slices", params=RegisterParams(method="fiducial"),
                           transforms_tsv=rd / "transforms.tsv", crop_json=rd / "crop.json", drift_png=rd / "drift.png",
                           residual_png=rd / "residual.png")
 

@@ -35,7 +35,7 @@ def demo(tmp_path_factory):
     par = gcfg.specimen_params(cfg, sheet["demo_part"])
     d = tmp_path_factory.mktemp("demo")
     simulate_run(d / "sim", **cfg["simulate"]["demo"])
-    slices = io.discover_slices(d / "sim" / "part" / "photos")
+    slices = io.discover_slices(d / "sim" / "part" / "photos", order="ascending", allow_gaps=False)
     reg = d / "reg"
     register_specimen(slices, reg / "slices", transforms_tsv=reg / "transforms.tsv", crop_json=reg / "crop.json",
                       drift_png=reg / "drift.png", residual_png=reg / "residual.png", threads=2,

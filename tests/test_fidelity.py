@@ -111,7 +111,7 @@ def spines_stages(tmp_path_factory):
     root = tmp_path_factory.mktemp("spines")
     simulate_run(root, split="none", image_format="png", scenario="spines", **SPINES)
     rd, vd = root / "reg", root / "vol"
-    register_specimen(discover_slices(root / "whole" / "photos"), rd / "slices",
+    register_specimen(discover_slices(root / "whole" / "photos", order="ascending", allow_gaps=False), rd / "slices",
                       params=RegisterParams.from_dict(cfg["register"]), transforms_tsv=rd / "transforms.tsv",
                       crop_json=rd / "crop.json", drift_png=rd / "drift.png", residual_png=rd / "residual.png")
     paths, _, dropped = registered_stack(rd / "slices", rd / "transforms.tsv")

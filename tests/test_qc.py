@@ -159,7 +159,7 @@ def blockface_run(tmp_path_factory):
 
 
 def _register_dir(photos: Path, out: Path, method: str, **kw):
-    sl = discover_slices(photos)
+    sl = discover_slices(photos, order="ascending", allow_gaps=False)
     return register_specimen(sl, out / "slices", params=RegisterParams(method=method), transforms_tsv=out / "t.tsv",
                              crop_json=out / "crop.json", drift_png=out / "drift.png",
                              residual_png=out / "residual.png", specimen="sp", qc_failed_dir=out / "failed", **kw)
@@ -170,10 +170,10 @@ def _register(run, out, **kw):
 
 
 def test_auto_method_picks_fiducial_with_a_corner_and_intensity_without(demo_run, blockface_run):
-    m, fig = choose_method(discover_slices(demo_run / "photos"))
+    m, fig = choose_method(discover_slices(demo_run / "photos", order="ascending", allow_gaps=False))
     assert len(fig["sample"]) == 7  # the documented sample of 7 slices (the run has 16)
     assert m == "fiducial" and fig["fitted"] == 7 and fig["crop_block_share"] > 0.5
-    m, fig = choose_method(discover_slices(blockface_run / "photos"))
+    m, fig = choose_method(discover_slices(blockface_run / "photos", order="ascending", allow_gaps=False))
     assert m == "intensity" and "no " in fig["reason"]
 
 
@@ -187,7 +187,7 @@ def test_registration_records_the_choice_and_passes_on_the_demo(demo_run, tmp_pa
 
 
 def test_a_wrong_correction_is_a_named_jump(demo_run, tmp_path):
-    names = [s.name for s in discover_slices(demo_run / "photos")]
+    names = [s.name for s in discover_slices(demo_run / "photos", order="ascending", allow_gaps=False)]
     corr = tmp_path / "corr.tsv"
     corr.write_text(f"slice\tdx_px\tdy_px\tangle_deg\tdrop\n{names[8]}\t9\t0\t0\t0\n")
     checks = _register(demo_run, tmp_path / "out", method="fiducial", corrections_tsv=corr)
@@ -223,7 +223,7 @@ def test_a_black_photo_is_named_and_the_figures_survive(demo_run, tmp_path):
 
 
 def test_a_wild_correction_is_named_with_its_row(demo_run, tmp_path):
-    names = [s.name for s in discover_slices(demo_run / "photos")]
+    names = [s.name for s in discover_slices(demo_run / "photos", order="ascending", allow_gaps=False)]
     corr = tmp_path / "corr.tsv"
     corr.write_text(f"slice\tdx_px\tdy_px\tangle_deg\tdrop\n{names[5]}\t5000\t0\t0\t0\n")
     out = tmp_path / "out"

@@ -238,7 +238,7 @@ def make_stack(tmp_path: Path, hide_edge_of: int | None = None, n=4) -> list[io.
         block = (-60.0, 30.0) if i == hide_edge_of else (40.0, 30.0)
         img = synth(jitter=JITTERS[i % len(JITTERS)], seed=10 + i, block=block)
         io.write_image(d / f"slice_{i + 1:04d}.png", img)
-    return io.discover_slices(d)
+    return io.discover_slices(d, order="ascending", allow_gaps=False)
 
 
 REGISTER_KEYS = {f.name for f in dataclasses.fields(RegisterParams)}
@@ -387,7 +387,7 @@ def test_simulated_run_matches_truth(tmp_path):
     simulate_run(tmp_path / "sim", seed=3, n_slices=5, height=256, width=320, pixel_size_um=40.0,
                      slice_spacing_um=40.0, split="none")
     run = tmp_path / "sim" / "whole"
-    slices = io.discover_slices(run / "photos")
+    slices = io.discover_slices(run / "photos", order="ascending", allow_gaps=False)
     out = run_stack(tmp_path, slices, threads=2)
     truth = expected_registration(run, datum=0)
     rows = read_tsv(out / "transforms.tsv")
@@ -667,12 +667,12 @@ def test_stack_turned_90_deg_after_the_datum_is_a_continuity_error(tmp_path):
         f = (field if i == 0 else np.rot90(field))[200 - h // 2: 200 + h // 2, 200 - w // 2: 200 + w // 2]
         img = np.clip(128 + 30 * f / field.std() + rng.normal(0, 2, f.shape), 0, 255).astype(np.uint8)
         io.write_image(d / f"s{i + 1:02d}.png", img)
-    out = run_stack(tmp_path, io.discover_slices(d), method="intensity", qc_strict=False)
+    out = run_stack(tmp_path, io.discover_slices(d, order="ascending", allow_gaps=False), method="intensity", qc_strict=False)
     qc = {c["name"]: c for c in json.loads((out / "crop.json").read_text())["qc"]}
     assert qc["continuity"]["level"] == "error" and qc["continuity"]["value"] > 0.9
     assert "s01 -> s02" in qc["continuity"]["message"] and "s02-s08 (7 slices)" in qc["continuity"]["message"]
     with pytest.raises(QCError, match="s01 -> s02"):  # strict: the registration stops
-        run_stack(tmp_path, io.discover_slices(d), name="strict", method="intensity")
+        run_stack(tmp_path, io.discover_slices(d, order="ascending", allow_gaps=False), name="strict", method="intensity")
 
 
 def test_stack_turned_beyond_the_search_is_a_search_range_error(tmp_path):
@@ -688,7 +688,7 @@ def test_stack_turned_beyond_the_search_is_a_search_range_error(tmp_path):
     for i in range(6):
         f = (field if i == 0 else turned)[200 - h // 2: 200 + h // 2, 200 - w // 2: 200 + w // 2]
         io.write_image(d / f"s{i + 1:02d}.png", np.clip(128 + 30 * f / field.std(), 0, 255).astype(np.uint8))
-    out = run_stack(tmp_path, io.discover_slices(d), method="intensity", qc_strict=False)
+    out = run_stack(tmp_path, io.discover_slices(d, order="ascending", allow_gaps=False), method="intensity", qc_strict=False)
     qc = {c["name"]: c for c in json.loads((out / "crop.json").read_text())["qc"]}
     assert qc["search_range"]["level"] == "error" and qc["search_range"]["value"] == 2
     assert "s02 against s01: angle 6.0 deg (search ±3)" in qc["search_range"]["message"]

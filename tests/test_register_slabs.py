@@ -44,7 +44,7 @@ def _photos(tmp_path: Path, n: int, hidden=()) -> list[io.SliceFile]:
         jitter = Rigid(j.angle_deg * (1 + i % 3) / 2, j.dx_px + i % 3, j.dy_px - i % 2, j.centre)
         block = (-60.0, 30.0) if i in hidden else (40.0, 30.0)
         io.write_image(d / f"slice_{i + 1:04d}.png", synth(jitter=jitter, seed=20 + i, block=block))
-    return io.discover_slices(d)
+    return io.discover_slices(d, order="ascending", allow_gaps=False)
 
 
 def _corrections(tmp_path: Path, dropped, shifted: int) -> Path:

@@ -862,7 +862,7 @@ def simulated_xray(tmp_path_factory):
     simulate_run(d / "sim", seed=3, n_slices=30, height=220, width=260, pixel_size_um=40.0, slice_spacing_um=40.0,
                  split="none", image_format="png")
     run, reg = d / "sim" / "whole", d / "reg"
-    register_specimen(io.discover_slices(run / "photos"), reg / "slices", transforms_tsv=reg / "transforms.tsv",
+    register_specimen(io.discover_slices(run / "photos", order="ascending", allow_gaps=False), reg / "slices", transforms_tsv=reg / "transforms.tsv",
                       crop_json=reg / "crop.json", drift_png=reg / "drift.png", residual_png=reg / "residual.png",
                       threads=2, params=RegisterParams(method="fiducial"))
     paths, names, dropped = io.registered_stack(reg / "slices", reg / "transforms.tsv")

@@ -177,7 +177,7 @@ def small_pair(tmp_path_factory):
     simulate_run(root, seed=11, n_slices=12, height=200, width=240, pixel_size_um=40.0, slice_spacing_um=50.0)
     for run in ("part", "counterpart"):
         rd = root / run / "reg"
-        register_specimen(discover_slices(root / run / "photos"), rd / "slices", transforms_tsv=rd / "transforms.tsv",
+        register_specimen(discover_slices(root / run / "photos", order="ascending", allow_gaps=False), rd / "slices", transforms_tsv=rd / "transforms.tsv",
                           crop_json=rd / "crop.json", drift_png=rd / "drift.png", residual_png=rd / "residual.png",
                           params=RegisterParams(method="fiducial"))
     return root
@@ -442,10 +442,10 @@ def test_register_reads_a_multipage_tiff_raw_dir(tmp_path):
 
     vol = np.random.default_rng(3).integers(0, 65535, (4, 20, 24), dtype=np.uint16)
     tifffile.imwrite(tmp_path / "stack.tif", vol, photometric="minisblack")
-    s = discover_slices(tmp_path / "stack.tif")
+    s = discover_slices(tmp_path / "stack.tif", order="ascending", allow_gaps=False)
     assert [x.name for x in s] == ["stack_p0001", "stack_p0002", "stack_p0003", "stack_p0004"]
     assert np.array_equal(read_image(s[2].path, s[2].page)[:, :, 0], vol[2])
-    assert [x.page for x in discover_slices(tmp_path / "stack.tif", order="descending")] == [3, 2, 1, 0]
+    assert [x.page for x in discover_slices(tmp_path / "stack.tif", order="descending", allow_gaps=False)] == [3, 2, 1, 0]
 
 
 # 12. a JPEG with an EXIF orientation tag is turned as a viewer shows it
@@ -485,7 +485,7 @@ def test_exif_orientation_is_honoured_as_a_viewer_shows_it(tmp_path, caplog):
     for i in range(3):
         _jpeg_with_orientation(run / f"IMG_{i + 1}.jpg", rgb, 6)
     with caplog.at_level(logging.INFO):
-        info = check_slices(discover_slices(run), log=logging.getLogger("t"))
+        info = check_slices(discover_slices(run, order="ascending", allow_gaps=False), log=logging.getLogger("t"))
     assert (info.width, info.height) == (30, 40)
     assert "3 of 3 photos carry an orientation tag" in caplog.text and "turned 90° clockwise" in caplog.text
     # one photo tagged, the others not: the sizes as displayed differ, and the error says why
@@ -493,7 +493,7 @@ def test_exif_orientation_is_honoured_as_a_viewer_shows_it(tmp_path, caplog):
     from grindstack.io import InputError
 
     with pytest.raises(InputError, match=r"IMG_4.jpg \(40x30\).*carry an EXIF orientation tag.*same way up"):
-        check_slices(discover_slices(run))
+        check_slices(discover_slices(run, order="ascending", allow_gaps=False))
 
 
 @pytest.mark.slow

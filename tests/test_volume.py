@@ -302,7 +302,7 @@ def test_cthead_16bit_volume_and_threshold(tmp_path, shared_data):
     cthead = shared_data / "cthead"
     if not cthead.is_dir():
         pytest.skip(f"real data not available: {cthead}")
-    paths = [s.path for s in discover_slices(cthead)][::8]
+    paths = [s.path for s in discover_slices(cthead, order="ascending", allow_gaps=False)][::8]
     assert len(paths) == 15  # 113 slices, every 8th
     tif, nrd, js = _outs(tmp_path)
     build_volume(paths, tif, nrd, js, VolumeParams(invert=False, xy_factor=2, flatten_sigma_px=0), pixel_size_um=1000,

@@ -37,8 +37,8 @@ def slice_number(path: Path) -> int | None:
 def discover_slices(
     raw_dir: Path,
     *,
-    order: str = "ascending",
-    allow_gaps: bool = False,
+    order: str,
+    allow_gaps: bool,
     log=None,
 ) -> list[SliceFile]:
     """List a specimen's slices in stack order.
@@ -53,7 +53,8 @@ def discover_slices(
     raw_dir : Path
         The sheet's ``raw_dir``: a folder of photos, or a multi-page TIFF.
     order : str
-        ``ascending`` (the first slice has the lowest number) or ``descending``.
+        ``ascending`` (the first slice has the lowest number) or ``descending``
+        (``discovery.order``).
     allow_gaps : bool
         Accept numbers missing from the numbering (``discovery.allow_gaps``).
     log : logging.Logger, optional
