@@ -3,6 +3,8 @@ from pathlib import Path
 
 import pytest
 
+import grindstack.params  # noqa: F401  (sets grindstack.io's largest image read to the schema default)
+
 os.environ.setdefault("MPLBACKEND", "Agg")
 
 REPO = Path(__file__).resolve().parents[1]

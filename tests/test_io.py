@@ -18,6 +18,7 @@ from grindstack.io.discovery import (
 from grindstack.io.images import orient, read_image_oiio
 from grindstack.io.mp4 import probe_mp4
 from grindstack.io.volumes import read_volume_nrrd
+from grindstack.params import DiscoveryParams
 
 
 def _rgb(h=30, w=40, seed=0):
@@ -32,15 +33,15 @@ def _folder(tmp_path, names, size=(30, 40)):
 
 def test_natural_sort_and_names(tmp_path):
     _folder(tmp_path, ["IMG_10.bmp", "IMG_9.bmp", "IMG_11.bmp"])
-    s = io.discover_slices(tmp_path)
+    s = io.discover_slices(tmp_path, order="ascending", allow_gaps=False)
     assert [x.name for x in s] == ["IMG_9", "IMG_10", "IMG_11"]
-    assert [x.number for x in io.discover_slices(tmp_path, order="descending")] == [11, 10, 9]
+    assert [x.number for x in io.discover_slices(tmp_path, order="descending", allow_gaps=False)] == [11, 10, 9]
 
 
 @pytest.mark.parametrize("names", [["Name001.bmp", "Name002.bmp"], ["0001.png", "0002.png"], ["IMG_1.jpg", "IMG_2.jpg"]])
 def test_formats(tmp_path, names):
     _folder(tmp_path, names)
-    s = io.discover_slices(tmp_path)
+    s = io.discover_slices(tmp_path, order="ascending", allow_gaps=False)
     info = io.check_slices(s, decode=True)
     assert (info.width, info.height, info.channels) == (40, 30, 3)
 
@@ -49,7 +50,7 @@ def test_hidden_and_system_files_skipped(tmp_path):
     _folder(tmp_path, ["s1.png", "s2.png"])
     (tmp_path / ".DS_Store").write_bytes(b"x")
     (tmp_path / "Thumbs.db").write_bytes(b"x")
-    assert [s.name for s in io.discover_slices(tmp_path)] == ["s1", "s2"]
+    assert [s.name for s in io.discover_slices(tmp_path, order="ascending", allow_gaps=False)] == ["s1", "s2"]
 
 
 def test_lossless_roundtrip_8_and_16_bit(tmp_path):
@@ -69,43 +70,43 @@ def test_multipage_tiff_is_a_stack(tmp_path):
 
     vol = np.random.default_rng(2).integers(0, 65535, (5, 16, 18), dtype=np.uint16)
     tifffile.imwrite(tmp_path / "stack.tif", vol)
-    s = io.discover_slices(tmp_path)
+    s = io.discover_slices(tmp_path, order="ascending", allow_gaps=False)
     assert len(s) == 5 and s[2].name == "stack_p0003"
     assert np.array_equal(io.read_slice(s[3])[:, :, 0], vol[3])
 
 
 def test_missing_and_empty_folder(tmp_path):
     with pytest.raises(io.InputError, match="does not exist"):
-        io.discover_slices(tmp_path / "nope")
+        io.discover_slices(tmp_path / "nope", order="ascending", allow_gaps=False)
     with pytest.raises(io.InputError, match="no slice images"):
-        io.discover_slices(tmp_path)
+        io.discover_slices(tmp_path, order="ascending", allow_gaps=False)
 
 
 def test_duplicates_and_gaps(tmp_path):
     _folder(tmp_path, ["a_1.png", "b_1.png", "a_2.png"])
     with pytest.raises(io.InputError, match="duplicate slice numbers: a_1.png and b_1.png"):
-        io.discover_slices(tmp_path)
+        io.discover_slices(tmp_path, order="ascending", allow_gaps=False)
     (tmp_path / "b_1.png").unlink()
     io.write_image(tmp_path / "a_5.png", _rgb())
     with pytest.raises(io.InputError, match=r"slice numbers 3, 4 are missing.*allow_gaps"):
-        io.discover_slices(tmp_path)
-    assert len(io.discover_slices(tmp_path, allow_gaps=True)) == 3
+        io.discover_slices(tmp_path, order="ascending", allow_gaps=False)
+    assert len(io.discover_slices(tmp_path, allow_gaps=True, order="ascending")) == 3
 
 
 def test_non_image_and_unnumbered(tmp_path):
     _folder(tmp_path, ["s1.png"])
     (tmp_path / "notes.txt").write_text("hello")
     with pytest.raises(io.InputError, match="notes.txt: not an image file"):
-        io.discover_slices(tmp_path)
+        io.discover_slices(tmp_path, order="ascending", allow_gaps=False)
     (tmp_path / "notes.txt").unlink()
     io.write_image(tmp_path / "cover.png", _rgb())
     with pytest.raises(io.InputError, match="cover.png: file name has no slice number"):
-        io.discover_slices(tmp_path)
+        io.discover_slices(tmp_path, order="ascending", allow_gaps=False)
 
 
 def test_zero_byte_unreadable_truncated(tmp_path):
     _folder(tmp_path, ["s1.bmp", "s2.bmp", "s3.bmp"])
-    s = io.discover_slices(tmp_path)
+    s = io.discover_slices(tmp_path, order="ascending", allow_gaps=False)
     (tmp_path / "s2.bmp").write_bytes(b"")
     with pytest.raises(io.InputError, match=r"s2.bmp: file is empty"):
         io.check_slices(s)
@@ -123,16 +124,16 @@ def test_mixed_sizes_and_modes(tmp_path):
     _folder(tmp_path, ["s1.png", "s2.png"])
     io.write_image(tmp_path / "s3.png", _rgb(31, 40))
     with pytest.raises(io.InputError, match=r"mixed image sizes.*s3.png \(40x31\)"):
-        io.check_slices(io.discover_slices(tmp_path))
+        io.check_slices(io.discover_slices(tmp_path, order="ascending", allow_gaps=False))
     io.write_image(tmp_path / "s3.png", np.zeros((30, 40), np.uint8))
     with pytest.raises(io.InputError, match=r"mixed image modes.*s3.png \(1 ch"):
-        io.check_slices(io.discover_slices(tmp_path))
+        io.check_slices(io.discover_slices(tmp_path, order="ascending", allow_gaps=False))
 
 
 def test_grey_16bit_stack_is_fine(tmp_path):
     for i in range(3):
         io.write_image(tmp_path / f"ct_{i:03d}.png", np.full((20, 20), 1000 * i, np.uint16))
-    info = io.check_slices(io.discover_slices(tmp_path), decode=True)
+    info = io.check_slices(io.discover_slices(tmp_path, order="ascending", allow_gaps=False), decode=True)
     assert info.channels == 1 and info.dtype == "uint16"
 
 
@@ -230,7 +231,7 @@ def test_registered_stack_fills_gaps_and_drops(tmp_path):
 def test_raw_dir_file_must_be_a_tiff(tmp_path):
     io.write_image(tmp_path / "one.png", _rgb())
     with pytest.raises(io.InputError, match=r"one.png: raw_dir is a single .png file; give the folder of the photos"):
-        io.discover_slices(tmp_path / "one.png")
+        io.discover_slices(tmp_path / "one.png", order="ascending", allow_gaps=False)
 
 
 def test_orient_matches_the_exif_definitions():
@@ -300,8 +301,8 @@ def test_more_than_ten_missing_numbers_are_cut_short(tmp_path):
     _folder(tmp_path, ["s1.png", "s20.png"], size=(4, 4))
     with pytest.raises(io.InputError, match=r"slice numbers 2, 3, 4, 5, 6, 7, 8, 9, 10, 11 … are missing between "
                                             r"s1.png and s20.png"):
-        io.discover_slices(tmp_path)
-    assert [s.number for s in io.discover_slices(tmp_path, allow_gaps=True)] == [1, 20]
+        io.discover_slices(tmp_path, order="ascending", allow_gaps=False)
+    assert [s.number for s in io.discover_slices(tmp_path, allow_gaps=True, order="ascending")] == [1, 20]
 
 
 # ----------------------------------------------------------------------------- transforms table
@@ -377,7 +378,7 @@ from grindstack.retouch import load_mask
 d = Path(sys.argv[1])
 t0, errors = time.perf_counter(), []
 for call in ([lambda p=p: read_image(p) for p in sorted(d.glob("*.png"))]
-             + [lambda: load_mask(d / "s001.png", (10, 10)), lambda: check_slices(discover_slices(d), decode=True)]):
+             + [lambda: load_mask(d / "s001.png", (10, 10)), lambda: check_slices(discover_slices(d, order="ascending", allow_gaps=False), decode=True)]):
     try:
         call()
     except InputError as e:
@@ -414,7 +415,7 @@ def test_decompression_bomb_png_is_refused_from_its_header(tmp_path):
         io.set_max_image_mpx(1000)
         assert io.image_info(tmp_path / "s001.png").width == 30000
     finally:
-        io.set_max_image_mpx(None)
+        io.set_max_image_mpx(DiscoveryParams.max_image_mpx)
     with pytest.raises(io.InputError, match="900 Mpx"):
         io.image_info(tmp_path / "s001.png")
     # the BMP decoders (numpy for 24-bit, Pillow for 32-bit) keep to the same limit
@@ -428,5 +429,5 @@ def test_decompression_bomb_png_is_refused_from_its_header(tmp_path):
             with pytest.raises(io.InputError, match=r"b\d\d.bmp: its header says 40x30 px"):
                 io.read_image(tmp_path / name)
     finally:
-        io.set_max_image_mpx(None)
+        io.set_max_image_mpx(DiscoveryParams.max_image_mpx)
     assert io.read_image(tmp_path / "b24.bmp").shape == (30, 40, 3)

@@ -9,6 +9,7 @@ import time
 from contextlib import contextmanager
 
 from grindstack.io import InputError, set_max_image_mpx
+from grindstack.params import DiscoveryParams
 
 __all__ = ["rule_run"]
 
@@ -34,7 +35,7 @@ def logger_for(snakemake, name: str) -> logging.Logger:
 def rule_run(snakemake, name: str):
     """Run a rule's body: log its start/end and turn bad input into a one-line error. Images
     larger than the config's ``discovery.max_image_mpx`` are refused before decoding."""
-    set_max_image_mpx((snakemake.config.get("discovery") or {}).get("max_image_mpx"))
+    set_max_image_mpx((snakemake.config.get("discovery") or {}).get("max_image_mpx", DiscoveryParams.max_image_mpx))
     log = logger_for(snakemake, name)
     t0 = time.perf_counter()
     log.info("start %s (wildcards: %s)", name, dict(snakemake.wildcards.items()))

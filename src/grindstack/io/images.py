@@ -13,11 +13,11 @@ import OpenImageIO as oiio
 from PIL import Image
 
 #: the largest image read (megapixels, width x height from its header; config key
-#: ``discovery.max_image_mpx``): a bigger one is refused before it is decoded. A corrupt header
-#: or a decompression bomb (a 30000x30000 1-bit PNG is 110 KB on disk and 900 MB decoded) would
-#: otherwise fill the memory before any error.
-DEFAULT_MAX_IMAGE_MPX = 400.0
-_limits = {"max_image_mpx": DEFAULT_MAX_IMAGE_MPX}
+#: ``discovery.max_image_mpx``, set by :func:`set_max_image_mpx`): a bigger one is refused before
+#: it is decoded. A corrupt header or a decompression bomb (a 30000x30000 1-bit PNG is 110 KB on
+#: disk and 900 MB decoded) would otherwise fill the memory before any error. Importing
+#: :mod:`grindstack.params` sets the schema's default; the planning and every rule script the config's.
+_limits: dict[str, float] = {}
 
 
 class InputError(ValueError):
@@ -94,16 +94,24 @@ def _orientation_of(spec: oiio.ImageSpec) -> int:
     return o if o in ORIENTATIONS else 1
 
 
-def set_max_image_mpx(mpx: float | None) -> None:
-    """Set the largest image read (megapixels; None: :data:`DEFAULT_MAX_IMAGE_MPX`), from the
-    config's ``discovery.max_image_mpx`` (the planning and every rule script set it)."""
-    _limits["max_image_mpx"] = DEFAULT_MAX_IMAGE_MPX if mpx is None else float(mpx)
+def set_max_image_mpx(mpx: float) -> None:
+    """Set the largest image read (megapixels), the config's ``discovery.max_image_mpx`` (the
+    planning and every rule script set it; importing :mod:`grindstack.params` sets the default)."""
+    _limits["max_image_mpx"] = float(mpx)
+
+
+def _max_image_mpx() -> float:
+    """The largest image read, megapixels (:func:`set_max_image_mpx`)."""
+    if "max_image_mpx" not in _limits:
+        raise InputError("no largest image size is set: import grindstack.params (it sets the config default of "
+                         "discovery.max_image_mpx) or call grindstack.io.set_max_image_mpx first")
+    return _limits["max_image_mpx"]
 
 
 def check_image_size(path: Path, width: int, height: int, channels: int = 1, bytes_per_sample: int = 1) -> None:
     """Refuse an image whose header gives more than ``discovery.max_image_mpx`` megapixels,
     before decoding it (:class:`InputError` naming the file, its size and the fix)."""
-    mpx, limit = width * height / 1e6, _limits["max_image_mpx"]
+    mpx, limit = width * height / 1e6, _max_image_mpx()
     if mpx > limit:
         raise InputError(
             f"{path}: its header says {width}x{height} px ({mpx:.0f} Mpx, {mpx * channels * bytes_per_sample:.0f} MB "
@@ -252,7 +260,7 @@ def _bmp_rgb24_rows(data: np.ndarray) -> np.ndarray | None:
     compression = int.from_bytes(hdr[30:34], "little")
     if dib < 40 or planes != 1 or bpp != 24 or compression != 0 or width <= 0 or height == 0 or offset < 54:
         return None
-    if width * abs(height) > _limits["max_image_mpx"] * 1e6:
+    if width * abs(height) > _max_image_mpx() * 1e6:
         return None  # OpenImageIO refuses it, naming the limit
     h, stride = abs(height), (width * 3 + 3) // 4 * 4  # rows are padded to 4 bytes
     if data.size < offset + stride * h:
@@ -280,7 +288,7 @@ def _read_plain_bmp(path: Path) -> np.ndarray | None:
                 out[:, :, c] = rows[:, :, 2 - c]
             return out
         with Image.open(path) as im:
-            if im.width * im.height > _limits["max_image_mpx"] * 1e6:
+            if im.width * im.height > _max_image_mpx() * 1e6:
                 return None  # OpenImageIO refuses it (header only), naming the limit
             if im.format == "BMP" and im.mode == "RGB" and getattr(im, "n_frames", 1) == 1:
                 arr = np.asarray(im)  # decodes; raises on truncated data

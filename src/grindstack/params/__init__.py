@@ -16,9 +16,11 @@ Modules: :mod:`grindstack.params.schema` (the schema and :func:`from_schema`),
 :mod:`grindstack.params.corrections`, :mod:`grindstack.params.dissection` (the sheet's
 dissections checked against the stack: a slice range and a box).
 
-This package is at the bottom of grindstack: it imports nothing from it but ``io``.
+This package is at the bottom of grindstack: it imports nothing from it but ``io``, whose largest
+image read (``discovery.max_image_mpx``) it sets to the schema's default when imported.
 """
 
+from grindstack.io import set_max_image_mpx
 from grindstack.params.corrections import Correction, read_corrections
 from grindstack.params.dissection import check_dissection
 from grindstack.params.schema import (
@@ -57,3 +59,7 @@ __all__ = ["CONFIG_SCHEMA", "PRESETS", "AssemblyParams", "Correction", "Discover
            "SegmentParams", "SimulateParams", "StageParams", "SuggestParams", "ThresholdParams",
            "TomographyParams", "VideoParams", "ViewerParams", "VolumeParams", "XrayParams", "check_dissection", "config_schema",
            "from_schema", "read_corrections", "resolve_preset", "schema_defaults", "section_schema"]
+
+# io (below this package) cannot read the schema: its largest image read starts at the
+# schema's default of discovery.max_image_mpx here (the planning and each rule set the config's).
+set_max_image_mpx(DiscoveryParams.max_image_mpx)

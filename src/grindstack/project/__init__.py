@@ -25,7 +25,13 @@ from grindstack import config as gcfg
 from grindstack import io as gio
 from grindstack import layout
 from grindstack.palette import object_colours
-from grindstack.params import DissectionParams, RetouchParams, read_corrections, resolve_preset
+from grindstack.params import (
+    DiscoveryParams,
+    DissectionParams,
+    RetouchParams,
+    read_corrections,
+    resolve_preset,
+)
 from grindstack.project.checks import ProjectChecks
 from grindstack.project.inputs import (
     TIFF_SUFFIXES,
@@ -57,7 +63,7 @@ class Project(ProjectChecks, ProjectResources):
     def __init__(self, config: dict, specimens: dict):
         self.config = config
         self.specimens = specimens
-        gio.set_max_image_mpx((config.get("discovery") or {}).get("max_image_mpx"))  # the headers read here
+        gio.set_max_image_mpx((config.get("discovery") or {}).get("max_image_mpx", DiscoveryParams.max_image_mpx))
         self.params = {sp: gcfg.specimen_params(config, row) for sp, row in specimens.items()}
         #: tomographic inputs (DICOM series, NIfTI, NRRD, signed/float TIFF): read once into the
         #: volume by the tomo_volume rule; the photo rules never see them
