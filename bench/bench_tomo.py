@@ -62,7 +62,7 @@ def time_pydicom(files: list[Path], stack: bool) -> float:
 
 def time_grindstack(folder: Path, tilted: bool = False) -> float:
     t = time.perf_counter()
-    tv = read_dicom_series(folder)
+    tv = read_dicom_series(folder, gantry_tilt="correct")
     assert tv.volume.dtype == np.int16 and ("gantry_tilt" in tv.record) == tilted
     return time.perf_counter() - t
 

@@ -23,7 +23,7 @@ class Mp4Writer:
                 w.write(frame)
     """
 
-    def __init__(self, path: Path, fps: float = 12, quality_crf: int = 20):
+    def __init__(self, path: Path, fps: float, quality_crf: int = 20):
         self.path = Path(path)
         self.fps = fps
         self.crf = quality_crf

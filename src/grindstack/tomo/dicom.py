@@ -334,7 +334,7 @@ def _dicom_step_mm(folder: Path, ordered, positions, notes: list[str]) -> float 
     return float(dz) if dz is not None else None
 
 
-def read_dicom_series(folder: Path, *, gantry_tilt: str = "correct") -> TomoVolume:
+def read_dicom_series(folder: Path, *, gantry_tilt: str) -> TomoVolume:
     """Read a DICOM series (one folder) into a volume with its spacing.
 
     Parameters
