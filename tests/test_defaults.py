@@ -62,35 +62,12 @@ NOT_CONFIG = {
     "block_origin_mm.get(xy_factor)": "a volume JSON's record of its average-down (absent: 1, not averaged down)",
     "block_origin_mm.get(z_factor)": "a volume JSON's record of its average-down (absent: 1, not averaged down)",
 }
-#: Copies of a default in the modules being split into packages (issue #30 item 1): their
-#: signatures are not to change until the split lands; each becomes required or takes the
-#: section's dataclass then, and leaves this list.
+#: Copies of a default in the mesh's island functions (issue #30 item 3), whose code is being
+#: changed: each becomes required or takes MeshParams' field then, and leaves this list.
 PENDING = {
-    "face_to_face_matrix.gap_mm", "face_image.channel", "face_depth_images.channel", "match_faces.channel",
-    "face_ncc.channel", "seam_cross_section.channel", "assemble_parts.gap_mm", "assemble_parts.icp_refine",
-    "discover_slices.order", "discover_slices.allow_gaps", "DEFAULT_MAX_IMAGE_MPX",
     "isosurface.close_boundary", "classify_islands.min_island_faces", "classify_islands.keep_largest",
     "classify_islands.keep_elongated", "split_islands.min_island_mm3", "split_islands.min_island_faces",
     "split_islands.min_island_fraction", "split_islands.keep_largest", "split_islands.keep_elongated",
-    "fit_fiducial_edges.corner", "register_intensity_detail.max_angle_deg", "register_intensity.max_angle_deg",
-    "choose_method.datum", "choose_method.corner", "choose_method.max_angle_deg", "choose_method.crop_margin_px",
-    "SceneSettings.seed", "SceneSettings.roughness", "SceneSettings.background", "SceneSettings.shadow_catcher",
-    "SceneSettings.elevation_deg", "SceneSettings.axis", "SceneSettings.direction",
-    "_RunSpec.scenario", "_Setup.image_format", "_layout.scenario", "simulate_run.split",
-    "simulate_run.image_format", "simulate_run.scenario", "expected_registration.datum",
-    "truth_retouch_masks.datum", "truth_surface_mm.datum", "unsplit_truth_surface_mm.datum",
-    "read_dicom_series.gantry_tilt", "_prepare.interpolate", "build_volume_slab.interpolate",
-    "build_volume.interpolate", "auto_threshold.method",
-    "xray_frames.axis", "xray_frames.elevation_deg", "xray_frames.direction",
-    "xray_video.frames", "xray_video.fps", "xray_video.mode", "xray_video.axis", "xray_video.elevation_deg",
-    "xray_video.direction", "xray_video.colormap",
-    "xray_assembly_video.frames", "xray_assembly_video.fps", "xray_assembly_video.mode",
-    "xray_assembly_video.axis", "xray_assembly_video.elevation_deg", "xray_assembly_video.direction",
-    "xray_assembly_video.colormap",
-    "XrayProjector.__init__.axis", "XrayProjector.__init__.elevation_deg", "XrayProjector.__init__.direction",
-    "Project.interpolates.get(interpolate)", "Project.mask_folders.get(interpolate)",
-    "ProjectResources._specimen_shape.get(split)", "card_mask.get(scenario)", "lighting_field.get(scenario)",
-    "summary_of_slabs.get(interpolate)", "FOSSIL_GAMMA", "xray_frames.mode", "Mp4Writer.__init__.fps",
 }
 
 # ------------------------------------------------------------------ (1) one dataclass per section
