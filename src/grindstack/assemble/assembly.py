@@ -365,9 +365,8 @@ def _placement_doc(names, options: _AssemblyOptions, verts, faces, outputs: _Ass
 
 
 def assemble_parts(parts: list[dict], *, out_glb: Path, out_ply: Path, out_stl: Path, placement_json: Path,
-                   parts_dir: Path, gap_mm: float = AssemblyParams.gap_mm,
-                   icp_refine: bool = AssemblyParams.icp_refine, join_seams: bool = True,
-                   mesh_params: dict | None = None, log=None) -> dict:
+                   parts_dir: Path, gap_mm: float = AssemblyParams.gap_mm, icp_refine: bool = AssemblyParams.icp_refine,
+                   join_seams: bool = True, mesh_params: dict | None = None, log=None) -> dict:
     """Place the parts of an assembly in the first part's frame and merge their meshes.
 
     Parameters
