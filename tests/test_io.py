@@ -431,3 +431,30 @@ def test_decompression_bomb_png_is_refused_from_its_header(tmp_path):
     finally:
         io.set_max_image_mpx(DiscoveryParams.max_image_mpx)
     assert io.read_image(tmp_path / "b24.bmp").shape == (30, 40, 3)
+
+
+LIMIT_READER = r"""
+import sys
+from grindstack.io import InputError, image_info
+from grindstack.io.images import _limits
+try:
+    image_info(sys.argv[1])
+except InputError as e:
+    print(e)
+import grindstack.params
+print(_limits["max_image_mpx"], image_info(sys.argv[1]).width)
+"""
+
+
+def test_the_image_limit_is_unset_until_params_sets_the_schema_default(tmp_path):
+    """io holds no copy of discovery.max_image_mpx: alone it refuses to read (naming the image
+    and the fix); importing grindstack.params sets the schema's default (measured in a subprocess)."""
+    import subprocess
+    import sys
+
+    io.write_image(tmp_path / "a.png", _rgb())
+    r = subprocess.run([sys.executable, "-c", LIMIT_READER, str(tmp_path / "a.png")], capture_output=True, text=True,
+                       check=True)
+    refused, after = r.stdout.splitlines()
+    assert refused.startswith(str(tmp_path / "a.png")) and "set_max_image_mpx" in refused, r.stdout
+    assert after == f"{float(DiscoveryParams.max_image_mpx)} 40", r.stdout

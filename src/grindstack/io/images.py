@@ -100,18 +100,20 @@ def set_max_image_mpx(mpx: float) -> None:
     _limits["max_image_mpx"] = float(mpx)
 
 
-def _max_image_mpx() -> float:
-    """The largest image read, megapixels (:func:`set_max_image_mpx`)."""
+def _max_image_mpx(path: Path | None = None) -> float:
+    """The largest image read, megapixels (:func:`set_max_image_mpx`); ``path``: the image
+    about to be read, named in the error."""
     if "max_image_mpx" not in _limits:
-        raise InputError("no largest image size is set: import grindstack.params (it sets the config default of "
-                         "discovery.max_image_mpx) or call grindstack.io.set_max_image_mpx first")
+        raise InputError(f"{path or 'an image'}: no largest image size is set to read it against: import "
+                         "grindstack.params first (it sets the default of discovery.max_image_mpx) or call "
+                         "grindstack.io.set_max_image_mpx(<megapixels>)")
     return _limits["max_image_mpx"]
 
 
 def check_image_size(path: Path, width: int, height: int, channels: int = 1, bytes_per_sample: int = 1) -> None:
     """Refuse an image whose header gives more than ``discovery.max_image_mpx`` megapixels,
     before decoding it (:class:`InputError` naming the file, its size and the fix)."""
-    mpx, limit = width * height / 1e6, _max_image_mpx()
+    mpx, limit = width * height / 1e6, _max_image_mpx(path)
     if mpx > limit:
         raise InputError(
             f"{path}: its header says {width}x{height} px ({mpx:.0f} Mpx, {mpx * channels * bytes_per_sample:.0f} MB "
@@ -288,7 +290,7 @@ def _read_plain_bmp(path: Path) -> np.ndarray | None:
                 out[:, :, c] = rows[:, :, 2 - c]
             return out
         with Image.open(path) as im:
-            if im.width * im.height > _max_image_mpx() * 1e6:
+            if im.width * im.height > _max_image_mpx(path) * 1e6:
                 return None  # OpenImageIO refuses it (header only), naming the limit
             if im.format == "BMP" and im.mode == "RGB" and getattr(im, "n_frames", 1) == 1:
                 arr = np.asarray(im)  # decodes; raises on truncated data
