@@ -4,6 +4,8 @@ from pathlib import Path
 import pytest
 from workflow_run import smk, test_config
 
+import grindstack.params  # noqa: F401  (sets grindstack.io's largest image read to the schema default)
+
 os.environ.setdefault("MPLBACKEND", "Agg")
 
 REPO = Path(__file__).resolve().parents[1]

@@ -442,7 +442,9 @@ def test_shadow_plane_known_answer():
 
 def test_render_and_cycles_settings_known_answer():
     s = SceneSettings(frames=4, fps=12.0, resolution=(96, 64), samples=64, denoise=False,
-                             denoise_prefilter="ACCURATE", denoise_quality="HIGH", max_bounces=8, seed=5, threads=0)
+                             denoise_prefilter="ACCURATE", denoise_quality="HIGH", max_bounces=8, seed=5, threads=0,
+                      roughness=0.55, background=(0.05, 0.05, 0.06), shadow_catcher=False, elevation_deg=20.0,
+                      axis="z", direction=1)
     r = render_settings(s)
     assert list(r) == ["engine", "resolution_x", "resolution_y", "resolution_percentage", "film_transparent",
                        "use_persistent_data", "threads_mode", "threads", "image_settings", "filepath"]
@@ -860,7 +862,7 @@ def simulated_xray(tmp_path_factory):
     simulate_run(d / "sim", seed=3, n_slices=30, height=220, width=260, pixel_size_um=40.0, slice_spacing_um=40.0,
                  split="none", image_format="png")
     run, reg = d / "sim" / "whole", d / "reg"
-    register_specimen(io.discover_slices(run / "photos"), reg / "slices", transforms_tsv=reg / "transforms.tsv",
+    register_specimen(io.discover_slices(run / "photos", order="ascending", allow_gaps=False), reg / "slices", transforms_tsv=reg / "transforms.tsv",
                       crop_json=reg / "crop.json", drift_png=reg / "drift.png", residual_png=reg / "residual.png",
                       threads=2, params=RegisterParams(method="fiducial"))
     paths, names, dropped = io.registered_stack(reg / "slices", reg / "transforms.tsv")

@@ -25,7 +25,13 @@ from grindstack import config as gcfg
 from grindstack import io as gio
 from grindstack import layout
 from grindstack.palette import object_colours
-from grindstack.params import read_corrections, resolve_preset
+from grindstack.params import (
+    DiscoveryParams,
+    DissectionParams,
+    RetouchParams,
+    read_corrections,
+    resolve_preset,
+)
 from grindstack.project.checks import ProjectChecks
 from grindstack.project.inputs import (
     TIFF_SUFFIXES,
@@ -57,7 +63,7 @@ class Project(ProjectChecks, ProjectResources):
     def __init__(self, config: dict, specimens: dict):
         self.config = config
         self.specimens = specimens
-        gio.set_max_image_mpx((config.get("discovery") or {}).get("max_image_mpx"))  # the headers read here
+        gio.set_max_image_mpx((config.get("discovery") or {}).get("max_image_mpx", DiscoveryParams.max_image_mpx))
         self.params = {sp: gcfg.specimen_params(config, row) for sp, row in specimens.items()}
         #: tomographic inputs (DICOM series, NIfTI, NRRD, signed/float TIFF): read once into the
         #: volume by the tomo_volume rule; the photo rules never see them
@@ -238,7 +244,7 @@ class Project(ProjectChecks, ProjectResources):
     def interpolates(self, sp: str) -> bool:
         """Whether the specimen's own retouch masks are key slices to interpolate between
         (``retouch.interpolate``)."""
-        return bool(self.config["retouch"].get("interpolate", False))
+        return bool(self.config["retouch"].get("interpolate", RetouchParams.interpolate))
 
     def mask_folders(self, sp: str, recon: str) -> list[tuple[Path, bool]]:
         """The mask folders of a reconstruction, each with whether it interpolates: the
@@ -246,7 +252,7 @@ class Project(ProjectChecks, ProjectResources):
         out = [(self.mask_dir(sp), self.interpolates(sp))]
         d = self.dissection(sp, recon)
         if d and d.get("mask_dir"):
-            out.append((Path(d["mask_dir"]), bool(d.get("interpolate", False))))
+            out.append((Path(d["mask_dir"]), bool(d.get("interpolate", DissectionParams.interpolate))))
         return out
 
     # ------------------------------------------------------------------ reconstructions
