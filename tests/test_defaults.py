@@ -62,14 +62,6 @@ NOT_CONFIG = {
     "block_origin_mm.get(xy_factor)": "a volume JSON's record of its average-down (absent: 1, not averaged down)",
     "block_origin_mm.get(z_factor)": "a volume JSON's record of its average-down (absent: 1, not averaged down)",
 }
-#: Copies of a default in the mesh's island functions (issue #30 item 3), whose code is being
-#: changed: each becomes required or takes MeshParams' field then, and leaves this list.
-PENDING = {
-    "isosurface.close_boundary", "classify_islands.min_island_faces", "classify_islands.keep_largest",
-    "classify_islands.keep_elongated", "split_islands.min_island_mm3", "split_islands.min_island_faces",
-    "split_islands.min_island_fraction", "split_islands.keep_largest", "split_islands.keep_elongated",
-    "split_islands.screen_grains",
-}
 
 # ------------------------------------------------------------------ (1) one dataclass per section
 
@@ -262,11 +254,11 @@ def test_no_default_is_written_a_second_time():
     for path in _code_files():
         for listed, hits in second_copies(ast.parse(path.read_text(encoding="utf-8")), defaults).items():
             found[listed] = (str(path.relative_to(REPO)), hits)
-    new = {k: v for k, v in found.items() if k not in NOT_CONFIG and k not in PENDING}
+    new = {k: v for k, v in found.items() if k not in NOT_CONFIG}
     assert not new, ("defaults written again in code (the schema holds them: make the argument required, take the "
                      "section's dataclass from grindstack.params, or read its field):\n"
                      + "\n".join(f"  {f}: {k} repeats {', '.join(h)}" for k, (f, h) in sorted(new.items())))
-    gone = sorted((set(PENDING) | set(NOT_CONFIG)) - set(found))
+    gone = sorted(set(NOT_CONFIG) - set(found))
     assert not gone, f"tests/test_defaults.py lists defaults the code no longer repeats; remove them: {gone}"
 
 

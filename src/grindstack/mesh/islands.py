@@ -14,6 +14,7 @@ from scipy.spatial import cKDTree
 
 from grindstack.io import InputError
 from grindstack.mesh.measures import compact_mesh, connected_components, face_area_volume
+from grindstack.params import MeshParams
 from grindstack.pieces import VolumeView, piece_evidence, screen_compact, verdict
 
 ELONGATED_ASPECT = 6.0  # a piece this many times longer than thick is a tube/spine: kept by default...
@@ -116,9 +117,9 @@ def is_elongated(comps: Components, voxel_mm: float) -> np.ndarray:
             & (comps.length_mm >= ELONGATED_MIN_VOXELS * voxel_mm))
 
 
-def classify_islands(comps: Components, floor_mm3: float, *, min_island_faces: int = 0, keep_largest: int = 0,
-                     keep_elongated: bool = True, voxel_mm: float = 0.0, judge=None,
-                     screen=None) -> tuple[np.ndarray, np.ndarray]:
+def classify_islands(comps: Components, floor_mm3: float, *, min_island_faces: int = MeshParams.min_island_faces,
+                     keep_largest: int = MeshParams.keep_largest, keep_elongated: bool = MeshParams.keep_elongated,
+                     voxel_mm: float = 0.0, judge=None, screen=None) -> tuple[np.ndarray, np.ndarray]:
     """Which pieces are kept: ``(keep, spared)`` per piece, ``spared`` the kept pieces below
     the floors that are kept by the rule (their shape, and the evidence ``judge`` finds).
 
@@ -277,10 +278,12 @@ def _largest_note(comps: Components) -> str:
             "mesh.min_island_faces or the threshold")
 
 
-def split_islands(verts: np.ndarray, faces: np.ndarray, *, min_island_mm3: float = 0.0,
+def split_islands(verts: np.ndarray, faces: np.ndarray, *, min_island_mm3: float = MeshParams.min_island_mm3,
                   min_island_voxels: float = 0.0, voxel_mm3: float = 0.0, voxel_mm: float = 0.0,
-                  min_island_faces: int = 0, min_island_fraction: float = 0.0, keep_largest: int = 0,
-                  keep_elongated: bool = True, view: VolumeView | None = None, log=None, screen_grains: bool = True):
+                  min_island_faces: int = MeshParams.min_island_faces, min_island_fraction: float =
+                  MeshParams.min_island_fraction, keep_largest: int = MeshParams.keep_largest, keep_elongated: bool =
+                  MeshParams.keep_elongated, view: VolumeView | None = None, log=None, screen_grains: bool =
+                  MeshParams.screen_grains):
     """Split a mesh into the pieces kept and the islands removed, and say which.
 
     Components are found on the face-vertex graph (:func:`measure_components`). With
@@ -311,12 +314,7 @@ def split_islands(verts: np.ndarray, faces: np.ndarray, *, min_island_mm3: float
     Returns
     -------
     (kept_verts, kept_faces, removed_verts, removed_faces, report)
-        ``report``: :func:`island_report`.
-
-    Raises
-    ------
-    InputError
-        When nothing would be left.
+        ``report``: :func:`island_report`. Raises InputError when nothing would be left.
     """
     verts, faces = compact_mesh(np.asarray(verts, np.float64), np.asarray(faces))
     comps = measure_components(verts, faces)

@@ -15,6 +15,7 @@ from skimage.measure import marching_cubes
 
 from grindstack.io import InputError
 from grindstack.mesh.slabs import _extremes, _no_surface, is_lazy, iter_slabs, slab_step
+from grindstack.params import MeshParams
 
 #: Voxels per marching-cubes chunk by default (:func:`chunk_ranges`): a chunk is held as
 #: float32 (64 MB) with marching cubes' own arrays. The chunking sets the vertex order, so
@@ -250,7 +251,7 @@ def isosurface(
     volume: np.ndarray,
     threshold: float,
     spacing_mm_zyx: tuple[float, float, float],
-    close_boundary: bool = True,
+    close_boundary: bool = MeshParams.close_boundary,
     *,
     origin_mm_xyz: tuple[float, float, float] = (0.0, 0.0, 0.0),
     chunk_slices: int = 0,
