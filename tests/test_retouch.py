@@ -432,8 +432,10 @@ def test_template_folder(tmp_path):
 
 
 def test_retouch_depends_only_on_lower_modules():
-    """No import cycle volume <-> retouch: retouch imports io, imaging, interpolate and video only."""
+    """No import cycle volume <-> retouch: retouch imports io, imaging, interpolate, params (its
+    section's defaults) and video only."""
     tree = ast.parse(Path(retouch.__file__).read_text())
     mods = {n.module for n in ast.walk(tree)
             if isinstance(n, ast.ImportFrom) and (n.module or "").startswith("grindstack")}
-    assert mods == {"grindstack.io", "grindstack.imaging", "grindstack.interpolate", "grindstack.video"}
+    assert mods == {"grindstack.io", "grindstack.imaging", "grindstack.interpolate", "grindstack.params",
+                    "grindstack.video"}
