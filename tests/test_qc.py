@@ -378,7 +378,15 @@ def test_scenario_thin_tube_survives_meshing(tmp_path):
     d = M.point_surface_distances(centre[inside], mv, mf) / px
     assert np.percentile(d, 95) < 3.0, d.max()  # the surface runs around the tube's centreline everywhere
     stats = json.loads((tmp_path / "results/tube/mesh/whole_stats.json").read_text())
-    assert all(p["volume_mm3"] < 0.2 * truth["thin_tube"]["volume_mm3"] for p in stats["islands"]["largest_removed"])
+    # nothing of the tube's size is removed, except a stray grain the compact rule names (a few
+    # slices only), lying away from the tube
+    by_rule = {round(p["volume_mm3"], 12): p for p in stats["islands"]["rejected_by_rule"]}
+    for p in stats["islands"]["largest_removed"]:
+        if p["volume_mm3"] >= 0.2 * truth["thin_tube"]["volume_mm3"]:
+            grain = by_rule.get(round(p["volume_mm3"], 12))
+            assert grain is not None and grain["rule"] == "compact" and grain["slices"] <= 5, p
+            mid = (np.array(p["bbox_mm"]["min"]) + np.array(p["bbox_mm"]["max"])) / 2
+            assert np.linalg.norm(centre - mid, axis=1).min() / px > 10, (p, grain["why"])
 
 
 @pytest.mark.slow
