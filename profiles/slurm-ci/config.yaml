@@ -7,6 +7,7 @@ latency-wait: 5
 rerun-incomplete: true
 slurm-status-command: squeue
 slurm-init-seconds-before-status-checks: 2
+seconds-between-status-checks: 1  # (default 10: a chain of short jobs would wait ~10 s at each step)
 slurm-keep-successful-logs: true
 default-resources:
   slurm_partition: debug
