@@ -19,6 +19,14 @@ import numpy as np
 # ============================================================================ phantom
 
 
+def body_to_part(centre_mm, heading_deg: float, u, v, w):
+    """A phantom's body coordinates (mm: along its axis, across it, along Z) to the part frame
+    (mm), for a body centred at ``centre_mm`` and turned by ``heading_deg``."""
+    h = math.radians(heading_deg)
+    X0, Y0, Z0 = centre_mm
+    return (X0 + u * math.cos(h) - v * math.sin(h), Y0 + u * math.sin(h) + v * math.cos(h), Z0 + w)
+
+
 @dataclass(frozen=True)
 class Phantom:
     """Analytic phantom fossil in millimetres (part / whole-run frame).
@@ -75,9 +83,7 @@ class Phantom:
         u, v, w : float or ndarray
             Along the body axis (towards the head), across it and along Z, in mm.
         """
-        h = math.radians(self.heading_deg)
-        X0, Y0, Z0 = self.centre_mm
-        return (X0 + u * math.cos(h) - v * math.sin(h), Y0 + u * math.sin(h) + v * math.cos(h), Z0 + w)
+        return body_to_part(self.centre_mm, self.heading_deg, u, v, w)
 
     def half_width(self, u):
         """Half-width (mm) of the body outline at axial position ``u``; 0 outside."""
@@ -278,9 +284,7 @@ class SolidPhantom:
         u, v, w : float or ndarray
             Along the body axis (towards the head), across it and along Z, in mm.
         """
-        h = math.radians(self.heading_deg)
-        X0, Y0, Z0 = self.centre_mm
-        return (X0 + u * math.cos(h) - v * math.sin(h), Y0 + u * math.sin(h) + v * math.cos(h), Z0 + w)
+        return body_to_part(self.centre_mm, self.heading_deg, u, v, w)
 
     def extent_mm(self) -> float:
         X0, Y0, _ = self.centre_mm
