@@ -25,6 +25,10 @@ Each pixel of a mask is classified by its 8-bit colour (16-bit masks are scaled 
   50 %) = untouched.
 * any **other colour** = untouched, but a warning names the file and the pixel count (an
   anti-aliased brush edge gives a few; thousands mean the mask is not what you think).
+* an **object's colour** (``segment.objects`` of a trained specimen, ``{name: "#RRGGBB"}``):
+  each channel within :data:`OBJECT_TOLERANCE` of it (the tolerance of red and green) and none
+  of the colours above = a training sample of that object (:func:`load_strokes`); the
+  volume itself is untouched by it.
 
 How to paint one
 ----------------
@@ -68,7 +72,8 @@ from grindstack.io import MASK_SUFFIXES, InputError, is_hidden_or_system, read_i
 from grindstack.params import RetouchParams, VolumeParams
 from grindstack.video import apply_levels, sample_indices, stack_levels
 
-__all__ = ["KeyMasks", "apply_mask", "find_masks", "load_mask", "write_templates"]
+__all__ = ["OBJECT_TOLERANCE", "KeyMasks", "apply_mask", "check_object_colours", "find_masks", "load_mask",
+           "load_strokes", "object_pixels", "write_templates"]
 
 _VOLUME, _RETOUCH = VolumeParams(), RetouchParams()  # the defaults: the config schema's
 
@@ -77,6 +82,9 @@ LOSSY_SUFFIXES = {".jpg", ".jpeg"}
 #: colour classification thresholds (8-bit)
 STRONG = 200
 WEAK = 60
+#: an object's stroke colour matches a pixel when every channel lies within this of it (8-bit; the
+#: tolerance of red and green: a channel of 255 matches from STRONG up)
+OBJECT_TOLERANCE = 255 - STRONG
 
 _LOG = logging.getLogger("grindstack.retouch")
 
@@ -103,6 +111,17 @@ def classify_mask_pixels(image: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.
     erase, brighten, unknown : bool arrays ``(h, w)``
         Red, green, and "other colour" pixels (black, white and transparent are none of them).
     """
+    r, g, b, opaque = _rgb_opaque(image)
+    erase = opaque & (r >= STRONG) & (g <= WEAK) & (b <= WEAK)
+    brighten = opaque & (g >= STRONG) & (r <= WEAK) & (b <= WEAK)
+    black = (r <= WEAK) & (g <= WEAK) & (b <= WEAK)
+    white = (r >= STRONG) & (g >= STRONG) & (b >= STRONG)
+    unknown = opaque & ~(erase | brighten | black | white)
+    return erase, brighten, unknown
+
+
+def _rgb_opaque(image: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """A mask image's 8-bit red, green and blue (int16 ``(h, w)``) and its opaque pixels."""
     img = np.asarray(image)
     if img.ndim == 2:
         img = img[:, :, None]
@@ -120,12 +139,80 @@ def classify_mask_pixels(image: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.
         alpha = img[:, :, -1]
         opaque = alpha >= 128  # colour as stored (grindstack.io reads it un-premultiplied)
     r, g, b = (rgb[:, :, i].astype(np.int16) for i in range(3))
-    erase = opaque & (r >= STRONG) & (g <= WEAK) & (b <= WEAK)
-    brighten = opaque & (g >= STRONG) & (r <= WEAK) & (b <= WEAK)
-    black = (r <= WEAK) & (g <= WEAK) & (b <= WEAK)
-    white = (r >= STRONG) & (g >= STRONG) & (b >= STRONG)
-    unknown = opaque & ~(erase | brighten | black | white)
-    return erase, brighten, unknown
+    return r, g, b, opaque
+
+
+def check_object_colours(objects: dict[str, str], where: str) -> dict[str, tuple[int, int, int]]:
+    """The stroke colours of ``segment.objects`` (``{name: "#RRGGBB"}``) as 8-bit RGB, checked:
+    each must be "another colour" of the convention (not red, green, black or white, which
+    have their own meaning) and any two must differ by more than ``2 * OBJECT_TOLERANCE`` in
+    a channel (else a pixel could match both).
+
+    Raises
+    ------
+    InputError
+        A colour that is not ``#RRGGBB``, one of the convention's, or too close to another's;
+        the message names ``where`` and the fix.
+    """
+    out: dict[str, tuple[int, int, int]] = {}
+    for name, colour in objects.items():
+        text = str(colour).strip()
+        if len(text) != 7 or text[0] != "#" or any(ch not in "0123456789abcdefABCDEF" for ch in text[1:]):
+            raise InputError(f"{where}: segment.objects {name!r}: colour {colour!r} is not #RRGGBB")
+        rgb = tuple(int(text[i:i + 2], 16) for i in (1, 3, 5))
+        if not classify_mask_pixels(np.array([[rgb]], np.uint8))[2].all():
+            raise InputError(f"{where}: segment.objects {name!r}: {text} reads as red (matrix), green (fossil), "
+                             f"black or white in a retouch mask (red: r >= {STRONG}, g and b <= {WEAK}; green alike; "
+                             f"black: all <= {WEAK}; white: all >= {STRONG}); choose another colour, e.g. #0000FF")
+        for other, orgb in out.items():
+            if max(abs(a - b) for a, b in zip(rgb, orgb, strict=True)) <= 2 * OBJECT_TOLERANCE:
+                raise InputError(f"{where}: segment.objects {name!r} ({text}) and {other!r} have colours closer than "
+                                 f"{2 * OBJECT_TOLERANCE + 1} in every channel: a brush edge could match both; make "
+                                 "them differ more in one channel (e.g. #0000FF and #FF00FF)")
+        out[name] = rgb
+    return out
+
+
+def object_pixels(image: np.ndarray, colours: dict[str, tuple[int, int, int]]) -> dict[str, np.ndarray]:
+    """The pixels of a mask image painted in each object's colour (:func:`check_object_colours`):
+    every channel within :data:`OBJECT_TOLERANCE`, among the "other colour" pixels of
+    :func:`classify_mask_pixels` (red, green, black, white and transparent stay theirs)."""
+    r, g, b, _ = _rgb_opaque(image)
+    unknown = classify_mask_pixels(image)[2]
+    return {name: unknown & (np.abs(r - cr) <= OBJECT_TOLERANCE) & (np.abs(g - cg) <= OBJECT_TOLERANCE)
+            & (np.abs(b - cb) <= OBJECT_TOLERANCE) for name, (cr, cg, cb) in colours.items()}
+
+
+def _read_mask(path: Path, expected_hw: tuple[int, int]) -> np.ndarray:
+    """A mask image read and its size checked (see :func:`load_mask`)."""
+    path = Path(path)
+    try:
+        img = read_image(path, keep_alpha=True)
+    except InputError as e:
+        raise InputError(f"retouch mask {e}; fix or delete the mask") from None
+    except Exception as e:  # noqa: BLE001 - any decoder failure is the file's fault
+        raise InputError(f"retouch mask {path}: cannot be read ({e}); fix or delete the mask") from None
+    h, w = int(expected_hw[0]), int(expected_hw[1])
+    if img.shape[:2] != (h, w):
+        raise InputError(
+            f"retouch mask {path}: is {img.shape[1]}x{img.shape[0]} px but the registered slice is "
+            f"{w}x{h} px (width x height); paint masks on the templates in "
+            "results/<specimen>/retouch_templates/ (they have the registered size)"
+        )
+    return img
+
+
+def load_strokes(path: Path, expected_hw: tuple[int, int], colours: dict[str, tuple[int, int, int]]
+                 ) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray], int]:
+    """Read one retouch mask with the objects' strokes: ``(erase, brighten, {object: pixels},
+    other pixels)`` (:func:`load_mask`, :func:`object_pixels`; the object pixels are not
+    counted among the others)."""
+    img = _read_mask(path, expected_hw)
+    erase, brighten, unknown = classify_mask_pixels(img)
+    objects = object_pixels(img, colours)
+    for m in objects.values():
+        unknown &= ~m
+    return erase, brighten, objects, int(unknown.sum())
 
 
 def load_mask(path: Path, expected_hw: tuple[int, int]) -> tuple[np.ndarray, np.ndarray, int]:
@@ -153,21 +240,7 @@ def load_mask(path: Path, expected_hw: tuple[int, int]) -> tuple[np.ndarray, np.
         The file is unreadable/empty (names it) or its size differs from ``expected_hw``
         (names both sizes).
     """
-    path = Path(path)
-    try:
-        img = read_image(path, keep_alpha=True)
-    except InputError as e:
-        raise InputError(f"retouch mask {e}; fix or delete the mask") from None
-    except Exception as e:  # noqa: BLE001 - any decoder failure is the file's fault
-        raise InputError(f"retouch mask {path}: cannot be read ({e}); fix or delete the mask") from None
-    h, w = int(expected_hw[0]), int(expected_hw[1])
-    if img.shape[:2] != (h, w):
-        raise InputError(
-            f"retouch mask {path}: is {img.shape[1]}x{img.shape[0]} px but the registered slice is "
-            f"{w}x{h} px (width x height); paint masks on the templates in "
-            "results/<specimen>/retouch_templates/ (they have the registered size)"
-        )
-    erase, brighten, unknown = classify_mask_pixels(img)
+    erase, brighten, unknown = classify_mask_pixels(_read_mask(path, expected_hw))
     return erase, brighten, int(unknown.sum())
 
 
@@ -208,8 +281,15 @@ def _mask_slice_name(path: Path, known: set[str], found: dict[str, Path], slice_
     return name
 
 
-def _check_mask_image(path: Path, expected_hw: tuple[int, int], log: logging.Logger) -> None:
-    """Read a mask once (see :func:`load_mask`) and warn about its pixels of unknown colours."""
+def _check_mask_image(path: Path, expected_hw: tuple[int, int], log: logging.Logger, colours=None) -> None:
+    """Read a mask once (see :func:`load_mask`) and warn about its pixels of unknown colours
+    (with objects' ``colours``: of none of them either)."""
+    if colours:
+        unknown = load_strokes(path, expected_hw, colours)[3]
+        if unknown:
+            log.warning("retouch mask %s: %d pixels are neither red (erase), green (brighten), an object's colour "
+                        "(%s), black, white nor transparent; they are ignored", path, unknown, ", ".join(colours))
+        return
     _erase, _brighten, unknown = load_mask(path, expected_hw)
     if unknown:
         log.warning(
@@ -225,6 +305,7 @@ def find_masks(
     *,
     log: logging.Logger | None = None,
     only=None,
+    colours: dict[str, tuple[int, int, int]] | None = None,
 ) -> dict[str, Path]:
     """Find and validate every retouch mask of a specimen (or dissection) before any work.
 
@@ -241,6 +322,9 @@ def find_masks(
     only : collection of path, optional
         The masks a job reads (a volume slab's): every file of the folder has its name
         checked, but only these are read, checked and returned. Default: all.
+    colours : dict, optional
+        The objects' stroke colours (:func:`check_object_colours`): their pixels are no
+        "unknown colour" to warn about.
 
     Returns
     -------
@@ -266,7 +350,7 @@ def find_masks(
         name = _mask_slice_name(p, known, found, slice_names)
         found[name] = p
         if wanted is None or p.resolve() in wanted:
-            _check_mask_image(p, expected_hw, log)
+            _check_mask_image(p, expected_hw, log, colours)
             read[name] = p
     return read
 

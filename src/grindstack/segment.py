@@ -4,7 +4,10 @@ Where one grey threshold cannot separate the fossil (a reduction halo bleaches i
 matrix's grey, ghosts of the slices beneath shine through translucent calcite, dark grains
 threshold as fossil), ``segment.method: trained`` learns it from the retouch strokes: the
 **green** pixels of ``retouch/<specimen>/<slice>.png`` are fossil samples, the **red** ones
-matrix samples (:func:`stroke_labels`); slices without a mask file are unlabelled.
+matrix samples (:func:`stroke_labels`); slices without a mask file are unlabelled. Each
+object of ``segment.objects`` (``{name: "#RRGGBB"}``) is one more class (2, 3, ... in its
+order), sampled from the pixels of its colour (:func:`grindstack.retouch.load_strokes`); an
+object's reconstruction is then its class's probability (:func:`probability_planes`).
 
 Features (:func:`slice_features`, computed once per slice and reused for its neighbours)
 -------------------------------------------------------------------------------------
@@ -51,7 +54,7 @@ from threadpoolctl import threadpool_limits
 from grindstack.io import InputError, atomic_path, read_image, write_json
 from grindstack.params import SegmentParams
 from grindstack.qc import check, gate
-from grindstack.retouch import load_mask
+from grindstack.retouch import check_object_colours, load_mask, load_strokes
 
 __all__ = [
     "CONTRAST_SIGMAS",
@@ -152,25 +155,29 @@ def pixel_features(feats: Callable[[int], SliceFeatures], n: int, i: int,
     return np.concatenate(parts, axis=1)
 
 
-def stroke_labels(erase: np.ndarray, brighten: np.ndarray) -> np.ndarray:
-    """Labels of a mask's pixels: 0 = matrix (red), 1 = fossil (green), -1 = unlabelled."""
+def stroke_labels(erase: np.ndarray, brighten: np.ndarray, objects: Sequence[np.ndarray] = ()) -> np.ndarray:
+    """Labels of a mask's pixels: 0 = matrix (red), 1 = fossil (green), 2 + k = the ``k``-th
+    object's colour, -1 = unlabelled."""
     labels = np.full(erase.shape, -1, np.int8)
     labels[erase] = 0
     labels[brighten] = 1
+    for k, pixels in enumerate(objects):
+        labels[pixels] = 2 + k
     return labels
 
 
 def training_samples(labels: dict[int, np.ndarray], feats: Callable[[int], SliceFeatures], n: int, *,
-                     samples_per_class: int, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The training pixels: at most ``samples_per_class`` per class, drawn (seeded) evenly
-    from the labelled slices. Returns ``X (m, n_features)``, ``y (m,)`` and the slice index
-    of each sample."""
+                     samples_per_class: int, seed: int, n_classes: int = 2
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The training pixels: at most ``samples_per_class`` per class (``0 .. n_classes - 1``),
+    drawn (seeded) evenly from the labelled slices. Returns ``X (m, n_features)``, ``y (m,)``
+    and the slice index of each sample."""
     rng = np.random.default_rng(seed)
     per_slice = max(1, samples_per_class // max(1, len(labels)))
     xs, ys, ss = [], [], []
     for i in sorted(labels):
         lab = labels[i]
-        for cls in (0, 1):
+        for cls in range(n_classes):
             r, c = np.nonzero(lab == cls)
             if len(r) > per_slice:
                 pick = np.sort(rng.choice(len(r), per_slice, replace=False))
@@ -199,12 +206,18 @@ def make_classifier(kind: str = "rf", *, seed: int = _SEGMENT.seed, threads: int
                                           class_weight="balanced", early_stopping=False, random_state=seed)
 
 
-def check_classes(y: np.ndarray, where: str) -> None:
-    """Both classes need strokes: else a one-line error naming the folder and the fix."""
+def check_classes(y: np.ndarray, where: str, objects: dict[str, str] | None = None) -> None:
+    """Both classes, and each object of ``objects`` (``{name: "#RRGGBB"}``, classes 2, 3, ...),
+    need strokes: else a one-line error naming the folder and the fix."""
     missing = [name for cls, name in ((1, "fossil (green)"), (0, "matrix (red)")) if not np.any(y == cls)]
     if missing:
         raise InputError(f"{where}: segment.method trained, but no {' and no '.join(missing)} strokes were found; "
                          "paint a few strokes of each class (green on fossil, red on matrix) on 1-3 slices")
+    lost = [f"{name!r} ({colour})" for k, (name, colour) in enumerate((objects or {}).items()) if not np.any(y == 2 + k)]
+    if lost:
+        raise InputError(f"{where}: segment.objects {', '.join(lost)}: no strokes of that colour were found; paint a "
+                         "few strokes in the object's colour (exactly it, a hard brush) on it on 1-3 slices, or "
+                         "remove the object from segment.objects")
 
 
 def train_classifier(X: np.ndarray, y: np.ndarray, *, kind: str = "rf", seed: int = _SEGMENT.seed,
@@ -217,18 +230,19 @@ def train_classifier(X: np.ndarray, y: np.ndarray, *, kind: str = "rf", seed: in
 
 
 def leave_one_slice_out(X: np.ndarray, y: np.ndarray, s: np.ndarray, *, kind: str = "rf",
-                        seed: int = _SEGMENT.seed, threads: int = 1, trees: int = 20) -> dict:
+                        seed: int = _SEGMENT.seed, threads: int = 1, trees: int = 20,
+                        class_names: Sequence[str] = ("matrix", "fossil")) -> dict:
     """Accuracy on each labelled slice of a model trained on the others' strokes (a lighter
     model of ``trees`` trees: one fit per labelled slice; the check asks whether the strokes
     agree, not how good the final model is).
 
-    Returns ``{"per_class": {"matrix": a, "fossil": a} or None, "per_slice": {i: a}}``
-    (shares 0..1 of the held-out stroke pixels classified as painted; None with fewer than
-    two labelled slices)."""
+    Returns ``{"per_class": {"matrix": a, "fossil": a, <object>: a ...} or None, "per_slice":
+    {i: a}}`` (shares 0..1 of the held-out stroke pixels classified as painted, by
+    ``class_names`` of the classes 0, 1, ...; None with fewer than two labelled slices)."""
     slices = sorted(set(s.tolist()))
     if len(slices) < 2:
         return {"per_class": None, "per_slice": {}}
-    right = {0: [0, 0], 1: [0, 0]}
+    right = {c: [0, 0] for c in range(len(class_names))}
     per_slice = {}
     for i in slices:
         test = s == i
@@ -238,23 +252,22 @@ def leave_one_slice_out(X: np.ndarray, y: np.ndarray, s: np.ndarray, *, kind: st
                                 trees=trees).predict(X[test])
         ok = pred == y[test]
         per_slice[int(i)] = float(ok.mean())
-        for cls in (0, 1):
+        for cls in right:
             m = y[test] == cls
             right[cls][0] += int(ok[m].sum())
             right[cls][1] += int(m.sum())
-    per_class = {name: (right[c][0] / right[c][1] if right[c][1] else None)
-                 for c, name in ((0, "matrix"), (1, "fossil"))}
+    per_class = {name: (right[c][0] / right[c][1] if right[c][1] else None) for c, name in enumerate(class_names)}
     return {"per_class": per_class, "per_slice": per_slice}
 
 
 def predict_probability(model, feats: Callable[[int], SliceFeatures], n: int, i: int, *,
-                        threads: int = 1) -> np.ndarray:
-    """The fossil probability of every pixel of slice ``i``, float32 ``(h, w)`` in 0..255,
-    predicted a batch of rows at a time."""
+                        threads: int = 1, cls: int = 1) -> np.ndarray:
+    """The probability of class ``cls`` (1: the fossil; 2, 3, ...: an object) of every pixel of
+    slice ``i``, float32 ``(h, w)`` in 0..255, predicted a batch of rows at a time."""
     h, w = feats(i).own.shape[:2]
     rows = max(1, _BATCH // max(1, w))
     out = np.empty((h, w), np.float32)
-    fossil = list(model.classes_).index(1)
+    fossil = list(model.classes_).index(cls)
     with threadpool_limits(limits=max(1, int(threads))):
         for r0 in range(0, h, rows):
             sl = slice(r0, min(h, r0 + rows))
@@ -276,10 +289,12 @@ class ProbabilityPlanes:
         A fitted classifier of :func:`train_classifier`.
     threads : int
         The job's threads.
+    cls : int
+        The class whose probability the planes are (1: the fossil; 2, 3, ...: an object).
     """
 
-    def __init__(self, read: Callable[[int], np.ndarray], n: int, model, *, threads: int = 1):
-        self.read, self.n, self.model, self.threads = read, n, model, int(threads)
+    def __init__(self, read: Callable[[int], np.ndarray], n: int, model, *, threads: int = 1, cls: int = 1):
+        self.read, self.n, self.model, self.threads, self.cls = read, n, model, int(threads), int(cls)
         self._cache: dict[int, SliceFeatures] = {}
 
     def features(self, i: int) -> SliceFeatures:
@@ -293,7 +308,7 @@ class ProbabilityPlanes:
         reach = max(abs(d) for d in NEIGHBOURS)
         for j in [j for j in self._cache if abs(j - i) > reach]:
             del self._cache[j]
-        return predict_probability(self.model, self.features, self.n, i, threads=self.threads)
+        return predict_probability(self.model, self.features, self.n, i, threads=self.threads, cls=self.cls)
 
 
 def _sklearn_version() -> str:
@@ -320,16 +335,21 @@ def read_model(path: Path, version: str | None = None):
 # ----------------------------------------------------------------------------- the train job
 
 
-def stroked_slices(masks: dict[str, Path], names: list[str], hw: tuple[int, int]) -> dict[int, np.ndarray]:
+def stroked_slices(masks: dict[str, Path], names: list[str], hw: tuple[int, int],
+                   colours: dict[str, tuple[int, int, int]] | None = None) -> dict[int, np.ndarray]:
     """The labels (:func:`stroke_labels`) of every slice with a mask that holds strokes, by
-    stack index (kept slices)."""
+    stack index (kept slices); with the objects' ``colours``, their strokes too."""
     index = {n: i for i, n in enumerate(names)}
     labels = {}
     for name, path in sorted(masks.items()):
         if name in index:
-            erase, brighten, _ = load_mask(Path(path), hw)
-            if erase.any() or brighten.any():
-                labels[index[name]] = stroke_labels(erase, brighten)
+            if colours:
+                erase, brighten, objects, _ = load_strokes(Path(path), hw, colours)
+                objects = list(objects.values())
+            else:
+                (erase, brighten, _), objects = load_mask(Path(path), hw), []
+            if erase.any() or brighten.any() or any(m.any() for m in objects):
+                labels[index[name]] = stroke_labels(erase, brighten, objects)
     return labels
 
 
@@ -343,12 +363,12 @@ def accuracy_checks(loso: dict, names: list[str], min_accuracy: float, where: st
                       fix=f"paint strokes on a second slice ({where})")]
     worst = min((a for a in per_class.values() if a is not None), default=None)
     bad_slices = [names[i] for i, a in sorted(loso["per_slice"].items()) if a < min_accuracy]
+    classes = ", ".join(f"{name} {_pct(a)}" for name, a in per_class.items())
     return [check("segment", "loso_accuracy", None if worst is None else round(100 * worst, 2),
                   f">= {100 * min_accuracy:g} %", unit="%", bad=worst is None or worst < min_accuracy,
                   level="warning",
-                  message=(f"leave-one-slice-out accuracy (matrix {_pct(per_class['matrix'])}, fossil "
-                           f"{_pct(per_class['fossil'])}) is below {100 * min_accuracy:g} %; the model disagrees "
-                           f"with the strokes of {', '.join(bad_slices) or 'no single slice'}"),
+                  message=(f"leave-one-slice-out accuracy ({classes}) is below {100 * min_accuracy:g} %; the model "
+                           f"disagrees with the strokes of {', '.join(bad_slices) or 'no single slice'}"),
                   fix=f"check those strokes (red = matrix, green = fossil) or paint more on other slices ({where})")]
 
 
@@ -374,32 +394,44 @@ def train_from_strokes(slice_paths: list[Path], masks: dict[str, Path], params: 
     the classifier, write it (:func:`write_model`) and its record (class counts, feature
     importances, leave-one-slice-out accuracy per class and per slice, QC checks).
 
+    With ``params.objects`` (``{name: "#RRGGBB"}``), each object is one more class (2, 3, ...
+    in its order) and the record names the classes (``classes``) and counts them all.
+
     Raises
     ------
     InputError
-        No strokes of a class (fossil or matrix), before any training.
+        No strokes of a class (fossil, matrix or an object), or a bad object colour, before
+        any training.
     """
     log = log or _LOG
     paths = [Path(p) for p in slice_paths]
     names = [p.stem for p in paths]
     hw = read_image(paths[0]).shape[:2]
-    labels = stroked_slices(masks, names, hw)
-    check_classes(np.concatenate([lab[lab >= 0] for lab in labels.values()]) if labels else np.zeros(0), where)
+    objects = dict(params.objects)
+    labels = stroked_slices(masks, names, hw, check_object_colours(objects, where) if objects else None)
+    check_classes(np.concatenate([lab[lab >= 0] for lab in labels.values()]) if labels else np.zeros(0), where,
+                  objects)
+    classes = ["matrix", "fossil", *objects]
     feats = _reader(paths)
     feats.threads = threads
     X, y, s = training_samples(labels, feats, len(paths), samples_per_class=params.samples_per_class,
-                               seed=params.seed)
+                               seed=params.seed, n_classes=len(classes))
     log.info("training on %d fossil and %d matrix pixels of %d slices (%s), %d features", (y == 1).sum(),
              (y == 0).sum(), len(labels), ", ".join(names[i] for i in sorted(labels)), X.shape[1])
+    for k, name in enumerate(objects, start=2):
+        log.info("object %s (%s): %d pixels", name, objects[name], (y == k).sum())
     model = train_classifier(X, y, seed=params.seed, threads=threads, trees=params.trees)
-    loso = leave_one_slice_out(X, y, s, seed=params.seed, threads=threads)
+    loso = leave_one_slice_out(X, y, s, seed=params.seed, threads=threads, class_names=classes)
     checks = accuracy_checks(loso, names, params.min_accuracy, where)
     write_model(model, out_model)
     record = {
-        "classifier": "RandomForestClassifier", "scikit_learn": _sklearn_version(), "params": params.as_dict(),
+        "classifier": "RandomForestClassifier", "scikit_learn": _sklearn_version(),
+        # without objects, the record of the two-class model as before
+        "params": {k: v for k, v in params.as_dict().items() if k != "objects" or v},
+        **({"classes": classes} if objects else {}),
         "stroked_slices": [names[i] for i in sorted(labels)],
-        "class_counts": {"matrix": int((y == 0).sum()), "fossil": int((y == 1).sum())},
-        "stroke_pixels": {names[i]: {"matrix": int((lab == 0).sum()), "fossil": int((lab == 1).sum())}
+        "class_counts": {name: int((y == k).sum()) for k, name in enumerate(classes)},
+        "stroke_pixels": {names[i]: {name: int((lab == k).sum()) for k, name in enumerate(classes)}
                           for i, lab in sorted(labels.items())},
         "n_features": int(X.shape[1]), "feature_importances": [round(float(v), 6) for v in model.feature_importances_],
         "loso_accuracy": {"per_class": loso["per_class"],
@@ -410,11 +442,19 @@ def train_from_strokes(slice_paths: list[Path], masks: dict[str, Path], params: 
     return record
 
 
-def probability_planes(slice_paths: Sequence[Path], model_files: Sequence[Path], *, threads: int = 1
-                       ) -> ProbabilityPlanes:
+def probability_planes(slice_paths: Sequence[Path], model_files: Sequence[Path], *, threads: int = 1,
+                       object_name: str | None = None) -> ProbabilityPlanes:
     """The probability planes of a stack from the ``segment_train`` outputs ``(model, record)``
-    (the record names the scikit-learn that made the model)."""
+    (the record names the scikit-learn that made the model, and its classes): of the fossil,
+    or of the object ``object_name`` of ``segment.objects``."""
     paths = [Path(p) for p in slice_paths]
-    version = json.loads(Path(model_files[1]).read_text())["scikit_learn"]
-    model = read_model(Path(model_files[0]), version)
-    return ProbabilityPlanes(lambda i: read_image(paths[i]), len(paths), model, threads=threads)
+    record = json.loads(Path(model_files[1]).read_text())
+    model = read_model(Path(model_files[0]), record["scikit_learn"])
+    cls = 1
+    if object_name is not None:
+        classes = record.get("classes", ["matrix", "fossil"])
+        if object_name not in classes[2:]:
+            raise InputError(f"{model_files[1]}: the model has no object {object_name!r} (its classes: "
+                             f"{', '.join(classes)}); rerun segment_train (delete the file)")
+        cls = classes.index(object_name)
+    return ProbabilityPlanes(lambda i: read_image(paths[i]), len(paths), model, threads=threads, cls=cls)

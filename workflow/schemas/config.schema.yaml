@@ -215,6 +215,19 @@ properties:
       trees: {type: integer, minimum: 1, maximum: 1000, default: 60, description: "trained: trees of the random forest"}
       seed: {type: integer, minimum: 0, default: 0, description: "trained: seed of the sampling and the forest"}
       min_accuracy: {type: number, minimum: 0, maximum: 1, default: 0.9, description: "trained: QC warning when the leave-one-slice-out accuracy of a class is below this share"}
+      objects:
+        type: object
+        default: {}
+        description: >-
+          trained: more stroke classes, name -> stroke colour "#RRGGBB" (sRGB); pixels of that colour
+          (each channel within 55 of it, the red/green strokes' tolerance) are samples of the
+          object, and each object becomes a reconstruction (its class probability 0-255, mesh,
+          turntable in its colour, objects.glb, viewer) like a dissection
+        propertyNames:
+          pattern: "^[A-Za-z0-9][A-Za-z0-9_-]*$"
+          not: {enum: [whole, objects, matrix, fossil]}
+          x-expected: "a name of letters, digits, '_' and '-' that starts with a letter or digit (not whole, objects, matrix or fossil)"
+        additionalProperties: {type: string, pattern: "^#[0-9A-Fa-f]{6}$", x-expected: "a colour #RRGGBB"}
     additionalProperties: false
   retouch:
     type: object

@@ -197,6 +197,8 @@ class SegmentParams(StageParams):
         Seed of the sampling and of the forest.
     min_accuracy : float
         Share (0..1): a QC warning when the leave-one-slice-out accuracy of a class is below it.
+    objects : dict
+        ``{name: "#RRGGBB"}``: more stroke classes (trained), each its own reconstruction.
     """
 
     method: str
@@ -204,6 +206,7 @@ class SegmentParams(StageParams):
     trees: int
     seed: int
     min_accuracy: float
+    objects: dict
 
 
 #: Presets. A preset supplies the values of ``samples``, ``resolution`` and ``denoise``

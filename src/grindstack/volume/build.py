@@ -277,7 +277,7 @@ def build_volume_slab(slice_paths: list[Path], positions, out_store: Path, param
                       masks: dict[str, Path] | None = None, dissection: dict | None = None,
                       fossil_level: int | None = None, log: logging.Logger | None = None,
                       warps: Sequence[np.ndarray] | None = None, interpolate: bool = RetouchParams.interpolate,
-                      model: Sequence[Path] = (), threads: int = 1) -> dict:
+                      model: Sequence[Path] = (), threads: int = 1, model_object: str | None = None) -> dict:
     """The slices of one slab of the volume, to a slab store (:func:`grindstack.omezarr.write_slab`).
 
     The planes of the stack positions ``[a, b)`` go through :func:`build_volume`'s steps (grey,
@@ -306,6 +306,9 @@ def build_volume_slab(slice_paths: list[Path], positions, out_store: Path, param
         slice's pixels near probability 0.5 (``uncertain_pixels``: the slices to paint next).
     threads : int
         The prediction's threads (trained only).
+    model_object : str, optional
+        Trained only: the planes are the probability of this object of ``segment.objects``
+        instead of the fossil's (an object's reconstruction).
 
     Returns
     -------
@@ -318,7 +321,7 @@ def build_volume_slab(slice_paths: list[Path], positions, out_store: Path, param
                                                 255 if model else fossil_level, log, interpolate)
     kept.warps = _checked_warps(warps, params, len(slice_paths))
     if model:
-        kept.probability = probability_planes(slice_paths, model, threads=threads)
+        kept.probability = probability_planes(slice_paths, model, threads=threads, object_name=model_object)
     z_factor, xy = int(params.z_factor), int(params.xy_factor)
     own = slab_range(positions, n_total, z_factor)
     kept_positions = [q for q in range(n_total) if q not in set(dropped)]
