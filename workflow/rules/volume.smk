@@ -28,6 +28,7 @@ rule volume_slab:
         interpolate=lambda wc: P.interpolates(wc.specimen),  # the dissection's own: in its entry
         dissection=lambda wc: P.dissection(wc.specimen, wc.recon),
         segment=lambda wc: PARAMS[wc.specimen]["segment"],
+        segment_object=lambda wc: P.segment_object(wc.specimen, wc.recon),  # an object: its class probability
         code=code_digest("volume", script="volume_slab"),
     log:
         layout.log("volume_slab/{specimen}/{recon}/{slab}"),
@@ -43,7 +44,7 @@ rule volume_slab:
 
 rule segment_train:
     """segment.method trained: the classifier of one specimen from its retouch strokes (red =
-    matrix, green = fossil), reading only the stroked slices and their neighbours ±2; the
+    matrix, green = fossil, each of segment.objects its colour), reading only the stroked slices and their neighbours ±2; the
     model, the class counts, feature importances and leave-one-slice-out accuracy (JSON)."""
     wildcard_constraints:
         specimen=PHOTO_RE,

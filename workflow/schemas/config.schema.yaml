@@ -227,7 +227,7 @@ properties:
           pattern: "^[A-Za-z0-9][A-Za-z0-9_-]*$"
           not: {enum: [whole, objects, matrix, fossil]}
           x-expected: "a name of letters, digits, '_' and '-' that starts with a letter or digit (not whole, objects, matrix or fossil)"
-        additionalProperties: {type: string, pattern: "^#[0-9A-Fa-f]{6}$", x-expected: "a colour #RRGGBB"}
+        additionalProperties: {type: string, pattern: "^#[0-9A-Fa-f]{6}$", x-expected: "a colour #RRGGBB", description: "the object's stroke colour, #RRGGBB (sRGB), also its colour in the turntable, objects.glb and the viewer"}
     additionalProperties: false
   retouch:
     type: object

@@ -5,7 +5,7 @@ from pathlib import Path
 from grindstack.io import image_info, registered_stack
 from grindstack.params import VolumeParams
 from grindstack.provenance import write_provenance
-from grindstack.retouch import find_masks
+from grindstack.retouch import check_object_colours, find_masks
 from grindstack.rulekit import rule_run
 from grindstack.volume import build_volume_slab, resampling_maps
 
@@ -20,7 +20,9 @@ with rule_run(snakemake, "volume_slab") as log:
     # Masks are checked before any work is done: every name, and the sizes and pixels of the
     # slab's own (its inputs: those of its slices and of the neighbours it fills dropped ones from).
     mine = [Path(m) for m in snakemake.input.masks]
-    masks = find_masks(Path(p.mask_dir), names, hw, log=log, only=mine)
+    # a trained specimen's objects: their stroke colours are no unknown colours
+    colours = check_object_colours(p.segment["objects"], p.mask_dir) if p.segment["method"] == "trained" else None
+    masks = find_masks(Path(p.mask_dir), names, hw, log=log, only=mine, colours=colours)
     dissection = dict(p.dissection) if p.dissection else None
     if dissection and dissection.get("mask_dir"):
         dissection["masks"] = find_masks(Path(dissection["mask_dir"]), names, hw, log=log, only=mine)
@@ -36,6 +38,7 @@ with rule_run(snakemake, "volume_slab") as log:
         dissection=dissection,
         model=[Path(m) for m in snakemake.input.model],  # segment.method trained: probability planes
         threads=snakemake.threads,
+        model_object=p.segment_object,  # an object of segment.objects: its class probability
         log=log,
         warps=(resampling_maps(Path(snakemake.input.transforms), Path(snakemake.input.crop))
                if volume.equalise_resampling else None),
@@ -48,7 +51,8 @@ with rule_run(snakemake, "volume_slab") as log:
         Path(out.provenance),
         inputs=[snakemake.input.transforms, snakemake.input.crop, *mine, *snakemake.input.model],
         params={"positions": p.positions, "volume": p.volume, "units": p.units, "dissection": p.dissection,
-                "interpolate": bool(p.interpolate), "segment": p.segment, "code": p.code},
+                "interpolate": bool(p.interpolate), "segment": p.segment, "segment_object": p.segment_object,
+                "code": p.code},
         outputs=[Path(out.store) / ".zattrs"],
         extra={"product": str(out.store)},
     )

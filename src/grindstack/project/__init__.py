@@ -248,7 +248,10 @@ class Project(ProjectChecks, ProjectResources):
 
     def mask_folders(self, sp: str, recon: str) -> list[tuple[Path, bool]]:
         """The mask folders of a reconstruction, each with whether it interpolates: the
-        specimen's (``retouch.interpolate``), then the dissection's (its ``interpolate``)."""
+        specimen's (``retouch.interpolate``), then the dissection's (its ``interpolate``); none
+        for an object of ``segment.objects``."""
+        if recon in self.objects(sp):
+            return []  # an object's volume is its class probability: its strokes reach it through the model
         out = [(self.mask_dir(sp), self.interpolates(sp))]
         d = self.dissection(sp, recon)
         if d and d.get("mask_dir"):
@@ -258,12 +261,25 @@ class Project(ProjectChecks, ProjectResources):
     # ------------------------------------------------------------------ reconstructions
 
     def recons(self, sp: str) -> list[str]:
-        """Reconstructions of a specimen: the whole one and its named dissections."""
-        return ["whole"] + list(self.config["dissections"].get(sp, {}))
+        """Reconstructions of a specimen: the whole one, its named dissections and the objects
+        of ``segment.objects`` (trained specimens)."""
+        return ["whole"] + list(self.config["dissections"].get(sp, {})) + list(self.objects(sp))
+
+    def objects(self, sp: str) -> dict[str, str]:
+        """``{name: "#RRGGBB"}``: the objects of a trained specimen's strokes (``segment.objects``),
+        each a reconstruction; none for ``segment.method: threshold`` (and tomographic inputs)."""
+        seg = self.params[sp]["segment"]
+        return dict(seg["objects"]) if seg["method"] == "trained" and sp not in self.tomo else {}
+
+    def segment_object(self, sp: str, recon: str) -> str | None:
+        """The object whose class probability a reconstruction's volume is, or None (the
+        fossil's: the whole specimen and its dissections)."""
+        return recon if recon in self.objects(sp) else None
 
     def dissection(self, sp: str, recon: str) -> dict | None:
-        """The dissection's definition (with its name), or None for the whole specimen."""
-        if recon == "whole":
+        """The dissection's definition (with its name), or None for the whole specimen and an
+        object (its volume is the whole stack's)."""
+        if recon == "whole" or recon in self.objects(sp):
             return None
         d = {k: v for k, v in self.config["dissections"][sp][recon].items() if k != "colour"}  # colour: display only
         d["name"] = recon
@@ -402,13 +418,15 @@ class Project(ProjectChecks, ProjectResources):
 
     def specimen_colours(self, sp: str) -> dict[str, list[float]]:
         """``{recon: linear RGB}`` of a specimen's objects: the whole in ``render.base_colour``,
-        each dissection in its configured colour or the next colour of the palette."""
+        each dissection in its configured colour or the next colour of the palette, each object
+        of ``segment.objects`` in its stroke colour."""
         given = {name: d.get("colour") for name, d in self.config["dissections"].get(sp, {}).items()}
+        given.update(self.objects(sp))
         colours = object_colours(self.recons(sp), given, self.config["render"]["base_colour"])
         return {k: list(v) for k, v in colours.items()}
 
     def turntable_colours(self, sp: str, recon: str) -> list | None:
-        """The turntable's colour of a dissection (None for the whole: ``render.base_colour``)."""
+        """The turntable's colour of a dissection or object (None for the whole: ``render.base_colour``)."""
         return None if recon == "whole" else [self.specimen_colours(sp)[recon]]
 
     def viewer_page_inputs(self, sp: str) -> dict[str, str]:

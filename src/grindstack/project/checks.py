@@ -26,6 +26,7 @@ from grindstack.project.inputs import (
     part_placement,
     strip_markup,
 )
+from grindstack.retouch import check_object_colours
 
 __all__ = ["ProjectChecks"]
 
@@ -43,6 +44,7 @@ class ProjectChecks:
         for sp in self.tomo:
             self.check_tomo(sp)
         self.check_dissections()
+        self.check_objects()
         self.check_assemblies()
         self.check_xray_colormap()
 
@@ -152,6 +154,24 @@ class ProjectChecks:
                     raise gio.InputError(
                         f"config: dissections: {sp}: {name!r} would share file names with the outputs of another "
                         f"reconstruction (whole, objects.glb, <name>_removed.ply, <name>_xray.mp4, ...); rename it")
+
+    def check_objects(self) -> None:
+        """The objects of ``segment.objects`` (of the trained specimens): stroke colours the
+        retouch convention can tell apart (:func:`grindstack.retouch.check_object_colours`),
+        names that share no file names with a dissection's or another reconstruction's outputs."""
+        for sp in self.specimens:
+            objects = self.objects(sp)
+            check_object_colours(objects, "config")
+            dissections = {d.lower(): d for d in self.config["dissections"].get(sp, {})}
+            for name in objects:
+                if name.lower() in dissections:
+                    raise gio.InputError(
+                        f"config: segment.objects {name!r} and dissections: {sp}: {dissections[name.lower()]!r} "
+                        "would share their outputs (mesh, volume, turntable, the object in objects.glb); rename one")
+                if name.lower().endswith(RESERVED_RECON_SUFFIXES):
+                    raise gio.InputError(
+                        f"config: segment.objects {name!r} would share file names with the outputs of another "
+                        f"reconstruction (<name>_removed.ply, <name>_xray.mp4, ...); rename it")
 
     def check_xray_colormap(self) -> None:
         """``render.xray_colormap`` is grey or a colormap matplotlib knows."""

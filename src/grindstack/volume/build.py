@@ -304,11 +304,8 @@ def build_volume_slab(slice_paths: list[Path], positions, out_store: Path, param
         instead of the grey (channel, inversion and flattening do not apply; the masks still
         force their pixels, to 0 and 255; ``fossil_level`` is 255). The attrs count each
         slice's pixels near probability 0.5 (``uncertain_pixels``: the slices to paint next).
-    threads : int
-        The prediction's threads (trained only).
-    model_object : str, optional
-        Trained only: the planes are the probability of this object of ``segment.objects``
-        instead of the fossil's (an object's reconstruction).
+    threads, model_object : int, str or None
+        The prediction's threads; an object of ``segment.objects``: its probability instead (trained only).
 
     Returns
     -------
