@@ -264,7 +264,8 @@ def piece_thumbnails(sp: str = SP, recon: str = RECON) -> str:
     return f"{RES}/{sp}/mesh/{recon}_pieces"
 
 
-@_product("objects", "every reconstruction as one named, coloured node (mm, the PLYs' frame)")
+@_product("objects", "every reconstruction (whole, dissections, objects of segment.objects) as one named, "
+          "coloured node (mm, the PLYs' frame)")
 def objects(sp: str = SP) -> str:
     return f"{RES}/{sp}/mesh/objects.glb"
 
@@ -387,8 +388,9 @@ def products_table() -> str:
         "",
         "Every file and folder the workflow makes, from `grindstack.layout` (written by",
         "`python -m grindstack.layout > docs/products.md`; `tests/test_layout.py` fails when it is stale).",
-        "`{specimen}` is a row of the sheet, `{recon}` `whole` or a dissection, `{slab}` a slab",
-        "(`0000`, ...), `{sim}` a `simulate:` entry, `{assembly}` an assembly. The main products have a",
+        "`{specimen}` is a row of the sheet, `{recon}` `whole`, a dissection or an object of `segment.objects`",
+        "(trained specimens), `{slab}` a slab (`0000`, ...), `{sim}` a `simulate:` entry, `{assembly}` an",
+        "assembly. The main products have a",
         "`*.provenance.json` beside them (`layout.provenance`); logs are under `results/logs/`,",
         "benchmarks under `results/benchmarks/`, a stopped stage's evidence under",
         "`results/{specimen}/qc/failed/{stage}/`.",
