@@ -127,6 +127,9 @@ def test_object_colours_and_names_are_checked(tmp_path, monkeypatch):
         write_image(tmp_path / "slices" / f"s{k}.png", np.zeros((8, 8, 3), np.uint8))
     with pytest.raises(InputError, match="'Tooth' would share their outputs"):
         _project(tmp_path, {"dissections": {"sp": {"Tooth": {"roi": [0, 0, 4, 4]}}}})
+    (tmp_path / "threshold.tsv").write_text(SHEET.replace("trained", "threshold"), encoding="utf-8")
+    with pytest.raises(InputError, match="no specimen of threshold.tsv has segment.method trained"):
+        Project.load({"specimens": "threshold.tsv", "segment": {"objects": {"tooth": BLUE}}}, SCHEMAS)
     for objects, message in (({"fossil": BLUE}, "'fossil' is a reserved name"), ({"a/b": BLUE}, "letters, digits"),
                              ({"tooth": "blue"}, "a colour #RRGGBB"), ({"tooth": "#FFFFFF"}, "reads as red")):
         with pytest.raises(InputError, match=message):

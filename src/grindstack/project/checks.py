@@ -158,7 +158,13 @@ class ProjectChecks:
     def check_objects(self) -> None:
         """The objects of ``segment.objects`` (of the trained specimens): stroke colours the
         retouch convention can tell apart (:func:`grindstack.retouch.check_object_colours`),
-        names that share no file names with a dissection's or another reconstruction's outputs."""
+        names that share no file names with a dissection's or another reconstruction's outputs;
+        objects with no trained specimen to make them are an error (they would be ignored)."""
+        if self.config["segment"]["objects"] and not any(self.objects(sp) for sp in self.specimens):
+            raise gio.InputError(
+                f"config: segment.objects {', '.join(self.config['segment']['objects'])}: no specimen of "
+                f"{self.config['specimens']} has segment.method trained, which makes objects from strokes; set "
+                "segment.method: trained (or trained in the sheet's segment column) or remove segment.objects")
         for sp in self.specimens:
             objects = self.objects(sp)
             check_object_colours(objects, "config")
