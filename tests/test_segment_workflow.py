@@ -1,6 +1,9 @@
-"""segment.method trained through the workflow on the smallest simulated stack: strokes on 3
+"""segment.method trained through the workflow on the smallest simulated stacks: strokes on 3
 slices painted from the simulator's truth, the mesh against the true surface, and the rerun
-after editing one stroke file (exact job sets from `snakemake -n`)."""
+after editing one stroke file (exact job sets from `snakemake -n`). One workflow run holds two
+specimens: the demo-like stack (``seg``) and a colour block-face stack (``bf``, scenario
+``blockface``: no fiducial corner, registered by intensity) whose defaults stop at the
+threshold gate."""
 
 import json
 import re
@@ -23,13 +26,25 @@ simulate:
     slice_spacing_um: 50.0
     split: none
     image_format: bmp
+  bf:
+    seed: 7
+    n_slices: 14
+    height: 200
+    width: 240
+    pixel_size_um: 40.0
+    slice_spacing_um: 50.0
+    split: none
+    image_format: bmp
+    scenario: blockface
 scale:
   slab_slices: 7
 """
 SHEET = "specimen\traw_dir\tslice_spacing_um\tpixel_size_um\tsegment\n" \
-        "seg_whole\tresults/simulated/seg/whole/photos\t50\t40\ttrained\n"
+        "seg_whole\tresults/simulated/seg/whole/photos\t50\t40\ttrained\n" \
+        "bf_whole\tresults/simulated/bf/whole/photos\t50\t40\ttrained\n"
 STROKED = (2, 7, 12)
 MESH = "results/seg_whole/mesh/whole.ply"
+BF_MESH = "results/bf_whole/mesh/whole.ply"
 
 
 def _registered_truth(run_dir, crop):
@@ -66,22 +81,58 @@ def _paint(fossil, grains):
     return rgb
 
 
+def _lines(shape, step, width, angle_deg):
+    """Bool stripes ``width`` px wide every ``step`` px, at ``angle_deg`` from the rows."""
+    yy, xx = np.mgrid[0:shape[0], 0:shape[1]]
+    t = np.radians(angle_deg)
+    return ((xx * np.sin(t) + yy * np.cos(t)) % step) < width
+
+
+def _paint_blockface(fossil):
+    """Strokes as a user paints them on a block-face slice, never the whole specimen: green
+    dashes along the inside of its outline (2-4 px in) and diagonal scribbles across its core
+    (6 px in and more), red dashes along the outside (2-5 px out) and diagonal scribbles over
+    everything 8 px out and more (the clear embedding, the dark stage around the block, the
+    numbered card). About a fifth of the specimen's pixels are green."""
+    edge_in = ndimage.binary_erosion(fossil, iterations=2) & ~ndimage.binary_erosion(fossil, iterations=4)
+    green = (edge_in & _lines(fossil.shape, 14, 9, 90)) | (ndimage.binary_erosion(fossil, iterations=6)
+                                                          & _lines(fossil.shape, 16, 3, 30))
+    ring = ndimage.binary_dilation(fossil, iterations=5) & ~ndimage.binary_dilation(fossil, iterations=2)
+    far = ~ndimage.binary_dilation(fossil, iterations=8)
+    red = (ring & _lines(fossil.shape, 14, 9, 90)) | (far & _lines(fossil.shape, 22, 3, -40))
+    rgb = np.zeros((*fossil.shape, 3), np.uint8)
+    rgb[red] = (255, 0, 0)
+    rgb[green] = (0, 255, 0)
+    return rgb
+
+
+def _crop(d, sp):
+    c = json.loads((d / "results" / sp / "registered" / "crop.json").read_text())
+    return c["x0"], c["y0"], c["x1"], c["y1"]
+
+
 @pytest.fixture(scope="module")
 def trained_run(tmp_path_factory):
+    """Both specimens in one workflow run: registered, strokes painted on 3 slices of each,
+    then volume, threshold and mesh."""
     from grindstack.io import write_image
 
     d = tmp_path_factory.mktemp("seg")
     (d / "config").mkdir()
     (d / "config" / "config.yaml").write_text(CONFIG)
     (d / "config" / "specimens.tsv").write_text(SHEET)
-    smk(d, "--cores", "2", "results/seg_whole/registered/crop.json")
-    c = json.loads((d / "results" / "seg_whole" / "registered" / "crop.json").read_text())
-    crop = (c["x0"], c["y0"], c["x1"], c["y1"])
+    smk(d, "--cores", "2", "results/seg_whole/registered/crop.json", "results/bf_whole/registered/crop.json")
+    crop = _crop(d, "seg_whole")
     names, fossil, grains = _registered_truth(d / "results" / "simulated" / "seg" / "whole", crop)
     (d / "retouch" / "seg_whole").mkdir(parents=True)
     for k in STROKED:
         write_image(d / "retouch" / "seg_whole" / f"{names[k]}.png", _paint(fossil[k], grains[k]))
-    smk(d, "--cores", "2", MESH, "results/seg_whole/threshold/threshold.json")
+    bf_names, bf_fossil, _ = _registered_truth(d / "results" / "simulated" / "bf" / "whole", _crop(d, "bf_whole"))
+    (d / "retouch" / "bf_whole").mkdir(parents=True)
+    for k in STROKED:
+        write_image(d / "retouch" / "bf_whole" / f"{bf_names[k]}.png", _paint_blockface(bf_fossil[k]))
+    smk(d, "--cores", "2", MESH, "results/seg_whole/threshold/threshold.json", BF_MESH,
+        "results/bf_whole/threshold/threshold.json")
     return d, crop, names
 
 
@@ -105,6 +156,57 @@ def test_trained_mesh_lies_on_the_truth(trained_run):
     assert d_mt.mean() < 0.75 and d_tm.mean() < 0.75 and (d_tm > 3).mean() < 0.015, (d_mt.mean(), d_tm.mean())
 
 
+def test_blockface_defaults_stop_at_the_threshold_gate_and_strokes_on_3_slices_give_a_sane_mesh(trained_run,
+                                                                                                   tmp_path):
+    """The colour block-face stack (pink specimen in a clear block, no fiducial corner): its
+    grey volume at the defaults stops at the threshold gate (measured: 59.6 % of the voxels above
+    Yen's 108, no fossil mode); strokes on 3 slices give one watertight body on the true surface
+    (the issue's trained figures: <= 0.75 px both ways, <= 1 % of the true surface lost;
+    measured 0.33 / 0.33 px, 0 %) with the truth's volume (within 3 %, about 0.15 px of
+    shrinking or swelling all round on this body; measured -1.1 %)."""
+    from grindstack.fidelity import compare_surfaces
+    from grindstack.io import registered_stack
+    from grindstack.mesh import face_area_volume
+    from grindstack.meshio import read_mesh
+    from grindstack.params import ThresholdParams, VolumeParams
+    from grindstack.qc import QCError
+    from grindstack.simulate.truth import truth_surface_mm
+    from grindstack.volume import choose_threshold, resampling_maps
+    from grindstack.volume.build import build_volume
+
+    d = trained_run[0]
+    res = d / "results" / "bf_whole"
+    assert json.loads((res / "registered" / "crop.json").read_text())["method"] == "intensity"
+    # the defaults on this very stack (what `segment: threshold` makes of its registered slices)
+    reg = res / "registered"
+    paths, _, dropped = registered_stack(reg / "slices", reg / "transforms.tsv")
+    build_volume(paths, tmp_path / "v.tif", tmp_path / "v.nrrd", tmp_path / "v.json", VolumeParams(),
+                 pixel_size_um=40.0, slice_spacing_um=50.0, dropped_positions=dropped,
+                 warps=resampling_maps(reg / "transforms.tsv", reg / "crop.json"))
+    with pytest.raises(QCError, match=r"of the voxels lie above the threshold .*sheet column threshold"):
+        choose_threshold(tmp_path / "v.tif", tmp_path / "t.json", tmp_path / "h.png", tmp_path / "c.png",
+                         ThresholdParams(), specimen="bf_whole")
+    # trained from the strokes: the probability volume passes the gate at 128, one body on the truth
+    train = json.loads((res / "segment" / "train.json").read_text())
+    assert len(train["stroked_slices"]) == 3
+    thr = json.loads((res / "threshold" / "threshold.json").read_text())
+    assert thr["threshold"] == 128 and all(c["level"] == "ok" for c in thr["qc"]), thr["qc"]
+    stats = json.loads((res / "mesh" / "whole_stats.json").read_text())
+    assert stats["watertight"], stats
+    vt, ft = truth_surface_mm(d / "results" / "simulated" / "bf" / "whole", _crop(d, "bf_whole"))
+    vm, fm = read_mesh(res / "mesh" / "whole.ply")
+    fig = compare_surfaces(vm, fm, vt, ft, 0.04)
+    mt, tm = fig["mesh_to_truth"], fig["truth_to_mesh"]
+    vol_m, vol_t = face_area_volume(vm, fm)[1].sum(), face_area_volume(vt, ft)[1].sum()
+    print("blockface: mesh->truth", mt["mean_px"], "truth->mesh", tm["mean_px"], "lost", tm["far_share"],
+          "volume", vol_m, "truth", vol_t)
+    assert mt["mean_px"] <= 0.75 and tm["mean_px"] <= 0.75 and tm["far_share"] <= 0.01, (mt, tm)
+    # one body: any other piece is a sliver on its outline (none here; 0.2 % of the area on the
+    # 320x256x24 stack of tests/test_qc.py), never matrix far from the specimen
+    body = fig["components"][0]["area_mm2"] / mt["area_mm2"]
+    assert fig["far_pieces"] == 0 and body >= 0.99 and abs(vol_m / vol_t - 1) <= 0.03, (body, vol_m, vol_t)
+
+
 def test_editing_one_stroke_file_reruns_train_predict_and_downstream_only(trained_run):
     d, _, names = trained_run
     mask = d / "retouch" / "seg_whole" / f"{names[STROKED[0]]}.png"
@@ -115,11 +217,13 @@ def test_editing_one_stroke_file_reruns_train_predict_and_downstream_only(traine
     img[0:3, 0:3] = 0  # a few red pixels rubbed out
     write_image(mask, img)
     try:
-        r = smk(d, MESH, "-n", "--quiet", "rules")  # the target first: --quiet takes several values
+        # both specimens' meshes asked for (the targets first: --quiet takes several values)
+        r = smk(d, MESH, BF_MESH, "-n", "--quiet", "rules")
         out = r.stdout + r.stderr
         jobs = {m.group(1): int(m.group(2)) for m in re.finditer(r"^(\w+)\s+(\d+)$", out, re.M)
                 if m.group(1) != "total"}
-        # the model changes: every slab of the specimen is predicted again; no registration
+        # the model changes: every slab of the specimen is predicted again; no registration, and
+        # nothing of the other specimen (its jobs would double these counts)
         assert jobs == {"segment_train": 1, "volume_slab": 2, "volume": 1, "threshold": 1, "mesh": 1}, jobs
     finally:
         write_image(mask, before)
