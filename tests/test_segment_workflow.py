@@ -159,7 +159,7 @@ def test_trained_mesh_lies_on_the_truth(trained_run):
 def test_blockface_defaults_stop_at_the_threshold_gate_and_strokes_on_3_slices_give_a_sane_mesh(trained_run,
                                                                                                    tmp_path):
     """The colour block-face stack (pink specimen in a clear block, no fiducial corner): its
-    grey volume at the defaults stops at the threshold gate (measured: 59.6 % of the voxels above
+    grey volume at the defaults stops at the threshold gate (measured: 59.7 % of the voxels above
     Yen's 108, no fossil mode); strokes on 3 slices give one watertight body on the true surface
     (the issue's trained figures: <= 0.75 px both ways, <= 1 % of the true surface lost;
     measured 0.33 / 0.33 px, 0 %) with the truth's volume (within 3 %, about 0.15 px of
