@@ -10,6 +10,8 @@ import pytest
 
 from grindstack import mesh as M
 from grindstack import pieces as P
+from grindstack.mesh import islands as I
+from grindstack.mesh.checks import islands_removed_check
 from grindstack.mesh.islands import split_islands
 from grindstack.mesh.pipeline import volume_view
 
@@ -42,7 +44,7 @@ def _grains_volume(seed: int = 0) -> np.ndarray:
 def _split(vol, view=True, **kw):
     v, f = M.isosurface(vol, THRESHOLD, (1.0, 1.0, 1.0), True)
     vv = volume_view(vol, THRESHOLD, (1.0, 1.0, 1.0), (0.0, 0.0, 0.0)) if view else None
-    return split_islands(v, f, min_island_voxels=40, voxel_mm3=1.0, voxel_mm=1.0, view=vv, **kw)
+    return split_islands(v, f, **{"min_island_voxels": 40, **kw}, voxel_mm3=1.0, voxel_mm=1.0, view=vv)
 
 
 def _centres(verts, faces):
@@ -79,3 +81,43 @@ def test_compact_verdict(contrast, slices, kept):
     ev = {"contrast_sigma": contrast, "slices": slices, "body_distance_px": 30.0, "at_stack_end": True}
     ok, why = P.compact_verdict(ev)
     assert ok is kept and f"{slices} slices" in why and "30.0 px" in why
+
+
+def _removed_check(rep):
+    c = islands_removed_check(rep, {})
+    return c.level, c.message, c.fix
+
+
+def test_removed_pieces_counted_by_why_they_went_in_full(monkeypatch):
+    """The report counts the pieces removed below the floors and those the grain screen
+    removed apart, in full even where the lists stop (``REPORT_PIECES``)."""
+    monkeypatch.setattr(I, "REPORT_PIECES", 1)
+    _, _, _, _, rep = _split(_grains_volume())
+    size, screen = rep["by_size"], rep["by_screen"]
+    assert len(rep["rejected_by_rule"]) == 1 and screen["removed"] == 2  # the grain and the faint blob
+    assert size["removed"] + screen["removed"] == rep["removed"]
+    assert size["mm3"] + screen["mm3"] == pytest.approx(rep["removed_mm3"])
+    assert size["largest"] is None or size["largest"]["volume_mm3"] < rep["floor_mm3"]  # all below the floor
+    assert screen["largest"]["volume_mm3"] > rep["floor_mm3"]  # the screened ones were above it
+    assert screen["clear"] == 1 and 200 < screen["clear_mm3"] < 450  # the faint blob (0.75 sigma, 13 slices)
+    assert 50 < screen["unclear_largest"]["volume_mm3"] < 120  # the bright grain (3 slices)
+
+
+def test_island_warning_names_the_screen_for_screened_pieces_and_the_floor_for_small_ones():
+    """The bright grain (> 1 % of the ball) is counted and named with its fix
+    (mesh.screen_grains: false); the faint blob alone, speckle beyond doubt, is no warning
+    (it was one: 5 % of the ball); pieces the floor removed are named with min_island_voxels."""
+    level, message, fix = _removed_check(_split(_grains_volume())[4])
+    assert level == "warning" and "2 pieces above the floor were removed by the grain screen" in message
+    assert "1 of them" in message and "speckle beyond doubt" in message and "mesh.screen_grains: false" in fix
+    assert "pieces below the size floor 40 mm³" in message
+    vol = _grains_volume()
+    vol[_disc(vol.shape, 18, 20, 10, 60, 3)] = 80  # no grain: the faint blob is the only screened piece
+    rep = _split(vol)[4]
+    assert rep["by_screen"]["removed"] == 1 and rep["by_screen"]["clear"] == 1
+    assert rep["by_screen"]["mm3"] / rep["largest_kept_mm3"] > I.REMOVED_PIECE_WARN
+    assert _removed_check(rep)[0] == "ok"
+    rep = _split(vol, screen_grains=False, min_island_voxels=400)[4]  # the fossil piece (~370 voxels) goes by size
+    level, message, fix = _removed_check(rep)
+    assert rep["by_screen"]["removed"] == 0 and level == "warning"
+    assert "below the size floor 400 mm³" in message and "min_island_voxels" in fix and "screen_grains" not in fix

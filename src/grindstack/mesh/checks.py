@@ -1,6 +1,7 @@
 """The mesh's quality checks (:func:`mesh_checks`): the fossil touching the volume's faces
 (:func:`boundary_occupancy`), pieces kept by the elongation rule far from the body
-(:func:`kept_by_rule_check`), an empty or block-sized surface, smoothing's volume change and the
+(:func:`kept_by_rule_check`), the pieces removed below the size floors and by the grain screen
+(:func:`islands_removed_check`), an empty or block-sized surface, smoothing's volume change and the
 mesh's topology.
 """
 
@@ -10,7 +11,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from grindstack.mesh.islands import REMOVED_PIECE_WARN, REMOVED_WARN_SHARE
+from grindstack.mesh.islands import REMOVED_PIECE_WARN, REMOVED_WARN_SHARE, SCREEN_CLEAR_SIGMA
 from grindstack.mesh.slabs import iter_slabs
 from grindstack.qc import Check, check
 
@@ -55,6 +56,61 @@ def kept_by_rule_check(islands: dict, figure: str | None) -> Check:
     return c if bad or not kept else replace(c, message=message)  # ok: the decision stays on record
 
 
+def _where(r: dict) -> str:
+    return f"{np.round(r['bbox_mm']['min'], 2).tolist()} .. {np.round(r['bbox_mm']['max'], 2).tolist()} mm"
+
+
+def removal_groups_of(islands: dict) -> tuple[dict, dict]:
+    """``(by_size, by_screen)`` of an island report (:func:`grindstack.mesh.islands.removal_groups`);
+    a report without them (made before the grain screen) counts every removed piece by size."""
+    big = islands["largest_removed"][0] if islands.get("largest_removed") else None
+    size = islands.get("by_size") or {"removed": islands["removed"], "mm3": islands["removed_mm3"], "largest": big}
+    screen = islands.get("by_screen") or {"removed": 0, "mm3": 0.0, "largest": None, "clear": 0, "clear_mm3": 0.0,
+                                          "unclear_largest": None}
+    return size, screen
+
+
+def _removed_message(islands: dict, size: dict, screen: dict, share: float, reference: float) -> str:
+    parts = [f"{size['removed']} pieces below the size floor {islands['floor_mm3']:.3g} mm³ were removed, "
+             f"{size['mm3']:.3g} mm³ in all" + (f", the largest {size['largest']['volume_mm3']:.3g} mm³ at "
+                                                f"{_where(size['largest'])}" if size.get("largest") else "")]
+    if screen["removed"]:
+        parts.append(f"{screen['removed']} pieces above the floor were removed by the grain screen as stray grains or "
+                     f"speckle blobs, {screen['mm3']:.3g} mm³ in all, the largest {screen['largest']['volume_mm3']:.3g}"
+                     f" mm³ at {_where(screen['largest'])} ({screen['clear']} of them, {screen['clear_mm3']:.3g} mm³, speckle "
+                     f"beyond doubt with a core <= {SCREEN_CLEAR_SIGMA:g} sigma above the threshold, not counted; each "
+                     "is listed with its box, figures and thumbnail in the QC report)")
+    return "; ".join(parts) + (f"; counted: {100 * share:.1f} % of the {reference:.3g} mm³ the size floors kept "
+                               f"({islands.get('kept_elongated', 0)} below the floors kept by the rule)")
+
+
+def islands_removed_check(islands: dict, figures: dict) -> Check:
+    """The ``islands_removed`` check of an island report (:func:`grindstack.mesh.islands.island_report`):
+    a warning when what was removed, counted against what the size floors kept, is more than
+    :data:`REMOVED_WARN_SHARE`, or one such piece is at least :data:`REMOVED_PIECE_WARN` of the
+    largest kept piece. Counted: the pieces below the floors and those the grain screen removed,
+    except the screened ones whose core is at most :data:`SCREEN_CLEAR_SIGMA` sigma above the
+    threshold (speckle beyond doubt: the screen's evidence is strong, the demo's two such blobs
+    would otherwise warn on every run). The message and fix name both groups."""
+    size, screen = removal_groups_of(islands)
+    reference = islands["kept_mm3"] + screen["mm3"]  # the kept pieces and those the screen then removed
+    counted = size["mm3"] + screen["mm3"] - screen["clear_mm3"]
+    share = counted / reference if reference else 0.0
+    largest = max([g["volume_mm3"] for g in (size.get("largest"), screen.get("unclear_largest")) if g], default=0.0)
+    big_share = largest / islands["largest_kept_mm3"] if islands.get("largest_kept_mm3") else 0.0
+    fixes = (["small pieces: look at them in the removed-islands PLY and keep them with a lower "
+              "mesh.min_island_voxels / min_island_fraction (sheet column min_island_voxels)"] if size["removed"] else [])
+    fixes += (["screened pieces: look at their thumbnails in the QC report (mesh/<recon>_pieces/removed_*.png) and, "
+               "if they are fossil, set mesh.screen_grains: false"] if screen["removed"] else [])
+    return check("mesh", "islands_removed", islands["removed"],
+                 f"removed volume (below the floors, and screened unless speckle beyond doubt) <= "
+                 f"{100 * REMOVED_WARN_SHARE:g} % of what the size floors kept, no such piece >= "
+                 f"{100 * REMOVED_PIECE_WARN:g} % of the largest", unit="pieces",
+                 bad=share > REMOVED_WARN_SHARE or big_share >= REMOVED_PIECE_WARN, level="warning",
+                 message=_removed_message(islands, size, screen, share, reference), fix="; ".join(fixes),
+                 figure=figures.get("removed"))
+
+
 BLOCK_FACE_SHARE = 0.5  # the mesh is the block when every face of the box is at least this much fossil
 SMOOTH_WARN_PCT = 2.0  # smoothing that changes the volume by more than this (%) is a warning
 
@@ -85,21 +141,7 @@ def mesh_checks(stats: dict, islands: dict, occupancy: dict[str, float], *, clos
                          f"above the threshold): the mesh is the block, not the fossil",
                  fix="change the threshold (sheet column threshold), the channel, invert or flatten_sigma_px",
                  figure=figures.get("contact_sheet"))]
-    share = islands["removed_mm3"] / islands["kept_mm3"] if islands["kept_mm3"] else 0.0
-    big = islands["largest_removed"][0] if islands["largest_removed"] else None
-    big_share = big["volume_mm3"] / islands["largest_kept_mm3"] if big and islands.get("largest_kept_mm3") else 0.0
-    out.append(check(
-        "mesh", "islands_removed", islands["removed"],
-        f"removed volume <= {100 * REMOVED_WARN_SHARE:g} % of the kept, no removed piece >= "
-        f"{100 * REMOVED_PIECE_WARN:g} % of the largest", unit="pieces",
-        bad=share > REMOVED_WARN_SHARE or big_share >= REMOVED_PIECE_WARN, level="warning",
-        message=f"{islands['removed']} pieces below {islands['floor_mm3']:.3g} mm³ were removed, "
-                f"{islands['removed_mm3']:.3g} mm³ in all ({100 * share:.1f} % of the kept volume; "
-                f"{islands.get('kept_elongated', 0)} below the floors kept by the rule)"
-                + (f"; the largest {big['volume_mm3']:.3g} mm³ at {np.round(big['bbox_mm']['min'], 2).tolist()} .. "
-                   f"{np.round(big['bbox_mm']['max'], 2).tolist()} mm" if big else ""),
-        fix="look at them in the removed-islands PLY; keep them with a lower mesh.min_island_voxels / "
-            "min_island_fraction (sheet column min_island_voxels)", figure=figures.get("removed")))
+    out.append(islands_removed_check(islands, figures))
     out.append(kept_by_rule_check(islands, figures.get("pieces")))
     change = float(stats.get("smoothing", {}).get("volume_change_pct", 0.0))
     out.append(check("mesh", "smoothing_volume_change", round(change, 3), f"within ±{SMOOTH_WARN_PCT:g} %", unit="%",

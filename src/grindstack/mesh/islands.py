@@ -23,6 +23,8 @@ ELONGATED_MIN_VOXELS = 10.0  # ... and at least this many voxels long
 REPORT_PIECES = 10  # the stats list this many of the largest removed pieces
 REMOVED_WARN_SHARE = 0.05  # removing more than this share of the kept volume is a warning...
 REMOVED_PIECE_WARN = 0.01  # ... and so is removing one piece of this share of the largest kept piece
+SCREEN_CLEAR_SIGMA = 1.5  # a piece the grain screen removed with its core at most this far above the threshold
+# (matrix sigmas) is matrix speckle beyond doubt (speckle 0.1-1.5, fossil >= 3 measured; #28): not a warning
 
 
 def _component_shapes(verts: np.ndarray, faces: np.ndarray, flab: np.ndarray, n: int, comp_vol: np.ndarray):
@@ -215,6 +217,34 @@ def judged_records(comps: Components, records: dict, kept: bool) -> list[dict]:
             for c in chosen[:REPORT_PIECES]]
 
 
+def _removed_group(comps: Components, chosen: np.ndarray) -> dict:
+    """``removed`` (pieces), ``mm3`` (their volume) and ``largest`` (:func:`_piece_record` of
+    the largest, None when none) of the pieces ``chosen`` (bool per piece)."""
+    idx = np.flatnonzero(chosen)
+    big = int(idx[np.argmax(comps.volume_mm3[idx])]) if len(idx) else None
+    return {"removed": int(len(idx)), "mm3": float(comps.volume_mm3[idx].sum()),
+            "largest": _piece_record(comps, big) if big is not None else None}
+
+
+def removal_groups(comps: Components, keep: np.ndarray, records: dict) -> dict:
+    """The removed pieces by why they went, counted in full (the lists of the report stop at
+    ``REPORT_PIECES``): ``by_size`` (below the floors, including tubes the evidence did not
+    spare) and ``by_screen`` (kept by size, then removed by the grain screen:
+    :func:`grindstack.pieces.screen_compact`), each :func:`_removed_group`; ``by_screen`` also
+    has ``clear`` / ``clear_mm3``, the screened pieces that are speckle beyond doubt (core
+    <= :data:`SCREEN_CLEAR_SIGMA` sigma), and ``unclear_largest``, the largest of the others."""
+    screened = np.zeros(comps.n, bool)
+    clear = np.zeros(comps.n, bool)
+    for c, ev in records.items():
+        if ev.get("rule") == "compact" and not ev["kept"]:
+            screened[c] = True
+            clear[c] = float(ev["contrast_sigma"]) <= SCREEN_CLEAR_SIGMA
+    screen = _removed_group(comps, screened)
+    screen.update(clear=int(clear.sum()), clear_mm3=float(comps.volume_mm3[clear].sum()),
+                  unclear_largest=_removed_group(comps, screened & ~clear)["largest"])
+    return {"by_size": _removed_group(comps, ~keep & ~screened), "by_screen": screen}
+
+
 def island_report(comps: Components, keep: np.ndarray, spared: np.ndarray, floor_mm3: float,
                   records: dict | None = None) -> dict:
     """The clean-up's report of the pieces ``keep`` keeps (``spared``: kept by the rule).
@@ -228,7 +258,8 @@ def island_report(comps: Components, keep: np.ndarray, spared: np.ndarray, floor
     floor_mm3 : float
         The volume floor applied (mm³).
     records : dict, optional
-        The evidence of the pieces the rule judged (:func:`judge_pieces`).
+        The evidence of the pieces the rule judged (:func:`judge_pieces`) or screened
+        (:func:`grindstack.pieces.screen_compact`).
 
     Returns
     -------
@@ -236,10 +267,11 @@ def island_report(comps: Components, keep: np.ndarray, spared: np.ndarray, floor
         ``components``, ``kept``, ``removed``, ``kept_elongated`` (pieces below the floors
         kept by the rule), ``kept_mm3``, ``largest_kept_mm3``, ``removed_mm3``,
         ``floor_mm3``, ``largest_removed`` (up to ``REPORT_PIECES``, largest first:
-        ``volume_mm3``, ``faces``, ``bbox_mm`` ``{"min", "max"}``, ``elongation``), and
-        ``kept_by_rule`` / ``rejected_by_rule``: the pieces the rule judged and kept or
-        removed (:func:`judged_records`; ``rule``: ``evidence``, or ``shape`` when no
-        volume was there to judge by).
+        ``volume_mm3``, ``faces``, ``bbox_mm`` ``{"min", "max"}``, ``elongation``),
+        ``by_size`` / ``by_screen`` (the removed pieces by why they went, in full:
+        :func:`removal_groups`), and ``kept_by_rule`` / ``rejected_by_rule``: the pieces the
+        rule judged and kept or removed (:func:`judged_records`; ``rule``: ``evidence``, or
+        ``shape`` when no volume was there to judge by).
     """
     records = records or {}
     gone = np.flatnonzero(~keep)
@@ -252,16 +284,26 @@ def island_report(comps: Components, keep: np.ndarray, spared: np.ndarray, floor
         "largest_kept_mm3": float(comps.volume_mm3[keep].max()),
         "removed_mm3": float(comps.volume_mm3[gone].sum()), "floor_mm3": floor_mm3,
         "largest_removed": [_piece_record(comps, int(c)) for c in order[:REPORT_PIECES]],
+        **removal_groups(comps, keep, records),
         "rule": "evidence" if records or not spared.any() else "shape",
         "kept_by_rule": by_rule, "rejected_by_rule": judged_records(comps, records, False),
     }
 
 
+def piece_records(report: dict) -> list[dict]:
+    """Every piece record of an :func:`island_report` (each with its ``bbox_mm``): the
+    largest removed, the groups' largest, and those the rule judged (to move them with the mesh)."""
+    groups = [report.get(k) or {} for k in ("by_size", "by_screen")]
+    extra = [g[k] for g in groups for k in ("largest", "unclear_largest") if g.get(k)]
+    return report["largest_removed"] + extra + report.get("kept_by_rule", []) + report.get("rejected_by_rule", [])
+
+
 def _log_islands(log, report: dict) -> None:
+    size, screen = report["by_size"], report["by_screen"]
     log.info("clean-up: %d components, kept %d (%d of them below the size floor %.3g mm³ but kept by the rule), "
-             "removed %d enclosing %.4g mm³ in all (kept %.4g mm³)", report["components"], report["kept"],
-             report["kept_elongated"], report["floor_mm3"], report["removed"], report["removed_mm3"],
-             report["kept_mm3"])
+             "removed %d below the floors (%.4g mm³) and %d by the grain screen (%.4g mm³; kept %.4g mm³)",
+             report["components"], report["kept"], report["kept_elongated"], report["floor_mm3"], size["removed"],
+             size["mm3"], screen["removed"], screen["mm3"], report["kept_mm3"])
     for r in report["largest_removed"][:3]:
         log.info("  removed island %.4g mm³, %d faces, bbox %s .. %s mm", r["volume_mm3"], r["faces"],
                  np.round(r["bbox_mm"]["min"], 3).tolist(), np.round(r["bbox_mm"]["max"], 3).tolist())

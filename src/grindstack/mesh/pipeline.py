@@ -16,7 +16,7 @@ from grindstack.imaging import block_origin_mm, read_threshold
 from grindstack.io import InputError, atomic_path, read_volume_tiff, write_json
 from grindstack.mesh.checks import boundary_occupancy, mesh_checks
 from grindstack.mesh.decimation import bounded_decimate
-from grindstack.mesh.islands import split_islands
+from grindstack.mesh.islands import piece_records, split_islands
 from grindstack.mesh.measures import face_area_volume, mesh_stats
 from grindstack.mesh.slabs import _grey_pass, _no_surface, downsample_volume, grey_sample, summary_of_sample
 from grindstack.mesh.smoothing import SMOOTH_METHODS, smooth_mesh
@@ -246,8 +246,7 @@ def shift_to_registered_frame(verts: np.ndarray, removed_verts: np.ndarray, stat
     stats["origin_shift_mm_xyz"] = list(shift)
     if any(shift) and len(removed_verts):
         removed_verts = removed_verts + np.asarray(shift)
-    isl = stats["islands"]
-    for r in isl["largest_removed"] + isl.get("kept_by_rule", []) + isl.get("rejected_by_rule", []):
+    for r in piece_records(stats["islands"]):
         for key in ("min", "max"):
             r["bbox_mm"][key] = (np.asarray(r["bbox_mm"][key]) + shift).tolist()
     return verts, removed_verts
