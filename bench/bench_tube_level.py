@@ -1,0 +1,138 @@
+"""A tube-aware level on the thin spines (#28, round 5 in bench/results.md): measured, not adopted.
+
+Builds the 20-slice ``spines`` phantom of tests/test_fidelity.py (single, or the
+part/counterpart pair) through the workflow's own stage functions and the shipped config,
+then meshes it with the shipped ``mesh`` settings after lowering the level by ``delta``
+matrix sigmas on the voxels that are (a) tube-like (per-slice 2-D Sato ridge filter,
+sigmas 1, 1.5, 2 px, more than ``k`` robust spreads above its median over the voxels below
+the threshold), (b) above the lowered level and (c) connected (26-neighbourhood, through
+such voxels) to a piece of at least 64 voxels above the threshold: a "tube-aware
+hysteresis", done by adding ``delta`` sigmas to those voxels before marching cubes.
+Prints the decimated mesh's figures against the simulator's true surface
+(:func:`grindstack.fidelity.compare_surfaces`, in-plane px) and, with ``--real``, the
+kept/removed/face counts on ../shared's stent, TestCube and CThead.
+
+    PYTHONPATH=src .venv/bin/python bench/bench_tube_level.py [--split pair] [--real]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import yaml
+from scipy import ndimage
+from skimage.filters import sato
+
+from grindstack import fidelity as F
+from grindstack import mesh as M
+from grindstack.imaging import block_origin_mm
+from grindstack.io import discover_slices, read_image, read_volume_tiff, registered_stack, write_json
+from grindstack.omezarr import open_volume
+from grindstack.params import MeshParams, RegisterParams, ThresholdParams, VolumeParams
+from grindstack.pieces import matrix_spread
+from grindstack.register.specimen import register_specimen
+from grindstack.simulate import simulate_run
+from grindstack.simulate.truth import truth_surface_mm
+from grindstack.volume.build import build_volume
+from grindstack.volume.threshold import pick_threshold, volume_stats
+
+REPO = Path(__file__).resolve().parents[1]
+CFG = yaml.safe_load((REPO / "config" / "config.yaml").read_text())
+SPINES = dict(seed=7, n_slices=20, height=256, width=320, pixel_size_um=12.0, slice_spacing_um=30.0)
+
+
+def tube_field(vol, threshold, sigma, ridge, k, delta, anchor_voxels=64):
+    """``vol`` + ``delta`` x ``sigma`` on the accepted tube voxels (module docstring)."""
+    below = vol <= threshold
+    med = np.median(ridge[below])
+    mad = max(1.4826 * np.median(np.abs(ridge[below] - med)), 1e-12)
+    above = vol > threshold
+    cand = (vol > threshold - delta * sigma) & ((ridge - med) / mad > k) & ~above
+    st = np.ones((3, 3, 3), bool)
+    lab_a, _ = ndimage.label(above, st)
+    anchor = above & (np.bincount(lab_a.ravel())[lab_a] >= anchor_voxels)
+    lab, n = ndimage.label(above | cand, st)
+    good = np.zeros(n + 1, bool)
+    good[np.unique(lab[anchor])] = True
+    good[0] = False
+    acc = cand & good[lab]
+    return vol.astype(np.float32) + np.float32(delta * sigma) * acc, int(acc.sum())
+
+
+def ridges(vol):
+    return np.stack([sato(s.astype(np.float32), sigmas=(1.0, 1.5, 2.0), black_ridges=False) for s in vol])
+
+
+def spines_halves(root: Path, split: str):
+    simulate_run(root, split=split, image_format="png", scenario="spines", **SPINES)
+    for half in ["whole"] if split == "none" else ["part", "counterpart"]:
+        rd, vd = root / f"reg_{half}", root / f"vol_{half}"
+        register_specimen(discover_slices(root / half / "photos", order="ascending", allow_gaps=False), rd / "slices",
+                          params=RegisterParams.from_dict(CFG["register"]), transforms_tsv=rd / "transforms.tsv",
+                          crop_json=rd / "crop.json", drift_png=rd / "drift.png", residual_png=rd / "residual.png")
+        paths, _, dropped = registered_stack(rd / "slices", rd / "transforms.tsv")
+        build_volume(paths, vd / "whole.tif", vd / "whole.nrrd", vd / "whole.json",
+                     VolumeParams.from_dict(CFG["volume"]), pixel_size_um=SPINES["pixel_size_um"],
+                     slice_spacing_um=SPINES["slice_spacing_um"], dropped_positions=dropped,
+                     out_zarr=vd / "whole.ome.zarr")
+        vol, sp = open_volume(vd / "whole.ome.zarr", 0)
+        vol = np.asarray(vol)
+        st = volume_stats(vol)
+        t, _ = pick_threshold(st.sample, st.grey_range, ThresholdParams.from_dict(CFG["threshold"]))
+        write_json(vd / "threshold.json", {"threshold": t})
+        c = json.loads((rd / "crop.json").read_text())
+        tv, tf = truth_surface_mm(root / half, (c["x0"], c["y0"], c["x1"], c["y1"]), z_oversample=3)
+        shift = np.asarray(block_origin_mm(vd / "whole.json", sp), np.float64)
+        yield half, vol, tuple(float(s) for s in sp), float(t), tv, tf, shift
+
+
+def real_volumes(data: Path):
+    yield "stent", read_volume_tiff(data / "stent" / "stent.tif")[0], (1000.0, 1000.0, 1000.0)
+    with zipfile.ZipFile(data / "spiers_testcube" / "TestCube_1pxTo1mm.zip") as z, tempfile.TemporaryDirectory() as td:
+        names = sorted(n for n in z.namelist() if n.lower().endswith(".png") and "/" not in n.strip("/"))
+        z.extractall(td, names)
+        cube = np.stack([read_image(Path(td) / n)[:, :, 0] for n in names])
+    yield "TestCube", (cube.max() - cube).astype(np.uint8), (1000.0, 1000.0, 1000.0)
+    files = sorted((data / "cthead").glob("CThead_*.png"), key=lambda p: int(p.stem.split("_")[1]))
+    yield "CThead", np.stack([read_image(f)[:, :, 0] for f in files]), (2000.0, 1000.0, 1000.0)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--split", default="none", choices=("none", "pair"))
+    ap.add_argument("--real", action="store_true", help="also the counts on ../shared's real volumes")
+    a = ap.parse_args()
+    mp = MeshParams.from_dict(CFG["mesh"])
+    variants = [(5.0, 0.0), (3.0, 0.5), (3.0, 1.0), (3.0, 1.5), (5.0, 0.5), (5.0, 1.0), (5.0, 1.5)]
+    print("| run | k | delta sigma | voxels raised | mesh→truth mean px | p95 | truth→mesh mean px | p95 | lost % "
+          "| pieces | far |\n|---|---|---|---|---|---|---|---|---|---|---|")
+    with tempfile.TemporaryDirectory() as td:
+        for half, vol, sp, t, tv, tf, shift in spines_halves(Path(td), a.split):
+            sigma, ridge = matrix_spread(vol, t)["sigma"], ridges(vol)
+            for k, delta in variants:
+                field, n = tube_field(vol, t, sigma, ridge, k, delta)
+                v, f = F.stage_meshes(field, t, sp, mp)["decimated"]
+                r = F.compare_surfaces(v + shift, f, tv, tf, SPINES["pixel_size_um"] / 1000.0)
+                m, tm = r["mesh_to_truth"], r["truth_to_mesh"]
+                print(f"| {half} | {k:g} | {delta:g} | {n} | {m['mean_px']:.2f} | {m['p95_px']:.2f} | "
+                      f"{tm['mean_px']:.2f} | {tm['p95_px']:.2f} | {100 * tm['far_share']:.2f} | "
+                      f"{len(r['components'])} | {r['far_pieces']} |", flush=True)
+    for name, vol, sp in real_volumes(REPO.parent / "shared" / "data") if a.real else ():
+        st = volume_stats(vol)
+        t, _ = pick_threshold(st.sample, st.grey_range, ThresholdParams.from_dict(CFG["threshold"]))
+        sigma, ridge = matrix_spread(vol, t)["sigma"], ridges(vol)
+        for delta in (0.0, 1.0, 1.5):
+            field, n = tube_field(vol, t, sigma, ridge, 5.0, delta)
+            _, f, s = M.mesh_volume(field, t, sp, mp)
+            print(f"{name} (threshold {t:g}, sigma {sigma:.3g}) delta {delta:g}: {n} voxels raised, kept "
+                  f"{s['islands']['kept']}, removed {s['islands']['removed']}, {len(f)} faces, "
+                  f"{s['volume_mm3']:.6g} mm³", flush=True)
+
+
+if __name__ == "__main__":
+    main()
