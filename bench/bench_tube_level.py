@@ -10,9 +10,12 @@ such voxels) to a piece of at least 64 voxels above the threshold: a "tube-aware
 hysteresis", done by adding ``delta`` sigmas to those voxels before marching cubes.
 Prints the decimated mesh's figures against the simulator's true surface
 (:func:`grindstack.fidelity.compare_surfaces`, in-plane px) and, with ``--real``, the
-kept/removed/face counts on ../shared's stent, TestCube and CThead.
+kept/removed/face counts on ../shared's stent, TestCube and CThead. With ``--judge-original``
+the island rules (their ``VolumeView``) read the unraised volume while marching cubes meshes
+the raised one (done by substituting ``grindstack.mesh.pipeline.volume_view`` here: the
+pipeline has no such option).
 
-    PYTHONPATH=src .venv/bin/python bench/bench_tube_level.py [--split pair] [--real]
+    PYTHONPATH=src .venv/bin/python bench/bench_tube_level.py [--split pair] [--real] [--judge-original]
 """
 
 from __future__ import annotations
@@ -32,6 +35,7 @@ from grindstack import fidelity as F
 from grindstack import mesh as M
 from grindstack.imaging import block_origin_mm
 from grindstack.io import discover_slices, read_image, read_volume_tiff, registered_stack, write_json
+from grindstack.mesh import pipeline as mesh_pipeline
 from grindstack.omezarr import open_volume
 from grindstack.params import MeshParams, RegisterParams, ThresholdParams, VolumeParams
 from grindstack.pieces import matrix_spread
@@ -102,10 +106,24 @@ def real_volumes(data: Path):
     yield "CThead", np.stack([read_image(f)[:, :, 0] for f in files]), (2000.0, 1000.0, 1000.0)
 
 
+def _stages(field, judged, t, sp, mp):
+    """:func:`grindstack.fidelity.stage_meshes` of ``field``; with ``judged``, the island rules
+    see that volume instead."""
+    if judged is None:
+        return F.stage_meshes(field, t, sp, mp)
+    own = mesh_pipeline.volume_view
+    mesh_pipeline.volume_view = lambda _v, th, s, o, sample=None: own(judged.astype(np.float32), th, s, o, None)
+    try:
+        return F.stage_meshes(field, t, sp, mp)
+    finally:
+        mesh_pipeline.volume_view = own
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--split", default="none", choices=("none", "pair"))
     ap.add_argument("--real", action="store_true", help="also the counts on ../shared's real volumes")
+    ap.add_argument("--judge-original", action="store_true", help="the island rules read the unraised volume")
     a = ap.parse_args()
     mp = MeshParams.from_dict(CFG["mesh"])
     variants = [(5.0, 0.0), (3.0, 0.5), (3.0, 1.0), (3.0, 1.5), (5.0, 0.5), (5.0, 1.0), (5.0, 1.5)]
@@ -116,7 +134,7 @@ def main() -> None:
             sigma, ridge = matrix_spread(vol, t)["sigma"], ridges(vol)
             for k, delta in variants:
                 field, n = tube_field(vol, t, sigma, ridge, k, delta)
-                v, f = F.stage_meshes(field, t, sp, mp)["decimated"]
+                v, f = _stages(field, vol if a.judge_original else None, t, sp, mp)["decimated"]
                 r = F.compare_surfaces(v + shift, f, tv, tf, SPINES["pixel_size_um"] / 1000.0)
                 m, tm = r["mesh_to_truth"], r["truth_to_mesh"]
                 print(f"| {half} | {k:g} | {delta:g} | {n} | {m['mean_px']:.2f} | {m['p95_px']:.2f} | "
