@@ -58,7 +58,10 @@ from grindstack.register.pass2 import PNG_ATTRIBUTES
 
 # (step name, function name in the register module, parent step or None)
 STEPS = [
-    ("decode (read_slice, both passes)", "read_slice", None),
+    ("phase 1: datum (register_datum)", "register_datum", None),
+    ("pass 1 per slice (_fit_slice)", "_fit_slice", None),
+    ("  decode for the fit (read_slice_view)", "read_slice_view", "fit"),
+    ("decode (read_slice: the datum, pass 2)", "read_slice", None),
     ("block_mask", "block_mask", None),
     ("fiducial fit (fit_fiducial_edges)", "fit_fiducial_edges", None),
     ("  fit: coarse lines (RANSAC)", "_coarse_line", "fit"),
@@ -70,7 +73,11 @@ STEPS = [
     ("  warp (warp_slice)", "warp_slice", "pass2"),
     ("  PNG encode + write (write_image)", "write_image", "pass2"),
     ("  digest (hash of the photo)", "hashlib.sha1", "pass2"),
+    ("  grey average-down of the slice (_block_mean_f32)", "_block_mean_f32", "pass2"),
+    ("phase 3: plan (register_plan)", "register_plan", None),
     ("crop (footprints, auto crop, checks)", "_automatic_crop", None),
+    ("phase 5: finish (register_finish)", "register_finish", None),
+    ("  continuity (stack_continuity)", "stack_continuity", "finish"),
     ("reports (table, drift/residual plots)", "_write_reports", None),
 ]
 

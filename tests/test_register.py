@@ -29,6 +29,7 @@ from grindstack.register.fiducial import (
     FiducialFit,
     _edge_line,
     _edge_lines,
+    _ransac_line_inliers,
     _robust_edge_fit,
     _subpixel_edge_positions,
     corner_fit_score,
@@ -223,6 +224,38 @@ def test_block_mask_helpers_are_the_ndimage_operations():
             m = ndi.binary_dilation(m, iterations=2)
         assert np.array_equal(_open_cross(m), ndi.binary_opening(m, iterations=1))
         assert np.array_equal(_fill_holes(m), ndi.binary_fill_holes(m))
+
+
+def test_ransac_line_inliers_are_skimage_ransac():
+    """The coarse lines' RANSAC is skimage's, sample for sample: the same inliers on quantised
+    block outlines (clean, sloped, level with every point on the line, and with outliers)."""
+    from skimage.measure import LineModelND, ransac
+
+    rng = np.random.default_rng(3)
+    for k in range(400):
+        n = int(rng.integers(8, 260))
+        t = (np.arange(n) + 0.5) * 4 - 0.5
+        slope = 0.0 if k % 4 == 0 else rng.normal(0, 0.03)
+        pos = np.floor((100 + slope * t) / 4) * 4 - 0.5 if k % 2 else 100 + slope * t + rng.normal(0, 1, n)
+        pos = np.where(rng.random(n) < rng.uniform(0, 0.5), pos + rng.uniform(-150, 150, n), pos)
+        pts = np.column_stack([t, pos])
+        for seed in (0, k):
+            _, want = ransac(pts, LineModelND, min_samples=2, residual_threshold=3.0, max_trials=200,
+                             stop_probability=0.9999, rng=np.random.default_rng(seed))
+            got = _ransac_line_inliers(pts, 3.0, 200, 0.9999, seed)
+            assert np.array_equal(got, np.zeros(n, bool) if want is None else want), (k, seed)
+
+
+def test_read_slice_view_has_the_pixels_of_read_slice(tmp_path):
+    rng = np.random.default_rng(4)
+    for w in (1000, 37):  # rows padded to 4 bytes or not
+        img = rng.integers(0, 256, (23, w, 3), dtype=np.uint8)
+        path = tmp_path / f"p{w}.bmp"
+        io.write_image(path, img)
+        s = io.SliceFile(path, 0)
+        view = io.read_slice_view(s)
+        assert view.shape == img.shape and np.array_equal(view, io.read_slice(s)) and np.array_equal(view, img)
+        assert not view.flags.writeable
 
 
 # ----------------------------------------------------------------------------- the stack

@@ -36,6 +36,7 @@ from grindstack.io.images import (
     image_info,
     read_image,
     read_slice,
+    read_slice_view,
     set_max_image_mpx,
 )
 from grindstack.io.mp4 import Mp4Writer
@@ -81,6 +82,7 @@ __all__ = [
     "json_default",
     "read_image",
     "read_slice",
+    "read_slice_view",
     "read_volume_display",
     "read_volume_tiff",
     "registered_stack",

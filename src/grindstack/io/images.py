@@ -341,5 +341,22 @@ def read_image_oiio(path: Path, page: int = 0, keep_alpha: bool = False) -> np.n
     return orient(arr, _orientation_of(spec))
 
 
+def read_slice_view(s: SliceFile) -> np.ndarray:
+    """The photo of slice ``s`` with the values of :func:`read_slice`, but for a plain 24-bit
+    BMP a read-only view of the file's bytes (rows and channels in file order, behind
+    negative strides) instead of a copy: for readers that use part of the pixels (the
+    fiducial fit reads an average-down and two strips), which then skip the copy of every
+    pixel into RGB order (~1.5 ms a 1000x800 photo). Anything else: :func:`read_slice`."""
+    if s.page == 0 and Path(s.path).suffix.lower() == ".bmp" and Path(s.path).is_file():
+        try:
+            rows = _bmp_rgb24_rows(np.fromfile(s.path, np.uint8))
+        except OSError:
+            rows = None
+        if rows is not None:
+            rows.flags.writeable = False
+            return rows[:, :, ::-1]
+    return read_slice(s)
+
+
 def read_slice(s: SliceFile) -> np.ndarray:
     return read_image(s.path, s.page)

@@ -34,10 +34,24 @@ def neighbour_shift_px(prev_small: np.ndarray, small: np.ndarray, factor: int = 
     factor : int
         Their average-down factor (the shift is returned in full-res px).
     """
-    a, b = _normalise(prev_small), _normalise(small)
-    if a.std() < 1e-3 or b.std() < 1e-3:
+    return shift_of_spectra(shift_spectrum(prev_small), shift_spectrum(small), factor)
+
+
+def shift_spectrum(small: np.ndarray) -> tuple[np.ndarray, bool, np.ndarray | None]:
+    """What :func:`neighbour_shift_px` and the neighbour correlation need of one average-down,
+    computed once per slice where a stack is walked: the normalised average-down, whether it
+    is featureless (standard deviation below 1e-3), and its ``rfft2`` (None if featureless)."""
+    a = _normalise(small)
+    flat = bool(a.std() < 1e-3)
+    return a, flat, None if flat else np.fft.rfft2(a)
+
+
+def shift_of_spectra(prev: tuple, this: tuple, factor: int = SHIFT_FACTOR) -> np.ndarray:
+    """:func:`neighbour_shift_px` from the two slices' :func:`shift_spectrum`."""
+    (a, a_flat, fa), (_, b_flat, fb) = prev, this
+    if a_flat or b_flat:
         return np.array([np.nan, np.nan])
-    f = np.fft.rfft2(a) * np.conj(np.fft.rfft2(b))
+    f = fa * np.conj(fb)
     f /= np.abs(f) + 1e-9
     r = np.fft.irfft2(f, s=a.shape)
     iy, ix = np.unravel_index(int(np.argmax(r)), r.shape)

@@ -9,11 +9,11 @@ angles where they are on the datum photo."""
 from __future__ import annotations
 
 import math
+import threading
 from dataclasses import dataclass
 
 import numpy as np
 from scipy import ndimage as ndi
-from skimage.measure import LineModelND, ransac
 
 from grindstack.geometry import Rigid
 from grindstack.imaging import channel_mean
@@ -113,6 +113,65 @@ def _coarse_boundary(mask: np.ndarray, side: str, factor: int):
     return t, pos.astype(float), valid, has
 
 
+def _ransac_trials(n_inliers: int, n_points: int, probability: float) -> float:
+    """RANSAC's trial count once the best line has ``n_inliers`` of ``n_points``
+    (``skimage.measure.fit._dynamic_max_trials`` for two-point samples)."""
+    eps = float(np.spacing(1))
+    nom = min(max(1 - probability, eps), 1 - eps)  # np.clip's values, without its overhead
+    denom = min(max(1 - (n_inliers / n_points) ** 2, eps), 1 - eps)
+    return np.ceil(np.log(nom) / np.log(denom))
+
+
+_PICKS: dict[tuple[int, int], tuple[np.random.Generator, list[np.ndarray]]] = {}
+_PICKS_LOCK = threading.Lock()
+
+
+def _ransac_pick(n: int, seed: int, k: int) -> np.ndarray:
+    """The ``k``-th (from 0) of the draws ``rng.choice(n, 2, replace=False)`` of
+    ``rng = np.random.default_rng(seed)``: RANSAC's samples depend only on the point count
+    and the seed, so they are drawn once per process (a draw takes ~40 us, the rest of a
+    trial less) and kept."""
+    with _PICKS_LOCK:
+        rng, picks = _PICKS.setdefault((n, seed), (np.random.default_rng(seed), []))
+        while len(picks) <= k:
+            picks.append(rng.choice(n, 2, replace=False))
+        return picks[k]
+
+
+def _ransac_line_inliers(pts: np.ndarray, threshold: float, max_trials: int, probability: float,
+                         seed: int) -> np.ndarray:
+    """The inliers of the best RANSAC line through ``pts`` (``(n, 2)``, n >= 2): exactly
+    ``skimage.measure.ransac(pts, LineModelND, min_samples=2, residual_threshold=threshold,
+    max_trials=max_trials, stop_probability=probability, rng=seed)[1]`` (the same random
+    samples, :func:`_ransac_pick`, line estimates, residuals, choice of the best line and
+    stop), without drawing the samples anew for every line nor the per-trial overhead of its
+    model objects (the coarse lines took 5 ms of a photo's fit, now ~1 ms).
+    ``tests/test_register.py`` checks the identity."""
+    n = len(pts)
+    best_num, best_sum, best = 0, np.inf, np.zeros(n, bool)
+    trials = 0
+    while trials < max_trials:
+        sample = pts[_ransac_pick(n, seed, trials)]
+        trials += 1
+        origin = sample.mean(axis=0)
+        d = sample - origin
+        direction = d[1] - d[0]
+        norm = np.linalg.norm(direction)
+        if norm != 0:
+            direction /= norm
+        r = pts - origin
+        residuals = np.abs(np.linalg.norm(r - (r @ direction)[..., np.newaxis] * direction, axis=1))
+        inliers = residuals < threshold
+        rsum = residuals.dot(residuals)
+        count = np.count_nonzero(inliers)
+        if count > best_num or (count == best_num and rsum < best_sum):
+            best_num, best_sum, best = count, rsum, inliers
+            max_trials = min(max_trials, _ransac_trials(best_num, n, probability))
+            if best_sum <= 0:  # skimage's stop_residuals_sum=0: every point on the line
+                break
+    return best
+
+
 def _coarse_line(mask: np.ndarray, side: str, factor: int, rng_seed: int = 0):
     """RANSAC line through the coarse boundary. Returns (a, b, inlier mask over lines,
     score) with ``pos = a + b t``; ``None`` when there are too few points."""
@@ -121,11 +180,8 @@ def _coarse_line(mask: np.ndarray, side: str, factor: int, rng_seed: int = 0):
     if idx.size < 8 or has.sum() == 0:
         return None
     pts = np.column_stack([t[idx], pos[idx]])
-    model, inl = ransac(
-        pts, LineModelND, min_samples=2, residual_threshold=0.75 * factor, max_trials=200,
-        stop_probability=RANSAC_STOP_PROBABILITY, rng=np.random.default_rng(rng_seed),
-    )
-    if model is None or inl is None or inl.sum() < 6:
+    inl = _ransac_line_inliers(pts, 0.75 * factor, 200, RANSAC_STOP_PROBABILITY, rng_seed)
+    if inl.sum() < 6:
         return None
     ti, pi = pts[inl, 0], pts[inl, 1]
     b, a = np.polyfit(ti, pi, 1)

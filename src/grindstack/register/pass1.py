@@ -136,8 +136,10 @@ def register_datum(slices: list[SliceFile], *, params: RegisterParams, correctio
 
 def _fit_slice(stack: _Stack, corner: str, i: int):
     """Slice ``i``'s fiducial fit at ``corner`` (None and why where the edges are not
-    found) and its coarse block mask: ``(i, fit, mask, error)``."""
-    g = stack.read(i)
+    found) and its coarse block mask: ``(i, fit, mask, error)``. The fit reads an
+    average-down and two strips of the photo: it takes the photo as a view of the file
+    where it can (:func:`read_slice_view`), without the copy of every pixel."""
+    g = stack.read(i, view=True)
     m = block_mask(g, COARSE_FACTOR)
     try:
         return i, fit_fiducial_edges(g, corner, mask=m), m, None

@@ -24,11 +24,12 @@ from grindstack.qc import gate as qc_gate
 from grindstack.register.checks import (
     SHIFT_FACTOR,
     jump_deviation_px,
-    neighbour_shift_px,
     registration_checks,
+    shift_of_spectra,
+    shift_spectrum,
 )
 from grindstack.register.helpers import _blas_single_threaded, _block_mean_f32
-from grindstack.register.intensity import _normalise, outside_search_range
+from grindstack.register.intensity import outside_search_range
 from grindstack.register.reports import _transform_rows
 from grindstack.register.stack import _plan_parts, _rigid_of, _Stack, _stack_of, load_warp
 from grindstack.register.warp import warp_slice
@@ -122,8 +123,13 @@ def neighbour_correlation(prev_small: np.ndarray, small: np.ndarray) -> float:
     """The Pearson correlation of two registered neighbours' grey average-downs (NaN for a
     featureless pair): near 1 for neighbours that show the same rock in the same place,
     near 0 for a slice turned or moved against its neighbour."""
-    a, b = _normalise(prev_small), _normalise(small)
-    if a.std() < 1e-3 or b.std() < 1e-3:
+    return _correlation_of_spectra(shift_spectrum(prev_small), shift_spectrum(small))
+
+
+def _correlation_of_spectra(prev: tuple, this: tuple) -> float:
+    """:func:`neighbour_correlation` from the two slices' :func:`shift_spectrum`."""
+    (a, a_flat, _), (b, b_flat, _) = prev, this
+    if a_flat or b_flat:
         return float("nan")
     return float(np.mean(a * b))
 
@@ -151,14 +157,17 @@ def stack_continuity(names: list[str], active: list[int], written) -> tuple[list
         last slice has no average-down); per active slice the correlation with the previous
         kept slice (NaN for the first, and where there are no average-downs).
     """
-    steps, seen, duplicates, corr, prev = [], {}, [], [], None
+    steps, seen, duplicates, corr, prev, spectrum = [], {}, [], [], None, None
     for i, (digest, small) in zip(active, written, strict=True):
         if digest in seen:
             duplicates.append((names[i], names[seen[digest]]))
         seen.setdefault(digest, i)
         ok = prev is not None and small is not None
-        steps.append(neighbour_shift_px(prev, small) if ok else np.zeros(2))
-        corr.append(neighbour_correlation(prev, small) if ok else float("nan"))
+        # each slice's spectrum once (it serves as "this" and then as "prev"): the same values
+        # as neighbour_shift_px and neighbour_correlation of the pair
+        prev_spectrum, spectrum = spectrum, shift_spectrum(small) if small is not None else None
+        steps.append(shift_of_spectra(prev_spectrum, spectrum) if ok else np.zeros(2))
+        corr.append(_correlation_of_spectra(prev_spectrum, spectrum) if ok else float("nan"))
         prev = small
     dev = jump_deviation_px(np.array(steps)) if steps and prev is not None else np.zeros(len(active))
     return duplicates, dev, np.array(corr, float)

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from grindstack.geometry import Rigid
-from grindstack.io import InputError, SliceFile, atomic_path, json_default, read_slice
+from grindstack.io import InputError, SliceFile, atomic_path, json_default, read_slice, read_slice_view
 from grindstack.params import Correction, RegisterParams
 from grindstack.register.fiducial import CORNERS, EdgeLine, FiducialFit
 from grindstack.register.helpers import image_centre
@@ -40,9 +40,11 @@ class _Stack:
     def centre(self) -> tuple[float, float]:
         return image_centre(self.shape)
 
-    def read(self, i: int) -> np.ndarray:
-        """Read the photo of slice ``i``, which must have the datum photo's size."""
-        img = read_slice(self.slices[i])
+    def read(self, i: int, view: bool = False) -> np.ndarray:
+        """Read the photo of slice ``i``, which must have the datum photo's size (``view``:
+        possibly a read-only view of the file's bytes, :func:`read_slice_view`, for readers
+        of part of the pixels)."""
+        img = (read_slice_view if view else read_slice)(self.slices[i])
         shape = self.shape
         if img.shape != shape:
             raise InputError(f"{self.slices[i].path}: size {img.shape[1]}x{img.shape[0]}x{img.shape[2]} differs "
