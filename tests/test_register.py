@@ -668,6 +668,12 @@ def test_stack_continuity_names_copies_and_the_slice_off_course():
     # no average-downs (slices too small): no deviations, all zero, no correlation
     dups, dev, corr = stack_continuity(names[:3], [0, 1, 2], [("x", None), ("y", None), ("x", None)])
     assert dups == [("s2", "s0")] and np.array_equal(dev, np.zeros(3)) and np.isnan(corr).all()
+    # the digests only propose copies where a pixel comparison is given: a CRC-32 collision
+    # of different photos names no copy, and a later copy of the second one is still found
+    pixels = {0: 1, 1: 2, 2: 2}
+    dups, _, _ = stack_continuity(names[:3], [0, 1, 2], [("x", None)] * 3,
+                                  same=lambda i, j: pixels[i] == pixels[j])
+    assert dups == [("s2", "s1")]
 
 
 def test_continuity_breaks_name_the_outlier_and_the_far_side_of_a_break():

@@ -124,50 +124,66 @@ def _ransac_trials(n_inliers: int, n_points: int, probability: float) -> float:
 
 _PICKS: dict[tuple[int, int], tuple[np.random.Generator, list[np.ndarray]]] = {}
 _PICKS_LOCK = threading.Lock()
+_RANSAC_BATCH = 16  # trials evaluated at once (the coarse lines mostly stop after 5-10)
 
 
-def _ransac_pick(n: int, seed: int, k: int) -> np.ndarray:
-    """The ``k``-th (from 0) of the draws ``rng.choice(n, 2, replace=False)`` of
-    ``rng = np.random.default_rng(seed)``: RANSAC's samples depend only on the point count
-    and the seed, so they are drawn once per process (a draw takes ~40 us, the rest of a
-    trial less) and kept."""
+def _ransac_picks(n: int, seed: int, start: int, stop: int) -> np.ndarray:
+    """Draws ``start`` to ``stop`` (from 0) of ``rng.choice(n, 2, replace=False)`` with
+    ``rng = np.random.default_rng(seed)``, as a ``(stop - start, 2)`` array: RANSAC's samples
+    depend only on the point count and the seed, so they are drawn once per process (a draw
+    takes ~40 us, more than the rest of a trial) and kept."""
     with _PICKS_LOCK:
         rng, picks = _PICKS.setdefault((n, seed), (np.random.default_rng(seed), []))
-        while len(picks) <= k:
+        while len(picks) < stop:
             picks.append(rng.choice(n, 2, replace=False))
-        return picks[k]
+        return np.array(picks[start:stop])
+
+
+def _ransac_batch(pts: np.ndarray, picks: np.ndarray, threshold: float):
+    """The lines through the point pairs ``picks`` (``LineModelND`` of two points: origin the
+    mean, direction the unit difference) and, per line, the inliers (distance below
+    ``threshold``), their count and the sum of squared distances of all points."""
+    sample = pts[picks]  # (trials, 2 points, 2)
+    origin = (sample[:, 0] + sample[:, 1]) / 2
+    direction = (sample[:, 1] - origin) - (sample[:, 0] - origin)
+    norm = np.sqrt(direction[:, 0] * direction[:, 0] + direction[:, 1] * direction[:, 1])
+    direction /= np.where(norm != 0, norm, 1.0)[:, None]
+    r = pts[None] - origin[:, None]
+    along = r[..., 0] * direction[:, None, 0] + r[..., 1] * direction[:, None, 1]
+    off = r - along[..., None] * direction[:, None]
+    residuals = np.sqrt(off[..., 0] * off[..., 0] + off[..., 1] * off[..., 1])
+    inliers = residuals < threshold
+    return inliers, np.count_nonzero(inliers, axis=1), np.einsum("ij,ij->i", residuals, residuals)
 
 
 def _ransac_line_inliers(pts: np.ndarray, threshold: float, max_trials: int, probability: float,
                          seed: int) -> np.ndarray:
-    """The inliers of the best RANSAC line through ``pts`` (``(n, 2)``, n >= 2): exactly
+    """The inliers of the best RANSAC line through ``pts`` (``(n, 2)``, n >= 2), as
     ``skimage.measure.ransac(pts, LineModelND, min_samples=2, residual_threshold=threshold,
     max_trials=max_trials, stop_probability=probability, rng=seed)[1]`` (the same random
-    samples, :func:`_ransac_pick`, line estimates, residuals, choice of the best line and
-    stop), without drawing the samples anew for every line nor the per-trial overhead of its
-    model objects (the coarse lines took 5 ms of a photo's fit, now ~1 ms).
-    ``tests/test_register.py`` checks the identity."""
+    samples, :func:`_ransac_picks`, the same choice of the best line, ties to the smaller sum
+    of squared distances, and the same stop), with the trials evaluated in batches
+    (:func:`_ransac_batch`) instead of one model object each: the coarse lines took 5 ms of
+    a photo's fit, now ~1 ms. The distances are the same expressions, evaluated without
+    BLAS, so a line may differ from skimage's in the last bit: a point exactly at the
+    threshold, or a tie between two lines, could then come out otherwise; it never did
+    (``tests/test_register.py`` compares them on quantised outlines with outliers, and the
+    registration benchmark's outputs are the same bytes)."""
     n = len(pts)
     best_num, best_sum, best = 0, np.inf, np.zeros(n, bool)
     trials = 0
     while trials < max_trials:
-        sample = pts[_ransac_pick(n, seed, trials)]
-        trials += 1
-        origin = sample.mean(axis=0)
-        d = sample - origin
-        direction = d[1] - d[0]
-        norm = np.linalg.norm(direction)
-        if norm != 0:
-            direction /= norm
-        r = pts - origin
-        residuals = np.abs(np.linalg.norm(r - (r @ direction)[..., np.newaxis] * direction, axis=1))
-        inliers = residuals < threshold
-        rsum = residuals.dot(residuals)
-        count = np.count_nonzero(inliers)
-        if count > best_num or (count == best_num and rsum < best_sum):
-            best_num, best_sum, best = count, rsum, inliers
-            max_trials = min(max_trials, _ransac_trials(best_num, n, probability))
-            if best_sum <= 0:  # skimage's stop_residuals_sum=0: every point on the line
+        stop = int(min(max_trials, trials + _RANSAC_BATCH))
+        inliers, counts, sums = _ransac_batch(pts, _ransac_picks(n, seed, trials, stop), threshold)
+        for k in range(stop - trials):
+            trials += 1
+            count, rsum = int(counts[k]), float(sums[k])
+            if count > best_num or (count == best_num and rsum < best_sum):
+                best_num, best_sum, best = count, rsum, inliers[k]
+                max_trials = min(max_trials, _ransac_trials(best_num, n, probability))
+                if best_sum <= 0:  # skimage's stop_residuals_sum=0: every point on the line
+                    return best
+            if trials >= max_trials:
                 break
     return best
 

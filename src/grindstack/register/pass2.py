@@ -6,10 +6,10 @@ as a PNG, with its digest and grey average-down) and phase 5, checks and records
 from __future__ import annotations
 
 import functools
-import hashlib
 import logging
 import os
 import shutil
+import zlib
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -51,14 +51,15 @@ def _warp_and_write(stack: _Stack, final: dict[int, Rigid], box, slices_dir: Pat
     photo's digest and a grey average-down (``SHIFT_FACTOR``) of the registered slice
     (None when too small) for the neighbour shifts.
 
-    The digest (SHA-1 of the photo's pixels, hex) only finds photos that are exact copies of
-    another (:func:`stack_continuity`), which needs no collision resistance: SHA-1 (OpenSSL,
-    ~2 ms a 1000x800 colour photo) is 2.5x faster than BLAKE2b here."""
+    The digest (CRC-32 of the photo's pixels, 8 hex digits) only proposes photos that may be
+    exact copies of another; :func:`register_finish` compares the pixels of those
+    (:func:`stack_continuity`), so it needs neither collision resistance nor many bits:
+    zlib's CRC-32 takes ~0.4 ms a 1000x800 colour photo, SHA-1 (before) ~1.7 ms."""
     img = stack.read(i)
     out = warp_slice(img, final[i], box)
     write_image(slices_dir / f"{stack.names[i]}.png", out, attributes=PNG_ATTRIBUTES)
     small = _block_mean_f32(channel_mean(out), SHIFT_FACTOR) if min(out.shape[:2]) >= 8 * SHIFT_FACTOR else None
-    return hashlib.sha1(np.ascontiguousarray(img)).hexdigest(), small  # the pixels' buffer, not a copy
+    return f"{zlib.crc32(np.ascontiguousarray(img)):08x}", small  # the pixels' buffer, not a copy
 
 
 def _warp_document(inside: list[int], written: list, box, positions: range) -> dict[str, np.ndarray]:
@@ -134,8 +135,21 @@ def _correlation_of_spectra(prev: tuple, this: tuple) -> float:
     return float(np.mean(a * b))
 
 
-def stack_continuity(names: list[str], active: list[int], written) -> tuple[list[tuple[str, str]], np.ndarray,
-                                                                               np.ndarray]:
+def _copies(names: list[str], active: list[int], digests: list[str], same) -> list[tuple[str, str]]:
+    """``(copy, original)`` name pairs of the slices whose digests match an earlier one's
+    (and, given ``same(i, j)``, whose photos it finds the same), each copy named once with
+    the first slice it copies."""
+    found, earlier = [], {}
+    for i, d in zip(active, digests, strict=True):
+        match = next((j for j in earlier.get(d, []) if same is None or same(i, j)), None)
+        if match is not None:
+            found.append((names[i], names[match]))
+        earlier.setdefault(d, []).append(i)
+    return found
+
+
+def stack_continuity(names: list[str], active: list[int], written, same=None) -> tuple[list[tuple[str, str]],
+                                                                                      np.ndarray, np.ndarray]:
     """Photos that are exact copies, how far each registered slice lies off the stack's
     smooth course (px, :func:`jump_deviation_px`), and how well it correlates with the
     previous one (:func:`neighbour_correlation`).
@@ -149,6 +163,9 @@ def stack_continuity(names: list[str], active: list[int], written) -> tuple[list
     written : iterable of (str, ndarray or None)
         Per active slice, in order: the photo's digest and the registered slice's grey
         average-down (None when too small), as :func:`_warp_and_write` returns them.
+    same : callable, optional
+        ``same(i, j)``: whether the photos of slices ``i`` and ``j``, whose digests match, are
+        the same pixels (without it, matching digests name copies).
 
     Returns
     -------
@@ -157,11 +174,9 @@ def stack_continuity(names: list[str], active: list[int], written) -> tuple[list
         last slice has no average-down); per active slice the correlation with the previous
         kept slice (NaN for the first, and where there are no average-downs).
     """
-    steps, seen, duplicates, corr, prev, spectrum = [], {}, [], [], None, None
-    for i, (digest, small) in zip(active, written, strict=True):
-        if digest in seen:
-            duplicates.append((names[i], names[seen[digest]]))
-        seen.setdefault(digest, i)
+    steps, digests, corr, prev, spectrum = [], [], [], None, None
+    for digest, small in written:
+        digests.append(digest)
         ok = prev is not None and small is not None
         # each slice's spectrum once (it serves as "this" and then as "prev"): the same values
         # as neighbour_shift_px and neighbour_correlation of the pair
@@ -170,7 +185,7 @@ def stack_continuity(names: list[str], active: list[int], written) -> tuple[list
         corr.append(_correlation_of_spectra(prev_spectrum, spectrum) if ok else float("nan"))
         prev = small
     dev = jump_deviation_px(np.array(steps)) if steps and prev is not None else np.zeros(len(active))
-    return duplicates, dev, np.array(corr, float)
+    return _copies(names, active, digests, same), dev, np.array(corr, float)
 
 
 def _continuity_evidence(warp_docs, active: list[int]):
@@ -266,8 +281,9 @@ def _plan_checks(stack: _Stack, plan: dict, warp_docs, params: RegisterParams, f
     """The continuity over the whole stack (:func:`stack_continuity`) and the registration
     checks (:func:`registration_checks`): ``(checks, shifts)``."""
     final, residual, methods, manual = _plan_parts(plan)
-    duplicates, deviations, corr = stack_continuity(stack.names, stack.active,
-                                                    _continuity_evidence(warp_docs, stack.active))
+    duplicates, deviations, corr = stack_continuity(
+        stack.names, stack.active, _continuity_evidence(warp_docs, stack.active),
+        same=lambda i, j: np.array_equal(stack.read(i), stack.read(j)))  # the digests only propose copies
     shifts = dict(zip(stack.active, deviations.tolist(), strict=True))
     rows = _transform_rows(stack.names, stack.slices, final, residual, methods, manual, stack.dropped)
     checks = registration_checks(
