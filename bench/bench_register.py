@@ -44,6 +44,7 @@ import shutil
 import sys
 import time
 import types
+import zlib
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -72,7 +73,7 @@ STEPS = [
     ("pass 2 per slice (_warp_and_write)", "_warp_and_write", None),
     ("  warp (warp_slice)", "warp_slice", "pass2"),
     ("  PNG encode + write (write_image)", "write_image", "pass2"),
-    ("  digest (hash of the photo)", "hashlib.sha1", "pass2"),
+    ("  digest (hash of the photo: SHA-1, now CRC-32)", "hashlib.sha1", "pass2"),
     ("  grey average-down of the slice (_block_mean_f32)", "_block_mean_f32", "pass2"),
     ("phase 3: plan (register_plan)", "register_plan", None),
     ("crop (footprints, auto crop, checks)", "_automatic_crop", None),
@@ -140,9 +141,14 @@ class StepTimer:
                 # the digest's hash: SHA-1 now, BLAKE2b before (a --baseline-module may use it)
                 proxy.sha1 = self._wrap(label, hashlib.sha1)
                 proxy.blake2b = self._wrap(label, hashlib.blake2b)
+                # ... and zlib's CRC-32 (the digest since the registration fast round)
+                zproxy = types.SimpleNamespace(**{k: getattr(zlib, k) for k in dir(zlib) if not k.startswith("__")})
+                zproxy.crc32 = self._wrap(label, zlib.crc32)
                 for owner in owners(module):
                     if hasattr(owner, "hashlib"):
                         self._swap(owner, "hashlib", proxy)
+                    if hasattr(owner, "zlib"):
+                        self._swap(owner, "zlib", zproxy)
                 continue
             for owner in owners(module):
                 if hasattr(owner, name):
@@ -358,6 +364,11 @@ def main(argv=None):
         print(f"| (d) floor: decode + write the cropped PNG, no fit, no warp ({what}) | {r['wall']:.2f} | "
               f"{n / r['wall']:.1f} | {t_read['current'] / r['wall']:.3f} (CPU {c_read / r['cpu']:.3f}) | "
               f"{r['cpu'] / n * 1e3:.2f} | {r['cpu'] / r['wall']:.2f} | | | |")
+    print("\nratio to the floor (the floor's time / the registration's; issue #31 asks >= 0.25 in wall and CPU):")
+    for name, r in results.items():
+        print(f"  {name}: " + ", ".join(
+            f"{what}: wall {floor[d]['wall'] / r['wall']:.3f}, CPU {floor[d]['cpu'] / r['cpu']:.3f}"
+            for d, what in ((1, "one-decode floor"), (2, "two-decode floor"))))
     if args.pystackreg:
         t = time.perf_counter()
         e = errors(run_pystackreg(slices, centre), truth, box)
