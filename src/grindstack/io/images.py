@@ -5,6 +5,7 @@ decompression bomb before decoding it.
 
 from __future__ import annotations
 
+import mmap
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -343,17 +344,19 @@ def read_image_oiio(path: Path, page: int = 0, keep_alpha: bool = False) -> np.n
 
 def read_slice_view(s: SliceFile) -> np.ndarray:
     """The photo of slice ``s`` with the values of :func:`read_slice`, but for a plain 24-bit
-    BMP a read-only view of the file's bytes (rows and channels in file order, behind
-    negative strides) instead of a copy: for readers that use part of the pixels (the
-    fiducial fit reads an average-down and two strips), which then skip the copy of every
-    pixel into RGB order (~1.5 ms a 1000x800 photo). Anything else: :func:`read_slice`."""
+    BMP a read-only view of the file, memory-mapped (rows and channels in file order, behind
+    negative strides), instead of a copy: for readers that use part of the pixels (the
+    fiducial fit reads an average-down and two strips), which then skip reading the file
+    into memory and copying every pixel into RGB order (~2 ms a 1000x800 photo). The file
+    must not change while the view is in use. Anything else: :func:`read_slice`."""
     if s.page == 0 and Path(s.path).suffix.lower() == ".bmp" and Path(s.path).is_file():
         try:
-            rows = _bmp_rgb24_rows(np.fromfile(s.path, np.uint8))
-        except OSError:
+            with open(s.path, "rb") as fh:
+                mapped = mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ)  # outlives the file object
+            rows = _bmp_rgb24_rows(np.frombuffer(mapped, np.uint8))  # read-only, as the map
+        except (OSError, ValueError):  # unreadable, or empty (nothing to map)
             rows = None
         if rows is not None:
-            rows.flags.writeable = False
             return rows[:, :, ::-1]
     return read_slice(s)
 
