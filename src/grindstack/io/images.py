@@ -5,6 +5,7 @@ decompression bomb before decoding it.
 
 from __future__ import annotations
 
+import mmap
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -339,6 +340,25 @@ def read_image_oiio(path: Path, page: int = 0, keep_alpha: bool = False) -> np.n
     if arr.shape[2] in (2, 4) and not keep_alpha:  # grey+alpha, RGBA: drop alpha
         arr = arr[:, :, : arr.shape[2] - 1]
     return orient(arr, _orientation_of(spec))
+
+
+def read_slice_view(s: SliceFile) -> np.ndarray:
+    """The photo of slice ``s`` with the values of :func:`read_slice`, but for a plain 24-bit
+    BMP a read-only view of the file, memory-mapped (rows and channels in file order, behind
+    negative strides), instead of a copy: for readers that use part of the pixels (the
+    fiducial fit reads an average-down and two strips), which then skip reading the file
+    into memory and copying every pixel into RGB order (~2 ms a 1000x800 photo). The file
+    must not change while the view is in use. Anything else: :func:`read_slice`."""
+    if s.page == 0 and Path(s.path).suffix.lower() == ".bmp" and Path(s.path).is_file():
+        try:
+            with open(s.path, "rb") as fh:
+                mapped = mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ)  # outlives the file object
+            rows = _bmp_rgb24_rows(np.frombuffer(mapped, np.uint8))  # read-only, as the map
+        except (OSError, ValueError):  # unreadable, or empty (nothing to map)
+            rows = None
+        if rows is not None:
+            return rows[:, :, ::-1]
+    return read_slice(s)
 
 
 def read_slice(s: SliceFile) -> np.ndarray:

@@ -9,11 +9,11 @@ angles where they are on the datum photo."""
 from __future__ import annotations
 
 import math
+import threading
 from dataclasses import dataclass
 
 import numpy as np
 from scipy import ndimage as ndi
-from skimage.measure import LineModelND, ransac
 
 from grindstack.geometry import Rigid
 from grindstack.imaging import channel_mean
@@ -113,6 +113,81 @@ def _coarse_boundary(mask: np.ndarray, side: str, factor: int):
     return t, pos.astype(float), valid, has
 
 
+def _ransac_trials(n_inliers: int, n_points: int, probability: float) -> float:
+    """RANSAC's trial count once the best line has ``n_inliers`` of ``n_points``
+    (``skimage.measure.fit._dynamic_max_trials`` for two-point samples)."""
+    eps = float(np.spacing(1))
+    nom = min(max(1 - probability, eps), 1 - eps)  # np.clip's values, without its overhead
+    denom = min(max(1 - (n_inliers / n_points) ** 2, eps), 1 - eps)
+    return np.ceil(np.log(nom) / np.log(denom))
+
+
+_PICKS: dict[tuple[int, int], tuple[np.random.Generator, list[np.ndarray]]] = {}
+_PICKS_LOCK = threading.Lock()
+_RANSAC_BATCH = 16  # trials evaluated at once (the coarse lines mostly stop after 5-10)
+
+
+def _ransac_picks(n: int, seed: int, start: int, stop: int) -> np.ndarray:
+    """Draws ``start`` to ``stop`` (from 0) of ``rng.choice(n, 2, replace=False)`` with
+    ``rng = np.random.default_rng(seed)``, as a ``(stop - start, 2)`` array: RANSAC's samples
+    depend only on the point count and the seed, so they are drawn once per process (a draw
+    takes ~40 us, more than the rest of a trial) and kept."""
+    with _PICKS_LOCK:
+        rng, picks = _PICKS.setdefault((n, seed), (np.random.default_rng(seed), []))
+        while len(picks) < stop:
+            picks.append(rng.choice(n, 2, replace=False))
+        return np.array(picks[start:stop])
+
+
+def _ransac_batch(pts: np.ndarray, picks: np.ndarray, threshold: float):
+    """The lines through the point pairs ``picks`` (``LineModelND`` of two points: origin the
+    mean, direction the unit difference) and, per line, the inliers (distance below
+    ``threshold``), their count and the sum of squared distances of all points."""
+    sample = pts[picks]  # (trials, 2 points, 2)
+    origin = (sample[:, 0] + sample[:, 1]) / 2
+    direction = (sample[:, 1] - origin) - (sample[:, 0] - origin)
+    norm = np.sqrt(direction[:, 0] * direction[:, 0] + direction[:, 1] * direction[:, 1])
+    direction /= np.where(norm != 0, norm, 1.0)[:, None]
+    r = pts[None] - origin[:, None]
+    along = r[..., 0] * direction[:, None, 0] + r[..., 1] * direction[:, None, 1]
+    off = r - along[..., None] * direction[:, None]
+    residuals = np.sqrt(off[..., 0] * off[..., 0] + off[..., 1] * off[..., 1])
+    inliers = residuals < threshold
+    return inliers, np.count_nonzero(inliers, axis=1), np.einsum("ij,ij->i", residuals, residuals)
+
+
+def _ransac_line_inliers(pts: np.ndarray, threshold: float, max_trials: int, probability: float,
+                         seed: int) -> np.ndarray:
+    """The inliers of the best RANSAC line through ``pts`` (``(n, 2)``, n >= 2), as
+    ``skimage.measure.ransac(pts, LineModelND, min_samples=2, residual_threshold=threshold,
+    max_trials=max_trials, stop_probability=probability, rng=seed)[1]`` (the same random
+    samples, :func:`_ransac_picks`, the same choice of the best line, ties to the smaller sum
+    of squared distances, and the same stop), with the trials evaluated in batches
+    (:func:`_ransac_batch`) instead of one model object each: the coarse lines took 5 ms of
+    a photo's fit, now ~1 ms. The distances are the same expressions, evaluated without
+    BLAS, so a line may differ from skimage's in the last bit: a point exactly at the
+    threshold, or a tie between two lines, could then come out otherwise; it never did
+    (``tests/test_register.py`` compares them on quantised outlines with outliers, and the
+    registration benchmark's outputs are the same bytes)."""
+    n = len(pts)
+    best_num, best_sum, best = 0, np.inf, np.zeros(n, bool)
+    trials = 0
+    while trials < max_trials:
+        stop = int(min(max_trials, trials + _RANSAC_BATCH))
+        inliers, counts, sums = _ransac_batch(pts, _ransac_picks(n, seed, trials, stop), threshold)
+        for k in range(stop - trials):
+            trials += 1
+            count, rsum = int(counts[k]), float(sums[k])
+            if count > best_num or (count == best_num and rsum < best_sum):
+                best_num, best_sum, best = count, rsum, inliers[k]
+                max_trials = min(max_trials, _ransac_trials(best_num, n, probability))
+                if best_sum <= 0:  # skimage's stop_residuals_sum=0: every point on the line
+                    return best
+            if trials >= max_trials:
+                break
+    return best
+
+
 def _coarse_line(mask: np.ndarray, side: str, factor: int, rng_seed: int = 0):
     """RANSAC line through the coarse boundary. Returns (a, b, inlier mask over lines,
     score) with ``pos = a + b t``; ``None`` when there are too few points."""
@@ -121,11 +196,8 @@ def _coarse_line(mask: np.ndarray, side: str, factor: int, rng_seed: int = 0):
     if idx.size < 8 or has.sum() == 0:
         return None
     pts = np.column_stack([t[idx], pos[idx]])
-    model, inl = ransac(
-        pts, LineModelND, min_samples=2, residual_threshold=0.75 * factor, max_trials=200,
-        stop_probability=RANSAC_STOP_PROBABILITY, rng=np.random.default_rng(rng_seed),
-    )
-    if model is None or inl is None or inl.sum() < 6:
+    inl = _ransac_line_inliers(pts, 0.75 * factor, 200, RANSAC_STOP_PROBABILITY, rng_seed)
+    if inl.sum() < 6:
         return None
     ti, pi = pts[inl, 0], pts[inl, 1]
     b, a = np.polyfit(ti, pi, 1)
