@@ -19,10 +19,14 @@ Per pixel of the registered colour slice, every channel (0..1):
 
 Classifier (:func:`train_classifier`)
 -------------------------------------
-scikit-learn's ``RandomForestClassifier`` (60 trees, leaves of at least 2 samples) with
-balanced class weights (strokes hold more matrix than fossil; unbalanced, the 0.5 surface
-shrinks), seeded, on at most ``samples_per_class`` pixels per class drawn evenly from the
-stroked slices. Chosen over ``HistGradientBoostingClassifier`` (60 iterations) by a measured
+scikit-learn's ``RandomForestClassifier`` (60 trees, leaves of at least 2 samples), seeded,
+on at most ``samples_per_class`` pixels per class drawn evenly from the stroked slices, with
+unweighted classes: the strokes' own class shares are the prior. Balanced class weights
+(each class weighted by the inverse of its share) were measured worse on the artefact
+scenario (``bench/bench_segment.py``, strokes as README "Fossil from matrix" asks for: red
+hugging the outline and on the matrix, green along thin parts): they weight the few fossil
+pixels ~16-fold, so matrix texture, grains and the ring just outside the outline reach 0.5
+(mesh -> truth 1.41 / 1.93 px against 0.60 / 0.79 px unweighted on seeds 7 / 11). Chosen over ``HistGradientBoostingClassifier`` (60 iterations) by a measured
 comparison on the halo phantom of ``tests/test_segment.py`` (2 shared cores): accuracy on an
 unstroked slice 0.95 (forest) against 0.98 (boosting), but fitting 0.75 s against 2.7 s and
 predicting 442,368 pixels of 150 features 3.3 s against 31 s: prediction runs over every pixel
@@ -186,17 +190,17 @@ def training_samples(labels: dict[int, np.ndarray], feats: Callable[[int], Slice
 
 def make_classifier(kind: str = "rf", *, seed: int = _SEGMENT.seed, threads: int = 1,
                     trees: int = _SEGMENT.trees):
-    """A fresh, seeded classifier with balanced class weights: ``rf``
-    (RandomForestClassifier, the default) or ``hgb`` (HistGradientBoostingClassifier)."""
+    """A fresh, seeded classifier with unweighted classes (the module docstring says why):
+    ``rf`` (RandomForestClassifier, the default) or ``hgb`` (HistGradientBoostingClassifier)."""
     # imported here: scikit-learn's ensembles take ~1.5 s to import, which every volume slab job
     # (the volume stage imports this module) would pay, though only trained specimens use them
     from sklearn.ensemble import HistGradientBoostingClassifier, RandomForestClassifier
 
     if kind == "rf":
-        return RandomForestClassifier(n_estimators=int(trees), min_samples_leaf=2, class_weight="balanced",
-                                      random_state=seed, n_jobs=max(1, int(threads)))
+        return RandomForestClassifier(n_estimators=int(trees), min_samples_leaf=2, random_state=seed,
+                                      n_jobs=max(1, int(threads)))
     return HistGradientBoostingClassifier(max_iter=int(trees), learning_rate=0.1, max_leaf_nodes=31,
-                                          class_weight="balanced", early_stopping=False, random_state=seed)
+                                          early_stopping=False, random_state=seed)
 
 
 def check_classes(y: np.ndarray, where: str) -> None:
