@@ -1,6 +1,8 @@
-"""segment.method trained through the workflow on the smallest simulated stack: strokes on 3
-slices painted from the simulator's truth, the mesh against the true surface, and the rerun
-after editing one stroke file (exact job sets from `snakemake -n`)."""
+"""segment.method trained through the workflow on the smallest simulated artefact stack
+(scenario ``artefacts``: halo, ghosts, pyrite grains; issue #27): strokes on 3 slices painted
+from the simulator's truth as README "Fossil from matrix" asks, the mesh against the true
+surface beside the threshold-only mesh of the same photos, and the rerun after editing one
+stroke file (exact job sets from `snakemake -n`)."""
 
 import json
 import re
@@ -8,6 +10,7 @@ import re
 import numpy as np
 import pytest
 from scipy import ndimage
+from skimage.morphology import skeletonize
 from workflow_run import smk
 
 pytestmark = pytest.mark.slow
@@ -23,22 +26,25 @@ simulate:
     slice_spacing_um: 50.0
     split: none
     image_format: bmp
+    scenario: artefacts
 scale:
   slab_slices: 7
 """
+RAW = "results/simulated/seg/whole/photos"
 SHEET = "specimen\traw_dir\tslice_spacing_um\tpixel_size_um\tsegment\n" \
-        "seg_whole\tresults/simulated/seg/whole/photos\t50\t40\ttrained\n"
-STROKED = (2, 7, 12)
+        f"seg_whole\t{RAW}\t50\t40\ttrained\nthr_whole\t{RAW}\t50\t40\tthreshold\n"
 MESH = "results/seg_whole/mesh/whole.ply"
 
 
 def _registered_truth(run_dir, crop):
-    """The simulator's fossil and stray grains in the registered, cropped frame, per slice."""
+    """The simulator's fossil and its grains and ghosts (one mask) in the registered, cropped
+    frame, per slice."""
     from grindstack.geometry import warp_matrix_for_output
-    from grindstack.simulate.runs import stray_grain_mask
+    from grindstack.simulate.artefacts import artefact_masks
     from grindstack.simulate.truth import load_truth
 
     truth = load_truth(run_dir)
+    art = artefact_masks(run_dir)
     x0, y0, x1, y1 = crop
     m = warp_matrix_for_output(truth["jitters"][0], x0, y0)
     rc, off = np.array([[m[1, 1], m[1, 0]], [m[0, 1], m[0, 0]]]), np.array([m[1, 2], m[0, 2]])
@@ -47,21 +53,33 @@ def _registered_truth(run_dir, crop):
         return ndimage.affine_transform(a.astype(np.float32), rc, off, output_shape=(y1 - y0, x1 - x0), order=1) > 0.5
     names = [p.split(".")[0] for p in truth["files"]]
     return names, [reg(truth["fossil"][k]) for k in range(len(names))], \
-        [reg(stray_grain_mask(truth, k)) for k in range(len(names))]
+        [reg(art["grain"][k] | art["ghost"][k]) for k in range(len(names))]
 
 
-def _paint(fossil, grains):
-    """Strokes as a user paints them: green along the fossil a px inside its outline (the thin
-    shell too: thin parts need strokes), red lines hugging its outline a few px out, red on
-    the grains and on far matrix."""
+def _stroked(fossil, junk):
+    """The 3 slices a careful user strokes: spread over the fossil, one moved onto the nearest
+    slice that shows grains or ghosts when none does (README: paint on grains and ghosts)."""
+    zs = [k for k, f in enumerate(fossil) if f.any()]
+    stroked = [zs[len(zs) // 6], zs[len(zs) // 2], zs[(5 * len(zs)) // 6]]
+    with_junk = [k for k, j in enumerate(junk) if j.sum() >= 10]
+    if with_junk and not any(junk[k].sum() >= 10 for k in stroked):
+        j, k = min(((j, k) for j in range(3) for k in with_junk), key=lambda t: abs(stroked[t[0]] - t[1]))
+        stroked[j] = k
+    return tuple(sorted(stroked))
+
+
+def _paint(fossil, junk):
+    """Strokes as README "Fossil from matrix" asks: green traced along the middle of the fossil
+    (its skeleton: the thin shell too) and inside its thick parts, red hugging its outline
+    2-3 px outside it, over the grains and ghosts, and a grid of short red strokes on far matrix."""
     h, w = fossil.shape
-    rows = (np.arange(h)[:, None] % 10) < 3
-    green = ndimage.binary_erosion(fossil, iterations=1)
-    ring = ndimage.binary_dilation(fossil, iterations=4) & ~ndimage.binary_dilation(fossil, iterations=2)
-    far = ~ndimage.binary_dilation(fossil, iterations=15) & rows & ((np.arange(w)[None, :] % 20) < 4)
-    red = (ring & ((np.arange(w)[None, :] % 12) < 6)) | ndimage.binary_dilation(grains, iterations=1) | far
+    rows = (np.arange(h)[:, None] % 6) < 3
+    green = skeletonize(fossil) | ndimage.binary_erosion(fossil, iterations=1)
+    ring = ndimage.binary_dilation(fossil, iterations=3) & ~ndimage.binary_dilation(fossil, iterations=1)
+    far = ~ndimage.binary_dilation(fossil, iterations=15) & rows & ((np.arange(w)[None, :] % 8) < 4)
+    red = (ring | ndimage.binary_dilation(junk) | far) & ~fossil
     rgb = np.zeros((h, w, 3), np.uint8)
-    rgb[red & ~fossil] = (255, 0, 0)
+    rgb[red] = (255, 0, 0)
     rgb[green] = (0, 255, 0)
     return rgb
 
@@ -77,37 +95,47 @@ def trained_run(tmp_path_factory):
     smk(d, "--cores", "2", "results/seg_whole/registered/crop.json")
     c = json.loads((d / "results" / "seg_whole" / "registered" / "crop.json").read_text())
     crop = (c["x0"], c["y0"], c["x1"], c["y1"])
-    names, fossil, grains = _registered_truth(d / "results" / "simulated" / "seg" / "whole", crop)
+    names, fossil, junk = _registered_truth(d / "results" / "simulated" / "seg" / "whole", crop)
     (d / "retouch" / "seg_whole").mkdir(parents=True)
-    for k in STROKED:
-        write_image(d / "retouch" / "seg_whole" / f"{names[k]}.png", _paint(fossil[k], grains[k]))
-    smk(d, "--cores", "2", MESH, "results/seg_whole/threshold/threshold.json")
-    return d, crop, names
+    stroked = _stroked(fossil, junk)
+    for k in stroked:
+        write_image(d / "retouch" / "seg_whole" / f"{names[k]}.png", _paint(fossil[k], junk[k]))
+    smk(d, "--cores", "2", MESH, "results/seg_whole/threshold/threshold.json", "results/thr_whole/mesh/whole.ply")
+    return d, crop, [names[k] for k in stroked]
 
 
-def test_trained_mesh_lies_on_the_truth(trained_run):
+def _scores(d, crop, specimen):
+    """Mean distances (px) mesh -> truth and truth -> mesh, and the share of the true surface
+    farther than 3 px from the mesh."""
     from grindstack.mesh import point_surface_distances
     from grindstack.meshio import read_mesh
     from grindstack.simulate.truth import truth_surface_mm
 
-    d, crop, _ = trained_run
-    res = d / "results" / "seg_whole"
-    train = json.loads((res / "segment" / "train.json").read_text())
-    assert len(train["stroked_slices"]) == 3 and set(train["loso_accuracy"]["per_class"]) == {"matrix", "fossil"}
-    assert len(train["feature_importances"]) == train["n_features"] and train["class_counts"]["fossil"] > 0
-    assert json.loads((res / "threshold" / "threshold.json").read_text())["threshold"] == 128
     vt, ft = truth_surface_mm(d / "results" / "simulated" / "seg" / "whole", crop)
-    vm, fm = read_mesh(res / "mesh" / "whole.ply")
+    vm, fm = read_mesh(d / "results" / specimen / "mesh" / "whole.ply")
     d_mt = point_surface_distances(vm, vt, ft) / 0.04
     d_tm = point_surface_distances(vt, vm, fm) / 0.04
-    print("mesh->truth mean", d_mt.mean(), "truth->mesh mean", d_tm.mean(), "share > 3 px", (d_tm > 3).mean())
-    # measured: 0.56 / 0.57 px, 0.9 % of the true surface farther than 3 px
-    assert d_mt.mean() < 0.75 and d_tm.mean() < 0.75 and (d_tm > 3).mean() < 0.015, (d_mt.mean(), d_tm.mean())
+    return float(d_mt.mean()), float(d_tm.mean()), float((d_tm > 3).mean())
+
+
+def test_trained_mesh_lies_on_the_truth_where_threshold_only_fails(trained_run):
+    d, crop, stroked = trained_run
+    res = d / "results" / "seg_whole"
+    train = json.loads((res / "segment" / "train.json").read_text())
+    assert train["stroked_slices"] == stroked and set(train["loso_accuracy"]["per_class"]) == {"matrix", "fossil"}
+    assert len(train["feature_importances"]) == train["n_features"] and train["class_counts"]["fossil"] > 0
+    assert json.loads((res / "threshold" / "threshold.json").read_text())["threshold"] == 128
+    trained, thr = _scores(d, crop, "seg_whole"), _scores(d, crop, "thr_whole")
+    print("mesh->truth, truth->mesh (px), share > 3 px: trained", trained, "threshold only", thr)
+    # measured (strokes on slice_0003, 0008, 0012): trained 0.58 / 0.44 px, 0.05 % of the true surface farther
+    # than 3 px; threshold only (defaults) 0.59 / 4.85 px, 35 % (the halo's fossil lost)
+    assert trained[0] < 0.75 and trained[1] < 0.75 and trained[2] < 0.01, trained
+    assert thr[1] > trained[1] + 0.5 and thr[2] > 0.05, (thr, trained)  # one threshold fails measurably
 
 
 def test_editing_one_stroke_file_reruns_train_predict_and_downstream_only(trained_run):
-    d, _, names = trained_run
-    mask = d / "retouch" / "seg_whole" / f"{names[STROKED[0]]}.png"
+    d, _, stroked = trained_run
+    mask = d / "retouch" / "seg_whole" / f"{stroked[0]}.png"
     from grindstack.io import read_image, write_image
 
     img = read_image(mask)
