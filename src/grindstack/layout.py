@@ -92,7 +92,7 @@ def simulated(sim: str = SIM) -> str:
 # ---------------------------------------------------------------------- register
 
 
-@_product("register_datum", "the datum photo's fiducial edges, the method chosen, the settings checked")
+@_product("register_datum, register_single", "the datum photo's fiducial edges, the method chosen, the settings checked")
 def registration_datum(sp: str = SP) -> str:
     return f"{RES}/{sp}/registered/plan/datum.json"
 
@@ -102,22 +102,22 @@ def slab_fit(sp: str = SP, slab: str = SLAB) -> str:
     return f"{RES}/{sp}/registered/plan/fit_{slab}.npz"
 
 
-@_product("register_plan", "every slice's transform, the corrections and the crop")
+@_product("register_plan, register_single", "every slice's transform, the corrections and the crop")
 def registration_plan(sp: str = SP) -> str:
     return f"{RES}/{sp}/registered/plan/plan.json"
 
 
-@_product("register_plan", "per slice: dx_px, dy_px, angle_deg (photo -> datum), fit residual, method")
+@_product("register_plan, register_single", "per slice: dx_px, dy_px, angle_deg (photo -> datum), fit residual, method")
 def transforms(sp: str = SP) -> str:
     return f"{RES}/{sp}/registered/transforms.tsv"
 
 
-@_product("register_plan", "the registration's drift plot")
+@_product("register_plan, register_single", "the registration's drift plot")
 def drift_plot(sp: str = SP) -> str:
     return f"{RES}/{sp}/registered/drift.png"
 
 
-@_product("register_plan", "the fit residual of every slice")
+@_product("register_plan, register_single", "the fit residual of every slice")
 def residual_plot(sp: str = SP) -> str:
     return f"{RES}/{sp}/registered/residual.png"
 
@@ -132,17 +132,17 @@ def slab_warp(sp: str = SP, slab: str = SLAB) -> str:
     return f"{RES}/{sp}/registered/plan/warp_{slab}.npz"
 
 
-@_product("register", "every registered slice (hard links to the slabs' PNGs)")
+@_product("register, register_single", "every registered slice (hard links to the slabs' PNGs)")
 def registered_slices(sp: str = SP) -> str:
     return f"{RES}/{sp}/registered/slices"
 
 
-@_product("register", "the common crop box and the registration checks")
+@_product("register, register_single", "the common crop box and the registration checks")
 def crop(sp: str = SP) -> str:
     return f"{RES}/{sp}/registered/crop.json"
 
 
-@_product("register", "the registration's provenance: the photos' checksums, settings, versions")
+@_product("register, register_single", "the registration's provenance: the photos' checksums, settings, versions")
 def registration_provenance(sp: str = SP) -> str:
     return provenance(transforms(sp))
 

@@ -29,6 +29,10 @@ SUGGEST_PARAMS = SuggestParams().as_dict()  # suggest.smk: how suggestions are f
 TOMO = P.tomo
 PHOTO_RE = "|".join(re.escape(sp) for sp in SPECIMENS if sp not in TOMO) or "^$"
 TOMO_RE = "|".join(map(re.escape, TOMO)) or "^$"
+# A photo stack that fits one slab registers in one job (register_single), a longer one slab
+# by slab in five phases (register_datum, register_fit, register_plan, register_warp, register).
+ONE_JOB_RE = "|".join(re.escape(sp) for sp in SPECIMENS if sp not in TOMO and P.registers_in_one_job(sp)) or "^$"
+SLABBED_RE = "|".join(re.escape(sp) for sp in SPECIMENS if sp not in TOMO and not P.registers_in_one_job(sp)) or "^$"
 
 
 wildcard_constraints:

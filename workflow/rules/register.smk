@@ -4,12 +4,14 @@
 # register_warp (per slab: pass 2, the slab's PNGs) -> register (per specimen: continuity,
 # checks, crop.json, registered/slices as hard links to the slabs' PNGs). The results are
 # those of grindstack.register.specimen.register_specimen, byte for byte, whatever the slab size.
+# A stack that fits one slab (Project.registers_in_one_job) runs those five phases in one job
+# instead (register_single, at the end): the jobs' start-up would cost more than the slabs save.
 
 rule register_datum:
     """Registration, phase 1: the settings and corrections checked, the photos checked, the
     method chosen (auto), the datum photo's fiducial edges fitted."""
     wildcard_constraints:
-        specimen=PHOTO_RE,  # tomographic inputs: tomo.smk
+        specimen=SLABBED_RE,  # one slab: register_single; tomographic inputs: tomo.smk
     input:
         raw=raw_inputs,
         corrections=corrections_input,
@@ -38,7 +40,7 @@ rule register_fit:
     """Registration, phase 2 (one job per slab): pass 1 for the slab's kept slices (fiducial
     fits with the intensity fallback, or the intensity pairs and keyframes)."""
     wildcard_constraints:
-        specimen=PHOTO_RE,
+        specimen=SLABBED_RE,
         slab="[0-9]{4}",
     input:
         raw=raw_inputs,
@@ -69,7 +71,7 @@ rule register_plan:
     intensity runs chained, keyframe drift corrected), the corrections, the crop, the
     transforms table and the drift and residual plots."""
     wildcard_constraints:
-        specimen=PHOTO_RE,
+        specimen=SLABBED_RE,
     input:
         datum=rules.register_datum.output.datum,
         fits=slab_fit_files,
@@ -111,7 +113,7 @@ rule register_warp:
     """Registration, phase 4 (one job per slab): pass 2 for the slab's kept slices, each photo
     warped into the crop and written as a lossless PNG into the slab's folder."""
     wildcard_constraints:
-        specimen=PHOTO_RE,
+        specimen=SLABBED_RE,
         slab="[0-9]{4}",
     input:
         raw=raw_inputs,
@@ -141,7 +143,7 @@ rule register:
     """Registration, phase 5: the continuity over all slabs, the registration checks and
     their gate, crop.json, and registered/slices (hard links to the slabs' PNGs)."""
     wildcard_constraints:
-        specimen=PHOTO_RE,  # tomographic inputs: tomo.smk
+        specimen=SLABBED_RE,  # one slab: register_single; tomographic inputs: tomo.smk
     input:
         raw=raw_inputs,
         corrections=corrections_input,
@@ -173,3 +175,51 @@ rule register:
         runtime=runtime_min("register"),
     script:
         "../scripts/register.py"
+
+
+rule register_single:
+    """Registration of a stack that fits one slab, in one job: the five phases in one process
+    (grindstack.register.register_specimen), the products of the phase jobs above, byte for
+    byte (no per-slab documents: the registered slices are written into registered/slices)."""
+    wildcard_constraints:
+        specimen=ONE_JOB_RE,
+    input:
+        raw=raw_inputs,
+        corrections=corrections_input,
+    output:
+        datum=layout.registration_datum(),
+        plan=layout.registration_plan(),
+        transforms=layout.transforms(),
+        drift=report(
+            layout.drift_plot(),
+            caption="../report/drift.rst",
+            category="1 Registration",
+            subcategory="{specimen}",
+        ),
+        residual=report(
+            layout.residual_plot(),
+            caption="../report/residual.rst",
+            category="1 Registration",
+            subcategory="{specimen}",
+        ),
+        slices=directory(layout.registered_slices()),
+        crop=layout.crop(),
+        provenance=layout.registration_provenance(),
+    params:
+        raw_dir=lambda wc: SPECIMENS[wc.specimen]["raw_dir"],
+        raw_digest=lambda wc: P.raw_digest(wc.specimen),
+        discovery=lambda wc: PARAMS[wc.specimen]["discovery"],
+        register=lambda wc: PARAMS[wc.specimen]["register"],
+        qc=config["qc"],
+        qc_failed_dir=lambda wc: layout.qc_failed(wc.specimen, "register"),
+        code=code_digest("register", script="register_single"),
+    log:
+        layout.log("register_single/{specimen}"),
+    benchmark:
+        layout.benchmark("register_single/{specimen}")
+    threads: 2
+    resources:
+        mem_mb=mem_mb("register_single"),
+        runtime=runtime_min("register_single"),
+    script:
+        "../scripts/register_single.py"

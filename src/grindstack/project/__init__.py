@@ -170,6 +170,11 @@ class Project(ProjectChecks, ProjectResources):
         n = max(1, self.n_slices(sp))
         return [f"{k:04d}" for k in range(-(-n // self.slab_size(sp)))]
 
+    def registers_in_one_job(self, sp: str) -> bool:
+        """Whether the photo stack of ``sp`` fits one slab, and so registers in one job (rule
+        ``register_single``, the five phases in one process) instead of five phases of jobs."""
+        return len(self.slabs(sp)) == 1
+
     def slab_positions(self, sp: str, slab: str) -> range:
         """The stack positions (0-based, dropped slices included) of one slab."""
         s = self.slab_size(sp)

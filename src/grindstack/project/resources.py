@@ -118,6 +118,8 @@ class ProjectResources:
             "register_plan": 500 + 4 * slice_mb + self.n_slices(sp) * slice_mb / 40,
             "register_warp": 500 + 20 * slice_mb,
             "register": 500 + 4 * slice_mb,
+            # the five phases in one process (a stack that fits one slab): the largest of them
+            "register_single": 500 + 40 * slice_mb + self.n_slices(sp) * slice_mb / 40,
             "video": 400 + 10 * slice_mb,
             "templates": 400 + 10 * slice_mb,
             # suggest: the whole grey stack in float32 and its working copies (labels, filters):
@@ -149,7 +151,7 @@ class ProjectResources:
             return 5 + int(self.tomo_mb(name) // (200 if rule == "tomo_volume" else 500))
         # photos (of 2.4 MB) per minute
         per_minute = {"register_datum": 60, "register_fit": 60, "register_plan": 600, "register_warp": 60,
-                      "register": 600, "video": 100, "templates": 60, "suggest": 60, "volume_slab": 60, "volume": 300,
+                      "register": 600, "register_single": 30, "video": 100, "templates": 60, "suggest": 60, "volume_slab": 60, "volume": 300,
                       "threshold": 300, "mesh": 50, "xray": 50, "viewer_page": 100, "segment_train": 10}
         base = {"mesh": 10, "xray": 10, "viewer_page": 10}.get(rule, 5)
         photos = self.slab_slices(name, slab) * max(1.0, self.slice_mb(name) / 2.4)

@@ -31,13 +31,15 @@ mask), ``fiducial`` and ``intensity`` (the two methods), ``warp`` (the warp kern
 ``crop``, ``method`` (``auto``), ``checks`` (the QC), ``stack`` (the phases' shared state and
 documents), ``reports`` (table and plots), and the phases: ``pass1`` (1: the datum, 2: pass 1
 by slab), ``plan`` (3), ``pass2`` (4: pass 2 by slab, 5: checks and records) and ``specimen``
-(all five in one process). The API below is what the workflow's rule scripts use.
+(all five in one process: the workflow's one job for a stack that fits one slab). The API
+below is what the workflow's rule scripts use.
 """
 
 from grindstack.register.pass1 import register_datum, register_fit
 from grindstack.register.pass2 import register_finish, register_warp
 from grindstack.register.plan import register_plan
+from grindstack.register.specimen import register_specimen
 from grindstack.register.stack import save_fit, save_warp
 
 __all__ = ["register_datum", "register_fit", "register_plan", "register_warp", "register_finish", "save_fit",
-           "save_warp"]
+           "save_warp", "register_specimen"]

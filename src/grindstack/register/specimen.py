@@ -1,12 +1,13 @@
 """:func:`register_specimen`: the five phases in one process, one slab holding the whole stack
-(the workflow runs the same phases as jobs; the results are the same bytes)."""
+(the workflow's ``register_single`` job for a stack that fits one slab; a longer stack runs the
+same phases as jobs, slab by slab; the results are the same bytes)."""
 
 from __future__ import annotations
 
 import logging
 from pathlib import Path
 
-from grindstack.io import SliceFile
+from grindstack.io import SliceFile, write_json
 from grindstack.params import RegisterParams
 from grindstack.register.helpers import _blas_single_threaded
 from grindstack.register.pass1 import register_datum, register_fit
@@ -18,7 +19,8 @@ from grindstack.register.plan import register_plan
 def register_specimen(slices: list[SliceFile], out_dir: Path, *, params: RegisterParams, transforms_tsv: Path,
                       crop_json: Path, drift_png: Path, residual_png: Path, corrections_tsv: Path | None = None,
                       threads: int = 1, qc_strict: bool = True, qc_failed_dir: Path | None = None,
-                      specimen: str = "", log: logging.Logger | None = None) -> list[dict]:
+                      specimen: str = "", datum_json: Path | None = None, plan_json: Path | None = None,
+                      log: logging.Logger | None = None) -> list[dict]:
     """Register and crop a slice stack; write ``out_dir/{name}.png`` for every kept slice.
 
     The five phases in one process, one slab holding the whole stack (:func:`register_datum`,
@@ -50,6 +52,9 @@ def register_specimen(slices: list[SliceFile], out_dir: Path, *, params: Registe
         copying the plots and the table to ``qc_failed_dir``.
     specimen : str
         Names the stack in the QC lines (default: the parent folder of ``out_dir``).
+    datum_json, plan_json : Path, optional
+        Where to write the datum and plan documents too (the files the phase jobs pass on:
+        ``grindstack.layout.registration_datum`` and ``registration_plan``).
     log : logging.Logger, optional
 
     Returns
@@ -67,10 +72,14 @@ def register_specimen(slices: list[SliceFile], out_dir: Path, *, params: Registe
     out_dir, whole = Path(out_dir), range(len(slices))
     specimen = specimen or out_dir.parent.name
     datum = register_datum(slices, params=params, corrections_tsv=corrections_tsv, threads=threads, log=log)
+    if datum_json is not None:
+        write_json(Path(datum_json), datum)
     fit = register_fit(slices, whole, datum, params=params, threads=threads, log=log)
     plan = register_plan(slices, datum, [fit], params=params, transforms_tsv=transforms_tsv, drift_png=drift_png,
                          residual_png=residual_png, qc_failed_dir=qc_failed_dir, specimen=specimen, threads=threads,
                          log=log)
+    if plan_json is not None:
+        write_json(Path(plan_json), plan)
     warp = register_warp(slices, whole, plan, out_dir, threads=threads, log=log)
     return register_finish(slices, plan, [warp], params=params, slices_dir=out_dir, crop_json=crop_json,
                            transforms_tsv=transforms_tsv, drift_png=drift_png, residual_png=residual_png,
