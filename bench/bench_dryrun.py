@@ -1,13 +1,16 @@
 """Dry-run time of the workflow for many specimens (goal: 50 specimens x 300 slices <= 5 s).
 
-    .venv/bin/python bench/bench_dryrun.py [--specimens 50] [--slices 300]
+    .venv/bin/python bench/bench_dryrun.py [--specimens 50] [--slices 300] [--repeat 1]
 
 Makes a scratch folder with N specimen folders of tiny numbered BMPs (the dry run reads
 only the first header and counts files), a sheet listing them, and times `snakemake -n`
-beside a baseline `snakemake -n` on the 2-specimen demo sheet (same run).
+beside a baseline `snakemake -n` on the 2-specimen demo sheet (same run; with ``--repeat``,
+interleaved, the best of each). Prints the job count of each and the jobs per rule of the
+many-specimen run (Snakemake's job table: what a cluster would be given).
 """
 
 import argparse
+import re
 import shutil
 import subprocess
 import sys
@@ -22,22 +25,30 @@ from grindstack.io import write_image
 REPO = Path(__file__).resolve().parents[1]
 
 
-def dry_run(workdir: Path) -> float:
+def dry_run(workdir: Path) -> tuple[float, dict[str, int]]:
+    """Seconds of ``snakemake -n --quiet rules`` in ``workdir`` and its job table ``{rule: jobs}``."""
     t0 = time.perf_counter()
     r = subprocess.run(
-        [sys.executable, "-m", "snakemake", "-s", str(REPO / "Snakefile"), "--directory", str(workdir), "-n", "--quiet"],
+        [sys.executable, "-m", "snakemake", "-s", str(REPO / "Snakefile"), "--directory", str(workdir), "-n", "--quiet",
+         "rules"],
         capture_output=True, text=True,
     )
     dt = time.perf_counter() - t0
     if r.returncode != 0:
         raise SystemExit(r.stderr[-3000:])
-    return dt
+    jobs = {}
+    for line in (r.stdout + r.stderr).splitlines():
+        m = re.match(r"^(\w+)\s+(\d+)$", line.strip())
+        if m and m.group(1) != "total":
+            jobs[m.group(1)] = int(m.group(2))
+    return dt, jobs
 
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--specimens", type=int, default=50)
     ap.add_argument("--slices", type=int, default=300)
+    ap.add_argument("--repeat", type=int, default=1, help="dry runs of each, interleaved (the best counts)")
     a = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
@@ -59,12 +70,14 @@ def main():
         cfg = (big / "config" / "config.yaml").read_text()
         cfg = cfg[: cfg.index("\nassemblies:")] + "\nassemblies: {}\n" + cfg[cfg.index("\nrender:"):]
         (big / "config" / "config.yaml").write_text(cfg)
-        t_base = dry_run(base)
-        t_big = dry_run(big)
-    print("| case | specimens | slices | dry-run s | ratio to baseline |")
-    print("|---|---|---|---|---|")
-    print(f"| demo sheet (baseline) | 2 | 40 | {t_base:.2f} | 1.00 |")
-    print(f"| many specimens | {a.specimens} | {a.slices} | {t_big:.2f} | {t_big / t_base:.2f} |")
+        runs = [(dry_run(base), dry_run(big)) for _ in range(max(1, a.repeat))]
+    t_base, t_big = min(b[0] for b, _ in runs), min(m[0] for _, m in runs)
+    jobs_base, jobs_big = runs[0][0][1], runs[0][1][1]
+    print("| case | specimens | slices | jobs | dry-run s | ratio to baseline |")
+    print("|---|---|---|---|---|---|")
+    print(f"| demo sheet (baseline) | 2 | 40 | {sum(jobs_base.values())} | {t_base:.2f} | 1.00 |")
+    print(f"| many specimens | {a.specimens} | {a.slices} | {sum(jobs_big.values())} | {t_big:.2f} | {t_big / t_base:.2f} |")
+    print("jobs per rule (many specimens): " + ", ".join(f"{k} {v}" for k, v in sorted(jobs_big.items())))
     print(f"goal <= 5 s: {'met' if t_big <= 5 else 'NOT met'}")
 
 

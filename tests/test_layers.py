@@ -48,8 +48,12 @@ MAX_MODULE_LINES = 800
 #:   scipy.stats (~1.6 s at start-up), and only intensity registration needs the window;
 #: - matplotlib in volume.figures: of the volume's jobs only the threshold draws;
 #: - sklearn (its ensembles, ~1.5 s) in segment.make_classifier: the volume stage imports
-#:   segment for its trained specimens, and every slab job of the others would pay for it.
-LAZY_OK = {"bpy", "mathutils", "pymeshlab", "pydicom", "nibabel", "scipy", "matplotlib", "skimage", "sklearn"}
+#:   segment for its trained specimens, and every slab job of the others would pay for it;
+#: - ome_zarr in omezarr.OmeZarrWriter._finish: it imports its classes, pydantic models,
+#:   dask and networkx (~2 s of CPU), only to write a finished volume's multiscales
+#:   metadata, while every volume slab, mesh and X-ray job imports grindstack.omezarr.
+LAZY_OK = {"bpy", "mathutils", "pymeshlab", "pydicom", "nibabel", "scipy", "matplotlib", "skimage", "sklearn",
+           "ome_zarr"}
 
 
 def _modules() -> list[str]:

@@ -105,6 +105,21 @@ def test_resource_models_from_the_real_size(workdir):
     assert p.runtime_min("register_fit", "a", "0000") == 5 + int(50 * 2.5 // 60)
     assert p.runtime_min("register_fit", "a", "0002") == 5 + int(20 * 2.5 // 60)
     assert p.runtime_min("mesh", "a") == 10 + int(120 * 2.5 // 50)
+    # three slabs: registered in five phases of jobs, not in one
+    assert not p.registers_in_one_job("a")
+
+
+def test_a_stack_that_fits_one_slab_registers_in_one_job(workdir):
+    _photos(workdir / "raw", 50, 1, shape=(8, 10, 3))
+    _photos(workdir / "long", 51, 1, shape=(8, 10, 3))
+    p = _project(workdir, ["a\traw\t40\t40", "b\tlong\t40\t40"], {})
+    # 50 slices, slabs of 50: one slab, one job (register_single); 51: two slabs, the phases
+    assert p.slabs("a") == ["0000"] and p.registers_in_one_job("a")
+    assert p.slabs("b") == ["0000", "0001"] and not p.registers_in_one_job("b")
+    # the one job holds what the largest phase does (a fit's photos in flight, the plan's footprints)
+    slice_mb = p.slice_mb("a")
+    assert p.mem_mb("register_single", "a") == int(500 + 40 * slice_mb + 50 * slice_mb / 40)
+    assert p.runtime_min("register_single", "a") == 5 + int(50 // 30)
 
 
 def test_slabs_follow_the_z_factor_and_masks_go_to_their_slab(workdir):

@@ -46,8 +46,9 @@ def test_default_config_dry_run_lists_every_stage():
     # "Nothing to be done" would pass the test without checking any stage)
     r = smk(REPO, "-n", "--forceall", "--quiet", "rules")
     out = r.stdout + r.stderr
-    for rule in ("simulate", "register_datum", "register_fit", "register_plan", "register_warp", "register",
-                 "slice_video", "volume_slab", "volume", "threshold", "mesh", "turntable", "xray",
+    # the demo's stacks fit one slab each: each registers in one job (the five phases by slab:
+    # test_adding_a_specimen_adds_only_its_jobs)
+    for rule in ("simulate", "register_single", "slice_video", "volume_slab", "volume", "threshold", "mesh", "turntable", "xray",
                  "side_by_side", "assemble", "assembly_turntable", "assembly_xray", "assembly_side_by_side",
                  "objects", "viewer_page", "assembly_viewer_page", "all"):
         assert re.search(rf"^\s*{rule}\s+\d+\s*$", out, re.M), (rule, out[-3000:])

@@ -43,8 +43,6 @@ from pathlib import Path
 import numpy as np
 import zarr
 from numcodecs import Blosc
-from ome_zarr.format import FormatV04
-from ome_zarr.writer import write_multiscales_metadata
 
 from grindstack.io import InputError, write_volume_nrrd_planes, write_volume_tiff_pages
 
@@ -324,6 +322,11 @@ class OmeZarrWriter:
         return out
 
     def _finish(self) -> None:
+        # ome-zarr only writes the multiscales metadata here: imported on the first volume
+        # finished, not by every job that imports this module (~2 s of CPU at start-up)
+        from ome_zarr.format import FormatV04
+        from ome_zarr.writer import write_multiscales_metadata
+
         if self._z != self.shape[0]:
             raise ValueError(f"{self.path}: {self._z} of {self.shape[0]} slices were written")
         for level in self.levels:
