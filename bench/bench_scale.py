@@ -180,20 +180,30 @@ def benchmark_rows(wd: Path, since: float = 0.0) -> list[dict]:
             continue
         with open(f) as fh:
             rec = list(csv.DictReader(fh, delimiter="\t"))[-1]
-        rss = rec.get("max_rss", "NA")
         rule = rules.get(str(f.resolve()), f.relative_to(root).parts[0])
         rows.append({"rule": rule, "file": str(f.relative_to(root)), "s": float(rec["s"]),
-                     "max_rss": float(rss) if rss not in ("NA", "", "-") else float("nan")})
+                     **{k: _number(rec.get(k)) for k in ("max_rss", "cpu_time", "io_in")}})
     return rows
 
 
+def _number(value) -> float:
+    """A benchmark file's value (NaN for NA, empty or -)."""
+    return float(value) if value not in (None, "NA", "", "-") else float("nan")
+
+
 def by_rule(rows: list[dict]) -> dict:
-    """``{rule: {jobs, s_sum, s_max, rss_max, rss_sum}}`` over benchmark rows."""
+    """``{rule: {jobs, s_sum, s_max, rss_max, rss_sum, cpu_sum, io_in_sum}}`` over benchmark rows
+    (``cpu_time``: the job's CPU seconds, what a loaded machine changes least; ``io_in``: MB read
+    from the disk, not from the page cache: a stage that slows down when its data outgrow the
+    page cache reads more of them)."""
     out: dict = {}
     for r in rows:
-        d = out.setdefault(r["rule"], {"jobs": 0, "s_sum": 0.0, "s_max": 0.0, "rss": []})
+        d = out.setdefault(r["rule"], {"jobs": 0, "s_sum": 0.0, "s_max": 0.0, "rss": [], "cpu_sum": 0.0,
+                                       "io_in_sum": 0.0})
         d["jobs"] += 1
         d["s_sum"] += r["s"]
+        d["cpu_sum"] += r.get("cpu_time", float("nan"))
+        d["io_in_sum"] += r.get("io_in", float("nan"))
         d["s_max"] = max(d["s_max"], r["s"])
         d["rss"].append(r["max_rss"])
     for d in out.values():
@@ -327,14 +337,16 @@ def size_table(runs: list[dict]) -> list[str]:
 
 
 def rule_table(runs: list[dict]) -> list[str]:
-    out = ["| rule | slices | jobs | seconds (sum) | s/slice | longest job s | max_rss max MiB | max_rss sum MiB |",
-           "|---|---:|---:|---:|---:|---:|---:|---:|"]
+    out = ["| rule | slices | jobs | seconds (sum) | s/slice | longest job s | CPU s (sum) | read from disk MB (sum) "
+           "| max_rss max MiB | max_rss sum MiB |",
+           "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for rule in sorted({k for r in runs for k in r["rules"]}):
         for r in runs:
             d = r["rules"].get(rule)
             if d:
                 out.append(f"| {rule} | {r['slices']} | {d['jobs']} | {d['s_sum']:.1f} | {d['s_sum'] / r['slices']:.3f} "
-                           f"| {d['s_max']:.1f} | {_fmt(d['rss_max'])} | {_fmt(d['rss_sum'])} |")
+                           f"| {d['s_max']:.1f} | {_fmt(d['cpu_sum'], 1)} | {_fmt(d['io_in_sum'])} | {_fmt(d['rss_max'])} "
+                           f"| {_fmt(d['rss_sum'])} |")
     return out
 
 

@@ -60,9 +60,11 @@ def _outputs(root: Path) -> dict:
 
 
 def _whole(slices, params, root: Path, corrections, threads=2) -> Path:
-    """register_specimen into ``root/slices``."""
+    """register_specimen into ``root/slices`` (the workflow's register_single), its datum and
+    plan documents into ``root/plan``."""
     register_specimen(slices, root / "slices", params=params, crop_json=root / "crop.json",
-                      corrections_tsv=corrections, threads=threads, qc_strict=False, specimen="S", **_outputs(root))
+                      corrections_tsv=corrections, threads=threads, qc_strict=False, specimen="S",
+                      datum_json=root / "plan" / "datum.json", plan_json=root / "plan" / "plan.json", **_outputs(root))
     return root
 
 
@@ -92,9 +94,10 @@ def _by_slabs(slices, params, root: Path, corrections, size: int, threads=2) -> 
 
 
 def _files(root: Path) -> dict[str, bytes]:
-    """The registered slices, the table and the crop (the run's folder named ``<OUT>``)."""
+    """The registered slices, the table, the crop and the datum and plan documents (the run's
+    folder named ``<OUT>``)."""
     out = {f"slices/{p.name}": p.read_bytes() for p in sorted((root / "slices").iterdir())}
-    for name in ("transforms.tsv", "crop.json"):
+    for name in ("transforms.tsv", "crop.json", "plan/datum.json", "plan/plan.json"):
         out[name] = (root / name).read_bytes().replace(str(root).encode(), b"<OUT>")
     return out
 
