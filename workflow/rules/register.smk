@@ -43,7 +43,9 @@ rule register_fit:
         specimen=SLABBED_RE,
         slab="[0-9]{4}",
     input:
-        raw=raw_inputs,
+        # not the photos themselves (600 inputs to each of 12 slab jobs made the DAG of 50
+        # specimens x 600 slices take minutes to build): a changed photo reruns register_datum
+        # (its input, and raw_digest), whose document is this job's input
         datum=rules.register_datum.output.datum,
     output:
         fit=layout.slab_fit(),
@@ -116,8 +118,7 @@ rule register_warp:
         specimen=SLABBED_RE,
         slab="[0-9]{4}",
     input:
-        raw=raw_inputs,
-        plan=rules.register_plan.output.plan,
+        plan=rules.register_plan.output.plan,  # the photos: through register_datum (register_fit)
     output:
         slab=directory(layout.registered_slab()),
         warp=layout.slab_warp(),
@@ -145,9 +146,8 @@ rule register:
     wildcard_constraints:
         specimen=SLABBED_RE,  # one slab: register_single; tomographic inputs: tomo.smk
     input:
-        raw=raw_inputs,
         corrections=corrections_input,
-        plan=rules.register_plan.output.plan,
+        plan=rules.register_plan.output.plan,  # the photos: through register_datum (register_fit)
         warps=slab_warp_files,
         slabs=slab_dirs,
         transforms=rules.register_plan.output.transforms,
