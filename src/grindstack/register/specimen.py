@@ -15,6 +15,11 @@ from grindstack.register.pass2 import register_finish, register_warp
 from grindstack.register.plan import register_plan
 
 
+def _write_document(path: Path | None, doc: dict) -> None:
+    if path is not None:
+        write_json(Path(path), doc)
+
+
 @_blas_single_threaded
 def register_specimen(slices: list[SliceFile], out_dir: Path, *, params: RegisterParams, transforms_tsv: Path,
                       crop_json: Path, drift_png: Path, residual_png: Path, corrections_tsv: Path | None = None,
@@ -23,21 +28,17 @@ def register_specimen(slices: list[SliceFile], out_dir: Path, *, params: Registe
                       log: logging.Logger | None = None) -> list[dict]:
     """Register and crop a slice stack; write ``out_dir/{name}.png`` for every kept slice.
 
-    The five phases in one process, one slab holding the whole stack (:func:`register_datum`,
-    :func:`register_fit`, :func:`register_plan`, :func:`register_warp`,
-    :func:`register_finish`): pass 1 reads one photo at a time and finds its transform
-    ``G_i`` (photo -> datum); pass 2 reads each photo again, warps it into the common crop
-    box and writes a lossless PNG. At most ``threads`` photos are in memory at once (plus
-    the datum). ``method="auto"`` chooses fiducial or intensity per stack
-    (:func:`choose_method`); the result is checked (:func:`registration_checks`). Dropped
-    slices have empty (nan) transforms and no image.
+    The five phases (:func:`register_datum` ... :func:`register_finish`) in one process, one
+    slab holding the stack: pass 1 finds each photo's transform ``G_i`` (photo -> datum), pass
+    2 warps each photo into the common crop box and writes a lossless PNG; at most ``threads``
+    photos (plus the datum) in memory at once. ``method="auto"`` chooses the method per stack
+    (:func:`choose_method`); the checks: :func:`registration_checks`. Dropped slices have
+    empty (nan) transforms and no image.
 
     Parameters
     ----------
-    slices : list of SliceFile
-        The photos, in stack order.
-    out_dir : Path
-        Folder of the registered slices.
+    slices, out_dir : list of SliceFile, Path
+        The photos, in stack order; the folder of the registered slices.
     params : RegisterParams
         The ``register`` section (method, corner, datum, fallback, crop, ...).
     transforms_tsv, crop_json, drift_png, residual_png : Path
@@ -53,8 +54,7 @@ def register_specimen(slices: list[SliceFile], out_dir: Path, *, params: Registe
     specimen : str
         Names the stack in the QC lines (default: the parent folder of ``out_dir``).
     datum_json, plan_json : Path, optional
-        Where to write the datum and plan documents too (the files the phase jobs pass on:
-        ``grindstack.layout.registration_datum`` and ``registration_plan``).
+        Where to write the datum and plan documents too (as the phase jobs do).
     log : logging.Logger, optional
 
     Returns
@@ -65,21 +65,18 @@ def register_specimen(slices: list[SliceFile], out_dir: Path, *, params: Registe
     Raises
     ------
     InputError
-        Bad parameters, a bad corrections file, a datum photo without findable edges
-        (fiducial method), a slice without edges when ``fallback: none``, an explicit crop
-        that leaves a photo, and slices that leave no common crop (naming them).
+        Bad parameters or corrections, a datum photo without findable edges (fiducial), a slice
+        without edges when ``fallback: none``, a crop that leaves a photo or no common crop.
     """
     out_dir, whole = Path(out_dir), range(len(slices))
     specimen = specimen or out_dir.parent.name
     datum = register_datum(slices, params=params, corrections_tsv=corrections_tsv, threads=threads, log=log)
-    if datum_json is not None:
-        write_json(Path(datum_json), datum)
+    _write_document(datum_json, datum)
     fit = register_fit(slices, whole, datum, params=params, threads=threads, log=log)
     plan = register_plan(slices, datum, [fit], params=params, transforms_tsv=transforms_tsv, drift_png=drift_png,
                          residual_png=residual_png, qc_failed_dir=qc_failed_dir, specimen=specimen, threads=threads,
                          log=log)
-    if plan_json is not None:
-        write_json(Path(plan_json), plan)
+    _write_document(plan_json, plan)
     warp = register_warp(slices, whole, plan, out_dir, threads=threads, log=log)
     return register_finish(slices, plan, [warp], params=params, slices_dir=out_dir, crop_json=crop_json,
                            transforms_tsv=transforms_tsv, drift_png=drift_png, residual_png=residual_png,
