@@ -333,7 +333,7 @@ def test_photo_replaced_by_an_older_copy_reruns_and_verify_names_it(small_pair, 
     victim.write_bytes((small_pair / "counterpart" / "photos" / victim.name).read_bytes())
     os.utime(victim, ns=(old.st_atime_ns - 10**12, old.st_mtime_ns - 10**12))
     r = smk(d, target, "-n", "--quiet", "rules")
-    assert re.search(r"^\s*register_single\s+1\s*$", r.stdout + r.stderr, re.M), r.stdout + r.stderr
+    assert re.search(r"^\s*register\s+1\s*$", r.stdout + r.stderr, re.M), r.stdout + r.stderr
     r = subprocess.run(verify, cwd=d, capture_output=True, text=True)
     assert r.returncode == 1
     assert f"CHANGED: photos/{victim.name} differs from its SHA-256 in results/user/registered/" in r.stdout
@@ -344,7 +344,7 @@ def test_photo_replaced_by_an_older_copy_reruns_and_verify_names_it(small_pair, 
     victim.write_bytes(original)
     os.utime(victim, ns=(old.st_atime_ns - 2 * 10**12, old.st_mtime_ns - 2 * 10**12))
     r = smk(d, target, "-n", "--quiet", "rules")
-    assert re.search(r"^\s*register_single\s+1\s*$", r.stdout + r.stderr, re.M), r.stdout + r.stderr
+    assert re.search(r"^\s*register\s+1\s*$", r.stdout + r.stderr, re.M), r.stdout + r.stderr
     smk(d, "--cores", "2", target)
     assert subprocess.run(verify, cwd=d, capture_output=True, text=True).returncode == 0
 
