@@ -38,6 +38,7 @@ register:
 
 scale:
   slab_slices: 50        # slices per registration and volume job: N jobs run one specimen on N cores or nodes
+  one_job_mpx: 100       # a photo stack of at most this many megapixels in all registers in one job
 
 video:
   fps: 12

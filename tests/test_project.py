@@ -112,10 +112,15 @@ def test_resource_models_from_the_real_size(workdir):
 def test_a_stack_that_fits_one_slab_registers_in_one_job(workdir):
     _photos(workdir / "raw", 50, 1, shape=(8, 10, 3))
     _photos(workdir / "long", 51, 1, shape=(8, 10, 3))
-    p = _project(workdir, ["a\traw\t40\t40", "b\tlong\t40\t40"], {})
+    p = _project(workdir, ["a\traw\t40\t40", "b\tlong\t40\t40"], {"scale": {"one_job_mpx": 0}})
     # 50 slices, slabs of 50: one slab, one job (register_single); 51: two slabs, the phases
     assert p.slabs("a") == ["0000"] and p.registers_in_one_job("a")
     assert p.slabs("b") == ["0000", "0001"] and not p.registers_in_one_job("b")
+    # at the default scale.one_job_mpx (100) the 51 small photos (80 px each) are one job too;
+    # at 0.004 Mpx in all a limit just under them splits them again
+    assert _project(workdir, ["b\tlong\t40\t40"], {}).registers_in_one_job("b")
+    assert not _project(workdir, ["b\tlong\t40\t40"], {"scale": {"one_job_mpx": 51 * 80 / 1e6 * 0.99}}
+                        ).registers_in_one_job("b")
     # the one job holds what the largest phase does (a fit's photos in flight, the plan's footprints)
     slice_mb = p.slice_mb("a")
     assert p.mem_mb("register_single", "a") == int(500 + 40 * slice_mb + 50 * slice_mb / 40)

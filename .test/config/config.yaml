@@ -12,6 +12,7 @@ simulate:
     image_format: bmp
 scale:
   slab_slices: 5          # mini_part's 14 slices in 3 slabs: registration and volume run as 3 jobs each
+  one_job_mpx: 0          # and registration in its five phases of jobs, though so small a stack would be one job
 dissections:
   mini_part:
     head:                 # the first half of the stack, a box around the cephalon

@@ -122,6 +122,7 @@ properties:
     description: splitting one specimen over several jobs (registration and volume run one job per slab of slices)
     properties:
       slab_slices: {type: integer, minimum: 1, default: 50, description: "slices per registration and volume job (a slab; rounded up to a multiple of the specimen's volume.z_factor)"}
+      one_job_mpx: {type: number, minimum: 0, default: 100, description: "a photo stack of at most this many megapixels in all (slices × photo pixels) registers in one job (register_single) even when it spans several slabs: below it the jobs' start-up costs more than the slabs save (0 = only a stack that fits one slab)"}
     additionalProperties: false
     default: {}
   video:

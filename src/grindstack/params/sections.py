@@ -398,9 +398,12 @@ class ScaleParams(StageParams):
     ----------
     slab_slices : int
         Slices per registration and volume job (rounded up to a multiple of ``z_factor``).
+    one_job_mpx : float
+        A photo stack of at most this many megapixels in all registers in one job.
     """
 
     slab_slices: int
+    one_job_mpx: float
 
 
 @from_schema("video")

@@ -171,9 +171,14 @@ class Project(ProjectChecks, ProjectResources):
         return [f"{k:04d}" for k in range(-(-n // self.slab_size(sp)))]
 
     def registers_in_one_job(self, sp: str) -> bool:
-        """Whether the photo stack of ``sp`` fits one slab, and so registers in one job (rule
-        ``register_single``, the five phases in one process) instead of five phases of jobs."""
-        return len(self.slabs(sp)) == 1
+        """Whether the photo stack of ``sp`` registers in one job (rule ``register_single``, the
+        five phases in one process) instead of five phases of jobs: when it fits one slab, or
+        holds at most ``scale.one_job_mpx`` megapixels in all (measured: 60 photos of 640×512
+        in one job 3.7 CPU s, in the seven phase jobs 9 CPU s and 22 s of job time, each job's
+        start-up ~1 s)."""
+        if len(self.slabs(sp)) == 1:
+            return True
+        return self.n_slices(sp) * self.slice_mpx(sp) <= float(self.config["scale"]["one_job_mpx"])
 
     def slab_positions(self, sp: str, slab: str) -> range:
         """The stack positions (0-based, dropped slices included) of one slab."""
