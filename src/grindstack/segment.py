@@ -45,7 +45,7 @@ from pathlib import Path
 import joblib
 import numpy as np
 from scipy import ndimage as ndi
-from skimage.feature import multiscale_basic_features
+from skimage.filters import sobel
 from threadpoolctl import threadpool_limits
 
 from grindstack.io import InputError, atomic_path, read_image, write_json
@@ -83,6 +83,14 @@ CONTRAST_SIGMAS = ((1.0, 32.0), (4.0, 32.0))
 NEIGHBOURS = (-2, -1, 1, 2)
 #: pixels predicted per batch (bounds the feature matrix held at once)
 _BATCH = 200_000
+#: σ from which a response is computed on an image averaged down by σ/2 (blocks of σ/2 px) and
+#: brought back to full size bilinearly: its Gaussian is then 2 px wide there (the pyramid)
+_PYRAMID_FROM = 4.0
+#: coarse-to-fine prediction: the forest is asked at every _STEP-th row and column; the pixels
+#: of a cell whose four corners are all below _SURE[0] or all above _SURE[1] (0..255) are
+#: interpolated, every other pixel (and those of the cells beside an unsure one) predicted
+_STEP = 4
+_SURE = (0.05 * 255, 0.95 * 255)
 
 
 def _unit(image: np.ndarray) -> np.ndarray:
@@ -95,40 +103,152 @@ def _unit(image: np.ndarray) -> np.ndarray:
     return img.astype(np.float32)
 
 
-@dataclasses.dataclass(frozen=True)
-class SliceFeatures:
-    """The features of one slice: ``own`` (h, w, n_own) and the reduced ``shared`` set
-    (h, w, n_shared) that its neighbours use, both float32."""
+def _responses(g: np.ndarray) -> list[np.ndarray]:
+    """Gradient magnitude (``skimage.filters.sobel``) and the two Hessian eigenvalues (larger
+    first, from ``np.gradient`` twice as ``multiscale_basic_features``) of a Gaussian-filtered
+    channel ``g`` (2-D), per pixel of its grid."""
+    gr, gc = np.gradient(g)
+    hrr, hrc = np.gradient(gr)
+    hcc = np.gradient(gc, axis=1)
+    half = 0.5 * (hrr + hcc)
+    root = np.sqrt(0.25 * (hrr - hcc) ** 2 + hrc * hrc)
+    return [sobel(g), half + root, half - root]
 
-    own: np.ndarray
-    shared: np.ndarray
+
+def _block_mean(ch: np.ndarray, d: int) -> np.ndarray:
+    """A 2-D channel averaged down by blocks of ``d`` x ``d`` px (the last, partial blocks
+    averaged over the pixels they hold)."""
+    h, w = ch.shape
+    hp, wp = -(-h // d) * d, -(-w // d) * d
+    pad = np.pad(ch, ((0, hp - h), (0, wp - w)), mode="edge")
+    return pad.reshape(hp // d, d, wp // d, d).mean(axis=(1, 3), dtype=np.float32)
+
+
+def _axis_weights(n_fine: int, n_coarse: int, d: int, start: int = 0, stop: int | None = None):
+    """Bilinear interpolation of a grid averaged down by ``d`` at the fine pixels
+    ``start..stop`` of an axis: the lower coarse index, the upper and the upper's weight (the
+    block centres lie at ``d * k + (d - 1) / 2``; clamped at the ends)."""
+    u = (np.arange(start, n_fine if stop is None else stop, dtype=np.float32) - (d - 1) / 2.0) / d
+    u = np.clip(u, 0, n_coarse - 1)
+    i0 = np.minimum(u.astype(np.intp), n_coarse - 1)
+    return i0, np.minimum(i0 + 1, n_coarse - 1), (u - i0).astype(np.float32)
+
+
+@dataclasses.dataclass(frozen=True)
+class _Level:
+    """The responses of one channel-stacked pyramid level: ``planes (hc, wc, k)`` on a grid
+    averaged down by ``d``."""
+
+    d: int
+    planes: np.ndarray
+
+    def rows(self, r0: int, r1: int, h: int, w: int) -> np.ndarray:
+        """The planes brought back to the fine rows ``r0..r1`` (all ``w`` columns), bilinear."""
+        hc, wc = self.planes.shape[:2]
+        a0, a1, wa = _axis_weights(h, hc, self.d, r0, r1)
+        b0, b1, wb = _axis_weights(w, wc, self.d)
+        p = self.planes
+        rows = p[a0] + wa[:, None, None] * (p[a1] - p[a0])
+        return rows[:, b0] + wb[None, :, None] * (rows[:, b1] - rows[:, b0])
+
+
+class SliceFeatures:
+    """The features of one slice, computed a band of rows at a time (:meth:`rows`): the
+    responses at σ >= 4 px (and the neighbourhood means of the local contrast) are kept on
+    their averaged-down grids (a pyramid, ~2 % of the slice's pixels each), those at σ 1 and
+    2 px are computed at full size for the rows asked for (with a margin of 4σ + 2 rows).
+
+    ``own`` (h, w, 66) and ``shared`` (h, w, 21), float32, are the whole slice's features
+    (for small slices and tests): per channel the Gaussians at the 5 σ, their gradient
+    magnitudes, their two Hessian eigenvalues (σ by σ), then the 6 local contrasts (σ 1 and 4
+    against σ 32, channel by channel); ``shared`` (what the slices ±1, ±2 give) is the
+    Gaussians and the contrasts."""
+
+    def __init__(self, image: np.ndarray):
+        self.image = np.asarray(image)
+        img = _unit(self.image[:1, :1])
+        self.h, self.w = self.image.shape[:2]
+        self.channels = img.shape[2]
+        full = _unit(self.image)
+        self.fine = [s for s in SIGMAS if s < _PYRAMID_FROM]
+        self.levels = {s: self._level(full, s) for s in SIGMAS if s >= _PYRAMID_FROM}
+        wide = CONTRAST_SIGMAS[0][1]
+        self.wide = _Level(int(wide / 2), np.stack(
+            [ndi.gaussian_filter(_block_mean(full[:, :, c], int(wide / 2)), 2.0, mode="reflect")
+             for c in range(self.channels)], axis=-1))
+
+    def _level(self, full: np.ndarray, sigma: float) -> _Level:
+        d = int(sigma / 2)
+        planes = []
+        for c in range(self.channels):
+            small = _block_mean(full[:, :, c], d)
+            # the block mean already blurred by a box of d px (variance (d^2 - 1) / 12 px^2)
+            g = ndi.gaussian_filter(small, np.sqrt(sigma ** 2 - (d * d - 1) / 12.0) / d, mode="nearest")
+            sob, e1, e2 = _responses(g)
+            planes += [g, sob / d, e1 / (d * d), e2 / (d * d)]  # per fine px, as at full size
+        return _Level(d, np.stack(planes, axis=-1).astype(np.float32))
+
+    def rows(self, r0: int, r1: int, *, own: bool = True) -> np.ndarray:
+        """The features ``(r1 - r0, w, 66)`` of rows ``r0..r1`` (``own=False``: the 21 shared
+        ones), float32, in the order of the class docstring."""
+        margin = int(4 * max(self.fine) + 2)
+        a, b = max(0, r0 - margin), min(self.h, r1 + margin)
+        band = _unit(self.image[a:b])
+        fine = {}  # σ -> [gaussian, sobel, e1, e2] per channel, cut to r0..r1
+        for s in self.fine:
+            fine[s] = []
+            for c in range(self.channels):
+                g = ndi.gaussian_filter(band[:, :, c], s, mode="nearest")
+                resp = [g] + (_responses(g) if own else [])
+                fine[s].append([x[r0 - a:r1 - a] for x in resp])
+        coarse = {s: lv.rows(r0, r1, self.h, self.w) for s, lv in self.levels.items()}
+        wide = self.wide.rows(r0, r1, self.h, self.w)
+        per = 4  # planes per channel in a pyramid level
+
+        def resp(s, c, k):
+            return fine[s][c][k] if s in fine else coarse[s][:, :, per * c + k]
+        cols = []
+        for c in range(self.channels):
+            cols += [resp(s, c, 0) for s in SIGMAS]
+            if own:
+                cols += [resp(s, c, 1) for s in SIGMAS]
+                cols += [resp(s, c, k) for s in SIGMAS for k in (2, 3)]
+        for narrow, _ in CONTRAST_SIGMAS:
+            cols += [resp(narrow, c, 0) - wide[:, :, c] for c in range(self.channels)]
+        return np.stack(cols, axis=-1).astype(np.float32, copy=False)
+
+    @property
+    def n_own(self) -> int:
+        return self.channels * (4 * len(SIGMAS) + len(CONTRAST_SIGMAS))
+
+    @property
+    def n_shared(self) -> int:
+        return self.channels * (len(SIGMAS) + len(CONTRAST_SIGMAS))
+
+    @property
+    def own(self) -> np.ndarray:
+        return self.rows(0, self.h)
+
+    @property
+    def shared(self) -> np.ndarray:
+        return self.rows(0, self.h, own=False)
 
 
 def slice_features(image: np.ndarray, *, threads: int = 1) -> SliceFeatures:
-    """The per-pixel features of one registered slice (see the module docstring).
+    """The per-pixel features of one registered slice (see the module docstring and
+    :class:`SliceFeatures`; the pyramid levels are computed here, the full-size responses
+    when a band of rows is asked for).
 
     Parameters
     ----------
     image : ndarray (h, w) or (h, w, c)
         The registered slice (uint8/uint16 or float 0..1).
     threads : int
-        Worker threads of the filter bank.
+        Kept for the callers; the filter bank runs in the calling thread (the forest uses
+        the job's threads).
     """
-    img = _unit(image)
-    base = multiscale_basic_features(img, intensity=True, edges=True, texture=True, sigma_min=SIGMAS[0],
-                                     sigma_max=SIGMAS[-1], num_sigma=len(SIGMAS), channel_axis=-1,
-                                     workers=max(1, int(threads)))
-    contrast = []
-    for fine, wide in CONTRAST_SIGMAS:
-        for c in range(img.shape[2]):
-            ch = img[:, :, c]
-            contrast.append(ndi.gaussian_filter(ch, fine) - ndi.gaussian_filter(ch, wide))
-    contrast = np.stack(contrast, axis=-1).astype(np.float32)
-    # multiscale_basic_features: per channel, the intensities (one per σ) come first
-    per_channel = base.shape[-1] // img.shape[2]
-    intensity = base[..., [c * per_channel + k for c in range(img.shape[2]) for k in range(len(SIGMAS))]]
-    shared = np.concatenate([intensity, contrast], axis=-1).astype(np.float32)
-    return SliceFeatures(np.concatenate([base.astype(np.float32), contrast], axis=-1), shared)
+    del threads
+    return SliceFeatures(image)
 
 
 def neighbour_features(n: int, i: int) -> list[int]:
@@ -137,19 +257,30 @@ def neighbour_features(n: int, i: int) -> list[int]:
     return [min(max(i + d, 0), n - 1) for d in NEIGHBOURS]
 
 
+def _band_rows(w: int) -> int:
+    """Rows of a band of :data:`_BATCH` pixels (a multiple of :data:`_STEP`)."""
+    return max(_STEP, (_BATCH // max(1, w)) // _STEP * _STEP)
+
+
 def pixel_features(feats: Callable[[int], SliceFeatures], n: int, i: int,
                    where: tuple[np.ndarray, np.ndarray] | slice | None = None) -> np.ndarray:
     """The feature matrix ``(pixels, n_features)`` of slice ``i``: its own features and its
     neighbours' shared ones, at the pixels ``where`` (row/col index arrays, a row slice of
-    the slice, or None: every pixel)."""
-    def pick(a):
-        if where is None:
-            return a.reshape(-1, a.shape[-1])
-        if isinstance(where, slice):
-            return a[where].reshape(-1, a.shape[-1])
-        return a[where]
-    parts = [pick(feats(i).own)] + [pick(feats(j).shared) for j in neighbour_features(n, i)]
-    return np.concatenate(parts, axis=1)
+    the slice, or None: every pixel), computed a band of rows at a time."""
+    f = feats(i)
+    if where is None or isinstance(where, slice):
+        r0, r1, _ = (where or slice(None)).indices(f.h)
+        parts = [f.rows(r0, r1)] + [feats(j).rows(r0, r1, own=False) for j in neighbour_features(n, i)]
+        return np.concatenate(parts, axis=-1).reshape((r1 - r0) * f.w, -1)
+    r, c = np.asarray(where[0]), np.asarray(where[1])
+    out = np.zeros((len(r), f.n_own + len(NEIGHBOURS) * f.n_shared), np.float32)
+    step = _band_rows(f.w)
+    for b0 in range(0, f.h, step):
+        m = (r >= b0) & (r < b0 + step)
+        if m.any():
+            lo, hi = int(r[m].min()), int(r[m].max()) + 1
+            out[m] = pixel_features(feats, n, i, slice(lo, hi)).reshape(hi - lo, f.w, -1)[r[m] - lo, c[m]]
+    return out
 
 
 def stroke_labels(erase: np.ndarray, brighten: np.ndarray) -> np.ndarray:
@@ -247,18 +378,58 @@ def leave_one_slice_out(X: np.ndarray, y: np.ndarray, s: np.ndarray, *, kind: st
     return {"per_class": per_class, "per_slice": per_slice}
 
 
+def _cells(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The coarse grid of an axis of ``n`` px (every :data:`_STEP`-th pixel and the last), and
+    per pixel its cell (the grid point at or before it) and its weight towards the next point."""
+    grid = np.arange(0, n, _STEP)
+    if grid[-1] != n - 1:
+        grid = np.append(grid, n - 1)
+    px = np.arange(n)
+    cell = np.minimum(np.searchsorted(grid, px, side="right") - 1, len(grid) - 2)
+    return grid, cell, ((px - grid[cell]) / (grid[cell + 1] - grid[cell])).astype(np.float32)
+
+
+def coarse_to_fine(X: np.ndarray, proba: Callable[[np.ndarray], np.ndarray]) -> np.ndarray:
+    """The probability ``(R, w)`` of a band of pixel features ``X (R, w, k)``: ``proba`` asked
+    on the coarse grid (:func:`_cells`), interpolated bilinearly inside the cells whose four
+    corners are all sure (below / above :data:`_SURE`) and whose neighbour cells are too,
+    asked again at every pixel of the others."""
+    R, w, k = X.shape
+    if R < 2 or w < 2:
+        return proba(X.reshape(-1, k)).reshape(R, w)
+    gr, cr, wr = _cells(R)
+    gc, cc, wc = _cells(w)
+    P = proba(X[gr][:, gc].reshape(-1, k)).reshape(len(gr), len(gc))
+    sure = []
+    for side in (P < _SURE[0], P > _SURE[1]):
+        sure.append(side[:-1, :-1] & side[1:, :-1] & side[:-1, 1:] & side[1:, 1:])
+    unsure = ndi.binary_dilation(~(sure[0] | sure[1]), structure=np.ones((3, 3), bool))
+    rows = P[cr] + wr[:, None] * (P[cr + 1] - P[cr])
+    out = rows[:, cc] + wc[None, :] * (rows[:, cc + 1] - rows[:, cc])
+    ask = unsure[cr][:, cc]
+    if ask.any():
+        out[ask] = proba(X[ask])
+    return out
+
+
 def predict_probability(model, feats: Callable[[int], SliceFeatures], n: int, i: int, *,
                         threads: int = 1) -> np.ndarray:
     """The fossil probability of every pixel of slice ``i``, float32 ``(h, w)`` in 0..255,
-    predicted a batch of rows at a time."""
-    h, w = feats(i).own.shape[:2]
-    rows = max(1, _BATCH // max(1, w))
+    a band of rows at a time (:func:`coarse_to_fine`; each band's features reach the next
+    band's first grid row, which closes its last cells)."""
+    f = feats(i)
+    h, w = f.h, f.w
+    step = _band_rows(w)
     out = np.empty((h, w), np.float32)
     fossil = list(model.classes_).index(1)
+
+    def proba(X):
+        return model.predict_proba(X)[:, fossil].astype(np.float32) * np.float32(255.0)
     with threadpool_limits(limits=max(1, int(threads))):
-        for r0 in range(0, h, rows):
-            sl = slice(r0, min(h, r0 + rows))
-            out[sl] = model.predict_proba(pixel_features(feats, n, i, sl))[:, fossil].reshape(-1, w) * 255.0
+        for r0 in range(0, h, step):
+            r1, r1e = min(h, r0 + step), min(h, r0 + step + 1)
+            X = pixel_features(feats, n, i, slice(r0, r1e)).reshape(r1e - r0, w, -1)
+            out[r0:r1] = coarse_to_fine(X, proba)[:r1 - r0]
     return out
 
 
