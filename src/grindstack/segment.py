@@ -35,7 +35,6 @@ of a slice; the volume is then made of these planes (threshold 128 unless set).
 
 from __future__ import annotations
 
-import dataclasses
 import importlib.metadata
 import json
 import logging
@@ -134,88 +133,53 @@ def _axis_weights(n_fine: int, n_coarse: int, d: int, start: int = 0, stop: int 
     return i0, np.minimum(i0 + 1, n_coarse - 1), (u - i0).astype(np.float32)
 
 
-@dataclasses.dataclass(frozen=True)
-class _Level:
-    """The responses of one channel-stacked pyramid level: ``planes (hc, wc, k)`` on a grid
-    averaged down by ``d``."""
+def _coarse_sigma(sigma: float, d: int) -> float:
+    """σ on a grid averaged down by blocks of ``d`` px that gives σ px at full size (a block
+    mean already blurs by a box of variance (d² - 1) / 12 px²)."""
+    return float(np.sqrt(sigma ** 2 - (d * d - 1) / 12.0) / d)
 
-    d: int
-    planes: np.ndarray
 
-    def rows(self, r0: int, r1: int, h: int, w: int) -> np.ndarray:
-        """The planes brought back to the fine rows ``r0..r1`` (all ``w`` columns), bilinear."""
-        hc, wc = self.planes.shape[:2]
-        a0, a1, wa = _axis_weights(h, hc, self.d, r0, r1)
-        b0, b1, wb = _axis_weights(w, wc, self.d)
-        p = self.planes
-        rows = p[a0] + wa[:, None, None] * (p[a1] - p[a0])
-        return rows[:, b0] + wb[None, :, None] * (rows[:, b1] - rows[:, b0])
+def _upsample(plane: np.ndarray, d: int, r0: int, r1: int, shape: tuple[int, int], out: np.ndarray) -> None:
+    """Write the rows ``r0..r1`` of a plane averaged down by ``d`` (full size ``shape``),
+    bilinear from the block centres, into ``out (r1 - r0, w)``."""
+    a0, a1, wa = _axis_weights(shape[0], plane.shape[0], d, r0, r1)
+    rows = plane[a0] + wa[:, None] * (plane[a1] - plane[a0])
+    b0, b1, wb = _axis_weights(shape[1], plane.shape[1], d)
+    np.add(rows[:, b0], wb[None, :] * (rows[:, b1] - rows[:, b0]), out=out)
 
 
 class SliceFeatures:
-    """The features of one slice, computed a band of rows at a time (:meth:`rows`): the
-    responses at σ >= 4 px (and the neighbourhood means of the local contrast) are kept on
-    their averaged-down grids (a pyramid, ~2 % of the slice's pixels each), those at σ 1 and
-    2 px are computed at full size for the rows asked for (with a margin of 4σ + 2 rows).
+    """The features of one slice, computed a band of rows at a time (:meth:`planes`): the
+    responses at σ >= 4 px and the neighbourhood means of the local contrasts are kept on
+    grids averaged down by σ/2 (a pyramid: 1/4 of the slice's pixels at σ 4, 1/16 at σ 8, ...)
+    and brought back bilinearly; those at σ 1 and 2 px are computed at full size for the rows
+    asked for (with a margin of 4σ + 2 rows).
 
-    ``own`` (h, w, 66) and ``shared`` (h, w, 21), float32, are the whole slice's features
-    (for small slices and tests): per channel the Gaussians at the 5 σ, their gradient
-    magnitudes, their two Hessian eigenvalues (σ by σ), then the 6 local contrasts (σ 1 and 4
-    against σ 32, channel by channel); ``shared`` (what the slices ±1, ±2 give) is the
-    Gaussians and the contrasts."""
+    The ``own`` features (66 for RGB), per channel: the Gaussians at the 5 σ, their gradient
+    magnitudes (Sobel), their two Hessian eigenvalues (larger first, σ by σ); then the local
+    contrasts (σ 1, then σ 4, against σ 32; channel by channel). The ``shared`` ones (21),
+    which the slices ±1 and ±2 give: the Gaussians and the contrasts. The properties ``own``
+    and ``shared`` are the whole slice's ``(h, w, k)`` (for small slices and tests)."""
 
     def __init__(self, image: np.ndarray):
         self.image = np.asarray(image)
-        img = _unit(self.image[:1, :1])
         self.h, self.w = self.image.shape[:2]
-        self.channels = img.shape[2]
+        self.channels = 1 if self.image.ndim == 2 else self.image.shape[2]
         full = _unit(self.image)
-        self.fine = [s for s in SIGMAS if s < _PYRAMID_FROM]
-        self.levels = {s: self._level(full, s) for s in SIGMAS if s >= _PYRAMID_FROM}
-        wide = CONTRAST_SIGMAS[0][1]
-        self.wide = _Level(int(wide / 2), np.stack(
-            [ndi.gaussian_filter(_block_mean(full[:, :, c], int(wide / 2)), 2.0, mode="reflect")
-             for c in range(self.channels)], axis=-1))
-
-    def _level(self, full: np.ndarray, sigma: float) -> _Level:
-        d = int(sigma / 2)
-        planes = []
-        for c in range(self.channels):
-            small = _block_mean(full[:, :, c], d)
-            # the block mean already blurred by a box of d px (variance (d^2 - 1) / 12 px^2)
-            g = ndi.gaussian_filter(small, np.sqrt(sigma ** 2 - (d * d - 1) / 12.0) / d, mode="nearest")
-            sob, e1, e2 = _responses(g)
-            planes += [g, sob / d, e1 / (d * d), e2 / (d * d)]  # per fine px, as at full size
-        return _Level(d, np.stack(planes, axis=-1).astype(np.float32))
-
-    def rows(self, r0: int, r1: int, *, own: bool = True) -> np.ndarray:
-        """The features ``(r1 - r0, w, 66)`` of rows ``r0..r1`` (``own=False``: the 21 shared
-        ones), float32, in the order of the class docstring."""
-        margin = int(4 * max(self.fine) + 2)
-        a, b = max(0, r0 - margin), min(self.h, r1 + margin)
-        band = _unit(self.image[a:b])
-        fine = {}  # σ -> [gaussian, sobel, e1, e2] per channel, cut to r0..r1
-        for s in self.fine:
-            fine[s] = []
-            for c in range(self.channels):
-                g = ndi.gaussian_filter(band[:, :, c], s, mode="nearest")
-                resp = [g] + (_responses(g) if own else [])
-                fine[s].append([x[r0 - a:r1 - a] for x in resp])
-        coarse = {s: lv.rows(r0, r1, self.h, self.w) for s, lv in self.levels.items()}
-        wide = self.wide.rows(r0, r1, self.h, self.w)
-        per = 4  # planes per channel in a pyramid level
-
-        def resp(s, c, k):
-            return fine[s][c][k] if s in fine else coarse[s][:, :, per * c + k]
-        cols = []
-        for c in range(self.channels):
-            cols += [resp(s, c, 0) for s in SIGMAS]
-            if own:
-                cols += [resp(s, c, 1) for s in SIGMAS]
-                cols += [resp(s, c, k) for s in SIGMAS for k in (2, 3)]
-        for narrow, _ in CONTRAST_SIGMAS:
-            cols += [resp(narrow, c, 0) - wide[:, :, c] for c in range(self.channels)]
-        return np.stack(cols, axis=-1).astype(np.float32, copy=False)
+        self.fine = tuple(s for s in SIGMAS if s < _PYRAMID_FROM)
+        self.coarse = {}  # σ -> (d, per channel [gaussian, sobel, e1, e2] on the grid averaged down by d)
+        for s in SIGMAS:
+            if s >= _PYRAMID_FROM:
+                d = int(s / 2)
+                gs = [ndi.gaussian_filter(_block_mean(full[:, :, c], d), _coarse_sigma(s, d), mode="nearest")
+                      for c in range(self.channels)]
+                self.coarse[s] = (d, [[g] + [r / d ** (1 + (q > 0)) for q, r in enumerate(_responses(g))]
+                                      for g in gs])  # per fine px, as at full size
+        self.wide = {}  # neighbourhood σ -> (d, per channel its Gaussian), reflected at the edges
+        for wide in sorted({w for _, w in CONTRAST_SIGMAS}):
+            d = int(wide / 2)
+            self.wide[wide] = (d, [ndi.gaussian_filter(_block_mean(full[:, :, c], d), _coarse_sigma(wide, d),
+                                                       mode="reflect") for c in range(self.channels)])
 
     @property
     def n_own(self) -> int:
@@ -224,6 +188,41 @@ class SliceFeatures:
     @property
     def n_shared(self) -> int:
         return self.channels * (len(SIGMAS) + len(CONTRAST_SIGMAS))
+
+    def planes(self, r0: int, r1: int, *, own: bool = True, out: np.ndarray | None = None) -> np.ndarray:
+        """The features of rows ``r0..r1`` as planes ``(k, r1 - r0, w)`` float32 (``own``:
+        :attr:`n_own` of them, else the :attr:`n_shared`), in the order of the class
+        docstring, written into ``out`` when given."""
+        k, per = (self.n_own, 4 * len(SIGMAS)) if own else (self.n_shared, len(SIGMAS))
+        out = np.empty((k, r1 - r0, self.w), np.float32) if out is None else out
+        margin = int(4 * max(self.fine) + 2) if self.fine else 0
+        a = max(0, r0 - margin)
+        band = _unit(self.image[a:min(self.h, r1 + margin)])
+        ns = len(SIGMAS)
+        for c in range(self.channels):
+            for j, s in enumerate(SIGMAS):
+                dst = [c * per + j] + ([c * per + ns + j, c * per + 2 * ns + 2 * j, c * per + 2 * ns + 2 * j + 1]
+                                       if own else [])
+                if s in self.coarse:
+                    d, lv = self.coarse[s]
+                    for q, o in enumerate(dst):
+                        _upsample(lv[c][q], d, r0, r1, (self.h, self.w), out[o])
+                    continue
+                g = ndi.gaussian_filter(band[:, :, c], s, mode="nearest")
+                for o, x in zip(dst, [g] + (_responses(g) if own else []), strict=True):
+                    out[o] = x[r0 - a:r1 - a]
+        o = self.channels * per
+        for narrow, wide in CONTRAST_SIGMAS:
+            d, lv = self.wide[wide]
+            for c in range(self.channels):
+                _upsample(lv[c], d, r0, r1, (self.h, self.w), out[o])
+                np.subtract(out[c * per + SIGMAS.index(narrow)], out[o], out=out[o])
+                o += 1
+        return out
+
+    def rows(self, r0: int, r1: int, *, own: bool = True) -> np.ndarray:
+        """:meth:`planes` as ``(r1 - r0, w, k)``."""
+        return np.moveaxis(self.planes(r0, r1, own=own), 0, -1)
 
     @property
     def own(self) -> np.ndarray:
@@ -262,6 +261,18 @@ def _band_rows(w: int) -> int:
     return max(_STEP, (_BATCH // max(1, w)) // _STEP * _STEP)
 
 
+def band_planes(feats: Callable[[int], SliceFeatures], n: int, i: int, r0: int, r1: int) -> np.ndarray:
+    """The features of rows ``r0..r1`` of slice ``i`` as planes ``(n_features, r1 - r0, w)``:
+    its own, then each neighbour's (:func:`neighbour_features`) shared ones."""
+    f = feats(i)
+    out = np.empty((f.n_own + len(NEIGHBOURS) * f.n_shared, r1 - r0, f.w), np.float32)
+    f.planes(r0, r1, out=out[:f.n_own])
+    for q, j in enumerate(neighbour_features(n, i)):
+        o = f.n_own + q * f.n_shared
+        feats(j).planes(r0, r1, own=False, out=out[o:o + f.n_shared])
+    return out
+
+
 def pixel_features(feats: Callable[[int], SliceFeatures], n: int, i: int,
                    where: tuple[np.ndarray, np.ndarray] | slice | None = None) -> np.ndarray:
     """The feature matrix ``(pixels, n_features)`` of slice ``i``: its own features and its
@@ -270,8 +281,8 @@ def pixel_features(feats: Callable[[int], SliceFeatures], n: int, i: int,
     f = feats(i)
     if where is None or isinstance(where, slice):
         r0, r1, _ = (where or slice(None)).indices(f.h)
-        parts = [f.rows(r0, r1)] + [feats(j).rows(r0, r1, own=False) for j in neighbour_features(n, i)]
-        return np.concatenate(parts, axis=-1).reshape((r1 - r0) * f.w, -1)
+        planes = band_planes(feats, n, i, r0, r1)
+        return np.ascontiguousarray(planes.reshape(len(planes), -1).T)
     r, c = np.asarray(where[0]), np.asarray(where[1])
     out = np.zeros((len(r), f.n_own + len(NEIGHBOURS) * f.n_shared), np.float32)
     step = _band_rows(f.w)
@@ -279,7 +290,7 @@ def pixel_features(feats: Callable[[int], SliceFeatures], n: int, i: int,
         m = (r >= b0) & (r < b0 + step)
         if m.any():
             lo, hi = int(r[m].min()), int(r[m].max()) + 1
-            out[m] = pixel_features(feats, n, i, slice(lo, hi)).reshape(hi - lo, f.w, -1)[r[m] - lo, c[m]]
+            out[m] = band_planes(feats, n, i, lo, hi)[:, r[m] - lo, c[m]].T
     return out
 
 
@@ -389,17 +400,17 @@ def _cells(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return grid, cell, ((px - grid[cell]) / (grid[cell + 1] - grid[cell])).astype(np.float32)
 
 
-def coarse_to_fine(X: np.ndarray, proba: Callable[[np.ndarray], np.ndarray]) -> np.ndarray:
-    """The probability ``(R, w)`` of a band of pixel features ``X (R, w, k)``: ``proba`` asked
+def _coarse_to_fine(planes: np.ndarray, proba: Callable[[np.ndarray], np.ndarray]) -> np.ndarray:
+    """The probability ``(R, w)`` of a band of feature planes ``(k, R, w)``: ``proba`` asked
     on the coarse grid (:func:`_cells`), interpolated bilinearly inside the cells whose four
     corners are all sure (below / above :data:`_SURE`) and whose neighbour cells are too,
     asked again at every pixel of the others."""
-    R, w, k = X.shape
+    k, R, w = planes.shape
     if R < 2 or w < 2:
-        return proba(X.reshape(-1, k)).reshape(R, w)
+        return proba(np.ascontiguousarray(planes.reshape(k, -1).T)).reshape(R, w)
     gr, cr, wr = _cells(R)
     gc, cc, wc = _cells(w)
-    P = proba(X[gr][:, gc].reshape(-1, k)).reshape(len(gr), len(gc))
+    P = proba(np.ascontiguousarray(planes[:, gr][:, :, gc].reshape(k, -1).T)).reshape(len(gr), len(gc))
     sure = []
     for side in (P < _SURE[0], P > _SURE[1]):
         sure.append(side[:-1, :-1] & side[1:, :-1] & side[:-1, 1:] & side[1:, 1:])
@@ -408,14 +419,14 @@ def coarse_to_fine(X: np.ndarray, proba: Callable[[np.ndarray], np.ndarray]) -> 
     out = rows[:, cc] + wc[None, :] * (rows[:, cc + 1] - rows[:, cc])
     ask = unsure[cr][:, cc]
     if ask.any():
-        out[ask] = proba(X[ask])
+        out[ask] = proba(np.ascontiguousarray(planes[:, ask].T))
     return out
 
 
 def predict_probability(model, feats: Callable[[int], SliceFeatures], n: int, i: int, *,
                         threads: int = 1) -> np.ndarray:
     """The fossil probability of every pixel of slice ``i``, float32 ``(h, w)`` in 0..255,
-    a band of rows at a time (:func:`coarse_to_fine`; each band's features reach the next
+    a band of rows at a time (:func:`_coarse_to_fine`; each band's features reach the next
     band's first grid row, which closes its last cells)."""
     f = feats(i)
     h, w = f.h, f.w
@@ -428,8 +439,7 @@ def predict_probability(model, feats: Callable[[int], SliceFeatures], n: int, i:
     with threadpool_limits(limits=max(1, int(threads))):
         for r0 in range(0, h, step):
             r1, r1e = min(h, r0 + step), min(h, r0 + step + 1)
-            X = pixel_features(feats, n, i, slice(r0, r1e)).reshape(r1e - r0, w, -1)
-            out[r0:r1] = coarse_to_fine(X, proba)[:r1 - r0]
+            out[r0:r1] = _coarse_to_fine(band_planes(feats, n, i, r0, r1e), proba)[:r1 - r0]
     return out
 
 
@@ -528,10 +538,16 @@ def _pct(a) -> str:
 
 
 def _reader(paths: list[Path]) -> Callable[[int], SliceFeatures]:
+    """``feats(i)``: the features of slice ``i``, the last ``2 * max(NEIGHBOURS) + 1`` slices
+    asked for kept (:func:`training_samples` visits the stroked slices in order, each with its
+    neighbours: the memory of a few slices, however many are stroked)."""
     cache: dict[int, SliceFeatures] = {}
+    keep = 2 * max(abs(d) for d in NEIGHBOURS) + 1
 
     def feats(i: int) -> SliceFeatures:
         if i not in cache:
+            if len(cache) >= keep:
+                del cache[next(iter(cache))]
             cache[i] = slice_features(read_image(paths[i]), threads=feats.threads)
         return cache[i]
     feats.threads = 1
