@@ -6,13 +6,27 @@ Strokes are painted from the truth as a user would: green along the fossil a px 
 outline, red on a ring 2-4 px outside it, on the grains and ghosts, and on far matrix.
 
     PYTHONPATH=src python bench/bench_segment.py [--width 240 --height 200 --slices 40 --seed 7 --kind rf]
+        [--old REV]
+
+``--old REV`` also scores the segmentation code of git revision REV (its ``segment.py``) on
+the same photos and strokes. ``--speed`` instead times train + predict (:func:`timed`) of a
+1000x800 artefact stack (10 slices, strokes on 3) for the revision's code and this tree's, A B
+A B, prints the ratio, and measures the peak memory (VmHWM) of a predict job and a train job at
+3000x2400 px in fresh processes (:func:`job_memory`):
+
+    PYTHONPATH=src python bench/bench_segment.py --speed [--old 6577b0d --rounds 2]
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib.util
+import json
+import subprocess
 import sys
+import tempfile
 import time
+import types
 from pathlib import Path
 
 import numpy as np
@@ -20,17 +34,12 @@ from scipy import ndimage
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+import joblib  # noqa: E402
 from bench_artefacts import ideal_volume, surface_scores  # noqa: E402
 
+import grindstack.segment as new_segment  # noqa: E402
 from grindstack.geometry import warp_matrix_for_output  # noqa: E402
 from grindstack.io import read_image  # noqa: E402
-from grindstack.segment import (  # noqa: E402
-    ProbabilityPlanes,
-    leave_one_slice_out,
-    slice_features,
-    train_classifier,
-    training_samples,
-)
 from grindstack.simulate import simulate_run  # noqa: E402
 from grindstack.simulate.artefacts import artefact_masks  # noqa: E402
 from grindstack.simulate.truth import load_truth  # noqa: E402
@@ -65,6 +74,161 @@ def strokes(fossil: np.ndarray, junk: np.ndarray) -> np.ndarray:
     return lab
 
 
+def old_module(rev: str) -> types.ModuleType:
+    """``grindstack/segment.py`` as it was at git revision ``rev`` (or the file ``rev``),
+    loaded as a module of its own."""
+    path = Path(rev)
+    if not path.is_file():
+        root = Path(__file__).resolve().parents[1]
+        text = subprocess.run(["git", "show", f"{rev}:src/grindstack/segment.py"], cwd=root, check=True,
+                              capture_output=True, text=True).stdout
+        path = Path(tempfile.mkdtemp()) / f"segment_{rev}.py"
+        path.write_text(text)
+    spec = importlib.util.spec_from_file_location(f"segment_{path.stem}", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def stroked(run: Path) -> dict[int, np.ndarray]:
+    """Strokes (:func:`strokes`) on 3 slices spread over those that hold fossil."""
+    fossil = np.load(run / "truth" / "fossil.npz")["fossil"]
+    art = artefact_masks(run)
+    zs = np.nonzero(fossil.any(axis=(1, 2)))[0]
+    picks = [int(zs[len(zs) // 6]), int(zs[len(zs) // 2]), int(zs[(5 * len(zs)) // 6])]
+    return {k: strokes(fossil[k], art["grain"][k] | art["ghost"][k]) for k in picks}
+
+
+def timed(seg, photos: list[np.ndarray], labels: dict, *, kind: str = "rf", threads: int = 2) -> dict:
+    """Train (features of the stroked slices and their neighbours, samples, forest, leave-one-
+    slice-out) and predict every slice with the module ``seg``; process CPU and wall seconds
+    of each, the planes (0..255, strokes not forced) and the LOSO accuracy."""
+    n = len(photos)
+    c0, w0 = time.process_time(), time.time()
+    cache = {}
+
+    def feats(i):
+        if i not in cache:
+            cache[i] = seg.slice_features(photos[i], threads=threads)
+        return cache[i]
+    X, y, s = seg.training_samples(labels, feats, n, samples_per_class=20000, seed=0)
+    model = seg.train_classifier(X, y, kind=kind, seed=0, threads=threads)
+    loso = seg.leave_one_slice_out(X, y, s, kind=kind, seed=0, threads=threads)
+    cache.clear()
+    c1, w1 = time.process_time(), time.time()
+    planes = seg.ProbabilityPlanes(photos.__getitem__, n, model, threads=threads)
+    probs = [planes(k) for k in range(n)]
+    c2, w2 = time.process_time(), time.time()
+    return {"train_cpu": c1 - c0, "train_wall": w1 - w0, "predict_cpu": c2 - c1, "predict_wall": w2 - w1,
+            "probs": probs, "loso": loso["per_class"], "model": model}
+
+
+def score(name: str, r: dict, labels: dict, inside: np.ndarray, run: Path, size: str) -> None:
+    """Print the cost and the surface scores of a :func:`timed` result (strokes forced)."""
+    prob = []
+    for k, p in enumerate(r["probs"]):
+        if k in labels:  # the painted pixels are forced, as in the workflow
+            p = np.where(labels[k] == 1, 255.0, np.where(labels[k] == 0, 0.0, p))
+        prob.append(np.where(inside[k], p, 0.0))
+    n = len(prob)
+    print(f"{name} (strokes on slices {sorted(labels)}): train + LOSO {r['train_wall']:.1f} s "
+          f"(CPU {r['train_cpu']:.1f} s), predict {r['predict_wall']:.1f} s (CPU {r['predict_cpu']:.1f} s, "
+          f"{n / r['predict_wall']:.2f} slices/s at {size}); LOSO {r['loso']}")
+    print(f"{name}:", surface_scores(np.stack(prob).astype(np.float32), 128.0, run))
+
+
+def simulated(a) -> Path:
+    out = a.out / f"{a.width}x{a.height}x{a.slices}_{a.seed}"
+    if not (out / "whole" / "truth" / "artefacts.npz").exists():
+        simulate_run(out, seed=a.seed, n_slices=a.slices, height=a.height, width=a.width,
+                     pixel_size_um=40.0 * 240 / a.width, slice_spacing_um=40.0, split="none", image_format="png",
+                     scenario="artefacts")
+    return out / "whole"
+
+
+def job_memory(job: str, model: Path, photos: Path, labels: Path, scale: int, n: int) -> dict:
+    """Peak memory (VmHWM, MiB) of a ``predict`` job (the probability planes of ``n`` slices,
+    as a volume slab) or a ``train`` job (strokes on 3 slices, ±2 neighbours) at ``scale``
+    times the photos' size, in a fresh process (this tree's code)."""
+    cmd = [sys.executable, __file__, "--job", job, "--model", str(model), "--photos", str(photos),
+           "--labels", str(labels), "--scale", str(scale), "--slices", str(n)]
+    return json.loads(subprocess.run(cmd, check=True, capture_output=True, text=True).stdout.splitlines()[-1])
+
+
+def _vm(key: str) -> float:
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith(key + ":"):
+            return int(line.split()[1]) / 1024.0
+    return float("nan")
+
+
+def run_job(a) -> int:
+    """The body of :func:`job_memory` (``--job``): photos enlarged ``--scale`` times
+    (bilinear), read one at a time as a slab job reads them."""
+    stack = np.load(a.photos)["photos"]
+    n = min(a.slices, len(stack))
+
+    def read(i):
+        return ndimage.zoom(stack[i], (a.scale, a.scale, 1), order=1)
+    base = _vm("VmRSS")
+    t0 = time.time()
+    if a.job == "predict":
+        planes = new_segment.ProbabilityPlanes(read, n, joblib.load(a.model), threads=2)
+        for k in range(n):
+            planes(k)
+    else:
+        lab = np.load(a.labels)
+        labels = {int(k): np.repeat(np.repeat(lab[k], a.scale, 0), a.scale, 1) for k in lab.files}
+        cache = {}  # as the train job's reader: the last 5 slices kept
+
+        def f(i):
+            if i not in cache:
+                if len(cache) >= 5:
+                    del cache[next(iter(cache))]
+                cache[i] = new_segment.slice_features(read(i))
+            return cache[i]
+        X, y, _ = new_segment.training_samples(labels, f, len(stack), samples_per_class=20000, seed=0)
+        new_segment.train_classifier(X, y, seed=0, threads=2)
+    h, w = read(0).shape[:2]
+    print(json.dumps({"job": a.job, "size": f"{w}x{h}", "slices": n, "seconds": round(time.time() - t0, 1),
+                      "VmHWM_MiB": round(_vm("VmHWM")), "RSS_before_MiB": round(base)}))
+    return 0
+
+
+def speed(a) -> int:
+    """``--speed``: old (``--old``) against new at 1000x800, A B A B, and the job memory at 3x that."""
+    run = simulated(a)
+    photos = ideal_photos(run)
+    labels = stroked(run)
+    inside = ideal_volume(run)[1]
+    old = old_module(a.old)
+    size = f"{a.width}x{a.height}"
+    results = {"old": [], "new": []}
+    for _ in range(a.rounds):
+        for name, seg in (("old", old), ("new", new_segment)):
+            results[name].append(timed(seg, photos, labels, threads=a.threads))
+            score(f"{name} ({a.old if name == 'old' else 'this tree'})", results[name][-1], labels, inside, run, size)
+    best = {k: min(v, key=lambda r: r["train_cpu"] + r["predict_cpu"]) for k, v in results.items()}
+    n = len(photos)
+    for key in ("cpu", "wall"):
+        t = {k: r[f"train_{key}"] + r[f"predict_{key}"] for k, r in best.items()}
+        rate = n / t["new"] * (2 if key == "cpu" else 1)
+        print(f"train + predict ({key} s): old {t['old']:.1f}, new {t['new']:.1f} for {n} slices of {size}; "
+              f"ratio old/new {t['old'] / t['new']:.1f}x; new {rate:.2f} slices/s"
+              + (" (CPU time over 2 cores)" if key == "cpu" else " (wall, shared machine)"))
+    a_old, a_new = best["old"]["probs"], best["new"]["probs"]
+    differ = np.mean([np.mean((p >= 128) != (q >= 128)) for p, q in zip(a_old, a_new, strict=True)])
+    print(f"pixels on a different side of 128, old against new: {100 * differ:.2f} %")
+    with tempfile.TemporaryDirectory() as tmp:
+        model, stack, labs = Path(tmp) / "model.joblib", Path(tmp) / "photos.npz", Path(tmp) / "labels.npz"
+        joblib.dump(best["new"]["model"], model)
+        np.savez(stack, photos=np.stack(photos))
+        np.savez(labs, **{str(k): v for k, v in labels.items()})
+        for job in ("predict", "train"):
+            print("job memory:", job_memory(job, model, stack, labs, 3, 7 if job == "predict" else n))
+    return 0
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, default=Path("/tmp/bench_artefacts"))
@@ -74,46 +238,31 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=7)
     ap.add_argument("--kind", default="rf", choices=["rf", "hgb"])
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--old", default=None, help="also score (or with --speed: time) segment.py of this git revision")
+    ap.add_argument("--speed", action="store_true", help="old against new at 1000x800 (10 slices), and job memory")
+    ap.add_argument("--rounds", type=int, default=2)
+    ap.add_argument("--job", choices=["predict", "train"], help=argparse.SUPPRESS)
+    ap.add_argument("--model", type=Path, help=argparse.SUPPRESS)
+    ap.add_argument("--photos", type=Path, help=argparse.SUPPRESS)
+    ap.add_argument("--labels", type=Path, help=argparse.SUPPRESS)
+    ap.add_argument("--scale", type=int, default=3, help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
-    out = a.out / f"{a.width}x{a.height}x{a.slices}_{a.seed}"
-    if not (out / "whole" / "truth" / "artefacts.npz").exists():
-        simulate_run(out, seed=a.seed, n_slices=a.slices, height=a.height, width=a.width, pixel_size_um=40.0,
-                     slice_spacing_um=40.0, split="none", image_format="png", scenario="artefacts")
-    run = out / "whole"
+    if a.job:
+        return run_job(a)
+    if a.speed:
+        if "--width" not in (argv or sys.argv):
+            a.width, a.height, a.slices = 1000, 800, 10
+        a.old = a.old or "6577b0d"
+        return speed(a)
+    run = simulated(a)
     vol, inside = ideal_volume(run)
     t = auto_threshold(vol[inside], "yen")
     print("threshold only:", surface_scores(vol, t, run))
     photos = ideal_photos(run)
-    fossil = np.load(run / "truth" / "fossil.npz")["fossil"]
-    art = artefact_masks(run)
-    n = len(photos)
-    zs = np.nonzero(fossil.any(axis=(1, 2)))[0]  # the slices that hold fossil, spread over them
-    stroked = [int(zs[len(zs) // 6]), int(zs[len(zs) // 2]), int(zs[(5 * len(zs)) // 6])]
-    labels = {k: strokes(fossil[k], art["grain"][k] | art["ghost"][k]) for k in stroked}
-    t0 = time.time()
-    cache = {}
-
-    def feats(i):
-        if i not in cache:
-            cache[i] = slice_features(photos[i], threads=a.threads)
-        return cache[i]
-    X, y, s = training_samples(labels, feats, n, samples_per_class=20000, seed=0)
-    model = train_classifier(X, y, kind=a.kind, seed=0, threads=a.threads)
-    loso = leave_one_slice_out(X, y, s, kind=a.kind, seed=0, threads=a.threads)
-    t_train = time.time() - t0
-    planes = ProbabilityPlanes(photos.__getitem__, n, model, threads=a.threads)
-    t0 = time.time()
-    prob = []
-    for k in range(n):
-        p = planes(k)
-        if k in labels:  # the painted pixels are forced, as in the workflow
-            p = np.where(labels[k] == 1, 255.0, np.where(labels[k] == 0, 0.0, p))
-        prob.append(np.where(inside[k], p, 0.0))
-    t_pred = time.time() - t0
-    prob = np.stack(prob).astype(np.float32)
-    print(f"trained ({a.kind}, strokes on slices {stroked}): train + LOSO {t_train:.1f} s, predict {t_pred:.1f} s "
-          f"({n / t_pred:.2f} slices/s at {a.width}x{a.height}); LOSO {loso['per_class']}")
-    print("trained:", surface_scores(prob, 128.0, run))
+    labels = stroked(run)
+    size = f"{a.width}x{a.height}"
+    for name, seg in ([("old " + a.old, old_module(a.old))] if a.old else []) + [("trained", new_segment)]:
+        score(f"{name} ({a.kind})", timed(seg, photos, labels, kind=a.kind, threads=a.threads), labels, inside, run, size)
     return 0
 
 

@@ -212,12 +212,13 @@ class SliceFeatures:
                 for o, x in zip(dst, [g] + (_responses(g) if own else []), strict=True):
                     out[o] = x[r0 - a:r1 - a]
         o = self.channels * per
-        for narrow, wide in CONTRAST_SIGMAS:
-            d, lv = self.wide[wide]
+        mean = np.empty((r1 - r0, self.w), np.float32)
+        for wide, (d, lv) in self.wide.items():
             for c in range(self.channels):
-                _upsample(lv[c], d, r0, r1, (self.h, self.w), out[o])
-                np.subtract(out[c * per + SIGMAS.index(narrow)], out[o], out=out[o])
-                o += 1
+                _upsample(lv[c], d, r0, r1, (self.h, self.w), mean)  # once for the contrasts that share it
+                for q, (narrow, w) in enumerate(CONTRAST_SIGMAS):
+                    if w == wide:
+                        np.subtract(out[c * per + SIGMAS.index(narrow)], mean, out=out[o + q * self.channels + c])
         return out
 
     def rows(self, r0: int, r1: int, *, own: bool = True) -> np.ndarray:
@@ -312,15 +313,18 @@ def training_samples(labels: dict[int, np.ndarray], feats: Callable[[int], Slice
     xs, ys, ss = [], [], []
     for i in sorted(labels):
         lab = labels[i]
+        picks = []
         for cls in (0, 1):
             r, c = np.nonzero(lab == cls)
             if len(r) > per_slice:
                 pick = np.sort(rng.choice(len(r), per_slice, replace=False))
                 r, c = r[pick], c[pick]
-            if len(r):
-                xs.append(pixel_features(feats, n, i, (r, c)))
-                ys.append(np.full(len(r), cls, np.int8))
-                ss.append(np.full(len(r), i, np.int32))
+            picks.append((r, c, cls))
+        if sum(len(r) for r, _, _ in picks):  # both classes' features in one pass over the slice
+            xs.append(pixel_features(feats, n, i, (np.concatenate([p[0] for p in picks]),
+                                                   np.concatenate([p[1] for p in picks]))))
+            ys += [np.full(len(r), cls, np.int8) for r, _, cls in picks]
+            ss.append(np.full(len(xs[-1]), i, np.int32))
     if not xs:
         return np.zeros((0, 0), np.float32), np.zeros(0, np.int8), np.zeros(0, np.int32)
     return np.concatenate(xs), np.concatenate(ys), np.concatenate(ss)
