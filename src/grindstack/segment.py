@@ -6,16 +6,23 @@ threshold as fossil), ``segment.method: trained`` learns it from the retouch str
 **green** pixels of ``retouch/<specimen>/<slice>.png`` are fossil samples, the **red** ones
 matrix samples (:func:`stroke_labels`); slices without a mask file are unlabelled.
 
-Features (:func:`slice_features`, computed once per slice and reused for its neighbours)
--------------------------------------------------------------------------------------
-Per pixel of the registered colour slice, every channel (0..1):
+Features (:class:`SliceFeatures`, a band of rows at a time)
+-----------------------------------------------------------
+Per pixel of the registered colour slice, every channel (0..1), 150 for RGB:
 
-* ``skimage.feature.multiscale_basic_features`` at σ = 1, 2, 4, 8, 16 px: Gaussian
-  intensity, gradient magnitude and the two Hessian eigenvalues (texture);
+* at σ = 1, 2, 4, 8, 16 px: the Gaussian, its gradient magnitude (Sobel) and its two Hessian
+  eigenvalues (texture), as ``skimage.feature.multiscale_basic_features`` (``own``: 60);
 * local contrast: the Gaussian at σ 1 and 4 px minus the neighbourhood mean at σ 32 px
-  (bleached fossil in a halo is still darker than the halo around it);
-* of the slices ±1 and ±2 (a ghost is the next slices' fossil showing through): their
-  intensities and local contrasts (:func:`neighbour_features`).
+  (bleached fossil in a halo is still darker than the halo around it) (6);
+* of the slices ±1 and ±2 (a ghost is the next slices' fossil showing through): per channel
+  their responses at σ 1, Gaussian at σ 2 and local contrasts (:func:`neighbour_features`;
+  ``shared``: 4 x 21).
+
+Cost and memory: responses at σ >= 8 px (and the σ 32 px mean) are computed once per slice
+on the image averaged down by σ/4 px blocks, where their Gaussian is 4 px wide (a pyramid),
+and brought back bilinearly; those at σ 1, 2 and 4 px at full size, for the band of rows
+being predicted (:data:`_BATCH` pixels) only. A slice costs its pyramid (~16 bytes a pixel for RGB)
+and the band's matrix, never a whole slice's features.
 
 Classifier (:func:`train_classifier`)
 -------------------------------------
@@ -30,7 +37,11 @@ of every slice, so it decides (the forest's trees are evaluated in parallel by t
 threads; the boosting's per-sample loop was not competitive here).
 
 Prediction (:class:`ProbabilityPlanes`) gives the fossil probability 0..255 of every pixel
-of a slice; the volume is then made of these planes (threshold 128 unless set).
+of a slice; the volume is then made of these planes (threshold 128 unless set). Coarse to fine
+(:func:`_coarse_to_fine`): the forest is asked at every 4th pixel of every 4th row; where the
+four corners of a cell and of its 8 neighbour cells are all below 5 % or all above 95 %, the
+cell is interpolated, elsewhere every pixel is asked (about a quarter of the pixels of the
+benchmark's slices; no pixel moved across 128 there).
 """
 
 from __future__ import annotations
@@ -82,14 +93,22 @@ CONTRAST_SIGMAS = ((1.0, 32.0), (4.0, 32.0))
 NEIGHBOURS = (-2, -1, 1, 2)
 #: pixels predicted per batch (bounds the feature matrix held at once)
 _BATCH = 200_000
-#: σ from which a response is computed on an image averaged down by σ/2 (blocks of σ/2 px) and
-#: brought back to full size bilinearly: its Gaussian is then 2 px wide there (the pyramid)
-_PYRAMID_FROM = 4.0
+#: σ from which a response is computed on an image averaged down by σ/4 (blocks of σ/4 px) and
+#: brought back to full size bilinearly: its Gaussian is then _PYRAMID_SIGMA = 4 px wide there
+#: (the pyramid; measured on bench_segment's artefact stack: from σ 8 with 4 px as good as the
+#: full-size bank, from σ 4 with 2 px worse: mesh -> truth 1.70 px against 1.45)
+_PYRAMID_FROM = 8.0
+_PYRAMID_SIGMA = 4.0
 #: coarse-to-fine prediction: the forest is asked at every _STEP-th row and column; the pixels
 #: of a cell whose four corners are all below _SURE[0] or all above _SURE[1] (0..255) are
 #: interpolated, every other pixel (and those of the cells beside an unsure one) predicted
 _STEP = 4
 _SURE = (0.05 * 255, 0.95 * 255)
+#: the own responses of a channel, in ``multiscale_basic_features``' order: (σ, 0 Gaussian /
+#: 1 gradient magnitude / 2, 3 Hessian eigenvalues, larger first)
+_OWN = tuple((s, q) for s in SIGMAS for q in range(4))
+#: the neighbours get the first 5 of them (σ 1: all four; σ 2: the Gaussian) and the contrasts
+_N_SHARED = 5
 
 
 def _unit(image: np.ndarray) -> np.ndarray:
@@ -150,16 +169,17 @@ def _upsample(plane: np.ndarray, d: int, r0: int, r1: int, shape: tuple[int, int
 
 class SliceFeatures:
     """The features of one slice, computed a band of rows at a time (:meth:`planes`): the
-    responses at σ >= 4 px and the neighbourhood means of the local contrasts are kept on
-    grids averaged down by σ/2 (a pyramid: 1/4 of the slice's pixels at σ 4, 1/16 at σ 8, ...)
-    and brought back bilinearly; those at σ 1 and 2 px are computed at full size for the rows
-    asked for (with a margin of 4σ + 2 rows).
+    responses at σ >= 8 px and the neighbourhood means of the local contrasts are kept on
+    grids averaged down by σ/4 (a pyramid: 1/4 of the slice's pixels at σ 8, 1/16 at σ 16,
+    1/64 at σ 32) and brought back bilinearly; those at σ 1, 2 and 4 px are computed at full
+    size for the rows asked for (with a margin of 4σ + 2 rows).
 
-    The ``own`` features (66 for RGB), per channel: the Gaussians at the 5 σ, their gradient
-    magnitudes (Sobel), their two Hessian eigenvalues (larger first, σ by σ); then the local
-    contrasts (σ 1, then σ 4, against σ 32; channel by channel). The ``shared`` ones (21),
-    which the slices ±1 and ±2 give: the Gaussians and the contrasts. The properties ``own``
-    and ``shared`` are the whole slice's ``(h, w, k)`` (for small slices and tests)."""
+    The ``own`` features (66 for RGB) are ``skimage.feature.multiscale_basic_features``' at
+    the 5 σ, in its order (per channel, σ by σ: Gaussian, gradient magnitude, the two Hessian
+    eigenvalues, larger first), then the local contrasts (σ 1, then σ 4, against σ 32; channel
+    by channel). The ``shared`` ones (21), which the slices ±1 and ±2 give: the first 5 of each
+    channel (σ 1: all four; σ 2: the Gaussian) and the contrasts. The properties ``own`` and
+    ``shared`` are the whole slice's ``(h, w, k)`` (for small slices and tests)."""
 
     def __init__(self, image: np.ndarray):
         self.image = np.asarray(image)
@@ -170,55 +190,66 @@ class SliceFeatures:
         self.coarse = {}  # σ -> (d, per channel [gaussian, sobel, e1, e2] on the grid averaged down by d)
         for s in SIGMAS:
             if s >= _PYRAMID_FROM:
-                d = int(s / 2)
+                d = int(s / _PYRAMID_SIGMA)
                 gs = [ndi.gaussian_filter(_block_mean(full[:, :, c], d), _coarse_sigma(s, d), mode="nearest")
                       for c in range(self.channels)]
                 self.coarse[s] = (d, [[g] + [r / d ** (1 + (q > 0)) for q, r in enumerate(_responses(g))]
                                       for g in gs])  # per fine px, as at full size
         self.wide = {}  # neighbourhood σ -> (d, per channel its Gaussian), reflected at the edges
         for wide in sorted({w for _, w in CONTRAST_SIGMAS}):
-            d = int(wide / 2)
+            d = int(wide / _PYRAMID_SIGMA)
             self.wide[wide] = (d, [ndi.gaussian_filter(_block_mean(full[:, :, c], d), _coarse_sigma(wide, d),
                                                        mode="reflect") for c in range(self.channels)])
 
     @property
     def n_own(self) -> int:
-        return self.channels * (4 * len(SIGMAS) + len(CONTRAST_SIGMAS))
+        return self.channels * (len(_OWN) + len(CONTRAST_SIGMAS))
 
     @property
     def n_shared(self) -> int:
-        return self.channels * (len(SIGMAS) + len(CONTRAST_SIGMAS))
+        return self.channels * (_N_SHARED + len(CONTRAST_SIGMAS))
 
     def planes(self, r0: int, r1: int, *, own: bool = True, out: np.ndarray | None = None) -> np.ndarray:
         """The features of rows ``r0..r1`` as planes ``(k, r1 - r0, w)`` float32 (``own``:
         :attr:`n_own` of them, else the :attr:`n_shared`), in the order of the class
         docstring, written into ``out`` when given."""
-        k, per = (self.n_own, 4 * len(SIGMAS)) if own else (self.n_shared, len(SIGMAS))
-        out = np.empty((k, r1 - r0, self.w), np.float32) if out is None else out
+        which = _OWN if own else _OWN[:_N_SHARED]  # (σ, response) per channel
+        per = len(which)
+        out = np.empty((self.channels * (per + len(CONTRAST_SIGMAS)), r1 - r0, self.w), np.float32) \
+            if out is None else out
         margin = int(4 * max(self.fine) + 2) if self.fine else 0
         a = max(0, r0 - margin)
         band = _unit(self.image[a:min(self.h, r1 + margin)])
-        ns = len(SIGMAS)
+        narrow = {}  # (σ, channel) -> its Gaussian at rows r0..r1, for the contrasts
         for c in range(self.channels):
-            for j, s in enumerate(SIGMAS):
-                dst = [c * per + j] + ([c * per + ns + j, c * per + 2 * ns + 2 * j, c * per + 2 * ns + 2 * j + 1]
-                                       if own else [])
+            for s in dict.fromkeys(sg for sg, _ in which):
+                dst = {q: c * per + which.index((s, q)) for q in range(4) if (s, q) in which}
                 if s in self.coarse:
                     d, lv = self.coarse[s]
-                    for q, o in enumerate(dst):
+                    for q, o in dst.items():
                         _upsample(lv[c][q], d, r0, r1, (self.h, self.w), out[o])
-                    continue
-                g = ndi.gaussian_filter(band[:, :, c], s, mode="nearest")
-                for o, x in zip(dst, [g] + (_responses(g) if own else []), strict=True):
-                    out[o] = x[r0 - a:r1 - a]
+                else:
+                    g = ndi.gaussian_filter(band[:, :, c], s, mode="nearest")
+                    resp = [g] + (_responses(g) if len(dst) > 1 else [])
+                    for q, o in dst.items():
+                        out[o] = resp[q][r0 - a:r1 - a]
+                narrow[s, c] = out[dst[0]]
         o = self.channels * per
         mean = np.empty((r1 - r0, self.w), np.float32)
         for wide, (d, lv) in self.wide.items():
             for c in range(self.channels):
                 _upsample(lv[c], d, r0, r1, (self.h, self.w), mean)  # once for the contrasts that share it
-                for q, (narrow, w) in enumerate(CONTRAST_SIGMAS):
+                for q, (fine, w) in enumerate(CONTRAST_SIGMAS):
                     if w == wide:
-                        np.subtract(out[c * per + SIGMAS.index(narrow)], mean, out=out[o + q * self.channels + c])
+                        dst = out[o + q * self.channels + c]
+                        if (fine, c) not in narrow:  # a σ the shared features lack
+                            if fine in self.coarse:
+                                d2, lv2 = self.coarse[fine]
+                                _upsample(lv2[c][0], d2, r0, r1, (self.h, self.w), dst)
+                            else:
+                                dst[:] = ndi.gaussian_filter(band[:, :, c], fine, mode="nearest")[r0 - a:r1 - a]
+                            narrow[fine, c] = dst.copy()
+                        np.subtract(narrow[fine, c], mean, out=dst)
         return out
 
     def rows(self, r0: int, r1: int, *, own: bool = True) -> np.ndarray:
