@@ -107,9 +107,11 @@ class ProjectResources:
         slab_mb = self.slab_volume_mb(sp, slab)
         f = int(self.params[sp]["mesh"]["downsample"])
         largest_slab_mb = max(self.slab_volume_mb(sp, s) for s in self.slabs(sp))
-        # segment.method trained: the features (87 float32 a pixel, ~116 MB a MB of RGB photo) of the
-        # slices a prediction needs (itself and 4 neighbours) plus a batch of 200,000 pixels'
-        trained = 600 * slice_mb + 200 if self.params[sp]["segment"]["method"] == "trained" else 0
+        # segment.method trained: the feature pyramid (~16 bytes a pixel) and the photo of the 5 slices a
+        # prediction (or the training reader) holds, plus a band of 200,000 pixels' 150 features and
+        # its copies (measured VmHWM at 3000x2400 px: bench/results.md, "Trained segmentation: speed")
+        mpx = self.slice_mpx(sp)
+        trained = 5 * (16 * mpx + slice_mb) + 400 if self.params[sp]["segment"]["method"] == "trained" else 0
         return {
             # photos in flight (one per thread, with their grey float copies) and the datum
             "register_datum": 500 + 40 * slice_mb,
@@ -125,8 +127,8 @@ class ProjectResources:
             "suggest": 500 + 40 * self.n_slices(sp) * self.slice_mpx(sp),
             # the slab's planes and their stack, plus photos in flight
             "volume_slab": 500 + 3 * slab_mb + 20 * slice_mb + trained,
-            # the features of every slice it reads (the stroked ones and their neighbours ±2)
-            "segment_train": 500 + 120 * slice_mb * min(self.n_slices(sp), 15),
+            # the features of the last 5 slices it read (the stroked ones and their neighbours ±2)
+            "segment_train": 500 + trained,
             # streamed from the slab stores into the OME-Zarr, its levels and the exports
             "volume": 600 + 4 * largest_slab_mb,
             "threshold": 700 + 3 * largest_slab_mb,
