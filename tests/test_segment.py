@@ -131,3 +131,26 @@ def test_segment_params_are_the_schema_s_and_trained_sets_threshold_128():
     p = specimen_params(cfg, dict(row, segment="trained"))
     assert p["segment"]["method"] == "trained" and p["threshold"]["value"] == 128.0  # the probability's middle
     assert specimen_params(cfg, dict(row, segment="trained", threshold="100"))["threshold"]["value"] == 100.0
+
+
+def test_bands_and_coarse_to_fine_give_the_whole_slice_s_answer():
+    from grindstack.segment import pixel_features
+
+    imgs, truth = _halo_stack()
+    feats = [slice_features(im) for im in imgs]
+    whole = pixel_features(feats.__getitem__, N, 2)
+    bands = np.concatenate([pixel_features(feats.__getitem__, N, 2, slice(r, min(H, r + 10))) for r in range(0, H, 10)])
+    assert whole.shape == (H * W, 66 + 4 * 21) and np.allclose(whole, bands, atol=1e-5)
+    _, _, _, model = _train(imgs, truth)
+
+    class Counted:  # the forest, counting the pixels it is asked
+        classes_, asked = model.classes_, 0
+
+        def predict_proba(self, X):
+            Counted.asked += len(X)
+            return model.predict_proba(X)
+
+    exact = model.predict_proba(whole)[:, list(model.classes_).index(1)].reshape(H, W) * 255
+    prob = ProbabilityPlanes(imgs.__getitem__, N, Counted())(2)
+    assert Counted.asked < 0.9 * H * W  # the sure cells were interpolated, not asked
+    assert np.mean((prob >= 128) != (exact >= 128)) < 0.002, np.mean((prob >= 128) != (exact >= 128))
