@@ -9,16 +9,23 @@ object of ``segment.objects`` (``{name: "#RRGGBB"}``) is one more class (2, 3, .
 order), sampled from the pixels of its colour (:func:`grindstack.retouch.load_strokes`); an
 object's reconstruction is then its class's probability (:func:`probability_planes`).
 
-Features (:func:`slice_features`, computed once per slice and reused for its neighbours)
--------------------------------------------------------------------------------------
-Per pixel of the registered colour slice, every channel (0..1):
+Features (:class:`SliceFeatures`, a band of rows at a time)
+-----------------------------------------------------------
+Per pixel of the registered colour slice, every channel (0..1), 150 for RGB:
 
-* ``skimage.feature.multiscale_basic_features`` at σ = 1, 2, 4, 8, 16 px: Gaussian
-  intensity, gradient magnitude and the two Hessian eigenvalues (texture);
+* at σ = 1, 2, 4, 8, 16 px: the Gaussian, its gradient magnitude (Sobel) and its two Hessian
+  eigenvalues (texture), as ``skimage.feature.multiscale_basic_features`` (``own``: 60);
 * local contrast: the Gaussian at σ 1 and 4 px minus the neighbourhood mean at σ 32 px
-  (bleached fossil in a halo is still darker than the halo around it);
-* of the slices ±1 and ±2 (a ghost is the next slices' fossil showing through): their
-  intensities and local contrasts (:func:`neighbour_features`).
+  (bleached fossil in a halo is still darker than the halo around it) (6);
+* of the slices ±1 and ±2 (a ghost is the next slices' fossil showing through): per channel
+  their responses at σ 1, Gaussian at σ 2 and local contrasts (:func:`neighbour_features`;
+  ``shared``: 4 x 21).
+
+Cost and memory: responses at σ >= 8 px (and the σ 32 px mean) are computed once per slice
+on the image averaged down by σ/4 px blocks, where their Gaussian is 4 px wide (a pyramid),
+and brought back bilinearly; those at σ 1, 2 and 4 px at full size, for the band of rows
+being predicted (:data:`_BATCH` pixels) only. A slice costs its pyramid (~16 bytes a pixel for RGB)
+and the band's matrix, never a whole slice's features.
 
 Classifier (:func:`train_classifier`)
 -------------------------------------
@@ -37,12 +44,15 @@ of every slice, so it decides (the forest's trees are evaluated in parallel by t
 threads; the boosting's per-sample loop was not competitive here).
 
 Prediction (:class:`ProbabilityPlanes`) gives the fossil probability 0..255 of every pixel
-of a slice; the volume is then made of these planes (threshold 128 unless set).
+of a slice; the volume is then made of these planes (threshold 128 unless set). Coarse to fine
+(:func:`_coarse_to_fine`): the forest is asked at every 4th pixel of every 4th row; where the
+four corners of a cell and of its 8 neighbour cells are all below 5 % or all above 95 %, the
+cell is interpolated, elsewhere every pixel is asked (about a quarter of the pixels of the
+benchmark's slices; no pixel moved across 128 there).
 """
 
 from __future__ import annotations
 
-import dataclasses
 import importlib.metadata
 import json
 import logging
@@ -52,7 +62,7 @@ from pathlib import Path
 import joblib
 import numpy as np
 from scipy import ndimage as ndi
-from skimage.feature import multiscale_basic_features
+from skimage.filters import sobel
 from threadpoolctl import threadpool_limits
 
 from grindstack.io import InputError, atomic_path, read_image, write_json
@@ -90,6 +100,22 @@ CONTRAST_SIGMAS = ((1.0, 32.0), (4.0, 32.0))
 NEIGHBOURS = (-2, -1, 1, 2)
 #: pixels predicted per batch (bounds the feature matrix held at once)
 _BATCH = 200_000
+#: σ from which a response is computed on an image averaged down by σ/4 (blocks of σ/4 px) and
+#: brought back to full size bilinearly: its Gaussian is then _PYRAMID_SIGMA = 4 px wide there
+#: (the pyramid; measured on bench_segment's artefact stack: from σ 8 with 4 px as good as the
+#: full-size bank, from σ 4 with 2 px worse: mesh -> truth 1.70 px against 1.45)
+_PYRAMID_FROM = 8.0
+_PYRAMID_SIGMA = 4.0
+#: coarse-to-fine prediction: the forest is asked at every _STEP-th row and column; the pixels
+#: of a cell whose four corners are all below _SURE[0] or all above _SURE[1] (0..255) are
+#: interpolated, every other pixel (and those of the cells beside an unsure one) predicted
+_STEP = 4
+_SURE = (0.05 * 255, 0.95 * 255)
+#: the own responses of a channel, in ``multiscale_basic_features``' order: (σ, 0 Gaussian /
+#: 1 gradient magnitude / 2, 3 Hessian eigenvalues, larger first)
+_OWN = tuple((s, q) for s in SIGMAS for q in range(4))
+#: the neighbours get the first 5 of them (σ 1: all four; σ 2: the Gaussian) and the contrasts
+_N_SHARED = 5
 
 
 def _unit(image: np.ndarray) -> np.ndarray:
@@ -102,40 +128,165 @@ def _unit(image: np.ndarray) -> np.ndarray:
     return img.astype(np.float32)
 
 
-@dataclasses.dataclass(frozen=True)
-class SliceFeatures:
-    """The features of one slice: ``own`` (h, w, n_own) and the reduced ``shared`` set
-    (h, w, n_shared) that its neighbours use, both float32."""
+def _responses(g: np.ndarray) -> list[np.ndarray]:
+    """Gradient magnitude (``skimage.filters.sobel``) and the two Hessian eigenvalues (larger
+    first, from ``np.gradient`` twice as ``multiscale_basic_features``) of a Gaussian-filtered
+    channel ``g`` (2-D), per pixel of its grid."""
+    gr, gc = np.gradient(g)
+    hrr, hrc = np.gradient(gr)
+    hcc = np.gradient(gc, axis=1)
+    half = 0.5 * (hrr + hcc)
+    root = np.sqrt(0.25 * (hrr - hcc) ** 2 + hrc * hrc)
+    return [sobel(g), half + root, half - root]
 
-    own: np.ndarray
-    shared: np.ndarray
+
+def _block_mean(ch: np.ndarray, d: int) -> np.ndarray:
+    """A 2-D channel averaged down by blocks of ``d`` x ``d`` px (the last, partial blocks
+    averaged over the pixels they hold)."""
+    h, w = ch.shape
+    hp, wp = -(-h // d) * d, -(-w // d) * d
+    pad = np.pad(ch, ((0, hp - h), (0, wp - w)), mode="edge")
+    return pad.reshape(hp // d, d, wp // d, d).mean(axis=(1, 3), dtype=np.float32)
+
+
+def _axis_weights(n_fine: int, n_coarse: int, d: int, start: int = 0, stop: int | None = None):
+    """Bilinear interpolation of a grid averaged down by ``d`` at the fine pixels
+    ``start..stop`` of an axis: the lower coarse index, the upper and the upper's weight (the
+    block centres lie at ``d * k + (d - 1) / 2``; clamped at the ends)."""
+    u = (np.arange(start, n_fine if stop is None else stop, dtype=np.float32) - (d - 1) / 2.0) / d
+    u = np.clip(u, 0, n_coarse - 1)
+    i0 = np.minimum(u.astype(np.intp), n_coarse - 1)
+    return i0, np.minimum(i0 + 1, n_coarse - 1), (u - i0).astype(np.float32)
+
+
+def _coarse_sigma(sigma: float, d: int) -> float:
+    """σ on a grid averaged down by blocks of ``d`` px that gives σ px at full size (a block
+    mean already blurs by a box of variance (d² - 1) / 12 px²)."""
+    return float(np.sqrt(sigma ** 2 - (d * d - 1) / 12.0) / d)
+
+
+def _upsample(plane: np.ndarray, d: int, r0: int, r1: int, shape: tuple[int, int], out: np.ndarray) -> None:
+    """Write the rows ``r0..r1`` of a plane averaged down by ``d`` (full size ``shape``),
+    bilinear from the block centres, into ``out (r1 - r0, w)``."""
+    a0, a1, wa = _axis_weights(shape[0], plane.shape[0], d, r0, r1)
+    rows = plane[a0] + wa[:, None] * (plane[a1] - plane[a0])
+    b0, b1, wb = _axis_weights(shape[1], plane.shape[1], d)
+    np.add(rows[:, b0], wb[None, :] * (rows[:, b1] - rows[:, b0]), out=out)
+
+
+class SliceFeatures:
+    """The features of one slice, computed a band of rows at a time (:meth:`planes`): the
+    responses at σ >= 8 px and the neighbourhood means of the local contrasts are kept on
+    grids averaged down by σ/4 (a pyramid: 1/4 of the slice's pixels at σ 8, 1/16 at σ 16,
+    1/64 at σ 32) and brought back bilinearly; those at σ 1, 2 and 4 px are computed at full
+    size for the rows asked for (with a margin of 4σ + 2 rows).
+
+    The ``own`` features (66 for RGB) are ``skimage.feature.multiscale_basic_features``' at
+    the 5 σ, in its order (per channel, σ by σ: Gaussian, gradient magnitude, the two Hessian
+    eigenvalues, larger first), then the local contrasts (σ 1, then σ 4, against σ 32; channel
+    by channel). The ``shared`` ones (21), which the slices ±1 and ±2 give: the first 5 of each
+    channel (σ 1: all four; σ 2: the Gaussian) and the contrasts. The properties ``own`` and
+    ``shared`` are the whole slice's ``(h, w, k)`` (for small slices and tests)."""
+
+    def __init__(self, image: np.ndarray):
+        self.image = np.asarray(image)
+        self.h, self.w = self.image.shape[:2]
+        self.channels = 1 if self.image.ndim == 2 else self.image.shape[2]
+        full = _unit(self.image)
+        self.fine = tuple(s for s in SIGMAS if s < _PYRAMID_FROM)
+        self.coarse = {}  # σ -> (d, per channel [gaussian, sobel, e1, e2] on the grid averaged down by d)
+        for s in SIGMAS:
+            if s >= _PYRAMID_FROM:
+                d = int(s / _PYRAMID_SIGMA)
+                gs = [ndi.gaussian_filter(_block_mean(full[:, :, c], d), _coarse_sigma(s, d), mode="nearest")
+                      for c in range(self.channels)]
+                self.coarse[s] = (d, [[g] + [r / d ** (1 + (q > 0)) for q, r in enumerate(_responses(g))]
+                                      for g in gs])  # per fine px, as at full size
+        self.wide = {}  # neighbourhood σ -> (d, per channel its Gaussian), reflected at the edges
+        for wide in sorted({w for _, w in CONTRAST_SIGMAS}):
+            d = int(wide / _PYRAMID_SIGMA)
+            self.wide[wide] = (d, [ndi.gaussian_filter(_block_mean(full[:, :, c], d), _coarse_sigma(wide, d),
+                                                       mode="reflect") for c in range(self.channels)])
+
+    @property
+    def n_own(self) -> int:
+        return self.channels * (len(_OWN) + len(CONTRAST_SIGMAS))
+
+    @property
+    def n_shared(self) -> int:
+        return self.channels * (_N_SHARED + len(CONTRAST_SIGMAS))
+
+    def planes(self, r0: int, r1: int, *, own: bool = True, out: np.ndarray | None = None) -> np.ndarray:
+        """The features of rows ``r0..r1`` as planes ``(k, r1 - r0, w)`` float32 (``own``:
+        :attr:`n_own` of them, else the :attr:`n_shared`), in the order of the class
+        docstring, written into ``out`` when given."""
+        which = _OWN if own else _OWN[:_N_SHARED]  # (σ, response) per channel
+        per = len(which)
+        out = np.empty((self.channels * (per + len(CONTRAST_SIGMAS)), r1 - r0, self.w), np.float32) \
+            if out is None else out
+        margin = int(4 * max(self.fine) + 2) if self.fine else 0
+        a = max(0, r0 - margin)
+        band = _unit(self.image[a:min(self.h, r1 + margin)])
+        narrow = {}  # (σ, channel) -> its Gaussian at rows r0..r1, for the contrasts
+        for c in range(self.channels):
+            for s in dict.fromkeys(sg for sg, _ in which):
+                dst = {q: c * per + which.index((s, q)) for q in range(4) if (s, q) in which}
+                if s in self.coarse:
+                    d, lv = self.coarse[s]
+                    for q, o in dst.items():
+                        _upsample(lv[c][q], d, r0, r1, (self.h, self.w), out[o])
+                else:
+                    g = ndi.gaussian_filter(band[:, :, c], s, mode="nearest")
+                    resp = [g] + (_responses(g) if len(dst) > 1 else [])
+                    for q, o in dst.items():
+                        out[o] = resp[q][r0 - a:r1 - a]
+                narrow[s, c] = out[dst[0]]
+        o = self.channels * per
+        mean = np.empty((r1 - r0, self.w), np.float32)
+        for wide, (d, lv) in self.wide.items():
+            for c in range(self.channels):
+                _upsample(lv[c], d, r0, r1, (self.h, self.w), mean)  # once for the contrasts that share it
+                for q, (fine, w) in enumerate(CONTRAST_SIGMAS):
+                    if w == wide:
+                        dst = out[o + q * self.channels + c]
+                        if (fine, c) not in narrow:  # a σ the shared features lack
+                            if fine in self.coarse:
+                                d2, lv2 = self.coarse[fine]
+                                _upsample(lv2[c][0], d2, r0, r1, (self.h, self.w), dst)
+                            else:
+                                dst[:] = ndi.gaussian_filter(band[:, :, c], fine, mode="nearest")[r0 - a:r1 - a]
+                            narrow[fine, c] = dst.copy()
+                        np.subtract(narrow[fine, c], mean, out=dst)
+        return out
+
+    def rows(self, r0: int, r1: int, *, own: bool = True) -> np.ndarray:
+        """:meth:`planes` as ``(r1 - r0, w, k)``."""
+        return np.moveaxis(self.planes(r0, r1, own=own), 0, -1)
+
+    @property
+    def own(self) -> np.ndarray:
+        return self.rows(0, self.h)
+
+    @property
+    def shared(self) -> np.ndarray:
+        return self.rows(0, self.h, own=False)
 
 
 def slice_features(image: np.ndarray, *, threads: int = 1) -> SliceFeatures:
-    """The per-pixel features of one registered slice (see the module docstring).
+    """The per-pixel features of one registered slice (see the module docstring and
+    :class:`SliceFeatures`; the pyramid levels are computed here, the full-size responses
+    when a band of rows is asked for).
 
     Parameters
     ----------
     image : ndarray (h, w) or (h, w, c)
         The registered slice (uint8/uint16 or float 0..1).
     threads : int
-        Worker threads of the filter bank.
+        Kept for the callers; the filter bank runs in the calling thread (the forest uses
+        the job's threads).
     """
-    img = _unit(image)
-    base = multiscale_basic_features(img, intensity=True, edges=True, texture=True, sigma_min=SIGMAS[0],
-                                     sigma_max=SIGMAS[-1], num_sigma=len(SIGMAS), channel_axis=-1,
-                                     workers=max(1, int(threads)))
-    contrast = []
-    for fine, wide in CONTRAST_SIGMAS:
-        for c in range(img.shape[2]):
-            ch = img[:, :, c]
-            contrast.append(ndi.gaussian_filter(ch, fine) - ndi.gaussian_filter(ch, wide))
-    contrast = np.stack(contrast, axis=-1).astype(np.float32)
-    # multiscale_basic_features: per channel, the intensities (one per σ) come first
-    per_channel = base.shape[-1] // img.shape[2]
-    intensity = base[..., [c * per_channel + k for c in range(img.shape[2]) for k in range(len(SIGMAS))]]
-    shared = np.concatenate([intensity, contrast], axis=-1).astype(np.float32)
-    return SliceFeatures(np.concatenate([base.astype(np.float32), contrast], axis=-1), shared)
+    del threads
+    return SliceFeatures(image)
 
 
 def neighbour_features(n: int, i: int) -> list[int]:
@@ -144,19 +295,42 @@ def neighbour_features(n: int, i: int) -> list[int]:
     return [min(max(i + d, 0), n - 1) for d in NEIGHBOURS]
 
 
+def _band_rows(w: int) -> int:
+    """Rows of a band of :data:`_BATCH` pixels (a multiple of :data:`_STEP`)."""
+    return max(_STEP, (_BATCH // max(1, w)) // _STEP * _STEP)
+
+
+def band_planes(feats: Callable[[int], SliceFeatures], n: int, i: int, r0: int, r1: int) -> np.ndarray:
+    """The features of rows ``r0..r1`` of slice ``i`` as planes ``(n_features, r1 - r0, w)``:
+    its own, then each neighbour's (:func:`neighbour_features`) shared ones."""
+    f = feats(i)
+    out = np.empty((f.n_own + len(NEIGHBOURS) * f.n_shared, r1 - r0, f.w), np.float32)
+    f.planes(r0, r1, out=out[:f.n_own])
+    for q, j in enumerate(neighbour_features(n, i)):
+        o = f.n_own + q * f.n_shared
+        feats(j).planes(r0, r1, own=False, out=out[o:o + f.n_shared])
+    return out
+
+
 def pixel_features(feats: Callable[[int], SliceFeatures], n: int, i: int,
                    where: tuple[np.ndarray, np.ndarray] | slice | None = None) -> np.ndarray:
     """The feature matrix ``(pixels, n_features)`` of slice ``i``: its own features and its
     neighbours' shared ones, at the pixels ``where`` (row/col index arrays, a row slice of
-    the slice, or None: every pixel)."""
-    def pick(a):
-        if where is None:
-            return a.reshape(-1, a.shape[-1])
-        if isinstance(where, slice):
-            return a[where].reshape(-1, a.shape[-1])
-        return a[where]
-    parts = [pick(feats(i).own)] + [pick(feats(j).shared) for j in neighbour_features(n, i)]
-    return np.concatenate(parts, axis=1)
+    the slice, or None: every pixel), computed a band of rows at a time."""
+    f = feats(i)
+    if where is None or isinstance(where, slice):
+        r0, r1, _ = (where or slice(None)).indices(f.h)
+        planes = band_planes(feats, n, i, r0, r1)
+        return np.ascontiguousarray(planes.reshape(len(planes), -1).T)
+    r, c = np.asarray(where[0]), np.asarray(where[1])
+    out = np.zeros((len(r), f.n_own + len(NEIGHBOURS) * f.n_shared), np.float32)
+    step = _band_rows(f.w)
+    for b0 in range(0, f.h, step):
+        m = (r >= b0) & (r < b0 + step)
+        if m.any():
+            lo, hi = int(r[m].min()), int(r[m].max()) + 1
+            out[m] = band_planes(feats, n, i, lo, hi)[:, r[m] - lo, c[m]].T
+    return out
 
 
 def stroke_labels(erase: np.ndarray, brighten: np.ndarray, objects: Sequence[np.ndarray] = ()) -> np.ndarray:
@@ -181,15 +355,18 @@ def training_samples(labels: dict[int, np.ndarray], feats: Callable[[int], Slice
     xs, ys, ss = [], [], []
     for i in sorted(labels):
         lab = labels[i]
+        picks = []
         for cls in range(n_classes):
             r, c = np.nonzero(lab == cls)
             if len(r) > per_slice:
                 pick = np.sort(rng.choice(len(r), per_slice, replace=False))
                 r, c = r[pick], c[pick]
-            if len(r):
-                xs.append(pixel_features(feats, n, i, (r, c)))
-                ys.append(np.full(len(r), cls, np.int8))
-                ss.append(np.full(len(r), i, np.int32))
+            picks.append((r, c, cls))
+        if sum(len(r) for r, _, _ in picks):  # both classes' features in one pass over the slice
+            xs.append(pixel_features(feats, n, i, (np.concatenate([p[0] for p in picks]),
+                                                   np.concatenate([p[1] for p in picks]))))
+            ys += [np.full(len(r), cls, np.int8) for r, _, cls in picks]
+            ss.append(np.full(len(xs[-1]), i, np.int32))
     if not xs:
         return np.zeros((0, 0), np.float32), np.zeros(0, np.int8), np.zeros(0, np.int32)
     return np.concatenate(xs), np.concatenate(ys), np.concatenate(ss)
@@ -264,18 +441,57 @@ def leave_one_slice_out(X: np.ndarray, y: np.ndarray, s: np.ndarray, *, kind: st
     return {"per_class": per_class, "per_slice": per_slice}
 
 
+def _cells(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The coarse grid of an axis of ``n`` px (every :data:`_STEP`-th pixel and the last), and
+    per pixel its cell (the grid point at or before it) and its weight towards the next point."""
+    grid = np.arange(0, n, _STEP)
+    if grid[-1] != n - 1:
+        grid = np.append(grid, n - 1)
+    px = np.arange(n)
+    cell = np.minimum(np.searchsorted(grid, px, side="right") - 1, len(grid) - 2)
+    return grid, cell, ((px - grid[cell]) / (grid[cell + 1] - grid[cell])).astype(np.float32)
+
+
+def _coarse_to_fine(planes: np.ndarray, proba: Callable[[np.ndarray], np.ndarray]) -> np.ndarray:
+    """The probability ``(R, w)`` of a band of feature planes ``(k, R, w)``: ``proba`` asked
+    on the coarse grid (:func:`_cells`), interpolated bilinearly inside the cells whose four
+    corners are all sure (below / above :data:`_SURE`) and whose neighbour cells are too,
+    asked again at every pixel of the others."""
+    k, R, w = planes.shape
+    if R < 2 or w < 2:
+        return proba(np.ascontiguousarray(planes.reshape(k, -1).T)).reshape(R, w)
+    gr, cr, wr = _cells(R)
+    gc, cc, wc = _cells(w)
+    P = proba(np.ascontiguousarray(planes[:, gr][:, :, gc].reshape(k, -1).T)).reshape(len(gr), len(gc))
+    sure = []
+    for side in (P < _SURE[0], P > _SURE[1]):
+        sure.append(side[:-1, :-1] & side[1:, :-1] & side[:-1, 1:] & side[1:, 1:])
+    unsure = ndi.binary_dilation(~(sure[0] | sure[1]), structure=np.ones((3, 3), bool))
+    rows = P[cr] + wr[:, None] * (P[cr + 1] - P[cr])
+    out = rows[:, cc] + wc[None, :] * (rows[:, cc + 1] - rows[:, cc])
+    ask = unsure[cr][:, cc]
+    if ask.any():
+        out[ask] = proba(np.ascontiguousarray(planes[:, ask].T))
+    return out
+
+
 def predict_probability(model, feats: Callable[[int], SliceFeatures], n: int, i: int, *,
                         threads: int = 1, cls: int = 1) -> np.ndarray:
     """The probability of class ``cls`` (1: the fossil; 2, 3, ...: an object) of every pixel of
-    slice ``i``, float32 ``(h, w)`` in 0..255, predicted a batch of rows at a time."""
-    h, w = feats(i).own.shape[:2]
-    rows = max(1, _BATCH // max(1, w))
+    slice ``i``, float32 ``(h, w)`` in 0..255, a band of rows at a time (:func:`_coarse_to_fine`;
+    each band's features reach the next band's first grid row, which closes its last cells)."""
+    f = feats(i)
+    h, w = f.h, f.w
+    step = _band_rows(w)
     out = np.empty((h, w), np.float32)
-    fossil = list(model.classes_).index(cls)
+    column = list(model.classes_).index(cls)
+
+    def proba(X):
+        return model.predict_proba(X)[:, column].astype(np.float32) * np.float32(255.0)
     with threadpool_limits(limits=max(1, int(threads))):
-        for r0 in range(0, h, rows):
-            sl = slice(r0, min(h, r0 + rows))
-            out[sl] = model.predict_proba(pixel_features(feats, n, i, sl))[:, fossil].reshape(-1, w) * 255.0
+        for r0 in range(0, h, step):
+            r1, r1e = min(h, r0 + step), min(h, r0 + step + 1)
+            out[r0:r1] = _coarse_to_fine(band_planes(feats, n, i, r0, r1e), proba)[:r1 - r0]
     return out
 
 
@@ -381,10 +597,16 @@ def _pct(a) -> str:
 
 
 def _reader(paths: list[Path]) -> Callable[[int], SliceFeatures]:
+    """``feats(i)``: the features of slice ``i``, the last ``2 * max(NEIGHBOURS) + 1`` slices
+    asked for kept (:func:`training_samples` visits the stroked slices in order, each with its
+    neighbours: the memory of a few slices, however many are stroked)."""
     cache: dict[int, SliceFeatures] = {}
+    keep = 2 * max(abs(d) for d in NEIGHBOURS) + 1
 
     def feats(i: int) -> SliceFeatures:
         if i not in cache:
+            if len(cache) >= keep:
+                del cache[next(iter(cache))]
             cache[i] = slice_features(read_image(paths[i]), threads=feats.threads)
         return cache[i]
     feats.threads = 1
