@@ -8,6 +8,7 @@ angles where they are on the datum photo."""
 
 from __future__ import annotations
 
+import functools
 import math
 import threading
 from dataclasses import dataclass
@@ -241,18 +242,77 @@ def _edge_lines(n_lines: int, side: str, line_idx_ok: np.ndarray, corner_xy, fac
     return ok
 
 
-def _edge_gradient(grey: np.ndarray, side: str, lo: int, hi: int, sigma_px: float) -> np.ndarray:
-    """The smoothed gradient across the edge in the strip ``[lo, hi)`` (along the normal),
-    as ``(lines, along)``, signed so that the step from resin into the block is positive."""
+@functools.lru_cache(maxsize=16)
+def _gaussian_weights(sigma: float, order: int) -> np.ndarray:
+    """The correlation weights ``ndi.gaussian_filter1d`` uses (truncate 4), read off its
+    response to a unit impulse (each weight times 1, plus zeros: exact; a correlation's
+    impulse response is its weights reversed), computed once."""
+    r = int(4.0 * sigma + 0.5)
+    impulse = np.zeros(2 * r + 1)
+    impulse[r] = 1.0
+    w = ndi.gaussian_filter1d(impulse, sigma, order=order, mode="constant")[::-1].copy()
+    w.flags.writeable = False
+    return w
+
+
+def _gaussian_filter(a: np.ndarray, sigmas: tuple[float, float], orders: tuple[int, int]) -> np.ndarray:
+    """``ndi.gaussian_filter(a, sigmas, order=orders, mode="nearest")`` of a 2-d array, bit
+    for bit: the same correlations along axis 0 then 1, into an array of ``a``'s type, with
+    the weights computed once instead of on every call (~0.2 ms a call, most of the cost on
+    the strips of the fit)."""
+    out = np.empty(a.shape, a.dtype)
+    ndi.correlate1d(a, _gaussian_weights(sigmas[0], orders[0]), 0, out, "nearest", 0.0, 0)
+    ndi.correlate1d(out, _gaussian_weights(sigmas[1], orders[1]), 1, out, "nearest", 0.0, 0)
+    return out
+
+
+_ALONG_RADIUS = 4  # the radius of the gradient's smoothing along the edge: sigma 1 px, truncate 4
+_BAND_LINES = 96  # lines per rectangle of :func:`_edge_gradient_band`
+
+
+def _edge_gradient(grey: np.ndarray, side: str, lo: int, hi: int, sigma_px: float,
+                   first: int = 0, stop: int | None = None) -> np.ndarray:
+    """The smoothed gradient across the edge in the strip ``[lo, hi)`` (along the normal)
+    on the lines ``[first, stop)`` (all by default), as ``(lines, along)`` (row 0 = line
+    ``first``), signed so that the step from resin into the block is positive.
+
+    The smoothing along the edge (sigma 1 px, radius 4) reads 4 lines either side, so the
+    values on lines at least 4 from ``first`` and ``stop`` (or at the image border) are the
+    same bits as those of the whole strip: :func:`_refine_edge` takes only the lines it
+    looks on, with that margin."""
     if side in ("top", "bottom"):
-        strip = channel_mean(grey[lo:hi, :])
-        g = ndi.gaussian_filter(strip, (sigma_px, 1.0), order=(1, 0), mode="nearest")
+        strip = channel_mean(grey[lo:hi, first:stop])
+        g = _gaussian_filter(strip, (sigma_px, 1.0), (1, 0))
         g = g.T  # (lines, along)
     else:
-        strip = channel_mean(grey[:, lo:hi])
-        g = ndi.gaussian_filter(strip, (1.0, sigma_px), order=(0, 1), mode="nearest")
+        strip = channel_mean(grey[first:stop, lo:hi])
+        g = _gaussian_filter(strip, (1.0, sigma_px), (0, 1))
     if side in ("bottom", "right"):
         g = -g
+    return g
+
+
+def _edge_gradient_band(grey: np.ndarray, side: str, lo: int, hi: int, sigma_px: float, tt: np.ndarray,
+                        centre: np.ndarray, half: int) -> np.ndarray:
+    """The gradient of :func:`_edge_gradient` (strip ``[lo, hi)``) where
+    :func:`_subpixel_edge_positions` reads it: on the lines ``tt`` (sorted), within ``half``
+    of ``centre`` (strip coordinates), as ``(lines tt[0]..tt[-1], strip)`` with zeros
+    elsewhere. Computed in runs of :data:`_BAND_LINES` lines, each on the rectangle its
+    band needs plus the filters' radius (the band of a tilted edge moves across the strip),
+    so the values read are the same bits as those of the whole strip, for ~half the pixels."""
+    n_across = hi - lo
+    r_across = int(4.0 * sigma_px + 0.5)  # the derivative's radius across the edge
+    g = None
+    for j0 in range(0, tt.size, _BAND_LINES):
+        t0, t1 = int(tt[j0]), int(tt[min(j0 + _BAND_LINES, tt.size) - 1])
+        c = centre[j0: j0 + _BAND_LINES]
+        c_lo, c_hi = max(0, int(c.min()) - half), min(n_across - 1, int(c.max()) + half)
+        r0, r1 = max(0, c_lo - r_across), min(n_across, c_hi + r_across + 1)
+        first = max(0, t0 - _ALONG_RADIUS)
+        part = _edge_gradient(grey, side, lo + r0, lo + r1, sigma_px, first, t1 + _ALONG_RADIUS + 1)
+        if g is None:
+            g = np.zeros((int(tt[-1] - tt[0]) + 1, n_across), part.dtype)
+        g[t0 - tt[0]: t1 + 1 - tt[0], c_lo: c_hi + 1] = part[t0 - first: t1 + 1 - first, c_lo - r0: c_hi + 1 - r0]
     return g
 
 
@@ -350,8 +410,8 @@ def _refine_edge(grey, side, a, b, line_idx_ok, corner_xy, factor, corner, sigma
     hi = int(min(n_along, np.ceil(pred.max()) + half + 5))
     if hi - lo < 2 * half + 3:
         raise FiducialError(f"the {side} edge lies at the image border")
-    g = _edge_gradient(grey, side, lo, hi, sigma_px)
-    pos, good = _subpixel_edge_positions(g, tt, pred, lo, half, side)
+    g = _edge_gradient_band(grey, side, lo, hi, sigma_px, tt, np.rint(pred).astype(int) - lo, half)
+    pos, good = _subpixel_edge_positions(g, tt - tt[0], pred, lo, half, side)
     tt, pos = tt[good].astype(float), pos[good]
     aa, bb, inl = _robust_edge_fit(tt, pos, a, b, side)
     return _edge_line(side, tt, pos, aa, bb, inl, int(ok.sum()))
