@@ -27,8 +27,11 @@ from grindstack.register.fiducial import (
     EdgeLine,
     FiducialError,
     FiducialFit,
+    _edge_gradient,
+    _edge_gradient_band,
     _edge_line,
     _edge_lines,
+    _gaussian_filter,
     _ransac_line_inliers,
     _robust_edge_fit,
     _subpixel_edge_positions,
@@ -534,6 +537,28 @@ def test_subpixel_edge_positions_are_exact_on_gaussian_peaks():
     assert np.allclose(pos, truth + 100, atol=1e-9)
     with pytest.raises(FiducialError, match="no contrast"):
         _subpixel_edge_positions(-g, tt, np.rint(truth), 0, 5, "left")
+
+
+def test_edge_gradient_band_is_the_whole_strip_where_it_is_read():
+    # the band (runs of lines, each on the rectangle its window needs plus the filters' radius)
+    # and the cached-weight filter give the same bits as ndi.gaussian_filter on the whole strip
+    rng = np.random.default_rng(7)
+    for _ in range(30):
+        a = (rng.random(tuple(rng.integers(2, 40, 2))) * 255).astype(np.float32)
+        for sig, order in (((1.0, 1.0), (1, 0)), ((1.0, 1.0), (0, 1)), ((1.7, 0.6), (1, 1))):
+            ref = ndi.gaussian_filter(a, sig, order=order, mode="nearest")
+            assert _gaussian_filter(a, sig, order).tobytes() == ref.tobytes()
+    img = (rng.random((300, 420, 3)) * 255).astype(np.uint8)
+    for side, n_lines in (("top", 420), ("bottom", 420), ("left", 300), ("right", 300)):
+        for slope, half in ((0.0, 7), (0.08, 7), (-0.05, 3), (0.2, 7)):
+            lo, hi = 40, 110
+            tt = np.flatnonzero(rng.random(n_lines) < 0.8)
+            tt = tt[(tt > 2) & (tt < n_lines - 3)]
+            centre = np.rint(35 + slope * (tt - n_lines / 2)).astype(int)
+            whole = _edge_gradient(img, side, lo, hi, 1.0)
+            band = _edge_gradient_band(img, side, lo, hi, 1.0, tt, centre, half)
+            cols = np.clip(centre[:, None] + np.arange(-half, half + 1), 0, hi - lo - 1)
+            assert band[(tt - tt[0])[:, None], cols].tobytes() == whole[tt[:, None], cols].tobytes()
 
 
 def test_robust_edge_fit_ignores_chipped_lines():
