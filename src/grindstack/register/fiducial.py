@@ -278,8 +278,8 @@ def _edge_gradient(grey: np.ndarray, side: str, lo: int, hi: int, sigma_px: floa
 
     The smoothing along the edge (sigma 1 px, radius 4) reads 4 lines either side, so the
     values on lines at least 4 from ``first`` and ``stop`` (or at the image border) are the
-    same bits as those of the whole strip: :func:`_refine_edge` takes only the lines it
-    looks on, with that margin."""
+    same bits as those of the whole strip: :func:`_edge_gradient_band` takes only the
+    rectangles the sub-pixel peaks read, with that margin."""
     if side in ("top", "bottom"):
         strip = channel_mean(grey[lo:hi, first:stop])
         g = _gaussian_filter(strip, (sigma_px, 1.0), (1, 0))
