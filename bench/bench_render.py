@@ -98,7 +98,8 @@ def main() -> None:
     for threads in (1, 2):
         for mode in ("fossil", "mean", "max"):
             res = xray.xray_video(out / "vol.tif", out / f"xr_{mode}.mp4", out / f"xr_{mode}.png",
-                                    frames=12, max_size=480, mode=mode, threshold=115, threads=threads, log=log)
+                                  xray.xray_settings(frames=12, mode=mode), max_size=480, threshold=115,
+                                  threads=threads, log=log)
             print(
                 f"x-ray {vol.shape} -> {res['size']} px, {mode}, {threads} thread(s): "
                 f"{res['frames_per_second']:.1f} frames/s (goal >= 5); whole job {res['seconds_total']:.1f} s"

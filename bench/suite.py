@@ -336,15 +336,15 @@ def stage_mesh(a):
 def stage_xray(a):
     """The workflow's X-ray: fossil mode (the threshold; framed on, and cleaned like, the mesh)
     by default, or ``mode`` mean/max of the grey volume."""
-    from grindstack.xray import xray_video
+    from grindstack.xray import xray_settings, xray_video
 
     out = Path(a["out"])
     mode = a.get("mode", "fossil")
     mesh = Path(a["mesh"]) if a.get("mesh") else None
     t = time.perf_counter()
-    r = xray_video(Path(a["tif"]), out / f"xray_{mode}.mp4", out / f"xray_{mode}.png", frames=a["frames"],
-                   max_size=480, resolution=(480, 480), mode=mode, threshold_json=a.get("threshold_json"),
-                   mesh_ply=mesh, threads=a["threads"])
+    r = xray_video(Path(a["tif"]), out / f"xray_{mode}.mp4", out / f"xray_{mode}.png",
+                   xray_settings(frames=a["frames"], resolution=(480, 480), mode=mode),
+                   threshold_json=a.get("threshold_json"), mesh_ply=mesh, threads=a["threads"])
     dt = time.perf_counter() - t
     return {"seconds": dt, "frames_per_second": r["frames_per_second"],
             "accuracy": (f"{mode}: {r['frames']} frames of {r['size']} px, {r['frames_per_second']:.1f} frames/s "

@@ -561,8 +561,8 @@ def test_xray_video_frames_and_bright_cube(tmp_path):
     vol = np.full((24, 24, 24), 5, np.uint8)
     vol[8:16, 8:16, 8:16] = 250
     write_volume_tiff(tmp_path / "v.tif", vol, (50.0, 50.0, 50.0))
-    res = xray.xray_video(tmp_path / "v.tif", tmp_path / "x.mp4", tmp_path / "x.png", frames=3, max_size=63,
-                            mode="mean")
+    res = xray.xray_video(tmp_path / "v.tif", tmp_path / "x.mp4", tmp_path / "x.png", xray.xray_settings(frames=3, mode="mean"),
+                          max_size=63)
     info = probe_mp4(tmp_path / "x.mp4")
     assert (info["frames"], info["width"], info["height"]) == (3, 64, 64)
     assert res["size"] == 64 and res["mode"] == "mean"
@@ -577,8 +577,8 @@ def test_xray_video_frames_and_bright_cube(tmp_path):
     # fossil mode (the default) with the threshold file: the matrix (5) is black, the cube
     # bright; framed on the cube (what passes the threshold), so it fills the frame
     (tmp_path / "t.json").write_text(json.dumps({"threshold": 100, "other": "keys are ignored"}))
-    res = xray.xray_video(tmp_path / "v.tif", tmp_path / "f.mp4", tmp_path / "f.png", frames=3, max_size=64,
-                            threshold_json=tmp_path / "t.json")
+    res = xray.xray_video(tmp_path / "v.tif", tmp_path / "f.mp4", tmp_path / "f.png", xray.xray_settings(frames=3), max_size=64,
+                          threshold_json=tmp_path / "t.json")
     assert res["mode"] == "fossil" and res["threshold"] == 100 and res["gamma"] == pytest.approx(0.7)  # the documented default (render.xray_gamma)
     frames = _decode(tmp_path / "f.mp4")
     assert len(frames) == 3
@@ -587,11 +587,13 @@ def test_xray_video_frames_and_bright_cube(tmp_path):
         assert g[24:40, 24:40].mean() > 150
         assert (g == 0).mean() > 0.3 and g[:3, :3].max() == 0 and g[-3:, -3:].max() == 0  # the matrix is black
     with pytest.raises(InputError, match="threshold"):
-        xray.xray_video(tmp_path / "v.tif", tmp_path / "g.mp4", tmp_path / "g.png", frames=3)
+        xray.xray_video(tmp_path / "v.tif", tmp_path / "g.mp4", tmp_path / "g.png", xray.xray_settings(frames=3))
     with pytest.raises(InputError, match="xray_mode"):
-        xray.xray_video(tmp_path / "v.tif", tmp_path / "g.mp4", tmp_path / "g.png", frames=3, mode="sum")
+        xray.xray_video(tmp_path / "v.tif", tmp_path / "g.mp4", tmp_path / "g.png",
+                        xray.xray_settings(frames=3, mode="sum"))
     with pytest.raises(InputError, match="above the threshold"):
-        xray.xray_video(tmp_path / "v.tif", tmp_path / "g.mp4", tmp_path / "g.png", frames=3, threshold=251)
+        xray.xray_video(tmp_path / "v.tif", tmp_path / "g.mp4", tmp_path / "g.png", xray.xray_settings(frames=3),
+                        threshold=251)
 
 
 def test_xray_mean_vs_max_and_no_flicker():
@@ -745,11 +747,12 @@ def test_assembly_xray_places_the_parts(tmp_path):
     _write_ply(tmp_path / "01_b.ply", vb, fb)
     _write_ply(tmp_path / "w.ply", np.concatenate([va, vb]), np.concatenate([fa, fb + len(va)]))
     _write_placement(tmp_path / "placement.json", ["a", "b"], [np.eye(4), m])
-    kw = {"frames": 6, "resolution": (96, 96), "threads": 2}
+    kw = {"threads": 2}
+    xs = xray.xray_settings(frames=6, resolution=(96, 96))
     res = xray.xray_assembly_video(tmp_path / "placement.json", [tmp_path / "a.tif", tmp_path / "b.tif"],
                                      [100, 100], [tmp_path / "00_a.ply", tmp_path / "01_b.ply"],
-                                     tmp_path / "x.mp4", tmp_path / "x.png", part_names=["a", "b"], **kw)
-    ref = xray.xray_video(tmp_path / "w.tif", tmp_path / "r.mp4", tmp_path / "r.png", threshold=100,
+                                     tmp_path / "x.mp4", tmp_path / "x.png", xs, part_names=["a", "b"], **kw)
+    ref = xray.xray_video(tmp_path / "w.tif", tmp_path / "r.mp4", tmp_path / "r.png", xs, threshold=100,
                             mesh_ply=tmp_path / "w.ply", **kw)
     assert res["centre_mm"] == pytest.approx(ref["centre_mm"]) and res["radius_mm"] == pytest.approx(ref["radius_mm"])
     assert [p["kept_components"] for p in res["parts"]] == [1, 1]
@@ -763,7 +766,7 @@ def test_assembly_xray_places_the_parts(tmp_path):
     with pytest.raises(InputError, match="rerun the assemble rule"):
         xray.xray_assembly_video(tmp_path / "placement.json", [tmp_path / "a.tif", tmp_path / "b.tif"],
                                    [100, 100], [tmp_path / "00_a.ply", tmp_path / "01_b.ply"],
-                                   tmp_path / "y.mp4", tmp_path / "y.png", part_names=["a", "c"], **kw)
+                                   tmp_path / "y.mp4", tmp_path / "y.png", xs, part_names=["a", "c"], **kw)
 
 
 def test_xray_colormap_and_gamma(tmp_path):
@@ -779,13 +782,13 @@ def test_xray_colormap_and_gamma(tmp_path):
     vol = np.zeros((16, 16, 16), np.uint8)
     vol[4:12, 4:12, 4:12] = 200
     write_volume_tiff(tmp_path / "v.tif", vol, (50.0, 50.0, 50.0))
-    xray.xray_video(tmp_path / "v.tif", tmp_path / "x.mp4", tmp_path / "x.png", frames=2, max_size=48,
-                      threshold=100, colormap="inferno")
+    xray.xray_video(tmp_path / "v.tif", tmp_path / "x.mp4", tmp_path / "x.png", xray.xray_settings(frames=2, colormap="inferno"),
+                    max_size=48, threshold=100)
     poster = read_image(tmp_path / "x.png").astype(int)
     assert (poster[..., 0] - poster[..., 2]).max() > 60  # false colour
     with pytest.raises(InputError, match="xray_gamma"):
-        xray.xray_video(tmp_path / "v.tif", tmp_path / "x.mp4", tmp_path / "x.png", frames=2, threshold=100,
-                          gamma=0)
+        xray.xray_video(tmp_path / "v.tif", tmp_path / "x.mp4", tmp_path / "x.png", xray.xray_settings(frames=2, gamma=0),
+                        threshold=100)
 
 
 def test_side_by_side_video(tmp_path):
@@ -877,10 +880,12 @@ def simulated_xray(tmp_path_factory):
     mesh_specimen(d / "v.tif", d / "threshold.json", MeshParams.from_dict(cfg["mesh"]), out_ply=d / "m.ply",
                   out_stl=d / "m.stl", out_obj=d / "m.obj", out_glb=d / "m.glb", stats_json=d / "m.json")
     r = cfg["render"]
-    kw = {"frames": 8, "resolution": (160, 160), "mesh_ply": d / "m.ply", "threshold_json": d / "threshold.json",
-          "axis": r["axis"], "elevation_deg": r["elevation_deg"], "direction": r["direction"], "threads": 2}
-    fossil = xray.xray_video(d / "v.tif", d / "f.mp4", d / "f.png", mode=r["xray_mode"], gamma=r["xray_gamma"], **kw)
-    mean = xray.xray_video(d / "v.tif", d / "m.mp4", d / "m.png", mode="mean", **kw)
+    kw = {"mesh_ply": d / "m.ply", "threshold_json": d / "threshold.json", "threads": 2}
+    xs = xray.xray_settings(frames=8, resolution=(160, 160), axis=r["axis"], elevation_deg=r["elevation_deg"],
+                           direction=r["direction"])
+    fossil = xray.xray_video(d / "v.tif", d / "f.mp4", d / "f.png",
+                             dataclasses.replace(xs, mode=r["xray_mode"], gamma=r["xray_gamma"]), **kw)
+    mean = xray.xray_video(d / "v.tif", d / "m.mp4", d / "m.png", dataclasses.replace(xs, mode="mean"), **kw)
     # the truth's silhouette in every frame, with the same camera
     truth = _truth_registered(run, box)
     vol, spacing = read_volume_tiff(d / "v.tif")
@@ -968,14 +973,14 @@ def test_xray_of_the_omezarr_is_byte_identical_to_the_tiffs(simulated_xray, tmp_
     d = simulated_xray["dir"]
     vol, spacing = read_volume_tiff(d / "v.tif")
     write_omezarr(tmp_path / "v.ome.zarr", vol, spacing, levels=2)
-    kw = {"frames": 8, "resolution": (160, 160), "mesh_ply": d / "m.ply", "threshold_json": d / "threshold.json",
-          "threads": 2, "volume_json": d / "v.json"}
+    kw = {"mesh_ply": d / "m.ply", "threshold_json": d / "threshold.json", "threads": 2, "volume_json": d / "v.json"}
     r = yaml.safe_load((Path(__file__).resolve().parents[1] / "config" / "config.yaml").read_text())["render"]
-    kw.update(axis=r["axis"], elevation_deg=r["elevation_deg"], direction=r["direction"])
+    xs = xray.xray_settings(frames=8, resolution=(160, 160), axis=r["axis"], elevation_deg=r["elevation_deg"],
+                           direction=r["direction"])
     assert xray_level(tmp_path / "v.ome.zarr") == 0
-    fossil = xray.xray_video(tmp_path / "v.ome.zarr", tmp_path / "f.mp4", tmp_path / "f.png", mode=r["xray_mode"],
-                             gamma=r["xray_gamma"], **kw)
-    xray.xray_video(tmp_path / "v.ome.zarr", tmp_path / "m.mp4", tmp_path / "m.png", mode="mean", **kw)
+    fossil = xray.xray_video(tmp_path / "v.ome.zarr", tmp_path / "f.mp4", tmp_path / "f.png",
+                             dataclasses.replace(xs, mode=r["xray_mode"], gamma=r["xray_gamma"]), **kw)
+    xray.xray_video(tmp_path / "v.ome.zarr", tmp_path / "m.mp4", tmp_path / "m.png", dataclasses.replace(xs, mode="mean"), **kw)
     for name in ("f.mp4", "f.png", "m.mp4", "m.png"):
         assert (tmp_path / name).read_bytes() == (d / name).read_bytes(), name
     assert fossil["centre_mm"] == simulated_xray["fossil"]["centre_mm"]
@@ -1000,10 +1005,11 @@ def test_xray_reads_the_finest_level_within_the_budget(tmp_path, monkeypatch):
     # z: the average-down origin (z_factor 2: half a slice of the level-0 spacing, (2-1)/2 * 50 µm) and the
     # level's translation (half a level-0 voxel) on every axis
     assert o0 == pytest.approx((0.0, 0.0, 0.025)) and o1 == pytest.approx((0.05, 0.05, 0.025 + 0.05))
-    kw = {"frames": 2, "max_size": 48, "mode": "mean", "volume_json": tmp_path / "v.json"}
-    fine = xray.xray_video(tmp_path / "v.ome.zarr", tmp_path / "a.mp4", tmp_path / "a.png", **kw)
+    kw = {"max_size": 48, "volume_json": tmp_path / "v.json"}
+    xs = xray.xray_settings(frames=2, mode="mean")
+    fine = xray.xray_video(tmp_path / "v.ome.zarr", tmp_path / "a.mp4", tmp_path / "a.png", xs, **kw)
     monkeypatch.setattr("grindstack.xray.videos.XRAY_MAX_VOXELS", n0 // 2)  # where xray_level looks it up
-    coarse = xray.xray_video(tmp_path / "v.ome.zarr", tmp_path / "b.mp4", tmp_path / "b.png", **kw)
+    coarse = xray.xray_video(tmp_path / "v.ome.zarr", tmp_path / "b.mp4", tmp_path / "b.png", xs, **kw)
     assert coarse["grid_zyx"] != fine["grid_zyx"]
     # the same block in mm: the framing (centre, radius) agrees to a fraction of a voxel
     assert np.allclose(coarse["centre_mm"], fine["centre_mm"], atol=1e-9)

@@ -10,7 +10,6 @@ from grindstack.xray import xray_assembly_video
 
 with rule_run(snakemake, "assembly_xray") as log:
     inp, out, p = snakemake.input, snakemake.output, snakemake.params
-    x = XrayParams.from_dict(p.xray)
     n = len(p.part_names)
     volumes = [Path(inp[f"volume{i}"]) for i in range(n)]  # OME-Zarr folders
     volume_jsons = [Path(inp[f"volume_json{i}"]) for i in range(n)]  # their average-down
@@ -25,20 +24,12 @@ with rule_run(snakemake, "assembly_xray") as log:
         meshes,
         Path(out.video),
         Path(out.poster),
+        XrayParams.from_dict(p.xray),
         part_names=p.part_names,
         keep_radius_vox=p.keep_radius_vox,
         threads=snakemake.threads,
         volume_jsons=volume_jsons,
         log=log,
-        frames=x.frames,
-        fps=x.fps,
-        mode=x.mode,
-        gamma=x.gamma,
-        colormap=x.colormap,
-        axis=x.axis,
-        elevation_deg=x.elevation_deg,
-        direction=x.direction,
-        resolution=x.resolution,
     )
     write_provenance(
         Path(out.provenance),

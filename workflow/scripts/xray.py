@@ -9,27 +9,18 @@ from grindstack.xray import xray_video
 
 with rule_run(snakemake, "xray") as log:
     inp, out, p = snakemake.input, snakemake.output, snakemake.params
-    x = XrayParams.from_dict(p.xray)
     fossil = "threshold" in inp.keys()  # fossil mode: the threshold and the mesh are inputs
     result = xray_video(
         Path(inp.vol),
         Path(out.video),
         Path(out.poster),
+        XrayParams.from_dict(p.xray),
         threshold_json=Path(inp.threshold) if fossil else None,
         mesh_ply=Path(inp.mesh) if fossil else None,
         keep_radius_vox=p.keep_radius_vox,
         threads=snakemake.threads,
         volume_json=Path(inp.volume_json),
         log=log,
-        frames=x.frames,
-        fps=x.fps,
-        mode=x.mode,
-        gamma=x.gamma,
-        colormap=x.colormap,
-        axis=x.axis,
-        elevation_deg=x.elevation_deg,
-        direction=x.direction,
-        resolution=x.resolution,
     )
     write_provenance(
         Path(out.provenance),

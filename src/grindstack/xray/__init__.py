@@ -3,7 +3,8 @@ turntable (same frames, angles, framing and size; :mod:`grindstack.framing`).
 
 :class:`~grindstack.xray.projector.XrayProjector` resamples one volume, or several placed
 volumes (an assembly), onto a near-isotropic grid and projects it orthographically by
-shear-warp; :func:`xray_video` and :func:`xray_assembly_video` write the MP4 and a poster.
+shear-warp; :func:`xray_video` and :func:`xray_assembly_video` write the MP4 and a poster, their display
+from one settings object (:class:`grindstack.params.XrayParams`; :func:`xray_settings` the defaults).
 Modes: ``fossil`` (the volume prepared like the mesh: matrix black, the fossil's thickness as
 brightness), ``mean`` and ``max`` (of the whole grey volume). numpy/scipy only.
 
@@ -17,6 +18,6 @@ Its modules:
 Layer: outputs.
 """
 
-from grindstack.xray.videos import xray_assembly_video, xray_video
+from grindstack.xray.videos import xray_assembly_video, xray_settings, xray_video
 
-__all__ = ["xray_assembly_video", "xray_video"]
+__all__ = ["xray_assembly_video", "xray_settings", "xray_video"]

@@ -5,6 +5,7 @@ and poster written (:func:`xray_video`, :func:`xray_assembly_video`).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import math
@@ -21,7 +22,7 @@ from grindstack.io import InputError, Mp4Writer, read_volume_tiff, write_image
 from grindstack.meshio import read_ply
 from grindstack.omezarr import level_spacing_um, open_level
 from grindstack.palette import xray_colormap_lut
-from grindstack.params import RenderParams
+from grindstack.params import RenderParams, XrayParams
 from grindstack.xray.frames import XRAY_DEFAULTS, _gamma, _project_all, xray_contrast, xray_display
 from grindstack.xray.parts import XrayPart, _check_mode
 from grindstack.xray.projector import XrayProjector
@@ -131,10 +132,21 @@ def _write_xray(proj: XrayProjector, angles, out_mp4: Path, out_poster: Path, *,
     }
 
 
-def _display_settings(mode: str, gamma, colormap, frames: int, direction: int):
+def xray_settings(**changes) -> XrayParams:
+    """The X-ray's settings with the ``render`` section's defaults (the schema's), but for
+    ``gamma`` and ``resolution`` None (the mode's gamma; the video's own frame size), with
+    ``changes`` (field names of :class:`grindstack.params.XrayParams`) applied: for callers
+    outside the workflow, which takes its settings from the config."""
+    base = XrayParams(frames=RenderParams.frames, fps=RenderParams.fps, mode=XRAY_DEFAULTS["mode"], gamma=None,
+                      colormap=XRAY_DEFAULTS["colormap"], axis=RenderParams.axis,
+                      elevation_deg=RenderParams.elevation_deg, direction=RenderParams.direction, resolution=None)
+    return dataclasses.replace(base, **changes)
+
+
+def _display_settings(x: XrayParams):
     """``(mode, gamma, colour lookup table, angles in degrees)`` of an X-ray video, checked."""
-    mode = _check_mode(mode)
-    return mode, _gamma(gamma, mode), xray_colormap_lut(colormap), frame_angles_deg(frames, direction)
+    mode = _check_mode(x.mode)
+    return mode, _gamma(x.gamma, mode), xray_colormap_lut(x.colormap), frame_angles_deg(x.frames, x.direction)
 
 
 def _placed_part(rec: dict, tif, thr, ply, keep_radius_vox: int, mode: str, log,
@@ -173,21 +185,13 @@ def xray_video(
     volume_path: Path,
     out_mp4: Path,
     out_poster: Path,
+    settings: XrayParams | None = None,
     *,
-    frames: int = RenderParams.frames,
-    fps: float = RenderParams.fps,
-    mode: str = XRAY_DEFAULTS["mode"],
     threshold: float | None = None,
     threshold_json: Path | None = None,
     mesh_ply: Path | None = None,
     keep_radius_vox: int = 1,
-    axis: str = RenderParams.axis,
-    elevation_deg: float = RenderParams.elevation_deg,
-    direction: int = RenderParams.direction,
-    resolution=None,
     max_size: int = 480,
-    gamma: float | None = None,
-    colormap: str | None = XRAY_DEFAULTS["colormap"],
     threads: int = 1,
     volume_json: Path | None = None,
     log=None,
@@ -201,33 +205,38 @@ def xray_video(
     registered frame) the fossil X-ray keeps only the pieces the mesh kept and is framed
     exactly as :func:`render_turntable` frames that mesh, so at the same ``resolution``
     (w, h) the two videos match frame for frame; without it, it is framed on the fossil.
-    ``mean`` and ``max`` show the whole block and are framed on it. Frames are ``resolution``
-    or ``max_size`` square. Angles and view directions are the turntable's for the same
-    ``frames``, ``axis``, ``elevation_deg`` and ``direction``. ``gamma`` (default ``render.xray_gamma``'s, 0.7, in fossil mode, else 1) and ``colormap`` (a
-    matplotlib colormap name; ``grey``) set the display. Returns frame count, size, mm per
-    pixel, frames per second achieved (projection only), the contrast and the framing.
+    ``mean`` and ``max`` show the whole block and are framed on it.
+
+    ``settings`` (the workflow's :meth:`grindstack.project.Project.xray_params`; None:
+    :func:`xray_settings`'s defaults) holds the display: ``mode``; frames of ``resolution``
+    (None: ``max_size`` square); angles and view directions the turntable's for the same
+    ``frames``, ``axis``, ``elevation_deg`` and ``direction``; ``fps``; ``gamma`` (None:
+    ``render.xray_gamma``'s default, 0.7, in fossil mode, else 1) and ``colormap`` (a
+    matplotlib colormap name; ``grey``). Returns frame count, size, mm per pixel, frames per
+    second achieved (projection only), the contrast and the framing.
     """
     log = log or _LOG
     t0 = time.perf_counter()
-    mode, g, lut, angles = _display_settings(mode, gamma, colormap, frames, direction)
+    x = settings or xray_settings()
+    mode, g, lut, angles = _display_settings(x)
     thr = _threshold_of(threshold, threshold_json)
     vol, spacing, origin = read_xray_volume(Path(volume_path), volume_json, log=log)
     log.info("X-ray of %s: shape %s, spacing %s µm, mode %s%s", volume_path, vol.shape, spacing, mode,
              f", threshold {thr:g}" if mode == "fossil" and thr is not None else "")
     verts = read_ply(Path(mesh_ply))[0] if mesh_ply is not None and mode == "fossil" else None
     centre, radius = bounding_sphere(verts) if verts is not None else (None, None)  # the turntable's framing
-    resolution = resolution or (max_size, max_size)
+    resolution = x.resolution or (max_size, max_size)
     part = XrayPart(vol, spacing, origin_mm=origin, threshold=thr,
                     keep_points_mm=verts if mode == "fossil" else None, keep_radius_vox=keep_radius_vox,
                     name=str(volume_path))
     proj = XrayProjector(parts=[part], mode=mode, resolution=resolution, centre_mm=centre, radius_mm=radius,
-                         axis=str(axis).lower(), elevation_deg=elevation_deg, direction=direction, log=log)
+                         axis=str(x.axis).lower(), elevation_deg=x.elevation_deg, direction=x.direction, log=log)
     del vol, part
     t1 = time.perf_counter()
     log.info("resampled to %s voxels of %s mm (x, y, z) in %.2f s", proj.grid_shape, np.round(proj.h, 4), t1 - t0)
-    res = _write_xray(proj, angles, Path(out_mp4), Path(out_poster), fps=fps, gamma=g, lut=lut,
-                      direction=direction, threads=threads, log=log, t0=t0, t1=t1)
-    res.update(colormap=colormap or "grey", threshold=thr, framed_on="volume" if verts is None else "mesh")
+    res = _write_xray(proj, angles, Path(out_mp4), Path(out_poster), fps=x.fps, gamma=g, lut=lut,
+                      direction=x.direction, threads=threads, log=log, t0=t0, t1=t1)
+    res.update(colormap=x.colormap or "grey", threshold=thr, framed_on="volume" if verts is None else "mesh")
     return res
 
 
@@ -238,18 +247,10 @@ def xray_assembly_video(
     part_meshes: list[Path],
     out_mp4: Path,
     out_poster: Path,
+    settings: XrayParams | None = None,
     *,
     part_names: list[str] | None = None,
-    frames: int = RenderParams.frames,
-    fps: float = RenderParams.fps,
-    mode: str = XRAY_DEFAULTS["mode"],
     keep_radius_vox=1,
-    axis: str = RenderParams.axis,
-    elevation_deg: float = RenderParams.elevation_deg,
-    direction: int = RenderParams.direction,
-    resolution=(480, 480),
-    gamma: float | None = None,
-    colormap: str | None = XRAY_DEFAULTS["colormap"],
     threads: int = 1,
     volume_jsons: list[Path] | None = None,
     log=None,
@@ -264,12 +265,15 @@ def xray_assembly_video(
     part, in the assembly's order (``volume_jsons`` their ``<recon>.json``, needed with
     OME-Zarr volumes, see :func:`read_xray_volume`); ``keep_radius_vox`` one number or one per part.
     ``part_names``, when given, must equal the names in ``placement_json`` (a stale
-    placement is an error). Other parameters as :func:`xray_video`.
+    placement is an error). ``settings`` as :func:`xray_video`'s (a ``resolution`` of None:
+    480 px square). Other parameters as :func:`xray_video`.
     """
 
     log = log or _LOG
     t0 = time.perf_counter()
-    mode, g, lut, angles = _display_settings(mode, gamma, colormap, frames, direction)
+    x = settings or xray_settings()
+    mode, g, lut, angles = _display_settings(x)
+    resolution = x.resolution or (480, 480)
     recs = _placement_records(Path(placement_json), part_names, len(volumes), len(thresholds), len(part_meshes))
     radii = keep_radius_vox if isinstance(keep_radius_vox, (list, tuple)) else [keep_radius_vox] * len(recs)
     jsons = [None] * len(recs) if volume_jsons is None else volume_jsons
@@ -278,12 +282,12 @@ def xray_assembly_video(
     parts, allv = [x[0] for x in placed], [x[1] for x in placed]
     centre, radius = bounding_sphere(np.concatenate(allv)) if mode == "fossil" else (None, None)
     proj = XrayProjector(parts=parts, mode=mode, resolution=resolution, centre_mm=centre, radius_mm=radius,
-                         axis=str(axis).lower(), elevation_deg=elevation_deg, direction=direction, log=log)
+                         axis=str(x.axis).lower(), elevation_deg=x.elevation_deg, direction=x.direction, log=log)
     del parts
     t1 = time.perf_counter()
     log.info("resampled %d parts to %s voxels of %s mm (x, y, z) in %.2f s", len(recs), proj.grid_shape,
              np.round(proj.h, 4), t1 - t0)
-    res = _write_xray(proj, angles, Path(out_mp4), Path(out_poster), fps=fps, gamma=g, lut=lut,
-                      direction=direction, threads=threads, log=log, t0=t0, t1=t1)
-    res.update(colormap=colormap or "grey", framed_on="placed meshes" if mode == "fossil" else "placed volumes")
+    res = _write_xray(proj, angles, Path(out_mp4), Path(out_poster), fps=x.fps, gamma=g, lut=lut,
+                      direction=x.direction, threads=threads, log=log, t0=t0, t1=t1)
+    res.update(colormap=x.colormap or "grey", framed_on="placed meshes" if mode == "fossil" else "placed volumes")
     return res
