@@ -1,5 +1,5 @@
-"""The `.test` workflow through a real (single-node) Slurm: jobs go through sbatch and the
-outputs equal those of a local run. CI brings Slurm up (.ci/slurm-up) and sets
+"""The `.test` workflow's registration through a real (single-node) Slurm: jobs go through
+sbatch and the outputs equal those of a local run. CI brings Slurm up (.ci/slurm-up) and sets
 GRINDSTACK_SLURM=required; elsewhere the test skips when no Slurm is running."""
 
 import collections
@@ -38,22 +38,19 @@ def test_slurm_run_matches_local_run(slurm, demo_run, tmp_path):
     local = demo_run  # the session's local run of the same configuration (conftest.demo_run)
     viaslurm = tmp_path / "slurm"
     shutil.copytree(REPO / ".test" / "config", viaslurm / "config")
-    targets = ["results/mini_part/volume/whole.tif", "results/mini_part/threshold/threshold.json"]
-    smk(viaslurm, "--workflow-profile", str(REPO / "profiles" / "slurm-ci"), *targets)
+    # the registration only: its chain (simulate -> datum -> one fit job per slab -> plan -> one
+    # warp job per slab -> register) has every kind of dependency Slurm must keep (fan-out per
+    # slab, fan-in, a chain) and the per-slab resources; the volume's slab jobs (3, then the
+    # volume and the threshold) repeat the same pattern three levels deeper, ~60 s more here
+    smk(viaslurm, "--workflow-profile", str(REPO / "profiles" / "slurm-ci"), "results/mini_part/registered/crop.json")
     logs = list((viaslurm / ".snakemake" / "slurm_logs").rglob("*.log"))
     per_rule = collections.Counter(p.relative_to(viaslurm / ".snakemake" / "slurm_logs").parts[0] for p in logs)
     # one specimen (14 slices, scale.slab_slices 5) ran as several Slurm jobs: one per slab
     assert per_rule["rule_register_fit"] == 3 and per_rule["rule_register_warp"] == 3, per_rule
-    assert per_rule["rule_volume_slab"] == 3, per_rule
-    assert {"rule_simulate", "rule_register_datum", "rule_register_plan", "rule_register", "rule_volume",
-            "rule_threshold"} <= set(per_rule), per_rule
-    same = ["results/mini_part/registered/transforms.tsv", "results/mini_part/registered/crop.json",
-            "results/mini_part/volume/whole.tif", "results/mini_part/volume/whole.nrrd",
-            "results/mini_part/threshold/threshold.json"]
+    assert set(per_rule) == {"rule_simulate", "rule_register_datum", "rule_register_fit", "rule_register_plan",
+                             "rule_register_warp", "rule_register"}, per_rule
+    same = ["results/mini_part/registered/transforms.tsv", "results/mini_part/registered/crop.json"]
     slices = sorted(p.relative_to(local) for p in (local / "results/mini_part/registered/slices").glob("*.png"))
     assert len(slices) == 14
-    zarr_files = sorted(p.relative_to(local) for p in (local / "results/mini_part/volume/whole.ome.zarr").rglob("*")
-                        if p.is_file())
-    assert zarr_files, "no OME-Zarr written"
-    for rel in [*same, *map(str, slices), *map(str, zarr_files)]:
+    for rel in [*same, *map(str, slices)]:
         assert filecmp.cmp(local / rel, viaslurm / rel, shallow=False), rel
