@@ -468,7 +468,11 @@ def test_workflow_meshes_dicom_nifti_and_nrrd_in_mm(tmp_path):
     cfg = yaml.safe_load((tmp_path / "config" / "config.yaml").read_text())
     cfg.update(simulate={}, dissections={}, assemblies={})
     (tmp_path / "config" / "config.yaml").write_text(yaml.safe_dump(cfg))
-    r = _smk(tmp_path, "--cores", "2")
+    # what the test reads (no turntables or side-by-side videos: Blender renders a mesh the
+    # same whatever its input); the dicom series also through the X-ray, the viewer and its QC page
+    targets = [f"results/{sp}/{f}" for sp in ("dcm", "nii", "nrd") for f in ("mesh/whole_stats.json", "video/slices.mp4")]
+    targets += ["results/dcm/render/whole_xray.mp4", "results/dcm/viewer.html", "results/dcm/qc.json"]
+    r = _smk(tmp_path, "--cores", "2", *targets)
     assert r.returncode == 0, r.stderr[-4000:]
     for sp in ("dcm", "nii", "nrd"):
         stats = json.loads((tmp_path / "results" / sp / "mesh" / "whole_stats.json").read_text())
