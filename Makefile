@@ -61,7 +61,7 @@ report: $(STAMP)
 
 test: $(STAMP) browser
 	$(BIN)/ruff check .
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest -n $(CORES) --dist loadfile
 
 # Headless Chromium and its driver for the viewer's browser tests (tests/test_viewer.py):
 # installed with apt-get when missing and we are root; otherwise the tests fail (not skip).
