@@ -18,7 +18,10 @@ pytestmark = pytest.mark.slow
 def _slurm_up() -> bool:
     if not shutil.which("sinfo"):
         return False
-    r = subprocess.run(["sinfo", "-h", "-o", "%T"], capture_output=True, text=True)
+    try:  # sinfo waits on a controller that is configured but not running: not up either
+        r = subprocess.run(["sinfo", "-h", "-o", "%T"], capture_output=True, text=True, timeout=20)
+    except subprocess.TimeoutExpired:
+        return False
     return r.returncode == 0 and any(state in r.stdout for state in ("idle", "mix", "alloc"))
 
 
