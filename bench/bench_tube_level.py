@@ -72,6 +72,64 @@ def ridges(vol):
     return np.stack([sato(s.astype(np.float32), sigmas=(1.0, 1.5, 2.0), black_ridges=False) for s in vol])
 
 
+SAFE_SIGMAS = (1.0, 1.5, 2.0, 3.0)  # Sato scales (px); a ridge is "narrow" where its best scale is <= 2 px
+
+
+def noise_guard(vol, threshold, spread):
+    """``(ok, why)``: whether the volume has a measurable matrix noise and partial-volume range,
+    judged on the voxels at or below the threshold: at least 16 distinct grey levels there,
+    a matrix sigma of at least 2 grey steps (the smallest step between its levels) and at
+    least 0.5 % of those voxels between the threshold - 1 sigma and the threshold. A binary
+    or few-level volume (synthetic, quantised CT) fails."""
+    s = np.asarray(vol).reshape(-1)[:: max(1, vol.size // 2_000_000)].astype(np.float64)
+    below = s[s <= threshold]
+    levels = np.unique(below)
+    step = float(np.diff(levels).min()) if len(levels) > 1 else 0.0
+    sigma = float(spread["sigma"])
+    band = float(np.mean(below > threshold - sigma)) if len(below) else 0.0
+    why = f"{len(levels)} grey levels below the threshold, sigma {sigma:.3g} = {sigma / step if step else 0:.2g} steps, "
+    why += f"{100 * band:.2g} % within 1 sigma under it"
+    return len(levels) >= 16 and step > 0 and sigma >= 2 * step and band >= 0.005, why
+
+
+def narrow_ridges(vol):
+    """The per-slice Sato response (max over :data:`SAFE_SIGMAS`) and the best scale's index."""
+    out = np.empty((len(SAFE_SIGMAS),) + vol.shape, np.float32)
+    for i, sg in enumerate(SAFE_SIGMAS):
+        out[i] = np.stack([sato(s.astype(np.float32), sigmas=(sg,), black_ridges=False) for s in vol])
+    return out.max(axis=0), out.argmax(axis=0)
+
+
+def safe_tube_field(vol, threshold, spread, ridge, scale, k=5.0, delta=1.0, core_below=0.5, anchor_voxels=64,
+                    min_slices=2):
+    """:func:`tube_field` with the guards of round 6. Candidates: voxels in (threshold - delta
+    sigma, threshold], tube-like (more than ``k`` robust spreads of the ridge response above
+    its median) and narrow (best Sato scale <= 2 px). A connected run of candidates
+    (26-neighbourhood, candidates alone) is raised by delta sigma only when it touches a body
+    piece (>= ``anchor_voxels`` voxels above the threshold), spans >= ``min_slices`` slices
+    (it continues along its length) and its core (brightest voxel) is at most ``core_below``
+    sigma under the threshold. Returns ``(field, voxels raised, runs raised, runs refused)``."""
+    sigma = float(spread["sigma"])
+    below = vol <= threshold
+    rm = np.median(ridge[below])
+    mad = max(1.4826 * np.median(np.abs(ridge[below] - rm)), 1e-12)
+    narrow = scale <= SAFE_SIGMAS.index(2.0)
+    cand = below & (vol > threshold - delta * sigma) & ((ridge - rm) / mad > k) & narrow
+    st = np.ones((3, 3, 3), bool)
+    lab_a, _ = ndimage.label(~below, st)
+    anchor = ~below & (np.bincount(lab_a.ravel())[lab_a] >= anchor_voxels)
+    touch = ndimage.binary_dilation(anchor, st) & cand
+    lab, n = ndimage.label(cand, st)
+    if n == 0:
+        return vol.astype(np.float32), 0, 0, 0
+    touches = np.bincount(lab[touch], minlength=n + 1)[1:] > 0
+    peak = np.asarray(ndimage.maximum(vol, lab, np.arange(1, n + 1)))
+    span = np.array([sl[0].stop - sl[0].start for sl in ndimage.find_objects(lab)])
+    ok = touches & (peak >= threshold - core_below * sigma) & (span >= min_slices)
+    acc = np.concatenate([[False], ok])[lab]
+    return vol.astype(np.float32) + np.float32(delta * sigma) * acc, int(acc.sum()), int(ok.sum()), int((~ok).sum())
+
+
 def spines_halves(root: Path, split: str):
     simulate_run(root, split=split, image_format="png", scenario="spines", **SPINES)
     for half in ["whole"] if split == "none" else ["part", "counterpart"]:
@@ -119,13 +177,54 @@ def _stages(field, judged, t, sp, mp):
         mesh_pipeline.volume_view = own
 
 
+def _safe_main(a, mp) -> None:
+    """``--safe``: the guarded level of :func:`safe_tube_field`, islands judged on the original."""
+    variants = [(0.0, 0.5), (1.0, 0.5), (1.5, 0.5), (1.0, 1.0)]
+    print("| run | delta sigma | core below | guard | voxels raised | runs raised / refused | mesh→truth mean px | p95 "
+          "| truth→mesh mean px | p95 | lost % | pieces | far |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    for half, vol, sp, t, tv, tf, shift in ([] if a.real_only else spines_halves(Path(a.tmp), a.split)):
+        spread = matrix_spread(vol, t)
+        ok, why = noise_guard(vol, t, spread)
+        ridge, scale = narrow_ridges(vol)
+        for delta, core in variants:
+            field, n, runs, refused = safe_tube_field(vol, t, spread, ridge, scale, delta=delta, core_below=core)
+            v, f = _stages(field, vol, t, sp, mp)["decimated"] if ok else F.stage_meshes(vol, t, sp, mp)["decimated"]
+            r = F.compare_surfaces(v + shift, f, tv, tf, SPINES["pixel_size_um"] / 1000.0)
+            m, tm = r["mesh_to_truth"], r["truth_to_mesh"]
+            print(f"| {half} | {delta:g} | {core:g} | {'on' if ok else 'off'}: {why} | {n if ok else 0} | {runs} / {refused} "
+                  f"| {m['mean_px']:.2f} | {m['p95_px']:.2f} | {tm['mean_px']:.2f} | {tm['p95_px']:.2f} | "
+                  f"{100 * tm['far_share']:.2f} | {len(r['components'])} | {r['far_pieces']} |", flush=True)
+    for name, vol, sp in real_volumes(REPO.parent / "shared" / "data") if a.real else ():
+        st = volume_stats(vol)
+        t, _ = pick_threshold(st.sample, st.grey_range, ThresholdParams.from_dict(CFG["threshold"]))
+        spread = matrix_spread(vol, t)
+        ok, why = noise_guard(vol, t, spread)
+        ridge, scale = narrow_ridges(vol)
+        field, n, runs, refused = safe_tube_field(vol, t, spread, ridge, scale)
+        print(f"{name} (threshold {t:g}, sigma {spread['sigma']:.3g}) guard {'on' if ok else 'off'} ({why}); "
+              f"would raise {n} voxels in {runs} runs ({refused} refused)", flush=True)
+        if a.save:
+            np.savez_compressed(Path(a.save) / f"{name}.npz", vol=vol, raised=(field != vol), t=t)
+        for label, fld in (("shipped", vol), ("guarded", field)) if ok else (("shipped = guarded", vol),):
+            _, f, s = M.mesh_volume(fld, t, sp, mp)
+            print(f"  {label}: kept {s['islands']['kept']}, removed {s['islands']['removed']}, {len(f)} faces, "
+                  f"{s['volume_mm3']:.6g} mm³", flush=True)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--split", default="none", choices=("none", "pair"))
     ap.add_argument("--real", action="store_true", help="also the counts on ../shared's real volumes")
     ap.add_argument("--judge-original", action="store_true", help="the island rules read the unraised volume")
+    ap.add_argument("--safe", action="store_true", help="the guarded level of round 6 (safe_tube_field)")
+    ap.add_argument("--real-only", action="store_true", help="with --safe: only the real volumes")
+    ap.add_argument("--save", help="with --safe --real: write <name>.npz (volume, raised voxels) here")
     a = ap.parse_args()
     mp = MeshParams.from_dict(CFG["mesh"])
+    if a.safe:
+        with tempfile.TemporaryDirectory() as td:
+            a.tmp = td
+            return _safe_main(a, mp)
     variants = [(5.0, 0.0), (3.0, 0.5), (3.0, 1.0), (3.0, 1.5), (5.0, 0.5), (5.0, 1.0), (5.0, 1.5)]
     print("| run | k | delta sigma | voxels raised | mesh→truth mean px | p95 | truth→mesh mean px | p95 | lost % "
           "| pieces | far |\n|---|---|---|---|---|---|---|---|---|---|---|")
