@@ -1,4 +1,4 @@
-"""A tube-aware level on the thin spines (#28, round 5 in bench/results.md): measured, not adopted.
+"""A tube-aware level on the thin spines (#28, rounds 5 and 6 in bench/results.md): measured, not adopted.
 
 Builds the 20-slice ``spines`` phantom of tests/test_fidelity.py (single, or the
 part/counterpart pair) through the workflow's own stage functions and the shipped config,
@@ -15,7 +15,15 @@ the island rules (their ``VolumeView``) read the unraised volume while marching 
 the raised one (done by substituting ``grindstack.mesh.pipeline.volume_view`` here: the
 pipeline has no such option).
 
+With ``--safe`` (round 6) the guarded level of :func:`safe_tube_field` instead: only where
+:func:`noise_guard` finds a matrix noise and a partial-volume range, only narrow ridges, only
+runs of candidates that touch the body, span two slices and have a core near the threshold,
+the island rules always judging the original volume; ``--scenario`` another simulator
+scenario at the spines' size, ``--real`` the three real volumes (shipped against guarded,
+``--real-only`` without the phantom), ``--save DIR`` the volumes and raised voxels for pictures.
+
     PYTHONPATH=src .venv/bin/python bench/bench_tube_level.py [--split pair] [--real] [--judge-original]
+    PYTHONPATH=src .venv/bin/python bench/bench_tube_level.py --safe [--split pair] [--scenario demo] [--real]
 """
 
 from __future__ import annotations
@@ -79,7 +87,7 @@ def noise_guard(vol, threshold, spread):
     """``(ok, why)``: whether the volume has a measurable matrix noise and partial-volume range,
     judged on the voxels at or below the threshold: at least 16 distinct grey levels there,
     a matrix sigma of at least 2 grey steps (the smallest step between its levels) and at
-    least 0.5 % of those voxels between the threshold - 1 sigma and the threshold. A binary
+    least 1 % of those voxels between the threshold - 1 sigma and the threshold. A binary
     or few-level volume (synthetic, quantised CT) fails."""
     s = np.asarray(vol).reshape(-1)[:: max(1, vol.size // 2_000_000)].astype(np.float64)
     below = s[s <= threshold]
@@ -89,7 +97,7 @@ def noise_guard(vol, threshold, spread):
     band = float(np.mean(below > threshold - sigma)) if len(below) else 0.0
     why = f"{len(levels)} grey levels below the threshold, sigma {sigma:.3g} = {sigma / step if step else 0:.2g} steps, "
     why += f"{100 * band:.2g} % within 1 sigma under it"
-    return len(levels) >= 16 and step > 0 and sigma >= 2 * step and band >= 0.005, why
+    return len(levels) >= 16 and step > 0 and sigma >= 2 * step and band >= 0.01, why
 
 
 def narrow_ridges(vol):
@@ -130,8 +138,8 @@ def safe_tube_field(vol, threshold, spread, ridge, scale, k=5.0, delta=1.0, core
     return vol.astype(np.float32) + np.float32(delta * sigma) * acc, int(acc.sum()), int(ok.sum()), int((~ok).sum())
 
 
-def spines_halves(root: Path, split: str):
-    simulate_run(root, split=split, image_format="png", scenario="spines", **SPINES)
+def spines_halves(root: Path, split: str, scenario: str = "spines"):
+    simulate_run(root, split=split, image_format="png", scenario=scenario, **SPINES)
     for half in ["whole"] if split == "none" else ["part", "counterpart"]:
         rd, vd = root / f"reg_{half}", root / f"vol_{half}"
         register_specimen(discover_slices(root / half / "photos", order="ascending", allow_gaps=False), rd / "slices",
@@ -177,21 +185,32 @@ def _stages(field, judged, t, sp, mp):
         mesh_pipeline.volume_view = own
 
 
+def _truth_volume(run: Path, reg: Path):
+    """The simulator's fossil truth in the registered crop (for pictures), or None."""
+    c = json.loads((reg / "crop.json").read_text())
+    z = np.load(run / "truth" / "fossil.npz")
+    m = z[z.files[0]]
+    return m[:, c["y0"]:c["y1"], c["x0"]:c["x1"]]
+
+
 def _safe_main(a, mp) -> None:
     """``--safe``: the guarded level of :func:`safe_tube_field`, islands judged on the original."""
-    variants = [(0.0, 0.5), (1.0, 0.5), (1.5, 0.5), (1.0, 1.0)]
+    variants = [(0.0, 0.5), (1.0, 0.5), (1.5, 0.5)]
     print("| run | delta sigma | core below | guard | voxels raised | runs raised / refused | mesh→truth mean px | p95 "
           "| truth→mesh mean px | p95 | lost % | pieces | far |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|")
-    for half, vol, sp, t, tv, tf, shift in ([] if a.real_only else spines_halves(Path(a.tmp), a.split)):
+    for half, vol, sp, t, tv, tf, shift in ([] if a.real_only else spines_halves(Path(a.tmp), a.split, a.scenario)):
         spread = matrix_spread(vol, t)
         ok, why = noise_guard(vol, t, spread)
         ridge, scale = narrow_ridges(vol)
         for delta, core in variants:
             field, n, runs, refused = safe_tube_field(vol, t, spread, ridge, scale, delta=delta, core_below=core)
             v, f = _stages(field, vol, t, sp, mp)["decimated"] if ok else F.stage_meshes(vol, t, sp, mp)["decimated"]
+            if a.save and delta == 1.5:
+                np.savez_compressed(Path(a.save) / f"{a.scenario}_{half}.npz", vol=vol, raised=(field != vol), t=t,
+                                    truth=_truth_volume(Path(a.tmp) / half, Path(a.tmp) / f"reg_{half}"))
             r = F.compare_surfaces(v + shift, f, tv, tf, SPINES["pixel_size_um"] / 1000.0)
             m, tm = r["mesh_to_truth"], r["truth_to_mesh"]
-            print(f"| {half} | {delta:g} | {core:g} | {'on' if ok else 'off'}: {why} | {n if ok else 0} | {runs} / {refused} "
+            print(f"| {a.scenario} {half} | {delta:g} | {core:g} | {'on' if ok else 'off'}: {why} | {n if ok else 0} | {runs} / {refused} "
                   f"| {m['mean_px']:.2f} | {m['p95_px']:.2f} | {tm['mean_px']:.2f} | {tm['p95_px']:.2f} | "
                   f"{100 * tm['far_share']:.2f} | {len(r['components'])} | {r['far_pieces']} |", flush=True)
     for name, vol, sp in real_volumes(REPO.parent / "shared" / "data") if a.real else ():
@@ -217,6 +236,7 @@ def main() -> None:
     ap.add_argument("--real", action="store_true", help="also the counts on ../shared's real volumes")
     ap.add_argument("--judge-original", action="store_true", help="the island rules read the unraised volume")
     ap.add_argument("--safe", action="store_true", help="the guarded level of round 6 (safe_tube_field)")
+    ap.add_argument("--scenario", default="spines", help="with --safe: the simulator scenario (spines' size and seed)")
     ap.add_argument("--real-only", action="store_true", help="with --safe: only the real volumes")
     ap.add_argument("--save", help="with --safe --real: write <name>.npz (volume, raised voxels) here")
     a = ap.parse_args()
