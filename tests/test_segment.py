@@ -7,6 +7,7 @@ from grindstack.io import InputError
 from grindstack.qc import paint_next
 from grindstack.segment import (
     ProbabilityPlanes,
+    accuracy_checks,
     check_classes,
     leave_one_slice_out,
     slice_features,
@@ -94,6 +95,23 @@ def test_leave_one_slice_out_names_a_slice_whose_strokes_contradict_the_others()
     X, y, s = training_samples(labels, feats.__getitem__, N, samples_per_class=2000, seed=0)
     loso = leave_one_slice_out(X, y, s)
     assert loso["per_slice"][2] < 0.5 < min(loso["per_slice"][k] for k in (0, 1, 3, 4)), loso
+    assert set(loso["per_slice_class"]) == {0, 1, 2, 3, 4}
+    assert loso["per_slice_class"][2]["fossil"] < 0.5 and loso["per_slice_class"][2]["matrix"] < 0.5, loso
+
+
+def test_accuracy_warning_names_the_slices_where_the_weak_class_is_low():
+    """The pooled per-slice accuracy is dominated by the matrix's many strokes: a slice whose
+    green strokes the model misses is named by the fossil's accuracy on it, not the pooled one."""
+    names = ["s0", "s1", "s2"]
+    loso = {"per_class": {"matrix": 0.99, "fossil": 0.7}, "per_slice": {0: 0.98, 1: 0.97, 2: 0.99},
+            "per_slice_class": {0: {"matrix": 0.99, "fossil": 0.95}, 1: {"matrix": 0.99, "fossil": 0.4},
+                                2: {"matrix": 0.98, "fossil": None}}}
+    (c,) = accuracy_checks(loso, names, 0.9, "retouch/sp")
+    assert c.level == "warning" and "s1 (fossil 40.0 %)" in c.message and "s0" not in c.message, c
+    assert "no single slice" not in c.message
+    loso["per_class"]["fossil"] = 0.95
+    (c,) = accuracy_checks(loso, names, 0.9, "retouch/sp")
+    assert c.level == "ok", c
 
 
 def test_a_class_without_strokes_is_an_error():

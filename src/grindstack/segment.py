@@ -418,13 +418,16 @@ def leave_one_slice_out(X: np.ndarray, y: np.ndarray, s: np.ndarray, *, kind: st
     agree, not how good the final model is).
 
     Returns ``{"per_class": {"matrix": a, "fossil": a, <object>: a ...} or None, "per_slice":
-    {i: a}}`` (shares 0..1 of the held-out stroke pixels classified as painted, by
-    ``class_names`` of the classes 0, 1, ...; None with fewer than two labelled slices)."""
+    {i: a}, "per_slice_class": {i: {"matrix": a, "fossil": a, ...}}}`` (shares 0..1 of the
+    held-out stroke pixels classified as painted, by ``class_names`` of the classes 0, 1, ...;
+    None with fewer than two labelled slices, or for a class without strokes on that slice).
+    ``per_slice`` pools a slice's classes (the matrix's many strokes dominate it);
+    ``per_slice_class`` is what :func:`accuracy_checks` names slices by."""
     slices = sorted(set(s.tolist()))
     if len(slices) < 2:
-        return {"per_class": None, "per_slice": {}}
+        return {"per_class": None, "per_slice": {}, "per_slice_class": {}}
     right = {c: [0, 0] for c in range(len(class_names))}
-    per_slice = {}
+    per_slice, per_slice_class = {}, {}
     for i in slices:
         test = s == i
         if len(set(y[~test].tolist())) < 2:
@@ -433,12 +436,14 @@ def leave_one_slice_out(X: np.ndarray, y: np.ndarray, s: np.ndarray, *, kind: st
                                 trees=trees).predict(X[test])
         ok = pred == y[test]
         per_slice[int(i)] = float(ok.mean())
-        for cls in right:
+        per_slice_class[int(i)] = {}
+        for cls, name in enumerate(class_names):
             m = y[test] == cls
             right[cls][0] += int(ok[m].sum())
             right[cls][1] += int(m.sum())
+            per_slice_class[int(i)][name] = float(ok[m].mean()) if m.any() else None
     per_class = {name: (right[c][0] / right[c][1] if right[c][1] else None) for c, name in enumerate(class_names)}
-    return {"per_class": per_class, "per_slice": per_slice}
+    return {"per_class": per_class, "per_slice": per_slice, "per_slice_class": per_slice_class}
 
 
 def _cells(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -575,14 +580,16 @@ def stroked_slices(masks: dict[str, Path], names: list[str], hw: tuple[int, int]
 
 def accuracy_checks(loso: dict, names: list[str], min_accuracy: float, where: str) -> list:
     """QC of the leave-one-slice-out accuracy: a warning when a class is below ``min_accuracy``
-    (naming the slices whose strokes the model disagrees with) or when it cannot be measured."""
+    (naming the slices where that class is below it, with its accuracy there: the slices
+    whose strokes the model disagrees with) or when it cannot be measured."""
     per_class = loso["per_class"]
     if per_class is None:
         return [check("segment", "loso_accuracy", None, f">= {100 * min_accuracy:g} %", bad=True, level="warning",
                       message="strokes on one slice only: the leave-one-slice-out accuracy cannot be measured",
                       fix=f"paint strokes on a second slice ({where})")]
     worst = min((a for a in per_class.values() if a is not None), default=None)
-    bad_slices = [names[i] for i, a in sorted(loso["per_slice"].items()) if a < min_accuracy]
+    weak = [name for name, a in per_class.items() if a is not None and a < min_accuracy]
+    bad_slices = _weak_slices(loso.get("per_slice_class", {}), names, weak, min_accuracy)
     classes = ", ".join(f"{name} {_pct(a)}" for name, a in per_class.items())
     return [check("segment", "loso_accuracy", None if worst is None else round(100 * worst, 2),
                   f">= {100 * min_accuracy:g} %", unit="%", bad=worst is None or worst < min_accuracy,
@@ -590,6 +597,17 @@ def accuracy_checks(loso: dict, names: list[str], min_accuracy: float, where: st
                   message=(f"leave-one-slice-out accuracy ({classes}) is below {100 * min_accuracy:g} %; the model "
                            f"disagrees with the strokes of {', '.join(bad_slices) or 'no single slice'}"),
                   fix=f"check those strokes (red = matrix, green = fossil) or paint more on other slices ({where})")]
+
+
+def _weak_slices(per_slice_class: dict, names: list[str], weak: list[str], limit: float) -> list[str]:
+    """``"<slice> (<class> <accuracy>, ...)"`` for each slice where a class of ``weak`` is below
+    ``limit`` (the held-out accuracy of that class's strokes on that slice)."""
+    out = []
+    for i, acc in sorted(per_slice_class.items()):
+        low = [f"{c} {_pct(acc.get(c))}" for c in weak if acc.get(c) is not None and acc[c] < limit]
+        if low:
+            out.append(f"{names[i]} ({', '.join(low)})")
+    return out
 
 
 def _pct(a) -> str:
@@ -661,7 +679,8 @@ def train_from_strokes(slice_paths: list[Path], masks: dict[str, Path], params: 
                           for i, lab in sorted(labels.items())},
         "n_features": int(X.shape[1]), "feature_importances": [round(float(v), 6) for v in model.feature_importances_],
         "loso_accuracy": {"per_class": loso["per_class"],
-                          "per_slice": {names[i]: a for i, a in sorted(loso["per_slice"].items())}},
+                          "per_slice": {names[i]: a for i, a in sorted(loso["per_slice"].items())},
+                          "per_slice_class": {names[i]: a for i, a in sorted(loso["per_slice_class"].items())}},
         "qc": gate(checks, specimen=specimen, log=log),
     }
     write_json(Path(out_json), record)
