@@ -636,7 +636,8 @@ def train_from_strokes(slice_paths: list[Path], masks: dict[str, Path], params: 
                        log: logging.Logger | None = None) -> dict:
     """The ``segment_train`` job: read the stroked slices and their neighbours ±2 only, train
     the classifier, write it (:func:`write_model`) and its record (class counts, feature
-    importances, leave-one-slice-out accuracy per class and per slice, QC checks).
+    importances, leave-one-slice-out accuracy per class, per slice and per class on each slice, QC
+    checks).
 
     With ``params.objects`` (``{name: "#RRGGBB"}``), each object is one more class (2, 3, ...
     in its order) and the record names the classes (``classes``) and counts them all.
