@@ -4,6 +4,7 @@ their numbering checked, and the check that every slice is a readable image of o
 
 from __future__ import annotations
 
+import os
 import re
 from pathlib import Path
 
@@ -25,7 +26,12 @@ _NUMBER = re.compile(r"(\d+)")
 
 
 def is_hidden_or_system(p: Path) -> bool:
-    return p.name.startswith(".") or p.name.lower() in SYSTEM_FILES
+    return _hidden_or_system_name(p.name)
+
+
+def _hidden_or_system_name(name: str) -> bool:
+    """:func:`is_hidden_or_system` of a bare file name."""
+    return name.startswith(".") or name.lower() in SYSTEM_FILES
 
 
 def slice_number(path: Path) -> int | None:
@@ -131,10 +137,11 @@ def slice_image_files(raw_dir: Path, *, log=None) -> list[Path]:
         Told about every hidden or system file skipped.
     """
     files = []
-    for p in sorted(raw_dir.iterdir()):
-        if not p.is_file():
-            continue
-        if is_hidden_or_system(p):
+    with os.scandir(raw_dir) as entries:  # DirEntry.is_file: no stat per file (a dry run lists 30,000)
+        names = sorted(e.name for e in entries if e.is_file())
+    for name in names:
+        p = raw_dir / name
+        if _hidden_or_system_name(name):
             if log:
                 log.info("skipping hidden/system file %s", p)
             continue

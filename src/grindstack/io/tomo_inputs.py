@@ -4,11 +4,12 @@ NIfTI, NRRD, a signed or float multi-page TIFF) read by :mod:`grindstack.tomo`.
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import OpenImageIO as oiio
 
-from grindstack.io.discovery import is_hidden_or_system
+from grindstack.io.discovery import _hidden_or_system_name
 from grindstack.io.images import _open
 
 #: ``raw_dir`` files read as one tomographic volume by :mod:`grindstack.tomo` (a DICOM
@@ -42,7 +43,10 @@ def visible_files(folder: Path) -> list[Path]:
     folder : Path
         A folder.
     """
-    return sorted(p for p in Path(folder).iterdir() if p.is_file() and not is_hidden_or_system(p))
+    folder = Path(folder)
+    with os.scandir(folder) as entries:  # DirEntry.is_file: no stat per file (a dry run lists 30,000)
+        names = sorted(e.name for e in entries if e.is_file() and not _hidden_or_system_name(e.name))
+    return [folder / n for n in names]
 
 
 def is_signed_or_float(path: Path) -> bool:

@@ -73,6 +73,11 @@ class Project(ProjectChecks, ProjectResources):
         self.raw_slice_count = functools.cache(self._raw_slice_count)
         self.slice_names = functools.cache(self._slice_names)
         self.dropped_slices = functools.cache(self._dropped_slices)
+        # the same for every job of a specimen within a run (a dry run of 50 specimens asks
+        # them ~1,000 times each)
+        self.mask_plan = functools.cache(self._mask_plan)
+        self.raw_digest = functools.cache(self._raw_digest)
+        self.photo_mem_models = functools.cache(self._photo_mem_models)
 
     @classmethod
     def load(cls, config: dict, schemas: Path) -> Project:
@@ -114,7 +119,7 @@ class Project(ProjectChecks, ProjectResources):
             return layout.simulated(sim)
         return list(self.raw_files(sp))
 
-    def raw_digest(self, sp: str) -> str:
+    def _raw_digest(self, sp: str) -> str:
         """Identity of a specimen's raw photos (every file's name, size and mtime_ns), a
         ``params:`` value of the rules that read them: any change of the set reruns that
         specimen, including a photo replaced by a copy with an older time (``cp -p``,
@@ -216,25 +221,39 @@ class Project(ProjectChecks, ProjectResources):
         reconstruction while the slice names are not known yet), so that editing one mask
         reruns one slab; from a folder that interpolates (:meth:`mask_folders`), also the
         nearest key mask before and after them (a key mask reruns the slabs it reaches)."""
-        names = self.slice_names(sp)
+        folders = [(folder, interpolate, list_masks(folder)) for folder, interpolate in self.mask_folders(sp, recon)]
+        if not any(files for _, _, files in folders):
+            return []  # no masks (most specimens): the slice names are not needed
+        plan = self.mask_plan(sp)
+        if plan is None:  # names unknown, or gaps shift the volume's positions: all masks
+            return [f for _, _, files in folders for f in files]
+        names, name_set, kept, sources = plan
         dropped = self.dropped_slices(sp)
-        if names is None or dropped is None or self.params[sp]["discovery"]["allow_gaps"]:
-            return self.mask_inputs(sp, recon)  # names unknown, or gaps shift the volume's positions: all masks
         positions = [i for i in self.slab_positions(sp, slab) if i < len(names)]
         inside = {names[i] for i in positions}
         # a slice dropped by the corrections is filled from its nearest kept neighbours (the
         # volume's own rule, gio.fill_positions), which may lie beyond the slab's edge: their
         # masks are read by this slab too
-        kept = [n for n in names if n not in dropped]
-        sources = gio.fill_positions(len(names), [i for i, n in enumerate(names) if n in dropped])
         inside |= {kept[k] for i in positions for k in sources[i][1:] if k is not None}
         out = []
-        for folder, interpolate in self.mask_folders(sp, recon):
-            files = list_masks(folder)
+        for _, interpolate, files in folders:
             wanted = set(inside) | (self._key_neighbours(files, names, dropped, inside) if interpolate else set())
             # a mask named like no slice goes to every slab: its job refuses it, naming the file
-            out += [f for f in files if Path(f).stem in wanted or Path(f).stem not in set(names)]
+            out += [f for f in files if (stem := Path(f).stem) in wanted or stem not in name_set]
         return out
+
+    def _mask_plan(self, sp: str) -> tuple[tuple[str, ...], frozenset[str], list[str], list] | None:
+        """What every slab's :meth:`slab_mask_inputs` of ``sp`` shares (computed once per run
+        through ``self.mask_plan``): the slice names, their set, the kept names and each
+        position's fill sources (:func:`grindstack.io.fill_positions`); None where the names or
+        the dropped slices are unknown, or gaps shift the volume's positions."""
+        names = self.slice_names(sp)
+        dropped = self.dropped_slices(sp)
+        if names is None or dropped is None or self.params[sp]["discovery"]["allow_gaps"]:
+            return None
+        kept = [n for n in names if n not in dropped]
+        sources = gio.fill_positions(len(names), [i for i, n in enumerate(names) if n in dropped])
+        return names, frozenset(names), kept, sources
 
     @staticmethod
     def _key_neighbours(files: list[str], names, dropped, inside: set[str]) -> set[str]:

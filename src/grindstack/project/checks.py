@@ -9,6 +9,7 @@ Layer: workflow (inside :mod:`grindstack.project`; :class:`grindstack.project.Pr
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 from grindstack import config as gcfg
@@ -113,7 +114,7 @@ class ProjectChecks:
             named = [("photo", p) for p in photos]
             named += [("retouch mask", p) for folder in sorted(folders) for p in list_masks(folder)]
             for what, path in named:
-                if has_markup(Path(path).name):
+                if has_markup(os.path.basename(path)):
                     raise gio.InputError(f"{where}: {what} {path!r} {MARKUP_FIX} "
                                          f"(e.g. {strip_markup(Path(path).name)!r})")
 

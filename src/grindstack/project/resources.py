@@ -98,7 +98,7 @@ class ProjectResources:
             return int(600 + 8 * self.assembly_volume_mb(name))
         if rule in ("tomo_volume", "tomo_video"):  # the whole volume in its type, and float copies
             return int(500 + 12 * self.tomo_mb(name) if rule == "tomo_volume" else 400 + 2 * self.tomo_mb(name))
-        return int(self._photo_mem_models(name, slab)[rule])
+        return int(self.photo_mem_models(name, slab)[rule])
 
     def _photo_mem_models(self, sp: str, slab: str | None) -> dict[str, float]:
         """:meth:`mem_mb` of the photo specimens' rules (MB), from one photo's size, the
