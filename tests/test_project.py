@@ -61,6 +61,17 @@ def test_raw_digest_changes_with_the_photos_even_with_an_older_time(workdir):
     assert Project(p.config, p.specimens).raw_digest("a") != before
 
 
+def test_registration_takes_the_photo_folder_and_slabs_without_masks_take_none(workdir):
+    _photos(workdir / "raw", 30, 1)
+    p = _project(workdir, ["a\traw\t40\t40"], {"scale": {"slab_slices": 5}})
+    # the folder, not its 30 photos (each input file costs Snakemake per job); they are in raw_digest
+    assert p.raw_folder("a") == "raw" and len(p.raw_inputs("a")) == 30
+    assert all(p.slab_mask_inputs("a", "whole", s) == [] for s in p.slabs("a"))
+    # a mask written later (within the same project) reaches its own slab only
+    write_image(workdir / "retouch" / "a" / f"{p.slice_names('a')[7]}.png", np.zeros((2, 2, 3), np.uint8))
+    assert [s for s in p.slabs("a") if p.slab_mask_inputs("a", "whole", s)] == ["0001"]
+
+
 def test_multi_page_tiff_is_one_file_with_its_pages_as_slices(workdir):
     tifffile.imwrite(workdir / "stack.tif", np.zeros((7, 20, 30), np.uint16))
     p = _project(workdir, ["ct\tstack.tif\t40\t40"])

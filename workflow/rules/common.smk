@@ -47,6 +47,11 @@ def raw_inputs(wc):
     return P.raw_inputs(wc.specimen)
 
 
+def raw_folder(wc):
+    """The registration's input: the photos' folder (its photos are in raw_digest)."""
+    return P.raw_folder(wc.specimen)
+
+
 def corrections_input(wc):
     return P.corrections_input(wc.specimen)
 

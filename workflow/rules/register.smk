@@ -13,7 +13,7 @@ rule register_datum:
     wildcard_constraints:
         specimen=SLABBED_RE,  # one slab: register_single; tomographic inputs: tomo.smk
     input:
-        raw=raw_inputs,
+        raw=raw_folder,  # the folder, not its photos: they are in raw_digest
         corrections=corrections_input,
     output:
         datum=layout.registration_datum(),
@@ -45,7 +45,7 @@ rule register_fit:
     input:
         # not the photos themselves (600 inputs to each of 12 slab jobs made the DAG of 50
         # specimens x 600 slices take minutes to build): a changed photo reruns register_datum
-        # (its input, and raw_digest), whose document is this job's input
+        # (its raw_digest, and the folder's time), whose document is this job's input
         datum=rules.register_datum.output.datum,
     output:
         fit=layout.slab_fit(),
@@ -184,7 +184,7 @@ rule register_single:
     wildcard_constraints:
         specimen=ONE_JOB_RE,
     input:
-        raw=raw_inputs,
+        raw=raw_folder,  # the folder, not its photos: they are in raw_digest
         corrections=corrections_input,
     output:
         datum=layout.registration_datum(),

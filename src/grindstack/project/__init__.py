@@ -119,6 +119,17 @@ class Project(ProjectChecks, ProjectResources):
             return layout.simulated(sim)
         return list(self.raw_files(sp))
 
+    def raw_folder(self, sp: str) -> str:
+        """The registration rules' input: the simulate output folder, or the raw_dir itself (the
+        folder of the photos, or the multi-page TIFF), not its photos one by one — each input
+        file costs Snakemake ~0.1 ms per job at DAG time (50 specimens x 600 photos: 4 of 12 CPU
+        s of a dry run). A photo added, removed or renamed changes the folder's time and the
+        ``raw_digest`` param, a photo replaced (even by an older copy) the ``raw_digest``: either
+        reruns the registration (Snakemake's ``params`` trigger, on by default and in every
+        profile)."""
+        sim = self.simulated_source(sp)
+        return layout.simulated(sim) if sim is not None else str(self.specimens[sp]["raw_dir"])
+
     def _raw_digest(self, sp: str) -> str:
         """Identity of a specimen's raw photos (every file's name, size and mtime_ns), a
         ``params:`` value of the rules that read them: any change of the set reruns that
