@@ -338,6 +338,7 @@ _MEMORY_SCRIPT = textwrap.dedent('''
     import numpy as np
     from grindstack import omezarr
     from grindstack.volume import gather_volume
+    import ome_zarr.writer  # imported by the gather's first finish: code, not the volume's data
     d = Path(sys.argv[1]); nz, ny, nx, per = (int(v) for v in sys.argv[2:6])
     rng = np.random.default_rng(0)
     stores = []

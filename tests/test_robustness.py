@@ -434,7 +434,7 @@ def test_raw_dir_may_be_a_multipage_tiff_file(tmp_path):
     assert "raw_dir 'ct/notes.txt' is a single .txt file" in one_line_error(smk(d, "-n", check=False))
     (d / "config" / "specimens.tsv").write_text(SHEET_HEADER + f"{long_id}\tct/stack.tif\t50\t40\n")
     r = smk(d, f"results/{long_id}/registered/crop.json", "-n", "--quiet", "rules")
-    assert re.search(r"^\s*register\s+1\s*$", r.stdout + r.stderr, re.M)
+    assert re.search(r"^\s*register_single\s+1\s*$", r.stdout + r.stderr, re.M)  # a small stack: one job
 
 
 def test_register_reads_a_multipage_tiff_raw_dir(tmp_path):
@@ -534,14 +534,15 @@ def test_a_photo_name_with_a_path_variable_stops_the_plan_in_one_line(tmp_path):
 
 @pytest.mark.slow
 def test_a_run_that_fails_on_bad_input_says_so_and_where(tmp_path):
-    """A photo of another size stops register_datum before any check: the end-of-run summary
-    says the run failed, in which rule, its log and the error, and claims no clean QC."""
+    """A photo of another size stops the registration's datum phase before any check (here in
+    register_single: three small photos register in one job): the end-of-run summary says the
+    run failed, in which rule, its log and the error, and claims no clean QC."""
     d = user_workdir(tmp_path, {"u": "photos"})
     _tiny_photos(d / "photos", ["s001.png", "s002.png", "s003.png"], [160, 150, 160])
     r = smk(d, "--cores", "1", "results/u/registered/plan/datum.json", check=False)
     assert r.returncode != 0
     out = r.stdout + r.stderr
-    assert ("grindstack: the run FAILED in rule register_datum (log results/logs/register_datum/u.log): mixed "
+    assert ("grindstack: the run FAILED in rule register_single (log results/logs/register_single/u.log): mixed "
             "image sizes: s001.png is 200x160 but s002.png (200x150)") in out
     assert "no warnings or errors" not in out
 
