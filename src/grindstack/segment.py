@@ -29,7 +29,8 @@ and the band's matrix, never a whole slice's features.
 
 Classifier (:func:`train_classifier`)
 -------------------------------------
-scikit-learn's ``RandomForestClassifier`` (60 trees, leaves of at least 2 samples), seeded,
+scikit-learn's ``RandomForestClassifier`` (20 trees, leaves of at least 2 samples: as good
+as 60 on the artefact scenario at a third of the cost of fitting and predicting), seeded,
 on at most ``samples_per_class`` pixels per class drawn evenly from the stroked slices, with
 unweighted classes: the strokes' own class shares are the prior. Balanced class weights
 (each class weighted by the inverse of its share) were measured worse on the artefact
@@ -57,6 +58,7 @@ import importlib.metadata
 import json
 import logging
 from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import joblib
@@ -111,11 +113,20 @@ _PYRAMID_SIGMA = 4.0
 #: interpolated, every other pixel (and those of the cells beside an unsure one) predicted
 _STEP = 4
 _SURE = (0.05 * 255, 0.95 * 255)
+#: slices of at most this many pixels keep their shared features (the neighbours' part of the
+#: feature vector, 84 bytes a pixel for RGB) once computed (:meth:`SliceFeatures.shared_planes`):
+#: each slice's are then computed once, not once for each of the 4 slices it neighbours (a
+#: prediction job holds 5 slices' at once: ~1 GB at this size); larger slices recompute them
+SHARED_CACHE_PX = 2_500_000
 #: the own responses of a channel, in ``multiscale_basic_features``' order: (σ, 0 Gaussian /
 #: 1 gradient magnitude / 2, 3 Hessian eigenvalues, larger first)
 _OWN = tuple((s, q) for s in SIGMAS for q in range(4))
 #: the neighbours get the first 5 of them (σ 1: all four; σ 2: the Gaussian) and the contrasts
 _N_SHARED = 5
+#: the leave-one-slice-out fits see at most this many samples (every k-th of the other slices'):
+#: on the 1000x800 benchmark's 26,000 a fit, 1/4 of the cost, the accuracies within 1.3 points
+#: (bench/results.md, "Trained segmentation, round 2")
+_LOSO_FIT = 10_000
 
 
 def _unit(image: np.ndarray) -> np.ndarray:
@@ -188,8 +199,8 @@ class SliceFeatures:
     channel (σ 1: all four; σ 2: the Gaussian) and the contrasts. The properties ``own`` and
     ``shared`` are the whole slice's ``(h, w, k)`` (for small slices and tests)."""
 
-    def __init__(self, image: np.ndarray):
-        self.image = np.asarray(image)
+    def __init__(self, image: np.ndarray, threads: int = 1):
+        self.image, self.threads = np.asarray(image), max(1, int(threads))
         self.h, self.w = self.image.shape[:2]
         self.channels = 1 if self.image.ndim == 2 else self.image.shape[2]
         full = _unit(self.image)
@@ -207,6 +218,7 @@ class SliceFeatures:
             d = int(wide / _PYRAMID_SIGMA)
             self.wide[wide] = (d, [ndi.gaussian_filter(_block_mean(full[:, :, c], d), _coarse_sigma(wide, d),
                                                        mode="reflect") for c in range(self.channels)])
+        self._shared: np.ndarray | None = None  # the whole slice's shared planes, once asked for
 
     @property
     def n_own(self) -> int:
@@ -227,36 +239,60 @@ class SliceFeatures:
         margin = int(4 * max(self.fine) + 2) if self.fine else 0
         a = max(0, r0 - margin)
         band = _unit(self.image[a:min(self.h, r1 + margin)])
-        narrow = {}  # (σ, channel) -> its Gaussian at rows r0..r1, for the contrasts
-        for c in range(self.channels):
-            for s in dict.fromkeys(sg for sg, _ in which):
-                dst = {q: c * per + which.index((s, q)) for q in range(4) if (s, q) in which}
-                if s in self.coarse:
-                    d, lv = self.coarse[s]
-                    for q, o in dst.items():
-                        _upsample(lv[c][q], d, r0, r1, (self.h, self.w), out[o])
-                else:
-                    g = ndi.gaussian_filter(band[:, :, c], s, mode="nearest")
-                    resp = [g] + (_responses(g) if len(dst) > 1 else [])
-                    for q, o in dst.items():
-                        out[o] = resp[q][r0 - a:r1 - a]
-                narrow[s, c] = out[dst[0]]
+        if self.threads > 1 and self.channels > 1:  # channel by channel in the job's threads
+            with ThreadPoolExecutor(min(self.threads, self.channels)) as pool:
+                list(pool.map(lambda c: self._channel_planes(c, which, band, a, r0, r1, out), range(self.channels)))
+        else:
+            for c in range(self.channels):
+                self._channel_planes(c, which, band, a, r0, r1, out)
+        return out
+
+    def _channel_planes(self, c: int, which: tuple, band: np.ndarray, a: int, r0: int, r1: int,
+                        out: np.ndarray) -> None:
+        """:meth:`planes`' planes of channel ``c`` (``which``: its (σ, response) pairs; ``band``:
+        the unit image from row ``a``, the margin included) written into ``out``."""
+        per = len(which)
+        narrow = {}  # σ -> its Gaussian at rows r0..r1, for the contrasts
+        for s in dict.fromkeys(sg for sg, _ in which):
+            dst = {q: c * per + which.index((s, q)) for q in range(4) if (s, q) in which}
+            if s in self.coarse:
+                d, lv = self.coarse[s]
+                for q, o in dst.items():
+                    _upsample(lv[c][q], d, r0, r1, (self.h, self.w), out[o])
+            else:
+                g = ndi.gaussian_filter(band[:, :, c], s, mode="nearest")
+                resp = [g] + (_responses(g) if len(dst) > 1 else [])
+                for q, o in dst.items():
+                    out[o] = resp[q][r0 - a:r1 - a]
+            narrow[s] = out[dst[0]]
         o = self.channels * per
         mean = np.empty((r1 - r0, self.w), np.float32)
         for wide, (d, lv) in self.wide.items():
-            for c in range(self.channels):
-                _upsample(lv[c], d, r0, r1, (self.h, self.w), mean)  # once for the contrasts that share it
-                for q, (fine, w) in enumerate(CONTRAST_SIGMAS):
-                    if w == wide:
-                        dst = out[o + q * self.channels + c]
-                        if (fine, c) not in narrow:  # a σ the shared features lack
-                            if fine in self.coarse:
-                                d2, lv2 = self.coarse[fine]
-                                _upsample(lv2[c][0], d2, r0, r1, (self.h, self.w), dst)
-                            else:
-                                dst[:] = ndi.gaussian_filter(band[:, :, c], fine, mode="nearest")[r0 - a:r1 - a]
-                            narrow[fine, c] = dst.copy()
-                        np.subtract(narrow[fine, c], mean, out=dst)
+            _upsample(lv[c], d, r0, r1, (self.h, self.w), mean)  # once for the contrasts that share it
+            for q, (fine, w) in enumerate(CONTRAST_SIGMAS):
+                if w == wide:
+                    dst = out[o + q * self.channels + c]
+                    if fine not in narrow:  # a σ the shared features lack
+                        if fine in self.coarse:
+                            d2, lv2 = self.coarse[fine]
+                            _upsample(lv2[c][0], d2, r0, r1, (self.h, self.w), dst)
+                        else:
+                            dst[:] = ndi.gaussian_filter(band[:, :, c], fine, mode="nearest")[r0 - a:r1 - a]
+                        narrow[fine] = dst.copy()
+                    np.subtract(narrow[fine], mean, out=dst)
+
+    def shared_planes(self, r0: int, r1: int, out: np.ndarray) -> np.ndarray:
+        """The shared planes of rows ``r0..r1`` (:meth:`planes` with ``own=False``) written into
+        ``out``: copied from the whole slice's, computed band by band on the first call and kept,
+        for a slice of at most :data:`SHARED_CACHE_PX` pixels; computed for these rows else."""
+        if self.h * self.w > SHARED_CACHE_PX:
+            return self.planes(r0, r1, own=False, out=out)
+        if self._shared is None:
+            self._shared = np.empty((self.n_shared, self.h, self.w), np.float32)
+            step = _band_rows(self.w)
+            for a in range(0, self.h, step):
+                self.planes(a, min(self.h, a + step), own=False, out=self._shared[:, a:a + step])
+        out[...] = self._shared[:, r0:r1]
         return out
 
     def rows(self, r0: int, r1: int, *, own: bool = True) -> np.ndarray:
@@ -282,11 +318,10 @@ def slice_features(image: np.ndarray, *, threads: int = 1) -> SliceFeatures:
     image : ndarray (h, w) or (h, w, c)
         The registered slice (uint8/uint16 or float 0..1).
     threads : int
-        Kept for the callers; the filter bank runs in the calling thread (the forest uses
-        the job's threads).
+        The job's threads: the filter bank of a band runs channel by channel in them (the
+        forest uses them too).
     """
-    del threads
-    return SliceFeatures(image)
+    return SliceFeatures(image, threads=threads)
 
 
 def neighbour_features(n: int, i: int) -> list[int]:
@@ -308,7 +343,7 @@ def band_planes(feats: Callable[[int], SliceFeatures], n: int, i: int, r0: int, 
     f.planes(r0, r1, out=out[:f.n_own])
     for q, j in enumerate(neighbour_features(n, i)):
         o = f.n_own + q * f.n_shared
-        feats(j).planes(r0, r1, own=False, out=out[o:o + f.n_shared])
+        feats(j).shared_planes(r0, r1, out[o:o + f.n_shared])
     return out
 
 
@@ -412,10 +447,11 @@ def train_classifier(X: np.ndarray, y: np.ndarray, *, kind: str = "rf", seed: in
 
 def leave_one_slice_out(X: np.ndarray, y: np.ndarray, s: np.ndarray, *, kind: str = "rf",
                         seed: int = _SEGMENT.seed, threads: int = 1, trees: int = 20,
-                        class_names: Sequence[str] = ("matrix", "fossil")) -> dict:
+                        class_names: Sequence[str] = ("matrix", "fossil"), max_fit: int = _LOSO_FIT) -> dict:
     """Accuracy on each labelled slice of a model trained on the others' strokes (a lighter
-    model of ``trees`` trees: one fit per labelled slice; the check asks whether the strokes
-    agree, not how good the final model is).
+    model of ``trees`` trees on at most ``max_fit`` of the other slices' samples, every k-th:
+    one fit per labelled slice; the check asks whether the strokes agree, not how good the
+    final model is; every held-out sample is classified).
 
     Returns ``{"per_class": {"matrix": a, "fossil": a, <object>: a ...} or None, "per_slice":
     {i: a}}`` (shares 0..1 of the held-out stroke pixels classified as painted, by
@@ -429,7 +465,8 @@ def leave_one_slice_out(X: np.ndarray, y: np.ndarray, s: np.ndarray, *, kind: st
         test = s == i
         if len(set(y[~test].tolist())) < 2:
             continue
-        pred = train_classifier(X[~test], y[~test], kind=kind, seed=seed, threads=threads,
+        every = max(1, -(-int((~test).sum()) // max(1, int(max_fit))))
+        pred = train_classifier(X[~test][::every], y[~test][::every], kind=kind, seed=seed, threads=threads,
                                 trees=trees).predict(X[test])
         ok = pred == y[test]
         per_slice[int(i)] = float(ok.mean())
