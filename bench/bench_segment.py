@@ -133,10 +133,12 @@ def stroked(run: Path) -> dict[int, np.ndarray]:
     return {k: strokes(fossil[k], art["grain"][k] | art["ghost"][k]) for k in picks}
 
 
-def timed(seg, photos: list[np.ndarray], labels: dict, *, kind: str = "rf", threads: int = 2) -> dict:
-    """Train (features of the stroked slices and their neighbours, samples, forest, leave-one-
-    slice-out) and predict every slice with the module ``seg``; process CPU and wall seconds
-    of each, the planes (0..255, strokes not forced) and the LOSO accuracy."""
+def timed(seg, photos: list[np.ndarray], labels: dict, *, kind: str = "rf", threads: int = 2,
+          trees: int | None = None) -> dict:
+    """Train (features of the stroked slices and their neighbours, samples, forest of ``trees``
+    trees or the schema's default, leave-one-slice-out) and predict every slice with the module
+    ``seg``; process CPU and wall seconds of each part, the planes (0..255, strokes not forced)
+    and the LOSO accuracy."""
     n = len(photos)
     c0, w0 = time.process_time(), time.time()
     cache = {}
@@ -146,13 +148,17 @@ def timed(seg, photos: list[np.ndarray], labels: dict, *, kind: str = "rf", thre
             cache[i] = seg.slice_features(photos[i], threads=threads)
         return cache[i]
     X, y, s = seg.training_samples(labels, feats, n, samples_per_class=20000, seed=0)
-    model = seg.train_classifier(X, y, kind=kind, seed=0, threads=threads)
+    cs = time.process_time()
+    model = seg.train_classifier(X, y, kind=kind, seed=0, threads=threads, **({"trees": trees} if trees else {}))
+    cf = time.process_time()
     loso = seg.leave_one_slice_out(X, y, s, kind=kind, seed=0, threads=threads)
     cache.clear()
     c1, w1 = time.process_time(), time.time()
     planes = seg.ProbabilityPlanes(photos.__getitem__, n, model, threads=threads)
     probs = [planes(k) for k in range(n)]
     c2, w2 = time.process_time(), time.time()
+    print(f"  {seg.__name__}: samples (features of the stroked slices ±2) {cs - c0:.1f}, forest {cf - cs:.1f}, "
+          f"LOSO {c1 - cf:.1f}, predict {c2 - c1:.1f} CPU s", flush=True)
     return {"train_cpu": c1 - c0, "train_wall": w1 - w0, "predict_cpu": c2 - c1, "predict_wall": w2 - w1,
             "probs": probs, "loso": loso["per_class"], "model": model}
 
@@ -212,7 +218,8 @@ def run_job(a) -> int:
             planes(k)
     else:
         lab = np.load(a.labels)
-        labels = {int(k): np.repeat(np.repeat(lab[k], a.scale, 0), a.scale, 1) for k in lab.files}
+        labels = {int(k): np.repeat(np.repeat(lab[k], int(a.scale), 0), int(a.scale), 1) if a.scale == int(a.scale)
+                  else ndimage.zoom(lab[k], a.scale, order=0) for k in lab.files}
         cache = {}  # as the train job's reader: the last 5 slices kept
 
         def f(i):
@@ -240,7 +247,8 @@ def speed(a) -> int:
     results = {"old": [], "new": []}
     for _ in range(a.rounds):
         for name, seg in (("old", old), ("new", new_segment)):
-            results[name].append(timed(seg, photos, labels, threads=a.threads))
+            results[name].append(timed(seg, photos, labels, threads=a.threads,
+                                       trees=a.old_trees if name == "old" else None))
             score(f"{name} ({a.old if name == 'old' else 'this tree'})", results[name][-1], labels, inside, run, size)
     best = {k: min(v, key=lambda r: r["train_cpu"] + r["predict_cpu"]) for k, v in results.items()}
     n = len(photos)
@@ -259,7 +267,7 @@ def speed(a) -> int:
         np.savez(stack, photos=np.stack(photos))
         np.savez(labs, **{str(k): v for k, v in labels.items()})
         for job in ("predict", "train"):
-            print("job memory:", job_memory(job, model, stack, labs, 3, 7 if job == "predict" else n))
+            print("job memory:", job_memory(job, model, stack, labs, a.scale, 7 if job == "predict" else n))
     return 0
 
 
@@ -279,7 +287,8 @@ def main(argv=None) -> int:
     ap.add_argument("--model", type=Path, help=argparse.SUPPRESS)
     ap.add_argument("--photos", type=Path, help=argparse.SUPPRESS)
     ap.add_argument("--labels", type=Path, help=argparse.SUPPRESS)
-    ap.add_argument("--scale", type=int, default=3, help=argparse.SUPPRESS)
+    ap.add_argument("--scale", type=float, default=3.0, help="--speed: the job memory at this times the photos' size")
+    ap.add_argument("--old-trees", type=int, default=60, help="--speed: the old revision's forest (its default then)")
     a = ap.parse_args(argv)
     if a.job:
         return run_job(a)

@@ -110,8 +110,11 @@ class ProjectResources:
         # segment.method trained: the feature pyramid (~16 bytes a pixel) and the photo of the 5 slices a
         # prediction (or the training reader) holds, plus a band of 200,000 pixels' 150 features and
         # its copies (measured VmHWM at 3000x2400 px: bench/results.md, "Trained segmentation: speed")
+        # and, for slices of at most 2.5 Mpx (grindstack.segment.SHARED_CACHE_PX), their shared
+        # features kept once computed (84 bytes a pixel for RGB)
         mpx = self.slice_mpx(sp)
-        trained = 5 * (16 * mpx + slice_mb) + 400 if self.params[sp]["segment"]["method"] == "trained" else 0
+        shared = 84 * mpx if mpx <= 2.5 else 0
+        trained = 5 * (16 * mpx + shared + slice_mb) + 400 if self.params[sp]["segment"]["method"] == "trained" else 0
         return {
             # photos in flight (one per thread, with their grey float copies) and the datum
             "register_datum": 500 + 40 * slice_mb,
