@@ -24,8 +24,11 @@ Per pixel of the registered colour slice, every channel (0..1), 150 for RGB:
 Cost and memory: responses at σ >= 8 px (and the σ 32 px mean) are computed once per slice
 on the image averaged down by σ/4 px blocks, where their Gaussian is 4 px wide (a pyramid),
 and brought back bilinearly; those at σ 1, 2 and 4 px at full size, for the band of rows
-being predicted (:data:`_BATCH` pixels) only. A slice costs its pyramid (~16 bytes a pixel for RGB)
-and the band's matrix, never a whole slice's features.
+being predicted (:data:`_BATCH` pixels) only, channel by channel in the job's threads. A slice
+costs its pyramid (~16 bytes a pixel for RGB) and the band's matrix, never a whole slice's
+features; the shared features a slice gives its neighbours are computed once and kept (84 bytes
+a pixel for RGB) for slices of at most :data:`SHARED_CACHE_PX` pixels, recomputed for each
+neighbour's band on larger ones.
 
 Classifier (:func:`train_classifier`)
 -------------------------------------
@@ -75,6 +78,7 @@ from grindstack.retouch import check_object_colours, load_mask, load_strokes
 __all__ = [
     "CONTRAST_SIGMAS",
     "NEIGHBOURS",
+    "SHARED_CACHE_PX",
     "SIGMAS",
     "ProbabilityPlanes",
     "leave_one_slice_out",
