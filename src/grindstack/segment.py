@@ -263,6 +263,8 @@ class SliceFeatures:
                 d, lv = self.coarse[s]
                 for q, o in dst.items():
                     _upsample(lv[c][q], d, r0, r1, (self.h, self.w), out[o])
+            elif self._shared is not None and (s, 0) in _OWN[:_N_SHARED]:  # the same numbers, kept
+                self._from_kept(c, s, dst, r0, r1, out)
             else:
                 g = ndi.gaussian_filter(band[:, :, c], s, mode="nearest")
                 resp = [g] + (_responses(g) if len(dst) > 1 else [])
@@ -285,6 +287,21 @@ class SliceFeatures:
                         narrow[fine] = dst.copy()
                     np.subtract(narrow[fine], mean, out=dst)
 
+    def _from_kept(self, c: int, s: float, dst: dict[int, int], r0: int, r1: int, out: np.ndarray) -> None:
+        """Own planes ``dst`` (response -> plane) of channel ``c`` at σ ``s`` from the kept shared
+        planes: those they hold copied, the other responses of their Gaussian computed from its
+        rows ``r0 - 2 .. r1 + 2`` (what the gradients and Sobel reach: the same numbers as from
+        the band)."""
+        kept = {q: c * _N_SHARED + _OWN.index((s, q)) for q in range(4) if (s, q) in _OWN[:_N_SHARED]}
+        for q, k in kept.items():
+            out[dst[q]] = self._shared[k, r0:r1]
+        rest = [q for q in dst if q not in kept]
+        if rest:
+            m0, m1 = max(0, r0 - 2), min(self.h, r1 + 2)
+            resp = [None, *_responses(self._shared[kept[0], m0:m1])]
+            for q in rest:
+                out[dst[q]] = resp[q][r0 - m0:r1 - m0]
+
     def shared_planes(self, r0: int, r1: int, out: np.ndarray) -> np.ndarray:
         """The shared planes of rows ``r0..r1`` (:meth:`planes` with ``own=False``) written into
         ``out``: copied from the whole slice's, computed band by band on the first call and kept,
@@ -292,10 +309,11 @@ class SliceFeatures:
         if self.h * self.w > SHARED_CACHE_PX:
             return self.planes(r0, r1, own=False, out=out)
         if self._shared is None:
-            self._shared = np.empty((self.n_shared, self.h, self.w), np.float32)
+            kept = np.empty((self.n_shared, self.h, self.w), np.float32)
             step = _band_rows(self.w)
             for a in range(0, self.h, step):
-                self.planes(a, min(self.h, a + step), own=False, out=self._shared[:, a:a + step])
+                self.planes(a, min(self.h, a + step), own=False, out=kept[:, a:a + step])
+            self._shared = kept  # complete: from now on the own planes take theirs from it
         out[...] = self._shared[:, r0:r1]
         return out
 
