@@ -111,7 +111,12 @@ def classify_mask_pixels(image: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.
     erase, brighten, unknown : bool arrays ``(h, w)``
         Red, green, and "other colour" pixels (black, white and transparent are none of them).
     """
-    r, g, b, opaque = _rgb_opaque(image)
+    return _classify(*_rgb_opaque(image))
+
+
+def _classify(r: np.ndarray, g: np.ndarray, b: np.ndarray, opaque: np.ndarray
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`classify_mask_pixels` of a mask's channels and opaque pixels (:func:`_rgb_opaque`)."""
     erase = opaque & (r >= STRONG) & (g <= WEAK) & (b <= WEAK)
     brighten = opaque & (g >= STRONG) & (r <= WEAK) & (b <= WEAK)
     black = (r <= WEAK) & (g <= WEAK) & (b <= WEAK)
@@ -177,8 +182,15 @@ def object_pixels(image: np.ndarray, colours: dict[str, tuple[int, int, int]]) -
     """The pixels of a mask image painted in each object's colour (:func:`check_object_colours`):
     every channel within :data:`OBJECT_TOLERANCE`, among the "other colour" pixels of
     :func:`classify_mask_pixels` (red, green, black, white and transparent stay theirs)."""
-    r, g, b, _ = _rgb_opaque(image)
-    unknown = classify_mask_pixels(image)[2]
+    rgbo = _rgb_opaque(image)
+    return _object_pixels(rgbo, _classify(*rgbo)[2], colours)
+
+
+def _object_pixels(rgbo: tuple, unknown: np.ndarray, colours: dict[str, tuple[int, int, int]]
+                   ) -> dict[str, np.ndarray]:
+    """:func:`object_pixels` of a mask's channels (:func:`_rgb_opaque`) and its "other colour"
+    pixels (:func:`_classify`), each computed once by the caller."""
+    r, g, b, _ = rgbo
     return {name: unknown & (np.abs(r - cr) <= OBJECT_TOLERANCE) & (np.abs(g - cg) <= OBJECT_TOLERANCE)
             & (np.abs(b - cb) <= OBJECT_TOLERANCE) for name, (cr, cg, cb) in colours.items()}
 
@@ -207,9 +219,9 @@ def load_strokes(path: Path, expected_hw: tuple[int, int], colours: dict[str, tu
     """Read one retouch mask with the objects' strokes: ``(erase, brighten, {object: pixels},
     other pixels)`` (:func:`load_mask`, :func:`object_pixels`; the object pixels are not
     counted among the others)."""
-    img = _read_mask(path, expected_hw)
-    erase, brighten, unknown = classify_mask_pixels(img)
-    objects = object_pixels(img, colours)
+    rgbo = _rgb_opaque(_read_mask(path, expected_hw))
+    erase, brighten, unknown = _classify(*rgbo)
+    objects = _object_pixels(rgbo, unknown, colours)
     for m in objects.values():
         unknown &= ~m
     return erase, brighten, objects, int(unknown.sum())
