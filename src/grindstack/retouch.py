@@ -296,18 +296,11 @@ def _mask_slice_name(path: Path, known: set[str], found: dict[str, Path], slice_
 def _check_mask_image(path: Path, expected_hw: tuple[int, int], log: logging.Logger, colours=None) -> None:
     """Read a mask once (see :func:`load_mask`) and warn about its pixels of unknown colours
     (with objects' ``colours``: of none of them either)."""
-    if colours:
-        unknown = load_strokes(path, expected_hw, colours)[3]
-        if unknown:
-            log.warning("retouch mask %s: %d pixels are neither red (erase), green (brighten), an object's colour "
-                        "(%s), black, white nor transparent; they are ignored", path, unknown, ", ".join(colours))
-        return
-    _erase, _brighten, unknown = load_mask(path, expected_hw)
+    unknown = load_strokes(path, expected_hw, colours or {})[3]
     if unknown:
-        log.warning(
-            "retouch mask %s: %d pixels are neither red (erase), green (brighten), black, white "
-            "nor transparent; they are ignored", path, unknown,
-        )
+        objects = f"an object's colour ({', '.join(colours)}), " if colours else ""
+        log.warning("retouch mask %s: %d pixels are neither red (erase), green (brighten), %sblack, white nor "
+                    "transparent; they are ignored", path, unknown, objects)
 
 
 def find_masks(

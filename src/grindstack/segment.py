@@ -73,7 +73,7 @@ from threadpoolctl import threadpool_limits
 from grindstack.io import InputError, atomic_path, read_image, write_json
 from grindstack.params import SegmentParams
 from grindstack.qc import check, gate
-from grindstack.retouch import check_object_colours, load_mask, load_strokes
+from grindstack.retouch import check_object_colours, load_strokes
 
 __all__ = [
     "CONTRAST_SIGMAS",
@@ -627,11 +627,8 @@ def stroked_slices(masks: dict[str, Path], names: list[str], hw: tuple[int, int]
     labels = {}
     for name, path in sorted(masks.items()):
         if name in index:
-            if colours:
-                erase, brighten, objects, _ = load_strokes(Path(path), hw, colours)
-                objects = list(objects.values())
-            else:
-                (erase, brighten, _), objects = load_mask(Path(path), hw), []
+            erase, brighten, objects, _ = load_strokes(Path(path), hw, colours or {})
+            objects = list(objects.values())
             if erase.any() or brighten.any() or any(m.any() for m in objects):
                 labels[index[name]] = stroke_labels(erase, brighten, objects)
     return labels
