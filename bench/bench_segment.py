@@ -271,15 +271,21 @@ def speed(a) -> int:
     return 0
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def stack_arguments(ap: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """The options of the simulated artefact stack (:func:`simulated`) and the threads, shared
+    with ``bench_segment_level.py``."""
     ap.add_argument("--out", type=Path, default=Path("/tmp/bench_artefacts"))
     ap.add_argument("--width", type=int, default=240)
     ap.add_argument("--height", type=int, default=200)
     ap.add_argument("--slices", type=int, default=40)
     ap.add_argument("--seed", type=int, default=7)
-    ap.add_argument("--kind", default="rf", choices=["rf", "hgb"])
     ap.add_argument("--threads", type=int, default=2)
+    return ap
+
+
+def main(argv=None) -> int:
+    ap = stack_arguments(argparse.ArgumentParser(description=__doc__.splitlines()[0]))
+    ap.add_argument("--kind", default="rf", choices=["rf", "hgb"])
     ap.add_argument("--old", default=None, help="also score (or with --speed: time) segment.py of this git revision")
     ap.add_argument("--speed", action="store_true", help="old against new at 1000x800 (10 slices), and job memory")
     ap.add_argument("--rounds", type=int, default=2)

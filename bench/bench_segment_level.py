@@ -61,13 +61,7 @@ def candidate_levels(p: np.ndarray, y: np.ndarray) -> dict[str, float]:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--out", type=Path, default=Path("/tmp/bench_artefacts"))
-    ap.add_argument("--width", type=int, default=240)
-    ap.add_argument("--height", type=int, default=200)
-    ap.add_argument("--slices", type=int, default=40)
-    ap.add_argument("--seed", type=int, default=7)
-    ap.add_argument("--threads", type=int, default=2)
+    ap = B.stack_arguments(argparse.ArgumentParser(description=__doc__.splitlines()[0]))
     ap.add_argument("--levels", type=float, nargs="*", default=[])
     a = ap.parse_args(argv)
     run = B.simulated(a)
