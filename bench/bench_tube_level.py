@@ -58,6 +58,15 @@ CFG = yaml.safe_load((REPO / "config" / "config.yaml").read_text())
 SPINES = dict(seed=7, n_slices=20, height=256, width=320, pixel_size_um=12.0, slice_spacing_um=30.0)
 
 
+def _score_columns(v, f, tv, tf) -> str:
+    """The table's distance columns of a mesh against the true surface (px): ``| mesh->truth
+    mean | p95 | truth->mesh mean | p95 | lost % | pieces | far |``."""
+    r = F.compare_surfaces(v, f, tv, tf, SPINES["pixel_size_um"] / 1000.0)
+    m, tm = r["mesh_to_truth"], r["truth_to_mesh"]
+    return (f"| {m['mean_px']:.2f} | {m['p95_px']:.2f} | {tm['mean_px']:.2f} | {tm['p95_px']:.2f} | "
+            f"{100 * tm['far_share']:.2f} | {len(r['components'])} | {r['far_pieces']} |")
+
+
 def tube_field(vol, threshold, sigma, ridge, k, delta, anchor_voxels=64):
     """``vol`` + ``delta`` x ``sigma`` on the accepted tube voxels (module docstring)."""
     below = vol <= threshold
@@ -208,11 +217,8 @@ def _safe_main(a, mp) -> None:
             if a.save and delta == 1.5:
                 np.savez_compressed(Path(a.save) / f"{a.scenario}_{half}.npz", vol=vol, raised=(field != vol), t=t,
                                     truth=_truth_volume(Path(a.tmp) / half, Path(a.tmp) / f"reg_{half}"))
-            r = F.compare_surfaces(v + shift, f, tv, tf, SPINES["pixel_size_um"] / 1000.0)
-            m, tm = r["mesh_to_truth"], r["truth_to_mesh"]
-            print(f"| {a.scenario} {half} | {delta:g} | {core:g} | {'on' if ok else 'off'}: {why} | {n if ok else 0} | {runs} / {refused} "
-                  f"| {m['mean_px']:.2f} | {m['p95_px']:.2f} | {tm['mean_px']:.2f} | {tm['p95_px']:.2f} | "
-                  f"{100 * tm['far_share']:.2f} | {len(r['components'])} | {r['far_pieces']} |", flush=True)
+            print(f"| {a.scenario} {half} | {delta:g} | {core:g} | {'on' if ok else 'off'}: {why} | {n if ok else 0} | "
+                  f"{runs} / {refused} {_score_columns(v + shift, f, tv, tf)}", flush=True)
     for name, vol, sp in real_volumes(REPO.parent / "shared" / "data") if a.real else ():
         st = volume_stats(vol)
         t, _ = pick_threshold(st.sample, st.grey_range, ThresholdParams.from_dict(CFG["threshold"]))
@@ -254,11 +260,7 @@ def main() -> None:
             for k, delta in variants:
                 field, n = tube_field(vol, t, sigma, ridge, k, delta)
                 v, f = _stages(field, vol if a.judge_original else None, t, sp, mp)["decimated"]
-                r = F.compare_surfaces(v + shift, f, tv, tf, SPINES["pixel_size_um"] / 1000.0)
-                m, tm = r["mesh_to_truth"], r["truth_to_mesh"]
-                print(f"| {half} | {k:g} | {delta:g} | {n} | {m['mean_px']:.2f} | {m['p95_px']:.2f} | "
-                      f"{tm['mean_px']:.2f} | {tm['p95_px']:.2f} | {100 * tm['far_share']:.2f} | "
-                      f"{len(r['components'])} | {r['far_pieces']} |", flush=True)
+                print(f"| {half} | {k:g} | {delta:g} | {n} {_score_columns(v + shift, f, tv, tf)}", flush=True)
     for name, vol, sp in real_volumes(REPO.parent / "shared" / "data") if a.real else ():
         st = volume_stats(vol)
         t, _ = pick_threshold(st.sample, st.grey_range, ThresholdParams.from_dict(CFG["threshold"]))
