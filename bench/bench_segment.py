@@ -133,10 +133,10 @@ def stroked(run: Path) -> dict[int, np.ndarray]:
     return {k: strokes(fossil[k], art["grain"][k] | art["ghost"][k]) for k in picks}
 
 
-def timed(seg, photos: list[np.ndarray], labels: dict, *, kind: str = "rf", threads: int = 2,
+def timed(seg, photos: list[np.ndarray], labels: dict, *, kind: str | None = None, threads: int = 2,
           trees: int | None = None) -> dict:
     """Train (features of the stroked slices and their neighbours, samples, forest of ``trees``
-    trees or the schema's default, leave-one-slice-out) and predict every slice with the module
+    trees or the schema's default, of ``kind`` or the module's default, leave-one-slice-out) and predict every slice with the module
     ``seg``; process CPU and wall seconds of each part, the planes (0..255, strokes not forced)
     and the LOSO accuracy."""
     n = len(photos)
@@ -149,9 +149,10 @@ def timed(seg, photos: list[np.ndarray], labels: dict, *, kind: str = "rf", thre
         return cache[i]
     X, y, s = seg.training_samples(labels, feats, n, samples_per_class=20000, seed=0)
     cs = time.process_time()
-    model = seg.train_classifier(X, y, kind=kind, seed=0, threads=threads, **({"trees": trees} if trees else {}))
+    forest = {"kind": kind} if kind else {}
+    model = seg.train_classifier(X, y, seed=0, threads=threads, **forest, **({"trees": trees} if trees else {}))
     cf = time.process_time()
-    loso = seg.leave_one_slice_out(X, y, s, kind=kind, seed=0, threads=threads)
+    loso = seg.leave_one_slice_out(X, y, s, seed=0, threads=threads, **forest)
     cache.clear()
     c1, w1 = time.process_time(), time.time()
     planes = seg.ProbabilityPlanes(photos.__getitem__, n, model, threads=threads)
@@ -285,7 +286,7 @@ def stack_arguments(ap: argparse.ArgumentParser) -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     ap = stack_arguments(argparse.ArgumentParser(description=__doc__.splitlines()[0]))
-    ap.add_argument("--kind", default="rf", choices=["rf", "hgb"])
+    ap.add_argument("--kind", default=None, choices=["et", "rf", "hgb"], help="the forest (default: the module's)")
     ap.add_argument("--old", default=None, help="also score (or with --speed: time) segment.py of this git revision")
     ap.add_argument("--speed", action="store_true", help="old against new at 1000x800 (10 slices), and job memory")
     ap.add_argument("--rounds", type=int, default=2)
@@ -313,7 +314,7 @@ def main(argv=None) -> int:
     size = f"{a.width}x{a.height}"
     for name, seg in ([("old " + a.old, old_module(a.old))] if a.old else []) + [("trained", new_segment)]:
         r = timed(seg, photos, labels, kind=a.kind, threads=a.threads)
-        score(f"{name} ({a.kind})", r, labels, inside, run, size)
+        score(f"{name} ({a.kind or 'default forest'})", r, labels, inside, run, size)
         prob = np.stack([np.where(inside[k], np.where(labels[k] == 1, 255.0, np.where(labels[k] == 0, 0.0, p))
                                   if k in labels else p, 0.0) for k, p in enumerate(r["probs"])]).astype(np.float32)
         print(f"{name}, mesh pipeline:", workflow_scores(prob, 128.0, run))
