@@ -69,7 +69,7 @@ threshold:
 segment:                  # fossil from matrix (README: "Fossil from matrix: threshold, strokes, suggestions")
   method: threshold       # threshold | trained: a classifier trained on the retouch strokes (red = matrix, green = fossil)
   samples_per_class: 20000  # trained: stroke pixels per class used for training
-  trees: 20               # trained: trees of the random forest
+  trees: 14               # trained: trees of the forest (extremely randomized trees)
   seed: 0
   min_accuracy: 0.9       # trained: QC warning below this leave-one-slice-out accuracy of a class
 

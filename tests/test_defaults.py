@@ -61,7 +61,6 @@ NOT_CONFIG = {
     "decimate_mesh.method": "the decimation backend ('auto': pymeshlab, else the fallback), not register.method",
     "block_origin_mm.get(xy_factor)": "a volume JSON's record of its average-down (absent: 1, not averaged down)",
     "block_origin_mm.get(z_factor)": "a volume JSON's record of its average-down (absent: 1, not averaged down)",
-    "leave_one_slice_out.trees": "the leave-one-slice-out check's own lighter forest (on a subsample), not segment.trees",
 }
 
 # ------------------------------------------------------------------ (1) one dataclass per section
@@ -266,7 +265,7 @@ def test_no_default_is_written_a_second_time():
 def test_the_second_copy_check_finds_each_kind():
     defaults = _schema_defaults()
     code = ("MAX_FACES_DEFAULT = 1\nDEFAULT_MAX_FACES = 300_000\n"
-            "def f(img, contact_sheet_slices=12, *, fps=24, trees: int = 20):\n    return cfg.get('raw', False)\n"
+            "def f(img, contact_sheet_slices=12, *, fps=24, trees: int = 14):\n    return cfg.get('raw', False)\n"
             "class C:\n    jpeg_quality: int = 80\n    def m(self, mode='fossil'):\n        pass\n")
     got = second_copies(ast.parse(code), defaults)
     assert got == {"DEFAULT_MAX_FACES": ["viewer.max_faces"], "f.contact_sheet_slices": ["threshold.contact_sheet_slices"],

@@ -72,7 +72,7 @@ def test_trained_recovers_the_fossil_in_a_halo_where_no_threshold_can():
     best = max(dice(grey < t) for t in range(256))
     prob = planes(k)
     trained = dice(prob >= 128)
-    # measured: best threshold Dice 0.71, trained 0.95
+    # measured: best threshold Dice 0.71, trained 0.96
     assert best < 0.8 and trained > 0.92, (best, trained)
     assert prob.dtype == np.float32 and 0 <= prob.min() and prob.max() <= 255
 
@@ -122,9 +122,9 @@ def test_a_class_without_strokes_is_an_error():
 def test_features_of_neighbours_and_paint_next():
     imgs, _ = _halo_stack()
     f = slice_features(imgs[0])
-    # own: 3 channels x 5 sigmas x (intensity, edges, 2 texture) + 2 x 3 contrasts; shared: 3 x 5 + 6
-    assert f.own.shape == (H, W, 66) and f.shared.shape == (H, W, 21)
-    assert np.allclose(f.shared[..., :5], f.own[..., :5])  # the intensities of the red channel
+    # own: 3 channels x (5 sigmas x (intensity, 2 texture) + edges at σ 8, 16) + 2 x 3 contrasts; shared: 3 x 2 + 6
+    assert f.own.shape == (H, W, 57) and f.shared.shape == (H, W, 12)
+    assert np.allclose(f.shared[..., :2], f.own[..., [0, 3]])  # the red channel's Gaussians at σ 1 and 2
     assert paint_next([("a", 3), ("b", 10), ("c", 0)]) == [{"slice": "b", "uncertain_voxels": 10},
                                                            {"slice": "a", "uncertain_voxels": 3}]
 
@@ -158,7 +158,7 @@ def test_bands_and_coarse_to_fine_give_the_whole_slice_s_answer():
     feats = [slice_features(im) for im in imgs]
     whole = pixel_features(feats.__getitem__, N, 2)
     bands = np.concatenate([pixel_features(feats.__getitem__, N, 2, slice(r, min(H, r + 10))) for r in range(0, H, 10)])
-    assert whole.shape == (H * W, 66 + 4 * 21) and np.allclose(whole, bands, atol=1e-5)
+    assert whole.shape == (H * W, 57 + 4 * 12) and np.allclose(whole, bands, atol=1e-5)
     _, _, _, model = _train(imgs, truth)
 
     class Counted:  # the forest, counting the pixels it is asked

@@ -11,47 +11,45 @@ object's reconstruction is then its class's probability (:func:`probability_plan
 
 Features (:class:`SliceFeatures`, a band of rows at a time)
 -----------------------------------------------------------
-Per pixel of the registered colour slice, every channel (0..1), 150 for RGB:
+Per pixel of the registered colour slice, every channel (0..1), 105 for RGB:
 
-* at σ = 1, 2, 4, 8, 16 px: the Gaussian, its gradient magnitude (Sobel) and its two Hessian
-  eigenvalues (texture), as ``skimage.feature.multiscale_basic_features`` (``own``: 60);
+* at σ = 1, 2, 4, 8, 16 px: the Gaussian and its two Hessian eigenvalues (texture), at σ 8
+  and 16 px also its gradient magnitude (Sobel), as ``skimage.feature.multiscale_basic_features``
+  computes them (``own``: 51);
 * local contrast: the Gaussian at σ 1 and 4 px minus the neighbourhood mean at σ 32 px
   (bleached fossil in a halo is still darker than the halo around it) (6);
 * of the slices ±1 and ±2 (a ghost is the next slices' fossil showing through): per channel
-  their responses at σ 1, Gaussian at σ 2 and local contrasts (:func:`neighbour_features`;
-  ``shared``: 4 x 21).
+  their Gaussians at σ 1 and 2 px and local contrasts (:func:`neighbour_features`;
+  ``shared``: 4 x 12; bench/results.md "Trained segmentation, round 3" for what was dropped).
 
 Cost and memory: responses at σ >= 8 px (and the σ 32 px mean) are computed once per slice
 on the image averaged down by σ/4 px blocks, where their Gaussian is 4 px wide (a pyramid),
 and brought back bilinearly; those at σ 1, 2 and 4 px at full size, for the band of rows
 being predicted (:data:`_BATCH` pixels) only, channel by channel in the job's threads. A slice
 costs its pyramid (~16 bytes a pixel for RGB) and the band's matrix, never a whole slice's
-features; the shared features a slice gives its neighbours are computed once and kept (84 bytes
+features; the shared features a slice gives its neighbours are computed once and kept (48 bytes
 a pixel for RGB) for slices of at most :data:`SHARED_CACHE_PX` pixels, recomputed for each
 neighbour's band on larger ones.
 
 Classifier (:func:`train_classifier`)
 -------------------------------------
-scikit-learn's ``RandomForestClassifier`` (20 trees, leaves of at least 2 samples: as good
-as 60 on the artefact scenario at a third of the cost of fitting and predicting), seeded,
-on at most ``samples_per_class`` pixels per class drawn evenly from the stroked slices, with
-unweighted classes: the strokes' own class shares are the prior. Balanced class weights
-(each class weighted by the inverse of its share) were measured worse on the artefact
-scenario (``bench/bench_segment.py``, strokes as README "Fossil from matrix" asks for: red
-hugging the outline and on the matrix, green along thin parts): they weight the few fossil
-pixels ~16-fold, so matrix texture, grains and the ring just outside the outline reach 0.5
-(mesh -> truth 1.41 / 1.93 px against 0.60 / 0.79 px unweighted on seeds 7 / 11). Chosen over ``HistGradientBoostingClassifier`` (60 iterations) by a measured
-comparison on the halo phantom of ``tests/test_segment.py`` (2 shared cores): accuracy on an
-unstroked slice 0.95 (forest) against 0.98 (boosting), but fitting 0.75 s against 2.7 s and
-predicting 442,368 pixels of 150 features 3.3 s against 31 s: prediction runs over every pixel
-of every slice, so it decides (the forest's trees are evaluated in parallel by the job's
-threads; the boosting's per-sample loop was not competitive here).
+scikit-learn's ``ExtraTreesClassifier`` (extremely randomized trees: 14, leaves of at least 2
+samples, a quarter of the features tried at each split), seeded, on at most
+``samples_per_class`` pixels per class drawn evenly from the stroked slices, with unweighted
+classes: the strokes' own class shares are the prior. On the artefact scenario
+(``bench/bench_segment.py``, seeds 7, 11, 13) as good as the random forest of 20 trees it
+replaced, fitted ~4x faster (its splits draw thresholds instead of sorting every feature).
+Balanced class weights were worse there (they weight the few fossil pixels ~16-fold: matrix
+texture, grains and the ring outside the outline reach 0.5). A forest was chosen over
+``HistGradientBoostingClassifier`` on the halo phantom of ``tests/test_segment.py``: accuracy
+on an unstroked slice 0.95 against 0.98, but predicting 442,368 pixels 3.3 s against 31 s, and
+prediction runs over every pixel of every slice (the trees run in the job's threads).
 
 Prediction (:class:`ProbabilityPlanes`) gives the fossil probability 0..255 of every pixel
 of a slice; the volume is then made of these planes (threshold 128 unless set). Coarse to fine
 (:func:`_coarse_to_fine`): the forest is asked at every 4th pixel of every 4th row; where the
-four corners of a cell and of its 8 neighbour cells are all below 5 % or all above 95 %, the
-cell is interpolated, elsewhere every pixel is asked (about a quarter of the pixels of the
+four corners of a cell and of its 8 neighbour cells are all below 10 % or all above 90 %, the
+cell is interpolated, elsewhere every pixel is asked (about 28 % of the pixels of the
 benchmark's slices; no pixel moved across 128 there).
 """
 
@@ -116,17 +114,18 @@ _PYRAMID_SIGMA = 4.0
 #: of a cell whose four corners are all below _SURE[0] or all above _SURE[1] (0..255) are
 #: interpolated, every other pixel (and those of the cells beside an unsure one) predicted
 _STEP = 4
-_SURE = (0.05 * 255, 0.95 * 255)
+_SURE = (0.1 * 255, 0.9 * 255)
 #: slices of at most this many pixels keep their shared features (the neighbours' part of the
-#: feature vector, 84 bytes a pixel for RGB) once computed (:meth:`SliceFeatures.shared_planes`):
+#: feature vector, 48 bytes a pixel for RGB) once computed (:meth:`SliceFeatures.shared_planes`):
 #: each slice's are then computed once, not once for each of the 4 slices it neighbours (a
-#: prediction job holds 5 slices' at once: ~1 GB at this size); larger slices recompute them
+#: prediction job holds 5 slices' at once: ~0.6 GB at this size); larger slices recompute them
 SHARED_CACHE_PX = 2_500_000
 #: the own responses of a channel, in ``multiscale_basic_features``' order: (σ, 0 Gaussian /
-#: 1 gradient magnitude / 2, 3 Hessian eigenvalues, larger first)
-_OWN = tuple((s, q) for s in SIGMAS for q in range(4))
-#: the neighbours get the first 5 of them (σ 1: all four; σ 2: the Gaussian) and the contrasts
-_N_SHARED = 5
+#: 1 gradient magnitude (on the pyramid only) / 2, 3 Hessian eigenvalues, larger first)
+_OWN = tuple((s, q) for s in SIGMAS for q in range(4) if q != 1 or s >= _PYRAMID_FROM)
+#: the neighbours get the Gaussians at σ 1 and 2 (and the contrasts)
+_SHARED = ((1.0, 0), (2.0, 0))
+_N_SHARED = len(_SHARED)
 #: the leave-one-slice-out fits see at most this many samples (every k-th of the other slices'):
 #: on the 1000x800 benchmark's 26,000 a fit, 1/4 of the cost, the accuracies within 1.3 points
 #: (bench/results.md, "Trained segmentation, round 2")
@@ -143,16 +142,31 @@ def _unit(image: np.ndarray) -> np.ndarray:
     return img.astype(np.float32)
 
 
-def _responses(g: np.ndarray) -> list[np.ndarray]:
+def _responses(g: np.ndarray, edges: bool = True) -> list[np.ndarray | None]:
     """Gradient magnitude (``skimage.filters.sobel``) and the two Hessian eigenvalues (larger
     first, from ``np.gradient`` twice as ``multiscale_basic_features``) of a Gaussian-filtered
     channel ``g`` (2-D), per pixel of its grid."""
-    gr, gc = np.gradient(g)
-    hrr, hrc = np.gradient(gr)
-    hcc = np.gradient(gc, axis=1)
-    half = 0.5 * (hrr + hcc)
-    root = np.sqrt(0.25 * (hrr - hcc) ** 2 + hrc * hrc)
-    return [sobel(g), half + root, half - root]
+    gr, gc = _gradient(g, 0), _gradient(g, 1)
+    hrr, hrc, hcc = _gradient(gr, 0), _gradient(gr, 1), _gradient(gc, 1)
+    half = np.add(hrr, hcc, out=gr)
+    half *= 0.5
+    root = np.subtract(hrr, hcc, out=hrr)
+    np.square(root, out=root)
+    root *= 0.25
+    root += np.square(hrc, out=hrc)
+    np.sqrt(root, out=root)
+    return [sobel(g) if edges else None, half + root, np.subtract(half, root, out=hcc)]
+
+
+def _gradient(f: np.ndarray, axis: int) -> np.ndarray:
+    """``np.gradient(f, axis=axis)`` of a 2-D float32 array (>= 2 samples along it): same numbers, ~2.5x faster."""
+    f = np.moveaxis(f, axis, 0)
+    out = np.empty_like(f)
+    np.subtract(f[2:], f[:-2], out=out[1:-1])
+    out[1:-1] *= np.float32(0.5)
+    np.subtract(f[1], f[0], out=out[0])
+    np.subtract(f[-1], f[-2], out=out[-1])
+    return np.moveaxis(out, 0, axis)
 
 
 def _block_mean(ch: np.ndarray, d: int) -> np.ndarray:
@@ -196,11 +210,11 @@ class SliceFeatures:
     1/64 at σ 32) and brought back bilinearly; those at σ 1, 2 and 4 px are computed at full
     size for the rows asked for (with a margin of 4σ + 2 rows).
 
-    The ``own`` features (66 for RGB) are ``skimage.feature.multiscale_basic_features``' at
-    the 5 σ, in its order (per channel, σ by σ: Gaussian, gradient magnitude, the two Hessian
-    eigenvalues, larger first), then the local contrasts (σ 1, then σ 4, against σ 32; channel
-    by channel). The ``shared`` ones (21), which the slices ±1 and ±2 give: the first 5 of each
-    channel (σ 1: all four; σ 2: the Gaussian) and the contrasts. The properties ``own`` and
+    The ``own`` features (57 for RGB) are ``skimage.feature.multiscale_basic_features``' at
+    the 5 σ, in its order (per channel, σ by σ: Gaussian, gradient magnitude at σ >= 8 only,
+    the two Hessian eigenvalues, larger first), then the local contrasts (σ 1, then σ 4,
+    against σ 32; channel by channel). The ``shared`` ones (12), which the slices ±1 and ±2
+    give: per channel the Gaussians at σ 1 and 2, then the contrasts. The properties ``own`` and
     ``shared`` are the whole slice's ``(h, w, k)`` (for small slices and tests)."""
 
     def __init__(self, image: np.ndarray, threads: int = 1):
@@ -209,20 +223,26 @@ class SliceFeatures:
         self.channels = 1 if self.image.ndim == 2 else self.image.shape[2]
         full = _unit(self.image)
         self.fine = tuple(s for s in SIGMAS if s < _PYRAMID_FROM)
-        self.coarse = {}  # σ -> (d, per channel [gaussian, sobel, e1, e2] on the grid averaged down by d)
-        for s in SIGMAS:
-            if s >= _PYRAMID_FROM:
-                d = int(s / _PYRAMID_SIGMA)
-                gs = [ndi.gaussian_filter(_block_mean(full[:, :, c], d), _coarse_sigma(s, d), mode="nearest")
-                      for c in range(self.channels)]
-                self.coarse[s] = (d, [[g] + [r / d ** (1 + (q > 0)) for q, r in enumerate(_responses(g))]
-                                      for g in gs])  # per fine px, as at full size
+        # σ -> (d, per channel [gaussian, sobel, e1, e2] on the grid averaged down by d): made when the
+        # own planes are first asked for (:meth:`_pyramid`; a slice that is only a neighbour needs none)
+        self.coarse: dict | None = None
         self.wide = {}  # neighbourhood σ -> (d, per channel its Gaussian), reflected at the edges
         for wide in sorted({w for _, w in CONTRAST_SIGMAS}):
             d = int(wide / _PYRAMID_SIGMA)
             self.wide[wide] = (d, [ndi.gaussian_filter(_block_mean(full[:, :, c], d), _coarse_sigma(wide, d),
                                                        mode="reflect") for c in range(self.channels)])
         self._shared: np.ndarray | None = None  # the whole slice's shared planes, once asked for
+
+    def _pyramid(self) -> dict:
+        full, coarse = _unit(self.image), {}
+        for s in SIGMAS:
+            if s >= _PYRAMID_FROM:
+                d = int(s / _PYRAMID_SIGMA)
+                gs = [ndi.gaussian_filter(_block_mean(full[:, :, c], d), _coarse_sigma(s, d), mode="nearest")
+                      for c in range(self.channels)]
+                coarse[s] = (d, [[g] + [r / d ** (1 + (q > 0)) for q, r in enumerate(_responses(g))]
+                                 for g in gs])  # per fine px, as at full size
+        return coarse
 
     @property
     def n_own(self) -> int:
@@ -236,7 +256,9 @@ class SliceFeatures:
         """The features of rows ``r0..r1`` as planes ``(k, r1 - r0, w)`` float32 (``own``:
         :attr:`n_own` of them, else the :attr:`n_shared`), in the order of the class
         docstring, written into ``out`` when given."""
-        which = _OWN if own else _OWN[:_N_SHARED]  # (σ, response) per channel
+        which = _OWN if own else _SHARED  # (σ, response) per channel
+        if own and self.coarse is None:
+            self.coarse = self._pyramid()
         per = len(which)
         out = np.empty((self.channels * (per + len(CONTRAST_SIGMAS)), r1 - r0, self.w), np.float32) \
             if out is None else out
@@ -259,15 +281,17 @@ class SliceFeatures:
         narrow = {}  # σ -> its Gaussian at rows r0..r1, for the contrasts
         for s in dict.fromkeys(sg for sg, _ in which):
             dst = {q: c * per + which.index((s, q)) for q in range(4) if (s, q) in which}
-            if s in self.coarse:
+            if s in (self.coarse or {}):
                 d, lv = self.coarse[s]
                 for q, o in dst.items():
                     _upsample(lv[c][q], d, r0, r1, (self.h, self.w), out[o])
-            elif self._shared is not None and (s, 0) in _OWN[:_N_SHARED]:  # the same numbers, kept
+            elif self._shared is not None and (s, 0) in _SHARED:  # the same numbers, kept
                 self._from_kept(c, s, dst, r0, r1, out)
+            elif self._shared is not None and s in (f for f, _ in CONTRAST_SIGMAS):
+                self._from_contrast(c, s, dst, r0, r1, out)
             else:
                 g = ndi.gaussian_filter(band[:, :, c], s, mode="nearest")
-                resp = [g] + (_responses(g) if len(dst) > 1 else [])
+                resp = [g] + (_responses(g, edges=1 in dst) if len(dst) > 1 else [])
                 for q, o in dst.items():
                     out[o] = resp[q][r0 - a:r1 - a]
             narrow[s] = out[dst[0]]
@@ -279,7 +303,7 @@ class SliceFeatures:
                 if w == wide:
                     dst = out[o + q * self.channels + c]
                     if fine not in narrow:  # a σ the shared features lack
-                        if fine in self.coarse:
+                        if fine in (self.coarse or {}):
                             d2, lv2 = self.coarse[fine]
                             _upsample(lv2[c][0], d2, r0, r1, (self.h, self.w), dst)
                         else:
@@ -290,17 +314,29 @@ class SliceFeatures:
     def _from_kept(self, c: int, s: float, dst: dict[int, int], r0: int, r1: int, out: np.ndarray) -> None:
         """Own planes ``dst`` (response -> plane) of channel ``c`` at σ ``s`` from the kept shared
         planes: those they hold copied, the other responses of their Gaussian computed from its
-        rows ``r0 - 2 .. r1 + 2`` (what the gradients and Sobel reach: the same numbers as from
-        the band)."""
-        kept = {q: c * _N_SHARED + _OWN.index((s, q)) for q in range(4) if (s, q) in _OWN[:_N_SHARED]}
+        rows ``r0 - 2 .. r1 + 2`` (what the gradients and Sobel reach: the band's numbers)."""
+        kept = {q: c * _N_SHARED + _SHARED.index((s, q)) for q in range(4) if (s, q) in _SHARED}
         for q, k in kept.items():
             out[dst[q]] = self._shared[k, r0:r1]
         rest = [q for q in dst if q not in kept]
         if rest:
             m0, m1 = max(0, r0 - 2), min(self.h, r1 + 2)
-            resp = [None, *_responses(self._shared[kept[0], m0:m1])]
+            resp = [None, *_responses(self._shared[kept[0], m0:m1], edges=1 in rest)]
             for q in rest:
                 out[dst[q]] = resp[q][r0 - m0:r1 - m0]
+
+    def _from_contrast(self, c: int, s: float, dst: dict[int, int], r0: int, r1: int, out: np.ndarray) -> None:
+        """Own planes ``dst`` of channel ``c`` at σ ``s`` (a contrast's σ the kept planes lack) from
+        the kept contrast plus its neighbourhood mean (rows ``r0 - 2 .. r1 + 2``): no full-size Gaussian."""
+        q, wide = next((q, w) for q, (f, w) in enumerate(CONTRAST_SIGMAS) if f == s)
+        m0, m1 = max(0, r0 - 2), min(self.h, r1 + 2)
+        d, lv = self.wide[wide]
+        g = np.empty((m1 - m0, self.w), np.float32)
+        _upsample(lv[c], d, m0, m1, (self.h, self.w), g)
+        g += self._shared[self.channels * _N_SHARED + q * self.channels + c, m0:m1]
+        resp = [g] + (_responses(g, edges=1 in dst) if len(dst) > 1 else [])
+        for k, o in dst.items():
+            out[o] = resp[k][r0 - m0:r1 - m0]
 
     def shared_planes(self, r0: int, r1: int, out: np.ndarray) -> np.ndarray:
         """The shared planes of rows ``r0..r1`` (:meth:`planes` with ``own=False``) written into
@@ -429,17 +465,18 @@ def training_samples(labels: dict[int, np.ndarray], feats: Callable[[int], Slice
     return np.concatenate(xs), np.concatenate(ys), np.concatenate(ss)
 
 
-def make_classifier(kind: str = "rf", *, seed: int = _SEGMENT.seed, threads: int = 1,
+def make_classifier(kind: str = "et", *, seed: int = _SEGMENT.seed, threads: int = 1,
                     trees: int = _SEGMENT.trees):
-    """A fresh, seeded classifier with unweighted classes (the module docstring says why):
-    ``rf`` (RandomForestClassifier, the default) or ``hgb`` (HistGradientBoostingClassifier)."""
+    """A fresh, seeded classifier with unweighted classes (the module docstring says why): ``et``
+    (ExtraTreesClassifier, the default), ``rf`` (RandomForestClassifier) or ``hgb`` (boosting)."""
     # imported here: scikit-learn's ensembles take ~1.5 s to import, which every volume slab job
     # (the volume stage imports this module) would pay, though only trained specimens use them
-    from sklearn.ensemble import HistGradientBoostingClassifier, RandomForestClassifier
+    from sklearn.ensemble import ExtraTreesClassifier, HistGradientBoostingClassifier, RandomForestClassifier
 
-    if kind == "rf":
-        return RandomForestClassifier(n_estimators=int(trees), min_samples_leaf=2, random_state=seed,
-                                      n_jobs=max(1, int(threads)))
+    if kind in ("et", "rf"):
+        forest = ExtraTreesClassifier if kind == "et" else RandomForestClassifier
+        return forest(n_estimators=int(trees), min_samples_leaf=2, max_features=0.25, random_state=seed,
+                      n_jobs=max(1, int(threads)))
     return HistGradientBoostingClassifier(max_iter=int(trees), learning_rate=0.1, max_leaf_nodes=31,
                                           early_stopping=False, random_state=seed)
 
@@ -458,7 +495,7 @@ def check_classes(y: np.ndarray, where: str, objects: dict[str, str] | None = No
                          "remove the object from segment.objects")
 
 
-def train_classifier(X: np.ndarray, y: np.ndarray, *, kind: str = "rf", seed: int = _SEGMENT.seed,
+def train_classifier(X: np.ndarray, y: np.ndarray, *, kind: str = "et", seed: int = _SEGMENT.seed,
                      threads: int = 1, trees: int = _SEGMENT.trees):
     """Fit :func:`make_classifier` on the samples (threads limited to ``threads``)."""
     model = make_classifier(kind, seed=seed, threads=threads, trees=trees)
@@ -467,8 +504,8 @@ def train_classifier(X: np.ndarray, y: np.ndarray, *, kind: str = "rf", seed: in
     return model
 
 
-def leave_one_slice_out(X: np.ndarray, y: np.ndarray, s: np.ndarray, *, kind: str = "rf",
-                        seed: int = _SEGMENT.seed, threads: int = 1, trees: int = 20,
+def leave_one_slice_out(X: np.ndarray, y: np.ndarray, s: np.ndarray, *, kind: str = "et",
+                        seed: int = _SEGMENT.seed, threads: int = 1, trees: int = 10,
                         class_names: Sequence[str] = ("matrix", "fossil"), max_fit: int = _LOSO_FIT) -> dict:
     """Accuracy on each labelled slice of a model trained on the others' strokes (a lighter
     model of ``trees`` trees on at most ``max_fit`` of the other slices' samples, every k-th:
@@ -533,9 +570,9 @@ def _coarse_to_fine(planes: np.ndarray, proba: Callable[[np.ndarray], np.ndarray
     unsure = ndi.binary_dilation(~(sure[0] | sure[1]), structure=np.ones((3, 3), bool))
     rows = P[cr] + wr[:, None] * (P[cr + 1] - P[cr])
     out = rows[:, cc] + wc[None, :] * (rows[:, cc + 1] - rows[:, cc])
-    ask = unsure[cr][:, cc]
-    if ask.any():
-        out[ask] = proba(np.ascontiguousarray(planes[:, ask].T))
+    ask = np.flatnonzero(unsure[cr][:, cc])
+    if len(ask):  # gathered by index: half the cost of a boolean mask over the planes
+        out.flat[ask] = proba(np.ascontiguousarray(planes.reshape(k, -1)[:, ask].T))
     return out
 
 
@@ -726,7 +763,7 @@ def train_from_strokes(slice_paths: list[Path], masks: dict[str, Path], params: 
     checks = accuracy_checks(loso, names, params.min_accuracy, where)
     write_model(model, out_model)
     record = {
-        "classifier": "RandomForestClassifier", "scikit_learn": _sklearn_version(),
+        "classifier": type(model).__name__, "scikit_learn": _sklearn_version(),
         # without objects, the record of the two-class model as before
         "params": {k: v for k, v in params.as_dict().items() if k != "objects" or v},
         **({"classes": classes} if objects else {}),

@@ -213,7 +213,7 @@ properties:
         default: threshold
         description: "threshold (one grey level of the volume) or trained (a classifier trained on the retouch strokes: red = matrix, green = fossil; the volume is the fossil probability 0-255, threshold 128 unless set)"
       samples_per_class: {type: integer, minimum: 100, maximum: 1000000, default: 20000, description: "trained: stroke pixels drawn (seeded) per class for training, evenly from the stroked slices"}
-      trees: {type: integer, minimum: 1, maximum: 1000, default: 20, description: "trained: trees of the random forest"}
+      trees: {type: integer, minimum: 1, maximum: 1000, default: 14, description: "trained: trees of the forest (extremely randomized trees)"}
       seed: {type: integer, minimum: 0, default: 0, description: "trained: seed of the sampling and the forest"}
       min_accuracy: {type: number, minimum: 0, maximum: 1, default: 0.9, description: "trained: QC warning when the leave-one-slice-out accuracy of a class is below this share"}
       objects:

@@ -187,12 +187,12 @@ class SegmentParams(StageParams):
     Parameters
     ----------
     method : str
-        ``threshold`` (one grey level of the volume) or ``trained`` (a random forest trained
+        ``threshold`` (one grey level of the volume) or ``trained`` (a forest of extremely randomized trees trained
         on the retouch strokes makes the volume the fossil probability 0..255).
     samples_per_class : int
         Stroke pixels drawn (seeded) per class for training, evenly from the stroked slices.
     trees : int
-        Trees of the random forest.
+        Trees of the forest (scikit-learn's ``ExtraTreesClassifier``).
     seed : int
         Seed of the sampling and of the forest.
     min_accuracy : float
