@@ -181,7 +181,7 @@ def test_trained_mesh_lies_on_the_truth_where_threshold_only_fails(trained_run):
     assert json.loads((res / "threshold" / "threshold.json").read_text())["threshold"] == 128
     trained, thr = _scores(d, crop, "seg_whole"), _scores(d, crop, "thr_whole")
     print("mesh->truth, truth->mesh (px), share > 3 px: trained", trained, "threshold only", thr)
-    # measured (strokes on slice_0003, 0008, 0012): trained 0.58 / 0.44 px, 0.05 % of the true surface farther
+    # measured (strokes on slice_0003, 0008, 0012): trained 0.42 / 0.40 px, 0.09 % of the true surface farther
     # than 3 px; threshold only (defaults) 0.59 / 4.85 px, 35 % (the halo's fossil lost)
     assert trained[0] < 0.75 and trained[1] < 0.75 and trained[2] < 0.01, trained
     assert thr[1] > trained[1] + 0.5 and thr[2] > 0.05, (thr, trained)  # one threshold fails measurably
@@ -193,8 +193,8 @@ def test_blockface_defaults_stop_at_the_threshold_gate_and_strokes_on_3_slices_g
     grey volume at the defaults stops at the threshold gate (measured: 59.7 % of the voxels above
     Yen's 108, no fossil mode); strokes on 3 slices give one watertight body on the true surface
     (the issue's trained figures: <= 0.75 px both ways, <= 1 % of the true surface lost;
-    measured 0.33 / 0.33 px, 0 %) with the truth's volume (within 3 %, about 0.15 px of
-    shrinking or swelling all round on this body; measured -1.1 %)."""
+    measured 0.30 / 0.30 px, 0 %) with the truth's volume (within 3 %, about 0.15 px of
+    shrinking or swelling all round on this body; measured -0.6 %)."""
     from grindstack.fidelity import compare_surfaces
     from grindstack.io import registered_stack
     from grindstack.mesh import face_area_volume
