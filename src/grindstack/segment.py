@@ -50,7 +50,7 @@ of a slice; the volume is then made of these planes (threshold 128 unless set). 
 (:func:`_coarse_to_fine`): the forest is asked at every 4th pixel of every 4th row; where the
 four corners of a cell and of its 8 neighbour cells are all below 10 % or all above 90 %, the
 cell is interpolated, elsewhere every pixel is asked (about 28 % of the pixels of the
-benchmark's slices; no pixel moved across 128 there).
+benchmark's slices; under 0.001 % of them moved across 128 there).
 """
 
 from __future__ import annotations
