@@ -8,15 +8,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 from scipy import ndimage as ndi
+from skimage.segmentation import find_boundaries
 
-from grindstack.io import InputError, write_image
+from grindstack.io import InputError, read_image, write_image
 from grindstack.mesh import isosurface
 from grindstack.meshio import export_mesh, read_glb
 from grindstack.omezarr import read_slab
 from grindstack.palette import hex_to_linear
 from grindstack.params import SegmentParams, VolumeParams
 from grindstack.project import Project
-from grindstack.retouch import check_object_colours, load_strokes
+from grindstack.retouch import KeyMasks, check_object_colours, load_strokes, write_templates
 from grindstack.segment import check_classes, train_from_strokes
 from grindstack.viewer import write_specimen_objects
 from grindstack.volume import build_volume_slab
@@ -58,11 +59,11 @@ def _project(tmp_path, extra=None):
     return Project.load({"specimens": "specimens.tsv", **CONFIG, **(extra or {})}, SCHEMAS)
 
 
-def _recon(tmp_path, paths, model, recon, obj):
+def _recon(tmp_path, paths, model, recon, obj, masks=None):
     """The reconstruction's volume (one slab of the whole stack) and its mesh at 128 (px units)."""
     store = tmp_path / f"{recon}.zarr"
     build_volume_slab(paths, None, store, VolumeParams(), pixel_size_um=10, slice_spacing_um=10, model=model,
-                      model_object=obj)
+                      model_object=obj, masks=masks)
     vol = np.asarray(read_slab(store)[0][:])
     verts, faces = isosurface(vol, 128, (1.0, 1.0, 1.0))
     export_mesh(verts, faces, ply=tmp_path / f"{recon}.ply")
@@ -74,7 +75,8 @@ def test_an_object_in_a_third_colour_is_its_own_mesh_turntable_colour_and_glb_ob
     _stack(tmp_path / "slices", tmp_path / "retouch" / "sp")
     p = _project(tmp_path)
     assert p.recons("sp") == ["whole", "tooth"] and p.segment_object("sp", "tooth") == "tooth"
-    assert p.dissection("sp", "tooth") is None and p.mask_inputs("sp", "tooth") == []  # no masks forced
+    assert p.dissection("sp", "tooth") is None  # the specimen's masks: its strokes are forced into it
+    assert p.mask_inputs("sp", "tooth") == p.mask_inputs("sp", "whole") != []
     assert p.turntable_colours("sp", "tooth") == [list(hex_to_linear(BLUE))]
     paths = sorted((tmp_path / "slices").glob("*.png"))
     masks = {q.stem: q for q in sorted((tmp_path / "retouch" / "sp").glob("*.png"))}
@@ -83,8 +85,24 @@ def test_an_object_in_a_third_colour_is_its_own_mesh_turntable_colour_and_glb_ob
     record = train_from_strokes(paths, masks, params, *model, where="retouch/sp", specimen="sp")
     assert record["classes"] == ["matrix", "fossil", "tooth"] and record["class_counts"]["tooth"] > 100
     assert record["loso_accuracy"]["per_class"]["tooth"] > 0.9, record["loso_accuracy"]
-    vol_t, v_t = _recon(tmp_path, paths, model, "tooth", "tooth")
-    vol_w, v_w = _recon(tmp_path, paths, model, "whole", None)
+    vol_t, v_t = _recon(tmp_path, paths, model, "tooth", "tooth", masks)  # as the workflow: the strokes forced
+    vol_w, v_w = _recon(tmp_path, paths, model, "whole", None, masks)
+    # painted after training (the model never saw them): blue on the fossil, green and red on the tooth
+    m = np.zeros((H, W, 4), np.uint8)
+    m[28:33, 20:27] = (0, 0, 255, 255)
+    m[30:34, 70:74] = (0, 255, 0, 255)
+    m[38:42, 70:74] = (255, 0, 0, 255)
+    write_image(tmp_path / "retouch" / "sp" / "s003.png", m)
+    masks["s003"] = tmp_path / "retouch" / "sp" / "s003.png"
+    forced_t = _recon(tmp_path, paths, model, "tooth_forced", "tooth", masks)[0]
+    forced_w = _recon(tmp_path, paths, model, "whole_forced", None, masks)[0]
+    # each painted pixel is forced into its own class's volume and out of the others', on every
+    # mask (the training strokes of s002 and s005 too)
+    for k, q in ((2, "s003"), (1, "s002"), (4, "s005")):
+        erase, brighten, painted, _ = load_strokes(masks[q], (H, W), check_object_colours({"tooth": BLUE}, ""))
+        assert (forced_t[k][painted["tooth"]] == 255).all() and (forced_w[k][painted["tooth"]] == 0).all(), q
+        assert (forced_t[k][erase | brighten] == 0).all() and (forced_w[k][brighten] == 255).all(), q
+        assert (forced_w[k][erase] == 0).all() and painted["tooth"].any() and brighten.any() and erase.any(), q
     # the tooth's mesh lies on the disc's outline (x, y of the vertices, px), the fossil's stays off it
     r = np.hypot(v_t[:, 1] - TOOTH[0], v_t[:, 0] - TOOTH[1])
     inner = (v_t[:, 2] > 0.5) & (v_t[:, 2] < N - 1.5)  # not the caps at the stack's ends
@@ -134,3 +152,25 @@ def test_object_colours_and_names_are_checked(tmp_path, monkeypatch):
                              ({"tooth": "blue"}, "a colour #RRGGBB"), ({"tooth": "#FFFFFF"}, "reads as red")):
         with pytest.raises(InputError, match=message):
             _project(tmp_path, {"segment": {"method": "trained", "objects": objects}})
+
+
+def test_the_templates_outline_an_objects_strokes_like_the_other_strokes(tmp_path):
+    """With the templates showing the strokes (retouch.interpolate), an object's strokes on a
+    slice's own mask are outlined in a lighter shade of its colour; none on the other slices."""
+    _stack(tmp_path / "slices", tmp_path / "retouch" / "sp")
+    paths = sorted((tmp_path / "slices").glob("*.png"))
+    names = [q.stem for q in paths]
+    masks = {q.stem: q for q in sorted((tmp_path / "retouch" / "sp").glob("*.png"))}
+    colours = check_object_colours({"tooth": BLUE}, "")
+    keys = KeyMasks(masks, {n: i for i, n in enumerate(names)}, (H, W), interpolate=True)
+    (tmp_path / "threshold.json").write_text('{"threshold": 128}', encoding="utf-8")
+    write_templates(paths, tmp_path / "threshold.json", tmp_path / "templates", keys=keys, colours=colours)
+    shade = np.array([128, 128, 255])  # #0000FF halfway to white
+    for name in names:
+        img = read_image(tmp_path / "templates" / f"{name}.png")
+        outline = (img[..., :3] == shade).all(axis=-1)
+        if name in masks:
+            painted = load_strokes(masks[name], (H, W), colours)[2]["tooth"]
+            assert painted.any() and (outline == find_boundaries(painted, mode="inner")).all(), name
+        else:
+            assert not outline.any(), name

@@ -27,8 +27,9 @@ Each pixel of a mask is classified by its 8-bit colour (16-bit masks are scaled 
   anti-aliased brush edge gives a few; thousands mean the mask is not what you think).
 * an **object's colour** (``segment.objects`` of a trained specimen, ``{name: "#RRGGBB"}``):
   each channel within :data:`OBJECT_TOLERANCE` of it (the tolerance of red and green) and none
-  of the colours above = a training sample of that object (:func:`load_strokes`); the
-  volume itself is untouched by it.
+  of the colours above = a training sample of that object (:func:`load_strokes`), forced
+  into that object's volume (255) and out of every other class's (0), as red and green are
+  (:meth:`KeyMasks.objects`).
 
 How to paint one
 ----------------
@@ -423,6 +424,14 @@ class KeyMasks:
         erase, brighten = self._prepared(lo, hi)
         return mask_at(erase, t), mask_at(brighten, t), True
 
+    def objects(self, name: str, colours: dict[str, tuple[int, int, int]]) -> dict[str, np.ndarray]:
+        """The strokes of each object of ``colours`` (:func:`check_object_colours`) on a slice:
+        those of its own mask (:func:`load_strokes`); none on a slice without one (objects'
+        strokes are not interpolated)."""
+        if not colours or name not in self.masks:
+            return {}
+        return load_strokes(self.masks[name], self.hw, colours)[2]
+
 
 def apply_mask(
     grey_slice: np.ndarray,
@@ -479,6 +488,7 @@ def template_image(
     tint_alpha: float = 0.35,
     outline_rgb: tuple[int, int, int] = (255, 230, 0),
     marks: tuple[np.ndarray, np.ndarray, bool] | None = None,
+    objects: dict[str, tuple[np.ndarray, tuple[int, int, int]]] | None = None,
 ) -> np.ndarray:
     """The paint-ready template of one slice: ``rgb`` with the above-threshold region
     ``above`` tinted (blue) and outlined (yellow, 1 px inner boundary). Neither colour is
@@ -496,6 +506,9 @@ def template_image(
         Opacity of the tint (0..1).
     marks : (erase, brighten, interpolated), optional
         The slice's masks, outlined (:func:`draw_mask_outlines`); default none.
+    objects : dict, optional
+        ``{object: (its strokes, its colour)}`` of ``segment.objects`` on the slice, each outlined
+        in a lighter shade of its colour (halfway to white: not the colour itself); default none.
     """
     out = to_display_rgb(rgb).astype(np.float32)
     tint = np.asarray(tint_rgb, np.float32)
@@ -504,6 +517,8 @@ def template_image(
     out[edge] = outline_rgb
     if marks is not None:
         draw_mask_outlines(out, *marks)
+    for pixels, colour in (objects or {}).values():
+        out[find_boundaries(pixels, mode="inner")] = [(c + 255) / 2.0 for c in colour]
     return np.clip(np.rint(out), 0, 255).astype(np.uint8)
 
 
@@ -590,6 +605,7 @@ def write_templates(
     flatten_sigma_px: float = 0,
     log: logging.Logger | None = None,
     keys: KeyMasks | None = None,
+    colours: dict[str, tuple[int, int, int]] | None = None,
 ) -> None:
     """Write a paint-ready retouch template per registered slice.
 
@@ -610,6 +626,9 @@ def write_templates(
     keys : KeyMasks, optional
         The specimen's masks as key slices (with ``interpolate`` on): each template shows its
         slice's masks, solid on a key slice, dashed where interpolated (:func:`draw_mask_outlines`).
+    colours : dict, optional
+        With ``keys``, a trained specimen's object colours (:func:`check_object_colours`): each
+        object's strokes on a slice's own mask are outlined too (:func:`template_image`).
     """
     log = log or _LOG
     threshold = read_threshold(threshold_json)
@@ -623,5 +642,8 @@ def write_templates(
         img = read_image(p)
         above = above_threshold(img, threshold, channel=channel, invert=invert, flatten_sigma_px=flatten_sigma_px)
         marks = None if keys is None else keys.layer(p.stem)
-        write_image(out_dir / f"{p.stem}.png", template_image(display_image(img, levels), above, marks=marks))
+        painted = {} if keys is None else keys.objects(p.stem, colours or {})
+        objects = {name: (m, colours[name]) for name, m in painted.items()}
+        write_image(out_dir / f"{p.stem}.png", template_image(display_image(img, levels), above, marks=marks,
+                                                              objects=objects))
     log.info("retouch: wrote %d templates to %s (threshold %g)", len(slice_paths), out_dir, threshold)

@@ -21,6 +21,7 @@ rule retouch_templates:
         volume=lambda wc: PARAMS[wc.specimen]["volume"],
         mask_dir=lambda wc: str(P.mask_dir(wc.specimen)),
         interpolate=lambda wc: P.interpolates(wc.specimen),
+        objects=lambda wc: P.objects(wc.specimen),  # a trained specimen's objects: their strokes outlined too
         code=code_digest("retouch", script="retouch_templates"),
     log:
         layout.log("retouch_templates/{specimen}"),

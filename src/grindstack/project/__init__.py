@@ -288,10 +288,8 @@ class Project(ProjectChecks, ProjectResources):
 
     def mask_folders(self, sp: str, recon: str) -> list[tuple[Path, bool]]:
         """The mask folders of a reconstruction, each with whether it interpolates: the
-        specimen's (``retouch.interpolate``), then the dissection's (its ``interpolate``); none
-        for an object of ``segment.objects``."""
-        if recon in self.objects(sp):
-            return []  # an object's volume is its class probability: its strokes reach it through the model
+        specimen's (``retouch.interpolate``), then the dissection's (its ``interpolate``); an
+        object of ``segment.objects`` has the specimen's (its strokes are forced into it)."""
         out = [(self.mask_dir(sp), self.interpolates(sp))]
         d = self.dissection(sp, recon)
         if d and d.get("mask_dir"):

@@ -32,7 +32,7 @@ from grindstack.omezarr import (
     write_ome_zarr,
 )
 from grindstack.params import DissectionParams, RetouchParams, VolumeParams, check_dissection
-from grindstack.retouch import KeyMasks, find_masks
+from grindstack.retouch import KeyMasks, check_object_colours, find_masks
 from grindstack.segment import probability_planes
 from grindstack.volume.slices import (
     check_stack,
@@ -66,6 +66,8 @@ class _KeptSlices:
     interpolated: int = 0  # (counted) slices that got an interpolated mask
     probability: Callable[[int], np.ndarray] | None = None  # segment.method trained: kept index -> 0..255 plane
     uncertain: dict[str, int] = dataclasses.field(default_factory=dict)  # slice -> pixels near probability 0.5
+    colours: dict[str, tuple[int, int, int]] = dataclasses.field(default_factory=dict)  # trained: the objects' strokes
+    own_object: str | None = None  # trained: the object whose probability the planes are (None: the fossil's)
 
 
 def _read_kept_slice(kept: _KeptSlices, i: int) -> np.ndarray:
@@ -147,10 +149,30 @@ def _probability_plane(kept: _KeptSlices, i: int) -> np.ndarray:
     prob = kept.probability(i)
     if kept.counted is None or i in kept.counted:
         kept.uncertain[kept.paths[i].stem] = int(np.count_nonzero(np.abs(prob - 127.5) < 0.15 * 255))
-    prob = retouch_slice(prob, _mask_layers(kept, i), 255)
+    prob = retouch_slice(prob, _class_layers(kept, i), 255)
     if kept.dissection is not None:
         prob = cut_to_roi(prob, kept.dissection["roi"], kept.dissection["roi_mode"])
     return average_down(prob, int(kept.params.xy_factor)).astype(np.float32)
+
+
+def _class_layers(kept: _KeptSlices, i: int) -> list[tuple[np.ndarray, np.ndarray | None]]:
+    """The painted pixels a trained plane forces, as ``(to 0, to 255)`` layers: each painted
+    pixel is its own class's only. Into the fossil's probability red 0, green 255 and the
+    objects' colours 0; into an object's, its own colour 255 and red, green and the other
+    objects' colours 0 (objects' strokes from the slice's own mask of the specimen's folder)."""
+    layers = _mask_layers(kept, i)
+    painted = kept.keys[0].objects(kept.paths[i].stem, kept.colours)
+    own = painted.pop(kept.own_object, None) if kept.own_object is not None else None
+    if kept.own_object is None:
+        return layers + [(m, None) for m in painted.values()]
+    zero = [e | b for e, b in layers] + list(painted.values())
+    return [(np.logical_or.reduce(zero), own)] if zero else ([(None, own)] if own is not None else [])
+
+
+def _stroke_colours(model: Sequence[Path]) -> dict[str, tuple[int, int, int]]:
+    """The objects' stroke colours of a ``segment_train`` record (its ``segment.objects``)."""
+    objects = json.loads(Path(model[1]).read_text(encoding="utf-8"))["params"].get("objects") or {}
+    return check_object_colours(objects, str(model[1])) if objects else {}
 
 
 def _gather_masks(masks: dict[str, Path] | None, dissection: dict | None, names: list[str], n_total: int,
@@ -302,7 +324,7 @@ def build_volume_slab(slice_paths: list[Path], positions, out_store: Path, param
         ``segment.method: trained``: the ``segment_train`` model and record; each plane is
         then the fossil probability (0..255, :func:`grindstack.segment.probability_planes`)
         instead of the grey (channel, inversion and flattening do not apply; the masks still
-        force their pixels, to 0 and 255; ``fossil_level`` is 255). The attrs count each
+        force their pixels to 0 and 255, each into its own class only, ``_class_layers``; ``fossil_level`` is 255). The attrs count each
         slice's pixels near probability 0.5 (``uncertain_pixels``: the slices to paint next).
     threads, model_object : int, str or None
         The prediction's threads; an object of ``segment.objects``: its probability instead (trained only).
@@ -319,6 +341,7 @@ def build_volume_slab(slice_paths: list[Path], positions, out_store: Path, param
     kept.warps = _checked_warps(warps, params, len(slice_paths))
     if model:
         kept.probability = probability_planes(slice_paths, model, threads=threads, object_name=model_object)
+        kept.colours, kept.own_object = _stroke_colours(model), model_object  # objects' strokes forced too
     z_factor, xy = int(params.z_factor), int(params.xy_factor)
     own = slab_range(positions, n_total, z_factor)
     kept_positions = [q for q in range(n_total) if q not in set(dropped)]
