@@ -7,7 +7,10 @@ grain screen, smoothing, decimation with the defaults).
 Strokes are painted from the truth as a careful user would (README "Fossil from matrix": paint
 where it matters): green traced along the middle of the fossil (its skeleton: the thin shell
 and spines too) and inside its thick parts, red hugging its outline 2-3 px outside it, red on
-the grains and ghosts and dabs on far matrix.
+the grains and ghosts, a line of red along the outer edge of the reduction halo (where its
+bleaching has faded out: normalised radius 1.25-1.4 of the truth's halo) and dabs on the rest
+of the matrix, from 5 px outside the outline on (before 2026-12-24 "seed 13": from 15 px; the
+band between was never painted, and the halo's edge in it became fossil).
 
     PYTHONPATH=src python bench/bench_segment.py [--width 240 --height 200 --slices 40 --seed 7 --kind rf]
         [--old REV]
@@ -48,6 +51,7 @@ from grindstack.io import read_image  # noqa: E402
 from grindstack.mesh import mesh_volume, point_surface_distances  # noqa: E402
 from grindstack.simulate import simulate_run  # noqa: E402
 from grindstack.simulate.artefacts import artefact_masks  # noqa: E402
+from grindstack.simulate.runs import _halo_rho  # noqa: E402
 from grindstack.simulate.truth import load_truth, truth_surface_mm  # noqa: E402
 from grindstack.volume.threshold import auto_threshold  # noqa: E402
 
@@ -66,15 +70,25 @@ def ideal_photos(run_dir: Path) -> list[np.ndarray]:
     return out
 
 
-def strokes(fossil: np.ndarray, junk: np.ndarray) -> np.ndarray:
+#: the dabs on the matrix start this many px outside the fossil's outline (the ring reaches 3)
+FAR_FROM_PX = 5
+#: the line along the halo's outer edge: its normalised radius (the bleaching fades out at 1.3)
+HALO_EDGE_RHO = (1.25, 1.4)
+
+
+def strokes(fossil: np.ndarray, junk: np.ndarray, edge: np.ndarray | None = None) -> np.ndarray:
     """Labels (0 matrix, 1 fossil, -1 none) of one slice, painted from the truth: green on the
     fossil's skeleton and its inside a px in, red on the ring 2-3 px outside its outline, over
-    the grains and ghosts (``junk``) and in a grid of short strokes on the far matrix."""
+    the grains and ghosts (``junk``), along the halo's outer edge (``edge``, the matrix more
+    than 1 px from the fossil) and in a grid of short strokes on the matrix from
+    :data:`FAR_FROM_PX` out."""
     h, w = fossil.shape
     rows = (np.arange(h)[:, None] % 6) < 3
     green = skeletonize(fossil) | ndimage.binary_erosion(fossil, iterations=1)
     ring = ndimage.binary_dilation(fossil, iterations=3) & ~ndimage.binary_dilation(fossil, iterations=1)
-    far = ~ndimage.binary_dilation(fossil, iterations=15) & rows & ((np.arange(w)[None, :] % 8) < 4)
+    far = ~ndimage.binary_dilation(fossil, iterations=FAR_FROM_PX) & rows & ((np.arange(w)[None, :] % 8) < 4)
+    if edge is not None:
+        far |= edge & ~ndimage.binary_dilation(fossil, iterations=1)
     red = (ring | ndimage.binary_dilation(junk) | far) & ~fossil
     lab = np.full((h, w), -1, np.int8)
     lab[red] = 0
@@ -125,12 +139,24 @@ def old_module(rev: str) -> types.ModuleType:
     return mod
 
 
+def halo_edge(run: Path, k: int, shape: tuple[int, int]) -> np.ndarray | None:
+    """The band along the outer edge of the run's reduction halo on slice ``k`` (normalised
+    radius :data:`HALO_EDGE_RHO` of the truth's halo ellipsoid), or None without a halo."""
+    halo = json.loads((run / "truth" / "truth.json").read_text(encoding="utf-8")).get("halo")
+    if not halo:
+        return None
+    ys, xs = np.mgrid[0:shape[0], 0:shape[1]].astype(np.float32)
+    rho = _halo_rho(halo, xs, ys, k)
+    return (rho > HALO_EDGE_RHO[0]) & (rho < HALO_EDGE_RHO[1])
+
+
 def stroked(run: Path) -> dict[int, np.ndarray]:
     """Strokes (:func:`strokes`) on the 3 slices of :func:`stroked_slices`."""
     fossil = np.load(run / "truth" / "fossil.npz")["fossil"]
     art = artefact_masks(run)
     picks = stroked_slices(fossil, art["grain"])
-    return {k: strokes(fossil[k], art["grain"][k] | art["ghost"][k]) for k in picks}
+    return {k: strokes(fossil[k], art["grain"][k] | art["ghost"][k], halo_edge(run, k, fossil.shape[1:]))
+            for k in picks}
 
 
 def timed(seg, photos: list[np.ndarray], labels: dict, *, kind: str = "rf", threads: int = 2,
