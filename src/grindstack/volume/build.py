@@ -171,7 +171,7 @@ def _class_layers(kept: _KeptSlices, i: int) -> list[tuple[np.ndarray, np.ndarra
 
 def _stroke_colours(model: Sequence[Path]) -> dict[str, tuple[int, int, int]]:
     """The objects' stroke colours of a ``segment_train`` record (its ``segment.objects``)."""
-    objects = json.loads(Path(model[1]).read_text(encoding="utf-8"))["params"].get("objects") or {}
+    objects = json.loads(Path(model[1]).read_text(encoding="utf-8")).get("params", {}).get("objects") or {}
     return check_object_colours(objects, str(model[1])) if objects else {}
 
 
