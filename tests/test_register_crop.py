@@ -8,6 +8,7 @@ from scipy import ndimage as ndi
 
 from grindstack.geometry import Rigid
 from grindstack.register.crop import _coarse_map, footprint_in_datum
+from grindstack.register.fiducial import _erode_line
 
 
 def _scipy_footprint(mask, transform, factor, shape):
@@ -49,3 +50,12 @@ def test_footprint_of_a_block_mask_moved_by_whole_pixels():
     want[4:14, 6:22] = True  # 2 coarse pixels right, 1 up
     assert np.array_equal(got, want)
     assert not footprint_in_datum(np.zeros((0, 0), bool), Rigid(0.0, 0.0, 0.0, (0.0, 0.0)), 4, (3, 4)).any()
+
+
+def test_erode_line_is_scipys_binary_erosion_twice():
+    rng = np.random.default_rng(5)
+    for n in list(range(0, 8)) + [50, 1000]:
+        for p in (0.5, 0.9, 1.0):
+            ok = rng.random(n) < p
+            want = ok & ndi.binary_erosion(ok, iterations=2)
+            assert np.array_equal(ok & _erode_line(_erode_line(ok)), want), (n, p)

@@ -236,10 +236,21 @@ def _edge_lines(n_lines: int, side: str, line_idx_ok: np.ndarray, corner_xy, fac
     forward = (horiz == "left") if horizontal else (vert == "top")  # block extends to larger t
     beyond = t > tc + margin if forward else t < tc - margin
     ok &= beyond
-    ok &= ndi.binary_erosion(ok, iterations=2)
+    ok &= _erode_line(_erode_line(ok))
     ok[:3] = False
     ok[-3:] = False
     return ok
+
+
+def _erode_line(ok: np.ndarray) -> np.ndarray:
+    """``ndi.binary_erosion(ok)`` of a 1-d mask (neighbours either side, outside False) as
+    two shifted ands: the same values, without scipy's per-call set-up (~40 us, twice an edge)."""
+    out = ok.copy()
+    if out.size:
+        out[1:] &= ok[:-1]
+        out[:-1] &= ok[1:]
+        out[0] = out[-1] = False
+    return out
 
 
 @functools.lru_cache(maxsize=16)

@@ -46,20 +46,39 @@ PNG_ATTRIBUTES = {"png:compressionLevel": 0, "png:filter": 8}  # filter 8 = NONE
 # ============================================================================ phase 4: pass 2 by slab
 
 
+DIGEST_ROW_STEP = 8  # the photo digest reads every 8th row (:func:`photo_digest`)
+
+
+def photo_digest(img: np.ndarray) -> str:
+    """The digest of a photo that proposes exact copies (:func:`stack_continuity`): CRC-32
+    (8 hex digits) of every :data:`DIGEST_ROW_STEP`-th row of its pixels in RGB order, top
+    row first, whatever the file's layout (``img`` may be a view of a BMP file,
+    :func:`grindstack.io.read_slice_view`). The same pixels give the same digest in any
+    format; :func:`register_finish` compares the pixels of photos whose digests match, so
+    photos that differ only between the rows read are not named copies. ~0.1 ms a 1000x800
+    colour photo (the CRC-32 of all its pixels took 0.65 ms)."""
+    rows = img[::DIGEST_ROW_STEP]
+    if rows.ndim == 3 and not rows.flags.c_contiguous:
+        packed = np.empty(rows.shape, rows.dtype)
+        for c in range(rows.shape[2]):  # channel by channel: numpy's fast strided copies
+            packed[:, :, c] = rows[:, :, c]
+        rows = packed
+    return f"{zlib.crc32(np.ascontiguousarray(rows)):08x}"
+
+
 def _warp_and_write(stack: _Stack, final: dict[int, Rigid], box, slices_dir: Path, i: int):
     """Pass 2 for slice ``i``: warp its photo into the crop, write the PNG; return the
-    photo's digest and a grey average-down (``SHIFT_FACTOR``) of the registered slice
-    (None when too small) for the neighbour shifts.
+    photo's digest (:func:`photo_digest`) and a grey average-down (``SHIFT_FACTOR``) of the
+    registered slice (None when too small) for the neighbour shifts.
 
-    The digest (CRC-32 of the photo's pixels, 8 hex digits) only proposes photos that may be
-    exact copies of another; :func:`register_finish` compares the pixels of those
-    (:func:`stack_continuity`), so it needs neither collision resistance nor many bits:
-    zlib's CRC-32 takes ~0.4 ms a 1000x800 colour photo, SHA-1 (before) ~1.7 ms."""
-    img = stack.read(i)
+    The photo is read as a view of the file where it can (:func:`read_slice_view`): the warp
+    copies only the cut-out it reads into RGB order (:func:`warp_slice`) and the digest a
+    sample of rows, instead of a decode of every pixel (~1 ms of the 1.5 ms a 1000x800 photo)."""
+    img = stack.read(i, view=True)
     out = warp_slice(img, final[i], box)
     write_image(slices_dir / f"{stack.names[i]}.png", out, attributes=PNG_ATTRIBUTES)
     small = _block_mean_f32(channel_mean(out), SHIFT_FACTOR) if min(out.shape[:2]) >= 8 * SHIFT_FACTOR else None
-    return f"{zlib.crc32(np.ascontiguousarray(img)):08x}", small  # the pixels' buffer, not a copy
+    return photo_digest(img), small
 
 
 def _warp_document(inside: list[int], written: list, box, positions: range) -> dict[str, np.ndarray]:

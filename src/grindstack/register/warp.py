@@ -91,6 +91,17 @@ def _warp_slice_pillow(image: np.ndarray, transform: Rigid, crop_box) -> np.ndar
     return out[:, :, 0] if squeeze else out
 
 
+def _packed(src: np.ndarray) -> np.ndarray:
+    """``src`` ``(h, w, c)`` as a C-contiguous copy, copied channel by channel: for a view
+    of a BMP file (channels reversed, rows bottom-up: :func:`grindstack.io.read_slice_view`)
+    ~6x faster than ``np.ascontiguousarray``, whose copy of a reversed last axis takes numpy's
+    slow strided loop. The same values."""
+    out = np.empty(src.shape, src.dtype)
+    for c in range(src.shape[2]):
+        out[:, :, c] = src[:, :, c]
+    return out
+
+
 @functools.cache
 def _warn_no_kernel() -> None:
     _log.warning("grindstack._warp (the compiled warp kernel) is not built: registration warps with Pillow, "
@@ -133,7 +144,7 @@ def warp_slice(image: np.ndarray, transform: Rigid, crop_box) -> np.ndarray:
     if src is not None:
         if _warp is not None and arr.dtype in (np.dtype(np.uint8), np.dtype(np.uint16)):
             if src.strides[1:] != (src.shape[2] * src.itemsize, src.itemsize):
-                src = np.ascontiguousarray(src)  # the kernel reads rows of packed pixels
+                src = _packed(src)  # the kernel reads rows of packed pixels
             _warp.affine_bilinear(src, out, coeffs)
         else:
             if _warp is None:
