@@ -109,6 +109,28 @@ def test_a_channel_view_and_a_strided_photo_give_the_same_bytes():
     _assert_same(np.asfortranarray(img[:, :, 0]), g, (5, 5, 100, 100))
 
 
+def test_a_bmp_view_is_read_in_place_with_the_same_bytes(monkeypatch):
+    # what pass 2 passes for a BMP photo (io.read_slice_view): BGR rows bottom-up viewed as
+    # RGB top-down, channels in reverse order behind negative strides, read without a copy
+    rng = np.random.default_rng(8)
+    for dtype, nc in ((np.uint8, 3), (np.uint16, 3), (np.uint8, 4), (np.uint8, 2)):
+        stored = _photo(rng, 70, 90, nc, dtype)
+        view = stored[::-1, :, ::-1]
+        assert W._reads_reversed(view), "grindstack._warp predates REVERSED_CHANNELS: rebuild it (pip install --no-deps --no-build-isolation -e .)"
+        for g in (Rigid(0.0, 0.0, 0.0, (44.5, 34.5)), Rigid(1.7, -3.2, 2.6, (44.5, 34.5))):
+            for box in ((5, 4, 80, 66), (-6, -5, 96, 75)):
+                _assert_same(view, g, box)
+                assert W.warp_slice(view, g, box).tobytes() == W.warp_slice(view.copy(), g, box).tobytes()
+    # a kernel built before it read reversed channels gets a packed copy: the same bytes
+    stored = _photo(rng, 40, 50, 3, np.uint8)
+    g, box = Rigid(0.9, 1.1, -0.7, (24.5, 19.5)), (3, 2, 47, 38)
+    want = W.warp_slice(stored[::-1, :, ::-1].copy(), g, box)
+    old = type("OldKernel", (), {"affine_bilinear": staticmethod(W._warp.affine_bilinear)})
+    monkeypatch.setattr(W, "_warp", old)
+    assert not W._reads_reversed(stored[::-1, :, ::-1])
+    assert W.warp_slice(stored[::-1, :, ::-1], g, box).tobytes() == want.tobytes()
+
+
 def test_the_result_does_not_depend_on_the_thread_count():
     rng = np.random.default_rng(11)
     photos = [rng.integers(0, 256, (300, 400, 3), dtype=np.uint8) for _ in range(8)]

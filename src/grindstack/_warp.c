@@ -1,7 +1,9 @@
 /* grindstack._warp: the exact bilinear affine warp of registration's pass 2.
  *
  * affine_bilinear(src, out, coeffs) resamples the photo cut-out ``src`` (uint8 or uint16,
- * (h, w) or (h, w, c), pixels and channels packed, any row stride) into ``out`` (C-contiguous,
+ * (h, w) or (h, w, c), pixels and channels packed, any row stride; the channels may also be
+ * stored in reverse order, channel stride -1, as in a view of a BMP file's BGR pixels in RGB
+ * order: the module's REVERSED_CHANNELS says this build reads them) into ``out`` (C-contiguous,
  * same dtype and channels) with the inverse affine map ``coeffs`` = (a0, a1, a2, a3, a4, a5):
  * output pixel (x, y) reads the source at (a0 x' + a1 y' + a2, a3 x' + a4 y' + a5) with
  * x' = x + 0.5, y' = y + 0.5.
@@ -133,7 +135,7 @@ lerp3(double p00, double p01, double p10, double p11, double dx, double dy) {
 /* One output row for pixel type T and `nc` channels (a compile-time constant for the common
  * channel counts, so that the channel loop is unrolled). Pillow's INT32 arithmetic on the
  * scaled values: a = v * 256 + 128, (b - a) in integers, lerps in double, truncation. */
-#define SAMPLE_ROW(T, NC, SCALED)                                                          \
+#define SAMPLE_ROW(T, NC, SCALED, CS)                                                      \
     do {                                                                                   \
         const int nc_ = (NC);                                                              \
         T *restrict o = (T *)orow;                                                         \
@@ -163,28 +165,38 @@ lerp3(double p00, double p01, double p10, double p11, double dx, double dy) {
                 r1 = (const T *)(base + (Py_ssize_t)(fy + 1 < ys ? fy + 1 : ys - 1) * rstride); \
             }                                                                              \
             for (int c = 0; c < nc_; c++) {                                                \
-                double v = lerp3(SCALED(r0[x0 + c]), SCALED(r0[x1 + c]),                   \
-                                 SCALED(r1[x0 + c]), SCALED(r1[x1 + c]), dx, dy);          \
+                double v = lerp3(SCALED(r0[x0 + c * (CS)]), SCALED(r0[x1 + c * (CS)]),     \
+                                 SCALED(r1[x0 + c * (CS)]), SCALED(r1[x1 + c * (CS)]), dx, dy);  \
                 o[c] = (T)(((int32_t)v) >> 8);                                             \
             }                                                                              \
         }                                                                                  \
     } while (0)
 
-#define SAMPLE_ROW_ANY(T, SCALED)           \
-    do {                                    \
-        switch (nc) {                       \
-            case 1:                         \
-                SAMPLE_ROW(T, 1, SCALED);   \
-                break;                      \
-            case 3:                         \
-                SAMPLE_ROW(T, 3, SCALED);   \
-                break;                      \
-            case 4:                         \
-                SAMPLE_ROW(T, 4, SCALED);   \
-                break;                      \
-            default:                        \
-                SAMPLE_ROW(T, nc, SCALED);  \
-        }                                   \
+/* cs: the step from one channel to the next in the source (1, or -1 for channels stored in
+ * reverse order, as in a view of a BMP file's BGR pixels in RGB order) */
+#define SAMPLE_ROW_ANY(T, SCALED)                   \
+    do {                                            \
+        if (cs < 0) {                               \
+            if (nc == 3) {                          \
+                SAMPLE_ROW(T, 3, SCALED, -1);       \
+            } else {                                \
+                SAMPLE_ROW(T, nc, SCALED, -1);      \
+            }                                       \
+            break;                                  \
+        }                                           \
+        switch (nc) {                               \
+            case 1:                                 \
+                SAMPLE_ROW(T, 1, SCALED, 1);        \
+                break;                              \
+            case 3:                                 \
+                SAMPLE_ROW(T, 3, SCALED, 1);        \
+                break;                              \
+            case 4:                                 \
+                SAMPLE_ROW(T, 4, SCALED, 1);        \
+                break;                              \
+            default:                                \
+                SAMPLE_ROW(T, nc, SCALED, 1);       \
+        }                                           \
     } while (0)
 
 /* Pillow's INT32 pixel v * 256 + 128 as a double (exact: below 2^24); for uint8 a table. The
@@ -199,8 +211,8 @@ static const double scaled8[256] = {SCALED8_64(0), SCALED8_64(64), SCALED8_64(12
 #define SCALED16(v) ((double)(((int32_t)(v) << 8) + 128))
 
 static void
-sample_row(const Scratch *s, int wide, int nc, Py_ssize_t ow, const char *base, Py_ssize_t rstride,
-           int xs, int ys, char *orow) {
+sample_row(const Scratch *s, int wide, int nc, int cs, Py_ssize_t ow, const char *base,
+           Py_ssize_t rstride, int xs, int ys, char *orow) {
     const double *restrict dxs = s->dx, *restrict dys = s->dy;
     const int *restrict ixs = s->ix, *restrict iys = s->iy;
     const int *restrict ok = s->ok;
@@ -212,7 +224,7 @@ sample_row(const Scratch *s, int wide, int nc, Py_ssize_t ow, const char *base, 
 }
 
 static void
-warp(const double a[6], int wide, int nc, const char *base, Py_ssize_t rstride, int xs, int ys,
+warp(const double a[6], int wide, int nc, int cs, const char *base, Py_ssize_t rstride, int xs, int ys,
      char *obase, Py_ssize_t ow, Py_ssize_t oh, const Scratch *s) {
     Py_ssize_t ostride = ow * nc * (wide ? 2 : 1);
     for (Py_ssize_t x = 0; x < ow; x++) {
@@ -223,7 +235,7 @@ warp(const double a[6], int wide, int nc, const char *base, Py_ssize_t rstride, 
     for (Py_ssize_t y = 0; y < oh; y++) {
         double yin = y + 0.5;
         row_coordinates(s, ow, a[1] * yin, a[4] * yin, a[2], a[5], (double)xs, (double)ys);
-        sample_row(s, wide, nc, ow, base, rstride, xs, ys, obase + y * ostride);
+        sample_row(s, wide, nc, cs, ow, base, rstride, xs, ys, obase + y * ostride);
     }
 }
 
@@ -272,7 +284,7 @@ read_coeffs(PyObject *obj, double a[6]) {
 
 /* Validate the source and output buffers; on success *nc is the channel count. */
 static int
-check_buffers(const Py_buffer *src, const Py_buffer *out, int *nc) {
+check_buffers(const Py_buffer *src, const Py_buffer *out, int *nc, int *cs) {
     int kind = pixel_kind(src);
     if (kind < 0) {
         PyErr_Format(PyExc_TypeError, "src must be uint8 or uint16 (native byte order), got format '%s'",
@@ -302,8 +314,11 @@ check_buffers(const Py_buffer *src, const Py_buffer *out, int *nc) {
         PyErr_SetString(PyExc_ValueError, "src is too large");
         return -1;
     }
-    if ((src->ndim == 3 && src->strides[2] != src->itemsize) || src->strides[1] != c * src->itemsize) {
-        PyErr_SetString(PyExc_ValueError, "src must have its pixels and channels packed (each row contiguous)");
+    /* channels packed in order, or in reverse order (a BGR file viewed as RGB) */
+    *cs = (src->ndim == 3 && c > 1 && src->strides[2] == -src->itemsize) ? -1 : 1;
+    if ((src->ndim == 3 && *cs > 0 && src->strides[2] != src->itemsize) || src->strides[1] != c * src->itemsize) {
+        PyErr_SetString(PyExc_ValueError, "src must have its pixels and channels packed (each row contiguous, "
+                        "the channels in order or in reverse order)");
         return -1;
     }
     if (!PyBuffer_IsContiguous(out, 'C')) {
@@ -334,7 +349,8 @@ scratch_alloc(Scratch *s, Py_ssize_t ow) {
 
 PyDoc_STRVAR(affine_bilinear_doc,
 "affine_bilinear(src, out, coeffs)\n--\n\n"
-"Warp ``src`` (uint8/uint16, (h, w) or (h, w, c), rows with packed pixels) into ``out``\n"
+"Warp ``src`` (uint8/uint16, (h, w) or (h, w, c), rows with packed pixels, channels in\n"
+"order or in reverse order) into ``out``\n"
 "(C-contiguous, same dtype and channels) with the inverse affine map ``coeffs`` =\n"
 "(a0, a1, a2, a3, a4, a5) (output pixel centre -> source coordinates), bilinear, exactly\n"
 "as Pillow's mode \"I\" transform of the values v * 256 + 128, shifted back by 8 bits.\n"
@@ -359,8 +375,8 @@ affine_bilinear(PyObject *self, PyObject *args) {
         return NULL;
     }
     PyObject *result = NULL;
-    int nc;
-    if (check_buffers(&src, &out, &nc) < 0) {
+    int nc, cs;
+    if (check_buffers(&src, &out, &nc, &cs) < 0) {
         goto done;
     }
     Py_ssize_t oh = out.shape[0], ow = out.shape[1];
@@ -374,7 +390,7 @@ affine_bilinear(PyObject *self, PyObject *args) {
             goto done;
         }
         Py_BEGIN_ALLOW_THREADS
-        warp(a, pixel_kind(&src), nc, (const char *)src.buf, src.strides[0], xs, ys, (char *)out.buf, ow, oh, &s);
+        warp(a, pixel_kind(&src), nc, cs, (const char *)src.buf, src.strides[0], xs, ys, (char *)out.buf, ow, oh, &s);
         Py_END_ALLOW_THREADS
         free(s.ax);
         free(s.ix);
@@ -391,7 +407,14 @@ static PyMethodDef methods[] = {
     {NULL, NULL, 0, NULL},
 };
 
+static int
+module_exec(PyObject *m) {
+    /* warp_slice passes views with the channels in reverse order only to a kernel that says so */
+    return PyModule_AddIntConstant(m, "REVERSED_CHANNELS", 1);
+}
+
 static PyModuleDef_Slot slots[] = {
+    {Py_mod_exec, module_exec},
 #ifdef Py_mod_multiple_interpreters
     {Py_mod_multiple_interpreters, Py_MOD_PER_INTERPRETER_GIL_SUPPORTED},
 #endif

@@ -91,6 +91,16 @@ def _warp_slice_pillow(image: np.ndarray, transform: Rigid, crop_box) -> np.ndar
     return out[:, :, 0] if squeeze else out
 
 
+def _reads_reversed(src: np.ndarray) -> bool:
+    """Whether the kernel reads ``src`` as it is: rows of packed pixels whose channels are
+    stored in reverse order (a view of a BMP file's BGR pixels in RGB order,
+    :func:`grindstack.io.read_slice_view`), which a kernel built since registration round 3
+    takes (``REVERSED_CHANNELS``); an older build gets a packed copy (the same bytes)."""
+    c = src.shape[2]
+    return (bool(getattr(_warp, "REVERSED_CHANNELS", 0)) and c > 1
+            and src.strides[1:] == (c * src.itemsize, -src.itemsize))
+
+
 def _packed(src: np.ndarray) -> np.ndarray:
     """``src`` ``(h, w, c)`` as a C-contiguous copy, copied channel by channel: for a view
     of a BMP file (channels reversed, rows bottom-up: :func:`grindstack.io.read_slice_view`)
@@ -117,7 +127,9 @@ def warp_slice(image: np.ndarray, transform: Rigid, crop_box) -> np.ndarray:
 
     Implementation: the compiled kernel ``grindstack._warp.affine_bilinear``
     (``src/grindstack/_warp.c``, built by ``setup.py``), one pass over all channels of the
-    part of the photo the crop box reads, straight into the output, the GIL released. It is
+    part of the photo the crop box reads, straight into the output, the GIL released; a view
+    of a BMP file (:func:`grindstack.io.read_slice_view`, channels in reverse order) is read
+    in place, anything else not made of rows of packed pixels is copied first. It is
     exact to :func:`_warp_slice_pillow` (Pillow 13's affine transform in 32-bit integer mode
     of the values scaled by 256 plus 128, shifted back by 8 bits, so that Pillow's
     truncation becomes rounding to nearest): bit for bit the same double-precision
@@ -143,7 +155,7 @@ def warp_slice(image: np.ndarray, transform: Rigid, crop_box) -> np.ndarray:
     arr, squeeze, out, src, coeffs = _warp_setup(image, transform, crop_box)
     if src is not None:
         if _warp is not None and arr.dtype in (np.dtype(np.uint8), np.dtype(np.uint16)):
-            if src.strides[1:] != (src.shape[2] * src.itemsize, src.itemsize):
+            if src.strides[1:] != (src.shape[2] * src.itemsize, src.itemsize) and not _reads_reversed(src):
                 src = _packed(src)  # the kernel reads rows of packed pixels
             _warp.affine_bilinear(src, out, coeffs)
         else:
