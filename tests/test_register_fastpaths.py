@@ -1,14 +1,21 @@
-"""The crop's coarse footprints (``grindstack.register.crop``): the numpy nearest-neighbour
-warp is scipy's ``affine_transform(order=0)``, pixel for pixel."""
+"""Registration's fast paths give what they replace: the crop's coarse footprints
+(``grindstack.register.crop``, numpy) are scipy's ``affine_transform(order=0)`` pixel for
+pixel, the edge lines' erosion is scipy's, and pass 2's photo digest (read from a view of the
+BMP file) is the same for the same pixels in any layout."""
 
 from __future__ import annotations
+
+import zlib
 
 import numpy as np
 from scipy import ndimage as ndi
 
+import grindstack.params  # noqa: F401  (sets the largest image size the photo reader checks against)
+from grindstack import io
 from grindstack.geometry import Rigid
 from grindstack.register.crop import _coarse_map, footprint_in_datum
 from grindstack.register.fiducial import _erode_line
+from grindstack.register.pass2 import DIGEST_ROW_STEP, photo_digest
 
 
 def _scipy_footprint(mask, transform, factor, shape):
@@ -59,3 +66,37 @@ def test_erode_line_is_scipys_binary_erosion_twice():
             ok = rng.random(n) < p
             want = ok & ndi.binary_erosion(ok, iterations=2)
             assert np.array_equal(ok & _erode_line(_erode_line(ok)), want), (n, p)
+
+
+def _write_bmp(path, rgb, bottom_up=True):
+    """A plain 24-bit BMP (BITMAPINFOHEADER, rows padded to 4 bytes)."""
+    h, w = rgb.shape[:2]
+    stride = (w * 3 + 3) // 4 * 4
+    rows = np.zeros((h, stride), np.uint8)
+    rows[:, : w * 3] = rgb[:, :, ::-1].reshape(h, w * 3)
+    if bottom_up:
+        rows = rows[::-1]
+    size = 54 + rows.size
+    header = (b"BM" + size.to_bytes(4, "little") + bytes(4) + (54).to_bytes(4, "little") + (40).to_bytes(4, "little")
+              + w.to_bytes(4, "little") + (h if bottom_up else -h).to_bytes(4, "little", signed=True)
+              + (1).to_bytes(2, "little") + (24).to_bytes(2, "little") + bytes(4) + rows.size.to_bytes(4, "little")
+              + bytes(16))
+    path.write_bytes(header + rows.tobytes())
+
+
+def test_photo_digest_is_the_same_for_the_same_pixels_in_any_layout(tmp_path):
+    rng = np.random.default_rng(3)
+    rgb = rng.integers(0, 256, (37, 29, 3), dtype=np.uint8)  # 29 * 3 bytes a row: padded rows
+    want = f"{zlib.crc32(np.ascontiguousarray(rgb[::DIGEST_ROW_STEP])):08x}"
+    for bottom_up in (True, False):
+        path = tmp_path / f"p{int(bottom_up)}.bmp"
+        _write_bmp(path, rgb, bottom_up)
+        s = io.SliceFile(path=path, number=1)
+        view = io.read_slice_view(s)
+        assert not view.flags.c_contiguous  # the file's bytes, not a decoded copy
+        assert np.array_equal(view, rgb) and np.array_equal(io.read_slice(s), rgb)
+        assert photo_digest(view) == photo_digest(io.read_slice(s)) == want
+    assert photo_digest(rgb) == want and photo_digest(rgb[:, :, 0]) == f"{zlib.crc32(rgb[::DIGEST_ROW_STEP, :, 0].copy()):08x}"
+    other = rgb.copy()
+    other[DIGEST_ROW_STEP, 3, 1] ^= 1  # one value on a row the digest reads
+    assert photo_digest(other) != want
