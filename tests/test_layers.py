@@ -41,19 +41,24 @@ MAX_MODULE_LINES = 800
 #: - pydicom, nibabel: the tomographic readers, on first use only: the workflow's planning
 #:   imports grindstack.tomo for its header probe, and they would add ~0.5 s to every dry run;
 #: - scipy (scipy.ndimage in grindstack.tomo's gantry-tilt correction): the same, ~0.4 s;
+#:   scipy.optimize and scipy.sparse in grindstack.interpolate (~0.5 s): only a mask
+#:   interpolated between two key masks needs them, every volume slab job imports the module;
 #: - matplotlib in palette.xray_colormap_lut: planning checks render.xray_colormap, and the
 #:   default (grey) needs no colormap table; in register.reports: of the registration's jobs
 #:   only the plan draws (drift.png, residual.png), and every job imports the package;
 #: - skimage (skimage.filters.window in register.intensity): it imports scipy.signal and
 #:   scipy.stats (~1.6 s at start-up), and only intensity registration needs the window;
+#:   skimage.segmentation in retouch._inner_boundary: only the retouch templates draw outlines,
+#:   every volume slab job and the workflow's planning import retouch (~0.3 s);
 #: - matplotlib in volume.figures: of the volume's jobs only the threshold draws;
-#: - sklearn (its ensembles, ~1.5 s) in segment.make_classifier: the volume stage imports
-#:   segment for its trained specimens, and every slab job of the others would pay for it;
+#: - sklearn (its ensembles, ~1.5 s) in segment.make_classifier, and joblib (~0.1 s) in
+#:   segment.write_model / read_model: the volume stage imports segment for its trained
+#:   specimens, and every slab job of the others would pay for them;
 #: - ome_zarr in omezarr.OmeZarrWriter._finish: it imports its classes, pydantic models,
 #:   dask and networkx (~2 s of CPU), only to write a finished volume's multiscales
 #:   metadata, while every volume slab, mesh and X-ray job imports grindstack.omezarr.
 LAZY_OK = {"bpy", "mathutils", "pymeshlab", "pydicom", "nibabel", "scipy", "matplotlib", "skimage", "sklearn",
-           "ome_zarr"}
+           "joblib", "ome_zarr"}
 
 
 def _modules() -> list[str]:

@@ -31,9 +31,6 @@ from collections.abc import Iterable
 
 import numpy as np
 from scipy import ndimage
-from scipy.optimize import linear_sum_assignment
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
 
 __all__ = [
     "signed_distance",
@@ -78,6 +75,11 @@ def _pieces(mask: np.ndarray) -> tuple[np.ndarray, int]:
 def _overlap_groups(la: np.ndarray, na: int, lb: np.ndarray, nb: int) -> list[tuple[list[int], list[int]]]:
     """Groups of pieces connected by overlap (labels 1.. of ``la`` and ``lb``), each as
     ``(pieces of a, pieces of b)``; a piece without overlap is a group alone."""
+    # scipy.sparse here, not at the top: only a mask interpolated between two key masks
+    # needs it, and every volume slab job imports this module through grindstack.retouch
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
     both = (la > 0) & (lb > 0)
     rows, cols = la[both] - 1, lb[both] - 1 + na
     n = na + nb
@@ -96,6 +98,8 @@ def _centroid_pairs(ca: np.ndarray, cb: np.ndarray, size_a: np.ndarray, size_b: 
     piece's equivalent diameter."""
     if not len(ca) or not len(cb):
         return []
+    from scipy.optimize import linear_sum_assignment  # ~0.5 s at import; as scipy.sparse above
+
     dist = np.linalg.norm(ca[:, None, :] - cb[None, :, :], axis=2)
     rows, cols = linear_sum_assignment(dist)
     diam = 2 * np.sqrt(np.maximum(size_a[:, None], size_b[None, :]) / np.pi)

@@ -63,7 +63,6 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
-from skimage.segmentation import find_boundaries
 
 from grindstack.imaging import flatten_background, read_threshold, resolve_modality, to_grey
 from grindstack.imaging import invert as invert_grey
@@ -500,8 +499,7 @@ def template_image(
     out = to_display_rgb(rgb).astype(np.float32)
     tint = np.asarray(tint_rgb, np.float32)
     out[above] = (1 - tint_alpha) * out[above] + tint_alpha * tint
-    edge = find_boundaries(above, mode="inner")
-    out[edge] = outline_rgb
+    out[_inner_boundary(above)] = outline_rgb
     if marks is not None:
         draw_mask_outlines(out, *marks)
     return np.clip(np.rint(out), 0, 255).astype(np.uint8)
@@ -521,7 +519,17 @@ def draw_mask_outlines(out: np.ndarray, erase: np.ndarray, brighten: np.ndarray,
     yy, xx = np.mgrid[0:h, 0:w]
     dash = (yy // 3 + xx // 3) % 2 == 0 if interpolated else np.ones((h, w), bool)  # 3 px on, 3 off
     for mask, colour in ((erase, ERASE_OUTLINE), (brighten, BRIGHTEN_OUTLINE)):
-        out[find_boundaries(mask, mode="inner") & dash] = colour
+        out[_inner_boundary(mask) & dash] = colour
+
+
+def _inner_boundary(mask: np.ndarray) -> np.ndarray:
+    """The 1 px inner boundary of a mask (``skimage.segmentation.find_boundaries``, mode inner)."""
+    # imported here, not at the top: it loads skimage.morphology and scipy.spatial (~0.3 s),
+    # only the retouch templates draw outlines, and every volume slab job and the workflow's
+    # planning import this module (for find_masks and check_object_colours)
+    from skimage.segmentation import find_boundaries
+
+    return find_boundaries(mask, mode="inner")
 
 
 def _template_folder(out_dir: Path) -> Path:

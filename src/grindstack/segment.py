@@ -64,7 +64,6 @@ from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-import joblib
 import numpy as np
 from scipy import ndimage as ndi
 from skimage.filters import sobel
@@ -603,6 +602,8 @@ def _sklearn_version() -> str:
 def write_model(model, path: Path) -> None:
     """Save a fitted classifier with joblib (atomically; scikit-learn's version is recorded
     in the training JSON: a model loads only under the same version)."""
+    import joblib  # here, not at the top: only trained specimens' jobs write or read a model (~0.1 s)
+
     with atomic_path(Path(path)) as tmp:
         joblib.dump(model, tmp)
 
@@ -613,6 +614,8 @@ def read_model(path: Path, version: str | None = None):
     if version is not None and version != _sklearn_version():
         raise InputError(f"{path}: made by scikit-learn {version} but {_sklearn_version()} is installed; "
                          "rerun segment_train (delete the file)")
+    import joblib  # as in write_model
+
     return joblib.load(Path(path))
 
 
