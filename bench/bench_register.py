@@ -179,6 +179,8 @@ def owners(module) -> list:
     (a function is looked up in the module that calls it)."""
     if not hasattr(module, "__path__"):
         return [module]
+    for name in getattr(module, "__all__", []):  # the package loads its modules on first use (lazy_api)
+        getattr(module, name)
     return [m for n, m in sorted(sys.modules.items()) if n.startswith(module.__name__ + ".")]
 
 

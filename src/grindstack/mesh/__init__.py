@@ -40,13 +40,26 @@ levels, average-down), :mod:`~grindstack.mesh.surface` (chunked marching cubes),
 :mod:`~grindstack.mesh.islands` (clean-up), :mod:`~grindstack.mesh.checks` (quality checks),
 :mod:`~grindstack.mesh.smoothing`, :mod:`~grindstack.mesh.decimation` (and the surface
 deviation) and :mod:`~grindstack.mesh.pipeline` (:func:`mesh_volume`, :func:`mesh_specimen`).
-This ``__init__`` holds the API the workflow and the other stages use (``__all__``).
+This ``__init__`` holds the API the workflow and the other stages use (``__all__``), each name
+loaded from its module on first use (:func:`grindstack.lazy_api`).
 """
 
-from grindstack.mesh.decimation import decimate_mesh, point_surface_distances
-from grindstack.mesh.measures import compact_mesh, connected_components, face_area_volume, mesh_stats
-from grindstack.mesh.pipeline import mesh_specimen, mesh_volume
-from grindstack.mesh.surface import isosurface, level_for
+from typing import TYPE_CHECKING
+
+from grindstack import lazy_api
+
+if TYPE_CHECKING:  # the API's names for readers and checkers; each is loaded on first use (below)
+    from grindstack.mesh.decimation import decimate_mesh, point_surface_distances
+    from grindstack.mesh.measures import compact_mesh, connected_components, face_area_volume, mesh_stats
+    from grindstack.mesh.pipeline import mesh_specimen, mesh_volume
+    from grindstack.mesh.surface import isosurface, level_for
 
 __all__ = ["compact_mesh", "connected_components", "decimate_mesh", "face_area_volume", "isosurface", "level_for",
            "mesh_specimen", "mesh_stats", "mesh_volume", "point_surface_distances"]
+
+#: a caller imports only the modules of the names it takes (the viewer's decimation, the
+#: simulator's isosurface: not the pipeline's OME-Zarr reader, clean-up and checks)
+__getattr__, __dir__ = lazy_api(__name__, {
+    "decimate_mesh": "decimation", "point_surface_distances": "decimation", "compact_mesh": "measures",
+    "connected_components": "measures", "face_area_volume": "measures", "mesh_stats": "measures",
+    "mesh_specimen": "pipeline", "mesh_volume": "pipeline", "isosurface": "surface", "level_for": "surface"})

@@ -32,14 +32,25 @@ mask), ``fiducial`` and ``intensity`` (the two methods), ``warp`` (the warp kern
 documents), ``reports`` (table and plots), and the phases: ``pass1`` (1: the datum, 2: pass 1
 by slab), ``plan`` (3), ``pass2`` (4: pass 2 by slab, 5: checks and records) and ``specimen``
 (all five in one process: the workflow's one job for a stack that fits one slab). The API
-below is what the workflow's rule scripts use.
+below is what the workflow's rule scripts use, each name loaded from its module on first use
+(:func:`grindstack.lazy_api`).
 """
 
-from grindstack.register.pass1 import register_datum, register_fit
-from grindstack.register.pass2 import register_finish, register_warp
-from grindstack.register.plan import register_plan
-from grindstack.register.specimen import register_specimen
-from grindstack.register.stack import save_fit, save_warp
+from typing import TYPE_CHECKING
+
+from grindstack import lazy_api
+
+if TYPE_CHECKING:  # the API's names for readers and checkers; each is loaded on first use (below)
+    from grindstack.register.pass1 import register_datum, register_fit
+    from grindstack.register.pass2 import register_finish, register_warp
+    from grindstack.register.plan import register_plan
+    from grindstack.register.specimen import register_specimen
+    from grindstack.register.stack import save_fit, save_warp
 
 __all__ = ["register_datum", "register_fit", "register_plan", "register_warp", "register_finish", "save_fit",
            "save_warp", "register_specimen"]
+
+#: a job imports only the module of the phase it runs (the fit's job not the plan's and the warp's)
+__getattr__, __dir__ = lazy_api(__name__, {
+    "register_datum": "pass1", "register_fit": "pass1", "register_finish": "pass2", "register_warp": "pass2",
+    "register_plan": "plan", "register_specimen": "specimen", "save_fit": "stack", "save_warp": "stack"})
