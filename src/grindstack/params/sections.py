@@ -563,18 +563,22 @@ class DissectionParams(StageParams):
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class XrayParams(StageParams):
-    """The virtual X-ray's settings, made from the ``render`` section by
-    :meth:`grindstack.project.Project.xray_params` (no defaults of its own: every value is
-    the section's).
+    """The virtual X-ray's settings. The workflow makes them from the ``render`` section
+    (:meth:`grindstack.project.Project.xray_params`: every value is the section's); a caller
+    outside the workflow starts from :func:`grindstack.xray.xray_settings`, the defaults: the
+    ``render`` section's (the schema's), but ``gamma`` and ``resolution`` None. The dataclass
+    itself declares no values (none are filled in from the schema: every field must be given).
 
     Parameters
     ----------
     frames, fps, axis, elevation_deg, direction
         The turntable's (``render.*``): the X-ray turns with it.
     mode, gamma, colormap
-        ``render.xray_mode``, ``render.xray_gamma``, ``render.xray_colormap``.
-    resolution : list of int
-        The turntable's frame size, px (``render.resolution``, else the preset's, made even).
+        ``render.xray_mode``, ``render.xray_gamma``, ``render.xray_colormap``; ``gamma`` None:
+        the mode's own (``xray_settings``).
+    resolution : list of int or None
+        The turntable's frame size, px (``render.resolution``, else the preset's, made even);
+        None: the video's own frame size (``xray_settings``).
     """
 
     section: ClassVar[str] = "render (xray)"
