@@ -97,8 +97,9 @@ def pystackreg_run(raw: Path) -> dict:
     from bench_register import run_pystackreg
 
     from grindstack.io import discover_slices, read_slice
+    from grindstack.params import DiscoveryParams
 
-    slices = discover_slices(raw)
+    slices = discover_slices(raw, order=DiscoveryParams.order, allow_gaps=DiscoveryParams.allow_gaps)
     h, w = read_slice(slices[0]).shape[:2]
     centre = (w / 2, h / 2)  # the fit's rotation centre only (the rate is what is compared)
     c0, t0 = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter()
@@ -116,9 +117,14 @@ def main(argv=None) -> None:
     ap.add_argument("--slices", type=int, default=60)
     ap.add_argument("--size", default="640x512", help="photo WIDTHxHEIGHT")
     ap.add_argument("--pystackreg", action="store_true")
+    ap.add_argument("--pystackreg-only", action="store_true", help="only the pystackreg run")
     a = ap.parse_args(argv)
     w, h = (int(v) for v in a.size.split("x"))
     raw = photos(a.work, a.slices, w, h).resolve()
+    if a.pystackreg_only:
+        p = pystackreg_run(raw)
+        print(f"pystackreg read + fit of {p['n']} slices: CPU {p['cpu']:.2f} s, wall {p['wall']:.1f} s")
+        return
     runs = {"old": [], "new": []}
     for rnd in range(a.rounds):
         for which in (("old", "new") if rnd % 2 == 0 else ("new", "old")):

@@ -849,7 +849,7 @@ import json, sys
 from pathlib import Path
 import pymeshlab, skimage.measure  # the libraries, loaded before the baseline
 from grindstack import mesh as M
-from grindstack.mesh import slabs, surface
+from grindstack.mesh import mesh_specimen, slabs, surface  # the pipeline's modules (loaded on first use) too
 from grindstack.params import MeshParams
 def vm(key):
     line = next(l for l in Path("/proc/self/status").read_text().splitlines() if l.startswith(key + ":"))
