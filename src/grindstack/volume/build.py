@@ -1,7 +1,8 @@
 """The volume built slab by slab: :func:`build_volume_slab` makes the slices of one slab of stack
 positions into a slab store (with its :func:`slab_summary`), and :func:`build_volume` is it and
-:func:`~grindstack.volume.gather.gather_volume` on one slab of the whole stack. The registration's resampling
-maps (:func:`resampling_maps`) and the segmentation's probability planes reach the slices here.
+:func:`~grindstack.volume.gather.gather_volume` on one slab of the whole stack. The
+registration's resampling maps (:func:`resampling_maps`) and the segmentation's probability
+planes reach the slices here.
 """
 
 from __future__ import annotations
@@ -275,8 +276,8 @@ def build_volume_slab(slice_paths: list[Path], positions, out_store: Path, param
     The planes of the stack positions ``[a, b)`` go through :func:`build_volume`'s steps (grey,
     invert, masks, flattening, dissection, xy average-down, dropped positions filled from their
     kept neighbours, read beyond the slab's edge where needed, z average-down) and are written
-    with :func:`slab_summary` and the slab's grey range as attrs. :func:`~grindstack.volume.gather.gather_volume` joins
-    the slabs.
+    with :func:`slab_summary` and the slab's grey range as attrs.
+    :func:`~grindstack.volume.gather.gather_volume` joins the slabs.
 
     Parameters
     ----------
