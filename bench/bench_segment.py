@@ -129,8 +129,13 @@ def old_module(rev: str) -> types.ModuleType:
     path = Path(rev)
     if not path.is_file():
         root = Path(__file__).resolve().parents[1]
-        text = subprocess.run(["git", "show", f"{rev}:src/grindstack/segment.py"], cwd=root, check=True,
-                              capture_output=True, text=True).stdout
+        shown = subprocess.run(["git", "show", f"{rev}:src/grindstack/segment.py"], cwd=root,
+                               capture_output=True, text=True)
+        if shown.returncode:
+            raise SystemExit(f"--old {rev}: that revision has no src/grindstack/segment.py (from 2026-12-24 the "
+                             "segmentation is the package grindstack/segment/): check the revision out in a "
+                             "worktree of its own (git worktree add) and run its bench_segment.py there")
+        text = shown.stdout
         path = Path(tempfile.mkdtemp()) / f"segment_{rev}.py"
         path.write_text(text)
     spec = importlib.util.spec_from_file_location(f"segment_{path.stem}", path)

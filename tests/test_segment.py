@@ -7,14 +7,13 @@ from grindstack.io import InputError
 from grindstack.qc import paint_next
 from grindstack.segment import (
     ProbabilityPlanes,
-    accuracy_checks,
-    check_classes,
     leave_one_slice_out,
     slice_features,
     stroke_labels,
     train_classifier,
     training_samples,
 )
+from grindstack.segment.model import accuracy_checks, check_classes
 
 N, H, W = 6, 72, 96
 

@@ -18,7 +18,8 @@ from grindstack.palette import hex_to_linear
 from grindstack.params import SegmentParams, VolumeParams
 from grindstack.project import Project
 from grindstack.retouch import KeyMasks, check_object_colours, load_strokes, write_templates
-from grindstack.segment import check_classes, train_from_strokes
+from grindstack.segment import train_from_strokes
+from grindstack.segment.model import check_classes
 from grindstack.viewer import write_specimen_objects
 from grindstack.volume import build_volume_slab
 

@@ -516,7 +516,7 @@ def template_image(
     if marks is not None:
         draw_mask_outlines(out, *marks)
     for pixels, colour in (objects or {}).values():
-        out[find_boundaries(pixels, mode="inner")] = [(c + 255) / 2.0 for c in colour]
+        out[_inner_boundary(pixels)] = [(c + 255) / 2.0 for c in colour]
     return np.clip(np.rint(out), 0, 255).astype(np.uint8)
 
 
