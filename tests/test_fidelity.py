@@ -101,15 +101,14 @@ def test_stage_meshes_end_as_mesh_volume():
 SPINES = dict(seed=7, n_slices=20, height=256, width=320, pixel_size_um=12.0, slice_spacing_um=30.0)
 
 
-@pytest.fixture(scope="module")
-def spines_stages(tmp_path_factory):
-    """The "spines" phantom (split none) through the workflow's own stage functions with the
-    shipped config: registration, volume, the automatic threshold (as the threshold rule
-    picks it, without its plots), then every mesh stage (fidelity.specimen_stages), each
-    measured against the simulator's true surface (three planes per slice)."""
+def _scenario_stages(root: Path, scenario: str, keep=None) -> dict:
+    """A simulated run (split none, ``SPINES``' size) through the workflow's own stage
+    functions with the shipped config: registration, volume, the automatic threshold (as the
+    threshold rule picks it, without its plots), then every mesh stage
+    (fidelity.specimen_stages; only those in ``keep`` where given), each measured against the
+    simulator's true surface (three planes per slice)."""
     cfg = yaml.safe_load((REPO / "config" / "config.yaml").read_text())
-    root = tmp_path_factory.mktemp("spines")
-    simulate_run(root, split="none", image_format="png", scenario="spines", **SPINES)
+    simulate_run(root, split="none", image_format="png", scenario=scenario, **SPINES)
     rd, vd = root / "reg", root / "vol"
     register_specimen(discover_slices(root / "whole" / "photos", order="ascending", allow_gaps=False), rd / "slices",
                       params=RegisterParams.from_dict(cfg["register"]), transforms_tsv=rd / "transforms.tsv",
@@ -123,11 +122,45 @@ def spines_stages(tmp_path_factory):
     write_json(vd / "threshold.json", {"threshold": t})
     stages = F.specimen_stages(vd / "whole.ome.zarr", vd / "threshold.json", vd / "whole.json",
                                MeshParams.from_dict(cfg["mesh"]))
+    stages = {k: v for k, v in stages.items() if keep is None or k in keep}
     c = json.loads((rd / "crop.json").read_text())
     tv, tf = truth_surface_mm(root / "whole", (c["x0"], c["y0"], c["x1"], c["y1"]), z_oversample=3)
     figs = F.measure_stages(stages, tv, tf, SPINES["pixel_size_um"] / 1000.0)
-    print(F.stage_table(figs, "spines, 20 slices of 320x256"))
+    print(F.stage_table(figs, f"{scenario}, 20 slices of 320x256"))
     return figs
+
+
+@pytest.fixture(scope="module")
+def spines_stages(tmp_path_factory):
+    """The "spines" phantom (no reduction halo; thin spines, a helical tube, stray grains)."""
+    return _scenario_stages(tmp_path_factory.mktemp("spines"), "spines")
+
+
+@pytest.fixture(scope="module")
+def demo_stages(tmp_path_factory):
+    """The "demo" scenario (the reduction halo, matrix speckle blobs; no thin spines): only
+    the stages the two #28 lines compare (marching cubes with its thousands of speckle pieces
+    is the slow one to measure)."""
+    return _scenario_stages(tmp_path_factory.mktemp("demo"), "demo", keep=("largest_piece", "islands", "decimated"))
+
+
+def _assert_processing_keeps_marching_cubes(figs: dict) -> None:
+    """Issue #28, done-when 2: smoothing + decimation add <= 0.1 px mean to marching cubes of
+    the same kept pieces (the ``islands`` stage; raw marching cubes still holds the speckle the
+    island rules remove, so a difference against it would measure those rules), mesh -> truth
+    and truth -> mesh, and to the body alone (against the largest marching-cubes piece)."""
+    isl, dec, lp = figs["islands"], figs["decimated"], figs["largest_piece"]
+    for side in ("mesh_to_truth", "truth_to_mesh"):
+        assert dec[side]["mean_px"] - isl[side]["mean_px"] <= 0.1, (side, dec[side], isl[side])
+    assert dec["components"][0]["mean_px"] - lp["mesh_to_truth"]["mean_px"] <= 0.1, (dec["components"][0], lp)
+
+
+def _assert_no_far_kept_piece(figs: dict) -> None:
+    """Issue #28, done-when 3, in its strict form (no piece is kept by the elongation rule on
+    these stacks, so none may be far): no kept piece's median lies farther than 3 px from the
+    true surface, after island removal and in the decimated mesh."""
+    assert figs["decimated"]["far_pieces"] == 0, [c for c in figs["decimated"]["components"] if c["far"]]
+    assert all(c["median_px"] <= 3 for c in figs["islands"]["components"]), figs["islands"]["components"]
 
 
 # Today's figures (2026-12-24, this stack): see bench/results.md "Mesh fidelity" for the
@@ -143,7 +176,7 @@ def test_spines_stage_figures_hold(spines_stages):
     truth (the two stray grains kept by size go: grindstack.pieces.screen_compact); smoothing
     and decimation add <= 0.1 px mean to the marching-cubes mesh they start from (both ways,
     and on the body alone)."""
-    mc, lp, isl, dec = (spines_stages[k] for k in ("marching_cubes", "largest_piece", "islands", "decimated"))
+    mc, lp, dec = (spines_stages[k] for k in ("marching_cubes", "largest_piece", "decimated"))
     # marching cubes keeps the speckle (hundreds of far pieces), its largest piece lies on the truth
     assert mc["far_pieces"] > 50 and lp["mesh_to_truth"]["mean_px"] <= 0.5
     assert mc["truth_to_mesh"]["mean_px"] <= 0.9 and mc["truth_to_mesh"]["far_share"] <= 0.065  # 0.76 px, 5.2 %
@@ -153,9 +186,8 @@ def test_spines_stage_figures_hold(spines_stages):
     assert dec["mesh_to_truth"]["mean_px"] <= 0.6 and dec["far_pieces"] == 0, dec  # targets met
     assert dec["components"][0]["mean_px"] <= 0.45  # the body (0.36)
     assert dec["mesh_to_truth"]["p95_px"] <= 2.0  # target met
-    for side in ("mesh_to_truth", "truth_to_mesh"):
-        assert dec[side]["mean_px"] - isl[side]["mean_px"] <= 0.1, (side, dec[side], isl[side])
-    assert dec["components"][0]["mean_px"] - lp["mesh_to_truth"]["mean_px"] <= 0.1
+    # measured +0.05 px truth -> mesh; fails with 100 Taubin passes (+0.11), HC (+0.74) or 3 % unbounded decimation (+0.20)
+    _assert_processing_keeps_marching_cubes(spines_stages)
 
 
 def test_spines_target_mesh_to_truth_mean(spines_stages):
@@ -177,6 +209,19 @@ def test_spines_target_surface_lost(spines_stages):
 
 
 def test_spines_target_no_far_piece(spines_stages):
-    """Was two stray grains 25 and 45 px from the truth (2026-12-23), kept by size."""
-    assert spines_stages["decimated"]["far_pieces"] == 0
-    assert all(c["median_px"] <= 3 for c in spines_stages["islands"]["components"])
+    """Was two stray grains 25 and 45 px from the truth (2026-12-23), kept by size (with
+    mesh.screen_grains: false they are back: 2 far pieces, the farthest 45 px)."""
+    _assert_no_far_kept_piece(spines_stages)
+
+
+# The demo scenario at the same size (2026-12-24): the two #28 lines on a stack with the
+# reduction halo and matrix speckle blobs instead of thin spines.
+
+def test_demo_processing_keeps_marching_cubes(demo_stages):
+    """Measured: mesh -> truth -0.01 px, truth -> mesh +0.04 px, the body -0.01 px."""
+    _assert_processing_keeps_marching_cubes(demo_stages)
+
+
+def test_demo_no_far_kept_piece(demo_stages):
+    """With mesh.screen_grains: false two pieces kept by size lie 41 px from the truth."""
+    _assert_no_far_kept_piece(demo_stages)
