@@ -1,5 +1,6 @@
 """Known-answer tests of the mesh-fidelity measure (grindstack.fidelity) and the
-truth-based figures of the mesh stages on the "spines" phantom (issue #28)."""
+truth-based figures of the mesh stages on the "spines" phantom and the "demo" scenario
+(issue #28)."""
 
 from __future__ import annotations
 
