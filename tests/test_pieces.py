@@ -121,3 +121,21 @@ def test_island_warning_names_the_screen_for_screened_pieces_and_the_floor_for_s
     level, message, fix = _removed_check(rep)
     assert rep["by_screen"]["removed"] == 0 and level == "warning"
     assert "below the size floor 400 mm³" in message and "min_island_voxels" in fix and "screen_grains" not in fix
+
+
+def test_every_piece_kept_by_the_rule_is_listed_the_removed_only_the_largest():
+    """#28 item 1: a user checks each piece a rule kept, so ``kept_by_rule`` lists all of them
+    (with its box), however many; the removed ones stop at ``REPORT_PIECES``."""
+    from types import SimpleNamespace
+
+    from grindstack.mesh.islands import REPORT_PIECES, judged_records
+
+    n = 3 * REPORT_PIECES
+    comps = SimpleNamespace(n=n, volume_mm3=np.arange(n, dtype=float) + 1, faces=np.full(n, 40),
+                            lo_mm=np.zeros((n, 3)), hi_mm=np.ones((n, 3)), elongation=np.full(n, 6.0))
+    records = {c: {"kept": c % 2 == 0, "rule": "evidence", "why": "tube"} for c in range(n)}
+    kept = judged_records(comps, records, True)
+    removed = judged_records(comps, records, False)
+    assert len(kept) == n // 2 > REPORT_PIECES and all("bbox_mm" in r for r in kept)
+    assert len(removed) == REPORT_PIECES
+    assert [r["volume_mm3"] for r in kept] == sorted((r["volume_mm3"] for r in kept), reverse=True)

@@ -20,7 +20,7 @@ from grindstack.pieces import VolumeView, piece_evidence, screen_compact, verdic
 ELONGATED_ASPECT = 6.0  # a piece this many times longer than thick is a tube/spine: kept by default...
 ELONGATED_AXES = 3.0  # ... when rod-shaped (longest principal axis this many times the next)...
 ELONGATED_MIN_VOXELS = 10.0  # ... and at least this many voxels long
-REPORT_PIECES = 10  # the stats list this many of the largest removed pieces
+REPORT_PIECES = 10  # the stats list this many of the largest removed pieces (every kept-by-rule piece)
 REMOVED_WARN_SHARE = 0.05  # removing more than this share of the kept volume is a warning...
 REMOVED_PIECE_WARN = 0.01  # ... and so is removing one piece of this share of the largest kept piece
 SCREEN_CLEAR_SIGMA = 1.5  # a piece the grain screen removed with its core at most this far above the threshold
@@ -209,12 +209,13 @@ def _piece_record(comps: Components, c: int) -> dict:
 
 def judged_records(comps: Components, records: dict, kept: bool) -> list[dict]:
     """The pieces the rule judged (``records``: :func:`judge_pieces`' evidence by piece) and
-    kept (or removed), largest first: :func:`_piece_record` with the evidence and the
-    verdict (``why``); the thumbnail stays an array (``thumbnail``) until it is written."""
+    kept (every one: a user checks each piece a rule kept) or removed (the ``REPORT_PIECES``
+    largest), largest first: :func:`_piece_record` with the evidence and the verdict
+    (``why``); the thumbnail stays an array (``thumbnail``) until it is written."""
     chosen = [c for c, ev in records.items() if bool(ev["kept"]) == kept]
     chosen.sort(key=lambda c: (-comps.volume_mm3[c], c))
     return [{**_piece_record(comps, c), **{k: v for k, v in records[c].items() if k != "kept"}}
-            for c in chosen[:REPORT_PIECES]]
+            for c in (chosen if kept else chosen[:REPORT_PIECES])]
 
 
 def _removed_group(comps: Components, chosen: np.ndarray) -> dict:
@@ -277,7 +278,7 @@ def island_report(comps: Components, keep: np.ndarray, spared: np.ndarray, floor
     gone = np.flatnonzero(~keep)
     order = gone[np.argsort(-comps.volume_mm3[gone], kind="stable")]
     by_rule = judged_records(comps, records, True) if records else [
-        _piece_record(comps, int(c)) for c in np.flatnonzero(spared)[:REPORT_PIECES]]
+        _piece_record(comps, int(c)) for c in np.flatnonzero(spared)]
     return {
         "components": int(comps.n), "kept": int(keep.sum()), "removed": int(len(gone)),
         "kept_elongated": int(spared.sum()), "kept_mm3": float(comps.volume_mm3[keep].sum()),
