@@ -12,7 +12,7 @@ bleaching has faded out: normalised radius 1.25-1.4 of the truth's halo) and dab
 of the matrix, from 5 px outside the outline on (before 2026-12-24 "seed 13": from 15 px; the
 band between was never painted, and the halo's edge in it became fossil).
 
-    PYTHONPATH=src python bench/bench_segment.py [--width 240 --height 200 --slices 40 --seed 7 --kind rf]
+    PYTHONPATH=src python bench/bench_segment.py [--width 240 --height 200 --slices 40 --seed 7 --kind rf --trees 18]
         [--old REV]
 
 ``--old REV`` also scores the segmentation code of git revision REV (its ``segment.py``) on
@@ -275,7 +275,7 @@ def speed(a) -> int:
     for _ in range(a.rounds):
         for name, seg in (("old", old), ("new", new_segment)):
             results[name].append(timed(seg, photos, labels, threads=a.threads,
-                                       trees=a.old_trees if name == "old" else None))
+                                       trees=a.old_trees if name == "old" else a.trees))
             score(f"{name} ({a.old if name == 'old' else 'this tree'})", results[name][-1], labels, inside, run, size)
     best = {k: min(v, key=lambda r: r["train_cpu"] + r["predict_cpu"]) for k, v in results.items()}
     n = len(photos)
@@ -322,6 +322,7 @@ def main(argv=None) -> int:
     ap.add_argument("--labels", type=Path, help=argparse.SUPPRESS)
     ap.add_argument("--scale", type=float, default=3.0, help="--speed: the job memory at this times the photos' size")
     ap.add_argument("--old-trees", type=int, default=60, help="--speed: the old revision's forest (its default then)")
+    ap.add_argument("--trees", type=int, default=None, help="this tree's forest (default: the schema's segment.trees)")
     a = ap.parse_args(argv)
     if a.job:
         return run_job(a)
@@ -339,7 +340,7 @@ def main(argv=None) -> int:
     labels = stroked(run)
     size = f"{a.width}x{a.height}"
     for name, seg in ([("old " + a.old, old_module(a.old))] if a.old else []) + [("trained", new_segment)]:
-        r = timed(seg, photos, labels, kind=a.kind, threads=a.threads)
+        r = timed(seg, photos, labels, kind=a.kind, threads=a.threads, trees=a.trees if seg is new_segment else None)
         score(f"{name} ({a.kind or 'default forest'})", r, labels, inside, run, size)
         prob = np.stack([np.where(inside[k], np.where(labels[k] == 1, 255.0, np.where(labels[k] == 0, 0.0, p))
                                   if k in labels else p, 0.0) for k, p in enumerate(r["probs"])]).astype(np.float32)
