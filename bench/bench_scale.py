@@ -47,6 +47,7 @@ import numpy as np
 import yaml
 
 REPO = Path(__file__).resolve().parents[1]
+CODE = [REPO]  # the checkout whose Snakefile, workflow/, profiles/, src/ and config run (--code)
 BUDGET_MIB = 4000 / 1.048576  # 4 GB (decimal) in MiB, the unit of Snakemake's max_rss
 PHOTO_SUFFIXES = {".bmp", ".png", ".tif", ".tiff", ".jpg", ".jpeg"}
 LINKED = ("Snakefile", "workflow", "profiles", "src")
@@ -82,6 +83,20 @@ def window(photos: list[Path], n: int, where: str) -> list[Path]:
     return photos[a:a + n]
 
 
+def evict(paths) -> int:
+    """Drop the files' pages from the page cache (``posix_fadvise(DONTNEED)``, no root needed),
+    so that a run reads them from the disk as a first run on a fresh machine would; their bytes."""
+    total = 0
+    for p in paths:
+        fd = os.open(p, os.O_RDONLY)
+        try:
+            os.posix_fadvise(fd, 0, 0, os.POSIX_FADV_DONTNEED)
+            total += os.fstat(fd).st_size
+        finally:
+            os.close(fd)
+    return total
+
+
 def link_photos(photos: list[Path], dst: Path) -> Path:
     """A fresh folder ``dst`` of symlinks to ``photos`` (their own names)."""
     shutil.rmtree(dst, ignore_errors=True)
@@ -98,12 +113,13 @@ def write_workflow_dir(wd: Path, specimen: str, raw_dir: Path, px_um: float, dz_
     """A fresh workflow folder: the repo's code linked, a config of its own; returns the config."""
     shutil.rmtree(wd, ignore_errors=True)
     (wd / "config").mkdir(parents=True)
+    code = CODE[0]
     for name in LINKED:
-        (wd / name).symlink_to(REPO / name)
-    for p in (REPO / "config").iterdir():  # anything else the config folder holds (README, ...)
+        (wd / name).symlink_to(code / name)
+    for p in (code / "config").iterdir():  # anything else the config folder holds (README, ...)
         if p.name not in ("config.yaml", "specimens.tsv"):
             (wd / "config" / p.name).symlink_to(p)
-    cfg = yaml.safe_load((REPO / "config" / "config.yaml").read_text())
+    cfg = yaml.safe_load((code / "config" / "config.yaml").read_text())
     cfg["assemblies"] = {}
     cfg["dissections"] = {}
     cfg["volume"]["xy_factor"] = 3  # 13 µm px -> 39 x 39 x 40 µm voxels: near-isotropic
@@ -118,7 +134,7 @@ def snakemake(wd: Path, *args: str, log_name: str) -> dict:
     """``snakemake <args>`` in ``wd`` (output to ``wd/<log_name>``): wall seconds, the largest
     peak RSS (MiB) of any process it started, and the return code."""
     env = dict(os.environ, MPLBACKEND="Agg", PYTHONPATH=os.pathsep.join(
-        [str(REPO / "src"), *filter(None, [os.environ.get("PYTHONPATH")])]))
+        [str(CODE[0] / "src"), *filter(None, [os.environ.get("PYTHONPATH")])]))
     cmd = [sys.executable, "-c", WRAP, sys.executable, "-m", "snakemake", *args]
     t0 = time.perf_counter()
     with open(wd / log_name, "w") as fh:
@@ -233,13 +249,26 @@ def run_size(n: int, photos: list[Path], a: argparse.Namespace, px: float, dz: f
     targets = [f"results/{specimen}/mesh/whole.ply"]
     jobs, dry_s = planned_jobs(wd, targets, "dryrun.log")
     print(f"== {specimen}: {sum(jobs.values())} jobs {jobs} (dry run {dry_s:.1f} s)", file=sys.stderr, flush=True)
+    if a.cold:
+        gone = evict(p.resolve() for p in raw.iterdir())
+        print(f"== {specimen}: {gone / 1e9:.1f} GB of photos dropped from the page cache", file=sys.stderr, flush=True)
     res = checked(snakemake(wd, "--cores", str(a.cores), *targets, log_name="snakemake.log"), f"snakemake {specimen}")
     rows = benchmark_rows(wd)
     print(f"== {specimen}: {res['seconds']:.0f} s", file=sys.stderr, flush=True)
     return {"slices": n, "specimen": specimen, "workdir": str(wd), "raw_dir": str(raw), "first": raw_first(raw),
             "jobs_planned": jobs, "dryrun_s": dry_s, "wall_s": res["seconds"],
             "max_process_mib": res["max_process_mib"], "rows": rows, "rules": by_rule(rows),
-            "slab_slices": (cfg.get("scale") or {}).get("slab_slices")}
+            "slab_slices": (cfg.get("scale") or {}).get("slab_slices"), "code": str(CODE[0]), "commit": commit_of(CODE[0])}
+
+
+def commit_of(code: Path) -> str:
+    """The checkout's commit (``git rev-parse HEAD``; "?" outside git), with ``+`` if it has changes."""
+    r = subprocess.run(["git", "-C", str(code), "rev-parse", "--short", "HEAD"], capture_output=True, text=True)
+    if r.returncode:
+        return "?"
+    dirty = subprocess.run(["git", "-C", str(code), "status", "--porcelain", "--untracked-files=no"],
+                           capture_output=True, text=True).stdout.strip()
+    return r.stdout.strip() + ("+" if dirty else "")
 
 
 def size_result(n: int, photos: list[Path], a: argparse.Namespace, px: float, dz: float) -> dict:
@@ -378,7 +407,8 @@ def rerun_table(run: dict, rr: dict) -> list[str]:
 
 def report(runs: list[dict], rr: dict | None, a: argparse.Namespace, px: float, dz: float, shape: str) -> str:
     f = 3
-    text = [f"Machine: {machine()}. `snakemake --cores {a.cores}`, {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}.",
+    text = [f"Machine: {machine()}. `snakemake --cores {a.cores}`, {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, "
+            f"code {commit_of(CODE[0])} ({CODE[0]}){', photos dropped from the page cache first' if a.cold else ''}.",
             f"Data: `{a.data}`, {shape} 24-bit colour photos at {px:g} µm/px, {dz:g} µm slice spacing; "
             f"`volume.xy_factor: {f}` (voxels {px * f:g} x {px * f:g} x {dz:g} µm), other settings the repo's "
             f"defaults; sizes: the {a.window} N photos of the stack (symlinks). max_rss: Snakemake's "
@@ -389,6 +419,43 @@ def report(runs: list[dict], rr: dict | None, a: argparse.Namespace, px: float, 
             *scaling_table(runs), ""]
     if rr:
         text += [*rerun_table(runs[-1], rr), ""]
+    return "\n".join(text)
+
+
+def _ratio(new: float, old: float) -> str:
+    return "NA" if not old or old != old or new != new else f"{new / old:.2f}"
+
+
+def side_by_side(old: dict, new: dict, names: tuple[str, str] = ("old", "new")) -> str:
+    """Two ``scale_results.json`` (:func:`main`'s) as one table per size: the wall time, and per
+    rule the job seconds, CPU seconds, MB read from the disk and largest job, old | new | ratio."""
+    a, b = names
+    text = []
+    for ro in old["runs"]:
+        rn = next((r for r in new["runs"] if r["slices"] == ro["slices"]), None)
+        if rn is None:
+            continue
+        text += [f"{ro['slices']} slices: {a} = `{ro.get('commit', '?')}` ({ro.get('code', '?')}), "
+                 f"{b} = `{rn.get('commit', '?')}` ({rn.get('code', '?')}).", "",
+                 f"| rule | jobs {a} / {b} | s {a} | s {b} | ratio | CPU s {a} | CPU s {b} | ratio | disk MB {a} "
+                 f"| disk MB {b} | max_rss MiB {a} | max_rss MiB {b} |",
+                 "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+        nan = {"jobs": 0, "s_sum": float("nan"), "cpu_sum": float("nan"), "io_in_sum": float("nan"),
+               "rss_max": float("nan")}
+        for rule in sorted(set(ro["rules"]) | set(rn["rules"])):
+            do, dn = ro["rules"].get(rule, nan), rn["rules"].get(rule, nan)
+            text.append(f"| {rule} | {do['jobs']} / {dn['jobs']} | {_fmt(do['s_sum'], 1)} | {_fmt(dn['s_sum'], 1)} "
+                        f"| {_ratio(dn['s_sum'], do['s_sum'])} | {_fmt(do['cpu_sum'], 1)} | {_fmt(dn['cpu_sum'], 1)} "
+                        f"| {_ratio(dn['cpu_sum'], do['cpu_sum'])} | {_fmt(do['io_in_sum'])} | {_fmt(dn['io_in_sum'])} "
+                        f"| {_fmt(do['rss_max'])} | {_fmt(dn['rss_max'])} |")
+        text.append(f"| **wall** | {sum(ro['jobs_planned'].values())} / {sum(rn['jobs_planned'].values())} "
+                    f"| **{ro['wall_s']:.0f}** | **{rn['wall_s']:.0f}** | **{_ratio(rn['wall_s'], ro['wall_s'])}** "
+                    f"| | | | | | {_fmt(ro['max_process_mib'])} | {_fmt(rn['max_process_mib'])} |")
+        text.append("")
+    if old.get("rerun") and new.get("rerun"):
+        wo, wn = old["rerun"]["wall_s"], new["rerun"]["wall_s"]
+        text.append(f"Mask-edit rerun: {a} {wo:.0f} s ({old['rerun']['jobs']}), {b} {wn:.0f} s "
+                    f"({new['rerun']['jobs']}), ratio {_ratio(wn, wo)}.")
     return "\n".join(text)
 
 
@@ -404,7 +471,21 @@ def main(argv=None) -> None:
     ap.add_argument("--reuse", action="store_true",
                     help="read the sizes measured before (<work>/scale<N>.json) instead of running them again")
     ap.add_argument("--no-rerun", action="store_true", help="skip the mask edit at the largest size")
+    ap.add_argument("--code", type=Path, default=REPO,
+                    help="the checkout to run (its Snakefile, workflow/, profiles/, src/, config): e.g. an old "
+                         "commit's worktree; default this one")
+    ap.add_argument("--cold", action="store_true",
+                    help="drop each size's photos from the page cache before its run (posix_fadvise)")
+    ap.add_argument("--side-by-side", type=Path, nargs=2, metavar=("OLD_JSON", "NEW_JSON"),
+                    help="no run: two scale_results.json side by side, to <work>/side_by_side.md")
     a = ap.parse_args(argv)
+    if a.side_by_side:
+        text = side_by_side(*(json.loads(p.read_text()) for p in a.side_by_side))
+        print(text)
+        a.work.mkdir(parents=True, exist_ok=True)
+        (a.work / "side_by_side.md").write_text(text + "\n")
+        return
+    CODE[0] = a.code.resolve()
     a.work = a.work.resolve()
     a.work.mkdir(parents=True, exist_ok=True)
     photos, px, dz = source_photos(a.data.resolve())
