@@ -228,6 +228,28 @@ def test_registered_stack_fills_gaps_and_drops(tmp_path):
     assert dropped == [1, 3, 4]  # the dropped slice and the two missing numbers keep their depth
 
 
+def test_registered_stack_from_the_slab_folders_checks_only_those_made(tmp_path):
+    rows = ["slice\tname\tfile\tdx_px\tdy_px\tangle_deg\tresidual_px\tmethod\tmanual\tdropped"]
+    slabs = [tmp_path / "slabs" / f"{k:04d}" for k in range(3)]
+    for i in range(7):  # slabs of 3 photos: 0-2, 3-5, 6; photo 4 dropped
+        rows.append(f"{i}\ts_{i + 1:03d}\ts_{i + 1:03d}.bmp\t0\t0\t0\t0\tfiducial\t0\t{int(i == 4)}")
+        if i != 4 and i // 3 != 1:  # the middle slab not made yet
+            slabs[i // 3].mkdir(parents=True, exist_ok=True)
+            io.write_image(slabs[i // 3] / f"s_{i + 1:03d}.png", _rgb(4, 4))
+    (tmp_path / "t.tsv").write_text("\n".join(rows) + "\n")
+    paths, names, dropped = io.registered_stack(tmp_path / "x", tmp_path / "t.tsv", slab_dirs=slabs, slab_size=3,
+                                                present=[slabs[0], slabs[2]])
+    assert [p.relative_to(tmp_path).as_posix() for p in paths] == [
+        "slabs/0000/s_001.png", "slabs/0000/s_002.png", "slabs/0000/s_003.png", "slabs/0001/s_004.png",
+        "slabs/0001/s_006.png", "slabs/0002/s_007.png"]
+    assert names == [f"s_{i + 1:03d}" for i in range(7)] and dropped == [4]
+    # a slice missing from a folder that is made: named, with the fix
+    (slabs[2] / "s_007.png").unlink()
+    with pytest.raises(io.InputError, match=r"slabs/0002/s_007.png: registered slice missing; rerun the register"):
+        io.registered_stack(tmp_path / "x", tmp_path / "t.tsv", slab_dirs=slabs, slab_size=3,
+                            present=[slabs[0], slabs[2]])
+
+
 def test_raw_dir_file_must_be_a_tiff(tmp_path):
     io.write_image(tmp_path / "one.png", _rgb())
     with pytest.raises(io.InputError, match=r"one.png: raw_dir is a single .png file; give the folder of the photos"):

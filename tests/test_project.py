@@ -210,6 +210,31 @@ def test_a_slab_reads_the_masks_of_the_neighbours_it_fills_a_dropped_edge_slice_
     assert all(len(q.slab_mask_inputs("a", "whole", s)) == 12 for s in q.slabs("a"))
 
 
+def test_a_volume_slab_waits_only_for_the_registration_slabs_it_reads(workdir):
+    _photos(workdir / "raw", 20, 1)
+    p = _project(workdir, ["a\traw\t40\t40"], {"scale": {"slab_slices": 4}})
+    names = p.slice_names("a")
+    # the first (slab 0000) and middle kept slice (position 10: slab 0002) settle the modality
+    assert p.modality_slabs("a") == ["0000", "0002"]
+    assert {s: p.volume_slab_sources("a", s) for s in p.slabs("a")} == {
+        "0000": ["0000", "0002"], "0001": ["0000", "0001", "0002"], "0002": ["0000", "0002"],
+        "0003": ["0000", "0002", "0003"], "0004": ["0000", "0002", "0004"]}
+    # slices 0, 7 and 8 dropped: the first kept is 1, the middle kept (of 17) position 9; slab
+    # 0001 fills 7 from 6 and 9 (slab 0002), slab 0002 fills 8 from 6 (slab 0001) and 9
+    (workdir / "config" / "registration").mkdir(parents=True)
+    (workdir / "config" / "registration" / "a.tsv").write_text(
+        "slice\tdrop\n" + "".join(f"{names[i]}\t1\n" for i in (0, 7, 8)))
+    q = _project(workdir, ["a\traw\t40\t40"], {"scale": {"slab_slices": 4}})
+    assert q.modality_slabs("a") == ["0000", "0002"]
+    assert q.volume_slab_sources("a", "0001") == ["0000", "0001", "0002"]
+    assert q.volume_slab_sources("a", "0002") == ["0000", "0001", "0002"]
+    assert q.volume_slab_sources("a", "0004") == ["0000", "0002", "0004"]
+    # a corrections file registration will refuse: every slab waits for every registration slab
+    (workdir / "config" / "registration" / "a.tsv").write_text("slice\tdrop\nno_such_slice\t1\n")
+    r = _project(workdir, ["a\traw\t40\t40"], {"scale": {"slab_slices": 4}})
+    assert r.volume_slab_sources("a", "0001") == r.slabs("a") == r.modality_slabs("a")
+
+
 def test_parts_targets_and_render_settings(workdir):
     _photos(workdir / "p", 3, 1)
     _photos(workdir / "c", 3, 2)

@@ -77,6 +77,25 @@ def slab_dirs(wc):
     return P.slab_outputs(wc.specimen, layout.registered_slab)
 
 
+def volume_slab_registered(wc):
+    """The registered slices a volume slab reads: of a stack registered slab by slab, the slab
+    folders it needs (Project.volume_slab_sources), so it runs soon after they are warped, while
+    they are in the page cache; of one registered in one job, registered/slices."""
+    if P.registers_in_one_job(wc.specimen):
+        return [layout.registered_slices(wc.specimen)]
+    return [layout.registered_slab(wc.specimen, slab=s) for s in P.volume_slab_sources(wc.specimen, wc.slab)]
+
+
+def registration_slab_size(wc):
+    """Photos per registration slab (its folders hold the slices), or 0: registered in one job."""
+    return 0 if P.registers_in_one_job(wc.specimen) else P.slab_size(wc.specimen)
+
+
+def warp_priority(wc):
+    """register_warp's priority: the slabs every volume slab reads first (Project.modality_slabs)."""
+    return 1 if wc.slab in P.modality_slabs(wc.specimen) else 0
+
+
 def volume_slab_stores(wc):
     return P.slab_outputs(wc.specimen, layout.volume_slab, recon=wc.recon)
 

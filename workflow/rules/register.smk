@@ -133,6 +133,7 @@ rule register_warp:
     benchmark:
         layout.benchmark("register_warp/{specimen}/{slab}")
     threads: 2
+    priority: warp_priority  # the slabs every volume slab reads (first and middle slices) first
     resources:
         mem_mb=mem_mb("register_warp"),
         runtime=runtime_min("register_warp"),

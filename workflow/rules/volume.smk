@@ -12,9 +12,11 @@ rule volume_slab:
         specimen=PHOTO_RE,  # tomographic inputs: tomo.smk
         slab=r"\d{4}",
     input:
-        slices=rules.register.output.slices,
+        # its registration slabs' folders, not registered/slices (made after every slab): the
+        # slab runs while its slices are in the page cache; `volume` waits for the checks
+        slices=volume_slab_registered,
         transforms=rules.register_plan.output.transforms,
-        crop=rules.register.output.crop,
+        plan=rules.register_plan.output.plan,  # the crop box and the photos' size
         masks=slab_mask_inputs,
         model=lambda wc: P.segment_model(wc.specimen),  # segment.method trained: the classifier
     output:
@@ -22,6 +24,8 @@ rule volume_slab:
         provenance=layout.provenance(layout.volume_slab()),
     params:
         positions=lambda wc: P.volume_slab_bounds(wc.specimen, wc.slab),
+        slab_dirs=slab_dirs,  # every registration slab's folder, in order (none: registered in one job)
+        slab_size=registration_slab_size,
         volume=lambda wc: PARAMS[wc.specimen]["volume"],
         units=lambda wc: PARAMS[wc.specimen]["units"],
         mask_dir=lambda wc: str(P.mask_dir(wc.specimen)),
@@ -35,6 +39,7 @@ rule volume_slab:
     benchmark:
         layout.benchmark("volume_slab/{specimen}/{recon}/{slab}")
     threads: lambda wc: 2 if P.segment_model(wc.specimen) else 1  # trained: the prediction's threads
+    priority: 2  # before the next register_warp: its slices are still in the page cache
     resources:
         mem_mb=mem_mb("volume_slab"),
         runtime=runtime_min("volume_slab"),
@@ -78,6 +83,7 @@ rule volume:
         specimen=PHOTO_RE,  # tomographic inputs: tomo.smk
     input:
         slabs=volume_slab_stores,
+        crop=layout.crop(),  # the registration's checks passed (its gate): the slabs do not wait for them
     output:
         zarr=directory(layout.volume()),
         tif=layout.volume_tif(),

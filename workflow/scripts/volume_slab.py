@@ -14,7 +14,11 @@ with rule_run(snakemake, "volume_slab") as log:
     volume = VolumeParams.from_dict(p.volume)
     # the whole stack (every slab job settles the modality from the same slices, and a dropped
     # slice at the slab's edge is filled from the next slab's first kept slice)
-    paths, names, dropped = registered_stack(Path(snakemake.input.slices), Path(snakemake.input.transforms))
+    # (of a stack registered slab by slab, from the slab folders: the inputs, made already, checked)
+    made = [snakemake.input.slices] if isinstance(snakemake.input.slices, str) else list(snakemake.input.slices)
+    paths, names, dropped = registered_stack(
+        Path(made[0]), Path(snakemake.input.transforms), slab_dirs=p.slab_dirs if p.slab_size else None,
+        slab_size=p.slab_size, present=made)
     info = image_info(paths[0])
     hw = (info.height, info.width)
     # Masks are checked before any work is done: every name, and the sizes and pixels of the
@@ -40,7 +44,7 @@ with rule_run(snakemake, "volume_slab") as log:
         threads=snakemake.threads,
         model_object=p.segment_object,  # an object of segment.objects: its class probability
         log=log,
-        warps=(resampling_maps(Path(snakemake.input.transforms), Path(snakemake.input.crop))
+        warps=(resampling_maps(Path(snakemake.input.transforms), Path(snakemake.input.plan))
                if volume.equalise_resampling else None),
         interpolate=bool(p.interpolate),
     )
@@ -49,7 +53,7 @@ with rule_run(snakemake, "volume_slab") as log:
     # changed under the same name and time); the product to remake is the slab store
     write_provenance(
         Path(out.provenance),
-        inputs=[snakemake.input.transforms, snakemake.input.crop, *mine, *snakemake.input.model],
+        inputs=[snakemake.input.transforms, snakemake.input.plan, *mine, *snakemake.input.model],
         params={"positions": p.positions, "volume": p.volume, "units": p.units, "dissection": p.dissection,
                 "interpolate": bool(p.interpolate), "segment": p.segment, "segment_object": p.segment_object,
                 "code": p.code},

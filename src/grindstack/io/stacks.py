@@ -5,7 +5,7 @@ order, and where each stack position's data comes from when slices are dropped.
 from __future__ import annotations
 
 import csv
-from collections.abc import Sequence
+from collections.abc import Collection, Sequence
 from pathlib import Path
 
 from grindstack.io.discovery import slice_number
@@ -39,7 +39,8 @@ def write_transforms_tsv(path: Path, rows: list[dict]) -> None:
                 ) + "\n")
 
 
-def registered_stack(slices_dir: Path, transforms_tsv: Path) -> tuple[list[Path], list[str], list[int]]:
+def registered_stack(slices_dir: Path, transforms_tsv: Path, *, slab_dirs: Sequence[Path] | None = None,
+                     slab_size: int = 0, present: Collection[Path] = ()) -> tuple[list[Path], list[str], list[int]]:
     """The registered stack in order, from registration's ``transforms.tsv``.
 
     Returns ``(paths, names, dropped_positions)``: the PNG of every kept slice in stack
@@ -48,8 +49,15 @@ def registered_stack(slices_dir: Path, transforms_tsv: Path) -> tuple[list[Path]
     from the photos' numbering (``discovery.allow_gaps``), so the volume fills them from
     their neighbours and every slice keeps its true depth. Missing numbers are named
     ``<missing N>`` (no file or mask can have that name).
+
+    With ``slab_dirs`` (registration's slab folders, every slab of the stack in order) and
+    ``slab_size`` (photos per slab), the slice of the table's row ``i`` is taken from its slab's
+    folder ``slab_dirs[i // slab_size]`` (the files that ``registered/slices`` links) instead of
+    ``slices_dir``, and only those in the folders of ``present`` (the ones made already) are
+    checked: a volume slab reads them as soon as its own slabs are registered.
     """
     slices_dir = Path(slices_dir)
+    present = {Path(d) for d in present}
     with open(transforms_tsv, encoding="utf-8", newline="") as fh:
         rows = list(csv.DictReader(fh, delimiter="\t"))
     numbers = [slice_number(Path(r["name"])) for r in rows]
@@ -67,8 +75,9 @@ def registered_stack(slices_dir: Path, transforms_tsv: Path) -> tuple[list[Path]
         if str(row.get("dropped", "0")).strip().lower() in ("1", "true"):
             dropped.append(pos)
             continue
-        p = slices_dir / f"{row['name']}.png"
-        if not p.is_file():
+        folder = slices_dir if slab_dirs is None else Path(slab_dirs[i // slab_size])
+        p = folder / f"{row['name']}.png"
+        if (slab_dirs is None or folder in present) and not p.is_file():
             raise InputError(f"{p}: registered slice missing; rerun the register rule for this specimen")
         paths.append(p)
     return paths, names, dropped

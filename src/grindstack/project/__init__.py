@@ -253,6 +253,35 @@ class Project(ProjectChecks, ProjectResources):
             out += [f for f in files if (stem := Path(f).stem) in wanted or stem not in name_set]
         return out
 
+    def modality_slabs(self, sp: str) -> list[str]:
+        """The registration slabs of the stack's first and middle kept slices, which every volume
+        slab reads (it settles the modality from them): register_warp runs them first (its
+        ``priority``); every slab where the names or dropped slices are unknown."""
+        plan = self.mask_plan(sp)
+        if plan is None or not plan[2]:
+            return self.slabs(sp)
+        names, _, kept, _ = plan
+        return sorted(self._slabs_of(sp, {names.index(kept[0]), names.index(kept[len(kept) // 2])}))
+
+    def volume_slab_sources(self, sp: str, slab: str) -> list[str]:
+        """The registration slabs (wildcards, in order) whose registered slices a volume slab
+        reads: its own, :meth:`modality_slabs` and those of the kept neighbours that fill its
+        dropped slices; every slab where the names or dropped slices are unknown, or gaps shift
+        the positions. So a volume slab of a stack registered slab by slab runs as soon as
+        these are warped, while their slices are still in the page cache, instead of after the
+        whole stack's registration (``volume`` waits for its checks: crop.json)."""
+        plan = self.mask_plan(sp)
+        if plan is None or not plan[2]:
+            return self.slabs(sp)
+        names, _, kept, sources = plan
+        own = [i for i in self.slab_positions(sp, slab) if i < len(names)]
+        fill = {names.index(kept[k]) for i in own for k in sources[i][1:] if k is not None}
+        return sorted(set(self.modality_slabs(sp)) | self._slabs_of(sp, {*own, *fill}))
+
+    def _slabs_of(self, sp: str, positions) -> set[str]:
+        slabs, size = self.slabs(sp), self.slab_size(sp)
+        return {slabs[min(i // size, len(slabs) - 1)] for i in positions}
+
     def _mask_plan(self, sp: str) -> tuple[tuple[str, ...], frozenset[str], list[str], list] | None:
         """What every slab's :meth:`slab_mask_inputs` of ``sp`` shares (computed once per run
         through ``self.mask_plan``): the slice names, their set, the kept names and each

@@ -117,8 +117,13 @@ def resampling_maps(transforms_tsv: Path, crop_json: Path) -> list[np.ndarray] |
     """Per kept slice of ``transforms_tsv`` (in order) the inverse map of its registration warp
     into the crop of ``crop_json`` (:func:`grindstack.geometry.warp_matrix_for_output`, about
     the photo's centre), or None when no kept slice was resampled off the pixel grid (every
-    transform an integral shift: ``register.method: none``): nothing to equalise."""
+    transform an integral shift: ``register.method: none``): nothing to equalise.
+    ``crop_json`` may be the registration's ``plan.json`` instead (its ``box`` and photo
+    ``shape``: the same numbers, known before every slab is warped)."""
     crop = json.loads(Path(crop_json).read_text(encoding="utf-8"))
+    if "box" in crop and "shape" in crop:  # plan.json
+        crop = {"x0": crop["box"][0], "y0": crop["box"][1], "photo_width": crop["shape"][1],
+                "photo_height": crop["shape"][0]}
     if "photo_width" not in crop:
         raise InputError(f"{crop_json}: has no photo_width/photo_height (made by an older registration); "
                          "rerun the register rule for this specimen")
