@@ -8,7 +8,8 @@ The first ``--unique`` photos are written once as registered slices would be (un
 PNG, as grindstack.register.pass2 writes them); a stack of N slices is a folder of N hard
 links cycling over them, with a ``transforms.tsv`` (a sub-pixel shift and 0.05° on every slice, so the resampling noise is equalised as after
 a real registration)
-and a ``crop.json``. The slab of stack positions ``[50, 100)`` (``scale.slab_slices`` 50) is
+and a ``crop.json``. The slab of stack positions ``[50, 100)`` (``scale.slab_slices`` 50; fewer
+with fewer ``--unique``, so that each of its slices is a file of its own) is
 built from each stack with :func:`grindstack.volume.build_volume_slab` and the benchmark's
 ``volume.xy_factor: 3``, warm (its files just read) and cold (their pages dropped from the
 page cache with ``posix_fadvise(DONTNEED)`` first), interleaved; recorded: CPU s, wall s and
@@ -29,7 +30,7 @@ from grindstack.io import read_image, registered_stack, write_image
 from grindstack.params import VolumeParams
 from grindstack.volume import build_volume_slab, resampling_maps
 
-SLAB = (50, 100)
+SLAB = [50, 100]  # [50, 50 + min(50, --unique)): every slice of the slab its own file
 PNG_ATTRIBUTES = {"png:compressionLevel": 0, "png:filter": 8}  # grindstack.register.pass2's: uncompressed
 
 
@@ -97,7 +98,7 @@ def slab_run(stack, out: Path):
     shutil.rmtree(out, ignore_errors=True)
     params = VolumeParams(xy_factor=3)
     warps = resampling_maps(tsv, crop)  # sub-pixel warps, as a real registration's: the noise equalised
-    build_volume_slab(paths, SLAB, out, params, pixel_size_um=13.0, slice_spacing_um=40.0, dropped_positions=dropped,
+    build_volume_slab(paths, tuple(SLAB), out, params, pixel_size_um=13.0, slice_spacing_um=40.0, dropped_positions=dropped,
                       warps=warps)
 
 
@@ -109,6 +110,7 @@ def main() -> None:
     ap.add_argument("--stacks", type=int, nargs="+", default=[150, 600])
     ap.add_argument("--repeats", type=int, default=2)
     a = ap.parse_args()
+    SLAB[1] = SLAB[0] + min(50, a.unique)
     unique = make_slices(a.photos, a.work / "unique", a.unique)
     stacks = {n: make_stack(unique, a.work, n) for n in a.stacks}
     rows = []
@@ -122,7 +124,7 @@ def main() -> None:
         for mode in ("warm", "cold"):
             paths = registered_stack(*stacks[a.stacks[0]][:2])[0][SLAB[0]:SLAB[1]]
             r = measure(lambda p=paths: [read_image(q) for q in p], paths if mode == "cold" else None)
-            rows.append({"what": "read 50 PNGs", "stack": a.stacks[0], "mode": mode, "rep": rep, **r})
+            rows.append({"what": f"read {SLAB[1] - SLAB[0]} PNGs", "stack": a.stacks[0], "mode": mode, "rep": rep, **r})
             print(rows[-1], flush=True)
     print("\n| what | stack | mode | CPU s (median) | wall s (median) | MB from disk |\n|---|---:|---|---:|---:|---:|")
     keys = sorted({(r["what"], r["stack"], r["mode"]) for r in rows})

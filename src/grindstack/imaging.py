@@ -397,6 +397,22 @@ def _weight_table(target_gain: float) -> np.ndarray:
     return compensation_weight(np.arange(_WEIGHT_STEPS + 1) / _WEIGHT_STEPS, target_gain).astype(np.float32)
 
 
+def _second_difference(g: np.ndarray, axis: int) -> np.ndarray:
+    """``left + right - 2 centre`` along ``axis`` (1: x, 0: y) of a 2-D float32 array, the border
+    pixels repeated; on the rows or columns themselves, not on a transposed view (the same sums,
+    about twice as fast on 3000x2400)."""
+    lap = np.empty_like(g)
+    if axis == 1:
+        np.add(g[:, :-2], g[:, 2:], out=lap[:, 1:-1])
+        lap[:, 1:-1] -= 2 * g[:, 1:-1]
+        lap[:, 0], lap[:, -1] = g[:, 1] - g[:, 0], g[:, -2] - g[:, -1]
+    else:
+        np.add(g[:-2], g[2:], out=lap[1:-1])
+        lap[1:-1] -= 2 * g[1:-1]
+        lap[0], lap[-1] = g[1] - g[0], g[-2] - g[-1]
+    return lap
+
+
 def equalise_bilinear_noise(grey: np.ndarray, fx: np.ndarray, fy: np.ndarray,
                             target_gain: float = BILINEAR_TARGET_GAIN) -> np.ndarray:
     """A bilinearly resampled slice (sub-pixel parts ``fx``, ``fy`` per pixel,
@@ -410,11 +426,7 @@ def equalise_bilinear_noise(grey: np.ndarray, fx: np.ndarray, fy: np.ndarray,
         idx = np.multiply(f, _WEIGHT_STEPS, dtype=np.float32)
         idx += 0.5
         a = table[idx.astype(np.intp)]
-        gt = g if axis == 1 else g.T  # the neighbours along the axis, on the last axis
-        lap = np.empty_like(gt)  # left + right - 2 centre (the border pixels repeat)
-        np.add(gt[:, :-2], gt[:, 2:], out=lap[:, 1:-1])
-        lap[:, 1:-1] -= 2 * gt[:, 1:-1]
-        lap[:, 0], lap[:, -1] = gt[:, 1] - gt[:, 0], gt[:, -2] - gt[:, -1]
-        lap *= a if axis == 1 else a.T
-        g = g + (lap if axis == 1 else lap.T)  # (1 - 2a) g + a (left + right)
+        lap = _second_difference(g, axis)
+        lap *= a
+        g = g + lap  # (1 - 2a) g + a (left + right)
     return g
