@@ -492,6 +492,7 @@ def main(argv=None) -> None:
     px, dz = a.pixel_size_um or px, a.slice_spacing_um or dz
     if px is None or dz is None:
         raise SystemExit("--data has no simulation.json: give --pixel-size-um and --slice-spacing-um")
+    import grindstack.params  # noqa: F401  (sets the largest image size read_image checks against)
     from grindstack.io import read_image
 
     shape = "x".join(map(str, read_image(photos[0]).shape[1::-1]))

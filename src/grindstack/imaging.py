@@ -147,7 +147,11 @@ def _linear_up(a: np.ndarray, n: int, k: int, axis: int) -> np.ndarray:
     i0 = np.floor(pos).astype(np.intp)
     i1 = np.minimum(i0 + 1, a.shape[axis] - 1)
     w = (pos - i0).astype(np.float32).reshape([n if ax == axis else 1 for ax in range(2)])
-    return np.take(a, i0, axis=axis) * (1 - w) + np.take(a, i1, axis=axis) * w
+    lo, hi = np.take(a, i0, axis=axis), np.take(a, i1, axis=axis)
+    lo *= 1 - w  # in place: the same products and sum as lo * (1 - w) + hi * w, fewer full-size copies
+    hi *= w
+    lo += hi
+    return lo
 
 
 def background_blur(f: np.ndarray, sigma_px: float) -> np.ndarray:
@@ -168,7 +172,7 @@ def background_blur(f: np.ndarray, sigma_px: float) -> np.ndarray:
     small = padded.reshape(padded.shape[0] // k, k, padded.shape[1] // k, k).mean(axis=(1, 3), dtype=np.float32)
     s = math.sqrt(max(sigma_px ** 2 - (k ** 2 - 1) / 12.0, 0.0)) / k
     blur = gaussian_filter(small, s, mode="reflect")
-    return _linear_up(_linear_up(blur, h, k, 0), w, k, 1).astype(np.float32)
+    return _linear_up(_linear_up(blur, h, k, 0), w, k, 1).astype(np.float32, copy=False)
 
 
 def flatten_background(grey_slice: np.ndarray, sigma_px: float, *, mode: str = "subtract") -> np.ndarray:
@@ -187,14 +191,16 @@ def flatten_background(grey_slice: np.ndarray, sigma_px: float, *, mode: str = "
     blur = background_blur(f, float(sigma_px))
     level = float(blur.mean(dtype=np.float64))  # float64: numpy 2 sums float32 differently
     if mode == "subtract":
-        out = f - blur + level
+        out = np.subtract(f, blur, out=f)  # f - blur + level, in place (f is this function's copy)
+        out += level
     elif mode == "divide":
         out = f / np.maximum(blur, 1e-3) * level
     else:
         raise ValueError(f"flatten mode must be 'subtract' or 'divide', not {mode!r}")
     if a.dtype.kind in "ui":
         info = np.iinfo(a.dtype)
-        return np.clip(np.rint(out), info.min, info.max).astype(a.dtype)
+        np.rint(out, out=out)
+        return np.clip(out, info.min, info.max, out=out).astype(a.dtype)
     return out.astype(a.dtype)
 
 
