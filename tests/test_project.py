@@ -216,8 +216,9 @@ def test_a_volume_slab_waits_only_for_the_registration_slabs_it_reads(workdir):
     names = p.slice_names("a")
     # the first (slab 0000) and middle kept slice (position 10: slab 0002) settle the modality
     assert p.modality_slabs("a") == ["0000", "0002"]
+    # and in pairs (0000 with 0001, 0002 with 0003; 0004 alone): two one-thread slab jobs at once
     assert {s: p.volume_slab_sources("a", s) for s in p.slabs("a")} == {
-        "0000": ["0000", "0002"], "0001": ["0000", "0001", "0002"], "0002": ["0000", "0002"],
+        "0000": ["0000", "0001", "0002"], "0001": ["0000", "0001", "0002"], "0002": ["0000", "0002", "0003"],
         "0003": ["0000", "0002", "0003"], "0004": ["0000", "0002", "0004"]}
     # slices 0, 7 and 8 dropped: the first kept is 1, the middle kept (of 17) position 9; slab
     # 0001 fills 7 from 6 and 9 (slab 0002), slab 0002 fills 8 from 6 (slab 0001) and 9
@@ -227,7 +228,7 @@ def test_a_volume_slab_waits_only_for_the_registration_slabs_it_reads(workdir):
     q = _project(workdir, ["a\traw\t40\t40"], {"scale": {"slab_slices": 4}})
     assert q.modality_slabs("a") == ["0000", "0002"]
     assert q.volume_slab_sources("a", "0001") == ["0000", "0001", "0002"]
-    assert q.volume_slab_sources("a", "0002") == ["0000", "0001", "0002"]
+    assert q.volume_slab_sources("a", "0002") == ["0000", "0001", "0002", "0003"]
     assert q.volume_slab_sources("a", "0004") == ["0000", "0002", "0004"]
     # a corrections file registration will refuse: every slab waits for every registration slab
     (workdir / "config" / "registration" / "a.tsv").write_text("slice\tdrop\nno_such_slice\t1\n")

@@ -92,8 +92,10 @@ def registration_slab_size(wc):
 
 
 def warp_priority(wc):
-    """register_warp's priority: the slabs every volume slab reads first (Project.modality_slabs)."""
-    return 1 if wc.slab in P.modality_slabs(wc.specimen) else 0
+    """register_warp's priority: the slabs every volume slab reads (Project.modality_slabs) and
+    their partners (volume slabs go in pairs) first."""
+    first = {f"{int(s) ^ k:04d}" for s in P.modality_slabs(wc.specimen) for k in (0, 1)}
+    return 1 if wc.slab in first else 0
 
 
 def volume_slab_stores(wc):

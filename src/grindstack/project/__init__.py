@@ -255,8 +255,9 @@ class Project(ProjectChecks, ProjectResources):
 
     def modality_slabs(self, sp: str) -> list[str]:
         """The registration slabs of the stack's first and middle kept slices, which every volume
-        slab reads (it settles the modality from them): register_warp runs them first (its
-        ``priority``); every slab where the names or dropped slices are unknown."""
+        slab reads (it settles the modality from them): register_warp runs them and their
+        partners (:meth:`volume_slab_sources`) first (its ``priority``); every slab where the
+        names or dropped slices are unknown."""
         plan = self.mask_plan(sp)
         if plan is None or not plan[2]:
             return self.slabs(sp)
@@ -269,14 +270,18 @@ class Project(ProjectChecks, ProjectResources):
         dropped slices; every slab where the names or dropped slices are unknown, or gaps shift
         the positions. So a volume slab of a stack registered slab by slab runs as soon as
         these are warped, while their slices are still in the page cache, instead of after the
-        whole stack's registration (``volume`` waits for its checks: crop.json)."""
-        plan = self.mask_plan(sp)
+        whole stack's registration (``volume`` waits for its checks: crop.json). Slabs go in
+        pairs (``0000`` with ``0001``, ...): each also waits for its partner's warp, so two
+        one-thread volume slabs fill the two cores that a two-thread register_warp held (one
+        alone would leave a core idle while the next warp waits for both)."""
+        plan, slabs = self.mask_plan(sp), self.slabs(sp)
         if plan is None or not plan[2]:
-            return self.slabs(sp)
+            return slabs
         names, _, kept, sources = plan
         own = [i for i in self.slab_positions(sp, slab) if i < len(names)]
         fill = {names.index(kept[k]) for i in own for k in sources[i][1:] if k is not None}
-        return sorted(set(self.modality_slabs(sp)) | self._slabs_of(sp, {*own, *fill}))
+        partner = [s for s in slabs if int(s) == int(slab) ^ 1]
+        return sorted(set(self.modality_slabs(sp)) | self._slabs_of(sp, {*own, *fill}) | set(partner))
 
     def _slabs_of(self, sp: str, positions) -> set[str]:
         slabs, size = self.slabs(sp), self.slab_size(sp)
