@@ -92,10 +92,11 @@ def registration_slab_size(wc):
 
 
 def warp_priority(wc):
-    """register_warp's priority: the slabs every volume slab reads (Project.modality_slabs) and
-    their partners (volume slabs go in pairs) first."""
+    """register_warp's priority (below volume_slab's 10000): the slabs every volume slab reads
+    (Project.modality_slabs) and their partners (volume slabs go in pairs) first, then the
+    others in stack order, so that the two warps of a pair follow each other."""
     first = {f"{int(s) ^ k:04d}" for s in P.modality_slabs(wc.specimen) for k in (0, 1)}
-    return 1 if wc.slab in first else 0
+    return 5000 if wc.slab in first else 4999 - int(wc.slab)
 
 
 def volume_slab_stores(wc):

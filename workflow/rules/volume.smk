@@ -39,7 +39,7 @@ rule volume_slab:
     benchmark:
         layout.benchmark("volume_slab/{specimen}/{recon}/{slab}")
     threads: lambda wc: 2 if P.segment_model(wc.specimen) else 1  # trained: the prediction's threads
-    priority: 2  # before the next register_warp: its slices are still in the page cache
+    priority: 10000  # before the next register_warp (common.smk warp_priority): its slices are still in the page cache
     resources:
         mem_mb=mem_mb("volume_slab"),
         runtime=runtime_min("volume_slab"),
