@@ -77,6 +77,28 @@ def slab_dirs(wc):
     return P.slab_outputs(wc.specimen, layout.registered_slab)
 
 
+def volume_slab_registered(wc):
+    """The registered slices a volume slab reads: of a stack registered slab by slab, the slab
+    folders it needs (Project.volume_slab_sources), so it runs soon after they are warped, while
+    they are in the page cache; of one registered in one job, registered/slices."""
+    if P.registers_in_one_job(wc.specimen):
+        return [layout.registered_slices(wc.specimen)]
+    return [layout.registered_slab(wc.specimen, slab=s) for s in P.volume_slab_sources(wc.specimen, wc.slab)]
+
+
+def registration_slab_size(wc):
+    """Photos per registration slab (its folders hold the slices), or 0: registered in one job."""
+    return 0 if P.registers_in_one_job(wc.specimen) else P.slab_size(wc.specimen)
+
+
+def warp_priority(wc):
+    """register_warp's priority (below volume_slab's 10000): the slabs every volume slab reads
+    (Project.modality_slabs) and their partners (volume slabs go in pairs) first, then the
+    others in stack order, so that the two warps of a pair follow each other."""
+    first = {f"{int(s) ^ k:04d}" for s in P.modality_slabs(wc.specimen) for k in (0, 1)}
+    return 5000 if wc.slab in first else 4999 - int(wc.slab)
+
+
 def volume_slab_stores(wc):
     return P.slab_outputs(wc.specimen, layout.volume_slab, recon=wc.recon)
 
