@@ -345,6 +345,16 @@ properties:
           volume shows a stray grain or speckle, not fossil (seen in at most 5 slices, or a core less
           than 3 matrix sigmas above the threshold; listed with thumbnails in the QC report) (false:
           the size floors alone decide)
+      tube_level:
+        type: number
+        minimum: 0
+        default: 1.5
+        description: >
+          raise thin tube-like structures blurred just below the threshold (narrow per-slice ridges
+          within this many matrix sigmas under it, in runs through 2 or more slices that touch a body
+          piece) by this many matrix sigmas before marching cubes; the island rules judge the volume
+          itself. Off by itself on a volume without a matrix noise and partial-volume range (binary,
+          quantised, CT: the guard in the mesh stats); 0 = off
       close_boundary: {type: boolean, default: true, description: "cap the surface where it meets the volume boundary (watertight for printing)"}
       smooth_method: {type: string, enum: [taubin, hc, none], default: taubin, description: "taubin, hc (both shrink-free) or none"}
       smooth_iterations: {type: integer, minimum: 0, default: 10, description: number of smoothing steps}

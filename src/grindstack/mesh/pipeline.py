@@ -21,6 +21,7 @@ from grindstack.mesh.measures import face_area_volume, mesh_stats
 from grindstack.mesh.slabs import _grey_pass, _no_surface, downsample_volume, grey_sample, summary_of_sample
 from grindstack.mesh.smoothing import SMOOTH_METHODS, smooth_mesh
 from grindstack.mesh.surface import isosurface
+from grindstack.mesh.tube_level import tube_raise
 from grindstack.meshio import export_mesh
 from grindstack.omezarr import open_volume
 from grindstack.params import MeshParams
@@ -78,21 +79,28 @@ def volume_view(volume, threshold: float, spacing_mm_zyx, origin_mm_xyz, sample=
 
 
 def _march_volume(holder: list, threshold: float, spacing_um_zyx, params: MeshParams, timings: dict, log=None):
-    """Steps 1 and 2 (average-down, marching cubes) on the volume popped from ``holder``.
-    Returns ``(verts, faces, spacing_mm_zyx, grey, occupancy, view)``: the spacing of the
-    volume meshed, the volume's :func:`grey_summary`, the meshed volume's
+    """Steps 1 and 2 (tube-aware level, average-down, marching cubes) on the volume popped
+    from ``holder``. Returns ``(verts, faces, spacing_mm_zyx, grey, occupancy, view, tube)``:
+    the spacing of the volume meshed, the volume's :func:`grey_summary`, the meshed volume's
     :func:`boundary_occupancy` and its :class:`grindstack.pieces.VolumeView` (the only
-    reference left to the volume: the caller drops it after the clean-up)."""
+    reference left to the volume: the caller drops it after the clean-up; both of the
+    volume, not of the raised level) and the report of
+    :func:`grindstack.mesh.tube_level.tube_raise` (``mesh.tube_level``)."""
     volume = holder.pop()
     f = int(params.downsample)
     spacing_mm = np.asarray(spacing_um_zyx, np.float64) / 1000.0
+    sample, lo, hi = _grey_pass(volume, 2_000_000)
+    grey = summary_of_sample(sample, lo, hi)
+    # marching cubes meshes the tube-aware level (a view of the volume), the island rules judge the volume
+    marched, tube = _timed(timings, "tube_level_s", tube_raise, volume, threshold, sample, float(params.tube_level),
+                           log=log)
     vol = _timed(timings, "downsample_s", downsample_volume, volume, f)
     origin = tuple(((f - 1) / 2.0) * spacing_mm[::-1])  # x, y, z of the first block's centre
     spacing_ds = spacing_mm * f
-    v, fc = _timed(timings, "marching_cubes_s", isosurface, vol, threshold, tuple(spacing_ds), params.close_boundary,
+    v, fc = _timed(timings, "marching_cubes_s", isosurface, vol if marched is volume else
+                   downsample_volume(marched, f), threshold, tuple(spacing_ds), params.close_boundary,
                    origin_mm_xyz=origin)
-    sample, lo, hi = _grey_pass(volume, 2_000_000)
-    grey = summary_of_sample(sample, lo, hi)
+    del marched
     occupancy = boundary_occupancy(vol, threshold)
     # the matrix's spread in the volume meshed (an average-down lowers it)
     view = volume_view(vol, threshold, spacing_ds, origin, sample if f == 1 else None)
@@ -101,7 +109,7 @@ def _march_volume(holder: list, threshold: float, spacing_um_zyx, params: MeshPa
         raise _no_surface(grey, threshold, f"a tiny surface of {len(fc)} faces")
     if log:
         log.info("marching cubes: %d vertices, %d faces", len(v), len(fc))
-    return v, fc, spacing_ds, grey, occupancy, view
+    return v, fc, spacing_ds, grey, occupancy, view, tube
 
 
 def smoothing_report(method: str, iterations: int, volume_before_mm3: float, volume_after_mm3: float) -> dict:
@@ -141,7 +149,7 @@ def _mesh_pipeline(holder: list, threshold: float, spacing_um_zyx, params: MeshP
             f"mesh.smooth_method must be one of {', '.join(SMOOTH_METHODS)}, not {params.smooth_method!r}"
         )
     timings = {}
-    v, fc, spacing_ds, grey, occupancy, view = _march_volume(holder, threshold, spacing_um_zyx, params, timings, log)
+    v, fc, spacing_ds, grey, occupancy, view, tube = _march_volume(holder, threshold, spacing_um_zyx, params, timings, log)
     stages["marching_cubes"] = (v, fc)
     v, fc, rv, rf, islands = _timed(
         timings, "clean_s", split_islands, v, fc, min_island_mm3=params.min_island_mm3,
@@ -175,6 +183,7 @@ def _mesh_pipeline(holder: list, threshold: float, spacing_um_zyx, params: MeshP
         decimation=dev,
         islands=islands,
         box_occupancy=occupancy,
+        tube_level=tube,
         timings_s=timings,
     )
     if log:

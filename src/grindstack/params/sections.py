@@ -89,6 +89,10 @@ class MeshParams(StageParams):
         the volume shows a stray grain or speckle, not fossil (seen in at most 5 slices, or a
         core < 3 matrix sigmas above the threshold: :func:`grindstack.pieces.screen_compact`);
         false: the size floors alone decide.
+    tube_level : float
+        Raise thin tube-like structures blurred just below the threshold by this many matrix
+        sigmas before marching cubes (:func:`grindstack.mesh.tube_level.tube_raise`; off by
+        itself where the volume shows no matrix noise); 0 = off.
     close_boundary : bool
         Cap the surface where the fossil meets the first/last ground slice or the crop's sides
         (a watertight, printable mesh).
@@ -116,6 +120,7 @@ class MeshParams(StageParams):
     min_island_fraction: float
     keep_elongated: bool
     screen_grains: bool
+    tube_level: float
     close_boundary: bool
     smooth_method: str
     smooth_iterations: int
