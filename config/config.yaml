@@ -98,6 +98,9 @@ mesh:
                           # removed islands go to <recon>_removed.ply
   screen_grains: true     # compact pieces kept by size > 3 px from the body are removed when the
                           # volume shows a stray grain (<= 5 slices) or speckle (core < 3 sigma)
+  tube_level: 1.5         # thin spines/tubes blurred just under the threshold are raised by this many
+                          # matrix sigmas before marching cubes (off by itself without matrix noise: CT,
+                          # binary; 0 = off)
   close_boundary: true    # cap the surface where it meets the volume boundary
   smooth_method: taubin   # taubin | hc | none
   smooth_iterations: 10

@@ -101,78 +101,89 @@ def test_stage_meshes_end_as_mesh_volume():
 SPINES = dict(seed=7, n_slices=20, height=256, width=320, pixel_size_um=12.0, slice_spacing_um=30.0)
 
 
+def _spines_halves(root: Path, split: str) -> dict:
+    """The "spines" phantom (``split`` none or pair) through the workflow's own stage functions
+    with the shipped config: registration, volume, the automatic threshold (as the threshold
+    rule picks it, without its plots), then every mesh stage (fidelity.specimen_stages), each
+    measured against the simulator's true surface (three planes per slice). ``{half: figures}``."""
+    cfg = yaml.safe_load((REPO / "config" / "config.yaml").read_text())
+    simulate_run(root, split=split, image_format="png", scenario="spines", **SPINES)
+    out = {}
+    for half in ["whole"] if split == "none" else ["part", "counterpart"]:
+        rd, vd = root / f"reg_{half}", root / f"vol_{half}"
+        register_specimen(discover_slices(root / half / "photos", order="ascending", allow_gaps=False), rd / "slices",
+                          params=RegisterParams.from_dict(cfg["register"]), transforms_tsv=rd / "transforms.tsv",
+                          crop_json=rd / "crop.json", drift_png=rd / "drift.png", residual_png=rd / "residual.png")
+        paths, _, dropped = registered_stack(rd / "slices", rd / "transforms.tsv")
+        build_volume(paths, vd / "whole.tif", vd / "whole.nrrd", vd / "whole.json",
+                     VolumeParams.from_dict(cfg["volume"]), pixel_size_um=SPINES["pixel_size_um"],
+                     slice_spacing_um=SPINES["slice_spacing_um"], dropped_positions=dropped,
+                     out_zarr=vd / "whole.ome.zarr")
+        stats = volume_stats(open_volume(vd / "whole.ome.zarr", 0)[0])
+        t, _ = pick_threshold(stats.sample, stats.grey_range, ThresholdParams.from_dict(cfg["threshold"]))
+        write_json(vd / "threshold.json", {"threshold": t})
+        stages = F.specimen_stages(vd / "whole.ome.zarr", vd / "threshold.json", vd / "whole.json",
+                                   MeshParams.from_dict(cfg["mesh"]))
+        c = json.loads((rd / "crop.json").read_text())
+        tv, tf = truth_surface_mm(root / half, (c["x0"], c["y0"], c["x1"], c["y1"]), z_oversample=3)
+        out[half] = F.measure_stages(stages, tv, tf, SPINES["pixel_size_um"] / 1000.0)
+        print(F.stage_table(out[half], f"spines {half}, 20 slices of 320x256"))
+    return out
+
+
 @pytest.fixture(scope="module")
 def spines_stages(tmp_path_factory):
-    """The "spines" phantom (split none) through the workflow's own stage functions with the
-    shipped config: registration, volume, the automatic threshold (as the threshold rule
-    picks it, without its plots), then every mesh stage (fidelity.specimen_stages), each
-    measured against the simulator's true surface (three planes per slice)."""
-    cfg = yaml.safe_load((REPO / "config" / "config.yaml").read_text())
-    root = tmp_path_factory.mktemp("spines")
-    simulate_run(root, split="none", image_format="png", scenario="spines", **SPINES)
-    rd, vd = root / "reg", root / "vol"
-    register_specimen(discover_slices(root / "whole" / "photos", order="ascending", allow_gaps=False), rd / "slices",
-                      params=RegisterParams.from_dict(cfg["register"]), transforms_tsv=rd / "transforms.tsv",
-                      crop_json=rd / "crop.json", drift_png=rd / "drift.png", residual_png=rd / "residual.png")
-    paths, _, dropped = registered_stack(rd / "slices", rd / "transforms.tsv")
-    build_volume(paths, vd / "whole.tif", vd / "whole.nrrd", vd / "whole.json", VolumeParams.from_dict(cfg["volume"]),
-                 pixel_size_um=SPINES["pixel_size_um"], slice_spacing_um=SPINES["slice_spacing_um"],
-                 dropped_positions=dropped, out_zarr=vd / "whole.ome.zarr")
-    stats = volume_stats(open_volume(vd / "whole.ome.zarr", 0)[0])
-    t, _ = pick_threshold(stats.sample, stats.grey_range, ThresholdParams.from_dict(cfg["threshold"]))
-    write_json(vd / "threshold.json", {"threshold": t})
-    stages = F.specimen_stages(vd / "whole.ome.zarr", vd / "threshold.json", vd / "whole.json",
-                               MeshParams.from_dict(cfg["mesh"]))
-    c = json.loads((rd / "crop.json").read_text())
-    tv, tf = truth_surface_mm(root / "whole", (c["x0"], c["y0"], c["x1"], c["y1"]), z_oversample=3)
-    figs = F.measure_stages(stages, tv, tf, SPINES["pixel_size_um"] / 1000.0)
-    print(F.stage_table(figs, "spines, 20 slices of 320x256"))
-    return figs
+    """The single "spines" run's figures stage by stage (:func:`_spines_halves`)."""
+    return _spines_halves(tmp_path_factory.mktemp("spines"), "none")["whole"]
 
 
-# Today's figures (2026-12-24, this stack): see bench/results.md "Mesh fidelity" for the
-# full-size ones. The regression bars sit a little above today's figures; the issue's
-# targets are asserted where today's figures meet them and marked xfail (strict) where
-# they do not, so they flip when the mesh stages are fixed.
+@pytest.fixture(scope="module")
+def spines_pair_stages(tmp_path_factory):
+    """The part and the counterpart of the split "spines" run, each meshed on its own."""
+    return _spines_halves(tmp_path_factory.mktemp("spines_pair"), "pair")
+
+
+# Today's figures (2026-12-24, this stack, the shipped config with mesh.tube_level 1.5): see
+# bench/results.md "Mesh fidelity, round 7" (and the rounds before) for the full-size ones.
+# The regression bars sit a little above today's figures; the issue's targets are asserted.
+PART_LOST, COUNTER_LOST = 0.005, 0.015  # today 0.34 % and 1.15 % (0.43 % and 2.12 % at the plain threshold)
 TODAY = "measured 2026-12-24 on 20 slices of 320x256 px (12 um / 30 um)"
 
 
 def test_spines_stage_figures_hold(spines_stages):
-    """Regression bars at today's figures, stage by stage; and what already meets the
-    issue's targets: mesh -> truth mean <= 0.6 px and p95 <= 2 px, no kept piece far from the
-    truth (the two stray grains kept by size go: grindstack.pieces.screen_compact); smoothing
-    and decimation add <= 0.1 px mean to the marching-cubes mesh they start from (both ways,
-    and on the body alone)."""
+    """Regression bars at today's figures, stage by stage; smoothing and decimation add
+    <= 0.1 px mean to the marching-cubes mesh they start from (both ways, and on the body
+    alone)."""
     mc, lp, isl, dec = (spines_stages[k] for k in ("marching_cubes", "largest_piece", "islands", "decimated"))
     # marching cubes keeps the speckle (hundreds of far pieces), its largest piece lies on the truth
     assert mc["far_pieces"] > 50 and lp["mesh_to_truth"]["mean_px"] <= 0.5
-    assert mc["truth_to_mesh"]["mean_px"] <= 0.9 and mc["truth_to_mesh"]["far_share"] <= 0.065  # 0.76 px, 5.2 %
-    # today's final mesh (0.35 / 0.88 px mean, 7.3 % lost, no far piece): bars above it
-    assert dec["truth_to_mesh"]["mean_px"] <= 1.0, dec
-    assert dec["truth_to_mesh"]["far_share"] <= 0.085, dec
-    assert dec["mesh_to_truth"]["mean_px"] <= 0.6 and dec["far_pieces"] == 0, dec  # targets met
+    # the tube-aware level meshes the thin spines: 0.40 px, 0.10 % lost (0.76 px, 5.2 % at the plain threshold)
+    assert mc["truth_to_mesh"]["mean_px"] <= 0.5 and mc["truth_to_mesh"]["far_share"] <= 0.004
+    # today's final mesh (0.36 / 0.42 px mean, 0.14 % lost, no far piece): bars above it
+    assert dec["truth_to_mesh"]["mean_px"] <= 0.5, dec
+    assert dec["truth_to_mesh"]["far_share"] <= 0.004, dec
     assert dec["components"][0]["mean_px"] <= 0.45  # the body (0.36)
-    assert dec["mesh_to_truth"]["p95_px"] <= 2.0  # target met
     for side in ("mesh_to_truth", "truth_to_mesh"):
         assert dec[side]["mean_px"] - isl[side]["mean_px"] <= 0.1, (side, dec[side], isl[side])
     assert dec["components"][0]["mean_px"] - lp["mesh_to_truth"]["mean_px"] <= 0.1
 
 
-def test_spines_target_mesh_to_truth_mean(spines_stages):
-    """Was 1.32 px with two stray grains kept by size (2026-12-23); 0.35 px without them."""
-    assert spines_stages["decimated"]["mesh_to_truth"]["mean_px"] <= 0.6
+def test_spines_target_mesh_to_truth(spines_stages):
+    """Was 1.32 px with two stray grains kept by size (2026-12-23); 0.35 px without them; 0.36
+    px with the tube-aware level (the raised voxels join the body, not the speckle)."""
+    r = spines_stages["decimated"]["mesh_to_truth"]
+    assert r["mean_px"] <= 0.6 and r["p95_px"] <= 2.0
 
 
-# Not met: the thin spines are lost at the threshold (5.2 % at marching cubes). A lower level,
-# globally or by hysteresis, joins the matrix speckle to the body (bench/results.md, #28 round 4).
-@pytest.mark.xfail(strict=True, reason=f"truth->mesh mean 0.88 px, p95 4.05 px, {TODAY}")
 def test_spines_target_truth_to_mesh(spines_stages):
+    """Was 0.88 px, p95 4.05 px at the plain threshold (the thin spines lost); 0.42 / 1.25 px
+    with the tube-aware level (mesh.tube_level, bench/results.md round 7)."""
     r = spines_stages["decimated"]["truth_to_mesh"]
     assert r["mean_px"] <= 0.6 and r["p95_px"] <= 2.0
 
 
-@pytest.mark.xfail(strict=True, reason=f"7.3 % of the true surface farther than 3 px from the mesh (5.2 % at marching cubes), {TODAY}")
 def test_spines_target_surface_lost(spines_stages):
+    """Was 7.3 % (5.2 % at marching cubes) at the plain threshold; 0.14 % with the tube-aware level."""
     assert spines_stages["decimated"]["truth_to_mesh"]["far_share"] <= 0.005
 
 
@@ -180,3 +191,15 @@ def test_spines_target_no_far_piece(spines_stages):
     """Was two stray grains 25 and 45 px from the truth (2026-12-23), kept by size."""
     assert spines_stages["decimated"]["far_pieces"] == 0
     assert all(c["median_px"] <= 3 for c in spines_stages["islands"]["components"])
+
+
+def test_spines_pair_halves(spines_pair_stages):
+    """The part and the counterpart meshed on their own with the tube-aware level: no far
+    piece, both ways within the single phantom's 0.6 px; the share lost held at today's
+    figures (part PART_LOST, counterpart COUNTER_LOST; the issue's pair targets are for the merged
+    mesh: bench/results.md round 7)."""
+    for half, lost in (("part", PART_LOST), ("counterpart", COUNTER_LOST)):
+        dec = spines_pair_stages[half]["decimated"]
+        assert dec["far_pieces"] == 0, (half, dec)
+        assert dec["mesh_to_truth"]["mean_px"] <= 0.6 and dec["truth_to_mesh"]["mean_px"] <= 0.6, (half, dec)
+        assert dec["truth_to_mesh"]["far_share"] <= lost, (half, dec)

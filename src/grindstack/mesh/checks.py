@@ -115,6 +115,16 @@ BLOCK_FACE_SHARE = 0.5  # the mesh is the block when every face of the box is at
 SMOOTH_WARN_PCT = 2.0  # smoothing that changes the volume by more than this (%) is a warning
 
 
+def tube_level_check(tube: dict | None) -> Check:
+    """The informative entry of the tube-aware level (``mesh.tube_level``,
+    :func:`grindstack.mesh.tube_level.tube_raise`'s report): the voxels it raised, and whether
+    its noise guard let it act and why."""
+    tube = tube or {"delta_sigma": 0.0, "guard": "off", "why": "not run", "voxels_raised": 0}
+    how = (f"informative: mesh.tube_level {tube['delta_sigma']:g} sigma, guard {tube['guard']} ({tube['why']})"
+           + (f", {tube['runs_raised']} runs raised by {tube['raise_grey']:g} grey" if tube["voxels_raised"] else ""))
+    return Check("mesh", "tube_level_voxels_raised", int(tube["voxels_raised"]), how, unit="voxels")
+
+
 def mesh_checks(stats: dict, islands: dict, occupancy: dict[str, float], *, close_boundary: bool,
                 figures: dict[str, str]) -> list:
     """The mesh gates (see :mod:`grindstack.qc`): the mesh is the block, the islands removed
@@ -150,6 +160,7 @@ def mesh_checks(stats: dict, islands: dict, occupancy: dict[str, float], *, clos
                              "across, shrink)",
                      fix="lower mesh.smooth_iterations, or set mesh.smooth_method: none for wire-thin structures"))
     out.append(Check("mesh", "components", stats["components"], "informative", unit="pieces"))
+    out.append(tube_level_check(stats.get("tube_level")))
     out.append(check("mesh", "watertight", bool(stats["watertight"]), "true with close_boundary",
                      bad=close_boundary and not stats["watertight"], level="warning",
                      message=f"the capped mesh is not watertight ({stats['boundary_edges']} boundary and "

@@ -260,7 +260,7 @@ def tube_raise(volume, threshold: float, sample: np.ndarray, delta: float, scale
             if len(idx):
                 raised[z] = idx
     n = int(sum(len(i) for i in raised.values()))
-    report.update(voxels_raised=n, raise_grey=amount, ridge_median=ref[0], ridge_spread=ref[1])
+    report.update(voxels_raised=n, raise_grey=amount, sigma=sigma, ridge_median=ref[0], ridge_spread=ref[1])
     if log:
         log.info("tube level: %d voxels raised by %g (%g sigma) in %d runs (%d refused); %s", n, amount, delta,
                  report["runs_raised"], report["runs_refused"], why)
