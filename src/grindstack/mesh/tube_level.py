@@ -72,9 +72,14 @@ def noise_guard(sample: np.ndarray, threshold: float, spread: dict) -> tuple[boo
     a matrix sigma of at least 2 grey steps (the smallest step between its levels) and at
     least 1 % of them within 1 sigma under the threshold. A binary or few-level volume
     (synthetic, quantised CT) or one without a partial-volume band (CT) fails."""
-    s = np.asarray(sample).reshape(-1).astype(np.float64)
+    s = np.asarray(sample).reshape(-1)
     below = s[s <= threshold]
-    levels = np.unique(below)
+    if np.issubdtype(below.dtype, np.integer) and len(below):  # counting, not sorting
+        lo = int(below.min())
+        levels = (np.flatnonzero(np.bincount((below - lo).astype(np.int64))) + lo).astype(np.float64)
+    else:
+        levels = np.unique(below.astype(np.float64))
+    below = below.astype(np.float64)
     step = float(np.diff(levels).min()) if len(levels) > 1 else 0.0
     sigma = float(spread["sigma"])
     band = float(np.mean(below > threshold - sigma)) if len(below) else 0.0
@@ -120,6 +125,24 @@ def _margin(scales) -> int:
     return m
 
 
+def _tile_boxes(tiles: np.ndarray, shape_yx, margin: int) -> list[tuple[int, int, int, int]]:
+    """The pixel boxes ``(y0, y1, x0, x1)`` to filter for ``tiles``: one per group of touching
+    tiles, or the box of them all where that filters fewer pixels (margins included)."""
+    ny, nx = shape_yx
+    t = TILE_PX
+    lab, _ = ndimage.label(tiles, np.ones((3, 3), bool))
+    boxes = [(b[0].start * t, min(b[0].stop * t, ny), b[1].start * t, min(b[1].stop * t, nx))
+             for b in ndimage.find_objects(lab)]
+    if len(boxes) < 2:
+        return boxes
+
+    def padded(b):
+        return (min(b[1] + margin, ny) - max(b[0] - margin, 0)) * (min(b[3] + margin, nx) - max(b[2] - margin, 0))
+
+    one = (min(b[0] for b in boxes), max(b[1] for b in boxes), min(b[2] for b in boxes), max(b[3] for b in boxes))
+    return [one] if padded(one) <= sum(padded(b) for b in boxes) else boxes
+
+
 def _tile_responses(image: np.ndarray, tiles: np.ndarray, scales) -> tuple[np.ndarray, np.ndarray]:
     """:func:`ridge_response` of ``image`` on the ``tiles`` (a bool grid of :data:`TILE_PX` tiles)
     only, each group of touching tiles filtered with its margin (the values are those of the
@@ -128,9 +151,7 @@ def _tile_responses(image: np.ndarray, tiles: np.ndarray, scales) -> tuple[np.nd
     narrow = np.zeros(image.shape, bool)
     ny, nx = image.shape
     m, t = _margin(scales), TILE_PX
-    lab, _ = ndimage.label(tiles, np.ones((3, 3), bool))
-    for box in ndimage.find_objects(lab):
-        y0, y1, x0, x1 = box[0].start * t, min(box[0].stop * t, ny), box[1].start * t, min(box[1].stop * t, nx)
+    for y0, y1, x0, x1 in _tile_boxes(tiles, (ny, nx), m):
         py0, px0 = max(y0 - m, 0), max(x0 - m, 0)
         r, n = ridge_response(image[py0 : min(y1 + m, ny), px0 : min(x1 + m, nx)], scales)
         resp[y0:y1, x0:x1] = r[y0 - py0 : y1 - py0, x0 - px0 : x1 - px0]
