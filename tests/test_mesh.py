@@ -692,7 +692,7 @@ def test_mesh_specimen_writes_removed_islands_and_timings(tmp_path):
     rv, rf = MIO.read_mesh(tmp_path / "r.ply")
     assert len(rf) > 0 and np.all(rv > 24) and np.all(rv < 27)
     timings = json.loads((tmp_path / "t.json").read_text())["timings_s"]
-    assert list(timings) == ["downsample_s", "marching_cubes_s", "clean_s", "smooth_s", "decimate_s", "stats_s",
+    assert list(timings) == ["tube_level_s", "downsample_s", "marching_cubes_s", "clean_s", "smooth_s", "decimate_s", "stats_s",
                              "read_s", "export_s", "total_s"]
     assert "timings_s" not in json.loads((tmp_path / "s.json").read_text())
     stats = M.mesh_specimen(tif, tmp_path / "threshold.json", MeshParams(min_island_voxels=0, screen_grains=False), **kw)
