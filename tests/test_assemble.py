@@ -333,9 +333,11 @@ def test_merged_model_is_one_closed_surface(pair):
     # the concatenated halves have their two caps inside the fossil; the merged model has not
     assert inside_flat > 0.5 * removed > 0
     assert inside_merged < 0.1 * inside_flat
-    # volume: the fossil's (the halves' own meshes miss most of the slab between the first slices)
+    # volume: the fossil's (the halves' own meshes miss part of the slab between the first slices;
+    # concatenated 1.064 mm³ at the plain threshold, 1.105 mm³ with mesh.tube_level, which meshes the
+    # shell's thin wall where the threshold breaks it)
     assert merged["volume_mm3"] == pytest.approx(truth["volume_mm3"], rel=0.03)
-    assert flat["volume_mm3"] < 0.97 * truth["volume_mm3"]
+    assert flat["volume_mm3"] < 0.99 * truth["volume_mm3"]
     # area: the halves' less the caps that faced each other, two per pixel of fossil on both faces
     assert flat["area_mm2"] - merged["area_mm2"] == pytest.approx(removed, rel=0.1)
     assert removed == pytest.approx(2 * seam["fossil_on_both_faces_mm2"], rel=0.15)
@@ -813,7 +815,7 @@ def test_joined_mesh_kwargs_halve_the_absolute_island_rules(caplog):
         kw, relative = _joined_mesh_kwargs(params, logging.getLogger("test"))
     assert relative == {"min_island_fraction": 0.1, "keep_largest": 2}
     assert kw == {"min_island_fraction": 0, "keep_largest": 0, "min_island_mm3": 0.005, "min_island_voxels": 4,
-                  "min_island_faces": 0, "smooth_method": "none", "close_boundary": True}
+                  "min_island_faces": 0, "smooth_method": "none", "close_boundary": True, "tube_level": 0.0}
     assert any("bogus" in r.getMessage() for r in caplog.records)
 
 

@@ -22,6 +22,7 @@ from grindstack.mesh import (
     mesh_stats,
     mesh_volume,
     point_surface_distances,
+    tube_raise,
 )
 from grindstack.params import MeshParams
 
@@ -181,9 +182,11 @@ def _check_join(report: dict, own_meshes: dict, names: list[str], log) -> None:
                     st["non_manifold_vertices"])
 
 
-def _load_seam_field(part: dict, name: str) -> SeamField:
+def _load_seam_field(part: dict, name: str, tube_level: float = 0.0) -> SeamField:
     """The :class:`SeamField` of an assembly part from its ``volume_tif`` and ``threshold``
-    (a number) or ``threshold_json``; the volume's averaged-down origin from its JSON sidecar."""
+    (a number) or ``threshold_json``; the volume's averaged-down origin from its JSON sidecar;
+    with ``tube_level`` > 0 the volume raised as the part's own mesh was
+    (:func:`grindstack.mesh.tube_raise`)."""
     tif = part.get("volume_tif")
     if tif is None or not Path(tif).is_file():
         raise InputError(f"assembly part {name!r}: volume {tif} does not exist; the seam join meshes the halves "
@@ -195,6 +198,8 @@ def _load_seam_field(part: dict, name: str) -> SeamField:
     else:
         raise InputError(f"assembly part {name!r}: no threshold (threshold or threshold_json) for the seam join")
     vol, spacing_um = read_volume_tiff(Path(tif))
+    if tube_level > 0:
+        vol = np.asarray(tube_raise(vol, thr, None, tube_level)[0][:, :, :])
     return seam_field(vol, thr, spacing_um, block_origin_mm(Path(tif).with_suffix(".json"), spacing_um))
 
 
@@ -218,8 +223,15 @@ def _joined_mesh_kwargs(mesh_params: dict | None, log) -> tuple[dict, dict]:
     judge the joined fossil, larger than either half, and drop pieces the parts' meshes
     keep: they are off here, and the joined model keeps the pieces the parts' meshes keep.
     The absolute ones are halved (the counterpart's resampling smooths a piece near the
-    limit below it); the pieces the parts' meshes do not have are left out afterwards."""
+    limit below it); the pieces the parts' meshes do not have are left out afterwards. The
+    tube-aware level (``mesh.tube_level``) is off: the normalised field has no matrix grey noise
+    for its guard to judge; the parts' volumes are raised as their own meshes were, before
+    their fields are made (:func:`_load_seam_field`)."""
     kw = _mesh_kwargs(mesh_params, log)
+    # the joined field is normalised (fossil +1, matrix -1, the gap interpolated): no matrix grey
+    # noise for the tube-aware level's guard to judge (it raised the matrix there); each part's
+    # volume was raised before its field was made (_load_seam_field)
+    kw["tube_level"] = 0.0
     relative = {k: kw[k] for k in ("min_island_fraction", "keep_largest") if kw.get(k)}
     kw.update({k: 0 for k in relative})
     for k in ("min_island_mm3", "min_island_voxels", "min_island_faces"):
@@ -329,11 +341,12 @@ def join_seams_mesh(ref_part: dict, ref_name: str, joined: list[tuple[int, dict,
         (``kept_mm2``).
     """
     t0 = time.perf_counter()
-    ref = _load_seam_field(ref_part, ref_name)
+    tube = float(MeshParams(**_mesh_kwargs(mesh_params, log)).tube_level)
+    ref = _load_seam_field(ref_part, ref_name, tube)
     fields = []
     for _, p, nm, m in joined:
         _check_face_to_face(m, nm)
-        fields.append((_load_seam_field(p, nm), m))
+        fields.append((_load_seam_field(p, nm, tube), m))
     j = join_fields(ref, fields)
     sz, sy, sx = j["spacing_mm_zyx"]
     log.info("seam join: one field of %s voxels (z, y, x) at %.4g x %.4g x %.4g mm from %s and %s",

@@ -47,6 +47,7 @@ from grindstack.mesh.decimation import decimate_mesh, point_surface_distances
 from grindstack.mesh.measures import compact_mesh, connected_components, face_area_volume, mesh_stats
 from grindstack.mesh.pipeline import mesh_specimen, mesh_volume
 from grindstack.mesh.surface import isosurface, level_for
+from grindstack.mesh.tube_level import tube_raise
 
 __all__ = ["compact_mesh", "connected_components", "decimate_mesh", "face_area_volume", "isosurface", "level_for",
-           "mesh_specimen", "mesh_stats", "mesh_volume", "point_surface_distances"]
+           "mesh_specimen", "mesh_stats", "mesh_volume", "point_surface_distances", "tube_raise"]

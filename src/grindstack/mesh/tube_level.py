@@ -34,7 +34,7 @@ from __future__ import annotations
 import numpy as np
 from scipy import ndimage
 
-from grindstack.mesh.slabs import slab_step
+from grindstack.mesh.slabs import grey_sample, slab_step
 from grindstack.pieces import matrix_spread
 
 #: Gaussian scales (px) of the per-slice Hessian ridge response.
@@ -255,11 +255,13 @@ def tube_raise(volume, threshold: float, sample: np.ndarray, delta: float, scale
         The grey volume (read slab by slab).
     threshold : float
         The surface's grey level.
-    sample : ndarray
-        A regular sample of the volume's voxels (:func:`grindstack.mesh.slabs.grey_sample`).
+    sample : ndarray or None
+        A regular sample of the volume's voxels (:func:`grindstack.mesh.slabs.grey_sample`;
+        None: taken here).
     delta : float
         The raise in matrix sigmas (``mesh.tube_level``; 0 = off).
     """
+    sample = grey_sample(volume) if sample is None else sample
     spread = matrix_spread(sample, threshold)
     sigma = float(spread["sigma"])
     on, why = noise_guard(sample, threshold, spread) if delta > 0 else (False, "mesh.tube_level is 0")
