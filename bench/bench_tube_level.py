@@ -1,4 +1,7 @@
-"""A tube-aware level on the thin spines (#28, rounds 5 and 6 in bench/results.md): measured, not adopted.
+"""A tube-aware level on the thin spines (#28, rounds 5 and 6 in bench/results.md): the whole-volume studies.
+
+Shipped since round 7 as :mod:`grindstack.mesh.tube_level` (slab-wise, ``mesh.tube_level``); this
+script keeps the whole-volume versions the rounds measured.
 
 Builds the 20-slice ``spines`` phantom of tests/test_fidelity.py (single, or the
 part/counterpart pair) through the workflow's own stage functions and the shipped config,
