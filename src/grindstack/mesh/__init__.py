@@ -53,13 +53,15 @@ if TYPE_CHECKING:  # the API's names for readers and checkers; each is loaded on
     from grindstack.mesh.measures import compact_mesh, connected_components, face_area_volume, mesh_stats
     from grindstack.mesh.pipeline import mesh_specimen, mesh_volume
     from grindstack.mesh.surface import isosurface, level_for
+    from grindstack.mesh.tube_level import tube_raise
 
 __all__ = ["compact_mesh", "connected_components", "decimate_mesh", "face_area_volume", "isosurface", "level_for",
-           "mesh_specimen", "mesh_stats", "mesh_volume", "point_surface_distances"]
+           "mesh_specimen", "mesh_stats", "mesh_volume", "point_surface_distances", "tube_raise"]
 
 #: a caller imports only the modules of the names it takes (the viewer's decimation, the
 #: simulator's isosurface: not the pipeline's OME-Zarr reader, clean-up and checks)
 __getattr__, __dir__ = lazy_api(__name__, {
     "decimate_mesh": "decimation", "point_surface_distances": "decimation", "compact_mesh": "measures",
     "connected_components": "measures", "face_area_volume": "measures", "mesh_stats": "measures",
-    "mesh_specimen": "pipeline", "mesh_volume": "pipeline", "isosurface": "surface", "level_for": "surface"})
+    "mesh_specimen": "pipeline", "mesh_volume": "pipeline", "isosurface": "surface", "level_for": "surface",
+    "tube_raise": "tube_level"})
