@@ -129,20 +129,29 @@ class BlockMeanView:
         self.read_factor = self.factor**3  # source voxels read per voxel
 
     def __getitem__(self, key) -> np.ndarray:
-        key = key if isinstance(key, tuple) else (key,)
-        key = key + (slice(None),) * (3 - len(key))
-        f, src, squeeze = self.factor, [], []
-        for axis, (k, n) in enumerate(zip(key, self.shape, strict=True)):
-            if isinstance(k, (int, np.integer)):
-                i = int(k) + n if k < 0 else int(k)
-                k = slice(i, i + 1)
-                squeeze.append(axis)
-            start, stop, step = k.indices(n)
-            if step != 1:
-                raise ValueError("BlockMeanView takes contiguous slices only")
-            src.append(slice(start * f, max(start, stop) * f))
-        out = block_mean(np.asarray(self.source[tuple(src)]), f, dtype=np.float32)
+        f = self.factor
+        box, squeeze = view_box(key, self.shape, "BlockMeanView")
+        out = block_mean(np.asarray(self.source[tuple(slice(a * f, b * f) for a, b in box)]), f, dtype=np.float32)
         return out.squeeze(axis=tuple(squeeze)) if squeeze else out
+
+
+def view_box(key, shape: tuple[int, ...], view: str) -> tuple[list[tuple[int, int]], list[int]]:
+    """The box a lazy volume view is asked for: ``key`` (ints and contiguous slices, missing
+    axes whole) against its ``shape`` as ``[(start, stop)]`` per axis, and the axes an int
+    asked for (to squeeze). A step other than 1 is an error naming ``view``."""
+    key = key if isinstance(key, tuple) else (key,)
+    key = key + (slice(None),) * (len(shape) - len(key))
+    box, squeeze = [], []
+    for axis, (k, n) in enumerate(zip(key, shape, strict=True)):
+        if isinstance(k, (int, np.integer)):
+            i = int(k) + n if k < 0 else int(k)
+            k = slice(i, i + 1)
+            squeeze.append(axis)
+        start, stop, step = k.indices(n)
+        if step != 1:
+            raise ValueError(f"{view} takes contiguous slices only")
+        box.append((start, max(start, stop)))
+    return box, squeeze
 
 
 def downsample_volume(volume, factor: int, chunk_blocks: int = 16):

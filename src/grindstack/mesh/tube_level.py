@@ -34,7 +34,7 @@ from __future__ import annotations
 import numpy as np
 from scipy import ndimage
 
-from grindstack.mesh.slabs import grey_sample, slab_step
+from grindstack.mesh.slabs import grey_sample, slab_step, view_box
 from grindstack.pieces import matrix_spread
 
 #: Gaussian scales (px) of the per-slice Hessian ridge response.
@@ -305,18 +305,7 @@ class RaisedView:
         self.ndim = 3
 
     def __getitem__(self, key) -> np.ndarray:
-        key = key if isinstance(key, tuple) else (key,)
-        key = key + (slice(None),) * (3 - len(key))
-        box, squeeze = [], []
-        for axis, (k, n) in enumerate(zip(key, self.shape, strict=True)):
-            if isinstance(k, (int, np.integer)):
-                i = int(k) + n if k < 0 else int(k)
-                k = slice(i, i + 1)
-                squeeze.append(axis)
-            start, stop, step = k.indices(n)
-            if step != 1:
-                raise ValueError("RaisedView takes contiguous slices only")
-            box.append((start, max(start, stop)))
+        box, squeeze = view_box(key, self.shape, "RaisedView")
         (z0, z1), (y0, y1), (x0, x1) = box
         out = np.asarray(self.source[z0:z1, y0:y1, x0:x1]).astype(self.dtype)
         nx = self.shape[2]
