@@ -121,8 +121,8 @@ def test_a_class_without_strokes_is_an_error():
 def test_features_of_neighbours_and_paint_next():
     imgs, _ = _halo_stack()
     f = slice_features(imgs[0])
-    # own: 3 channels x (5 sigmas x (intensity, 2 texture) + edges at σ 8, 16) + 2 x 3 contrasts; shared: 3 x 2 + 6
-    assert f.own.shape == (H, W, 57) and f.shared.shape == (H, W, 12)
+    # own: 3 channels x (5 sigmas x (intensity, 2 texture) + edges at σ 8, 16) + 3 x 3 contrasts; shared: 3 x 2 + 9
+    assert f.own.shape == (H, W, 60) and f.shared.shape == (H, W, 15)
     assert np.allclose(f.shared[..., :2], f.own[..., [0, 3]])  # the red channel's Gaussians at σ 1 and 2
     assert paint_next([("a", 3), ("b", 10), ("c", 0)]) == [{"slice": "b", "uncertain_voxels": 10},
                                                            {"slice": "a", "uncertain_voxels": 3}]
@@ -157,7 +157,7 @@ def test_bands_and_coarse_to_fine_give_the_whole_slice_s_answer():
     feats = [slice_features(im) for im in imgs]
     whole = pixel_features(feats.__getitem__, N, 2)
     bands = np.concatenate([pixel_features(feats.__getitem__, N, 2, slice(r, min(H, r + 10))) for r in range(0, H, 10)])
-    assert whole.shape == (H * W, 57 + 4 * 12) and np.allclose(whole, bands, atol=1e-5)
+    assert whole.shape == (H * W, 60 + 4 * 15) and np.allclose(whole, bands, atol=1e-5)
     _, _, _, model = _train(imgs, truth)
 
     class Counted:  # the forest, counting the pixels it is asked

@@ -11,23 +11,24 @@ object's reconstruction is then its class's probability (:func:`probability_plan
 
 Features (:class:`SliceFeatures`, a band of rows at a time)
 -----------------------------------------------------------
-Per pixel of the registered colour slice, every channel (0..1), 105 for RGB:
+Per pixel of the registered colour slice, every channel (0..1), 120 for RGB:
 
 * at σ = 1, 2, 4, 8, 16 px: the Gaussian and its two Hessian eigenvalues (texture), at σ 8
   and 16 px also its gradient magnitude (Sobel), as ``skimage.feature.multiscale_basic_features``
   computes them (``own``: 51);
 * local contrast: the Gaussian at σ 1 and 4 px minus the neighbourhood mean at σ 32 px
-  (bleached fossil in a halo is still darker than the halo around it) (6);
+  (bleached fossil in a halo is still darker than the halo around it), and at σ 2 px minus
+  the mean at σ 16 px (the halo's outer edge: matrix darker than the bright halo beside it) (9);
 * of the slices ±1 and ±2 (a ghost is the next slices' fossil showing through): per channel
   their Gaussians at σ 1 and 2 px and local contrasts (:func:`neighbour_features`;
-  ``shared``: 4 x 12; bench/results.md "Trained segmentation, round 3" for what was dropped).
+  ``shared``: 4 x 15; bench/results.md "Trained segmentation, round 3" for what was dropped).
 
-Cost and memory: responses at σ >= 8 px (and the σ 32 px mean) are computed once per slice
+Cost and memory: responses at σ >= 8 px (and the σ 16 and 32 px means) are computed once per slice
 on the image averaged down by σ/4 px blocks, where their Gaussian is 4 px wide (a pyramid),
 and brought back bilinearly; those at σ 1, 2 and 4 px at full size, for the band of rows
 being predicted (:data:`_BATCH` pixels) only, channel by channel in the job's threads. A slice
 costs its pyramid (~16 bytes a pixel for RGB) and the band's matrix, never a whole slice's
-features; the shared features a slice gives its neighbours are computed once and kept (48 bytes
+features; the shared features a slice gives its neighbours are computed once and kept (60 bytes
 a pixel for RGB) for slices of at most :data:`SHARED_CACHE_PX` pixels, recomputed for each
 neighbour's band on larger ones.
 

@@ -16,8 +16,10 @@ __all__ = ["CONTRAST_SIGMAS", "NEIGHBOURS", "SHARED_CACHE_PX", "SIGMAS", "SliceF
 
 #: σ (px) of the multiscale features
 SIGMAS = (1.0, 2.0, 4.0, 8.0, 16.0)
-#: (fine σ, neighbourhood σ) pairs of the local contrast features, px
-CONTRAST_SIGMAS = ((1.0, 32.0), (4.0, 32.0))
+#: (fine σ, neighbourhood σ) pairs of the local contrast features, px (σ 2 against σ 16: the
+#: outer edge of a reduction halo, matrix darker than the bright halo beside it; bench/results.md
+#: "Trained segmentation, seed 13")
+CONTRAST_SIGMAS = ((1.0, 32.0), (4.0, 32.0), (2.0, 16.0))
 #: the neighbouring slices whose features every pixel also gets (offsets in the stack)
 NEIGHBOURS = (-2, -1, 1, 2)
 #: pixels predicted per batch (bounds the feature matrix held at once)
@@ -33,7 +35,7 @@ _PYRAMID_SIGMA = 4.0
 #: interpolated, every other pixel (and those of the cells beside an unsure one) predicted
 _STEP = 4
 #: slices of at most this many pixels keep their shared features (the neighbours' part of the
-#: feature vector, 48 bytes a pixel for RGB) once computed (:meth:`SliceFeatures.shared_planes`):
+#: feature vector, 60 bytes a pixel for RGB) once computed (:meth:`SliceFeatures.shared_planes`):
 #: each slice's are then computed once, not once for each of the 4 slices it neighbours (a
 #: prediction job holds 5 slices' at once: ~0.6 GB at this size); larger slices recompute them
 SHARED_CACHE_PX = 2_500_000
@@ -123,11 +125,11 @@ class SliceFeatures:
     1/64 at σ 32) and brought back bilinearly; those at σ 1, 2 and 4 px are computed at full
     size for the rows asked for (with a margin of 4σ + 2 rows).
 
-    The ``own`` features (57 for RGB) are ``skimage.feature.multiscale_basic_features``' at
+    The ``own`` features (60 for RGB) are ``skimage.feature.multiscale_basic_features``' at
     the 5 σ, in its order (per channel, σ by σ: Gaussian, gradient magnitude at σ >= 8 only,
     the two Hessian eigenvalues, larger first), then the local contrasts (σ 1, then σ 4,
-    against σ 32; channel by channel). The ``shared`` ones (12), which the slices ±1 and ±2
-    give: per channel the Gaussians at σ 1 and 2, then the contrasts. The properties ``own`` and
+    against σ 32, then σ 2 against σ 16; channel by channel). The ``shared`` ones (15), which
+    the slices ±1 and ±2 give: per channel the Gaussians at σ 1 and 2, then the contrasts. The properties ``own`` and
     ``shared`` are the whole slice's ``(h, w, k)`` (for small slices and tests)."""
 
     def __init__(self, image: np.ndarray, threads: int = 1):
