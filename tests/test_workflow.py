@@ -105,8 +105,8 @@ def test_meshes_lie_on_the_simulated_truth(run_dir):
     """Known answer through the whole workflow (photos -> registration -> crop -> volume with
     50 µm slices and 40 µm pixels -> threshold -> mesh in mm): each specimen's mesh lies on
     the simulator's true fossil surface in the registered frame. Nothing is retouched here,
-    so stray grains and matrix specks stand as extra islands away from the fossil (the
-    median and the truth -> mesh direction are not affected by them)."""
+    so a stray grain or matrix speck the island rules keep would stand as an extra island away
+    from the fossil (the median and the truth -> mesh direction are not affected by them)."""
     from grindstack.mesh import point_surface_distances
     from grindstack.meshio import read_mesh
     from grindstack.simulate.truth import truth_surface_mm
