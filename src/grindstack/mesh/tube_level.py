@@ -150,14 +150,19 @@ def _tile_responses(image: np.ndarray, tiles: np.ndarray, scales) -> tuple[np.nd
     resp = np.zeros(image.shape, np.float32)
     narrow = np.zeros(image.shape, bool)
     ny, nx = image.shape
-    m, t = _margin(scales), TILE_PX
+    m = _margin(scales)
     for y0, y1, x0, x1 in _tile_boxes(tiles, (ny, nx), m):
         py0, px0 = max(y0 - m, 0), max(x0 - m, 0)
         r, n = ridge_response(image[py0 : min(y1 + m, ny), px0 : min(x1 + m, nx)], scales)
         resp[y0:y1, x0:x1] = r[y0 - py0 : y1 - py0, x0 - px0 : x1 - px0]
         narrow[y0:y1, x0:x1] = n[y0 - py0 : y1 - py0, x0 - px0 : x1 - px0]
-    keep = np.kron(tiles, np.ones((t, t), bool))[:ny, :nx]
+    keep = _tile_pixels(tiles, (ny, nx))
     return resp * keep, narrow & keep
+
+
+def _tile_pixels(tiles: np.ndarray, shape_yx) -> np.ndarray:
+    """The pixels (bool, ``shape_yx``) of the :data:`TILE_PX` tiles set in ``tiles``."""
+    return np.kron(tiles, np.ones((TILE_PX, TILE_PX), bool))[: shape_yx[0], : shape_yx[1]]
 
 
 def _tile_grid(shape_yx) -> tuple[int, int]:
@@ -184,8 +189,7 @@ def ridge_reference(volume, threshold: float, scales=RIDGE_SCALES) -> tuple[floa
             continue
         image = np.asarray(volume[int(z)])
         r, _ = _tile_responses(image, pick, scales)
-        keep = np.kron(pick, np.ones((TILE_PX, TILE_PX), bool))[: image.shape[0], : image.shape[1]]
-        values.append(r[keep & (image <= threshold)])
+        values.append(r[_tile_pixels(pick, image.shape) & (image <= threshold)])
     v = np.concatenate(values) if values else np.zeros(0, np.float32)
     if not len(v):
         return 0.0, 1e-12
