@@ -424,3 +424,14 @@ def test_an_assembly_name_with_markup_is_refused(workdir):
     with pytest.raises(InputError) as e:
         _project(workdir, ["a\ta\t40\t40", "b\tb\t40\t40"], {"assemblies": {'x"><img src=x>': parts}})
     assert "assemblies" in str(e.value) and "a name of letters, digits, '.', '_' and '-'" in str(e.value)
+
+
+def test_the_trained_memory_model_takes_the_segment_packages_sizes():
+    # planning keeps literals (it must not import the filter bank); they must follow the package
+    from grindstack.project import resources
+    from grindstack.segment import SHARED_CACHE_PX
+    from grindstack.segment.features import SliceFeatures
+
+    f = SliceFeatures(np.zeros((4, 4, 3), np.uint8))
+    assert resources.SEG_SHARED_BYTES_PER_PX == 4 * f.n_shared
+    assert resources.SEG_SHARED_CACHE_MPX * 1e6 == SHARED_CACHE_PX

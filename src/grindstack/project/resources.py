@@ -14,6 +14,13 @@ from grindstack.params import SimulateParams
 from grindstack.project.inputs import parse_part
 from grindstack.tomo import probe_tomo
 
+#: trained segmentation's shared features kept per slice (grindstack.segment.SliceFeatures): the
+#: 15 float32 planes of an RGB slice (60 bytes a pixel), kept for slices of at most this many Mpx
+#: (grindstack.segment.SHARED_CACHE_PX). Literals here, so that planning does not import the filter
+#: bank (scipy.ndimage); tests/test_project.py checks them against the segment package.
+SEG_SHARED_BYTES_PER_PX = 60
+SEG_SHARED_CACHE_MPX = 2.5
+
 __all__ = ["ProjectResources"]
 
 
@@ -110,10 +117,9 @@ class ProjectResources:
         # segment.method trained: the feature pyramid (~16 bytes a pixel) and the photo of the 5 slices a
         # prediction (or the training reader) holds, plus a band of 200,000 pixels' 150 features and
         # its copies (measured VmHWM at 3000x2400 px: bench/results.md, "Trained segmentation: speed")
-        # and, for slices of at most 2.5 Mpx (grindstack.segment.SHARED_CACHE_PX), their shared
-        # features kept once computed (84 bytes a pixel for RGB)
+        # and, for slices of at most SEG_SHARED_CACHE_MPX, their shared features kept once computed
         mpx = self.slice_mpx(sp)
-        shared = 84 * mpx if mpx <= 2.5 else 0
+        shared = SEG_SHARED_BYTES_PER_PX * mpx if mpx <= SEG_SHARED_CACHE_MPX else 0
         trained = 5 * (16 * mpx + shared + slice_mb) + 400 if self.params[sp]["segment"]["method"] == "trained" else 0
         return {
             # photos in flight (one per thread, with their grey float copies) and the datum
