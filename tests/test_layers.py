@@ -20,7 +20,7 @@ SRC = Path(__file__).resolve().parents[1] / "src" / "grindstack"
 #: bottom to top; a module may import from its own layer and the layers below it
 LAYERS = [
     ("files", {"io", "tomo", "omezarr"}),
-    ("foundations", {"params", "geometry", "imaging", "framing", "palette", "pagetext", "qc", "provenance", "config",
+    ("foundations", {"params", "geometry", "imaging", "glyphs", "framing", "palette", "pagetext", "qc", "provenance", "config",
                      "interpolate", "layout"}),
     ("mesh files", {"meshio"}),
     ("stages", {"register", "video", "retouch", "segment", "volume", "tomo_volume", "pieces", "mesh", "assemble",

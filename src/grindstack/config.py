@@ -23,6 +23,7 @@ from grindstack.io import (
     is_signed_or_float,
     tomo_kind,
 )
+from grindstack.tomo import TOMO_REGISTER_METHODS
 
 __all__ = ["TOMO_REGISTER_METHODS", "load_sheet", "specimen_params", "validate_config"]
 
@@ -32,8 +33,6 @@ SHEET_INT_COLUMNS = {"xy_factor": int, "z_factor": int}
 SHEET_BOOL_COLUMNS = ("invert",)
 #: Columns a specimen of photographs needs; tomographic inputs take them from the header.
 PHOTO_SPACING_COLUMNS = ("slice_spacing_um", "pixel_size_um")
-#: Registration methods a tomographic input accepts (it is one aligned volume).
-TOMO_REGISTER_METHODS = ("auto", "none")
 _TRUE, _FALSE = ("true", "yes", "1"), ("false", "no", "0")
 
 

@@ -26,7 +26,7 @@ import math
 
 import numpy as np
 
-from grindstack.imaging import text_mask
+from grindstack.glyphs import text_mask
 from grindstack.io import InputError
 from grindstack.params import RenderParams
 

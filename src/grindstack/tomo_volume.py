@@ -18,12 +18,11 @@ from pathlib import Path
 
 import numpy as np
 
-from grindstack.config import TOMO_REGISTER_METHODS
 from grindstack.imaging import average_down, flatten_background
 from grindstack.io import InputError, write_json, write_volume_nrrd, write_volume_tiff
 from grindstack.omezarr import write_ome_zarr
 from grindstack.params import VolumeParams, check_dissection
-from grindstack.tomo import TomoVolume, read_tomo
+from grindstack.tomo import TOMO_REGISTER_METHODS, TomoVolume, read_tomo
 
 __all__ = ["build_tomo_volume"]
 

@@ -17,7 +17,7 @@ import numpy as np
 from scipy import ndimage
 
 from grindstack.geometry import Rigid
-from grindstack.imaging import text_mask
+from grindstack.glyphs import text_mask
 from grindstack.io import InputError, write_json
 from grindstack.params import SimulateParams
 from grindstack.simulate.phantom import Placement, SolidPhantom, _RunGrid

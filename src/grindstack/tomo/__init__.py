@@ -24,7 +24,7 @@ This package sits at the io layer: it imports only :mod:`grindstack.io` and thir
 libraries.
 """
 
-from grindstack.tomo.base import TomoVolume
+from grindstack.tomo.base import TOMO_REGISTER_METHODS, TomoVolume
 from grindstack.tomo.reading import probe_tomo, read_tomo, source_files
 
-__all__ = ["TomoVolume", "probe_tomo", "read_tomo", "source_files"]
+__all__ = ["TOMO_REGISTER_METHODS", "TomoVolume", "probe_tomo", "read_tomo", "source_files"]
