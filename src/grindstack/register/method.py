@@ -192,19 +192,30 @@ def choose_method(slices: list[SliceFile], datum: int = RegisterParams.datum, co
         ``"fiducial"``, ``"intensity"`` or ``"none"``, and the figures of the decision with a
         one-line ``reason``.
     """
+    method, figures, _ = choose_method_and_fit(slices, datum, corner, max_angle_deg=max_angle_deg,
+                                               crop_margin_px=crop_margin_px, sample=sample)
+    return method, figures
+
+
+def choose_method_and_fit(slices: list[SliceFile], datum: int, corner: str, *, max_angle_deg: float,
+                          crop_margin_px: int, sample: int = AUTO_SAMPLE, datum_img: np.ndarray | None = None,
+                          ) -> tuple[str, dict, FiducialFit | None]:
+    """:func:`choose_method`, with the datum's fiducial fit it made (None where the method
+    is not fiducial), so that the registration's first phase does not fit the datum photo a
+    second time; ``datum_img``: the datum photo where the caller has read it already."""
     n = len(slices)
     idx = sample_indices(n, datum, sample)
     figures: dict = {"sample": [slices[i].name for i in idx]}
-    dimg = read_slice(slices[datum])
+    dimg = read_slice(slices[datum]) if datum_img is None else datum_img
     if is_grey(dimg, read_slice(slices[n // 2])):
         figures["reason"] = ("a grey stack (CT or other tomography: already aligned), not registered; set "
                              "register_method: intensity in the sheet for grey serial sections that need it")
-        return "none", figures
+        return "none", figures, None
     dmask = block_mask(dimg, COARSE_FACTOR)
     try:
         dfit = fit_fiducial_edges(dimg, corner, mask=dmask)
     except FiducialError as e:
         figures["reason"] = f"no fiducial corner on the datum photo {slices[datum].name} ({e})"
-        return "intensity", figures
+        return "intensity", figures, None
     method = _judge_fiducial_sample(slices, idx, datum, dimg, dmask, dfit, max_angle_deg, crop_margin_px, figures)
-    return method, figures
+    return method, figures, dfit if method == "fiducial" else None

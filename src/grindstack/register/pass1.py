@@ -19,7 +19,7 @@ from grindstack.register.checks import is_photographic
 from grindstack.register.fiducial import FiducialError, FiducialFit, fit_fiducial_edges, rigid_from_fiducials
 from grindstack.register.helpers import COARSE_FACTOR, _blas_single_threaded, block_mask
 from grindstack.register.intensity import keyframes, register_intensity, register_intensity_detail
-from grindstack.register.method import choose_method
+from grindstack.register.method import choose_method_and_fit
 from grindstack.register.stack import (
     _jsonable,
     _rigid_row,
@@ -61,22 +61,26 @@ def _open_stack(slices: list[SliceFile], datum: int, corrections_tsv: Path | Non
     return _Stack(slices, names, datum, tuple(img.shape), corrections, tsv, dropped, active), img
 
 
-def _resolve_method(stack: _Stack, params: RegisterParams, log: logging.Logger) -> tuple[str, dict | None]:
-    """``register.method``, with ``auto`` decided by :func:`choose_method` (and its figures)."""
+def _resolve_method(stack: _Stack, params: RegisterParams, datum_img: np.ndarray,
+                    log: logging.Logger) -> tuple[str, dict | None, FiducialFit | None]:
+    """``register.method``, with ``auto`` decided by :func:`choose_method` (and its figures),
+    and the datum's fiducial fit where that decision made it (:func:`choose_method_and_fit`)."""
     if params.method != "auto":
-        return params.method, None
-    method, choice = choose_method([stack.slices[i] for i in stack.active], stack.active.index(stack.datum),
-                                   params.corner, max_angle_deg=params.max_angle_deg,
-                                   crop_margin_px=params.crop_margin_px)
+        return params.method, None, None
+    method, choice, datum_fit = choose_method_and_fit(
+        [stack.slices[i] for i in stack.active], stack.active.index(stack.datum), params.corner,
+        max_angle_deg=params.max_angle_deg, crop_margin_px=params.crop_margin_px, datum_img=datum_img)
     log.info("register.method auto -> %s: %s", method, choice["reason"])
-    return method, choice
+    return method, choice, datum_fit
 
 
-def _fit_datum(stack: _Stack, datum_img: np.ndarray, corner: str, log: logging.Logger) -> FiducialFit:
-    """The datum photo's fiducial fit (:class:`InputError` without edges)."""
-    dmask = block_mask(datum_img, COARSE_FACTOR)
+def _fit_datum(stack: _Stack, datum_img: np.ndarray, corner: str, log: logging.Logger,
+               datum_fit: FiducialFit | None = None) -> FiducialFit:
+    """The datum photo's fiducial fit (:class:`InputError` without edges); ``datum_fit``: the
+    same fit, made already by the method's choice (the same photo, corner and mask)."""
     try:
-        datum_fit = fit_fiducial_edges(datum_img, corner, mask=dmask)
+        if datum_fit is None:
+            datum_fit = fit_fiducial_edges(datum_img, corner, mask=block_mask(datum_img, COARSE_FACTOR))
     except FiducialError as e:
         raise InputError(
             f"{stack.slices[stack.datum].path}: the fiducial edges of the datum photo are not found ({e}); "
@@ -119,10 +123,10 @@ def register_datum(slices: list[SliceFile], *, params: RegisterParams, correctio
     log = log or _log
     check_register_params(params, len(slices))
     stack, datum_img = _open_stack(slices, int(params.datum), corrections_tsv)
-    method, choice = _resolve_method(stack, params, log)
+    method, choice, auto_fit = _resolve_method(stack, params, datum_img, log)
     log.info("registering %d slices (%d dropped) by %s, datum %s, threads %d",
              len(slices), len(stack.dropped), method, stack.names[stack.datum], max(1, int(threads)))
-    datum_fit = _fit_datum(stack, datum_img, params.corner, log) if method == "fiducial" else None
+    datum_fit = _fit_datum(stack, datum_img, params.corner, log, auto_fit) if method == "fiducial" else None
     return _jsonable({
         "names": stack.names, "datum": stack.datum, "shape": list(stack.shape),
         "corrections": {nm: asdict(c) for nm, c in stack.corrections.items()},
