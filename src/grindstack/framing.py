@@ -17,7 +17,7 @@ Both products use an orthographic projection framed on the bounding sphere (cent
 radius), so the model stays inside the frame at every angle and the scale bar is true
 everywhere in the picture.
 
-Layer: foundations (numpy and :mod:`grindstack.imaging` only).
+Layer: foundations (numpy, :mod:`grindstack.glyphs`, :mod:`grindstack.io` and :mod:`grindstack.params`).
 """
 
 from __future__ import annotations
