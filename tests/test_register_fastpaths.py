@@ -1,7 +1,9 @@
 """Registration's fast paths give what they replace: the crop's coarse footprints
 (``grindstack.register.crop``, numpy) are scipy's ``affine_transform(order=0)`` pixel for
-pixel, the edge lines' erosion is scipy's, and pass 2's photo digest (read from a view of the
-BMP file) is the same for the same pixels in any layout."""
+pixel, the edge lines' erosion is scipy's, pass 2's photo digest (read from a view of the
+BMP file) is the same for the same pixels in any layout, the crop's largest rectangle is the
+largest (and the first found of the largest), and the grey of a uint8 photo is numpy's float32
+channel mean bit for bit."""
 
 from __future__ import annotations
 
@@ -13,7 +15,8 @@ from scipy import ndimage as ndi
 import grindstack.params  # noqa: F401  (sets the largest image size the photo reader checks against)
 from grindstack import io
 from grindstack.geometry import Rigid
-from grindstack.register.crop import _coarse_map, footprint_in_datum
+from grindstack.imaging import channel_mean
+from grindstack.register.crop import _coarse_map, footprint_in_datum, largest_rectangle
 from grindstack.register.fiducial import _erode_line
 from grindstack.register.pass2 import DIGEST_ROW_STEP, photo_digest
 
@@ -100,3 +103,41 @@ def test_photo_digest_is_the_same_for_the_same_pixels_in_any_layout(tmp_path):
     other = rgb.copy()
     other[DIGEST_ROW_STEP, 3, 1] ^= 1  # one value on a row the digest reads
     assert photo_digest(other) != want
+
+
+def _largest_area(mask):
+    """Brute force: the area of the largest all-True axis-aligned rectangle."""
+    h, w = mask.shape
+    return max([(y1 - y0) * (x1 - x0) for y0 in range(h) for y1 in range(y0 + 1, h + 1)
+                for x0 in range(w) for x1 in range(x0 + 1, w + 1) if mask[y0:y1, x0:x1].all()], default=0)
+
+
+def test_largest_rectangle_is_the_largest():
+    rng = np.random.default_rng(31)
+    for k in range(300):
+        h, w = (int(v) for v in rng.integers(0, 9, 2))
+        mask = rng.random((h, w)) < rng.uniform(0.3, 1.0)
+        if k % 3 == 0 and h and w:
+            mask = ndi.binary_dilation(mask)
+        x0, y0, x1, y1 = got = largest_rectangle(mask)
+        area = _largest_area(mask)
+        assert all(type(v) is int for v in got)
+        assert (x1 - x0) * (y1 - y0) == area, (mask, got)
+        assert area == 0 or mask[y0:y1, x0:x1].all(), (mask, got)
+    yy, xx = np.mgrid[0:60, 0:80]
+    ellipse = (yy - 30) ** 2 / 28 ** 2 + (xx - 40) ** 2 / 38 ** 2 < 1
+    x0, y0, x1, y1 = largest_rectangle(ellipse)
+    assert ellipse[y0:y1, x0:x1].all()
+    for grown in ((x0 - 1, y0, x1, y1), (x0, y0 - 1, x1, y1), (x0, y0, x1 + 1, y1), (x0, y0, x1, y1 + 1)):
+        a, b, c, d = grown
+        assert a < 0 or b < 0 or not ellipse[b:d, a:c].all()
+
+
+def test_channel_mean_of_uint8_is_numpys_float32_mean():
+    every_sum = np.array([[[r, g, b] for b in range(256)] for r in range(256) for g in (0, 1, 127, 255)], np.uint8)
+    rng = np.random.default_rng(7)
+    bgr_view = rng.integers(0, 256, (40, 50, 3), dtype=np.uint8)[::-1, :, ::-1]
+    for a in (every_sum, bgr_view, bgr_view[::4, 1::4], rng.integers(0, 256, (9, 7, 2), dtype=np.uint8),
+              rng.integers(0, 256, (9, 7, 4), dtype=np.uint8), np.full((2, 3, 256), 255, np.uint8)):
+        got, want = channel_mean(a), a.mean(axis=2, dtype=np.float32)
+        assert got.dtype == np.float32 and np.array_equal(got.view(np.uint32), want.view(np.uint32))

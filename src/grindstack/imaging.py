@@ -254,6 +254,15 @@ def channel_mean(image: np.ndarray) -> np.ndarray:
         return a[:, :, 0].astype(np.float32)
     # = a.mean(axis=2, dtype=float32) bit for bit (integer sums are exact in float32 up to
     # 2**24), but ~5x faster than numpy's reduction over a short last axis
+    if a.dtype == np.uint8 and a.shape[2] <= 256:
+        # the same: the channel sum in integers (exact in uint16), converted (exactly) and
+        # divided in float32; ~20 % faster than float32 sums of the uint8 channels
+        t = np.add(a[:, :, 0], a[:, :, 1], dtype=np.uint16)
+        for c in range(2, a.shape[2]):
+            t += a[:, :, c]
+        s = t.astype(np.float32)
+        s /= np.float32(a.shape[2])
+        return s
     s = a[:, :, 0].astype(np.float32)
     for c in range(1, a.shape[2]):
         s += a[:, :, c]

@@ -17,23 +17,26 @@ from grindstack.register.fiducial import FiducialFit, _sides_of
 
 def largest_rectangle(mask: np.ndarray) -> tuple[int, int, int, int]:
     """Largest axis-aligned rectangle of True pixels: ``(x0, y0, x1, y1)`` exclusive
-    ends; ``(0, 0, 0, 0)`` for an empty mask (histogram-stack algorithm)."""
+    ends; ``(0, 0, 0, 0)`` for an empty mask (histogram-stack algorithm). The column heights
+    are updated with numpy a row at a time and scanned as a Python list (indexing a numpy
+    array element by element took ~7x longer: 0.1 s for a 200x250 mask)."""
     h, w = mask.shape
-    heights = np.zeros(w + 1, int)
-    best = (0, (0, 0, 0, 0))
+    column = np.zeros(w, np.int64)
+    best_area, best = 0, (0, 0, 0, 0)
     for y in range(h):
-        heights[:w] = np.where(mask[y], heights[:w] + 1, 0)
+        column = np.where(mask[y], column + 1, 0)
+        heights = column.tolist()
+        heights.append(0)
         stack: list[int] = []
-        for x in range(w + 1):
-            while stack and heights[stack[-1]] >= heights[x]:
-                top = stack.pop()
-                hh = heights[top]
+        for x, hx in enumerate(heights):
+            while stack and heights[stack[-1]] >= hx:
+                hh = heights[stack.pop()]
                 left = stack[-1] + 1 if stack else 0
                 area = hh * (x - left)
-                if area > best[0]:
-                    best = (area, (left, y - hh + 1, x, y + 1))
+                if area > best_area:
+                    best_area, best = area, (left, y - hh + 1, x, y + 1)
             stack.append(x)
-    return best[1]
+    return best
 
 
 def footprint_in_datum(mask_coarse: np.ndarray, transform: Rigid, factor: int, out_shape) -> np.ndarray:
