@@ -2,7 +2,8 @@
 what :func:`grindstack.register.warp.warp_slice` runs, and it gives byte for byte what the Pillow
 reference :func:`grindstack.register.warp._warp_slice_pillow` gives, in every corner (dtypes,
 channel counts, angles, shifts, crop boxes inside, across and outside the photo, tiny and odd
-sizes), at any thread count; its arguments are checked."""
+sizes), at any thread count, on its AVX2 path (where the processor has AVX2) and its portable
+SSE2 / C path; its arguments are checked."""
 
 from __future__ import annotations
 
@@ -15,6 +16,31 @@ import pytest
 
 import grindstack.register.warp as W
 from grindstack.geometry import Rigid
+
+
+def _has_avx2() -> bool:
+    try:
+        with open("/proc/cpuinfo") as fh:
+            return " avx2" in fh.read()
+    except OSError:
+        return False
+
+
+@pytest.fixture(params=["avx2", "portable"])
+def kernel_path(request):
+    """Each test that compares with Pillow runs on both paths of the kernel (the AVX2 one
+    only where the processor has it; elsewhere both runs take the portable path)."""
+    warp = importlib.import_module("grindstack._warp")
+    before = warp._use_avx2(True)
+    on = warp._use_avx2(request.param == "avx2")
+    assert on == (request.param == "avx2" and before)
+    yield request.param
+    warp._use_avx2(before)
+
+
+def test_the_avx2_path_is_used_where_the_processor_has_it():
+    warp = importlib.import_module("grindstack._warp")
+    assert warp._use_avx2(True) == _has_avx2()
 
 
 def test_the_kernel_is_built_and_used():
@@ -66,7 +92,7 @@ SIZES = [(1, 1), (2, 3), (3, 2), (1, 7), (5, 1), (7, 11), (13, 17), (31, 29), (4
 
 
 @pytest.mark.parametrize("seed", range(8))
-def test_the_kernel_equals_pillow_on_random_cases(seed):
+def test_the_kernel_equals_pillow_on_random_cases(seed, kernel_path):
     rng = np.random.default_rng(1000 + seed)
     for _ in range(120):
         h, w = SIZES[rng.integers(0, len(SIZES))]
@@ -78,7 +104,7 @@ def test_the_kernel_equals_pillow_on_random_cases(seed):
 
 @pytest.mark.parametrize("dtype", [np.uint8, np.uint16])
 @pytest.mark.parametrize("angle", [0.0, 0.7, -0.7, 3.0, -10.0, 10.0, 45.0, 90.0, 180.0])
-def test_the_kernel_equals_pillow_on_a_photo(dtype, angle):
+def test_the_kernel_equals_pillow_on_a_photo(dtype, angle, kernel_path):
     # a 1000x800 colour photo into a crop box like the pipeline's, and one across the edges
     rng = np.random.default_rng(7)
     img = rng.integers(0, int(np.iinfo(dtype).max) + 1, (800, 1000, 3), dtype=dtype)
@@ -87,7 +113,7 @@ def test_the_kernel_equals_pillow_on_a_photo(dtype, angle):
     _assert_same(img[:, :, 1], g, (-40, -30, 1040, 830))
 
 
-def test_the_kernel_equals_pillow_at_exact_coordinates():
+def test_the_kernel_equals_pillow_at_exact_coordinates(kernel_path):
     # integer and half-pixel shifts put the source coordinates exactly on pixel centres, pixel
     # edges and the photo's border (xin == 0, xin == xsize: inside and outside by a hair)
     rng = np.random.default_rng(3)
@@ -98,7 +124,7 @@ def test_the_kernel_equals_pillow_at_exact_coordinates():
                 _assert_same(img, Rigid(0.0, dx, dy, (5.5, 4.0)), (-2, -2, 14, 11))
 
 
-def test_a_channel_view_and_a_strided_photo_give_the_same_bytes():
+def test_a_channel_view_and_a_strided_photo_give_the_same_bytes(kernel_path):
     rng = np.random.default_rng(5)
     img = rng.integers(0, 256, (120, 160, 3), dtype=np.uint8)
     g = Rigid(1.3, 2.2, -4.1, (79.5, 59.5))
@@ -109,7 +135,7 @@ def test_a_channel_view_and_a_strided_photo_give_the_same_bytes():
     _assert_same(np.asfortranarray(img[:, :, 0]), g, (5, 5, 100, 100))
 
 
-def test_a_bmp_view_is_read_in_place_with_the_same_bytes(monkeypatch):
+def test_a_bmp_view_is_read_in_place_with_the_same_bytes(monkeypatch, kernel_path):
     # what pass 2 passes for a BMP photo (io.read_slice_view): BGR rows bottom-up viewed as
     # RGB top-down, channels in reverse order behind negative strides, read without a copy
     rng = np.random.default_rng(8)

@@ -28,8 +28,13 @@
  * computed first, two pixels at a time with SSE2 (the same IEEE double operations lane by lane),
  * then sampled; the two row lerps are the two lanes of one SSE2 vector; a uint8 pixel's scaled
  * value comes from a table of the exact doubles; pixels one pixel inside the cut-out skip the
- * clamping (which changes nothing there). Without SSE2 the same arithmetic is plain C. Build
- * with -ffp-contract=off (no fused multiply-add) and without -ffast-math, as setup.py does.
+ * clamping (which changes nothing there). Without SSE2 the same arithmetic is plain C. Where
+ * the processor has AVX2 (asked at import, so one build runs on any x86-64), the coordinates
+ * are computed four pixels at a time and a uint8 3-channel pixel's channels are the lanes of
+ * one vector: again the same IEEE double operations lane by lane (registration round 4:
+ * 8.4 -> 7.0 ms for a 1000x800 photo into an 812x592 crop). AVX2 does not include FMA: no
+ * fused forms there either. Build with -ffp-contract=off (no fused multiply-add) and without
+ * -ffast-math, as setup.py does.
  *
  * The GIL is released around the pixel loop.
  */
@@ -210,12 +215,113 @@ static const double scaled8[256] = {SCALED8_64(0), SCALED8_64(64), SCALED8_64(12
 #define SCALED8(v) (scaled8[(v)])
 #define SCALED16(v) ((double)(((int32_t)(v) << 8) + 128))
 
+/* uint8, 3 channels, with AVX2 where the processor has it (chosen at import, so the module
+ * still runs on any x86-64): a pixel's three channels are three lanes of one vector, the two
+ * rows two vectors. Lane by lane the same IEEE double operations on the same values as
+ * lerp3 (the scaled values from the same table, (b - a) a difference of exact doubles,
+ * v1 = a + (b - a) * dx per row, v = v1 + (v2 - v1) * dy, truncated, >> 8): the same bytes
+ * (tests/test_warp_kernel.py compares both paths). */
+#if defined(__x86_64__) && defined(__GNUC__) && !defined(GRINDSTACK_NO_AVX2)
+#define HAVE_AVX2_PATH 1
+#include <immintrin.h>
+
+static int use_avx2 = 0;  /* set at import from __builtin_cpu_supports("avx2") */
+
+/* row_coordinates four pixels at a time with AVX2: lane by lane the same IEEE double
+ * operations (the two additions, the ordered comparisons, xin - 0.5), FLOOR as the exact
+ * floor (roundpd) of a value >= -0.5, which the conversion then takes exactly, so the
+ * fraction xs - floor(xs) is the same subtraction: the same numbers as the SSE2 / C loop. */
+__attribute__((target("avx2"))) static void
+row_coordinates_avx2(const Scratch *s, Py_ssize_t ow, double b1, double b4, double a2, double a5,
+                     double xsize, double ysize) {
+    const double *restrict ax = s->ax, *restrict ay = s->ay;
+    double *restrict dxs = s->dx, *restrict dys = s->dy;
+    int *restrict ixs = s->ix, *restrict iys = s->iy;
+    int *restrict ok = s->ok;
+    const __m256d vb1 = _mm256_set1_pd(b1), vb4 = _mm256_set1_pd(b4), va2 = _mm256_set1_pd(a2);
+    const __m256d va5 = _mm256_set1_pd(a5), vxs = _mm256_set1_pd(xsize), vys = _mm256_set1_pd(ysize);
+    const __m256d zero = _mm256_setzero_pd(), half = _mm256_set1_pd(0.5), one = _mm256_set1_pd(1.0);
+    Py_ssize_t x = 0;
+    for (; x + 4 <= ow; x += 4) {
+        __m256d xin = _mm256_add_pd(_mm256_add_pd(_mm256_loadu_pd(ax + x), vb1), va2);
+        __m256d yin = _mm256_add_pd(_mm256_add_pd(_mm256_loadu_pd(ay + x), vb4), va5);
+        __m256d in = _mm256_and_pd(
+            _mm256_and_pd(_mm256_cmp_pd(xin, zero, _CMP_GE_OQ), _mm256_cmp_pd(xin, vxs, _CMP_LT_OQ)),
+            _mm256_and_pd(_mm256_cmp_pd(yin, zero, _CMP_GE_OQ), _mm256_cmp_pd(yin, vys, _CMP_LT_OQ)));
+        __m256d xs = _mm256_and_pd(_mm256_sub_pd(xin, half), in);  /* outside: +0.0 */
+        __m256d ys = _mm256_and_pd(_mm256_sub_pd(yin, half), in);
+        __m256d fx = _mm256_floor_pd(xs), fy = _mm256_floor_pd(ys);
+        _mm_storeu_si128((__m128i *)(ixs + x), _mm256_cvttpd_epi32(fx));
+        _mm_storeu_si128((__m128i *)(iys + x), _mm256_cvttpd_epi32(fy));
+        _mm256_storeu_pd(dxs + x, _mm256_sub_pd(xs, fx));
+        _mm256_storeu_pd(dys + x, _mm256_sub_pd(ys, fy));
+        _mm_storeu_si128((__m128i *)(ok + x), _mm256_cvttpd_epi32(_mm256_and_pd(in, one)));
+    }
+    if (x < ow) {  /* the last pixels: the portable loop on the rest of the row */
+        Scratch rest = {s->ax + x, s->ay + x, s->dx + x, s->dy + x, s->ix + x, s->iy + x, s->ok + x};
+        row_coordinates(&rest, ow - x, b1, b4, a2, a5, xsize, ysize);
+    }
+}
+
+__attribute__((target("avx2"))) static inline __m256d
+scaled3(const uint8_t *p, int cs) {
+    return _mm256_setr_pd(scaled8[p[0]], scaled8[p[cs]], scaled8[p[2 * cs]], 0.0);
+}
+
+__attribute__((target("avx2"))) static void
+sample_row_u8c3_avx2(const Scratch *s, int cs, Py_ssize_t ow, const char *base, Py_ssize_t rstride,
+                     int xs, int ys, char *orow) {
+    const double *restrict dxs = s->dx, *restrict dys = s->dy;
+    const int *restrict ixs = s->ix, *restrict iys = s->iy;
+    const int *restrict ok = s->ok;
+    uint8_t *restrict o = (uint8_t *)orow;
+    for (Py_ssize_t x = 0; x < ow; x++, o += 3) {
+        if (!ok[x]) {
+            o[0] = o[1] = o[2] = 0;
+            continue;
+        }
+        int fx = ixs[x], fy = iys[x];
+        const uint8_t *r0, *r1;
+        Py_ssize_t x0, x1;
+        if ((unsigned)fx < (unsigned)(xs - 1) && (unsigned)fy < (unsigned)(ys - 1)) {
+            x0 = (Py_ssize_t)fx * 3;
+            x1 = x0 + 3;
+            r0 = (const uint8_t *)(base + (Py_ssize_t)fy * rstride);
+            r1 = r0 + rstride;
+        } else {  /* Pillow's XCLIP, YCLIP (as SAMPLE_ROW) */
+            x0 = (Py_ssize_t)(fx < 0 ? 0 : fx) * 3;
+            x1 = (Py_ssize_t)(fx + 1 < xs ? fx + 1 : xs - 1) * 3;
+            r0 = (const uint8_t *)(base + (Py_ssize_t)(fy < 0 ? 0 : fy) * rstride);
+            r1 = (const uint8_t *)(base + (Py_ssize_t)(fy + 1 < ys ? fy + 1 : ys - 1) * rstride);
+        }
+        __m256d dx = _mm256_set1_pd(dxs[x]);
+        __m256d a0 = scaled3(r0 + x0, cs), b0 = scaled3(r0 + x1, cs);
+        __m256d a1 = scaled3(r1 + x0, cs), b1 = scaled3(r1 + x1, cs);
+        __m256d v1 = _mm256_add_pd(a0, _mm256_mul_pd(_mm256_sub_pd(b0, a0), dx));
+        __m256d v2 = _mm256_add_pd(a1, _mm256_mul_pd(_mm256_sub_pd(b1, a1), dx));
+        __m256d v = _mm256_add_pd(v1, _mm256_mul_pd(_mm256_sub_pd(v2, v1), _mm256_set1_pd(dys[x])));
+        __m128i q = _mm_srai_epi32(_mm256_cvttpd_epi32(v), 8);
+        q = _mm_packus_epi16(_mm_packs_epi32(q, q), q);
+        uint32_t w = (uint32_t)_mm_cvtsi128_si32(q);
+        o[0] = (uint8_t)w;
+        o[1] = (uint8_t)(w >> 8);
+        o[2] = (uint8_t)(w >> 16);
+    }
+}
+#endif
+
 static void
 sample_row(const Scratch *s, int wide, int nc, int cs, Py_ssize_t ow, const char *base,
            Py_ssize_t rstride, int xs, int ys, char *orow) {
     const double *restrict dxs = s->dx, *restrict dys = s->dy;
     const int *restrict ixs = s->ix, *restrict iys = s->iy;
     const int *restrict ok = s->ok;
+#ifdef HAVE_AVX2_PATH
+    if (!wide && nc == 3 && use_avx2) {
+        sample_row_u8c3_avx2(s, cs, ow, base, rstride, xs, ys, orow);
+        return;
+    }
+#endif
     if (wide) {
         SAMPLE_ROW_ANY(uint16_t, SCALED16);
     } else {
@@ -234,6 +340,11 @@ warp(const double a[6], int wide, int nc, int cs, const char *base, Py_ssize_t r
     }
     for (Py_ssize_t y = 0; y < oh; y++) {
         double yin = y + 0.5;
+#ifdef HAVE_AVX2_PATH
+        if (use_avx2) {
+            row_coordinates_avx2(s, ow, a[1] * yin, a[4] * yin, a[2], a[5], (double)xs, (double)ys);
+        } else
+#endif
         row_coordinates(s, ow, a[1] * yin, a[4] * yin, a[2], a[5], (double)xs, (double)ys);
         sample_row(s, wide, nc, cs, ow, base, rstride, xs, ys, obase + y * ostride);
     }
@@ -402,15 +513,44 @@ done:
     return result;
 }
 
+PyDoc_STRVAR(use_avx2_doc,
+"_use_avx2(flag) -> bool\n--\n\n"
+"Whether uint8 3-channel photos are warped on the AVX2 path (on at import where the\n"
+"processor has AVX2): turn it off, or on again where the processor has it, for the tests\n"
+"that compare both paths. Returns the setting now in force.");
+
+static PyObject *
+use_avx2_set(PyObject *self, PyObject *arg) {
+    int flag = PyObject_IsTrue(arg);
+    if (flag < 0) {
+        return NULL;
+    }
+#ifdef HAVE_AVX2_PATH
+    __builtin_cpu_init();
+    use_avx2 = flag && __builtin_cpu_supports("avx2");
+    return PyBool_FromLong(use_avx2);
+#else
+    return PyBool_FromLong(0);
+#endif
+}
+
 static PyMethodDef methods[] = {
     {"affine_bilinear", affine_bilinear, METH_VARARGS, affine_bilinear_doc},
+    {"_use_avx2", use_avx2_set, METH_O, use_avx2_doc},
     {NULL, NULL, 0, NULL},
 };
 
 static int
 module_exec(PyObject *m) {
     /* warp_slice passes views with the channels in reverse order only to a kernel that says so */
-    return PyModule_AddIntConstant(m, "REVERSED_CHANNELS", 1);
+    if (PyModule_AddIntConstant(m, "REVERSED_CHANNELS", 1) < 0) {
+        return -1;
+    }
+#ifdef HAVE_AVX2_PATH
+    __builtin_cpu_init();
+    use_avx2 = __builtin_cpu_supports("avx2") ? 1 : 0;
+#endif
+    return 0;
 }
 
 static PyModuleDef_Slot slots[] = {
