@@ -227,6 +227,11 @@ def test_block_mask_helpers_are_the_ndimage_operations():
             m = ndi.binary_dilation(m, iterations=2)
         assert np.array_equal(_open_cross(m), ndi.binary_opening(m, iterations=1))
         assert np.array_equal(_fill_holes(m), ndi.binary_fill_holes(m))
+    yy, xx = np.mgrid[:60, :70]
+    disc = (yy - 30) ** 2 + (xx - 33) ** 2 < 24**2  # a block: one background part outside
+    for m in (disc, disc & ~(rng.random(disc.shape) < 0.05), disc & ((yy - 30) ** 2 + (xx - 33) ** 2 > 5**2),
+              disc & (np.abs(yy - 30) > 2), ~disc, np.ones((5, 6), bool), np.zeros((5, 6), bool)):
+        assert np.array_equal(_fill_holes(m), ndi.binary_fill_holes(m))
 
 
 def test_ransac_line_inliers_are_skimage_ransac():

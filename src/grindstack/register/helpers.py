@@ -80,6 +80,8 @@ def block_mask(grey: np.ndarray, factor: int = COARSE_FACTOR) -> np.ndarray:
     lab, n = ndi.label(mask)
     if n == 0:
         return mask
+    if n == 1:  # the usual case: the mask is its largest component (no count of pixels)
+        return _fill_holes(mask)
     sizes = np.bincount(lab.ravel())
     sizes[0] = 0
     return _fill_holes(lab == int(np.argmax(sizes)))
@@ -112,13 +114,20 @@ def _erode_cross(mask: np.ndarray) -> np.ndarray:
 def _fill_holes(mask: np.ndarray) -> np.ndarray:
     """``ndi.binary_fill_holes(mask)``: the background parts not 4-connected to the image
     border become True. By labelling the background once instead of growing the outside
-    (``binary_fill_holes`` dilates from the border until nothing changes)."""
+    (``binary_fill_holes`` dilates from the border until nothing changes). Where every
+    background part touches the border the result is ``mask``; where one part does, all but
+    that part: without the look-up of every pixel's label (~0.4 ms on a block mask)."""
     lab, n = ndi.label(~mask)
     if n == 0:
         return mask
     outside = np.zeros(n + 1, bool)
     for edge in (lab[0], lab[-1], lab[:, 0], lab[:, -1]):
         outside[edge] = True
+    border = np.flatnonzero(outside[1:])
+    if border.size == n:  # no holes
+        return mask.copy()
+    if border.size == 1:  # one background part outside (a block's holes): everything else
+        return lab != border[0] + 1
     outside[0] = True  # label 0: the mask itself
     return ~outside[lab] | mask
 
