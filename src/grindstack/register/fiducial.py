@@ -344,25 +344,27 @@ def _subpixel_edge_positions(g: np.ndarray, tt: np.ndarray, pred: np.ndarray, lo
     """
     centre = np.rint(pred).astype(int) - lo
     offs = np.arange(-half, half + 1)
-    cols = np.clip(centre[:, None] + offs[None, :], 0, g.shape[1] - 1)
+    # (integer and NaN-free clips as np.minimum/np.maximum: the same values without np.clip's overhead)
+    cols = np.minimum(np.maximum(centre[:, None] + offs[None, :], 0), g.shape[1] - 1)
     win = g[tt[:, None], cols]
     k = np.argmax(win, axis=1)
     good = (k > 0) & (k < win.shape[1] - 1)
     rows = np.arange(tt.size)
-    kk = np.clip(k, 1, win.shape[1] - 2)
+    kk = np.minimum(np.maximum(k, 1), win.shape[1] - 2)
     y0, y1, y2 = win[rows, kk - 1], win[rows, kk], win[rows, kk + 1]
     peak = y1
-    good &= peak > 0
+    positive = peak > 0
+    good &= positive
     if good.sum() < 20:
         raise FiducialError(f"the {side} edge has no contrast")
     good &= peak > 0.35 * _median(peak[good])
     with np.errstate(divide="ignore", invalid="ignore"):
-        pos_log = np.all([y0 > 0, y1 > 0, y2 > 0], axis=0)
+        pos_log = (y0 > 0) & positive & (y2 > 0)
         l0, l1, l2 = np.log(np.where(pos_log, y0, 1)), np.log(np.where(pos_log, y1, 1)), np.log(np.where(pos_log, y2, 1))
         den_log = l0 - 2 * l1 + l2
         den_lin = y0 - 2 * y1 + y2
         d = np.where(pos_log & (den_log < 0), 0.5 * (l0 - l2) / den_log, 0.5 * (y0 - y2) / den_lin)
-    d = np.clip(np.nan_to_num(d), -0.5, 0.5)
+    d = np.minimum(np.maximum(np.nan_to_num(d), -0.5), 0.5)
     return cols[rows, kk] + d + lo, good
 
 
