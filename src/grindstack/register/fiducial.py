@@ -390,7 +390,7 @@ def _median(a: np.ndarray):
     """``np.median(a)`` of a non-empty 1-d float array, as numpy computes it (one partition at
     the middle one or two places and the last, NaN where the last is NaN, else the middle
     value or the mean of the two, in ``a``'s type), without the generic axis handling:
-    ~3 us instead of ~20 (a few calls an edge)."""
+    ~8 us instead of ~20 on 800 values (a few calls an edge)."""
     n = a.size
     h = n // 2
     part = np.partition(a, [h - 1, h, -1] if n % 2 == 0 else [h, -1])
