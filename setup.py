@@ -1,7 +1,8 @@
-"""Build of grindstack's one C extension, ``grindstack._warp`` (the exact bilinear warp of
-registration's pass 2, :func:`grindstack.register.warp.warp_slice`); every other setting is in
-pyproject.toml. The extension is optional: without a C compiler the package installs and
-registration uses Pillow instead (the same bytes, slower)."""
+"""Build of grindstack's C extensions: ``grindstack._warp`` (the exact bilinear warp of
+registration's pass 2, :func:`grindstack.register.warp.warp_slice`) and ``grindstack._slab``
+(the volume slab's per-slice passes fused, :mod:`grindstack.imaging`); every other setting is in
+pyproject.toml. The extensions are optional: without a C compiler the package installs,
+registration uses Pillow and the volume numpy instead (the same bytes, slower)."""
 
 from setuptools import Extension, setup
 
@@ -13,6 +14,13 @@ setup(
             optional=True,
             # the kernel must evaluate Pillow's double expressions exactly: no fused multiply-add
             extra_compile_args=["-O3", "-ffp-contract=off", "-fno-fast-math"],
-        )
+        ),
+        Extension(
+            "grindstack._slab",
+            sources=["src/grindstack/_slab.c"],
+            optional=True,
+            # the same float32 operations as the numpy path, in the same order: no fused forms
+            extra_compile_args=["-O3", "-ffp-contract=off", "-fno-fast-math"],
+        ),
     ]
 )

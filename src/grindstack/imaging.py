@@ -24,9 +24,14 @@ from skimage.measure import block_reduce
 from grindstack.io import InputError
 from grindstack.params import VolumeParams
 
+try:  # the volume slab's passes fused in C (setup.py); without it numpy computes the same bytes
+    from grindstack import _slab
+except ImportError:
+    _slab = None
+
 __all__ = ["BILINEAR_TARGET_GAIN", "average_down", "bilinear_fractions", "block_mean", "block_origin_mm",
-           "channel_mean", "equalise_bilinear_noise", "flatten_background", "invert", "is_grey",
-           "read_threshold", "resolve_modality", "to_grey"]
+           "average_down_slice", "channel_mean", "equalise_bilinear_noise", "equalise_warped", "flatten_background",
+           "invert", "is_grey", "read_threshold", "resolve_modality", "to_grey"]
 
 _VOLUME = VolumeParams()  # the defaults: the config schema's
 
@@ -135,20 +140,48 @@ def average_down(volume_or_slice: np.ndarray, *factor: int, dtype=np.float64) ->
     return block_mean(a, f, dtype=dtype)
 
 
+def _compiled(a: np.ndarray) -> bool:
+    """The fused C passes (:mod:`grindstack._slab`) take this array: built, a 2-D uint8/uint16
+    slice of at least 2 x 2 pixels."""
+    return (_slab is not None and a.ndim == 2 and a.dtype in (np.dtype(np.uint8), np.dtype(np.uint16))
+            and min(a.shape) >= 2)
+
+
+def average_down_slice(grey: np.ndarray, factor: int) -> np.ndarray:
+    """``average_down(grey, factor).astype(np.float32)`` of a 2-D slice, bit for bit; an integer
+    slice in one fused pass (exact integer block sums, divided in double, rounded to float32:
+    what the float64 means and their cast give), without the float64 temporaries."""
+    a = np.asarray(grey)
+    k = int(factor)
+    if k > 1 and _compiled(a) and min(a.shape) >= k:
+        out = np.empty((a.shape[0] // k, a.shape[1] // k), np.float32)
+        _slab.block_means(np.ascontiguousarray(a), k, False, out)
+        return out
+    return average_down(a, k).astype(np.float32)
+
+
 #: photos of more pixels than this have their background blur computed on a coarser grid
 #: (:func:`background_blur`); smaller ones get the exact Gaussian, as they always did
 COARSE_BLUR_MIN_PIXELS = 4_000_000
 
 
+def _up_weights(n: int, k: int, m: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Of :func:`_linear_up` to ``n`` pixels from ``m`` block centres: the indices ``i0``, ``i1``
+    of each pixel's two centres and their weights ``w`` and ``1 - w`` (float32)."""
+    pos = np.clip((np.arange(n) + 0.5) / k - 0.5, 0, m - 1)
+    i0 = np.floor(pos).astype(np.intp)
+    i1 = np.minimum(i0 + 1, m - 1)
+    w = (pos - i0).astype(np.float32)
+    return i0, i1, w, 1 - w
+
+
 def _linear_up(a: np.ndarray, n: int, k: int, axis: int) -> np.ndarray:
     """Linear interpolation along ``axis`` of values at the centres of blocks of ``k`` pixels
     back to ``n`` pixels (constant beyond the first and last centre)."""
-    pos = np.clip((np.arange(n) + 0.5) / k - 0.5, 0, a.shape[axis] - 1)
-    i0 = np.floor(pos).astype(np.intp)
-    i1 = np.minimum(i0 + 1, a.shape[axis] - 1)
-    w = (pos - i0).astype(np.float32).reshape([n if ax == axis else 1 for ax in range(2)])
+    i0, i1, w, w1 = (v.reshape([n if ax == axis else 1 for ax in range(2)]) if v.dtype == np.float32 else v
+                     for v in _up_weights(n, k, a.shape[axis]))
     lo, hi = np.take(a, i0, axis=axis), np.take(a, i1, axis=axis)
-    lo *= 1 - w  # in place: the same products and sum as lo * (1 - w) + hi * w, fewer full-size copies
+    lo *= w1  # in place: the same products and sum as lo * (1 - w) + hi * w, fewer full-size copies
     hi *= w
     lo += hi
     return lo
@@ -175,6 +208,25 @@ def background_blur(f: np.ndarray, sigma_px: float) -> np.ndarray:
     return _linear_up(_linear_up(blur, h, k, 0), w, k, 1).astype(np.float32, copy=False)
 
 
+def _fused_background_blur(a: np.ndarray, sigma_px: float) -> np.ndarray | None:
+    """:func:`background_blur` of ``a.astype(np.float32)`` bit for bit, for an integer slice on
+    the coarse grid, in two fused passes (block means, then both linear interpolations); None
+    where it does not apply (no compiled passes, the exact Gaussian, block sums that float32
+    would not hold exactly)."""
+    k = int(sigma_px // 8)
+    if not _compiled(a) or a.size <= COARSE_BLUR_MIN_PIXELS or k < 2 or min(a.shape) < k \
+            or k * k * int(np.iinfo(a.dtype).max) >= 2 ** 24:
+        return None
+    h, w = a.shape
+    small = np.empty((-(-h // k), -(-w // k)), np.float32)
+    _slab.block_means(np.ascontiguousarray(a), k, True, small)
+    s = math.sqrt(max(sigma_px ** 2 - (k ** 2 - 1) / 12.0, 0.0)) / k
+    blur = np.ascontiguousarray(gaussian_filter(small, s, mode="reflect"), np.float32)
+    out = np.empty((h, w), np.float32)
+    _slab.linear_up2(blur, out, *_up_weights(h, k, blur.shape[0]), *_up_weights(w, k, blur.shape[1]))
+    return out
+
+
 def flatten_background(grey_slice: np.ndarray, sigma_px: float, *, mode: str = "subtract") -> np.ndarray:
     """Reduce slow background variations (reduction halos, uneven lighting).
 
@@ -187,6 +239,10 @@ def flatten_background(grey_slice: np.ndarray, sigma_px: float, *, mode: str = "
     a = np.asarray(grey_slice)
     if sigma_px is None or sigma_px <= 0:
         return a.copy()
+    if mode == "subtract" and (blur := _fused_background_blur(a, float(sigma_px))) is not None:
+        out = np.empty(a.shape, a.dtype)  # the same float32 steps as below, in one pass
+        _slab.subtract_level(np.ascontiguousarray(a), blur, float(blur.mean(dtype=np.float64)), out)
+        return out
     f = a.astype(np.float32)
     blur = background_blur(f, float(sigma_px))
     level = float(blur.mean(dtype=np.float64))  # float64: numpy 2 sums float32 differently
@@ -414,3 +470,28 @@ def equalise_bilinear_noise(grey: np.ndarray, fx: np.ndarray, fy: np.ndarray,
         lap *= a
         g = g + lap  # (1 - 2a) g + a (left + right)
     return g
+
+
+def equalise_warped(grey: np.ndarray, inverse_map: np.ndarray,
+                    target_gain: float = BILINEAR_TARGET_GAIN) -> np.ndarray:
+    """:func:`equalise_bilinear_noise` of a slice warped with ``inverse_map``
+    (:func:`bilinear_fractions`), back in the slice's dtype (integers rounded and clipped).
+
+    An integer slice goes through one fused pass (:mod:`grindstack._slab`: the fractions per
+    pixel, both 3-tap filters, the rounding), bit for bit the numpy steps without their
+    full-size temporaries; other slices, or without the compiled passes, the numpy steps.
+    """
+    g = np.asarray(grey)
+    if _compiled(g):
+        coeffs = []
+        for row in np.asarray(inverse_map, float)[:2]:  # as bilinear_fractions rounds them
+            coeffs += [float(np.float32(row[0])), float(np.float32(row[1])),
+                       float(np.float32(row[2] - math.floor(row[2])))]
+        out = np.empty(g.shape, g.dtype)
+        _slab.equalise(np.ascontiguousarray(g), out, tuple(coeffs), _weight_table(float(target_gain)))
+        return out
+    values = equalise_bilinear_noise(g, *bilinear_fractions(inverse_map, g.shape), target_gain)
+    if g.dtype.kind in "ui":
+        info = np.iinfo(g.dtype)
+        return np.clip(np.rint(values), info.min, info.max).astype(g.dtype)
+    return values.astype(g.dtype)

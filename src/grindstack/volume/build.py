@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from grindstack.geometry import Rigid, warp_matrix_for_output
-from grindstack.imaging import BILINEAR_TARGET_GAIN, average_down, bilinear_fractions
+from grindstack.imaging import BILINEAR_TARGET_GAIN, average_down
 from grindstack.io import InputError, read_image
 from grindstack.omezarr import slab_writer
 from grindstack.params import RetouchParams, VolumeParams, check_dissection
@@ -104,7 +104,7 @@ def _kept_plane(kept: _KeptSlices, i: int) -> np.ndarray:
         return _probability_plane(kept, i)
     img = _read_kept_slice(kept, i)
     layers = _mask_layers(kept, i)
-    resampled = bilinear_fractions(kept.warps[i], img.shape[:2]) if kept.warps is not None else None
+    resampled = kept.warps[i] if kept.warps is not None else None
     return grey_slice(img, kept.params, layers, kept.fossil_level, kept.dissection, resampled)
 
 

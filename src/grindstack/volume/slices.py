@@ -18,8 +18,8 @@ from pathlib import Path
 import numpy as np
 
 from grindstack.imaging import (
-    average_down,
-    equalise_bilinear_noise,
+    average_down_slice,
+    equalise_warped,
     flatten_background,
     resolve_modality,
     to_grey,
@@ -72,15 +72,6 @@ def retouch_slice(grey: np.ndarray, layers: list[tuple[np.ndarray, np.ndarray]],
     return grey
 
 
-def _as_dtype(values: np.ndarray, dtype) -> np.ndarray:
-    """``values`` rounded and clipped into an integer ``dtype``'s range (float dtypes: cast)."""
-    dtype = np.dtype(dtype)
-    if dtype.kind in "ui":
-        info = np.iinfo(dtype)
-        return np.clip(np.rint(values), info.min, info.max).astype(dtype)
-    return values.astype(dtype)
-
-
 def grey_slice(image: np.ndarray, params: VolumeParams, layers: list[tuple[np.ndarray, np.ndarray]],
                fossil_level: int, dissection: dict | None, resampled=None) -> np.ndarray:
     """One registered slice to its plane of the volume (before the z average-down).
@@ -101,10 +92,10 @@ def grey_slice(image: np.ndarray, params: VolumeParams, layers: list[tuple[np.nd
         Grey level of brightened mask pixels.
     dissection : dict or None
         Of :func:`check_dissection` (its ``roi`` and ``roi_mode``).
-    resampled : (ndarray, ndarray), optional
-        The sub-pixel parts ``(fx, fy)`` of the slice's registration warp
-        (:func:`grindstack.imaging.bilinear_fractions`): the slice is brought to the noise gain
-        of a half-pixel warp (:func:`grindstack.imaging.equalise_bilinear_noise`).
+    resampled : ndarray (3, 3), optional
+        The inverse map of the slice's registration warp (its sub-pixel parts:
+        :func:`grindstack.imaging.bilinear_fractions`): the slice is brought to the noise gain
+        of a half-pixel warp, back in its own dtype (:func:`grindstack.imaging.equalise_warped`).
 
     Returns
     -------
@@ -114,14 +105,14 @@ def grey_slice(image: np.ndarray, params: VolumeParams, layers: list[tuple[np.nd
     if params.invert:
         grey = invert_grey(grey)
     if resampled is not None:  # back to the slice's own dtype: the steps below clip as they did
-        grey = _as_dtype(equalise_bilinear_noise(grey, *resampled), grey.dtype)
+        grey = equalise_warped(grey, resampled)
     grey = retouch_slice(grey, layers, fossil_level)
     if params.flatten_sigma_px and params.flatten_sigma_px > 0:
         grey = flatten_background(grey, params.flatten_sigma_px)
         grey = retouch_slice(grey, layers, fossil_level)
     if dissection is not None:
         grey = cut_to_roi(grey, dissection["roi"], dissection["roi_mode"])
-    return average_down(grey, int(params.xy_factor)).astype(np.float32)
+    return average_down_slice(grey, int(params.xy_factor))
 
 
 # ----------------------------------------------------------------------------- the stack
