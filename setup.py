@@ -19,8 +19,10 @@ setup(
             "grindstack._slab",
             sources=["src/grindstack/_slab.c"],
             optional=True,
-            # the same float32 operations as the numpy path, in the same order: no fused forms
-            extra_compile_args=["-O3", "-ffp-contract=off", "-fno-fast-math"],
+            # the same float32 operations as the numpy path, in the same order: no fused forms,
+            # no fast-math; -fno-trapping-math only lets the loops with selects vectorise (it
+            # changes no value, only whether the FP exception flags may be raised speculatively)
+            extra_compile_args=["-O3", "-ffp-contract=off", "-fno-fast-math", "-fno-trapping-math"],
         ),
     ]
 )

@@ -19,9 +19,11 @@
  *   subtract_level(src, blur, level, out)   flatten_background's subtract mode:
  *       rint((v - blur) + level), clipped to the dtype.
  *
- * Sources and outputs are C-contiguous; src uint8 or uint16. Build with -ffp-contract=off (no
- * fused multiply-add) and without -ffast-math, as setup.py does. The GIL is released around
- * the loops.
+ * Sources and outputs are C-contiguous; src uint8 or uint16. floor and rint are computed
+ * exactly without libm calls (floor_exact, rint_clip), so the row loops vectorise. Build with
+ * -ffp-contract=off (no fused multiply-add), without -ffast-math and with -fno-trapping-math
+ * (no value changes; the selects of those loops may then be vectorised), as setup.py does.
+ * The GIL is released around the loops.
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
@@ -69,48 +71,88 @@ get(PyObject *obj, Py_buffer *b, int writable, int ndim, int want, const char *n
     return 0;
 }
 
-static float
-pixel(const void *p, int kind, Py_ssize_t i) {
-    return kind == 0 ? (float)((const uint8_t *)p)[i] : (float)((const uint16_t *)p)[i];
+/* floorf(u), exactly, without a libm call (x86-64's baseline has no rounding instruction) and
+ * with no branch (the loops vectorise): from |u| = 2^23 on every float is an integer. */
+static inline float
+floor_exact(float u) {
+    const int big = !(fabsf(u) < 8388608.0f);
+    const float v = big ? 0.0f : u;
+    float t = (float)(int32_t)v;
+    t = t > v ? t - 1.0f : t;
+    return big ? u : t;
+}
+
+/* rintf(v) (round half to even) clipped to [0, hi] (hi < 2^22), exactly, without a libm call:
+ * below 2^22 adding and subtracting 1.5 * 2^23 rounds in the nearest-even mode (not folded:
+ * no -ffast-math); beyond, v clips to 0 or hi however it is rounded. */
+static inline float
+rint_clip(float v, float hi) {
+    const float magic = 12582912.0f;
+    float t = v + magic;
+    float r = fabsf(v) < 4194304.0f ? t - magic : v;
+    return r < 0.0f ? 0.0f : (r > hi ? hi : r);
 }
 
 static void
-store(void *p, int kind, Py_ssize_t i, float v) {
-    float hi = kind == 0 ? 255.0f : 65535.0f;
-    v = rintf(v);
-    v = v < 0.0f ? 0.0f : (v > hi ? hi : v);
+load_row(const void *p, int kind, Py_ssize_t base, Py_ssize_t w, float *g) {
     if (kind == 0) {
-        ((uint8_t *)p)[i] = (uint8_t)v;
+        const uint8_t *q = (const uint8_t *)p + base;
+        for (Py_ssize_t x = 0; x < w; x++) {
+            g[x] = (float)q[x];
+        }
     } else {
-        ((uint16_t *)p)[i] = (uint16_t)v;
+        const uint16_t *q = (const uint16_t *)p + base;
+        for (Py_ssize_t x = 0; x < w; x++) {
+            g[x] = (float)q[x];
+        }
+    }
+}
+
+/* The values of a row rounded (rintf) and clipped into the dtype. */
+static void
+store_row(void *p, int kind, Py_ssize_t base, Py_ssize_t w, const float *v) {
+    if (kind == 0) {
+        uint8_t *q = (uint8_t *)p + base;
+        for (Py_ssize_t x = 0; x < w; x++) {
+            q[x] = (uint8_t)rint_clip(v[x], 255.0f);
+        }
+    } else {
+        uint16_t *q = (uint16_t *)p + base;
+        for (Py_ssize_t x = 0; x < w; x++) {
+            q[x] = (uint16_t)rint_clip(v[x], 65535.0f);
+        }
+    }
+}
+
+/* The side weights of a row: table[(int)((u - floor(u)) * 1024 + 0.5)], u = col[x] + row. */
+static void
+row_weights(Py_ssize_t w, const float *col, float row, const float *table, int32_t *ix, float *a) {
+    for (Py_ssize_t x = 0; x < w; x++) {
+        float u = col[x] + row;
+        u = u - floor_exact(u);
+        float idx = u * 1024.0f;
+        idx = idx + 0.5f;
+        ix[x] = (int32_t)idx;
+    }
+    for (Py_ssize_t x = 0; x < w; x++) {
+        a[x] = table[ix[x]];
     }
 }
 
 /* The x pass of row y into g1: g + a (left + right - 2 g), the border pixels repeated. */
 static void
 x_pass(const void *src, int kind, Py_ssize_t w, Py_ssize_t y, const float *colx, float rowx,
-       const float *table, float *g, float *g1) {
-    const Py_ssize_t base = y * w;
-    for (Py_ssize_t x = 0; x < w; x++) {
-        g[x] = pixel(src, kind, base + x);
-    }
-    for (Py_ssize_t x = 0; x < w; x++) {
-        float u = colx[x] + rowx;
-        u = u - floorf(u);
-        float idx = u * 1024.0f;
-        idx = idx + 0.5f;
-        float lap;
-        if (x == 0) {
-            lap = g[1] - g[0];
-        } else if (x == w - 1) {
-            lap = g[w - 2] - g[w - 1];
-        } else {
-            lap = g[x - 1] + g[x + 1];
-            lap = lap - 2.0f * g[x];
-        }
-        lap = lap * table[(Py_ssize_t)idx];
+       const float *table, float *g, int32_t *ix, float *a, float *g1) {
+    load_row(src, kind, y * w, w, g);
+    row_weights(w, colx, rowx, table, ix, a);
+    g1[0] = g[0] + (g[1] - g[0]) * a[0];
+    for (Py_ssize_t x = 1; x < w - 1; x++) {
+        float lap = g[x - 1] + g[x + 1];
+        lap = lap - 2.0f * g[x];
+        lap = lap * a[x];
         g1[x] = g[x] + lap;
     }
+    g1[w - 1] = g[w - 1] + (g[w - 2] - g[w - 1]) * a[w - 1];
 }
 
 PyDoc_STRVAR(equalise_doc,
@@ -149,7 +191,7 @@ equalise(PyObject *self, PyObject *args) {
         PyErr_SetString(PyExc_ValueError, "equalise: src and out of one shape (h, w >= 2), a table of 1025");
         goto done;
     }
-    buf = malloc((size_t)w * 6 * sizeof(float));
+    buf = malloc((size_t)w * 9 * sizeof(float));
     if (!buf) {
         PyErr_NoMemory();
         goto done;
@@ -157,38 +199,37 @@ equalise(PyObject *self, PyObject *args) {
     Py_BEGIN_ALLOW_THREADS
     const float *table = tab.buf;
     float *colx = buf, *coly = buf + w, *g = buf + 2 * w, *rows[3] = {buf + 3 * w, buf + 4 * w, buf + 5 * w};
+    float *a = buf + 6 * w, *res = buf + 7 * w;
+    int32_t *ix = (int32_t *)(buf + 8 * w);
     for (Py_ssize_t x = 0; x < w; x++) {
         colx[x] = (float)x * c[0];
         coly[x] = (float)x * c[3];
     }
     /* rows[y % 3] holds the x pass of row y */
-    x_pass(src.buf, kind, w, 0, colx, (float)0 * c[1] + c[2], table, g, rows[0]);
-    x_pass(src.buf, kind, w, 1, colx, (float)1 * c[1] + c[2], table, g, rows[1]);
+    x_pass(src.buf, kind, w, 0, colx, (float)0 * c[1] + c[2], table, g, ix, a, rows[0]);
+    x_pass(src.buf, kind, w, 1, colx, (float)1 * c[1] + c[2], table, g, ix, a, rows[1]);
     for (Py_ssize_t y = 0; y < h; y++) {
         if (y + 1 < h && y >= 1) {
-            x_pass(src.buf, kind, w, y + 1, colx, (float)(y + 1) * c[1] + c[2], table, g, rows[(y + 1) % 3]);
+            x_pass(src.buf, kind, w, y + 1, colx, (float)(y + 1) * c[1] + c[2], table, g, ix, a, rows[(y + 1) % 3]);
         }
         const float *mid = rows[y % 3];
         const float *up = y > 0 ? rows[(y + 2) % 3] : NULL, *down = y + 1 < h ? rows[(y + 1) % 3] : NULL;
-        const float rowy = (float)y * c[4] + c[5];
-        const Py_ssize_t base = y * w;
-        for (Py_ssize_t x = 0; x < w; x++) {
-            float u = coly[x] + rowy;
-            u = u - floorf(u);
-            float idx = u * 1024.0f;
-            idx = idx + 0.5f;
-            float lap;
-            if (!up) {
-                lap = down[x] - mid[x];
-            } else if (!down) {
-                lap = up[x] - mid[x];
-            } else {
-                lap = up[x] + down[x];
-                lap = lap - 2.0f * mid[x];
+        row_weights(w, coly, (float)y * c[4] + c[5], table, ix, a);
+        if (!up || !down) {  /* the border rows: the row inside repeated */
+            const float *other = up ? up : down;
+            for (Py_ssize_t x = 0; x < w; x++) {
+                float lap = other[x] - mid[x];
+                res[x] = mid[x] + lap * a[x];
             }
-            lap = lap * table[(Py_ssize_t)idx];
-            store(out.buf, kind, base + x, mid[x] + lap);
+        } else {
+            for (Py_ssize_t x = 0; x < w; x++) {
+                float lap = up[x] + down[x];
+                lap = lap - 2.0f * mid[x];
+                lap = lap * a[x];
+                res[x] = mid[x] + lap;
+            }
         }
+        store_row(out.buf, kind, y * w, w, res);
     }
     Py_END_ALLOW_THREADS
     result = Py_NewRef(Py_None);
@@ -375,6 +416,7 @@ subtract_level(PyObject *self, PyObject *args) {
         return NULL;
     }
     PyObject *result = NULL;
+    float *row = NULL;
     const int kind = kind_of(&src);
     const Py_ssize_t h = src.shape[0], w = src.shape[1];
     if (blur.shape[0] != h || blur.shape[1] != w || out.shape[0] != h || out.shape[1] != w) {
@@ -382,13 +424,21 @@ subtract_level(PyObject *self, PyObject *args) {
         goto done;
     }
     Py_BEGIN_ALLOW_THREADS
-    const float *b = blur.buf;
-    for (Py_ssize_t i = 0; i < h * w; i++) {
-        float v = pixel(src.buf, kind, i) - b[i];
-        store(out.buf, kind, i, v + level);
+    row = malloc((size_t)w * sizeof(float));
+    if (row) {
+        for (Py_ssize_t y = 0; y < h; y++) {
+            const float *b = (const float *)blur.buf + y * w;
+            load_row(src.buf, kind, y * w, w, row);
+            for (Py_ssize_t x = 0; x < w; x++) {
+                float v = row[x] - b[x];
+                row[x] = v + level;
+            }
+            store_row(out.buf, kind, y * w, w, row);
+        }
+        free(row);
     }
     Py_END_ALLOW_THREADS
-    result = Py_NewRef(Py_None);
+    result = row ? Py_NewRef(Py_None) : PyErr_NoMemory();
 done:
     PyBuffer_Release(&src);
     PyBuffer_Release(&blur);
