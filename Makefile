@@ -24,7 +24,7 @@ PIP    := $(BIN)/python -m pip install --quiet --disable-pip-version-check
 
 venv: $(STAMP)
 
-$(STAMP): requirements.txt constraints.txt pyproject.toml setup.py src/grindstack/_warp.c
+$(STAMP): requirements.txt constraints.txt pyproject.toml setup.py src/grindstack/_warp.c src/grindstack/_slab.c
 	@test -n "$(PYTHON)" || { echo "grindstack needs Python 3.13 (bpy 5.2 requires it) and none was found: install it (e.g. 'pyenv install 3.13' or 'uv python install 3.13') or set PYTHON=/path/to/python3.13"; exit 1; }
 	@$(PYTHON) -c 'import sys; sys.exit(0 if sys.version_info[:2] == (3, 13) else "grindstack needs Python 3.13 (bpy 5.2 requires it); $(PYTHON) is " + sys.version.split()[0] + ": set PYTHON=/path/to/python3.13")'
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
