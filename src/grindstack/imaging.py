@@ -495,9 +495,10 @@ def equalise_warped(grey: np.ndarray, inverse_map: np.ndarray,
     full-size temporaries; other slices, or without the compiled passes, the numpy steps.
     """
     g = np.asarray(grey)
-    if _compiled(g):
+    m = np.asarray(inverse_map, float)
+    if _compiled(g) and np.isfinite(m[:2]).all() and np.abs(m[:2, :2]).max() * sum(g.shape) < 1e30:
         coeffs = []
-        for row in np.asarray(inverse_map, float)[:2]:  # as bilinear_fractions rounds them
+        for row in m[:2]:  # as bilinear_fractions rounds them
             coeffs += [float(np.float32(row[0])), float(np.float32(row[1])),
                        float(np.float32(row[2] - math.floor(row[2])))]
         out = np.empty(g.shape, g.dtype)
