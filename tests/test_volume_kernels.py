@@ -2,7 +2,6 @@
 
 import numpy as np
 import pytest
-from scipy.ndimage import gaussian_filter
 
 from grindstack import imaging
 from grindstack.params import VolumeParams
@@ -93,17 +92,6 @@ def test_grey_slice_planes_fused_equal_numpy(monkeypatch):
                              grey_slice(img, params, layers, 200, None, m))
         _same(fused, plain)
         assert fused.dtype == np.float32
-
-
-@pytest.mark.parametrize("shape,sigma", [((800, 1000), 8.329), ((301, 247), 4.1), ((10, 7), 5.0), ((1, 40), 3.0),
-                                         ((133, 91), 0.1)])
-def test_gauss_is_scipy_gaussian_filter_bit_for_bit(shape, sigma):
-    """The coarse blur's Gaussian: scipy's own loop (a scipy that sums differently fails here)."""
-    rng = np.random.default_rng(7)
-    for a in ((rng.random(shape) * 255).astype(np.float32), np.round(rng.random(shape) * 255).astype(np.float32) / 9):
-        out = np.empty_like(a)
-        _slab.gauss(a, out, imaging._gaussian_weights(sigma))
-        _same(out, gaussian_filter(a, sigma, mode="reflect"))
 
 
 def test_kernels_refuse_what_they_cannot_take():

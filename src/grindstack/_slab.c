@@ -18,9 +18,6 @@
  *       y then x: lo * (1 - w) + hi * w per axis, float32.
  *   subtract_level(src, blur, level, out)   flatten_background's subtract mode:
  *       rint((v - blur) + level), clipped to the dtype.
- *   gauss(src, out, weights)            scipy.ndimage.gaussian_filter(mode="reflect") of the
- *       coarse grid: scipy's symmetric correlation loop in double, y then x, each pass rounded
- *       to float32 (an AVX2 build of the same loops where the processor has it).
  *
  * Sources and outputs are C-contiguous; src uint8 or uint16. floor and rint are computed
  * exactly without libm calls (floor_exact, rint_clip), so the row loops vectorise. Build with
@@ -449,143 +446,11 @@ done:
     return result;
 }
 
-/* np/scipy "reflect" (half-sample symmetric) index of i on an axis of n */
-static inline Py_ssize_t
-reflect(Py_ssize_t i, Py_ssize_t n) {
-    const Py_ssize_t p = 2 * n;
-    i %= p;
-    if (i < 0) {
-        i += p;
-    }
-    return i < n ? i : p - 1 - i;
-}
-
-/* The two passes of gauss (GAUSS_BODY), compiled for the baseline and, where the compiler can,
- * for AVX2 (chosen at run time): the same IEEE double operations, four lanes at a time. */
-#define GAUSS_BODY \
-    const double *fw = w + r;  /* fw[-j]: the weight of offset j */ \
-    const float *s = src; \
-    for (Py_ssize_t y = 0; y < m; y++) {  /* along y: whole rows at a time */ \
-        for (Py_ssize_t x = 0; x < n; x++) { \
-            acc[x] = (double)s[y * n + x] * fw[0]; \
-        } \
-        for (Py_ssize_t j = r; j >= 1; j--) { \
-            const float *lo = s + reflect(y - j, m) * n, *hi = s + reflect(y + j, m) * n; \
-            const double wj = fw[-j]; \
-            for (Py_ssize_t x = 0; x < n; x++) { \
-                double t = (double)lo[x] + (double)hi[x]; \
-                acc[x] += t * wj; \
-            } \
-        } \
-        for (Py_ssize_t x = 0; x < n; x++) { \
-            mid[y * n + x] = (float)acc[x]; \
-        } \
-    } \
-    float *o = dst; \
-    for (Py_ssize_t y = 0; y < m; y++) {  /* along x: the row extended by reflection */ \
-        for (Py_ssize_t i = 0; i < n + 2 * r; i++) { \
-            line[i] = mid[y * n + reflect(i - r, n)]; \
-        } \
-        const float *c = line + r; \
-        for (Py_ssize_t x = 0; x < n; x++) { \
-            acc[x] = (double)c[x] * fw[0]; \
-        } \
-        for (Py_ssize_t j = r; j >= 1; j--) { \
-            const double wj = fw[-j]; \
-            for (Py_ssize_t x = 0; x < n; x++) { \
-                double t = (double)c[x - j] + (double)c[x + j]; \
-                acc[x] += t * wj; \
-            } \
-        } \
-        for (Py_ssize_t x = 0; x < n; x++) { \
-            o[y * n + x] = (float)acc[x]; \
-        } \
-    } \
-
-static void
-gauss_plain(const float *src, float *dst, float *mid, float *line, double *acc, const double *w, Py_ssize_t m,
-            Py_ssize_t n, Py_ssize_t r) {
-    GAUSS_BODY
-}
-
-#if defined(__x86_64__) && defined(__GNUC__)
-#define HAVE_AVX2_GAUSS 1
-__attribute__((target("avx2"))) static void
-gauss_avx2(const float *src, float *dst, float *mid, float *line, double *acc, const double *w, Py_ssize_t m,
-           Py_ssize_t n, Py_ssize_t r) {
-    GAUSS_BODY
-}
-#endif
-
-PyDoc_STRVAR(gauss_doc,
-"gauss(src, out, weights)\n--\n\n"
-"scipy.ndimage.gaussian_filter(src, sigma, mode='reflect') of a float32 (m, n) array into ``out``\n"
-"(float32, same shape), bit for bit: ``weights`` (float64, 2r + 1, symmetric) are the kernel\n"
-"gaussian_filter1d correlates with; per axis (y, then x, each rounded to float32) every output\n"
-"is, in double, ``line[0] w[r]`` plus ``(line[-j] + line[j]) w[r - j]`` for j = r down to 1,\n"
-"scipy's symmetric loop (NI_Correlate1D).");
-
-static PyObject *
-gauss(PyObject *self, PyObject *args) {
-    PyObject *src_obj, *out_obj, *w_obj;
-    if (!PyArg_ParseTuple(args, "OOO:gauss", &src_obj, &out_obj, &w_obj)) {
-        return NULL;
-    }
-    Py_buffer src, out, wb;
-    if (get(src_obj, &src, 0, 2, 2, "src") < 0) {
-        return NULL;
-    }
-    if (get(out_obj, &out, 1, 2, 2, "out") < 0) {
-        PyBuffer_Release(&src);
-        return NULL;
-    }
-    if (PyObject_GetBuffer(w_obj, &wb, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) < 0) {
-        PyBuffer_Release(&src);
-        PyBuffer_Release(&out);
-        return NULL;
-    }
-    PyObject *result = NULL;
-    double *acc = NULL;
-    float *mid = NULL, *line = NULL;
-    const Py_ssize_t m = src.shape[0], n = src.shape[1];
-    const Py_ssize_t r = wb.ndim == 1 ? (wb.shape[0] - 1) / 2 : -1;
-    if (wb.ndim != 1 || wb.itemsize != 8 || strcmp(wb.format ? wb.format : "B", "d") || wb.shape[0] % 2 == 0
-        || out.shape[0] != m || out.shape[1] != n || m < 1 || n < 1) {
-        PyErr_SetString(PyExc_ValueError, "gauss: float32 src and out of one shape, an odd float64 kernel");
-        goto done;
-    }
-    acc = malloc((size_t)n * sizeof(double));
-    mid = malloc((size_t)m * n * sizeof(float));
-    line = malloc((size_t)(n + 2 * r) * sizeof(float));
-    if (!acc || !mid || !line) {
-        PyErr_NoMemory();
-        goto done;
-    }
-    Py_BEGIN_ALLOW_THREADS
-#ifdef HAVE_AVX2_GAUSS
-    if (__builtin_cpu_supports("avx2")) {
-        gauss_avx2(src.buf, out.buf, mid, line, acc, wb.buf, m, n, r);
-    } else
-#endif
-    gauss_plain(src.buf, out.buf, mid, line, acc, wb.buf, m, n, r);
-    Py_END_ALLOW_THREADS
-    result = Py_NewRef(Py_None);
-done:
-    free(acc);
-    free(mid);
-    free(line);
-    PyBuffer_Release(&src);
-    PyBuffer_Release(&out);
-    PyBuffer_Release(&wb);
-    return result;
-}
-
 static PyMethodDef methods[] = {
     {"equalise", equalise, METH_VARARGS, equalise_doc},
     {"block_means", block_means, METH_VARARGS, block_means_doc},
     {"linear_up2", linear_up2, METH_VARARGS, linear_up2_doc},
     {"subtract_level", subtract_level, METH_VARARGS, subtract_level_doc},
-    {"gauss", gauss, METH_VARARGS, gauss_doc},
     {NULL, NULL, 0, NULL},
 };
 

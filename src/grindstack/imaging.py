@@ -208,18 +208,9 @@ def background_blur(f: np.ndarray, sigma_px: float) -> np.ndarray:
     return _linear_up(_linear_up(blur, h, k, 0), w, k, 1).astype(np.float32, copy=False)
 
 
-def _gaussian_weights(sigma: float, truncate: float = 4.0) -> np.ndarray:
-    """The kernel ``scipy.ndimage.gaussian_filter1d`` correlates with (its ``_gaussian_kernel1d``,
-    order 0, reversed), computed the same way: the weights :func:`grindstack._slab.gauss` takes."""
-    lw = int(truncate * float(sigma) + 0.5)
-    x = np.arange(-lw, lw + 1)
-    phi = np.exp(-0.5 / (sigma * sigma) * x ** 2)
-    return np.ascontiguousarray((phi / phi.sum())[::-1])
-
-
 def _fused_background_blur(a: np.ndarray, sigma_px: float) -> np.ndarray | None:
     """:func:`background_blur` of ``a.astype(np.float32)`` bit for bit, for an integer slice on
-    the coarse grid, in fused passes (block means, the Gaussian, both linear interpolations); None
+    the coarse grid, in two fused passes (block means, then both linear interpolations); None
     where it does not apply (no compiled passes, the exact Gaussian, block sums that float32
     would not hold exactly)."""
     k = int(sigma_px // 8)
@@ -230,11 +221,7 @@ def _fused_background_blur(a: np.ndarray, sigma_px: float) -> np.ndarray | None:
     small = np.empty((-(-h // k), -(-w // k)), np.float32)
     _slab.block_means(np.ascontiguousarray(a), k, True, small)
     s = math.sqrt(max(sigma_px ** 2 - (k ** 2 - 1) / 12.0, 0.0)) / k
-    if s > 1e-15:  # scipy's gaussian_filter, bit for bit (tests/test_volume_kernels.py), twice as fast
-        blur = np.empty_like(small)
-        _slab.gauss(small, blur, _gaussian_weights(s))
-    else:
-        blur = np.ascontiguousarray(gaussian_filter(small, s, mode="reflect"), np.float32)
+    blur = np.ascontiguousarray(gaussian_filter(small, s, mode="reflect"), np.float32)
     out = np.empty((h, w), np.float32)
     _slab.linear_up2(blur, out, *_up_weights(h, k, blur.shape[0]), *_up_weights(w, k, blur.shape[1]))
     return out
