@@ -32,8 +32,6 @@ from grindstack.register.fiducial import (
     _edge_line,
     _edge_lines,
     _gaussian_filter,
-    _median,
-    _polyfit_line,
     _ransac_line_inliers,
     _robust_edge_fit,
     _subpixel_edge_positions,
@@ -234,22 +232,6 @@ def test_block_mask_helpers_are_the_ndimage_operations():
     for m in (disc, disc & ~(rng.random(disc.shape) < 0.05), disc & ((yy - 30) ** 2 + (xx - 33) ** 2 > 5**2),
               disc & (np.abs(yy - 30) > 2), ~disc, np.ones((5, 6), bool), np.zeros((5, 6), bool)):
         assert np.array_equal(_fill_holes(m), ndi.binary_fill_holes(m))
-
-
-def test_line_fit_and_median_are_numpys():
-    """The fit's least-squares line and median are np.polyfit(t, p, 1) and np.median, bit for
-    bit: odd and even counts, float32 and float64, steep and level lines, a NaN."""
-    rng = np.random.default_rng(31)
-    for k in range(200):
-        n = int(rng.integers(2, 900))
-        t = np.sort(rng.choice(2000, n, replace=False)).astype(float) + (0.5 if k % 3 else 0.0)
-        p = rng.normal(0, 10.0 ** rng.integers(-3, 3), n) + rng.normal() * 50 + rng.normal() * t
-        assert np.array_equal(np.array(_polyfit_line(t, p)), np.polyfit(t, p, 1)), n
-        for a in (p, p.astype(np.float32), np.abs(p), p[: n - 1] if n > 2 else p):
-            got, want = _median(a), np.median(a)
-            assert type(got) is type(want) and got.tobytes() == want.tobytes(), (n, a.dtype)
-    with_nan = np.array([1.0, np.nan, 3.0, 2.0])
-    assert np.isnan(_median(with_nan)) and np.isnan(np.median(with_nan))
 
 
 def test_ransac_line_inliers_are_skimage_ransac():

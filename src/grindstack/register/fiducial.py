@@ -11,7 +11,6 @@ from __future__ import annotations
 import functools
 import math
 import threading
-import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -202,13 +201,13 @@ def _coarse_line(mask: np.ndarray, side: str, factor: int, rng_seed: int = 0):
     if inl.sum() < 6:
         return None
     ti, pi = pts[inl, 0], pts[inl, 1]
-    b, a = _polyfit_line(ti, pi)
+    b, a = np.polyfit(ti, pi, 1)
     # one more consensus step against the least-squares line: the inlier set no longer
     # depends on which random sample RANSAC happened to stop at (it stops early)
     again = np.abs(pts[:, 1] - (a + b * pts[:, 0])) < 0.75 * factor
     if again.sum() >= 6 and not np.array_equal(again, inl):
         inl = again
-        b, a = _polyfit_line(pts[inl, 0], pts[inl, 1])
+        b, a = np.polyfit(pts[inl, 0], pts[inl, 1], 1)
     inlier_lines = np.zeros(t.size, bool)
     inlier_lines[idx[inl]] = True
     score = inl.sum() / has.sum()
@@ -357,7 +356,7 @@ def _subpixel_edge_positions(g: np.ndarray, tt: np.ndarray, pred: np.ndarray, lo
     good &= positive
     if good.sum() < 20:
         raise FiducialError(f"the {side} edge has no contrast")
-    good &= peak > 0.35 * _median(peak[good])
+    good &= peak > 0.35 * np.median(peak[good])
     with np.errstate(divide="ignore", invalid="ignore"):
         pos_log = (y0 > 0) & positive & (y2 > 0)
         l0, l1, l2 = np.log(np.where(pos_log, y0, 1)), np.log(np.where(pos_log, y1, 1)), np.log(np.where(pos_log, y2, 1))
@@ -366,37 +365,6 @@ def _subpixel_edge_positions(g: np.ndarray, tt: np.ndarray, pred: np.ndarray, lo
         d = np.where(pos_log & (den_log < 0), 0.5 * (l0 - l2) / den_log, 0.5 * (y0 - y2) / den_lin)
     d = np.minimum(np.maximum(np.nan_to_num(d), -0.5), 0.5)
     return cols[rows, kk] + d + lo, good
-
-
-_EPS = float(np.finfo(float).eps)
-
-
-def _polyfit_line(t: np.ndarray, p: np.ndarray):
-    """``np.polyfit(t, p, 1)`` (``(slope, intercept)``) of 1-d arrays, step by step as numpy
-    takes them (the Vandermonde matrix, its columns scaled to unit norm, LAPACK's least
-    squares with ``rcond = len(t) * eps``, the scale undone, the rank warning), without the
-    argument checks: the same bits, ~20 us less a call (about ten a photo)."""
-    lhs = np.vander(np.asarray(t) + 0.0, 2)
-    scale = np.sqrt((lhs * lhs).sum(axis=0))
-    lhs /= scale
-    c, _, rank, _ = np.linalg.lstsq(lhs, np.asarray(p) + 0.0, len(t) * _EPS)
-    if rank != 2:
-        warnings.warn("Polyfit may be poorly conditioned", np.exceptions.RankWarning, stacklevel=2)
-    c = (c.T / scale).T
-    return c[0], c[1]
-
-
-def _median(a: np.ndarray):
-    """``np.median(a)`` of a non-empty 1-d float array, as numpy computes it (one partition at
-    the middle one or two places and the last, NaN where the last is NaN, else the middle
-    value or the mean of the two, in ``a``'s type), without the generic axis handling:
-    ~8 us instead of ~20 on 800 values (a few calls an edge)."""
-    n = a.size
-    h = n // 2
-    part = np.partition(a, [h - 1, h, -1] if n % 2 == 0 else [h, -1])
-    if np.isnan(part[-1]):
-        return part[-1]
-    return part[h] if n % 2 else (part[h - 1] + part[h]) / 2
 
 
 def _robust_edge_fit(tt: np.ndarray, pos: np.ndarray, a: float, b: float, side: str) -> tuple[float, float, np.ndarray]:
@@ -410,18 +378,18 @@ def _robust_edge_fit(tt: np.ndarray, pos: np.ndarray, a: float, b: float, side: 
         Fewer than 20 inlier lines.
     """
     r = pos - (a + b * tt)
-    inl = np.abs(r - _median(r)) < 2.0
+    inl = np.abs(r - np.median(r)) < 2.0
     for _ in range(12):
         if inl.sum() < 20:
             raise FiducialError(f"the {side} edge is not straight ({int(inl.sum())} inlier lines)")
-        bb, aa = _polyfit_line(tt[inl], pos[inl])
+        bb, aa = np.polyfit(tt[inl], pos[inl], 1)
         r = pos - (aa + bb * tt)
-        sig = 1.4826 * _median(np.abs(r[inl]))
+        sig = 1.4826 * np.median(np.abs(r[inl]))
         new = np.abs(r) < max(3.5 * sig, 0.15)
         if np.array_equal(new, inl):
             return aa, bb, inl  # the line of these inliers: fitted again, the same bits
         inl = new
-    bb, aa = _polyfit_line(tt[inl], pos[inl])
+    bb, aa = np.polyfit(tt[inl], pos[inl], 1)
     return aa, bb, inl
 
 
