@@ -60,7 +60,7 @@ rule register_fit:
         layout.log("register_fit/{specimen}/{slab}"),
     benchmark:
         layout.benchmark("register_fit/{specimen}/{slab}")
-    threads: 2
+    threads: 1  # one a core: two single-threaded fits read twice the photos of one two-threaded (bench/results.md)
     resources:
         mem_mb=mem_mb("register_fit"),
         runtime=runtime_min("register_fit"),
@@ -132,7 +132,7 @@ rule register_warp:
         layout.log("register_warp/{specimen}/{slab}"),
     benchmark:
         layout.benchmark("register_warp/{specimen}/{slab}")
-    threads: 2
+    threads: 1  # one a core, so a warp runs beside a volume slab (a two-threaded warp used 1.5 cores)
     priority: warp_priority  # the slabs every volume slab reads (first and middle slices) first
     resources:
         mem_mb=mem_mb("register_warp"),
@@ -171,6 +171,7 @@ rule register:
     benchmark:
         layout.benchmark("register/{specimen}")
     threads: 1
+    priority: 20000  # its checks gate the volume: run beside the last volume slabs, not after them
     resources:
         mem_mb=mem_mb("register"),
         runtime=runtime_min("register"),
