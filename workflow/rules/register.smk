@@ -60,7 +60,7 @@ rule register_fit:
         layout.log("register_fit/{specimen}/{slab}"),
     benchmark:
         layout.benchmark("register_fit/{specimen}/{slab}")
-    threads: 1  # one a core: two single-threaded fits read twice the photos of one two-threaded (bench/results.md)
+    threads: 1  # one a core: a two-threaded fit used 1.1 cores; two one-core fits side by side finish sooner (bench/results.md)
     resources:
         mem_mb=mem_mb("register_fit"),
         runtime=runtime_min("register_fit"),
