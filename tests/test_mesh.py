@@ -866,7 +866,7 @@ print(json.dumps({"base": base, "peak": vm("VmHWM"), "faces": stats["decimation"
 
 def test_meshing_an_omezarr_holds_a_slab_not_the_volume(tmp_path):
     """A 160 MB uint8 OME-Zarr (a few blobs) meshed in a child process with slabs of 2 M
-    voxels: its memory grows by less than half the volume plus the mesh's working set (400
+    voxels: its memory grows by less than 0.6 x the volume plus the mesh's working set (400
     bytes per marching-cubes face: measured 300-400 with the clean-up, the decimation and its
     deviation; the TIFF path holds the whole volume: growth > 1 x volume)."""
     import subprocess
@@ -899,7 +899,9 @@ def test_meshing_an_omezarr_holds_a_slab_not_the_volume(tmp_path):
         print(f"downsample {f}: growth {(m['peak'] - m['base']) / 2**20:.0f} MiB = {(m['peak'] - m['base']) / volume:.2f}"
               f" x volume, {m['faces']} marching-cubes faces")
         assert m["faces"] > 10_000
-        assert m["peak"] - m["base"] < 0.5 * volume + mesh, (f, (m["peak"] - m["base"]) / volume, mesh / volume)
+        # measured 0.50-0.55 x volume + the mesh here (2026-12-24: 0.553 once in a fresh-clone CI run, 0.50-0.52
+        # alone), against > 1 x volume for a path that holds the volume: 0.6 tells the two apart without the noise
+        assert m["peak"] - m["base"] < 0.6 * volume + mesh, (f, (m["peak"] - m["base"]) / volume, mesh / volume)
 
 
 # ----------------------------------------------------------------------------- pieces kept by rule
