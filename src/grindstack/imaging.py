@@ -175,11 +175,21 @@ def _up_weights(n: int, k: int, m: int) -> tuple[np.ndarray, np.ndarray, np.ndar
     return i0, i1, w, 1 - w
 
 
+def _coarse_grid(sigma_px: float, size: int) -> tuple[int, float] | None:
+    """The coarse grid of :func:`background_blur`: its block size ``k`` and the Gaussian's
+    remaining width there, or None where the exact Gaussian is used (small photos, sigma < 16)."""
+    k = int(sigma_px // 8)
+    if size <= COARSE_BLUR_MIN_PIXELS or k < 2:
+        return None
+    return k, math.sqrt(max(sigma_px ** 2 - (k ** 2 - 1) / 12.0, 0.0)) / k
+
+
 def _linear_up(a: np.ndarray, n: int, k: int, axis: int) -> np.ndarray:
     """Linear interpolation along ``axis`` of values at the centres of blocks of ``k`` pixels
     back to ``n`` pixels (constant beyond the first and last centre)."""
-    i0, i1, w, w1 = (v.reshape([n if ax == axis else 1 for ax in range(2)]) if v.dtype == np.float32 else v
-                     for v in _up_weights(n, k, a.shape[axis]))
+    i0, i1, w, w1 = _up_weights(n, k, a.shape[axis])
+    shape = [n if ax == axis else 1 for ax in range(2)]
+    w, w1 = w.reshape(shape), w1.reshape(shape)
     lo, hi = np.take(a, i0, axis=axis), np.take(a, i1, axis=axis)
     lo *= w1  # in place: the same products and sum as lo * (1 - w) + hi * w, fewer full-size copies
     hi *= w
@@ -197,13 +207,13 @@ def background_blur(f: np.ndarray, sigma_px: float) -> np.ndarray:
     photo at sigma 25 px it is 8x faster and within 0.11 DN of the exact blur (mean 0.009 DN),
     so 0.8 % of the flattened pixels differ by 1 DN.
     """
-    k = int(sigma_px // 8)
-    if f.size <= COARSE_BLUR_MIN_PIXELS or k < 2:
+    grid = _coarse_grid(sigma_px, f.size)
+    if grid is None:
         return gaussian_filter(f, float(sigma_px), mode="reflect")
+    k, s = grid
     h, w = f.shape
     padded = np.pad(f, ((0, -h % k), (0, -w % k)), mode="symmetric")
     small = padded.reshape(padded.shape[0] // k, k, padded.shape[1] // k, k).mean(axis=(1, 3), dtype=np.float32)
-    s = math.sqrt(max(sigma_px ** 2 - (k ** 2 - 1) / 12.0, 0.0)) / k
     blur = gaussian_filter(small, s, mode="reflect")
     return _linear_up(_linear_up(blur, h, k, 0), w, k, 1).astype(np.float32, copy=False)
 
@@ -213,14 +223,13 @@ def _fused_background_blur(a: np.ndarray, sigma_px: float) -> np.ndarray | None:
     the coarse grid, in two fused passes (block means, then both linear interpolations); None
     where it does not apply (no compiled passes, the exact Gaussian, block sums that float32
     would not hold exactly)."""
-    k = int(sigma_px // 8)
-    if not _compiled(a) or a.size <= COARSE_BLUR_MIN_PIXELS or k < 2 or min(a.shape) < k \
-            or k * k * int(np.iinfo(a.dtype).max) >= 2 ** 24:
+    grid = _coarse_grid(sigma_px, a.size) if _compiled(a) else None
+    if grid is None or min(a.shape) < grid[0] or grid[0] ** 2 * int(np.iinfo(a.dtype).max) >= 2 ** 24:
         return None
+    k, s = grid
     h, w = a.shape
     small = np.empty((-(-h // k), -(-w // k)), np.float32)
     _slab.block_means(np.ascontiguousarray(a), k, True, small)
-    s = math.sqrt(max(sigma_px ** 2 - (k ** 2 - 1) / 12.0, 0.0)) / k
     blur = np.ascontiguousarray(gaussian_filter(small, s, mode="reflect"), np.float32)
     out = np.empty((h, w), np.float32)
     _slab.linear_up2(blur, out, *_up_weights(h, k, blur.shape[0]), *_up_weights(w, k, blur.shape[1]))
@@ -402,17 +411,21 @@ def bilinear_fractions(inverse_map: np.ndarray, shape) -> tuple[np.ndarray, np.n
     centres at integers) maps output pixel ``(x, y)`` to the photo pixel it samples
     (:func:`grindstack.geometry.warp_matrix_for_output`). Zero for an identity or an
     integral shift; with a rotation they vary across the slice."""
-    m = np.asarray(inverse_map, float)
     h, w = int(shape[0]), int(shape[1])
     out = []
-    for row in m[:2]:
-        # the constant's sub-pixel part first: float32 then holds the rest to ~1e-4 px
-        c = row[2] - math.floor(row[2])
-        u = (np.arange(w, dtype=np.float32) * np.float32(row[0]))[None, :] + \
-            (np.arange(h, dtype=np.float32) * np.float32(row[1]) + np.float32(c))[:, None]
+    for rx, ry, c in _fraction_coefficients(inverse_map):
+        u = (np.arange(w, dtype=np.float32) * rx)[None, :] + (np.arange(h, dtype=np.float32) * ry + c)[:, None]
         u -= np.floor(u)
         out.append(u)
     return out[0], out[1]
+
+
+def _fraction_coefficients(inverse_map: np.ndarray) -> list[tuple[np.float32, np.float32, np.float32]]:
+    """Per axis (x, y) of :func:`bilinear_fractions`, the float32 coefficients of the photo
+    coordinate ``x rx + (y ry + c)``: the map's row, its constant reduced to its sub-pixel part
+    first (float32 then holds the rest to ~1e-4 px)."""
+    m = np.asarray(inverse_map, float)
+    return [(np.float32(row[0]), np.float32(row[1]), np.float32(row[2] - math.floor(row[2]))) for row in m[:2]]
 
 
 def compensation_weight(f: np.ndarray, target_gain: float = BILINEAR_TARGET_GAIN) -> np.ndarray:
@@ -484,12 +497,9 @@ def equalise_warped(grey: np.ndarray, inverse_map: np.ndarray,
     g = np.asarray(grey)
     m = np.asarray(inverse_map, float)
     if _compiled(g) and np.isfinite(m[:2]).all() and np.abs(m[:2, :2]).max() * sum(g.shape) < 1e30:
-        coeffs = []
-        for row in m[:2]:  # as bilinear_fractions rounds them
-            coeffs += [float(np.float32(row[0])), float(np.float32(row[1])),
-                       float(np.float32(row[2] - math.floor(row[2])))]
+        coeffs = tuple(float(v) for axis in _fraction_coefficients(m) for v in axis)  # as bilinear_fractions has them
         out = np.empty(g.shape, g.dtype)
-        _slab.equalise(np.ascontiguousarray(g), out, tuple(coeffs), _weight_table(float(target_gain)))
+        _slab.equalise(np.ascontiguousarray(g), out, coeffs, _weight_table(float(target_gain)))
         return out
     values = equalise_bilinear_noise(g, *bilinear_fractions(inverse_map, g.shape), target_gain)
     if g.dtype.kind in "ui":
