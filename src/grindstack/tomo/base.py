@@ -39,9 +39,9 @@ def _ndimage():
     return scipy.ndimage
 
 
-#: What ``tomography.gantry_tilt`` and ``tomography.non_finite`` accept (first: the default).
 #: Registration methods a tomographic input accepts (it is one aligned volume).
 TOMO_REGISTER_METHODS = ("auto", "none")
+#: What ``tomography.gantry_tilt`` and ``tomography.non_finite`` accept (first: the default).
 GANTRY_TILT_POLICIES = ("correct", "refuse")
 NON_FINITE_POLICIES = ("refuse", "minimum")
 
