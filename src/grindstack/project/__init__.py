@@ -271,9 +271,10 @@ class Project(ProjectChecks, ProjectResources):
         the positions. So a volume slab of a stack registered slab by slab runs as soon as
         these are warped, while their slices are still in the page cache, instead of after the
         whole stack's registration (``volume`` waits for its checks: crop.json). Slabs go in
-        pairs (``0000`` with ``0001``, ...): each also waits for its partner's warp, so two
-        one-thread volume slabs fill the two cores that a two-thread register_warp held (one
-        alone would leave a core idle while the next warp waits for both)."""
+        pairs (``0000`` with ``0001``, ...): each also waits for its partner's warp. That was
+        sized for a two-thread register_warp (two one-thread slabs filled the cores it held);
+        the warps now take one core each, and the pairs are kept as the 600-slice run measured
+        them (bench/results.md, 2026-12-24) — whether they still pay is not measured."""
         plan, slabs = self.mask_plan(sp), self.slabs(sp)
         if plan is None or not plan[2]:
             return slabs
