@@ -21,7 +21,10 @@ It prints slices/s of each, the ratios (b)/(a) and (c)/(a) (issue #19 asks >= 0.
 error of (b) against the simulator's truth (RMS over a 9x9 grid on the crop, as the suite's
 "RMS px over crop"), and the CPU time per slice of every step (``time.thread_time`` of the
 calling worker, summed over the run, divided by the slices; nested steps are listed "of
-which"). The steps are timed by wrapping the register module's functions for the run.
+which"). The steps are timed by wrapping the register module's functions, in one more run of
+each configuration on one thread after the timed runs: the wrappers cost time of their own,
+and with more than one thread pass 1 fits on worker processes, which they cannot follow. The
+CPU times of the timed runs include those worker processes'.
 
 ``--baseline-module FILE`` also runs (b) and (c) with another copy of the register module
 (a one-file register.py of a commit before it became a package, e.g. ``git show
@@ -40,6 +43,7 @@ import hashlib
 import importlib.util
 import json
 import logging
+import resource
 import shutil
 import sys
 import time
@@ -74,7 +78,7 @@ STEPS = [
     ("  warp (warp_slice)", "warp_slice", "pass2"),
     ("  PNG encode + write (write_image)", "write_image", "pass2"),
     ("  digest (hash of the photo: SHA-1, now CRC-32)", "hashlib.sha1", "pass2"),
-    ("  grey average-down of the slice (_block_mean_f32)", "_block_mean_f32", "pass2"),
+    ("  grey average-down of the slice (grey_average_down, compiled since round 6)", "grey_average_down", "pass2"),
     ("  photo digest (photo_digest: every 8th row, since round 3)", "photo_digest", "pass2"),
     ("  cut-out of a file view packed (_packed, since round 3)", "_packed", "pass2"),
     ("phase 3: plan (register_plan)", "register_plan", None),
@@ -111,8 +115,10 @@ def read_tsv(path: Path, centre) -> list[Rigid]:
                 for r in csv.DictReader(fh, delimiter="\t")]
 
 
-def run_pystackreg(slices, centre) -> list[Rigid]:
-    """pystackreg RIGID_BODY, each slice to the previous, chained (read + fit only)."""
+def run_pystackreg(slices, centre, warp: bool = False) -> list[Rigid]:
+    """pystackreg RIGID_BODY, each slice to the previous, chained: read + fit, and with
+    ``warp`` each photo's channels transformed too (``StackReg.transform``, as registration
+    warps the colour photo; nothing is written)."""
     from pystackreg import StackReg
 
     sr = StackReg(StackReg.RIGID_BODY)
@@ -120,11 +126,16 @@ def run_pystackreg(slices, centre) -> list[Rigid]:
     out = [Rigid.identity(centre)]
     acc = np.eye(3)
     for i, s in enumerate(slices):
-        grey = channel_mean(io.read_slice(s)).astype(np.float64)
+        img = io.read_slice(s)
+        grey = channel_mean(img).astype(np.float64)
         if i > 0:
             tmat = sr.register(prev, grey)  # output (reference) coordinates -> moving-image coordinates
             acc = acc @ tmat
             out.append(Rigid.from_matrix(np.linalg.inv(acc), centre))
+        if warp:
+            chans = img if img.ndim == 3 else img[:, :, None]
+            for c in range(chans.shape[2]):
+                sr.transform(chans[:, :, c].astype(np.float64), tmat=acc)
         prev = grey
     return out
 
@@ -219,11 +230,11 @@ def simulated_run(workdir: Path, n: int, width: int, height: int, seed: int) -> 
 
 def read_only(slices, threads: int, reader=io.read_slice) -> dict:
     """Decode every photo with ``reader`` on ``threads`` workers: wall and CPU seconds."""
-    t, c = time.perf_counter(), time.process_time()
+    t, c = time.perf_counter(), cpu_seconds()
     with ThreadPoolExecutor(threads) as pool:
         for _ in pool.map(reader, slices):
             pass
-    return {"wall": time.perf_counter() - t, "cpu": time.process_time() - c}
+    return {"wall": time.perf_counter() - t, "cpu": cpu_seconds() - c}
 
 
 def floor_run(slices, threads: int, box, out: Path, decodes: int = 1) -> dict:
@@ -243,20 +254,31 @@ def floor_run(slices, threads: int, box, out: Path, decodes: int = 1) -> dict:
     return read_only(slices, threads, one)  # the same pool and timing as the read-only run
 
 
-def register_once(module, slices, out: Path, method: str, threads: int) -> dict:
-    """``register_specimen`` of ``module`` (:func:`entry`) into ``out`` with the steps timed: wall, CPU, steps."""
+def cpu_seconds() -> float:
+    """CPU seconds of this process and of its children that have ended (pass 1's worker
+    processes, :func:`grindstack.register.pass1.fit_workers`, end with the call)."""
+    ru = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return time.process_time() + ru.ru_utime + ru.ru_stime
+
+
+def register_once(module, slices, out: Path, method: str, threads: int, steps: bool = False) -> dict:
+    """``register_specimen`` of ``module`` (:func:`entry`) into ``out``: wall, CPU (with the
+    worker processes'), and with ``steps`` the steps timed (:class:`StepTimer`; its wrappers
+    cost time of their own and cannot follow a fit into a worker process, so the timed runs
+    have none)."""
     shutil.rmtree(out, ignore_errors=True)
-    timer = StepTimer(module)
+    timer = StepTimer(module) if steps else None
     try:
-        t, c = time.perf_counter(), time.process_time()
+        t, c = time.perf_counter(), cpu_seconds()
         entry(module)(slices, out / "slices", transforms_tsv=out / "transforms.tsv",
                       crop_json=out / "crop.json", drift_png=out / "drift.png",
                       residual_png=out / "residual.png", params=RegisterParams(method=method),
                       threads=threads)
-        wall, cpu = time.perf_counter() - t, time.process_time() - c
+        wall, cpu = time.perf_counter() - t, cpu_seconds() - c
     finally:
-        timer.restore()
-    return {"wall": wall, "cpu": cpu, "steps": dict(timer.seconds), "out": out}
+        if timer:
+            timer.restore()
+    return {"wall": wall, "cpu": cpu, "steps": dict(timer.seconds) if timer else {}, "out": out}
 
 
 def compare_outputs(a: Path, b: Path) -> str:
@@ -276,7 +298,8 @@ def compare_outputs(a: Path, b: Path) -> str:
 
 def _step_table(results: dict[str, dict], n: int) -> None:
     cols = list(results)
-    print("\nCPU ms per slice of each step (thread time of the worker that ran it; indented: of which)\n")
+    print("\nCPU ms per slice of each step, from one more run of each on ONE thread with the steps timed (thread "
+          "time of the worker that ran it; indented: of which; the wrappers add time of their own)\n")
     print("| step | " + " | ".join(cols) + " |")
     print("|---|" + "---:|" * len(cols))
     for label, _, _ in STEPS:
@@ -384,7 +407,8 @@ def main(argv=None):
           "median of the runs before, between and after: " + ", ".join(f"{k} {v:.2f} s" for k, v in t_read.items())
           + ") / registration time (CPU: the read-only run's median CPU time / the run's); goal (issue #19) >= 0.5 "
           "with an RMS error over the crop <= 0.02 px (fiducial)")
-    _step_table(results, n)
+    _step_table({name: register_once(modules[r["tag"]], slices, args.workdir / f"out_steps_{name.split()[0]}_{r['tag']}",
+                                     name.split()[0], 1, steps=True) for name, r in results.items()}, n)
     for k in [int(v) for v in args.check_threads.split(",") if v]:
         r = register_once(R, slices, args.workdir / f"out_fiducial_threads{k}", "fiducial", k)
         print(f"\nfiducial (current) with threads={k}: {r['wall']:.2f} s ({n / r['wall']:.1f} slices/s, CPU "

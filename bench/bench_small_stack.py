@@ -13,8 +13,11 @@ run: the jobs, the sum of their benchmark files' ``s`` (the job time the issue c
 runs are compared byte for byte (every file under ``results/s/registered``; the provenance
 record, which names the code's digest, is listed apart).
 
-``--pystackreg`` times pystackreg (``bench_register.run_pystackreg``: read + fit, each slice to the
-previous) on the same photos in this process, CPU and wall.
+``--pystackreg`` times pystackreg (``bench_register.run_pystackreg``, each slice to the previous)
+on the same photos in this process, CPU and wall, twice: read + fit + warp of the colour photo
+(the baseline issue #31 names: "pystackreg does read + fit + warp of the same 60 slices"), and
+read + fit alone (the stricter one, which the earlier rounds used). Neither writes anything; the
+job also writes the registered PNGs and draws the QC plots.
 """
 
 from __future__ import annotations
@@ -92,8 +95,8 @@ def compare(a: Path, b: Path) -> tuple[int, list[str]]:
     return len(names), differ
 
 
-def pystackreg_run(raw: Path) -> dict:
-    """pystackreg's read + fit of the photos (``bench_register.run_pystackreg``), CPU and wall."""
+def pystackreg_run(raw: Path, warp: bool = False) -> dict:
+    """pystackreg's read + fit (+ warp) of the photos (``bench_register.run_pystackreg``), CPU and wall."""
     from bench_register import run_pystackreg
 
     from grindstack.io import discover_slices, read_slice
@@ -103,10 +106,19 @@ def pystackreg_run(raw: Path) -> dict:
     h, w = read_slice(slices[0]).shape[:2]
     centre = (w / 2, h / 2)  # the fit's rotation centre only (the rate is what is compared)
     c0, t0 = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter()
-    run_pystackreg(slices, centre)
+    run_pystackreg(slices, centre, warp=warp)
     c1 = resource.getrusage(resource.RUSAGE_SELF)
     return {"cpu": c1.ru_utime - c0.ru_utime + c1.ru_stime - c0.ru_stime, "wall": time.perf_counter() - t0,
             "n": len(slices)}
+
+
+def report_pystackreg(raw: Path, job_s: float | None) -> None:
+    """pystackreg's two runs, and (given the new code's median job seconds) how many times
+    faster the job is than each."""
+    for warp, what in ((True, "read + fit + warp (3 channels)"), (False, "read + fit")):
+        p = pystackreg_run(raw, warp=warp)
+        ratio = f"; the job is {p['wall'] / job_s:.1f}x faster (10x: <= {p['wall'] / 10:.2f} s)" if job_s else ""
+        print(f"pystackreg {what} of {p['n']} slices: CPU {p['cpu']:.2f} s, wall {p['wall']:.1f} s{ratio}")
 
 
 def main(argv=None) -> None:
@@ -122,8 +134,7 @@ def main(argv=None) -> None:
     w, h = (int(v) for v in a.size.split("x"))
     raw = photos(a.work, a.slices, w, h).resolve()
     if a.pystackreg_only:
-        p = pystackreg_run(raw)
-        print(f"pystackreg read + fit of {p['n']} slices: CPU {p['cpu']:.2f} s, wall {p['wall']:.1f} s")
+        report_pystackreg(raw, None)
         return
     runs = {"old": [], "new": []}
     for rnd in range(a.rounds):
@@ -144,8 +155,7 @@ def main(argv=None) -> None:
     print(f"registered products compared: {n} files; differ: {[d for d in differ if d not in prov] or 'none'}"
           f"; provenance records that differ (the code digest): {prov or 'none'}")
     if a.pystackreg:
-        p = pystackreg_run(raw)
-        print(f"pystackreg read + fit of {p['n']} slices: CPU {p['cpu']:.2f} s, wall {p['wall']:.1f} s")
+        report_pystackreg(raw, statistics.median(r["s"] for r in runs["new"]))
 
 
 if __name__ == "__main__":

@@ -8,6 +8,7 @@ import dataclasses
 import json
 import logging
 import math
+import os
 from pathlib import Path
 
 import numpy as np
@@ -462,6 +463,52 @@ def test_outputs_deterministic_across_runs_and_threads(tmp_path):
     crop = json.loads((ref / "crop.json").read_text())
     img = io.read_image(ref / "slices" / f"{slices[0].name}.png")
     assert np.array_equal(img, io.read_image(slices[0].path)[crop["y0"]:crop["y1"], crop["x0"]:crop["x1"]])
+
+
+def _fit_documents(slices, threads):
+    """Pass 1 of ``slices`` (fiducial, datum 0) on ``threads`` workers: the datum and fit documents."""
+    from grindstack.register.pass1 import register_datum, register_fit
+
+    params = RegisterParams(method="fiducial")
+    datum = register_datum(slices, params=params)
+    return datum, register_fit(slices, range(len(slices)), datum, params=params, threads=threads)
+
+
+def test_pass1_on_processes_is_the_same_as_on_one_thread(tmp_path):
+    """Two threads fit a long enough stack on forked processes; the fit documents (transforms,
+    residuals, masks, errors) are the same as one thread's, and so are the registered products."""
+    from grindstack.register.pass1 import FIT_PROCESSES_MIN_SLICES, fit_workers
+
+    slices = make_stack(tmp_path, hide_edge_of=5, n=FIT_PROCESSES_MIN_SLICES + 2)
+    with fit_workers(2, len(slices)) as pool:
+        assert type(pool).__name__ == "ProcessPoolExecutor"
+    with fit_workers(2, FIT_PROCESSES_MIN_SLICES - 1) as pool:
+        assert type(pool).__name__ == "ThreadPoolExecutor"
+    _, one = _fit_documents(slices, 1)
+    _, two = _fit_documents(slices, 2)
+    assert one.keys() == two.keys()
+    for key in one:
+        assert np.array_equal(one[key], two[key], equal_nan=one[key].dtype.kind == "f"), key
+    assert not one["ok"][5] and one["towards"][5] == 4  # the hidden edge's fallback went through the pool too
+    a, b = run_stack(tmp_path, slices, name="one", threads=1), run_stack(tmp_path, slices, name="two", threads=2)
+    for name in ["transforms.tsv", "drift.png", "residual.png", *(f"slices/{s.name}.png" for s in slices)]:
+        assert (a / name).read_bytes() == (b / name).read_bytes(), name
+
+
+def _die(*args):
+    os._exit(9)
+
+
+def test_pass1_worker_that_dies_is_a_clear_error(tmp_path, monkeypatch):
+    """A killed worker process (as by the out-of-memory killer) stops pass 1 with an error that
+    says what happened and what to do, not a bare BrokenProcessPool."""
+    import grindstack.register.pass1 as pass1
+
+    slices = make_stack(tmp_path, n=pass1.FIT_PROCESSES_MIN_SLICES)
+    datum = pass1.register_datum(slices, params=RegisterParams(method="fiducial"))
+    monkeypatch.setattr(pass1, "_fit_slice", _die)  # the forked workers inherit it
+    with pytest.raises(RuntimeError, match="worker process died.*memory.*one thread"):
+        pass1.register_fit(slices, range(len(slices)), datum, params=RegisterParams(method="fiducial"), threads=2)
 
 
 # ----------------------------------------------------------------------------- parameters

@@ -228,3 +228,36 @@ def test_the_kernel_checks_its_arguments():
         warp.affine_bilinear(src, out, (*co[:5], float("nan")))
     with pytest.raises(TypeError):
         warp.affine_bilinear(src, out, "abcdef")
+
+
+# ----------------------------------------------------------------------------- grey average-down
+
+
+@pytest.mark.parametrize("dtype", [np.uint8, np.uint16])
+def test_grey_average_down_is_the_numpy_composition_bit_for_bit(dtype):
+    """The compiled grey average-down of a registered slice (the neighbour shifts' input) is
+    ``_block_mean_f32(channel_mean(img), f)`` bit for bit: colour, grey, one and four channels,
+    odd sizes that drop a partial block, every factor."""
+    from grindstack.imaging import channel_mean
+    from grindstack.register.helpers import _block_mean_f32
+
+    warp = importlib.import_module("grindstack._warp")
+    rng = np.random.default_rng(7)
+    for shape in [(700, 900, 3), (37, 45, 3), (64, 64), (33, 40, 1), (50, 61, 4), (9, 9, 2)]:
+        img = rng.integers(0, np.iinfo(dtype).max, shape, dtype=dtype, endpoint=True)
+        for f in (1, 2, 3, 4, 5, 7):
+            ref = _block_mean_f32(channel_mean(img), f)
+            got = W.grey_average_down(img, f)
+            assert got.dtype == np.float32 and got.shape == ref.shape
+            assert np.array_equal(got.view(np.uint32), ref.view(np.uint32)), (shape, f)
+    out = np.empty((10, 10), np.float32)
+    warp.grey_average_down(np.full((40, 40, 3), 255, np.uint8), 4, out)
+    assert np.all(out == 255.0)
+    # a view that is not C-contiguous takes the numpy path: the same values
+    img = rng.integers(0, 256, (80, 90, 3), dtype=np.uint8)
+    view = img[::2, ::-1]
+    assert np.array_equal(W.grey_average_down(view, 4), _block_mean_f32(channel_mean(view), 4))
+    with pytest.raises(ValueError, match="float32 of shape"):
+        warp.grey_average_down(img, 4, np.empty((20, 21), np.float32))
+    with pytest.raises(ValueError, match="C-contiguous uint8 or uint16"):
+        warp.grey_average_down(img.astype(np.int16), 4, np.empty((20, 22), np.float32))

@@ -513,6 +513,125 @@ done:
     return result;
 }
 
+PyDoc_STRVAR(grey_average_down_doc,
+"grey_average_down(img, factor, out)\n--\n\n"
+"The registered slice's grey average-down for the neighbour shifts, into ``out`` (float32,\n"
+"C-contiguous, (h // factor, w // factor)): bit for bit\n"
+"``_block_mean_f32(channel_mean(img), factor)`` of grindstack.register (the channels summed\n"
+"exactly, converted to float32 and divided by their count in float32; then each block's\n"
+"rows summed left to right in float32, those sums added top to bottom, and divided by\n"
+"factor * factor in float32), in one pass over ``img`` (uint8 or uint16, (h, w) or (h, w, c),\n"
+"C-contiguous, c <= 256) instead of numpy's four. Releases the GIL.");
+
+static PyObject *
+grey_average_down(PyObject *self, PyObject *args) {
+    PyObject *img_obj, *out_obj;
+    int f;
+    if (!PyArg_ParseTuple(args, "OiO:grey_average_down", &img_obj, &f, &out_obj)) {
+        return NULL;
+    }
+    Py_buffer img, out;
+    if (PyObject_GetBuffer(img_obj, &img, PyBUF_RECORDS_RO) < 0) {
+        return NULL;
+    }
+    if (PyObject_GetBuffer(out_obj, &out, PyBUF_RECORDS) < 0) {
+        PyBuffer_Release(&img);
+        return NULL;
+    }
+    PyObject *result = NULL;
+    int kind = pixel_kind(&img);
+    const char *of = out.format ? out.format : "B";
+    if (*of == '@' || *of == '=') {
+        of++;
+    }
+    Py_ssize_t c = img.ndim == 3 ? img.shape[2] : 1;
+    if (kind < 0 || (img.ndim != 2 && img.ndim != 3) || c < 1 || c > 256 || !PyBuffer_IsContiguous(&img, 'C')) {
+        PyErr_SetString(PyExc_ValueError, "img must be C-contiguous uint8 or uint16, (h, w) or (h, w, c <= 256)");
+        goto done;
+    }
+    if (f < 1) {
+        PyErr_SetString(PyExc_ValueError, "factor must be at least 1");
+        goto done;
+    }
+    Py_ssize_t h = img.shape[0] / f, w = img.shape[1] / f;
+    if (strcmp(of, "f") || out.itemsize != 4 || out.ndim != 2 || out.shape[0] != h || out.shape[1] != w
+        || !PyBuffer_IsContiguous(&out, 'C')) {
+        PyErr_Format(PyExc_ValueError, "out must be C-contiguous float32 of shape (%zd, %zd)", h, w);
+        goto done;
+    }
+    float *g = malloc((size_t)(w * f > 0 ? w * f : 1) * sizeof(float));
+    float *acc = malloc((size_t)(w > 0 ? w : 1) * sizeof(float));
+    if (!g || !acc) {
+        free(g);
+        free(acc);
+        PyErr_NoMemory();
+        goto done;
+    }
+    Py_BEGIN_ALLOW_THREADS
+    const float nc = (float)c, ff = (float)(f * f);
+    float grey3[3 * 255 + 1];  /* (float)t / 3.0f for every sum t of three uint8 channels */
+    for (int t = 0; t <= 3 * 255; t++) {
+        grey3[t] = (float)t / nc;
+    }
+    const Py_ssize_t n = w * f, row = img.shape[1] * c;
+    for (Py_ssize_t i = 0; i < h; i++) {
+        float *o = (float *)out.buf + i * w;
+        for (int r = 0; r < f; r++) {
+            Py_ssize_t y = i * f + r;
+            /* the grey of the row: the channel sum is exact (in integers), one float32 division */
+            if (kind == 0 && c == 3) {  /* colour photos: each grey looked up (the same divisions) */
+                const uint8_t *p = (const uint8_t *)img.buf + y * row;
+                for (Py_ssize_t x = 0; x < n; x++) {
+                    g[x] = grey3[p[3 * x] + p[3 * x + 1] + p[3 * x + 2]];
+                }
+            } else if (kind == 0) {
+                const uint8_t *p = (const uint8_t *)img.buf + y * row;
+                for (Py_ssize_t x = 0; x < n; x++) {
+                    uint32_t t = 0;
+                    for (Py_ssize_t k = 0; k < c; k++) {
+                        t += p[x * c + k];
+                    }
+                    g[x] = (float)t / nc;
+                }
+            } else {
+                const uint16_t *p = (const uint16_t *)img.buf + y * row;
+                for (Py_ssize_t x = 0; x < n; x++) {
+                    uint32_t t = 0;
+                    for (Py_ssize_t k = 0; k < c; k++) {
+                        t += p[x * c + k];
+                    }
+                    g[x] = (float)t / nc;
+                }
+            }
+            if (f == 4) {  /* SHIFT_FACTOR: the loop unrolled */
+                for (Py_ssize_t j = 0; j < w; j++) {
+                    float s = ((g[4 * j] + g[4 * j + 1]) + g[4 * j + 2]) + g[4 * j + 3];
+                    acc[j] = r == 0 ? s : acc[j] + s;
+                }
+            } else {
+                for (Py_ssize_t j = 0; j < w; j++) {
+                    float s = g[j * f];
+                    for (int k = 1; k < f; k++) {
+                        s += g[j * f + k];
+                    }
+                    acc[j] = r == 0 ? s : acc[j] + s;
+                }
+            }
+        }
+        for (Py_ssize_t j = 0; j < w; j++) {
+            o[j] = acc[j] / ff;
+        }
+    }
+    Py_END_ALLOW_THREADS
+    free(g);
+    free(acc);
+    result = Py_NewRef(Py_None);
+done:
+    PyBuffer_Release(&out);
+    PyBuffer_Release(&img);
+    return result;
+}
+
 PyDoc_STRVAR(use_avx2_doc,
 "_use_avx2(flag) -> bool\n--\n\n"
 "Whether uint8 3-channel photos are warped on the AVX2 path (on at import where the\n"
@@ -536,6 +655,7 @@ use_avx2_set(PyObject *self, PyObject *arg) {
 
 static PyMethodDef methods[] = {
     {"affine_bilinear", affine_bilinear, METH_VARARGS, affine_bilinear_doc},
+    {"grey_average_down", grey_average_down, METH_VARARGS, grey_average_down_doc},
     {"_use_avx2", use_avx2_set, METH_O, use_avx2_doc},
     {NULL, NULL, 0, NULL},
 };

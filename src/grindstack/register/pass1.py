@@ -4,9 +4,15 @@ intensity registration, the fallbacks' registrations to their neighbours)."""
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import logging
-from concurrent.futures import ThreadPoolExecutor
+import multiprocessing
+import sys
+import threading
+import warnings
+from concurrent.futures import Executor, ProcessPoolExecutor, ThreadPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import asdict
 from pathlib import Path
 
@@ -158,8 +164,47 @@ def _fallback_registration(stack: _Stack, max_angle_deg: float, i: int):
     return i, j, register_intensity(stack.read(i), stack.read(j), max_angle_deg)
 
 
+FIT_PROCESSES_MIN_SLICES = 8  # fewer slices than this are fitted on threads (the forks would cost more)
+
+
+def fit_workers(threads: int, n: int) -> Executor:
+    """The workers of a fiducial pass 1 over ``n`` slices: with more than one thread, on
+    Linux, from a process running no other Python thread, ``threads`` forked processes;
+    otherwise ``threads`` threads. The fit is many short numpy calls that hold the GIL (the
+    block mask, RANSAC, the strips' peaks and line fits), so two threads keep only ~1.5 cores
+    busy and each pays for the other's GIL hand-overs: on the 120-slice 1000x800 benchmark,
+    pass 1 on two processes takes 0.46-0.60 s of wall and 0.85-0.97 CPU s, against 0.77-0.92 s
+    and 1.16-1.39 CPU s on two threads. A worker reads its photos itself and returns only the
+    fit and the coarse mask; the processes are forked (no second import), and only from a
+    process with one Python thread, as forking beside running threads can deadlock the child.
+
+    They are forked here, all at once. The process's other threads are then the BLAS worker
+    pools of numpy's and scipy's OpenBLAS, idle, which OpenBLAS re-initialises in a forked child
+    (its ``pthread_atfork`` handlers): Python's warning that the process is multi-threaded is
+    about them, and is silenced for these forks only."""
+    if not (threads > 1 and n >= FIT_PROCESSES_MIN_SLICES and sys.platform == "linux"
+            and threading.active_count() == 1):
+        return ThreadPoolExecutor(max_workers=max(1, int(threads)))
+    pool = ProcessPoolExecutor(max_workers=int(threads), mp_context=multiprocessing.get_context("fork"))
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", r"This process .* is multi-threaded, use of fork\(\)", DeprecationWarning)
+        pool.submit(int).result()  # the first task forks every worker (the fork start method starts them all)
+    return pool
+
+
+@contextlib.contextmanager
+def worker_deaths_explained(what: str):
+    """A worker process that died (:class:`BrokenProcessPool`) as a :class:`RuntimeError`
+    saying what happened and what to do."""
+    try:
+        yield
+    except BrokenProcessPool:
+        raise RuntimeError(f"{what}: a worker process died (killed, most likely for lack of memory); "
+                           "give the job more memory or run it with one thread") from None
+
+
 def _fit_fiducial_slab(stack: _Stack, datum_fit: FiducialFit, inside: list[int], params: RegisterParams,
-                       pool: ThreadPoolExecutor) -> dict[str, np.ndarray]:
+                       pool: Executor) -> dict[str, np.ndarray]:
     """Pass 1 of the fiducial method for the slices ``inside``: each one's transform
     (:func:`rigid_from_fiducials`), fit residual and packed coarse block mask, or why its
     edges are not found; for those (with ``fallback: intensity``) the intensity transform to
@@ -168,7 +213,10 @@ def _fit_fiducial_slab(stack: _Stack, datum_fit: FiducialFit, inside: list[int],
     n = len(inside)
     transform, residual = np.full((n, 5), np.nan), np.full(n, np.nan)
     ok, masks, errors = np.zeros(n, bool), [], []
-    for k, (_, fit, m, err) in enumerate(pool.map(functools.partial(_fit_slice, stack, datum_fit.corner), inside)):
+    # (chunks: one pickling of the stack and the call per 4 slices or so on processes; threads ignore it)
+    chunk = max(1, len(inside) // 32)
+    fits = pool.map(functools.partial(_fit_slice, stack, datum_fit.corner), inside, chunksize=chunk)
+    for k, (_, fit, m, err) in enumerate(fits):
         masks.append(np.packbits(m))
         errors.append(err or "")
         if fit is not None:
@@ -224,7 +272,8 @@ def _fit_intensity_slab(stack: _Stack, inside: list[int], positions: range, para
 
 @_blas_single_threaded
 def register_fit(slices: list[SliceFile], positions: range, datum_doc: dict, *, params: RegisterParams,
-                 threads: int = 1, log: logging.Logger | None = None) -> dict[str, np.ndarray]:
+                 threads: int = 1, workers: Executor | None = None,
+                 log: logging.Logger | None = None) -> dict[str, np.ndarray]:
     """Phase 2 of the registration (one job per slab): pass 1 for the kept slices at the stack
     ``positions`` (reading the photos of neighbours and of the datum wherever they lie).
 
@@ -240,6 +289,9 @@ def register_fit(slices: list[SliceFile], positions: range, datum_doc: dict, *, 
         The ``register`` section.
     threads : int
         Worker threads.
+    workers : Executor, optional
+        The fiducial fits' workers (:func:`fit_workers`), kept open by the caller; by default
+        made for the call.
     log : logging.Logger, optional
 
     Returns
@@ -257,10 +309,14 @@ def register_fit(slices: list[SliceFile], positions: range, datum_doc: dict, *, 
     method = datum_doc["method"]
     doc = {"kind": np.array("fit"), "method": np.array(method),
            "positions": np.array([positions.start, positions.stop], np.int64)}
-    with ThreadPoolExecutor(max_workers=max(1, int(threads))) as pool:
-        if method == "fiducial":
-            doc |= _fit_fiducial_slab(stack, fiducial_fit_from_document(datum_doc["datum_fit"]), inside, params, pool)
-        elif method == "intensity":
+    if method == "fiducial":
+        with contextlib.ExitStack() as own:
+            pool = workers or own.enter_context(fit_workers(threads, len(inside)))
+            with worker_deaths_explained(f"pass 1 of {len(inside)} slices"):
+                doc |= _fit_fiducial_slab(stack, fiducial_fit_from_document(datum_doc["datum_fit"]), inside, params,
+                                          pool)
+    elif method == "intensity":
+        with ThreadPoolExecutor(max_workers=max(1, int(threads))) as pool:
             doc |= _fit_intensity_slab(stack, inside, positions, params, pool)
     log.info("pass 1 (%s) of %d slices at positions %d-%d", method, len(inside), positions.start,
              positions.stop - 1)

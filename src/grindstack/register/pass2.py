@@ -16,7 +16,6 @@ from pathlib import Path
 import numpy as np
 
 from grindstack.geometry import Rigid
-from grindstack.imaging import channel_mean
 from grindstack.io import InputError, SliceFile, write_image, write_json
 from grindstack.params import RegisterParams
 from grindstack.qc import clear_failure_evidence
@@ -28,11 +27,11 @@ from grindstack.register.checks import (
     shift_of_spectra,
     shift_spectrum,
 )
-from grindstack.register.helpers import _blas_single_threaded, _block_mean_f32
+from grindstack.register.helpers import _blas_single_threaded
 from grindstack.register.intensity import outside_search_range
 from grindstack.register.reports import _transform_rows
 from grindstack.register.stack import _plan_parts, _rigid_of, _Stack, _stack_of, load_warp
-from grindstack.register.warp import warp_slice
+from grindstack.register.warp import grey_average_down, warp_slice
 
 _log = logging.getLogger("grindstack.register")  # the whole stage logs as one
 
@@ -77,7 +76,7 @@ def _warp_and_write(stack: _Stack, final: dict[int, Rigid], box, slices_dir: Pat
     img = stack.read(i, view=True)
     out = warp_slice(img, final[i], box)
     write_image(slices_dir / f"{stack.names[i]}.png", out, attributes=PNG_ATTRIBUTES)
-    small = _block_mean_f32(channel_mean(out), SHIFT_FACTOR) if min(out.shape[:2]) >= 8 * SHIFT_FACTOR else None
+    small = grey_average_down(out, SHIFT_FACTOR) if min(out.shape[:2]) >= 8 * SHIFT_FACTOR else None
     return photo_digest(img), small
 
 

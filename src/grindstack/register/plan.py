@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from grindstack.geometry import Rigid
-from grindstack.io import InputError, SliceFile
+from grindstack.io import InputError, SliceFile, write_transforms_tsv
 from grindstack.params import Correction, RegisterParams
 from grindstack.register.checks import CROP_SHARE_ERROR
 from grindstack.register.crop import (
@@ -31,7 +31,7 @@ from grindstack.register.reports import (
     _crop_blame_text,
     _keep_registration_evidence,
     _transform_rows,
-    _write_reports,
+    draw_plan_plots,
 )
 from grindstack.register.stack import (
     _Found,
@@ -321,7 +321,8 @@ def _plan_document(stack: _Stack, datum_doc: dict, found: _Found, final: dict[in
 @_blas_single_threaded
 def register_plan(slices: list[SliceFile], datum_doc: dict, fit_docs, *, params: RegisterParams,
                   transforms_tsv: Path, drift_png: Path, residual_png: Path, qc_failed_dir: Path | None = None,
-                  specimen: str = "", threads: int = 1, log: logging.Logger | None = None) -> dict:
+                  specimen: str = "", threads: int = 1, plots: bool = True,
+                  log: logging.Logger | None = None) -> dict:
     """Phase 3 of the registration (one job per specimen; it reads no photo): every kept
     slice's transform from the fit documents (fallbacks chained nearest the datum first,
     intensity runs chained with keyframe drift correction), the corrections, the crop, and
@@ -345,6 +346,8 @@ def register_plan(slices: list[SliceFile], datum_doc: dict, fit_docs, *, params:
         Names the specimen in the crop's messages.
     threads : int
         Worker threads (the crop's footprints).
+    plots : bool
+        Draw the two plots here (:func:`draw_plan_plots`); False leaves them to the caller.
     log : logging.Logger, optional
 
     Returns
@@ -365,6 +368,9 @@ def register_plan(slices: list[SliceFile], datum_doc: dict, fit_docs, *, params:
     with ThreadPoolExecutor(max_workers=max(1, int(threads))) as pool:
         final, manual, crop = _correct_and_crop(stack, method, params, found, pool,
                                                 (drift_png, residual_png, qc_failed_dir), specimen, log)
-    rows = _transform_rows(stack.names, stack.slices, final, found.residual, found.method, manual, stack.dropped)
-    _write_reports(rows, transforms_tsv, drift_png, residual_png, params.residual_threshold_px)
-    return _plan_document(stack, datum_doc, found, final, manual, crop)
+    write_transforms_tsv(transforms_tsv, _transform_rows(stack.names, stack.slices, final, found.residual,
+                                                         found.method, manual, stack.dropped))
+    plan = _plan_document(stack, datum_doc, found, final, manual, crop)
+    if plots:
+        draw_plan_plots(slices, plan, drift_png, residual_png, params.residual_threshold_px)
+    return plan

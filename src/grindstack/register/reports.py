@@ -7,8 +7,9 @@ from pathlib import Path
 
 import numpy as np
 
-from grindstack.io import atomic_path, write_json, write_transforms_tsv
+from grindstack.io import atomic_path, write_json
 from grindstack.register.checks import blame_for_crop
+from grindstack.register.stack import _plan_parts
 
 
 def _figure(**kw):
@@ -67,10 +68,12 @@ def _plot_residual(path: Path, rows: list[dict], threshold_px: float) -> None:
         fig.savefig(tmp, format="png", dpi=100)
 
 
-def _write_reports(rows: list[dict], transforms_tsv: Path, drift_png: Path, residual_png: Path,
-                   threshold_px: float) -> None:
-    """The transforms table and the drift and residual plots."""
-    write_transforms_tsv(transforms_tsv, rows)
+def draw_plan_plots(slices, plan: dict, drift_png: Path, residual_png: Path, threshold_px: float) -> None:
+    """The drift and residual plots of a plan document (:func:`register_plan`): drawn by the
+    plan job itself, or by :func:`register_specimen` on a thread beside pass 2 (the plots
+    need the plan only; matplotlib's object-oriented API draws in any one thread)."""
+    final, residual, methods, manual = _plan_parts(plan)
+    rows = _transform_rows(plan["names"], slices, final, residual, methods, manual, set(plan["dropped"]))
     _plot_drift(drift_png, rows)
     _plot_residual(residual_png, rows, threshold_px)
 

@@ -4,15 +4,18 @@ same phases as jobs, slab by slab; the results are the same bytes)."""
 
 from __future__ import annotations
 
+import contextlib
 import logging
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 from grindstack.io import SliceFile, write_json
 from grindstack.params import RegisterParams
 from grindstack.register.helpers import _blas_single_threaded
-from grindstack.register.pass1 import register_datum, register_fit
+from grindstack.register.pass1 import fit_workers, register_datum, register_fit, worker_deaths_explained
 from grindstack.register.pass2 import register_finish, register_warp
 from grindstack.register.plan import register_plan
+from grindstack.register.reports import draw_plan_plots
 
 
 def _write_document(path: Path | None, doc: dict) -> None:
@@ -72,12 +75,22 @@ def register_specimen(slices: list[SliceFile], out_dir: Path, *, params: Registe
     specimen = specimen or out_dir.parent.name
     datum = register_datum(slices, params=params, corrections_tsv=corrections_tsv, threads=threads, log=log)
     _write_document(datum_json, datum)
-    fit = register_fit(slices, whole, datum, params=params, threads=threads, log=log)
-    plan = register_plan(slices, datum, [fit], params=params, transforms_tsv=transforms_tsv, drift_png=drift_png,
-                         residual_png=residual_png, qc_failed_dir=qc_failed_dir, specimen=specimen, threads=threads,
-                         log=log)
-    _write_document(plan_json, plan)
-    warp = register_warp(slices, whole, plan, out_dir, threads=threads, log=log)
+    n_fit = len(slices) - len(datum["dropped"])
+    with fit_workers(threads, n_fit) if datum["method"] == "fiducial" else contextlib.nullcontext() as workers:
+        fit = register_fit(slices, whole, datum, params=params, threads=threads, workers=workers, log=log)
+        # the plots need the plan only: where pass 1 ran on processes, one of them, idle now,
+        # draws them beside pass 2 (a thread would contend for the GIL with pass 2's threads)
+        forked = isinstance(workers, ProcessPoolExecutor)
+        plan = register_plan(slices, datum, [fit], params=params, transforms_tsv=transforms_tsv, drift_png=drift_png,
+                             residual_png=residual_png, qc_failed_dir=qc_failed_dir, specimen=specimen,
+                             threads=threads, plots=not forked, log=log)
+        _write_document(plan_json, plan)
+        plots = workers.submit(draw_plan_plots, slices, plan, drift_png, residual_png,
+                               params.residual_threshold_px) if forked else None
+        warp = register_warp(slices, whole, plan, out_dir, threads=threads, log=log)
+        if plots is not None:
+            with worker_deaths_explained("the registration's plots"):
+                plots.result()
     return register_finish(slices, plan, [warp], params=params, slices_dir=out_dir, crop_json=crop_json,
                            transforms_tsv=transforms_tsv, drift_png=drift_png, residual_png=residual_png,
                            qc_strict=qc_strict, qc_failed_dir=qc_failed_dir, specimen=specimen, log=log)
