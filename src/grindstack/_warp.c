@@ -268,6 +268,22 @@ scaled3(const uint8_t *p, int cs) {
     return _mm256_setr_pd(scaled8[p[0]], scaled8[p[cs]], scaled8[p[2 * cs]], 0.0);
 }
 
+/* scaled3 for a pixel away from the row's ends: its three channel bytes in one 4-byte load (the
+ * fourth byte a neighbour's: that lane is never stored), widened and scaled in integers, then
+ * converted: (double)((v << 8) + 128), exactly the table's values. p is channel 0; with the
+ * channels in reverse order (cs = -1) the load starts 3 bytes before it, so the pixel must not be
+ * its row's first; in order (cs = 1) it reads one byte past the pixel, which must not be the last. */
+__attribute__((target("avx2"))) static inline __m256d
+scaled3_inner(const uint8_t *p, int cs) {
+    int32_t w;
+    memcpy(&w, cs < 0 ? p - 3 : p, 4);
+    __m128i v = _mm_cvtepu8_epi32(_mm_cvtsi32_si128(w));
+    if (cs < 0) {
+        v = _mm_shuffle_epi32(v, _MM_SHUFFLE(0, 1, 2, 3));  /* bytes c2 c1 c0 at lanes 1..3 -> c0 c1 c2 */
+    }
+    return _mm256_cvtepi32_pd(_mm_add_epi32(_mm_slli_epi32(v, 8), _mm_set1_epi32(128)));
+}
+
 __attribute__((target("avx2"))) static void
 sample_row_u8c3_avx2(const Scratch *s, int cs, Py_ssize_t ow, const char *base, Py_ssize_t rstride,
                      int xs, int ys, char *orow) {
@@ -295,8 +311,15 @@ sample_row_u8c3_avx2(const Scratch *s, int cs, Py_ssize_t ow, const char *base, 
             r1 = (const uint8_t *)(base + (Py_ssize_t)(fy + 1 < ys ? fy + 1 : ys - 1) * rstride);
         }
         __m256d dx = _mm256_set1_pd(dxs[x]);
-        __m256d a0 = scaled3(r0 + x0, cs), b0 = scaled3(r0 + x1, cs);
-        __m256d a1 = scaled3(r1 + x0, cs), b1 = scaled3(r1 + x1, cs);
+        __m256d a0, b0, a1, b1;
+        if ((unsigned)(fx - 1) < (unsigned)(xs - 3) && (unsigned)fy < (unsigned)(ys - 1)) {
+            /* neither corner pixel is its row's first or last: the 4-byte loads stay in the row */
+            a0 = scaled3_inner(r0 + x0, cs), b0 = scaled3_inner(r0 + x1, cs);
+            a1 = scaled3_inner(r1 + x0, cs), b1 = scaled3_inner(r1 + x1, cs);
+        } else {
+            a0 = scaled3(r0 + x0, cs), b0 = scaled3(r0 + x1, cs);
+            a1 = scaled3(r1 + x0, cs), b1 = scaled3(r1 + x1, cs);
+        }
         __m256d v1 = _mm256_add_pd(a0, _mm256_mul_pd(_mm256_sub_pd(b0, a0), dx));
         __m256d v2 = _mm256_add_pd(a1, _mm256_mul_pd(_mm256_sub_pd(b1, a1), dx));
         __m256d v = _mm256_add_pd(v1, _mm256_mul_pd(_mm256_sub_pd(v2, v1), _mm256_set1_pd(dys[x])));

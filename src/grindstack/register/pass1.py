@@ -146,15 +146,16 @@ def register_datum(slices: list[SliceFile], *, params: RegisterParams, correctio
 
 def _fit_slice(stack: _Stack, corner: str, i: int):
     """Slice ``i``'s fiducial fit at ``corner`` (None and why where the edges are not
-    found) and its coarse block mask: ``(i, fit, mask, error)``. The fit reads an
+    found) and its coarse block mask, packed (``np.packbits``: an eighth of the bytes to send
+    back from a worker process): ``(i, fit, packed mask, error)``. The fit reads an
     average-down and two strips of the photo: it takes the photo as a view of the file
     where it can (:func:`read_slice_view`), without the copy of every pixel."""
     g = stack.read(i, view=True)
     m = block_mask(g, COARSE_FACTOR)
     try:
-        return i, fit_fiducial_edges(g, corner, mask=m), m, None
+        return i, fit_fiducial_edges(g, corner, mask=m), np.packbits(m), None
     except FiducialError as e:
-        return i, None, m, str(e)
+        return i, None, np.packbits(m), str(e)
 
 
 def _fallback_registration(stack: _Stack, max_angle_deg: float, i: int):
@@ -216,8 +217,8 @@ def _fit_fiducial_slab(stack: _Stack, datum_fit: FiducialFit, inside: list[int],
     # (chunks: one pickling of the stack and the call per 4 slices or so on processes; threads ignore it)
     chunk = max(1, len(inside) // 32)
     fits = pool.map(functools.partial(_fit_slice, stack, datum_fit.corner), inside, chunksize=chunk)
-    for k, (_, fit, m, err) in enumerate(fits):
-        masks.append(np.packbits(m))
+    for k, (_, fit, packed_mask, err) in enumerate(fits):
+        masks.append(packed_mask)
         errors.append(err or "")
         if fit is not None:
             ok[k] = True

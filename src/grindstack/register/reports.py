@@ -11,6 +11,10 @@ from grindstack.io import atomic_path, write_json
 from grindstack.register.checks import blame_for_crop
 from grindstack.register.stack import _plan_parts
 
+# the plots' PNGs at zlib level 1: 25 ms less a run than Pillow's default level 6 (the drift
+# plot 174 KB instead of 154 KB), the same pixels
+_PNG = {"format": "png", "dpi": 100, "pil_kwargs": {"compress_level": 1}}
+
 
 def _figure(**kw):
     """A matplotlib ``Figure`` (the object-oriented API, no pyplot state: safe in a worker
@@ -40,7 +44,7 @@ def _plot_drift(path: Path, rows: list[dict]) -> None:
     axes[-1].set_xlabel("slice index")
     fig.subplots_adjust(left=0.1, right=0.98, bottom=0.08, top=0.95, hspace=0.12)  # (tight_layout: 2x slower)
     with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=100)
+        fig.savefig(tmp, **_PNG)
 
 
 def _plot_residual(path: Path, rows: list[dict], threshold_px: float) -> None:
@@ -65,7 +69,7 @@ def _plot_residual(path: Path, rows: list[dict], threshold_px: float) -> None:
     ax.legend(loc="best", fontsize=8)
     fig.subplots_adjust(left=0.09, right=0.98, bottom=0.14, top=0.96)
     with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=100)
+        fig.savefig(tmp, **_PNG)
 
 
 def draw_plan_plots(slices, plan: dict, drift_png: Path, residual_png: Path, threshold_px: float) -> None:

@@ -79,7 +79,8 @@ def register_specimen(slices: list[SliceFile], out_dir: Path, *, params: Registe
     with fit_workers(threads, n_fit) if datum["method"] == "fiducial" else contextlib.nullcontext() as workers:
         fit = register_fit(slices, whole, datum, params=params, threads=threads, workers=workers, log=log)
         # the plots need the plan only: where pass 1 ran on processes, one of them, idle now,
-        # draws them beside pass 2 (a thread would contend for the GIL with pass 2's threads)
+        # draws them beside pass 2 (and in a job imports matplotlib there, off the main path); a
+        # thread would contend for the GIL with pass 2's threads
         forked = isinstance(workers, ProcessPoolExecutor)
         plan = register_plan(slices, datum, [fit], params=params, transforms_tsv=transforms_tsv, drift_png=drift_png,
                              residual_png=residual_png, qc_failed_dir=qc_failed_dir, specimen=specimen,
