@@ -23,6 +23,7 @@ from grindstack.mesh.smoothing import SMOOTH_METHODS, smooth_mesh
 from grindstack.mesh.surface import isosurface
 from grindstack.mesh.tube_level import tube_raise
 from grindstack.meshio import export_mesh
+from grindstack.omezarr import open_volume
 from grindstack.params import MeshParams
 from grindstack.pieces import VolumeView, matrix_spread, save_png
 from grindstack.qc import clear_failure_evidence, gate
@@ -223,8 +224,6 @@ def _read_specimen(volume_path: Path, threshold_json: Path, log=None):
         raise InputError(f"{volume_path}: volume file does not exist")
     threshold = read_threshold(threshold_json)
     if is_omezarr(volume_path):
-        from grindstack.omezarr import open_volume  # here: zarr's import (0.23 s) only where a store is read
-
         volume, spacing_um = open_volume(volume_path, 0)
     else:
         volume, spacing_um = read_volume_tiff(volume_path)

@@ -23,6 +23,33 @@ def _write_document(path: Path | None, doc: dict) -> None:
         write_json(Path(path), doc)
 
 
+def _fit_plan_and_warp(slices: list[SliceFile], datum: dict, out_dir: Path, *, params: RegisterParams, threads: int,
+                       specimen: str, reports: tuple, plan_json: Path | None, log) -> tuple[dict, dict]:
+    """Phases 2-4 of :func:`register_specimen`: pass 1 (on :func:`fit_workers`), the plan and
+    pass 2; ``reports`` = ``(transforms_tsv, drift_png, residual_png, qc_failed_dir)``.
+    Returns the plan and the warp document."""
+    transforms_tsv, drift_png, residual_png, qc_failed_dir = reports
+    whole = range(len(slices))
+    n_fit = len(slices) - len(datum["dropped"])
+    with fit_workers(threads, n_fit) if datum["method"] == "fiducial" else contextlib.nullcontext() as workers:
+        fit = register_fit(slices, whole, datum, params=params, threads=threads, workers=workers, log=log)
+        # the plots need the plan only: where pass 1 ran on processes, one of them, idle now,
+        # draws them beside pass 2 (and in a job imports matplotlib there, off the main path); a
+        # thread would contend for the GIL with pass 2's threads
+        forked = isinstance(workers, ProcessPoolExecutor)
+        plan = register_plan(slices, datum, [fit], params=params, transforms_tsv=transforms_tsv, drift_png=drift_png,
+                             residual_png=residual_png, qc_failed_dir=qc_failed_dir, specimen=specimen,
+                             threads=threads, plots=not forked, log=log)
+        _write_document(plan_json, plan)
+        plots = workers.submit(draw_plan_plots, slices, plan, drift_png, residual_png,
+                               params.residual_threshold_px) if forked else None
+        warp = register_warp(slices, whole, plan, out_dir, threads=threads, log=log)
+        if plots is not None:
+            with worker_deaths_explained("the registration's plots"):
+                plots.result()
+    return plan, warp
+
+
 @_blas_single_threaded
 def register_specimen(slices: list[SliceFile], out_dir: Path, *, params: RegisterParams, transforms_tsv: Path,
                       crop_json: Path, drift_png: Path, residual_png: Path, corrections_tsv: Path | None = None,
@@ -71,27 +98,13 @@ def register_specimen(slices: list[SliceFile], out_dir: Path, *, params: Registe
         Bad parameters or corrections, a datum photo without findable edges (fiducial), a slice
         without edges when ``fallback: none``, a crop that leaves a photo or no common crop.
     """
-    out_dir, whole = Path(out_dir), range(len(slices))
+    out_dir = Path(out_dir)
     specimen = specimen or out_dir.parent.name
     datum = register_datum(slices, params=params, corrections_tsv=corrections_tsv, threads=threads, log=log)
     _write_document(datum_json, datum)
-    n_fit = len(slices) - len(datum["dropped"])
-    with fit_workers(threads, n_fit) if datum["method"] == "fiducial" else contextlib.nullcontext() as workers:
-        fit = register_fit(slices, whole, datum, params=params, threads=threads, workers=workers, log=log)
-        # the plots need the plan only: where pass 1 ran on processes, one of them, idle now,
-        # draws them beside pass 2 (and in a job imports matplotlib there, off the main path); a
-        # thread would contend for the GIL with pass 2's threads
-        forked = isinstance(workers, ProcessPoolExecutor)
-        plan = register_plan(slices, datum, [fit], params=params, transforms_tsv=transforms_tsv, drift_png=drift_png,
-                             residual_png=residual_png, qc_failed_dir=qc_failed_dir, specimen=specimen,
-                             threads=threads, plots=not forked, log=log)
-        _write_document(plan_json, plan)
-        plots = workers.submit(draw_plan_plots, slices, plan, drift_png, residual_png,
-                               params.residual_threshold_px) if forked else None
-        warp = register_warp(slices, whole, plan, out_dir, threads=threads, log=log)
-        if plots is not None:
-            with worker_deaths_explained("the registration's plots"):
-                plots.result()
+    plan, warp = _fit_plan_and_warp(slices, datum, out_dir, params=params, threads=threads, specimen=specimen,
+                                    reports=(transforms_tsv, drift_png, residual_png, qc_failed_dir),
+                                    plan_json=plan_json, log=log)
     return register_finish(slices, plan, [warp], params=params, slices_dir=out_dir, crop_json=crop_json,
                            transforms_tsv=transforms_tsv, drift_png=drift_png, residual_png=residual_png,
                            qc_strict=qc_strict, qc_failed_dir=qc_failed_dir, specimen=specimen, log=log)
