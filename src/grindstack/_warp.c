@@ -32,8 +32,15 @@
  * the processor has AVX2 (asked at import, so one build runs on any x86-64), the coordinates
  * are computed four pixels at a time and a uint8 3-channel pixel's channels are the lanes of
  * one vector: again the same IEEE double operations lane by lane (registration round 4:
- * 8.4 -> 7.0 ms for a 1000x800 photo into an 812x592 crop). AVX2 does not include FMA: no
- * fused forms there either. Build with -ffp-contract=off (no fused multiply-add) and without
+ * 8.4 -> 7.0 ms for a 1000x800 photo into an 812x592 crop). On that path four consecutive
+ * output pixels that read the same two source rows at consecutive columns, all inside by a pixel
+ * (no clamping), are sampled together: the 15 bytes of their corners on each row in one 16-byte
+ * load within the row, each channel's values shuffled into four int32 lanes and scaled in
+ * integers ((v << 8) + 128, and (b - a) as the difference of those integers: exact, as are
+ * their conversions to double, so the same doubles as the table's and their differences), then
+ * the same three lerps lane by lane with the four pixels' own dx, dy, the same truncation and
+ * shift; any other group of four takes the per-pixel path (5.2 -> 2.9 ms for a 1000x800 BMP photo
+ * into a 900x700 crop at 0.7 degrees). AVX2 does not include FMA: no fused forms there either. Build with -ffp-contract=off (no fused multiply-add) and without
  * -ffast-math, as setup.py does.
  *
  * The GIL is released around the pixel loop.
@@ -284,6 +291,75 @@ scaled3_inner(const uint8_t *p, int cs) {
     return _mm256_cvtepi32_pd(_mm_add_epi32(_mm_slli_epi32(v, 8), _mm_set1_epi32(128)));
 }
 
+/* One output pixel of sample_row_u8c3_avx2 (the per-pixel path): its three channels are three
+ * lanes of one vector, the two rows two vectors. */
+__attribute__((target("avx2"))) static inline void
+sample_px_u8c3_avx2(int cs, const char *base, Py_ssize_t rstride, int xs, int ys, unsigned xinner,
+                    int fx, int fy, double dxv, double dyv, uint8_t *restrict o) {
+    const uint8_t *r0, *r1;
+    Py_ssize_t x0, x1;
+    if ((unsigned)fx < (unsigned)(xs - 1) && (unsigned)fy < (unsigned)(ys - 1)) {
+        x0 = (Py_ssize_t)fx * 3;
+        x1 = x0 + 3;
+        r0 = (const uint8_t *)(base + (Py_ssize_t)fy * rstride);
+        r1 = r0 + rstride;
+    } else {  /* Pillow's XCLIP, YCLIP (as SAMPLE_ROW) */
+        x0 = (Py_ssize_t)(fx < 0 ? 0 : fx) * 3;
+        x1 = (Py_ssize_t)(fx + 1 < xs ? fx + 1 : xs - 1) * 3;
+        r0 = (const uint8_t *)(base + (Py_ssize_t)(fy < 0 ? 0 : fy) * rstride);
+        r1 = (const uint8_t *)(base + (Py_ssize_t)(fy + 1 < ys ? fy + 1 : ys - 1) * rstride);
+    }
+    __m256d dx = _mm256_set1_pd(dxv);
+    __m256d a0, b0, a1, b1;
+    if ((unsigned)(fx - 1) < xinner && (unsigned)fy < (unsigned)(ys - 1)) {
+        /* neither corner pixel is its row's first or last: the 4-byte loads stay in the row */
+        a0 = scaled3_inner(r0 + x0, cs), b0 = scaled3_inner(r0 + x1, cs);
+        a1 = scaled3_inner(r1 + x0, cs), b1 = scaled3_inner(r1 + x1, cs);
+    } else {
+        a0 = scaled3(r0 + x0, cs), b0 = scaled3(r0 + x1, cs);
+        a1 = scaled3(r1 + x0, cs), b1 = scaled3(r1 + x1, cs);
+    }
+    __m256d v1 = _mm256_add_pd(a0, _mm256_mul_pd(_mm256_sub_pd(b0, a0), dx));
+    __m256d v2 = _mm256_add_pd(a1, _mm256_mul_pd(_mm256_sub_pd(b1, a1), dx));
+    __m256d v = _mm256_add_pd(v1, _mm256_mul_pd(_mm256_sub_pd(v2, v1), _mm256_set1_pd(dyv)));
+    __m128i q = _mm_srai_epi32(_mm256_cvttpd_epi32(v), 8);
+    q = _mm_packus_epi16(_mm_packs_epi32(q, q), q);
+    uint32_t w = (uint32_t)_mm_cvtsi128_si32(q);
+    o[0] = (uint8_t)w;
+    o[1] = (uint8_t)(w >> 8);
+    o[2] = (uint8_t)(w >> 16);
+}
+
+/* One channel of four output pixels on the fast path of sample_row_u8c3_avx2: from the 16 bytes
+ * l0 (row fy) and l1 (row fy + 1), shuffle ma picks the channel's byte of pixels fx + k, mb of
+ * pixels fx + k + 1, each into byte 1 of int32 lane k: v << 8. Then Pillow's INT32 values:
+ * a = (v << 8) + 128 (the OR sets the low byte, which is 0), b - a = (vb << 8) - (va << 8) in
+ * integers, both converted exactly (below 2^24 in magnitude): the same doubles as the table's
+ * and their (exact) difference. Lane k then computes pixel x + k's
+ * v1 = a0 + (b0 - a0) * dx, v2 = a1 + (b1 - a1) * dx, v = v1 + (v2 - v1) * dy: the same IEEE
+ * double operations in the same order as the per-pixel path (and lerp3), then the truncation
+ * toward zero, >> 8. */
+__attribute__((target("avx2"))) static inline __m128i
+lerp4_u8(__m128i l0, __m128i l1, __m128i ma, __m128i mb, __m256d dx, __m256d dy) {
+    const __m128i half = _mm_set1_epi32(128);
+    __m128i a0 = _mm_shuffle_epi8(l0, ma), b0 = _mm_shuffle_epi8(l0, mb);
+    __m128i a1 = _mm_shuffle_epi8(l1, ma), b1 = _mm_shuffle_epi8(l1, mb);
+    __m256d v1 = _mm256_add_pd(_mm256_cvtepi32_pd(_mm_or_si128(a0, half)),
+                               _mm256_mul_pd(_mm256_cvtepi32_pd(_mm_sub_epi32(b0, a0)), dx));
+    __m256d v2 = _mm256_add_pd(_mm256_cvtepi32_pd(_mm_or_si128(a1, half)),
+                               _mm256_mul_pd(_mm256_cvtepi32_pd(_mm_sub_epi32(b1, a1)), dx));
+    __m256d v = _mm256_add_pd(v1, _mm256_mul_pd(_mm256_sub_pd(v2, v1), dy));
+    return _mm_srai_epi32(_mm256_cvttpd_epi32(v), 8);
+}
+
+/* uint8, 3 channels, AVX2. Fast path: four output pixels x .. x + 3 that are all inside, read
+ * the same source rows fy, fy + 1 (iy equal) at consecutive columns (ix = fx + k) with
+ * fx >= 0 and fx + 4 <= xs - 1 (every pixel "inside by a pixel": the per-pixel path would not
+ * clamp either). Their corners are pixels fx .. fx + 4 of the two rows: 15 bytes a row, read in
+ * one 16-byte load that stays in the row (it starts at pixel fx's first byte, or one byte earlier
+ * where pixel fx + 4 is the row's last: then pixel fx - 1 exists, fx >= 1 as xs >= 6). Lanes of
+ * one vector are the four pixels of one channel (lerp4_u8). Any other group takes the per-pixel
+ * path (one pixel, then the next group is tried from the next pixel). */
 __attribute__((target("avx2"))) static void
 sample_row_u8c3_avx2(const Scratch *s, int cs, Py_ssize_t ow, const char *base, Py_ssize_t rstride,
                      int xs, int ys, char *orow) {
@@ -291,44 +367,70 @@ sample_row_u8c3_avx2(const Scratch *s, int cs, Py_ssize_t ow, const char *base, 
     const int *restrict ixs = s->ix, *restrict iys = s->iy;
     const int *restrict ok = s->ok;
     uint8_t *restrict o = (uint8_t *)orow;
-    for (Py_ssize_t x = 0; x < ow; x++, o += 3) {
+    /* scaled3_inner for pixels fx with 1 <= fx and fx + 1 <= xs - 2: (unsigned)(fx - 1) < xs - 3
+     * (none where xs <= 3) */
+    const unsigned xinner = xs > 3 ? (unsigned)(xs - 3) : 0u;
+    /* the fast path: fx < xs - 4 (none where the row has fewer than 6 pixels) */
+    const unsigned xfast = xs >= 6 && ys >= 2 ? (unsigned)(xs - 4) : 0u;
+    const unsigned yfast = (unsigned)(ys - 1);
+    /* the byte of channel c of pixel fx + k in the 16 bytes loaded from pixel fx's first byte:
+     * 3k + c in order; 3k + 2 - c in reverse order (pixel fx's bytes are channels 2, 1, 0) */
+    __m128i ma[3], mb[3];
+    for (int c = 0; c < 3; c++) {
+        int cb = cs < 0 ? 2 - c : c;
+        ma[c] = _mm_setr_epi8(-1, cb, -1, -1, -1, 3 + cb, -1, -1, -1, 6 + cb, -1, -1, -1, 9 + cb, -1, -1);
+        mb[c] = _mm_setr_epi8(-1, 3 + cb, -1, -1, -1, 6 + cb, -1, -1, -1, 9 + cb, -1, -1, -1, 12 + cb, -1, -1);
+    }
+    /* after packing: channel c of pixel k at byte 4c + k; interleaved: at byte 3k + c */
+    const __m128i interleave = _mm_setr_epi8(0, 4, 8, 1, 5, 9, 2, 6, 10, 3, 7, 11, -1, -1, -1, -1);
+    const __m128i step = _mm_setr_epi32(0, 1, 2, 3), one = _mm_set1_epi32(1);
+    const Py_ssize_t first = cs < 0 ? -2 : 0;  /* pixel fx's first byte, from its channel 0 */
+    Py_ssize_t x = 0;
+    while (x < ow) {
+        if (x + 4 <= ow) {
+            int fx = ixs[x], fy = iys[x];
+            __m128i same = _mm_and_si128(
+                _mm_and_si128(_mm_cmpeq_epi32(_mm_loadu_si128((const __m128i *)(ok + x)), one),
+                              _mm_cmpeq_epi32(_mm_loadu_si128((const __m128i *)(iys + x)), _mm_set1_epi32(fy))),
+                _mm_cmpeq_epi32(_mm_loadu_si128((const __m128i *)(ixs + x)),
+                                _mm_add_epi32(_mm_set1_epi32(fx), step)));
+            if (_mm_movemask_epi8(same) == 0xFFFF && (unsigned)fx < xfast && (unsigned)fy < yfast) {
+                const uint8_t *p0 = (const uint8_t *)(base + (Py_ssize_t)fy * rstride) + (Py_ssize_t)fx * 3 + first;
+                const uint8_t *p1 = p0 + rstride;
+                __m128i l0, l1;
+                if (fx + 5 < xs) {  /* pixel fx + 5 exists: the 16th byte is its first */
+                    l0 = _mm_loadu_si128((const __m128i *)p0);
+                    l1 = _mm_loadu_si128((const __m128i *)p1);
+                } else {  /* pixel fx + 4 is the row's last: from pixel fx - 1's last byte */
+                    l0 = _mm_srli_si128(_mm_loadu_si128((const __m128i *)(p0 - 1)), 1);
+                    l1 = _mm_srli_si128(_mm_loadu_si128((const __m128i *)(p1 - 1)), 1);
+                }
+                __m256d dx = _mm256_loadu_pd(dxs + x), dy = _mm256_loadu_pd(dys + x);
+                __m128i q0 = lerp4_u8(l0, l1, ma[0], mb[0], dx, dy);
+                __m128i q1 = lerp4_u8(l0, l1, ma[1], mb[1], dx, dy);
+                __m128i q2 = lerp4_u8(l0, l1, ma[2], mb[2], dx, dy);
+                /* 0 .. 255 each: the saturating packs change nothing */
+                __m128i b = _mm_packus_epi16(_mm_packs_epi32(q0, q1), _mm_packs_epi32(q2, q2));
+                b = _mm_shuffle_epi8(b, interleave);
+                if (x + 6 <= ow) {  /* 16 bytes in the row: the last 4 are pixels x + 4, x + 5's, written next */
+                    _mm_storeu_si128((__m128i *)o, b);
+                } else {
+                    _mm_storel_epi64((__m128i *)o, b);
+                    uint32_t w = (uint32_t)_mm_cvtsi128_si32(_mm_srli_si128(b, 8));
+                    memcpy(o + 8, &w, 4);
+                }
+                x += 4;
+                o += 12;
+                continue;
+            }
+        }
         if (!ok[x]) {
             o[0] = o[1] = o[2] = 0;
-            continue;
-        }
-        int fx = ixs[x], fy = iys[x];
-        const uint8_t *r0, *r1;
-        Py_ssize_t x0, x1;
-        if ((unsigned)fx < (unsigned)(xs - 1) && (unsigned)fy < (unsigned)(ys - 1)) {
-            x0 = (Py_ssize_t)fx * 3;
-            x1 = x0 + 3;
-            r0 = (const uint8_t *)(base + (Py_ssize_t)fy * rstride);
-            r1 = r0 + rstride;
-        } else {  /* Pillow's XCLIP, YCLIP (as SAMPLE_ROW) */
-            x0 = (Py_ssize_t)(fx < 0 ? 0 : fx) * 3;
-            x1 = (Py_ssize_t)(fx + 1 < xs ? fx + 1 : xs - 1) * 3;
-            r0 = (const uint8_t *)(base + (Py_ssize_t)(fy < 0 ? 0 : fy) * rstride);
-            r1 = (const uint8_t *)(base + (Py_ssize_t)(fy + 1 < ys ? fy + 1 : ys - 1) * rstride);
-        }
-        __m256d dx = _mm256_set1_pd(dxs[x]);
-        __m256d a0, b0, a1, b1;
-        if ((unsigned)(fx - 1) < (unsigned)(xs - 3) && (unsigned)fy < (unsigned)(ys - 1)) {
-            /* neither corner pixel is its row's first or last: the 4-byte loads stay in the row */
-            a0 = scaled3_inner(r0 + x0, cs), b0 = scaled3_inner(r0 + x1, cs);
-            a1 = scaled3_inner(r1 + x0, cs), b1 = scaled3_inner(r1 + x1, cs);
         } else {
-            a0 = scaled3(r0 + x0, cs), b0 = scaled3(r0 + x1, cs);
-            a1 = scaled3(r1 + x0, cs), b1 = scaled3(r1 + x1, cs);
+            sample_px_u8c3_avx2(cs, base, rstride, xs, ys, xinner, ixs[x], iys[x], dxs[x], dys[x], o);
         }
-        __m256d v1 = _mm256_add_pd(a0, _mm256_mul_pd(_mm256_sub_pd(b0, a0), dx));
-        __m256d v2 = _mm256_add_pd(a1, _mm256_mul_pd(_mm256_sub_pd(b1, a1), dx));
-        __m256d v = _mm256_add_pd(v1, _mm256_mul_pd(_mm256_sub_pd(v2, v1), _mm256_set1_pd(dys[x])));
-        __m128i q = _mm_srai_epi32(_mm256_cvttpd_epi32(v), 8);
-        q = _mm_packus_epi16(_mm_packs_epi32(q, q), q);
-        uint32_t w = (uint32_t)_mm_cvtsi128_si32(q);
-        o[0] = (uint8_t)w;
-        o[1] = (uint8_t)(w >> 8);
-        o[2] = (uint8_t)(w >> 16);
+        x++;
+        o += 3;
     }
 }
 #endif
