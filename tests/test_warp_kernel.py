@@ -157,6 +157,99 @@ def test_a_bmp_view_is_read_in_place_with_the_same_bytes(monkeypatch, kernel_pat
     assert W.warp_slice(stored[::-1, :, ::-1], g, box).tobytes() == want.tobytes()
 
 
+
+def _colour_layouts(stored):
+    """A uint8 colour photo as the kernel may get it: packed, as a BMP file's view (rows
+    bottom-up, channels reversed: :func:`grindstack.io.read_slice_view`) and with the channels
+    reversed only."""
+    return {"packed": stored, "bmp view": stored[::-1, :, ::-1], "reversed": stored[:, :, ::-1]}
+
+
+@pytest.mark.parametrize("angle", [0.0, 0.01, -0.3, 0.7, -0.7, 5.0, -5.0, 30.0])
+def test_four_pixel_groups_equal_pillow_at_row_ends_and_remainders(angle, kernel_path):
+    # uint8 colour, where the AVX2 path samples four output pixels at a time: crops 1 to 13
+    # pixels wide flush with the photo's left and right edges, across them and inside (groups
+    # that end at the output row's end, 1 to 3 pixels left over, cut-outs of 5 to 18 pixels whose
+    # last pixel is a group's last corner, cut-outs too narrow for a 16-byte load), tiny photos,
+    # shifts by whole pixels and fractions, every channel layout
+    rng = np.random.default_rng(int(abs(angle) * 100) + 17)
+    for w in (2, 5, 6, 7, 9, 17, 40):
+        for h in (2, 9):
+            layouts = _colour_layouts(_photo(rng, h, w, 3, np.uint8))
+            for shift in ((0.0, 0.0), (0.25, -0.5), (float(rng.uniform(-2, 2)), float(rng.uniform(-2, 2)))):
+                g = Rigid(angle, *shift, ((w - 1) / 2, (h - 1) / 2))
+                boxes = [(0, 0, w, h), (-2, -1, w + 3, h + 1)]
+                for bw in (1, 2, 3, 4, 5, 6, 7, 8, 9, 13):
+                    for x0 in {0, w - bw, int(rng.integers(-3, w + 1))}:
+                        boxes.append((x0, 0, x0 + bw, h))
+                for box in boxes:
+                    for img in layouts.values():
+                        _assert_same(img, g, box)
+
+
+@pytest.mark.parametrize("angle", [0.0, 0.7, -2.0, 5.0, 30.0])
+def test_four_pixel_groups_equal_pillow_on_a_bmp_photo(angle, kernel_path):
+    # the benchmark's case: a 1000x800 BMP photo's view into a 900x700 crop (nearly every pixel
+    # in a four-pixel group at small angles, none at 30 degrees), a crop across every edge, and
+    # packed photos with checkerboards of the extremes (the largest differences b - a)
+    rng = np.random.default_rng(23)
+    stored = rng.integers(0, 256, (800, 1000, 3), dtype=np.uint8)
+    g = Rigid(angle, 3.3, -2.1, (499.5, 399.5))
+    for img in _colour_layouts(stored).values():
+        _assert_same(img, g, (60, 50, 960, 750))
+    _assert_same(stored[::-1, :, ::-1], g, (-7, -5, 1006, 803))
+    board = np.repeat(((np.indices((80, 97)).sum(0) % 2) * 255).astype(np.uint8)[:, :, None], 3, axis=2)
+    board[:, :, 1] = 255 - board[:, :, 1]
+    for img in _colour_layouts(board).values():
+        _assert_same(img, Rigid(angle, 0.4, -0.3, (48.0, 39.5)), (0, 0, 97, 80))
+        _assert_same(img, Rigid(angle, 0.4, -0.3, (48.0, 39.5)), (3, 2, 90, 75))
+
+
+def _guarded_bytes(n, at_end):
+    """n writable bytes against an inaccessible page: ending right before it (at_end) or
+    starting right after one; None where that cannot be arranged (no mprotect)."""
+    import ctypes
+    import mmap
+
+    page = mmap.PAGESIZE
+    pages = 2 + -(-n // page)
+    try:
+        mm = mmap.mmap(-1, pages * page, prot=mmap.PROT_READ | mmap.PROT_WRITE)
+        raw = np.frombuffer(mm, np.uint8)
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.mprotect.argtypes = [ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int]
+        addr = raw.ctypes.data
+        if libc.mprotect(addr, page, 0) or libc.mprotect(addr + (pages - 1) * page, page, 0):
+            return None
+    except (AttributeError, OSError, ValueError):
+        return None
+    start = (pages - 1) * page - n if at_end else page
+    return raw[start:start + n]
+
+
+def test_four_pixel_groups_read_and_write_nothing_outside_their_buffers(kernel_path):
+    # photos and outputs placed against inaccessible pages (an access past either end would
+    # crash): the 16-byte loads stay in the cut-out's rows, the 16-byte stores in the output's
+    rng = np.random.default_rng(29)
+    for h, w in ((3, 6), (4, 7), (9, 16), (12, 41)):
+        for at_end in (True, False):
+            buf = _guarded_bytes(h * w * 3, at_end)
+            if buf is None:
+                pytest.skip("no mprotect here")
+            stored = buf.reshape(h, w, 3)
+            stored[...] = _photo(rng, h, w, 3, np.uint8)
+            for img in _colour_layouts(stored).values():
+                for angle, shift in ((0.0, (0.0, 0.0)), (0.0, (0.3, -0.2)), (0.2, (-0.4, 0.1)), (5.0, (0.6, 0.2))):
+                    g = Rigid(angle, *shift, ((w - 1) / 2, (h - 1) / 2))
+                    for box in ((0, 0, w, h), (-1, -1, w + 1, h + 1), (0, 0, w - 1, h), (1, 0, w, h)):
+                        _, _, ref_out, src, coeffs = W._warp_setup(img, g, box)
+                        if src is None:
+                            continue
+                        out = _guarded_bytes(ref_out.size, True).reshape(ref_out.shape)
+                        W._warp.affine_bilinear(src, out, coeffs)
+                        assert out.tobytes() == W._warp_slice_pillow(img, g, box).tobytes(), (h, w, angle, box)
+
+
 def test_the_result_does_not_depend_on_the_thread_count():
     rng = np.random.default_rng(11)
     photos = [rng.integers(0, 256, (300, 400, 3), dtype=np.uint8) for _ in range(8)]
