@@ -39,8 +39,13 @@
  * integers ((v << 8) + 128, and (b - a) as the difference of those integers: exact, as are
  * their conversions to double, so the same doubles as the table's and their differences), then
  * the same three lerps lane by lane with the four pixels' own dx, dy, the same truncation and
- * shift; any other group of four takes the per-pixel path (5.2 -> 2.9 ms for a 1000x800 BMP photo
- * into a 900x700 crop at 0.7 degrees). AVX2 does not include FMA: no fused forms there either. Build with -ffp-contract=off (no fused multiply-add) and without
+ * shift; any other group of four takes the per-pixel path, up to the first pixel that breaks the
+ * pattern. Which pixels take which path changes no value: both evaluate the same expressions on
+ * the same doubles. Groups are tried only where the map makes them common (|a3| and |a0 - 1|
+ * below 0.28: rotations up to about 16 degrees); beyond, every pixel takes the per-pixel path as
+ * before (5.2 -> 2.9 ms for a 1000x800 BMP photo into a 900x700 crop at
+ * 0.7 degrees, 98 % of the pixels in groups). AVX2 does not include FMA: no fused forms there
+ * either. Build with -ffp-contract=off (no fused multiply-add) and without
  * -ffast-math, as setup.py does.
  *
  * The GIL is released around the pixel loop.
@@ -270,7 +275,7 @@ row_coordinates_avx2(const Scratch *s, Py_ssize_t ow, double b1, double b4, doub
     }
 }
 
-__attribute__((target("avx2"))) static inline __m256d
+__attribute__((target("avx2"), always_inline)) static inline __m256d
 scaled3(const uint8_t *p, int cs) {
     return _mm256_setr_pd(scaled8[p[0]], scaled8[p[cs]], scaled8[p[2 * cs]], 0.0);
 }
@@ -280,7 +285,7 @@ scaled3(const uint8_t *p, int cs) {
  * converted: (double)((v << 8) + 128), exactly the table's values. p is channel 0; with the
  * channels in reverse order (cs = -1) the load starts 3 bytes before it, so the pixel must not be
  * its row's first; in order (cs = 1) it reads one byte past the pixel, which must not be the last. */
-__attribute__((target("avx2"))) static inline __m256d
+__attribute__((target("avx2"), always_inline)) static inline __m256d
 scaled3_inner(const uint8_t *p, int cs) {
     int32_t w;
     memcpy(&w, cs < 0 ? p - 3 : p, 4);
@@ -293,7 +298,7 @@ scaled3_inner(const uint8_t *p, int cs) {
 
 /* One output pixel of sample_row_u8c3_avx2 (the per-pixel path): its three channels are three
  * lanes of one vector, the two rows two vectors. */
-__attribute__((target("avx2"))) static inline void
+__attribute__((target("avx2"), always_inline)) static inline void
 sample_px_u8c3_avx2(int cs, const char *base, Py_ssize_t rstride, int xs, int ys, unsigned xinner,
                     int fx, int fy, double dxv, double dyv, uint8_t *restrict o) {
     const uint8_t *r0, *r1;
@@ -359,10 +364,11 @@ lerp4_u8(__m128i l0, __m128i l1, __m128i ma, __m128i mb, __m256d dx, __m256d dy)
  * one 16-byte load that stays in the row (it starts at pixel fx's first byte, or one byte earlier
  * where pixel fx + 4 is the row's last: then pixel fx - 1 exists, fx >= 1 as xs >= 6). Lanes of
  * one vector are the four pixels of one channel (lerp4_u8). Any other group takes the per-pixel
- * path (one pixel, then the next group is tried from the next pixel). */
-__attribute__((target("avx2"))) static void
-sample_row_u8c3_avx2(const Scratch *s, int cs, Py_ssize_t ow, const char *base, Py_ssize_t rstride,
-                     int xs, int ys, char *orow) {
+ * path up to its first pixel that breaks the pattern (at least one pixel), then the next group is
+ * tried from there. `groups` 0: every pixel on the per-pixel path (see warp). */
+__attribute__((target("avx2"), always_inline)) static inline void
+sample_row_u8c3_avx2_cs(const Scratch *s, const int cs, Py_ssize_t ow, const char *base, Py_ssize_t rstride,
+                        int xs, int ys, int groups, char *orow) {
     const double *restrict dxs = s->dx, *restrict dys = s->dy;
     const int *restrict ixs = s->ix, *restrict iys = s->iy;
     const int *restrict ok = s->ok;
@@ -386,64 +392,84 @@ sample_row_u8c3_avx2(const Scratch *s, int cs, Py_ssize_t ow, const char *base, 
     const __m128i step = _mm_setr_epi32(0, 1, 2, 3), one = _mm_set1_epi32(1);
     const Py_ssize_t first = cs < 0 ? -2 : 0;  /* pixel fx's first byte, from its channel 0 */
     Py_ssize_t x = 0;
-    while (x < ow) {
-        if (x + 4 <= ow) {
-            int fx = ixs[x], fy = iys[x];
-            __m128i same = _mm_and_si128(
-                _mm_and_si128(_mm_cmpeq_epi32(_mm_loadu_si128((const __m128i *)(ok + x)), one),
-                              _mm_cmpeq_epi32(_mm_loadu_si128((const __m128i *)(iys + x)), _mm_set1_epi32(fy))),
-                _mm_cmpeq_epi32(_mm_loadu_si128((const __m128i *)(ixs + x)),
-                                _mm_add_epi32(_mm_set1_epi32(fx), step)));
-            if (_mm_movemask_epi8(same) == 0xFFFF && (unsigned)fx < xfast && (unsigned)fy < yfast) {
-                const uint8_t *p0 = (const uint8_t *)(base + (Py_ssize_t)fy * rstride) + (Py_ssize_t)fx * 3 + first;
-                const uint8_t *p1 = p0 + rstride;
-                __m128i l0, l1;
-                if (fx + 5 < xs) {  /* pixel fx + 5 exists: the 16th byte is its first */
-                    l0 = _mm_loadu_si128((const __m128i *)p0);
-                    l1 = _mm_loadu_si128((const __m128i *)p1);
-                } else {  /* pixel fx + 4 is the row's last: from pixel fx - 1's last byte */
-                    l0 = _mm_srli_si128(_mm_loadu_si128((const __m128i *)(p0 - 1)), 1);
-                    l1 = _mm_srli_si128(_mm_loadu_si128((const __m128i *)(p1 - 1)), 1);
-                }
-                __m256d dx = _mm256_loadu_pd(dxs + x), dy = _mm256_loadu_pd(dys + x);
-                __m128i q0 = lerp4_u8(l0, l1, ma[0], mb[0], dx, dy);
-                __m128i q1 = lerp4_u8(l0, l1, ma[1], mb[1], dx, dy);
-                __m128i q2 = lerp4_u8(l0, l1, ma[2], mb[2], dx, dy);
-                /* 0 .. 255 each: the saturating packs change nothing */
-                __m128i b = _mm_packus_epi16(_mm_packs_epi32(q0, q1), _mm_packs_epi32(q2, q2));
-                b = _mm_shuffle_epi8(b, interleave);
-                if (x + 6 <= ow) {  /* 16 bytes in the row: the last 4 are pixels x + 4, x + 5's, written next */
-                    _mm_storeu_si128((__m128i *)o, b);
-                } else {
-                    _mm_storel_epi64((__m128i *)o, b);
-                    uint32_t w = (uint32_t)_mm_cvtsi128_si32(_mm_srli_si128(b, 8));
-                    memcpy(o + 8, &w, 4);
-                }
-                x += 4;
-                o += 12;
-                continue;
+    while (groups && x + 4 <= ow) {
+        int fx = ixs[x], fy = iys[x];
+        __m128i same = _mm_and_si128(
+            _mm_and_si128(_mm_cmpeq_epi32(_mm_loadu_si128((const __m128i *)(ok + x)), one),
+                          _mm_cmpeq_epi32(_mm_loadu_si128((const __m128i *)(iys + x)), _mm_set1_epi32(fy))),
+            _mm_cmpeq_epi32(_mm_loadu_si128((const __m128i *)(ixs + x)), _mm_add_epi32(_mm_set1_epi32(fx), step)));
+        unsigned m = (unsigned)_mm_movemask_epi8(same);
+        if (m == 0xFFFF && (unsigned)fx < xfast && (unsigned)fy < yfast) {
+            const uint8_t *p0 = (const uint8_t *)(base + (Py_ssize_t)fy * rstride) + (Py_ssize_t)fx * 3 + first;
+            const uint8_t *p1 = p0 + rstride;
+            __m128i l0, l1;
+            if (fx + 5 < xs) {  /* pixel fx + 5 exists: the 16th byte is its first */
+                l0 = _mm_loadu_si128((const __m128i *)p0);
+                l1 = _mm_loadu_si128((const __m128i *)p1);
+            } else {  /* pixel fx + 4 is the row's last: from pixel fx - 1's last byte */
+                l0 = _mm_srli_si128(_mm_loadu_si128((const __m128i *)(p0 - 1)), 1);
+                l1 = _mm_srli_si128(_mm_loadu_si128((const __m128i *)(p1 - 1)), 1);
+            }
+            __m256d dx = _mm256_loadu_pd(dxs + x), dy = _mm256_loadu_pd(dys + x);
+            __m128i q0 = lerp4_u8(l0, l1, ma[0], mb[0], dx, dy);
+            __m128i q1 = lerp4_u8(l0, l1, ma[1], mb[1], dx, dy);
+            __m128i q2 = lerp4_u8(l0, l1, ma[2], mb[2], dx, dy);
+            /* 0 .. 255 each: the saturating packs change nothing */
+            __m128i b = _mm_packus_epi16(_mm_packs_epi32(q0, q1), _mm_packs_epi32(q2, q2));
+            b = _mm_shuffle_epi8(b, interleave);
+            if (x + 6 <= ow) {  /* 16 bytes in the row: the last 4 are pixels x + 4, x + 5's, written next */
+                _mm_storeu_si128((__m128i *)o, b);
+            } else {
+                _mm_storel_epi64((__m128i *)o, b);
+                uint32_t w = (uint32_t)_mm_cvtsi128_si32(_mm_srli_si128(b, 8));
+                memcpy(o + 8, &w, 4);
+            }
+            x += 4;
+            o += 12;
+            continue;
+        }
+        /* Per pixel up to the first pixel k that breaks the pattern (outside, another row, not
+         * the next column): every group starting before it contains it, and fails too. At least
+         * one pixel (the first itself outside, or out of the fast path's range). */
+        int n = m == 0xFFFF ? 1 : __builtin_ctz(~m) >> 2;
+        for (Py_ssize_t e = x + (n ? n : 1); x < e; x++, o += 3) {
+            if (!ok[x]) {
+                o[0] = o[1] = o[2] = 0;
+            } else {
+                sample_px_u8c3_avx2(cs, base, rstride, xs, ys, xinner, ixs[x], iys[x], dxs[x], dys[x], o);
             }
         }
+    }
+    for (; x < ow; x++, o += 3) {
         if (!ok[x]) {
             o[0] = o[1] = o[2] = 0;
         } else {
             sample_px_u8c3_avx2(cs, base, rstride, xs, ys, xinner, ixs[x], iys[x], dxs[x], dys[x], o);
         }
-        x++;
-        o += 3;
+    }
+}
+/* the channel order a compile-time constant in each copy */
+__attribute__((target("avx2"))) static void
+sample_row_u8c3_avx2(const Scratch *s, int cs, Py_ssize_t ow, const char *base, Py_ssize_t rstride,
+                     int xs, int ys, int groups, char *orow) {
+    if (cs < 0) {
+        sample_row_u8c3_avx2_cs(s, -1, ow, base, rstride, xs, ys, groups, orow);
+    } else {
+        sample_row_u8c3_avx2_cs(s, 1, ow, base, rstride, xs, ys, groups, orow);
     }
 }
 #endif
 
 static void
 sample_row(const Scratch *s, int wide, int nc, int cs, Py_ssize_t ow, const char *base,
-           Py_ssize_t rstride, int xs, int ys, char *orow) {
+           Py_ssize_t rstride, int xs, int ys, int groups, char *orow) {
     const double *restrict dxs = s->dx, *restrict dys = s->dy;
     const int *restrict ixs = s->ix, *restrict iys = s->iy;
     const int *restrict ok = s->ok;
+    (void)groups;  /* the AVX2 path's only */
 #ifdef HAVE_AVX2_PATH
     if (!wide && nc == 3 && use_avx2) {
-        sample_row_u8c3_avx2(s, cs, ow, base, rstride, xs, ys, orow);
+        sample_row_u8c3_avx2(s, cs, ow, base, rstride, xs, ys, groups, orow);
         return;
     }
 #endif
@@ -458,6 +484,14 @@ static void
 warp(const double a[6], int wide, int nc, int cs, const char *base, Py_ssize_t rstride, int xs, int ys,
      char *obase, Py_ssize_t ow, Py_ssize_t oh, const Scratch *s) {
     Py_ssize_t ostride = ow * nc * (wide ? 2 : 1);
+    /* Whether the AVX2 path tries four-pixel groups (the bytes are the same either way): where
+     * the source step along an output row, (a0, a3), is close enough to (1, 0) that many groups
+     * of four consecutive output pixels read the same rows at consecutive columns. A row's source
+     * row changes every 1 / |a3| pixels (its column repeats or skips every 1 / |a0 - 1|); with
+     * runs shorter than about 3.5 pixels hardly any group succeeds and the tries only cost
+     * (measured, a 1000x800 photo into a 500x400 crop: faster up to 16 degrees, 1.3 against
+     * 1.8 ms at 15, even at 17, 20 % slower at 20). */
+    int groups = fabs(a[3]) < 0.28 && fabs(a[0] - 1.0) < 0.28;
     for (Py_ssize_t x = 0; x < ow; x++) {
         double xin = x + 0.5;  /* Pillow: double xin = x + 0.5 */
         s->ax[x] = a[0] * xin;
@@ -471,7 +505,7 @@ warp(const double a[6], int wide, int nc, int cs, const char *base, Py_ssize_t r
         } else
 #endif
         row_coordinates(s, ow, a[1] * yin, a[4] * yin, a[2], a[5], (double)xs, (double)ys);
-        sample_row(s, wide, nc, cs, ow, base, rstride, xs, ys, obase + y * ostride);
+        sample_row(s, wide, nc, cs, ow, base, rstride, xs, ys, groups, obase + y * ostride);
     }
 }
 
