@@ -165,7 +165,7 @@ def _colour_layouts(stored):
     return {"packed": stored, "bmp view": stored[::-1, :, ::-1], "reversed": stored[:, :, ::-1]}
 
 
-@pytest.mark.parametrize("angle", [0.0, 0.01, -0.3, 0.7, -0.7, 5.0, -5.0, 15.0, 30.0])
+@pytest.mark.parametrize("angle", [0.0, 0.01, -0.3, 0.7, -0.7, 5.0, -5.0, 15.0, -20.0, 30.0])
 def test_four_pixel_groups_equal_pillow_at_row_ends_and_remainders(angle, kernel_path):
     # uint8 colour, where the AVX2 path samples four output pixels at a time: crops 1 to 13
     # pixels wide flush with the photo's left and right edges, across them and inside (groups
@@ -187,11 +187,11 @@ def test_four_pixel_groups_equal_pillow_at_row_ends_and_remainders(angle, kernel
                         _assert_same(img, g, box)
 
 
-@pytest.mark.parametrize("angle", [0.0, 0.7, -2.0, 5.0, 15.0, 17.0, 30.0])
+@pytest.mark.parametrize("angle", [0.0, 0.7, -2.0, 5.0, 15.0, 17.0, 22.0, -23.0, 25.0, 30.0])
 def test_four_pixel_groups_equal_pillow_on_a_bmp_photo(angle, kernel_path):
     # the benchmark's case: a 1000x800 BMP photo's view into a 900x700 crop (nearly every pixel
-    # in a four-pixel group at small angles, runs of four at 15 degrees, groups not tried beyond
-    # about 16 degrees), a crop across every edge, and
+    # in a four-pixel group at small angles, groups across two source rows, groups not tried
+    # beyond about 23.6 degrees), a crop across every edge, and
     # packed photos with checkerboards of the extremes (the largest differences b - a)
     rng = np.random.default_rng(23)
     stored = rng.integers(0, 256, (800, 1000, 3), dtype=np.uint8)
@@ -206,16 +206,15 @@ def test_four_pixel_groups_equal_pillow_on_a_bmp_photo(angle, kernel_path):
         _assert_same(img, Rigid(angle, 0.4, -0.3, (48.0, 39.5)), (3, 2, 90, 75))
 
 
-
 def test_four_pixel_groups_equal_pillow_on_scaled_maps(kernel_path):
     # maps that are not rigid (the kernel takes any affine map): source columns that repeat or
-    # skip inside a group of four (a0 near 1), rows that change inside one (a3), with and
-    # without groups tried (|a0 - 1|, |a3| below or above the threshold), against Pillow's
+    # skip inside a group of four (a0 near 1), rows that change once or twice inside one (a3),
+    # with and without groups tried (|a0 - 1|, |a3| below or above the threshold), against Pillow's
     # transform of the same cut-out with the same coefficients
     rng = np.random.default_rng(31)
     stored = rng.integers(0, 256, (60, 83, 3), dtype=np.uint8)
     for a0, a3 in ((1.0, 0.0), (0.9, 0.01), (1.1, -0.02), (0.76, 0.1), (1.27, 0.27), (0.5, 0.0), (1.0, 0.3),
-                   (1.0, -0.27), (2.0, 0.05)):
+                   (1.0, -0.27), (2.0, 0.05), (1.0, 0.39), (0.95, -0.41), (1.0, 0.6)):
         for _ in range(3):
             a1, a4 = float(rng.uniform(-0.3, 0.3)), float(rng.uniform(0.7, 1.3))
             coeffs = (a0, a1, float(rng.uniform(-3, 5)), a3, a4, float(rng.uniform(-3, 5)))
@@ -261,7 +260,8 @@ def test_four_pixel_groups_read_and_write_nothing_outside_their_buffers(kernel_p
             stored = buf.reshape(h, w, 3)
             stored[...] = _photo(rng, h, w, 3, np.uint8)
             for img in _colour_layouts(stored).values():
-                for angle, shift in ((0.0, (0.0, 0.0)), (0.0, (0.3, -0.2)), (0.2, (-0.4, 0.1)), (5.0, (0.6, 0.2))):
+                for angle, shift in ((0.0, (0.0, 0.0)), (0.0, (0.3, -0.2)), (0.2, (-0.4, 0.1)),
+                                     (5.0, (0.6, 0.2)), (-20.0, (0.1, 0.3))):
                     g = Rigid(angle, *shift, ((w - 1) / 2, (h - 1) / 2))
                     for box in ((0, 0, w, h), (-1, -1, w + 1, h + 1), (0, 0, w - 1, h), (1, 0, w, h)):
                         _, _, ref_out, src, coeffs = W._warp_setup(img, g, box)
@@ -269,7 +269,8 @@ def test_four_pixel_groups_read_and_write_nothing_outside_their_buffers(kernel_p
                             continue
                         out = _guarded_bytes(ref_out.size, True).reshape(ref_out.shape)
                         W._warp.affine_bilinear(src, out, coeffs)
-                        assert out.tobytes() == W._warp_slice_pillow(img, g, box).tobytes(), (h, w, angle, box)
+                        ref = W._warp_slice_pillow(img, g, box)
+                        assert out.tobytes() == ref.tobytes(), (h, w, angle, box)
 
 
 def test_the_result_does_not_depend_on_the_thread_count():

@@ -39,13 +39,14 @@
  * integers ((v << 8) + 128, and (b - a) as the difference of those integers: exact, as are
  * their conversions to double, so the same doubles as the table's and their differences), then
  * the same three lerps lane by lane with the four pixels' own dx, dy, the same truncation and
- * shift; any other group of four takes the per-pixel path, up to the first pixel that breaks the
- * pattern. Which pixels take which path changes no value: both evaluate the same expressions on
- * the same doubles. Groups are tried only where the map makes them common (|a3| and |a0 - 1|
- * below 0.28: rotations up to about 16 degrees); beyond, every pixel takes the per-pixel path as
- * before (5.2 -> 2.9 ms for a 1000x800 BMP photo into a 900x700 crop at
- * 0.7 degrees, 98 % of the pixels in groups). AVX2 does not include FMA: no fused forms there
- * either. Build with -ffp-contract=off (no fused multiply-add) and without
+ * shift. Pixels of a group on two neighbouring pairs of rows (the row changes inside it) take
+ * their bytes from their own rows, of three loaded. Any other group of four takes the per-pixel
+ * path, up to the first pixel that breaks the pattern. Which pixels take which path changes no
+ * value: both evaluate the same expressions on the same doubles. Groups are tried only where
+ * the map makes them common (|a3| < 0.4, |a0 - 1| < 0.28: rotations up to about 23 degrees);
+ * beyond, every pixel takes the per-pixel path as before (5.2 -> 2.8 ms for a 1000x800 BMP photo
+ * into a 900x700 crop at 0.7 degrees, nearly every pixel in a group). AVX2 does not include FMA:
+ * no fused forms there either. Build with -ffp-contract=off (no fused multiply-add) and without
  * -ffast-math, as setup.py does.
  *
  * The GIL is released around the pixel loop.
@@ -345,10 +346,10 @@ sample_px_u8c3_avx2(int cs, const char *base, Py_ssize_t rstride, int xs, int ys
  * double operations in the same order as the per-pixel path (and lerp3), then the truncation
  * toward zero, >> 8. */
 __attribute__((target("avx2"))) static inline __m128i
-lerp4_u8(__m128i l0, __m128i l1, __m128i ma, __m128i mb, __m256d dx, __m256d dy) {
+lerp4_u8(__m128i la0, __m128i lb0, __m128i la1, __m128i lb1, __m128i ma, __m128i mb, __m256d dx, __m256d dy) {
     const __m128i half = _mm_set1_epi32(128);
-    __m128i a0 = _mm_shuffle_epi8(l0, ma), b0 = _mm_shuffle_epi8(l0, mb);
-    __m128i a1 = _mm_shuffle_epi8(l1, ma), b1 = _mm_shuffle_epi8(l1, mb);
+    __m128i a0 = _mm_shuffle_epi8(la0, ma), b0 = _mm_shuffle_epi8(lb0, mb);
+    __m128i a1 = _mm_shuffle_epi8(la1, ma), b1 = _mm_shuffle_epi8(lb1, mb);
     __m256d v1 = _mm256_add_pd(_mm256_cvtepi32_pd(_mm_or_si128(a0, half)),
                                _mm256_mul_pd(_mm256_cvtepi32_pd(_mm_sub_epi32(b0, a0)), dx));
     __m256d v2 = _mm256_add_pd(_mm256_cvtepi32_pd(_mm_or_si128(a1, half)),
@@ -357,15 +358,25 @@ lerp4_u8(__m128i l0, __m128i l1, __m128i ma, __m128i mb, __m256d dx, __m256d dy)
     return _mm_srai_epi32(_mm256_cvttpd_epi32(v), 8);
 }
 
+/* The 16 bytes from p, which must be pixel fx's first byte: the 15 of pixels fx .. fx + 4, all in
+ * the row, and one more. Where pixel fx + 4 is the row's last (end), from one byte earlier (pixel
+ * fx - 1's last, which exists there: fx >= 1), shifted down. */
+__attribute__((target("avx2"), always_inline)) static inline __m128i
+load16_in_row(const uint8_t *p, int end) {
+    return end ? _mm_srli_si128(_mm_loadu_si128((const __m128i *)(p - 1)), 1) : _mm_loadu_si128((const __m128i *)p);
+}
+
 /* uint8, 3 channels, AVX2. Fast path: four output pixels x .. x + 3 that are all inside, read
- * the same source rows fy, fy + 1 (iy equal) at consecutive columns (ix = fx + k) with
- * fx >= 0 and fx + 4 <= xs - 1 (every pixel "inside by a pixel": the per-pixel path would not
- * clamp either). Their corners are pixels fx .. fx + 4 of the two rows: 15 bytes a row, read in
- * one 16-byte load that stays in the row (it starts at pixel fx's first byte, or one byte earlier
- * where pixel fx + 4 is the row's last: then pixel fx - 1 exists, fx >= 1 as xs >= 6). Lanes of
- * one vector are the four pixels of one channel (lerp4_u8). Any other group takes the per-pixel
- * path up to its first pixel that breaks the pattern (at least one pixel), then the next group is
- * tried from there. `groups` 0: every pixel on the per-pixel path (see warp). */
+ * consecutive source columns (ix = fx + k) with fx >= 0 and fx + 4 <= xs - 1, and the same source
+ * rows fy, fy + 1 (iy equal) with fy + 1 <= ys - 1, or two neighbouring pairs: each pixel's iy is
+ * f or f + 1, f + 2 <= ys - 1 (every pixel "inside by a pixel": the per-pixel path would not
+ * clamp either). Their corners are pixels fx .. fx + 4 of each row: 15 bytes a row, read in one
+ * 16-byte load that stays in the row (load16_in_row). With two pairs of rows the three rows are
+ * loaded and each pixel's bytes taken from its own two (a byte blend per lane: its a corners,
+ * bytes 3k .. 3k + 2, and its b corners, 3k + 3 .. 3k + 5, are where they are in every row).
+ * Lanes of one vector are the four pixels of one channel (lerp4_u8). Any other group takes the
+ * per-pixel path up to its first pixel that breaks the first pattern (at least one pixel), then
+ * the next group is tried from there. `groups` 0: every pixel on the per-pixel path (see warp). */
 __attribute__((target("avx2"), always_inline)) static inline void
 sample_row_u8c3_avx2_cs(const Scratch *s, const int cs, Py_ssize_t ow, const char *base, Py_ssize_t rstride,
                         int xs, int ys, int groups, char *orow) {
@@ -379,6 +390,7 @@ sample_row_u8c3_avx2_cs(const Scratch *s, const int cs, Py_ssize_t ow, const cha
     /* the fast path: fx < xs - 4 (none where the row has fewer than 6 pixels) */
     const unsigned xfast = xs >= 6 && ys >= 2 ? (unsigned)(xs - 4) : 0u;
     const unsigned yfast = (unsigned)(ys - 1);
+    const unsigned ymixed = ys >= 3 ? (unsigned)(ys - 2) : 0u;  /* f < ys - 2: rows f .. f + 2 */
     /* the byte of channel c of pixel fx + k in the 16 bytes loaded from pixel fx's first byte:
      * 3k + c in order; 3k + 2 - c in reverse order (pixel fx's bytes are channels 2, 1, 0) */
     __m128i ma[3], mb[3];
@@ -390,30 +402,54 @@ sample_row_u8c3_avx2_cs(const Scratch *s, const int cs, Py_ssize_t ow, const cha
     /* after packing: channel c of pixel k at byte 4c + k; interleaved: at byte 3k + c */
     const __m128i interleave = _mm_setr_epi8(0, 4, 8, 1, 5, 9, 2, 6, 10, 3, 7, 11, -1, -1, -1, -1);
     const __m128i step = _mm_setr_epi32(0, 1, 2, 3), one = _mm_set1_epi32(1);
+    /* a lane mask (int32 lanes of -1 or 0) spread over its pixel's bytes 3k .. 3k + 2 (a corners),
+     * or 3k + 3 .. 3k + 5 (b corners); the others 0 */
+    const __m128i spread_a = _mm_setr_epi8(0, 0, 0, 4, 4, 4, 8, 8, 8, 12, 12, 12, -1, -1, -1, -1);
+    const __m128i spread_b = _mm_setr_epi8(-1, -1, -1, 0, 0, 0, 4, 4, 4, 8, 8, 8, 12, 12, 12, -1);
     const Py_ssize_t first = cs < 0 ? -2 : 0;  /* pixel fx's first byte, from its channel 0 */
     Py_ssize_t x = 0;
     while (groups && x + 4 <= ow) {
         int fx = ixs[x], fy = iys[x];
-        __m128i same = _mm_and_si128(
-            _mm_and_si128(_mm_cmpeq_epi32(_mm_loadu_si128((const __m128i *)(ok + x)), one),
-                          _mm_cmpeq_epi32(_mm_loadu_si128((const __m128i *)(iys + x)), _mm_set1_epi32(fy))),
-            _mm_cmpeq_epi32(_mm_loadu_si128((const __m128i *)(ixs + x)), _mm_add_epi32(_mm_set1_epi32(fx), step)));
-        unsigned m = (unsigned)_mm_movemask_epi8(same);
+        __m128i vy = _mm_loadu_si128((const __m128i *)(iys + x));
+        __m128i cols = _mm_and_si128(_mm_cmpeq_epi32(_mm_loadu_si128((const __m128i *)(ok + x)), one),
+                                     _mm_cmpeq_epi32(_mm_loadu_si128((const __m128i *)(ixs + x)),
+                                                     _mm_add_epi32(_mm_set1_epi32(fx), step)));
+        unsigned m = (unsigned)_mm_movemask_epi8(_mm_and_si128(cols, _mm_cmpeq_epi32(vy, _mm_set1_epi32(fy))));
+        /* per lane (pixel k): the 16 bytes its a corners come from (bytes 3k .. 3k + 2) and those its
+         * b corners come from (3k + 3 .. 3k + 5), on its rows fy_k and fy_k + 1 */
+        __m128i la0 = _mm_setzero_si128(), lb0 = la0, la1 = la0, lb1 = la0;
+        int group = 1;
         if (m == 0xFFFF && (unsigned)fx < xfast && (unsigned)fy < yfast) {
             const uint8_t *p0 = (const uint8_t *)(base + (Py_ssize_t)fy * rstride) + (Py_ssize_t)fx * 3 + first;
-            const uint8_t *p1 = p0 + rstride;
-            __m128i l0, l1;
-            if (fx + 5 < xs) {  /* pixel fx + 5 exists: the 16th byte is its first */
-                l0 = _mm_loadu_si128((const __m128i *)p0);
-                l1 = _mm_loadu_si128((const __m128i *)p1);
-            } else {  /* pixel fx + 4 is the row's last: from pixel fx - 1's last byte */
-                l0 = _mm_srli_si128(_mm_loadu_si128((const __m128i *)(p0 - 1)), 1);
-                l1 = _mm_srli_si128(_mm_loadu_si128((const __m128i *)(p1 - 1)), 1);
+            la0 = lb0 = load16_in_row(p0, fx + 5 >= xs);
+            la1 = lb1 = load16_in_row(p0 + rstride, fx + 5 >= xs);
+        } else {
+            /* the group's rows f and f + 1 (f the lower of its first and last pixel's: fy is
+             * monotonic along a row, but every lane is checked): pixels on row f read rows f, f + 1,
+             * those on row f + 1 (lanes `up`) rows f + 1, f + 2, all three rows inside by a pixel */
+            int f = fy < iys[x + 3] ? fy : iys[x + 3];
+            __m128i up = _mm_cmpeq_epi32(vy, _mm_set1_epi32(f + 1));
+            unsigned mm = (unsigned)_mm_movemask_epi8(
+                _mm_and_si128(cols, _mm_or_si128(up, _mm_cmpeq_epi32(vy, _mm_set1_epi32(f)))));
+            if (mm == 0xFFFF && (unsigned)fx < xfast && (unsigned)f < ymixed) {
+                const uint8_t *p0 = (const uint8_t *)(base + (Py_ssize_t)f * rstride) + (Py_ssize_t)fx * 3 + first;
+                __m128i l0 = load16_in_row(p0, fx + 5 >= xs), l1 = load16_in_row(p0 + rstride, fx + 5 >= xs);
+                __m128i l2 = load16_in_row(p0 + 2 * rstride, fx + 5 >= xs);
+                /* lane k's mask over its a bytes, and over its b bytes */
+                __m128i sa = _mm_shuffle_epi8(up, spread_a), sb = _mm_shuffle_epi8(up, spread_b);
+                la0 = _mm_blendv_epi8(l0, l1, sa);
+                lb0 = _mm_blendv_epi8(l0, l1, sb);
+                la1 = _mm_blendv_epi8(l1, l2, sa);
+                lb1 = _mm_blendv_epi8(l1, l2, sb);
+            } else {
+                group = 0;
             }
+        }
+        if (group) {
             __m256d dx = _mm256_loadu_pd(dxs + x), dy = _mm256_loadu_pd(dys + x);
-            __m128i q0 = lerp4_u8(l0, l1, ma[0], mb[0], dx, dy);
-            __m128i q1 = lerp4_u8(l0, l1, ma[1], mb[1], dx, dy);
-            __m128i q2 = lerp4_u8(l0, l1, ma[2], mb[2], dx, dy);
+            __m128i q0 = lerp4_u8(la0, lb0, la1, lb1, ma[0], mb[0], dx, dy);
+            __m128i q1 = lerp4_u8(la0, lb0, la1, lb1, ma[1], mb[1], dx, dy);
+            __m128i q2 = lerp4_u8(la0, lb0, la1, lb1, ma[2], mb[2], dx, dy);
             /* 0 .. 255 each: the saturating packs change nothing */
             __m128i b = _mm_packus_epi16(_mm_packs_epi32(q0, q1), _mm_packs_epi32(q2, q2));
             b = _mm_shuffle_epi8(b, interleave);
@@ -486,12 +522,14 @@ warp(const double a[6], int wide, int nc, int cs, const char *base, Py_ssize_t r
     Py_ssize_t ostride = ow * nc * (wide ? 2 : 1);
     /* Whether the AVX2 path tries four-pixel groups (the bytes are the same either way): where
      * the source step along an output row, (a0, a3), is close enough to (1, 0) that many groups
-     * of four consecutive output pixels read the same rows at consecutive columns. A row's source
-     * row changes every 1 / |a3| pixels (its column repeats or skips every 1 / |a0 - 1|); with
-     * runs shorter than about 3.5 pixels hardly any group succeeds and the tries only cost
-     * (measured, a 1000x800 photo into a 500x400 crop: faster up to 16 degrees, 1.3 against
-     * 1.8 ms at 15, even at 17, 20 % slower at 20). */
-    int groups = fabs(a[3]) < 0.28 && fabs(a[0] - 1.0) < 0.28;
+     * of four consecutive output pixels read at most two rows at consecutive columns. A row's
+     * source row changes every 1 / |a3| pixels, its column repeats or skips every 1 / |a0 - 1|;
+     * with runs too short hardly any group succeeds and the tries only cost. Measured (a
+     * 1000x800 photo into a 500x400 crop, rotations): faster up to 22 degrees (1.3 against 1.7 ms
+     * at 18), even at 25, 5 % slower at 30, 50 % at 45: |a3| < 0.4 (23.6 degrees). A column that
+     * repeats ends a group as a third row would, hence runs of at least about 3.5 pixels there:
+     * |a0 - 1| < 0.28. */
+    int groups = fabs(a[3]) < 0.4 && fabs(a[0] - 1.0) < 0.28;
     for (Py_ssize_t x = 0; x < ow; x++) {
         double xin = x + 0.5;  /* Pillow: double xin = x + 0.5 */
         s->ax[x] = a[0] * xin;
