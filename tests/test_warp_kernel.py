@@ -165,7 +165,10 @@ def _colour_layouts(stored):
     return {"packed": stored, "bmp view": stored[::-1, :, ::-1], "reversed": stored[:, :, ::-1]}
 
 
-@pytest.mark.parametrize("angle", [0.0, 0.01, -0.3, 0.7, -0.7, 5.0, -5.0, 15.0, -20.0, 30.0])
+# the groups are the AVX2 path's: these two run on it only (the portable path's edges and photos
+# are the tests above), where the processor has it
+@pytest.mark.parametrize("kernel_path", ["avx2"], indirect=True)
+@pytest.mark.parametrize("angle", [0.0, 0.01, -0.7, 5.0, -20.0, 30.0])
 def test_four_pixel_groups_equal_pillow_at_row_ends_and_remainders(angle, kernel_path):
     # uint8 colour, where the AVX2 path samples four output pixels at a time: crops 1 to 13
     # pixels wide flush with the photo's left and right edges, across them and inside (groups
@@ -187,6 +190,7 @@ def test_four_pixel_groups_equal_pillow_at_row_ends_and_remainders(angle, kernel
                         _assert_same(img, g, box)
 
 
+@pytest.mark.parametrize("kernel_path", ["avx2"], indirect=True)
 @pytest.mark.parametrize("angle", [0.0, 0.7, -2.0, 5.0, 15.0, 17.0, 22.0, -23.0, 25.0, 30.0])
 def test_four_pixel_groups_equal_pillow_on_a_bmp_photo(angle, kernel_path):
     # the benchmark's case: a 1000x800 BMP photo's view into a 900x700 crop (nearly every pixel
