@@ -655,6 +655,19 @@ scratch_alloc(Scratch *s, Py_ssize_t ow) {
     return 0;
 }
 
+/* The read-only source buffer and the writable output buffer of a call; on failure neither is held. */
+static int
+get_buffers(PyObject *src_obj, Py_buffer *src, PyObject *out_obj, Py_buffer *out) {
+    if (PyObject_GetBuffer(src_obj, src, PyBUF_RECORDS_RO) < 0) {
+        return -1;
+    }
+    if (PyObject_GetBuffer(out_obj, out, PyBUF_RECORDS) < 0) {
+        PyBuffer_Release(src);
+        return -1;
+    }
+    return 0;
+}
+
 PyDoc_STRVAR(affine_bilinear_doc,
 "affine_bilinear(src, out, coeffs)\n--\n\n"
 "Warp ``src`` (uint8/uint16, (h, w) or (h, w, c), rows with packed pixels, channels in\n"
@@ -675,11 +688,7 @@ affine_bilinear(PyObject *self, PyObject *args) {
         return NULL;
     }
     Py_buffer src, out;
-    if (PyObject_GetBuffer(src_obj, &src, PyBUF_RECORDS_RO) < 0) {
-        return NULL;
-    }
-    if (PyObject_GetBuffer(out_obj, &out, PyBUF_RECORDS) < 0) {
-        PyBuffer_Release(&src);
+    if (get_buffers(src_obj, &src, out_obj, &out) < 0) {
         return NULL;
     }
     PyObject *result = NULL;
@@ -710,6 +719,19 @@ done:
     return result;
 }
 
+/* grey_average_down's row y of any pixel type T and channel count: g[x] = (channel sum) / c */
+#define GREY_ROW(T)                                           \
+    do {                                                      \
+        const T *p = (const T *)img.buf + y * row;            \
+        for (Py_ssize_t x = 0; x < n; x++) {                  \
+            uint32_t t = 0;                                   \
+            for (Py_ssize_t k = 0; k < c; k++) {              \
+                t += p[x * c + k];                            \
+            }                                                 \
+            g[x] = (float)t / nc;                             \
+        }                                                     \
+    } while (0)
+
 PyDoc_STRVAR(grey_average_down_doc,
 "grey_average_down(img, factor, out)\n--\n\n"
 "The registered slice's grey average-down for the neighbour shifts, into ``out`` (float32,\n"
@@ -728,11 +750,7 @@ grey_average_down(PyObject *self, PyObject *args) {
         return NULL;
     }
     Py_buffer img, out;
-    if (PyObject_GetBuffer(img_obj, &img, PyBUF_RECORDS_RO) < 0) {
-        return NULL;
-    }
-    if (PyObject_GetBuffer(out_obj, &out, PyBUF_RECORDS) < 0) {
-        PyBuffer_Release(&img);
+    if (get_buffers(img_obj, &img, out_obj, &out) < 0) {
         return NULL;
     }
     PyObject *result = NULL;
@@ -782,23 +800,9 @@ grey_average_down(PyObject *self, PyObject *args) {
                     g[x] = grey3[p[3 * x] + p[3 * x + 1] + p[3 * x + 2]];
                 }
             } else if (kind == 0) {
-                const uint8_t *p = (const uint8_t *)img.buf + y * row;
-                for (Py_ssize_t x = 0; x < n; x++) {
-                    uint32_t t = 0;
-                    for (Py_ssize_t k = 0; k < c; k++) {
-                        t += p[x * c + k];
-                    }
-                    g[x] = (float)t / nc;
-                }
+                GREY_ROW(uint8_t);
             } else {
-                const uint16_t *p = (const uint16_t *)img.buf + y * row;
-                for (Py_ssize_t x = 0; x < n; x++) {
-                    uint32_t t = 0;
-                    for (Py_ssize_t k = 0; k < c; k++) {
-                        t += p[x * c + k];
-                    }
-                    g[x] = (float)t / nc;
-                }
+                GREY_ROW(uint16_t);
             }
             if (f == 4) {  /* SHIFT_FACTOR: the loop unrolled */
                 for (Py_ssize_t j = 0; j < w; j++) {
