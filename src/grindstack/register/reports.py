@@ -18,8 +18,8 @@ _PNG = {"format": "png", "dpi": 100, "pil_kwargs": {"compress_level": 1}}
 
 def _figure(**kw):
     """A matplotlib ``Figure`` (the object-oriented API, no pyplot state: safe in a worker
-    thread), imported here: only the plan job draws, and every other registration job would
-    pay ~0.7 s at start-up for matplotlib."""
+    thread or process), imported here: only the plan job and register_single draw, and every
+    other registration job would pay ~0.7 s at start-up for matplotlib."""
     from matplotlib.figure import Figure
 
     return Figure(**kw)
@@ -74,8 +74,8 @@ def _plot_residual(path: Path, rows: list[dict], threshold_px: float) -> None:
 
 def draw_plan_plots(slices, plan: dict, drift_png: Path, residual_png: Path, threshold_px: float) -> None:
     """The drift and residual plots of a plan document (:func:`register_plan`): drawn by the
-    plan job itself, or by :func:`register_specimen` on a thread beside pass 2 (the plots
-    need the plan only; matplotlib's object-oriented API draws in any one thread)."""
+    plan job itself, or, where :func:`register_specimen` fitted on worker processes, by one of
+    them beside pass 2 (the plots need the plan only)."""
     final, residual, methods, manual = _plan_parts(plan)
     rows = _transform_rows(plan["names"], slices, final, residual, methods, manual, set(plan["dropped"]))
     _plot_drift(drift_png, rows)
